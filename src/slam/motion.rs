@@ -424,7 +424,9 @@ mod tests {
         }
         let l = at(0.99e-4);
         let r = at(1.01e-4);
-        assert!((l.v - r.v).abs().max() < 1e-7);
+        // V changes by about v·dt³/3 per unit ω here, so 2e-6 apart they differ by ~1e-6;
+        // a jump at the switch would be far larger.
+        assert!((l.v - r.v).abs().max() < 2e-6);
     }
 
     #[test]
