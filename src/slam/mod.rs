@@ -1,8 +1,34 @@
 //! The EKF-SLAM estimator (Thrun, Burgard & Fox, *Probabilistic Robotics*, ch. 10).
+//!
+//! - [`geometry`]: poses and angle wrapping.
+//! - [`motion`]: velocity, odometry and Ackermann models with Jacobians `G`, `V`.
+//! - [`measurement`]: the range-bearing sensor, its Jacobians and inverse model.
+//! - [`state`]: the joint Gaussian and its in-place O(n²) covariance operations.
+//! - [`filter`]: prediction, update (sequential or joint), augmentation, removal, NIS/NEES.
+//! - [`association`]: maximum likelihood with mutual exclusion, and JCBB.
+//! - [`landmarks`]: provisional features and evidence-counter pruning.
+//! - [`chi2`]: χ² quantiles for the gates.
+//! - [`config`]: everything a session chooses at creation.
+pub mod association;
+pub mod chi2;
+pub mod config;
+pub mod filter;
 pub mod geometry;
+pub mod landmarks;
 pub mod measurement;
 pub mod motion;
+pub mod state;
 
+pub use config::{
+    AssociationConfig, AssociationMode, FilterConfig, LandmarkPolicy, PrunePolicy, SensorRegion,
+    SignatureMode, UpdateOrder,
+};
+pub use filter::{
+    EkfSlam, FilterStats, InputError, Landmark, RejectReason, SightingOutcome, SightingStatus,
+    StepReport, UpdateError,
+};
 pub use geometry::{wrap_angle, Pose2};
+pub use landmarks::Provisional;
 pub use measurement::{Observation, SensorModel};
 pub use motion::{AckermannGeometry, Control, MotionError, MotionModel, MotionNoise};
+pub use state::GaussianState;

@@ -1,0 +1,183 @@
+//! Filter configuration: everything a session chooses once, at creation.
+
+use nalgebra::Matrix3;
+use serde::{Deserialize, Serialize};
+
+use super::measurement::SensorModel;
+use super::motion::{MotionModel, MotionNoise};
+
+/// The order in which one step's sightings update the state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum UpdateOrder {
+    /// The book's Table 10.1: one sighting at a time, each relinearised at the current mean.
+    #[default]
+    Sequential,
+    /// All matched sightings of a step stacked into one update: one sweep over P per step.
+    Joint,
+}
+
+/// How sightings are matched to landmarks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum AssociationMode {
+    /// The client names the landmark of every sighting.
+    #[default]
+    Known,
+    /// Maximum likelihood per sighting, with mutual exclusion solved as an optimal assignment.
+    Nearest,
+    /// Joint compatibility branch and bound (Neira & Tardós 2001).
+    Jcbb,
+}
+
+/// What a sighting's signature means.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub enum SignatureMode {
+    /// Signatures are ignored.
+    #[default]
+    Ignore,
+    /// A label that must match for association (a barcode, a class id).
+    Label,
+    /// A third landmark state component observed directly with noise `std` (the book's
+    /// `s` in eq. 10.6); the state is then `3 + 3N`.
+    State { std: f64 },
+}
+
+/// Gates and modes for association and outlier rejection.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AssociationConfig {
+    /// How sightings find their landmarks.
+    pub mode: AssociationMode,
+    /// χ² probability beyond which a matched sighting is rejected as an outlier; `1` disables.
+    pub outlier_gate: f64,
+    /// χ² probability inside which a sighting may match a landmark (unknown modes).
+    pub match_gate: f64,
+    /// χ² probability beyond which (for every landmark) a sighting starts a new landmark;
+    /// between the two gates a sighting is ambiguous and dropped.
+    pub new_landmark_gate: f64,
+}
+
+impl Default for AssociationConfig {
+    fn default() -> Self {
+        Self {
+            mode: AssociationMode::Known,
+            outlier_gate: 0.9999,
+            match_gate: 0.99,
+            new_landmark_gate: 0.9999,
+        }
+    }
+}
+
+/// Provisional landmarks and pruning (Thrun §10.3.3).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LandmarkPolicy {
+    /// Consistent sightings a new feature needs before it joins the state; `1` adds it at once.
+    pub confirm_after: u32,
+    /// A provisional feature not seen again within this many steps is forgotten.
+    pub provisional_timeout: u64,
+    /// Evidence-counter pruning; `None` keeps every landmark.
+    pub prune: Option<PrunePolicy>,
+    /// Most landmarks the state may hold.
+    pub max_landmarks: usize,
+}
+
+/// Thrun's evidence counter: +`hit` when seen, −`miss` when it should have been seen but was
+/// not; a landmark whose counter falls below `threshold` is removed.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PrunePolicy {
+    /// Added per sighting.
+    pub hit: f64,
+    /// Subtracted per scan in which the landmark was expected but not seen.
+    pub miss: f64,
+    /// Removal threshold.
+    pub threshold: f64,
+    /// Upper bound of the counter, so that a long-seen landmark can still be pruned.
+    pub max: f64,
+}
+
+impl Default for PrunePolicy {
+    fn default() -> Self {
+        Self {
+            hit: 1.0,
+            miss: 1.0,
+            threshold: -4.0,
+            max: 10.0,
+        }
+    }
+}
+
+impl Default for LandmarkPolicy {
+    fn default() -> Self {
+        Self {
+            confirm_after: 1,
+            provisional_timeout: 50,
+            prune: None,
+            max_landmarks: 10_000,
+        }
+    }
+}
+
+/// The sensor's visibility region, used to decide which landmarks could be seen.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SensorRegion {
+    /// Largest range the sensor reports [m]; `f64::INFINITY` when unlimited.
+    pub max_range: f64,
+    /// Full field-of-view angle centred on the sensor axis [rad]; `2π` sees all around.
+    pub fov: f64,
+}
+
+impl Default for SensorRegion {
+    fn default() -> Self {
+        Self {
+            max_range: f64::INFINITY,
+            fov: std::f64::consts::TAU,
+        }
+    }
+}
+
+/// Everything that defines one filter.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FilterConfig {
+    /// The kinematic model.
+    pub motion: MotionModel,
+    /// Control-space and pose-space motion noise.
+    pub motion_noise: MotionNoise,
+    /// Sensor noise and mounting.
+    pub sensor: SensorModel,
+    /// Range and field of view.
+    pub region: SensorRegion,
+    /// Signature handling.
+    pub signature: SignatureMode,
+    /// Sequential or joint updates.
+    pub update: UpdateOrder,
+    /// Association and gates.
+    pub association: AssociationConfig,
+    /// Provisional landmarks, pruning and limits.
+    pub landmarks: LandmarkPolicy,
+}
+
+impl Default for FilterConfig {
+    fn default() -> Self {
+        Self {
+            motion: MotionModel::Velocity,
+            motion_noise: MotionNoise {
+                alphas: [0.01, 0.001, 0.001, 0.01],
+                pose_noise: Matrix3::zeros(),
+            },
+            sensor: SensorModel::default(),
+            region: SensorRegion::default(),
+            signature: SignatureMode::Ignore,
+            update: UpdateOrder::Sequential,
+            association: AssociationConfig::default(),
+            landmarks: LandmarkPolicy::default(),
+        }
+    }
+}
+
+impl FilterConfig {
+    /// State components per landmark.
+    pub fn landmark_dim(&self) -> usize {
+        match self.signature {
+            SignatureMode::State { .. } => 3,
+            _ => 2,
+        }
+    }
+}

@@ -1,0 +1,842 @@
+//! The EKF-SLAM filter (Thrun, Burgard & Fox, Table 10.1), at O(n) per prediction and O(n²)
+//! per update.
+//!
+//! **Prediction.** Only the robot block moves: with `G = ∂g/∂x_r` and motion noise `R`,
+//!
+//! ```text
+//! μ_r ← g(μ_r, u)      P_rr ← G P_rr Gᵀ + R      P_rm ← G P_rm      (P_mm unchanged)
+//! ```
+//!
+//! which touches 3 rows and 3 columns: O(n), never the book's full `F_xᵀ G F_x` product.
+//!
+//! **Update.** A stacked measurement of `k` components has a Jacobian `H` whose only non-zero
+//! columns are the robot's and the seen landmarks' (`c` of them: 5 for one sighting). With
+//! `C` those columns and `H_C` the compact `k × c` Jacobian:
+//!
+//! ```text
+//! PHᵀ = P[:, C] H_Cᵀ                 (n × k, O(n·c·k))
+//! S   = H_C PHᵀ[C, :] + Q = L Lᵀ     (k × k, Cholesky: refused unless positive definite)
+//! W   = PHᵀ L⁻ᵀ                      (so K = W L⁻¹ and K S Kᵀ = W Wᵀ)
+//! μ  ← μ + W (L⁻¹ ν)                  ν = z − h(μ), bearings wrapped
+//! P  ← P − W Wᵀ                      (one rank-k pass over P: O(n²·k))
+//! ```
+//!
+//! The NIS `νᵀ S⁻¹ ν = |L⁻¹ ν|²` comes for free and is reported for every sighting.
+//!
+//! **New landmarks** come from the inverse sensor model `m = f(μ_r, z)` with Jacobians `G_r`,
+//! `G_z`: `P_mm = G_r P_rr G_rᵀ + G_z Q G_zᵀ`, `P_m· = G_r P_r·`. The initialising sighting is not
+//! used again as an update.
+
+use std::collections::HashMap;
+
+use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Vector2};
+use serde::{Deserialize, Serialize};
+
+use super::chi2;
+use super::config::{AssociationMode, FilterConfig, SignatureMode, UpdateOrder};
+use super::geometry::{wrap_angle, Pose2};
+use super::measurement::{Observation, Predicted};
+use super::motion::{Control, MotionError};
+use super::state::GaussianState;
+
+/// A landmark in the state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Landmark {
+    /// The client's name for it, or one the filter assigned (`"L<k>"` in unknown modes).
+    pub id: String,
+    /// Sightings that updated or created it.
+    pub observations: u64,
+    /// Evidence counter for pruning.
+    pub evidence: f64,
+    /// Its label when signatures are labels.
+    pub label: Option<f64>,
+}
+
+/// What happened to one sighting.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum SightingStatus {
+    /// It updated an existing landmark.
+    Updated,
+    /// It created a landmark in the state.
+    Created,
+    /// It is held as (or added to) a provisional feature outside the state.
+    Provisional,
+    /// It was refused; see the reason.
+    Rejected,
+    /// It lay between the match and new-landmark gates of some landmark and was dropped.
+    Ambiguous,
+}
+
+/// Why a sighting was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum RejectReason {
+    /// Its NIS exceeded the outlier gate.
+    OutlierGate,
+    /// The innovation covariance was not positive definite (numerical breakdown).
+    NotPositiveDefinite,
+    /// The landmark estimate sits on the sensor, where the bearing is undefined.
+    Degenerate,
+    /// Its label differs from the landmark's.
+    SignatureMismatch,
+    /// The state already holds `max_landmarks`.
+    MapFull,
+}
+
+/// The per-sighting result reported back to clients.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SightingOutcome {
+    /// What happened.
+    pub status: SightingStatus,
+    /// The landmark it was applied to or created, if any.
+    pub landmark: Option<String>,
+    /// Its NIS against the landmark it was tested with, if any.
+    pub nis: Option<f64>,
+    /// Why it was refused, for `Rejected`.
+    pub reason: Option<RejectReason>,
+}
+
+/// The result of one step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepReport {
+    /// One outcome per sighting, in input order.
+    pub outcomes: Vec<SightingOutcome>,
+    /// NIS of the stacked update in joint mode (with its degrees of freedom).
+    pub joint_nis: Option<(f64, usize)>,
+    /// Landmarks removed by pruning during this step.
+    pub pruned: Vec<String>,
+}
+
+/// Input that cannot be applied; nothing was changed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum InputError {
+    /// The control is malformed or of the wrong kind.
+    #[error(transparent)]
+    Motion(#[from] MotionError),
+    /// A sighting component is NaN or infinite.
+    #[error("sighting {index}: range, bearing and signature must be finite")]
+    NonFinite { index: usize },
+    /// A sighting has a negative or zero range.
+    #[error("sighting {index}: range must be positive (got {range})")]
+    NonPositiveRange { index: usize, range: f64 },
+    /// In known mode every sighting must name its landmark.
+    #[error("sighting {index}: known-correspondence sessions need a landmark name")]
+    MissingLandmark { index: usize },
+    /// A landmark name is empty or too long.
+    #[error("sighting {index}: landmark names must be 1 to 128 characters")]
+    BadLandmarkName { index: usize },
+    /// With signatures as state, every sighting needs one.
+    #[error("sighting {index}: this session estimates signatures, so each sighting needs one")]
+    MissingSignature { index: usize },
+    /// The batch would create more landmarks than the session allows.
+    #[error("the map would hold {would} landmarks; the limit is {limit}")]
+    TooManyLandmarks { would: usize, limit: usize },
+}
+
+/// A typed refusal of one update; the state is untouched.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum UpdateError {
+    /// `S` failed its Cholesky factorisation.
+    #[error("innovation covariance is not positive definite")]
+    NotPositiveDefinite,
+    /// A landmark estimate coincides with the sensor.
+    #[error("landmark estimate coincides with the sensor")]
+    Degenerate,
+}
+
+/// Running counters over the filter's life.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct FilterStats {
+    /// Steps applied.
+    pub steps: u64,
+    /// Sightings that updated a landmark.
+    pub updates: u64,
+    /// Landmarks created in the state.
+    pub created: u64,
+    /// Sightings held provisional.
+    pub provisional: u64,
+    /// Sightings rejected, any reason.
+    pub rejected: u64,
+    /// Of those, by the outlier gate.
+    pub rejected_outlier: u64,
+    /// Sightings dropped as ambiguous.
+    pub ambiguous: u64,
+    /// Landmarks removed by pruning.
+    pub pruned: u64,
+    /// Sum of the NIS of applied sightings.
+    pub nis_sum: f64,
+    /// Number of NIS values in `nis_sum`.
+    pub nis_count: u64,
+}
+
+/// A single stacked update, computed but not yet applied.
+pub(crate) struct Prepared {
+    /// `W = PHᵀ L⁻ᵀ`, `n × k`, column-major.
+    w: DMatrix<f64>,
+    /// `L⁻¹ ν`.
+    white: DVector<f64>,
+    /// `νᵀ S⁻¹ ν`.
+    pub(crate) nis: f64,
+    /// Measurement dimension `k`.
+    pub(crate) dof: usize,
+}
+
+/// One sighting matched to landmark slot `slot`.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Matched<'a> {
+    pub(crate) slot: usize,
+    pub(crate) obs: &'a Observation,
+}
+
+/// The EKF-SLAM filter of one robot and its map.
+#[derive(Debug, Clone)]
+pub struct EkfSlam {
+    /// Fixed at creation.
+    config: FilterConfig,
+    /// Mean and covariance; landmarks in `landmarks` order after the 3 pose components.
+    state: GaussianState,
+    /// Landmark metadata, parallel to the state's landmark blocks.
+    landmarks: Vec<Landmark>,
+    /// Name → slot in `landmarks`.
+    index: HashMap<String, usize>,
+    /// Counter behind assigned names, so names are never reused after pruning.
+    next_auto_id: u64,
+    /// Features seen but not yet in the state.
+    provisional: Vec<super::landmarks::Provisional>,
+
+    /// Lifetime counters.
+    stats: FilterStats,
+    /// `χ²⁻¹(outlier_gate, k)` cached per `k` ≤ 3.
+    outlier_threshold: [f64; 4],
+}
+
+impl EkfSlam {
+    /// A filter at `pose` with pose covariance `pose_cov` and an empty map.
+    pub fn new(config: FilterConfig, pose: Pose2, pose_cov: Matrix3<f64>) -> Self {
+        let p = DMatrix::from_fn(3, 3, |r, c| pose_cov[(r, c)]);
+        let state = GaussianState::new(vec![pose.x, pose.y, pose.theta], &p);
+        let g = config.association.outlier_gate;
+        let outlier_threshold = [
+            0.0,
+            chi2::quantile(g, 1),
+            chi2::quantile(g, 2),
+            chi2::quantile(g, 3),
+        ];
+        Self {
+            config,
+            state,
+            landmarks: Vec::new(),
+            index: HashMap::new(),
+            next_auto_id: 0,
+            provisional: Vec::new(),
+            stats: FilterStats::default(),
+            outlier_threshold,
+        }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &FilterConfig {
+        &self.config
+    }
+
+    /// The current pose estimate.
+    pub fn pose(&self) -> Pose2 {
+        let m = self.state.mean();
+        Pose2 {
+            x: m[0],
+            y: m[1],
+            theta: m[2],
+        }
+    }
+
+    /// The 3×3 pose covariance.
+    pub fn pose_covariance(&self) -> Matrix3<f64> {
+        Matrix3::from_fn(|r, c| self.state.p(r, c))
+    }
+
+    /// The full state (mean and covariance views).
+    pub fn state(&self) -> &GaussianState {
+        &self.state
+    }
+
+    /// Landmarks in state order.
+    pub fn landmarks(&self) -> &[Landmark] {
+        &self.landmarks
+    }
+
+    /// Lifetime counters.
+    pub fn stats(&self) -> &FilterStats {
+        &self.stats
+    }
+
+    /// The slot of a landmark by name.
+    pub fn slot(&self, id: &str) -> Option<usize> {
+        self.index.get(id).copied()
+    }
+
+    /// State index of the first component of landmark `slot`.
+    #[inline]
+    pub fn landmark_offset(&self, slot: usize) -> usize {
+        3 + self.config.landmark_dim() * slot
+    }
+
+    /// Mean position of landmark `slot`.
+    pub fn landmark_position(&self, slot: usize) -> Vector2<f64> {
+        let o = self.landmark_offset(slot);
+        Vector2::new(self.state.mean()[o], self.state.mean()[o + 1])
+    }
+
+    /// 2×2 position covariance of landmark `slot`.
+    pub fn landmark_covariance(&self, slot: usize) -> Matrix2<f64> {
+        let o = self.landmark_offset(slot);
+        Matrix2::new(
+            self.state.p(o, o),
+            self.state.p(o, o + 1),
+            self.state.p(o + 1, o),
+            self.state.p(o + 1, o + 1),
+        )
+    }
+
+    /// Checks a step's input without changing anything. After `Ok`, [`EkfSlam::step`] cannot
+    /// fail on it.
+    pub fn validate(&self, control: Option<&Control>, obs: &[Observation]) -> Result<(), InputError> {
+        if let Some(u) = control {
+            self.config.motion.validate(u)?;
+        }
+        for (index, o) in obs.iter().enumerate() {
+            if !(o.range.is_finite() && o.bearing.is_finite())
+                || o.signature.is_some_and(|s| !s.is_finite())
+            {
+                return Err(InputError::NonFinite { index });
+            }
+            if o.range <= 0.0 {
+                return Err(InputError::NonPositiveRange {
+                    index,
+                    range: o.range,
+                });
+            }
+            match &o.landmark {
+                None if self.config.association.mode == AssociationMode::Known => {
+                    return Err(InputError::MissingLandmark { index })
+                }
+                Some(name) if name.is_empty() || name.len() > 128 => {
+                    return Err(InputError::BadLandmarkName { index })
+                }
+                _ => {}
+            }
+            if matches!(self.config.signature, SignatureMode::State { .. }) && o.signature.is_none()
+            {
+                return Err(InputError::MissingSignature { index });
+            }
+        }
+        Ok(())
+    }
+
+    /// Landmarks a batch of steps would add by name (known correspondences), for the
+    /// whole-batch `max_landmarks` check.
+    pub fn new_names<'a>(&self, obs: impl Iterator<Item = &'a Observation>) -> usize {
+        let mut seen = std::collections::HashSet::new();
+        obs.filter_map(|o| o.landmark.as_deref())
+            .filter(|n| !self.index.contains_key(*n) && seen.insert(*n))
+            .count()
+    }
+
+    /// Prediction with one control: O(n).
+    pub fn predict(&mut self, control: &Control) -> Result<(), MotionError> {
+        let pose = self.pose();
+        let step = self.config.motion.step(&pose, control)?;
+        let r = self.config.motion.noise(&step, control, &self.config.motion_noise);
+        let g = step.g;
+        let n = self.state.dim();
+        {
+            let m = self.state.mean_mut();
+            m[0] = step.pose.x;
+            m[1] = step.pose.y;
+            m[2] = step.pose.theta;
+        }
+        // P_rr ← G P_rr Gᵀ + R
+        let prr = self.pose_covariance();
+        let prr_new = g * prr * g.transpose() + r;
+        // P_rm ← G P_rm, column by column (each column's top 3 entries), mirrored into P_mr.
+        for j in 3..n {
+            let c = self.state.col(j);
+            let v = g * nalgebra::Vector3::new(c[0], c[1], c[2]);
+            for i in 0..3 {
+                self.state.set_sym(i, j, v[i]);
+            }
+        }
+        for i in 0..3 {
+            for j in 0..3 {
+                let v = 0.5 * (prr_new[(i, j)] + prr_new[(j, i)]);
+                self.state.set_sym(i, j, v);
+            }
+        }
+        Ok(())
+    }
+
+    /// The measurement a sighting of `slot` would produce, with its compact Jacobian rows.
+    fn predict_sighting(&self, slot: usize) -> Option<Predicted> {
+        self.config
+            .sensor
+            .predict(&self.pose(), &self.landmark_position(slot))
+    }
+
+    /// Builds the stacked update for `items` at the current mean. O(n·k·c).
+    pub(crate) fn prepare(&self, items: &[Matched<'_>]) -> Result<Prepared, UpdateError> {
+        let n = self.state.dim();
+        let sig_std = match self.config.signature {
+            SignatureMode::State { std } => Some(std),
+            _ => None,
+        };
+        let kz = if sig_std.is_some() { 3 } else { 2 };
+        let k = kz * items.len();
+        // Sparse rows of H: (state column, value) pairs; PHᵀ accumulated column by column.
+        let mut pht = DMatrix::<f64>::zeros(n, k);
+        let mut nu = DVector::<f64>::zeros(k);
+        let mut q = DVector::<f64>::zeros(k);
+        let mut rows: Vec<Vec<(usize, f64)>> = Vec::with_capacity(k);
+        let r_noise = self.config.sensor.noise();
+        for (i, it) in items.iter().enumerate() {
+            let pred = self.predict_sighting(it.slot).ok_or(UpdateError::Degenerate)?;
+            let o = self.landmark_offset(it.slot);
+            let base = kz * i;
+            nu[base] = it.obs.range - pred.z[0];
+            nu[base + 1] = wrap_angle(it.obs.bearing - pred.z[1]);
+            q[base] = r_noise[(0, 0)];
+            q[base + 1] = r_noise[(1, 1)];
+            for r in 0..2 {
+                rows.push(vec![
+                    (0, pred.h_robot[(r, 0)]),
+                    (1, pred.h_robot[(r, 1)]),
+                    (2, pred.h_robot[(r, 2)]),
+                    (o, pred.h_landmark[(r, 0)]),
+                    (o + 1, pred.h_landmark[(r, 1)]),
+                ]);
+            }
+            if let Some(std) = sig_std {
+                let s = it.obs.signature.unwrap_or(self.state.mean()[o + 2]);
+                nu[base + 2] = s - self.state.mean()[o + 2];
+                q[base + 2] = std * std;
+                rows.push(vec![(o + 2, 1.0)]);
+            }
+        }
+        for (r, row) in rows.iter().enumerate() {
+            let out = pht.column_mut(r);
+            let out = out.data.into_slice_mut();
+            for &(c, h) in row {
+                for (dst, src) in out.iter_mut().zip(self.state.col(c)) {
+                    *dst += h * src;
+                }
+            }
+        }
+        // S = H PHᵀ + Q, from PHᵀ's rows at H's columns.
+        let mut s = DMatrix::<f64>::zeros(k, k);
+        for (a, row) in rows.iter().enumerate() {
+            for b in 0..k {
+                s[(a, b)] = row.iter().map(|&(c, h)| h * pht[(c, b)]).sum();
+            }
+        }
+        let s = (&s + s.transpose()) * 0.5 + DMatrix::from_diagonal(&q);
+        let chol = s.cholesky().ok_or(UpdateError::NotPositiveDefinite)?;
+        let l = chol.l();
+        let linv = l
+            .solve_lower_triangular(&DMatrix::identity(k, k))
+            .ok_or(UpdateError::NotPositiveDefinite)?;
+        let white = &linv * &nu;
+        let nis = white.norm_squared();
+        let w = pht * linv.transpose();
+        if !nis.is_finite() || w.iter().any(|v| !v.is_finite()) {
+            return Err(UpdateError::NotPositiveDefinite);
+        }
+        Ok(Prepared {
+            w,
+            white,
+            nis,
+            dof: k,
+        })
+    }
+
+    /// Applies a prepared update: O(n²·k).
+    pub(crate) fn apply(&mut self, p: Prepared) {
+        let dx = &p.w * &p.white;
+        let m = self.state.mean_mut();
+        for (mi, d) in m.iter_mut().zip(dx.iter()) {
+            *mi += d;
+        }
+        m[2] = wrap_angle(m[2]);
+        self.state.downdate(p.w.as_slice(), p.dof);
+        self.stats.nis_sum += p.nis;
+        self.stats.nis_count += 1;
+    }
+
+    /// The outlier threshold for a `k`-dimensional innovation.
+    fn outlier_threshold(&self, k: usize) -> f64 {
+        if k < self.outlier_threshold.len() {
+            self.outlier_threshold[k]
+        } else {
+            chi2::quantile(self.config.association.outlier_gate, k)
+        }
+    }
+
+    /// Updates landmark `slot` with one sighting, gated; returns the outcome.
+    pub(crate) fn update_one(&mut self, slot: usize, obs: &Observation) -> SightingOutcome {
+        let id = self.landmarks[slot].id.clone();
+        if let Some(out) = self.label_mismatch(slot, obs) {
+            return out;
+        }
+        match self.prepare(&[Matched { slot, obs }]) {
+            Err(e) => self.rejected(Some(id), None, e.into()),
+            Ok(p) if p.nis > self.outlier_threshold(p.dof) => {
+                self.stats.rejected_outlier += 1;
+                self.rejected(Some(id), Some(p.nis), RejectReason::OutlierGate)
+            }
+            Ok(p) => {
+                let nis = p.nis;
+                self.apply(p);
+                self.seen(slot);
+                SightingOutcome {
+                    status: SightingStatus::Updated,
+                    landmark: Some(id),
+                    nis: Some(nis),
+                    reason: None,
+                }
+            }
+        }
+    }
+
+    fn label_mismatch(&mut self, slot: usize, obs: &Observation) -> Option<SightingOutcome> {
+        if self.config.signature != SignatureMode::Label {
+            return None;
+        }
+        match (self.landmarks[slot].label, obs.signature) {
+            (Some(a), Some(b)) if a != b => {
+                let id = self.landmarks[slot].id.clone();
+                Some(self.rejected(Some(id), None, RejectReason::SignatureMismatch))
+            }
+            _ => None,
+        }
+    }
+
+    fn seen(&mut self, slot: usize) {
+        self.stats.updates += 1;
+        let lm = &mut self.landmarks[slot];
+        lm.observations += 1;
+        if let Some(p) = self.config.landmarks.prune {
+            lm.evidence = (lm.evidence + p.hit).min(p.max);
+        }
+    }
+
+    pub(crate) fn rejected(
+        &mut self,
+        landmark: Option<String>,
+        nis: Option<f64>,
+        reason: RejectReason,
+    ) -> SightingOutcome {
+        self.stats.rejected += 1;
+        SightingOutcome {
+            status: SightingStatus::Rejected,
+            landmark,
+            nis,
+            reason: Some(reason),
+        }
+    }
+
+    /// Adds a landmark from a sighting through the inverse model. O(n).
+    pub fn add_landmark(&mut self, id: Option<String>, obs: &Observation) -> Result<String, RejectReason> {
+        if self.landmarks.len() >= self.config.landmarks.max_landmarks {
+            return Err(RejectReason::MapFull);
+        }
+        let id = id.unwrap_or_else(|| self.fresh_id());
+        let pose = self.pose();
+        let placed = self.config.sensor.place(&pose, obs.range, obs.bearing);
+        let n = self.state.dim();
+        let gr = placed.g_robot;
+        let prr = self.pose_covariance();
+        let pmm = gr * prr * gr.transpose()
+            + placed.g_z * self.config.sensor.noise() * placed.g_z.transpose();
+        let d = self.config.landmark_dim();
+        let mut cross = vec![0.0; d * n];
+        // P_m· = G_r P_r·: each column's top 3 entries.
+        for c in 0..n {
+            let col = self.state.col(c);
+            for r in 0..2 {
+                cross[r * n + c] = gr[(r, 0)] * col[0] + gr[(r, 1)] * col[1] + gr[(r, 2)] * col[2];
+            }
+        }
+        let sym = 0.5 * (pmm[(0, 1)] + pmm[(1, 0)]);
+        let (mean, own) = match self.config.signature {
+            SignatureMode::State { std } => (
+                vec![placed.m.x, placed.m.y, obs.signature.unwrap_or(0.0)],
+                vec![pmm[(0, 0)], sym, 0.0, sym, pmm[(1, 1)], 0.0, 0.0, 0.0, std * std],
+            ),
+            _ => (vec![placed.m.x, placed.m.y], vec![pmm[(0, 0)], sym, sym, pmm[(1, 1)]]),
+        };
+        self.state.push(&mean, &cross, &own);
+        let label = match self.config.signature {
+            SignatureMode::Label => obs.signature,
+            _ => None,
+        };
+        self.index.insert(id.clone(), self.landmarks.len());
+        self.landmarks.push(Landmark {
+            id: id.clone(),
+            observations: 1,
+            evidence: self.config.landmarks.prune.map_or(0.0, |p| p.hit),
+            label,
+        });
+        self.stats.created += 1;
+        Ok(id)
+    }
+
+    pub(crate) fn fresh_id(&mut self) -> String {
+        loop {
+            let id = format!("L{}", self.next_auto_id);
+            self.next_auto_id += 1;
+            if !self.index.contains_key(&id) {
+                return id;
+            }
+        }
+    }
+
+    /// Removes a landmark, compacting the state. O(n²).
+    pub fn remove_landmark(&mut self, id: &str) -> bool {
+        let Some(slot) = self.index.remove(id) else {
+            return false;
+        };
+        let d = self.config.landmark_dim();
+        self.state.remove(self.landmark_offset(slot), d);
+        self.landmarks.remove(slot);
+        for lm in &self.landmarks[slot..] {
+            *self.index.get_mut(&lm.id).expect("indexed") -= 1;
+        }
+        true
+    }
+
+    /// One step: predict with `control` (if any), then apply the sightings. Validates first;
+    /// on error nothing has changed.
+    pub fn step(&mut self, control: Option<&Control>, obs: &[Observation]) -> Result<StepReport, InputError> {
+        self.validate(control, obs)?;
+        if self.config.association.mode == AssociationMode::Known {
+            let would = self.landmarks.len() + self.new_names(obs.iter());
+            let limit = self.config.landmarks.max_landmarks;
+            if would > limit {
+                return Err(InputError::TooManyLandmarks { would, limit });
+            }
+        }
+        Ok(self.step_unchecked(control, obs))
+    }
+
+    /// [`EkfSlam::step`] for input that has passed [`EkfSlam::validate`].
+    pub fn step_unchecked(&mut self, control: Option<&Control>, obs: &[Observation]) -> StepReport {
+        if let Some(u) = control {
+            self.predict(u).expect("validated control");
+        }
+        self.stats.steps += 1;
+        let mut outcomes: Vec<Option<SightingOutcome>> = vec![None; obs.len()];
+        // Named sightings resolve to a slot or a creation; unnamed ones go to association.
+        let mut plan: Vec<(usize, Option<usize>)> = Vec::with_capacity(obs.len());
+        let mut unnamed = Vec::new();
+        for (i, o) in obs.iter().enumerate() {
+            match &o.landmark {
+                Some(name) => plan.push((i, self.slot(name))),
+                None => unnamed.push(i),
+            }
+        }
+        if !unnamed.is_empty() {
+            let assoc = super::association::associate(self, obs, &unnamed);
+            for a in assoc {
+                match a {
+                    super::association::Assignment::Match { obs: i, slot } => {
+                        plan.push((i, Some(slot)))
+                    }
+                    super::association::Assignment::Outcome { obs: i, outcome } => {
+                        self.count(&outcome);
+                        outcomes[i] = Some(outcome)
+                    }
+                }
+            }
+            plan.sort_by_key(|p| p.0);
+        }
+        let mut joint_nis = None;
+        match self.config.update {
+            UpdateOrder::Sequential => {
+                for &(i, slot) in &plan {
+                    let out = match slot {
+                        Some(s) => self.update_one(s, &obs[i]),
+                        None => self.create_named(&obs[i]),
+                    };
+                    outcomes[i] = Some(out);
+                }
+            }
+            UpdateOrder::Joint => {
+                joint_nis = self.joint(obs, &plan, &mut outcomes);
+                for &(i, slot) in &plan {
+                    if slot.is_none() {
+                        outcomes[i] = Some(self.create_named(&obs[i]));
+                    }
+                }
+            }
+        }
+        let outcomes: Vec<SightingOutcome> = outcomes
+            .into_iter()
+            .map(|o| o.expect("every sighting has an outcome"))
+            .collect();
+        let pruned = if self.config.landmarks.prune.is_some() && !obs.is_empty() {
+            super::landmarks::prune(self, &outcomes)
+        } else {
+            Vec::new()
+        };
+        StepReport {
+            outcomes,
+            joint_nis,
+            pruned,
+        }
+    }
+
+    /// Gates each matched sighting individually at the predicted mean, then applies all that
+    /// pass as one stacked update.
+    fn joint(
+        &mut self,
+        obs: &[Observation],
+        plan: &[(usize, Option<usize>)],
+        outcomes: &mut [Option<SightingOutcome>],
+    ) -> Option<(f64, usize)> {
+        let mut accepted: Vec<Matched<'_>> = Vec::new();
+        let mut accepted_idx = Vec::new();
+        for &(i, slot) in plan {
+            let Some(slot) = slot else { continue };
+            let o = &obs[i];
+            if let Some(out) = self.label_mismatch(slot, o) {
+                outcomes[i] = Some(out);
+                continue;
+            }
+            let id = self.landmarks[slot].id.clone();
+            match self.prepare(&[Matched { slot, obs: o }]) {
+                Err(e) => outcomes[i] = Some(self.rejected(Some(id), None, e.into())),
+                Ok(p) if p.nis > self.outlier_threshold(p.dof) => {
+                    self.stats.rejected_outlier += 1;
+                    outcomes[i] = Some(self.rejected(Some(id), Some(p.nis), RejectReason::OutlierGate));
+                }
+                Ok(p) => {
+                    outcomes[i] = Some(SightingOutcome {
+                        status: SightingStatus::Updated,
+                        landmark: Some(id),
+                        nis: Some(p.nis),
+                        reason: None,
+                    });
+                    accepted.push(Matched { slot, obs: o });
+                    accepted_idx.push(i);
+                }
+            }
+        }
+        if accepted.is_empty() {
+            return None;
+        }
+        match self.prepare(&accepted) {
+            Ok(p) => {
+                let out = (p.nis, p.dof);
+                self.apply(p);
+                // `apply` counted one NIS for the stack; count the sightings instead.
+                self.stats.nis_count -= 1;
+                self.stats.nis_sum -= out.0;
+                for (m, &i) in accepted.iter().zip(&accepted_idx) {
+                    let nis = outcomes[i].as_ref().and_then(|o| o.nis).unwrap_or(0.0);
+                    self.stats.nis_sum += nis;
+                    self.stats.nis_count += 1;
+                    self.seen(m.slot);
+                }
+                Some(out)
+            }
+            Err(e) => {
+                for &i in &accepted_idx {
+                    let id = outcomes[i].as_ref().and_then(|o| o.landmark.clone());
+                    let nis = outcomes[i].as_ref().and_then(|o| o.nis);
+                    outcomes[i] = Some(self.rejected(id, nis, e.into()));
+                }
+                None
+            }
+        }
+    }
+
+    /// A sighting naming a landmark the map does not have yet.
+    fn create_named(&mut self, obs: &Observation) -> SightingOutcome {
+        // A name can be created earlier in the same step; then this is an update.
+        if let Some(slot) = obs.landmark.as_deref().and_then(|n| self.slot(n)) {
+            return self.update_one(slot, obs);
+        }
+        match self.add_landmark(obs.landmark.clone(), obs) {
+            Ok(id) => SightingOutcome {
+                status: SightingStatus::Created,
+                landmark: Some(id),
+                nis: None,
+                reason: None,
+            },
+            Err(reason) => self.rejected(obs.landmark.clone(), None, reason),
+        }
+    }
+
+    /// Counts an outcome decided outside the update paths (association).
+    pub(crate) fn count(&mut self, o: &SightingOutcome) {
+        match o.status {
+            SightingStatus::Provisional => self.stats.provisional += 1,
+            SightingStatus::Ambiguous => self.stats.ambiguous += 1,
+            SightingStatus::Rejected => self.stats.rejected += 1,
+            SightingStatus::Updated => self.stats.updates += 1,
+            SightingStatus::Created => self.stats.created += 1,
+        }
+    }
+
+    /// Features seen but not yet confirmed into the state.
+    pub fn provisional(&self) -> &[super::landmarks::Provisional] {
+        &self.provisional
+    }
+
+    pub(crate) fn provisional_mut(&mut self) -> &mut Vec<super::landmarks::Provisional> {
+        &mut self.provisional
+    }
+
+    /// A name for a new provisional feature; it keeps the name when confirmed, so names
+    /// come from the same counter as the map's.
+    pub(crate) fn fresh_provisional_id(&mut self) -> String {
+        loop {
+            let id = self.fresh_id();
+            if !self.provisional.iter().any(|p| p.id == id) {
+                return id;
+            }
+        }
+    }
+
+    pub(crate) fn stats_mut(&mut self) -> &mut FilterStats {
+        &mut self.stats
+    }
+
+    pub(crate) fn landmarks_mut(&mut self) -> &mut [Landmark] {
+        &mut self.landmarks
+    }
+
+    /// NEES of the pose against the truth: `eᵀ P_rr⁻¹ e`, heading error wrapped.
+    pub fn pose_nees(&self, truth: &Pose2) -> f64 {
+        let p = self.pose();
+        let e = nalgebra::Vector3::new(p.x - truth.x, p.y - truth.y, wrap_angle(p.theta - truth.theta));
+        match self.pose_covariance().cholesky() {
+            Some(c) => e.dot(&c.solve(&e)),
+            None => f64::INFINITY,
+        }
+    }
+
+    /// NEES of one landmark's position against its true position.
+    pub fn landmark_nees(&self, slot: usize, truth: &Vector2<f64>) -> f64 {
+        let e = self.landmark_position(slot) - truth;
+        match self.landmark_covariance(slot).cholesky() {
+            Some(c) => e.dot(&c.solve(&e)),
+            None => f64::INFINITY,
+        }
+    }
+}
+
+impl From<UpdateError> for RejectReason {
+    fn from(e: UpdateError) -> Self {
+        match e {
+            UpdateError::NotPositiveDefinite => RejectReason::NotPositiveDefinite,
+            UpdateError::Degenerate => RejectReason::Degenerate,
+        }
+    }
+}
