@@ -35,7 +35,10 @@ pub(crate) enum Assignment {
     Match { obs: usize, slot: usize },
     /// Sighting `obs` is settled without an update of the state (provisional, created later,
     /// ambiguous).
-    Outcome { obs: usize, outcome: SightingOutcome },
+    Outcome {
+        obs: usize,
+        outcome: SightingOutcome,
+    },
 }
 
 /// Largest number of JCBB nodes explored per scan before the best found so far is taken.
@@ -63,7 +66,11 @@ struct Candidate {
 }
 
 /// Associates the unnamed sightings `unnamed` (indices into `obs`).
-pub(crate) fn associate(f: &mut EkfSlam, obs: &[Observation], unnamed: &[usize]) -> Vec<Assignment> {
+pub(crate) fn associate(
+    f: &mut EkfSlam,
+    obs: &[Observation],
+    unnamed: &[usize],
+) -> Vec<Assignment> {
     let cands = candidates(f);
     let dz = 2;
     let match_t = chi2::quantile(f.config().association.match_gate, dz);
@@ -478,9 +485,24 @@ mod tests {
         // Sighting 0 is closest to landmark 5 (1.0 vs 2.0), but sighting 1 can only take 5:
         // greedy would strand sighting 1; the joint optimum gives 0→6, 1→5.
         let pairs = [
-            Pair { i: 0, slot: 5, d2: 1.0, cost: 1.0 },
-            Pair { i: 0, slot: 6, d2: 2.0, cost: 2.0 },
-            Pair { i: 1, slot: 5, d2: 1.5, cost: 1.5 },
+            Pair {
+                i: 0,
+                slot: 5,
+                d2: 1.0,
+                cost: 1.0,
+            },
+            Pair {
+                i: 0,
+                slot: 6,
+                d2: 2.0,
+                cost: 2.0,
+            },
+            Pair {
+                i: 1,
+                slot: 5,
+                d2: 1.5,
+                cost: 1.5,
+            },
         ];
         let a = optimal_assignment(2, &pairs, 9.21);
         assert_eq!(a, vec![Some(6), Some(5)]);

@@ -258,6 +258,22 @@ impl EkfSlam {
         &self.state
     }
 
+    /// Replaces the mean and covariance, keeping the landmark registry: the dimension must
+    /// match. For restoring snapshots and for tests against reference implementations.
+    pub fn replace_state(&mut self, state: GaussianState) {
+        assert_eq!(
+            state.dim(),
+            self.state.dim(),
+            "state dimension must not change"
+        );
+        self.state = state;
+    }
+
+    /// Changes the update order (it does not affect the state, only how later steps update).
+    pub fn set_update_order(&mut self, update: UpdateOrder) {
+        self.config.update = update;
+    }
+
     /// Landmarks in state order.
     pub fn landmarks(&self) -> &[Landmark] {
         &self.landmarks
@@ -298,7 +314,11 @@ impl EkfSlam {
 
     /// Checks a step's input without changing anything. After `Ok`, [`EkfSlam::step`] cannot
     /// fail on it.
-    pub fn validate(&self, control: Option<&Control>, obs: &[Observation]) -> Result<(), InputError> {
+    pub fn validate(
+        &self,
+        control: Option<&Control>,
+        obs: &[Observation],
+    ) -> Result<(), InputError> {
         if let Some(u) = control {
             self.config.motion.validate(u)?;
         }
@@ -344,7 +364,10 @@ impl EkfSlam {
     pub fn predict(&mut self, control: &Control) -> Result<(), MotionError> {
         let pose = self.pose();
         let step = self.config.motion.step(&pose, control)?;
-        let r = self.config.motion.noise(&step, control, &self.config.motion_noise);
+        let r = self
+            .config
+            .motion
+            .noise(&step, control, &self.config.motion_noise);
         let g = step.g;
         let n = self.state.dim();
         {
@@ -396,7 +419,9 @@ impl EkfSlam {
         let mut rows: Vec<Vec<(usize, f64)>> = Vec::with_capacity(k);
         let r_noise = self.config.sensor.noise();
         for (i, it) in items.iter().enumerate() {
-            let pred = self.predict_sighting(it.slot).ok_or(UpdateError::Degenerate)?;
+            let pred = self
+                .predict_sighting(it.slot)
+                .ok_or(UpdateError::Degenerate)?;
             let o = self.landmark_offset(it.slot);
             let base = kz * i;
             nu[base] = it.obs.range - pred.z[0];
@@ -541,7 +566,11 @@ impl EkfSlam {
     }
 
     /// Adds a landmark from a sighting through the inverse model. O(n).
-    pub fn add_landmark(&mut self, id: Option<String>, obs: &Observation) -> Result<String, RejectReason> {
+    pub fn add_landmark(
+        &mut self,
+        id: Option<String>,
+        obs: &Observation,
+    ) -> Result<String, RejectReason> {
         if self.landmarks.len() >= self.config.landmarks.max_landmarks {
             return Err(RejectReason::MapFull);
         }
@@ -566,9 +595,22 @@ impl EkfSlam {
         let (mean, own) = match self.config.signature {
             SignatureMode::State { std } => (
                 vec![placed.m.x, placed.m.y, obs.signature.unwrap_or(0.0)],
-                vec![pmm[(0, 0)], sym, 0.0, sym, pmm[(1, 1)], 0.0, 0.0, 0.0, std * std],
+                vec![
+                    pmm[(0, 0)],
+                    sym,
+                    0.0,
+                    sym,
+                    pmm[(1, 1)],
+                    0.0,
+                    0.0,
+                    0.0,
+                    std * std,
+                ],
             ),
-            _ => (vec![placed.m.x, placed.m.y], vec![pmm[(0, 0)], sym, sym, pmm[(1, 1)]]),
+            _ => (
+                vec![placed.m.x, placed.m.y],
+                vec![pmm[(0, 0)], sym, sym, pmm[(1, 1)]],
+            ),
         };
         self.state.push(&mean, &cross, &own);
         let label = match self.config.signature {
@@ -612,7 +654,11 @@ impl EkfSlam {
 
     /// One step: predict with `control` (if any), then apply the sightings. Validates first;
     /// on error nothing has changed.
-    pub fn step(&mut self, control: Option<&Control>, obs: &[Observation]) -> Result<StepReport, InputError> {
+    pub fn step(
+        &mut self,
+        control: Option<&Control>,
+        obs: &[Observation],
+    ) -> Result<StepReport, InputError> {
         self.validate(control, obs)?;
         if self.config.association.mode == AssociationMode::Known {
             let would = self.landmarks.len() + self.new_names(obs.iter());
@@ -713,7 +759,8 @@ impl EkfSlam {
                 Err(e) => outcomes[i] = Some(self.rejected(Some(id), None, e.into())),
                 Ok(p) if p.nis > self.outlier_threshold(p.dof) => {
                     self.stats.rejected_outlier += 1;
-                    outcomes[i] = Some(self.rejected(Some(id), Some(p.nis), RejectReason::OutlierGate));
+                    outcomes[i] =
+                        Some(self.rejected(Some(id), Some(p.nis), RejectReason::OutlierGate));
                 }
                 Ok(p) => {
                     outcomes[i] = Some(SightingOutcome {
@@ -815,7 +862,11 @@ impl EkfSlam {
     /// NEES of the pose against the truth: `eᵀ P_rr⁻¹ e`, heading error wrapped.
     pub fn pose_nees(&self, truth: &Pose2) -> f64 {
         let p = self.pose();
-        let e = nalgebra::Vector3::new(p.x - truth.x, p.y - truth.y, wrap_angle(p.theta - truth.theta));
+        let e = nalgebra::Vector3::new(
+            p.x - truth.x,
+            p.y - truth.y,
+            wrap_angle(p.theta - truth.theta),
+        );
         match self.pose_covariance().cholesky() {
             Some(c) => e.dot(&c.solve(&e)),
             None => f64::INFINITY,

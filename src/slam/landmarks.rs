@@ -40,7 +40,11 @@ pub struct Provisional {
 }
 
 /// Settles sightings that matched no landmark: provisional, confirmed or created.
-pub(crate) fn new_features(f: &mut EkfSlam, obs: &[Observation], fresh: &[usize]) -> Vec<Assignment> {
+pub(crate) fn new_features(
+    f: &mut EkfSlam,
+    obs: &[Observation],
+    fresh: &[usize],
+) -> Vec<Assignment> {
     let step = f.stats().steps;
     let timeout = f.config().landmarks.provisional_timeout;
     f.provisional_mut()
@@ -159,8 +163,8 @@ pub(crate) fn prune(f: &mut EkfSlam, outcomes: &[SightingOutcome]) -> Vec<String
             continue;
         };
         // "Should have been seen": comfortably inside range and field of view.
-        let expected = pred.z[0] < 0.9 * region.max_range
-            && pred.z[1].abs() < 0.9 * region.fov / 2.0;
+        let expected =
+            pred.z[0] < 0.9 * region.max_range && pred.z[1].abs() < 0.9 * region.fov / 2.0;
         if expected {
             let lm = &mut f.landmarks_mut()[slot];
             lm.evidence -= policy.miss;

@@ -126,14 +126,7 @@ impl SensorModel {
         let ang = robot.theta + self.offset.theta + bearing;
         let (sa, ca) = ang.sin_cos();
         let m = Vector2::new(s.x + range * ca, s.y + range * sa);
-        let g_robot = Matrix2x3::new(
-            1.0,
-            0.0,
-            ds.x - range * sa,
-            0.0,
-            1.0,
-            ds.y + range * ca,
-        );
+        let g_robot = Matrix2x3::new(1.0, 0.0, ds.x - range * sa, 0.0, 1.0, ds.y + range * ca);
         let g_z = Matrix2::new(ca, -range * sa, sa, range * ca);
         Placed { m, g_robot, g_z }
     }
@@ -171,8 +164,16 @@ mod tests {
             b[k] -= h;
             let za = s.predict(&Pose2::new(a[0], a[1], a[2]), &m).unwrap().z;
             let zb = s.predict(&Pose2::new(b[0], b[1], b[2]), &m).unwrap().z;
-            assert_relative_eq!(p.h_robot[(0, k)], (za[0] - zb[0]) / (2.0 * h), epsilon = 1e-7);
-            assert_relative_eq!(p.h_robot[(1, k)], wrap_angle(za[1] - zb[1]) / (2.0 * h), epsilon = 1e-7);
+            assert_relative_eq!(
+                p.h_robot[(0, k)],
+                (za[0] - zb[0]) / (2.0 * h),
+                epsilon = 1e-7
+            );
+            assert_relative_eq!(
+                p.h_robot[(1, k)],
+                wrap_angle(za[1] - zb[1]) / (2.0 * h),
+                epsilon = 1e-7
+            );
         }
         for k in 0..2 {
             let mut ma = m;
@@ -181,8 +182,16 @@ mod tests {
             mb[k] -= h;
             let za = s.predict(&robot, &ma).unwrap().z;
             let zb = s.predict(&robot, &mb).unwrap().z;
-            assert_relative_eq!(p.h_landmark[(0, k)], (za[0] - zb[0]) / (2.0 * h), epsilon = 1e-7);
-            assert_relative_eq!(p.h_landmark[(1, k)], wrap_angle(za[1] - zb[1]) / (2.0 * h), epsilon = 1e-7);
+            assert_relative_eq!(
+                p.h_landmark[(0, k)],
+                (za[0] - zb[0]) / (2.0 * h),
+                epsilon = 1e-7
+            );
+            assert_relative_eq!(
+                p.h_landmark[(1, k)],
+                wrap_angle(za[1] - zb[1]) / (2.0 * h),
+                epsilon = 1e-7
+            );
         }
     }
 
@@ -232,7 +241,9 @@ mod tests {
     #[test]
     fn landmark_on_sensor_is_refused() {
         let s = SensorModel::default();
-        assert!(s.predict(&Pose2::default(), &Vector2::new(0.0, 0.0)).is_none());
+        assert!(s
+            .predict(&Pose2::default(), &Vector2::new(0.0, 0.0))
+            .is_none());
     }
 }
 

@@ -321,7 +321,11 @@ fn odometry(pose: &Pose2, rot1: f64, trans: f64, rot2: f64) -> MotionStep {
     );
     let g = Matrix3::new(1.0, 0.0, -trans * sa, 0.0, 1.0, trans * ca, 0.0, 0.0, 1.0);
     let v = Matrix3::new(-trans * sa, ca, 0.0, trans * ca, sa, 0.0, 1.0, 0.0, 1.0);
-    MotionStep { pose: pose_new, g, v }
+    MotionStep {
+        pose: pose_new,
+        g,
+        v,
+    }
 }
 
 fn ackermann(pose: &Pose2, geo: &AckermannGeometry, speed: f64, steer: f64, dt: f64) -> MotionStep {
@@ -358,11 +362,25 @@ mod tests {
             m[k] -= h;
             // Do not wrap: the FD pose may cross ±π only if theta is there; tests avoid it.
             let a = model
-                .step(&Pose2 { x: p[0], y: p[1], theta: p[2] }, u)
+                .step(
+                    &Pose2 {
+                        x: p[0],
+                        y: p[1],
+                        theta: p[2],
+                    },
+                    u,
+                )
                 .unwrap()
                 .pose;
             let b = model
-                .step(&Pose2 { x: m[0], y: m[1], theta: m[2] }, u)
+                .step(
+                    &Pose2 {
+                        x: m[0],
+                        y: m[1],
+                        theta: m[2],
+                    },
+                    u,
+                )
                 .unwrap()
                 .pose;
             g[(0, k)] = (a.x - b.x) / (2.0 * h);
@@ -399,8 +417,19 @@ mod tests {
     #[test]
     fn velocity_jacobians_match_finite_differences() {
         let pose = Pose2::new(1.0, -2.0, 0.8);
-        for &(v, w) in &[(1.0, 0.5), (0.7, -1.3), (2.0, 1e-7), (1.5, 0.0), (-0.5, 0.3)] {
-            check(MotionModel::Velocity, pose, Control::Velocity { v, w, dt: 0.4 }, 2);
+        for &(v, w) in &[
+            (1.0, 0.5),
+            (0.7, -1.3),
+            (2.0, 1e-7),
+            (1.5, 0.0),
+            (-0.5, 0.3),
+        ] {
+            check(
+                MotionModel::Velocity,
+                pose,
+                Control::Velocity { v, w, dt: 0.4 },
+                2,
+            );
         }
     }
 
@@ -408,7 +437,10 @@ mod tests {
     fn velocity_straight_limit_is_continuous() {
         let pose = Pose2::new(0.0, 0.0, 0.3);
         let m = MotionModel::Velocity;
-        let at = |w: f64| m.step(&pose, &Control::Velocity { v: 2.0, w, dt: 1.0 }).unwrap();
+        let at = |w: f64| {
+            m.step(&pose, &Control::Velocity { v: 2.0, w, dt: 1.0 })
+                .unwrap()
+        };
         let straight = at(0.0);
         assert_relative_eq!(straight.pose.x, 2.0 * 0.3f64.cos(), epsilon = 1e-15);
         assert_relative_eq!(straight.pose.y, 2.0 * 0.3f64.sin(), epsilon = 1e-15);
@@ -437,8 +469,16 @@ mod tests {
             .step(&pose, &Control::Velocity { v, w, dt })
             .unwrap();
         let r = v / w;
-        assert_relative_eq!(s.pose.x, pose.x - r * pose.theta.sin() + r * (pose.theta + w * dt).sin(), epsilon = 1e-12);
-        assert_relative_eq!(s.pose.y, pose.y + r * pose.theta.cos() - r * (pose.theta + w * dt).cos(), epsilon = 1e-12);
+        assert_relative_eq!(
+            s.pose.x,
+            pose.x - r * pose.theta.sin() + r * (pose.theta + w * dt).sin(),
+            epsilon = 1e-12
+        );
+        assert_relative_eq!(
+            s.pose.y,
+            pose.y + r * pose.theta.cos() - r * (pose.theta + w * dt).cos(),
+            epsilon = 1e-12
+        );
     }
 
     #[test]
@@ -447,7 +487,12 @@ mod tests {
         check(
             MotionModel::Odometry,
             pose,
-            Control::Odometry { rot1: 0.2, trans: 0.5, rot2: -0.1, dt: 0.1 },
+            Control::Odometry {
+                rot1: 0.2,
+                trans: 0.5,
+                rot2: -0.1,
+                dt: 0.1,
+            },
             3,
         );
     }
@@ -465,13 +510,20 @@ mod tests {
 
     #[test]
     fn ackermann_jacobians_match_finite_differences() {
-        let geo = AckermannGeometry { wheelbase: 2.83, encoder_offset: 0.76 };
+        let geo = AckermannGeometry {
+            wheelbase: 2.83,
+            encoder_offset: 0.76,
+        };
         let pose = Pose2::new(3.0, 1.0, 1.1);
         for steer in [0.0, 0.1, -0.3] {
             check(
                 MotionModel::Ackermann(geo),
                 pose,
-                Control::Ackermann { speed: 3.0, steer, dt: 0.025 },
+                Control::Ackermann {
+                    speed: 3.0,
+                    steer,
+                    dt: 0.025,
+                },
                 2,
             );
         }
@@ -479,10 +531,20 @@ mod tests {
 
     #[test]
     fn ackermann_turns_about_rear_axle() {
-        let geo = AckermannGeometry { wheelbase: 2.0, encoder_offset: 0.0 };
+        let geo = AckermannGeometry {
+            wheelbase: 2.0,
+            encoder_offset: 0.0,
+        };
         // steering 45°: turning radius L / tan φ = 2 m; a quarter circle takes π m of travel.
         let s = MotionModel::Ackermann(geo)
-            .step(&Pose2::default(), &Control::Ackermann { speed: std::f64::consts::PI, steer: std::f64::consts::FRAC_PI_4, dt: 1.0 })
+            .step(
+                &Pose2::default(),
+                &Control::Ackermann {
+                    speed: std::f64::consts::PI,
+                    steer: std::f64::consts::FRAC_PI_4,
+                    dt: 1.0,
+                },
+            )
             .unwrap();
         assert_relative_eq!(s.pose.x, 2.0, epsilon = 1e-12);
         assert_relative_eq!(s.pose.y, 2.0, epsilon = 1e-12);
@@ -493,24 +555,71 @@ mod tests {
     fn bad_controls_are_typed_errors() {
         let m = MotionModel::Velocity;
         let p = Pose2::default();
-        assert!(matches!(m.step(&p, &Control::Velocity { v: 1.0, w: 0.0, dt: -1.0 }), Err(MotionError::NegativeDt(_))));
-        assert!(matches!(m.step(&p, &Control::Velocity { v: f64::NAN, w: 0.0, dt: 1.0 }), Err(MotionError::NonFinite)));
         assert!(matches!(
-            m.step(&p, &Control::Ackermann { speed: 1.0, steer: 0.0, dt: 1.0 }),
+            m.step(
+                &p,
+                &Control::Velocity {
+                    v: 1.0,
+                    w: 0.0,
+                    dt: -1.0
+                }
+            ),
+            Err(MotionError::NegativeDt(_))
+        ));
+        assert!(matches!(
+            m.step(
+                &p,
+                &Control::Velocity {
+                    v: f64::NAN,
+                    w: 0.0,
+                    dt: 1.0
+                }
+            ),
+            Err(MotionError::NonFinite)
+        ));
+        assert!(matches!(
+            m.step(
+                &p,
+                &Control::Ackermann {
+                    speed: 1.0,
+                    steer: 0.0,
+                    dt: 1.0
+                }
+            ),
             Err(MotionError::WrongControl { .. })
         ));
-        assert!(m.step(&p, &Control::Velocity { v: 1.0, w: 0.0, dt: 0.0 }).is_ok());
+        assert!(m
+            .step(
+                &p,
+                &Control::Velocity {
+                    v: 1.0,
+                    w: 0.0,
+                    dt: 0.0
+                }
+            )
+            .is_ok());
     }
 
     #[test]
     fn noise_maps_control_noise_and_adds_pose_density() {
         let m = MotionModel::Velocity;
-        let u = Control::Velocity { v: 1.0, w: 0.5, dt: 2.0 };
+        let u = Control::Velocity {
+            v: 1.0,
+            w: 0.5,
+            dt: 2.0,
+        };
         let step = m.step(&Pose2::default(), &u).unwrap();
         let q = Matrix3::from_diagonal(&Vector3::new(0.01, 0.02, 0.03));
-        let n = MotionNoise { alphas: [0.1, 0.2, 0.3, 0.4], pose_noise: q };
+        let n = MotionNoise {
+            alphas: [0.1, 0.2, 0.3, 0.4],
+            pose_noise: q,
+        };
         let r = m.noise(&step, &u, &n);
         let mm = Matrix3::from_diagonal(&Vector3::new(0.1 + 0.2 * 0.25, 0.3 + 0.4 * 0.25, 0.0));
-        assert_relative_eq!(r, step.v * mm * step.v.transpose() + q * 2.0, epsilon = 1e-14);
+        assert_relative_eq!(
+            r,
+            step.v * mm * step.v.transpose() + q * 2.0,
+            epsilon = 1e-14
+        );
     }
 }

@@ -170,7 +170,8 @@ impl GaussianState {
         let new_cap = need.max(self.cap + (self.cap / 8).max(16));
         let mut cov = vec![0.0; new_cap * new_cap];
         for j in 0..n {
-            cov[j * new_cap..j * new_cap + n].copy_from_slice(&self.cov[j * self.cap..j * self.cap + n]);
+            cov[j * new_cap..j * new_cap + n]
+                .copy_from_slice(&self.cov[j * self.cap..j * self.cap + n]);
         }
         self.cov = cov;
         self.cap = new_cap;
@@ -188,8 +189,7 @@ impl GaussianState {
             // Rows before the removed block, then rows after it moved up by d. Sources are never
             // behind destinations, so forward copies are safe in place.
             self.cov.copy_within(src..src + start, dst);
-            self.cov
-                .copy_within(src + start + d..src + n, dst + start);
+            self.cov.copy_within(src + start + d..src + n, dst + start);
         }
         self.mean.drain(start..start + d);
     }
@@ -202,7 +202,9 @@ mod tests {
     fn random_spd(n: usize, seed: u64) -> DMatrix<f64> {
         let mut s = seed;
         let mut next = || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((s >> 11) as f64 / (1u64 << 53) as f64) - 0.5
         };
         let a = DMatrix::from_fn(n, n, |_, _| next());

@@ -1,0 +1,545 @@
+//! The fast filter against a naive dense reference: full-width Jacobians multiplied through P.
+//!
+//! The reference is written from the book's equations (Table 10.1) with `n × n` products and the
+//! Joseph form, independent of the filter's sparse O(n²) algebra. Both use the same model
+//! functions, whose Jacobians are themselves checked against finite differences.
+
+use nalgebra::{DMatrix, DVector, Matrix3};
+use slamd::slam::*;
+
+/// Random but reproducible numbers.
+struct Lcg(u64);
+impl Lcg {
+    fn next(&mut self) -> f64 {
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (self.0 >> 11) as f64 / (1u64 << 53) as f64
+    }
+    fn range(&mut self, a: f64, b: f64) -> f64 {
+        a + (b - a) * self.next()
+    }
+}
+
+fn config(model: MotionModel, signature: SignatureMode, update: UpdateOrder) -> FilterConfig {
+    FilterConfig {
+        motion: model,
+        motion_noise: MotionNoise {
+            alphas: [0.05, 0.01, 0.02, 0.05],
+            pose_noise: Matrix3::from_diagonal(&nalgebra::Vector3::new(0.01, 0.02, 0.003)),
+        },
+        sensor: SensorModel {
+            range_std: 0.2,
+            bearing_std: 0.05,
+            offset: Pose2::new(0.3, 0.1, 0.05),
+        },
+        signature,
+        update,
+        association: AssociationConfig {
+            outlier_gate: 1.0,
+            ..Default::default()
+        },
+        ..Default::default()
+    }
+}
+
+fn control_for(model: &MotionModel, rng: &mut Lcg) -> Control {
+    match model {
+        MotionModel::Velocity => Control::Velocity {
+            v: rng.range(0.2, 1.5),
+            w: rng.range(-0.5, 0.5),
+            dt: 0.5,
+        },
+        MotionModel::Odometry => Control::Odometry {
+            rot1: rng.range(-0.2, 0.2),
+            trans: rng.range(0.1, 0.6),
+            rot2: rng.range(-0.2, 0.2),
+            dt: 0.3,
+        },
+        MotionModel::Ackermann(_) => Control::Ackermann {
+            speed: rng.range(1.0, 3.0),
+            steer: rng.range(-0.3, 0.3),
+            dt: 0.2,
+        },
+    }
+}
+
+fn sighting(rng: &mut Lcg, name: &str, sig: bool) -> Observation {
+    Observation {
+        range: rng.range(1.0, 8.0),
+        bearing: rng.range(-3.0, 3.0),
+        landmark: Some(name.to_string()),
+        signature: sig.then(|| rng.range(0.0, 1.0)),
+    }
+}
+
+/// A filter with `count` correlated landmarks after a few steps of driving.
+fn seeded(cfg: FilterConfig, count: usize, seed: u64) -> (EkfSlam, Lcg) {
+    let mut rng = Lcg(seed);
+    let sig = matches!(cfg.signature, SignatureMode::State { .. });
+    let model = cfg.motion;
+    let mut f = EkfSlam::new(cfg, Pose2::new(0.5, -0.2, 0.3), Matrix3::identity() * 0.01);
+    for k in 0..count {
+        let u = control_for(&model, &mut rng);
+        let o = sighting(&mut rng, &format!("L{k}"), sig);
+        f.step(Some(&u), &[o]).unwrap();
+        if k > 0 {
+            let o = sighting(&mut rng, &format!("L{}", k / 2), sig);
+            f.step(None, &[o]).unwrap();
+        }
+    }
+    (f, rng)
+}
+
+fn mean(f: &EkfSlam) -> DVector<f64> {
+    DVector::from_column_slice(f.state().mean())
+}
+
+fn cov(f: &EkfSlam) -> DMatrix<f64> {
+    f.state().cov().into_owned()
+}
+
+fn assert_close(a: &DMatrix<f64>, b: &DMatrix<f64>, tol: f64, what: &str) {
+    assert_eq!(a.shape(), b.shape(), "{what}: shape");
+    let err = (a - b).abs().max();
+    let scale = b.abs().max().max(1.0);
+    assert!(
+        err <= tol * scale,
+        "{what}: max error {err:e} (scale {scale})"
+    );
+}
+
+fn assert_vec(a: &DVector<f64>, b: &DVector<f64>, tol: f64, what: &str) {
+    let am = DMatrix::from_column_slice(a.len(), 1, a.as_slice());
+    let bm = DMatrix::from_column_slice(b.len(), 1, b.as_slice());
+    assert_close(&am, &bm, tol, what);
+}
+
+fn dense_predict(f: &EkfSlam, u: &Control) -> (DVector<f64>, DMatrix<f64>) {
+    let n = f.state().dim();
+    let cfg = f.config();
+    let step = cfg.motion.step(&f.pose(), u).unwrap();
+    let r = cfg.motion.noise(&step, u, &cfg.motion_noise);
+    let mut g = DMatrix::<f64>::identity(n, n);
+    let mut fx = DMatrix::<f64>::zeros(n, 3);
+    for i in 0..3 {
+        fx[(i, i)] = 1.0;
+        for j in 0..3 {
+            g[(i, j)] = step.g[(i, j)];
+        }
+    }
+    let rr = DMatrix::from_fn(3, 3, |i, j| r[(i, j)]);
+    let p = cov(f);
+    let p_new = &g * p * g.transpose() + &fx * rr * fx.transpose();
+    let mut x = mean(f);
+    x[0] = step.pose.x;
+    x[1] = step.pose.y;
+    x[2] = step.pose.theta;
+    (x, p_new)
+}
+
+/// Stacked dense EKF update with full-width H and the Joseph form.
+fn dense_update(f: &EkfSlam, obs: &[Observation]) -> (DVector<f64>, DMatrix<f64>) {
+    let n = f.state().dim();
+    let cfg = f.config();
+    let sig_std = match cfg.signature {
+        SignatureMode::State { std } => Some(std),
+        _ => None,
+    };
+    let kz = if sig_std.is_some() { 3 } else { 2 };
+    let k = kz * obs.len();
+    let x = mean(f);
+    let p = cov(f);
+    let mut h = DMatrix::<f64>::zeros(k, n);
+    let mut nu = DVector::<f64>::zeros(k);
+    let mut q = DMatrix::<f64>::zeros(k, k);
+    for (i, o) in obs.iter().enumerate() {
+        let slot = f.slot(o.landmark.as_deref().unwrap()).unwrap();
+        let off = f.landmark_offset(slot);
+        let pred = cfg
+            .sensor
+            .predict(&f.pose(), &f.landmark_position(slot))
+            .unwrap();
+        let b = kz * i;
+        nu[b] = o.range - pred.z[0];
+        nu[b + 1] = wrap_angle(o.bearing - pred.z[1]);
+        q[(b, b)] = cfg.sensor.range_std.powi(2);
+        q[(b + 1, b + 1)] = cfg.sensor.bearing_std.powi(2);
+        for r in 0..2 {
+            for c in 0..3 {
+                h[(b + r, c)] = pred.h_robot[(r, c)];
+            }
+            for c in 0..2 {
+                h[(b + r, off + c)] = pred.h_landmark[(r, c)];
+            }
+        }
+        if let Some(std) = sig_std {
+            nu[b + 2] = o.signature.unwrap() - x[off + 2];
+            q[(b + 2, b + 2)] = std * std;
+            h[(b + 2, off + 2)] = 1.0;
+        }
+    }
+    let s = &h * &p * h.transpose() + &q;
+    let k_gain = &p * h.transpose() * s.try_inverse().unwrap();
+    let mut x_new = &x + &k_gain * nu;
+    x_new[2] = wrap_angle(x_new[2]);
+    let ikh = DMatrix::<f64>::identity(n, n) - &k_gain * &h;
+    let p_new = &ikh * &p * ikh.transpose() + &k_gain * q * k_gain.transpose();
+    (x_new, p_new)
+}
+
+fn dense_augment(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix<f64>) {
+    let n = f.state().dim();
+    let cfg = f.config();
+    let placed = cfg.sensor.place(&f.pose(), o.range, o.bearing);
+    let sig_std = match cfg.signature {
+        SignatureMode::State { std } => Some(std),
+        _ => None,
+    };
+    let d = if sig_std.is_some() { 3 } else { 2 };
+    // J maps (x, z) to (x, m): identity on x, then the inverse model's rows.
+    let mut j = DMatrix::<f64>::zeros(n + d, n + d);
+    for i in 0..n {
+        j[(i, i)] = 1.0;
+    }
+    for r in 0..2 {
+        for c in 0..3 {
+            j[(n + r, c)] = placed.g_robot[(r, c)];
+        }
+        for c in 0..2 {
+            j[(n + r, n + c)] = placed.g_z[(r, c)];
+        }
+    }
+    let mut big = DMatrix::<f64>::zeros(n + d, n + d);
+    big.view_mut((0, 0), (n, n)).copy_from(&cov(f));
+    big[(n, n)] = cfg.sensor.range_std.powi(2);
+    big[(n + 1, n + 1)] = cfg.sensor.bearing_std.powi(2);
+    if let Some(std) = sig_std {
+        j[(n + 2, n + 2)] = 1.0;
+        big[(n + 2, n + 2)] = std * std;
+    }
+    let p_new = &j * big * j.transpose();
+    let mut x = mean(f).resize_vertically(n + d, 0.0);
+    x[n] = placed.m.x;
+    x[n + 1] = placed.m.y;
+    if sig_std.is_some() {
+        x[n + 2] = o.signature.unwrap();
+    }
+    (x, p_new)
+}
+
+fn models() -> Vec<MotionModel> {
+    vec![
+        MotionModel::Velocity,
+        MotionModel::Odometry,
+        MotionModel::Ackermann(AckermannGeometry {
+            wheelbase: 2.83,
+            encoder_offset: 0.76,
+        }),
+    ]
+}
+
+#[test]
+fn prediction_matches_dense_reference() {
+    for (mi, model) in models().into_iter().enumerate() {
+        for seed in 0..5 {
+            let cfg = config(model, SignatureMode::Ignore, UpdateOrder::Sequential);
+            let (mut f, mut rng) = seeded(cfg, 6, seed * 10 + mi as u64);
+            let u = control_for(&model, &mut rng);
+            let (x_ref, p_ref) = dense_predict(&f, &u);
+            f.predict(&u).unwrap();
+            assert_vec(&mean(&f), &x_ref, 1e-12, "predict mean");
+            assert_close(&cov(&f), &p_ref, 1e-9, "predict covariance");
+        }
+    }
+}
+
+#[test]
+fn single_sighting_update_matches_dense_reference() {
+    for seed in 0..10 {
+        let cfg = config(
+            MotionModel::Velocity,
+            SignatureMode::Ignore,
+            UpdateOrder::Sequential,
+        );
+        let (mut f, mut rng) = seeded(cfg, 7, 100 + seed);
+        let o = sighting(&mut rng, &format!("L{}", seed % 7), false);
+        let (x_ref, p_ref) = dense_update(&f, std::slice::from_ref(&o));
+        let rep = f.step(None, &[o]).unwrap();
+        assert_eq!(rep.outcomes[0].status, SightingStatus::Updated);
+        assert_vec(&mean(&f), &x_ref, 1e-9, "update mean");
+        assert_close(&cov(&f), &p_ref, 1e-9, "update covariance");
+    }
+}
+
+#[test]
+fn sequential_step_matches_dense_updates_in_order() {
+    let cfg = config(
+        MotionModel::Odometry,
+        SignatureMode::Ignore,
+        UpdateOrder::Sequential,
+    );
+    let (mut f, mut rng) = seeded(cfg, 8, 7);
+    let obs: Vec<Observation> = [3, 1, 5, 1]
+        .iter()
+        .map(|k| sighting(&mut rng, &format!("L{k}"), false))
+        .collect();
+    let mut reference = f.clone();
+    for o in &obs {
+        let (x, p) = dense_update(&reference, std::slice::from_ref(o));
+        reference = overwrite(reference, &x, &p);
+    }
+    f.step(None, &obs).unwrap();
+    assert_vec(&mean(&f), &mean(&reference), 1e-9, "sequential mean");
+    assert_close(&cov(&f), &cov(&reference), 1e-9, "sequential covariance");
+}
+
+/// A filter whose state is replaced by a reference result (same landmarks, same order).
+fn overwrite(f: EkfSlam, x: &DVector<f64>, p: &DMatrix<f64>) -> EkfSlam {
+    let mut g = f;
+    g.replace_state(GaussianState::new(x.as_slice().to_vec(), p));
+    g
+}
+
+#[test]
+fn joint_step_matches_dense_stacked_update() {
+    for seed in 0..5 {
+        let cfg = config(
+            MotionModel::Velocity,
+            SignatureMode::Ignore,
+            UpdateOrder::Joint,
+        );
+        let (mut f, mut rng) = seeded(cfg, 10, 300 + seed);
+        let obs: Vec<Observation> = [0, 4, 9, 2, 4]
+            .iter()
+            .map(|k| sighting(&mut rng, &format!("L{k}"), false))
+            .collect();
+        let (x_ref, p_ref) = dense_update(&f, &obs);
+        let rep = f.step(None, &obs).unwrap();
+        assert!(rep
+            .outcomes
+            .iter()
+            .all(|o| o.status == SightingStatus::Updated));
+        assert_eq!(rep.joint_nis.unwrap().1, 10);
+        assert_vec(&mean(&f), &x_ref, 1e-9, "joint mean");
+        assert_close(&cov(&f), &p_ref, 1e-9, "joint covariance");
+    }
+}
+
+#[test]
+fn signature_state_update_and_augment_match_dense_reference() {
+    for update in [UpdateOrder::Sequential, UpdateOrder::Joint] {
+        let cfg = config(
+            MotionModel::Velocity,
+            SignatureMode::State { std: 0.1 },
+            update,
+        );
+        let (mut f, mut rng) = seeded(cfg, 5, 42);
+        assert_eq!(f.state().dim(), 3 + 3 * 5);
+        let o = sighting(&mut rng, "L2", true);
+        let (x_ref, p_ref) = dense_update(&f, std::slice::from_ref(&o));
+        f.step(None, &[o]).unwrap();
+        assert_vec(&mean(&f), &x_ref, 1e-9, "signature mean");
+        assert_close(&cov(&f), &p_ref, 1e-9, "signature covariance");
+        let o = sighting(&mut rng, "new", true);
+        let (x_ref, p_ref) = dense_augment(&f, &o);
+        f.step(None, &[o]).unwrap();
+        assert_vec(&mean(&f), &x_ref, 1e-12, "signature augment mean");
+        assert_close(&cov(&f), &p_ref, 1e-9, "signature augment covariance");
+    }
+}
+
+#[test]
+fn augmentation_matches_dense_reference_and_does_not_double_count() {
+    let cfg = config(
+        MotionModel::Velocity,
+        SignatureMode::Ignore,
+        UpdateOrder::Sequential,
+    );
+    let (mut f, mut rng) = seeded(cfg, 6, 5);
+    let o = sighting(&mut rng, "fresh", false);
+    let (x_ref, p_ref) = dense_augment(&f, &o);
+    let rep = f.step(None, &[o]).unwrap();
+    assert_eq!(rep.outcomes[0].status, SightingStatus::Created);
+    assert_eq!(
+        rep.outcomes[0].nis, None,
+        "the initialising sighting is not an update"
+    );
+    assert_vec(&mean(&f), &x_ref, 1e-12, "augment mean");
+    assert_close(&cov(&f), &p_ref, 1e-12, "augment covariance");
+}
+
+#[test]
+fn removal_compacts_mean_and_covariance() {
+    let cfg = config(
+        MotionModel::Velocity,
+        SignatureMode::Ignore,
+        UpdateOrder::Sequential,
+    );
+    let (mut f, _) = seeded(cfg, 6, 9);
+    let x = mean(&f);
+    let p = cov(&f);
+    let off = f.landmark_offset(f.slot("L2").unwrap());
+    assert!(f.remove_landmark("L2"));
+    let keep: Vec<usize> = (0..x.len()).filter(|&i| i != off && i != off + 1).collect();
+    let x_ref = DVector::from_iterator(keep.len(), keep.iter().map(|&i| x[i]));
+    let p_ref = DMatrix::from_fn(keep.len(), keep.len(), |r, c| p[(keep[r], keep[c])]);
+    assert_eq!(mean(&f), x_ref);
+    assert_eq!(cov(&f), p_ref);
+    assert_eq!(f.slot("L3"), Some(2));
+    assert_eq!(f.slot("L2"), None);
+    assert!(!f.remove_landmark("L2"));
+}
+
+#[test]
+fn landmark_behind_robot_is_updated_across_the_wrap() {
+    let cfg = config(
+        MotionModel::Velocity,
+        SignatureMode::Ignore,
+        UpdateOrder::Sequential,
+    );
+    let mut f = EkfSlam::new(cfg, Pose2::default(), Matrix3::identity() * 1e-4);
+    let sensor = f.config().sensor;
+    // Place a landmark straight behind the sensor, then observe it from just across ±π.
+    f.step(
+        None,
+        &[Observation::known(4.0, std::f64::consts::PI - 0.01, "B")],
+    )
+    .unwrap();
+    let pred = sensor.predict(&f.pose(), &f.landmark_position(0)).unwrap();
+    assert!(pred.z[1] > 3.0);
+    let rep = f
+        .step(
+            None,
+            &[Observation::known(4.0, -std::f64::consts::PI + 0.01, "B")],
+        )
+        .unwrap();
+    let out = &rep.outcomes[0];
+    assert_eq!(out.status, SightingStatus::Updated);
+    // The innovation is 0.02 rad, not ≈ 2π: NIS of order (0.02/0.05)² ≈ 0.16 at most.
+    assert!(out.nis.unwrap() < 1.0, "nis {:?}", out.nis);
+    assert!(f.pose().theta.abs() < 0.05);
+}
+
+#[test]
+fn outlier_is_rejected_and_leaves_state_bit_identical() {
+    let mut cfg = config(
+        MotionModel::Velocity,
+        SignatureMode::Ignore,
+        UpdateOrder::Sequential,
+    );
+    cfg.association.outlier_gate = 0.9999;
+    let f0 = {
+        let mut f = EkfSlam::new(cfg, Pose2::default(), Matrix3::identity() * 1e-4);
+        f.step(None, &[Observation::known(5.0, 0.3, "A")]).unwrap();
+        f
+    };
+    for update in [UpdateOrder::Sequential, UpdateOrder::Joint] {
+        let mut f = f0.clone();
+        f.set_update_order(update);
+        let before = (mean(&f), cov(&f));
+        // A misread barcode: the bearing is π away from where "A" is.
+        let rep = f
+            .step(None, &[Observation::known(5.0, 0.3 - 3.1, "A")])
+            .unwrap();
+        assert_eq!(rep.outcomes[0].status, SightingStatus::Rejected);
+        assert_eq!(rep.outcomes[0].reason, Some(RejectReason::OutlierGate));
+        assert!(rep.outcomes[0].nis.unwrap() > 18.42);
+        assert_eq!((mean(&f), cov(&f)), before);
+        assert_eq!(f.stats().rejected_outlier, 1);
+    }
+}
+
+#[test]
+fn non_positive_definite_innovation_is_refused_with_state_untouched() {
+    let mut cfg = config(
+        MotionModel::Velocity,
+        SignatureMode::Ignore,
+        UpdateOrder::Sequential,
+    );
+    cfg.sensor.range_std = 0.0;
+    cfg.sensor.bearing_std = 0.0;
+    cfg.motion_noise = MotionNoise::default();
+    let mut f = EkfSlam::new(cfg, Pose2::default(), Matrix3::zeros());
+    f.step(None, &[Observation::known(3.0, 0.2, "A")]).unwrap();
+    let before = (mean(&f), cov(&f));
+    let rep = f.step(None, &[Observation::known(3.1, 0.2, "A")]).unwrap();
+    assert_eq!(rep.outcomes[0].status, SightingStatus::Rejected);
+    assert_eq!(
+        rep.outcomes[0].reason,
+        Some(RejectReason::NotPositiveDefinite)
+    );
+    assert_eq!((mean(&f), cov(&f)), before);
+}
+
+#[test]
+fn invalid_input_is_a_typed_error_and_changes_nothing() {
+    let cfg = config(
+        MotionModel::Velocity,
+        SignatureMode::Ignore,
+        UpdateOrder::Sequential,
+    );
+    let (mut f, _) = seeded(cfg, 3, 1);
+    let before = (mean(&f), cov(&f));
+    let u = Control::Velocity {
+        v: 1.0,
+        w: 0.1,
+        dt: 0.1,
+    };
+    let good = Observation::known(2.0, 0.1, "L0");
+    let cases: Vec<(Option<Control>, Vec<Observation>)> = vec![
+        (
+            Some(Control::Velocity {
+                v: 1.0,
+                w: 0.0,
+                dt: -0.1,
+            }),
+            vec![],
+        ),
+        (
+            Some(u),
+            vec![good.clone(), Observation::known(-1.0, 0.0, "L1")],
+        ),
+        (
+            Some(u),
+            vec![good.clone(), Observation::known(f64::NAN, 0.0, "L1")],
+        ),
+        (Some(u), vec![good.clone(), Observation::unknown(1.0, 0.0)]),
+        (
+            Some(Control::Odometry {
+                rot1: 0.0,
+                trans: 1.0,
+                rot2: 0.0,
+                dt: 0.1,
+            }),
+            vec![good],
+        ),
+    ];
+    for (c, obs) in cases {
+        assert!(f.step(c.as_ref(), &obs).is_err());
+        assert_eq!((mean(&f), cov(&f)), before);
+    }
+}
+
+#[test]
+fn max_landmarks_is_checked_before_anything_changes() {
+    let mut cfg = config(
+        MotionModel::Velocity,
+        SignatureMode::Ignore,
+        UpdateOrder::Sequential,
+    );
+    cfg.landmarks.max_landmarks = 3;
+    let (mut f, _) = seeded(cfg, 2, 1);
+    let before = (mean(&f), cov(&f));
+    let obs = vec![
+        Observation::known(2.0, 0.1, "L0"),
+        Observation::known(2.0, 0.5, "x"),
+        Observation::known(2.0, 0.9, "y"),
+    ];
+    assert_eq!(
+        f.step(None, &obs),
+        Err(InputError::TooManyLandmarks { would: 4, limit: 3 })
+    );
+    assert_eq!((mean(&f), cov(&f)), before);
+}
