@@ -97,7 +97,7 @@ fn mean(f: &EkfSlam) -> DVector<f64> {
 }
 
 fn cov(f: &EkfSlam) -> DMatrix<f64> {
-    f.state().cov().into_owned()
+    f.state().to_matrix()
 }
 
 fn assert_close(a: &DMatrix<f64>, b: &DMatrix<f64>, tol: f64, what: &str) {

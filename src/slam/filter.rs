@@ -379,13 +379,13 @@ impl EkfSlam {
         // P_rr ← G P_rr Gᵀ + R
         let prr = self.pose_covariance();
         let prr_new = g * prr * g.transpose() + r;
-        // P_rm ← G P_rm, column by column (each column's top 3 entries), mirrored into P_mr.
-        for j in 3..n {
-            let c = self.state.col(j);
-            let v = g * nalgebra::Vector3::new(c[0], c[1], c[2]);
-            for i in 0..3 {
-                self.state.set_sym(i, j, v[i]);
-            }
+        // P_mr ← P_mr Gᵀ: rows 3.. of the robot's three columns, contiguous in the lower triangle.
+        let [c0, c1, c2] = self.state.robot_columns_mut(3.min(n));
+        for ((a, b), c) in c0.iter_mut().zip(c1.iter_mut()).zip(c2.iter_mut()) {
+            let (x, y, t) = (*a, *b, *c);
+            *a = g[(0, 0)] * x + g[(0, 1)] * y + g[(0, 2)] * t;
+            *b = g[(1, 0)] * x + g[(1, 1)] * y + g[(1, 2)] * t;
+            *c = g[(2, 0)] * x + g[(2, 1)] * y + g[(2, 2)] * t;
         }
         for i in 0..3 {
             for j in 0..3 {
@@ -448,9 +448,7 @@ impl EkfSlam {
             let out = pht.column_mut(r);
             let out = out.data.into_slice_mut();
             for &(c, h) in row {
-                for (dst, src) in out.iter_mut().zip(self.state.col(c)) {
-                    *dst += h * src;
-                }
+                self.state.axpy_col(c, h, out);
             }
         }
         // S = H PHᵀ + Q, from PHᵀ's rows at H's columns.
@@ -586,9 +584,9 @@ impl EkfSlam {
         let mut cross = vec![0.0; d * n];
         // P_m· = G_r P_r·: each column's top 3 entries.
         for c in 0..n {
-            let col = self.state.col(c);
+            let (p0, p1, p2) = (self.state.p(0, c), self.state.p(1, c), self.state.p(2, c));
             for r in 0..2 {
-                cross[r * n + c] = gr[(r, 0)] * col[0] + gr[(r, 1)] * col[1] + gr[(r, 2)] * col[2];
+                cross[r * n + c] = gr[(r, 0)] * p0 + gr[(r, 1)] * p1 + gr[(r, 2)] * p2;
             }
         }
         let sym = 0.5 * (pmm[(0, 1)] + pmm[(1, 0)]);

@@ -5,8 +5,13 @@
 //! copying the whole matrix. Capacity grows in steps of 1/8 of the current size (at least eight
 //! landmarks), so the slack is at most ~27 % of `8·n²` bytes and a copy happens once every n/8
 //! additions. Nothing else holds a copy of P: every operation works on this one buffer.
+//!
+//! Only the lower triangle (`i ≥ j`, contiguous down each column) is kept current; the upper
+//! triangle is never read. An update then streams half of the matrix instead of all of it,
+//! which puts a single-sighting update *below* one full read-write pass over P, and symmetry
+//! holds by construction rather than by a separate mirroring pass.
 
-use nalgebra::{DMatrix, DMatrixView, Dyn};
+use nalgebra::{DMatrix, DMatrixView};
 
 /// Mean and covariance of the full state.
 #[derive(Debug, Clone, PartialEq)]
@@ -54,44 +59,57 @@ impl GaussianState {
         &mut self.mean
     }
 
+    /// Offset of `P[i, j]` in the buffer: the lower-triangle element of the pair.
+    #[inline]
+    fn at(&self, i: usize, j: usize) -> usize {
+        if i >= j {
+            j * self.cap + i
+        } else {
+            i * self.cap + j
+        }
+    }
+
     /// `P[i, j]`.
     #[inline]
     pub fn p(&self, i: usize, j: usize) -> f64 {
-        self.cov[j * self.cap + i]
+        self.cov[self.at(i, j)]
     }
 
-    /// Sets `P[i, j]` and `P[j, i]`.
+    /// Sets `P[i, j]` (and so `P[j, i]`).
     #[inline]
     pub fn set_sym(&mut self, i: usize, j: usize, v: f64) {
-        self.cov[j * self.cap + i] = v;
-        self.cov[i * self.cap + j] = v;
+        let k = self.at(i, j);
+        self.cov[k] = v;
     }
 
-    /// Column `j` of P (length `n`).
-    #[inline]
-    pub fn col(&self, j: usize) -> &[f64] {
+    /// `out += h · P[:, j]` (length `n`): the upper part of the column is read from row `j` of
+    /// the lower triangle, the rest contiguously.
+    pub fn axpy_col(&self, j: usize, h: f64, out: &mut [f64]) {
         let n = self.dim();
-        &self.cov[j * self.cap..j * self.cap + n]
+        let cap = self.cap;
+        for (i, o) in out[..j].iter_mut().enumerate() {
+            *o += h * self.cov[i * cap + j];
+        }
+        let col = &self.cov[j * cap + j..j * cap + n];
+        for (o, p) in out[j..n].iter_mut().zip(col) {
+            *o += h * p;
+        }
     }
 
-    /// Column `j` of P, writable. Callers keep P symmetric.
-    #[inline]
-    pub fn col_mut(&mut self, j: usize) -> &mut [f64] {
+    /// The rows `from..n` of the first three columns (the robot's cross-covariances), writable.
+    pub(crate) fn robot_columns_mut(&mut self, from: usize) -> [&mut [f64]; 3] {
         let n = self.dim();
-        &mut self.cov[j * self.cap..j * self.cap + n]
+        let cap = self.cap;
+        let (c0, rest) = self.cov.split_at_mut(cap);
+        let (c1, rest) = rest.split_at_mut(cap);
+        let c2 = &mut rest[..cap];
+        [&mut c0[from..n], &mut c1[from..n], &mut c2[from..n]]
     }
 
-    /// A view of P (no copy).
-    pub fn cov(&self) -> DMatrixView<'_, f64, nalgebra::U1, Dyn> {
+    /// P as a full symmetric matrix (a copy: for export and tests, never on the update path).
+    pub fn to_matrix(&self) -> DMatrix<f64> {
         let n = self.dim();
-        let len = if n == 0 { 0 } else { (n - 1) * self.cap + n };
-        DMatrixView::from_slice_with_strides_generic(
-            &self.cov[..len],
-            Dyn(n),
-            Dyn(n),
-            nalgebra::U1,
-            Dyn(self.cap),
-        )
+        DMatrix::from_fn(n, n, |i, j| self.p(i, j))
     }
 
     /// A copy of the block of P over the given state indices, in that order.
@@ -100,45 +118,86 @@ impl GaussianState {
     }
 
     /// `P ← P − W Wᵀ` for `W` (`n × k`, column-major slice): the covariance change of an EKF
-    /// update, in one pass over P.
+    /// update, on the lower triangle, in one pass over half of P.
     ///
-    /// Element (i, j) subtracts `Σ_q W[i,q]·W[j,q]` with the terms grouped and ordered the same
-    /// way for (j, i), and floating-point products commute, so a symmetric P stays exactly
-    /// symmetric without a separate symmetrisation pass.
+    /// For `k = 2` (one range-bearing sighting) a hand-written kernel updates four columns per
+    /// sweep of `W`, which keeps the loop bound by P's memory traffic alone. Larger `k` (joint
+    /// updates) is compute-heavier and goes to blocked `gemm` (matrixmultiply, which picks the
+    /// CPU's vector units at run time), again only on and below the diagonal.
     pub fn downdate(&mut self, w: &[f64], k: usize) {
         let n = self.dim();
         assert_eq!(w.len(), n * k);
-        for j in 0..n {
-            let col = &mut self.cov[j * self.cap..j * self.cap + n];
-            let mut q = 0;
-            while q + 4 <= k {
-                let (w0, w1, w2, w3) = (
-                    &w[q * n..(q + 1) * n],
-                    &w[(q + 1) * n..(q + 2) * n],
-                    &w[(q + 2) * n..(q + 3) * n],
-                    &w[(q + 3) * n..(q + 4) * n],
-                );
-                let (c0, c1, c2, c3) = (w0[j], w1[j], w2[j], w3[j]);
-                for i in 0..n {
-                    col[i] -= w0[i] * c0 + w1[i] * c1 + w2[i] * c2 + w3[i] * c3;
-                }
-                q += 4;
-            }
-            while q + 2 <= k {
-                let (w0, w1) = (&w[q * n..(q + 1) * n], &w[(q + 1) * n..(q + 2) * n]);
-                let (c0, c1) = (w0[j], w1[j]);
-                for i in 0..n {
+        if k == 2 {
+            self.downdate2(&w[..n], &w[n..]);
+        } else {
+            self.downdate_gemm(w, k);
+        }
+    }
+
+    fn downdate2(&mut self, w0: &[f64], w1: &[f64]) {
+        let n = self.dim();
+        let cap = self.cap;
+        let mut j = 0;
+        while j + 4 <= n {
+            let (a, rest) = self.cov[j * cap..].split_at_mut(cap);
+            let (b, rest) = rest.split_at_mut(cap);
+            let (c, rest) = rest.split_at_mut(cap);
+            let d = &mut rest[..n];
+            // The 3×3 corner above row j+3, then four columns in one sweep.
+            for (jj, col) in [&mut *a, &mut *b, &mut *c].into_iter().enumerate() {
+                let (c0, c1) = (w0[j + jj], w1[j + jj]);
+                for i in j + jj..j + 3 {
                     col[i] -= w0[i] * c0 + w1[i] * c1;
                 }
-                q += 2;
             }
-            if q < k {
-                let w0 = &w[q * n..(q + 1) * n];
-                let c0 = w0[j];
-                for i in 0..n {
-                    col[i] -= w0[i] * c0;
-                }
+            let r = j + 3;
+            let (a0, a1) = (w0[j], w1[j]);
+            let (b0, b1) = (w0[j + 1], w1[j + 1]);
+            let (c0, c1) = (w0[j + 2], w1[j + 2]);
+            let (d0, d1) = (w0[j + 3], w1[j + 3]);
+            let cols = a[r..n]
+                .iter_mut()
+                .zip(b[r..n].iter_mut())
+                .zip(c[r..n].iter_mut())
+                .zip(d[r..n].iter_mut());
+            for ((((pa, pb), pc), pd), (x, y)) in cols.zip(w0[r..n].iter().zip(&w1[r..n])) {
+                *pa -= x * a0 + y * a1;
+                *pb -= x * b0 + y * b1;
+                *pc -= x * c0 + y * c1;
+                *pd -= x * d0 + y * d1;
             }
+            j += 4;
+        }
+        for jj in j..n {
+            let col = &mut self.cov[jj * cap..jj * cap + n];
+            let (c0, c1) = (w0[jj], w1[jj]);
+            for i in jj..n {
+                col[i] -= w0[i] * c0 + w1[i] * c1;
+            }
+        }
+    }
+
+    fn downdate_gemm(&mut self, w: &[f64], k: usize) {
+        const BLOCK: usize = 64;
+        let n = self.dim();
+        let cap = self.cap;
+        let wm = DMatrixView::from_slice(w, n, k);
+        let mut j0 = 0;
+        while j0 < n {
+            let j1 = (j0 + BLOCK).min(n);
+            let (rows, cols) = (n - j0, j1 - j0);
+            let start = j0 * cap + j0;
+            let len = (cols - 1) * cap + rows;
+            let mut c = nalgebra::DMatrixViewMut::from_slice_with_strides_mut(
+                &mut self.cov[start..start + len],
+                rows,
+                cols,
+                1,
+                cap,
+            );
+            // The block's strictly-upper corner is computed too but never read.
+            c.gemm(-1.0, &wm.rows(j0, rows), &wm.rows(j0, cols).transpose(), 1.0);
+            j0 = j1;
         }
     }
 
@@ -155,8 +214,8 @@ impl GaussianState {
             for c in 0..n {
                 self.set_sym(n + r, c, cross[r * n + c]);
             }
-            for c in 0..d {
-                self.cov[(n + c) * self.cap + n + r] = own[r * d + c];
+            for c in 0..=r {
+                self.set_sym(n + r, n + c, own[r * d + c]);
             }
         }
     }
@@ -213,16 +272,15 @@ mod tests {
 
     #[test]
     fn downdate_matches_dense_product_and_stays_symmetric() {
-        for k in [1, 2, 3, 5, 8] {
-            let n = 13;
+        for k in [1, 2, 3, 5, 8, 20] {
+            let n = 13 + k * 11;
             let p = random_spd(n, k as u64);
             let w = DMatrix::from_fn(n, k, |i, j| ((i * 7 + j * 3) % 11) as f64 * 0.01);
             let mut s = GaussianState::new(vec![0.0; n], &p);
             s.downdate(w.as_slice(), k);
             let expect = &p - &w * w.transpose();
-            let got = s.cov().into_owned();
-            assert!((&got - &expect).abs().max() < 1e-12);
-            assert_eq!(got, got.transpose(), "exactly symmetric for k={k}");
+            let got = s.to_matrix();
+            assert!((&got - &expect).abs().max() < 1e-12, "k={k}");
         }
     }
 
@@ -237,7 +295,7 @@ mod tests {
         assert_eq!(s.p(2, 5), 0.002);
         assert_eq!(s.p(6, 5), 0.1);
         assert_eq!(s.p(6, 6), 3.0);
-        let before = s.cov().into_owned();
+        let before = s.to_matrix();
         s.remove(1, 2);
         assert_eq!(s.mean(), &[0.0, 3.0, 4.0, 10.0, 11.0]);
         let keep = [0, 3, 4, 5, 6];
