@@ -183,6 +183,35 @@ impl Scenario {
         }
     }
 
+    /// The filter configuration that matches this scenario's models and noise exactly, with
+    /// the given association mode (known correspondences need no gates to be consistent, so
+    /// only the outlier gate is left at its default).
+    pub fn filter_config(&self, mode: crate::slam::AssociationMode) -> crate::slam::FilterConfig {
+        use crate::slam::{AssociationConfig, FilterConfig, LandmarkPolicy, SensorRegion};
+        FilterConfig {
+            motion: self.motion,
+            motion_noise: self.noise,
+            sensor: self.sensor,
+            region: SensorRegion {
+                max_range: self.max_range.unwrap_or(f64::INFINITY),
+                fov: self.fov,
+            },
+            association: AssociationConfig {
+                mode,
+                ..AssociationConfig::default()
+            },
+            landmarks: LandmarkPolicy {
+                confirm_after: if mode == crate::slam::AssociationMode::Known {
+                    1
+                } else {
+                    3
+                },
+                ..LandmarkPolicy::default()
+            },
+            ..FilterConfig::default()
+        }
+    }
+
     /// The corner radius of the path: [`CORNER_RADIUS`], widened for a car to what it can
     /// steer at [`MAX_STEER`].
     pub fn corner_radius(&self) -> f64 {
