@@ -80,8 +80,9 @@ pub(crate) fn associate(
         SignatureMode::State { std } => Some(std),
         _ => None,
     };
-    // Individual distances for every (sighting, candidate).
-    let mut min_d2 = vec![f64::INFINITY; unnamed.len()];
+    // Individual distances for every (sighting, candidate); `near` keeps those inside the
+    // new-landmark gate for the decision on sightings left unassigned.
+    let mut near: Vec<(usize, usize, f64)> = Vec::new();
     let mut pairs = Vec::new();
     for (i, &oi) in unnamed.iter().enumerate() {
         let o = &obs[oi];
@@ -101,7 +102,9 @@ pub(crate) fn associate(
                 d2 += e * e / var;
                 logdet += var.ln();
             }
-            min_d2[i] = min_d2[i].min(d2);
+            if d2 <= new_t {
+                near.push((i, c.slot, d2));
+            }
             if d2 <= match_t {
                 pairs.push(Pair {
                     i,
@@ -114,23 +117,40 @@ pub(crate) fn associate(
     }
     let chosen: Vec<Option<usize>> = match f.config().association.mode {
         AssociationMode::Jcbb => jcbb(f, obs, unnamed, &pairs, &cands),
-        _ => optimal_assignment(unnamed.len(), &pairs, match_t),
+        _ => {
+            let triples: Vec<(usize, usize, f64)> =
+                pairs.iter().map(|p| (p.i, p.slot, p.cost)).collect();
+            optimal_assignment(unnamed.len(), &triples, match_t)
+        }
     };
+    // A sighting left unassigned is new only if no landmark that is still free this scan lies
+    // inside its new-landmark gate: a landmark another sighting took (mutual exclusion) cannot
+    // be what this one saw, so it must not make this one "ambiguous".
+    let taken: std::collections::HashSet<usize> = chosen.iter().flatten().copied().collect();
     let mut out = Vec::with_capacity(unnamed.len());
     let mut fresh = Vec::new();
     for (i, &oi) in unnamed.iter().enumerate() {
-        match chosen[i] {
-            Some(slot) => out.push(Assignment::Match { obs: oi, slot }),
-            None if min_d2[i] > new_t => fresh.push(oi),
-            None => out.push(Assignment::Outcome {
+        if let Some(slot) = chosen[i] {
+            out.push(Assignment::Match { obs: oi, slot });
+            continue;
+        }
+        let closest_free = near
+            .iter()
+            .filter(|&&(j, slot, _)| j == i && !taken.contains(&slot))
+            .map(|&(_, _, d2)| d2)
+            .fold(f64::INFINITY, f64::min);
+        if closest_free.is_infinite() {
+            fresh.push(oi);
+        } else {
+            out.push(Assignment::Outcome {
                 obs: oi,
                 outcome: SightingOutcome {
                     status: super::filter::SightingStatus::Ambiguous,
                     landmark: None,
-                    nis: min_d2[i].is_finite().then_some(min_d2[i]),
+                    nis: Some(closest_free),
                     reason: None,
                 },
-            }),
+            });
         }
     }
     // New features go through the provisional list (which may confirm them into the state).
@@ -209,26 +229,31 @@ fn distance(f: &EkfSlam, c: &Candidate, o: &Observation) -> (f64, f64) {
     }
 }
 
-/// Minimum-cost assignment of sightings to landmarks over the gated pairs, each sighting to at
-/// most one landmark and each landmark to at most one sighting. Leaving a sighting unassigned
-/// costs the gate (plus the largest log-determinant), so a pair is taken only when it is inside.
-fn optimal_assignment(m: usize, pairs: &[Pair], gate: f64) -> Vec<Option<usize>> {
-    let mut slots: Vec<usize> = pairs.iter().map(|p| p.slot).collect();
-    slots.sort_unstable();
-    slots.dedup();
-    if slots.is_empty() {
+/// Minimum-cost assignment of `m` sightings to targets over gated `(sighting, target, cost)`
+/// triples, each sighting to at most one target and each target to at most one sighting.
+/// Leaving a sighting unassigned costs more than any pair, so the assignment first maximises
+/// the number of pairs, then minimises their total cost.
+pub(crate) fn optimal_assignment(
+    m: usize,
+    pairs: &[(usize, usize, f64)],
+    gate: f64,
+) -> Vec<Option<usize>> {
+    let mut targets: Vec<usize> = pairs.iter().map(|p| p.1).collect();
+    targets.sort_unstable();
+    targets.dedup();
+    if targets.is_empty() {
         return vec![None; m];
     }
-    let k = slots.len();
+    let k = targets.len();
     let big = 1e12;
-    let max_cost = pairs.iter().map(|p| p.cost).fold(0.0f64, f64::max);
-    let skip = gate + max_cost.abs() + 1.0;
-    // m rows × (k + m) columns: landmarks, then one private "unassigned" column per sighting.
+    let max_cost = pairs.iter().map(|p| p.2.abs()).fold(0.0f64, f64::max);
+    let skip = gate + max_cost + 1.0;
+    // m rows × (k + m) columns: targets, then one private "unassigned" column per sighting.
     let cols = k + m;
     let mut cost = vec![big; m * cols];
-    for p in pairs {
-        let j = slots.binary_search(&p.slot).expect("slot listed");
-        cost[p.i * cols + j] = p.cost;
+    for &(i, t, c) in pairs {
+        let j = targets.binary_search(&t).expect("target listed");
+        cost[i * cols + j] = c;
     }
     for i in 0..m {
         cost[i * cols + k + i] = skip;
@@ -237,7 +262,7 @@ fn optimal_assignment(m: usize, pairs: &[Pair], gate: f64) -> Vec<Option<usize>>
     assign
         .into_iter()
         .enumerate()
-        .map(|(i, j)| (j < k && cost[i * cols + j] < big).then(|| slots[j]))
+        .map(|(i, j)| (j < k && cost[i * cols + j] < big).then(|| targets[j]))
         .collect()
 }
 
@@ -384,7 +409,7 @@ impl<'a, F: Fn(usize) -> &'a Candidate> Jcbb<'a, F> {
             hyp[i] = None;
         }
         // Leaving this sighting unpaired can only win if the rest could still beat the best.
-        if pairs + remaining - 1 >= self.best_pairs {
+        if pairs + remaining > self.best_pairs {
             self.recurse(i + 1, hyp, pairs);
         }
     }
@@ -484,26 +509,7 @@ mod tests {
     fn assignment_prefers_the_joint_optimum_over_greedy() {
         // Sighting 0 is closest to landmark 5 (1.0 vs 2.0), but sighting 1 can only take 5:
         // greedy would strand sighting 1; the joint optimum gives 0→6, 1→5.
-        let pairs = [
-            Pair {
-                i: 0,
-                slot: 5,
-                d2: 1.0,
-                cost: 1.0,
-            },
-            Pair {
-                i: 0,
-                slot: 6,
-                d2: 2.0,
-                cost: 2.0,
-            },
-            Pair {
-                i: 1,
-                slot: 5,
-                d2: 1.5,
-                cost: 1.5,
-            },
-        ];
+        let pairs = [(0, 5, 1.0), (0, 6, 2.0), (1, 5, 1.5)];
         let a = optimal_assignment(2, &pairs, 9.21);
         assert_eq!(a, vec![Some(6), Some(5)]);
     }

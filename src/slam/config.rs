@@ -73,6 +73,9 @@ pub struct LandmarkPolicy {
     pub confirm_after: u32,
     /// A provisional feature not seen again within this many steps is forgotten.
     pub provisional_timeout: u64,
+    /// A provisional feature missed in more than this many scans in which it should have
+    /// been seen is forgotten: real features recur scan after scan, clutter does not.
+    pub provisional_max_misses: u32,
     /// Evidence-counter pruning; `None` keeps every landmark.
     pub prune: Option<PrunePolicy>,
     /// Most landmarks the state may hold.
@@ -108,7 +111,8 @@ impl Default for LandmarkPolicy {
     fn default() -> Self {
         Self {
             confirm_after: 1,
-            provisional_timeout: 50,
+            provisional_timeout: 10,
+            provisional_max_misses: 2,
             prune: None,
             max_landmarks: 10_000,
         }

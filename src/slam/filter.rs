@@ -723,6 +723,9 @@ impl EkfSlam {
             .into_iter()
             .map(|o| o.expect("every sighting has an outcome"))
             .collect();
+        if !obs.is_empty() {
+            super::landmarks::age_provisional(self);
+        }
         let pruned = if self.config.landmarks.prune.is_some() && !obs.is_empty() {
             super::landmarks::prune(self, &outcomes)
         } else {

@@ -14,6 +14,8 @@
 //! compacted.
 
 use nalgebra::{Matrix2, Vector2};
+
+use super::association::optimal_assignment;
 use serde::{Deserialize, Serialize};
 
 use super::association::Assignment;
@@ -35,96 +37,95 @@ pub struct Provisional {
     pub sightings: u32,
     /// Step count at the last sighting.
     pub last_seen: u64,
+    /// Scans since the last sighting in which it should have been seen.
+    pub misses: u32,
     /// Label, when signatures are labels.
     pub label: Option<f64>,
 }
 
 /// Settles sightings that matched no landmark: provisional, confirmed or created.
+///
+/// Fresh sightings are assigned to provisional features jointly (the same optimal assignment
+/// as for map landmarks), so a clutter sighting cannot take a feature from the true sighting
+/// that arrives later in the same scan. The gate uses the sensor's share of the placement
+/// covariance, `G_z Q G_zᵀ`: sightings a few steps apart share almost all of the robot's pose
+/// error, so counting it twice would only widen the gate for clutter.
 pub(crate) fn new_features(
     f: &mut EkfSlam,
     obs: &[Observation],
     fresh: &[usize],
 ) -> Vec<Assignment> {
     let step = f.stats().steps;
-    let timeout = f.config().landmarks.provisional_timeout;
-    f.provisional_mut()
-        .retain(|p| step.saturating_sub(p.last_seen) <= timeout);
     let confirm_after = f.config().landmarks.confirm_after.max(1);
     let gate = chi2::quantile(f.config().association.match_gate, 2);
     let label_mode = f.config().signature == SignatureMode::Label;
-    let mut taken = vec![false; f.provisional().len()];
-    let mut out = Vec::with_capacity(fresh.len());
-    for &oi in fresh {
-        let o = &obs[oi];
-        let pose = f.pose();
-        let sensor = f.config().sensor;
-        let placed = sensor.place(&pose, o.range, o.bearing);
-        let cov = placed.g_robot * f.pose_covariance() * placed.g_robot.transpose()
-            + placed.g_z * sensor.noise() * placed.g_z.transpose();
-        // Nearest provisional feature, each taken at most once per scan.
-        let mut best: Option<(usize, f64)> = None;
+    let pose = f.pose();
+    let sensor = f.config().sensor;
+    let placed: Vec<(Vector2<f64>, Matrix2<f64>)> = fresh
+        .iter()
+        .map(|&oi| {
+            let p = sensor.place(&pose, obs[oi].range, obs[oi].bearing);
+            (p.m, p.g_z * sensor.noise() * p.g_z.transpose())
+        })
+        .collect();
+    let mut pairs = Vec::new();
+    for (i, &oi) in fresh.iter().enumerate() {
         for (k, p) in f.provisional().iter().enumerate() {
-            if taken[k] || (label_mode && p.label.is_some() && p.label != o.signature) {
+            if label_mode && p.label.is_some() && p.label != obs[oi].signature {
                 continue;
             }
-            let e = placed.m - p.position;
-            let Some(ch) = (cov + p.covariance).cholesky() else {
+            let e = placed[i].0 - p.position;
+            let Some(ch) = (placed[i].1 + p.covariance).cholesky() else {
                 continue;
             };
             let d2 = e.dot(&ch.solve(&e));
-            if d2 <= gate && best.is_none_or(|b| d2 < b.1) {
-                best = Some((k, d2));
+            if d2 <= gate {
+                pairs.push((i, k, d2));
             }
         }
-        let count = best.map_or(1, |(k, _)| f.provisional()[k].sightings + 1);
-        if count >= confirm_after {
-            let id = best.map(|(k, _)| f.provisional_mut().remove(k).id);
-            if let Some((k, _)) = best {
-                taken.remove(k);
+    }
+    let chosen = optimal_assignment(fresh.len(), &pairs, gate);
+    let mut out = Vec::with_capacity(fresh.len());
+    let mut confirmed = Vec::new();
+    for (i, &oi) in fresh.iter().enumerate() {
+        let o = &obs[oi];
+        let (m, cov) = placed[i];
+        let status = match chosen[i] {
+            Some(k) if f.provisional()[k].sightings + 1 >= confirm_after => {
+                confirmed.push(k);
+                out.push(confirm(f, Some(f.provisional()[k].id.clone()), oi, o));
+                continue;
             }
-            let outcome = match f.add_landmark(id, o) {
-                Ok(id) => SightingOutcome {
-                    status: SightingStatus::Created,
-                    landmark: Some(id),
-                    nis: best.map(|b| b.1),
-                    reason: None,
-                },
-                Err(reason) => f.rejected(None, None, reason),
-            };
-            out.push(Assignment::Outcome { obs: oi, outcome });
-            continue;
-        }
-        let id = match best {
-            Some((k, d2)) => {
-                taken[k] = true;
+            Some(k) => {
                 let p = &mut f.provisional_mut()[k];
-                // Fuse the two position estimates (information form), ignoring their
-                // correlation through the pose: it only steers the gate, never the state.
-                let (Some(a), Some(b)) = (p.covariance.try_inverse(), cov.try_inverse()) else {
-                    continue;
-                };
-                let info = a + b;
-                if let Some(c) = info.try_inverse() {
-                    p.position = c * (a * p.position + b * placed.m);
-                    p.covariance = c;
+                // Fuse the two position estimates (information form).
+                if let (Some(a), Some(b)) = (p.covariance.try_inverse(), cov.try_inverse()) {
+                    if let Some(c) = (a + b).try_inverse() {
+                        p.position = c * (a * p.position + b * m);
+                        p.covariance = c;
+                    }
                 }
                 p.sightings += 1;
                 p.last_seen = step;
-                let _ = d2;
+                p.misses = 0;
                 p.id.clone()
+            }
+            None if confirm_after <= 1 => {
+                out.push(confirm(f, None, oi, o));
+                continue;
             }
             None => {
                 let id = f.fresh_provisional_id();
                 let label = if label_mode { o.signature } else { None };
                 f.provisional_mut().push(Provisional {
                     id: id.clone(),
-                    position: placed.m,
+                    position: m,
                     covariance: cov,
                     sightings: 1,
                     last_seen: step,
+                    misses: 0,
                     label,
                 });
-                taken.push(true);
                 id
             }
         };
@@ -132,13 +133,62 @@ pub(crate) fn new_features(
             obs: oi,
             outcome: SightingOutcome {
                 status: SightingStatus::Provisional,
-                landmark: Some(id),
+                landmark: Some(status),
                 nis: None,
                 reason: None,
             },
         });
     }
+    // Confirmed features leave the provisional list (indices above stay valid until now).
+    confirmed.sort_unstable_by(|a, b| b.cmp(a));
+    for k in confirmed {
+        f.provisional_mut().remove(k);
+    }
     out
+}
+
+/// Adds a feature to the state from sighting `oi` (the full EKF augmentation).
+fn confirm(f: &mut EkfSlam, id: Option<String>, oi: usize, o: &Observation) -> Assignment {
+    let outcome = match f.add_landmark(id.clone(), o) {
+        Ok(id) => SightingOutcome {
+            status: SightingStatus::Created,
+            landmark: Some(id),
+            nis: None,
+            reason: None,
+        },
+        Err(reason) => f.rejected(id, None, reason),
+    };
+    Assignment::Outcome { obs: oi, outcome }
+}
+
+/// Ages the provisional list after a scan: features that should have been seen in it but were
+/// not count a miss, and those past `provisional_max_misses` or `provisional_timeout` go.
+pub(crate) fn age_provisional(f: &mut EkfSlam) {
+    if f.provisional().is_empty() {
+        return;
+    }
+    let step = f.stats().steps;
+    let policy = f.config().landmarks;
+    let region = f.config().region;
+    let sensor = f.config().sensor;
+    let pose = f.pose();
+    f.provisional_mut().retain_mut(|p| {
+        if p.last_seen == step {
+            return true;
+        }
+        if let Some(pred) = sensor.predict(&pose, &p.position) {
+            if expected_in_view(&pred.z, &region) {
+                p.misses += 1;
+            }
+        }
+        p.misses <= policy.provisional_max_misses
+            && step.saturating_sub(p.last_seen) <= policy.provisional_timeout
+    });
+}
+
+/// "Should have been seen": comfortably inside range and field of view.
+fn expected_in_view(z: &nalgebra::Vector2<f64>, region: &super::config::SensorRegion) -> bool {
+    z[0] < 0.9 * region.max_range && z[1].abs() < 0.9 * region.fov / 2.0
 }
 
 /// Applies the evidence counter after a scan; returns the names of removed landmarks.

@@ -234,7 +234,7 @@ mod tests {
         let robot = Pose2::new(0.0, 0.0, 0.0);
         let above = s.predict(&robot, &Vector2::new(-5.0, 1e-9)).unwrap().z[1];
         let below = s.predict(&robot, &Vector2::new(-5.0, -1e-9)).unwrap().z[1];
-        assert!(above > 3.14 && below < -3.14);
+        assert!(above > std::f64::consts::PI - 1e-6 && below < -std::f64::consts::PI + 1e-6);
         assert!(wrap_angle(above - below).abs() < 1e-9);
     }
 

@@ -1,0 +1,1820 @@
+openapi: 3.1.0
+info:
+  title: slamd REST API
+  description: EKF-SLAM sessions over HTTP/JSON. Metres, radians, seconds; matrices are row-major nested arrays. Errors are application/problem+json with a stable snake_case `code`.
+  license:
+    name: MIT OR Apache-2.0
+    identifier: MIT OR Apache-2.0
+  version: '1'
+paths:
+  /healthz:
+    get:
+      tags:
+      - ops
+      summary: Liveness.
+      operationId: healthz
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Health'
+  /metrics:
+    get:
+      tags:
+      - ops
+      summary: Prometheus metrics.
+      operationId: metrics
+      responses:
+        '200':
+          description: Prometheus text format 0.0.4
+          content:
+            text/plain:
+              schema:
+                type: string
+  /v1/sessions:
+    get:
+      tags:
+      - sessions
+      summary: Lists sessions with their counts.
+      operationId: list_sessions
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/SessionList'
+    post:
+      tags:
+      - sessions
+      summary: Creates a session; every field of the body is optional (an empty body takes all defaults).
+      operationId: create_session
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/SessionConfig'
+        required: true
+      responses:
+        '201':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/SessionInfo'
+        '422':
+          description: invalid_config, invalid_covariance, invalid_body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '429':
+          description: too_many_sessions
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /v1/sessions/{id}:
+    get:
+      tags:
+      - sessions
+      summary: A session's resolved config and stats.
+      operationId: get_session
+      parameters:
+      - name: id
+        in: path
+        required: true
+        schema:
+          type: string
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/SessionInfo'
+        '304':
+          description: Not modified
+        '404':
+          description: session_not_found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+    delete:
+      tags:
+      - sessions
+      summary: Deletes a session; its event streams end.
+      operationId: delete_session
+      parameters:
+      - name: id
+        in: path
+        required: true
+        schema:
+          type: string
+      responses:
+        '204':
+          description: Deleted
+        '404':
+          description: session_not_found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /v1/sessions/{id}/controls:
+    post:
+      tags:
+      - steps
+      summary: One prediction-only step.
+      operationId: post_controls
+      parameters:
+      - name: id
+        in: path
+        required: true
+        schema:
+          type: string
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/ControlRequest'
+        required: true
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/StepsResponse'
+        '422':
+          description: As for /steps
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /v1/sessions/{id}/covariance:
+    get:
+      tags:
+      - read
+      summary: The joint covariance block of the named entities, read under the short filter lock.
+      operationId: get_covariance
+      parameters:
+      - name: id
+        in: path
+        required: true
+        schema:
+          type: string
+      - name: of
+        in: path
+        description: |-
+          Comma-separated entities: `robot` (x, y, θ) or a landmark id (x, y). Repeats are
+          allowed and repeat rows. A landmark literally named `robot`, or with a comma in its
+          name, cannot be addressed here (use `/state`).
+        required: true
+        schema:
+          type: string
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/CovarianceResponse'
+        '304':
+          description: Not modified
+        '400':
+          description: invalid_query
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: session_not_found, unknown_landmark
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: state_too_large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /v1/sessions/{id}/events:
+    get:
+      tags:
+      - sessions
+      summary: Streams a session's applied batches.
+      operationId: events
+      parameters:
+      - name: id
+        in: path
+        description: Session id
+        required: true
+        schema:
+          type: string
+      - name: Last-Event-ID
+        in: header
+        description: Resume after this version
+        required: false
+        schema:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          minimum: 0
+      responses:
+        '200':
+          description: 'text/event-stream of `batch` events (data: BatchEventDto)'
+          content:
+            text/event-stream:
+              schema:
+                $ref: '#/components/schemas/BatchEventDto'
+        '404':
+          description: No such session
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /v1/sessions/{id}/map:
+    get:
+      tags:
+      - read
+      summary: Landmarks, confirmed and provisional, with 95 % ellipses.
+      operationId: get_map
+      parameters:
+      - name: id
+        in: path
+        required: true
+        schema:
+          type: string
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/MapResponse'
+        '304':
+          description: Not modified
+        '404':
+          description: session_not_found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /v1/sessions/{id}/observations:
+    post:
+      tags:
+      - steps
+      summary: One update-only step (no motion).
+      operationId: post_observations
+      parameters:
+      - name: id
+        in: path
+        required: true
+        schema:
+          type: string
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/ObservationsRequest'
+        required: true
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/StepsResponse'
+        '422':
+          description: As for /steps
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /v1/sessions/{id}/pose:
+    get:
+      tags:
+      - read
+      summary: The pose and its covariance, from the published snapshot.
+      operationId: get_pose
+      parameters:
+      - name: id
+        in: path
+        required: true
+        schema:
+          type: string
+      - name: format
+        in: path
+        description: '`plain` (default) or `ros`.'
+        required: true
+        schema:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/PoseFormat'
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/PoseReply'
+        '304':
+          description: Not modified
+        '404':
+          description: session_not_found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /v1/sessions/{id}/state:
+    get:
+      tags:
+      - read
+      summary: The full mean and covariance, refused beyond `max` (`state_too_large`).
+      operationId: get_state
+      parameters:
+      - name: id
+        in: path
+        required: true
+        schema:
+          type: string
+      - name: max
+        in: path
+        description: Largest state dimension the caller accepts; default 2003, at most 4003.
+        required: true
+        schema:
+          type:
+          - integer
+          - 'null'
+          minimum: 0
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/StateResponse'
+        '304':
+          description: Not modified
+        '404':
+          description: session_not_found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: state_too_large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /v1/sessions/{id}/stats:
+    get:
+      tags:
+      - read
+      summary: Counters, NIS average and timings.
+      operationId: get_stats
+      parameters:
+      - name: id
+        in: path
+        required: true
+        schema:
+          type: string
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/StatsResponse'
+        '304':
+          description: Not modified
+        '404':
+          description: session_not_found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /v1/sessions/{id}/steps:
+    post:
+      tags:
+      - steps
+      summary: Applies a batch of steps, whole or not at all.
+      operationId: post_steps
+      parameters:
+      - name: id
+        in: path
+        required: true
+        schema:
+          type: string
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/StepsRequest'
+        required: true
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/StepsResponse'
+        '400':
+          description: invalid_json
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: session_not_found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '413':
+          description: body_too_large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: non_finite_number, negative_range, negative_dt, wrong_control, missing_landmark, too_many_landmarks, too_many_steps, too_many_sightings, invalid_body, …
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /v1/sessions/{id}/trajectory:
+    get:
+      tags:
+      - read
+      summary: The pose history, oldest first (the server keeps the newest 100000 by default).
+      operationId: get_trajectory
+      parameters:
+      - name: id
+        in: path
+        required: true
+        schema:
+          type: string
+      - name: since
+        in: path
+        description: Only poses with `index` above this.
+        required: true
+        schema:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          minimum: 0
+      - name: limit
+        in: path
+        description: Most poses returned; default 10000, at most 100000.
+        required: true
+        schema:
+          type:
+          - integer
+          - 'null'
+          minimum: 0
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/TrajectoryResponse'
+        '304':
+          description: Not modified
+        '404':
+          description: session_not_found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+components:
+  schemas:
+    AssociationModeName:
+      type: string
+      description: Association mode.
+      enum:
+      - known
+      - nearest
+      - jcbb
+    AssociationSettings:
+      type: object
+      description: Association and gates; every gate is a χ² probability in (0, 1].
+      properties:
+        match_gate:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: 'Unknown modes: a sighting may match inside it; default 0.99.'
+        mode:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/AssociationModeName'
+            description: Default `known`.
+        new_landmark_gate:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: |-
+            Unknown modes: beyond it for every landmark a sighting starts a new one; default
+            0.9999; must not be below `match_gate`.
+        outlier_gate:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Sightings beyond it are `rejected`; default 0.9999, `1` disables the gate.
+      additionalProperties: false
+    BatchEventDto:
+      type: object
+      description: The `data` of an SSE `batch` event (its `id` is `version`).
+      required:
+      - version
+      - pose
+      - steps_applied
+      - changed
+      - removed
+      properties:
+        changed:
+          type: array
+          items:
+            $ref: '#/components/schemas/LandmarkDto'
+          description: |-
+            Landmarks a sighting of the batch touched, as they are now (the rest moved only
+            through correlations; read the map for them).
+        pose:
+          $ref: '#/components/schemas/PoseDto'
+          description: Pose after the batch.
+        removed:
+          type: array
+          items:
+            type: string
+          description: Landmarks pruned.
+        seq:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: Last applied seq.
+          minimum: 0
+        stamp:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Stamp of the last applied step that had one.
+        steps_applied:
+          type: integer
+          description: Steps applied.
+          minimum: 0
+        version:
+          type: integer
+          format: int64
+          description: Session version after the batch.
+          minimum: 0
+    ControlDto:
+      type: object
+      description: |-
+        A control. Give the fields of the session's model: velocity `v, w, dt`; odometry
+        `rot1, trans, rot2, dt` or `from, to, dt`; ackermann `speed, steer, dt`. `dt` ≥ 0 [s].
+      properties:
+        dt:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: 'Duration [s], required, ≥ 0 (0: sightings at the same instant as the last step).'
+        from:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/PoseDto'
+            description: 'Odometry: the previous odometry pose (with `to`, instead of rot1/trans/rot2).'
+        rot1:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: 'Odometry: first rotation [rad].'
+        rot2:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: 'Odometry: second rotation [rad].'
+        speed:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: 'Ackermann: encoder speed [m/s].'
+        steer:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: 'Ackermann: steering angle [rad].'
+        to:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/PoseDto'
+            description: 'Odometry: the current odometry pose.'
+        trans:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: 'Odometry: translation [m].'
+        v:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: 'Velocity: translational velocity [m/s].'
+        w:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: 'Velocity: rotational velocity [rad/s].'
+      additionalProperties: false
+    ControlRequest:
+      type: object
+      description: 'Body of `POST /v1/sessions/{id}/controls`: one prediction-only step.'
+      required:
+      - control
+      properties:
+        control:
+          $ref: '#/components/schemas/ControlDto'
+          description: The control.
+        seq:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: As in a step.
+          minimum: 0
+        stamp:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: As in a step.
+      additionalProperties: false
+    CovarianceResponse:
+      type: object
+      description: A joint covariance block.
+      required:
+      - version
+      - of
+      - labels
+      - matrix
+      properties:
+        labels:
+          type: array
+          items:
+            type: string
+          description: 'Row (and column) labels: `robot.x`, `robot.y`, `robot.theta`, `<id>.x`, `<id>.y`.'
+        matrix:
+          $ref: '#/components/schemas/Vec'
+          description: The block, row-major.
+        of:
+          type: array
+          items:
+            type: string
+          description: The entities asked for, in order.
+        version:
+          type: integer
+          format: int64
+          description: Session version.
+          minimum: 0
+    EllipseDto:
+      type: object
+      description: The 95 % confidence ellipse of a landmark position.
+      required:
+      - confidence
+      - semi_major
+      - semi_minor
+      - angle
+      properties:
+        angle:
+          type: number
+          format: double
+          description: Angle of the major axis from world x [rad], in (−π/2, π/2].
+        confidence:
+          type: number
+          format: double
+          description: 0.95.
+        semi_major:
+          type: number
+          format: double
+          description: √(χ²₂(0.95) λ_max) [m], χ²₂(0.95) ≈ 5.991.
+        semi_minor:
+          type: number
+          format: double
+          description: √(χ²₂(0.95) λ_min) [m].
+    Health:
+      type: object
+      description: Liveness.
+      required:
+      - status
+      - sessions
+      - version
+      properties:
+        sessions:
+          type: integer
+          description: Live sessions.
+          minimum: 0
+        status:
+          type: string
+          description: '`ok`.'
+        version:
+          type: string
+          description: Server version.
+    LandmarkDto:
+      type: object
+      description: A landmark.
+      required:
+      - id
+      - x
+      - y
+      - covariance
+      - status
+      - observations
+      - ellipse
+      properties:
+        covariance:
+          $ref: '#/components/schemas/Vec'
+          description: 2×2 over x, y.
+        ellipse:
+          $ref: '#/components/schemas/EllipseDto'
+          description: 95 % ellipse.
+        id:
+          type: string
+          description: Its name.
+        observations:
+          type: integer
+          format: int64
+          description: Sightings that went into it.
+          minimum: 0
+        status:
+          $ref: '#/components/schemas/LandmarkStatusDto'
+          description: Confirmed or provisional.
+        x:
+          type: number
+          format: double
+          description: '[m].'
+        y:
+          type: number
+          format: double
+          description: '[m].'
+    LandmarkStatusDto:
+      type: string
+      description: Confirmed or provisional.
+      enum:
+      - confirmed
+      - provisional
+    LandmarksConfig:
+      type: object
+      description: Provisional landmarks, pruning and the map limit. Also accepted as `limits`.
+      properties:
+        confirm_after:
+          type:
+          - integer
+          - 'null'
+          format: int32
+          description: |-
+            Sightings a new feature needs before it joins the state: default 1 in `known` mode,
+            3 in `nearest` and `jcbb`.
+          minimum: 0
+        max_landmarks:
+          type:
+          - integer
+          - 'null'
+          description: Most landmarks in the state, default 2000 (bounded by the server's cap).
+          minimum: 0
+        provisional_max_misses:
+          type:
+          - integer
+          - 'null'
+          format: int32
+          description: |-
+            Scans that should have seen a provisional feature but did not, beyond which it is
+            forgotten (clutter does not recur); default 2.
+          minimum: 0
+        provisional_timeout:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: Steps a provisional feature survives unseen, default 50.
+          minimum: 0
+        prune:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/PruneConfig'
+            description: Pruning; absent or null keeps every landmark.
+      additionalProperties: false
+    MapResponse:
+      type: object
+      description: The map.
+      required:
+      - version
+      - landmarks
+      properties:
+        landmarks:
+          type: array
+          items:
+            $ref: '#/components/schemas/LandmarkDto'
+          description: Confirmed landmarks in state order, then provisional ones.
+        seq:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: Last applied seq.
+          minimum: 0
+        version:
+          type: integer
+          format: int64
+          description: Session version.
+          minimum: 0
+    MemoryDto:
+      type: object
+      description: Memory held by the state.
+      required:
+      - state_dim
+      - covariance_bytes
+      properties:
+        covariance_bytes:
+          type: integer
+          description: Bytes of the covariance buffer.
+          minimum: 0
+        state_dim:
+          type: integer
+          description: State dimension n.
+          minimum: 0
+    MotionConfig:
+      type: object
+      description: Motion model and noise.
+      properties:
+        alphas:
+          type:
+          - array
+          - 'null'
+          items:
+            type: number
+            format: double
+          description: Thrun's α1..α4 (4 values ≥ 0), default `[0.01, 0.001, 0.001, 0.01]`.
+        encoder_offset:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: 'Ackermann only: lateral offset of the speed encoder, left positive [m]; default 0.'
+        model:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/MotionModelName'
+            description: Default `velocity`.
+        pose_noise:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/Vec'
+            description: Pose-space noise density per second, 3×3 PSD over x, y, θ; default zero.
+        wheelbase:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: 'Ackermann only, required there: axle distance [m] > 0.'
+      additionalProperties: false
+    MotionModelName:
+      type: string
+      description: Kinematic model.
+      enum:
+      - velocity
+      - odometry
+      - ackermann
+    ObservationDto:
+      type: object
+      description: One range-bearing sighting.
+      required:
+      - range
+      - bearing
+      properties:
+        bearing:
+          type: number
+          format: double
+          description: Bearing [rad] in the sensor frame, counter-clockwise.
+        landmark:
+          type:
+          - string
+          - 'null'
+          description: |-
+            Known mode: the landmark's name (1–128 characters; an integer is taken as its decimal
+            text); a new name creates the landmark. Other modes: optional.
+        range:
+          type: number
+          format: double
+          description: Range [m] > 0.
+        signature:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Optional signature (label or observed value, per the session's signature mode).
+      additionalProperties: false
+    ObservationsRequest:
+      type: object
+      description: 'Body of `POST /v1/sessions/{id}/observations`: one update-only step (no motion).'
+      required:
+      - observations
+      properties:
+        observations:
+          type: array
+          items:
+            $ref: '#/components/schemas/ObservationDto'
+          description: The sightings.
+        seq:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: As in a step.
+          minimum: 0
+        stamp:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: As in a step.
+      additionalProperties: false
+    PoseDto:
+      type: object
+      description: A planar pose.
+      properties:
+        theta:
+          type: number
+          format: double
+          description: Heading [rad], counter-clockwise from world x, default 0.
+        x:
+          type: number
+          format: double
+          description: '[m], default 0.'
+        y:
+          type: number
+          format: double
+          description: '[m], default 0.'
+      additionalProperties: false
+    PoseFormat:
+      type: string
+      description: Layout of `GET /pose`.
+      enum:
+      - plain
+      - ros
+    PoseReply:
+      oneOf:
+      - $ref: '#/components/schemas/PoseResponse'
+        description: Default layout.
+      - $ref: '#/components/schemas/RosPoseResponse'
+        description: '`?format=ros`.'
+      description: '`GET /pose` answers either layout.'
+    PoseResponse:
+      type: object
+      description: The pose estimate.
+      required:
+      - version
+      - x
+      - y
+      - theta
+      - covariance
+      properties:
+        covariance:
+          $ref: '#/components/schemas/Vec'
+          description: 3×3 over x, y, θ.
+        seq:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: Last applied seq.
+          minimum: 0
+        stamp:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Stamp of the last applied step that had one.
+        theta:
+          type: number
+          format: double
+          description: '[rad].'
+        version:
+          type: integer
+          format: int64
+          description: Session version.
+          minimum: 0
+        x:
+          type: number
+          format: double
+          description: '[m].'
+        y:
+          type: number
+          format: double
+          description: '[m].'
+    Problem:
+      type: object
+      description: An RFC 9457 problem (`application/problem+json`).
+      required:
+      - type
+      - title
+      - status
+      - detail
+      - code
+      properties:
+        code:
+          type: string
+          description: Stable snake_case code to match on.
+        detail:
+          type: string
+          description: What went wrong in this request.
+        sighting:
+          type:
+          - integer
+          - 'null'
+          description: Index of the offending sighting in that step.
+          minimum: 0
+        status:
+          type: integer
+          format: int32
+          description: HTTP status.
+          minimum: 0
+        step:
+          type:
+          - integer
+          - 'null'
+          description: Index of the offending step in the batch.
+          minimum: 0
+        title:
+          type: string
+          description: Short summary of the problem type.
+        type:
+          type: string
+          description: '`urn:slamd:problem:<code>`.'
+    PruneConfig:
+      type: object
+      description: Evidence-counter pruning (Thrun §10.3.3).
+      properties:
+        hit:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Added per sighting, default 1.
+        max:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Counter cap, default 10.
+        miss:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Subtracted per scan that should have seen it, default 1.
+        threshold:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Removal threshold, default −4.
+      additionalProperties: false
+    RejectReasonDto:
+      type: string
+      description: Why a sighting was rejected.
+      enum:
+      - outlier_gate
+      - not_positive_definite
+      - degenerate
+      - signature_mismatch
+      - map_full
+    RosPoint:
+      type: object
+      description: A ROS `geometry_msgs/Point`.
+      required:
+      - x
+      - y
+      - z
+      properties:
+        x:
+          type: number
+          format: double
+          description: '[m].'
+        y:
+          type: number
+          format: double
+          description: '[m].'
+        z:
+          type: number
+          format: double
+          description: '[m], always 0.'
+    RosPose:
+      type: object
+      description: A ROS `geometry_msgs/Pose`.
+      required:
+      - position
+      - orientation
+      properties:
+        orientation:
+          $ref: '#/components/schemas/RosQuaternion'
+          description: Yaw-only orientation.
+        position:
+          $ref: '#/components/schemas/RosPoint'
+          description: Position.
+    RosPoseResponse:
+      type: object
+      description: The pose in ROS `PoseWithCovariance` layout (`?format=ros`).
+      required:
+      - version
+      - frame_id
+      - pose
+      - covariance
+      properties:
+        covariance:
+          type: array
+          items:
+            type: number
+            format: double
+          description: |-
+            Row-major 6×6 over (x, y, z, roll, pitch, yaw); yaw is index 5. The planar filter does
+            not estimate z, roll, pitch: their variances are [`ROS_UNESTIMATED_VARIANCE`] (1e6, the
+            ROS convention for "unknown"), their cross terms 0.
+        frame_id:
+          type: string
+          description: Always `map`.
+        pose:
+          $ref: '#/components/schemas/RosPose'
+          description: The pose.
+        seq:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: Last applied seq.
+          minimum: 0
+        stamp:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Stamp of the last applied step that had one.
+        version:
+          type: integer
+          format: int64
+          description: Session version.
+          minimum: 0
+    RosQuaternion:
+      type: object
+      description: A ROS `geometry_msgs/Quaternion`.
+      required:
+      - x
+      - y
+      - z
+      - w
+      properties:
+        w:
+          type: number
+          format: double
+          description: cos(θ/2).
+        x:
+          type: number
+          format: double
+          description: '0.'
+        y:
+          type: number
+          format: double
+          description: '0.'
+        z:
+          type: number
+          format: double
+          description: sin(θ/2).
+    SensorConfig:
+      type: object
+      description: The range-bearing sensor.
+      properties:
+        bearing_std:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: σφ [rad] > 0, default 0.02.
+        fov:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Full field-of-view angle centred on the sensor axis, in (0, 2π]; default 2π.
+        max_range:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Largest range [m] > 0; absent or null means unlimited.
+        offset:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/PoseDto'
+            description: Sensor pose in the robot frame; default the robot origin.
+        range_std:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: σr [m] > 0, default 0.1.
+        signature:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/SignatureConfig'
+            description: 'Default `{"mode": "ignore"}`.'
+      additionalProperties: false
+    SessionConfig:
+      type: object
+      description: |-
+        Session settings: the body of `POST /v1/sessions` (every field optional) and, fully
+        resolved with the defaults filled in, the `config` of a session.
+      properties:
+        association:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/AssociationSettings'
+            description: Association and gates.
+        initial_covariance:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/Vec'
+            description: 3×3 PSD over x, y, θ; default zero (the start defines the map frame).
+        initial_pose:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/PoseDto'
+            description: Default the origin.
+        landmarks:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/LandmarksConfig'
+            description: Landmark management and limits.
+        max_landmarks:
+          type:
+          - integer
+          - 'null'
+          description: Shorthand for `landmarks.max_landmarks` (request only; must agree if both are given).
+          minimum: 0
+        motion:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/MotionConfig'
+            description: Motion model and noise.
+        name:
+          type:
+          - string
+          - 'null'
+          description: A label for dashboards; at most 256 characters.
+        sensor:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/SensorConfig'
+            description: The sensor.
+        update:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/UpdateMode'
+            description: Default `sequential`.
+      additionalProperties: false
+    SessionInfo:
+      type: object
+      description: 'A session: settings, position in its stream and stats.'
+      required:
+      - id
+      - created_at
+      - version
+      - config
+      - stats
+      properties:
+        config:
+          $ref: '#/components/schemas/SessionConfig'
+          description: The resolved settings.
+        created_at:
+          type: number
+          format: double
+          description: Creation time [s since the Unix epoch].
+        id:
+          type: string
+          description: Session id (a UUID).
+        name:
+          type:
+          - string
+          - 'null'
+          description: Its label.
+        seq:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: Last applied seq.
+          minimum: 0
+        stats:
+          $ref: '#/components/schemas/StatsResponse'
+          description: Counters.
+        version:
+          type: integer
+          format: int64
+          description: Session version.
+          minimum: 0
+    SessionList:
+      type: object
+      description: All sessions.
+      required:
+      - count
+      - sessions
+      properties:
+        count:
+          type: integer
+          description: Number of sessions.
+          minimum: 0
+        sessions:
+          type: array
+          items:
+            $ref: '#/components/schemas/SessionSummary'
+          description: Oldest first.
+    SessionSummary:
+      type: object
+      description: A session in a listing.
+      required:
+      - id
+      - created_at
+      - version
+      - steps
+      - landmarks
+      - provisional
+      properties:
+        created_at:
+          type: number
+          format: double
+          description: Creation time [s since the Unix epoch].
+        id:
+          type: string
+          description: Session id.
+        landmarks:
+          type: integer
+          description: Confirmed landmarks.
+          minimum: 0
+        name:
+          type:
+          - string
+          - 'null'
+          description: Its label.
+        provisional:
+          type: integer
+          description: Provisional features.
+          minimum: 0
+        seq:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: Last applied seq.
+          minimum: 0
+        steps:
+          type: integer
+          format: int64
+          description: Steps applied.
+          minimum: 0
+        version:
+          type: integer
+          format: int64
+          description: Session version.
+          minimum: 0
+    SightingCounts:
+      type: object
+      description: Sightings by outcome.
+      required:
+      - updated
+      - created
+      - provisional
+      - rejected
+      - rejected_outlier
+      - ambiguous
+      - pruned
+      properties:
+        ambiguous:
+          type: integer
+          format: int64
+          description: Dropped as ambiguous.
+          minimum: 0
+        created:
+          type: integer
+          format: int64
+          description: Created one.
+          minimum: 0
+        provisional:
+          type: integer
+          format: int64
+          description: Held provisional.
+          minimum: 0
+        pruned:
+          type: integer
+          format: int64
+          description: Landmarks pruned.
+          minimum: 0
+        rejected:
+          type: integer
+          format: int64
+          description: Rejected, any reason.
+          minimum: 0
+        rejected_outlier:
+          type: integer
+          format: int64
+          description: Of those, by the outlier gate.
+          minimum: 0
+        updated:
+          type: integer
+          format: int64
+          description: Updated a landmark.
+          minimum: 0
+    SightingResultDto:
+      type: object
+      description: The result of one sighting.
+      required:
+      - status
+      properties:
+        landmark:
+          type:
+          - string
+          - 'null'
+          description: The landmark it was applied to, created or tested against.
+        nis:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Normalised innovation squared, when a landmark was tested.
+        reason:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/RejectReasonDto'
+            description: For `rejected`.
+        status:
+          $ref: '#/components/schemas/SightingStatusDto'
+          description: What happened.
+    SightingStatusDto:
+      type: string
+      description: What happened to a sighting.
+      enum:
+      - updated
+      - created
+      - provisional
+      - rejected
+      - ambiguous
+    SignatureConfig:
+      type: object
+      description: Signature handling.
+      properties:
+        mode:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/SignatureModeName'
+            description: Default `ignore`.
+        std:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Standard deviation for `state` mode (required there, > 0).
+      additionalProperties: false
+    SignatureModeName:
+      type: string
+      description: What signatures mean.
+      enum:
+      - ignore
+      - label
+      - state
+    StateResponse:
+      type: object
+      description: The full state.
+      required:
+      - version
+      - labels
+      - mean
+      - covariance
+      properties:
+        covariance:
+          $ref: '#/components/schemas/Vec'
+          description: The covariance, row-major.
+        labels:
+          type: array
+          items:
+            type: string
+          description: Component labels (`<id>.s` for estimated signatures).
+        mean:
+          type: array
+          items:
+            type: number
+            format: double
+          description: The mean.
+        seq:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: Last applied seq.
+          minimum: 0
+        version:
+          type: integer
+          format: int64
+          description: Session version.
+          minimum: 0
+    StatsResponse:
+      type: object
+      description: Counters, NIS and timings of a session.
+      required:
+      - version
+      - batches
+      - steps_applied
+      - steps_duplicate
+      - sightings
+      - nis_count
+      - timings
+      - memory
+      - landmarks
+      - provisional
+      properties:
+        batches:
+          type: integer
+          format: int64
+          description: Batches accepted.
+          minimum: 0
+        landmarks:
+          type: integer
+          description: Confirmed landmarks.
+          minimum: 0
+        memory:
+          $ref: '#/components/schemas/MemoryDto'
+          description: State size.
+        nis_count:
+          type: integer
+          format: int64
+          description: NIS values averaged.
+          minimum: 0
+        nis_mean:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Mean NIS of applied sightings (≈ 2 for a consistent filter); null before any.
+        provisional:
+          type: integer
+          description: Provisional features.
+          minimum: 0
+        seq:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: Last applied seq.
+          minimum: 0
+        sightings:
+          $ref: '#/components/schemas/SightingCounts'
+          description: Sightings by outcome.
+        steps_applied:
+          type: integer
+          format: int64
+          description: Steps applied.
+          minimum: 0
+        steps_duplicate:
+          type: integer
+          format: int64
+          description: Steps skipped as duplicates.
+          minimum: 0
+        timings:
+          $ref: '#/components/schemas/Timings'
+          description: Filter time.
+        version:
+          type: integer
+          format: int64
+          description: Session version.
+          minimum: 0
+    StepDto:
+      type: object
+      description: 'One step: predict with `control` (if any), then apply `observations`.'
+      properties:
+        control:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/ControlDto'
+            description: The motion since the previous step.
+        observations:
+          type: array
+          items:
+            $ref: '#/components/schemas/ObservationDto'
+          description: Sightings after the motion.
+        seq:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: |-
+            Retry key: a step whose seq is not above the last applied one is a `duplicate` and is
+            not applied. Steps without seq always apply.
+          minimum: 0
+        stamp:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Client time stamp [s], stored with the trajectory.
+      additionalProperties: false
+    StepResultDto:
+      type: object
+      description: The result of one step.
+      required:
+      - status
+      - pose
+      - observations
+      properties:
+        observations:
+          type: array
+          items:
+            $ref: '#/components/schemas/SightingResultDto'
+          description: One result per sighting, in input order (empty for a duplicate).
+        pose:
+          $ref: '#/components/schemas/PoseDto'
+          description: Pose after the step.
+        pruned:
+          type: array
+          items:
+            type: string
+          description: Landmarks pruned by this step.
+        seq:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: The step's seq, echoed.
+          minimum: 0
+        status:
+          $ref: '#/components/schemas/StepStatusDto'
+          description: Applied or duplicate.
+    StepStatusDto:
+      type: string
+      description: Applied or skipped.
+      enum:
+      - applied
+      - duplicate
+    StepsRequest:
+      type: object
+      description: Body of `POST /v1/sessions/{id}/steps`.
+      required:
+      - steps
+      properties:
+        steps:
+          type: array
+          items:
+            $ref: '#/components/schemas/StepDto'
+          description: Applied in order, whole or not at all.
+      additionalProperties: false
+    StepsResponse:
+      type: object
+      description: The result of a batch.
+      required:
+      - version
+      - pose
+      - steps
+      properties:
+        pose:
+          $ref: '#/components/schemas/PoseDto'
+          description: Pose after the batch.
+        seq:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: Last applied seq.
+          minimum: 0
+        steps:
+          type: array
+          items:
+            $ref: '#/components/schemas/StepResultDto'
+          description: Per step, in input order.
+        version:
+          type: integer
+          format: int64
+          description: Session version after the batch.
+          minimum: 0
+    Timings:
+      type: object
+      description: Time spent in the filter.
+      required:
+      - apply_mean_us
+      - apply_max_us
+      - apply_total_ms
+      properties:
+        apply_max_us:
+          type: number
+          format: double
+          description: Longest single step [µs].
+        apply_mean_us:
+          type: number
+          format: double
+          description: Mean per applied step [µs].
+        apply_total_ms:
+          type: number
+          format: double
+          description: Total [ms].
+    TrajectoryPointDto:
+      type: object
+      description: One pose of the trajectory.
+      required:
+      - index
+      - x
+      - y
+      - theta
+      properties:
+        index:
+          type: integer
+          format: int64
+          description: 0 for the initial pose, then one per applied step; pass as `since` to page.
+          minimum: 0
+        seq:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: The step's seq.
+          minimum: 0
+        stamp:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: The step's stamp.
+        theta:
+          type: number
+          format: double
+          description: '[rad].'
+        x:
+          type: number
+          format: double
+          description: '[m].'
+        y:
+          type: number
+          format: double
+          description: '[m].'
+    TrajectoryResponse:
+      type: object
+      description: The pose history (filtered estimates, as they were after each step).
+      required:
+      - version
+      - poses
+      properties:
+        poses:
+          type: array
+          items:
+            $ref: '#/components/schemas/TrajectoryPointDto'
+          description: Oldest first.
+        version:
+          type: integer
+          format: int64
+          description: Session version.
+          minimum: 0
+    UpdateMode:
+      type: string
+      description: Update order.
+      enum:
+      - sequential
+      - joint
+    Vec:
+      type: array
+      items:
+        type: array
+        items:
+          type: number
+          format: double
+tags:
+- name: sessions
+  description: Session lifecycle
+- name: steps
+  description: Feeding a session
+- name: read
+  description: Reading estimates (ETag / If-None-Match)
+- name: ops
+  description: Health and metrics

@@ -1,0 +1,181 @@
+//! One error type for the whole API, rendered as `application/problem+json` with a stable
+//! snake_case `code`. Every refusal passes through here exactly once; 5xx details are logged
+//! and hidden from the client.
+
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+
+use super::dto::Problem;
+use crate::sessions::SessionError;
+use crate::slam::{InputError, MotionError};
+
+/// The problem+json media type.
+pub const PROBLEM_JSON: &str = "application/problem+json";
+
+/// An API error: status, stable code and a human detail.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ApiError {
+    /// HTTP status.
+    pub status: StatusCode,
+    /// Stable code clients match on.
+    pub code: &'static str,
+    /// What went wrong.
+    pub detail: String,
+    /// Offending step in a batch.
+    pub step: Option<usize>,
+    /// Offending sighting in that step.
+    pub sighting: Option<usize>,
+}
+
+impl ApiError {
+    /// An error with a status, code and detail.
+    pub fn new(status: StatusCode, code: &'static str, detail: impl Into<String>) -> Self {
+        Self {
+            status,
+            code,
+            detail: detail.into(),
+            step: None,
+            sighting: None,
+        }
+    }
+
+    /// Locates the error at step `i` of a batch.
+    pub fn at_step(mut self, i: usize) -> Self {
+        self.step = Some(i);
+        if !self.detail.starts_with("step ") {
+            self.detail = format!("step {i}: {}", self.detail);
+        }
+        self
+    }
+
+    fn unprocessable(code: &'static str, detail: impl Into<String>) -> Self {
+        Self::new(StatusCode::UNPROCESSABLE_ENTITY, code, detail)
+    }
+
+    /// A setting out of its domain.
+    pub fn invalid_config(detail: impl Into<String>) -> Self {
+        Self::unprocessable("invalid_config", detail)
+    }
+
+    /// A covariance of the wrong shape, asymmetric or not PSD.
+    pub fn invalid_covariance(detail: impl Into<String>) -> Self {
+        Self::unprocessable("invalid_covariance", detail)
+    }
+
+    /// A control that does not fit the session's model.
+    pub fn wrong_control(detail: impl Into<String>) -> Self {
+        Self::unprocessable("wrong_control", detail)
+    }
+
+    /// A NaN or infinite number.
+    pub fn non_finite(detail: impl Into<String>) -> Self {
+        Self::unprocessable("non_finite_number", detail)
+    }
+
+    /// A bad query string.
+    pub fn invalid_query(detail: impl Into<String>) -> Self {
+        Self::new(StatusCode::BAD_REQUEST, "invalid_query", detail)
+    }
+
+    /// The generic error for a bare status produced by the framework or a middleware.
+    pub fn from_status(status: StatusCode) -> Self {
+        let (code, detail) = match status {
+            StatusCode::NOT_FOUND => ("not_found", "no such route"),
+            StatusCode::METHOD_NOT_ALLOWED => {
+                ("method_not_allowed", "method not allowed on this route")
+            }
+            StatusCode::PAYLOAD_TOO_LARGE => {
+                ("body_too_large", "the request body exceeds the limit")
+            }
+            StatusCode::REQUEST_TIMEOUT => ("request_timeout", "the request took too long"),
+            StatusCode::UNSUPPORTED_MEDIA_TYPE => {
+                ("unsupported_media_type", "send application/json")
+            }
+            s if s.is_server_error() => ("internal", "internal error"),
+            _ => ("bad_request", "the request could not be processed"),
+        };
+        Self::new(status, code, detail)
+    }
+
+    /// The problem document.
+    pub fn problem(&self) -> Problem {
+        Problem {
+            kind: format!("urn:slamd:problem:{}", self.code),
+            title: self
+                .status
+                .canonical_reason()
+                .unwrap_or("Error")
+                .to_string(),
+            status: self.status.as_u16(),
+            detail: self.detail.clone(),
+            code: self.code.to_string(),
+            step: self.step,
+            sighting: self.sighting,
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(mut self) -> Response {
+        if self.status.is_server_error() {
+            tracing::error!(code = self.code, detail = %self.detail, "internal error");
+            self.detail = "internal error; see the server log".into();
+        }
+        let body = serde_json::to_vec(&self.problem()).unwrap_or_default();
+        let mut res = (self.status, body).into_response();
+        res.headers_mut()
+            .insert(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));
+        res
+    }
+}
+
+fn input(step: usize, e: &InputError) -> ApiError {
+    let (code, sighting) = match e {
+        InputError::Motion(MotionError::WrongControl { .. }) => ("wrong_control", None),
+        InputError::Motion(MotionError::NonFinite) => ("non_finite_number", None),
+        InputError::Motion(MotionError::NegativeDt(_)) => ("negative_dt", None),
+        InputError::Motion(MotionError::SteeringOutOfRange(_)) => ("steering_out_of_range", None),
+        InputError::NonFinite { index } => ("non_finite_number", Some(*index)),
+        InputError::NonPositiveRange { index, .. } => ("negative_range", Some(*index)),
+        InputError::MissingLandmark { index } => ("missing_landmark", Some(*index)),
+        InputError::BadLandmarkName { index } => ("invalid_landmark_name", Some(*index)),
+        InputError::MissingSignature { index } => ("missing_signature", Some(*index)),
+        InputError::TooManyLandmarks { .. } => ("too_many_landmarks", None),
+    };
+    let mut err = ApiError::unprocessable(code, e.to_string()).at_step(step);
+    err.sighting = sighting;
+    err
+}
+
+impl From<SessionError> for ApiError {
+    fn from(e: SessionError) -> Self {
+        use crate::sessions::SpecError;
+        let detail = e.to_string();
+        match &e {
+            SessionError::NotFound(_) => {
+                Self::new(StatusCode::NOT_FOUND, "session_not_found", detail)
+            }
+            SessionError::TooManySessions { .. } => {
+                Self::new(StatusCode::TOO_MANY_REQUESTS, "too_many_sessions", detail)
+            }
+            SessionError::Spec(SpecError::InvalidConfig(_)) => Self::invalid_config(detail),
+            SessionError::Spec(SpecError::InvalidCovariance(_)) => Self::invalid_covariance(detail),
+            SessionError::TooManySteps { .. } => Self::unprocessable("too_many_steps", detail),
+            SessionError::TooManySightings { step, .. } => {
+                Self::unprocessable("too_many_sightings", detail).at_step(*step)
+            }
+            SessionError::NonFiniteStamp { step } => Self::non_finite(detail).at_step(*step),
+            SessionError::Step { step, error } => input(*step, error),
+            SessionError::TooManyLandmarks { .. } => {
+                Self::unprocessable("too_many_landmarks", detail)
+            }
+            SessionError::UnknownLandmark(_) => {
+                Self::new(StatusCode::NOT_FOUND, "unknown_landmark", detail)
+            }
+            SessionError::StateTooLarge { .. } => Self::unprocessable("state_too_large", detail),
+            SessionError::Poisoned | SessionError::Internal(_) => {
+                Self::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", detail)
+            }
+        }
+    }
+}

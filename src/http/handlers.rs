@@ -1,0 +1,432 @@
+//! Handlers: translate DTOs to domain calls and back. Anything longer belongs in
+//! [`crate::sessions`] or [`super::dto`].
+
+use std::sync::Arc;
+use std::time::UNIX_EPOCH;
+
+use axum::extract::{Path, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::Deserialize;
+use utoipa::{IntoParams, ToSchema};
+
+use super::dto::*;
+use super::error::ApiError;
+use super::etag::{cached, tag};
+use super::extract::{ApiJson, ApiJsonOrDefault, ApiQuery};
+use super::AppState;
+use crate::sessions::{Entity, MapSnapshot, Session};
+
+/// Default bound on `n` for `GET /state` (1000 landmarks).
+pub const STATE_MAX_DEFAULT: usize = 2003;
+/// Largest `?max=` accepted by `GET /state` and covariance queries.
+pub const STATE_MAX_CAP: usize = 4003;
+/// Default page size of `GET /trajectory`.
+pub const TRAJECTORY_LIMIT_DEFAULT: usize = 10_000;
+/// Largest page size of `GET /trajectory`.
+pub const TRAJECTORY_LIMIT_MAX: usize = 100_000;
+
+type Id = Path<String>;
+
+fn created_at(s: &Session) -> f64 {
+    s.created_at()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+fn info(s: &Session, snap: &MapSnapshot) -> SessionInfo {
+    SessionInfo {
+        id: s.id().to_string(),
+        name: s.spec().name.clone(),
+        created_at: created_at(s),
+        version: snap.version,
+        seq: snap.seq,
+        config: SessionConfig::resolved(s.spec()),
+        stats: StatsResponse::from_snapshot(snap),
+    }
+}
+
+/// Tag of views that also change on batches of duplicates (stats count them).
+fn stats_tag(snap: &MapSnapshot) -> String {
+    tag(format!("{}.{}", snap.version, snap.stats.batches))
+}
+
+/// Liveness.
+#[utoipa::path(get, path = "/healthz", tag = "ops", responses((status = 200, body = Health)))]
+pub async fn healthz(State(app): State<AppState>) -> Json<Health> {
+    Json(Health {
+        status: "ok".into(),
+        sessions: app.registry.len(),
+        version: env!("CARGO_PKG_VERSION").into(),
+    })
+}
+
+/// Prometheus metrics.
+#[utoipa::path(get, path = "/metrics", tag = "ops",
+    responses((status = 200, description = "Prometheus text format 0.0.4", body = String, content_type = "text/plain")))]
+pub async fn metrics(State(app): State<AppState>) -> Response {
+    let body = app.metrics.render(&app.registry);
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], body).into_response()
+}
+
+/// Creates a session; every field of the body is optional (an empty body takes all defaults).
+#[utoipa::path(post, path = "/v1/sessions", tag = "sessions", request_body = SessionConfig,
+    responses((status = 201, body = SessionInfo),
+              (status = 422, description = "invalid_config, invalid_covariance, invalid_body", body = Problem, content_type = "application/problem+json"),
+              (status = 429, description = "too_many_sessions", body = Problem, content_type = "application/problem+json")))]
+pub async fn create_session(
+    State(app): State<AppState>,
+    ApiJsonOrDefault(cfg): ApiJsonOrDefault<SessionConfig>,
+) -> Result<Response, ApiError> {
+    let s = app.registry.create(cfg.to_spec()?)?;
+    let location = format!("/v1/sessions/{}", s.id());
+    Ok((
+        StatusCode::CREATED,
+        [(header::LOCATION, location)],
+        Json(info(&s, &s.snapshot())),
+    )
+        .into_response())
+}
+
+/// Lists sessions with their counts.
+#[utoipa::path(get, path = "/v1/sessions", tag = "sessions", responses((status = 200, body = SessionList)))]
+pub async fn list_sessions(State(app): State<AppState>) -> Json<SessionList> {
+    let sessions: Vec<SessionSummary> = app
+        .registry
+        .list()
+        .iter()
+        .map(|s| {
+            let snap = s.snapshot();
+            SessionSummary {
+                id: s.id().to_string(),
+                name: s.spec().name.clone(),
+                created_at: created_at(s),
+                version: snap.version,
+                seq: snap.seq,
+                steps: snap.stats.steps_applied,
+                landmarks: snap.stats.landmarks,
+                provisional: snap.stats.provisional,
+            }
+        })
+        .collect();
+    Json(SessionList {
+        count: sessions.len(),
+        sessions,
+    })
+}
+
+/// A session's resolved config and stats.
+#[utoipa::path(get, path = "/v1/sessions/{id}", tag = "sessions", params(("id" = String, Path)),
+    responses((status = 200, body = SessionInfo), (status = 304, description = "Not modified"),
+              (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json")))]
+pub async fn get_session(
+    State(app): State<AppState>,
+    Path(id): Id,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    let s = app.registry.get(&id)?;
+    let snap = s.snapshot();
+    Ok(cached(&headers, stats_tag(&snap), || info(&s, &snap)))
+}
+
+/// Deletes a session; its event streams end.
+#[utoipa::path(delete, path = "/v1/sessions/{id}", tag = "sessions", params(("id" = String, Path)),
+    responses((status = 204, description = "Deleted"),
+              (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json")))]
+pub async fn delete_session(
+    State(app): State<AppState>,
+    Path(id): Id,
+) -> Result<StatusCode, ApiError> {
+    app.registry.remove(&id)?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+/// Validates every step, then applies them all (or none) after earlier batches.
+async fn apply(
+    app: &AppState,
+    id: &str,
+    steps: &[StepDto],
+) -> Result<Json<StepsResponse>, ApiError> {
+    let s: Arc<Session> = app.registry.get(id)?;
+    let model = s.spec().filter.motion;
+    let steps = steps
+        .iter()
+        .enumerate()
+        .map(|(i, st)| st.to_domain(&model, i))
+        .collect::<Result<Vec<_>, _>>()?;
+    let r = s.apply(steps).await?;
+    Ok(Json(StepsResponse::from(&r)))
+}
+
+/// Applies a batch of steps, whole or not at all.
+#[utoipa::path(post, path = "/v1/sessions/{id}/steps", tag = "steps", params(("id" = String, Path)),
+    request_body = StepsRequest,
+    responses((status = 200, body = StepsResponse),
+              (status = 400, description = "invalid_json", body = Problem, content_type = "application/problem+json"),
+              (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json"),
+              (status = 413, description = "body_too_large", body = Problem, content_type = "application/problem+json"),
+              (status = 422, description = "non_finite_number, negative_range, negative_dt, wrong_control, missing_landmark, too_many_landmarks, too_many_steps, too_many_sightings, invalid_body, …", body = Problem, content_type = "application/problem+json")))]
+pub async fn post_steps(
+    State(app): State<AppState>,
+    Path(id): Id,
+    ApiJson(req): ApiJson<StepsRequest>,
+) -> Result<Json<StepsResponse>, ApiError> {
+    apply(&app, &id, &req.steps).await
+}
+
+/// One prediction-only step.
+#[utoipa::path(post, path = "/v1/sessions/{id}/controls", tag = "steps", params(("id" = String, Path)),
+    request_body = ControlRequest,
+    responses((status = 200, body = StepsResponse),
+              (status = 422, description = "As for /steps", body = Problem, content_type = "application/problem+json")))]
+pub async fn post_controls(
+    State(app): State<AppState>,
+    Path(id): Id,
+    ApiJson(req): ApiJson<ControlRequest>,
+) -> Result<Json<StepsResponse>, ApiError> {
+    let step = StepDto {
+        seq: req.seq,
+        stamp: req.stamp,
+        control: Some(req.control),
+        observations: Vec::new(),
+    };
+    apply(&app, &id, &[step]).await
+}
+
+/// One update-only step (no motion).
+#[utoipa::path(post, path = "/v1/sessions/{id}/observations", tag = "steps", params(("id" = String, Path)),
+    request_body = ObservationsRequest,
+    responses((status = 200, body = StepsResponse),
+              (status = 422, description = "As for /steps", body = Problem, content_type = "application/problem+json")))]
+pub async fn post_observations(
+    State(app): State<AppState>,
+    Path(id): Id,
+    ApiJson(req): ApiJson<ObservationsRequest>,
+) -> Result<Json<StepsResponse>, ApiError> {
+    let step = StepDto {
+        seq: req.seq,
+        stamp: req.stamp,
+        control: None,
+        observations: req.observations,
+    };
+    apply(&app, &id, &[step]).await
+}
+
+/// Layout of `GET /pose`.
+#[derive(Debug, Clone, Copy, Default, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum PoseFormat {
+    /// `{seq, x, y, theta, covariance: 3×3}`.
+    #[default]
+    Plain,
+    /// ROS `PoseWithCovariance` (6×6 row-major over x, y, z, roll, pitch, yaw).
+    Ros,
+}
+
+/// Query of `GET /pose`.
+#[derive(Debug, Clone, Copy, Default, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct PoseQuery {
+    /// `plain` (default) or `ros`.
+    pub format: Option<PoseFormat>,
+}
+
+/// The pose and its covariance, from the published snapshot.
+#[utoipa::path(get, path = "/v1/sessions/{id}/pose", tag = "read", params(("id" = String, Path), PoseQuery),
+    responses((status = 200, body = PoseReply), (status = 304, description = "Not modified"),
+              (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json")))]
+pub async fn get_pose(
+    State(app): State<AppState>,
+    Path(id): Id,
+    ApiQuery(q): ApiQuery<PoseQuery>,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    let snap = app.registry.get(&id)?.snapshot();
+    Ok(cached(&headers, tag(snap.version), || {
+        match q.format.unwrap_or_default() {
+            PoseFormat::Plain => PoseReply::Plain(PoseResponse::from_snapshot(&snap)),
+            PoseFormat::Ros => PoseReply::Ros(RosPoseResponse::from_snapshot(&snap)),
+        }
+    }))
+}
+
+/// Landmarks, confirmed and provisional, with 95 % ellipses.
+#[utoipa::path(get, path = "/v1/sessions/{id}/map", tag = "read", params(("id" = String, Path)),
+    responses((status = 200, body = MapResponse), (status = 304, description = "Not modified"),
+              (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json")))]
+pub async fn get_map(
+    State(app): State<AppState>,
+    Path(id): Id,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    let snap = app.registry.get(&id)?.snapshot();
+    Ok(cached(&headers, tag(snap.version), || {
+        MapResponse::from(&*snap)
+    }))
+}
+
+/// Query of `GET /covariance`.
+#[derive(Debug, Clone, Default, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct CovarianceQuery {
+    /// Comma-separated entities: `robot` (x, y, θ) or a landmark id (x, y). Repeats are
+    /// allowed and repeat rows. A landmark literally named `robot`, or with a comma in its
+    /// name, cannot be addressed here (use `/state`).
+    pub of: String,
+}
+
+fn entities(of: &str) -> Result<Vec<Entity>, ApiError> {
+    let names: Vec<&str> = of.split(',').map(str::trim).collect();
+    if names.iter().any(|n| n.is_empty()) {
+        return Err(ApiError::invalid_query(
+            "of: a comma-separated list of robot and landmark ids",
+        ));
+    }
+    Ok(names
+        .into_iter()
+        .map(|n| {
+            if n == "robot" {
+                Entity::Robot
+            } else {
+                Entity::Landmark(n.to_string())
+            }
+        })
+        .collect())
+}
+
+/// The joint covariance block of the named entities, read under the short filter lock.
+#[utoipa::path(get, path = "/v1/sessions/{id}/covariance", tag = "read", params(("id" = String, Path), CovarianceQuery),
+    responses((status = 200, body = CovarianceResponse), (status = 304, description = "Not modified"),
+              (status = 400, description = "invalid_query", body = Problem, content_type = "application/problem+json"),
+              (status = 404, description = "session_not_found, unknown_landmark", body = Problem, content_type = "application/problem+json"),
+              (status = 422, description = "state_too_large", body = Problem, content_type = "application/problem+json")))]
+pub async fn get_covariance(
+    State(app): State<AppState>,
+    Path(id): Id,
+    ApiQuery(q): ApiQuery<CovarianceQuery>,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    let s = app.registry.get(&id)?;
+    let of = entities(&q.of)?;
+    let etag = tag(s.snapshot().version);
+    if super::etag::matches(&headers, &etag) {
+        return Ok(cached(&headers, etag, || ()));
+    }
+    let block = s.covariance(&of, STATE_MAX_CAP)?;
+    let of = q.of.split(',').map(|n| n.trim().to_string()).collect();
+    Ok(cached(&headers, tag(block.version), || {
+        CovarianceResponse {
+            version: block.version,
+            of,
+            labels: block.labels,
+            matrix: rows(&block.matrix),
+        }
+    }))
+}
+
+/// Query of `GET /state`.
+#[derive(Debug, Clone, Copy, Default, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct StateQuery {
+    /// Largest state dimension the caller accepts; default 2003, at most 4003.
+    pub max: Option<usize>,
+}
+
+/// The full mean and covariance, refused beyond `max` (`state_too_large`).
+#[utoipa::path(get, path = "/v1/sessions/{id}/state", tag = "read", params(("id" = String, Path), StateQuery),
+    responses((status = 200, body = StateResponse), (status = 304, description = "Not modified"),
+              (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json"),
+              (status = 422, description = "state_too_large", body = Problem, content_type = "application/problem+json")))]
+pub async fn get_state(
+    State(app): State<AppState>,
+    Path(id): Id,
+    ApiQuery(q): ApiQuery<StateQuery>,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    let s = app.registry.get(&id)?;
+    let max = q.max.unwrap_or(STATE_MAX_DEFAULT);
+    if max > STATE_MAX_CAP {
+        return Err(ApiError::invalid_query(format!(
+            "max: at most {STATE_MAX_CAP}"
+        )));
+    }
+    let st = s.state_copy(max)?;
+    Ok(cached(&headers, tag(st.version), || StateResponse {
+        version: st.version,
+        seq: st.seq,
+        labels: st.labels,
+        mean: st.mean,
+        covariance: rows(&st.covariance),
+    }))
+}
+
+/// Query of `GET /trajectory`.
+#[derive(Debug, Clone, Copy, Default, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct TrajectoryQuery {
+    /// Only poses with `index` above this.
+    pub since: Option<u64>,
+    /// Most poses returned; default 10000, at most 100000.
+    pub limit: Option<usize>,
+}
+
+/// The pose history, oldest first (the server keeps the newest 100000 by default).
+#[utoipa::path(get, path = "/v1/sessions/{id}/trajectory", tag = "read", params(("id" = String, Path), TrajectoryQuery),
+    responses((status = 200, body = TrajectoryResponse), (status = 304, description = "Not modified"),
+              (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json")))]
+pub async fn get_trajectory(
+    State(app): State<AppState>,
+    Path(id): Id,
+    ApiQuery(q): ApiQuery<TrajectoryQuery>,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    let s = app.registry.get(&id)?;
+    let limit = q.limit.unwrap_or(TRAJECTORY_LIMIT_DEFAULT);
+    if limit > TRAJECTORY_LIMIT_MAX {
+        return Err(ApiError::invalid_query(format!(
+            "limit: at most {TRAJECTORY_LIMIT_MAX}"
+        )));
+    }
+    let (version, pts) = s.trajectory(q.since, limit)?;
+    Ok(cached(&headers, tag(version), || TrajectoryResponse {
+        version,
+        poses: pts
+            .iter()
+            .map(|p| TrajectoryPointDto {
+                index: p.index,
+                seq: p.seq,
+                stamp: p.stamp,
+                x: p.pose.x,
+                y: p.pose.y,
+                theta: p.pose.theta,
+            })
+            .collect(),
+    }))
+}
+
+/// Counters, NIS average and timings.
+#[utoipa::path(get, path = "/v1/sessions/{id}/stats", tag = "read", params(("id" = String, Path)),
+    responses((status = 200, body = StatsResponse), (status = 304, description = "Not modified"),
+              (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json")))]
+pub async fn get_stats(
+    State(app): State<AppState>,
+    Path(id): Id,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    let s = app.registry.get(&id)?;
+    let snap = s.snapshot();
+    Ok(cached(&headers, stats_tag(&snap), || {
+        StatsResponse::from_snapshot(&snap)
+    }))
+}
+
+/// Unknown routes.
+pub async fn not_found() -> ApiError {
+    ApiError::from_status(StatusCode::NOT_FOUND)
+}
+
+/// Known routes, wrong method.
+pub async fn method_not_allowed() -> ApiError {
+    ApiError::from_status(StatusCode::METHOD_NOT_ALLOWED)
+}

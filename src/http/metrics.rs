@@ -1,0 +1,198 @@
+//! Request counts and latency histograms per route, and the Prometheus text exposition of
+//! those plus the sessions layer's counters. Hand-written: a handful of families does not
+//! justify a metrics framework.
+
+use std::collections::BTreeMap;
+use std::fmt::Write;
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::Instant;
+
+use axum::extract::{MatchedPath, Request, State};
+use axum::middleware::Next;
+use axum::response::Response;
+
+use crate::sessions::Registry;
+
+/// Upper bounds of the latency histogram [s].
+const BUCKETS: [f64; 14] = [
+    0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
+];
+
+#[derive(Debug, Default, Clone)]
+struct Histogram {
+    /// Non-cumulative counts per bucket, plus one for +Inf.
+    counts: [u64; BUCKETS.len() + 1],
+    sum: f64,
+    count: u64,
+}
+
+/// Per-route request metrics.
+#[derive(Debug, Default)]
+pub struct HttpMetrics {
+    /// (method, route, status) → count.
+    requests: Mutex<BTreeMap<(String, String, u16), u64>>,
+    /// (method, route) → latency.
+    latency: Mutex<BTreeMap<(String, String), Histogram>>,
+}
+
+/// The route template, carried from the inner route layer to the outer metrics layer.
+#[derive(Debug, Clone)]
+pub struct RouteLabel(pub String);
+
+/// Inner layer (on routes): copies the matched route template onto the response.
+pub async fn label_route(path: Option<MatchedPath>, req: Request, next: Next) -> Response {
+    let mut res = next.run(req).await;
+    if let Some(p) = path {
+        res.extensions_mut()
+            .insert(RouteLabel(p.as_str().to_string()));
+    }
+    res
+}
+
+/// Outer layer: records every response, including 404s, 413s and timeouts.
+pub async fn track(State(m): State<Arc<HttpMetrics>>, req: Request, next: Next) -> Response {
+    let method = req.method().to_string();
+    let t0 = Instant::now();
+    let res = next.run(req).await;
+    let secs = t0.elapsed().as_secs_f64();
+    let route = res
+        .extensions()
+        .get::<RouteLabel>()
+        .map_or_else(|| "unmatched".to_string(), |r| r.0.clone());
+    m.record(method, route, res.status().as_u16(), secs);
+    res
+}
+
+impl HttpMetrics {
+    fn record(&self, method: String, route: String, status: u16, secs: f64) {
+        *self
+            .requests
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .entry((method.clone(), route.clone(), status))
+            .or_default() += 1;
+        let mut lat = self.latency.lock().unwrap_or_else(PoisonError::into_inner);
+        let h = lat.entry((method, route)).or_default();
+        let b = BUCKETS
+            .iter()
+            .position(|&u| secs <= u)
+            .unwrap_or(BUCKETS.len());
+        h.counts[b] += 1;
+        h.sum += secs;
+        h.count += 1;
+    }
+
+    /// The Prometheus text exposition (format 0.0.4).
+    pub fn render(&self, registry: &Registry) -> String {
+        let mut o = String::new();
+        let c = registry.counters();
+        let gauge = |o: &mut String, name: &str, help: &str, v: u64| {
+            let _ = writeln!(o, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}");
+        };
+        gauge(
+            &mut o,
+            "slamd_sessions",
+            "Live sessions.",
+            registry.len() as u64,
+        );
+        let counters = [
+            (
+                "slamd_sessions_created_total",
+                "Sessions created.",
+                &c.sessions_created,
+            ),
+            (
+                "slamd_sessions_deleted_total",
+                "Sessions deleted.",
+                &c.sessions_deleted,
+            ),
+            ("slamd_batches_total", "Batches accepted.", &c.batches),
+            (
+                "slamd_batches_refused_total",
+                "Batches refused by validation.",
+                &c.batches_refused,
+            ),
+            (
+                "slamd_steps_applied_total",
+                "Steps applied.",
+                &c.steps_applied,
+            ),
+            (
+                "slamd_steps_duplicate_total",
+                "Steps skipped as duplicates.",
+                &c.steps_duplicate,
+            ),
+        ];
+        for (name, help, v) in counters {
+            let v = v.load(Ordering::Relaxed);
+            let _ = writeln!(o, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {v}");
+        }
+        let _ = writeln!(
+            o,
+            "# HELP slamd_sightings_total Sightings by outcome.\n# TYPE slamd_sightings_total counter"
+        );
+        for (status, v) in [
+            ("updated", &c.sightings_updated),
+            ("created", &c.sightings_created),
+            ("provisional", &c.sightings_provisional),
+            ("rejected", &c.sightings_rejected),
+            ("ambiguous", &c.sightings_ambiguous),
+        ] {
+            let _ = writeln!(
+                o,
+                "slamd_sightings_total{{status=\"{status}\"}} {}",
+                v.load(Ordering::Relaxed)
+            );
+        }
+        self.render_http(&mut o);
+        o
+    }
+
+    fn render_http(&self, o: &mut String) {
+        let _ = writeln!(
+            o,
+            "# HELP slamd_http_requests_total HTTP requests by route and status.\n# TYPE slamd_http_requests_total counter"
+        );
+        for ((m, r, s), v) in self
+            .requests
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .iter()
+        {
+            let _ = writeln!(
+                o,
+                "slamd_http_requests_total{{method=\"{m}\",route=\"{r}\",status=\"{s}\"}} {v}"
+            );
+        }
+        let name = "slamd_http_request_duration_seconds";
+        let _ = writeln!(
+            o,
+            "# HELP {name} HTTP request latency.\n# TYPE {name} histogram"
+        );
+        for ((m, r), h) in self
+            .latency
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .iter()
+        {
+            let mut cum = 0;
+            for (i, n) in h.counts.iter().enumerate() {
+                cum += n;
+                let le = BUCKETS
+                    .get(i)
+                    .map_or_else(|| "+Inf".to_string(), |b| b.to_string());
+                let _ = writeln!(
+                    o,
+                    "{name}_bucket{{method=\"{m}\",route=\"{r}\",le=\"{le}\"}} {cum}"
+                );
+            }
+            let _ = writeln!(o, "{name}_sum{{method=\"{m}\",route=\"{r}\"}} {}", h.sum);
+            let _ = writeln!(
+                o,
+                "{name}_count{{method=\"{m}\",route=\"{r}\"}} {}",
+                h.count
+            );
+        }
+    }
+}

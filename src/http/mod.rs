@@ -1,0 +1,169 @@
+//! REST API v1: translation between HTTP/JSON and [`crate::sessions`].
+//!
+//! - [`dto`]: wire types (serde + OpenAPI schemas) and their conversions.
+//! - [`error`]: [`ApiError`], the one error type, rendered as problem+json.
+//! - [`extract`]: JSON and query extractors whose rejections are [`ApiError`]s.
+//! - [`handlers`]: one short function per route.
+//! - [`stream`]: Server-Sent Events.
+//! - [`etag`]: weak ETags and 304s.
+//! - [`metrics`]: request metrics and the Prometheus exposition.
+//! - [`openapi`]: the generated OpenAPI document.
+pub mod dto;
+pub mod error;
+pub mod etag;
+pub mod extract;
+pub mod handlers;
+pub mod metrics;
+pub mod openapi;
+pub mod stream;
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::extract::DefaultBodyLimit;
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::middleware;
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::Router;
+use tokio::sync::watch;
+use tower::ServiceBuilder;
+use tower_http::compression::CompressionLayer;
+use tower_http::cors::CorsLayer;
+use tower_http::limit::RequestBodyLimitLayer;
+use tower_http::timeout::TimeoutLayer;
+use tower_http::trace::TraceLayer;
+
+pub use error::ApiError;
+use metrics::HttpMetrics;
+
+use crate::sessions::Registry;
+
+/// HTTP-level settings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct HttpSettings {
+    /// Largest request body [bytes]; larger ones get 413 `body_too_large`.
+    pub max_body_bytes: usize,
+    /// Time a request may take until its response starts (SSE streams are not cut).
+    pub request_timeout: Duration,
+}
+
+impl Default for HttpSettings {
+    fn default() -> Self {
+        Self {
+            max_body_bytes: 16 * 1024 * 1024,
+            request_timeout: Duration::from_secs(30),
+        }
+    }
+}
+
+/// What handlers share.
+#[derive(Debug, Clone)]
+pub struct AppState {
+    /// The sessions.
+    pub registry: Arc<Registry>,
+    /// Request metrics.
+    pub metrics: Arc<HttpMetrics>,
+    /// Limits and timeouts.
+    pub settings: HttpSettings,
+    /// Set to `true` on shutdown; SSE streams end on it. Held here so it outlives every
+    /// stream even when no server owns it (router-only tests).
+    pub shutdown: Arc<watch::Sender<bool>>,
+}
+
+impl AppState {
+    /// State over a registry.
+    pub fn new(registry: Arc<Registry>, settings: HttpSettings) -> Self {
+        Self {
+            registry,
+            metrics: Arc::default(),
+            settings,
+            shutdown: Arc::new(watch::channel(false).0),
+        }
+    }
+
+    /// Ends open event streams (graceful shutdown would otherwise wait for them).
+    pub fn begin_shutdown(&self) {
+        self.shutdown.send_replace(true);
+    }
+}
+
+/// Turns any bare error status (from axum's defaults or a tower layer: 405, 408, 413, …) into
+/// problem+json, so no client ever sees a plain-text error.
+async fn problemify<B>(res: Response<B>) -> Response
+where
+    B: axum::body::HttpBody<Data = axum::body::Bytes> + Send + 'static,
+    B::Error: Into<axum::BoxError>,
+{
+    let status = res.status();
+    let is_problem = res
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .is_some_and(|v| v.as_bytes().starts_with(error::PROBLEM_JSON.as_bytes()));
+    if status.as_u16() < 400 || is_problem {
+        return res.map(axum::body::Body::new);
+    }
+    let (parts, _) = res.into_parts();
+    let mut out = ApiError::from_status(status).into_response();
+    for name in [header::ALLOW, header::RETRY_AFTER] {
+        if let Some(v) = parts.headers.get(&name) {
+            out.headers_mut().insert(name, v.clone());
+        }
+    }
+    out
+}
+
+/// The API router with every middleware, ready to serve (tests can drive it without a socket).
+pub fn router(state: AppState) -> Router {
+    use handlers::*;
+    let s = state.settings;
+    let routes = Router::new()
+        .route("/healthz", get(healthz))
+        .route("/metrics", get(metrics))
+        .route("/v1/sessions", post(create_session).get(list_sessions))
+        .route("/v1/sessions/{id}", get(get_session).delete(delete_session))
+        .route("/v1/sessions/{id}/steps", post(post_steps))
+        .route("/v1/sessions/{id}/controls", post(post_controls))
+        .route("/v1/sessions/{id}/observations", post(post_observations))
+        .route("/v1/sessions/{id}/pose", get(get_pose))
+        .route("/v1/sessions/{id}/map", get(get_map))
+        .route("/v1/sessions/{id}/covariance", get(get_covariance))
+        .route("/v1/sessions/{id}/state", get(get_state))
+        .route("/v1/sessions/{id}/trajectory", get(get_trajectory))
+        .route("/v1/sessions/{id}/stats", get(get_stats))
+        .route("/v1/sessions/{id}/events", get(stream::events))
+        .route("/openapi.yaml", get(openapi_yaml))
+        .route_layer(middleware::from_fn(metrics::label_route))
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .with_state(state.clone());
+    routes.layer(
+        ServiceBuilder::new()
+            .layer(TraceLayer::new_for_http())
+            .layer(middleware::from_fn_with_state(
+                state.metrics.clone(),
+                metrics::track,
+            ))
+            .layer(CorsLayer::permissive())
+            .layer(CompressionLayer::new())
+            .layer(middleware::map_response(problemify))
+            .layer(RequestBodyLimitLayer::new(s.max_body_bytes))
+            .layer(TimeoutLayer::with_status_code(
+                StatusCode::REQUEST_TIMEOUT,
+                s.request_timeout,
+            ))
+            .layer(DefaultBodyLimit::max(s.max_body_bytes)),
+    )
+}
+
+/// The OpenAPI document, served for tools.
+async fn openapi_yaml() -> Response {
+    (
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/yaml"),
+        )],
+        openapi::yaml(),
+    )
+        .into_response()
+}

@@ -1,0 +1,55 @@
+//! The typed refusals of the sessions layer; the HTTP layer maps each to one problem code.
+
+use crate::slam::InputError;
+
+use super::spec::SpecError;
+
+/// Why a sessions-layer call did nothing.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SessionError {
+    /// No session has this id (or it was deleted).
+    #[error("no session with id {0}")]
+    NotFound(String),
+    /// The server holds its maximum number of sessions.
+    #[error("the server already holds {limit} sessions")]
+    TooManySessions { limit: usize },
+    /// The spec was refused.
+    #[error(transparent)]
+    Spec(#[from] SpecError),
+    /// A batch has more steps than allowed.
+    #[error("the batch has {got} steps; the limit is {limit}")]
+    TooManySteps { got: usize, limit: usize },
+    /// A step has more sightings than allowed.
+    #[error("step {step}: {got} sightings; the limit is {limit}")]
+    TooManySightings {
+        step: usize,
+        got: usize,
+        limit: usize,
+    },
+    /// A step's stamp is not finite.
+    #[error("step {step}: stamp must be finite")]
+    NonFiniteStamp { step: usize },
+    /// One step of the batch is invalid; the whole batch was refused.
+    #[error("step {step}: {error}")]
+    Step {
+        /// Index of the step in its batch.
+        step: usize,
+        /// What the filter refused.
+        error: InputError,
+    },
+    /// The batch as a whole names more new landmarks than the map may hold.
+    #[error("the map would hold {would} landmarks; the limit is {limit}")]
+    TooManyLandmarks { would: usize, limit: usize },
+    /// A covariance query named a landmark that is not in the state.
+    #[error("no landmark {0} in the state")]
+    UnknownLandmark(String),
+    /// The full state exceeds what the caller accepted.
+    #[error("the state has dimension {dim}; the limit for this request is {max}")]
+    StateTooLarge { dim: usize, max: usize },
+    /// A previous batch panicked while holding the filter; its state cannot be trusted.
+    #[error("the session's filter failed internally and is unavailable")]
+    Poisoned,
+    /// The blocking apply task did not complete (panic or runtime shutdown).
+    #[error("the batch could not be applied: {0}")]
+    Internal(String),
+}

@@ -1,0 +1,23 @@
+//! Many filters and their lifecycles: the layer between the HTTP translation and the pure
+//! estimator in [`crate::slam`].
+//!
+//! - [`spec`]: what a session is created from, validated once ("parse, don't validate").
+//! - [`session`]: one filter behind a short std mutex, its FIFO batch application off the async
+//!   workers, the cheap snapshot readers use, and its trajectory.
+//! - [`events`]: the per-session broadcast of applied batches with a replay ring for resuming.
+//! - [`registry`]: the map of live sessions, server-wide limits and counters.
+//! - [`error`]: the typed refusals of this layer.
+pub mod error;
+pub mod events;
+pub mod registry;
+pub mod session;
+pub mod spec;
+
+pub use error::SessionError;
+pub use events::{BatchEvent, EventHub, SessionEvent};
+pub use registry::{Counters, Limits, Registry, SessionId};
+pub use session::{
+    BatchResult, CovarianceBlock, Entity, LandmarkStatus, LandmarkView, MapSnapshot, Session,
+    SessionStats, StateCopy, StepInput, StepOutcome, StepStatus, TrajectoryPoint,
+};
+pub use spec::{SessionSpec, SpecError};

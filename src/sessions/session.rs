@@ -1,0 +1,718 @@
+//! One session: a filter behind a short std mutex, applied to in FIFO order off the async
+//! workers, with a published snapshot so readers of pose and map never take the filter lock.
+
+use std::collections::{HashSet, VecDeque};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, RwLock};
+use std::time::{Duration, Instant, SystemTime};
+
+use nalgebra::{DMatrix, Matrix2, Matrix3, Vector2};
+
+use super::error::SessionError;
+use super::events::{BatchEvent, EventHub};
+use super::registry::{Counters, Limits, SessionId};
+use super::spec::SessionSpec;
+use crate::slam::{
+    AssociationMode, Control, EkfSlam, FilterStats, Observation, Pose2, SightingOutcome,
+    SightingStatus, SignatureMode,
+};
+
+/// One step of a batch, in domain types.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepInput {
+    /// Client sequence number; a step whose seq is not above the last applied one is skipped.
+    pub seq: Option<u64>,
+    /// Client time stamp [s], kept in the trajectory; the filter uses only `dt`.
+    pub stamp: Option<f64>,
+    /// The motion since the previous step, if any.
+    pub control: Option<Control>,
+    /// Sightings taken after the motion.
+    pub observations: Vec<Observation>,
+}
+
+/// Whether a step was applied.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StepStatus {
+    /// Predicted and updated.
+    Applied,
+    /// Skipped: its seq was not above the last applied one.
+    Duplicate,
+}
+
+/// What one step of a batch did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepOutcome {
+    /// The step's seq, echoed.
+    pub seq: Option<u64>,
+    /// Applied or skipped.
+    pub status: StepStatus,
+    /// The pose after this step (unchanged for a duplicate).
+    pub pose: Pose2,
+    /// One outcome per sighting (empty for a duplicate).
+    pub sightings: Vec<SightingOutcome>,
+    /// Landmarks pruned by this step.
+    pub pruned: Vec<String>,
+}
+
+/// What a batch did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BatchResult {
+    /// Per step, in input order.
+    pub steps: Vec<StepOutcome>,
+    /// Session version after the batch (bumped only when some step applied).
+    pub version: u64,
+    /// Last applied seq after the batch.
+    pub seq: Option<u64>,
+    /// Pose after the batch.
+    pub pose: Pose2,
+}
+
+/// Confirmed (in the state) or provisional (held outside it until seen often enough).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LandmarkStatus {
+    /// Part of the joint state.
+    Confirmed,
+    /// A candidate feature outside the state.
+    Provisional,
+}
+
+/// A landmark as readers see it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LandmarkView {
+    /// Its name.
+    pub id: String,
+    /// World position [m].
+    pub position: Vector2<f64>,
+    /// 2×2 position covariance.
+    pub covariance: Matrix2<f64>,
+    /// Confirmed or provisional.
+    pub status: LandmarkStatus,
+    /// Sightings that went into it.
+    pub observations: u64,
+}
+
+/// Per-session counters and timings.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SessionStats {
+    /// The filter's lifetime counters.
+    pub filter: FilterStats,
+    /// Batches accepted (refused ones change nothing, not even this).
+    pub batches: u64,
+    /// Steps applied.
+    pub steps_applied: u64,
+    /// Steps skipped as duplicates.
+    pub steps_duplicate: u64,
+    /// Total time spent in the filter.
+    pub apply_time_total: Duration,
+    /// Longest single step.
+    pub apply_time_max_step: Duration,
+    /// State dimension `n`.
+    pub state_dim: usize,
+    /// Bytes held by P.
+    pub covariance_bytes: usize,
+    /// Landmarks in the state.
+    pub landmarks: usize,
+    /// Provisional features.
+    pub provisional: usize,
+}
+
+/// The cheap published view: pose, map and stats after the last batch.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapSnapshot {
+    /// Bumped by every batch that applied a step; ETags and SSE ids derive from it.
+    pub version: u64,
+    /// Last applied seq.
+    pub seq: Option<u64>,
+    /// Stamp of the last applied step that had one.
+    pub stamp: Option<f64>,
+    /// Current pose.
+    pub pose: Pose2,
+    /// Its 3×3 covariance.
+    pub pose_covariance: Matrix3<f64>,
+    /// Confirmed landmarks in state order, then provisional ones.
+    pub landmarks: Vec<LandmarkView>,
+    /// Counters and timings.
+    pub stats: SessionStats,
+}
+
+/// One trajectory entry.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrajectoryPoint {
+    /// 0 for the initial pose, then 1, 2, … per applied step.
+    pub index: u64,
+    /// The step's seq.
+    pub seq: Option<u64>,
+    /// The step's stamp.
+    pub stamp: Option<f64>,
+    /// The pose estimate right after that step (not smoothed later).
+    pub pose: Pose2,
+}
+
+/// An entity of a covariance query.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Entity {
+    /// x, y, θ.
+    Robot,
+    /// x, y of a named landmark in the state.
+    Landmark(String),
+}
+
+/// A joint covariance block.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CovarianceBlock {
+    /// Session version it was read at.
+    pub version: u64,
+    /// Row (and column) labels, e.g. `robot.theta`, `L3.x`.
+    pub labels: Vec<String>,
+    /// The block, `labels.len()` square.
+    pub matrix: DMatrix<f64>,
+}
+
+/// A copy of the full state.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StateCopy {
+    /// Session version it was read at.
+    pub version: u64,
+    /// Last applied seq.
+    pub seq: Option<u64>,
+    /// Component labels.
+    pub labels: Vec<String>,
+    /// The mean.
+    pub mean: Vec<f64>,
+    /// The covariance.
+    pub covariance: DMatrix<f64>,
+}
+
+/// Mutable per-session state, behind the std mutex.
+struct SessionState {
+    /// The estimator.
+    filter: EkfSlam,
+    /// Highest seq applied so far.
+    last_seq: Option<u64>,
+    /// Stamp of the last applied step that had one.
+    last_stamp: Option<f64>,
+    /// See [`MapSnapshot::version`].
+    version: u64,
+    /// The newest poses, bounded by `Limits::trajectory_capacity`.
+    trajectory: VecDeque<TrajectoryPoint>,
+    /// Index the next trajectory point gets.
+    next_index: u64,
+    /// Counters and timings.
+    stats: SessionStats,
+}
+
+/// One robot's filter and everything around it.
+pub struct Session {
+    /// Registry key.
+    id: SessionId,
+    /// What it was created from; immutable, so read without locks.
+    spec: SessionSpec,
+    /// Creation time, for listings.
+    created_at: SystemTime,
+    /// Server limits in force at creation.
+    limits: Limits,
+    /// The filter. Held only for validation + application or a short read (a covariance
+    /// block); never across an await.
+    state: Mutex<SessionState>,
+    /// Batches take turns here (tokio's mutex is FIFO), so a session applies them in arrival
+    /// order; the owned guard rides into the blocking task.
+    queue: Arc<tokio::sync::Mutex<()>>,
+    /// Swapped after each batch; readers clone the `Arc` and never touch `state`.
+    snapshot: RwLock<Arc<MapSnapshot>>,
+    /// Applied-batch events for SSE.
+    events: EventHub,
+    /// Server-wide counters this session adds to.
+    counters: Arc<Counters>,
+    /// Set on delete so queued batches are refused.
+    deleted: AtomicBool,
+}
+
+impl std::fmt::Debug for Session {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Session")
+            .field("id", &self.id)
+            .finish_non_exhaustive()
+    }
+}
+
+fn is_duplicate(seq: Option<u64>, last: Option<u64>) -> bool {
+    matches!((seq, last), (Some(s), Some(l)) if s <= l)
+}
+
+impl Session {
+    /// A session from a validated spec.
+    pub(crate) fn new(
+        id: SessionId,
+        spec: SessionSpec,
+        limits: Limits,
+        counters: Arc<Counters>,
+    ) -> Self {
+        let filter = EkfSlam::new(
+            spec.filter.clone(),
+            spec.initial_pose,
+            spec.initial_covariance,
+        );
+        let mut trajectory = VecDeque::new();
+        trajectory.push_back(TrajectoryPoint {
+            index: 0,
+            seq: None,
+            stamp: None,
+            pose: filter.pose(),
+        });
+        let st = SessionState {
+            filter,
+            last_seq: None,
+            last_stamp: None,
+            version: 0,
+            trajectory,
+            next_index: 1,
+            stats: SessionStats::default(),
+        };
+        let snapshot = RwLock::new(Arc::new(st.snapshot()));
+        Self {
+            id,
+            spec,
+            created_at: SystemTime::now(),
+            limits,
+            state: Mutex::new(st),
+            queue: Arc::new(tokio::sync::Mutex::new(())),
+            snapshot,
+            events: EventHub::new(limits.event_replay),
+            counters,
+            deleted: AtomicBool::new(false),
+        }
+    }
+
+    /// The session id.
+    pub fn id(&self) -> SessionId {
+        self.id
+    }
+
+    /// What the session was created from.
+    pub fn spec(&self) -> &SessionSpec {
+        &self.spec
+    }
+
+    /// When it was created.
+    pub fn created_at(&self) -> SystemTime {
+        self.created_at
+    }
+
+    /// The latest published snapshot (no filter lock).
+    pub fn snapshot(&self) -> Arc<MapSnapshot> {
+        self.snapshot
+            .read()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .clone()
+    }
+
+    /// The session's event hub.
+    pub fn events(&self) -> &EventHub {
+        &self.events
+    }
+
+    pub(crate) fn mark_deleted(&self) {
+        self.deleted.store(true, Ordering::SeqCst);
+        self.events.close();
+    }
+
+    fn lock(&self) -> Result<MutexGuard<'_, SessionState>, SessionError> {
+        self.state.lock().map_err(|_| SessionError::Poisoned)
+    }
+
+    /// Read access to the filter under the short lock (tools, tests, extensions).
+    pub fn with_filter<R>(&self, f: impl FnOnce(&EkfSlam) -> R) -> Result<R, SessionError> {
+        Ok(f(&self.lock()?.filter))
+    }
+
+    /// Applies a batch whole or not at all, after every batch that arrived before it, on the
+    /// blocking pool so a large map never stalls the async workers.
+    pub async fn apply(
+        self: &Arc<Self>,
+        steps: Vec<StepInput>,
+    ) -> Result<BatchResult, SessionError> {
+        let turn = self.queue.clone().lock_owned().await;
+        let me = self.clone();
+        tokio::task::spawn_blocking(move || {
+            let _turn = turn;
+            me.apply_blocking(&steps)
+        })
+        .await
+        .map_err(|e| SessionError::Internal(e.to_string()))?
+    }
+
+    /// [`Session::apply`] on the calling thread, without queueing: for synchronous callers that
+    /// serialise their own batches.
+    pub fn apply_blocking(&self, steps: &[StepInput]) -> Result<BatchResult, SessionError> {
+        if self.deleted.load(Ordering::SeqCst) {
+            return Err(SessionError::NotFound(self.id.to_string()));
+        }
+        let mut st = self.lock()?;
+        if let Err(e) = self.check(&st, steps) {
+            self.counters
+                .batches_refused
+                .fetch_add(1, Ordering::Relaxed);
+            return Err(e);
+        }
+        let before = st.filter.stats().clone();
+        let (result, event) = st.apply_all(steps, self.limits.trajectory_capacity);
+        let snap = Arc::new(st.snapshot());
+        *self
+            .snapshot
+            .write()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = snap.clone();
+        if let Some(ev) = event {
+            self.events.publish(Arc::new(ev.finish(&snap)));
+        }
+        let after = st.filter.stats().clone();
+        drop(st);
+        self.counters.record_batch(&result, &before, &after);
+        Ok(result)
+    }
+
+    /// Whole-batch validation: nothing is applied unless every step would be.
+    fn check(&self, st: &SessionState, steps: &[StepInput]) -> Result<(), SessionError> {
+        let limit = self.limits.max_steps_per_batch;
+        if steps.len() > limit {
+            return Err(SessionError::TooManySteps {
+                got: steps.len(),
+                limit,
+            });
+        }
+        let mut last = st.last_seq;
+        let mut fresh = Vec::with_capacity(steps.len());
+        for (i, s) in steps.iter().enumerate() {
+            let limit = self.limits.max_sightings_per_step;
+            if s.observations.len() > limit {
+                return Err(SessionError::TooManySightings {
+                    step: i,
+                    got: s.observations.len(),
+                    limit,
+                });
+            }
+            if s.stamp.is_some_and(|t| !t.is_finite()) {
+                return Err(SessionError::NonFiniteStamp { step: i });
+            }
+            st.filter
+                .validate(s.control.as_ref(), &s.observations)
+                .map_err(|error| SessionError::Step { step: i, error })?;
+            if !is_duplicate(s.seq, last) {
+                last = s.seq.or(last);
+                fresh.push(s);
+            }
+        }
+        let f = &st.filter;
+        if f.config().association.mode == AssociationMode::Known {
+            let would =
+                f.landmarks().len() + f.new_names(fresh.iter().flat_map(|s| s.observations.iter()));
+            let limit = f.config().landmarks.max_landmarks;
+            if would > limit {
+                return Err(SessionError::TooManyLandmarks { would, limit });
+            }
+        }
+        Ok(())
+    }
+
+    /// The joint covariance block of `of`, in that order, under the short lock.
+    pub fn covariance(
+        &self,
+        of: &[Entity],
+        max_dim: usize,
+    ) -> Result<CovarianceBlock, SessionError> {
+        let st = self.lock()?;
+        let f = &st.filter;
+        let mut idx = Vec::new();
+        let mut labels = Vec::new();
+        for e in of {
+            match e {
+                Entity::Robot => {
+                    idx.extend([0, 1, 2]);
+                    labels.extend(["robot.x", "robot.y", "robot.theta"].map(String::from));
+                }
+                Entity::Landmark(id) => {
+                    let slot = f
+                        .slot(id)
+                        .ok_or_else(|| SessionError::UnknownLandmark(id.clone()))?;
+                    let o = f.landmark_offset(slot);
+                    idx.extend([o, o + 1]);
+                    labels.extend([format!("{id}.x"), format!("{id}.y")]);
+                }
+            }
+            if idx.len() > max_dim {
+                return Err(SessionError::StateTooLarge {
+                    dim: idx.len(),
+                    max: max_dim,
+                });
+            }
+        }
+        Ok(CovarianceBlock {
+            version: st.version,
+            labels,
+            matrix: f.state().block(&idx),
+        })
+    }
+
+    /// A copy of the full mean and covariance, refused when `n > max_dim`.
+    pub fn state_copy(&self, max_dim: usize) -> Result<StateCopy, SessionError> {
+        let st = self.lock()?;
+        let f = &st.filter;
+        let dim = f.state().dim();
+        if dim > max_dim {
+            return Err(SessionError::StateTooLarge { dim, max: max_dim });
+        }
+        let mut labels: Vec<String> = ["robot.x", "robot.y", "robot.theta"]
+            .map(String::from)
+            .into();
+        let sig = matches!(f.config().signature, SignatureMode::State { .. });
+        for lm in f.landmarks() {
+            labels.push(format!("{}.x", lm.id));
+            labels.push(format!("{}.y", lm.id));
+            if sig {
+                labels.push(format!("{}.s", lm.id));
+            }
+        }
+        Ok(StateCopy {
+            version: st.version,
+            seq: st.last_seq,
+            labels,
+            mean: f.state().mean().to_vec(),
+            covariance: f.state().to_matrix(),
+        })
+    }
+
+    /// Up to `limit` trajectory points with `index > since`, oldest first, and the session
+    /// version they were read at.
+    pub fn trajectory(
+        &self,
+        since: Option<u64>,
+        limit: usize,
+    ) -> Result<(u64, Vec<TrajectoryPoint>), SessionError> {
+        let st = self.lock()?;
+        let start = since.map_or(0, |s| s.saturating_add(1));
+        let first = st.trajectory.front().map_or(0, |p| p.index);
+        let skip = usize::try_from(start.saturating_sub(first)).unwrap_or(usize::MAX);
+        let pts = st
+            .trajectory
+            .iter()
+            .skip(skip)
+            .take(limit)
+            .copied()
+            .collect();
+        Ok((st.version, pts))
+    }
+}
+
+/// An event being assembled during a batch; finished against the new snapshot.
+struct PendingEvent {
+    steps_applied: usize,
+    touched: HashSet<String>,
+    removed: Vec<String>,
+}
+
+impl PendingEvent {
+    fn finish(self, snap: &MapSnapshot) -> BatchEvent {
+        let changed = snap
+            .landmarks
+            .iter()
+            .filter(|l| self.touched.contains(&l.id))
+            .cloned()
+            .collect();
+        BatchEvent {
+            version: snap.version,
+            seq: snap.seq,
+            stamp: snap.stamp,
+            pose: snap.pose,
+            steps_applied: self.steps_applied,
+            changed,
+            removed: self.removed,
+        }
+    }
+}
+
+impl SessionState {
+    /// Applies a checked batch; returns the result and, when something applied, its event.
+    fn apply_all(
+        &mut self,
+        steps: &[StepInput],
+        capacity: usize,
+    ) -> (BatchResult, Option<PendingEvent>) {
+        let mut out = Vec::with_capacity(steps.len());
+        let mut ev = PendingEvent {
+            steps_applied: 0,
+            touched: HashSet::new(),
+            removed: Vec::new(),
+        };
+        for s in steps {
+            if is_duplicate(s.seq, self.last_seq) {
+                self.stats.steps_duplicate += 1;
+                out.push(StepOutcome {
+                    seq: s.seq,
+                    status: StepStatus::Duplicate,
+                    pose: self.filter.pose(),
+                    sightings: Vec::new(),
+                    pruned: Vec::new(),
+                });
+                continue;
+            }
+            let t0 = Instant::now();
+            let report = self
+                .filter
+                .step_unchecked(s.control.as_ref(), &s.observations);
+            let took = t0.elapsed();
+            self.stats.apply_time_total += took;
+            self.stats.apply_time_max_step = self.stats.apply_time_max_step.max(took);
+            self.stats.steps_applied += 1;
+            self.last_seq = s.seq.or(self.last_seq);
+            self.last_stamp = s.stamp.or(self.last_stamp);
+            let pose = self.filter.pose();
+            self.push_point(s, pose, capacity);
+            ev.steps_applied += 1;
+            for o in &report.outcomes {
+                let touched = matches!(
+                    o.status,
+                    SightingStatus::Updated | SightingStatus::Created | SightingStatus::Provisional
+                );
+                if let (true, Some(id)) = (touched, &o.landmark) {
+                    ev.touched.insert(id.clone());
+                }
+            }
+            ev.removed.extend(report.pruned.iter().cloned());
+            out.push(StepOutcome {
+                seq: s.seq,
+                status: StepStatus::Applied,
+                pose,
+                sightings: report.outcomes,
+                pruned: report.pruned,
+            });
+        }
+        self.stats.batches += 1;
+        let applied = ev.steps_applied > 0;
+        if applied {
+            self.version += 1;
+        }
+        let result = BatchResult {
+            steps: out,
+            version: self.version,
+            seq: self.last_seq,
+            pose: self.filter.pose(),
+        };
+        (result, applied.then_some(ev))
+    }
+
+    fn push_point(&mut self, s: &StepInput, pose: Pose2, capacity: usize) {
+        if self.trajectory.len() >= capacity.max(1) {
+            self.trajectory.pop_front();
+        }
+        self.trajectory.push_back(TrajectoryPoint {
+            index: self.next_index,
+            seq: s.seq,
+            stamp: s.stamp,
+            pose,
+        });
+        self.next_index += 1;
+    }
+
+    fn snapshot(&self) -> MapSnapshot {
+        let f = &self.filter;
+        let mut landmarks: Vec<LandmarkView> = f
+            .landmarks()
+            .iter()
+            .enumerate()
+            .map(|(slot, l)| LandmarkView {
+                id: l.id.clone(),
+                position: f.landmark_position(slot),
+                covariance: f.landmark_covariance(slot),
+                status: LandmarkStatus::Confirmed,
+                observations: l.observations,
+            })
+            .collect();
+        landmarks.extend(f.provisional().iter().map(|p| LandmarkView {
+            id: p.id.clone(),
+            position: p.position,
+            covariance: p.covariance,
+            status: LandmarkStatus::Provisional,
+            observations: u64::from(p.sightings),
+        }));
+        let mut stats = self.stats.clone();
+        stats.filter = f.stats().clone();
+        stats.state_dim = f.state().dim();
+        stats.covariance_bytes = f.state().covariance_bytes();
+        stats.landmarks = f.landmarks().len();
+        stats.provisional = f.provisional().len();
+        MapSnapshot {
+            version: self.version,
+            seq: self.last_seq,
+            stamp: self.last_stamp,
+            pose: f.pose(),
+            pose_covariance: f.pose_covariance(),
+            landmarks,
+            stats,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sessions::{Registry, SessionSpec};
+    use crate::slam::FilterConfig;
+
+    fn session() -> Arc<Session> {
+        let reg = Registry::new(Limits::default());
+        reg.create(SessionSpec {
+            name: None,
+            filter: FilterConfig::default(),
+            initial_pose: Pose2::default(),
+            initial_covariance: Matrix3::zeros(),
+        })
+        .expect("valid spec")
+    }
+
+    fn step(seq: u64) -> StepInput {
+        StepInput {
+            seq: Some(seq),
+            stamp: None,
+            control: Some(Control::Velocity {
+                v: 1.0,
+                w: 0.1,
+                dt: 0.1,
+            }),
+            observations: vec![Observation::known(2.0 + seq as f64 * 0.01, 0.3, "a")],
+        }
+    }
+
+    /// On a current-thread runtime tasks first run in spawn order, so the queue sees the
+    /// batches in that order; any overtaking would turn later seqs' predecessors into
+    /// duplicates.
+    #[tokio::test]
+    async fn batches_apply_in_arrival_order() {
+        let s = session();
+        let tasks: Vec<_> = (1..=40u64)
+            .map(|k| {
+                let s = s.clone();
+                tokio::spawn(async move { s.apply(vec![step(k)]).await })
+            })
+            .collect();
+        for t in tasks {
+            let r = t.await.expect("task").expect("batch");
+            assert_eq!(r.steps[0].status, StepStatus::Applied);
+        }
+        assert_eq!(s.snapshot().seq, Some(40));
+        assert_eq!(s.snapshot().version, 40);
+    }
+
+    #[test]
+    fn refused_batch_changes_nothing_and_duplicates_do_not_bump_the_version() {
+        let s = session();
+        s.apply_blocking(&[step(1), step(2)]).expect("ok");
+        let before = s.snapshot();
+        let mut bad = step(3);
+        bad.observations[0].range = f64::NAN;
+        assert!(s.apply_blocking(&[step(3), bad]).is_err());
+        assert_eq!(*s.snapshot(), *before);
+        let r = s.apply_blocking(&[step(1), step(2)]).expect("ok");
+        assert!(r.steps.iter().all(|x| x.status == StepStatus::Duplicate));
+        assert_eq!(s.snapshot().version, before.version);
+        assert_eq!(s.snapshot().stats.steps_duplicate, 2);
+    }
+}

@@ -1,0 +1,1119 @@
+//! The real server on 127.0.0.1:0, driven through the typed client.
+
+use std::f64::consts::TAU;
+use std::time::Duration;
+
+use futures_util::StreamExt;
+use nalgebra::Matrix3;
+use reqwest::{header, Method, StatusCode};
+use serde_json::json;
+use slamd::client::{Cached, ClientError, SlamClient};
+use slamd::http::dto::*;
+use slamd::server::{serve, ServerConfig};
+use slamd::sessions::Limits;
+use slamd::slam::*;
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+
+struct TestServer {
+    client: SlamClient,
+    stop: Option<oneshot::Sender<()>>,
+    handle: JoinHandle<std::io::Result<()>>,
+}
+
+async fn start(config: ServerConfig) -> TestServer {
+    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    let addr = listener.local_addr().expect("addr");
+    let (tx, rx) = oneshot::channel::<()>();
+    let handle = tokio::spawn(serve(listener, config, async {
+        let _ = rx.await;
+    }));
+    TestServer {
+        client: SlamClient::new(format!("http://{addr}")),
+        stop: Some(tx),
+        handle,
+    }
+}
+
+async fn default_server() -> TestServer {
+    start(ServerConfig::default()).await
+}
+
+/// Limits small enough to hit in a test.
+async fn small_server() -> TestServer {
+    start(ServerConfig {
+        max_body_bytes: 64 * 1024,
+        limits: Limits {
+            max_sessions: 3,
+            max_steps_per_batch: 10,
+            max_sightings_per_step: 5,
+            ..Limits::default()
+        },
+        ..ServerConfig::default()
+    })
+    .await
+}
+
+/// Deterministic pseudo-noise in [-1, 1).
+struct Lcg(u64);
+impl Lcg {
+    fn next(&mut self) -> f64 {
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((self.0 >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+    }
+}
+
+/// A robot circling (radius 5) inside a ring of 12 named landmarks, sensed within 6 m.
+fn scenario(steps: usize, seed: u64) -> Vec<(Control, Vec<Observation>)> {
+    let mut rng = Lcg(seed);
+    let phase = seed as f64 * 0.1;
+    let lms: Vec<(f64, f64)> = (0..12)
+        .map(|k| {
+            let a = k as f64 * TAU / 12.0 + phase;
+            let r = 8.0 + 0.5 * rng.next();
+            (r * a.cos(), 5.0 + r * a.sin())
+        })
+        .collect();
+    let mut truth = Pose2::default();
+    let mut out = Vec::new();
+    for _ in 0..steps {
+        let (v, w, dt) = (1.0, 0.2, 0.1);
+        truth = MotionModel::Velocity
+            .step(&truth, &Control::Velocity { v, w, dt })
+            .expect("valid")
+            .pose;
+        let u = Control::Velocity {
+            v: v + 0.05 * rng.next(),
+            w: w + 0.01 * rng.next(),
+            dt,
+        };
+        let mut obs = Vec::new();
+        for (k, (mx, my)) in lms.iter().enumerate() {
+            let (dx, dy) = (mx - truth.x, my - truth.y);
+            let r = dx.hypot(dy);
+            if r < 6.0 {
+                let b = wrap_angle(dy.atan2(dx) - truth.theta);
+                obs.push(Observation::known(
+                    r + 0.05 * rng.next(),
+                    wrap_angle(b + 0.01 * rng.next()),
+                    format!("L{k}"),
+                ));
+            }
+        }
+        out.push((u, obs));
+    }
+    out
+}
+
+fn diag3(a: f64, b: f64, c: f64) -> Vec<Vec<f64>> {
+    vec![vec![a, 0.0, 0.0], vec![0.0, b, 0.0], vec![0.0, 0.0, c]]
+}
+
+/// The session settings used for the exactness tests, on the wire…
+fn wire_config() -> SessionConfig {
+    SessionConfig {
+        name: Some("exact".into()),
+        initial_covariance: Some(diag3(1e-4, 1e-4, 1e-5)),
+        motion: Some(MotionConfig {
+            pose_noise: Some(diag3(1e-3, 1e-3, 1e-4)),
+            ..Default::default()
+        }),
+        sensor: Some(SensorConfig {
+            range_std: Some(0.05),
+            bearing_std: Some(0.01),
+            max_range: Some(6.0),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+/// …and the same settings written out for the library, with the documented defaults.
+fn library_filter() -> EkfSlam {
+    let cfg = FilterConfig {
+        motion: MotionModel::Velocity,
+        motion_noise: MotionNoise {
+            alphas: [0.01, 0.001, 0.001, 0.01],
+            pose_noise: Matrix3::from_diagonal(&nalgebra::Vector3::new(1e-3, 1e-3, 1e-4)),
+        },
+        sensor: SensorModel {
+            range_std: 0.05,
+            bearing_std: 0.01,
+            offset: Pose2::default(),
+        },
+        region: SensorRegion {
+            max_range: 6.0,
+            fov: TAU,
+        },
+        signature: SignatureMode::Ignore,
+        update: UpdateOrder::Sequential,
+        association: AssociationConfig {
+            mode: AssociationMode::Known,
+            outlier_gate: 0.9999,
+            match_gate: 0.99,
+            new_landmark_gate: 0.9999,
+        },
+        landmarks: LandmarkPolicy {
+            confirm_after: 1,
+            provisional_timeout: 50,
+            provisional_max_misses: 2,
+            prune: None,
+            max_landmarks: 2000,
+        },
+    };
+    let p0 = Matrix3::from_diagonal(&nalgebra::Vector3::new(1e-4, 1e-4, 1e-5));
+    EkfSlam::new(cfg, Pose2::default(), p0)
+}
+
+fn to_wire(run: &[(Control, Vec<Observation>)], first_seq: u64) -> Vec<StepDto> {
+    run.iter()
+        .enumerate()
+        .map(|(i, (u, obs))| {
+            let Control::Velocity { v, w, dt } = *u else {
+                unreachable!("velocity scenario")
+            };
+            StepDto {
+                seq: Some(first_seq + i as u64),
+                stamp: Some(0.1 * (first_seq + i as u64) as f64),
+                control: Some(ControlDto {
+                    v: Some(v),
+                    w: Some(w),
+                    dt: Some(dt),
+                    ..Default::default()
+                }),
+                observations: obs
+                    .iter()
+                    .map(|o| ObservationDto {
+                        range: o.range,
+                        bearing: o.bearing,
+                        landmark: o.landmark.clone(),
+                        signature: None,
+                    })
+                    .collect(),
+            }
+        })
+        .collect()
+}
+
+fn run_library(run: &[(Control, Vec<Observation>)]) -> EkfSlam {
+    let mut f = library_filter();
+    for (u, obs) in run {
+        f.step(Some(u), obs).expect("valid input");
+    }
+    f
+}
+
+/// Posts `run` in batches of `batch` steps, seq from 1.
+async fn post_run(c: &SlamClient, id: &str, run: &[(Control, Vec<Observation>)], batch: usize) {
+    let steps = to_wire(run, 1);
+    for chunk in steps.chunks(batch) {
+        let r = c.post_steps(id, chunk).await.expect("batch accepted");
+        assert!(r.steps.iter().all(|s| s.status == StepStatusDto::Applied));
+    }
+}
+
+/// Asserts the server's pose, map and full state equal the library filter's, bit for bit.
+async fn assert_matches_library(c: &SlamClient, id: &str, f: &EkfSlam) {
+    let pose = c.get_pose(id).await.expect("pose");
+    let p = f.pose();
+    assert_eq!((pose.x, pose.y, pose.theta), (p.x, p.y, p.theta));
+    assert_eq!(pose.covariance, rows(&f.pose_covariance()));
+    let map = c.get_map(id).await.expect("map");
+    assert_eq!(map.landmarks.len(), f.landmarks().len());
+    for (slot, (got, lm)) in map.landmarks.iter().zip(f.landmarks()).enumerate() {
+        assert_eq!(got.id, lm.id);
+        let m = f.landmark_position(slot);
+        assert_eq!((got.x, got.y), (m.x, m.y), "landmark {}", lm.id);
+        assert_eq!(got.covariance, rows(&f.landmark_covariance(slot)));
+        assert_eq!(got.observations, lm.observations);
+        assert_eq!(got.status, LandmarkStatusDto::Confirmed);
+    }
+    let st = c.get_state(id, None).await.expect("state");
+    assert_eq!(st.mean, f.state().mean());
+    assert_eq!(st.covariance, rows(&f.state().to_matrix()));
+}
+
+/// Pose, map and stats: what "unchanged" is checked against.
+async fn observable(
+    c: &SlamClient,
+    id: &str,
+) -> (PoseResponse, MapResponse, StatsResponse, TrajectoryResponse) {
+    (
+        c.get_pose(id).await.expect("pose"),
+        c.get_map(id).await.expect("map"),
+        c.get_stats(id).await.expect("stats"),
+        c.get_trajectory(id, None, None).await.expect("trajectory"),
+    )
+}
+
+fn code(e: &ClientError) -> (&str, u16) {
+    (e.code().unwrap_or("<none>"), e.status().unwrap_or(0))
+}
+
+async fn raw(
+    c: &SlamClient,
+    method: Method,
+    path: &str,
+    body: &str,
+) -> (StatusCode, String, Option<Problem>) {
+    let res = c
+        .request(method, path)
+        .header(header::CONTENT_TYPE, "application/json")
+        .body(body.to_string())
+        .send()
+        .await
+        .expect("send");
+    let status = res.status();
+    let ct = res
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_string();
+    let text = res.text().await.expect("body");
+    (status, ct, serde_json::from_str(&text).ok())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn session_lifecycle() {
+    let s = default_server().await;
+    let c = &s.client;
+    assert_eq!(c.health().await.unwrap().status, "ok");
+    let a = c.create_session(&wire_config()).await.unwrap();
+    let b = c.create_session(&SessionConfig::default()).await.unwrap();
+    assert_ne!(a.id, b.id);
+    // Defaults are resolved and reported.
+    let m = b.config.motion.as_ref().unwrap();
+    assert_eq!(m.model, Some(MotionModelName::Velocity));
+    assert_eq!(m.alphas.as_deref(), Some(&[0.01, 0.001, 0.001, 0.01][..]));
+    let assoc = b.config.association.unwrap();
+    assert_eq!(
+        (assoc.mode, assoc.outlier_gate),
+        (Some(AssociationModeName::Known), Some(0.9999))
+    );
+    assert_eq!(b.config.landmarks.unwrap().confirm_after, Some(1));
+    assert_eq!(b.config.sensor.unwrap().max_range, None);
+    let list = c.list_sessions().await.unwrap();
+    assert_eq!(list.count, 2);
+    assert_eq!(list.sessions[0].id, a.id);
+    assert_eq!(list.sessions[0].name.as_deref(), Some("exact"));
+    let got = c.get_session(&a.id).await.unwrap();
+    assert_eq!(got.config, a.config);
+    c.delete_session(&a.id).await.unwrap();
+    assert_eq!(
+        code(&c.get_session(&a.id).await.unwrap_err()),
+        ("session_not_found", 404)
+    );
+    assert_eq!(
+        code(&c.delete_session(&a.id).await.unwrap_err()),
+        ("session_not_found", 404)
+    );
+    assert_eq!(c.list_sessions().await.unwrap().count, 1);
+    // Empty body: every default. Nearest mode defaults confirm_after to 3.
+    let (st, _, _) = raw(c, Method::POST, "/v1/sessions", "").await;
+    assert_eq!(st, StatusCode::CREATED);
+    let n = c
+        .create_session(&SessionConfig {
+            association: Some(AssociationSettings {
+                mode: Some(AssociationModeName::Nearest),
+                ..Default::default()
+            }),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    assert_eq!(n.config.landmarks.unwrap().confirm_after, Some(3));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn batched_run_matches_the_library_exactly() {
+    let s = default_server().await;
+    let c = &s.client;
+    let id = c.create_session(&wire_config()).await.unwrap().id;
+    let run = scenario(300, 7);
+    post_run(c, &id, &run, 23).await;
+    let f = run_library(&run);
+    assert!(
+        f.landmarks().len() >= 8,
+        "scenario should map most landmarks"
+    );
+    assert_matches_library(c, &id, &f).await;
+    let stats = c.get_stats(&id).await.unwrap();
+    assert_eq!(stats.steps_applied, 300);
+    assert_eq!(stats.batches, 300u64.div_ceil(23));
+    assert_eq!(stats.sightings.updated, f.stats().updates);
+    assert_eq!(stats.sightings.created, f.stats().created);
+    assert_eq!(stats.nis_count, f.stats().nis_count);
+    assert!(stats.timings.apply_max_us > 0.0 && stats.timings.apply_mean_us > 0.0);
+    assert_eq!(stats.memory.state_dim, f.state().dim());
+    // Trajectory: initial pose plus one per step, paged with since/limit.
+    let t = c.get_trajectory(&id, None, None).await.unwrap();
+    assert_eq!(t.poses.len(), 301);
+    assert_eq!(t.poses[300].x, f.pose().x);
+    let page = c.get_trajectory(&id, Some(295), Some(3)).await.unwrap();
+    let idx: Vec<u64> = page.poses.iter().map(|p| p.index).collect();
+    assert_eq!(idx, vec![296, 297, 298]);
+    assert_eq!(page.poses[0].seq, Some(296));
+    // A covariance block, with labels, equals the library's.
+    let lm = f.landmarks()[2].id.clone();
+    let cov = c.get_covariance(&id, &["robot", &lm]).await.unwrap();
+    assert_eq!(cov.of, vec!["robot".to_string(), lm.clone()]);
+    assert_eq!(
+        cov.labels,
+        vec![
+            "robot.x",
+            "robot.y",
+            "robot.theta",
+            &format!("{lm}.x"),
+            &format!("{lm}.y")
+        ]
+    );
+    let o = f.landmark_offset(2);
+    assert_eq!(cov.matrix, rows(&f.state().block(&[0, 1, 2, o, o + 1])));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn controls_and_observations_conveniences_match_steps() {
+    let s = default_server().await;
+    let c = &s.client;
+    let id = c.create_session(&wire_config()).await.unwrap().id;
+    let run = scenario(40, 3);
+    let mut f = library_filter();
+    for (i, (u, obs)) in run.iter().enumerate() {
+        let step = &to_wire(std::slice::from_ref(&run[i]), 1)[0];
+        let ctl = ControlRequest {
+            seq: Some(2 * i as u64 + 1),
+            stamp: None,
+            control: step.control.unwrap(),
+        };
+        c.post_control(&id, &ctl).await.unwrap();
+        let r = c
+            .post_observations(
+                &id,
+                &ObservationsRequest {
+                    seq: Some(2 * i as u64 + 2),
+                    stamp: None,
+                    observations: step.observations.clone(),
+                },
+            )
+            .await
+            .unwrap();
+        f.step(Some(u), &[]).unwrap();
+        let report = f.step(None, obs).unwrap();
+        let statuses: Vec<_> = r.steps[0].observations.iter().map(|o| o.status).collect();
+        let want: Vec<_> = report
+            .outcomes
+            .iter()
+            .map(|o| SightingResultDto::from(o).status)
+            .collect();
+        assert_eq!(statuses, want);
+    }
+    assert_matches_library(c, &id, &f).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn seq_makes_retries_idempotent() {
+    let s = default_server().await;
+    let c = &s.client;
+    let id = c.create_session(&wire_config()).await.unwrap().id;
+    let run = scenario(12, 11);
+    let steps = to_wire(&run, 1);
+    let first = c.post_steps(&id, &steps[..8]).await.unwrap();
+    let before = observable(c, &id).await;
+    // The same batch again: every step a duplicate, nothing changes (not even the version).
+    let again = c.post_steps(&id, &steps[..8]).await.unwrap();
+    assert!(again
+        .steps
+        .iter()
+        .all(|s| s.status == StepStatusDto::Duplicate));
+    assert!(again.steps.iter().all(|s| s.observations.is_empty()));
+    assert_eq!(again.version, first.version);
+    let after = observable(c, &id).await;
+    assert_eq!(
+        (&before.0, &before.1, &before.3),
+        (&after.0, &after.1, &after.3)
+    );
+    assert_eq!(after.2.steps_duplicate, 8);
+    // Overlap: 6, 7, 8 are duplicates, 9..12 apply.
+    let r = c.post_steps(&id, &steps[5..]).await.unwrap();
+    let st: Vec<_> = r.steps.iter().map(|s| s.status).collect();
+    assert_eq!(&st[..3], &[StepStatusDto::Duplicate; 3]);
+    assert_eq!(&st[3..], &[StepStatusDto::Applied; 4]);
+    assert_eq!(r.seq, Some(12));
+    assert_matches_library(c, &id, &run_library(&run)).await;
+    // Steps without seq always apply.
+    let mut noseq = to_wire(&run[..1], 1);
+    noseq[0].seq = None;
+    let r = c.post_steps(&id, &noseq).await.unwrap();
+    assert_eq!(r.steps[0].status, StepStatusDto::Applied);
+    assert_eq!(r.seq, Some(12));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bad_last_step_changes_nothing() {
+    let s = default_server().await;
+    let c = &s.client;
+    let id = c.create_session(&wire_config()).await.unwrap().id;
+    let run = scenario(20, 5);
+    post_run(c, &id, &run[..10], 10).await;
+    let before = observable(c, &id).await;
+    let mut steps = to_wire(&run[10..], 11);
+    steps.last_mut().unwrap().observations.push(ObservationDto {
+        range: -1.0,
+        bearing: 0.0,
+        landmark: Some("L1".into()),
+        signature: None,
+    });
+    let e = c.post_steps(&id, &steps).await.unwrap_err();
+    assert_eq!(code(&e), ("negative_range", 422));
+    let ClientError::Api { problem, .. } = &e else {
+        panic!("api error")
+    };
+    assert_eq!(problem.step, Some(9));
+    assert_eq!(observable(c, &id).await, before);
+}
+
+/// Every error code of the contract, each leaving the session unchanged.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_error_code_leaves_the_session_unchanged() {
+    let s = small_server().await;
+    let c = &s.client;
+    let cfg = SessionConfig {
+        landmarks: Some(LandmarksConfig {
+            max_landmarks: Some(3),
+            ..Default::default()
+        }),
+        ..wire_config()
+    };
+    let id = c.create_session(&cfg).await.unwrap().id;
+    let run = scenario(6, 2);
+    post_run(c, &id, &run[..3], 3).await;
+    let before = observable(c, &id).await;
+    let steps = format!("/v1/sessions/{id}/steps");
+    let obs = |r: f64, lm: Option<&str>| json!({"range": r, "bearing": 0.1, "landmark": lm});
+    let cases: Vec<(&str, String, &str, u16)> = vec![
+        (
+            "malformed",
+            r#"{"steps": [ {"control": "#.into(),
+            "invalid_json",
+            400,
+        ),
+        (
+            "overflow",
+            r#"{"steps":[{"control":{"v":1e999,"w":0,"dt":0.1}}]}"#.into(),
+            "non_finite_number",
+            422,
+        ),
+        (
+            "nan token",
+            r#"{"steps":[{"control":{"v":NaN,"w":0,"dt":0.1}}]}"#.into(),
+            "non_finite_number",
+            422,
+        ),
+        (
+            "wrong type",
+            r#"{"steps":[{"seq":"one"}]}"#.into(),
+            "invalid_body",
+            422,
+        ),
+        (
+            "unknown field",
+            r#"{"steps":[{"sightings":[]}]}"#.into(),
+            "invalid_body",
+            422,
+        ),
+        (
+            "negative range",
+            json!({"steps":[{"observations":[obs(-2.0, Some("L0"))]}]}).to_string(),
+            "negative_range",
+            422,
+        ),
+        (
+            "zero range",
+            json!({"steps":[{"observations":[obs(0.0, Some("L0"))]}]}).to_string(),
+            "negative_range",
+            422,
+        ),
+        (
+            "negative dt",
+            json!({"steps":[{"control":{"v":1,"w":0,"dt":-0.1}}]}).to_string(),
+            "negative_dt",
+            422,
+        ),
+        (
+            "wrong control",
+            json!({"steps":[{"control":{"speed":1,"steer":0,"dt":0.1}}]}).to_string(),
+            "wrong_control",
+            422,
+        ),
+        (
+            "missing dt",
+            json!({"steps":[{"control":{"v":1,"w":0}}]}).to_string(),
+            "wrong_control",
+            422,
+        ),
+        (
+            "missing landmark",
+            json!({"steps":[{"observations":[obs(2.0, None)]}]}).to_string(),
+            "missing_landmark",
+            422,
+        ),
+        (
+            "empty name",
+            json!({"steps":[{"observations":[obs(2.0, Some(""))]}]}).to_string(),
+            "invalid_landmark_name",
+            422,
+        ),
+        (
+            "too many landmarks across the batch",
+            json!({"steps":[{"observations":[obs(2.0, Some("new1")), obs(3.0, Some("new2"))]},
+                            {"observations":[obs(2.0, Some("new3"))]}]})
+            .to_string(),
+            "too_many_landmarks",
+            422,
+        ),
+        (
+            "too many steps",
+            json!({"steps": vec![json!({}); 11]}).to_string(),
+            "too_many_steps",
+            422,
+        ),
+        (
+            "too many sightings",
+            json!({"steps":[{"observations": vec![obs(2.0, Some("L0")); 6]}]}).to_string(),
+            "too_many_sightings",
+            422,
+        ),
+        (
+            "body too large",
+            json!({"steps":[{"observations":[obs(2.0, Some(&"x".repeat(70_000)))]}]}).to_string(),
+            "body_too_large",
+            413,
+        ),
+    ];
+    for (what, body, want, status) in cases {
+        let (st, ct, problem) = raw(c, Method::POST, &steps, &body).await;
+        let p = problem.unwrap_or_else(|| panic!("{what}: no problem body"));
+        assert_eq!(
+            (p.code.as_str(), st.as_u16()),
+            (want, status),
+            "{what}: {}",
+            p.detail
+        );
+        assert_eq!(p.status, status);
+        assert!(ct.starts_with("application/problem+json"), "{what}: {ct}");
+        assert_eq!(p.kind, format!("urn:slamd:problem:{want}"));
+        assert_eq!(
+            observable(c, &id).await,
+            before,
+            "{what} changed the session"
+        );
+    }
+    // Reads: unknown landmark, state too large, bad query, unknown session.
+    let e = c.get_covariance(&id, &["robot", "nope"]).await.unwrap_err();
+    assert_eq!(code(&e), ("unknown_landmark", 404));
+    assert_eq!(
+        code(&c.get_state(&id, Some(3)).await.unwrap_err()),
+        ("state_too_large", 422)
+    );
+    let (st, _, p) = raw(
+        c,
+        Method::GET,
+        &format!("/v1/sessions/{id}/covariance?of=robot,,L0"),
+        "",
+    )
+    .await;
+    assert_eq!(
+        (st.as_u16(), p.unwrap().code.as_str()),
+        (400, "invalid_query")
+    );
+    let (st, _, p) = raw(
+        c,
+        Method::GET,
+        &format!("/v1/sessions/{id}/trajectory?limit=x"),
+        "",
+    )
+    .await;
+    assert_eq!(
+        (st.as_u16(), p.unwrap().code.as_str()),
+        (400, "invalid_query")
+    );
+    for bad in ["not-a-uuid", "00000000-0000-0000-0000-000000000000"] {
+        assert_eq!(
+            code(&c.get_pose(bad).await.unwrap_err()),
+            ("session_not_found", 404)
+        );
+        let (st, _, p) = raw(
+            c,
+            Method::POST,
+            &format!("/v1/sessions/{bad}/steps"),
+            r#"{"steps":[]}"#,
+        )
+        .await;
+        assert_eq!(
+            (st.as_u16(), p.unwrap().code.as_str()),
+            (404, "session_not_found")
+        );
+    }
+    assert_eq!(observable(c, &id).await, before);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn invalid_session_configs_are_refused() {
+    let s = small_server().await;
+    let c = &s.client;
+    let cases = [
+        (
+            json!({"initial_covariance": [[1, 0], [0, 1]]}),
+            "invalid_covariance",
+        ),
+        (
+            json!({"initial_covariance": [[1, 0.5, 0], [0, 1, 0], [0, 0, 1]]}),
+            "invalid_covariance",
+        ),
+        (
+            json!({"initial_covariance": [[1, 0, 0], [0, -1, 0], [0, 0, 1]]}),
+            "invalid_covariance",
+        ),
+        (
+            json!({"motion": {"pose_noise": [[1, 2, 0], [2, 1, 0], [0, 0, 1]]}}),
+            "invalid_covariance",
+        ),
+        (json!({"sensor": {"range_std": -1}}), "invalid_config"),
+        (json!({"sensor": {"bearing_std": 0}}), "invalid_config"),
+        (json!({"sensor": {"fov": 7}}), "invalid_config"),
+        (
+            json!({"association": {"outlier_gate": 1.5}}),
+            "invalid_config",
+        ),
+        (json!({"association": {"match_gate": 0}}), "invalid_config"),
+        (json!({"motion": {"alphas": [0.1, 0.1]}}), "invalid_config"),
+        (json!({"motion": {"model": "ackermann"}}), "invalid_config"),
+        (
+            json!({"motion": {"model": "ackermann", "wheelbase": -2}}),
+            "invalid_config",
+        ),
+        (
+            json!({"landmarks": {"max_landmarks": 1_000_000}}),
+            "invalid_config",
+        ),
+        (json!({"landmarks": {"confirm_after": 0}}), "invalid_config"),
+        (
+            json!({"max_landmarks": 3, "landmarks": {"max_landmarks": 4}}),
+            "invalid_config",
+        ),
+        (
+            json!({"sensor": {"signature": {"mode": "state"}}}),
+            "invalid_config",
+        ),
+        (json!({"motion": {"model": "unicycle"}}), "invalid_body"),
+        (json!({"limitz": {}}), "invalid_body"),
+    ];
+    for (body, want) in cases {
+        let (st, _, p) = raw(c, Method::POST, "/v1/sessions", &body.to_string()).await;
+        let p = p.expect("problem");
+        assert_eq!(
+            (p.code.as_str(), st.as_u16()),
+            (want, 422),
+            "{body}: {}",
+            p.detail
+        );
+    }
+    assert_eq!(c.list_sessions().await.unwrap().count, 0);
+    // `limits` is accepted as an alias of `landmarks`; ackermann with its geometry works.
+    let ok = json!({"limits": {"max_landmarks": 5}, "motion": {"model": "ackermann", "wheelbase": 2.83, "encoder_offset": 0.5}});
+    let (st, _, _) = raw(c, Method::POST, "/v1/sessions", &ok.to_string()).await;
+    assert_eq!(st, StatusCode::CREATED);
+    c.create_session(&SessionConfig::default()).await.unwrap();
+    c.create_session(&SessionConfig::default()).await.unwrap();
+    let e = c
+        .create_session(&SessionConfig::default())
+        .await
+        .unwrap_err();
+    assert_eq!(code(&e), ("too_many_sessions", 429));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn framework_errors_are_problem_json() {
+    let s = small_server().await;
+    let c = &s.client;
+    let (st, ct, p) = raw(c, Method::GET, "/nope", "").await;
+    assert_eq!((st.as_u16(), p.unwrap().code.as_str()), (404, "not_found"));
+    assert!(ct.starts_with("application/problem+json"));
+    let (st, ct, p) = raw(c, Method::PUT, "/v1/sessions", "{}").await;
+    assert_eq!(
+        (st.as_u16(), p.unwrap().code.as_str()),
+        (405, "method_not_allowed")
+    );
+    assert!(ct.starts_with("application/problem+json"));
+    // The content type is not checked (curl -d sends form-urlencoded): JSON is JSON.
+    let res = c
+        .request(Method::POST, "/v1/sessions")
+        .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
+        .body("{}")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status().as_u16(), 201);
+    let (st, _, p) = raw(c, Method::POST, "/v1/sessions", "{nope").await;
+    assert_eq!(
+        (st.as_u16(), p.unwrap().code.as_str()),
+        (400, "invalid_json")
+    );
+    // Oversized bodies: with a Content-Length, and streamed without one.
+    let big = vec![b' '; 100 * 1024];
+    let res = c
+        .request(Method::POST, "/v1/sessions")
+        .body(big.clone())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status().as_u16(), 413);
+    assert!(res.headers()[header::CONTENT_TYPE]
+        .to_str()
+        .unwrap()
+        .starts_with("application/problem+json"));
+    // Streamed (chunked) bodies hit the limit inside the JSON extractor. Over a socket the
+    // server may answer before the client has finished sending, so drive the router directly.
+    let app = slamd::http::router(
+        ServerConfig {
+            max_body_bytes: 64 * 1024,
+            ..ServerConfig::default()
+        }
+        .app_state(),
+    );
+    let chunks: Vec<Result<Vec<u8>, std::io::Error>> =
+        big.chunks(8192).map(|b| Ok(b.to_vec())).collect();
+    let req = axum::http::Request::post("/v1/sessions")
+        .header(header::CONTENT_TYPE, "application/json")
+        .body(axum::body::Body::from_stream(futures_util::stream::iter(
+            chunks,
+        )))
+        .unwrap();
+    let res = tower::ServiceExt::oneshot(app, req).await.unwrap();
+    assert_eq!(res.status().as_u16(), 413);
+    let body = axum::body::to_bytes(res.into_body(), 1 << 20)
+        .await
+        .unwrap();
+    let p: Problem = serde_json::from_slice(&body).unwrap();
+    assert_eq!(p.code, "body_too_large");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn etags_and_304() {
+    let s = default_server().await;
+    let c = &s.client;
+    let id = c.create_session(&wire_config()).await.unwrap().id;
+    let run = scenario(10, 9);
+    post_run(c, &id, &run[..5], 5).await;
+    let paths = [
+        format!("/v1/sessions/{id}/pose"),
+        format!("/v1/sessions/{id}/pose?format=ros"),
+        format!("/v1/sessions/{id}/map"),
+        format!("/v1/sessions/{id}/stats"),
+        format!("/v1/sessions/{id}"),
+        format!("/v1/sessions/{id}/trajectory"),
+        format!("/v1/sessions/{id}/state"),
+        format!("/v1/sessions/{id}/covariance?of=robot"),
+    ];
+    let mut tags = Vec::new();
+    for p in &paths {
+        let Cached::Fresh {
+            etag: Some(tag), ..
+        } = c.get_cached::<serde_json::Value>(p, None).await.unwrap()
+        else {
+            panic!("{p}: no etag")
+        };
+        assert!(tag.starts_with("W/\""), "{p}: {tag}");
+        let again = c
+            .get_cached::<serde_json::Value>(p, Some(&tag))
+            .await
+            .unwrap();
+        assert_eq!(again, Cached::NotModified { etag: tag.clone() }, "{p}");
+        tags.push(tag);
+    }
+    let dups = c.post_steps(&id, &to_wire(&run[5..], 1)).await.unwrap(); // seq 1..5 again
+    assert!(dups
+        .steps
+        .iter()
+        .all(|s| s.status == StepStatusDto::Duplicate));
+    let dup_only = c
+        .get_cached::<serde_json::Value>(&paths[2], Some(&tags[2]))
+        .await
+        .unwrap();
+    assert!(
+        matches!(dup_only, Cached::NotModified { .. }),
+        "duplicates do not change the map"
+    );
+    let steps = to_wire(&run[5..], 6);
+    c.post_steps(&id, &steps).await.unwrap();
+    for (p, tag) in paths.iter().zip(&tags) {
+        let r = c
+            .get_cached::<serde_json::Value>(p, Some(tag))
+            .await
+            .unwrap();
+        assert!(matches!(r, Cached::Fresh { .. }), "{p} should have changed");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn pose_in_ros_layout() {
+    let s = default_server().await;
+    let c = &s.client;
+    let id = c.create_session(&wire_config()).await.unwrap().id;
+    post_run(c, &id, &scenario(30, 1), 30).await;
+    let p = c.get_pose(&id).await.unwrap();
+    let r = c.get_pose_ros(&id).await.unwrap();
+    assert_eq!(r.covariance.len(), 36);
+    let at = [0usize, 1, 5];
+    for (i, &a) in at.iter().enumerate() {
+        for (j, &b) in at.iter().enumerate() {
+            assert_eq!(r.covariance[6 * a + b], p.covariance[i][j]);
+        }
+    }
+    for k in 2..5 {
+        assert_eq!(r.covariance[6 * k + k], ROS_UNESTIMATED_VARIANCE);
+    }
+    let yaw = 2.0 * r.pose.orientation.z.atan2(r.pose.orientation.w);
+    assert!((wrap_angle(yaw - p.theta)).abs() < 1e-12);
+    assert_eq!((r.pose.position.x, r.pose.position.y), (p.x, p.y));
+    // Map ellipses: semi-axes² / 5.991 are the eigenvalues of the covariance.
+    let map = c.get_map(&id).await.unwrap();
+    let l = &map.landmarks[0];
+    let m = nalgebra::Matrix2::new(
+        l.covariance[0][0],
+        l.covariance[0][1],
+        l.covariance[1][0],
+        l.covariance[1][1],
+    );
+    let ev = m.symmetric_eigenvalues();
+    let k = 5.991_464_547_107_979;
+    assert!((l.ellipse.semi_major.powi(2) / k - ev.max()).abs() < 1e-12);
+    assert!((l.ellipse.semi_minor.powi(2) / k - ev.min()).abs() < 1e-12);
+}
+
+async fn next_event(s: &mut slamd::client::EventStream) -> slamd::client::SseEvent {
+    tokio::time::timeout(Duration::from_secs(10), s.next())
+        .await
+        .expect("event in time")
+        .expect("stream open")
+        .expect("event ok")
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sse_events_and_resume() {
+    let s = default_server().await;
+    let c = &s.client;
+    let id = c.create_session(&wire_config()).await.unwrap().id;
+    let mut events = c.events(&id, None).await.unwrap();
+    let run = scenario(9, 4);
+    let steps = to_wire(&run, 1);
+    let r1 = c.post_steps(&id, &steps[..3]).await.unwrap();
+    let ev = next_event(&mut events).await;
+    assert_eq!(ev.event, "batch");
+    assert_eq!(ev.id, Some(r1.version.to_string()));
+    let b = ev.batch().unwrap();
+    assert_eq!(
+        (b.version, b.seq, b.steps_applied),
+        (r1.version, Some(3), 3)
+    );
+    assert_eq!(b.pose, r1.pose);
+    assert!(!b.changed.is_empty());
+    let r2 = c.post_steps(&id, &steps[3..6]).await.unwrap();
+    let r3 = c.post_steps(&id, &steps[6..]).await.unwrap();
+    c.post_steps(&id, &steps[6..]).await.unwrap(); // duplicates only: no event
+    for want in [r2.version, r3.version] {
+        assert_eq!(next_event(&mut events).await.id, Some(want.to_string()));
+    }
+    // Resume after the first event: the two later ones are replayed, in order.
+    let mut resumed = c.events(&id, Some(r1.version)).await.unwrap();
+    let a = next_event(&mut resumed).await.batch().unwrap();
+    let b = next_event(&mut resumed).await.batch().unwrap();
+    assert_eq!((a.version, b.version), (r2.version, r3.version));
+    assert_eq!(b.pose, r3.pose);
+    // Deleting the session ends its streams.
+    c.delete_session(&id).await.unwrap();
+    assert_eq!(next_event(&mut resumed).await.event, "deleted");
+    let end = tokio::time::timeout(Duration::from_secs(10), resumed.next())
+        .await
+        .unwrap();
+    assert!(end.is_none());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_ends_event_streams() {
+    let mut s = default_server().await;
+    let c = s.client.clone();
+    let id = c
+        .create_session(&SessionConfig::default())
+        .await
+        .unwrap()
+        .id;
+    let mut events = c.events(&id, None).await.unwrap();
+    s.stop.take().unwrap().send(()).unwrap();
+    let end = tokio::time::timeout(Duration::from_secs(10), events.next())
+        .await
+        .unwrap();
+    assert!(matches!(end, None | Some(Err(_))), "stream ended");
+    tokio::time::timeout(Duration::from_secs(10), &mut s.handle)
+        .await
+        .expect("server stopped in time")
+        .unwrap()
+        .unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn many_sessions_from_concurrent_clients() {
+    let s = default_server().await;
+    let base = s.client.base_url().to_string();
+    let tasks: Vec<_> = (0..16u64)
+        .map(|k| {
+            let base = base.clone();
+            tokio::spawn(async move {
+                let c = SlamClient::new(base);
+                let id = c.create_session(&wire_config()).await.unwrap().id;
+                let run = scenario(60 + k as usize, 100 + k);
+                post_run(&c, &id, &run, 7).await;
+                assert_matches_library(&c, &id, &run_library(&run)).await;
+                id
+            })
+        })
+        .collect();
+    let mut ids = Vec::new();
+    for t in tasks {
+        ids.push(t.await.unwrap());
+    }
+    let list = s.client.list_sessions().await.unwrap();
+    assert_eq!(list.count, 16);
+    ids.sort();
+    ids.dedup();
+    assert_eq!(ids.len(), 16);
+    let m = s.client.metrics().await.unwrap();
+    assert!(m.contains("slamd_sessions 16"));
+    let applied: u64 = (0..16).map(|k| 60 + k).sum();
+    assert!(
+        m.contains(&format!("slamd_steps_applied_total {applied}")),
+        "{m}"
+    );
+    assert!(m.contains("slamd_http_request_duration_seconds_bucket{method=\"POST\",route=\"/v1/sessions/{id}/steps\",le=\"+Inf\"}"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn responses_are_gzip_compressed_on_request() {
+    let s = default_server().await;
+    let c = &s.client;
+    let id = c.create_session(&wire_config()).await.unwrap().id;
+    post_run(c, &id, &scenario(50, 8), 50).await;
+    let res = c
+        .request(Method::GET, &format!("/v1/sessions/{id}/state"))
+        .header(header::ACCEPT_ENCODING, "gzip")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.headers()[header::CONTENT_ENCODING], "gzip");
+}
+
+fn control_dto(u: &Control) -> ControlDto {
+    match *u {
+        Control::Velocity { v, w, dt } => ControlDto {
+            v: Some(v),
+            w: Some(w),
+            dt: Some(dt),
+            ..Default::default()
+        },
+        Control::Odometry {
+            rot1,
+            trans,
+            rot2,
+            dt,
+        } => ControlDto {
+            rot1: Some(rot1),
+            trans: Some(trans),
+            rot2: Some(rot2),
+            dt: Some(dt),
+            ..Default::default()
+        },
+        Control::Ackermann { speed, steer, dt } => ControlDto {
+            speed: Some(speed),
+            steer: Some(steer),
+            dt: Some(dt),
+            ..Default::default()
+        },
+    }
+}
+
+/// The simulator's cluttered loop in nearest-neighbour mode: association, provisional
+/// features and outlier rejection all run server-side, and still match the library exactly.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn simulated_nearest_mode_run_matches_the_library_exactly() {
+    use slamd::sessions::SessionSpec;
+    use slamd::sim::Scenario;
+    let run = Scenario::loop_with_clutter(3).run();
+    let spec = SessionSpec {
+        name: Some("sim".into()),
+        filter: run.config.filter_config(AssociationMode::Nearest),
+        initial_pose: run.initial,
+        initial_covariance: Matrix3::zeros(),
+    };
+    let s = default_server().await;
+    let c = &s.client;
+    // The resolved wire form of the library's config round-trips to the same filter.
+    let wire = SessionConfig::resolved(&spec);
+    assert_eq!(wire.to_spec().unwrap(), spec);
+    let id = c.create_session(&wire).await.unwrap().id;
+    let steps: Vec<_> = run.steps.iter().take(400).collect();
+    let mut f = EkfSlam::new(
+        spec.filter.clone(),
+        spec.initial_pose,
+        spec.initial_covariance,
+    );
+    let mut wire_steps = Vec::new();
+    for (i, st) in steps.iter().enumerate() {
+        let obs = st.observations_unknown();
+        f.step(Some(&st.control), &obs).unwrap();
+        wire_steps.push(StepDto {
+            seq: Some(i as u64 + 1),
+            stamp: Some(st.stamp),
+            control: Some(control_dto(&st.control)),
+            observations: obs
+                .iter()
+                .map(|o| ObservationDto {
+                    range: o.range,
+                    bearing: o.bearing,
+                    landmark: None,
+                    signature: None,
+                })
+                .collect(),
+        });
+    }
+    for chunk in wire_steps.chunks(50) {
+        c.post_steps(&id, chunk).await.unwrap();
+    }
+    assert!(
+        f.stats().provisional > 0,
+        "the run should exercise provisional features"
+    );
+    let map = c.get_map(&id).await.unwrap();
+    let provisional = map
+        .landmarks
+        .iter()
+        .filter(|l| l.status == LandmarkStatusDto::Provisional)
+        .count();
+    assert_eq!(provisional, f.provisional().len());
+    let stats = c.get_stats(&id).await.unwrap();
+    assert_eq!(stats.sightings.provisional, f.stats().provisional);
+    assert_eq!(stats.sightings.rejected, f.stats().rejected);
+    let confirmed: Vec<_> = map
+        .landmarks
+        .into_iter()
+        .filter(|l| l.status == LandmarkStatusDto::Confirmed)
+        .collect();
+    assert_eq!(confirmed.len(), f.landmarks().len());
+    let st = c.get_state(&id, Some(4003)).await.unwrap();
+    assert_eq!(st.mean, f.state().mean());
+    assert_eq!(st.covariance, rows(&f.state().to_matrix()));
+}
