@@ -35,6 +35,9 @@ pub struct Score {
     pub matched: u64,
     /// Of those, updates of the wrong landmark.
     pub wrong: u64,
+    /// Updates that disagree with the true landmark supplying most of their map landmark's
+    /// updates (a purity view that forgives a landmark born of one stray sighting).
+    pub wrong_majority: u64,
     /// Clutter sightings that updated a map landmark.
     pub clutter_matched: u64,
     /// Map landmarks at the end.
@@ -89,6 +92,7 @@ pub fn score(run: &Run, config: FilterConfig, min_sightings: u64) -> Score {
     let known = config.association.mode == crate::slam::AssociationMode::Known;
     let mut f = EkfSlam::new(config, run.initial, Matrix3::identity() * 1e-10);
     let mut creator: HashMap<String, Option<String>> = HashMap::new();
+    let mut updates_by: HashMap<String, HashMap<String, u64>> = HashMap::new();
     let mut sightings_of: HashMap<String, u64> = HashMap::new();
     let mut s = Score::default();
     let mut path = Vec::with_capacity(run.len());
@@ -118,6 +122,11 @@ pub fn score(run: &Run, config: FilterConfig, min_sightings: u64) -> Score {
                     match truth {
                         Some(t) => {
                             s.matched += 1;
+                            *updates_by
+                                .entry(id.clone())
+                                .or_default()
+                                .entry((*t).clone())
+                                .or_default() += 1;
                             if creator.get(id).and_then(|c| c.as_ref()) != Some(*t) {
                                 s.wrong += 1;
                             }
@@ -129,9 +138,17 @@ pub fn score(run: &Run, config: FilterConfig, min_sightings: u64) -> Score {
             }
         }
         let p = f.pose();
-        path.push((Vector2::new(p.x, p.y), Vector2::new(run.truth[i].x, run.truth[i].y)));
+        path.push((
+            Vector2::new(p.x, p.y),
+            Vector2::new(run.truth[i].x, run.truth[i].y),
+        ));
     }
     s.seconds_per_step = start.elapsed().as_secs_f64() / run.len().max(1) as f64;
+    let majority: u64 = updates_by
+        .values()
+        .map(|m| m.values().max().copied().unwrap_or(0))
+        .sum();
+    s.wrong_majority = s.matched - majority;
     s.landmarks = f.landmarks().len();
     s.ambiguous = f.stats().ambiguous;
     s.rejected = f.stats().rejected;
@@ -200,7 +217,10 @@ fn rmse(pairs: &[(Vector2<f64>, Vector2<f64>)], (r, t): &(Matrix2<f64>, Vector2<
     if pairs.is_empty() {
         return 0.0;
     }
-    let se: f64 = pairs.iter().map(|(e, g)| (r * e + t - g).norm_squared()).sum();
+    let se: f64 = pairs
+        .iter()
+        .map(|(e, g)| (r * e + t - g).norm_squared())
+        .sum();
     (se / pairs.len() as f64).sqrt()
 }
 

@@ -144,15 +144,24 @@ impl Scenario {
     }
 
     /// Eight clusters of six landmarks each within 1 m, alternately either side of the
-    /// path: neighbours can be as close as ~0.3 m (3 σr), for hard data association.
+    /// path: neighbours can be as close as ~0.3 m (3 σr), for hard data association. Scans
+    /// come at 2 Hz and the odometry is twice as noisy (in standard deviation) as the default,
+    /// so between scans the robot's own uncertainty is comparable to the landmark spacing:
+    /// the setting where joint compatibility (JCBB) matters, not only per-sighting gates.
     pub fn dense_clusters(seed: u64) -> Scenario {
+        let base = Scenario::loop_world(seed);
         Scenario {
             layout: Layout::Clusters {
                 clusters: 8,
                 per_cluster: 6,
                 spread: 1.0,
             },
-            ..Scenario::loop_world(seed)
+            observe_every: 5,
+            noise: MotionNoise {
+                alphas: base.noise.alphas.map(|a| 4.0 * a),
+                ..base.noise
+            },
+            ..base
         }
     }
 

@@ -24,8 +24,8 @@ pub use config::{
     SignatureMode, UpdateOrder,
 };
 pub use filter::{
-    EkfSlam, FilterStats, InputError, Landmark, RejectReason, SightingOutcome, SightingStatus,
-    StepReport, UpdateError,
+    EkfSlam, FilterSnapshot, FilterStats, InputError, Landmark, RejectReason, SightingOutcome,
+    SightingStatus, SnapshotError, StepReport, UpdateError,
 };
 pub use geometry::{wrap_angle, Pose2};
 pub use landmarks::Provisional;

@@ -196,7 +196,12 @@ impl GaussianState {
                 cap,
             );
             // The block's strictly-upper corner is computed too but never read.
-            c.gemm(-1.0, &wm.rows(j0, rows), &wm.rows(j0, cols).transpose(), 1.0);
+            c.gemm(
+                -1.0,
+                &wm.rows(j0, rows),
+                &wm.rows(j0, cols).transpose(),
+                1.0,
+            );
             j0 = j1;
         }
     }
