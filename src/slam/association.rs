@@ -76,10 +76,6 @@ pub(crate) fn associate(
     let match_t = chi2::quantile(f.config().association.match_gate, dz);
     let new_t = chi2::quantile(f.config().association.new_landmark_gate, dz);
     let label_mode = f.config().signature == SignatureMode::Label;
-    let sig_std = match f.config().signature {
-        SignatureMode::State { std } => Some(std),
-        _ => None,
-    };
     // Individual distances for every (sighting, candidate); `near` keeps those inside the
     // new-landmark gate for the decision on sightings left unassigned.
     let mut near: Vec<(usize, usize, f64)> = Vec::new();
@@ -94,14 +90,7 @@ pub(crate) fn associate(
                     }
                 }
             }
-            let (mut d2, mut logdet) = distance(f, c, o);
-            if let Some(std) = sig_std {
-                let off = f.landmark_offset(c.slot) + 2;
-                let var = f.state().p(off, off) + std * std;
-                let e = o.signature.unwrap_or(0.0) - f.state().mean()[off];
-                d2 += e * e / var;
-                logdet += var.ln();
-            }
+            let (d2, logdet) = distance(f, c.slot, o);
             if d2 <= new_t {
                 near.push((i, c.slot, d2));
             }
@@ -201,29 +190,15 @@ fn innovation(c: &Candidate, o: &Observation) -> Vector2<f64> {
     Vector2::new(o.range - c.z[0], wrap_angle(o.bearing - c.z[1]))
 }
 
-/// `S = H P[C,C] Hᵀ + Q` for one candidate, from the 5×5 block: O(1).
-fn innovation_cov(f: &EkfSlam, c: &Candidate) -> Matrix2<f64> {
-    let o = f.landmark_offset(c.slot);
-    let st = f.state();
-    let prr = f.pose_covariance();
-    let prm = nalgebra::Matrix3x2::from_fn(|r, k| st.p(r, o + k));
-    let pmm = f.landmark_covariance(c.slot);
-    let s = c.h_r * prr * c.h_r.transpose()
-        + c.h_r * prm * c.h_m.transpose()
-        + c.h_m * prm.transpose() * c.h_r.transpose()
-        + c.h_m * pmm * c.h_m.transpose()
-        + f.config().sensor.noise();
-    (s + s.transpose()) * 0.5
-}
-
-/// Mahalanobis distance and `ln det S`.
-fn distance(f: &EkfSlam, c: &Candidate, o: &Observation) -> (f64, f64) {
-    let s = innovation_cov(f, c);
-    let nu = innovation(c, o);
+/// Mahalanobis distance and `ln det S` of a sighting against landmark `slot` (O(1)).
+fn distance(f: &EkfSlam, slot: usize, o: &Observation) -> (f64, f64) {
+    let Ok((nu, s)) = f.innovation(slot, o) else {
+        return (f64::INFINITY, 0.0);
+    };
     match s.cholesky() {
         Some(ch) => {
-            let l = ch.l();
-            (nu.dot(&ch.solve(&nu)), 2.0 * (l[(0, 0)] * l[(1, 1)]).ln())
+            let logdet = 2.0 * ch.l().diagonal().iter().map(|v| v.ln()).sum::<f64>();
+            (nu.dot(&ch.solve(&nu)), logdet)
         }
         None => (f64::INFINITY, 0.0),
     }

@@ -403,6 +403,56 @@ impl EkfSlam {
             .predict(&self.pose(), &self.landmark_position(slot))
     }
 
+    /// Innovation `ν` and its covariance `S = H P[C,C] Hᵀ + Q` for one sighting of `slot`,
+    /// from the small block of P over the robot and that landmark: O(1), no pass over P.
+    /// Used to gate and to associate before any O(n) work.
+    pub fn innovation(
+        &self,
+        slot: usize,
+        obs: &Observation,
+    ) -> Result<(DVector<f64>, DMatrix<f64>), UpdateError> {
+        let pred = self.predict_sighting(slot).ok_or(UpdateError::Degenerate)?;
+        let o = self.landmark_offset(slot);
+        let d = self.config.landmark_dim();
+        let kz = d; // 2, or 3 with the signature as state
+        let mut idx = vec![0, 1, 2];
+        idx.extend(o..o + d);
+        let pb = self.state.block(&idx);
+        let mut h = DMatrix::<f64>::zeros(kz, 3 + d);
+        let mut nu = DVector::<f64>::zeros(kz);
+        let mut q = DMatrix::<f64>::zeros(kz, kz);
+        let r = self.config.sensor.noise();
+        for a in 0..2 {
+            for b in 0..3 {
+                h[(a, b)] = pred.h_robot[(a, b)];
+            }
+            for b in 0..2 {
+                h[(a, 3 + b)] = pred.h_landmark[(a, b)];
+            }
+            q[(a, a)] = r[(a, a)];
+        }
+        nu[0] = obs.range - pred.z[0];
+        nu[1] = wrap_angle(obs.bearing - pred.z[1]);
+        if let SignatureMode::State { std } = self.config.signature {
+            h[(2, 5)] = 1.0;
+            q[(2, 2)] = std * std;
+            nu[2] = obs.signature.unwrap_or(self.state.mean()[o + 2]) - self.state.mean()[o + 2];
+        }
+        let s = &h * pb * h.transpose();
+        Ok((nu, (&s + s.transpose()) * 0.5 + q))
+    }
+
+    /// The NIS `νᵀ S⁻¹ ν` of one sighting of `slot` and its degrees of freedom, in O(1).
+    pub fn nis(&self, slot: usize, obs: &Observation) -> Result<(f64, usize), UpdateError> {
+        let (nu, s) = self.innovation(slot, obs)?;
+        let ch = s.cholesky().ok_or(UpdateError::NotPositiveDefinite)?;
+        let nis = nu.dot(&ch.solve(&nu));
+        if !nis.is_finite() {
+            return Err(UpdateError::NotPositiveDefinite);
+        }
+        Ok((nis, nu.len()))
+    }
+
     /// Builds the stacked update for `items` at the current mean. O(n·k·c).
     pub(crate) fn prepare(&self, items: &[Matched<'_>]) -> Result<Prepared, UpdateError> {
         let n = self.state.dim();
@@ -756,18 +806,18 @@ impl EkfSlam {
                 continue;
             }
             let id = self.landmarks[slot].id.clone();
-            match self.prepare(&[Matched { slot, obs: o }]) {
+            match self.nis(slot, o) {
                 Err(e) => outcomes[i] = Some(self.rejected(Some(id), None, e.into())),
-                Ok(p) if p.nis > self.outlier_threshold(p.dof) => {
+                Ok((nis, dof)) if nis > self.outlier_threshold(dof) => {
                     self.stats.rejected_outlier += 1;
                     outcomes[i] =
-                        Some(self.rejected(Some(id), Some(p.nis), RejectReason::OutlierGate));
+                        Some(self.rejected(Some(id), Some(nis), RejectReason::OutlierGate));
                 }
-                Ok(p) => {
+                Ok((nis, _)) => {
                     outcomes[i] = Some(SightingOutcome {
                         status: SightingStatus::Updated,
                         landmark: Some(id),
-                        nis: Some(p.nis),
+                        nis: Some(nis),
                         reason: None,
                     });
                     accepted.push(Matched { slot, obs: o });
