@@ -543,3 +543,28 @@ fn max_landmarks_is_checked_before_anything_changes() {
     );
     assert_eq!((mean(&f), cov(&f)), before);
 }
+
+#[test]
+fn memory_is_one_covariance_plus_linear_terms() {
+    let mut cfg = config(
+        MotionModel::Velocity,
+        SignatureMode::Ignore,
+        UpdateOrder::Sequential,
+    );
+    cfg.landmarks.max_landmarks = usize::MAX;
+    let mut f = EkfSlam::new(cfg, Pose2::default(), Matrix3::identity() * 0.01);
+    for k in 0..1000 {
+        let o = Observation::known(
+            3.0 + (k % 7) as f64,
+            (k as f64 * 0.7) % 3.0,
+            format!("L{k}"),
+        );
+        f.step(None, &[o]).unwrap();
+        let n = f.state().dim();
+        // One n×n buffer with at most the growth slack (1/8 of the size, 16 columns minimum).
+        let cap = ((n as f64) * 1.125).ceil() as usize + 16;
+        assert!(f.state().covariance_bytes() <= 8 * cap * cap, "n={n}");
+    }
+    let n = f.state().dim();
+    assert!(f.state().covariance_bytes() as f64 <= 1.3 * 8.0 * (n * n) as f64);
+}
