@@ -47,7 +47,11 @@ fn sighting(f: &EkfSlam, slot: usize) -> Observation {
         .sensor
         .predict(&f.pose(), &f.landmark_position(slot))
         .unwrap();
-    Observation::known(pred.z[0] + 0.01, pred.z[1] - 0.002, f.landmarks()[slot].id.clone())
+    Observation::known(
+        pred.z[0] + 0.01,
+        pred.z[1] - 0.002,
+        f.landmarks()[slot].id.clone(),
+    )
 }
 
 fn sizes() -> Vec<usize> {
@@ -85,13 +89,17 @@ fn bench(c: &mut Criterion) {
         let ten = |f: &EkfSlam, k: usize| -> Vec<Observation> {
             (0..10).map(|i| sighting(f, (k + i * 31) % n_lm)).collect()
         };
-        g.bench_with_input(BenchmarkId::new("step10_sequential", n_lm), &n_lm, |b, _| {
-            b.iter(|| {
-                k = (k + 13) % n_lm;
-                let obs = ten(&f, k);
-                black_box(f.step(None, &obs).unwrap());
-            })
-        });
+        g.bench_with_input(
+            BenchmarkId::new("step10_sequential", n_lm),
+            &n_lm,
+            |b, _| {
+                b.iter(|| {
+                    k = (k + 13) % n_lm;
+                    let obs = ten(&f, k);
+                    black_box(f.step(None, &obs).unwrap());
+                })
+            },
+        );
         let mut fj = filter_with(n_lm, UpdateOrder::Joint);
         g.bench_with_input(BenchmarkId::new("step10_joint", n_lm), &n_lm, |b, _| {
             b.iter(|| {
@@ -106,7 +114,10 @@ fn bench(c: &mut Criterion) {
             dt: 0.01,
         };
         g.bench_with_input(BenchmarkId::new("predict", n_lm), &n_lm, |b, _| {
-            b.iter(|| black_box(f.predict(&u).unwrap()))
+            b.iter(|| {
+                f.predict(black_box(&u)).unwrap();
+                black_box(f.pose())
+            })
         });
 
         if n_lm <= 1000 {
