@@ -134,6 +134,8 @@ fn input(step: usize, e: &InputError) -> ApiError {
         InputError::Motion(MotionError::WrongControl { .. }) => ("wrong_control", None),
         InputError::Motion(MotionError::NonFinite) => ("non_finite_number", None),
         InputError::Motion(MotionError::NegativeDt(_)) => ("negative_dt", None),
+        InputError::Motion(MotionError::OutOfRange) => ("value_out_of_range", None),
+        InputError::OutOfRange { index } => ("value_out_of_range", Some(*index)),
         InputError::Motion(MotionError::SteeringOutOfRange(_)) => ("steering_out_of_range", None),
         InputError::NonFinite { index } => ("non_finite_number", Some(*index)),
         InputError::NonPositiveRange { index, .. } => ("negative_range", Some(*index)),

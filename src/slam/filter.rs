@@ -39,6 +39,10 @@ use super::measurement::{Observation, Predicted};
 use super::motion::{Control, MotionError};
 use super::state::GaussianState;
 
+/// Largest magnitude accepted for a sighting's range, bearing or signature: far beyond any
+/// sensor, and small enough that its square cannot overflow.
+pub const MAX_MEASUREMENT: f64 = 1e6;
+
 /// A landmark in the state.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Landmark {
@@ -115,6 +119,9 @@ pub enum InputError {
     /// A sighting component is NaN or infinite.
     #[error("sighting {index}: range, bearing and signature must be finite")]
     NonFinite { index: usize },
+    /// A sighting's range, bearing or signature exceeds [`MAX_MEASUREMENT`].
+    #[error("sighting {index}: range, bearing and signature must be at most {MAX_MEASUREMENT:e} in magnitude")]
+    OutOfRange { index: usize },
     /// A sighting has a negative or zero range.
     #[error("sighting {index}: range must be positive (got {range})")]
     NonPositiveRange { index: usize, range: f64 },
@@ -162,6 +169,8 @@ pub struct FilterStats {
     pub ambiguous: u64,
     /// Landmarks removed by pruning.
     pub pruned: u64,
+    /// Validated controls whose prediction overflowed and was skipped.
+    pub refused_controls: u64,
     /// Sum of the NIS of applied sightings.
     pub nis_sum: f64,
     /// Number of NIS values in `nis_sum`.
@@ -327,6 +336,12 @@ impl EkfSlam {
                 || o.signature.is_some_and(|s| !s.is_finite())
             {
                 return Err(InputError::NonFinite { index });
+            }
+            if o.range.abs() > MAX_MEASUREMENT
+                || o.bearing.abs() > MAX_MEASUREMENT
+                || o.signature.is_some_and(|s| s.abs() > MAX_MEASUREMENT)
+            {
+                return Err(InputError::OutOfRange { index });
             }
             if o.range <= 0.0 {
                 return Err(InputError::NonPositiveRange {
@@ -721,7 +736,11 @@ impl EkfSlam {
     /// [`EkfSlam::step`] for input that has passed [`EkfSlam::validate`].
     pub fn step_unchecked(&mut self, control: Option<&Control>, obs: &[Observation]) -> StepReport {
         if let Some(u) = control {
-            self.predict(u).expect("validated control");
+            // Only a numerical overflow (absurd noise settings) can refuse a validated control;
+            // the step then keeps its sightings and counts the refusal instead of panicking.
+            if self.predict(u).is_err() {
+                self.stats.refused_controls += 1;
+            }
         }
         self.stats.steps += 1;
         let mut outcomes: Vec<Option<SightingOutcome>> = vec![None; obs.len()];

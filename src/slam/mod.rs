@@ -30,5 +30,5 @@ pub use filter::{
 pub use geometry::{wrap_angle, Pose2};
 pub use landmarks::Provisional;
 pub use measurement::{Observation, SensorModel};
-pub use motion::{AckermannGeometry, Control, MotionError, MotionModel, MotionNoise};
+pub use motion::{AckermannGeometry, Control, MotionError, MotionModel, MotionNoise, MAX_CONTROL};
 pub use state::GaussianState;

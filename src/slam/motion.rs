@@ -157,11 +157,18 @@ pub enum MotionError {
     /// `dt` is negative.
     #[error("dt must not be negative (got {0})")]
     NegativeDt(f64),
+    /// A component or `dt` exceeds [`MAX_CONTROL`]: no robot moves like that, and squaring it
+    /// in the noise model would overflow.
+    #[error("control components and dt must be at most {MAX_CONTROL:e} in magnitude")]
+    OutOfRange,
     /// The steering angle puts the encoder on the turning centre (`1 − tan φ·H/L = 0`) or is
     /// at ±π/2.
     #[error("steering angle {0} rad is outside the car's geometry")]
     SteeringOutOfRange(f64),
 }
+
+/// Largest magnitude accepted for any control component or `dt`.
+pub const MAX_CONTROL: f64 = 1e6;
 
 /// Control-space and pose-space motion noise.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
@@ -214,6 +221,9 @@ impl MotionModel {
         }
         if control.dt() < 0.0 {
             return Err(MotionError::NegativeDt(control.dt()));
+        }
+        if u.iter().any(|c| c.abs() > MAX_CONTROL) || control.dt() > MAX_CONTROL {
+            return Err(MotionError::OutOfRange);
         }
         if let (MotionModel::Ackermann(geo), Control::Ackermann { steer, .. }) = (self, control) {
             let d = 1.0 - steer.tan() * geo.encoder_offset / geo.wheelbase;
