@@ -169,3 +169,30 @@ fn sequential_and_joint_agree_closely_on_a_run() {
     let (a, b) = (fs.pose(), fj.pose());
     assert!((a.x - b.x).hypot(a.y - b.y) < 0.01, "{a:?} vs {b:?}");
 }
+
+#[test]
+fn stats_count_every_outcome_once() {
+    let run = Scenario::loop_with_clutter(4).run();
+    let mut f = filter_for(&run, AssociationMode::Nearest);
+    let mut tally = std::collections::HashMap::<SightingStatus, u64>::new();
+    for st in &run.steps {
+        let rep = f
+            .step(Some(&st.control), &st.observations_unknown())
+            .unwrap();
+        for o in rep.outcomes {
+            *tally.entry(o.status).or_default() += 1;
+        }
+    }
+    let s = f.stats();
+    let get = |k| tally.get(&k).copied().unwrap_or(0);
+    assert_eq!(s.created, get(SightingStatus::Created));
+    assert_eq!(
+        s.created as usize,
+        f.landmarks().len(),
+        "no pruning: every creation is in the map"
+    );
+    assert_eq!(s.updates, get(SightingStatus::Updated));
+    assert_eq!(s.provisional, get(SightingStatus::Provisional));
+    assert_eq!(s.ambiguous, get(SightingStatus::Ambiguous));
+    assert_eq!(s.rejected, get(SightingStatus::Rejected));
+}

@@ -57,7 +57,7 @@ pub struct Landmark {
 }
 
 /// What happened to one sighting.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum SightingStatus {
     /// It updated an existing landmark.
     Updated,
@@ -890,14 +890,13 @@ impl EkfSlam {
         }
     }
 
-    /// Counts an outcome decided outside the update paths (association).
+    /// Counts an outcome decided outside the update paths (association). Creations and
+    /// rejections there went through `add_landmark` / `rejected`, which count themselves.
     pub(crate) fn count(&mut self, o: &SightingOutcome) {
         match o.status {
             SightingStatus::Provisional => self.stats.provisional += 1,
             SightingStatus::Ambiguous => self.stats.ambiguous += 1,
-            SightingStatus::Rejected => self.stats.rejected += 1,
-            SightingStatus::Updated => self.stats.updates += 1,
-            SightingStatus::Created => self.stats.created += 1,
+            SightingStatus::Rejected | SightingStatus::Created | SightingStatus::Updated => {}
         }
     }
 
