@@ -76,6 +76,55 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '503':
+          description: storage_unavailable
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /v1/sessions/import:
+    post:
+      tags:
+      - sessions
+      summary: Creates a new session (new id) from an export document; its state is the exported one.
+      operationId: import_session
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/SessionExport'
+        required: true
+      responses:
+        '201':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/SessionInfo'
+        '413':
+          description: body_too_large (raise --max-body-bytes for large maps)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: invalid_import, unsupported_export_version, invalid_config, invalid_covariance, invalid_body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '429':
+          description: too_many_sessions
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: storage_unavailable
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
   /v1/sessions/{id}:
     get:
       tags:
@@ -116,9 +165,15 @@ paths:
           type: string
       responses:
         '204':
-          description: Deleted
+          description: Deleted, with its stored data
         '404':
           description: session_not_found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: storage_unavailable
           content:
             application/problem+json:
               schema:
@@ -234,6 +289,39 @@ paths:
                 $ref: '#/components/schemas/BatchEventDto'
         '404':
           description: No such session
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /v1/sessions/{id}/export:
+    get:
+      tags:
+      - sessions
+      summary: |-
+        The whole session (settings and full state) as one JSON document for
+        `POST /v1/sessions/import`, here or on another server.
+      operationId: export_session
+      parameters:
+      - name: id
+        in: path
+        required: true
+        schema:
+          type: string
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/SessionExport'
+        '404':
+          description: session_not_found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: session_failed, state_not_exportable
           content:
             application/problem+json:
               schema:
@@ -445,6 +533,12 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '422':
           description: non_finite_number, negative_range, negative_dt, wrong_control, missing_landmark, too_many_landmarks, too_many_steps, too_many_sightings, invalid_body, …
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: 'storage_unavailable: the batch could not be logged (disk full, I/O error) and was not applied; retry'
           content:
             application/problem+json:
               schema:
@@ -721,6 +815,29 @@ components:
           type: number
           format: double
           description: √(χ²₂(0.95) λ_min) [m].
+    FailedSessionDto:
+      type: object
+      description: A stored session that could not be recovered.
+      required:
+      - id
+      - created_at
+      - reason
+      properties:
+        created_at:
+          type: number
+          format: double
+          description: Creation time [s since the Unix epoch].
+        id:
+          type: string
+          description: Session id.
+        name:
+          type:
+          - string
+          - 'null'
+          description: Its label, if its settings were readable.
+        reason:
+          type: string
+          description: What is wrong with its data.
     Health:
       type: object
       description: Liveness.
@@ -1300,6 +1417,55 @@ components:
           - $ref: '#/components/schemas/UpdateMode'
             description: Default `sequential`.
       additionalProperties: false
+    SessionExport:
+      type: object
+      description: |-
+        A whole session as one self-contained document: `GET /v1/sessions/{id}/export` writes it,
+        `POST /v1/sessions/import` creates a new session from it whose state is bit for bit the
+        exported one (numbers are written with round-trip precision).
+      required:
+      - format
+      - format_version
+      - exported_by
+      - exported_at
+      - source_id
+      - created_at
+      - config
+      - state
+      properties:
+        config:
+          $ref: '#/components/schemas/SessionConfig'
+          description: The resolved settings, exactly as `POST /v1/sessions` takes them.
+        created_at:
+          type: number
+          format: double
+          description: Creation time of the exported session [s since the Unix epoch].
+        exported_at:
+          type: number
+          format: double
+          description: Export time [s since the Unix epoch].
+        exported_by:
+          type: string
+          description: The server that wrote it, e.g. `slamd 0.1.0`.
+        format:
+          type: string
+          description: Always `slamd-session`.
+        format_version:
+          type: integer
+          format: int32
+          description: Layout version, 1; import refuses versions it does not know.
+          minimum: 0
+        source_id:
+          type: string
+          description: 'Id of the exported session (informational: import assigns a new id).'
+        state:
+          type: object
+          description: |-
+            The state after the session's last batch: `filter` (`mean`; `covariance_lower`, the
+            lower triangle of P column by column, n(n+1)/2 values; `landmarks` in state order;
+            `provisional`; `next_auto_id`; `stats`), `last_seq`, `last_stamp`, `version`,
+            `batches`, step counters and timings, `next_index` and the kept `trajectory`.
+      additionalProperties: false
     SessionInfo:
       type: object
       description: 'A session: settings, position in its stream and stats.'
@@ -1351,6 +1517,14 @@ components:
           type: integer
           description: Number of sessions.
           minimum: 0
+        failed:
+          type: array
+          items:
+            $ref: '#/components/schemas/FailedSessionDto'
+          description: |-
+            Stored sessions whose data could not be recovered at start (checksum mismatch,
+            missing log records, …). They are not served; `DELETE` removes their data. Omitted
+            when there are none.
         sessions:
           type: array
           items:

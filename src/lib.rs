@@ -9,8 +9,15 @@
 //!   metrics and the generated OpenAPI document. Translation only.
 //! - [`client`]: a typed reqwest client over the same DTOs (tests, tools, load drivers).
 //! - [`server`]: `serve(listener, config, shutdown)`, the server's configuration and wiring.
+//! - [`demo`]: `slamd demo`, the server with simulated robots posting over HTTP.
+//! - [`load`]: `slamd load`, concurrent sessions over HTTP against an echo baseline.
+//! - [`replay`]: `slamd replay`, recorded datasets (MRCLAM) through the API, scored against
+//!   ground truth.
 pub mod client;
+pub mod demo;
 pub mod http;
+pub mod load;
+pub mod replay;
 pub mod server;
 pub mod sessions;
 pub mod sim;

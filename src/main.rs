@@ -4,8 +4,8 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use clap::{Parser, Subcommand};
-use slamd::server::{serve, shutdown_signal, ServerConfig};
-use slamd::sessions::Limits;
+use slamd::server::{serve, shutdown_signal, ServerConfig, Storage};
+use slamd::sessions::{Durability, Limits, StoreConfig};
 
 #[derive(Parser)]
 #[command(name = "slamd", version, about = "A networked EKF-SLAM service")]
@@ -20,6 +20,15 @@ enum Command {
     Serve(ServeArgs),
     /// Print the OpenAPI document (regenerate with `slamd openapi > api/openapi.yaml`).
     Openapi,
+    /// Run the server with simulated robots posting to it (open the printed URL).
+    Demo(slamd::demo::DemoArgs),
+    /// Drive many sessions over HTTP and report throughput and latency.
+    Load(slamd::load::LoadArgs),
+    /// Replay a recorded dataset through the API and score it against ground truth.
+    Replay {
+        #[command(subcommand)]
+        command: slamd::replay::cli::ReplayCommand,
+    },
 }
 
 #[derive(clap::Args)]
@@ -27,9 +36,20 @@ struct ServeArgs {
     /// Address to listen on.
     #[arg(long, env = "SLAMD_ADDR", default_value = "127.0.0.1:8080")]
     addr: String,
-    /// Directory for durable state (accepted; not used yet).
+    /// Directory of the durable session store (`slamd.db`, SQLite); created if missing.
     #[arg(long, env = "SLAMD_DATA_DIR", default_value = "./data")]
     data_dir: PathBuf,
+    /// Keep sessions in memory only (a restart loses them); ignores --data-dir.
+    #[arg(long, env = "SLAMD_NO_PERSIST")]
+    no_persist: bool,
+    /// `fsync`: every acknowledged batch survives power loss. `os`: it survives a crash of
+    /// the process (the OS writes it out later); faster.
+    #[arg(long, env = "SLAMD_DURABILITY", default_value = "fsync")]
+    durability: Durability,
+    /// Checkpoint each session every N batches, so a restart replays at most about N.
+    #[arg(long, env = "SLAMD_SNAPSHOT_EVERY", default_value_t = slamd::sessions::store::DEFAULT_SNAPSHOT_EVERY,
+          value_parser = clap::value_parser!(u64).range(1..))]
+    snapshot_every: u64,
     /// Largest request body in bytes.
     #[arg(long, env = "SLAMD_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
     max_body_bytes: usize,
@@ -60,7 +80,15 @@ impl ServeArgs {
         Ok(ServerConfig {
             max_body_bytes: self.max_body_bytes,
             request_timeout,
-            data_dir: self.data_dir.clone(),
+            storage: if self.no_persist {
+                Storage::Memory
+            } else {
+                Storage::Sqlite(StoreConfig {
+                    dir: self.data_dir.clone(),
+                    durability: self.durability,
+                    snapshot_every: self.snapshot_every,
+                })
+            },
             limits: Limits {
                 max_sessions: self.max_sessions,
                 max_steps_per_batch: self.max_steps_per_batch,
@@ -88,6 +116,13 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
             serve(listener, config, shutdown_signal()).await?;
         }
         Command::Openapi => print!("{}", slamd::http::openapi::yaml()),
+        Command::Demo(args) => {
+            slamd::demo::cli(args).await?;
+        }
+        Command::Load(args) => {
+            slamd::load::cli(args).await?;
+        }
+        Command::Replay { command } => slamd::replay::cli::run(command).await?,
     }
     Ok(())
 }

@@ -2,14 +2,23 @@
 //! shutdown onto a listener the caller bound (tests bind 127.0.0.1:0).
 
 use std::future::Future;
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
 use tokio::net::TcpListener;
 
 use crate::http::{router, AppState, HttpSettings};
-use crate::sessions::{Limits, Registry};
+use crate::sessions::{Limits, Registry, StoreConfig, StoreError};
+
+/// Where sessions live.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub enum Storage {
+    /// In memory only: a restart loses every session (tests, benchmarks, demos).
+    #[default]
+    Memory,
+    /// Durable in a SQLite database under a data directory (what `slamd serve` uses).
+    Sqlite(StoreConfig),
+}
 
 /// Everything `slamd serve` is configured with.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -20,8 +29,8 @@ pub struct ServerConfig {
     pub request_timeout: Duration,
     /// Session and batch limits.
     pub limits: Limits,
-    /// Where durable state will live (accepted, not used yet).
-    pub data_dir: PathBuf,
+    /// Where sessions live. The library default is memory; the CLI defaults to `./data`.
+    pub storage: Storage,
 }
 
 impl Default for ServerConfig {
@@ -31,30 +40,49 @@ impl Default for ServerConfig {
             max_body_bytes: http.max_body_bytes,
             request_timeout: http.request_timeout,
             limits: Limits::default(),
-            data_dir: PathBuf::from("./data"),
+            storage: Storage::Memory,
         }
     }
 }
 
 impl ServerConfig {
-    /// The app state this configuration describes.
-    pub fn app_state(&self) -> AppState {
-        let settings = HttpSettings {
+    fn settings(&self) -> HttpSettings {
+        HttpSettings {
             max_body_bytes: self.max_body_bytes,
             request_timeout: self.request_timeout,
-        };
-        AppState::new(Arc::new(Registry::new(self.limits)), settings)
+        }
+    }
+
+    /// The app state over a fresh in-memory registry, whatever `storage` says (router-only
+    /// tests and tools); [`ServerConfig::open_state`] honours `storage`.
+    pub fn app_state(&self) -> AppState {
+        AppState::new(Arc::new(Registry::new(self.limits)), self.settings())
+    }
+
+    /// The app state this configuration describes: with [`Storage::Sqlite`], the store is
+    /// opened and every stored session recovered first. Blocking.
+    pub fn open_state(&self) -> Result<AppState, StoreError> {
+        match &self.storage {
+            Storage::Memory => Ok(self.app_state()),
+            Storage::Sqlite(store) => {
+                let registry = Registry::open(self.limits, store)?;
+                Ok(AppState::new(Arc::new(registry), self.settings()))
+            }
+        }
     }
 }
 
-/// Serves the API on `listener` until `shutdown` completes, then ends open event streams and
-/// waits for in-flight requests to finish.
+/// Serves the API on `listener` until `shutdown` completes, then ends open event streams,
+/// waits for in-flight requests to finish and checkpoints every session.
 pub async fn serve(
     listener: TcpListener,
     config: ServerConfig,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
-    let state = config.app_state();
+    let state = tokio::task::spawn_blocking(move || config.open_state())
+        .await
+        .map_err(std::io::Error::other)?
+        .map_err(std::io::Error::other)?;
     serve_state(listener, state, shutdown).await
 }
 
@@ -68,13 +96,19 @@ pub async fn serve_state(
     if let Ok(addr) = listener.local_addr() {
         tracing::info!(%addr, "slamd listening");
     }
-    axum::serve(listener, app)
+    let registry = state.registry.clone();
+    let served = axum::serve(listener, app)
         .with_graceful_shutdown(async move {
             shutdown.await;
             tracing::info!("shutting down");
             state.begin_shutdown();
         })
+        .await;
+    // No request is in flight any more: checkpoint, so the next start replays nothing.
+    tokio::task::spawn_blocking(move || registry.shutdown())
         .await
+        .map_err(std::io::Error::other)?;
+    served
 }
 
 /// Completes on SIGINT (Ctrl-C) or, on Unix, SIGTERM.

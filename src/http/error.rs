@@ -178,6 +178,18 @@ impl From<SessionError> for ApiError {
             SessionError::Poisoned | SessionError::Internal(_) => {
                 Self::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", detail)
             }
+            SessionError::Storage(_) => Self::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "storage_unavailable",
+                detail,
+            ),
+            SessionError::Failed { .. } => {
+                Self::new(StatusCode::CONFLICT, "session_failed", detail)
+            }
+            SessionError::InvalidImport(_) => Self::unprocessable("invalid_import", detail),
+            SessionError::NotExportable(_) => {
+                Self::new(StatusCode::CONFLICT, "state_not_exportable", detail)
+            }
         }
     }
 }

@@ -74,19 +74,78 @@ pub async fn metrics(State(app): State<AppState>) -> Response {
 #[utoipa::path(post, path = "/v1/sessions", tag = "sessions", request_body = SessionConfig,
     responses((status = 201, body = SessionInfo),
               (status = 422, description = "invalid_config, invalid_covariance, invalid_body", body = Problem, content_type = "application/problem+json"),
-              (status = 429, description = "too_many_sessions", body = Problem, content_type = "application/problem+json")))]
+              (status = 429, description = "too_many_sessions", body = Problem, content_type = "application/problem+json"),
+              (status = 503, description = "storage_unavailable", body = Problem, content_type = "application/problem+json")))]
 pub async fn create_session(
     State(app): State<AppState>,
     ApiJsonOrDefault(cfg): ApiJsonOrDefault<SessionConfig>,
 ) -> Result<Response, ApiError> {
-    let s = app.registry.create(cfg.to_spec()?)?;
+    let s = app.registry.create(cfg.to_spec()?).await?;
+    Ok(created(&s))
+}
+
+/// 201 with the session's location and info.
+fn created(s: &Session) -> Response {
     let location = format!("/v1/sessions/{}", s.id());
-    Ok((
+    (
         StatusCode::CREATED,
         [(header::LOCATION, location)],
-        Json(info(&s, &s.snapshot())),
+        Json(info(s, &s.snapshot())),
     )
-        .into_response())
+        .into_response()
+}
+
+/// The whole session (settings and full state) as one JSON document for
+/// `POST /v1/sessions/import`, here or on another server.
+#[utoipa::path(get, path = "/v1/sessions/{id}/export", tag = "sessions", params(("id" = String, Path)),
+    responses((status = 200, body = SessionExport),
+              (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json"),
+              (status = 409, description = "session_failed, state_not_exportable", body = Problem, content_type = "application/problem+json")))]
+pub async fn export_session(
+    State(app): State<AppState>,
+    Path(id): Id,
+) -> Result<Response, ApiError> {
+    let s = app.registry.get(&id)?;
+    // Copying and printing P is O(n²): off the async workers.
+    let body = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
+        let doc = SessionExport {
+            format: EXPORT_FORMAT.into(),
+            format_version: EXPORT_VERSION,
+            exported_by: concat!("slamd ", env!("CARGO_PKG_VERSION")).into(),
+            exported_at: created_at_now(),
+            source_id: s.id().to_string(),
+            created_at: created_at(&s),
+            config: SessionConfig::resolved(s.spec()),
+            state: s.export()?,
+        };
+        let internal = |e: String| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e);
+        serde_json::to_vec(&doc).map_err(|e| internal(e.to_string()))
+    })
+    .await
+    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))??;
+    Ok(([(header::CONTENT_TYPE, "application/json")], body).into_response())
+}
+
+fn created_at_now() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+/// Creates a new session (new id) from an export document; its state is the exported one.
+#[utoipa::path(post, path = "/v1/sessions/import", tag = "sessions", request_body = SessionExport,
+    responses((status = 201, body = SessionInfo),
+              (status = 413, description = "body_too_large (raise --max-body-bytes for large maps)", body = Problem, content_type = "application/problem+json"),
+              (status = 422, description = "invalid_import, unsupported_export_version, invalid_config, invalid_covariance, invalid_body", body = Problem, content_type = "application/problem+json"),
+              (status = 429, description = "too_many_sessions", body = Problem, content_type = "application/problem+json"),
+              (status = 503, description = "storage_unavailable", body = Problem, content_type = "application/problem+json")))]
+pub async fn import_session(
+    State(app): State<AppState>,
+    ApiJson(doc): ApiJson<SessionExport>,
+) -> Result<Response, ApiError> {
+    let spec = doc.to_spec()?;
+    let s = app.registry.import(spec, doc.state).await?;
+    Ok(created(&s))
 }
 
 /// Lists sessions with their counts.
@@ -110,9 +169,24 @@ pub async fn list_sessions(State(app): State<AppState>) -> Json<SessionList> {
             }
         })
         .collect();
+    let failed = app
+        .registry
+        .failed()
+        .into_iter()
+        .map(|f| FailedSessionDto {
+            id: f.id.to_string(),
+            name: f.name,
+            created_at: f
+                .created_at
+                .duration_since(UNIX_EPOCH)
+                .map_or(0.0, |d| d.as_secs_f64()),
+            reason: f.reason,
+        })
+        .collect();
     Json(SessionList {
         count: sessions.len(),
         sessions,
+        failed,
     })
 }
 
@@ -132,13 +206,14 @@ pub async fn get_session(
 
 /// Deletes a session; its event streams end.
 #[utoipa::path(delete, path = "/v1/sessions/{id}", tag = "sessions", params(("id" = String, Path)),
-    responses((status = 204, description = "Deleted"),
-              (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json")))]
+    responses((status = 204, description = "Deleted, with its stored data"),
+              (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json"),
+              (status = 503, description = "storage_unavailable", body = Problem, content_type = "application/problem+json")))]
 pub async fn delete_session(
     State(app): State<AppState>,
     Path(id): Id,
 ) -> Result<StatusCode, ApiError> {
-    app.registry.remove(&id)?;
+    app.registry.remove(&id).await?;
     Ok(StatusCode::NO_CONTENT)
 }
 
@@ -166,7 +241,8 @@ async fn apply(
               (status = 400, description = "invalid_json", body = Problem, content_type = "application/problem+json"),
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json"),
               (status = 413, description = "body_too_large", body = Problem, content_type = "application/problem+json"),
-              (status = 422, description = "non_finite_number, negative_range, negative_dt, wrong_control, missing_landmark, too_many_landmarks, too_many_steps, too_many_sightings, invalid_body, …", body = Problem, content_type = "application/problem+json")))]
+              (status = 422, description = "non_finite_number, negative_range, negative_dt, wrong_control, missing_landmark, too_many_landmarks, too_many_steps, too_many_sightings, invalid_body, …", body = Problem, content_type = "application/problem+json"),
+              (status = 503, description = "storage_unavailable: the batch could not be logged (disk full, I/O error) and was not applied; retry", body = Problem, content_type = "application/problem+json")))]
 pub async fn post_steps(
     State(app): State<AppState>,
     Path(id): Id,

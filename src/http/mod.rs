@@ -8,6 +8,7 @@
 //! - [`etag`]: weak ETags and 304s.
 //! - [`metrics`]: request metrics and the Prometheus exposition.
 //! - [`openapi`]: the generated OpenAPI document.
+pub mod dashboard;
 pub mod dto;
 pub mod error;
 pub mod etag;
@@ -122,6 +123,8 @@ pub fn router(state: AppState) -> Router {
         .route("/metrics", get(metrics))
         .route("/v1/sessions", post(create_session).get(list_sessions))
         .route("/v1/sessions/{id}", get(get_session).delete(delete_session))
+        .route("/v1/sessions/import", post(import_session))
+        .route("/v1/sessions/{id}/export", get(export_session))
         .route("/v1/sessions/{id}/steps", post(post_steps))
         .route("/v1/sessions/{id}/controls", post(post_controls))
         .route("/v1/sessions/{id}/observations", post(post_observations))
@@ -133,6 +136,7 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/sessions/{id}/stats", get(get_stats))
         .route("/v1/sessions/{id}/events", get(stream::events))
         .route("/openapi.yaml", get(openapi_yaml))
+        .merge(dashboard::routes())
         .route_layer(middleware::from_fn(metrics::label_route))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)

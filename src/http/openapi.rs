@@ -21,6 +21,8 @@ row-major nested arrays. Errors are application/problem+json with a stable snake
         handlers::list_sessions,
         handlers::get_session,
         handlers::delete_session,
+        handlers::export_session,
+        handlers::import_session,
         handlers::post_steps,
         handlers::post_controls,
         handlers::post_observations,

@@ -3,6 +3,7 @@
 use crate::slam::InputError;
 
 use super::spec::SpecError;
+use super::store::StoreError;
 
 /// Why a sessions-layer call did nothing.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -52,4 +53,22 @@ pub enum SessionError {
     /// The blocking apply task did not complete (panic or runtime shutdown).
     #[error("the batch could not be applied: {0}")]
     Internal(String),
+    /// The change could not be made durable (disk full, I/O error); nothing was applied.
+    #[error(transparent)]
+    Storage(#[from] StoreError),
+    /// The session's stored data could not be recovered at start; it is kept on disk
+    /// untouched until the session is deleted.
+    #[error("session {id} could not be recovered at start: {reason}")]
+    Failed {
+        /// Its id.
+        id: String,
+        /// What was wrong with its data.
+        reason: String,
+    },
+    /// An imported document does not describe a valid session state.
+    #[error("invalid import: {0}")]
+    InvalidImport(String),
+    /// The state cannot be exported.
+    #[error("the session cannot be exported: {0}")]
+    NotExportable(String),
 }

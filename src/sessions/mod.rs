@@ -5,19 +5,24 @@
 //! - [`session`]: one filter behind a short std mutex, its FIFO batch application off the async
 //!   workers, the cheap snapshot readers use, and its trajectory.
 //! - [`events`]: the per-session broadcast of applied batches with a replay ring for resuming.
-//! - [`registry`]: the map of live sessions, server-wide limits and counters.
+//! - [`registry`]: the map of live sessions, server-wide limits and counters, recovery at start.
+//! - [`store`]: durability — the SQLite input log, checkpoints, the group-committing writer.
+//! - [`codec`]: the binary records the store keeps.
 //! - [`error`]: the typed refusals of this layer.
+pub mod codec;
 pub mod error;
 pub mod events;
 pub mod registry;
 pub mod session;
 pub mod spec;
+pub mod store;
 
 pub use error::SessionError;
 pub use events::{BatchEvent, EventHub, SessionEvent};
-pub use registry::{Counters, Limits, Registry, SessionId};
+pub use registry::{Counters, FailedSession, Limits, RecoveryReport, Registry, SessionId};
 pub use session::{
-    BatchResult, CovarianceBlock, Entity, LandmarkStatus, LandmarkView, MapSnapshot, Session,
-    SessionStats, StateCopy, StepInput, StepOutcome, StepStatus, TrajectoryPoint,
+    BatchResult, Checkpoint, CovarianceBlock, Entity, LandmarkStatus, LandmarkView, MapSnapshot,
+    Session, SessionStats, StateCopy, StepInput, StepOutcome, StepStatus, TrajectoryPoint,
 };
 pub use spec::{SessionSpec, SpecError};
+pub use store::{Durability, Store, StoreConfig, StoreCounters, StoreError};

@@ -1,13 +1,16 @@
 //! The map of live sessions, the server-wide limits they are created under, and the counters
-//! `/metrics` reports.
+//! `/metrics` reports. With a [`Store`], creation and deletion are durable before they are
+//! visible, and [`Registry::open`] brings every stored session back (see [`super::store`]).
 
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, PoisonError, RwLock};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use super::error::SessionError;
-use super::session::{BatchResult, Session, StepStatus};
+use super::session::{BatchResult, Checkpoint, Session, StepStatus};
 use super::spec::SessionSpec;
+use super::store::{Store, StoreConfig, StoreError, StoredSession};
 use crate::slam::FilterStats;
 
 /// A session's id.
@@ -97,25 +100,182 @@ impl Counters {
     }
 }
 
+/// A stored session that could not be recovered at start. Its data stay on disk untouched
+/// (for inspection or repair) until it is deleted; it is never served.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FailedSession {
+    /// Its id.
+    pub id: SessionId,
+    /// Its name, when the spec was readable.
+    pub name: Option<String>,
+    /// When it was created.
+    pub created_at: SystemTime,
+    /// What is wrong with its data.
+    pub reason: String,
+}
+
+/// What [`Registry::open`] found.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecoveryReport {
+    /// Sessions brought back.
+    pub sessions: usize,
+    /// Sessions that could not be.
+    pub failed: usize,
+    /// Logged batches replayed on top of checkpoints.
+    pub batches_replayed: u64,
+    /// Wall time from opening the database to serving.
+    pub elapsed: Duration,
+}
+
 /// All live sessions.
 #[derive(Debug, Default)]
 pub struct Registry {
     /// Writers (create, delete) are rare; every request takes a read lock for a map lookup.
     sessions: RwLock<HashMap<SessionId, Arc<Session>>>,
+    /// Stored sessions that could not be recovered; listed, refused, deletable.
+    failed: RwLock<HashMap<SessionId, FailedSession>>,
+    /// Creations admitted but not yet durable, counted against `max_sessions`.
+    pending: AtomicUsize,
     /// Limits applied to new sessions and batches.
     limits: Limits,
     /// Shared with every session.
     counters: Arc<Counters>,
+    /// Where sessions persist; `None` keeps them in memory only.
+    store: Option<Arc<Store>>,
+    /// What the start found, with a store.
+    recovery: Option<RecoveryReport>,
+}
+
+/// Releases a reserved creation slot.
+struct Slot<'a>(&'a AtomicUsize);
+
+impl Drop for Slot<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+fn secs(t: SystemTime) -> f64 {
+    t.duration_since(UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+fn join_error(e: tokio::task::JoinError) -> SessionError {
+    SessionError::Internal(e.to_string())
+}
+
+/// Deletes a session's stored data from async code.
+async fn delete(store: &Arc<Store>, id: SessionId) -> Result<(), SessionError> {
+    let store = store.clone();
+    tokio::task::spawn_blocking(move || store.delete(id))
+        .await
+        .map_err(join_error)?
+        .map_err(SessionError::from)
 }
 
 impl Registry {
-    /// An empty registry.
+    /// An empty registry that keeps everything in memory.
     pub fn new(limits: Limits) -> Self {
         Self {
-            sessions: RwLock::default(),
             limits,
-            counters: Arc::default(),
+            ..Self::default()
         }
+    }
+
+    /// Opens the store in `config.dir` and recovers every session in it: its newest readable
+    /// checkpoint plus the log after it. A session whose data are damaged is reported (logged
+    /// and kept in [`Registry::failed`]) and the others load. Blocking: call it before serving
+    /// or from `spawn_blocking`.
+    pub fn open(limits: Limits, config: &StoreConfig) -> Result<Self, StoreError> {
+        let t0 = Instant::now();
+        let store = Arc::new(Store::open(config)?);
+        let counters = Arc::<Counters>::default();
+        let mut sessions = HashMap::new();
+        let mut failed = HashMap::new();
+        let mut replayed = 0;
+        for row in store.sessions()? {
+            match recover(&store, &row, limits, &counters) {
+                Ok((s, n)) => {
+                    replayed += n;
+                    sessions.insert(row.id, s);
+                }
+                Err(reason) => {
+                    tracing::error!(session = %row.id, %reason,
+                        "session could not be recovered; its data are kept on disk, it is not served");
+                    let created_at = UNIX_EPOCH
+                        + Duration::try_from_secs_f64(row.created_at).unwrap_or_default();
+                    let name = row.spec.as_ref().ok().and_then(|s| s.name.clone());
+                    failed.insert(
+                        row.id,
+                        FailedSession {
+                            id: row.id,
+                            name,
+                            created_at,
+                            reason,
+                        },
+                    );
+                }
+            }
+        }
+        // A long replay now means a long one at the next start too: checkpoint those.
+        for s in sessions.values() {
+            if s.finish_recovery().unwrap_or(0) >= store.snapshot_every() {
+                let _ = s.checkpoint_if_dirty();
+            }
+        }
+        let report = RecoveryReport {
+            sessions: sessions.len(),
+            failed: failed.len(),
+            batches_replayed: replayed,
+            elapsed: t0.elapsed(),
+        };
+        tracing::info!(
+            path = %store.path().display(),
+            sessions = report.sessions,
+            failed = report.failed,
+            batches_replayed = report.batches_replayed,
+            ms = report.elapsed.as_secs_f64() * 1e3,
+            "sessions recovered"
+        );
+        Ok(Self {
+            sessions: RwLock::new(sessions),
+            failed: RwLock::new(failed),
+            pending: AtomicUsize::new(0),
+            limits,
+            counters,
+            store: Some(store),
+            recovery: Some(report),
+        })
+    }
+
+    /// The store, when sessions persist (tests use it to inject faults).
+    pub fn store(&self) -> Option<&Arc<Store>> {
+        self.store.as_ref()
+    }
+
+    /// What the start recovered, when sessions persist.
+    pub fn recovery(&self) -> Option<&RecoveryReport> {
+        self.recovery.as_ref()
+    }
+
+    /// Stored sessions that could not be recovered, oldest first.
+    pub fn failed(&self) -> Vec<FailedSession> {
+        let map = self.failed.read().unwrap_or_else(PoisonError::into_inner);
+        let mut v: Vec<_> = map.values().cloned().collect();
+        v.sort_by_key(|f| (f.created_at, f.id));
+        v
+    }
+
+    /// Graceful shutdown: checkpoints every session with batches since its last checkpoint,
+    /// so the next start replays nothing, then stops the writer. Blocking.
+    pub fn shutdown(&self) {
+        let Some(store) = &self.store else { return };
+        for s in self.list() {
+            if let Err(e) = s.checkpoint_if_dirty() {
+                tracing::warn!(session = %s.id(), error = %e, "no checkpoint at shutdown; the log still has every batch");
+            }
+        }
+        store.close();
     }
 
     /// The limits in force.
@@ -128,48 +288,159 @@ impl Registry {
         &self.counters
     }
 
-    /// Validates `spec` and creates a session from it.
-    pub fn create(&self, spec: SessionSpec) -> Result<Arc<Session>, SessionError> {
+    /// Validates `spec` and creates a session from it, durably when there is a store. Runs as
+    /// its own task, so a caller that goes away mid-write cannot leave memory and disk apart.
+    pub async fn create(self: &Arc<Self>, spec: SessionSpec) -> Result<Arc<Session>, SessionError> {
         spec.validate(self.limits.max_landmarks_cap)?;
-        let mut map = self
-            .sessions
-            .write()
-            .unwrap_or_else(PoisonError::into_inner);
-        if map.len() >= self.limits.max_sessions {
-            return Err(SessionError::TooManySessions {
-                limit: self.limits.max_sessions,
-            });
+        let me = self.clone();
+        tokio::spawn(async move {
+            let s = Session::new(
+                uuid::Uuid::new_v4(),
+                spec,
+                me.limits,
+                me.counters.clone(),
+                me.store.clone(),
+            );
+            me.admit(Arc::new(s), None).await
+        })
+        .await
+        .map_err(join_error)?
+    }
+
+    /// Creates a session from an exported state (see [`Checkpoint`]) under a new id, after
+    /// checking that the state fits the spec.
+    pub async fn import(
+        self: &Arc<Self>,
+        spec: SessionSpec,
+        state: Checkpoint,
+    ) -> Result<Arc<Session>, SessionError> {
+        spec.validate(self.limits.max_landmarks_cap)?;
+        state
+            .check_import(&spec)
+            .map_err(SessionError::InvalidImport)?;
+        let me = self.clone();
+        tokio::spawn(async move {
+            let s = Session::restored(
+                uuid::Uuid::new_v4(),
+                spec,
+                SystemTime::now(),
+                me.limits,
+                me.counters.clone(),
+                me.store.clone(),
+                Some(state),
+            )
+            .map_err(|e| SessionError::InvalidImport(e.to_string()))?;
+            let s = Arc::new(s);
+            // What is stored is what the session holds (its trajectory cut to this server's
+            // capacity), so a restart gives back exactly the imported session.
+            let stored = s.checkpoint()?;
+            me.admit(s, Some(&stored)).await
+        })
+        .await
+        .map_err(join_error)?
+    }
+
+    /// Reserves a place under `max_sessions`, makes the session durable, then visible.
+    async fn admit(
+        &self,
+        s: Arc<Session>,
+        checkpoint: Option<&Checkpoint>,
+    ) -> Result<Arc<Session>, SessionError> {
+        let _slot = {
+            let map = self.sessions.read().unwrap_or_else(PoisonError::into_inner);
+            if map.len() + self.pending.fetch_add(1, Ordering::SeqCst) >= self.limits.max_sessions {
+                self.pending.fetch_sub(1, Ordering::SeqCst);
+                return Err(SessionError::TooManySessions {
+                    limit: self.limits.max_sessions,
+                });
+            }
+            Slot(&self.pending)
+        };
+        if let Some(store) = &self.store {
+            let (store, s, checkpoint) = (store.clone(), s.clone(), checkpoint.cloned());
+            tokio::task::spawn_blocking(move || {
+                store.create(s.id(), secs(s.created_at()), s.spec(), checkpoint.as_ref())
+            })
+            .await
+            .map_err(join_error)??;
         }
-        let id = uuid::Uuid::new_v4();
-        let s = Arc::new(Session::new(id, spec, self.limits, self.counters.clone()));
-        map.insert(id, s.clone());
+        self.sessions
+            .write()
+            .unwrap_or_else(PoisonError::into_inner)
+            .insert(s.id(), s.clone());
         self.counters
             .sessions_created
             .fetch_add(1, Ordering::Relaxed);
         Ok(s)
     }
 
-    /// The session with this id (as text, so a malformed id is simply not found).
+    /// The session with this id (as text, so a malformed id is simply not found). A stored
+    /// session that failed to load is [`SessionError::Failed`].
     pub fn get(&self, id: &str) -> Result<Arc<Session>, SessionError> {
         let not_found = || SessionError::NotFound(id.to_string());
         let key: SessionId = id.parse().map_err(|_| not_found())?;
         let map = self.sessions.read().unwrap_or_else(PoisonError::into_inner);
-        map.get(&key).cloned().ok_or_else(not_found)
+        if let Some(s) = map.get(&key) {
+            return Ok(s.clone());
+        }
+        drop(map);
+        let failed = self.failed.read().unwrap_or_else(PoisonError::into_inner);
+        match failed.get(&key) {
+            Some(f) => Err(SessionError::Failed {
+                id: id.to_string(),
+                reason: f.reason.clone(),
+            }),
+            None => Err(not_found()),
+        }
     }
 
-    /// Removes a session; its event streams end and batches still queued for it are refused.
-    pub fn remove(&self, id: &str) -> Result<(), SessionError> {
-        let s = self.get(id)?;
-        let removed = self
-            .sessions
+    /// Removes a session and (first) its stored data; its event streams end and batches
+    /// still queued for it are refused. Also removes a session that failed to load.
+    pub async fn remove(self: &Arc<Self>, id: &str) -> Result<(), SessionError> {
+        let me = self.clone();
+        let id = id.to_string();
+        tokio::spawn(async move { me.remove_now(&id).await })
+            .await
+            .map_err(join_error)?
+    }
+
+    async fn remove_now(&self, id: &str) -> Result<(), SessionError> {
+        let s = match self.get(id) {
+            Ok(s) => s,
+            Err(SessionError::Failed { .. }) => return self.remove_failed(id).await,
+            Err(e) => return Err(e),
+        };
+        if !s.begin_delete() {
+            return Err(SessionError::NotFound(id.to_string()));
+        }
+        if let Some(store) = &self.store {
+            if let Err(e) = delete(store, s.id()).await {
+                s.cancel_delete();
+                return Err(e);
+            }
+        }
+        self.sessions
             .write()
             .unwrap_or_else(PoisonError::into_inner)
             .remove(&s.id());
-        let s = removed.ok_or_else(|| SessionError::NotFound(id.to_string()))?;
-        s.mark_deleted();
+        s.finish_delete();
         self.counters
             .sessions_deleted
             .fetch_add(1, Ordering::Relaxed);
+        Ok(())
+    }
+
+    async fn remove_failed(&self, id: &str) -> Result<(), SessionError> {
+        let key: SessionId = id
+            .parse()
+            .map_err(|_| SessionError::NotFound(id.to_string()))?;
+        if let Some(store) = &self.store {
+            delete(store, key).await?;
+        }
+        self.failed
+            .write()
+            .unwrap_or_else(PoisonError::into_inner)
+            .remove(&key);
         Ok(())
     }
 
@@ -193,4 +464,81 @@ impl Registry {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+}
+
+/// Rebuilds one stored session: its newest checkpoint that restores and whose log after it
+/// replays, else the next older one, else its initial state and the whole log. Returns the
+/// session and the number of batches replayed, or every reason it could not be rebuilt.
+fn recover(
+    store: &Arc<Store>,
+    row: &StoredSession,
+    limits: Limits,
+    counters: &Arc<Counters>,
+) -> Result<(Arc<Session>, u64), String> {
+    let spec = row.spec.clone()?;
+    // The server's landmark cap may have dropped since; the session already exists.
+    spec.validate(usize::MAX)
+        .map_err(|e| format!("the stored spec is invalid: {e}"))?;
+    let created_at = UNIX_EPOCH + Duration::try_from_secs_f64(row.created_at).unwrap_or_default();
+    let mut problems = Vec::new();
+    let mut candidates: Vec<(u64, Option<Checkpoint>)> = Vec::new();
+    // Checkpoints need the trajectory segments; the initial state does not.
+    let points = store.trajectory(&row.id).unwrap_or_else(|e| {
+        problems.push(e);
+        Vec::new()
+    });
+    let checkpoints = if problems.is_empty() {
+        store.checkpoints(&row.id)?
+    } else {
+        Vec::new()
+    };
+    for (upto, c) in checkpoints {
+        match c {
+            Ok(mut c) if c.batches == upto => {
+                c.trajectory = points
+                    .iter()
+                    .filter(|p| p.index < c.next_index)
+                    .copied()
+                    .collect();
+                candidates.push((upto, Some(c)));
+            }
+            Ok(_) => problems.push(format!("checkpoint after batch {upto} is mislabelled")),
+            Err(e) => problems.push(e),
+        }
+    }
+    candidates.push((0, None));
+    for (upto, c) in candidates {
+        let s = match Session::restored(
+            row.id,
+            spec.clone(),
+            created_at,
+            limits,
+            counters.clone(),
+            Some(store.clone()),
+            c,
+        ) {
+            Ok(s) => s,
+            Err(e) => {
+                problems.push(format!("checkpoint after batch {upto}: {e}"));
+                continue;
+            }
+        };
+        match store.replay(&row.id, upto, |n, steps| {
+            s.replay(n, &steps).map_err(|e| e.to_string())
+        }) {
+            Ok(last) => {
+                if !problems.is_empty() {
+                    tracing::warn!(session = %row.id, problems = %problems.join("; "),
+                        "recovered from an older state after skipping damaged records");
+                }
+                return Ok((Arc::new(s), last - upto));
+            }
+            Err(e) => problems.push(if upto == 0 {
+                format!("from the initial state: {e}")
+            } else {
+                format!("from the checkpoint after batch {upto}: {e}")
+            }),
+        }
+    }
+    Err(problems.join("; "))
 }

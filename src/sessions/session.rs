@@ -1,5 +1,9 @@
 //! One session: a filter behind a short std mutex, applied to in FIFO order off the async
 //! workers, with a published snapshot so readers of pose and map never take the filter lock.
+//!
+//! With a [`Store`], a batch is validated, logged durably, and only then applied (see
+//! [`super::store`] for why that order keeps memory and disk in agreement); every
+//! `snapshot_every` batches the whole state is written as a [`Checkpoint`].
 
 use std::collections::{HashSet, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -7,14 +11,16 @@ use std::sync::{Arc, Mutex, MutexGuard, RwLock};
 use std::time::{Duration, Instant, SystemTime};
 
 use nalgebra::{DMatrix, Matrix2, Matrix3, Vector2};
+use serde::{Deserialize, Serialize};
 
 use super::error::SessionError;
 use super::events::{BatchEvent, EventHub};
 use super::registry::{Counters, Limits, SessionId};
 use super::spec::SessionSpec;
+use super::store::{CheckpointRecord, Store};
 use crate::slam::{
-    AssociationMode, Control, EkfSlam, FilterStats, Observation, Pose2, SightingOutcome,
-    SightingStatus, SignatureMode,
+    AssociationMode, Control, EkfSlam, FilterSnapshot, FilterStats, Observation, Pose2,
+    SightingOutcome, SightingStatus, SignatureMode, SnapshotError,
 };
 
 /// One step of a batch, in domain types.
@@ -136,7 +142,7 @@ pub struct MapSnapshot {
 }
 
 /// One trajectory entry.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct TrajectoryPoint {
     /// 0 for the initial pose, then 1, 2, … per applied step.
     pub index: u64,
@@ -183,6 +189,35 @@ pub struct StateCopy {
     pub covariance: DMatrix<f64>,
 }
 
+/// A session's whole state after some batch: what the store checkpoints and export carries.
+/// Restored with the session's spec it gives a session whose every later batch answers bit for
+/// bit as the original's would.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Checkpoint {
+    /// The filter without its configuration (that is in the spec).
+    pub filter: FilterSnapshot,
+    /// Highest seq applied.
+    pub last_seq: Option<u64>,
+    /// Stamp of the last applied step that had one.
+    pub last_stamp: Option<f64>,
+    /// Session version.
+    pub version: u64,
+    /// Batches accepted: the log position this state is at.
+    pub batches: u64,
+    /// Steps applied.
+    pub steps_applied: u64,
+    /// Steps skipped as duplicates.
+    pub steps_duplicate: u64,
+    /// Time spent in the filter.
+    pub apply_time_total: Duration,
+    /// Longest single step.
+    pub apply_time_max_step: Duration,
+    /// Index the next trajectory point gets.
+    pub next_index: u64,
+    /// The kept trajectory, oldest first.
+    pub trajectory: Vec<TrajectoryPoint>,
+}
+
 /// Mutable per-session state, behind the std mutex.
 struct SessionState {
     /// The estimator.
@@ -199,6 +234,10 @@ struct SessionState {
     next_index: u64,
     /// Counters and timings.
     stats: SessionStats,
+    /// `stats.batches` at the last checkpoint the store took.
+    checkpointed: u64,
+    /// Trajectory points below this index are in the store's trajectory segments.
+    segmented: u64,
 }
 
 /// One robot's filter and everything around it.
@@ -225,6 +264,8 @@ pub struct Session {
     counters: Arc<Counters>,
     /// Set on delete so queued batches are refused.
     deleted: AtomicBool,
+    /// Where batches are logged before they are applied; `None` keeps the session in memory.
+    store: Option<Arc<Store>>,
 }
 
 impl std::fmt::Debug for Session {
@@ -240,39 +281,51 @@ fn is_duplicate(seq: Option<u64>, last: Option<u64>) -> bool {
 }
 
 impl Session {
-    /// A session from a validated spec.
+    /// A new session from a validated spec, at its initial state.
     pub(crate) fn new(
         id: SessionId,
         spec: SessionSpec,
         limits: Limits,
         counters: Arc<Counters>,
+        store: Option<Arc<Store>>,
     ) -> Self {
-        let filter = EkfSlam::new(
-            spec.filter.clone(),
-            spec.initial_pose,
-            spec.initial_covariance,
-        );
-        let mut trajectory = VecDeque::new();
-        trajectory.push_back(TrajectoryPoint {
-            index: 0,
-            seq: None,
-            stamp: None,
-            pose: filter.pose(),
-        });
-        let st = SessionState {
-            filter,
-            last_seq: None,
-            last_stamp: None,
-            version: 0,
-            trajectory,
-            next_index: 1,
-            stats: SessionStats::default(),
+        let st = SessionState::initial(&spec);
+        Self::with_state(id, spec, SystemTime::now(), limits, counters, store, st)
+    }
+
+    /// A session from a validated spec at a checkpointed state (recovery, import).
+    pub(crate) fn restored(
+        id: SessionId,
+        spec: SessionSpec,
+        created_at: SystemTime,
+        limits: Limits,
+        counters: Arc<Counters>,
+        store: Option<Arc<Store>>,
+        checkpoint: Option<Checkpoint>,
+    ) -> Result<Self, SnapshotError> {
+        let st = match checkpoint {
+            None => SessionState::initial(&spec),
+            Some(c) => SessionState::from_checkpoint(&spec, c, limits.trajectory_capacity)?,
         };
+        Ok(Self::with_state(
+            id, spec, created_at, limits, counters, store, st,
+        ))
+    }
+
+    fn with_state(
+        id: SessionId,
+        spec: SessionSpec,
+        created_at: SystemTime,
+        limits: Limits,
+        counters: Arc<Counters>,
+        store: Option<Arc<Store>>,
+        st: SessionState,
+    ) -> Self {
         let snapshot = RwLock::new(Arc::new(st.snapshot()));
         Self {
             id,
             spec,
-            created_at: SystemTime::now(),
+            created_at,
             limits,
             state: Mutex::new(st),
             queue: Arc::new(tokio::sync::Mutex::new(())),
@@ -280,6 +333,7 @@ impl Session {
             events: EventHub::new(limits.event_replay),
             counters,
             deleted: AtomicBool::new(false),
+            store,
         }
     }
 
@@ -311,8 +365,18 @@ impl Session {
         &self.events
     }
 
-    pub(crate) fn mark_deleted(&self) {
-        self.deleted.store(true, Ordering::SeqCst);
+    /// Refuses batches from now on; false if it already was.
+    pub(crate) fn begin_delete(&self) -> bool {
+        !self.deleted.swap(true, Ordering::SeqCst)
+    }
+
+    /// Undoes [`Session::begin_delete`] when the store could not delete the data.
+    pub(crate) fn cancel_delete(&self) {
+        self.deleted.store(false, Ordering::SeqCst);
+    }
+
+    /// Ends the session's event streams once it is gone.
+    pub(crate) fn finish_delete(&self) {
         self.events.close();
     }
 
@@ -342,17 +406,37 @@ impl Session {
     }
 
     /// [`Session::apply`] on the calling thread, without queueing: for synchronous callers that
-    /// serialise their own batches.
+    /// serialise their own batches. With a store it blocks until the batch is durable, so it
+    /// must not run on an async worker (tokio refuses that with a panic).
     pub fn apply_blocking(&self, steps: &[StepInput]) -> Result<BatchResult, SessionError> {
         if self.deleted.load(Ordering::SeqCst) {
             return Err(SessionError::NotFound(self.id.to_string()));
         }
         let mut st = self.lock()?;
-        if let Err(e) = self.check(&st, steps) {
+        if let Err(e) = self.check(&st, steps, true) {
             self.counters
                 .batches_refused
                 .fetch_add(1, Ordering::Relaxed);
             return Err(e);
+        }
+        if let Some(store) = &self.store {
+            // Log first, apply after: a failed write leaves the filter as the disk has it. The
+            // lock is not held across the sync, so readers of the full state are not stalled;
+            // the queue turn keeps this session's batches from overtaking each other.
+            let n = st.stats.batches + 1;
+            drop(st);
+            if let Err(e) = store.append(self.id, n, steps) {
+                if self.deleted.load(Ordering::SeqCst) {
+                    return Err(SessionError::NotFound(self.id.to_string()));
+                }
+                return Err(SessionError::Storage(e));
+            }
+            st = self.lock()?;
+            if st.stats.batches + 1 != n {
+                return Err(SessionError::Internal(
+                    "batches of one session were applied concurrently".into(),
+                ));
+            }
         }
         let before = st.filter.stats().clone();
         let (result, event) = st.apply_all(steps, self.limits.trajectory_capacity);
@@ -365,15 +449,97 @@ impl Session {
             self.events.publish(Arc::new(ev.finish(&snap)));
         }
         let after = st.filter.stats().clone();
+        let due = self
+            .store
+            .as_ref()
+            .is_some_and(|store| st.stats.batches - st.checkpointed >= store.snapshot_every());
         drop(st);
+        if due {
+            // Once every `snapshot_every` batches this one waits for a second commit. A
+            // failure costs nothing but a longer replay: the log it would truncate stays.
+            if let Err(e) = self.checkpoint_if_dirty() {
+                tracing::warn!(session = %self.id, error = %e, "checkpoint failed; the log keeps every batch");
+            }
+        }
         self.counters.record_batch(&result, &before, &after);
         Ok(result)
     }
 
-    /// Whole-batch validation: nothing is applied unless every step would be.
-    fn check(&self, st: &SessionState, steps: &[StepInput]) -> Result<(), SessionError> {
+    /// Checkpoints the session if it has batches since its last checkpoint: after every
+    /// `snapshot_every` batches, and at graceful shutdown so the next start replays nothing.
+    /// The record is encoded under the lock (it must be the state after exactly the last
+    /// batch; the session's queue turn keeps the next one out), written after it. Blocking.
+    pub(crate) fn checkpoint_if_dirty(&self) -> Result<(), SessionError> {
+        let Some(store) = &self.store else {
+            return Ok(());
+        };
+        let st = self.lock()?;
+        if st.stats.batches == st.checkpointed {
+            return Ok(());
+        }
+        let (upto, next_index) = (st.stats.batches, st.next_index);
+        let record = st.record(self.limits.trajectory_capacity);
+        drop(st);
+        store.checkpoint(self.id, record)?;
+        // Only now: after a failed write the next attempt stores the same points again.
+        let mut st = self.lock()?;
+        st.checkpointed = st.checkpointed.max(upto);
+        st.segmented = st.segmented.max(next_index);
+        Ok(())
+    }
+
+    /// Re-applies logged batch `n` during recovery: validated again (a log is input too), but
+    /// without server limits (they may have changed since), counters or events.
+    pub(crate) fn replay(&self, n: u64, steps: &[StepInput]) -> Result<(), SessionError> {
+        let mut st = self.lock()?;
+        if n != st.stats.batches + 1 {
+            return Err(SessionError::Internal(format!(
+                "batch {n} follows batch {}",
+                st.stats.batches
+            )));
+        }
+        self.check(&st, steps, false)?;
+        st.apply_all(steps, self.limits.trajectory_capacity);
+        Ok(())
+    }
+
+    /// Publishes the state after recovery (readers see it) and notes where it stands.
+    pub(crate) fn finish_recovery(&self) -> Result<u64, SessionError> {
+        let st = self.lock()?;
+        *self
+            .snapshot
+            .write()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = Arc::new(st.snapshot());
+        Ok(st.stats.batches - st.checkpointed)
+    }
+
+    /// The whole state as a [`Checkpoint`].
+    pub(crate) fn checkpoint(&self) -> Result<Checkpoint, SessionError> {
+        Ok(self.lock()?.checkpoint(true))
+    }
+
+    /// The whole state as a [`Checkpoint`], for export. Refused when the state holds a
+    /// non-finite number, which JSON cannot carry.
+    pub fn export(&self) -> Result<Checkpoint, SessionError> {
+        let c = self.checkpoint()?;
+        if !c.is_finite() {
+            return Err(SessionError::NotExportable(
+                "the state holds a NaN or infinite value".into(),
+            ));
+        }
+        Ok(c)
+    }
+
+    /// Whole-batch validation: nothing is applied unless every step would be. `limits`:
+    /// whether the server's batch-size limits apply (not when replaying the log).
+    fn check(
+        &self,
+        st: &SessionState,
+        steps: &[StepInput],
+        limits: bool,
+    ) -> Result<(), SessionError> {
         let limit = self.limits.max_steps_per_batch;
-        if steps.len() > limit {
+        if limits && steps.len() > limit {
             return Err(SessionError::TooManySteps {
                 got: steps.len(),
                 limit,
@@ -383,7 +549,7 @@ impl Session {
         let mut fresh = Vec::with_capacity(steps.len());
         for (i, s) in steps.iter().enumerate() {
             let limit = self.limits.max_sightings_per_step;
-            if s.observations.len() > limit {
+            if limits && s.observations.len() > limit {
                 return Err(SessionError::TooManySightings {
                     step: i,
                     got: s.observations.len(),
@@ -529,7 +695,174 @@ impl PendingEvent {
     }
 }
 
+impl Checkpoint {
+    /// Checks an imported state against the spec it comes with: shapes, finite numbers, a
+    /// non-negative covariance diagonal, valid and unique names, the spec's map limit, and an
+    /// ordered trajectory. (Positive semi-definiteness is not re-checked: O(n³).)
+    pub fn check_import(&self, spec: &SessionSpec) -> Result<(), String> {
+        if !self.is_finite() {
+            return Err("every number must be finite".into());
+        }
+        let f = &self.filter;
+        let limit = spec.filter.landmarks.max_landmarks;
+        if f.landmarks.len() > limit {
+            return Err(format!(
+                "{} landmarks; the session allows {limit}",
+                f.landmarks.len()
+            ));
+        }
+        let mut names = HashSet::new();
+        let ids = f.landmarks.iter().map(|l| &l.id);
+        for id in ids.chain(f.provisional.iter().map(|p| &p.id)) {
+            if id.is_empty() || id.len() > 128 {
+                return Err("landmark names must be 1 to 128 bytes".into());
+            }
+            if !names.insert(id.as_str()) {
+                return Err(format!("landmark {id:?} appears twice"));
+            }
+        }
+        let filter = EkfSlam::restore(spec.filter.clone(), f.clone()).map_err(|e| e.to_string())?;
+        let st = filter.state();
+        if (0..st.dim()).any(|i| st.p(i, i) < 0.0) {
+            return Err("the covariance has a negative variance".into());
+        }
+        if f.provisional
+            .iter()
+            .any(|p| p.covariance[(0, 0)] < 0.0 || p.covariance[(1, 1)] < 0.0)
+        {
+            return Err("a provisional feature has a negative variance".into());
+        }
+        let ordered = self.trajectory.windows(2).all(|w| w[0].index < w[1].index);
+        let bounded = self
+            .trajectory
+            .last()
+            .is_none_or(|p| p.index < self.next_index);
+        if !ordered || !bounded {
+            return Err("trajectory indices must increase and stay below next_index".into());
+        }
+        if self
+            .steps_applied
+            .checked_add(self.steps_duplicate)
+            .is_none()
+        {
+            return Err("step counters overflow".into());
+        }
+        Ok(())
+    }
+
+    /// True when every number is finite (what JSON can carry and an import accepts).
+    pub fn is_finite(&self) -> bool {
+        let f = &self.filter;
+        let fin = |v: &f64| v.is_finite();
+        f.mean.iter().all(fin)
+            && f.covariance_lower.iter().all(fin)
+            && f.landmarks
+                .iter()
+                .all(|l| l.evidence.is_finite() && l.label.is_none_or(|v| v.is_finite()))
+            && f.provisional.iter().all(|p| {
+                p.position.iter().all(fin)
+                    && p.covariance.iter().all(fin)
+                    && p.label.is_none_or(|v| v.is_finite())
+            })
+            && f.stats.nis_sum.is_finite()
+            && self.last_stamp.is_none_or(|v| v.is_finite())
+            && self
+                .trajectory
+                .iter()
+                .all(|p| p.pose.is_finite() && p.stamp.is_none_or(|v| v.is_finite()))
+    }
+}
+
 impl SessionState {
+    /// The state of a new session.
+    fn initial(spec: &SessionSpec) -> Self {
+        let filter = EkfSlam::new(
+            spec.filter.clone(),
+            spec.initial_pose,
+            spec.initial_covariance,
+        );
+        let mut trajectory = VecDeque::new();
+        trajectory.push_back(TrajectoryPoint {
+            index: 0,
+            seq: None,
+            stamp: None,
+            pose: filter.pose(),
+        });
+        Self {
+            filter,
+            last_seq: None,
+            last_stamp: None,
+            version: 0,
+            trajectory,
+            next_index: 1,
+            stats: SessionStats::default(),
+            checkpointed: 0,
+            segmented: 0,
+        }
+    }
+
+    /// The state a checkpoint describes; the trajectory keeps its newest `capacity` points.
+    fn from_checkpoint(
+        spec: &SessionSpec,
+        c: Checkpoint,
+        capacity: usize,
+    ) -> Result<Self, SnapshotError> {
+        let filter = EkfSlam::restore(spec.filter.clone(), c.filter)?;
+        let mut trajectory = VecDeque::from(c.trajectory);
+        while trajectory.len() > capacity.max(1) {
+            trajectory.pop_front();
+        }
+        Ok(Self {
+            filter,
+            last_seq: c.last_seq,
+            last_stamp: c.last_stamp,
+            version: c.version,
+            trajectory,
+            next_index: c.next_index,
+            stats: SessionStats {
+                batches: c.batches,
+                steps_applied: c.steps_applied,
+                steps_duplicate: c.steps_duplicate,
+                apply_time_total: c.apply_time_total,
+                apply_time_max_step: c.apply_time_max_step,
+                ..SessionStats::default()
+            },
+            checkpointed: c.batches,
+            segmented: c.next_index,
+        })
+    }
+
+    /// The store's record of the state: all of it but the trajectory points already stored.
+    fn record(&self, capacity: usize) -> CheckpointRecord {
+        let front = self.trajectory.front().map_or(self.next_index, |p| p.index);
+        let stored = usize::try_from(self.segmented.saturating_sub(front)).unwrap_or(usize::MAX);
+        let fresh = self.trajectory.iter().skip(stored);
+        let keep_from = self.next_index.saturating_sub(capacity as u64);
+        CheckpointRecord::new(&self.checkpoint(false), fresh, keep_from)
+    }
+
+    /// The whole state (the trajectory only `with_trajectory`), for the store and export.
+    /// O(n²).
+    fn checkpoint(&self, with_trajectory: bool) -> Checkpoint {
+        Checkpoint {
+            filter: self.filter.snapshot(),
+            last_seq: self.last_seq,
+            last_stamp: self.last_stamp,
+            version: self.version,
+            batches: self.stats.batches,
+            steps_applied: self.stats.steps_applied,
+            steps_duplicate: self.stats.steps_duplicate,
+            apply_time_total: self.stats.apply_time_total,
+            apply_time_max_step: self.stats.apply_time_max_step,
+            next_index: self.next_index,
+            trajectory: if with_trajectory {
+                self.trajectory.iter().copied().collect()
+            } else {
+                Vec::new()
+            },
+        }
+    }
+
     /// Applies a checked batch; returns the result and, when something applied, its event.
     fn apply_all(
         &mut self,
@@ -654,18 +987,25 @@ impl SessionState {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sessions::{Registry, SessionSpec};
+    use crate::sessions::SessionSpec;
     use crate::slam::FilterConfig;
 
     fn session() -> Arc<Session> {
-        let reg = Registry::new(Limits::default());
-        reg.create(SessionSpec {
+        let spec = SessionSpec {
             name: None,
             filter: FilterConfig::default(),
             initial_pose: Pose2::default(),
             initial_covariance: Matrix3::zeros(),
-        })
-        .expect("valid spec")
+        };
+        spec.validate(Limits::default().max_landmarks_cap)
+            .expect("valid spec");
+        Arc::new(Session::new(
+            uuid::Uuid::new_v4(),
+            spec,
+            Limits::default(),
+            Arc::default(),
+            None,
+        ))
     }
 
     fn step(seq: u64) -> StepInput {

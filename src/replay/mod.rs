@@ -1,0 +1,175 @@
+//! Replaying recorded datasets through the public API and scoring the result.
+//!
+//! - [`mrclam`]: the UTIAS MRCLAM datasets: loading, steps, default settings, noise analysis.
+//! - [`score`]: ATE, landmark RMSE and pose NEES against ground truth.
+//! - [`plot`]: a PNG of the map (95 % ellipses) and path next to the truth.
+//! - [`victoria`]: Victoria Park: loading, steps without correspondences, default settings,
+//!   scoring against GPS, plot.
+//! - [`cli`]: `slamd replay …`: the command line, reports and tables.
+//!
+//! This module is a client: it creates a session with [`SlamClient`], posts batches of steps and
+//! reads the results back, exactly as any other user of the API would. With no server given it
+//! starts one in-process on 127.0.0.1:0 ([`LocalServer`]).
+
+pub mod cli;
+pub mod mrclam;
+pub mod plot;
+pub mod score;
+pub mod victoria;
+
+use std::time::{Duration, Instant};
+
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+
+use crate::client::{ClientError, SlamClient};
+use crate::http::dto::{
+    MapResponse, SessionConfig, SessionInfo, SightingStatusDto, StatsResponse, StepDto,
+};
+use crate::server::{serve, ServerConfig};
+use crate::slam::Pose2;
+use score::PoseSample;
+
+/// A server running inside this process, on an ephemeral loopback port.
+#[derive(Debug)]
+pub struct LocalServer {
+    /// A client for it.
+    client: SlamClient,
+    /// Dropping or sending stops the server.
+    stop: Option<oneshot::Sender<()>>,
+    /// The server task.
+    handle: JoinHandle<std::io::Result<()>>,
+}
+
+impl LocalServer {
+    /// Starts a server with `config` on 127.0.0.1:0.
+    pub async fn start(config: ServerConfig) -> std::io::Result<Self> {
+        let listener = TcpListener::bind("127.0.0.1:0").await?;
+        let addr = listener.local_addr()?;
+        let (tx, rx) = oneshot::channel::<()>();
+        let handle = tokio::spawn(serve(listener, config, async {
+            let _ = rx.await;
+        }));
+        Ok(Self {
+            client: SlamClient::new(format!("http://{addr}")),
+            stop: Some(tx),
+            handle,
+        })
+    }
+
+    /// A client for it.
+    pub fn client(&self) -> &SlamClient {
+        &self.client
+    }
+
+    /// Stops it and waits for it to finish.
+    pub async fn stop(mut self) -> std::io::Result<()> {
+        if let Some(tx) = self.stop.take() {
+            let _ = tx.send(());
+        }
+        match (&mut self.handle).await {
+            Ok(r) => r,
+            Err(e) => Err(std::io::Error::other(e)),
+        }
+    }
+}
+
+/// A sighting the filter refused, as reported in a step's result.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Refused {
+    /// The step's stamp [s].
+    pub stamp: f64,
+    /// The landmark named.
+    pub landmark: Option<String>,
+    /// Its NIS, when tested.
+    pub nis: Option<f64>,
+    /// Why, as the API's snake_case reason.
+    pub reason: Option<String>,
+}
+
+/// What a replay produced.
+#[derive(Debug, Clone)]
+pub struct Replayed {
+    /// The session it ran in.
+    pub session: SessionInfo,
+    /// The pose after every applied step, with the step's stamp.
+    pub path: Vec<(f64, Pose2)>,
+    /// Pose and covariance read after every batch.
+    pub samples: Vec<PoseSample>,
+    /// Sightings the filter rejected.
+    pub refused: Vec<Refused>,
+    /// The final map.
+    pub map: MapResponse,
+    /// The session's counters at the end.
+    pub stats: StatsResponse,
+    /// Batches posted.
+    pub batches: usize,
+    /// Time from creating the session to the last batch's response, pose reads included.
+    pub elapsed: Duration,
+    /// Of that, waiting for `POST …/steps` responses.
+    pub posting: Duration,
+}
+
+/// Creates a session with `config`, posts `steps` in batches of `batch`, reading the pose and
+/// covariance after each, then reads the map and stats. The session is left on the server.
+pub async fn replay(
+    client: &SlamClient,
+    config: &SessionConfig,
+    steps: &[StepDto],
+    batch: usize,
+) -> Result<Replayed, ClientError> {
+    let begin = Instant::now();
+    let created = client.create_session(config).await?;
+    let id = created.id.clone();
+    let mut path = Vec::with_capacity(steps.len());
+    let mut samples = Vec::new();
+    let mut refused = Vec::new();
+    let mut posting = Duration::ZERO;
+    let mut batches = 0;
+    for chunk in steps.chunks(batch.max(1)) {
+        let t = Instant::now();
+        let res = client.post_steps(&id, chunk).await?;
+        posting += t.elapsed();
+        batches += 1;
+        for (sent, got) in chunk.iter().zip(&res.steps) {
+            let stamp = sent.stamp.unwrap_or(f64::NAN);
+            path.push((stamp, Pose2::from(got.pose)));
+            for o in &got.observations {
+                if o.status == SightingStatusDto::Rejected {
+                    refused.push(Refused {
+                        stamp,
+                        landmark: o.landmark.clone(),
+                        nis: o.nis,
+                        reason: o.reason.and_then(|r| {
+                            serde_json::to_value(r)
+                                .ok()
+                                .and_then(|v| v.as_str().map(str::to_string))
+                        }),
+                    });
+                }
+            }
+        }
+        let pose = client.get_pose(&id).await?;
+        samples.push(PoseSample {
+            stamp: pose.stamp.unwrap_or(f64::NAN),
+            pose: Pose2::new(pose.x, pose.y, pose.theta),
+            covariance: nalgebra::Matrix3::from_fn(|r, c| pose.covariance[r][c]),
+        });
+    }
+    let elapsed = begin.elapsed();
+    let map = client.get_map(&id).await?;
+    let stats = client.get_stats(&id).await?;
+    let session = client.get_session(&id).await?;
+    Ok(Replayed {
+        session,
+        path,
+        samples,
+        refused,
+        map,
+        stats,
+        batches,
+        elapsed,
+        posting,
+    })
+}

@@ -1,0 +1,868 @@
+//! The binary encoding of what the store keeps: batches (the input log), session specs and
+//! checkpoints.
+//!
+//! Little-endian, length-prefixed, every `f64` as its exact bit pattern (JSON cannot carry the
+//! `∞` of an unlimited sensor range, and recovery must be bit-identical). Each record starts
+//! with a format byte so that a later format can still read older records. Encoders
+//! destructure their types without `..`, so a field added to a domain type fails to compile
+//! here instead of being silently dropped from the log.
+//!
+//! Decoding never panics and never allocates more than the input could hold: a corrupt length
+//! is an error, not an out-of-memory abort.
+
+use std::time::Duration;
+
+use nalgebra::{Matrix2, Matrix3, Vector2};
+
+use super::session::{Checkpoint, StepInput, TrajectoryPoint};
+use super::spec::SessionSpec;
+use crate::slam::{
+    AckermannGeometry, AssociationConfig, AssociationMode, Control, FilterConfig, FilterSnapshot,
+    FilterStats, Landmark, LandmarkPolicy, MotionModel, MotionNoise, Observation, Pose2,
+    Provisional, PrunePolicy, SensorModel, SensorRegion, SignatureMode, UpdateOrder,
+};
+
+/// Format of batch records.
+const BATCH_V1: u8 = 1;
+/// Format of spec records.
+const SPEC_V1: u8 = 1;
+/// Format of checkpoint records.
+const CHECKPOINT_V1: u8 = 1;
+/// Format of trajectory segments.
+const POINTS_V1: u8 = 1;
+
+/// Why a record could not be decoded.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{what} at byte {at}")]
+pub struct DecodeError {
+    /// What was wrong.
+    pub what: &'static str,
+    /// Where.
+    pub at: usize,
+}
+
+/// An append-only byte buffer with typed writers.
+#[derive(Debug, Default)]
+pub(crate) struct Enc {
+    buf: Vec<u8>,
+}
+
+impl Enc {
+    fn with_capacity(n: usize) -> Self {
+        Self {
+            buf: Vec::with_capacity(n),
+        }
+    }
+    fn u8(&mut self, v: u8) {
+        self.buf.push(v);
+    }
+    fn u32(&mut self, v: u32) {
+        self.buf.extend_from_slice(&v.to_le_bytes());
+    }
+    fn u64(&mut self, v: u64) {
+        self.buf.extend_from_slice(&v.to_le_bytes());
+    }
+    fn len(&mut self, n: usize) {
+        // Lengths beyond u32 cannot occur: limits bound batches and maps far below.
+        self.u32(u32::try_from(n).unwrap_or(u32::MAX));
+    }
+    fn f64(&mut self, v: f64) {
+        self.u64(v.to_bits());
+    }
+    fn f64s(&mut self, v: &[f64]) {
+        self.u64(v.len() as u64);
+        self.buf.reserve(v.len() * 8);
+        for x in v {
+            self.f64(*x);
+        }
+    }
+    fn str(&mut self, s: &str) {
+        self.len(s.len());
+        self.buf.extend_from_slice(s.as_bytes());
+    }
+    fn opt_u64(&mut self, v: Option<u64>) {
+        match v {
+            None => self.u8(0),
+            Some(x) => {
+                self.u8(1);
+                self.u64(x);
+            }
+        }
+    }
+    fn opt_f64(&mut self, v: Option<f64>) {
+        match v {
+            None => self.u8(0),
+            Some(x) => {
+                self.u8(1);
+                self.f64(x);
+            }
+        }
+    }
+    fn opt_str(&mut self, v: Option<&str>) {
+        match v {
+            None => self.u8(0),
+            Some(x) => {
+                self.u8(1);
+                self.str(x);
+            }
+        }
+    }
+    fn pose(&mut self, p: &Pose2) {
+        let Pose2 { x, y, theta } = *p;
+        self.f64(x);
+        self.f64(y);
+        self.f64(theta);
+    }
+    fn duration(&mut self, d: Duration) {
+        self.u64(d.as_secs());
+        self.u32(d.subsec_nanos());
+    }
+}
+
+/// A cursor over a record with typed readers.
+pub(crate) struct Dec<'a> {
+    buf: &'a [u8],
+    pos: usize,
+}
+
+impl<'a> Dec<'a> {
+    fn new(buf: &'a [u8]) -> Self {
+        Self { buf, pos: 0 }
+    }
+    fn err<T>(&self, what: &'static str) -> Result<T, DecodeError> {
+        Err(DecodeError { what, at: self.pos })
+    }
+    fn take(&mut self, n: usize) -> Result<&'a [u8], DecodeError> {
+        if self.buf.len() - self.pos < n {
+            return self.err("truncated record");
+        }
+        let s = &self.buf[self.pos..self.pos + n];
+        self.pos += n;
+        Ok(s)
+    }
+    fn u8(&mut self) -> Result<u8, DecodeError> {
+        Ok(self.take(1)?[0])
+    }
+    fn u32(&mut self) -> Result<u32, DecodeError> {
+        let b = self.take(4)?;
+        Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+    }
+    fn u64(&mut self) -> Result<u64, DecodeError> {
+        let b = self.take(8)?;
+        let mut a = [0u8; 8];
+        a.copy_from_slice(b);
+        Ok(u64::from_le_bytes(a))
+    }
+    fn f64(&mut self) -> Result<f64, DecodeError> {
+        Ok(f64::from_bits(self.u64()?))
+    }
+    fn bool(&mut self) -> Result<bool, DecodeError> {
+        match self.u8()? {
+            0 => Ok(false),
+            1 => Ok(true),
+            _ => self.err("bad flag"),
+        }
+    }
+    /// A count of items at least `min_size` bytes each, checked against what is left.
+    fn count(&mut self, min_size: usize) -> Result<usize, DecodeError> {
+        let n = self.u32()? as usize;
+        if n.saturating_mul(min_size) > self.buf.len() - self.pos {
+            return self.err("length beyond the record");
+        }
+        Ok(n)
+    }
+    fn f64s(&mut self) -> Result<Vec<f64>, DecodeError> {
+        let n = self.u64()?;
+        let n = usize::try_from(n).unwrap_or(usize::MAX);
+        if n.saturating_mul(8) > self.buf.len() - self.pos {
+            return self.err("length beyond the record");
+        }
+        let bytes = self.take(n * 8)?;
+        Ok(bytes
+            .chunks_exact(8)
+            .map(|c| {
+                let mut a = [0u8; 8];
+                a.copy_from_slice(c);
+                f64::from_bits(u64::from_le_bytes(a))
+            })
+            .collect())
+    }
+    fn str(&mut self) -> Result<String, DecodeError> {
+        let n = self.count(1)?;
+        let at = self.pos;
+        let b = self.take(n)?;
+        String::from_utf8(b.to_vec()).map_err(|_| DecodeError {
+            what: "invalid UTF-8",
+            at,
+        })
+    }
+    fn opt_u64(&mut self) -> Result<Option<u64>, DecodeError> {
+        Ok(if self.bool()? {
+            Some(self.u64()?)
+        } else {
+            None
+        })
+    }
+    fn opt_f64(&mut self) -> Result<Option<f64>, DecodeError> {
+        Ok(if self.bool()? {
+            Some(self.f64()?)
+        } else {
+            None
+        })
+    }
+    fn opt_str(&mut self) -> Result<Option<String>, DecodeError> {
+        Ok(if self.bool()? {
+            Some(self.str()?)
+        } else {
+            None
+        })
+    }
+    fn pose(&mut self) -> Result<Pose2, DecodeError> {
+        Ok(Pose2 {
+            x: self.f64()?,
+            y: self.f64()?,
+            theta: self.f64()?,
+        })
+    }
+    fn duration(&mut self) -> Result<Duration, DecodeError> {
+        let secs = self.u64()?;
+        let nanos = self.u32()?;
+        if nanos >= 1_000_000_000 {
+            return self.err("bad duration");
+        }
+        Ok(Duration::new(secs, nanos))
+    }
+    fn version(&mut self, want: u8) -> Result<(), DecodeError> {
+        if self.u8()? != want {
+            return self.err("unknown record format");
+        }
+        Ok(())
+    }
+    fn end(&self) -> Result<(), DecodeError> {
+        if self.pos != self.buf.len() {
+            return self.err("trailing bytes");
+        }
+        Ok(())
+    }
+}
+
+/// Encodes a batch of validated steps, exactly as applied.
+pub(crate) fn encode_batch(steps: &[StepInput]) -> Vec<u8> {
+    let mut e = Enc::with_capacity(16 + steps.len() * 64);
+    e.u8(BATCH_V1);
+    e.len(steps.len());
+    for s in steps {
+        let StepInput {
+            seq,
+            stamp,
+            control,
+            observations,
+        } = s;
+        e.opt_u64(*seq);
+        e.opt_f64(*stamp);
+        match control {
+            None => e.u8(0),
+            Some(Control::Velocity { v, w, dt }) => {
+                e.u8(1);
+                for x in [v, w, dt] {
+                    e.f64(*x);
+                }
+            }
+            Some(Control::Odometry {
+                rot1,
+                trans,
+                rot2,
+                dt,
+            }) => {
+                e.u8(2);
+                for x in [rot1, trans, rot2, dt] {
+                    e.f64(*x);
+                }
+            }
+            Some(Control::Ackermann { speed, steer, dt }) => {
+                e.u8(3);
+                for x in [speed, steer, dt] {
+                    e.f64(*x);
+                }
+            }
+        }
+        e.len(observations.len());
+        for o in observations {
+            let Observation {
+                range,
+                bearing,
+                landmark,
+                signature,
+            } = o;
+            e.f64(*range);
+            e.f64(*bearing);
+            e.opt_str(landmark.as_deref());
+            e.opt_f64(*signature);
+        }
+    }
+    e.buf
+}
+
+/// Decodes [`encode_batch`]'s output.
+pub(crate) fn decode_batch(buf: &[u8]) -> Result<Vec<StepInput>, DecodeError> {
+    let mut d = Dec::new(buf);
+    d.version(BATCH_V1)?;
+    let n = d.count(4)?;
+    let mut steps = Vec::with_capacity(n);
+    for _ in 0..n {
+        let seq = d.opt_u64()?;
+        let stamp = d.opt_f64()?;
+        let control = match d.u8()? {
+            0 => None,
+            1 => Some(Control::Velocity {
+                v: d.f64()?,
+                w: d.f64()?,
+                dt: d.f64()?,
+            }),
+            2 => Some(Control::Odometry {
+                rot1: d.f64()?,
+                trans: d.f64()?,
+                rot2: d.f64()?,
+                dt: d.f64()?,
+            }),
+            3 => Some(Control::Ackermann {
+                speed: d.f64()?,
+                steer: d.f64()?,
+                dt: d.f64()?,
+            }),
+            _ => return d.err("unknown control kind"),
+        };
+        let k = d.count(18)?;
+        let mut observations = Vec::with_capacity(k);
+        for _ in 0..k {
+            observations.push(Observation {
+                range: d.f64()?,
+                bearing: d.f64()?,
+                landmark: d.opt_str()?,
+                signature: d.opt_f64()?,
+            });
+        }
+        steps.push(StepInput {
+            seq,
+            stamp,
+            control,
+            observations,
+        });
+    }
+    d.end()?;
+    Ok(steps)
+}
+
+/// Encodes a session spec.
+pub(crate) fn encode_spec(spec: &SessionSpec) -> Vec<u8> {
+    let SessionSpec {
+        name,
+        filter,
+        initial_pose,
+        initial_covariance,
+    } = spec;
+    let FilterConfig {
+        motion,
+        motion_noise,
+        sensor,
+        region,
+        signature,
+        update,
+        association,
+        landmarks,
+    } = filter;
+    let mut e = Enc::with_capacity(512);
+    e.u8(SPEC_V1);
+    e.opt_str(name.as_deref());
+    e.pose(initial_pose);
+    e.f64s(initial_covariance.as_slice());
+    match motion {
+        MotionModel::Velocity => e.u8(0),
+        MotionModel::Odometry => e.u8(1),
+        MotionModel::Ackermann(AckermannGeometry {
+            wheelbase,
+            encoder_offset,
+        }) => {
+            e.u8(2);
+            e.f64(*wheelbase);
+            e.f64(*encoder_offset);
+        }
+    }
+    let MotionNoise { alphas, pose_noise } = motion_noise;
+    e.f64s(alphas);
+    e.f64s(pose_noise.as_slice());
+    let SensorModel {
+        range_std,
+        bearing_std,
+        offset,
+    } = sensor;
+    e.f64(*range_std);
+    e.f64(*bearing_std);
+    e.pose(offset);
+    let SensorRegion { max_range, fov } = region;
+    e.f64(*max_range);
+    e.f64(*fov);
+    match signature {
+        SignatureMode::Ignore => e.u8(0),
+        SignatureMode::Label => e.u8(1),
+        SignatureMode::State { std } => {
+            e.u8(2);
+            e.f64(*std);
+        }
+    }
+    e.u8(match update {
+        UpdateOrder::Sequential => 0,
+        UpdateOrder::Joint => 1,
+    });
+    let AssociationConfig {
+        mode,
+        outlier_gate,
+        match_gate,
+        new_landmark_gate,
+    } = association;
+    e.u8(match mode {
+        AssociationMode::Known => 0,
+        AssociationMode::Nearest => 1,
+        AssociationMode::Jcbb => 2,
+    });
+    e.f64(*outlier_gate);
+    e.f64(*match_gate);
+    e.f64(*new_landmark_gate);
+    let LandmarkPolicy {
+        confirm_after,
+        provisional_timeout,
+        provisional_max_misses,
+        prune,
+        max_landmarks,
+    } = landmarks;
+    e.u32(*confirm_after);
+    e.u64(*provisional_timeout);
+    e.u32(*provisional_max_misses);
+    match prune {
+        None => e.u8(0),
+        Some(PrunePolicy {
+            hit,
+            miss,
+            threshold,
+            max,
+        }) => {
+            e.u8(1);
+            for x in [hit, miss, threshold, max] {
+                e.f64(*x);
+            }
+        }
+    }
+    e.u64(*max_landmarks as u64);
+    e.buf
+}
+
+/// Decodes [`encode_spec`]'s output.
+pub(crate) fn decode_spec(buf: &[u8]) -> Result<SessionSpec, DecodeError> {
+    let mut d = Dec::new(buf);
+    d.version(SPEC_V1)?;
+    let name = d.opt_str()?;
+    let initial_pose = d.pose()?;
+    let initial_covariance = matrix3(&mut d)?;
+    let motion = match d.u8()? {
+        0 => MotionModel::Velocity,
+        1 => MotionModel::Odometry,
+        2 => MotionModel::Ackermann(AckermannGeometry {
+            wheelbase: d.f64()?,
+            encoder_offset: d.f64()?,
+        }),
+        _ => return d.err("unknown motion model"),
+    };
+    let alphas = d.f64s()?;
+    let alphas: [f64; 4] = match alphas.try_into() {
+        Ok(a) => a,
+        Err(_) => return d.err("alphas: 4 values expected"),
+    };
+    let pose_noise = matrix3(&mut d)?;
+    let sensor = SensorModel {
+        range_std: d.f64()?,
+        bearing_std: d.f64()?,
+        offset: d.pose()?,
+    };
+    let region = SensorRegion {
+        max_range: d.f64()?,
+        fov: d.f64()?,
+    };
+    let signature = match d.u8()? {
+        0 => SignatureMode::Ignore,
+        1 => SignatureMode::Label,
+        2 => SignatureMode::State { std: d.f64()? },
+        _ => return d.err("unknown signature mode"),
+    };
+    let update = match d.u8()? {
+        0 => UpdateOrder::Sequential,
+        1 => UpdateOrder::Joint,
+        _ => return d.err("unknown update order"),
+    };
+    let mode = match d.u8()? {
+        0 => AssociationMode::Known,
+        1 => AssociationMode::Nearest,
+        2 => AssociationMode::Jcbb,
+        _ => return d.err("unknown association mode"),
+    };
+    let association = AssociationConfig {
+        mode,
+        outlier_gate: d.f64()?,
+        match_gate: d.f64()?,
+        new_landmark_gate: d.f64()?,
+    };
+    let confirm_after = d.u32()?;
+    let provisional_timeout = d.u64()?;
+    let provisional_max_misses = d.u32()?;
+    let prune = if d.bool()? {
+        Some(PrunePolicy {
+            hit: d.f64()?,
+            miss: d.f64()?,
+            threshold: d.f64()?,
+            max: d.f64()?,
+        })
+    } else {
+        None
+    };
+    let max_landmarks = usize::try_from(d.u64()?).unwrap_or(usize::MAX);
+    d.end()?;
+    Ok(SessionSpec {
+        name,
+        filter: FilterConfig {
+            motion,
+            motion_noise: MotionNoise { alphas, pose_noise },
+            sensor,
+            region,
+            signature,
+            update,
+            association,
+            landmarks: LandmarkPolicy {
+                confirm_after,
+                provisional_timeout,
+                provisional_max_misses,
+                prune,
+                max_landmarks,
+            },
+        },
+        initial_pose,
+        initial_covariance,
+    })
+}
+
+fn matrix3(d: &mut Dec<'_>) -> Result<Matrix3<f64>, DecodeError> {
+    let v = d.f64s()?;
+    if v.len() != 9 {
+        return d.err("3×3 matrix expected");
+    }
+    Ok(Matrix3::from_column_slice(&v))
+}
+
+/// Encodes a checkpoint without its trajectory: the store keeps trajectory points in segments
+/// written once each (see [`encode_points`]), so a checkpoint's size does not grow with the
+/// length of the robot's history.
+pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
+    let Checkpoint {
+        filter,
+        last_seq,
+        last_stamp,
+        version,
+        batches,
+        steps_applied,
+        steps_duplicate,
+        apply_time_total,
+        apply_time_max_step,
+        next_index,
+        trajectory: _,
+    } = c;
+    let FilterSnapshot {
+        mean,
+        covariance_lower,
+        landmarks,
+        next_auto_id,
+        provisional,
+        stats,
+    } = filter;
+    let mut e = Enc::with_capacity(256 + 8 * (mean.len() + covariance_lower.len()));
+    e.u8(CHECKPOINT_V1);
+    e.f64s(mean);
+    e.f64s(covariance_lower);
+    e.len(landmarks.len());
+    for l in landmarks {
+        let Landmark {
+            id,
+            observations,
+            evidence,
+            label,
+        } = l;
+        e.str(id);
+        e.u64(*observations);
+        e.f64(*evidence);
+        e.opt_f64(*label);
+    }
+    e.u64(*next_auto_id);
+    e.len(provisional.len());
+    for p in provisional {
+        let Provisional {
+            id,
+            position,
+            covariance,
+            sightings,
+            last_seen,
+            misses,
+            label,
+        } = p;
+        e.str(id);
+        e.f64(position.x);
+        e.f64(position.y);
+        for x in covariance.as_slice() {
+            e.f64(*x);
+        }
+        e.u32(*sightings);
+        e.u64(*last_seen);
+        e.u32(*misses);
+        e.opt_f64(*label);
+    }
+    let FilterStats {
+        steps,
+        updates,
+        created,
+        provisional,
+        rejected,
+        rejected_outlier,
+        ambiguous,
+        pruned,
+        refused_controls,
+        nis_sum,
+        nis_count,
+    } = stats;
+    for x in [
+        steps,
+        updates,
+        created,
+        provisional,
+        rejected,
+        rejected_outlier,
+        ambiguous,
+        pruned,
+        refused_controls,
+    ] {
+        e.u64(*x);
+    }
+    e.f64(*nis_sum);
+    e.u64(*nis_count);
+    e.opt_u64(*last_seq);
+    e.opt_f64(*last_stamp);
+    e.u64(*version);
+    e.u64(*batches);
+    e.u64(*steps_applied);
+    e.u64(*steps_duplicate);
+    e.duration(*apply_time_total);
+    e.duration(*apply_time_max_step);
+    e.u64(*next_index);
+    e.buf
+}
+
+/// Encodes trajectory points.
+pub(crate) fn encode_points<'a>(
+    points: impl ExactSizeIterator<Item = &'a TrajectoryPoint>,
+) -> Vec<u8> {
+    let mut e = Enc::with_capacity(8 + 42 * points.len());
+    e.u8(POINTS_V1);
+    e.len(points.len());
+    for p in points {
+        let TrajectoryPoint {
+            index,
+            seq,
+            stamp,
+            pose,
+        } = p;
+        e.u64(*index);
+        e.opt_u64(*seq);
+        e.opt_f64(*stamp);
+        e.pose(pose);
+    }
+    e.buf
+}
+
+/// Decodes [`encode_points`]'s output.
+pub(crate) fn decode_points(buf: &[u8]) -> Result<Vec<TrajectoryPoint>, DecodeError> {
+    let mut d = Dec::new(buf);
+    d.version(POINTS_V1)?;
+    let n = d.count(34)?;
+    let mut points = Vec::with_capacity(n);
+    for _ in 0..n {
+        points.push(TrajectoryPoint {
+            index: d.u64()?,
+            seq: d.opt_u64()?,
+            stamp: d.opt_f64()?,
+            pose: d.pose()?,
+        });
+    }
+    d.end()?;
+    Ok(points)
+}
+
+/// Decodes [`encode_checkpoint`]'s output (with an empty trajectory).
+pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
+    let mut d = Dec::new(buf);
+    d.version(CHECKPOINT_V1)?;
+    let mean = d.f64s()?;
+    let covariance_lower = d.f64s()?;
+    let n = d.count(21)?;
+    let mut landmarks = Vec::with_capacity(n);
+    for _ in 0..n {
+        landmarks.push(Landmark {
+            id: d.str()?,
+            observations: d.u64()?,
+            evidence: d.f64()?,
+            label: d.opt_f64()?,
+        });
+    }
+    let next_auto_id = d.u64()?;
+    let n = d.count(69)?;
+    let mut provisional = Vec::with_capacity(n);
+    for _ in 0..n {
+        let id = d.str()?;
+        let position = Vector2::new(d.f64()?, d.f64()?);
+        let mut c = [0.0; 4];
+        for x in &mut c {
+            *x = d.f64()?;
+        }
+        provisional.push(Provisional {
+            id,
+            position,
+            covariance: Matrix2::from_column_slice(&c),
+            sightings: d.u32()?,
+            last_seen: d.u64()?,
+            misses: d.u32()?,
+            label: d.opt_f64()?,
+        });
+    }
+    let stats = FilterStats {
+        steps: d.u64()?,
+        updates: d.u64()?,
+        created: d.u64()?,
+        provisional: d.u64()?,
+        rejected: d.u64()?,
+        rejected_outlier: d.u64()?,
+        ambiguous: d.u64()?,
+        pruned: d.u64()?,
+        refused_controls: d.u64()?,
+        nis_sum: d.f64()?,
+        nis_count: d.u64()?,
+    };
+    let last_seq = d.opt_u64()?;
+    let last_stamp = d.opt_f64()?;
+    let version = d.u64()?;
+    let batches = d.u64()?;
+    let steps_applied = d.u64()?;
+    let steps_duplicate = d.u64()?;
+    let apply_time_total = d.duration()?;
+    let apply_time_max_step = d.duration()?;
+    let next_index = d.u64()?;
+    d.end()?;
+    Ok(Checkpoint {
+        filter: FilterSnapshot {
+            mean,
+            covariance_lower,
+            landmarks,
+            next_auto_id,
+            provisional,
+            stats,
+        },
+        last_seq,
+        last_stamp,
+        version,
+        batches,
+        steps_applied,
+        steps_duplicate,
+        apply_time_total,
+        apply_time_max_step,
+        next_index,
+        trajectory: Vec::new(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn steps() -> Vec<StepInput> {
+        vec![
+            StepInput {
+                seq: Some(7),
+                stamp: Some(1.25),
+                control: Some(Control::Odometry {
+                    rot1: 0.1,
+                    trans: -0.0,
+                    rot2: f64::MIN_POSITIVE,
+                    dt: 0.1,
+                }),
+                observations: vec![
+                    Observation::known(2.0, -0.3, "tree ñ"),
+                    Observation {
+                        range: 1.0,
+                        bearing: 0.0,
+                        landmark: None,
+                        signature: Some(3.5),
+                    },
+                ],
+            },
+            StepInput {
+                seq: None,
+                stamp: None,
+                control: None,
+                observations: vec![],
+            },
+        ]
+    }
+
+    #[test]
+    fn batches_round_trip_bit_for_bit() {
+        let s = steps();
+        let b = encode_batch(&s);
+        let back = decode_batch(&b).expect("decodes");
+        assert_eq!(back, s);
+        // -0.0 == 0.0, so compare the bits too.
+        let Some(Control::Odometry { trans, .. }) = back[0].control else {
+            panic!("odometry expected")
+        };
+        assert_eq!(trans.to_bits(), (-0.0f64).to_bits());
+    }
+
+    #[test]
+    fn specs_keep_an_infinite_range() {
+        let spec = SessionSpec {
+            name: Some("r1".into()),
+            filter: FilterConfig {
+                motion: MotionModel::Ackermann(AckermannGeometry {
+                    wheelbase: 2.5,
+                    encoder_offset: 0.1,
+                }),
+                signature: SignatureMode::State { std: 0.2 },
+                landmarks: LandmarkPolicy {
+                    prune: Some(PrunePolicy::default()),
+                    ..LandmarkPolicy::default()
+                },
+                ..FilterConfig::default()
+            },
+            initial_pose: Pose2::new(1.0, 2.0, 0.5),
+            initial_covariance: Matrix3::identity() * 0.01,
+        };
+        assert!(spec.filter.region.max_range.is_infinite());
+        assert_eq!(decode_spec(&encode_spec(&spec)).expect("decodes"), spec);
+    }
+
+    #[test]
+    fn every_truncation_and_a_bad_length_are_errors_not_panics() {
+        let b = encode_batch(&steps());
+        for cut in 0..b.len() {
+            assert!(decode_batch(&b[..cut]).is_err(), "cut at {cut}");
+        }
+        let mut long = b.clone();
+        long.push(0);
+        assert_eq!(decode_batch(&long).unwrap_err().what, "trailing bytes");
+        let mut huge = b;
+        huge[1..5].copy_from_slice(&u32::MAX.to_le_bytes());
+        assert!(decode_batch(&huge).is_err());
+    }
+}

@@ -1,0 +1,682 @@
+//! Durable sessions, in process: restarts give back every session bit for bit, checkpoints
+//! bound the log, damaged records fail only their session, a full disk answers 503 without
+//! touching memory, deletes delete, export/import round-trips exactly, 100 sessions recover.
+
+mod support;
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use reqwest::Method;
+use slamd::client::{problem, ClientError, SlamClient};
+use slamd::http::dto::*;
+use slamd::server::{serve_state, ServerConfig, Storage};
+use slamd::sessions::{Durability, Limits, Registry, StoreConfig};
+use support::*;
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+
+/// A server on 127.0.0.1:0 over a data directory (or memory), with a handle on its registry.
+struct Server {
+    client: SlamClient,
+    registry: Arc<Registry>,
+    stop: oneshot::Sender<()>,
+    handle: JoinHandle<std::io::Result<()>>,
+}
+
+fn storage(dir: &TempDir, snapshot_every: u64) -> Storage {
+    Storage::Sqlite(StoreConfig {
+        dir: dir.path().to_path_buf(),
+        durability: Durability::Os,
+        snapshot_every,
+    })
+}
+
+async fn start(storage: Storage) -> Server {
+    let config = ServerConfig {
+        storage,
+        limits: Limits {
+            max_sessions: 200,
+            ..Limits::default()
+        },
+        ..ServerConfig::default()
+    };
+    let state = tokio::task::spawn_blocking(move || config.open_state())
+        .await
+        .expect("join")
+        .expect("open the store");
+    let registry = state.registry.clone();
+    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    let addr = listener.local_addr().expect("addr");
+    let (stop, rx) = oneshot::channel::<()>();
+    let handle = tokio::spawn(serve_state(listener, state, async {
+        let _ = rx.await;
+    }));
+    Server {
+        client: SlamClient::new(format!("http://{addr}")),
+        registry,
+        stop,
+        handle,
+    }
+}
+
+impl Server {
+    /// Graceful: in-flight requests finish, every session is checkpointed, the store closes.
+    async fn stop(self) {
+        let _ = self.stop.send(());
+        self.handle.await.expect("join").expect("serve");
+    }
+
+    /// Abrupt: the server stops without its shutdown checkpoint, as after a crash (every
+    /// acknowledged batch is committed; only the log holds the newest ones). The store is
+    /// closed so the directory can be opened again.
+    async fn crash(self) {
+        self.handle.abort();
+        let _ = self.handle.await;
+        if let Some(store) = self.registry.store() {
+            store.close();
+        }
+    }
+}
+
+async fn state(c: &SlamClient, id: &str) -> StateResponse {
+    c.get_state(id, Some(4003)).await.expect("state")
+}
+
+/// State, map and trajectory of a session, for comparisons.
+async fn view(c: &SlamClient, id: &str) -> (StateResponse, MapResponse, TrajectoryResponse) {
+    (
+        state(c, id).await,
+        c.get_map(id).await.expect("map"),
+        c.get_trajectory(id, None, None).await.expect("trajectory"),
+    )
+}
+
+fn assert_same_view(
+    a: &(StateResponse, MapResponse, TrajectoryResponse),
+    b: &(StateResponse, MapResponse, TrajectoryResponse),
+    what: &str,
+) {
+    assert_same_state(&a.0, &b.0, what);
+    assert_same_map(&a.1, &b.1, what);
+    let pts = |t: &TrajectoryResponse| {
+        t.poses
+            .iter()
+            .map(|p| {
+                (
+                    p.index,
+                    p.seq,
+                    p.x.to_bits(),
+                    p.y.to_bits(),
+                    p.theta.to_bits(),
+                )
+            })
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(pts(&a.2), pts(&b.2), "{what}: trajectory");
+}
+
+async fn post_all(c: &SlamClient, id: &str, batches: &[Vec<StepDto>]) {
+    for b in batches {
+        c.post_steps(id, b).await.expect("batch accepted");
+    }
+}
+
+fn code(e: &ClientError) -> &str {
+    e.code().unwrap_or("")
+}
+
+/// Three sessions (known, nearest, JCBB) through a crash and a graceful restart, compared bit
+/// for bit before and after each, and at the end against a server that never stopped.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn restarts_give_back_every_session_bit_for_bit() {
+    let dir = TempDir::new("restart");
+    let inputs: Vec<_> = (0..3).map(|k| batches(k, 11, 30, 3)).collect();
+    let reference = start(Storage::Memory).await;
+    let mut ids = Vec::new();
+    let mut ref_ids = Vec::new();
+    let mut s = start(storage(&dir, 4)).await;
+    for k in 0..3 {
+        ids.push(
+            s.client
+                .create_session(&config(k))
+                .await
+                .expect("create")
+                .id,
+        );
+        ref_ids.push(
+            reference
+                .client
+                .create_session(&config(k))
+                .await
+                .expect("create")
+                .id,
+        );
+    }
+    for (phase, end) in [(0, 10), (10, 21), (21, 30)] {
+        for k in 0..3 {
+            post_all(&s.client, &ids[k], &inputs[k][phase..end]).await;
+        }
+        let before: Vec<_> =
+            futures_util::future::join_all(ids.iter().map(|id| view(&s.client, id))).await;
+        // The first restart is a crash (log replay), the others graceful (checkpoints).
+        if phase == 0 {
+            s.crash().await;
+        } else {
+            s.stop().await;
+        }
+        s = start(storage(&dir, 4)).await;
+        let report = s.registry.recovery().expect("recovered").clone();
+        assert_eq!((report.sessions, report.failed), (3, 0));
+        if phase > 0 {
+            assert_eq!(
+                report.batches_replayed, 0,
+                "a graceful stop checkpoints everything"
+            );
+        } else {
+            assert!(report.batches_replayed > 0, "a crash replays the log");
+        }
+        for (k, id) in ids.iter().enumerate() {
+            let after = view(&s.client, id).await;
+            assert_same_view(
+                &before[k],
+                &after,
+                &format!("session {k} after phase {phase}"),
+            );
+            let info = s.client.get_session(id).await.expect("info");
+            assert_eq!(info.name.as_deref(), Some(format!("robot-{k}").as_str()));
+            assert_eq!(info.stats.batches, end as u64);
+        }
+    }
+    for k in 0..3 {
+        post_all(&reference.client, &ref_ids[k], &inputs[k]).await;
+        let a = view(&s.client, &ids[k]).await;
+        let b = view(&reference.client, &ref_ids[k]).await;
+        assert_same_view(
+            &a,
+            &b,
+            &format!("session {k} against the uninterrupted run"),
+        );
+        assert!(!a.1.landmarks.is_empty());
+    }
+    s.stop().await;
+    reference.stop().await;
+}
+
+fn db(dir: &TempDir) -> rusqlite::Connection {
+    rusqlite::Connection::open(dir.path().join("slamd.db")).expect("open db")
+}
+
+fn count(conn: &rusqlite::Connection, sql: &str, id: &str) -> i64 {
+    let key = uuid::Uuid::parse_str(id).expect("uuid");
+    conn.query_row(sql, [key.as_bytes().as_slice()], |r| r.get(0))
+        .expect("count")
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn checkpoints_bound_the_log_and_recovery_starts_from_them() {
+    let dir = TempDir::new("truncate");
+    let s = start(storage(&dir, 5)).await;
+    let id = s
+        .client
+        .create_session(&config(0))
+        .await
+        .expect("create")
+        .id;
+    post_all(&s.client, &id, &batches(0, 3, 23, 2)).await;
+    let before = view(&s.client, &id).await;
+    s.crash().await;
+    {
+        let conn = db(&dir);
+        // Checkpoints after batches 15 and 20 are kept, the log from 16 on.
+        let q = "SELECT upto FROM checkpoints WHERE session = ?1 ORDER BY upto";
+        let key = uuid::Uuid::parse_str(&id).expect("uuid");
+        let mut st = conn.prepare(q).expect("prepare");
+        let uptos: Vec<i64> = st
+            .query_map([key.as_bytes().as_slice()], |r| r.get(0))
+            .expect("query")
+            .map(|r| r.expect("row"))
+            .collect();
+        assert_eq!(uptos, vec![15, 20]);
+        let min = count(&conn, "SELECT MIN(n) FROM batches WHERE session = ?1", &id);
+        let n = count(
+            &conn,
+            "SELECT COUNT(*) FROM batches WHERE session = ?1",
+            &id,
+        );
+        assert_eq!((min, n), (16, 8));
+    }
+    let s = start(storage(&dir, 5)).await;
+    assert_eq!(s.registry.recovery().expect("report").batches_replayed, 3);
+    assert_same_view(
+        &before,
+        &view(&s.client, &id).await,
+        "after replaying 21..23",
+    );
+    s.stop().await;
+}
+
+/// Flips one byte of a record, drops a log record, garbles a newest checkpoint: each hits
+/// only its session (the last one falls back to the older checkpoint and loses nothing).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn damaged_records_fail_only_their_session() {
+    let dir = TempDir::new("damage");
+    let s = start(storage(&dir, 4)).await;
+    let mut ids = Vec::new();
+    for k in 0..4 {
+        let id = s
+            .client
+            .create_session(&config(k))
+            .await
+            .expect("create")
+            .id;
+        post_all(&s.client, &id, &batches(k, 5, 10, 2)).await;
+        ids.push(id);
+    }
+    let healthy = view(&s.client, &ids[0]).await;
+    let fallback = view(&s.client, &ids[3]).await;
+    s.crash().await;
+    {
+        let conn = db(&dir);
+        let key = |i: usize| {
+            uuid::Uuid::parse_str(&ids[i])
+                .expect("uuid")
+                .as_bytes()
+                .to_vec()
+        };
+        // Session 1: a flipped bit in batch 10's payload.
+        let sql = "SELECT body FROM batches WHERE session = ?1 AND n = 10";
+        let mut body: Vec<u8> = conn.query_row(sql, [key(1)], |r| r.get(0)).expect("read");
+        body[20] ^= 1;
+        conn.execute(
+            "UPDATE batches SET body = ?2 WHERE session = ?1 AND n = 10",
+            rusqlite::params![key(1), body],
+        )
+        .expect("flip");
+        // Session 2: batch 9 is gone.
+        conn.execute("DELETE FROM batches WHERE session = ?1 AND n = 9", [key(2)])
+            .expect("drop");
+        // Session 3: the newest checkpoint (after batch 8) is truncated.
+        conn.execute(
+            "UPDATE checkpoints SET body = substr(body, 1, 40) WHERE session = ?1 AND upto = 8",
+            [key(3)],
+        )
+        .expect("truncate");
+    }
+    let s = start(storage(&dir, 4)).await;
+    let report = s.registry.recovery().expect("report").clone();
+    assert_eq!((report.sessions, report.failed), (2, 2));
+    assert_same_view(
+        &healthy,
+        &view(&s.client, &ids[0]).await,
+        "untouched session",
+    );
+    assert_same_view(
+        &fallback,
+        &view(&s.client, &ids[3]).await,
+        "from the older checkpoint",
+    );
+    let list = s.client.list_sessions().await.expect("list");
+    assert_eq!(list.count, 2);
+    let failed: Vec<_> = list
+        .failed
+        .iter()
+        .map(|f| (f.id.clone(), f.reason.clone()))
+        .collect();
+    assert_eq!(failed.len(), 2);
+    let reason = |id: &str| failed.iter().find(|f| f.0 == id).expect("listed").1.clone();
+    assert!(
+        reason(&ids[1]).contains("batch 10 fails its checksum"),
+        "{}",
+        reason(&ids[1])
+    );
+    assert!(
+        reason(&ids[2]).contains("batches are missing"),
+        "{}",
+        reason(&ids[2])
+    );
+    let e = s.client.get_pose(&ids[1]).await.expect_err("not served");
+    assert_eq!((e.status(), code(&e)), (Some(409), "session_failed"));
+    // Deleting a failed session removes its data for good.
+    s.client.delete_session(&ids[1]).await.expect("delete");
+    s.stop().await;
+    let s = start(storage(&dir, 4)).await;
+    let list = s.client.list_sessions().await.expect("list");
+    assert_eq!((list.count, list.failed.len()), (2, 1));
+    assert_eq!(list.failed[0].id, ids[2]);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_disk_answers_503_and_leaves_memory_as_the_disk_has_it() {
+    let dir = TempDir::new("full");
+    let s = start(storage(&dir, 1000)).await;
+    let id = s
+        .client
+        .create_session(&config(0))
+        .await
+        .expect("create")
+        .id;
+    let input = batches(0, 9, 6, 40);
+    post_all(&s.client, &id, &input[..3]).await;
+    let before = view(&s.client, &id).await;
+    let store = s.registry.store().expect("durable").clone();
+    store.limit_pages(Some(0)).expect("cap");
+    let e = s
+        .client
+        .post_steps(&id, &input[3])
+        .await
+        .expect_err("nothing can be logged");
+    assert_eq!((e.status(), code(&e)), (Some(503), "storage_unavailable"));
+    assert_same_view(
+        &before,
+        &view(&s.client, &id).await,
+        "after the refused batch",
+    );
+    store.limit_pages(None).expect("uncap");
+    drop(store);
+    // The client retries: the same batch now applies, once.
+    post_all(&s.client, &id, &input[3..]).await;
+    let after = view(&s.client, &id).await;
+    assert_eq!(after.0.seq, Some(6 * 40));
+    s.crash().await;
+    let s = start(storage(&dir, 1000)).await;
+    assert_same_view(&after, &view(&s.client, &id).await, "after the restart");
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn deleting_a_session_deletes_its_data() {
+    let dir = TempDir::new("delete");
+    let s = start(storage(&dir, 3)).await;
+    let gone = s
+        .client
+        .create_session(&config(0))
+        .await
+        .expect("create")
+        .id;
+    let kept = s
+        .client
+        .create_session(&config(1))
+        .await
+        .expect("create")
+        .id;
+    post_all(&s.client, &gone, &batches(0, 1, 8, 2)).await;
+    post_all(&s.client, &kept, &batches(1, 1, 8, 2)).await;
+    s.client.delete_session(&gone).await.expect("delete");
+    s.crash().await;
+    {
+        let conn = db(&dir);
+        for table in [
+            "sessions WHERE id",
+            "batches WHERE session",
+            "checkpoints WHERE session",
+        ] {
+            let sql = format!("SELECT COUNT(*) FROM {table} = ?1");
+            assert_eq!(count(&conn, &sql, &gone), 0, "{table}");
+            assert!(count(&conn, &sql, &kept) > 0, "{table}");
+        }
+    }
+    let s = start(storage(&dir, 3)).await;
+    let e = s.client.get_session(&gone).await.expect_err("deleted");
+    assert_eq!(code(&e), "session_not_found");
+    assert_eq!(s.client.list_sessions().await.expect("list").count, 1);
+    s.stop().await;
+}
+
+async fn export(c: &SlamClient, id: &str) -> serde_json::Value {
+    let res = c
+        .request(Method::GET, &format!("/v1/sessions/{id}/export"))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(res.status(), 200);
+    res.json().await.expect("json")
+}
+
+async fn import(c: &SlamClient, doc: &serde_json::Value) -> Result<SessionInfo, ClientError> {
+    let res = c
+        .request(Method::POST, "/v1/sessions/import")
+        .json(doc)
+        .send()
+        .await
+        .expect("send");
+    if res.status() == 201 {
+        return Ok(res.json().await.expect("json"));
+    }
+    Err(problem(res).await)
+}
+
+/// A map saved on one server and loaded on another is the same map, and keeps evolving the
+/// same way; a malformed document is refused with a clear code.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn export_and_import_round_trip_bit_for_bit() {
+    let dir = TempDir::new("export");
+    let a = start(Storage::Memory).await;
+    let b = start(storage(&dir, 4)).await;
+    for k in 0..3 {
+        let input = batches(k, 21, 20, 3);
+        let src = a
+            .client
+            .create_session(&config(k))
+            .await
+            .expect("create")
+            .id;
+        post_all(&a.client, &src, &input[..12]).await;
+        let doc = export(&a.client, &src).await;
+        assert_eq!(doc["format"], "slamd-session");
+        assert_eq!(doc["format_version"], 1);
+        let copy = import(&b.client, &doc).await.expect("import").id;
+        assert_ne!(copy, src);
+        let what = format!("kind {k} imported");
+        assert_same_view(
+            &view(&a.client, &src).await,
+            &view(&b.client, &copy).await,
+            &what,
+        );
+        let (sa, sb) = (
+            a.client.get_session(&src).await.expect("info"),
+            b.client.get_session(&copy).await.expect("info"),
+        );
+        assert_eq!(sa.config, sb.config, "{what}: settings");
+        assert_eq!(sa.stats.batches, sb.stats.batches);
+        // Both go on identically, and the copy survives a restart of its server.
+        post_all(&a.client, &src, &input[12..]).await;
+        post_all(&b.client, &copy, &input[12..]).await;
+        let what = format!("kind {k} after more batches");
+        assert_same_view(
+            &view(&a.client, &src).await,
+            &view(&b.client, &copy).await,
+            &what,
+        );
+    }
+    let ids: Vec<String> = b
+        .client
+        .list_sessions()
+        .await
+        .expect("list")
+        .sessions
+        .into_iter()
+        .map(|s| s.id)
+        .collect();
+    let before: Vec<_> =
+        futures_util::future::join_all(ids.iter().map(|id| view(&b.client, id))).await;
+    b.crash().await;
+    let b = start(storage(&dir, 4)).await;
+    for (id, v) in ids.iter().zip(&before) {
+        assert_same_view(
+            v,
+            &view(&b.client, id).await,
+            "imported session after a crash",
+        );
+    }
+    // Refusals.
+    let src = a.client.list_sessions().await.expect("list").sessions[0]
+        .id
+        .clone();
+    let good = export(&a.client, &src).await;
+    let mut v2 = good.clone();
+    v2["format_version"] = 2.into();
+    let e = import(&b.client, &v2).await.expect_err("future version");
+    assert_eq!(
+        (e.status(), code(&e)),
+        (Some(422), "unsupported_export_version")
+    );
+    let mut short = good.clone();
+    short["state"]["filter"]["mean"]
+        .as_array_mut()
+        .expect("mean")
+        .pop();
+    let e = import(&b.client, &short).await.expect_err("wrong shape");
+    assert_eq!(code(&e), "invalid_import");
+    let mut negative = good.clone();
+    negative["state"]["filter"]["covariance_lower"][0] = (-1.0).into();
+    let e = import(&b.client, &negative)
+        .await
+        .expect_err("negative variance");
+    assert_eq!(code(&e), "invalid_import");
+    let mut dup = good;
+    let lms = dup["state"]["filter"]["landmarks"]
+        .as_array_mut()
+        .expect("landmarks");
+    let first = lms[0]["id"].clone();
+    lms[1]["id"] = first;
+    let e = import(&b.client, &dup).await.expect_err("duplicate names");
+    assert_eq!(code(&e), "invalid_import");
+    let e = import(&b.client, &serde_json::json!({"format": "x"}))
+        .await
+        .expect_err("garbage");
+    assert_eq!(e.status(), Some(422));
+    a.stop().await;
+    b.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_second_server_cannot_open_the_same_data_directory() {
+    let dir = TempDir::new("lock");
+    let s = start(storage(&dir, 10)).await;
+    let config = StoreConfig::new(dir.path());
+    let second = tokio::task::spawn_blocking(move || Registry::open(Limits::default(), &config))
+        .await
+        .expect("join");
+    let e = second.expect_err("locked");
+    assert!(e.to_string().contains("another slamd"), "{e}");
+    s.stop().await;
+}
+
+/// 100 sessions with logs and checkpoints: all come back, bit for bit; prints the time.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_hundred_sessions_come_back_after_a_crash() {
+    let dir = TempDir::new("hundred");
+    let s = start(storage(&dir, 16)).await;
+    let mut ids = Vec::new();
+    for k in 0..100 {
+        ids.push(
+            s.client
+                .create_session(&config(k))
+                .await
+                .expect("create")
+                .id,
+        );
+    }
+    // 40 batches of 2 steps each: two checkpoints and 8 logged batches per session.
+    let tasks: Vec<_> = ids
+        .iter()
+        .enumerate()
+        .map(|(k, id)| {
+            let (c, id) = (s.client.clone(), id.clone());
+            tokio::spawn(async move { post_all(&c, &id, &batches(k, k as u64, 40, 2)).await })
+        })
+        .collect();
+    for t in tasks {
+        t.await.expect("task");
+    }
+    let mut before = Vec::new();
+    for id in &ids {
+        before.push(view(&s.client, id).await);
+    }
+    s.crash().await;
+    let t0 = Instant::now();
+    let s = start(storage(&dir, 16)).await;
+    let took = t0.elapsed();
+    let report = s.registry.recovery().expect("report").clone();
+    println!(
+        "recovered {} sessions ({} batches replayed) in {:.1} ms (open to serving: {:.1} ms)",
+        report.sessions,
+        report.batches_replayed,
+        report.elapsed.as_secs_f64() * 1e3,
+        took.as_secs_f64() * 1e3
+    );
+    assert_eq!((report.sessions, report.failed), (100, 0));
+    assert_eq!(report.batches_replayed, 100 * 8);
+    for (id, v) in ids.iter().zip(&before) {
+        assert_same_view(v, &view(&s.client, id).await, "after recovery");
+    }
+    s.stop().await;
+}
+
+/// Sixteen robots posting at once with fsync durability share their WAL syncs.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_sessions_share_commits() {
+    let dir = TempDir::new("group");
+    let s = start(Storage::Sqlite(StoreConfig {
+        dir: dir.path().to_path_buf(),
+        durability: Durability::Fsync,
+        snapshot_every: 1000,
+    }))
+    .await;
+    let mut ids = Vec::new();
+    for k in 0..16 {
+        ids.push(
+            s.client
+                .create_session(&config(k))
+                .await
+                .expect("create")
+                .id,
+        );
+    }
+    let store = s.registry.store().expect("durable").clone();
+    let (c0, b0) = (
+        store
+            .counters()
+            .commits
+            .load(std::sync::atomic::Ordering::SeqCst),
+        store
+            .counters()
+            .commands
+            .load(std::sync::atomic::Ordering::SeqCst),
+    );
+    let tasks: Vec<_> = ids
+        .iter()
+        .enumerate()
+        .map(|(k, id)| {
+            let (c, id) = (s.client.clone(), id.clone());
+            tokio::spawn(async move { post_all(&c, &id, &batches(k, 2, 25, 1)).await })
+        })
+        .collect();
+    for t in tasks {
+        t.await.expect("task");
+    }
+    let commits = store
+        .counters()
+        .commits
+        .load(std::sync::atomic::Ordering::SeqCst)
+        - c0;
+    let commands = store
+        .counters()
+        .commands
+        .load(std::sync::atomic::Ordering::SeqCst)
+        - b0;
+    println!(
+        "{commands} batches in {commits} commits ({:.1} per sync)",
+        commands as f64 / commits as f64
+    );
+    assert_eq!(commands, 16 * 25);
+    assert!(
+        commands >= 2 * commits,
+        "{commands} batches, {commits} commits"
+    );
+    drop(store);
+    s.stop().await;
+}

@@ -1,0 +1,96 @@
+//! `slamd load` end to end, on small settings: the suite on a self-hosted server, ingest
+//! against an external one, and the echo baseline's absence from the production router.
+
+use std::time::Duration;
+
+use slamd::load::{self, LoadOptions, Mode};
+use slamd::server::{serve, ServerConfig};
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
+
+fn small(mode: Mode) -> LoadOptions {
+    LoadOptions {
+        mode,
+        sessions: 4,
+        duration: Duration::from_millis(800),
+        ..LoadOptions::default()
+    }
+}
+
+/// Every phase of the suite does real work: echo answers, the stack phase gets its 404s
+/// (counted as successes, so any other answer is an error), ingest is verified against the
+/// server's own step counts with full maps, the half-load phase runs at about its target
+/// rate, the pollers get fresh maps; and the three targets are evaluated.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn suite_measures_every_phase_and_checks_the_targets() {
+    let report = load::self_hosted(&small(Mode::Suite)).await.unwrap();
+    let names: Vec<&str> = report.phases.iter().map(|p| p.name.as_str()).collect();
+    assert_eq!(names.len(), 5, "{names:?}");
+    assert!(report.sightings_per_step > 4.5 && report.sightings_per_step < 5.5);
+    for p in &report.phases {
+        assert!(p.requests > 0, "{}: no request succeeded", p.name);
+        assert_eq!(p.errors, 0, "{}: {:?}", p.name, p.first_error);
+        assert!(p.latency_ms.p50 > 0.0 && p.latency_ms.p50 <= p.latency_ms.max);
+    }
+    let [echo, stack, ingest, polled, half] = &report.phases[..] else {
+        unreachable!()
+    };
+    assert_eq!((echo.mode, stack.mode), (Mode::Echo, Mode::Stack));
+    for p in [echo, stack] {
+        assert_eq!(p.server_steps, None, "{} touches no session", p.name);
+    }
+    for p in [ingest, half, polled] {
+        assert_eq!(p.verified, Some(true), "{}: {:?}", p.name, p.server_steps);
+        assert_eq!(p.landmarks_mean, Some(20.0), "{}: maps are full", p.name);
+    }
+    let target = half.target_rate.unwrap();
+    assert!((target - ingest.requests_per_s / 2.0).abs() < 1e-6);
+    assert!(
+        half.requests_per_s > 0.5 * target && half.requests_per_s < 1.2 * target,
+        "open loop at {target}/s achieved {}/s",
+        half.requests_per_s
+    );
+    let polls = polled.polls.as_ref().unwrap();
+    assert!(polls.fresh > 0 && polls.errors == 0, "{polls:?}");
+    // The three targets by throughput, and (on Linux) the ratio again by CPU time.
+    assert!(report.targets.len() >= 3, "{:?}", report.targets);
+    assert!(report.table().contains("target"));
+}
+
+/// Against an external server (the production router) ingest works, the echo baseline is
+/// refused up front, and the production router has no echo route.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn external_server_gets_ingest_and_has_no_echo_route() {
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let url = format!("http://{}", listener.local_addr().unwrap());
+    let (tx, rx) = oneshot::channel::<()>();
+    let server = tokio::spawn(serve(listener, ServerConfig::default(), async {
+        let _ = rx.await;
+    }));
+
+    let options = LoadOptions {
+        requests: Some(200),
+        steps_per_batch: 5,
+        ..small(Mode::Ingest)
+    };
+    let report = load::run(&url, &options).await.unwrap();
+    let p = &report.phases[0];
+    assert!(p.requests > 0 && p.requests <= 200, "{p:?}");
+    assert_eq!(p.verified, Some(true));
+    assert!((p.steps_per_s - 5.0 * p.requests_per_s).abs() < 1e-6);
+
+    assert!(matches!(
+        load::run(&url, &small(Mode::Echo)).await,
+        Err(load::LoadError::Invalid(_))
+    ));
+    let res = reqwest::Client::new()
+        .post(format!("{url}/bench/echo/x"))
+        .body(r#"{"steps":[]}"#)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), 404, "the baseline route is not in production");
+
+    tx.send(()).unwrap();
+    server.await.unwrap().unwrap();
+}

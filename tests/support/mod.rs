@@ -1,0 +1,188 @@
+//! Shared by the durability and crash tests: deterministic robot inputs, session settings that
+//! exercise every association mode, bit-for-bit comparisons and scratch data directories.
+#![allow(dead_code)]
+
+use std::f64::consts::TAU;
+use std::path::{Path, PathBuf};
+
+use slamd::http::dto::*;
+use slamd::slam::{wrap_angle, Control, MotionModel, Pose2};
+
+/// Deterministic pseudo-noise in [-1, 1).
+pub struct Lcg(pub u64);
+
+impl Lcg {
+    pub fn next(&mut self) -> f64 {
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((self.0 >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+    }
+}
+
+/// Session settings by kind: 0 known correspondences (sequential), 1 nearest neighbour with
+/// provisional features, 2 JCBB with joint updates and pruning.
+pub fn config(kind: usize) -> SessionConfig {
+    let diag =
+        |a: f64, b: f64, c: f64| vec![vec![a, 0.0, 0.0], vec![0.0, b, 0.0], vec![0.0, 0.0, c]];
+    let mut c = SessionConfig {
+        name: Some(format!("robot-{kind}")),
+        initial_covariance: Some(diag(1e-4, 1e-4, 1e-5)),
+        motion: Some(MotionConfig {
+            pose_noise: Some(diag(1e-3, 1e-3, 1e-4)),
+            ..Default::default()
+        }),
+        sensor: Some(SensorConfig {
+            range_std: Some(0.05),
+            bearing_std: Some(0.01),
+            max_range: Some(6.0),
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    match kind % 3 {
+        0 => {}
+        1 => {
+            c.association = Some(AssociationSettings {
+                mode: Some(AssociationModeName::Nearest),
+                ..Default::default()
+            });
+            c.landmarks = Some(LandmarksConfig {
+                confirm_after: Some(2),
+                ..Default::default()
+            });
+        }
+        _ => {
+            c.association = Some(AssociationSettings {
+                mode: Some(AssociationModeName::Jcbb),
+                ..Default::default()
+            });
+            c.update = Some(UpdateMode::Joint);
+            c.landmarks = Some(LandmarksConfig {
+                prune: Some(PruneConfig::default()),
+                ..Default::default()
+            });
+        }
+    }
+    c
+}
+
+/// `batches` batches of `per_batch` steps for a session of `kind` (see [`config`]): a robot
+/// circling inside a ring of 12 landmarks; seqs run 1, 2, … over all steps. Kinds 1 and 2 get
+/// unnamed sightings plus an occasional clutter sighting.
+pub fn batches(kind: usize, seed: u64, batches: usize, per_batch: usize) -> Vec<Vec<StepDto>> {
+    let mut rng = Lcg(seed.wrapping_mul(7919).wrapping_add(kind as u64));
+    let phase = seed as f64 * 0.1;
+    let lms: Vec<(f64, f64)> = (0..12)
+        .map(|k| {
+            let a = k as f64 * TAU / 12.0 + phase;
+            let r = 8.0 + 0.5 * rng.next();
+            (r * a.cos(), 5.0 + r * a.sin())
+        })
+        .collect();
+    let named = kind % 3 == 0;
+    let mut truth = Pose2::default();
+    let mut seq = 0u64;
+    let mut out = Vec::with_capacity(batches);
+    for _ in 0..batches {
+        let mut batch = Vec::with_capacity(per_batch);
+        for _ in 0..per_batch {
+            seq += 1;
+            let (v, w, dt) = (1.0, 0.2, 0.1);
+            truth = MotionModel::Velocity
+                .step(&truth, &Control::Velocity { v, w, dt })
+                .expect("valid")
+                .pose;
+            let mut obs = Vec::new();
+            for (k, (mx, my)) in lms.iter().enumerate() {
+                let (dx, dy) = (mx - truth.x, my - truth.y);
+                let r = dx.hypot(dy);
+                if r < 6.0 {
+                    let b = wrap_angle(dy.atan2(dx) - truth.theta);
+                    obs.push(ObservationDto {
+                        range: r + 0.05 * rng.next(),
+                        bearing: wrap_angle(b + 0.01 * rng.next()),
+                        landmark: named.then(|| format!("L{k}")),
+                        signature: None,
+                    });
+                }
+            }
+            if !named && seq % 7 == 0 {
+                obs.push(ObservationDto {
+                    range: 3.0 + rng.next(),
+                    bearing: rng.next() * 2.0,
+                    landmark: None,
+                    signature: None,
+                });
+            }
+            batch.push(StepDto {
+                seq: Some(seq),
+                stamp: Some(seq as f64 * 0.1),
+                control: Some(ControlDto {
+                    v: Some(v + 0.05 * rng.next()),
+                    w: Some(w + 0.01 * rng.next()),
+                    dt: Some(dt),
+                    ..Default::default()
+                }),
+                observations: obs,
+            });
+        }
+        out.push(batch);
+    }
+    out
+}
+
+/// Asserts two full states are equal bit for bit (`==` would let -0.0 pass for 0.0).
+pub fn assert_same_state(a: &StateResponse, b: &StateResponse, what: &str) {
+    assert_eq!(a.version, b.version, "{what}: version");
+    assert_eq!(a.seq, b.seq, "{what}: seq");
+    assert_eq!(a.labels, b.labels, "{what}: labels");
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&a.mean), bits(&b.mean), "{what}: mean");
+    assert_eq!(a.covariance.len(), b.covariance.len(), "{what}: dimension");
+    for (r, (ra, rb)) in a.covariance.iter().zip(&b.covariance).enumerate() {
+        assert_eq!(bits(ra), bits(rb), "{what}: covariance row {r}");
+    }
+}
+
+/// Asserts two maps are equal bit for bit.
+pub fn assert_same_map(a: &MapResponse, b: &MapResponse, what: &str) {
+    assert_eq!(a.version, b.version, "{what}: version");
+    assert_eq!(
+        a.landmarks.len(),
+        b.landmarks.len(),
+        "{what}: landmark count"
+    );
+    for (la, lb) in a.landmarks.iter().zip(&b.landmarks) {
+        assert_eq!(la.id, lb.id, "{what}: landmark order");
+        assert_eq!(la.status, lb.status, "{what}: {}", la.id);
+        assert_eq!(la.observations, lb.observations, "{what}: {}", la.id);
+        assert_eq!(la.x.to_bits(), lb.x.to_bits(), "{what}: {} x", la.id);
+        assert_eq!(la.y.to_bits(), lb.y.to_bits(), "{what}: {} y", la.id);
+    }
+}
+
+/// A scratch directory removed on drop.
+pub struct TempDir(pub PathBuf);
+
+impl TempDir {
+    pub fn new(tag: &str) -> Self {
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos());
+        let p = std::env::temp_dir().join(format!("slamd-{tag}-{}-{nanos}", std::process::id()));
+        std::fs::create_dir_all(&p).expect("temp dir");
+        Self(p)
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
