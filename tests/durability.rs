@@ -34,12 +34,20 @@ fn storage(dir: &TempDir, snapshot_every: u64) -> Storage {
 }
 
 async fn start(storage: Storage) -> Server {
-    let config = ServerConfig {
+    start_with(
         storage,
-        limits: Limits {
+        Limits {
             max_sessions: 200,
             ..Limits::default()
         },
+    )
+    .await
+}
+
+async fn start_with(storage: Storage, limits: Limits) -> Server {
+    let config = ServerConfig {
+        storage,
+        limits,
         ..ServerConfig::default()
     };
     let state = tokio::task::spawn_blocking(move || config.open_state())
@@ -678,5 +686,47 @@ async fn concurrent_sessions_share_commits() {
         "{commands} batches, {commits} commits"
     );
     drop(store);
+    s.stop().await;
+}
+
+/// Trajectory points are stored once, in segments; those older than the kept trajectory are
+/// deleted, and what is kept comes back exactly.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_stored_trajectory_follows_the_kept_one() {
+    let dir = TempDir::new("trajectory");
+    let limits = Limits {
+        trajectory_capacity: 7,
+        ..Limits::default()
+    };
+    let s = start_with(storage(&dir, 3), limits).await;
+    let id = s
+        .client
+        .create_session(&config(0))
+        .await
+        .expect("create")
+        .id;
+    post_all(&s.client, &id, &batches(0, 4, 20, 1)).await;
+    let before = view(&s.client, &id).await;
+    assert_eq!(before.2.poses.len(), 7);
+    assert_eq!(before.2.poses[0].index, 14);
+    s.crash().await;
+    {
+        let conn = db(&dir);
+        let stored = count(
+            &conn,
+            "SELECT COUNT(*) FROM trajectory WHERE session = ?1",
+            &id,
+        );
+        let oldest = count(
+            &conn,
+            "SELECT MIN(first) FROM trajectory WHERE session = ?1",
+            &id,
+        );
+        // Checkpoints after batches 15 and 18: segments from point 10 on (13..=18 are in use).
+        assert!(stored <= 3, "{stored} segments");
+        assert!(oldest >= 10, "oldest segment starts at {oldest}");
+    }
+    let s = start_with(storage(&dir, 3), limits).await;
+    assert_same_view(&before, &view(&s.client, &id).await, "after the restart");
     s.stop().await;
 }

@@ -81,6 +81,9 @@ use super::registry::SessionId;
 use super::session::{Checkpoint, StepInput, TrajectoryPoint};
 use super::spec::SessionSpec;
 
+/// One stored checkpoint: the batch count it covers, and the checkpoint or why it is unusable.
+pub(crate) type StoredCheckpoint = (u64, Result<Checkpoint, String>);
+
 /// Most commands one transaction takes; bounds the latency a group adds to its first member.
 pub const MAX_GROUP: usize = 256;
 /// Default checkpoint interval in batches.
@@ -319,7 +322,8 @@ impl Store {
              PRAGMA journal_mode = WAL;
              PRAGMA synchronous = {sync};
              PRAGMA foreign_keys = ON;
-             PRAGMA journal_size_limit = 67108864;"
+             PRAGMA journal_size_limit = 67108864;
+             PRAGMA cache_size = -65536;"
         ))
         .map_err(|e| open_error(&path, in_use(e)))?;
         Self::schema(&conn).map_err(|e| open_error(&path, in_use(e)))?;
@@ -445,10 +449,7 @@ impl Store {
     }
 
     /// A session's checkpoints, newest first: `(upto, checkpoint or why it is unusable)`.
-    pub(crate) fn checkpoints(
-        &self,
-        id: &SessionId,
-    ) -> Result<Vec<(u64, Result<Checkpoint, String>)>, String> {
+    pub(crate) fn checkpoints(&self, id: &SessionId) -> Result<Vec<StoredCheckpoint>, String> {
         self.with_reader(|c| {
             let mut q = c
                 .prepare(
