@@ -267,7 +267,7 @@ impl Registry {
     }
 
     /// Graceful shutdown: checkpoints every session with batches since its last checkpoint,
-    /// so the next start replays nothing, then stops the writer. Blocking.
+    /// so the next start replays nothing, then closes the store. Blocking.
     pub fn shutdown(&self) {
         let Some(store) = &self.store else { return };
         for s in self.list() {

@@ -406,8 +406,8 @@ impl Session {
     }
 
     /// [`Session::apply`] on the calling thread, without queueing: for synchronous callers that
-    /// serialise their own batches. With a store it blocks until the batch is durable, so it
-    /// must not run on an async worker (tokio refuses that with a panic).
+    /// serialise their own batches. With a store it blocks until the batch is durable (a WAL
+    /// commit, an fsync with [`super::Durability::Fsync`]): call it from a blocking thread.
     pub fn apply_blocking(&self, steps: &[StepInput]) -> Result<BatchResult, SessionError> {
         if self.deleted.load(Ordering::SeqCst) {
             return Err(SessionError::NotFound(self.id.to_string()));

@@ -84,8 +84,6 @@ use super::spec::SessionSpec;
 /// One stored checkpoint: the batch count it covers, and the checkpoint or why it is unusable.
 pub(crate) type StoredCheckpoint = (u64, Result<Checkpoint, String>);
 
-/// Most commands one transaction takes; bounds the latency a group adds to its first member.
-pub const MAX_GROUP: usize = 256;
 /// Default checkpoint interval in batches.
 pub const DEFAULT_SNAPSHOT_EVERY: u64 = 1000;
 /// Name of the database file in the data directory.
@@ -659,8 +657,8 @@ impl Store {
 
     /// Commits `ops` in one transaction; if it fails, each one alone. One result per op.
     fn commit(&self, ops: &[Op]) -> Vec<Result<(), StoreError>> {
-        let mut guard = self.conn.lock().unwrap_or_else(PoisonError::into_inner);
-        let Some(conn) = guard.as_mut() else {
+        let guard = self.conn.lock().unwrap_or_else(PoisonError::into_inner);
+        let Some(conn) = guard.as_ref() else {
             return ops
                 .iter()
                 .map(|_| Err(unavailable("the store is closed")))
@@ -706,12 +704,24 @@ fn in_use(e: rusqlite::Error) -> String {
     }
 }
 
-fn transaction(conn: &mut Connection, ops: &[&Op]) -> Result<(), StoreError> {
-    let tx = conn.transaction().map_err(unavailable)?;
-    for op in ops {
-        exec(&tx, op).map_err(unavailable)?;
-    }
-    tx.commit().map_err(unavailable)
+/// One transaction over `ops`. BEGIN and COMMIT are cached statements: rusqlite's
+/// `Transaction` parses them anew every time, which showed in profiles of small batches.
+fn transaction(conn: &Connection, ops: &[&Op]) -> Result<(), StoreError> {
+    let run = |c: &Connection| -> rusqlite::Result<()> {
+        c.prepare_cached("BEGIN")?.execute([])?;
+        for op in ops {
+            exec(c, op)?;
+        }
+        c.prepare_cached("COMMIT")?.execute([])?;
+        Ok(())
+    };
+    run(conn).map_err(|e| {
+        if !conn.is_autocommit() {
+            // Some errors (SQLITE_FULL, I/O) roll back by themselves; others leave it open.
+            let _ = conn.execute_batch("ROLLBACK");
+        }
+        unavailable(e)
+    })
 }
 
 fn exec(c: &Connection, op: &Op) -> rusqlite::Result<()> {
