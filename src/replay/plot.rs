@@ -34,8 +34,9 @@ const FONT_PATHS: [&str; 5] = [
     "/Library/Fonts/Arial.ttf",
 ];
 
-/// Registers a font as `sans-serif` once; true when text can be drawn.
-fn has_font() -> bool {
+/// Registers a font as `sans-serif` once (`SLAMD_FONT`, then common system paths); true when
+/// text can be drawn. Shared by every replay plot.
+pub(super) fn has_font() -> bool {
     static FONT: OnceLock<bool> = OnceLock::new();
     *FONT.get_or_init(|| {
         let candidates: Vec<String> = match std::env::var("SLAMD_FONT") {

@@ -1067,7 +1067,6 @@ pub async fn run(args: &VictoriaArgs) -> Result<(), ReplayError> {
 // Plot
 
 use plotters::prelude::*;
-use plotters::style::FontStyle;
 
 /// Drawing failed.
 #[derive(Debug, thiserror::Error)]
@@ -1076,32 +1075,6 @@ pub struct PlotError(String);
 
 fn pe(e: impl std::fmt::Display) -> PlotError {
     PlotError(e.to_string())
-}
-
-/// Registers a TrueType font as `sans-serif` once; true when text can be drawn. The same
-/// search as [`super::plot`]'s (`SLAMD_FONT`, then common system paths), which keeps its own
-/// private.
-fn has_font() -> bool {
-    static FONT: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    const PATHS: [&str; 5] = [
-        "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-        "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
-        "/usr/share/fonts/truetype/liberation2/LiberationSans-Regular.ttf",
-        "/usr/share/fonts/TTF/DejaVuSans.ttf",
-        "/Library/Fonts/Arial.ttf",
-    ];
-    *FONT.get_or_init(|| {
-        let candidates: Vec<String> = match std::env::var("SLAMD_FONT") {
-            Ok(p) => vec![p],
-            Err(_) => PATHS.iter().map(|s| s.to_string()).collect(),
-        };
-        candidates.iter().any(|p| {
-            fs::read(p).ok().is_some_and(|bytes| {
-                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-                plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok()
-            })
-        })
-    })
 }
 
 /// Width and height of the PNG [px].
@@ -1115,7 +1088,7 @@ const PROV: RGBColor = RGBColor(148, 103, 189);
 /// Writes the plot of a replay to `path`: on the left the map, the laser's path and the GPS
 /// track (faults as crosses), on the right the error at each fix.
 pub fn render(path: &Path, d: &Dataset, report: &Report, run: &Run) -> Result<(), PlotError> {
-    let text = has_font();
+    let text = super::plot::has_font();
     let root = BitMapBackend::new(path, PLOT_SIZE).into_drawing_area();
     root.fill(&WHITE).map_err(pe)?;
     let (left, right) = root.split_horizontally(PLOT_SIZE.1 + 60);
