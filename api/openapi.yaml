@@ -20,6 +20,14 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Health'
+        '429':
+          description: rate_limited (see Retry-After), or a quota such as too_many_sessions
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
   /metrics:
     get:
       tags:
@@ -33,6 +41,28 @@ paths:
             text/plain:
               schema:
                 type: string
+        '401':
+          description: 'unauthorized: no token, or an unknown one'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '429':
+          description: rate_limited (see Retry-After), or a quota such as too_many_sessions
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
+      - access_token: []
   /v1/sessions:
     get:
       tags:
@@ -46,6 +76,28 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/SessionList'
+        '401':
+          description: 'unauthorized: no token, or an unknown one'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '429':
+          description: rate_limited (see Retry-After), or a quota such as too_many_sessions
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
+      - access_token: []
     post:
       tags:
       - sessions
@@ -64,6 +116,18 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/SessionInfo'
+        '401':
+          description: 'unauthorized: no token, or an unknown one'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '422':
           description: invalid_config, invalid_covariance, invalid_body
           content:
@@ -82,6 +146,9 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
   /v1/sessions/import:
     post:
       tags:
@@ -101,6 +168,18 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/SessionInfo'
+        '401':
+          description: 'unauthorized: no token, or an unknown one'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '413':
           description: body_too_large (raise --max-body-bytes for large maps)
           content:
@@ -125,6 +204,9 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
   /v1/sessions/{id}:
     get:
       tags:
@@ -146,12 +228,34 @@ paths:
                 $ref: '#/components/schemas/SessionInfo'
         '304':
           description: Not modified
+        '401':
+          description: 'unauthorized: no token, or an unknown one'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: session_not_found
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: rate_limited (see Retry-After), or a quota such as too_many_sessions
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
+      - access_token: []
     delete:
       tags:
       - sessions
@@ -166,8 +270,26 @@ paths:
       responses:
         '204':
           description: Deleted, with its stored data
+        '401':
+          description: 'unauthorized: no token, or an unknown one'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: session_not_found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '429':
+          description: rate_limited (see Retry-After), or a quota such as too_many_sessions
           content:
             application/problem+json:
               schema:
@@ -178,6 +300,9 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
   /v1/sessions/{id}/controls:
     post:
       tags:
@@ -203,12 +328,33 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/StepsResponse'
+        '401':
+          description: 'unauthorized: no token, or an unknown one'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '422':
           description: As for /steps
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: rate_limited (see Retry-After), or a quota such as too_many_sessions
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
   /v1/sessions/{id}/covariance:
     get:
       tags:
@@ -245,6 +391,18 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '401':
+          description: 'unauthorized: no token, or an unknown one'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: session_not_found, unknown_landmark
           content:
@@ -257,6 +415,16 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: rate_limited (see Retry-After), or a quota such as too_many_sessions
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
+      - access_token: []
   /v1/sessions/{id}/events:
     get:
       tags:
@@ -287,12 +455,34 @@ paths:
             text/event-stream:
               schema:
                 $ref: '#/components/schemas/BatchEventDto'
+        '401':
+          description: 'unauthorized: no token, or an unknown one'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: No such session
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: rate_limited (see Retry-After), or a quota such as too_many_sessions
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
+      - access_token: []
   /v1/sessions/{id}/export:
     get:
       tags:
@@ -314,6 +504,18 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/SessionExport'
+        '401':
+          description: 'unauthorized: no token, or an unknown one'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: session_not_found
           content:
@@ -326,6 +528,16 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: rate_limited (see Retry-After), or a quota such as too_many_sessions
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
+      - access_token: []
   /v1/sessions/{id}/map:
     get:
       tags:
@@ -347,12 +559,34 @@ paths:
                 $ref: '#/components/schemas/MapResponse'
         '304':
           description: Not modified
+        '401':
+          description: 'unauthorized: no token, or an unknown one'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: session_not_found
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: rate_limited (see Retry-After), or a quota such as too_many_sessions
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
+      - access_token: []
   /v1/sessions/{id}/observations:
     post:
       tags:
@@ -378,12 +612,33 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/StepsResponse'
+        '401':
+          description: 'unauthorized: no token, or an unknown one'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '422':
           description: As for /steps
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: rate_limited (see Retry-After), or a quota such as too_many_sessions
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
   /v1/sessions/{id}/pose:
     get:
       tags:
@@ -413,12 +668,34 @@ paths:
                 $ref: '#/components/schemas/PoseReply'
         '304':
           description: Not modified
+        '401':
+          description: 'unauthorized: no token, or an unknown one'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: session_not_found
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: rate_limited (see Retry-After), or a quota such as too_many_sessions
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
+      - access_token: []
   /v1/sessions/{id}/state:
     get:
       tags:
@@ -449,6 +726,18 @@ paths:
                 $ref: '#/components/schemas/StateResponse'
         '304':
           description: Not modified
+        '401':
+          description: 'unauthorized: no token, or an unknown one'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: session_not_found
           content:
@@ -461,6 +750,16 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: rate_limited (see Retry-After), or a quota such as too_many_sessions
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
+      - access_token: []
   /v1/sessions/{id}/stats:
     get:
       tags:
@@ -482,12 +781,34 @@ paths:
                 $ref: '#/components/schemas/StatsResponse'
         '304':
           description: Not modified
+        '401':
+          description: 'unauthorized: no token, or an unknown one'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: session_not_found
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: rate_limited (see Retry-After), or a quota such as too_many_sessions
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
+      - access_token: []
   /v1/sessions/{id}/steps:
     post:
       tags:
@@ -519,6 +840,18 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '401':
+          description: 'unauthorized: no token, or an unknown one'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: session_not_found
           content:
@@ -537,12 +870,21 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: rate_limited (see Retry-After), or a quota such as too_many_sessions
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '503':
           description: 'storage_unavailable: the batch could not be logged (disk full, I/O error) and was not applied; retry'
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
   /v1/sessions/{id}/trajectory:
     get:
       tags:
@@ -583,12 +925,34 @@ paths:
                 $ref: '#/components/schemas/TrajectoryResponse'
         '304':
           description: Not modified
+        '401':
+          description: 'unauthorized: no token, or an unknown one'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '404':
           description: session_not_found
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: rate_limited (see Retry-After), or a quota such as too_many_sessions
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
+      - access_token: []
 components:
   schemas:
     AssociationModeName:
@@ -1455,6 +1819,13 @@ components:
           format: int32
           description: Layout version, 1; import refuses versions it does not know.
           minimum: 0
+        owner:
+          type:
+          - string
+          - 'null'
+          description: |-
+            Owner of the exported session. An import by an admin (or into a server without
+            tokens) keeps it; anyone else's import belongs to the importer.
         source_id:
           type: string
           description: 'Id of the exported session (informational: import assigns a new id).'
@@ -1983,6 +2354,15 @@ components:
         items:
           type: number
           format: double
+  securitySchemes:
+    access_token:
+      type: apiKey
+      in: query
+      name: access_token
+      description: The bearer token as a query parameter, GET only (EventSource cannot set headers)
+    bearer:
+      type: http
+      scheme: bearer
 tags:
 - name: sessions
   description: Session lifecycle

@@ -1,10 +1,13 @@
 //! `slamd`: parse the command line, initialise logging, hand over to the library.
 
+use std::num::NonZeroU32;
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Duration;
 
 use clap::{Parser, Subcommand};
-use slamd::server::{serve, shutdown_signal, ServerConfig, Storage};
+use slamd::http::auth::{RateLimit, Tokens};
+use slamd::server::{bind, serve, shutdown_signal, ServerConfig, Storage};
 use slamd::sessions::{Durability, Limits, StoreConfig};
 
 #[derive(Parser)]
@@ -71,13 +74,42 @@ struct ServeArgs {
     /// Seconds a request may take until its response starts.
     #[arg(long, env = "SLAMD_REQUEST_TIMEOUT", default_value_t = 30.0)]
     request_timeout: f64,
+    /// Tokens file (JSON; see the README): require a bearer token on every data route. Without
+    /// one nothing is checked and only loopback addresses are served.
+    #[arg(long, env = "SLAMD_TOKENS")]
+    tokens: Option<PathBuf>,
+    /// Most live sessions of one owner.
+    #[arg(long, env = "SLAMD_MAX_SESSIONS_PER_OWNER", default_value_t = 256)]
+    max_sessions_per_owner: usize,
+    /// Requests per second per token (anonymous callers: per address); 0 turns it off.
+    #[arg(long, env = "SLAMD_RATE_LIMIT", default_value_t = 0)]
+    rate_limit: u32,
+    /// Requests a token may send at once above its rate (default: one second's worth).
+    #[arg(long, env = "SLAMD_RATE_BURST")]
+    rate_burst: Option<u32>,
 }
 
 impl ServeArgs {
     fn config(&self) -> Result<ServerConfig, String> {
         let request_timeout = Duration::try_from_secs_f64(self.request_timeout)
             .map_err(|e| format!("--request-timeout: {e}"))?;
+        let tokens = match &self.tokens {
+            None => None,
+            Some(p) => Some(Arc::new(Tokens::load(p).map_err(|e| e.to_string())?)),
+        };
+        let rate_limit = match NonZeroU32::new(self.rate_limit) {
+            None => None,
+            Some(per_second) => Some(RateLimit {
+                per_second,
+                burst: match self.rate_burst {
+                    None => per_second,
+                    Some(b) => NonZeroU32::new(b).ok_or("--rate-burst must be at least 1")?,
+                },
+            }),
+        };
         Ok(ServerConfig {
+            tokens,
+            rate_limit,
             max_body_bytes: self.max_body_bytes,
             request_timeout,
             storage: if self.no_persist {
@@ -91,6 +123,7 @@ impl ServeArgs {
             },
             limits: Limits {
                 max_sessions: self.max_sessions,
+                max_sessions_per_owner: self.max_sessions_per_owner,
                 max_steps_per_batch: self.max_steps_per_batch,
                 max_sightings_per_step: self.max_sightings_per_step,
                 max_landmarks_cap: self.max_landmarks,
@@ -112,7 +145,7 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
     match Cli::parse().command {
         Command::Serve(args) => {
             let config = args.config()?;
-            let listener = tokio::net::TcpListener::bind(&args.addr).await?;
+            let listener = bind(&args.addr, config.tokens.is_some()).await?;
             serve(listener, config, shutdown_signal()).await?;
         }
         Command::Openapi => print!("{}", slamd::http::openapi::yaml()),

@@ -2,11 +2,13 @@
 //! shutdown onto a listener the caller bound (tests bind 127.0.0.1:0).
 
 use std::future::Future;
+use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
 
 use tokio::net::TcpListener;
 
+use crate::http::auth::{Access, RateLimit, Tokens};
 use crate::http::{router, AppState, HttpSettings};
 use crate::sessions::{Limits, Registry, StoreConfig, StoreError};
 
@@ -31,6 +33,10 @@ pub struct ServerConfig {
     pub limits: Limits,
     /// Where sessions live. The library default is memory; the CLI defaults to `./data`.
     pub storage: Storage,
+    /// Accepted bearer tokens; `None`: no authentication, and loopback addresses only.
+    pub tokens: Option<Arc<Tokens>>,
+    /// Requests per token (anonymous callers: per address); `None`: unlimited.
+    pub rate_limit: Option<RateLimit>,
 }
 
 impl Default for ServerConfig {
@@ -41,6 +47,8 @@ impl Default for ServerConfig {
             request_timeout: http.request_timeout,
             limits: Limits::default(),
             storage: Storage::Memory,
+            tokens: None,
+            rate_limit: None,
         }
     }
 }
@@ -57,6 +65,11 @@ impl ServerConfig {
     /// tests and tools); [`ServerConfig::open_state`] honours `storage`.
     pub fn app_state(&self) -> AppState {
         AppState::new(Arc::new(Registry::new(self.limits)), self.settings())
+            .with_access(self.access())
+    }
+
+    fn access(&self) -> Access {
+        Access::new(self.tokens.clone(), self.rate_limit)
     }
 
     /// The app state this configuration describes: with [`Storage::Sqlite`], the store is
@@ -66,7 +79,7 @@ impl ServerConfig {
             Storage::Memory => Ok(self.app_state()),
             Storage::Sqlite(store) => {
                 let registry = Registry::open(self.limits, store)?;
-                Ok(AppState::new(Arc::new(registry), self.settings()))
+                Ok(AppState::new(Arc::new(registry), self.settings()).with_access(self.access()))
             }
         }
     }
@@ -86,24 +99,68 @@ pub async fn serve(
     serve_state(listener, state, shutdown).await
 }
 
-/// [`serve`] with a prepared state (to keep a handle on its registry).
+/// Why [`bind`] refused.
+#[derive(Debug, thiserror::Error)]
+pub enum BindError {
+    /// No tokens and an address other computers can reach.
+    #[error(
+        "{addr} is not a loopback address: without --tokens slamd serves loopback only \
+         (e.g. 127.0.0.1:8080); give a tokens file to serve the network"
+    )]
+    NotLoopback {
+        /// The refused address.
+        addr: SocketAddr,
+    },
+    /// Resolution or binding failed.
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+}
+
+/// Binds `addr` (host:port, resolved). Without authentication every address it resolves to
+/// must be loopback: an open server is never reachable from the network by accident, and
+/// asking for one is an error, not a silent rebind.
+pub async fn bind(addr: &str, authenticated: bool) -> Result<TcpListener, BindError> {
+    let addrs: Vec<SocketAddr> = tokio::net::lookup_host(addr).await?.collect();
+    if !authenticated {
+        if let Some(a) = addrs.iter().find(|a| !a.ip().is_loopback()) {
+            return Err(BindError::NotLoopback { addr: *a });
+        }
+    }
+    Ok(TcpListener::bind(addrs.as_slice()).await?)
+}
+
+/// [`serve`] with a prepared state (to keep a handle on its registry). Refuses a listener on
+/// a non-loopback address when the state has no tokens (see [`bind`]).
 pub async fn serve_state(
     listener: TcpListener,
     state: AppState,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
+    let addr = listener.local_addr()?;
+    if !state.access.enabled() && !addr.ip().is_loopback() {
+        return Err(std::io::Error::other(BindError::NotLoopback { addr }));
+    }
     let app = router(state.clone());
-    if let Ok(addr) = listener.local_addr() {
-        tracing::info!(%addr, "slamd listening");
+    match &state.access.tokens {
+        Some(t) => {
+            tracing::info!(%addr, tokens = t.len(), "slamd listening; bearer tokens required")
+        }
+        None => tracing::info!(
+            %addr,
+            "slamd listening without authentication (no --tokens): loopback only"
+        ),
     }
     let registry = state.registry.clone();
-    let served = axum::serve(listener, app)
-        .with_graceful_shutdown(async move {
-            shutdown.await;
-            tracing::info!("shutting down");
-            state.begin_shutdown();
-        })
-        .await;
+    let served = axum::serve(
+        listener,
+        app.into_make_service_with_connect_info::<SocketAddr>(),
+    )
+    .with_graceful_shutdown(async move {
+        shutdown.await;
+        tracing::info!("shutting down");
+        state.begin_shutdown();
+    })
+    .await;
     // No request is in flight any more: checkpoint, so the next start replays nothing.
     tokio::task::spawn_blocking(move || registry.shutdown())
         .await

@@ -20,6 +20,24 @@
   const query = new URLSearchParams(location.search);
   const FORCE_POLL = query.has('poll'); // ?poll: never use SSE (e.g. behind a buffering proxy)
 
+  // A server with a tokens file needs a bearer token. Open the page as /#token=… (a fragment
+  // never reaches the server or its logs) or paste it into the form shown on a 401; it is kept
+  // for this tab only. Fetches send it as a header; EventSource cannot, so SSE passes it as
+  // ?access_token= (the server strips it before logging).
+  const TOKEN_KEY = 'slamd-token';
+  const auth = { token: sessionStorage.getItem(TOKEN_KEY) || '' };
+  {
+    const frag = new URLSearchParams(location.hash.slice(1));
+    if (frag.has('token')) {
+      auth.token = frag.get('token');
+      sessionStorage.setItem(TOKEN_KEY, auth.token);
+      history.replaceState(null, '', location.pathname + location.search);
+    }
+  }
+  const withToken = (url) => (auth.token
+    ? `${url}${url.includes('?') ? '&' : '?'}access_token=${encodeURIComponent(auth.token)}`
+    : url);
+
   const css = getComputedStyle(document.documentElement);
   const color = (name, fallback) => (css.getPropertyValue(name) || '').trim() || fallback;
   const C = {
@@ -94,14 +112,30 @@
   async function getJSON(url, etag) {
     const headers = { Accept: 'application/json' };
     if (etag) headers['If-None-Match'] = etag;
+    if (auth.token) headers.Authorization = `Bearer ${auth.token}`;
     const res = await fetch(url, { headers, cache: 'no-store' });
     if (res.status === 304) return { status: 304, etag };
+    if (res.status === 401) askForToken();
     if (!res.ok) {
       const err = new Error(`${res.status} on ${url}`);
       err.status = res.status;
       throw err;
     }
     return { status: res.status, etag: res.headers.get('ETag'), body: await res.json() };
+  }
+
+  /** Shows the token form (the server answered 401); a submitted token is used from then on. */
+  function askForToken() {
+    const form = document.getElementById('token-form');
+    if (!form || !form.hidden) return;
+    form.hidden = false;
+    form.addEventListener('submit', (e) => {
+      e.preventDefault();
+      auth.token = document.getElementById('token-input').value.trim();
+      sessionStorage.setItem(TOKEN_KEY, auth.token);
+      form.hidden = true;
+      location.reload();
+    }, { once: true });
   }
 
   /** 95 % ellipse of a 2×2 covariance [[a, b], [b, d]]: semi-axes and major-axis angle. */
@@ -222,7 +256,7 @@
     // -- SSE
     openSSE() {
       if (this.stopped || this.gone || this.es || !this.wantSSE) return;
-      const es = new EventSource(`${this.base}/events`);
+      const es = new EventSource(withToken(`${this.base}/events`));
       this.es = es;
       es.addEventListener('open', () => {
         if (this.es !== es) return;

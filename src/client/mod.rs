@@ -98,12 +98,23 @@ impl SseEvent {
 pub type EventStream = Pin<Box<dyn Stream<Item = Result<SseEvent>> + Send>>;
 
 /// The client.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct SlamClient {
     /// Pooled connections.
     http: reqwest::Client,
     /// e.g. `http://127.0.0.1:8080`, without a trailing slash.
     base: String,
+    /// Sent as `Authorization: Bearer` on every request, for servers with a tokens file.
+    token: Option<String>,
+}
+
+impl std::fmt::Debug for SlamClient {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SlamClient")
+            .field("base", &self.base)
+            .field("token", &self.token.as_ref().map(|_| "…"))
+            .finish()
+    }
 }
 
 async fn decode<T: DeserializeOwned>(res: reqwest::Response) -> Result<T> {
@@ -136,7 +147,17 @@ impl SlamClient {
     /// A client over a configured reqwest client (timeouts, pools).
     pub fn with_client(http: reqwest::Client, base_url: impl Into<String>) -> Self {
         let base = base_url.into().trim_end_matches('/').to_string();
-        Self { http, base }
+        Self {
+            http,
+            base,
+            token: None,
+        }
+    }
+
+    /// The same client, authenticating with a bearer token.
+    pub fn with_token(mut self, token: impl Into<String>) -> Self {
+        self.token = Some(token.into());
+        self
     }
 
     /// The server's base URL.
@@ -146,7 +167,11 @@ impl SlamClient {
 
     /// A request to `path` (starting with `/`), for calls this client has no method for.
     pub fn request(&self, method: Method, path: &str) -> RequestBuilder {
-        self.http.request(method, format!("{}{path}", self.base))
+        let rb = self.http.request(method, format!("{}{path}", self.base));
+        match &self.token {
+            Some(t) => rb.bearer_auth(t),
+            None => rb,
+        }
     }
 
     async fn get<T: DeserializeOwned>(&self, path: &str) -> Result<T> {

@@ -56,6 +56,11 @@ async fn style_css() -> Response {
     asset("text/css; charset=utf-8", STYLE_CSS)
 }
 
+/// Whether `path` is one of the dashboard's routes (they hold no data: no token needed).
+pub fn is_asset(path: &str) -> bool {
+    matches!(path, "/" | "/dashboard/app.js" | "/dashboard/style.css")
+}
+
 /// The dashboard's routes, for any router state: `GET /`, `GET /dashboard/app.js`,
 /// `GET /dashboard/style.css`.
 pub fn routes<S: Clone + Send + Sync + 'static>() -> Router<S> {

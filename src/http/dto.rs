@@ -1285,6 +1285,10 @@ pub struct SessionExport {
     pub exported_at: f64,
     /// Id of the exported session (informational: import assigns a new id).
     pub source_id: String,
+    /// Owner of the exported session. An import by an admin (or into a server without
+    /// tokens) keeps it; anyone else's import belongs to the importer.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub owner: Option<String>,
     /// Creation time of the exported session [s since the Unix epoch].
     pub created_at: f64,
     /// The resolved settings, exactly as `POST /v1/sessions` takes them.

@@ -157,7 +157,7 @@ impl From<SessionError> for ApiError {
             SessionError::NotFound(_) => {
                 Self::new(StatusCode::NOT_FOUND, "session_not_found", detail)
             }
-            SessionError::TooManySessions { .. } => {
+            SessionError::TooManySessions { .. } | SessionError::TooManyOwnerSessions { .. } => {
                 Self::new(StatusCode::TOO_MANY_REQUESTS, "too_many_sessions", detail)
             }
             SessionError::Spec(SpecError::InvalidConfig(_)) => Self::invalid_config(detail),

@@ -11,6 +11,7 @@ use axum::Json;
 use serde::Deserialize;
 use utoipa::{IntoParams, ToSchema};
 
+use super::auth::Caller;
 use super::dto::*;
 use super::error::ApiError;
 use super::etag::{cached, tag};
@@ -78,9 +79,13 @@ pub async fn metrics(State(app): State<AppState>) -> Response {
               (status = 503, description = "storage_unavailable", body = Problem, content_type = "application/problem+json")))]
 pub async fn create_session(
     State(app): State<AppState>,
+    caller: Caller,
     ApiJsonOrDefault(cfg): ApiJsonOrDefault<SessionConfig>,
 ) -> Result<Response, ApiError> {
-    let s = app.registry.create(cfg.to_spec()?).await?;
+    let s = app
+        .registry
+        .create_owned(cfg.to_spec()?, caller.owner())
+        .await?;
     Ok(created(&s))
 }
 
@@ -103,9 +108,10 @@ fn created(s: &Session) -> Response {
               (status = 409, description = "session_failed, state_not_exportable", body = Problem, content_type = "application/problem+json")))]
 pub async fn export_session(
     State(app): State<AppState>,
+    caller: Caller,
     Path(id): Id,
 ) -> Result<Response, ApiError> {
-    let s = app.registry.get(&id)?;
+    let s = app.registry.get_in(&id, &caller.scope())?;
     // Copying and printing P is O(n²): off the async workers.
     let body = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
         let doc = SessionExport {
@@ -114,6 +120,7 @@ pub async fn export_session(
             exported_by: concat!("slamd ", env!("CARGO_PKG_VERSION")).into(),
             exported_at: created_at_now(),
             source_id: s.id().to_string(),
+            owner: s.owner().map(str::to_string),
             created_at: created_at(&s),
             config: SessionConfig::resolved(s.spec()),
             state: s.export()?,
@@ -141,19 +148,22 @@ fn created_at_now() -> f64 {
               (status = 503, description = "storage_unavailable", body = Problem, content_type = "application/problem+json")))]
 pub async fn import_session(
     State(app): State<AppState>,
+    caller: Caller,
     ApiJson(doc): ApiJson<SessionExport>,
 ) -> Result<Response, ApiError> {
     let spec = doc.to_spec()?;
-    let s = app.registry.import(spec, doc.state).await?;
+    let owner = caller.import_owner(doc.owner);
+    let s = app.registry.import_owned(spec, doc.state, owner).await?;
     Ok(created(&s))
 }
 
 /// Lists sessions with their counts.
 #[utoipa::path(get, path = "/v1/sessions", tag = "sessions", responses((status = 200, body = SessionList)))]
-pub async fn list_sessions(State(app): State<AppState>) -> Json<SessionList> {
+pub async fn list_sessions(State(app): State<AppState>, caller: Caller) -> Json<SessionList> {
+    let scope = caller.scope();
     let sessions: Vec<SessionSummary> = app
         .registry
-        .list()
+        .list_in(&scope)
         .iter()
         .map(|s| {
             let snap = s.snapshot();
@@ -171,7 +181,7 @@ pub async fn list_sessions(State(app): State<AppState>) -> Json<SessionList> {
         .collect();
     let failed = app
         .registry
-        .failed()
+        .failed_in(&scope)
         .into_iter()
         .map(|f| FailedSessionDto {
             id: f.id.to_string(),
@@ -196,10 +206,11 @@ pub async fn list_sessions(State(app): State<AppState>) -> Json<SessionList> {
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_session(
     State(app): State<AppState>,
+    caller: Caller,
     Path(id): Id,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
-    let s = app.registry.get(&id)?;
+    let s = app.registry.get_in(&id, &caller.scope())?;
     let snap = s.snapshot();
     Ok(cached(&headers, stats_tag(&snap), || info(&s, &snap)))
 }
@@ -211,19 +222,21 @@ pub async fn get_session(
               (status = 503, description = "storage_unavailable", body = Problem, content_type = "application/problem+json")))]
 pub async fn delete_session(
     State(app): State<AppState>,
+    caller: Caller,
     Path(id): Id,
 ) -> Result<StatusCode, ApiError> {
-    app.registry.remove(&id).await?;
+    app.registry.remove_in(&id, &caller.scope()).await?;
     Ok(StatusCode::NO_CONTENT)
 }
 
 /// Validates every step, then applies them all (or none) after earlier batches.
 async fn apply(
     app: &AppState,
+    caller: &Caller,
     id: &str,
     steps: &[StepDto],
 ) -> Result<Json<StepsResponse>, ApiError> {
-    let s: Arc<Session> = app.registry.get(id)?;
+    let s: Arc<Session> = app.registry.get_in(id, &caller.scope())?;
     let model = s.spec().filter.motion;
     let steps = steps
         .iter()
@@ -245,10 +258,11 @@ async fn apply(
               (status = 503, description = "storage_unavailable: the batch could not be logged (disk full, I/O error) and was not applied; retry", body = Problem, content_type = "application/problem+json")))]
 pub async fn post_steps(
     State(app): State<AppState>,
+    caller: Caller,
     Path(id): Id,
     ApiJson(req): ApiJson<StepsRequest>,
 ) -> Result<Json<StepsResponse>, ApiError> {
-    apply(&app, &id, &req.steps).await
+    apply(&app, &caller, &id, &req.steps).await
 }
 
 /// One prediction-only step.
@@ -258,6 +272,7 @@ pub async fn post_steps(
               (status = 422, description = "As for /steps", body = Problem, content_type = "application/problem+json")))]
 pub async fn post_controls(
     State(app): State<AppState>,
+    caller: Caller,
     Path(id): Id,
     ApiJson(req): ApiJson<ControlRequest>,
 ) -> Result<Json<StepsResponse>, ApiError> {
@@ -267,7 +282,7 @@ pub async fn post_controls(
         control: Some(req.control),
         observations: Vec::new(),
     };
-    apply(&app, &id, &[step]).await
+    apply(&app, &caller, &id, &[step]).await
 }
 
 /// One update-only step (no motion).
@@ -277,6 +292,7 @@ pub async fn post_controls(
               (status = 422, description = "As for /steps", body = Problem, content_type = "application/problem+json")))]
 pub async fn post_observations(
     State(app): State<AppState>,
+    caller: Caller,
     Path(id): Id,
     ApiJson(req): ApiJson<ObservationsRequest>,
 ) -> Result<Json<StepsResponse>, ApiError> {
@@ -286,7 +302,7 @@ pub async fn post_observations(
         control: None,
         observations: req.observations,
     };
-    apply(&app, &id, &[step]).await
+    apply(&app, &caller, &id, &[step]).await
 }
 
 /// Layout of `GET /pose`.
@@ -314,11 +330,12 @@ pub struct PoseQuery {
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_pose(
     State(app): State<AppState>,
+    caller: Caller,
     Path(id): Id,
     ApiQuery(q): ApiQuery<PoseQuery>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
-    let snap = app.registry.get(&id)?.snapshot();
+    let snap = app.registry.get_in(&id, &caller.scope())?.snapshot();
     Ok(cached(&headers, tag(snap.version), || {
         match q.format.unwrap_or_default() {
             PoseFormat::Plain => PoseReply::Plain(PoseResponse::from_snapshot(&snap)),
@@ -333,10 +350,11 @@ pub async fn get_pose(
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_map(
     State(app): State<AppState>,
+    caller: Caller,
     Path(id): Id,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
-    let snap = app.registry.get(&id)?.snapshot();
+    let snap = app.registry.get_in(&id, &caller.scope())?.snapshot();
     Ok(cached(&headers, tag(snap.version), || {
         MapResponse::from(&*snap)
     }))
@@ -379,11 +397,12 @@ fn entities(of: &str) -> Result<Vec<Entity>, ApiError> {
               (status = 422, description = "state_too_large", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_covariance(
     State(app): State<AppState>,
+    caller: Caller,
     Path(id): Id,
     ApiQuery(q): ApiQuery<CovarianceQuery>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
-    let s = app.registry.get(&id)?;
+    let s = app.registry.get_in(&id, &caller.scope())?;
     let of = entities(&q.of)?;
     let etag = tag(s.snapshot().version);
     if super::etag::matches(&headers, &etag) {
@@ -416,11 +435,12 @@ pub struct StateQuery {
               (status = 422, description = "state_too_large", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_state(
     State(app): State<AppState>,
+    caller: Caller,
     Path(id): Id,
     ApiQuery(q): ApiQuery<StateQuery>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
-    let s = app.registry.get(&id)?;
+    let s = app.registry.get_in(&id, &caller.scope())?;
     let max = q.max.unwrap_or(STATE_MAX_DEFAULT);
     if max > STATE_MAX_CAP {
         return Err(ApiError::invalid_query(format!(
@@ -453,11 +473,12 @@ pub struct TrajectoryQuery {
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_trajectory(
     State(app): State<AppState>,
+    caller: Caller,
     Path(id): Id,
     ApiQuery(q): ApiQuery<TrajectoryQuery>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
-    let s = app.registry.get(&id)?;
+    let s = app.registry.get_in(&id, &caller.scope())?;
     let limit = q.limit.unwrap_or(TRAJECTORY_LIMIT_DEFAULT);
     if limit > TRAJECTORY_LIMIT_MAX {
         return Err(ApiError::invalid_query(format!(
@@ -487,10 +508,11 @@ pub async fn get_trajectory(
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_stats(
     State(app): State<AppState>,
+    caller: Caller,
     Path(id): Id,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
-    let s = app.registry.get(&id)?;
+    let s = app.registry.get_in(&id, &caller.scope())?;
     let snap = s.snapshot();
     Ok(cached(&headers, stats_tag(&snap), || {
         StatsResponse::from_snapshot(&snap)

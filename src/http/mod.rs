@@ -1,5 +1,6 @@
 //! REST API v1: translation between HTTP/JSON and [`crate::sessions`].
 //!
+//! - [`auth`]: bearer tokens, roles, owners and the per-token rate limit.
 //! - [`dto`]: wire types (serde + OpenAPI schemas) and their conversions.
 //! - [`error`]: [`ApiError`], the one error type, rendered as problem+json.
 //! - [`extract`]: JSON and query extractors whose rejections are [`ApiError`]s.
@@ -8,6 +9,7 @@
 //! - [`etag`]: weak ETags and 304s.
 //! - [`metrics`]: request metrics and the Prometheus exposition.
 //! - [`openapi`]: the generated OpenAPI document.
+pub mod auth;
 pub mod dashboard;
 pub mod dto;
 pub mod error;
@@ -70,6 +72,8 @@ pub struct AppState {
     /// Set to `true` on shutdown; SSE streams end on it. Held here so it outlives every
     /// stream even when no server owns it (router-only tests).
     pub shutdown: Arc<watch::Sender<bool>>,
+    /// Tokens and rate limit; the default is open and unlimited.
+    pub access: auth::Access,
 }
 
 impl AppState {
@@ -80,7 +84,14 @@ impl AppState {
             metrics: Arc::default(),
             settings,
             shutdown: Arc::new(watch::channel(false).0),
+            access: auth::Access::default(),
         }
+    }
+
+    /// The same state with these tokens and rate limit.
+    pub fn with_access(mut self, access: auth::Access) -> Self {
+        self.access = access;
+        self
     }
 
     /// Ends open event streams (graceful shutdown would otherwise wait for them).
@@ -143,6 +154,8 @@ pub fn router(state: AppState) -> Router {
         .with_state(state.clone());
     routes.layer(
         ServiceBuilder::new()
+            // First, so no trace or log line ever holds a query token.
+            .layer(middleware::from_fn(auth::lift_query_token))
             .layer(TraceLayer::new_for_http())
             .layer(middleware::from_fn_with_state(
                 state.metrics.clone(),
@@ -151,6 +164,8 @@ pub fn router(state: AppState) -> Router {
             .layer(CorsLayer::permissive())
             .layer(CompressionLayer::new())
             .layer(middleware::map_response(problemify))
+            // Before the body is read: a refused caller costs no upload.
+            .layer(middleware::from_fn_with_state(state.clone(), auth::guard))
             .layer(RequestBodyLimitLayer::new(s.max_body_bytes))
             .layer(TimeoutLayer::with_status_code(
                 StatusCode::REQUEST_TIMEOUT,

@@ -1,7 +1,14 @@
 //! The OpenAPI document, generated from the handlers' annotations. `api/openapi.yaml` is this
 //! output, committed; `tests/openapi.rs` fails when they differ.
 
-use utoipa::OpenApi;
+use utoipa::openapi::content::ContentBuilder;
+use utoipa::openapi::path::Operation;
+use utoipa::openapi::response::ResponseBuilder;
+use utoipa::openapi::security::{
+    ApiKey, ApiKeyValue, Http, HttpAuthScheme, SecurityRequirement, SecurityScheme,
+};
+use utoipa::openapi::{Ref, RefOr};
+use utoipa::{Modify, OpenApi};
 
 use super::{dto, handlers, stream};
 
@@ -35,6 +42,7 @@ row-major nested arrays. Errors are application/problem+json with a stable snake
         stream::events,
     ),
     components(schemas(dto::Problem, dto::BatchEventDto, handlers::PoseFormat)),
+    modifiers(&Access),
     tags(
         (name = "sessions", description = "Session lifecycle"),
         (name = "steps", description = "Feeding a session"),
@@ -43,6 +51,75 @@ row-major nested arrays. Errors are application/problem+json with a stable snake
     )
 )]
 pub struct ApiDoc;
+
+/// Security schemes and the responses every data route may give whatever it does: with a
+/// tokens file, `bearer` (or `access_token` in the query, on GET); without one, nothing
+/// (hence the empty requirement). `/healthz` and the dashboard need no token.
+struct Access;
+
+fn problem(description: &str) -> RefOr<utoipa::openapi::Response> {
+    ResponseBuilder::new()
+        .description(description)
+        .content(
+            super::error::PROBLEM_JSON,
+            ContentBuilder::new()
+                .schema(Some(Ref::from_schema_name("Problem")))
+                .build(),
+        )
+        .build()
+        .into()
+}
+
+impl Modify for Access {
+    fn modify(&self, doc: &mut utoipa::openapi::OpenApi) {
+        if let Some(c) = doc.components.as_mut() {
+            c.add_security_scheme(
+                "bearer",
+                SecurityScheme::Http(Http::new(HttpAuthScheme::Bearer)),
+            );
+            c.add_security_scheme(
+                "access_token",
+                SecurityScheme::ApiKey(ApiKey::Query(ApiKeyValue::with_description(
+                    super::auth::QUERY_TOKEN,
+                    "The bearer token as a query parameter, GET only (EventSource cannot set headers)",
+                ))),
+            );
+        }
+        let none: Vec<String> = Vec::new();
+        for (path, item) in doc.paths.paths.iter_mut() {
+            let public = path == "/healthz";
+            let ops: [(&str, &mut Option<Operation>); 3] = [
+                ("get", &mut item.get),
+                ("post", &mut item.post),
+                ("delete", &mut item.delete),
+            ];
+            for (method, op) in ops {
+                let Some(op) = op.as_mut() else { continue };
+                let r = &mut op.responses.responses;
+                r.entry("429".into()).or_insert_with(|| {
+                    problem("rate_limited (see Retry-After), or a quota such as too_many_sessions")
+                });
+                if public {
+                    op.security = Some(vec![SecurityRequirement::default()]);
+                    continue;
+                }
+                let mut any = vec![
+                    SecurityRequirement::default(),
+                    SecurityRequirement::new("bearer", none.clone()),
+                ];
+                if method == "get" {
+                    any.push(SecurityRequirement::new("access_token", none.clone()));
+                }
+                op.security = Some(any);
+                r.entry("401".into())
+                    .or_insert_with(|| problem("unauthorized: no token, or an unknown one"));
+                r.entry("403".into()).or_insert_with(|| {
+                    problem("forbidden: the token's role does not allow this request")
+                });
+            }
+        }
+    }
+}
 
 /// The document as YAML (what `slamd openapi` prints and `api/openapi.yaml` holds).
 pub fn yaml() -> String {

@@ -97,10 +97,11 @@ impl Cursor {
               (status = 404, description = "No such session", body = super::dto::Problem, content_type = "application/problem+json")))]
 pub async fn events(
     State(app): State<AppState>,
+    caller: super::auth::Caller,
     Path(id): Path<String>,
     headers: HeaderMap,
 ) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
-    let session = app.registry.get(&id)?;
+    let session = app.registry.get_in(&id, &caller.scope())?;
     let after = headers
         .get("last-event-id")
         .and_then(|v| v.to_str().ok())

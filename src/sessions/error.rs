@@ -14,6 +14,9 @@ pub enum SessionError {
     /// The server holds its maximum number of sessions.
     #[error("the server already holds {limit} sessions")]
     TooManySessions { limit: usize },
+    /// The owner holds its maximum number of sessions.
+    #[error("this owner already holds {limit} sessions (the per-owner limit)")]
+    TooManyOwnerSessions { limit: usize },
     /// The spec was refused.
     #[error(transparent)]
     Spec(#[from] SpecError),

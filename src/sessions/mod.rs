@@ -19,7 +19,7 @@ pub mod store;
 
 pub use error::SessionError;
 pub use events::{BatchEvent, EventHub, SessionEvent};
-pub use registry::{Counters, FailedSession, Limits, RecoveryReport, Registry, SessionId};
+pub use registry::{Counters, FailedSession, Limits, RecoveryReport, Registry, Scope, SessionId};
 pub use session::{
     BatchResult, Checkpoint, CovarianceBlock, Entity, LandmarkStatus, LandmarkView, MapSnapshot,
     Session, SessionStats, StateCopy, StepInput, StepOutcome, StepStatus, TrajectoryPoint,

@@ -4,7 +4,7 @@
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
-use std::sync::{Arc, PoisonError, RwLock};
+use std::sync::{Arc, Mutex, PoisonError, RwLock};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use super::error::SessionError;
@@ -16,11 +16,34 @@ use crate::slam::FilterStats;
 /// A session's id.
 pub type SessionId = uuid::Uuid;
 
+/// Which sessions a caller may see. A session outside the scope is reported exactly like one
+/// that does not exist, so ids do not leak between owners.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Scope {
+    /// Every session (no tokens configured, or an admin).
+    All,
+    /// Only the sessions of this owner.
+    Owner(String),
+}
+
+impl Scope {
+    /// Whether a session with this owner is in the scope (an ownerless session only in `All`).
+    pub fn sees(&self, owner: Option<&str>) -> bool {
+        match self {
+            Scope::All => true,
+            Scope::Owner(me) => owner == Some(me.as_str()),
+        }
+    }
+}
+
 /// Server-wide limits. Defaults are generous enough for real robots and batch uploads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Limits {
     /// Most live sessions.
     pub max_sessions: usize,
+    /// Most live sessions of one owner (sessions without an owner count only towards
+    /// `max_sessions`).
+    pub max_sessions_per_owner: usize,
     /// Most steps in one batch.
     pub max_steps_per_batch: usize,
     /// Most sightings in one step.
@@ -37,6 +60,7 @@ impl Default for Limits {
     fn default() -> Self {
         Self {
             max_sessions: 1024,
+            max_sessions_per_owner: 256,
             max_steps_per_batch: 5000,
             max_sightings_per_step: 2000,
             max_landmarks_cap: 10_000,
@@ -112,6 +136,8 @@ pub struct FailedSession {
     pub created_at: SystemTime,
     /// What is wrong with its data.
     pub reason: String,
+    /// Who it belongs to.
+    pub owner: Option<String>,
 }
 
 /// What [`Registry::open`] found.
@@ -136,6 +162,8 @@ pub struct Registry {
     failed: RwLock<HashMap<SessionId, FailedSession>>,
     /// Creations admitted but not yet durable, counted against `max_sessions`.
     pending: AtomicUsize,
+    /// The same, by owner, counted against `max_sessions_per_owner`.
+    pending_by_owner: Mutex<HashMap<String, usize>>,
     /// Limits applied to new sessions and batches.
     limits: Limits,
     /// Shared with every session.
@@ -146,12 +174,24 @@ pub struct Registry {
     recovery: Option<RecoveryReport>,
 }
 
-/// Releases a reserved creation slot.
-struct Slot<'a>(&'a AtomicUsize);
+/// Releases a reserved creation slot (and the owner's).
+struct Slot<'a> {
+    pending: &'a AtomicUsize,
+    by_owner: Option<(&'a Mutex<HashMap<String, usize>>, String)>,
+}
 
 impl Drop for Slot<'_> {
     fn drop(&mut self) {
-        self.0.fetch_sub(1, Ordering::SeqCst);
+        self.pending.fetch_sub(1, Ordering::SeqCst);
+        if let Some((map, owner)) = &self.by_owner {
+            let mut map = map.lock().unwrap_or_else(PoisonError::into_inner);
+            if let Some(n) = map.get_mut(owner.as_str()) {
+                *n -= 1;
+                if *n == 0 {
+                    map.remove(owner.as_str());
+                }
+            }
+        }
     }
 }
 
@@ -212,6 +252,7 @@ impl Registry {
                             name,
                             created_at,
                             reason,
+                            owner: row.owner.clone(),
                         },
                     );
                 }
@@ -241,6 +282,7 @@ impl Registry {
             sessions: RwLock::new(sessions),
             failed: RwLock::new(failed),
             pending: AtomicUsize::new(0),
+            pending_by_owner: Mutex::default(),
             limits,
             counters,
             store: Some(store),
@@ -260,8 +302,17 @@ impl Registry {
 
     /// Stored sessions that could not be recovered, oldest first.
     pub fn failed(&self) -> Vec<FailedSession> {
+        self.failed_in(&Scope::All)
+    }
+
+    /// [`Registry::failed`], of those in `scope`.
+    pub fn failed_in(&self, scope: &Scope) -> Vec<FailedSession> {
         let map = self.failed.read().unwrap_or_else(PoisonError::into_inner);
-        let mut v: Vec<_> = map.values().cloned().collect();
+        let mut v: Vec<_> = map
+            .values()
+            .filter(|f| scope.sees(f.owner.as_deref()))
+            .cloned()
+            .collect();
         v.sort_by_key(|f| (f.created_at, f.id));
         v
     }
@@ -291,6 +342,15 @@ impl Registry {
     /// Validates `spec` and creates a session from it, durably when there is a store. Runs as
     /// its own task, so a caller that goes away mid-write cannot leave memory and disk apart.
     pub async fn create(self: &Arc<Self>, spec: SessionSpec) -> Result<Arc<Session>, SessionError> {
+        self.create_owned(spec, None).await
+    }
+
+    /// [`Registry::create`] for `owner`, under its `max_sessions_per_owner`.
+    pub async fn create_owned(
+        self: &Arc<Self>,
+        spec: SessionSpec,
+        owner: Option<String>,
+    ) -> Result<Arc<Session>, SessionError> {
         spec.validate(self.limits.max_landmarks_cap)?;
         let me = self.clone();
         tokio::spawn(async move {
@@ -300,7 +360,8 @@ impl Registry {
                 me.limits,
                 me.counters.clone(),
                 me.store.clone(),
-            );
+            )
+            .owned_by(owner);
             me.admit(Arc::new(s), None).await
         })
         .await
@@ -313,6 +374,16 @@ impl Registry {
         self: &Arc<Self>,
         spec: SessionSpec,
         state: Checkpoint,
+    ) -> Result<Arc<Session>, SessionError> {
+        self.import_owned(spec, state, None).await
+    }
+
+    /// [`Registry::import`] for `owner`, under its `max_sessions_per_owner`.
+    pub async fn import_owned(
+        self: &Arc<Self>,
+        spec: SessionSpec,
+        state: Checkpoint,
+        owner: Option<String>,
     ) -> Result<Arc<Session>, SessionError> {
         spec.validate(self.limits.max_landmarks_cap)?;
         state
@@ -329,7 +400,8 @@ impl Registry {
                 me.store.clone(),
                 Some(state),
             )
-            .map_err(|e| SessionError::InvalidImport(e.to_string()))?;
+            .map_err(|e| SessionError::InvalidImport(e.to_string()))?
+            .owned_by(owner);
             let s = Arc::new(s);
             // What is stored is what the session holds (its trajectory cut to this server's
             // capacity), so a restart gives back exactly the imported session.
@@ -348,18 +420,41 @@ impl Registry {
     ) -> Result<Arc<Session>, SessionError> {
         let _slot = {
             let map = self.sessions.read().unwrap_or_else(PoisonError::into_inner);
-            if map.len() + self.pending.fetch_add(1, Ordering::SeqCst) >= self.limits.max_sessions {
-                self.pending.fetch_sub(1, Ordering::SeqCst);
+            let mut by_owner = self
+                .pending_by_owner
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner);
+            if map.len() + self.pending.load(Ordering::SeqCst) >= self.limits.max_sessions {
                 return Err(SessionError::TooManySessions {
                     limit: self.limits.max_sessions,
                 });
             }
-            Slot(&self.pending)
+            if let Some(owner) = s.owner() {
+                let live = map.values().filter(|x| x.owner() == Some(owner)).count();
+                let pending = by_owner.get(owner).copied().unwrap_or(0);
+                if live + pending >= self.limits.max_sessions_per_owner {
+                    return Err(SessionError::TooManyOwnerSessions {
+                        limit: self.limits.max_sessions_per_owner,
+                    });
+                }
+                *by_owner.entry(owner.to_string()).or_default() += 1;
+            }
+            self.pending.fetch_add(1, Ordering::SeqCst);
+            Slot {
+                pending: &self.pending,
+                by_owner: s.owner().map(|o| (&self.pending_by_owner, o.to_string())),
+            }
         };
         if let Some(store) = &self.store {
             let (store, s, checkpoint) = (store.clone(), s.clone(), checkpoint.cloned());
             tokio::task::spawn_blocking(move || {
-                store.create(s.id(), secs(s.created_at()), s.spec(), checkpoint.as_ref())
+                store.create(
+                    s.id(),
+                    secs(s.created_at()),
+                    s.spec(),
+                    s.owner(),
+                    checkpoint.as_ref(),
+                )
             })
             .await
             .map_err(join_error)??;
@@ -377,15 +472,24 @@ impl Registry {
     /// The session with this id (as text, so a malformed id is simply not found). A stored
     /// session that failed to load is [`SessionError::Failed`].
     pub fn get(&self, id: &str) -> Result<Arc<Session>, SessionError> {
+        self.get_in(id, &Scope::All)
+    }
+
+    /// [`Registry::get`] within `scope`: a session outside it is not found.
+    pub fn get_in(&self, id: &str, scope: &Scope) -> Result<Arc<Session>, SessionError> {
         let not_found = || SessionError::NotFound(id.to_string());
         let key: SessionId = id.parse().map_err(|_| not_found())?;
         let map = self.sessions.read().unwrap_or_else(PoisonError::into_inner);
         if let Some(s) = map.get(&key) {
-            return Ok(s.clone());
+            return if scope.sees(s.owner()) {
+                Ok(s.clone())
+            } else {
+                Err(not_found())
+            };
         }
         drop(map);
         let failed = self.failed.read().unwrap_or_else(PoisonError::into_inner);
-        match failed.get(&key) {
+        match failed.get(&key).filter(|f| scope.sees(f.owner.as_deref())) {
             Some(f) => Err(SessionError::Failed {
                 id: id.to_string(),
                 reason: f.reason.clone(),
@@ -397,15 +501,20 @@ impl Registry {
     /// Removes a session and (first) its stored data; its event streams end and batches
     /// still queued for it are refused. Also removes a session that failed to load.
     pub async fn remove(self: &Arc<Self>, id: &str) -> Result<(), SessionError> {
+        self.remove_in(id, &Scope::All).await
+    }
+
+    /// [`Registry::remove`] within `scope`: a session outside it is not found.
+    pub async fn remove_in(self: &Arc<Self>, id: &str, scope: &Scope) -> Result<(), SessionError> {
         let me = self.clone();
-        let id = id.to_string();
-        tokio::spawn(async move { me.remove_now(&id).await })
+        let (id, scope) = (id.to_string(), scope.clone());
+        tokio::spawn(async move { me.remove_now(&id, &scope).await })
             .await
             .map_err(join_error)?
     }
 
-    async fn remove_now(&self, id: &str) -> Result<(), SessionError> {
-        let s = match self.get(id) {
+    async fn remove_now(&self, id: &str, scope: &Scope) -> Result<(), SessionError> {
+        let s = match self.get_in(id, scope) {
             Ok(s) => s,
             Err(SessionError::Failed { .. }) => return self.remove_failed(id).await,
             Err(e) => return Err(e),
@@ -446,8 +555,17 @@ impl Registry {
 
     /// Every live session, oldest first.
     pub fn list(&self) -> Vec<Arc<Session>> {
+        self.list_in(&Scope::All)
+    }
+
+    /// Every live session in `scope`, oldest first.
+    pub fn list_in(&self, scope: &Scope) -> Vec<Arc<Session>> {
         let map = self.sessions.read().unwrap_or_else(PoisonError::into_inner);
-        let mut v: Vec<_> = map.values().cloned().collect();
+        let mut v: Vec<_> = map
+            .values()
+            .filter(|s| scope.sees(s.owner()))
+            .cloned()
+            .collect();
         v.sort_by_key(|s| (s.created_at(), s.id()));
         v
     }
@@ -517,7 +635,7 @@ fn recover(
             Some(store.clone()),
             c,
         ) {
-            Ok(s) => s,
+            Ok(s) => s.owned_by(row.owner.clone()),
             Err(e) => {
                 problems.push(format!("checkpoint after batch {upto}: {e}"));
                 continue;

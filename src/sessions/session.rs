@@ -266,6 +266,9 @@ pub struct Session {
     deleted: AtomicBool,
     /// Where batches are logged before they are applied; `None` keeps the session in memory.
     store: Option<Arc<Store>>,
+    /// Who it belongs to (the owner of the token that created it); `None` when the server ran
+    /// without tokens. Immutable and persisted, so isolation survives restarts.
+    owner: Option<String>,
 }
 
 impl std::fmt::Debug for Session {
@@ -291,6 +294,12 @@ impl Session {
     ) -> Self {
         let st = SessionState::initial(&spec);
         Self::with_state(id, spec, SystemTime::now(), limits, counters, store, st)
+    }
+
+    /// The same session belonging to `owner` (set before it is admitted, never after).
+    pub(crate) fn owned_by(mut self, owner: Option<String>) -> Self {
+        self.owner = owner;
+        self
     }
 
     /// A session from a validated spec at a checkpointed state (recovery, import).
@@ -334,6 +343,7 @@ impl Session {
             counters,
             deleted: AtomicBool::new(false),
             store,
+            owner: None,
         }
     }
 
@@ -350,6 +360,11 @@ impl Session {
     /// When it was created.
     pub fn created_at(&self) -> SystemTime {
         self.created_at
+    }
+
+    /// Who it belongs to; `None` for a session created without tokens.
+    pub fn owner(&self) -> Option<&str> {
+        self.owner.as_deref()
     }
 
     /// The latest published snapshot (no filter lock).

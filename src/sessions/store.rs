@@ -5,7 +5,9 @@
 //!
 //! `slamd.db` (WAL mode) holds three tables:
 //!
-//! - `sessions(id, created_at, spec, crc)`: what each session was created from.
+//! - `sessions(id, created_at, spec, crc, owner)`: what each session was created from, and
+//!   who it belongs to (`owner` is NULL for sessions made without tokens, and in databases
+//!   written before owners existed: the column is added when such a database is opened).
 //! - `batches(session, n, body, crc)`: the input log. Batch `n` is the `n`-th batch the session
 //!   accepted, encoded exactly as validated (seq, stamp, control, sightings; see
 //!   [`super::codec`]). The filter is deterministic, so the inputs *are* the state.
@@ -162,6 +164,7 @@ enum Op {
         id: SessionId,
         created_at: f64,
         spec: Vec<u8>,
+        owner: Option<String>,
         checkpoint: Option<CheckpointRecord>,
     },
     /// Batch `n` of a session.
@@ -243,6 +246,8 @@ pub(crate) struct StoredSession {
     pub created_at: f64,
     /// Its spec, or why it cannot be read.
     pub spec: Result<SessionSpec, String>,
+    /// Who it belongs to.
+    pub owner: Option<String>,
 }
 
 /// What the store has done, for metrics and for checking that commits are shared.
@@ -292,8 +297,13 @@ fn batch_crc(id: &SessionId, n: u64, body: &[u8]) -> u32 {
     crc(&[id.as_bytes(), &n.to_le_bytes(), body])
 }
 
-fn session_crc(id: &SessionId, created_at: f64, spec: &[u8]) -> u32 {
-    crc(&[id.as_bytes(), &created_at.to_bits().to_le_bytes(), spec])
+/// Covers the owner too when there is one; a row without one sums as before owners existed.
+fn session_crc(id: &SessionId, created_at: f64, spec: &[u8], owner: Option<&str>) -> u32 {
+    let at = created_at.to_bits().to_le_bytes();
+    match owner {
+        None => crc(&[id.as_bytes(), &at, spec]),
+        Some(o) => crc(&[id.as_bytes(), &at, spec, b"\0owner:", o.as_bytes()]),
+    }
 }
 
 fn open_error(path: &Path, e: impl std::fmt::Display) -> StoreError {
@@ -356,7 +366,8 @@ impl Store {
                  id BLOB PRIMARY KEY,
                  created_at REAL NOT NULL,
                  spec BLOB NOT NULL,
-                 crc INTEGER NOT NULL);
+                 crc INTEGER NOT NULL,
+                 owner TEXT);
              CREATE TABLE IF NOT EXISTS checkpoints (
                  session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
                  upto INTEGER NOT NULL,
@@ -377,7 +388,15 @@ impl Store {
                  crc INTEGER NOT NULL,
                  PRIMARY KEY (session, n));
              COMMIT;",
-        )
+        )?;
+        // Databases from before owners: add the column (NULL: no owner).
+        let has_owner = conn
+            .prepare("SELECT 1 FROM pragma_table_info('sessions') WHERE name = 'owner'")?
+            .exists([])?;
+        if !has_owner {
+            conn.execute_batch("ALTER TABLE sessions ADD COLUMN owner TEXT")?;
+        }
+        Ok(())
     }
 
     /// The database file.
@@ -411,7 +430,9 @@ impl Store {
     pub(crate) fn sessions(&self) -> Result<Vec<StoredSession>, StoreError> {
         self.with_reader(|c| {
             let mut q = c
-                .prepare("SELECT id, created_at, spec, crc FROM sessions ORDER BY created_at, id")
+                .prepare(
+                    "SELECT id, created_at, spec, crc, owner FROM sessions ORDER BY created_at, id",
+                )
                 .map_err(|e| e.to_string())?;
             let rows = q
                 .query_map([], |r| {
@@ -420,17 +441,18 @@ impl Store {
                         r.get::<_, f64>(1)?,
                         r.get::<_, Vec<u8>>(2)?,
                         r.get::<_, i64>(3)?,
+                        r.get::<_, Option<String>>(4)?,
                     ))
                 })
                 .map_err(|e| e.to_string())?;
             let mut out = Vec::new();
             for row in rows {
-                let (id, created_at, spec, sum) = row.map_err(|e| e.to_string())?;
+                let (id, created_at, spec, sum, owner) = row.map_err(|e| e.to_string())?;
                 let Ok(id) = SessionId::from_slice(&id) else {
                     tracing::error!("a session row has a malformed id; skipped");
                     continue;
                 };
-                let spec = if session_crc(&id, created_at, &spec) as i64 != sum {
+                let spec = if session_crc(&id, created_at, &spec, owner.as_deref()) as i64 != sum {
                     Err("the session's spec fails its checksum".to_string())
                 } else {
                     codec::decode_spec(&spec).map_err(|e| format!("the session's spec: {e}"))
@@ -439,6 +461,7 @@ impl Store {
                     id,
                     created_at,
                     spec,
+                    owner,
                 });
             }
             Ok(out)
@@ -557,6 +580,7 @@ impl Store {
         id: SessionId,
         created_at: f64,
         spec: &SessionSpec,
+        owner: Option<&str>,
         checkpoint: Option<&Checkpoint>,
     ) -> Result<(), StoreError> {
         let checkpoint = checkpoint.map(|c| CheckpointRecord::new(c, c.trajectory.iter(), 0));
@@ -564,6 +588,7 @@ impl Store {
             id,
             created_at,
             spec: codec::encode_spec(spec),
+            owner: owner.map(str::to_string),
             checkpoint,
         })
     }
@@ -730,16 +755,18 @@ fn exec(c: &Connection, op: &Op) -> rusqlite::Result<()> {
             id,
             created_at,
             spec,
+            owner,
             checkpoint,
         } => {
             c.prepare_cached(
-                "INSERT INTO sessions (id, created_at, spec, crc) VALUES (?1, ?2, ?3, ?4)",
+                "INSERT INTO sessions (id, created_at, spec, crc, owner) VALUES (?1, ?2, ?3, ?4, ?5)",
             )?
             .execute(params![
                 id.as_bytes().as_slice(),
                 created_at,
                 spec,
-                session_crc(id, *created_at, spec) as i64
+                session_crc(id, *created_at, spec, owner.as_deref()) as i64,
+                owner
             ])?;
             if let Some(record) = checkpoint {
                 put_checkpoint(c, id, record)?;
