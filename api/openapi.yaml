@@ -116,6 +116,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/SessionInfo'
+        '400':
+          description: 'invalid_json: the body is not JSON'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '401':
           description: 'unauthorized: no token, or an unknown one'
           content:
@@ -124,6 +130,12 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '403':
           description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '413':
+          description: body_too_large (see --max-body-bytes)
           content:
             application/problem+json:
               schema:
@@ -168,6 +180,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/SessionInfo'
+        '400':
+          description: 'invalid_json: the body is not JSON'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '401':
           description: 'unauthorized: no token, or an unknown one'
           content:
@@ -328,6 +346,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/StepsResponse'
+        '400':
+          description: 'invalid_json: the body is not JSON'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '401':
           description: 'unauthorized: no token, or an unknown one'
           content:
@@ -336,6 +360,18 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '403':
           description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: session_not_found (also for another owner's session)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '413':
+          description: body_too_large (see --max-body-bytes)
           content:
             application/problem+json:
               schema:
@@ -612,6 +648,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/StepsResponse'
+        '400':
+          description: 'invalid_json: the body is not JSON'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '401':
           description: 'unauthorized: no token, or an unknown one'
           content:
@@ -620,6 +662,18 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '403':
           description: 'forbidden: the token''s role does not allow this request'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: session_not_found (also for another owner's session)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '413':
+          description: body_too_large (see --max-body-bytes)
           content:
             application/problem+json:
               schema:

@@ -95,7 +95,23 @@ impl Modify for Access {
             ];
             for (method, op) in ops {
                 let Some(op) = op.as_mut() else { continue };
+                let has_body = op.request_body.is_some();
                 let r = &mut op.responses.responses;
+                // Refusals any JSON body or any session id may meet, declared once here.
+                if has_body {
+                    r.entry("400".into())
+                        .or_insert_with(|| problem("invalid_json: the body is not JSON"));
+                    r.entry("413".into())
+                        .or_insert_with(|| problem("body_too_large (see --max-body-bytes)"));
+                    r.entry("422".into()).or_insert_with(|| {
+                        problem("invalid_body, non_finite_number, or a refused value")
+                    });
+                }
+                if path.contains("{id}") {
+                    r.entry("404".into()).or_insert_with(|| {
+                        problem("session_not_found (also for another owner's session)")
+                    });
+                }
                 r.entry("429".into()).or_insert_with(|| {
                     problem("rate_limited (see Retry-After), or a quota such as too_many_sessions")
                 });

@@ -1,0 +1,61 @@
+#!/usr/bin/env bash
+# Contract fuzzing: schemathesis generates requests from api/openapi.yaml (valid and invalid)
+# against a real `slamd serve` and checks that no response is a 5xx and that every response
+# (status, content type, body schema) is one the document declares.
+#
+#   scripts/contract.sh                 # bounded run (what CI does, a few minutes)
+#   EXAMPLES=100 MAX_TIME=1200 scripts/contract.sh    # a longer one
+#
+# The server runs with a tokens file and is called with an admin token, so every route is
+# reachable; it listens on a free loopback port with a scratch data directory.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+EXAMPLES="${EXAMPLES:-15}"
+# A cap on the whole run (the stateful phase alone could go on for long).
+MAX_TIME="${MAX_TIME:-240}"
+SEED="${SEED:-1}"
+SCHEMATHESIS_VERSION="4.32.5"
+TARGET="${CARGO_TARGET_DIR:-target}"
+VENV="${CONTRACT_VENV:-$TARGET/contract-venv}"
+
+if ! "$VENV/bin/schemathesis" --version 2>/dev/null | grep -q "$SCHEMATHESIS_VERSION"; then
+  python3 -m venv "$VENV"
+  "$VENV/bin/pip" install -q "schemathesis==$SCHEMATHESIS_VERSION"
+fi
+
+cargo build --locked --bin slamd
+BIN="$TARGET/debug/slamd"
+
+WORK="$(mktemp -d)"
+TOKEN="contract-admin-$(od -An -N12 -tx1 /dev/urandom | tr -d ' \n')"
+printf '{"tokens": [{"token": "%s", "role": "admin", "owner": "contract"}]}\n' "$TOKEN" >"$WORK/tokens.json"
+PORT="$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')"
+BASE="http://127.0.0.1:$PORT"
+
+RUST_LOG="${RUST_LOG:-slamd=warn}" "$BIN" serve --addr "127.0.0.1:$PORT" --data-dir "$WORK/data" \
+  --durability os --tokens "$WORK/tokens.json" >"$WORK/server.log" 2>&1 &
+SERVER=$!
+cleanup() {
+  kill -TERM "$SERVER" 2>/dev/null || true
+  wait "$SERVER" 2>/dev/null || true
+  if grep -q "panicked" "$WORK/server.log"; then
+    echo "contract: the server panicked:" >&2
+    grep -A5 panicked "$WORK/server.log" >&2
+    STATUS=1
+  fi
+  rm -rf "$WORK"
+}
+STATUS=0
+trap 'cleanup; exit $STATUS' EXIT
+
+for _ in $(seq 100); do
+  curl -fsS "$BASE/healthz" >/dev/null 2>&1 && break
+  sleep 0.1
+done
+
+"$VENV/bin/schemathesis" run api/openapi.yaml --url "$BASE" \
+  --header "Authorization: Bearer $TOKEN" \
+  --checks not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance \
+  --max-examples "$EXAMPLES" --max-time "$MAX_TIME" --seed "$SEED" --workers 2 \
+  --request-timeout 30 --no-color --warnings off || STATUS=$?
