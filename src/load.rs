@@ -30,6 +30,11 @@
 //! `--pollers N` adds N dashboards, each polling every session's map at `--poll-hz` with
 //! `If-None-Match`.
 //!
+//! `--rss-every SECS` samples the resident memory of this process (the self-hosted server
+//! and the client) or of `--rss-pid PID` (an external `slamd serve`) from `/proc/PID/statm`
+//! while the phases run, and reports its start, end and peak: a soak is
+//! `slamd load --duration 600 --rss-every 5` (or against a durable server with `--url`).
+//!
 //! Client and self-hosted server share the machine's cores, and on a busy machine wall-clock
 //! throughput moves with everything else that runs. So each phase also records the process's
 //! CPU time, and the suite states the ingest/echo ratio both ways: by throughput (the target's
@@ -127,6 +132,16 @@ pub struct LoadArgs {
     /// Polls per second of each session's map, per dashboard.
     #[arg(long, value_name = "HZ", default_value_t = 10.0)]
     pub poll_hz: f64,
+    /// Bearer token for a server with a tokens file (a write token).
+    #[arg(long, env = "SLAMD_TOKEN", requires = "url", hide_env_values = true)]
+    pub token: Option<String>,
+    /// Sample resident memory every SECS while the phases run (Linux, /proc).
+    #[arg(long, value_name = "SECS")]
+    pub rss_every: Option<f64>,
+    /// Process whose memory --rss-every samples (default: this one, which hosts the server
+    /// unless --url is given).
+    #[arg(long, value_name = "PID", requires = "rss_every")]
+    pub rss_pid: Option<u32>,
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
@@ -176,6 +191,12 @@ pub struct LoadOptions {
     pub pollers: usize,
     /// Poll rate per session per dashboard [Hz].
     pub poll_hz: f64,
+    /// Sample resident memory this often.
+    pub rss_every: Option<Duration>,
+    /// Whose memory (`None`: this process).
+    pub rss_pid: Option<u32>,
+    /// Bearer token sent with every request.
+    pub token: Option<String>,
 }
 
 impl Default for LoadOptions {
@@ -190,6 +211,9 @@ impl Default for LoadOptions {
             rate: None,
             pollers: 0,
             poll_hz: 10.0,
+            rss_every: None,
+            rss_pid: None,
+            token: None,
         }
     }
 }
@@ -240,7 +264,17 @@ impl LoadArgs {
     pub fn options(&self) -> Result<LoadOptions, LoadError> {
         let duration = Duration::try_from_secs_f64(positive("--duration", self.duration)?)
             .map_err(|e| LoadError::Invalid(format!("--duration: {e}")))?;
+        let rss_every = match self.rss_every {
+            None => None,
+            Some(v) => Some(
+                Duration::try_from_secs_f64(positive("--rss-every", v)?)
+                    .map_err(|e| LoadError::Invalid(format!("--rss-every: {e}")))?,
+            ),
+        };
         Ok(LoadOptions {
+            rss_every,
+            rss_pid: self.rss_pid,
+            token: self.token.clone(),
             mode: self.mode,
             sessions: self.sessions,
             landmarks: self.landmarks,
@@ -548,6 +582,69 @@ pub struct LoadReport {
     pub phases: Vec<PhaseReport>,
     /// Suite only: the targets.
     pub targets: Vec<TargetCheck>,
+    /// With `--rss-every`: resident memory over the run.
+    pub memory: Option<MemoryReport>,
+}
+
+/// Resident memory sampled over a run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct MemoryReport {
+    /// The process sampled.
+    pub pid: u32,
+    /// `(seconds since the first sample, resident MiB)`.
+    pub samples: Vec<(f64, f64)>,
+    /// First sample [MiB].
+    pub start_mib: f64,
+    /// Last sample [MiB].
+    pub end_mib: f64,
+    /// Largest sample [MiB].
+    pub max_mib: f64,
+}
+
+/// Resident set size of `pid` [bytes], from `/proc/PID/statm` (pages × page size).
+fn rss_bytes(pid: u32) -> Option<u64> {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/statm")).ok()?;
+    let pages: u64 = text.split_whitespace().nth(1)?.parse().ok()?;
+    // 4 KiB pages: the Linux default on x86-64 and aarch64.
+    Some(pages * 4096)
+}
+
+fn mib(bytes: u64) -> f64 {
+    bytes as f64 / (1024.0 * 1024.0)
+}
+
+/// Samples `pid` every `every` until `stop` is set.
+async fn sample_rss(pid: u32, every: Duration, mut stop: watch::Receiver<bool>) -> Vec<(f64, f64)> {
+    let t0 = Instant::now();
+    let mut out = Vec::new();
+    loop {
+        if let Some(b) = rss_bytes(pid) {
+            out.push((t0.elapsed().as_secs_f64(), mib(b)));
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(every) => {}
+            _ = stop.wait_for(|s| *s) => break,
+        }
+    }
+    if let Some(b) = rss_bytes(pid) {
+        out.push((t0.elapsed().as_secs_f64(), mib(b)));
+    }
+    out
+}
+
+impl MemoryReport {
+    fn new(pid: u32, samples: Vec<(f64, f64)>) -> Option<Self> {
+        let start_mib = samples.first()?.1;
+        let end_mib = samples.last()?.1;
+        let max_mib = samples.iter().map(|s| s.1).fold(f64::MIN, f64::max);
+        Some(Self {
+            pid,
+            samples,
+            start_mib,
+            end_mib,
+            max_mib,
+        })
+    }
 }
 
 /// What one request-issuing task measured.
@@ -626,6 +723,10 @@ async fn run_validated(
         .build()
         .map_err(ClientError::from)?;
     let client = SlamClient::with_client(http, url);
+    let client = match &options.token {
+        Some(t) => client.with_token(t),
+        None => client,
+    };
     client.health().await?;
 
     let mut report = LoadReport {
@@ -638,7 +739,13 @@ async fn run_validated(
         steps_per_batch: options.steps_per_batch,
         phases: Vec::new(),
         targets: Vec::new(),
+        memory: None,
     };
+    let (stop_rss, rss_stopped) = watch::channel(false);
+    let pid = options.rss_pid.unwrap_or_else(std::process::id);
+    let sampler = options
+        .rss_every
+        .map(|every| tokio::spawn(sample_rss(pid, every, rss_stopped)));
     let single = |mode| Phase {
         mode,
         rate: options.rate,
@@ -670,6 +777,11 @@ async fn run_validated(
             report.targets = targets(options.sessions, &echo, &ingest, &half, &polled);
             report.phases = vec![echo, stack, ingest, polled, half];
         }
+    }
+    stop_rss.send_replace(true);
+    if let Some(s) = sampler {
+        let samples = s.await.map_err(|e| std::io::Error::other(e.to_string()))?;
+        report.memory = MemoryReport::new(pid, samples);
     }
     Ok(report)
 }
@@ -1129,6 +1241,17 @@ impl LoadReport {
                     if t.met { "yes" } else { "NO" }
                 );
             }
+        }
+        if let Some(m) = &self.memory {
+            let _ = writeln!(
+                out,
+                "memory (pid {}): start {:.1} MiB, end {:.1} MiB, max {:.1} MiB over {} samples",
+                m.pid,
+                m.start_mib,
+                m.end_mib,
+                m.max_mib,
+                m.samples.len()
+            );
         }
         out
     }
