@@ -57,7 +57,8 @@ use crate::client::{problem, ClientError, SlamClient};
 use crate::demo::{session_config, step_dto};
 use crate::http::dto::{SessionConfig, StepDto, StepsRequest};
 use crate::http::extract::ApiJson;
-use crate::server::ServerConfig;
+use crate::server::{ServerConfig, Storage};
+use crate::sessions::{Durability, StoreConfig};
 use crate::sim::{Layout, Run, Scenario, SimError};
 use crate::slam::AssociationMode;
 
@@ -87,6 +88,10 @@ pub enum Mode {
     Stack,
     /// Echo, stack, ingest, ingest with pollers and half-load ingest, with the targets.
     Suite,
+    /// Ingest into three servers hosted here, in memory, durable `os` and durable `fsync`
+    /// (temporary data directories), round-robin for `--rounds` rounds, with the durability
+    /// target (self-hosted only).
+    Durability,
 }
 
 /// The command line of `slamd load`.
@@ -127,6 +132,11 @@ pub struct LoadArgs {
     /// Polls per second of each session's map, per dashboard.
     #[arg(long, value_name = "HZ", default_value_t = 10.0)]
     pub poll_hz: f64,
+    /// Suite and durability: how many times the compared phases alternate; the targets use
+    /// the median of the per-round ratios, so a burst of other work on the machine moves one
+    /// round, not the verdict.
+    #[arg(long, default_value_t = 3)]
+    pub rounds: usize,
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
@@ -176,6 +186,8 @@ pub struct LoadOptions {
     pub pollers: usize,
     /// Poll rate per session per dashboard [Hz].
     pub poll_hz: f64,
+    /// Alternations of the compared phases (suite, durability).
+    pub rounds: usize,
 }
 
 impl Default for LoadOptions {
@@ -190,6 +202,7 @@ impl Default for LoadOptions {
             rate: None,
             pollers: 0,
             poll_hz: 10.0,
+            rounds: 1,
         }
     }
 }
@@ -222,14 +235,17 @@ impl LoadOptions {
             positive("--rate", r)?;
         }
         positive("--poll-hz", self.poll_hz)?;
-        if !self_hosted && matches!(self.mode, Mode::Echo | Mode::Suite) {
-            return invalid("echo and suite need the self-hosted server (drop --url)");
+        if !self_hosted && matches!(self.mode, Mode::Echo | Mode::Suite | Mode::Durability) {
+            return invalid("echo, suite and durability need the self-hosted server (drop --url)");
         }
-        if matches!(self.mode, Mode::Echo | Mode::Stack) && self.pollers > 0 {
+        if matches!(self.mode, Mode::Echo | Mode::Stack | Mode::Durability) && self.pollers > 0 {
             return invalid("--pollers need sessions to poll: use --mode ingest");
         }
-        if self.mode == Mode::Suite && self.rate.is_some() {
-            return invalid("suite picks its own rates; drop --rate");
+        if matches!(self.mode, Mode::Suite | Mode::Durability) && self.rate.is_some() {
+            return invalid("suite and durability pick their own rates; drop --rate");
+        }
+        if self.rounds == 0 {
+            return invalid("--rounds must be at least 1");
         }
         Ok(())
     }
@@ -250,6 +266,7 @@ impl LoadArgs {
             rate: self.rate,
             pollers: self.pollers,
             poll_hz: self.poll_hz,
+            rounds: self.rounds,
         })
     }
 }
@@ -259,6 +276,7 @@ pub async fn cli(args: LoadArgs) -> Result<LoadReport, LoadError> {
     let options = args.options()?;
     let report = match &args.url {
         Some(url) => run(url, &options).await?,
+        None if options.mode == Mode::Durability => durability(&options).await?,
         None => self_hosted(&options).await?,
     };
     if args.json {
@@ -287,6 +305,160 @@ pub async fn self_hosted(options: &LoadOptions) -> Result<LoadReport, LoadError>
         .await
         .map_err(|e| std::io::Error::other(e.to_string()))??;
     result
+}
+
+/// The durability comparison: three servers in this process (in memory, `os`, `fsync`, the
+/// last two on temporary data directories removed afterwards), ingest phases round-robin,
+/// and the target `os ≥ 75 % of in-memory` on the median of the per-round ratios.
+pub async fn durability(options: &LoadOptions) -> Result<LoadReport, LoadError> {
+    options.validate(true)?;
+    let root = std::env::temp_dir().join(format!("slamd-load-{}", uuid::Uuid::new_v4()));
+    let result = durability_in(options, &root).await;
+    let _ = std::fs::remove_dir_all(&root);
+    result
+}
+
+async fn durability_in(
+    options: &LoadOptions,
+    root: &std::path::Path,
+) -> Result<LoadReport, LoadError> {
+    let kinds = [
+        ("memory", None),
+        ("os", Some(Durability::Os)),
+        ("fsync", Some(Durability::Fsync)),
+    ];
+    let (stop, stopped) = watch::channel(false);
+    let mut servers = Vec::new();
+    let mut urls = Vec::new();
+    for (name, durability) in kinds {
+        let mut config = ServerConfig::default();
+        config.limits.max_sessions = config.limits.max_sessions.max(options.sessions);
+        if let Some(durability) = durability {
+            config.storage = Storage::Sqlite(StoreConfig {
+                durability,
+                ..StoreConfig::new(root.join(name))
+            });
+        }
+        let listener = TcpListener::bind("127.0.0.1:0").await?;
+        urls.push(format!("http://{}", listener.local_addr()?));
+        let mut rx = stopped.clone();
+        servers.push(tokio::spawn(crate::server::serve(
+            listener,
+            config,
+            async move {
+                let _ = rx.wait_for(|s| *s).await;
+            },
+        )));
+    }
+    let result = durability_phases(options, &kinds.map(|k| k.0), &urls).await;
+    stop.send_replace(true);
+    for server in servers {
+        server
+            .await
+            .map_err(|e| std::io::Error::other(e.to_string()))??;
+    }
+    result
+}
+
+async fn durability_phases(
+    options: &LoadOptions,
+    names: &[&str; 3],
+    urls: &[String],
+) -> Result<LoadReport, LoadError> {
+    let landmarks = options.landmarks;
+    let workload = Arc::new(
+        tokio::task::spawn_blocking(move || Workload::new(landmarks))
+            .await
+            .map_err(|e| std::io::Error::other(e.to_string()))??,
+    );
+    let http = reqwest::Client::builder()
+        .pool_max_idle_per_host(options.sessions + 16)
+        .timeout(Duration::from_secs(30))
+        .build()
+        .map_err(ClientError::from)?;
+    let clients: Vec<SlamClient> = urls
+        .iter()
+        .map(|u| SlamClient::with_client(http.clone(), u))
+        .collect();
+    for c in &clients {
+        c.health().await?;
+    }
+    let mut report = LoadReport {
+        url: urls.join(" "),
+        self_hosted: true,
+        cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        sessions: options.sessions,
+        landmarks: workload.landmarks,
+        sightings_per_step: workload.sightings_per_step,
+        steps_per_batch: options.steps_per_batch,
+        phases: Vec::new(),
+        targets: Vec::new(),
+    };
+    let phase = Phase {
+        mode: Mode::Ingest,
+        rate: None,
+        pollers: 0,
+    };
+    let (mut os, mut fsync, mut os_cpu) = (Vec::new(), Vec::new(), Vec::new());
+    for round in 1..=options.rounds {
+        let mut got = Vec::new();
+        for (client, name) in clients.iter().zip(names) {
+            let mut p = run_phase(client, &workload, options, &phase).await?;
+            p.name = format!("ingest · {name} · round {round}");
+            got.push(p.clone());
+            report.phases.push(p);
+        }
+        let ratio =
+            |a: &PhaseReport| 100.0 * a.steps_per_s / got[0].steps_per_s.max(f64::MIN_POSITIVE);
+        os.push(ratio(&got[1]));
+        fsync.push(ratio(&got[2]));
+        if let (Some(m), Some(o)) = (got[0].cpu_us_per_request, got[1].cpu_us_per_request) {
+            os_cpu.push(100.0 * m / o);
+        }
+    }
+    let os = median(&mut os);
+    report.targets.push(TargetCheck {
+        what: format!(
+            "os / in-memory throughput, median of {} rounds",
+            options.rounds
+        ),
+        measured: os,
+        goal: 75.0,
+        unit: "%",
+        at_least: true,
+        met: os >= 75.0,
+    });
+    if !os_cpu.is_empty() {
+        let cpu = median(&mut os_cpu);
+        report.targets.push(TargetCheck {
+            what: "os / in-memory, by CPU time per request".into(),
+            measured: cpu,
+            goal: 75.0,
+            unit: "%",
+            at_least: true,
+            met: cpu >= 75.0,
+        });
+    }
+    let fsync = median(&mut fsync);
+    report.targets.push(TargetCheck {
+        what: "fsync / in-memory throughput (reported, no goal)".into(),
+        measured: fsync,
+        goal: 0.0,
+        unit: "%",
+        at_least: true,
+        met: true,
+    });
+    Ok(report)
+}
+
+/// The median (mean of the middle two for an even count); 0 for none.
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => 0.0,
+        n if n % 2 == 1 => v[n / 2],
+        n => 0.5 * (v[n / 2 - 1] + v[n / 2]),
+    }
 }
 
 /// Runs the load against the server at `url` (ingest only: it has no echo route).
@@ -655,9 +827,28 @@ async fn run_validated(
                 rate: None,
                 pollers,
             };
-            let echo = run_phase(&client, &workload, options, &closed(Mode::Echo, 0)).await?;
             let stack = run_phase(&client, &workload, options, &closed(Mode::Stack, 0)).await?;
-            let ingest = run_phase(&client, &workload, options, &closed(Mode::Ingest, 0)).await?;
+            report.phases.push(stack);
+            let (mut ratios, mut cpu_ratios) = (Vec::new(), Vec::new());
+            let mut ingest = None;
+            for round in 1..=options.rounds {
+                let mut echo =
+                    run_phase(&client, &workload, options, &closed(Mode::Echo, 0)).await?;
+                let mut i =
+                    run_phase(&client, &workload, options, &closed(Mode::Ingest, 0)).await?;
+                ratios.push(100.0 * i.steps_per_s / echo.steps_per_s.max(f64::MIN_POSITIVE));
+                if let (Some(e), Some(c)) = (echo.cpu_us_per_request, i.cpu_us_per_request) {
+                    cpu_ratios.push(100.0 * e / c);
+                }
+                if options.rounds > 1 {
+                    echo.name = format!("{} · round {round}", echo.name);
+                    i.name = format!("{} · round {round}", i.name);
+                }
+                report.phases.push(echo);
+                report.phases.push(i.clone());
+                ingest = Some(i);
+            }
+            let ingest = ingest.expect("at least one round");
             // Right after the phase it is compared with, so the machine has drifted least.
             let polled = closed(Mode::Ingest, options.pollers.max(1));
             let polled = run_phase(&client, &workload, options, &polled).await?;
@@ -667,37 +858,49 @@ async fn run_validated(
                 pollers: 0,
             };
             let half = run_phase(&client, &workload, options, &half).await?;
-            report.targets = targets(options.sessions, &echo, &ingest, &half, &polled);
-            report.phases = vec![echo, stack, ingest, polled, half];
+            let ratio = median(&mut ratios);
+            let cpu_ratio = (!cpu_ratios.is_empty()).then(|| median(&mut cpu_ratios));
+            report.targets = targets(options, ratio, cpu_ratio, &ingest, &half, &polled);
+            report.phases.push(polled);
+            report.phases.push(half);
         }
+        Mode::Durability => return invalid("durability runs its own servers: use durability()"),
     }
     Ok(report)
 }
 
-/// The three targets from the suite's phases.
+/// The three targets from the suite's phases; `ratio` and `cpu_ratio` are the
+/// medians over the rounds of ingest/echo by throughput and by CPU time per request [%].
 fn targets(
-    sessions: usize,
-    echo: &PhaseReport,
+    options: &LoadOptions,
+    ratio: f64,
+    cpu_ratio: Option<f64>,
     ingest: &PhaseReport,
     half: &PhaseReport,
     polled: &PhaseReport,
 ) -> Vec<TargetCheck> {
-    let ratio = 100.0 * ingest.steps_per_s / echo.steps_per_s.max(f64::MIN_POSITIVE);
     let cost = 100.0 * (1.0 - polled.steps_per_s / ingest.steps_per_s.max(f64::MIN_POSITIVE));
     let polls = polled
         .polls
         .as_ref()
         .map_or(String::new(), |p| format!("{}×{} Hz", p.pollers, p.hz));
+    let rounds = if options.rounds > 1 {
+        format!(", median of {} rounds", options.rounds)
+    } else {
+        String::new()
+    };
     let mut checks = vec![TargetCheck {
-        what: format!("ingest / echo throughput, {sessions} sessions"),
+        what: format!(
+            "ingest / echo throughput, {} sessions{rounds}",
+            options.sessions
+        ),
         measured: ratio,
         goal: 50.0,
         unit: "%",
         at_least: true,
         met: ratio >= 50.0,
     }];
-    if let (Some(e), Some(i)) = (echo.cpu_us_per_request, ingest.cpu_us_per_request) {
-        let ratio = 100.0 * e / i;
+    if let Some(ratio) = cpu_ratio {
         checks.push(TargetCheck {
             what: "ingest / echo, by CPU time per request".into(),
             measured: ratio,

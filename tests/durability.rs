@@ -730,3 +730,79 @@ async fn the_stored_trajectory_follows_the_kept_one() {
     assert_same_view(&before, &view(&s.client, &id).await, "after the restart");
     s.stop().await;
 }
+
+/// A batch whose request is dropped while its log write is in flight (client gone, timeout)
+/// is still applied once logged: memory never falls behind the log, later batches keep their
+/// numbers, and a restart recovers exactly the state the server had. Run with the async
+/// (light) batch path of a small session, where the drop can land between log and apply.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn dropped_requests_never_split_memory_from_the_log() {
+    use slamd::sessions::{SessionSpec, StepInput};
+    use slamd::slam::{Control, FilterConfig, Pose2};
+    let dir = TempDir::new("dropped");
+    let config = StoreConfig {
+        dir: dir.path().to_path_buf(),
+        durability: Durability::Os,
+        snapshot_every: 7,
+    };
+    let spec = SessionSpec {
+        name: None,
+        filter: FilterConfig::default(),
+        initial_pose: Pose2::default(),
+        initial_covariance: nalgebra::Matrix3::zeros(),
+    };
+    let open = |config: StoreConfig| async move {
+        tokio::task::spawn_blocking(move || Registry::open(Limits::default(), &config))
+            .await
+            .expect("join")
+            .map(Arc::new)
+            .expect("open")
+    };
+    let registry = open(config.clone()).await;
+    let s = registry.create(spec).await.expect("create");
+    let step = |seq: u64| StepInput {
+        seq: Some(seq),
+        stamp: None,
+        control: Some(Control::Velocity {
+            v: 1.0,
+            w: 0.1,
+            dt: 0.1,
+        }),
+        observations: Vec::new(),
+    };
+    let mut seq = 0;
+    for i in 0..60u64 {
+        seq += 1;
+        let fut = s.apply(vec![step(seq)]);
+        if i % 2 == 0 {
+            // Polled once, then dropped: the batch is logged (or about to be) but its
+            // request is gone before the write is acknowledged.
+            use futures_util::FutureExt;
+            let _ = fut.now_or_never();
+        } else {
+            fut.await.expect("apply");
+        }
+    }
+    let last = s
+        .apply(vec![step(seq + 1)])
+        .await
+        .expect("a later batch still applies");
+    let before = s.export().expect("export");
+    assert_eq!(last.seq, Some(seq + 1));
+    assert!(before.batches >= 31, "{} batches", before.batches);
+    registry.store().expect("store").close();
+    drop((s, registry));
+
+    let registry = open(config).await;
+    let s = registry.get(&before_id(&registry)).expect("recovered");
+    let after = s.export().expect("export");
+    assert_eq!(after.batches, before.batches);
+    assert_eq!(after.steps_applied, before.steps_applied);
+    assert_eq!(after.filter, before.filter, "bit-identical filter state");
+}
+
+fn before_id(registry: &Registry) -> String {
+    let list = registry.list();
+    assert_eq!(list.len(), 1);
+    list[0].id().to_string()
+}

@@ -32,7 +32,7 @@ async fn suite_measures_every_phase_and_checks_the_targets() {
         assert_eq!(p.errors, 0, "{}: {:?}", p.name, p.first_error);
         assert!(p.latency_ms.p50 > 0.0 && p.latency_ms.p50 <= p.latency_ms.max);
     }
-    let [echo, stack, ingest, polled, half] = &report.phases[..] else {
+    let [stack, echo, ingest, polled, half] = &report.phases[..] else {
         unreachable!()
     };
     assert_eq!((echo.mode, stack.mode), (Mode::Echo, Mode::Stack));
@@ -55,6 +55,41 @@ async fn suite_measures_every_phase_and_checks_the_targets() {
     // The three targets by throughput, and (on Linux) the ratio again by CPU time.
     assert!(report.targets.len() >= 3, "{:?}", report.targets);
     assert!(report.table().contains("target"));
+}
+
+/// The durability comparison hosts three servers (memory, os, fsync), ingests into each
+/// with verified step counts, alternates them per round, and states the target on the median.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn durability_compares_memory_os_and_fsync_in_one_run() {
+    let options = LoadOptions {
+        rounds: 2,
+        duration: Duration::from_millis(500),
+        ..small(Mode::Durability)
+    };
+    let report = load::durability(&options).await.unwrap();
+    let names: Vec<&str> = report.phases.iter().map(|p| p.name.as_str()).collect();
+    assert_eq!(
+        names,
+        [
+            "ingest · memory · round 1",
+            "ingest · os · round 1",
+            "ingest · fsync · round 1",
+            "ingest · memory · round 2",
+            "ingest · os · round 2",
+            "ingest · fsync · round 2",
+        ]
+    );
+    for p in &report.phases {
+        assert!(p.requests > 0, "{}", p.name);
+        assert_eq!(p.errors, 0, "{}: {:?}", p.name, p.first_error);
+        assert_eq!(p.verified, Some(true), "{}", p.name);
+    }
+    assert!(report.targets[0].what.starts_with("os / in-memory"));
+    assert!(report.targets[0].measured > 0.0);
+    assert!(matches!(
+        load::run("http://127.0.0.1:9", &small(Mode::Durability)).await,
+        Err(load::LoadError::Invalid(_))
+    ));
 }
 
 /// Against an external server (the production router) ingest works, the echo baseline is

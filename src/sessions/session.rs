@@ -276,6 +276,13 @@ impl std::fmt::Debug for Session {
     }
 }
 
+/// Covariance work [multiply-adds] up to which a batch is applied on an async worker: ~50 µs.
+const LIGHT_WORK: u64 = 1 << 17;
+
+fn warn_checkpoint(id: SessionId, e: &SessionError) {
+    tracing::warn!(session = %id, error = %e, "checkpoint failed; the log keeps every batch");
+}
+
 fn is_duplicate(seq: Option<u64>, last: Option<u64>) -> bool {
     matches!((seq, last), (Some(s), Some(l)) if s <= l)
 }
@@ -389,54 +396,131 @@ impl Session {
         Ok(f(&self.lock()?.filter))
     }
 
-    /// Applies a batch whole or not at all, after every batch that arrived before it, on the
-    /// blocking pool so a large map never stalls the async workers.
+    /// Applies a batch whole or not at all, after every batch that arrived before it.
+    ///
+    /// A light batch (see [`Session::is_light`]) runs on the calling async worker: it costs
+    /// less than handing it to another thread would, and with a store its log write is awaited
+    /// without holding a thread. Anything heavier runs on the blocking pool, so a large map
+    /// never stalls the async workers.
     pub async fn apply(
         self: &Arc<Self>,
         steps: Vec<StepInput>,
     ) -> Result<BatchResult, SessionError> {
         let turn = self.queue.clone().lock_owned().await;
-        let me = self.clone();
-        tokio::task::spawn_blocking(move || {
+        if !self.is_light(&steps) {
+            let me = self.clone();
+            return tokio::task::spawn_blocking(move || {
+                let _turn = turn;
+                me.apply_blocking(&steps)
+            })
+            .await
+            .map_err(|e| SessionError::Internal(e.to_string()))?;
+        }
+        let Some(store) = self.store.clone() else {
+            // Nothing below awaits: the batch cannot be cut short by a dropped request.
             let _turn = turn;
-            me.apply_blocking(&steps)
+            let n = self.admit(&steps)?;
+            return Ok(self.commit(n, &steps)?.0);
+        };
+        // Its own task: once logged, a batch must be applied even if the request that brought
+        // it is dropped (client gone, timeout), or memory would fall behind the log.
+        let me = self.clone();
+        tokio::spawn(async move {
+            let _turn = turn;
+            let n = me.admit(&steps)?;
+            let logged = store.append_async(me.id, n, &steps);
+            logged.await.map_err(|e| me.storage_error(e))?;
+            let (result, due) = me.commit(n, &steps)?;
+            if due {
+                if let Some((upto, next_index, record)) = me.checkpoint_record()? {
+                    match store.checkpoint_async(me.id, record).await {
+                        Ok(()) => me.checkpointed(upto, next_index)?,
+                        Err(e) => warn_checkpoint(me.id, &e.into()),
+                    }
+                }
+            }
+            Ok(result)
         })
         .await
         .map_err(|e| SessionError::Internal(e.to_string()))?
+    }
+
+    /// Whether a batch is cheap enough to apply on an async worker: known or nearest-neighbour
+    /// association (JCBB's search is bounded by a node limit, not by microseconds) and at most
+    /// [`LIGHT_WORK`] multiply-adds of covariance work, estimated as one `n²` pass per
+    /// prediction and per sighting. A 20-landmark robot posting one scan is ~10⁴.
+    fn is_light(&self, steps: &[StepInput]) -> bool {
+        if self.spec.filter.association.mode == AssociationMode::Jcbb {
+            return false;
+        }
+        let Ok(st) = self.state.try_lock() else {
+            // A reader holds the lock (a state copy of a big map, say): let a thread wait.
+            return false;
+        };
+        let n = st.filter.state().dim() as u64;
+        drop(st);
+        let passes = steps
+            .iter()
+            .map(|s| 1 + s.observations.len() as u64)
+            .sum::<u64>();
+        passes.saturating_mul(n * n) <= LIGHT_WORK
     }
 
     /// [`Session::apply`] on the calling thread, without queueing: for synchronous callers that
     /// serialise their own batches. With a store it blocks until the batch is durable (a WAL
     /// commit, an fsync with [`super::Durability::Fsync`]): call it from a blocking thread.
     pub fn apply_blocking(&self, steps: &[StepInput]) -> Result<BatchResult, SessionError> {
+        let n = self.admit(steps)?;
+        if let Some(store) = &self.store {
+            store
+                .append(self.id, n, steps)
+                .map_err(|e| self.storage_error(e))?;
+        }
+        let (result, due) = self.commit(n, steps)?;
+        if due {
+            // Once every `snapshot_every` batches this one waits for a second commit. A
+            // failure costs nothing but a longer replay: the log it would truncate stays.
+            if let Err(e) = self.checkpoint_if_dirty() {
+                warn_checkpoint(self.id, &e);
+            }
+        }
+        Ok(result)
+    }
+
+    /// Validates a batch against the current state; returns the number it will have in the
+    /// log. The caller holds the session's queue turn (or serialises batches itself), so the
+    /// state cannot move between this check and [`Session::commit`].
+    fn admit(&self, steps: &[StepInput]) -> Result<u64, SessionError> {
         if self.deleted.load(Ordering::SeqCst) {
             return Err(SessionError::NotFound(self.id.to_string()));
         }
-        let mut st = self.lock()?;
+        let st = self.lock()?;
         if let Err(e) = self.check(&st, steps, true) {
             self.counters
                 .batches_refused
                 .fetch_add(1, Ordering::Relaxed);
             return Err(e);
         }
-        if let Some(store) = &self.store {
-            // Log first, apply after: a failed write leaves the filter as the disk has it. The
-            // lock is not held across the sync, so readers of the full state are not stalled;
-            // the queue turn keeps this session's batches from overtaking each other.
-            let n = st.stats.batches + 1;
-            drop(st);
-            if let Err(e) = store.append(self.id, n, steps) {
-                if self.deleted.load(Ordering::SeqCst) {
-                    return Err(SessionError::NotFound(self.id.to_string()));
-                }
-                return Err(SessionError::Storage(e));
-            }
-            st = self.lock()?;
-            if st.stats.batches + 1 != n {
-                return Err(SessionError::Internal(
-                    "batches of one session were applied concurrently".into(),
-                ));
-            }
+        Ok(st.stats.batches + 1)
+    }
+
+    /// A failed log write: the batch was not applied. (Deleted meanwhile: not found.)
+    fn storage_error(&self, e: super::StoreError) -> SessionError {
+        if self.deleted.load(Ordering::SeqCst) {
+            SessionError::NotFound(self.id.to_string())
+        } else {
+            SessionError::Storage(e)
+        }
+    }
+
+    /// Applies admitted (and, with a store, logged) batch `n`, publishes the snapshot and the
+    /// event; returns the result and whether a checkpoint is due.
+    fn commit(&self, n: u64, steps: &[StepInput]) -> Result<(BatchResult, bool), SessionError> {
+        let mut st = self.lock()?;
+        if st.stats.batches + 1 != n {
+            return Err(SessionError::Internal(
+                "batches of one session were applied concurrently".into(),
+            ));
         }
         let before = st.filter.stats().clone();
         let (result, event) = st.apply_all(steps, self.limits.trajectory_capacity);
@@ -454,15 +538,8 @@ impl Session {
             .as_ref()
             .is_some_and(|store| st.stats.batches - st.checkpointed >= store.snapshot_every());
         drop(st);
-        if due {
-            // Once every `snapshot_every` batches this one waits for a second commit. A
-            // failure costs nothing but a longer replay: the log it would truncate stays.
-            if let Err(e) = self.checkpoint_if_dirty() {
-                tracing::warn!(session = %self.id, error = %e, "checkpoint failed; the log keeps every batch");
-            }
-        }
         self.counters.record_batch(&result, &before, &after);
-        Ok(result)
+        Ok((result, due))
     }
 
     /// Checkpoints the session if it has batches since its last checkpoint: after every
@@ -473,15 +550,27 @@ impl Session {
         let Some(store) = &self.store else {
             return Ok(());
         };
+        if let Some((upto, next_index, record)) = self.checkpoint_record()? {
+            store.checkpoint(self.id, record)?;
+            self.checkpointed(upto, next_index)?;
+        }
+        Ok(())
+    }
+
+    /// The checkpoint record of the state now, if it has batches since the last checkpoint,
+    /// with the batch count and trajectory index it covers.
+    fn checkpoint_record(&self) -> Result<Option<(u64, u64, CheckpointRecord)>, SessionError> {
         let st = self.lock()?;
         if st.stats.batches == st.checkpointed {
-            return Ok(());
+            return Ok(None);
         }
-        let (upto, next_index) = (st.stats.batches, st.next_index);
         let record = st.record(self.limits.trajectory_capacity);
-        drop(st);
-        store.checkpoint(self.id, record)?;
-        // Only now: after a failed write the next attempt stores the same points again.
+        Ok(Some((st.stats.batches, st.next_index, record)))
+    }
+
+    /// Notes a stored checkpoint. Only after the write: after a failed one the next attempt
+    /// stores the same trajectory points again.
+    fn checkpointed(&self, upto: u64, next_index: u64) -> Result<(), SessionError> {
         let mut st = self.lock()?;
         st.checkpointed = st.checkpointed.max(upto);
         st.segmented = st.segmented.max(next_index);

@@ -39,13 +39,13 @@
 //! [`StoreError::Unavailable`] (HTTP 503 `storage_unavailable`) and the filter never saw the
 //! batch, so memory and disk agree.
 //!
-//! Group commit is leader-based, as in database engines: a caller adds its command to the open
-//! group; if no commit is running it becomes the leader, seals the group, commits it in one
-//! transaction (one WAL sync) and wakes the group's other members; callers arriving meanwhile
-//! form the next group, one of which is woken to lead it. A lone robot pays no thread hand-off
-//! at all, and under load every sync is shared by everyone who arrived while the previous one
-//! ran. If a group's transaction fails, its commands are retried one by one so that a single
-//! bad command cannot fail its neighbours. Callers block (they run on the blocking pool).
+//! Group commit runs on one writer thread, as in database engines: callers queue their
+//! command and wait for its result; the writer takes everything queued, commits it in one
+//! transaction (one WAL sync) and answers each caller. Under load every sync is shared by
+//! everyone who arrived while the previous one ran, and a busy writer needs no wake-up. Async
+//! callers (the batch path of small sessions) await the answer without occupying a thread;
+//! blocking callers wait on a channel. If a group's transaction fails, its commands are retried
+//! one by one so that a single bad command cannot fail its neighbours.
 //!
 //! # Durability
 //!
@@ -69,10 +69,12 @@
 //!
 //! Deleting a session deletes its rows (foreign keys cascade); the space is reused by SQLite.
 
-use std::collections::HashMap;
+use std::future::Future;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex, PoisonError};
+use std::thread::JoinHandle;
 
 use rusqlite::{params, Connection, OptionalExtension};
 
@@ -217,22 +219,32 @@ impl CheckpointRecord {
     }
 }
 
-/// The group-commit state, behind [`Store::group`].
-#[derive(Default)]
-struct Groups {
-    /// A leader is committing (the connection is in use).
-    busy: bool,
-    /// No more commits: [`Store::close`] was called.
-    closed: bool,
-    /// Commands of the open group, in arrival order.
-    open: Vec<Op>,
-    /// Id of the open group.
-    open_id: u64,
-    /// Where members of the open group wait.
-    open_cv: Arc<Condvar>,
-    /// Results of committed groups, by group id, with the number of members yet to read them.
-    done: HashMap<u64, (Vec<Result<(), StoreError>>, usize)>,
+/// Where a command's result goes.
+enum Reply {
+    /// A thread blocked in [`Store::submit`].
+    Blocking(mpsc::SyncSender<Result<(), StoreError>>),
+    /// A task awaiting [`Store::submit_async`].
+    Async(tokio::sync::oneshot::Sender<Result<(), StoreError>>),
 }
+
+impl Reply {
+    fn send(self, r: Result<(), StoreError>) {
+        // A caller that stopped waiting (a dropped request) needs no answer.
+        match self {
+            Self::Blocking(tx) => drop(tx.send(r)),
+            Self::Async(tx) => drop(tx.send(r)),
+        }
+    }
+}
+
+/// A queued command and where its result goes.
+struct Job {
+    op: Op,
+    reply: Reply,
+}
+
+/// Most commands one transaction takes: bounds a group's latency under a flood.
+const MAX_GROUP: usize = 1024;
 
 /// A session row as read at start.
 #[derive(Debug)]
@@ -256,19 +268,21 @@ pub struct StoreCounters {
     pub failures: AtomicU64,
 }
 
-/// The durable store: the database connection and the group commit in front of it.
+/// The durable store: the database connection and the group-commit writer in front of it.
 pub struct Store {
-    /// The one connection (it holds the exclusive lock). Used by recovery, then only by the
-    /// current leader, so the mutex is uncontended; `None` once closed.
-    conn: Mutex<Option<Connection>>,
-    /// Group-commit bookkeeping; held only for pushes and hand-overs, never during a commit.
-    group: Mutex<Groups>,
+    /// The one connection (it holds the exclusive lock). Used by recovery and readers, and by
+    /// the writer for each commit; `None` once closed.
+    conn: Arc<Mutex<Option<Connection>>>,
+    /// The writer's queue; `None` once closed.
+    queue: Mutex<Option<mpsc::Sender<Job>>>,
+    /// The writer thread, joined on close.
+    writer: Mutex<Option<JoinHandle<()>>>,
     /// Checkpoint interval in batches.
     snapshot_every: u64,
     /// The database file.
     path: PathBuf,
     /// Commit counters.
-    counters: StoreCounters,
+    counters: Arc<StoreCounters>,
 }
 
 impl std::fmt::Debug for Store {
@@ -321,6 +335,7 @@ impl Store {
              PRAGMA synchronous = {sync};
              PRAGMA foreign_keys = ON;
              PRAGMA journal_size_limit = 67108864;
+             PRAGMA wal_autocheckpoint = 4096;
              PRAGMA cache_size = -65536;"
         ))
         .map_err(|e| open_error(&path, in_use(e)))?;
@@ -336,12 +351,23 @@ impl Store {
                 format!("schema version {found}; this slamd reads version {SCHEMA}"),
             ));
         }
+        let conn = Arc::new(Mutex::new(Some(conn)));
+        let counters = Arc::new(StoreCounters::default());
+        let (tx, rx) = mpsc::channel();
+        let writer = std::thread::Builder::new()
+            .name("slamd-store".into())
+            .spawn({
+                let (conn, counters) = (conn.clone(), counters.clone());
+                move || write_loop(&rx, &conn, &counters)
+            })
+            .map_err(|e| open_error(&path, e))?;
         Ok(Self {
-            conn: Mutex::new(Some(conn)),
-            group: Mutex::default(),
+            conn,
+            queue: Mutex::new(Some(tx)),
+            writer: Mutex::new(Some(writer)),
             snapshot_every: config.snapshot_every.max(1),
             path,
-            counters: StoreCounters::default(),
+            counters,
         })
     }
 
@@ -579,6 +605,27 @@ impl Store {
         self.submit(Op::Append { id, n, body })
     }
 
+    /// [`Store::append`] for async callers: the batch is encoded and queued now (so batches
+    /// queued in order are committed in order); the future completes once it is durable.
+    pub(crate) fn append_async(
+        &self,
+        id: SessionId,
+        n: u64,
+        steps: &[StepInput],
+    ) -> impl Future<Output = Result<(), StoreError>> + Send + 'static {
+        let body = codec::encode_batch(steps);
+        self.submit_async(Op::Append { id, n, body })
+    }
+
+    /// [`Store::checkpoint`] for async callers, queued now.
+    pub(crate) fn checkpoint_async(
+        &self,
+        id: SessionId,
+        record: CheckpointRecord,
+    ) -> impl Future<Output = Result<(), StoreError>> + Send + 'static {
+        self.submit_async(Op::Checkpoint { id, record })
+    }
+
     /// Stores a checkpoint, encoded by the caller, and truncates the log (blocking until
     /// durable). A failed checkpoint loses nothing: the log stays.
     pub(crate) fn checkpoint(
@@ -602,9 +649,23 @@ impl Store {
     }
 
     /// Commits no more (later writes fail with [`StoreError::Unavailable`]) and closes the
-    /// database once a commit in progress is done, releasing its lock.
+    /// database once the commands already queued are committed, releasing its lock.
     pub fn close(&self) {
-        self.groups().closed = true;
+        drop(
+            self.queue
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner)
+                .take(),
+        );
+        let writer = self
+            .writer
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .take();
+        if let Some(writer) = writer {
+            // The writer exits once the queue is drained and the sender is gone.
+            let _ = writer.join();
+        }
         let conn = self
             .conn
             .lock()
@@ -613,86 +674,108 @@ impl Store {
         drop(conn);
     }
 
-    fn groups(&self) -> MutexGuard<'_, Groups> {
-        self.group.lock().unwrap_or_else(PoisonError::into_inner)
+    fn enqueue(&self, op: Op, reply: Reply) -> Result<(), StoreError> {
+        let queue = self.queue.lock().unwrap_or_else(PoisonError::into_inner);
+        let closed = || unavailable("the store is closed");
+        let tx = queue.as_ref().ok_or_else(closed)?;
+        tx.send(Job { op, reply }).map_err(|_| closed())
     }
 
-    /// Adds `op` to the open group and returns once that group is committed, leading the
-    /// commit itself if no other is running (see the module docs).
+    /// Queues `op` for the writer and blocks until its group is committed.
     fn submit(&self, op: Op) -> Result<(), StoreError> {
-        let mut g = self.groups();
-        if g.closed {
-            return Err(unavailable("the store is closed"));
-        }
-        let (me, index, cv) = (g.open_id, g.open.len(), g.open_cv.clone());
-        g.open.push(op);
-        loop {
-            if let Some((results, readers)) = g.done.get_mut(&me) {
-                let r = results[index].clone();
-                *readers -= 1;
-                if *readers == 0 {
-                    g.done.remove(&me);
-                }
-                return r;
-            }
-            if !g.busy {
-                // Only a member of the open group gets here, and it is still open: lead it.
-                g.busy = true;
-                let ops = std::mem::take(&mut g.open);
-                g.open_id += 1;
-                g.open_cv = Arc::new(Condvar::new());
-                drop(g);
-                let results = self.commit(&ops);
-                g = self.groups();
-                g.busy = false;
-                g.done.insert(me, (results, ops.len()));
-                cv.notify_all();
-                // One member of the group that formed meanwhile leads it next.
-                g.open_cv.notify_one();
-                continue;
-            }
-            g = cv.wait(g).unwrap_or_else(PoisonError::into_inner);
-        }
+        let (tx, rx) = mpsc::sync_channel(1);
+        self.enqueue(op, Reply::Blocking(tx))?;
+        rx.recv()
+            .unwrap_or_else(|_| Err(unavailable("the store's writer stopped")))
     }
 
-    /// Commits `ops` in one transaction; if it fails, each one alone. One result per op.
-    fn commit(&self, ops: &[Op]) -> Vec<Result<(), StoreError>> {
-        let guard = self.conn.lock().unwrap_or_else(PoisonError::into_inner);
-        let Some(conn) = guard.as_ref() else {
-            return ops
-                .iter()
-                .map(|_| Err(unavailable("the store is closed")))
-                .collect();
-        };
-        let all: Vec<&Op> = ops.iter().collect();
-        let results = match transaction(conn, &all) {
-            Ok(()) => {
-                self.counters.commits.fetch_add(1, Ordering::Relaxed);
-                ops.iter().map(|_| Ok(())).collect()
-            }
-            Err(e) if ops.len() == 1 => vec![Err(e)],
-            Err(_) => ops
-                .iter()
-                .map(|op| {
-                    let r = transaction(conn, &[op]);
-                    if r.is_ok() {
-                        self.counters.commits.fetch_add(1, Ordering::Relaxed);
-                    }
-                    r
-                })
-                .collect(),
-        };
-        for r in &results {
-            match r {
-                Ok(()) => self.counters.commands.fetch_add(1, Ordering::Relaxed),
-                Err(e) => {
-                    tracing::error!(error = %e, "storage write failed");
-                    self.counters.failures.fetch_add(1, Ordering::Relaxed)
-                }
-            };
+    /// Queues `op` for the writer now; the future completes once its group is committed.
+    fn submit_async(
+        &self,
+        op: Op,
+    ) -> impl Future<Output = Result<(), StoreError>> + Send + 'static {
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        let queued = self.enqueue(op, Reply::Async(tx));
+        async move {
+            queued?;
+            rx.await
+                .unwrap_or_else(|_| Err(unavailable("the store's writer stopped")))
         }
-        results
     }
+}
+
+impl Drop for Store {
+    fn drop(&mut self) {
+        // Stops the writer, which holds the connection and with it the directory's lock.
+        self.close();
+    }
+}
+
+/// The writer thread: takes every queued command, commits them in one transaction, answers
+/// each; ends when the queue's sender is dropped and nothing is left.
+fn write_loop(
+    rx: &mpsc::Receiver<Job>,
+    conn: &Mutex<Option<Connection>>,
+    counters: &StoreCounters,
+) {
+    while let Ok(first) = rx.recv() {
+        let mut jobs = vec![first];
+        while jobs.len() < MAX_GROUP {
+            match rx.try_recv() {
+                Ok(job) => jobs.push(job),
+                Err(_) => break,
+            }
+        }
+        let (ops, replies): (Vec<Op>, Vec<Reply>) =
+            jobs.into_iter().map(|j| (j.op, j.reply)).unzip();
+        let results = commit(conn, counters, &ops);
+        for (reply, r) in replies.into_iter().zip(results) {
+            reply.send(r);
+        }
+    }
+}
+
+/// Commits `ops` in one transaction; if it fails, each one alone. One result per op.
+fn commit(
+    conn: &Mutex<Option<Connection>>,
+    counters: &StoreCounters,
+    ops: &[Op],
+) -> Vec<Result<(), StoreError>> {
+    let guard = conn.lock().unwrap_or_else(PoisonError::into_inner);
+    let Some(conn) = guard.as_ref() else {
+        return ops
+            .iter()
+            .map(|_| Err(unavailable("the store is closed")))
+            .collect();
+    };
+    let all: Vec<&Op> = ops.iter().collect();
+    let results = match transaction(conn, &all) {
+        Ok(()) => {
+            counters.commits.fetch_add(1, Ordering::Relaxed);
+            ops.iter().map(|_| Ok(())).collect()
+        }
+        Err(e) if ops.len() == 1 => vec![Err(e)],
+        Err(_) => ops
+            .iter()
+            .map(|op| {
+                let r = transaction(conn, &[op]);
+                if r.is_ok() {
+                    counters.commits.fetch_add(1, Ordering::Relaxed);
+                }
+                r
+            })
+            .collect(),
+    };
+    for r in &results {
+        match r {
+            Ok(()) => counters.commands.fetch_add(1, Ordering::Relaxed),
+            Err(e) => {
+                tracing::error!(error = %e, "storage write failed");
+                counters.failures.fetch_add(1, Ordering::Relaxed)
+            }
+        };
+    }
+    results
 }
 
 fn in_use(e: rusqlite::Error) -> String {
