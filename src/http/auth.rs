@@ -165,7 +165,7 @@ impl Tokens {
 
     /// Checks a tokens document (see the module docs).
     pub fn parse(text: &str) -> Result<Self, TokensError> {
-        let bad = |m: String| TokensError::Invalid(m);
+        let bad = TokensError::Invalid;
         let doc: FileDoc = serde_json::from_str(text).map_err(|e| bad(e.to_string()))?;
         if doc.tokens.is_empty() {
             return Err(bad("`tokens` is empty".into()));
