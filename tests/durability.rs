@@ -685,6 +685,18 @@ async fn concurrent_sessions_share_commits() {
         commands >= 2 * commits,
         "{commands} batches, {commits} commits"
     );
+    // The same counters on /metrics, for operators watching the group-commit factor.
+    let text = s.client.metrics().await.expect("metrics");
+    let metric = |name: &str| -> u64 {
+        let line = text
+            .lines()
+            .find(|l| l.starts_with(&format!("{name} ")))
+            .unwrap_or_else(|| panic!("{name} missing"));
+        line.split_whitespace().nth(1).unwrap().parse().unwrap()
+    };
+    assert!(metric("slamd_store_commands_total") >= b0 + commands);
+    assert!(metric("slamd_store_commits_total") >= c0 + commits);
+    assert_eq!(metric("slamd_store_failures_total"), 0);
     drop(store);
     s.stop().await;
 }

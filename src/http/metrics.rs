@@ -9,6 +9,7 @@ use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Instant;
 
 use axum::extract::{MatchedPath, Request, State};
+use axum::http::Method;
 use axum::middleware::Next;
 use axum::response::Response;
 
@@ -27,53 +28,75 @@ struct Histogram {
     count: u64,
 }
 
-/// Per-route request metrics.
+/// One method of one route: responses by status, and latency.
+#[derive(Debug)]
+struct PerMethod {
+    method: Method,
+    /// (status, count), in first-seen order (a route answers a handful of statuses).
+    statuses: Vec<(u16, u64)>,
+    latency: Histogram,
+}
+
+/// Per-route request metrics. Recording a request allocates nothing once its route and
+/// method have been seen: the route is looked up by `&str`, methods and statuses are short
+/// vectors. (This layer runs on every request; it showed in profiles of small batches.)
 #[derive(Debug, Default)]
 pub struct HttpMetrics {
-    /// (method, route, status) → count.
-    requests: Mutex<BTreeMap<(String, String, u16), u64>>,
-    /// (method, route) → latency.
-    latency: Mutex<BTreeMap<(String, String), Histogram>>,
+    /// Route template → its methods.
+    routes: Mutex<BTreeMap<String, Vec<PerMethod>>>,
 }
 
 /// The route template, carried from the inner route layer to the outer metrics layer.
 #[derive(Debug, Clone)]
-pub struct RouteLabel(pub String);
+pub struct RouteLabel(pub MatchedPath);
 
 /// Inner layer (on routes): copies the matched route template onto the response.
 pub async fn label_route(path: Option<MatchedPath>, req: Request, next: Next) -> Response {
     let mut res = next.run(req).await;
     if let Some(p) = path {
-        res.extensions_mut()
-            .insert(RouteLabel(p.as_str().to_string()));
+        res.extensions_mut().insert(RouteLabel(p));
     }
     res
 }
 
 /// Outer layer: records every response, including 404s, 413s and timeouts.
 pub async fn track(State(m): State<Arc<HttpMetrics>>, req: Request, next: Next) -> Response {
-    let method = req.method().to_string();
+    let method = req.method().clone();
     let t0 = Instant::now();
     let res = next.run(req).await;
     let secs = t0.elapsed().as_secs_f64();
     let route = res
         .extensions()
         .get::<RouteLabel>()
-        .map_or_else(|| "unmatched".to_string(), |r| r.0.clone());
+        .map_or("unmatched", |r| r.0.as_str());
     m.record(method, route, res.status().as_u16(), secs);
     res
 }
 
 impl HttpMetrics {
-    fn record(&self, method: String, route: String, status: u16, secs: f64) {
-        *self
-            .requests
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .entry((method.clone(), route.clone(), status))
-            .or_default() += 1;
-        let mut lat = self.latency.lock().unwrap_or_else(PoisonError::into_inner);
-        let h = lat.entry((method, route)).or_default();
+    fn record(&self, method: Method, route: &str, status: u16, secs: f64) {
+        let mut routes = self.routes.lock().unwrap_or_else(PoisonError::into_inner);
+        let methods = match routes.get_mut(route) {
+            Some(m) => m,
+            None => routes.entry(route.to_string()).or_default(),
+        };
+        let i = match methods.iter().position(|m| m.method == method) {
+            Some(i) => i,
+            None => {
+                methods.push(PerMethod {
+                    method,
+                    statuses: Vec::new(),
+                    latency: Histogram::default(),
+                });
+                methods.len() - 1
+            }
+        };
+        let m = &mut methods[i];
+        match m.statuses.iter_mut().find(|(s, _)| *s == status) {
+            Some((_, n)) => *n += 1,
+            None => m.statuses.push((status, 1)),
+        }
+        let h = &mut m.latency;
         let b = BUCKETS
             .iter()
             .position(|&u| secs <= u)
@@ -145,21 +168,57 @@ impl HttpMetrics {
                 v.load(Ordering::Relaxed)
             );
         }
+        if let Some(store) = registry.store() {
+            let sc = store.counters();
+            for (name, help, v) in [
+                (
+                    "slamd_store_commits_total",
+                    "Store transactions committed (one WAL write, one sync with fsync durability).",
+                    &sc.commits,
+                ),
+                (
+                    "slamd_store_commands_total",
+                    "Store commands committed (batches, checkpoints, creations, deletions); commands per commit is the group-commit factor.",
+                    &sc.commands,
+                ),
+                (
+                    "slamd_store_failures_total",
+                    "Store commands that failed (disk full, I/O errors).",
+                    &sc.failures,
+                ),
+            ] {
+                let v = v.load(Ordering::Relaxed);
+                let _ = writeln!(o, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {v}");
+            }
+        }
         self.render_http(&mut o);
         o
     }
 
     fn render_http(&self, o: &mut String) {
-        let _ = writeln!(
-            o,
-            "# HELP slamd_http_requests_total HTTP requests by route and status.\n# TYPE slamd_http_requests_total counter"
-        );
-        for ((m, r, s), v) in self
-            .requests
+        // Copied out so the lock is not held while formatting; sorted for stable output.
+        let mut requests = Vec::new();
+        let mut latency = Vec::new();
+        for (route, methods) in self
+            .routes
             .lock()
             .unwrap_or_else(PoisonError::into_inner)
             .iter()
         {
+            for m in methods {
+                for &(status, n) in &m.statuses {
+                    requests.push((m.method.to_string(), route.clone(), status, n));
+                }
+                latency.push((m.method.to_string(), route.clone(), m.latency.clone()));
+            }
+        }
+        requests.sort();
+        latency.sort_by(|a, b| (&a.0, &a.1).cmp(&(&b.0, &b.1)));
+        let _ = writeln!(
+            o,
+            "# HELP slamd_http_requests_total HTTP requests by route and status.\n# TYPE slamd_http_requests_total counter"
+        );
+        for (m, r, s, v) in &requests {
             let _ = writeln!(
                 o,
                 "slamd_http_requests_total{{method=\"{m}\",route=\"{r}\",status=\"{s}\"}} {v}"
@@ -170,12 +229,7 @@ impl HttpMetrics {
             o,
             "# HELP {name} HTTP request latency.\n# TYPE {name} histogram"
         );
-        for ((m, r), h) in self
-            .latency
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .iter()
-        {
+        for (m, r, h) in &latency {
             let mut cum = 0;
             for (i, n) in h.counts.iter().enumerate() {
                 cum += n;
