@@ -365,17 +365,7 @@ async fn durability_phases(
     names: &[&str; 3],
     urls: &[String],
 ) -> Result<LoadReport, LoadError> {
-    let landmarks = options.landmarks;
-    let workload = Arc::new(
-        tokio::task::spawn_blocking(move || Workload::new(landmarks))
-            .await
-            .map_err(|e| std::io::Error::other(e.to_string()))??,
-    );
-    let http = reqwest::Client::builder()
-        .pool_max_idle_per_host(options.sessions + 16)
-        .timeout(Duration::from_secs(30))
-        .build()
-        .map_err(ClientError::from)?;
+    let (workload, http) = prepare(options).await?;
     let clients: Vec<SlamClient> = urls
         .iter()
         .map(|u| SlamClient::with_client(http.clone(), u))
@@ -383,17 +373,7 @@ async fn durability_phases(
     for c in &clients {
         c.health().await?;
     }
-    let mut report = LoadReport {
-        url: urls.join(" "),
-        self_hosted: true,
-        cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
-        sessions: options.sessions,
-        landmarks: workload.landmarks,
-        sightings_per_step: workload.sightings_per_step,
-        steps_per_batch: options.steps_per_batch,
-        phases: Vec::new(),
-        targets: Vec::new(),
-    };
+    let mut report = LoadReport::new(urls.join(" "), true, options, &workload);
     let phase = Phase {
         mode: Mode::Ingest,
         rate: None,
@@ -780,11 +760,8 @@ impl Phase {
     }
 }
 
-async fn run_validated(
-    url: &str,
-    options: &LoadOptions,
-    self_hosted: bool,
-) -> Result<LoadReport, LoadError> {
+/// The workload (simulated off the async workers) and the HTTP client every phase shares.
+async fn prepare(options: &LoadOptions) -> Result<(Arc<Workload>, reqwest::Client), LoadError> {
     let landmarks = options.landmarks;
     let workload = Arc::new(
         tokio::task::spawn_blocking(move || Workload::new(landmarks))
@@ -797,20 +774,18 @@ async fn run_validated(
         .timeout(Duration::from_secs(30))
         .build()
         .map_err(ClientError::from)?;
+    Ok((workload, http))
+}
+
+async fn run_validated(
+    url: &str,
+    options: &LoadOptions,
+    self_hosted: bool,
+) -> Result<LoadReport, LoadError> {
+    let (workload, http) = prepare(options).await?;
     let client = SlamClient::with_client(http, url);
     client.health().await?;
-
-    let mut report = LoadReport {
-        url: url.to_string(),
-        self_hosted,
-        cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
-        sessions: options.sessions,
-        landmarks: workload.landmarks,
-        sightings_per_step: workload.sightings_per_step,
-        steps_per_batch: options.steps_per_batch,
-        phases: Vec::new(),
-        targets: Vec::new(),
-    };
+    let mut report = LoadReport::new(url.to_string(), self_hosted, options, &workload);
     let single = |mode| Phase {
         mode,
         rate: options.rate,
@@ -1225,6 +1200,21 @@ async fn poll(
 }
 
 impl LoadReport {
+    /// An empty report of a run against `url`.
+    fn new(url: String, self_hosted: bool, options: &LoadOptions, workload: &Workload) -> Self {
+        LoadReport {
+            url,
+            self_hosted,
+            cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            sessions: options.sessions,
+            landmarks: workload.landmarks,
+            sightings_per_step: workload.sightings_per_step,
+            steps_per_batch: options.steps_per_batch,
+            phases: Vec::new(),
+            targets: Vec::new(),
+        }
+    }
+
     /// The report as a plain-text table.
     pub fn table(&self) -> String {
         let mut out = String::new();
