@@ -130,7 +130,7 @@ fn bench(c: &mut Criterion) {
                 .sensor
                 .predict(&f.pose(), &f.landmark_position(slot))
                 .unwrap();
-            let q = f.config().sensor.noise();
+            let q = f.config().sensor.noise(pred.z[0]);
             g.sample_size(10);
             g.bench_with_input(BenchmarkId::new("dense", n_lm), &n_lm, |b, _| {
                 b.iter(|| {

@@ -31,6 +31,7 @@ fn config(model: MotionModel, signature: SignatureMode, update: UpdateOrder) -> 
         },
         sensor: SensorModel {
             range_std: 0.2,
+            range_std_per_m: 0.0,
             bearing_std: 0.05,
             offset: Pose2::new(0.3, 0.1, 0.05),
         },
@@ -164,7 +165,7 @@ fn dense_update(f: &EkfSlam, obs: &[Observation]) -> (DVector<f64>, DMatrix<f64>
         let b = kz * i;
         nu[b] = o.range - pred.z[0];
         nu[b + 1] = wrap_angle(o.bearing - pred.z[1]);
-        q[(b, b)] = cfg.sensor.range_std.powi(2);
+        q[(b, b)] = (cfg.sensor.range_std + cfg.sensor.range_std_per_m * pred.z[0]).powi(2);
         q[(b + 1, b + 1)] = cfg.sensor.bearing_std.powi(2);
         for r in 0..2 {
             for c in 0..3 {
@@ -213,7 +214,7 @@ fn dense_augment(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix<f64>) {
     }
     let mut big = DMatrix::<f64>::zeros(n + d, n + d);
     big.view_mut((0, 0), (n, n)).copy_from(&cov(f));
-    big[(n, n)] = cfg.sensor.range_std.powi(2);
+    big[(n, n)] = (cfg.sensor.range_std + cfg.sensor.range_std_per_m * o.range).powi(2);
     big[(n + 1, n + 1)] = cfg.sensor.bearing_std.powi(2);
     if let Some(std) = sig_std {
         j[(n + 2, n + 2)] = 1.0;
@@ -567,4 +568,326 @@ fn memory_is_one_covariance_plus_linear_terms() {
     }
     let n = f.state().dim();
     assert!(f.state().covariance_bytes() as f64 <= 1.3 * 8.0 * (n * n) as f64);
+}
+
+#[test]
+fn range_dependent_noise_matches_dense_reference() {
+    for (seed, update) in [
+        (0, UpdateOrder::Sequential),
+        (1, UpdateOrder::Joint),
+        (2, UpdateOrder::Sequential),
+    ] {
+        let mut cfg = config(MotionModel::Velocity, SignatureMode::Ignore, update);
+        cfg.sensor.range_std = 0.03;
+        cfg.sensor.range_std_per_m = 0.08;
+        let (mut f, mut rng) = seeded(cfg, 8, 700 + seed);
+        // Near and far sightings, so that σr differs by a factor of several between them.
+        let mut obs: Vec<Observation> = [1, 6]
+            .iter()
+            .map(|k| sighting(&mut rng, &format!("L{k}"), false))
+            .collect();
+        obs[0].range = 0.8;
+        obs[1].range = 7.5;
+        let (x_ref, p_ref) = if update == UpdateOrder::Joint {
+            dense_update(&f, &obs)
+        } else {
+            let mut r = f.clone();
+            for o in &obs {
+                let (x, p) = dense_update(&r, std::slice::from_ref(o));
+                r = overwrite(r, &x, &p);
+            }
+            (mean(&r), cov(&r))
+        };
+        f.step(None, &obs).unwrap();
+        assert_vec(&mean(&f), &x_ref, 1e-9, "range-dependent update mean");
+        assert_close(&cov(&f), &p_ref, 1e-9, "range-dependent update covariance");
+        // A new landmark takes σr at the measured range.
+        let o = Observation::known(6.0, 0.4, "new");
+        let (x_ref, p_ref) = dense_augment(&f, &o);
+        f.step(None, &[o]).unwrap();
+        assert_vec(&mean(&f), &x_ref, 1e-12, "range-dependent augment mean");
+        assert_close(&cov(&f), &p_ref, 1e-9, "range-dependent augment covariance");
+    }
+}
+
+/// The iterated EKF update written out full width (Bell & Cathey 1993): every iteration
+/// relinearises the whole state and multiplies through the dense P; P is updated once with the
+/// last gain in the Joseph form. `R` is taken at the prior's predicted range, and the iteration
+/// stops on the step in the robot and landmark components, as the filter does.
+fn dense_iterated_update(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix<f64>) {
+    let n = f.state().dim();
+    let cfg = f.config();
+    let slot = f.slot(o.landmark.as_deref().unwrap()).unwrap();
+    let off = f.landmark_offset(slot);
+    let prior = mean(f);
+    let p = cov(f);
+    let r0 = cfg
+        .sensor
+        .predict(&f.pose(), &f.landmark_position(slot))
+        .unwrap()
+        .z[0];
+    let q = DMatrix::from_diagonal(&DVector::from_vec(vec![
+        (cfg.sensor.range_std + cfg.sensor.range_std_per_m * r0).powi(2),
+        cfg.sensor.bearing_std.powi(2),
+    ]));
+    let mut x = prior.clone();
+    let mut last = None;
+    for _ in 0..IEKF_MAX_ITERATIONS {
+        let pose = Pose2::new(x[0], x[1], x[2]);
+        let m = nalgebra::Vector2::new(x[off], x[off + 1]);
+        let pred = cfg.sensor.predict(&pose, &m).unwrap();
+        let mut h = DMatrix::<f64>::zeros(2, n);
+        for r in 0..2 {
+            for c in 0..3 {
+                h[(r, c)] = pred.h_robot[(r, c)];
+            }
+            for c in 0..2 {
+                h[(r, off + c)] = pred.h_landmark[(r, c)];
+            }
+        }
+        let mut dx = &prior - &x;
+        dx[2] = wrap_angle(dx[2]);
+        let hdx = &h * dx;
+        let nu = DVector::from_vec(vec![
+            o.range - pred.z[0] - hdx[0],
+            wrap_angle(o.bearing - pred.z[1] - hdx[1]),
+        ]);
+        let k = &p * h.transpose() * (&h * &p * h.transpose() + &q).try_inverse().unwrap();
+        let mut next = &prior + &k * nu;
+        next[2] = wrap_angle(next[2]);
+        let step = [0, 1, 2, off, off + 1]
+            .iter()
+            .map(|&i| {
+                let d = next[i] - x[i];
+                if i == 2 { wrap_angle(d) } else { d }.abs()
+            })
+            .fold(0.0, f64::max);
+        x = next;
+        last = Some((k, h));
+        if step < IEKF_TOLERANCE {
+            break;
+        }
+    }
+    let (k, h) = last.unwrap();
+    let ikh = DMatrix::<f64>::identity(n, n) - &k * &h;
+    let p_new = &ikh * &p * ikh.transpose() + &k * q * k.transpose();
+    (x, p_new)
+}
+
+#[test]
+fn iterated_update_matches_dense_iterated_reference() {
+    let mut moved = 0;
+    for seed in 0..10 {
+        let cfg = config(
+            MotionModel::Velocity,
+            SignatureMode::Ignore,
+            UpdateOrder::Iterated,
+        );
+        let (mut f, mut rng) = seeded(cfg, 7, 800 + seed);
+        let o = sighting(&mut rng, &format!("L{}", seed % 7), false);
+        let (x_ref, p_ref) = dense_iterated_update(&f, &o);
+        let (x_ekf, _) = dense_update(&f, std::slice::from_ref(&o));
+        let rep = f.step(None, &[o]).unwrap();
+        assert_eq!(rep.outcomes[0].status, SightingStatus::Updated);
+        assert_vec(&mean(&f), &x_ref, 1e-9, "iterated mean");
+        assert_close(&cov(&f), &p_ref, 1e-9, "iterated covariance");
+        if (&x_ref - &x_ekf).amax() > 1e-4 {
+            moved += 1;
+        }
+    }
+    // The reference cases are nonlinear enough for the iterations to matter.
+    assert!(
+        moved >= 5,
+        "only {moved} of 10 updates moved beyond the EKF's"
+    );
+}
+
+/// `½|x − x̄|²_P⁻¹ + ½|z − h(x)|²_R⁻¹` over the full state, angles wrapped.
+fn map_cost(f0: &EkfSlam, o: &Observation, r: &DMatrix<f64>, x: &DVector<f64>) -> f64 {
+    let slot = f0.slot(o.landmark.as_deref().unwrap()).unwrap();
+    let off = f0.landmark_offset(slot);
+    let mut dx = x - mean(f0);
+    dx[2] = wrap_angle(dx[2]);
+    let pinv = cov(f0).try_inverse().unwrap();
+    let pose = Pose2::new(x[0], x[1], x[2]);
+    let z = f0
+        .config()
+        .sensor
+        .predict(&pose, &nalgebra::Vector2::new(x[off], x[off + 1]))
+        .unwrap()
+        .z;
+    let nu = DVector::from_vec(vec![o.range - z[0], wrap_angle(o.bearing - z[1])]);
+    0.5 * (dx.dot(&(&pinv * &dx)) + nu.dot(&(r.clone().try_inverse().unwrap() * &nu)))
+}
+
+fn fd_gradient(cost: impl Fn(&DVector<f64>) -> f64, x: &DVector<f64>) -> DVector<f64> {
+    let h = 1e-6;
+    DVector::from_fn(x.len(), |i, _| {
+        let (mut a, mut b) = (x.clone(), x.clone());
+        a[i] += h;
+        b[i] -= h;
+        (cost(&a) - cost(&b)) / (2.0 * h)
+    })
+}
+
+/// Independent of any Jacobian in the filter: the iterated update's mean is a stationary point
+/// of the MAP cost of prior and sighting (gradient by finite differences), which the EKF's
+/// mean is not when the heading is uncertain and the landmark far.
+#[test]
+fn iterated_update_reaches_the_map_estimate() {
+    let mut cfg = config(
+        MotionModel::Velocity,
+        SignatureMode::Ignore,
+        UpdateOrder::Iterated,
+    );
+    cfg.sensor.offset = Pose2::default();
+    cfg.sensor.range_std = 0.1;
+    cfg.sensor.bearing_std = 0.01;
+    let mut f0 = EkfSlam::new(
+        cfg,
+        Pose2::new(0.0, 0.0, 0.0),
+        Matrix3::from_diagonal(&nalgebra::Vector3::new(0.04, 0.04, 0.09)),
+    );
+    f0.step(None, &[Observation::known(6.0, 0.1, "A")]).unwrap();
+    // Decorrelate robot and landmark as a drive away and back would: a fresh pose prior.
+    let mut p = cov(&f0);
+    for i in 0..3 {
+        for j in 3..5 {
+            p[(i, j)] = 0.0;
+            p[(j, i)] = 0.0;
+        }
+    }
+    let x0 = mean(&f0);
+    let f0 = overwrite(f0, &x0, &p);
+    // Seen again from the same spot but 0.4 rad further left: the heading was 0.4 rad off.
+    let o = Observation::known(6.2, 0.5, "A");
+    let r = DMatrix::from_diagonal(&DVector::from_vec(vec![0.1f64.powi(2), 0.01f64.powi(2)]));
+    let cost = |x: &DVector<f64>| map_cost(&f0, &o, &r, x);
+    let mut iekf = f0.clone();
+    iekf.step(None, std::slice::from_ref(&o)).unwrap();
+    let mut ekf = f0.clone();
+    ekf.set_update_order(UpdateOrder::Sequential);
+    ekf.step(None, std::slice::from_ref(&o)).unwrap();
+    let g_iekf = fd_gradient(cost, &mean(&iekf)).amax();
+    let g_ekf = fd_gradient(cost, &mean(&ekf)).amax();
+    assert!(
+        g_iekf < 1e-3 * g_ekf && g_iekf < 1e-2,
+        "gradient {g_iekf:e} at the iterated mean, {g_ekf:e} at the EKF's"
+    );
+    assert!(cost(&mean(&iekf)) < cost(&mean(&ekf)));
+}
+
+#[test]
+fn iterated_update_gates_on_the_prior_nis_and_refuses_misreads() {
+    let mut cfg = config(
+        MotionModel::Velocity,
+        SignatureMode::Ignore,
+        UpdateOrder::Iterated,
+    );
+    cfg.association.outlier_gate = 0.9999;
+    let mut f = EkfSlam::new(cfg, Pose2::default(), Matrix3::identity() * 1e-4);
+    f.step(None, &[Observation::known(5.0, 0.3, "A")]).unwrap();
+    let mut ekf = f.clone();
+    ekf.set_update_order(UpdateOrder::Sequential);
+    let o = Observation::known(5.1, 0.31, "A");
+    let a = f.step(None, std::slice::from_ref(&o)).unwrap();
+    let b = ekf.step(None, std::slice::from_ref(&o)).unwrap();
+    assert_eq!(
+        a.outcomes[0].nis, b.outcomes[0].nis,
+        "the prior NIS is reported"
+    );
+    let before = (mean(&f), cov(&f));
+    let rep = f
+        .step(None, &[Observation::known(5.0, 0.3 - 3.1, "A")])
+        .unwrap();
+    assert_eq!(rep.outcomes[0].reason, Some(RejectReason::OutlierGate));
+    assert_eq!((mean(&f), cov(&f)), before);
+}
+
+/// First-estimates Jacobians: the update of the dense reference with `H` by finite differences
+/// of the sensor model at the landmark's first estimate (and the robot's current estimate), the
+/// innovation at the current estimate.
+fn dense_fej_update(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix<f64>) {
+    let n = f.state().dim();
+    let cfg = f.config();
+    let slot = f.slot(o.landmark.as_deref().unwrap()).unwrap();
+    let off = f.landmark_offset(slot);
+    let [fx, fy] = f.landmarks()[slot].first_estimate.unwrap();
+    let pose = f.pose();
+    let z_of = |p: [f64; 5]| {
+        cfg.sensor
+            .predict(
+                &Pose2::new(p[0], p[1], p[2]),
+                &nalgebra::Vector2::new(p[3], p[4]),
+            )
+            .unwrap()
+            .z
+    };
+    let at = [pose.x, pose.y, pose.theta, fx, fy];
+    let mut h = DMatrix::<f64>::zeros(2, n);
+    let cols = [0, 1, 2, off, off + 1];
+    for (k, &c) in cols.iter().enumerate() {
+        let (mut a, mut b) = (at, at);
+        a[k] += 1e-6;
+        b[k] -= 1e-6;
+        let (za, zb) = (z_of(a), z_of(b));
+        h[(0, c)] = (za[0] - zb[0]) / 2e-6;
+        h[(1, c)] = wrap_angle(za[1] - zb[1]) / 2e-6;
+    }
+    let lm = f.landmark_position(slot);
+    let z = z_of([pose.x, pose.y, pose.theta, lm.x, lm.y]);
+    let nu = DVector::from_vec(vec![o.range - z[0], wrap_angle(o.bearing - z[1])]);
+    let q = DMatrix::from_diagonal(&DVector::from_vec(vec![
+        cfg.sensor.range_std.powi(2),
+        cfg.sensor.bearing_std.powi(2),
+    ]));
+    let p = cov(f);
+    let k = &p * h.transpose() * (&h * &p * h.transpose() + &q).try_inverse().unwrap();
+    let mut x = mean(f) + &k * nu;
+    x[2] = wrap_angle(x[2]);
+    let ikh = DMatrix::<f64>::identity(n, n) - &k * &h;
+    (x, &ikh * &p * ikh.transpose() + &k * q * k.transpose())
+}
+
+#[test]
+fn first_estimate_jacobians_match_dense_reference() {
+    for seed in 0..10 {
+        let mut cfg = config(
+            MotionModel::Velocity,
+            SignatureMode::Ignore,
+            UpdateOrder::Sequential,
+        );
+        cfg.linearization = Linearization::FirstEstimate;
+        let (mut f, mut rng) = seeded(cfg, 7, 900 + seed);
+        let name = format!("L{}", seed % 7);
+        let slot = f.slot(&name).unwrap();
+        let [fx, fy] = f.landmarks()[slot].first_estimate.unwrap();
+        let moved = (f.landmark_position(slot) - nalgebra::Vector2::new(fx, fy)).norm();
+        let o = sighting(&mut rng, &name, false);
+        let (x_ref, p_ref) = dense_fej_update(&f, &o);
+        f.step(None, &[o]).unwrap();
+        assert_vec(&mean(&f), &x_ref, 1e-6, "FEJ mean");
+        assert_close(&cov(&f), &p_ref, 1e-6, "FEJ covariance");
+        // The first estimate stays where the landmark was initialised.
+        assert_eq!(f.landmarks()[slot].first_estimate, Some([fx, fy]));
+        if seed % 7 < 3 {
+            assert!(
+                moved > 1e-3,
+                "landmark {name} has been updated since its creation"
+            );
+        }
+    }
+}
+
+#[test]
+fn first_estimate_is_where_the_landmark_was_placed() {
+    let cfg = config(
+        MotionModel::Velocity,
+        SignatureMode::Ignore,
+        UpdateOrder::Sequential,
+    );
+    let mut f = EkfSlam::new(cfg, Pose2::new(1.0, 2.0, 0.3), Matrix3::identity() * 0.01);
+    f.step(None, &[Observation::known(4.0, -0.2, "A")]).unwrap();
+    let m = f.landmark_position(0);
+    assert_eq!(f.landmarks()[0].first_estimate, Some([m.x, m.y]));
 }

@@ -14,8 +14,9 @@ use crate::sessions::{
 };
 use crate::slam::{
     chi2, AckermannGeometry, AssociationConfig, AssociationMode, Control, FilterConfig,
-    LandmarkPolicy, MotionModel, MotionNoise, Observation, Pose2, PrunePolicy, RejectReason,
-    SensorModel, SensorRegion, SightingOutcome, SightingStatus, SignatureMode, UpdateOrder,
+    LandmarkPolicy, Linearization, MotionModel, MotionNoise, Observation, Pose2, PrunePolicy,
+    RejectReason, SensorModel, SensorRegion, SightingOutcome, SightingStatus, SignatureMode,
+    UpdateOrder,
 };
 
 /// A row-major matrix.
@@ -109,8 +110,11 @@ pub struct SignatureConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SensorConfig {
-    /// σr [m] > 0, default 0.1.
+    /// σr [m] > 0, default 0.1; with `range_std_per_m` the σ at zero range.
     pub range_std: Option<f64>,
+    /// Growth of σr with range [m per m] ≥ 0: `σr(r) = range_std + range_std_per_m · r`,
+    /// evaluated at the predicted range; default 0 (constant σr).
+    pub range_std_per_m: Option<f64>,
     /// σφ [rad] > 0, default 0.02.
     pub bearing_std: Option<f64>,
     /// Largest range [m] > 0; absent or null means unlimited.
@@ -190,6 +194,19 @@ pub enum UpdateMode {
     Sequential,
     /// All of a step's matched sightings in one stacked update.
     Joint,
+    /// One sighting at a time, each an iterated EKF update: relinearised at the updated robot
+    /// and landmark estimate (Gauss-Newton, up to 5 iterations); P is downdated once.
+    Iterated,
+}
+
+/// Where landmark measurement Jacobians are evaluated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum LinearizationName {
+    /// At the current estimate (the textbook EKF; default).
+    Current,
+    /// At each landmark's first estimate (first-estimates Jacobians, Huang et al. 2008).
+    FirstEstimate,
 }
 
 /// Session settings: the body of `POST /v1/sessions` (every field optional) and, fully
@@ -214,6 +231,8 @@ pub struct SessionConfig {
     pub landmarks: Option<LandmarksConfig>,
     /// Default `sequential`.
     pub update: Option<UpdateMode>,
+    /// Default `current`.
+    pub linearization: Option<LinearizationName>,
     /// Shorthand for `landmarks.max_landmarks` (request only; must agree if both are given).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub max_landmarks: Option<usize>,
@@ -279,6 +298,7 @@ impl SensorConfig {
         let d = SensorModel::default();
         let sensor = SensorModel {
             range_std: or(self.range_std, d.range_std),
+            range_std_per_m: or(self.range_std_per_m, d.range_std_per_m),
             bearing_std: or(self.bearing_std, d.bearing_std),
             offset: self.offset.map_or(d.offset, Pose2::from),
         };
@@ -323,6 +343,11 @@ impl SessionConfig {
         let update = match or(self.update, UpdateMode::Sequential) {
             UpdateMode::Sequential => UpdateOrder::Sequential,
             UpdateMode::Joint => UpdateOrder::Joint,
+            UpdateMode::Iterated => UpdateOrder::Iterated,
+        };
+        let linearization = match or(self.linearization, LinearizationName::Current) {
+            LinearizationName::Current => Linearization::Current,
+            LinearizationName::FirstEstimate => Linearization::FirstEstimate,
         };
         let initial_covariance = match &self.initial_covariance {
             None => Matrix3::zeros(),
@@ -337,6 +362,7 @@ impl SessionConfig {
                 region,
                 signature,
                 update,
+                linearization,
                 association,
                 landmarks,
             },
@@ -406,6 +432,7 @@ impl SessionConfig {
             }),
             sensor: Some(SensorConfig {
                 range_std: Some(f.sensor.range_std),
+                range_std_per_m: Some(f.sensor.range_std_per_m),
                 bearing_std: Some(f.sensor.bearing_std),
                 max_range: Some(f.region.max_range).filter(|r| r.is_finite()),
                 fov: Some(f.region.fov),
@@ -440,6 +467,11 @@ impl SessionConfig {
             update: Some(match f.update {
                 UpdateOrder::Sequential => UpdateMode::Sequential,
                 UpdateOrder::Joint => UpdateMode::Joint,
+                UpdateOrder::Iterated => UpdateMode::Iterated,
+            }),
+            linearization: Some(match f.linearization {
+                Linearization::Current => LinearizationName::Current,
+                Linearization::FirstEstimate => LinearizationName::FirstEstimate,
             }),
             max_landmarks: None,
         }

@@ -9,7 +9,7 @@ use super::mrclam::{self, Analysis, Dataset, MrclamError, SightingTally};
 use super::score::{self, SampleError, Score};
 use super::{plot, replay, LocalServer, Refused, Replayed};
 use crate::client::{ClientError, SlamClient};
-use crate::http::dto::{SessionConfig, UpdateMode};
+use crate::http::dto::{LinearizationName, SessionConfig, UpdateMode};
 use crate::server::ServerConfig;
 
 /// `slamd replay …`.
@@ -31,6 +31,17 @@ pub enum UpdateArg {
     Sequential,
     /// A step's sightings in one stacked update.
     Joint,
+    /// One sighting at a time, each an iterated EKF update.
+    Iterated,
+}
+
+/// Linearisation of landmark Jacobians, for the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LinearizationArg {
+    /// At the current estimate.
+    Current,
+    /// At each landmark's first estimate (FEJ).
+    FirstEstimate,
 }
 
 /// Arguments of `slamd replay mrclam`.
@@ -67,9 +78,15 @@ pub struct MrclamArgs {
     /// Update order.
     #[arg(long, value_enum)]
     pub update: Option<UpdateArg>,
-    /// Range standard deviation [m].
+    /// Range standard deviation [m] (at zero range with --range-std-per-m).
     #[arg(long)]
     pub range_std: Option<f64>,
+    /// Growth of the range standard deviation with range [m/m]: σr = range_std + this · r.
+    #[arg(long)]
+    pub range_std_per_m: Option<f64>,
+    /// Where landmark Jacobians are evaluated.
+    #[arg(long, value_enum)]
+    pub linearization: Option<LinearizationArg>,
     /// Bearing standard deviation [rad].
     #[arg(long)]
     pub bearing_std: Option<f64>,
@@ -217,10 +234,18 @@ pub fn session_config(
         c.update = Some(match u {
             UpdateArg::Sequential => UpdateMode::Sequential,
             UpdateArg::Joint => UpdateMode::Joint,
+            UpdateArg::Iterated => UpdateMode::Iterated,
+        });
+    }
+    if let Some(l) = args.linearization {
+        c.linearization = Some(match l {
+            LinearizationArg::Current => LinearizationName::Current,
+            LinearizationArg::FirstEstimate => LinearizationName::FirstEstimate,
         });
     }
     let sensor = c.sensor.get_or_insert_with(Default::default);
     sensor.range_std = args.range_std.or(sensor.range_std);
+    sensor.range_std_per_m = args.range_std_per_m.or(sensor.range_std_per_m);
     sensor.bearing_std = args.bearing_std.or(sensor.bearing_std);
     if let Some(q) = args.pose_noise {
         let m = c.motion.get_or_insert_with(Default::default);
@@ -449,11 +474,18 @@ fn analyze(args: &MrclamArgs, datasets: &[Dataset]) -> Result<(), ReplayError> {
             "  without {} gross outliers (beyond 5 robust σ): range mean {:+.4} std {:.4} m; bearing mean {:+.4} std {:.4} rad\n",
             s.gross, s.range_core.mean, s.range_core.std, s.bearing_core.mean, s.bearing_core.std
         );
-        println!("| true range [m] | sightings | range mean, std [m] | bearing mean, std [rad] |\n|---|---|---|---|");
+        println!("| true range [m] | mean [m] | sightings | range mean, std [m] | bearing mean, std [rad] |\n|---|---|---|---|---|");
         for b in &a.bands {
             println!(
-                "| {}–{} | {} | {:+.3}, {:.3} | {:+.4}, {:.4} |",
-                b.from, b.to, b.range.n, b.range.mean, b.range.std, b.bearing.mean, b.bearing.std
+                "| {}–{} | {:.2} | {} | {:+.3}, {:.3} | {:+.4}, {:.4} |",
+                b.from,
+                b.to,
+                b.true_range,
+                b.range.n,
+                b.range.mean,
+                b.range.std,
+                b.bearing.mean,
+                b.bearing.std
             );
         }
         let c = &a.correlation;
@@ -472,6 +504,11 @@ fn analyze(args: &MrclamArgs, datasets: &[Dataset]) -> Result<(), ReplayError> {
         println!(
             "suggested: pose_noise diag({:.2e}, {:.2e}, {:.2e}), range_std {:.3} m, bearing_std {:.4} rad\n",
             g.position_density, g.position_density, g.heading_density, g.range_std, g.bearing_std
+        );
+        let m = &g.range_model;
+        println!(
+            "range-dependent: white σr = {:.4} + {:.4}·r m; τ of the standardised residuals {:.1}; suggested range_std {:.3} m, range_std_per_m {:.4}\n",
+            m.white_std, m.white_std_per_m, m.range_iat, m.range_std, m.range_std_per_m
         );
     }
     let path = args.out.join("mrclam-analysis.json");

@@ -510,6 +510,8 @@ pub struct RangeBand {
     pub from: f64,
     /// Upper edge [m].
     pub to: f64,
+    /// Mean true range of its sightings [m].
+    pub true_range: f64,
     /// Range residual [m].
     pub range: Moments,
     /// Bearing residual [rad].
@@ -610,7 +612,7 @@ pub fn analyze(robots: &[Dataset]) -> Analysis {
     let moments = |rs: &[&Residual], f: fn(&Residual) -> f64| {
         Moments::of(&rs.iter().map(|r| f(r)).collect::<Vec<_>>())
     };
-    let bands = BANDS
+    let bands: Vec<RangeBand> = BANDS
         .windows(2)
         .map(|e| {
             let inside: Vec<&Residual> = core
@@ -621,18 +623,51 @@ pub fn analyze(robots: &[Dataset]) -> Analysis {
             RangeBand {
                 from: e[0],
                 to: e[1],
+                true_range: moments(&inside, |r| r.true_range).mean,
                 range: moments(&inside, |r| r.range),
                 bearing: moments(&inside, |r| r.bearing),
             }
         })
         .collect();
     let (range_core, bearing_core) = (moments(&core, |r| r.range), moments(&core, |r| r.bearing));
+    // σr(r) = a + b·r through the bands' σ at their mean true range; then τ of the range
+    // residuals standardised by that σ, so that correlation is measured on what the
+    // range-dependent model calls white.
+    let (a, b) = line_fit(
+        &bands
+            .iter()
+            .filter(|b| b.range.n > 1)
+            .map(|b| (b.true_range, b.range.std))
+            .collect::<Vec<_>>(),
+    );
+    let standardised: Vec<Residual> = core
+        .iter()
+        .map(|r| Residual {
+            range: (r.range - range_core.mean) / (a + b * r.true_range).max(1e-3),
+            ..(*r).clone()
+        })
+        .collect();
+    let standardised: Vec<&Residual> = standardised.iter().collect();
+    let range_iat_scaled = correlation(
+        &standardised,
+        &moments(&standardised, |r| r.range),
+        &bearing_core,
+    )
+    .range_iat;
+    let range_model = RangeModel {
+        white_std: a,
+        white_std_per_m: b,
+        range_iat: range_iat_scaled,
+        range_std: a * range_iat_scaled.sqrt(),
+        range_std_per_m: b * range_iat_scaled.sqrt(),
+    };
     let correlation = correlation(&core, &range_core, &bearing_core);
     let suggested = Suggested {
         position_density: density.forward,
         heading_density: density.heading,
         range_std: range_core.std * correlation.range_iat.sqrt(),
         bearing_std: bearing_core.std * correlation.bearing_iat.sqrt(),
+        range_model,
     };
     Analysis {
         robots: robots.iter().map(|d| d.robot).collect(),
@@ -704,6 +739,25 @@ pub struct Suggested {
     pub range_std: f64,
     /// σφ [rad].
     pub bearing_std: f64,
+    /// The range-dependent alternative to `range_std`.
+    pub range_model: RangeModel,
+}
+
+/// Range noise growing with range, `σr(r) = range_std + range_std_per_m · r`: a line through
+/// the range bands' white σ at their mean true range, scaled by `√τ` of the residuals
+/// standardised by that line.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct RangeModel {
+    /// Intercept of the white σ line [m].
+    pub white_std: f64,
+    /// Slope of the white σ line [m/m].
+    pub white_std_per_m: f64,
+    /// `τ` of the standardised range residuals.
+    pub range_iat: f64,
+    /// Session `sensor.range_std` [m].
+    pub range_std: f64,
+    /// Session `sensor.range_std_per_m` [m/m].
+    pub range_std_per_m: f64,
 }
 
 /// One landmark sighting against the truth.

@@ -470,6 +470,7 @@ pub fn default_config(mode: AssociationModeName, initial: Pose2) -> SessionConfi
         }),
         sensor: Some(SensorConfig {
             range_std: Some(RANGE_STD),
+            range_std_per_m: None,
             bearing_std: Some(BEARING_STD),
             max_range: Some(MAX_RANGE),
             fov: Some(FOV),
@@ -495,6 +496,7 @@ pub fn default_config(mode: AssociationModeName, initial: Pose2) -> SessionConfi
             }),
         }),
         update: Some(UpdateMode::Joint),
+        linearization: None,
         max_landmarks: None,
     }
 }

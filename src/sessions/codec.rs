@@ -18,16 +18,19 @@ use super::session::{Checkpoint, StepInput, TrajectoryPoint};
 use super::spec::SessionSpec;
 use crate::slam::{
     AckermannGeometry, AssociationConfig, AssociationMode, Control, FilterConfig, FilterSnapshot,
-    FilterStats, Landmark, LandmarkPolicy, MotionModel, MotionNoise, Observation, Pose2,
-    Provisional, PrunePolicy, SensorModel, SensorRegion, SignatureMode, UpdateOrder,
+    FilterStats, Landmark, LandmarkPolicy, Linearization, MotionModel, MotionNoise, Observation,
+    Pose2, Provisional, PrunePolicy, SensorModel, SensorRegion, SignatureMode, UpdateOrder,
 };
 
 /// Format of batch records.
 const BATCH_V1: u8 = 1;
-/// Format of spec records.
+/// Format of spec records: V1 as first written; V2 appends the range-dependent range noise and
+/// the linearisation, and knows the iterated update order.
 const SPEC_V1: u8 = 1;
-/// Format of checkpoint records.
+const SPEC_V2: u8 = 2;
+/// Format of checkpoint records: V2 adds each landmark's first estimate.
 const CHECKPOINT_V1: u8 = 1;
+const CHECKPOINT_V2: u8 = 2;
 /// Format of trajectory segments.
 const POINTS_V1: u8 = 1;
 
@@ -233,10 +236,15 @@ impl<'a> Dec<'a> {
         Ok(Duration::new(secs, nanos))
     }
     fn version(&mut self, want: u8) -> Result<(), DecodeError> {
-        if self.u8()? != want {
+        self.version_in(&[want]).map(|_| ())
+    }
+    /// The record's format byte, which must be one of `known`.
+    fn version_in(&mut self, known: &[u8]) -> Result<u8, DecodeError> {
+        let v = self.u8()?;
+        if !known.contains(&v) {
             return self.err("unknown record format");
         }
-        Ok(())
+        Ok(v)
     }
     fn end(&self) -> Result<(), DecodeError> {
         if self.pos != self.buf.len() {
@@ -368,11 +376,12 @@ pub(crate) fn encode_spec(spec: &SessionSpec) -> Vec<u8> {
         region,
         signature,
         update,
+        linearization,
         association,
         landmarks,
     } = filter;
     let mut e = Enc::with_capacity(512);
-    e.u8(SPEC_V1);
+    e.u8(SPEC_V2);
     e.opt_str(name.as_deref());
     e.pose(initial_pose);
     e.f64s(initial_covariance.as_slice());
@@ -393,6 +402,7 @@ pub(crate) fn encode_spec(spec: &SessionSpec) -> Vec<u8> {
     e.f64s(pose_noise.as_slice());
     let SensorModel {
         range_std,
+        range_std_per_m,
         bearing_std,
         offset,
     } = sensor;
@@ -413,6 +423,7 @@ pub(crate) fn encode_spec(spec: &SessionSpec) -> Vec<u8> {
     e.u8(match update {
         UpdateOrder::Sequential => 0,
         UpdateOrder::Joint => 1,
+        UpdateOrder::Iterated => 2,
     });
     let AssociationConfig {
         mode,
@@ -453,13 +464,18 @@ pub(crate) fn encode_spec(spec: &SessionSpec) -> Vec<u8> {
         }
     }
     e.u64(*max_landmarks as u64);
+    e.f64(*range_std_per_m);
+    e.u8(match linearization {
+        Linearization::Current => 0,
+        Linearization::FirstEstimate => 1,
+    });
     e.buf
 }
 
 /// Decodes [`encode_spec`]'s output.
 pub(crate) fn decode_spec(buf: &[u8]) -> Result<SessionSpec, DecodeError> {
     let mut d = Dec::new(buf);
-    d.version(SPEC_V1)?;
+    let version = d.version_in(&[SPEC_V1, SPEC_V2])?;
     let name = d.opt_str()?;
     let initial_pose = d.pose()?;
     let initial_covariance = matrix3(&mut d)?;
@@ -478,8 +494,9 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<SessionSpec, DecodeError> {
         Err(_) => return d.err("alphas: 4 values expected"),
     };
     let pose_noise = matrix3(&mut d)?;
-    let sensor = SensorModel {
+    let mut sensor = SensorModel {
         range_std: d.f64()?,
+        range_std_per_m: 0.0,
         bearing_std: d.f64()?,
         offset: d.pose()?,
     };
@@ -496,6 +513,7 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<SessionSpec, DecodeError> {
     let update = match d.u8()? {
         0 => UpdateOrder::Sequential,
         1 => UpdateOrder::Joint,
+        2 if version >= SPEC_V2 => UpdateOrder::Iterated,
         _ => return d.err("unknown update order"),
     };
     let mode = match d.u8()? {
@@ -524,6 +542,15 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<SessionSpec, DecodeError> {
         None
     };
     let max_landmarks = usize::try_from(d.u64()?).unwrap_or(usize::MAX);
+    let mut linearization = Linearization::Current;
+    if version >= SPEC_V2 {
+        sensor.range_std_per_m = d.f64()?;
+        linearization = match d.u8()? {
+            0 => Linearization::Current,
+            1 => Linearization::FirstEstimate,
+            _ => return d.err("unknown linearization"),
+        };
+    }
     d.end()?;
     Ok(SessionSpec {
         name,
@@ -534,6 +561,7 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<SessionSpec, DecodeError> {
             region,
             signature,
             update,
+            linearization,
             association,
             landmarks: LandmarkPolicy {
                 confirm_after,
@@ -582,7 +610,7 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
         stats,
     } = filter;
     let mut e = Enc::with_capacity(256 + 8 * (mean.len() + covariance_lower.len()));
-    e.u8(CHECKPOINT_V1);
+    e.u8(CHECKPOINT_V2);
     e.f64s(mean);
     e.f64s(covariance_lower);
     e.len(landmarks.len());
@@ -592,11 +620,20 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
             observations,
             evidence,
             label,
+            first_estimate,
         } = l;
         e.str(id);
         e.u64(*observations);
         e.f64(*evidence);
         e.opt_f64(*label);
+        match first_estimate {
+            None => e.u8(0),
+            Some([x, y]) => {
+                e.u8(1);
+                e.f64(*x);
+                e.f64(*y);
+            }
+        }
     }
     e.u64(*next_auto_id);
     e.len(provisional.len());
@@ -704,7 +741,7 @@ pub(crate) fn decode_points(buf: &[u8]) -> Result<Vec<TrajectoryPoint>, DecodeEr
 /// Decodes [`encode_checkpoint`]'s output (with an empty trajectory).
 pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     let mut d = Dec::new(buf);
-    d.version(CHECKPOINT_V1)?;
+    let version = d.version_in(&[CHECKPOINT_V1, CHECKPOINT_V2])?;
     let mean = d.f64s()?;
     let covariance_lower = d.f64s()?;
     let n = d.count(21)?;
@@ -715,6 +752,11 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
             observations: d.u64()?,
             evidence: d.f64()?,
             label: d.opt_f64()?,
+            first_estimate: if version >= CHECKPOINT_V2 && d.bool()? {
+                Some([d.f64()?, d.f64()?])
+            } else {
+                None
+            },
         });
     }
     let next_auto_id = d.u64()?;

@@ -3,7 +3,7 @@
 
 use nalgebra::Matrix3;
 
-use crate::slam::{FilterConfig, MotionModel, Pose2, SignatureMode};
+use crate::slam::{FilterConfig, Linearization, MotionModel, Pose2, SignatureMode, UpdateOrder};
 
 /// Everything a session is created from, in domain types.
 #[derive(Debug, Clone, PartialEq)]
@@ -107,6 +107,10 @@ impl SessionSpec {
             "sensor.range_std: must be positive",
         )?;
         require(
+            f.sensor.range_std_per_m.is_finite() && f.sensor.range_std_per_m >= 0.0,
+            "sensor.range_std_per_m: must be finite and non-negative",
+        )?;
+        require(
             positive(f.sensor.bearing_std),
             "sensor.bearing_std: must be positive",
         )?;
@@ -122,6 +126,11 @@ impl SessionSpec {
         if let SignatureMode::State { std } = f.signature {
             require(positive(std), "sensor.signature.std: must be positive")?;
         }
+        require(
+            !(f.update == UpdateOrder::Iterated && f.linearization == Linearization::FirstEstimate),
+            "update: iterated relinearises at the updated estimate, which linearization \
+             first_estimate forbids; choose one",
+        )?;
         let a = &f.association;
         for (name, g) in [
             ("association.outlier_gate", a.outlier_gate),

@@ -105,6 +105,7 @@ impl Default for Scenario {
             },
             sensor: SensorModel {
                 range_std: 0.1,
+                range_std_per_m: 0.0,
                 bearing_std: 0.02,
                 offset: crate::slam::Pose2::default(),
             },

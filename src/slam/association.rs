@@ -163,7 +163,7 @@ fn candidates(f: &EkfSlam) -> Vec<Candidate> {
         };
         let lc = f.landmark_covariance(slot);
         let sd = (lc[(0, 0)] + lc[(1, 1)]).max(0.0).sqrt() + robot_sd;
-        let margin = 3.0 * sd + 3.0 * f.config().sensor.range_std;
+        let margin = 3.0 * sd + 3.0 * f.config().sensor.range_std_at(pred.z[0]);
         if pred.z[0] > region.max_range + margin {
             continue;
         }
@@ -423,9 +423,9 @@ impl<'a, F: Fn(usize) -> &'a Candidate> Jcbb<'a, F> {
                 }
             }
         }
-        let q = self.f.config().sensor.noise();
         let mut s = &h * pc * h.transpose();
-        for r in 0..items.len() {
+        for (r, (_, c)) in items.iter().enumerate() {
+            let q = self.f.config().sensor.noise(c.z[0]);
             s[(2 * r, 2 * r)] += q[(0, 0)];
             s[(2 * r + 1, 2 * r + 1)] += q[(1, 1)];
         }

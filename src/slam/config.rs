@@ -14,6 +14,32 @@ pub enum UpdateOrder {
     Sequential,
     /// All matched sightings of a step stacked into one update: one sweep over P per step.
     Joint,
+    /// One sighting at a time, each an iterated EKF update (Bell & Cathey 1993): Gauss-Newton
+    /// on the sighting, relinearised at the updated estimate of the robot and the landmark
+    /// until the step is below [`IEKF_TOLERANCE`] or after [`IEKF_MAX_ITERATIONS`]. The
+    /// iterations use the 5×5 block of P; P itself is downdated once, with the final Jacobian.
+    Iterated,
+}
+
+/// Most Gauss-Newton iterations of an [`UpdateOrder::Iterated`] update.
+pub const IEKF_MAX_ITERATIONS: usize = 5;
+
+/// An iterated update stops when its step in the robot and landmark estimates is below this
+/// (in metres and radians, largest component).
+pub const IEKF_TOLERANCE: f64 = 1e-6;
+
+/// Where the measurement Jacobian of a landmark is evaluated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum Linearization {
+    /// At the current estimate (the textbook EKF).
+    #[default]
+    Current,
+    /// At the landmark's first estimate, the position it was initialised at, with the robot's
+    /// current estimate (first-estimates Jacobians for landmarks; Huang, Mourikis & Roumeliotis
+    /// 2008). The innovation still uses the current estimate. Every sighting of a landmark then
+    /// linearises at the same landmark point, so the filter cannot gain information about the
+    /// global heading from the drift of its own linearisation points.
+    FirstEstimate,
 }
 
 /// How sightings are matched to landmarks.
@@ -150,8 +176,11 @@ pub struct FilterConfig {
     pub region: SensorRegion,
     /// Signature handling.
     pub signature: SignatureMode,
-    /// Sequential or joint updates.
+    /// Sequential, joint or iterated updates.
     pub update: UpdateOrder,
+    /// Where landmark Jacobians are evaluated.
+    #[serde(default)]
+    pub linearization: Linearization,
     /// Association and gates.
     pub association: AssociationConfig,
     /// Provisional landmarks, pruning and limits.
@@ -170,6 +199,7 @@ impl Default for FilterConfig {
             region: SensorRegion::default(),
             signature: SignatureMode::Ignore,
             update: UpdateOrder::Sequential,
+            linearization: Linearization::Current,
             association: AssociationConfig::default(),
             landmarks: LandmarkPolicy::default(),
         }

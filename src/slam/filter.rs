@@ -29,11 +29,14 @@
 
 use std::collections::HashMap;
 
-use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Vector2};
+use nalgebra::{DMatrix, DVector, Matrix2, Matrix2x3, Matrix3, Vector2, Vector5};
 use serde::{Deserialize, Serialize};
 
 use super::chi2;
-use super::config::{AssociationMode, FilterConfig, SignatureMode, UpdateOrder};
+use super::config::{
+    AssociationMode, FilterConfig, Linearization, SignatureMode, UpdateOrder, IEKF_MAX_ITERATIONS,
+    IEKF_TOLERANCE,
+};
 use super::geometry::{wrap_angle, Pose2};
 use super::measurement::{Observation, Predicted};
 use super::motion::{Control, MotionError};
@@ -54,6 +57,10 @@ pub struct Landmark {
     pub evidence: f64,
     /// Its label when signatures are labels.
     pub label: Option<f64>,
+    /// The position it was initialised at, where first-estimates Jacobians linearise its
+    /// sightings; `None` in state restored from before it was kept.
+    #[serde(default)]
+    pub first_estimate: Option<[f64; 2]>,
 }
 
 /// What happened to one sighting.
@@ -187,6 +194,16 @@ pub(crate) struct Prepared {
     pub(crate) nis: f64,
     /// Measurement dimension `k`.
     pub(crate) dof: usize,
+}
+
+/// One sighting's linearisation: the innovation `ν`, the compact Jacobian over the robot and
+/// the landmark, and the measurement noise.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Linearized {
+    nu: Vector2<f64>,
+    h_robot: Matrix2x3<f64>,
+    h_landmark: Matrix2<f64>,
+    r: Matrix2<f64>,
 }
 
 /// One sighting matched to landmark slot `slot`.
@@ -418,6 +435,29 @@ impl EkfSlam {
             .predict(&self.pose(), &self.landmark_position(slot))
     }
 
+    /// A sighting of `slot` linearised at the current estimate: `ν = z − h(μ)`, with the
+    /// Jacobian at the current estimate or, for first-estimates Jacobians, at the landmark's
+    /// first estimate (and the robot's current one), and `R` at the predicted range.
+    fn linearize(&self, slot: usize, obs: &Observation) -> Option<Linearized> {
+        let pred = self.predict_sighting(slot)?;
+        let jac = match (
+            self.config.linearization,
+            self.landmarks[slot].first_estimate,
+        ) {
+            (Linearization::FirstEstimate, Some([x, y])) => self
+                .config
+                .sensor
+                .predict(&self.pose(), &Vector2::new(x, y))?,
+            _ => pred,
+        };
+        Some(Linearized {
+            nu: Vector2::new(obs.range - pred.z[0], wrap_angle(obs.bearing - pred.z[1])),
+            h_robot: jac.h_robot,
+            h_landmark: jac.h_landmark,
+            r: self.config.sensor.noise(pred.z[0]),
+        })
+    }
+
     /// Innovation `ν` and its covariance `S = H P[C,C] Hᵀ + Q` for one sighting of `slot`,
     /// from the small block of P over the robot and that landmark: O(1), no pass over P.
     /// Used to gate and to associate before any O(n) work.
@@ -426,7 +466,7 @@ impl EkfSlam {
         slot: usize,
         obs: &Observation,
     ) -> Result<(DVector<f64>, DMatrix<f64>), UpdateError> {
-        let pred = self.predict_sighting(slot).ok_or(UpdateError::Degenerate)?;
+        let lin = self.linearize(slot, obs).ok_or(UpdateError::Degenerate)?;
         let o = self.landmark_offset(slot);
         let d = self.config.landmark_dim();
         let kz = d; // 2, or 3 with the signature as state
@@ -436,18 +476,16 @@ impl EkfSlam {
         let mut h = DMatrix::<f64>::zeros(kz, 3 + d);
         let mut nu = DVector::<f64>::zeros(kz);
         let mut q = DMatrix::<f64>::zeros(kz, kz);
-        let r = self.config.sensor.noise();
         for a in 0..2 {
             for b in 0..3 {
-                h[(a, b)] = pred.h_robot[(a, b)];
+                h[(a, b)] = lin.h_robot[(a, b)];
             }
             for b in 0..2 {
-                h[(a, 3 + b)] = pred.h_landmark[(a, b)];
+                h[(a, 3 + b)] = lin.h_landmark[(a, b)];
             }
-            q[(a, a)] = r[(a, a)];
+            q[(a, a)] = lin.r[(a, a)];
+            nu[a] = lin.nu[a];
         }
-        nu[0] = obs.range - pred.z[0];
-        nu[1] = wrap_angle(obs.bearing - pred.z[1]);
         if let SignatureMode::State { std } = self.config.signature {
             h[(2, 5)] = 1.0;
             q[(2, 2)] = std * std;
@@ -470,6 +508,15 @@ impl EkfSlam {
 
     /// Builds the stacked update for `items` at the current mean. O(n·k·c).
     pub(crate) fn prepare(&self, items: &[Matched<'_>]) -> Result<Prepared, UpdateError> {
+        self.prepare_with(items, |it| self.linearize(it.slot, it.obs))
+    }
+
+    /// [`EkfSlam::prepare`] with each sighting's linearisation from `lin`.
+    fn prepare_with(
+        &self,
+        items: &[Matched<'_>],
+        lin: impl Fn(&Matched<'_>) -> Option<Linearized>,
+    ) -> Result<Prepared, UpdateError> {
         let n = self.state.dim();
         let sig_std = match self.config.signature {
             SignatureMode::State { std } => Some(std),
@@ -482,17 +529,14 @@ impl EkfSlam {
         let mut nu = DVector::<f64>::zeros(k);
         let mut q = DVector::<f64>::zeros(k);
         let mut rows: Vec<Vec<(usize, f64)>> = Vec::with_capacity(k);
-        let r_noise = self.config.sensor.noise();
         for (i, it) in items.iter().enumerate() {
-            let pred = self
-                .predict_sighting(it.slot)
-                .ok_or(UpdateError::Degenerate)?;
+            let pred = lin(it).ok_or(UpdateError::Degenerate)?;
             let o = self.landmark_offset(it.slot);
             let base = kz * i;
-            nu[base] = it.obs.range - pred.z[0];
-            nu[base + 1] = wrap_angle(it.obs.bearing - pred.z[1]);
-            q[base] = r_noise[(0, 0)];
-            q[base + 1] = r_noise[(1, 1)];
+            nu[base] = pred.nu[0];
+            nu[base + 1] = pred.nu[1];
+            q[base] = pred.r[(0, 0)];
+            q[base + 1] = pred.r[(1, 1)];
             for r in 0..2 {
                 rows.push(vec![
                     (0, pred.h_robot[(r, 0)]),
@@ -571,7 +615,13 @@ impl EkfSlam {
         if let Some(out) = self.label_mismatch(slot, obs) {
             return out;
         }
-        match self.prepare(&[Matched { slot, obs }]) {
+        let prepared = match self.config.update {
+            UpdateOrder::Iterated if self.config.landmark_dim() == 2 => {
+                self.prepare_iterated(slot, obs)
+            }
+            _ => self.prepare(&[Matched { slot, obs }]),
+        };
+        match prepared {
             Err(e) => self.rejected(Some(id), None, e.into()),
             Ok(p) if p.nis > self.outlier_threshold(p.dof) => {
                 self.stats.rejected_outlier += 1;
@@ -589,6 +639,81 @@ impl EkfSlam {
                 }
             }
         }
+    }
+
+    /// An iterated EKF update of one sighting (Bell & Cathey 1993), prepared but not applied.
+    ///
+    /// Gauss-Newton on `|z − h(x)|²_R + |x − x̄|²_P` over the robot and landmark block
+    /// `x_C` only, with `P_CC` (5×5) and `R` fixed at the prior's predicted range:
+    ///
+    /// ```text
+    /// xᵢ₊₁ = x̄ + P_CC Hᵢᵀ Sᵢ⁻¹ νᵢ,   νᵢ = z − h(xᵢ) − Hᵢ (x̄ − xᵢ),   Sᵢ = Hᵢ P_CC Hᵢᵀ + R
+    /// ```
+    ///
+    /// from `x₀ = x̄`, until the step is below [`IEKF_TOLERANCE`] or [`IEKF_MAX_ITERATIONS`].
+    /// The first iteration is the EKF update; its NIS is the one gated and reported. The whole
+    /// state then takes one update with the last `Hᵢ` and `νᵢ`, which moves `x_C` to `xᵢ₊₁` and
+    /// the rest of the mean by the same gain, and downdates P once: O(n²) as the EKF.
+    fn prepare_iterated(&self, slot: usize, obs: &Observation) -> Result<Prepared, UpdateError> {
+        let o = self.landmark_offset(slot);
+        let idx = [0, 1, 2, o, o + 1];
+        let pcc = self.state.block(&idx);
+        let pcc = nalgebra::Matrix5::from_fn(|r, c| pcc[(r, c)]);
+        let prior = Vector5::from_fn(|r, _| self.state.mean()[idx[r]]);
+        let sensor = &self.config.sensor;
+        let first = self.landmarks[slot].first_estimate;
+        let fej = self.config.linearization == Linearization::FirstEstimate;
+        let r = self.linearize(slot, obs).ok_or(UpdateError::Degenerate)?.r;
+        // The linearisation at x: ν = z − h(x) − H (x̄ − x), and H.
+        let at = |x: &Vector5<f64>| -> Option<Linearized> {
+            let pose = Pose2::new(x[0], x[1], x[2]);
+            let pred = sensor.predict(&pose, &Vector2::new(x[3], x[4]))?;
+            let jac = match (fej, first) {
+                (true, Some([mx, my])) => sensor.predict(&pose, &Vector2::new(mx, my))?,
+                _ => pred,
+            };
+            let mut dx = prior - x;
+            dx[2] = wrap_angle(dx[2]);
+            let h = jac.h_robot.fixed_columns::<3>(0) * dx.fixed_rows::<3>(0)
+                + jac.h_landmark * dx.fixed_rows::<2>(3);
+            Some(Linearized {
+                nu: Vector2::new(
+                    obs.range - pred.z[0] - h[0],
+                    wrap_angle(obs.bearing - pred.z[1] - h[1]),
+                ),
+                h_robot: jac.h_robot,
+                h_landmark: jac.h_landmark,
+                r,
+            })
+        };
+        let mut x = prior;
+        let (mut last, mut nis0) = (None, None);
+        for _ in 0..IEKF_MAX_ITERATIONS {
+            let lin = at(&x).ok_or(UpdateError::Degenerate)?;
+            let mut h = nalgebra::Matrix2x5::zeros();
+            h.fixed_view_mut::<2, 3>(0, 0).copy_from(&lin.h_robot);
+            h.fixed_view_mut::<2, 2>(0, 3).copy_from(&lin.h_landmark);
+            let pht = pcc * h.transpose();
+            let s = h * pht + lin.r;
+            let s_inv = s.try_inverse().ok_or(UpdateError::NotPositiveDefinite)?;
+            let nis = lin.nu.dot(&(s_inv * lin.nu));
+            if !nis.is_finite() {
+                return Err(UpdateError::NotPositiveDefinite);
+            }
+            nis0.get_or_insert(nis);
+            let mut next = prior + pht * (s_inv * lin.nu);
+            next[2] = wrap_angle(next[2]);
+            let mut step = next - x;
+            step[2] = wrap_angle(step[2]);
+            last = Some(lin);
+            x = next;
+            if step.amax() < IEKF_TOLERANCE {
+                break;
+            }
+        }
+        let mut p = self.prepare_with(&[Matched { slot, obs }], |_| last)?;
+        p.nis = nis0.expect("at least one iteration");
+        Ok(p)
     }
 
     fn label_mismatch(&mut self, slot: usize, obs: &Observation) -> Option<SightingOutcome> {
@@ -644,7 +769,7 @@ impl EkfSlam {
         let gr = placed.g_robot;
         let prr = self.pose_covariance();
         let pmm = gr * prr * gr.transpose()
-            + placed.g_z * self.config.sensor.noise() * placed.g_z.transpose();
+            + placed.g_z * self.config.sensor.noise(obs.range) * placed.g_z.transpose();
         let d = self.config.landmark_dim();
         let mut cross = vec![0.0; d * n];
         // P_m· = G_r P_r·: each column's top 3 entries.
@@ -686,6 +811,7 @@ impl EkfSlam {
             observations: 1,
             evidence: self.config.landmarks.prune.map_or(0.0, |p| p.hit),
             label,
+            first_estimate: Some([placed.m.x, placed.m.y]),
         });
         self.stats.created += 1;
         Ok(id)
@@ -770,7 +896,7 @@ impl EkfSlam {
         }
         let mut joint_nis = None;
         match self.config.update {
-            UpdateOrder::Sequential => {
+            UpdateOrder::Sequential | UpdateOrder::Iterated => {
                 for &(i, slot) in &plan {
                     let out = match slot {
                         Some(s) => self.update_one(s, &obs[i]),

@@ -65,7 +65,7 @@ pub(crate) fn new_features(
         .iter()
         .map(|&oi| {
             let p = sensor.place(&pose, obs[oi].range, obs[oi].bearing);
-            (p.m, p.g_z * sensor.noise() * p.g_z.transpose())
+            (p.m, p.g_z * sensor.noise(obs[oi].range) * p.g_z.transpose())
         })
         .collect();
     let mut pairs = Vec::new();

@@ -25,10 +25,17 @@ use serde::{Deserialize, Serialize};
 use super::geometry::{wrap_angle, Pose2};
 
 /// The sensor's noise and mounting.
+///
+/// The range noise may grow with range: `σr(r) = range_std + range_std_per_m · r` (cameras that
+/// range by apparent size, stereo). Updates evaluate it at the predicted range, the inverse model
+/// at the measured one.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct SensorModel {
-    /// Range standard deviation σr [m].
+    /// Range standard deviation σr [m] (at zero range when `range_std_per_m` is set).
     pub range_std: f64,
+    /// Growth of σr with range [m/m]; `0` keeps σr constant.
+    #[serde(default)]
+    pub range_std_per_m: f64,
     /// Bearing standard deviation σφ [rad].
     pub bearing_std: f64,
     /// Pose of the sensor in the robot frame.
@@ -39,6 +46,7 @@ impl Default for SensorModel {
     fn default() -> Self {
         Self {
             range_std: 0.1,
+            range_std_per_m: 0.0,
             bearing_std: 0.02,
             offset: Pose2::default(),
         }
@@ -71,14 +79,20 @@ pub struct Placed {
 pub const MIN_RANGE_SQ: f64 = 1e-12;
 
 impl SensorModel {
-    /// The measurement noise `diag(σr², σφ²)`.
-    pub fn noise(&self) -> Matrix2<f64> {
-        Matrix2::new(
-            self.range_std * self.range_std,
-            0.0,
-            0.0,
-            self.bearing_std * self.bearing_std,
-        )
+    /// Range σ at range `range` [m].
+    pub fn range_std_at(&self, range: f64) -> f64 {
+        if self.range_std_per_m == 0.0 {
+            // Exactly the constant model's figure, bit for bit.
+            self.range_std
+        } else {
+            self.range_std + self.range_std_per_m * range
+        }
+    }
+
+    /// The measurement noise `diag(σr(r)², σφ²)` of a sighting at range `range`.
+    pub fn noise(&self, range: f64) -> Matrix2<f64> {
+        let sr = self.range_std_at(range);
+        Matrix2::new(sr * sr, 0.0, 0.0, self.bearing_std * self.bearing_std)
     }
 
     fn sensor_position(&self, robot: &Pose2) -> (Vector2<f64>, Vector2<f64>) {
@@ -145,6 +159,7 @@ mod tests {
     fn sensor() -> SensorModel {
         SensorModel {
             range_std: 0.1,
+            range_std_per_m: 0.0,
             bearing_std: 0.01,
             offset: Pose2::new(0.4, -0.2, 0.3),
         }
@@ -236,6 +251,17 @@ mod tests {
         let below = s.predict(&robot, &Vector2::new(-5.0, -1e-9)).unwrap().z[1];
         assert!(above > std::f64::consts::PI - 1e-6 && below < -std::f64::consts::PI + 1e-6);
         assert!(wrap_angle(above - below).abs() < 1e-9);
+    }
+
+    #[test]
+    fn range_noise_grows_linearly_and_constant_model_is_unchanged() {
+        let mut s = sensor();
+        assert_eq!(s.noise(7.0), s.noise(0.5));
+        assert_eq!(s.noise(3.0)[(0, 0)].to_bits(), (0.1f64 * 0.1).to_bits());
+        s.range_std_per_m = 0.05;
+        assert_relative_eq!(s.noise(4.0)[(0, 0)], 0.3 * 0.3, epsilon = 1e-15);
+        assert_relative_eq!(s.noise(4.0)[(1, 1)], 0.01 * 0.01, epsilon = 1e-15);
+        assert_relative_eq!(s.range_std_at(0.0), 0.1);
     }
 
     #[test]

@@ -20,8 +20,8 @@ pub mod motion;
 pub mod state;
 
 pub use config::{
-    AssociationConfig, AssociationMode, FilterConfig, LandmarkPolicy, PrunePolicy, SensorRegion,
-    SignatureMode, UpdateOrder,
+    AssociationConfig, AssociationMode, FilterConfig, LandmarkPolicy, Linearization, PrunePolicy,
+    SensorRegion, SignatureMode, UpdateOrder, IEKF_MAX_ITERATIONS, IEKF_TOLERANCE,
 };
 pub use filter::{
     EkfSlam, FilterSnapshot, FilterStats, InputError, Landmark, RejectReason, SightingOutcome,
