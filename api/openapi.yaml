@@ -940,6 +940,12 @@ components:
           - $ref: '#/components/schemas/PruneConfig'
             description: Pruning; absent or null keeps every landmark.
       additionalProperties: false
+    LinearizationName:
+      type: string
+      description: Where landmark measurement Jacobians are evaluated.
+      enum:
+      - current
+      - first_estimate
     MapResponse:
       type: object
       description: The map.
@@ -1357,7 +1363,15 @@ components:
           - number
           - 'null'
           format: double
-          description: σr [m] > 0, default 0.1.
+          description: σr [m] > 0, default 0.1; with `range_std_per_m` the σ at zero range.
+        range_std_per_m:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: |-
+            Growth of σr with range [m per m] ≥ 0: `σr(r) = range_std + range_std_per_m · r`,
+            evaluated at the predicted range; default 0 (constant σr).
         signature:
           oneOf:
           - type: 'null'
@@ -1390,6 +1404,11 @@ components:
           - type: 'null'
           - $ref: '#/components/schemas/LandmarksConfig'
             description: Landmark management and limits.
+        linearization:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/LinearizationName'
+            description: Default `current`.
         max_landmarks:
           type:
           - integer
@@ -1976,6 +1995,7 @@ components:
       enum:
       - sequential
       - joint
+      - iterated
     Vec:
       type: array
       items:

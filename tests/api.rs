@@ -142,6 +142,7 @@ fn library_filter() -> EkfSlam {
         },
         sensor: SensorModel {
             range_std: 0.05,
+            range_std_per_m: 0.0,
             bearing_std: 0.01,
             offset: Pose2::default(),
         },
@@ -151,6 +152,7 @@ fn library_filter() -> EkfSlam {
         },
         signature: SignatureMode::Ignore,
         update: UpdateOrder::Sequential,
+        linearization: Linearization::Current,
         association: AssociationConfig {
             mode: AssociationMode::Known,
             outlier_gate: 0.9999,

@@ -895,6 +895,38 @@ mod tests {
     }
 
     #[test]
+    fn specs_keep_the_filter_options_and_read_v1_records() {
+        let mut spec = SessionSpec {
+            name: None,
+            filter: FilterConfig::default(),
+            initial_pose: Pose2::new(1.0, 2.0, 0.5),
+            initial_covariance: Matrix3::identity() * 0.01,
+        };
+        spec.filter.sensor.range_std_per_m = 0.139;
+        spec.filter.linearization = Linearization::FirstEstimate;
+        assert_eq!(decode_spec(&encode_spec(&spec)).expect("decodes"), spec);
+        spec.filter.linearization = Linearization::Current;
+        spec.filter.update = UpdateOrder::Iterated;
+        assert_eq!(decode_spec(&encode_spec(&spec)).expect("decodes"), spec);
+        // A V1 record is a V2 one without the appended fields (9 bytes) and with the old
+        // format byte; it reads back with the options at their defaults.
+        spec.filter.update = UpdateOrder::Joint;
+        let mut v1 = encode_spec(&spec);
+        v1.truncate(v1.len() - 9);
+        v1[0] = SPEC_V1;
+        let back = decode_spec(&v1).expect("a V1 record decodes");
+        spec.filter.sensor.range_std_per_m = 0.0;
+        assert_eq!(back, spec);
+        // V1 knew no iterated order.
+        // The update byte, followed by the association mode, three gates, the landmark policy
+        // (u32, u64, u32, no prune) and max_landmarks.
+        let at = v1.len() - 1 - (1 + 3 * 8 + 4 + 8 + 4 + 1 + 8);
+        assert_eq!(v1[at], 1, "the joint update order's byte");
+        v1[at] = 2;
+        assert!(decode_spec(&v1).is_err());
+    }
+
+    #[test]
     fn every_truncation_and_a_bad_length_are_errors_not_panics() {
         let b = encode_batch(&steps());
         for cut in 0..b.len() {

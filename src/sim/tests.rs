@@ -180,6 +180,7 @@ fn sightings_are_visible_and_have_the_configured_noise() {
         laps: 2.0,
         sensor: crate::slam::SensorModel {
             range_std: 0.1,
+            range_std_per_m: 0.0,
             bearing_std: 0.02,
             offset: Pose2::new(0.3, -0.1, 0.4),
         },
