@@ -1,10 +1,13 @@
 //! The first 120 s of robot 1 of MRCLAM Dataset 6 (committed under tests/data/mrclam6-slice),
 //! replayed through a real server on 127.0.0.1:0 with the documented default settings.
 //!
-//! Bounds, from the measured run (docs/mrclam.md): ATE 0.137 m, landmark RMSE 0.190 m, mean
-//! pose NEES 3.2 over 16 samples, and 0.373 m for dead reckoning from the same start. The bounds
-//! sit 1.5-2× above what was measured: room for floating-point differences between machines,
-//! little for a regression (a few misread sightings let through take ATE to 2 m, see below).
+//! Bounds, from the measured run (docs/mrclam.md): ATE 0.138 m, landmark RMSE 0.192 m, mean
+//! pose NEES 3.2 over 16 samples, and 0.373 m for dead reckoning from the same start (the
+//! previous default, without first-estimates Jacobians and with sequential updates, measured
+//! 0.137 m, 0.190 m and 3.2: the slice's short loop gives FEJ nothing to fix, so the bounds
+//! stay). The bounds sit 1.5-2× above what was measured: room for floating-point differences
+//! between machines, little for a regression (a few misread sightings let through take ATE to
+//! 2 m, see below).
 
 use std::f64::consts::PI;
 use std::path::PathBuf;
@@ -46,9 +49,9 @@ async fn slice_replays_within_measured_bounds() {
     assert_eq!(r.sightings.robot, 31, "sightings of robots are dropped");
     assert!(s.ate_seconds > 119.0, "truth covers the whole slice");
     let ate = s.ate.unwrap();
-    assert!(ate < 0.20, "ATE {ate} m (measured 0.137)");
+    assert!(ate < 0.20, "ATE {ate} m (measured 0.138)");
     let lm = s.landmark_rmse.unwrap();
-    assert!(lm < 0.30, "landmark RMSE {lm} m (measured 0.190)");
+    assert!(lm < 0.30, "landmark RMSE {lm} m (measured 0.192)");
     assert_eq!(s.landmarks.len(), 6, "the six landmarks seen are mapped");
     let nees = s.nees_mean.unwrap();
     assert!(

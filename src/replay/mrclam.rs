@@ -28,8 +28,8 @@ use serde::Serialize;
 
 use super::score::Truth;
 use crate::http::dto::{
-    AssociationSettings, ControlDto, MotionConfig, MotionModelName, ObservationDto, PoseDto,
-    SensorConfig, SessionConfig, StepDto, UpdateMode,
+    AssociationSettings, ControlDto, LinearizationName, MotionConfig, MotionModelName,
+    ObservationDto, PoseDto, SensorConfig, SessionConfig, StepDto, UpdateMode,
 };
 use crate::slam::{wrap_angle, Control, MotionModel, Pose2, SensorModel};
 
@@ -376,7 +376,9 @@ pub mod noise {
 /// The default session for an MRCLAM robot starting at `initial`: velocity model with
 /// per-second pose noise only (per-control alphas at 67 Hz would make the filter over-confident),
 /// the measured sensor noise, known correspondences, the 0.9999 outlier gate against misread
-/// barcodes, sequential updates.
+/// barcodes, and first-estimates Jacobians for landmarks with a step's sightings in one joint
+/// update, so that every Jacobian of a step is taken at the step's predicted pose (the FEJ
+/// condition; docs/mrclam.md has the diagnosis behind it and the alternatives measured).
 pub fn default_config(initial: Pose2) -> SessionConfig {
     let diag =
         |a: f64, b: f64, c: f64| vec![vec![a, 0.0, 0.0], vec![0.0, b, 0.0], vec![0.0, 0.0, c]];
@@ -401,7 +403,8 @@ pub fn default_config(initial: Pose2) -> SessionConfig {
             outlier_gate: Some(0.9999),
             ..AssociationSettings::default()
         }),
-        update: Some(UpdateMode::Sequential),
+        update: Some(UpdateMode::Joint),
+        linearization: Some(LinearizationName::FirstEstimate),
         ..SessionConfig::default()
     }
 }

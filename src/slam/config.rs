@@ -18,6 +18,7 @@ pub enum UpdateOrder {
     /// on the sighting, relinearised at the updated estimate of the robot and the landmark
     /// until the step is below [`IEKF_TOLERANCE`] or after [`IEKF_MAX_ITERATIONS`]. The
     /// iterations use the 5×5 block of P; P itself is downdated once, with the final Jacobian.
+    /// With signatures as state the update is the plain EKF's.
     Iterated,
 }
 

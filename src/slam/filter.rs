@@ -23,6 +23,12 @@
 //!
 //! The NIS `νᵀ S⁻¹ ν = |L⁻¹ ν|²` comes for free and is reported for every sighting.
 //!
+//! **Options.** `UpdateOrder::Iterated` repeats the linearisation of one sighting at the
+//! updated robot and landmark estimate (Gauss-Newton on the 5×5 block, see
+//! `prepare_iterated`) before the one O(n²) downdate; `Linearization::FirstEstimate` takes each
+//! landmark's Jacobian at the position it was initialised at; the sensor's σr may grow with the
+//! predicted range.
+//!
 //! **New landmarks** come from the inverse sensor model `m = f(μ_r, z)` with Jacobians `G_r`,
 //! `G_z`: `P_mm = G_r P_rr G_rᵀ + G_z Q G_zᵀ`, `P_m· = G_r P_r·`. The initialising sighting is not
 //! used again as an update.
