@@ -114,6 +114,7 @@ pub struct SensorConfig {
     pub range_std: Option<f64>,
     /// Growth of σr with range [m per m] ≥ 0: `σr(r) = range_std + range_std_per_m · r`,
     /// evaluated at the predicted range; default 0 (constant σr).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub range_std_per_m: Option<f64>,
     /// σφ [rad] > 0, default 0.02.
     pub bearing_std: Option<f64>,
@@ -232,6 +233,7 @@ pub struct SessionConfig {
     /// Default `sequential`.
     pub update: Option<UpdateMode>,
     /// Default `current`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub linearization: Option<LinearizationName>,
     /// Shorthand for `landmarks.max_landmarks` (request only; must agree if both are given).
     #[serde(skip_serializing_if = "Option::is_none")]

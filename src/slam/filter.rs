@@ -680,8 +680,7 @@ impl EkfSlam {
             };
             let mut dx = prior - x;
             dx[2] = wrap_angle(dx[2]);
-            let h = jac.h_robot.fixed_columns::<3>(0) * dx.fixed_rows::<3>(0)
-                + jac.h_landmark * dx.fixed_rows::<2>(3);
+            let h = jac.h_robot * dx.fixed_rows::<3>(0) + jac.h_landmark * dx.fixed_rows::<2>(3);
             Some(Linearized {
                 nu: Vector2::new(
                     obs.range - pred.z[0] - h[0],
