@@ -28,8 +28,8 @@ use serde::Serialize;
 
 use super::score::Truth;
 use crate::http::dto::{
-    AssociationSettings, ControlDto, MotionConfig, MotionModelName, ObservationDto, PoseDto,
-    SensorConfig, SessionConfig, StepDto, UpdateMode,
+    AssociationSettings, ControlDto, LinearizationName, MotionConfig, MotionModelName,
+    ObservationDto, PoseDto, SensorConfig, SessionConfig, StepDto, UpdateMode,
 };
 use crate::slam::{wrap_angle, Control, MotionModel, Pose2, SensorModel};
 
@@ -376,7 +376,9 @@ pub mod noise {
 /// The default session for an MRCLAM robot starting at `initial`: velocity model with
 /// per-second pose noise only (per-control alphas at 67 Hz would make the filter over-confident),
 /// the measured sensor noise, known correspondences, the 0.9999 outlier gate against misread
-/// barcodes, sequential updates.
+/// barcodes, and first-estimates Jacobians for landmarks with a step's sightings in one joint
+/// update, so that every Jacobian of a step is taken at the step's predicted pose (the FEJ
+/// condition; docs/mrclam.md has the diagnosis behind it and the alternatives measured).
 pub fn default_config(initial: Pose2) -> SessionConfig {
     let diag =
         |a: f64, b: f64, c: f64| vec![vec![a, 0.0, 0.0], vec![0.0, b, 0.0], vec![0.0, 0.0, c]];
@@ -401,7 +403,8 @@ pub fn default_config(initial: Pose2) -> SessionConfig {
             outlier_gate: Some(0.9999),
             ..AssociationSettings::default()
         }),
-        update: Some(UpdateMode::Sequential),
+        update: Some(UpdateMode::Joint),
+        linearization: Some(LinearizationName::FirstEstimate),
         ..SessionConfig::default()
     }
 }
@@ -510,6 +513,8 @@ pub struct RangeBand {
     pub from: f64,
     /// Upper edge [m].
     pub to: f64,
+    /// Mean true range of its sightings [m].
+    pub true_range: f64,
     /// Range residual [m].
     pub range: Moments,
     /// Bearing residual [rad].
@@ -610,7 +615,7 @@ pub fn analyze(robots: &[Dataset]) -> Analysis {
     let moments = |rs: &[&Residual], f: fn(&Residual) -> f64| {
         Moments::of(&rs.iter().map(|r| f(r)).collect::<Vec<_>>())
     };
-    let bands = BANDS
+    let bands: Vec<RangeBand> = BANDS
         .windows(2)
         .map(|e| {
             let inside: Vec<&Residual> = core
@@ -621,18 +626,51 @@ pub fn analyze(robots: &[Dataset]) -> Analysis {
             RangeBand {
                 from: e[0],
                 to: e[1],
+                true_range: moments(&inside, |r| r.true_range).mean,
                 range: moments(&inside, |r| r.range),
                 bearing: moments(&inside, |r| r.bearing),
             }
         })
         .collect();
     let (range_core, bearing_core) = (moments(&core, |r| r.range), moments(&core, |r| r.bearing));
+    // σr(r) = a + b·r through the bands' σ at their mean true range; then τ of the range
+    // residuals standardised by that σ, so that correlation is measured on what the
+    // range-dependent model calls white.
+    let (a, b) = line_fit(
+        &bands
+            .iter()
+            .filter(|b| b.range.n > 1)
+            .map(|b| (b.true_range, b.range.std))
+            .collect::<Vec<_>>(),
+    );
+    let standardised: Vec<Residual> = core
+        .iter()
+        .map(|r| Residual {
+            range: (r.range - range_core.mean) / (a + b * r.true_range).max(1e-3),
+            ..(*r).clone()
+        })
+        .collect();
+    let standardised: Vec<&Residual> = standardised.iter().collect();
+    let range_iat_scaled = correlation(
+        &standardised,
+        &moments(&standardised, |r| r.range),
+        &bearing_core,
+    )
+    .range_iat;
+    let range_model = RangeModel {
+        white_std: a,
+        white_std_per_m: b,
+        range_iat: range_iat_scaled,
+        range_std: a * range_iat_scaled.sqrt(),
+        range_std_per_m: b * range_iat_scaled.sqrt(),
+    };
     let correlation = correlation(&core, &range_core, &bearing_core);
     let suggested = Suggested {
         position_density: density.forward,
         heading_density: density.heading,
         range_std: range_core.std * correlation.range_iat.sqrt(),
         bearing_std: bearing_core.std * correlation.bearing_iat.sqrt(),
+        range_model,
     };
     Analysis {
         robots: robots.iter().map(|d| d.robot).collect(),
@@ -704,6 +742,25 @@ pub struct Suggested {
     pub range_std: f64,
     /// σφ [rad].
     pub bearing_std: f64,
+    /// The range-dependent alternative to `range_std`.
+    pub range_model: RangeModel,
+}
+
+/// Range noise growing with range, `σr(r) = range_std + range_std_per_m · r`: a line through
+/// the range bands' white σ at their mean true range, scaled by `√τ` of the residuals
+/// standardised by that line.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct RangeModel {
+    /// Intercept of the white σ line [m].
+    pub white_std: f64,
+    /// Slope of the white σ line [m/m].
+    pub white_std_per_m: f64,
+    /// `τ` of the standardised range residuals.
+    pub range_iat: f64,
+    /// Session `sensor.range_std` [m].
+    pub range_std: f64,
+    /// Session `sensor.range_std_per_m` [m/m].
+    pub range_std_per_m: f64,
 }
 
 /// One landmark sighting against the truth.
