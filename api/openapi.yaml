@@ -490,7 +490,7 @@ paths:
           content:
             text/event-stream:
               schema:
-                $ref: '#/components/schemas/BatchEventDto'
+                $ref: '#/components/schemas/SseFrame'
         '401':
           description: 'unauthorized: no token, or an unknown one'
           content:
@@ -2126,6 +2126,26 @@ components:
       - ignore
       - label
       - state
+    SseFrame:
+      type: object
+      description: |-
+        One event as framed on the stream (the item layout OpenAPI 3.2 gives `text/event-stream`):
+        each event's fields, not its decoded payload.
+      required:
+      - event
+      - data
+      properties:
+        data:
+          type: string
+          description: 'Of a `batch`: a JSON `BatchEventDto`.'
+        event:
+          type: string
+          description: '`batch`, `gap` (events were missed: re-read the map) or `deleted` (the stream ends).'
+        id:
+          type:
+          - string
+          - 'null'
+          description: 'Of a `batch`: the session version after it; send it back as `Last-Event-ID` to resume.'
     StateResponse:
       type: object
       description: The full state.

@@ -89,11 +89,24 @@ impl Cursor {
     }
 }
 
+/// One event as framed on the stream (the item layout OpenAPI 3.2 gives `text/event-stream`):
+/// each event's fields, not its decoded payload.
+#[derive(utoipa::ToSchema)]
+#[allow(dead_code)]
+pub struct SseFrame {
+    /// `batch`, `gap` (events were missed: re-read the map) or `deleted` (the stream ends).
+    event: String,
+    /// Of a `batch`: the session version after it; send it back as `Last-Event-ID` to resume.
+    id: Option<String>,
+    /// Of a `batch`: a JSON `BatchEventDto`.
+    data: String,
+}
+
 /// Streams a session's applied batches.
 #[utoipa::path(get, path = "/v1/sessions/{id}/events", tag = "sessions",
     params(("id" = String, Path, description = "Session id"),
            ("Last-Event-ID" = Option<u64>, Header, description = "Resume after this version")),
-    responses((status = 200, description = "text/event-stream of `batch` events (data: BatchEventDto)", content_type = "text/event-stream", body = BatchEventDto),
+    responses((status = 200, description = "text/event-stream of `batch` events (data: BatchEventDto)", content_type = "text/event-stream", body = SseFrame),
               (status = 404, description = "No such session", body = super::dto::Problem, content_type = "application/problem+json")))]
 pub async fn events(
     State(app): State<AppState>,
