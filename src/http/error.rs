@@ -143,6 +143,7 @@ fn input(step: usize, e: &InputError) -> ApiError {
         InputError::BadLandmarkName { index } => ("invalid_landmark_name", Some(*index)),
         InputError::MissingSignature { index } => ("missing_signature", Some(*index)),
         InputError::TooManyLandmarks { .. } => ("too_many_landmarks", None),
+        InputError::BadRobot { .. } => ("unknown_robot", None),
     };
     let mut err = ApiError::unprocessable(code, e.to_string()).at_step(step);
     err.sighting = sighting;

@@ -65,13 +65,14 @@ struct Candidate {
     h_m: Matrix2<f64>,
 }
 
-/// Associates the unnamed sightings `unnamed` (indices into `obs`).
+/// Associates robot `r`'s unnamed sightings `unnamed` (indices into `obs`) at its pose.
 pub(crate) fn associate(
     f: &mut EkfSlam,
+    r: usize,
     obs: &[Observation],
     unnamed: &[usize],
 ) -> Vec<Assignment> {
-    let cands = candidates(f);
+    let cands = candidates(f, r);
     let dz = 2;
     let match_t = chi2::quantile(f.config().association.match_gate, dz);
     let new_t = chi2::quantile(f.config().association.new_landmark_gate, dz);
@@ -90,7 +91,7 @@ pub(crate) fn associate(
                     }
                 }
             }
-            let (d2, logdet) = distance(f, c.slot, o);
+            let (d2, logdet) = distance(f, r, c.slot, o);
             if d2 <= new_t {
                 near.push((i, c.slot, d2));
             }
@@ -105,7 +106,7 @@ pub(crate) fn associate(
         }
     }
     let chosen: Vec<Option<usize>> = match f.config().association.mode {
-        AssociationMode::Jcbb => jcbb(f, obs, unnamed, &pairs, &cands),
+        AssociationMode::Jcbb => jcbb(f, r, obs, unnamed, &pairs, &cands),
         _ => {
             let triples: Vec<(usize, usize, f64)> =
                 pairs.iter().map(|p| (p.i, p.slot, p.cost)).collect();
@@ -143,33 +144,34 @@ pub(crate) fn associate(
         }
     }
     // New features go through the provisional list (which may confirm them into the state).
-    out.extend(landmarks::new_features(f, obs, &fresh));
+    out.extend(landmarks::new_features(f, r, obs, &fresh));
     out
 }
 
 /// Landmarks that could be in view: predicted range and bearing within the sensor's region,
 /// widened by three standard deviations of the landmark's and the robot's position.
-fn candidates(f: &EkfSlam) -> Vec<Candidate> {
-    let region = f.config().region;
-    let pose = f.pose();
-    let pcov = f.pose_covariance();
+fn candidates(f: &EkfSlam, r: usize) -> Vec<Candidate> {
+    let model = *f.robot_model(r);
+    let region = model.region;
+    let pose = f.robot_pose(r);
+    let pcov = f.robot_covariance(r);
     let robot_sd = (pcov[(0, 0)] + pcov[(1, 1)]).max(0.0).sqrt();
     let half_fov = region.fov / 2.0;
     let mut out = Vec::new();
     for slot in 0..f.landmarks().len() {
         let m = f.landmark_position(slot);
-        let Some(pred) = f.config().sensor.predict(&pose, &m) else {
+        let Some(pred) = model.sensor.predict(&pose, &m) else {
             continue;
         };
         let lc = f.landmark_covariance(slot);
         let sd = (lc[(0, 0)] + lc[(1, 1)]).max(0.0).sqrt() + robot_sd;
-        let margin = 3.0 * sd + 3.0 * f.config().sensor.range_std;
+        let margin = 3.0 * sd + 3.0 * model.sensor.range_std;
         if pred.z[0] > region.max_range + margin {
             continue;
         }
         if half_fov < std::f64::consts::PI {
             let ang_margin = (margin / pred.z[0].max(1e-3)).min(std::f64::consts::PI)
-                + 3.0 * f.config().sensor.bearing_std
+                + 3.0 * model.sensor.bearing_std
                 + 3.0 * pcov[(2, 2)].max(0.0).sqrt();
             if pred.z[1].abs() > half_fov + ang_margin {
                 continue;
@@ -191,8 +193,8 @@ fn innovation(c: &Candidate, o: &Observation) -> Vector2<f64> {
 }
 
 /// Mahalanobis distance and `ln det S` of a sighting against landmark `slot` (O(1)).
-fn distance(f: &EkfSlam, slot: usize, o: &Observation) -> (f64, f64) {
-    let Ok((nu, s)) = f.innovation(slot, o) else {
+fn distance(f: &EkfSlam, r: usize, slot: usize, o: &Observation) -> (f64, f64) {
+    let Ok((nu, s)) = f.innovation_by(r, slot, o) else {
         return (f64::INFINITY, 0.0);
     };
     match s.cholesky() {
@@ -306,6 +308,7 @@ fn hungarian(n: usize, m: usize, a: &[f64]) -> Vec<usize> {
 /// Joint compatibility branch and bound.
 fn jcbb(
     f: &EkfSlam,
+    r: usize,
     obs: &[Observation],
     unnamed: &[usize],
     pairs: &[Pair],
@@ -322,6 +325,7 @@ fn jcbb(
     let cand_of = |slot: usize| cands.iter().find(|c| c.slot == slot).expect("candidate");
     let mut search = Jcbb {
         f,
+        robot: r,
         obs,
         unnamed,
         per_obs: &per_obs,
@@ -341,6 +345,8 @@ fn jcbb(
 
 struct Jcbb<'a, F: Fn(usize) -> &'a Candidate> {
     f: &'a EkfSlam,
+    /// The observing robot.
+    robot: usize,
     obs: &'a [Observation],
     unnamed: &'a [usize],
     per_obs: &'a [Vec<(usize, f64)>],
@@ -401,7 +407,8 @@ impl<'a, F: Fn(usize) -> &'a Candidate> Jcbb<'a, F> {
             return 0.0;
         }
         // State indices touched and the compact Jacobian over them.
-        let mut idx = vec![0, 1, 2];
+        let ro = self.f.robot_offset(self.robot);
+        let mut idx = vec![ro, ro + 1, ro + 2];
         for (_, c) in &items {
             let o = self.f.landmark_offset(c.slot);
             idx.push(o);
@@ -423,7 +430,7 @@ impl<'a, F: Fn(usize) -> &'a Candidate> Jcbb<'a, F> {
                 }
             }
         }
-        let q = self.f.config().sensor.noise();
+        let q = self.f.robot_model(self.robot).sensor.noise();
         let mut s = &h * pc * h.transpose();
         for r in 0..items.len() {
             s[(2 * r, 2 * r)] += q[(0, 0)];

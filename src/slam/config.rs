@@ -1,6 +1,6 @@
 //! Filter configuration: everything a session chooses once, at creation.
 
-use nalgebra::Matrix3;
+use nalgebra::{Matrix3, Vector2};
 use serde::{Deserialize, Serialize};
 
 use super::measurement::SensorModel;
@@ -176,7 +176,36 @@ impl Default for FilterConfig {
     }
 }
 
+/// What differs between the robots of one filter: how each moves, what it senses, and where
+/// the marker other robots see on it sits.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RobotModel {
+    /// The kinematic model.
+    pub motion: MotionModel,
+    /// Control-space and pose-space motion noise.
+    pub motion_noise: MotionNoise,
+    /// Sensor noise and mounting.
+    pub sensor: SensorModel,
+    /// Range and field of view.
+    pub region: SensorRegion,
+    /// Where, in this robot's frame, other robots' sensors see it (a barcode, a beacon):
+    /// the point a robot-to-robot sighting measures.
+    pub marker: Vector2<f64>,
+}
+
 impl FilterConfig {
+    /// The robot model of a single-robot filter: this configuration's motion and sensor, the
+    /// marker at the robot's origin.
+    pub fn robot_model(&self) -> RobotModel {
+        RobotModel {
+            motion: self.motion,
+            motion_noise: self.motion_noise,
+            sensor: self.sensor,
+            region: self.region,
+            marker: Vector2::zeros(),
+        }
+    }
+
     /// State components per landmark.
     pub fn landmark_dim(&self) -> usize {
         match self.signature {

@@ -23,17 +23,31 @@
 //!
 //! The NIS `νᵀ S⁻¹ ν = |L⁻¹ ν|²` comes for free and is reported for every sighting.
 //!
+//! **Several robots.** The state is `[pose_0 … pose_{R−1} | landmarks]`, 3 components per pose
+//! and every cross-covariance kept. Robot `r`'s prediction touches its own 3 rows and columns
+//! (O(n), as above, with the rows of the poses before it read across the lower triangle); its
+//! sightings have `H` non-zero in its 3 columns and the landmark's, so the same sparse-row update
+//! serves every robot. A robot-to-robot sighting by `a` of the marker `μ` on `b`
+//! (`m_b = p_b + R(θ_b) μ`) is a landmark sighting of `m_b`:
+//!
+//! ```text
+//! z = h(x_a, m_b)      H_a = ∂h/∂x_a      H_b = [∂h/∂m · I₂ | ∂h/∂m · ∂m_b/∂θ_b]
+//! ∂m_b/∂θ_b = (−μ_x sin θ_b − μ_y cos θ_b,  μ_x cos θ_b − μ_y sin θ_b)
+//! ```
+//!
+//! so it updates both poses (6 columns of H) and, through P, everything correlated with them.
+//!
 //! **New landmarks** come from the inverse sensor model `m = f(μ_r, z)` with Jacobians `G_r`,
 //! `G_z`: `P_mm = G_r P_rr G_rᵀ + G_z Q G_zᵀ`, `P_m· = G_r P_r·`. The initialising sighting is not
 //! used again as an update.
 
 use std::collections::HashMap;
 
-use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Vector2};
+use nalgebra::{DMatrix, DVector, Matrix2, Matrix2x3, Matrix3, Vector2};
 use serde::{Deserialize, Serialize};
 
 use super::chi2;
-use super::config::{AssociationMode, FilterConfig, SignatureMode, UpdateOrder};
+use super::config::{AssociationMode, FilterConfig, RobotModel, SignatureMode, UpdateOrder};
 use super::geometry::{wrap_angle, Pose2};
 use super::measurement::{Observation, Predicted};
 use super::motion::{Control, MotionError};
@@ -104,6 +118,8 @@ pub struct SightingOutcome {
 pub struct StepReport {
     /// One outcome per sighting, in input order.
     pub outcomes: Vec<SightingOutcome>,
+    /// One outcome per robot-to-robot sighting, in input order (applied after the landmarks).
+    pub robot_outcomes: Vec<SightingOutcome>,
     /// NIS of the stacked update in joint mode (with its degrees of freedom).
     pub joint_nis: Option<(f64, usize)>,
     /// Landmarks removed by pruning during this step.
@@ -134,6 +150,9 @@ pub enum InputError {
     /// With signatures as state, every sighting needs one.
     #[error("sighting {index}: this session estimates signatures, so each sighting needs one")]
     MissingSignature { index: usize },
+    /// A robot-to-robot sighting names a robot the filter does not have, or the observer.
+    #[error("robot sighting {index}: robot {robot} is not another robot of this filter")]
+    BadRobot { index: usize, robot: usize },
     /// The batch would create more landmarks than the session allows.
     #[error("the map would hold {would} landmarks; the limit is {limit}")]
     TooManyLandmarks { would: usize, limit: usize },
@@ -148,6 +167,17 @@ pub enum UpdateError {
     /// A landmark estimate coincides with the sensor.
     #[error("landmark estimate coincides with the sensor")]
     Degenerate,
+}
+
+/// A range-bearing sighting of another robot's marker (see [`RobotModel::marker`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RobotSighting {
+    /// The robot seen (its index in the filter).
+    pub robot: usize,
+    /// Range from the observer's sensor [m].
+    pub range: f64,
+    /// Bearing in the observer's sensor frame [rad].
+    pub bearing: f64,
 }
 
 /// Running counters over the filter's life.
@@ -196,12 +226,15 @@ pub(crate) struct Matched<'a> {
     pub(crate) obs: &'a Observation,
 }
 
-/// The EKF-SLAM filter of one robot and its map.
+/// The EKF-SLAM filter of one or more robots and their shared map.
 #[derive(Debug, Clone)]
 pub struct EkfSlam {
-    /// Fixed at creation.
+    /// Fixed at creation. Its motion and sensor are robot 0's in a filter made by
+    /// [`EkfSlam::new`]; each robot's own are in `robots`.
     config: FilterConfig,
-    /// Mean and covariance; landmarks in `landmarks` order after the 3 pose components.
+    /// Per robot, in state order: how it moves and senses.
+    robots: Vec<RobotModel>,
+    /// Mean and covariance: the robots' poses (3 each), then landmarks in `landmarks` order.
     state: GaussianState,
     /// Landmark metadata, parallel to the state's landmark blocks.
     landmarks: Vec<Landmark>,
@@ -221,8 +254,22 @@ pub struct EkfSlam {
 impl EkfSlam {
     /// A filter at `pose` with pose covariance `pose_cov` and an empty map.
     pub fn new(config: FilterConfig, pose: Pose2, pose_cov: Matrix3<f64>) -> Self {
-        let p = DMatrix::from_fn(3, 3, |r, c| pose_cov[(r, c)]);
-        let state = GaussianState::new(vec![pose.x, pose.y, pose.theta], &p);
+        let model = config.robot_model();
+        Self::with_robots(config, &[(model, pose, pose_cov)])
+    }
+
+    /// A filter of several robots, each with its model, initial pose and pose covariance (the
+    /// robots start uncorrelated), and an empty map. `robots` must not be empty.
+    pub fn with_robots(config: FilterConfig, robots: &[(RobotModel, Pose2, Matrix3<f64>)]) -> Self {
+        assert!(!robots.is_empty(), "a filter needs a robot");
+        let n = 3 * robots.len();
+        let mut p = DMatrix::zeros(n, n);
+        let mut mean = Vec::with_capacity(n);
+        for (r, (_, pose, cov)) in robots.iter().enumerate() {
+            mean.extend([pose.x, pose.y, pose.theta]);
+            p.view_mut((3 * r, 3 * r), (3, 3)).copy_from(cov);
+        }
+        let state = GaussianState::new(mean, &p);
         let g = config.association.outlier_gate;
         let outlier_threshold = [
             0.0,
@@ -232,6 +279,7 @@ impl EkfSlam {
         ];
         Self {
             config,
+            robots: robots.iter().map(|r| r.0).collect(),
             state,
             landmarks: Vec::new(),
             index: HashMap::new(),
@@ -247,19 +295,52 @@ impl EkfSlam {
         &self.config
     }
 
-    /// The current pose estimate.
+    /// The current pose estimate of robot 0 (the only one of a single-robot filter).
     pub fn pose(&self) -> Pose2 {
+        self.robot_pose(0)
+    }
+
+    /// The 3×3 pose covariance of robot 0.
+    pub fn pose_covariance(&self) -> Matrix3<f64> {
+        self.robot_covariance(0)
+    }
+
+    /// Number of robots.
+    pub fn robot_count(&self) -> usize {
+        self.robots.len()
+    }
+
+    /// Robot `r`'s model.
+    pub fn robot_model(&self, r: usize) -> &RobotModel {
+        &self.robots[r]
+    }
+
+    /// The robots' models, in state order.
+    pub fn robot_models(&self) -> &[RobotModel] {
+        &self.robots
+    }
+
+    /// State index of robot `r`'s `x` (then `y`, `θ`).
+    #[inline]
+    pub fn robot_offset(&self, r: usize) -> usize {
+        3 * r
+    }
+
+    /// Robot `r`'s pose estimate.
+    pub fn robot_pose(&self, r: usize) -> Pose2 {
+        let o = self.robot_offset(r);
         let m = self.state.mean();
         Pose2 {
-            x: m[0],
-            y: m[1],
-            theta: m[2],
+            x: m[o],
+            y: m[o + 1],
+            theta: m[o + 2],
         }
     }
 
-    /// The 3×3 pose covariance.
-    pub fn pose_covariance(&self) -> Matrix3<f64> {
-        Matrix3::from_fn(|r, c| self.state.p(r, c))
+    /// Robot `r`'s 3×3 pose covariance.
+    pub fn robot_covariance(&self, r: usize) -> Matrix3<f64> {
+        let o = self.robot_offset(r);
+        Matrix3::from_fn(|i, j| self.state.p(o + i, o + j))
     }
 
     /// The full state (mean and covariance views).
@@ -301,7 +382,7 @@ impl EkfSlam {
     /// State index of the first component of landmark `slot`.
     #[inline]
     pub fn landmark_offset(&self, slot: usize) -> usize {
-        3 + self.config.landmark_dim() * slot
+        3 * self.robots.len() + self.config.landmark_dim() * slot
     }
 
     /// Mean position of landmark `slot`.
@@ -328,8 +409,40 @@ impl EkfSlam {
         control: Option<&Control>,
         obs: &[Observation],
     ) -> Result<(), InputError> {
+        self.validate_robot(0, control, obs, &[])
+    }
+
+    /// [`EkfSlam::validate`] for a step of robot `r` (which must exist) with its robot-to-robot
+    /// sightings. After `Ok`, [`EkfSlam::step_robot`] cannot fail on it.
+    pub fn validate_robot(
+        &self,
+        r: usize,
+        control: Option<&Control>,
+        obs: &[Observation],
+        robots: &[RobotSighting],
+    ) -> Result<(), InputError> {
         if let Some(u) = control {
-            self.config.motion.validate(u)?;
+            self.robots[r].motion.validate(u)?;
+        }
+        for (index, o) in robots.iter().enumerate() {
+            if o.robot >= self.robots.len() || o.robot == r {
+                return Err(InputError::BadRobot {
+                    index,
+                    robot: o.robot,
+                });
+            }
+            if !(o.range.is_finite() && o.bearing.is_finite()) {
+                return Err(InputError::NonFinite { index });
+            }
+            if o.range.abs() > MAX_MEASUREMENT || o.bearing.abs() > MAX_MEASUREMENT {
+                return Err(InputError::OutOfRange { index });
+            }
+            if o.range <= 0.0 {
+                return Err(InputError::NonPositiveRange {
+                    index,
+                    range: o.range,
+                });
+            }
         }
         for (index, o) in obs.iter().enumerate() {
             if !(o.range.is_finite() && o.bearing.is_finite())
@@ -375,47 +488,89 @@ impl EkfSlam {
             .count()
     }
 
-    /// Prediction with one control: O(n).
+    /// Prediction of robot 0 with one control: O(n).
     pub fn predict(&mut self, control: &Control) -> Result<(), MotionError> {
-        let pose = self.pose();
-        let step = self.config.motion.step(&pose, control)?;
-        let r = self
-            .config
-            .motion
-            .noise(&step, control, &self.config.motion_noise);
+        self.predict_robot(0, control)
+    }
+
+    /// Prediction of robot `r` with one control: O(n), only its rows and columns move.
+    pub fn predict_robot(&mut self, r: usize, control: &Control) -> Result<(), MotionError> {
+        let model = self.robots[r];
+        let pose = self.robot_pose(r);
+        let step = model.motion.step(&pose, control)?;
+        let noise = model.motion.noise(&step, control, &model.motion_noise);
         let g = step.g;
         let n = self.state.dim();
+        let o = self.robot_offset(r);
         {
             let m = self.state.mean_mut();
-            m[0] = step.pose.x;
-            m[1] = step.pose.y;
-            m[2] = step.pose.theta;
+            m[o] = step.pose.x;
+            m[o + 1] = step.pose.y;
+            m[o + 2] = step.pose.theta;
         }
         // P_rr ← G P_rr Gᵀ + R
-        let prr = self.pose_covariance();
-        let prr_new = g * prr * g.transpose() + r;
-        // P_mr ← P_mr Gᵀ: rows 3.. of the robot's three columns, contiguous in the lower triangle.
-        let [c0, c1, c2] = self.state.robot_columns_mut(3.min(n));
+        let prr = self.robot_covariance(r);
+        let prr_new = g * prr * g.transpose() + noise;
+        // P_xr ← P_xr Gᵀ: the rows below the robot's three columns are contiguous in the lower
+        // triangle; those above (earlier robots) are read across their columns.
+        let [c0, c1, c2] = self.state.pose_columns_mut(o, o + 3);
         for ((a, b), c) in c0.iter_mut().zip(c1.iter_mut()).zip(c2.iter_mut()) {
             let (x, y, t) = (*a, *b, *c);
             *a = g[(0, 0)] * x + g[(0, 1)] * y + g[(0, 2)] * t;
             *b = g[(1, 0)] * x + g[(1, 1)] * y + g[(1, 2)] * t;
             *c = g[(2, 0)] * x + g[(2, 1)] * y + g[(2, 2)] * t;
         }
+        debug_assert!(o + 3 <= n);
+        for i in 0..o {
+            let (x, y, t) = (
+                self.state.p(o, i),
+                self.state.p(o + 1, i),
+                self.state.p(o + 2, i),
+            );
+            for k in 0..3 {
+                let v = g[(k, 0)] * x + g[(k, 1)] * y + g[(k, 2)] * t;
+                self.state.set_sym(o + k, i, v);
+            }
+        }
         for i in 0..3 {
             for j in 0..3 {
                 let v = 0.5 * (prr_new[(i, j)] + prr_new[(j, i)]);
-                self.state.set_sym(i, j, v);
+                self.state.set_sym(o + i, o + j, v);
             }
         }
         Ok(())
     }
 
-    /// The measurement a sighting of `slot` would produce, with its compact Jacobian rows.
-    fn predict_sighting(&self, slot: usize) -> Option<Predicted> {
-        self.config
+    /// The measurement robot `r`'s sighting of `slot` would produce, with its Jacobians.
+    fn predict_sighting(&self, r: usize, slot: usize) -> Option<Predicted> {
+        self.robots[r]
             .sensor
-            .predict(&self.pose(), &self.landmark_position(slot))
+            .predict(&self.robot_pose(r), &self.landmark_position(slot))
+    }
+
+    /// Where robot `b`'s marker is in the world and its derivative with respect to `θ_b`.
+    fn marker(&self, b: usize) -> (Vector2<f64>, Vector2<f64>) {
+        let p = self.robot_pose(b);
+        let mu = self.robots[b].marker;
+        let (s, c) = p.theta.sin_cos();
+        let m = Vector2::new(p.x + mu.x * c - mu.y * s, p.y + mu.x * s + mu.y * c);
+        let dm = Vector2::new(-mu.x * s - mu.y * c, mu.x * c - mu.y * s);
+        (m, dm)
+    }
+
+    /// The sighting robot `a` would take of robot `b`'s marker: `(r, φ)`, `∂z/∂x_a`,
+    /// `∂z/∂x_b`. `None` when the marker sits on `a`'s sensor.
+    pub fn predict_robot_sighting(
+        &self,
+        a: usize,
+        b: usize,
+    ) -> Option<(Vector2<f64>, Matrix2x3<f64>, Matrix2x3<f64>)> {
+        let (m, dm) = self.marker(b);
+        let pred = self.robots[a].sensor.predict(&self.robot_pose(a), &m)?;
+        let ht = pred.h_landmark * dm;
+        let hl = pred.h_landmark;
+        let h_b = Matrix2x3::new(hl[(0, 0)], hl[(0, 1)], ht[0], hl[(1, 0)], hl[(1, 1)], ht[1]);
+        Some((pred.z, pred.h_robot, h_b))
     }
 
     /// Innovation `ν` and its covariance `S = H P[C,C] Hᵀ + Q` for one sighting of `slot`,
@@ -426,17 +581,30 @@ impl EkfSlam {
         slot: usize,
         obs: &Observation,
     ) -> Result<(DVector<f64>, DMatrix<f64>), UpdateError> {
-        let pred = self.predict_sighting(slot).ok_or(UpdateError::Degenerate)?;
+        self.innovation_by(0, slot, obs)
+    }
+
+    /// [`EkfSlam::innovation`] of robot `r`'s sighting.
+    pub fn innovation_by(
+        &self,
+        r: usize,
+        slot: usize,
+        obs: &Observation,
+    ) -> Result<(DVector<f64>, DMatrix<f64>), UpdateError> {
+        let pred = self
+            .predict_sighting(r, slot)
+            .ok_or(UpdateError::Degenerate)?;
         let o = self.landmark_offset(slot);
         let d = self.config.landmark_dim();
         let kz = d; // 2, or 3 with the signature as state
-        let mut idx = vec![0, 1, 2];
+        let ro = self.robot_offset(r);
+        let mut idx = vec![ro, ro + 1, ro + 2];
         idx.extend(o..o + d);
         let pb = self.state.block(&idx);
         let mut h = DMatrix::<f64>::zeros(kz, 3 + d);
         let mut nu = DVector::<f64>::zeros(kz);
         let mut q = DMatrix::<f64>::zeros(kz, kz);
-        let r = self.config.sensor.noise();
+        let noise = self.robots[r].sensor.noise();
         for a in 0..2 {
             for b in 0..3 {
                 h[(a, b)] = pred.h_robot[(a, b)];
@@ -444,7 +612,7 @@ impl EkfSlam {
             for b in 0..2 {
                 h[(a, 3 + b)] = pred.h_landmark[(a, b)];
             }
-            q[(a, a)] = r[(a, a)];
+            q[(a, a)] = noise[(a, a)];
         }
         nu[0] = obs.range - pred.z[0];
         nu[1] = wrap_angle(obs.bearing - pred.z[1]);
@@ -459,7 +627,17 @@ impl EkfSlam {
 
     /// The NIS `νᵀ S⁻¹ ν` of one sighting of `slot` and its degrees of freedom, in O(1).
     pub fn nis(&self, slot: usize, obs: &Observation) -> Result<(f64, usize), UpdateError> {
-        let (nu, s) = self.innovation(slot, obs)?;
+        self.nis_by(0, slot, obs)
+    }
+
+    /// [`EkfSlam::nis`] of robot `r`'s sighting.
+    pub fn nis_by(
+        &self,
+        r: usize,
+        slot: usize,
+        obs: &Observation,
+    ) -> Result<(f64, usize), UpdateError> {
+        let (nu, s) = self.innovation_by(r, slot, obs)?;
         let ch = s.cholesky().ok_or(UpdateError::NotPositiveDefinite)?;
         let nis = nu.dot(&ch.solve(&nu));
         if !nis.is_finite() {
@@ -468,24 +646,24 @@ impl EkfSlam {
         Ok((nis, nu.len()))
     }
 
-    /// Builds the stacked update for `items` at the current mean. O(n·k·c).
-    pub(crate) fn prepare(&self, items: &[Matched<'_>]) -> Result<Prepared, UpdateError> {
-        let n = self.state.dim();
+    /// Builds the stacked update for robot `r`'s sightings `items` at the current mean.
+    /// O(n·k·c).
+    pub(crate) fn prepare(&self, r: usize, items: &[Matched<'_>]) -> Result<Prepared, UpdateError> {
         let sig_std = match self.config.signature {
             SignatureMode::State { std } => Some(std),
             _ => None,
         };
         let kz = if sig_std.is_some() { 3 } else { 2 };
         let k = kz * items.len();
-        // Sparse rows of H: (state column, value) pairs; PHᵀ accumulated column by column.
-        let mut pht = DMatrix::<f64>::zeros(n, k);
+        // Sparse rows of H: (state column, value) pairs.
         let mut nu = DVector::<f64>::zeros(k);
         let mut q = DVector::<f64>::zeros(k);
         let mut rows: Vec<Vec<(usize, f64)>> = Vec::with_capacity(k);
-        let r_noise = self.config.sensor.noise();
+        let r_noise = self.robots[r].sensor.noise();
+        let ro = self.robot_offset(r);
         for (i, it) in items.iter().enumerate() {
             let pred = self
-                .predict_sighting(it.slot)
+                .predict_sighting(r, it.slot)
                 .ok_or(UpdateError::Degenerate)?;
             let o = self.landmark_offset(it.slot);
             let base = kz * i;
@@ -495,9 +673,9 @@ impl EkfSlam {
             q[base + 1] = r_noise[(1, 1)];
             for r in 0..2 {
                 rows.push(vec![
-                    (0, pred.h_robot[(r, 0)]),
-                    (1, pred.h_robot[(r, 1)]),
-                    (2, pred.h_robot[(r, 2)]),
+                    (ro, pred.h_robot[(r, 0)]),
+                    (ro + 1, pred.h_robot[(r, 1)]),
+                    (ro + 2, pred.h_robot[(r, 2)]),
                     (o, pred.h_landmark[(r, 0)]),
                     (o + 1, pred.h_landmark[(r, 1)]),
                 ]);
@@ -509,6 +687,41 @@ impl EkfSlam {
                 rows.push(vec![(o + 2, 1.0)]);
             }
         }
+        self.prepare_rows(&rows, nu, &q)
+    }
+
+    /// The update for robot `a`'s sighting of robot `b`: `H` over both poses' 6 columns.
+    fn prepare_robot(&self, a: usize, s: &RobotSighting) -> Result<Prepared, UpdateError> {
+        let (z, h_a, h_b) = self
+            .predict_robot_sighting(a, s.robot)
+            .ok_or(UpdateError::Degenerate)?;
+        let (oa, ob) = (self.robot_offset(a), self.robot_offset(s.robot));
+        let rows: Vec<Vec<(usize, f64)>> = (0..2)
+            .map(|r| {
+                (0..3)
+                    .map(|c| (oa + c, h_a[(r, c)]))
+                    .chain((0..3).map(|c| (ob + c, h_b[(r, c)])))
+                    .collect()
+            })
+            .collect();
+        let nu = DVector::from_vec(vec![s.range - z[0], wrap_angle(s.bearing - z[1])]);
+        let noise = self.robots[a].sensor.noise();
+        let q = DVector::from_vec(vec![noise[(0, 0)], noise[(1, 1)]]);
+        self.prepare_rows(&rows, nu, &q)
+    }
+
+    /// The update for sparse Jacobian rows `rows` (`(state column, value)` pairs), innovation
+    /// `nu` and diagonal noise `q`: the kernel every update shares.
+    fn prepare_rows(
+        &self,
+        rows: &[Vec<(usize, f64)>],
+        nu: DVector<f64>,
+        q: &DVector<f64>,
+    ) -> Result<Prepared, UpdateError> {
+        let n = self.state.dim();
+        let k = rows.len();
+        // PHᵀ accumulated column by column from H's non-zero columns.
+        let mut pht = DMatrix::<f64>::zeros(n, k);
         for (r, row) in rows.iter().enumerate() {
             let out = pht.column_mut(r);
             let out = out.data.into_slice_mut();
@@ -523,7 +736,7 @@ impl EkfSlam {
                 s[(a, b)] = row.iter().map(|&(c, h)| h * pht[(c, b)]).sum();
             }
         }
-        let s = (&s + s.transpose()) * 0.5 + DMatrix::from_diagonal(&q);
+        let s = (&s + s.transpose()) * 0.5 + DMatrix::from_diagonal(q);
         let chol = s.cholesky().ok_or(UpdateError::NotPositiveDefinite)?;
         let l = chol.l();
         let linv = l
@@ -550,7 +763,9 @@ impl EkfSlam {
         for (mi, d) in m.iter_mut().zip(dx.iter()) {
             *mi += d;
         }
-        m[2] = wrap_angle(m[2]);
+        for r in 0..self.robots.len() {
+            m[3 * r + 2] = wrap_angle(m[3 * r + 2]);
+        }
         self.state.downdate(p.w.as_slice(), p.dof);
         self.stats.nis_sum += p.nis;
         self.stats.nis_count += 1;
@@ -565,13 +780,40 @@ impl EkfSlam {
         }
     }
 
-    /// Updates landmark `slot` with one sighting, gated; returns the outcome.
-    pub(crate) fn update_one(&mut self, slot: usize, obs: &Observation) -> SightingOutcome {
+    /// Updates both poses with robot `a`'s sighting of another robot, gated.
+    fn update_robot(&mut self, a: usize, s: &RobotSighting) -> SightingOutcome {
+        match self.prepare_robot(a, s) {
+            Err(e) => self.rejected(None, None, e.into()),
+            Ok(p) if p.nis > self.outlier_threshold(p.dof) => {
+                self.stats.rejected_outlier += 1;
+                self.rejected(None, Some(p.nis), RejectReason::OutlierGate)
+            }
+            Ok(p) => {
+                let nis = p.nis;
+                self.apply(p);
+                self.stats.updates += 1;
+                SightingOutcome {
+                    status: SightingStatus::Updated,
+                    landmark: None,
+                    nis: Some(nis),
+                    reason: None,
+                }
+            }
+        }
+    }
+
+    /// Updates landmark `slot` with robot `r`'s sighting, gated; returns the outcome.
+    pub(crate) fn update_one(
+        &mut self,
+        r: usize,
+        slot: usize,
+        obs: &Observation,
+    ) -> SightingOutcome {
         let id = self.landmarks[slot].id.clone();
         if let Some(out) = self.label_mismatch(slot, obs) {
             return out;
         }
-        match self.prepare(&[Matched { slot, obs }]) {
+        match self.prepare(r, &[Matched { slot, obs }]) {
             Err(e) => self.rejected(Some(id), None, e.into()),
             Ok(p) if p.nis > self.outlier_threshold(p.dof) => {
                 self.stats.rejected_outlier += 1;
@@ -628,9 +870,19 @@ impl EkfSlam {
         }
     }
 
-    /// Adds a landmark from a sighting through the inverse model. O(n).
+    /// Adds a landmark from robot 0's sighting through the inverse model. O(n).
     pub fn add_landmark(
         &mut self,
+        id: Option<String>,
+        obs: &Observation,
+    ) -> Result<String, RejectReason> {
+        self.add_landmark_by(0, id, obs)
+    }
+
+    /// Adds a landmark from robot `r`'s sighting through the inverse model at `r`'s pose. O(n).
+    pub fn add_landmark_by(
+        &mut self,
+        r: usize,
         id: Option<String>,
         obs: &Observation,
     ) -> Result<String, RejectReason> {
@@ -638,18 +890,23 @@ impl EkfSlam {
             return Err(RejectReason::MapFull);
         }
         let id = id.unwrap_or_else(|| self.fresh_id());
-        let pose = self.pose();
-        let placed = self.config.sensor.place(&pose, obs.range, obs.bearing);
+        let pose = self.robot_pose(r);
+        let sensor = self.robots[r].sensor;
+        let placed = sensor.place(&pose, obs.range, obs.bearing);
         let n = self.state.dim();
         let gr = placed.g_robot;
-        let prr = self.pose_covariance();
-        let pmm = gr * prr * gr.transpose()
-            + placed.g_z * self.config.sensor.noise() * placed.g_z.transpose();
+        let prr = self.robot_covariance(r);
+        let pmm = gr * prr * gr.transpose() + placed.g_z * sensor.noise() * placed.g_z.transpose();
         let d = self.config.landmark_dim();
         let mut cross = vec![0.0; d * n];
-        // P_m· = G_r P_r·: each column's top 3 entries.
+        let ro = self.robot_offset(r);
+        // P_m· = G_r P_r·: each column's entries in robot r's rows.
         for c in 0..n {
-            let (p0, p1, p2) = (self.state.p(0, c), self.state.p(1, c), self.state.p(2, c));
+            let (p0, p1, p2) = (
+                self.state.p(ro, c),
+                self.state.p(ro + 1, c),
+                self.state.p(ro + 2, c),
+            );
             for r in 0..2 {
                 cross[r * n + c] = gr[(r, 0)] * p0 + gr[(r, 1)] * p1 + gr[(r, 2)] * p2;
             }
@@ -722,7 +979,23 @@ impl EkfSlam {
         control: Option<&Control>,
         obs: &[Observation],
     ) -> Result<StepReport, InputError> {
-        self.validate(control, obs)?;
+        self.step_robot(0, control, obs, &[])
+    }
+
+    /// One step of robot `r`: predict it with `control` (if any), apply its landmark sightings
+    /// (associated and augmented at its pose), then its robot-to-robot sightings in order.
+    /// Validates first; on error nothing has changed.
+    pub fn step_robot(
+        &mut self,
+        r: usize,
+        control: Option<&Control>,
+        obs: &[Observation],
+        robots: &[RobotSighting],
+    ) -> Result<StepReport, InputError> {
+        if r >= self.robots.len() {
+            return Err(InputError::BadRobot { index: 0, robot: r });
+        }
+        self.validate_robot(r, control, obs, robots)?;
         if self.config.association.mode == AssociationMode::Known {
             let would = self.landmarks.len() + self.new_names(obs.iter());
             let limit = self.config.landmarks.max_landmarks;
@@ -730,15 +1003,26 @@ impl EkfSlam {
                 return Err(InputError::TooManyLandmarks { would, limit });
             }
         }
-        Ok(self.step_unchecked(control, obs))
+        Ok(self.step_robot_unchecked(r, control, obs, robots))
     }
 
     /// [`EkfSlam::step`] for input that has passed [`EkfSlam::validate`].
     pub fn step_unchecked(&mut self, control: Option<&Control>, obs: &[Observation]) -> StepReport {
+        self.step_robot_unchecked(0, control, obs, &[])
+    }
+
+    /// [`EkfSlam::step_robot`] for input that has passed [`EkfSlam::validate_robot`].
+    pub fn step_robot_unchecked(
+        &mut self,
+        r: usize,
+        control: Option<&Control>,
+        obs: &[Observation],
+        robots: &[RobotSighting],
+    ) -> StepReport {
         if let Some(u) = control {
             // Only a numerical overflow (absurd noise settings) can refuse a validated control;
             // the step then keeps its sightings and counts the refusal instead of panicking.
-            if self.predict(u).is_err() {
+            if self.predict_robot(r, u).is_err() {
                 self.stats.refused_controls += 1;
             }
         }
@@ -754,7 +1038,7 @@ impl EkfSlam {
             }
         }
         if !unnamed.is_empty() {
-            let assoc = super::association::associate(self, obs, &unnamed);
+            let assoc = super::association::associate(self, r, obs, &unnamed);
             for a in assoc {
                 match a {
                     super::association::Assignment::Match { obs: i, slot } => {
@@ -773,17 +1057,17 @@ impl EkfSlam {
             UpdateOrder::Sequential => {
                 for &(i, slot) in &plan {
                     let out = match slot {
-                        Some(s) => self.update_one(s, &obs[i]),
-                        None => self.create_named(&obs[i]),
+                        Some(s) => self.update_one(r, s, &obs[i]),
+                        None => self.create_named(r, &obs[i]),
                     };
                     outcomes[i] = Some(out);
                 }
             }
             UpdateOrder::Joint => {
-                joint_nis = self.joint(obs, &plan, &mut outcomes);
+                joint_nis = self.joint(r, obs, &plan, &mut outcomes);
                 for &(i, slot) in &plan {
                     if slot.is_none() {
-                        outcomes[i] = Some(self.create_named(&obs[i]));
+                        outcomes[i] = Some(self.create_named(r, &obs[i]));
                     }
                 }
             }
@@ -793,15 +1077,17 @@ impl EkfSlam {
             .map(|o| o.expect("every sighting has an outcome"))
             .collect();
         if !obs.is_empty() {
-            super::landmarks::age_provisional(self);
+            super::landmarks::age_provisional(self, r);
         }
         let pruned = if self.config.landmarks.prune.is_some() && !obs.is_empty() {
-            super::landmarks::prune(self, &outcomes)
+            super::landmarks::prune(self, r, &outcomes)
         } else {
             Vec::new()
         };
+        let robot_outcomes = robots.iter().map(|s| self.update_robot(r, s)).collect();
         StepReport {
             outcomes,
+            robot_outcomes,
             joint_nis,
             pruned,
         }
@@ -811,6 +1097,7 @@ impl EkfSlam {
     /// pass as one stacked update.
     fn joint(
         &mut self,
+        r: usize,
         obs: &[Observation],
         plan: &[(usize, Option<usize>)],
         outcomes: &mut [Option<SightingOutcome>],
@@ -825,7 +1112,7 @@ impl EkfSlam {
                 continue;
             }
             let id = self.landmarks[slot].id.clone();
-            match self.nis(slot, o) {
+            match self.nis_by(r, slot, o) {
                 Err(e) => outcomes[i] = Some(self.rejected(Some(id), None, e.into())),
                 Ok((nis, dof)) if nis > self.outlier_threshold(dof) => {
                     self.stats.rejected_outlier += 1;
@@ -847,7 +1134,7 @@ impl EkfSlam {
         if accepted.is_empty() {
             return None;
         }
-        match self.prepare(&accepted) {
+        match self.prepare(r, &accepted) {
             Ok(p) => {
                 let out = (p.nis, p.dof);
                 self.apply(p);
@@ -873,13 +1160,13 @@ impl EkfSlam {
         }
     }
 
-    /// A sighting naming a landmark the map does not have yet.
-    fn create_named(&mut self, obs: &Observation) -> SightingOutcome {
+    /// Robot `r`'s sighting naming a landmark the map does not have yet.
+    fn create_named(&mut self, r: usize, obs: &Observation) -> SightingOutcome {
         // A name can be created earlier in the same step; then this is an update.
         if let Some(slot) = obs.landmark.as_deref().and_then(|n| self.slot(n)) {
-            return self.update_one(slot, obs);
+            return self.update_one(r, slot, obs);
         }
-        match self.add_landmark(obs.landmark.clone(), obs) {
+        match self.add_landmark_by(r, obs.landmark.clone(), obs) {
             Ok(id) => SightingOutcome {
                 status: SightingStatus::Created,
                 landmark: Some(id),
@@ -973,7 +1260,17 @@ impl EkfSlam {
     /// and the gate thresholds, are recomputed deterministically). Checks only the shape; the
     /// values are trusted as the filter's own.
     pub fn restore(config: FilterConfig, snap: FilterSnapshot) -> Result<Self, SnapshotError> {
-        let n = 3 + config.landmark_dim() * snap.landmarks.len();
+        let model = config.robot_model();
+        Self::restore_robots(config, &[model], snap)
+    }
+
+    /// [`EkfSlam::restore`] of a filter made by [`EkfSlam::with_robots`] with these models.
+    pub fn restore_robots(
+        config: FilterConfig,
+        robots: &[RobotModel],
+        snap: FilterSnapshot,
+    ) -> Result<Self, SnapshotError> {
+        let n = 3 * robots.len() + config.landmark_dim() * snap.landmarks.len();
         if snap.mean.len() != n {
             return Err(SnapshotError::MeanLength {
                 got: snap.mean.len(),
@@ -1001,7 +1298,11 @@ impl EkfSlam {
                 p[(j, i)] = v;
             }
         }
-        let mut f = Self::new(config, Pose2::default(), Matrix3::zeros());
+        let init: Vec<_> = robots
+            .iter()
+            .map(|m| (*m, Pose2::default(), Matrix3::zeros()))
+            .collect();
+        let mut f = Self::with_robots(config, &init);
         f.state = GaussianState::new(snap.mean, &p);
         f.landmarks = snap.landmarks;
         f.index = index;
@@ -1016,7 +1317,7 @@ impl EkfSlam {
 /// [`EkfSlam::restore`] rebuilds from. Plain data, so the sessions layer can store and export it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FilterSnapshot {
-    /// The mean: pose, then each landmark's components in state order.
+    /// The mean: the poses (3 per robot), then each landmark's components in state order.
     pub mean: Vec<f64>,
     /// The lower triangle of P column by column (`P[0,0], P[1,0], …, P[n-1,0], P[1,1], …`):
     /// `n(n+1)/2` values, the half the filter keeps current, in its memory order.

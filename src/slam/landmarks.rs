@@ -52,6 +52,7 @@ pub struct Provisional {
 /// error, so counting it twice would only widen the gate for clutter.
 pub(crate) fn new_features(
     f: &mut EkfSlam,
+    r: usize,
     obs: &[Observation],
     fresh: &[usize],
 ) -> Vec<Assignment> {
@@ -59,8 +60,8 @@ pub(crate) fn new_features(
     let confirm_after = f.config().landmarks.confirm_after.max(1);
     let gate = chi2::quantile(f.config().association.match_gate, 2);
     let label_mode = f.config().signature == SignatureMode::Label;
-    let pose = f.pose();
-    let sensor = f.config().sensor;
+    let pose = f.robot_pose(r);
+    let sensor = f.robot_model(r).sensor;
     let placed: Vec<(Vector2<f64>, Matrix2<f64>)> = fresh
         .iter()
         .map(|&oi| {
@@ -93,7 +94,7 @@ pub(crate) fn new_features(
         let status = match chosen[i] {
             Some(k) if f.provisional()[k].sightings + 1 >= confirm_after => {
                 confirmed.push(k);
-                out.push(confirm(f, Some(f.provisional()[k].id.clone()), oi, o));
+                out.push(confirm(f, r, Some(f.provisional()[k].id.clone()), oi, o));
                 continue;
             }
             Some(k) => {
@@ -111,7 +112,7 @@ pub(crate) fn new_features(
                 p.id.clone()
             }
             None if confirm_after <= 1 => {
-                out.push(confirm(f, None, oi, o));
+                out.push(confirm(f, r, None, oi, o));
                 continue;
             }
             None => {
@@ -147,9 +148,15 @@ pub(crate) fn new_features(
     out
 }
 
-/// Adds a feature to the state from sighting `oi` (the full EKF augmentation).
-fn confirm(f: &mut EkfSlam, id: Option<String>, oi: usize, o: &Observation) -> Assignment {
-    let outcome = match f.add_landmark(id.clone(), o) {
+/// Adds a feature to the state from robot `r`'s sighting `oi` (the full EKF augmentation).
+fn confirm(
+    f: &mut EkfSlam,
+    r: usize,
+    id: Option<String>,
+    oi: usize,
+    o: &Observation,
+) -> Assignment {
+    let outcome = match f.add_landmark_by(r, id.clone(), o) {
         Ok(id) => SightingOutcome {
             status: SightingStatus::Created,
             landmark: Some(id),
@@ -163,15 +170,16 @@ fn confirm(f: &mut EkfSlam, id: Option<String>, oi: usize, o: &Observation) -> A
 
 /// Ages the provisional list after a scan: features that should have been seen in it but were
 /// not count a miss, and those past `provisional_max_misses` or `provisional_timeout` go.
-pub(crate) fn age_provisional(f: &mut EkfSlam) {
+/// The scan is robot `r`'s; steps count every robot's.
+pub(crate) fn age_provisional(f: &mut EkfSlam, r: usize) {
     if f.provisional().is_empty() {
         return;
     }
     let step = f.stats().steps;
     let policy = f.config().landmarks;
-    let region = f.config().region;
-    let sensor = f.config().sensor;
-    let pose = f.pose();
+    let region = f.robot_model(r).region;
+    let sensor = f.robot_model(r).sensor;
+    let pose = f.robot_pose(r);
     f.provisional_mut().retain_mut(|p| {
         if p.last_seen == step {
             return true;
@@ -191,14 +199,14 @@ fn expected_in_view(z: &nalgebra::Vector2<f64>, region: &super::config::SensorRe
     z[0] < 0.9 * region.max_range && z[1].abs() < 0.9 * region.fov / 2.0
 }
 
-/// Applies the evidence counter after a scan; returns the names of removed landmarks.
-pub(crate) fn prune(f: &mut EkfSlam, outcomes: &[SightingOutcome]) -> Vec<String> {
+/// Applies the evidence counter after robot `r`'s scan; returns the names of removed landmarks.
+pub(crate) fn prune(f: &mut EkfSlam, r: usize, outcomes: &[SightingOutcome]) -> Vec<String> {
     let Some(policy) = f.config().landmarks.prune else {
         return Vec::new();
     };
-    let region = f.config().region;
-    let pose = f.pose();
-    let sensor = f.config().sensor;
+    let region = f.robot_model(r).region;
+    let pose = f.robot_pose(r);
+    let sensor = f.robot_model(r).sensor;
     let seen: std::collections::HashSet<&str> = outcomes
         .iter()
         .filter(|o| matches!(o.status, SightingStatus::Updated | SightingStatus::Created))

@@ -20,12 +20,12 @@ pub mod motion;
 pub mod state;
 
 pub use config::{
-    AssociationConfig, AssociationMode, FilterConfig, LandmarkPolicy, PrunePolicy, SensorRegion,
-    SignatureMode, UpdateOrder,
+    AssociationConfig, AssociationMode, FilterConfig, LandmarkPolicy, PrunePolicy, RobotModel,
+    SensorRegion, SignatureMode, UpdateOrder,
 };
 pub use filter::{
-    EkfSlam, FilterSnapshot, FilterStats, InputError, Landmark, RejectReason, SightingOutcome,
-    SightingStatus, SnapshotError, StepReport, UpdateError,
+    EkfSlam, FilterSnapshot, FilterStats, InputError, Landmark, RejectReason, RobotSighting,
+    SightingOutcome, SightingStatus, SnapshotError, StepReport, UpdateError,
 };
 pub use geometry::{wrap_angle, Pose2};
 pub use landmarks::Provisional;

@@ -96,11 +96,12 @@ impl GaussianState {
         }
     }
 
-    /// The rows `from..n` of the first three columns (the robot's cross-covariances), writable.
-    pub(crate) fn robot_columns_mut(&mut self, from: usize) -> [&mut [f64]; 3] {
+    /// The rows `from..n` of the three columns `first..first + 3` (a robot pose's
+    /// cross-covariances with everything after it), writable.
+    pub(crate) fn pose_columns_mut(&mut self, first: usize, from: usize) -> [&mut [f64]; 3] {
         let n = self.dim();
         let cap = self.cap;
-        let (c0, rest) = self.cov.split_at_mut(cap);
+        let (c0, rest) = self.cov[first * cap..].split_at_mut(cap);
         let (c1, rest) = rest.split_at_mut(cap);
         let c2 = &mut rest[..cap];
         [&mut c0[from..n], &mut c1[from..n], &mut c2[from..n]]
