@@ -224,7 +224,8 @@ paths:
       - name: of
         in: path
         description: |-
-          Comma-separated entities: `robot` (x, y, θ) or a landmark id (x, y). Repeats are
+          Comma-separated entities: `robot` (x, y, θ; the first robot of a multi-robot session),
+          `robot:<name>` (a named robot's x, y, θ) or a landmark id (x, y). Repeats are
           allowed and repeat rows. A landmark literally named `robot`, or with a comma in its
           name, cannot be addressed here (use `/state`).
         required: true
@@ -415,6 +416,143 @@ paths:
           description: Not modified
         '404':
           description: session_not_found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /v1/sessions/{id}/robots/{robot}/pose:
+    get:
+      tags:
+      - read
+      summary: One robot's pose and covariance, from the published snapshot.
+      operationId: get_robot_pose
+      parameters:
+      - name: id
+        in: path
+        required: true
+        schema:
+          type: string
+      - name: robot
+        in: path
+        required: true
+        schema:
+          type: string
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/RobotPoseDto'
+        '304':
+          description: Not modified
+        '404':
+          description: session_not_found, unknown_robot
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /v1/sessions/{id}/robots/{robot}/steps:
+    post:
+      tags:
+      - steps
+      summary: Posts one robot's steps to a multi-robot session.
+      operationId: post_robot_steps
+      parameters:
+      - name: id
+        in: path
+        required: true
+        schema:
+          type: string
+      - name: robot
+        in: path
+        required: true
+        schema:
+          type: string
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/RobotStepsRequest'
+        required: true
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/RobotStepsResponse'
+        '404':
+          description: session_not_found, unknown_robot
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: 'stamp_too_old: a step is older than the last applied one (or than its robot''s last accepted one); nothing was accepted. not_multi_robot'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: missing_stamp, self_sighting, and everything /steps refuses
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: storage_unavailable
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /v1/sessions/{id}/robots/{robot}/trajectory:
+    get:
+      tags:
+      - read
+      summary: One robot's pose history, oldest first (indices count every robot's steps).
+      operationId: get_robot_trajectory
+      parameters:
+      - name: id
+        in: path
+        required: true
+        schema:
+          type: string
+      - name: robot
+        in: path
+        required: true
+        schema:
+          type: string
+      - name: since
+        in: path
+        description: Only poses with `index` above this.
+        required: true
+        schema:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          minimum: 0
+      - name: limit
+        in: path
+        description: Most poses returned; default 10000, at most 100000.
+        required: true
+        schema:
+          type:
+          - integer
+          - 'null'
+          minimum: 0
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/TrajectoryResponse'
+        '304':
+          description: Not modified
+        '404':
+          description: session_not_found, unknown_robot
           content:
             application/problem+json:
               schema:
@@ -952,6 +1090,11 @@ components:
           items:
             $ref: '#/components/schemas/LandmarkDto'
           description: Confirmed landmarks in state order, then provisional ones.
+        robots:
+          type: array
+          items:
+            $ref: '#/components/schemas/RobotPoseDto'
+          description: 'Multi-robot sessions: every robot''s pose with its 95 % position ellipse.'
         seq:
           type:
           - integer
@@ -1225,6 +1368,221 @@ components:
       - degenerate
       - signature_mismatch
       - map_full
+    RobotConfig:
+      type: object
+      description: |-
+        One robot of a multi-robot session. `motion` and `sensor`, when given, replace the
+        session-level ones for this robot (each as a whole); otherwise the robot shares them.
+      required:
+      - name
+      properties:
+        initial_covariance:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/Vec'
+            description: 3×3 PSD over x, y, θ; default zero.
+        initial_pose:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/PoseDto'
+            description: Default the origin.
+        marker:
+          type:
+          - array
+          - 'null'
+          items:
+            type: number
+            format: double
+          description: |-
+            `[x, y]` in its frame of the marker other robots see (a barcode, a beacon) [m];
+            default `[0, 0]`.
+        motion:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/MotionConfig'
+            description: Its motion model and noise; default the session's.
+        name:
+          type: string
+          description: 'Its name in paths and labels: 1–64 of `A-Z a-z 0-9 - _ .`.'
+        sensor:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/SensorConfig'
+            description: |-
+              Its sensor (noise, mounting, range, field of view; the signature mode is the session's);
+              default the session's.
+      additionalProperties: false
+    RobotObservationDto:
+      type: object
+      description: 'A sighting of a multi-robot step: of a landmark, or (with `robot`) of another robot.'
+      required:
+      - range
+      - bearing
+      properties:
+        bearing:
+          type: number
+          format: double
+          description: Bearing [rad] in the sensor frame, counter-clockwise.
+        landmark:
+          type:
+          - string
+          - 'null'
+          description: As in a single-robot step.
+        range:
+          type: number
+          format: double
+          description: Range [m] > 0.
+        robot:
+          type:
+          - string
+          - 'null'
+          description: |-
+            The name of another robot of the session whose marker was measured (then `landmark`
+            and `signature` must be absent): updates both robots' poses.
+        signature:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: As in a single-robot step.
+      additionalProperties: false
+    RobotPoseDto:
+      type: object
+      description: A robot's pose as the map and the pose route report it.
+      required:
+      - robot
+      - version
+      - x
+      - y
+      - theta
+      - covariance
+      - ellipse
+      properties:
+        accepted_seq:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: Highest seq accepted (applied or queued).
+          minimum: 0
+        accepted_stamp:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Newest stamp accepted.
+        covariance:
+          $ref: '#/components/schemas/Vec'
+          description: 3×3 over x, y, θ.
+        ellipse:
+          $ref: '#/components/schemas/EllipseDto'
+          description: 95 % ellipse of the position.
+        robot:
+          type: string
+          description: Its name.
+        seq:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: Highest seq applied.
+          minimum: 0
+        stamp:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Stamp of its last applied step.
+        theta:
+          type: number
+          format: double
+          description: '[rad].'
+        version:
+          type: integer
+          format: int64
+          description: Session version.
+          minimum: 0
+        x:
+          type: number
+          format: double
+          description: '[m].'
+        y:
+          type: number
+          format: double
+          description: '[m].'
+    RobotStepDto:
+      type: object
+      description: One step of one robot.
+      properties:
+        control:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/ControlDto'
+            description: The motion since the robot's previous step.
+        observations:
+          type: array
+          items:
+            $ref: '#/components/schemas/RobotObservationDto'
+          description: Landmark and robot sightings after the motion; landmark ones are applied first.
+        seq:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: |-
+            Retry key, per robot: a step whose seq is not above the robot's last accepted one is a
+            `duplicate`.
+          minimum: 0
+        stamp:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: 'Required [s]: steps of all robots are applied in stamp order.'
+      additionalProperties: false
+    RobotStepsRequest:
+      type: object
+      description: Body of `POST /v1/sessions/{id}/robots/{robot}/steps`.
+      required:
+      - steps
+      properties:
+        flush:
+          type: boolean
+          description: |-
+            Apply every queued step (any robot's) now, whatever the window. Steps older than the
+            newest applied one are refused afterwards (`stamp_too_old`).
+        steps:
+          type: array
+          items:
+            $ref: '#/components/schemas/RobotStepDto'
+          description: Accepted whole or not at all, then queued and applied in stamp order.
+      additionalProperties: false
+    RobotStepsResponse:
+      type: object
+      description: The result of a robot's batch.
+      required:
+      - version
+      - pose
+      - steps
+      - queued
+      properties:
+        pose:
+          $ref: '#/components/schemas/PoseDto'
+          description: The robot's pose after the batch (steps still queued are not in it).
+        queued:
+          type: integer
+          description: Steps of any robot held in the reorder buffer after the batch.
+          minimum: 0
+        steps:
+          type: array
+          items:
+            $ref: '#/components/schemas/StepResultDto'
+          description: 'Per step, in input order: `applied` (with results), `queued` or `duplicate`.'
+        version:
+          type: integer
+          format: int64
+          description: Session version after the batch.
+          minimum: 0
     RosPoint:
       type: object
       description: A ROS `geometry_msgs/Point`.
@@ -1406,6 +1764,21 @@ components:
           - string
           - 'null'
           description: A label for dashboards; at most 256 characters.
+        reorder_window:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: 'Multi-robot sessions: the reorder window [s], default 0 (see docs/multi-robot.md).'
+        robots:
+          type:
+          - array
+          - 'null'
+          items:
+            $ref: '#/components/schemas/RobotConfig'
+          description: |-
+            Named robots sharing the map (a multi-robot session): each posts to
+            `/v1/sessions/{id}/robots/{name}/steps`. Absent: one implicit robot, as always.
         sensor:
           oneOf:
           - type: 'null'
@@ -1647,6 +2020,11 @@ components:
           - type: 'null'
           - $ref: '#/components/schemas/RejectReasonDto'
             description: For `rejected`.
+        robot:
+          type:
+          - string
+          - 'null'
+          description: 'For a robot-to-robot sighting: the robot seen.'
         status:
           $ref: '#/components/schemas/SightingStatusDto'
           description: What happened.
@@ -1854,6 +2232,7 @@ components:
       enum:
       - applied
       - duplicate
+      - queued
     StepsRequest:
       type: object
       description: Body of `POST /v1/sessions/{id}/steps`.
@@ -1876,7 +2255,13 @@ components:
       properties:
         pose:
           $ref: '#/components/schemas/PoseDto'
-          description: Pose after the batch.
+          description: Pose after the batch (the posting robot's in a multi-robot session).
+        queued:
+          type:
+          - integer
+          - 'null'
+          description: 'Multi-robot sessions: steps (any robot''s) held in the reorder buffer after the batch.'
+          minimum: 0
         seq:
           type:
           - integer

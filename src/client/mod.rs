@@ -305,6 +305,35 @@ impl SlamClient {
         decode(rb.send().await?).await
     }
 
+    /// `POST /v1/sessions/{id}/robots/{robot}/steps`.
+    pub async fn post_robot_steps(
+        &self,
+        id: &str,
+        robot: &str,
+        req: &crate::http::robots::RobotStepsRequest,
+    ) -> Result<crate::http::robots::RobotStepsResponse> {
+        self.post(&format!("/v1/sessions/{id}/robots/{robot}/steps"), req)
+            .await
+    }
+
+    /// `GET /v1/sessions/{id}/robots/{robot}/pose`.
+    pub async fn get_robot_pose(
+        &self,
+        id: &str,
+        robot: &str,
+    ) -> Result<crate::http::robots::RobotPoseDto> {
+        self.get(&format!("/v1/sessions/{id}/robots/{robot}/pose"))
+            .await
+    }
+
+    /// `GET /v1/sessions/{id}/robots/{robot}/trajectory` (the first 100000 poses).
+    pub async fn get_robot_trajectory(&self, id: &str, robot: &str) -> Result<TrajectoryResponse> {
+        self.get(&format!(
+            "/v1/sessions/{id}/robots/{robot}/trajectory?limit=100000"
+        ))
+        .await
+    }
+
     /// `GET /v1/sessions/{id}/stats`.
     pub async fn get_stats(&self, id: &str) -> Result<StatsResponse> {
         self.get(&format!("/v1/sessions/{id}/stats")).await

@@ -9,8 +9,8 @@ use utoipa::ToSchema;
 
 use super::error::ApiError;
 use crate::sessions::{
-    BatchEvent, BatchResult, Checkpoint, LandmarkStatus, LandmarkView, MapSnapshot, SessionSpec,
-    SessionStats, StepInput, StepStatus,
+    BatchEvent, BatchResult, Checkpoint, Fleet, LandmarkStatus, LandmarkView, MapSnapshot,
+    SessionSpec, SessionStats, StepInput, StepStatus,
 };
 use crate::slam::{
     chi2, AckermannGeometry, AssociationConfig, AssociationMode, Control, FilterConfig,
@@ -217,9 +217,16 @@ pub struct SessionConfig {
     /// Shorthand for `landmarks.max_landmarks` (request only; must agree if both are given).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub max_landmarks: Option<usize>,
+    /// Named robots sharing the map (a multi-robot session): each posts to
+    /// `/v1/sessions/{id}/robots/{name}/steps`. Absent: one implicit robot, as always.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robots: Option<Vec<super::robots::RobotConfig>>,
+    /// Multi-robot sessions: the reorder window [s], default 0 (see docs/multi-robot.md).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reorder_window: Option<f64>,
 }
 
-fn matrix3(what: &str, m: &Matrix) -> Result<Matrix3<f64>, ApiError> {
+pub(crate) fn matrix3(what: &str, m: &Matrix) -> Result<Matrix3<f64>, ApiError> {
     if m.len() != 3 || m.iter().any(|r| r.len() != 3) {
         return Err(ApiError::invalid_covariance(format!(
             "{what}: must be a 3×3 array of rows"
@@ -242,7 +249,7 @@ fn or<T>(v: Option<T>, d: T) -> T {
 }
 
 impl MotionConfig {
-    fn to_domain(&self) -> Result<(MotionModel, MotionNoise), ApiError> {
+    pub(crate) fn to_domain(&self) -> Result<(MotionModel, MotionNoise), ApiError> {
         let d = FilterConfig::default().motion_noise;
         let model = match or(self.model, MotionModelName::Velocity) {
             MotionModelName::Velocity => MotionModel::Velocity,
@@ -275,7 +282,7 @@ impl MotionConfig {
 }
 
 impl SensorConfig {
-    fn to_domain(self) -> Result<(SensorModel, SensorRegion, SignatureMode), ApiError> {
+    pub(crate) fn to_domain(self) -> Result<(SensorModel, SensorRegion, SignatureMode), ApiError> {
         let d = SensorModel::default();
         let sensor = SensorModel {
             range_std: or(self.range_std, d.range_std),
@@ -377,6 +384,11 @@ impl SessionConfig {
 
     /// The fully resolved settings of a spec (what `GET /v1/sessions/{id}` reports).
     pub fn resolved(spec: &SessionSpec) -> Self {
+        Self::resolved_with(spec, &Fleet::default())
+    }
+
+    /// [`SessionConfig::resolved`] of a session with these robots.
+    pub fn resolved_with(spec: &SessionSpec, fleet: &Fleet) -> Self {
         let f = &spec.filter;
         let (model, wheelbase, encoder_offset) = match f.motion {
             MotionModel::Velocity => (MotionModelName::Velocity, None, None),
@@ -442,6 +454,14 @@ impl SessionConfig {
                 UpdateOrder::Joint => UpdateMode::Joint,
             }),
             max_landmarks: None,
+            robots: fleet.is_multi().then(|| {
+                fleet
+                    .robots
+                    .iter()
+                    .map(super::robots::RobotConfig::resolved)
+                    .collect()
+            }),
+            reorder_window: fleet.is_multi().then_some(fleet.reorder_window),
         }
     }
 }
@@ -626,10 +646,12 @@ impl StepDto {
             Some(c) => Some(c.to_domain(model).map_err(|e| e.at_step(index))?),
         };
         Ok(StepInput {
+            robot: 0,
             seq: self.seq,
             stamp: self.stamp,
             control,
             observations: self.observations.iter().map(Observation::from).collect(),
+            robot_sightings: Vec::new(),
         })
     }
 }
@@ -713,6 +735,9 @@ pub struct SightingResultDto {
     pub nis: Option<f64>,
     /// For `rejected`.
     pub reason: Option<RejectReasonDto>,
+    /// For a robot-to-robot sighting: the robot seen.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robot: Option<String>,
 }
 
 impl From<&SightingOutcome> for SightingResultDto {
@@ -734,6 +759,7 @@ impl From<&SightingOutcome> for SightingResultDto {
                 RejectReason::SignatureMismatch => RejectReasonDto::SignatureMismatch,
                 RejectReason::MapFull => RejectReasonDto::MapFull,
             }),
+            robot: None,
         }
     }
 }
@@ -746,6 +772,9 @@ pub enum StepStatusDto {
     Applied,
     /// Its seq was not above the last applied one: skipped.
     Duplicate,
+    /// Multi-robot sessions: accepted (durable) and held until the reorder window passes it;
+    /// its results show later in `/events` and the trajectory.
+    Queued,
 }
 
 /// The result of one step.
@@ -771,10 +800,13 @@ pub struct StepsResponse {
     pub version: u64,
     /// Last applied seq.
     pub seq: Option<u64>,
-    /// Pose after the batch.
+    /// Pose after the batch (the posting robot's in a multi-robot session).
     pub pose: PoseDto,
     /// Per step, in input order.
     pub steps: Vec<StepResultDto>,
+    /// Multi-robot sessions: steps (any robot's) held in the reorder buffer after the batch.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub queued: Option<usize>,
 }
 
 impl From<&BatchResult> for StepsResponse {
@@ -791,12 +823,14 @@ impl From<&BatchResult> for StepsResponse {
                     status: match s.status {
                         StepStatus::Applied => StepStatusDto::Applied,
                         StepStatus::Duplicate => StepStatusDto::Duplicate,
+                        StepStatus::Queued => StepStatusDto::Queued,
                     },
                     pose: s.pose.into(),
                     observations: s.sightings.iter().map(SightingResultDto::from).collect(),
                     pruned: s.pruned.clone(),
                 })
                 .collect(),
+            queued: None,
         }
     }
 }
@@ -1021,6 +1055,9 @@ pub struct MapResponse {
     pub version: u64,
     /// Confirmed landmarks in state order, then provisional ones.
     pub landmarks: Vec<LandmarkDto>,
+    /// Multi-robot sessions: every robot's pose with its 95 % position ellipse.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub robots: Vec<super::robots::RobotPoseDto>,
 }
 
 impl From<&MapSnapshot> for MapResponse {
@@ -1029,6 +1066,11 @@ impl From<&MapSnapshot> for MapResponse {
             seq: s.seq,
             version: s.version,
             landmarks: s.landmarks.iter().map(LandmarkDto::from).collect(),
+            robots: s
+                .robots
+                .iter()
+                .map(|r| super::robots::RobotPoseDto::of(r, s))
+                .collect(),
         }
     }
 }
@@ -1076,6 +1118,19 @@ pub struct TrajectoryPointDto {
     pub y: f64,
     /// [rad].
     pub theta: f64,
+}
+
+impl From<&crate::sessions::TrajectoryPoint> for TrajectoryPointDto {
+    fn from(p: &crate::sessions::TrajectoryPoint) -> Self {
+        Self {
+            index: p.index,
+            seq: p.seq,
+            stamp: p.stamp,
+            x: p.pose.x,
+            y: p.pose.y,
+            theta: p.pose.theta,
+        }
+    }
 }
 
 /// The pose history (filtered estimates, as they were after each step).

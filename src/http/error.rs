@@ -39,6 +39,12 @@ impl ApiError {
         }
     }
 
+    /// Locates the error at sighting `k` of its step.
+    pub fn at_sighting(mut self, k: usize) -> Self {
+        self.sighting = Some(k);
+        self
+    }
+
     /// Locates the error at step `i` of a batch.
     pub fn at_step(mut self, i: usize) -> Self {
         self.step = Some(i);
@@ -48,7 +54,7 @@ impl ApiError {
         self
     }
 
-    fn unprocessable(code: &'static str, detail: impl Into<String>) -> Self {
+    pub(crate) fn unprocessable(code: &'static str, detail: impl Into<String>) -> Self {
         Self::new(StatusCode::UNPROCESSABLE_ENTITY, code, detail)
     }
 
@@ -171,6 +177,21 @@ impl From<SessionError> for ApiError {
             SessionError::Step { step, error } => input(*step, error),
             SessionError::TooManyLandmarks { .. } => {
                 Self::unprocessable("too_many_landmarks", detail)
+            }
+            SessionError::MissingStamp { step } => {
+                Self::unprocessable("missing_stamp", detail).at_step(*step)
+            }
+            SessionError::StampTooOld { step, .. } => {
+                Self::new(StatusCode::CONFLICT, "stamp_too_old", detail).at_step(*step)
+            }
+            SessionError::UnknownRobot(_) => {
+                Self::new(StatusCode::NOT_FOUND, "unknown_robot", detail)
+            }
+            SessionError::NotMultiRobot => {
+                Self::new(StatusCode::CONFLICT, "not_multi_robot", detail)
+            }
+            SessionError::RobotRequired => {
+                Self::new(StatusCode::CONFLICT, "robot_required", detail)
             }
             SessionError::UnknownLandmark(_) => {
                 Self::new(StatusCode::NOT_FOUND, "unknown_landmark", detail)

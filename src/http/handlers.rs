@@ -42,7 +42,7 @@ fn info(s: &Session, snap: &MapSnapshot) -> SessionInfo {
         created_at: created_at(s),
         version: snap.version,
         seq: snap.seq,
-        config: SessionConfig::resolved(s.spec()),
+        config: SessionConfig::resolved_with(s.spec(), s.fleet()),
         stats: StatsResponse::from_snapshot(snap),
     }
 }
@@ -80,7 +80,9 @@ pub async fn create_session(
     State(app): State<AppState>,
     ApiJsonOrDefault(cfg): ApiJsonOrDefault<SessionConfig>,
 ) -> Result<Response, ApiError> {
-    let s = app.registry.create(cfg.to_spec()?).await?;
+    let spec = cfg.to_spec()?;
+    let fleet = super::robots::fleet(&cfg, &spec)?;
+    let s = app.registry.create_fleet(spec, fleet).await?;
     Ok(created(&s))
 }
 
@@ -115,7 +117,7 @@ pub async fn export_session(
             exported_at: created_at_now(),
             source_id: s.id().to_string(),
             created_at: created_at(&s),
-            config: SessionConfig::resolved(s.spec()),
+            config: SessionConfig::resolved_with(s.spec(), s.fleet()),
             state: s.export()?,
         };
         let internal = |e: String| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e);
@@ -144,7 +146,8 @@ pub async fn import_session(
     ApiJson(doc): ApiJson<SessionExport>,
 ) -> Result<Response, ApiError> {
     let spec = doc.to_spec()?;
-    let s = app.registry.import(spec, doc.state).await?;
+    let fleet = super::robots::fleet(&doc.config, &spec)?;
+    let s = app.registry.import(spec, fleet, doc.state).await?;
     Ok(created(&s))
 }
 
@@ -224,6 +227,9 @@ async fn apply(
     steps: &[StepDto],
 ) -> Result<Json<StepsResponse>, ApiError> {
     let s: Arc<Session> = app.registry.get(id)?;
+    if s.fleet().is_multi() {
+        return Err(crate::sessions::SessionError::RobotRequired.into());
+    }
     let model = s.spec().filter.motion;
     let steps = steps
         .iter()
@@ -346,7 +352,8 @@ pub async fn get_map(
 #[derive(Debug, Clone, Default, Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
 pub struct CovarianceQuery {
-    /// Comma-separated entities: `robot` (x, y, θ) or a landmark id (x, y). Repeats are
+    /// Comma-separated entities: `robot` (x, y, θ; the first robot of a multi-robot session),
+    /// `robot:<name>` (a named robot's x, y, θ) or a landmark id (x, y). Repeats are
     /// allowed and repeat rows. A landmark literally named `robot`, or with a comma in its
     /// name, cannot be addressed here (use `/state`).
     pub of: String,
@@ -364,6 +371,8 @@ fn entities(of: &str) -> Result<Vec<Entity>, ApiError> {
         .map(|n| {
             if n == "robot" {
                 Entity::Robot
+            } else if let Some(name) = n.strip_prefix("robot:") {
+                Entity::NamedRobot(name.to_string())
             } else {
                 Entity::Landmark(n.to_string())
             }
@@ -467,17 +476,7 @@ pub async fn get_trajectory(
     let (version, pts) = s.trajectory(q.since, limit)?;
     Ok(cached(&headers, tag(version), || TrajectoryResponse {
         version,
-        poses: pts
-            .iter()
-            .map(|p| TrajectoryPointDto {
-                index: p.index,
-                seq: p.seq,
-                stamp: p.stamp,
-                x: p.pose.x,
-                y: p.pose.y,
-                theta: p.pose.theta,
-            })
-            .collect(),
+        poses: pts.iter().map(TrajectoryPointDto::from).collect(),
     }))
 }
 

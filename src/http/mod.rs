@@ -4,6 +4,7 @@
 //! - [`error`]: [`ApiError`], the one error type, rendered as problem+json.
 //! - [`extract`]: JSON and query extractors whose rejections are [`ApiError`]s.
 //! - [`handlers`]: one short function per route.
+//! - [`robots`]: multi-robot sessions' wire types and per-robot routes.
 //! - [`stream`]: Server-Sent Events.
 //! - [`etag`]: weak ETags and 304s.
 //! - [`metrics`]: request metrics and the Prometheus exposition.
@@ -16,6 +17,7 @@ pub mod extract;
 pub mod handlers;
 pub mod metrics;
 pub mod openapi;
+pub mod robots;
 pub mod stream;
 
 use std::sync::Arc;
@@ -134,6 +136,18 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/sessions/{id}/state", get(get_state))
         .route("/v1/sessions/{id}/trajectory", get(get_trajectory))
         .route("/v1/sessions/{id}/stats", get(get_stats))
+        .route(
+            "/v1/sessions/{id}/robots/{robot}/steps",
+            post(robots::post_robot_steps),
+        )
+        .route(
+            "/v1/sessions/{id}/robots/{robot}/pose",
+            get(robots::get_robot_pose),
+        )
+        .route(
+            "/v1/sessions/{id}/robots/{robot}/trajectory",
+            get(robots::get_robot_trajectory),
+        )
         .route("/v1/sessions/{id}/events", get(stream::events))
         .route("/openapi.yaml", get(openapi_yaml))
         .merge(dashboard::routes())

@@ -3,7 +3,7 @@
 
 use utoipa::OpenApi;
 
-use super::{dto, handlers, stream};
+use super::{dto, handlers, robots, stream};
 
 /// The REST API v1 document.
 #[derive(OpenApi)]
@@ -32,6 +32,9 @@ row-major nested arrays. Errors are application/problem+json with a stable snake
         handlers::get_state,
         handlers::get_trajectory,
         handlers::get_stats,
+        robots::post_robot_steps,
+        robots::get_robot_pose,
+        robots::get_robot_trajectory,
         stream::events,
     ),
     components(schemas(dto::Problem, dto::BatchEventDto, handlers::PoseFormat)),

@@ -82,6 +82,16 @@ pub struct MrclamArgs {
     /// Skip the plot.
     #[arg(long)]
     pub no_plot: bool,
+    /// Replay these robots together in one multi-robot session (`1,2,3,4,5`), their barcodes
+    /// as robot-to-robot sightings, next to each one alone; see docs/multi-robot.md.
+    #[arg(long, value_delimiter = ',', conflicts_with = "analyze")]
+    pub robots: Vec<u32>,
+    /// With `--robots`: seconds of data each robot posts per request (and the reorder window).
+    #[arg(long, default_value_t = 1.0, value_name = "SECONDS")]
+    pub chunk: f64,
+    /// With `--robots`: skip the single-robot replays.
+    #[arg(long)]
+    pub no_single: bool,
 }
 
 /// `a,b,c` as three finite, non-negative numbers.
@@ -290,14 +300,14 @@ pub async fn replay_robot(
     Ok((report, run))
 }
 
-fn file_err(path: &Path, e: impl std::fmt::Display) -> ReplayError {
+pub(super) fn file_err(path: &Path, e: impl std::fmt::Display) -> ReplayError {
     ReplayError::File {
         path: path.to_path_buf(),
         message: e.to_string(),
     }
 }
 
-fn write_json(path: &Path, value: &impl Serialize) -> Result<(), ReplayError> {
+pub(super) fn write_json(path: &Path, value: &impl Serialize) -> Result<(), ReplayError> {
     let text = serde_json::to_string_pretty(value).map_err(|e| file_err(path, e))?;
     std::fs::write(path, text + "\n").map_err(|e| file_err(path, e))
 }
@@ -334,11 +344,14 @@ pub async fn run(cmd: ReplayCommand) -> Result<(), ReplayError> {
 
 async fn run_mrclam(args: &MrclamArgs) -> Result<(), ReplayError> {
     std::fs::create_dir_all(&args.out).map_err(|e| file_err(&args.out, e))?;
-    let datasets = args
-        .robot
-        .iter()
-        .map(|&k| Dataset::load(&args.dir, k))
-        .collect::<Result<Vec<_>, _>>()?;
+    let datasets = if args.robots.is_empty() {
+        args.robot
+            .iter()
+            .map(|&k| Dataset::load(&args.dir, k))
+            .collect::<Result<Vec<_>, _>>()?
+    } else {
+        Vec::new()
+    };
     if args.analyze {
         return analyze(args, &datasets);
     }
@@ -358,6 +371,9 @@ async fn run_mrclam(args: &MrclamArgs) -> Result<(), ReplayError> {
         (None, Some(l)) => l.client().clone(),
         (None, None) => unreachable!("a local server is started when no URL is given"),
     };
+    if !args.robots.is_empty() {
+        super::mrclam_multi::run(args, &client, base.as_ref()).await?;
+    }
     let mut rows = Vec::new();
     for d in &datasets {
         let config = session_config(d, base.as_ref(), args)?;
@@ -391,9 +407,11 @@ async fn run_mrclam(args: &MrclamArgs) -> Result<(), ReplayError> {
         );
         rows.push(table_row(&report));
     }
-    println!("\n{TABLE_HEADER}");
-    for r in rows {
-        println!("{r}");
+    if !rows.is_empty() {
+        println!("\n{TABLE_HEADER}");
+        for r in rows {
+            println!("{r}");
+        }
     }
     if let Some(l) = local {
         l.stop().await?;

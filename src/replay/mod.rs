@@ -1,6 +1,7 @@
 //! Replaying recorded datasets through the public API and scoring the result.
 //!
 //! - [`mrclam`]: the UTIAS MRCLAM datasets: loading, steps, default settings, noise analysis.
+//! - [`mrclam_multi`]: all robots of an MRCLAM dataset in one multi-robot session.
 //! - [`score`]: ATE, landmark RMSE and pose NEES against ground truth.
 //! - [`plot`]: a PNG of the map (95 % ellipses) and path next to the truth.
 //! - [`victoria`]: Victoria Park: loading, steps without correspondences, default settings,
@@ -13,6 +14,7 @@
 
 pub mod cli;
 pub mod mrclam;
+pub mod mrclam_multi;
 pub mod plot;
 pub mod score;
 pub mod victoria;

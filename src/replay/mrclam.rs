@@ -184,7 +184,7 @@ fn integer(path: &Path, line: usize, v: f64) -> Result<i64, MrclamError> {
 }
 
 /// Time in whole milliseconds (the datasets' resolution), for exact merging.
-fn ms(t: f64) -> i64 {
+pub(crate) fn ms(t: f64) -> i64 {
     (t * 1000.0).round() as i64
 }
 

@@ -22,7 +22,7 @@ use super::Replayed;
 #[error("plot: {0}")]
 pub struct PlotError(String);
 
-fn pe(e: impl std::fmt::Display) -> PlotError {
+pub(super) fn pe(e: impl std::fmt::Display) -> PlotError {
     PlotError(e.to_string())
 }
 

@@ -313,6 +313,7 @@ mod tests {
             seq: None,
             version: 0,
             landmarks: vec![],
+            robots: vec![],
         };
         let s = score(&path, &[], &map, Some(&t), &HashMap::new());
         assert_eq!(s.ate_steps, 2);

@@ -496,6 +496,7 @@ pub fn default_config(mode: AssociationModeName, initial: Pose2) -> SessionConfi
         }),
         update: Some(UpdateMode::Joint),
         max_landmarks: None,
+        ..SessionConfig::default()
     }
 }
 

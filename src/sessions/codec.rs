@@ -14,22 +14,32 @@ use std::time::Duration;
 
 use nalgebra::{Matrix2, Matrix3, Vector2};
 
-use super::session::{Checkpoint, StepInput, TrajectoryPoint};
-use super::spec::SessionSpec;
+use super::session::{Checkpoint, FleetProgress, RobotProgress, StepInput, TrajectoryPoint};
+use super::spec::{Fleet, RobotSpec, SessionSpec};
 use crate::slam::{
     AckermannGeometry, AssociationConfig, AssociationMode, Control, FilterConfig, FilterSnapshot,
     FilterStats, Landmark, LandmarkPolicy, MotionModel, MotionNoise, Observation, Pose2,
-    Provisional, PrunePolicy, SensorModel, SensorRegion, SignatureMode, UpdateOrder,
+    Provisional, PrunePolicy, RobotModel, RobotSighting, SensorModel, SensorRegion,
+    SignatureMode, UpdateOrder,
 };
 
 /// Format of batch records.
 const BATCH_V1: u8 = 1;
+/// Batch records of multi-robot sessions: a flush flag, and per step its robot and its
+/// robot-to-robot sightings. Single-robot batches are still written as V1.
+const BATCH_V2: u8 = 2;
 /// Format of spec records.
 const SPEC_V1: u8 = 1;
+/// V1 followed by the fleet (multi-robot sessions only).
+const SPEC_V2: u8 = 2;
 /// Format of checkpoint records.
 const CHECKPOINT_V1: u8 = 1;
+/// V1 followed by the fleet's ordering state (multi-robot sessions only).
+const CHECKPOINT_V2: u8 = 2;
 /// Format of trajectory segments.
 const POINTS_V1: u8 = 1;
+/// Points with their robot (multi-robot sessions only).
+const POINTS_V2: u8 = 2;
 
 /// Why a record could not be decoded.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -232,11 +242,13 @@ impl<'a> Dec<'a> {
         }
         Ok(Duration::new(secs, nanos))
     }
-    fn version(&mut self, want: u8) -> Result<(), DecodeError> {
-        if self.u8()? != want {
+    /// The format byte, one of `known`.
+    fn version_of(&mut self, known: &[u8]) -> Result<u8, DecodeError> {
+        let v = self.u8()?;
+        if !known.contains(&v) {
             return self.err("unknown record format");
         }
-        Ok(())
+        Ok(v)
     }
     fn end(&self) -> Result<(), DecodeError> {
         if self.pos != self.buf.len() {
@@ -246,115 +258,175 @@ impl<'a> Dec<'a> {
     }
 }
 
-/// Encodes a batch of validated steps, exactly as applied.
-pub(crate) fn encode_batch(steps: &[StepInput]) -> Vec<u8> {
+/// Encodes a batch of validated steps, exactly as accepted; `flush` is the batch's request to
+/// apply everything queued (multi-robot sessions).
+pub(crate) fn encode_batch(steps: &[StepInput], flush: bool) -> Vec<u8> {
+    let multi = flush
+        || steps
+            .iter()
+            .any(|s| s.robot != 0 || !s.robot_sightings.is_empty());
     let mut e = Enc::with_capacity(16 + steps.len() * 64);
-    e.u8(BATCH_V1);
-    e.len(steps.len());
-    for s in steps {
-        let StepInput {
-            seq,
-            stamp,
-            control,
-            observations,
-        } = s;
-        e.opt_u64(*seq);
-        e.opt_f64(*stamp);
-        match control {
-            None => e.u8(0),
-            Some(Control::Velocity { v, w, dt }) => {
-                e.u8(1);
-                for x in [v, w, dt] {
-                    e.f64(*x);
-                }
-            }
-            Some(Control::Odometry {
-                rot1,
-                trans,
-                rot2,
-                dt,
-            }) => {
-                e.u8(2);
-                for x in [rot1, trans, rot2, dt] {
-                    e.f64(*x);
-                }
-            }
-            Some(Control::Ackermann { speed, steer, dt }) => {
-                e.u8(3);
-                for x in [speed, steer, dt] {
-                    e.f64(*x);
-                }
-            }
-        }
-        e.len(observations.len());
-        for o in observations {
-            let Observation {
-                range,
-                bearing,
-                landmark,
-                signature,
-            } = o;
-            e.f64(*range);
-            e.f64(*bearing);
-            e.opt_str(landmark.as_deref());
-            e.opt_f64(*signature);
-        }
+    if multi {
+        e.u8(BATCH_V2);
+        e.u8(u8::from(flush));
+    } else {
+        e.u8(BATCH_V1);
     }
+    e.steps(steps, multi);
     e.buf
 }
 
-/// Decodes [`encode_batch`]'s output.
-pub(crate) fn decode_batch(buf: &[u8]) -> Result<Vec<StepInput>, DecodeError> {
+/// Decodes [`encode_batch`]'s output: the steps and the flush flag.
+pub(crate) fn decode_batch(buf: &[u8]) -> Result<(Vec<StepInput>, bool), DecodeError> {
     let mut d = Dec::new(buf);
-    d.version(BATCH_V1)?;
-    let n = d.count(4)?;
-    let mut steps = Vec::with_capacity(n);
-    for _ in 0..n {
-        let seq = d.opt_u64()?;
-        let stamp = d.opt_f64()?;
-        let control = match d.u8()? {
-            0 => None,
-            1 => Some(Control::Velocity {
-                v: d.f64()?,
-                w: d.f64()?,
-                dt: d.f64()?,
-            }),
-            2 => Some(Control::Odometry {
-                rot1: d.f64()?,
-                trans: d.f64()?,
-                rot2: d.f64()?,
-                dt: d.f64()?,
-            }),
-            3 => Some(Control::Ackermann {
-                speed: d.f64()?,
-                steer: d.f64()?,
-                dt: d.f64()?,
-            }),
-            _ => return d.err("unknown control kind"),
-        };
-        let k = d.count(18)?;
-        let mut observations = Vec::with_capacity(k);
-        for _ in 0..k {
-            observations.push(Observation {
-                range: d.f64()?,
-                bearing: d.f64()?,
-                landmark: d.opt_str()?,
-                signature: d.opt_f64()?,
+    let multi = d.version_of(&[BATCH_V1, BATCH_V2])? == BATCH_V2;
+    let flush = multi && d.bool()?;
+    let steps = d.steps(multi)?;
+    d.end()?;
+    Ok((steps, flush))
+}
+
+impl Enc {
+    /// Steps; `multi` adds each one's robot and robot sightings.
+    fn steps(&mut self, steps: &[StepInput], multi: bool) {
+        let e = self;
+        e.len(steps.len());
+        for s in steps {
+            let StepInput {
+                robot,
+                seq,
+                stamp,
+                control,
+                observations,
+                robot_sightings,
+            } = s;
+            if multi {
+                e.len(*robot);
+            }
+            e.opt_u64(*seq);
+            e.opt_f64(*stamp);
+            match control {
+                None => e.u8(0),
+                Some(Control::Velocity { v, w, dt }) => {
+                    e.u8(1);
+                    for x in [v, w, dt] {
+                        e.f64(*x);
+                    }
+                }
+                Some(Control::Odometry {
+                    rot1,
+                    trans,
+                    rot2,
+                    dt,
+                }) => {
+                    e.u8(2);
+                    for x in [rot1, trans, rot2, dt] {
+                        e.f64(*x);
+                    }
+                }
+                Some(Control::Ackermann { speed, steer, dt }) => {
+                    e.u8(3);
+                    for x in [speed, steer, dt] {
+                        e.f64(*x);
+                    }
+                }
+            }
+            e.len(observations.len());
+            for o in observations {
+                let Observation {
+                    range,
+                    bearing,
+                    landmark,
+                    signature,
+                } = o;
+                e.f64(*range);
+                e.f64(*bearing);
+                e.opt_str(landmark.as_deref());
+                e.opt_f64(*signature);
+            }
+            if multi {
+                e.len(robot_sightings.len());
+                for r in robot_sightings {
+                    let RobotSighting {
+                        robot,
+                        range,
+                        bearing,
+                    } = r;
+                    e.len(*robot);
+                    e.f64(*range);
+                    e.f64(*bearing);
+                }
+            }
+        }
+    }
+}
+
+impl Dec<'_> {
+    /// [`Enc::steps`]'s output.
+    fn steps(&mut self, multi: bool) -> Result<Vec<StepInput>, DecodeError> {
+        let d = self;
+        let n = d.count(4)?;
+        let mut steps = Vec::with_capacity(n);
+        for _ in 0..n {
+            let robot = if multi { d.u32()? as usize } else { 0 };
+            let seq = d.opt_u64()?;
+            let stamp = d.opt_f64()?;
+            let control = match d.u8()? {
+                0 => None,
+                1 => Some(Control::Velocity {
+                    v: d.f64()?,
+                    w: d.f64()?,
+                    dt: d.f64()?,
+                }),
+                2 => Some(Control::Odometry {
+                    rot1: d.f64()?,
+                    trans: d.f64()?,
+                    rot2: d.f64()?,
+                    dt: d.f64()?,
+                }),
+                3 => Some(Control::Ackermann {
+                    speed: d.f64()?,
+                    steer: d.f64()?,
+                    dt: d.f64()?,
+                }),
+                _ => return d.err("unknown control kind"),
+            };
+            let k = d.count(18)?;
+            let mut observations = Vec::with_capacity(k);
+            for _ in 0..k {
+                observations.push(Observation {
+                    range: d.f64()?,
+                    bearing: d.f64()?,
+                    landmark: d.opt_str()?,
+                    signature: d.opt_f64()?,
+                });
+            }
+            let mut robot_sightings = Vec::new();
+            if multi {
+                let k = d.count(20)?;
+                for _ in 0..k {
+                    robot_sightings.push(RobotSighting {
+                        robot: d.u32()? as usize,
+                        range: d.f64()?,
+                        bearing: d.f64()?,
+                    });
+                }
+            }
+            steps.push(StepInput {
+                robot,
+                seq,
+                stamp,
+                control,
+                observations,
+                robot_sightings,
             });
         }
-        steps.push(StepInput {
-            seq,
-            stamp,
-            control,
-            observations,
-        });
+        Ok(steps)
     }
-    d.end()?;
-    Ok(steps)
 }
 
 /// Encodes a session spec.
-pub(crate) fn encode_spec(spec: &SessionSpec) -> Vec<u8> {
+pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
     let SessionSpec {
         name,
         filter,
@@ -372,36 +444,11 @@ pub(crate) fn encode_spec(spec: &SessionSpec) -> Vec<u8> {
         landmarks,
     } = filter;
     let mut e = Enc::with_capacity(512);
-    e.u8(SPEC_V1);
+    e.u8(if fleet.is_multi() { SPEC_V2 } else { SPEC_V1 });
     e.opt_str(name.as_deref());
     e.pose(initial_pose);
     e.f64s(initial_covariance.as_slice());
-    match motion {
-        MotionModel::Velocity => e.u8(0),
-        MotionModel::Odometry => e.u8(1),
-        MotionModel::Ackermann(AckermannGeometry {
-            wheelbase,
-            encoder_offset,
-        }) => {
-            e.u8(2);
-            e.f64(*wheelbase);
-            e.f64(*encoder_offset);
-        }
-    }
-    let MotionNoise { alphas, pose_noise } = motion_noise;
-    e.f64s(alphas);
-    e.f64s(pose_noise.as_slice());
-    let SensorModel {
-        range_std,
-        bearing_std,
-        offset,
-    } = sensor;
-    e.f64(*range_std);
-    e.f64(*bearing_std);
-    e.pose(offset);
-    let SensorRegion { max_range, fov } = region;
-    e.f64(*max_range);
-    e.f64(*fov);
+    e.models(motion, motion_noise, sensor, region);
     match signature {
         SignatureMode::Ignore => e.u8(0),
         SignatureMode::Label => e.u8(1),
@@ -453,40 +500,120 @@ pub(crate) fn encode_spec(spec: &SessionSpec) -> Vec<u8> {
         }
     }
     e.u64(*max_landmarks as u64);
+    if fleet.is_multi() {
+        let Fleet {
+            robots,
+            reorder_window,
+        } = fleet;
+        e.f64(*reorder_window);
+        e.len(robots.len());
+        for r in robots {
+            let RobotSpec {
+                name,
+                model,
+                initial_pose,
+                initial_covariance,
+            } = r;
+            let RobotModel {
+                motion,
+                motion_noise,
+                sensor,
+                region,
+                marker,
+            } = model;
+            e.str(name);
+            e.pose(initial_pose);
+            e.f64s(initial_covariance.as_slice());
+            e.models(motion, motion_noise, sensor, region);
+            e.f64(marker.x);
+            e.f64(marker.y);
+        }
+    }
     e.buf
 }
 
+impl Enc {
+    /// A motion model, its noise, a sensor and its region.
+    fn models(
+        &mut self,
+        motion: &MotionModel,
+        motion_noise: &MotionNoise,
+        sensor: &SensorModel,
+        region: &SensorRegion,
+    ) {
+        let e = self;
+        match motion {
+            MotionModel::Velocity => e.u8(0),
+            MotionModel::Odometry => e.u8(1),
+            MotionModel::Ackermann(AckermannGeometry {
+                wheelbase,
+                encoder_offset,
+            }) => {
+                e.u8(2);
+                e.f64(*wheelbase);
+                e.f64(*encoder_offset);
+            }
+        }
+        let MotionNoise { alphas, pose_noise } = motion_noise;
+        e.f64s(alphas);
+        e.f64s(pose_noise.as_slice());
+        let SensorModel {
+            range_std,
+            bearing_std,
+            offset,
+        } = sensor;
+        e.f64(*range_std);
+        e.f64(*bearing_std);
+        e.pose(offset);
+        let SensorRegion { max_range, fov } = region;
+        e.f64(*max_range);
+        e.f64(*fov);
+    }
+}
+
+impl Dec<'_> {
+    /// [`Enc::models`]'s output.
+    #[allow(clippy::type_complexity)]
+    fn models(
+        &mut self,
+    ) -> Result<(MotionModel, MotionNoise, SensorModel, SensorRegion), DecodeError> {
+        let d = self;
+        let motion = match d.u8()? {
+            0 => MotionModel::Velocity,
+            1 => MotionModel::Odometry,
+            2 => MotionModel::Ackermann(AckermannGeometry {
+                wheelbase: d.f64()?,
+                encoder_offset: d.f64()?,
+            }),
+            _ => return d.err("unknown motion model"),
+        };
+        let alphas = d.f64s()?;
+        let alphas: [f64; 4] = match alphas.try_into() {
+            Ok(a) => a,
+            Err(_) => return d.err("alphas: 4 values expected"),
+        };
+        let pose_noise = matrix3(d)?;
+        let sensor = SensorModel {
+            range_std: d.f64()?,
+            bearing_std: d.f64()?,
+            offset: d.pose()?,
+        };
+        let region = SensorRegion {
+            max_range: d.f64()?,
+            fov: d.f64()?,
+        };
+        Ok((motion, MotionNoise { alphas, pose_noise }, sensor, region))
+    }
+}
+
 /// Decodes [`encode_spec`]'s output.
-pub(crate) fn decode_spec(buf: &[u8]) -> Result<SessionSpec, DecodeError> {
+pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeError> {
     let mut d = Dec::new(buf);
-    d.version(SPEC_V1)?;
+    let multi = d.version_of(&[SPEC_V1, SPEC_V2])? == SPEC_V2;
     let name = d.opt_str()?;
     let initial_pose = d.pose()?;
     let initial_covariance = matrix3(&mut d)?;
-    let motion = match d.u8()? {
-        0 => MotionModel::Velocity,
-        1 => MotionModel::Odometry,
-        2 => MotionModel::Ackermann(AckermannGeometry {
-            wheelbase: d.f64()?,
-            encoder_offset: d.f64()?,
-        }),
-        _ => return d.err("unknown motion model"),
-    };
-    let alphas = d.f64s()?;
-    let alphas: [f64; 4] = match alphas.try_into() {
-        Ok(a) => a,
-        Err(_) => return d.err("alphas: 4 values expected"),
-    };
-    let pose_noise = matrix3(&mut d)?;
-    let sensor = SensorModel {
-        range_std: d.f64()?,
-        bearing_std: d.f64()?,
-        offset: d.pose()?,
-    };
-    let region = SensorRegion {
-        max_range: d.f64()?,
-        fov: d.f64()?,
-    };
+    let (motion, motion_noise, sensor, region) = d.models()?;
     let signature = match d.u8()? {
         0 => SignatureMode::Ignore,
         1 => SignatureMode::Label,
@@ -524,12 +651,36 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<SessionSpec, DecodeError> {
         None
     };
     let max_landmarks = usize::try_from(d.u64()?).unwrap_or(usize::MAX);
+    let mut fleet = Fleet::default();
+    if multi {
+        fleet.reorder_window = d.f64()?;
+        let n = d.count(100)?;
+        for _ in 0..n {
+            let name = d.str()?;
+            let initial_pose = d.pose()?;
+            let initial_covariance = matrix3(&mut d)?;
+            let (motion, motion_noise, sensor, region) = d.models()?;
+            let marker = Vector2::new(d.f64()?, d.f64()?);
+            fleet.robots.push(RobotSpec {
+                name,
+                model: RobotModel {
+                    motion,
+                    motion_noise,
+                    sensor,
+                    region,
+                    marker,
+                },
+                initial_pose,
+                initial_covariance,
+            });
+        }
+    }
     d.end()?;
-    Ok(SessionSpec {
+    let spec = SessionSpec {
         name,
         filter: FilterConfig {
             motion,
-            motion_noise: MotionNoise { alphas, pose_noise },
+            motion_noise,
             sensor,
             region,
             signature,
@@ -545,7 +696,8 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<SessionSpec, DecodeError> {
         },
         initial_pose,
         initial_covariance,
-    })
+    };
+    Ok((spec, fleet))
 }
 
 fn matrix3(d: &mut Dec<'_>) -> Result<Matrix3<f64>, DecodeError> {
@@ -572,6 +724,7 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
         apply_time_max_step,
         next_index,
         trajectory: _,
+        fleet,
     } = c;
     let FilterSnapshot {
         mean,
@@ -582,7 +735,11 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
         stats,
     } = filter;
     let mut e = Enc::with_capacity(256 + 8 * (mean.len() + covariance_lower.len()));
-    e.u8(CHECKPOINT_V1);
+    e.u8(if fleet.is_some() {
+        CHECKPOINT_V2
+    } else {
+        CHECKPOINT_V1
+    });
     e.f64s(mean);
     e.f64s(covariance_lower);
     e.len(landmarks.len());
@@ -658,24 +815,51 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
     e.duration(*apply_time_total);
     e.duration(*apply_time_max_step);
     e.u64(*next_index);
+    if let Some(FleetProgress {
+        robots,
+        watermark,
+        pending,
+    }) = fleet
+    {
+        e.len(robots.len());
+        for r in robots {
+            let RobotProgress {
+                seq,
+                stamp,
+                applied_seq,
+                applied_stamp,
+            } = r;
+            e.opt_u64(*seq);
+            e.opt_f64(*stamp);
+            e.opt_u64(*applied_seq);
+            e.opt_f64(*applied_stamp);
+        }
+        e.opt_f64(*watermark);
+        e.steps(pending, true);
+    }
     e.buf
 }
 
 /// Encodes trajectory points.
 pub(crate) fn encode_points<'a>(
-    points: impl ExactSizeIterator<Item = &'a TrajectoryPoint>,
+    points: impl ExactSizeIterator<Item = &'a TrajectoryPoint> + Clone,
 ) -> Vec<u8> {
+    let multi = points.clone().any(|p| p.robot != 0);
     let mut e = Enc::with_capacity(8 + 42 * points.len());
-    e.u8(POINTS_V1);
+    e.u8(if multi { POINTS_V2 } else { POINTS_V1 });
     e.len(points.len());
     for p in points {
         let TrajectoryPoint {
             index,
+            robot,
             seq,
             stamp,
             pose,
         } = p;
         e.u64(*index);
+        if multi {
+            e.len(*robot);
+        }
         e.opt_u64(*seq);
         e.opt_f64(*stamp);
         e.pose(pose);
@@ -686,12 +870,13 @@ pub(crate) fn encode_points<'a>(
 /// Decodes [`encode_points`]'s output.
 pub(crate) fn decode_points(buf: &[u8]) -> Result<Vec<TrajectoryPoint>, DecodeError> {
     let mut d = Dec::new(buf);
-    d.version(POINTS_V1)?;
+    let multi = d.version_of(&[POINTS_V1, POINTS_V2])? == POINTS_V2;
     let n = d.count(34)?;
     let mut points = Vec::with_capacity(n);
     for _ in 0..n {
         points.push(TrajectoryPoint {
             index: d.u64()?,
+            robot: if multi { d.u32()? as usize } else { 0 },
             seq: d.opt_u64()?,
             stamp: d.opt_f64()?,
             pose: d.pose()?,
@@ -704,7 +889,7 @@ pub(crate) fn decode_points(buf: &[u8]) -> Result<Vec<TrajectoryPoint>, DecodeEr
 /// Decodes [`encode_checkpoint`]'s output (with an empty trajectory).
 pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     let mut d = Dec::new(buf);
-    d.version(CHECKPOINT_V1)?;
+    let multi = d.version_of(&[CHECKPOINT_V1, CHECKPOINT_V2])? == CHECKPOINT_V2;
     let mean = d.f64s()?;
     let covariance_lower = d.f64s()?;
     let n = d.count(21)?;
@@ -759,6 +944,27 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     let apply_time_total = d.duration()?;
     let apply_time_max_step = d.duration()?;
     let next_index = d.u64()?;
+    let fleet = if multi {
+        let n = d.count(4)?;
+        let mut robots = Vec::with_capacity(n);
+        for _ in 0..n {
+            robots.push(RobotProgress {
+                seq: d.opt_u64()?,
+                stamp: d.opt_f64()?,
+                applied_seq: d.opt_u64()?,
+                applied_stamp: d.opt_f64()?,
+            });
+        }
+        let watermark = d.opt_f64()?;
+        let pending = d.steps(true)?;
+        Some(FleetProgress {
+            robots,
+            watermark,
+            pending,
+        })
+    } else {
+        None
+    };
     d.end()?;
     Ok(Checkpoint {
         filter: FilterSnapshot {
@@ -779,6 +985,7 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
         apply_time_max_step,
         next_index,
         trajectory: Vec::new(),
+        fleet,
     })
 }
 
@@ -789,6 +996,7 @@ mod tests {
     fn steps() -> Vec<StepInput> {
         vec![
             StepInput {
+                robot: 0,
                 seq: Some(7),
                 stamp: Some(1.25),
                 control: Some(Control::Odometry {
@@ -806,12 +1014,15 @@ mod tests {
                         signature: Some(3.5),
                     },
                 ],
+                robot_sightings: vec![],
             },
             StepInput {
+                robot: 0,
                 seq: None,
                 stamp: None,
                 control: None,
                 observations: vec![],
+                robot_sightings: vec![],
             },
         ]
     }
@@ -819,9 +1030,11 @@ mod tests {
     #[test]
     fn batches_round_trip_bit_for_bit() {
         let s = steps();
-        let b = encode_batch(&s);
-        let back = decode_batch(&b).expect("decodes");
+        let b = encode_batch(&s, false);
+        assert_eq!(b[0], BATCH_V1, "single-robot batches keep the old format");
+        let (back, flush) = decode_batch(&b).expect("decodes");
         assert_eq!(back, s);
+        assert!(!flush);
         // -0.0 == 0.0, so compare the bits too.
         let Some(Control::Odometry { trans, .. }) = back[0].control else {
             panic!("odometry expected")
@@ -849,12 +1062,47 @@ mod tests {
             initial_covariance: Matrix3::identity() * 0.01,
         };
         assert!(spec.filter.region.max_range.is_infinite());
-        assert_eq!(decode_spec(&encode_spec(&spec)).expect("decodes"), spec);
+        let b = encode_spec(&spec, &Fleet::default());
+        assert_eq!(b[0], SPEC_V1);
+        let (back, fleet) = decode_spec(&b).expect("decodes");
+        assert_eq!(back, spec);
+        assert!(!fleet.is_multi());
+        let fleet = Fleet {
+            robots: vec![RobotSpec {
+                name: "r2".into(),
+                model: RobotModel {
+                    marker: Vector2::new(0.1, -0.2),
+                    ..spec.filter.robot_model()
+                },
+                initial_pose: Pose2::new(3.0, -1.0, 0.2),
+                initial_covariance: Matrix3::identity() * 0.5,
+            }],
+            reorder_window: 0.25,
+        };
+        let (back, fleet_back) = decode_spec(&encode_spec(&spec, &fleet)).expect("decodes");
+        assert_eq!((back, fleet_back), (spec, fleet));
+    }
+
+    #[test]
+    fn multi_robot_batches_round_trip_with_robots_and_flush() {
+        let mut s = steps();
+        s[1].robot = 3;
+        s[1].robot_sightings = vec![RobotSighting {
+            robot: 1,
+            range: 2.5,
+            bearing: -0.0,
+        }];
+        let b = encode_batch(&s, true);
+        assert_eq!(b[0], BATCH_V2);
+        assert_eq!(decode_batch(&b).expect("decodes"), (s, true));
+        for cut in 0..b.len() {
+            assert!(decode_batch(&b[..cut]).is_err(), "cut at {cut}");
+        }
     }
 
     #[test]
     fn every_truncation_and_a_bad_length_are_errors_not_panics() {
-        let b = encode_batch(&steps());
+        let b = encode_batch(&steps(), false);
         for cut in 0..b.len() {
             assert!(decode_batch(&b[..cut]).is_err(), "cut at {cut}");
         }

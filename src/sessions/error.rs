@@ -38,6 +38,22 @@ pub enum SessionError {
         /// What the filter refused.
         error: InputError,
     },
+    /// A step of a multi-robot session has no stamp: it could not be ordered.
+    #[error("step {step}: multi-robot sessions order steps by stamp, so each needs one")]
+    MissingStamp { step: usize },
+    /// A step is older than the session's last applied step or its robot's last accepted
+    /// one: applying it would be out of order, so the whole batch was refused.
+    #[error("step {step}: stamp {stamp} is older than {limit}, already applied or accepted")]
+    StampTooOld { step: usize, stamp: f64, limit: f64 },
+    /// A robot name (or index) the session does not have.
+    #[error("no robot {0} in this session")]
+    UnknownRobot(String),
+    /// Robots were named in a single-robot session.
+    #[error("this session has a single robot; robot paths and robot sightings need a multi-robot session")]
+    NotMultiRobot,
+    /// A multi-robot session was addressed without saying which robot.
+    #[error("this session has several robots: post to /v1/sessions/{{id}}/robots/{{robot}}/steps")]
+    RobotRequired,
     /// The batch as a whole names more new landmarks than the map may hold.
     #[error("the map would hold {would} landmarks; the limit is {limit}")]
     TooManyLandmarks { would: usize, limit: usize },

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use super::error::SessionError;
 use super::session::{BatchResult, Checkpoint, Session, StepStatus};
-use super::spec::SessionSpec;
+use super::spec::{Fleet, SessionSpec};
 use super::store::{Store, StoreConfig, StoreError, StoredSession};
 use crate::slam::FilterStats;
 
@@ -204,7 +204,7 @@ impl Registry {
                         "session could not be recovered; its data are kept on disk, it is not served");
                     let created_at = UNIX_EPOCH
                         + Duration::try_from_secs_f64(row.created_at).unwrap_or_default();
-                    let name = row.spec.as_ref().ok().and_then(|s| s.name.clone());
+                    let name = row.spec.as_ref().ok().and_then(|s| s.0.name.clone());
                     failed.insert(
                         row.id,
                         FailedSession {
@@ -291,12 +291,23 @@ impl Registry {
     /// Validates `spec` and creates a session from it, durably when there is a store. Runs as
     /// its own task, so a caller that goes away mid-write cannot leave memory and disk apart.
     pub async fn create(self: &Arc<Self>, spec: SessionSpec) -> Result<Arc<Session>, SessionError> {
+        self.create_fleet(spec, Fleet::default()).await
+    }
+
+    /// [`Registry::create`] of a session with several robots (an empty fleet: one robot).
+    pub async fn create_fleet(
+        self: &Arc<Self>,
+        spec: SessionSpec,
+        fleet: Fleet,
+    ) -> Result<Arc<Session>, SessionError> {
         spec.validate(self.limits.max_landmarks_cap)?;
+        fleet.validate()?;
         let me = self.clone();
         tokio::spawn(async move {
             let s = Session::new(
                 uuid::Uuid::new_v4(),
                 spec,
+                fleet,
                 me.limits,
                 me.counters.clone(),
                 me.store.clone(),
@@ -312,17 +323,20 @@ impl Registry {
     pub async fn import(
         self: &Arc<Self>,
         spec: SessionSpec,
+        fleet: Fleet,
         state: Checkpoint,
     ) -> Result<Arc<Session>, SessionError> {
         spec.validate(self.limits.max_landmarks_cap)?;
+        fleet.validate()?;
         state
-            .check_import(&spec)
+            .check_import(&spec, &fleet)
             .map_err(SessionError::InvalidImport)?;
         let me = self.clone();
         tokio::spawn(async move {
             let s = Session::restored(
                 uuid::Uuid::new_v4(),
                 spec,
+                fleet,
                 SystemTime::now(),
                 me.limits,
                 me.counters.clone(),
@@ -359,7 +373,13 @@ impl Registry {
         if let Some(store) = &self.store {
             let (store, s, checkpoint) = (store.clone(), s.clone(), checkpoint.cloned());
             tokio::task::spawn_blocking(move || {
-                store.create(s.id(), secs(s.created_at()), s.spec(), checkpoint.as_ref())
+                store.create(
+                    s.id(),
+                    secs(s.created_at()),
+                    s.spec(),
+                    s.fleet(),
+                    checkpoint.as_ref(),
+                )
             })
             .await
             .map_err(join_error)??;
@@ -475,9 +495,10 @@ fn recover(
     limits: Limits,
     counters: &Arc<Counters>,
 ) -> Result<(Arc<Session>, u64), String> {
-    let spec = row.spec.clone()?;
+    let (spec, fleet) = row.spec.clone()?;
     // The server's landmark cap may have dropped since; the session already exists.
     spec.validate(usize::MAX)
+        .and_then(|()| fleet.validate())
         .map_err(|e| format!("the stored spec is invalid: {e}"))?;
     let created_at = UNIX_EPOCH + Duration::try_from_secs_f64(row.created_at).unwrap_or_default();
     let mut problems = Vec::new();
@@ -511,6 +532,7 @@ fn recover(
         let s = match Session::restored(
             row.id,
             spec.clone(),
+            fleet.clone(),
             created_at,
             limits,
             counters.clone(),
@@ -523,8 +545,8 @@ fn recover(
                 continue;
             }
         };
-        match store.replay(&row.id, upto, |n, steps| {
-            s.replay(n, &steps).map_err(|e| e.to_string())
+        match store.replay(&row.id, upto, |n, steps, flush| {
+            s.replay(n, &steps, flush).map_err(|e| e.to_string())
         }) {
             Ok(last) => {
                 if !problems.is_empty() {

@@ -16,16 +16,19 @@ use serde::{Deserialize, Serialize};
 use super::error::SessionError;
 use super::events::{BatchEvent, EventHub};
 use super::registry::{Counters, Limits, SessionId};
-use super::spec::SessionSpec;
+use super::spec::{Fleet, SessionSpec};
 use super::store::{CheckpointRecord, Store};
 use crate::slam::{
     AssociationMode, Control, EkfSlam, FilterSnapshot, FilterStats, Observation, Pose2,
-    SightingOutcome, SightingStatus, SignatureMode, SnapshotError,
+    RobotSighting, SightingOutcome, SightingStatus, SignatureMode, SnapshotError,
 };
 
 /// One step of a batch, in domain types.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StepInput {
+    /// The robot that moved and sensed (its index in the fleet; 0 in a single-robot session).
+    #[serde(default)]
+    pub robot: usize,
     /// Client sequence number; a step whose seq is not above the last applied one is skipped.
     pub seq: Option<u64>,
     /// Client time stamp [s], kept in the trajectory; the filter uses only `dt`.
@@ -34,6 +37,9 @@ pub struct StepInput {
     pub control: Option<Control>,
     /// Sightings taken after the motion.
     pub observations: Vec<Observation>,
+    /// Sightings of other robots, applied after `observations`.
+    #[serde(default)]
+    pub robot_sightings: Vec<RobotSighting>,
 }
 
 /// Whether a step was applied.
@@ -43,6 +49,9 @@ pub enum StepStatus {
     Applied,
     /// Skipped: its seq was not above the last applied one.
     Duplicate,
+    /// Accepted (durable) and held in the session's reorder buffer; it is applied in stamp
+    /// order once the window has passed it (see [`Fleet::reorder_window`]).
+    Queued,
 }
 
 /// What one step of a batch did.
@@ -56,6 +65,8 @@ pub struct StepOutcome {
     pub pose: Pose2,
     /// One outcome per sighting (empty for a duplicate).
     pub sightings: Vec<SightingOutcome>,
+    /// One outcome per robot-to-robot sighting.
+    pub robot_sightings: Vec<SightingOutcome>,
     /// Landmarks pruned by this step.
     pub pruned: Vec<String>,
 }
@@ -69,8 +80,10 @@ pub struct BatchResult {
     pub version: u64,
     /// Last applied seq after the batch.
     pub seq: Option<u64>,
-    /// Pose after the batch.
+    /// Pose after the batch (of the batch's robot in a multi-robot session).
     pub pose: Pose2,
+    /// Steps held in the session's reorder buffer after the batch (any robot's).
+    pub queued: usize,
 }
 
 /// Confirmed (in the state) or provisional (held outside it until seen often enough).
@@ -139,13 +152,59 @@ pub struct MapSnapshot {
     pub landmarks: Vec<LandmarkView>,
     /// Counters and timings.
     pub stats: SessionStats,
+    /// Every robot of a multi-robot session, in state order; empty for a single robot.
+    pub robots: Vec<RobotView>,
+    /// Steps held in the reorder buffer.
+    pub queued: usize,
+}
+
+/// One robot of a multi-robot session as readers see it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RobotView {
+    /// Its name.
+    pub name: String,
+    /// Current pose.
+    pub pose: Pose2,
+    /// Its 3×3 covariance.
+    pub covariance: Matrix3<f64>,
+    /// Accepted and applied progress.
+    pub progress: RobotProgress,
+}
+
+/// How far one robot's posts have got.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct RobotProgress {
+    /// Highest seq accepted (applied or queued): retries of it are duplicates.
+    pub seq: Option<u64>,
+    /// Newest stamp accepted: this robot's next step may not be older.
+    pub stamp: Option<f64>,
+    /// Highest seq applied to the filter.
+    pub applied_seq: Option<u64>,
+    /// Stamp of its last applied step.
+    pub applied_stamp: Option<f64>,
+}
+
+/// The ordering state of a multi-robot session: what a checkpoint must carry besides the
+/// filter so that the log after it replays bit for bit.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct FleetProgress {
+    /// Per robot, in state order.
+    pub robots: Vec<RobotProgress>,
+    /// Stamp of the last applied step: nothing older may be accepted.
+    pub watermark: Option<f64>,
+    /// Accepted steps not applied yet, in application order (stamp, then arrival).
+    pub pending: Vec<StepInput>,
 }
 
 /// One trajectory entry.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct TrajectoryPoint {
-    /// 0 for the initial pose, then 1, 2, … per applied step.
+    /// 0 for the initial pose, then 1, 2, … per applied step (in a multi-robot session the
+    /// initial poses take 0..R and the index counts every robot's steps).
     pub index: u64,
+    /// The robot whose pose this is (0 in a single-robot session).
+    #[serde(default)]
+    pub robot: usize,
     /// The step's seq.
     pub seq: Option<u64>,
     /// The step's stamp.
@@ -157,8 +216,10 @@ pub struct TrajectoryPoint {
 /// An entity of a covariance query.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Entity {
-    /// x, y, θ.
+    /// x, y, θ (of the first robot in a multi-robot session).
     Robot,
+    /// x, y, θ of a named robot of a multi-robot session.
+    NamedRobot(String),
     /// x, y of a named landmark in the state.
     Landmark(String),
 }
@@ -216,6 +277,9 @@ pub struct Checkpoint {
     pub next_index: u64,
     /// The kept trajectory, oldest first.
     pub trajectory: Vec<TrajectoryPoint>,
+    /// The ordering state of a multi-robot session; `None` for a single robot.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fleet: Option<FleetProgress>,
 }
 
 /// Mutable per-session state, behind the std mutex.
@@ -238,6 +302,18 @@ struct SessionState {
     checkpointed: u64,
     /// Trajectory points below this index are in the store's trajectory segments.
     segmented: u64,
+    /// The reorder buffer and per-robot progress of a multi-robot session.
+    fleet: Option<FleetState>,
+}
+
+/// [`FleetProgress`] plus the session's fixed ordering settings.
+struct FleetState {
+    /// Robot names, in state order.
+    names: Vec<String>,
+    /// See [`Fleet::reorder_window`].
+    window: f64,
+    /// The durable part.
+    progress: FleetProgress,
 }
 
 /// One robot's filter and everything around it.
@@ -246,6 +322,8 @@ pub struct Session {
     id: SessionId,
     /// What it was created from; immutable, so read without locks.
     spec: SessionSpec,
+    /// Its robots when it has several; immutable.
+    fleet: Fleet,
     /// Creation time, for listings.
     created_at: SystemTime,
     /// Server limits in force at creation.
@@ -285,18 +363,21 @@ impl Session {
     pub(crate) fn new(
         id: SessionId,
         spec: SessionSpec,
+        fleet: Fleet,
         limits: Limits,
         counters: Arc<Counters>,
         store: Option<Arc<Store>>,
     ) -> Self {
-        let st = SessionState::initial(&spec);
-        Self::with_state(id, spec, SystemTime::now(), limits, counters, store, st)
+        let st = SessionState::initial(&spec, &fleet);
+        Self::with_state(id, (spec, fleet), SystemTime::now(), limits, counters, store, st)
     }
 
     /// A session from a validated spec at a checkpointed state (recovery, import).
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn restored(
         id: SessionId,
         spec: SessionSpec,
+        fleet: Fleet,
         created_at: SystemTime,
         limits: Limits,
         counters: Arc<Counters>,
@@ -304,17 +385,25 @@ impl Session {
         checkpoint: Option<Checkpoint>,
     ) -> Result<Self, SnapshotError> {
         let st = match checkpoint {
-            None => SessionState::initial(&spec),
-            Some(c) => SessionState::from_checkpoint(&spec, c, limits.trajectory_capacity)?,
+            None => SessionState::initial(&spec, &fleet),
+            Some(c) => {
+                SessionState::from_checkpoint(&spec, &fleet, c, limits.trajectory_capacity)?
+            }
         };
         Ok(Self::with_state(
-            id, spec, created_at, limits, counters, store, st,
+            id,
+            (spec, fleet),
+            created_at,
+            limits,
+            counters,
+            store,
+            st,
         ))
     }
 
     fn with_state(
         id: SessionId,
-        spec: SessionSpec,
+        (spec, fleet): (SessionSpec, Fleet),
         created_at: SystemTime,
         limits: Limits,
         counters: Arc<Counters>,
@@ -325,6 +414,7 @@ impl Session {
         Self {
             id,
             spec,
+            fleet,
             created_at,
             limits,
             state: Mutex::new(st),
@@ -345,6 +435,11 @@ impl Session {
     /// What the session was created from.
     pub fn spec(&self) -> &SessionSpec {
         &self.spec
+    }
+
+    /// Its robots (none for a single-robot session).
+    pub fn fleet(&self) -> &Fleet {
+        &self.fleet
     }
 
     /// When it was created.
@@ -395,11 +490,22 @@ impl Session {
         self: &Arc<Self>,
         steps: Vec<StepInput>,
     ) -> Result<BatchResult, SessionError> {
+        self.submit(steps, false).await
+    }
+
+    /// [`Session::apply`] for any session: in a multi-robot session the steps (each naming its
+    /// robot) join the reorder buffer and whatever the window releases is applied in stamp
+    /// order; `flush` releases everything queued.
+    pub async fn submit(
+        self: &Arc<Self>,
+        steps: Vec<StepInput>,
+        flush: bool,
+    ) -> Result<BatchResult, SessionError> {
         let turn = self.queue.clone().lock_owned().await;
         let me = self.clone();
         tokio::task::spawn_blocking(move || {
             let _turn = turn;
-            me.apply_blocking(&steps)
+            me.submit_blocking(&steps, flush)
         })
         .await
         .map_err(|e| SessionError::Internal(e.to_string()))?
@@ -409,6 +515,15 @@ impl Session {
     /// serialise their own batches. With a store it blocks until the batch is durable (a WAL
     /// commit, an fsync with [`super::Durability::Fsync`]): call it from a blocking thread.
     pub fn apply_blocking(&self, steps: &[StepInput]) -> Result<BatchResult, SessionError> {
+        self.submit_blocking(steps, false)
+    }
+
+    /// [`Session::submit`] on the calling thread, as [`Session::apply_blocking`].
+    pub fn submit_blocking(
+        &self,
+        steps: &[StepInput],
+        flush: bool,
+    ) -> Result<BatchResult, SessionError> {
         if self.deleted.load(Ordering::SeqCst) {
             return Err(SessionError::NotFound(self.id.to_string()));
         }
@@ -425,7 +540,7 @@ impl Session {
             // the queue turn keeps this session's batches from overtaking each other.
             let n = st.stats.batches + 1;
             drop(st);
-            if let Err(e) = store.append(self.id, n, steps) {
+            if let Err(e) = store.append(self.id, n, steps, flush) {
                 if self.deleted.load(Ordering::SeqCst) {
                     return Err(SessionError::NotFound(self.id.to_string()));
                 }
@@ -439,7 +554,7 @@ impl Session {
             }
         }
         let before = st.filter.stats().clone();
-        let (result, event) = st.apply_all(steps, self.limits.trajectory_capacity);
+        let (result, event) = st.apply_all(steps, flush, self.limits.trajectory_capacity);
         let snap = Arc::new(st.snapshot());
         *self
             .snapshot
@@ -490,7 +605,12 @@ impl Session {
 
     /// Re-applies logged batch `n` during recovery: validated again (a log is input too), but
     /// without server limits (they may have changed since), counters or events.
-    pub(crate) fn replay(&self, n: u64, steps: &[StepInput]) -> Result<(), SessionError> {
+    pub(crate) fn replay(
+        &self,
+        n: u64,
+        steps: &[StepInput],
+        flush: bool,
+    ) -> Result<(), SessionError> {
         let mut st = self.lock()?;
         if n != st.stats.batches + 1 {
             return Err(SessionError::Internal(format!(
@@ -499,7 +619,7 @@ impl Session {
             )));
         }
         self.check(&st, steps, false)?;
-        st.apply_all(steps, self.limits.trajectory_capacity);
+        st.apply_all(steps, flush, self.limits.trajectory_capacity);
         Ok(())
     }
 
@@ -546,6 +666,7 @@ impl Session {
             });
         }
         let mut last = st.last_seq;
+        let mut progress = st.fleet.as_ref().map(|f| f.progress.clone());
         let mut fresh = Vec::with_capacity(steps.len());
         for (i, s) in steps.iter().enumerate() {
             let limit = self.limits.max_sightings_per_step;
@@ -559,18 +680,40 @@ impl Session {
             if s.stamp.is_some_and(|t| !t.is_finite()) {
                 return Err(SessionError::NonFiniteStamp { step: i });
             }
+            if let Some(fl) = &st.fleet {
+                if s.robot >= fl.names.len() {
+                    return Err(SessionError::UnknownRobot(s.robot.to_string()));
+                }
+                let p = progress.as_mut().expect("a fleet has its progress");
+                fresh.extend(FleetState::check(p, i, s)?);
+            } else if s.robot != 0 || !s.robot_sightings.is_empty() {
+                return Err(SessionError::NotMultiRobot);
+            }
             st.filter
-                .validate(s.control.as_ref(), &s.observations)
+                .validate_robot(
+                    s.robot,
+                    s.control.as_ref(),
+                    &s.observations,
+                    &s.robot_sightings,
+                )
                 .map_err(|error| SessionError::Step { step: i, error })?;
-            if !is_duplicate(s.seq, last) {
+            if st.fleet.is_none() && !is_duplicate(s.seq, last) {
                 last = s.seq.or(last);
                 fresh.push(s);
             }
         }
         let f = &st.filter;
         if f.config().association.mode == AssociationMode::Known {
-            let would =
-                f.landmarks().len() + f.new_names(fresh.iter().flat_map(|s| s.observations.iter()));
+            // Queued steps will create their landmarks too.
+            let queued = st.fleet.iter().flat_map(|fl| fl.progress.pending.iter());
+            let would = f.landmarks().len()
+                + f.new_names(
+                    fresh
+                        .iter()
+                        .copied()
+                        .chain(queued)
+                        .flat_map(|s| s.observations.iter()),
+                );
             let limit = f.config().landmarks.max_landmarks;
             if would > limit {
                 return Err(SessionError::TooManyLandmarks { would, limit });
@@ -594,6 +737,15 @@ impl Session {
                 Entity::Robot => {
                     idx.extend([0, 1, 2]);
                     labels.extend(["robot.x", "robot.y", "robot.theta"].map(String::from));
+                }
+                Entity::NamedRobot(name) => {
+                    let r = self
+                        .fleet
+                        .index(name)
+                        .ok_or_else(|| SessionError::UnknownRobot(name.clone()))?;
+                    let o = f.robot_offset(r);
+                    idx.extend([o, o + 1, o + 2]);
+                    labels.extend(["x", "y", "theta"].map(|c| format!("robot:{name}.{c}")));
                 }
                 Entity::Landmark(id) => {
                     let slot = f
@@ -626,9 +778,17 @@ impl Session {
         if dim > max_dim {
             return Err(SessionError::StateTooLarge { dim, max: max_dim });
         }
-        let mut labels: Vec<String> = ["robot.x", "robot.y", "robot.theta"]
-            .map(String::from)
-            .into();
+        let mut labels: Vec<String> = if self.fleet.is_multi() {
+            self.fleet
+                .robots
+                .iter()
+                .flat_map(|r| ["x", "y", "theta"].map(|c| format!("robot:{}.{c}", r.name)))
+                .collect()
+        } else {
+            ["robot.x", "robot.y", "robot.theta"]
+                .map(String::from)
+                .into()
+        };
         let sig = matches!(f.config().signature, SignatureMode::State { .. });
         for lm in f.landmarks() {
             labels.push(format!("{}.x", lm.id));
@@ -653,6 +813,16 @@ impl Session {
         since: Option<u64>,
         limit: usize,
     ) -> Result<(u64, Vec<TrajectoryPoint>), SessionError> {
+        self.robot_trajectory(None, since, limit)
+    }
+
+    /// [`Session::trajectory`] of one robot (`None`: every robot's points, interleaved).
+    pub fn robot_trajectory(
+        &self,
+        robot: Option<usize>,
+        since: Option<u64>,
+        limit: usize,
+    ) -> Result<(u64, Vec<TrajectoryPoint>), SessionError> {
         let st = self.lock()?;
         let start = since.map_or(0, |s| s.saturating_add(1));
         let first = st.trajectory.front().map_or(0, |p| p.index);
@@ -661,6 +831,7 @@ impl Session {
             .trajectory
             .iter()
             .skip(skip)
+            .filter(|p| robot.is_none_or(|r| p.robot == r))
             .take(limit)
             .copied()
             .collect();
@@ -699,7 +870,7 @@ impl Checkpoint {
     /// Checks an imported state against the spec it comes with: shapes, finite numbers, a
     /// non-negative covariance diagonal, valid and unique names, the spec's map limit, and an
     /// ordered trajectory. (Positive semi-definiteness is not re-checked: O(n³).)
-    pub fn check_import(&self, spec: &SessionSpec) -> Result<(), String> {
+    pub fn check_import(&self, spec: &SessionSpec, fleet: &Fleet) -> Result<(), String> {
         if !self.is_finite() {
             return Err("every number must be finite".into());
         }
@@ -721,7 +892,22 @@ impl Checkpoint {
                 return Err(format!("landmark {id:?} appears twice"));
             }
         }
-        let filter = EkfSlam::restore(spec.filter.clone(), f.clone()).map_err(|e| e.to_string())?;
+        let models: Vec<_> = fleet.robots.iter().map(|r| r.model).collect();
+        let filter = if fleet.is_multi() {
+            EkfSlam::restore_robots(spec.filter.clone(), &models, f.clone())
+        } else {
+            EkfSlam::restore(spec.filter.clone(), f.clone())
+        }
+        .map_err(|e| e.to_string())?;
+        if self.fleet.as_ref().map(|p| p.robots.len()) != fleet.is_multi().then_some(models.len())
+        {
+            return Err("the state's robots are not the session's".into());
+        }
+        if let Some(p) = &self.fleet {
+            if p.pending.iter().any(|s| s.robot >= models.len()) {
+                return Err("a queued step names a robot the session does not have".into());
+            }
+        }
         let st = filter.state();
         if (0..st.dim()).any(|i| st.p(i, i) < 0.0) {
             return Err("the covariance has a negative variance".into());
@@ -773,41 +959,139 @@ impl Checkpoint {
     }
 }
 
+impl FleetState {
+    fn new(fleet: &Fleet, progress: Option<FleetProgress>) -> Self {
+        Self {
+            names: fleet.robots.iter().map(|r| r.name.clone()).collect(),
+            window: fleet.reorder_window,
+            progress: progress.unwrap_or_else(|| FleetProgress {
+                robots: vec![RobotProgress::default(); fleet.robots.len()],
+                watermark: None,
+                pending: Vec::new(),
+            }),
+        }
+    }
+
+    /// Whether step `s` (number `step` of its batch) may be accepted, advancing `p` as
+    /// accepting it would: it needs a stamp no older than the last applied step's nor its
+    /// robot's last accepted one. A seq at or below its robot's last accepted one is a
+    /// duplicate (`None`), whatever its stamp.
+    fn check<'a>(
+        p: &mut FleetProgress,
+        step: usize,
+        s: &'a StepInput,
+    ) -> Result<Option<&'a StepInput>, SessionError> {
+        let watermark = p.watermark;
+        let r = &mut p.robots[s.robot];
+        if is_duplicate(s.seq, r.seq) {
+            return Ok(None);
+        }
+        let Some(t) = s.stamp else {
+            return Err(SessionError::MissingStamp { step });
+        };
+        for limit in [watermark, r.stamp].into_iter().flatten() {
+            if t < limit {
+                return Err(SessionError::StampTooOld {
+                    step,
+                    stamp: t,
+                    limit,
+                });
+            }
+        }
+        r.seq = s.seq.or(r.seq);
+        r.stamp = Some(t);
+        Ok(Some(s))
+    }
+
+    /// Queues an accepted step behind every queued one with a stamp not above its own (so
+    /// equal stamps keep their arrival order).
+    fn enqueue(&mut self, s: StepInput) {
+        let t = s.stamp.unwrap_or(f64::NEG_INFINITY);
+        let at = self
+            .progress
+            .pending
+            .partition_point(|q| q.stamp.unwrap_or(f64::NEG_INFINITY) <= t);
+        self.progress.pending.insert(at, s);
+    }
+
+    /// How many queued steps are due: those with a stamp at or below the newest accepted
+    /// stamp minus the window, or at or below every robot's newest (no robot can still send
+    /// anything older); all of them on `flush`.
+    fn due(&self, flush: bool) -> usize {
+        let pending = &self.progress.pending;
+        if flush {
+            return pending.len();
+        }
+        let stamps = || self.progress.robots.iter().map(|r| r.stamp);
+        let newest = stamps().flatten().fold(f64::NEG_INFINITY, f64::max);
+        let all_past = stamps()
+            .map(|t| t.unwrap_or(f64::NEG_INFINITY))
+            .fold(f64::INFINITY, f64::min);
+        let limit = (newest - self.window).max(all_past);
+        pending.partition_point(|q| q.stamp.unwrap_or(f64::NEG_INFINITY) <= limit)
+    }
+}
+
 impl SessionState {
     /// The state of a new session.
-    fn initial(spec: &SessionSpec) -> Self {
-        let filter = EkfSlam::new(
-            spec.filter.clone(),
-            spec.initial_pose,
-            spec.initial_covariance,
-        );
-        let mut trajectory = VecDeque::new();
-        trajectory.push_back(TrajectoryPoint {
-            index: 0,
-            seq: None,
-            stamp: None,
-            pose: filter.pose(),
-        });
+    fn initial(spec: &SessionSpec, fleet: &Fleet) -> Self {
+        let filter = if fleet.is_multi() {
+            let robots: Vec<_> = fleet
+                .robots
+                .iter()
+                .map(|r| (r.model, r.initial_pose, r.initial_covariance))
+                .collect();
+            EkfSlam::with_robots(spec.filter.clone(), &robots)
+        } else {
+            EkfSlam::new(
+                spec.filter.clone(),
+                spec.initial_pose,
+                spec.initial_covariance,
+            )
+        };
+        let trajectory: VecDeque<TrajectoryPoint> = (0..filter.robot_count())
+            .map(|r| TrajectoryPoint {
+                index: r as u64,
+                robot: r,
+                seq: None,
+                stamp: None,
+                pose: filter.robot_pose(r),
+            })
+            .collect();
         Self {
+            next_index: trajectory.len() as u64,
             filter,
             last_seq: None,
             last_stamp: None,
             version: 0,
             trajectory,
-            next_index: 1,
             stats: SessionStats::default(),
             checkpointed: 0,
             segmented: 0,
+            fleet: fleet.is_multi().then(|| FleetState::new(fleet, None)),
         }
     }
 
     /// The state a checkpoint describes; the trajectory keeps its newest `capacity` points.
     fn from_checkpoint(
         spec: &SessionSpec,
+        fleet: &Fleet,
         c: Checkpoint,
         capacity: usize,
     ) -> Result<Self, SnapshotError> {
-        let filter = EkfSlam::restore(spec.filter.clone(), c.filter)?;
+        let filter = if fleet.is_multi() {
+            let models: Vec<_> = fleet.robots.iter().map(|r| r.model).collect();
+            EkfSlam::restore_robots(spec.filter.clone(), &models, c.filter)?
+        } else {
+            EkfSlam::restore(spec.filter.clone(), c.filter)?
+        };
+        if c.fleet.is_some() != fleet.is_multi()
+            || c.fleet
+                .as_ref()
+                .is_some_and(|p| p.robots.len() != fleet.robots.len())
+        {
+            return Err(SnapshotError::Robots);
+        }
         let mut trajectory = VecDeque::from(c.trajectory);
         while trajectory.len() > capacity.max(1) {
             trajectory.pop_front();
@@ -829,6 +1113,9 @@ impl SessionState {
             },
             checkpointed: c.batches,
             segmented: c.next_index,
+            fleet: fleet
+                .is_multi()
+                .then(|| FleetState::new(fleet, c.fleet.clone())),
         })
     }
 
@@ -860,13 +1147,17 @@ impl SessionState {
             } else {
                 Vec::new()
             },
+            fleet: self.fleet.as_ref().map(|f| f.progress.clone()),
         }
     }
 
     /// Applies a checked batch; returns the result and, when something applied, its event.
+    /// In a multi-robot session the batch's fresh steps are queued and whatever is due (see
+    /// [`FleetState::due`]) is applied in stamp order, steps of earlier batches included.
     fn apply_all(
         &mut self,
         steps: &[StepInput],
+        flush: bool,
         capacity: usize,
     ) -> (BatchResult, Option<PendingEvent>) {
         let mut out = Vec::with_capacity(steps.len());
@@ -875,59 +1166,132 @@ impl SessionState {
             touched: HashSet::new(),
             removed: Vec::new(),
         };
-        for s in steps {
-            if is_duplicate(s.seq, self.last_seq) {
-                self.stats.steps_duplicate += 1;
-                out.push(StepOutcome {
-                    seq: s.seq,
-                    status: StepStatus::Duplicate,
-                    pose: self.filter.pose(),
-                    sightings: Vec::new(),
-                    pruned: Vec::new(),
-                });
-                continue;
+        let Some(mut fleet) = self.fleet.take() else {
+            for s in steps {
+                if is_duplicate(s.seq, self.last_seq) {
+                    self.stats.steps_duplicate += 1;
+                    out.push(self.duplicate(s));
+                    continue;
+                }
+                out.push(self.apply_one(s, capacity, &mut ev));
+                self.last_seq = s.seq.or(self.last_seq);
             }
-            let t0 = Instant::now();
-            let report = self
-                .filter
-                .step_unchecked(s.control.as_ref(), &s.observations);
-            let took = t0.elapsed();
-            self.stats.apply_time_total += took;
-            self.stats.apply_time_max_step = self.stats.apply_time_max_step.max(took);
-            self.stats.steps_applied += 1;
-            self.last_seq = s.seq.or(self.last_seq);
-            self.last_stamp = s.stamp.or(self.last_stamp);
-            let pose = self.filter.pose();
-            self.push_point(s, pose, capacity);
-            ev.steps_applied += 1;
-            for o in &report.outcomes {
-                let touched = matches!(
-                    o.status,
-                    SightingStatus::Updated | SightingStatus::Created | SightingStatus::Provisional
-                );
-                if let (true, Some(id)) = (touched, &o.landmark) {
-                    ev.touched.insert(id.clone());
+            return self.finish_batch(out, 0, ev);
+        };
+        // Queue the fresh steps; remember where this batch's ones sit in the queue.
+        let mut mine: Vec<(usize, StepInput)> = Vec::new();
+        for (i, s) in steps.iter().enumerate() {
+            match FleetState::check(&mut fleet.progress, i, s) {
+                Ok(Some(_)) => {
+                    out.push(self.queued(s));
+                    mine.push((i, s.clone()));
+                    fleet.enqueue(s.clone());
+                }
+                // `check` passed on the whole batch before, so anything else is a duplicate.
+                _ => {
+                    self.stats.steps_duplicate += 1;
+                    out.push(self.duplicate(s));
                 }
             }
-            ev.removed.extend(report.pruned.iter().cloned());
-            out.push(StepOutcome {
-                seq: s.seq,
-                status: StepStatus::Applied,
-                pose,
-                sightings: report.outcomes,
-                pruned: report.pruned,
-            });
         }
+        let due = fleet.due(flush);
+        let released: Vec<StepInput> = fleet.progress.pending.drain(..due).collect();
+        for s in &released {
+            let outcome = self.apply_one(s, capacity, &mut ev);
+            let r = &mut fleet.progress.robots[s.robot];
+            r.applied_seq = s.seq.or(r.applied_seq);
+            r.applied_stamp = s.stamp.or(r.applied_stamp);
+            fleet.progress.watermark = s.stamp.or(fleet.progress.watermark);
+            // Report it where it was posted, if it was posted in this batch.
+            if let Some(k) = mine.iter().position(|(_, m)| m == s) {
+                let (i, _) = mine.remove(k);
+                out[i] = outcome;
+            }
+        }
+        self.last_stamp = fleet.progress.watermark;
+        let queued = fleet.progress.pending.len();
+        let robot = steps.first().map_or(0, |s| s.robot);
+        self.fleet = Some(fleet);
+        let mut result = self.finish_batch(out, queued, ev);
+        result.0.pose = self.filter.robot_pose(robot);
+        result
+    }
+
+    /// The outcome of a skipped step.
+    fn duplicate(&self, s: &StepInput) -> StepOutcome {
+        StepOutcome {
+            seq: s.seq,
+            status: StepStatus::Duplicate,
+            pose: self.filter.robot_pose(s.robot),
+            sightings: Vec::new(),
+            robot_sightings: Vec::new(),
+            pruned: Vec::new(),
+        }
+    }
+
+    /// The outcome of a step held in the reorder buffer.
+    fn queued(&self, s: &StepInput) -> StepOutcome {
+        StepOutcome {
+            status: StepStatus::Queued,
+            ..self.duplicate(s)
+        }
+    }
+
+    /// Applies one checked step to the filter and the trajectory.
+    fn apply_one(&mut self, s: &StepInput, capacity: usize, ev: &mut PendingEvent) -> StepOutcome {
+        let t0 = Instant::now();
+        let report = self.filter.step_robot_unchecked(
+            s.robot,
+            s.control.as_ref(),
+            &s.observations,
+            &s.robot_sightings,
+        );
+        let took = t0.elapsed();
+        self.stats.apply_time_total += took;
+        self.stats.apply_time_max_step = self.stats.apply_time_max_step.max(took);
+        self.stats.steps_applied += 1;
+        self.last_stamp = s.stamp.or(self.last_stamp);
+        let pose = self.filter.robot_pose(s.robot);
+        self.push_point(s, pose, capacity);
+        ev.steps_applied += 1;
+        for o in &report.outcomes {
+            let touched = matches!(
+                o.status,
+                SightingStatus::Updated | SightingStatus::Created | SightingStatus::Provisional
+            );
+            if let (true, Some(id)) = (touched, &o.landmark) {
+                ev.touched.insert(id.clone());
+            }
+        }
+        ev.removed.extend(report.pruned.iter().cloned());
+        StepOutcome {
+            seq: s.seq,
+            status: StepStatus::Applied,
+            pose,
+            sightings: report.outcomes,
+            robot_sightings: report.robot_outcomes,
+            pruned: report.pruned,
+        }
+    }
+
+    /// Counts the batch and bumps the version when something applied.
+    fn finish_batch(
+        &mut self,
+        steps: Vec<StepOutcome>,
+        queued: usize,
+        ev: PendingEvent,
+    ) -> (BatchResult, Option<PendingEvent>) {
         self.stats.batches += 1;
         let applied = ev.steps_applied > 0;
         if applied {
             self.version += 1;
         }
         let result = BatchResult {
-            steps: out,
+            steps,
             version: self.version,
             seq: self.last_seq,
             pose: self.filter.pose(),
+            queued,
         };
         (result, applied.then_some(ev))
     }
@@ -938,6 +1302,7 @@ impl SessionState {
         }
         self.trajectory.push_back(TrajectoryPoint {
             index: self.next_index,
+            robot: s.robot,
             seq: s.seq,
             stamp: s.stamp,
             pose,
@@ -972,6 +1337,18 @@ impl SessionState {
         stats.covariance_bytes = f.state().covariance_bytes();
         stats.landmarks = f.landmarks().len();
         stats.provisional = f.provisional().len();
+        let robots = self.fleet.as_ref().map_or_else(Vec::new, |fl| {
+            fl.names
+                .iter()
+                .enumerate()
+                .map(|(r, name)| RobotView {
+                    name: name.clone(),
+                    pose: f.robot_pose(r),
+                    covariance: f.robot_covariance(r),
+                    progress: fl.progress.robots[r],
+                })
+                .collect()
+        });
         MapSnapshot {
             version: self.version,
             seq: self.last_seq,
@@ -980,6 +1357,8 @@ impl SessionState {
             pose_covariance: f.pose_covariance(),
             landmarks,
             stats,
+            robots,
+            queued: self.fleet.as_ref().map_or(0, |fl| fl.progress.pending.len()),
         }
     }
 }
@@ -1002,6 +1381,7 @@ mod tests {
         Arc::new(Session::new(
             uuid::Uuid::new_v4(),
             spec,
+            Fleet::default(),
             Limits::default(),
             Arc::default(),
             None,
@@ -1010,6 +1390,8 @@ mod tests {
 
     fn step(seq: u64) -> StepInput {
         StepInput {
+            robot: 0,
+            robot_sightings: Vec::new(),
             seq: Some(seq),
             stamp: None,
             control: Some(Control::Velocity {

@@ -3,7 +3,7 @@
 
 use nalgebra::Matrix3;
 
-use crate::slam::{FilterConfig, MotionModel, Pose2, SignatureMode};
+use crate::slam::{FilterConfig, MotionModel, Pose2, RobotModel, SignatureMode};
 
 /// Everything a session is created from, in domain types.
 #[derive(Debug, Clone, PartialEq)]
@@ -16,6 +16,96 @@ pub struct SessionSpec {
     pub initial_pose: Pose2,
     /// How sure we are of that start (3×3 over x, y, θ).
     pub initial_covariance: Matrix3<f64>,
+}
+
+/// The robots of a multi-robot session and how their asynchronous posts are ordered. The
+/// default (no robots) is a single-robot session: the spec's own pose and models, one implicit
+/// robot, steps applied in arrival order exactly as before.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Fleet {
+    /// The robots in state order; empty for a single-robot session.
+    pub robots: Vec<RobotSpec>,
+    /// The reorder window [s]: a step is held until the newest stamp seen is at least this
+    /// much later than its own (or every robot has reported past it), then applied in stamp
+    /// order. `0` applies each step on arrival, still refusing any older than the last applied.
+    pub reorder_window: f64,
+}
+
+/// One named robot of a [`Fleet`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct RobotSpec {
+    /// Its name in paths and labels (`/robots/{name}/…`, `robot:{name}`).
+    pub name: String,
+    /// How it moves and senses, and where its marker is.
+    pub model: RobotModel,
+    /// Where it starts.
+    pub initial_pose: Pose2,
+    /// How sure we are of that start (3×3 over x, y, θ).
+    pub initial_covariance: Matrix3<f64>,
+}
+
+/// Most robots a session may hold.
+pub const MAX_ROBOTS: usize = 64;
+
+impl Fleet {
+    /// True for a session with named robots.
+    pub fn is_multi(&self) -> bool {
+        !self.robots.is_empty()
+    }
+
+    /// The index of a robot by name.
+    pub fn index(&self, name: &str) -> Option<usize> {
+        self.robots.iter().position(|r| r.name == name)
+    }
+
+    /// Refuses robots the filter cannot work with.
+    pub fn validate(&self) -> Result<(), SpecError> {
+        require(
+            self.reorder_window.is_finite() && self.reorder_window >= 0.0,
+            "reorder_window: must be finite and non-negative",
+        )?;
+        require(
+            self.robots.len() <= MAX_ROBOTS,
+            "robots: at most 64 per session",
+        )?;
+        for (i, r) in self.robots.iter().enumerate() {
+            let valid = !r.name.is_empty()
+                && r.name.len() <= 64
+                && r.name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c));
+            require(
+                valid,
+                "robots.name: 1 to 64 characters from A-Z a-z 0-9 - _ .",
+            )?;
+            if self.robots[..i].iter().any(|o| o.name == r.name) {
+                return Err(config_err(format!("robots: {:?} appears twice", r.name)));
+            }
+            require(
+                r.initial_pose.is_finite(),
+                "robots.initial_pose: must be finite",
+            )?;
+            require(
+                r.model.marker.iter().all(|v| v.is_finite()),
+                "robots.marker: must be finite",
+            )?;
+            check_psd("robots.initial_covariance", &r.initial_covariance)?;
+            let as_config = FilterConfig {
+                motion: r.model.motion,
+                motion_noise: r.model.motion_noise,
+                sensor: r.model.sensor,
+                region: r.model.region,
+                ..FilterConfig::default()
+            };
+            validate_models(&as_config).map_err(|e| match e {
+                SpecError::InvalidConfig(m) => config_err(format!("robots[{}]: {m}", r.name)),
+                SpecError::InvalidCovariance(m) => {
+                    SpecError::InvalidCovariance(format!("robots[{}]: {m}", r.name))
+                }
+            })?;
+        }
+        Ok(())
+    }
 }
 
 /// Why a spec cannot make a session.
@@ -83,42 +173,8 @@ impl SessionSpec {
             "initial_pose: must be finite",
         )?;
         check_psd("initial_covariance", &self.initial_covariance)?;
-        check_psd("motion.pose_noise", &f.motion_noise.pose_noise)?;
-        require(
-            f.motion_noise
-                .alphas
-                .iter()
-                .all(|a| a.is_finite() && *a >= 0.0),
-            "motion.alphas: must be finite and non-negative",
-        )?;
-        if let MotionModel::Ackermann(g) = f.motion {
-            require(
-                g.wheelbase.is_finite() && g.wheelbase > 0.0,
-                "motion.wheelbase: must be positive",
-            )?;
-            require(
-                g.encoder_offset.is_finite(),
-                "motion.encoder_offset: must be finite",
-            )?;
-        }
+        validate_models(f)?;
         let positive = |v: f64| v.is_finite() && v > 0.0;
-        require(
-            positive(f.sensor.range_std),
-            "sensor.range_std: must be positive",
-        )?;
-        require(
-            positive(f.sensor.bearing_std),
-            "sensor.bearing_std: must be positive",
-        )?;
-        require(f.sensor.offset.is_finite(), "sensor.offset: must be finite")?;
-        require(
-            !f.region.max_range.is_nan() && f.region.max_range > 0.0,
-            "sensor.max_range: must be positive",
-        )?;
-        require(
-            f.region.fov > 0.0 && f.region.fov <= std::f64::consts::TAU,
-            "sensor.fov: must be in (0, 2π]",
-        )?;
         if let SignatureMode::State { std } = f.signature {
             require(positive(std), "sensor.signature.std: must be positive")?;
         }
@@ -156,6 +212,47 @@ impl SessionSpec {
         }
         Ok(())
     }
+}
+
+/// The checks on a configuration's motion and sensor (per robot in a fleet).
+fn validate_models(f: &FilterConfig) -> Result<(), SpecError> {
+    check_psd("motion.pose_noise", &f.motion_noise.pose_noise)?;
+        require(
+            f.motion_noise
+                .alphas
+                .iter()
+                .all(|a| a.is_finite() && *a >= 0.0),
+            "motion.alphas: must be finite and non-negative",
+        )?;
+        if let MotionModel::Ackermann(g) = f.motion {
+            require(
+                g.wheelbase.is_finite() && g.wheelbase > 0.0,
+                "motion.wheelbase: must be positive",
+            )?;
+            require(
+                g.encoder_offset.is_finite(),
+                "motion.encoder_offset: must be finite",
+            )?;
+        }
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        require(
+            positive(f.sensor.range_std),
+            "sensor.range_std: must be positive",
+        )?;
+        require(
+            positive(f.sensor.bearing_std),
+            "sensor.bearing_std: must be positive",
+        )?;
+        require(f.sensor.offset.is_finite(), "sensor.offset: must be finite")?;
+        require(
+            !f.region.max_range.is_nan() && f.region.max_range > 0.0,
+            "sensor.max_range: must be positive",
+        )?;
+        require(
+            f.region.fov > 0.0 && f.region.fov <= std::f64::consts::TAU,
+            "sensor.fov: must be in (0, 2π]",
+        )?;
+    Ok(())
 }
 
 #[cfg(test)]

@@ -79,7 +79,7 @@ use rusqlite::{params, Connection, OptionalExtension};
 use super::codec::{self, DecodeError};
 use super::registry::SessionId;
 use super::session::{Checkpoint, StepInput, TrajectoryPoint};
-use super::spec::SessionSpec;
+use super::spec::{Fleet, SessionSpec};
 
 /// One stored checkpoint: the batch count it covers, and the checkpoint or why it is unusable.
 pub(crate) type StoredCheckpoint = (u64, Result<Checkpoint, String>);
@@ -241,8 +241,8 @@ pub(crate) struct StoredSession {
     pub id: SessionId,
     /// Creation time [s since the epoch].
     pub created_at: f64,
-    /// Its spec, or why it cannot be read.
-    pub spec: Result<SessionSpec, String>,
+    /// Its spec and fleet, or why they cannot be read.
+    pub spec: Result<(SessionSpec, Fleet), String>,
 }
 
 /// What the store has done, for metrics and for checking that commits are shared.
@@ -519,7 +519,7 @@ impl Store {
         &self,
         id: &SessionId,
         after: u64,
-        mut f: impl FnMut(u64, Vec<StepInput>) -> Result<(), String>,
+        mut f: impl FnMut(u64, Vec<StepInput>, bool) -> Result<(), String>,
     ) -> Result<u64, String> {
         self.with_reader(|c| {
             let mut q = c
@@ -543,8 +543,9 @@ impl Store {
                 if batch_crc(id, n, &body) as i64 != sum {
                     return Err(format!("batch {n} fails its checksum"));
                 }
-                let steps = codec::decode_batch(&body).map_err(|e| format!("batch {n}: {e}"))?;
-                f(n, steps).map_err(|e| format!("batch {n} does not replay: {e}"))?;
+                let (steps, flush) =
+                    codec::decode_batch(&body).map_err(|e| format!("batch {n}: {e}"))?;
+                f(n, steps, flush).map_err(|e| format!("batch {n} does not replay: {e}"))?;
                 last = n;
             }
             Ok(last)
@@ -557,25 +558,27 @@ impl Store {
         id: SessionId,
         created_at: f64,
         spec: &SessionSpec,
+        fleet: &Fleet,
         checkpoint: Option<&Checkpoint>,
     ) -> Result<(), StoreError> {
         let checkpoint = checkpoint.map(|c| CheckpointRecord::new(c, c.trajectory.iter(), 0));
         self.submit(Op::Create {
             id,
             created_at,
-            spec: codec::encode_spec(spec),
+            spec: codec::encode_spec(spec, fleet),
             checkpoint,
         })
     }
 
-    /// Logs batch `n` of a session (blocking until durable).
+    /// Logs batch `n` of a session (blocking until durable); `flush` as the batch asked.
     pub(crate) fn append(
         &self,
         id: SessionId,
         n: u64,
         steps: &[StepInput],
+        flush: bool,
     ) -> Result<(), StoreError> {
-        let body = codec::encode_batch(steps);
+        let body = codec::encode_batch(steps, flush);
         self.submit(Op::Append { id, n, body })
     }
 

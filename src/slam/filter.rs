@@ -1344,6 +1344,9 @@ pub enum SnapshotError {
     /// Two landmarks share a name.
     #[error("landmark {0:?} appears twice")]
     DuplicateLandmark(String),
+    /// The snapshot's robots are not the ones it is restored with.
+    #[error("the snapshot was taken with other robots")]
+    Robots,
 }
 
 impl From<UpdateError> for RejectReason {

@@ -1,0 +1,514 @@
+//! Multi-robot sessions through the API against a real server: the server matches the library
+//! bit for bit, the reorder window applies steps in stamp order across robots and refuses what
+//! would be out of order, and the log (queued steps included) replays bit for bit after a crash.
+
+mod support;
+
+use std::sync::Arc;
+
+use nalgebra::{Matrix3, Vector2};
+use slamd::client::{ClientError, SlamClient};
+use slamd::http::dto::*;
+use slamd::http::robots::*;
+use slamd::server::{serve_state, ServerConfig, Storage};
+use slamd::sessions::{Durability, Registry, StoreConfig};
+use slamd::slam::*;
+use support::{assert_same_map, assert_same_state, Lcg, TempDir};
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+
+struct Server {
+    client: SlamClient,
+    registry: Arc<Registry>,
+    stop: oneshot::Sender<()>,
+    handle: JoinHandle<std::io::Result<()>>,
+}
+
+async fn start(storage: Storage) -> Server {
+    let config = ServerConfig {
+        storage,
+        ..ServerConfig::default()
+    };
+    let state = tokio::task::spawn_blocking(move || config.open_state())
+        .await
+        .expect("join")
+        .expect("open the store");
+    let registry = state.registry.clone();
+    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    let addr = listener.local_addr().expect("addr");
+    let (stop, rx) = oneshot::channel::<()>();
+    let handle = tokio::spawn(serve_state(listener, state, async {
+        let _ = rx.await;
+    }));
+    Server {
+        client: SlamClient::new(format!("http://{addr}")),
+        registry,
+        stop,
+        handle,
+    }
+}
+
+impl Server {
+    /// As after a crash: no shutdown checkpoint, only the log holds the newest batches.
+    async fn crash(self) {
+        drop(self.stop);
+        self.handle.abort();
+        let _ = self.handle.await;
+        if let Some(store) = self.registry.store() {
+            store.close();
+        }
+    }
+}
+
+fn sqlite(dir: &TempDir) -> Storage {
+    Storage::Sqlite(StoreConfig {
+        dir: dir.path().to_path_buf(),
+        durability: Durability::Os,
+        snapshot_every: 7,
+    })
+}
+
+const NAMES: [&str; 3] = ["r1", "r2", "r3"];
+
+fn diag(a: f64, b: f64, c: f64) -> Matrix {
+    vec![vec![a, 0.0, 0.0], vec![0.0, b, 0.0], vec![0.0, 0.0, c]]
+}
+
+/// Three robots: r1 and r3 share the session's sensor, r2 has its own; r3 its own motion noise.
+fn wire_config(window: f64) -> SessionConfig {
+    SessionConfig {
+        name: Some("fleet".into()),
+        motion: Some(MotionConfig {
+            pose_noise: Some(diag(1e-3, 1e-3, 1e-4)),
+            ..Default::default()
+        }),
+        sensor: Some(SensorConfig {
+            range_std: Some(0.05),
+            bearing_std: Some(0.01),
+            ..Default::default()
+        }),
+        robots: Some(vec![
+            RobotConfig {
+                name: "r1".into(),
+                initial_covariance: Some(diag(1e-4, 1e-4, 1e-5)),
+                ..Default::default()
+            },
+            RobotConfig {
+                name: "r2".into(),
+                initial_pose: Some(PoseDto {
+                    x: 0.0,
+                    y: 2.0,
+                    theta: 0.1,
+                }),
+                initial_covariance: Some(diag(0.04, 0.04, 0.01)),
+                sensor: Some(SensorConfig {
+                    range_std: Some(0.1),
+                    bearing_std: Some(0.02),
+                    offset: Some(PoseDto {
+                        x: 0.1,
+                        y: 0.0,
+                        theta: 0.0,
+                    }),
+                    ..Default::default()
+                }),
+                marker: Some([0.05, 0.0]),
+                ..Default::default()
+            },
+            RobotConfig {
+                name: "r3".into(),
+                initial_pose: Some(PoseDto {
+                    x: 1.0,
+                    y: -2.0,
+                    theta: -0.2,
+                }),
+                initial_covariance: Some(diag(0.04, 0.04, 0.01)),
+                motion: Some(MotionConfig {
+                    alphas: Some(vec![0.02, 0.002, 0.002, 0.02]),
+                    pose_noise: Some(diag(2e-3, 2e-3, 2e-4)),
+                    ..Default::default()
+                }),
+                ..Default::default()
+            },
+        ]),
+        reorder_window: Some(window),
+        ..Default::default()
+    }
+}
+
+/// The same filter, written out for the library.
+fn library() -> EkfSlam {
+    let cfg = FilterConfig {
+        motion_noise: MotionNoise {
+            alphas: [0.01, 0.001, 0.001, 0.01],
+            pose_noise: Matrix3::from_diagonal(&nalgebra::Vector3::new(1e-3, 1e-3, 1e-4)),
+        },
+        sensor: SensorModel {
+            range_std: 0.05,
+            bearing_std: 0.01,
+            offset: Pose2::default(),
+        },
+        landmarks: LandmarkPolicy {
+            max_landmarks: 2000,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let m1 = cfg.robot_model();
+    let m2 = RobotModel {
+        sensor: SensorModel {
+            range_std: 0.1,
+            bearing_std: 0.02,
+            offset: Pose2::new(0.1, 0.0, 0.0),
+        },
+        marker: Vector2::new(0.05, 0.0),
+        ..m1
+    };
+    let m3 = RobotModel {
+        motion_noise: MotionNoise {
+            alphas: [0.02, 0.002, 0.002, 0.02],
+            pose_noise: Matrix3::from_diagonal(&nalgebra::Vector3::new(2e-3, 2e-3, 2e-4)),
+        },
+        ..m1
+    };
+    let p = |a: f64, b: f64, c: f64| Matrix3::from_diagonal(&nalgebra::Vector3::new(a, b, c));
+    EkfSlam::with_robots(
+        cfg,
+        &[
+            (m1, Pose2::new(0.0, 0.0, 0.0), p(1e-4, 1e-4, 1e-5)),
+            (m2, Pose2::new(0.0, 2.0, 0.1), p(0.04, 0.04, 0.01)),
+            (m3, Pose2::new(1.0, -2.0, -0.2), p(0.04, 0.04, 0.01)),
+        ],
+    )
+}
+
+/// One step of robot `r` at `stamp`: a control, two landmark sightings, and every other
+/// step a sighting of the next robot.
+struct Event {
+    robot: usize,
+    seq: u64,
+    stamp: f64,
+    wire: RobotStepDto,
+}
+
+fn events(n: usize) -> Vec<Event> {
+    let mut rng = Lcg(42);
+    let mut seqs = [0u64; 3];
+    (0..n)
+        .map(|k| {
+            let robot = k % 3;
+            seqs[robot] += 1;
+            let stamp = 0.1 * k as f64;
+            let mut obs = vec![
+                RobotObservationDto {
+                    range: 3.0 + rng.next(),
+                    bearing: rng.next() * 3.0,
+                    landmark: Some(format!("L{}", k % 5)),
+                    ..Default::default()
+                },
+                RobotObservationDto {
+                    range: 4.0 + rng.next(),
+                    bearing: rng.next() * 3.0,
+                    landmark: Some(format!("L{}", (k * 7) % 9)),
+                    ..Default::default()
+                },
+            ];
+            if k % 2 == 0 {
+                // Listed first on the wire, applied after the landmark sightings.
+                obs.insert(
+                    0,
+                    RobotObservationDto {
+                        range: 2.0 + 0.5 * rng.next(),
+                        bearing: rng.next() * 3.0,
+                        robot: Some(NAMES[(robot + 1) % 3].into()),
+                        ..Default::default()
+                    },
+                );
+            }
+            Event {
+                robot,
+                seq: seqs[robot],
+                stamp,
+                wire: RobotStepDto {
+                    seq: Some(seqs[robot]),
+                    stamp: Some(stamp),
+                    control: Some(ControlDto {
+                        v: Some(0.5 + 0.1 * rng.next()),
+                        w: Some(0.1 * rng.next()),
+                        dt: Some(0.3),
+                        ..Default::default()
+                    }),
+                    observations: obs,
+                },
+            }
+        })
+        .collect()
+}
+
+/// Applies events to the library filter in stamp order (stable, so ties keep posting order).
+fn apply_library(f: &mut EkfSlam, evs: &[&Event]) {
+    let mut sorted: Vec<&&Event> = evs.iter().collect();
+    sorted.sort_by(|a, b| a.stamp.total_cmp(&b.stamp));
+    for e in sorted {
+        let c = e.wire.control.as_ref().unwrap();
+        let u = Control::Velocity {
+            v: c.v.unwrap(),
+            w: c.w.unwrap(),
+            dt: c.dt.unwrap(),
+        };
+        let mut obs = Vec::new();
+        let mut robots = Vec::new();
+        for o in &e.wire.observations {
+            match &o.robot {
+                Some(n) => robots.push(RobotSighting {
+                    robot: NAMES.iter().position(|x| x == n).unwrap(),
+                    range: o.range,
+                    bearing: o.bearing,
+                }),
+                None => obs.push(Observation::known(
+                    o.range,
+                    o.bearing,
+                    o.landmark.clone().unwrap(),
+                )),
+            }
+        }
+        f.step_robot(e.robot, Some(&u), &obs, &robots).unwrap();
+    }
+}
+
+async fn post(c: &SlamClient, id: &str, e: &Event, flush: bool) -> RobotStepsResponse {
+    c.post_robot_steps(
+        id,
+        NAMES[e.robot],
+        &RobotStepsRequest {
+            steps: vec![e.wire.clone()],
+            flush,
+        },
+    )
+    .await
+    .expect("accepted")
+}
+
+fn code(e: &ClientError) -> &str {
+    e.code().unwrap_or("")
+}
+
+fn assert_state_is_library(st: &StateResponse, f: &EkfSlam) {
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&st.mean), bits(f.state().mean()), "mean");
+    let p = f.state().to_matrix();
+    for (r, row) in st.covariance.iter().enumerate() {
+        let want: Vec<f64> = (0..p.ncols()).map(|c| p[(r, c)]).collect();
+        assert_eq!(bits(row), bits(&want), "covariance row {r}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_fleet_session_matches_the_library_bit_for_bit() {
+    let s = start(Storage::Memory).await;
+    let c = &s.client;
+    let info = c.create_session(&wire_config(0.0)).await.expect("create");
+    let id = info.id;
+    assert_eq!(info.config, {
+        // The resolved form round-trips: creating from it gives the same settings.
+        let again = c.create_session(&info.config).await.expect("create again");
+        again.config
+    });
+    let evs = events(30);
+    for e in &evs {
+        let r = post(c, &id, e, false).await;
+        // Window 0: each step applies on arrival, its results in posting order.
+        assert_eq!(r.steps[0].status, StepStatusDto::Applied);
+        assert_eq!(r.queued, 0);
+        let wire_robots: Vec<Option<String>> =
+            e.wire.observations.iter().map(|o| o.robot.clone()).collect();
+        let got: Vec<Option<String>> = r.steps[0]
+            .observations
+            .iter()
+            .map(|o| o.robot.clone())
+            .collect();
+        assert_eq!(got, wire_robots);
+        if wire_robots[0].is_some() {
+            assert_eq!(r.steps[0].observations[0].status, SightingStatusDto::Updated);
+        }
+    }
+    let mut f = library();
+    apply_library(&mut f, &evs.iter().collect::<Vec<_>>());
+    let st = c.get_state(&id, None).await.expect("state");
+    assert_eq!(&st.labels[..4], ["robot:r1.x", "robot:r1.y", "robot:r1.theta", "robot:r2.x"]);
+    assert_state_is_library(&st, &f);
+
+    // Per-robot reads.
+    for (r, name) in NAMES.iter().enumerate() {
+        let pose = c.get_robot_pose(&id, name).await.expect("pose");
+        let want = f.robot_pose(r);
+        assert_eq!((pose.x, pose.y, pose.theta), (want.x, want.y, want.theta));
+        assert_eq!(pose.seq, Some(10));
+        let traj = c.get_robot_trajectory(&id, name).await.expect("trajectory");
+        assert_eq!(traj.poses.len(), 11, "initial pose + 10 steps");
+        assert_eq!(traj.poses.last().unwrap().x, want.x);
+    }
+    let map = c.get_map(&id).await.expect("map");
+    assert_eq!(map.robots.len(), 3);
+    assert_eq!(map.robots[1].robot, "r2");
+    let cov = c
+        .get_covariance(&id, &["robot:r2", "robot:r3", "L1"])
+        .await
+        .expect("covariance");
+    assert_eq!(cov.labels[0], "robot:r2.x");
+    assert_eq!(cov.labels[5], "robot:r3.theta");
+    // Robot-to-robot sightings correlate the poses.
+    assert!(cov.matrix[0][3].abs() > 0.0);
+
+    // Refusals, each with its stable code and no change.
+    let before = c.get_state(&id, None).await.expect("state");
+    let e = c
+        .post_steps(&id, &[StepDto::default()])
+        .await
+        .unwrap_err();
+    assert_eq!(code(&e), "robot_required");
+    let mut old = evs[3].wire.clone();
+    old.seq = Some(99);
+    old.stamp = Some(0.05);
+    let e = c
+        .post_robot_steps(&id, "r1", &RobotStepsRequest { steps: vec![old], flush: false })
+        .await
+        .unwrap_err();
+    assert_eq!((code(&e), e.status()), ("stamp_too_old", Some(409)));
+    let mut nostamp = evs[3].wire.clone();
+    nostamp.seq = Some(100);
+    nostamp.stamp = None;
+    let e = c
+        .post_robot_steps(&id, "r1", &RobotStepsRequest { steps: vec![nostamp], flush: false })
+        .await
+        .unwrap_err();
+    assert_eq!(code(&e), "missing_stamp");
+    let mut selfie = evs[3].wire.clone();
+    selfie.seq = Some(101);
+    selfie.stamp = Some(10.0);
+    selfie.observations[0].robot = Some("r1".into());
+    selfie.observations[0].landmark = None;
+    let e = c
+        .post_robot_steps(&id, "r1", &RobotStepsRequest { steps: vec![selfie], flush: false })
+        .await
+        .unwrap_err();
+    assert_eq!(code(&e), "self_sighting");
+    let e = c
+        .post_robot_steps(&id, "r9", &RobotStepsRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!((code(&e), e.status()), ("unknown_robot", Some(404)));
+    assert_same_state(&before, &c.get_state(&id, None).await.expect("state"), "refusals");
+
+    // A single-robot session has no robot routes, and works as it always did.
+    let single = c.create_session(&SessionConfig::default()).await.expect("create").id;
+    let e = c
+        .post_robot_steps(&single, "r1", &RobotStepsRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!(code(&e), "not_multi_robot");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_reorder_window_applies_steps_in_stamp_order_across_robots() {
+    let s = start(Storage::Memory).await;
+    let c = &s.client;
+    let id = c.create_session(&wire_config(0.25)).await.expect("create").id;
+    let evs = events(24);
+    // Robots post out of order: r3's events first in each group of three.
+    let mut order: Vec<&Event> = Vec::new();
+    for g in evs.chunks(3) {
+        order.extend(g.iter().rev());
+    }
+    for e in &order {
+        let r = post(c, &id, e, false).await;
+        // Nothing can apply while it is within the window of the newest stamp, unless every
+        // robot has reported past it.
+        assert!(matches!(
+            r.steps[0].status,
+            StepStatusDto::Queued | StepStatusDto::Applied
+        ));
+        if r.steps[0].status == StepStatusDto::Queued {
+            assert!(r.steps[0].observations.is_empty());
+        }
+    }
+    let pose = c.get_robot_pose(&id, "r1").await.expect("pose");
+    assert!(pose.accepted_seq > pose.seq, "r1's newest steps are still queued");
+    // A duplicate of a queued step is recognised as such.
+    let dup = post(c, &id, order.last().unwrap(), false).await;
+    assert_eq!(dup.steps[0].status, StepStatusDto::Duplicate);
+    // Flush: everything applies, in stamp order.
+    let last = events(25).pop().unwrap();
+    let r = post(c, &id, &last, true).await;
+    assert_eq!(r.queued, 0);
+    assert_eq!(r.steps[0].status, StepStatusDto::Applied);
+    let mut f = library();
+    let mut all: Vec<&Event> = evs.iter().collect();
+    all.push(&last);
+    apply_library(&mut f, &all);
+    assert_state_is_library(&c.get_state(&id, None).await.expect("state"), &f);
+    // After the flush an event older than the newest applied one is refused, whole.
+    let mut late = evs[10].wire.clone();
+    late.seq = Some(50);
+    let e = c
+        .post_robot_steps(&id, NAMES[evs[10].robot], &RobotStepsRequest { steps: vec![late], flush: false })
+        .await
+        .unwrap_err();
+    assert_eq!(code(&e), "stamp_too_old");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn queued_and_applied_steps_survive_a_crash_bit_for_bit() {
+    let dir = TempDir::new("multi-crash");
+    let evs = events(40);
+    let mut order: Vec<&Event> = Vec::new();
+    for g in evs.chunks(3) {
+        order.extend(g.iter().rev());
+    }
+    let (first, rest) = order.split_at(25);
+    let s = start(sqlite(&dir)).await;
+    let id = s.client.create_session(&wire_config(0.35)).await.expect("create").id;
+    for e in first {
+        post(&s.client, &id, e, false).await;
+    }
+    let before = (
+        s.client.get_state(&id, None).await.expect("state"),
+        s.client.get_map(&id).await.expect("map"),
+        s.client.get_robot_pose(&id, "r2").await.expect("pose"),
+        s.client.get_robot_trajectory(&id, "r3").await.expect("traj"),
+    );
+    assert!(s.client.get_robot_pose(&id, "r1").await.unwrap().accepted_seq
+        > s.client.get_robot_pose(&id, "r1").await.unwrap().seq);
+    s.crash().await;
+
+    let s = start(sqlite(&dir)).await;
+    let after = (
+        s.client.get_state(&id, None).await.expect("state"),
+        s.client.get_map(&id).await.expect("map"),
+        s.client.get_robot_pose(&id, "r2").await.expect("pose"),
+        s.client.get_robot_trajectory(&id, "r3").await.expect("traj"),
+    );
+    assert_same_state(&before.0, &after.0, "state after the crash");
+    assert_same_map(&before.1, &after.1, "map after the crash");
+    assert_eq!(before.2, after.2, "robot pose and progress after the crash");
+    assert_eq!(before.3, after.3, "trajectory after the crash");
+    // The queued steps were durable: continuing gives the uninterrupted result.
+    for e in rest {
+        post(&s.client, &id, e, false).await;
+    }
+    let last = events(41).pop().unwrap();
+    post(&s.client, &id, &last, true).await;
+    let mut f = library();
+    let mut all: Vec<&Event> = evs.iter().collect();
+    all.push(&last);
+    apply_library(&mut f, &all);
+    assert_state_is_library(&s.client.get_state(&id, None).await.expect("state"), &f);
+    // And once more through a graceful restart (checkpoint with an empty queue).
+    let st = s.client.get_state(&id, None).await.expect("state");
+    let _ = s.stop.send(());
+    s.handle.await.expect("join").expect("serve");
+    let s = start(sqlite(&dir)).await;
+    assert_same_state(&st, &s.client.get_state(&id, None).await.expect("state"), "restart");
+    let info = s.client.get_session(&id).await.expect("info");
+    assert_eq!(info.config.robots.as_ref().map(Vec::len), Some(3));
+}
