@@ -132,6 +132,11 @@ fn wire_config(window: f64) -> SessionConfig {
             },
         ]),
         reorder_window: Some(window),
+        // The test's robot sightings are random, not consistent with the poses.
+        association: Some(AssociationSettings {
+            outlier_gate: Some(1.0),
+            ..Default::default()
+        }),
         ..Default::default()
     }
 }
@@ -150,6 +155,10 @@ fn library() -> EkfSlam {
         },
         landmarks: LandmarkPolicy {
             max_landmarks: 2000,
+            ..Default::default()
+        },
+        association: AssociationConfig {
+            outlier_gate: 1.0,
             ..Default::default()
         },
         ..Default::default()
@@ -186,7 +195,6 @@ fn library() -> EkfSlam {
 /// step a sighting of the next robot.
 struct Event {
     robot: usize,
-    seq: u64,
     stamp: f64,
     wire: RobotStepDto,
 }
@@ -227,7 +235,6 @@ fn events(n: usize) -> Vec<Event> {
             }
             Event {
                 robot,
-                seq: seqs[robot],
                 stamp,
                 wire: RobotStepDto {
                     seq: Some(seqs[robot]),
@@ -346,7 +353,11 @@ async fn a_fleet_session_matches_the_library_bit_for_bit() {
         assert_eq!(pose.seq, Some(10));
         let traj = c.get_robot_trajectory(&id, name).await.expect("trajectory");
         assert_eq!(traj.poses.len(), 11, "initial pose + 10 steps");
-        assert_eq!(traj.poses.last().unwrap().x, want.x);
+        // Points are the pose right after the robot's own step (later sightings by the
+        // others move it again); r3 stepped last.
+        if *name == "r3" {
+            assert_eq!(traj.poses.last().unwrap().x, want.x);
+        }
     }
     let map = c.get_map(&id).await.expect("map");
     assert_eq!(map.robots.len(), 3);
@@ -420,20 +431,23 @@ async fn the_reorder_window_applies_steps_in_stamp_order_across_robots() {
     for g in evs.chunks(3) {
         order.extend(g.iter().rev());
     }
+    let mut queued = 0;
     for e in &order {
         let r = post(c, &id, e, false).await;
-        // Nothing can apply while it is within the window of the newest stamp, unless every
-        // robot has reported past it.
-        assert!(matches!(
-            r.steps[0].status,
-            StepStatusDto::Queued | StepStatusDto::Applied
-        ));
-        if r.steps[0].status == StepStatusDto::Queued {
-            assert!(r.steps[0].observations.is_empty());
+        // A step applies once the window has passed it or every robot has reported past it.
+        match r.steps[0].status {
+            StepStatusDto::Queued => {
+                queued += 1;
+                assert!(r.steps[0].observations.is_empty());
+            }
+            StepStatusDto::Applied => assert!(!r.steps[0].observations.is_empty()),
+            StepStatusDto::Duplicate => panic!("no duplicates posted"),
         }
     }
-    let pose = c.get_robot_pose(&id, "r1").await.expect("pose");
-    assert!(pose.accepted_seq > pose.seq, "r1's newest steps are still queued");
+    // r3 and r2 post first in each group, ahead of the others: held; r1 last: applied.
+    assert_eq!(queued, 16);
+    let pose = c.get_robot_pose(&id, "r3").await.expect("pose");
+    assert!(pose.accepted_seq > pose.seq, "r3's newest step is still queued");
     // A duplicate of a queued step is recognised as such.
     let dup = post(c, &id, order.last().unwrap(), false).await;
     assert_eq!(dup.steps[0].status, StepStatusDto::Duplicate);
@@ -477,8 +491,8 @@ async fn queued_and_applied_steps_survive_a_crash_bit_for_bit() {
         s.client.get_robot_pose(&id, "r2").await.expect("pose"),
         s.client.get_robot_trajectory(&id, "r3").await.expect("traj"),
     );
-    assert!(s.client.get_robot_pose(&id, "r1").await.unwrap().accepted_seq
-        > s.client.get_robot_pose(&id, "r1").await.unwrap().seq);
+    let r3 = s.client.get_robot_pose(&id, "r3").await.expect("pose");
+    assert!(r3.accepted_seq > r3.seq, "some steps are queued at the crash");
     s.crash().await;
 
     let s = start(sqlite(&dir)).await;
