@@ -963,6 +963,72 @@ async fn dashboard_in_headless_chromium() {
     assert!(ms < 250.0, "1000 landmarks take {ms:.1} ms per frame");
     browser.screenshot("dashboard-1000.png").await;
 
+    // A multi-robot session: every robot drawn, in its own colour, with its own trajectory.
+    let fleet_cfg = SessionConfig {
+        name: Some("fleet".into()),
+        robots: Some(
+            ["r1", "r2", "r3"]
+                .iter()
+                .enumerate()
+                .map(|(k, n)| slamd::http::robots::RobotConfig {
+                    name: n.to_string(),
+                    initial_pose: Some(PoseDto {
+                        x: 0.0,
+                        y: 3.0 * k as f64,
+                        theta: 0.0,
+                    }),
+                    ..Default::default()
+                })
+                .collect(),
+        ),
+        ..Default::default()
+    };
+    let fleet = c.create_session(&fleet_cfg).await.expect("create").id;
+    for k in 0..12u64 {
+        for name in ["r1", "r2", "r3"] {
+            let req = slamd::http::robots::RobotStepsRequest {
+                steps: vec![slamd::http::robots::RobotStepDto {
+                    seq: Some(k + 1),
+                    stamp: Some(k as f64),
+                    control: Some(ControlDto {
+                        v: Some(1.0),
+                        w: Some(0.05),
+                        dt: Some(1.0),
+                        ..Default::default()
+                    }),
+                    observations: vec![slamd::http::robots::RobotObservationDto {
+                        range: 4.0,
+                        bearing: 0.5,
+                        landmark: Some(format!("{name}-{}", k / 4)),
+                        ..Default::default()
+                    }],
+                }],
+                flush: false,
+            };
+            c.post_robot_steps(&fleet, name, &req)
+                .await
+                .expect("robot steps");
+        }
+    }
+    browser.open_session(&fleet).await;
+    let drawn = browser
+        .wait_for(
+            "three robots drawn with their trajectories",
+            &format!(
+                "const r = slamdDebug.robotsDrawn; return slamdDebug.session === '{fleet}' && r.length === 3
+                   && r.every((x) => x.points === 13) && new Set(r.map((x) => x.colour)).size === 3 && r;"
+            ),
+        )
+        .await;
+    let names: Vec<&str> = drawn
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["r1", "r2", "r3"]);
+    browser.screenshot("dashboard-robots.png").await;
+
     // Back to A's map, live; then the server restarts (sessions live in memory, so A is gone
     // and a new robot appears): the page notices both by itself, without a reload.
     browser.open_session(&a).await;

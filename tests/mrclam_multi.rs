@@ -34,7 +34,10 @@ async fn two_robots_together_beat_each_alone() {
         alone.push(r.score);
     }
 
-    let steps: Vec<_> = ds.iter().map(|d| robot_steps(d, &robots, None, None)).collect();
+    let steps: Vec<_> = ds
+        .iter()
+        .map(|d| robot_steps(d, &robots, None, None))
+        .collect();
     // Robot 1 sees robot 3 and robot 3 sees robot 1 in the slice (robot 1 also sees robot 2,
     // which is not in this session: those sightings are left out).
     assert!(steps.iter().all(|s| s.robot_sightings > 10));

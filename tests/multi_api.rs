@@ -327,8 +327,12 @@ async fn a_fleet_session_matches_the_library_bit_for_bit() {
         // Window 0: each step applies on arrival, its results in posting order.
         assert_eq!(r.steps[0].status, StepStatusDto::Applied);
         assert_eq!(r.queued, 0);
-        let wire_robots: Vec<Option<String>> =
-            e.wire.observations.iter().map(|o| o.robot.clone()).collect();
+        let wire_robots: Vec<Option<String>> = e
+            .wire
+            .observations
+            .iter()
+            .map(|o| o.robot.clone())
+            .collect();
         let got: Vec<Option<String>> = r.steps[0]
             .observations
             .iter()
@@ -336,13 +340,19 @@ async fn a_fleet_session_matches_the_library_bit_for_bit() {
             .collect();
         assert_eq!(got, wire_robots);
         if wire_robots[0].is_some() {
-            assert_eq!(r.steps[0].observations[0].status, SightingStatusDto::Updated);
+            assert_eq!(
+                r.steps[0].observations[0].status,
+                SightingStatusDto::Updated
+            );
         }
     }
     let mut f = library();
     apply_library(&mut f, &evs.iter().collect::<Vec<_>>());
     let st = c.get_state(&id, None).await.expect("state");
-    assert_eq!(&st.labels[..4], ["robot:r1.x", "robot:r1.y", "robot:r1.theta", "robot:r2.x"]);
+    assert_eq!(
+        &st.labels[..4],
+        ["robot:r1.x", "robot:r1.y", "robot:r1.theta", "robot:r2.x"]
+    );
     assert_state_is_library(&st, &f);
 
     // Per-robot reads.
@@ -373,16 +383,20 @@ async fn a_fleet_session_matches_the_library_bit_for_bit() {
 
     // Refusals, each with its stable code and no change.
     let before = c.get_state(&id, None).await.expect("state");
-    let e = c
-        .post_steps(&id, &[StepDto::default()])
-        .await
-        .unwrap_err();
+    let e = c.post_steps(&id, &[StepDto::default()]).await.unwrap_err();
     assert_eq!(code(&e), "robot_required");
     let mut old = evs[3].wire.clone();
     old.seq = Some(99);
     old.stamp = Some(0.05);
     let e = c
-        .post_robot_steps(&id, "r1", &RobotStepsRequest { steps: vec![old], flush: false })
+        .post_robot_steps(
+            &id,
+            "r1",
+            &RobotStepsRequest {
+                steps: vec![old],
+                flush: false,
+            },
+        )
         .await
         .unwrap_err();
     assert_eq!((code(&e), e.status()), ("stamp_too_old", Some(409)));
@@ -390,7 +404,14 @@ async fn a_fleet_session_matches_the_library_bit_for_bit() {
     nostamp.seq = Some(100);
     nostamp.stamp = None;
     let e = c
-        .post_robot_steps(&id, "r1", &RobotStepsRequest { steps: vec![nostamp], flush: false })
+        .post_robot_steps(
+            &id,
+            "r1",
+            &RobotStepsRequest {
+                steps: vec![nostamp],
+                flush: false,
+            },
+        )
         .await
         .unwrap_err();
     assert_eq!(code(&e), "missing_stamp");
@@ -400,7 +421,14 @@ async fn a_fleet_session_matches_the_library_bit_for_bit() {
     selfie.observations[0].robot = Some("r1".into());
     selfie.observations[0].landmark = None;
     let e = c
-        .post_robot_steps(&id, "r1", &RobotStepsRequest { steps: vec![selfie], flush: false })
+        .post_robot_steps(
+            &id,
+            "r1",
+            &RobotStepsRequest {
+                steps: vec![selfie],
+                flush: false,
+            },
+        )
         .await
         .unwrap_err();
     assert_eq!(code(&e), "self_sighting");
@@ -409,10 +437,18 @@ async fn a_fleet_session_matches_the_library_bit_for_bit() {
         .await
         .unwrap_err();
     assert_eq!((code(&e), e.status()), ("unknown_robot", Some(404)));
-    assert_same_state(&before, &c.get_state(&id, None).await.expect("state"), "refusals");
+    assert_same_state(
+        &before,
+        &c.get_state(&id, None).await.expect("state"),
+        "refusals",
+    );
 
     // A single-robot session has no robot routes, and works as it always did.
-    let single = c.create_session(&SessionConfig::default()).await.expect("create").id;
+    let single = c
+        .create_session(&SessionConfig::default())
+        .await
+        .expect("create")
+        .id;
     let e = c
         .post_robot_steps(&single, "r1", &RobotStepsRequest::default())
         .await
@@ -424,7 +460,11 @@ async fn a_fleet_session_matches_the_library_bit_for_bit() {
 async fn the_reorder_window_applies_steps_in_stamp_order_across_robots() {
     let s = start(Storage::Memory).await;
     let c = &s.client;
-    let id = c.create_session(&wire_config(0.25)).await.expect("create").id;
+    let id = c
+        .create_session(&wire_config(0.25))
+        .await
+        .expect("create")
+        .id;
     let evs = events(24);
     // Robots post out of order: r3's events first in each group of three.
     let mut order: Vec<&Event> = Vec::new();
@@ -447,7 +487,10 @@ async fn the_reorder_window_applies_steps_in_stamp_order_across_robots() {
     // r3 and r2 post first in each group, ahead of the others: held; r1 last: applied.
     assert_eq!(queued, 16);
     let pose = c.get_robot_pose(&id, "r3").await.expect("pose");
-    assert!(pose.accepted_seq > pose.seq, "r3's newest step is still queued");
+    assert!(
+        pose.accepted_seq > pose.seq,
+        "r3's newest step is still queued"
+    );
     // A duplicate of a queued step is recognised as such.
     let dup = post(c, &id, order.last().unwrap(), false).await;
     assert_eq!(dup.steps[0].status, StepStatusDto::Duplicate);
@@ -465,7 +508,14 @@ async fn the_reorder_window_applies_steps_in_stamp_order_across_robots() {
     let mut late = evs[10].wire.clone();
     late.seq = Some(50);
     let e = c
-        .post_robot_steps(&id, NAMES[evs[10].robot], &RobotStepsRequest { steps: vec![late], flush: false })
+        .post_robot_steps(
+            &id,
+            NAMES[evs[10].robot],
+            &RobotStepsRequest {
+                steps: vec![late],
+                flush: false,
+            },
+        )
         .await
         .unwrap_err();
     assert_eq!(code(&e), "stamp_too_old");
@@ -481,7 +531,12 @@ async fn queued_and_applied_steps_survive_a_crash_bit_for_bit() {
     }
     let (first, rest) = order.split_at(25);
     let s = start(sqlite(&dir)).await;
-    let id = s.client.create_session(&wire_config(0.35)).await.expect("create").id;
+    let id = s
+        .client
+        .create_session(&wire_config(0.35))
+        .await
+        .expect("create")
+        .id;
     for e in first {
         post(&s.client, &id, e, false).await;
     }
@@ -489,10 +544,16 @@ async fn queued_and_applied_steps_survive_a_crash_bit_for_bit() {
         s.client.get_state(&id, None).await.expect("state"),
         s.client.get_map(&id).await.expect("map"),
         s.client.get_robot_pose(&id, "r2").await.expect("pose"),
-        s.client.get_robot_trajectory(&id, "r3").await.expect("traj"),
+        s.client
+            .get_robot_trajectory(&id, "r3")
+            .await
+            .expect("traj"),
     );
     let r3 = s.client.get_robot_pose(&id, "r3").await.expect("pose");
-    assert!(r3.accepted_seq > r3.seq, "some steps are queued at the crash");
+    assert!(
+        r3.accepted_seq > r3.seq,
+        "some steps are queued at the crash"
+    );
     s.crash().await;
 
     let s = start(sqlite(&dir)).await;
@@ -500,7 +561,10 @@ async fn queued_and_applied_steps_survive_a_crash_bit_for_bit() {
         s.client.get_state(&id, None).await.expect("state"),
         s.client.get_map(&id).await.expect("map"),
         s.client.get_robot_pose(&id, "r2").await.expect("pose"),
-        s.client.get_robot_trajectory(&id, "r3").await.expect("traj"),
+        s.client
+            .get_robot_trajectory(&id, "r3")
+            .await
+            .expect("traj"),
     );
     assert_same_state(&before.0, &after.0, "state after the crash");
     assert_same_map(&before.1, &after.1, "map after the crash");
@@ -522,7 +586,11 @@ async fn queued_and_applied_steps_survive_a_crash_bit_for_bit() {
     let _ = s.stop.send(());
     s.handle.await.expect("join").expect("serve");
     let s = start(sqlite(&dir)).await;
-    assert_same_state(&st, &s.client.get_state(&id, None).await.expect("state"), "restart");
+    assert_same_state(
+        &st,
+        &s.client.get_state(&id, None).await.expect("state"),
+        "restart",
+    );
     let info = s.client.get_session(&id).await.expect("info");
     assert_eq!(info.config.robots.as_ref().map(Vec::len), Some(3));
 }

@@ -37,6 +37,12 @@
     label: '#9fb0c3',
   };
 
+  /** Distinct colours for the robots of a multi-robot session. */
+  const ROBOT_COLOURS = ['#ff5c8a', '#4cc9f0', '#90be6d', '#f9c74f', '#b388ff', '#f3722c', '#43aa8b', '#f8961e'];
+  function robotColour(k) {
+    return ROBOT_COLOURS[k % ROBOT_COLOURS.length];
+  }
+
   // ---------------------------------------------------------------- test/debug hook
   const debug = (window.slamdDebug = {
     drawnLandmarks: 0, // landmarks (confirmed + provisional) drawn in the last frame of the map
@@ -55,6 +61,7 @@
     sessionsListed: 0,
     serverOk: null,
     poseEllipse: null, // {major, minor, angle} of the robot's 95 % ellipse
+    robotsDrawn: [], // multi-robot sessions: name, colour and trajectory points per robot drawn
     styles: { confirmed: C.confirmed, provisional: C.provisional, provisionalDash: [4, 3] },
     /** Screen position (CSS px, canvas-relative) of a world point on the main map. */
     project: (x, y) => (mainView ? mainView.toScreen(x, y) : null),
@@ -163,6 +170,8 @@
       this.traj = []; // x0, y0, x1, y1, …
       this.trajLast = null; // index of the last pose held
       this.trajBox = null; // [xmin, ymin, xmax, ymax]
+      // Multi-robot sessions: per robot {name, pose, ellipse, traj: [x0, y0, …], last}.
+      this.robots = [];
       this.stats = null;
       this.nis = []; // {batch, cum}
       this.nisPrev = null;
@@ -355,6 +364,7 @@
     }
 
     async fetchTrajectory() {
+      if (this.robots.length) return this.fetchRobotTrajectories();
       let changed = false;
       for (let page = 0; page < 20; page++) {
         const since = this.trajLast == null ? '' : `&since=${this.trajLast}`;
@@ -387,11 +397,60 @@
       return changed;
     }
 
+    // Each robot's own trajectory (the session's interleaves them all).
+    async fetchRobotTrajectories() {
+      let changed = false;
+      for (const r of this.robots) {
+        for (let page = 0; page < 20; page++) {
+          const since = r.last == null ? '' : `&since=${r.last}`;
+          const url = `${this.base}/robots/${encodeURIComponent(r.name)}/trajectory?limit=${TRAJ_PAGE}${since}`;
+          const res = await getJSON(url, null);
+          const poses = res.body.poses;
+          let box = this.trajBox;
+          for (const pt of poses) {
+            if (r.last != null && pt.index <= r.last) continue;
+            r.traj.push(pt.x, pt.y);
+            r.last = pt.index;
+            if (!box) box = [pt.x, pt.y, pt.x, pt.y];
+            else {
+              if (pt.x < box[0]) box[0] = pt.x;
+              if (pt.y < box[1]) box[1] = pt.y;
+              if (pt.x > box[2]) box[2] = pt.x;
+              if (pt.y > box[3]) box[3] = pt.y;
+            }
+            changed = true;
+          }
+          this.trajBox = box;
+          if (poses.length < TRAJ_PAGE) break;
+        }
+      }
+      return changed;
+    }
+
+    setRobots(list) {
+      const old = new Map(this.robots.map((r) => [r.name, r]));
+      this.robots = (list || []).map((r) => {
+        const prev = old.get(r.robot);
+        const e = r.ellipse;
+        return {
+          name: r.robot,
+          pose: { x: r.x, y: r.y, theta: r.theta, covariance: r.covariance },
+          ellipse: e ? { major: e.semi_major, minor: e.semi_minor, angle: e.angle } : null,
+          traj: prev ? prev.traj : [],
+          last: prev ? prev.last : null,
+        };
+      });
+    }
+
     // -- applying data
     resetHistory() {
       this.traj = [];
       this.trajLast = null;
       this.trajBox = null;
+      for (const r of this.robots) {
+        r.traj = [];
+        r.last = null;
+      }
       this.nis = [];
       this.nisPrev = null;
       this.etag = { map: null, pose: null, stats: null, traj: null };
@@ -411,6 +470,7 @@
       const before = new Map();
       for (const l of this.landmarks) before.set(l.id, l.observations);
       this.landmarks = m.landmarks;
+      this.setRobots(m.robots);
       this.reindex();
       if (m.version !== this.mapVersion && m.version !== this.lastEventVersion) {
         // No event described this update (polling): rays to what was sighted since the last read.
@@ -510,6 +570,7 @@
       };
       for (const l of this.landmarks) add(l.x, l.y);
       if (this.pose) add(this.pose.x, this.pose.y);
+      for (const r of this.robots) add(r.pose.x, r.pose.y);
       return b;
     }
   }
@@ -729,8 +790,22 @@
           ctx.globalAlpha = 1;
         }
 
+        // Multi-robot sessions: each robot's trajectory in its colour.
+        f.robots.forEach((r, k) => {
+          const t = r.traj;
+          if (t.length < 4) return;
+          ctx.beginPath();
+          ctx.moveTo(ox + t[0] * s, oy - t[1] * s);
+          for (let i = 2; i < t.length; i += 2) ctx.lineTo(ox + t[i] * s, oy - t[i + 1] * s);
+          ctx.strokeStyle = robotColour(k);
+          ctx.globalAlpha = 0.8;
+          ctx.lineWidth = this.main ? 1.4 : 1;
+          ctx.stroke();
+          ctx.globalAlpha = 1;
+        });
+
         // Sightings of the last update: rays from the robot.
-        const pose = f.pose;
+        const pose = f.robots.length ? null : f.pose;
         if (pose && f.rays.length) {
           const rx = ox + pose.x * s;
           const ry = oy - pose.y * s;
@@ -804,7 +879,23 @@
 
         if (this.main && s > 28 && drawn > 0 && drawn <= 400) this.drawLabels(ctx, ox, oy, s);
 
-        if (pose) this.drawRobot(ctx, f, ox + pose.x * s, oy - pose.y * s, s);
+        if (pose) this.drawRobot(ctx, f.pose, f.poseEllipse, C.robot, ox + pose.x * s, oy - pose.y * s, s);
+        f.robots.forEach((r, k) => {
+          this.drawRobot(ctx, r.pose, r.ellipse, robotColour(k), ox + r.pose.x * s, oy - r.pose.y * s, s);
+          if (this.main) {
+            ctx.fillStyle = robotColour(k);
+            ctx.font = '12px sans-serif';
+            ctx.fillText(r.name, ox + r.pose.x * s + 10, oy - r.pose.y * s + 14);
+          }
+        });
+        if (this.main) {
+          debug.robotsDrawn = f.robots.map((r, k) => ({
+            name: r.name,
+            colour: robotColour(k),
+            points: r.traj.length / 2,
+            screen: this.toScreen(r.pose.x, r.pose.y),
+          }));
+        }
       }
       this.frames++;
       this.stats = { drawn, conf, prov };
@@ -882,23 +973,22 @@
       ctx.globalAlpha = 1;
     }
 
-    drawRobot(ctx, f, rx, ry, s) {
-      const e = f.poseEllipse;
+    drawRobot(ctx, robotPose, e, colour, rx, ry, s) {
       if (e) {
         const a = Math.max(e.major * s, 0.5);
         const b = Math.max(e.minor * s, 0.5);
         ctx.beginPath();
         ctx.ellipse(rx, ry, a, b, -e.angle, 0, 2 * Math.PI);
-        ctx.fillStyle = C.robot;
+        ctx.fillStyle = colour;
         ctx.globalAlpha = 0.14;
         ctx.fill();
         ctx.globalAlpha = 0.9;
-        ctx.strokeStyle = C.robot;
+        ctx.strokeStyle = colour;
         ctx.lineWidth = 1.3;
         ctx.stroke();
         ctx.globalAlpha = 1;
       }
-      const th = -f.pose.theta; // screen y points down
+      const th = -robotPose.theta; // screen y points down
       const L = this.main ? 12 : 9;
       const c = Math.cos(th);
       const sn = Math.sin(th);
@@ -909,7 +999,7 @@
       ctx.lineTo(...pt(-0.3 * L, 0));
       ctx.lineTo(...pt(-0.6 * L, -0.55 * L));
       ctx.closePath();
-      ctx.fillStyle = C.robot;
+      ctx.fillStyle = colour;
       ctx.fill();
       ctx.strokeStyle = '#ffffff';
       ctx.globalAlpha = 0.85;
@@ -918,7 +1008,7 @@
       ctx.beginPath();
       ctx.moveTo(...pt(L, 0));
       ctx.lineTo(...pt(2.2 * L, 0));
-      ctx.strokeStyle = C.robot;
+      ctx.strokeStyle = colour;
       ctx.lineWidth = 1.5;
       ctx.stroke();
       ctx.globalAlpha = 1;
@@ -1320,7 +1410,8 @@
     $('confirmed-count').textContent = String(f ? f.confirmed : 0);
     $('provisional-count').textContent = String(f ? f.provisional : 0);
     $('seq').textContent = f && f.seq != null ? String(f.seq) : '–';
-    $('poses').textContent = String(f ? f.traj.length / 2 : 0);
+    const points = f ? f.robots.reduce((n, r) => n + r.traj.length / 2, f.traj.length / 2) : 0;
+    $('poses').textContent = String(points);
     const tr = $('transport');
     const t = f ? f.transport : 'idle';
     tr.textContent = TRANSPORT_TEXT[t] || t;

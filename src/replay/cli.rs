@@ -92,6 +92,9 @@ pub struct MrclamArgs {
     /// With `--robots`: skip the single-robot replays.
     #[arg(long)]
     pub no_single: bool,
+    /// With `--robots`: leave out the robot-to-robot sightings (only the map is shared).
+    #[arg(long)]
+    pub no_robot_sightings: bool,
 }
 
 /// `a,b,c` as three finite, non-negative numbers.

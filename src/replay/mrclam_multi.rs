@@ -145,7 +145,9 @@ pub fn fleet_config(
     let robots = datasets
         .iter()
         .map(|d| {
-            let pose = d.initial_pose().ok_or(ReplayError::NoInitialPose(d.robot))?;
+            let pose = d
+                .initial_pose()
+                .ok_or(ReplayError::NoInitialPose(d.robot))?;
             Ok(RobotConfig {
                 name: robot_name(d.robot),
                 initial_pose: Some(pose.into()),
@@ -234,10 +236,7 @@ pub async fn replay_fleet(
     let begin = Instant::now();
     let id = client.create_session(config).await?.id;
     let names: Vec<String> = robots.iter().map(|r| robot_name(r.robot)).collect();
-    let t0 = robots
-        .iter()
-        .map(|r| r.start)
-        .fold(f64::INFINITY, f64::min);
+    let t0 = robots.iter().map(|r| r.start).fold(f64::INFINITY, f64::min);
     let end = robots
         .iter()
         .filter_map(|r| r.steps.last().and_then(|s| s.stamp))
@@ -319,7 +318,14 @@ pub async fn run(
         .collect::<Result<Vec<_>, _>>()?;
     let steps: Vec<RobotSteps> = datasets
         .iter()
-        .map(|d| robot_steps(d, &args.robots, args.duration, args.max_range))
+        .map(|d| {
+            let seen: &[u32] = if args.no_robot_sightings {
+                &[]
+            } else {
+                &args.robots
+            };
+            robot_steps(d, seen, args.duration, args.max_range)
+        })
         .collect();
     let config = fleet_config(&datasets, base, args)?;
     let run = replay_fleet(client, &config, &steps, args.chunk).await?;
@@ -329,15 +335,8 @@ pub async fn run(
     if !args.no_single {
         for (d, slot) in datasets.iter().zip(&mut singles) {
             let c = cli::session_config(d, base, args)?;
-            let (report, _) = cli::replay_robot(
-                client,
-                d,
-                &c,
-                args.batch,
-                args.duration,
-                args.max_range,
-            )
-            .await?;
+            let (report, _) =
+                cli::replay_robot(client, d, &c, args.batch, args.duration, args.max_range).await?;
             *slot = Some(report);
         }
     }
@@ -479,7 +478,9 @@ pub fn render(
     let title = format!(
         "MRCLAM fleet of {}: shared map, landmark RMSE {} m",
         datasets.len(),
-        report.landmark_rmse.map_or("–".into(), |v| format!("{v:.2}")),
+        report
+            .landmark_rmse
+            .map_or("–".into(), |v| format!("{v:.2}")),
     );
     let mut b = ChartBuilder::on(&left);
     b.margin(15)
@@ -505,9 +506,8 @@ pub fn render(
             .draw_series(LineSeries::new(t.iter().copied(), truth_style))
             .map_err(pe)?;
         if k == 0 {
-            s.label("true paths (Vicon)").legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], truth_style)
-            });
+            s.label("true paths (Vicon)")
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], truth_style));
         }
     }
     for (k, (p, r)) in run.paths.iter().zip(&report.robots).enumerate() {
@@ -526,7 +526,10 @@ pub fn render(
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
     }
     chart
-        .draw_series(lms.values().map(|m| Cross::new((m.x, m.y), 6, BLACK.stroke_width(2))))
+        .draw_series(
+            lms.values()
+                .map(|m| Cross::new((m.x, m.y), 6, BLACK.stroke_width(2))),
+        )
         .map_err(pe)?
         .label("true landmark")
         .legend(|(x, y)| Cross::new((x + 10, y), 5, BLACK.stroke_width(2)));
@@ -580,11 +583,7 @@ pub fn render(
                 .unwrap_or_default()
         })
         .collect();
-    let t_end = errs
-        .iter()
-        .flatten()
-        .map(|e| e.0)
-        .fold(1.0, f64::max);
+    let t_end = errs.iter().flatten().map(|e| e.0).fold(1.0, f64::max);
     let e_max = errs.iter().flatten().map(|e| e.1).fold(0.1, f64::max) * 1.05;
     let mut b = ChartBuilder::on(&right);
     b.margin(15)

@@ -19,8 +19,8 @@ use super::spec::{Fleet, RobotSpec, SessionSpec};
 use crate::slam::{
     AckermannGeometry, AssociationConfig, AssociationMode, Control, FilterConfig, FilterSnapshot,
     FilterStats, Landmark, LandmarkPolicy, MotionModel, MotionNoise, Observation, Pose2,
-    Provisional, PrunePolicy, RobotModel, RobotSighting, SensorModel, SensorRegion,
-    SignatureMode, UpdateOrder,
+    Provisional, PrunePolicy, RobotModel, RobotSighting, SensorModel, SensorRegion, SignatureMode,
+    UpdateOrder,
 };
 
 /// Format of batch records.

@@ -369,7 +369,15 @@ impl Session {
         store: Option<Arc<Store>>,
     ) -> Self {
         let st = SessionState::initial(&spec, &fleet);
-        Self::with_state(id, (spec, fleet), SystemTime::now(), limits, counters, store, st)
+        Self::with_state(
+            id,
+            (spec, fleet),
+            SystemTime::now(),
+            limits,
+            counters,
+            store,
+            st,
+        )
     }
 
     /// A session from a validated spec at a checkpointed state (recovery, import).
@@ -386,9 +394,7 @@ impl Session {
     ) -> Result<Self, SnapshotError> {
         let st = match checkpoint {
             None => SessionState::initial(&spec, &fleet),
-            Some(c) => {
-                SessionState::from_checkpoint(&spec, &fleet, c, limits.trajectory_capacity)?
-            }
+            Some(c) => SessionState::from_checkpoint(&spec, &fleet, c, limits.trajectory_capacity)?,
         };
         Ok(Self::with_state(
             id,
@@ -899,8 +905,7 @@ impl Checkpoint {
             EkfSlam::restore(spec.filter.clone(), f.clone())
         }
         .map_err(|e| e.to_string())?;
-        if self.fleet.as_ref().map(|p| p.robots.len()) != fleet.is_multi().then_some(models.len())
-        {
+        if self.fleet.as_ref().map(|p| p.robots.len()) != fleet.is_multi().then_some(models.len()) {
             return Err("the state's robots are not the session's".into());
         }
         if let Some(p) = &self.fleet {
@@ -1358,7 +1363,10 @@ impl SessionState {
             landmarks,
             stats,
             robots,
-            queued: self.fleet.as_ref().map_or(0, |fl| fl.progress.pending.len()),
+            queued: self
+                .fleet
+                .as_ref()
+                .map_or(0, |fl| fl.progress.pending.len()),
         }
     }
 }

@@ -217,41 +217,41 @@ impl SessionSpec {
 /// The checks on a configuration's motion and sensor (per robot in a fleet).
 fn validate_models(f: &FilterConfig) -> Result<(), SpecError> {
     check_psd("motion.pose_noise", &f.motion_noise.pose_noise)?;
+    require(
+        f.motion_noise
+            .alphas
+            .iter()
+            .all(|a| a.is_finite() && *a >= 0.0),
+        "motion.alphas: must be finite and non-negative",
+    )?;
+    if let MotionModel::Ackermann(g) = f.motion {
         require(
-            f.motion_noise
-                .alphas
-                .iter()
-                .all(|a| a.is_finite() && *a >= 0.0),
-            "motion.alphas: must be finite and non-negative",
-        )?;
-        if let MotionModel::Ackermann(g) = f.motion {
-            require(
-                g.wheelbase.is_finite() && g.wheelbase > 0.0,
-                "motion.wheelbase: must be positive",
-            )?;
-            require(
-                g.encoder_offset.is_finite(),
-                "motion.encoder_offset: must be finite",
-            )?;
-        }
-        let positive = |v: f64| v.is_finite() && v > 0.0;
-        require(
-            positive(f.sensor.range_std),
-            "sensor.range_std: must be positive",
+            g.wheelbase.is_finite() && g.wheelbase > 0.0,
+            "motion.wheelbase: must be positive",
         )?;
         require(
-            positive(f.sensor.bearing_std),
-            "sensor.bearing_std: must be positive",
+            g.encoder_offset.is_finite(),
+            "motion.encoder_offset: must be finite",
         )?;
-        require(f.sensor.offset.is_finite(), "sensor.offset: must be finite")?;
-        require(
-            !f.region.max_range.is_nan() && f.region.max_range > 0.0,
-            "sensor.max_range: must be positive",
-        )?;
-        require(
-            f.region.fov > 0.0 && f.region.fov <= std::f64::consts::TAU,
-            "sensor.fov: must be in (0, 2π]",
-        )?;
+    }
+    let positive = |v: f64| v.is_finite() && v > 0.0;
+    require(
+        positive(f.sensor.range_std),
+        "sensor.range_std: must be positive",
+    )?;
+    require(
+        positive(f.sensor.bearing_std),
+        "sensor.bearing_std: must be positive",
+    )?;
+    require(f.sensor.offset.is_finite(), "sensor.offset: must be finite")?;
+    require(
+        !f.region.max_range.is_nan() && f.region.max_range > 0.0,
+        "sensor.max_range: must be positive",
+    )?;
+    require(
+        f.region.fov > 0.0 && f.region.fov <= std::f64::consts::TAU,
+        "sensor.fov: must be in (0, 2π]",
+    )?;
     Ok(())
 }
 
