@@ -594,3 +594,61 @@ async fn queued_and_applied_steps_survive_a_crash_bit_for_bit() {
     let info = s.client.get_session(&id).await.expect("info");
     assert_eq!(info.config.robots.as_ref().map(Vec::len), Some(3));
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn export_and_import_carry_the_robots_and_the_queue() {
+    let s = start(Storage::Memory).await;
+    let c = &s.client;
+    let id = c
+        .create_session(&wire_config(0.25))
+        .await
+        .expect("create")
+        .id;
+    let evs = events(20);
+    let mut order: Vec<&Event> = Vec::new();
+    for g in evs.chunks(3) {
+        order.extend(g.iter().rev());
+    }
+    let (first, rest) = order.split_at(14);
+    for e in first {
+        post(c, &id, e, false).await;
+    }
+    let res = c
+        .request(reqwest::Method::GET, &format!("/v1/sessions/{id}/export"))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(res.status(), 200);
+    let doc: serde_json::Value = res.json().await.expect("json");
+    assert!(!doc["state"]["fleet"]["pending"]
+        .as_array()
+        .unwrap()
+        .is_empty());
+    let res = c
+        .request(reqwest::Method::POST, "/v1/sessions/import")
+        .json(&doc)
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(res.status(), 201);
+    let copy: SessionInfo = res.json().await.expect("json");
+    assert_same_state(
+        &c.get_state(&id, None).await.unwrap(),
+        &c.get_state(&copy.id, None).await.unwrap(),
+        "imported",
+    );
+    // Both evolve the same way from here, queued steps included.
+    for e in rest {
+        post(c, &id, e, false).await;
+        post(c, &copy.id, e, false).await;
+    }
+    post(c, &id, &events(21).pop().unwrap(), true).await;
+    post(c, &copy.id, &events(21).pop().unwrap(), true).await;
+    let (a, b) = (
+        c.get_state(&id, None).await.unwrap(),
+        c.get_state(&copy.id, None).await.unwrap(),
+    );
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&a.mean), bits(&b.mean));
+    assert_eq!(a.labels, b.labels);
+}

@@ -79,13 +79,15 @@ impl Counters {
             c.fetch_add(v, Ordering::Relaxed);
         };
         add(&self.batches, 1);
-        let applied = r
+        // Applied by the filter in this batch: in a multi-robot session that includes queued
+        // steps of earlier batches it released, and leaves out this batch's queued ones.
+        add(&self.steps_applied, after.steps - before.steps);
+        let duplicate = r
             .steps
             .iter()
-            .filter(|s| s.status == StepStatus::Applied)
+            .filter(|s| s.status == StepStatus::Duplicate)
             .count() as u64;
-        add(&self.steps_applied, applied);
-        add(&self.steps_duplicate, r.steps.len() as u64 - applied);
+        add(&self.steps_duplicate, duplicate);
         add(&self.sightings_updated, after.updates - before.updates);
         add(&self.sightings_created, after.created - before.created);
         add(
