@@ -150,6 +150,7 @@ fn library() -> EkfSlam {
         },
         sensor: SensorModel {
             range_std: 0.05,
+            range_std_per_m: 0.0,
             bearing_std: 0.01,
             offset: Pose2::default(),
         },
@@ -167,6 +168,7 @@ fn library() -> EkfSlam {
     let m2 = RobotModel {
         sensor: SensorModel {
             range_std: 0.1,
+            range_std_per_m: 0.0,
             bearing_std: 0.02,
             offset: Pose2::new(0.1, 0.0, 0.0),
         },

@@ -43,6 +43,7 @@ fn models() -> Vec<RobotModel> {
     };
     let sensor = |x: f64, y: f64, t: f64, s: f64| SensorModel {
         range_std: 0.2 * s,
+        range_std_per_m: 0.0,
         bearing_std: 0.05 * s,
         offset: Pose2::new(x, y, t),
     };
@@ -469,6 +470,7 @@ fn two_robot_run(seed: u64, robot_sightings: bool) -> (f64, f64) {
         },
         sensor: SensorModel {
             range_std: 0.05,
+            range_std_per_m: 0.0,
             bearing_std: 0.01,
             offset: Pose2::default(),
         },

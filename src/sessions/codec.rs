@@ -18,9 +18,9 @@ use super::session::{Checkpoint, FleetProgress, RobotProgress, StepInput, Trajec
 use super::spec::{Fleet, RobotSpec, SessionSpec};
 use crate::slam::{
     AckermannGeometry, AssociationConfig, AssociationMode, Control, FilterConfig, FilterSnapshot,
-    FilterStats, Landmark, LandmarkPolicy, MotionModel, MotionNoise, Observation, Pose2,
-    Provisional, PrunePolicy, RobotModel, RobotSighting, SensorModel, SensorRegion, SignatureMode,
-    UpdateOrder,
+    FilterStats, Landmark, LandmarkPolicy, Linearization, MotionModel, MotionNoise, Observation,
+    Pose2, Provisional, PrunePolicy, RobotModel, RobotSighting, SensorModel, SensorRegion,
+    SignatureMode, UpdateOrder,
 };
 
 /// Format of batch records.
@@ -28,14 +28,17 @@ const BATCH_V1: u8 = 1;
 /// Batch records of multi-robot sessions: a flush flag, and per step its robot and its
 /// robot-to-robot sightings. Single-robot batches are still written as V1.
 const BATCH_V2: u8 = 2;
-/// Format of spec records.
+/// Format of spec records: V1 as first written; V2 appends the range-dependent range noise and
+/// the linearisation, and knows the iterated update order; V3 is V2 followed by the fleet
+/// (multi-robot sessions only).
 const SPEC_V1: u8 = 1;
-/// V1 followed by the fleet (multi-robot sessions only).
 const SPEC_V2: u8 = 2;
-/// Format of checkpoint records.
+const SPEC_V3: u8 = 3;
+/// Format of checkpoint records: V2 adds each landmark's first estimate; V3 is V2 followed by
+/// the fleet's ordering state (multi-robot sessions only).
 const CHECKPOINT_V1: u8 = 1;
-/// V1 followed by the fleet's ordering state (multi-robot sessions only).
 const CHECKPOINT_V2: u8 = 2;
+const CHECKPOINT_V3: u8 = 3;
 /// Format of trajectory segments.
 const POINTS_V1: u8 = 1;
 /// Points with their robot (multi-robot sessions only).
@@ -242,8 +245,8 @@ impl<'a> Dec<'a> {
         }
         Ok(Duration::new(secs, nanos))
     }
-    /// The format byte, one of `known`.
-    fn version_of(&mut self, known: &[u8]) -> Result<u8, DecodeError> {
+    /// The record's format byte, which must be one of `known`.
+    fn version_in(&mut self, known: &[u8]) -> Result<u8, DecodeError> {
         let v = self.u8()?;
         if !known.contains(&v) {
             return self.err("unknown record format");
@@ -279,7 +282,7 @@ pub(crate) fn encode_batch(steps: &[StepInput], flush: bool) -> Vec<u8> {
 /// Decodes [`encode_batch`]'s output: the steps and the flush flag.
 pub(crate) fn decode_batch(buf: &[u8]) -> Result<(Vec<StepInput>, bool), DecodeError> {
     let mut d = Dec::new(buf);
-    let multi = d.version_of(&[BATCH_V1, BATCH_V2])? == BATCH_V2;
+    let multi = d.version_in(&[BATCH_V1, BATCH_V2])? == BATCH_V2;
     let flush = multi && d.bool()?;
     let steps = d.steps(multi)?;
     d.end()?;
@@ -440,11 +443,12 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
         region,
         signature,
         update,
+        linearization,
         association,
         landmarks,
     } = filter;
     let mut e = Enc::with_capacity(512);
-    e.u8(if fleet.is_multi() { SPEC_V2 } else { SPEC_V1 });
+    e.u8(if fleet.is_multi() { SPEC_V3 } else { SPEC_V2 });
     e.opt_str(name.as_deref());
     e.pose(initial_pose);
     e.f64s(initial_covariance.as_slice());
@@ -460,6 +464,7 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
     e.u8(match update {
         UpdateOrder::Sequential => 0,
         UpdateOrder::Joint => 1,
+        UpdateOrder::Iterated => 2,
     });
     let AssociationConfig {
         mode,
@@ -500,6 +505,11 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
         }
     }
     e.u64(*max_landmarks as u64);
+    e.f64(sensor.range_std_per_m);
+    e.u8(match linearization {
+        Linearization::Current => 0,
+        Linearization::FirstEstimate => 1,
+    });
     if fleet.is_multi() {
         let Fleet {
             robots,
@@ -525,6 +535,7 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
             e.pose(initial_pose);
             e.f64s(initial_covariance.as_slice());
             e.models(motion, motion_noise, sensor, region);
+            e.f64(sensor.range_std_per_m);
             e.f64(marker.x);
             e.f64(marker.y);
         }
@@ -557,8 +568,10 @@ impl Enc {
         let MotionNoise { alphas, pose_noise } = motion_noise;
         e.f64s(alphas);
         e.f64s(pose_noise.as_slice());
+        // The range-dependent part, added later, is written after (by the callers).
         let SensorModel {
             range_std,
+            range_std_per_m: _,
             bearing_std,
             offset,
         } = sensor;
@@ -595,6 +608,7 @@ impl Dec<'_> {
         let pose_noise = matrix3(d)?;
         let sensor = SensorModel {
             range_std: d.f64()?,
+            range_std_per_m: 0.0,
             bearing_std: d.f64()?,
             offset: d.pose()?,
         };
@@ -609,11 +623,11 @@ impl Dec<'_> {
 /// Decodes [`encode_spec`]'s output.
 pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeError> {
     let mut d = Dec::new(buf);
-    let multi = d.version_of(&[SPEC_V1, SPEC_V2])? == SPEC_V2;
+    let version = d.version_in(&[SPEC_V1, SPEC_V2, SPEC_V3])?;
     let name = d.opt_str()?;
     let initial_pose = d.pose()?;
     let initial_covariance = matrix3(&mut d)?;
-    let (motion, motion_noise, sensor, region) = d.models()?;
+    let (motion, motion_noise, mut sensor, region) = d.models()?;
     let signature = match d.u8()? {
         0 => SignatureMode::Ignore,
         1 => SignatureMode::Label,
@@ -623,6 +637,7 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
     let update = match d.u8()? {
         0 => UpdateOrder::Sequential,
         1 => UpdateOrder::Joint,
+        2 if version >= SPEC_V2 => UpdateOrder::Iterated,
         _ => return d.err("unknown update order"),
     };
     let mode = match d.u8()? {
@@ -651,15 +666,25 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
         None
     };
     let max_landmarks = usize::try_from(d.u64()?).unwrap_or(usize::MAX);
+    let mut linearization = Linearization::Current;
+    if version >= SPEC_V2 {
+        sensor.range_std_per_m = d.f64()?;
+        linearization = match d.u8()? {
+            0 => Linearization::Current,
+            1 => Linearization::FirstEstimate,
+            _ => return d.err("unknown linearization"),
+        };
+    }
     let mut fleet = Fleet::default();
-    if multi {
+    if version == SPEC_V3 {
         fleet.reorder_window = d.f64()?;
         let n = d.count(100)?;
         for _ in 0..n {
             let name = d.str()?;
             let initial_pose = d.pose()?;
             let initial_covariance = matrix3(&mut d)?;
-            let (motion, motion_noise, sensor, region) = d.models()?;
+            let (motion, motion_noise, mut sensor, region) = d.models()?;
+            sensor.range_std_per_m = d.f64()?;
             let marker = Vector2::new(d.f64()?, d.f64()?);
             fleet.robots.push(RobotSpec {
                 name,
@@ -685,6 +710,7 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
             region,
             signature,
             update,
+            linearization,
             association,
             landmarks: LandmarkPolicy {
                 confirm_after,
@@ -736,9 +762,9 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
     } = filter;
     let mut e = Enc::with_capacity(256 + 8 * (mean.len() + covariance_lower.len()));
     e.u8(if fleet.is_some() {
-        CHECKPOINT_V2
+        CHECKPOINT_V3
     } else {
-        CHECKPOINT_V1
+        CHECKPOINT_V2
     });
     e.f64s(mean);
     e.f64s(covariance_lower);
@@ -749,11 +775,20 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
             observations,
             evidence,
             label,
+            first_estimate,
         } = l;
         e.str(id);
         e.u64(*observations);
         e.f64(*evidence);
         e.opt_f64(*label);
+        match first_estimate {
+            None => e.u8(0),
+            Some([x, y]) => {
+                e.u8(1);
+                e.f64(*x);
+                e.f64(*y);
+            }
+        }
     }
     e.u64(*next_auto_id);
     e.len(provisional.len());
@@ -870,7 +905,7 @@ pub(crate) fn encode_points<'a>(
 /// Decodes [`encode_points`]'s output.
 pub(crate) fn decode_points(buf: &[u8]) -> Result<Vec<TrajectoryPoint>, DecodeError> {
     let mut d = Dec::new(buf);
-    let multi = d.version_of(&[POINTS_V1, POINTS_V2])? == POINTS_V2;
+    let multi = d.version_in(&[POINTS_V1, POINTS_V2])? == POINTS_V2;
     let n = d.count(34)?;
     let mut points = Vec::with_capacity(n);
     for _ in 0..n {
@@ -889,7 +924,8 @@ pub(crate) fn decode_points(buf: &[u8]) -> Result<Vec<TrajectoryPoint>, DecodeEr
 /// Decodes [`encode_checkpoint`]'s output (with an empty trajectory).
 pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     let mut d = Dec::new(buf);
-    let multi = d.version_of(&[CHECKPOINT_V1, CHECKPOINT_V2])? == CHECKPOINT_V2;
+    let version = d.version_in(&[CHECKPOINT_V1, CHECKPOINT_V2, CHECKPOINT_V3])?;
+    let multi = version == CHECKPOINT_V3;
     let mean = d.f64s()?;
     let covariance_lower = d.f64s()?;
     let n = d.count(21)?;
@@ -900,6 +936,11 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
             observations: d.u64()?,
             evidence: d.f64()?,
             label: d.opt_f64()?,
+            first_estimate: if version >= CHECKPOINT_V2 && d.bool()? {
+                Some([d.f64()?, d.f64()?])
+            } else {
+                None
+            },
         });
     }
     let next_auto_id = d.u64()?;
@@ -1063,7 +1104,7 @@ mod tests {
         };
         assert!(spec.filter.region.max_range.is_infinite());
         let b = encode_spec(&spec, &Fleet::default());
-        assert_eq!(b[0], SPEC_V1);
+        assert_eq!(b[0], SPEC_V2, "single-robot specs keep the single-robot format");
         let (back, fleet) = decode_spec(&b).expect("decodes");
         assert_eq!(back, spec);
         assert!(!fleet.is_multi());
@@ -1098,6 +1139,38 @@ mod tests {
         for cut in 0..b.len() {
             assert!(decode_batch(&b[..cut]).is_err(), "cut at {cut}");
         }
+    }
+
+    #[test]
+    fn specs_keep_the_filter_options_and_read_v1_records() {
+        let mut spec = SessionSpec {
+            name: None,
+            filter: FilterConfig::default(),
+            initial_pose: Pose2::new(1.0, 2.0, 0.5),
+            initial_covariance: Matrix3::identity() * 0.01,
+        };
+        spec.filter.sensor.range_std_per_m = 0.139;
+        spec.filter.linearization = Linearization::FirstEstimate;
+        assert_eq!(decode_spec(&encode_spec(&spec, &Fleet::default())).expect("decodes").0, spec);
+        spec.filter.linearization = Linearization::Current;
+        spec.filter.update = UpdateOrder::Iterated;
+        assert_eq!(decode_spec(&encode_spec(&spec, &Fleet::default())).expect("decodes").0, spec);
+        // A V1 record is a V2 one without the appended fields (9 bytes) and with the old
+        // format byte; it reads back with the options at their defaults.
+        spec.filter.update = UpdateOrder::Joint;
+        let mut v1 = encode_spec(&spec, &Fleet::default());
+        v1.truncate(v1.len() - 9);
+        v1[0] = SPEC_V1;
+        let (back, _) = decode_spec(&v1).expect("a V1 record decodes");
+        spec.filter.sensor.range_std_per_m = 0.0;
+        assert_eq!(back, spec);
+        // V1 knew no iterated order.
+        // The update byte, followed by the association mode, three gates, the landmark policy
+        // (u32, u64, u32, no prune) and max_landmarks.
+        let at = v1.len() - 1 - (1 + 3 * 8 + 4 + 8 + 4 + 1 + 8);
+        assert_eq!(v1[at], 1, "the joint update order's byte");
+        v1[at] = 2;
+        assert!(decode_spec(&v1).is_err());
     }
 
     #[test]

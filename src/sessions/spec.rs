@@ -3,7 +3,9 @@
 
 use nalgebra::Matrix3;
 
-use crate::slam::{FilterConfig, MotionModel, Pose2, RobotModel, SignatureMode};
+use crate::slam::{
+    FilterConfig, Linearization, MotionModel, Pose2, RobotModel, SignatureMode, UpdateOrder,
+};
 
 /// Everything a session is created from, in domain types.
 #[derive(Debug, Clone, PartialEq)]
@@ -178,6 +180,11 @@ impl SessionSpec {
         if let SignatureMode::State { std } = f.signature {
             require(positive(std), "sensor.signature.std: must be positive")?;
         }
+        require(
+            !(f.update == UpdateOrder::Iterated && f.linearization == Linearization::FirstEstimate),
+            "update: iterated relinearises at the updated estimate, which linearization \
+             first_estimate forbids; choose one",
+        )?;
         let a = &f.association;
         for (name, g) in [
             ("association.outlier_gate", a.outlier_gate),
@@ -238,6 +245,10 @@ fn validate_models(f: &FilterConfig) -> Result<(), SpecError> {
     require(
         positive(f.sensor.range_std),
         "sensor.range_std: must be positive",
+    )?;
+    require(
+        f.sensor.range_std_per_m.is_finite() && f.sensor.range_std_per_m >= 0.0,
+        "sensor.range_std_per_m: must be finite and non-negative",
     )?;
     require(
         positive(f.sensor.bearing_std),
