@@ -1104,7 +1104,10 @@ mod tests {
         };
         assert!(spec.filter.region.max_range.is_infinite());
         let b = encode_spec(&spec, &Fleet::default());
-        assert_eq!(b[0], SPEC_V2, "single-robot specs keep the single-robot format");
+        assert_eq!(
+            b[0], SPEC_V2,
+            "single-robot specs keep the single-robot format"
+        );
         let (back, fleet) = decode_spec(&b).expect("decodes");
         assert_eq!(back, spec);
         assert!(!fleet.is_multi());
@@ -1151,10 +1154,20 @@ mod tests {
         };
         spec.filter.sensor.range_std_per_m = 0.139;
         spec.filter.linearization = Linearization::FirstEstimate;
-        assert_eq!(decode_spec(&encode_spec(&spec, &Fleet::default())).expect("decodes").0, spec);
+        assert_eq!(
+            decode_spec(&encode_spec(&spec, &Fleet::default()))
+                .expect("decodes")
+                .0,
+            spec
+        );
         spec.filter.linearization = Linearization::Current;
         spec.filter.update = UpdateOrder::Iterated;
-        assert_eq!(decode_spec(&encode_spec(&spec, &Fleet::default())).expect("decodes").0, spec);
+        assert_eq!(
+            decode_spec(&encode_spec(&spec, &Fleet::default()))
+                .expect("decodes")
+                .0,
+            spec
+        );
         // A V1 record is a V2 one without the appended fields (9 bytes) and with the old
         // format byte; it reads back with the options at their defaults.
         spec.filter.update = UpdateOrder::Joint;
