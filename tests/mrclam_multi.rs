@@ -1,8 +1,8 @@
 //! Robots 1 and 3 of the committed MRCLAM Dataset 6 slice (first 120 s; see its README) in one
 //! multi-robot session, their barcodes used as robot-to-robot sightings, against each alone.
 //!
-//! Measured on the slice (see docs/multi-robot.md): alone, ATE 0.137 m (robot 1) and 0.117 m
-//! (robot 3), landmark RMSE 0.190 and 0.398 m; together ATE 0.094 and 0.088 m, landmark RMSE
+//! Measured on the slice (see docs/multi-robot.md): alone, ATE 0.138 m (robot 1) and 0.117 m
+//! (robot 3), landmark RMSE 0.192 and 0.377 m; together ATE 0.095 and 0.088 m, landmark RMSE
 //! 0.090 m for the shared map. The test asserts the fleet beats each robot alone and the shared map
 //! beats both single maps.
 
