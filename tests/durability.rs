@@ -773,6 +773,8 @@ async fn dropped_requests_never_split_memory_from_the_log() {
     let registry = open(config.clone()).await;
     let s = registry.create(spec).await.expect("create");
     let step = |seq: u64| StepInput {
+        robot: 0,
+        robot_sightings: Vec::new(),
         seq: Some(seq),
         stamp: None,
         control: Some(Control::Velocity {

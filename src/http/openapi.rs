@@ -10,7 +10,7 @@ use utoipa::openapi::security::{
 use utoipa::openapi::{Ref, RefOr};
 use utoipa::{Modify, OpenApi};
 
-use super::{dto, handlers, stream};
+use super::{dto, handlers, robots, stream};
 
 /// The REST API v1 document.
 #[derive(OpenApi)]
@@ -39,6 +39,9 @@ row-major nested arrays. Errors are application/problem+json with a stable snake
         handlers::get_state,
         handlers::get_trajectory,
         handlers::get_stats,
+        robots::post_robot_steps,
+        robots::get_robot_pose,
+        robots::get_robot_trajectory,
         stream::events,
     ),
     components(schemas(dto::Problem, dto::BatchEventDto, handlers::PoseFormat)),

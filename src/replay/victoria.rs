@@ -498,6 +498,7 @@ pub fn default_config(mode: AssociationModeName, initial: Pose2) -> SessionConfi
         update: Some(UpdateMode::Joint),
         linearization: None,
         max_landmarks: None,
+        ..SessionConfig::default()
     }
 }
 

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use super::error::SessionError;
 use super::session::{BatchResult, Checkpoint, Session, StepStatus};
-use super::spec::SessionSpec;
+use super::spec::{Fleet, SessionSpec};
 use super::store::{Store, StoreConfig, StoreError, StoredSession};
 use crate::slam::FilterStats;
 
@@ -103,13 +103,15 @@ impl Counters {
             c.fetch_add(v, Ordering::Relaxed);
         };
         add(&self.batches, 1);
-        let applied = r
+        // Applied by the filter in this batch: in a multi-robot session that includes queued
+        // steps of earlier batches it released, and leaves out this batch's queued ones.
+        add(&self.steps_applied, after.steps - before.steps);
+        let duplicate = r
             .steps
             .iter()
-            .filter(|s| s.status == StepStatus::Applied)
+            .filter(|s| s.status == StepStatus::Duplicate)
             .count() as u64;
-        add(&self.steps_applied, applied);
-        add(&self.steps_duplicate, r.steps.len() as u64 - applied);
+        add(&self.steps_duplicate, duplicate);
         add(&self.sightings_updated, after.updates - before.updates);
         add(&self.sightings_created, after.created - before.created);
         add(
@@ -244,7 +246,7 @@ impl Registry {
                         "session could not be recovered; its data are kept on disk, it is not served");
                     let created_at = UNIX_EPOCH
                         + Duration::try_from_secs_f64(row.created_at).unwrap_or_default();
-                    let name = row.spec.as_ref().ok().and_then(|s| s.name.clone());
+                    let name = row.spec.as_ref().ok().and_then(|s| s.0.name.clone());
                     failed.insert(
                         row.id,
                         FailedSession {
@@ -342,21 +344,33 @@ impl Registry {
     /// Validates `spec` and creates a session from it, durably when there is a store. Runs as
     /// its own task, so a caller that goes away mid-write cannot leave memory and disk apart.
     pub async fn create(self: &Arc<Self>, spec: SessionSpec) -> Result<Arc<Session>, SessionError> {
-        self.create_owned(spec, None).await
+        self.create_owned(spec, Fleet::default(), None).await
     }
 
-    /// [`Registry::create`] for `owner`, under its `max_sessions_per_owner`.
+    /// [`Registry::create`] of a session with several robots (an empty fleet: one robot).
+    pub async fn create_fleet(
+        self: &Arc<Self>,
+        spec: SessionSpec,
+        fleet: Fleet,
+    ) -> Result<Arc<Session>, SessionError> {
+        self.create_owned(spec, fleet, None).await
+    }
+
+    /// [`Registry::create_fleet`] for `owner`, under its `max_sessions_per_owner`.
     pub async fn create_owned(
         self: &Arc<Self>,
         spec: SessionSpec,
+        fleet: Fleet,
         owner: Option<String>,
     ) -> Result<Arc<Session>, SessionError> {
         spec.validate(self.limits.max_landmarks_cap)?;
+        fleet.validate()?;
         let me = self.clone();
         tokio::spawn(async move {
             let s = Session::new(
                 uuid::Uuid::new_v4(),
                 spec,
+                fleet,
                 me.limits,
                 me.counters.clone(),
                 me.store.clone(),
@@ -373,27 +387,31 @@ impl Registry {
     pub async fn import(
         self: &Arc<Self>,
         spec: SessionSpec,
+        fleet: Fleet,
         state: Checkpoint,
     ) -> Result<Arc<Session>, SessionError> {
-        self.import_owned(spec, state, None).await
+        self.import_owned(spec, fleet, state, None).await
     }
 
     /// [`Registry::import`] for `owner`, under its `max_sessions_per_owner`.
     pub async fn import_owned(
         self: &Arc<Self>,
         spec: SessionSpec,
+        fleet: Fleet,
         state: Checkpoint,
         owner: Option<String>,
     ) -> Result<Arc<Session>, SessionError> {
         spec.validate(self.limits.max_landmarks_cap)?;
+        fleet.validate()?;
         state
-            .check_import(&spec)
+            .check_import(&spec, &fleet)
             .map_err(SessionError::InvalidImport)?;
         let me = self.clone();
         tokio::spawn(async move {
             let s = Session::restored(
                 uuid::Uuid::new_v4(),
                 spec,
+                fleet,
                 SystemTime::now(),
                 me.limits,
                 me.counters.clone(),
@@ -452,6 +470,7 @@ impl Registry {
                     s.id(),
                     secs(s.created_at()),
                     s.spec(),
+                    s.fleet(),
                     s.owner(),
                     checkpoint.as_ref(),
                 )
@@ -593,9 +612,10 @@ fn recover(
     limits: Limits,
     counters: &Arc<Counters>,
 ) -> Result<(Arc<Session>, u64), String> {
-    let spec = row.spec.clone()?;
+    let (spec, fleet) = row.spec.clone()?;
     // The server's landmark cap may have dropped since; the session already exists.
     spec.validate(usize::MAX)
+        .and_then(|()| fleet.validate())
         .map_err(|e| format!("the stored spec is invalid: {e}"))?;
     let created_at = UNIX_EPOCH + Duration::try_from_secs_f64(row.created_at).unwrap_or_default();
     let mut problems = Vec::new();
@@ -629,6 +649,7 @@ fn recover(
         let s = match Session::restored(
             row.id,
             spec.clone(),
+            fleet.clone(),
             created_at,
             limits,
             counters.clone(),
@@ -641,8 +662,8 @@ fn recover(
                 continue;
             }
         };
-        match store.replay(&row.id, upto, |n, steps| {
-            s.replay(n, &steps).map_err(|e| e.to_string())
+        match store.replay(&row.id, upto, |n, steps, flush| {
+            s.replay(n, &steps, flush).map_err(|e| e.to_string())
         }) {
             Ok(last) => {
                 if !problems.is_empty() {

@@ -83,7 +83,7 @@ use rusqlite::{params, Connection, OptionalExtension};
 use super::codec::{self, DecodeError};
 use super::registry::SessionId;
 use super::session::{Checkpoint, StepInput, TrajectoryPoint};
-use super::spec::SessionSpec;
+use super::spec::{Fleet, SessionSpec};
 
 /// One stored checkpoint: the batch count it covers, and the checkpoint or why it is unusable.
 pub(crate) type StoredCheckpoint = (u64, Result<Checkpoint, String>);
@@ -256,8 +256,8 @@ pub(crate) struct StoredSession {
     pub id: SessionId,
     /// Creation time [s since the epoch].
     pub created_at: f64,
-    /// Its spec, or why it cannot be read.
-    pub spec: Result<SessionSpec, String>,
+    /// Its spec and fleet, or why they cannot be read.
+    pub spec: Result<(SessionSpec, Fleet), String>,
     /// Who it belongs to.
     pub owner: Option<String>,
 }
@@ -568,7 +568,7 @@ impl Store {
         &self,
         id: &SessionId,
         after: u64,
-        mut f: impl FnMut(u64, Vec<StepInput>) -> Result<(), String>,
+        mut f: impl FnMut(u64, Vec<StepInput>, bool) -> Result<(), String>,
     ) -> Result<u64, String> {
         self.with_reader(|c| {
             let mut q = c
@@ -592,8 +592,9 @@ impl Store {
                 if batch_crc(id, n, &body) as i64 != sum {
                     return Err(format!("batch {n} fails its checksum"));
                 }
-                let steps = codec::decode_batch(&body).map_err(|e| format!("batch {n}: {e}"))?;
-                f(n, steps).map_err(|e| format!("batch {n} does not replay: {e}"))?;
+                let (steps, flush) =
+                    codec::decode_batch(&body).map_err(|e| format!("batch {n}: {e}"))?;
+                f(n, steps, flush).map_err(|e| format!("batch {n} does not replay: {e}"))?;
                 last = n;
             }
             Ok(last)
@@ -606,6 +607,7 @@ impl Store {
         id: SessionId,
         created_at: f64,
         spec: &SessionSpec,
+        fleet: &Fleet,
         owner: Option<&str>,
         checkpoint: Option<&Checkpoint>,
     ) -> Result<(), StoreError> {
@@ -613,20 +615,21 @@ impl Store {
         self.submit(Op::Create {
             id,
             created_at,
-            spec: codec::encode_spec(spec),
+            spec: codec::encode_spec(spec, fleet),
             owner: owner.map(str::to_string),
             checkpoint,
         })
     }
 
-    /// Logs batch `n` of a session (blocking until durable).
+    /// Logs batch `n` of a session (blocking until durable); `flush` as the batch asked.
     pub(crate) fn append(
         &self,
         id: SessionId,
         n: u64,
         steps: &[StepInput],
+        flush: bool,
     ) -> Result<(), StoreError> {
-        let body = codec::encode_batch(steps);
+        let body = codec::encode_batch(steps, flush);
         self.submit(Op::Append { id, n, body })
     }
 
@@ -637,8 +640,9 @@ impl Store {
         id: SessionId,
         n: u64,
         steps: &[StepInput],
+        flush: bool,
     ) -> impl Future<Output = Result<(), StoreError>> + Send + 'static {
-        let body = codec::encode_batch(steps);
+        let body = codec::encode_batch(steps, flush);
         self.submit_async(Op::Append { id, n, body })
     }
 

@@ -21,11 +21,11 @@ pub mod state;
 
 pub use config::{
     AssociationConfig, AssociationMode, FilterConfig, LandmarkPolicy, Linearization, PrunePolicy,
-    SensorRegion, SignatureMode, UpdateOrder, IEKF_MAX_ITERATIONS, IEKF_TOLERANCE,
+    RobotModel, SensorRegion, SignatureMode, UpdateOrder, IEKF_MAX_ITERATIONS, IEKF_TOLERANCE,
 };
 pub use filter::{
-    EkfSlam, FilterSnapshot, FilterStats, InputError, Landmark, RejectReason, SightingOutcome,
-    SightingStatus, SnapshotError, StepReport, UpdateError,
+    EkfSlam, FilterSnapshot, FilterStats, InputError, Landmark, RejectReason, RobotSighting,
+    SightingOutcome, SightingStatus, SnapshotError, StepReport, UpdateError,
 };
 pub use geometry::{wrap_angle, Pose2};
 pub use landmarks::Provisional;
