@@ -348,6 +348,57 @@ async fn owners_are_isolated_roles_are_enforced_and_admins_see_all() {
 }
 
 #[tokio::test]
+async fn robot_routes_of_a_fleet_are_scoped_to_its_owner() {
+    let s = authed(Limits::default()).await;
+    let r = s
+        .call(
+            Method::POST,
+            "/v1/sessions",
+            Some(A_WRITE),
+            Some(json!({"name": "fleet-a", "robots": [{"name": "r1"}, {"name": "r2"}]})),
+        )
+        .await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.body);
+    let id = r.body["id"].as_str().unwrap().to_string();
+    let pose = format!("/v1/sessions/{id}/robots/r1/pose");
+    assert_eq!(s.get(&pose, Some(A_READ)).await.status, StatusCode::OK);
+    assert_eq!(s.get(&pose, Some(ADMIN)).await.status, StatusCode::OK);
+    for token in [B_READ, B_WRITE] {
+        let r = s.get(&pose, Some(token)).await;
+        assert_eq!(
+            (r.status, r.code()),
+            (StatusCode::NOT_FOUND, "session_not_found")
+        );
+        let r = s
+            .get(
+                &format!("/v1/sessions/{id}/robots/r2/trajectory"),
+                Some(token),
+            )
+            .await;
+        assert_eq!(
+            (r.status, r.code()),
+            (StatusCode::NOT_FOUND, "session_not_found")
+        );
+    }
+    let step = json!({"steps": [{"stamp": 0.1, "control": {"v": 1.0, "w": 0.0, "dt": 0.1}}]});
+    let path = format!("/v1/sessions/{id}/robots/r1/steps");
+    let r = s
+        .call(Method::POST, &path, Some(B_WRITE), Some(step.clone()))
+        .await;
+    assert_eq!(
+        (r.status, r.code()),
+        (StatusCode::NOT_FOUND, "session_not_found")
+    );
+    let r = s
+        .call(Method::POST, &path, Some(A_READ), Some(step.clone()))
+        .await;
+    assert_eq!((r.status, r.code()), (StatusCode::FORBIDDEN, "forbidden"));
+    let r = s.call(Method::POST, &path, Some(A_WRITE), Some(step)).await;
+    assert_eq!(r.status, StatusCode::OK, "{}", r.body);
+    s.stop().await;
+}
+
+#[tokio::test]
 async fn query_tokens_open_event_streams_on_get_only() {
     let s = authed(Limits::default()).await;
     let a = s.create(A_WRITE, "rover-a").await;
