@@ -370,6 +370,12 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '409':
+          description: 'robot_required: a multi-robot session takes steps per robot'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '413':
           description: body_too_large (see --max-body-bytes)
           content:
@@ -673,6 +679,12 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '409':
+          description: 'robot_required: a multi-robot session takes steps per robot'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '413':
           description: body_too_large (see --max-body-bytes)
           content:
@@ -791,6 +803,12 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '404':
           description: session_not_found, unknown_robot
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: 'not_multi_robot: the session has a single robot'
           content:
             application/problem+json:
               schema:
@@ -951,6 +969,12 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '404':
           description: session_not_found, unknown_robot
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: 'not_multi_robot: the session has a single robot'
           content:
             application/problem+json:
               schema:
@@ -1123,6 +1147,12 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '404':
           description: session_not_found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: 'robot_required: a multi-robot session takes steps per robot'
           content:
             application/problem+json:
               schema:

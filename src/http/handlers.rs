@@ -264,7 +264,8 @@ async fn apply(
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json"),
               (status = 413, description = "body_too_large", body = Problem, content_type = "application/problem+json"),
               (status = 422, description = "non_finite_number, negative_range, negative_dt, wrong_control, missing_landmark, too_many_landmarks, too_many_steps, too_many_sightings, invalid_body, …", body = Problem, content_type = "application/problem+json"),
-              (status = 503, description = "storage_unavailable: the batch could not be logged (disk full, I/O error) and was not applied; retry", body = Problem, content_type = "application/problem+json")))]
+              (status = 503, description = "storage_unavailable: the batch could not be logged (disk full, I/O error) and was not applied; retry", body = Problem, content_type = "application/problem+json"),
+              (status = 409, description = "robot_required: a multi-robot session takes steps per robot", body = Problem, content_type = "application/problem+json")))]
 pub async fn post_steps(
     State(app): State<AppState>,
     caller: Caller,
@@ -278,7 +279,8 @@ pub async fn post_steps(
 #[utoipa::path(post, path = "/v1/sessions/{id}/controls", tag = "steps", params(("id" = String, Path)),
     request_body = ControlRequest,
     responses((status = 200, body = StepsResponse),
-              (status = 422, description = "As for /steps", body = Problem, content_type = "application/problem+json")))]
+              (status = 422, description = "As for /steps", body = Problem, content_type = "application/problem+json"),
+              (status = 409, description = "robot_required: a multi-robot session takes steps per robot", body = Problem, content_type = "application/problem+json")))]
 pub async fn post_controls(
     State(app): State<AppState>,
     caller: Caller,
@@ -298,7 +300,8 @@ pub async fn post_controls(
 #[utoipa::path(post, path = "/v1/sessions/{id}/observations", tag = "steps", params(("id" = String, Path)),
     request_body = ObservationsRequest,
     responses((status = 200, body = StepsResponse),
-              (status = 422, description = "As for /steps", body = Problem, content_type = "application/problem+json")))]
+              (status = 422, description = "As for /steps", body = Problem, content_type = "application/problem+json"),
+              (status = 409, description = "robot_required: a multi-robot session takes steps per robot", body = Problem, content_type = "application/problem+json")))]
 pub async fn post_observations(
     State(app): State<AppState>,
     caller: Caller,

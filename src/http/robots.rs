@@ -409,7 +409,8 @@ pub async fn post_robot_steps(
 #[utoipa::path(get, path = "/v1/sessions/{id}/robots/{robot}/pose", tag = "read",
     params(("id" = String, Path), ("robot" = String, Path)),
     responses((status = 200, body = RobotPoseDto), (status = 304, description = "Not modified"),
-              (status = 404, description = "session_not_found, unknown_robot", body = Problem, content_type = "application/problem+json")))]
+              (status = 404, description = "session_not_found, unknown_robot", body = Problem, content_type = "application/problem+json"),
+              (status = 409, description = "not_multi_robot: the session has a single robot", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_robot_pose(
     State(app): State<AppState>,
     caller: Caller,
@@ -427,7 +428,8 @@ pub async fn get_robot_pose(
 #[utoipa::path(get, path = "/v1/sessions/{id}/robots/{robot}/trajectory", tag = "read",
     params(("id" = String, Path), ("robot" = String, Path), TrajectoryQuery),
     responses((status = 200, body = TrajectoryResponse), (status = 304, description = "Not modified"),
-              (status = 404, description = "session_not_found, unknown_robot", body = Problem, content_type = "application/problem+json")))]
+              (status = 404, description = "session_not_found, unknown_robot", body = Problem, content_type = "application/problem+json"),
+              (status = 409, description = "not_multi_robot: the session has a single robot", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_robot_trajectory(
     State(app): State<AppState>,
     caller: Caller,
