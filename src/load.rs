@@ -21,8 +21,12 @@
 //!   limits), so the ingest/echo ratio charges all of that to slamd.
 //! - `stack`: the same bodies to `POST /v1/sessions/{id}/steps` of a session that does not
 //!   exist: every production layer and the extractor run, then a 404, no filter.
-//! - `suite`: echo, stack, ingest, ingest with map pollers, and ingest at half the measured
-//!   ingest rate (open loop), back to back on one self-hosted server, then the targets.
+//! - `suite`: stack, then echo and ingest alternating for `--rounds` rounds, ingest with map
+//!   pollers, and ingest at half the measured ingest rate (open loop), on one self-hosted
+//!   server, then the targets (ratios: the median over the rounds).
+//! - `durability`: ingest into three self-hosted servers, in memory, `os` and `fsync` (on
+//!   temporary data directories), alternating for `--rounds` rounds, then the durability
+//!   target on the median of the per-round ratios.
 //!
 //! `--rate R` makes the load open loop: requests are scheduled at `R` per second in total, and
 //! when a session has fallen behind its schedule latency is measured from the scheduled time,
