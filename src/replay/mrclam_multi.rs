@@ -25,7 +25,7 @@ use serde::Serialize;
 
 use super::cli::{self, file_err, write_json, MrclamArgs, ReplayError, Report};
 use super::mrclam::{ms, Dataset, SightingTally, ROBOTS};
-use super::plot::{has_font, pe, PlotError, SIZE};
+use super::plot::{has_font, map_chart, pe, PlotError, SIZE};
 use super::score::{self, path_errors, PoseSample, Score};
 use crate::client::SlamClient;
 use crate::http::dto::{MapResponse, SessionConfig, StatsResponse};
@@ -482,24 +482,7 @@ pub fn render(
             .landmark_rmse
             .map_or("–".into(), |v| format!("{v:.2}")),
     );
-    let mut b = ChartBuilder::on(&left);
-    b.margin(15)
-        .x_label_area_size(if text { 40 } else { 10 })
-        .y_label_area_size(if text { 50 } else { 10 });
-    if text {
-        b.caption(&title, ("sans-serif", 20));
-    }
-    let mut chart = b
-        .build_cartesian_2d(cx - half..cx + half, cy - half..cy + half)
-        .map_err(pe)?;
-    let mut mesh = chart.configure_mesh();
-    mesh.light_line_style(WHITE.mix(0.0));
-    if text {
-        mesh.x_desc("x [m]").y_desc("y [m]");
-    } else {
-        mesh.x_labels(0).y_labels(0);
-    }
-    mesh.draw().map_err(pe)?;
+    let mut chart = map_chart(&left, &title, text, (cx, cy), half, ("x [m]", 50))?;
     let truth_style = BLACK.mix(0.3).stroke_width(1);
     for (k, t) in truths.iter().enumerate() {
         let s = chart

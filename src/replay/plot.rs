@@ -55,6 +55,45 @@ pub(super) fn has_font() -> bool {
 /// Width and height of the PNG [px].
 pub const SIZE: (u32, u32) = (1500, 720);
 
+/// The square map panel every replay plot draws on: centred at `centre` with half-width
+/// `half` [m], captioned `title` and with axis labels (`x_desc`, label area width) when fonts
+/// were found (`text`), bare otherwise.
+pub(super) fn map_chart<'a, DB: DrawingBackend>(
+    area: &'a DrawingArea<DB, plotters::coord::Shift>,
+    title: &str,
+    text: bool,
+    (cx, cy): (f64, f64),
+    half: f64,
+    (x_desc, y_area): (&str, u32),
+) -> Result<
+    ChartContext<
+        'a,
+        DB,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+    PlotError,
+> {
+    let mut b = ChartBuilder::on(area);
+    b.margin(15)
+        .x_label_area_size(if text { 40 } else { 10 })
+        .y_label_area_size(if text { y_area } else { 10 });
+    if text {
+        b.caption(title, ("sans-serif", 20));
+    }
+    let mut chart = b
+        .build_cartesian_2d(cx - half..cx + half, cy - half..cy + half)
+        .map_err(pe)?;
+    let mut mesh = chart.configure_mesh();
+    mesh.light_line_style(WHITE.mix(0.0));
+    if text {
+        mesh.x_desc(x_desc).y_desc("y [m]");
+    } else {
+        mesh.x_labels(0).y_labels(0);
+    }
+    mesh.draw().map_err(pe)?;
+    Ok(chart)
+}
+
 const EST: RGBColor = RGBColor(31, 119, 180);
 const LM: RGBColor = RGBColor(214, 39, 40);
 const BOUND: RGBColor = RGBColor(255, 127, 14);
@@ -105,24 +144,7 @@ pub fn render(path: &Path, d: &Dataset, report: &Report, run: &Replayed) -> Resu
             .nees_mean
             .map_or("–".into(), |v| format!("{v:.1}")),
     );
-    let mut b = ChartBuilder::on(&left);
-    b.margin(15)
-        .x_label_area_size(if text { 40 } else { 10 })
-        .y_label_area_size(if text { 50 } else { 10 });
-    if text {
-        b.caption(&title, ("sans-serif", 20));
-    }
-    let mut chart = b
-        .build_cartesian_2d(cx - half..cx + half, cy - half..cy + half)
-        .map_err(pe)?;
-    let mut mesh = chart.configure_mesh();
-    mesh.light_line_style(WHITE.mix(0.0));
-    if text {
-        mesh.x_desc("x [m]").y_desc("y [m]");
-    } else {
-        mesh.x_labels(0).y_labels(0);
-    }
-    mesh.draw().map_err(pe)?;
+    let mut chart = map_chart(&left, &title, text, (cx, cy), half, ("x [m]", 50))?;
 
     let truth_style = BLACK.mix(0.45).stroke_width(1);
     chart

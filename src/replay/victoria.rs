@@ -1071,14 +1071,8 @@ pub async fn run(args: &VictoriaArgs) -> Result<(), ReplayError> {
 
 use plotters::prelude::*;
 
-/// Drawing failed.
-#[derive(Debug, thiserror::Error)]
-#[error("plot: {0}")]
-pub struct PlotError(String);
-
-fn pe(e: impl std::fmt::Display) -> PlotError {
-    PlotError(e.to_string())
-}
+pub use super::plot::PlotError;
+use super::plot::{map_chart, pe};
 
 /// Width and height of the PNG [px].
 pub const PLOT_SIZE: (u32, u32) = (1800, 860);
@@ -1165,24 +1159,14 @@ pub fn render(path: &Path, d: &Dataset, report: &Report, run: &Run) -> Result<()
         g.faults,
         report.map.confirmed
     );
-    let mut b = ChartBuilder::on(&left);
-    b.margin(15)
-        .x_label_area_size(if text { 40 } else { 10 })
-        .y_label_area_size(if text { 55 } else { 10 });
-    if text {
-        b.caption(&title, ("sans-serif", 20));
-    }
-    let mut chart = b
-        .build_cartesian_2d(cx - half..cx + half, cy - half..cy + half)
-        .map_err(pe)?;
-    let mut mesh = chart.configure_mesh();
-    mesh.light_line_style(WHITE.mix(0.0));
-    if text {
-        mesh.x_desc("x [m] (GPS frame)").y_desc("y [m]");
-    } else {
-        mesh.x_labels(0).y_labels(0);
-    }
-    mesh.draw().map_err(pe)?;
+    let mut chart = map_chart(
+        &left,
+        &title,
+        text,
+        (cx, cy),
+        half,
+        ("x [m] (GPS frame)", 55),
+    )?;
     if !dr.is_empty() {
         let style = DR.mix(0.7).stroke_width(1);
         chart
