@@ -16,6 +16,7 @@ pub mod cli;
 pub mod mrclam;
 pub mod mrclam_multi;
 pub mod plot;
+mod rows;
 pub mod score;
 pub mod victoria;
 

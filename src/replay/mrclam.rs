@@ -20,12 +20,12 @@
 //! against the range and bearing predicted from the true robot pose and landmark position.
 
 use std::collections::HashMap;
-use std::fs;
 use std::path::{Path, PathBuf};
 
 use nalgebra::Vector2;
 use serde::Serialize;
 
+use super::rows::{self, ms, RowError};
 use super::score::Truth;
 use crate::http::dto::{
     AssociationSettings, ControlDto, LinearizationName, MotionConfig, MotionModelName,
@@ -132,43 +132,19 @@ pub struct Steps {
     pub tally: SightingTally,
 }
 
-/// Whitespace-separated numeric rows of `path` with at least `cols` columns (`#` comments and
-/// blank lines skipped), with their 1-based line numbers.
+/// [`rows::read_rows`], naming the file in the error.
 fn read_rows(path: &Path, cols: usize) -> Result<Vec<(usize, Vec<f64>)>, MrclamError> {
-    let text = fs::read_to_string(path).map_err(|source| MrclamError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let mut rows = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let parse_err = |message: String| MrclamError::Parse {
+    rows::read_rows(path, cols).map_err(|e| match e {
+        RowError::Io(source) => MrclamError::Io {
             path: path.to_path_buf(),
-            line: i + 1,
+            source,
+        },
+        RowError::Parse { line, message } => MrclamError::Parse {
+            path: path.to_path_buf(),
+            line,
             message,
-        };
-        let vals = line
-            .split_whitespace()
-            .take(cols)
-            .map(|s| {
-                s.parse::<f64>()
-                    .ok()
-                    .filter(|v| v.is_finite())
-                    .ok_or_else(|| parse_err(format!("not a finite number: {s:?}")))
-            })
-            .collect::<Result<Vec<f64>, _>>()?;
-        if vals.len() < cols {
-            return Err(parse_err(format!(
-                "expected {cols} columns, got {}",
-                vals.len()
-            )));
-        }
-        rows.push((i + 1, vals));
-    }
-    Ok(rows)
+        },
+    })
 }
 
 fn integer(path: &Path, line: usize, v: f64) -> Result<i64, MrclamError> {
@@ -181,11 +157,6 @@ fn integer(path: &Path, line: usize, v: f64) -> Result<i64, MrclamError> {
             message: format!("expected an integer id, got {v}"),
         })
     }
-}
-
-/// Time in whole milliseconds (the datasets' resolution), for exact merging.
-pub(crate) fn ms(t: f64) -> i64 {
-    (t * 1000.0).round() as i64
 }
 
 impl Dataset {
@@ -923,7 +894,7 @@ mod tests {
     use super::*;
 
     fn write(dir: &Path, name: &str, text: &str) {
-        fs::write(dir.join(name), text).unwrap();
+        std::fs::write(dir.join(name), text).unwrap();
     }
 
     fn tiny() -> (tempdir::Dir, Dataset) {

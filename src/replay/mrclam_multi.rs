@@ -24,8 +24,9 @@ use plotters::prelude::*;
 use serde::Serialize;
 
 use super::cli::{self, file_err, write_json, MrclamArgs, ReplayError, Report};
-use super::mrclam::{ms, Dataset, SightingTally, ROBOTS};
+use super::mrclam::{Dataset, SightingTally, ROBOTS};
 use super::plot::{has_font, map_chart, pe, PlotError, SIZE};
+use super::rows::ms;
 use super::score::{self, path_errors, PoseSample, Score};
 use crate::client::SlamClient;
 use crate::http::dto::{MapResponse, SessionConfig, StatsResponse};

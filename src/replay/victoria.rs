@@ -33,6 +33,7 @@ use nalgebra::{Matrix4, Vector2, Vector4};
 use serde::Serialize;
 
 use super::cli::ReplayError;
+use super::rows::{self, ms, RowError};
 use super::score::Truth;
 use super::{replay, LocalServer};
 use crate::client::{ClientError, SlamClient};
@@ -168,48 +169,23 @@ pub struct Dataset {
     pub gps: Vec<GpsFix>,
 }
 
-/// Whitespace-separated numeric rows with at least `cols` columns (`#` comments and blank lines
-/// skipped), with their 1-based line numbers.
+/// [`rows::read_rows`], naming the file in the error; an empty table is an error too.
 fn read_rows(path: &Path, cols: usize) -> Result<Vec<(usize, Vec<f64>)>, VictoriaError> {
-    let text = fs::read_to_string(path).map_err(|source| VictoriaError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let mut rows = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let err = |message: String| VictoriaError::Parse {
+    let rows = rows::read_rows(path, cols).map_err(|e| match e {
+        RowError::Io(source) => VictoriaError::Io {
             path: path.to_path_buf(),
-            line: i + 1,
+            source,
+        },
+        RowError::Parse { line, message } => VictoriaError::Parse {
+            path: path.to_path_buf(),
+            line,
             message,
-        };
-        let vals = line
-            .split_whitespace()
-            .take(cols)
-            .map(|s| {
-                s.parse::<f64>()
-                    .ok()
-                    .filter(|v| v.is_finite())
-                    .ok_or_else(|| err(format!("not a finite number: {s:?}")))
-            })
-            .collect::<Result<Vec<f64>, _>>()?;
-        if vals.len() < cols {
-            return Err(err(format!("expected {cols} columns, got {}", vals.len())));
-        }
-        rows.push((i + 1, vals));
-    }
+        },
+    })?;
     if rows.is_empty() {
         return Err(VictoriaError::Empty(path.to_path_buf()));
     }
     Ok(rows)
-}
-
-/// Time in whole milliseconds (the files' resolution), for exact merging.
-fn ms(t: f64) -> i64 {
-    (t * 1000.0).round() as i64
 }
 
 impl Dataset {
