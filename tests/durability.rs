@@ -10,20 +10,9 @@ use std::time::Instant;
 use reqwest::Method;
 use slamd::client::{problem, ClientError, SlamClient};
 use slamd::http::dto::*;
-use slamd::server::{serve_state, ServerConfig, Storage};
+use slamd::server::{ServerConfig, Storage};
 use slamd::sessions::{Durability, Limits, Registry, StoreConfig};
 use support::*;
-use tokio::net::TcpListener;
-use tokio::sync::oneshot;
-use tokio::task::JoinHandle;
-
-/// A server on 127.0.0.1:0 over a data directory (or memory), with a handle on its registry.
-struct Server {
-    client: SlamClient,
-    registry: Arc<Registry>,
-    stop: oneshot::Sender<()>,
-    handle: JoinHandle<std::io::Result<()>>,
-}
 
 fn storage(dir: &TempDir, snapshot_every: u64) -> Storage {
     Storage::Sqlite(StoreConfig {
@@ -45,47 +34,12 @@ async fn start(storage: Storage) -> Server {
 }
 
 async fn start_with(storage: Storage, limits: Limits) -> Server {
-    let config = ServerConfig {
+    Server::start(ServerConfig {
         storage,
         limits,
         ..ServerConfig::default()
-    };
-    let state = tokio::task::spawn_blocking(move || config.open_state())
-        .await
-        .expect("join")
-        .expect("open the store");
-    let registry = state.registry.clone();
-    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
-    let addr = listener.local_addr().expect("addr");
-    let (stop, rx) = oneshot::channel::<()>();
-    let handle = tokio::spawn(serve_state(listener, state, async {
-        let _ = rx.await;
-    }));
-    Server {
-        client: SlamClient::new(format!("http://{addr}")),
-        registry,
-        stop,
-        handle,
-    }
-}
-
-impl Server {
-    /// Graceful: in-flight requests finish, every session is checkpointed, the store closes.
-    async fn stop(self) {
-        let _ = self.stop.send(());
-        self.handle.await.expect("join").expect("serve");
-    }
-
-    /// Abrupt: the server stops without its shutdown checkpoint, as after a crash (every
-    /// acknowledged batch is committed; only the log holds the newest ones). The store is
-    /// closed so the directory can be opened again.
-    async fn crash(self) {
-        self.handle.abort();
-        let _ = self.handle.await;
-        if let Some(store) = self.registry.store() {
-            store.close();
-        }
-    }
+    })
+    .await
 }
 
 async fn state(c: &SlamClient, id: &str) -> StateResponse {

@@ -4,61 +4,21 @@
 
 mod support;
 
-use std::sync::Arc;
-
 use nalgebra::{Matrix3, Vector2};
 use slamd::client::{ClientError, SlamClient};
 use slamd::http::dto::*;
 use slamd::http::robots::*;
-use slamd::server::{serve_state, ServerConfig, Storage};
-use slamd::sessions::{Durability, Registry, StoreConfig};
+use slamd::server::{ServerConfig, Storage};
+use slamd::sessions::{Durability, StoreConfig};
 use slamd::slam::*;
-use support::{assert_same_map, assert_same_state, Lcg, TempDir};
-use tokio::net::TcpListener;
-use tokio::sync::oneshot;
-use tokio::task::JoinHandle;
-
-struct Server {
-    client: SlamClient,
-    registry: Arc<Registry>,
-    stop: oneshot::Sender<()>,
-    handle: JoinHandle<std::io::Result<()>>,
-}
+use support::{assert_same_map, assert_same_state, Lcg, Server, TempDir};
 
 async fn start(storage: Storage) -> Server {
-    let config = ServerConfig {
+    Server::start(ServerConfig {
         storage,
         ..ServerConfig::default()
-    };
-    let state = tokio::task::spawn_blocking(move || config.open_state())
-        .await
-        .expect("join")
-        .expect("open the store");
-    let registry = state.registry.clone();
-    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
-    let addr = listener.local_addr().expect("addr");
-    let (stop, rx) = oneshot::channel::<()>();
-    let handle = tokio::spawn(serve_state(listener, state, async {
-        let _ = rx.await;
-    }));
-    Server {
-        client: SlamClient::new(format!("http://{addr}")),
-        registry,
-        stop,
-        handle,
-    }
-}
-
-impl Server {
-    /// As after a crash: no shutdown checkpoint, only the log holds the newest batches.
-    async fn crash(self) {
-        drop(self.stop);
-        self.handle.abort();
-        let _ = self.handle.await;
-        if let Some(store) = self.registry.store() {
-            store.close();
-        }
-    }
+    })
+    .await
 }
 
 fn sqlite(dir: &TempDir) -> Storage {
@@ -585,8 +545,7 @@ async fn queued_and_applied_steps_survive_a_crash_bit_for_bit() {
     assert_state_is_library(&s.client.get_state(&id, None).await.expect("state"), &f);
     // And once more through a graceful restart (checkpoint with an empty queue).
     let st = s.client.get_state(&id, None).await.expect("state");
-    let _ = s.stop.send(());
-    s.handle.await.expect("join").expect("serve");
+    s.stop().await;
     let s = start(sqlite(&dir)).await;
     assert_same_state(
         &st,

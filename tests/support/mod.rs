@@ -1,12 +1,70 @@
-//! Shared by the durability and crash tests: deterministic robot inputs, session settings that
-//! exercise every association mode, bit-for-bit comparisons and scratch data directories.
+//! Shared by the durability, crash and multi-robot tests: a real server on a loopback port,
+//! deterministic robot inputs, session settings that exercise every association mode,
+//! bit-for-bit comparisons and scratch data directories.
 #![allow(dead_code)]
 
 use std::f64::consts::TAU;
 use std::path::{Path, PathBuf};
 
+use std::sync::Arc;
+
+use slamd::client::SlamClient;
 use slamd::http::dto::*;
+use slamd::server::{serve_state, ServerConfig};
+use slamd::sessions::Registry;
 use slamd::slam::{wrap_angle, Control, MotionModel, Pose2};
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+
+/// A real server on 127.0.0.1:0 (durable or in memory, as `config` says), with a handle on its
+/// registry.
+pub struct Server {
+    pub client: SlamClient,
+    pub registry: Arc<Registry>,
+    stop: oneshot::Sender<()>,
+    handle: JoinHandle<std::io::Result<()>>,
+}
+
+impl Server {
+    /// Opens the store (recovering every session) and serves.
+    pub async fn start(config: ServerConfig) -> Server {
+        let state = tokio::task::spawn_blocking(move || config.open_state())
+            .await
+            .expect("join")
+            .expect("open the store");
+        let registry = state.registry.clone();
+        let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+        let addr = listener.local_addr().expect("addr");
+        let (stop, rx) = oneshot::channel::<()>();
+        let handle = tokio::spawn(serve_state(listener, state, async {
+            let _ = rx.await;
+        }));
+        Server {
+            client: SlamClient::new(format!("http://{addr}")),
+            registry,
+            stop,
+            handle,
+        }
+    }
+
+    /// Graceful: in-flight requests finish, every session is checkpointed, the store closes.
+    pub async fn stop(self) {
+        let _ = self.stop.send(());
+        self.handle.await.expect("join").expect("serve");
+    }
+
+    /// Abrupt: the server stops without its shutdown checkpoint, as after a crash (every
+    /// acknowledged batch is committed; only the log holds the newest ones). The store is
+    /// closed so the directory can be opened again.
+    pub async fn crash(self) {
+        self.handle.abort();
+        let _ = self.handle.await;
+        if let Some(store) = self.registry.store() {
+            store.close();
+        }
+    }
+}
 
 /// Deterministic pseudo-noise in [-1, 1).
 pub struct Lcg(pub u64);
