@@ -779,6 +779,8 @@ async fn framework_errors_are_problem_json() {
         .to_str()
         .unwrap()
         .starts_with("application/problem+json"));
+    // The body was refused unread: the connection must not be pooled for the next request.
+    assert_eq!(res.headers()[header::CONNECTION], "close");
     // Streamed (chunked) bodies hit the limit inside the JSON extractor. Over a socket the
     // server may answer before the client has finished sending, so drive the router directly.
     let app = slamd::http::router(
@@ -798,6 +800,7 @@ async fn framework_errors_are_problem_json() {
         .unwrap();
     let res = tower::ServiceExt::oneshot(app, req).await.unwrap();
     assert_eq!(res.status().as_u16(), 413);
+    assert_eq!(res.headers()[header::CONNECTION], "close");
     let body = axum::body::to_bytes(res.into_body(), 1 << 20)
         .await
         .unwrap();

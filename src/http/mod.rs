@@ -103,8 +103,23 @@ impl AppState {
 }
 
 /// Turns any bare error status (from axum's defaults or a tower layer: 405, 408, 413, …) into
-/// problem+json, so no client ever sees a plain-text error.
+/// problem+json, so no client ever sees a plain-text error. A 413 also says `Connection: close`:
+/// the body was refused unread, so the connection cannot carry another request, and a client
+/// that pooled it would fail its next request with a broken pipe.
 async fn problemify<B>(res: Response<B>) -> Response
+where
+    B: axum::body::HttpBody<Data = axum::body::Bytes> + Send + 'static,
+    B::Error: Into<axum::BoxError>,
+{
+    let mut res = problem_body(res);
+    if res.status() == StatusCode::PAYLOAD_TOO_LARGE {
+        res.headers_mut()
+            .insert(header::CONNECTION, HeaderValue::from_static("close"));
+    }
+    res
+}
+
+fn problem_body<B>(res: Response<B>) -> Response
 where
     B: axum::body::HttpBody<Data = axum::body::Bytes> + Send + 'static,
     B::Error: Into<axum::BoxError>,
