@@ -53,6 +53,11 @@ struct ServeArgs {
     #[arg(long, env = "SLAMD_SNAPSHOT_EVERY", default_value_t = slamd::sessions::store::DEFAULT_SNAPSHOT_EVERY,
           value_parser = clap::value_parser!(u64).range(1..))]
     snapshot_every: u64,
+    /// Log rows (batches of all sessions) past a quiet session's oldest needed batch before it
+    /// is made to checkpoint: bounds the log when sessions stop posting.
+    #[arg(long, env = "SLAMD_LOG_SPAN", default_value_t = slamd::sessions::store::DEFAULT_LOG_SPAN,
+          value_parser = clap::value_parser!(u64).range(1..))]
+    log_span: u64,
     /// Largest request body in bytes.
     #[arg(long, env = "SLAMD_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
     max_body_bytes: usize,
@@ -119,6 +124,7 @@ impl ServeArgs {
                     dir: self.data_dir.clone(),
                     durability: self.durability,
                     snapshot_every: self.snapshot_every,
+                    log_span: self.log_span,
                 })
             },
             limits: Limits {

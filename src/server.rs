@@ -151,6 +151,7 @@ pub async fn serve_state(
         ),
     }
     let registry = state.registry.clone();
+    let maintenance = tokio::spawn(registry.clone().maintain());
     let served = axum::serve(
         listener,
         app.into_make_service_with_connect_info::<SocketAddr>(),
@@ -161,6 +162,7 @@ pub async fn serve_state(
         state.begin_shutdown();
     })
     .await;
+    maintenance.abort();
     // No request is in flight any more: checkpoint, so the next start replays nothing.
     tokio::task::spawn_blocking(move || registry.shutdown())
         .await

@@ -15,10 +15,21 @@ use slamd::sessions::{Durability, Limits, Registry, StoreConfig};
 use support::*;
 
 fn storage(dir: &TempDir, snapshot_every: u64) -> Storage {
+    storage_span(
+        dir,
+        snapshot_every,
+        slamd::sessions::store::DEFAULT_LOG_SPAN,
+    )
+}
+
+/// A store whose log is cut row by row (`log_span` below 64) and that asks quiet sessions to
+/// checkpoint once the log is `log_span` rows past them.
+fn storage_span(dir: &TempDir, snapshot_every: u64, log_span: u64) -> Storage {
     Storage::Sqlite(StoreConfig {
         dir: dir.path().to_path_buf(),
         durability: Durability::Os,
         snapshot_every,
+        log_span,
     })
 }
 
@@ -179,7 +190,7 @@ fn count(conn: &rusqlite::Connection, sql: &str, id: &str) -> i64 {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn checkpoints_bound_the_log_and_recovery_starts_from_them() {
     let dir = TempDir::new("truncate");
-    let s = start(storage(&dir, 5)).await;
+    let s = start(storage_span(&dir, 5, 1000)).await;
     let id = s
         .client
         .create_session(&config(0))
@@ -201,15 +212,11 @@ async fn checkpoints_bound_the_log_and_recovery_starts_from_them() {
             .map(|r| r.expect("row"))
             .collect();
         assert_eq!(uptos, vec![15, 20]);
-        let min = count(&conn, "SELECT MIN(n) FROM batches WHERE session = ?1", &id);
-        let n = count(
-            &conn,
-            "SELECT COUNT(*) FROM batches WHERE session = ?1",
-            &id,
-        );
+        let min = count(&conn, "SELECT MIN(n) FROM log WHERE session = ?1", &id);
+        let n = count(&conn, "SELECT COUNT(*) FROM log WHERE session = ?1", &id);
         assert_eq!((min, n), (16, 8));
     }
-    let s = start(storage(&dir, 5)).await;
+    let s = start(storage_span(&dir, 5, 1000)).await;
     assert_eq!(s.registry.recovery().expect("report").batches_replayed, 3);
     assert_same_view(
         &before,
@@ -248,16 +255,16 @@ async fn damaged_records_fail_only_their_session() {
                 .to_vec()
         };
         // Session 1: a flipped bit in batch 10's payload.
-        let sql = "SELECT body FROM batches WHERE session = ?1 AND n = 10";
+        let sql = "SELECT body FROM log WHERE session = ?1 AND n = 10";
         let mut body: Vec<u8> = conn.query_row(sql, [key(1)], |r| r.get(0)).expect("read");
         body[20] ^= 1;
         conn.execute(
-            "UPDATE batches SET body = ?2 WHERE session = ?1 AND n = 10",
+            "UPDATE log SET body = ?2 WHERE session = ?1 AND n = 10",
             rusqlite::params![key(1), body],
         )
         .expect("flip");
         // Session 2: batch 9 is gone.
-        conn.execute("DELETE FROM batches WHERE session = ?1 AND n = 9", [key(2)])
+        conn.execute("DELETE FROM log WHERE session = ?1 AND n = 9", [key(2)])
             .expect("drop");
         // Session 3: the newest checkpoint (after batch 8) is truncated.
         conn.execute(
@@ -372,7 +379,7 @@ async fn deleting_a_session_deletes_its_data() {
         let conn = db(&dir);
         for table in [
             "sessions WHERE id",
-            "batches WHERE session",
+            "log WHERE session",
             "checkpoints WHERE session",
         ] {
             let sql = format!("SELECT COUNT(*) FROM {table} = ?1");
@@ -586,6 +593,7 @@ async fn concurrent_sessions_share_commits() {
         dir: dir.path().to_path_buf(),
         durability: Durability::Fsync,
         snapshot_every: 1000,
+        log_span: slamd::sessions::store::DEFAULT_LOG_SPAN,
     }))
     .await;
     let mut ids = Vec::new();
@@ -710,6 +718,7 @@ async fn dropped_requests_never_split_memory_from_the_log() {
         dir: dir.path().to_path_buf(),
         durability: Durability::Os,
         snapshot_every: 7,
+        log_span: slamd::sessions::store::DEFAULT_LOG_SPAN,
     };
     let spec = SessionSpec {
         name: None,
@@ -773,4 +782,140 @@ fn before_id(registry: &Registry) -> String {
     let list = registry.list();
     assert_eq!(list.len(), 1);
     list[0].id().to_string()
+}
+
+/// Every session's log rows from the database, in log order: `(session, n)`.
+fn log_rows(dir: &TempDir) -> Vec<(uuid::Uuid, i64)> {
+    let conn = db(dir);
+    let mut q = conn
+        .prepare("SELECT session, n FROM log ORDER BY seq")
+        .expect("prepare");
+    q.query_map([], |r| {
+        let id: Vec<u8> = r.get(0)?;
+        Ok((uuid::Uuid::from_slice(&id).expect("uuid"), r.get(1)?))
+    })
+    .expect("query")
+    .map(|r| r.expect("row"))
+    .collect()
+}
+
+/// A session that stops posting would keep the whole log behind it: once the log is
+/// `log_span` rows past it, it checkpoints (twice: the second a copy of the same state),
+/// needs no row any more, and the log is cut past it. It still comes back bit for bit.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_quiet_session_does_not_hold_the_log_back() {
+    let dir = TempDir::new("quiet");
+    let s = start(storage_span(&dir, 5, 20)).await;
+    let quiet = s
+        .client
+        .create_session(&config(0))
+        .await
+        .expect("create")
+        .id;
+    let busy = s
+        .client
+        .create_session(&config(1))
+        .await
+        .expect("create")
+        .id;
+    post_all(&s.client, &quiet, &batches(0, 2, 3, 2)).await;
+    let before = view(&s.client, &quiet).await;
+    let quiet_id = uuid::Uuid::parse_str(&quiet).expect("uuid");
+    // The busy robot posts until the quiet one's rows are gone (the maintenance task runs
+    // once a second; two rounds are needed).
+    let input = batches(1, 3, 400, 1);
+    let mut posted = 0;
+    let t0 = Instant::now();
+    loop {
+        post_all(&s.client, &busy, &input[posted..posted + 10]).await;
+        posted += 10;
+        if !log_rows(&dir).iter().any(|(id, _)| *id == quiet_id) {
+            break;
+        }
+        assert!(
+            posted < input.len() && t0.elapsed().as_secs() < 30,
+            "the quiet session's rows are still in the log after {posted} batches"
+        );
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+    // The log holds what the busy session needs, not its whole history.
+    let rows = log_rows(&dir).len();
+    assert!(rows < 30, "{rows} rows left in the log");
+    let busy_view = view(&s.client, &busy).await;
+    s.crash().await;
+    let s = start(storage_span(&dir, 5, 20)).await;
+    assert_same_view(&before, &view(&s.client, &quiet).await, "quiet session");
+    assert_same_view(&busy_view, &view(&s.client, &busy).await, "busy session");
+    s.stop().await;
+}
+
+/// A data directory written by schema 1 (the log keyed by session, one checkpoint per batch
+/// count) is upgraded when opened and every session comes back bit for bit.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_schema_1_database_is_upgraded() {
+    let dir = TempDir::new("schema1");
+    let s = start(storage(&dir, 4)).await;
+    let mut ids = Vec::new();
+    let mut views = Vec::new();
+    for k in 0..3 {
+        let id = s
+            .client
+            .create_session(&config(k))
+            .await
+            .expect("create")
+            .id;
+        post_all(&s.client, &id, &batches(k, 4, 10, 2)).await;
+        views.push(view(&s.client, &id).await);
+        ids.push(id);
+    }
+    s.crash().await;
+    // Rewrite the database the way schema 1 stored it.
+    {
+        let conn = db(&dir);
+        conn.execute_batch(
+            "BEGIN;
+             CREATE TABLE batches (
+                 session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+                 n INTEGER NOT NULL,
+                 body BLOB NOT NULL,
+                 crc INTEGER NOT NULL,
+                 PRIMARY KEY (session, n));
+             INSERT INTO batches SELECT session, n, body, crc FROM log;
+             DROP TABLE log;
+             DROP TABLE failed_log;
+             CREATE TABLE checkpoints1 (
+                 session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+                 upto INTEGER NOT NULL,
+                 body BLOB NOT NULL,
+                 crc INTEGER NOT NULL,
+                 PRIMARY KEY (session, upto));
+             INSERT INTO checkpoints1 SELECT session, upto, body, crc FROM checkpoints;
+             DROP TABLE checkpoints;
+             ALTER TABLE checkpoints1 RENAME TO checkpoints;
+             UPDATE meta SET value = 1 WHERE key = 'schema';
+             COMMIT;",
+        )
+        .expect("downgrade");
+    }
+    let s = start(storage(&dir, 4)).await;
+    let report = s.registry.recovery().expect("report").clone();
+    assert_eq!((report.sessions, report.failed), (3, 0));
+    for (id, v) in ids.iter().zip(&views) {
+        assert_same_view(v, &view(&s.client, id).await, "after the upgrade");
+    }
+    // And it goes on: more batches, a restart, the same state.
+    post_all(&s.client, &ids[0], &batches(0, 4, 14, 2)[10..]).await;
+    let more = view(&s.client, &ids[0]).await;
+    s.crash().await;
+    let conn = db(&dir);
+    let schema: i64 = conn
+        .query_row("SELECT value FROM meta WHERE key = 'schema'", [], |r| {
+            r.get(0)
+        })
+        .expect("schema");
+    assert_eq!(schema, 2);
+    drop(conn);
+    let s = start(storage(&dir, 4)).await;
+    assert_same_view(&more, &view(&s.client, &ids[0]).await, "after more batches");
+    s.stop().await;
 }

@@ -26,6 +26,7 @@ fn sqlite(dir: &TempDir) -> Storage {
         dir: dir.path().to_path_buf(),
         durability: Durability::Os,
         snapshot_every: 7,
+        log_span: slamd::sessions::store::DEFAULT_LOG_SPAN,
     })
 }
 

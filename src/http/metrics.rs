@@ -186,6 +186,21 @@ impl HttpMetrics {
                     "Store commands that failed (disk full, I/O errors).",
                     &sc.failures,
                 ),
+                (
+                    "slamd_store_inline_commits_total",
+                    "Batches committed on the request's own worker (os durability, database free) instead of by the writer thread.",
+                    &sc.inline_commits,
+                ),
+                (
+                    "slamd_store_wal_checkpoints_total",
+                    "WAL checkpoints run by the writer thread.",
+                    &sc.wal_checkpoints,
+                ),
+                (
+                    "slamd_store_log_truncated_total",
+                    "Log rows deleted once no session needed them.",
+                    &sc.log_truncated,
+                ),
             ] {
                 let v = v.load(Ordering::Relaxed);
                 let _ = writeln!(o, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {v}");

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use super::error::SessionError;
 use super::session::{BatchResult, Checkpoint, Session, StepStatus};
 use super::spec::{Fleet, SessionSpec};
-use super::store::{Store, StoreConfig, StoreError, StoredSession};
+use super::store::{LoggedBatch, Store, StoreConfig, StoreError, StoredSession};
 use crate::slam::FilterStats;
 
 /// A session's id.
@@ -235,8 +235,13 @@ impl Registry {
         let mut sessions = HashMap::new();
         let mut failed = HashMap::new();
         let mut replayed = 0;
+        let logs = store.logs().map_err(|e| StoreError::Open {
+            path: store.path().to_path_buf(),
+            detail: format!("the log cannot be read: {e}"),
+        })?;
         for row in store.sessions()? {
-            match recover(&store, &row, limits, &counters) {
+            let log = logs.get(&row.id).map_or(&[][..], Vec::as_slice);
+            match recover(&store, &row, log, limits, &counters) {
                 Ok((s, n)) => {
                     replayed += n;
                     sessions.insert(row.id, s);
@@ -244,6 +249,10 @@ impl Registry {
                 Err(reason) => {
                     tracing::error!(session = %row.id, %reason,
                         "session could not be recovered; its data are kept on disk, it is not served");
+                    if let Err(e) = store.set_aside(&row.id) {
+                        tracing::warn!(session = %row.id, error = %e,
+                            "its log rows could not be set aside; they hold the log back");
+                    }
                     let created_at = UNIX_EPOCH
                         + Duration::try_from_secs_f64(row.created_at).unwrap_or_default();
                     let name = row.spec.as_ref().ok().and_then(|s| s.0.name.clone());
@@ -329,6 +338,30 @@ impl Registry {
             }
         }
         store.close();
+    }
+
+    /// Keeps the log short while the server runs: once a second, sessions the store reports
+    /// as holding the log back ([`Store::laggards`]) checkpoint. Runs until the store closes.
+    pub async fn maintain(self: Arc<Self>) {
+        let Some(store) = self.store.clone() else {
+            return;
+        };
+        let mut tick = tokio::time::interval(Duration::from_secs(1));
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tick.tick().await;
+            if store.is_closed() {
+                return;
+            }
+            for id in store.laggards() {
+                let Ok(s) = self.get(&id.to_string()) else {
+                    continue;
+                };
+                if let Err(e) = s.refresh_checkpoint().await {
+                    warn_refresh(&id, &e);
+                }
+            }
+        }
     }
 
     /// The limits in force.
@@ -603,12 +636,17 @@ impl Registry {
     }
 }
 
+fn warn_refresh(id: &SessionId, e: &SessionError) {
+    tracing::warn!(session = %id, error = %e, "no checkpoint for a quiet session; the log keeps its rows");
+}
+
 /// Rebuilds one stored session: its newest checkpoint that restores and whose log after it
 /// replays, else the next older one, else its initial state and the whole log. Returns the
 /// session and the number of batches replayed, or every reason it could not be rebuilt.
 fn recover(
     store: &Arc<Store>,
     row: &StoredSession,
+    log: &[LoggedBatch],
     limits: Limits,
     counters: &Arc<Counters>,
 ) -> Result<(Arc<Session>, u64), String> {
@@ -662,7 +700,7 @@ fn recover(
                 continue;
             }
         };
-        match store.replay(&row.id, upto, |n, steps, flush| {
+        match Store::replay(&row.id, log, upto, |n, steps, flush| {
             s.replay(n, &steps, flush).map_err(|e| e.to_string())
         }) {
             Ok(last) => {

@@ -549,13 +549,27 @@ impl Session {
             let n = self.admit(&steps)?;
             return Ok(self.commit(n, &steps, flush)?.0);
         };
+        let n = self.admit(&steps)?;
+        // `os` durability: commit on this worker when the database is free. Nothing awaits
+        // between the commit and the apply, so a dropped request cannot split them, and no
+        // thread is woken: the hand-offs to the writer and back cost more than the write.
+        let op = match store.try_append_now(self.id, n, &steps, flush) {
+            Ok(written) => {
+                written.map_err(|e| self.storage_error(e))?;
+                let (result, due) = self.commit(n, &steps, flush)?;
+                if due {
+                    self.checkpoint_in_background(turn, store)?;
+                }
+                return Ok(result);
+            }
+            Err(op) => op,
+        };
         // Its own task: once logged, a batch must be applied even if the request that brought
         // it is dropped (client gone, timeout), or memory would fall behind the log.
         let me = self.clone();
         tokio::spawn(async move {
             let _turn = turn;
-            let n = me.admit(&steps)?;
-            let logged = store.append_async(me.id, n, &steps, flush);
+            let logged = store.submit_op(op);
             logged.await.map_err(|e| me.storage_error(e))?;
             let (result, due) = me.commit(n, &steps, flush)?;
             if due {
@@ -570,6 +584,32 @@ impl Session {
         })
         .await
         .map_err(|e| SessionError::Internal(e.to_string()))?
+    }
+
+    /// A due checkpoint after an inline commit: encoded now, under the session's turn, and
+    /// written by the writer while the turn waits in a task (the next batch follows it).
+    fn checkpoint_in_background(
+        self: &Arc<Self>,
+        turn: tokio::sync::OwnedMutexGuard<()>,
+        store: Arc<Store>,
+    ) -> Result<(), SessionError> {
+        let Some((upto, next_index, record)) = self.checkpoint_record()? else {
+            return Ok(());
+        };
+        let written = store.checkpoint_async(self.id, record);
+        let me = self.clone();
+        tokio::spawn(async move {
+            let _turn = turn;
+            match written.await {
+                Ok(()) => {
+                    if let Err(e) = me.checkpointed(upto, next_index) {
+                        warn_checkpoint(me.id, &e);
+                    }
+                }
+                Err(e) => warn_checkpoint(me.id, &e.into()),
+            }
+        });
+        Ok(())
     }
 
     /// Whether a batch is cheap enough to apply on an async worker: known or nearest-neighbour
@@ -699,6 +739,29 @@ impl Session {
             self.checkpointed(upto, next_index)?;
         }
         Ok(())
+    }
+
+    /// Checkpoints the session even with nothing new since its last checkpoint (a second copy
+    /// of the same state), so that it no longer needs the log rows before it: for a quiet
+    /// session that holds the log back (see [`super::store::Store::laggards`]).
+    pub async fn refresh_checkpoint(self: &Arc<Self>) -> Result<(), SessionError> {
+        let Some(store) = self.store.clone() else {
+            return Ok(());
+        };
+        let turn = self.queue.clone().lock_owned().await;
+        let me = self.clone();
+        tokio::task::spawn_blocking(move || {
+            let _turn = turn;
+            let (upto, next_index, record) = {
+                let st = me.lock()?;
+                let record = st.record(me.limits.trajectory_capacity);
+                (st.stats.batches, st.next_index, record)
+            };
+            store.checkpoint(me.id, record)?;
+            me.checkpointed(upto, next_index)
+        })
+        .await
+        .map_err(|e| SessionError::Internal(e.to_string()))?
     }
 
     /// The checkpoint record of the state now, if it has batches since the last checkpoint,

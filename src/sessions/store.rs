@@ -3,17 +3,19 @@
 //!
 //! # What is stored
 //!
-//! `slamd.db` (WAL mode) holds three tables:
+//! `slamd.db` (WAL mode, schema 2) holds these tables:
 //!
 //! - `sessions(id, created_at, spec, crc, owner)`: what each session was created from, and
 //!   who it belongs to (`owner` is NULL for sessions made without tokens, and in databases
 //!   written before owners existed: the column is added when such a database is opened).
-//! - `batches(session, n, body, crc)`: the input log. Batch `n` is the `n`-th batch the session
-//!   accepted, encoded exactly as validated (seq, stamp, control, sightings; see
-//!   [`super::codec`]). The filter is deterministic, so the inputs *are* the state.
-//! - `checkpoints(session, upto, body, crc)`: the full session state after batch `upto` (mean,
-//!   covariance, landmark registry, provisional features, counters, last seq) but for its
-//!   trajectory, which would make every checkpoint as large as the robot's whole history:
+//! - `log(seq, session, n, body, crc)`: the input log of every session, in the order the
+//!   batches were accepted. Row `seq` is batch `n` (the `n`-th batch its session accepted),
+//!   encoded exactly as validated (seq, stamp, control, sightings; see [`super::codec`]). The
+//!   filter is deterministic, so the inputs *are* the state.
+//! - `checkpoints(session, upto, copy, body, crc)`: the full session state after batch `upto`
+//!   (mean, covariance, landmark registry, provisional features, counters, last seq) but for
+//!   its trajectory, which would make every checkpoint as large as the robot's whole history
+//!   (`copy` numbers repeated checkpoints of one state, see *Truncating the log*):
 //! - `trajectory(session, first, last, body, crc)`: trajectory points in segments, each written
 //!   once, with the checkpoint that follows them; segments older than the session's kept
 //!   trajectory are deleted.
@@ -25,9 +27,9 @@
 //! # Why one database
 //!
 //! Group commit: concurrent batches of different sessions land in one transaction and share
-//! one WAL sync, which a file per session cannot do (one sync per file). A single file is also
-//! one lock: opening it takes an exclusive lock, so two servers can never write the same data
-//! directory. Isolation between sessions is by record, not by file: each session is recovered
+//! one WAL sync, which a file per session cannot do (one sync per file). A lock on
+//! `slamd.lock`, taken before the database is opened and dropped by the OS when the process
+//! exits (even by SIGKILL), keeps a second server off the data directory. Isolation between sessions is by record, not by file: each session is recovered
 //! on its own, and a session whose records fail their checksums, do not decode or do not
 //! replay is reported as *failed* while every other session loads. (Damage to SQLite's own
 //! structures that makes the `sessions` table unreadable stops the start with a clear error:
@@ -49,6 +51,14 @@
 //! blocking callers wait on a channel. If a group's transaction fails, its commands are retried
 //! one by one so that a single bad command cannot fail its neighbours.
 //!
+//! With [`Durability::Os`] a small session's batch is committed on the request's own worker
+//! instead ([`Store::try_append_now`]) when the database is free, or after a spin of a few
+//! microseconds while another worker commits: a commit without fsync is a write to the OS of
+//! one 1 KiB page, cheaper than the two thread hand-offs through the writer, which measured
+//! as most of what `os` durability cost. A busy database (the writer holding it) is not
+//! waited for: the batch goes through the writer. WAL checkpoints run on a thread and a
+//! connection of their own, so no commit waits for their syncs.
+//!
 //! # Durability
 //!
 //! - [`Durability::Fsync`] (`PRAGMA synchronous=FULL`): the WAL is fsynced before every
@@ -59,18 +69,36 @@
 //!   transactions may be missing, but the database is consistent: every session is at a
 //!   batch boundary of its acknowledged history.
 //!
+//! # Why one log for every session
+//!
+//! The log is keyed by a global sequence number, not by `(session, n)`: a commit then appends
+//! to the last page of one B-tree, however many sessions its batches come from. Keyed by
+//! session (schema 1), every batch of a group landed on its own session's index page and a
+//! commit wrote about one WAL page per batch on top of the table's own; the WAL writes and
+//! their checksums were most of what `os` durability cost.
+//!
 //! # Checkpoints and recovery
 //!
 //! Every `snapshot_every` batches, and for every session on graceful shutdown, the session
-//! state is written as a checkpoint. The two newest checkpoints are kept and the log before the
-//! older of them is deleted in the same transaction, so a checkpoint that turns out corrupt
-//! still leaves an older one plus the log after it. On start each session is rebuilt from its
-//! newest readable checkpoint (or its spec) and the log after it; batches must follow without
-//! gaps. Replaying a validated input through the same code path gives a state bit-identical to
-//! the one before the restart.
+//! state is written as a checkpoint. The two newest checkpoints are kept, so a checkpoint that
+//! turns out corrupt still leaves an older one plus the log after it. On start the log is read
+//! once, in order, and each session is rebuilt from its newest readable checkpoint (or its
+//! spec) and its batches after it; they must follow without gaps. Replaying a validated input
+//! through the same code path gives a state bit-identical to the one before the restart.
+//!
+//! # Truncating the log
+//!
+//! A session needs the log rows after the older of its two newest checkpoints (all of its
+//! rows while it has fewer than two). The writer keeps, per session, the first row it still
+//! needs; the log is cut below the smallest of those, a range delete at the front of the
+//! B-tree. A session that stops posting would hold that cut back for ever, so once the log
+//! reaches [`StoreConfig::log_span`] rows past a session's first needed row, the session is
+//! asked to checkpoint (see [`Store::laggards`]); a session with nothing new since its last
+//! checkpoint writes the same state again as a second `copy`, after which it needs no row.
 //!
 //! Deleting a session deletes its rows (foreign keys cascade); the space is reused by SQLite.
 
+use std::collections::HashMap;
 use std::future::Future;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -92,8 +120,24 @@ pub(crate) type StoredCheckpoint = (u64, Result<Checkpoint, String>);
 pub const DEFAULT_SNAPSHOT_EVERY: u64 = 1000;
 /// Name of the database file in the data directory.
 pub const DB_FILE: &str = "slamd.db";
-/// Schema version this build writes and reads.
-const SCHEMA: i64 = 1;
+/// Schema version this build writes and reads (version 1 is upgraded when opened).
+const SCHEMA: i64 = 2;
+/// Commits between two WAL checkpoints. A thread of its own runs them on its own connection,
+/// so that no commit waits for one (a checkpoint syncs, with `os` durability too).
+const WAL_CHECKPOINT_EVERY: u64 = 4096;
+/// How long an inline append waits for a busy database before handing the batch to the
+/// writer instead.
+const INLINE_SPIN: std::time::Duration = std::time::Duration::from_micros(40);
+/// SQLite's own checkpoint in the committing connection, in WAL pages: only a backstop for
+/// the checkpointer.
+const WAL_AUTOCHECKPOINT: u64 = 65536;
+/// The file whose lock keeps a second server off the data directory.
+pub const LOCK_FILE: &str = "slamd.lock";
+/// Default [`StoreConfig::log_span`].
+pub const DEFAULT_LOG_SPAN: u64 = 1 << 16;
+/// The log is cut once this many rows at its front are no longer needed (or 1/64 of the
+/// log span, if less).
+const TRUNCATE_EVERY: u64 = 1024;
 
 /// How far a commit goes before it is acknowledged.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -125,6 +169,9 @@ pub struct StoreConfig {
     pub durability: Durability,
     /// Checkpoint a session every this many batches (at least 1).
     pub snapshot_every: u64,
+    /// Log rows past a session's first needed row after which it is asked to checkpoint
+    /// (at least 1): bounds the log when sessions go quiet.
+    pub log_span: u64,
 }
 
 impl StoreConfig {
@@ -134,6 +181,7 @@ impl StoreConfig {
             dir: dir.into(),
             durability: Durability::Fsync,
             snapshot_every: DEFAULT_SNAPSHOT_EVERY,
+            log_span: DEFAULT_LOG_SPAN,
         }
     }
 }
@@ -175,7 +223,7 @@ enum Op {
         n: u64,
         body: Vec<u8>,
     },
-    /// A checkpoint; truncates the log and the trajectory.
+    /// A checkpoint; truncates the trajectory (and lets the log be cut).
     Checkpoint {
         id: SessionId,
         record: CheckpointRecord,
@@ -240,6 +288,9 @@ impl Reply {
     }
 }
 
+/// A command that could not be committed on the caller's thread, for [`Store::submit_op`].
+pub(crate) struct PendingOp(Box<Op>);
+
 /// A queued command and where its result goes.
 struct Job {
     op: Op,
@@ -262,6 +313,108 @@ pub(crate) struct StoredSession {
     pub owner: Option<String>,
 }
 
+/// One logged batch as read at start.
+#[derive(Debug)]
+pub(crate) struct LoggedBatch {
+    n: u64,
+    body: Vec<u8>,
+    crc: i64,
+}
+
+/// Every session's logged batches, each session's in order.
+pub(crate) type SessionLogs = HashMap<SessionId, Vec<LoggedBatch>>;
+
+/// Where each session stands in the log: what the writer needs to cut it.
+#[derive(Debug, Default, Clone)]
+struct Marks {
+    /// The session's first row in the log.
+    first: Option<i64>,
+    /// Its two newest checkpoints, older first: `(upto, its first row after the checkpoint)`.
+    checkpoints: Vec<(u64, Option<i64>)>,
+    /// The last batch logged.
+    last_n: u64,
+}
+
+impl Marks {
+    /// The first row the session still needs; `None`: none of the rows now in the log.
+    fn need_from(&self) -> Option<i64> {
+        match self.checkpoints.as_slice() {
+            [(_, after), _] => *after,
+            _ => self.first,
+        }
+    }
+
+    fn appended(&mut self, n: u64, seq: i64) {
+        self.first.get_or_insert(seq);
+        for (upto, after) in &mut self.checkpoints {
+            if n > *upto && after.is_none() {
+                *after = Some(seq);
+            }
+        }
+        self.last_n = self.last_n.max(n);
+    }
+
+    fn checkpointed(&mut self, upto: u64) {
+        let after = if upto >= self.last_n {
+            None
+        } else {
+            // Batches after `upto` were logged first (not the way sessions write, but safe):
+            // a lower bound of the first of them.
+            self.checkpoints
+                .iter()
+                .rev()
+                .find(|(u, _)| *u <= upto)
+                .and_then(|c| c.1)
+                .or(self.first)
+        };
+        self.checkpoints.push((upto, after));
+        if self.checkpoints.len() > 2 {
+            self.checkpoints.remove(0);
+        }
+    }
+}
+
+/// The log's bookkeeping, owned by whoever holds the connection.
+#[derive(Debug, Default)]
+struct LogMarks {
+    /// The next row's `seq`.
+    next_seq: i64,
+    /// Rows below this are gone.
+    floor: i64,
+    /// Per session.
+    sessions: HashMap<SessionId, Marks>,
+}
+
+impl LogMarks {
+    /// The first row any session needs (`next_seq` if none needs one).
+    fn low_water(&self) -> i64 {
+        self.sessions
+            .values()
+            .filter_map(Marks::need_from)
+            .min()
+            .unwrap_or(self.next_seq)
+    }
+}
+
+/// The connection and the log's bookkeeping, behind one lock.
+struct Db {
+    conn: Connection,
+    marks: LogMarks,
+    /// Wakes the checkpointer; `None` once closing.
+    wal: Option<mpsc::SyncSender<()>>,
+    /// The commit count when the checkpointer was last woken.
+    checkpointed_at: u64,
+}
+
+/// What a committed command changed in the log's bookkeeping.
+enum Effect {
+    None,
+    Created(SessionId, Option<u64>),
+    Appended(SessionId, u64, i64),
+    Checkpointed(SessionId, u64),
+    Deleted(SessionId),
+}
+
 /// What the store has done, for metrics and for checking that commits are shared.
 #[derive(Debug, Default)]
 pub struct StoreCounters {
@@ -271,23 +424,39 @@ pub struct StoreCounters {
     pub commands: AtomicU64,
     /// Commands that failed.
     pub failures: AtomicU64,
+    /// Log rows deleted because no session needs them any more.
+    pub log_truncated: AtomicU64,
+    /// Appends committed on the caller's thread ([`Store::try_append_now`]).
+    pub inline_commits: AtomicU64,
+    /// WAL checkpoints run by the writer.
+    pub wal_checkpoints: AtomicU64,
 }
 
 /// The durable store: the database connection and the group-commit writer in front of it.
 pub struct Store {
-    /// The one connection (it holds the exclusive lock). Used by recovery and readers, and by
-    /// the writer for each commit; `None` once closed.
-    conn: Arc<Mutex<Option<Connection>>>,
+    /// The main connection and the log's bookkeeping. Used by
+    /// recovery and readers, and by the writer for each commit; `None` once closed.
+    conn: Arc<Mutex<Option<Db>>>,
     /// The writer's queue; `None` once closed.
     queue: Mutex<Option<mpsc::Sender<Job>>>,
     /// The writer thread, joined on close.
     writer: Mutex<Option<JoinHandle<()>>>,
     /// Checkpoint interval in batches.
     snapshot_every: u64,
+    /// Whether appends may commit on the caller's thread ([`Store::try_append_now`]).
+    inline: bool,
+    /// Rows the log is cut by at least.
+    chunk: i64,
+    /// See [`StoreConfig::log_span`].
+    log_span: u64,
     /// The database file.
     path: PathBuf,
     /// Commit counters.
     counters: Arc<StoreCounters>,
+    /// The WAL checkpointer thread, joined on close.
+    checkpointer: Mutex<Option<JoinHandle<()>>>,
+    /// Held (locked) while the store is open; dropped by [`Store::close`].
+    lock: Mutex<Option<std::fs::File>>,
 }
 
 impl std::fmt::Debug for Store {
@@ -297,6 +466,25 @@ impl std::fmt::Debug for Store {
             .field("snapshot_every", &self.snapshot_every)
             .finish_non_exhaustive()
     }
+}
+
+/// Appends the rows of `sql` (session, n, body, crc) to `out`, by session.
+fn read_log(c: &Connection, sql: &str, out: &mut SessionLogs) -> Result<(), String> {
+    let mut q = c.prepare(sql).map_err(|e| e.to_string())?;
+    let mut rows = q.query([]).map_err(|e| e.to_string())?;
+    while let Some(r) = rows.next().map_err(|e| e.to_string())? {
+        let id: Vec<u8> = r.get(0).map_err(|e| e.to_string())?;
+        let Ok(id) = SessionId::from_slice(&id) else {
+            tracing::error!("a log row has a malformed session id; skipped");
+            continue;
+        };
+        out.entry(id).or_default().push(LoggedBatch {
+            n: r.get::<_, i64>(1).map_err(|e| e.to_string())? as u64,
+            body: r.get(2).map_err(|e| e.to_string())?,
+            crc: r.get(3).map_err(|e| e.to_string())?,
+        });
+    }
+    Ok(())
 }
 
 fn crc(parts: &[&[u8]]) -> u32 {
@@ -332,20 +520,37 @@ impl Store {
     pub fn open(config: &StoreConfig) -> Result<Self, StoreError> {
         let path = config.dir.join(DB_FILE);
         std::fs::create_dir_all(&config.dir).map_err(|e| open_error(&config.dir, e))?;
+        // A lock the OS drops when this process exits, even by SIGKILL: one server per
+        // directory. (SQLite's exclusive locking mode would do it too, but then only one
+        // connection could use the database, and checkpoints would stall commits.)
+        let lock_path = config.dir.join(LOCK_FILE);
+        let lock = std::fs::File::options()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&lock_path)
+            .map_err(|e| open_error(&lock_path, e))?;
+        lock.try_lock().map_err(|e| match e {
+            std::fs::TryLockError::WouldBlock => open_error(
+                &path,
+                "the database is locked: another slamd is using this data directory",
+            ),
+            std::fs::TryLockError::Error(e) => open_error(&lock_path, e),
+        })?;
         let conn = Connection::open(&path).map_err(|e| open_error(&path, e))?;
         let sync = match config.durability {
             Durability::Fsync => "FULL",
             Durability::Os => "NORMAL",
         };
-        // EXCLUSIVE before the first access: WAL without shared memory, and a lock that keeps
-        // a second server off this directory until this process exits (even by SIGKILL).
+        // Pages of 1 KiB: a commit of a few small batches writes one page to the WAL, so a
+        // smaller page is that much less to write and checksum per commit.
         conn.execute_batch(&format!(
-            "PRAGMA locking_mode = EXCLUSIVE;
+            "PRAGMA page_size = 1024;
              PRAGMA journal_mode = WAL;
              PRAGMA synchronous = {sync};
              PRAGMA foreign_keys = ON;
              PRAGMA journal_size_limit = 67108864;
-             PRAGMA wal_autocheckpoint = 4096;
+             PRAGMA wal_autocheckpoint = {WAL_AUTOCHECKPOINT};
              PRAGMA cache_size = -65536;"
         ))
         .map_err(|e| open_error(&path, in_use(e)))?;
@@ -361,14 +566,34 @@ impl Store {
                 format!("schema version {found}; this slamd reads version {SCHEMA}"),
             ));
         }
-        let conn = Arc::new(Mutex::new(Some(conn)));
+        let marks = Self::marks(&conn).map_err(|e| open_error(&path, e))?;
         let counters = Arc::new(StoreCounters::default());
+        let side = Connection::open(&path).map_err(|e| open_error(&path, e))?;
+        side.execute_batch(&format!(
+            "PRAGMA synchronous = {sync}; PRAGMA busy_timeout = 1000;"
+        ))
+        .map_err(|e| open_error(&path, e))?;
+        let (wal, wal_rx) = mpsc::sync_channel(1);
+        let checkpointer = std::thread::Builder::new()
+            .name("slamd-wal".into())
+            .spawn({
+                let counters = counters.clone();
+                move || checkpoint_loop(&wal_rx, &side, &counters)
+            })
+            .map_err(|e| open_error(&path, e))?;
+        let conn = Arc::new(Mutex::new(Some(Db {
+            conn,
+            marks,
+            wal: Some(wal),
+            checkpointed_at: 0,
+        })));
         let (tx, rx) = mpsc::channel();
+        let chunk = (config.log_span / 64).clamp(1, TRUNCATE_EVERY) as i64;
         let writer = std::thread::Builder::new()
             .name("slamd-store".into())
             .spawn({
                 let (conn, counters) = (conn.clone(), counters.clone());
-                move || write_loop(&rx, &conn, &counters)
+                move || write_loop(&rx, &conn, &counters, chunk)
             })
             .map_err(|e| open_error(&path, e))?;
         Ok(Self {
@@ -376,30 +601,27 @@ impl Store {
             queue: Mutex::new(Some(tx)),
             writer: Mutex::new(Some(writer)),
             snapshot_every: config.snapshot_every.max(1),
+            inline: config.durability == Durability::Os,
+            chunk,
+            log_span: config.log_span.max(1),
             path,
             counters,
+            checkpointer: Mutex::new(Some(checkpointer)),
+            lock: Mutex::new(Some(lock)),
         })
     }
 
-    /// Creates the tables if missing. `BEGIN EXCLUSIVE` takes the write lock right away, so a
-    /// second server fails here even before this one has written anything.
+    /// Creates the tables if missing, or upgrades a schema-1 database, in one transaction.
     fn schema(conn: &Connection) -> rusqlite::Result<()> {
         conn.execute_batch(
             "BEGIN EXCLUSIVE;
              CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value INTEGER NOT NULL);
-             INSERT OR IGNORE INTO meta (key, value) VALUES ('schema', 1);
              CREATE TABLE IF NOT EXISTS sessions (
                  id BLOB PRIMARY KEY,
                  created_at REAL NOT NULL,
                  spec BLOB NOT NULL,
                  crc INTEGER NOT NULL,
                  owner TEXT);
-             CREATE TABLE IF NOT EXISTS checkpoints (
-                 session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
-                 upto INTEGER NOT NULL,
-                 body BLOB NOT NULL,
-                 crc INTEGER NOT NULL,
-                 PRIMARY KEY (session, upto));
              CREATE TABLE IF NOT EXISTS trajectory (
                  session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
                  first INTEGER NOT NULL,
@@ -407,14 +629,60 @@ impl Store {
                  body BLOB NOT NULL,
                  crc INTEGER NOT NULL,
                  PRIMARY KEY (session, first));
-             CREATE TABLE IF NOT EXISTS batches (
+             CREATE TABLE IF NOT EXISTS failed_log (
                  session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
                  n INTEGER NOT NULL,
                  body BLOB NOT NULL,
-                 crc INTEGER NOT NULL,
-                 PRIMARY KEY (session, n));
-             COMMIT;",
+                 crc INTEGER NOT NULL);",
         )?;
+        let found: Option<i64> = conn
+            .query_row("SELECT value FROM meta WHERE key = 'schema'", [], |r| {
+                r.get(0)
+            })
+            .optional()?;
+        match found {
+            // Schema 1: the log keyed by session, one checkpoint per batch count.
+            Some(1) => conn.execute_batch(
+                "CREATE TABLE checkpoints2 (
+                     session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+                     upto INTEGER NOT NULL,
+                     copy INTEGER NOT NULL,
+                     body BLOB NOT NULL,
+                     crc INTEGER NOT NULL,
+                     PRIMARY KEY (session, upto, copy));
+                 INSERT INTO checkpoints2 SELECT session, upto, 0, body, crc FROM checkpoints;
+                 DROP TABLE checkpoints;
+                 ALTER TABLE checkpoints2 RENAME TO checkpoints;
+                 CREATE TABLE log (
+                     seq INTEGER PRIMARY KEY,
+                     session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+                     n INTEGER NOT NULL,
+                     body BLOB NOT NULL,
+                     crc INTEGER NOT NULL);
+                 INSERT INTO log (session, n, body, crc)
+                     SELECT session, n, body, crc FROM batches ORDER BY session, n;
+                 DROP TABLE batches;
+                 UPDATE meta SET value = 2 WHERE key = 'schema';",
+            )?,
+            None => conn.execute_batch(
+                "INSERT INTO meta (key, value) VALUES ('schema', 2);
+                 CREATE TABLE checkpoints (
+                     session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+                     upto INTEGER NOT NULL,
+                     copy INTEGER NOT NULL,
+                     body BLOB NOT NULL,
+                     crc INTEGER NOT NULL,
+                     PRIMARY KEY (session, upto, copy));
+                 CREATE TABLE log (
+                     seq INTEGER PRIMARY KEY,
+                     session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+                     n INTEGER NOT NULL,
+                     body BLOB NOT NULL,
+                     crc INTEGER NOT NULL);",
+            )?,
+            Some(_) => {}
+        }
+        conn.execute_batch("COMMIT")?;
         // Databases from before owners: add the column (NULL: no owner).
         let has_owner = conn
             .prepare("SELECT 1 FROM pragma_table_info('sessions') WHERE name = 'owner'")?
@@ -423,6 +691,50 @@ impl Store {
             conn.execute_batch("ALTER TABLE sessions ADD COLUMN owner TEXT")?;
         }
         Ok(())
+    }
+
+    /// The log's bookkeeping as the database has it: one pass over the checkpoints and the
+    /// log's keys.
+    fn marks(conn: &Connection) -> rusqlite::Result<LogMarks> {
+        let mut marks = LogMarks::default();
+        let mut q = conn.prepare(
+            "SELECT session, upto FROM checkpoints ORDER BY session, upto DESC, copy DESC",
+        )?;
+        let mut rows = q.query([])?;
+        while let Some(r) = rows.next()? {
+            let Ok(id) = SessionId::from_slice(&r.get::<_, Vec<u8>>(0)?) else {
+                continue;
+            };
+            let m = marks.sessions.entry(id).or_default();
+            if m.checkpoints.len() < 2 {
+                m.checkpoints.insert(0, (r.get::<_, i64>(1)? as u64, None));
+            }
+        }
+        let mut q = conn.prepare("SELECT id FROM sessions")?;
+        let mut rows = q.query([])?;
+        while let Some(r) = rows.next()? {
+            if let Ok(id) = SessionId::from_slice(&r.get::<_, Vec<u8>>(0)?) {
+                marks.sessions.entry(id).or_default();
+            }
+        }
+        let mut q = conn.prepare("SELECT seq, session, n FROM log ORDER BY seq")?;
+        let mut rows = q.query([])?;
+        let mut floor = None;
+        let mut last = 0;
+        while let Some(r) = rows.next()? {
+            let seq: i64 = r.get(0)?;
+            floor.get_or_insert(seq);
+            last = seq;
+            let Ok(id) = SessionId::from_slice(&r.get::<_, Vec<u8>>(1)?) else {
+                continue;
+            };
+            if let Some(m) = marks.sessions.get_mut(&id) {
+                m.appended(r.get::<_, i64>(2)? as u64, seq);
+            }
+        }
+        marks.next_seq = last + 1;
+        marks.floor = floor.unwrap_or(marks.next_seq);
+        Ok(marks)
     }
 
     /// The database file.
@@ -446,9 +758,59 @@ impl Store {
     ) -> Result<R, String> {
         let guard = self.conn.lock().unwrap_or_else(PoisonError::into_inner);
         match guard.as_ref() {
-            Some(conn) => f(conn),
+            Some(db) => f(&db.conn),
             None => Err("the store is closed".into()),
         }
+    }
+
+    /// Sessions holding the log back: the log has grown [`StoreConfig::log_span`] rows past
+    /// the first row they need. Each should checkpoint ([`super::Session::refresh_checkpoint`]).
+    pub fn laggards(&self) -> Vec<SessionId> {
+        let guard = self.conn.lock().unwrap_or_else(PoisonError::into_inner);
+        let Some(db) = guard.as_ref() else {
+            return Vec::new();
+        };
+        let limit = db.marks.next_seq.saturating_sub(self.log_span as i64);
+        db.marks
+            .sessions
+            .iter()
+            .filter(|(_, m)| m.need_from().is_some_and(|s| s < limit))
+            .map(|(id, _)| *id)
+            .collect()
+    }
+
+    /// Moves the log rows of a session that could not be recovered to `failed_log`, where
+    /// they stay (with its spec and checkpoints) until the session is deleted, and stops it
+    /// from holding the log back. Blocking; at start, before serving.
+    pub(crate) fn set_aside(&self, id: &SessionId) -> Result<(), String> {
+        let mut guard = self.conn.lock().unwrap_or_else(PoisonError::into_inner);
+        let db = guard.as_mut().ok_or("the store is closed")?;
+        let key = id.as_bytes().as_slice();
+        db.conn
+            .execute_batch("BEGIN")
+            .and_then(|()| {
+                db.conn.execute(
+                    "INSERT INTO failed_log (session, n, body, crc)
+                     SELECT session, n, body, crc FROM log WHERE session = ?1 ORDER BY seq",
+                    [key],
+                )
+            })
+            .and_then(|_| db.conn.execute("DELETE FROM log WHERE session = ?1", [key]))
+            .and_then(|_| db.conn.execute_batch("COMMIT"))
+            .map_err(|e| {
+                let _ = db.conn.execute_batch("ROLLBACK");
+                e.to_string()
+            })?;
+        db.marks.sessions.remove(id);
+        Ok(())
+    }
+
+    /// Rows in the log now.
+    pub fn log_rows(&self) -> u64 {
+        let guard = self.conn.lock().unwrap_or_else(PoisonError::into_inner);
+        guard
+            .as_ref()
+            .map_or(0, |db| (db.marks.next_seq - db.marks.floor).max(0) as u64)
     }
 
     /// Every session row, oldest first. An unreadable `sessions` table is an error for the
@@ -500,7 +862,8 @@ impl Store {
         self.with_reader(|c| {
             let mut q = c
                 .prepare(
-                    "SELECT upto, body, crc FROM checkpoints WHERE session = ?1 ORDER BY upto DESC",
+                    "SELECT upto, body, crc FROM checkpoints WHERE session = ?1
+                     ORDER BY upto DESC, copy DESC",
                 )
                 .map_err(|e| e.to_string())?;
             let rows = q
@@ -562,42 +925,18 @@ impl Store {
         })
     }
 
-    /// Feeds the session's logged batches after `after` to `f` in order, checking each one's
-    /// checksum and that they follow without a gap.
-    pub(crate) fn replay(
-        &self,
-        id: &SessionId,
-        after: u64,
-        mut f: impl FnMut(u64, Vec<StepInput>, bool) -> Result<(), String>,
-    ) -> Result<u64, String> {
+    /// The whole log, read once in order and split by session (for recovery), after the rows
+    /// set aside for sessions that failed to recover before (see [`Store::set_aside`]).
+    pub(crate) fn logs(&self) -> Result<SessionLogs, String> {
         self.with_reader(|c| {
-            let mut q = c
-                .prepare(
-                    "SELECT n, body, crc FROM batches WHERE session = ?1 AND n > ?2 ORDER BY n",
-                )
-                .map_err(|e| e.to_string())?;
-            let mut rows = q
-                .query(params![id.as_bytes().as_slice(), after as i64])
-                .map_err(|e| e.to_string())?;
-            let mut last = after;
-            while let Some(r) = rows.next().map_err(|e| e.to_string())? {
-                let n = r.get::<_, i64>(0).map_err(|e| e.to_string())? as u64;
-                let body: Vec<u8> = r.get(1).map_err(|e| e.to_string())?;
-                let sum: i64 = r.get(2).map_err(|e| e.to_string())?;
-                if n != last + 1 {
-                    return Err(format!(
-                        "the log jumps from batch {last} to {n}: batches are missing"
-                    ));
-                }
-                if batch_crc(id, n, &body) as i64 != sum {
-                    return Err(format!("batch {n} fails its checksum"));
-                }
-                let (steps, flush) =
-                    codec::decode_batch(&body).map_err(|e| format!("batch {n}: {e}"))?;
-                f(n, steps, flush).map_err(|e| format!("batch {n} does not replay: {e}"))?;
-                last = n;
+            let mut out = SessionLogs::new();
+            for sql in [
+                "SELECT session, n, body, crc FROM failed_log ORDER BY rowid",
+                "SELECT session, n, body, crc FROM log ORDER BY seq",
+            ] {
+                read_log(c, sql, &mut out)?;
             }
-            Ok(last)
+            Ok(out)
         })
     }
 
@@ -633,17 +972,58 @@ impl Store {
         self.submit(Op::Append { id, n, body })
     }
 
-    /// [`Store::append`] for async callers: the batch is encoded and queued now (so batches
-    /// queued in order are committed in order); the future completes once it is durable.
-    pub(crate) fn append_async(
+    /// With `os` durability and the database free, logs batch `n` of a session on the
+    /// calling thread, in its own transaction, and returns whether it is durable; otherwise
+    /// returns the encoded command for [`Store::submit_op`]. A commit without fsync is a
+    /// write to the OS, shorter than waking the writer thread and being woken by it; a busy
+    /// database (the writer or another caller committing) is not waited for.
+    pub(crate) fn try_append_now(
         &self,
         id: SessionId,
         n: u64,
         steps: &[StepInput],
         flush: bool,
+    ) -> Result<Result<(), StoreError>, PendingOp> {
+        let op = Op::Append {
+            id,
+            n,
+            body: codec::encode_batch(steps, flush),
+        };
+        if !self.inline {
+            return Err(PendingOp(Box::new(op)));
+        }
+        // Another worker's commit takes a few microseconds: worth a short spin. The writer
+        // may hold the database for milliseconds (a WAL checkpoint, a big session's
+        // checkpoint): then the batch goes through it rather than stalling this worker.
+        let start = std::time::Instant::now();
+        let mut spins = 0u32;
+        let guard = loop {
+            match self.conn.try_lock() {
+                Ok(g) => break g,
+                Err(std::sync::TryLockError::Poisoned(p)) => break p.into_inner(),
+                Err(std::sync::TryLockError::WouldBlock) => {
+                    spins += 1;
+                    if spins.is_multiple_of(64) && start.elapsed() >= INLINE_SPIN {
+                        return Err(PendingOp(Box::new(op)));
+                    }
+                    std::hint::spin_loop();
+                }
+            }
+        };
+        let r = commit_locked(guard, &self.counters, self.chunk, std::slice::from_ref(&op))
+            .pop()
+            .unwrap_or(Ok(()));
+        self.counters.inline_commits.fetch_add(1, Ordering::Relaxed);
+        Ok(r)
+    }
+
+    /// Queues a command [`Store::try_append_now`] handed back; the future completes once it
+    /// is durable.
+    pub(crate) fn submit_op(
+        &self,
+        op: PendingOp,
     ) -> impl Future<Output = Result<(), StoreError>> + Send + 'static {
-        let body = codec::encode_batch(steps, flush);
-        self.submit_async(Op::Append { id, n, body })
+        self.submit_async(*op.0)
     }
 
     /// [`Store::checkpoint`] for async callers, queued now.
@@ -677,6 +1057,43 @@ impl Store {
         self.submit(Op::LimitPages(pages))
     }
 
+    /// Feeds a session's logged batches (from [`Store::logs`]) after `after` to `f` in order,
+    /// checking each one's checksum and that they follow without a gap. Returns the last.
+    pub(crate) fn replay(
+        id: &SessionId,
+        log: &[LoggedBatch],
+        after: u64,
+        mut f: impl FnMut(u64, Vec<StepInput>, bool) -> Result<(), String>,
+    ) -> Result<u64, String> {
+        let mut last = after;
+        for b in log.iter().filter(|b| b.n > after) {
+            let n = b.n;
+            if n != last + 1 {
+                return Err(if n <= last {
+                    format!("batch {n} is logged twice")
+                } else {
+                    format!("the log jumps from batch {last} to {n}: batches are missing")
+                });
+            }
+            if batch_crc(id, n, &b.body) as i64 != b.crc {
+                return Err(format!("batch {n} fails its checksum"));
+            }
+            let (steps, flush) =
+                codec::decode_batch(&b.body).map_err(|e| format!("batch {n}: {e}"))?;
+            f(n, steps, flush).map_err(|e| format!("batch {n} does not replay: {e}"))?;
+            last = n;
+        }
+        Ok(last)
+    }
+
+    /// Whether [`Store::close`] has been called.
+    pub fn is_closed(&self) -> bool {
+        self.queue
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .is_none()
+    }
+
     /// Commits no more (later writes fail with [`StoreError::Unavailable`]) and closes the
     /// database once the commands already queued are committed, releasing its lock.
     pub fn close(&self) {
@@ -700,7 +1117,27 @@ impl Store {
             .lock()
             .unwrap_or_else(PoisonError::into_inner)
             .take();
+        // The checkpointer ends with its signal; its connection closes before the last one.
+        let checkpointer = self
+            .checkpointer
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .take();
+        let conn = conn.map(|mut db| {
+            db.wal = None;
+            db
+        });
+        if let Some(checkpointer) = checkpointer {
+            let _ = checkpointer.join();
+        }
         drop(conn);
+        // Closed: another store may open the directory now.
+        drop(
+            self.lock
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner)
+                .take(),
+        );
     }
 
     fn enqueue(&self, op: Op, reply: Reply) -> Result<(), StoreError> {
@@ -744,8 +1181,9 @@ impl Drop for Store {
 /// each; ends when the queue's sender is dropped and nothing is left.
 fn write_loop(
     rx: &mpsc::Receiver<Job>,
-    conn: &Mutex<Option<Connection>>,
+    conn: &Mutex<Option<Db>>,
     counters: &StoreCounters,
+    chunk: i64,
 ) {
     while let Ok(first) = rx.recv() {
         let mut jobs = vec![first];
@@ -757,28 +1195,54 @@ fn write_loop(
         }
         let (ops, replies): (Vec<Op>, Vec<Reply>) =
             jobs.into_iter().map(|j| (j.op, j.reply)).unzip();
-        let results = commit(conn, counters, &ops);
+        let results = commit(conn, counters, chunk, &ops);
         for (reply, r) in replies.into_iter().zip(results) {
             reply.send(r);
         }
     }
 }
 
+/// The checkpointer thread: on every signal, copies the WAL into the database on its own
+/// connection (PASSIVE: it waits for nobody, and commits go on meanwhile; with `os`
+/// durability its syncs are the only ones). Ends when the signal's sender is dropped.
+fn checkpoint_loop(rx: &mpsc::Receiver<()>, conn: &Connection, counters: &StoreCounters) {
+    while rx.recv().is_ok() {
+        while rx.try_recv().is_ok() {}
+        match conn.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |_| Ok(())) {
+            Ok(()) => {
+                counters.wal_checkpoints.fetch_add(1, Ordering::Relaxed);
+            }
+            Err(e) => tracing::warn!(error = %e, "WAL checkpoint failed; the WAL stays longer"),
+        }
+    }
+}
+
 /// Commits `ops` in one transaction; if it fails, each one alone. One result per op.
 fn commit(
-    conn: &Mutex<Option<Connection>>,
+    conn: &Mutex<Option<Db>>,
     counters: &StoreCounters,
+    chunk: i64,
     ops: &[Op],
 ) -> Vec<Result<(), StoreError>> {
     let guard = conn.lock().unwrap_or_else(PoisonError::into_inner);
-    let Some(conn) = guard.as_ref() else {
+    commit_locked(guard, counters, chunk, ops)
+}
+
+/// [`commit`] with the connection already locked.
+fn commit_locked(
+    mut guard: std::sync::MutexGuard<'_, Option<Db>>,
+    counters: &StoreCounters,
+    chunk: i64,
+    ops: &[Op],
+) -> Vec<Result<(), StoreError>> {
+    let Some(db) = guard.as_mut() else {
         return ops
             .iter()
             .map(|_| Err(unavailable("the store is closed")))
             .collect();
     };
     let all: Vec<&Op> = ops.iter().collect();
-    let results = match transaction(conn, &all) {
+    let results = match transaction(db, &all) {
         Ok(()) => {
             counters.commits.fetch_add(1, Ordering::Relaxed);
             ops.iter().map(|_| Ok(())).collect()
@@ -787,7 +1251,7 @@ fn commit(
         Err(_) => ops
             .iter()
             .map(|op| {
-                let r = transaction(conn, &[op]);
+                let r = transaction(db, &[op]);
                 if r.is_ok() {
                     counters.commits.fetch_add(1, Ordering::Relaxed);
                 }
@@ -795,6 +1259,17 @@ fn commit(
             })
             .collect(),
     };
+    if ops.iter().any(|op| matches!(op, Op::Checkpoint { .. })) {
+        truncate(db, counters, chunk);
+    }
+    if let Some(wal) = &db.wal {
+        let commits = counters.commits.load(Ordering::Relaxed);
+        if commits / WAL_CHECKPOINT_EVERY != db.checkpointed_at / WAL_CHECKPOINT_EVERY {
+            db.checkpointed_at = commits;
+            // Full: a checkpoint is running or about to, which is all this asks for.
+            let _ = wal.try_send(());
+        }
+    }
     for r in &results {
         match r {
             Ok(()) => counters.commands.fetch_add(1, Ordering::Relaxed),
@@ -816,27 +1291,75 @@ fn in_use(e: rusqlite::Error) -> String {
     }
 }
 
-/// One transaction over `ops`. BEGIN and COMMIT are cached statements: rusqlite's
-/// `Transaction` parses them anew every time, which showed in profiles of small batches.
-fn transaction(conn: &Connection, ops: &[&Op]) -> Result<(), StoreError> {
-    let run = |c: &Connection| -> rusqlite::Result<()> {
+/// Cuts the log below the first row any session needs, in steps of [`TRUNCATE_EVERY`] rows.
+/// A failure is harmless: the rows stay until the next attempt.
+fn truncate(db: &mut Db, counters: &StoreCounters, chunk: i64) {
+    let low = db.marks.low_water();
+    if low - db.marks.floor < chunk {
+        return;
+    }
+    let cut = db
+        .conn
+        .prepare_cached("DELETE FROM log WHERE seq < ?1")
+        .and_then(|mut q| q.execute([low]));
+    match cut {
+        Ok(rows) => {
+            counters
+                .log_truncated
+                .fetch_add(rows as u64, Ordering::Relaxed);
+            db.marks.floor = low;
+        }
+        Err(e) => tracing::warn!(error = %e, "the log could not be cut; it is kept"),
+    }
+}
+
+/// One transaction over `ops`; the log's bookkeeping follows only once it is committed.
+/// BEGIN and COMMIT are cached statements: rusqlite's `Transaction` parses them anew every
+/// time, which showed in profiles of small batches.
+fn transaction(db: &mut Db, ops: &[&Op]) -> Result<(), StoreError> {
+    let mut next_seq = db.marks.next_seq;
+    let mut effects = Vec::with_capacity(ops.len());
+    let mut run = |c: &Connection| -> rusqlite::Result<()> {
         c.prepare_cached("BEGIN")?.execute([])?;
         for op in ops {
-            exec(c, op)?;
+            effects.push(exec(c, op, &mut next_seq)?);
         }
         c.prepare_cached("COMMIT")?.execute([])?;
         Ok(())
     };
+    let conn = &db.conn;
     run(conn).map_err(|e| {
         if !conn.is_autocommit() {
             // Some errors (SQLITE_FULL, I/O) roll back by themselves; others leave it open.
             let _ = conn.execute_batch("ROLLBACK");
         }
         unavailable(e)
-    })
+    })?;
+    let marks = &mut db.marks;
+    marks.next_seq = next_seq;
+    for effect in effects {
+        match effect {
+            Effect::None => {}
+            Effect::Created(id, upto) => {
+                let m = marks.sessions.entry(id).or_default();
+                if let Some(upto) = upto {
+                    m.last_n = upto;
+                    m.checkpointed(upto);
+                }
+            }
+            Effect::Appended(id, n, seq) => marks.sessions.entry(id).or_default().appended(n, seq),
+            Effect::Checkpointed(id, upto) => {
+                marks.sessions.entry(id).or_default().checkpointed(upto);
+            }
+            Effect::Deleted(id) => {
+                marks.sessions.remove(&id);
+            }
+        }
+    }
+    Ok(())
 }
 
-fn exec(c: &Connection, op: &Op) -> rusqlite::Result<()> {
+fn exec(c: &Connection, op: &Op, next_seq: &mut i64) -> rusqlite::Result<Effect> {
     match op {
         Op::Create {
             id,
@@ -858,39 +1381,38 @@ fn exec(c: &Connection, op: &Op) -> rusqlite::Result<()> {
             if let Some(record) = checkpoint {
                 put_checkpoint(c, id, record)?;
             }
+            Ok(Effect::Created(*id, checkpoint.as_ref().map(|r| r.upto)))
         }
         Op::Append { id, n, body } => {
+            let seq = *next_seq;
             c.prepare_cached(
-                "INSERT INTO batches (session, n, body, crc) VALUES (?1, ?2, ?3, ?4)",
+                "INSERT INTO log (seq, session, n, body, crc) VALUES (?1, ?2, ?3, ?4, ?5)",
             )?
             .execute(params![
+                seq,
                 id.as_bytes().as_slice(),
                 *n as i64,
                 body,
                 batch_crc(id, *n, body) as i64
             ])?;
+            *next_seq += 1;
+            Ok(Effect::Appended(*id, *n, seq))
         }
         Op::Checkpoint { id, record } => {
             put_checkpoint(c, id, record)?;
-            let key = id.as_bytes().as_slice();
-            // Keep the two newest; the log up to the older of them is no longer needed.
+            // Keep the two newest (a repeated state counts twice: see `copy`).
             c.prepare_cached(
-                "DELETE FROM checkpoints WHERE session = ?1 AND upto < (
-                     SELECT MIN(upto) FROM (SELECT upto FROM checkpoints
-                         WHERE session = ?1 ORDER BY upto DESC LIMIT 2))",
+                "DELETE FROM checkpoints WHERE session = ?1 AND (upto, copy) NOT IN (
+                     SELECT upto, copy FROM checkpoints WHERE session = ?1
+                     ORDER BY upto DESC, copy DESC LIMIT 2)",
             )?
-            .execute([key])?;
-            c.prepare_cached(
-                "DELETE FROM batches WHERE session = ?1 AND n <= (
-                     SELECT MIN(upto) FROM (SELECT upto FROM checkpoints
-                         WHERE session = ?1 ORDER BY upto DESC LIMIT 2)
-                     HAVING COUNT(*) = 2)",
-            )?
-            .execute([key])?;
+            .execute([id.as_bytes().as_slice()])?;
+            Ok(Effect::Checkpointed(*id, record.upto))
         }
         Op::Delete { id } => {
             c.prepare_cached("DELETE FROM sessions WHERE id = ?1")?
                 .execute([id.as_bytes().as_slice()])?;
+            Ok(Effect::Deleted(*id))
         }
         Op::LimitPages(pages) => {
             let current: i64 = c.query_row("PRAGMA page_count", [], |r| r.get(0))?;
@@ -901,15 +1423,18 @@ fn exec(c: &Connection, op: &Op) -> rusqlite::Result<()> {
             };
             c.query_row(&format!("PRAGMA max_page_count = {cap}"), [], |_| Ok(()))
                 .optional()?;
+            Ok(Effect::None)
         }
     }
-    Ok(())
 }
 
 fn put_checkpoint(c: &Connection, id: &SessionId, r: &CheckpointRecord) -> rusqlite::Result<()> {
     let key = id.as_bytes().as_slice();
+    // A second checkpoint of the same state is a second copy of it.
     c.prepare_cached(
-        "INSERT OR REPLACE INTO checkpoints (session, upto, body, crc) VALUES (?1, ?2, ?3, ?4)",
+        "INSERT INTO checkpoints (session, upto, copy, body, crc)
+         VALUES (?1, ?2, (SELECT COALESCE(MAX(copy) + 1, 0) FROM checkpoints
+                          WHERE session = ?1 AND upto = ?2), ?3, ?4)",
     )?
     .execute(params![
         key,

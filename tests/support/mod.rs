@@ -139,7 +139,7 @@ pub fn batches(kind: usize, seed: u64, batches: usize, per_batch: usize) -> Vec<
             (r * a.cos(), 5.0 + r * a.sin())
         })
         .collect();
-    let named = kind % 3 == 0;
+    let named = kind.is_multiple_of(3);
     let mut truth = Pose2::default();
     let mut seq = 0u64;
     let mut out = Vec::with_capacity(batches);
@@ -166,7 +166,7 @@ pub fn batches(kind: usize, seed: u64, batches: usize, per_batch: usize) -> Vec<
                     });
                 }
             }
-            if !named && seq % 7 == 0 {
+            if !named && seq.is_multiple_of(7) {
                 obs.push(ObservationDto {
                     range: 3.0 + rng.next(),
                     bearing: rng.next() * 2.0,
