@@ -166,6 +166,7 @@ fn library_filter() -> EkfSlam {
             prune: None,
             max_landmarks: 2000,
         },
+        smoother: None,
     };
     let p0 = Matrix3::from_diagonal(&nalgebra::Vector3::new(1e-4, 1e-4, 1e-5));
     EkfSlam::new(cfg, Pose2::default(), p0)

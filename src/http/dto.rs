@@ -374,6 +374,7 @@ impl SessionConfig {
                 linearization,
                 association,
                 landmarks,
+                smoother: None,
             },
             initial_pose: self.initial_pose.unwrap_or_default().into(),
             initial_covariance,

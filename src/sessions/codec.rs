@@ -446,6 +446,7 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
         linearization,
         association,
         landmarks,
+        smoother: _,
     } = filter;
     let mut e = Enc::with_capacity(512);
     e.u8(if fleet.is_multi() { SPEC_V3 } else { SPEC_V2 });
@@ -719,6 +720,7 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
                 prune,
                 max_landmarks,
             },
+            smoother: None,
         },
         initial_pose,
         initial_covariance,
@@ -759,6 +761,7 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
         next_auto_id,
         provisional,
         stats,
+        clones: _,
     } = filter;
     let mut e = Enc::with_capacity(256 + 8 * (mean.len() + covariance_lower.len()));
     e.u8(if fleet.is_some() {
@@ -1015,6 +1018,7 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
             next_auto_id,
             provisional,
             stats,
+            clones: Vec::new(),
         },
         last_seq,
         last_stamp,

@@ -186,6 +186,21 @@ pub struct FilterConfig {
     pub association: AssociationConfig,
     /// Provisional landmarks, pruning and limits.
     pub landmarks: LandmarkPolicy,
+    /// Stochastic clones of past poses for a fixed-lag smoother; `None` keeps none.
+    #[serde(default)]
+    pub smoother: Option<SmootherConfig>,
+}
+
+/// A fixed-lag smoother by stochastic cloning (Roumeliotis & Burdick 2002): each robot keeps
+/// its last `slots` keyframe poses as extra 3-blocks of the one Gaussian, taken every
+/// `keyframe_every` seconds of control time, so every later update corrects them through their
+/// cross-covariances. The lag is `slots · keyframe_every`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SmootherConfig {
+    /// Control time between keyframes [s], summed over the robot's controls' `dt`.
+    pub keyframe_every: f64,
+    /// Keyframe poses kept per robot.
+    pub slots: usize,
 }
 
 impl Default for FilterConfig {
@@ -203,6 +218,7 @@ impl Default for FilterConfig {
             linearization: Linearization::Current,
             association: AssociationConfig::default(),
             landmarks: LandmarkPolicy::default(),
+            smoother: None,
         }
     }
 }
@@ -235,6 +251,11 @@ impl FilterConfig {
             region: self.region,
             marker: Vector2::zeros(),
         }
+    }
+
+    /// Clone slots per robot (0 without a smoother).
+    pub fn clone_slots(&self) -> usize {
+        self.smoother.map_or(0, |s| s.slots)
     }
 
     /// State components per landmark.

@@ -137,6 +137,32 @@ pub struct StepReport {
     pub joint_nis: Option<(f64, usize)>,
     /// Landmarks removed by pruning during this step.
     pub pruned: Vec<String>,
+    /// The keyframe this step's pose was cloned into, with a smoother.
+    pub keyframe: Option<KeyframeTaken>,
+}
+
+/// A step's pose cloned into a keyframe slot (see [`super::SmootherConfig`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KeyframeTaken {
+    /// The slot, `0..slots`, of the stepping robot.
+    pub slot: usize,
+    /// The final estimate of the keyframe that slot held before (marginalised now); `None` when
+    /// the slot held no keyframe yet.
+    pub retired: Option<Pose2>,
+}
+
+/// One robot's ring of keyframe slots: which slot is oldest and when the next keyframe is due.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct CloneRing {
+    /// Control time since the start: the sum of the robot's controls' `dt` [s].
+    pub clock: f64,
+    /// `clock` at the newest keyframe.
+    pub last: f64,
+    /// The slot the next keyframe goes to: the oldest one once all are filled.
+    pub next: usize,
+    /// Slots holding a keyframe. Slot 0 holds the initial pose; the others start as copies of
+    /// it that stand for no keyframe.
+    pub filled: usize,
 }
 
 /// Input that cannot be applied; nothing was changed.
@@ -267,6 +293,8 @@ pub struct EkfSlam {
     next_auto_id: u64,
     /// Features seen but not yet in the state.
     provisional: Vec<super::landmarks::Provisional>,
+    /// Per robot, its keyframe ring; empty without a smoother.
+    clones: Vec<CloneRing>,
 
     /// Lifetime counters.
     stats: FilterStats,
@@ -285,13 +313,39 @@ impl EkfSlam {
     /// robots start uncorrelated), and an empty map. `robots` must not be empty.
     pub fn with_robots(config: FilterConfig, robots: &[(RobotModel, Pose2, Matrix3<f64>)]) -> Self {
         assert!(!robots.is_empty(), "a filter needs a robot");
-        let n = 3 * robots.len();
+        let nr = robots.len();
+        let slots = config.clone_slots();
+        let n = 3 * nr * (1 + slots);
         let mut p = DMatrix::zeros(n, n);
         let mut mean = Vec::with_capacity(n);
         for (r, (_, pose, cov)) in robots.iter().enumerate() {
             mean.extend([pose.x, pose.y, pose.theta]);
             p.view_mut((3 * r, 3 * r), (3, 3)).copy_from(cov);
         }
+        // Every clone starts as an exact copy of its robot's initial pose (J = [I; I]).
+        for (r, (_, pose, cov)) in robots.iter().enumerate() {
+            for k in 0..slots {
+                mean.extend([pose.x, pose.y, pose.theta]);
+                let c = 3 * nr + 3 * (r * slots + k);
+                for (a, b) in [(c, 3 * r), (3 * r, c)] {
+                    p.view_mut((a, b), (3, 3)).copy_from(cov);
+                }
+                for k2 in 0..slots {
+                    let c2 = 3 * nr + 3 * (r * slots + k2);
+                    p.view_mut((c, c2), (3, 3)).copy_from(cov);
+                }
+            }
+        }
+        let ring = CloneRing {
+            next: 1 % slots.max(1),
+            filled: 1,
+            ..CloneRing::default()
+        };
+        let clones = if slots > 0 {
+            vec![ring; nr]
+        } else {
+            Vec::new()
+        };
         let state = GaussianState::new(mean, &p);
         let g = config.association.outlier_gate;
         let outlier_threshold = [
@@ -308,6 +362,7 @@ impl EkfSlam {
             index: HashMap::new(),
             next_auto_id: 0,
             provisional: Vec::new(),
+            clones,
             stats: FilterStats::default(),
             outlier_threshold,
         }
@@ -405,7 +460,78 @@ impl EkfSlam {
     /// State index of the first component of landmark `slot`.
     #[inline]
     pub fn landmark_offset(&self, slot: usize) -> usize {
-        3 * self.robots.len() + self.config.landmark_dim() * slot
+        3 * self.robots.len() * (1 + self.config.clone_slots()) + self.config.landmark_dim() * slot
+    }
+
+    /// State index of the `x` of robot `r`'s clone slot `k` (then `y`, `θ`): the clones sit
+    /// between the poses and the landmarks, robot by robot.
+    #[inline]
+    pub fn clone_offset(&self, r: usize, k: usize) -> usize {
+        let slots = self.config.clone_slots();
+        debug_assert!(k < slots);
+        3 * self.robots.len() + 3 * (r * slots + k)
+    }
+
+    /// The estimate of robot `r`'s clone slot `k`: the pose the robot had when the keyframe
+    /// was taken, as corrected by every update since.
+    pub fn clone_pose(&self, r: usize, k: usize) -> Pose2 {
+        let o = self.clone_offset(r, k);
+        let m = self.state.mean();
+        Pose2::new(m[o], m[o + 1], m[o + 2])
+    }
+
+    /// Robot `r`'s keyframe ring, with a smoother.
+    pub fn clone_ring(&self, r: usize) -> Option<&CloneRing> {
+        self.clones.get(r)
+    }
+
+    /// Clones robot `r`'s pose into its slot `k`, marginalising what the slot held: the slot's
+    /// rows and columns become copies of the pose's (`P_cc = P_rr`, `P_cr = P_rr`,
+    /// `P_cx = P_rx`). O(n).
+    pub fn clone_into(&mut self, r: usize, k: usize) {
+        let (o, c) = (self.robot_offset(r), self.clone_offset(r, k));
+        let n = self.state.dim();
+        for i in 0..3 {
+            let v = self.state.mean()[o + i];
+            self.state.mean_mut()[c + i] = v;
+        }
+        for i in (0..n).filter(|i| !(c..c + 3).contains(i)) {
+            for a in 0..3 {
+                let v = self.state.p(o + a, i);
+                self.state.set_sym(c + a, i, v);
+            }
+        }
+        for a in 0..3 {
+            for b in 0..3 {
+                let v = self.state.p(o + a, o + b);
+                self.state.set_sym(c + a, c + b, v);
+            }
+        }
+    }
+
+    /// Advances robot `r`'s keyframe clock by `dt` and, once a keyframe is due, clones the pose
+    /// into the oldest slot.
+    fn keyframe(&mut self, r: usize, dt: f64) -> Option<KeyframeTaken> {
+        let every = self.config.smoother?.keyframe_every;
+        let slots = self.config.clone_slots();
+        let ring = self.clones.get_mut(r)?;
+        ring.clock += dt;
+        if ring.clock - ring.last < every {
+            return None;
+        }
+        let ring = *ring;
+        let retired = (ring.filled == slots).then(|| self.clone_pose(r, ring.next));
+        self.clone_into(r, ring.next);
+        self.clones[r] = CloneRing {
+            last: ring.clock,
+            next: (ring.next + 1) % slots,
+            filled: (ring.filled + 1).min(slots),
+            ..ring
+        };
+        Some(KeyframeTaken {
+            slot: ring.next,
+            retired,
+        })
     }
 
     /// Mean position of landmark `slot`.
@@ -814,7 +940,7 @@ impl EkfSlam {
         for (mi, d) in m.iter_mut().zip(dx.iter()) {
             *mi += d;
         }
-        for r in 0..self.robots.len() {
+        for r in 0..self.robots.len() * (1 + self.config.clone_slots()) {
             m[3 * r + 2] = wrap_angle(m[3 * r + 2]);
         }
         self.state.downdate(p.w.as_slice(), p.dof);
@@ -1227,11 +1353,13 @@ impl EkfSlam {
             Vec::new()
         };
         let robot_outcomes = robots.iter().map(|s| self.update_robot(r, s)).collect();
+        let keyframe = self.keyframe(r, control.map_or(0.0, Control::dt));
         StepReport {
             outcomes,
             robot_outcomes,
             joint_nis,
             pruned,
+            keyframe,
         }
     }
 
@@ -1394,6 +1522,7 @@ impl EkfSlam {
             next_auto_id: self.next_auto_id,
             provisional: self.provisional.clone(),
             stats: self.stats.clone(),
+            clones: self.clones.clone(),
         }
     }
 
@@ -1412,7 +1541,8 @@ impl EkfSlam {
         robots: &[RobotModel],
         snap: FilterSnapshot,
     ) -> Result<Self, SnapshotError> {
-        let n = 3 * robots.len() + config.landmark_dim() * snap.landmarks.len();
+        let n = 3 * robots.len() * (1 + config.clone_slots())
+            + config.landmark_dim() * snap.landmarks.len();
         if snap.mean.len() != n {
             return Err(SnapshotError::MeanLength {
                 got: snap.mean.len(),
@@ -1451,6 +1581,10 @@ impl EkfSlam {
         f.next_auto_id = snap.next_auto_id;
         f.provisional = snap.provisional;
         f.stats = snap.stats;
+        if snap.clones.len() != f.clones.len() {
+            return Err(SnapshotError::Clones);
+        }
+        f.clones = snap.clones;
         Ok(f)
     }
 }
@@ -1472,6 +1606,9 @@ pub struct FilterSnapshot {
     pub provisional: Vec<super::landmarks::Provisional>,
     /// Lifetime counters.
     pub stats: FilterStats,
+    /// Per robot, its keyframe ring (empty without a smoother).
+    #[serde(default)]
+    pub clones: Vec<CloneRing>,
 }
 
 /// Why a [`FilterSnapshot`] cannot be restored with a configuration.
@@ -1489,6 +1626,9 @@ pub enum SnapshotError {
     /// The snapshot's robots are not the ones it is restored with.
     #[error("the snapshot was taken with other robots")]
     Robots,
+    /// The snapshot's keyframe rings do not fit the smoother it is restored with.
+    #[error("the snapshot's keyframes do not fit the smoother")]
+    Clones,
 }
 
 impl From<UpdateError> for RejectReason {

@@ -51,6 +51,13 @@ impl Pose2 {
         )
     }
 
+    /// `self⁻¹ ⊕ other`: the pose `other` in this pose's frame.
+    pub fn between(&self, other: &Pose2) -> Pose2 {
+        let (s, c) = self.theta.sin_cos();
+        let (dx, dy) = (other.x - self.x, other.y - self.y);
+        Pose2::new(c * dx + s * dy, -s * dx + c * dy, other.theta - self.theta)
+    }
+
     /// The point `p_in_local`, given in this pose's frame, in the world.
     pub fn transform_point(&self, px: f64, py: f64) -> (f64, f64) {
         let (s, c) = self.theta.sin_cos();
@@ -85,5 +92,8 @@ mod tests {
         let (px, py) = a.transform_point(b.x, b.y);
         assert!((ab.x - px).abs() < 1e-12 && (ab.y - py).abs() < 1e-12);
         assert!((ab.theta - wrap_angle(3.6)).abs() < 1e-12);
+        let back = a.between(&ab);
+        assert!((back.x - b.x).abs() < 1e-12 && (back.y - b.y).abs() < 1e-12);
+        assert!((back.theta - b.theta).abs() < 1e-12);
     }
 }

@@ -3,6 +3,7 @@
 //! - [`geometry`]: poses and angle wrapping.
 //! - [`motion`]: velocity, odometry and Ackermann models with Jacobians `G`, `V`.
 //! - [`measurement`]: the range-bearing sensor, its Jacobians and inverse model.
+//! - [`smoother`]: the smoothed path between the keyframes a fixed-lag smoother clones.
 //! - [`state`]: the joint Gaussian and its in-place O(n²) covariance operations.
 //! - [`filter`]: prediction, update (sequential or joint), augmentation, removal, NIS/NEES.
 //! - [`association`]: maximum likelihood with mutual exclusion, and JCBB.
@@ -17,15 +18,18 @@ pub mod geometry;
 pub mod landmarks;
 pub mod measurement;
 pub mod motion;
+pub mod smoother;
 pub mod state;
 
 pub use config::{
     AssociationConfig, AssociationMode, FilterConfig, LandmarkPolicy, Linearization, PrunePolicy,
-    RobotModel, SensorRegion, SignatureMode, UpdateOrder, IEKF_MAX_ITERATIONS, IEKF_TOLERANCE,
+    RobotModel, SensorRegion, SignatureMode, SmootherConfig, UpdateOrder, IEKF_MAX_ITERATIONS,
+    IEKF_TOLERANCE,
 };
 pub use filter::{
-    EkfSlam, FilterSnapshot, FilterStats, InputError, Landmark, RejectReason, RobotSighting,
-    SightingOutcome, SightingStatus, SnapshotError, StepReport, UpdateError,
+    CloneRing, EkfSlam, FilterSnapshot, FilterStats, InputError, KeyframeTaken, Landmark,
+    RejectReason, RobotSighting, SightingOutcome, SightingStatus, SnapshotError, StepReport,
+    UpdateError,
 };
 pub use geometry::{wrap_angle, Pose2};
 pub use landmarks::Provisional;

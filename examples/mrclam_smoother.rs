@@ -1,0 +1,125 @@
+//! Fixed-lag smoothing of MRCLAM runs, in-process: the filtered against the smoothed ATE.
+//!
+//! `cargo run --release --example mrclam_smoother -- DIR EVERY_S LAG_S[,LAG_S…] [ROBOTS]`
+//!
+//! Replays each robot with the replay's default settings plus clones every `EVERY_S` seconds
+//! over a window of `LAG_S`, and scores the filtered path (each step's pose when it was
+//! applied) and the smoothed one (each step carried by its keyframes' final clone estimates,
+//! see `slamd::slam::smoother`) against the Vicon truth.
+
+use std::path::PathBuf;
+
+use slamd::replay::mrclam::{default_config, Dataset};
+use slamd::replay::score::path_errors;
+use slamd::slam::smoother::{smoothed_between, Keyframe};
+use slamd::slam::{EkfSlam, Pose2, SmootherConfig};
+
+fn rms(v: &[(f64, f64, f64)]) -> f64 {
+    (v.iter().map(|e| e.1 * e.1).sum::<f64>() / v.len() as f64).sqrt()
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let dir = PathBuf::from(&args[1]);
+    let every: f64 = args[2].parse().unwrap();
+    let lags: Vec<f64> = args[3].split(',').map(|x| x.parse().unwrap()).collect();
+    let robots: Vec<u32> = args
+        .get(4)
+        .map_or("1,2,3,4,5", String::as_str)
+        .split(',')
+        .map(|x| x.parse().unwrap())
+        .collect();
+    println!("robot,lag_s,slots,filtered_ate,smoothed_ate,landmark_rmse,nees_mean,seconds");
+    for &robot in &robots {
+        let d = Dataset::load(&dir, robot).expect("dataset loads");
+        let truth = d.truth.as_ref().expect("ground truth");
+        let initial = d.initial_pose().expect("truth at the start");
+        let steps = d.steps(None, None);
+        for &lag in &lags {
+            let spec = default_config(initial).to_spec().unwrap();
+            let mut cfg = spec.filter.clone();
+            let slots = (lag / every).round() as usize;
+            if slots > 0 {
+                cfg.smoother = Some(SmootherConfig {
+                    keyframe_every: every,
+                    slots,
+                });
+            }
+            let t0 = std::time::Instant::now();
+            let mut f = EkfSlam::new(cfg, spec.initial_pose, spec.initial_covariance);
+            let mut path: Vec<(f64, Pose2)> = Vec::with_capacity(steps.steps.len());
+            let mut kfs = vec![Keyframe {
+                t: steps.start,
+                filtered: f.pose(),
+                smoothed: f.pose(),
+            }];
+            let mut in_slot: Vec<Option<usize>> = vec![None; slots.max(1)];
+            in_slot[0] = Some(0);
+            let mut nees = Vec::new();
+            for (k, s) in steps.steps.iter().enumerate() {
+                let input = s.to_domain(&f.config().motion, k).expect("valid step");
+                let rep = f.step_unchecked(input.control.as_ref(), &input.observations);
+                let t = s.stamp.unwrap();
+                path.push((t, f.pose()));
+                if let Some(kf) = rep.keyframe {
+                    if let (Some(p), Some(i)) = (kf.retired, in_slot[kf.slot]) {
+                        kfs[i].smoothed = p;
+                    }
+                    in_slot[kf.slot] = Some(kfs.len());
+                    kfs.push(Keyframe {
+                        t,
+                        filtered: f.pose(),
+                        smoothed: f.pose(),
+                    });
+                }
+                if k % 500 == 499 {
+                    if let Some(tp) = truth.at(t) {
+                        nees.push(f.pose_nees(&tp));
+                    }
+                }
+            }
+            let secs = t0.elapsed().as_secs_f64();
+            for (slot, i) in in_slot.iter().enumerate() {
+                if let (Some(i), true) = (i, slots > 0) {
+                    kfs[*i].smoothed = f.clone_pose(0, slot);
+                }
+            }
+            let live = *path.last().unwrap();
+            kfs.push(Keyframe {
+                t: live.0,
+                filtered: live.1,
+                smoothed: live.1,
+            });
+            let mut j = 0;
+            let smoothed: Vec<(f64, Pose2)> = path
+                .iter()
+                .map(|(t, p)| {
+                    while j + 2 < kfs.len() && kfs[j + 1].t <= *t {
+                        j += 1;
+                    }
+                    (*t, smoothed_between(&kfs[j], kfs.get(j + 1), *t, p))
+                })
+                .collect();
+            let lm: Vec<f64> = f
+                .landmarks()
+                .iter()
+                .enumerate()
+                .filter_map(|(slot, l)| {
+                    let g = d.landmarks.get(&l.id)?;
+                    Some((f.landmark_position(slot) - g).norm_squared())
+                })
+                .collect();
+            println!(
+                "{robot},{lag},{slots},{:.3},{:.3},{:.3},{:.2},{secs:.2}",
+                rms(&path_errors(&path, truth)),
+                if slots > 0 {
+                    rms(&path_errors(&smoothed, truth))
+                } else {
+                    f64::NAN
+                },
+                (lm.iter().sum::<f64>() / lm.len() as f64).sqrt(),
+                nees.iter().sum::<f64>() / nees.len() as f64,
+            );
+        }
+    }
+}
