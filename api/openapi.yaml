@@ -946,6 +946,17 @@ paths:
           - integer
           - 'null'
           minimum: 0
+      - name: smoothed
+        in: path
+        description: |-
+          Each pose as the session's fixed-lag smoother has it now (final once the smoother's
+          lag has passed it) instead of as it was filtered; 409 `no_smoother` for a session
+          created without `smoother`. Default false.
+        required: true
+        schema:
+          type:
+          - boolean
+          - 'null'
       responses:
         '200':
           description: ''
@@ -974,7 +985,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: 'not_multi_robot: the session has a single robot'
+          description: 'not_multi_robot: the session has a single robot; no_smoother: `smoothed=true` of a session without a smoother'
           content:
             application/problem+json:
               schema:
@@ -1215,6 +1226,17 @@ paths:
           - integer
           - 'null'
           minimum: 0
+      - name: smoothed
+        in: path
+        description: |-
+          Each pose as the session's fixed-lag smoother has it now (final once the smoother's
+          lag has passed it) instead of as it was filtered; 409 `no_smoother` for a session
+          created without `smoother`. Default false.
+        required: true
+        schema:
+          type:
+          - boolean
+          - 'null'
       responses:
         '200':
           description: ''
@@ -1238,6 +1260,12 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '404':
           description: session_not_found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: 'no_smoother: `smoothed=true` of a session without a smoother'
           content:
             application/problem+json:
               schema:
@@ -2328,6 +2356,11 @@ components:
           - type: 'null'
           - $ref: '#/components/schemas/SensorConfig'
             description: The sensor.
+        smoother:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/SmootherSettings'
+            description: A fixed-lag smoother of the path (per robot in a multi-robot session); default off.
         update:
           oneOf:
           - type: 'null'
@@ -2611,6 +2644,31 @@ components:
       - ignore
       - label
       - state
+    SmootherSettings:
+      type: object
+      description: |-
+        A fixed-lag smoother: the robot's last keyframe poses kept in the state as stochastic
+        clones, so later sightings correct the recent past (`GET …/trajectory?smoothed=true`).
+        Each clone adds 3 components to the state, so updates cost more by the square of the
+        grown state; the filtered pose is the same as without.
+      required:
+      - lag_s
+      properties:
+        keyframe_every_s:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: |-
+            Control time between keyframes [s], default 1; between keyframes the path follows
+            the filter's own relative motion.
+        lag_s:
+          type: number
+          format: double
+          description: |-
+            How far back sightings still correct the path [s]: `ceil(lag_s / keyframe_every_s)`
+            keyframes are kept, at most 256 (the resolved value is that count × `keyframe_every_s`).
+      additionalProperties: false
     SseFrame:
       type: object
       description: |-

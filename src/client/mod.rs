@@ -330,6 +330,15 @@ impl SlamClient {
         decode(rb.send().await?).await
     }
 
+    /// `GET /v1/sessions/{id}/trajectory?smoothed=true` (the first 100000 poses): the path as
+    /// the session's fixed-lag smoother has it.
+    pub async fn get_smoothed_trajectory(&self, id: &str) -> Result<TrajectoryResponse> {
+        self.get(&format!(
+            "/v1/sessions/{id}/trajectory?smoothed=true&limit=100000"
+        ))
+        .await
+    }
+
     /// `POST /v1/sessions/{id}/robots/{robot}/steps`.
     pub async fn post_robot_steps(
         &self,

@@ -16,7 +16,7 @@ use crate::slam::{
     chi2, AckermannGeometry, AssociationConfig, AssociationMode, Control, FilterConfig,
     LandmarkPolicy, Linearization, MotionModel, MotionNoise, Observation, Pose2, PrunePolicy,
     RejectReason, SensorModel, SensorRegion, SightingOutcome, SightingStatus, SignatureMode,
-    UpdateOrder,
+    SmootherConfig, UpdateOrder, MAX_CLONE_SLOTS,
 };
 
 /// A row-major matrix.
@@ -210,6 +210,22 @@ pub enum LinearizationName {
     FirstEstimate,
 }
 
+/// A fixed-lag smoother: the robot's last keyframe poses kept in the state as stochastic
+/// clones, so later sightings correct the recent past (`GET …/trajectory?smoothed=true`).
+/// Each clone adds 3 components to the state, so updates cost more by the square of the
+/// grown state; the filtered pose is the same as without.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SmootherSettings {
+    /// How far back sightings still correct the path [s]: `ceil(lag_s / keyframe_every_s)`
+    /// keyframes are kept, at most 256 (the resolved value is that count × `keyframe_every_s`).
+    pub lag_s: f64,
+    /// Control time between keyframes [s], default 1; between keyframes the path follows
+    /// the filter's own relative motion.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub keyframe_every_s: Option<f64>,
+}
+
 /// Session settings: the body of `POST /v1/sessions` (every field optional) and, fully
 /// resolved with the defaults filled in, the `config` of a session.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
@@ -245,6 +261,9 @@ pub struct SessionConfig {
     /// Multi-robot sessions: the reorder window [s], default 0 (see docs/multi-robot.md).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reorder_window: Option<f64>,
+    /// A fixed-lag smoother of the path (per robot in a multi-robot session); default off.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub smoother: Option<SmootherSettings>,
 }
 
 pub(crate) fn matrix3(what: &str, m: &Matrix) -> Result<Matrix3<f64>, ApiError> {
@@ -329,6 +348,31 @@ impl SensorConfig {
     }
 }
 
+impl SmootherSettings {
+    /// Keyframe spacing when not given [s].
+    pub const DEFAULT_KEYFRAME_EVERY: f64 = 1.0;
+
+    fn to_domain(self) -> Result<SmootherConfig, ApiError> {
+        let every = or(self.keyframe_every_s, Self::DEFAULT_KEYFRAME_EVERY);
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        if !positive(self.lag_s) || !positive(every) {
+            return Err(ApiError::invalid_config(
+                "smoother: lag_s and keyframe_every_s must be positive and finite",
+            ));
+        }
+        let slots = (self.lag_s / every).ceil();
+        if slots > MAX_CLONE_SLOTS as f64 {
+            return Err(ApiError::invalid_config(format!(
+                "smoother: lag_s / keyframe_every_s is at most {MAX_CLONE_SLOTS} keyframes"
+            )));
+        }
+        Ok(SmootherConfig {
+            keyframe_every: every,
+            slots: slots as usize,
+        })
+    }
+}
+
 impl SessionConfig {
     /// The domain spec, with every default applied. Shapes are checked here; values by
     /// [`SessionSpec::validate`].
@@ -358,6 +402,7 @@ impl SessionConfig {
             LinearizationName::Current => Linearization::Current,
             LinearizationName::FirstEstimate => Linearization::FirstEstimate,
         };
+        let smoother = self.smoother.map(SmootherSettings::to_domain).transpose()?;
         let initial_covariance = match &self.initial_covariance {
             None => Matrix3::zeros(),
             Some(m) => matrix3("initial_covariance", m)?,
@@ -374,7 +419,7 @@ impl SessionConfig {
                 linearization,
                 association,
                 landmarks,
-                smoother: None,
+                smoother,
             },
             initial_pose: self.initial_pose.unwrap_or_default().into(),
             initial_covariance,
@@ -497,6 +542,10 @@ impl SessionConfig {
                     .collect()
             }),
             reorder_window: fleet.is_multi().then_some(fleet.reorder_window),
+            smoother: f.smoother.map(|s| SmootherSettings {
+                lag_s: s.slots as f64 * s.keyframe_every,
+                keyframe_every_s: Some(s.keyframe_every),
+            }),
         }
     }
 }

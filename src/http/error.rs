@@ -187,6 +187,7 @@ impl From<SessionError> for ApiError {
             SessionError::UnknownRobot(_) => {
                 Self::new(StatusCode::NOT_FOUND, "unknown_robot", detail)
             }
+            SessionError::NoSmoother => Self::new(StatusCode::CONFLICT, "no_smoother", detail),
             SessionError::NotMultiRobot => {
                 Self::new(StatusCode::CONFLICT, "not_multi_robot", detail)
             }

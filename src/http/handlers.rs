@@ -480,12 +480,17 @@ pub struct TrajectoryQuery {
     pub since: Option<u64>,
     /// Most poses returned; default 10000, at most 100000.
     pub limit: Option<usize>,
+    /// Each pose as the session's fixed-lag smoother has it now (final once the smoother's
+    /// lag has passed it) instead of as it was filtered; 409 `no_smoother` for a session
+    /// created without `smoother`. Default false.
+    pub smoothed: Option<bool>,
 }
 
 /// The pose history, oldest first (the server keeps the newest 100000 by default).
 #[utoipa::path(get, path = "/v1/sessions/{id}/trajectory", tag = "read", params(("id" = String, Path), TrajectoryQuery),
     responses((status = 200, body = TrajectoryResponse), (status = 304, description = "Not modified"),
-              (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json")))]
+              (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json"),
+              (status = 409, description = "no_smoother: `smoothed=true` of a session without a smoother", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_trajectory(
     State(app): State<AppState>,
     caller: Caller,
@@ -500,7 +505,8 @@ pub async fn get_trajectory(
             "limit: at most {TRAJECTORY_LIMIT_MAX}"
         )));
     }
-    let (version, pts) = s.trajectory(q.since, limit)?;
+    let (version, pts) =
+        s.robot_trajectory_as(None, q.since, limit, q.smoothed.unwrap_or(false))?;
     Ok(cached(&headers, tag(version), || TrajectoryResponse {
         version,
         poses: pts.iter().map(TrajectoryPointDto::from).collect(),

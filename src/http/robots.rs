@@ -429,7 +429,7 @@ pub async fn get_robot_pose(
     params(("id" = String, Path), ("robot" = String, Path), TrajectoryQuery),
     responses((status = 200, body = TrajectoryResponse), (status = 304, description = "Not modified"),
               (status = 404, description = "session_not_found, unknown_robot", body = Problem, content_type = "application/problem+json"),
-              (status = 409, description = "not_multi_robot: the session has a single robot", body = Problem, content_type = "application/problem+json")))]
+              (status = 409, description = "not_multi_robot: the session has a single robot; no_smoother: `smoothed=true` of a session without a smoother", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_robot_trajectory(
     State(app): State<AppState>,
     caller: Caller,
@@ -444,7 +444,8 @@ pub async fn get_robot_trajectory(
             "limit: at most {TRAJECTORY_LIMIT_MAX}"
         )));
     }
-    let (version, pts) = s.robot_trajectory(Some(r), q.since, limit)?;
+    let (version, pts) =
+        s.robot_trajectory_as(Some(r), q.since, limit, q.smoothed.unwrap_or(false))?;
     Ok(cached(&headers, tag(version), || TrajectoryResponse {
         version,
         poses: pts.iter().map(TrajectoryPointDto::from).collect(),

@@ -9,7 +9,7 @@ use super::mrclam::{self, Analysis, Dataset, MrclamError, SightingTally};
 use super::score::{self, SampleError, Score};
 use super::{plot, replay, LocalServer, Refused, Replayed};
 use crate::client::{ClientError, SlamClient};
-use crate::http::dto::{LinearizationName, SessionConfig, UpdateMode};
+use crate::http::dto::{LinearizationName, SessionConfig, SmootherSettings, UpdateMode};
 use crate::server::ServerConfig;
 
 /// `slamd replay …`.
@@ -90,6 +90,13 @@ pub struct MrclamArgs {
     /// Bearing standard deviation [rad].
     #[arg(long)]
     pub bearing_std: Option<f64>,
+    /// Fixed-lag smoother: the lag [s] (0 turns it off). Single robots default to the MRCLAM
+    /// default's 30 s; `--robots` fleets run without a smoother unless this is given.
+    #[arg(long, value_name = "SECONDS")]
+    pub smoother_lag: Option<f64>,
+    /// Seconds between the smoother's keyframes (default 1).
+    #[arg(long, value_name = "SECONDS")]
+    pub keyframe_every: Option<f64>,
     /// Pose noise density per second, the diagonal over x, y, θ: `qx,qy,qθ` [m²/s, rad²/s].
     #[arg(long, value_parser = parse_diagonal, value_name = "QX,QY,QTHETA")]
     pub pose_noise: Option<[f64; 3]>,
@@ -260,6 +267,20 @@ pub fn session_config(
     sensor.range_std = args.range_std.or(sensor.range_std);
     sensor.range_std_per_m = args.range_std_per_m.or(sensor.range_std_per_m);
     sensor.bearing_std = args.bearing_std.or(sensor.bearing_std);
+    match args.smoother_lag {
+        Some(lag) if lag <= 0.0 => c.smoother = None,
+        Some(lag) => {
+            c.smoother = Some(SmootherSettings {
+                lag_s: lag,
+                keyframe_every_s: args.keyframe_every.or(Some(mrclam::KEYFRAME_EVERY)),
+            })
+        }
+        None => {
+            if let (Some(s), Some(k)) = (&mut c.smoother, args.keyframe_every) {
+                s.keyframe_every_s = Some(k);
+            }
+        }
+    }
     if let Some(q) = args.pose_noise {
         let m = c.motion.get_or_insert_with(Default::default);
         m.pose_noise = Some(vec![
@@ -282,13 +303,16 @@ pub async fn replay_robot(
 ) -> Result<(Report, Replayed), ReplayError> {
     let steps = d.steps(duration, max_range);
     let run = replay(client, config, &steps.steps, batch).await?;
-    let score = score::score(
+    let mut score = score::score(
         &run.path,
         &run.samples,
         &run.map,
         d.truth.as_ref(),
         &d.landmarks,
     );
+    if let (Some(path), Some(truth)) = (&run.smoothed, d.truth.as_ref()) {
+        (score.smoothed_ate, score.smoothed_ate_max) = score::ate(path, truth);
+    }
     let data_seconds = run.path.last().map_or(0.0, |p| p.0 - steps.start);
     let wall = run.elapsed.as_secs_f64();
     let s = &run.stats;
@@ -347,9 +371,10 @@ fn opt(v: Option<f64>, digits: usize) -> String {
 /// The markdown table row of a report.
 pub fn table_row(r: &Report) -> String {
     format!(
-        "| {} | {} | {} | {} | {} | {} | {:.1} | {:.0} |",
+        "| {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.0} |",
         r.robot,
         opt(r.score.ate, 3),
+        opt(r.score.smoothed_ate, 3),
         opt(r.score.landmark_rmse, 3),
         opt(r.score.nees_mean, 2),
         opt(r.score.nees_within_95.map(|x| 100.0 * x), 0),
@@ -360,7 +385,7 @@ pub fn table_row(r: &Report) -> String {
 }
 
 /// The markdown table header matching [`table_row`].
-pub const TABLE_HEADER: &str = "| robot | ATE [m] | landmark RMSE [m] | mean NEES | NEES in 95 % [%] | gated | time [s] | steps/s |\n|---|---|---|---|---|---|---|---|";
+pub const TABLE_HEADER: &str = "| robot | ATE [m] | smoothed ATE [m] | landmark RMSE [m] | mean NEES | NEES in 95 % [%] | gated | time [s] | steps/s |\n|---|---|---|---|---|---|---|---|---|";
 
 /// Runs `slamd replay …`.
 pub async fn run(cmd: ReplayCommand) -> Result<(), ReplayError> {
@@ -423,12 +448,13 @@ async fn run_mrclam(args: &MrclamArgs) -> Result<(), ReplayError> {
             wrote = format!("{wrote}, {}", png.display());
         }
         println!(
-            "robot {}: {} steps in {:.1} s ({:.0} steps/s); ATE {} m, landmark RMSE {} m, mean NEES {}; {} gated; wrote {wrote}",
+            "robot {}: {} steps in {:.1} s ({:.0} steps/s); ATE {} m (smoothed {} m), landmark RMSE {} m, mean NEES {}; {} gated; wrote {wrote}",
             d.robot,
             report.steps,
             report.timing.wall_s,
             report.timing.steps_per_s,
             opt(report.score.ate, 3),
+            opt(report.score.smoothed_ate, 3),
             opt(report.score.landmark_rmse, 3),
             opt(report.score.nees_mean, 2),
             report.filter.rejected_outlier,

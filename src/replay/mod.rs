@@ -98,6 +98,8 @@ pub struct Replayed {
     pub session: SessionInfo,
     /// The pose after every applied step, with the step's stamp.
     pub path: Vec<(f64, Pose2)>,
+    /// With a smoother: the smoothed pose of every step, read after the last batch.
+    pub smoothed: Option<Vec<(f64, Pose2)>>,
     /// Pose and covariance read after every batch.
     pub samples: Vec<PoseSample>,
     /// Sightings the filter rejected.
@@ -161,12 +163,24 @@ pub async fn replay(
         });
     }
     let elapsed = begin.elapsed();
+    let smoothed = match config.smoother {
+        None => None,
+        Some(_) => {
+            let t = client.get_smoothed_trajectory(&id).await?;
+            let pts = t.poses.iter().filter_map(|p| {
+                let stamp = p.stamp?;
+                Some((stamp, Pose2::new(p.x, p.y, p.theta)))
+            });
+            Some(pts.collect())
+        }
+    };
     let map = client.get_map(&id).await?;
     let stats = client.get_stats(&id).await?;
     let session = client.get_session(&id).await?;
     Ok(Replayed {
         session,
         path,
+        smoothed,
         samples,
         refused,
         map,

@@ -29,7 +29,7 @@ use super::rows::{self, ms, RowError};
 use super::score::Truth;
 use crate::http::dto::{
     AssociationSettings, ControlDto, LinearizationName, MotionConfig, MotionModelName,
-    ObservationDto, PoseDto, SensorConfig, SessionConfig, StepDto, UpdateMode,
+    ObservationDto, PoseDto, SensorConfig, SessionConfig, SmootherSettings, StepDto, UpdateMode,
 };
 use crate::slam::{wrap_angle, Control, MotionModel, Pose2, SensorModel};
 
@@ -344,12 +344,26 @@ pub mod noise {
     pub const INITIAL_HEADING_STD: f64 = 0.005;
 }
 
+/// The fixed-lag smoother's lag [s]: the typical dead-reckoning stretch of Dataset 6, the
+/// time-weighted median of the gaps longer than 5 s between a robot's landmark sightings,
+/// pooled over the five robots (29 s; 27-31 s for thresholds of 1-10 s), so that a keyframe
+/// taken as a typical gap opens is still in the window when landmarks come back.
+/// docs/mrclam.md shows other lags.
+pub const SMOOTHER_LAG: f64 = 30.0;
+
+/// Seconds between the smoother's keyframes: over 1 s the odometry errs by about 1 cm and
+/// 0.04 rad (the `--analyze` windows), well below the filter's own error, so the path between
+/// two keyframes can follow the filter's relative motion.
+pub const KEYFRAME_EVERY: f64 = 1.0;
+
 /// The default session for an MRCLAM robot starting at `initial`: velocity model with
 /// per-second pose noise only (per-control alphas at 67 Hz would make the filter over-confident),
 /// the measured sensor noise, known correspondences, the 0.9999 outlier gate against misread
 /// barcodes, and first-estimates Jacobians for landmarks with a step's sightings in one joint
 /// update, so that every Jacobian of a step is taken at the step's predicted pose (the FEJ
-/// condition; docs/mrclam.md has the diagnosis behind it and the alternatives measured).
+/// condition; docs/mrclam.md has the diagnosis behind it and the alternatives measured), and
+/// a fixed-lag smoother of [`SMOOTHER_LAG`] for the path (the filtered pose is the same without
+/// it; the smoothed path is read back as well and scored beside it).
 pub fn default_config(initial: Pose2) -> SessionConfig {
     let diag =
         |a: f64, b: f64, c: f64| vec![vec![a, 0.0, 0.0], vec![0.0, b, 0.0], vec![0.0, 0.0, c]];
@@ -376,6 +390,10 @@ pub fn default_config(initial: Pose2) -> SessionConfig {
         }),
         update: Some(UpdateMode::Joint),
         linearization: Some(LinearizationName::FirstEstimate),
+        smoother: Some(SmootherSettings {
+            lag_s: SMOOTHER_LAG,
+            keyframe_every_s: Some(KEYFRAME_EVERY),
+        }),
         ..SessionConfig::default()
     }
 }

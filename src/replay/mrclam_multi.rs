@@ -143,6 +143,11 @@ pub fn fleet_config(
 ) -> Result<SessionConfig, ReplayError> {
     let mut c = cli::session_config(&datasets[0], base, args)?;
     c.name = Some("mrclam fleet".into());
+    // Five robots' clones would grow the state by 15 per second of lag; a fleet already has
+    // its gaps bridged by the others' sightings, so it smooths only when asked.
+    if args.smoother_lag.is_none() {
+        c.smoother = None;
+    }
     let robots = datasets
         .iter()
         .map(|d| {

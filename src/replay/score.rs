@@ -108,6 +108,11 @@ pub struct Score {
     pub ate_max: Option<f64>,
     /// RMSE of the heading along the path [rad].
     pub heading_rmse: Option<f64>,
+    /// With a smoother: the ATE of the smoothed path (each step as the fixed-lag smoother had
+    /// it at the end) [m].
+    pub smoothed_ate: Option<f64>,
+    /// Largest position error along the smoothed path [m].
+    pub smoothed_ate_max: Option<f64>,
     /// Steps scored (those with truth).
     pub ate_steps: usize,
     /// Time from the first to the last scored step [s].
@@ -197,6 +202,15 @@ pub fn nees(samples: &[PoseSample], truth: &Truth) -> Vec<(f64, f64)> {
             Some((s.stamp, (e.transpose() * inv * e)[0]))
         })
         .collect()
+}
+
+/// The ATE and largest error of a path: `(rmse, max)`, `None` where the truth covers none.
+pub fn ate(path: &[(f64, Pose2)], truth: &Truth) -> (Option<f64>, Option<f64>) {
+    let errs = path_errors(path, truth);
+    (
+        rms(errs.iter().map(|e| e.1)),
+        errs.iter().map(|e| e.1).reduce(f64::max),
+    )
 }
 
 fn rms(xs: impl Iterator<Item = f64>) -> Option<f64> {

@@ -14,13 +14,15 @@ use std::time::Duration;
 
 use nalgebra::{Matrix2, Matrix3, Vector2};
 
-use super::session::{Checkpoint, FleetProgress, RobotProgress, StepInput, TrajectoryPoint};
+use super::session::{
+    Checkpoint, FleetProgress, KeyframeRecord, RobotProgress, StepInput, TrajectoryPoint,
+};
 use super::spec::{Fleet, RobotSpec, SessionSpec};
 use crate::slam::{
-    AckermannGeometry, AssociationConfig, AssociationMode, Control, FilterConfig, FilterSnapshot,
-    FilterStats, Landmark, LandmarkPolicy, Linearization, MotionModel, MotionNoise, Observation,
-    Pose2, Provisional, PrunePolicy, RobotModel, RobotSighting, SensorModel, SensorRegion,
-    SignatureMode, UpdateOrder,
+    AckermannGeometry, AssociationConfig, AssociationMode, CloneRing, Control, FilterConfig,
+    FilterSnapshot, FilterStats, Landmark, LandmarkPolicy, Linearization, MotionModel, MotionNoise,
+    Observation, Pose2, Provisional, PrunePolicy, RobotModel, RobotSighting, SensorModel,
+    SensorRegion, SignatureMode, SmootherConfig, UpdateOrder,
 };
 
 /// Format of batch records.
@@ -34,11 +36,17 @@ const BATCH_V2: u8 = 2;
 const SPEC_V1: u8 = 1;
 const SPEC_V2: u8 = 2;
 const SPEC_V3: u8 = 3;
+/// V2, then a multi-robot flag and (if set) the fleet as in V3, then the smoother; written only
+/// for sessions with a smoother, so every other spec is written as before.
+const SPEC_V4: u8 = 4;
 /// Format of checkpoint records: V2 adds each landmark's first estimate; V3 is V2 followed by
 /// the fleet's ordering state (multi-robot sessions only).
 const CHECKPOINT_V1: u8 = 1;
 const CHECKPOINT_V2: u8 = 2;
 const CHECKPOINT_V3: u8 = 3;
+/// V2, then a multi-robot flag and (if set) the fleet's state as in V3, then the keyframe rings
+/// and records of a smoother; written only for sessions with a smoother.
+const CHECKPOINT_V4: u8 = 4;
 /// Format of trajectory segments.
 const POINTS_V1: u8 = 1;
 /// Points with their robot (multi-robot sessions only).
@@ -446,10 +454,14 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
         linearization,
         association,
         landmarks,
-        smoother: _,
+        smoother,
     } = filter;
     let mut e = Enc::with_capacity(512);
-    e.u8(if fleet.is_multi() { SPEC_V3 } else { SPEC_V2 });
+    e.u8(match (smoother, fleet.is_multi()) {
+        (Some(_), _) => SPEC_V4,
+        (None, true) => SPEC_V3,
+        (None, false) => SPEC_V2,
+    });
     e.opt_str(name.as_deref());
     e.pose(initial_pose);
     e.f64s(initial_covariance.as_slice());
@@ -511,6 +523,9 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
         Linearization::Current => 0,
         Linearization::FirstEstimate => 1,
     });
+    if smoother.is_some() {
+        e.u8(u8::from(fleet.is_multi()));
+    }
     if fleet.is_multi() {
         let Fleet {
             robots,
@@ -540,6 +555,14 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
             e.f64(marker.x);
             e.f64(marker.y);
         }
+    }
+    if let Some(SmootherConfig {
+        keyframe_every,
+        slots,
+    }) = smoother
+    {
+        e.f64(*keyframe_every);
+        e.u64(*slots as u64);
     }
     e.buf
 }
@@ -624,7 +647,7 @@ impl Dec<'_> {
 /// Decodes [`encode_spec`]'s output.
 pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeError> {
     let mut d = Dec::new(buf);
-    let version = d.version_in(&[SPEC_V1, SPEC_V2, SPEC_V3])?;
+    let version = d.version_in(&[SPEC_V1, SPEC_V2, SPEC_V3, SPEC_V4])?;
     let name = d.opt_str()?;
     let initial_pose = d.pose()?;
     let initial_covariance = matrix3(&mut d)?;
@@ -677,7 +700,8 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
         };
     }
     let mut fleet = Fleet::default();
-    if version == SPEC_V3 {
+    let multi = version == SPEC_V3 || (version == SPEC_V4 && d.bool()?);
+    if multi {
         fleet.reorder_window = d.f64()?;
         let n = d.count(100)?;
         for _ in 0..n {
@@ -701,6 +725,16 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
             });
         }
     }
+    let smoother = if version == SPEC_V4 {
+        let keyframe_every = d.f64()?;
+        let slots = usize::try_from(d.u64()?).unwrap_or(usize::MAX);
+        Some(SmootherConfig {
+            keyframe_every,
+            slots,
+        })
+    } else {
+        None
+    };
     d.end()?;
     let spec = SessionSpec {
         name,
@@ -720,7 +754,7 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
                 prune,
                 max_landmarks,
             },
-            smoother: None,
+            smoother,
         },
         initial_pose,
         initial_covariance,
@@ -753,6 +787,7 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
         next_index,
         trajectory: _,
         fleet,
+        keyframes,
     } = c;
     let FilterSnapshot {
         mean,
@@ -761,13 +796,14 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
         next_auto_id,
         provisional,
         stats,
-        clones: _,
+        clones,
     } = filter;
+    let smoothed = !clones.is_empty();
     let mut e = Enc::with_capacity(256 + 8 * (mean.len() + covariance_lower.len()));
-    e.u8(if fleet.is_some() {
-        CHECKPOINT_V3
-    } else {
-        CHECKPOINT_V2
+    e.u8(match (smoothed, fleet.is_some()) {
+        (true, _) => CHECKPOINT_V4,
+        (false, true) => CHECKPOINT_V3,
+        (false, false) => CHECKPOINT_V2,
     });
     e.f64s(mean);
     e.f64s(covariance_lower);
@@ -853,6 +889,9 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
     e.duration(*apply_time_total);
     e.duration(*apply_time_max_step);
     e.u64(*next_index);
+    if smoothed {
+        e.u8(u8::from(fleet.is_some()));
+    }
     if let Some(FleetProgress {
         robots,
         watermark,
@@ -874,6 +913,44 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
         }
         e.opt_f64(*watermark);
         e.steps(pending, true);
+    }
+    if smoothed {
+        e.len(clones.len());
+        for r in clones {
+            let CloneRing {
+                clock,
+                last,
+                next,
+                filled,
+            } = r;
+            e.f64(*clock);
+            e.f64(*last);
+            e.u64(*next as u64);
+            e.u64(*filled as u64);
+        }
+        e.len(keyframes.len());
+        for k in keyframes {
+            let KeyframeRecord {
+                robot,
+                index,
+                stamp,
+                slot,
+                filtered,
+                retired,
+            } = k;
+            e.len(*robot);
+            e.u64(*index);
+            e.opt_f64(*stamp);
+            e.len(*slot);
+            e.pose(filtered);
+            match retired {
+                None => e.u8(0),
+                Some(p) => {
+                    e.u8(1);
+                    e.pose(p);
+                }
+            }
+        }
     }
     e.buf
 }
@@ -927,8 +1004,9 @@ pub(crate) fn decode_points(buf: &[u8]) -> Result<Vec<TrajectoryPoint>, DecodeEr
 /// Decodes [`encode_checkpoint`]'s output (with an empty trajectory).
 pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     let mut d = Dec::new(buf);
-    let version = d.version_in(&[CHECKPOINT_V1, CHECKPOINT_V2, CHECKPOINT_V3])?;
-    let multi = version == CHECKPOINT_V3;
+    let version = d.version_in(&[CHECKPOINT_V1, CHECKPOINT_V2, CHECKPOINT_V3, CHECKPOINT_V4])?;
+    let smoothed = version == CHECKPOINT_V4;
+    let v3 = version == CHECKPOINT_V3;
     let mean = d.f64s()?;
     let covariance_lower = d.f64s()?;
     let n = d.count(21)?;
@@ -939,7 +1017,7 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
             observations: d.u64()?,
             evidence: d.f64()?,
             label: d.opt_f64()?,
-            first_estimate: if version >= CHECKPOINT_V2 && d.bool()? {
+            first_estimate: if version != CHECKPOINT_V1 && d.bool()? {
                 Some([d.f64()?, d.f64()?])
             } else {
                 None
@@ -988,6 +1066,7 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     let apply_time_total = d.duration()?;
     let apply_time_max_step = d.duration()?;
     let next_index = d.u64()?;
+    let multi = v3 || (smoothed && d.bool()?);
     let fleet = if multi {
         let n = d.count(4)?;
         let mut robots = Vec::with_capacity(n);
@@ -1009,6 +1088,29 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     } else {
         None
     };
+    let (mut clones, mut keyframes) = (Vec::new(), Vec::new());
+    if smoothed {
+        let n = d.count(32)?;
+        for _ in 0..n {
+            clones.push(CloneRing {
+                clock: d.f64()?,
+                last: d.f64()?,
+                next: usize::try_from(d.u64()?).unwrap_or(usize::MAX),
+                filled: usize::try_from(d.u64()?).unwrap_or(usize::MAX),
+            });
+        }
+        let n = d.count(38)?;
+        for _ in 0..n {
+            keyframes.push(KeyframeRecord {
+                robot: d.u32()? as usize,
+                index: d.u64()?,
+                stamp: d.opt_f64()?,
+                slot: d.u32()? as usize,
+                filtered: d.pose()?,
+                retired: if d.bool()? { Some(d.pose()?) } else { None },
+            });
+        }
+    }
     d.end()?;
     Ok(Checkpoint {
         filter: FilterSnapshot {
@@ -1018,7 +1120,7 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
             next_auto_id,
             provisional,
             stats,
-            clones: Vec::new(),
+            clones,
         },
         last_seq,
         last_stamp,
@@ -1031,6 +1133,7 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
         next_index,
         trajectory: Vec::new(),
         fleet,
+        keyframes,
     })
 }
 

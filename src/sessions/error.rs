@@ -54,6 +54,9 @@ pub enum SessionError {
     /// Robots were named in a single-robot session.
     #[error("this session has a single robot; robot paths and robot sightings need a multi-robot session")]
     NotMultiRobot,
+    /// The smoothed path was asked of a session created without a smoother.
+    #[error("this session was created without a smoother; create it with \"smoother\" to read a smoothed trajectory")]
+    NoSmoother,
     /// A multi-robot session was addressed without saying which robot.
     #[error("this session has several robots: post to /v1/sessions/{{id}}/robots/{{robot}}/steps")]
     RobotRequired,

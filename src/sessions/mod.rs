@@ -21,9 +21,9 @@ pub use error::SessionError;
 pub use events::{BatchEvent, EventHub, SessionEvent};
 pub use registry::{Counters, FailedSession, Limits, RecoveryReport, Registry, Scope, SessionId};
 pub use session::{
-    BatchResult, Checkpoint, CovarianceBlock, Entity, FleetProgress, LandmarkStatus, LandmarkView,
-    MapSnapshot, RobotProgress, RobotView, Session, SessionStats, StateCopy, StepInput,
-    StepOutcome, StepStatus, TrajectoryPoint,
+    BatchResult, Checkpoint, CovarianceBlock, Entity, FleetProgress, KeyframeRecord,
+    LandmarkStatus, LandmarkView, MapSnapshot, RobotProgress, RobotView, Session, SessionStats,
+    StateCopy, StepInput, StepOutcome, StepStatus, TrajectoryPoint,
 };
 pub use spec::{Fleet, RobotSpec, SessionSpec, SpecError};
 pub use store::{Durability, Store, StoreConfig, StoreCounters, StoreError};

@@ -18,9 +18,10 @@ use super::events::{BatchEvent, EventHub};
 use super::registry::{Counters, Limits, SessionId};
 use super::spec::{Fleet, SessionSpec};
 use super::store::{CheckpointRecord, Store};
+use crate::slam::smoother::{smoothed_between, Keyframe};
 use crate::slam::{
-    AssociationMode, Control, EkfSlam, FilterSnapshot, FilterStats, Observation, Pose2,
-    RobotSighting, SightingOutcome, SightingStatus, SignatureMode, SnapshotError,
+    AssociationMode, Control, EkfSlam, FilterSnapshot, FilterStats, KeyframeTaken, Observation,
+    Pose2, RobotSighting, SightingOutcome, SightingStatus, SignatureMode, SnapshotError,
 };
 
 /// One step of a batch, in domain types.
@@ -213,6 +214,25 @@ pub struct TrajectoryPoint {
     pub pose: Pose2,
 }
 
+/// A keyframe of a session with a smoother: a trajectory point whose pose the filter cloned
+/// (see [`crate::slam::SmootherConfig`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct KeyframeRecord {
+    /// The robot it belongs to.
+    pub robot: usize,
+    /// The index of the trajectory point it was taken at.
+    pub index: u64,
+    /// That point's stamp.
+    pub stamp: Option<f64>,
+    /// The clone slot holding it while it is in the window.
+    pub slot: usize,
+    /// The filtered pose it was cloned from (the point's pose).
+    pub filtered: Pose2,
+    /// Its final smoothed estimate, once its slot was recycled; `None` while in the window
+    /// (the clone's estimate is read from the filter then).
+    pub retired: Option<Pose2>,
+}
+
 /// An entity of a covariance query.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Entity {
@@ -280,6 +300,9 @@ pub struct Checkpoint {
     /// The ordering state of a multi-robot session; `None` for a single robot.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fleet: Option<FleetProgress>,
+    /// With a smoother: the keyframes back to the oldest kept trajectory point, oldest first.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub keyframes: Vec<KeyframeRecord>,
 }
 
 /// Mutable per-session state, behind the std mutex.
@@ -304,6 +327,8 @@ struct SessionState {
     segmented: u64,
     /// The reorder buffer and per-robot progress of a multi-robot session.
     fleet: Option<FleetState>,
+    /// With a smoother: the keyframes the kept trajectory needs, oldest first.
+    keyframes: VecDeque<KeyframeRecord>,
 }
 
 /// [`FleetProgress`] plus the session's fixed ordering settings.
@@ -907,6 +932,21 @@ impl Session {
                 .map(String::from)
                 .into()
         };
+        // Clones: `robot.clone3.x`, or `robot:{name}.clone3.x` in a fleet.
+        let robot_prefixes: Vec<String> = if self.fleet.is_multi() {
+            self.fleet
+                .robots
+                .iter()
+                .map(|r| format!("robot:{}", r.name))
+                .collect()
+        } else {
+            vec!["robot".into()]
+        };
+        for prefix in &robot_prefixes {
+            for k in 0..f.config().clone_slots() {
+                labels.extend(["x", "y", "theta"].map(|c| format!("{prefix}.clone{k}.{c}")));
+            }
+        }
         let sig = matches!(f.config().signature, SignatureMode::State { .. });
         for lm in f.landmarks() {
             labels.push(format!("{}.x", lm.id));
@@ -941,6 +981,22 @@ impl Session {
         since: Option<u64>,
         limit: usize,
     ) -> Result<(u64, Vec<TrajectoryPoint>), SessionError> {
+        self.robot_trajectory_as(robot, since, limit, false)
+    }
+
+    /// [`Session::robot_trajectory`], smoothed (see [`crate::slam::smoother`]) when
+    /// `smoothed`: each point as the fixed-lag smoother has it now, final once its keyframes
+    /// have left the window. Refused for a session without a smoother.
+    pub fn robot_trajectory_as(
+        &self,
+        robot: Option<usize>,
+        since: Option<u64>,
+        limit: usize,
+        smoothed: bool,
+    ) -> Result<(u64, Vec<TrajectoryPoint>), SessionError> {
+        if smoothed && self.spec.filter.smoother.is_none() {
+            return Err(SessionError::NoSmoother);
+        }
         let st = self.lock()?;
         let start = since.map_or(0, |s| s.saturating_add(1));
         let first = st.trajectory.front().map_or(0, |p| p.index);
@@ -953,6 +1009,18 @@ impl Session {
             .take(limit)
             .copied()
             .collect();
+        let mut pts: Vec<TrajectoryPoint> = pts;
+        if smoothed {
+            for r in 0..st.filter.robot_count() {
+                let mut mine: Vec<TrajectoryPoint> =
+                    pts.iter().filter(|p| p.robot == r).copied().collect();
+                st.smoothed(r, &mut mine);
+                let mut it = mine.into_iter();
+                for p in pts.iter_mut().filter(|p| p.robot == r) {
+                    *p = it.next().expect("same points");
+                }
+            }
+        }
         Ok((st.version, pts))
     }
 }
@@ -1043,6 +1111,17 @@ impl Checkpoint {
         if !ordered || !bounded {
             return Err("trajectory indices must increase and stay below next_index".into());
         }
+        let slots = spec.filter.clone_slots();
+        let robots = filter.robot_count();
+        let kf_ok = self.keyframes.is_empty() == (slots == 0)
+            && self
+                .keyframes
+                .iter()
+                .all(|k| k.robot < robots && k.slot < slots && k.index < self.next_index)
+            && self.keyframes.windows(2).all(|w| w[0].index <= w[1].index);
+        if !kf_ok {
+            return Err("keyframes must match the smoother, its robots and the trajectory".into());
+        }
         if self
             .steps_applied
             .checked_add(self.steps_duplicate)
@@ -1073,6 +1152,16 @@ impl Checkpoint {
                 .trajectory
                 .iter()
                 .all(|p| p.pose.is_finite() && p.stamp.is_none_or(|v| v.is_finite()))
+            && self.keyframes.iter().all(|k| {
+                k.filtered.is_finite()
+                    && k.retired.is_none_or(|p| p.is_finite())
+                    && k.stamp.is_none_or(|v| v.is_finite())
+            })
+            && self
+                .filter
+                .clones
+                .iter()
+                .all(|r| r.clock.is_finite() && r.last.is_finite())
     }
 }
 
@@ -1175,7 +1264,23 @@ impl SessionState {
                 pose: filter.robot_pose(r),
             })
             .collect();
+        let keyframes = if filter.config().smoother.is_some() {
+            trajectory
+                .iter()
+                .map(|p| KeyframeRecord {
+                    robot: p.robot,
+                    index: p.index,
+                    stamp: None,
+                    slot: 0,
+                    filtered: p.pose,
+                    retired: None,
+                })
+                .collect()
+        } else {
+            VecDeque::new()
+        };
         Self {
+            keyframes,
             next_index: trajectory.len() as u64,
             filter,
             last_seq: None,
@@ -1214,6 +1319,7 @@ impl SessionState {
             trajectory.pop_front();
         }
         Ok(Self {
+            keyframes: VecDeque::from(c.keyframes),
             filter,
             last_seq: c.last_seq,
             last_stamp: c.last_stamp,
@@ -1265,6 +1371,7 @@ impl SessionState {
                 Vec::new()
             },
             fleet: self.fleet.as_ref().map(|f| f.progress.clone()),
+            keyframes: self.keyframes.iter().copied().collect(),
         }
     }
 
@@ -1370,6 +1477,9 @@ impl SessionState {
         self.last_stamp = s.stamp.or(self.last_stamp);
         let pose = self.filter.robot_pose(s.robot);
         self.push_point(s, pose, capacity);
+        if let Some(k) = report.keyframe {
+            self.keyframe(s, k);
+        }
         ev.steps_applied += 1;
         for o in &report.outcomes {
             let touched = matches!(
@@ -1411,6 +1521,86 @@ impl SessionState {
             queued,
         };
         (result, applied.then_some(ev))
+    }
+
+    /// Records the keyframe step `s` (the newest trajectory point) was cloned into, retiring
+    /// the one its slot held, and forgets keyframes the kept trajectory no longer needs.
+    fn keyframe(&mut self, s: &StepInput, k: KeyframeTaken) {
+        let held = self
+            .keyframes
+            .iter_mut()
+            .rev()
+            .find(|r| r.robot == s.robot && r.slot == k.slot && r.retired.is_none());
+        if let (Some(r), Some(p)) = (held, k.retired) {
+            r.retired = Some(p);
+        }
+        self.keyframes.push_back(KeyframeRecord {
+            robot: s.robot,
+            index: self.next_index - 1,
+            stamp: s.stamp,
+            slot: k.slot,
+            filtered: self.filter.robot_pose(s.robot),
+            retired: None,
+        });
+        // The oldest keyframe goes once a later one of its robot precedes every kept point.
+        let front = self.trajectory.front().map_or(0, |p| p.index);
+        while let Some(old) = self.keyframes.front() {
+            let superseded = self
+                .keyframes
+                .iter()
+                .skip(1)
+                .find(|r| r.robot == old.robot)
+                .is_some_and(|r| r.index <= front);
+            if !superseded {
+                break;
+            }
+            self.keyframes.pop_front();
+        }
+    }
+
+    /// Robot `robot`'s smoothed pose of each of `points` (its own, oldest first): each carried
+    /// by the keyframes around it (see [`crate::slam::smoother`]); after the newest keyframe,
+    /// towards the live pose.
+    fn smoothed(&self, robot: usize, points: &mut [TrajectoryPoint]) {
+        let f = &self.filter;
+        let kfs: Vec<&KeyframeRecord> =
+            self.keyframes.iter().filter(|k| k.robot == robot).collect();
+        // After the newest keyframe the live pose, which later steps (of other robots, in a
+        // fleet) may have corrected since the robot's newest point, is the other end.
+        let Some(newest) = self.trajectory.iter().rev().find(|p| p.robot == robot) else {
+            return;
+        };
+        let live = Keyframe {
+            t: 0.0,
+            filtered: newest.pose,
+            smoothed: f.robot_pose(robot),
+        };
+        let at = |k: &KeyframeRecord| Keyframe {
+            t: 0.0,
+            filtered: k.filtered,
+            smoothed: k.retired.unwrap_or_else(|| f.clone_pose(robot, k.slot)),
+        };
+        let mut j = 0;
+        for p in points.iter_mut() {
+            while j + 1 < kfs.len() && kfs[j + 1].index <= p.index {
+                j += 1;
+            }
+            let Some(a) = kfs.get(j).filter(|a| a.index <= p.index) else {
+                continue;
+            };
+            let (b_index, b_stamp, b) = match kfs.get(j + 1) {
+                Some(b) => (b.index, b.stamp, at(b)),
+                None => (newest.index, newest.stamp, live),
+            };
+            // Blend by stamps when all three have one, else by trajectory index.
+            let (ta, tb, t) = match (a.stamp, b_stamp, p.stamp) {
+                (Some(ta), Some(tb), Some(t)) => (ta, tb, t),
+                _ => (a.index as f64, b_index as f64, p.index as f64),
+            };
+            let ka = Keyframe { t: ta, ..at(a) };
+            let kb = Keyframe { t: tb, ..b };
+            p.pose = smoothed_between(&ka, Some(&kb), t, &p.pose);
+        }
     }
 
     fn push_point(&mut self, s: &StepInput, pose: Pose2, capacity: usize) {

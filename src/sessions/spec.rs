@@ -5,6 +5,7 @@ use nalgebra::Matrix3;
 
 use crate::slam::{
     FilterConfig, Linearization, MotionModel, Pose2, RobotModel, SignatureMode, UpdateOrder,
+    MAX_CLONE_SLOTS,
 };
 
 /// Everything a session is created from, in domain types.
@@ -206,6 +207,12 @@ impl SessionSpec {
             return Err(config_err(format!(
                 "landmarks.max_landmarks: at most {max_landmarks_cap} on this server"
             )));
+        }
+        if let Some(sm) = f.smoother {
+            require(
+                positive(sm.keyframe_every) && (1..=MAX_CLONE_SLOTS).contains(&sm.slots),
+                "smoother: keyframe_every_s must be positive and finite, and 1 to 256 keyframes kept",
+            )?;
         }
         if let Some(p) = l.prune {
             require(

@@ -191,6 +191,9 @@ pub struct FilterConfig {
     pub smoother: Option<SmootherConfig>,
 }
 
+/// Most keyframe slots a robot may keep: each adds 3 components to the state.
+pub const MAX_CLONE_SLOTS: usize = 256;
+
 /// A fixed-lag smoother by stochastic cloning (Roumeliotis & Burdick 2002): each robot keeps
 /// its last `slots` keyframe poses as extra 3-blocks of the one Gaussian, taken every
 /// `keyframe_every` seconds of control time, so every later update corrects them through their

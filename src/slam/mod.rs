@@ -24,7 +24,7 @@ pub mod state;
 pub use config::{
     AssociationConfig, AssociationMode, FilterConfig, LandmarkPolicy, Linearization, PrunePolicy,
     RobotModel, SensorRegion, SignatureMode, SmootherConfig, UpdateOrder, IEKF_MAX_ITERATIONS,
-    IEKF_TOLERANCE,
+    IEKF_TOLERANCE, MAX_CLONE_SLOTS,
 };
 pub use filter::{
     CloneRing, EkfSlam, FilterSnapshot, FilterStats, InputError, KeyframeTaken, Landmark,
