@@ -58,6 +58,14 @@ async fn slice_replays_within_measured_bounds() {
         nees < 6.0,
         "mean NEES {nees} (measured 3.2; 3 is consistent)"
     );
+    // The default's fixed-lag smoother (30 s) is read back and scored. On these first two
+    // minutes it does not help (measured 0.158 m against the filtered 0.138 m; over the whole
+    // run of robot 1 it does, 0.258 against 0.284 m): the bound is on the measured figure.
+    let smoothed = s.smoothed_ate.expect("the default smooths");
+    assert!(
+        smoothed < 0.25,
+        "smoothed ATE {smoothed} m (measured 0.158)"
+    );
 
     // The map must earn its keep: dead reckoning from the same start drifts much further.
     let dr = run(&d, Some(0.0)).await;
