@@ -919,3 +919,66 @@ async fn a_schema_1_database_is_upgraded() {
     assert_same_view(&more, &view(&s.client, &ids[0]).await, "after more batches");
     s.stop().await;
 }
+
+/// A session with a fixed-lag smoother (clones in the state, keyframes in its checkpoints,
+/// spec and checkpoint format V4) comes back bit for bit from the log and from checkpoints,
+/// its smoothed path included; export/import carries the keyframes too.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_smoothing_session_comes_back_bit_for_bit() {
+    let dir = TempDir::new("smoother");
+    let s = start(storage(&dir, 4)).await;
+    let mut cfg = config(0);
+    cfg.smoother = Some(SmootherSettings {
+        lag_s: 2.0,
+        keyframe_every_s: Some(0.5),
+    });
+    let id = s.client.create_session(&cfg).await.expect("create").id;
+    let input = batches(0, 5, 22, 3);
+    post_all(&s.client, &id, &input[..11]).await;
+    let smoothed = |c: SlamClient, id: String| async move {
+        c.get_smoothed_trajectory(&id).await.expect("smoothed")
+    };
+    let before = (
+        view(&s.client, &id).await,
+        smoothed(s.client.clone(), id.clone()).await,
+    );
+    assert_eq!(before.1.poses.len(), (before.0).2.poses.len());
+    assert_ne!(
+        serde_json::to_value(&before.1.poses).expect("json"),
+        serde_json::to_value(&(before.0).2.poses).expect("json"),
+        "the smoother moved no pose: the test would not see keyframes"
+    );
+    // A crash: checkpoints after batches 4 and 8, then batches 9..11 replayed from the log.
+    s.crash().await;
+    let s = start(storage(&dir, 4)).await;
+    assert_eq!(s.registry.recovery().expect("report").batches_replayed, 3);
+    assert_same_view(&before.0, &view(&s.client, &id).await, "after the crash");
+    let after = smoothed(s.client.clone(), id.clone()).await;
+    assert_eq!(
+        serde_json::to_value(&before.1.poses).expect("json"),
+        serde_json::to_value(&after.poses).expect("json"),
+        "smoothed path after the crash"
+    );
+    // More batches, a graceful restart (from the shutdown checkpoint), the same again.
+    post_all(&s.client, &id, &input[11..]).await;
+    let more = (
+        view(&s.client, &id).await,
+        smoothed(s.client.clone(), id.clone()).await,
+    );
+    let doc = export(&s.client, &id).await;
+    s.stop().await;
+    let s = start(storage(&dir, 4)).await;
+    assert_same_view(&more.0, &view(&s.client, &id).await, "after the restart");
+    assert_eq!(
+        serde_json::to_value(&more.1.poses).expect("json"),
+        serde_json::to_value(&smoothed(s.client.clone(), id.clone()).await.poses).expect("json"),
+        "smoothed path after the restart"
+    );
+    let copy = import(&s.client, &doc).await.expect("import").id;
+    assert_eq!(
+        serde_json::to_value(&more.1.poses).expect("json"),
+        serde_json::to_value(&smoothed(s.client.clone(), copy.clone()).await.poses).expect("json"),
+        "smoothed path of the imported copy"
+    );
+    s.stop().await;
+}
