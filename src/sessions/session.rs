@@ -583,7 +583,11 @@ impl Session {
                 written.map_err(|e| self.storage_error(e))?;
                 let (result, due) = self.commit(n, &steps, flush)?;
                 if due {
-                    self.checkpoint_in_background(turn, store)?;
+                    // The batch is durable and applied: a checkpoint that cannot even be
+                    // encoded costs a longer replay, not this answer.
+                    if let Err(e) = self.checkpoint_in_background(turn, store) {
+                        warn_checkpoint(self.id, &e);
+                    }
                 }
                 return Ok(result);
             }

@@ -1013,7 +1013,9 @@ impl Store {
         let r = commit_locked(guard, &self.counters, self.chunk, std::slice::from_ref(&op))
             .pop()
             .unwrap_or(Ok(()));
-        self.counters.inline_commits.fetch_add(1, Ordering::Relaxed);
+        if r.is_ok() {
+            self.counters.inline_commits.fetch_add(1, Ordering::Relaxed);
+        }
         Ok(r)
     }
 
