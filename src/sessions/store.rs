@@ -131,6 +131,21 @@ const INLINE_SPIN: std::time::Duration = std::time::Duration::from_micros(40);
 /// SQLite's own checkpoint in the committing connection, in WAL pages: only a backstop for
 /// the checkpointer.
 const WAL_AUTOCHECKPOINT: u64 = 65536;
+/// The columns of schema 2's `checkpoints` table (created new, or from schema 1's).
+const CHECKPOINTS_V2: &str = "(
+    session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+    upto INTEGER NOT NULL,
+    copy INTEGER NOT NULL,
+    body BLOB NOT NULL,
+    crc INTEGER NOT NULL,
+    PRIMARY KEY (session, upto, copy))";
+/// The columns of schema 2's `log` table.
+const LOG_V2: &str = "(
+    seq INTEGER PRIMARY KEY,
+    session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+    n INTEGER NOT NULL,
+    body BLOB NOT NULL,
+    crc INTEGER NOT NULL)";
 /// The file whose lock keeps a second server off the data directory.
 pub const LOCK_FILE: &str = "slamd.lock";
 /// Default [`StoreConfig::log_span`].
@@ -642,44 +657,22 @@ impl Store {
             .optional()?;
         match found {
             // Schema 1: the log keyed by session, one checkpoint per batch count.
-            Some(1) => conn.execute_batch(
-                "CREATE TABLE checkpoints2 (
-                     session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
-                     upto INTEGER NOT NULL,
-                     copy INTEGER NOT NULL,
-                     body BLOB NOT NULL,
-                     crc INTEGER NOT NULL,
-                     PRIMARY KEY (session, upto, copy));
+            Some(1) => conn.execute_batch(&format!(
+                "CREATE TABLE checkpoints2 {CHECKPOINTS_V2};
                  INSERT INTO checkpoints2 SELECT session, upto, 0, body, crc FROM checkpoints;
                  DROP TABLE checkpoints;
                  ALTER TABLE checkpoints2 RENAME TO checkpoints;
-                 CREATE TABLE log (
-                     seq INTEGER PRIMARY KEY,
-                     session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
-                     n INTEGER NOT NULL,
-                     body BLOB NOT NULL,
-                     crc INTEGER NOT NULL);
+                 CREATE TABLE log {LOG_V2};
                  INSERT INTO log (session, n, body, crc)
                      SELECT session, n, body, crc FROM batches ORDER BY session, n;
                  DROP TABLE batches;
-                 UPDATE meta SET value = 2 WHERE key = 'schema';",
-            )?,
-            None => conn.execute_batch(
+                 UPDATE meta SET value = 2 WHERE key = 'schema';"
+            ))?,
+            None => conn.execute_batch(&format!(
                 "INSERT INTO meta (key, value) VALUES ('schema', 2);
-                 CREATE TABLE checkpoints (
-                     session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
-                     upto INTEGER NOT NULL,
-                     copy INTEGER NOT NULL,
-                     body BLOB NOT NULL,
-                     crc INTEGER NOT NULL,
-                     PRIMARY KEY (session, upto, copy));
-                 CREATE TABLE log (
-                     seq INTEGER PRIMARY KEY,
-                     session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
-                     n INTEGER NOT NULL,
-                     body BLOB NOT NULL,
-                     crc INTEGER NOT NULL);",
-            )?,
+                 CREATE TABLE checkpoints {CHECKPOINTS_V2};
+                 CREATE TABLE log {LOG_V2};"
+            ))?,
             Some(_) => {}
         }
         conn.execute_batch("COMMIT")?;
