@@ -181,6 +181,23 @@ fn db(dir: &TempDir) -> rusqlite::Connection {
     rusqlite::Connection::open(dir.path().join("slamd.db")).expect("open db")
 }
 
+/// What the journal holds.
+fn journal(dir: &TempDir) -> slamd::sessions::journal::Scan {
+    slamd::sessions::journal::scan(&dir.path().join(slamd::sessions::journal::JOURNAL_DIR))
+        .expect("scan")
+}
+
+/// The batch numbers of a session's records in the journal, in order.
+fn journal_ns(dir: &TempDir, id: &str) -> Vec<u64> {
+    let key = uuid::Uuid::parse_str(id).expect("uuid");
+    journal(dir)
+        .records
+        .iter()
+        .filter(|r| r.session.as_bytes() == key.as_bytes())
+        .map(|r| r.n)
+        .collect()
+}
+
 fn count(conn: &rusqlite::Connection, sql: &str, id: &str) -> i64 {
     let key = uuid::Uuid::parse_str(id).expect("uuid");
     conn.query_row(sql, [key.as_bytes().as_slice()], |r| r.get(0))
@@ -212,9 +229,10 @@ async fn checkpoints_bound_the_log_and_recovery_starts_from_them() {
             .map(|r| r.expect("row"))
             .collect();
         assert_eq!(uptos, vec![15, 20]);
-        let min = count(&conn, "SELECT MIN(n) FROM log WHERE session = ?1", &id);
-        let n = count(&conn, "SELECT COUNT(*) FROM log WHERE session = ?1", &id);
-        assert_eq!((min, n), (16, 8));
+        // The journal has every batch from 16 on, in order (its first segment, of 250
+        // records, is still open, so nothing was cut).
+        let ns = journal_ns(&dir, &id);
+        assert_eq!(ns, (1..=23).collect::<Vec<_>>());
     }
     let s = start(storage_span(&dir, 5, 1000)).await;
     assert_eq!(s.registry.recovery().expect("report").batches_replayed, 3);
@@ -247,25 +265,32 @@ async fn damaged_records_fail_only_their_session() {
     let fallback = view(&s.client, &ids[3]).await;
     s.crash().await;
     {
-        let conn = db(&dir);
         let key = |i: usize| {
             uuid::Uuid::parse_str(&ids[i])
                 .expect("uuid")
                 .as_bytes()
                 .to_vec()
         };
-        // Session 1: a flipped bit in batch 10's payload.
-        let sql = "SELECT body FROM log WHERE session = ?1 AND n = 10";
-        let mut body: Vec<u8> = conn.query_row(sql, [key(1)], |r| r.get(0)).expect("read");
-        body[20] ^= 1;
-        conn.execute(
-            "UPDATE log SET body = ?2 WHERE session = ?1 AND n = 10",
-            rusqlite::params![key(1), body],
-        )
-        .expect("flip");
-        // Session 2: batch 9 is gone.
-        conn.execute("DELETE FROM log WHERE session = ?1 AND n = 9", [key(2)])
-            .expect("drop");
+        let scan = journal(&dir);
+        let find = |i: usize, n: u64| {
+            scan.records
+                .iter()
+                .find(|r| r.session.as_bytes().as_slice() == key(i) && r.n == n)
+                .expect("logged")
+        };
+        // Session 1: a flipped bit in batch 10's payload (its header, and so the framing of
+        // the records after it, intact).
+        let flip = find(1, 10);
+        // Session 2: batch 9 is gone, cut out of the file.
+        let gone = find(2, 9);
+        assert_eq!(flip.at.0, gone.at.0, "one segment");
+        let path = &scan.segments[flip.at.0].path;
+        let mut bytes = std::fs::read(path).expect("read");
+        bytes[flip.at.1 as usize + 44 + 20] ^= 1;
+        let start = gone.at.1 as usize;
+        bytes.drain(start..start + 44 + gone.body.len());
+        std::fs::write(path, &bytes).expect("write");
+        let conn = db(&dir);
         // Session 3: the newest checkpoint (after batch 8) is truncated.
         conn.execute(
             "UPDATE checkpoints SET body = substr(body, 1, 40) WHERE session = ?1 AND upto = 8",
@@ -331,7 +356,7 @@ async fn a_full_disk_answers_503_and_leaves_memory_as_the_disk_has_it() {
     post_all(&s.client, &id, &input[..3]).await;
     let before = view(&s.client, &id).await;
     let store = s.registry.store().expect("durable").clone();
-    store.limit_pages(Some(0)).expect("cap");
+    store.limit_space(Some(0)).expect("cap");
     let e = s
         .client
         .post_steps(&id, &input[3])
@@ -343,7 +368,7 @@ async fn a_full_disk_answers_503_and_leaves_memory_as_the_disk_has_it() {
         &view(&s.client, &id).await,
         "after the refused batch",
     );
-    store.limit_pages(None).expect("uncap");
+    store.limit_space(None).expect("uncap");
     drop(store);
     // The client retries: the same batch now applies, once.
     post_all(&s.client, &id, &input[3..]).await;
@@ -377,11 +402,7 @@ async fn deleting_a_session_deletes_its_data() {
     s.crash().await;
     {
         let conn = db(&dir);
-        for table in [
-            "sessions WHERE id",
-            "log WHERE session",
-            "checkpoints WHERE session",
-        ] {
+        for table in ["sessions WHERE id", "checkpoints WHERE session"] {
             let sql = format!("SELECT COUNT(*) FROM {table} = ?1");
             assert_eq!(count(&conn, &sql, &gone), 0, "{table}");
             assert!(count(&conn, &sql, &kept) > 0, "{table}");
@@ -784,19 +805,13 @@ fn before_id(registry: &Registry) -> String {
     list[0].id().to_string()
 }
 
-/// Every session's log rows from the database, in log order: `(session, n)`.
-fn log_rows(dir: &TempDir) -> Vec<(uuid::Uuid, i64)> {
-    let conn = db(dir);
-    let mut q = conn
-        .prepare("SELECT session, n FROM log ORDER BY seq")
-        .expect("prepare");
-    q.query_map([], |r| {
-        let id: Vec<u8> = r.get(0)?;
-        Ok((uuid::Uuid::from_slice(&id).expect("uuid"), r.get(1)?))
-    })
-    .expect("query")
-    .map(|r| r.expect("row"))
-    .collect()
+/// Every session's records in the journal, in log order: `(session, n)`.
+fn log_rows(dir: &TempDir) -> Vec<(uuid::Uuid, u64)> {
+    journal(dir)
+        .records
+        .iter()
+        .map(|r| (r.session, r.n))
+        .collect()
 }
 
 /// A session that stops posting would keep the whole log behind it: once the log is
@@ -849,11 +864,75 @@ async fn a_quiet_session_does_not_hold_the_log_back() {
     s.stop().await;
 }
 
-/// A data directory written by schema 1 (the log keyed by session, one checkpoint per batch
-/// count) is upgraded when opened and every session comes back bit for bit.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_schema_1_database_is_upgraded() {
-    let dir = TempDir::new("schema1");
+/// Rewrites a (crashed) data directory the way schema `version` (1 or 2) stored it: the log
+/// in a table of the database (keyed by session in schema 1, by a global sequence in 2), no
+/// journal.
+fn downgrade(dir: &TempDir, version: i64) {
+    let records = journal(dir).records;
+    let conn = db(dir);
+    let log = if version == 1 {
+        "CREATE TABLE batches (
+             session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+             n INTEGER NOT NULL,
+             body BLOB NOT NULL,
+             crc INTEGER NOT NULL,
+             PRIMARY KEY (session, n));"
+    } else {
+        "CREATE TABLE log (
+             seq INTEGER PRIMARY KEY,
+             session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+             n INTEGER NOT NULL,
+             body BLOB NOT NULL,
+             crc INTEGER NOT NULL);"
+    };
+    conn.execute_batch(&format!("BEGIN; {log}"))
+        .expect("log table");
+    for r in &records {
+        let key = r.session.as_bytes().as_slice();
+        let (n, crc) = (r.n as i64, i64::from(r.body_crc));
+        if version == 1 {
+            conn.execute(
+                "INSERT INTO batches VALUES (?1, ?2, ?3, ?4)",
+                rusqlite::params![key, n, r.body, crc],
+            )
+        } else {
+            conn.execute(
+                "INSERT INTO log VALUES (?1, ?2, ?3, ?4, ?5)",
+                rusqlite::params![r.seq as i64, key, n, r.body, crc],
+            )
+        }
+        .expect("insert");
+    }
+    if version == 1 {
+        conn.execute_batch(
+            "DROP TABLE failed_log;
+             CREATE TABLE checkpoints1 (
+                 session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+                 upto INTEGER NOT NULL,
+                 body BLOB NOT NULL,
+                 crc INTEGER NOT NULL,
+                 PRIMARY KEY (session, upto));
+             INSERT INTO checkpoints1 SELECT session, upto, body, crc FROM checkpoints;
+             DROP TABLE checkpoints;
+             ALTER TABLE checkpoints1 RENAME TO checkpoints;",
+        )
+        .expect("schema-1 checkpoints");
+    }
+    conn.execute_batch(&format!(
+        "DELETE FROM meta WHERE key = 'journal';
+         UPDATE meta SET value = {version} WHERE key = 'schema';
+         COMMIT;"
+    ))
+    .expect("downgrade");
+    drop(conn);
+    std::fs::remove_dir_all(dir.path().join(slamd::sessions::journal::JOURNAL_DIR))
+        .expect("no journal");
+}
+
+/// A data directory written by an older schema is upgraded when opened and every session comes
+/// back bit for bit; the upgraded directory goes on like a new one.
+async fn upgrades_from(version: i64) {
+    let dir = TempDir::new(&format!("schema{version}"));
     let s = start(storage(&dir, 4)).await;
     let mut ids = Vec::new();
     let mut views = Vec::new();
@@ -869,37 +948,11 @@ async fn a_schema_1_database_is_upgraded() {
         ids.push(id);
     }
     s.crash().await;
-    // Rewrite the database the way schema 1 stored it.
-    {
-        let conn = db(&dir);
-        conn.execute_batch(
-            "BEGIN;
-             CREATE TABLE batches (
-                 session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
-                 n INTEGER NOT NULL,
-                 body BLOB NOT NULL,
-                 crc INTEGER NOT NULL,
-                 PRIMARY KEY (session, n));
-             INSERT INTO batches SELECT session, n, body, crc FROM log;
-             DROP TABLE log;
-             DROP TABLE failed_log;
-             CREATE TABLE checkpoints1 (
-                 session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
-                 upto INTEGER NOT NULL,
-                 body BLOB NOT NULL,
-                 crc INTEGER NOT NULL,
-                 PRIMARY KEY (session, upto));
-             INSERT INTO checkpoints1 SELECT session, upto, body, crc FROM checkpoints;
-             DROP TABLE checkpoints;
-             ALTER TABLE checkpoints1 RENAME TO checkpoints;
-             UPDATE meta SET value = 1 WHERE key = 'schema';
-             COMMIT;",
-        )
-        .expect("downgrade");
-    }
+    downgrade(&dir, version);
     let s = start(storage(&dir, 4)).await;
     let report = s.registry.recovery().expect("report").clone();
     assert_eq!((report.sessions, report.failed), (3, 0));
+    assert_eq!(report.batches_replayed, 3 * 2, "batches 9 and 10 of each");
     for (id, v) in ids.iter().zip(&views) {
         assert_same_view(v, &view(&s.client, id).await, "after the upgrade");
     }
@@ -913,11 +966,51 @@ async fn a_schema_1_database_is_upgraded() {
             r.get(0)
         })
         .expect("schema");
-    assert_eq!(schema, 2);
+    assert_eq!(schema, 3);
+    let tables: i64 = conn
+        .query_row(
+            "SELECT COUNT(*) FROM sqlite_master WHERE name IN ('log', 'batches')",
+            [],
+            |r| r.get(0),
+        )
+        .expect("tables");
+    assert_eq!(tables, 0, "the log table is dropped");
     drop(conn);
+    assert_eq!(journal_ns(&dir, &ids[0]), (1..=14).collect::<Vec<_>>());
     let s = start(storage(&dir, 4)).await;
     assert_same_view(&more, &view(&s.client, &ids[0]).await, "after more batches");
     s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_schema_1_database_is_upgraded() {
+    upgrades_from(1).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_schema_2_database_is_upgraded() {
+    upgrades_from(2).await;
+}
+
+/// A journal that is gone stops the start with a clear error instead of serving sessions
+/// that silently lost their log.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_missing_journal_stops_the_start() {
+    let dir = TempDir::new("nojournal");
+    let s = start(storage(&dir, 4)).await;
+    let id = s
+        .client
+        .create_session(&config(0))
+        .await
+        .expect("create")
+        .id;
+    post_all(&s.client, &id, &batches(0, 4, 3, 2)).await;
+    s.crash().await;
+    std::fs::remove_dir_all(dir.path().join(slamd::sessions::journal::JOURNAL_DIR))
+        .expect("remove");
+    let config = StoreConfig::new(dir.path());
+    let e = Registry::open(Limits::default(), &config).expect_err("refused");
+    assert!(e.to_string().contains("journal is missing"), "{e}");
 }
 
 /// A session with a fixed-lag smoother (clones in the state, keyframes in its checkpoints,

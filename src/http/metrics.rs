@@ -173,7 +173,7 @@ impl HttpMetrics {
             for (name, help, v) in [
                 (
                     "slamd_store_commits_total",
-                    "Store transactions committed (one WAL write, one sync with fsync durability).",
+                    "Durable commits: SQLite transactions, and journal syncs with fsync durability (each sync shared by every batch written since the previous one).",
                     &sc.commits,
                 ),
                 (
@@ -187,18 +187,18 @@ impl HttpMetrics {
                     &sc.failures,
                 ),
                 (
-                    "slamd_store_inline_commits_total",
-                    "Batches committed on the request's own worker (os durability, database free) instead of by the writer thread.",
-                    &sc.inline_commits,
+                    "slamd_store_journal_appends_total",
+                    "Batches written to the journal (on the request's own worker).",
+                    &sc.journal_appends,
                 ),
                 (
                     "slamd_store_wal_checkpoints_total",
-                    "WAL checkpoints run by the writer thread.",
+                    "SQLite WAL checkpoints run by the housekeeping thread.",
                     &sc.wal_checkpoints,
                 ),
                 (
                     "slamd_store_log_truncated_total",
-                    "Log rows deleted once no session needed them.",
+                    "Log records dropped with their journal segments once no session needed them.",
                     &sc.log_truncated,
                 ),
             ] {

@@ -12,6 +12,7 @@
 pub mod codec;
 pub mod error;
 pub mod events;
+pub mod journal;
 pub mod registry;
 pub mod session;
 pub mod spec;

@@ -249,9 +249,9 @@ impl Registry {
                 Err(reason) => {
                     tracing::error!(session = %row.id, %reason,
                         "session could not be recovered; its data are kept on disk, it is not served");
-                    if let Err(e) = store.set_aside(&row.id) {
+                    if let Err(e) = store.set_aside(&row.id, log) {
                         tracing::warn!(session = %row.id, error = %e,
-                            "its log rows could not be set aside; they hold the log back");
+                            "its log records could not be set aside; they hold the log back");
                     }
                     let created_at = UNIX_EPOCH
                         + Duration::try_from_secs_f64(row.created_at).unwrap_or_default();
@@ -637,7 +637,7 @@ impl Registry {
 }
 
 fn warn_refresh(id: &SessionId, e: &SessionError) {
-    tracing::warn!(session = %id, error = %e, "no checkpoint for a quiet session; the log keeps its rows");
+    tracing::warn!(session = %id, error = %e, "no checkpoint for a quiet session; the log keeps its records");
 }
 
 /// Rebuilds one stored session: its newest checkpoint that restores and whose log after it

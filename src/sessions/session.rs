@@ -575,12 +575,13 @@ impl Session {
             return Ok(self.commit(n, &steps, flush)?.0);
         };
         let n = self.admit(&steps)?;
-        // `os` durability: commit on this worker when the database is free. Nothing awaits
-        // between the commit and the apply, so a dropped request cannot split them, and no
-        // thread is woken: the hand-offs to the writer and back cost more than the write.
-        let op = match store.try_append_now(self.id, n, &steps, flush) {
-            Ok(written) => {
-                written.map_err(|e| self.storage_error(e))?;
+        // The batch's record is written on this worker. With `os` durability that is all, and
+        // nothing awaits between the write and the apply, so a dropped request cannot split
+        // them, and no thread is woken.
+        let unsynced = match store.log_batch(self.id, n, &steps, flush) {
+            Err(e) => return Err(self.storage_error(e)),
+            Ok(Some(unsynced)) => unsynced,
+            Ok(None) => {
                 let (result, due) = self.commit(n, &steps, flush)?;
                 if due {
                     // The batch is durable and applied: a checkpoint that cannot even be
@@ -591,15 +592,14 @@ impl Session {
                 }
                 return Ok(result);
             }
-            Err(op) => op,
         };
-        // Its own task: once logged, a batch must be applied even if the request that brought
-        // it is dropped (client gone, timeout), or memory would fall behind the log.
+        // fsync durability: the sync is awaited in a task of its own, because once logged, a
+        // batch must be applied even if the request that brought it is dropped (client gone,
+        // timeout), or memory would fall behind the log.
         let me = self.clone();
         tokio::spawn(async move {
             let _turn = turn;
-            let logged = store.submit_op(op);
-            logged.await.map_err(|e| me.storage_error(e))?;
+            unsynced.await.map_err(|e| me.storage_error(e))?;
             let (result, due) = me.commit(n, &steps, flush)?;
             if due {
                 if let Some((upto, next_index, record)) = me.checkpoint_record()? {
@@ -615,7 +615,7 @@ impl Session {
         .map_err(|e| SessionError::Internal(e.to_string()))?
     }
 
-    /// A due checkpoint after an inline commit: encoded now, under the session's turn, and
+    /// A due checkpoint after an `os` batch: encoded now, under the session's turn, and
     /// written by the writer while the turn waits in a task (the next batch follows it).
     fn checkpoint_in_background(
         self: &Arc<Self>,
@@ -771,7 +771,7 @@ impl Session {
     }
 
     /// Checkpoints the session even with nothing new since its last checkpoint (a second copy
-    /// of the same state), so that it no longer needs the log rows before it: for a quiet
+    /// of the same state), so that it no longer needs the log records before it: for a quiet
     /// session that holds the log back (see [`super::store::Store::laggards`]).
     pub async fn refresh_checkpoint(self: &Arc<Self>) -> Result<(), SessionError> {
         let Some(store) = self.store.clone() else {

@@ -1,17 +1,21 @@
-//! Durable sessions: one SQLite database under `--data-dir`, an input log per session, periodic
-//! checkpoints, and the group commit every change goes through.
+//! Durable sessions under `--data-dir`: the input log of every session in the journal (CRC-framed
+//! segment files, [`super::journal`]), and in one SQLite database what each session was created
+//! from and its periodic checkpoints.
 //!
 //! # What is stored
 //!
-//! `slamd.db` (WAL mode, schema 2) holds these tables:
+//! - `journal/`: one record per accepted batch of any session, in the order the batches were
+//!   accepted: batch `n` of a session (the `n`-th batch it accepted), encoded exactly as
+//!   validated (seq, stamp, control, sightings; see [`super::codec`]). The filter is
+//!   deterministic, so the inputs *are* the state.
 //!
+//! `slamd.db` (WAL mode, schema 3) holds these tables:
+//!
+//! - `meta(key, value)`: the schema version and the journal's id (a segment of another data
+//!   directory's journal is not read).
 //! - `sessions(id, created_at, spec, crc, owner)`: what each session was created from, and
 //!   who it belongs to (`owner` is NULL for sessions made without tokens, and in databases
 //!   written before owners existed: the column is added when such a database is opened).
-//! - `log(seq, session, n, body, crc)`: the input log of every session, in the order the
-//!   batches were accepted. Row `seq` is batch `n` (the `n`-th batch its session accepted),
-//!   encoded exactly as validated (seq, stamp, control, sightings; see [`super::codec`]). The
-//!   filter is deterministic, so the inputs *are* the state.
 //! - `checkpoints(session, upto, copy, body, crc)`: the full session state after batch `upto`
 //!   (mean, covariance, landmark registry, provisional features, counters, last seq) but for
 //!   its trajectory, which would make every checkpoint as large as the robot's whole history
@@ -19,84 +23,82 @@
 //! - `trajectory(session, first, last, body, crc)`: trajectory points in segments, each written
 //!   once, with the checkpoint that follows them; segments older than the session's kept
 //!   trajectory are deleted.
+//! - `failed_log(session, n, body, crc)`: the log records of sessions that failed to recover,
+//!   kept (with their spec and checkpoints) until the session is deleted.
 //!
 //! Every payload carries a CRC-32 over the session id, its position and its bytes, so a flipped
 //! bit, a record moved to another session or a half-written row is detected at start; SQLite's
-//! own WAL checksums already discard a torn final transaction after a crash.
+//! own WAL checksums already discard a torn final transaction after a crash, and the journal
+//! cuts off a record the crash left half-written.
 //!
-//! # Why one database
-//!
-//! Group commit: concurrent batches of different sessions land in one transaction and share
-//! one WAL sync, which a file per session cannot do (one sync per file). A lock on
-//! `slamd.lock`, taken before the database is opened and dropped by the OS when the process
-//! exits (even by SIGKILL), keeps a second server off the data directory. Isolation between sessions is by record, not by file: each session is recovered
-//! on its own, and a session whose records fail their checksums, do not decode or do not
-//! replay is reported as *failed* while every other session loads. (Damage to SQLite's own
-//! structures that makes the `sessions` table unreadable stops the start with a clear error:
-//! serving an empty server over a broken data directory would look like data loss.)
+//! A lock on `slamd.lock`, taken before anything is opened and dropped by the OS when the
+//! process exits (even by SIGKILL), keeps a second server off the data directory. Isolation
+//! between sessions is by record, not by file: each session is recovered on its own, and a
+//! session whose records fail their checksums, do not decode or do not replay is reported as
+//! *failed* while every other session loads. (Damage to SQLite's own structures that makes the
+//! `sessions` table unreadable stops the start with a clear error: serving an empty server over
+//! a broken data directory would look like data loss.)
 //!
 //! # The write path
 //!
 //! `validate → log durably → apply in memory → respond`. A batch is checked against the
-//! session's state, appended to the log, and only after the commit returns is it applied to
+//! session's state, appended to the journal, and only once that is durable is it applied to
 //! the filter; if the write fails (disk full, I/O error) the caller gets
 //! [`StoreError::Unavailable`] (HTTP 503 `storage_unavailable`) and the filter never saw the
 //! batch, so memory and disk agree.
 //!
-//! Group commit runs on one writer thread, as in database engines: callers queue their
-//! command and wait for its result; the writer takes everything queued, commits it in one
-//! transaction (one WAL sync) and answers each caller. Under load every sync is shared by
-//! everyone who arrived while the previous one ran, and a busy writer needs no wake-up. Async
-//! callers (the batch path of small sessions) await the answer without occupying a thread;
-//! blocking callers wait on a channel. If a group's transaction fails, its commands are retried
-//! one by one so that a single bad command cannot fail its neighbours.
+//! A batch's record is written on the request's own worker: one `pwrite` under a lock held
+//! for that write alone, with no thread woken. With [`Durability::Os`] that is the whole cost.
+//! With [`Durability::Fsync`] a syncer thread `fdatasync`s the journal for every record written
+//! since its last sync and wakes their writers: under load every sync is shared by everyone
+//! who wrote while the previous one ran (group commit).
 //!
-//! With [`Durability::Os`] a small session's batch is committed on the request's own worker
-//! instead ([`Store::try_append_now`]) when the database is free, or after a spin of a few
-//! microseconds while another worker commits: a commit without fsync is a write to the OS of
-//! one 1 KiB page, cheaper than the two thread hand-offs through the writer, which measured
-//! as most of what `os` durability cost. A busy database (the writer holding it) is not
-//! waited for: the batch goes through the writer. WAL checkpoints run on a thread and a
-//! connection of their own, so no commit waits for their syncs.
+//! Creations, checkpoints and deletions go through one writer thread that commits everything
+//! queued in one SQLite transaction and answers each caller; if a group's transaction fails,
+//! its commands are retried one by one so that a single bad command cannot fail its
+//! neighbours. WAL checkpoints and journal truncation run on a thread and a connection of
+//! their own, so no batch waits for their syncs.
 //!
 //! # Durability
 //!
-//! - [`Durability::Fsync`] (`PRAGMA synchronous=FULL`): the WAL is fsynced before every
-//!   acknowledgement. Survives a crash of the process, of the OS, and power loss.
-//! - [`Durability::Os`] (`synchronous=NORMAL` in WAL mode): a commit is written to the OS but
-//!   not fsynced (SQLite syncs at its checkpoints). Survives a crash of the process (SIGKILL,
-//!   OOM): nothing acknowledged is lost. After power loss or a kernel crash the newest
-//!   transactions may be missing, but the database is consistent: every session is at a
-//!   batch boundary of its acknowledged history.
-//!
-//! # Why one log for every session
-//!
-//! The log is keyed by a global sequence number, not by `(session, n)`: a commit then appends
-//! to the last page of one B-tree, however many sessions its batches come from. Keyed by
-//! session (schema 1), every batch of a group landed on its own session's index page and a
-//! commit wrote about one WAL page per batch on top of the table's own; the WAL writes and
-//! their checksums were most of what `os` durability cost.
+//! - [`Durability::Fsync`]: the journal is fsynced before a batch is acknowledged, and SQLite
+//!   commits with `synchronous=FULL`. Survives a crash of the process, of the OS, and power
+//!   loss.
+//! - [`Durability::Os`]: a batch is acknowledged once the OS has its record (no fsync), and
+//!   SQLite commits with `synchronous=NORMAL`. Survives a crash of the process (SIGKILL, OOM):
+//!   nothing acknowledged is lost. After power loss or a kernel crash the newest records may be
+//!   missing: closed segments are synced, and the newest one is read up to its last whole
+//!   record, so every session is at a batch boundary of its acknowledged history.
 //!
 //! # Checkpoints and recovery
 //!
 //! Every `snapshot_every` batches, and for every session on graceful shutdown, the session
 //! state is written as a checkpoint. The two newest checkpoints are kept, so a checkpoint that
-//! turns out corrupt still leaves an older one plus the log after it. On start the log is read
-//! once, in order, and each session is rebuilt from its newest readable checkpoint (or its
+//! turns out corrupt still leaves an older one plus the log after it. On start the journal is
+//! read once, in order, and each session is rebuilt from its newest readable checkpoint (or its
 //! spec) and its batches after it; they must follow without gaps. Replaying a validated input
 //! through the same code path gives a state bit-identical to the one before the restart.
 //!
 //! # Truncating the log
 //!
-//! A session needs the log rows after the older of its two newest checkpoints (all of its
-//! rows while it has fewer than two). The writer keeps, per session, the first row it still
-//! needs; the log is cut below the smallest of those, a range delete at the front of the
-//! B-tree. A session that stops posting would hold that cut back for ever, so once the log
-//! reaches [`StoreConfig::log_span`] rows past a session's first needed row, the session is
-//! asked to checkpoint (see [`Store::laggards`]); a session with nothing new since its last
-//! checkpoint writes the same state again as a second `copy`, after which it needs no row.
+//! A session needs the records after the older of its two newest checkpoints (all of its
+//! records while it has fewer than two). The journal keeps, per session, the first record it
+//! still needs, and deletes a closed segment once no session needs any record in it (after
+//! the checkpoints that replace it are synced). A session that stops posting would hold that
+//! back for ever, so once the journal is [`StoreConfig::log_span`] records past a session's
+//! first needed record, the session is asked to checkpoint (see [`Store::laggards`]); a session
+//! with nothing new since its last checkpoint writes the same state again as a second `copy`,
+//! after which it needs no record.
 //!
-//! Deleting a session deletes its rows (foreign keys cascade); the space is reused by SQLite.
+//! Deleting a session deletes its rows in the database at once; its records in the journal are
+//! no longer read, and go with their segments, at most about a log span later.
+//!
+//! # Upgrades
+//!
+//! Schema 1 (the log in a table keyed by session) and schema 2 (the log in one table keyed by
+//! a global sequence) are upgraded when opened: the log table is written out as the journal,
+//! synced, and then dropped in the transaction that sets schema 3. An upgrade cut short leaves
+//! schema 2 and its log table, and runs again.
 
 use std::collections::HashMap;
 use std::future::Future;
@@ -109,6 +111,7 @@ use std::thread::JoinHandle;
 use rusqlite::{params, Connection, OptionalExtension};
 
 use super::codec::{self, DecodeError};
+use super::journal::{self, Journal, Record, Seed};
 use super::registry::SessionId;
 use super::session::{Checkpoint, StepInput, TrajectoryPoint};
 use super::spec::{Fleet, SessionSpec};
@@ -120,14 +123,11 @@ pub(crate) type StoredCheckpoint = (u64, Result<Checkpoint, String>);
 pub const DEFAULT_SNAPSHOT_EVERY: u64 = 1000;
 /// Name of the database file in the data directory.
 pub const DB_FILE: &str = "slamd.db";
-/// Schema version this build writes and reads (version 1 is upgraded when opened).
-const SCHEMA: i64 = 2;
+/// Schema version this build writes and reads (versions 1 and 2 are upgraded when opened).
+const SCHEMA: i64 = 3;
 /// Commits between two WAL checkpoints. A thread of its own runs them on its own connection,
 /// so that no commit waits for one (a checkpoint syncs, with `os` durability too).
-const WAL_CHECKPOINT_EVERY: u64 = 4096;
-/// How long an inline append waits for a busy database before handing the batch to the
-/// writer instead.
-const INLINE_SPIN: std::time::Duration = std::time::Duration::from_micros(40);
+const WAL_CHECKPOINT_EVERY: u64 = 64;
 /// SQLite's own checkpoint in the committing connection, in WAL pages: only a backstop for
 /// the checkpointer.
 const WAL_AUTOCHECKPOINT: u64 = 65536;
@@ -139,7 +139,7 @@ const CHECKPOINTS_V2: &str = "(
     body BLOB NOT NULL,
     crc INTEGER NOT NULL,
     PRIMARY KEY (session, upto, copy))";
-/// The columns of schema 2's `log` table.
+/// The columns of schema 2's `log` table (upgraded to the journal).
 const LOG_V2: &str = "(
     seq INTEGER PRIMARY KEY,
     session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
@@ -150,9 +150,6 @@ const LOG_V2: &str = "(
 pub const LOCK_FILE: &str = "slamd.lock";
 /// Default [`StoreConfig::log_span`].
 pub const DEFAULT_LOG_SPAN: u64 = 1 << 16;
-/// The log is cut once this many rows at its front are no longer needed (or 1/64 of the
-/// log span, if less).
-const TRUNCATE_EVERY: u64 = 1024;
 
 /// How far a commit goes before it is acknowledged.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -184,8 +181,9 @@ pub struct StoreConfig {
     pub durability: Durability,
     /// Checkpoint a session every this many batches (at least 1).
     pub snapshot_every: u64,
-    /// Log rows past a session's first needed row after which it is asked to checkpoint
-    /// (at least 1): bounds the log when sessions go quiet.
+    /// Log records past a session's first needed record after which it is asked to
+    /// checkpoint (at least 1): bounds the log when sessions go quiet. A journal segment
+    /// holds at most a quarter of it.
     pub log_span: u64,
 }
 
@@ -231,12 +229,6 @@ enum Op {
         spec: Vec<u8>,
         owner: Option<String>,
         checkpoint: Option<CheckpointRecord>,
-    },
-    /// Batch `n` of a session.
-    Append {
-        id: SessionId,
-        n: u64,
-        body: Vec<u8>,
     },
     /// A checkpoint; truncates the trajectory (and lets the log be cut).
     Checkpoint {
@@ -303,8 +295,10 @@ impl Reply {
     }
 }
 
-/// A command that could not be committed on the caller's thread, for [`Store::submit_op`].
-pub(crate) struct PendingOp(Box<Op>);
+/// A batch written to the journal whose sync is still to come (fsync durability): await it
+/// before applying the batch.
+pub(crate) type Unsynced =
+    std::pin::Pin<Box<dyn Future<Output = Result<(), StoreError>> + Send + 'static>>;
 
 /// A queued command and where its result goes.
 struct Job {
@@ -334,98 +328,36 @@ pub(crate) struct LoggedBatch {
     n: u64,
     body: Vec<u8>,
     crc: i64,
+    /// In the journal (`None`: in `failed_log`, set aside at an earlier start).
+    seq: Option<u64>,
 }
 
 /// Every session's logged batches, each session's in order.
 pub(crate) type SessionLogs = HashMap<SessionId, Vec<LoggedBatch>>;
 
-/// Where each session stands in the log: what the writer needs to cut it.
-#[derive(Debug, Default, Clone)]
-struct Marks {
-    /// The session's first row in the log.
-    first: Option<i64>,
-    /// Its two newest checkpoints, older first: `(upto, its first row after the checkpoint)`.
-    checkpoints: Vec<(u64, Option<i64>)>,
-    /// The last batch logged.
-    last_n: u64,
-}
-
-impl Marks {
-    /// The first row the session still needs; `None`: none of the rows now in the log.
-    fn need_from(&self) -> Option<i64> {
-        match self.checkpoints.as_slice() {
-            [(_, after), _] => *after,
-            _ => self.first,
-        }
-    }
-
-    fn appended(&mut self, n: u64, seq: i64) {
-        self.first.get_or_insert(seq);
-        for (upto, after) in &mut self.checkpoints {
-            if n > *upto && after.is_none() {
-                *after = Some(seq);
-            }
-        }
-        self.last_n = self.last_n.max(n);
-    }
-
-    fn checkpointed(&mut self, upto: u64) {
-        let after = if upto >= self.last_n {
-            None
-        } else {
-            // Batches after `upto` were logged first (not the way sessions write, but safe):
-            // a lower bound of the first of them.
-            self.checkpoints
-                .iter()
-                .rev()
-                .find(|(u, _)| *u <= upto)
-                .and_then(|c| c.1)
-                .or(self.first)
-        };
-        self.checkpoints.push((upto, after));
-        if self.checkpoints.len() > 2 {
-            self.checkpoints.remove(0);
-        }
-    }
-}
-
-/// The log's bookkeeping, owned by whoever holds the connection.
-#[derive(Debug, Default)]
-struct LogMarks {
-    /// The next row's `seq`.
-    next_seq: i64,
-    /// Rows below this are gone.
-    floor: i64,
-    /// Per session.
-    sessions: HashMap<SessionId, Marks>,
-}
-
-impl LogMarks {
-    /// The first row any session needs (`next_seq` if none needs one).
-    fn low_water(&self) -> i64 {
-        self.sessions
-            .values()
-            .filter_map(Marks::need_from)
-            .min()
-            .unwrap_or(self.next_seq)
-    }
-}
-
-/// The connection and the log's bookkeeping, behind one lock.
+/// The connection, behind one lock.
 struct Db {
     conn: Connection,
-    marks: LogMarks,
-    /// Wakes the checkpointer; `None` once closing.
-    wal: Option<mpsc::SyncSender<()>>,
-    /// The commit count when the checkpointer was last woken.
+    /// The log's bookkeeping, told of what each commit changed.
+    journal: Arc<Journal>,
+    /// Wakes the housekeeper; `None` once closing.
+    chores: Option<mpsc::Sender<Chore>>,
+    /// The commit count when a WAL checkpoint was last asked for.
     checkpointed_at: u64,
+}
+
+/// Work for the housekeeping thread.
+enum Chore {
+    /// Copy the WAL into the database.
+    WalCheckpoint,
+    /// Delete the journal segments no session needs (once the checkpoints are synced).
+    Cut,
 }
 
 /// What a committed command changed in the log's bookkeeping.
 enum Effect {
     None,
     Created(SessionId, Option<u64>),
-    Appended(SessionId, u64, i64),
     Checkpointed(SessionId, u64),
     Deleted(SessionId),
 }
@@ -433,24 +365,32 @@ enum Effect {
 /// What the store has done, for metrics and for checking that commits are shared.
 #[derive(Debug, Default)]
 pub struct StoreCounters {
-    /// Transactions committed (each one WAL sync with [`Durability::Fsync`]).
+    /// Durable commits: SQLite transactions, and journal syncs with [`Durability::Fsync`]
+    /// (each one fsync, shared by every batch written since the previous one).
     pub commits: AtomicU64,
-    /// Commands committed (batches, checkpoints, creations, deletions).
+    /// Commands made durable (batches, checkpoints, creations, deletions).
     pub commands: AtomicU64,
     /// Commands that failed.
     pub failures: AtomicU64,
-    /// Log rows deleted because no session needs them any more.
+    /// Log records dropped (with their journal segments) because no session needs them.
     pub log_truncated: AtomicU64,
-    /// Appends committed on the caller's thread ([`Store::try_append_now`]).
-    pub inline_commits: AtomicU64,
-    /// WAL checkpoints run by the writer.
+    /// Batches written to the journal.
+    pub journal_appends: AtomicU64,
+    /// WAL checkpoints run by the housekeeping thread.
     pub wal_checkpoints: AtomicU64,
 }
 
-/// The durable store: the database connection and the group-commit writer in front of it.
+/// The durable store: the journal, the database connection and the group-commit writer in
+/// front of it.
 pub struct Store {
-    /// The main connection and the log's bookkeeping. Used by
-    /// recovery and readers, and by the writer for each commit; `None` once closed.
+    /// The input log.
+    journal: Arc<Journal>,
+    /// What the journal held at open, for [`Store::logs`] (taken once).
+    recovered: Mutex<Option<Vec<Record>>>,
+    /// The journal's syncer (fsync durability), joined on close.
+    syncer: Mutex<Option<JoinHandle<()>>>,
+    /// The main connection. Used by recovery and readers, and by the writer for each commit;
+    /// `None` once closed.
     conn: Arc<Mutex<Option<Db>>>,
     /// The writer's queue; `None` once closed.
     queue: Mutex<Option<mpsc::Sender<Job>>>,
@@ -458,18 +398,14 @@ pub struct Store {
     writer: Mutex<Option<JoinHandle<()>>>,
     /// Checkpoint interval in batches.
     snapshot_every: u64,
-    /// Whether appends may commit on the caller's thread ([`Store::try_append_now`]).
-    inline: bool,
-    /// Rows the log is cut by at least.
-    chunk: i64,
     /// See [`StoreConfig::log_span`].
     log_span: u64,
     /// The database file.
     path: PathBuf,
     /// Commit counters.
     counters: Arc<StoreCounters>,
-    /// The WAL checkpointer thread, joined on close.
-    checkpointer: Mutex<Option<JoinHandle<()>>>,
+    /// The housekeeping thread (WAL checkpoints, journal truncation), joined on close.
+    housekeeper: Mutex<Option<JoinHandle<()>>>,
     /// Held (locked) while the store is open; dropped by [`Store::close`].
     lock: Mutex<Option<std::fs::File>>,
 }
@@ -497,6 +433,7 @@ fn read_log(c: &Connection, sql: &str, out: &mut SessionLogs) -> Result<(), Stri
             n: r.get::<_, i64>(1).map_err(|e| e.to_string())? as u64,
             body: r.get(2).map_err(|e| e.to_string())?,
             crc: r.get(3).map_err(|e| e.to_string())?,
+            seq: None,
         });
     }
     Ok(())
@@ -511,7 +448,7 @@ fn crc(parts: &[&[u8]]) -> u32 {
 }
 
 fn batch_crc(id: &SessionId, n: u64, body: &[u8]) -> u32 {
-    crc(&[id.as_bytes(), &n.to_le_bytes(), body])
+    journal::body_crc(id, n, body)
 }
 
 /// Covers the owner too when there is one; a row without one sums as before owners existed.
@@ -557,11 +494,8 @@ impl Store {
             Durability::Fsync => "FULL",
             Durability::Os => "NORMAL",
         };
-        // Pages of 1 KiB: a commit of a few small batches writes one page to the WAL, so a
-        // smaller page is that much less to write and checksum per commit.
         conn.execute_batch(&format!(
-            "PRAGMA page_size = 1024;
-             PRAGMA journal_mode = WAL;
+            "PRAGMA journal_mode = WAL;
              PRAGMA synchronous = {sync};
              PRAGMA foreign_keys = ON;
              PRAGMA journal_size_limit = 67108864;
@@ -570,63 +504,165 @@ impl Store {
         ))
         .map_err(|e| open_error(&path, in_use(e)))?;
         Self::schema(&conn).map_err(|e| open_error(&path, in_use(e)))?;
-        let found: i64 = conn
-            .query_row("SELECT value FROM meta WHERE key = 'schema'", [], |r| {
-                r.get(0)
-            })
+        let journal_id = Self::journal_id(&conn, &config.dir.join(journal::JOURNAL_DIR))
             .map_err(|e| open_error(&path, e))?;
-        if found != SCHEMA {
-            return Err(open_error(
-                &path,
-                format!("schema version {found}; this slamd reads version {SCHEMA}"),
-            ));
-        }
-        let marks = Self::marks(&conn).map_err(|e| open_error(&path, e))?;
+        let seed = Self::seed(&conn).map_err(|e| open_error(&path, e))?;
         let counters = Arc::new(StoreCounters::default());
+        let fsync = config.durability == Durability::Fsync;
+        let journal_dir = config.dir.join(journal::JOURNAL_DIR);
+        let opened = Journal::open(
+            &journal_dir,
+            journal_id,
+            fsync,
+            config.log_span.max(1),
+            &seed,
+            counters.clone(),
+        )
+        .map_err(|e| open_error(&journal_dir, e))?;
+        for d in &opened.damage {
+            tracing::error!(damage = %d, "the journal is damaged; the sessions it held report what they miss");
+        }
+        let journal = Arc::new(opened.journal);
+        let syncer = if fsync {
+            let journal = journal.clone();
+            Some(
+                std::thread::Builder::new()
+                    .name("slamd-sync".into())
+                    .spawn(move || journal.sync_loop())
+                    .map_err(|e| open_error(&path, e))?,
+            )
+        } else {
+            None
+        };
         let side = Connection::open(&path).map_err(|e| open_error(&path, e))?;
         side.execute_batch(&format!(
             "PRAGMA synchronous = {sync}; PRAGMA busy_timeout = 1000;"
         ))
         .map_err(|e| open_error(&path, e))?;
-        let (wal, wal_rx) = mpsc::sync_channel(1);
-        let checkpointer = std::thread::Builder::new()
-            .name("slamd-wal".into())
+        let (chores, chores_rx) = mpsc::channel();
+        let housekeeper = std::thread::Builder::new()
+            .name("slamd-housekeeping".into())
             .spawn({
-                let counters = counters.clone();
-                move || checkpoint_loop(&wal_rx, &side, &counters)
+                let (counters, journal) = (counters.clone(), journal.clone());
+                move || housekeeping(&chores_rx, &side, &journal, fsync, &counters)
             })
             .map_err(|e| open_error(&path, e))?;
         let conn = Arc::new(Mutex::new(Some(Db {
             conn,
-            marks,
-            wal: Some(wal),
+            journal: journal.clone(),
+            chores: Some(chores),
             checkpointed_at: 0,
         })));
         let (tx, rx) = mpsc::channel();
-        let chunk = (config.log_span / 64).clamp(1, TRUNCATE_EVERY) as i64;
         let writer = std::thread::Builder::new()
             .name("slamd-store".into())
             .spawn({
                 let (conn, counters) = (conn.clone(), counters.clone());
-                move || write_loop(&rx, &conn, &counters, chunk)
+                move || write_loop(&rx, &conn, &counters)
             })
             .map_err(|e| open_error(&path, e))?;
         Ok(Self {
+            journal,
+            recovered: Mutex::new(Some(opened.records)),
+            syncer: Mutex::new(syncer),
             conn,
             queue: Mutex::new(Some(tx)),
             writer: Mutex::new(Some(writer)),
             snapshot_every: config.snapshot_every.max(1),
-            inline: config.durability == Durability::Os,
-            chunk,
             log_span: config.log_span.max(1),
             path,
             counters,
-            checkpointer: Mutex::new(Some(checkpointer)),
+            housekeeper: Mutex::new(Some(housekeeper)),
             lock: Mutex::new(Some(lock)),
         })
     }
 
-    /// Creates the tables if missing, or upgrades a schema-1 database, in one transaction.
+    /// The journal's id, after writing a schema-2 log table out as the journal (the upgrade
+    /// to schema 3: the table is dropped only once the journal is synced, in the transaction
+    /// that sets the schema; cut short, it runs again from the table).
+    fn journal_id(conn: &Connection, dir: &Path) -> Result<u64, String> {
+        let get = |key: &str| -> rusqlite::Result<Option<i64>> {
+            conn.query_row("SELECT value FROM meta WHERE key = ?1", [key], |r| r.get(0))
+                .optional()
+        };
+        let e = |e: rusqlite::Error| e.to_string();
+        match get("schema").map_err(e)? {
+            Some(SCHEMA) => match get("journal").map_err(e)? {
+                Some(_) if !dir.is_dir() => {
+                    return Err(format!(
+                        "{} is missing: it holds every session's log (restore it, or move \
+                         {DB_FILE} away to start empty)",
+                        dir.display()
+                    ))
+                }
+                Some(id) => return Ok(id as u64),
+                // A new database: an empty journal.
+                None => {}
+            },
+            Some(2) => {}
+            found => {
+                return Err(format!(
+                    "schema version {found:?}; this slamd reads versions 1 to {SCHEMA}"
+                ))
+            }
+        }
+        let id = uuid::Uuid::new_v4().as_u64_pair().0;
+        let fresh = !conn
+            .prepare("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'log'")
+            .and_then(|mut q| q.exists([]))
+            .map_err(e)?;
+        if fresh {
+            journal::write_new(dir, id, std::iter::empty())
+                .map_err(|e| format!("{}: {e}", dir.display()))?;
+            conn.execute(
+                "INSERT INTO meta (key, value) VALUES ('journal', ?1)",
+                [id as i64],
+            )
+            .map_err(e)?;
+            return Ok(id);
+        }
+        let mut q = conn
+            .prepare("SELECT seq, session, n, body FROM log ORDER BY seq")
+            .map_err(e)?;
+        let rows = q
+            .query_map([], |r| {
+                Ok((
+                    r.get::<_, i64>(0)? as u64,
+                    r.get::<_, Vec<u8>>(1)?,
+                    r.get::<_, i64>(2)? as u64,
+                    r.get::<_, Vec<u8>>(3)?,
+                ))
+            })
+            .map_err(e)?;
+        let mut records = Vec::new();
+        for row in rows {
+            let (seq, session, n, body) = row.map_err(e)?;
+            match SessionId::from_slice(&session) {
+                Ok(sid) => records.push((seq, sid, n, body)),
+                Err(_) => tracing::error!(seq, "a log row has a malformed session id; skipped"),
+            }
+        }
+        drop(q);
+        let count = records.len();
+        journal::write_new(dir, id, records).map_err(|e| format!("{}: {e}", dir.display()))?;
+        conn.execute_batch(&format!(
+            "BEGIN EXCLUSIVE;
+             DROP TABLE log;
+             INSERT OR REPLACE INTO meta (key, value) VALUES ('journal', {});
+             UPDATE meta SET value = {SCHEMA} WHERE key = 'schema';
+             COMMIT;",
+            id as i64
+        ))
+        .map_err(e)?;
+        tracing::info!(
+            records = count,
+            "upgraded the data directory to schema 3: the log is now the journal"
+        );
+        Ok(id)
+    }
+
+    /// Creates the tables if missing (schema 3, its journal still to make), or upgrades a
+    /// schema-1 database to schema 2, in one transaction.
     fn schema(conn: &Connection) -> rusqlite::Result<()> {
         conn.execute_batch(
             "BEGIN EXCLUSIVE;
@@ -669,9 +705,8 @@ impl Store {
                  UPDATE meta SET value = 2 WHERE key = 'schema';"
             ))?,
             None => conn.execute_batch(&format!(
-                "INSERT INTO meta (key, value) VALUES ('schema', 2);
-                 CREATE TABLE checkpoints {CHECKPOINTS_V2};
-                 CREATE TABLE log {LOG_V2};"
+                "INSERT INTO meta (key, value) VALUES ('schema', {SCHEMA});
+                 CREATE TABLE checkpoints {CHECKPOINTS_V2};"
             ))?,
             Some(_) => {}
         }
@@ -686,48 +721,35 @@ impl Store {
         Ok(())
     }
 
-    /// The log's bookkeeping as the database has it: one pass over the checkpoints and the
-    /// log's keys.
-    fn marks(conn: &Connection) -> rusqlite::Result<LogMarks> {
-        let mut marks = LogMarks::default();
+    /// What the database knows of the sessions, for the journal's bookkeeping: every session
+    /// and the two newest checkpoints of each, older first.
+    fn seed(conn: &Connection) -> rusqlite::Result<Seed> {
+        let mut seed = Seed::default();
         let mut q = conn.prepare(
             "SELECT session, upto FROM checkpoints ORDER BY session, upto DESC, copy DESC",
         )?;
         let mut rows = q.query([])?;
+        let mut newest: HashMap<SessionId, Vec<u64>> = HashMap::new();
         while let Some(r) = rows.next()? {
             let Ok(id) = SessionId::from_slice(&r.get::<_, Vec<u8>>(0)?) else {
                 continue;
             };
-            let m = marks.sessions.entry(id).or_default();
-            if m.checkpoints.len() < 2 {
-                m.checkpoints.insert(0, (r.get::<_, i64>(1)? as u64, None));
+            let kept = newest.entry(id).or_default();
+            if kept.len() < 2 {
+                kept.insert(0, r.get::<_, i64>(1)? as u64);
             }
+        }
+        for (id, uptos) in newest {
+            seed.checkpoints.extend(uptos.into_iter().map(|u| (id, u)));
         }
         let mut q = conn.prepare("SELECT id FROM sessions")?;
         let mut rows = q.query([])?;
         while let Some(r) = rows.next()? {
             if let Ok(id) = SessionId::from_slice(&r.get::<_, Vec<u8>>(0)?) {
-                marks.sessions.entry(id).or_default();
+                seed.sessions.push(id);
             }
         }
-        let mut q = conn.prepare("SELECT seq, session, n FROM log ORDER BY seq")?;
-        let mut rows = q.query([])?;
-        let mut floor = None;
-        let mut last = 0;
-        while let Some(r) = rows.next()? {
-            let seq: i64 = r.get(0)?;
-            floor.get_or_insert(seq);
-            last = seq;
-            let Ok(id) = SessionId::from_slice(&r.get::<_, Vec<u8>>(1)?) else {
-                continue;
-            };
-            if let Some(m) = marks.sessions.get_mut(&id) {
-                m.appended(r.get::<_, i64>(2)? as u64, seq);
-            }
-        }
-        marks.next_seq = last + 1;
-        marks.floor = floor.unwrap_or(marks.next_seq);
-        Ok(marks)
+        Ok(seed)
     }
 
     /// The database file.
@@ -756,54 +778,44 @@ impl Store {
         }
     }
 
-    /// Sessions holding the log back: the log has grown [`StoreConfig::log_span`] rows past
-    /// the first row they need. Each should checkpoint ([`super::Session::refresh_checkpoint`]).
+    /// Sessions holding the log back: the journal has grown [`StoreConfig::log_span`] records
+    /// past the first record they need. Each should checkpoint
+    /// ([`super::Session::refresh_checkpoint`]).
     pub fn laggards(&self) -> Vec<SessionId> {
-        let guard = self.conn.lock().unwrap_or_else(PoisonError::into_inner);
-        let Some(db) = guard.as_ref() else {
-            return Vec::new();
-        };
-        let limit = db.marks.next_seq.saturating_sub(self.log_span as i64);
-        db.marks
-            .sessions
-            .iter()
-            .filter(|(_, m)| m.need_from().is_some_and(|s| s < limit))
-            .map(|(id, _)| *id)
-            .collect()
+        self.journal.laggards(self.log_span)
     }
 
-    /// Moves the log rows of a session that could not be recovered to `failed_log`, where
-    /// they stay (with its spec and checkpoints) until the session is deleted, and stops it
-    /// from holding the log back. Blocking; at start, before serving.
-    pub(crate) fn set_aside(&self, id: &SessionId) -> Result<(), String> {
+    /// Copies the journal records of a session that could not be recovered (`log`, as
+    /// [`Store::logs`] gave it) to `failed_log`, where they stay (with its spec and
+    /// checkpoints) until the session is deleted, and stops it from holding the log back.
+    /// Blocking; at start, before serving.
+    pub(crate) fn set_aside(&self, id: &SessionId, log: &[LoggedBatch]) -> Result<(), String> {
         let mut guard = self.conn.lock().unwrap_or_else(PoisonError::into_inner);
         let db = guard.as_mut().ok_or("the store is closed")?;
         let key = id.as_bytes().as_slice();
-        db.conn
-            .execute_batch("BEGIN")
+        let c = &db.conn;
+        c.execute_batch("BEGIN")
             .and_then(|()| {
-                db.conn.execute(
-                    "INSERT INTO failed_log (session, n, body, crc)
-                     SELECT session, n, body, crc FROM log WHERE session = ?1 ORDER BY seq",
-                    [key],
-                )
+                let mut q = c.prepare_cached(
+                    "INSERT INTO failed_log (session, n, body, crc) VALUES (?1, ?2, ?3, ?4)",
+                )?;
+                for b in log.iter().filter(|b| b.seq.is_some()) {
+                    q.execute(params![key, b.n as i64, b.body, b.crc])?;
+                }
+                Ok(())
             })
-            .and_then(|_| db.conn.execute("DELETE FROM log WHERE session = ?1", [key]))
-            .and_then(|_| db.conn.execute_batch("COMMIT"))
+            .and_then(|()| c.execute_batch("COMMIT"))
             .map_err(|e| {
-                let _ = db.conn.execute_batch("ROLLBACK");
+                let _ = c.execute_batch("ROLLBACK");
                 e.to_string()
             })?;
-        db.marks.sessions.remove(id);
+        self.journal.forget(id);
         Ok(())
     }
 
-    /// Rows in the log now.
-    pub fn log_rows(&self) -> u64 {
-        let guard = self.conn.lock().unwrap_or_else(PoisonError::into_inner);
-        guard
-            .as_ref()
-            .map_or(0, |db| (db.marks.next_seq - db.marks.floor).max(0) as u64)
+    /// Records in the journal now.
+    pub fn log_records(&self) -> u64 {
+        self.journal.records()
     }
 
     /// Every session row, oldest first. An unreadable `sessions` table is an error for the
@@ -918,19 +930,34 @@ impl Store {
         })
     }
 
-    /// The whole log, read once in order and split by session (for recovery), after the rows
-    /// set aside for sessions that failed to recover before (see [`Store::set_aside`]).
+    /// The whole log, read once in order and split by session (for recovery): the rows set
+    /// aside for sessions that failed to recover before (see [`Store::set_aside`]), then the
+    /// journal as it was read at open (which only the first call gets).
     pub(crate) fn logs(&self) -> Result<SessionLogs, String> {
-        self.with_reader(|c| {
+        let mut out = self.with_reader(|c| {
             let mut out = SessionLogs::new();
-            for sql in [
+            read_log(
+                c,
                 "SELECT session, n, body, crc FROM failed_log ORDER BY rowid",
-                "SELECT session, n, body, crc FROM log ORDER BY seq",
-            ] {
-                read_log(c, sql, &mut out)?;
-            }
+                &mut out,
+            )?;
             Ok(out)
-        })
+        })?;
+        let records = self
+            .recovered
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .take()
+            .unwrap_or_default();
+        for r in records {
+            out.entry(r.session).or_default().push(LoggedBatch {
+                n: r.n,
+                body: r.body,
+                crc: i64::from(r.body_crc),
+                seq: Some(r.seq),
+            });
+        }
+        Ok(out)
     }
 
     /// Logs a session's creation (blocking until durable).
@@ -961,64 +988,47 @@ impl Store {
         steps: &[StepInput],
         flush: bool,
     ) -> Result<(), StoreError> {
-        let body = codec::encode_batch(steps, flush);
-        self.submit(Op::Append { id, n, body })
+        let seq = self.write(id, n, steps, flush)?;
+        self.journal.wait_synced(seq).map_err(unavailable)
     }
 
-    /// With `os` durability and the database free, logs batch `n` of a session on the
-    /// calling thread, in its own transaction, and returns whether it is durable; otherwise
-    /// returns the encoded command for [`Store::submit_op`]. A commit without fsync is a
-    /// write to the OS, shorter than waking the writer thread and being woken by it; a busy
-    /// database (the writer or another caller committing) is not waited for.
-    pub(crate) fn try_append_now(
+    fn write(
         &self,
         id: SessionId,
         n: u64,
         steps: &[StepInput],
         flush: bool,
-    ) -> Result<Result<(), StoreError>, PendingOp> {
-        let op = Op::Append {
-            id,
-            n,
-            body: codec::encode_batch(steps, flush),
-        };
-        if !self.inline {
-            return Err(PendingOp(Box::new(op)));
+    ) -> Result<u64, StoreError> {
+        if self.is_closed() {
+            return Err(unavailable("the store is closed"));
         }
-        // Another worker's commit takes a few microseconds: worth a short spin. The writer
-        // may hold the database for milliseconds (a WAL checkpoint, a big session's
-        // checkpoint): then the batch goes through it rather than stalling this worker.
-        let start = std::time::Instant::now();
-        let mut spins = 0u32;
-        let guard = loop {
-            match self.conn.try_lock() {
-                Ok(g) => break g,
-                Err(std::sync::TryLockError::Poisoned(p)) => break p.into_inner(),
-                Err(std::sync::TryLockError::WouldBlock) => {
-                    spins += 1;
-                    if spins.is_multiple_of(64) && start.elapsed() >= INLINE_SPIN {
-                        return Err(PendingOp(Box::new(op)));
-                    }
-                    std::hint::spin_loop();
-                }
-            }
-        };
-        let r = commit_locked(guard, &self.counters, self.chunk, std::slice::from_ref(&op))
-            .pop()
-            .unwrap_or(Ok(()));
-        if r.is_ok() {
-            self.counters.inline_commits.fetch_add(1, Ordering::Relaxed);
-        }
-        Ok(r)
+        let body = codec::encode_batch(steps, flush);
+        self.journal.append(&id, n, &body).map_err(|e| {
+            tracing::error!(error = %e, "storage write failed");
+            self.counters.failures.fetch_add(1, Ordering::Relaxed);
+            unavailable(e)
+        })
     }
 
-    /// Queues a command [`Store::try_append_now`] handed back; the future completes once it
-    /// is durable.
-    pub(crate) fn submit_op(
+    /// Writes batch `n` of a session to the journal on the calling thread. `Ok(None)`: it is
+    /// durable (`os` durability: the OS has it). `Ok(Some(wait))`: it is written, and durable
+    /// once `wait` completes (fsync durability: the syncer's next sync). An error: nothing of
+    /// it is in the log.
+    pub(crate) fn log_batch(
         &self,
-        op: PendingOp,
-    ) -> impl Future<Output = Result<(), StoreError>> + Send + 'static {
-        self.submit_async(*op.0)
+        id: SessionId,
+        n: u64,
+        steps: &[StepInput],
+        flush: bool,
+    ) -> Result<Option<Unsynced>, StoreError> {
+        let seq = self.write(id, n, steps, flush)?;
+        if self.journal.is_synced(seq) {
+            return Ok(None);
+        }
+        let synced = self.journal.synced(seq);
+        Ok(Some(Box::pin(
+            async move { synced.await.map_err(unavailable) },
+        )))
     }
 
     /// [`Store::checkpoint`] for async callers, queued now.
@@ -1045,10 +1055,12 @@ impl Store {
         self.submit(Op::Delete { id })
     }
 
-    /// Fault injection for tests: `Some(pages)` caps the database at that many pages, so the
-    /// next write that needs more fails exactly as on a full disk (`SQLITE_FULL`); `Some(0)`
-    /// caps it at its current size; `None` lifts the cap. Blocking.
-    pub fn limit_pages(&self, pages: Option<u64>) -> Result<(), StoreError> {
+    /// Fault injection for tests: a full disk. `Some(0)` lets neither the database nor the
+    /// journal grow (the next write that needs room fails exactly as on a full disk:
+    /// `SQLITE_FULL`, `ENOSPC`); `Some(pages)` caps the database at that many pages, and the
+    /// journal at that many KiB more; `None` lifts the caps. Blocking.
+    pub fn limit_space(&self, pages: Option<u64>) -> Result<(), StoreError> {
+        self.journal.limit(pages.map(|p| p * 1024));
         self.submit(Op::LimitPages(pages))
     }
 
@@ -1107,23 +1119,33 @@ impl Store {
             // The writer exits once the queue is drained and the sender is gone.
             let _ = writer.join();
         }
+        // No more records; the syncer ends once those written are synced.
+        self.journal.close();
+        let syncer = self
+            .syncer
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .take();
+        if let Some(syncer) = syncer {
+            let _ = syncer.join();
+        }
         let conn = self
             .conn
             .lock()
             .unwrap_or_else(PoisonError::into_inner)
             .take();
-        // The checkpointer ends with its signal; its connection closes before the last one.
-        let checkpointer = self
-            .checkpointer
+        // The housekeeper ends with its queue; its connection closes before the last one.
+        let housekeeper = self
+            .housekeeper
             .lock()
             .unwrap_or_else(PoisonError::into_inner)
             .take();
         let conn = conn.map(|mut db| {
-            db.wal = None;
+            db.chores = None;
             db
         });
-        if let Some(checkpointer) = checkpointer {
-            let _ = checkpointer.join();
+        if let Some(housekeeper) = housekeeper {
+            let _ = housekeeper.join();
         }
         drop(conn);
         // Closed: another store may open the directory now.
@@ -1174,12 +1196,7 @@ impl Drop for Store {
 
 /// The writer thread: takes every queued command, commits them in one transaction, answers
 /// each; ends when the queue's sender is dropped and nothing is left.
-fn write_loop(
-    rx: &mpsc::Receiver<Job>,
-    conn: &Mutex<Option<Db>>,
-    counters: &StoreCounters,
-    chunk: i64,
-) {
+fn write_loop(rx: &mpsc::Receiver<Job>, conn: &Mutex<Option<Db>>, counters: &StoreCounters) {
     while let Ok(first) = rx.recv() {
         let mut jobs = vec![first];
         while jobs.len() < MAX_GROUP {
@@ -1190,24 +1207,51 @@ fn write_loop(
         }
         let (ops, replies): (Vec<Op>, Vec<Reply>) =
             jobs.into_iter().map(|j| (j.op, j.reply)).unzip();
-        let results = commit(conn, counters, chunk, &ops);
+        let results = commit(conn, counters, &ops);
         for (reply, r) in replies.into_iter().zip(results) {
             reply.send(r);
         }
     }
 }
 
-/// The checkpointer thread: on every signal, copies the WAL into the database on its own
-/// connection (PASSIVE: it waits for nobody, and commits go on meanwhile; with `os`
-/// durability its syncs are the only ones). Ends when the signal's sender is dropped.
-fn checkpoint_loop(rx: &mpsc::Receiver<()>, conn: &Connection, counters: &StoreCounters) {
-    while rx.recv().is_ok() {
-        while rx.try_recv().is_ok() {}
-        match conn.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |_| Ok(())) {
-            Ok(()) => {
-                counters.wal_checkpoints.fetch_add(1, Ordering::Relaxed);
+/// The housekeeping thread: WAL checkpoints on its own connection (PASSIVE: it waits for
+/// nobody, and commits go on meanwhile), and journal truncation. With `os` durability a cut
+/// follows a WAL checkpoint, whose sync makes the checkpoints that replace the cut records
+/// durable first; with fsync they are already. Ends when the queue's sender is dropped.
+fn housekeeping(
+    rx: &mpsc::Receiver<Chore>,
+    conn: &Connection,
+    journal: &Journal,
+    fsync: bool,
+    counters: &StoreCounters,
+) {
+    while let Ok(first) = rx.recv() {
+        let (mut wal, mut cut) = (false, false);
+        for chore in std::iter::once(first).chain(rx.try_iter()) {
+            match chore {
+                Chore::WalCheckpoint => wal = true,
+                Chore::Cut => cut = true,
             }
-            Err(e) => tracing::warn!(error = %e, "WAL checkpoint failed; the WAL stays longer"),
+        }
+        let mut synced = fsync;
+        if wal || (cut && !fsync) {
+            match conn.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |_| Ok(())) {
+                Ok(()) => {
+                    counters.wal_checkpoints.fetch_add(1, Ordering::Relaxed);
+                    synced = true;
+                }
+                Err(e) => tracing::warn!(error = %e, "WAL checkpoint failed; the WAL stays longer"),
+            }
+        }
+        if cut && synced {
+            match journal.cut(u64::MAX) {
+                Ok(records) => {
+                    counters.log_truncated.fetch_add(records, Ordering::Relaxed);
+                }
+                Err(e) => {
+                    tracing::warn!(error = %e, "a journal segment could not be deleted; it is kept")
+                }
+            }
         }
     }
 }
@@ -1216,20 +1260,9 @@ fn checkpoint_loop(rx: &mpsc::Receiver<()>, conn: &Connection, counters: &StoreC
 fn commit(
     conn: &Mutex<Option<Db>>,
     counters: &StoreCounters,
-    chunk: i64,
     ops: &[Op],
 ) -> Vec<Result<(), StoreError>> {
-    let guard = conn.lock().unwrap_or_else(PoisonError::into_inner);
-    commit_locked(guard, counters, chunk, ops)
-}
-
-/// [`commit`] with the connection already locked.
-fn commit_locked(
-    mut guard: std::sync::MutexGuard<'_, Option<Db>>,
-    counters: &StoreCounters,
-    chunk: i64,
-    ops: &[Op],
-) -> Vec<Result<(), StoreError>> {
+    let mut guard = conn.lock().unwrap_or_else(PoisonError::into_inner);
     let Some(db) = guard.as_mut() else {
         return ops
             .iter()
@@ -1254,15 +1287,14 @@ fn commit_locked(
             })
             .collect(),
     };
-    if ops.iter().any(|op| matches!(op, Op::Checkpoint { .. })) {
-        truncate(db, counters, chunk);
-    }
-    if let Some(wal) = &db.wal {
+    if let Some(chores) = &db.chores {
+        if ops.iter().any(|op| matches!(op, Op::Checkpoint { .. })) {
+            let _ = chores.send(Chore::Cut);
+        }
         let commits = counters.commits.load(Ordering::Relaxed);
         if commits / WAL_CHECKPOINT_EVERY != db.checkpointed_at / WAL_CHECKPOINT_EVERY {
             db.checkpointed_at = commits;
-            // Full: a checkpoint is running or about to, which is all this asks for.
-            let _ = wal.try_send(());
+            let _ = chores.send(Chore::WalCheckpoint);
         }
     }
     for r in &results {
@@ -1286,38 +1318,15 @@ fn in_use(e: rusqlite::Error) -> String {
     }
 }
 
-/// Cuts the log below the first row any session needs, in steps of [`TRUNCATE_EVERY`] rows.
-/// A failure is harmless: the rows stay until the next attempt.
-fn truncate(db: &mut Db, counters: &StoreCounters, chunk: i64) {
-    let low = db.marks.low_water();
-    if low - db.marks.floor < chunk {
-        return;
-    }
-    let cut = db
-        .conn
-        .prepare_cached("DELETE FROM log WHERE seq < ?1")
-        .and_then(|mut q| q.execute([low]));
-    match cut {
-        Ok(rows) => {
-            counters
-                .log_truncated
-                .fetch_add(rows as u64, Ordering::Relaxed);
-            db.marks.floor = low;
-        }
-        Err(e) => tracing::warn!(error = %e, "the log could not be cut; it is kept"),
-    }
-}
-
 /// One transaction over `ops`; the log's bookkeeping follows only once it is committed.
 /// BEGIN and COMMIT are cached statements: rusqlite's `Transaction` parses them anew every
 /// time, which showed in profiles of small batches.
 fn transaction(db: &mut Db, ops: &[&Op]) -> Result<(), StoreError> {
-    let mut next_seq = db.marks.next_seq;
     let mut effects = Vec::with_capacity(ops.len());
     let mut run = |c: &Connection| -> rusqlite::Result<()> {
         c.prepare_cached("BEGIN")?.execute([])?;
         for op in ops {
-            effects.push(exec(c, op, &mut next_seq)?);
+            effects.push(exec(c, op)?);
         }
         c.prepare_cached("COMMIT")?.execute([])?;
         Ok(())
@@ -1330,31 +1339,18 @@ fn transaction(db: &mut Db, ops: &[&Op]) -> Result<(), StoreError> {
         }
         unavailable(e)
     })?;
-    let marks = &mut db.marks;
-    marks.next_seq = next_seq;
     for effect in effects {
         match effect {
             Effect::None => {}
-            Effect::Created(id, upto) => {
-                let m = marks.sessions.entry(id).or_default();
-                if let Some(upto) = upto {
-                    m.last_n = upto;
-                    m.checkpointed(upto);
-                }
-            }
-            Effect::Appended(id, n, seq) => marks.sessions.entry(id).or_default().appended(n, seq),
-            Effect::Checkpointed(id, upto) => {
-                marks.sessions.entry(id).or_default().checkpointed(upto);
-            }
-            Effect::Deleted(id) => {
-                marks.sessions.remove(&id);
-            }
+            Effect::Created(id, upto) => db.journal.created(id, upto),
+            Effect::Checkpointed(id, upto) => db.journal.checkpointed(id, upto),
+            Effect::Deleted(id) => db.journal.forget(&id),
         }
     }
     Ok(())
 }
 
-fn exec(c: &Connection, op: &Op, next_seq: &mut i64) -> rusqlite::Result<Effect> {
+fn exec(c: &Connection, op: &Op) -> rusqlite::Result<Effect> {
     match op {
         Op::Create {
             id,
@@ -1377,21 +1373,6 @@ fn exec(c: &Connection, op: &Op, next_seq: &mut i64) -> rusqlite::Result<Effect>
                 put_checkpoint(c, id, record)?;
             }
             Ok(Effect::Created(*id, checkpoint.as_ref().map(|r| r.upto)))
-        }
-        Op::Append { id, n, body } => {
-            let seq = *next_seq;
-            c.prepare_cached(
-                "INSERT INTO log (seq, session, n, body, crc) VALUES (?1, ?2, ?3, ?4, ?5)",
-            )?
-            .execute(params![
-                seq,
-                id.as_bytes().as_slice(),
-                *n as i64,
-                body,
-                batch_crc(id, *n, body) as i64
-            ])?;
-            *next_seq += 1;
-            Ok(Effect::Appended(*id, *n, seq))
         }
         Op::Checkpoint { id, record } => {
             put_checkpoint(c, id, record)?;

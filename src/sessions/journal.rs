@@ -1,0 +1,1032 @@
+//! The input log: append-only segment files of CRC-framed records, one record per accepted
+//! batch of any session, in the order the batches were accepted.
+//!
+//! # Why a file of its own
+//!
+//! A batch's log write is on the path of every request. In SQLite it was a transaction
+//! (BEGIN, an INSERT, COMMIT, the WAL frame and its index, the shared-memory locks): profiled
+//! under load, about a quarter of the server's CPU with `os` durability. Here it is one
+//! `pwrite` of the framed record, under a lock held for that write only, on the request's own
+//! worker. With [`Durability::Fsync`](super::store::Durability::Fsync) a syncer thread
+//! `fdatasync`s the segment for everyone who wrote since its last sync (group commit), and each
+//! writer waits for the sync that covers its record.
+//!
+//! # Layout
+//!
+//! `journal/` in the data directory holds segments named by their first record's sequence
+//! number (`00000000000000000001.log`). A segment starts with a 24-byte header (magic
+//! `SLAMDLOG`, format version, the journal's id, which the database keeps too, so a segment
+//! from another data directory is not read), then records:
+//!
+//! ```text
+//! 0   len       u32   body length
+//! 4   seq       u64   global sequence number (consecutive across segments)
+//! 12  session   16 B  session id
+//! 28  n         u64   the session's batch number
+//! 36  body_crc  u32   CRC-32 of (session, n, body): the checksum the session checks
+//! 40  head_crc  u32   CRC-32 of bytes 0..40
+//! 44  body      len B the batch, encoded by [`super::codec::encode_batch`]
+//! ```
+//!
+//! All integers are little-endian. The header checksum keeps the framing trustworthy: a
+//! damaged body is still a record of known length (its session fails with "batch n fails its
+//! checksum", and every other session reads on). A damaged header is skipped by searching for
+//! the next valid one, and the records lost in between are reported. A record cut short at the
+//! end of the newest segment is a write the crash interrupted, never acknowledged: it is cut
+//! off at open.
+//!
+//! # Bookkeeping and truncation
+//!
+//! The journal knows, per session, the first record it still needs (after the older of its two
+//! newest checkpoints: [`Marks`]). A segment is deleted once every session needs only records
+//! after it. A segment is closed once it holds [`SEGMENT_BYTES`] or a quarter of the log span,
+//! whichever comes first, so the journal stays within about 1.25 log spans.
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io;
+use std::os::unix::fs::FileExt;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
+
+use super::registry::SessionId;
+use super::store::StoreCounters;
+
+/// The journal's directory inside the data directory.
+pub const JOURNAL_DIR: &str = "journal";
+/// A segment is closed once it is this large.
+pub const SEGMENT_BYTES: u64 = 8 << 20;
+const MAGIC: &[u8; 8] = b"SLAMDLOG";
+const VERSION: u32 = 1;
+/// Segment header: magic, version, reserved (zero), journal id.
+const FILE_HEAD: usize = 24;
+/// Record header.
+const HEAD: usize = 44;
+/// Larger bodies are not believed (a request body is at most a few MiB).
+const MAX_BODY: u32 = 256 << 20;
+
+/// One record as read back.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Record {
+    /// Global sequence number.
+    pub seq: u64,
+    /// The session it belongs to.
+    pub session: SessionId,
+    /// The session's batch number.
+    pub n: u64,
+    /// The encoded batch.
+    pub body: Vec<u8>,
+    /// The checksum written with it (of session, n and body); checked by the session's replay.
+    pub body_crc: u32,
+    /// Where it is: its segment's index in [`Scan::segments`], and its offset in that file.
+    pub at: (usize, u64),
+}
+
+/// A segment file as found by [`scan`].
+#[derive(Debug, Clone)]
+pub struct Segment {
+    /// The first sequence number it may hold (from its name).
+    pub first: u64,
+    /// Its path.
+    pub path: PathBuf,
+    /// Bytes up to the end of its last valid record.
+    pub valid_len: u64,
+    /// Its length on disk.
+    pub file_len: u64,
+}
+
+/// What [`scan`] found: every readable record in order, the segments, and what was wrong.
+#[derive(Debug, Default)]
+pub struct Scan {
+    /// The records, by sequence number.
+    pub records: Vec<Record>,
+    /// The segments, oldest first (those whose header does not read are not listed).
+    pub segments: Vec<Segment>,
+    /// Damage found (unreadable stretches, foreign or unreadable segments), for the log.
+    pub damage: Vec<String>,
+    /// The journal id the segments carry (`None`: no readable segment).
+    pub id: Option<u64>,
+}
+
+fn crc(parts: &[&[u8]]) -> u32 {
+    let mut h = crc32fast::Hasher::new();
+    for p in parts {
+        h.update(p);
+    }
+    h.finalize()
+}
+
+/// The checksum of a batch body as the session replay checks it.
+pub(crate) fn body_crc(id: &SessionId, n: u64, body: &[u8]) -> u32 {
+    crc(&[id.as_bytes(), &n.to_le_bytes(), body])
+}
+
+fn segment_name(first: u64) -> String {
+    format!("{first:020}.log")
+}
+
+fn u32_at(b: &[u8], at: usize) -> u32 {
+    u32::from_le_bytes(b[at..at + 4].try_into().expect("4 bytes"))
+}
+
+fn u64_at(b: &[u8], at: usize) -> u64 {
+    u64::from_le_bytes(b[at..at + 8].try_into().expect("8 bytes"))
+}
+
+/// Appends record `seq` to `out`.
+fn frame(out: &mut Vec<u8>, seq: u64, id: &SessionId, n: u64, body: &[u8]) {
+    let start = out.len();
+    out.extend_from_slice(&(body.len() as u32).to_le_bytes());
+    out.extend_from_slice(&seq.to_le_bytes());
+    out.extend_from_slice(id.as_bytes());
+    out.extend_from_slice(&n.to_le_bytes());
+    out.extend_from_slice(&body_crc(id, n, body).to_le_bytes());
+    let head = crc(&[&out[start..start + 40]]);
+    out.extend_from_slice(&head.to_le_bytes());
+    out.extend_from_slice(body);
+}
+
+/// The record whose header starts at `at`, if its header checks and its body fits in `b`.
+fn record_at(b: &[u8], at: usize) -> Option<Record> {
+    let head = b.get(at..at + HEAD)?;
+    if crc(&[&head[..40]]) != u32_at(head, 40) {
+        return None;
+    }
+    let len = u32_at(head, 0);
+    if len > MAX_BODY {
+        return None;
+    }
+    let body = b.get(at + HEAD..at + HEAD + len as usize)?;
+    Some(Record {
+        seq: u64_at(head, 4),
+        session: SessionId::from_slice(&head[12..28]).ok()?,
+        n: u64_at(head, 28),
+        body: body.to_vec(),
+        body_crc: u32_at(head, 36),
+        at: (0, at as u64),
+    })
+}
+
+fn file_head(journal: u64) -> [u8; FILE_HEAD] {
+    let mut h = [0u8; FILE_HEAD];
+    h[..8].copy_from_slice(MAGIC);
+    h[8..12].copy_from_slice(&VERSION.to_le_bytes());
+    h[16..24].copy_from_slice(&journal.to_le_bytes());
+    h
+}
+
+/// Reads every segment in `dir` (a journal directory), oldest first. Changes nothing.
+pub fn scan(dir: &Path) -> io::Result<Scan> {
+    let mut names: Vec<(u64, PathBuf)> = Vec::new();
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(Scan::default()),
+        Err(e) => return Err(e),
+    };
+    for entry in entries {
+        let path = entry?.path();
+        let first = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .and_then(|n| n.strip_suffix(".log"))
+            .and_then(|n| n.parse::<u64>().ok());
+        if let Some(first) = first {
+            names.push((first, path));
+        }
+    }
+    names.sort();
+    let mut out = Scan::default();
+    let last_index = names.len().saturating_sub(1);
+    for (i, (first, path)) in names.into_iter().enumerate() {
+        let bytes = std::fs::read(&path)?;
+        let name = path.display();
+        if bytes.len() < FILE_HEAD {
+            if i == last_index {
+                // Created, its header not yet written, when the process died.
+                out.segments.push(Segment {
+                    first,
+                    path: path.clone(),
+                    valid_len: 0,
+                    file_len: bytes.len() as u64,
+                });
+            } else {
+                out.damage
+                    .push(format!("{name}: too short for a segment header"));
+            }
+            continue;
+        }
+        if &bytes[..8] != MAGIC || u32_at(&bytes, 8) != VERSION {
+            out.damage.push(format!(
+                "{name}: not a slamd journal segment (format {VERSION})"
+            ));
+            continue;
+        }
+        let id = u64_at(&bytes, 16);
+        match out.id {
+            Some(j) if j != id => {
+                out.damage
+                    .push(format!("{name}: belongs to another journal; not read"));
+                continue;
+            }
+            _ => out.id = Some(id),
+        }
+        let mut at = FILE_HEAD;
+        let mut prev = out.records.last().map(|r| r.seq);
+        let mut valid_len = at;
+        while at < bytes.len() {
+            let next = record_at(&bytes, at).filter(|r| prev.is_none_or(|p| r.seq > p));
+            let Some(r) = next else {
+                // Lost framing: look for the next record that checks.
+                let found = (at + 1..bytes.len().saturating_sub(HEAD - 1)).find_map(|q| {
+                    record_at(&bytes, q)
+                        .filter(|r| prev.is_none_or(|p| r.seq > p))
+                        .map(|r| (q, r))
+                });
+                match found {
+                    Some((q, r)) => {
+                        out.damage.push(format!(
+                            "{name}: bytes {at}..{q} are unreadable (records {} to {} lost)",
+                            prev.map_or(first, |p| p + 1),
+                            r.seq - 1
+                        ));
+                        // Reported: not again as a gap.
+                        prev = Some(r.seq - 1);
+                        at = q;
+                        continue;
+                    }
+                    None => {
+                        if i != last_index {
+                            out.damage.push(format!(
+                                "{name}: its last {} bytes are unreadable",
+                                bytes.len() - at
+                            ));
+                        }
+                        break;
+                    }
+                }
+            };
+            if let Some(p) = prev {
+                if r.seq != p + 1 {
+                    out.damage.push(format!(
+                        "{name}: records {} to {} are missing",
+                        p + 1,
+                        r.seq - 1
+                    ));
+                }
+            }
+            at += HEAD + r.body.len();
+            valid_len = at;
+            prev = Some(r.seq);
+            out.records.push(Record {
+                at: (out.segments.len(), r.at.1),
+                ..r
+            });
+        }
+        out.segments.push(Segment {
+            first,
+            path,
+            valid_len: valid_len as u64,
+            file_len: bytes.len() as u64,
+        });
+    }
+    Ok(out)
+}
+
+/// Where each session stands in the log: what truncation needs.
+#[derive(Debug, Default, Clone)]
+struct Marks {
+    /// The session's first record in the journal.
+    first: Option<u64>,
+    /// Its two newest checkpoints, older first: `(upto, its first record after it)`.
+    checkpoints: Vec<(u64, Option<u64>)>,
+    /// The last batch logged.
+    last_n: u64,
+}
+
+impl Marks {
+    /// The first record the session still needs; `None`: none of those in the journal.
+    fn need_from(&self) -> Option<u64> {
+        match self.checkpoints.as_slice() {
+            [(_, after), _] => *after,
+            _ => self.first,
+        }
+    }
+
+    fn appended(&mut self, n: u64, seq: u64) {
+        self.first.get_or_insert(seq);
+        for (upto, after) in &mut self.checkpoints {
+            if n > *upto && after.is_none() {
+                *after = Some(seq);
+            }
+        }
+        self.last_n = self.last_n.max(n);
+    }
+
+    fn checkpointed(&mut self, upto: u64) {
+        let after = if upto >= self.last_n {
+            None
+        } else {
+            // Batches after `upto` were logged first (not the way sessions write, but safe):
+            // a lower bound of the first of them.
+            self.checkpoints
+                .iter()
+                .rev()
+                .find(|(u, _)| *u <= upto)
+                .and_then(|c| c.1)
+                .or(self.first)
+        };
+        self.checkpoints.push((upto, after));
+        if self.checkpoints.len() > 2 {
+            self.checkpoints.remove(0);
+        }
+    }
+}
+
+/// The open segment and the log's bookkeeping, behind one lock held for one write.
+struct Tail {
+    /// The open segment (shared with the syncer, which syncs it outside the lock).
+    file: Arc<File>,
+    /// Its first sequence number.
+    first: u64,
+    /// Its length.
+    len: u64,
+    /// Records in it.
+    records: u64,
+    /// The next record's sequence number.
+    next_seq: u64,
+    /// Closed segments: first sequence number → path.
+    closed: BTreeMap<u64, PathBuf>,
+    /// Per session.
+    sessions: HashMap<SessionId, Marks>,
+    /// Fault injection: bytes the journal may still grow by.
+    room: Option<u64>,
+    /// Set once a write could not be undone or a sync failed: the journal takes no more.
+    broken: Option<String>,
+    /// Set by [`Journal::close`]: the journal takes no more.
+    shut: bool,
+    /// Reused for framing.
+    buf: Vec<u8>,
+}
+
+impl Tail {
+    /// The first record any session needs (`next_seq` if none needs one).
+    fn low_water(&self) -> u64 {
+        self.sessions
+            .values()
+            .filter_map(Marks::need_from)
+            .min()
+            .unwrap_or(self.next_seq)
+    }
+
+    /// The first sequence number still in the journal.
+    fn floor(&self) -> u64 {
+        self.closed.keys().next().copied().unwrap_or(self.first)
+    }
+}
+
+/// How far the syncer has got.
+#[derive(Debug, Clone, Default)]
+struct Synced {
+    /// Every record up to this one is synced.
+    upto: u64,
+    /// A sync failed: nothing after `upto` will be.
+    failed: Option<String>,
+}
+
+/// The open journal.
+pub(crate) struct Journal {
+    dir: PathBuf,
+    id: u64,
+    fsync: bool,
+    /// Close a segment after this many records.
+    segment_records: u64,
+    tail: Mutex<Tail>,
+    /// Wakes the syncer (with the tail's lock).
+    written: Condvar,
+    synced: Mutex<Synced>,
+    synced_cv: Condvar,
+    synced_tx: tokio::sync::watch::Sender<Synced>,
+    /// Set on close: the syncer ends once everything written is synced.
+    closing: AtomicBool,
+    /// Appends (`commands`, `journal_appends`) and syncs (`commits`).
+    counters: Arc<StoreCounters>,
+}
+
+impl std::fmt::Debug for Journal {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Journal")
+            .field("dir", &self.dir)
+            .finish_non_exhaustive()
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
+fn sync_dir(dir: &Path) -> io::Result<()> {
+    File::open(dir)?.sync_all()
+}
+
+/// Creates segment `first` with its header.
+fn create_segment(dir: &Path, journal: u64, first: u64, fsync: bool) -> io::Result<File> {
+    let path = dir.join(segment_name(first));
+    let file = File::options()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(true)
+        .open(&path)?;
+    file.write_all_at(&file_head(journal), 0)?;
+    if fsync {
+        file.sync_data()?;
+        sync_dir(dir)?;
+    }
+    Ok(file)
+}
+
+/// Writes `records` (in sequence order, from an older schema's log table) as a new journal
+/// `journal` in `dir`, synced. Whatever `dir` held is removed first.
+pub(crate) fn write_new(
+    dir: &Path,
+    journal: u64,
+    records: impl IntoIterator<Item = (u64, SessionId, u64, Vec<u8>)>,
+) -> io::Result<()> {
+    if dir.exists() {
+        std::fs::remove_dir_all(dir)?;
+    }
+    std::fs::create_dir_all(dir)?;
+    let mut records = records.into_iter().peekable();
+    let first = records.peek().map_or(1, |r| r.0);
+    let file = create_segment(dir, journal, first, false)?;
+    let mut buf = Vec::new();
+    for (seq, id, n, body) in records {
+        frame(&mut buf, seq, &id, n, &body);
+    }
+    file.write_all_at(&buf, FILE_HEAD as u64)?;
+    file.sync_all()?;
+    if let Some(parent) = dir.parent() {
+        sync_dir(parent)?;
+    }
+    sync_dir(dir)
+}
+
+/// What the database knows of the sessions when the journal is opened.
+#[derive(Debug, Default)]
+pub(crate) struct Seed {
+    /// Every session.
+    pub sessions: Vec<SessionId>,
+    /// The two newest checkpoints of each, `(session, upto)`, older first.
+    pub checkpoints: Vec<(SessionId, u64)>,
+}
+
+/// What [`Journal::open`] read: the records, for recovery, and what was wrong, for the log.
+pub(crate) struct Opened {
+    pub journal: Journal,
+    pub records: Vec<Record>,
+    pub damage: Vec<String>,
+}
+
+impl Journal {
+    /// Opens the journal `id` in `dir` (creating it if missing), cuts off a torn final record,
+    /// and reads everything for recovery. `log_span` sizes the segments; `seed` is what the
+    /// database knows of the sessions, for the bookkeeping.
+    pub(crate) fn open(
+        dir: &Path,
+        id: u64,
+        fsync: bool,
+        log_span: u64,
+        seed: &Seed,
+        counters: Arc<StoreCounters>,
+    ) -> Result<Opened, String> {
+        std::fs::create_dir_all(dir).map_err(|e| e.to_string())?;
+        let scan = scan(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        if let Some(found) = scan.id {
+            if found != id {
+                return Err(format!(
+                    "{}: its segments belong to another data directory's database",
+                    dir.display()
+                ));
+            }
+        }
+        let mut damage = scan.damage;
+        let next_seq = scan.records.last().map_or_else(
+            || scan.segments.last().map_or(1, |s| s.first),
+            |r| r.seq + 1,
+        );
+        let mut closed: BTreeMap<u64, PathBuf> = scan
+            .segments
+            .iter()
+            .map(|s| (s.first, s.path.clone()))
+            .collect();
+        let (file, first, len) = match scan.segments.last() {
+            Some(s) if s.valid_len >= FILE_HEAD as u64 => {
+                closed.remove(&s.first);
+                let file = File::options()
+                    .read(true)
+                    .write(true)
+                    .open(&s.path)
+                    .map_err(|e| format!("{}: {e}", s.path.display()))?;
+                if s.file_len > s.valid_len {
+                    damage.push(format!(
+                        "{}: {} bytes after the last whole record cut off (a write the \
+                         crash interrupted, never acknowledged)",
+                        s.path.display(),
+                        s.file_len - s.valid_len
+                    ));
+                    file.set_len(s.valid_len)
+                        .and_then(|()| file.sync_data())
+                        .map_err(|e| format!("{}: {e}", s.path.display()))?;
+                }
+                (file, s.first, s.valid_len)
+            }
+            _ => {
+                if let Some(s) = scan.segments.last() {
+                    // A segment whose header was never written: start it again.
+                    closed.remove(&s.first);
+                }
+                let file = create_segment(dir, id, next_seq, true)
+                    .map_err(|e| format!("{}: {e}", dir.display()))?;
+                (file, next_seq, FILE_HEAD as u64)
+            }
+        };
+        let records_in_open = scan
+            .records
+            .iter()
+            .rev()
+            .take_while(|r| r.seq >= first)
+            .count() as u64;
+        let mut sessions: HashMap<SessionId, Marks> = HashMap::new();
+        for id in &seed.sessions {
+            sessions.entry(*id).or_default();
+        }
+        for (id, upto) in &seed.checkpoints {
+            sessions.entry(*id).or_default().checkpointed(*upto);
+        }
+        for r in &scan.records {
+            sessions.entry(r.session).or_default().appended(r.n, r.seq);
+        }
+        let (synced_tx, _) = tokio::sync::watch::channel(Synced {
+            upto: next_seq - 1,
+            failed: None,
+        });
+        let journal = Journal {
+            dir: dir.to_path_buf(),
+            id,
+            fsync,
+            segment_records: (log_span / 4).max(1),
+            tail: Mutex::new(Tail {
+                file: Arc::new(file),
+                first,
+                len,
+                records: records_in_open,
+                next_seq,
+                closed,
+                sessions,
+                room: None,
+                broken: None,
+                shut: false,
+                buf: Vec::new(),
+            }),
+            written: Condvar::new(),
+            synced: Mutex::new(Synced {
+                upto: next_seq - 1,
+                failed: None,
+            }),
+            synced_cv: Condvar::new(),
+            synced_tx,
+            closing: false.into(),
+            counters,
+        };
+        Ok(Opened {
+            journal,
+            records: scan.records,
+            damage,
+        })
+    }
+
+    /// Writes batch `n` of session `id`; returns its sequence number once the OS has it
+    /// (durable against a crash of the process; with fsync, see [`Journal::wait_synced`]).
+    /// On failure nothing of it stays in the journal.
+    pub(crate) fn append(&self, id: &SessionId, n: u64, body: &[u8]) -> Result<u64, String> {
+        let mut guard = lock(&self.tail);
+        let t = &mut *guard;
+        if let Some(why) = &t.broken {
+            return Err(why.clone());
+        }
+        if t.shut {
+            return Err("the store is closed".into());
+        }
+        if t.records >= self.segment_records || t.len >= SEGMENT_BYTES {
+            self.roll(t)?;
+        }
+        let seq = t.next_seq;
+        let mut buf = std::mem::take(&mut t.buf);
+        buf.clear();
+        frame(&mut buf, seq, id, n, body);
+        let written = match t.room {
+            Some(room) if room < buf.len() as u64 => Err(io::Error::new(
+                io::ErrorKind::StorageFull,
+                "no space left on the device (capped)",
+            )),
+            _ => t.file.write_all_at(&buf, t.len),
+        };
+        if let Err(e) = written {
+            // A partial record must not stay where the next one follows it.
+            if let Err(e2) = t.file.set_len(t.len) {
+                t.broken = Some(format!(
+                    "the journal could not undo a failed write ({e2}); restart the server"
+                ));
+            }
+            t.buf = buf;
+            return Err(format!("journal write: {e}"));
+        }
+        if let Some(room) = &mut t.room {
+            *room -= buf.len() as u64;
+        }
+        t.len += buf.len() as u64;
+        t.records += 1;
+        t.next_seq += 1;
+        t.buf = buf;
+        t.sessions.entry(*id).or_default().appended(n, seq);
+        drop(guard);
+        self.counters.commands.fetch_add(1, Ordering::Relaxed);
+        self.counters
+            .journal_appends
+            .fetch_add(1, Ordering::Relaxed);
+        if self.fsync {
+            self.written.notify_one();
+        }
+        Ok(seq)
+    }
+
+    /// Closes the open segment and starts the next one.
+    fn roll(&self, t: &mut Tail) -> Result<(), String> {
+        let fail = |t: &mut Tail, e: io::Error| {
+            let why = format!("the journal could not start a segment: {e}");
+            if self.fsync {
+                t.broken = Some(why.clone());
+            }
+            why
+        };
+        if self.fsync {
+            // The syncer syncs the open segment only: what it has not synced here is synced
+            // now, before anything lands in the next one.
+            if let Err(e) = t.file.sync_data() {
+                return Err(fail(t, e));
+            }
+        }
+        let file = match create_segment(&self.dir, self.id, t.next_seq, self.fsync) {
+            Ok(f) => f,
+            Err(e) => return Err(fail(t, e)),
+        };
+        let old = std::mem::replace(&mut t.file, Arc::new(file));
+        if !self.fsync {
+            // With `os` durability nothing waits for it; it is synced so that after a power
+            // loss the older segments are whole (the newest one may lose its tail).
+            std::thread::spawn(move || {
+                let _ = old.sync_data();
+            });
+        }
+        let path = self.dir.join(segment_name(t.first));
+        t.closed.insert(t.first, path);
+        t.first = t.next_seq;
+        t.len = FILE_HEAD as u64;
+        t.records = 0;
+        Ok(())
+    }
+
+    /// Blocks until record `seq` is synced (fsync durability; at once otherwise).
+    pub(crate) fn wait_synced(&self, seq: u64) -> Result<(), String> {
+        if !self.fsync {
+            return Ok(());
+        }
+        let mut s = lock(&self.synced);
+        loop {
+            if s.upto >= seq {
+                return Ok(());
+            }
+            if let Some(why) = &s.failed {
+                return Err(why.clone());
+            }
+            s = self
+                .synced_cv
+                .wait(s)
+                .unwrap_or_else(PoisonError::into_inner);
+        }
+    }
+
+    /// Completes once record `seq` is synced (fsync durability; at once otherwise).
+    pub(crate) fn synced(
+        &self,
+        seq: u64,
+    ) -> impl std::future::Future<Output = Result<(), String>> + Send + 'static {
+        let rx = self.fsync.then(|| self.synced_tx.subscribe());
+        async move {
+            let Some(mut rx) = rx else {
+                return Ok(());
+            };
+            let s = rx
+                .wait_for(|s| s.upto >= seq || s.failed.is_some())
+                .await
+                .map_err(|_| "the journal's syncer stopped".to_string())?
+                .clone();
+            if s.upto >= seq {
+                Ok(())
+            } else {
+                Err(s.failed.unwrap_or_default())
+            }
+        }
+    }
+
+    /// The syncer: syncs the open segment whenever records were written since its last sync
+    /// and publishes how far it got. Runs until [`Journal::close`]; fsync durability only.
+    pub(crate) fn sync_loop(&self) {
+        loop {
+            let (file, target) = {
+                let mut t = lock(&self.tail);
+                loop {
+                    let done = lock(&self.synced).upto;
+                    if t.next_seq - 1 > done && t.broken.is_none() {
+                        break;
+                    }
+                    if self.closing.load(Ordering::Acquire) {
+                        return;
+                    }
+                    t = self
+                        .written
+                        .wait_timeout(t, std::time::Duration::from_millis(100))
+                        .unwrap_or_else(PoisonError::into_inner)
+                        .0;
+                }
+                (t.file.clone(), t.next_seq - 1)
+            };
+            let r = file.sync_data();
+            let failed = r.err().map(|e| {
+                let why = format!(
+                    "the journal could not be synced ({e}); it takes no more writes until the \
+                     server restarts"
+                );
+                tracing::error!(error = %why, "journal sync failed");
+                lock(&self.tail).broken = Some(why.clone());
+                why
+            });
+            let mut s = lock(&self.synced);
+            match failed {
+                None => {
+                    self.counters.commits.fetch_add(1, Ordering::Relaxed);
+                    s.upto = s.upto.max(target);
+                }
+                Some(why) => s.failed = Some(why),
+            }
+            let published = s.clone();
+            drop(s);
+            self.synced_cv.notify_all();
+            self.synced_tx.send_replace(published);
+        }
+    }
+
+    /// Stops the syncer once it has synced everything written (it returns from
+    /// [`Journal::sync_loop`]), and syncs the open segment.
+    pub(crate) fn close(&self) {
+        let file = {
+            let mut t = lock(&self.tail);
+            t.shut = true;
+            t.file.clone()
+        };
+        self.closing.store(true, Ordering::Release);
+        self.written.notify_all();
+        let _ = file.sync_data();
+    }
+
+    /// Whether record `seq` is durable already (always, with `os` durability).
+    pub(crate) fn is_synced(&self, seq: u64) -> bool {
+        !self.fsync || lock(&self.synced).upto >= seq
+    }
+
+    /// A session was created (with a checkpoint after batch `upto`, for imports).
+    pub(crate) fn created(&self, id: SessionId, upto: Option<u64>) {
+        let mut t = lock(&self.tail);
+        let m = t.sessions.entry(id).or_default();
+        if let Some(upto) = upto {
+            m.last_n = upto;
+            m.checkpointed(upto);
+        }
+    }
+
+    /// A checkpoint of session `id` after batch `upto` is durable.
+    pub(crate) fn checkpointed(&self, id: SessionId, upto: u64) {
+        lock(&self.tail)
+            .sessions
+            .entry(id)
+            .or_default()
+            .checkpointed(upto);
+    }
+
+    /// Session `id` is gone (deleted, or set aside): it needs no record any more.
+    pub(crate) fn forget(&self, id: &SessionId) {
+        lock(&self.tail).sessions.remove(id);
+    }
+
+    /// The first record any session needs.
+    #[cfg(test)]
+    fn low_water(&self) -> u64 {
+        lock(&self.tail).low_water()
+    }
+
+    /// Sessions that need a record more than `span` records back.
+    pub(crate) fn laggards(&self, span: u64) -> Vec<SessionId> {
+        let t = lock(&self.tail);
+        let limit = t.next_seq.saturating_sub(span);
+        t.sessions
+            .iter()
+            .filter(|(_, m)| m.need_from().is_some_and(|s| s < limit))
+            .map(|(id, _)| *id)
+            .collect()
+    }
+
+    /// Records in the journal now (from the first kept segment on).
+    pub(crate) fn records(&self) -> u64 {
+        let t = lock(&self.tail);
+        t.next_seq - t.floor()
+    }
+
+    /// Deletes the closed segments whose records are all below `below`; returns the records
+    /// they held. The caller makes sure the checkpoints that replace them are durable first.
+    pub(crate) fn cut(&self, below: u64) -> Result<u64, String> {
+        let doomed: Vec<(u64, PathBuf, u64)> = {
+            let mut t = lock(&self.tail);
+            let below = below.min(t.low_water());
+            let firsts: Vec<u64> = t.closed.keys().copied().collect();
+            let mut doomed = Vec::new();
+            for (i, first) in firsts.iter().enumerate() {
+                let end = firsts.get(i + 1).copied().unwrap_or(t.first);
+                if end > below {
+                    break;
+                }
+                let path = t.closed.remove(first).expect("listed");
+                doomed.push((*first, path, end - first));
+            }
+            doomed
+        };
+        let mut records = 0;
+        for (_, path, n) in doomed {
+            std::fs::remove_file(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+            records += n;
+        }
+        Ok(records)
+    }
+
+    /// Fault injection: `Some(bytes)` lets the journal grow by that many bytes more, as a
+    /// disk with that much room would; `None` lifts the cap.
+    pub(crate) fn limit(&self, room: Option<u64>) {
+        lock(&self.tail).room = room;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn id(k: u8) -> SessionId {
+        SessionId::from_slice(&[k; 16]).expect("id")
+    }
+
+    fn open(dir: &Path, id: u64, fsync: bool, span: u64) -> Result<Opened, String> {
+        Journal::open(dir, id, fsync, span, &Seed::default(), Arc::default())
+    }
+
+    fn tempdir(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("slamd-journal-{tag}-{}", uuid::Uuid::new_v4()));
+        std::fs::create_dir_all(&d).expect("mkdir");
+        d
+    }
+
+    #[test]
+    fn records_come_back_in_order_across_segments() {
+        let dir = tempdir("order");
+        let o = open(&dir, 7, false, 8).expect("open");
+        assert!(o.records.is_empty());
+        for k in 0..10u64 {
+            let seq = o
+                .journal
+                .append(
+                    &id((k % 3) as u8),
+                    k / 3 + 1,
+                    &vec![k as u8; k as usize * 10],
+                )
+                .expect("append");
+            assert_eq!(seq, k + 1);
+        }
+        drop(o);
+        let s = scan(&dir).expect("scan");
+        assert!(s.damage.is_empty(), "{:?}", s.damage);
+        // Segments of log_span / 4 = 2 records.
+        assert_eq!(s.segments.len(), 5);
+        assert_eq!(
+            s.records.iter().map(|r| r.seq).collect::<Vec<_>>(),
+            (1..=10).collect::<Vec<_>>()
+        );
+        for (k, r) in s.records.iter().enumerate() {
+            assert_eq!(r.body, vec![k as u8; k * 10]);
+            assert_eq!(r.session, id((k % 3) as u8));
+            assert_eq!(r.body_crc, body_crc(&r.session, r.n, &r.body));
+        }
+        let o = open(&dir, 7, false, 8).expect("reopen");
+        assert_eq!(o.records.len(), 10);
+        assert_eq!(o.journal.append(&id(0), 5, b"x").expect("append"), 11);
+        assert!(open(&dir, 8, false, 8).is_err(), "another journal's id");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_torn_tail_is_cut_and_a_damaged_header_skipped() {
+        let dir = tempdir("torn");
+        let o = open(&dir, 1, true, 1000).expect("open");
+        for k in 0..6u64 {
+            o.journal.append(&id(1), k + 1, &[9; 50]).expect("append");
+        }
+        drop(o);
+        let path = dir.join(segment_name(1));
+        let mut bytes = std::fs::read(&path).expect("read");
+        let rec = HEAD + 50;
+        // Record 3's header is hit; record 6 is cut short, as by a crash mid-write.
+        bytes[FILE_HEAD + 2 * rec + 5] ^= 0x40;
+        bytes.truncate(bytes.len() - 20);
+        std::fs::write(&path, &bytes).expect("write");
+        let s = scan(&dir).expect("scan");
+        assert_eq!(
+            s.records.iter().map(|r| r.seq).collect::<Vec<_>>(),
+            vec![1, 2, 4, 5]
+        );
+        assert_eq!(s.damage.len(), 1, "{:?}", s.damage);
+        assert!(
+            s.damage[0].contains("records 3 to 3 lost"),
+            "{:?}",
+            s.damage
+        );
+        let o = open(&dir, 1, true, 1000).expect("reopen");
+        assert!(
+            o.damage.iter().any(|d| d.contains("cut off")),
+            "{:?}",
+            o.damage
+        );
+        // The next record follows the last whole one, and reads back.
+        assert_eq!(o.journal.append(&id(1), 6, &[7; 5]).expect("append"), 6);
+        drop(o);
+        let s = scan(&dir).expect("scan");
+        assert_eq!(
+            s.records.last().map(|r| (r.seq, r.body.clone())),
+            Some((6, vec![7; 5]))
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_failed_write_leaves_nothing_behind() {
+        let dir = tempdir("full");
+        let o = open(&dir, 1, false, 1000).expect("open");
+        o.journal.append(&id(1), 1, &[1; 30]).expect("append");
+        o.journal.limit(Some(10));
+        assert!(o.journal.append(&id(1), 2, &[2; 30]).is_err());
+        o.journal.limit(None);
+        assert_eq!(o.journal.append(&id(1), 2, &[3; 30]).expect("append"), 2);
+        drop(o);
+        let s = scan(&dir).expect("scan");
+        assert_eq!(s.records.len(), 2);
+        assert_eq!(s.records[1].body, vec![3; 30]);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn segments_are_cut_below_what_sessions_need() {
+        let dir = tempdir("cut");
+        let o = open(&dir, 1, false, 8).expect("open");
+        let j = &o.journal;
+        // Segments of 2 records: [1 2] [3 4] [5 6] [7 8].
+        j.append(&id(1), 1, b"a").expect("append");
+        j.append(&id(2), 1, b"b").expect("append");
+        j.append(&id(1), 2, b"a").expect("append");
+        j.append(&id(2), 2, b"b").expect("append");
+        // Nothing is cut while session 1 has fewer than two checkpoints.
+        j.checkpointed(id(1), 2);
+        assert_eq!(j.cut(u64::MAX).expect("cut"), 0);
+        j.append(&id(1), 3, b"a").expect("append");
+        j.checkpointed(id(1), 3);
+        j.append(&id(2), 3, b"b").expect("append");
+        j.append(&id(1), 4, b"a").expect("append");
+        j.append(&id(2), 4, b"b").expect("append");
+        // Session 2 checkpoints its state twice: it needs no record.
+        j.checkpointed(id(2), 4);
+        j.checkpointed(id(2), 4);
+        // Session 1 needs the batches after its older checkpoint (2): record 5 on.
+        assert_eq!(j.low_water(), 5);
+        assert_eq!(j.cut(u64::MAX).expect("cut"), 4);
+        assert_eq!(j.records(), 4);
+        assert_eq!(j.laggards(3), vec![id(1)]);
+        drop(o);
+        let s = scan(&dir).expect("scan");
+        assert_eq!(s.records.first().map(|r| r.seq), Some(5));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
