@@ -853,9 +853,17 @@ async fn a_quiet_session_does_not_hold_the_log_back() {
         );
         tokio::time::sleep(std::time::Duration::from_millis(100)).await;
     }
-    // The log holds what the busy session needs, not its whole history.
-    let rows = log_rows(&dir).len();
-    assert!(rows < 30, "{rows} rows left in the log");
+    // The log holds what the busy session needs, not its whole history (the housekeeping
+    // thread deletes the segments as it gets to them).
+    let t1 = Instant::now();
+    loop {
+        let rows = log_rows(&dir).len();
+        if rows < 30 {
+            break;
+        }
+        assert!(t1.elapsed().as_secs() < 5, "{rows} rows left in the log");
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
     let busy_view = view(&s.client, &busy).await;
     s.crash().await;
     let s = start(storage_span(&dir, 5, 20)).await;

@@ -198,7 +198,12 @@ pub fn scan(dir: &Path) -> io::Result<Scan> {
     let mut out = Scan::default();
     let last_index = names.len().saturating_sub(1);
     for (i, (first, path)) in names.into_iter().enumerate() {
-        let bytes = std::fs::read(&path)?;
+        let bytes = match std::fs::read(&path) {
+            Ok(b) => b,
+            // Deleted (truncation) since the listing: it held nothing anyone needs.
+            Err(e) if e.kind() == io::ErrorKind::NotFound => continue,
+            Err(e) => return Err(e),
+        };
         let name = path.display();
         if bytes.len() < FILE_HEAD {
             if i == last_index {
@@ -851,6 +856,14 @@ impl Journal {
         t.next_seq - t.floor()
     }
 
+    /// Whether [`Journal::cut`] would delete a segment now.
+    pub(crate) fn can_cut(&self) -> bool {
+        let t = lock(&self.tail);
+        // The oldest closed segment ends where the next one (or the open one) starts.
+        let end = t.closed.keys().nth(1).copied().unwrap_or(t.first);
+        !t.closed.is_empty() && end <= t.low_water()
+    }
+
     /// Deletes the closed segments whose records are all below `below`; returns the records
     /// they held. The caller makes sure the checkpoints that replace them are durable first.
     pub(crate) fn cut(&self, below: u64) -> Result<u64, String> {
@@ -1010,6 +1023,7 @@ mod tests {
         j.append(&id(2), 2, b"b").expect("append");
         // Nothing is cut while session 1 has fewer than two checkpoints.
         j.checkpointed(id(1), 2);
+        assert!(!j.can_cut());
         assert_eq!(j.cut(u64::MAX).expect("cut"), 0);
         j.append(&id(1), 3, b"a").expect("append");
         j.checkpointed(id(1), 3);
@@ -1021,7 +1035,9 @@ mod tests {
         j.checkpointed(id(2), 4);
         // Session 1 needs the batches after its older checkpoint (2): record 5 on.
         assert_eq!(j.low_water(), 5);
+        assert!(j.can_cut());
         assert_eq!(j.cut(u64::MAX).expect("cut"), 4);
+        assert!(!j.can_cut(), "record 5 is needed");
         assert_eq!(j.records(), 4);
         assert_eq!(j.laggards(3), vec![id(1)]);
         drop(o);

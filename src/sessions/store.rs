@@ -999,9 +999,6 @@ impl Store {
         steps: &[StepInput],
         flush: bool,
     ) -> Result<u64, StoreError> {
-        if self.is_closed() {
-            return Err(unavailable("the store is closed"));
-        }
         let body = codec::encode_batch(steps, flush);
         self.journal.append(&id, n, &body).map_err(|e| {
             tracing::error!(error = %e, "storage write failed");
@@ -1288,7 +1285,7 @@ fn commit(
             .collect(),
     };
     if let Some(chores) = &db.chores {
-        if ops.iter().any(|op| matches!(op, Op::Checkpoint { .. })) {
+        if ops.iter().any(|op| matches!(op, Op::Checkpoint { .. })) && db.journal.can_cut() {
             let _ = chores.send(Chore::Cut);
         }
         let commits = counters.commits.load(Ordering::Relaxed);
