@@ -339,6 +339,20 @@ async fn damaged_records_fail_only_their_session() {
     let list = s.client.list_sessions().await.expect("list");
     assert_eq!((list.count, list.failed.len()), (2, 1));
     assert_eq!(list.failed[0].id, ids[2]);
+    // It fails the same way again: from its records set aside, each read once.
+    assert!(
+        list.failed[0].reason.contains("batches are missing"),
+        "{}",
+        list.failed[0].reason
+    );
+    let conn = db(&dir);
+    let kept = count(
+        &conn,
+        "SELECT COUNT(*) FROM failed_log WHERE session = ?1",
+        &ids[2],
+    );
+    assert_eq!(kept, 9, "batches 1..=10 but 9, set aside once");
+    drop(conn);
     s.stop().await;
 }
 

@@ -949,7 +949,13 @@ impl Store {
             .unwrap_or_else(PoisonError::into_inner)
             .take()
             .unwrap_or_default();
+        // A session with rows set aside failed before: its journal records (until their
+        // segment goes) are the copies in `failed_log`, and it has written nothing since.
+        let set_aside: std::collections::HashSet<SessionId> = out.keys().copied().collect();
         for r in records {
+            if set_aside.contains(&r.session) {
+                continue;
+            }
             out.entry(r.session).or_default().push(LoggedBatch {
                 n: r.n,
                 body: r.body,
