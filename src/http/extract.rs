@@ -65,13 +65,14 @@ fn non_finite_token_at(bytes: &[u8], e: &serde_json::Error) -> bool {
         return false;
     };
     // serde_json reports the column of the offending character (1-based); look a little
-    // around it since the token may start just before.
+    // around it since the token may start just before (one byte of look-back plus the longest
+    // token, `Infinity`: 9 bytes).
     let col = e.column().saturating_sub(1);
     let from = col.saturating_sub(1);
     let rest = line.get(from..).unwrap_or_default();
     let rest = rest.strip_prefix(b"-").unwrap_or(rest);
     let rest = rest.strip_prefix(b"+").unwrap_or(rest);
-    let rest: Vec<u8> = rest.iter().take(8).copied().collect();
+    let rest: Vec<u8> = rest.iter().take(9).copied().collect();
     [&b"NaN"[..], b"nan", b"Infinity", b"inf"]
         .iter()
         .any(|t| rest.starts_with(t) || rest.get(1..).is_some_and(|r| r.starts_with(t)))
@@ -120,6 +121,19 @@ mod tests {
             parse_json::<X>(br#"{"a": -Infinity}"#).unwrap_err().code,
             "non_finite_number"
         );
+        // Unsigned, the token starts a byte after the look-back (with or without a space).
+        for body in [
+            &br#"{"a": Infinity}"#[..],
+            br#"{"a":Infinity}"#,
+            br#"{"a":NaN}"#,
+        ] {
+            assert_eq!(
+                parse_json::<X>(body).unwrap_err().code,
+                "non_finite_number",
+                "{}",
+                String::from_utf8_lossy(body)
+            );
+        }
         assert_eq!(
             parse_json::<X>(br#"{"a": "x"}"#).unwrap_err().code,
             "invalid_body"
