@@ -741,6 +741,235 @@ async fn invalid_session_configs_are_refused() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn invalid_smoother_settings_are_refused() {
+    let s = default_server().await;
+    let c = &s.client;
+    // Each case: the settings, the code, and what the detail must name (serde names a
+    // missing or unknown field, but a value of the wrong type only by its line and column).
+    let cases = [
+        (json!({"lag_s": 0}), "invalid_config", Some("lag_s")),
+        (json!({"lag_s": -5}), "invalid_config", Some("lag_s")),
+        (json!({"lag_s": -0.0}), "invalid_config", Some("lag_s")),
+        (
+            json!({"lag_s": 10, "keyframe_every_s": 0}),
+            "invalid_config",
+            Some("keyframe_every_s"),
+        ),
+        (
+            json!({"lag_s": 10, "keyframe_every_s": -1}),
+            "invalid_config",
+            Some("keyframe_every_s"),
+        ),
+        // More than 256 keyframes: ceil(lag_s / keyframe_every_s) > 256.
+        (json!({"lag_s": 257}), "invalid_config", Some("256")),
+        (json!({"lag_s": 256.5}), "invalid_config", Some("256")),
+        (
+            json!({"lag_s": 30, "keyframe_every_s": 0.1}),
+            "invalid_config",
+            Some("keyframe_every_s"),
+        ),
+        // lag_s / keyframe_every_s overflows to infinity.
+        (
+            json!({"lag_s": 1e300, "keyframe_every_s": 1e-300}),
+            "invalid_config",
+            Some("256"),
+        ),
+        // JSON has no NaN or infinity; nulls, strings and missing or unknown fields do not
+        // parse as settings.
+        (json!({"lag_s": null}), "invalid_body", None),
+        (json!({"lag_s": "30"}), "invalid_body", None),
+        (
+            json!({"keyframe_every_s": 1}),
+            "invalid_body",
+            Some("lag_s"),
+        ),
+        (
+            json!({"lag_s": 30, "keyframes": 30}),
+            "invalid_body",
+            Some("keyframes"),
+        ),
+    ];
+    for (smoother, want, names) in cases {
+        let body = json!({ "smoother": smoother }).to_string();
+        let (st, ct, p) = raw(c, Method::POST, "/v1/sessions", &body).await;
+        let p = p.expect("problem");
+        assert_eq!(
+            (p.code.as_str(), st.as_u16()),
+            (want, 422),
+            "{body}: {}",
+            p.detail
+        );
+        assert!(ct.starts_with("application/problem+json"), "{body}: {ct}");
+        if let Some(name) = names {
+            assert!(p.detail.contains(name), "{body}: {}", p.detail);
+        }
+        if want == "invalid_config" {
+            assert!(p.detail.starts_with("smoother: "), "{body}: {}", p.detail);
+        }
+    }
+    // What a client's NaN or infinity would have to be written as: refused before the
+    // settings are read.
+    for lag in ["1e400", "-1e400", "NaN", "Infinity", "-Infinity"] {
+        let body = format!(r#"{{"smoother": {{"lag_s": {lag}}}}}"#);
+        let (st, _, p) = raw(c, Method::POST, "/v1/sessions", &body).await;
+        let p = p.expect("problem");
+        assert_eq!(
+            (p.code.as_str(), st.as_u16()),
+            ("non_finite_number", 422),
+            "{body}: {}",
+            p.detail
+        );
+    }
+    assert_eq!(
+        c.list_sessions().await.unwrap().count,
+        0,
+        "nothing was created"
+    );
+    // The edges that are accepted: 256 keyframes exactly, and a spacing above the lag, which
+    // keeps one keyframe (the resolved lag is the count × the spacing).
+    for (smoother, lag, every) in [
+        (json!({"lag_s": 256}), 256.0, 1.0),
+        (json!({"lag_s": 0.5, "keyframe_every_s": 2}), 2.0, 2.0),
+        (json!({"lag_s": 10, "keyframe_every_s": 3}), 12.0, 3.0),
+    ] {
+        let cfg: SessionConfig = serde_json::from_value(json!({ "smoother": smoother })).unwrap();
+        let got = c
+            .create_session(&cfg)
+            .await
+            .expect("accepted")
+            .config
+            .smoother;
+        assert_eq!(
+            got,
+            Some(SmootherSettings {
+                lag_s: lag,
+                keyframe_every_s: Some(every),
+            }),
+            "{cfg:?}"
+        );
+    }
+}
+
+/// The truth of [`scenario`]: the noise-free circle (v = 1, w = 0.2, dt = 0.1) from the
+/// origin, one pose per step.
+fn scenario_truth(steps: usize) -> Vec<Pose2> {
+    let mut truth = Pose2::default();
+    (0..steps)
+        .map(|_| {
+            truth = MotionModel::Velocity
+                .step(
+                    &truth,
+                    &Control::Velocity {
+                        v: 1.0,
+                        w: 0.2,
+                        dt: 0.1,
+                    },
+                )
+                .expect("valid")
+                .pose;
+            truth
+        })
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_smoothed_trajectory_needs_a_smoother_and_corrects_the_path() {
+    let s = default_server().await;
+    let c = &s.client;
+    // 400 steps: the circle (31.4 s) once and a quarter, so the second pass re-sights the
+    // landmarks mapped at the start (a loop closure) while the lag's keyframes are open.
+    let run = scenario(400, 7);
+    let plain = c.create_session(&wire_config()).await.unwrap().id;
+    post_run(c, &plain, &run, 50).await;
+    let (st, ct, p) = raw(
+        c,
+        Method::GET,
+        &format!("/v1/sessions/{plain}/trajectory?smoothed=true"),
+        "",
+    )
+    .await;
+    let p = p.expect("problem");
+    assert_eq!((st.as_u16(), p.code.as_str()), (409, "no_smoother"));
+    assert!(ct.starts_with("application/problem+json"), "{ct}");
+    assert!(p.detail.contains("smoother"), "{}", p.detail);
+    let e = c.get_smoothed_trajectory(&plain).await.unwrap_err();
+    assert_eq!(code(&e), ("no_smoother", 409));
+    // `smoothed=false` is the filtered path.
+    let (st, _, _) = raw(
+        c,
+        Method::GET,
+        &format!("/v1/sessions/{plain}/trajectory?smoothed=false"),
+        "",
+    )
+    .await;
+    assert_eq!(st, StatusCode::OK);
+
+    let cfg = SessionConfig {
+        smoother: Some(SmootherSettings {
+            lag_s: 5.0,
+            keyframe_every_s: Some(1.0),
+        }),
+        ..wire_config()
+    };
+    let id = c.create_session(&cfg).await.unwrap().id;
+    post_run(c, &id, &run, 50).await;
+    let filtered = c.get_trajectory(&id, None, None).await.unwrap().poses;
+    let smoothed = c.get_smoothed_trajectory(&id).await.unwrap().poses;
+    assert_eq!(filtered.len(), 401, "the initial pose and one per step");
+    assert_eq!(smoothed.len(), filtered.len());
+    for (s, f) in smoothed.iter().zip(&filtered) {
+        assert_eq!((s.index, s.seq, s.stamp), (f.index, f.seq, f.stamp));
+    }
+    // The clones leave the filter alone: the filtered path is exactly the one without a
+    // smoother.
+    let without = c.get_trajectory(&plain, None, None).await.unwrap().poses;
+    assert_eq!(filtered, without);
+    // The newest point is carried to the live pose (no step since: the same pose).
+    let pose = c.get_pose(&id).await.unwrap();
+    let last = smoothed.last().unwrap();
+    assert!(
+        (last.x - pose.x).abs() < 1e-9
+            && (last.y - pose.y).abs() < 1e-9
+            && wrap_angle(last.theta - pose.theta).abs() < 1e-9,
+        "{last:?} vs {pose:?}"
+    );
+    // The smoother moved the path: by more than rounding (measured: up to 2.9 cm, 24 s in, as
+    // the landmarks of the start come back into range) …
+    let moved: Vec<f64> = smoothed
+        .iter()
+        .zip(&filtered)
+        .map(|(s, f)| (s.x - f.x).hypot(s.y - f.y))
+        .collect();
+    let most = moved.iter().copied().fold(0.0, f64::max);
+    assert!(
+        most > 1e-3,
+        "the smoothed path is the filtered one ({most:e} m)"
+    );
+    // … and towards the truth: later sightings make the past better (measured: ATE 1.64 cm
+    // smoothed, 1.89 cm filtered). Not guaranteed for every path (true for 11 of seeds 1 to
+    // 12 here): between keyframes the smoothed path follows the filter's relative motion,
+    // which already holds some of the corrections (see the fleet test in tests/multi_api.rs).
+    let truth = scenario_truth(run.len());
+    let rmse = |path: &[TrajectoryPointDto]| {
+        let se: f64 = path[1..]
+            .iter()
+            .zip(&truth)
+            .map(|(p, t)| (p.x - t.x).powi(2) + (p.y - t.y).powi(2))
+            .sum();
+        (se / truth.len() as f64).sqrt()
+    };
+    let (ate_f, ate_s) = (rmse(&filtered), rmse(&smoothed));
+    assert!(ate_s < ate_f, "smoothed ATE {ate_s} m, filtered {ate_f} m");
+    // No pose moves by more than a few of the filter's own errors: both estimates are near the
+    // truth, so near each other (|S − F| ≤ |S − T| + |F − T|; measured 1.5 ATEs here, at most
+    // 3.0 over seeds 1 to 12 at lags of 5 and 20 s).
+    assert!(
+        most < 5.0 * ate_f,
+        "the smoother moved a pose by {most} m; the filter's ATE is {ate_f} m"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn framework_errors_are_problem_json() {
     let s = small_server().await;
     let c = &s.client;
