@@ -614,3 +614,300 @@ async fn export_and_import_carry_the_robots_and_the_queue() {
     assert_eq!(bits(&a.mean), bits(&b.mean));
     assert_eq!(a.labels, b.labels);
 }
+
+/// Two robots on one circle (centre (0, 5), radius 5, v = 1, w = 0.2), r2 a quarter turn
+/// ahead of r1, inside a ring of 12 named landmarks sensed within 6 m; every fifth step a
+/// robot also sights the other. Consistent with the truth (small uniform noise), so the
+/// smoother has real corrections to make. Returns each robot's steps and its true pose after
+/// each; steps last dt = 1/8 s (so 8 of them are one keyframe spacing of 1 s exactly) and robot
+/// r's step k is stamped (k + r/2) dt, so the two interleave.
+fn circling_pair(steps: usize, seed: u64) -> Vec<(Vec<RobotStepDto>, Vec<Pose2>)> {
+    let mut rng = Lcg(seed);
+    let lms: Vec<(f64, f64)> = (0..12)
+        .map(|k| {
+            let a = k as f64 * std::f64::consts::TAU / 12.0;
+            let r = 8.0 + 0.5 * rng.next();
+            (r * a.cos(), 5.0 + r * a.sin())
+        })
+        .collect();
+    let mut truth = pair_starts();
+    let mut out: Vec<(Vec<RobotStepDto>, Vec<Pose2>)> = vec![Default::default(); 2];
+    let (v, w, dt) = (1.0, 0.2, 0.125);
+    for k in 0..steps {
+        for r in 0..2 {
+            truth[r] = MotionModel::Velocity
+                .step(&truth[r], &Control::Velocity { v, w, dt })
+                .expect("valid")
+                .pose;
+            let me = truth[r];
+            let sight = |rng: &mut Lcg, x: f64, y: f64| {
+                let (dx, dy) = (x - me.x, y - me.y);
+                let b = wrap_angle(dy.atan2(dx) - me.theta);
+                (
+                    dx.hypot(dy) + 0.05 * rng.next(),
+                    wrap_angle(b + 0.01 * rng.next()),
+                )
+            };
+            let mut obs = Vec::new();
+            for (i, &(mx, my)) in lms.iter().enumerate() {
+                if (mx - me.x).hypot(my - me.y) < 6.0 {
+                    let (range, bearing) = sight(&mut rng, mx, my);
+                    obs.push(RobotObservationDto {
+                        range,
+                        bearing,
+                        landmark: Some(format!("L{i}")),
+                        ..Default::default()
+                    });
+                }
+            }
+            if k % 5 == 4 {
+                let other = truth[1 - r];
+                let (range, bearing) = sight(&mut rng, other.x, other.y);
+                obs.push(RobotObservationDto {
+                    range,
+                    bearing,
+                    robot: Some(NAMES[1 - r].into()),
+                    ..Default::default()
+                });
+            }
+            out[r].0.push(RobotStepDto {
+                seq: Some(k as u64 + 1),
+                stamp: Some(dt * k as f64 + 0.5 * dt * r as f64),
+                control: Some(ControlDto {
+                    v: Some(v + 0.05 * rng.next()),
+                    w: Some(w + 0.01 * rng.next()),
+                    dt: Some(dt),
+                    ..Default::default()
+                }),
+                observations: obs,
+            });
+            out[r].1.push(me);
+        }
+    }
+    out
+}
+
+/// Where [`circling_pair`]'s robots start: r1 at the bottom of the circle, r2 a quarter turn
+/// ahead.
+fn pair_starts() -> [Pose2; 2] {
+    [
+        Pose2::new(0.0, 0.0, 0.0),
+        Pose2::new(5.0, 5.0, std::f64::consts::FRAC_PI_2),
+    ]
+}
+
+/// A two-robot session for [`circling_pair`], with a fixed-lag smoother of `lag_s`
+/// (keyframes every second).
+fn pair_config(lag_s: f64) -> SessionConfig {
+    let robots = NAMES[..2]
+        .iter()
+        .zip(pair_starts())
+        .map(|(name, p)| RobotConfig {
+            name: (*name).into(),
+            initial_pose: Some(PoseDto {
+                x: p.x,
+                y: p.y,
+                theta: p.theta,
+            }),
+            initial_covariance: Some(diag(1e-4, 1e-4, 1e-5)),
+            ..Default::default()
+        })
+        .collect();
+    SessionConfig {
+        name: Some("smoothed pair".into()),
+        motion: Some(MotionConfig {
+            pose_noise: Some(diag(1e-3, 1e-3, 1e-4)),
+            ..Default::default()
+        }),
+        sensor: Some(SensorConfig {
+            range_std: Some(0.05),
+            bearing_std: Some(0.01),
+            max_range: Some(6.0),
+            ..Default::default()
+        }),
+        robots: Some(robots),
+        reorder_window: Some(1.0),
+        smoother: Some(SmootherSettings {
+            lag_s,
+            keyframe_every_s: Some(1.0),
+        }),
+        ..Default::default()
+    }
+}
+
+/// `GET …/robots/{robot}/trajectory?smoothed=true`, every point.
+async fn smoothed_robot_trajectory(
+    c: &SlamClient,
+    id: &str,
+    robot: &str,
+) -> Result<TrajectoryResponse, ClientError> {
+    let res = c
+        .request(
+            reqwest::Method::GET,
+            &format!("/v1/sessions/{id}/robots/{robot}/trajectory?smoothed=true&limit=100000"),
+        )
+        .send()
+        .await
+        .expect("send");
+    if res.status().is_success() {
+        Ok(res.json().await.expect("json"))
+    } else {
+        Err(slamd::client::problem(res).await)
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_smoothing_fleet_serves_each_robots_smoothed_path() {
+    let s = start(Storage::Memory).await;
+    let c = &s.client;
+    // A fleet without a smoother refuses the smoothed path on each robot's route too.
+    let plain = c
+        .create_session(&wire_config(0.0))
+        .await
+        .expect("create")
+        .id;
+    let e = smoothed_robot_trajectory(c, &plain, "r1")
+        .await
+        .unwrap_err();
+    assert_eq!((code(&e), e.status()), ("no_smoother", Some(409)));
+
+    // 35.5 s: past one lap (31.4 s), so the first landmarks come back into range.
+    const STEPS: usize = 284;
+    // Keyframes every 8 steps (1 s of control time); the lag keeps the newest 5 per robot.
+    const EVERY: usize = 8;
+    const SLOTS: usize = 5;
+    let id = c
+        .create_session(&pair_config(SLOTS as f64)) // a 5 s lag
+        .await
+        .expect("create")
+        .id;
+    let run = circling_pair(STEPS, 9);
+    // Round-robin in half-second chunks, inside the 1 s reorder window; the last one flushes.
+    for k in (0..STEPS).step_by(4) {
+        for (r, (steps, _)) in run.iter().enumerate() {
+            let r = c
+                .post_robot_steps(
+                    &id,
+                    NAMES[r],
+                    &RobotStepsRequest {
+                        steps: steps[k..k + 4].to_vec(),
+                        flush: k + 4 == STEPS && r == 1,
+                    },
+                )
+                .await
+                .expect("accepted");
+            assert!(r.steps.iter().all(|s| s.status != StepStatusDto::Duplicate));
+        }
+    }
+
+    // /state: the robots, then each robot's ring of clones under its own name, then the map.
+    let st = c.get_state(&id, None).await.expect("state");
+    let mut want: Vec<String> = Vec::new();
+    for name in &NAMES[..2] {
+        want.extend(["x", "y", "theta"].map(|a| format!("robot:{name}.{a}")));
+    }
+    for name in &NAMES[..2] {
+        for k in 0..SLOTS {
+            want.extend(["x", "y", "theta"].map(|a| format!("robot:{name}.clone{k}.{a}")));
+        }
+    }
+    assert_eq!(st.labels[..want.len()], want[..]);
+    assert_eq!(st.labels.len(), want.len() + 2 * 12, "and the 12 landmarks");
+    assert!(st.labels[want.len()..].iter().all(|l| l.starts_with('L')));
+    assert_eq!(st.mean.len(), st.labels.len());
+
+    let everyone = c.get_smoothed_trajectory(&id).await.expect("smoothed");
+    assert_eq!(everyone.poses.len(), 2 * (STEPS + 1));
+    for (r, (_, truth)) in run.iter().enumerate() {
+        let name = NAMES[r];
+        let filtered = c.get_robot_trajectory(&id, name).await.expect("filtered");
+        let smoothed = smoothed_robot_trajectory(c, &id, name)
+            .await
+            .expect("smoothed");
+        let (filtered, smoothed) = (filtered.poses, smoothed.poses);
+        // Point s is the robot's pose after its step s (point 0 its initial pose).
+        assert_eq!(
+            filtered.len(),
+            STEPS + 1,
+            "{name}: its initial pose and steps"
+        );
+        assert_eq!(smoothed.len(), filtered.len(), "{name}");
+        for (s, f) in smoothed.iter().zip(&filtered) {
+            assert_eq!(
+                (s.index, s.seq, s.stamp),
+                (f.index, f.seq, f.stamp),
+                "{name}"
+            );
+            // The session's smoothed route smooths each robot's points the same way.
+            let same = everyone.poses.iter().find(|p| p.index == s.index);
+            assert_eq!(same, Some(s), "{name}: point {}", s.index);
+        }
+        // The newest point is carried to the live pose, which the other robot's later steps
+        // (its sightings of this one, the shared landmarks) may have moved since.
+        let pose = c.get_robot_pose(&id, name).await.expect("pose");
+        let last = smoothed.last().unwrap();
+        assert!(
+            (last.x - pose.x).abs() < 1e-9
+                && (last.y - pose.y).abs() < 1e-9
+                && wrap_angle(last.theta - pose.theta).abs() < 1e-9,
+            "{name}: {last:?} vs {pose:?}"
+        );
+        // Keyframe j (at step 8 j) went to slot j mod 5 (slot 0 held the initial pose): the
+        // 5 newest, 31 to 35, are this robot's clones in /state, and each is exactly the
+        // smoothed point of its step.
+        let newest = STEPS / EVERY;
+        for j in newest + 1 - SLOTS..=newest {
+            let o = 3 * 2 + 3 * (r * SLOTS + j % SLOTS);
+            let p = &smoothed[j * EVERY];
+            let clone = (st.mean[o], st.mean[o + 1], st.mean[o + 2]);
+            assert!(
+                (p.x - clone.0).abs() < 1e-12
+                    && (p.y - clone.1).abs() < 1e-12
+                    && wrap_angle(p.theta - clone.2).abs() < 1e-12,
+                "{name}: keyframe {j} in {}: {clone:?}, smoothed {p:?}",
+                st.labels[o]
+            );
+        }
+        // The smoother moved the path by more than rounding, and by no more than a few of the
+        // filter's own errors: both estimates are near the truth, so near each other
+        // (|S − F| ≤ |S − T| + |F − T|; measured 0.9 ATEs for r1, 2.1 for r2).
+        let err = |p: &TrajectoryPointDto, t: &Pose2| (p.x - t.x).hypot(p.y - t.y);
+        let rmse = |e: &[f64]| (e.iter().map(|e| e * e).sum::<f64>() / e.len() as f64).sqrt();
+        let errors = |path: &[TrajectoryPointDto]| -> Vec<f64> {
+            path[1..]
+                .iter()
+                .zip(truth)
+                .map(|(p, t)| err(p, t))
+                .collect()
+        };
+        let (err_f, err_s) = (errors(&filtered), errors(&smoothed));
+        let ate_f = rmse(&err_f);
+        let most = smoothed
+            .iter()
+            .zip(&filtered)
+            .map(|(s, f)| (s.x - f.x).hypot(s.y - f.y))
+            .fold(0.0, f64::max);
+        assert!(
+            most > 1e-3,
+            "{name}: the smoother moved nothing ({most:e} m)"
+        );
+        assert!(
+            most < 5.0 * ate_f,
+            "{name}: the smoother moved a pose by {most} m; the filter's ATE is {ate_f} m"
+        );
+        // At the keyframes the smoothed pose is the clone's estimate given every later
+        // sighting: closer to the truth than the filter was then (measured: r1 1.57 → 1.45 cm,
+        // r2 1.98 → 1.30 cm). Between keyframes the path follows the filter's relative motion,
+        // which, with sightings at every step, carries corrections the keyframes already hold,
+        // so the whole path need not improve (here r1's does not: 1.61 → 1.74 cm).
+        let at_keyframes = |e: &[f64]| {
+            let kf: Vec<f64> = (1..=newest).map(|j| e[j * EVERY - 1]).collect();
+            rmse(&kf)
+        };
+        let (kf_f, kf_s) = (at_keyframes(&err_f), at_keyframes(&err_s));
+        assert!(
+            kf_s < kf_f,
+            "{name}: smoothed keyframes {kf_s} m from the truth, filtered {kf_f} m"
+        );
+    }
+}
