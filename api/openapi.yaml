@@ -410,7 +410,7 @@ paths:
         schema:
           type: string
       - name: of
-        in: path
+        in: query
         description: |-
           Comma-separated entities: `robot` (x, y, θ; the first robot of a multi-robot session),
           `robot:<name>` (a named robot's x, y, θ) or a landmark id (x, y). Repeats are
@@ -719,13 +719,11 @@ paths:
         schema:
           type: string
       - name: format
-        in: path
+        in: query
         description: '`plain` (default) or `ros`.'
-        required: true
+        required: false
         schema:
-          oneOf:
-          - type: 'null'
-          - $ref: '#/components/schemas/PoseFormat'
+          $ref: '#/components/schemas/PoseFormat'
       responses:
         '200':
           description: ''
@@ -928,35 +926,29 @@ paths:
         schema:
           type: string
       - name: since
-        in: path
+        in: query
         description: Only poses with `index` above this.
-        required: true
+        required: false
         schema:
-          type:
-          - integer
-          - 'null'
+          type: integer
           format: int64
           minimum: 0
       - name: limit
-        in: path
+        in: query
         description: Most poses returned; default 10000, at most 100000.
-        required: true
+        required: false
         schema:
-          type:
-          - integer
-          - 'null'
+          type: integer
           minimum: 0
       - name: smoothed
-        in: path
+        in: query
         description: |-
           Each pose as the session's fixed-lag smoother has it now (final once the smoother's
           lag has passed it) instead of as it was filtered; 409 `no_smoother` for a session
           created without `smoother`. Default false.
-        required: true
+        required: false
         schema:
-          type:
-          - boolean
-          - 'null'
+          type: boolean
       responses:
         '200':
           description: ''
@@ -1013,13 +1005,11 @@ paths:
         schema:
           type: string
       - name: max
-        in: path
+        in: query
         description: Largest state dimension the caller accepts; default 2003, at most 4003.
-        required: true
+        required: false
         schema:
-          type:
-          - integer
-          - 'null'
+          type: integer
           minimum: 0
       responses:
         '200':
@@ -1208,35 +1198,29 @@ paths:
         schema:
           type: string
       - name: since
-        in: path
+        in: query
         description: Only poses with `index` above this.
-        required: true
+        required: false
         schema:
-          type:
-          - integer
-          - 'null'
+          type: integer
           format: int64
           minimum: 0
       - name: limit
-        in: path
+        in: query
         description: Most poses returned; default 10000, at most 100000.
-        required: true
+        required: false
         schema:
-          type:
-          - integer
-          - 'null'
+          type: integer
           minimum: 0
       - name: smoothed
-        in: path
+        in: query
         description: |-
           Each pose as the session's fixed-lag smoother has it now (final once the smoother's
           lag has passed it) instead of as it was filtered; 409 `no_smoother` for a session
           created without `smoother`. Default false.
-        required: true
+        required: false
         schema:
-          type:
-          - boolean
-          - 'null'
+          type: boolean
       responses:
         '200':
           description: ''

@@ -39,3 +39,30 @@ fn contract_paths_are_present() {
         assert!(doc.contains(&format!("  {p}\n")), "missing path {p}");
     }
 }
+
+#[test]
+fn only_ids_and_robot_names_are_path_parameters() {
+    // Query structs derive `IntoParams`, which places them in the path unless told otherwise.
+    let doc = slamd::http::openapi::yaml();
+    let lines: Vec<&str> = doc.lines().collect();
+    let mut query = Vec::new();
+    for w in lines.windows(2) {
+        let (Some(name), Some(place)) = (
+            w[0].trim().strip_prefix("- name: "),
+            w[1].trim().strip_prefix("in: "),
+        ) else {
+            continue;
+        };
+        match place {
+            "path" => assert!(
+                ["id", "robot"].contains(&name),
+                "{name} is documented as a path parameter"
+            ),
+            "query" => query.push(name),
+            _ => {}
+        }
+    }
+    for q in ["of", "format", "max", "since", "limit", "smoothed"] {
+        assert!(query.contains(&q), "{q} is not documented in the query");
+    }
+}

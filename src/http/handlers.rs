@@ -330,6 +330,7 @@ pub enum PoseFormat {
 
 /// Query of `GET /pose`.
 #[derive(Debug, Clone, Copy, Default, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct PoseQuery {
     /// `plain` (default) or `ros`.
@@ -374,6 +375,7 @@ pub async fn get_map(
 
 /// Query of `GET /covariance`.
 #[derive(Debug, Clone, Default, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct CovarianceQuery {
     /// Comma-separated entities: `robot` (x, y, θ; the first robot of a multi-robot session),
@@ -437,6 +439,7 @@ pub async fn get_covariance(
 
 /// Query of `GET /state`.
 #[derive(Debug, Clone, Copy, Default, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct StateQuery {
     /// Largest state dimension the caller accepts; default 2003, at most 4003.
@@ -474,6 +477,7 @@ pub async fn get_state(
 
 /// Query of `GET /trajectory`.
 #[derive(Debug, Clone, Copy, Default, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct TrajectoryQuery {
     /// Only poses with `index` above this.
