@@ -1,5 +1,7 @@
 //! The real server on 127.0.0.1:0, driven through the typed client.
 
+mod support;
+
 use std::f64::consts::TAU;
 use std::time::Duration;
 
@@ -12,6 +14,7 @@ use slamd::http::dto::*;
 use slamd::server::{serve, ServerConfig};
 use slamd::sessions::Limits;
 use slamd::slam::*;
+use support::Lcg;
 use tokio::net::TcpListener;
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
@@ -53,18 +56,6 @@ async fn small_server() -> TestServer {
         ..ServerConfig::default()
     })
     .await
-}
-
-/// Deterministic pseudo-noise in [-1, 1).
-struct Lcg(u64);
-impl Lcg {
-    fn next(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((self.0 >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
-    }
 }
 
 /// A robot circling (radius 5) inside a ring of 12 named landmarks, sensed within 6 m.

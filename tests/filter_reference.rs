@@ -4,23 +4,11 @@
 //! Joseph form, independent of the filter's sparse O(n²) algebra. Both use the same model
 //! functions, whose Jacobians are themselves checked against finite differences.
 
+mod support;
+
 use nalgebra::{DMatrix, DVector, Matrix3};
 use slamd::slam::*;
-
-/// Random but reproducible numbers.
-struct Lcg(u64);
-impl Lcg {
-    fn next(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (self.0 >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn range(&mut self, a: f64, b: f64) -> f64 {
-        a + (b - a) * self.next()
-    }
-}
+use support::Lcg;
 
 fn config(model: MotionModel, signature: SignatureMode, update: UpdateOrder) -> FilterConfig {
     FilterConfig {

@@ -3,27 +3,11 @@
 //! of the filter's sparse algebra. Plus a finite-difference check of the robot-to-robot
 //! Jacobian and a simulated two-robot run showing what robot-to-robot sightings buy.
 
+mod support;
+
 use nalgebra::{DMatrix, DVector, Matrix3, Vector2, Vector3};
 use slamd::slam::*;
-
-/// Random but reproducible numbers.
-struct Lcg(u64);
-impl Lcg {
-    fn next(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (self.0 >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn range(&mut self, a: f64, b: f64) -> f64 {
-        a + (b - a) * self.next()
-    }
-    fn gauss(&mut self) -> f64 {
-        let (u, v) = (self.next().max(1e-300), self.next());
-        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
-    }
-}
+use support::Lcg;
 
 fn config() -> FilterConfig {
     FilterConfig {
@@ -502,8 +486,8 @@ fn two_robot_run(seed: u64, robot_sightings: bool) -> (f64, f64) {
             );
             // The control as measured: true motion plus noise.
             let u = Control::Velocity {
-                v: v + 0.05 * rng.gauss(),
-                w: w + 0.02 * rng.gauss(),
+                v: v + 0.05 * rng.normal(),
+                w: w + 0.02 * rng.normal(),
                 dt,
             };
             let mut obs = Vec::new();
@@ -512,8 +496,8 @@ fn two_robot_run(seed: u64, robot_sightings: bool) -> (f64, f64) {
                     let z = model.sensor.predict(&truth[0], m).unwrap().z;
                     if z[0] < 4.0 {
                         obs.push(Observation::known(
-                            z[0] + 0.05 * rng.gauss(),
-                            wrap_angle(z[1] + 0.01 * rng.gauss()),
+                            z[0] + 0.05 * rng.normal(),
+                            wrap_angle(z[1] + 0.01 * rng.normal()),
                             format!("m{j}"),
                         ));
                     }
@@ -526,13 +510,13 @@ fn two_robot_run(seed: u64, robot_sightings: bool) -> (f64, f64) {
                 let z = model.sensor.predict(&truth[r], &m).unwrap().z;
                 seen.push(RobotSighting {
                     robot: other,
-                    range: z[0] + 0.05 * rng.gauss(),
-                    bearing: wrap_angle(z[1] + 0.01 * rng.gauss()),
+                    range: z[0] + 0.05 * rng.normal(),
+                    bearing: wrap_angle(z[1] + 0.01 * rng.normal()),
                 });
             } else {
                 // Same random stream either way.
-                rng.gauss();
-                rng.gauss();
+                rng.normal();
+                rng.normal();
             }
             f.step_robot(r, Some(&u), &obs, &seen).unwrap();
         }

@@ -8,26 +8,11 @@
 //!   the window is the batch estimate of its pose given every sighting so far, which the
 //!   filtered pose of that moment is not.
 
+mod support;
+
 use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Vector2};
 use slamd::slam::*;
-
-struct Lcg(u64);
-impl Lcg {
-    fn next(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (self.0 >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn range(&mut self, a: f64, b: f64) -> f64 {
-        a + (b - a) * self.next()
-    }
-    fn normal(&mut self) -> f64 {
-        let (u, v) = (self.next().max(1e-300), self.next());
-        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
-    }
-}
+use support::Lcg;
 
 fn config(slots: usize, pose_q: f64, range_std: f64, bearing_std: f64) -> FilterConfig {
     FilterConfig {

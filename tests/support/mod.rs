@@ -1,6 +1,7 @@
-//! Shared by the durability, crash and multi-robot tests: a real server on a loopback port,
-//! deterministic robot inputs, session settings that exercise every association mode,
-//! bit-for-bit comparisons and scratch data directories.
+//! Shared by the API, durability, crash, multi-robot and reference tests: a real server on a
+//! loopback port, the tests' random numbers ([`Lcg`]), deterministic robot inputs, session
+//! settings that exercise every association mode, bit-for-bit comparisons and scratch data
+//! directories.
 #![allow(dead_code)]
 
 use std::f64::consts::TAU;
@@ -16,6 +17,9 @@ use slamd::slam::{wrap_angle, Control, MotionModel, Pose2};
 use tokio::net::TcpListener;
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
+
+mod rng;
+pub use rng::Lcg;
 
 /// A real server on 127.0.0.1:0 (durable or in memory, as `config` says), with a handle on its
 /// registry.
@@ -63,19 +67,6 @@ impl Server {
         if let Some(store) = self.registry.store() {
             store.close();
         }
-    }
-}
-
-/// Deterministic pseudo-noise in [-1, 1).
-pub struct Lcg(pub u64);
-
-impl Lcg {
-    pub fn next(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((self.0 >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
     }
 }
 
