@@ -18,7 +18,8 @@ pub enum Storage {
     /// In memory only: a restart loses every session (tests, benchmarks, demos).
     #[default]
     Memory,
-    /// Durable in a SQLite database under a data directory (what `slamd serve` uses).
+    /// Durable under a data directory: the journal and a SQLite database (what `slamd serve`
+    /// uses).
     Sqlite(StoreConfig),
 }
 

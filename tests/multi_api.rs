@@ -911,3 +911,30 @@ async fn a_smoothing_fleet_serves_each_robots_smoothed_path() {
         );
     }
 }
+
+/// The state's size is bounded as a whole, not only by `max_landmarks`: robots and their
+/// keyframe clones count too, so one request cannot ask for a covariance of gigabytes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_state_too_large_for_the_server_is_refused() {
+    let s = start(Storage::Memory).await;
+    let mut cfg = pair_config(256.0);
+    let first = cfg.robots.as_ref().expect("robots")[0].clone();
+    // 64 robots keeping 256 keyframes: 64 · (3 + 768) + 2 · 2000 = 53,344 components (23 GB).
+    cfg.robots = Some(
+        (0..64)
+            .map(|k| RobotConfig {
+                name: format!("r{k}"),
+                ..first.clone()
+            })
+            .collect(),
+    );
+    let e = s.client.create_session(&cfg).await.expect_err("refused");
+    assert_eq!((e.status(), code(&e)), (Some(422), "invalid_config"));
+    assert!(e.to_string().contains("53344 components"), "{e}");
+    assert!(e.to_string().contains("at most 20003"), "{e}");
+    assert_eq!(s.client.list_sessions().await.expect("list").count, 0);
+    // Two of them are well within it.
+    let ok = pair_config(256.0);
+    s.client.create_session(&ok).await.expect("two robots");
+    s.stop().await;
+}

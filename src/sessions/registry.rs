@@ -398,6 +398,7 @@ impl Registry {
     ) -> Result<Arc<Session>, SessionError> {
         spec.validate(self.limits.max_landmarks_cap)?;
         fleet.validate()?;
+        super::spec::validate_size(&spec, &fleet, self.limits.max_landmarks_cap)?;
         let me = self.clone();
         tokio::spawn(async move {
             let s = Session::new(
@@ -436,6 +437,7 @@ impl Registry {
     ) -> Result<Arc<Session>, SessionError> {
         spec.validate(self.limits.max_landmarks_cap)?;
         fleet.validate()?;
+        super::spec::validate_size(&spec, &fleet, self.limits.max_landmarks_cap)?;
         state
             .check_import(&spec, &fleet)
             .map_err(SessionError::InvalidImport)?;

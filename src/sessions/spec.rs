@@ -228,6 +228,30 @@ impl SessionSpec {
     }
 }
 
+/// Refuses a session whose state would be larger than the server allows one robot with
+/// `max_landmarks_cap` landmarks: robots and keyframe clones count too, and the dense
+/// covariance is `8·D²` bytes (64 robots keeping 256 keyframes each would be about 49,000
+/// components, 19 GB, from a single request).
+pub fn validate_size(
+    spec: &SessionSpec,
+    fleet: &Fleet,
+    max_landmarks_cap: usize,
+) -> Result<(), SpecError> {
+    let robots = fleet.robots.len().max(1);
+    let slots = spec.filter.smoother.map_or(0, |s| s.slots);
+    let dim = robots
+        .saturating_mul(3 + 3 * slots)
+        .saturating_add(spec.filter.landmarks.max_landmarks.saturating_mul(2));
+    let cap = 3 + 2 * max_landmarks_cap;
+    if dim > cap {
+        return Err(config_err(format!(
+            "the state would have {dim} components (robots × (3 + 3 × keyframes kept) + 2 × \
+             max_landmarks); at most {cap} on this server: fewer robots, keyframes or landmarks"
+        )));
+    }
+    Ok(())
+}
+
 /// The checks on a configuration's motion and sensor (per robot in a fleet).
 fn validate_models(f: &FilterConfig) -> Result<(), SpecError> {
     check_psd("motion.pose_noise", &f.motion_noise.pose_noise)?;
