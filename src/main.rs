@@ -39,7 +39,8 @@ struct ServeArgs {
     /// Address to listen on.
     #[arg(long, env = "SLAMD_ADDR", default_value = "127.0.0.1:8080")]
     addr: String,
-    /// Directory of the durable session store (`slamd.db`, SQLite); created if missing.
+    /// Directory of the durable session store (`journal/`, the input log; `slamd.db`, SQLite);
+    /// created if missing.
     #[arg(long, env = "SLAMD_DATA_DIR", default_value = "./data")]
     data_dir: PathBuf,
     /// Keep sessions in memory only (a restart loses them); ignores --data-dir.
@@ -53,8 +54,8 @@ struct ServeArgs {
     #[arg(long, env = "SLAMD_SNAPSHOT_EVERY", default_value_t = slamd::sessions::store::DEFAULT_SNAPSHOT_EVERY,
           value_parser = clap::value_parser!(u64).range(1..))]
     snapshot_every: u64,
-    /// Log rows (batches of all sessions) past a quiet session's oldest needed batch before it
-    /// is made to checkpoint: bounds the log when sessions stop posting.
+    /// Log records (batches of all sessions) past a quiet session's oldest needed batch before
+    /// it is made to checkpoint: bounds the log when sessions stop posting.
     #[arg(long, env = "SLAMD_LOG_SPAN", default_value_t = slamd::sessions::store::DEFAULT_LOG_SPAN,
           value_parser = clap::value_parser!(u64).range(1..))]
     log_span: u64,

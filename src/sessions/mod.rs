@@ -6,7 +6,9 @@
 //!   workers, the cheap snapshot readers use, and its trajectory.
 //! - [`events`]: the per-session broadcast of applied batches with a replay ring for resuming.
 //! - [`registry`]: the map of live sessions, server-wide limits and counters, recovery at start.
-//! - [`store`]: durability — the SQLite input log, checkpoints, the group-committing writer.
+//! - [`journal`]: the input log, CRC-framed segment files written on the request's worker.
+//! - [`store`]: durability — the journal, SQLite sessions and checkpoints, the group-committing
+//!   writer.
 //! - [`codec`]: the binary records the store keeps.
 //! - [`error`]: the typed refusals of this layer.
 pub mod codec;
