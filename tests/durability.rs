@@ -22,12 +22,21 @@ fn storage(dir: &TempDir, snapshot_every: u64) -> Storage {
     )
 }
 
-/// A store whose log is cut row by row (`log_span` below 64) and that asks quiet sessions to
-/// checkpoint once the log is `log_span` rows past them.
+/// A store whose journal segments hold `log_span / 4` records and that asks quiet sessions to
+/// checkpoint once the log is `log_span` records past them.
 fn storage_span(dir: &TempDir, snapshot_every: u64, log_span: u64) -> Storage {
+    storage_with(dir, snapshot_every, log_span, Durability::Os)
+}
+
+fn storage_with(
+    dir: &TempDir,
+    snapshot_every: u64,
+    log_span: u64,
+    durability: Durability,
+) -> Storage {
     Storage::Sqlite(StoreConfig {
         dir: dir.path().to_path_buf(),
-        durability: Durability::Os,
+        durability,
         snapshot_every,
         log_span,
     })
@@ -833,8 +842,19 @@ fn log_rows(dir: &TempDir) -> Vec<(uuid::Uuid, u64)> {
 /// needs no row any more, and the log is cut past it. It still comes back bit for bit.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_quiet_session_does_not_hold_the_log_back() {
+    quiet_session(Durability::Os).await;
+}
+
+/// The same with fsync durability: segments are synced as they close, records wait for the
+/// syncer, and the cut needs no WAL checkpoint first.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_quiet_session_does_not_hold_the_log_back_with_fsync() {
+    quiet_session(Durability::Fsync).await;
+}
+
+async fn quiet_session(durability: Durability) {
     let dir = TempDir::new("quiet");
-    let s = start(storage_span(&dir, 5, 20)).await;
+    let s = start(storage_with(&dir, 5, 20, durability)).await;
     let quiet = s
         .client
         .create_session(&config(0))
@@ -880,7 +900,7 @@ async fn a_quiet_session_does_not_hold_the_log_back() {
     }
     let busy_view = view(&s.client, &busy).await;
     s.crash().await;
-    let s = start(storage_span(&dir, 5, 20)).await;
+    let s = start(storage_with(&dir, 5, 20, durability)).await;
     assert_same_view(&before, &view(&s.client, &quiet).await, "quiet session");
     assert_same_view(&busy_view, &view(&s.client, &busy).await, "busy session");
     s.stop().await;

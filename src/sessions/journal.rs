@@ -667,31 +667,33 @@ impl Journal {
 
     /// Closes the open segment and starts the next one.
     fn roll(&self, t: &mut Tail) -> Result<(), String> {
-        let fail = |t: &mut Tail, e: io::Error| {
-            let why = format!("the journal could not start a segment: {e}");
-            if self.fsync {
-                t.broken = Some(why.clone());
-            }
-            why
-        };
         if self.fsync {
             // The syncer syncs the open segment only: what it has not synced here is synced
-            // now, before anything lands in the next one.
+            // now, before anything lands in the next one. A failed sync may have lost what
+            // was written: as in the syncer, the journal takes no more.
             if let Err(e) = t.file.sync_data() {
-                return Err(fail(t, e));
+                let why = format!(
+                    "the journal could not be synced ({e}); it takes no more writes until the \
+                     server restarts"
+                );
+                t.broken = Some(why.clone());
+                return Err(why);
             }
         }
-        let file = match create_segment(&self.dir, self.id, t.next_seq, self.fsync) {
-            Ok(f) => f,
-            Err(e) => return Err(fail(t, e)),
-        };
+        // A failure here (a full disk) leaves the open segment as it was; the next append
+        // tries again (a half-made file is made anew, or read as empty at the next start).
+        let file = create_segment(&self.dir, self.id, t.next_seq, self.fsync)
+            .map_err(|e| format!("the journal could not start a segment: {e}"))?;
         let old = std::mem::replace(&mut t.file, Arc::new(file));
         if !self.fsync {
             // With `os` durability nothing waits for it; it is synced so that after a power
-            // loss the older segments are whole (the newest one may lose its tail).
-            std::thread::spawn(move || {
-                let _ = old.sync_data();
-            });
+            // loss the older segments are whole (the newest one may lose its tail). Without a
+            // thread for it, it is left to the OS.
+            let _ = std::thread::Builder::new()
+                .name("slamd-segment-sync".into())
+                .spawn(move || {
+                    let _ = old.sync_data();
+                });
         }
         let path = self.dir.join(segment_name(t.first));
         t.closed.insert(t.first, path);
