@@ -62,6 +62,11 @@ async fn start_with(storage: Storage, limits: Limits) -> Server {
     .await
 }
 
+/// A session of [`config`]`(k)`; its id.
+async fn create(c: &SlamClient, k: usize) -> String {
+    c.create_session(&config(k)).await.expect("create").id
+}
+
 async fn state(c: &SlamClient, id: &str) -> StateResponse {
     c.get_state(id, Some(4003)).await.expect("state")
 }
@@ -120,13 +125,7 @@ async fn restarts_give_back_every_session_bit_for_bit() {
     let mut ref_ids = Vec::new();
     let mut s = start(storage(&dir, 4)).await;
     for k in 0..3 {
-        ids.push(
-            s.client
-                .create_session(&config(k))
-                .await
-                .expect("create")
-                .id,
-        );
+        ids.push(create(&s.client, k).await);
         ref_ids.push(
             reference
                 .client
@@ -217,12 +216,7 @@ fn count(conn: &rusqlite::Connection, sql: &str, id: &str) -> i64 {
 async fn checkpoints_bound_the_log_and_recovery_starts_from_them() {
     let dir = TempDir::new("truncate");
     let s = start(storage_span(&dir, 5, 1000)).await;
-    let id = s
-        .client
-        .create_session(&config(0))
-        .await
-        .expect("create")
-        .id;
+    let id = create(&s.client, 0).await;
     post_all(&s.client, &id, &batches(0, 3, 23, 2)).await;
     let before = view(&s.client, &id).await;
     s.crash().await;
@@ -261,12 +255,7 @@ async fn damaged_records_fail_only_their_session() {
     let s = start(storage(&dir, 4)).await;
     let mut ids = Vec::new();
     for k in 0..4 {
-        let id = s
-            .client
-            .create_session(&config(k))
-            .await
-            .expect("create")
-            .id;
+        let id = create(&s.client, k).await;
         post_all(&s.client, &id, &batches(k, 5, 10, 2)).await;
         ids.push(id);
     }
@@ -369,12 +358,7 @@ async fn damaged_records_fail_only_their_session() {
 async fn a_full_disk_answers_503_and_leaves_memory_as_the_disk_has_it() {
     let dir = TempDir::new("full");
     let s = start(storage(&dir, 1000)).await;
-    let id = s
-        .client
-        .create_session(&config(0))
-        .await
-        .expect("create")
-        .id;
+    let id = create(&s.client, 0).await;
     let input = batches(0, 9, 6, 40);
     post_all(&s.client, &id, &input[..3]).await;
     let before = view(&s.client, &id).await;
@@ -407,18 +391,8 @@ async fn a_full_disk_answers_503_and_leaves_memory_as_the_disk_has_it() {
 async fn deleting_a_session_deletes_its_data() {
     let dir = TempDir::new("delete");
     let s = start(storage(&dir, 3)).await;
-    let gone = s
-        .client
-        .create_session(&config(0))
-        .await
-        .expect("create")
-        .id;
-    let kept = s
-        .client
-        .create_session(&config(1))
-        .await
-        .expect("create")
-        .id;
+    let gone = create(&s.client, 0).await;
+    let kept = create(&s.client, 1).await;
     post_all(&s.client, &gone, &batches(0, 1, 8, 2)).await;
     post_all(&s.client, &kept, &batches(1, 1, 8, 2)).await;
     s.client.delete_session(&gone).await.expect("delete");
@@ -585,13 +559,7 @@ async fn a_hundred_sessions_come_back_after_a_crash() {
     let s = start(storage(&dir, 16)).await;
     let mut ids = Vec::new();
     for k in 0..100 {
-        ids.push(
-            s.client
-                .create_session(&config(k))
-                .await
-                .expect("create")
-                .id,
-        );
+        ids.push(create(&s.client, k).await);
     }
     // 40 batches of 2 steps each: two checkpoints and 8 logged batches per session.
     let tasks: Vec<_> = ids
@@ -642,13 +610,7 @@ async fn concurrent_sessions_share_commits() {
     .await;
     let mut ids = Vec::new();
     for k in 0..16 {
-        ids.push(
-            s.client
-                .create_session(&config(k))
-                .await
-                .expect("create")
-                .id,
-        );
+        ids.push(create(&s.client, k).await);
     }
     let store = s.registry.store().expect("durable").clone();
     let (c0, b0) = (
@@ -717,12 +679,7 @@ async fn the_stored_trajectory_follows_the_kept_one() {
         ..Limits::default()
     };
     let s = start_with(storage(&dir, 3), limits).await;
-    let id = s
-        .client
-        .create_session(&config(0))
-        .await
-        .expect("create")
-        .id;
+    let id = create(&s.client, 0).await;
     post_all(&s.client, &id, &batches(0, 4, 20, 1)).await;
     let before = view(&s.client, &id).await;
     assert_eq!(before.2.poses.len(), 7);
@@ -855,18 +812,8 @@ async fn a_quiet_session_does_not_hold_the_log_back_with_fsync() {
 async fn quiet_session(durability: Durability) {
     let dir = TempDir::new("quiet");
     let s = start(storage_with(&dir, 5, 20, durability)).await;
-    let quiet = s
-        .client
-        .create_session(&config(0))
-        .await
-        .expect("create")
-        .id;
-    let busy = s
-        .client
-        .create_session(&config(1))
-        .await
-        .expect("create")
-        .id;
+    let quiet = create(&s.client, 0).await;
+    let busy = create(&s.client, 1).await;
     post_all(&s.client, &quiet, &batches(0, 2, 3, 2)).await;
     let before = view(&s.client, &quiet).await;
     let quiet_id = uuid::Uuid::parse_str(&quiet).expect("uuid");
@@ -979,12 +926,7 @@ async fn upgrades_from(version: i64) {
     let mut ids = Vec::new();
     let mut views = Vec::new();
     for k in 0..3 {
-        let id = s
-            .client
-            .create_session(&config(k))
-            .await
-            .expect("create")
-            .id;
+        let id = create(&s.client, k).await;
         post_all(&s.client, &id, &batches(k, 4, 10, 2)).await;
         views.push(view(&s.client, &id).await);
         ids.push(id);
@@ -1040,12 +982,7 @@ async fn a_schema_2_database_is_upgraded() {
 async fn a_missing_journal_stops_the_start() {
     let dir = TempDir::new("nojournal");
     let s = start(storage(&dir, 4)).await;
-    let id = s
-        .client
-        .create_session(&config(0))
-        .await
-        .expect("create")
-        .id;
+    let id = create(&s.client, 0).await;
     post_all(&s.client, &id, &batches(0, 4, 3, 2)).await;
     s.crash().await;
     std::fs::remove_dir_all(dir.path().join(slamd::sessions::journal::JOURNAL_DIR))
