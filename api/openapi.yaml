@@ -141,7 +141,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '422':
-          description: invalid_config, invalid_covariance, invalid_body
+          description: invalid_config, invalid_covariance, invalid_body, non_finite_number
           content:
             application/problem+json:
               schema:
@@ -205,7 +205,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '422':
-          description: invalid_import, unsupported_export_version, invalid_config, invalid_covariance, invalid_body
+          description: invalid_import, unsupported_export_version, invalid_config, invalid_covariance, invalid_body, non_finite_number
           content:
             application/problem+json:
               schema:

@@ -74,7 +74,7 @@ pub async fn metrics(State(app): State<AppState>) -> Response {
 /// Creates a session; every field of the body is optional (an empty body takes all defaults).
 #[utoipa::path(post, path = "/v1/sessions", tag = "sessions", request_body = SessionConfig,
     responses((status = 201, body = SessionInfo),
-              (status = 422, description = "invalid_config, invalid_covariance, invalid_body", body = Problem, content_type = "application/problem+json"),
+              (status = 422, description = "invalid_config, invalid_covariance, invalid_body, non_finite_number", body = Problem, content_type = "application/problem+json"),
               (status = 429, description = "too_many_sessions", body = Problem, content_type = "application/problem+json"),
               (status = 503, description = "storage_unavailable", body = Problem, content_type = "application/problem+json")))]
 pub async fn create_session(
@@ -145,7 +145,7 @@ fn created_at_now() -> f64 {
 #[utoipa::path(post, path = "/v1/sessions/import", tag = "sessions", request_body = SessionExport,
     responses((status = 201, body = SessionInfo),
               (status = 413, description = "body_too_large (raise --max-body-bytes for large maps)", body = Problem, content_type = "application/problem+json"),
-              (status = 422, description = "invalid_import, unsupported_export_version, invalid_config, invalid_covariance, invalid_body", body = Problem, content_type = "application/problem+json"),
+              (status = 422, description = "invalid_import, unsupported_export_version, invalid_config, invalid_covariance, invalid_body, non_finite_number", body = Problem, content_type = "application/problem+json"),
               (status = 429, description = "too_many_sessions", body = Problem, content_type = "application/problem+json"),
               (status = 503, description = "storage_unavailable", body = Problem, content_type = "application/problem+json")))]
 pub async fn import_session(
