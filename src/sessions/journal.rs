@@ -997,6 +997,46 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
     }
 
+    /// After a power loss a file may come back longer than what was written, its tail zeros
+    /// (the size reached the disk, the data did not): read as a torn tail in the newest
+    /// segment, as damage in an older one, and never as records.
+    #[test]
+    fn a_zero_filled_tail_is_no_record() {
+        let dir = tempdir("zeros");
+        let o = open(&dir, 1, false, 8).expect("open");
+        for k in 0..3u64 {
+            o.journal.append(&id(1), k + 1, &[5; 20]).expect("append");
+        }
+        drop(o);
+        // Segments [1 2] and [3]: zeros after both.
+        for first in [1, 3] {
+            let path = dir.join(segment_name(first));
+            let mut bytes = std::fs::read(&path).expect("read");
+            bytes.extend(std::iter::repeat_n(0u8, 4096));
+            std::fs::write(&path, &bytes).expect("write");
+        }
+        let s = scan(&dir).expect("scan");
+        assert_eq!(
+            s.records.iter().map(|r| r.seq).collect::<Vec<_>>(),
+            vec![1, 2, 3]
+        );
+        assert_eq!(s.damage.len(), 1, "{:?}", s.damage);
+        assert!(
+            s.damage[0].contains("last 4096 bytes are unreadable"),
+            "{:?}",
+            s.damage
+        );
+        let o = open(&dir, 1, false, 8).expect("reopen");
+        assert!(o
+            .damage
+            .iter()
+            .any(|d| d.contains("4096 bytes after the last whole record")));
+        assert_eq!(o.journal.append(&id(1), 4, b"x").expect("append"), 4);
+        drop(o);
+        assert_eq!(scan(&dir).expect("scan").records.len(), 4);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     #[test]
     fn a_failed_write_leaves_nothing_behind() {
         let dir = tempdir("full");
