@@ -733,6 +733,12 @@ paths:
                 $ref: '#/components/schemas/PoseReply'
         '304':
           description: Not modified
+        '400':
+          description: 'invalid_query: a malformed or unknown query parameter'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '401':
           description: 'unauthorized: no token, or an unknown one'
           content:
@@ -958,6 +964,12 @@ paths:
                 $ref: '#/components/schemas/TrajectoryResponse'
         '304':
           description: Not modified
+        '400':
+          description: 'invalid_query: a malformed or unknown query parameter'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '401':
           description: 'unauthorized: no token, or an unknown one'
           content:
@@ -1020,6 +1032,12 @@ paths:
                 $ref: '#/components/schemas/StateResponse'
         '304':
           description: Not modified
+        '400':
+          description: 'invalid_query: a malformed or unknown query parameter'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '401':
           description: 'unauthorized: no token, or an unknown one'
           content:
@@ -1230,6 +1248,12 @@ paths:
                 $ref: '#/components/schemas/TrajectoryResponse'
         '304':
           description: Not modified
+        '400':
+          description: 'invalid_query: a malformed or unknown query parameter'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '401':
           description: 'unauthorized: no token, or an unknown one'
           content:

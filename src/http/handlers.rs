@@ -340,6 +340,7 @@ pub struct PoseQuery {
 /// The pose and its covariance, from the published snapshot.
 #[utoipa::path(get, path = "/v1/sessions/{id}/pose", tag = "read", params(("id" = String, Path), PoseQuery),
     responses((status = 200, body = PoseReply), (status = 304, description = "Not modified"),
+              (status = 400, description = "invalid_query: a malformed or unknown query parameter", body = Problem, content_type = "application/problem+json"),
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_pose(
     State(app): State<AppState>,
@@ -449,6 +450,7 @@ pub struct StateQuery {
 /// The full mean and covariance, refused beyond `max` (`state_too_large`).
 #[utoipa::path(get, path = "/v1/sessions/{id}/state", tag = "read", params(("id" = String, Path), StateQuery),
     responses((status = 200, body = StateResponse), (status = 304, description = "Not modified"),
+              (status = 400, description = "invalid_query: a malformed or unknown query parameter", body = Problem, content_type = "application/problem+json"),
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json"),
               (status = 422, description = "state_too_large", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_state(
@@ -493,6 +495,7 @@ pub struct TrajectoryQuery {
 /// The pose history, oldest first (the server keeps the newest 100000 by default).
 #[utoipa::path(get, path = "/v1/sessions/{id}/trajectory", tag = "read", params(("id" = String, Path), TrajectoryQuery),
     responses((status = 200, body = TrajectoryResponse), (status = 304, description = "Not modified"),
+              (status = 400, description = "invalid_query: a malformed or unknown query parameter", body = Problem, content_type = "application/problem+json"),
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json"),
               (status = 409, description = "no_smoother: `smoothed=true` of a session without a smoother", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_trajectory(
