@@ -36,14 +36,27 @@ async fn body_bytes<S: Send + Sync>(req: Request, state: &S) -> Result<Bytes, Ap
     })
 }
 
-/// Parses a JSON document, classifying failures as described on [`ApiJson`].
+/// Parses a JSON document, classifying failures as described on [`ApiJson`]. A failure's
+/// message starts with where it is (`motion.pose_noise[0][1]: invalid type: …`).
 pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
-    serde_json::from_slice(bytes).map_err(|e| classify(bytes, &e))
+    serde_json::from_slice(bytes).map_err(|e| classify(bytes, &e, path_of::<T>(bytes)))
 }
 
-fn classify(bytes: &[u8], e: &serde_json::Error) -> ApiError {
-    let msg = e.to_string();
-    if msg.starts_with("number out of range") || non_finite_token_at(bytes, e) {
+/// Where parsing `bytes` as `T` fails, by parsing it again keeping track (only for a body
+/// that already failed: the tracking costs on the hot path); `None` at the top level.
+fn path_of<T: DeserializeOwned>(bytes: &[u8]) -> Option<String> {
+    let mut de = serde_json::Deserializer::from_slice(bytes);
+    let e = serde_path_to_error::deserialize::<_, T>(&mut de).err()?;
+    let path = e.path().to_string();
+    (path != ".").then_some(path)
+}
+
+fn classify(bytes: &[u8], e: &serde_json::Error, path: Option<String>) -> ApiError {
+    let msg = match path {
+        Some(p) => format!("{p}: {e}"),
+        None => e.to_string(),
+    };
+    if e.to_string().starts_with("number out of range") || non_finite_token_at(bytes, e) {
         return ApiError::non_finite(format!(
             "numbers must be finite (NaN, Infinity and overflowing literals are refused): {msg}"
         ));
@@ -101,6 +114,41 @@ mod tests {
     #[allow(dead_code)]
     struct X {
         a: f64,
+    }
+
+    #[derive(serde::Deserialize, Debug)]
+    #[allow(dead_code)]
+    struct Outer {
+        name: String,
+        items: Vec<X>,
+    }
+
+    #[test]
+    fn a_failure_names_where_it_is() {
+        let e =
+            parse_json::<Outer>(br#"{"name": "n", "items": [{"a": 1}, {"a": null}]}"#).unwrap_err();
+        assert_eq!(e.code, "invalid_body");
+        assert!(
+            e.detail.starts_with("items[1].a: invalid type: null"),
+            "{}",
+            e.detail
+        );
+        let e = parse_json::<Outer>(br#"{"name": "n", "items": [{"a": NaN}]}"#).unwrap_err();
+        assert_eq!(e.code, "non_finite_number");
+        assert!(e.detail.contains("items[0].a: "), "{}", e.detail);
+        // At the top level there is no place to name.
+        let e = parse_json::<Outer>(b"1").unwrap_err();
+        assert!(
+            e.detail.starts_with("invalid type: integer"),
+            "{}",
+            e.detail
+        );
+        let e = parse_json::<Outer>(br#"{"name": "n"}"#).unwrap_err();
+        assert!(
+            e.detail.starts_with("missing field `items`"),
+            "{}",
+            e.detail
+        );
     }
 
     #[test]
