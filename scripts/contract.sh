@@ -7,13 +7,17 @@
 #   EXAMPLES=100 MAX_TIME=1200 scripts/contract.sh    # a longer one
 #
 # The server runs with a tokens file and is called with an admin token, so every route is
-# reachable; it listens on a free loopback port with a scratch data directory.
+# reachable, then for a shorter while with a `write` and a `read` token of another owner, so
+# that refusals (403, sessions of others hidden as 404) are fuzzed too; it listens on a free
+# loopback port with a scratch data directory.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 EXAMPLES="${EXAMPLES:-15}"
-# A cap on the whole run (the stateful phase alone could go on for long).
+# A cap on the admin run (the stateful phase alone could go on for long), and on each of the
+# two runs with lesser roles.
 MAX_TIME="${MAX_TIME:-240}"
+ROLE_MAX_TIME="${ROLE_MAX_TIME:-45}"
 SEED="${SEED:-1}"
 SCHEMATHESIS_VERSION="4.32.5"
 TARGET="${CARGO_TARGET_DIR:-target}"
@@ -33,8 +37,14 @@ cargo build --locked --bin slamd
 BIN="$TARGET/debug/slamd"
 
 WORK="$(mktemp -d)"
-TOKEN="contract-admin-$(od -An -N12 -tx1 /dev/urandom | tr -d ' \n')"
-printf '{"tokens": [{"token": "%s", "role": "admin", "owner": "contract"}]}\n' "$TOKEN" >"$WORK/tokens.json"
+secret() { echo "contract-$1-$(od -An -N12 -tx1 /dev/urandom | tr -d ' \n')"; }
+TOKEN="$(secret admin)"
+WRITE_TOKEN="$(secret write)"
+READ_TOKEN="$(secret read)"
+printf '{"tokens": [{"token": "%s", "role": "admin", "owner": "contract"},
+  {"token": "%s", "role": "write", "owner": "robots"},
+  {"token": "%s", "role": "read", "owner": "robots"}]}\n' \
+  "$TOKEN" "$WRITE_TOKEN" "$READ_TOKEN" >"$WORK/tokens.json"
 PORT="$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')"
 BASE="http://127.0.0.1:$PORT"
 
@@ -59,8 +69,16 @@ for _ in $(seq 100); do
   sleep 0.1
 done
 
-"$VENV/bin/schemathesis" run api/openapi.yaml --url "$BASE" \
-  --header "Authorization: Bearer $TOKEN" \
-  --checks not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance \
-  --max-examples "$EXAMPLES" --max-time "$MAX_TIME" --seed "$SEED" --workers 2 \
-  --request-timeout 30 --no-color --warnings off || STATUS=$?
+fuzz() { # TOKEN MAX_TIME
+  "$VENV/bin/schemathesis" run api/openapi.yaml --url "$BASE" \
+    --header "Authorization: Bearer $1" \
+    --checks not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance \
+    --max-examples "$EXAMPLES" --max-time "$2" --seed "$SEED" --workers 2 \
+    --request-timeout 30 --no-color --warnings off
+}
+echo "contract: admin token"
+fuzz "$TOKEN" "$MAX_TIME" || STATUS=$?
+echo "contract: write token (owner robots)"
+fuzz "$WRITE_TOKEN" "$ROLE_MAX_TIME" || STATUS=$?
+echo "contract: read token (owner robots)"
+fuzz "$READ_TOKEN" "$ROLE_MAX_TIME" || STATUS=$?
