@@ -409,6 +409,23 @@ async fn deleting_a_session_deletes_its_data() {
     let e = s.client.get_session(&gone).await.expect_err("deleted");
     assert_eq!(code(&e), "session_not_found");
     assert_eq!(s.client.list_sessions().await.expect("list").count, 1);
+    // The journal still has the deleted session's records (they go with their segment)...
+    let key = |id: &str| uuid::Uuid::parse_str(id).expect("uuid");
+    assert!(journal(&dir)
+        .records
+        .iter()
+        .any(|r| r.session == key(&gone)));
+    // ...until no session needs any record: then every segment goes, the open one too, with
+    // no further traffic to wait for.
+    s.client.delete_session(&kept).await.expect("delete");
+    let t0 = Instant::now();
+    while !journal(&dir).records.is_empty() {
+        assert!(
+            t0.elapsed().as_secs() < 5,
+            "records left after every session was deleted"
+        );
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
     s.stop().await;
 }
 

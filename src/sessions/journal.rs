@@ -568,8 +568,11 @@ impl Journal {
         for (id, upto) in &seed.checkpoints {
             sessions.entry(*id).or_default().checkpointed(*upto);
         }
+        // Records of sessions the database no longer has (deleted) are needed by nobody.
         for r in &scan.records {
-            sessions.entry(r.session).or_default().appended(r.n, r.seq);
+            if let Some(m) = sessions.get_mut(&r.session) {
+                m.appended(r.n, r.seq);
+            }
         }
         let (synced_tx, _) = tokio::sync::watch::channel(Synced {
             upto: next_seq - 1,
@@ -653,7 +656,10 @@ impl Journal {
         t.records += 1;
         t.next_seq += 1;
         t.buf = buf;
-        t.sessions.entry(*id).or_default().appended(n, seq);
+        // A session deleted while this batch was on its way needs nothing.
+        if let Some(m) = t.sessions.get_mut(id) {
+            m.appended(n, seq);
+        }
         drop(guard);
         self.counters.commands.fetch_add(1, Ordering::Relaxed);
         self.counters
@@ -863,15 +869,24 @@ impl Journal {
         let t = lock(&self.tail);
         // The oldest closed segment ends where the next one (or the open one) starts.
         let end = t.closed.keys().nth(1).copied().unwrap_or(t.first);
-        !t.closed.is_empty() && end <= t.low_water()
+        let low = t.low_water();
+        (!t.closed.is_empty() && end <= low) || (t.records > 0 && low >= t.next_seq)
     }
 
     /// Deletes the closed segments whose records are all below `below`; returns the records
     /// they held. The caller makes sure the checkpoints that replace them are durable first.
+    /// When no session needs any record at all (every session deleted, or checkpointed and
+    /// quiet), the open segment is closed first, so that it goes too: a deleted session's
+    /// records do not wait for traffic that may never come.
     pub(crate) fn cut(&self, below: u64) -> Result<u64, String> {
         let doomed: Vec<(u64, PathBuf, u64)> = {
-            let mut t = lock(&self.tail);
+            let mut guard = lock(&self.tail);
+            let t = &mut *guard;
             let below = below.min(t.low_water());
+            if t.records > 0 && below >= t.next_seq {
+                // A failure (no room for a new segment) only keeps the open one.
+                let _ = self.roll(t);
+            }
             let firsts: Vec<u64> = t.closed.keys().copied().collect();
             let mut doomed = Vec::new();
             for (i, first) in firsts.iter().enumerate() {
@@ -1037,6 +1052,39 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
     }
 
+    /// Once no session needs any record (all deleted), every segment goes, the open one too.
+    #[test]
+    fn deleted_sessions_leave_nothing_behind() {
+        let dir = tempdir("deleted");
+        let o = open(&dir, 1, false, 8).expect("open");
+        let j = &o.journal;
+        j.created(id(1), None);
+        j.created(id(2), None);
+        for n in 1..=3 {
+            j.append(&id(1), n, b"a").expect("append");
+            j.append(&id(2), n, b"b").expect("append");
+        }
+        j.forget(&id(1));
+        assert!(!j.can_cut(), "session 2 needs record 2 on");
+        j.forget(&id(2));
+        assert!(j.can_cut());
+        assert_eq!(j.cut(u64::MAX).expect("cut"), 6);
+        assert_eq!(j.records(), 0);
+        assert!(!j.can_cut());
+        // A batch that was on its way when its session went holds nothing back.
+        j.append(&id(2), 4, b"late").expect("append");
+        assert!(j.can_cut());
+        drop(o);
+        assert_eq!(scan(&dir).expect("scan").records.len(), 1);
+        // Reopened with no session in the database: nobody needs it.
+        let o = open(&dir, 1, false, 8).expect("reopen");
+        assert!(o.journal.can_cut());
+        assert_eq!(o.journal.cut(u64::MAX).expect("cut"), 1);
+        drop(o);
+        assert!(scan(&dir).expect("scan").records.is_empty());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     #[test]
     fn a_failed_write_leaves_nothing_behind() {
         let dir = tempdir("full");
@@ -1058,6 +1106,8 @@ mod tests {
         let dir = tempdir("cut");
         let o = open(&dir, 1, false, 8).expect("open");
         let j = &o.journal;
+        j.created(id(1), None);
+        j.created(id(2), None);
         // Segments of 2 records: [1 2] [3 4] [5 6] [7 8].
         j.append(&id(1), 1, b"a").expect("append");
         j.append(&id(2), 1, b"b").expect("append");

@@ -91,7 +91,8 @@
 //! after which it needs no record.
 //!
 //! Deleting a session deletes its rows in the database at once; its records in the journal are
-//! no longer read, and go with their segments, at most about a log span later.
+//! no longer read, and go with their segments, at most about a log span later (at once when no
+//! session needs any record: the open segment is then closed and deleted too).
 //!
 //! # Upgrades
 //!
@@ -547,6 +548,10 @@ impl Store {
                 move || housekeeping(&chores_rx, &side, &journal, fsync, &counters)
             })
             .map_err(|e| open_error(&path, e))?;
+        if journal.can_cut() {
+            // Records nobody needs since before the start (sessions deleted, say).
+            let _ = chores.send(Chore::Cut);
+        }
         let conn = Arc::new(Mutex::new(Some(Db {
             conn,
             journal: journal.clone(),
@@ -1291,7 +1296,8 @@ fn commit(
             .collect(),
     };
     if let Some(chores) = &db.chores {
-        if ops.iter().any(|op| matches!(op, Op::Checkpoint { .. })) && db.journal.can_cut() {
+        let frees = |op: &Op| matches!(op, Op::Checkpoint { .. } | Op::Delete { .. });
+        if ops.iter().any(frees) && db.journal.can_cut() {
             let _ = chores.send(Chore::Cut);
         }
         let commits = counters.commits.load(Ordering::Relaxed);
