@@ -14,7 +14,7 @@ use slamd::http::dto::*;
 use slamd::server::{serve, ServerConfig};
 use slamd::sessions::Limits;
 use slamd::slam::*;
-use support::Lcg;
+use support::{diag, test_motion, test_sensor, Lcg};
 use tokio::net::TcpListener;
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
@@ -100,25 +100,13 @@ fn scenario(steps: usize, seed: u64) -> Vec<(Control, Vec<Observation>)> {
     out
 }
 
-fn diag3(a: f64, b: f64, c: f64) -> Vec<Vec<f64>> {
-    vec![vec![a, 0.0, 0.0], vec![0.0, b, 0.0], vec![0.0, 0.0, c]]
-}
-
 /// The session settings used for the exactness tests, on the wire…
 fn wire_config() -> SessionConfig {
     SessionConfig {
         name: Some("exact".into()),
-        initial_covariance: Some(diag3(1e-4, 1e-4, 1e-5)),
-        motion: Some(MotionConfig {
-            pose_noise: Some(diag3(1e-3, 1e-3, 1e-4)),
-            ..Default::default()
-        }),
-        sensor: Some(SensorConfig {
-            range_std: Some(0.05),
-            bearing_std: Some(0.01),
-            max_range: Some(6.0),
-            ..Default::default()
-        }),
+        initial_covariance: Some(diag(1e-4, 1e-4, 1e-5)),
+        motion: Some(test_motion()),
+        sensor: Some(test_sensor()),
         ..Default::default()
     }
 }

@@ -11,7 +11,9 @@ use slamd::http::robots::*;
 use slamd::server::{ServerConfig, Storage};
 use slamd::sessions::{Durability, StoreConfig};
 use slamd::slam::*;
-use support::{assert_same_map, assert_same_state, Lcg, Server, TempDir};
+use support::{
+    assert_same_map, assert_same_state, diag, test_motion, test_sensor, Lcg, Server, TempDir,
+};
 
 async fn start(storage: Storage) -> Server {
     Server::start(ServerConfig {
@@ -32,18 +34,11 @@ fn sqlite(dir: &TempDir) -> Storage {
 
 const NAMES: [&str; 3] = ["r1", "r2", "r3"];
 
-fn diag(a: f64, b: f64, c: f64) -> Matrix {
-    vec![vec![a, 0.0, 0.0], vec![0.0, b, 0.0], vec![0.0, 0.0, c]]
-}
-
 /// Three robots: r1 and r3 share the session's sensor, r2 has its own; r3 its own motion noise.
 fn wire_config(window: f64) -> SessionConfig {
     SessionConfig {
         name: Some("fleet".into()),
-        motion: Some(MotionConfig {
-            pose_noise: Some(diag(1e-3, 1e-3, 1e-4)),
-            ..Default::default()
-        }),
+        motion: Some(test_motion()),
         sensor: Some(SensorConfig {
             range_std: Some(0.05),
             bearing_std: Some(0.01),
@@ -715,16 +710,8 @@ fn pair_config(lag_s: f64) -> SessionConfig {
         .collect();
     SessionConfig {
         name: Some("smoothed pair".into()),
-        motion: Some(MotionConfig {
-            pose_noise: Some(diag(1e-3, 1e-3, 1e-4)),
-            ..Default::default()
-        }),
-        sensor: Some(SensorConfig {
-            range_std: Some(0.05),
-            bearing_std: Some(0.01),
-            max_range: Some(6.0),
-            ..Default::default()
-        }),
+        motion: Some(test_motion()),
+        sensor: Some(test_sensor()),
         robots: Some(robots),
         reorder_window: Some(1.0),
         smoother: Some(SmootherSettings {

@@ -70,24 +70,37 @@ impl Server {
     }
 }
 
+/// A 3×3 diagonal matrix on the wire.
+pub fn diag(a: f64, b: f64, c: f64) -> Vec<Vec<f64>> {
+    vec![vec![a, 0.0, 0.0], vec![0.0, b, 0.0], vec![0.0, 0.0, c]]
+}
+
+/// The tests' motion noise (odometry).
+pub fn test_motion() -> MotionConfig {
+    MotionConfig {
+        pose_noise: Some(diag(1e-3, 1e-3, 1e-4)),
+        ..Default::default()
+    }
+}
+
+/// The tests' range-bearing sensor: 5 cm, 0.01 rad, 6 m.
+pub fn test_sensor() -> SensorConfig {
+    SensorConfig {
+        range_std: Some(0.05),
+        bearing_std: Some(0.01),
+        max_range: Some(6.0),
+        ..Default::default()
+    }
+}
+
 /// Session settings by kind: 0 known correspondences (sequential), 1 nearest neighbour with
 /// provisional features, 2 JCBB with joint updates and pruning.
 pub fn config(kind: usize) -> SessionConfig {
-    let diag =
-        |a: f64, b: f64, c: f64| vec![vec![a, 0.0, 0.0], vec![0.0, b, 0.0], vec![0.0, 0.0, c]];
     let mut c = SessionConfig {
         name: Some(format!("robot-{kind}")),
         initial_covariance: Some(diag(1e-4, 1e-4, 1e-5)),
-        motion: Some(MotionConfig {
-            pose_noise: Some(diag(1e-3, 1e-3, 1e-4)),
-            ..Default::default()
-        }),
-        sensor: Some(SensorConfig {
-            range_std: Some(0.05),
-            bearing_std: Some(0.01),
-            max_range: Some(6.0),
-            ..Default::default()
-        }),
+        motion: Some(test_motion()),
+        sensor: Some(test_sensor()),
         ..Default::default()
     };
     match kind % 3 {
