@@ -547,8 +547,13 @@ impl Journal {
             }
             _ => {
                 if let Some(s) = scan.segments.last() {
-                    // A segment whose header was never written: start it again.
+                    // A segment whose header was never written: start it again (under the
+                    // next record's number, which is normally its own).
                     closed.remove(&s.first);
+                    if s.first != next_seq {
+                        std::fs::remove_file(&s.path)
+                            .map_err(|e| format!("{}: {e}", s.path.display()))?;
+                    }
                 }
                 let file = create_segment(dir, id, next_seq, true)
                     .map_err(|e| format!("{}: {e}", dir.display()))?;
@@ -1082,6 +1087,35 @@ mod tests {
         assert_eq!(o.journal.cut(u64::MAX).expect("cut"), 1);
         drop(o);
         assert!(scan(&dir).expect("scan").records.is_empty());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A segment created just before a crash, its header not yet written, is started again.
+    #[test]
+    fn a_segment_without_its_header_is_made_anew() {
+        let dir = tempdir("headless");
+        let o = open(&dir, 1, false, 1000).expect("open");
+        o.journal.append(&id(1), 1, b"a").expect("append");
+        drop(o);
+        for name in [segment_name(2), segment_name(9)] {
+            std::fs::write(dir.join(&name), b"SLAMD").expect("write");
+            let o = open(&dir, 1, false, 1000).expect("reopen");
+            assert_eq!(o.records.len(), 1);
+            assert_eq!(o.journal.append(&id(1), 2, b"b").expect("append"), 2);
+            drop(o);
+            let s = scan(&dir).expect("scan");
+            assert!(s.damage.is_empty(), "{name}: {:?}", s.damage);
+            assert_eq!(
+                s.records.iter().map(|r| r.seq).collect::<Vec<_>>(),
+                vec![1, 2]
+            );
+            assert!(
+                !dir.join(segment_name(9)).exists(),
+                "{name}: no stray is left"
+            );
+            // Back to record 1 alone, for the next round.
+            std::fs::remove_file(dir.join(segment_name(2))).expect("rm");
+        }
         let _ = std::fs::remove_dir_all(&dir);
     }
 
