@@ -387,6 +387,67 @@ async fn a_full_disk_answers_503_and_leaves_memory_as_the_disk_has_it() {
     s.stop().await;
 }
 
+/// A sync that fails (fsync durability) is a 503 for the batches waiting on it, and the journal
+/// then refuses writes until a restart: what it had written may or may not be on the disk.
+/// After the restart the client's retries (same seqs) end where an uninterrupted run does,
+/// whichever way the refused batch went.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_failed_sync_refuses_writes_until_a_restart_and_loses_nothing_acknowledged() {
+    let dir = TempDir::new("syncfail");
+    let fsync = || {
+        storage_with(
+            &dir,
+            1000,
+            slamd::sessions::store::DEFAULT_LOG_SPAN,
+            Durability::Fsync,
+        )
+    };
+    let s = start(fsync()).await;
+    let id = create(&s.client, 0).await;
+    let input = batches(0, 9, 6, 5);
+    post_all(&s.client, &id, &input[..3]).await;
+    let before = view(&s.client, &id).await;
+    let store = s.registry.store().expect("durable").clone();
+    store.fail_syncs(true);
+    let e = s
+        .client
+        .post_steps(&id, &input[3])
+        .await
+        .expect_err("not durable");
+    assert_eq!((e.status(), code(&e)), (Some(503), "storage_unavailable"));
+    assert_same_view(
+        &before,
+        &view(&s.client, &id).await,
+        "after the failed sync",
+    );
+    store.fail_syncs(false);
+    let e = s
+        .client
+        .post_steps(&id, &input[3])
+        .await
+        .expect_err("still refused");
+    assert_eq!((e.status(), code(&e)), (Some(503), "storage_unavailable"));
+    assert_same_view(&before, &view(&s.client, &id).await, "after the refusal");
+    drop(store);
+    s.crash().await;
+    let s = start(fsync()).await;
+    // Here the refused batch's write went through (its sync did not), so it is replayed, and
+    // the client's retry of it is a duplicate.
+    assert_eq!(s.registry.recovery().expect("report").batches_replayed, 4);
+    post_all(&s.client, &id, &input[3..]).await;
+    let after = view(&s.client, &id).await;
+    let m = start(Storage::Memory).await;
+    let plain = create(&m.client, 0).await;
+    post_all(&m.client, &plain, &input).await;
+    assert_same_view(
+        &view(&m.client, &plain).await,
+        &after,
+        "against an uninterrupted run",
+    );
+    m.stop().await;
+    s.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn deleting_a_session_deletes_its_data() {
     let dir = TempDir::new("delete");

@@ -415,6 +415,8 @@ pub(crate) struct Journal {
     closing: AtomicBool,
     /// Appends (`commands`, `journal_appends`) and syncs (`commits`).
     counters: Arc<StoreCounters>,
+    /// Fault injection: every sync fails while set.
+    fail_syncs: AtomicBool,
 }
 
 impl std::fmt::Debug for Journal {
@@ -610,6 +612,7 @@ impl Journal {
             synced_tx,
             closing: false.into(),
             counters,
+            fail_syncs: false.into(),
         };
         Ok(Opened {
             journal,
@@ -682,7 +685,7 @@ impl Journal {
             // The syncer syncs the open segment only: what it has not synced here is synced
             // now, before anything lands in the next one. A failed sync may have lost what
             // was written: as in the syncer, the journal takes no more.
-            if let Err(e) = t.file.sync_data() {
+            if let Err(e) = self.sync(&t.file) {
                 let why = format!(
                     "the journal could not be synced ({e}); it takes no more writes until the \
                      server restarts"
@@ -779,7 +782,7 @@ impl Journal {
                 }
                 (t.file.clone(), t.next_seq - 1)
             };
-            let r = file.sync_data();
+            let r = self.sync(&file);
             let failed = r.err().map(|e| {
                 let why = format!(
                     "the journal could not be synced ({e}); it takes no more writes until the \
@@ -910,6 +913,19 @@ impl Journal {
             records += n;
         }
         Ok(records)
+    }
+
+    /// `fdatasync`, or the injected failure.
+    fn sync(&self, file: &File) -> io::Result<()> {
+        if self.fail_syncs.load(Ordering::Relaxed) {
+            return Err(io::Error::other("input/output error (injected)"));
+        }
+        file.sync_data()
+    }
+
+    /// Fault injection: while `on`, every sync fails as on a failing disk (`EIO`).
+    pub(crate) fn fail_syncs(&self, on: bool) {
+        self.fail_syncs.store(on, Ordering::Relaxed);
     }
 
     /// Fault injection: `Some(bytes)` lets the journal grow by that many bytes more, as a

@@ -1072,6 +1072,13 @@ impl Store {
         self.submit(Op::LimitPages(pages))
     }
 
+    /// Fault injection for tests: while `on`, every journal sync fails as on a failing disk
+    /// (`EIO`). After the first failure the journal takes no more writes until the server
+    /// restarts: what it had written may be lost, or may not.
+    pub fn fail_syncs(&self, on: bool) {
+        self.journal.fail_syncs(on);
+    }
+
     /// Feeds a session's logged batches (from [`Store::logs`]) after `after` to `f` in order,
     /// checking each one's checksum and that they follow without a gap. Returns the last.
     pub(crate) fn replay(
