@@ -108,7 +108,8 @@ pub struct Scan {
     pub id: Option<u64>,
 }
 
-fn crc(parts: &[&[u8]]) -> u32 {
+/// CRC-32 of `parts`, one after the other (every checksum the store keeps).
+pub(crate) fn crc(parts: &[&[u8]]) -> u32 {
     let mut h = crc32fast::Hasher::new();
     for p in parts {
         h.update(p);
@@ -837,11 +838,10 @@ impl Journal {
 
     /// A checkpoint of session `id` after batch `upto` is durable.
     pub(crate) fn checkpointed(&self, id: SessionId, upto: u64) {
-        lock(&self.tail)
-            .sessions
-            .entry(id)
-            .or_default()
-            .checkpointed(upto);
+        // A session deleted meanwhile needs nothing (as in `append`).
+        if let Some(m) = lock(&self.tail).sessions.get_mut(&id) {
+            m.checkpointed(upto);
+        }
     }
 
     /// Session `id` is gone (deleted, or set aside): it needs no record any more.

@@ -598,15 +598,12 @@ impl Session {
         // timeout), or memory would fall behind the log.
         let me = self.clone();
         tokio::spawn(async move {
-            let _turn = turn;
             unsynced.await.map_err(|e| me.storage_error(e))?;
             let (result, due) = me.commit(n, &steps, flush)?;
             if due {
-                if let Some((upto, next_index, record)) = me.checkpoint_record()? {
-                    match store.checkpoint_async(me.id, record).await {
-                        Ok(()) => me.checkpointed(upto, next_index)?,
-                        Err(e) => warn_checkpoint(me.id, &e.into()),
-                    }
+                // As with `os`: the checkpoint is written while the turn waits in a task.
+                if let Err(e) = me.checkpoint_in_background(turn, store) {
+                    warn_checkpoint(me.id, &e);
                 }
             }
             Ok(result)
@@ -615,8 +612,8 @@ impl Session {
         .map_err(|e| SessionError::Internal(e.to_string()))?
     }
 
-    /// A due checkpoint after an `os` batch: encoded now, under the session's turn, and
-    /// written by the writer while the turn waits in a task (the next batch follows it).
+    /// A due checkpoint after a durable, applied batch: encoded now, under the session's turn,
+    /// and written by the writer while the turn waits in a task (the next batch follows it).
     fn checkpoint_in_background(
         self: &Arc<Self>,
         turn: tokio::sync::OwnedMutexGuard<()>,

@@ -112,7 +112,7 @@ use std::thread::JoinHandle;
 use rusqlite::{params, Connection, OptionalExtension};
 
 use super::codec::{self, DecodeError};
-use super::journal::{self, Journal, Record, Seed};
+use super::journal::{self, body_crc as batch_crc, crc, Journal, Record, Seed};
 use super::registry::SessionId;
 use super::session::{Checkpoint, StepInput, TrajectoryPoint};
 use super::spec::{Fleet, SessionSpec};
@@ -440,18 +440,6 @@ fn read_log(c: &Connection, sql: &str, out: &mut SessionLogs) -> Result<(), Stri
     Ok(())
 }
 
-fn crc(parts: &[&[u8]]) -> u32 {
-    let mut h = crc32fast::Hasher::new();
-    for p in parts {
-        h.update(p);
-    }
-    h.finalize()
-}
-
-fn batch_crc(id: &SessionId, n: u64, body: &[u8]) -> u32 {
-    journal::body_crc(id, n, body)
-}
-
 /// Covers the owner too when there is one; a row without one sums as before owners existed.
 fn session_crc(id: &SessionId, created_at: f64, spec: &[u8], owner: Option<&str>) -> u32 {
     let at = created_at.to_bits().to_le_bytes();
@@ -505,12 +493,11 @@ impl Store {
         ))
         .map_err(|e| open_error(&path, in_use(e)))?;
         Self::schema(&conn).map_err(|e| open_error(&path, in_use(e)))?;
-        let journal_id = Self::journal_id(&conn, &config.dir.join(journal::JOURNAL_DIR))
-            .map_err(|e| open_error(&path, e))?;
+        let journal_dir = config.dir.join(journal::JOURNAL_DIR);
+        let journal_id = Self::journal_id(&conn, &journal_dir).map_err(|e| open_error(&path, e))?;
         let seed = Self::seed(&conn).map_err(|e| open_error(&path, e))?;
         let counters = Arc::new(StoreCounters::default());
         let fsync = config.durability == Durability::Fsync;
-        let journal_dir = config.dir.join(journal::JOURNAL_DIR);
         let opened = Journal::open(
             &journal_dir,
             journal_id,
