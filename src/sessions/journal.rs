@@ -492,7 +492,11 @@ pub(crate) struct Seed {
 pub(crate) struct Opened {
     pub journal: Journal,
     pub records: Vec<Record>,
+    /// Records lost or unreadable: the sessions that held them say what they miss.
     pub damage: Vec<String>,
+    /// What a crash normally leaves and was put right: the torn tail of the newest segment,
+    /// a write that was never acknowledged.
+    pub repaired: Vec<String>,
 }
 
 impl Journal {
@@ -517,7 +521,8 @@ impl Journal {
                 ));
             }
         }
-        let mut damage = scan.damage;
+        let damage = scan.damage;
+        let mut repaired = Vec::new();
         let next_seq = scan.records.last().map_or_else(
             || scan.segments.last().map_or(1, |s| s.first),
             |r| r.seq + 1,
@@ -536,7 +541,7 @@ impl Journal {
                     .open(&s.path)
                     .map_err(|e| format!("{}: {e}", s.path.display()))?;
                 if s.file_len > s.valid_len {
-                    damage.push(format!(
+                    repaired.push(format!(
                         "{}: {} bytes after the last whole record cut off (a write the \
                          crash interrupted, never acknowledged)",
                         s.path.display(),
@@ -619,6 +624,7 @@ impl Journal {
             journal,
             records: scan.records,
             damage,
+            repaired,
         })
     }
 
@@ -1018,9 +1024,9 @@ mod tests {
         );
         let o = open(&dir, 1, true, 1000).expect("reopen");
         assert!(
-            o.damage.iter().any(|d| d.contains("cut off")),
+            o.repaired.iter().any(|d| d.contains("cut off")),
             "{:?}",
-            o.damage
+            o.repaired
         );
         // The next record follows the last whole one, and reads back.
         assert_eq!(o.journal.append(&id(1), 6, &[7; 5]).expect("append"), 6);
@@ -1064,7 +1070,7 @@ mod tests {
         );
         let o = open(&dir, 1, false, 8).expect("reopen");
         assert!(o
-            .damage
+            .repaired
             .iter()
             .any(|d| d.contains("4096 bytes after the last whole record")));
         assert_eq!(o.journal.append(&id(1), 4, b"x").expect("append"), 4);

@@ -507,6 +507,9 @@ impl Store {
             counters.clone(),
         )
         .map_err(|e| open_error(&journal_dir, e))?;
+        for r in &opened.repaired {
+            tracing::warn!(repaired = %r, "the journal's torn tail was cut off");
+        }
         for d in &opened.damage {
             tracing::error!(damage = %d, "the journal is damaged; the sessions it held report what they miss");
         }
