@@ -13,25 +13,18 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use axum::body::Body;
-use axum::http::{Request, StatusCode};
+use std::sync::Arc;
+
 use serde_json::{json, Value};
 use slamd::client::SlamClient;
+use slamd::http::auth::Tokens;
 use slamd::http::dto::*;
-use slamd::http::{router, AppState};
 use slamd::server::{serve_state, ServerConfig};
 use slamd::sim::{Run, Scenario};
 use slamd::slam::Control;
 use tokio::net::TcpListener;
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
-use tower::ServiceExt;
-
-// Until `dashboard::routes()` is merged in `slamd::http::router`, the test merges the same
-// source file itself (see `start_server`); once it is wired, the real wiring is tested.
-#[path = "../src/http/dashboard.rs"]
-#[allow(dead_code)]
-mod dashboard_shim;
 
 const WAIT: Duration = Duration::from_secs(30);
 
@@ -43,17 +36,12 @@ struct Server {
     handle: JoinHandle<std::io::Result<()>>,
 }
 
-/// Whether `slamd::http::router` already serves the dashboard at `/`.
-async fn dashboard_wired(state: &AppState) -> bool {
-    let res = router(state.clone())
-        .oneshot(Request::get("/").body(Body::empty()).expect("request"))
-        .await
-        .expect("infallible");
-    res.status() != StatusCode::NOT_FOUND
-}
-
 /// Binds `addr` (retrying while a just-stopped server still holds it) and serves on it.
 async fn start_server(addr: SocketAddr) -> Server {
+    start_server_with(addr, ServerConfig::default()).await
+}
+
+async fn start_server_with(addr: SocketAddr, config: ServerConfig) -> Server {
     let deadline = Instant::now() + Duration::from_secs(10);
     let listener = loop {
         match TcpListener::bind(addr).await {
@@ -66,24 +54,11 @@ async fn start_server(addr: SocketAddr) -> Server {
         }
     };
     let addr = listener.local_addr().expect("addr");
-    let state = ServerConfig::default().app_state();
+    let state = config.app_state();
     let (tx, rx) = oneshot::channel::<()>();
-    let shutdown = async {
+    let handle = tokio::spawn(serve_state(listener, state, async {
         let _ = rx.await;
-    };
-    let handle = if dashboard_wired(&state).await {
-        tokio::spawn(serve_state(listener, state, shutdown))
-    } else {
-        let app = router(state.clone()).merge(dashboard_shim::routes());
-        tokio::spawn(async move {
-            axum::serve(listener, app)
-                .with_graceful_shutdown(async move {
-                    shutdown.await;
-                    state.begin_shutdown();
-                })
-                .await
-        })
-    };
+    }));
     Server {
         addr,
         stop: Some(tx),
@@ -463,6 +438,17 @@ impl Browser {
         )
         .await;
         self.click(&css).await;
+    }
+
+    /// Types `text` into the element `css`, key by key, as a person would.
+    async fn type_into(&self, css: &str, text: &str) {
+        let e = self.find(css).await;
+        self.call(
+            reqwest::Method::POST,
+            &format!("/element/{e}/value"),
+            Some(json!({ "text": text })),
+        )
+        .await;
     }
 
     async fn text(&self, css: &str) -> String {
@@ -1094,6 +1080,181 @@ async fn dashboard_in_headless_chromium() {
         "page errors: {}",
         d["errors"]
     );
+
+    browser.quit().await;
+    server.stop().await;
+}
+
+const A_READ: &str = "a-read-0123456789abcdef";
+const A_WRITE: &str = "a-write-0123456789abcdef";
+const B_READ: &str = "b-read-0123456789abcdef";
+const B_WRITE: &str = "b-write-0123456789abcdef";
+
+/// JS: how many sessions the list shows.
+const LISTED: &str = "return document.querySelectorAll('[data-session-id]').length;";
+
+/// A server with a tokens file: the page asks for a token on the 401, shows only the token
+/// owner's sessions, and follows them live over SSE, whose `EventSource` cannot send a header
+/// (the token goes as `?access_token=`). A `#token=` link works too, and keeps the rest of its
+/// fragment while the token leaves the address bar.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn dashboard_with_tokens_in_headless_chromium() {
+    let Some((chromium, chromedriver)) = browser_binaries() else {
+        return;
+    };
+    let doc = json!({"tokens": [
+        {"token": A_READ, "role": "read", "owner": "lab-a", "name": "wall display"},
+        {"token": A_WRITE, "role": "write", "owner": "lab-a"},
+        {"token": B_READ, "role": "read", "owner": "lab-b"},
+        {"token": B_WRITE, "role": "write", "owner": "lab-b"},
+    ]});
+    let config = ServerConfig {
+        tokens: Some(Arc::new(Tokens::parse(&doc.to_string()).expect("tokens"))),
+        ..ServerConfig::default()
+    };
+    let server = start_server_with("127.0.0.1:0".parse().unwrap(), config).await;
+    let base = server.url();
+    let (ca, cb) = (
+        client(&server).with_token(A_WRITE),
+        client(&server).with_token(B_WRITE),
+    );
+    let sc = Scenario::loop_world(1);
+    let run = sc.run();
+    let a = ca
+        .create_session(&session_config(&sc, "lab-a-loop", None))
+        .await
+        .expect("create A")
+        .id;
+    post(&ca, &a, &wire_steps(&run, 0..150, true)).await;
+    let b = cb
+        .create_session(&session_config(&sc, "lab-b-loop", None))
+        .await
+        .expect("create B")
+        .id;
+    post(&cb, &b, &wire_steps(&run, 0..60, true)).await;
+    // Without a token the API refuses, so the page has nothing to show.
+    assert!(client(&server).list_sessions().await.is_err());
+
+    let browser = Browser::launch(&chromium, &chromedriver).await;
+    browser.goto(&format!("{base}/")).await;
+    browser
+        .wait_for(
+            "the token form shown on the 401",
+            "const f = document.getElementById('token-form'); return !!f && !f.hidden;",
+        )
+        .await;
+    assert_eq!(
+        browser.js(LISTED).await,
+        0,
+        "nothing listed without a token"
+    );
+    // It says why, rather than "server unreachable" or "no sessions yet".
+    browser
+        .wait_for(
+            "the page says a token is needed",
+            "return slamdDebug.authProblem === 'missing' && slamdDebug.serverOk === true
+               && !document.getElementById('sessions-auth').hidden
+               && document.getElementById('sessions-empty').hidden;",
+        )
+        .await;
+    assert_eq!(
+        browser.text("[data-testid=server-status] .text").await,
+        "token needed"
+    );
+
+    // A person types lab-a's read token and submits it: the page reloads with it.
+    browser.type_into("#token-input", A_READ).await;
+    browser.click("#token-form button[type=submit]").await;
+    browser
+        .wait_for(
+            "lab-a's session listed once the token is in",
+            &format!(
+                "return document.getElementById('token-form').hidden
+                   && !!document.querySelector('[data-session-id=\"{a}\"]');"
+            ),
+        )
+        .await;
+    assert_eq!(
+        browser.js(LISTED).await,
+        1,
+        "only lab-a's session is listed"
+    );
+    assert!(browser
+        .js("return document.getElementById('sessions-auth').hidden && slamdDebug.authProblem === null;")
+        .await
+        .as_bool()
+        .unwrap());
+    browser.open_session(&a).await;
+    let (n, _) = api_counts(&ca, &a).await;
+    browser
+        .wait_for("A drawn with the token", &shows(&a, n, 0, 150))
+        .await;
+    browser
+        .wait_for("A live over SSE", "return slamdDebug.transport === 'sse';")
+        .await;
+    // A new batch reaches the page over the token-authenticated event stream.
+    post(&ca, &a, &wire_steps(&run, 150..250, true)).await;
+    let (n2, _) = api_counts(&ca, &a).await;
+    browser
+        .wait_for("A follows over SSE", &shows(&a, n2, 0, 250))
+        .await;
+    assert_eq!(browser.debug().await["transport"], "sse");
+    // The token is kept for the tab, never in the address bar.
+    let href = browser.js("return location.href;").await;
+    assert!(!href.as_str().unwrap().contains(A_READ), "{href}");
+
+    // A link with another owner's token and a session to show: both are honoured, and only
+    // the token leaves the fragment.
+    browser
+        .goto(&format!("{base}/#token={B_READ}&session={b}"))
+        .await;
+    let (nb, _) = api_counts(&cb, &b).await;
+    browser
+        .wait_for("B drawn from a #token link", &shows(&b, nb, 0, 60))
+        .await;
+    let hash = browser.js("return location.hash;").await;
+    let hash = hash.as_str().unwrap();
+    assert!(
+        !hash.contains("token"),
+        "the token stays in the address bar: {hash}"
+    );
+    assert!(hash.contains(&b), "the session left the fragment: {hash}");
+    assert_eq!(
+        browser.js(LISTED).await,
+        1,
+        "only lab-b's session is listed"
+    );
+    assert!(browser
+        .js(&format!(
+            "return !document.querySelector('[data-session-id=\"{a}\"]');"
+        ))
+        .await
+        .as_bool()
+        .unwrap());
+    let d = browser.debug().await;
+    assert!(
+        d["errors"].as_array().is_some_and(|e| e.is_empty()),
+        "page errors: {}",
+        d["errors"]
+    );
+
+    // A token the server does not know brings the form back.
+    browser
+        .goto(&format!("{base}/#token=not-a-token-0123456789"))
+        .await;
+    browser
+        .wait_for(
+            "the form again for an unknown token",
+            "return !document.getElementById('token-form').hidden
+               && slamdDebug.authProblem === 'rejected';",
+        )
+        .await;
+    assert_eq!(browser.js(LISTED).await, 0);
+    assert_eq!(
+        browser.text("[data-testid=server-status] .text").await,
+        "token not accepted"
+    );
+    browser.screenshot("dashboard-token.png").await;
 
     browser.quit().await;
     server.stop().await;

@@ -26,14 +26,19 @@
   // ?access_token= (the server strips it before logging).
   const TOKEN_KEY = 'slamd-token';
   const auth = { token: sessionStorage.getItem(TOKEN_KEY) || '' };
-  {
+  /** Takes a `#token=…` off the address bar (and out of history and bookmarks) and keeps it;
+   *  the rest of the fragment (`#token=…&session=…`) still says what to show. */
+  function takeTokenFromHash() {
     const frag = new URLSearchParams(location.hash.slice(1));
-    if (frag.has('token')) {
-      auth.token = frag.get('token');
-      sessionStorage.setItem(TOKEN_KEY, auth.token);
-      history.replaceState(null, '', location.pathname + location.search);
-    }
+    if (!frag.has('token')) return false;
+    auth.token = frag.get('token');
+    sessionStorage.setItem(TOKEN_KEY, auth.token);
+    frag.delete('token');
+    const rest = frag.toString();
+    history.replaceState(null, '', location.pathname + location.search + (rest ? `#${rest}` : ''));
+    return true;
   }
+  takeTokenFromHash();
   const withToken = (url) => (auth.token
     ? `${url}${url.includes('?') ? '&' : '?'}access_token=${encodeURIComponent(auth.token)}`
     : url);
@@ -78,6 +83,7 @@
     fleet: [],
     sessionsListed: 0,
     serverOk: null,
+    authProblem: null, // 'missing' | 'rejected' after a 401
     poseEllipse: null, // {major, minor, angle} of the robot's 95 % ellipse
     robotsDrawn: [], // multi-robot sessions: name, colour and trajectory points per robot drawn
     styles: { confirmed: C.confirmed, provisional: C.provisional, provisionalDash: [4, 3] },
@@ -1161,6 +1167,7 @@
     tiles: new Map(), // id → {root, view, feed, counts, transport}
     tileOrder: [],
     serverOk: null,
+    authProblem: null, // 'missing' | 'rejected': the server answered 401 without / to our token
   };
   let mainView = null;
 
@@ -1238,14 +1245,30 @@
       const r = await getJSON('/v1/sessions');
       app.sessions = r.body.sessions;
       debug.sessionsListed = app.sessions.length;
+      setAuthProblem(null);
       serverSeen(true);
       followSuccessors();
       renderSessions();
       if (app.mode === 'fleet') renderFleet();
-    } catch {
-      serverSeen(false);
+    } catch (e) {
+      if (e.status === 401) {
+        // Reachable, but it will not say what it holds without a token it knows.
+        app.sessions = [];
+        debug.sessionsListed = 0;
+        setAuthProblem(auth.token ? 'rejected' : 'missing');
+        serverSeen(true);
+        renderSessions();
+      } else serverSeen(false);
     }
     listTimer = setTimeout(refreshSessions, app.serverOk ? LIST_MS : 1000);
+  }
+
+  function setAuthProblem(p) {
+    if (app.authProblem === p) return;
+    app.authProblem = p;
+    debug.authProblem = p;
+    $('server-status').classList.toggle('auth', !!p);
+    markUi();
   }
 
   function serverSeen(ok) {
@@ -1352,7 +1375,8 @@
       }
     }
     $('session-count').textContent = String(app.sessions.length);
-    $('sessions-empty').hidden = app.sessions.length > 0;
+    $('sessions-empty').hidden = app.sessions.length > 0 || !!app.authProblem;
+    $('sessions-auth').hidden = !app.authProblem;
     markUi();
   }
 
@@ -1435,7 +1459,9 @@
   function updateTexts() {
     const box = $('server-status');
     box.querySelector('.text').textContent =
-      app.serverOk == null ? 'connecting…' : app.serverOk ? `server connected · ${app.sessions.length} session${app.sessions.length === 1 ? '' : 's'}` : 'server unreachable · retrying';
+      app.authProblem === 'missing' ? 'token needed'
+        : app.authProblem === 'rejected' ? 'token not accepted'
+        : app.serverOk == null ? 'connecting…' : app.serverOk ? `server connected · ${app.sessions.length} session${app.sessions.length === 1 ? '' : 's'}` : 'server unreachable · retrying';
 
     const f = mainView.feed;
     const info = f ? app.sessions.find((s) => s.id === f.id) : null;
@@ -1511,7 +1537,12 @@
     const mode = readHash();
     app.mode = null;
     setMode(mode);
-    window.addEventListener('hashchange', applyHash);
+    window.addEventListener('hashchange', () => {
+      // A link with another token, opened in this tab: every request and stream starts over
+      // with it.
+      if (takeTokenFromHash()) location.reload();
+      else applyHash();
+    });
     refreshSessions();
   }
 
