@@ -354,6 +354,55 @@ async fn damaged_records_fail_only_their_session() {
     s.stop().await;
 }
 
+/// A session set aside at start keeps its records in `failed_log`; its journal copies are
+/// needed by nobody, and go at once, not at the next checkpoint or deletion of another session.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_set_aside_does_not_hold_the_log_back() {
+    let dir = TempDir::new("aside");
+    // No checkpoints; segments of two records.
+    let s = start(storage_span(&dir, 1000, 8)).await;
+    let id = create(&s.client, 0).await;
+    post_all(&s.client, &id, &batches(0, 5, 10, 2)).await;
+    s.crash().await;
+    let scan = journal(&dir);
+    assert!(scan.segments.len() >= 5, "{} segments", scan.segments.len());
+    let flip = scan.records.iter().find(|r| r.n == 7).expect("logged");
+    let path = &scan.segments[flip.at.0].path;
+    let mut bytes = std::fs::read(path).expect("read");
+    bytes[flip.at.1 as usize + 44 + 20] ^= 1;
+    std::fs::write(path, &bytes).expect("write");
+
+    let s = start(storage_span(&dir, 1000, 8)).await;
+    let list = s.client.list_sessions().await.expect("list");
+    assert_eq!((list.count, list.failed.len()), (0, 1));
+    let t0 = Instant::now();
+    while !journal(&dir).records.is_empty() {
+        assert!(
+            t0.elapsed().as_secs() < 5,
+            "the journal still holds {:?} of the session set aside",
+            journal_ns(&dir, &id)
+        );
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+    s.stop().await;
+    // Its records are still there for it, read once: it fails the same way.
+    let s = start(storage_span(&dir, 1000, 8)).await;
+    let list = s.client.list_sessions().await.expect("list");
+    assert_eq!(list.failed.len(), 1);
+    assert!(
+        list.failed[0].reason.contains("batch 7 fails its checksum"),
+        "{}",
+        list.failed[0].reason
+    );
+    let kept = count(
+        &db(&dir),
+        "SELECT COUNT(*) FROM failed_log WHERE session = ?1",
+        &id,
+    );
+    assert_eq!(kept, 10);
+    s.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_disk_answers_503_and_leaves_memory_as_the_disk_has_it() {
     let dir = TempDir::new("full");

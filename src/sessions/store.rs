@@ -805,6 +805,14 @@ impl Store {
                 e.to_string()
             })?;
         self.journal.forget(id);
+        // Like a deletion: its journal copies may be all that keeps segments (or the whole
+        // journal) alive. With `os`, the housekeeper's WAL checkpoint first makes the rows above
+        // durable; with `fsync` the commit already is.
+        if let Some(chores) = &db.chores {
+            if self.journal.can_cut() {
+                let _ = chores.send(Chore::Cut);
+            }
+        }
         Ok(())
     }
 
