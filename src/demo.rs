@@ -21,11 +21,11 @@ use tokio::sync::watch;
 use tokio::time::{Instant, MissedTickBehavior};
 
 use crate::client::SlamClient;
-use crate::http::dto::{ControlDto, ObservationDto, SessionConfig, SessionSummary, StepDto};
+use crate::http::dto::{ObservationDto, SessionConfig, SessionSummary, StepDto};
 use crate::server::{serve, shutdown_signal, ServerConfig};
 use crate::sessions::SessionSpec;
 use crate::sim::{Run, Scenario, SimStep};
-use crate::slam::{AssociationMode, Control};
+use crate::slam::AssociationMode;
 
 /// How often a robot posts the steps that have come due: often enough to look live on the
 /// dashboard, seldom enough that each request carries a real batch at higher speeds.
@@ -284,43 +284,13 @@ pub fn robot_name(i: usize) -> String {
     }
 }
 
-/// The wire form of a control (the sim speaks domain types; the API its DTOs).
-pub fn control_dto(u: &Control) -> ControlDto {
-    match *u {
-        Control::Velocity { v, w, dt } => ControlDto {
-            v: Some(v),
-            w: Some(w),
-            dt: Some(dt),
-            ..ControlDto::default()
-        },
-        Control::Odometry {
-            rot1,
-            trans,
-            rot2,
-            dt,
-        } => ControlDto {
-            rot1: Some(rot1),
-            trans: Some(trans),
-            rot2: Some(rot2),
-            dt: Some(dt),
-            ..ControlDto::default()
-        },
-        Control::Ackermann { speed, steer, dt } => ControlDto {
-            speed: Some(speed),
-            steer: Some(steer),
-            dt: Some(dt),
-            ..ControlDto::default()
-        },
-    }
-}
-
 /// The wire form of a simulated step: its control and sightings, named by their true
 /// landmark when `known` (a known-mode session needs names; the others must associate).
 pub fn step_dto(step: &SimStep, seq: Option<u64>, known: bool) -> StepDto {
     StepDto {
         seq,
         stamp: Some(step.stamp),
-        control: Some(control_dto(&step.control)),
+        control: Some((&step.control).into()),
         observations: step
             .observations(known, false)
             .into_iter()

@@ -1231,35 +1231,6 @@ async fn responses_are_gzip_compressed_on_request() {
     assert_eq!(res.headers()[header::CONTENT_ENCODING], "gzip");
 }
 
-fn control_dto(u: &Control) -> ControlDto {
-    match *u {
-        Control::Velocity { v, w, dt } => ControlDto {
-            v: Some(v),
-            w: Some(w),
-            dt: Some(dt),
-            ..Default::default()
-        },
-        Control::Odometry {
-            rot1,
-            trans,
-            rot2,
-            dt,
-        } => ControlDto {
-            rot1: Some(rot1),
-            trans: Some(trans),
-            rot2: Some(rot2),
-            dt: Some(dt),
-            ..Default::default()
-        },
-        Control::Ackermann { speed, steer, dt } => ControlDto {
-            speed: Some(speed),
-            steer: Some(steer),
-            dt: Some(dt),
-            ..Default::default()
-        },
-    }
-}
-
 /// The simulator's cluttered loop in nearest-neighbour mode: association, provisional
 /// features and outlier rejection all run server-side, and still match the library exactly.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -1292,7 +1263,7 @@ async fn simulated_nearest_mode_run_matches_the_library_exactly() {
         wire_steps.push(StepDto {
             seq: Some(i as u64 + 1),
             stamp: Some(st.stamp),
-            control: Some(control_dto(&st.control)),
+            control: Some((&st.control).into()),
             observations: obs
                 .iter()
                 .map(|o| ObservationDto {

@@ -21,7 +21,6 @@ use slamd::http::auth::Tokens;
 use slamd::http::dto::*;
 use slamd::server::{serve_state, ServerConfig};
 use slamd::sim::{Run, Scenario};
-use slamd::slam::Control;
 use tokio::net::TcpListener;
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
@@ -133,9 +132,6 @@ fn wire_steps(run: &Run, range: std::ops::Range<usize>, known: bool) -> Vec<Step
         .iter()
         .zip(range)
         .map(|(st, i)| {
-            let Control::Velocity { v, w, dt } = st.control else {
-                unreachable!("the loop world drives a velocity-model robot")
-            };
             let obs = if known {
                 st.observations_known()
             } else {
@@ -144,12 +140,7 @@ fn wire_steps(run: &Run, range: std::ops::Range<usize>, known: bool) -> Vec<Step
             StepDto {
                 seq: Some(i as u64 + 1),
                 stamp: Some(st.stamp),
-                control: Some(ControlDto {
-                    v: Some(v),
-                    w: Some(w),
-                    dt: Some(dt),
-                    ..Default::default()
-                }),
+                control: Some((&st.control).into()),
                 observations: obs
                     .into_iter()
                     .map(|o| ObservationDto {

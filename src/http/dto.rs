@@ -587,6 +587,38 @@ pub struct ControlDto {
     pub dt: Option<f64>,
 }
 
+/// The wire form of a domain control (what a client posts for it).
+impl From<&Control> for ControlDto {
+    fn from(u: &Control) -> Self {
+        match *u {
+            Control::Velocity { v, w, dt } => ControlDto {
+                v: Some(v),
+                w: Some(w),
+                dt: Some(dt),
+                ..ControlDto::default()
+            },
+            Control::Odometry {
+                rot1,
+                trans,
+                rot2,
+                dt,
+            } => ControlDto {
+                rot1: Some(rot1),
+                trans: Some(trans),
+                rot2: Some(rot2),
+                dt: Some(dt),
+                ..ControlDto::default()
+            },
+            Control::Ackermann { speed, steer, dt } => ControlDto {
+                speed: Some(speed),
+                steer: Some(steer),
+                dt: Some(dt),
+                ..ControlDto::default()
+            },
+        }
+    }
+}
+
 impl ControlDto {
     /// Names of the fields present, for error messages.
     fn present(&self) -> Vec<&'static str> {

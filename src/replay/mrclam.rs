@@ -302,12 +302,11 @@ impl Dataset {
             steps.push(StepDto {
                 seq: Some(steps.len() as u64 + 1),
                 stamp: Some(next as f64 / 1000.0),
-                control: Some(ControlDto {
-                    v: Some(v),
-                    w: Some(w),
-                    dt: Some((next - prev) as f64 / 1000.0),
-                    ..ControlDto::default()
-                }),
+                control: Some(ControlDto::from(&Control::Velocity {
+                    v,
+                    w,
+                    dt: (next - prev) as f64 / 1000.0,
+                })),
                 observations,
             });
             while i < odo.len() && odo[i].0 == next {

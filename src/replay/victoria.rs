@@ -43,7 +43,7 @@ use crate::http::dto::{
     SessionConfig, SightingCounts, StepDto, UpdateMode,
 };
 use crate::server::ServerConfig;
-use crate::slam::Pose2;
+use crate::slam::{Control, Pose2};
 
 /// The car and its sensor, from the dataset's own configuration.
 pub mod car {
@@ -306,12 +306,11 @@ impl Dataset {
             steps.push(StepDto {
                 seq: Some(steps.len() as u64 + 1),
                 stamp: Some(next as f64 / 1000.0),
-                control: Some(ControlDto {
-                    speed: Some(speed),
-                    steer: Some(steer),
-                    dt: Some((next - prev) as f64 / 1000.0),
-                    ..ControlDto::default()
-                }),
+                control: Some(ControlDto::from(&Control::Ackermann {
+                    speed,
+                    steer,
+                    dt: (next - prev) as f64 / 1000.0,
+                })),
                 observations,
             });
             while i < inputs.len() && inputs[i].0 == next {
