@@ -43,6 +43,7 @@ fn main() {
                 cfg.smoother = Some(SmootherConfig {
                     keyframe_every: every,
                     slots,
+                    on_time: true,
                 });
             }
             let t0 = std::time::Instant::now();

@@ -33,6 +33,7 @@ fn config(slots: usize, pose_q: f64, range_std: f64, bearing_std: f64) -> Filter
         smoother: Some(SmootherConfig {
             keyframe_every: 1.0,
             slots,
+            on_time: true,
         }),
         ..Default::default()
     }
@@ -333,4 +334,29 @@ fn clones_in_the_window_are_the_batch_smoother_estimates() {
         best_filtered > 100.0 * worst_clone,
         "filtered poses ({best_filtered:e}) should differ from the batch more than the clones"
     );
+}
+
+/// Keyframes come every `keyframe_every` seconds of control time, counted in steps: ten steps
+/// of 0.1 s are one second, although their floating-point sum is just under 1. Sessions stored
+/// before this rule keep the strict clock they ran with (one step late here), so their logs
+/// replay as they did.
+#[test]
+fn keyframes_come_on_time() {
+    assert!((0..10).map(|_| 0.1).sum::<f64>() < 1.0, "the premise");
+    let taken = |on_time: bool, dt: f64, steps: usize| -> Vec<usize> {
+        let mut cfg = config(4, 0.01, 0.2, 0.05);
+        cfg.smoother = cfg.smoother.map(|s| SmootherConfig { on_time, ..s });
+        let mut f = EkfSlam::new(cfg, Pose2::default(), Matrix3::identity() * 0.01);
+        let u = Control::Velocity { v: 1.0, w: 0.1, dt };
+        (1..=steps)
+            .filter(|_| f.step(Some(&u), &[]).unwrap().keyframe.is_some())
+            .collect()
+    };
+    assert_eq!(taken(true, 0.1, 60), [10, 20, 30, 40, 50, 60]);
+    assert_eq!(taken(false, 0.1, 25), [11, 21]);
+    // Where the sum is exact both clocks agree.
+    assert_eq!(taken(true, 0.25, 12), [4, 8, 12]);
+    assert_eq!(taken(false, 0.25, 12), [4, 8, 12]);
+    // A step longer than the spacing takes one keyframe, not several.
+    assert_eq!(taken(true, 2.5, 3), [1, 2, 3]);
 }

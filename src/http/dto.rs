@@ -369,6 +369,7 @@ impl SmootherSettings {
         Ok(SmootherConfig {
             keyframe_every: every,
             slots: slots as usize,
+            on_time: true,
         })
     }
 }

@@ -39,6 +39,9 @@ const SPEC_V3: u8 = 3;
 /// V2, then a multi-robot flag and (if set) the fleet as in V3, then the smoother; written only
 /// for sessions with a smoother, so every other spec is written as before.
 const SPEC_V4: u8 = 4;
+/// V4's layout; the version itself says the smoother's keyframe clock is on time
+/// ([`SmootherConfig::on_time`]). V4 specs decode with the old, strict clock.
+const SPEC_V5: u8 = 5;
 /// Format of checkpoint records: V2 adds each landmark's first estimate; V3 is V2 followed by
 /// the fleet's ordering state (multi-robot sessions only).
 const CHECKPOINT_V1: u8 = 1;
@@ -458,6 +461,7 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
     } = filter;
     let mut e = Enc::with_capacity(512);
     e.u8(match (smoother, fleet.is_multi()) {
+        (Some(s), _) if s.on_time => SPEC_V5,
         (Some(_), _) => SPEC_V4,
         (None, true) => SPEC_V3,
         (None, false) => SPEC_V2,
@@ -559,6 +563,7 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
     if let Some(SmootherConfig {
         keyframe_every,
         slots,
+        on_time: _,
     }) = smoother
     {
         e.f64(*keyframe_every);
@@ -647,7 +652,7 @@ impl Dec<'_> {
 /// Decodes [`encode_spec`]'s output.
 pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeError> {
     let mut d = Dec::new(buf);
-    let version = d.version_in(&[SPEC_V1, SPEC_V2, SPEC_V3, SPEC_V4])?;
+    let version = d.version_in(&[SPEC_V1, SPEC_V2, SPEC_V3, SPEC_V4, SPEC_V5])?;
     let name = d.opt_str()?;
     let initial_pose = d.pose()?;
     let initial_covariance = matrix3(&mut d)?;
@@ -700,7 +705,7 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
         };
     }
     let mut fleet = Fleet::default();
-    let multi = version == SPEC_V3 || (version == SPEC_V4 && d.bool()?);
+    let multi = version == SPEC_V3 || (version >= SPEC_V4 && d.bool()?);
     if multi {
         fleet.reorder_window = d.f64()?;
         let n = d.count(100)?;
@@ -725,12 +730,13 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
             });
         }
     }
-    let smoother = if version == SPEC_V4 {
+    let smoother = if version >= SPEC_V4 {
         let keyframe_every = d.f64()?;
         let slots = usize::try_from(d.u64()?).unwrap_or(usize::MAX);
         Some(SmootherConfig {
             keyframe_every,
             slots,
+            on_time: version == SPEC_V5,
         })
     } else {
         None
@@ -1291,6 +1297,38 @@ mod tests {
         assert_eq!(v1[at], 1, "the joint update order's byte");
         v1[at] = 2;
         assert!(decode_spec(&v1).is_err());
+    }
+
+    /// New sessions' smoothers are written as V5 (keyframes on time); a V4 record, as every
+    /// smoother session stored before, reads back with the strict clock it ran with.
+    #[test]
+    fn smoother_specs_keep_their_keyframe_clock() {
+        let mut spec = SessionSpec {
+            name: Some("s".into()),
+            filter: FilterConfig {
+                smoother: Some(SmootherConfig {
+                    keyframe_every: 0.5,
+                    slots: 12,
+                    on_time: true,
+                }),
+                ..FilterConfig::default()
+            },
+            initial_pose: Pose2::new(0.0, 1.0, 0.5),
+            initial_covariance: Matrix3::identity() * 0.01,
+        };
+        let fleet = Fleet::default();
+        let v5 = encode_spec(&spec, &fleet);
+        assert_eq!(v5[0], SPEC_V5);
+        assert_eq!(decode_spec(&v5).expect("decodes").0, spec);
+        let mut v4 = v5.clone();
+        v4[0] = SPEC_V4;
+        let (old, _) = decode_spec(&v4).expect("a V4 record decodes");
+        spec.filter.smoother = spec.filter.smoother.map(|s| SmootherConfig {
+            on_time: false,
+            ..s
+        });
+        assert_eq!(old, spec);
+        assert_eq!(encode_spec(&spec, &fleet), v4, "and is written back as V4");
     }
 
     #[test]

@@ -204,6 +204,22 @@ pub struct SmootherConfig {
     pub keyframe_every: f64,
     /// Keyframe poses kept per robot.
     pub slots: usize,
+    /// How a keyframe's time is judged. `true` for every session created since this rule: a
+    /// keyframe is due once the control time since the last one comes within a relative
+    /// [`KEYFRAME_TOLERANCE`] of `keyframe_every`, so ten steps of 0.1 s make one keyframe a
+    /// second (summed in floating point they come to just under 1 s). `false` only for sessions
+    /// stored before it, whose logs must replay as they ran: a strict comparison, which takes
+    /// such a keyframe one step late.
+    #[serde(default = "on_time")]
+    pub on_time: bool,
+}
+
+/// Relative slack in the keyframe clock: far above the rounding of summed `dt`s (and of a
+/// clock that has run for months), far below any keyframe spacing a user would notice.
+pub const KEYFRAME_TOLERANCE: f64 = 1e-6;
+
+fn on_time() -> bool {
+    true
 }
 
 impl Default for FilterConfig {

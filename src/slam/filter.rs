@@ -55,7 +55,7 @@ use serde::{Deserialize, Serialize};
 use super::chi2;
 use super::config::{
     AssociationMode, FilterConfig, Linearization, RobotModel, SignatureMode, UpdateOrder,
-    IEKF_MAX_ITERATIONS, IEKF_TOLERANCE,
+    IEKF_MAX_ITERATIONS, IEKF_TOLERANCE, KEYFRAME_TOLERANCE,
 };
 use super::geometry::{wrap_angle, Pose2};
 use super::measurement::{Observation, Predicted};
@@ -512,10 +512,15 @@ impl EkfSlam {
     /// Advances robot `r`'s keyframe clock by `dt` and, once a keyframe is due, clones the pose
     /// into the oldest slot.
     fn keyframe(&mut self, r: usize, dt: f64) -> Option<KeyframeTaken> {
-        let every = self.config.smoother?.keyframe_every;
+        let smoother = self.config.smoother?;
         let slots = self.config.clone_slots();
         let ring = self.clones.get_mut(r)?;
         ring.clock += dt;
+        let every = if smoother.on_time {
+            smoother.keyframe_every * (1.0 - KEYFRAME_TOLERANCE)
+        } else {
+            smoother.keyframe_every
+        };
         if ring.clock - ring.last < every {
             return None;
         }
