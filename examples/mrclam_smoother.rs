@@ -39,13 +39,12 @@ fn main() {
             let spec = default_config(initial).to_spec().unwrap();
             let mut cfg = spec.filter.clone();
             let slots = (lag / every).round() as usize;
-            if slots > 0 {
-                cfg.smoother = Some(SmootherConfig {
-                    keyframe_every: every,
-                    slots,
-                    on_time: true,
-                });
-            }
+            // Lag 0 is the filter alone (the replay's defaults have a smoother).
+            cfg.smoother = (slots > 0).then_some(SmootherConfig {
+                keyframe_every: every,
+                slots,
+                on_time: true,
+            });
             let t0 = std::time::Instant::now();
             let mut f = EkfSlam::new(cfg, spec.initial_pose, spec.initial_covariance);
             let mut path: Vec<(f64, Pose2)> = Vec::with_capacity(steps.steps.len());
