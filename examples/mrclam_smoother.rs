@@ -7,7 +7,7 @@
 //! applied) and the smoothed one (each step carried by its keyframes' final clone estimates,
 //! see `slamd::slam::smoother`) against the Vicon truth.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use slamd::replay::mrclam::{default_config, Dataset};
 use slamd::replay::score::path_errors;
@@ -30,12 +30,37 @@ fn main() {
         .map(|x| x.parse().unwrap())
         .collect();
     println!("robot,lag_s,slots,filtered_ate,smoothed_ate,landmark_rmse,nees_mean,seconds");
-    for &robot in &robots {
-        let d = Dataset::load(&dir, robot).expect("dataset loads");
+    for r in sweep(&dir, every, &lags, &robots) {
+        println!(
+            "{},{},{},{:.3},{:.3},{:.3},{:.2},{:.2}",
+            r.robot, r.lag, r.slots, r.filtered, r.smoothed, r.landmarks, r.nees, r.seconds
+        );
+    }
+}
+
+/// One robot at one lag.
+struct Row {
+    robot: u32,
+    lag: f64,
+    slots: usize,
+    /// ATE [m] of the filtered path.
+    filtered: f64,
+    /// ATE [m] of the smoothed path; NaN without a smoother (lag 0).
+    smoothed: f64,
+    /// Landmark RMSE [m].
+    landmarks: f64,
+    nees: f64,
+    seconds: f64,
+}
+
+fn sweep(dir: &Path, every: f64, lags: &[f64], robots: &[u32]) -> Vec<Row> {
+    let mut rows = Vec::new();
+    for &robot in robots {
+        let d = Dataset::load(dir, robot).expect("dataset loads");
         let truth = d.truth.as_ref().expect("ground truth");
         let initial = d.initial_pose().expect("truth at the start");
         let steps = d.steps(None, None);
-        for &lag in &lags {
+        for &lag in lags {
             let spec = default_config(initial).to_spec().unwrap();
             let mut cfg = spec.filter.clone();
             let slots = (lag / every).round() as usize;
@@ -109,17 +134,53 @@ fn main() {
                     Some((f.landmark_position(slot) - g).norm_squared())
                 })
                 .collect();
-            println!(
-                "{robot},{lag},{slots},{:.3},{:.3},{:.3},{:.2},{secs:.2}",
-                rms(&path_errors(&path, truth)),
-                if slots > 0 {
+            rows.push(Row {
+                robot,
+                lag,
+                slots,
+                filtered: rms(&path_errors(&path, truth)),
+                smoothed: if slots > 0 {
                     rms(&path_errors(&smoothed, truth))
                 } else {
                     f64::NAN
                 },
-                (lm.iter().sum::<f64>() / lm.len() as f64).sqrt(),
-                nees.iter().sum::<f64>() / nees.len() as f64,
-            );
+                landmarks: (lm.iter().sum::<f64>() / lm.len() as f64).sqrt(),
+                nees: nees.iter().sum::<f64>() / nees.len() as f64,
+                seconds: secs,
+            });
         }
+    }
+    rows
+}
+
+/// `cargo test` runs this (the example is declared with `test = true`): the sweep on the
+/// committed slice (the first 120 s of robot 1) gives the figures `docs/mrclam.md` quotes for it.
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_sweep_on_the_test_slice_gives_the_documented_figures() {
+        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/mrclam6-slice");
+        let rows = sweep(&dir, 1.0, &[0.0, 5.0, 30.0], &[1]);
+        assert_eq!(rows.len(), 3);
+        assert!(
+            rows[0].slots == 0 && rows[0].smoothed.is_nan(),
+            "lag 0 is the filter alone"
+        );
+        assert_eq!((rows[1].slots, rows[2].slots), (5, 30));
+        // The smoother leaves the filter alone: the same filtered path and map at every lag.
+        for r in &rows[1..] {
+            assert_eq!(r.filtered.to_bits(), rows[0].filtered.to_bits());
+            assert_eq!(r.landmarks.to_bits(), rows[0].landmarks.to_bits());
+        }
+        let near = |got: f64, want: f64| (got - want).abs() < 0.0015;
+        assert!(
+            near(rows[0].filtered, 0.138),
+            "filtered {}",
+            rows[0].filtered
+        );
+        assert!(near(rows[1].smoothed, 0.143), "5 s {}", rows[1].smoothed);
+        assert!(near(rows[2].smoothed, 0.158), "30 s {}", rows[2].smoothed);
     }
 }
