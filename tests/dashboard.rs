@@ -1124,7 +1124,8 @@ async fn dashboard_with_tokens_in_headless_chromium() {
         .id;
     post(&cb, &b, &wire_steps(&run, 0..60, true)).await;
     // Without a token the API refuses, so the page has nothing to show.
-    assert!(client(&server).list_sessions().await.is_err());
+    let e = client(&server).list_sessions().await.expect_err("no token");
+    assert_eq!(e.status(), Some(401), "{e}");
 
     let browser = Browser::launch(&chromium, &chromedriver).await;
     browser.goto(&format!("{base}/")).await;
