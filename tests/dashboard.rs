@@ -521,6 +521,15 @@ impl Browser {
     }
 }
 
+/// The page's `slamdDebug` (see [`Browser::debug`]) recorded no script error.
+fn assert_no_page_errors(debug: &Value) {
+    assert!(
+        debug["errors"].as_array().is_some_and(|e| e.is_empty()),
+        "page errors: {}",
+        debug["errors"]
+    );
+}
+
 fn base64_decode(s: &str) -> Vec<u8> {
     let val = |c: u8| -> Option<u32> {
         Some(match c {
@@ -680,11 +689,7 @@ async fn dashboard_in_headless_chromium() {
     let d = browser.debug().await;
     assert_eq!(d["transport"], "sse", "live over SSE: {d}");
     assert_eq!(d["trajectoryPoints"], 151, "initial pose + 150 steps: {d}");
-    assert!(
-        d["errors"].as_array().is_some_and(|e| e.is_empty()),
-        "page errors: {}",
-        d["errors"]
-    );
+    assert_no_page_errors(&d);
 
     // The 95 % pose ellipse is the API covariance's xy block, semi-axes √(5.991 λ).
     let pose = c.get_pose(&a).await.unwrap();
@@ -746,11 +751,7 @@ async fn dashboard_in_headless_chromium() {
         .await;
     let d = browser.debug().await;
     assert_eq!(d["trajectoryPoints"].as_u64(), Some(mid as u64 + 1), "{d}");
-    assert!(
-        d["errors"].as_array().is_some_and(|e| e.is_empty()),
-        "page errors: {}",
-        d["errors"]
-    );
+    assert_no_page_errors(&d);
     // Confirmed landmarks are drawn in the confirmed colour (cyan: blue over red).
     let m = c.get_map(&a).await.unwrap();
     let l = &m.landmarks[0];
@@ -1066,11 +1067,7 @@ async fn dashboard_in_headless_chromium() {
         .wait_for("new session follows", &shows(&new, n_conf2, 0, 200))
         .await;
     let d = browser.debug().await;
-    assert!(
-        d["errors"].as_array().is_some_and(|e| e.is_empty()),
-        "page errors: {}",
-        d["errors"]
-    );
+    assert_no_page_errors(&d);
 
     browser.quit().await;
     server.stop().await;
@@ -1224,11 +1221,7 @@ async fn dashboard_with_tokens_in_headless_chromium() {
         .as_bool()
         .unwrap());
     let d = browser.debug().await;
-    assert!(
-        d["errors"].as_array().is_some_and(|e| e.is_empty()),
-        "page errors: {}",
-        d["errors"]
-    );
+    assert_no_page_errors(&d);
 
     // A token the server does not know brings the form back.
     browser

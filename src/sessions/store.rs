@@ -440,6 +440,11 @@ fn read_log(c: &Connection, sql: &str, out: &mut SessionLogs) -> Result<(), Stri
     Ok(())
 }
 
+/// What `slot` holds, taken out; a poisoned lock is taken over (closing must not panic).
+fn take<T>(slot: &Mutex<Option<T>>) -> Option<T> {
+    slot.lock().unwrap_or_else(PoisonError::into_inner).take()
+}
+
 /// Covers the owner too when there is one; a row without one sums as before owners existed.
 fn session_crc(id: &SessionId, created_at: f64, spec: &[u8], owner: Option<&str>) -> u32 {
     let at = created_at.to_bits().to_le_bytes();
@@ -946,12 +951,7 @@ impl Store {
             )?;
             Ok(out)
         })?;
-        let records = self
-            .recovered
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .take()
-            .unwrap_or_default();
+        let records = take(&self.recovered).unwrap_or_default();
         // A session with rows set aside failed before: its journal records (until their
         // segment goes) are the copies in `failed_log`, and it has written nothing since.
         let set_aside: std::collections::HashSet<SessionId> = out.keys().copied().collect();
@@ -1117,57 +1117,27 @@ impl Store {
     /// Commits no more (later writes fail with [`StoreError::Unavailable`]) and closes the
     /// database once the commands already queued are committed, releasing its lock.
     pub fn close(&self) {
-        drop(
-            self.queue
-                .lock()
-                .unwrap_or_else(PoisonError::into_inner)
-                .take(),
-        );
-        let writer = self
-            .writer
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .take();
-        if let Some(writer) = writer {
+        drop(take(&self.queue));
+        if let Some(writer) = take(&self.writer) {
             // The writer exits once the queue is drained and the sender is gone.
             let _ = writer.join();
         }
         // No more records; the syncer ends once those written are synced.
         self.journal.close();
-        let syncer = self
-            .syncer
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .take();
-        if let Some(syncer) = syncer {
+        if let Some(syncer) = take(&self.syncer) {
             let _ = syncer.join();
         }
-        let conn = self
-            .conn
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .take();
         // The housekeeper ends with its queue; its connection closes before the last one.
-        let housekeeper = self
-            .housekeeper
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .take();
-        let conn = conn.map(|mut db| {
+        let conn = take(&self.conn).map(|mut db| {
             db.chores = None;
             db
         });
-        if let Some(housekeeper) = housekeeper {
+        if let Some(housekeeper) = take(&self.housekeeper) {
             let _ = housekeeper.join();
         }
         drop(conn);
         // Closed: another store may open the directory now.
-        drop(
-            self.lock
-                .lock()
-                .unwrap_or_else(PoisonError::into_inner)
-                .take(),
-        );
+        drop(take(&self.lock));
     }
 
     fn enqueue(&self, op: Op, reply: Reply) -> Result<(), StoreError> {
