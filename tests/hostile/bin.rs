@@ -1,0 +1,146 @@
+//! The real binary, started as an operator would: `slamd serve` on a free loopback port over a
+//! scratch data directory, its log kept in a file the test can read.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use slamd::client::SlamClient;
+
+use crate::support::TempDir;
+
+/// A free loopback port (bound, read and released).
+pub fn free_port() -> u16 {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+    l.local_addr().expect("addr").port()
+}
+
+/// A running `slamd serve`; killed on drop.
+pub struct Slamd {
+    pub child: Child,
+    pub port: u16,
+    pub client: SlamClient,
+    log: PathBuf,
+}
+
+impl Slamd {
+    /// `slamd serve --addr 127.0.0.1:PORT --data-dir DIR/data ARGS…`, waited for until
+    /// `/healthz` answers. `args` may add `--no-persist`, `--tokens`, limits and so on.
+    pub async fn start(dir: &TempDir, args: &[&str]) -> Slamd {
+        Self::start_with_env(dir, args, &[]).await
+    }
+
+    /// [`Slamd::start`] with extra environment variables.
+    pub async fn start_with_env(dir: &TempDir, args: &[&str], env: &[(&str, &str)]) -> Slamd {
+        let port = free_port();
+        let log = dir.path().join("slamd.log");
+        let out = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log)
+            .expect("log file");
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_slamd"));
+        cmd.args(["serve", "--addr", &format!("127.0.0.1:{port}"), "--data-dir"])
+            .arg(dir.path().join("data"))
+            .args(args)
+            .env("RUST_LOG", "slamd=info")
+            .stdout(Stdio::null())
+            .stderr(out);
+        for (k, v) in env {
+            cmd.env(k, v);
+        }
+        let child = cmd.spawn().expect("start slamd");
+        let client = SlamClient::with_client(
+            reqwest::Client::builder()
+                .timeout(Duration::from_secs(30))
+                .build()
+                .expect("client"),
+            format!("http://127.0.0.1:{port}"),
+        );
+        let mut p = Slamd {
+            child,
+            port,
+            client,
+            log,
+        };
+        p.wait_healthy().await;
+        p
+    }
+
+    /// Like [`Slamd::start`], but for a start that must fail: the exit status and the log.
+    pub fn start_expecting_failure(dir: &TempDir, args: &[&str]) -> (std::process::ExitStatus, String) {
+        let port = free_port();
+        let out = Command::new(env!("CARGO_BIN_EXE_slamd"))
+            .args(["serve", "--addr", &format!("127.0.0.1:{port}"), "--data-dir"])
+            .arg(dir.path().join("data"))
+            .args(args)
+            .env("RUST_LOG", "slamd=info")
+            .output()
+            .expect("run slamd");
+        let text = String::from_utf8_lossy(&out.stderr).into_owned()
+            + &String::from_utf8_lossy(&out.stdout);
+        (out.status, text)
+    }
+
+    async fn wait_healthy(&mut self) {
+        let t0 = Instant::now();
+        loop {
+            if self.client.health().await.is_ok() {
+                return;
+            }
+            if let Ok(Some(status)) = self.child.try_wait() {
+                panic!("slamd exited with {status} before serving:\n{}", self.log());
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(60),
+                "slamd did not come up:\n{}",
+                self.log()
+            );
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    }
+
+    /// `http://127.0.0.1:PORT`.
+    pub fn url(&self) -> String {
+        format!("http://127.0.0.1:{}", self.port)
+    }
+
+    /// Everything the server has logged so far.
+    pub fn log(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// The log file's path.
+    pub fn log_path(&self) -> &Path {
+        &self.log
+    }
+
+    /// SIGKILL, as a crash or the OOM killer would.
+    pub fn kill(mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// SIGTERM, then waits up to `within` for a graceful exit; returns whether it exited.
+    pub fn terminate(mut self, within: Duration) -> bool {
+        let _ = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status();
+        let t0 = Instant::now();
+        while t0.elapsed() < within {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                return true;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        false
+    }
+}
+
+impl Drop for Slamd {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}

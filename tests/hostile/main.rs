@@ -1,0 +1,23 @@
+//! The hostile world, against the real `slamd` binary: what a browser page, a slow or buggy
+//! client, a damaged disk and a clever batch can do to a server, and what it must not do
+//! (issue #15). Each module is one family of attacks; each test fails on the release before
+//! the fixes and names the item it covers.
+//!
+//! - [`journal`]: damaged, missing or rolled-back data on disk (item 1) and checkpoints past
+//!   SQLite's BLOB limit.
+//! - [`stalls`]: timeouts, reads beside a heavy batch, slow connections, shutdown (items 2, 4, 6).
+//! - [`http`]: metrics labels, CORS and `Host`, connections after a refusal, tokens in logs,
+//!   small protocol edges (items 7, 9, 10, 11, 13).
+//! - [`association`]: the association work budget (item 5).
+//! - [`input`]: sequence numbers, non-finite state, the memory budget (items 3, 8, 12).
+
+#[path = "../support/mod.rs"]
+mod support;
+
+mod bin;
+
+mod association;
+mod http;
+mod input;
+mod journal;
+mod stalls;
