@@ -1,0 +1,92 @@
+"""A real `slamd serve` for the tests: the binary named by SLAMD_BIN (``cargo test`` sets it;
+by hand: ``SLAMD_BIN=target/debug/slamd``), on a free loopback port, over a scratch data
+directory; killed at the end."""
+
+import json
+import os
+import socket
+import subprocess
+import tempfile
+import time
+import urllib.request
+
+import pytest
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    def __init__(self, *args, tokens=None):
+        binary = os.environ.get("SLAMD_BIN")
+        if not binary:
+            pytest.fail("SLAMD_BIN must name the slamd binary (cargo test sets it)")
+        self.dir = tempfile.TemporaryDirectory(prefix="slamd-py-")
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        cmd = [binary, "serve", "--addr", f"127.0.0.1:{self.port}",
+               "--data-dir", os.path.join(self.dir.name, "data"), *args]
+        if tokens is not None:
+            path = os.path.join(self.dir.name, "tokens.json")
+            with open(path, "w") as f:
+                json.dump({"tokens": tokens}, f)
+            cmd += ["--tokens", path]
+        self.log = open(os.path.join(self.dir.name, "slamd.log"), "wb")
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=self.log)
+        deadline = time.time() + 30
+        while True:
+            try:
+                urllib.request.urlopen(self.url + "/healthz", timeout=1).read()
+                break
+            except OSError:
+                if self.proc.poll() is not None or time.time() > deadline:
+                    self.stop()
+                    pytest.fail("slamd did not start:\n" + self.read_log())
+                time.sleep(0.05)
+
+    def read_log(self):
+        with open(os.path.join(self.dir.name, "slamd.log"), "rb") as f:
+            return f.read().decode(errors="replace")
+
+    def stop(self):
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.log.close()
+        log = self.read_log()
+        self.dir.cleanup()
+        assert "panicked" not in log, log
+
+
+@pytest.fixture(scope="module")
+def server():
+    s = Server("--durability", "os")
+    yield s
+    s.stop()
+
+
+TOKENS = {
+    "admin": "py-admin-token-0123456789",
+    "write": "py-write-token-0123456789",
+    "read": "py-read-token-0123456789ab",
+    "other": "py-other-owner-0123456789",
+}
+
+
+@pytest.fixture(scope="module")
+def secured():
+    s = Server("--durability", "os", tokens=[
+        {"token": TOKENS["admin"], "role": "admin", "owner": "ops"},
+        {"token": TOKENS["write"], "role": "write", "owner": "lab"},
+        {"token": TOKENS["read"], "role": "read", "owner": "lab"},
+        {"token": TOKENS["other"], "role": "write", "owner": "elsewhere"},
+    ])
+    yield s
+    s.stop()
