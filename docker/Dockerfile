@@ -3,10 +3,19 @@
 # slamd in a container: build with the Rust toolchain, run on a slim Debian as a non-root user.
 #
 #   docker build -f docker/Dockerfile -t slamd .
-#   docker run --rm -p 8080:8080 -v slamd-data:/var/lib/slamd slamd
-#   docker run --rm -p 8080:8080 slamd demo --addr 0.0.0.0:8080
+#   docker run -d --name slamd -p 8080:8080 -v slamd-data:/var/lib/slamd slamd
+#   docker logs slamd          # the first start prints the generated admin token
+#   docker run --rm -p 8080:8080 slamd demo --no-persist
 #
-# The build context is the repository root (see .dockerignore there).
+# It serves the network with bearer tokens: SLAMD_TOKENS names the tokens file, and on a first
+# start without one a file of random tokens is created in the volume (SLAMD_GENERATE_TOKENS).
+# To bring your own, mount it (or a Docker secret) and point SLAMD_TOKENS at it:
+#   docker run … -v $PWD/tokens.json:/etc/slamd/tokens.json:ro -e SLAMD_TOKENS=/etc/slamd/tokens.json slamd
+# Any other option is an environment variable (SLAMD_DURABILITY=os, …), a flag after `serve`,
+# or a key of a mounted `--config` file. README: "Running in Docker".
+#
+# The build context is the repository root (see .dockerignore there). tests/deploy.rs runs this
+# file's ENTRYPOINT, CMD, ENV and HEALTHCHECK natively, so they cannot drift from the binary.
 
 FROM rust:1-bookworm AS builder
 WORKDIR /src
@@ -30,7 +39,14 @@ USER slamd:slamd
 WORKDIR /var/lib/slamd
 VOLUME ["/var/lib/slamd"]
 EXPOSE 8080
-# slamd handles SIGTERM itself (graceful shutdown: in-flight requests finish, event streams end).
+ENV SLAMD_ADDR=0.0.0.0:8080 \
+    SLAMD_DATA_DIR=/var/lib/slamd \
+    SLAMD_TOKENS=/var/lib/slamd/tokens.json \
+    SLAMD_GENERATE_TOKENS=true
+# The slim image has no curl: the binary checks itself (GET /healthz on SLAMD_ADDR's port).
+HEALTHCHECK --interval=10s --timeout=5s --start-period=60s --retries=3 CMD ["slamd", "healthcheck"]
+# slamd handles SIGTERM itself (graceful shutdown: in-flight requests finish, event streams end,
+# every session is checkpointed).
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["slamd"]
-CMD ["serve", "--addr", "0.0.0.0:8080", "--data-dir", "/var/lib/slamd"]
+CMD ["serve"]

@@ -20,9 +20,11 @@ use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio::time::{Instant, MissedTickBehavior};
 
+use crate::cli::ServeArgs;
 use crate::client::SlamClient;
+use crate::http::auth::{clear_token, Role};
 use crate::http::dto::{ObservationDto, SessionConfig, SessionSummary, StepDto};
-use crate::server::{serve, shutdown_signal, ServerConfig};
+use crate::server::{bind, serve, shutdown_signal, BindError, ServerConfig};
 use crate::sessions::SessionSpec;
 use crate::sim::{Run, Scenario, SimStep};
 use crate::slam::AssociationMode;
@@ -85,6 +87,12 @@ pub struct DemoOptions {
     pub duration: Option<Duration>,
     /// Interval of the status line.
     pub status_every: Duration,
+    /// The server's configuration (the default: in memory, no tokens).
+    pub server: ServerConfig,
+    /// The token the robots post with (a `write` token of the tokens file), if it has one.
+    pub robot_token: Option<String>,
+    /// The token the printed dashboard link carries (a `read` token, else the robots').
+    pub dashboard_token: Option<String>,
 }
 
 impl Default for DemoOptions {
@@ -94,6 +102,9 @@ impl Default for DemoOptions {
             speed: 1.0,
             duration: None,
             status_every: Duration::from_secs(5),
+            server: ServerConfig::default(),
+            robot_token: None,
+            dashboard_token: None,
         }
     }
 }
@@ -137,12 +148,14 @@ struct Tally {
     errors: AtomicU64,
 }
 
-/// The command line of `slamd demo`.
+/// The command line of `slamd demo`: the demo's own options and every serving option of
+/// `slamd serve` (`--addr`, `--tokens`, `--config`, …; sessions stay in memory unless
+/// `--data-dir` is given).
 #[derive(Debug, Clone, clap::Args)]
 pub struct DemoArgs {
-    /// Address to serve on (the dashboard is at its root).
-    #[arg(long, default_value = "127.0.0.1:8080")]
-    pub addr: String,
+    /// The serving options, as for `slamd serve`.
+    #[command(flatten)]
+    pub serve: ServeArgs,
     /// Number of simulated robots.
     #[arg(long, default_value_t = 3)]
     pub robots: usize,
@@ -170,7 +183,27 @@ fn seconds(what: &str, s: f64) -> Result<Duration, DemoError> {
 impl DemoArgs {
     /// The options these arguments describe.
     pub fn options(&self) -> Result<DemoOptions, DemoError> {
+        let server = self.serve.server_config(None).map_err(DemoError::Invalid)?;
+        let (robot_token, dashboard_token) = match &self.serve.tokens {
+            None => (None, None),
+            Some(path) => {
+                let text = std::fs::read_to_string(path)
+                    .map_err(|e| DemoError::Invalid(format!("--tokens {}: {e}", path.display())))?;
+                let robot = clear_token(&text, Role::Write).ok_or_else(|| {
+                    DemoError::Invalid(format!(
+                        "--tokens {}: the demo's robots post with the file's first `write` token, \
+                         and it has none given in clear",
+                        path.display()
+                    ))
+                })?;
+                let dashboard = clear_token(&text, Role::Read).unwrap_or_else(|| robot.clone());
+                (Some(robot), Some(dashboard))
+            }
+        };
         Ok(DemoOptions {
+            server,
+            robot_token,
+            dashboard_token,
             robots: self.robots,
             speed: self.speed,
             duration: self
@@ -185,7 +218,12 @@ impl DemoArgs {
 /// `slamd demo`: binds `--addr`, runs until Ctrl-C / SIGTERM or `--duration`.
 pub async fn cli(args: DemoArgs) -> Result<DemoSummary, DemoError> {
     let options = args.options()?;
-    let listener = TcpListener::bind(&args.addr).await?;
+    let listener = bind(&args.serve.addr, options.server.tokens.is_some())
+        .await
+        .map_err(|e| match e {
+            BindError::Io(e) => DemoError::Io(e),
+            refused => DemoError::Invalid(refused.to_string()),
+        })?;
     run(listener, options, shutdown_signal()).await
 }
 
@@ -208,18 +246,37 @@ pub async fn run(
     }
     let addr = listener.local_addr()?;
     let (stop_server, server_stopped) = watch::channel(false);
-    let server = tokio::spawn(serve(listener, ServerConfig::default(), async move {
+    let server = tokio::spawn(serve(listener, options.server.clone(), async move {
         stopped(server_stopped).await
     }));
 
-    let base = format!("http://{addr}");
-    println!("slamd demo: dashboard at {base}/ (API at {base}/v1/sessions)");
+    // A wildcard address is opened in a browser as localhost.
+    let base = match addr {
+        SocketAddr::V4(a) if a.ip().is_unspecified() => format!("http://localhost:{}", a.port()),
+        SocketAddr::V6(a) if a.ip().is_unspecified() => format!("http://localhost:{}", a.port()),
+        _ => format!("http://{addr}"),
+    };
+    match &options.dashboard_token {
+        None => println!("slamd demo: dashboard at {base}/ (API at {base}/v1/sessions)"),
+        Some(t) => println!(
+            "slamd demo: dashboard at {base}/#token={t} (API at {base}/v1/sessions, bearer tokens required)"
+        ),
+    }
     println!(
         "{} simulated robot(s) at {}x real time; Ctrl-C to stop",
         options.robots, options.speed
     );
 
-    let client = SlamClient::new(base);
+    // The robots post over loopback, whatever address the server listens on.
+    let local = match addr {
+        SocketAddr::V4(a) if a.ip().is_unspecified() => format!("http://127.0.0.1:{}", a.port()),
+        SocketAddr::V6(a) if a.ip().is_unspecified() => format!("http://[::1]:{}", a.port()),
+        _ => base.clone(),
+    };
+    let client = match &options.robot_token {
+        None => SlamClient::new(local),
+        Some(t) => SlamClient::new(local).with_token(t.clone()),
+    };
     let tally = Arc::new(Tally::default());
     let (stop_robots, robots_stopped) = watch::channel(false);
     let mut tasks = tokio::task::JoinSet::new();

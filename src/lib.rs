@@ -7,12 +7,15 @@
 //!   for readers, SSE events. Domain types only.
 //! - [`http`]: the REST API v1 — router, handlers, wire DTOs, problem+json errors, SSE,
 //!   metrics and the generated OpenAPI document. Translation only.
+//! - [`cli`]: the serving options of `slamd serve` and `slamd demo`, the `--config` file, and
+//!   `slamd healthcheck`.
 //! - [`client`]: a typed reqwest client over the same DTOs (tests, tools, load drivers).
 //! - [`server`]: `serve(listener, config, shutdown)`, the server's configuration and wiring.
 //! - [`demo`]: `slamd demo`, the server with simulated robots posting over HTTP.
 //! - [`load`]: `slamd load`, concurrent sessions over HTTP against an echo baseline.
 //! - [`replay`]: `slamd replay`, recorded datasets (MRCLAM) through the API, scored against
 //!   ground truth.
+pub mod cli;
 pub mod client;
 pub mod demo;
 pub mod http;

@@ -105,8 +105,10 @@ pub async fn serve(
 pub enum BindError {
     /// No tokens and an address other computers can reach.
     #[error(
-        "{addr} is not a loopback address: without --tokens slamd serves loopback only \
-         (e.g. 127.0.0.1:8080); give a tokens file to serve the network"
+        "{addr} is not a loopback address: without a tokens file slamd serves loopback only \
+         (e.g. --addr 127.0.0.1:8080). To serve the network, give one: --tokens FILE \
+         (SLAMD_TOKENS; --generate-tokens creates FILE with random tokens if it is missing). \
+         See \"Who may do what\" in the README"
     )]
     NotLoopback {
         /// The refused address.

@@ -23,6 +23,7 @@ async fn demo_robots_create_sessions_whose_maps_fill_then_it_stops_cleanly() {
         speed: 10.0,
         duration: Some(Duration::from_secs(4)),
         status_every: Duration::from_secs(1),
+        ..DemoOptions::default()
     };
     let demo = tokio::spawn(run(listener, options, std::future::pending()));
     tokio::time::sleep(Duration::from_secs(3)).await;

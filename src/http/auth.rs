@@ -551,6 +551,48 @@ pub async fn guard(State(app): State<AppState>, mut req: Request, next: Next) ->
     next.run(req).await
 }
 
+/// The first token of `role` given in clear in a tokens document (digests cannot be sent):
+/// what `slamd demo` posts, or links a dashboard, with.
+pub fn clear_token(text: &str, role: Role) -> Option<String> {
+    let doc: FileDoc = serde_json::from_str(text).ok()?;
+    doc.tokens
+        .into_iter()
+        .find(|t| t.role == role && t.token.is_some())
+        .and_then(|t| t.token)
+}
+
+/// Creates a tokens file at `path` (it must not exist; mode 0600 on Unix) with one random
+/// `admin` token (owner `admin`) and a `write` and a `read` token of owner `default`, 48 hex
+/// digits of the OS's random source each; returns the admin token.
+pub fn generate_tokens_file(path: &Path) -> std::io::Result<String> {
+    use rand::RngCore;
+    use std::io::Write;
+    let secret = |role: &str| {
+        let mut b = [0u8; 24];
+        rand::rngs::OsRng.fill_bytes(&mut b);
+        let hex: String = b.iter().map(|x| format!("{x:02x}")).collect();
+        format!("slamd-{role}-{hex}")
+    };
+    let (admin, write, read) = (secret("admin"), secret("write"), secret("read"));
+    let doc = serde_json::json!({"tokens": [
+        {"token": admin, "role": "admin", "owner": "admin", "name": "generated at first start"},
+        {"token": write, "role": "write", "owner": "default", "name": "generated: robots"},
+        {"token": read, "role": "read", "owner": "default", "name": "generated: dashboards"},
+    ]});
+    let mut opts = std::fs::OpenOptions::new();
+    opts.write(true).create_new(true);
+    #[cfg(unix)]
+    std::os::unix::fs::OpenOptionsExt::mode(&mut opts, 0o600);
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)?;
+    }
+    let mut f = opts.open(path)?;
+    f.write_all(serde_json::to_string_pretty(&doc)?.as_bytes())?;
+    f.write_all(b"\n")?;
+    f.sync_all()?;
+    Ok(admin)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

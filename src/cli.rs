@@ -1,0 +1,347 @@
+//! The command line's serving options, shared by `slamd serve` and `slamd demo`, and the
+//! configuration file they may be read from.
+//!
+//! # The configuration file (`--config slamd.toml`)
+//!
+//! Its keys are the long flag names with `_` for `-`, at top level, and every serving flag has
+//! one (flags added later too: the keys are read off the command-line definition, not listed
+//! here). A flag given on the command line beats its environment variable, which beats the
+//! file; an unknown key is an error, not silently ignored.
+//!
+//! ```toml
+//! addr = "0.0.0.0:8080"
+//! data_dir = "/var/lib/slamd"
+//! tokens = "/etc/slamd/tokens.json"
+//! durability = "fsync"
+//! rate_limit = 50
+//! ```
+//!
+//! Relative paths are relative to the working directory, as on the command line.
+
+use std::ffi::OsString;
+use std::num::NonZeroU32;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use crate::http::auth::{generate_tokens_file, RateLimit, Tokens};
+use crate::server::{ServerConfig, Storage};
+use crate::sessions::{Durability, Limits, StoreConfig};
+
+/// The serving options of `slamd serve` and `slamd demo`. Each is a flag, an environment
+/// variable and a key of the `--config` file (see [`with_config_file`]).
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServeArgs {
+    /// Address to listen on.
+    #[arg(long, env = "SLAMD_ADDR", default_value = "127.0.0.1:8080")]
+    pub addr: String,
+    /// Directory of the durable session store (`journal/`, the input log; `slamd.db`, SQLite);
+    /// created if missing. Default: `./data` for `serve`; `demo` keeps its sessions in memory
+    /// unless given one.
+    #[arg(long, env = "SLAMD_DATA_DIR")]
+    pub data_dir: Option<PathBuf>,
+    /// Keep sessions in memory only (a restart loses them); ignores --data-dir.
+    #[arg(long, env = "SLAMD_NO_PERSIST")]
+    pub no_persist: bool,
+    /// `fsync`: every acknowledged batch survives power loss. `os`: it survives a crash of
+    /// the process (the OS writes it out later); faster.
+    #[arg(long, env = "SLAMD_DURABILITY", default_value = "fsync")]
+    pub durability: Durability,
+    /// Checkpoint each session every N batches, so a restart replays at most about N.
+    #[arg(long, env = "SLAMD_SNAPSHOT_EVERY", default_value_t = crate::sessions::store::DEFAULT_SNAPSHOT_EVERY,
+          value_parser = clap::value_parser!(u64).range(1..))]
+    pub snapshot_every: u64,
+    /// Log records (batches of all sessions) past a quiet session's oldest needed batch before
+    /// it is made to checkpoint: bounds the log when sessions stop posting.
+    #[arg(long, env = "SLAMD_LOG_SPAN", default_value_t = crate::sessions::store::DEFAULT_LOG_SPAN,
+          value_parser = clap::value_parser!(u64).range(1..))]
+    pub log_span: u64,
+    /// Largest request body in bytes.
+    #[arg(long, env = "SLAMD_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
+    pub max_body_bytes: usize,
+    /// Most steps in one batch.
+    #[arg(long, env = "SLAMD_MAX_STEPS_PER_BATCH", default_value_t = 5000)]
+    pub max_steps_per_batch: usize,
+    /// Most sightings in one step.
+    #[arg(long, env = "SLAMD_MAX_SIGHTINGS_PER_STEP", default_value_t = 2000)]
+    pub max_sightings_per_step: usize,
+    /// Most live sessions.
+    #[arg(long, env = "SLAMD_MAX_SESSIONS", default_value_t = 1024)]
+    pub max_sessions: usize,
+    /// Largest `max_landmarks` a session may ask for.
+    #[arg(long, env = "SLAMD_MAX_LANDMARKS", default_value_t = 10_000)]
+    pub max_landmarks: usize,
+    /// Poses kept per session trajectory.
+    #[arg(long, env = "SLAMD_TRAJECTORY_CAPACITY", default_value_t = 100_000)]
+    pub trajectory_capacity: usize,
+    /// Seconds a request may take until its response starts.
+    #[arg(long, env = "SLAMD_REQUEST_TIMEOUT", default_value_t = 30.0)]
+    pub request_timeout: f64,
+    /// Tokens file (JSON; see the README): require a bearer token on every data route. Without
+    /// one nothing is checked and only loopback addresses are served.
+    #[arg(long, env = "SLAMD_TOKENS")]
+    pub tokens: Option<PathBuf>,
+    /// When the `--tokens` file does not exist, create it (mode 0600) with a random admin, write
+    /// and read token, and log where it is: a first start that is safe on the network (the
+    /// container image does this).
+    #[arg(long, env = "SLAMD_GENERATE_TOKENS", requires = "tokens")]
+    pub generate_tokens: bool,
+    /// A TOML file of these options: its keys are the long flag names with `_` for `-`, at top
+    /// level (`addr = "0.0.0.0:8080"`, `data_dir = "/var/lib/slamd"`, `no_persist = true`, …).
+    /// A flag beats its environment variable, which beats the file.
+    #[arg(long, env = "SLAMD_CONFIG", value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Most live sessions of one owner.
+    #[arg(long, env = "SLAMD_MAX_SESSIONS_PER_OWNER", default_value_t = 256)]
+    pub max_sessions_per_owner: usize,
+    /// Requests per second per token (anonymous callers: per address); 0 turns it off.
+    #[arg(long, env = "SLAMD_RATE_LIMIT", default_value_t = 0)]
+    pub rate_limit: u32,
+    /// Requests a token may send at once above its rate (default: one second's worth).
+    #[arg(long, env = "SLAMD_RATE_BURST")]
+    pub rate_burst: Option<u32>,
+}
+
+impl ServeArgs {
+    /// The server configuration these options describe. `default_data_dir`: where sessions
+    /// live without `--data-dir` (`None`: in memory).
+    pub fn server_config(&self, default_data_dir: Option<&Path>) -> Result<ServerConfig, String> {
+        let request_timeout = Duration::try_from_secs_f64(self.request_timeout)
+            .map_err(|e| format!("--request-timeout: {e}"))?;
+        let tokens = match &self.tokens {
+            None => None,
+            Some(p) => {
+                if self.generate_tokens && !p.exists() {
+                    let admin = generate_tokens_file(p)
+                        .map_err(|e| format!("--generate-tokens {}: {e}", p.display()))?;
+                    tracing::warn!(file = %p.display(), admin_token = %admin,
+                        "created a tokens file with a random admin, write and read token; \
+                         read the others from the file");
+                }
+                Some(Arc::new(Tokens::load(p).map_err(|e| e.to_string())?))
+            }
+        };
+        let rate_limit = match NonZeroU32::new(self.rate_limit) {
+            None => None,
+            Some(per_second) => Some(RateLimit {
+                per_second,
+                burst: match self.rate_burst {
+                    None => per_second,
+                    Some(b) => NonZeroU32::new(b).ok_or("--rate-burst must be at least 1")?,
+                },
+            }),
+        };
+        Ok(ServerConfig {
+            tokens,
+            rate_limit,
+            max_body_bytes: self.max_body_bytes,
+            request_timeout,
+            storage: match (
+                self.no_persist,
+                self.data_dir.as_deref().or(default_data_dir),
+            ) {
+                (true, _) | (false, None) => Storage::Memory,
+                (false, Some(dir)) => Storage::Sqlite(StoreConfig {
+                    dir: dir.to_path_buf(),
+                    durability: self.durability,
+                    snapshot_every: self.snapshot_every,
+                    log_span: self.log_span,
+                }),
+            },
+            limits: Limits {
+                max_sessions: self.max_sessions,
+                max_sessions_per_owner: self.max_sessions_per_owner,
+                max_steps_per_batch: self.max_steps_per_batch,
+                max_sightings_per_step: self.max_sightings_per_step,
+                max_landmarks_cap: self.max_landmarks,
+                trajectory_capacity: self.trajectory_capacity,
+                ..Limits::default()
+            },
+        })
+    }
+}
+
+/// Why a configuration file could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigFileError {
+    /// The file cannot be read.
+    #[error("--config {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The file is not TOML, or a key or value does not fit.
+    #[error("--config {path}: {detail}")]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        detail: String,
+    },
+}
+
+/// The command line `args` (program name first) with the options of the `--config` file (or
+/// `SLAMD_CONFIG`) of a `serve` or `demo` command added as flags, each unless the command line
+/// gives that flag or its environment variable is set. `cli` is the whole command-line
+/// definition; the keys are checked against the subcommand's long flags.
+pub fn with_config_file(
+    args: Vec<OsString>,
+    cli: &clap::Command,
+) -> Result<Vec<OsString>, ConfigFileError> {
+    let Some(sub) = args
+        .iter()
+        .skip(1)
+        .find(|a| !a.to_string_lossy().starts_with('-'))
+    else {
+        return Ok(args);
+    };
+    let Some(command) = cli.find_subcommand(sub) else {
+        return Ok(args);
+    };
+    if command
+        .get_arguments()
+        .all(|a| a.get_long() != Some("config"))
+    {
+        return Ok(args);
+    }
+    let given = |long: &str| {
+        let flag = format!("--{long}");
+        let prefix = format!("--{long}=");
+        args.iter().any(|a| {
+            let a = a.to_string_lossy();
+            a == flag || a.starts_with(&prefix)
+        })
+    };
+    let path = match flag_value(&args, "config") {
+        Some(p) => PathBuf::from(p),
+        None => match std::env::var_os("SLAMD_CONFIG") {
+            Some(p) if !given("config") => PathBuf::from(p),
+            _ => return Ok(args),
+        },
+    };
+    let text = std::fs::read_to_string(&path).map_err(|source| ConfigFileError::Read {
+        path: path.clone(),
+        source,
+    })?;
+    let invalid = |detail: String| ConfigFileError::Invalid {
+        path: path.clone(),
+        detail,
+    };
+    let table: toml::Table = toml::from_str(&text).map_err(|e| invalid(e.to_string()))?;
+    let mut out = args.clone();
+    for (key, value) in &table {
+        let long = key.replace('_', "-");
+        let arg = command
+            .get_arguments()
+            .find(|a| a.get_long() == Some(long.as_str()) && long != "config")
+            .ok_or_else(|| {
+                invalid(format!(
+                    "unknown key `{key}` (keys are `slamd {sub} --help`'s long flags, with _ for -)",
+                    sub = sub.to_string_lossy()
+                ))
+            })?;
+        if given(&long) || arg.get_env().is_some_and(|e| std::env::var_os(e).is_some()) {
+            continue;
+        }
+        let takes_value = arg.get_action().takes_values();
+        match value {
+            toml::Value::Boolean(b) if !takes_value => {
+                if *b {
+                    out.push(format!("--{long}").into());
+                }
+            }
+            toml::Value::Array(items) if takes_value => {
+                for item in items {
+                    out.push(format!("--{long}").into());
+                    out.push(scalar(key, item).map_err(invalid)?.into());
+                }
+            }
+            v if takes_value => {
+                out.push(format!("--{long}").into());
+                out.push(scalar(key, v).map_err(invalid)?.into());
+            }
+            v => {
+                return Err(invalid(format!(
+                    "`{key}` is a switch: true or false (got {})",
+                    v.type_str()
+                )))
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The value of `--name VALUE` or `--name=VALUE` in `args`.
+fn flag_value(args: &[OsString], name: &str) -> Option<OsString> {
+    let flag = format!("--{name}");
+    let prefix = format!("--{name}=");
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        let s = a.to_string_lossy();
+        if s == flag {
+            return it.next().cloned();
+        }
+        if let Some(v) = s.strip_prefix(&prefix) {
+            return Some(v.into());
+        }
+    }
+    None
+}
+
+/// A TOML scalar as the text a flag takes.
+fn scalar(key: &str, v: &toml::Value) -> Result<String, String> {
+    match v {
+        toml::Value::String(s) => Ok(s.clone()),
+        toml::Value::Integer(i) => Ok(i.to_string()),
+        toml::Value::Float(f) => Ok(f.to_string()),
+        toml::Value::Boolean(b) => Ok(b.to_string()),
+        other => Err(format!(
+            "`{key}`: a string, number or boolean (got {})",
+            other.type_str()
+        )),
+    }
+}
+
+/// The command line of `slamd healthcheck`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct HealthcheckArgs {
+    /// The server's address, as given to `serve --addr` (a wildcard address such as
+    /// `0.0.0.0:8080` is checked on loopback).
+    #[arg(long, env = "SLAMD_ADDR", default_value = "127.0.0.1:8080")]
+    pub addr: String,
+    /// Seconds to wait for the answer.
+    #[arg(long, default_value_t = 3.0)]
+    pub timeout: f64,
+}
+
+/// `GET /healthz` on the server at `args.addr`: `Ok` on a 200 whose status is `ok`.
+pub async fn healthcheck(args: &HealthcheckArgs) -> Result<(), String> {
+    let timeout =
+        Duration::try_from_secs_f64(args.timeout).map_err(|e| format!("--timeout: {e}"))?;
+    let mut addr: std::net::SocketAddr = match args.addr.parse() {
+        Ok(a) => a,
+        Err(_) => tokio::net::lookup_host(&args.addr)
+            .await
+            .map_err(|e| format!("{}: {e}", args.addr))?
+            .next()
+            .ok_or_else(|| format!("{}: no address", args.addr))?,
+    };
+    if addr.ip().is_unspecified() {
+        addr.set_ip(match addr {
+            std::net::SocketAddr::V4(_) => std::net::Ipv4Addr::LOCALHOST.into(),
+            std::net::SocketAddr::V6(_) => std::net::Ipv6Addr::LOCALHOST.into(),
+        });
+    }
+    let http = reqwest::Client::builder()
+        .timeout(timeout)
+        .build()
+        .map_err(|e| e.to_string())?;
+    let client = crate::client::SlamClient::with_client(http, format!("http://{addr}"));
+    let health = client.health().await.map_err(|e| e.to_string())?;
+    if health.status != "ok" {
+        return Err(format!("status {}", health.status));
+    }
+    Ok(())
+}
