@@ -659,6 +659,13 @@ async fn dashboard_in_headless_chromium() {
             &format!("return !!document.querySelector('[data-session-id=\"{a}\"]') && !!document.querySelector('[data-session-id=\"{b}\"]');"),
         )
         .await;
+    // The landing page opens the newest session, and its link carries the name.
+    browser
+        .wait_for(
+            "the newest session opened",
+            &format!("return location.hash.includes('session={b}') && location.hash.includes('name=nearest-provisional');"),
+        )
+        .await;
     let (a_conf, a_prov) = api_counts(&c, &a).await;
     assert_eq!(a_prov, 0);
     let item =
@@ -676,6 +683,17 @@ async fn dashboard_in_headless_chromium() {
         .text(&format!("[data-session-id=\"{a}\"] .name"))
         .await
         .contains("loop-known"));
+
+    // A bookmarked link whose session was replaced follows the newest one of its name.
+    browser
+        .goto(&format!("{base}/#session=00000000-0000-4000-8000-000000000000&name=loop-known"))
+        .await;
+    browser
+        .wait_for(
+            "the link followed its name",
+            &format!("return location.hash.includes('session={a}');"),
+        )
+        .await;
 
     // Choosing one shows its map: the count shown is the API's.
     browser.open_session(&a).await;

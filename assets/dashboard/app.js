@@ -1171,10 +1171,13 @@
   };
   let mainView = null;
 
-  /** `#session=<id>&fleet=<id>,<id>&mode=fleet`: what is shown, so a link or a reload keeps it. */
+  /** `#session=<id>&name=<name>&fleet=<id>,<id>&mode=fleet`: what is shown, so a link or a
+   *  reload keeps it. The name lets a bookmarked link follow a session that was replaced by a
+   *  newer one of the same name (the demo's robots start a fresh session every run). */
   function readHash() {
     const h = new URLSearchParams(location.hash.slice(1));
     app.selected = h.get('session') || app.selected;
+    if (app.selected && h.get('name')) knownNames.set(app.selected, h.get('name'));
     app.fleet = new Set((h.get('fleet') || '').split(',').filter(Boolean));
     return h.get('mode') === 'fleet' ? 'fleet' : 'single';
   }
@@ -1192,6 +1195,7 @@
   function writeHash() {
     const h = new URLSearchParams();
     if (app.selected) h.set('session', app.selected);
+    if (app.selected && knownNames.has(app.selected)) h.set('name', knownNames.get(app.selected));
     if (app.fleet.size) h.set('fleet', [...app.fleet].join(','));
     if (app.mode === 'fleet') h.set('mode', 'fleet');
     const s = h.toString();
@@ -1249,6 +1253,7 @@
       serverSeen(true);
       followSuccessors();
       renderSessions();
+      openFirstOnce();
       if (app.mode === 'fleet') renderFleet();
     } catch (e) {
       if (e.status === 401) {
@@ -1290,6 +1295,16 @@
    * A watched session that left the list is replaced by the newest listed session of the same
    * name (a robot that started over, as the demo's robots do after each run).
    */
+  /** The landing page shows a map, not an empty canvas: with nothing asked for, the newest
+   *  session is opened, once (later choices are the user's). */
+  let openedFirst = false;
+  function openFirstOnce() {
+    if (openedFirst || app.selected || app.mode !== 'single' || !app.sessions.length) return;
+    openedFirst = true;
+    const newest = app.sessions.reduce((a, b) => (b.created_at > a.created_at ? b : a));
+    select(newest.id);
+  }
+
   function followSuccessors() {
     const present = new Set();
     const newest = new Map();

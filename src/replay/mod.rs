@@ -116,6 +116,46 @@ pub struct Replayed {
     pub posting: Duration,
 }
 
+/// A progress line on stderr for long replays, at most every [`Progress::EVERY`]: a run of a
+/// minute is not a minute of silence.
+pub struct Progress {
+    label: String,
+    total: usize,
+    begin: Instant,
+    last: Instant,
+}
+
+impl Progress {
+    /// How often a line is printed.
+    pub const EVERY: Duration = Duration::from_secs(2);
+
+    /// Progress of `total` steps, printed under `label`.
+    pub fn new(label: impl Into<String>, total: usize) -> Self {
+        let now = Instant::now();
+        Self {
+            label: label.into(),
+            total,
+            begin: now,
+            last: now,
+        }
+    }
+
+    /// `done` steps are posted: prints a line if the last one is old enough.
+    pub fn update(&mut self, done: usize) {
+        if self.last.elapsed() < Self::EVERY {
+            return;
+        }
+        self.last = Instant::now();
+        let pct = 100.0 * done as f64 / self.total.max(1) as f64;
+        eprintln!(
+            "{}: {done} of {} steps ({pct:.0} %), {:.0} s",
+            self.label,
+            self.total,
+            self.begin.elapsed().as_secs_f64()
+        );
+    }
+}
+
 /// Creates a session with `config`, posts `steps` in batches of `batch`, reading the pose and
 /// covariance after each, then reads the map and stats. The session is left on the server.
 pub async fn replay(
@@ -132,11 +172,16 @@ pub async fn replay(
     let mut refused = Vec::new();
     let mut posting = Duration::ZERO;
     let mut batches = 0;
+    let mut progress = Progress::new(
+        format!("replay {}", config.name.as_deref().unwrap_or("session")),
+        steps.len(),
+    );
     for chunk in steps.chunks(batch.max(1)) {
         let t = Instant::now();
         let res = client.post_steps(&id, chunk).await?;
         posting += t.elapsed();
         batches += 1;
+        progress.update(path.len() + chunk.len());
         for (sent, got) in chunk.iter().zip(&res.steps) {
             let stamp = sent.stamp.unwrap_or(f64::NAN);
             path.push((stamp, Pose2::from(got.pose)));

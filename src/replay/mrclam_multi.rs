@@ -253,7 +253,10 @@ pub async fn replay_fleet(
     let mut samples = vec![Vec::new(); robots.len()];
     let mut batches = 0;
     let rounds = ((end - t0) / chunk).ceil().max(0.0) as usize + 1;
+    let total = robots.iter().map(|r| r.steps.len()).sum();
+    let mut progress = super::Progress::new("fleet replay", total);
     for round in 0..=rounds {
+        progress.update(next.iter().sum());
         let flush = round == rounds;
         let upto = t0 + (round + 1) as f64 * chunk;
         for (r, rs) in robots.iter().enumerate() {
