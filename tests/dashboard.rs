@@ -686,7 +686,9 @@ async fn dashboard_in_headless_chromium() {
 
     // A bookmarked link whose session was replaced follows the newest one of its name.
     browser
-        .goto(&format!("{base}/#session=00000000-0000-4000-8000-000000000000&name=loop-known"))
+        .goto(&format!(
+            "{base}/#session=00000000-0000-4000-8000-000000000000&name=loop-known"
+        ))
         .await;
     browser
         .wait_for(

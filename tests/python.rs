@@ -76,8 +76,8 @@ fn python_client_suite_passes_against_the_real_server() {
         .env("SLAMD_BIN", env!("CARGO_BIN_EXE_slamd"))
         .output()
         .expect("run pytest");
-    let text = String::from_utf8_lossy(&out.stdout).into_owned()
-        + &String::from_utf8_lossy(&out.stderr);
+    let text =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
     println!("{text}");
     assert!(out.status.success(), "pytest failed:\n{text}");
     assert!(
