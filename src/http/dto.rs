@@ -839,6 +839,10 @@ pub enum RejectReasonDto {
     SignatureMismatch,
     /// The map holds `max_landmarks`.
     MapFull,
+    /// With status `ambiguous`: the step's association work budget ran out before this
+    /// sighting was decided (a step of very many sightings in each other's gates); it was
+    /// dropped, neither updating nor creating a landmark.
+    AssociationBudget,
 }
 
 /// The result of one sighting.
@@ -850,7 +854,8 @@ pub struct SightingResultDto {
     pub landmark: Option<String>,
     /// Normalised innovation squared, when a landmark was tested.
     pub nis: Option<f64>,
-    /// For `rejected`.
+    /// For `rejected`; for `ambiguous`, `association_budget` when the step's association work
+    /// budget left it undecided.
     pub reason: Option<RejectReasonDto>,
     /// For a robot-to-robot sighting: the robot seen.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -875,6 +880,7 @@ impl From<&SightingOutcome> for SightingResultDto {
                 RejectReason::Degenerate => RejectReasonDto::Degenerate,
                 RejectReason::SignatureMismatch => RejectReasonDto::SignatureMismatch,
                 RejectReason::MapFull => RejectReasonDto::MapFull,
+                RejectReason::AssociationBudget => RejectReasonDto::AssociationBudget,
             }),
             robot: None,
         }

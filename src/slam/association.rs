@@ -1,29 +1,61 @@
 //! Data association for sightings without a landmark name (Thrun §10.3; Neira & Tardós 2001).
 //!
 //! **Candidates.** Only landmarks whose mean could be in the sensor's range and field of view
-//! (with a margin for their uncertainty) are considered. For each candidate `j` and sighting
-//! `i` the innovation covariance needs only the 5×5 block of P over the robot and `j`:
-//! `S_ij = H P[C,C] Hᵀ + Q`, O(1), so the whole association is O(N) plus the pair work, far
-//! below the O(n²) update it precedes.
+//! (with a margin for their uncertainty) are considered. The innovation covariance of any
+//! sighting of candidate `j` needs only the 5×5 block of P over the robot and `j`:
+//! `S_j = H P[C,C] Hᵀ + Q`, O(1), and it does not depend on the sighting, so it is factored once
+//! per candidate. A sighting is tested only against the candidates whose gate box, the range and
+//! bearing within which `d²` can be inside the gate at all (`|ν_k| ≤ √(t·S_kk)`), contains it;
+//! the candidates are sorted by predicted bearing so that finding them costs a binary search,
+//! not a pass over every landmark.
 //!
 //! **Nearest (maximum likelihood) with mutual exclusion.** Pairs with Mahalanobis distance
 //! `d²_ij = νᵀ S⁻¹ ν` inside the match gate are candidates; the scan's assignment minimises the
 //! total negative log-likelihood `Σ d²_ij + ln det S_ij` jointly (Hungarian algorithm), each
-//! sighting taking at most one landmark and each landmark at most one sighting. A sighting left
-//! unassigned starts a new landmark when it lies beyond the new-landmark gate of every landmark,
-//! and is dropped as ambiguous otherwise.
+//! sighting taking at most one landmark and each landmark at most one sighting. The assignment
+//! decomposes over the connected components of the gate graph (sightings and landmarks joined by
+//! gated pairs), which are solved one by one, usually a single pair each. A sighting left
+//! unassigned starts a new landmark when it lies beyond the new-landmark gate of every landmark
+//! still free, and is dropped as ambiguous otherwise.
 //!
 //! **JCBB.** Branch and bound over the sightings: each is paired with an individually compatible
 //! landmark or left unpaired; a hypothesis survives only while its *joint* innovation
 //! `νᵀ C⁻¹ ν` (C the full stacked innovation covariance, with every landmark-landmark and
 //! robot-landmark cross term) passes `χ²(match_gate, 2·pairs)`. The hypothesis with the most
-//! pairings wins, ties broken by the smaller joint distance.
+//! pairings wins, ties broken by the smaller joint distance. The joint distance is kept
+//! incrementally along the search path: pairing one more sighting adds two rows to the Cholesky
+//! factor of C, O(p²) for a hypothesis of p pairings instead of O(p³) for a fresh factorisation.
+//!
+//! **The work budget.** However many sightings a step holds (up to the server's limit) and
+//! however close together they lie, association does a bounded amount of work, counted in
+//! operations, never by a clock, so that replaying a step decides exactly as it was decided the
+//! first time. Work is counted in *units*, roughly one floating-point multiply-add each: a gate
+//! box test costs [`PAIR_TEST_COST`], a Mahalanobis distance [`PAIR_COST`], pairing one more
+//! sighting to a JCBB hypothesis of p pairings `48p + 4p² + 32`, an assignment over a component
+//! of `n` sightings and `k` landmarks `2n²(n + k)`. Each stage has its own allowance per step:
+//!
+//! - gating against the map, [`GATE_BUDGET`]: sightings are gated in input order, and those the
+//!   allowance does not reach are not associated at all;
+//! - the search (JCBB, also bounded by [`JCBB_NODE_LIMIT`] nodes) or the assignment (nearest),
+//!   [`SEARCH_BUDGET`]. A JCBB search that runs out keeps its best complete hypothesis; if it
+//!   reached none, the sightings its path had decided keep the path's pairings. An assignment
+//!   component too large for what is left is not solved;
+//! - provisional features, [`PROVISIONAL_BUDGET`]: gating the step's fresh sightings against the
+//!   provisional list and assigning them, as above.
+//!
+//! A sighting left undecided by the search is still matched when that is unambiguous: it has
+//! exactly one free landmark inside its match gate and no other sighting of the step has that
+//! landmark inside its gate. Every other undecided sighting is `ambiguous` with the reason
+//! [`RejectReason::AssociationBudget`]: it neither updates a landmark nor creates one, which at
+//! worst loses a sighting, where a guess could corrupt the map. At 1000 landmarks in view a step
+//! of 2000 sightings, all in each other's gates, finishes association in a few tens of
+//! milliseconds (`benches/association.rs`).
 
-use nalgebra::{DMatrix, DVector, Matrix2, Matrix2x3, Vector2};
+use nalgebra::{Cholesky, DVector, Dyn, Matrix2, Matrix2x3, Matrix3x2, Vector2};
 
 use super::chi2;
 use super::config::{AssociationMode, SignatureMode};
-use super::filter::{EkfSlam, SightingOutcome};
+use super::filter::{EkfSlam, RejectReason, SightingOutcome, SightingStatus};
 use super::geometry::wrap_angle;
 use super::landmarks;
 use super::measurement::Observation;
@@ -41,14 +73,99 @@ pub(crate) enum Assignment {
     },
 }
 
+/// What association decided for one unnamed sighting, before anything is applied.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Decision {
+    /// A sighting of the landmark in `slot`.
+    Match(usize),
+    /// No landmark still free lies inside its new-landmark gate: a new feature.
+    New,
+    /// A free landmark lies between its match and new-landmark gates, the closest at
+    /// Mahalanobis distance `nis`: dropped.
+    Ambiguous { nis: f64 },
+    /// The step's work budget ran out before it was decided: dropped
+    /// ([`RejectReason::AssociationBudget`]).
+    OverBudget,
+}
+
 /// Largest number of JCBB nodes explored per scan before the best found so far is taken.
-const JCBB_NODE_LIMIT: usize = 50_000;
+pub const JCBB_NODE_LIMIT: usize = 50_000;
+
+/// Work units per step for gating sightings against the map's candidates. 25 M units are a few
+/// milliseconds: ~1 M Mahalanobis distances, or every pair of 2000 sightings and 1000 landmarks
+/// box-tested and a quarter of a million evaluated.
+pub const GATE_BUDGET: u64 = 25_000_000;
+
+/// Work units per step for the JCBB search or the nearest-neighbour assignment. 20 M units let
+/// JCBB build a jointly compatible hypothesis of ~180 pairings, or solve an assignment of ~170
+/// sightings that all compete for the same landmarks; ordinary scans use a tiny fraction.
+pub const SEARCH_BUDGET: u64 = 20_000_000;
+
+/// Work units per step for matching fresh sightings to provisional features.
+pub const PROVISIONAL_BUDGET: u64 = 10_000_000;
+
+/// Units of one gate box test (a sighting against a candidate's range and bearing bounds).
+pub const PAIR_TEST_COST: u64 = 4;
+
+/// Units of one Mahalanobis distance of a sighting to a landmark (or provisional feature).
+pub const PAIR_COST: u64 = 32;
+
+/// Units of pairing one more sighting to a JCBB hypothesis of `p` pairings: its cross
+/// covariances with the `p` pairings (~48 multiply-adds each), two rows of forward
+/// substitution against the `2p × 2p` Cholesky factor (`4p²`) and the new diagonal block.
+fn extension_cost(p: usize) -> u64 {
+    let p = p as u64;
+    48 * p + 4 * p * p + 32
+}
+
+/// Units of an optimal assignment of `n` sightings to `k` targets: the Hungarian algorithm
+/// over `n` rows and `k + n` columns visits at most `n²(k + n)` cells, two units each.
+fn assignment_cost(n: usize, k: usize) -> u64 {
+    let (n, k) = (n as u64, k as u64);
+    2u64.saturating_mul(n)
+        .saturating_mul(n)
+        .saturating_mul(n + k)
+}
+
+/// The work units left to one stage of one step's association.
+#[derive(Debug, Clone)]
+pub(crate) struct Budget {
+    left: u64,
+}
+
+impl Budget {
+    pub(crate) fn new(units: u64) -> Self {
+        Budget { left: units }
+    }
+
+    /// Takes `units` if that many are left and says whether it did; a refused request takes
+    /// nothing, so the decision does not depend on how the work was split.
+    #[must_use]
+    pub(crate) fn spend(&mut self, units: u64) -> bool {
+        if units <= self.left {
+            self.left -= units;
+            true
+        } else {
+            false
+        }
+    }
+}
+
+/// The outcome of a sighting left undecided when the work budget ran out.
+pub(crate) fn over_budget() -> SightingOutcome {
+    SightingOutcome {
+        status: SightingStatus::Ambiguous,
+        landmark: None,
+        nis: None,
+        reason: Some(RejectReason::AssociationBudget),
+    }
+}
 
 /// One gated (sighting, landmark) pair.
 #[derive(Debug, Clone, Copy)]
 struct Pair {
-    /// Index into the unnamed list.
-    i: usize,
+    /// Index into `Candidates::list`.
+    cand: usize,
     /// Landmark slot.
     slot: usize,
     /// Mahalanobis distance.
@@ -57,12 +174,20 @@ struct Pair {
     cost: f64,
 }
 
-/// Compact measurement model of one candidate: innovation and Jacobians at the current mean.
+/// Compact measurement model of one candidate: predicted sighting and Jacobians at the current
+/// mean, and its innovation covariance's factor and gate box.
 struct Candidate {
     slot: usize,
     z: Vector2<f64>,
     h_r: Matrix2x3<f64>,
     h_m: Matrix2<f64>,
+    /// `S`'s Cholesky factor and `ln det S`; `None` when `S` is not positive definite (or the
+    /// Jacobian degenerate), which leaves the candidate out of every gate.
+    gate: Option<(Cholesky<f64, Dyn>, f64)>,
+    /// Half-widths in range and bearing of the box that holds every sighting inside the
+    /// new-landmark gate.
+    half_range: f64,
+    half_bearing: f64,
 }
 
 /// Associates robot `r`'s unnamed sightings `unnamed` (indices into `obs`) at its pose.
@@ -72,85 +197,130 @@ pub(crate) fn associate(
     obs: &[Observation],
     unnamed: &[usize],
 ) -> Vec<Assignment> {
-    let cands = candidates(f, r);
-    let dz = 2;
-    let match_t = chi2::quantile(f.config().association.match_gate, dz);
-    let new_t = chi2::quantile(f.config().association.new_landmark_gate, dz);
-    let label_mode = f.config().signature == SignatureMode::Label;
-    // Individual distances for every (sighting, candidate); `near` keeps those inside the
-    // new-landmark gate for the decision on sightings left unassigned.
-    let mut near: Vec<(usize, usize, f64)> = Vec::new();
-    let mut pairs = Vec::new();
-    for (i, &oi) in unnamed.iter().enumerate() {
-        let o = &obs[oi];
-        for c in &cands {
-            if label_mode {
-                if let (Some(a), Some(b)) = (f.landmarks()[c.slot].label, o.signature) {
-                    if a != b {
-                        continue;
-                    }
-                }
+    let decisions = decide(f, r, obs, unnamed);
+    let mut out = Vec::with_capacity(unnamed.len());
+    let mut fresh = Vec::new();
+    for (&oi, d) in unnamed.iter().zip(decisions) {
+        let outcome = match d {
+            Decision::Match(slot) => {
+                out.push(Assignment::Match { obs: oi, slot });
+                continue;
             }
-            let (d2, logdet) = distance(f, r, c.slot, o);
-            if d2 <= new_t {
-                near.push((i, c.slot, d2));
+            Decision::New => {
+                fresh.push(oi);
+                continue;
             }
-            if d2 <= match_t {
-                pairs.push(Pair {
-                    i,
-                    slot: c.slot,
-                    d2,
-                    cost: d2 + logdet,
-                });
-            }
-        }
+            Decision::Ambiguous { nis } => SightingOutcome {
+                status: SightingStatus::Ambiguous,
+                landmark: None,
+                nis: Some(nis),
+                reason: None,
+            },
+            Decision::OverBudget => over_budget(),
+        };
+        out.push(Assignment::Outcome { obs: oi, outcome });
     }
-    let chosen: Vec<Option<usize>> = match f.config().association.mode {
-        AssociationMode::Jcbb => jcbb(f, r, obs, unnamed, &pairs, &cands),
+    // New features go through the provisional list (which may confirm them into the state).
+    let mut budget = Budget::new(PROVISIONAL_BUDGET);
+    out.extend(landmarks::new_features(f, r, obs, &fresh, &mut budget));
+    out
+}
+
+/// Decides robot `r`'s unnamed sightings `unnamed` (indices into `obs`) against the map, one
+/// decision per sighting in order, within the work budget. Changes nothing: creating the new
+/// features and applying the matches is the caller's.
+pub fn decide(f: &EkfSlam, r: usize, obs: &[Observation], unnamed: &[usize]) -> Vec<Decision> {
+    let match_gate = f.config().association.match_gate;
+    let match_t = chi2::quantile(match_gate, 2);
+    let new_t = chi2::quantile(f.config().association.new_landmark_gate, 2);
+    let cands = candidates(f, r, match_t.max(new_t));
+    let gated = gate(
+        f,
+        obs,
+        unnamed,
+        &cands,
+        match_t,
+        new_t,
+        &mut Budget::new(GATE_BUDGET),
+    );
+    let mut search = Budget::new(SEARCH_BUDGET);
+    let k = gated.complete;
+    let (mut chosen, mut undecided) = match f.config().association.mode {
+        AssociationMode::Jcbb => jcbb(f, r, obs, unnamed, &gated.matches, &cands, &mut search),
         _ => {
-            let triples: Vec<(usize, usize, f64)> =
-                pairs.iter().map(|p| (p.i, p.slot, p.cost)).collect();
-            optimal_assignment(unnamed.len(), &triples, match_t)
+            let triples: Vec<(usize, usize, f64)> = gated
+                .matches
+                .iter()
+                .enumerate()
+                .flat_map(|(i, ps)| ps.iter().map(move |p| (i, p.slot, p.cost)))
+                .collect();
+            optimal_assignment(k, &triples, match_t, &mut search)
         }
     };
+    settle_unambiguous(&gated.matches, &mut chosen, &mut undecided);
     // A sighting left unassigned is new only if no landmark that is still free this scan lies
     // inside its new-landmark gate: a landmark another sighting took (mutual exclusion) cannot
     // be what this one saw, so it must not make this one "ambiguous".
     let taken: std::collections::HashSet<usize> = chosen.iter().flatten().copied().collect();
-    let mut out = Vec::with_capacity(unnamed.len());
-    let mut fresh = Vec::new();
-    for (i, &oi) in unnamed.iter().enumerate() {
-        if let Some(slot) = chosen[i] {
-            out.push(Assignment::Match { obs: oi, slot });
+    (0..unnamed.len())
+        .map(|i| {
+            if i >= k || undecided[i] {
+                return Decision::OverBudget;
+            }
+            if let Some(slot) = chosen[i] {
+                return Decision::Match(slot);
+            }
+            let closest_free = gated.near[i]
+                .iter()
+                .filter(|(slot, _)| !taken.contains(slot))
+                .map(|&(_, d2)| d2)
+                .fold(f64::INFINITY, f64::min);
+            if closest_free.is_infinite() {
+                Decision::New
+            } else {
+                Decision::Ambiguous { nis: closest_free }
+            }
+        })
+        .collect()
+}
+
+/// The cheap fallback for sightings the search left undecided: such a sighting takes the one
+/// free landmark inside its match gate when no other sighting has that landmark inside its
+/// gate; with no free landmark in its gate it is decided as unmatched (new or ambiguous by the
+/// usual rule). Every other undecided sighting stays undecided.
+fn settle_unambiguous(
+    matches: &[Vec<Pair>],
+    chosen: &mut [Option<usize>],
+    undecided: &mut [bool],
+) {
+    if !undecided.iter().any(|&u| u) {
+        return;
+    }
+    let mut claims: std::collections::HashMap<usize, u32> = std::collections::HashMap::new();
+    for p in matches.iter().flatten() {
+        *claims.entry(p.slot).or_default() += 1;
+    }
+    let taken: std::collections::HashSet<usize> = chosen.iter().flatten().copied().collect();
+    for (i, ps) in matches.iter().enumerate() {
+        if !undecided[i] {
             continue;
         }
-        let closest_free = near
-            .iter()
-            .filter(|&&(j, slot, _)| j == i && !taken.contains(&slot))
-            .map(|&(_, _, d2)| d2)
-            .fold(f64::INFINITY, f64::min);
-        if closest_free.is_infinite() {
-            fresh.push(oi);
-        } else {
-            out.push(Assignment::Outcome {
-                obs: oi,
-                outcome: SightingOutcome {
-                    status: super::filter::SightingStatus::Ambiguous,
-                    landmark: None,
-                    nis: Some(closest_free),
-                    reason: None,
-                },
-            });
+        let mut free = ps.iter().filter(|p| !taken.contains(&p.slot));
+        match (free.next(), free.next()) {
+            (None, _) => undecided[i] = false,
+            (Some(p), None) if claims[&p.slot] == 1 => {
+                chosen[i] = Some(p.slot);
+                undecided[i] = false;
+            }
+            _ => {}
         }
     }
-    // New features go through the provisional list (which may confirm them into the state).
-    out.extend(landmarks::new_features(f, r, obs, &fresh));
-    out
 }
 
 /// Landmarks that could be in view: predicted range and bearing within the sensor's region,
-/// widened by three standard deviations of the landmark's and the robot's position.
-fn candidates(f: &EkfSlam, r: usize) -> Vec<Candidate> {
+/// widened by three standard deviations of the landmark's and the robot's position; each with
+/// its innovation covariance factored and its gate box for the gate `t`.
+fn candidates(f: &EkfSlam, r: usize, t: f64) -> Vec<Candidate> {
     let model = *f.robot_model(r);
     let region = model.region;
     let pose = f.robot_pose(r);
@@ -177,11 +347,26 @@ fn candidates(f: &EkfSlam, r: usize) -> Vec<Candidate> {
                 continue;
             }
         }
+        let s = f.innovation_covariance_by(r, slot).ok().map(|(_, s)| s);
+        // `d² ≤ t` implies `ν_k² ≤ t·S_kk` (Cauchy–Schwarz in the S⁻¹ inner product); the
+        // slack keeps a pair on the gate's edge from being lost to rounding.
+        let half = |k: usize| {
+            s.as_ref()
+                .map_or(f64::NAN, |s| (t * s[(k, k)]).sqrt() * (1.0 + 1e-6))
+        };
+        let (half_range, half_bearing) = (half(0), half(1));
+        let gate = s.and_then(|s| s.cholesky()).map(|ch| {
+            let logdet = 2.0 * ch.l().diagonal().iter().map(|v| v.ln()).sum::<f64>();
+            (ch, logdet)
+        });
         out.push(Candidate {
             slot,
             z: pred.z,
             h_r: pred.h_robot,
             h_m: pred.h_landmark,
+            gate,
+            half_range,
+            half_bearing,
         });
     }
     out
@@ -192,39 +377,200 @@ fn innovation(c: &Candidate, o: &Observation) -> Vector2<f64> {
     Vector2::new(o.range - c.z[0], wrap_angle(o.bearing - c.z[1]))
 }
 
-/// Mahalanobis distance and `ln det S` of a sighting against landmark `slot` (O(1)).
-fn distance(f: &EkfSlam, r: usize, slot: usize, o: &Observation) -> (f64, f64) {
-    let Ok((nu, s)) = f.innovation_by(r, slot, o) else {
-        return (f64::INFINITY, 0.0);
+/// The gated pairs of a step.
+struct Gated {
+    /// Sightings gated against every candidate: the first `complete` (in input order); the
+    /// budget did not reach the others.
+    complete: usize,
+    /// Per gated sighting, its pairs inside the match gate, by slot.
+    matches: Vec<Vec<Pair>>,
+    /// Per gated sighting, `(slot, d²)` inside the new-landmark gate.
+    near: Vec<Vec<(usize, f64)>>,
+}
+
+/// Gates each sighting, in input order, against the candidates whose box holds it, until the
+/// budget cannot pay for the next sighting's tests and distances.
+fn gate(
+    f: &EkfSlam,
+    obs: &[Observation],
+    unnamed: &[usize],
+    cands: &[Candidate],
+    match_t: f64,
+    new_t: f64,
+    budget: &mut Budget,
+) -> Gated {
+    let label_mode = f.config().signature == SignatureMode::Label;
+    let state_signature = matches!(f.config().signature, SignatureMode::State { .. });
+    let pi = std::f64::consts::PI;
+    // Candidates with a usable gate, by predicted bearing (then slot).
+    let mut order: Vec<usize> = (0..cands.len())
+        .filter(|&c| {
+            cands[c].gate.is_some()
+                && !cands[c].half_range.is_nan()
+                && !cands[c].half_bearing.is_nan()
+        })
+        .collect();
+    order.sort_by(|&a, &b| cands[a].z[1].total_cmp(&cands[b].z[1]).then(a.cmp(&b)));
+    let bearings: Vec<f64> = order.iter().map(|&c| cands[c].z[1]).collect();
+    let widest = order
+        .iter()
+        .map(|&c| cands[c].half_bearing)
+        .fold(0.0f64, f64::max);
+    // Index ranges of `order` whose bearing lies in [lo, hi] (inside (-π, π]).
+    let span = |lo: f64, hi: f64| {
+        bearings.partition_point(|&b| b < lo)..bearings.partition_point(|&b| b <= hi)
     };
-    match s.cholesky() {
-        Some(ch) => {
-            let logdet = 2.0 * ch.l().diagonal().iter().map(|v| v.ln()).sum::<f64>();
-            (nu.dot(&ch.solve(&nu)), logdet)
+    let mut out = Gated {
+        complete: 0,
+        matches: Vec::new(),
+        near: Vec::new(),
+    };
+    let mut hits = Vec::new();
+    for &oi in unnamed {
+        let o = &obs[oi];
+        let b = wrap_angle(o.bearing);
+        let windows = if widest >= pi {
+            [0..order.len(), 0..0]
+        } else if b - widest < -pi {
+            [span(-pi, b + widest), span(b - widest + 2.0 * pi, pi)]
+        } else if b + widest > pi {
+            [span(b - widest, pi), span(-pi, b + widest - 2.0 * pi)]
+        } else {
+            [span(b - widest, b + widest), 0..0]
+        };
+        let tests = windows.iter().map(|w| w.len() as u64).sum::<u64>();
+        if !budget.spend(tests * PAIR_TEST_COST) {
+            break;
         }
-        None => (f64::INFINITY, 0.0),
+        hits.clear();
+        for w in windows {
+            for &c in &order[w] {
+                let cand = &cands[c];
+                if label_mode {
+                    if let (Some(a), Some(l)) = (f.landmarks()[cand.slot].label, o.signature) {
+                        if a != l {
+                            continue;
+                        }
+                    }
+                }
+                let nu = innovation(cand, o);
+                if nu[0].abs() <= cand.half_range && nu[1].abs() <= cand.half_bearing {
+                    hits.push(c);
+                }
+            }
+        }
+        if !budget.spend(hits.len() as u64 * PAIR_COST) {
+            break;
+        }
+        hits.sort_unstable();
+        let mut matches = Vec::new();
+        let mut near = Vec::new();
+        for &c in &hits {
+            let cand = &cands[c];
+            let Some((ch, logdet)) = &cand.gate else {
+                continue;
+            };
+            let e = innovation(cand, o);
+            let nu = if state_signature {
+                let mean = f.state().mean()[f.landmark_offset(cand.slot) + 2];
+                DVector::from_column_slice(&[e[0], e[1], o.signature.unwrap_or(mean) - mean])
+            } else {
+                DVector::from_column_slice(&[e[0], e[1]])
+            };
+            let d2 = nu.dot(&ch.solve(&nu));
+            if d2 <= new_t {
+                near.push((cand.slot, d2));
+            }
+            if d2 <= match_t {
+                matches.push(Pair {
+                    cand: c,
+                    slot: cand.slot,
+                    d2,
+                    cost: d2 + logdet,
+                });
+            }
+        }
+        out.matches.push(matches);
+        out.near.push(near);
+        out.complete += 1;
     }
+    out
 }
 
 /// Minimum-cost assignment of `m` sightings to targets over gated `(sighting, target, cost)`
 /// triples, each sighting to at most one target and each target to at most one sighting.
 /// Leaving a sighting unassigned costs more than any pair, so the assignment first maximises
 /// the number of pairs, then minimises their total cost.
+///
+/// Solved per connected component of the gate graph, in the order of their first sightings,
+/// each as long as `budget` pays for it; returns each sighting's target and whether it was
+/// left undecided (its component too large for what was left).
 pub(crate) fn optimal_assignment(
     m: usize,
     pairs: &[(usize, usize, f64)],
     gate: f64,
-) -> Vec<Option<usize>> {
+    budget: &mut Budget,
+) -> (Vec<Option<usize>>, Vec<bool>) {
+    let mut chosen = vec![None; m];
+    let mut undecided = vec![false; m];
     let mut targets: Vec<usize> = pairs.iter().map(|p| p.1).collect();
     targets.sort_unstable();
     targets.dedup();
     if targets.is_empty() {
-        return vec![None; m];
+        return (chosen, undecided);
     }
-    let k = targets.len();
-    let big = 1e12;
     let max_cost = pairs.iter().map(|p| p.2.abs()).fold(0.0f64, f64::max);
     let skip = gate + max_cost + 1.0;
+    // Components: sightings are nodes 0..m, targets m + their index in `targets`.
+    let target_of = |t: usize| targets.binary_search(&t).expect("target listed");
+    let mut uf = UnionFind::new(m + targets.len());
+    for &(i, t, _) in pairs {
+        uf.union(i, m + target_of(t));
+    }
+    let mut component_of_root = std::collections::HashMap::new();
+    let mut components: Vec<Vec<(usize, usize, f64)>> = Vec::new();
+    for &(i, t, c) in pairs {
+        let root = uf.find(i);
+        let k = *component_of_root.entry(root).or_insert_with(|| {
+            components.push(Vec::new());
+            components.len() - 1
+        });
+        components[k].push((i, t, c));
+    }
+    // In the order of each component's first sighting: `pairs` need not be sorted.
+    components.sort_by_key(|c| c.iter().map(|p| p.0).min());
+    for comp in components {
+        let mut rows: Vec<usize> = comp.iter().map(|p| p.0).collect();
+        rows.sort_unstable();
+        rows.dedup();
+        let mut tgts: Vec<usize> = comp.iter().map(|p| p.1).collect();
+        tgts.sort_unstable();
+        tgts.dedup();
+        if !budget.spend(assignment_cost(rows.len(), tgts.len())) {
+            for &i in &rows {
+                undecided[i] = true;
+            }
+            continue;
+        }
+        let local: Vec<(usize, usize, f64)> = comp
+            .iter()
+            .map(|&(i, t, c)| {
+                let r = rows.binary_search(&i).expect("row listed");
+                (r, t, c)
+            })
+            .collect();
+        for (r, t) in assign(rows.len(), &tgts, &local, skip).into_iter().enumerate() {
+            chosen[rows[r]] = t;
+        }
+    }
+    (chosen, undecided)
+}
+
+/// [`optimal_assignment`] of one component: `m` rows, its sorted `targets`, leaving a row
+/// unassigned at cost `skip`.
+fn assign(m: usize, targets: &[usize], pairs: &[(usize, usize, f64)], skip: f64) -> Vec<Option<usize>> {
+    let k = targets.len();
+    let big = 1e12;
     // m rows × (k + m) columns: targets, then one private "unassigned" column per sighting.
     let cols = k + m;
     let mut cost = vec![big; m * cols];
@@ -241,6 +587,41 @@ pub(crate) fn optimal_assignment(
         .enumerate()
         .map(|(i, j)| (j < k && cost[i * cols + j] < big).then(|| targets[j]))
         .collect()
+}
+
+/// Disjoint sets with path halving and union by size.
+struct UnionFind {
+    parent: Vec<usize>,
+    size: Vec<usize>,
+}
+
+impl UnionFind {
+    fn new(n: usize) -> Self {
+        UnionFind {
+            parent: (0..n).collect(),
+            size: vec![1; n],
+        }
+    }
+
+    fn find(&mut self, mut x: usize) -> usize {
+        while self.parent[x] != x {
+            self.parent[x] = self.parent[self.parent[x]];
+            x = self.parent[x];
+        }
+        x
+    }
+
+    fn union(&mut self, a: usize, b: usize) {
+        let (mut a, mut b) = (self.find(a), self.find(b));
+        if a == b {
+            return;
+        }
+        if self.size[a] < self.size[b] {
+            std::mem::swap(&mut a, &mut b);
+        }
+        self.parent[b] = a;
+        self.size[a] += self.size[b];
+    }
 }
 
 /// Kuhn–Munkres for an `n × m` cost matrix (row-major) with `n ≤ m`: returns each row's
@@ -305,147 +686,341 @@ fn hungarian(n: usize, m: usize, a: &[f64]) -> Vec<usize> {
     ans
 }
 
-/// Joint compatibility branch and bound.
+/// What the joint covariance needs of one candidate: with `H = [H_r | H_m]` at the current
+/// estimate, `U = H P[(r, j), r]` (2×3) and `W = P[r, j] H_mᵀ` (3×2), so that the block of `C`
+/// between candidates `a` and `b` is `U_a H_rbᵀ + H_ra W_b + H_ma P[j_a, j_b] H_mbᵀ`.
+struct JointRow {
+    u: Matrix2x3<f64>,
+    w: Matrix3x2<f64>,
+    /// State index of the landmark's `x`.
+    off: usize,
+    /// Measurement noise variances (range, bearing).
+    q: Vector2<f64>,
+}
+
+/// Joint compatibility branch and bound over the first `matches.len()` sightings (those gated):
+/// each sighting's chosen slot, and which were left undecided by the budget.
 fn jcbb(
     f: &EkfSlam,
     r: usize,
     obs: &[Observation],
     unnamed: &[usize],
-    pairs: &[Pair],
+    matches: &[Vec<Pair>],
     cands: &[Candidate],
-) -> Vec<Option<usize>> {
-    let m = unnamed.len();
-    let mut per_obs: Vec<Vec<(usize, f64)>> = vec![Vec::new(); m];
-    for p in pairs {
-        per_obs[p.i].push((p.slot, p.d2));
+    budget: &mut Budget,
+) -> (Vec<Option<usize>>, Vec<bool>) {
+    let m = matches.len();
+    let per_obs: Vec<Vec<(usize, f64)>> = matches
+        .iter()
+        .map(|ps| {
+            let mut list: Vec<(usize, f64)> = ps.iter().map(|p| (p.cand, p.d2)).collect();
+            list.sort_by(|a, b| a.1.total_cmp(&b.1));
+            list
+        })
+        .collect();
+    let ro = f.robot_offset(r);
+    let p = |i: usize, j: usize| f.state().p(i, j);
+    let prr = nalgebra::Matrix3::from_fn(|i, j| p(ro + i, ro + j));
+    let sensor = f.robot_model(r).sensor;
+    let mut rows: Vec<Option<JointRow>> = (0..cands.len()).map(|_| None).collect();
+    for pr in matches.iter().flatten() {
+        if rows[pr.cand].is_some() {
+            continue;
+        }
+        let c = &cands[pr.cand];
+        let off = f.landmark_offset(c.slot);
+        let pjr = Matrix2x3::from_fn(|i, j| p(off + i, ro + j));
+        let q = sensor.noise(c.z[0]);
+        rows[pr.cand] = Some(JointRow {
+            u: c.h_r * prr + c.h_m * pjr,
+            w: pjr.transpose() * c.h_m.transpose(),
+            off,
+            q: Vector2::new(q[(0, 0)], q[(1, 1)]),
+        });
     }
-    for list in &mut per_obs {
-        list.sort_by(|a, b| a.1.total_cmp(&b.1));
-    }
-    let cand_of = |slot: usize| cands.iter().find(|c| c.slot == slot).expect("candidate");
     let mut search = Jcbb {
         f,
-        robot: r,
         obs,
         unnamed,
         per_obs: &per_obs,
-        cand_of: &cand_of,
-        thresholds: (0..=m)
-            .map(|p| chi2::quantile(f.config().association.match_gate, 2 * p))
-            .collect(),
+        cands,
+        rows: &rows,
+        budget,
+        match_gate: f.config().association.match_gate,
+        thresholds: vec![0.0],
+        hyp: vec![None; m],
+        on_path: vec![false; cands.len()],
+        path: Vec::new(),
+        l: Vec::new(),
+        y: Vec::new(),
+        d2: vec![0.0],
         best: vec![None; m],
         best_pairs: 0,
         best_d2: f64::INFINITY,
         nodes: 0,
+        leaf_found: false,
+        exhausted: false,
+        prefix: None,
     };
-    let mut hyp = vec![None; m];
-    search.recurse(0, &mut hyp, 0);
-    search.best
+    search.run();
+    if search.leaf_found {
+        return (search.best, vec![false; m]);
+    }
+    // No complete hypothesis: the levels the search passed keep its path's pairings.
+    let prefix = search.prefix.unwrap_or_default();
+    let decided = prefix.len();
+    let mut chosen = prefix;
+    chosen.resize(m, None);
+    (chosen, (0..m).map(|i| i >= decided).collect())
 }
 
-struct Jcbb<'a, F: Fn(usize) -> &'a Candidate> {
+/// One level of the JCBB search in progress.
+struct Frame {
+    /// The sighting this level decides.
+    level: usize,
+    /// Pairings in the hypothesis above this level.
+    pairs: usize,
+    /// Next entry of this sighting's candidate list to try.
+    next: usize,
+    /// Whether this level's sighting is paired on the path (its extension to undo).
+    paired: bool,
+    /// Whether the unpaired branch was taken.
+    unpaired: bool,
+}
+
+struct Jcbb<'a> {
     f: &'a EkfSlam,
-    /// The observing robot.
-    robot: usize,
     obs: &'a [Observation],
     unnamed: &'a [usize],
+    /// Per sighting, (candidate, d²) in increasing d².
     per_obs: &'a [Vec<(usize, f64)>],
-    cand_of: &'a F,
-    /// `χ²(match_gate, 2p)` for a hypothesis of `p` pairings.
+    cands: &'a [Candidate],
+    rows: &'a [Option<JointRow>],
+    budget: &'a mut Budget,
+    match_gate: f64,
+    /// `χ²(match_gate, 2p)` for a hypothesis of `p` pairings, computed as needed.
     thresholds: Vec<f64>,
+    /// The hypothesis on the search path: a slot per decided level.
+    hyp: Vec<Option<usize>>,
+    /// Candidates paired on the path.
+    on_path: Vec<bool>,
+    /// The path's pairings in order: (sighting, candidate).
+    path: Vec<(usize, usize)>,
+    /// Lower Cholesky factor of the path's joint innovation covariance, packed by rows (row
+    /// `q` holds `q + 1` entries).
+    l: Vec<f64>,
+    /// `L⁻¹ ν` of the path's joint innovation.
+    y: Vec<f64>,
+    /// Joint Mahalanobis distance after each pairing of the path (`d2[0] = 0`).
+    d2: Vec<f64>,
     best: Vec<Option<usize>>,
     best_pairs: usize,
     best_d2: f64,
     nodes: usize,
+    /// Whether some complete hypothesis was reached.
+    leaf_found: bool,
+    /// Whether the work budget ran out.
+    exhausted: bool,
+    /// The path's decisions above the level where the search stopped, when it stopped before
+    /// reaching any complete hypothesis.
+    prefix: Option<Vec<Option<usize>>>,
 }
 
-impl<'a, F: Fn(usize) -> &'a Candidate> Jcbb<'a, F> {
-    fn recurse(&mut self, i: usize, hyp: &mut Vec<Option<usize>>, pairs: usize) {
-        self.nodes += 1;
-        if i == hyp.len() {
-            if pairs > 0 {
-                let d2 = self.joint_d2(hyp);
-                if pairs > self.best_pairs || (pairs == self.best_pairs && d2 < self.best_d2) {
-                    self.best = hyp.clone();
-                    self.best_pairs = pairs;
-                    self.best_d2 = d2;
+impl Jcbb<'_> {
+    /// Depth-first search with an explicit stack (a step may hold thousands of sightings).
+    /// Visits the hypotheses in the order and with the bounds of the recursive formulation:
+    /// at each level, each individually compatible free landmark in increasing `d²`, then the
+    /// sighting unpaired if the remaining levels could still beat the best.
+    fn run(&mut self) {
+        let k = self.hyp.len();
+        let mut frames: Vec<Frame> = Vec::new();
+        let mut call = Some((0usize, 0usize));
+        loop {
+            if let Some((level, pairs)) = call.take() {
+                if let Some(level) = self.enter(level, pairs) {
+                    frames.push(Frame {
+                        level,
+                        pairs,
+                        next: 0,
+                        paired: false,
+                        unpaired: false,
+                    });
                 }
             }
-            return;
-        }
-        if self.nodes > JCBB_NODE_LIMIT {
-            return;
-        }
-        let remaining = hyp.len() - i;
-        for k in 0..self.per_obs[i].len() {
-            let (slot, _) = self.per_obs[i][k];
-            if hyp[..i].contains(&Some(slot)) {
+            let Some(fr) = frames.last_mut() else {
+                break;
+            };
+            if fr.paired {
+                self.retract(fr.level);
+                fr.paired = false;
+            }
+            while fr.next < self.per_obs[fr.level].len() && !self.exhausted {
+                let (c, _) = self.per_obs[fr.level][fr.next];
+                fr.next += 1;
+                if self.on_path[c] {
+                    continue;
+                }
+                if self.extend(fr.level, c, fr.pairs + 1) {
+                    fr.paired = true;
+                    call = Some((fr.level + 1, fr.pairs + 1));
+                    break;
+                }
+            }
+            if self.exhausted {
+                if !self.leaf_found && self.prefix.is_none() {
+                    self.prefix = Some(self.hyp[..fr.level].to_vec());
+                }
+                break;
+            }
+            if call.is_some() {
                 continue;
             }
-            hyp[i] = Some(slot);
-            let d2 = self.joint_d2(hyp);
-            if d2 <= self.thresholds[pairs + 1] {
-                self.recurse(i + 1, hyp, pairs + 1);
+            if !fr.unpaired {
+                fr.unpaired = true;
+                // Leaving this sighting unpaired can only win if the rest could still beat
+                // the best.
+                if fr.pairs + (k - fr.level) > self.best_pairs {
+                    call = Some((fr.level + 1, fr.pairs));
+                    continue;
+                }
             }
-            hyp[i] = None;
-        }
-        // Leaving this sighting unpaired can only win if the rest could still beat the best.
-        if pairs + remaining > self.best_pairs {
-            self.recurse(i + 1, hyp, pairs);
+            frames.pop();
         }
     }
 
-    /// Joint Mahalanobis distance of a hypothesis, with all cross-covariances.
-    fn joint_d2(&self, hyp: &[Option<usize>]) -> f64 {
-        let items: Vec<(usize, &Candidate)> = hyp
-            .iter()
-            .enumerate()
-            .filter_map(|(i, s)| s.map(|slot| (i, (self.cand_of)(slot))))
-            .collect();
-        let k = 2 * items.len();
-        if k == 0 {
-            return 0.0;
-        }
-        // State indices touched and the compact Jacobian over them.
-        let ro = self.f.robot_offset(self.robot);
-        let mut idx = vec![ro, ro + 1, ro + 2];
-        for (_, c) in &items {
-            let o = self.f.landmark_offset(c.slot);
-            idx.push(o);
-            idx.push(o + 1);
-        }
-        let pc = self.f.state().block(&idx);
-        let mut h = DMatrix::<f64>::zeros(k, idx.len());
-        let mut nu = DVector::<f64>::zeros(k);
-        for (r, (i, c)) in items.iter().enumerate() {
-            let e = innovation(c, &self.obs[self.unnamed[*i]]);
-            nu[2 * r] = e[0];
-            nu[2 * r + 1] = e[1];
-            for a in 0..2 {
-                for b in 0..3 {
-                    h[(2 * r + a, b)] = c.h_r[(a, b)];
+    /// Enters level `level` with `pairs` pairings above it: walks through levels without
+    /// candidates (each a node, bounded as in the full search) and scores a complete
+    /// hypothesis. Returns the level whose candidates are to be tried, if any.
+    fn enter(&mut self, mut level: usize, pairs: usize) -> Option<usize> {
+        let k = self.hyp.len();
+        loop {
+            self.nodes += 1;
+            if level == k {
+                self.leaf_found = true;
+                if pairs > 0 {
+                    let d2 = *self.d2.last().expect("d2 after each pairing");
+                    if pairs > self.best_pairs || (pairs == self.best_pairs && d2 < self.best_d2)
+                    {
+                        self.best.clone_from(&self.hyp);
+                        self.best_pairs = pairs;
+                        self.best_d2 = d2;
+                    }
                 }
-                for b in 0..2 {
-                    h[(2 * r + a, 3 + 2 * r + b)] = c.h_m[(a, b)];
+                return None;
+            }
+            if self.nodes > JCBB_NODE_LIMIT {
+                if !self.leaf_found && self.prefix.is_none() {
+                    self.prefix = Some(self.hyp[..level].to_vec());
                 }
+                return None;
+            }
+            if !self.per_obs[level].is_empty() {
+                return Some(level);
+            }
+            if pairs + (k - level) > self.best_pairs {
+                level += 1;
+            } else {
+                return None;
             }
         }
-        let mut s = &h * pc * h.transpose();
-        for (r, (_, c)) in items.iter().enumerate() {
-            let q = self.f.robot_model(self.robot).sensor.noise(c.z[0]);
-            s[(2 * r, 2 * r)] += q[(0, 0)];
-            s[(2 * r + 1, 2 * r + 1)] += q[(1, 1)];
+    }
+
+    /// `χ²(match_gate, 2p)`.
+    fn threshold(&mut self, p: usize) -> f64 {
+        while self.thresholds.len() <= p {
+            let q = self.thresholds.len();
+            self.thresholds
+                .push(chi2::quantile(self.match_gate, 2 * q));
         }
-        match s.cholesky() {
-            Some(ch) => nu.dot(&ch.solve(&nu)),
-            None => f64::INFINITY,
+        self.thresholds[p]
+    }
+
+    /// Pairs sighting `level` with candidate `c` on the path if the joint hypothesis of
+    /// `pairs` pairings stays compatible; says whether it did. Out of budget: sets `exhausted`
+    /// and pairs nothing.
+    fn extend(&mut self, level: usize, c: usize, pairs: usize) -> bool {
+        let p = self.path.len();
+        if !self.budget.spend(extension_cost(p)) {
+            self.exhausted = true;
+            return false;
         }
+        let threshold = self.threshold(pairs);
+        let cand = &self.cands[c];
+        let a = self.rows[c].as_ref().expect("joint row of a gated candidate");
+        let state = self.f.state();
+        // The new block row of C against the path's pairings, and its diagonal block.
+        let block = |b: &JointRow, cb: &Candidate| -> Matrix2<f64> {
+            let pjj = Matrix2::from_fn(|i, j| state.p(a.off + i, b.off + j));
+            a.u * cb.h_r.transpose() + cand.h_r * b.w + cand.h_m * pjj * cb.h_m.transpose()
+        };
+        let q = 2 * p;
+        let mut x0 = Vec::with_capacity(q + 1);
+        let mut x1 = Vec::with_capacity(q + 2);
+        for &(_, cb) in &self.path {
+            let b = self.rows[cb].as_ref().expect("joint row");
+            let blk = block(b, &self.cands[cb]);
+            x0.extend_from_slice(&[blk[(0, 0)], blk[(0, 1)]]);
+            x1.extend_from_slice(&[blk[(1, 0)], blk[(1, 1)]]);
+        }
+        let diag = block(a, cand);
+        // Forward substitution: the new rows of L left of the diagonal.
+        for row in 0..q {
+            let lr = &self.l[row * (row + 1) / 2..row * (row + 1) / 2 + row + 1];
+            let (mut s0, mut s1) = (x0[row], x1[row]);
+            for t in 0..row {
+                s0 -= lr[t] * x0[t];
+                s1 -= lr[t] * x1[t];
+            }
+            x0[row] = s0 / lr[row];
+            x1[row] = s1 / lr[row];
+        }
+        let dot = |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
+        let l00 = (diag[(0, 0)] + a.q[0] - dot(&x0, &x0)).sqrt();
+        let l10 = (diag[(1, 0)] - dot(&x1, &x0)) / l00;
+        let l11 = (diag[(1, 1)] + a.q[1] - dot(&x1, &x1) - l10 * l10).sqrt();
+        // Not positive definite (a NaN root) or degenerate: incompatible.
+        if !(l00 > 0.0 && l11 > 0.0) {
+            return false;
+        }
+        let nu = innovation(cand, &self.obs[self.unnamed[level]]);
+        let y0 = (nu[0] - dot(&x0, &self.y)) / l00;
+        let y1 = (nu[1] - dot(&x1, &self.y) - l10 * y0) / l11;
+        let d2 = self.d2[p] + y0 * y0 + y1 * y1;
+        if !(d2 <= threshold) {
+            return false;
+        }
+        x0.push(l00);
+        x1.push(l10);
+        x1.push(l11);
+        self.l.extend_from_slice(&x0);
+        self.l.extend_from_slice(&x1);
+        self.y.extend_from_slice(&[y0, y1]);
+        self.d2.push(d2);
+        self.path.push((level, c));
+        self.on_path[c] = true;
+        self.hyp[level] = Some(cand.slot);
+        true
+    }
+
+    /// Undoes the pairing of sighting `level`, the last on the path.
+    fn retract(&mut self, level: usize) {
+        let (at, c) = self.path.pop().expect("a pairing to undo");
+        debug_assert_eq!(at, level);
+        let q = 2 * self.path.len();
+        self.l.truncate(q * (q + 1) / 2);
+        self.y.truncate(q);
+        self.d2.pop();
+        self.on_path[c] = false;
+        self.hyp[level] = None;
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::slam::config::{AssociationConfig, FilterConfig, LandmarkPolicy};
+    use crate::slam::geometry::Pose2;
+    use nalgebra::{DMatrix, Matrix3};
 
     fn brute(n: usize, m: usize, a: &[f64]) -> f64 {
         fn rec(r: usize, n: usize, m: usize, a: &[f64], used: &mut Vec<bool>) -> f64 {
@@ -463,6 +1038,10 @@ mod tests {
             best
         }
         rec(0, n, m, a, &mut vec![false; m])
+    }
+
+    fn unlimited() -> Budget {
+        Budget::new(u64::MAX)
     }
 
     #[test]
@@ -492,7 +1071,312 @@ mod tests {
         // Sighting 0 is closest to landmark 5 (1.0 vs 2.0), but sighting 1 can only take 5:
         // greedy would strand sighting 1; the joint optimum gives 0→6, 1→5.
         let pairs = [(0, 5, 1.0), (0, 6, 2.0), (1, 5, 1.5)];
-        let a = optimal_assignment(2, &pairs, 9.21);
+        let (a, undecided) = optimal_assignment(2, &pairs, 9.21, &mut unlimited());
         assert_eq!(a, vec![Some(6), Some(5)]);
+        assert_eq!(undecided, vec![false, false]);
+    }
+
+    #[test]
+    fn assignment_by_components_is_the_whole_assignment() {
+        // Random sparse gate graphs: solving component by component gives exactly what one
+        // Hungarian run over the whole matrix gives.
+        let mut s = 11u64;
+        let mut next = |k: u64| {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (s >> 33) % k
+        };
+        for _ in 0..300 {
+            let m = 1 + next(12) as usize;
+            let mut pairs = Vec::new();
+            for i in 0..m {
+                for _ in 0..next(3) {
+                    let t = 100 + next(10) as usize;
+                    if !pairs.iter().any(|p: &(usize, usize, f64)| p.0 == i && p.1 == t) {
+                        pairs.push((i, t, next(900) as f64 / 100.0 - 2.0));
+                    }
+                }
+            }
+            let (split, undecided) = optimal_assignment(m, &pairs, 9.21, &mut unlimited());
+            assert!(undecided.iter().all(|&u| !u));
+            let mut targets: Vec<usize> = pairs.iter().map(|p| p.1).collect();
+            targets.sort_unstable();
+            targets.dedup();
+            let whole = if targets.is_empty() {
+                vec![None; m]
+            } else {
+                let max_cost = pairs.iter().map(|p| p.2.abs()).fold(0.0f64, f64::max);
+                assign(m, &targets, &pairs, 9.21 + max_cost + 1.0)
+            };
+            assert_eq!(split, whole, "pairs {pairs:?}");
+        }
+    }
+
+    #[test]
+    fn an_assignment_too_large_for_the_budget_is_left_undecided() {
+        // Two components: {0, 1} compete for 5, {2} alone with 7. Budget for the small one
+        // only (it comes second): the large one is undecided, never guessed.
+        let pairs = [(0, 5, 1.0), (1, 5, 1.5), (2, 7, 1.0)];
+        let mut budget = Budget::new(assignment_cost(1, 1));
+        let (a, undecided) = optimal_assignment(3, &pairs, 9.21, &mut budget);
+        assert_eq!(a, vec![None, None, Some(7)]);
+        assert_eq!(undecided, vec![true, true, false]);
+    }
+
+    /// A robot at the origin and `n` landmarks on a grid `spacing` apart ahead of it, each
+    /// well known, in `mode`.
+    fn grid(n: usize, spacing: f64, mode: AssociationMode) -> EkfSlam {
+        let cfg = FilterConfig {
+            association: AssociationConfig {
+                mode,
+                ..Default::default()
+            },
+            landmarks: LandmarkPolicy {
+                max_landmarks: usize::MAX,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let mut f = EkfSlam::new(cfg, Pose2::default(), Matrix3::identity() * 1e-4);
+        let side = (n as f64).sqrt().ceil() as usize;
+        for k in 0..n {
+            let (x, y) = (
+                5.0 + spacing * (k / side) as f64,
+                spacing * (k % side) as f64 - 0.5 * spacing * side as f64,
+            );
+            let o = Observation::unknown(x.hypot(y), y.atan2(x));
+            f.add_landmark(Some(format!("L{k}")), &o).unwrap();
+        }
+        f
+    }
+
+    /// Sightings exactly where each landmark is predicted: sighting `k` is of slot `k`.
+    fn perfect(f: &EkfSlam) -> Vec<Observation> {
+        (0..f.landmarks().len())
+            .map(|slot| {
+                let z = f
+                    .config()
+                    .sensor
+                    .predict(&f.pose(), &f.landmark_position(slot))
+                    .unwrap()
+                    .z;
+                Observation::unknown(z[0], z[1])
+            })
+            .collect()
+    }
+
+    #[test]
+    fn jcbb_over_budget_decides_the_same_every_time_and_never_guesses() {
+        // 300 landmarks 2 cm apart, each in every other's gate, and a perfect sighting of
+        // each: far more joint work than one step's budget.
+        let f = grid(300, 0.02, AssociationMode::Jcbb);
+        let obs = perfect(&f);
+        let unnamed: Vec<usize> = (0..obs.len()).collect();
+        let first = decide(&f, 0, &obs, &unnamed);
+        // Counted in operations, so any machine, any load, decides the same.
+        assert_eq!(first, decide(&f, 0, &obs, &unnamed));
+        let over = first.iter().filter(|d| **d == Decision::OverBudget).count();
+        let matched = first
+            .iter()
+            .filter(|d| matches!(d, Decision::Match(_)))
+            .count();
+        assert!(over > 0, "the budget ran out: {first:?}");
+        assert!(matched > 0, "the search decided a prefix");
+        for (k, d) in first.iter().enumerate() {
+            match d {
+                Decision::Match(slot) => assert_eq!(*slot, k, "sighting {k} matched wrongly"),
+                Decision::OverBudget => {}
+                other => panic!("sighting {k}: {other:?}"),
+            }
+        }
+    }
+
+    #[test]
+    fn nearest_over_budget_leaves_the_crowd_undecided() {
+        let f = grid(300, 0.02, AssociationMode::Nearest);
+        let obs = perfect(&f);
+        let unnamed: Vec<usize> = (0..obs.len()).collect();
+        let d = decide(&f, 0, &obs, &unnamed);
+        assert_eq!(d, decide(&f, 0, &obs, &unnamed));
+        // One component of 300 sightings and 300 landmarks: too large to solve, none guessed.
+        assert!(d.iter().all(|d| *d == Decision::OverBudget), "{d:?}");
+    }
+
+    #[test]
+    fn gating_stops_at_its_budget_in_input_order() {
+        // 2000 sightings against 1000 landmarks all in each other's gates: 2M pairs, more than
+        // the gating allowance pays for. The sightings it reached come first.
+        let f = grid(1000, 0.002, AssociationMode::Nearest);
+        let mut obs = perfect(&f);
+        obs.extend(perfect(&f));
+        let unnamed: Vec<usize> = (0..obs.len()).collect();
+        let cands = candidates(&f, 0, chi2::quantile(0.9999, 2));
+        let mut budget = Budget::new(GATE_BUDGET);
+        let g = gate(
+            &f,
+            &obs,
+            &unnamed,
+            &cands,
+            chi2::quantile(0.99, 2),
+            chi2::quantile(0.9999, 2),
+            &mut budget,
+        );
+        assert!(g.complete > 0 && g.complete < obs.len(), "{}", g.complete);
+        assert!(g.matches.iter().all(|m| m.len() == 1000));
+    }
+
+    #[test]
+    fn jcbb_decides_ordinary_scans_as_the_full_search() {
+        // Well-separated landmarks, noisy sightings of some, plus clutter: the whole search
+        // runs within the budget and pairs every true sighting.
+        let mut f = grid(36, 1.0, AssociationMode::Jcbb);
+        let mut obs = perfect(&f);
+        obs.truncate(30);
+        for (k, o) in obs.iter_mut().enumerate() {
+            o.range += 0.003 * ((k % 5) as f64 - 2.0);
+            o.bearing += 0.0005 * ((k % 3) as f64 - 1.0);
+        }
+        obs.push(Observation::unknown(40.0, 0.3));
+        let unnamed: Vec<usize> = (0..obs.len()).collect();
+        let d = decide(&f, 0, &obs, &unnamed);
+        for (k, d) in d.iter().take(30).enumerate() {
+            assert_eq!(*d, Decision::Match(k));
+        }
+        assert_eq!(d[30], Decision::New);
+        // And the step applies them.
+        let rep = f.step(None, &obs).unwrap();
+        assert_eq!(rep.outcomes[30].status, SightingStatus::Created);
+    }
+
+    /// The joint distance of a hypothesis from a fresh factorisation of the whole stacked
+    /// innovation covariance (the textbook definition).
+    fn joint_d2_direct(
+        f: &EkfSlam,
+        cands: &[Candidate],
+        obs: &[Observation],
+        hyp: &[(usize, usize)],
+    ) -> f64 {
+        let k = 2 * hyp.len();
+        let mut idx = vec![0, 1, 2];
+        for &(_, c) in hyp {
+            let o = f.landmark_offset(cands[c].slot);
+            idx.extend([o, o + 1]);
+        }
+        let pc = f.state().block(&idx);
+        let mut h = DMatrix::<f64>::zeros(k, idx.len());
+        let mut nu = DVector::<f64>::zeros(k);
+        for (r, &(i, c)) in hyp.iter().enumerate() {
+            let cand = &cands[c];
+            let e = innovation(cand, &obs[i]);
+            nu[2 * r] = e[0];
+            nu[2 * r + 1] = e[1];
+            for a in 0..2 {
+                for b in 0..3 {
+                    h[(2 * r + a, b)] = cand.h_r[(a, b)];
+                }
+                for b in 0..2 {
+                    h[(2 * r + a, 3 + 2 * r + b)] = cand.h_m[(a, b)];
+                }
+            }
+        }
+        let mut s = &h * pc * h.transpose();
+        for (r, &(_, c)) in hyp.iter().enumerate() {
+            let q = f.config().sensor.noise(cands[c].z[0]);
+            s[(2 * r, 2 * r)] += q[(0, 0)];
+            s[(2 * r + 1, 2 * r + 1)] += q[(1, 1)];
+        }
+        nu.dot(&s.cholesky().unwrap().solve(&nu))
+    }
+
+    #[test]
+    fn incremental_joint_distance_is_the_direct_one() {
+        let mut f = grid(12, 0.5, AssociationMode::Jcbb);
+        // Correlate the landmarks: a few updates through the robot.
+        for k in 0..4 {
+            let mut o = perfect(&f)[k].clone();
+            o.landmark = Some(format!("L{k}"));
+            o.range += 0.01;
+            f.step(None, &[o]).unwrap();
+        }
+        let mut obs = perfect(&f);
+        for (k, o) in obs.iter_mut().enumerate() {
+            o.range += 0.02 * ((k % 3) as f64 - 1.0);
+            o.bearing -= 0.003 * ((k % 4) as f64 - 1.5);
+        }
+        let unnamed: Vec<usize> = (0..obs.len()).collect();
+        let cands = candidates(&f, 0, 1e9);
+        let matches: Vec<Vec<Pair>> = Vec::new();
+        let rows_src: Vec<Vec<Pair>> = (0..cands.len())
+            .map(|c| {
+                vec![Pair {
+                    cand: c,
+                    slot: cands[c].slot,
+                    d2: 0.0,
+                    cost: 0.0,
+                }]
+            })
+            .collect();
+        let _ = matches;
+        let mut budget = unlimited();
+        let per_obs = vec![Vec::new(); obs.len()];
+        let ro = 0;
+        let prr = f.robot_covariance(0);
+        let rows: Vec<Option<JointRow>> = rows_src
+            .iter()
+            .map(|ps| {
+                let c = &cands[ps[0].cand];
+                let off = f.landmark_offset(c.slot);
+                let pjr = Matrix2x3::from_fn(|i, j| f.state().p(off + i, ro + j));
+                let q = f.config().sensor.noise(c.z[0]);
+                Some(JointRow {
+                    u: c.h_r * prr + c.h_m * pjr,
+                    w: pjr.transpose() * c.h_m.transpose(),
+                    off,
+                    q: Vector2::new(q[(0, 0)], q[(1, 1)]),
+                })
+            })
+            .collect();
+        let mut search = Jcbb {
+            f: &f,
+            obs: &obs,
+            unnamed: &unnamed,
+            per_obs: &per_obs,
+            cands: &cands,
+            rows: &rows,
+            budget: &mut budget,
+            match_gate: 1.0,
+            thresholds: vec![0.0],
+            hyp: vec![None; obs.len()],
+            on_path: vec![false; cands.len()],
+            path: Vec::new(),
+            l: Vec::new(),
+            y: Vec::new(),
+            d2: vec![0.0],
+            best: Vec::new(),
+            best_pairs: 0,
+            best_d2: f64::INFINITY,
+            nodes: 0,
+            leaf_found: false,
+            exhausted: false,
+            prefix: None,
+        };
+        // Sighting i paired with candidate (i * 5) % 12: a hypothesis with wrong pairings too.
+        let mut hyp = Vec::new();
+        for i in 0..obs.len() {
+            let c = (i * 5) % cands.len();
+            assert!(search.extend(i, c, i + 1));
+            hyp.push((i, c));
+            let direct = joint_d2_direct(&f, &cands, &obs, &hyp);
+            let inc = *search.d2.last().unwrap();
+            assert!(
+                (inc - direct).abs() <= 1e-9 * direct.max(1.0),
+                "{} pairings: incremental {inc} vs direct {direct}",
+                hyp.len()
+            );
+        }
+        // Undoing restores the previous distance.
+        let before = search.d2[search.d2.len() - 2];
+        let last = obs.len() - 1;
+        search.retract(last);
+        assert_eq!(*search.d2.last().unwrap(), before);
     }
 }

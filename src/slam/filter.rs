@@ -111,6 +111,10 @@ pub enum RejectReason {
     SignatureMismatch,
     /// The state already holds `max_landmarks`.
     MapFull,
+    /// With status `Ambiguous`: the step's association work budget ran out before this
+    /// sighting was decided (see [`super::association`]), so it neither updated nor created
+    /// a landmark.
+    AssociationBudget,
 }
 
 /// The per-sighting result reported back to clients.
@@ -122,7 +126,8 @@ pub struct SightingOutcome {
     pub landmark: Option<String>,
     /// Its NIS against the landmark it was tested with, if any.
     pub nis: Option<f64>,
-    /// Why it was refused, for `Rejected`.
+    /// Why it was refused, for `Rejected`; for `Ambiguous`, `AssociationBudget` when the
+    /// work budget left it undecided.
     pub reason: Option<RejectReason>,
 }
 
@@ -731,6 +736,14 @@ impl EkfSlam {
     /// Jacobian at the current estimate or, for first-estimates Jacobians, at the landmark's
     /// first estimate (and the robot's current one), and `R` at the predicted range.
     fn linearize(&self, r: usize, slot: usize, obs: &Observation) -> Option<Linearized> {
+        let (z, mut lin) = self.jacobians(r, slot)?;
+        lin.nu = Vector2::new(obs.range - z[0], wrap_angle(obs.bearing - z[1]));
+        Some(lin)
+    }
+
+    /// Everything of [`EkfSlam::linearize`] that does not depend on the sighting: the predicted
+    /// measurement (at the current estimate), the Jacobians and `R`; `ν` is left zero.
+    fn jacobians(&self, r: usize, slot: usize) -> Option<(Vector2<f64>, Linearized)> {
         let pred = self.predict_sighting(r, slot)?;
         let sensor = &self.robots[r].sensor;
         let jac = match (
@@ -742,12 +755,15 @@ impl EkfSlam {
             }
             _ => pred,
         };
-        Some(Linearized {
-            nu: Vector2::new(obs.range - pred.z[0], wrap_angle(obs.bearing - pred.z[1])),
-            h_robot: jac.h_robot,
-            h_landmark: jac.h_landmark,
-            r: sensor.noise(pred.z[0]),
-        })
+        Some((
+            pred.z,
+            Linearized {
+                nu: Vector2::zeros(),
+                h_robot: jac.h_robot,
+                h_landmark: jac.h_landmark,
+                r: sensor.noise(pred.z[0]),
+            },
+        ))
     }
 
     /// Innovation `ν` and its covariance `S = H P[C,C] Hᵀ + Q` for one sighting of `slot`,
@@ -771,6 +787,32 @@ impl EkfSlam {
         let lin = self
             .linearize(r, slot, obs)
             .ok_or(UpdateError::Degenerate)?;
+        let d = self.config.landmark_dim();
+        let mut nu = DVector::<f64>::zeros(d);
+        nu[0] = lin.nu[0];
+        nu[1] = lin.nu[1];
+        if let SignatureMode::State { .. } = self.config.signature {
+            let o = self.landmark_offset(slot);
+            nu[2] = obs.signature.unwrap_or(self.state.mean()[o + 2]) - self.state.mean()[o + 2];
+        }
+        Ok((nu, self.innovation_covariance_of(r, slot, &lin)))
+    }
+
+    /// The innovation covariance `S` of any sighting of `slot` by robot `r`, with the
+    /// measurement predicted at the current estimate. `S` does not depend on what was sighted,
+    /// so association factors it once per landmark instead of once per (sighting, landmark)
+    /// pair; [`EkfSlam::innovation_by`] computes the same `S`.
+    pub(crate) fn innovation_covariance_by(
+        &self,
+        r: usize,
+        slot: usize,
+    ) -> Result<(Vector2<f64>, DMatrix<f64>), UpdateError> {
+        let (z, lin) = self.jacobians(r, slot).ok_or(UpdateError::Degenerate)?;
+        Ok((z, self.innovation_covariance_of(r, slot, &lin)))
+    }
+
+    /// `S = H P[C,C] Hᵀ + Q` from the small block of P over robot `r` and `slot`, in O(1).
+    fn innovation_covariance_of(&self, r: usize, slot: usize, lin: &Linearized) -> DMatrix<f64> {
         let o = self.landmark_offset(slot);
         let d = self.config.landmark_dim();
         let kz = d; // 2, or 3 with the signature as state
@@ -779,7 +821,6 @@ impl EkfSlam {
         idx.extend(o..o + d);
         let pb = self.state.block(&idx);
         let mut h = DMatrix::<f64>::zeros(kz, 3 + d);
-        let mut nu = DVector::<f64>::zeros(kz);
         let mut q = DMatrix::<f64>::zeros(kz, kz);
         for a in 0..2 {
             for b in 0..3 {
@@ -789,15 +830,13 @@ impl EkfSlam {
                 h[(a, 3 + b)] = lin.h_landmark[(a, b)];
             }
             q[(a, a)] = lin.r[(a, a)];
-            nu[a] = lin.nu[a];
         }
         if let SignatureMode::State { std } = self.config.signature {
             h[(2, 5)] = 1.0;
             q[(2, 2)] = std * std;
-            nu[2] = obs.signature.unwrap_or(self.state.mean()[o + 2]) - self.state.mean()[o + 2];
         }
         let s = &h * pb * h.transpose();
-        Ok((nu, (&s + s.transpose()) * 0.5 + q))
+        (&s + s.transpose()) * 0.5 + q
     }
 
     /// The NIS `νᵀ S⁻¹ ν` of one sighting of `slot` and its degrees of freedom, in O(1).

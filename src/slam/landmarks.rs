@@ -15,10 +15,11 @@
 
 use nalgebra::{Matrix2, Vector2};
 
-use super::association::optimal_assignment;
 use serde::{Deserialize, Serialize};
 
-use super::association::Assignment;
+use super::association::{
+    optimal_assignment, over_budget, Assignment, Budget, PAIR_COST, PAIR_TEST_COST,
+};
 use super::chi2;
 use super::config::SignatureMode;
 use super::filter::{EkfSlam, SightingOutcome, SightingStatus};
@@ -50,11 +51,16 @@ pub struct Provisional {
 /// that arrives later in the same scan. The gate uses the sensor's share of the placement
 /// covariance, `G_z Q G_zᵀ`: sightings a few steps apart share almost all of the robot's pose
 /// error, so counting it twice would only widen the gate for clutter.
+///
+/// Gating and assignment are paid from `budget` as in [`super::association`]; a sighting the
+/// budget does not reach is `ambiguous` ([`super::filter::RejectReason::AssociationBudget`]),
+/// neither held nor created.
 pub(crate) fn new_features(
     f: &mut EkfSlam,
     r: usize,
     obs: &[Observation],
     fresh: &[usize],
+    budget: &mut Budget,
 ) -> Vec<Assignment> {
     let step = f.stats().steps;
     let confirm_after = f.config().landmarks.confirm_after.max(1);
@@ -70,13 +76,32 @@ pub(crate) fn new_features(
         })
         .collect();
     let mut pairs = Vec::new();
+    // Fresh sightings gated against every provisional feature, in order, while the budget
+    // pays: a box test each (`e_k² ≤ gate · Σ_kk` is implied by `d² ≤ gate`), a distance for
+    // those inside their box.
+    let mut gated = 0;
+    let mut hits = Vec::new();
     for (i, &oi) in fresh.iter().enumerate() {
+        if !budget.spend(f.provisional().len() as u64 * PAIR_TEST_COST) {
+            break;
+        }
+        hits.clear();
         for (k, p) in f.provisional().iter().enumerate() {
             if label_mode && p.label.is_some() && p.label != obs[oi].signature {
                 continue;
             }
             let e = placed[i].0 - p.position;
-            let Some(ch) = (placed[i].1 + p.covariance).cholesky() else {
+            let c = placed[i].1 + p.covariance;
+            let slack = gate * (1.0 + 1e-6);
+            if e.x * e.x <= slack * c[(0, 0)] && e.y * e.y <= slack * c[(1, 1)] {
+                hits.push((k, e, c));
+            }
+        }
+        if !budget.spend(hits.len() as u64 * PAIR_COST) {
+            break;
+        }
+        for &(k, e, c) in &hits {
+            let Some(ch) = c.cholesky() else {
                 continue;
             };
             let d2 = e.dot(&ch.solve(&e));
@@ -84,11 +109,19 @@ pub(crate) fn new_features(
                 pairs.push((i, k, d2));
             }
         }
+        gated += 1;
     }
-    let chosen = optimal_assignment(fresh.len(), &pairs, gate);
+    let (chosen, undecided) = optimal_assignment(gated, &pairs, gate, budget);
     let mut out = Vec::with_capacity(fresh.len());
     let mut confirmed = Vec::new();
     for (i, &oi) in fresh.iter().enumerate() {
+        if i >= gated || undecided[i] {
+            out.push(Assignment::Outcome {
+                obs: oi,
+                outcome: over_budget(),
+            });
+            continue;
+        }
         let o = &obs[oi];
         let (m, cov) = placed[i];
         let status = match chosen[i] {
