@@ -146,6 +146,11 @@ impl HttpMetrics {
                 "Steps skipped as duplicates.",
                 &c.steps_duplicate,
             ),
+            (
+                "slamd_sightings_over_budget_total",
+                "Sightings left ambiguous (reason association_budget) because their step's association work budget ran out; also counted in slamd_sightings_total{status=\"ambiguous\"}.",
+                &c.sightings_over_budget,
+            ),
         ];
         for (name, help, v) in counters {
             let v = v.load(Ordering::Relaxed);

@@ -11,7 +11,7 @@ use super::error::SessionError;
 use super::session::{BatchResult, Checkpoint, Session, StepStatus};
 use super::spec::{Fleet, SessionSpec};
 use super::store::{LoggedBatch, Store, StoreConfig, StoreError, StoredSession};
-use crate::slam::FilterStats;
+use crate::slam::{FilterStats, RejectReason};
 
 /// A session's id.
 pub type SessionId = uuid::Uuid;
@@ -95,6 +95,8 @@ pub struct Counters {
     pub sightings_rejected: AtomicU64,
     /// Sightings dropped as ambiguous.
     pub sightings_ambiguous: AtomicU64,
+    /// Of those, sightings their step's association work budget left undecided.
+    pub sightings_over_budget: AtomicU64,
 }
 
 impl Counters {
@@ -123,6 +125,15 @@ impl Counters {
             &self.sightings_ambiguous,
             after.ambiguous - before.ambiguous,
         );
+        // Read off the batch's own steps (a multi-robot batch's released queued steps report
+        // through `/events` instead).
+        let over_budget = r
+            .steps
+            .iter()
+            .flat_map(|s| &s.sightings)
+            .filter(|o| o.reason == Some(RejectReason::AssociationBudget))
+            .count() as u64;
+        add(&self.sightings_over_budget, over_budget);
     }
 }
 

@@ -639,7 +639,8 @@ impl Session {
     }
 
     /// Whether a batch is cheap enough to apply on an async worker: known or nearest-neighbour
-    /// association (JCBB's search is bounded by a node limit, not by microseconds) and at most
+    /// association (a JCBB search may spend its whole per-step work budget, milliseconds; see
+    /// [`crate::slam::association`]) and at most
     /// [`LIGHT_WORK`] multiply-adds of covariance work, estimated as one `n²` pass per
     /// prediction and per sighting. A 20-landmark robot posting one scan is ~10⁴.
     fn is_light(&self, steps: &[StepInput]) -> bool {
