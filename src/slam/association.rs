@@ -31,7 +31,8 @@
 //! operations, never by a clock, so that replaying a step decides exactly as it was decided the
 //! first time. Work is counted in *units*, roughly one floating-point multiply-add each: a gate
 //! box test costs [`PAIR_TEST_COST`], a Mahalanobis distance [`PAIR_COST`], pairing one more
-//! sighting to a JCBB hypothesis of p pairings `48p + 4p² + 32`, an assignment over a component
+//! sighting to a JCBB hypothesis of p pairings `48p + 4p² + 32`, ordering a sighting's `n`
+//! candidates for the search `n(1 + log₂ n)`, an assignment over a component
 //! of `n` sightings and `k` landmarks `2n²(n + k)`. Each stage has its own allowance per step:
 //!
 //! - gating against the map, [`GATE_BUDGET`]: sightings are gated in input order, and those the
@@ -51,7 +52,7 @@
 //! of 2000 sightings, all in each other's gates, finishes association in a few tens of
 //! milliseconds (`benches/association.rs`).
 
-use nalgebra::{Cholesky, DVector, Dyn, Matrix2, Matrix2x3, Matrix3x2, Vector2};
+use nalgebra::{Cholesky, Matrix2, Matrix2x3, Matrix3, Matrix3x2, Vector2, Vector3, U2, U3};
 
 use super::chi2;
 use super::config::{AssociationMode, SignatureMode};
@@ -116,6 +117,12 @@ pub const PAIR_COST: u64 = 32;
 fn extension_cost(p: usize) -> u64 {
     let p = p as u64;
     48 * p + 4 * p * p + 32
+}
+
+/// Units of sorting a sighting's `n` gated candidates by distance for the JCBB search.
+fn sort_cost(n: usize) -> u64 {
+    let n = n as u64;
+    n * (1 + u64::from(64 - n.leading_zeros()))
 }
 
 /// Units of an optimal assignment of `n` sightings to `k` targets: the Hungarian algorithm
@@ -183,11 +190,46 @@ struct Candidate {
     h_m: Matrix2<f64>,
     /// `S`'s Cholesky factor and `ln det S`; `None` when `S` is not positive definite (or the
     /// Jacobian degenerate), which leaves the candidate out of every gate.
-    gate: Option<(Cholesky<f64, Dyn>, f64)>,
+    gate: Option<(Factor, f64)>,
     /// Half-widths in range and bearing of the box that holds every sighting inside the
     /// new-landmark gate.
     half_range: f64,
     half_bearing: f64,
+}
+
+/// The Cholesky factor of a candidate's `S`: 2×2, or 3×3 with the signature as state. Fixed
+/// sizes keep a distance free of allocation (the arithmetic is nalgebra's either way).
+enum Factor {
+    Planar(Cholesky<f64, U2>),
+    Signed(Cholesky<f64, U3>),
+}
+
+impl Factor {
+    /// `S`'s factor and `ln det S`, if `S` is positive definite.
+    fn new(s: &nalgebra::DMatrix<f64>) -> Option<(Factor, f64)> {
+        let logdet = |d: &[f64]| 2.0 * d.iter().map(|v| v.ln()).sum::<f64>();
+        if s.nrows() == 3 {
+            let ch = Matrix3::from_fn(|i, j| s[(i, j)]).cholesky()?;
+            let ld = logdet(ch.l().diagonal().as_slice());
+            Some((Factor::Signed(ch), ld))
+        } else {
+            let ch = Matrix2::from_fn(|i, j| s[(i, j)]).cholesky()?;
+            let ld = logdet(ch.l().diagonal().as_slice());
+            Some((Factor::Planar(ch), ld))
+        }
+    }
+
+    /// `νᵀ S⁻¹ ν` for the range-bearing innovation `e` and, with the signature as state, the
+    /// signature's innovation `ds`.
+    fn d2(&self, e: &Vector2<f64>, ds: impl FnOnce() -> f64) -> f64 {
+        match self {
+            Factor::Planar(ch) => e.dot(&ch.solve(e)),
+            Factor::Signed(ch) => {
+                let nu = Vector3::new(e[0], e[1], ds());
+                nu.dot(&ch.solve(&nu))
+            }
+        }
+    }
 }
 
 /// Associates robot `r`'s unnamed sightings `unnamed` (indices into `obs`) at its pose.
@@ -257,11 +299,12 @@ pub fn decide(f: &EkfSlam, r: usize, obs: &[Observation], unnamed: &[usize]) -> 
             optimal_assignment(k, &triples, match_t, &mut search)
         }
     };
-    settle_unambiguous(&gated.matches, &mut chosen, &mut undecided);
+    let slots = f.landmarks().len();
+    settle_unambiguous(slots, &gated.matches, &mut chosen, &mut undecided);
     // A sighting left unassigned is new only if no landmark that is still free this scan lies
     // inside its new-landmark gate: a landmark another sighting took (mutual exclusion) cannot
     // be what this one saw, so it must not make this one "ambiguous".
-    let taken: std::collections::HashSet<usize> = chosen.iter().flatten().copied().collect();
+    let taken = taken_slots(slots, &chosen);
     (0..unnamed.len())
         .map(|i| {
             if i >= k || undecided[i] {
@@ -272,7 +315,7 @@ pub fn decide(f: &EkfSlam, r: usize, obs: &[Observation], unnamed: &[usize]) -> 
             }
             let closest_free = gated.near[i]
                 .iter()
-                .filter(|(slot, _)| !taken.contains(slot))
+                .filter(|&&(slot, _)| !taken[slot])
                 .map(|&(_, d2)| d2)
                 .fold(f64::INFINITY, f64::min);
             if closest_free.is_infinite() {
@@ -289,6 +332,7 @@ pub fn decide(f: &EkfSlam, r: usize, obs: &[Observation], unnamed: &[usize]) -> 
 /// gate; with no free landmark in its gate it is decided as unmatched (new or ambiguous by the
 /// usual rule). Every other undecided sighting stays undecided.
 fn settle_unambiguous(
+    slots: usize,
     matches: &[Vec<Pair>],
     chosen: &mut [Option<usize>],
     undecided: &mut [bool],
@@ -296,25 +340,34 @@ fn settle_unambiguous(
     if !undecided.iter().any(|&u| u) {
         return;
     }
-    let mut claims: std::collections::HashMap<usize, u32> = std::collections::HashMap::new();
+    let mut claims = vec![0u32; slots];
     for p in matches.iter().flatten() {
-        *claims.entry(p.slot).or_default() += 1;
+        claims[p.slot] += 1;
     }
-    let taken: std::collections::HashSet<usize> = chosen.iter().flatten().copied().collect();
+    let taken = taken_slots(slots, chosen);
     for (i, ps) in matches.iter().enumerate() {
         if !undecided[i] {
             continue;
         }
-        let mut free = ps.iter().filter(|p| !taken.contains(&p.slot));
+        let mut free = ps.iter().filter(|p| !taken[p.slot]);
         match (free.next(), free.next()) {
             (None, _) => undecided[i] = false,
-            (Some(p), None) if claims[&p.slot] == 1 => {
+            (Some(p), None) if claims[p.slot] == 1 => {
                 chosen[i] = Some(p.slot);
                 undecided[i] = false;
             }
             _ => {}
         }
     }
+}
+
+/// Which of `slots` landmark slots a sighting has been matched to.
+fn taken_slots(slots: usize, chosen: &[Option<usize>]) -> Vec<bool> {
+    let mut taken = vec![false; slots];
+    for &slot in chosen.iter().flatten() {
+        taken[slot] = true;
+    }
+    taken
 }
 
 /// Landmarks that could be in view: predicted range and bearing within the sensor's region,
@@ -355,10 +408,7 @@ fn candidates(f: &EkfSlam, r: usize, t: f64) -> Vec<Candidate> {
                 .map_or(f64::NAN, |s| (t * s[(k, k)]).sqrt() * (1.0 + 1e-6))
         };
         let (half_range, half_bearing) = (half(0), half(1));
-        let gate = s.and_then(|s| s.cholesky()).map(|ch| {
-            let logdet = 2.0 * ch.l().diagonal().iter().map(|v| v.ln()).sum::<f64>();
-            (ch, logdet)
-        });
+        let gate = s.as_ref().and_then(Factor::new);
         out.push(Candidate {
             slot,
             z: pred.z,
@@ -400,7 +450,6 @@ fn gate(
     budget: &mut Budget,
 ) -> Gated {
     let label_mode = f.config().signature == SignatureMode::Label;
-    let state_signature = matches!(f.config().signature, SignatureMode::State { .. });
     let pi = std::f64::consts::PI;
     // Candidates with a usable gate, by predicted bearing (then slot).
     let mut order: Vec<usize> = (0..cands.len())
@@ -470,14 +519,10 @@ fn gate(
             let Some((ch, logdet)) = &cand.gate else {
                 continue;
             };
-            let e = innovation(cand, o);
-            let nu = if state_signature {
+            let d2 = ch.d2(&innovation(cand, o), || {
                 let mean = f.state().mean()[f.landmark_offset(cand.slot) + 2];
-                DVector::from_column_slice(&[e[0], e[1], o.signature.unwrap_or(mean) - mean])
-            } else {
-                DVector::from_column_slice(&[e[0], e[1]])
-            };
-            let d2 = nu.dot(&ch.solve(&nu));
+                o.signature.unwrap_or(mean) - mean
+            });
             if d2 <= new_t {
                 near.push((cand.slot, d2));
             }
@@ -513,45 +558,56 @@ pub(crate) fn optimal_assignment(
 ) -> (Vec<Option<usize>>, Vec<bool>) {
     let mut chosen = vec![None; m];
     let mut undecided = vec![false; m];
-    let mut targets: Vec<usize> = pairs.iter().map(|p| p.1).collect();
-    targets.sort_unstable();
-    targets.dedup();
-    if targets.is_empty() {
+    let Some(top) = pairs.iter().map(|p| p.1).max() else {
         return (chosen, undecided);
-    }
+    };
     let max_cost = pairs.iter().map(|p| p.2.abs()).fold(0.0f64, f64::max);
     let skip = gate + max_cost + 1.0;
-    // Components: sightings are nodes 0..m, targets m + their index in `targets`.
-    let target_of = |t: usize| targets.binary_search(&t).expect("target listed");
-    let mut uf = UnionFind::new(m + targets.len());
+    // Components: sightings are nodes 0..m, target `t` is node m + t.
+    let mut uf = UnionFind::new(m + top + 1);
     for &(i, t, _) in pairs {
-        uf.union(i, m + target_of(t));
+        uf.union(i, m + t);
     }
-    let mut component_of_root = std::collections::HashMap::new();
+    // Components numbered in the order of their first sighting.
+    let mut component_of_root = vec![usize::MAX; m + top + 1];
     let mut components: Vec<Vec<(usize, usize, f64)>> = Vec::new();
-    for &(i, t, c) in pairs {
+    let mut first_row = vec![usize::MAX; m + top + 1];
+    for &(i, _, _) in pairs {
         let root = uf.find(i);
-        let k = *component_of_root.entry(root).or_insert_with(|| {
-            components.push(Vec::new());
-            components.len() - 1
-        });
-        components[k].push((i, t, c));
+        first_row[root] = first_row[root].min(i);
     }
-    // In the order of each component's first sighting: `pairs` need not be sorted.
-    components.sort_by_key(|c| c.iter().map(|p| p.0).min());
+    let mut roots: Vec<usize> = (0..first_row.len())
+        .filter(|&x| first_row[x] != usize::MAX)
+        .collect();
+    roots.sort_by_key(|&root| first_row[root]);
+    for root in roots {
+        component_of_root[root] = components.len();
+        components.push(Vec::new());
+    }
+    for &(i, t, c) in pairs {
+        components[component_of_root[uf.find(i)]].push((i, t, c));
+    }
+    let mut row_seen = vec![false; m];
+    let mut target_seen = vec![false; top + 1];
     for comp in components {
+        // Its size, counted before anything is sorted or allocated for it.
+        let (mut n, mut k) = (0, 0);
+        for &(i, t, _) in &comp {
+            n += usize::from(!std::mem::replace(&mut row_seen[i], true));
+            k += usize::from(!std::mem::replace(&mut target_seen[t], true));
+        }
+        if !budget.spend(assignment_cost(n, k)) {
+            for &(i, _, _) in &comp {
+                undecided[i] = true;
+            }
+            continue;
+        }
         let mut rows: Vec<usize> = comp.iter().map(|p| p.0).collect();
         rows.sort_unstable();
         rows.dedup();
         let mut tgts: Vec<usize> = comp.iter().map(|p| p.1).collect();
         tgts.sort_unstable();
         tgts.dedup();
-        if !budget.spend(assignment_cost(rows.len(), tgts.len())) {
-            for &i in &rows {
-                undecided[i] = true;
-            }
-            continue;
-        }
         let local: Vec<(usize, usize, f64)> = comp
             .iter()
             .map(|&(i, t, c)| {
@@ -559,7 +615,10 @@ pub(crate) fn optimal_assignment(
                 (r, t, c)
             })
             .collect();
-        for (r, t) in assign(rows.len(), &tgts, &local, skip).into_iter().enumerate() {
+        for (r, t) in assign(rows.len(), &tgts, &local, skip)
+            .into_iter()
+            .enumerate()
+        {
             chosen[rows[r]] = t;
         }
     }
@@ -710,14 +769,6 @@ fn jcbb(
     budget: &mut Budget,
 ) -> (Vec<Option<usize>>, Vec<bool>) {
     let m = matches.len();
-    let per_obs: Vec<Vec<(usize, f64)>> = matches
-        .iter()
-        .map(|ps| {
-            let mut list: Vec<(usize, f64)> = ps.iter().map(|p| (p.cand, p.d2)).collect();
-            list.sort_by(|a, b| a.1.total_cmp(&b.1));
-            list
-        })
-        .collect();
     let ro = f.robot_offset(r);
     let p = |i: usize, j: usize| f.state().p(i, j);
     let prr = nalgebra::Matrix3::from_fn(|i, j| p(ro + i, ro + j));
@@ -742,7 +793,8 @@ fn jcbb(
         f,
         obs,
         unnamed,
-        per_obs: &per_obs,
+        matches,
+        per_obs: vec![Vec::new(); m],
         cands,
         rows: &rows,
         budget,
@@ -792,8 +844,11 @@ struct Jcbb<'a> {
     f: &'a EkfSlam,
     obs: &'a [Observation],
     unnamed: &'a [usize],
-    /// Per sighting, (candidate, d²) in increasing d².
-    per_obs: &'a [Vec<(usize, f64)>],
+    /// Per sighting, its gated pairs.
+    matches: &'a [Vec<Pair>],
+    /// Per sighting the search has reached, (candidate, d²) in increasing d² (stable: ties
+    /// by slot); sorted when the search first reaches the sighting.
+    per_obs: Vec<Vec<(usize, f64)>>,
     cands: &'a [Candidate],
     rows: &'a [Option<JointRow>],
     budget: &'a mut Budget,
@@ -838,6 +893,12 @@ impl Jcbb<'_> {
         loop {
             if let Some((level, pairs)) = call.take() {
                 if let Some(level) = self.enter(level, pairs) {
+                    if !self.order(level) {
+                        if !self.leaf_found && self.prefix.is_none() {
+                            self.prefix = Some(self.hyp[..level].to_vec());
+                        }
+                        break;
+                    }
                     frames.push(Frame {
                         level,
                         pairs,
@@ -914,7 +975,7 @@ impl Jcbb<'_> {
                 }
                 return None;
             }
-            if !self.per_obs[level].is_empty() {
+            if !self.matches[level].is_empty() {
                 return Some(level);
             }
             if pairs + (k - level) > self.best_pairs {
@@ -923,6 +984,23 @@ impl Jcbb<'_> {
                 return None;
             }
         }
+    }
+
+    /// Orders sighting `level`'s candidates by `d²` the first time the search reaches it, if
+    /// the budget pays for the sort; out of budget, sets `exhausted` and says so.
+    fn order(&mut self, level: usize) -> bool {
+        let ps = &self.matches[level];
+        if self.per_obs[level].len() == ps.len() {
+            return true;
+        }
+        if !self.budget.spend(sort_cost(ps.len())) {
+            self.exhausted = true;
+            return false;
+        }
+        let mut list: Vec<(usize, f64)> = ps.iter().map(|p| (p.cand, p.d2)).collect();
+        list.sort_by(|a, b| a.1.total_cmp(&b.1));
+        self.per_obs[level] = list;
+        true
     }
 
     /// `χ²(match_gate, 2p)`.
@@ -1020,7 +1098,7 @@ mod tests {
     use super::*;
     use crate::slam::config::{AssociationConfig, FilterConfig, LandmarkPolicy};
     use crate::slam::geometry::Pose2;
-    use nalgebra::{DMatrix, Matrix3};
+    use nalgebra::{DMatrix, DVector, Matrix3};
 
     fn brute(n: usize, m: usize, a: &[f64]) -> f64 {
         fn rec(r: usize, n: usize, m: usize, a: &[f64], used: &mut Vec<bool>) -> f64 {
@@ -1304,7 +1382,6 @@ mod tests {
         }
         let unnamed: Vec<usize> = (0..obs.len()).collect();
         let cands = candidates(&f, 0, 1e9);
-        let matches: Vec<Vec<Pair>> = Vec::new();
         let rows_src: Vec<Vec<Pair>> = (0..cands.len())
             .map(|c| {
                 vec![Pair {
@@ -1315,9 +1392,7 @@ mod tests {
                 }]
             })
             .collect();
-        let _ = matches;
         let mut budget = unlimited();
-        let per_obs = vec![Vec::new(); obs.len()];
         let ro = 0;
         let prr = f.robot_covariance(0);
         let rows: Vec<Option<JointRow>> = rows_src
@@ -1339,7 +1414,8 @@ mod tests {
             f: &f,
             obs: &obs,
             unnamed: &unnamed,
-            per_obs: &per_obs,
+            matches: &[],
+            per_obs: Vec::new(),
             cands: &cands,
             rows: &rows,
             budget: &mut budget,
