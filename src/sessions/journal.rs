@@ -49,6 +49,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 
+use super::acks::{Ack, AckFile};
 use super::registry::SessionId;
 use super::store::StoreCounters;
 
@@ -106,6 +107,9 @@ pub struct Scan {
     pub damage: Vec<String>,
     /// The journal id the segments carry (`None`: no readable segment).
     pub id: Option<u64>,
+    /// Segments whose header does not read (damaged, or another journal's): what they hold
+    /// is unknown, so [`Journal::open`] refuses to go on over them.
+    pub unreadable: Vec<PathBuf>,
 }
 
 /// CRC-32 of `parts`, one after the other (every checksum the store keeps).
@@ -218,13 +222,26 @@ pub fn scan(dir: &Path) -> io::Result<Scan> {
             } else {
                 out.damage
                     .push(format!("{name}: too short for a segment header"));
+                out.unreadable.push(path.clone());
             }
             continue;
         }
         if &bytes[..8] != MAGIC || u32_at(&bytes, 8) != VERSION {
+            if i == last_index && bytes.iter().all(|b| *b == 0) {
+                // After a power loss the newest segment's size may have reached the disk and
+                // its header not (`os` durability): nothing was in it.
+                out.segments.push(Segment {
+                    first,
+                    path: path.clone(),
+                    valid_len: 0,
+                    file_len: bytes.len() as u64,
+                });
+                continue;
+            }
             out.damage.push(format!(
                 "{name}: not a slamd journal segment (format {VERSION})"
             ));
+            out.unreadable.push(path.clone());
             continue;
         }
         let id = u64_at(&bytes, 16);
@@ -232,6 +249,7 @@ pub fn scan(dir: &Path) -> io::Result<Scan> {
             Some(j) if j != id => {
                 out.damage
                     .push(format!("{name}: belongs to another journal; not read"));
+                out.unreadable.push(path.clone());
                 continue;
             }
             _ => out.id = Some(id),
@@ -372,6 +390,9 @@ struct Tail {
     shut: bool,
     /// Reused for framing.
     buf: Vec<u8>,
+    /// Batches written since the syncer last took them, `(session, n)`: marked acknowledged
+    /// in the ledger once their sync is done (fsync durability).
+    unacked: Vec<(SessionId, u64)>,
 }
 
 impl Tail {
@@ -418,6 +439,9 @@ pub(crate) struct Journal {
     counters: Arc<StoreCounters>,
     /// Fault injection: every sync fails while set.
     fail_syncs: AtomicBool,
+    /// The acknowledgement ledger ([`super::acks`]), once recovery has settled it. Lock
+    /// order: never take `tail` while holding it.
+    acks: Mutex<Option<AckFile>>,
 }
 
 impl std::fmt::Debug for Journal {
@@ -521,6 +545,21 @@ impl Journal {
                 ));
             }
         }
+        if !scan.unreadable.is_empty() {
+            let names: Vec<String> = scan
+                .unreadable
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect();
+            return Err(format!(
+                "{} cannot be read as segments of this journal (a damaged header, or another \
+                 data directory's file): what they hold is unknown. Restore them, or move them \
+                 out of {} to start without them (the sessions whose acknowledged batches they \
+                 held are then reported)",
+                names.join(", "),
+                dir.display()
+            ));
+        }
         let damage = scan.damage;
         let mut repaired = Vec::new();
         let next_seq = scan.records.last().map_or_else(
@@ -543,7 +582,8 @@ impl Journal {
                 if s.file_len > s.valid_len {
                     repaired.push(format!(
                         "{}: {} bytes after the last whole record cut off (a write the \
-                         crash interrupted, never acknowledged)",
+                         crash interrupted; a session missing acknowledged batches is \
+                         reported by recovery)",
                         s.path.display(),
                         s.file_len - s.valid_len
                     ));
@@ -608,6 +648,7 @@ impl Journal {
                 broken: None,
                 shut: false,
                 buf: Vec::new(),
+                unacked: Vec::new(),
             }),
             written: Condvar::new(),
             synced: Mutex::new(Synced {
@@ -619,6 +660,7 @@ impl Journal {
             closing: false.into(),
             counters,
             fail_syncs: false.into(),
+            acks: Mutex::new(None),
         };
         Ok(Opened {
             journal,
@@ -675,6 +717,9 @@ impl Journal {
         if let Some(m) = t.sessions.get_mut(id) {
             m.appended(n, seq);
         }
+        if self.fsync {
+            t.unacked.push((*id, n));
+        }
         drop(guard);
         self.counters.commands.fetch_add(1, Ordering::Relaxed);
         self.counters
@@ -682,6 +727,9 @@ impl Journal {
             .fetch_add(1, Ordering::Relaxed);
         if self.fsync {
             self.written.notify_one();
+        } else {
+            // `os`: acknowledged once the OS has it; the mark follows the record.
+            self.mark(|a| a.acked(*id, n));
         }
         Ok(seq)
     }
@@ -767,27 +815,44 @@ impl Journal {
         }
     }
 
-    /// The syncer: syncs the open segment whenever records were written since its last sync
-    /// and publishes how far it got. Runs until [`Journal::close`]; fsync durability only.
+    /// The syncer: syncs the open segment whenever records were written since its last sync,
+    /// marks their batches acknowledged in the ledger and publishes how far it got (fsync
+    /// durability); syncs the ledger when idle for 100 ms and every
+    /// [`super::acks::SYNC_EVERY_GROUPS`] groups. With `os` durability it only syncs the
+    /// ledger (every 100 ms when written). Runs until [`Journal::close`].
     pub(crate) fn sync_loop(&self) {
         loop {
-            let (file, target) = {
+            let work = {
                 let mut t = lock(&self.tail);
                 loop {
                     let done = lock(&self.synced).upto;
-                    if t.next_seq - 1 > done && t.broken.is_none() {
-                        break;
+                    if self.fsync && t.next_seq - 1 > done && t.broken.is_none() {
+                        break Some((
+                            t.file.clone(),
+                            t.next_seq - 1,
+                            std::mem::take(&mut t.unacked),
+                        ));
                     }
                     if self.closing.load(Ordering::Acquire) {
+                        drop(t);
+                        self.sync_acks();
                         return;
                     }
-                    t = self
+                    let (guard, waited) = self
                         .written
                         .wait_timeout(t, std::time::Duration::from_millis(100))
-                        .unwrap_or_else(PoisonError::into_inner)
-                        .0;
+                        .unwrap_or_else(PoisonError::into_inner);
+                    t = guard;
+                    let idle = waited.timed_out()
+                        && !(self.fsync && t.next_seq - 1 > lock(&self.synced).upto);
+                    if idle && lock(&self.acks).as_ref().is_some_and(AckFile::unsynced) {
+                        break None;
+                    }
                 }
-                (t.file.clone(), t.next_seq - 1)
+            };
+            let Some((file, target, unacked)) = work else {
+                self.sync_acks();
+                continue;
             };
             let r = self.sync(&file);
             let failed = r.err().map(|e| {
@@ -799,6 +864,19 @@ impl Journal {
                 lock(&self.tail).broken = Some(why.clone());
                 why
             });
+            if failed.is_none() {
+                // Durable: marked before anyone is told, so a mark never trails an answer
+                // by more than the ledger's own sync.
+                let due = self.mark(|a| {
+                    for (id, n) in &unacked {
+                        a.acked(*id, *n);
+                    }
+                    a.group_done()
+                });
+                if due == Some(true) {
+                    self.sync_acks();
+                }
+            }
             let mut s = lock(&self.synced);
             match failed {
                 None => {
@@ -812,6 +890,68 @@ impl Journal {
             self.synced_cv.notify_all();
             self.synced_tx.send_replace(published);
         }
+    }
+
+    /// Updates the ledger (when recovery has installed it) and writes the change; returns
+    /// what `f` returned. A failed write costs only the check it allows: warned, not fatal.
+    fn mark<R>(&self, f: impl FnOnce(&mut AckFile) -> R) -> Option<R> {
+        let mut guard = lock(&self.acks);
+        let a = guard.as_mut()?;
+        let r = f(a);
+        if let Err(e) = a.flush() {
+            tracing::warn!(error = %e, "the acknowledgement ledger could not be written; recovery checks against an older mark");
+        }
+        Some(r)
+    }
+
+    /// Writes and syncs the ledger.
+    fn sync_acks(&self) {
+        if let Some(a) = lock(&self.acks).as_mut() {
+            if let Err(e) = a.sync() {
+                tracing::warn!(error = %e, "the acknowledgement ledger could not be synced; recovery checks against an older mark");
+            }
+        }
+    }
+
+    /// Installs the ledger recovery settled on: from now on batches, creations and deletions
+    /// are marked in it.
+    pub(crate) fn install_acks(&self, acks: AckFile) {
+        *lock(&self.acks) = Some(acks);
+    }
+
+    /// Marks session `id` deleted before its rows go (a deletion whose transaction then fails
+    /// is undone with [`Journal::restore_ack`]); durable on return with fsync durability.
+    /// Returns the mark it replaced.
+    pub(crate) fn tombstone(&self, id: SessionId) -> Option<Ack> {
+        let at = lock(&self.tail).next_seq;
+        let prev = self.mark(|a| {
+            let prev = a.get(&id);
+            a.set(id, Ack::Deleted(at));
+            prev
+        });
+        if self.fsync {
+            self.sync_acks();
+        }
+        prev.flatten()
+    }
+
+    /// Puts back the mark a failed deletion replaced.
+    pub(crate) fn restore_ack(&self, id: SessionId, prev: Option<Ack>) {
+        if let Some(prev) = prev {
+            self.mark(|a| a.set(id, prev));
+        }
+    }
+
+    /// Makes the ledger's creations durable (fsync durability; written already with `os`).
+    pub(crate) fn creations_done(&self) {
+        if self.fsync {
+            self.sync_acks();
+        }
+    }
+
+    /// The first sequence number still in the journal.
+    pub(crate) fn floor(&self) -> u64 {
+        lock(&self.tail).floor()
     }
 
     /// Stops the syncer once it has synced everything written (it returns from
@@ -832,14 +972,18 @@ impl Journal {
         !self.fsync || lock(&self.synced).upto >= seq
     }
 
-    /// A session was created (with a checkpoint after batch `upto`, for imports).
+    /// A session was created (with a checkpoint after batch `upto`, for imports); its mark
+    /// in the ledger is written (synced by [`Journal::creations_done`]).
     pub(crate) fn created(&self, id: SessionId, upto: Option<u64>) {
-        let mut t = lock(&self.tail);
-        let m = t.sessions.entry(id).or_default();
-        if let Some(upto) = upto {
-            m.last_n = upto;
-            m.checkpointed(upto);
+        {
+            let mut t = lock(&self.tail);
+            let m = t.sessions.entry(id).or_default();
+            if let Some(upto) = upto {
+                m.last_n = upto;
+                m.checkpointed(upto);
+            }
         }
+        self.mark(|a| a.set(id, Ack::Live(upto.unwrap_or(0))));
     }
 
     /// A checkpoint of session `id` after batch `upto` is durable.

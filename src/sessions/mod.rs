@@ -7,10 +7,13 @@
 //! - [`events`]: the per-session broadcast of applied batches with a replay ring for resuming.
 //! - [`registry`]: the map of live sessions, server-wide limits and counters, recovery at start.
 //! - [`journal`]: the input log, CRC-framed segment files written on the request's worker.
+//! - [`acks`]: the acknowledgement ledger: how far each session was acknowledged, and the
+//!   tombstones of deleted ones, so recovery can tell a lost tail from a quiet session.
 //! - [`store`]: durability — the journal, SQLite sessions and checkpoints, the group-committing
 //!   writer.
 //! - [`codec`]: the binary records the store keeps.
 //! - [`error`]: the typed refusals of this layer.
+pub(crate) mod acks;
 pub mod codec;
 pub mod error;
 pub mod events;

@@ -111,6 +111,7 @@ use std::thread::JoinHandle;
 
 use rusqlite::{params, Connection, OptionalExtension};
 
+use super::acks::{self, Ack, AckFile};
 use super::codec::{self, DecodeError};
 use super::journal::{self, body_crc as batch_crc, crc, Journal, Record, Seed};
 use super::registry::SessionId;
@@ -120,19 +121,81 @@ use super::spec::{Fleet, SessionSpec};
 /// One stored checkpoint: the batch count it covers, and the checkpoint or why it is unusable.
 pub(crate) type StoredCheckpoint = (u64, Result<Checkpoint, String>);
 
+/// One stored checkpoint's bytes, put together from its parts, or why they are unusable.
+type StoredBody = (u64, Result<Vec<u8>, String>);
+
+/// A checkpoint being put together from its rows, in `part` order.
+struct Assembly {
+    upto: u64,
+    copy: i64,
+    parts: i64,
+    seen: i64,
+    bytes: Result<Vec<u8>, String>,
+}
+
+impl Assembly {
+    fn add(&mut self, id: &SessionId, part: i64, parts: i64, body: &[u8], sum: i64) {
+        let upto = self.upto;
+        let Ok(bytes) = &mut self.bytes else { return };
+        if part != self.seen || parts != self.parts {
+            self.bytes = Err(format!(
+                "checkpoint after batch {upto}: part {part} of {parts} is out of place"
+            ));
+        } else if chunk_crc(id, upto, part as u64, body) as i64 != sum {
+            self.bytes = Err(if parts == 1 {
+                format!("checkpoint after batch {upto} fails its checksum")
+            } else {
+                format!("checkpoint after batch {upto} fails its checksum (part {part})")
+            });
+        } else {
+            bytes.extend_from_slice(body);
+            self.seen += 1;
+        }
+    }
+
+    fn finish(self) -> StoredBody {
+        let (upto, seen, parts) = (self.upto, self.seen, self.parts);
+        let bytes = self.bytes.and_then(|b| {
+            if seen == parts {
+                Ok(b)
+            } else {
+                Err(format!(
+                    "checkpoint after batch {upto} is incomplete ({seen} of its {parts} parts)"
+                ))
+            }
+        });
+        (upto, bytes)
+    }
+}
+
 /// Default checkpoint interval in batches.
 pub const DEFAULT_SNAPSHOT_EVERY: u64 = 1000;
 /// Name of the database file in the data directory.
 pub const DB_FILE: &str = "slamd.db";
-/// Schema version this build writes and reads (versions 1 and 2 are upgraded when opened).
-const SCHEMA: i64 = 3;
+/// Schema version this build writes and reads (versions 1 to 3 are upgraded when opened).
+const SCHEMA: i64 = 4;
+/// A checkpoint is stored in rows of at most this many bytes: SQLite's bundled build caps a
+/// BLOB at 1,000,000,000 bytes, and the covariance of a session at the landmark cap (10,000)
+/// is 1.6 GB. Smaller chunks also keep each statement's copy of its bytes small.
+pub const CHECKPOINT_CHUNK: usize = 64 << 20;
 /// Commits between two WAL checkpoints. A thread of its own runs them on its own connection,
 /// so that no commit waits for one (a checkpoint syncs, with `os` durability too).
 const WAL_CHECKPOINT_EVERY: u64 = 64;
 /// SQLite's own checkpoint in the committing connection, in WAL pages: only a backstop for
 /// the checkpointer.
 const WAL_AUTOCHECKPOINT: u64 = 65536;
-/// The columns of schema 2's `checkpoints` table (created new, or from schema 1's).
+/// The columns of schema 4's `checkpoints` table: a checkpoint in `parts` rows, numbered by
+/// `part` from 0.
+const CHECKPOINTS_V4: &str = "(
+    session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+    upto INTEGER NOT NULL,
+    copy INTEGER NOT NULL,
+    part INTEGER NOT NULL,
+    parts INTEGER NOT NULL,
+    body BLOB NOT NULL,
+    crc INTEGER NOT NULL,
+    PRIMARY KEY (session, upto, copy, part))";
+/// The columns of schema 2's `checkpoints` table (from schema 1's; upgraded to schema 4's).
 const CHECKPOINTS_V2: &str = "(
     session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
     upto INTEGER NOT NULL,
@@ -345,6 +408,8 @@ struct Db {
     chores: Option<mpsc::Sender<Chore>>,
     /// The commit count when a WAL checkpoint was last asked for.
     checkpointed_at: u64,
+    /// Largest checkpoint row ([`CHECKPOINT_CHUNK`]; smaller in tests).
+    chunk: usize,
 }
 
 /// Work for the housekeeping thread.
@@ -409,6 +474,30 @@ pub struct Store {
     housekeeper: Mutex<Option<JoinHandle<()>>>,
     /// Held (locked) while the store is open; dropped by [`Store::close`].
     lock: Mutex<Option<std::fs::File>>,
+    /// The acknowledgement ledger as found at open, for recovery (taken once).
+    acks_found: Mutex<Option<AcksAtOpen>>,
+    /// The journal's id (the ledger carries it too).
+    journal_id: u64,
+    /// The journal's directory.
+    journal_dir: PathBuf,
+    /// fsync durability.
+    fsync: bool,
+}
+
+/// What the acknowledgement ledger ([`super::acks`]) said at open.
+#[derive(Debug)]
+pub(crate) enum AcksAtOpen {
+    /// None to check against: a data directory from before the ledger, a new one, or the
+    /// operator emptied the file to start without the check (`reset`).
+    Untracked {
+        /// The file was emptied on purpose.
+        reset: bool,
+    },
+    /// Every session's mark; `damaged` slots failed their checksum.
+    Marks {
+        acks: HashMap<SessionId, Ack>,
+        damaged: usize,
+    },
 }
 
 impl std::fmt::Debug for Store {
@@ -497,9 +586,41 @@ impl Store {
              PRAGMA cache_size = -65536;"
         ))
         .map_err(|e| open_error(&path, in_use(e)))?;
+        let meta = |key: &str| -> Option<i64> {
+            conn.query_row("SELECT value FROM meta WHERE key = ?1", [key], |r| r.get(0))
+                .ok()
+        };
+        let found_schema = meta("schema");
+        let tracked = found_schema == Some(SCHEMA) && meta("acks").is_some();
         Self::schema(&conn).map_err(|e| open_error(&path, in_use(e)))?;
         let journal_dir = config.dir.join(journal::JOURNAL_DIR);
         let journal_id = Self::journal_id(&conn, &journal_dir).map_err(|e| open_error(&path, e))?;
+        Self::chunk_checkpoints(&conn).map_err(|e| open_error(&path, in_use(e)))?;
+        let acks_found = match acks::read(&journal_dir, journal_id) {
+            Err(e) => {
+                return Err(open_error(
+                    &path,
+                    format!(
+                        "{e}: restore it, or empty it (`: > {}`) to start without checking \
+                         how far each session was acknowledged",
+                        journal_dir.join(acks::ACKS_FILE).display()
+                    ),
+                ))
+            }
+            Ok(acks::Found::Missing) if tracked => {
+                return Err(open_error(
+                    &path,
+                    format!(
+                        "{} is missing: it records how far each session was acknowledged \
+                         (restore it, or create it empty to start without that check)",
+                        journal_dir.join(acks::ACKS_FILE).display()
+                    ),
+                ))
+            }
+            Ok(acks::Found::Missing) => AcksAtOpen::Untracked { reset: false },
+            Ok(acks::Found::Reset) => AcksAtOpen::Untracked { reset: true },
+            Ok(acks::Found::Marks { acks, damaged }) => AcksAtOpen::Marks { acks, damaged },
+        };
         let seed = Self::seed(&conn).map_err(|e| open_error(&path, e))?;
         let counters = Arc::new(StoreCounters::default());
         let fsync = config.durability == Durability::Fsync;
@@ -519,7 +640,8 @@ impl Store {
             tracing::error!(damage = %d, "the journal is damaged; the sessions it held report what they miss");
         }
         let journal = Arc::new(opened.journal);
-        let syncer = if fsync {
+        // With `os` durability it syncs only the acknowledgement ledger.
+        let syncer = {
             let journal = journal.clone();
             Some(
                 std::thread::Builder::new()
@@ -527,8 +649,6 @@ impl Store {
                     .spawn(move || journal.sync_loop())
                     .map_err(|e| open_error(&path, e))?,
             )
-        } else {
-            None
         };
         let side = Connection::open(&path).map_err(|e| open_error(&path, e))?;
         side.execute_batch(&format!(
@@ -552,6 +672,7 @@ impl Store {
             journal: journal.clone(),
             chores: Some(chores),
             checkpointed_at: 0,
+            chunk: CHECKPOINT_CHUNK,
         })));
         let (tx, rx) = mpsc::channel();
         let writer = std::thread::Builder::new()
@@ -574,6 +695,10 @@ impl Store {
             counters,
             housekeeper: Mutex::new(Some(housekeeper)),
             lock: Mutex::new(Some(lock)),
+            acks_found: Mutex::new(Some(acks_found)),
+            journal_id,
+            journal_dir,
+            fsync,
         })
     }
 
@@ -587,7 +712,7 @@ impl Store {
         };
         let e = |e: rusqlite::Error| e.to_string();
         match get("schema").map_err(e)? {
-            Some(SCHEMA) => match get("journal").map_err(e)? {
+            Some(3 | SCHEMA) => match get("journal").map_err(e)? {
                 Some(_) if !dir.is_dir() => {
                     return Err(format!(
                         "{} is missing: it holds every session's log (restore it, or move \
@@ -612,6 +737,22 @@ impl Store {
             .and_then(|mut q| q.exists([]))
             .map_err(e)?;
         if fresh {
+            // A database without a journal over a journal that holds something: the database
+            // lost what it had (its WAL deleted before it reached the main file, or the file
+            // replaced). Making a new journal would delete every session's log.
+            let held = journal::scan(dir)
+                .map(|s| !s.records.is_empty() || !s.damage.is_empty())
+                .unwrap_or(true)
+                || acks::exists(dir);
+            if held {
+                return Err(format!(
+                    "{DB_FILE} has no journal, but {} holds one: the database lost its \
+                     transactions ({DB_FILE}-wal deleted or damaged, or {DB_FILE} replaced?). \
+                     Restore them, or move {} away too to start empty",
+                    dir.display(),
+                    dir.display()
+                ));
+            }
             journal::write_new(dir, id, std::iter::empty())
                 .map_err(|e| format!("{}: {e}", dir.display()))?;
             conn.execute(
@@ -649,7 +790,7 @@ impl Store {
             "BEGIN EXCLUSIVE;
              DROP TABLE log;
              INSERT OR REPLACE INTO meta (key, value) VALUES ('journal', {});
-             UPDATE meta SET value = {SCHEMA} WHERE key = 'schema';
+             UPDATE meta SET value = 3 WHERE key = 'schema';
              COMMIT;",
             id as i64
         ))
@@ -658,6 +799,7 @@ impl Store {
             records = count,
             "upgraded the data directory to schema 3: the log is now the journal"
         );
+        // Schema 4's checkpoints follow (`chunk_checkpoints`).
         Ok(id)
     }
 
@@ -706,7 +848,7 @@ impl Store {
             ))?,
             None => conn.execute_batch(&format!(
                 "INSERT INTO meta (key, value) VALUES ('schema', {SCHEMA});
-                 CREATE TABLE checkpoints {CHECKPOINTS_V2};"
+                 CREATE TABLE checkpoints {CHECKPOINTS_V4};"
             ))?,
             Some(_) => {}
         }
@@ -721,12 +863,36 @@ impl Store {
         Ok(())
     }
 
+    /// The upgrade to schema 4: checkpoints in chunks (`part` of `parts`). A schema-3 row is
+    /// part 0 of 1, its checksum unchanged. Decided by the table's columns, so an upgrade
+    /// from any older schema ends here; one transaction.
+    fn chunk_checkpoints(conn: &Connection) -> rusqlite::Result<()> {
+        let chunked = conn
+            .prepare("SELECT 1 FROM pragma_table_info('checkpoints') WHERE name = 'part'")?
+            .exists([])?;
+        if !chunked {
+            conn.execute_batch(&format!(
+                "BEGIN EXCLUSIVE;
+                 CREATE TABLE checkpoints4 {CHECKPOINTS_V4};
+                 INSERT INTO checkpoints4 SELECT session, upto, copy, 0, 1, body, crc
+                     FROM checkpoints;
+                 DROP TABLE checkpoints;
+                 ALTER TABLE checkpoints4 RENAME TO checkpoints;
+                 COMMIT;"
+            ))?;
+            tracing::info!("upgraded the data directory to schema 4: checkpoints in chunks");
+        }
+        conn.execute("UPDATE meta SET value = ?1 WHERE key = 'schema'", [SCHEMA])?;
+        Ok(())
+    }
+
     /// What the database knows of the sessions, for the journal's bookkeeping: every session
     /// and the two newest checkpoints of each, older first.
     fn seed(conn: &Connection) -> rusqlite::Result<Seed> {
         let mut seed = Seed::default();
         let mut q = conn.prepare(
-            "SELECT session, upto FROM checkpoints ORDER BY session, upto DESC, copy DESC",
+            "SELECT session, upto FROM checkpoints WHERE part = 0
+             ORDER BY session, upto DESC, copy DESC",
         )?;
         let mut rows = q.query([])?;
         let mut newest: HashMap<SessionId, Vec<u64>> = HashMap::new();
@@ -826,6 +992,55 @@ impl Store {
         self.journal.records()
     }
 
+    /// Whether batches are acknowledged only once synced ([`Durability::Fsync`]).
+    pub fn is_fsync(&self) -> bool {
+        self.fsync
+    }
+
+    /// What the acknowledgement ledger said at open (the first call gets it).
+    pub(crate) fn acks_at_open(&self) -> AcksAtOpen {
+        take(&self.acks_found).unwrap_or(AcksAtOpen::Untracked { reset: false })
+    }
+
+    /// The first sequence number still in the journal: a tombstone made before it no longer
+    /// has records to hide.
+    pub(crate) fn journal_floor(&self) -> u64 {
+        self.journal.floor()
+    }
+
+    /// Writes the ledger recovery settled on (anew, synced) and marks in it from now on;
+    /// from then on the database says the data directory has one, so a ledger that goes
+    /// missing stops the start. Blocking; at start, before serving.
+    pub(crate) fn install_acks(
+        &self,
+        acks: impl IntoIterator<Item = (SessionId, Ack)>,
+    ) -> Result<(), String> {
+        let file = AckFile::create(&self.journal_dir, self.journal_id, acks)
+            .map_err(|e| format!("{}: {e}", self.journal_dir.display()))?;
+        self.journal.install_acks(file);
+        self.with_reader(|c| {
+            c.execute(
+                "INSERT OR REPLACE INTO meta (key, value) VALUES ('acks', 1)",
+                [],
+            )
+            .map(drop)
+            .map_err(|e| e.to_string())
+        })
+    }
+
+    /// Tests: store checkpoints in rows of at most `bytes` (default [`CHECKPOINT_CHUNK`]).
+    #[doc(hidden)]
+    pub fn set_checkpoint_chunk(&self, bytes: usize) {
+        if let Some(db) = self
+            .conn
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .as_mut()
+        {
+            db.chunk = bytes.max(1);
+        }
+    }
+
     /// Every session row, oldest first. An unreadable `sessions` table is an error for the
     /// whole store; a row that fails its checksum or does not decode is returned as such.
     pub(crate) fn sessions(&self) -> Result<Vec<StoredSession>, StoreError> {
@@ -872,34 +1087,52 @@ impl Store {
 
     /// A session's checkpoints, newest first: `(upto, checkpoint or why it is unusable)`.
     pub(crate) fn checkpoints(&self, id: &SessionId) -> Result<Vec<StoredCheckpoint>, String> {
+        Ok(self
+            .checkpoint_bodies(id)?
+            .into_iter()
+            .map(|(upto, body)| {
+                let c = body.and_then(|body| {
+                    codec::decode_checkpoint(&body)
+                        .map_err(|e: DecodeError| format!("checkpoint after batch {upto}: {e}"))
+                });
+                (upto, c)
+            })
+            .collect())
+    }
+
+    /// A session's checkpoints as stored, newest first, each put together from its parts:
+    /// `(upto, its bytes or why they are unusable)`.
+    fn checkpoint_bodies(&self, id: &SessionId) -> Result<Vec<StoredBody>, String> {
         self.with_reader(|c| {
             let mut q = c
                 .prepare(
-                    "SELECT upto, body, crc FROM checkpoints WHERE session = ?1
-                     ORDER BY upto DESC, copy DESC",
+                    "SELECT upto, copy, part, parts, body, crc FROM checkpoints WHERE session = ?1
+                     ORDER BY upto DESC, copy DESC, part",
                 )
                 .map_err(|e| e.to_string())?;
-            let rows = q
-                .query_map([id.as_bytes().as_slice()], |r| {
-                    Ok((
-                        r.get::<_, i64>(0)?,
-                        r.get::<_, Vec<u8>>(1)?,
-                        r.get::<_, i64>(2)?,
-                    ))
-                })
+            let mut rows = q
+                .query([id.as_bytes().as_slice()])
                 .map_err(|e| e.to_string())?;
             let mut out = Vec::new();
-            for row in rows {
-                let (upto, body, sum) = row.map_err(|e| e.to_string())?;
-                let upto = upto as u64;
-                let c = if batch_crc(id, upto, &body) as i64 != sum {
-                    Err(format!("checkpoint after batch {upto} fails its checksum"))
-                } else {
-                    codec::decode_checkpoint(&body)
-                        .map_err(|e: DecodeError| format!("checkpoint after batch {upto}: {e}"))
-                };
-                out.push((upto, c));
+            let mut acc: Option<Assembly> = None;
+            while let Some(r) = rows.next().map_err(|e| e.to_string())? {
+                let get = |i| r.get::<_, i64>(i).map_err(|e| e.to_string());
+                let (upto, copy, part, parts) = (get(0)? as u64, get(1)?, get(2)?, get(3)?);
+                let body: Vec<u8> = r.get(4).map_err(|e| e.to_string())?;
+                let sum = get(5)?;
+                if acc.as_ref().is_some_and(|a| (a.upto, a.copy) != (upto, copy)) {
+                    out.extend(acc.take().map(Assembly::finish));
+                }
+                let a = acc.get_or_insert_with(|| Assembly {
+                    upto,
+                    copy,
+                    parts,
+                    seen: 0,
+                    bytes: Ok(Vec::new()),
+                });
+                a.add(id, part, parts, &body, sum);
             }
+            out.extend(acc.map(Assembly::finish));
             Ok(out)
         })
     }
@@ -1305,12 +1538,25 @@ fn in_use(e: rusqlite::Error) -> String {
 /// One transaction over `ops`; the log's bookkeeping follows only once it is committed.
 /// BEGIN and COMMIT are cached statements: rusqlite's `Transaction` parses them anew every
 /// time, which showed in profiles of small batches.
+///
+/// A deletion is marked in the acknowledgement ledger (its tombstone, durable with fsync)
+/// before its rows go, so a deletion SQLite loses (its WAL gone) is still done at the next
+/// start; a transaction that fails puts the old marks back.
 fn transaction(db: &mut Db, ops: &[&Op]) -> Result<(), StoreError> {
+    let tombstoned: Vec<(SessionId, Option<Ack>)> = ops
+        .iter()
+        .filter_map(|op| match op {
+            Op::Delete { id } => Some(*id),
+            _ => None,
+        })
+        .map(|id| (id, db.journal.tombstone(id)))
+        .collect();
     let mut effects = Vec::with_capacity(ops.len());
+    let chunk = db.chunk;
     let mut run = |c: &Connection| -> rusqlite::Result<()> {
         c.prepare_cached("BEGIN")?.execute([])?;
         for op in ops {
-            effects.push(exec(c, op)?);
+            effects.push(exec(c, op, chunk)?);
         }
         c.prepare_cached("COMMIT")?.execute([])?;
         Ok(())
@@ -1321,20 +1567,30 @@ fn transaction(db: &mut Db, ops: &[&Op]) -> Result<(), StoreError> {
             // Some errors (SQLITE_FULL, I/O) roll back by themselves; others leave it open.
             let _ = conn.execute_batch("ROLLBACK");
         }
+        for (id, prev) in &tombstoned {
+            db.journal.restore_ack(*id, *prev);
+        }
         unavailable(e)
     })?;
+    let mut created = false;
     for effect in effects {
         match effect {
             Effect::None => {}
-            Effect::Created(id, upto) => db.journal.created(id, upto),
+            Effect::Created(id, upto) => {
+                db.journal.created(id, upto);
+                created = true;
+            }
             Effect::Checkpointed(id, upto) => db.journal.checkpointed(id, upto),
             Effect::Deleted(id) => db.journal.forget(&id),
         }
     }
+    if created {
+        db.journal.creations_done();
+    }
     Ok(())
 }
 
-fn exec(c: &Connection, op: &Op) -> rusqlite::Result<Effect> {
+fn exec(c: &Connection, op: &Op, chunk: usize) -> rusqlite::Result<Effect> {
     match op {
         Op::Create {
             id,
@@ -1354,16 +1610,16 @@ fn exec(c: &Connection, op: &Op) -> rusqlite::Result<Effect> {
                 owner
             ])?;
             if let Some(record) = checkpoint {
-                put_checkpoint(c, id, record)?;
+                put_checkpoint(c, id, record, chunk)?;
             }
             Ok(Effect::Created(*id, checkpoint.as_ref().map(|r| r.upto)))
         }
         Op::Checkpoint { id, record } => {
-            put_checkpoint(c, id, record)?;
+            put_checkpoint(c, id, record, chunk)?;
             // Keep the two newest (a repeated state counts twice: see `copy`).
             c.prepare_cached(
                 "DELETE FROM checkpoints WHERE session = ?1 AND (upto, copy) NOT IN (
-                     SELECT upto, copy FROM checkpoints WHERE session = ?1
+                     SELECT upto, copy FROM checkpoints WHERE session = ?1 AND part = 0
                      ORDER BY upto DESC, copy DESC LIMIT 2)",
             )?
             .execute([id.as_bytes().as_slice()])?;
@@ -1388,20 +1644,53 @@ fn exec(c: &Connection, op: &Op) -> rusqlite::Result<Effect> {
     }
 }
 
-fn put_checkpoint(c: &Connection, id: &SessionId, r: &CheckpointRecord) -> rusqlite::Result<()> {
+/// The checksum of part `part` of the checkpoint after batch `upto`: part 0 sums as a whole
+/// checkpoint did before chunks (so schema-3 rows are part 0 of 1 as they are).
+fn chunk_crc(id: &SessionId, upto: u64, part: u64, chunk: &[u8]) -> u32 {
+    if part == 0 {
+        batch_crc(id, upto, chunk)
+    } else {
+        crc(&[id.as_bytes(), &upto.to_le_bytes(), &part.to_le_bytes(), chunk])
+    }
+}
+
+/// `body` in rows of at most `chunk` bytes (one row if it is empty).
+fn chunks(body: &[u8], chunk: usize) -> Vec<&[u8]> {
+    if body.is_empty() {
+        return vec![body];
+    }
+    body.chunks(chunk.max(1)).collect()
+}
+
+fn put_checkpoint(
+    c: &Connection,
+    id: &SessionId,
+    r: &CheckpointRecord,
+    chunk: usize,
+) -> rusqlite::Result<()> {
     let key = id.as_bytes().as_slice();
     // A second checkpoint of the same state is a second copy of it.
-    c.prepare_cached(
-        "INSERT INTO checkpoints (session, upto, copy, body, crc)
-         VALUES (?1, ?2, (SELECT COALESCE(MAX(copy) + 1, 0) FROM checkpoints
-                          WHERE session = ?1 AND upto = ?2), ?3, ?4)",
-    )?
-    .execute(params![
-        key,
-        r.upto as i64,
-        r.body,
-        batch_crc(id, r.upto, &r.body) as i64
-    ])?;
+    let copy: i64 = c
+        .prepare_cached(
+            "SELECT COALESCE(MAX(copy) + 1, 0) FROM checkpoints WHERE session = ?1 AND upto = ?2",
+        )?
+        .query_row(params![key, r.upto as i64], |row| row.get(0))?;
+    let parts = chunks(&r.body, chunk);
+    let mut insert = c.prepare_cached(
+        "INSERT INTO checkpoints (session, upto, copy, part, parts, body, crc)
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+    )?;
+    for (part, bytes) in parts.iter().enumerate() {
+        insert.execute(params![
+            key,
+            r.upto as i64,
+            copy,
+            part as i64,
+            parts.len() as i64,
+            bytes,
+            chunk_crc(id, r.upto, part as u64, bytes) as i64
+        ])?;
+    }
     if let Some((first, last, body)) = &r.segment {
         // Segments start where a checkpoint ended. One reaching this far was written after a
         // checkpoint that recovery could not use, and is replaced by this one.
