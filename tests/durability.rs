@@ -1077,7 +1077,7 @@ async fn upgrades_from(version: i64) {
             r.get(0)
         })
         .expect("schema");
-    assert_eq!(schema, 3);
+    assert_eq!(schema, 4, "upgraded to chunked checkpoints too");
     let tables: i64 = conn
         .query_row(
             "SELECT COUNT(*) FROM sqlite_master WHERE name IN ('log', 'batches')",

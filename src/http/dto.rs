@@ -1421,6 +1421,26 @@ pub struct SessionList {
     /// when there are none.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub failed: Vec<FailedSessionDto>,
+    /// Sessions that came back at the last start with fewer batches than had been
+    /// acknowledged (`os` durability: a power loss, or damage to the journal). They are
+    /// served from where they came back. Omitted when there are none.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub recovered_short: Vec<ShortSessionDto>,
+}
+
+/// A session that came back short of what was acknowledged.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ShortSessionDto {
+    /// Session id.
+    pub id: String,
+    /// Its label.
+    pub name: Option<String>,
+    /// The last batch acknowledged before the restart (batches are numbered from 1).
+    pub acknowledged: u64,
+    /// The last batch it came back with.
+    pub recovered: u64,
+    /// Acknowledged batches lost.
+    pub batches_lost: u64,
 }
 
 /// A stored session that could not be recovered.

@@ -199,10 +199,26 @@ pub async fn list_sessions(State(app): State<AppState>, caller: Caller) -> Json<
             reason: f.reason,
         })
         .collect();
+    let recovered_short = app
+        .registry
+        .recovery()
+        .map(|r| r.short.as_slice())
+        .unwrap_or_default()
+        .iter()
+        .filter(|s| app.registry.get_in(&s.id.to_string(), &scope).is_ok())
+        .map(|s| ShortSessionDto {
+            id: s.id.to_string(),
+            name: s.name.clone(),
+            acknowledged: s.acknowledged,
+            recovered: s.recovered,
+            batches_lost: s.batches_lost(),
+        })
+        .collect();
     Json(SessionList {
         count: sessions.len(),
         sessions,
         failed,
+        recovered_short,
     })
 }
 

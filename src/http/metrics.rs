@@ -168,6 +168,32 @@ impl HttpMetrics {
                 v.load(Ordering::Relaxed)
             );
         }
+        if let Some(r) = registry.recovery() {
+            for (name, help, v) in [
+                (
+                    "slamd_recovery_sessions_failed",
+                    "Sessions that could not be recovered at start (listed under `failed` in GET /v1/sessions).",
+                    r.failed as u64,
+                ),
+                (
+                    "slamd_recovery_sessions_short",
+                    "Sessions that came back at start with fewer batches than were acknowledged (os durability; listed under `recovered_short` in GET /v1/sessions).",
+                    r.short.len() as u64,
+                ),
+                (
+                    "slamd_recovery_batches_lost",
+                    "Acknowledged batches those sessions lost.",
+                    r.short.iter().map(|s| s.batches_lost()).sum(),
+                ),
+                (
+                    "slamd_recovery_sessions_lost",
+                    "Acknowledged sessions the database had lost at start (os durability; with fsync the start stops).",
+                    r.lost.len() as u64,
+                ),
+            ] {
+                let _ = writeln!(o, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}");
+            }
+        }
         if let Some(store) = registry.store() {
             let sc = store.counters();
             for (name, help, v) in [

@@ -32,8 +32,11 @@
 //! damaged body is still a record of known length (its session fails with "batch n fails its
 //! checksum", and every other session reads on). A damaged header is skipped by searching for
 //! the next valid one, and the records lost in between are reported. A record cut short at the
-//! end of the newest segment is a write the crash interrupted, never acknowledged: it is cut
-//! off at open.
+//! end of the newest segment is a write the crash interrupted: it is cut off at open (whether
+//! it had been acknowledged is for the acknowledgement ledger, [`super::acks`], to say: the
+//! session it belonged to is then reported by recovery). A segment whose own header does not
+//! read (its magic damaged, or another data directory's) stops the open: what it held is
+//! unknown, and a new segment must not be written over it.
 //!
 //! # Bookkeeping and truncation
 //!

@@ -25,7 +25,9 @@ pub mod store;
 
 pub use error::SessionError;
 pub use events::{BatchEvent, EventHub, SessionEvent};
-pub use registry::{Counters, FailedSession, Limits, RecoveryReport, Registry, Scope, SessionId};
+pub use registry::{
+    Counters, FailedSession, Limits, RecoveryReport, Registry, Scope, SessionId, ShortSession,
+};
 pub use session::{
     BatchResult, Checkpoint, CovarianceBlock, Entity, FleetProgress, KeyframeRecord,
     LandmarkStatus, LandmarkView, MapSnapshot, RobotProgress, RobotView, Session, SessionStats,

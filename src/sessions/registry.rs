@@ -10,7 +10,8 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use super::error::SessionError;
 use super::session::{BatchResult, Checkpoint, Session, StepStatus};
 use super::spec::{Fleet, SessionSpec};
-use super::store::{LoggedBatch, Store, StoreConfig, StoreError, StoredSession};
+use super::acks::Ack;
+use super::store::{AcksAtOpen, LoggedBatch, Store, StoreConfig, StoreError, StoredSession};
 use crate::slam::FilterStats;
 
 /// A session's id.
@@ -142,6 +143,27 @@ pub struct FailedSession {
     pub owner: Option<String>,
 }
 
+/// A session that came back with fewer batches than were acknowledged before the restart
+/// (`os` durability, after a power loss or damage to the journal); it is served from there.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ShortSession {
+    /// Its id.
+    pub id: SessionId,
+    /// Its name, when it has one.
+    pub name: Option<String>,
+    /// The last batch acknowledged before the restart.
+    pub acknowledged: u64,
+    /// The last batch it came back with.
+    pub recovered: u64,
+}
+
+impl ShortSession {
+    /// Acknowledged batches it lost.
+    pub fn batches_lost(&self) -> u64 {
+        self.acknowledged - self.recovered
+    }
+}
+
 /// What [`Registry::open`] found.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RecoveryReport {
@@ -153,6 +175,15 @@ pub struct RecoveryReport {
     pub batches_replayed: u64,
     /// Wall time from opening the database to serving.
     pub elapsed: Duration,
+    /// Sessions that came back short of what was acknowledged (`os` durability; with fsync
+    /// such a session fails).
+    pub short: Vec<ShortSession>,
+    /// Sessions the acknowledgement ledger knew that the database had lost (`os` durability;
+    /// with fsync the start stops).
+    pub lost: Vec<SessionId>,
+    /// Deleted sessions whose rows had come back (a deletion the database lost), deleted
+    /// again.
+    pub deletions_redone: usize,
 }
 
 /// All live sessions.
@@ -228,6 +259,13 @@ impl Registry {
     /// checkpoint plus the log after it. A session whose data are damaged is reported (logged
     /// and kept in [`Registry::failed`]) and the others load. Blocking: call it before serving
     /// or from `spawn_blocking`.
+    ///
+    /// Each session is checked against the acknowledgement ledger ([`super::acks`]): one that
+    /// comes back with fewer batches than were acknowledged fails with fsync durability (its
+    /// data kept) and is served but reported ([`RecoveryReport::short`], logged at WARN) with
+    /// `os`; a session the ledger knows and the database does not stops the start with fsync
+    /// and is reported ([`RecoveryReport::lost`]) with `os`; a deleted session whose rows came
+    /// back is deleted again.
     pub fn open(limits: Limits, config: &StoreConfig) -> Result<Self, StoreError> {
         let t0 = Instant::now();
         let store = Arc::new(Store::open(config)?);
@@ -235,16 +273,103 @@ impl Registry {
         let mut sessions = HashMap::new();
         let mut failed = HashMap::new();
         let mut replayed = 0;
-        let logs = store.logs().map_err(|e| StoreError::Open {
+        let fsync = store.is_fsync();
+        let open_error = |detail: String| StoreError::Open {
             path: store.path().to_path_buf(),
-            detail: format!("the log cannot be read: {e}"),
-        })?;
-        for row in store.sessions()? {
+            detail,
+        };
+        let logs = store
+            .logs()
+            .map_err(|e| open_error(format!("the log cannot be read: {e}")))?;
+        let rows = store.sessions()?;
+        let acks = match store.acks_at_open() {
+            AcksAtOpen::Marks { acks, damaged } => {
+                if damaged > 0 {
+                    tracing::error!(slots = damaged,
+                        "marks in the acknowledgement ledger fail their checksum; those sessions are not checked");
+                }
+                Some(acks)
+            }
+            AcksAtOpen::Untracked { reset } => {
+                if reset {
+                    tracing::warn!("the acknowledgement ledger was emptied: this start does not check how far sessions were acknowledged");
+                }
+                None
+            }
+        };
+        let ack_of = |id: &SessionId| acks.as_ref().and_then(|a| a.get(id)).copied();
+        let known: std::collections::HashSet<SessionId> = rows.iter().map(|r| r.id).collect();
+        let mut lost: Vec<SessionId> = acks
+            .iter()
+            .flatten()
+            .filter(|(id, a)| matches!(a, Ack::Live(_)) && !known.contains(id))
+            .map(|(id, _)| *id)
+            .collect();
+        lost.sort();
+        if !lost.is_empty() {
+            let ids: Vec<String> = lost.iter().map(ToString::to_string).collect();
+            if fsync {
+                return Err(open_error(format!(
+                    "{} acknowledged session(s) are missing from the database ({}): it lost \
+                     committed transactions ({}-wal deleted or damaged?). Restore it; the \
+                     journal still holds their batches",
+                    lost.len(),
+                    ids.join(", "),
+                    super::store::DB_FILE
+                )));
+            }
+            for id in &lost {
+                tracing::error!(session = %id,
+                    "an acknowledged session is missing from the database (it lost its newest transactions: a power loss with os durability, or its WAL deleted or damaged); it cannot be served");
+            }
+        }
+        // What the ledger holds from now on.
+        let mut settled: Vec<(SessionId, Ack)> = Vec::new();
+        let mut redo = Vec::new();
+        let mut short = Vec::new();
+        for row in rows {
+            let ack = ack_of(&row.id);
+            if let Some(Ack::Deleted(at)) = ack {
+                tracing::info!(session = %row.id,
+                    "a deleted session's rows came back (the database lost its deletion); deleted again");
+                settled.push((row.id, Ack::Deleted(at)));
+                redo.push(row.id);
+                continue;
+            }
             let log = logs.get(&row.id).map_or(&[][..], Vec::as_slice);
-            match recover(&store, &row, log, limits, &counters) {
-                Ok((s, n)) => {
+            let name = row.spec.as_ref().ok().and_then(|s| s.0.name.clone());
+            let recovered = recover(&store, &row, log, limits, &counters).and_then(|r| {
+                match ack {
+                    Some(Ack::Live(acked)) if r.2 < acked => {
+                        let missing = format!(
+                            "batches {} to {acked} were acknowledged but the journal no longer \
+                             holds them (it came back with {}): a journal segment removed, \
+                             truncated or damaged",
+                            r.2 + 1,
+                            r.2
+                        );
+                        if fsync {
+                            return Err(missing);
+                        }
+                        tracing::warn!(session = %row.id, batches_lost = acked - r.2,
+                            acknowledged = acked, recovered = r.2,
+                            "session came back short of what was acknowledged (os durability: a power loss, or damage to the journal); served from there");
+                        short.push(ShortSession {
+                            id: row.id,
+                            name: name.clone(),
+                            acknowledged: acked,
+                            recovered: r.2,
+                        });
+                    }
+                    _ => {}
+                }
+                Ok(r)
+            });
+            match recovered {
+                Ok((s, n, last)) => {
                     replayed += n;
                     sessions.insert(row.id, s);
+                    settled.push((row.id, Ack::Live(last)));
                 }
                 Err(reason) => {
                     tracing::error!(session = %row.id, %reason,
@@ -253,9 +378,9 @@ impl Registry {
                         tracing::warn!(session = %row.id, error = %e,
                             "its log records could not be set aside; they hold the log back");
                     }
+                    settled.push((row.id, ack.unwrap_or(Ack::Live(0))));
                     let created_at = UNIX_EPOCH
                         + Duration::try_from_secs_f64(row.created_at).unwrap_or_default();
-                    let name = row.spec.as_ref().ok().and_then(|s| s.0.name.clone());
                     failed.insert(
                         row.id,
                         FailedSession {
@@ -269,6 +394,28 @@ impl Registry {
                 }
             }
         }
+        // Tombstones stay while the journal may hold records from before the deletion; a
+        // session the database lost is reported once, then its records are hidden as if it
+        // had been deleted.
+        let floor = store.journal_floor();
+        let next = floor + store.log_records();
+        for (id, a) in acks.iter().flatten() {
+            match a {
+                Ack::Deleted(at) if *at > floor && !known.contains(id) => {
+                    settled.push((*id, *a));
+                }
+                Ack::Live(_) if !known.contains(id) => {
+                    settled.push((*id, Ack::Deleted(next)));
+                }
+                _ => {}
+            }
+        }
+        store
+            .install_acks(settled)
+            .map_err(|e| open_error(format!("the acknowledgement ledger cannot be written: {e}")))?;
+        for id in &redo {
+            store.delete(*id)?;
+        }
         // A long replay now means a long one at the next start too: checkpoint those.
         for s in sessions.values() {
             if s.finish_recovery().unwrap_or(0) >= store.snapshot_every() {
@@ -280,11 +427,16 @@ impl Registry {
             failed: failed.len(),
             batches_replayed: replayed,
             elapsed: t0.elapsed(),
+            short,
+            lost,
+            deletions_redone: redo.len(),
         };
         tracing::info!(
             path = %store.path().display(),
             sessions = report.sessions,
             failed = report.failed,
+            recovered_short = report.short.len(),
+            lost = report.lost.len(),
             batches_replayed = report.batches_replayed,
             ms = report.elapsed.as_secs_f64() * 1e3,
             "sessions recovered"
@@ -644,14 +796,15 @@ fn warn_refresh(id: &SessionId, e: &SessionError) {
 
 /// Rebuilds one stored session: its newest checkpoint that restores and whose log after it
 /// replays, else the next older one, else its initial state and the whole log. Returns the
-/// session and the number of batches replayed, or every reason it could not be rebuilt.
+/// session, the number of batches replayed and the last batch it holds, or every reason it
+/// could not be rebuilt.
 fn recover(
     store: &Arc<Store>,
     row: &StoredSession,
     log: &[LoggedBatch],
     limits: Limits,
     counters: &Arc<Counters>,
-) -> Result<(Arc<Session>, u64), String> {
+) -> Result<(Arc<Session>, u64, u64), String> {
     let (spec, fleet) = row.spec.clone()?;
     // The server's landmark cap may have dropped since; the session already exists.
     spec.validate(usize::MAX)
@@ -710,7 +863,7 @@ fn recover(
                     tracing::warn!(session = %row.id, problems = %problems.join("; "),
                         "recovered from an older state after skipping damaged records");
                 }
-                return Ok((Arc::new(s), last - upto));
+                return Ok((Arc::new(s), last - upto, last));
             }
             Err(e) => problems.push(if upto == 0 {
                 format!("from the initial state: {e}")

@@ -9,14 +9,20 @@
 //!   validated (seq, stamp, control, sightings; see [`super::codec`]). The filter is
 //!   deterministic, so the inputs *are* the state.
 //!
-//! `slamd.db` (WAL mode, schema 3) holds these tables:
+//! - `journal/acks`: the acknowledgement ledger ([`super::acks`]): each session's last
+//!   acknowledged batch, and the tombstones of deleted sessions, checked at start.
 //!
-//! - `meta(key, value)`: the schema version and the journal's id (a segment of another data
-//!   directory's journal is not read).
+//! `slamd.db` (WAL mode, schema 4) holds these tables:
+//!
+//! - `meta(key, value)`: the schema version, the journal's id (a segment of another data
+//!   directory's journal is not read), and whether the directory has an acknowledgement
+//!   ledger (`acks`: once it has, a missing ledger stops the start).
 //! - `sessions(id, created_at, spec, crc, owner)`: what each session was created from, and
 //!   who it belongs to (`owner` is NULL for sessions made without tokens, and in databases
 //!   written before owners existed: the column is added when such a database is opened).
-//! - `checkpoints(session, upto, copy, body, crc)`: the full session state after batch `upto`
+//! - `checkpoints(session, upto, copy, part, parts, body, crc)`: the full session state after
+//!   batch `upto`, in `parts` rows of at most [`CHECKPOINT_CHUNK`] bytes (SQLite caps a BLOB
+//!   at 10⁹ bytes; a session at the landmark cap needs 1.6 GB)
 //!   (mean, covariance, landmark registry, provisional features, counters, last seq) but for
 //!   its trajectory, which would make every checkpoint as large as the robot's whole history
 //!   (`copy` numbers repeated checkpoints of one state, see *Truncating the log*):
@@ -99,7 +105,18 @@
 //! Schema 1 (the log in a table keyed by session) and schema 2 (the log in one table keyed by
 //! a global sequence) are upgraded when opened: the log table is written out as the journal,
 //! synced, and then dropped in the transaction that sets schema 3. An upgrade cut short leaves
-//! schema 2 and its log table, and runs again.
+//! schema 2 and its log table, and runs again. Schema 3 (one row per checkpoint) becomes
+//! schema 4 in one transaction: each row is part 0 of 1, its checksum unchanged. The first
+//! start on schema 4 writes the acknowledgement ledger from what recovery found.
+//!
+//! # What recovery checks
+//!
+//! See [`super::registry::Registry::open`] and the README's durability section: a session with
+//! fewer batches than its mark in the ledger fails (fsync) or is reported short (`os`); a
+//! session the ledger knows and SQLite does not stops the start (fsync) or is reported lost
+//! (`os`); a tombstoned session whose rows came back is deleted again; a journal segment whose
+//! header does not read, or a new database over a journal that holds records, stops the
+//! start.
 
 use std::collections::HashMap;
 use std::future::Future;
@@ -1711,4 +1728,162 @@ fn put_checkpoint(
     c.prepare_cached("DELETE FROM trajectory WHERE session = ?1 AND last < ?2")?
         .execute(params![key, r.keep_from as i64])?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tempdir(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("slamd-store-{tag}-{}", uuid::Uuid::new_v4()));
+        std::fs::create_dir_all(&d).expect("mkdir");
+        d
+    }
+
+    /// A store with one session row `id` (no spec: only the checkpoint rows matter here).
+    fn store_with_session(dir: &Path, id: SessionId) -> Store {
+        let mut config = StoreConfig::new(dir);
+        config.durability = Durability::Os;
+        let store = Store::open(&config).expect("open");
+        store
+            .submit(Op::Create {
+                id,
+                created_at: 0.0,
+                spec: Vec::new(),
+                owner: None,
+                checkpoint: None,
+            })
+            .expect("create");
+        store
+    }
+
+    fn record(upto: u64, body: Vec<u8>) -> CheckpointRecord {
+        CheckpointRecord {
+            upto,
+            body,
+            segment: None,
+            keep_from: 0,
+        }
+    }
+
+    fn pattern(len: usize, seed: u8) -> Vec<u8> {
+        (0..len)
+            .map(|i| (i as u8).wrapping_mul(31).wrapping_add(seed))
+            .collect()
+    }
+
+    fn rows(store: &Store, id: &SessionId, upto: u64) -> i64 {
+        store
+            .with_reader(|c| {
+                c.query_row(
+                    "SELECT COUNT(*) FROM checkpoints WHERE session = ?1 AND upto = ?2",
+                    params![id.as_bytes().as_slice(), upto as i64],
+                    |r| r.get(0),
+                )
+                .map_err(|e| e.to_string())
+            })
+            .expect("count")
+    }
+
+    /// Checkpoints of every size around the chunk boundary are stored in
+    /// `ceil(len / chunk)` rows (one if empty) and put back together byte for byte; a damaged,
+    /// missing or extra part makes that checkpoint unusable, never a wrong one.
+    #[test]
+    fn checkpoints_are_stored_in_chunks_and_put_back_together() {
+        let dir = tempdir("chunks");
+        let id = SessionId::new_v4();
+        let store = store_with_session(&dir, id);
+        store.set_checkpoint_chunk(100);
+        for (upto, len) in [(1, 0), (2, 1), (3, 99), (4, 100), (5, 101), (6, 200), (7, 1007)] {
+            let body = pattern(len, upto as u8);
+            store.checkpoint(id, record(upto, body.clone())).expect("checkpoint");
+            assert_eq!(rows(&store, &id, upto), (len as i64).div_ceil(100).max(1));
+            let got = store.checkpoint_bodies(&id).expect("read");
+            // The two newest are kept.
+            assert!(got.len() <= 2, "{}", got.len());
+            assert_eq!(got[0].0, upto);
+            assert_eq!(got[0].1.as_ref().expect("whole"), &body, "{len} bytes");
+        }
+        let damage = |sql: &str| {
+            store
+                .with_reader(|c| c.execute(sql, []).map(drop).map_err(|e| e.to_string()))
+                .expect("damage")
+        };
+        damage("UPDATE checkpoints SET body = X'00' || substr(body, 2) WHERE upto = 7 AND part = 4");
+        let got = store.checkpoint_bodies(&id).expect("read");
+        assert_eq!(
+            got[0].1.as_ref().expect_err("damaged"),
+            "checkpoint after batch 7 fails its checksum (part 4)"
+        );
+        assert_eq!(got[1].1.as_ref().expect("older one").len(), 200);
+        damage("DELETE FROM checkpoints WHERE upto = 6 AND part = 1");
+        let got = store.checkpoint_bodies(&id).expect("read");
+        assert!(
+            got[1].1.as_ref().expect_err("incomplete").contains("1 of its 2 parts"),
+            "{got:?}"
+        );
+        store.close();
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A schema-3 data directory (one row per checkpoint) is upgraded when opened: its rows
+    /// become part 0 of 1, their checksums unchanged.
+    #[test]
+    fn schema_3_checkpoints_are_upgraded_to_chunks() {
+        let dir = tempdir("schema3");
+        let id = SessionId::new_v4();
+        let store = store_with_session(&dir, id);
+        let body = pattern(5000, 9);
+        store.checkpoint(id, record(3, body.clone())).expect("checkpoint");
+        store.close();
+        drop(store);
+        let conn = Connection::open(dir.join(DB_FILE)).expect("db");
+        conn.execute_batch(&format!(
+            "BEGIN;
+             CREATE TABLE checkpoints3 {CHECKPOINTS_V2};
+             INSERT INTO checkpoints3 SELECT session, upto, copy, body, crc FROM checkpoints;
+             DROP TABLE checkpoints;
+             ALTER TABLE checkpoints3 RENAME TO checkpoints;
+             UPDATE meta SET value = 3 WHERE key = 'schema';
+             COMMIT;"
+        ))
+        .expect("downgrade");
+        drop(conn);
+        let mut config = StoreConfig::new(&dir);
+        config.durability = Durability::Os;
+        let store = Store::open(&config).expect("upgrade");
+        let got = store.checkpoint_bodies(&id).expect("read");
+        assert_eq!(got.len(), 1);
+        assert_eq!(got[0].1.as_ref().expect("whole"), &body);
+        let schema: i64 = store
+            .with_reader(|c| {
+                c.query_row("SELECT value FROM meta WHERE key = 'schema'", [], |r| r.get(0))
+                    .map_err(|e| e.to_string())
+            })
+            .expect("schema");
+        assert_eq!(schema, SCHEMA);
+        store.close();
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A checkpoint larger than SQLite's BLOB limit (1,000,000,000 bytes: a session near the
+    /// 10,000-landmark cap has a 1.6 GB covariance triangle) is stored and read back whole.
+    /// Needs about 3 GB of memory and 1 GB of disk for a minute: run with `--ignored`.
+    #[test]
+    #[ignore = "1 GB checkpoint: run with --ignored"]
+    fn a_checkpoint_past_the_blob_limit_round_trips() {
+        let dir = tempdir("big");
+        let id = SessionId::new_v4();
+        let store = store_with_session(&dir, id);
+        let len = 1_000_000_000 + 4096 + 7;
+        let body = pattern(len, 3);
+        let sum = crc(&[&body]);
+        store.checkpoint(id, record(1, body)).expect("a checkpoint past the BLOB limit");
+        assert_eq!(rows(&store, &id, 1), (len as i64).div_ceil(CHECKPOINT_CHUNK as i64));
+        let got = store.checkpoint_bodies(&id).expect("read");
+        let back = got[0].1.as_ref().expect("whole");
+        assert_eq!((back.len(), crc(&[back])), (len, sum));
+        store.close();
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

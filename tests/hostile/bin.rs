@@ -3,7 +3,7 @@
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
 use slamd::client::SlamClient;
@@ -45,7 +45,8 @@ impl Slamd {
             .arg(dir.path().join("data"))
             .args(args)
             .env("RUST_LOG", "slamd=info")
-            .stdout(Stdio::null())
+            // The log goes to stdout (tracing's default): both streams into the log file.
+            .stdout(out.try_clone().expect("log file"))
             .stderr(out);
         for (k, v) in env {
             cmd.env(k, v);
