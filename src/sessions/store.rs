@@ -1797,7 +1797,7 @@ mod tests {
         for (upto, len) in [(1, 0), (2, 1), (3, 99), (4, 100), (5, 101), (6, 200), (7, 1007)] {
             let body = pattern(len, upto as u8);
             store.checkpoint(id, record(upto, body.clone())).expect("checkpoint");
-            assert_eq!(rows(&store, &id, upto), (len as i64).div_ceil(100).max(1));
+            assert_eq!(rows(&store, &id, upto), len.div_ceil(100).max(1) as i64);
             let got = store.checkpoint_bodies(&id).expect("read");
             // The two newest are kept.
             assert!(got.len() <= 2, "{}", got.len());
@@ -1809,7 +1809,7 @@ mod tests {
                 .with_reader(|c| c.execute(sql, []).map(drop).map_err(|e| e.to_string()))
                 .expect("damage")
         };
-        damage("UPDATE checkpoints SET body = X'00' || substr(body, 2) WHERE upto = 7 AND part = 4");
+        damage("UPDATE checkpoints SET body = zeroblob(length(body)) WHERE upto = 7 AND part = 4");
         let got = store.checkpoint_bodies(&id).expect("read");
         assert_eq!(
             got[0].1.as_ref().expect_err("damaged"),
@@ -1879,7 +1879,7 @@ mod tests {
         let body = pattern(len, 3);
         let sum = crc(&[&body]);
         store.checkpoint(id, record(1, body)).expect("a checkpoint past the BLOB limit");
-        assert_eq!(rows(&store, &id, 1), (len as i64).div_ceil(CHECKPOINT_CHUNK as i64));
+        assert_eq!(rows(&store, &id, 1), len.div_ceil(CHECKPOINT_CHUNK) as i64);
         let got = store.checkpoint_bodies(&id).expect("read");
         let back = got[0].1.as_ref().expect("whole");
         assert_eq!((back.len(), crc(&[back])), (len, sum));
