@@ -145,3 +145,40 @@ impl Drop for Slamd {
         let _ = self.child.wait();
     }
 }
+
+impl Slamd {
+    /// Like [`Slamd::start_expecting_failure`], but a server that starts serving instead of
+    /// stopping is killed after `within`: `(None, log)`, so that a test of a start that must
+    /// be refused fails instead of hanging on a build that does not refuse it.
+    pub fn start_refused_within(
+        dir: &TempDir,
+        args: &[&str],
+        within: Duration,
+    ) -> (Option<std::process::ExitStatus>, String) {
+        let port = free_port();
+        let log = dir.path().join("refused.log");
+        let out = std::fs::File::create(&log).expect("log file");
+        let mut child = Command::new(env!("CARGO_BIN_EXE_slamd"))
+            .args(["serve", "--addr", &format!("127.0.0.1:{port}"), "--data-dir"])
+            .arg(dir.path().join("data"))
+            .args(args)
+            .env("RUST_LOG", "slamd=info")
+            .stdout(out.try_clone().expect("log file"))
+            .stderr(out)
+            .spawn()
+            .expect("run slamd");
+        let t0 = Instant::now();
+        let status = loop {
+            if let Ok(Some(status)) = child.try_wait() {
+                break Some(status);
+            }
+            if t0.elapsed() > within {
+                let _ = child.kill();
+                let _ = child.wait();
+                break None;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        (status, std::fs::read_to_string(&log).unwrap_or_default())
+    }
+}

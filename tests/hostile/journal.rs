@@ -47,6 +47,12 @@ async fn fill(dir: &TempDir, durability: Durability) -> Filled {
     Filled { ids, last_seq }
 }
 
+/// A start that must be refused: its exit status (`None`: it served instead, and was killed
+/// after a minute) and its log.
+fn refused(dir: &TempDir, durability: Durability) -> (Option<std::process::ExitStatus>, String) {
+    Slamd::start_refused_within(dir, &["--durability", durability], Duration::from_secs(60))
+}
+
 fn journal_dir(dir: &TempDir) -> PathBuf {
     dir.path().join("data").join("journal")
 }
@@ -207,8 +213,8 @@ async fn a_segment_with_its_magic_zeroed_stops_the_start() {
     let mut bytes = std::fs::read(&seg).expect("read");
     bytes[..8].fill(0);
     std::fs::write(&seg, &bytes).expect("write");
-    let (status, log) = Slamd::start_expecting_failure(&dir, &["--durability", "fsync"]);
-    assert!(!status.success(), "{log}");
+    let (status, log) = refused(&dir, "fsync");
+    assert!(status.is_some_and(|s| !s.success()), "{log}");
     let name = seg.file_name().expect("name").to_string_lossy().into_owned();
     assert!(
         log.contains("cannot be read as segments of this journal") && log.contains(&name),
@@ -251,8 +257,8 @@ async fn a_deleted_wal_stops_the_start_with_fsync_and_is_reported_with_os() {
         assert!(wal.exists(), "the run committed into the WAL");
         std::fs::remove_file(&wal).expect("rm wal");
         if durability == "fsync" {
-            let (status, log) = Slamd::start_expecting_failure(&dir, &["--durability", "fsync"]);
-            assert!(!status.success(), "{log}");
+            let (status, log) = refused(&dir, "fsync");
+            assert!(status.is_some_and(|s| !s.success()), "{log}");
             assert!(
                 log.contains("missing from the database") && log.contains(&new) && log.contains("slamd.db-wal"),
                 "{log}"
