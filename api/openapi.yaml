@@ -2490,6 +2490,14 @@ components:
             Stored sessions whose data could not be recovered at start (checksum mismatch,
             missing log records, …). They are not served; `DELETE` removes their data. Omitted
             when there are none.
+        recovered_short:
+          type: array
+          items:
+            $ref: '#/components/schemas/ShortSessionDto'
+          description: |-
+            Sessions that came back at the last start with fewer batches than had been
+            acknowledged (`os` durability: a power loss, or damage to the journal). They are
+            served from where they came back. Omitted when there are none.
         sessions:
           type: array
           items:
@@ -2542,6 +2550,38 @@ components:
           type: integer
           format: int64
           description: Session version.
+          minimum: 0
+    ShortSessionDto:
+      type: object
+      description: A session that came back short of what was acknowledged.
+      required:
+      - id
+      - acknowledged
+      - recovered
+      - batches_lost
+      properties:
+        acknowledged:
+          type: integer
+          format: int64
+          description: The last batch acknowledged before the restart (batches are numbered from 1).
+          minimum: 0
+        batches_lost:
+          type: integer
+          format: int64
+          description: Acknowledged batches lost.
+          minimum: 0
+        id:
+          type: string
+          description: Session id.
+        name:
+          type:
+          - string
+          - 'null'
+          description: Its label.
+        recovered:
+          type: integer
+          format: int64
+          description: The last batch it came back with.
           minimum: 0
     SightingCounts:
       type: object
