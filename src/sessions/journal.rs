@@ -1340,4 +1340,81 @@ mod tests {
         assert_eq!(s.records.first().map(|r| r.seq), Some(5));
         let _ = std::fs::remove_dir_all(&dir);
     }
+
+    /// What the acknowledgement ledger costs: appends with `os` durability (one more 32-byte
+    /// `pwrite` each) and group commits with fsync (one more `pwrite` each, and the ledger's
+    /// own occasional sync), without and with the ledger. Prints the figures; run with
+    /// `cargo test --release --lib ledger_cost -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "a measurement: run with --ignored --nocapture"]
+    fn ledger_cost() {
+        use std::time::Instant;
+        const SESSIONS: u8 = 64;
+        for ledger in [false, true] {
+            // os: appends on one thread.
+            let dir = tempdir("cost-os");
+            let o = open(&dir, 1, false, 1 << 20).expect("open");
+            let j = Arc::new(o.journal);
+            if ledger {
+                let acks = (0..SESSIONS).map(|k| (id(k), Ack::Live(0)));
+                j.install_acks(AckFile::create(&dir, 1, acks).expect("acks"));
+            }
+            let body = vec![7u8; 120];
+            let n = 100_000u64;
+            let t0 = Instant::now();
+            for k in 0..n {
+                j.append(
+                    &id((k % SESSIONS as u64) as u8),
+                    k / SESSIONS as u64 + 1,
+                    &body,
+                )
+                .expect("append");
+            }
+            let os_us = t0.elapsed().as_secs_f64() * 1e6 / n as f64;
+            drop(j);
+            let _ = std::fs::remove_dir_all(&dir);
+            // fsync: 64 writers, each appending and waiting for its sync.
+            let dir = tempdir("cost-fsync");
+            let counters = Arc::new(StoreCounters::default());
+            let o = Journal::open(&dir, 1, true, 1 << 20, &Seed::default(), counters.clone())
+                .expect("open");
+            let j = Arc::new(o.journal);
+            if ledger {
+                let acks = (0..SESSIONS).map(|k| (id(k), Ack::Live(0)));
+                j.install_acks(AckFile::create(&dir, 1, acks).expect("acks"));
+            }
+            let syncer = {
+                let j = j.clone();
+                std::thread::spawn(move || j.sync_loop())
+            };
+            let rounds = 200u64;
+            let t0 = Instant::now();
+            let writers: Vec<_> = (0..SESSIONS)
+                .map(|k| {
+                    let (j, body) = (j.clone(), body.clone());
+                    std::thread::spawn(move || {
+                        for r in 0..rounds {
+                            let seq = j.append(&id(k), r + 1, &body).expect("append");
+                            j.wait_synced(seq).expect("synced");
+                        }
+                    })
+                })
+                .collect();
+            for w in writers {
+                w.join().expect("writer");
+            }
+            let elapsed = t0.elapsed().as_secs_f64();
+            j.close();
+            syncer.join().expect("syncer");
+            let commits = counters.commits.load(Ordering::Relaxed);
+            println!(
+                "ledger {ledger}: os {os_us:.2} µs/append; fsync {commits} group commits of \
+                 {:.1} batches, {:.0} µs/commit, {:.0} batches/s",
+                (rounds * SESSIONS as u64) as f64 / commits as f64,
+                elapsed * 1e6 / commits as f64,
+                (rounds * SESSIONS as u64) as f64 / elapsed
+            );
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+    }
 }

@@ -7,10 +7,10 @@ use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, PoisonError, RwLock};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use super::acks::Ack;
 use super::error::SessionError;
 use super::session::{BatchResult, Checkpoint, Session, StepStatus};
 use super::spec::{Fleet, SessionSpec};
-use super::acks::Ack;
 use super::store::{AcksAtOpen, LoggedBatch, Store, StoreConfig, StoreError, StoredSession};
 use crate::slam::FilterStats;
 
@@ -410,9 +410,9 @@ impl Registry {
                 _ => {}
             }
         }
-        store
-            .install_acks(settled)
-            .map_err(|e| open_error(format!("the acknowledgement ledger cannot be written: {e}")))?;
+        store.install_acks(settled).map_err(|e| {
+            open_error(format!("the acknowledgement ledger cannot be written: {e}"))
+        })?;
         for id in &redo {
             store.delete(*id)?;
         }

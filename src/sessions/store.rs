@@ -1137,7 +1137,10 @@ impl Store {
                 let (upto, copy, part, parts) = (get(0)? as u64, get(1)?, get(2)?, get(3)?);
                 let body: Vec<u8> = r.get(4).map_err(|e| e.to_string())?;
                 let sum = get(5)?;
-                if acc.as_ref().is_some_and(|a| (a.upto, a.copy) != (upto, copy)) {
+                if acc
+                    .as_ref()
+                    .is_some_and(|a| (a.upto, a.copy) != (upto, copy))
+                {
                     out.extend(acc.take().map(Assembly::finish));
                 }
                 let a = acc.get_or_insert_with(|| Assembly {
@@ -1667,7 +1670,12 @@ fn chunk_crc(id: &SessionId, upto: u64, part: u64, chunk: &[u8]) -> u32 {
     if part == 0 {
         batch_crc(id, upto, chunk)
     } else {
-        crc(&[id.as_bytes(), &upto.to_le_bytes(), &part.to_le_bytes(), chunk])
+        crc(&[
+            id.as_bytes(),
+            &upto.to_le_bytes(),
+            &part.to_le_bytes(),
+            chunk,
+        ])
     }
 }
 
@@ -1794,9 +1802,19 @@ mod tests {
         let id = SessionId::new_v4();
         let store = store_with_session(&dir, id);
         store.set_checkpoint_chunk(100);
-        for (upto, len) in [(1, 0), (2, 1), (3, 99), (4, 100), (5, 101), (6, 200), (7, 1007)] {
+        for (upto, len) in [
+            (1, 0),
+            (2, 1),
+            (3, 99),
+            (4, 100),
+            (5, 101),
+            (6, 200),
+            (7, 1007),
+        ] {
             let body = pattern(len, upto as u8);
-            store.checkpoint(id, record(upto, body.clone())).expect("checkpoint");
+            store
+                .checkpoint(id, record(upto, body.clone()))
+                .expect("checkpoint");
             assert_eq!(rows(&store, &id, upto), len.div_ceil(100).max(1) as i64);
             let got = store.checkpoint_bodies(&id).expect("read");
             // The two newest are kept.
@@ -1819,7 +1837,11 @@ mod tests {
         damage("DELETE FROM checkpoints WHERE upto = 6 AND part = 1");
         let got = store.checkpoint_bodies(&id).expect("read");
         assert!(
-            got[1].1.as_ref().expect_err("incomplete").contains("1 of its 2 parts"),
+            got[1]
+                .1
+                .as_ref()
+                .expect_err("incomplete")
+                .contains("1 of its 2 parts"),
             "{got:?}"
         );
         store.close();
@@ -1834,7 +1856,9 @@ mod tests {
         let id = SessionId::new_v4();
         let store = store_with_session(&dir, id);
         let body = pattern(5000, 9);
-        store.checkpoint(id, record(3, body.clone())).expect("checkpoint");
+        store
+            .checkpoint(id, record(3, body.clone()))
+            .expect("checkpoint");
         store.close();
         drop(store);
         let conn = Connection::open(dir.join(DB_FILE)).expect("db");
@@ -1857,8 +1881,10 @@ mod tests {
         assert_eq!(got[0].1.as_ref().expect("whole"), &body);
         let schema: i64 = store
             .with_reader(|c| {
-                c.query_row("SELECT value FROM meta WHERE key = 'schema'", [], |r| r.get(0))
-                    .map_err(|e| e.to_string())
+                c.query_row("SELECT value FROM meta WHERE key = 'schema'", [], |r| {
+                    r.get(0)
+                })
+                .map_err(|e| e.to_string())
             })
             .expect("schema");
         assert_eq!(schema, SCHEMA);
@@ -1878,7 +1904,9 @@ mod tests {
         let len = 1_000_000_000 + 4096 + 7;
         let body = pattern(len, 3);
         let sum = crc(&[&body]);
-        store.checkpoint(id, record(1, body)).expect("a checkpoint past the BLOB limit");
+        store
+            .checkpoint(id, record(1, body))
+            .expect("a checkpoint past the BLOB limit");
         assert_eq!(rows(&store, &id, 1), len.div_ceil(CHECKPOINT_CHUNK) as i64);
         let got = store.checkpoint_bodies(&id).expect("read");
         let back = got[0].1.as_ref().expect("whole");

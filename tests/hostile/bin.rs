@@ -41,13 +41,18 @@ impl Slamd {
             .open(&log)
             .expect("log file");
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_slamd"));
-        cmd.args(["serve", "--addr", &format!("127.0.0.1:{port}"), "--data-dir"])
-            .arg(dir.path().join("data"))
-            .args(args)
-            .env("RUST_LOG", "slamd=info")
-            // The log goes to stdout (tracing's default): both streams into the log file.
-            .stdout(out.try_clone().expect("log file"))
-            .stderr(out);
+        cmd.args([
+            "serve",
+            "--addr",
+            &format!("127.0.0.1:{port}"),
+            "--data-dir",
+        ])
+        .arg(dir.path().join("data"))
+        .args(args)
+        .env("RUST_LOG", "slamd=info")
+        // The log goes to stdout (tracing's default): both streams into the log file.
+        .stdout(out.try_clone().expect("log file"))
+        .stderr(out);
         for (k, v) in env {
             cmd.env(k, v);
         }
@@ -70,10 +75,18 @@ impl Slamd {
     }
 
     /// Like [`Slamd::start`], but for a start that must fail: the exit status and the log.
-    pub fn start_expecting_failure(dir: &TempDir, args: &[&str]) -> (std::process::ExitStatus, String) {
+    pub fn start_expecting_failure(
+        dir: &TempDir,
+        args: &[&str],
+    ) -> (std::process::ExitStatus, String) {
         let port = free_port();
         let out = Command::new(env!("CARGO_BIN_EXE_slamd"))
-            .args(["serve", "--addr", &format!("127.0.0.1:{port}"), "--data-dir"])
+            .args([
+                "serve",
+                "--addr",
+                &format!("127.0.0.1:{port}"),
+                "--data-dir",
+            ])
             .arg(dir.path().join("data"))
             .args(args)
             .env("RUST_LOG", "slamd=info")
@@ -159,7 +172,12 @@ impl Slamd {
         let log = dir.path().join("refused.log");
         let out = std::fs::File::create(&log).expect("log file");
         let mut child = Command::new(env!("CARGO_BIN_EXE_slamd"))
-            .args(["serve", "--addr", &format!("127.0.0.1:{port}"), "--data-dir"])
+            .args([
+                "serve",
+                "--addr",
+                &format!("127.0.0.1:{port}"),
+                "--data-dir",
+            ])
             .arg(dir.path().join("data"))
             .args(args)
             .env("RUST_LOG", "slamd=info")

@@ -28,17 +28,28 @@ async fn fill(dir: &TempDir, durability: Durability) -> Filled {
     let s = Slamd::start(dir, &["--durability", durability]).await;
     let mut ids = Vec::new();
     for _ in 0..2 {
-        ids.push(s.client.create_session(&config(0)).await.expect("create").id);
+        ids.push(
+            s.client
+                .create_session(&config(0))
+                .await
+                .expect("create")
+                .id,
+        );
     }
     let all: Vec<_> = (0..2).map(|k| batches(0, 10 + k, 6, 2)).collect();
     for b in 0..6 {
-        for (k, id) in ids.iter().enumerate() {
-            s.client.post_steps(id, &all[k][b]).await.expect("post");
+        for (id, session) in ids.iter().zip(&all) {
+            s.client.post_steps(id, &session[b]).await.expect("post");
         }
     }
     let last_seq = all
         .iter()
-        .map(|b| b.last().and_then(|b| b.last()).and_then(|s| s.seq).expect("seq"))
+        .map(|b| {
+            b.last()
+                .and_then(|b| b.last())
+                .and_then(|s| s.seq)
+                .expect("seq")
+        })
         .collect();
     // Long enough for the `os` ledger's marks to be written (they are on each batch; this
     // only leaves the server idle, as a crash would find it).
@@ -88,14 +99,21 @@ async fn assert_failed(s: &Slamd, f: &Filled, failed: &[usize]) {
     for (k, id) in f.ids.iter().enumerate() {
         let listed = list.failed.iter().find(|x| &x.id == id);
         if failed.contains(&k) {
-            let listed = listed.unwrap_or_else(|| panic!("session {k} is not listed as failed: {list:?}"));
+            let listed =
+                listed.unwrap_or_else(|| panic!("session {k} is not listed as failed: {list:?}"));
             assert!(
-                listed.reason.contains("acknowledged but the journal no longer holds them"),
+                listed
+                    .reason
+                    .contains("acknowledged but the journal no longer holds them"),
                 "{}",
                 listed.reason
             );
             let e = s.client.get_session(id).await.expect_err("failed");
-            assert_eq!((e.status(), e.code()), (Some(409), Some("session_failed")), "{e:?}");
+            assert_eq!(
+                (e.status(), e.code()),
+                (Some(409), Some("session_failed")),
+                "{e:?}"
+            );
         } else {
             assert!(listed.is_none(), "session {k} failed: {list:?}");
             let info = s.client.get_session(id).await.expect("served");
@@ -215,7 +233,11 @@ async fn a_segment_with_its_magic_zeroed_stops_the_start() {
     std::fs::write(&seg, &bytes).expect("write");
     let (status, log) = refused(&dir, "fsync");
     assert!(status.is_some_and(|s| !s.success()), "{log}");
-    let name = seg.file_name().expect("name").to_string_lossy().into_owned();
+    let name = seg
+        .file_name()
+        .expect("name")
+        .to_string_lossy()
+        .into_owned();
     assert!(
         log.contains("cannot be read as segments of this journal") && log.contains(&name),
         "{log}"
@@ -229,7 +251,12 @@ async fn a_segment_with_its_magic_zeroed_stops_the_start() {
 /// what the next run commits is in `slamd.db-wal` alone. Returns the session made then.
 async fn settled_session(dir: &TempDir, durability: Durability) -> String {
     let s = Slamd::start(dir, &["--durability", durability]).await;
-    let id = s.client.create_session(&config(0)).await.expect("create").id;
+    let id = s
+        .client
+        .create_session(&config(0))
+        .await
+        .expect("create")
+        .id;
     for b in batches(0, 3, 2, 2) {
         s.client.post_steps(&id, &b).await.expect("post");
     }
@@ -247,7 +274,12 @@ async fn a_deleted_wal_stops_the_start_with_fsync_and_is_reported_with_os() {
         let dir = TempDir::new(&format!("hostile-journal-wal-{durability}"));
         let old = settled_session(&dir, durability).await;
         let s = Slamd::start(&dir, &["--durability", durability]).await;
-        let new = s.client.create_session(&config(0)).await.expect("create").id;
+        let new = s
+            .client
+            .create_session(&config(0))
+            .await
+            .expect("create")
+            .id;
         for b in batches(0, 4, 3, 2) {
             s.client.post_steps(&new, &b).await.expect("post");
         }
@@ -260,7 +292,9 @@ async fn a_deleted_wal_stops_the_start_with_fsync_and_is_reported_with_os() {
             let (status, log) = refused(&dir, "fsync");
             assert!(status.is_some_and(|s| !s.success()), "{log}");
             assert!(
-                log.contains("missing from the database") && log.contains(&new) && log.contains("slamd.db-wal"),
+                log.contains("missing from the database")
+                    && log.contains(&new)
+                    && log.contains("slamd.db-wal"),
                 "{log}"
             );
             continue;
@@ -268,22 +302,33 @@ async fn a_deleted_wal_stops_the_start_with_fsync_and_is_reported_with_os() {
         let s = Slamd::start(&dir, &["--durability", "os"]).await;
         let list = s.client.list_sessions().await.expect("list");
         assert_eq!(
-            list.sessions.iter().map(|x| x.id.clone()).collect::<Vec<_>>(),
+            list.sessions
+                .iter()
+                .map(|x| x.id.clone())
+                .collect::<Vec<_>>(),
             vec![old.clone()],
             "{list:?}"
         );
         let metrics = s.client.metrics().await.expect("metrics");
-        assert!(metrics.contains("slamd_recovery_sessions_lost 1"), "{metrics}");
+        assert!(
+            metrics.contains("slamd_recovery_sessions_lost 1"),
+            "{metrics}"
+        );
         let log = s.log();
         assert!(
-            log.contains("ERROR") && log.contains("missing from the database") && log.contains(&new),
+            log.contains("ERROR")
+                && log.contains("missing from the database")
+                && log.contains(&new),
             "{log}"
         );
         // Reported once: the next start is clean.
         s.kill();
         let s = Slamd::start(&dir, &["--durability", "os"]).await;
         let metrics = s.client.metrics().await.expect("metrics");
-        assert!(metrics.contains("slamd_recovery_sessions_lost 0"), "{metrics}");
+        assert!(
+            metrics.contains("slamd_recovery_sessions_lost 0"),
+            "{metrics}"
+        );
     }
 }
 
@@ -304,7 +349,11 @@ async fn a_deleted_session_stays_deleted_when_the_database_loses_the_deletion() 
     for _ in 0..2 {
         let s = Slamd::start(&dir, &["--durability", "fsync"]).await;
         let e = s.client.get_session(&gone).await.expect_err("deleted");
-        assert_eq!((e.status(), e.code()), (Some(404), Some("session_not_found")), "{e:?}");
+        assert_eq!(
+            (e.status(), e.code()),
+            (Some(404), Some("session_not_found")),
+            "{e:?}"
+        );
         let list = s.client.list_sessions().await.expect("list");
         assert!(
             list.sessions.is_empty() && list.failed.is_empty() && list.recovered_short.is_empty(),
