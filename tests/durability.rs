@@ -1181,3 +1181,43 @@ async fn a_smoothing_session_comes_back_bit_for_bit() {
     );
     s.stop().await;
 }
+
+/// Checkpoints in chunks: a session's checkpoints stored in many small rows (a chunk of 512
+/// bytes here; 64 MiB in production, below SQLite's 10⁹-byte BLOB limit) come back bit for
+/// bit, from the checkpoint alone (graceful stop) and from the checkpoint plus the log (crash).
+#[tokio::test]
+async fn checkpoints_in_chunks_come_back_bit_for_bit() {
+    let dir = TempDir::new("chunks");
+    let s = start(storage(&dir, 4)).await;
+    s.registry.store().expect("store").set_checkpoint_chunk(512);
+    let mut ids = Vec::new();
+    for k in 0..3 {
+        let id = create(&s.client, k).await;
+        post_all(&s.client, &id, &batches(k, 6, 10, 2)).await;
+        ids.push(id);
+    }
+    let before: Vec<_> =
+        futures_util::future::join_all(ids.iter().map(|id| view(&s.client, id))).await;
+    s.crash().await;
+    let parts = count(
+        &db(&dir),
+        "SELECT MAX(parts) FROM checkpoints WHERE session = ?1",
+        &ids[2],
+    );
+    assert!(parts > 2, "the checkpoint is in {parts} rows");
+    let s = start(storage(&dir, 4)).await;
+    let report = s.registry.recovery().expect("report").clone();
+    assert_eq!((report.sessions, report.failed), (3, 0));
+    assert_eq!(report.batches_replayed, 3 * 2, "batches 9 and 10 of each");
+    for (id, v) in ids.iter().zip(&before) {
+        assert_same_view(v, &view(&s.client, id).await, "from chunks and the log");
+    }
+    // The shutdown checkpoint in chunks too.
+    s.registry.store().expect("store").set_checkpoint_chunk(512);
+    s.stop().await;
+    let s = start(storage(&dir, 4)).await;
+    assert_eq!(s.registry.recovery().expect("report").batches_replayed, 0);
+    for (id, v) in ids.iter().zip(&before) {
+        assert_same_view(v, &view(&s.client, id).await, "from chunks alone");
+    }
+}
