@@ -225,20 +225,30 @@ pub fn scan(dir: &Path) -> io::Result<Scan> {
             } else {
                 out.damage
                     .push(format!("{name}: too short for a segment header"));
-                out.unreadable.push(path.clone());
+                if bytes.iter().any(|b| *b != 0) {
+                    out.unreadable.push(path.clone());
+                }
             }
             continue;
         }
         if &bytes[..8] != MAGIC || u32_at(&bytes, 8) != VERSION {
-            if i == last_index && bytes.iter().all(|b| *b == 0) {
-                // After a power loss the newest segment's size may have reached the disk and
-                // its header not (`os` durability): nothing was in it.
+            // After a power loss a segment's size may have reached the disk and its bytes not
+            // (`os` durability syncs a segment only once it is closed): a file of zeros held
+            // nothing that can be read, and the sessions whose records are missing say so.
+            let zeros = bytes.iter().all(|b| *b == 0);
+            if zeros && i == last_index {
                 out.segments.push(Segment {
                     first,
                     path: path.clone(),
                     valid_len: 0,
                     file_len: bytes.len() as u64,
                 });
+                continue;
+            }
+            if zeros {
+                out.damage.push(format!(
+                    "{name}: only zeros (its bytes never reached the disk)"
+                ));
                 continue;
             }
             out.damage.push(format!(
