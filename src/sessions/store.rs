@@ -9,14 +9,20 @@
 //!   validated (seq, stamp, control, sightings; see [`super::codec`]). The filter is
 //!   deterministic, so the inputs *are* the state.
 //!
-//! `slamd.db` (WAL mode, schema 3) holds these tables:
+//! - `journal/acks`: the acknowledgement ledger ([`super::acks`]): each session's last
+//!   acknowledged batch, and the tombstones of deleted sessions, checked at start.
 //!
-//! - `meta(key, value)`: the schema version and the journal's id (a segment of another data
-//!   directory's journal is not read).
+//! `slamd.db` (WAL mode, schema 4) holds these tables:
+//!
+//! - `meta(key, value)`: the schema version, the journal's id (a segment of another data
+//!   directory's journal is not read), and whether the directory has an acknowledgement
+//!   ledger (`acks`: once it has, a missing ledger stops the start).
 //! - `sessions(id, created_at, spec, crc, owner)`: what each session was created from, and
 //!   who it belongs to (`owner` is NULL for sessions made without tokens, and in databases
 //!   written before owners existed: the column is added when such a database is opened).
-//! - `checkpoints(session, upto, copy, body, crc)`: the full session state after batch `upto`
+//! - `checkpoints(session, upto, copy, part, parts, body, crc)`: the full session state after
+//!   batch `upto`, in `parts` rows of at most [`CHECKPOINT_CHUNK`] bytes (SQLite caps a BLOB
+//!   at 10⁹ bytes; a session at the landmark cap needs 1.6 GB)
 //!   (mean, covariance, landmark registry, provisional features, counters, last seq) but for
 //!   its trajectory, which would make every checkpoint as large as the robot's whole history
 //!   (`copy` numbers repeated checkpoints of one state, see *Truncating the log*):
@@ -99,7 +105,18 @@
 //! Schema 1 (the log in a table keyed by session) and schema 2 (the log in one table keyed by
 //! a global sequence) are upgraded when opened: the log table is written out as the journal,
 //! synced, and then dropped in the transaction that sets schema 3. An upgrade cut short leaves
-//! schema 2 and its log table, and runs again.
+//! schema 2 and its log table, and runs again. Schema 3 (one row per checkpoint) becomes
+//! schema 4 in one transaction: each row is part 0 of 1, its checksum unchanged. The first
+//! start on schema 4 writes the acknowledgement ledger from what recovery found.
+//!
+//! # What recovery checks
+//!
+//! See [`super::registry::Registry::open`] and the README's durability section: a session with
+//! fewer batches than its mark in the ledger fails (fsync) or is reported short (`os`); a
+//! session the ledger knows and SQLite does not stops the start (fsync) or is reported lost
+//! (`os`); a tombstoned session whose rows came back is deleted again; a journal segment whose
+//! header does not read, or a new database over a journal that holds records, stops the
+//! start.
 
 use std::collections::HashMap;
 use std::future::Future;
@@ -111,6 +128,7 @@ use std::thread::JoinHandle;
 
 use rusqlite::{params, Connection, OptionalExtension};
 
+use super::acks::{self, Ack, AckFile};
 use super::codec::{self, DecodeError};
 use super::journal::{self, body_crc as batch_crc, crc, Journal, Record, Seed};
 use super::registry::SessionId;
@@ -120,19 +138,81 @@ use super::spec::{Fleet, SessionSpec};
 /// One stored checkpoint: the batch count it covers, and the checkpoint or why it is unusable.
 pub(crate) type StoredCheckpoint = (u64, Result<Checkpoint, String>);
 
+/// One stored checkpoint's bytes, put together from its parts, or why they are unusable.
+type StoredBody = (u64, Result<Vec<u8>, String>);
+
+/// A checkpoint being put together from its rows, in `part` order.
+struct Assembly {
+    upto: u64,
+    copy: i64,
+    parts: i64,
+    seen: i64,
+    bytes: Result<Vec<u8>, String>,
+}
+
+impl Assembly {
+    fn add(&mut self, id: &SessionId, part: i64, parts: i64, body: &[u8], sum: i64) {
+        let upto = self.upto;
+        let Ok(bytes) = &mut self.bytes else { return };
+        if part != self.seen || parts != self.parts {
+            self.bytes = Err(format!(
+                "checkpoint after batch {upto}: part {part} of {parts} is out of place"
+            ));
+        } else if chunk_crc(id, upto, part as u64, body) as i64 != sum {
+            self.bytes = Err(if parts == 1 {
+                format!("checkpoint after batch {upto} fails its checksum")
+            } else {
+                format!("checkpoint after batch {upto} fails its checksum (part {part})")
+            });
+        } else {
+            bytes.extend_from_slice(body);
+            self.seen += 1;
+        }
+    }
+
+    fn finish(self) -> StoredBody {
+        let (upto, seen, parts) = (self.upto, self.seen, self.parts);
+        let bytes = self.bytes.and_then(|b| {
+            if seen == parts {
+                Ok(b)
+            } else {
+                Err(format!(
+                    "checkpoint after batch {upto} is incomplete ({seen} of its {parts} parts)"
+                ))
+            }
+        });
+        (upto, bytes)
+    }
+}
+
 /// Default checkpoint interval in batches.
 pub const DEFAULT_SNAPSHOT_EVERY: u64 = 1000;
 /// Name of the database file in the data directory.
 pub const DB_FILE: &str = "slamd.db";
-/// Schema version this build writes and reads (versions 1 and 2 are upgraded when opened).
-const SCHEMA: i64 = 3;
+/// Schema version this build writes and reads (versions 1 to 3 are upgraded when opened).
+const SCHEMA: i64 = 4;
+/// A checkpoint is stored in rows of at most this many bytes: SQLite's bundled build caps a
+/// BLOB at 1,000,000,000 bytes, and the covariance of a session at the landmark cap (10,000)
+/// is 1.6 GB. Smaller chunks also keep each statement's copy of its bytes small.
+pub const CHECKPOINT_CHUNK: usize = 64 << 20;
 /// Commits between two WAL checkpoints. A thread of its own runs them on its own connection,
 /// so that no commit waits for one (a checkpoint syncs, with `os` durability too).
 const WAL_CHECKPOINT_EVERY: u64 = 64;
 /// SQLite's own checkpoint in the committing connection, in WAL pages: only a backstop for
 /// the checkpointer.
 const WAL_AUTOCHECKPOINT: u64 = 65536;
-/// The columns of schema 2's `checkpoints` table (created new, or from schema 1's).
+/// The columns of schema 4's `checkpoints` table: a checkpoint in `parts` rows, numbered by
+/// `part` from 0.
+const CHECKPOINTS_V4: &str = "(
+    session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+    upto INTEGER NOT NULL,
+    copy INTEGER NOT NULL,
+    part INTEGER NOT NULL,
+    parts INTEGER NOT NULL,
+    body BLOB NOT NULL,
+    crc INTEGER NOT NULL,
+    PRIMARY KEY (session, upto, copy, part))";
+/// The columns of schema 2's `checkpoints` table (from schema 1's; upgraded to schema 4's).
 const CHECKPOINTS_V2: &str = "(
     session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
     upto INTEGER NOT NULL,
@@ -345,6 +425,8 @@ struct Db {
     chores: Option<mpsc::Sender<Chore>>,
     /// The commit count when a WAL checkpoint was last asked for.
     checkpointed_at: u64,
+    /// Largest checkpoint row ([`CHECKPOINT_CHUNK`]; smaller in tests).
+    chunk: usize,
 }
 
 /// Work for the housekeeping thread.
@@ -409,6 +491,30 @@ pub struct Store {
     housekeeper: Mutex<Option<JoinHandle<()>>>,
     /// Held (locked) while the store is open; dropped by [`Store::close`].
     lock: Mutex<Option<std::fs::File>>,
+    /// The acknowledgement ledger as found at open, for recovery (taken once).
+    acks_found: Mutex<Option<AcksAtOpen>>,
+    /// The journal's id (the ledger carries it too).
+    journal_id: u64,
+    /// The journal's directory.
+    journal_dir: PathBuf,
+    /// fsync durability.
+    fsync: bool,
+}
+
+/// What the acknowledgement ledger ([`super::acks`]) said at open.
+#[derive(Debug)]
+pub(crate) enum AcksAtOpen {
+    /// None to check against: a data directory from before the ledger, a new one, or the
+    /// operator emptied the file to start without the check (`reset`).
+    Untracked {
+        /// The file was emptied on purpose.
+        reset: bool,
+    },
+    /// Every session's mark; `damaged` slots failed their checksum.
+    Marks {
+        acks: HashMap<SessionId, Ack>,
+        damaged: usize,
+    },
 }
 
 impl std::fmt::Debug for Store {
@@ -497,9 +603,41 @@ impl Store {
              PRAGMA cache_size = -65536;"
         ))
         .map_err(|e| open_error(&path, in_use(e)))?;
+        let meta = |key: &str| -> Option<i64> {
+            conn.query_row("SELECT value FROM meta WHERE key = ?1", [key], |r| r.get(0))
+                .ok()
+        };
+        let found_schema = meta("schema");
+        let tracked = found_schema == Some(SCHEMA) && meta("acks").is_some();
         Self::schema(&conn).map_err(|e| open_error(&path, in_use(e)))?;
         let journal_dir = config.dir.join(journal::JOURNAL_DIR);
         let journal_id = Self::journal_id(&conn, &journal_dir).map_err(|e| open_error(&path, e))?;
+        Self::chunk_checkpoints(&conn).map_err(|e| open_error(&path, in_use(e)))?;
+        let acks_found = match acks::read(&journal_dir, journal_id) {
+            Err(e) => {
+                return Err(open_error(
+                    &path,
+                    format!(
+                        "{e}: restore it, or empty it (`: > {}`) to start without checking \
+                         how far each session was acknowledged",
+                        journal_dir.join(acks::ACKS_FILE).display()
+                    ),
+                ))
+            }
+            Ok(acks::Found::Missing) if tracked => {
+                return Err(open_error(
+                    &path,
+                    format!(
+                        "{} is missing: it records how far each session was acknowledged \
+                         (restore it, or create it empty to start without that check)",
+                        journal_dir.join(acks::ACKS_FILE).display()
+                    ),
+                ))
+            }
+            Ok(acks::Found::Missing) => AcksAtOpen::Untracked { reset: false },
+            Ok(acks::Found::Reset) => AcksAtOpen::Untracked { reset: true },
+            Ok(acks::Found::Marks { acks, damaged }) => AcksAtOpen::Marks { acks, damaged },
+        };
         let seed = Self::seed(&conn).map_err(|e| open_error(&path, e))?;
         let counters = Arc::new(StoreCounters::default());
         let fsync = config.durability == Durability::Fsync;
@@ -519,7 +657,8 @@ impl Store {
             tracing::error!(damage = %d, "the journal is damaged; the sessions it held report what they miss");
         }
         let journal = Arc::new(opened.journal);
-        let syncer = if fsync {
+        // With `os` durability it syncs only the acknowledgement ledger.
+        let syncer = {
             let journal = journal.clone();
             Some(
                 std::thread::Builder::new()
@@ -527,8 +666,6 @@ impl Store {
                     .spawn(move || journal.sync_loop())
                     .map_err(|e| open_error(&path, e))?,
             )
-        } else {
-            None
         };
         let side = Connection::open(&path).map_err(|e| open_error(&path, e))?;
         side.execute_batch(&format!(
@@ -552,6 +689,7 @@ impl Store {
             journal: journal.clone(),
             chores: Some(chores),
             checkpointed_at: 0,
+            chunk: CHECKPOINT_CHUNK,
         })));
         let (tx, rx) = mpsc::channel();
         let writer = std::thread::Builder::new()
@@ -574,6 +712,10 @@ impl Store {
             counters,
             housekeeper: Mutex::new(Some(housekeeper)),
             lock: Mutex::new(Some(lock)),
+            acks_found: Mutex::new(Some(acks_found)),
+            journal_id,
+            journal_dir,
+            fsync,
         })
     }
 
@@ -587,7 +729,7 @@ impl Store {
         };
         let e = |e: rusqlite::Error| e.to_string();
         match get("schema").map_err(e)? {
-            Some(SCHEMA) => match get("journal").map_err(e)? {
+            Some(3 | SCHEMA) => match get("journal").map_err(e)? {
                 Some(_) if !dir.is_dir() => {
                     return Err(format!(
                         "{} is missing: it holds every session's log (restore it, or move \
@@ -612,6 +754,22 @@ impl Store {
             .and_then(|mut q| q.exists([]))
             .map_err(e)?;
         if fresh {
+            // A database without a journal over a journal that holds something: the database
+            // lost what it had (its WAL deleted before it reached the main file, or the file
+            // replaced). Making a new journal would delete every session's log.
+            let held = journal::scan(dir)
+                .map(|s| !s.records.is_empty() || !s.damage.is_empty())
+                .unwrap_or(true)
+                || acks::exists(dir);
+            if held {
+                return Err(format!(
+                    "{DB_FILE} has no journal, but {} holds one: the database lost its \
+                     transactions ({DB_FILE}-wal deleted or damaged, or {DB_FILE} replaced?). \
+                     Restore them, or move {} away too to start empty",
+                    dir.display(),
+                    dir.display()
+                ));
+            }
             journal::write_new(dir, id, std::iter::empty())
                 .map_err(|e| format!("{}: {e}", dir.display()))?;
             conn.execute(
@@ -649,7 +807,7 @@ impl Store {
             "BEGIN EXCLUSIVE;
              DROP TABLE log;
              INSERT OR REPLACE INTO meta (key, value) VALUES ('journal', {});
-             UPDATE meta SET value = {SCHEMA} WHERE key = 'schema';
+             UPDATE meta SET value = 3 WHERE key = 'schema';
              COMMIT;",
             id as i64
         ))
@@ -658,6 +816,7 @@ impl Store {
             records = count,
             "upgraded the data directory to schema 3: the log is now the journal"
         );
+        // Schema 4's checkpoints follow (`chunk_checkpoints`).
         Ok(id)
     }
 
@@ -706,7 +865,7 @@ impl Store {
             ))?,
             None => conn.execute_batch(&format!(
                 "INSERT INTO meta (key, value) VALUES ('schema', {SCHEMA});
-                 CREATE TABLE checkpoints {CHECKPOINTS_V2};"
+                 CREATE TABLE checkpoints {CHECKPOINTS_V4};"
             ))?,
             Some(_) => {}
         }
@@ -721,12 +880,36 @@ impl Store {
         Ok(())
     }
 
+    /// The upgrade to schema 4: checkpoints in chunks (`part` of `parts`). A schema-3 row is
+    /// part 0 of 1, its checksum unchanged. Decided by the table's columns, so an upgrade
+    /// from any older schema ends here; one transaction.
+    fn chunk_checkpoints(conn: &Connection) -> rusqlite::Result<()> {
+        let chunked = conn
+            .prepare("SELECT 1 FROM pragma_table_info('checkpoints') WHERE name = 'part'")?
+            .exists([])?;
+        if !chunked {
+            conn.execute_batch(&format!(
+                "BEGIN EXCLUSIVE;
+                 CREATE TABLE checkpoints4 {CHECKPOINTS_V4};
+                 INSERT INTO checkpoints4 SELECT session, upto, copy, 0, 1, body, crc
+                     FROM checkpoints;
+                 DROP TABLE checkpoints;
+                 ALTER TABLE checkpoints4 RENAME TO checkpoints;
+                 COMMIT;"
+            ))?;
+            tracing::info!("upgraded the data directory to schema 4: checkpoints in chunks");
+        }
+        conn.execute("UPDATE meta SET value = ?1 WHERE key = 'schema'", [SCHEMA])?;
+        Ok(())
+    }
+
     /// What the database knows of the sessions, for the journal's bookkeeping: every session
     /// and the two newest checkpoints of each, older first.
     fn seed(conn: &Connection) -> rusqlite::Result<Seed> {
         let mut seed = Seed::default();
         let mut q = conn.prepare(
-            "SELECT session, upto FROM checkpoints ORDER BY session, upto DESC, copy DESC",
+            "SELECT session, upto FROM checkpoints WHERE part = 0
+             ORDER BY session, upto DESC, copy DESC",
         )?;
         let mut rows = q.query([])?;
         let mut newest: HashMap<SessionId, Vec<u64>> = HashMap::new();
@@ -826,6 +1009,55 @@ impl Store {
         self.journal.records()
     }
 
+    /// Whether batches are acknowledged only once synced ([`Durability::Fsync`]).
+    pub fn is_fsync(&self) -> bool {
+        self.fsync
+    }
+
+    /// What the acknowledgement ledger said at open (the first call gets it).
+    pub(crate) fn acks_at_open(&self) -> AcksAtOpen {
+        take(&self.acks_found).unwrap_or(AcksAtOpen::Untracked { reset: false })
+    }
+
+    /// The first sequence number still in the journal: a tombstone made before it no longer
+    /// has records to hide.
+    pub(crate) fn journal_floor(&self) -> u64 {
+        self.journal.floor()
+    }
+
+    /// Writes the ledger recovery settled on (anew, synced) and marks in it from now on;
+    /// from then on the database says the data directory has one, so a ledger that goes
+    /// missing stops the start. Blocking; at start, before serving.
+    pub(crate) fn install_acks(
+        &self,
+        acks: impl IntoIterator<Item = (SessionId, Ack)>,
+    ) -> Result<(), String> {
+        let file = AckFile::create(&self.journal_dir, self.journal_id, acks)
+            .map_err(|e| format!("{}: {e}", self.journal_dir.display()))?;
+        self.journal.install_acks(file);
+        self.with_reader(|c| {
+            c.execute(
+                "INSERT OR REPLACE INTO meta (key, value) VALUES ('acks', 1)",
+                [],
+            )
+            .map(drop)
+            .map_err(|e| e.to_string())
+        })
+    }
+
+    /// Tests: store checkpoints in rows of at most `bytes` (default [`CHECKPOINT_CHUNK`]).
+    #[doc(hidden)]
+    pub fn set_checkpoint_chunk(&self, bytes: usize) {
+        if let Some(db) = self
+            .conn
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .as_mut()
+        {
+            db.chunk = bytes.max(1);
+        }
+    }
+
     /// Every session row, oldest first. An unreadable `sessions` table is an error for the
     /// whole store; a row that fails its checksum or does not decode is returned as such.
     pub(crate) fn sessions(&self) -> Result<Vec<StoredSession>, StoreError> {
@@ -872,34 +1104,55 @@ impl Store {
 
     /// A session's checkpoints, newest first: `(upto, checkpoint or why it is unusable)`.
     pub(crate) fn checkpoints(&self, id: &SessionId) -> Result<Vec<StoredCheckpoint>, String> {
+        Ok(self
+            .checkpoint_bodies(id)?
+            .into_iter()
+            .map(|(upto, body)| {
+                let c = body.and_then(|body| {
+                    codec::decode_checkpoint(&body)
+                        .map_err(|e: DecodeError| format!("checkpoint after batch {upto}: {e}"))
+                });
+                (upto, c)
+            })
+            .collect())
+    }
+
+    /// A session's checkpoints as stored, newest first, each put together from its parts:
+    /// `(upto, its bytes or why they are unusable)`.
+    fn checkpoint_bodies(&self, id: &SessionId) -> Result<Vec<StoredBody>, String> {
         self.with_reader(|c| {
             let mut q = c
                 .prepare(
-                    "SELECT upto, body, crc FROM checkpoints WHERE session = ?1
-                     ORDER BY upto DESC, copy DESC",
+                    "SELECT upto, copy, part, parts, body, crc FROM checkpoints WHERE session = ?1
+                     ORDER BY upto DESC, copy DESC, part",
                 )
                 .map_err(|e| e.to_string())?;
-            let rows = q
-                .query_map([id.as_bytes().as_slice()], |r| {
-                    Ok((
-                        r.get::<_, i64>(0)?,
-                        r.get::<_, Vec<u8>>(1)?,
-                        r.get::<_, i64>(2)?,
-                    ))
-                })
+            let mut rows = q
+                .query([id.as_bytes().as_slice()])
                 .map_err(|e| e.to_string())?;
             let mut out = Vec::new();
-            for row in rows {
-                let (upto, body, sum) = row.map_err(|e| e.to_string())?;
-                let upto = upto as u64;
-                let c = if batch_crc(id, upto, &body) as i64 != sum {
-                    Err(format!("checkpoint after batch {upto} fails its checksum"))
-                } else {
-                    codec::decode_checkpoint(&body)
-                        .map_err(|e: DecodeError| format!("checkpoint after batch {upto}: {e}"))
-                };
-                out.push((upto, c));
+            let mut acc: Option<Assembly> = None;
+            while let Some(r) = rows.next().map_err(|e| e.to_string())? {
+                let get = |i| r.get::<_, i64>(i).map_err(|e| e.to_string());
+                let (upto, copy, part, parts) = (get(0)? as u64, get(1)?, get(2)?, get(3)?);
+                let body: Vec<u8> = r.get(4).map_err(|e| e.to_string())?;
+                let sum = get(5)?;
+                if acc
+                    .as_ref()
+                    .is_some_and(|a| (a.upto, a.copy) != (upto, copy))
+                {
+                    out.extend(acc.take().map(Assembly::finish));
+                }
+                let a = acc.get_or_insert_with(|| Assembly {
+                    upto,
+                    copy,
+                    parts,
+                    seen: 0,
+                    bytes: Ok(Vec::new()),
+                });
+                a.add(id, part, parts, &body, sum);
             }
+            out.extend(acc.map(Assembly::finish));
             Ok(out)
         })
     }
@@ -1305,12 +1558,25 @@ fn in_use(e: rusqlite::Error) -> String {
 /// One transaction over `ops`; the log's bookkeeping follows only once it is committed.
 /// BEGIN and COMMIT are cached statements: rusqlite's `Transaction` parses them anew every
 /// time, which showed in profiles of small batches.
+///
+/// A deletion is marked in the acknowledgement ledger (its tombstone, durable with fsync)
+/// before its rows go, so a deletion SQLite loses (its WAL gone) is still done at the next
+/// start; a transaction that fails puts the old marks back.
 fn transaction(db: &mut Db, ops: &[&Op]) -> Result<(), StoreError> {
+    let tombstoned: Vec<(SessionId, Option<Ack>)> = ops
+        .iter()
+        .filter_map(|op| match op {
+            Op::Delete { id } => Some(*id),
+            _ => None,
+        })
+        .map(|id| (id, db.journal.tombstone(id)))
+        .collect();
     let mut effects = Vec::with_capacity(ops.len());
+    let chunk = db.chunk;
     let mut run = |c: &Connection| -> rusqlite::Result<()> {
         c.prepare_cached("BEGIN")?.execute([])?;
         for op in ops {
-            effects.push(exec(c, op)?);
+            effects.push(exec(c, op, chunk)?);
         }
         c.prepare_cached("COMMIT")?.execute([])?;
         Ok(())
@@ -1321,20 +1587,30 @@ fn transaction(db: &mut Db, ops: &[&Op]) -> Result<(), StoreError> {
             // Some errors (SQLITE_FULL, I/O) roll back by themselves; others leave it open.
             let _ = conn.execute_batch("ROLLBACK");
         }
+        for (id, prev) in &tombstoned {
+            db.journal.restore_ack(*id, *prev);
+        }
         unavailable(e)
     })?;
+    let mut created = false;
     for effect in effects {
         match effect {
             Effect::None => {}
-            Effect::Created(id, upto) => db.journal.created(id, upto),
+            Effect::Created(id, upto) => {
+                db.journal.created(id, upto);
+                created = true;
+            }
             Effect::Checkpointed(id, upto) => db.journal.checkpointed(id, upto),
             Effect::Deleted(id) => db.journal.forget(&id),
         }
     }
+    if created {
+        db.journal.creations_done();
+    }
     Ok(())
 }
 
-fn exec(c: &Connection, op: &Op) -> rusqlite::Result<Effect> {
+fn exec(c: &Connection, op: &Op, chunk: usize) -> rusqlite::Result<Effect> {
     match op {
         Op::Create {
             id,
@@ -1354,16 +1630,16 @@ fn exec(c: &Connection, op: &Op) -> rusqlite::Result<Effect> {
                 owner
             ])?;
             if let Some(record) = checkpoint {
-                put_checkpoint(c, id, record)?;
+                put_checkpoint(c, id, record, chunk)?;
             }
             Ok(Effect::Created(*id, checkpoint.as_ref().map(|r| r.upto)))
         }
         Op::Checkpoint { id, record } => {
-            put_checkpoint(c, id, record)?;
+            put_checkpoint(c, id, record, chunk)?;
             // Keep the two newest (a repeated state counts twice: see `copy`).
             c.prepare_cached(
                 "DELETE FROM checkpoints WHERE session = ?1 AND (upto, copy) NOT IN (
-                     SELECT upto, copy FROM checkpoints WHERE session = ?1
+                     SELECT upto, copy FROM checkpoints WHERE session = ?1 AND part = 0
                      ORDER BY upto DESC, copy DESC LIMIT 2)",
             )?
             .execute([id.as_bytes().as_slice()])?;
@@ -1388,20 +1664,58 @@ fn exec(c: &Connection, op: &Op) -> rusqlite::Result<Effect> {
     }
 }
 
-fn put_checkpoint(c: &Connection, id: &SessionId, r: &CheckpointRecord) -> rusqlite::Result<()> {
+/// The checksum of part `part` of the checkpoint after batch `upto`: part 0 sums as a whole
+/// checkpoint did before chunks (so schema-3 rows are part 0 of 1 as they are).
+fn chunk_crc(id: &SessionId, upto: u64, part: u64, chunk: &[u8]) -> u32 {
+    if part == 0 {
+        batch_crc(id, upto, chunk)
+    } else {
+        crc(&[
+            id.as_bytes(),
+            &upto.to_le_bytes(),
+            &part.to_le_bytes(),
+            chunk,
+        ])
+    }
+}
+
+/// `body` in rows of at most `chunk` bytes (one row if it is empty).
+fn chunks(body: &[u8], chunk: usize) -> Vec<&[u8]> {
+    if body.is_empty() {
+        return vec![body];
+    }
+    body.chunks(chunk.max(1)).collect()
+}
+
+fn put_checkpoint(
+    c: &Connection,
+    id: &SessionId,
+    r: &CheckpointRecord,
+    chunk: usize,
+) -> rusqlite::Result<()> {
     let key = id.as_bytes().as_slice();
     // A second checkpoint of the same state is a second copy of it.
-    c.prepare_cached(
-        "INSERT INTO checkpoints (session, upto, copy, body, crc)
-         VALUES (?1, ?2, (SELECT COALESCE(MAX(copy) + 1, 0) FROM checkpoints
-                          WHERE session = ?1 AND upto = ?2), ?3, ?4)",
-    )?
-    .execute(params![
-        key,
-        r.upto as i64,
-        r.body,
-        batch_crc(id, r.upto, &r.body) as i64
-    ])?;
+    let copy: i64 = c
+        .prepare_cached(
+            "SELECT COALESCE(MAX(copy) + 1, 0) FROM checkpoints WHERE session = ?1 AND upto = ?2",
+        )?
+        .query_row(params![key, r.upto as i64], |row| row.get(0))?;
+    let parts = chunks(&r.body, chunk);
+    let mut insert = c.prepare_cached(
+        "INSERT INTO checkpoints (session, upto, copy, part, parts, body, crc)
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+    )?;
+    for (part, bytes) in parts.iter().enumerate() {
+        insert.execute(params![
+            key,
+            r.upto as i64,
+            copy,
+            part as i64,
+            parts.len() as i64,
+            bytes,
+            chunk_crc(id, r.upto, part as u64, bytes) as i64
+        ])?;
+    }
     if let Some((first, last, body)) = &r.segment {
         // Segments start where a checkpoint ended. One reaching this far was written after a
         // checkpoint that recovery could not use, and is replaced by this one.
@@ -1422,4 +1736,182 @@ fn put_checkpoint(c: &Connection, id: &SessionId, r: &CheckpointRecord) -> rusql
     c.prepare_cached("DELETE FROM trajectory WHERE session = ?1 AND last < ?2")?
         .execute(params![key, r.keep_from as i64])?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tempdir(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("slamd-store-{tag}-{}", uuid::Uuid::new_v4()));
+        std::fs::create_dir_all(&d).expect("mkdir");
+        d
+    }
+
+    /// A store with one session row `id` (no spec: only the checkpoint rows matter here).
+    fn store_with_session(dir: &Path, id: SessionId) -> Store {
+        let mut config = StoreConfig::new(dir);
+        config.durability = Durability::Os;
+        let store = Store::open(&config).expect("open");
+        store
+            .submit(Op::Create {
+                id,
+                created_at: 0.0,
+                spec: Vec::new(),
+                owner: None,
+                checkpoint: None,
+            })
+            .expect("create");
+        store
+    }
+
+    fn record(upto: u64, body: Vec<u8>) -> CheckpointRecord {
+        CheckpointRecord {
+            upto,
+            body,
+            segment: None,
+            keep_from: 0,
+        }
+    }
+
+    fn pattern(len: usize, seed: u8) -> Vec<u8> {
+        (0..len)
+            .map(|i| (i as u8).wrapping_mul(31).wrapping_add(seed))
+            .collect()
+    }
+
+    fn rows(store: &Store, id: &SessionId, upto: u64) -> i64 {
+        store
+            .with_reader(|c| {
+                c.query_row(
+                    "SELECT COUNT(*) FROM checkpoints WHERE session = ?1 AND upto = ?2",
+                    params![id.as_bytes().as_slice(), upto as i64],
+                    |r| r.get(0),
+                )
+                .map_err(|e| e.to_string())
+            })
+            .expect("count")
+    }
+
+    /// Checkpoints of every size around the chunk boundary are stored in
+    /// `ceil(len / chunk)` rows (one if empty) and put back together byte for byte; a damaged,
+    /// missing or extra part makes that checkpoint unusable, never a wrong one.
+    #[test]
+    fn checkpoints_are_stored_in_chunks_and_put_back_together() {
+        let dir = tempdir("chunks");
+        let id = SessionId::new_v4();
+        let store = store_with_session(&dir, id);
+        store.set_checkpoint_chunk(100);
+        for (upto, len) in [
+            (1, 0),
+            (2, 1),
+            (3, 99),
+            (4, 100),
+            (5, 101),
+            (6, 200),
+            (7, 1007),
+        ] {
+            let body = pattern(len, upto as u8);
+            store
+                .checkpoint(id, record(upto, body.clone()))
+                .expect("checkpoint");
+            assert_eq!(rows(&store, &id, upto), len.div_ceil(100).max(1) as i64);
+            let got = store.checkpoint_bodies(&id).expect("read");
+            // The two newest are kept.
+            assert!(got.len() <= 2, "{}", got.len());
+            assert_eq!(got[0].0, upto);
+            assert_eq!(got[0].1.as_ref().expect("whole"), &body, "{len} bytes");
+        }
+        let damage = |sql: &str| {
+            store
+                .with_reader(|c| c.execute(sql, []).map(drop).map_err(|e| e.to_string()))
+                .expect("damage")
+        };
+        damage("UPDATE checkpoints SET body = zeroblob(length(body)) WHERE upto = 7 AND part = 4");
+        let got = store.checkpoint_bodies(&id).expect("read");
+        assert_eq!(
+            got[0].1.as_ref().expect_err("damaged"),
+            "checkpoint after batch 7 fails its checksum (part 4)"
+        );
+        assert_eq!(got[1].1.as_ref().expect("older one").len(), 200);
+        damage("DELETE FROM checkpoints WHERE upto = 6 AND part = 1");
+        let got = store.checkpoint_bodies(&id).expect("read");
+        assert!(
+            got[1]
+                .1
+                .as_ref()
+                .expect_err("incomplete")
+                .contains("1 of its 2 parts"),
+            "{got:?}"
+        );
+        store.close();
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A schema-3 data directory (one row per checkpoint) is upgraded when opened: its rows
+    /// become part 0 of 1, their checksums unchanged.
+    #[test]
+    fn schema_3_checkpoints_are_upgraded_to_chunks() {
+        let dir = tempdir("schema3");
+        let id = SessionId::new_v4();
+        let store = store_with_session(&dir, id);
+        let body = pattern(5000, 9);
+        store
+            .checkpoint(id, record(3, body.clone()))
+            .expect("checkpoint");
+        store.close();
+        drop(store);
+        let conn = Connection::open(dir.join(DB_FILE)).expect("db");
+        conn.execute_batch(&format!(
+            "BEGIN;
+             CREATE TABLE checkpoints3 {CHECKPOINTS_V2};
+             INSERT INTO checkpoints3 SELECT session, upto, copy, body, crc FROM checkpoints;
+             DROP TABLE checkpoints;
+             ALTER TABLE checkpoints3 RENAME TO checkpoints;
+             UPDATE meta SET value = 3 WHERE key = 'schema';
+             COMMIT;"
+        ))
+        .expect("downgrade");
+        drop(conn);
+        let mut config = StoreConfig::new(&dir);
+        config.durability = Durability::Os;
+        let store = Store::open(&config).expect("upgrade");
+        let got = store.checkpoint_bodies(&id).expect("read");
+        assert_eq!(got.len(), 1);
+        assert_eq!(got[0].1.as_ref().expect("whole"), &body);
+        let schema: i64 = store
+            .with_reader(|c| {
+                c.query_row("SELECT value FROM meta WHERE key = 'schema'", [], |r| {
+                    r.get(0)
+                })
+                .map_err(|e| e.to_string())
+            })
+            .expect("schema");
+        assert_eq!(schema, SCHEMA);
+        store.close();
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A checkpoint larger than SQLite's BLOB limit (1,000,000,000 bytes: a session near the
+    /// 10,000-landmark cap has a 1.6 GB covariance triangle) is stored and read back whole.
+    /// Needs about 3 GB of memory and 1 GB of disk for a minute: run with `--ignored`.
+    #[test]
+    #[ignore = "1 GB checkpoint: run with --ignored"]
+    fn a_checkpoint_past_the_blob_limit_round_trips() {
+        let dir = tempdir("big");
+        let id = SessionId::new_v4();
+        let store = store_with_session(&dir, id);
+        let len = 1_000_000_000 + 4096 + 7;
+        let body = pattern(len, 3);
+        let sum = crc(&[&body]);
+        store
+            .checkpoint(id, record(1, body))
+            .expect("a checkpoint past the BLOB limit");
+        assert_eq!(rows(&store, &id, 1), len.div_ceil(CHECKPOINT_CHUNK) as i64);
+        let got = store.checkpoint_bodies(&id).expect("read");
+        let back = got[0].1.as_ref().expect("whole");
+        assert_eq!((back.len(), crc(&[back])), (len, sum));
+        store.close();
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
