@@ -74,6 +74,14 @@ struct ServeArgs {
     /// Largest `max_landmarks` a session may ask for.
     #[arg(long, env = "SLAMD_MAX_LANDMARKS", default_value_t = 10_000)]
     max_landmarks: usize,
+    /// How far a step's seq may be above the last applied one (and the first seq above 0).
+    #[arg(long, env = "SLAMD_MAX_SEQ_GAP", default_value_t = slamd::sessions::seqs::DEFAULT_MAX_SEQ_GAP,
+          value_parser = clap::value_parser!(u64).range(1..))]
+    max_seq_gap: u64,
+    /// Server-wide memory budget [bytes] for session state (covariance, mean, trajectory) and
+    /// large reads in flight; default half of the physical memory or of the cgroup's limit.
+    #[arg(long, env = "SLAMD_MAX_MEMORY")]
+    max_memory: Option<u64>,
     /// Poses kept per session trajectory.
     #[arg(long, env = "SLAMD_TRAJECTORY_CAPACITY", default_value_t = 100_000)]
     trajectory_capacity: usize,
@@ -134,6 +142,11 @@ impl ServeArgs {
                 max_steps_per_batch: self.max_steps_per_batch,
                 max_sightings_per_step: self.max_sightings_per_step,
                 max_landmarks_cap: self.max_landmarks,
+                max_seq_gap: self.max_seq_gap,
+                max_memory: self
+                    .max_memory
+                    .or_else(slamd::sessions::memory::default_limit)
+                    .unwrap_or(u64::MAX),
                 trajectory_capacity: self.trajectory_capacity,
                 ..Limits::default()
             },
@@ -152,6 +165,10 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
     match Cli::parse().command {
         Command::Serve(args) => {
             let config = args.config()?;
+            tracing::info!(
+                max_memory = config.limits.max_memory,
+                "memory budget for session state and large reads [bytes]"
+            );
             let listener = bind(&args.addr, config.tokens.is_some()).await?;
             serve(listener, config, shutdown_signal()).await?;
         }

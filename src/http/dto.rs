@@ -10,7 +10,7 @@ use utoipa::ToSchema;
 use super::error::ApiError;
 use crate::sessions::{
     BatchEvent, BatchResult, Checkpoint, Fleet, LandmarkStatus, LandmarkView, MapSnapshot,
-    SessionSpec, SessionStats, StepInput, StepStatus,
+    SessionSpec, SessionStats, StateCopy, StepInput, StepStatus,
 };
 use crate::slam::{
     chi2, AckermannGeometry, AssociationConfig, AssociationMode, Control, FilterConfig,
@@ -740,8 +740,10 @@ impl From<&ObservationDto> for Observation {
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct StepDto {
-    /// Retry key: a step whose seq is not above the last applied one is a `duplicate` and is
-    /// not applied. Steps without seq always apply.
+    /// Retry key: a step whose seq was applied before is a `duplicate` and is not applied
+    /// again; one at or below the last applied seq that was never applied refuses the batch
+    /// (409 `seq_out_of_order`), and one more than the server's `--max-seq-gap` above it
+    /// (422 `seq_gap_too_large`). Steps without seq always apply.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seq: Option<u64>,
     /// Client time stamp [s], stored with the trajectory.
@@ -887,7 +889,7 @@ impl From<&SightingOutcome> for SightingResultDto {
 pub enum StepStatusDto {
     /// Predicted and updated.
     Applied,
-    /// Its seq was not above the last applied one: skipped.
+    /// Its seq was applied before (a retry): skipped.
     Duplicate,
     /// Multi-robot sessions: accepted (durable) and held until the reorder window passes it;
     /// its results show later in `/events` and the trajectory.
@@ -1218,6 +1220,56 @@ pub struct StateResponse {
     pub mean: Vec<f64>,
     /// The covariance, row-major.
     pub covariance: Matrix,
+}
+
+impl StateResponse {
+    /// The JSON of the [`StateResponse`] of `st`, byte for byte, in chunks of about
+    /// `chunk` bytes: the head, then the covariance a few rows at a time, written as they are
+    /// asked for. A reader of a large state thus holds its copy of P and one chunk, not P
+    /// again as rows plus its whole text (9× the copy at 1000 landmarks).
+    pub fn json_chunks(st: StateCopy, chunk: usize) -> impl Iterator<Item = Vec<u8>> + Send {
+        #[derive(Serialize)]
+        struct Head<'a> {
+            version: u64,
+            seq: Option<u64>,
+            labels: &'a [String],
+            mean: &'a [f64],
+        }
+        let mut head = serde_json::to_vec(&Head {
+            version: st.version,
+            seq: st.seq,
+            labels: &st.labels,
+            mean: &st.mean,
+        })
+        .expect("numbers and strings serialise");
+        head.pop(); // the closing brace
+        head.extend_from_slice(b",\"covariance\":[");
+        let p = st.covariance;
+        let n = p.nrows();
+        let mut row = 0;
+        let mut first = Some(head);
+        std::iter::from_fn(move || {
+            if row > n {
+                return None;
+            }
+            let mut out = first.take().unwrap_or_default();
+            let mut values = Vec::with_capacity(p.ncols());
+            while row < n && out.len() < chunk {
+                if row > 0 {
+                    out.push(b',');
+                }
+                values.clear();
+                values.extend(p.row(row).iter().copied());
+                serde_json::to_writer(&mut out, &values).expect("numbers serialise");
+                row += 1;
+            }
+            if row == n {
+                out.extend_from_slice(b"]}");
+                row += 1;
+            }
+            Some(out)
+        })
+    }
 }
 
 /// One pose of the trajectory.

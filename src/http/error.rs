@@ -184,6 +184,12 @@ impl From<SessionError> for ApiError {
             SessionError::StampTooOld { step, .. } => {
                 Self::new(StatusCode::CONFLICT, "stamp_too_old", detail).at_step(*step)
             }
+            SessionError::SeqOutOfOrder { step, .. } => {
+                Self::new(StatusCode::CONFLICT, "seq_out_of_order", detail).at_step(*step)
+            }
+            SessionError::SeqGapTooLarge { step, .. } => {
+                Self::unprocessable("seq_gap_too_large", detail).at_step(*step)
+            }
             SessionError::UnknownRobot(_) => {
                 Self::new(StatusCode::NOT_FOUND, "unknown_robot", detail)
             }
@@ -194,6 +200,10 @@ impl From<SessionError> for ApiError {
             SessionError::RobotRequired => {
                 Self::new(StatusCode::CONFLICT, "robot_required", detail)
             }
+            SessionError::MemoryBudgetExceeded { .. } => {
+                Self::unprocessable("memory_budget_exceeded", detail)
+            }
+            SessionError::NonFiniteState => Self::unprocessable("non_finite_state", detail),
             SessionError::UnknownLandmark(_) => {
                 Self::new(StatusCode::NOT_FOUND, "unknown_landmark", detail)
             }

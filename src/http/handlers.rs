@@ -14,7 +14,7 @@ use utoipa::{IntoParams, ToSchema};
 use super::auth::Caller;
 use super::dto::*;
 use super::error::ApiError;
-use super::etag::{cached, tag};
+use super::etag::{cached, matches, tag};
 use super::extract::{ApiJson, ApiJsonOrDefault, ApiQuery};
 use super::AppState;
 use crate::sessions::{Entity, MapSnapshot, Session};
@@ -452,7 +452,8 @@ pub struct StateQuery {
     responses((status = 200, body = StateResponse), (status = 304, description = "Not modified"),
               (status = 400, description = "invalid_query: a malformed or unknown query parameter", body = Problem, content_type = "application/problem+json"),
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json"),
-              (status = 422, description = "state_too_large", body = Problem, content_type = "application/problem+json")))]
+              (status = 422, description = "state_too_large", body = Problem, content_type = "application/problem+json"),
+              (status = 503, description = "memory_budget_exceeded: the server's memory budget has no room for the copy now", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_state(
     State(app): State<AppState>,
     caller: Caller,
@@ -467,15 +468,50 @@ pub async fn get_state(
             "max: at most {STATE_MAX_CAP}"
         )));
     }
+    let snap = s.snapshot();
+    if matches(&headers, &tag(snap.version)) {
+        return Ok(cached(&headers, tag(snap.version), || ()));
+    }
+    // The copy of P counts against the memory budget until its last byte is sent.
+    let dim = snap.stats.state_dim as u64;
+    let held = app
+        .registry
+        .counters()
+        .memory
+        .hold(8 * dim * dim + STATE_CHUNK as u64)
+        .ok_or_else(|| {
+            ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "memory_budget_exceeded",
+                "the server's memory budget has no room for this state copy now; retry later",
+            )
+        })?;
     let st = s.state_copy(max)?;
-    Ok(cached(&headers, tag(st.version), || StateResponse {
-        version: st.version,
-        seq: st.seq,
-        labels: st.labels,
-        mean: st.mean,
-        covariance: rows(&st.covariance),
-    }))
+    let etag = tag(st.version);
+    let chunks = StateResponse::json_chunks(st, STATE_CHUNK).map(move |c| {
+        let _held = &held;
+        Ok::<_, std::convert::Infallible>(axum::body::Bytes::from(c))
+    });
+    let mut res = Response::new(axum::body::Body::from_stream(
+        futures_util::stream::iter(chunks),
+    ));
+    let h = res.headers_mut();
+    h.insert(
+        header::CONTENT_TYPE,
+        header::HeaderValue::from_static("application/json"),
+    );
+    if let Ok(v) = header::HeaderValue::from_str(&etag) {
+        h.insert(header::ETAG, v);
+    }
+    h.insert(
+        header::CACHE_CONTROL,
+        header::HeaderValue::from_static("no-cache"),
+    );
+    Ok(res)
 }
+
+/// Bytes per chunk of a streamed `/state` body.
+const STATE_CHUNK: usize = 64 * 1024;
 
 /// Query of `GET /trajectory`.
 #[derive(Debug, Clone, Copy, Default, Deserialize, IntoParams)]

@@ -119,6 +119,18 @@ impl HttpMetrics {
             "Live sessions.",
             registry.len() as u64,
         );
+        gauge(
+            &mut o,
+            "slamd_memory_budget_used_bytes",
+            "Bytes of session state and large reads counted against --max-memory.",
+            c.memory.used(),
+        );
+        gauge(
+            &mut o,
+            "slamd_memory_budget_limit_bytes",
+            "The memory budget (--max-memory).",
+            c.memory.limit(),
+        );
         let counters = [
             (
                 "slamd_sessions_created_total",

@@ -14,6 +14,7 @@ use std::time::Duration;
 
 use nalgebra::{Matrix2, Matrix3, Vector2};
 
+use super::seqs::SeqRuns;
 use super::session::{
     Checkpoint, FleetProgress, KeyframeRecord, RobotProgress, StepInput, TrajectoryPoint,
 };
@@ -50,6 +51,12 @@ const CHECKPOINT_V3: u8 = 3;
 /// V2, then a multi-robot flag and (if set) the fleet's state as in V3, then the keyframe rings
 /// and records of a smoother; written only for sessions with a smoother.
 const CHECKPOINT_V4: u8 = 4;
+/// What every checkpoint is written as since seqs are remembered (see
+/// [`super::seqs`]): V2, then a flags byte (1: multi-robot, 2: smoother), the fleet's state as
+/// in V3 followed by each robot's accepted seq runs, the smoother's part as in V4, and for a
+/// single robot its applied seq runs. Older versions decode with every seq up to the last
+/// applied one counting as applied.
+const CHECKPOINT_V5: u8 = 5;
 /// Format of trajectory segments.
 const POINTS_V1: u8 = 1;
 /// Points with their robot (multi-robot sessions only).
@@ -136,6 +143,13 @@ impl Enc {
         self.f64(x);
         self.f64(y);
         self.f64(theta);
+    }
+    fn runs(&mut self, r: &SeqRuns) {
+        self.len(r.runs.len());
+        for (a, b) in &r.runs {
+            self.u64(*a);
+            self.u64(*b);
+        }
     }
     fn duration(&mut self, d: Duration) {
         self.u64(d.as_secs());
@@ -247,6 +261,14 @@ impl<'a> Dec<'a> {
             y: self.f64()?,
             theta: self.f64()?,
         })
+    }
+    fn runs(&mut self) -> Result<SeqRuns, DecodeError> {
+        let n = self.count(16)?;
+        let mut runs = std::collections::VecDeque::with_capacity(n);
+        for _ in 0..n {
+            runs.push_back((self.u64()?, self.u64()?));
+        }
+        Ok(SeqRuns { runs })
     }
     fn duration(&mut self) -> Result<Duration, DecodeError> {
         let secs = self.u64()?;
@@ -783,6 +805,7 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
     let Checkpoint {
         filter,
         last_seq,
+        applied_seqs,
         last_stamp,
         version,
         batches,
@@ -806,11 +829,7 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
     } = filter;
     let smoothed = !clones.is_empty();
     let mut e = Enc::with_capacity(256 + 8 * (mean.len() + covariance_lower.len()));
-    e.u8(match (smoothed, fleet.is_some()) {
-        (true, _) => CHECKPOINT_V4,
-        (false, true) => CHECKPOINT_V3,
-        (false, false) => CHECKPOINT_V2,
-    });
+    e.u8(CHECKPOINT_V5);
     e.f64s(mean);
     e.f64s(covariance_lower);
     e.len(landmarks.len());
@@ -895,13 +914,12 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
     e.duration(*apply_time_total);
     e.duration(*apply_time_max_step);
     e.u64(*next_index);
-    if smoothed {
-        e.u8(u8::from(fleet.is_some()));
-    }
+    e.u8(u8::from(fleet.is_some()) | (u8::from(smoothed) << 1));
     if let Some(FleetProgress {
         robots,
         watermark,
         pending,
+        accepted,
     }) = fleet
     {
         e.len(robots.len());
@@ -919,6 +937,12 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
         }
         e.opt_f64(*watermark);
         e.steps(pending, true);
+        for (k, r) in robots.iter().enumerate() {
+            match accepted.get(k) {
+                Some(runs) => e.runs(runs),
+                None => e.runs(&SeqRuns::upto(r.seq)),
+            }
+        }
     }
     if smoothed {
         e.len(clones.len());
@@ -956,6 +980,12 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
                     e.pose(p);
                 }
             }
+        }
+    }
+    if fleet.is_none() {
+        match applied_seqs {
+            Some(runs) => e.runs(runs),
+            None => e.runs(&SeqRuns::upto(*last_seq)),
         }
     }
     e.buf
@@ -1010,9 +1040,16 @@ pub(crate) fn decode_points(buf: &[u8]) -> Result<Vec<TrajectoryPoint>, DecodeEr
 /// Decodes [`encode_checkpoint`]'s output (with an empty trajectory).
 pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     let mut d = Dec::new(buf);
-    let version = d.version_in(&[CHECKPOINT_V1, CHECKPOINT_V2, CHECKPOINT_V3, CHECKPOINT_V4])?;
-    let smoothed = version == CHECKPOINT_V4;
-    let v3 = version == CHECKPOINT_V3;
+    let format = d.version_in(&[
+        CHECKPOINT_V1,
+        CHECKPOINT_V2,
+        CHECKPOINT_V3,
+        CHECKPOINT_V4,
+        CHECKPOINT_V5,
+    ])?;
+    let v5 = format == CHECKPOINT_V5;
+    let mut smoothed = format == CHECKPOINT_V4;
+    let v3 = format == CHECKPOINT_V3;
     let mean = d.f64s()?;
     let covariance_lower = d.f64s()?;
     let n = d.count(21)?;
@@ -1023,7 +1060,7 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
             observations: d.u64()?,
             evidence: d.f64()?,
             label: d.opt_f64()?,
-            first_estimate: if version != CHECKPOINT_V1 && d.bool()? {
+            first_estimate: if format != CHECKPOINT_V1 && d.bool()? {
                 Some([d.f64()?, d.f64()?])
             } else {
                 None
@@ -1072,7 +1109,16 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     let apply_time_total = d.duration()?;
     let apply_time_max_step = d.duration()?;
     let next_index = d.u64()?;
-    let multi = v3 || (smoothed && d.bool()?);
+    let multi = if v5 {
+        let flags = d.u8()?;
+        if flags > 3 {
+            return d.err("unknown checkpoint flags");
+        }
+        smoothed = flags & 2 != 0;
+        flags & 1 != 0
+    } else {
+        v3 || (smoothed && d.bool()?)
+    };
     let fleet = if multi {
         let n = d.count(4)?;
         let mut robots = Vec::with_capacity(n);
@@ -1086,10 +1132,16 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
         }
         let watermark = d.opt_f64()?;
         let pending = d.steps(true)?;
+        let accepted = if v5 {
+            robots.iter().map(|_| d.runs()).collect::<Result<_, _>>()?
+        } else {
+            Vec::new()
+        };
         Some(FleetProgress {
             robots,
             watermark,
             pending,
+            accepted,
         })
     } else {
         None
@@ -1117,6 +1169,11 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
             });
         }
     }
+    let applied_seqs = if v5 && fleet.is_none() {
+        Some(d.runs()?)
+    } else {
+        None
+    };
     d.end()?;
     Ok(Checkpoint {
         filter: FilterSnapshot {
@@ -1129,6 +1186,7 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
             clones,
         },
         last_seq,
+        applied_seqs,
         last_stamp,
         version,
         batches,

@@ -48,6 +48,13 @@ pub enum SessionError {
     /// one: applying it would be out of order, so the whole batch was refused.
     #[error("step {step}: stamp {stamp} is older than {limit}, already applied or accepted")]
     StampTooOld { step: usize, stamp: f64, limit: f64 },
+    /// A step's seq is at or below the last applied one but was never applied: it arrived
+    /// after a later step, so the whole batch was refused (see [`super::seqs`]).
+    #[error("step {step}: seq {seq} was not applied and is not above the last applied seq {last}; steps must arrive in seq order")]
+    SeqOutOfOrder { step: usize, seq: u64, last: u64 },
+    /// A step's seq jumps further past the last applied one than the server allows.
+    #[error("step {step}: seq {seq} is more than {limit} above the last applied seq (or 0)")]
+    SeqGapTooLarge { step: usize, seq: u64, limit: u64 },
     /// A robot name (or index) the session does not have.
     #[error("no robot {0} in this session")]
     UnknownRobot(String),
@@ -63,6 +70,12 @@ pub enum SessionError {
     /// The batch as a whole names more new landmarks than the map may hold.
     #[error("the map would hold {would} landmarks; the limit is {limit}")]
     TooManyLandmarks { would: usize, limit: usize },
+    /// Applying the batch would make the state non-finite (an overflow); nothing was applied.
+    #[error("applying this batch would make the state non-finite (an overflow of the mean or covariance); nothing was applied")]
+    NonFiniteState,
+    /// The server's memory budget (`--max-memory`) cannot hold what this would add.
+    #[error("this needs {need} more bytes; the server's memory budget holds {used} of {limit}")]
+    MemoryBudgetExceeded { need: u64, used: u64, limit: u64 },
     /// A covariance query named a landmark that is not in the state.
     #[error("no landmark {0} in the state")]
     UnknownLandmark(String),

@@ -6,6 +6,8 @@
 //!   workers, the cheap snapshot readers use, and its trajectory.
 //! - [`events`]: the per-session broadcast of applied batches with a replay ring for resuming.
 //! - [`registry`]: the map of live sessions, server-wide limits and counters, recovery at start.
+//! - [`seqs`]: which client seqs a session has applied: duplicates told from late steps.
+//! - [`memory`]: the server-wide memory budget sessions and large reads count against.
 //! - [`journal`]: the input log, CRC-framed segment files written on the request's worker.
 //! - [`store`]: durability — the journal, SQLite sessions and checkpoints, the group-committing
 //!   writer.
@@ -15,7 +17,9 @@ pub mod codec;
 pub mod error;
 pub mod events;
 pub mod journal;
+pub mod memory;
 pub mod registry;
+pub mod seqs;
 pub mod session;
 pub mod spec;
 pub mod store;

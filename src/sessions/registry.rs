@@ -8,6 +8,7 @@ use std::sync::{Arc, Mutex, PoisonError, RwLock};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use super::error::SessionError;
+use super::memory::MemoryBudget;
 use super::session::{BatchResult, Checkpoint, Session, StepStatus};
 use super::spec::{Fleet, SessionSpec};
 use super::store::{LoggedBatch, Store, StoreConfig, StoreError, StoredSession};
@@ -54,6 +55,12 @@ pub struct Limits {
     pub trajectory_capacity: usize,
     /// Batch events kept per session for `Last-Event-ID` resume.
     pub event_replay: usize,
+    /// How far a step's seq may be above the last applied one (the first seq above 0), so a
+    /// stray `u64::MAX` cannot end a session's numbering (see [`super::seqs`]).
+    pub max_seq_gap: u64,
+    /// The server-wide memory budget [bytes] for session state and large reads (see
+    /// [`super::memory`]); `u64::MAX` for none.
+    pub max_memory: u64,
 }
 
 impl Default for Limits {
@@ -66,6 +73,8 @@ impl Default for Limits {
             max_landmarks_cap: 10_000,
             trajectory_capacity: 100_000,
             event_replay: 1024,
+            max_seq_gap: super::seqs::DEFAULT_MAX_SEQ_GAP,
+            max_memory: u64::MAX,
         }
     }
 }
@@ -95,6 +104,18 @@ pub struct Counters {
     pub sightings_rejected: AtomicU64,
     /// Sightings dropped as ambiguous.
     pub sightings_ambiguous: AtomicU64,
+    /// The memory budget every session and large read counts against.
+    pub memory: Arc<MemoryBudget>,
+}
+
+impl Counters {
+    /// Counters at zero under a memory budget of `limit` bytes.
+    pub fn with_memory_limit(limit: u64) -> Self {
+        Self {
+            memory: Arc::new(MemoryBudget::new(limit)),
+            ..Self::default()
+        }
+    }
 }
 
 impl Counters {
@@ -220,6 +241,7 @@ impl Registry {
     pub fn new(limits: Limits) -> Self {
         Self {
             limits,
+            counters: Arc::new(Counters::with_memory_limit(limits.max_memory)),
             ..Self::default()
         }
     }
@@ -231,7 +253,7 @@ impl Registry {
     pub fn open(limits: Limits, config: &StoreConfig) -> Result<Self, StoreError> {
         let t0 = Instant::now();
         let store = Arc::new(Store::open(config)?);
-        let counters = Arc::<Counters>::default();
+        let counters = Arc::new(Counters::with_memory_limit(limits.max_memory));
         let mut sessions = HashMap::new();
         let mut failed = HashMap::new();
         let mut replayed = 0;
@@ -244,6 +266,8 @@ impl Registry {
             match recover(&store, &row, log, limits, &counters) {
                 Ok((s, n)) => {
                     replayed += n;
+                    // A stored session comes back whatever the budget says.
+                    s.charge_recovered();
                     sessions.insert(row.id, s);
                 }
                 Err(reason) => {
@@ -498,20 +522,26 @@ impl Registry {
                 by_owner: s.owner().map(|o| (&self.pending_by_owner, o.to_string())),
             }
         };
+        s.charge_new()?;
         if let Some(store) = &self.store {
-            let (store, s, checkpoint) = (store.clone(), s.clone(), checkpoint.cloned());
-            tokio::task::spawn_blocking(move || {
+            let (store, s2, checkpoint) = (store.clone(), s.clone(), checkpoint.cloned());
+            let stored = tokio::task::spawn_blocking(move || {
                 store.create(
-                    s.id(),
-                    secs(s.created_at()),
-                    s.spec(),
-                    s.fleet(),
-                    s.owner(),
+                    s2.id(),
+                    secs(s2.created_at()),
+                    s2.spec(),
+                    s2.fleet(),
+                    s2.owner(),
                     checkpoint.as_ref(),
                 )
             })
             .await
-            .map_err(join_error)??;
+            .map_err(join_error)
+            .and_then(|r| r.map_err(SessionError::from));
+            if let Err(e) = stored {
+                s.uncharge();
+                return Err(e);
+            }
         }
         self.sessions
             .write()

@@ -16,6 +16,7 @@ use serde::{Deserialize, Serialize};
 use super::error::SessionError;
 use super::events::{BatchEvent, EventHub};
 use super::registry::{Counters, Limits, SessionId};
+use super::seqs::{SeqClass, SeqRuns};
 use super::spec::{Fleet, SessionSpec};
 use super::store::{CheckpointRecord, Store};
 use crate::slam::smoother::{smoothed_between, Keyframe};
@@ -30,7 +31,9 @@ pub struct StepInput {
     /// The robot that moved and sensed (its index in the fleet; 0 in a single-robot session).
     #[serde(default)]
     pub robot: usize,
-    /// Client sequence number; a step whose seq is not above the last applied one is skipped.
+    /// Client sequence number: a step whose seq was applied before is skipped as a duplicate;
+    /// one at or below the last applied seq that was not refuses its batch (see
+    /// [`super::seqs`]).
     pub seq: Option<u64>,
     /// Client time stamp [s], kept in the trajectory; the filter uses only `dt`.
     pub stamp: Option<f64>,
@@ -48,7 +51,7 @@ pub struct StepInput {
 pub enum StepStatus {
     /// Predicted and updated.
     Applied,
-    /// Skipped: its seq was not above the last applied one.
+    /// Skipped: its seq was applied before (a retry).
     Duplicate,
     /// Accepted (durable) and held in the session's reorder buffer; it is applied in stamp
     /// order once the window has passed it (see [`Fleet::reorder_window`]).
@@ -195,6 +198,11 @@ pub struct FleetProgress {
     pub watermark: Option<f64>,
     /// Accepted steps not applied yet, in application order (stamp, then arrival).
     pub pending: Vec<StepInput>,
+    /// Per robot, the seqs accepted (applied or queued), as [`super::seqs`] remembers them;
+    /// empty in a state stored before they were (then each robot's `seq` and everything below
+    /// it counts as accepted).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub accepted: Vec<SeqRuns>,
 }
 
 /// One trajectory entry.
@@ -279,6 +287,10 @@ pub struct Checkpoint {
     pub filter: FilterSnapshot,
     /// Highest seq applied.
     pub last_seq: Option<u64>,
+    /// The applied seqs a single-robot session remembers (see [`super::seqs`]); `None` in a
+    /// state stored before they were, which then counts every seq up to `last_seq` as applied.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub applied_seqs: Option<SeqRuns>,
     /// Stamp of the last applied step that had one.
     pub last_stamp: Option<f64>,
     /// Session version.
@@ -306,11 +318,14 @@ pub struct Checkpoint {
 }
 
 /// Mutable per-session state, behind the std mutex.
+#[derive(Clone)]
 struct SessionState {
     /// The estimator.
     filter: EkfSlam,
     /// Highest seq applied so far.
     last_seq: Option<u64>,
+    /// The applied seqs remembered (single-robot sessions; a fleet keeps them per robot).
+    applied: SeqRuns,
     /// Stamp of the last applied step that had one.
     last_stamp: Option<f64>,
     /// See [`MapSnapshot::version`].
@@ -329,9 +344,13 @@ struct SessionState {
     fleet: Option<FleetState>,
     /// With a smoother: the keyframes the kept trajectory needs, oldest first.
     keyframes: VecDeque<KeyframeRecord>,
+    /// Set by a step an operation of which the filter refused because it would have made the
+    /// state non-finite (see [`EkfSlam::may_overflow`]); read after a trial run.
+    non_finite: bool,
 }
 
 /// [`FleetProgress`] plus the session's fixed ordering settings.
+#[derive(Clone)]
 struct FleetState {
     /// Robot names, in state order.
     names: Vec<String>,
@@ -369,6 +388,8 @@ pub struct Session {
     deleted: AtomicBool,
     /// Where batches are logged before they are applied; `None` keeps the session in memory.
     store: Option<Arc<Store>>,
+    /// Bytes this session counts in the server's memory budget (see [`super::memory`]).
+    charged: std::sync::atomic::AtomicU64,
     /// Who it belongs to (the owner of the token that created it); `None` when the server ran
     /// without tokens. Immutable and persisted, so isolation survives restarts.
     owner: Option<String>,
@@ -389,8 +410,31 @@ fn warn_checkpoint(id: SessionId, e: &SessionError) {
     tracing::warn!(session = %id, error = %e, "checkpoint failed; the log keeps every batch");
 }
 
-fn is_duplicate(seq: Option<u64>, last: Option<u64>) -> bool {
-    matches!((seq, last), (Some(s), Some(l)) if s <= l)
+/// Whether step `step` with seq `seq` is fresh (to be applied) or a duplicate (skipped) against
+/// the seqs `runs` remembers and the fresh ones `batch` of earlier steps of its batch.
+/// `max_gap`: the live rules, which refuse a seq out of order or too far ahead; `None` when
+/// replaying the log, which holds only batches once accepted, so an out-of-order seq there
+/// comes from a release that skipped it as a duplicate, and is skipped again.
+fn fresh_seq(
+    runs: &SeqRuns,
+    batch: &[u64],
+    step: usize,
+    seq: u64,
+    max_gap: Option<u64>,
+) -> Result<bool, SessionError> {
+    let last = batch.last().copied().or(runs.last());
+    match (runs.classify(seq, batch), max_gap) {
+        (SeqClass::Duplicate, _) | (SeqClass::OutOfOrder, None) => Ok(false),
+        (SeqClass::OutOfOrder, Some(_)) => Err(SessionError::SeqOutOfOrder {
+            step,
+            seq,
+            last: last.unwrap_or(0),
+        }),
+        (SeqClass::Fresh, Some(limit)) if seq - last.unwrap_or(0) > limit => {
+            Err(SessionError::SeqGapTooLarge { step, seq, limit })
+        }
+        (SeqClass::Fresh, _) => Ok(true),
+    }
 }
 
 impl Session {
@@ -471,6 +515,7 @@ impl Session {
             counters,
             deleted: AtomicBool::new(false),
             store,
+            charged: std::sync::atomic::AtomicU64::new(0),
             owner: None,
         }
     }
@@ -523,9 +568,10 @@ impl Session {
         self.deleted.store(false, Ordering::SeqCst);
     }
 
-    /// Ends the session's event streams once it is gone.
+    /// Ends the session's event streams once it is gone, and its count in the memory budget.
     pub(crate) fn finish_delete(&self) {
         self.events.close();
+        self.uncharge();
     }
 
     fn lock(&self) -> Result<MutexGuard<'_, SessionState>, SessionError> {
@@ -700,13 +746,107 @@ impl Session {
             return Err(SessionError::NotFound(self.id.to_string()));
         }
         let st = self.lock()?;
-        if let Err(e) = self.check(&st, steps, true) {
+        let admitted = self.check(&st, steps, true).and_then(|new_landmarks| {
+            self.trial(&st, steps)?;
+            self.reserve_growth(&st, steps.len(), new_landmarks)
+        });
+        if let Err(e) = admitted {
             self.counters
                 .batches_refused
                 .fetch_add(1, Ordering::Relaxed);
             return Err(e);
         }
         Ok(st.stats.batches + 1)
+    }
+
+    /// Counts against the memory budget what the session may grow to by a batch of `steps`
+    /// steps adding up to `new_landmarks` landmarks (see [`SessionState::footprint_after`]);
+    /// refused, with nothing counted, when that does not fit. The next commit settles the
+    /// count to what the session really holds.
+    fn reserve_growth(
+        &self,
+        st: &SessionState,
+        steps: usize,
+        new_landmarks: usize,
+    ) -> Result<(), SessionError> {
+        let after = st.footprint_after(steps, new_landmarks, self.limits.trajectory_capacity);
+        let charged = self.charged.load(Ordering::Acquire);
+        let extra = after.saturating_sub(charged);
+        let budget = &self.counters.memory;
+        if extra > 0 && !budget.try_add(extra) {
+            return Err(SessionError::MemoryBudgetExceeded {
+                need: extra,
+                used: budget.used(),
+                limit: budget.limit(),
+            });
+        }
+        self.charged.fetch_add(extra, Ordering::AcqRel);
+        Ok(())
+    }
+
+    /// Sets the session's count in the memory budget to what its state holds now.
+    fn settle(&self, st: &SessionState) {
+        if self.deleted.load(Ordering::SeqCst) {
+            return;
+        }
+        let now = st.footprint();
+        let was = self.charged.swap(now, Ordering::AcqRel);
+        let budget = &self.counters.memory;
+        if now > was {
+            budget.add(now - was);
+        } else {
+            budget.sub(was - now);
+        }
+    }
+
+    /// Counts a new (or imported) session's state against the memory budget; refused when it
+    /// does not fit.
+    pub(crate) fn charge_new(&self) -> Result<(), SessionError> {
+        let bytes = self.lock()?.footprint();
+        let budget = &self.counters.memory;
+        if !budget.try_add(bytes) {
+            return Err(SessionError::MemoryBudgetExceeded {
+                need: bytes,
+                used: budget.used(),
+                limit: budget.limit(),
+            });
+        }
+        self.charged.store(bytes, Ordering::Release);
+        Ok(())
+    }
+
+    /// Counts a session recovered at start, whatever the budget (it exists already).
+    pub(crate) fn charge_recovered(&self) {
+        if let Ok(st) = self.lock() {
+            self.settle(&st);
+        }
+    }
+
+    /// Stops counting the session (deleted, or never admitted).
+    pub(crate) fn uncharge(&self) {
+        self.counters
+            .memory
+            .sub(self.charged.swap(0, Ordering::AcqRel));
+    }
+
+    /// Refuses a checked batch whose application would make the state non-finite. Only a
+    /// batch that [`EkfSlam::may_overflow`] (a huge state or control) is tried, on a copy of
+    /// the state: a rare cost, paid before the batch is logged, so a refused batch is in
+    /// neither memory nor the log and a replay never meets it. Every other batch is applied
+    /// directly, with no copy of P on the hot path.
+    fn trial(&self, st: &SessionState, steps: &[StepInput]) -> Result<(), SessionError> {
+        let queued = st.fleet.iter().flat_map(|f| f.progress.pending.iter());
+        let controls = steps.iter().chain(queued).map(|s| s.control.as_ref());
+        if !st.filter.may_overflow(controls) {
+            return Ok(());
+        }
+        let mut trial = st.clone();
+        // A trial releases everything queued, as the latest a later batch could.
+        trial.apply_all(steps, true, self.limits.trajectory_capacity);
+        if trial.non_finite {
+            return Err(SessionError::NonFiniteState);
+        }
+        Ok(())
     }
 
     /// A failed log write: the batch was not applied. (Deleted meanwhile: not found.)
@@ -734,6 +874,7 @@ impl Session {
         }
         let before = st.filter.stats().clone();
         let (result, event) = st.apply_all(steps, flush, self.limits.trajectory_capacity);
+        self.settle(&st);
         let snap = Arc::new(st.snapshot());
         *self
             .snapshot
@@ -858,13 +999,14 @@ impl Session {
     }
 
     /// Whole-batch validation: nothing is applied unless every step would be. `limits`:
-    /// whether the server's batch-size limits apply (not when replaying the log).
+    /// whether the server's batch-size limits apply (not when replaying the log). Returns the
+    /// most landmarks the batch can add (exact with known correspondences).
     fn check(
         &self,
         st: &SessionState,
         steps: &[StepInput],
         limits: bool,
-    ) -> Result<(), SessionError> {
+    ) -> Result<usize, SessionError> {
         let limit = self.limits.max_steps_per_batch;
         if limits && steps.len() > limit {
             return Err(SessionError::TooManySteps {
@@ -872,7 +1014,8 @@ impl Session {
                 limit,
             });
         }
-        let mut last = st.last_seq;
+        let max_gap = limits.then_some(self.limits.max_seq_gap);
+        let mut batch_seqs = Vec::new();
         let mut progress = st.fleet.as_ref().map(|f| f.progress.clone());
         let mut fresh = Vec::with_capacity(steps.len());
         for (i, s) in steps.iter().enumerate() {
@@ -892,7 +1035,7 @@ impl Session {
                     return Err(SessionError::UnknownRobot(s.robot.to_string()));
                 }
                 let p = progress.as_mut().expect("a fleet has its progress");
-                fresh.extend(FleetState::check(p, i, s)?);
+                fresh.extend(FleetState::check(p, i, s, max_gap)?);
             } else if s.robot != 0 || !s.robot_sightings.is_empty() {
                 return Err(SessionError::NotMultiRobot);
             }
@@ -904,29 +1047,35 @@ impl Session {
                     &s.robot_sightings,
                 )
                 .map_err(|error| SessionError::Step { step: i, error })?;
-            if st.fleet.is_none() && !is_duplicate(s.seq, last) {
-                last = s.seq.or(last);
-                fresh.push(s);
+            if st.fleet.is_none() {
+                match s.seq {
+                    None => fresh.push(s),
+                    Some(q) => {
+                        if fresh_seq(&st.applied, &batch_seqs, i, q, max_gap)? {
+                            batch_seqs.push(q);
+                            fresh.push(s);
+                        }
+                    }
+                }
             }
         }
         let f = &st.filter;
+        // Queued steps will create their landmarks too.
+        let queued = st.fleet.iter().flat_map(|fl| fl.progress.pending.iter());
+        let sightings = fresh.iter().copied().chain(queued).flat_map(|s| s.observations.iter());
+        let limit = f.config().landmarks.max_landmarks;
         if f.config().association.mode == AssociationMode::Known {
-            // Queued steps will create their landmarks too.
-            let queued = st.fleet.iter().flat_map(|fl| fl.progress.pending.iter());
-            let would = f.landmarks().len()
-                + f.new_names(
-                    fresh
-                        .iter()
-                        .copied()
-                        .chain(queued)
-                        .flat_map(|s| s.observations.iter()),
-                );
-            let limit = f.config().landmarks.max_landmarks;
+            let new = f.new_names(sightings);
+            let would = f.landmarks().len() + new;
             if would > limit {
                 return Err(SessionError::TooManyLandmarks { would, limit });
             }
+            return Ok(new);
         }
-        Ok(())
+        // Unknown correspondences: each sighting may start a landmark, up to the limit.
+        Ok(sightings
+            .count()
+            .min(limit.saturating_sub(f.landmarks().len())))
     }
 
     /// The joint covariance block of `of`, in that order, under the short lock.
@@ -1156,6 +1305,22 @@ impl Checkpoint {
             if p.pending.iter().any(|s| s.robot >= models.len()) {
                 return Err("a queued step names a robot the session does not have".into());
             }
+            let seqs_ok = p.accepted.is_empty()
+                || (p.accepted.len() == p.robots.len()
+                    && p.accepted
+                        .iter()
+                        .zip(&p.robots)
+                        .all(|(a, r)| a.is_valid() && a.last() == r.seq));
+            if !seqs_ok {
+                return Err("accepted seqs must be ascending runs ending at each robot's seq".into());
+            }
+        }
+        let seqs_ok = self
+            .applied_seqs
+            .as_ref()
+            .is_none_or(|a| self.fleet.is_none() && a.is_valid() && a.last() == self.last_seq);
+        if !seqs_ok {
+            return Err("applied seqs must be ascending runs ending at last_seq".into());
         }
         let st = filter.state();
         if (0..st.dim()).any(|i| st.p(i, i) < 0.0) {
@@ -1238,23 +1403,33 @@ impl FleetState {
                 robots: vec![RobotProgress::default(); fleet.robots.len()],
                 watermark: None,
                 pending: Vec::new(),
+                accepted: vec![SeqRuns::default(); fleet.robots.len()],
             }),
         }
     }
 
     /// Whether step `s` (number `step` of its batch) may be accepted, advancing `p` as
     /// accepting it would: it needs a stamp no older than the last applied step's nor its
-    /// robot's last accepted one. A seq at or below its robot's last accepted one is a
-    /// duplicate (`None`), whatever its stamp.
+    /// robot's last accepted one. A seq its robot had accepted is a duplicate (`None`),
+    /// whatever its stamp; one at or below its robot's last accepted seq that was not is
+    /// refused, as in a single-robot session (see [`fresh_seq`] for `max_gap`).
     fn check<'a>(
         p: &mut FleetProgress,
         step: usize,
         s: &'a StepInput,
+        max_gap: Option<u64>,
     ) -> Result<Option<&'a StepInput>, SessionError> {
         let watermark = p.watermark;
+        if p.accepted.len() != p.robots.len() {
+            // A state stored before accepted seqs were remembered.
+            p.accepted = p.robots.iter().map(|r| SeqRuns::upto(r.seq)).collect();
+        }
         let r = &mut p.robots[s.robot];
-        if is_duplicate(s.seq, r.seq) {
-            return Ok(None);
+        let accepted = &mut p.accepted[s.robot];
+        if let Some(q) = s.seq {
+            if !fresh_seq(accepted, &[], step, q, max_gap)? {
+                return Ok(None);
+            }
         }
         let Some(t) = s.stamp else {
             return Err(SessionError::MissingStamp { step });
@@ -1270,6 +1445,9 @@ impl FleetState {
         }
         r.seq = s.seq.or(r.seq);
         r.stamp = Some(t);
+        if let Some(q) = s.seq {
+            accepted.push(q);
+        }
         Ok(Some(s))
     }
 
@@ -1348,6 +1526,7 @@ impl SessionState {
             next_index: trajectory.len() as u64,
             filter,
             last_seq: None,
+            applied: SeqRuns::default(),
             last_stamp: None,
             version: 0,
             trajectory,
@@ -1355,6 +1534,7 @@ impl SessionState {
             checkpointed: 0,
             segmented: 0,
             fleet: fleet.is_multi().then(|| FleetState::new(fleet, None)),
+            non_finite: false,
         }
     }
 
@@ -1386,6 +1566,7 @@ impl SessionState {
             keyframes: VecDeque::from(c.keyframes),
             filter,
             last_seq: c.last_seq,
+            applied: c.applied_seqs.unwrap_or_else(|| SeqRuns::upto(c.last_seq)),
             last_stamp: c.last_stamp,
             version: c.version,
             trajectory,
@@ -1403,7 +1584,32 @@ impl SessionState {
             fleet: fleet
                 .is_multi()
                 .then(|| FleetState::new(fleet, c.fleet.clone())),
+            non_finite: false,
         })
+    }
+
+    /// Bytes the state holds, as the memory budget counts them: the covariance storage (with
+    /// its slack), the mean and the kept trajectory.
+    fn footprint(&self) -> u64 {
+        let st = self.filter.state();
+        let bytes = st.covariance_bytes()
+            + 8 * st.dim()
+            + self.trajectory.len() * std::mem::size_of::<TrajectoryPoint>();
+        bytes as u64
+    }
+
+    /// The most [`SessionState::footprint`] can become after a batch of `steps` steps that
+    /// adds `new_landmarks` landmarks: the covariance storage grown as
+    /// [`crate::slam::GaussianState`] grows it, the trajectory up to `capacity`.
+    fn footprint_after(&self, steps: usize, new_landmarks: usize, capacity: usize) -> u64 {
+        let st = self.filter.state();
+        let n = st.dim() + self.filter.config().landmark_dim() * new_landmarks;
+        let cap = st.capacity();
+        let cap = if n <= cap { cap } else { n + n / 8 + 16 };
+        let points = (self.trajectory.len() + steps).min(capacity.max(1));
+        (8 * cap as u64 * cap as u64)
+            .saturating_add(8 * n as u64)
+            .saturating_add((points * std::mem::size_of::<TrajectoryPoint>()) as u64)
     }
 
     /// The store's record of the state: all of it but the trajectory points already stored.
@@ -1421,6 +1627,7 @@ impl SessionState {
         Checkpoint {
             filter: self.filter.snapshot(),
             last_seq: self.last_seq,
+            applied_seqs: self.fleet.is_none().then(|| self.applied.clone()),
             last_stamp: self.last_stamp,
             version: self.version,
             batches: self.stats.batches,
@@ -1455,13 +1662,20 @@ impl SessionState {
             removed: Vec::new(),
         };
         let Some(mut fleet) = self.fleet.take() else {
-            for s in steps {
-                if is_duplicate(s.seq, self.last_seq) {
+            for (i, s) in steps.iter().enumerate() {
+                // `check` passed on the whole batch before: a seq that is not fresh is skipped.
+                let fresh = s
+                    .seq
+                    .is_none_or(|q| fresh_seq(&self.applied, &[], i, q, None).unwrap_or(false));
+                if !fresh {
                     self.stats.steps_duplicate += 1;
                     out.push(self.duplicate(s));
                     continue;
                 }
                 out.push(self.apply_one(s, capacity, &mut ev));
+                if let Some(q) = s.seq {
+                    self.applied.push(q);
+                }
                 self.last_seq = s.seq.or(self.last_seq);
             }
             return self.finish_batch(out, 0, ev);
@@ -1469,7 +1683,7 @@ impl SessionState {
         // Queue the fresh steps; remember where this batch's ones sit in the queue.
         let mut mine: Vec<(usize, StepInput)> = Vec::new();
         for (i, s) in steps.iter().enumerate() {
-            match FleetState::check(&mut fleet.progress, i, s) {
+            match FleetState::check(&mut fleet.progress, i, s, None) {
                 Ok(Some(_)) => {
                     out.push(self.queued(s));
                     mine.push((i, s.clone()));
@@ -1534,6 +1748,11 @@ impl SessionState {
             &s.observations,
             &s.robot_sightings,
         );
+        if report.non_finite {
+            // Only a trial run (or a batch `may_overflow` misjudged) gets here; the filter
+            // refused the operation, so the state stays finite and a replay does the same.
+            self.non_finite = true;
+        }
         let took = t0.elapsed();
         self.stats.apply_time_total += took;
         self.stats.apply_time_max_step = self.stats.apply_time_max_step.max(took);

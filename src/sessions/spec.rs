@@ -64,8 +64,8 @@ impl Fleet {
     /// Refuses robots the filter cannot work with.
     pub fn validate(&self) -> Result<(), SpecError> {
         require(
-            self.reorder_window.is_finite() && self.reorder_window >= 0.0,
-            "reorder_window: must be finite and non-negative",
+            (0.0..=bounds::SECONDS).contains(&self.reorder_window),
+            "reorder_window: must be in [0, 1e6] s",
         )?;
         require(
             self.robots.len() <= MAX_ROBOTS,
@@ -85,12 +85,16 @@ impl Fleet {
                 return Err(config_err(format!("robots: {:?} appears twice", r.name)));
             }
             require(
-                r.initial_pose.is_finite(),
-                "robots.initial_pose: must be finite",
+                pose_within(&r.initial_pose),
+                "robots.initial_pose: x, y and theta must be finite and at most 1e9 in magnitude",
             )?;
             require(
-                r.model.marker.iter().all(|v| v.is_finite()),
-                "robots.marker: must be finite",
+                r.model.marker.iter().all(|v| within(*v, bounds::MOUNT)),
+                "robots.marker: must be at most 1e3 m in magnitude",
+            )?;
+            require(
+                entries_within(&r.initial_covariance, bounds::INITIAL_COVARIANCE),
+                "robots.initial_covariance: entries must be finite and at most 1e12 in magnitude",
             )?;
             check_psd("robots.initial_covariance", &r.initial_covariance)?;
             let as_config = FilterConfig {
@@ -124,6 +128,53 @@ pub enum SpecError {
 
 /// Longest accepted session name, so listings stay small.
 pub const MAX_NAME_LEN: usize = 256;
+
+/// The bounds of every numeric setting: far beyond any real robot, and tight enough that
+/// nothing the filter computes from them and from bounded controls and sightings
+/// ([`crate::slam::MAX_CONTROL`], [`crate::slam::MAX_MEASUREMENT`]) overflows in a step. A value
+/// outside them is refused with `invalid_config` (or `invalid_covariance`) naming the field.
+pub mod bounds {
+    /// `initial_pose` (and a robot's) `x`, `y` [m] and `theta` [rad]: `|v| ≤` this.
+    pub const POSE: f64 = 1e9;
+    /// Entries of `initial_covariance` (and a robot's) [m², rad²]: `|v| ≤` this (σ ≤ 10⁶ m).
+    pub const INITIAL_COVARIANCE: f64 = 1e12;
+    /// Entries of `motion.pose_noise` [m²/s, rad²/s]: `|v| ≤` this.
+    pub const POSE_NOISE: f64 = 1e6;
+    /// Each of `motion.alphas`: `0 ≤ α ≤` this.
+    pub const ALPHA: f64 = 1e3;
+    /// `motion.wheelbase` [m]: in `[WHEELBASE_MIN, WHEELBASE_MAX]`.
+    pub const WHEELBASE_MIN: f64 = 1e-3;
+    /// See [`WHEELBASE_MIN`].
+    pub const WHEELBASE_MAX: f64 = 1e3;
+    /// `motion.encoder_offset`, `sensor.offset` x and y, a robot's `marker` [m]: `|v| ≤` this.
+    pub const MOUNT: f64 = 1e3;
+    /// `sensor.range_std` [m] and `sensor.bearing_std` [rad]: at least this.
+    pub const STD_MIN: f64 = 1e-6;
+    /// `sensor.range_std` [m]: at most this.
+    pub const RANGE_STD_MAX: f64 = 1e4;
+    /// `sensor.range_std_per_m` [m/m]: `0 ≤ v ≤` this.
+    pub const RANGE_STD_PER_M_MAX: f64 = 10.0;
+    /// `sensor.bearing_std` [rad]: at most this.
+    pub const BEARING_STD_MAX: f64 = 10.0;
+    /// `sensor.max_range` [m]: positive, at most this, or unlimited.
+    pub const MAX_RANGE: f64 = 1e6;
+    /// `sensor.signature.std`: in `[STD_MIN, SIGNATURE_STD_MAX]`.
+    pub const SIGNATURE_STD_MAX: f64 = 1e6;
+    /// `smoother.keyframe_every_s` [s] and `reorder_window` [s]: at most this.
+    pub const SECONDS: f64 = 1e6;
+    /// `landmarks.prune` hit, miss, threshold and max: `|v| ≤` this.
+    pub const EVIDENCE: f64 = 1e6;
+}
+
+/// Whether `v` is finite and `|v| ≤ bound`.
+fn within(v: f64, bound: f64) -> bool {
+    v.abs() <= bound
+}
+
+/// Whether every entry of `m` is within `bound` (a NaN is not).
+fn entries_within(m: &Matrix3<f64>, bound: f64) -> bool {
+    m.iter().all(|v| within(*v, bound))
+}
 
 fn config_err(msg: impl Into<String>) -> SpecError {
     SpecError::InvalidConfig(msg.into())
@@ -172,14 +223,21 @@ impl SessionSpec {
             )?;
         }
         require(
-            self.initial_pose.is_finite(),
-            "initial_pose: must be finite",
+            pose_within(&self.initial_pose),
+            "initial_pose: x, y and theta must be finite and at most 1e9 in magnitude",
+        )?;
+        require(
+            entries_within(&self.initial_covariance, bounds::INITIAL_COVARIANCE),
+            "initial_covariance: entries must be finite and at most 1e12 in magnitude",
         )?;
         check_psd("initial_covariance", &self.initial_covariance)?;
         validate_models(f)?;
         let positive = |v: f64| v.is_finite() && v > 0.0;
         if let SignatureMode::State { std } = f.signature {
-            require(positive(std), "sensor.signature.std: must be positive")?;
+            require(
+                (bounds::STD_MIN..=bounds::SIGNATURE_STD_MAX).contains(&std),
+                "sensor.signature.std: must be in [1e-6, 1e6]",
+            )?;
         }
         require(
             !(f.update == UpdateOrder::Iterated && f.linearization == Linearization::FirstEstimate),
@@ -210,18 +268,20 @@ impl SessionSpec {
         }
         if let Some(sm) = f.smoother {
             require(
-                positive(sm.keyframe_every) && (1..=MAX_CLONE_SLOTS).contains(&sm.slots),
-                "smoother: keyframe_every_s must be positive and finite, and 1 to 256 keyframes kept",
+                positive(sm.keyframe_every)
+                    && sm.keyframe_every <= bounds::SECONDS
+                    && (1..=MAX_CLONE_SLOTS).contains(&sm.slots),
+                "smoother: keyframe_every_s must be in (0, 1e6], and 1 to 256 keyframes kept",
             )?;
         }
         if let Some(p) = l.prune {
             require(
                 [p.hit, p.miss, p.threshold, p.max]
                     .iter()
-                    .all(|v| v.is_finite())
+                    .all(|v| within(*v, bounds::EVIDENCE))
                     && p.hit > 0.0
                     && p.miss >= 0.0,
-                "landmarks.prune: finite values, hit > 0 and miss ≥ 0",
+                "landmarks.prune: values at most 1e6 in magnitude, hit > 0 and miss ≥ 0",
             )?;
         }
         Ok(())
@@ -254,47 +314,60 @@ pub fn validate_size(
 
 /// The checks on a configuration's motion and sensor (per robot in a fleet).
 fn validate_models(f: &FilterConfig) -> Result<(), SpecError> {
+    require(
+        entries_within(&f.motion_noise.pose_noise, bounds::POSE_NOISE),
+        "motion.pose_noise: entries must be finite and at most 1e6 in magnitude",
+    )?;
     check_psd("motion.pose_noise", &f.motion_noise.pose_noise)?;
     require(
         f.motion_noise
             .alphas
             .iter()
-            .all(|a| a.is_finite() && *a >= 0.0),
-        "motion.alphas: must be finite and non-negative",
+            .all(|a| (0.0..=bounds::ALPHA).contains(a)),
+        "motion.alphas: each must be in [0, 1e3]",
     )?;
     if let MotionModel::Ackermann(g) = f.motion {
         require(
-            g.wheelbase.is_finite() && g.wheelbase > 0.0,
-            "motion.wheelbase: must be positive",
+            (bounds::WHEELBASE_MIN..=bounds::WHEELBASE_MAX).contains(&g.wheelbase),
+            "motion.wheelbase: must be in [1e-3, 1e3] m",
         )?;
         require(
-            g.encoder_offset.is_finite(),
-            "motion.encoder_offset: must be finite",
+            within(g.encoder_offset, bounds::MOUNT),
+            "motion.encoder_offset: must be at most 1e3 m in magnitude",
         )?;
     }
-    let positive = |v: f64| v.is_finite() && v > 0.0;
     require(
-        positive(f.sensor.range_std),
-        "sensor.range_std: must be positive",
+        (bounds::STD_MIN..=bounds::RANGE_STD_MAX).contains(&f.sensor.range_std),
+        "sensor.range_std: must be in [1e-6, 1e4] m",
     )?;
     require(
-        f.sensor.range_std_per_m.is_finite() && f.sensor.range_std_per_m >= 0.0,
-        "sensor.range_std_per_m: must be finite and non-negative",
+        (0.0..=bounds::RANGE_STD_PER_M_MAX).contains(&f.sensor.range_std_per_m),
+        "sensor.range_std_per_m: must be in [0, 10]",
     )?;
     require(
-        positive(f.sensor.bearing_std),
-        "sensor.bearing_std: must be positive",
+        (bounds::STD_MIN..=bounds::BEARING_STD_MAX).contains(&f.sensor.bearing_std),
+        "sensor.bearing_std: must be in [1e-6, 10] rad",
     )?;
-    require(f.sensor.offset.is_finite(), "sensor.offset: must be finite")?;
+    let o = &f.sensor.offset;
     require(
-        !f.region.max_range.is_nan() && f.region.max_range > 0.0,
-        "sensor.max_range: must be positive",
+        within(o.x, bounds::MOUNT) && within(o.y, bounds::MOUNT) && within(o.theta, bounds::POSE),
+        "sensor.offset: x and y must be at most 1e3 m in magnitude, theta finite",
+    )?;
+    require(
+        f.region.max_range > 0.0
+            && (f.region.max_range <= bounds::MAX_RANGE || f.region.max_range == f64::INFINITY),
+        "sensor.max_range: must be in (0, 1e6] m, or unlimited",
     )?;
     require(
         f.region.fov > 0.0 && f.region.fov <= std::f64::consts::TAU,
         "sensor.fov: must be in (0, 2π]",
     )?;
     Ok(())
+}
+
+/// Whether a pose is finite and within [`bounds::POSE`].
+fn pose_within(p: &Pose2) -> bool {
+    [p.x, p.y, p.theta].iter().all(|v| within(*v, bounds::POSE))
 }
 
 #[cfg(test)]

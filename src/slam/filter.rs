@@ -66,6 +66,14 @@ use super::state::GaussianState;
 /// sensor, and small enough that its square cannot overflow.
 pub const MAX_MEASUREMENT: f64 = 1e6;
 
+/// Largest magnitude of a mean or covariance entry below which a batch is applied without a
+/// trial run (see [`EkfSlam::may_overflow`]): 150 orders of magnitude short of overflow.
+pub const SAFE_MAGNITUDE: f64 = 1e150;
+
+/// A control component times `max(dt, 1)`, or a `dt` [s], above which a batch gets a trial run
+/// (see [`EkfSlam::may_overflow`]): no robot moves a kilometre or a kiloradian in one step.
+pub const SAFE_CONTROL: f64 = 1e3;
+
 /// A landmark in the state.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Landmark {
@@ -139,6 +147,11 @@ pub struct StepReport {
     pub pruned: Vec<String>,
     /// The keyframe this step's pose was cloned into, with a smoother.
     pub keyframe: Option<KeyframeTaken>,
+    /// An operation of the step (its prediction, a landmark's creation) was refused because
+    /// it would have made the state non-finite: the state is as before that operation, never
+    /// non-finite, but the step is not what the client asked for (see
+    /// [`EkfSlam::may_overflow`]).
+    pub non_finite: bool,
 }
 
 /// A step's pose cloned into a keyframe slot (see [`super::SmootherConfig`]).
@@ -300,6 +313,9 @@ pub struct EkfSlam {
     stats: FilterStats,
     /// `χ²⁻¹(outlier_gate, k)` cached per `k` ≤ 3.
     outlier_threshold: [f64; 4],
+    /// Set when an operation was refused because its result would not have been finite;
+    /// cleared at the start of each step (see [`StepReport::non_finite`]).
+    refused_non_finite: bool,
 }
 
 impl EkfSlam {
@@ -365,7 +381,35 @@ impl EkfSlam {
             clones,
             stats: FilterStats::default(),
             outlier_threshold,
+            refused_non_finite: false,
         }
+    }
+
+    /// Whether applying steps (robot, control) to this state could come anywhere near a
+    /// non-finite number: a state entry above [`SAFE_MAGNITUDE`] or a control above
+    /// [`SAFE_CONTROL`]. O(n). Below both, with the configuration bounds of
+    /// [`crate::sessions::spec`], a batch of any allowed length grows the covariance
+    /// polynomially, by far less than the 150 orders of magnitude left; the session applies
+    /// such a batch directly, and gives any other one a trial run on a copy first, so that a
+    /// batch that would overflow is refused whole. Each operation also checks its own result
+    /// before writing it, so even a wrong guess here never leaves a non-finite state.
+    pub fn may_overflow<'a>(
+        &self,
+        controls: impl IntoIterator<Item = Option<&'a Control>>,
+    ) -> bool {
+        let big = |v: f64| !(v.abs() <= SAFE_MAGNITUDE);
+        let st = &self.state;
+        if st.mean().iter().any(|v| big(*v)) || (0..st.dim()).any(|i| big(st.p(i, i))) {
+            return true;
+        }
+        controls.into_iter().flatten().any(|c| {
+            let dt = c.dt();
+            !(dt <= SAFE_CONTROL)
+                || c
+                    .as_vector()
+                    .iter()
+                    .any(|u| !(u.abs() * dt.max(1.0) <= SAFE_CONTROL))
+        })
     }
 
     /// The configuration.
@@ -656,15 +700,32 @@ impl EkfSlam {
         let g = step.g;
         let n = self.state.dim();
         let o = self.robot_offset(r);
+        // Validate, then mutate: every value written below is a sum of three products of a G
+        // entry and a P entry, so with `G` finite it is finite when `|G|·max|P_x·|` is.
+        let prr = self.robot_covariance(r);
+        let prr_new = g * prr * g.transpose() + noise;
+        let cross_max = (0..n)
+            .filter(|i| !(o..o + 3).contains(i))
+            .flat_map(|i| (o..o + 3).map(move |k| (i, k)))
+            .map(|(i, k)| self.state.p(i, k).abs())
+            .fold(0.0, f64::max);
+        let g_sum = (0..3)
+            .map(|k| g.row(k).iter().map(|v| v.abs()).sum::<f64>())
+            .fold(0.0, f64::max);
+        if !(step.pose.is_finite()
+            && prr_new.iter().all(|v| v.is_finite())
+            && (g_sum * cross_max).is_finite())
+        {
+            self.refused_non_finite = true;
+            return Err(MotionError::NonFinite);
+        }
         {
             let m = self.state.mean_mut();
             m[o] = step.pose.x;
             m[o + 1] = step.pose.y;
             m[o + 2] = step.pose.theta;
         }
-        // P_rr ← G P_rr Gᵀ + R
-        let prr = self.robot_covariance(r);
-        let prr_new = g * prr * g.transpose() + noise;
+        // P_rr ← G P_rr Gᵀ + R (computed above)
         // P_xr ← P_xr Gᵀ: the rows below the robot's three columns are contiguous in the lower
         // triangle; those above (earlier robots) are read across their columns.
         let [c0, c1, c2] = self.state.pose_columns_mut(o, o + 3);
@@ -927,7 +988,15 @@ impl EkfSlam {
         let white = &linv * &nu;
         let nis = white.norm_squared();
         let w = pht * linv.transpose();
-        if !nis.is_finite() || w.iter().any(|v| !v.is_finite()) {
+        // What `apply` writes must be finite too: P − WWᵀ (each entry within
+        // `max|P| + k·max|W|²`, and `max|P|` is on P's diagonal) and the mean + W·white.
+        let w_max = w.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let p_max = (0..n).map(|i| self.state.p(i, i)).fold(0.0, f64::max);
+        let m_max = self.state.mean().iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let white_sum: f64 = white.iter().map(|v| v.abs()).sum();
+        let bounded = (p_max + k as f64 * w_max * w_max).is_finite()
+            && (m_max + w_max * white_sum).is_finite();
+        if !nis.is_finite() || w.iter().any(|v| !v.is_finite()) || !bounded {
             return Err(UpdateError::NotPositiveDefinite);
         }
         Ok(Prepared {
@@ -1183,6 +1252,12 @@ impl EkfSlam {
                 cross[r * n + c] = gr[(r, 0)] * p0 + gr[(r, 1)] * p1 + gr[(r, 2)] * p2;
             }
         }
+        let finite = |v: &f64| v.is_finite();
+        if !(placed.m.iter().all(finite) && pmm.iter().all(finite) && cross.iter().all(finite)) {
+            // Validate, then mutate: nothing was written yet.
+            self.refused_non_finite = true;
+            return Err(RejectReason::Degenerate);
+        }
         let sym = 0.5 * (pmm[(0, 1)] + pmm[(1, 0)]);
         let (mean, own) = match self.config.signature {
             SignatureMode::State { std } => (
@@ -1292,6 +1367,7 @@ impl EkfSlam {
         obs: &[Observation],
         robots: &[RobotSighting],
     ) -> StepReport {
+        self.refused_non_finite = false;
         if let Some(u) = control {
             // Only a numerical overflow (absurd noise settings) can refuse a validated control;
             // the step then keeps its sightings and counts the refusal instead of panicking.
@@ -1365,6 +1441,7 @@ impl EkfSlam {
             joint_nis,
             pruned,
             keyframe,
+            non_finite: self.refused_non_finite,
         }
     }
 
@@ -1642,5 +1719,43 @@ impl From<UpdateError> for RejectReason {
             UpdateError::NotPositiveDefinite => RejectReason::NotPositiveDefinite,
             UpdateError::Degenerate => RejectReason::Degenerate,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A prediction whose covariance would overflow is refused before anything is written:
+    /// the state stays bit for bit and the step says so; a sane control still applies.
+    #[test]
+    fn an_overflowing_prediction_changes_nothing_and_is_reported() {
+        let cov = Matrix3::from_diagonal(&nalgebra::Vector3::new(1.0, 1.0, 1e290));
+        let mut f = EkfSlam::new(FilterConfig::default(), Pose2::default(), cov);
+        let huge = Control::Velocity {
+            v: 1e6,
+            w: 1e-6,
+            dt: 1e6,
+        };
+        assert!(f.may_overflow([Some(&huge)]));
+        let before = f.snapshot();
+        let r = f.step_unchecked(Some(&huge), &[]);
+        assert!(r.non_finite);
+        let after = f.snapshot();
+        assert_eq!(before.mean, after.mean);
+        assert_eq!(
+            before.covariance_lower.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            after.covariance_lower.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
+        let sane = Control::Velocity {
+            v: 1.0,
+            w: 0.1,
+            dt: 0.1,
+        };
+        let r = f.step_unchecked(Some(&sane), &[]);
+        assert!(!r.non_finite);
+        assert!(f.snapshot().covariance_lower.iter().all(|v| v.is_finite()));
+        let small = EkfSlam::new(FilterConfig::default(), Pose2::default(), Matrix3::identity());
+        assert!(!small.may_overflow([Some(&sane)]));
     }
 }

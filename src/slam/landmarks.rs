@@ -102,8 +102,12 @@ pub(crate) fn new_features(
                 // Fuse the two position estimates (information form).
                 if let (Some(a), Some(b)) = (p.covariance.try_inverse(), cov.try_inverse()) {
                     if let Some(c) = (a + b).try_inverse() {
-                        p.position = c * (a * p.position + b * m);
-                        p.covariance = c;
+                        let position = c * (a * p.position + b * m);
+                        // A fused estimate that is not finite is not taken.
+                        if position.iter().chain(c.iter()).all(|v| v.is_finite()) {
+                            p.position = position;
+                            p.covariance = c;
+                        }
                     }
                 }
                 p.sightings += 1;

@@ -42,6 +42,11 @@ impl GaussianState {
         self.mean.len()
     }
 
+    /// The dimension the covariance storage holds before it must grow.
+    pub fn capacity(&self) -> usize {
+        self.cap
+    }
+
     /// Bytes held by the covariance buffer (for stats and memory checks).
     pub fn covariance_bytes(&self) -> usize {
         self.cov.len() * std::mem::size_of::<f64>()
