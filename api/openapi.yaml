@@ -1068,6 +1068,12 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '503':
+          description: 'memory_budget_exceeded: the server''s memory budget has no room for the copy now'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
       security:
       - {}
       - bearer: []
@@ -2822,8 +2828,10 @@ components:
           - 'null'
           format: int64
           description: |-
-            Retry key: a step whose seq is not above the last applied one is a `duplicate` and is
-            not applied. Steps without seq always apply.
+            Retry key: a step whose seq was applied before is a `duplicate` and is not applied
+            again; one at or below the last applied seq that was never applied refuses the batch
+            (409 `seq_out_of_order`), and one more than the server's `--max-seq-gap` above it
+            (422 `seq_gap_too_large`). Steps without seq always apply.
           minimum: 0
         stamp:
           type:

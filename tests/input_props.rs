@@ -32,6 +32,10 @@ const CODES: &[&str] = &[
     "too_many_landmarks",
     "too_many_steps",
     "too_many_sightings",
+    "seq_out_of_order",
+    "seq_gap_too_large",
+    "non_finite_state",
+    "memory_budget_exceeded",
 ];
 
 fn known(e: &ApiError) -> Result<(), TestCaseError> {

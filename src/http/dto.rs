@@ -1114,17 +1114,20 @@ pub struct EllipseDto {
 }
 
 impl EllipseDto {
-    /// The ellipse of a 2×2 covariance, from its closed-form eigen decomposition.
+    /// The ellipse of a 2×2 covariance, from its closed-form eigen decomposition. Finite for
+    /// every finite covariance (the filter keeps every covariance finite): no squared
+    /// differences that could overflow, square roots of clamped values.
     pub fn of(c: &Matrix2<f64>) -> Self {
         let k = chi2::quantile(0.95, 2);
-        let (a, b, d) = (c[(0, 0)], 0.5 * (c[(0, 1)] + c[(1, 0)]), c[(1, 1)]);
-        let mid = 0.5 * (a + d);
-        let rad = (0.25 * (a - d) * (a - d) + b * b).sqrt();
+        let (a, b, d) = (c[(0, 0)], 0.5 * c[(0, 1)] + 0.5 * c[(1, 0)], c[(1, 1)]);
+        let mid = 0.5 * a + 0.5 * d;
+        let rad = (0.5 * a - 0.5 * d).hypot(b);
+        let axis = |l: f64| k.sqrt() * l.max(0.0).sqrt();
         Self {
             confidence: 0.95,
-            semi_major: (k * (mid + rad).max(0.0)).sqrt(),
-            semi_minor: (k * (mid - rad).max(0.0)).sqrt(),
-            angle: 0.5 * (2.0 * b).atan2(a - d),
+            semi_major: axis(mid + rad),
+            semi_minor: axis(mid - rad),
+            angle: 0.5 * b.atan2(0.5 * a - 0.5 * d),
         }
     }
 }

@@ -4,6 +4,12 @@
 //! With a [`Store`], a batch is validated, logged durably, and only then applied (see
 //! [`super::store`] for why that order keeps memory and disk in agreement); every
 //! `snapshot_every` batches the whole state is written as a [`Checkpoint`].
+//!
+//! Admission refuses, before anything is logged: a seq out of order (see [`super::seqs`]), a
+//! batch that would overflow the state (tried on a copy only when
+//! [`EkfSlam::may_overflow`] says it could), and growth past the server's memory budget
+//! (see [`super::memory`]; the batch is charged the most it can add, and the commit settles
+//! the charge to what the session holds).
 
 use std::collections::{HashSet, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -840,6 +846,16 @@ impl Session {
         if !st.filter.may_overflow(controls) {
             return Ok(());
         }
+        // The copy counts against the memory budget while it lives.
+        let budget = &self.counters.memory;
+        let bytes = st.footprint();
+        let Some(_held) = budget.hold(bytes) else {
+            return Err(SessionError::MemoryBudgetExceeded {
+                need: bytes,
+                used: budget.used(),
+                limit: budget.limit(),
+            });
+        };
         let mut trial = st.clone();
         // A trial releases everything queued, as the latest a later batch could.
         trial.apply_all(steps, true, self.limits.trajectory_capacity);

@@ -436,3 +436,52 @@ async fn item8_concurrent_large_state_reads_stay_bounded() {
     assert_eq!(e.status(), Some(503), "{e}");
     assert_eq!(e.code(), Some("memory_budget_exceeded"), "{e}");
 }
+
+/// Item 3 in a multi-robot session: the same rules per robot, over the seqs it had accepted.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn item3_fleet_seqs_follow_the_same_rules_per_robot() {
+    let dir = TempDir::new("hostile-input-fleet-seq");
+    let server = Slamd::start(&dir, &["--no-persist"]).await;
+    let http = reqwest::Client::new();
+    let base = server.url();
+    let res = http
+        .post(format!("{base}/v1/sessions"))
+        .json(&serde_json::json!({"robots": [{"name": "a"}, {"name": "b"}]}))
+        .send()
+        .await
+        .expect("create");
+    assert_eq!(res.status(), 201);
+    let id = res.json::<serde_json::Value>().await.expect("json")["id"]
+        .as_str()
+        .expect("id")
+        .to_string();
+    let post = |robot: &'static str, seq: u64, stamp: f64| {
+        let (http, url) = (
+            http.clone(),
+            format!("{base}/v1/sessions/{id}/robots/{robot}/steps"),
+        );
+        async move {
+            let res = http
+                .post(url)
+                .json(&serde_json::json!({"steps": [{"seq": seq, "stamp": stamp,
+                    "control": {"v": 0.5, "w": 0.0, "dt": 0.1}}]}))
+                .send()
+                .await
+                .expect("post");
+            let status = res.status().as_u16();
+            let body: serde_json::Value = res.json().await.expect("json");
+            let what = if status == 200 {
+                body["steps"][0]["status"].as_str().unwrap_or("").to_string()
+            } else {
+                body["code"].as_str().unwrap_or("").to_string()
+            };
+            (status, what)
+        }
+    };
+    assert_eq!(post("a", 5, 1.0).await, (200, "applied".into()));
+    assert_eq!(post("a", 3, 2.0).await, (409, "seq_out_of_order".into()));
+    assert_eq!(post("a", 5, 1.0).await, (200, "duplicate".into()));
+    assert_eq!(post("a", u64::MAX, 3.0).await, (422, "seq_gap_too_large".into()));
+    assert_eq!(post("a", 6, 3.0).await, (200, "applied".into()));
+    assert_eq!(post("b", 1, 3.0).await, (200, "applied".into()));
+}
