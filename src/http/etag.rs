@@ -3,8 +3,9 @@
 
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
-use axum::Json;
 use serde::Serialize;
+
+use super::finite::FiniteJson;
 
 /// The weak tag for a version string.
 pub fn tag(version: impl std::fmt::Display) -> String {
@@ -23,7 +24,8 @@ pub fn matches(headers: &HeaderMap, etag: &str) -> bool {
         .any(|t| t.trim() == "*" || opaque(t) == want)
 }
 
-/// 304 when the client already has `etag`, else `body()` as JSON; both carry the ETag.
+/// 304 when the client already has `etag`, else `body()` as JSON (checked finite, see
+/// [`super::finite`]); both carry the ETag.
 pub fn cached<T: Serialize>(
     headers: &HeaderMap,
     etag: String,
@@ -32,7 +34,7 @@ pub fn cached<T: Serialize>(
     let mut res = if matches(headers, &etag) {
         StatusCode::NOT_MODIFIED.into_response()
     } else {
-        Json(body()).into_response()
+        FiniteJson(body()).into_response()
     };
     if let Ok(v) = HeaderValue::from_str(&etag) {
         res.headers_mut().insert(header::ETAG, v);

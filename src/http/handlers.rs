@@ -16,6 +16,7 @@ use super::dto::*;
 use super::error::ApiError;
 use super::etag::{cached, matches, tag};
 use super::extract::{ApiJson, ApiJsonOrDefault, ApiQuery};
+use super::finite::FiniteJson;
 use super::AppState;
 use crate::sessions::{Entity, MapSnapshot, Session};
 
@@ -97,7 +98,7 @@ fn created(s: &Session) -> Response {
     (
         StatusCode::CREATED,
         [(header::LOCATION, location)],
-        Json(info(s, &s.snapshot())),
+        FiniteJson(info(s, &s.snapshot())),
     )
         .into_response()
 }
@@ -241,7 +242,7 @@ async fn apply(
     caller: &Caller,
     id: &str,
     steps: &[StepDto],
-) -> Result<Json<StepsResponse>, ApiError> {
+) -> Result<FiniteJson<StepsResponse>, ApiError> {
     let s: Arc<Session> = app.registry.get_in(id, &caller.scope())?;
     if s.fleet().is_multi() {
         return Err(crate::sessions::SessionError::RobotRequired.into());
@@ -253,7 +254,7 @@ async fn apply(
         .map(|(i, st)| st.to_domain(&model, i))
         .collect::<Result<Vec<_>, _>>()?;
     let r = s.apply(steps).await?;
-    Ok(Json(StepsResponse::from(&r)))
+    Ok(FiniteJson(StepsResponse::from(&r)))
 }
 
 /// Applies a batch of steps, whole or not at all.
@@ -271,7 +272,7 @@ pub async fn post_steps(
     caller: Caller,
     Path(id): Id,
     ApiJson(req): ApiJson<StepsRequest>,
-) -> Result<Json<StepsResponse>, ApiError> {
+) -> Result<FiniteJson<StepsResponse>, ApiError> {
     apply(&app, &caller, &id, &req.steps).await
 }
 
@@ -286,7 +287,7 @@ pub async fn post_controls(
     caller: Caller,
     Path(id): Id,
     ApiJson(req): ApiJson<ControlRequest>,
-) -> Result<Json<StepsResponse>, ApiError> {
+) -> Result<FiniteJson<StepsResponse>, ApiError> {
     let step = StepDto {
         seq: req.seq,
         stamp: req.stamp,
@@ -307,7 +308,7 @@ pub async fn post_observations(
     caller: Caller,
     Path(id): Id,
     ApiJson(req): ApiJson<ObservationsRequest>,
-) -> Result<Json<StepsResponse>, ApiError> {
+) -> Result<FiniteJson<StepsResponse>, ApiError> {
     let step = StepDto {
         seq: req.seq,
         stamp: req.stamp,
@@ -487,14 +488,18 @@ pub async fn get_state(
             )
         })?;
     let st = s.state_copy(max)?;
+    // Streamed, so checked here rather than by `FiniteJson`.
+    crate::http::finite::check(&st.mean)
+        .and_then(|()| crate::http::finite::check(st.covariance.as_slice()))
+        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))?;
     let etag = tag(st.version);
     let chunks = StateResponse::json_chunks(st, STATE_CHUNK).map(move |c| {
         let _held = &held;
         Ok::<_, std::convert::Infallible>(axum::body::Bytes::from(c))
     });
-    let mut res = Response::new(axum::body::Body::from_stream(
-        futures_util::stream::iter(chunks),
-    ));
+    let mut res = Response::new(axum::body::Body::from_stream(futures_util::stream::iter(
+        chunks,
+    )));
     let h = res.headers_mut();
     h.insert(
         header::CONTENT_TYPE,

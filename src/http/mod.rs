@@ -16,6 +16,7 @@ pub mod dto;
 pub mod error;
 pub mod etag;
 pub mod extract;
+pub mod finite;
 pub mod handlers;
 pub mod metrics;
 pub mod openapi;

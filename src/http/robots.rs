@@ -5,10 +5,10 @@
 use super::auth::Caller;
 use std::sync::Arc;
 
+use super::finite::FiniteJson;
 use axum::extract::{Path, State};
 use axum::http::HeaderMap;
 use axum::response::Response;
-use axum::Json;
 use nalgebra::{Matrix2, Vector2};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
@@ -393,7 +393,7 @@ pub async fn post_robot_steps(
     caller: Caller,
     Path((id, robot)): Path<(String, String)>,
     ApiJson(req): ApiJson<RobotStepsRequest>,
-) -> Result<Json<RobotStepsResponse>, ApiError> {
+) -> Result<FiniteJson<RobotStepsResponse>, ApiError> {
     let (s, r) = robot_of(&app, &caller, &id, &robot)?;
     let steps = req
         .steps
@@ -402,7 +402,7 @@ pub async fn post_robot_steps(
         .map(|(i, st)| st.to_domain(&s, r, i))
         .collect::<Result<Vec<_>, _>>()?;
     let result = s.submit(steps, req.flush).await?;
-    Ok(Json(RobotStepsResponse::of(&result, &req)))
+    Ok(FiniteJson(RobotStepsResponse::of(&result, &req)))
 }
 
 /// One robot's pose and covariance, from the published snapshot.

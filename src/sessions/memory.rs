@@ -101,7 +101,11 @@ pub fn default_limit() -> Option<u64> {
     .filter_map(|p| std::fs::read_to_string(p).ok())
     .filter_map(|s| s.trim().parse::<u64>().ok())
     .min();
-    [physical, cgroup].into_iter().flatten().min().map(|m| m / 2)
+    [physical, cgroup]
+        .into_iter()
+        .flatten()
+        .min()
+        .map(|m| m / 2)
 }
 
 /// `MemTotal` of `/proc/meminfo` [bytes].

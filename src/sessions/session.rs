@@ -1078,7 +1078,11 @@ impl Session {
         let f = &st.filter;
         // Queued steps will create their landmarks too.
         let queued = st.fleet.iter().flat_map(|fl| fl.progress.pending.iter());
-        let sightings = fresh.iter().copied().chain(queued).flat_map(|s| s.observations.iter());
+        let sightings = fresh
+            .iter()
+            .copied()
+            .chain(queued)
+            .flat_map(|s| s.observations.iter());
         let limit = f.config().landmarks.max_landmarks;
         if f.config().association.mode == AssociationMode::Known {
             let new = f.new_names(sightings);
@@ -1328,7 +1332,9 @@ impl Checkpoint {
                         .zip(&p.robots)
                         .all(|(a, r)| a.is_valid() && a.last() == r.seq));
             if !seqs_ok {
-                return Err("accepted seqs must be ascending runs ending at each robot's seq".into());
+                return Err(
+                    "accepted seqs must be ascending runs ending at each robot's seq".into(),
+                );
             }
         }
         let seqs_ok = self

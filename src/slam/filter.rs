@@ -397,18 +397,20 @@ impl EkfSlam {
         &self,
         controls: impl IntoIterator<Item = Option<&'a Control>>,
     ) -> bool {
-        let big = |v: f64| !(v.abs() <= SAFE_MAGNITUDE);
+        // Written as "not within" so that a NaN counts as big.
+        let within = |v: f64, bound: f64| v.abs() <= bound;
         let st = &self.state;
-        if st.mean().iter().any(|v| big(*v)) || (0..st.dim()).any(|i| big(st.p(i, i))) {
+        if st.mean().iter().any(|v| !within(*v, SAFE_MAGNITUDE))
+            || (0..st.dim()).any(|i| !within(st.p(i, i), SAFE_MAGNITUDE))
+        {
             return true;
         }
         controls.into_iter().flatten().any(|c| {
             let dt = c.dt();
-            !(dt <= SAFE_CONTROL)
-                || c
-                    .as_vector()
+            !within(dt, SAFE_CONTROL)
+                || c.as_vector()
                     .iter()
-                    .any(|u| !(u.abs() * dt.max(1.0) <= SAFE_CONTROL))
+                    .any(|u| !within(u * dt.max(1.0), SAFE_CONTROL))
         })
     }
 
@@ -1744,8 +1746,16 @@ mod tests {
         let after = f.snapshot();
         assert_eq!(before.mean, after.mean);
         assert_eq!(
-            before.covariance_lower.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-            after.covariance_lower.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+            before
+                .covariance_lower
+                .iter()
+                .map(|v| v.to_bits())
+                .collect::<Vec<_>>(),
+            after
+                .covariance_lower
+                .iter()
+                .map(|v| v.to_bits())
+                .collect::<Vec<_>>()
         );
         let sane = Control::Velocity {
             v: 1.0,
@@ -1755,7 +1765,11 @@ mod tests {
         let r = f.step_unchecked(Some(&sane), &[]);
         assert!(!r.non_finite);
         assert!(f.snapshot().covariance_lower.iter().all(|v| v.is_finite()));
-        let small = EkfSlam::new(FilterConfig::default(), Pose2::default(), Matrix3::identity());
+        let small = EkfSlam::new(
+            FilterConfig::default(),
+            Pose2::default(),
+            Matrix3::identity(),
+        );
         assert!(!small.may_overflow([Some(&sane)]));
     }
 }

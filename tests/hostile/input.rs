@@ -49,7 +49,11 @@ async fn item3_interleaved_seqs_are_applied_or_refused_never_false_duplicates() 
     let dir = TempDir::new("hostile-input-seq");
     let server = Slamd::start(&dir, &["--durability", "os", "--snapshot-every", "7"]).await;
     let c = server.client.clone();
-    let id = c.create_session(&velocity_config()).await.expect("create").id;
+    let id = c
+        .create_session(&velocity_config())
+        .await
+        .expect("create")
+        .id;
 
     const CLIENTS: u64 = 8;
     const PER_CLIENT: u64 = 40;
@@ -88,11 +92,17 @@ async fn item3_interleaved_seqs_are_applied_or_refused_never_false_duplicates() 
             }
         }
     }
-    assert_eq!(applied.len() + refused.len(), (CLIENTS * PER_CLIENT) as usize);
+    assert_eq!(
+        applied.len() + refused.len(),
+        (CLIENTS * PER_CLIENT) as usize
+    );
     assert!(!applied.is_empty());
     let traj = c.get_trajectory(&id, None, None).await.expect("trajectory");
     let in_traj: BTreeSet<u64> = traj.poses.iter().filter_map(|p| p.seq).collect();
-    assert_eq!(in_traj, applied, "the trajectory holds exactly the applied steps");
+    assert_eq!(
+        in_traj, applied,
+        "the trajectory holds exactly the applied steps"
+    );
     let stats = c.get_stats(&id).await.expect("stats");
     assert_eq!(stats.steps_duplicate, 0, "no step was a duplicate");
 
@@ -219,8 +229,14 @@ async fn item12_a_batch_that_would_overflow_is_refused_whole_and_after_restart()
     let server = Slamd::start(&dir, &[]).await;
     let c = server.client.clone();
     let http = reqwest::Client::new();
-    let id = c.create_session(&velocity_config()).await.expect("create").id;
-    c.post_steps(&id, &[step(1, "L0")]).await.expect("a sane step");
+    let id = c
+        .create_session(&velocity_config())
+        .await
+        .expect("create")
+        .id;
+    c.post_steps(&id, &[step(1, "L0")])
+        .await
+        .expect("a sane step");
     let mut doc: serde_json::Value = http
         .get(format!("{}/v1/sessions/{id}/export", server.url()))
         .send()
@@ -238,7 +254,12 @@ async fn item12_a_batch_that_would_overflow_is_refused_whole_and_after_restart()
         .send()
         .await
         .expect("import");
-    assert_eq!(res.status(), 201, "{}", res.text().await.unwrap_or_default());
+    assert_eq!(
+        res.status(),
+        201,
+        "{}",
+        res.text().await.unwrap_or_default()
+    );
     let info: SessionInfo = res.json().await.expect("info");
     let huge = info.id;
 
@@ -273,7 +294,11 @@ async fn item12_a_batch_that_would_overflow_is_refused_whole_and_after_restart()
         .expect("a sane step still applies");
     assert_eq!(r.steps[0].status, StepStatusDto::Applied);
     let st = c.get_state(&huge, None).await.expect("state");
-    assert!(st.mean.iter().chain(st.covariance.iter().flatten()).all(|v| v.is_finite()));
+    assert!(st
+        .mean
+        .iter()
+        .chain(st.covariance.iter().flatten())
+        .all(|v| v.is_finite()));
     let map = c.get_map(&huge).await.expect("map");
     let text = serde_json::to_string(&map).expect("json");
     assert!(!text.contains("null"), "{text}");
@@ -319,7 +344,11 @@ async fn item8_growth_past_the_memory_budget_is_refused_and_changes_nothing() {
     // 40 MB: a session of about 1500 landmarks (P of 3003² f64 is 72 MB) cannot fit.
     let server = Slamd::start(&dir, &["--max-memory", "40000000"]).await;
     let c = &server.client;
-    let id = c.create_session(&velocity_config()).await.expect("create").id;
+    let id = c
+        .create_session(&velocity_config())
+        .await
+        .expect("create")
+        .id;
     let mut seq = 0;
     let mut refused = None;
     for round in 0..10 {
@@ -349,13 +378,23 @@ async fn item8_growth_past_the_memory_budget_is_refused_and_changes_nothing() {
     eprintln!("item 8: growth refused at state dimension {dim} under a 40 MB budget");
     assert!(dim > 1000, "the budget let the session grow first ({dim})");
     let metrics = c.metrics().await.expect("metrics");
-    assert!(metrics.contains("slamd_memory_budget_used_bytes"), "{metrics}");
+    assert!(
+        metrics.contains("slamd_memory_budget_used_bytes"),
+        "{metrics}"
+    );
     // A batch adding nothing still applies.
-    let r = c.post_steps(&id, &[step(seq + 1, "r0-0")]).await.expect("no growth");
+    let r = c
+        .post_steps(&id, &[step(seq + 1, "r0-0")])
+        .await
+        .expect("no growth");
     assert_eq!(r.steps[0].status, StepStatusDto::Applied);
     // Deleting the session gives its bytes back: the same growth fits a new session.
     c.delete_session(&id).await.expect("delete");
-    let id = c.create_session(&velocity_config()).await.expect("create").id;
+    let id = c
+        .create_session(&velocity_config())
+        .await
+        .expect("create")
+        .id;
     c.post_steps(&id, &[creating_step(1, "a", 600)])
         .await
         .expect("fits again");
@@ -370,7 +409,11 @@ async fn item8_concurrent_large_state_reads_stay_bounded() {
     let dir = TempDir::new("hostile-input-reads");
     let server = Slamd::start(&dir, &["--no-persist"]).await;
     let c = server.client.clone();
-    let id = c.create_session(&velocity_config()).await.expect("create").id;
+    let id = c
+        .create_session(&velocity_config())
+        .await
+        .expect("create")
+        .id;
     for k in 0..2 {
         c.post_steps(&id, &[creating_step(k + 1, &format!("b{k}-"), 500)])
             .await
@@ -394,7 +437,10 @@ async fn item8_concurrent_large_state_reads_stay_bounded() {
         bodies.push(r.await.expect("read"));
     }
     let (hwm1, rss1) = memory_of(server.child.id());
-    assert!(bodies.windows(2).all(|w| w[0] == w[1]), "the same state four times");
+    assert!(
+        bodies.windows(2).all(|w| w[0] == w[1]),
+        "the same state four times"
+    );
     let st: StateResponse = serde_json::from_slice(&bodies[0]).expect("a state document");
     assert_eq!(st.mean.len(), 2003);
     assert_eq!(st.covariance.len(), 2003);
@@ -423,7 +469,11 @@ async fn item8_concurrent_large_state_reads_stay_bounded() {
     // The session's P (about 41 MB with its slack) fits in 60 MB; another 32 MB copy does not.
     let server = Slamd::start(&dir, &["--no-persist", "--max-memory", "60000000"]).await;
     let c = server.client.clone();
-    let id = c.create_session(&velocity_config()).await.expect("create").id;
+    let id = c
+        .create_session(&velocity_config())
+        .await
+        .expect("create")
+        .id;
     for k in 0..2 {
         c.post_steps(&id, &[creating_step(k + 1, &format!("b{k}-"), 500)])
             .await
@@ -471,7 +521,10 @@ async fn item3_fleet_seqs_follow_the_same_rules_per_robot() {
             let status = res.status().as_u16();
             let body: serde_json::Value = res.json().await.expect("json");
             let what = if status == 200 {
-                body["steps"][0]["status"].as_str().unwrap_or("").to_string()
+                body["steps"][0]["status"]
+                    .as_str()
+                    .unwrap_or("")
+                    .to_string()
             } else {
                 body["code"].as_str().unwrap_or("").to_string()
             };
@@ -481,7 +534,10 @@ async fn item3_fleet_seqs_follow_the_same_rules_per_robot() {
     assert_eq!(post("a", 5, 1.0).await, (200, "applied".into()));
     assert_eq!(post("a", 3, 2.0).await, (409, "seq_out_of_order".into()));
     assert_eq!(post("a", 5, 1.0).await, (200, "duplicate".into()));
-    assert_eq!(post("a", u64::MAX, 3.0).await, (422, "seq_gap_too_large".into()));
+    assert_eq!(
+        post("a", u64::MAX, 3.0).await,
+        (422, "seq_gap_too_large".into())
+    );
     assert_eq!(post("a", 6, 3.0).await, (200, "applied".into()));
     assert_eq!(post("b", 1, 3.0).await, (200, "applied".into()));
 }
