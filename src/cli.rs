@@ -71,6 +71,14 @@ pub struct ServeArgs {
     /// Largest `max_landmarks` a session may ask for.
     #[arg(long, env = "SLAMD_MAX_LANDMARKS", default_value_t = 10_000)]
     pub max_landmarks: usize,
+    /// How far a step's seq may be above the last applied one (and the first seq above 0).
+    #[arg(long, env = "SLAMD_MAX_SEQ_GAP", default_value_t = crate::sessions::seqs::DEFAULT_MAX_SEQ_GAP,
+          value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_seq_gap: u64,
+    /// Server-wide memory budget [bytes] for session state (covariance, mean, trajectory) and
+    /// large reads in flight; default half of the physical memory or of the cgroup's limit.
+    #[arg(long, env = "SLAMD_MAX_MEMORY")]
+    pub max_memory: Option<u64>,
     /// Poses kept per session trajectory.
     #[arg(long, env = "SLAMD_TRAJECTORY_CAPACITY", default_value_t = 100_000)]
     pub trajectory_capacity: usize,
@@ -154,6 +162,11 @@ impl ServeArgs {
                 max_steps_per_batch: self.max_steps_per_batch,
                 max_sightings_per_step: self.max_sightings_per_step,
                 max_landmarks_cap: self.max_landmarks,
+                max_seq_gap: self.max_seq_gap,
+                max_memory: self
+                    .max_memory
+                    .or_else(crate::sessions::memory::default_limit)
+                    .unwrap_or(u64::MAX),
                 trajectory_capacity: self.trajectory_capacity,
                 ..Limits::default()
             },

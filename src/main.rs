@@ -53,6 +53,10 @@ async fn run() -> Result<(), Box<dyn std::error::Error>> {
     match Cli::parse_from(args).command {
         Command::Serve(args) => {
             let config = args.server_config(Some("./data".as_ref()))?;
+            tracing::info!(
+                max_memory = config.limits.max_memory,
+                "memory budget for session state and large reads [bytes]"
+            );
             let listener = bind(&args.addr, config.tokens.is_some()).await?;
             serve(listener, config, shutdown_signal()).await?;
         }
