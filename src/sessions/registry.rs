@@ -311,8 +311,9 @@ impl Registry {
             if fsync {
                 return Err(open_error(format!(
                     "{} acknowledged session(s) are missing from the database ({}): it lost \
-                     committed transactions ({}-wal deleted or damaged?). Restore it; the \
-                     journal still holds their batches",
+                     committed transactions ({}-wal deleted or damaged?). Restore it, or start \
+                     once with `--durability os` to go on without them (they are then \
+                     reported as lost)",
                     lost.len(),
                     ids.join(", "),
                     super::store::DB_FILE
