@@ -198,6 +198,9 @@ impl From<SessionError> for ApiError {
                 Self::new(StatusCode::NOT_FOUND, "unknown_landmark", detail)
             }
             SessionError::StateTooLarge { .. } => Self::unprocessable("state_too_large", detail),
+            SessionError::TimedOut => {
+                Self::new(StatusCode::REQUEST_TIMEOUT, "request_timeout", detail)
+            }
             SessionError::Poisoned | SessionError::Internal(_) => {
                 Self::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", detail)
             }

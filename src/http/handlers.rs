@@ -5,6 +5,7 @@ use std::sync::Arc;
 use std::time::UNIX_EPOCH;
 
 use axum::extract::{Path, State};
+use axum::Extension;
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
@@ -17,7 +18,7 @@ use super::error::ApiError;
 use super::etag::{cached, tag};
 use super::extract::{ApiJson, ApiJsonOrDefault, ApiQuery};
 use super::AppState;
-use crate::sessions::{Entity, MapSnapshot, Session};
+use crate::sessions::{Admission, Entity, MapSnapshot, Session};
 
 /// Default bound on `n` for `GET /state` (1000 landmarks).
 pub const STATE_MAX_DEFAULT: usize = 2003;
@@ -115,7 +116,7 @@ pub async fn export_session(
 ) -> Result<Response, ApiError> {
     let s = app.registry.get_in(&id, &caller.scope())?;
     // Copying and printing P is O(n²): off the async workers.
-    let body = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
+    let body = s.read(move |s| -> Result<Vec<u8>, ApiError> {
         let doc = SessionExport {
             format: EXPORT_FORMAT.into(),
             format_version: EXPORT_VERSION,
@@ -130,8 +131,7 @@ pub async fn export_session(
         let internal = |e: String| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e);
         serde_json::to_vec(&doc).map_err(|e| internal(e.to_string()))
     })
-    .await
-    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))??;
+    .await??;
     Ok(([(header::CONTENT_TYPE, "application/json")], body).into_response())
 }
 
@@ -239,6 +239,7 @@ pub async fn delete_session(
 async fn apply(
     app: &AppState,
     caller: &Caller,
+    admission: &Admission,
     id: &str,
     steps: &[StepDto],
 ) -> Result<Json<StepsResponse>, ApiError> {
@@ -252,7 +253,7 @@ async fn apply(
         .enumerate()
         .map(|(i, st)| st.to_domain(&model, i))
         .collect::<Result<Vec<_>, _>>()?;
-    let r = s.apply(steps).await?;
+    let r = s.submit_within(steps, false, admission).await?;
     Ok(Json(StepsResponse::from(&r)))
 }
 
@@ -269,10 +270,11 @@ async fn apply(
 pub async fn post_steps(
     State(app): State<AppState>,
     caller: Caller,
+    Extension(admission): Extension<Admission>,
     Path(id): Id,
     ApiJson(req): ApiJson<StepsRequest>,
 ) -> Result<Json<StepsResponse>, ApiError> {
-    apply(&app, &caller, &id, &req.steps).await
+    apply(&app, &caller, &admission, &id, &req.steps).await
 }
 
 /// One prediction-only step.
@@ -284,6 +286,7 @@ pub async fn post_steps(
 pub async fn post_controls(
     State(app): State<AppState>,
     caller: Caller,
+    Extension(admission): Extension<Admission>,
     Path(id): Id,
     ApiJson(req): ApiJson<ControlRequest>,
 ) -> Result<Json<StepsResponse>, ApiError> {
@@ -293,7 +296,7 @@ pub async fn post_controls(
         control: Some(req.control),
         observations: Vec::new(),
     };
-    apply(&app, &caller, &id, &[step]).await
+    apply(&app, &caller, &admission, &id, &[step]).await
 }
 
 /// One update-only step (no motion).
@@ -305,6 +308,7 @@ pub async fn post_controls(
 pub async fn post_observations(
     State(app): State<AppState>,
     caller: Caller,
+    Extension(admission): Extension<Admission>,
     Path(id): Id,
     ApiJson(req): ApiJson<ObservationsRequest>,
 ) -> Result<Json<StepsResponse>, ApiError> {
@@ -314,7 +318,7 @@ pub async fn post_observations(
         control: None,
         observations: req.observations,
     };
-    apply(&app, &caller, &id, &[step]).await
+    apply(&app, &caller, &admission, &id, &[step]).await
 }
 
 /// Layout of `GET /pose`.
@@ -422,20 +426,41 @@ pub async fn get_covariance(
 ) -> Result<Response, ApiError> {
     let s = app.registry.get_in(&id, &caller.scope())?;
     let of = entities(&q.of)?;
+    let names = q.of.split(',').map(|n| n.trim().to_string()).collect();
+    locked_read(s, headers, move |s| {
+        let block = s.covariance(&of, STATE_MAX_CAP)?;
+        Ok((
+            block.version,
+            CovarianceResponse {
+                version: block.version,
+                of: names,
+                labels: block.labels,
+                matrix: rows(&block.matrix),
+            },
+        ))
+    })
+    .await
+}
+
+/// A read that takes the session's filter lock, kept off the async workers: a client that has
+/// the published version gets its 304 from the snapshot without the lock; otherwise `read`
+/// (the copy, returning the version it was taken at and the body) and the body's
+/// serialisation run on the blocking pool through [`Session::read`], so a batch holding the
+/// lock, or a large body, delays only this request.
+pub(super) async fn locked_read<T: serde::Serialize + 'static>(
+    s: Arc<Session>,
+    headers: HeaderMap,
+    read: impl FnOnce(&Session) -> Result<(u64, T), ApiError> + Send + 'static,
+) -> Result<Response, ApiError> {
     let etag = tag(s.snapshot().version);
     if super::etag::matches(&headers, &etag) {
         return Ok(cached(&headers, etag, || ()));
     }
-    let block = s.covariance(&of, STATE_MAX_CAP)?;
-    let of = q.of.split(',').map(|n| n.trim().to_string()).collect();
-    Ok(cached(&headers, tag(block.version), || {
-        CovarianceResponse {
-            version: block.version,
-            of,
-            labels: block.labels,
-            matrix: rows(&block.matrix),
-        }
-    }))
+    s.read(move |s| {
+        let (version, body) = read(s)?;
+        Ok(cached(&headers, tag(version), || body))
+    })
+    .await?
 }
 
 /// Query of `GET /state`.
@@ -467,14 +492,20 @@ pub async fn get_state(
             "max: at most {STATE_MAX_CAP}"
         )));
     }
-    let st = s.state_copy(max)?;
-    Ok(cached(&headers, tag(st.version), || StateResponse {
-        version: st.version,
-        seq: st.seq,
-        labels: st.labels,
-        mean: st.mean,
-        covariance: rows(&st.covariance),
-    }))
+    locked_read(s, headers, move |s| {
+        let st = s.state_copy(max)?;
+        Ok((
+            st.version,
+            StateResponse {
+                version: st.version,
+                seq: st.seq,
+                labels: st.labels,
+                mean: st.mean,
+                covariance: rows(&st.covariance),
+            },
+        ))
+    })
+    .await
 }
 
 /// Query of `GET /trajectory`.
@@ -512,12 +543,29 @@ pub async fn get_trajectory(
             "limit: at most {TRAJECTORY_LIMIT_MAX}"
         )));
     }
-    let (version, pts) =
-        s.robot_trajectory_as(None, q.since, limit, q.smoothed.unwrap_or(false))?;
-    Ok(cached(&headers, tag(version), || TrajectoryResponse {
-        version,
-        poses: pts.iter().map(TrajectoryPointDto::from).collect(),
-    }))
+    trajectory_page(s, headers, None, q, limit).await
+}
+
+/// `GET /trajectory` of one robot (`None`: every robot) through [`locked_read`].
+pub(super) async fn trajectory_page(
+    s: Arc<Session>,
+    headers: HeaderMap,
+    robot: Option<usize>,
+    q: TrajectoryQuery,
+    limit: usize,
+) -> Result<Response, ApiError> {
+    locked_read(s, headers, move |s| {
+        let (version, pts) =
+            s.robot_trajectory_as(robot, q.since, limit, q.smoothed.unwrap_or(false))?;
+        Ok((
+            version,
+            TrajectoryResponse {
+                version,
+                poses: pts.iter().map(TrajectoryPointDto::from).collect(),
+            },
+        ))
+    })
+    .await
 }
 
 /// Counters, NIS average and timings.

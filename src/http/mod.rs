@@ -8,10 +8,12 @@
 //! - [`robots`]: multi-robot sessions' wire types and per-robot routes.
 //! - [`stream`]: Server-Sent Events.
 //! - [`etag`]: weak ETags and 304s.
+//! - [`deadline`]: the request timeout, which never cuts short an admitted batch.
 //! - [`metrics`]: request metrics and the Prometheus exposition.
 //! - [`openapi`]: the generated OpenAPI document.
 pub mod auth;
 pub mod dashboard;
+pub mod deadline;
 pub mod dto;
 pub mod error;
 pub mod etag;
@@ -36,7 +38,6 @@ use tower::ServiceBuilder;
 use tower_http::compression::CompressionLayer;
 use tower_http::cors::CorsLayer;
 use tower_http::limit::RequestBodyLimitLayer;
-use tower_http::timeout::TimeoutLayer;
 use tower_http::trace::TraceLayer;
 
 pub use error::ApiError;
@@ -49,7 +50,8 @@ use crate::sessions::Registry;
 pub struct HttpSettings {
     /// Largest request body [bytes]; larger ones get 413 `body_too_large`.
     pub max_body_bytes: usize,
-    /// Time a request may take until its response starts (SSE streams are not cut).
+    /// Time a request may take until its response starts (SSE streams are not cut), except
+    /// that an admitted batch is answered when done (see [`deadline`]).
     pub request_timeout: Duration,
 }
 
@@ -195,11 +197,11 @@ pub fn router(state: AppState) -> Router {
             .layer(middleware::map_response(problemify))
             // Before the body is read: a refused caller costs no upload.
             .layer(middleware::from_fn_with_state(state.clone(), auth::guard))
-            .layer(RequestBodyLimitLayer::new(s.max_body_bytes))
-            .layer(TimeoutLayer::with_status_code(
-                StatusCode::REQUEST_TIMEOUT,
+            .layer(middleware::from_fn_with_state(
                 s.request_timeout,
+                deadline::limit,
             ))
+            .layer(RequestBodyLimitLayer::new(s.max_body_bytes))
             .layer(DefaultBodyLimit::max(s.max_body_bytes)),
     )
 }

@@ -6,6 +6,7 @@ use super::auth::Caller;
 use std::sync::Arc;
 
 use axum::extract::{Path, State};
+use axum::Extension;
 use axum::http::HeaderMap;
 use axum::response::Response;
 use axum::Json;
@@ -17,7 +18,7 @@ use utoipa::ToSchema;
 use super::dto::Problem;
 use super::dto::{
     matrix3, rows, ControlDto, EllipseDto, Matrix, MotionConfig, PoseDto, SensorConfig,
-    SightingResultDto, StepResultDto, StepStatusDto, TrajectoryPointDto, TrajectoryResponse,
+    SightingResultDto, StepResultDto, StepStatusDto, TrajectoryResponse,
 };
 use super::error::ApiError;
 use super::etag::{cached, tag};
@@ -25,7 +26,7 @@ use super::extract::{ApiJson, ApiQuery};
 use super::handlers::{TrajectoryQuery, TRAJECTORY_LIMIT_DEFAULT, TRAJECTORY_LIMIT_MAX};
 use super::AppState;
 use crate::sessions::{
-    BatchResult, Fleet, MapSnapshot, RobotSpec, RobotView, Session, SessionError, SessionSpec,
+    Admission, BatchResult, Fleet, MapSnapshot, RobotSpec, RobotView, Session, SessionError, SessionSpec,
     StepInput, StepStatus,
 };
 use crate::slam::{Observation, RobotModel, RobotSighting};
@@ -391,6 +392,7 @@ fn robot_of(
 pub async fn post_robot_steps(
     State(app): State<AppState>,
     caller: Caller,
+    Extension(admission): Extension<Admission>,
     Path((id, robot)): Path<(String, String)>,
     ApiJson(req): ApiJson<RobotStepsRequest>,
 ) -> Result<Json<RobotStepsResponse>, ApiError> {
@@ -401,7 +403,7 @@ pub async fn post_robot_steps(
         .enumerate()
         .map(|(i, st)| st.to_domain(&s, r, i))
         .collect::<Result<Vec<_>, _>>()?;
-    let result = s.submit(steps, req.flush).await?;
+    let result = s.submit_within(steps, req.flush, &admission).await?;
     Ok(Json(RobotStepsResponse::of(&result, &req)))
 }
 
@@ -445,10 +447,5 @@ pub async fn get_robot_trajectory(
             "limit: at most {TRAJECTORY_LIMIT_MAX}"
         )));
     }
-    let (version, pts) =
-        s.robot_trajectory_as(Some(r), q.since, limit, q.smoothed.unwrap_or(false))?;
-    Ok(cached(&headers, tag(version), || TrajectoryResponse {
-        version,
-        poses: pts.iter().map(TrajectoryPointDto::from).collect(),
-    }))
+    super::handlers::trajectory_page(s, headers, Some(r), q, limit).await
 }

@@ -72,6 +72,9 @@ pub enum SessionError {
     /// A previous batch panicked while holding the filter; its state cannot be trusted.
     #[error("the session's filter failed internally and is unavailable")]
     Poisoned,
+    /// The request's time ran out while its batch waited for its turn; nothing was applied.
+    #[error("the request's time ran out while the batch waited for its turn; nothing was applied")]
+    TimedOut,
     /// The blocking apply task did not complete (panic or runtime shutdown).
     #[error("the batch could not be applied: {0}")]
     Internal(String),

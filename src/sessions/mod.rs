@@ -11,6 +11,8 @@
 //!   writer.
 //! - [`codec`]: the binary records the store keeps.
 //! - [`error`]: the typed refusals of this layer.
+//! - [`admission`]: a batch's turn raced against its request's deadline.
+pub mod admission;
 pub mod codec;
 pub mod error;
 pub mod events;
@@ -20,6 +22,7 @@ pub mod session;
 pub mod spec;
 pub mod store;
 
+pub use admission::Admission;
 pub use error::SessionError;
 pub use events::{BatchEvent, EventHub, SessionEvent};
 pub use registry::{Counters, FailedSession, Limits, RecoveryReport, Registry, Scope, SessionId};

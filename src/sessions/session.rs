@@ -13,6 +13,7 @@ use std::time::{Duration, Instant, SystemTime};
 use nalgebra::{DMatrix, Matrix2, Matrix3, Vector2};
 use serde::{Deserialize, Serialize};
 
+use super::admission::Admission;
 use super::error::SessionError;
 use super::events::{BatchEvent, EventHub};
 use super::registry::{Counters, Limits, SessionId};
@@ -361,6 +362,9 @@ pub struct Session {
     queue: Arc<tokio::sync::Mutex<()>>,
     /// Swapped after each batch; readers clone the `Arc` and never touch `state`.
     snapshot: RwLock<Arc<MapSnapshot>>,
+    /// Permits for [`Session::read`]: the blocking-pool threads this session's lock-taking
+    /// reads may hold at once.
+    readers: Arc<tokio::sync::Semaphore>,
     /// Applied-batch events for SSE.
     events: EventHub,
     /// Server-wide counters this session adds to.
@@ -384,6 +388,11 @@ impl std::fmt::Debug for Session {
 
 /// Covariance work [multiply-adds] up to which a batch is applied on an async worker: ~50 µs.
 const LIGHT_WORK: u64 = 1 << 17;
+
+/// Reads of one session that may wait for its filter lock on the blocking pool at once (see
+/// [`Session::read`]); more wait for a turn without holding a thread, so one busy session's
+/// readers cannot take the whole pool from other sessions' batches.
+const READERS_PER_SESSION: usize = 4;
 
 fn warn_checkpoint(id: SessionId, e: &SessionError) {
     tracing::warn!(session = %id, error = %e, "checkpoint failed; the log keeps every batch");
@@ -467,6 +476,7 @@ impl Session {
             state: Mutex::new(st),
             queue: Arc::new(tokio::sync::Mutex::new(())),
             snapshot,
+            readers: Arc::new(tokio::sync::Semaphore::new(READERS_PER_SESSION)),
             events: EventHub::new(limits.event_replay),
             counters,
             deleted: AtomicBool::new(false),
@@ -558,7 +568,23 @@ impl Session {
         steps: Vec<StepInput>,
         flush: bool,
     ) -> Result<BatchResult, SessionError> {
+        self.submit_within(steps, flush, &Admission::new()).await
+    }
+
+    /// [`Session::submit`] for a request with a deadline: the batch is applied only if it is
+    /// admitted (gets its turn) before `admission` expires, and once admitted it is applied
+    /// and answered whatever the deadline says (see [`Admission`]). Waiting for the turn is
+    /// the only part a deadline may cut short.
+    pub async fn submit_within(
+        self: &Arc<Self>,
+        steps: Vec<StepInput>,
+        flush: bool,
+        admission: &Admission,
+    ) -> Result<BatchResult, SessionError> {
         let turn = self.queue.clone().lock_owned().await;
+        if !admission.admit() {
+            return Err(SessionError::TimedOut);
+        }
         if !self.is_light(&steps) {
             let me = self.clone();
             return tokio::task::spawn_blocking(move || {
@@ -927,6 +953,32 @@ impl Session {
             }
         }
         Ok(())
+    }
+
+    /// Runs `read`, which takes the filter lock (a state copy, a covariance block, a
+    /// trajectory page, an export), on the blocking pool, and whatever it then builds from the
+    /// copy (serialising it) with it: a batch holds that lock while it applies, and a reader
+    /// waiting for it on an async worker would stall every request that worker serves. At
+    /// most [`READERS_PER_SESSION`] of one session's reads hold a thread; later ones wait for
+    /// a turn without one.
+    pub async fn read<R: Send + 'static>(
+        self: &Arc<Self>,
+        read: impl FnOnce(&Session) -> R + Send + 'static,
+    ) -> Result<R, SessionError> {
+        let internal = |e: String| SessionError::Internal(e);
+        let permit = self
+            .readers
+            .clone()
+            .acquire_owned()
+            .await
+            .map_err(|e| internal(e.to_string()))?;
+        let me = self.clone();
+        tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            read(&me)
+        })
+        .await
+        .map_err(|e| internal(e.to_string()))
     }
 
     /// The joint covariance block of `of`, in that order, under the short lock.
