@@ -496,12 +496,13 @@ async fn serve_with_echo(
     config.limits.max_sessions = config.limits.max_sessions.max(sessions);
     let state = config.app_state();
     let app = crate::http::router(state.clone()).route("/bench/echo/{id}", post(echo));
-    axum::serve(listener, app)
-        .with_graceful_shutdown(async move {
-            shutdown.await;
-            state.begin_shutdown();
-        })
-        .await
+    let policy = crate::server::ConnectionPolicy::default();
+    crate::server::serve_connections(listener, app, policy, async move {
+        shutdown.await;
+        state.begin_shutdown();
+    })
+    .await;
+    Ok(())
 }
 
 /// Reply of the echo route.

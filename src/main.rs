@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use clap::{Parser, Subcommand};
 use slamd::http::auth::{RateLimit, Tokens};
-use slamd::server::{bind, serve, shutdown_signal, ServerConfig, Storage};
+use slamd::server::{bind, serve, shutdown_signal, ConnectionPolicy, ServerConfig, Storage};
 use slamd::sessions::{Durability, Limits, StoreConfig};
 
 #[derive(Parser)]
@@ -77,9 +77,27 @@ struct ServeArgs {
     /// Poses kept per session trajectory.
     #[arg(long, env = "SLAMD_TRAJECTORY_CAPACITY", default_value_t = 100_000)]
     trajectory_capacity: usize,
-    /// Seconds a request may take until its response starts.
+    /// Seconds a request may take until its response starts (408); a batch that got its
+    /// turn in its session's queue within them is answered when it is done.
     #[arg(long, env = "SLAMD_REQUEST_TIMEOUT", default_value_t = 30.0)]
     request_timeout: f64,
+    /// Seconds a request's headers may take to arrive (from the connection's accept, or from
+    /// its first byte after an idle pause) before the connection is closed.
+    #[arg(long, env = "SLAMD_HEADER_TIMEOUT", default_value_t = 10.0)]
+    header_timeout: f64,
+    /// Seconds a connection may stay open with no request in flight (keep-alive), or with a
+    /// response the client does not read, before it is closed.
+    #[arg(long, env = "SLAMD_IDLE_TIMEOUT", default_value_t = 60.0)]
+    idle_timeout: f64,
+    /// Most connections open at once; further clients wait in the listen backlog. Lowered
+    /// to fit the open-files limit (raised to its hard limit at start).
+    #[arg(long, env = "SLAMD_MAX_CONNECTIONS", default_value_t = 4096,
+          value_parser = clap::value_parser!(u64).range(1..))]
+    max_connections: u64,
+    /// Seconds in-flight requests get to finish after SIGTERM/Ctrl-C before slamd exits
+    /// without them (their batches are in the log and replay at the next start).
+    #[arg(long, env = "SLAMD_SHUTDOWN_GRACE", default_value_t = 20.0)]
+    shutdown_grace: f64,
     /// Tokens file (JSON; see the README): require a bearer token on every data route. Without
     /// one nothing is checked and only loopback addresses are served.
     #[arg(long, env = "SLAMD_TOKENS")]
@@ -97,8 +115,16 @@ struct ServeArgs {
 
 impl ServeArgs {
     fn config(&self) -> Result<ServerConfig, String> {
-        let request_timeout = Duration::try_from_secs_f64(self.request_timeout)
-            .map_err(|e| format!("--request-timeout: {e}"))?;
+        let secs = |flag: &str, v: f64| {
+            Duration::try_from_secs_f64(v).map_err(|e| format!("--{flag}: {e}"))
+        };
+        let request_timeout = secs("request-timeout", self.request_timeout)?;
+        let connections = ConnectionPolicy {
+            header_timeout: secs("header-timeout", self.header_timeout)?,
+            idle_timeout: secs("idle-timeout", self.idle_timeout)?,
+            max_connections: usize::try_from(self.max_connections).unwrap_or(usize::MAX),
+            shutdown_grace: secs("shutdown-grace", self.shutdown_grace)?,
+        };
         let tokens = match &self.tokens {
             None => None,
             Some(p) => Some(Arc::new(Tokens::load(p).map_err(|e| e.to_string())?)),
@@ -114,6 +140,7 @@ impl ServeArgs {
             }),
         };
         Ok(ServerConfig {
+            connections,
             tokens,
             rate_limit,
             max_body_bytes: self.max_body_bytes,
@@ -141,8 +168,41 @@ impl ServeArgs {
     }
 }
 
-#[tokio::main]
-async fn main() -> Result<(), Box<dyn std::error::Error>> {
+/// File descriptors kept free of connections: the journal, SQLite, the listener, logs.
+const RESERVED_FDS: u64 = 64;
+
+/// Raises the open-files soft limit to the hard one and lowers the connection cap to what
+/// the limit can hold, so the cap, not `EMFILE`, is what a flood of connections meets.
+fn fit_fd_limit(policy: &mut ConnectionPolicy) {
+    #[cfg(unix)]
+    match slamd::server::raise_fd_limit() {
+        Ok(limit) => {
+            let fit = usize::try_from(limit.saturating_sub(RESERVED_FDS).max(1)).unwrap_or(usize::MAX);
+            if policy.max_connections > fit {
+                tracing::warn!(
+                    limit,
+                    max_connections = fit,
+                    "the open-files limit is below --max-connections; lowering the cap"
+                );
+                policy.max_connections = fit;
+            }
+        }
+        Err(e) => tracing::warn!(error = %e, "could not raise the open-files limit"),
+    }
+    #[cfg(not(unix))]
+    let _ = (policy, RESERVED_FDS);
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let runtime = tokio::runtime::Runtime::new()?;
+    let result = runtime.block_on(run());
+    // A batch still applying on the blocking pool after the shutdown grace does not hold the
+    // process: it is in the log, and the next start replays it.
+    runtime.shutdown_timeout(Duration::from_millis(100));
+    result
+}
+
+async fn run() -> Result<(), Box<dyn std::error::Error>> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -151,7 +211,8 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
         .init();
     match Cli::parse().command {
         Command::Serve(args) => {
-            let config = args.config()?;
+            let mut config = args.config()?;
+            fit_fd_limit(&mut config.connections);
             let listener = bind(&args.addr, config.tokens.is_some()).await?;
             serve(listener, config, shutdown_signal()).await?;
         }

@@ -1,5 +1,13 @@
 //! The server: configuration and `serve`, which wires the registry, the router and graceful
-//! shutdown onto a listener the caller bound (tests bind 127.0.0.1:0).
+//! shutdown onto a listener the caller bound (tests bind 127.0.0.1:0). Every listener is
+//! served through [`serve_connections`] and its [`ConnectionPolicy`] (connection cap,
+//! header and idle timeouts, bounded shutdown).
+
+mod connections;
+
+#[cfg(unix)]
+pub use connections::raise_fd_limit;
+pub use connections::{serve_connections, ConnectionPolicy, Drained};
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -38,6 +46,8 @@ pub struct ServerConfig {
     pub tokens: Option<Arc<Tokens>>,
     /// Requests per token (anonymous callers: per address); `None`: unlimited.
     pub rate_limit: Option<RateLimit>,
+    /// Connection cap, header and idle timeouts, shutdown grace.
+    pub connections: ConnectionPolicy,
 }
 
 impl Default for ServerConfig {
@@ -50,6 +60,7 @@ impl Default for ServerConfig {
             storage: Storage::Memory,
             tokens: None,
             rate_limit: None,
+            connections: ConnectionPolicy::default(),
         }
     }
 }
@@ -93,11 +104,12 @@ pub async fn serve(
     config: ServerConfig,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
+    let policy = config.connections;
     let state = tokio::task::spawn_blocking(move || config.open_state())
         .await
         .map_err(std::io::Error::other)?
         .map_err(std::io::Error::other)?;
-    serve_state(listener, state, shutdown).await
+    serve_state_with(listener, state, policy, shutdown).await
 }
 
 /// Why [`bind`] refused.
@@ -130,11 +142,26 @@ pub async fn bind(addr: &str, authenticated: bool) -> Result<TcpListener, BindEr
     Ok(TcpListener::bind(addrs.as_slice()).await?)
 }
 
-/// [`serve`] with a prepared state (to keep a handle on its registry). Refuses a listener on
-/// a non-loopback address when the state has no tokens (see [`bind`]).
+/// [`serve`] with a prepared state (to keep a handle on its registry) and the default
+/// [`ConnectionPolicy`]. Refuses a listener on a non-loopback address when the state has no
+/// tokens (see [`bind`]).
 pub async fn serve_state(
     listener: TcpListener,
     state: AppState,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    serve_state_with(listener, state, ConnectionPolicy::default(), shutdown).await
+}
+
+/// [`serve_state`] under `policy`. After the shutdown signal, event streams end, in-flight
+/// requests get `policy.shutdown_grace` to finish, and every session is checkpointed; when the
+/// grace passes with a request still running (a long batch), the server returns without the
+/// checkpoint, which would wait for that batch: the log holds every batch, so the next start
+/// replays them.
+pub async fn serve_state_with(
+    listener: TcpListener,
+    state: AppState,
+    policy: ConnectionPolicy,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
     let addr = listener.local_addr()?;
@@ -153,22 +180,27 @@ pub async fn serve_state(
     }
     let registry = state.registry.clone();
     let maintenance = tokio::spawn(registry.clone().maintain());
-    let served = axum::serve(
-        listener,
-        app.into_make_service_with_connect_info::<SocketAddr>(),
-    )
-    .with_graceful_shutdown(async move {
+    let drained = serve_connections(listener, app, policy, async move {
         shutdown.await;
         tracing::info!("shutting down");
         state.begin_shutdown();
     })
     .await;
     maintenance.abort();
+    if let Drained::Abandoned(open) = drained {
+        tracing::warn!(
+            open,
+            grace = ?policy.shutdown_grace,
+            "requests still running after the shutdown grace; stopping without the shutdown \
+             checkpoint (the log holds every batch: the next start replays them)"
+        );
+        return Ok(());
+    }
     // No request is in flight any more: checkpoint, so the next start replays nothing.
     tokio::task::spawn_blocking(move || registry.shutdown())
         .await
         .map_err(std::io::Error::other)?;
-    served
+    Ok(())
 }
 
 /// Completes on SIGINT (Ctrl-C) or, on Unix, SIGTERM.
