@@ -370,6 +370,12 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '408':
+          description: 'request_timeout: the body or the batch''s turn behind the session''s earlier batches took longer than --request-timeout; nothing was applied (a batch that got its turn is answered when done)'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '409':
           description: 'robot_required: a multi-robot session takes steps per robot'
           content:
@@ -679,6 +685,12 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '408':
+          description: 'request_timeout: the body or the batch''s turn behind the session''s earlier batches took longer than --request-timeout; nothing was applied (a batch that got its turn is answered when done)'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '409':
           description: 'robot_required: a multi-robot session takes steps per robot'
           content:
@@ -877,6 +889,12 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '404':
           description: session_not_found, unknown_robot
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '408':
+          description: 'request_timeout: the body or the batch''s turn behind the session''s earlier batches took longer than --request-timeout; nothing was applied (a batch that got its turn is answered when done)'
           content:
             application/problem+json:
               schema:
@@ -1166,6 +1184,12 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '404':
           description: session_not_found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '408':
+          description: 'request_timeout: the body or the batch''s turn behind the session''s earlier batches took longer than --request-timeout; nothing was applied (a batch that got its turn is answered when done)'
           content:
             application/problem+json:
               schema:

@@ -86,7 +86,8 @@ struct ServeArgs {
     #[arg(long, env = "SLAMD_HEADER_TIMEOUT", default_value_t = 10.0)]
     header_timeout: f64,
     /// Seconds a connection may stay open with no request in flight (keep-alive), or with a
-    /// response the client does not read, before it is closed.
+    /// response the client does not read, before it is closed. Event streams send a comment
+    /// every 15 s: keep it above that.
     #[arg(long, env = "SLAMD_IDLE_TIMEOUT", default_value_t = 60.0)]
     idle_timeout: f64,
     /// Most connections open at once; further clients wait in the listen backlog. Lowered

@@ -180,26 +180,37 @@ pub async fn serve_state_with(
     }
     let registry = state.registry.clone();
     let maintenance = tokio::spawn(registry.clone().maintain());
+    let (signalled_tx, signalled) = tokio::sync::oneshot::channel();
     let drained = serve_connections(listener, app, policy, async move {
         shutdown.await;
+        let _ = signalled_tx.send(tokio::time::Instant::now());
         tracing::info!("shutting down");
         state.begin_shutdown();
     })
     .await;
     maintenance.abort();
-    if let Drained::Abandoned(open) = drained {
+    let gave_up = |what: &str| {
         tracing::warn!(
-            open,
             grace = ?policy.shutdown_grace,
-            "requests still running after the shutdown grace; stopping without the shutdown \
-             checkpoint (the log holds every batch: the next start replays them)"
+            "{what} after the shutdown grace; stopping without the shutdown checkpoint (the \
+             log holds every batch: the next start replays them)"
         );
+    };
+    if let Drained::Abandoned(open) = drained {
+        gave_up(&format!("{open} connections still open"));
         return Ok(());
     }
-    // No request is in flight any more: checkpoint, so the next start replays nothing.
-    tokio::task::spawn_blocking(move || registry.shutdown())
+    // No request is in flight any more: checkpoint, so the next start replays nothing. A
+    // batch whose client left may still hold its session; the grace bounds that wait too.
+    let signalled = signalled
         .await
-        .map_err(std::io::Error::other)?;
+        .unwrap_or_else(|_| tokio::time::Instant::now());
+    let deadline = signalled + policy.shutdown_grace;
+    let checkpoint = tokio::task::spawn_blocking(move || registry.shutdown());
+    match tokio::time::timeout_at(deadline, checkpoint).await {
+        Ok(done) => done.map_err(std::io::Error::other)?,
+        Err(_) => gave_up("a batch still running"),
+    }
     Ok(())
 }
 

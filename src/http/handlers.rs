@@ -261,6 +261,7 @@ async fn apply(
 #[utoipa::path(post, path = "/v1/sessions/{id}/steps", tag = "steps", params(("id" = String, Path)),
     request_body = StepsRequest,
     responses((status = 200, body = StepsResponse),
+              (status = 408, description = "request_timeout: the body or the batch's turn behind the session's earlier batches took longer than --request-timeout; nothing was applied (a batch that got its turn is answered when done)", body = Problem, content_type = "application/problem+json"),
               (status = 400, description = "invalid_json", body = Problem, content_type = "application/problem+json"),
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json"),
               (status = 413, description = "body_too_large", body = Problem, content_type = "application/problem+json"),
@@ -281,6 +282,7 @@ pub async fn post_steps(
 #[utoipa::path(post, path = "/v1/sessions/{id}/controls", tag = "steps", params(("id" = String, Path)),
     request_body = ControlRequest,
     responses((status = 200, body = StepsResponse),
+              (status = 408, description = "request_timeout: the body or the batch's turn behind the session's earlier batches took longer than --request-timeout; nothing was applied (a batch that got its turn is answered when done)", body = Problem, content_type = "application/problem+json"),
               (status = 422, description = "As for /steps", body = Problem, content_type = "application/problem+json"),
               (status = 409, description = "robot_required: a multi-robot session takes steps per robot", body = Problem, content_type = "application/problem+json")))]
 pub async fn post_controls(
@@ -303,6 +305,7 @@ pub async fn post_controls(
 #[utoipa::path(post, path = "/v1/sessions/{id}/observations", tag = "steps", params(("id" = String, Path)),
     request_body = ObservationsRequest,
     responses((status = 200, body = StepsResponse),
+              (status = 408, description = "request_timeout: the body or the batch's turn behind the session's earlier batches took longer than --request-timeout; nothing was applied (a batch that got its turn is answered when done)", body = Problem, content_type = "application/problem+json"),
               (status = 422, description = "As for /steps", body = Problem, content_type = "application/problem+json"),
               (status = 409, description = "robot_required: a multi-robot session takes steps per robot", body = Problem, content_type = "application/problem+json")))]
 pub async fn post_observations(

@@ -385,6 +385,7 @@ fn robot_of(
     params(("id" = String, Path), ("robot" = String, Path)),
     request_body = RobotStepsRequest,
     responses((status = 200, body = RobotStepsResponse),
+              (status = 408, description = "request_timeout: the body or the batch's turn behind the session's earlier batches took longer than --request-timeout; nothing was applied (a batch that got its turn is answered when done)", body = Problem, content_type = "application/problem+json"),
               (status = 404, description = "session_not_found, unknown_robot", body = Problem, content_type = "application/problem+json"),
               (status = 409, description = "stamp_too_old: a step is older than the last applied one (or than its robot's last accepted one); nothing was accepted. not_multi_robot", body = Problem, content_type = "application/problem+json"),
               (status = 422, description = "missing_stamp, self_sighting, and everything /steps refuses", body = Problem, content_type = "application/problem+json"),
