@@ -178,7 +178,8 @@ fn fit_fd_limit(policy: &mut ConnectionPolicy) {
     #[cfg(unix)]
     match slamd::server::raise_fd_limit() {
         Ok(limit) => {
-            let fit = usize::try_from(limit.saturating_sub(RESERVED_FDS).max(1)).unwrap_or(usize::MAX);
+            let fit =
+                usize::try_from(limit.saturating_sub(RESERVED_FDS).max(1)).unwrap_or(usize::MAX);
             if policy.max_connections > fit {
                 tracing::warn!(
                     limit,

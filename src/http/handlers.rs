@@ -5,9 +5,9 @@ use std::sync::Arc;
 use std::time::UNIX_EPOCH;
 
 use axum::extract::{Path, State};
-use axum::Extension;
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
+use axum::Extension;
 use axum::Json;
 use serde::Deserialize;
 use utoipa::{IntoParams, ToSchema};
@@ -116,22 +116,24 @@ pub async fn export_session(
 ) -> Result<Response, ApiError> {
     let s = app.registry.get_in(&id, &caller.scope())?;
     // Copying and printing P is O(n²): off the async workers.
-    let body = s.read(move |s| -> Result<Vec<u8>, ApiError> {
-        let doc = SessionExport {
-            format: EXPORT_FORMAT.into(),
-            format_version: EXPORT_VERSION,
-            exported_by: concat!("slamd ", env!("CARGO_PKG_VERSION")).into(),
-            exported_at: created_at_now(),
-            source_id: s.id().to_string(),
-            owner: s.owner().map(str::to_string),
-            created_at: created_at(&s),
-            config: SessionConfig::resolved_with(s.spec(), s.fleet()),
-            state: s.export()?,
-        };
-        let internal = |e: String| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e);
-        serde_json::to_vec(&doc).map_err(|e| internal(e.to_string()))
-    })
-    .await??;
+    let body = s
+        .read(move |s| -> Result<Vec<u8>, ApiError> {
+            let doc = SessionExport {
+                format: EXPORT_FORMAT.into(),
+                format_version: EXPORT_VERSION,
+                exported_by: concat!("slamd ", env!("CARGO_PKG_VERSION")).into(),
+                exported_at: created_at_now(),
+                source_id: s.id().to_string(),
+                owner: s.owner().map(str::to_string),
+                created_at: created_at(s),
+                config: SessionConfig::resolved_with(s.spec(), s.fleet()),
+                state: s.export()?,
+            };
+            let internal =
+                |e: String| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e);
+            serde_json::to_vec(&doc).map_err(|e| internal(e.to_string()))
+        })
+        .await??;
     Ok(([(header::CONTENT_TYPE, "application/json")], body).into_response())
 }
 

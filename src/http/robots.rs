@@ -6,9 +6,9 @@ use super::auth::Caller;
 use std::sync::Arc;
 
 use axum::extract::{Path, State};
-use axum::Extension;
 use axum::http::HeaderMap;
 use axum::response::Response;
+use axum::Extension;
 use axum::Json;
 use nalgebra::{Matrix2, Vector2};
 use serde::{Deserialize, Serialize};
@@ -26,8 +26,8 @@ use super::extract::{ApiJson, ApiQuery};
 use super::handlers::{TrajectoryQuery, TRAJECTORY_LIMIT_DEFAULT, TRAJECTORY_LIMIT_MAX};
 use super::AppState;
 use crate::sessions::{
-    Admission, BatchResult, Fleet, MapSnapshot, RobotSpec, RobotView, Session, SessionError, SessionSpec,
-    StepInput, StepStatus,
+    Admission, BatchResult, Fleet, MapSnapshot, RobotSpec, RobotView, Session, SessionError,
+    SessionSpec, StepInput, StepStatus,
 };
 use crate::slam::{Observation, RobotModel, RobotSighting};
 

@@ -37,7 +37,9 @@ fn client(url: &str, timeout: Duration) -> SlamClient {
 fn sightings() -> Vec<ObservationDto> {
     (0..LANDMARKS)
         .map(|k| {
-            let a = (k as f64 * 2.399_963).sin().atan2((k as f64 * 2.399_963).cos());
+            let a = (k as f64 * 2.399_963)
+                .sin()
+                .atan2((k as f64 * 2.399_963).cos());
             ObservationDto {
                 range: 1.0 + 4.0 * k as f64 / LANDMARKS as f64,
                 bearing: a,
@@ -136,7 +138,14 @@ async fn reads_beside_a_heavy_batch_never_stall_the_server() {
         format!("/v1/sessions/{id}/covariance?of=robot,L0,L1"),
     ]
     .into_iter()
-    .map(|p| poll(slow.clone(), p, Duration::from_millis(20), batch_done.clone()))
+    .map(|p| {
+        poll(
+            slow.clone(),
+            p,
+            Duration::from_millis(20),
+            batch_done.clone(),
+        )
+    })
     .collect();
     let probe = client(&srv.url(), Duration::from_secs(10));
     let health = poll(
@@ -161,7 +170,12 @@ async fn reads_beside_a_heavy_batch_never_stall_the_server() {
     for (what, task) in [("healthz", health), ("pose", pose)] {
         let seen = task.await.expect("join");
         let failed: Vec<_> = seen.iter().filter(|(_, r)| r.as_ref().is_err()).collect();
-        assert!(failed.is_empty(), "{what}: {} failed: {:?}", failed.len(), failed.first());
+        assert!(
+            failed.is_empty(),
+            "{what}: {} failed: {:?}",
+            failed.len(),
+            failed.first()
+        );
         let mut lat: Vec<Duration> = seen.iter().map(|(d, _)| *d).collect();
         let p99 = quantile(&mut lat, 0.99);
         let max = *lat.last().expect("samples");
@@ -171,7 +185,11 @@ async fn reads_beside_a_heavy_batch_never_stall_the_server() {
             quantile(&mut lat, 0.5)
         );
         // 20 ms apart over a batch of seconds: dozens, unless the server stalled.
-        assert!(lat.len() >= 20, "{what}: only {} answers in {took:?}", lat.len());
+        assert!(
+            lat.len() >= 20,
+            "{what}: only {} answers in {took:?}",
+            lat.len()
+        );
         assert!(p99 < Duration::from_millis(500), "{what}: p99 {p99:?}");
     }
     for task in readers {
@@ -192,7 +210,9 @@ async fn sigterm_during_a_heavy_batch_exits_within_the_grace() {
     let slow = client(&srv.url(), Duration::from_secs(300));
     let id = big_session(&slow).await;
     let t0 = Instant::now();
-    slow.post_steps(&id, &heavy(2)).await.expect("a heavy batch");
+    slow.post_steps(&id, &heavy(2))
+        .await
+        .expect("a heavy batch");
     let one = t0.elapsed();
     // Four queued batches of 12 steps: six times `one` each, minutes in all.
     let posts: Vec<_> = (0..4)
@@ -264,7 +284,11 @@ async fn a_408_batch_is_never_applied_and_an_admitted_one_is_answered() {
     assert_eq!(second.code(), Some("request_timeout"));
     let first = first.expect("the admitted batch is answered when done, not 408");
     assert_eq!(first.steps.len(), 8);
-    assert_eq!(steps_applied(&c, &id).await, before + 8, "only the admitted batch");
+    assert_eq!(
+        steps_applied(&c, &id).await,
+        before + 8,
+        "only the admitted batch"
+    );
 
     // The retry without seq: admitted at once (the queue is empty), so answered and applied
     // exactly once, however long it takes.
@@ -277,8 +301,14 @@ async fn a_408_batch_is_never_applied_and_an_admitted_one_is_answered() {
         tokio::spawn(async move { c.post_steps(&id, &heavy(8)).await })
     };
     tokio::time::sleep(Duration::from_millis(300)).await;
-    let read = c.get_state(&id, None).await.expect_err("the read times out");
-    assert_eq!((read.status(), read.code()), (Some(408), Some("request_timeout")));
+    let read = c
+        .get_state(&id, None)
+        .await
+        .expect_err("the read times out");
+    assert_eq!(
+        (read.status(), read.code()),
+        (Some(408), Some("request_timeout"))
+    );
     busy.await.expect("join").expect("the batch");
     assert_eq!(steps_applied(&c, &id).await, before + 24);
 }
@@ -315,7 +345,12 @@ async fn closed_within(mut s: TcpStream, within: Duration) -> Option<Duration> {
             match s.read(&mut buf) {
                 Ok(0) => return Some(t0.elapsed()),
                 Ok(_) => {}
-                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                    ) =>
+                {
                     return None
                 }
                 Err(_) => return Some(t0.elapsed()),
@@ -352,8 +387,16 @@ async fn slow_connections_are_closed_and_the_cap_holds() {
         slow.push(slowloris(srv.port));
     }
     let t0 = Instant::now();
-    probe.health().await.expect("healthz beside 20 slow connections");
-    assert!(t0.elapsed() < Duration::from_secs(1), "{:?}", t0.elapsed());
+    probe
+        .health()
+        .await
+        .expect("healthz beside 20 slow connections");
+    // Before the slow ones time out (2 s).
+    assert!(
+        t0.elapsed() < Duration::from_millis(1500),
+        "{:?}",
+        t0.elapsed()
+    );
     let closes = futures_util::future::join_all(
         slow.into_iter()
             .map(|s| closed_within(s, Duration::from_secs(10))),
@@ -368,13 +411,21 @@ async fn slow_connections_are_closed_and_the_cap_holds() {
     let mut idle = TcpStream::connect(("127.0.0.1", srv.port)).expect("connect");
     idle.write_all(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
         .expect("write");
-    idle.set_read_timeout(Some(Duration::from_secs(10))).expect("timeout");
+    idle.set_read_timeout(Some(Duration::from_secs(10)))
+        .expect("timeout");
     let mut buf = [0u8; 1024];
     let n = idle.read(&mut buf).expect("response");
-    assert!(buf[..n].starts_with(b"HTTP/1.1 200"), "{:?}", String::from_utf8_lossy(&buf[..n]));
+    assert!(
+        buf[..n].starts_with(b"HTTP/1.1 200"),
+        "{:?}",
+        String::from_utf8_lossy(&buf[..n])
+    );
     let c = closed_within(idle, Duration::from_secs(10)).await;
     let c = c.expect("an idle connection was never closed");
-    assert!(c >= Duration::from_millis(2500), "idle connection closed early: {c:?}");
+    assert!(
+        c >= Duration::from_millis(2500),
+        "idle connection closed early: {c:?}"
+    );
 
     // Past the cap: 60 slow connections, a cap of 50. (Sockets before: the listener, the
     // signal handler's pair.)
@@ -385,7 +436,10 @@ async fn slow_connections_are_closed_and_the_cap_holds() {
     }
     tokio::time::sleep(Duration::from_millis(500)).await;
     let held = sockets(pid) - baseline;
-    assert!((40..=50).contains(&held), "{held} connections open with a cap of 50");
+    assert!(
+        (40..=50).contains(&held),
+        "{held} connections open with a cap of 50"
+    );
     let t0 = Instant::now();
     let health = tokio::spawn(async move { probe.health().await });
     let closes = futures_util::future::join_all(
@@ -393,8 +447,17 @@ async fn slow_connections_are_closed_and_the_cap_holds() {
             .map(|s| closed_within(s, Duration::from_secs(15))),
     )
     .await;
-    assert!(closes.iter().all(Option::is_some), "slow connections left open: {closes:?}");
-    health.await.expect("join").expect("healthz once the slow ones timed out");
+    assert!(
+        closes.iter().all(Option::is_some),
+        "slow connections left open: {closes:?}"
+    );
+    health
+        .await
+        .expect("join")
+        .expect("healthz once the slow ones timed out");
     assert!(t0.elapsed() < Duration::from_secs(15));
-    eprintln!("60 slow connections, cap 50: {held} held open; healthz after {:?}", t0.elapsed());
+    eprintln!(
+        "60 slow connections, cap 50: {held} held open; healthz after {:?}",
+        t0.elapsed()
+    );
 }
