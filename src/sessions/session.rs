@@ -667,7 +667,9 @@ impl Session {
     /// Whether a batch is cheap enough to apply on an async worker: known or nearest-neighbour
     /// association (JCBB's search is bounded by a node limit, not by microseconds) and at most
     /// [`LIGHT_WORK`] multiply-adds of covariance work, estimated as one `n²` pass per
-    /// prediction and per sighting. A 20-landmark robot posting one scan is ~10⁴.
+    /// prediction and per sighting, `n` the dimension the batch could grow the state to (each
+    /// sighting may add a landmark: a first batch naming 1000 landmarks is not light). A
+    /// 20-landmark robot posting one scan is ~10⁴.
     fn is_light(&self, steps: &[StepInput]) -> bool {
         if self.spec.filter.association.mode == AssociationMode::Jcbb {
             return false;
@@ -676,16 +678,16 @@ impl Session {
             // A reader holds the lock (a state copy of a big map, say): let a thread wait.
             return false;
         };
-        let n = st.filter.state().dim() as u64;
         // A multi-robot batch may release every queued step too.
         let queued = st.fleet.iter().flat_map(|f| f.progress.pending.iter());
-        let passes = steps
-            .iter()
-            .chain(queued)
-            .map(|s| 1 + (s.observations.len() + s.robot_sightings.len()) as u64)
-            .sum::<u64>();
+        let (passes, sightings) = steps.iter().chain(queued).fold((0u64, 0u64), |(p, o), s| {
+            let k = s.observations.len() as u64;
+            (p + 1 + k + s.robot_sightings.len() as u64, o + k)
+        });
+        // A landmark takes at most 3 entries (x, y and a signature in the state).
+        let n = (st.filter.state().dim() as u64).saturating_add(3 * sightings);
         drop(st);
-        passes.saturating_mul(n * n) <= LIGHT_WORK
+        passes.saturating_mul(n.saturating_mul(n)) <= LIGHT_WORK
     }
 
     /// [`Session::apply`] on the calling thread, without queueing: for synchronous callers that

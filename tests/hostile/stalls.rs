@@ -35,13 +35,18 @@ fn client(url: &str, timeout: Duration) -> SlamClient {
 
 /// One sighting of every landmark from the origin (ranges 1–5 m, bearings all round), named.
 fn sightings() -> Vec<ObservationDto> {
-    (0..LANDMARKS)
+    sightings_of(LANDMARKS)
+}
+
+/// One sighting each of `count` named landmarks around the origin.
+fn sightings_of(count: usize) -> Vec<ObservationDto> {
+    (0..count)
         .map(|k| {
             let a = (k as f64 * 2.399_963)
                 .sin()
                 .atan2((k as f64 * 2.399_963).cos());
             ObservationDto {
-                range: 1.0 + 4.0 * k as f64 / LANDMARKS as f64,
+                range: 1.0 + 4.0 * k as f64 / count as f64,
                 bearing: a,
                 landmark: Some(format!("L{k}")),
                 signature: None,
@@ -197,6 +202,61 @@ async fn reads_beside_a_heavy_batch_never_stall_the_server() {
             assert_eq!(r.expect("read"), StatusCode::OK);
         }
     }
+}
+
+/// Item 4: a first batch that names 2000 new landmarks grows the state from 3 to 4003 as it
+/// goes; it was judged by the state it started from (tiny), so two of them ran on both
+/// runtime workers at once and `/healthz` waited for them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn batches_that_grow_the_map_run_off_the_workers() {
+    let dir = TempDir::new("stall-growth");
+    let srv = Slamd::start(&dir, &["--no-persist", "--request-timeout", "300"]).await;
+    let slow = client(&srv.url(), Duration::from_secs(300));
+    let stop = Arc::new(AtomicBool::new(false));
+    let probe = client(&srv.url(), Duration::from_secs(30));
+    let health = poll(
+        probe,
+        "/healthz".into(),
+        Duration::from_millis(20),
+        stop.clone(),
+    );
+    let t0 = Instant::now();
+    let posts: Vec<_> = (0..2)
+        .map(|_| {
+            let c = slow.clone();
+            tokio::spawn(async move {
+                let id = c
+                    .create_session(&SessionConfig::default())
+                    .await
+                    .expect("create")
+                    .id;
+                let step = StepDto {
+                    observations: sightings_of(2000),
+                    ..Default::default()
+                };
+                c.post_steps(&id, &[step]).await.expect("the first batch")
+            })
+        })
+        .collect();
+    for p in posts {
+        p.await.expect("join");
+    }
+    let took = t0.elapsed();
+    stop.store(true, Ordering::SeqCst);
+    let seen = health.await.expect("join");
+    let mut lat: Vec<Duration> = seen
+        .iter()
+        .map(|(d, r)| {
+            assert!(r.is_ok(), "{r:?}");
+            *d
+        })
+        .collect();
+    let max = quantile(&mut lat, 1.0);
+    eprintln!(
+        "healthz while two 2000-landmark first batches ran ({took:?}): {} requests, max {max:?}",
+        lat.len()
+    );
+    assert!(max < Duration::from_secs(1), "healthz waited {max:?}");
 }
 
 /// Item 4: SIGTERM while heavy batches run (and reads wait on them) ends the process within
