@@ -25,7 +25,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use crate::http::auth::{generate_tokens_file, RateLimit, Tokens};
-use crate::server::{ServerConfig, Storage};
+use crate::server::{ConnectionPolicy, ServerConfig, Storage};
 use crate::sessions::{Durability, Limits, StoreConfig};
 
 /// The serving options of `slamd serve` and `slamd demo`. Each is a flag, an environment
@@ -82,9 +82,28 @@ pub struct ServeArgs {
     /// Poses kept per session trajectory.
     #[arg(long, env = "SLAMD_TRAJECTORY_CAPACITY", default_value_t = 100_000)]
     pub trajectory_capacity: usize,
-    /// Seconds a request may take until its response starts.
+    /// Seconds a request may take until its response starts (408); a batch that got its
+    /// turn in its session's queue within them is answered when it is done.
     #[arg(long, env = "SLAMD_REQUEST_TIMEOUT", default_value_t = 30.0)]
     pub request_timeout: f64,
+    /// Seconds a request's headers may take to arrive (from the connection's accept, or from
+    /// its first byte after an idle pause) before the connection is closed.
+    #[arg(long, env = "SLAMD_HEADER_TIMEOUT", default_value_t = 10.0)]
+    pub header_timeout: f64,
+    /// Seconds a connection may stay open with no request in flight (keep-alive), or with a
+    /// response the client does not read, before it is closed. Event streams send a comment
+    /// every 15 s: keep it above that.
+    #[arg(long, env = "SLAMD_IDLE_TIMEOUT", default_value_t = 60.0)]
+    pub idle_timeout: f64,
+    /// Most connections open at once; further clients wait in the listen backlog. Lowered
+    /// to fit the open-files limit (raised to its hard limit at start).
+    #[arg(long, env = "SLAMD_MAX_CONNECTIONS", default_value_t = 4096,
+          value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_connections: u64,
+    /// Seconds in-flight requests get to finish after SIGTERM/Ctrl-C before slamd exits
+    /// without them (their batches are in the log and replay at the next start).
+    #[arg(long, env = "SLAMD_SHUTDOWN_GRACE", default_value_t = 20.0)]
+    pub shutdown_grace: f64,
     /// Tokens file (JSON; see the README): require a bearer token on every data route. Without
     /// one nothing is checked and only loopback addresses are served.
     #[arg(long, env = "SLAMD_TOKENS")]
@@ -114,8 +133,16 @@ impl ServeArgs {
     /// The server configuration these options describe. `default_data_dir`: where sessions
     /// live without `--data-dir` (`None`: in memory).
     pub fn server_config(&self, default_data_dir: Option<&Path>) -> Result<ServerConfig, String> {
-        let request_timeout = Duration::try_from_secs_f64(self.request_timeout)
-            .map_err(|e| format!("--request-timeout: {e}"))?;
+        let secs = |flag: &str, v: f64| {
+            Duration::try_from_secs_f64(v).map_err(|e| format!("--{flag}: {e}"))
+        };
+        let request_timeout = secs("request-timeout", self.request_timeout)?;
+        let connections = ConnectionPolicy {
+            header_timeout: secs("header-timeout", self.header_timeout)?,
+            idle_timeout: secs("idle-timeout", self.idle_timeout)?,
+            max_connections: usize::try_from(self.max_connections).unwrap_or(usize::MAX),
+            shutdown_grace: secs("shutdown-grace", self.shutdown_grace)?,
+        };
         let tokens = match &self.tokens {
             None => None,
             Some(p) => {
@@ -140,6 +167,7 @@ impl ServeArgs {
             }),
         };
         Ok(ServerConfig {
+            connections,
             tokens,
             rate_limit,
             max_body_bytes: self.max_body_bytes,
@@ -172,6 +200,32 @@ impl ServeArgs {
             },
         })
     }
+}
+
+/// File descriptors kept free of connections: the journal, SQLite, the listener, logs.
+const RESERVED_FDS: u64 = 64;
+
+/// Raises the open-files soft limit to the hard one and lowers the connection cap to what
+/// the limit can hold, so the cap, not `EMFILE`, is what a flood of connections meets.
+pub fn fit_fd_limit(policy: &mut ConnectionPolicy) {
+    #[cfg(unix)]
+    match crate::server::raise_fd_limit() {
+        Ok(limit) => {
+            let fit =
+                usize::try_from(limit.saturating_sub(RESERVED_FDS).max(1)).unwrap_or(usize::MAX);
+            if policy.max_connections > fit {
+                tracing::warn!(
+                    limit,
+                    max_connections = fit,
+                    "the open-files limit is below --max-connections; lowering the cap"
+                );
+                policy.max_connections = fit;
+            }
+        }
+        Err(e) => tracing::warn!(error = %e, "could not raise the open-files limit"),
+    }
+    #[cfg(not(unix))]
+    let _ = (policy, RESERVED_FDS);
 }
 
 /// Why a configuration file could not be read.

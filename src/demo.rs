@@ -217,7 +217,8 @@ impl DemoArgs {
 
 /// `slamd demo`: binds `--addr`, runs until Ctrl-C / SIGTERM or `--duration`.
 pub async fn cli(args: DemoArgs) -> Result<DemoSummary, DemoError> {
-    let options = args.options()?;
+    let mut options = args.options()?;
+    crate::cli::fit_fd_limit(&mut options.server.connections);
     let listener = bind(&args.serve.addr, options.server.tokens.is_some())
         .await
         .map_err(|e| match e {

@@ -1,5 +1,7 @@
 //! `slamd`: parse the command line, initialise logging, hand over to the library.
 
+use std::time::Duration;
+
 use clap::{CommandFactory, Parser, Subcommand};
 use slamd::cli::ServeArgs;
 use slamd::server::{bind, serve, shutdown_signal};
@@ -30,9 +32,18 @@ enum Command {
     Healthcheck(slamd::cli::HealthcheckArgs),
 }
 
-#[tokio::main]
-async fn main() -> std::process::ExitCode {
-    match run().await {
+fn main() -> std::process::ExitCode {
+    let result = match tokio::runtime::Runtime::new() {
+        Ok(runtime) => {
+            let result = runtime.block_on(run());
+            // A batch still applying on the blocking pool after the shutdown grace does not
+            // hold the process: it is in the log, and the next start replays it.
+            runtime.shutdown_timeout(Duration::from_millis(100));
+            result
+        }
+        Err(e) => Err(e.into()),
+    };
+    match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             // The message, not the Debug form: it says what to do.
@@ -52,7 +63,8 @@ async fn run() -> Result<(), Box<dyn std::error::Error>> {
     let args = slamd::cli::with_config_file(std::env::args_os().collect(), &Cli::command())?;
     match Cli::parse_from(args).command {
         Command::Serve(args) => {
-            let config = args.server_config(Some("./data".as_ref()))?;
+            let mut config = args.server_config(Some("./data".as_ref()))?;
+            slamd::cli::fit_fd_limit(&mut config.connections);
             tracing::info!(
                 max_memory = config.limits.max_memory,
                 "memory budget for session state and large reads [bytes]"

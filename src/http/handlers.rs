@@ -7,6 +7,7 @@ use std::time::UNIX_EPOCH;
 use axum::extract::{Path, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
+use axum::Extension;
 use axum::Json;
 use serde::Deserialize;
 use utoipa::{IntoParams, ToSchema};
@@ -18,7 +19,7 @@ use super::etag::{cached, matches, tag};
 use super::extract::{ApiJson, ApiJsonOrDefault, ApiQuery};
 use super::finite::FiniteJson;
 use super::AppState;
-use crate::sessions::{Entity, MapSnapshot, Session};
+use crate::sessions::{Admission, Entity, MapSnapshot, Session};
 
 /// Default bound on `n` for `GET /state` (1000 landmarks).
 pub const STATE_MAX_DEFAULT: usize = 2003;
@@ -116,23 +117,24 @@ pub async fn export_session(
 ) -> Result<Response, ApiError> {
     let s = app.registry.get_in(&id, &caller.scope())?;
     // Copying and printing P is O(n²): off the async workers.
-    let body = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
-        let doc = SessionExport {
-            format: EXPORT_FORMAT.into(),
-            format_version: EXPORT_VERSION,
-            exported_by: concat!("slamd ", env!("CARGO_PKG_VERSION")).into(),
-            exported_at: created_at_now(),
-            source_id: s.id().to_string(),
-            owner: s.owner().map(str::to_string),
-            created_at: created_at(&s),
-            config: SessionConfig::resolved_with(s.spec(), s.fleet()),
-            state: s.export()?,
-        };
-        let internal = |e: String| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e);
-        serde_json::to_vec(&doc).map_err(|e| internal(e.to_string()))
-    })
-    .await
-    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))??;
+    let body = s
+        .read(move |s| -> Result<Vec<u8>, ApiError> {
+            let doc = SessionExport {
+                format: EXPORT_FORMAT.into(),
+                format_version: EXPORT_VERSION,
+                exported_by: concat!("slamd ", env!("CARGO_PKG_VERSION")).into(),
+                exported_at: created_at_now(),
+                source_id: s.id().to_string(),
+                owner: s.owner().map(str::to_string),
+                created_at: created_at(s),
+                config: SessionConfig::resolved_with(s.spec(), s.fleet()),
+                state: s.export()?,
+            };
+            let internal =
+                |e: String| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e);
+            serde_json::to_vec(&doc).map_err(|e| internal(e.to_string()))
+        })
+        .await??;
     Ok(([(header::CONTENT_TYPE, "application/json")], body).into_response())
 }
 
@@ -256,6 +258,7 @@ pub async fn delete_session(
 async fn apply(
     app: &AppState,
     caller: &Caller,
+    admission: &Admission,
     id: &str,
     steps: &[StepDto],
 ) -> Result<FiniteJson<StepsResponse>, ApiError> {
@@ -269,7 +272,7 @@ async fn apply(
         .enumerate()
         .map(|(i, st)| st.to_domain(&model, i))
         .collect::<Result<Vec<_>, _>>()?;
-    let r = s.apply(steps).await?;
+    let r = s.submit_within(steps, false, admission).await?;
     Ok(FiniteJson(StepsResponse::from(&r)))
 }
 
@@ -277,6 +280,7 @@ async fn apply(
 #[utoipa::path(post, path = "/v1/sessions/{id}/steps", tag = "steps", params(("id" = String, Path)),
     request_body = StepsRequest,
     responses((status = 200, body = StepsResponse),
+              (status = 408, description = "request_timeout: the body or the batch's turn behind the session's earlier batches took longer than --request-timeout; nothing was applied (a batch that got its turn is answered when done)", body = Problem, content_type = "application/problem+json"),
               (status = 400, description = "invalid_json", body = Problem, content_type = "application/problem+json"),
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json"),
               (status = 413, description = "body_too_large", body = Problem, content_type = "application/problem+json"),
@@ -286,21 +290,24 @@ async fn apply(
 pub async fn post_steps(
     State(app): State<AppState>,
     caller: Caller,
+    Extension(admission): Extension<Admission>,
     Path(id): Id,
     ApiJson(req): ApiJson<StepsRequest>,
 ) -> Result<FiniteJson<StepsResponse>, ApiError> {
-    apply(&app, &caller, &id, &req.steps).await
+    apply(&app, &caller, &admission, &id, &req.steps).await
 }
 
 /// One prediction-only step.
 #[utoipa::path(post, path = "/v1/sessions/{id}/controls", tag = "steps", params(("id" = String, Path)),
     request_body = ControlRequest,
     responses((status = 200, body = StepsResponse),
+              (status = 408, description = "request_timeout: the body or the batch's turn behind the session's earlier batches took longer than --request-timeout; nothing was applied (a batch that got its turn is answered when done)", body = Problem, content_type = "application/problem+json"),
               (status = 422, description = "As for /steps", body = Problem, content_type = "application/problem+json"),
               (status = 409, description = "robot_required: a multi-robot session takes steps per robot", body = Problem, content_type = "application/problem+json")))]
 pub async fn post_controls(
     State(app): State<AppState>,
     caller: Caller,
+    Extension(admission): Extension<Admission>,
     Path(id): Id,
     ApiJson(req): ApiJson<ControlRequest>,
 ) -> Result<FiniteJson<StepsResponse>, ApiError> {
@@ -310,18 +317,20 @@ pub async fn post_controls(
         control: Some(req.control),
         observations: Vec::new(),
     };
-    apply(&app, &caller, &id, &[step]).await
+    apply(&app, &caller, &admission, &id, &[step]).await
 }
 
 /// One update-only step (no motion).
 #[utoipa::path(post, path = "/v1/sessions/{id}/observations", tag = "steps", params(("id" = String, Path)),
     request_body = ObservationsRequest,
     responses((status = 200, body = StepsResponse),
+              (status = 408, description = "request_timeout: the body or the batch's turn behind the session's earlier batches took longer than --request-timeout; nothing was applied (a batch that got its turn is answered when done)", body = Problem, content_type = "application/problem+json"),
               (status = 422, description = "As for /steps", body = Problem, content_type = "application/problem+json"),
               (status = 409, description = "robot_required: a multi-robot session takes steps per robot", body = Problem, content_type = "application/problem+json")))]
 pub async fn post_observations(
     State(app): State<AppState>,
     caller: Caller,
+    Extension(admission): Extension<Admission>,
     Path(id): Id,
     ApiJson(req): ApiJson<ObservationsRequest>,
 ) -> Result<FiniteJson<StepsResponse>, ApiError> {
@@ -331,7 +340,7 @@ pub async fn post_observations(
         control: None,
         observations: req.observations,
     };
-    apply(&app, &caller, &id, &[step]).await
+    apply(&app, &caller, &admission, &id, &[step]).await
 }
 
 /// Layout of `GET /pose`.
@@ -439,20 +448,41 @@ pub async fn get_covariance(
 ) -> Result<Response, ApiError> {
     let s = app.registry.get_in(&id, &caller.scope())?;
     let of = entities(&q.of)?;
+    let names = q.of.split(',').map(|n| n.trim().to_string()).collect();
+    locked_read(s, headers, move |s| {
+        let block = s.covariance(&of, STATE_MAX_CAP)?;
+        Ok((
+            block.version,
+            CovarianceResponse {
+                version: block.version,
+                of: names,
+                labels: block.labels,
+                matrix: rows(&block.matrix),
+            },
+        ))
+    })
+    .await
+}
+
+/// A read that takes the session's filter lock, kept off the async workers: a client that has
+/// the published version gets its 304 from the snapshot without the lock; otherwise `read`
+/// (the copy, returning the version it was taken at and the body) and the body's
+/// serialisation run on the blocking pool through [`Session::read`], so a batch holding the
+/// lock, or a large body, delays only this request.
+pub(super) async fn locked_read<T: serde::Serialize + 'static>(
+    s: Arc<Session>,
+    headers: HeaderMap,
+    read: impl FnOnce(&Session) -> Result<(u64, T), ApiError> + Send + 'static,
+) -> Result<Response, ApiError> {
     let etag = tag(s.snapshot().version);
     if super::etag::matches(&headers, &etag) {
         return Ok(cached(&headers, etag, || ()));
     }
-    let block = s.covariance(&of, STATE_MAX_CAP)?;
-    let of = q.of.split(',').map(|n| n.trim().to_string()).collect();
-    Ok(cached(&headers, tag(block.version), || {
-        CovarianceResponse {
-            version: block.version,
-            of,
-            labels: block.labels,
-            matrix: rows(&block.matrix),
-        }
-    }))
+    s.read(move |s| {
+        let (version, body) = read(s)?;
+        Ok(cached(&headers, tag(version), || body))
+    })
+    .await?
 }
 
 /// Query of `GET /state`.
@@ -503,11 +533,19 @@ pub async fn get_state(
                 "the server's memory budget has no room for this state copy now; retry later",
             )
         })?;
-    let st = s.state_copy(max)?;
-    // Streamed, so checked here rather than by `FiniteJson`.
-    crate::http::finite::check(&st.mean)
-        .and_then(|()| crate::http::finite::check(st.covariance.as_slice()))
-        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))?;
+    // The copy takes the filter's lock: on the blocking pool, as every locked read.
+    let st = s
+        .read(move |s| -> Result<_, ApiError> {
+            let st = s.state_copy(max)?;
+            // Streamed, so checked here rather than by `FiniteJson`.
+            crate::http::finite::check(&st.mean)
+                .and_then(|()| crate::http::finite::check(st.covariance.as_slice()))
+                .map_err(|e| {
+                    ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string())
+                })?;
+            Ok(st)
+        })
+        .await??;
     let etag = tag(st.version);
     let chunks = StateResponse::json_chunks(st, STATE_CHUNK).map(move |c| {
         let _held = &held;
@@ -569,12 +607,29 @@ pub async fn get_trajectory(
             "limit: at most {TRAJECTORY_LIMIT_MAX}"
         )));
     }
-    let (version, pts) =
-        s.robot_trajectory_as(None, q.since, limit, q.smoothed.unwrap_or(false))?;
-    Ok(cached(&headers, tag(version), || TrajectoryResponse {
-        version,
-        poses: pts.iter().map(TrajectoryPointDto::from).collect(),
-    }))
+    trajectory_page(s, headers, None, q, limit).await
+}
+
+/// `GET /trajectory` of one robot (`None`: every robot) through [`locked_read`].
+pub(super) async fn trajectory_page(
+    s: Arc<Session>,
+    headers: HeaderMap,
+    robot: Option<usize>,
+    q: TrajectoryQuery,
+    limit: usize,
+) -> Result<Response, ApiError> {
+    locked_read(s, headers, move |s| {
+        let (version, pts) =
+            s.robot_trajectory_as(robot, q.since, limit, q.smoothed.unwrap_or(false))?;
+        Ok((
+            version,
+            TrajectoryResponse {
+                version,
+                poses: pts.iter().map(TrajectoryPointDto::from).collect(),
+            },
+        ))
+    })
+    .await
 }
 
 /// Counters, NIS average and timings.

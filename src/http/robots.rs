@@ -9,6 +9,7 @@ use super::finite::FiniteJson;
 use axum::extract::{Path, State};
 use axum::http::HeaderMap;
 use axum::response::Response;
+use axum::Extension;
 use nalgebra::{Matrix2, Vector2};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
@@ -17,7 +18,7 @@ use utoipa::ToSchema;
 use super::dto::Problem;
 use super::dto::{
     matrix3, rows, ControlDto, EllipseDto, Matrix, MotionConfig, PoseDto, SensorConfig,
-    SightingResultDto, StepResultDto, StepStatusDto, TrajectoryPointDto, TrajectoryResponse,
+    SightingResultDto, StepResultDto, StepStatusDto, TrajectoryResponse,
 };
 use super::error::ApiError;
 use super::etag::{cached, tag};
@@ -25,8 +26,8 @@ use super::extract::{ApiJson, ApiQuery};
 use super::handlers::{TrajectoryQuery, TRAJECTORY_LIMIT_DEFAULT, TRAJECTORY_LIMIT_MAX};
 use super::AppState;
 use crate::sessions::{
-    BatchResult, Fleet, MapSnapshot, RobotSpec, RobotView, Session, SessionError, SessionSpec,
-    StepInput, StepStatus,
+    Admission, BatchResult, Fleet, MapSnapshot, RobotSpec, RobotView, Session, SessionError,
+    SessionSpec, StepInput, StepStatus,
 };
 use crate::slam::{Observation, RobotModel, RobotSighting};
 
@@ -384,6 +385,7 @@ fn robot_of(
     params(("id" = String, Path), ("robot" = String, Path)),
     request_body = RobotStepsRequest,
     responses((status = 200, body = RobotStepsResponse),
+              (status = 408, description = "request_timeout: the body or the batch's turn behind the session's earlier batches took longer than --request-timeout; nothing was applied (a batch that got its turn is answered when done)", body = Problem, content_type = "application/problem+json"),
               (status = 404, description = "session_not_found, unknown_robot", body = Problem, content_type = "application/problem+json"),
               (status = 409, description = "stamp_too_old: a step is older than the last applied one (or than its robot's last accepted one); nothing was accepted. not_multi_robot", body = Problem, content_type = "application/problem+json"),
               (status = 422, description = "missing_stamp, self_sighting, and everything /steps refuses", body = Problem, content_type = "application/problem+json"),
@@ -391,6 +393,7 @@ fn robot_of(
 pub async fn post_robot_steps(
     State(app): State<AppState>,
     caller: Caller,
+    Extension(admission): Extension<Admission>,
     Path((id, robot)): Path<(String, String)>,
     ApiJson(req): ApiJson<RobotStepsRequest>,
 ) -> Result<FiniteJson<RobotStepsResponse>, ApiError> {
@@ -401,7 +404,7 @@ pub async fn post_robot_steps(
         .enumerate()
         .map(|(i, st)| st.to_domain(&s, r, i))
         .collect::<Result<Vec<_>, _>>()?;
-    let result = s.submit(steps, req.flush).await?;
+    let result = s.submit_within(steps, req.flush, &admission).await?;
     Ok(FiniteJson(RobotStepsResponse::of(&result, &req)))
 }
 
@@ -445,10 +448,5 @@ pub async fn get_robot_trajectory(
             "limit: at most {TRAJECTORY_LIMIT_MAX}"
         )));
     }
-    let (version, pts) =
-        s.robot_trajectory_as(Some(r), q.since, limit, q.smoothed.unwrap_or(false))?;
-    Ok(cached(&headers, tag(version), || TrajectoryResponse {
-        version,
-        poses: pts.iter().map(TrajectoryPointDto::from).collect(),
-    }))
+    super::handlers::trajectory_page(s, headers, Some(r), q, limit).await
 }

@@ -14,8 +14,10 @@
 //! - [`store`]: durability — the journal, SQLite sessions and checkpoints, the group-committing
 //!   writer.
 //! - [`codec`]: the binary records the store keeps.
+//! - [`admission`]: a batch's turn raced against its request's deadline.
 //! - [`error`]: the typed refusals of this layer.
 pub(crate) mod acks;
+pub mod admission;
 pub mod codec;
 pub mod error;
 pub mod events;
@@ -27,6 +29,7 @@ pub mod session;
 pub mod spec;
 pub mod store;
 
+pub use admission::Admission;
 pub use error::SessionError;
 pub use events::{BatchEvent, EventHub, SessionEvent};
 pub use registry::{

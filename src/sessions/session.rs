@@ -19,6 +19,7 @@ use std::time::{Duration, Instant, SystemTime};
 use nalgebra::{DMatrix, Matrix2, Matrix3, Vector2};
 use serde::{Deserialize, Serialize};
 
+use super::admission::Admission;
 use super::error::SessionError;
 use super::events::{BatchEvent, EventHub};
 use super::registry::{Counters, Limits, SessionId};
@@ -386,6 +387,9 @@ pub struct Session {
     queue: Arc<tokio::sync::Mutex<()>>,
     /// Swapped after each batch; readers clone the `Arc` and never touch `state`.
     snapshot: RwLock<Arc<MapSnapshot>>,
+    /// Permits for [`Session::read`]: the blocking-pool threads this session's lock-taking
+    /// reads may hold at once.
+    readers: Arc<tokio::sync::Semaphore>,
     /// Applied-batch events for SSE.
     events: EventHub,
     /// Server-wide counters this session adds to.
@@ -411,6 +415,11 @@ impl std::fmt::Debug for Session {
 
 /// Covariance work [multiply-adds] up to which a batch is applied on an async worker: ~50 µs.
 const LIGHT_WORK: u64 = 1 << 17;
+
+/// Reads of one session that may wait for its filter lock on the blocking pool at once (see
+/// [`Session::read`]); more wait for a turn without holding a thread, so one busy session's
+/// readers cannot take the whole pool from other sessions' batches.
+const READERS_PER_SESSION: usize = 4;
 
 fn warn_checkpoint(id: SessionId, e: &SessionError) {
     tracing::warn!(session = %id, error = %e, "checkpoint failed; the log keeps every batch");
@@ -517,6 +526,7 @@ impl Session {
             state: Mutex::new(st),
             queue: Arc::new(tokio::sync::Mutex::new(())),
             snapshot,
+            readers: Arc::new(tokio::sync::Semaphore::new(READERS_PER_SESSION)),
             events: EventHub::new(limits.event_replay),
             counters,
             deleted: AtomicBool::new(false),
@@ -610,7 +620,23 @@ impl Session {
         steps: Vec<StepInput>,
         flush: bool,
     ) -> Result<BatchResult, SessionError> {
+        self.submit_within(steps, flush, &Admission::new()).await
+    }
+
+    /// [`Session::submit`] for a request with a deadline: the batch is applied only if it is
+    /// admitted (gets its turn) before `admission` expires, and once admitted it is applied
+    /// and answered whatever the deadline says (see [`Admission`]). Waiting for the turn is
+    /// the only part a deadline may cut short.
+    pub async fn submit_within(
+        self: &Arc<Self>,
+        steps: Vec<StepInput>,
+        flush: bool,
+        admission: &Admission,
+    ) -> Result<BatchResult, SessionError> {
         let turn = self.queue.clone().lock_owned().await;
+        if !admission.admit() {
+            return Err(SessionError::TimedOut);
+        }
         if !self.is_light(&steps) {
             let me = self.clone();
             return tokio::task::spawn_blocking(move || {
@@ -694,7 +720,9 @@ impl Session {
     /// association (a JCBB search may spend its whole per-step work budget, milliseconds; see
     /// [`crate::slam::association`]) and at most
     /// [`LIGHT_WORK`] multiply-adds of covariance work, estimated as one `n²` pass per
-    /// prediction and per sighting. A 20-landmark robot posting one scan is ~10⁴.
+    /// prediction and per sighting, `n` the dimension the batch could grow the state to (each
+    /// sighting may add a landmark: a first batch naming 1000 landmarks is not light). A
+    /// 20-landmark robot posting one scan is ~10⁴.
     fn is_light(&self, steps: &[StepInput]) -> bool {
         if self.spec.filter.association.mode == AssociationMode::Jcbb {
             return false;
@@ -703,16 +731,16 @@ impl Session {
             // A reader holds the lock (a state copy of a big map, say): let a thread wait.
             return false;
         };
-        let n = st.filter.state().dim() as u64;
         // A multi-robot batch may release every queued step too.
         let queued = st.fleet.iter().flat_map(|f| f.progress.pending.iter());
-        let passes = steps
-            .iter()
-            .chain(queued)
-            .map(|s| 1 + (s.observations.len() + s.robot_sightings.len()) as u64)
-            .sum::<u64>();
+        let (passes, sightings) = steps.iter().chain(queued).fold((0u64, 0u64), |(p, o), s| {
+            let k = s.observations.len() as u64;
+            (p + 1 + k + s.robot_sightings.len() as u64, o + k)
+        });
+        // A landmark takes at most 3 entries (x, y and a signature in the state).
+        let n = (st.filter.state().dim() as u64).saturating_add(3 * sightings);
         drop(st);
-        passes.saturating_mul(n * n) <= LIGHT_WORK
+        passes.saturating_mul(n.saturating_mul(n)) <= LIGHT_WORK
     }
 
     /// [`Session::apply`] on the calling thread, without queueing: for synchronous callers that
@@ -1097,6 +1125,32 @@ impl Session {
         Ok(sightings
             .count()
             .min(limit.saturating_sub(f.landmarks().len())))
+    }
+
+    /// Runs `read`, which takes the filter lock (a state copy, a covariance block, a
+    /// trajectory page, an export), on the blocking pool, and whatever it then builds from the
+    /// copy (serialising it) with it: a batch holds that lock while it applies, and a reader
+    /// waiting for it on an async worker would stall every request that worker serves. At
+    /// most [`READERS_PER_SESSION`] of one session's reads hold a thread; later ones wait for
+    /// a turn without one.
+    pub async fn read<R: Send + 'static>(
+        self: &Arc<Self>,
+        read: impl FnOnce(&Session) -> R + Send + 'static,
+    ) -> Result<R, SessionError> {
+        let internal = |e: String| SessionError::Internal(e);
+        let permit = self
+            .readers
+            .clone()
+            .acquire_owned()
+            .await
+            .map_err(|e| internal(e.to_string()))?;
+        let me = self.clone();
+        tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            read(&me)
+        })
+        .await
+        .map_err(|e| internal(e.to_string()))
     }
 
     /// The joint covariance block of `of`, in that order, under the short lock.
