@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use clap::{Parser, Subcommand};
 use slamd::http::auth::{RateLimit, Tokens};
+use slamd::http::policy::CorsOrigins;
 use slamd::server::{bind, serve, shutdown_signal, ServerConfig, Storage};
 use slamd::sessions::{Durability, Limits, StoreConfig};
 
@@ -93,6 +94,14 @@ struct ServeArgs {
     /// Requests a token may send at once above its rate (default: one second's worth).
     #[arg(long, env = "SLAMD_RATE_BURST")]
     rate_burst: Option<u32>,
+    /// Origin (`https://host[:port]`) of a dashboard served elsewhere that may call the API
+    /// from its pages (CORS); repeat for more. Default: none, same-origin pages only.
+    #[arg(
+        long = "cors-origin",
+        env = "SLAMD_CORS_ORIGINS",
+        value_delimiter = ','
+    )]
+    cors_origins: Vec<String>,
 }
 
 impl ServeArgs {
@@ -114,6 +123,7 @@ impl ServeArgs {
             }),
         };
         Ok(ServerConfig {
+            cors_origins: CorsOrigins::parse(&self.cors_origins)?,
             tokens,
             rate_limit,
             max_body_bytes: self.max_body_bytes,

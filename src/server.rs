@@ -9,6 +9,7 @@ use std::time::Duration;
 use tokio::net::TcpListener;
 
 use crate::http::auth::{Access, RateLimit, Tokens};
+use crate::http::policy::CorsOrigins;
 use crate::http::{router, AppState, HttpSettings};
 use crate::sessions::{Limits, Registry, StoreConfig, StoreError};
 
@@ -38,6 +39,8 @@ pub struct ServerConfig {
     pub tokens: Option<Arc<Tokens>>,
     /// Requests per token (anonymous callers: per address); `None`: unlimited.
     pub rate_limit: Option<RateLimit>,
+    /// Origins of dashboards served elsewhere that may call the API (CORS); default none.
+    pub cors_origins: CorsOrigins,
 }
 
 impl Default for ServerConfig {
@@ -50,6 +53,7 @@ impl Default for ServerConfig {
             storage: Storage::Memory,
             tokens: None,
             rate_limit: None,
+            cors_origins: CorsOrigins::default(),
         }
     }
 }
@@ -67,6 +71,7 @@ impl ServerConfig {
     pub fn app_state(&self) -> AppState {
         AppState::new(Arc::new(Registry::new(self.limits)), self.settings())
             .with_access(self.access())
+            .with_cors_origins(self.cors_origins.clone())
     }
 
     fn access(&self) -> Access {
@@ -80,7 +85,9 @@ impl ServerConfig {
             Storage::Memory => Ok(self.app_state()),
             Storage::Sqlite(store) => {
                 let registry = Registry::open(self.limits, store)?;
-                Ok(AppState::new(Arc::new(registry), self.settings()).with_access(self.access()))
+                Ok(AppState::new(Arc::new(registry), self.settings())
+                    .with_access(self.access())
+                    .with_cors_origins(self.cors_origins.clone()))
             }
         }
     }

@@ -32,7 +32,11 @@
 //! Browsers cannot set headers on an `EventSource`, so `GET` requests may carry the token as
 //! `?access_token=` (RFC 6750 §2.3) instead. It is taken off the URI before anything logs it,
 //! but it can still end up in browser history and in the logs of proxies in front of the
-//! server: use read tokens there. Other methods must use the header.
+//! server: use read tokens there. Other methods must use the header. Every parameter whose
+//! name, decoded and in any case, is `access_token` (also with a `[…]` suffix:
+//! `ACCESS_TOKEN`, `access%5Ftoken`, `access_token[]`) is removed from the URI, so a
+//! misspelt token is never logged either; only a name that decodes to exactly
+//! `access_token` is read as a token.
 //!
 //! Without a tokens file nothing is checked (every caller sees every session) and the server
 //! serves loopback addresses only (see [`crate::server::bind`]).
@@ -372,42 +376,55 @@ impl Access {
 #[derive(Debug, Clone)]
 struct QueryToken(String);
 
-/// Outermost layer: moves `?access_token=` from the URI into the request, so no log, trace or
-/// query extractor ever sees it.
+/// Outermost layer: takes `?access_token=` (under any spelling, see [`split_query_token`])
+/// off the URI and keeps the token in the request, so no log, trace or query extractor ever
+/// sees it.
 pub async fn lift_query_token(mut req: Request, next: Next) -> Response {
     if let Some((uri, token)) = split_query_token(req.uri()) {
         *req.uri_mut() = uri;
-        req.extensions_mut().insert(QueryToken(token));
+        if let Some(token) = token {
+            req.extensions_mut().insert(QueryToken(token));
+        }
     }
     next.run(req).await
 }
 
-/// The URI without its `access_token` parameter, and the token's value.
-fn split_query_token(uri: &Uri) -> Option<(Uri, String)> {
+/// Whether a query parameter's name is a spelling of [`QUERY_TOKEN`] that might carry a
+/// secret: decoded, in any case, with any `[…]` suffix (`ACCESS_TOKEN`, `access%5Ftoken`,
+/// `access_token[]`). Every such parameter is removed before anything logs the URI.
+fn is_token_name(decoded: &str) -> bool {
+    let base = decoded.split('[').next().unwrap_or_default();
+    base.trim().eq_ignore_ascii_case(QUERY_TOKEN)
+}
+
+/// The URI without any parameter named like [`QUERY_TOKEN`] ([`is_token_name`]), and the
+/// token: the value of the first parameter whose decoded name is exactly `access_token`.
+/// Other spellings are removed but not honoured (one name is accepted, as documented; a
+/// client misspelling it gets a 401 rather than a silently different rule). `None` when the
+/// query holds no such parameter (the URI is left as it is).
+fn split_query_token(uri: &Uri) -> Option<(Uri, Option<String>)> {
     let query = uri.query()?;
-    let prefix = format!("{QUERY_TOKEN}=");
     let mut token = None;
+    let mut found = false;
     let rest: Vec<&str> = query
         .split('&')
         .filter(|pair| {
-            if pair.starts_with(&prefix) {
-                if token.is_none() {
-                    token = Some(*pair);
-                }
-                false
-            } else {
-                true
+            let Some((name, value)) = form_urlencoded::parse(pair.as_bytes()).next() else {
+                return true;
+            };
+            if !is_token_name(&name) {
+                return true;
             }
+            found = true;
+            if token.is_none() && name == QUERY_TOKEN {
+                token = Some(value.into_owned());
+            }
+            false
         })
         .collect();
-    let pair = token?;
-    let value = axum::extract::Query::<Vec<(String, String)>>::try_from_uri(
-        &format!("/?{pair}").parse().ok()?,
-    )
-    .ok()?
-    .0
-    .pop()?
-    .1;
+    if !found {
+        return None;
+    }
     let path = uri.path();
     let pq = if rest.is_empty() {
         path.to_string()
@@ -416,7 +433,7 @@ fn split_query_token(uri: &Uri) -> Option<(Uri, String)> {
     };
     let mut parts = uri.clone().into_parts();
     parts.path_and_query = Some(pq.parse().ok()?);
-    Some((Uri::from_parts(parts).ok()?, value))
+    Some((Uri::from_parts(parts).ok()?, token))
 }
 
 /// Routes anyone may read: no session data behind them.
@@ -601,15 +618,32 @@ mod tests {
             .parse()
             .unwrap();
         let (rest, tok) = split_query_token(&uri).expect("found");
-        assert_eq!(tok, "a+b");
+        assert_eq!(tok.as_deref(), Some("a+b"));
         assert_eq!(rest.to_string(), "/v1/sessions/x/pose?format=ros&x=1");
         let uri: Uri = "/v1/sessions?access_token=abc".parse().unwrap();
         let (rest, tok) = split_query_token(&uri).expect("found");
         assert_eq!(
-            (rest.to_string().as_str(), tok.as_str()),
-            ("/v1/sessions", "abc")
+            (rest.to_string().as_str(), tok.as_deref()),
+            ("/v1/sessions", Some("abc"))
         );
         assert!(split_query_token(&"/v1/sessions?format=x".parse().unwrap()).is_none());
+    }
+
+    #[test]
+    fn every_spelling_of_the_token_name_is_removed() {
+        let uri: Uri = "/v1/sessions?ACCESS_TOKEN=s1&x=1&access_token%5B%5D=s2&access%5Ftoken=s3\
+                        &access_token[0]=s4&Access_Token=s5&access+token=keep&access_tokens=keep"
+            .parse()
+            .unwrap();
+        let (rest, tok) = split_query_token(&uri).expect("found");
+        assert_eq!(
+            rest.to_string(),
+            "/v1/sessions?x=1&access+token=keep&access_tokens=keep"
+        );
+        // `access%5Ftoken` decodes to exactly `access_token`: honoured; the others are not.
+        assert_eq!(tok.as_deref(), Some("s3"));
+        let (rest, tok) = split_query_token(&"/a?access_token[]=s".parse().unwrap()).unwrap();
+        assert_eq!((rest.to_string().as_str(), tok), ("/a", None));
     }
 
     #[test]

@@ -1,6 +1,11 @@
 //! Request counts and latency histograms per route, and the Prometheus text exposition of
 //! those plus the sessions layer's counters. Hand-written: a handful of families does not
 //! justify a metrics framework.
+//!
+//! Every label value comes from a closed set, so no client can grow the exposition: `method`
+//! is a standard method or `other` ([`method_label`]), `route` a route template or
+//! `unmatched` (unknown paths, and requests refused before routing: `Host`/`Origin` policy,
+//! authentication, rate limit), `status` a status code.
 
 use std::collections::BTreeMap;
 use std::fmt::Write;
@@ -31,7 +36,7 @@ struct Histogram {
 /// One method of one route: responses by status, and latency.
 #[derive(Debug)]
 struct PerMethod {
-    method: Method,
+    method: &'static str,
     /// (status, count), in first-seen order (a route answers a handful of statuses).
     statuses: Vec<(u16, u64)>,
     latency: Histogram,
@@ -59,9 +64,26 @@ pub async fn label_route(path: Option<MatchedPath>, req: Request, next: Next) ->
     res
 }
 
-/// Outer layer: records every response, including 404s, 413s and timeouts.
+/// The `method` label: the method's name if it is a standard one, else `other` (a method is
+/// any token a client makes up).
+pub fn method_label(m: &Method) -> &'static str {
+    match *m {
+        Method::GET => "GET",
+        Method::HEAD => "HEAD",
+        Method::POST => "POST",
+        Method::PUT => "PUT",
+        Method::DELETE => "DELETE",
+        Method::PATCH => "PATCH",
+        Method::OPTIONS => "OPTIONS",
+        Method::CONNECT => "CONNECT",
+        Method::TRACE => "TRACE",
+        _ => "other",
+    }
+}
+
+/// Outer layer: records every response, including 404s, 413s, timeouts and refusals.
 pub async fn track(State(m): State<Arc<HttpMetrics>>, req: Request, next: Next) -> Response {
-    let method = req.method().clone();
+    let method = method_label(req.method());
     let t0 = Instant::now();
     let res = next.run(req).await;
     let secs = t0.elapsed().as_secs_f64();
@@ -74,7 +96,7 @@ pub async fn track(State(m): State<Arc<HttpMetrics>>, req: Request, next: Next) 
 }
 
 impl HttpMetrics {
-    fn record(&self, method: Method, route: &str, status: u16, secs: f64) {
+    fn record(&self, method: &'static str, route: &str, status: u16, secs: f64) {
         let mut routes = self.routes.lock().unwrap_or_else(PoisonError::into_inner);
         let methods = match routes.get_mut(route) {
             Some(m) => m,
@@ -222,9 +244,9 @@ impl HttpMetrics {
         {
             for m in methods {
                 for &(status, n) in &m.statuses {
-                    requests.push((m.method.to_string(), route.clone(), status, n));
+                    requests.push((m.method, route.clone(), status, n));
                 }
-                latency.push((m.method.to_string(), route.clone(), m.latency.clone()));
+                latency.push((m.method, route.clone(), m.latency.clone()));
             }
         }
         requests.sort();

@@ -9,8 +9,11 @@
 //! - [`stream`]: Server-Sent Events.
 //! - [`etag`]: weak ETags and 304s.
 //! - [`metrics`]: request metrics and the Prometheus exposition.
+//! - [`policy`]: the `Host` and `Origin` rules and CORS (DNS rebinding, cross-origin writes).
+//! - [`conn`]: `Connection: close` after a request body left unread.
 //! - [`openapi`]: the generated OpenAPI document.
 pub mod auth;
+pub mod conn;
 pub mod dashboard;
 pub mod dto;
 pub mod error;
@@ -19,6 +22,7 @@ pub mod extract;
 pub mod handlers;
 pub mod metrics;
 pub mod openapi;
+pub mod policy;
 pub mod robots;
 pub mod stream;
 
@@ -34,7 +38,6 @@ use axum::Router;
 use tokio::sync::watch;
 use tower::ServiceBuilder;
 use tower_http::compression::CompressionLayer;
-use tower_http::cors::CorsLayer;
 use tower_http::limit::RequestBodyLimitLayer;
 use tower_http::timeout::TimeoutLayer;
 use tower_http::trace::TraceLayer;
@@ -76,6 +79,8 @@ pub struct AppState {
     pub shutdown: Arc<watch::Sender<bool>>,
     /// Tokens and rate limit; the default is open and unlimited.
     pub access: auth::Access,
+    /// Origins whose pages may call the API (CORS); the default is none.
+    pub cors_origins: policy::CorsOrigins,
 }
 
 impl AppState {
@@ -87,12 +92,19 @@ impl AppState {
             settings,
             shutdown: Arc::new(watch::channel(false).0),
             access: auth::Access::default(),
+            cors_origins: policy::CorsOrigins::default(),
         }
     }
 
     /// The same state with these tokens and rate limit.
     pub fn with_access(mut self, access: auth::Access) -> Self {
         self.access = access;
+        self
+    }
+
+    /// The same state answering CORS requests from these origins' pages.
+    pub fn with_cors_origins(mut self, origins: policy::CorsOrigins) -> Self {
+        self.cors_origins = origins;
         self
     }
 
@@ -103,23 +115,9 @@ impl AppState {
 }
 
 /// Turns any bare error status (from axum's defaults or a tower layer: 405, 408, 413, …) into
-/// problem+json, so no client ever sees a plain-text error. A 413 also says `Connection: close`:
-/// the body was refused unread, so the connection cannot carry another request, and a client
-/// that pooled it would fail its next request with a broken pipe.
+/// problem+json, so no client ever sees a plain-text error. (A refusal that left the body
+/// unread also says `Connection: close`: see [`conn`].)
 async fn problemify<B>(res: Response<B>) -> Response
-where
-    B: axum::body::HttpBody<Data = axum::body::Bytes> + Send + 'static,
-    B::Error: Into<axum::BoxError>,
-{
-    let mut res = problem_body(res);
-    if res.status() == StatusCode::PAYLOAD_TOO_LARGE {
-        res.headers_mut()
-            .insert(header::CONNECTION, HeaderValue::from_static("close"));
-    }
-    res
-}
-
-fn problem_body<B>(res: Response<B>) -> Response
 where
     B: axum::body::HttpBody<Data = axum::body::Bytes> + Send + 'static,
     B::Error: Into<axum::BoxError>,
@@ -181,16 +179,25 @@ pub fn router(state: AppState) -> Router {
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .with_state(state.clone());
+    let policy = policy::OriginPolicy::new(state.cors_origins.clone(), state.access.enabled());
+    let cors = policy.cors();
     routes.layer(
         ServiceBuilder::new()
             // First, so no trace or log line ever holds a query token.
             .layer(middleware::from_fn(auth::lift_query_token))
+            // Sees every response, however early the refusal.
+            .layer(middleware::from_fn(conn::close_if_body_unread))
             .layer(TraceLayer::new_for_http())
             .layer(middleware::from_fn_with_state(
                 state.metrics.clone(),
                 metrics::track,
             ))
-            .layer(CorsLayer::permissive())
+            // Before CORS, authentication and routing: a refused page learns nothing.
+            .layer(middleware::from_fn_with_state(
+                Arc::new(policy),
+                policy::enforce,
+            ))
+            .option_layer(cors)
             .layer(CompressionLayer::new())
             .layer(middleware::map_response(problemify))
             // Before the body is read: a refused caller costs no upload.
