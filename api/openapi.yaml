@@ -76,6 +76,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/SessionList'
+        '400':
+          description: 'invalid_query: this route takes no query parameters'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '401':
           description: 'unauthorized: no token, or an unknown one'
           content:
@@ -246,6 +252,12 @@ paths:
                 $ref: '#/components/schemas/SessionInfo'
         '304':
           description: Not modified
+        '400':
+          description: 'invalid_query: this route takes no query parameters'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '401':
           description: 'unauthorized: no token, or an unknown one'
           content:
@@ -498,6 +510,12 @@ paths:
             text/event-stream:
               schema:
                 $ref: '#/components/schemas/SseFrame'
+        '400':
+          description: 'invalid_query: this route takes no query parameters'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '401':
           description: 'unauthorized: no token, or an unknown one'
           content:
@@ -547,6 +565,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/SessionExport'
+        '400':
+          description: 'invalid_query: this route takes no query parameters'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '401':
           description: 'unauthorized: no token, or an unknown one'
           content:
@@ -602,6 +626,12 @@ paths:
                 $ref: '#/components/schemas/MapResponse'
         '304':
           description: Not modified
+        '400':
+          description: 'invalid_query: this route takes no query parameters'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '401':
           description: 'unauthorized: no token, or an unknown one'
           content:
@@ -793,6 +823,12 @@ paths:
                 $ref: '#/components/schemas/RobotPoseDto'
         '304':
           description: Not modified
+        '400':
+          description: 'invalid_query: this route takes no query parameters'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '401':
           description: 'unauthorized: no token, or an unknown one'
           content:
@@ -1093,6 +1129,12 @@ paths:
                 $ref: '#/components/schemas/StatsResponse'
         '304':
           description: Not modified
+        '400':
+          description: 'invalid_query: this route takes no query parameters'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '401':
           description: 'unauthorized: no token, or an unknown one'
           content:
@@ -1183,7 +1225,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '422':
-          description: non_finite_number, negative_range, negative_dt, wrong_control, missing_landmark, too_many_landmarks, too_many_steps, too_many_sightings, invalid_body, …
+          description: non_finite_number, negative_range, negative_dt, wrong_control, missing_landmark, too_many_landmarks, too_many_steps, too_many_sightings, empty_batch, invalid_body, …
           content:
             application/problem+json:
               schema:

@@ -32,6 +32,7 @@ const CODES: &[&str] = &[
     "too_many_landmarks",
     "too_many_steps",
     "too_many_sightings",
+    "empty_batch",
 ];
 
 fn known(e: &ApiError) -> Result<(), TestCaseError> {

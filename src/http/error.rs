@@ -12,6 +12,24 @@ use crate::slam::{InputError, MotionError};
 /// The problem+json media type.
 pub const PROBLEM_JSON: &str = "application/problem+json";
 
+/// Longest `detail` sent, in characters. A detail may quote the request (an unknown field's
+/// name, a bad `Host`), and a request can be megabytes: a longer one keeps its start and its
+/// end (where serde lists what was expected) around a marker saying how much was cut.
+pub const MAX_DETAIL_CHARS: usize = 1024;
+
+/// `detail` cut to [`MAX_DETAIL_CHARS`], see there.
+fn capped(detail: &str) -> String {
+    let n = detail.chars().count();
+    if n <= MAX_DETAIL_CHARS {
+        return detail.to_string();
+    }
+    let (head, tail) = (MAX_DETAIL_CHARS * 5 / 8, MAX_DETAIL_CHARS / 4);
+    let cut = n - head - tail;
+    let start: String = detail.chars().take(head).collect();
+    let end: String = detail.chars().skip(n - tail).collect();
+    format!("{start} …[{cut} characters cut]… {end}")
+}
+
 /// An API error: status, stable code and a human detail.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ApiError {
@@ -113,7 +131,7 @@ impl ApiError {
                 .unwrap_or("Error")
                 .to_string(),
             status: self.status.as_u16(),
-            detail: self.detail.clone(),
+            detail: capped(&self.detail),
             code: self.code.to_string(),
             step: self.step,
             sighting: self.sighting,
@@ -170,6 +188,7 @@ impl From<SessionError> for ApiError {
             SessionError::Spec(SpecError::InvalidConfig(_)) => Self::invalid_config(detail),
             SessionError::Spec(SpecError::InvalidCovariance(_)) => Self::invalid_covariance(detail),
             SessionError::TooManySteps { .. } => Self::unprocessable("too_many_steps", detail),
+            SessionError::EmptyBatch => Self::unprocessable("empty_batch", detail),
             SessionError::TooManySightings { step, .. } => {
                 Self::unprocessable("too_many_sightings", detail).at_step(*step)
             }
@@ -214,5 +233,23 @@ impl From<SessionError> for ApiError {
                 Self::new(StatusCode::CONFLICT, "state_not_exportable", detail)
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn long_details_keep_their_ends() {
+        assert_eq!(capped("short"), "short");
+        let long = format!(
+            "unknown field `{}`, expected one of `a`, `b`",
+            "é".repeat(1 << 20)
+        );
+        let c = capped(&long);
+        assert!(c.chars().count() < MAX_DETAIL_CHARS + 40, "{}", c.len());
+        assert!(c.starts_with("unknown field `éé") && c.ends_with("expected one of `a`, `b`"));
+        assert!(c.contains("characters cut"));
     }
 }

@@ -106,6 +106,13 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequestParts<S> for ApiQuery<T> {
     }
 }
 
+/// The query of a route that takes no parameters: any one is 400 `invalid_query`, as an
+/// unknown one is on routes that take some (a typo is reported, not ignored). A token in
+/// `?access_token=` is taken off the URI before this runs.
+#[derive(Debug, Clone, Copy, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NoQuery {}
+
 #[cfg(test)]
 mod tests {
     use super::*;

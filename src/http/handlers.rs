@@ -15,7 +15,7 @@ use super::auth::Caller;
 use super::dto::*;
 use super::error::ApiError;
 use super::etag::{cached, tag};
-use super::extract::{ApiJson, ApiJsonOrDefault, ApiQuery};
+use super::extract::{ApiJson, ApiJsonOrDefault, ApiQuery, NoQuery};
 use super::AppState;
 use crate::sessions::{Entity, MapSnapshot, Session};
 
@@ -105,13 +105,15 @@ fn created(s: &Session) -> Response {
 /// The whole session (settings and full state) as one JSON document for
 /// `POST /v1/sessions/import`, here or on another server.
 #[utoipa::path(get, path = "/v1/sessions/{id}/export", tag = "sessions", params(("id" = String, Path)),
-    responses((status = 200, body = SessionExport),
+    responses((status = 400, description = "invalid_query: this route takes no query parameters", body = Problem, content_type = "application/problem+json"),
+              (status = 200, body = SessionExport),
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json"),
               (status = 409, description = "session_failed, state_not_exportable", body = Problem, content_type = "application/problem+json")))]
 pub async fn export_session(
     State(app): State<AppState>,
     caller: Caller,
     Path(id): Id,
+    ApiQuery(NoQuery {}): ApiQuery<NoQuery>,
 ) -> Result<Response, ApiError> {
     let s = app.registry.get_in(&id, &caller.scope())?;
     // Copying and printing P is O(n²): off the async workers.
@@ -164,8 +166,13 @@ pub async fn import_session(
 }
 
 /// Lists sessions with their counts.
-#[utoipa::path(get, path = "/v1/sessions", tag = "sessions", responses((status = 200, body = SessionList)))]
-pub async fn list_sessions(State(app): State<AppState>, caller: Caller) -> Json<SessionList> {
+#[utoipa::path(get, path = "/v1/sessions", tag = "sessions", responses((status = 400, description = "invalid_query: this route takes no query parameters", body = Problem, content_type = "application/problem+json"),
+              (status = 200, body = SessionList)))]
+pub async fn list_sessions(
+    State(app): State<AppState>,
+    caller: Caller,
+    ApiQuery(NoQuery {}): ApiQuery<NoQuery>,
+) -> Json<SessionList> {
     let scope = caller.scope();
     let sessions: Vec<SessionSummary> = app
         .registry
@@ -208,12 +215,14 @@ pub async fn list_sessions(State(app): State<AppState>, caller: Caller) -> Json<
 
 /// A session's resolved config and stats.
 #[utoipa::path(get, path = "/v1/sessions/{id}", tag = "sessions", params(("id" = String, Path)),
-    responses((status = 200, body = SessionInfo), (status = 304, description = "Not modified"),
+    responses((status = 400, description = "invalid_query: this route takes no query parameters", body = Problem, content_type = "application/problem+json"),
+              (status = 200, body = SessionInfo), (status = 304, description = "Not modified"),
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_session(
     State(app): State<AppState>,
     caller: Caller,
     Path(id): Id,
+    ApiQuery(NoQuery {}): ApiQuery<NoQuery>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
     let s = app.registry.get_in(&id, &caller.scope())?;
@@ -263,7 +272,7 @@ async fn apply(
               (status = 400, description = "invalid_json", body = Problem, content_type = "application/problem+json"),
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json"),
               (status = 413, description = "body_too_large", body = Problem, content_type = "application/problem+json"),
-              (status = 422, description = "non_finite_number, negative_range, negative_dt, wrong_control, missing_landmark, too_many_landmarks, too_many_steps, too_many_sightings, invalid_body, …", body = Problem, content_type = "application/problem+json"),
+              (status = 422, description = "non_finite_number, negative_range, negative_dt, wrong_control, missing_landmark, too_many_landmarks, too_many_steps, too_many_sightings, empty_batch, invalid_body, …", body = Problem, content_type = "application/problem+json"),
               (status = 503, description = "storage_unavailable: the batch could not be logged (disk full, I/O error) and was not applied; retry", body = Problem, content_type = "application/problem+json"),
               (status = 409, description = "robot_required: a multi-robot session takes steps per robot", body = Problem, content_type = "application/problem+json")))]
 pub async fn post_steps(
@@ -360,12 +369,14 @@ pub async fn get_pose(
 
 /// Landmarks, confirmed and provisional, with 95 % ellipses.
 #[utoipa::path(get, path = "/v1/sessions/{id}/map", tag = "read", params(("id" = String, Path)),
-    responses((status = 200, body = MapResponse), (status = 304, description = "Not modified"),
+    responses((status = 400, description = "invalid_query: this route takes no query parameters", body = Problem, content_type = "application/problem+json"),
+              (status = 200, body = MapResponse), (status = 304, description = "Not modified"),
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_map(
     State(app): State<AppState>,
     caller: Caller,
     Path(id): Id,
+    ApiQuery(NoQuery {}): ApiQuery<NoQuery>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
     let snap = app.registry.get_in(&id, &caller.scope())?.snapshot();
@@ -522,12 +533,14 @@ pub async fn get_trajectory(
 
 /// Counters, NIS average and timings.
 #[utoipa::path(get, path = "/v1/sessions/{id}/stats", tag = "read", params(("id" = String, Path)),
-    responses((status = 200, body = StatsResponse), (status = 304, description = "Not modified"),
+    responses((status = 400, description = "invalid_query: this route takes no query parameters", body = Problem, content_type = "application/problem+json"),
+              (status = 200, body = StatsResponse), (status = 304, description = "Not modified"),
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_stats(
     State(app): State<AppState>,
     caller: Caller,
     Path(id): Id,
+    ApiQuery(NoQuery {}): ApiQuery<NoQuery>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
     let s = app.registry.get_in(&id, &caller.scope())?;

@@ -76,7 +76,7 @@ impl CorsOrigins {
 
     fn contains(&self, origin: &Origin) -> bool {
         let text = origin.to_string();
-        self.0.iter().any(|o| *o == text)
+        self.0.contains(&text)
     }
 }
 

@@ -21,7 +21,7 @@ use super::dto::{
 };
 use super::error::ApiError;
 use super::etag::{cached, tag};
-use super::extract::{ApiJson, ApiQuery};
+use super::extract::{ApiJson, ApiQuery, NoQuery};
 use super::handlers::{TrajectoryQuery, TRAJECTORY_LIMIT_DEFAULT, TRAJECTORY_LIMIT_MAX};
 use super::AppState;
 use crate::sessions::{
@@ -408,13 +408,15 @@ pub async fn post_robot_steps(
 /// One robot's pose and covariance, from the published snapshot.
 #[utoipa::path(get, path = "/v1/sessions/{id}/robots/{robot}/pose", tag = "read",
     params(("id" = String, Path), ("robot" = String, Path)),
-    responses((status = 200, body = RobotPoseDto), (status = 304, description = "Not modified"),
+    responses((status = 400, description = "invalid_query: this route takes no query parameters", body = Problem, content_type = "application/problem+json"),
+              (status = 200, body = RobotPoseDto), (status = 304, description = "Not modified"),
               (status = 404, description = "session_not_found, unknown_robot", body = Problem, content_type = "application/problem+json"),
               (status = 409, description = "not_multi_robot: the session has a single robot", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_robot_pose(
     State(app): State<AppState>,
     caller: Caller,
     Path((id, robot)): Path<(String, String)>,
+    ApiQuery(NoQuery {}): ApiQuery<NoQuery>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
     let (s, r) = robot_of(&app, &caller, &id, &robot)?;

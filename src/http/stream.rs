@@ -106,12 +106,16 @@ pub struct SseFrame {
 #[utoipa::path(get, path = "/v1/sessions/{id}/events", tag = "sessions",
     params(("id" = String, Path, description = "Session id"),
            ("Last-Event-ID" = Option<u64>, Header, description = "Resume after this version")),
-    responses((status = 200, description = "text/event-stream of `batch` events (data: BatchEventDto)", content_type = "text/event-stream", body = SseFrame),
+    responses((status = 400, description = "invalid_query: this route takes no query parameters", body = super::dto::Problem, content_type = "application/problem+json"),
+              (status = 200, description = "text/event-stream of `batch` events (data: BatchEventDto)", content_type = "text/event-stream", body = SseFrame),
               (status = 404, description = "No such session", body = super::dto::Problem, content_type = "application/problem+json")))]
 pub async fn events(
     State(app): State<AppState>,
     caller: super::auth::Caller,
     Path(id): Path<String>,
+    super::extract::ApiQuery(super::extract::NoQuery {}): super::extract::ApiQuery<
+        super::extract::NoQuery,
+    >,
     headers: HeaderMap,
 ) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
     let session = app.registry.get_in(&id, &caller.scope())?;

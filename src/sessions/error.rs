@@ -20,6 +20,10 @@ pub enum SessionError {
     /// The spec was refused.
     #[error(transparent)]
     Spec(#[from] SpecError),
+    /// A batch without steps (and, in a multi-robot session, without `flush`): it would do
+    /// nothing, yet count as a batch and take a journal record.
+    #[error("the batch has no steps")]
+    EmptyBatch,
     /// A batch has more steps than allowed.
     #[error("the batch has {got} steps; the limit is {limit}")]
     TooManySteps { got: usize, limit: usize },

@@ -571,10 +571,10 @@ impl Session {
         let Some(store) = self.store.clone() else {
             // Nothing below awaits: the batch cannot be cut short by a dropped request.
             let _turn = turn;
-            let n = self.admit(&steps)?;
+            let n = self.admit(&steps, flush)?;
             return Ok(self.commit(n, &steps, flush)?.0);
         };
-        let n = self.admit(&steps)?;
+        let n = self.admit(&steps, flush)?;
         // The batch's record is written on this worker. With `os` durability that is all, and
         // nothing awaits between the write and the apply, so a dropped request cannot split
         // them, and no thread is woken.
@@ -675,7 +675,7 @@ impl Session {
         steps: &[StepInput],
         flush: bool,
     ) -> Result<BatchResult, SessionError> {
-        let n = self.admit(steps)?;
+        let n = self.admit(steps, flush)?;
         if let Some(store) = &self.store {
             store
                 .append(self.id, n, steps, flush)
@@ -694,13 +694,21 @@ impl Session {
 
     /// Validates a batch against the current state; returns the number it will have in the
     /// log. The caller holds the session's queue turn (or serialises batches itself), so the
-    /// state cannot move between this check and [`Session::commit`].
-    fn admit(&self, steps: &[StepInput]) -> Result<u64, SessionError> {
+    /// state cannot move between this check and [`Session::commit`]. A batch with no steps is
+    /// refused ([`SessionError::EmptyBatch`]: it is neither counted nor logged) unless it
+    /// flushes a multi-robot session's queue.
+    fn admit(&self, steps: &[StepInput], flush: bool) -> Result<u64, SessionError> {
         if self.deleted.load(Ordering::SeqCst) {
             return Err(SessionError::NotFound(self.id.to_string()));
         }
         let st = self.lock()?;
-        if let Err(e) = self.check(&st, steps, true) {
+        let empty = steps.is_empty() && !(flush && st.fleet.is_some());
+        let checked = if empty {
+            Err(SessionError::EmptyBatch)
+        } else {
+            self.check(&st, steps, true)
+        };
+        if let Err(e) = checked {
             self.counters
                 .batches_refused
                 .fetch_add(1, Ordering::Relaxed);
@@ -1135,8 +1143,8 @@ impl Checkpoint {
         let mut names = HashSet::new();
         let ids = f.landmarks.iter().map(|l| &l.id);
         for id in ids.chain(f.provisional.iter().map(|p| &p.id)) {
-            if id.is_empty() || id.len() > 128 {
-                return Err("landmark names must be 1 to 128 bytes".into());
+            if !crate::slam::is_valid_landmark_name(id) {
+                return Err("landmark names must be 1 to 128 characters".into());
             }
             if !names.insert(id.as_str()) {
                 return Err(format!("landmark {id:?} appears twice"));

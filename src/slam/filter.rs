@@ -66,6 +66,15 @@ use super::state::GaussianState;
 /// sensor, and small enough that its square cannot overflow.
 pub const MAX_MEASUREMENT: f64 = 1e6;
 
+/// Longest landmark name, in characters (Unicode scalar values, as session names are
+/// counted): at most 512 bytes of UTF-8.
+pub const MAX_LANDMARK_NAME_CHARS: usize = 128;
+
+/// Whether `name` may name a landmark: 1 to [`MAX_LANDMARK_NAME_CHARS`] characters.
+pub fn is_valid_landmark_name(name: &str) -> bool {
+    !name.is_empty() && name.chars().count() <= MAX_LANDMARK_NAME_CHARS
+}
+
 /// A landmark in the state.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Landmark {
@@ -620,7 +629,7 @@ impl EkfSlam {
                 None if self.config.association.mode == AssociationMode::Known => {
                     return Err(InputError::MissingLandmark { index })
                 }
-                Some(name) if name.is_empty() || name.len() > 128 => {
+                Some(name) if !is_valid_landmark_name(name) => {
                     return Err(InputError::BadLandmarkName { index })
                 }
                 _ => {}

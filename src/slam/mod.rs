@@ -27,9 +27,9 @@ pub use config::{
     IEKF_TOLERANCE, MAX_CLONE_SLOTS,
 };
 pub use filter::{
-    CloneRing, EkfSlam, FilterSnapshot, FilterStats, InputError, KeyframeTaken, Landmark,
-    RejectReason, RobotSighting, SightingOutcome, SightingStatus, SnapshotError, StepReport,
-    UpdateError,
+    is_valid_landmark_name, CloneRing, EkfSlam, FilterSnapshot, FilterStats, InputError,
+    KeyframeTaken, Landmark, RejectReason, RobotSighting, SightingOutcome, SightingStatus,
+    SnapshotError, StepReport, UpdateError, MAX_LANDMARK_NAME_CHARS,
 };
 pub use geometry::{wrap_angle, Pose2};
 pub use landmarks::Provisional;

@@ -550,3 +550,134 @@ async fn item11_token_spellings_never_reach_the_log() {
         assert!(!log.contains(secret.as_str()), "{secret} is in the log");
     }
 }
+
+/// Item 13: `/map` and `/stats` (and every other route without parameters) refuse unknown
+/// query parameters as the routes with parameters do; a query token is still fine.
+#[tokio::test]
+async fn item13_routes_without_parameters_refuse_unknown_ones() {
+    let dir = TempDir::new("hostile-http-13b");
+    let s = Slamd::start(&dir, &["--no-persist"]).await;
+    let id = s
+        .client
+        .create_session(&Default::default())
+        .await
+        .unwrap()
+        .id;
+    let http = reqwest::Client::new();
+    let url = s.url();
+    for path in [
+        format!("/v1/sessions/{id}/map"),
+        format!("/v1/sessions/{id}/stats"),
+        format!("/v1/sessions/{id}"),
+        format!("/v1/sessions/{id}/export"),
+        "/v1/sessions".to_string(),
+    ] {
+        let r = http
+            .get(format!("{url}{path}?bogus=1"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::BAD_REQUEST, "{path}?bogus=1");
+        let p: Value = r.json().await.unwrap();
+        assert_eq!(p["code"], "invalid_query", "{path}");
+        let r = http
+            .get(format!(
+                "{url}{path}?access_token=ignored-on-an-open-server"
+            ))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::OK, "{path}?access_token=");
+    }
+}
+
+/// Item 13: landmark names are limited in characters, as the message says, not bytes.
+#[tokio::test]
+async fn item13_landmark_names_are_counted_in_characters() {
+    let dir = TempDir::new("hostile-http-13c");
+    let s = Slamd::start(&dir, &["--no-persist"]).await;
+    let id = s
+        .client
+        .create_session(&Default::default())
+        .await
+        .unwrap()
+        .id;
+    let post = |name: String| {
+        let http = reqwest::Client::new();
+        let url = format!("{}/v1/sessions/{id}/steps", s.url());
+        async move {
+            let body = json!({"steps": [{"observations": [
+                {"range": 5.0, "bearing": 0.1, "landmark": name}
+            ]}]});
+            let r = http.post(url).json(&body).send().await.unwrap();
+            let status = r.status();
+            (status, r.json::<Value>().await.unwrap())
+        }
+    };
+    // 128 characters of two bytes each: 256 bytes.
+    let (status, body) = post("é".repeat(128)).await;
+    assert_eq!(status, StatusCode::OK, "{body}");
+    let (status, body) = post("é".repeat(129)).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(body["code"], "invalid_landmark_name");
+    assert!(body["detail"].as_str().unwrap().contains("characters"));
+}
+
+/// Item 13: a problem's `detail` does not echo an 8 MiB field name.
+#[tokio::test]
+async fn item13_details_do_not_echo_huge_input() {
+    let dir = TempDir::new("hostile-http-13d");
+    let s = Slamd::start(&dir, &["--no-persist"]).await;
+    let huge = "F".repeat(8 << 20);
+    let http = reqwest::Client::new();
+    for body in [
+        format!("{{\"{huge}\": 1}}"),
+        format!("{{\"motion\": {{\"{huge}\": 1}}}}"),
+    ] {
+        let r = http
+            .post(format!("{}/v1/sessions", s.url()))
+            .header(header::CONTENT_TYPE, "application/json")
+            .body(body)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
+        let text = r.text().await.unwrap();
+        assert!(text.len() < 4096, "a {}-byte problem", text.len());
+        let p: Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(p["code"], "invalid_body");
+        assert!(p["detail"].as_str().unwrap().contains("expected"), "{p}");
+    }
+    assert_eq!(s.client.list_sessions().await.unwrap().count, 0);
+}
+
+/// Item 13: `{"steps": []}` is refused (422 `empty_batch`): it is not counted as a batch and
+/// leaves no journal record, so the session is the same before and after a restart.
+#[tokio::test]
+async fn item13_an_empty_batch_is_refused() {
+    let dir = TempDir::new("hostile-http-13e");
+    let s = Slamd::start(&dir, &[]).await;
+    let id = s
+        .client
+        .create_session(&Default::default())
+        .await
+        .unwrap()
+        .id;
+    let http = reqwest::Client::new();
+    let r = http
+        .post(format!("{}/v1/sessions/{id}/steps", s.url()))
+        .json(&json!({"steps": []}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    let p: Value = r.json().await.unwrap();
+    assert_eq!(p["code"], "empty_batch");
+    let stats = s.client.get_stats(&id).await.unwrap();
+    assert_eq!((stats.batches, stats.version), (0, 0), "{stats:?}");
+    let metrics = s.client.metrics().await.unwrap();
+    assert!(metrics.contains("\nslamd_batches_total 0\n"), "{metrics}");
+    s.kill();
+    let s = Slamd::start(&dir, &[]).await;
+    assert_eq!(s.client.get_stats(&id).await.unwrap().batches, 0);
+}
