@@ -160,6 +160,10 @@ pub async fn serve_state(
     }
     let registry = state.registry.clone();
     let maintenance = tokio::spawn(registry.clone().maintain());
+    // The no-op tap only lends the listener axum's `ConnectInfo<SocketAddr>` for any inner
+    // listener.
+    use axum::serve::ListenerExt;
+    let listener = crate::http::conn::ProblemListener(listener).tap_io(|_| ());
     let served = axum::serve(
         listener,
         app.into_make_service_with_connect_info::<SocketAddr>(),

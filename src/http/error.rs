@@ -112,6 +112,11 @@ impl ApiError {
                 ("body_too_large", "the request body exceeds the limit")
             }
             StatusCode::REQUEST_TIMEOUT => ("request_timeout", "the request took too long"),
+            StatusCode::REQUEST_HEADER_FIELDS_TOO_LARGE => (
+                "headers_too_large",
+                "the request line and headers exceed the server's limit (about 400 KB)",
+            ),
+            StatusCode::URI_TOO_LONG => ("uri_too_long", "the request URI is too long"),
             StatusCode::UNSUPPORTED_MEDIA_TYPE => {
                 ("unsupported_media_type", "send application/json")
             }

@@ -681,3 +681,49 @@ async fn item13_an_empty_batch_is_refused() {
     let s = Slamd::start(&dir, &[]).await;
     assert_eq!(s.client.get_stats(&id).await.unwrap().batches, 0);
 }
+
+/// Item 13: a request head hyper cannot parse (a 1 MiB path: 431; a malformed request line:
+/// 400) is answered with problem+json too, not an empty body.
+#[tokio::test]
+async fn item13_unparsable_heads_get_problem_json() {
+    let dir = TempDir::new("hostile-http-13a");
+    let s = Slamd::start(&dir, &["--no-persist"]).await;
+    let port = s.port;
+    tokio::task::spawn_blocking(move || {
+        for (request, status, code) in [
+            (
+                format!(
+                    "GET /{} HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n",
+                    "a".repeat(1 << 20)
+                ),
+                431,
+                "headers_too_large",
+            ),
+            (
+                "GET /v1/sessions HTTP/1.1\r\nHost: 127.0.0.1\r\nBad Header\r\n\r\n".to_string(),
+                400,
+                "bad_request",
+            ),
+        ] {
+            let mut sock = connect(port);
+            let mut w = sock.try_clone().unwrap();
+            let writer = std::thread::spawn(move || {
+                let _ = w.write_all(request.as_bytes());
+            });
+            let r = read_response(&mut sock).expect("an answer");
+            let _ = writer.join();
+            assert_eq!(r.status, status);
+            assert_eq!(r.header("content-type"), Some("application/problem+json"));
+            assert_eq!(
+                r.json()["code"],
+                code,
+                "{:?}",
+                String::from_utf8_lossy(&r.body)
+            );
+        }
+    })
+    .await
+    .unwrap();
+    // The server still serves.
+    s.client.health().await.expect("healthy");
+}
