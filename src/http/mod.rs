@@ -10,7 +10,8 @@
 //! - [`etag`]: weak ETags and 304s.
 //! - [`metrics`]: request metrics and the Prometheus exposition.
 //! - [`policy`]: the `Host` and `Origin` rules and CORS (DNS rebinding, cross-origin writes).
-//! - [`conn`]: `Connection: close` after a request body left unread.
+//! - [`conn`]: `Connection: close` after a request body left unread; problem+json for heads
+//!   hyper cannot parse.
 //! - [`openapi`]: the generated OpenAPI document.
 pub mod auth;
 pub mod conn;
