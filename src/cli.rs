@@ -25,6 +25,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use crate::http::auth::{generate_tokens_file, RateLimit, Tokens};
+use crate::http::policy::CorsOrigins;
 use crate::server::{ConnectionPolicy, ServerConfig, Storage};
 use crate::sessions::{Durability, Limits, StoreConfig};
 
@@ -127,6 +128,14 @@ pub struct ServeArgs {
     /// Requests a token may send at once above its rate (default: one second's worth).
     #[arg(long, env = "SLAMD_RATE_BURST")]
     pub rate_burst: Option<u32>,
+    /// Origin (`https://host[:port]`) of a dashboard served elsewhere that may call the API
+    /// from its pages (CORS); repeat for more. Default: none, same-origin pages only.
+    #[arg(
+        long = "cors-origin",
+        env = "SLAMD_CORS_ORIGINS",
+        value_delimiter = ','
+    )]
+    pub cors_origins: Vec<String>,
 }
 
 impl ServeArgs {
@@ -168,6 +177,7 @@ impl ServeArgs {
         };
         Ok(ServerConfig {
             connections,
+            cors_origins: CorsOrigins::parse(&self.cors_origins)?,
             tokens,
             rate_limit,
             max_body_bytes: self.max_body_bytes,

@@ -17,6 +17,7 @@ use std::time::Duration;
 use tokio::net::TcpListener;
 
 use crate::http::auth::{Access, RateLimit, Tokens};
+use crate::http::policy::CorsOrigins;
 use crate::http::{router, AppState, HttpSettings};
 use crate::sessions::{Limits, Registry, StoreConfig, StoreError};
 
@@ -48,6 +49,8 @@ pub struct ServerConfig {
     pub rate_limit: Option<RateLimit>,
     /// Connection cap, header and idle timeouts, shutdown grace.
     pub connections: ConnectionPolicy,
+    /// Origins of dashboards served elsewhere that may call the API (CORS); default none.
+    pub cors_origins: CorsOrigins,
 }
 
 impl Default for ServerConfig {
@@ -61,6 +64,7 @@ impl Default for ServerConfig {
             tokens: None,
             rate_limit: None,
             connections: ConnectionPolicy::default(),
+            cors_origins: CorsOrigins::default(),
         }
     }
 }
@@ -78,6 +82,7 @@ impl ServerConfig {
     pub fn app_state(&self) -> AppState {
         AppState::new(Arc::new(Registry::new(self.limits)), self.settings())
             .with_access(self.access())
+            .with_cors_origins(self.cors_origins.clone())
     }
 
     fn access(&self) -> Access {
@@ -91,7 +96,9 @@ impl ServerConfig {
             Storage::Memory => Ok(self.app_state()),
             Storage::Sqlite(store) => {
                 let registry = Registry::open(self.limits, store)?;
-                Ok(AppState::new(Arc::new(registry), self.settings()).with_access(self.access()))
+                Ok(AppState::new(Arc::new(registry), self.settings())
+                    .with_access(self.access())
+                    .with_cors_origins(self.cors_origins.clone()))
             }
         }
     }

@@ -36,6 +36,7 @@ const CODES: &[&str] = &[
     "seq_gap_too_large",
     "non_finite_state",
     "memory_budget_exceeded",
+    "empty_batch",
 ];
 
 fn known(e: &ApiError) -> Result<(), TestCaseError> {

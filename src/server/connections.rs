@@ -156,10 +156,11 @@ async fn serve_one(
 ) {
     let _ = stream.set_nodelay(true);
     let clock = Arc::new(Clock::new(policy));
-    let io = TokioIo::new(Watched {
+    // Heads hyper cannot parse get its bare answer rewritten as problem+json.
+    let io = TokioIo::new(crate::http::conn::ProblemIo::new(Watched {
         inner: stream,
         clock: clock.clone(),
-    });
+    }));
     let on_request = clock.clone();
     let service = hyper::service::service_fn(move |req: hyper::Request<hyper::body::Incoming>| {
         let request = on_request.begin();

@@ -50,7 +50,7 @@ impl Slamd {
         .arg(dir.path().join("data"))
         .args(args)
         .env("RUST_LOG", "slamd=info")
-        // The log goes to stdout (tracing's default): both streams into the log file.
+        // The log goes to stdout (tracing's default); panics to stderr: keep both.
         .stdout(out.try_clone().expect("log file"))
         .stderr(out);
         for (k, v) in env {
