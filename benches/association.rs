@@ -49,7 +49,12 @@ fn world(name: &str) -> (Vec<(f64, f64)>, Vec<Observation>) {
     match name {
         "sparse" => {
             let lms: Vec<(f64, f64)> = (0..32 * 32)
-                .map(|k| (1.4 * ((k / 32) as f64 - 15.5), 1.4 * ((k % 32) as f64 - 15.5)))
+                .map(|k| {
+                    (
+                        1.4 * ((k / 32) as f64 - 15.5),
+                        1.4 * ((k % 32) as f64 - 15.5),
+                    )
+                })
                 .filter(|&(x, y)| x.hypot(y) > 2.0)
                 .take(1000)
                 .collect();
@@ -59,7 +64,12 @@ fn world(name: &str) -> (Vec<(f64, f64)>, Vec<Observation>) {
         }
         _ => {
             let lms: Vec<(f64, f64)> = (0..1000)
-                .map(|k| (5.0 + 0.002 * (k / 32) as f64, 0.002 * ((k % 32) as f64 - 16.0)))
+                .map(|k| {
+                    (
+                        5.0 + 0.002 * (k / 32) as f64,
+                        0.002 * ((k % 32) as f64 - 16.0),
+                    )
+                })
                 .collect();
             let mut obs: Vec<Observation> = lms.iter().map(|&(x, y)| sighting(x, y)).collect();
             obs.extend(lms.iter().map(|&(x, y)| sighting(x, y)));

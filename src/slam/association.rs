@@ -627,7 +627,12 @@ pub(crate) fn optimal_assignment(
 
 /// [`optimal_assignment`] of one component: `m` rows, its sorted `targets`, leaving a row
 /// unassigned at cost `skip`.
-fn assign(m: usize, targets: &[usize], pairs: &[(usize, usize, f64)], skip: f64) -> Vec<Option<usize>> {
+fn assign(
+    m: usize,
+    targets: &[usize],
+    pairs: &[(usize, usize, f64)],
+    skip: f64,
+) -> Vec<Option<usize>> {
     let k = targets.len();
     let big = 1e12;
     // m rows × (k + m) columns: targets, then one private "unassigned" column per sighting.
@@ -960,8 +965,7 @@ impl Jcbb<'_> {
                 self.leaf_found = true;
                 if pairs > 0 {
                     let d2 = *self.d2.last().expect("d2 after each pairing");
-                    if pairs > self.best_pairs || (pairs == self.best_pairs && d2 < self.best_d2)
-                    {
+                    if pairs > self.best_pairs || (pairs == self.best_pairs && d2 < self.best_d2) {
                         self.best.clone_from(&self.hyp);
                         self.best_pairs = pairs;
                         self.best_d2 = d2;
@@ -1007,8 +1011,7 @@ impl Jcbb<'_> {
     fn threshold(&mut self, p: usize) -> f64 {
         while self.thresholds.len() <= p {
             let q = self.thresholds.len();
-            self.thresholds
-                .push(chi2::quantile(self.match_gate, 2 * q));
+            self.thresholds.push(chi2::quantile(self.match_gate, 2 * q));
         }
         self.thresholds[p]
     }
@@ -1024,7 +1027,9 @@ impl Jcbb<'_> {
         }
         let threshold = self.threshold(pairs);
         let cand = &self.cands[c];
-        let a = self.rows[c].as_ref().expect("joint row of a gated candidate");
+        let a = self.rows[c]
+            .as_ref()
+            .expect("joint row of a gated candidate");
         let state = self.f.state();
         // The new block row of C against the path's pairings, and its diagonal block.
         let block = |b: &JointRow, cb: &Candidate| -> Matrix2<f64> {
@@ -1057,14 +1062,17 @@ impl Jcbb<'_> {
         let l10 = (diag[(1, 0)] - dot(&x1, &x0)) / l00;
         let l11 = (diag[(1, 1)] + a.q[1] - dot(&x1, &x1) - l10 * l10).sqrt();
         // Not positive definite (a NaN root) or degenerate: incompatible.
-        if !(l00 > 0.0 && l11 > 0.0) {
+        let positive = l00 > 0.0 && l11 > 0.0;
+        if !positive {
             return false;
         }
         let nu = innovation(cand, &self.obs[self.unnamed[level]]);
         let y0 = (nu[0] - dot(&x0, &self.y)) / l00;
         let y1 = (nu[1] - dot(&x1, &self.y) - l10 * y0) / l11;
         let d2 = self.d2[p] + y0 * y0 + y1 * y1;
-        if !(d2 <= threshold) {
+        // A NaN distance is incompatible too.
+        let compatible = d2 <= threshold;
+        if !compatible {
             return false;
         }
         x0.push(l00);
@@ -1160,7 +1168,9 @@ mod tests {
         // Hungarian run over the whole matrix gives.
         let mut s = 11u64;
         let mut next = |k: u64| {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             (s >> 33) % k
         };
         for _ in 0..300 {
@@ -1169,7 +1179,10 @@ mod tests {
             for i in 0..m {
                 for _ in 0..next(3) {
                     let t = 100 + next(10) as usize;
-                    if !pairs.iter().any(|p: &(usize, usize, f64)| p.0 == i && p.1 == t) {
+                    if !pairs
+                        .iter()
+                        .any(|p: &(usize, usize, f64)| p.0 == i && p.1 == t)
+                    {
                         pairs.push((i, t, next(900) as f64 / 100.0 - 2.0));
                     }
                 }

@@ -67,7 +67,11 @@ fn counter(metrics: &str, name: &str) -> u64 {
 /// Returns the second step's results, checked: every sighting updated its own landmark or is
 /// `ambiguous` for the budget; nothing was created and nothing matched wrongly.
 async fn crowd_step(s: &Slamd, id: &str) -> Vec<SightingResultDto> {
-    let first = s.client.post_steps(id, &[step(1)]).await.expect("first step");
+    let first = s
+        .client
+        .post_steps(id, &[step(1)])
+        .await
+        .expect("first step");
     let names: Vec<String> = first.steps[0]
         .observations
         .iter()
@@ -77,7 +81,11 @@ async fn crowd_step(s: &Slamd, id: &str) -> Vec<SightingResultDto> {
         })
         .collect();
     let t0 = Instant::now();
-    let second = s.client.post_steps(id, &[step(2)]).await.expect("second step");
+    let second = s
+        .client
+        .post_steps(id, &[step(2)])
+        .await
+        .expect("second step");
     // The old search took minutes for K = 200; the budget is milliseconds in release. The
     // bound is for a debug binary on a loaded 2-core machine.
     assert!(
@@ -129,7 +137,10 @@ async fn a_crowded_step_is_associated_within_its_budget_and_replays_the_same() {
     // leaves the rest to the budget's answer.
     let j = crowd_step(&s, &jcbb).await;
     let j_over = over_budget(&j);
-    assert!(j_over > 0 && j_over < K as u64, "jcbb: {j_over} of {K} over budget");
+    assert!(
+        j_over > 0 && j_over < K as u64,
+        "jcbb: {j_over} of {K} over budget"
+    );
     // Nearest: all K sightings compete for the same K landmarks, one assignment far too
     // large for the budget; none is guessed.
     let n = crowd_step(&s, &nearest).await;

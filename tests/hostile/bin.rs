@@ -41,12 +41,17 @@ impl Slamd {
             .open(&log)
             .expect("log file");
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_slamd"));
-        cmd.args(["serve", "--addr", &format!("127.0.0.1:{port}"), "--data-dir"])
-            .arg(dir.path().join("data"))
-            .args(args)
-            .env("RUST_LOG", "slamd=info")
-            .stdout(Stdio::null())
-            .stderr(out);
+        cmd.args([
+            "serve",
+            "--addr",
+            &format!("127.0.0.1:{port}"),
+            "--data-dir",
+        ])
+        .arg(dir.path().join("data"))
+        .args(args)
+        .env("RUST_LOG", "slamd=info")
+        .stdout(Stdio::null())
+        .stderr(out);
         for (k, v) in env {
             cmd.env(k, v);
         }
@@ -69,10 +74,18 @@ impl Slamd {
     }
 
     /// Like [`Slamd::start`], but for a start that must fail: the exit status and the log.
-    pub fn start_expecting_failure(dir: &TempDir, args: &[&str]) -> (std::process::ExitStatus, String) {
+    pub fn start_expecting_failure(
+        dir: &TempDir,
+        args: &[&str],
+    ) -> (std::process::ExitStatus, String) {
         let port = free_port();
         let out = Command::new(env!("CARGO_BIN_EXE_slamd"))
-            .args(["serve", "--addr", &format!("127.0.0.1:{port}"), "--data-dir"])
+            .args([
+                "serve",
+                "--addr",
+                &format!("127.0.0.1:{port}"),
+                "--data-dir",
+            ])
             .arg(dir.path().join("data"))
             .args(args)
             .env("RUST_LOG", "slamd=info")
