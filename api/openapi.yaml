@@ -1935,6 +1935,7 @@ components:
       - degenerate
       - signature_mismatch
       - map_full
+      - association_budget
     RobotConfig:
       type: object
       description: |-
@@ -2611,7 +2612,9 @@ components:
           oneOf:
           - type: 'null'
           - $ref: '#/components/schemas/RejectReasonDto'
-            description: For `rejected`.
+            description: |-
+              For `rejected`; for `ambiguous`, `association_budget` when the step's association work
+              budget left it undecided.
         robot:
           type:
           - string

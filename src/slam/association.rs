@@ -92,13 +92,14 @@ pub enum Decision {
 /// Largest number of JCBB nodes explored per scan before the best found so far is taken.
 pub const JCBB_NODE_LIMIT: usize = 50_000;
 
-/// Work units per step for gating sightings against the map's candidates. 25 M units are a few
-/// milliseconds: ~1 M Mahalanobis distances, or every pair of 2000 sightings and 1000 landmarks
-/// box-tested and a quarter of a million evaluated.
-pub const GATE_BUDGET: u64 = 25_000_000;
+/// Work units per step for gating sightings against the map's candidates: ~370 k Mahalanobis
+/// distances, a few milliseconds. A scan as it should look (each sighting in the box of a
+/// landmark or two) uses a few thousand; 2000 sightings among 1000 landmarks all inside each
+/// other's gates get the first ~330 sightings gated.
+pub const GATE_BUDGET: u64 = 12_000_000;
 
 /// Work units per step for the JCBB search or the nearest-neighbour assignment. 20 M units let
-/// JCBB build a jointly compatible hypothesis of ~180 pairings, or solve an assignment of ~170
+/// JCBB build a jointly compatible hypothesis of ~230 pairings, or solve an assignment of ~170
 /// sightings that all compete for the same landmarks; ordinary scans use a tiny fraction.
 pub const SEARCH_BUDGET: u64 = 20_000_000;
 
