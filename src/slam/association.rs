@@ -92,13 +92,14 @@ pub enum Decision {
 /// Largest number of JCBB nodes explored per scan before the best found so far is taken.
 pub const JCBB_NODE_LIMIT: usize = 50_000;
 
-/// Work units per step for gating sightings against the map's candidates. 25 M units are a few
-/// milliseconds: ~1 M Mahalanobis distances, or every pair of 2000 sightings and 1000 landmarks
-/// box-tested and a quarter of a million evaluated.
-pub const GATE_BUDGET: u64 = 25_000_000;
+/// Work units per step for gating sightings against the map's candidates: ~370 k Mahalanobis
+/// distances, a few milliseconds. A scan as it should look (each sighting in the box of a
+/// landmark or two) uses a few thousand; 2000 sightings among 1000 landmarks all inside each
+/// other's gates get the first ~330 sightings gated.
+pub const GATE_BUDGET: u64 = 12_000_000;
 
 /// Work units per step for the JCBB search or the nearest-neighbour assignment. 20 M units let
-/// JCBB build a jointly compatible hypothesis of ~180 pairings, or solve an assignment of ~170
+/// JCBB build a jointly compatible hypothesis of ~230 pairings, or solve an assignment of ~170
 /// sightings that all compete for the same landmarks; ordinary scans use a tiny fraction.
 pub const SEARCH_BUDGET: u64 = 20_000_000;
 
@@ -1062,14 +1063,17 @@ impl Jcbb<'_> {
         let l10 = (diag[(1, 0)] - dot(&x1, &x0)) / l00;
         let l11 = (diag[(1, 1)] + a.q[1] - dot(&x1, &x1) - l10 * l10).sqrt();
         // Not positive definite (a NaN root) or degenerate: incompatible.
-        if !(l00 > 0.0 && l11 > 0.0) {
+        let positive = l00 > 0.0 && l11 > 0.0;
+        if !positive {
             return false;
         }
         let nu = innovation(cand, &self.obs[self.unnamed[level]]);
         let y0 = (nu[0] - dot(&x0, &self.y)) / l00;
         let y1 = (nu[1] - dot(&x1, &self.y) - l10 * y0) / l11;
         let d2 = self.d2[p] + y0 * y0 + y1 * y1;
-        if !(d2 <= threshold) {
+        // A NaN distance is incompatible too.
+        let compatible = d2 <= threshold;
+        if !compatible {
             return false;
         }
         x0.push(l00);
