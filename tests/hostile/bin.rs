@@ -16,6 +16,21 @@ pub fn free_port() -> u16 {
     l.local_addr().expect("addr").port()
 }
 
+/// `slamd serve --addr 127.0.0.1:PORT --data-dir DIR/data ARGS…` with `RUST_LOG=slamd=info`.
+fn serve_command(dir: &TempDir, port: u16, args: &[&str]) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_slamd"));
+    cmd.args([
+        "serve",
+        "--addr",
+        &format!("127.0.0.1:{port}"),
+        "--data-dir",
+    ])
+    .arg(dir.path().join("data"))
+    .args(args)
+    .env("RUST_LOG", "slamd=info");
+    cmd
+}
+
 /// A running `slamd serve`; killed on drop.
 pub struct Slamd {
     pub child: Child,
@@ -40,19 +55,9 @@ impl Slamd {
             .append(true)
             .open(&log)
             .expect("log file");
-        let mut cmd = Command::new(env!("CARGO_BIN_EXE_slamd"));
-        cmd.args([
-            "serve",
-            "--addr",
-            &format!("127.0.0.1:{port}"),
-            "--data-dir",
-        ])
-        .arg(dir.path().join("data"))
-        .args(args)
-        .env("RUST_LOG", "slamd=info")
+        let mut cmd = serve_command(dir, port, args);
         // The log goes to stdout (tracing's default); panics to stderr: keep both.
-        .stdout(out.try_clone().expect("log file"))
-        .stderr(out);
+        cmd.stdout(out.try_clone().expect("log file")).stderr(out);
         for (k, v) in env {
             cmd.env(k, v);
         }
@@ -80,18 +85,7 @@ impl Slamd {
         args: &[&str],
     ) -> (std::process::ExitStatus, String) {
         let port = free_port();
-        let out = Command::new(env!("CARGO_BIN_EXE_slamd"))
-            .args([
-                "serve",
-                "--addr",
-                &format!("127.0.0.1:{port}"),
-                "--data-dir",
-            ])
-            .arg(dir.path().join("data"))
-            .args(args)
-            .env("RUST_LOG", "slamd=info")
-            .output()
-            .expect("run slamd");
+        let out = serve_command(dir, port, args).output().expect("run slamd");
         let text = String::from_utf8_lossy(&out.stderr).into_owned()
             + &String::from_utf8_lossy(&out.stdout);
         (out.status, text)
@@ -171,16 +165,7 @@ impl Slamd {
         let port = free_port();
         let log = dir.path().join("refused.log");
         let out = std::fs::File::create(&log).expect("log file");
-        let mut child = Command::new(env!("CARGO_BIN_EXE_slamd"))
-            .args([
-                "serve",
-                "--addr",
-                &format!("127.0.0.1:{port}"),
-                "--data-dir",
-            ])
-            .arg(dir.path().join("data"))
-            .args(args)
-            .env("RUST_LOG", "slamd=info")
+        let mut child = serve_command(dir, port, args)
             .stdout(out.try_clone().expect("log file"))
             .stderr(out)
             .spawn()
