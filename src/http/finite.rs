@@ -160,48 +160,29 @@ impl ser::Serializer for &mut Probe {
     }
 }
 
-impl ser::SerializeSeq for &mut Probe {
-    type Ok = ();
-    type Error = NonFinite;
-    fn serialize_element<T: Serialize + ?Sized>(&mut self, v: &T) -> R {
-        v.serialize(&mut **self)
-    }
-    fn end(self) -> R {
-        Ok(())
-    }
+/// The compound serializers: each element is probed, nothing is written.
+macro_rules! probe_compound {
+    ($($trait:ident :: $method:ident ($($name:ty),*);)*) => {$(
+        impl ser::$trait for &mut Probe {
+            type Ok = ();
+            type Error = NonFinite;
+            fn $method<T: Serialize + ?Sized>(&mut self, $(_: $name,)* v: &T) -> R {
+                v.serialize(&mut **self)
+            }
+            fn end(self) -> R {
+                Ok(())
+            }
+        }
+    )*};
 }
 
-impl ser::SerializeTuple for &mut Probe {
-    type Ok = ();
-    type Error = NonFinite;
-    fn serialize_element<T: Serialize + ?Sized>(&mut self, v: &T) -> R {
-        v.serialize(&mut **self)
-    }
-    fn end(self) -> R {
-        Ok(())
-    }
-}
-
-impl ser::SerializeTupleStruct for &mut Probe {
-    type Ok = ();
-    type Error = NonFinite;
-    fn serialize_field<T: Serialize + ?Sized>(&mut self, v: &T) -> R {
-        v.serialize(&mut **self)
-    }
-    fn end(self) -> R {
-        Ok(())
-    }
-}
-
-impl ser::SerializeTupleVariant for &mut Probe {
-    type Ok = ();
-    type Error = NonFinite;
-    fn serialize_field<T: Serialize + ?Sized>(&mut self, v: &T) -> R {
-        v.serialize(&mut **self)
-    }
-    fn end(self) -> R {
-        Ok(())
-    }
+probe_compound! {
+    SerializeSeq::serialize_element();
+    SerializeTuple::serialize_element();
+    SerializeTupleStruct::serialize_field();
+    SerializeTupleVariant::serialize_field();
+    SerializeStruct::serialize_field(&'static str);
+    SerializeStructVariant::serialize_field(&'static str);
 }
 
 impl ser::SerializeMap for &mut Probe {
@@ -215,44 +196,6 @@ impl ser::SerializeMap for &mut Probe {
     }
     fn end(self) -> R {
         Ok(())
-    }
-}
-
-impl ser::SerializeStruct for &mut Probe {
-    type Ok = ();
-    type Error = NonFinite;
-    fn serialize_field<T: Serialize + ?Sized>(&mut self, _: &'static str, v: &T) -> R {
-        v.serialize(&mut **self)
-    }
-    fn end(self) -> R {
-        Ok(())
-    }
-}
-
-impl ser::SerializeStructVariant for &mut Probe {
-    type Ok = ();
-    type Error = NonFinite;
-    fn serialize_field<T: Serialize + ?Sized>(&mut self, _: &'static str, v: &T) -> R {
-        v.serialize(&mut **self)
-    }
-    fn end(self) -> R {
-        Ok(())
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn a_non_finite_number_anywhere_is_found() {
-        assert!(check(&vec![vec![1.0, 2.0]]).is_ok());
-        assert!(check(&(Some(1u8), "x", [0.5f32])).is_ok());
-        assert!(check(&vec![vec![1.0, f64::NAN]]).is_err());
-        assert!(check(&Some(f64::INFINITY)).is_err());
-        let mut m = std::collections::BTreeMap::new();
-        m.insert("a", f32::NEG_INFINITY);
-        assert!(check(&m).is_err());
     }
 }
 
@@ -271,5 +214,21 @@ impl<T: Serialize> axum::response::IntoResponse for FiniteJson<T> {
             )
             .into_response(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_non_finite_number_anywhere_is_found() {
+        assert!(check(&vec![vec![1.0, 2.0]]).is_ok());
+        assert!(check(&(Some(1u8), "x", [0.5f32])).is_ok());
+        assert!(check(&vec![vec![1.0, f64::NAN]]).is_err());
+        assert!(check(&Some(f64::INFINITY)).is_err());
+        let mut m = std::collections::BTreeMap::new();
+        m.insert("a", f32::NEG_INFINITY);
+        assert!(check(&m).is_err());
     }
 }
