@@ -87,8 +87,8 @@ def test_session_life_and_every_read(server):
     assert pose.seq == 7 and len(pose.covariance) == 3
     assert pose.covariance[0][1] == pytest.approx(pose.covariance[1][0])
     ros = s.pose_ros()
-    cov6 = ros["covariance"] if "covariance" in ros else ros["pose"]["covariance"]
-    assert len(cov6) == 36
+    cov6 = ros["covariance"]
+    assert len(cov6) == 36 and ros["pose"]["position"]["x"] == pytest.approx(pose.x)
     assert cov6[0] == pytest.approx(pose.covariance[0][0])
     assert cov6[35] == pytest.approx(pose.covariance[2][2])
 
