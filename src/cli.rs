@@ -26,7 +26,8 @@ use std::time::Duration;
 
 use crate::http::auth::{generate_tokens_file, RateLimit, Tokens};
 use crate::http::policy::CorsOrigins;
-use crate::server::{ConnectionPolicy, ServerConfig, Storage};
+use crate::server::tls::{pinned_client_config, read_certificates};
+use crate::server::{ConnectionPolicy, ServerConfig, Storage, TlsIdentity};
 use crate::sessions::{Durability, Limits, StoreConfig};
 
 /// The serving options of `slamd serve` and `slamd demo`. Each is a flag, an environment
@@ -114,6 +115,23 @@ pub struct ServeArgs {
     /// container image does this).
     #[arg(long, env = "SLAMD_GENERATE_TOKENS", requires = "tokens")]
     pub generate_tokens: bool,
+    /// PEM certificate chain (leaf first) to serve HTTPS with; needs --tls-key. Tokens then
+    /// never cross the network in clear.
+    #[arg(
+        long,
+        env = "SLAMD_TLS_CERT",
+        value_name = "FILE",
+        requires = "tls_key"
+    )]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert (PKCS#8, PKCS#1 or SEC1).
+    #[arg(
+        long,
+        env = "SLAMD_TLS_KEY",
+        value_name = "FILE",
+        requires = "tls_cert"
+    )]
+    pub tls_key: Option<PathBuf>,
     /// A TOML file of these options: its keys are the long flag names with `_` for `-`, at top
     /// level (`addr = "0.0.0.0:8080"`, `data_dir = "/var/lib/slamd"`, `no_persist = true`, …).
     /// A flag beats its environment variable, which beats the file.
@@ -175,7 +193,14 @@ impl ServeArgs {
                 },
             }),
         };
+        let tls = match (&self.tls_cert, &self.tls_key) {
+            (Some(cert), Some(key)) => {
+                Some(TlsIdentity::load(cert, key).map_err(|e| e.to_string())?)
+            }
+            _ => None,
+        };
         Ok(ServerConfig {
+            tls,
             connections,
             cors_origins: CorsOrigins::parse(&self.cors_origins)?,
             tokens,
@@ -391,13 +416,17 @@ pub struct HealthcheckArgs {
     /// Seconds to wait for the answer.
     #[arg(long, default_value_t = 3.0)]
     pub timeout: f64,
+    /// The certificate the server serves (`serve --tls-cert`): check over HTTPS, trusting
+    /// exactly that certificate whatever address it is reached at.
+    #[arg(long, env = "SLAMD_TLS_CERT", value_name = "FILE")]
+    pub tls_cert: Option<PathBuf>,
 }
 
 /// `GET /healthz` on the server at `args.addr`: `Ok` on a 200 whose status is `ok`.
 pub async fn healthcheck(args: &HealthcheckArgs) -> Result<(), String> {
     let timeout =
         Duration::try_from_secs_f64(args.timeout).map_err(|e| format!("--timeout: {e}"))?;
-    let mut addr: std::net::SocketAddr = match args.addr.parse() {
+    let addr: std::net::SocketAddr = match args.addr.parse() {
         Ok(a) => a,
         Err(_) => tokio::net::lookup_host(&args.addr)
             .await
@@ -405,17 +434,20 @@ pub async fn healthcheck(args: &HealthcheckArgs) -> Result<(), String> {
             .next()
             .ok_or_else(|| format!("{}: no address", args.addr))?,
     };
-    if addr.ip().is_unspecified() {
-        addr.set_ip(match addr {
-            std::net::SocketAddr::V4(_) => std::net::Ipv4Addr::LOCALHOST.into(),
-            std::net::SocketAddr::V6(_) => std::net::Ipv6Addr::LOCALHOST.into(),
-        });
-    }
-    let http = reqwest::Client::builder()
-        .timeout(timeout)
-        .build()
-        .map_err(|e| e.to_string())?;
-    let client = crate::client::SlamClient::with_client(http, format!("http://{addr}"));
+    let addr = crate::server::loopback_for(addr);
+    let mut http = reqwest::Client::builder().timeout(timeout);
+    let scheme = match &args.tls_cert {
+        None => "http",
+        Some(cert) => {
+            let leaf = read_certificates(cert)
+                .map_err(|e| e.to_string())?
+                .remove(0);
+            http = http.use_preconfigured_tls(pinned_client_config(leaf));
+            "https"
+        }
+    };
+    let http = http.build().map_err(|e| e.to_string())?;
+    let client = crate::client::SlamClient::with_client(http, format!("{scheme}://{addr}"));
     let health = client.health().await.map_err(|e| e.to_string())?;
     if health.status != "ok" {
         return Err(format!("status {}", health.status));

@@ -251,11 +251,18 @@ pub async fn run(
         stopped(server_stopped).await
     }));
 
-    // A wildcard address is opened in a browser as localhost.
-    let base = match addr {
-        SocketAddr::V4(a) if a.ip().is_unspecified() => format!("http://localhost:{}", a.port()),
-        SocketAddr::V6(a) if a.ip().is_unspecified() => format!("http://localhost:{}", a.port()),
-        _ => format!("http://{addr}"),
+    let scheme = if options.server.tls.is_some() {
+        "https"
+    } else {
+        "http"
+    };
+    // The robots post over loopback, whatever address the server listens on; a browser opens
+    // a wildcard address as localhost.
+    let local = crate::server::loopback_for(addr);
+    let base = if addr.ip().is_unspecified() {
+        format!("{scheme}://localhost:{}", addr.port())
+    } else {
+        format!("{scheme}://{addr}")
     };
     match &options.dashboard_token {
         None => println!("slamd demo: dashboard at {base}/ (API at {base}/v1/sessions)"),
@@ -268,15 +275,17 @@ pub async fn run(
         options.robots, options.speed
     );
 
-    // The robots post over loopback, whatever address the server listens on.
-    let local = match addr {
-        SocketAddr::V4(a) if a.ip().is_unspecified() => format!("http://127.0.0.1:{}", a.port()),
-        SocketAddr::V6(a) if a.ip().is_unspecified() => format!("http://[::1]:{}", a.port()),
-        _ => base.clone(),
+    let http = match &options.server.tls {
+        None => reqwest::Client::new(),
+        Some(identity) => reqwest::Client::builder()
+            .use_preconfigured_tls(identity.pinned_client_config())
+            .build()
+            .map_err(std::io::Error::other)?,
     };
+    let client = SlamClient::with_client(http, format!("{scheme}://{local}"));
     let client = match &options.robot_token {
-        None => SlamClient::new(local),
-        Some(t) => SlamClient::new(local).with_token(t.clone()),
+        None => client,
+        Some(t) => client.with_token(t.clone()),
     };
     let tally = Arc::new(Tally::default());
     let (stop_robots, robots_stopped) = watch::channel(false);

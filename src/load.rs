@@ -497,7 +497,7 @@ async fn serve_with_echo(
     let state = config.app_state();
     let app = crate::http::router(state.clone()).route("/bench/echo/{id}", post(echo));
     let policy = crate::server::ConnectionPolicy::default();
-    crate::server::serve_connections(listener, app, policy, async move {
+    crate::server::serve_connections(listener, None, app, policy, async move {
         shutdown.await;
         state.begin_shutdown();
     })

@@ -4,10 +4,12 @@
 //! header and idle timeouts, bounded shutdown).
 
 mod connections;
+pub mod tls;
 
 #[cfg(unix)]
 pub use connections::raise_fd_limit;
 pub use connections::{serve_connections, ConnectionPolicy, Drained};
+pub use tls::{TlsError, TlsIdentity};
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -51,6 +53,8 @@ pub struct ServerConfig {
     pub connections: ConnectionPolicy,
     /// Origins of dashboards served elsewhere that may call the API (CORS); default none.
     pub cors_origins: CorsOrigins,
+    /// The certificate and key to serve TLS with; `None`: plain HTTP.
+    pub tls: Option<TlsIdentity>,
 }
 
 impl Default for ServerConfig {
@@ -65,6 +69,7 @@ impl Default for ServerConfig {
             rate_limit: None,
             connections: ConnectionPolicy::default(),
             cors_origins: CorsOrigins::default(),
+            tls: None,
         }
     }
 }
@@ -112,11 +117,12 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
     let policy = config.connections;
+    let tls = config.tls.clone();
     let state = tokio::task::spawn_blocking(move || config.open_state())
         .await
         .map_err(std::io::Error::other)?
         .map_err(std::io::Error::other)?;
-    serve_state_with(listener, state, policy, shutdown).await
+    serve_state_with(listener, state, policy, tls.as_ref(), shutdown).await
 }
 
 /// Why [`bind`] refused.
@@ -159,10 +165,10 @@ pub async fn serve_state(
     state: AppState,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
-    serve_state_with(listener, state, ConnectionPolicy::default(), shutdown).await
+    serve_state_with(listener, state, ConnectionPolicy::default(), None, shutdown).await
 }
 
-/// [`serve_state`] under `policy`. After the shutdown signal, event streams end, in-flight
+/// [`serve_state`] under `policy`, over TLS with `tls`. After the shutdown signal, event streams end, in-flight
 /// requests get `policy.shutdown_grace` to finish, and every session is checkpointed; when the
 /// grace passes with a request still running (a long batch), the server returns without the
 /// checkpoint, which would wait for that batch: the log holds every batch, so the next start
@@ -171,6 +177,7 @@ pub async fn serve_state_with(
     listener: TcpListener,
     state: AppState,
     policy: ConnectionPolicy,
+    tls: Option<&TlsIdentity>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
     let addr = listener.local_addr()?;
@@ -178,19 +185,28 @@ pub async fn serve_state_with(
         return Err(std::io::Error::other(BindError::NotLoopback { addr }));
     }
     let app = router(state.clone());
+    let scheme = if tls.is_some() { "https" } else { "http" };
     match &state.access.tokens {
         Some(t) => {
-            tracing::info!(%addr, tokens = t.len(), "slamd listening; bearer tokens required")
+            tracing::info!(%addr, scheme, tokens = t.len(), "slamd listening; bearer tokens required");
+            if tls.is_none() && !addr.ip().is_loopback() {
+                tracing::warn!(
+                    %addr,
+                    "bearer tokens will cross the network in clear: serve TLS (--tls-cert, \
+                     --tls-key) or put a TLS reverse proxy in front (README: \"TLS\")"
+                );
+            }
         }
         None => tracing::info!(
             %addr,
+            scheme,
             "slamd listening without authentication (no --tokens): loopback only"
         ),
     }
     let registry = state.registry.clone();
     let maintenance = tokio::spawn(registry.clone().maintain());
     let (signalled_tx, signalled) = tokio::sync::oneshot::channel();
-    let drained = serve_connections(listener, app, policy, async move {
+    let drained = serve_connections(listener, tls, app, policy, async move {
         shutdown.await;
         let _ = signalled_tx.send(tokio::time::Instant::now());
         tracing::info!("shutting down");
@@ -221,6 +237,20 @@ pub async fn serve_state_with(
         Err(_) => gave_up("a batch still running"),
     }
     Ok(())
+}
+
+/// Where a client on this machine reaches a server listening on `addr`: a wildcard address
+/// (`0.0.0.0`, `::`) is reached on its family's loopback.
+pub fn loopback_for(addr: SocketAddr) -> SocketAddr {
+    use std::net::{Ipv4Addr, Ipv6Addr};
+    let mut addr = addr;
+    if addr.ip().is_unspecified() {
+        addr.set_ip(match addr {
+            SocketAddr::V4(_) => Ipv4Addr::LOCALHOST.into(),
+            SocketAddr::V6(_) => Ipv6Addr::LOCALHOST.into(),
+        });
+    }
+    addr
 }
 
 /// Completes on SIGINT (Ctrl-C) or, on Unix, SIGTERM.

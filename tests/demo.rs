@@ -118,6 +118,31 @@ async fn demo_stops_on_its_shutdown_future() {
     assert_eq!(summary.errors, 0);
 }
 
+/// With `--tls-cert/--tls-key` the demo serves HTTPS and its robots post over it, trusting
+/// the served certificate (pinned): they create their session and post without an error.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn demo_robots_post_over_tls() {
+    let tls = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/tls");
+    let identity =
+        slamd::server::TlsIdentity::load(&tls.join("server.pem"), &tls.join("server.key"))
+            .expect("the test identity");
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let mut options = DemoOptions {
+        robots: 1,
+        speed: 10.0,
+        ..DemoOptions::default()
+    };
+    options.server.tls = Some(identity);
+    let stop = tokio::time::sleep(Duration::from_millis(1500));
+    let summary = tokio::time::timeout(Duration::from_secs(20), run(listener, options, stop))
+        .await
+        .expect("the demo stops on its shutdown future")
+        .unwrap();
+    assert_eq!(summary.sessions_created, 1, "{summary:?}");
+    assert_eq!(summary.errors, 0, "{summary:?}");
+    assert!(summary.batches > 0, "{summary:?}");
+}
+
 /// Options out of their domain are refused before anything is served.
 #[tokio::test]
 async fn demo_refuses_bad_options() {

@@ -13,6 +13,9 @@
 //!   way, the client not reading), is closed after `idle_timeout`;
 //! - while a handler runs, the connection is never cut (the request timeout bounds handlers).
 //!
+//! With a [`TlsIdentity`] the clock watches the socket under TLS: the handshake is part of
+//! the first request's header time.
+//!
 //! Past `max_connections` the accept loop stops accepting: further clients wait in the
 //! listen backlog (they connect once a slot frees, or the OS refuses them when the backlog
 //! is full), and slamd never holds more sockets than its cap.
@@ -35,6 +38,8 @@ use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{watch, Notify, Semaphore};
 use tokio::time::Instant;
 use tower::ServiceExt;
+
+use super::tls::TlsIdentity;
 
 /// How slamd treats connections, on every listener.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -75,11 +80,13 @@ pub enum Drained {
     Abandoned(usize),
 }
 
-/// Serves `app` on `listener` under `policy` until `shutdown` completes; then stops
-/// accepting, lets every connection finish its request in flight and close (idle ones close
-/// at once), for at most `policy.shutdown_grace`. Requests carry `ConnectInfo<SocketAddr>`.
+/// Serves `app` on `listener` (over TLS with `tls`) under `policy` until `shutdown`
+/// completes; then stops accepting, lets every connection finish its request in flight and
+/// close (idle ones close at once), for at most `policy.shutdown_grace`. Requests carry
+/// `ConnectInfo<SocketAddr>`.
 pub async fn serve_connections(
     listener: TcpListener,
+    tls: Option<&TlsIdentity>,
     app: Router,
     policy: ConnectionPolicy,
     shutdown: impl Future<Output = ()> + Send + 'static,
@@ -90,6 +97,7 @@ pub async fn serve_connections(
     let (open_tx, open) = watch::channel(());
     let mut shutdown = pin!(shutdown);
     let mut warned: Option<Instant> = None;
+    let tls = tls.map(TlsIdentity::acceptor);
     loop {
         let slot = match slots.clone().try_acquire_owned() {
             Ok(slot) => slot,
@@ -117,9 +125,27 @@ pub async fn serve_connections(
             },
             () = &mut shutdown => break,
         };
-        let (app, closing, open) = (app.clone(), closing.clone(), open.clone());
+        let (app, closing, open, tls) = (app.clone(), closing.clone(), open.clone(), tls.clone());
         tokio::spawn(async move {
-            serve_one(stream, remote, app, policy, closing).await;
+            let _ = stream.set_nodelay(true);
+            let clock = Arc::new(Clock::new(policy));
+            let watched = Watched {
+                inner: stream,
+                clock: clock.clone(),
+            };
+            match tls {
+                None => serve_one(watched, clock, remote, app, closing).await,
+                Some(tls) => {
+                    // The handshake counts against the first request's header time.
+                    let handshake =
+                        tokio::time::timeout(policy.header_timeout, tls.accept(watched));
+                    match handshake.await {
+                        Ok(Ok(stream)) => serve_one(stream, clock, remote, app, closing).await,
+                        Ok(Err(e)) => tracing::debug!(%remote, error = %e, "TLS handshake failed"),
+                        Err(_) => tracing::debug!(%remote, "TLS handshake timed out; closing"),
+                    }
+                }
+            }
             drop((slot, open));
         });
     }
@@ -146,21 +172,19 @@ async fn accept_failed(e: &io::Error) {
     tokio::time::sleep(Duration::from_millis(100)).await;
 }
 
-/// One connection: HTTP/1.1 with keep-alive, watched by its [`Clock`].
-async fn serve_one(
-    stream: TcpStream,
+/// One connection: HTTP/1.1 with keep-alive on `stream` (the [`Watched`] socket, or TLS over
+/// it), closed when its [`Clock`] says so.
+async fn serve_one<S>(
+    stream: S,
+    clock: Arc<Clock>,
     remote: SocketAddr,
     app: Router,
-    policy: ConnectionPolicy,
     mut closing: watch::Receiver<bool>,
-) {
-    let _ = stream.set_nodelay(true);
-    let clock = Arc::new(Clock::new(policy));
+) where
+    S: AsyncRead + AsyncWrite + Unpin + Send + 'static,
+{
     // Heads hyper cannot parse get its bare answer rewritten as problem+json.
-    let io = TokioIo::new(crate::http::conn::ProblemIo::new(Watched {
-        inner: stream,
-        clock: clock.clone(),
-    }));
+    let io = TokioIo::new(crate::http::conn::ProblemIo::new(stream));
     let on_request = clock.clone();
     let service = hyper::service::service_fn(move |req: hyper::Request<hyper::body::Incoming>| {
         let request = on_request.begin();

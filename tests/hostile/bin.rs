@@ -10,6 +10,11 @@ use slamd::client::SlamClient;
 
 use crate::support::TempDir;
 
+/// The TLS test material: `ca.pem`, `server.pem`, `server.key`, `other-ca.pem` (gen.sh).
+pub fn tls_data() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/tls")
+}
+
 /// A free loopback port (bound, read and released).
 pub fn free_port() -> u16 {
     let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
@@ -36,6 +41,8 @@ pub struct Slamd {
     pub child: Child,
     pub port: u16,
     pub client: SlamClient,
+    /// `http://127.0.0.1:PORT`, or `https://localhost:PORT` for [`Slamd::start_tls`].
+    base: String,
     log: PathBuf,
 }
 
@@ -48,6 +55,27 @@ impl Slamd {
 
     /// [`Slamd::start`] with extra environment variables.
     pub async fn start_with_env(dir: &TempDir, args: &[&str], env: &[(&str, &str)]) -> Slamd {
+        let http = reqwest::Client::builder()
+            .timeout(Duration::from_secs(30))
+            .build()
+            .expect("client");
+        Self::launch(dir, args, env, None, http).await
+    }
+
+    /// [`Slamd::start`] serving TLS with the test identity under `tests/data/tls` (a leaf for
+    /// `localhost`, `127.0.0.1` and `::1` signed by `ca.pem`); `http` is the client its
+    /// [`Slamd::client`] uses (it must trust that CA), at `https://localhost:PORT`.
+    pub async fn start_tls(dir: &TempDir, args: &[&str], http: reqwest::Client) -> Slamd {
+        Self::launch(dir, args, &[], Some("https://localhost"), http).await
+    }
+
+    async fn launch(
+        dir: &TempDir,
+        args: &[&str],
+        env: &[(&str, &str)],
+        tls_host: Option<&str>,
+        http: reqwest::Client,
+    ) -> Slamd {
         let port = free_port();
         let log = dir.path().join("slamd.log");
         let out = std::fs::OpenOptions::new()
@@ -56,23 +84,29 @@ impl Slamd {
             .open(&log)
             .expect("log file");
         let mut cmd = serve_command(dir, port, args);
+        let base = match tls_host {
+            None => format!("http://127.0.0.1:{port}"),
+            Some(host) => {
+                let tls = tls_data();
+                cmd.arg("--tls-cert")
+                    .arg(tls.join("server.pem"))
+                    .arg("--tls-key")
+                    .arg(tls.join("server.key"));
+                format!("{host}:{port}")
+            }
+        };
         // The log goes to stdout (tracing's default); panics to stderr: keep both.
         cmd.stdout(out.try_clone().expect("log file")).stderr(out);
         for (k, v) in env {
             cmd.env(k, v);
         }
         let child = cmd.spawn().expect("start slamd");
-        let client = SlamClient::with_client(
-            reqwest::Client::builder()
-                .timeout(Duration::from_secs(30))
-                .build()
-                .expect("client"),
-            format!("http://127.0.0.1:{port}"),
-        );
+        let client = SlamClient::with_client(http, base.clone());
         let mut p = Slamd {
             child,
             port,
             client,
+            base,
             log,
         };
         p.wait_healthy().await;
@@ -109,9 +143,9 @@ impl Slamd {
         }
     }
 
-    /// `http://127.0.0.1:PORT`.
+    /// `http://127.0.0.1:PORT` (`https://localhost:PORT` with TLS).
     pub fn url(&self) -> String {
-        format!("http://127.0.0.1:{}", self.port)
+        self.base.clone()
     }
 
     /// Everything the server has logged so far.

@@ -10,6 +10,7 @@
 //!   small protocol edges (items 7, 9, 10, 11, 13).
 //! - [`association`]: the association work budget (item 5).
 //! - [`input`]: sequence numbers, non-finite state, the memory budget (items 3, 8, 12).
+//! - [`tls`]: HTTPS with `--tls-cert`/`--tls-key`, untrusted and plain clients (issue #18).
 
 #[path = "../support/mod.rs"]
 mod support;
@@ -21,3 +22,4 @@ mod http;
 mod input;
 mod journal;
 mod stalls;
+mod tls;

@@ -5,6 +5,7 @@ directory; killed at the end."""
 import json
 import os
 import socket
+import ssl
 import subprocess
 import tempfile
 import time
@@ -19,16 +20,26 @@ def _free_port():
         return s.getsockname()[1]
 
 
+# The TLS test material of the repository (tests/data/tls/gen.sh): a private CA, a leaf for
+# localhost / 127.0.0.1 signed by it, and another CA that signed nothing here.
+TLS_DIR = os.path.join(os.path.dirname(__file__), "..", "..", "..", "tests", "data", "tls")
+
+
 class Server:
-    def __init__(self, *args, tokens=None):
+    def __init__(self, *args, tokens=None, tls=False):
         binary = os.environ.get("SLAMD_BIN")
         if not binary:
             pytest.fail("SLAMD_BIN must name the slamd binary (cargo test sets it)")
         self.dir = tempfile.TemporaryDirectory(prefix="slamd-py-")
         self.port = _free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
+        self.url = f"{'https' if tls else 'http'}://localhost:{self.port}"
         cmd = [binary, "serve", "--addr", f"127.0.0.1:{self.port}",
                "--data-dir", os.path.join(self.dir.name, "data"), *args]
+        context = None
+        if tls:
+            cmd += ["--tls-cert", os.path.join(TLS_DIR, "server.pem"),
+                    "--tls-key", os.path.join(TLS_DIR, "server.key")]
+            context = ssl.create_default_context(cafile=os.path.join(TLS_DIR, "ca.pem"))
         if tokens is not None:
             path = os.path.join(self.dir.name, "tokens.json")
             with open(path, "w") as f:
@@ -39,7 +50,7 @@ class Server:
         deadline = time.time() + 30
         while True:
             try:
-                urllib.request.urlopen(self.url + "/healthz", timeout=1).read()
+                urllib.request.urlopen(self.url + "/healthz", timeout=1, context=context).read()
                 break
             except OSError:
                 if self.proc.poll() is not None or time.time() > deadline:

@@ -6,11 +6,14 @@ import math
 import os
 import re
 import socket
+import ssl
 import threading
 
 import pytest
 
 from slamd import Client, Control, Session, Sighting, SlamdError, Step
+
+from conftest import TLS_DIR, TOKENS, Server
 
 ROOT = os.path.join(os.path.dirname(__file__), "..", "..", "..")
 
@@ -314,3 +317,29 @@ def test_the_pythonrobotics_style_example_maps_the_landmarks(server):
     mean_ate = sum(r["ate"] for r in runs) / len(runs)
     mean_dr = sum(r["dead_reckoning_ate"] for r in runs) / len(runs)
     assert mean_ate < 0.5 * mean_dr, (mean_ate, mean_dr)
+
+
+def test_https_with_a_private_ca_and_a_token():
+    """Tokens do not cross Wi-Fi in clear: the server serves TLS (`--tls-cert/--tls-key`),
+    the client verifies it against the CA it is given (Python's own ssl, not slamd's code),
+    and refuses a server its CA did not sign."""
+    s = Server("--durability", "os", tls=True,
+               tokens=[{"token": TOKENS["write"], "role": "write", "owner": "lab"}])
+    try:
+        assert s.url.startswith("https://localhost:")
+        c = Client(s.url, token=TOKENS["write"], cafile=os.path.join(TLS_DIR, "ca.pem"))
+        session = c.create_session(name="over-tls")
+        session.step(Control.velocity(1.0, 0.0, 1.0), seq=1)
+        assert abs(session.pose().x - 1.0) < 1e-12
+        with pytest.raises(SlamdError) as refused:
+            Client(s.url, cafile=os.path.join(TLS_DIR, "ca.pem")).sessions()
+        assert refused.value.status == 401
+
+        stranger = Client(s.url, token=TOKENS["write"],
+                          cafile=os.path.join(TLS_DIR, "other-ca.pem"), timeout=5)
+        with pytest.raises(SlamdError) as untrusted:
+            stranger.sessions()
+        assert untrusted.value.status == 0 and untrusted.value.code == "transport"
+        assert isinstance(untrusted.value.__cause__, ssl.SSLCertVerificationError)
+    finally:
+        s.stop()
