@@ -14,6 +14,13 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
+enum EvalCommand {
+    /// Random scattered worlds, each run with known and unknown correspondences, scored in
+    /// the user's frame (issue #16's targets).
+    RandomWorlds(slamd::sim::random_worlds::RandomWorldsArgs),
+}
+
+#[derive(Subcommand)]
 enum Command {
     /// Serve REST API v1.
     Serve(ServeArgs),
@@ -27,6 +34,11 @@ enum Command {
     Replay {
         #[command(subcommand)]
         command: slamd::replay::cli::ReplayCommand,
+    },
+    /// Evaluate the filter on simulated worlds nobody designed (distributions over many seeds).
+    Eval {
+        #[command(subcommand)]
+        command: EvalCommand,
     },
     /// Exit 0 if the server answers `/healthz` (for container health checks; no curl needed).
     Healthcheck(slamd::cli::HealthcheckArgs),
@@ -80,6 +92,14 @@ async fn run() -> Result<(), Box<dyn std::error::Error>> {
             slamd::load::cli(args).await?;
         }
         Command::Replay { command } => slamd::replay::cli::run(command).await?,
+        Command::Eval {
+            command: EvalCommand::RandomWorlds(args),
+        } => {
+            let report =
+                tokio::task::spawn_blocking(move || slamd::sim::random_worlds::run_cli(&args))
+                    .await??;
+            print!("{report}");
+        }
         Command::Healthcheck(args) => {
             if let Err(e) = slamd::cli::healthcheck(&args).await {
                 eprintln!("unhealthy: {e}");

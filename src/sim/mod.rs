@@ -47,6 +47,7 @@
 
 pub mod eval;
 mod path;
+pub mod random_worlds;
 mod robot;
 mod run;
 mod scenario;

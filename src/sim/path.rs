@@ -119,7 +119,9 @@ impl Trajectory {
     /// rounded rectangle when the square is small or the range unlimited.
     pub fn for_layout(layout: &Layout, max_range: Option<f64>, corner_radius: f64) -> Trajectory {
         match *layout {
-            Layout::Loop { radius, .. } => Trajectory::circle(radius),
+            Layout::Loop { radius, .. } | Layout::Scattered { radius, .. } => {
+                Trajectory::circle(radius)
+            }
             Layout::Clusters { clusters, .. } => {
                 Trajectory::circle(Layout::cluster_ring_radius(clusters))
             }

@@ -38,6 +38,17 @@ pub enum Layout {
         /// Half the side of the square [m]; positive.
         half_extent: f64,
     },
+    /// `count` landmarks uniform in `[−half_extent, half_extent]²`, no minimum spacing, and a
+    /// circular path of `radius` about the origin: a world nobody arranged for the filter
+    /// (pairs closer than the sensor separates happen), as a user would script one.
+    Scattered {
+        /// Number of landmarks.
+        count: usize,
+        /// Half the side of the square [m]; positive.
+        half_extent: f64,
+        /// Radius of the path [m]; positive.
+        radius: f64,
+    },
     /// A square lattice with one landmark at every multiple of `spacing` inside
     /// `[−half_extent, half_extent]²`: regular, repetitive structure that stresses association.
     Grid {
@@ -88,6 +99,14 @@ impl Layout {
         };
         match *self {
             Layout::Random { half_extent, .. } => positive("half_extent", half_extent),
+            Layout::Scattered {
+                half_extent,
+                radius,
+                ..
+            } => {
+                positive("half_extent", half_extent)?;
+                positive("radius", radius)
+            }
             Layout::Grid {
                 spacing,
                 half_extent,
@@ -210,7 +229,10 @@ pub(crate) fn signature_of(index: usize, classes: u32) -> f64 {
 /// The landmark positions of a layout.
 fn points(layout: &Layout, rng: &mut ChaCha8Rng) -> Vec<(f64, f64)> {
     match *layout {
-        Layout::Random { count, half_extent } => (0..count)
+        Layout::Random { count, half_extent }
+        | Layout::Scattered {
+            count, half_extent, ..
+        } => (0..count)
             .map(|_| {
                 (
                     rng.gen_range(-half_extent..=half_extent),

@@ -1,0 +1,599 @@
+//! Random worlds nobody designed (issue #16): many seeds of a scattered world, each run with
+//! known correspondences and then without names, scored **in the user's frame**.
+//!
+//! The world ([`WorldSpec`], defaults as the issue measured them): 40 landmarks uniform in a
+//! 30 m × 30 m square with no minimum spacing (pairs closer than the sensor can separate
+//! happen), a robot once round a 10 m-radius circle in 400 steps at 10 Hz, a velocity model
+//! with α = (0.01, 0.002, 0.002, 0.01), σr = 0.1 m, σφ = 0.02 rad, 8 m range over a 180°
+//! field of view, clutter Poisson 1 per scan uniform in the field of view, 5 % missed
+//! detections, the start pose known to 1 cm and 0.01 rad.
+//!
+//! Scoring ([`score_map`]), unlike [`super::eval`] (which ties each landmark to the sighting
+//! that created it and aligns the map first; both are kept):
+//!
+//! - each true landmark takes its closest confirmed map landmark within [`MATCH_RADIUS`], one
+//!   to one (closest pairs first); confirmed landmarks left over are **spurious**;
+//! - **missed**: true landmarks matched in the known run (which gets no clutter) but not in
+//!   the unknown one;
+//! - **map RMSE raw**: over the matched landmarks, in the frame of the known start pose, with
+//!   no alignment (that frame is the user's); the aligned figure is reported beside it;
+//! - **in ellipse**: the share of matched landmarks whose true position is inside their 95 %
+//!   ellipse (Mahalanobis d² ≤ χ²₂(0.95)), and the mean pose NEES along the path.
+//!
+//! A world **passes** when, without names: spurious < 2 % of the map, missed < 5 % of the
+//! known run's matches, raw map RMSE ≤ 1.25× the known run's, and ≥ 85 % of landmarks inside
+//! their ellipse. `slamd eval random-worlds` runs the distribution.
+
+use std::f64::consts::{PI, TAU};
+
+use nalgebra::{Matrix3, Vector2, Vector3};
+use serde::Serialize;
+
+use super::eval::align_se2;
+use super::run::Run;
+use super::scenario::Scenario;
+use super::world::{Layout, World};
+use crate::slam::{AssociationMode, EkfSlam, FilterConfig, MotionModel, MotionNoise, SensorModel};
+
+/// A true landmark and a map landmark further apart than this are not the same [m].
+pub const MATCH_RADIUS: f64 = 1.0;
+
+/// The targets a world must meet to pass.
+pub const MAX_SPURIOUS: f64 = 0.02;
+/// Missed landmarks, as a share of the known run's matches.
+pub const MAX_MISSED: f64 = 0.05;
+/// Raw map RMSE over the known-correspondence run's.
+pub const MAX_RMSE_RATIO: f64 = 1.25;
+/// Share of matched landmarks inside their 95 % ellipse.
+pub const MIN_IN_ELLIPSE: f64 = 0.85;
+
+/// The kind of world to draw seeds of.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct WorldSpec {
+    /// Landmarks, uniform in the square.
+    pub landmarks: usize,
+    /// Half the side of the square [m].
+    pub half_extent: f64,
+    /// Radius of the robot's circular path [m].
+    pub radius: f64,
+    /// Steps for one lap.
+    pub steps: usize,
+    /// Time per step [s].
+    pub dt: f64,
+    /// Thrun's α1..α4 of the velocity model.
+    pub alphas: [f64; 4],
+    /// σr [m].
+    pub range_std: f64,
+    /// σφ [rad].
+    pub bearing_std: f64,
+    /// Sensor range [m].
+    pub max_range: f64,
+    /// Full field of view [rad].
+    pub fov: f64,
+    /// Mean false sightings per scan (Poisson, uniform in the field of view).
+    pub clutter_rate: f64,
+    /// Probability that a visible landmark is not reported.
+    pub miss_prob: f64,
+    /// Standard deviation of the start pose the filter is given, on x and y [m] and θ [rad].
+    pub start_std: f64,
+}
+
+impl Default for WorldSpec {
+    fn default() -> Self {
+        Self {
+            landmarks: 40,
+            half_extent: 15.0,
+            radius: 10.0,
+            steps: 400,
+            dt: 0.1,
+            alphas: [0.01, 0.002, 0.002, 0.01],
+            range_std: 0.1,
+            bearing_std: 0.02,
+            max_range: 8.0,
+            fov: PI,
+            clutter_rate: 1.0,
+            miss_prob: 0.05,
+            start_std: 0.01,
+        }
+    }
+}
+
+impl WorldSpec {
+    /// The scenario of world `seed`.
+    pub fn scenario(&self, seed: u64) -> Scenario {
+        Scenario {
+            seed,
+            world_seed: None,
+            layout: Layout::Scattered {
+                count: self.landmarks,
+                half_extent: self.half_extent,
+                radius: self.radius,
+            },
+            signature_classes: 0,
+            motion: MotionModel::Velocity,
+            noise: MotionNoise {
+                alphas: self.alphas,
+                pose_noise: Matrix3::zeros(),
+            },
+            sensor: SensorModel {
+                range_std: self.range_std,
+                range_std_per_m: 0.0,
+                bearing_std: self.bearing_std,
+                offset: crate::slam::Pose2::default(),
+            },
+            max_range: Some(self.max_range),
+            min_range: 0.3,
+            fov: self.fov,
+            miss_prob: self.miss_prob,
+            clutter_rate: self.clutter_rate,
+            observe_every: 1,
+            dt: self.dt,
+            speed: TAU * self.radius / (self.steps as f64 * self.dt),
+            laps: 1.0,
+            lookahead: 2.0,
+            max_steps: Some(self.steps),
+        }
+    }
+
+    /// The start pose's covariance the filter is given.
+    pub fn start_covariance(&self) -> Matrix3<f64> {
+        Matrix3::from_diagonal(&Vector3::repeat(self.start_std * self.start_std))
+    }
+}
+
+/// A run's map and path, scored in the user's frame.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct MapScore {
+    /// Confirmed map landmarks at the end.
+    pub confirmed: usize,
+    /// Of those, matched one to one with a true landmark within [`MATCH_RADIUS`].
+    pub matched: usize,
+    /// Confirmed landmarks matched to no true landmark.
+    pub spurious: usize,
+    /// Map RMSE over the matched landmarks, no alignment [m].
+    pub rmse_raw: f64,
+    /// The same after the SE(2) alignment that minimises it [m].
+    pub rmse_aligned: f64,
+    /// Share of matched landmarks whose truth is inside their 95 % ellipse.
+    pub in_ellipse: f64,
+    /// Mean pose NEES (3 dof) along the path.
+    pub pose_nees: f64,
+    /// Position RMSE along the path, no alignment [m].
+    pub pose_rmse_raw: f64,
+    /// The true landmarks matched (their indices in the world).
+    #[serde(skip)]
+    pub matched_truths: Vec<usize>,
+}
+
+/// One world: its known and unknown runs and the comparison the targets are stated in.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct WorldResult {
+    /// The world's seed.
+    pub seed: u64,
+    /// The closest pair of true landmarks [m].
+    pub closest_pair: f64,
+    /// Known correspondences, no clutter.
+    pub known: MapScore,
+    /// No names, with clutter.
+    pub unknown: MapScore,
+    /// True landmarks matched in the known run and not in the unknown one.
+    pub missed: usize,
+}
+
+impl WorldResult {
+    /// `spurious / confirmed` of the unknown run.
+    pub fn spurious_rate(&self) -> f64 {
+        ratio(self.unknown.spurious, self.unknown.confirmed)
+    }
+
+    /// `missed / known.matched`.
+    pub fn missed_rate(&self) -> f64 {
+        ratio(self.missed, self.known.matched)
+    }
+
+    /// Raw map RMSE of the unknown run over the known run's.
+    pub fn rmse_ratio(&self) -> f64 {
+        if self.known.rmse_raw > 0.0 {
+            self.unknown.rmse_raw / self.known.rmse_raw
+        } else {
+            f64::INFINITY
+        }
+    }
+
+    /// Whether the unknown run meets every target.
+    pub fn passes(&self) -> bool {
+        self.spurious_rate() < MAX_SPURIOUS
+            && self.missed_rate() < MAX_MISSED
+            && self.rmse_ratio() <= MAX_RMSE_RATIO
+            && self.unknown.in_ellipse >= MIN_IN_ELLIPSE
+    }
+}
+
+fn ratio(a: usize, b: usize) -> f64 {
+    if b == 0 {
+        0.0
+    } else {
+        a as f64 / b as f64
+    }
+}
+
+/// Runs world `seed` of `spec` with known correspondences and with `mode`, under the
+/// configuration `configure` makes of the scenario's matched one (for levers; pass
+/// `|_, c| c` for the defaults).
+pub fn evaluate(
+    spec: &WorldSpec,
+    seed: u64,
+    mode: AssociationMode,
+    configure: impl Fn(AssociationMode, FilterConfig) -> FilterConfig,
+) -> WorldResult {
+    let scenario = spec.scenario(seed);
+    let run = scenario.run();
+    let start_cov = spec.start_covariance();
+    let known_config = configure(
+        AssociationMode::Known,
+        scenario.filter_config(AssociationMode::Known),
+    );
+    let known = run_filter(&run, known_config, start_cov, true);
+    let unknown = run_filter(
+        &run,
+        configure(mode, scenario.filter_config(mode)),
+        start_cov,
+        false,
+    );
+    let missed = known
+        .matched_truths
+        .iter()
+        .filter(|t| !unknown.matched_truths.contains(t))
+        .count();
+    WorldResult {
+        seed,
+        closest_pair: closest_pair(&run.world),
+        known,
+        unknown,
+        missed,
+    }
+}
+
+/// Runs a filter over `run` (named sightings of true landmarks only when `known`; every
+/// sighting, clutter included, anonymous otherwise) from the true start pose, and scores it.
+pub fn run_filter(
+    run: &Run,
+    config: FilterConfig,
+    start_cov: Matrix3<f64>,
+    known: bool,
+) -> MapScore {
+    let mut f = EkfSlam::new(config, run.initial, start_cov);
+    let (mut nees, mut se) = (0.0, 0.0);
+    for (st, truth) in run.steps.iter().zip(&run.truth) {
+        let obs = st.observations(known, false);
+        f.step(Some(&st.control), &obs)
+            .expect("simulated input is valid");
+        nees += f.pose_nees(truth);
+        let p = f.pose();
+        se += (p.x - truth.x).powi(2) + (p.y - truth.y).powi(2);
+    }
+    let n = run.steps.len().max(1) as f64;
+    let landmarks: Vec<MapLandmark> = (0..f.landmarks().len())
+        .map(|slot| MapLandmark {
+            position: f.landmark_position(slot),
+            slot,
+        })
+        .collect();
+    let mut score = score_map(&run.world, &landmarks, |slot, truth| {
+        f.landmark_nees(slot, truth)
+    });
+    score.pose_nees = nees / n;
+    score.pose_rmse_raw = (se / n).sqrt();
+    score
+}
+
+/// A confirmed landmark of a map, for [`score_map`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MapLandmark {
+    /// Its estimated position.
+    pub position: Vector2<f64>,
+    /// Its index, passed back to the NEES function.
+    pub slot: usize,
+}
+
+/// Matches `landmarks` one to one with `world`'s (closest pairs first, within
+/// [`MATCH_RADIUS`]) and scores the map; `nees(slot, truth)` is a landmark's Mahalanobis d²
+/// of the truth under its marginal.
+pub fn score_map(
+    world: &World,
+    landmarks: &[MapLandmark],
+    nees: impl Fn(usize, &Vector2<f64>) -> f64,
+) -> MapScore {
+    let truths: Vec<Vector2<f64>> = world.landmarks.iter().map(|l| l.position()).collect();
+    let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
+    for (t, truth) in truths.iter().enumerate() {
+        for (m, lm) in landmarks.iter().enumerate() {
+            let d = (lm.position - truth).norm();
+            if d <= MATCH_RADIUS {
+                pairs.push((d, t, m));
+            }
+        }
+    }
+    pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (mut truth_taken, mut map_taken) =
+        (vec![false; truths.len()], vec![false; landmarks.len()]);
+    let mut matched = Vec::new();
+    for (_, t, m) in pairs {
+        if !truth_taken[t] && !map_taken[m] {
+            truth_taken[t] = true;
+            map_taken[m] = true;
+            matched.push((t, m));
+        }
+    }
+    let gate = crate::slam::chi2::quantile(0.95, 2);
+    let pairs: Vec<(Vector2<f64>, Vector2<f64>)> = matched
+        .iter()
+        .map(|&(t, m)| (landmarks[m].position, truths[t]))
+        .collect();
+    let inside = matched
+        .iter()
+        .filter(|&&(t, m)| nees(landmarks[m].slot, &truths[t]) <= gate)
+        .count();
+    let align = align_se2(&pairs);
+    let rmse = |(r, t): &(nalgebra::Matrix2<f64>, Vector2<f64>)| {
+        if pairs.is_empty() {
+            0.0
+        } else {
+            (pairs
+                .iter()
+                .map(|(e, g)| (r * e + t - g).norm_squared())
+                .sum::<f64>()
+                / pairs.len() as f64)
+                .sqrt()
+        }
+    };
+    MapScore {
+        confirmed: landmarks.len(),
+        matched: matched.len(),
+        spurious: landmarks.len() - matched.len(),
+        rmse_raw: rmse(&(nalgebra::Matrix2::identity(), Vector2::zeros())),
+        rmse_aligned: rmse(&align),
+        in_ellipse: ratio(inside, matched.len()),
+        pose_nees: 0.0,
+        pose_rmse_raw: 0.0,
+        matched_truths: matched.iter().map(|&(t, _)| t).collect(),
+    }
+}
+
+/// The distance between the two closest true landmarks [m].
+fn closest_pair(world: &World) -> f64 {
+    let p: Vec<Vector2<f64>> = world.landmarks.iter().map(|l| l.position()).collect();
+    let mut best = f64::INFINITY;
+    for i in 0..p.len() {
+        for j in i + 1..p.len() {
+            best = best.min((p[i] - p[j]).norm());
+        }
+    }
+    best
+}
+
+/// The `q`-quantile of `values` (nearest rank; NaN for none).
+fn quantile(values: &mut [f64], q: f64) -> f64 {
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    values.sort_by(f64::total_cmp);
+    let k = ((q * values.len() as f64).ceil() as usize).clamp(1, values.len());
+    values[k - 1]
+}
+
+/// `slamd eval random-worlds`: the distribution over many seeds.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RandomWorldsArgs {
+    /// Worlds (seeds) to run.
+    #[arg(long, default_value_t = 50)]
+    pub worlds: u64,
+    /// The first seed; the worlds are seeds first, first + 1, ….
+    #[arg(long, default_value_t = 1)]
+    pub first_seed: u64,
+    /// Association modes to score (`nearest`, `jcbb`); repeat or comma-separate.
+    #[arg(long, value_delimiter = ',', default_value = "nearest,jcbb")]
+    pub mode: Vec<String>,
+    /// Print one line per world as well.
+    #[arg(long)]
+    pub per_world: bool,
+}
+
+/// Runs `args.worlds` worlds of the default [`WorldSpec`] for each mode (on every core) and
+/// returns the report.
+pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
+    let spec = WorldSpec::default();
+    let mut out = format!(
+        "random worlds: {} landmarks in a {:.0} m square, {:.0} m circle of {} steps, clutter {}/scan, \
+         miss {:.0} %, {:.0}° fov, {} m range; scored raw in the start frame\n",
+        spec.landmarks,
+        2.0 * spec.half_extent,
+        spec.radius,
+        spec.steps,
+        spec.clutter_rate,
+        100.0 * spec.miss_prob,
+        spec.fov.to_degrees(),
+        spec.max_range,
+    );
+    for name in &args.mode {
+        let mode = match name.as_str() {
+            "nearest" => AssociationMode::Nearest,
+            "jcbb" => AssociationMode::Jcbb,
+            other => return Err(format!("--mode {other}: expected nearest or jcbb")),
+        };
+        let seeds: Vec<u64> = (args.first_seed..args.first_seed + args.worlds).collect();
+        let results = evaluate_all(&spec, &seeds, mode);
+        if args.per_world {
+            out.push_str(&per_world_lines(&results));
+        }
+        out.push_str(&format!("{name:>8}: {}\n", summary(&results)));
+    }
+    Ok(out)
+}
+
+/// [`evaluate`] with the default configuration over `seeds`, on every core.
+pub fn evaluate_all(spec: &WorldSpec, seeds: &[u64], mode: AssociationMode) -> Vec<WorldResult> {
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let chunk = seeds.len().div_ceil(threads).max(1);
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = seeds
+            .chunks(chunk)
+            .map(|part| {
+                scope.spawn(move || {
+                    part.iter()
+                        .map(|&seed| evaluate(spec, seed, mode, |_, c| c))
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().expect("a world panicked"))
+            .collect()
+    })
+}
+
+fn per_world_lines(results: &[WorldResult]) -> String {
+    let mut out = String::from(
+        "    seed  pair[m]  map  spur  miss  rmse known/raw/aligned [m]  ratio  in95 known/unk  NEES known/unk  pass\n",
+    );
+    for r in results {
+        out.push_str(&format!(
+            "{:>8}  {:>7.2}  {:>3}  {:>4}  {:>4}  {:>6.3} {:>6.3} {:>6.3}        {:>5.2}  {:>5.0}% {:>5.0}%   {:>5.1} {:>6.1}   {}\n",
+            r.seed,
+            r.closest_pair,
+            r.unknown.confirmed,
+            r.unknown.spurious,
+            r.missed,
+            r.known.rmse_raw,
+            r.unknown.rmse_raw,
+            r.unknown.rmse_aligned,
+            r.rmse_ratio(),
+            100.0 * r.known.in_ellipse,
+            100.0 * r.unknown.in_ellipse,
+            r.known.pose_nees,
+            r.unknown.pose_nees,
+            if r.passes() { "yes" } else { "no" },
+        ));
+    }
+    out
+}
+
+/// One line: worlds passing, and the median and 90th percentile of each figure.
+pub fn summary(results: &[WorldResult]) -> String {
+    let figure = |f: &dyn Fn(&WorldResult) -> f64| {
+        let mut v: Vec<f64> = results.iter().map(f).collect();
+        (quantile(&mut v, 0.5), quantile(&mut v, 0.9))
+    };
+    let low = |f: &dyn Fn(&WorldResult) -> f64| {
+        let mut v: Vec<f64> = results.iter().map(f).collect();
+        (quantile(&mut v, 0.5), quantile(&mut v, 0.1))
+    };
+    let passed = results.iter().filter(|r| r.passes()).count();
+    let ratio = figure(&|r| r.rmse_ratio());
+    let spurious = figure(&|r| r.spurious_rate());
+    let missed = figure(&|r| r.missed_rate());
+    let inside = low(&|r| r.unknown.in_ellipse);
+    let inside_known = low(&|r| r.known.in_ellipse);
+    let nees = figure(&|r| r.unknown.pose_nees);
+    format!(
+        "{passed}/{} worlds pass; raw RMSE ratio median {:.2} p90 {:.2}; spurious median {:.1} % \
+         p90 {:.1} %; missed median {:.1} % p90 {:.1} %; in 95 % ellipse median {:.0} % p10 {:.0} % \
+         (known run: {:.0} %, p10 {:.0} %); pose NEES median {:.1} p90 {:.1}",
+        results.len(),
+        ratio.0,
+        ratio.1,
+        100.0 * spurious.0,
+        100.0 * spurious.1,
+        100.0 * missed.0,
+        100.0 * missed.1,
+        100.0 * inside.0,
+        100.0 * inside.1,
+        100.0 * inside_known.0,
+        100.0 * inside_known.1,
+        nees.0,
+        nees.1,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lm(x: f64, y: f64, slot: usize) -> MapLandmark {
+        MapLandmark {
+            position: Vector2::new(x, y),
+            slot,
+        }
+    }
+
+    /// Closest pairs first, one to one: L0 takes m1 (0.05 m), L1 then m3 (0.3 m) before m0
+    /// (0.4 m); m0, between the two, and m2, beyond the radius, are spurious.
+    #[test]
+    fn matching_is_one_to_one_closest_first_within_the_radius() {
+        let world = World::from_points(&[(0.0, 0.0), (1.0, 0.0), (10.0, 10.0)], 0);
+        let map = [
+            lm(0.6, 0.0, 0),
+            lm(0.05, 0.0, 1),
+            lm(10.0, 11.5, 2),
+            lm(1.3, 0.0, 3),
+        ];
+        let s = score_map(&world, &map, |slot, _| if slot == 1 { 1.0 } else { 9.0 });
+        assert_eq!(s.matched, 2);
+        assert_eq!(s.spurious, 2);
+        assert_eq!(s.matched_truths, vec![0, 1]);
+        let rmse = ((0.05f64.powi(2) + 0.3f64.powi(2)) / 2.0).sqrt();
+        assert!((s.rmse_raw - rmse).abs() < 1e-12, "{}", s.rmse_raw);
+        assert!((s.in_ellipse - 0.5).abs() < 1e-12);
+    }
+
+    /// The raw RMSE sees a rotated map; the aligned one does not.
+    #[test]
+    fn raw_rmse_is_in_the_users_frame_and_aligned_forgives_the_gauge() {
+        let pts = [(3.0, 0.0), (0.0, 4.0), (-5.0, 1.0), (2.0, -6.0)];
+        let world = World::from_points(&pts, 0);
+        let th: f64 = 0.05;
+        let map: Vec<MapLandmark> = pts
+            .iter()
+            .enumerate()
+            .map(|(i, &(x, y))| lm(th.cos() * x - th.sin() * y, th.sin() * x + th.cos() * y, i))
+            .collect();
+        let s = score_map(&world, &map, |_, _| 0.0);
+        assert_eq!(s.matched, 4);
+        assert!(s.rmse_raw > 0.1, "{}", s.rmse_raw);
+        assert!(s.rmse_aligned < 1e-9, "{}", s.rmse_aligned);
+    }
+
+    /// With known correspondences the filter is consistent on these worlds (the reference the
+    /// unknown runs are held to), and an unknown run maps most of what the known run maps.
+    #[test]
+    fn known_runs_are_consistent_and_unknown_runs_map_the_world() {
+        let spec = WorldSpec::default();
+        let results = evaluate_all(&spec, &[1, 2, 3], AssociationMode::Nearest);
+        for r in &results {
+            assert!(
+                r.known.matched >= 25,
+                "seed {}: known run matched {}",
+                r.seed,
+                r.known.matched
+            );
+            assert!(
+                r.known.in_ellipse >= 0.8,
+                "seed {}: known run {:?}",
+                r.seed,
+                r.known
+            );
+            assert!(
+                r.known.pose_nees < 6.0,
+                "seed {}: known run {:?}",
+                r.seed,
+                r.known
+            );
+            assert!(
+                r.unknown.matched + 5 >= r.known.matched,
+                "seed {}: {r:?}",
+                r.seed
+            );
+        }
+    }
+}
