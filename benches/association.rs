@@ -32,10 +32,17 @@ fn filter(mode: AssociationMode, positions: &[(f64, f64)]) -> EkfSlam {
         },
         ..Default::default()
     };
-    let mut f = EkfSlam::new(cfg, Pose2::default(), Matrix3::identity() * 1e-4);
+    let mut f = EkfSlam::new(
+        cfg.clone(),
+        &[(
+            cfg.robot_model(),
+            Pose2::default(),
+            Matrix3::identity() * 1e-4,
+        )],
+    );
     for (k, &(x, y)) in positions.iter().enumerate() {
         let o = Observation::unknown(x.hypot(y), y.atan2(x));
-        f.add_landmark(Some(format!("L{k}")), &o).unwrap();
+        f.add_landmark(0, Some(format!("L{k}")), &o).unwrap();
     }
     f
 }

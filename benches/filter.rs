@@ -26,16 +26,23 @@ fn filter_with(n_landmarks: usize, update: UpdateOrder) -> EkfSlam {
         },
         ..Default::default()
     };
-    let mut f = EkfSlam::new(cfg, Pose2::default(), Matrix3::identity() * 0.01);
+    let mut f = EkfSlam::new(
+        cfg.clone(),
+        &[(
+            cfg.robot_model(),
+            Pose2::default(),
+            Matrix3::identity() * 0.01,
+        )],
+    );
     for k in 0..n_landmarks {
         let bearing = (k as f64 * 2.399_963) % std::f64::consts::TAU - std::f64::consts::PI;
         let o = Observation::known(2.0 + (k % 17) as f64 * 0.5, bearing, format!("L{k}"));
-        f.add_landmark(o.landmark.clone(), &o).unwrap();
+        f.add_landmark(0, o.landmark.clone(), &o).unwrap();
     }
     // A few updates make P dense in the landmark-landmark blocks too.
     for k in 0..5 {
         let o = sighting(&f, k * 7 % n_landmarks);
-        f.step(None, &[o]).unwrap();
+        f.step(0, None, &[o], &[]).unwrap();
     }
     f
 }
@@ -45,7 +52,7 @@ fn sighting(f: &EkfSlam, slot: usize) -> Observation {
     let pred = f
         .config()
         .sensor
-        .predict(&f.pose(), &f.landmark_position(slot))
+        .predict(&f.robot_pose(0), &f.landmark_position(slot))
         .unwrap();
     Observation::known(
         pred.z[0] + 0.01,
@@ -83,7 +90,7 @@ fn bench(c: &mut Criterion) {
             b.iter(|| {
                 k = (k + 13) % n_lm;
                 let o = sighting(&f, k);
-                black_box(f.step(None, &[o]).unwrap());
+                black_box(f.step(0, None, &[o], &[]).unwrap());
             })
         });
         let ten = |f: &EkfSlam, k: usize| -> Vec<Observation> {
@@ -96,7 +103,7 @@ fn bench(c: &mut Criterion) {
                 b.iter(|| {
                     k = (k + 13) % n_lm;
                     let obs = ten(&f, k);
-                    black_box(f.step(None, &obs).unwrap());
+                    black_box(f.step(0, None, &obs, &[]).unwrap());
                 })
             },
         );
@@ -105,7 +112,7 @@ fn bench(c: &mut Criterion) {
             b.iter(|| {
                 k = (k + 13) % n_lm;
                 let obs = ten(&fj, k);
-                black_box(fj.step(None, &obs).unwrap());
+                black_box(fj.step(0, None, &obs, &[]).unwrap());
             })
         });
         let u = Control::Velocity {
@@ -115,8 +122,8 @@ fn bench(c: &mut Criterion) {
         };
         g.bench_with_input(BenchmarkId::new("predict", n_lm), &n_lm, |b, _| {
             b.iter(|| {
-                f.predict(black_box(&u)).unwrap();
-                black_box(f.pose())
+                f.predict(0, black_box(&u)).unwrap();
+                black_box(f.robot_pose(0))
             })
         });
 
@@ -124,11 +131,11 @@ fn bench(c: &mut Criterion) {
             let p = f.state().to_matrix();
             let o = sighting(&f, 3);
             let slot = f.slot(o.landmark.as_deref().unwrap()).unwrap();
-            let off = f.landmark_offset(slot);
+            let off = f.layout().landmark(slot);
             let pred = f
                 .config()
                 .sensor
-                .predict(&f.pose(), &f.landmark_position(slot))
+                .predict(&f.robot_pose(0), &f.landmark_position(slot))
                 .unwrap();
             let q = f.config().sensor.noise(pred.z[0]);
             g.sample_size(10);

@@ -71,21 +71,28 @@ fn sweep(dir: &Path, every: f64, lags: &[f64], robots: &[u32]) -> Vec<Row> {
                 on_time: true,
             });
             let t0 = std::time::Instant::now();
-            let mut f = EkfSlam::new(cfg, spec.initial_pose, spec.initial_covariance);
+            let mut f = EkfSlam::new(
+                cfg.clone(),
+                &[(
+                    cfg.robot_model(),
+                    spec.initial_pose,
+                    spec.initial_covariance,
+                )],
+            );
             let mut path: Vec<(f64, Pose2)> = Vec::with_capacity(steps.steps.len());
             let mut kfs = vec![Keyframe {
                 t: steps.start,
-                filtered: f.pose(),
-                smoothed: f.pose(),
+                filtered: f.robot_pose(0),
+                smoothed: f.robot_pose(0),
             }];
             let mut in_slot: Vec<Option<usize>> = vec![None; slots.max(1)];
             in_slot[0] = Some(0);
             let mut nees = Vec::new();
             for (k, s) in steps.steps.iter().enumerate() {
                 let input = s.to_domain(&f.config().motion, k).expect("valid step");
-                let rep = f.step_unchecked(input.control.as_ref(), &input.observations);
+                let rep = f.step_unchecked(0, input.control.as_ref(), &input.observations, &[]);
                 let t = s.stamp.unwrap();
-                path.push((t, f.pose()));
+                path.push((t, f.robot_pose(0)));
                 if let Some(kf) = rep.keyframe {
                     if let (Some(p), Some(i)) = (kf.retired, in_slot[kf.slot]) {
                         kfs[i].smoothed = p;
@@ -93,13 +100,13 @@ fn sweep(dir: &Path, every: f64, lags: &[f64], robots: &[u32]) -> Vec<Row> {
                     in_slot[kf.slot] = Some(kfs.len());
                     kfs.push(Keyframe {
                         t,
-                        filtered: f.pose(),
-                        smoothed: f.pose(),
+                        filtered: f.robot_pose(0),
+                        smoothed: f.robot_pose(0),
                     });
                 }
                 if k % 500 == 499 {
                     if let Some(tp) = truth.at(t) {
-                        nees.push(f.pose_nees(&tp));
+                        nees.push(f.pose_nees(0, &tp));
                     }
                 }
             }

@@ -35,7 +35,14 @@ fn main() {
     }
     let spec = cfg.to_spec().expect("valid settings");
     spec.validate(usize::MAX).expect("valid settings");
-    let mut f = EkfSlam::new(spec.filter, spec.initial_pose, spec.initial_covariance);
+    let mut f = EkfSlam::new(
+        spec.filter.clone(),
+        &[(
+            spec.filter.robot_model(),
+            spec.initial_pose,
+            spec.initial_covariance,
+        )],
+    );
     let steps = d.steps(None, None);
     let sensor = SensorModel::default();
     println!(
@@ -44,11 +51,11 @@ fn main() {
     let mut last_quiet = f64::NEG_INFINITY;
     for (k, s) in steps.steps.iter().enumerate() {
         let input = s.to_domain(&f.config().motion, k).expect("valid step");
-        let rep = f.step_unchecked(input.control.as_ref(), &input.observations);
+        let rep = f.step_unchecked(0, input.control.as_ref(), &input.observations, &[]);
         let t = s.stamp.unwrap();
         let Some(tp) = truth.at(t) else { continue };
-        let p = f.pose();
-        let c = f.pose_covariance();
+        let p = f.robot_pose(0);
+        let c = f.robot_covariance(0);
         let head = format!(
             "{:.3},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4}",
             t - steps.start,

@@ -148,7 +148,7 @@ fn library_filter() -> EkfSlam {
         smoother: None,
     };
     let p0 = Matrix3::from_diagonal(&nalgebra::Vector3::new(1e-4, 1e-4, 1e-5));
-    EkfSlam::new(cfg, Pose2::default(), p0)
+    EkfSlam::new(cfg.clone(), &[(cfg.robot_model(), Pose2::default(), p0)])
 }
 
 fn to_wire(run: &[(Control, Vec<Observation>)], first_seq: u64) -> Vec<StepDto> {
@@ -184,7 +184,7 @@ fn to_wire(run: &[(Control, Vec<Observation>)], first_seq: u64) -> Vec<StepDto> 
 fn run_library(run: &[(Control, Vec<Observation>)]) -> EkfSlam {
     let mut f = library_filter();
     for (u, obs) in run {
-        f.step(Some(u), obs).expect("valid input");
+        f.step(0, Some(u), obs, &[]).expect("valid input");
     }
     f
 }
@@ -201,9 +201,9 @@ async fn post_run(c: &SlamClient, id: &str, run: &[(Control, Vec<Observation>)],
 /// Asserts the server's pose, map and full state equal the library filter's, bit for bit.
 async fn assert_matches_library(c: &SlamClient, id: &str, f: &EkfSlam) {
     let pose = c.get_pose(id).await.expect("pose");
-    let p = f.pose();
+    let p = f.robot_pose(0);
     assert_eq!((pose.x, pose.y, pose.theta), (p.x, p.y, p.theta));
-    assert_eq!(pose.covariance, rows(&f.pose_covariance()));
+    assert_eq!(pose.covariance, rows(&f.robot_covariance(0)));
     let map = c.get_map(id).await.expect("map");
     assert_eq!(map.landmarks.len(), f.landmarks().len());
     for (slot, (got, lm)) in map.landmarks.iter().zip(f.landmarks()).enumerate() {
@@ -335,7 +335,7 @@ async fn batched_run_matches_the_library_exactly() {
     // Trajectory: initial pose plus one per step, paged with since/limit.
     let t = c.get_trajectory(&id, None, None).await.unwrap();
     assert_eq!(t.poses.len(), 301);
-    assert_eq!(t.poses[300].x, f.pose().x);
+    assert_eq!(t.poses[300].x, f.robot_pose(0).x);
     let page = c.get_trajectory(&id, Some(295), Some(3)).await.unwrap();
     let idx: Vec<u64> = page.poses.iter().map(|p| p.index).collect();
     assert_eq!(idx, vec![296, 297, 298]);
@@ -354,7 +354,7 @@ async fn batched_run_matches_the_library_exactly() {
             &format!("{lm}.y")
         ]
     );
-    let o = f.landmark_offset(2);
+    let o = f.layout().landmark(2);
     assert_eq!(cov.matrix, rows(&f.state().block(&[0, 1, 2, o, o + 1])));
 }
 
@@ -384,8 +384,8 @@ async fn controls_and_observations_conveniences_match_steps() {
             )
             .await
             .unwrap();
-        f.step(Some(u), &[]).unwrap();
-        let report = f.step(None, obs).unwrap();
+        f.step(0, Some(u), &[], &[]).unwrap();
+        let report = f.step(0, None, obs, &[]).unwrap();
         let statuses: Vec<_> = r.steps[0].observations.iter().map(|o| o.status).collect();
         let want: Vec<_> = report
             .outcomes
@@ -1251,15 +1251,13 @@ async fn simulated_nearest_mode_run_matches_the_library_exactly() {
     assert_eq!(wire.to_spec().unwrap(), spec);
     let id = c.create_session(&wire).await.unwrap().id;
     let steps: Vec<_> = run.steps.iter().take(400).collect();
-    let mut f = EkfSlam::new(
-        spec.filter.clone(),
-        spec.initial_pose,
-        spec.initial_covariance,
-    );
+    let model = spec.filter.robot_model();
+    let start = (model, spec.initial_pose, spec.initial_covariance);
+    let mut f = EkfSlam::new(spec.filter.clone(), &[start]);
     let mut wire_steps = Vec::new();
     for (i, st) in steps.iter().enumerate() {
         let obs = st.observations_unknown();
-        f.step(Some(&st.control), &obs).unwrap();
+        f.step(0, Some(&st.control), &obs, &[]).unwrap();
         wire_steps.push(StepDto {
             seq: Some(i as u64 + 1),
             stamp: Some(st.stamp),

@@ -72,7 +72,7 @@ proptest! {
             region: SensorRegion { max_range: 30.0, fov: std::f64::consts::PI },
             ..Default::default()
         };
-        let mut f = EkfSlam::new(cfg, Pose2::default(), Matrix3::identity() * 1e-3);
+        let mut f = EkfSlam::new(cfg.clone(), &[(cfg.robot_model(), Pose2::default(), Matrix3::identity() * 1e-3)]);
         for (u, obs) in steps {
             let obs: Vec<Observation> = obs
                 .into_iter()
@@ -84,7 +84,7 @@ proptest! {
                 })
                 .collect();
             let before = (f.state().mean().to_vec(), f.state().to_matrix());
-            match f.step(u.as_ref(), &obs) {
+            match f.step(0, u.as_ref(), &obs, &[]) {
                 Err(_) => {
                     prop_assert_eq!(f.state().mean(), &before.0[..]);
                     prop_assert_eq!(f.state().to_matrix(), before.1);
@@ -97,7 +97,7 @@ proptest! {
                     let min_eig = p.clone().symmetric_eigen().eigenvalues.min();
                     prop_assert!(min_eig > -1e-6 * p.abs().max().max(1.0), "P not PSD: {}", min_eig);
                     prop_assert!(f.landmarks().len() <= 8);
-                    prop_assert!(f.pose().theta > -std::f64::consts::PI && f.pose().theta <= std::f64::consts::PI);
+                    prop_assert!(f.robot_pose(0).theta > -std::f64::consts::PI && f.robot_pose(0).theta <= std::f64::consts::PI);
                 }
             }
         }

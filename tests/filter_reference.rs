@@ -68,14 +68,21 @@ fn seeded(cfg: FilterConfig, count: usize, seed: u64) -> (EkfSlam, Lcg) {
     let mut rng = Lcg(seed);
     let sig = matches!(cfg.signature, SignatureMode::State { .. });
     let model = cfg.motion;
-    let mut f = EkfSlam::new(cfg, Pose2::new(0.5, -0.2, 0.3), Matrix3::identity() * 0.01);
+    let mut f = EkfSlam::new(
+        cfg.clone(),
+        &[(
+            cfg.robot_model(),
+            Pose2::new(0.5, -0.2, 0.3),
+            Matrix3::identity() * 0.01,
+        )],
+    );
     for k in 0..count {
         let u = control_for(&model, &mut rng);
         let o = sighting(&mut rng, &format!("L{k}"), sig);
-        f.step(Some(&u), &[o]).unwrap();
+        f.step(0, Some(&u), &[o], &[]).unwrap();
         if k > 0 {
             let o = sighting(&mut rng, &format!("L{}", k / 2), sig);
-            f.step(None, &[o]).unwrap();
+            f.step(0, None, &[o], &[]).unwrap();
         }
     }
     (f, rng)
@@ -108,7 +115,7 @@ fn assert_vec(a: &DVector<f64>, b: &DVector<f64>, tol: f64, what: &str) {
 fn dense_predict(f: &EkfSlam, u: &Control) -> (DVector<f64>, DMatrix<f64>) {
     let n = f.state().dim();
     let cfg = f.config();
-    let step = cfg.motion.step(&f.pose(), u).unwrap();
+    let step = cfg.motion.step(&f.robot_pose(0), u).unwrap();
     let r = cfg.motion.noise(&step, u, &cfg.motion_noise);
     let mut g = DMatrix::<f64>::identity(n, n);
     let mut fx = DMatrix::<f64>::zeros(n, 3);
@@ -145,10 +152,10 @@ fn dense_update(f: &EkfSlam, obs: &[Observation]) -> (DVector<f64>, DMatrix<f64>
     let mut q = DMatrix::<f64>::zeros(k, k);
     for (i, o) in obs.iter().enumerate() {
         let slot = f.slot(o.landmark.as_deref().unwrap()).unwrap();
-        let off = f.landmark_offset(slot);
+        let off = f.layout().landmark(slot);
         let pred = cfg
             .sensor
-            .predict(&f.pose(), &f.landmark_position(slot))
+            .predict(&f.robot_pose(0), &f.landmark_position(slot))
             .unwrap();
         let b = kz * i;
         nu[b] = o.range - pred.z[0];
@@ -181,7 +188,7 @@ fn dense_update(f: &EkfSlam, obs: &[Observation]) -> (DVector<f64>, DMatrix<f64>
 fn dense_augment(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix<f64>) {
     let n = f.state().dim();
     let cfg = f.config();
-    let placed = cfg.sensor.place(&f.pose(), o.range, o.bearing);
+    let placed = cfg.sensor.place(&f.robot_pose(0), o.range, o.bearing);
     let sig_std = match cfg.signature {
         SignatureMode::State { std } => Some(std),
         _ => None,
@@ -237,7 +244,7 @@ fn prediction_matches_dense_reference() {
             let (mut f, mut rng) = seeded(cfg, 6, seed * 10 + mi as u64);
             let u = control_for(&model, &mut rng);
             let (x_ref, p_ref) = dense_predict(&f, &u);
-            f.predict(&u).unwrap();
+            f.predict(0, &u).unwrap();
             assert_vec(&mean(&f), &x_ref, 1e-12, "predict mean");
             assert_close(&cov(&f), &p_ref, 1e-9, "predict covariance");
         }
@@ -255,7 +262,7 @@ fn single_sighting_update_matches_dense_reference() {
         let (mut f, mut rng) = seeded(cfg, 7, 100 + seed);
         let o = sighting(&mut rng, &format!("L{}", seed % 7), false);
         let (x_ref, p_ref) = dense_update(&f, std::slice::from_ref(&o));
-        let rep = f.step(None, &[o]).unwrap();
+        let rep = f.step(0, None, &[o], &[]).unwrap();
         assert_eq!(rep.outcomes[0].status, SightingStatus::Updated);
         assert_vec(&mean(&f), &x_ref, 1e-9, "update mean");
         assert_close(&cov(&f), &p_ref, 1e-9, "update covariance");
@@ -279,7 +286,7 @@ fn sequential_step_matches_dense_updates_in_order() {
         let (x, p) = dense_update(&reference, std::slice::from_ref(o));
         reference = overwrite(reference, &x, &p);
     }
-    f.step(None, &obs).unwrap();
+    f.step(0, None, &obs, &[]).unwrap();
     assert_vec(&mean(&f), &mean(&reference), 1e-9, "sequential mean");
     assert_close(&cov(&f), &cov(&reference), 1e-9, "sequential covariance");
 }
@@ -305,7 +312,7 @@ fn joint_step_matches_dense_stacked_update() {
             .map(|k| sighting(&mut rng, &format!("L{k}"), false))
             .collect();
         let (x_ref, p_ref) = dense_update(&f, &obs);
-        let rep = f.step(None, &obs).unwrap();
+        let rep = f.step(0, None, &obs, &[]).unwrap();
         assert!(rep
             .outcomes
             .iter()
@@ -328,12 +335,12 @@ fn signature_state_update_and_augment_match_dense_reference() {
         assert_eq!(f.state().dim(), 3 + 3 * 5);
         let o = sighting(&mut rng, "L2", true);
         let (x_ref, p_ref) = dense_update(&f, std::slice::from_ref(&o));
-        f.step(None, &[o]).unwrap();
+        f.step(0, None, &[o], &[]).unwrap();
         assert_vec(&mean(&f), &x_ref, 1e-9, "signature mean");
         assert_close(&cov(&f), &p_ref, 1e-9, "signature covariance");
         let o = sighting(&mut rng, "new", true);
         let (x_ref, p_ref) = dense_augment(&f, &o);
-        f.step(None, &[o]).unwrap();
+        f.step(0, None, &[o], &[]).unwrap();
         assert_vec(&mean(&f), &x_ref, 1e-12, "signature augment mean");
         assert_close(&cov(&f), &p_ref, 1e-9, "signature augment covariance");
     }
@@ -349,7 +356,7 @@ fn augmentation_matches_dense_reference_and_does_not_double_count() {
     let (mut f, mut rng) = seeded(cfg, 6, 5);
     let o = sighting(&mut rng, "fresh", false);
     let (x_ref, p_ref) = dense_augment(&f, &o);
-    let rep = f.step(None, &[o]).unwrap();
+    let rep = f.step(0, None, &[o], &[]).unwrap();
     assert_eq!(rep.outcomes[0].status, SightingStatus::Created);
     assert_eq!(
         rep.outcomes[0].nis, None,
@@ -369,7 +376,7 @@ fn removal_compacts_mean_and_covariance() {
     let (mut f, _) = seeded(cfg, 6, 9);
     let x = mean(&f);
     let p = cov(&f);
-    let off = f.landmark_offset(f.slot("L2").unwrap());
+    let off = f.layout().landmark(f.slot("L2").unwrap());
     assert!(f.remove_landmark("L2"));
     let keep: Vec<usize> = (0..x.len()).filter(|&i| i != off && i != off + 1).collect();
     let x_ref = DVector::from_iterator(keep.len(), keep.iter().map(|&i| x[i]));
@@ -388,27 +395,40 @@ fn landmark_behind_robot_is_updated_across_the_wrap() {
         SignatureMode::Ignore,
         UpdateOrder::Sequential,
     );
-    let mut f = EkfSlam::new(cfg, Pose2::default(), Matrix3::identity() * 1e-4);
+    let mut f = EkfSlam::new(
+        cfg.clone(),
+        &[(
+            cfg.robot_model(),
+            Pose2::default(),
+            Matrix3::identity() * 1e-4,
+        )],
+    );
     let sensor = f.config().sensor;
     // Place a landmark straight behind the sensor, then observe it from just across ±π.
     f.step(
+        0,
         None,
         &[Observation::known(4.0, std::f64::consts::PI - 0.01, "B")],
+        &[],
     )
     .unwrap();
-    let pred = sensor.predict(&f.pose(), &f.landmark_position(0)).unwrap();
+    let pred = sensor
+        .predict(&f.robot_pose(0), &f.landmark_position(0))
+        .unwrap();
     assert!(pred.z[1] > 3.0);
     let rep = f
         .step(
+            0,
             None,
             &[Observation::known(4.0, -std::f64::consts::PI + 0.01, "B")],
+            &[],
         )
         .unwrap();
     let out = &rep.outcomes[0];
     assert_eq!(out.status, SightingStatus::Updated);
     // The innovation is 0.02 rad, not ≈ 2π: NIS of order (0.02/0.05)² ≈ 0.16 at most.
     assert!(out.nis.unwrap() < 1.0, "nis {:?}", out.nis);
-    assert!(f.pose().theta.abs() < 0.05);
+    assert!(f.robot_pose(0).theta.abs() < 0.05);
 }
 
 #[test]
@@ -420,8 +440,16 @@ fn outlier_is_rejected_and_leaves_state_bit_identical() {
     );
     cfg.association.outlier_gate = 0.9999;
     let f0 = {
-        let mut f = EkfSlam::new(cfg, Pose2::default(), Matrix3::identity() * 1e-4);
-        f.step(None, &[Observation::known(5.0, 0.3, "A")]).unwrap();
+        let mut f = EkfSlam::new(
+            cfg.clone(),
+            &[(
+                cfg.robot_model(),
+                Pose2::default(),
+                Matrix3::identity() * 1e-4,
+            )],
+        );
+        f.step(0, None, &[Observation::known(5.0, 0.3, "A")], &[])
+            .unwrap();
         f
     };
     for update in [UpdateOrder::Sequential, UpdateOrder::Joint] {
@@ -430,7 +458,7 @@ fn outlier_is_rejected_and_leaves_state_bit_identical() {
         let before = (mean(&f), cov(&f));
         // A misread barcode: the bearing is π away from where "A" is.
         let rep = f
-            .step(None, &[Observation::known(5.0, 0.3 - 3.1, "A")])
+            .step(0, None, &[Observation::known(5.0, 0.3 - 3.1, "A")], &[])
             .unwrap();
         assert_eq!(rep.outcomes[0].status, SightingStatus::Rejected);
         assert_eq!(rep.outcomes[0].reason, Some(RejectReason::OutlierGate));
@@ -450,10 +478,16 @@ fn non_positive_definite_innovation_is_refused_with_state_untouched() {
     cfg.sensor.range_std = 0.0;
     cfg.sensor.bearing_std = 0.0;
     cfg.motion_noise = MotionNoise::default();
-    let mut f = EkfSlam::new(cfg, Pose2::default(), Matrix3::zeros());
-    f.step(None, &[Observation::known(3.0, 0.2, "A")]).unwrap();
+    let mut f = EkfSlam::new(
+        cfg.clone(),
+        &[(cfg.robot_model(), Pose2::default(), Matrix3::zeros())],
+    );
+    f.step(0, None, &[Observation::known(3.0, 0.2, "A")], &[])
+        .unwrap();
     let before = (mean(&f), cov(&f));
-    let rep = f.step(None, &[Observation::known(3.1, 0.2, "A")]).unwrap();
+    let rep = f
+        .step(0, None, &[Observation::known(3.1, 0.2, "A")], &[])
+        .unwrap();
     assert_eq!(rep.outcomes[0].status, SightingStatus::Rejected);
     assert_eq!(
         rep.outcomes[0].reason,
@@ -506,7 +540,7 @@ fn invalid_input_is_a_typed_error_and_changes_nothing() {
         ),
     ];
     for (c, obs) in cases {
-        assert!(f.step(c.as_ref(), &obs).is_err());
+        assert!(f.step(0, c.as_ref(), &obs, &[]).is_err());
         assert_eq!((mean(&f), cov(&f)), before);
     }
 }
@@ -527,7 +561,7 @@ fn max_landmarks_is_checked_before_anything_changes() {
         Observation::known(2.0, 0.9, "y"),
     ];
     assert_eq!(
-        f.step(None, &obs),
+        f.step(0, None, &obs, &[]),
         Err(InputError::TooManyLandmarks { would: 4, limit: 3 })
     );
     assert_eq!((mean(&f), cov(&f)), before);
@@ -541,14 +575,21 @@ fn memory_is_one_covariance_plus_linear_terms() {
         UpdateOrder::Sequential,
     );
     cfg.landmarks.max_landmarks = usize::MAX;
-    let mut f = EkfSlam::new(cfg, Pose2::default(), Matrix3::identity() * 0.01);
+    let mut f = EkfSlam::new(
+        cfg.clone(),
+        &[(
+            cfg.robot_model(),
+            Pose2::default(),
+            Matrix3::identity() * 0.01,
+        )],
+    );
     for k in 0..1000 {
         let o = Observation::known(
             3.0 + (k % 7) as f64,
             (k as f64 * 0.7) % 3.0,
             format!("L{k}"),
         );
-        f.step(None, &[o]).unwrap();
+        f.step(0, None, &[o], &[]).unwrap();
         let n = f.state().dim();
         // One n×n buffer with at most the growth slack (1/8 of the size, 16 columns minimum).
         let cap = ((n as f64) * 1.125).ceil() as usize + 16;
@@ -586,13 +627,13 @@ fn range_dependent_noise_matches_dense_reference() {
             }
             (mean(&r), cov(&r))
         };
-        f.step(None, &obs).unwrap();
+        f.step(0, None, &obs, &[]).unwrap();
         assert_vec(&mean(&f), &x_ref, 1e-9, "range-dependent update mean");
         assert_close(&cov(&f), &p_ref, 1e-9, "range-dependent update covariance");
         // A new landmark takes σr at the measured range.
         let o = Observation::known(6.0, 0.4, "new");
         let (x_ref, p_ref) = dense_augment(&f, &o);
-        f.step(None, &[o]).unwrap();
+        f.step(0, None, &[o], &[]).unwrap();
         assert_vec(&mean(&f), &x_ref, 1e-12, "range-dependent augment mean");
         assert_close(&cov(&f), &p_ref, 1e-9, "range-dependent augment covariance");
     }
@@ -606,12 +647,12 @@ fn dense_iterated_update(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix
     let n = f.state().dim();
     let cfg = f.config();
     let slot = f.slot(o.landmark.as_deref().unwrap()).unwrap();
-    let off = f.landmark_offset(slot);
+    let off = f.layout().landmark(slot);
     let prior = mean(f);
     let p = cov(f);
     let r0 = cfg
         .sensor
-        .predict(&f.pose(), &f.landmark_position(slot))
+        .predict(&f.robot_pose(0), &f.landmark_position(slot))
         .unwrap()
         .z[0];
     let q = DMatrix::from_diagonal(&DVector::from_vec(vec![
@@ -675,7 +716,7 @@ fn iterated_update_matches_dense_iterated_reference() {
         let o = sighting(&mut rng, &format!("L{}", seed % 7), false);
         let (x_ref, p_ref) = dense_iterated_update(&f, &o);
         let (x_ekf, _) = dense_update(&f, std::slice::from_ref(&o));
-        let rep = f.step(None, &[o]).unwrap();
+        let rep = f.step(0, None, &[o], &[]).unwrap();
         assert_eq!(rep.outcomes[0].status, SightingStatus::Updated);
         assert_vec(&mean(&f), &x_ref, 1e-9, "iterated mean");
         assert_close(&cov(&f), &p_ref, 1e-9, "iterated covariance");
@@ -693,7 +734,7 @@ fn iterated_update_matches_dense_iterated_reference() {
 /// `½|x − x̄|²_P⁻¹ + ½|z − h(x)|²_R⁻¹` over the full state, angles wrapped.
 fn map_cost(f0: &EkfSlam, o: &Observation, r: &DMatrix<f64>, x: &DVector<f64>) -> f64 {
     let slot = f0.slot(o.landmark.as_deref().unwrap()).unwrap();
-    let off = f0.landmark_offset(slot);
+    let off = f0.layout().landmark(slot);
     let mut dx = x - mean(f0);
     dx[2] = wrap_angle(dx[2]);
     let pinv = cov(f0).try_inverse().unwrap();
@@ -732,11 +773,15 @@ fn iterated_update_reaches_the_map_estimate() {
     cfg.sensor.range_std = 0.1;
     cfg.sensor.bearing_std = 0.01;
     let mut f0 = EkfSlam::new(
-        cfg,
-        Pose2::new(0.0, 0.0, 0.0),
-        Matrix3::from_diagonal(&nalgebra::Vector3::new(0.04, 0.04, 0.09)),
+        cfg.clone(),
+        &[(
+            cfg.robot_model(),
+            Pose2::new(0.0, 0.0, 0.0),
+            Matrix3::from_diagonal(&nalgebra::Vector3::new(0.04, 0.04, 0.09)),
+        )],
     );
-    f0.step(None, &[Observation::known(6.0, 0.1, "A")]).unwrap();
+    f0.step(0, None, &[Observation::known(6.0, 0.1, "A")], &[])
+        .unwrap();
     // Decorrelate robot and landmark as a drive away and back would: a fresh pose prior.
     let mut p = cov(&f0);
     for i in 0..3 {
@@ -752,10 +797,10 @@ fn iterated_update_reaches_the_map_estimate() {
     let r = DMatrix::from_diagonal(&DVector::from_vec(vec![0.1f64.powi(2), 0.01f64.powi(2)]));
     let cost = |x: &DVector<f64>| map_cost(&f0, &o, &r, x);
     let mut iekf = f0.clone();
-    iekf.step(None, std::slice::from_ref(&o)).unwrap();
+    iekf.step(0, None, std::slice::from_ref(&o), &[]).unwrap();
     let mut ekf = f0.clone();
     ekf.set_update_order(UpdateOrder::Sequential);
-    ekf.step(None, std::slice::from_ref(&o)).unwrap();
+    ekf.step(0, None, std::slice::from_ref(&o), &[]).unwrap();
     let g_iekf = fd_gradient(cost, &mean(&iekf)).amax();
     let g_ekf = fd_gradient(cost, &mean(&ekf)).amax();
     assert!(
@@ -773,20 +818,28 @@ fn iterated_update_gates_on_the_prior_nis_and_refuses_misreads() {
         UpdateOrder::Iterated,
     );
     cfg.association.outlier_gate = 0.9999;
-    let mut f = EkfSlam::new(cfg, Pose2::default(), Matrix3::identity() * 1e-4);
-    f.step(None, &[Observation::known(5.0, 0.3, "A")]).unwrap();
+    let mut f = EkfSlam::new(
+        cfg.clone(),
+        &[(
+            cfg.robot_model(),
+            Pose2::default(),
+            Matrix3::identity() * 1e-4,
+        )],
+    );
+    f.step(0, None, &[Observation::known(5.0, 0.3, "A")], &[])
+        .unwrap();
     let mut ekf = f.clone();
     ekf.set_update_order(UpdateOrder::Sequential);
     let o = Observation::known(5.1, 0.31, "A");
-    let a = f.step(None, std::slice::from_ref(&o)).unwrap();
-    let b = ekf.step(None, std::slice::from_ref(&o)).unwrap();
+    let a = f.step(0, None, std::slice::from_ref(&o), &[]).unwrap();
+    let b = ekf.step(0, None, std::slice::from_ref(&o), &[]).unwrap();
     assert_eq!(
         a.outcomes[0].nis, b.outcomes[0].nis,
         "the prior NIS is reported"
     );
     let before = (mean(&f), cov(&f));
     let rep = f
-        .step(None, &[Observation::known(5.0, 0.3 - 3.1, "A")])
+        .step(0, None, &[Observation::known(5.0, 0.3 - 3.1, "A")], &[])
         .unwrap();
     assert_eq!(rep.outcomes[0].reason, Some(RejectReason::OutlierGate));
     assert_eq!((mean(&f), cov(&f)), before);
@@ -799,9 +852,9 @@ fn dense_fej_update(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix<f64>
     let n = f.state().dim();
     let cfg = f.config();
     let slot = f.slot(o.landmark.as_deref().unwrap()).unwrap();
-    let off = f.landmark_offset(slot);
+    let off = f.layout().landmark(slot);
     let [fx, fy] = f.landmarks()[slot].first_estimate.unwrap();
-    let pose = f.pose();
+    let pose = f.robot_pose(0);
     let z_of = |p: [f64; 5]| {
         cfg.sensor
             .predict(
@@ -853,7 +906,7 @@ fn first_estimate_jacobians_match_dense_reference() {
         let moved = (f.landmark_position(slot) - nalgebra::Vector2::new(fx, fy)).norm();
         let o = sighting(&mut rng, &name, false);
         let (x_ref, p_ref) = dense_fej_update(&f, &o);
-        f.step(None, &[o]).unwrap();
+        f.step(0, None, &[o], &[]).unwrap();
         assert_vec(&mean(&f), &x_ref, 1e-6, "FEJ mean");
         assert_close(&cov(&f), &p_ref, 1e-6, "FEJ covariance");
         // The first estimate stays where the landmark was initialised.
@@ -874,8 +927,16 @@ fn first_estimate_is_where_the_landmark_was_placed() {
         SignatureMode::Ignore,
         UpdateOrder::Sequential,
     );
-    let mut f = EkfSlam::new(cfg, Pose2::new(1.0, 2.0, 0.3), Matrix3::identity() * 0.01);
-    f.step(None, &[Observation::known(4.0, -0.2, "A")]).unwrap();
+    let mut f = EkfSlam::new(
+        cfg.clone(),
+        &[(
+            cfg.robot_model(),
+            Pose2::new(1.0, 2.0, 0.3),
+            Matrix3::identity() * 0.01,
+        )],
+    );
+    f.step(0, None, &[Observation::known(4.0, -0.2, "A")], &[])
+        .unwrap();
     let m = f.landmark_position(0);
     assert_eq!(f.landmarks()[0].first_estimate, Some([m.x, m.y]));
 }

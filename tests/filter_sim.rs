@@ -5,11 +5,9 @@ use slamd::sim::{Run, Scenario};
 use slamd::slam::*;
 
 fn filter_for(run: &Run, mode: AssociationMode) -> EkfSlam {
-    EkfSlam::new(
-        run.config.filter_config(mode),
-        run.initial,
-        Matrix3::identity() * 1e-10,
-    )
+    let config = run.config.filter_config(mode);
+    let model = config.robot_model();
+    EkfSlam::new(config, &[(model, run.initial, Matrix3::identity() * 1e-10)])
 }
 
 /// Trace of each landmark's 2×2 covariance, by id.
@@ -42,7 +40,7 @@ fn loop_closure_shrinks_every_landmark_seen_along_the_way() {
             (first_seen[id] < run.len() / 8 && i - last > run.len() / 2).then(|| id.clone())
         });
         let before = variances(&f);
-        f.step(Some(&st.control), &obs).unwrap();
+        f.step(0, Some(&st.control), &obs, &[]).unwrap();
         if let (Some(id), None) = (closing, &closure) {
             closure = Some((i, id, before, variances(&f)));
         }
@@ -91,8 +89,9 @@ fn pose_nees_is_consistent_over_monte_carlo_runs() {
         let mut f = filter_for(&run, AssociationMode::Known);
         sum.resize(run.len(), 0.0);
         for (i, st) in run.steps.iter().enumerate() {
-            f.step(Some(&st.control), &st.observations_known()).unwrap();
-            sum[i] += f.pose_nees(&run.truth[i]);
+            f.step(0, Some(&st.control), &st.observations_known(), &[])
+                .unwrap();
+            sum[i] += f.pose_nees(0, &run.truth[i]);
         }
     }
     // The average of `runs` NEES values of a 3-dof consistent estimator is χ²(3·runs)/runs.
@@ -129,9 +128,13 @@ fn covariance_stays_positive_definite_over_long_runs() {
         .run();
         let mut cfg = run.config.filter_config(AssociationMode::Known);
         cfg.update = update;
-        let mut f = EkfSlam::new(cfg, run.initial, Matrix3::zeros());
+        let mut f = EkfSlam::new(
+            cfg.clone(),
+            &[(cfg.robot_model(), run.initial, Matrix3::zeros())],
+        );
         for (i, st) in run.steps.iter().enumerate() {
-            f.step(Some(&st.control), &st.observations_known()).unwrap();
+            f.step(0, Some(&st.control), &st.observations_known(), &[])
+                .unwrap();
             if i % 50 == 0 || i + 1 == run.len() {
                 let p: DMatrix<f64> = f.state().to_matrix();
                 assert!(
@@ -162,11 +165,11 @@ fn sequential_and_joint_agree_closely_on_a_run() {
     fj.set_update_order(UpdateOrder::Joint);
     for st in &run.steps {
         let obs = st.observations_known();
-        fs.step(Some(&st.control), &obs).unwrap();
-        fj.step(Some(&st.control), &obs).unwrap();
+        fs.step(0, Some(&st.control), &obs, &[]).unwrap();
+        fj.step(0, Some(&st.control), &obs, &[]).unwrap();
     }
     // Different linearisation points, same information: poses agree to a few millimetres.
-    let (a, b) = (fs.pose(), fj.pose());
+    let (a, b) = (fs.robot_pose(0), fj.robot_pose(0));
     assert!((a.x - b.x).hypot(a.y - b.y) < 0.01, "{a:?} vs {b:?}");
 }
 
@@ -177,7 +180,7 @@ fn stats_count_every_outcome_once() {
     let mut tally = std::collections::HashMap::<SightingStatus, u64>::new();
     for st in &run.steps {
         let rep = f
-            .step(Some(&st.control), &st.observations_unknown())
+            .step(0, Some(&st.control), &st.observations_unknown(), &[])
             .unwrap();
         for o in rep.outcomes {
             *tally.entry(o.status).or_default() += 1;

@@ -139,7 +139,7 @@ fn library() -> EkfSlam {
         ..m1
     };
     let p = |a: f64, b: f64, c: f64| Matrix3::from_diagonal(&nalgebra::Vector3::new(a, b, c));
-    EkfSlam::with_robots(
+    EkfSlam::new(
         cfg,
         &[
             (m1, Pose2::new(0.0, 0.0, 0.0), p(1e-4, 1e-4, 1e-5)),
@@ -237,7 +237,7 @@ fn apply_library(f: &mut EkfSlam, evs: &[&Event]) {
                 )),
             }
         }
-        f.step_robot(e.robot, Some(&u), &obs, &robots).unwrap();
+        f.step(e.robot, Some(&u), &obs, &robots).unwrap();
     }
 }
 

@@ -100,7 +100,7 @@ fn seeded(count: usize, seed: u64) -> (EkfSlam, Lcg) {
             )
         })
         .collect();
-    let mut f = EkfSlam::with_robots(config(), &init);
+    let mut f = EkfSlam::new(config(), &init);
     for k in 0..count {
         let r = k % 3;
         let u = control_for(&ms[r].motion, &mut rng);
@@ -113,7 +113,7 @@ fn seeded(count: usize, seed: u64) -> (EkfSlam, Lcg) {
             range: rng.range(1.0, 4.0),
             bearing: rng.range(-3.0, 3.0),
         };
-        f.step_robot(r, Some(&u), &obs, &[other]).unwrap();
+        f.step(r, Some(&u), &obs, &[other]).unwrap();
     }
     (f, rng)
 }
@@ -198,7 +198,7 @@ fn dense_update(
 fn dense_landmark_update(f: &EkfSlam, r: usize, o: &Observation) -> (DVector<f64>, DMatrix<f64>) {
     let n = f.state().dim();
     let slot = f.slot(o.landmark.as_deref().unwrap()).unwrap();
-    let off = f.landmark_offset(slot);
+    let off = f.layout().landmark(slot);
     let sensor = f.robot_model(r).sensor;
     let pred = sensor
         .predict(&f.robot_pose(r), &f.landmark_position(slot))
@@ -301,8 +301,8 @@ fn single_robot_filter_is_the_one_robot_case_bit_for_bit() {
     };
     let pose = Pose2::new(0.5, -0.2, 0.3);
     let p0 = Matrix3::identity() * 0.01;
-    let mut a = EkfSlam::new(cfg.clone(), pose, p0);
-    let mut b = EkfSlam::with_robots(cfg.clone(), &[(cfg.robot_model(), pose, p0)]);
+    let mut a = EkfSlam::new(cfg.clone(), &[(cfg.robot_model(), pose, p0)]);
+    let mut b = EkfSlam::new(cfg.clone(), &[(cfg.robot_model(), pose, p0)]);
     let mut rng = Lcg(5);
     for k in 0..30 {
         let u = control_for(&MotionModel::Velocity, &mut rng);
@@ -310,8 +310,8 @@ fn single_robot_filter_is_the_one_robot_case_bit_for_bit() {
             sighting(&mut rng, &format!("L{}", k % 7)),
             sighting(&mut rng, &format!("L{}", (k * 3) % 7)),
         ];
-        let ra = a.step(Some(&u), &obs).unwrap();
-        let rb = b.step_robot(0, Some(&u), &obs, &[]).unwrap();
+        let ra = a.step(0, Some(&u), &obs, &[]).unwrap();
+        let rb = b.step(0, Some(&u), &obs, &[]).unwrap();
         assert_eq!(ra, rb);
     }
     assert_eq!(a.state(), b.state());
@@ -326,7 +326,7 @@ fn prediction_of_each_robot_matches_dense_reference_and_leaves_the_others() {
             let u = control_for(&f.robot_model(r).motion, &mut rng);
             let (x_ref, p_ref) = dense_predict(&f, r, &u);
             let before = cov(&f);
-            f.predict_robot(r, &u).unwrap();
+            f.predict(r, &u).unwrap();
             assert_vec(&mean(&f), &x_ref, 1e-12, "predict mean");
             assert_close(&cov(&f), &p_ref, 1e-9, "predict covariance");
             // Nothing outside robot r's rows and columns moved, bit for bit.
@@ -349,7 +349,7 @@ fn landmark_update_by_robot_1_of_3_matches_dense_reference() {
         let (mut f, mut rng) = seeded(9, 100 + seed);
         let o = sighting(&mut rng, &format!("L{}", seed % 9));
         let (x_ref, p_ref) = dense_landmark_update(&f, 1, &o);
-        let rep = f.step_robot(1, None, &[o], &[]).unwrap();
+        let rep = f.step(1, None, &[o], &[]).unwrap();
         assert_eq!(rep.outcomes[0].status, SightingStatus::Updated);
         assert_vec(&mean(&f), &x_ref, 1e-9, "update mean");
         assert_close(&cov(&f), &p_ref, 1e-9, "update covariance");
@@ -367,7 +367,7 @@ fn robot_to_robot_update_matches_dense_reference() {
             bearing: rng.range(-3.0, 3.0),
         };
         let (x_ref, p_ref) = dense_robot_update(&f, a, &s);
-        let rep = f.step_robot(a, None, &[], &[s]).unwrap();
+        let rep = f.step(a, None, &[], &[s]).unwrap();
         assert_eq!(rep.robot_outcomes[0].status, SightingStatus::Updated);
         assert!(rep.robot_outcomes[0].nis.is_some());
         // The reference Jacobian is numerical (central differences, error ~1e-10).
@@ -383,9 +383,7 @@ fn augmentation_by_a_non_first_robot_matches_dense_reference() {
         let r = 1 + seed as usize % 2;
         let o = sighting(&mut rng, "new");
         let (x_ref, p_ref) = dense_augment(&f, r, &o);
-        let rep = f
-            .step_robot(r, None, std::slice::from_ref(&o), &[])
-            .unwrap();
+        let rep = f.step(r, None, std::slice::from_ref(&o), &[]).unwrap();
         assert_eq!(rep.outcomes[0].status, SightingStatus::Created);
         assert_vec(&mean(&f), &x_ref, 1e-12, "augment mean");
         assert_close(&cov(&f), &p_ref, 1e-12, "augment covariance");
@@ -435,7 +433,7 @@ fn robot_sightings_of_itself_or_an_unknown_robot_are_refused_and_change_nothing(
             range: 2.0,
             bearing: 0.1,
         };
-        let e = f.step_robot(1, None, &[], &[s]).unwrap_err();
+        let e = f.step(1, None, &[], &[s]).unwrap_err();
         assert!(matches!(e, InputError::BadRobot { .. }), "{e:?}");
     }
     assert_eq!(f.snapshot(), before);
@@ -466,7 +464,7 @@ fn two_robot_run(seed: u64, robot_sightings: bool) -> (f64, f64) {
         .iter()
         .map(|p| (model, *p, Matrix3::identity() * 1e-6))
         .collect();
-    let mut f = EkfSlam::with_robots(config(), &init);
+    let mut f = EkfSlam::new(config(), &init);
     let landmarks: Vec<Vector2<f64>> = (0..8)
         .map(|k| Vector2::new(2.0 * k as f64, -3.0 + (k % 2) as f64))
         .collect();
@@ -518,7 +516,7 @@ fn two_robot_run(seed: u64, robot_sightings: bool) -> (f64, f64) {
                 rng.normal();
                 rng.normal();
             }
-            f.step_robot(r, Some(&u), &obs, &seen).unwrap();
+            f.step(r, Some(&u), &obs, &seen).unwrap();
         }
         let p = f.robot_pose(1);
         err2 += (p.x - truth[1].x).powi(2) + (p.y - truth[1].y).powi(2);

@@ -161,7 +161,7 @@ fn clones_match_a_dense_ekf_over_the_augmented_state() {
     let slots = 3;
     let cfg = config(slots, 0.01, 0.2, 0.05);
     let p0 = Matrix3::from_diagonal(&nalgebra::Vector3::new(0.01, 0.02, 0.005));
-    let mut f = EkfSlam::new(cfg.clone(), Pose2::default(), p0);
+    let mut f = EkfSlam::new(cfg.clone(), &[(cfg.robot_model(), Pose2::default(), p0)]);
     let n0 = 3 + 3 * slots;
     let mut d = Dense {
         mu: DVector::zeros(n0),
@@ -172,7 +172,7 @@ fn clones_match_a_dense_ekf_over_the_augmented_state() {
     let (mut clock, mut last, mut next) = (0.0, 0.0, 1 % slots);
     let mut keyframes = 0;
     for (u, obs) in drive(24, 7, (0.05, 0.01)) {
-        let rep = f.step(Some(&u), &obs).unwrap();
+        let rep = f.step(0, Some(&u), &obs, &[]).unwrap();
         d.predict(&cfg, &u);
         for o in &obs {
             d.sight(&cfg, o);
@@ -203,7 +203,7 @@ fn clones_match_a_dense_ekf_over_the_augmented_state() {
     assert!(keyframes > slots, "the ring was recycled");
     // The clones are real pose blocks: correlated with the landmarks, not copies of the pose.
     let oldest = f.clone_pose(0, f.clone_ring(0).unwrap().next);
-    assert!((oldest.x - f.pose().x).hypot(oldest.y - f.pose().y) > 0.3);
+    assert!((oldest.x - f.robot_pose(0).x).hypot(oldest.y - f.robot_pose(0).y) > 0.3);
 }
 
 /// The batch MAP over every pose and landmark: Gauss-Newton with finite-difference Jacobians.
@@ -271,13 +271,13 @@ fn clones_in_the_window_are_the_batch_smoother_estimates() {
     let cfg = config(slots, q, sr, sb);
     let p0 = Matrix3::from_diagonal(&nalgebra::Vector3::new(1e-10, 1e-10, 1e-10));
     let run = drive(16, 11, (sr, sb));
-    let mut f = EkfSlam::new(cfg.clone(), Pose2::default(), p0);
+    let mut f = EkfSlam::new(cfg.clone(), &[(cfg.robot_model(), Pose2::default(), p0)]);
     let mut at_step = Vec::new();
     let mut filtered = Vec::new();
     let mut init = vec![0.0; 3];
     for (u, obs) in &run {
-        let rep = f.step(Some(u), obs).unwrap();
-        let p = f.pose();
+        let rep = f.step(0, Some(u), obs, &[]).unwrap();
+        let p = f.robot_pose(0);
         init.extend([p.x, p.y, p.theta]);
         filtered.push(p);
         if let Some(k) = rep.keyframe {
@@ -323,7 +323,7 @@ fn clones_in_the_window_are_the_batch_smoother_estimates() {
     }
     assert_eq!(checked, slots);
     // The live pose is the batch's last pose too.
-    let live = f.pose();
+    let live = f.robot_pose(0);
     let b = Pose2::new(x[3 * t], x[3 * t + 1], x[3 * t + 2]);
     assert!((live.x - b.x).hypot(live.y - b.y) < 1e-8);
     assert!(
@@ -346,10 +346,17 @@ fn keyframes_come_on_time() {
     let taken = |on_time: bool, dt: f64, steps: usize| -> Vec<usize> {
         let mut cfg = config(4, 0.01, 0.2, 0.05);
         cfg.smoother = cfg.smoother.map(|s| SmootherConfig { on_time, ..s });
-        let mut f = EkfSlam::new(cfg, Pose2::default(), Matrix3::identity() * 0.01);
+        let mut f = EkfSlam::new(
+            cfg.clone(),
+            &[(
+                cfg.robot_model(),
+                Pose2::default(),
+                Matrix3::identity() * 0.01,
+            )],
+        );
         let u = Control::Velocity { v: 1.0, w: 0.1, dt };
         (1..=steps)
-            .filter(|_| f.step(Some(&u), &[]).unwrap().keyframe.is_some())
+            .filter(|_| f.step(0, Some(&u), &[], &[]).unwrap().keyframe.is_some())
             .collect()
     };
     assert_eq!(taken(true, 0.1, 60), [10, 20, 30, 40, 50, 60]);

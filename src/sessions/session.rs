@@ -29,7 +29,8 @@ use super::store::{CheckpointRecord, Store};
 use crate::slam::smoother::{smoothed_between, Keyframe};
 use crate::slam::{
     AssociationMode, Control, EkfSlam, FilterSnapshot, FilterStats, KeyframeTaken, Observation,
-    Pose2, RobotSighting, SightingOutcome, SightingStatus, SignatureMode, SnapshotError,
+    Pose2, RobotModel, RobotSighting, SightingOutcome, SightingStatus, SignatureMode,
+    SnapshotError,
 };
 
 /// One step of a batch, in domain types.
@@ -423,6 +424,25 @@ const READERS_PER_SESSION: usize = 4;
 
 fn warn_checkpoint(id: SessionId, e: &SessionError) {
     tracing::warn!(session = %id, error = %e, "checkpoint failed; the log keeps every batch");
+}
+
+/// Each robot's model, initial pose and covariance, in state order: a single-robot session is
+/// a fleet of one, its robot the spec's own.
+fn robot_starts(spec: &SessionSpec, fleet: &Fleet) -> Vec<(RobotModel, Pose2, Matrix3<f64>)> {
+    if fleet.is_multi() {
+        let starts = fleet.robots.iter();
+        starts
+            .map(|r| (r.model, r.initial_pose, r.initial_covariance))
+            .collect()
+    } else {
+        let model = spec.filter.robot_model();
+        vec![(model, spec.initial_pose, spec.initial_covariance)]
+    }
+}
+
+/// Each robot's model, in state order (see [`robot_starts`]).
+fn robot_models(spec: &SessionSpec, fleet: &Fleet) -> Vec<RobotModel> {
+    robot_starts(spec, fleet).into_iter().map(|r| r.0).collect()
 }
 
 /// Whether step `step` with seq `seq` is fresh (to be applied) or a duplicate (skipped) against
@@ -1092,7 +1112,7 @@ impl Session {
                 return Err(SessionError::NotMultiRobot);
             }
             st.filter
-                .validate_robot(
+                .validate(
                     s.robot,
                     s.control.as_ref(),
                     &s.observations,
@@ -1181,7 +1201,7 @@ impl Session {
                         .fleet
                         .index(name)
                         .ok_or_else(|| SessionError::UnknownRobot(name.clone()))?;
-                    let o = f.robot_offset(r);
+                    let o = f.layout().robot(r);
                     idx.extend([o, o + 1, o + 2]);
                     labels.extend(["x", "y", "theta"].map(|c| format!("robot:{name}.{c}")));
                 }
@@ -1189,7 +1209,7 @@ impl Session {
                     let slot = f
                         .slot(id)
                         .ok_or_else(|| SessionError::UnknownLandmark(id.clone()))?;
-                    let o = f.landmark_offset(slot);
+                    let o = f.layout().landmark(slot);
                     idx.extend([o, o + 1]);
                     labels.extend([format!("{id}.x"), format!("{id}.y")]);
                 }
@@ -1373,13 +1393,9 @@ impl Checkpoint {
                 return Err(format!("landmark {id:?} appears twice"));
             }
         }
-        let models: Vec<_> = fleet.robots.iter().map(|r| r.model).collect();
-        let filter = if fleet.is_multi() {
-            EkfSlam::restore_robots(spec.filter.clone(), &models, f.clone())
-        } else {
-            EkfSlam::restore(spec.filter.clone(), f.clone())
-        }
-        .map_err(|e| e.to_string())?;
+        let models = robot_models(spec, fleet);
+        let filter =
+            EkfSlam::restore(spec.filter.clone(), &models, f.clone()).map_err(|e| e.to_string())?;
         if self.fleet.as_ref().map(|p| p.robots.len()) != fleet.is_multi().then_some(models.len()) {
             return Err("the state's robots are not the session's".into());
         }
@@ -1567,20 +1583,7 @@ impl FleetState {
 impl SessionState {
     /// The state of a new session.
     fn initial(spec: &SessionSpec, fleet: &Fleet) -> Self {
-        let filter = if fleet.is_multi() {
-            let robots: Vec<_> = fleet
-                .robots
-                .iter()
-                .map(|r| (r.model, r.initial_pose, r.initial_covariance))
-                .collect();
-            EkfSlam::with_robots(spec.filter.clone(), &robots)
-        } else {
-            EkfSlam::new(
-                spec.filter.clone(),
-                spec.initial_pose,
-                spec.initial_covariance,
-            )
-        };
+        let filter = EkfSlam::new(spec.filter.clone(), &robot_starts(spec, fleet));
         let trajectory: VecDeque<TrajectoryPoint> = (0..filter.robot_count())
             .map(|r| TrajectoryPoint {
                 index: r as u64,
@@ -1629,12 +1632,7 @@ impl SessionState {
         c: Checkpoint,
         capacity: usize,
     ) -> Result<Self, SnapshotError> {
-        let filter = if fleet.is_multi() {
-            let models: Vec<_> = fleet.robots.iter().map(|r| r.model).collect();
-            EkfSlam::restore_robots(spec.filter.clone(), &models, c.filter)?
-        } else {
-            EkfSlam::restore(spec.filter.clone(), c.filter)?
-        };
+        let filter = EkfSlam::restore(spec.filter.clone(), &robot_models(spec, fleet), c.filter)?;
         if c.fleet.is_some() != fleet.is_multi()
             || c.fleet
                 .as_ref()
@@ -1826,7 +1824,7 @@ impl SessionState {
     /// Applies one checked step to the filter and the trajectory.
     fn apply_one(&mut self, s: &StepInput, capacity: usize, ev: &mut PendingEvent) -> StepOutcome {
         let t0 = Instant::now();
-        let report = self.filter.step_robot_unchecked(
+        let report = self.filter.step_unchecked(
             s.robot,
             s.control.as_ref(),
             &s.observations,
@@ -1884,7 +1882,7 @@ impl SessionState {
             steps,
             version: self.version,
             seq: self.last_seq,
-            pose: self.filter.pose(),
+            pose: self.filter.robot_pose(0),
             queued,
         };
         (result, applied.then_some(ev))
@@ -2027,8 +2025,8 @@ impl SessionState {
             version: self.version,
             seq: self.last_seq,
             stamp: self.last_stamp,
-            pose: f.pose(),
-            pose_covariance: f.pose_covariance(),
+            pose: f.robot_pose(0),
+            pose_covariance: f.robot_covariance(0),
             landmarks,
             stats,
             robots,

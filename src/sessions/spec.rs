@@ -4,8 +4,8 @@
 use nalgebra::Matrix3;
 
 use crate::slam::{
-    FilterConfig, Linearization, MotionModel, Pose2, RobotModel, SignatureMode, UpdateOrder,
-    MAX_CLONE_SLOTS,
+    FilterConfig, Linearization, MotionModel, Pose2, RobotModel, SignatureMode, StateLayout,
+    UpdateOrder, MAX_CLONE_SLOTS,
 };
 
 /// Everything a session is created from, in domain types.
@@ -289,24 +289,27 @@ impl SessionSpec {
 }
 
 /// Refuses a session whose state would be larger than the server allows one robot with
-/// `max_landmarks_cap` landmarks: robots and keyframe clones count too, and the dense
-/// covariance is `8·D²` bytes (64 robots keeping 256 keyframes each would be about 49,000
-/// components, 19 GB, from a single request).
+/// `max_landmarks_cap` landmarks (of the session's kind: 2 or, with signatures as state, 3
+/// components each): robots and keyframe clones count too, and the dense covariance is `8·D²`
+/// bytes (64 robots keeping 256 keyframes each would be about 49,000 components, 19 GB, from a
+/// single request).
 pub fn validate_size(
     spec: &SessionSpec,
     fleet: &Fleet,
     max_landmarks_cap: usize,
 ) -> Result<(), SpecError> {
-    let robots = fleet.robots.len().max(1);
-    let slots = spec.filter.smoother.map_or(0, |s| s.slots);
-    let dim = robots
-        .saturating_mul(3 + 3 * slots)
-        .saturating_add(spec.filter.landmarks.max_landmarks.saturating_mul(2));
-    let cap = 3 + 2 * max_landmarks_cap;
+    let layout = StateLayout::new(&spec.filter, fleet.robots.len().max(1));
+    let dim = layout.dim(spec.filter.landmarks.max_landmarks);
+    let single = FilterConfig {
+        smoother: None,
+        ..spec.filter.clone()
+    };
+    let cap = StateLayout::new(&single, 1).dim(max_landmarks_cap);
     if dim > cap {
         return Err(config_err(format!(
-            "the state would have {dim} components (robots × (3 + 3 × keyframes kept) + 2 × \
-             max_landmarks); at most {cap} on this server: fewer robots, keyframes or landmarks"
+            "the state would have {dim} components (robots × (3 + 3 × keyframes kept) + {} × \
+             max_landmarks); at most {cap} on this server: fewer robots, keyframes or landmarks",
+            layout.landmark_dim()
         )));
     }
     Ok(())

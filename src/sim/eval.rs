@@ -90,7 +90,14 @@ impl Score {
 /// scores it. A landmark counts as seen when its sightings reach `min_sightings`.
 pub fn score(run: &Run, config: FilterConfig, min_sightings: u64) -> Score {
     let known = config.association.mode == crate::slam::AssociationMode::Known;
-    let mut f = EkfSlam::new(config, run.initial, Matrix3::identity() * 1e-10);
+    let mut f = EkfSlam::new(
+        config.clone(),
+        &[(
+            config.robot_model(),
+            run.initial,
+            Matrix3::identity() * 1e-10,
+        )],
+    );
     let mut creator: HashMap<String, Option<String>> = HashMap::new();
     let mut updates_by: HashMap<String, HashMap<String, u64>> = HashMap::new();
     let mut sightings_of: HashMap<String, u64> = HashMap::new();
@@ -106,7 +113,7 @@ pub fn score(run: &Run, config: FilterConfig, min_sightings: u64) -> Score {
             .map(|x| x.truth.as_ref())
             .collect();
         let rep = f
-            .step(Some(&st.control), &obs)
+            .step(0, Some(&st.control), &obs, &[])
             .expect("simulated input is valid");
         for (out, truth) in rep.outcomes.iter().zip(&truths) {
             if let Some(t) = truth {
@@ -137,7 +144,7 @@ pub fn score(run: &Run, config: FilterConfig, min_sightings: u64) -> Score {
                 _ => {}
             }
         }
-        let p = f.pose();
+        let p = f.robot_pose(0);
         path.push((
             Vector2::new(p.x, p.y),
             Vector2::new(run.truth[i].x, run.truth[i].y),

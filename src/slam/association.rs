@@ -189,6 +189,8 @@ struct Candidate {
     z: Vector2<f64>,
     h_r: Matrix2x3<f64>,
     h_m: Matrix2<f64>,
+    /// Measurement noise variances (range, bearing) at the predicted range.
+    q: Vector2<f64>,
     /// `S`'s Cholesky factor and `ln det S`; `None` when `S` is not positive definite (or the
     /// Jacobian degenerate), which leaves the candidate out of every gate.
     gate: Option<(Factor, f64)>,
@@ -377,31 +379,31 @@ fn taken_slots(slots: usize, chosen: &[Option<usize>]) -> Vec<bool> {
 fn candidates(f: &EkfSlam, r: usize, t: f64) -> Vec<Candidate> {
     let model = *f.robot_model(r);
     let region = model.region;
-    let pose = f.robot_pose(r);
     let pcov = f.robot_covariance(r);
     let robot_sd = (pcov[(0, 0)] + pcov[(1, 1)]).max(0.0).sqrt();
     let half_fov = region.fov / 2.0;
     let mut out = Vec::new();
     for slot in 0..f.landmarks().len() {
-        let m = f.landmark_position(slot);
-        let Some(pred) = model.sensor.predict(&pose, &m) else {
+        // The sighting's model from the filter's one Jacobian builder: `H` (at the first
+        // estimate with first-estimates Jacobians) and `S` are those the update would use.
+        let Some(lin) = f.linearize(r, slot) else {
             continue;
         };
         let lc = f.landmark_covariance(slot);
         let sd = (lc[(0, 0)] + lc[(1, 1)]).max(0.0).sqrt() + robot_sd;
-        let margin = 3.0 * sd + 3.0 * model.sensor.range_std_at(pred.z[0]);
-        if pred.z[0] > region.max_range + margin {
+        let margin = 3.0 * sd + 3.0 * model.sensor.range_std_at(lin.z[0]);
+        if lin.z[0] > region.max_range + margin {
             continue;
         }
         if half_fov < std::f64::consts::PI {
-            let ang_margin = (margin / pred.z[0].max(1e-3)).min(std::f64::consts::PI)
+            let ang_margin = (margin / lin.z[0].max(1e-3)).min(std::f64::consts::PI)
                 + 3.0 * model.sensor.bearing_std
                 + 3.0 * pcov[(2, 2)].max(0.0).sqrt();
-            if pred.z[1].abs() > half_fov + ang_margin {
+            if lin.z[1].abs() > half_fov + ang_margin {
                 continue;
             }
         }
-        let s = f.innovation_covariance_by(r, slot).ok().map(|(_, s)| s);
+        let s = Some(lin.covariance(f.state()));
         // `d² ≤ t` implies `ν_k² ≤ t·S_kk` (Cauchy–Schwarz in the S⁻¹ inner product); the
         // slack keeps a pair on the gate's edge from being lost to rounding.
         let half = |k: usize| {
@@ -412,9 +414,10 @@ fn candidates(f: &EkfSlam, r: usize, t: f64) -> Vec<Candidate> {
         let gate = s.as_ref().and_then(Factor::new);
         out.push(Candidate {
             slot,
-            z: pred.z,
-            h_r: pred.h_robot,
-            h_m: pred.h_landmark,
+            z: lin.z,
+            h_r: lin.h_robot,
+            h_m: lin.h_landmark,
+            q: Vector2::new(lin.noise[(0, 0)], lin.noise[(1, 1)]),
             gate,
             half_range,
             half_bearing,
@@ -521,7 +524,7 @@ fn gate(
                 continue;
             };
             let d2 = ch.d2(&innovation(cand, o), || {
-                let mean = f.state().mean()[f.landmark_offset(cand.slot) + 2];
+                let mean = f.state().mean()[f.layout().landmark(cand.slot) + 2];
                 o.signature.unwrap_or(mean) - mean
             });
             if d2 <= new_t {
@@ -763,6 +766,35 @@ struct JointRow {
     q: Vector2<f64>,
 }
 
+/// The [`JointRow`] of each candidate some gated pair names, for robot `r`'s sightings: built
+/// from the candidate's linearisation, the same `H` the gate and the update use.
+fn joint_rows(
+    f: &EkfSlam,
+    r: usize,
+    matches: &[Vec<Pair>],
+    cands: &[Candidate],
+) -> Vec<Option<JointRow>> {
+    let ro = f.layout().robot(r);
+    let p = |i: usize, j: usize| f.state().p(i, j);
+    let prr = nalgebra::Matrix3::from_fn(|i, j| p(ro + i, ro + j));
+    let mut rows: Vec<Option<JointRow>> = (0..cands.len()).map(|_| None).collect();
+    for pr in matches.iter().flatten() {
+        if rows[pr.cand].is_some() {
+            continue;
+        }
+        let c = &cands[pr.cand];
+        let off = f.layout().landmark(c.slot);
+        let pjr = Matrix2x3::from_fn(|i, j| p(off + i, ro + j));
+        rows[pr.cand] = Some(JointRow {
+            u: c.h_r * prr + c.h_m * pjr,
+            w: pjr.transpose() * c.h_m.transpose(),
+            off,
+            q: c.q,
+        });
+    }
+    rows
+}
+
 /// Joint compatibility branch and bound over the first `matches.len()` sightings (those gated):
 /// each sighting's chosen slot, and which were left undecided by the budget.
 fn jcbb(
@@ -775,26 +807,7 @@ fn jcbb(
     budget: &mut Budget,
 ) -> (Vec<Option<usize>>, Vec<bool>) {
     let m = matches.len();
-    let ro = f.robot_offset(r);
-    let p = |i: usize, j: usize| f.state().p(i, j);
-    let prr = nalgebra::Matrix3::from_fn(|i, j| p(ro + i, ro + j));
-    let sensor = f.robot_model(r).sensor;
-    let mut rows: Vec<Option<JointRow>> = (0..cands.len()).map(|_| None).collect();
-    for pr in matches.iter().flatten() {
-        if rows[pr.cand].is_some() {
-            continue;
-        }
-        let c = &cands[pr.cand];
-        let off = f.landmark_offset(c.slot);
-        let pjr = Matrix2x3::from_fn(|i, j| p(off + i, ro + j));
-        let q = sensor.noise(c.z[0]);
-        rows[pr.cand] = Some(JointRow {
-            u: c.h_r * prr + c.h_m * pjr,
-            w: pjr.transpose() * c.h_m.transpose(),
-            off,
-            q: Vector2::new(q[(0, 0)], q[(1, 1)]),
-        });
-    }
+    let rows = joint_rows(f, r, matches, cands);
     let mut search = Jcbb {
         f,
         obs,
@@ -1228,7 +1241,14 @@ mod tests {
             },
             ..Default::default()
         };
-        let mut f = EkfSlam::new(cfg, Pose2::default(), Matrix3::identity() * 1e-4);
+        let mut f = EkfSlam::new(
+            cfg.clone(),
+            &[(
+                cfg.robot_model(),
+                Pose2::default(),
+                Matrix3::identity() * 1e-4,
+            )],
+        );
         let side = (n as f64).sqrt().ceil() as usize;
         for k in 0..n {
             let (x, y) = (
@@ -1236,7 +1256,7 @@ mod tests {
                 spacing * (k % side) as f64 - 0.5 * spacing * side as f64,
             );
             let o = Observation::unknown(x.hypot(y), y.atan2(x));
-            f.add_landmark(Some(format!("L{k}")), &o).unwrap();
+            f.add_landmark(0, Some(format!("L{k}")), &o).unwrap();
         }
         f
     }
@@ -1248,7 +1268,7 @@ mod tests {
                 let z = f
                     .config()
                     .sensor
-                    .predict(&f.pose(), &f.landmark_position(slot))
+                    .predict(&f.robot_pose(0), &f.landmark_position(slot))
                     .unwrap()
                     .z;
                 Observation::unknown(z[0], z[1])
@@ -1335,7 +1355,7 @@ mod tests {
         }
         assert_eq!(d[30], Decision::New);
         // And the step applies them.
-        let rep = f.step(None, &obs).unwrap();
+        let rep = f.step(0, None, &obs, &[]).unwrap();
         assert_eq!(rep.outcomes[30].status, SightingStatus::Created);
     }
 
@@ -1350,7 +1370,7 @@ mod tests {
         let k = 2 * hyp.len();
         let mut idx = vec![0, 1, 2];
         for &(_, c) in hyp {
-            let o = f.landmark_offset(cands[c].slot);
+            let o = f.layout().landmark(cands[c].slot);
             idx.extend([o, o + 1]);
         }
         let pc = f.state().block(&idx);
@@ -1387,7 +1407,7 @@ mod tests {
             let mut o = perfect(&f)[k].clone();
             o.landmark = Some(format!("L{k}"));
             o.range += 0.01;
-            f.step(None, &[o]).unwrap();
+            f.step(0, None, &[o], &[]).unwrap();
         }
         let mut obs = perfect(&f);
         for (k, o) in obs.iter_mut().enumerate() {
@@ -1407,48 +1427,8 @@ mod tests {
             })
             .collect();
         let mut budget = unlimited();
-        let ro = 0;
-        let prr = f.robot_covariance(0);
-        let rows: Vec<Option<JointRow>> = rows_src
-            .iter()
-            .map(|ps| {
-                let c = &cands[ps[0].cand];
-                let off = f.landmark_offset(c.slot);
-                let pjr = Matrix2x3::from_fn(|i, j| f.state().p(off + i, ro + j));
-                let q = f.config().sensor.noise(c.z[0]);
-                Some(JointRow {
-                    u: c.h_r * prr + c.h_m * pjr,
-                    w: pjr.transpose() * c.h_m.transpose(),
-                    off,
-                    q: Vector2::new(q[(0, 0)], q[(1, 1)]),
-                })
-            })
-            .collect();
-        let mut search = Jcbb {
-            f: &f,
-            obs: &obs,
-            unnamed: &unnamed,
-            matches: &[],
-            per_obs: Vec::new(),
-            cands: &cands,
-            rows: &rows,
-            budget: &mut budget,
-            match_gate: 1.0,
-            thresholds: vec![0.0],
-            hyp: vec![None; obs.len()],
-            on_path: vec![false; cands.len()],
-            path: Vec::new(),
-            l: Vec::new(),
-            y: Vec::new(),
-            d2: vec![0.0],
-            best: Vec::new(),
-            best_pairs: 0,
-            best_d2: f64::INFINITY,
-            nodes: 0,
-            leaf_found: false,
-            exhausted: false,
-            prefix: None,
-        };
+        let rows = joint_rows(&f, 0, &rows_src, &cands);
+        let mut search = search_for(&f, &obs, &unnamed, &cands, &rows, &mut budget);
         // Sighting i paired with candidate (i * 5) % 12: a hypothesis with wrong pairings too.
         let mut hyp = Vec::new();
         for i in 0..obs.len() {
@@ -1468,5 +1448,125 @@ mod tests {
         let last = obs.len() - 1;
         search.retract(last);
         assert_eq!(*search.d2.last().unwrap(), before);
+    }
+
+    /// A JCBB search over `obs` with no gated pairs of its own, to drive by hand.
+    fn search_for<'a>(
+        f: &'a EkfSlam,
+        obs: &'a [Observation],
+        unnamed: &'a [usize],
+        cands: &'a [Candidate],
+        rows: &'a [Option<JointRow>],
+        budget: &'a mut Budget,
+    ) -> Jcbb<'a> {
+        Jcbb {
+            f,
+            obs,
+            unnamed,
+            matches: &[],
+            per_obs: Vec::new(),
+            cands,
+            rows,
+            budget,
+            match_gate: 1.0,
+            thresholds: vec![0.0],
+            hyp: vec![None; obs.len()],
+            on_path: vec![false; cands.len()],
+            path: Vec::new(),
+            l: Vec::new(),
+            y: Vec::new(),
+            d2: vec![0.0],
+            best: Vec::new(),
+            best_pairs: 0,
+            best_d2: f64::INFINITY,
+            nodes: 0,
+            leaf_found: false,
+            exhausted: false,
+            prefix: None,
+        }
+    }
+
+    /// JCBB's joint distance is built from the filter's one Jacobian builder: with
+    /// first-estimates Jacobians, one pairing's joint distance is the individual gate's
+    /// distance, both at the landmark's first estimate. (Before the builder, JCBB took `H` at
+    /// the current estimate while the gate took it at the first one, which this test catches:
+    /// the current-estimate distance below differs.)
+    #[test]
+    fn jcbb_linearises_as_the_gate_with_first_estimates() {
+        let cfg = FilterConfig {
+            association: AssociationConfig {
+                mode: AssociationMode::Jcbb,
+                ..Default::default()
+            },
+            linearization: crate::slam::Linearization::FirstEstimate,
+            ..Default::default()
+        };
+        let model = cfg.robot_model();
+        let cov = Matrix3::from_diagonal(&nalgebra::Vector3::new(0.05, 0.05, 0.01));
+        let mut f = EkfSlam::new(cfg, &[(model, Pose2::default(), cov)]);
+        for (k, (x, y)) in [(4.0, 1.0), (5.0, -2.0), (6.0, 0.5)]
+            .into_iter()
+            .enumerate()
+        {
+            let o = Observation::known((x as f64).hypot(y), (y as f64).atan2(x), &format!("L{k}"));
+            f.add_landmark(0, Some(format!("L{k}")), &o).unwrap();
+        }
+        // Move the estimates away from their first estimates.
+        for k in 0..3 {
+            let mut o = perfect(&f)[k].clone();
+            o.landmark = Some(format!("L{k}"));
+            o.range += 0.3;
+            o.bearing += 0.05;
+            f.step(0, None, &[o], &[]).unwrap();
+        }
+        let mut obs = perfect(&f);
+        for o in &mut obs {
+            o.range += 0.05;
+            o.bearing -= 0.01;
+        }
+        let unnamed: Vec<usize> = (0..obs.len()).collect();
+        let cands = candidates(&f, 0, 1e9);
+        let pairs: Vec<Vec<Pair>> = (0..cands.len())
+            .map(|c| {
+                let p = Pair {
+                    cand: c,
+                    slot: cands[c].slot,
+                    d2: 0.0,
+                    cost: 0.0,
+                };
+                vec![p]
+            })
+            .collect();
+        let rows = joint_rows(&f, 0, &pairs, &cands);
+        for (c, cand) in cands.iter().enumerate() {
+            let mut budget = unlimited();
+            let mut search = search_for(&f, &obs, &unnamed, &cands, &rows, &mut budget);
+            assert!(search.extend(c, c, 1));
+            let joint = search.d2[1];
+            let (factor, _) = cand.gate.as_ref().expect("positive definite");
+            let gate = factor.d2(&innovation(cand, &obs[c]), || 0.0);
+            assert!(
+                (joint - gate).abs() <= 1e-9 * gate.max(1.0),
+                "{joint} vs {gate}"
+            );
+            // The current-estimate Jacobian gives another distance: the test can fail.
+            let current = f
+                .robot_model(0)
+                .sensor
+                .predict(&f.robot_pose(0), &f.landmark_position(cand.slot))
+                .unwrap();
+            let old = Candidate {
+                slot: cand.slot,
+                z: cand.z,
+                h_r: current.h_robot,
+                h_m: current.h_landmark,
+                q: cand.q,
+                gate: None,
+                half_range: cand.half_range,
+                half_bearing: cand.half_bearing,
+            };
+            let direct = joint_d2_direct(&f, std::slice::from_ref(&old), &obs[c..=c], &[(0, 0)]);
+            assert!((direct - gate).abs() > 1e-6 * gate, "{direct} vs {gate}");
+        }
     }
 }

@@ -193,7 +193,7 @@ fn confirm(
     oi: usize,
     o: &Observation,
 ) -> Assignment {
-    let outcome = match f.add_landmark_by(r, id.clone(), o) {
+    let outcome = match f.add_landmark(r, id.clone(), o) {
         Ok(id) => SightingOutcome {
             status: SightingStatus::Created,
             landmark: Some(id),

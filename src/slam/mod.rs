@@ -5,7 +5,9 @@
 //! - [`measurement`]: the range-bearing sensor, its Jacobians and inverse model.
 //! - [`smoother`]: the smoothed path between the keyframes a fixed-lag smoother clones.
 //! - [`state`]: the joint Gaussian and its in-place O(n²) covariance operations.
-//! - [`filter`]: prediction, update (sequential or joint), augmentation, removal, NIS/NEES.
+//! - [`layout`]: where each pose, clone and landmark sits in the state, and its labels.
+//! - [`filter`]: the filter of one or more robots: prediction, measurement Jacobians, updates
+//!   (sequential, joint or iterated), augmentation, removal, keyframes, snapshots, NIS/NEES.
 //! - [`association`]: maximum likelihood with mutual exclusion, and JCBB.
 //! - [`landmarks`]: provisional features and evidence-counter pruning.
 //! - [`chi2`]: χ² quantiles for the gates.
@@ -16,6 +18,7 @@ pub mod config;
 pub mod filter;
 pub mod geometry;
 pub mod landmarks;
+pub mod layout;
 pub mod measurement;
 pub mod motion;
 pub mod smoother;
@@ -33,6 +36,7 @@ pub use filter::{
 };
 pub use geometry::{wrap_angle, Pose2};
 pub use landmarks::Provisional;
+pub use layout::{StateLayout, POSE_DIM};
 pub use measurement::{Observation, SensorModel};
 pub use motion::{AckermannGeometry, Control, MotionError, MotionModel, MotionNoise, MAX_CONTROL};
 pub use state::GaussianState;

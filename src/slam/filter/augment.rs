@@ -1,0 +1,120 @@
+//! Augmentation and removal: a landmark joins the state through the inverse sensor model and
+//! leaves it by compaction (see the equations in [`super`]).
+
+use super::{EkfSlam, Landmark, RejectReason};
+use crate::slam::config::SignatureMode;
+use crate::slam::measurement::Observation;
+
+impl EkfSlam {
+    /// Adds a landmark from robot `r`'s sighting through the inverse model at `r`'s pose. O(n).
+    pub fn add_landmark(
+        &mut self,
+        r: usize,
+        id: Option<String>,
+        obs: &Observation,
+    ) -> Result<String, RejectReason> {
+        if self.landmarks.len() >= self.config.landmarks.max_landmarks {
+            return Err(RejectReason::MapFull);
+        }
+        let id = id.unwrap_or_else(|| self.fresh_id());
+        let pose = self.robot_pose(r);
+        let sensor = self.robots[r].sensor;
+        let placed = sensor.place(&pose, obs.range, obs.bearing);
+        let n = self.state.dim();
+        let gr = placed.g_robot;
+        let prr = self.robot_covariance(r);
+        let pmm = gr * prr * gr.transpose()
+            + placed.g_z * sensor.noise(obs.range) * placed.g_z.transpose();
+        let d = self.layout.landmark_dim();
+        let mut cross = vec![0.0; d * n];
+        let ro = self.layout.robot(r);
+        // P_m· = G_r P_r·: each column's entries in robot r's rows.
+        for c in 0..n {
+            let (p0, p1, p2) = (
+                self.state.p(ro, c),
+                self.state.p(ro + 1, c),
+                self.state.p(ro + 2, c),
+            );
+            for r in 0..2 {
+                cross[r * n + c] = gr[(r, 0)] * p0 + gr[(r, 1)] * p1 + gr[(r, 2)] * p2;
+            }
+        }
+        let finite = |v: &f64| v.is_finite();
+        if !(placed.m.iter().all(finite) && pmm.iter().all(finite) && cross.iter().all(finite)) {
+            // Validate, then mutate: nothing was written yet.
+            self.refused_non_finite = true;
+            return Err(RejectReason::Degenerate);
+        }
+        let sym = 0.5 * (pmm[(0, 1)] + pmm[(1, 0)]);
+        let (mean, own) = match self.config.signature {
+            SignatureMode::State { std } => (
+                vec![placed.m.x, placed.m.y, obs.signature.unwrap_or(0.0)],
+                vec![
+                    pmm[(0, 0)],
+                    sym,
+                    0.0,
+                    sym,
+                    pmm[(1, 1)],
+                    0.0,
+                    0.0,
+                    0.0,
+                    std * std,
+                ],
+            ),
+            _ => (
+                vec![placed.m.x, placed.m.y],
+                vec![pmm[(0, 0)], sym, sym, pmm[(1, 1)]],
+            ),
+        };
+        self.state.push(&mean, &cross, &own);
+        let label = match self.config.signature {
+            SignatureMode::Label => obs.signature,
+            _ => None,
+        };
+        self.index.insert(id.clone(), self.landmarks.len());
+        self.landmarks.push(Landmark {
+            id: id.clone(),
+            observations: 1,
+            evidence: self.config.landmarks.prune.map_or(0.0, |p| p.hit),
+            label,
+            first_estimate: Some([placed.m.x, placed.m.y]),
+        });
+        self.stats.created += 1;
+        Ok(id)
+    }
+
+    pub(crate) fn fresh_id(&mut self) -> String {
+        loop {
+            let id = format!("L{}", self.next_auto_id);
+            self.next_auto_id += 1;
+            if !self.index.contains_key(&id) {
+                return id;
+            }
+        }
+    }
+
+    /// Removes a landmark, compacting the state. O(n²).
+    pub fn remove_landmark(&mut self, id: &str) -> bool {
+        let Some(slot) = self.index.remove(id) else {
+            return false;
+        };
+        let d = self.layout.landmark_dim();
+        self.state.remove(self.layout.landmark(slot), d);
+        self.landmarks.remove(slot);
+        for lm in &self.landmarks[slot..] {
+            *self.index.get_mut(&lm.id).expect("indexed") -= 1;
+        }
+        true
+    }
+
+    /// A name for a new provisional feature; it keeps the name when confirmed, so names
+    /// come from the same counter as the map's.
+    pub(crate) fn fresh_provisional_id(&mut self) -> String {
+        loop {
+            let id = self.fresh_id();
+            if !self.provisional.iter().any(|p| p.id == id) {
+                return id;
+            }
+        }
+    }
+}

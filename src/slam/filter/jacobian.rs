@@ -1,0 +1,340 @@
+//! The measurement Jacobians: the one place a sighting is linearised, for every update (dense
+//! gating, the sparse stacked update, the iterated update, robot-to-robot sightings) and for
+//! association (the gates and JCBB's joint compatibility).
+//!
+//! A landmark sighting by robot `r` has `H` non-zero in `r`'s 3 pose columns and the landmark's
+//! 2 position columns, plus, with the signature as state, a third row that is 1 in the
+//! landmark's signature column:
+//!
+//! ```text
+//! H = ⎡ ∂h/∂x_r  ∂h/∂m  0 ⎤      Q = diag(σr², σφ², σs²)      ν = (z − h(μ), s − μ_s)
+//!     ⎣   0        0    1 ⎦
+//! ```
+//!
+//! with `∂h` at the current estimate or, for first-estimates Jacobians, at the landmark's first
+//! estimate (and the robot's current pose), and `σr` at the predicted range. A robot-to-robot
+//! sighting has `H` non-zero in both robots' pose columns (see [`super`]).
+
+use nalgebra::{DMatrix, DVector, Matrix2, Matrix2x3, Vector2};
+
+use super::{EkfSlam, RobotSighting, UpdateError};
+use crate::slam::config::{Linearization, SignatureMode};
+use crate::slam::geometry::{wrap_angle, Pose2};
+use crate::slam::layout::POSE_DIM;
+use crate::slam::measurement::Observation;
+use crate::slam::state::GaussianState;
+
+/// One landmark sighting's measurement model, linearised.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Linearized {
+    /// The predicted range and bearing `h(μ)`, at the estimate linearised at.
+    pub(crate) z: Vector2<f64>,
+    /// `∂h/∂x_r`.
+    pub(crate) h_robot: Matrix2x3<f64>,
+    /// `∂h/∂m`.
+    pub(crate) h_landmark: Matrix2<f64>,
+    /// The range-bearing noise `R` (diagonal), at the predicted range.
+    pub(crate) noise: Matrix2<f64>,
+    /// State index of the robot's `x`.
+    robot: usize,
+    /// State index of the landmark's `x`.
+    landmark: usize,
+    /// With the signature as state, its noise σs: the third row of `H`.
+    signature: Option<f64>,
+}
+
+impl Linearized {
+    /// Rows of `H`: 2, or 3 with the signature as state.
+    pub(crate) fn dim(&self) -> usize {
+        if self.signature.is_some() {
+            3
+        } else {
+            2
+        }
+    }
+
+    /// The range-bearing innovation `z − h`, bearing wrapped.
+    pub(crate) fn innovation(&self, obs: &Observation) -> Vector2<f64> {
+        Vector2::new(obs.range - self.z[0], wrap_angle(obs.bearing - self.z[1]))
+    }
+
+    /// The signature innovation `s − μ_s` (0 for a sighting without one).
+    pub(crate) fn signature_innovation(&self, obs: &Observation, mean: &[f64]) -> f64 {
+        let s = mean[self.landmark + 2];
+        obs.signature.unwrap_or(s) - s
+    }
+
+    /// The rows of `H` as (state column, value) pairs.
+    fn rows(&self) -> impl Iterator<Item = Vec<(usize, f64)>> + '_ {
+        let (ro, o) = (self.robot, self.landmark);
+        let planar = (0..2).map(move |r| {
+            vec![
+                (ro, self.h_robot[(r, 0)]),
+                (ro + 1, self.h_robot[(r, 1)]),
+                (ro + 2, self.h_robot[(r, 2)]),
+                (o, self.h_landmark[(r, 0)]),
+                (o + 1, self.h_landmark[(r, 1)]),
+            ]
+        });
+        planar.chain(self.signature.map(|_| vec![(o + 2, 1.0)]))
+    }
+
+    /// `S = H P[C,C] Hᵀ + Q` from the small block of P over the robot and the landmark: O(1),
+    /// no pass over P.
+    pub(crate) fn covariance(&self, state: &GaussianState) -> DMatrix<f64> {
+        let d = self.dim();
+        let (ro, o) = (self.robot, self.landmark);
+        let mut idx = vec![ro, ro + 1, ro + 2];
+        idx.extend(o..o + d);
+        let pb = state.block(&idx);
+        // Column of the block of each state index H touches.
+        let local = |c: usize| {
+            if c < ro + POSE_DIM && c >= ro {
+                c - ro
+            } else {
+                3 + c - o
+            }
+        };
+        let mut h = DMatrix::<f64>::zeros(d, 3 + d);
+        for (a, row) in self.rows().enumerate() {
+            for (c, v) in row {
+                h[(a, local(c))] = v;
+            }
+        }
+        let mut q = DMatrix::<f64>::zeros(d, d);
+        q[(0, 0)] = self.noise[(0, 0)];
+        q[(1, 1)] = self.noise[(1, 1)];
+        if let Some(std) = self.signature {
+            q[(2, 2)] = std * std;
+        }
+        let s = &h * pb * h.transpose();
+        (&s + s.transpose()) * 0.5 + q
+    }
+}
+
+/// A stacked measurement for one EKF update: sparse rows of `H`, the innovation and the
+/// diagonal noise, one entry per row.
+#[derive(Debug, Default)]
+pub(crate) struct Stacked {
+    /// Per row, its non-zero (state column, value) pairs.
+    pub(crate) rows: Vec<Vec<(usize, f64)>>,
+    /// `ν`, one entry per row.
+    pub(crate) nu: Vec<f64>,
+    /// The noise variance of each row.
+    pub(crate) q: Vec<f64>,
+}
+
+impl Stacked {
+    /// Appends a landmark sighting linearised as `lin` with range-bearing innovation `nu` and,
+    /// with the signature as state, signature innovation `ds`.
+    pub(crate) fn push(&mut self, lin: &Linearized, nu: Vector2<f64>, ds: f64) {
+        self.rows.extend(lin.rows());
+        self.nu.extend([nu[0], nu[1]]);
+        self.q.extend([lin.noise[(0, 0)], lin.noise[(1, 1)]]);
+        if let Some(std) = lin.signature {
+            self.nu.push(ds);
+            self.q.push(std * std);
+        }
+    }
+
+    /// Appends robot `a`'s sighting of robot `b`: `H` over both poses' 3 columns.
+    fn push_robot(&mut self, cols: [usize; 2], h: [Matrix2x3<f64>; 2], nu: Vector2<f64>) {
+        for r in 0..2 {
+            self.rows.push(
+                (0..3)
+                    .map(|c| (cols[0] + c, h[0][(r, c)]))
+                    .chain((0..3).map(|c| (cols[1] + c, h[1][(r, c)])))
+                    .collect(),
+            );
+        }
+        self.nu.extend([nu[0], nu[1]]);
+    }
+
+    /// The innovation as a vector.
+    pub(crate) fn nu(&self) -> DVector<f64> {
+        DVector::from_column_slice(&self.nu)
+    }
+
+    /// The noise variances as a vector.
+    pub(crate) fn q(&self) -> DVector<f64> {
+        DVector::from_column_slice(&self.q)
+    }
+}
+
+impl EkfSlam {
+    /// Robot `r`'s sighting of landmark `slot` linearised at the current estimate. `None` when
+    /// the landmark (or its first estimate) sits on the sensor.
+    pub(crate) fn linearize(&self, r: usize, slot: usize) -> Option<Linearized> {
+        self.linearize_at(r, slot, &self.robot_pose(r), &self.landmark_position(slot))
+    }
+
+    /// Robot `r`'s sighting of landmark `slot` linearised with the robot at `pose` and the
+    /// landmark at `m`: `h` there, `∂h` there or, for first-estimates Jacobians, at the
+    /// landmark's first estimate, and `R` at the range predicted there.
+    pub(crate) fn linearize_at(
+        &self,
+        r: usize,
+        slot: usize,
+        pose: &Pose2,
+        m: &Vector2<f64>,
+    ) -> Option<Linearized> {
+        let sensor = &self.robots[r].sensor;
+        let pred = sensor.predict(pose, m)?;
+        let jac = match (
+            self.config.linearization,
+            self.landmarks[slot].first_estimate,
+        ) {
+            (Linearization::FirstEstimate, Some([x, y])) => {
+                sensor.predict(pose, &Vector2::new(x, y))?
+            }
+            _ => pred,
+        };
+        Some(Linearized {
+            z: pred.z,
+            h_robot: jac.h_robot,
+            h_landmark: jac.h_landmark,
+            noise: sensor.noise(pred.z[0]),
+            robot: self.layout.robot(r),
+            landmark: self.layout.landmark(slot),
+            signature: match self.config.signature {
+                SignatureMode::State { std } => Some(std),
+                _ => None,
+            },
+        })
+    }
+
+    /// Where robot `b`'s marker is in the world and its derivative with respect to `θ_b`.
+    fn marker(&self, b: usize) -> (Vector2<f64>, Vector2<f64>) {
+        let p = self.robot_pose(b);
+        let mu = self.robots[b].marker;
+        let (s, c) = p.theta.sin_cos();
+        let m = Vector2::new(p.x + mu.x * c - mu.y * s, p.y + mu.x * s + mu.y * c);
+        let dm = Vector2::new(-mu.x * s - mu.y * c, mu.x * c - mu.y * s);
+        (m, dm)
+    }
+
+    /// The sighting robot `a` would take of robot `b`'s marker: `(r, φ)`, `∂z/∂x_a`,
+    /// `∂z/∂x_b`. `None` when the marker sits on `a`'s sensor.
+    pub fn predict_robot_sighting(
+        &self,
+        a: usize,
+        b: usize,
+    ) -> Option<(Vector2<f64>, Matrix2x3<f64>, Matrix2x3<f64>)> {
+        let (m, dm) = self.marker(b);
+        let pred = self.robots[a].sensor.predict(&self.robot_pose(a), &m)?;
+        let ht = pred.h_landmark * dm;
+        let hl = pred.h_landmark;
+        let h_b = Matrix2x3::new(hl[(0, 0)], hl[(0, 1)], ht[0], hl[(1, 0)], hl[(1, 1)], ht[1]);
+        Some((pred.z, pred.h_robot, h_b))
+    }
+
+    /// Robot `a`'s sighting `s` of another robot as a stacked measurement.
+    pub(crate) fn linearize_robot_sighting(&self, a: usize, s: &RobotSighting) -> Option<Stacked> {
+        let (z, h_a, h_b) = self.predict_robot_sighting(a, s.robot)?;
+        let cols = [self.layout.robot(a), self.layout.robot(s.robot)];
+        let nu = Vector2::new(s.range - z[0], wrap_angle(s.bearing - z[1]));
+        let noise = self.robots[a].sensor.noise(z[0]);
+        let mut stack = Stacked::default();
+        stack.push_robot(cols, [h_a, h_b], nu);
+        stack.q.extend([noise[(0, 0)], noise[(1, 1)]]);
+        Some(stack)
+    }
+
+    /// Innovation `ν` and its covariance `S = H P[C,C] Hᵀ + Q` for robot `r`'s sighting of
+    /// `slot`, from the small block of P over the robot and that landmark: O(1), no pass over
+    /// P. Used to gate before any O(n) work.
+    pub fn innovation(
+        &self,
+        r: usize,
+        slot: usize,
+        obs: &Observation,
+    ) -> Result<(DVector<f64>, DMatrix<f64>), UpdateError> {
+        let lin = self.linearize(r, slot).ok_or(UpdateError::Degenerate)?;
+        let e = lin.innovation(obs);
+        let mut nu = DVector::<f64>::zeros(lin.dim());
+        nu[0] = e[0];
+        nu[1] = e[1];
+        if lin.signature.is_some() {
+            nu[2] = lin.signature_innovation(obs, self.state.mean());
+        }
+        Ok((nu, lin.covariance(&self.state)))
+    }
+
+    /// The NIS `νᵀ S⁻¹ ν` of robot `r`'s sighting of `slot` and its degrees of freedom, in
+    /// O(1).
+    pub fn nis(
+        &self,
+        r: usize,
+        slot: usize,
+        obs: &Observation,
+    ) -> Result<(f64, usize), UpdateError> {
+        let (nu, s) = self.innovation(r, slot, obs)?;
+        let ch = s.cholesky().ok_or(UpdateError::NotPositiveDefinite)?;
+        let nis = nu.dot(&ch.solve(&nu));
+        if !nis.is_finite() {
+            return Err(UpdateError::NotPositiveDefinite);
+        }
+        Ok((nis, nu.len()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::slam::config::FilterConfig;
+    use nalgebra::Matrix3;
+
+    fn filter(config: FilterConfig) -> EkfSlam {
+        let model = config.robot_model();
+        let cov = Matrix3::from_diagonal(&nalgebra::Vector3::new(0.1, 0.2, 0.01));
+        let mut f = EkfSlam::new(config, &[(model, Pose2::new(1.0, 2.0, 0.3), cov)]);
+        let obs = Observation {
+            range: 4.0,
+            bearing: 0.5,
+            landmark: Some("a".into()),
+            signature: Some(2.0),
+        };
+        f.add_landmark(0, Some("a".into()), &obs).expect("added");
+        f
+    }
+
+    /// The dense `S` (gating) and the sparse rows (the update) are the same `H`: the rows'
+    /// columns land where the dense block has them, with the signature row when it is state.
+    #[test]
+    fn dense_and_sparse_views_of_h_agree() {
+        for signature in [SignatureMode::Ignore, SignatureMode::State { std: 0.3 }] {
+            let f = filter(FilterConfig {
+                signature,
+                ..FilterConfig::default()
+            });
+            let lin = f.linearize(0, 0).expect("not degenerate");
+            let s = lin.covariance(f.state());
+            let mut stack = Stacked::default();
+            stack.push(&lin, Vector2::zeros(), 0.0);
+            let n = f.state().dim();
+            let h = DMatrix::from_fn(stack.rows.len(), n, |r, c| {
+                stack.rows[r].iter().find(|e| e.0 == c).map_or(0.0, |e| e.1)
+            });
+            let dense =
+                &h * f.state().to_matrix() * h.transpose() + DMatrix::from_diagonal(&stack.q());
+            assert_eq!(s.shape(), dense.shape());
+            assert!((&s - &dense).abs().max() < 1e-12, "{signature:?}");
+        }
+    }
+
+    /// With first-estimates Jacobians `H` is taken at the landmark's first estimate, while the
+    /// predicted measurement stays at the current one.
+    #[test]
+    fn first_estimates_move_h_but_not_z() {
+        let mut f = filter(FilterConfig {
+            linearization: Linearization::FirstEstimate,
+            ..FilterConfig::default()
+        });
+        let before = f.linearize(0, 0).expect("lin");
+        let o = f.layout().landmark(0);
+        f.state.mean_mut()[o] += 0.5;
+        let after = f.linearize(0, 0).expect("lin");
+        assert_eq!(before.h_landmark, after.h_landmark);
+        assert_ne!(before.z, after.z);
+    }
+}

@@ -1,0 +1,148 @@
+//! What a step reports: per-sighting outcomes, the step's report, typed update refusals and
+//! the filter's lifetime counters; and a landmark's metadata.
+
+use serde::{Deserialize, Serialize};
+
+use crate::slam::geometry::Pose2;
+
+/// A landmark in the state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Landmark {
+    /// The client's name for it, or one the filter assigned (`"L<k>"` in unknown modes).
+    pub id: String,
+    /// Sightings that updated or created it.
+    pub observations: u64,
+    /// Evidence counter for pruning.
+    pub evidence: f64,
+    /// Its label when signatures are labels.
+    pub label: Option<f64>,
+    /// The position it was initialised at, where first-estimates Jacobians linearise its
+    /// sightings; `None` in state restored from before it was kept.
+    #[serde(default)]
+    pub first_estimate: Option<[f64; 2]>,
+}
+
+/// What happened to one sighting.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum SightingStatus {
+    /// It updated an existing landmark.
+    Updated,
+    /// It created a landmark in the state.
+    Created,
+    /// It is held as (or added to) a provisional feature outside the state.
+    Provisional,
+    /// It was refused; see the reason.
+    Rejected,
+    /// It lay between the match and new-landmark gates of some landmark and was dropped.
+    Ambiguous,
+}
+
+/// Why a sighting was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum RejectReason {
+    /// Its NIS exceeded the outlier gate.
+    OutlierGate,
+    /// The innovation covariance was not positive definite (numerical breakdown).
+    NotPositiveDefinite,
+    /// The landmark estimate sits on the sensor, where the bearing is undefined.
+    Degenerate,
+    /// Its label differs from the landmark's.
+    SignatureMismatch,
+    /// The state already holds `max_landmarks`.
+    MapFull,
+    /// With status `Ambiguous`: the step's association work budget ran out before this
+    /// sighting was decided (see [`crate::slam::association`]), so it neither updated nor created
+    /// a landmark.
+    AssociationBudget,
+}
+
+/// The per-sighting result reported back to clients.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SightingOutcome {
+    /// What happened.
+    pub status: SightingStatus,
+    /// The landmark it was applied to or created, if any.
+    pub landmark: Option<String>,
+    /// Its NIS against the landmark it was tested with, if any.
+    pub nis: Option<f64>,
+    /// Why it was refused, for `Rejected`; for `Ambiguous`, `AssociationBudget` when the
+    /// work budget left it undecided.
+    pub reason: Option<RejectReason>,
+}
+
+/// The result of one step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepReport {
+    /// One outcome per sighting, in input order.
+    pub outcomes: Vec<SightingOutcome>,
+    /// One outcome per robot-to-robot sighting, in input order (applied after the landmarks).
+    pub robot_outcomes: Vec<SightingOutcome>,
+    /// NIS of the stacked update in joint mode (with its degrees of freedom).
+    pub joint_nis: Option<(f64, usize)>,
+    /// Landmarks removed by pruning during this step.
+    pub pruned: Vec<String>,
+    /// The keyframe this step's pose was cloned into, with a smoother.
+    pub keyframe: Option<KeyframeTaken>,
+    /// An operation of the step (its prediction, a landmark's creation) was refused because
+    /// it would have made the state non-finite: the state is as before that operation, never
+    /// non-finite, but the step is not what the client asked for (see
+    /// [`super::EkfSlam::may_overflow`]).
+    pub non_finite: bool,
+}
+
+/// A step's pose cloned into a keyframe slot (see [`crate::slam::SmootherConfig`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KeyframeTaken {
+    /// The slot, `0..slots`, of the stepping robot.
+    pub slot: usize,
+    /// The final estimate of the keyframe that slot held before (marginalised now); `None` when
+    /// the slot held no keyframe yet.
+    pub retired: Option<Pose2>,
+}
+
+/// A typed refusal of one update; the state is untouched.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum UpdateError {
+    /// `S` failed its Cholesky factorisation.
+    #[error("innovation covariance is not positive definite")]
+    NotPositiveDefinite,
+    /// A landmark estimate coincides with the sensor.
+    #[error("landmark estimate coincides with the sensor")]
+    Degenerate,
+}
+
+/// Running counters over the filter's life.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct FilterStats {
+    /// Steps applied.
+    pub steps: u64,
+    /// Sightings that updated a landmark.
+    pub updates: u64,
+    /// Landmarks created in the state.
+    pub created: u64,
+    /// Sightings held provisional.
+    pub provisional: u64,
+    /// Sightings rejected, any reason.
+    pub rejected: u64,
+    /// Of those, by the outlier gate.
+    pub rejected_outlier: u64,
+    /// Sightings dropped as ambiguous.
+    pub ambiguous: u64,
+    /// Landmarks removed by pruning.
+    pub pruned: u64,
+    /// Validated controls whose prediction overflowed and was skipped.
+    pub refused_controls: u64,
+    /// Sum of the NIS of applied sightings.
+    pub nis_sum: f64,
+    /// Number of NIS values in `nis_sum`.
+    pub nis_count: u64,
+}
+
+impl From<UpdateError> for RejectReason {
+    fn from(e: UpdateError) -> Self {
+        match e {
+            UpdateError::NotPositiveDefinite => RejectReason::NotPositiveDefinite,
+            UpdateError::Degenerate => RejectReason::Degenerate,
+        }
+    }
+}

@@ -1,0 +1,131 @@
+//! Saving and restoring a filter: everything but its configuration as plain data, and the
+//! filter rebuilt from it bit for bit.
+
+use std::collections::HashMap;
+
+use nalgebra::{DMatrix, Matrix3};
+use serde::{Deserialize, Serialize};
+
+use super::{CloneRing, EkfSlam, FilterStats, Landmark};
+use crate::slam::config::{FilterConfig, RobotModel};
+use crate::slam::geometry::Pose2;
+use crate::slam::landmarks::Provisional;
+use crate::slam::layout::StateLayout;
+use crate::slam::state::GaussianState;
+
+impl EkfSlam {
+    /// Everything but the configuration, for durable snapshots and export. O(n²).
+    pub fn snapshot(&self) -> FilterSnapshot {
+        let n = self.state.dim();
+        let mut covariance_lower = Vec::with_capacity(n * (n + 1) / 2);
+        for j in 0..n {
+            covariance_lower.extend((j..n).map(|i| self.state.p(i, j)));
+        }
+        FilterSnapshot {
+            mean: self.state.mean().to_vec(),
+            covariance_lower,
+            landmarks: self.landmarks.clone(),
+            next_auto_id: self.next_auto_id,
+            provisional: self.provisional.clone(),
+            stats: self.stats.clone(),
+            clones: self.clones.clone(),
+        }
+    }
+
+    /// The filter a [`FilterSnapshot`] was taken of, given the configuration it ran with: every
+    /// later step gives bit for bit what the original would have (derived data, the name index
+    /// and the gate thresholds, are recomputed deterministically). Checks only the shape; the
+    /// values are trusted as the filter's own.
+    pub fn restore(
+        config: FilterConfig,
+        robots: &[RobotModel],
+        snap: FilterSnapshot,
+    ) -> Result<Self, SnapshotError> {
+        let n = StateLayout::new(&config, robots.len()).dim(snap.landmarks.len());
+        if snap.mean.len() != n {
+            return Err(SnapshotError::MeanLength {
+                got: snap.mean.len(),
+                want: n,
+            });
+        }
+        if snap.covariance_lower.len() != n * (n + 1) / 2 {
+            return Err(SnapshotError::CovarianceLength {
+                got: snap.covariance_lower.len(),
+                want: n * (n + 1) / 2,
+            });
+        }
+        let mut index = HashMap::with_capacity(snap.landmarks.len());
+        for (slot, lm) in snap.landmarks.iter().enumerate() {
+            if index.insert(lm.id.clone(), slot).is_some() {
+                return Err(SnapshotError::DuplicateLandmark(lm.id.clone()));
+            }
+        }
+        let mut p = DMatrix::zeros(n, n);
+        let mut values = snap.covariance_lower.iter();
+        for j in 0..n {
+            for i in j..n {
+                let v = *values.next().expect("length checked above");
+                p[(i, j)] = v;
+                p[(j, i)] = v;
+            }
+        }
+        let init: Vec<_> = robots
+            .iter()
+            .map(|m| (*m, Pose2::default(), Matrix3::zeros()))
+            .collect();
+        let mut f = Self::new(config, &init);
+        f.state = GaussianState::new(snap.mean, &p);
+        f.landmarks = snap.landmarks;
+        f.index = index;
+        f.next_auto_id = snap.next_auto_id;
+        f.provisional = snap.provisional;
+        f.stats = snap.stats;
+        if snap.clones.len() != f.clones.len() {
+            return Err(SnapshotError::Clones);
+        }
+        f.clones = snap.clones;
+        Ok(f)
+    }
+}
+
+/// An [`EkfSlam`] without its configuration: what [`EkfSlam::snapshot`] takes and
+/// [`EkfSlam::restore`] rebuilds from. Plain data, so the sessions layer can store and export it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FilterSnapshot {
+    /// The mean: the poses (3 per robot), then each landmark's components in state order.
+    pub mean: Vec<f64>,
+    /// The lower triangle of P column by column (`P[0,0], P[1,0], …, P[n-1,0], P[1,1], …`):
+    /// `n(n+1)/2` values, the half the filter keeps current, in its memory order.
+    pub covariance_lower: Vec<f64>,
+    /// Landmark metadata in state order.
+    pub landmarks: Vec<Landmark>,
+    /// Counter behind assigned names, so names stay unique after a restore.
+    pub next_auto_id: u64,
+    /// Features seen but not yet in the state.
+    pub provisional: Vec<Provisional>,
+    /// Lifetime counters.
+    pub stats: FilterStats,
+    /// Per robot, its keyframe ring (empty without a smoother).
+    #[serde(default)]
+    pub clones: Vec<CloneRing>,
+}
+
+/// Why a [`FilterSnapshot`] cannot be restored with a configuration.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SnapshotError {
+    /// The mean's length does not fit the landmark list.
+    #[error("mean has {got} components; the map needs {want}")]
+    MeanLength { got: usize, want: usize },
+    /// The covariance is not a lower triangle of the mean's dimension.
+    #[error("covariance has {got} values; the lower triangle of the state has {want}")]
+    CovarianceLength { got: usize, want: usize },
+    /// Two landmarks share a name.
+    #[error("landmark {0:?} appears twice")]
+    DuplicateLandmark(String),
+    /// The snapshot's robots are not the ones it is restored with.
+    #[error("the snapshot was taken with other robots")]
+    Robots,
+    /// The snapshot's keyframe rings do not fit the smoother it is restored with.
+    #[error("the snapshot's keyframes do not fit the smoother")]
+    Clones,
+}

@@ -1,0 +1,306 @@
+//! Updates: a linearised measurement (see [`super::jacobian`]) turned into a gated EKF update,
+//! prepared in O(n·k) and applied in one O(n²·k) pass (see the equations in [`super`]).
+
+use nalgebra::{DMatrix, DVector, Vector2, Vector5};
+
+use super::jacobian::{Linearized, Stacked};
+use super::{EkfSlam, RejectReason, RobotSighting, SightingOutcome, SightingStatus, UpdateError};
+use crate::slam::chi2;
+use crate::slam::config::{SignatureMode, UpdateOrder, IEKF_MAX_ITERATIONS, IEKF_TOLERANCE};
+use crate::slam::geometry::{wrap_angle, Pose2};
+use crate::slam::measurement::Observation;
+
+/// A single stacked update, computed but not yet applied.
+pub(crate) struct Prepared {
+    /// `W = PHᵀ L⁻ᵀ`, `n × k`, column-major.
+    w: DMatrix<f64>,
+    /// `L⁻¹ ν`.
+    white: DVector<f64>,
+    /// `νᵀ S⁻¹ ν`.
+    pub(crate) nis: f64,
+    /// Measurement dimension `k`.
+    pub(crate) dof: usize,
+}
+
+/// One sighting matched to landmark slot `slot`.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Matched<'a> {
+    pub(crate) slot: usize,
+    pub(crate) obs: &'a Observation,
+}
+
+impl EkfSlam {
+    /// Builds the stacked update for robot `r`'s sightings `items` at the current mean.
+    /// O(n·k·c).
+    pub(crate) fn prepare(&self, r: usize, items: &[Matched<'_>]) -> Result<Prepared, UpdateError> {
+        let mut stack = Stacked::default();
+        for it in items {
+            let lin = self.linearize(r, it.slot).ok_or(UpdateError::Degenerate)?;
+            let ds = match lin.dim() {
+                3 => lin.signature_innovation(it.obs, self.state.mean()),
+                _ => 0.0,
+            };
+            stack.push(&lin, lin.innovation(it.obs), ds);
+        }
+        self.prepare_rows(&stack)
+    }
+
+    /// The update for robot `a`'s sighting of robot `b`: `H` over both poses' 6 columns.
+    fn prepare_robot(&self, a: usize, s: &RobotSighting) -> Result<Prepared, UpdateError> {
+        let stack = self
+            .linearize_robot_sighting(a, s)
+            .ok_or(UpdateError::Degenerate)?;
+        self.prepare_rows(&stack)
+    }
+
+    /// The update for a stacked measurement (sparse rows of `H`, innovation, diagonal noise):
+    /// the kernel every update shares.
+    fn prepare_rows(&self, stack: &Stacked) -> Result<Prepared, UpdateError> {
+        let rows = &stack.rows;
+        let (nu, q) = (stack.nu(), stack.q());
+        let n = self.state.dim();
+        let k = rows.len();
+        // PHᵀ accumulated column by column from H's non-zero columns.
+        let mut pht = DMatrix::<f64>::zeros(n, k);
+        for (r, row) in rows.iter().enumerate() {
+            let out = pht.column_mut(r);
+            let out = out.data.into_slice_mut();
+            for &(c, h) in row {
+                self.state.axpy_col(c, h, out);
+            }
+        }
+        // S = H PHᵀ + Q, from PHᵀ's rows at H's columns.
+        let mut s = DMatrix::<f64>::zeros(k, k);
+        for (a, row) in rows.iter().enumerate() {
+            for b in 0..k {
+                s[(a, b)] = row.iter().map(|&(c, h)| h * pht[(c, b)]).sum();
+            }
+        }
+        let s = (&s + s.transpose()) * 0.5 + DMatrix::from_diagonal(&q);
+        let chol = s.cholesky().ok_or(UpdateError::NotPositiveDefinite)?;
+        let l = chol.l();
+        let linv = l
+            .solve_lower_triangular(&DMatrix::identity(k, k))
+            .ok_or(UpdateError::NotPositiveDefinite)?;
+        let white = &linv * &nu;
+        let nis = white.norm_squared();
+        let w = pht * linv.transpose();
+        // What `apply` writes must be finite too: P − WWᵀ (each entry within
+        // `max|P| + k·max|W|²`, and `max|P|` is on P's diagonal) and the mean + W·white.
+        let w_max = w.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let p_max = (0..n).map(|i| self.state.p(i, i)).fold(0.0, f64::max);
+        let m_max = self.state.mean().iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let white_sum: f64 = white.iter().map(|v| v.abs()).sum();
+        let bounded = (p_max + k as f64 * w_max * w_max).is_finite()
+            && (m_max + w_max * white_sum).is_finite();
+        if !nis.is_finite() || w.iter().any(|v| !v.is_finite()) || !bounded {
+            return Err(UpdateError::NotPositiveDefinite);
+        }
+        Ok(Prepared {
+            w,
+            white,
+            nis,
+            dof: k,
+        })
+    }
+
+    /// Applies a prepared update: O(n²·k).
+    pub(crate) fn apply(&mut self, p: Prepared) {
+        let dx = &p.w * &p.white;
+        let m = self.state.mean_mut();
+        for (mi, d) in m.iter_mut().zip(dx.iter()) {
+            *mi += d;
+        }
+        for i in self.layout.headings() {
+            m[i] = wrap_angle(m[i]);
+        }
+        self.state.downdate(p.w.as_slice(), p.dof);
+        self.stats.nis_sum += p.nis;
+        self.stats.nis_count += 1;
+    }
+
+    /// The outlier threshold for a `k`-dimensional innovation.
+    pub(super) fn outlier_threshold(&self, k: usize) -> f64 {
+        if k < self.outlier_threshold.len() {
+            self.outlier_threshold[k]
+        } else {
+            chi2::quantile(self.config.association.outlier_gate, k)
+        }
+    }
+
+    /// Updates both poses with robot `a`'s sighting of another robot, gated.
+    pub(super) fn update_robot(&mut self, a: usize, s: &RobotSighting) -> SightingOutcome {
+        match self.prepare_robot(a, s) {
+            Err(e) => self.rejected(None, None, e.into()),
+            Ok(p) if p.nis > self.outlier_threshold(p.dof) => {
+                self.stats.rejected_outlier += 1;
+                self.rejected(None, Some(p.nis), RejectReason::OutlierGate)
+            }
+            Ok(p) => {
+                let nis = p.nis;
+                self.apply(p);
+                self.stats.updates += 1;
+                SightingOutcome {
+                    status: SightingStatus::Updated,
+                    landmark: None,
+                    nis: Some(nis),
+                    reason: None,
+                }
+            }
+        }
+    }
+
+    /// Updates landmark `slot` with robot `r`'s sighting, gated; returns the outcome.
+    pub(crate) fn update_one(
+        &mut self,
+        r: usize,
+        slot: usize,
+        obs: &Observation,
+    ) -> SightingOutcome {
+        let id = self.landmarks[slot].id.clone();
+        if let Some(out) = self.label_mismatch(slot, obs) {
+            return out;
+        }
+        let prepared = match self.config.update {
+            UpdateOrder::Iterated if self.layout.landmark_dim() == 2 => {
+                self.prepare_iterated(r, slot, obs)
+            }
+            _ => self.prepare(r, &[Matched { slot, obs }]),
+        };
+        match prepared {
+            Err(e) => self.rejected(Some(id), None, e.into()),
+            Ok(p) if p.nis > self.outlier_threshold(p.dof) => {
+                self.stats.rejected_outlier += 1;
+                self.rejected(Some(id), Some(p.nis), RejectReason::OutlierGate)
+            }
+            Ok(p) => {
+                let nis = p.nis;
+                self.apply(p);
+                self.seen(slot);
+                SightingOutcome {
+                    status: SightingStatus::Updated,
+                    landmark: Some(id),
+                    nis: Some(nis),
+                    reason: None,
+                }
+            }
+        }
+    }
+
+    /// An iterated EKF update of one sighting (Bell & Cathey 1993), prepared but not applied.
+    ///
+    /// Gauss-Newton on `|z − h(x)|²_R + |x − x̄|²_P` over the robot and landmark block
+    /// `x_C` only, with `P_CC` (5×5) and `R` fixed at the prior's predicted range:
+    ///
+    /// ```text
+    /// xᵢ₊₁ = x̄ + P_CC Hᵢᵀ Sᵢ⁻¹ νᵢ,   νᵢ = z − h(xᵢ) − Hᵢ (x̄ − xᵢ),   Sᵢ = Hᵢ P_CC Hᵢᵀ + R
+    /// ```
+    ///
+    /// from `x₀ = x̄`, until the step is below [`IEKF_TOLERANCE`] or [`IEKF_MAX_ITERATIONS`].
+    /// The first iteration is the EKF update; its NIS is the one gated and reported. The whole
+    /// state then takes one update with the last `Hᵢ` and `νᵢ`, which moves `x_C` to `xᵢ₊₁` and
+    /// the rest of the mean by the same gain, and downdates P once: O(n²) as the EKF.
+    fn prepare_iterated(
+        &self,
+        robot: usize,
+        slot: usize,
+        obs: &Observation,
+    ) -> Result<Prepared, UpdateError> {
+        let o = self.layout.landmark(slot);
+        let ro = self.layout.robot(robot);
+        let idx = [ro, ro + 1, ro + 2, o, o + 1];
+        let pcc = self.state.block(&idx);
+        let pcc = nalgebra::Matrix5::from_fn(|r, c| pcc[(r, c)]);
+        let prior = Vector5::from_fn(|r, _| self.state.mean()[idx[r]]);
+        let r = self
+            .linearize(robot, slot)
+            .ok_or(UpdateError::Degenerate)?
+            .noise;
+        // The linearisation at x, with R kept at the prior's, and ν = z − h(x) − H (x̄ − x).
+        let at = |x: &Vector5<f64>| -> Option<(Linearized, Vector2<f64>)> {
+            let pose = Pose2::new(x[0], x[1], x[2]);
+            let mut lin = self.linearize_at(robot, slot, &pose, &Vector2::new(x[3], x[4]))?;
+            lin.noise = r;
+            let mut dx = prior - x;
+            dx[2] = wrap_angle(dx[2]);
+            let h = lin.h_robot * dx.fixed_rows::<3>(0) + lin.h_landmark * dx.fixed_rows::<2>(3);
+            let nu = Vector2::new(
+                obs.range - lin.z[0] - h[0],
+                wrap_angle(obs.bearing - lin.z[1] - h[1]),
+            );
+            Some((lin, nu))
+        };
+        let mut x = prior;
+        let (mut last, mut nis0) = (None, None);
+        for _ in 0..IEKF_MAX_ITERATIONS {
+            let (lin, nu) = at(&x).ok_or(UpdateError::Degenerate)?;
+            let mut h = nalgebra::Matrix2x5::zeros();
+            h.fixed_view_mut::<2, 3>(0, 0).copy_from(&lin.h_robot);
+            h.fixed_view_mut::<2, 2>(0, 3).copy_from(&lin.h_landmark);
+            let pht = pcc * h.transpose();
+            let s = h * pht + lin.noise;
+            let s_inv = s.try_inverse().ok_or(UpdateError::NotPositiveDefinite)?;
+            let nis = nu.dot(&(s_inv * nu));
+            if !nis.is_finite() {
+                return Err(UpdateError::NotPositiveDefinite);
+            }
+            nis0.get_or_insert(nis);
+            let mut next = prior + pht * (s_inv * nu);
+            next[2] = wrap_angle(next[2]);
+            let mut step = next - x;
+            step[2] = wrap_angle(step[2]);
+            last = Some((lin, nu));
+            x = next;
+            if step.amax() < IEKF_TOLERANCE {
+                break;
+            }
+        }
+        let (lin, nu) = last.expect("at least one iteration");
+        let mut stack = Stacked::default();
+        stack.push(&lin, nu, 0.0);
+        let mut p = self.prepare_rows(&stack)?;
+        p.nis = nis0.expect("at least one iteration");
+        Ok(p)
+    }
+
+    pub(super) fn label_mismatch(
+        &mut self,
+        slot: usize,
+        obs: &Observation,
+    ) -> Option<SightingOutcome> {
+        if self.config.signature != SignatureMode::Label {
+            return None;
+        }
+        match (self.landmarks[slot].label, obs.signature) {
+            (Some(a), Some(b)) if a != b => {
+                let id = self.landmarks[slot].id.clone();
+                Some(self.rejected(Some(id), None, RejectReason::SignatureMismatch))
+            }
+            _ => None,
+        }
+    }
+
+    pub(super) fn seen(&mut self, slot: usize) {
+        self.stats.updates += 1;
+        let lm = &mut self.landmarks[slot];
+        lm.observations += 1;
+        if let Some(p) = self.config.landmarks.prune {
+            lm.evidence = (lm.evidence + p.hit).min(p.max);
+        }
+    }
+
+    pub(crate) fn rejected(
+        &mut self,
+        landmark: Option<String>,
+        nis: Option<f64>,
+        reason: RejectReason,
+    ) -> SightingOutcome {
+        self.stats.rejected += 1;
+        SightingOutcome {
+            status: SightingStatus::Rejected,
+            landmark,
+            nis,
+            reason: Some(reason),
+        }
+    }
+}
