@@ -293,32 +293,6 @@ fn dense_augment(f: &EkfSlam, r: usize, o: &Observation) -> (DVector<f64>, DMatr
 }
 
 #[test]
-fn single_robot_filter_is_the_one_robot_case_bit_for_bit() {
-    let cfg = FilterConfig {
-        motion_noise: models()[0].motion_noise,
-        sensor: models()[0].sensor,
-        ..config()
-    };
-    let pose = Pose2::new(0.5, -0.2, 0.3);
-    let p0 = Matrix3::identity() * 0.01;
-    let mut a = EkfSlam::new(cfg.clone(), &[(cfg.robot_model(), pose, p0)]);
-    let mut b = EkfSlam::new(cfg.clone(), &[(cfg.robot_model(), pose, p0)]);
-    let mut rng = Lcg(5);
-    for k in 0..30 {
-        let u = control_for(&MotionModel::Velocity, &mut rng);
-        let obs = [
-            sighting(&mut rng, &format!("L{}", k % 7)),
-            sighting(&mut rng, &format!("L{}", (k * 3) % 7)),
-        ];
-        let ra = a.step(0, Some(&u), &obs, &[]).unwrap();
-        let rb = b.step(0, Some(&u), &obs, &[]).unwrap();
-        assert_eq!(ra, rb);
-    }
-    assert_eq!(a.state(), b.state());
-    assert_eq!(a.snapshot(), b.snapshot());
-}
-
-#[test]
 fn prediction_of_each_robot_matches_dense_reference_and_leaves_the_others() {
     for seed in 0..4 {
         for r in 0..3 {

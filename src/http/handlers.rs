@@ -19,9 +19,11 @@ use super::etag::{cached, matches, tag};
 use super::extract::{ApiJson, ApiJsonOrDefault, ApiQuery, NoQuery};
 use super::finite::FiniteJson;
 use super::AppState;
-use crate::sessions::{Admission, Entity, MapSnapshot, Session};
+use crate::sessions::{Admission, Entity, MapSnapshot, Session, TrajectoryRange};
 
-/// Default bound on `n` for `GET /state` (1000 landmarks).
+/// Default bound on `n` for `GET /state`: one robot without clones and 1000 landmarks of two
+/// components (fewer with more robots, clones or signatures as state; see
+/// [`crate::slam::StateLayout::dim`]).
 pub const STATE_MAX_DEFAULT: usize = 2003;
 /// Largest `?max=` accepted by `GET /state` and covariance queries.
 pub const STATE_MAX_CAP: usize = 4003;
@@ -630,8 +632,12 @@ pub(super) async fn trajectory_page(
     limit: usize,
 ) -> Result<Response, ApiError> {
     locked_read(s, headers, move |s| {
-        let (version, pts) =
-            s.robot_trajectory_as(robot, q.since, limit, q.smoothed.unwrap_or(false))?;
+        let (version, pts) = s.trajectory(TrajectoryRange {
+            robot,
+            since: q.since,
+            limit,
+            smoothed: q.smoothed.unwrap_or(false),
+        })?;
         Ok((
             version,
             TrajectoryResponse {

@@ -38,7 +38,7 @@ pub use registry::{
 pub use session::{
     BatchResult, Checkpoint, CovarianceBlock, Entity, FleetProgress, KeyframeRecord,
     LandmarkStatus, LandmarkView, MapSnapshot, RobotProgress, RobotView, Session, SessionStats,
-    StateCopy, StepInput, StepOutcome, StepStatus, TrajectoryPoint,
+    StateCopy, StepInput, StepOutcome, StepStatus, TrajectoryPoint, TrajectoryRange,
 };
 pub use spec::{Fleet, RobotSpec, SessionSpec, SpecError};
 pub use store::{Durability, Store, StoreConfig, StoreCounters, StoreError};

@@ -1,0 +1,269 @@
+//! Checkpoints: a session's whole state as plain data, for the store and export, its checks
+//! on import, and the session state rebuilt from one.
+
+use std::collections::{HashSet, VecDeque};
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+use super::ordering::{FleetProgress, Ordering};
+use super::robot_models;
+use super::smoothing::KeyframeRecord;
+use super::state::SessionState;
+use super::views::{SessionStats, TrajectoryPoint};
+use crate::sessions::seqs::SeqRuns;
+use crate::sessions::spec::{Fleet, SessionSpec};
+use crate::sessions::store::CheckpointRecord;
+use crate::slam::{EkfSlam, FilterSnapshot, SnapshotError};
+
+/// A session's whole state after some batch: what the store checkpoints and export carries.
+/// Restored with the session's spec it gives a session whose every later batch answers bit for
+/// bit as the original's would.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Checkpoint {
+    /// The filter without its configuration (that is in the spec).
+    pub filter: FilterSnapshot,
+    /// Highest seq applied.
+    pub last_seq: Option<u64>,
+    /// The applied seqs a single-robot session remembers (see [`super::seqs`]); `None` in a
+    /// state stored before they were, which then counts every seq up to `last_seq` as applied.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub applied_seqs: Option<SeqRuns>,
+    /// Stamp of the last applied step that had one.
+    pub last_stamp: Option<f64>,
+    /// Session version.
+    pub version: u64,
+    /// Batches accepted: the log position this state is at.
+    pub batches: u64,
+    /// Steps applied.
+    pub steps_applied: u64,
+    /// Steps skipped as duplicates.
+    pub steps_duplicate: u64,
+    /// Time spent in the filter.
+    pub apply_time_total: Duration,
+    /// Longest single step.
+    pub apply_time_max_step: Duration,
+    /// Index the next trajectory point gets.
+    pub next_index: u64,
+    /// The kept trajectory, oldest first.
+    pub trajectory: Vec<TrajectoryPoint>,
+    /// The ordering state of a multi-robot session; `None` for a single robot.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fleet: Option<FleetProgress>,
+    /// With a smoother: the keyframes back to the oldest kept trajectory point, oldest first.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub keyframes: Vec<KeyframeRecord>,
+}
+
+impl Checkpoint {
+    /// Checks an imported state against the spec it comes with: shapes, finite numbers, a
+    /// non-negative covariance diagonal, valid and unique names, the spec's map limit, and an
+    /// ordered trajectory. (Positive semi-definiteness is not re-checked: O(n³).)
+    pub fn check_import(&self, spec: &SessionSpec, fleet: &Fleet) -> Result<(), String> {
+        if !self.is_finite() {
+            return Err("every number must be finite".into());
+        }
+        let f = &self.filter;
+        let limit = spec.filter.landmarks.max_landmarks;
+        if f.landmarks.len() > limit {
+            return Err(format!(
+                "{} landmarks; the session allows {limit}",
+                f.landmarks.len()
+            ));
+        }
+        let mut names = HashSet::new();
+        let ids = f.landmarks.iter().map(|l| &l.id);
+        for id in ids.chain(f.provisional.iter().map(|p| &p.id)) {
+            if !crate::slam::is_valid_landmark_name(id) {
+                return Err("landmark names must be 1 to 128 characters".into());
+            }
+            if !names.insert(id.as_str()) {
+                return Err(format!("landmark {id:?} appears twice"));
+            }
+        }
+        let models = robot_models(spec, fleet);
+        let filter =
+            EkfSlam::restore(spec.filter.clone(), &models, f.clone()).map_err(|e| e.to_string())?;
+        if self.fleet.as_ref().map(|p| p.robots.len()) != fleet.is_multi().then_some(models.len()) {
+            return Err("the state's robots are not the session's".into());
+        }
+        if let Some(p) = &self.fleet {
+            if p.pending.iter().any(|s| s.robot >= models.len()) {
+                return Err("a queued step names a robot the session does not have".into());
+            }
+            let seqs_ok = p.accepted.is_empty()
+                || (p.accepted.len() == p.robots.len()
+                    && p.accepted
+                        .iter()
+                        .zip(&p.robots)
+                        .all(|(a, r)| a.is_valid() && a.last() == r.seq));
+            if !seqs_ok {
+                return Err(
+                    "accepted seqs must be ascending runs ending at each robot's seq".into(),
+                );
+            }
+        }
+        let seqs_ok = self
+            .applied_seqs
+            .as_ref()
+            .is_none_or(|a| self.fleet.is_none() && a.is_valid() && a.last() == self.last_seq);
+        if !seqs_ok {
+            return Err("applied seqs must be ascending runs ending at last_seq".into());
+        }
+        let st = filter.state();
+        if (0..st.dim()).any(|i| st.p(i, i) < 0.0) {
+            return Err("the covariance has a negative variance".into());
+        }
+        if f.provisional
+            .iter()
+            .any(|p| p.covariance[(0, 0)] < 0.0 || p.covariance[(1, 1)] < 0.0)
+        {
+            return Err("a provisional feature has a negative variance".into());
+        }
+        let ordered = self.trajectory.windows(2).all(|w| w[0].index < w[1].index);
+        let bounded = self
+            .trajectory
+            .last()
+            .is_none_or(|p| p.index < self.next_index);
+        if !ordered || !bounded {
+            return Err("trajectory indices must increase and stay below next_index".into());
+        }
+        let slots = spec.filter.clone_slots();
+        let robots = filter.robot_count();
+        let kf_ok = self.keyframes.is_empty() == (slots == 0)
+            && self
+                .keyframes
+                .iter()
+                .all(|k| k.robot < robots && k.slot < slots && k.index < self.next_index)
+            && self.keyframes.windows(2).all(|w| w[0].index <= w[1].index);
+        if !kf_ok {
+            return Err("keyframes must match the smoother, its robots and the trajectory".into());
+        }
+        if self
+            .steps_applied
+            .checked_add(self.steps_duplicate)
+            .is_none()
+        {
+            return Err("step counters overflow".into());
+        }
+        Ok(())
+    }
+
+    /// True when every number is finite (what JSON can carry and an import accepts).
+    pub fn is_finite(&self) -> bool {
+        let f = &self.filter;
+        let fin = |v: &f64| v.is_finite();
+        f.mean.iter().all(fin)
+            && f.covariance_lower.iter().all(fin)
+            && f.landmarks
+                .iter()
+                .all(|l| l.evidence.is_finite() && l.label.is_none_or(|v| v.is_finite()))
+            && f.provisional.iter().all(|p| {
+                p.position.iter().all(fin)
+                    && p.covariance.iter().all(fin)
+                    && p.label.is_none_or(|v| v.is_finite())
+            })
+            && f.stats.nis_sum.is_finite()
+            && self.last_stamp.is_none_or(|v| v.is_finite())
+            && self
+                .trajectory
+                .iter()
+                .all(|p| p.pose.is_finite() && p.stamp.is_none_or(|v| v.is_finite()))
+            && self.keyframes.iter().all(|k| {
+                k.filtered.is_finite()
+                    && k.retired.is_none_or(|p| p.is_finite())
+                    && k.stamp.is_none_or(|v| v.is_finite())
+            })
+            && self
+                .filter
+                .clones
+                .iter()
+                .all(|r| r.clock.is_finite() && r.last.is_finite())
+    }
+}
+
+impl SessionState {
+    /// The state a checkpoint describes; the trajectory keeps its newest `capacity` points.
+    pub(super) fn from_checkpoint(
+        spec: &SessionSpec,
+        fleet: &Fleet,
+        c: Checkpoint,
+        capacity: usize,
+    ) -> Result<Self, SnapshotError> {
+        let filter = EkfSlam::restore(spec.filter.clone(), &robot_models(spec, fleet), c.filter)?;
+        if c.fleet.is_some() != fleet.is_multi()
+            || c.fleet
+                .as_ref()
+                .is_some_and(|p| p.robots.len() != fleet.robots.len())
+        {
+            return Err(SnapshotError::Robots);
+        }
+        let mut trajectory = VecDeque::from(c.trajectory);
+        while trajectory.len() > capacity.max(1) {
+            trajectory.pop_front();
+        }
+        Ok(Self {
+            keyframes: VecDeque::from(c.keyframes),
+            filter,
+            last_stamp: c.last_stamp,
+            version: c.version,
+            trajectory,
+            next_index: c.next_index,
+            stats: SessionStats {
+                batches: c.batches,
+                steps_applied: c.steps_applied,
+                steps_duplicate: c.steps_duplicate,
+                apply_time_total: c.apply_time_total,
+                apply_time_max_step: c.apply_time_max_step,
+                ..SessionStats::default()
+            },
+            checkpointed: c.batches,
+            segmented: c.next_index,
+            ordering: if fleet.is_multi() {
+                Ordering::stamped(fleet, c.fleet)
+            } else {
+                let applied = c.applied_seqs.unwrap_or_else(|| SeqRuns::upto(c.last_seq));
+                Ordering::arrival(applied, c.last_seq)
+            },
+            non_finite: false,
+        })
+    }
+
+    /// The store's record of the state: all of it but the trajectory points already stored.
+    pub(super) fn record(&self, capacity: usize) -> CheckpointRecord {
+        let front = self.trajectory.front().map_or(self.next_index, |p| p.index);
+        let stored = usize::try_from(self.segmented.saturating_sub(front)).unwrap_or(usize::MAX);
+        let fresh = self.trajectory.iter().skip(stored);
+        let keep_from = self.next_index.saturating_sub(capacity as u64);
+        CheckpointRecord::new(&self.checkpoint(false), fresh, keep_from)
+    }
+
+    /// The whole state (the trajectory only `with_trajectory`), for the store and export.
+    /// O(n²).
+    pub(super) fn checkpoint(&self, with_trajectory: bool) -> Checkpoint {
+        Checkpoint {
+            filter: self.filter.snapshot(),
+            last_seq: self.ordering.last_seq(),
+            applied_seqs: (!self.ordering.is_stamped())
+                .then(|| self.ordering.progress.accepted[0].clone()),
+            last_stamp: self.last_stamp,
+            version: self.version,
+            batches: self.stats.batches,
+            steps_applied: self.stats.steps_applied,
+            steps_duplicate: self.stats.steps_duplicate,
+            apply_time_total: self.stats.apply_time_total,
+            apply_time_max_step: self.stats.apply_time_max_step,
+            next_index: self.next_index,
+            trajectory: if with_trajectory {
+                self.trajectory.iter().copied().collect()
+            } else {
+                Vec::new()
+            },
+            fleet: self
+                .ordering
+                .is_stamped()
+                .then(|| self.ordering.progress.clone()),
+            keyframes: self.keyframes.iter().copied().collect(),
+        }
+    }
+}
