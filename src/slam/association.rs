@@ -754,9 +754,11 @@ fn hungarian(n: usize, m: usize, a: &[f64]) -> Vec<usize> {
     ans
 }
 
-/// What the joint covariance needs of one candidate: with `H = [H_r | H_m]` at the current
-/// estimate, `U = H P[(r, j), r]` (2×3) and `W = P[r, j] H_mᵀ` (3×2), so that the block of `C`
-/// between candidates `a` and `b` is `U_a H_rbᵀ + H_ra W_b + H_ma P[j_a, j_b] H_mbᵀ`.
+/// What the joint covariance needs of one candidate: with `H = [H_r | H_m]` (the filter's
+/// linearisation, see [`crate::slam::filter`]), `U = H P[(r, j), r]` (2×3) and
+/// `W = P[r, j] H_mᵀ` (3×2), so that the range-bearing block of `C` between candidates `a` and
+/// `b` is `U_a H_rbᵀ + H_ra W_b + H_ma P[j_a, j_b] H_mbᵀ`. With the signature as state each
+/// pairing adds a third row, `H_s = e_s`, whose blocks read P directly (see [`SignatureRow`]).
 struct JointRow {
     u: Matrix2x3<f64>,
     w: Matrix3x2<f64>,
@@ -764,6 +766,17 @@ struct JointRow {
     off: usize,
     /// Measurement noise variances (range, bearing).
     q: Vector2<f64>,
+    /// With the signature as state: its row.
+    sig: Option<SignatureRow>,
+}
+
+/// The signature row of a pairing: `C[s_a, ·] = P[s_a, r] H_rᵀ + P[s_a, j] H_mᵀ` against a
+/// range-bearing row, `P[s_a, s_b]` against a signature row.
+struct SignatureRow {
+    /// `P[s, r]`: the signature's covariance with the robot's pose.
+    pr: Vector3<f64>,
+    /// The signature's noise variance σs².
+    q: f64,
 }
 
 /// The [`JointRow`] of each candidate some gated pair names, for robot `r`'s sightings: built
@@ -790,6 +803,13 @@ fn joint_rows(
             w: pjr.transpose() * c.h_m.transpose(),
             off,
             q: c.q,
+            sig: match f.config().signature {
+                SignatureMode::State { std } => Some(SignatureRow {
+                    pr: Vector3::from_fn(|k, _| p(off + 2, ro + k)),
+                    q: std * std,
+                }),
+                _ => None,
+            },
         });
     }
     rows
@@ -816,6 +836,10 @@ fn jcbb(
         per_obs: vec![Vec::new(); m],
         cands,
         rows: &rows,
+        kz: match f.config().signature {
+            SignatureMode::State { .. } => 3,
+            _ => 2,
+        },
         budget,
         match_gate: f.config().association.match_gate,
         thresholds: vec![0.0],
@@ -870,6 +894,8 @@ struct Jcbb<'a> {
     per_obs: Vec<Vec<(usize, f64)>>,
     cands: &'a [Candidate],
     rows: &'a [Option<JointRow>],
+    /// Rows of `H` per pairing: 2, or 3 with the signature as state.
+    kz: usize,
     budget: &'a mut Budget,
     match_gate: f64,
     /// `χ²(match_gate, 2p)` for a hypothesis of `p` pairings, computed as needed.
@@ -1033,6 +1059,8 @@ impl Jcbb<'_> {
     /// Pairs sighting `level` with candidate `c` on the path if the joint hypothesis of
     /// `pairs` pairings stays compatible; says whether it did. Out of budget: sets `exhausted`
     /// and pairs nothing.
+    // Index loops: the arithmetic is a packed Cholesky factor's, row by row.
+    #[allow(clippy::needless_range_loop)]
     fn extend(&mut self, level: usize, c: usize, pairs: usize) -> bool {
         let p = self.path.len();
         if !self.budget.spend(extension_cost(p)) {
@@ -1045,56 +1073,106 @@ impl Jcbb<'_> {
             .as_ref()
             .expect("joint row of a gated candidate");
         let state = self.f.state();
-        // The new block row of C against the path's pairings, and its diagonal block.
-        let block = |b: &JointRow, cb: &Candidate| -> Matrix2<f64> {
+        // The new block row of C against the path's pairings, and its diagonal block (the
+        // first `kz` rows and columns of each).
+        let block = |b: &JointRow, cb: &Candidate| -> [[f64; 3]; 3] {
             let pjj = Matrix2::from_fn(|i, j| state.p(a.off + i, b.off + j));
-            a.u * cb.h_r.transpose() + cand.h_r * b.w + cand.h_m * pjj * cb.h_m.transpose()
+            let m = a.u * cb.h_r.transpose() + cand.h_r * b.w + cand.h_m * pjj * cb.h_m.transpose();
+            let mut out = [
+                [m[(0, 0)], m[(0, 1)], 0.0],
+                [m[(1, 0)], m[(1, 1)], 0.0],
+                [0.0; 3],
+            ];
+            if let (Some(sa), Some(sb)) = (&a.sig, &b.sig) {
+                for i in 0..2 {
+                    out[i][2] = (0..3).map(|k| cand.h_r[(i, k)] * sb.pr[k]).sum::<f64>()
+                        + (0..2)
+                            .map(|k| cand.h_m[(i, k)] * state.p(a.off + k, b.off + 2))
+                            .sum::<f64>();
+                    out[2][i] = (0..3).map(|k| sa.pr[k] * cb.h_r[(i, k)]).sum::<f64>()
+                        + (0..2)
+                            .map(|k| state.p(a.off + 2, b.off + k) * cb.h_m[(i, k)])
+                            .sum::<f64>();
+                }
+                out[2][2] = state.p(a.off + 2, b.off + 2);
+            }
+            out
         };
-        let q = 2 * p;
-        let mut x0 = Vec::with_capacity(q + 1);
-        let mut x1 = Vec::with_capacity(q + 2);
+        let kz = self.kz;
+        let q = kz * p;
+        let mut xs: Vec<Vec<f64>> = (0..kz).map(|i| Vec::with_capacity(q + i + 1)).collect();
         for &(_, cb) in &self.path {
             let b = self.rows[cb].as_ref().expect("joint row");
             let blk = block(b, &self.cands[cb]);
-            x0.extend_from_slice(&[blk[(0, 0)], blk[(0, 1)]]);
-            x1.extend_from_slice(&[blk[(1, 0)], blk[(1, 1)]]);
+            for (x, row) in xs.iter_mut().zip(&blk) {
+                x.extend_from_slice(&row[..kz]);
+            }
         }
         let diag = block(a, cand);
         // Forward substitution: the new rows of L left of the diagonal.
         for row in 0..q {
             let lr = &self.l[row * (row + 1) / 2..row * (row + 1) / 2 + row + 1];
-            let (mut s0, mut s1) = (x0[row], x1[row]);
-            for t in 0..row {
-                s0 -= lr[t] * x0[t];
-                s1 -= lr[t] * x1[t];
+            for x in xs.iter_mut() {
+                let mut s = x[row];
+                for t in 0..row {
+                    s -= lr[t] * x[t];
+                }
+                x[row] = s / lr[row];
             }
-            x0[row] = s0 / lr[row];
-            x1[row] = s1 / lr[row];
         }
         let dot = |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
-        let l00 = (diag[(0, 0)] + a.q[0] - dot(&x0, &x0)).sqrt();
-        let l10 = (diag[(1, 0)] - dot(&x1, &x0)) / l00;
-        let l11 = (diag[(1, 1)] + a.q[1] - dot(&x1, &x1) - l10 * l10).sqrt();
+        // The new diagonal block of L: the Cholesky factor of what is left of `diag + Q`.
+        let noise = [a.q[0], a.q[1], a.sig.as_ref().map_or(0.0, |s| s.q)];
+        let mut l = [[0.0f64; 3]; 3];
+        for i in 0..kz {
+            for j in 0..=i {
+                let mut v = if i == j {
+                    diag[i][i] + noise[i]
+                } else {
+                    diag[i][j]
+                };
+                v -= dot(&xs[i], &xs[j]);
+                for t in 0..j {
+                    v -= l[i][t] * l[j][t];
+                }
+                l[i][j] = if i == j { v.sqrt() } else { v / l[j][j] };
+            }
+        }
         // Not positive definite (a NaN root) or degenerate: incompatible.
-        let positive = l00 > 0.0 && l11 > 0.0;
+        let positive = (0..kz).all(|i| l[i][i] > 0.0);
         if !positive {
             return false;
         }
-        let nu = innovation(cand, &self.obs[self.unnamed[level]]);
-        let y0 = (nu[0] - dot(&x0, &self.y)) / l00;
-        let y1 = (nu[1] - dot(&x1, &self.y) - l10 * y0) / l11;
-        let d2 = self.d2[p] + y0 * y0 + y1 * y1;
+        let o = &self.obs[self.unnamed[level]];
+        let e = innovation(cand, o);
+        let ds = match kz {
+            3 => {
+                let mean = state.mean()[a.off + 2];
+                o.signature.unwrap_or(mean) - mean
+            }
+            _ => 0.0,
+        };
+        let nu = [e[0], e[1], ds];
+        let mut ys = [0.0f64; 3];
+        let mut d2 = self.d2[p];
+        for i in 0..kz {
+            let mut v = nu[i] - dot(&xs[i], &self.y);
+            for t in 0..i {
+                v -= l[i][t] * ys[t];
+            }
+            ys[i] = v / l[i][i];
+            d2 += ys[i] * ys[i];
+        }
         // A NaN distance is incompatible too.
         let compatible = d2 <= threshold;
         if !compatible {
             return false;
         }
-        x0.push(l00);
-        x1.push(l10);
-        x1.push(l11);
-        self.l.extend_from_slice(&x0);
-        self.l.extend_from_slice(&x1);
-        self.y.extend_from_slice(&[y0, y1]);
+        for (i, x) in xs.iter_mut().enumerate() {
+            x.extend_from_slice(&l[i][..=i]);
+            self.l.extend_from_slice(x);
+        }
+        self.y.extend_from_slice(&ys[..kz]);
         self.d2.push(d2);
         self.path.push((level, c));
         self.on_path[c] = true;
@@ -1106,7 +1184,7 @@ impl Jcbb<'_> {
     fn retract(&mut self, level: usize) {
         let (at, c) = self.path.pop().expect("a pairing to undo");
         debug_assert_eq!(at, level);
-        let q = 2 * self.path.len();
+        let q = self.kz * self.path.len();
         self.l.truncate(q * (q + 1) / 2);
         self.y.truncate(q);
         self.d2.pop();
@@ -1467,6 +1545,10 @@ mod tests {
             per_obs: Vec::new(),
             cands,
             rows,
+            kz: match f.config().signature {
+                SignatureMode::State { .. } => 3,
+                _ => 2,
+            },
             budget,
             match_gate: 1.0,
             thresholds: vec![0.0],
@@ -1504,11 +1586,11 @@ mod tests {
         let model = cfg.robot_model();
         let cov = Matrix3::from_diagonal(&nalgebra::Vector3::new(0.05, 0.05, 0.01));
         let mut f = EkfSlam::new(cfg, &[(model, Pose2::default(), cov)]);
-        for (k, (x, y)) in [(4.0, 1.0), (5.0, -2.0), (6.0, 0.5)]
+        for (k, (x, y)) in [(4.0f64, 1.0f64), (5.0, -2.0), (6.0, 0.5)]
             .into_iter()
             .enumerate()
         {
-            let o = Observation::known((x as f64).hypot(y), (y as f64).atan2(x), &format!("L{k}"));
+            let o = Observation::known(x.hypot(y), y.atan2(x), format!("L{k}"));
             f.add_landmark(0, Some(format!("L{k}")), &o).unwrap();
         }
         // Move the estimates away from their first estimates.
@@ -1568,5 +1650,91 @@ mod tests {
             let direct = joint_d2_direct(&f, std::slice::from_ref(&old), &obs[c..=c], &[(0, 0)]);
             assert!((direct - gate).abs() > 1e-6 * gate, "{direct} vs {gate}");
         }
+    }
+
+    /// With the signature as state, JCBB's joint distance carries each pairing's signature
+    /// row: the incremental distance of a hypothesis is the NIS of the stacked update the
+    /// filter would make of it (its `H`, innovation and noise from the one Jacobian builder).
+    #[test]
+    fn jcbb_joint_distance_has_the_signature_row() {
+        let cfg = FilterConfig {
+            association: AssociationConfig {
+                mode: AssociationMode::Jcbb,
+                ..Default::default()
+            },
+            signature: SignatureMode::State { std: 0.2 },
+            ..Default::default()
+        };
+        let model = cfg.robot_model();
+        let cov = Matrix3::from_diagonal(&nalgebra::Vector3::new(0.05, 0.05, 0.01));
+        let mut f = EkfSlam::new(cfg, &[(model, Pose2::default(), cov)]);
+        for k in 0..6 {
+            let (x, y) = (4.0 + k as f64, 1.5 * (k as f64 - 2.5));
+            let mut o = Observation::known(x.hypot(y), y.atan2(x), format!("L{k}"));
+            o.signature = Some(k as f64);
+            f.add_landmark(0, Some(format!("L{k}")), &o).unwrap();
+        }
+        // Correlate the signatures with the rest through a few joint updates.
+        f.set_update_order(crate::slam::UpdateOrder::Joint);
+        for round in 0..3 {
+            let obs: Vec<Observation> = (0..6)
+                .map(|k| {
+                    let mut o = perfect(&f)[k].clone();
+                    o.landmark = Some(format!("L{k}"));
+                    o.range += 0.02 * (round as f64 - 1.0);
+                    o.signature = Some(k as f64 + 0.1 * round as f64);
+                    o
+                })
+                .collect();
+            f.step(0, None, &obs, &[]).unwrap();
+        }
+        let mut obs = perfect(&f);
+        for (k, o) in obs.iter_mut().enumerate() {
+            o.range += 0.03 * ((k % 3) as f64 - 1.0);
+            o.signature = Some(k as f64 + 0.15);
+        }
+        let unnamed: Vec<usize> = (0..obs.len()).collect();
+        let cands = candidates(&f, 0, 1e9);
+        let pairs: Vec<Vec<Pair>> = (0..cands.len())
+            .map(|c| {
+                let p = Pair {
+                    cand: c,
+                    slot: cands[c].slot,
+                    d2: 0.0,
+                    cost: 0.0,
+                };
+                vec![p]
+            })
+            .collect();
+        let rows = joint_rows(&f, 0, &pairs, &cands);
+        let mut budget = unlimited();
+        let mut search = search_for(&f, &obs, &unnamed, &cands, &rows, &mut budget);
+        let mut stack = crate::slam::filter::jacobian::Stacked::default();
+        for (i, o) in obs.iter().enumerate() {
+            let c = (i * 5) % cands.len();
+            assert!(search.extend(i, c, i + 1));
+            let lin = f.linearize(0, cands[c].slot).unwrap();
+            let ds = lin.signature_innovation(o, f.state().mean());
+            stack.push(&lin, lin.innovation(o), ds);
+            let n = f.state().dim();
+            let h = DMatrix::from_fn(stack.rows.len(), n, |r, col| {
+                stack.rows[r]
+                    .iter()
+                    .find(|e| e.0 == col)
+                    .map_or(0.0, |e| e.1)
+            });
+            let s = &h * f.state().to_matrix() * h.transpose() + DMatrix::from_diagonal(&stack.q());
+            let nu = stack.nu();
+            let direct = nu.dot(&s.cholesky().unwrap().solve(&nu));
+            let inc = *search.d2.last().unwrap();
+            assert!(
+                (inc - direct).abs() <= 1e-9 * direct.max(1.0),
+                "{} pairings: incremental {inc} vs the update's NIS {direct}",
+                i + 1
+            );
+        }
+        // The signature rows matter: the same hypothesis without them is another distance.
+        let planar = joint_d2_direct(&f, &cands, &obs, &[(0, 0), (1, 5 % cands.len())]);
+        assert!((planar - search.d2[2]).abs() > 1e-6 * planar, "{planar}");
     }
 }
