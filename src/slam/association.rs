@@ -60,6 +60,7 @@ use super::filter::{EkfSlam, RejectReason, SightingOutcome, SightingStatus};
 use super::geometry::wrap_angle;
 use super::landmarks;
 use super::measurement::Observation;
+use super::state::GaussianState;
 
 /// The association of one unnamed sighting.
 #[derive(Debug, Clone, PartialEq)]
@@ -869,6 +870,39 @@ fn jcbb(
     (chosen, (0..m).map(|i| i >= decided).collect())
 }
 
+/// The block of the joint innovation covariance `C` between the pairings of candidates `ca`
+/// (row `a`) and `cb` (row `b`): its first 2 rows and columns, or 3 with signature rows.
+#[allow(clippy::needless_range_loop)] // entry-by-entry, as the equations read
+fn joint_block(
+    state: &GaussianState,
+    a: &JointRow,
+    ca: &Candidate,
+    b: &JointRow,
+    cb: &Candidate,
+) -> [[f64; 3]; 3] {
+    let pjj = Matrix2::from_fn(|i, j| state.p(a.off + i, b.off + j));
+    let m = a.u * cb.h_r.transpose() + ca.h_r * b.w + ca.h_m * pjj * cb.h_m.transpose();
+    let mut out = [
+        [m[(0, 0)], m[(0, 1)], 0.0],
+        [m[(1, 0)], m[(1, 1)], 0.0],
+        [0.0; 3],
+    ];
+    if let (Some(sa), Some(sb)) = (&a.sig, &b.sig) {
+        for i in 0..2 {
+            out[i][2] = (0..3).map(|k| ca.h_r[(i, k)] * sb.pr[k]).sum::<f64>()
+                + (0..2)
+                    .map(|k| ca.h_m[(i, k)] * state.p(a.off + k, b.off + 2))
+                    .sum::<f64>();
+            out[2][i] = (0..3).map(|k| sa.pr[k] * cb.h_r[(i, k)]).sum::<f64>()
+                + (0..2)
+                    .map(|k| state.p(a.off + 2, b.off + k) * cb.h_m[(i, k)])
+                    .sum::<f64>();
+        }
+        out[2][2] = state.p(a.off + 2, b.off + 2);
+    }
+    out
+}
+
 /// One level of the JCBB search in progress.
 struct Frame {
     /// The sighting this level decides.
@@ -1075,29 +1109,7 @@ impl Jcbb<'_> {
         let state = self.f.state();
         // The new block row of C against the path's pairings, and its diagonal block (the
         // first `kz` rows and columns of each).
-        let block = |b: &JointRow, cb: &Candidate| -> [[f64; 3]; 3] {
-            let pjj = Matrix2::from_fn(|i, j| state.p(a.off + i, b.off + j));
-            let m = a.u * cb.h_r.transpose() + cand.h_r * b.w + cand.h_m * pjj * cb.h_m.transpose();
-            let mut out = [
-                [m[(0, 0)], m[(0, 1)], 0.0],
-                [m[(1, 0)], m[(1, 1)], 0.0],
-                [0.0; 3],
-            ];
-            if let (Some(sa), Some(sb)) = (&a.sig, &b.sig) {
-                for i in 0..2 {
-                    out[i][2] = (0..3).map(|k| cand.h_r[(i, k)] * sb.pr[k]).sum::<f64>()
-                        + (0..2)
-                            .map(|k| cand.h_m[(i, k)] * state.p(a.off + k, b.off + 2))
-                            .sum::<f64>();
-                    out[2][i] = (0..3).map(|k| sa.pr[k] * cb.h_r[(i, k)]).sum::<f64>()
-                        + (0..2)
-                            .map(|k| state.p(a.off + 2, b.off + k) * cb.h_m[(i, k)])
-                            .sum::<f64>();
-                }
-                out[2][2] = state.p(a.off + 2, b.off + 2);
-            }
-            out
-        };
+        let block = |b: &JointRow, cb: &Candidate| joint_block(state, a, cand, b, cb);
         let kz = self.kz;
         let q = kz * p;
         let mut xs: Vec<Vec<f64>> = (0..kz).map(|i| Vec::with_capacity(q + i + 1)).collect();
