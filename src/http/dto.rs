@@ -758,21 +758,45 @@ pub struct StepDto {
 }
 
 impl StepDto {
-    /// The domain step for a session following `model`; `index` locates errors.
+    /// The domain step of a single-robot session following `model` (its robot 0: a fleet of
+    /// one); `index` locates errors.
     pub fn to_domain(&self, model: &MotionModel, index: usize) -> Result<StepInput, ApiError> {
-        let control = match &self.control {
-            None => None,
-            Some(c) => Some(c.to_domain(model).map_err(|e| e.at_step(index))?),
-        };
-        Ok(StepInput {
-            robot: 0,
-            seq: self.seq,
-            stamp: self.stamp,
-            control,
-            observations: self.observations.iter().map(Observation::from).collect(),
-            robot_sightings: Vec::new(),
+        let (seq, stamp, control) = (self.seq, self.stamp, self.control.as_ref());
+        step_input(0, seq, stamp, control, model, index, || {
+            let observations = self.observations.iter().map(Observation::from).collect();
+            Ok((observations, Vec::new()))
         })
     }
+}
+
+/// The landmark and robot sightings of a step.
+type Sightings = (Vec<Observation>, Vec<crate::slam::RobotSighting>);
+
+/// The one conversion of a wire step, single-robot or per robot, to the domain: step `index`
+/// of robot `robot`, which follows `model`, its control converted (and refused) before its
+/// `sightings`.
+pub(crate) fn step_input(
+    robot: usize,
+    seq: Option<u64>,
+    stamp: Option<f64>,
+    control: Option<&ControlDto>,
+    model: &MotionModel,
+    index: usize,
+    sightings: impl FnOnce() -> Result<Sightings, ApiError>,
+) -> Result<StepInput, ApiError> {
+    let control = match control {
+        None => None,
+        Some(c) => Some(c.to_domain(model).map_err(|e| e.at_step(index))?),
+    };
+    let (observations, robot_sightings) = sightings()?;
+    Ok(StepInput {
+        robot,
+        seq,
+        stamp,
+        control,
+        observations,
+        robot_sightings,
+    })
 }
 
 /// Body of `POST /v1/sessions/{id}/steps`.

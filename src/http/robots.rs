@@ -17,7 +17,7 @@ use utoipa::ToSchema;
 #[allow(unused_imports)] // `Problem` is named by the OpenAPI annotations.
 use super::dto::Problem;
 use super::dto::{
-    matrix3, rows, ControlDto, EllipseDto, Matrix, MotionConfig, PoseDto, SensorConfig,
+    matrix3, rows, step_input, ControlDto, EllipseDto, Matrix, MotionConfig, PoseDto, SensorConfig,
     SightingResultDto, StepResultDto, StepStatusDto, TrajectoryResponse,
 };
 use super::error::ApiError;
@@ -206,11 +206,20 @@ impl RobotStepDto {
         index: usize,
     ) -> Result<StepInput, ApiError> {
         let fleet = session.fleet();
-        let model = fleet.robots[robot].model.motion;
-        let control = match &self.control {
-            None => None,
-            Some(c) => Some(c.to_domain(&model).map_err(|e| e.at_step(index))?),
-        };
+        let model = &fleet.robots[robot].model.motion;
+        let (seq, stamp, control) = (self.seq, self.stamp, self.control.as_ref());
+        step_input(robot, seq, stamp, control, model, index, || {
+            self.sightings(fleet, robot, index)
+        })
+    }
+
+    /// The step's landmark sightings and its sightings of other robots of `fleet`, in order.
+    fn sightings(
+        &self,
+        fleet: &Fleet,
+        robot: usize,
+        index: usize,
+    ) -> Result<(Vec<Observation>, Vec<RobotSighting>), ApiError> {
         let mut observations = Vec::new();
         let mut robot_sightings = Vec::new();
         for (k, o) in self.observations.iter().enumerate() {
@@ -245,14 +254,7 @@ impl RobotStepDto {
                 bearing: o.bearing,
             });
         }
-        Ok(StepInput {
-            robot,
-            seq: self.seq,
-            stamp: self.stamp,
-            control,
-            observations,
-            robot_sightings,
-        })
+        Ok((observations, robot_sightings))
     }
 }
 

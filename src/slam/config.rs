@@ -164,7 +164,10 @@ impl Default for SensorRegion {
     }
 }
 
-/// Everything that defines one filter.
+/// Everything that defines one filter. `motion`, `motion_noise`, `sensor` and `region` are a
+/// session's robot model ([`FilterConfig::robot_model`]: the one robot's, and a fleet's
+/// default); the filter itself reads only the models of the robots it is made with
+/// ([`crate::slam::EkfSlam::new`]), so one robot and many take the same path.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FilterConfig {
     /// The kinematic model.
@@ -260,8 +263,8 @@ pub struct RobotModel {
 }
 
 impl FilterConfig {
-    /// The robot model of a single-robot filter: this configuration's motion and sensor, the
-    /// marker at the robot's origin.
+    /// The robot model this configuration describes: its motion and sensor, the marker at the
+    /// robot's origin (a single-robot filter's one robot).
     pub fn robot_model(&self) -> RobotModel {
         RobotModel {
             motion: self.motion,

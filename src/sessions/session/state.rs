@@ -117,7 +117,7 @@ impl SessionState {
 
     /// Applies a checked batch; returns the result and, when something applied, its event.
     /// In a multi-robot session the batch's fresh steps are queued and whatever is due (see
-    /// [`FleetState::due`]) is applied in stamp order, steps of earlier batches included.
+    /// [`Ordering::due`]) is applied in stamp order, steps of earlier batches included.
     pub(super) fn apply_all(
         &mut self,
         steps: &[StepInput],
