@@ -17,7 +17,7 @@ pub struct StepInput {
     pub robot: usize,
     /// Client sequence number: a step whose seq was applied before is skipped as a duplicate;
     /// one at or below the last applied seq that was not refuses its batch (see
-    /// [`super::seqs`]).
+    /// [`crate::sessions::seqs`]).
     pub seq: Option<u64>,
     /// Client time stamp [s], kept in the trajectory; the filter uses only `dt`.
     pub stamp: Option<f64>,
@@ -38,7 +38,7 @@ pub enum StepStatus {
     /// Skipped: its seq was applied before (a retry).
     Duplicate,
     /// Accepted (durable) and held in the session's reorder buffer; it is applied in stamp
-    /// order once the window has passed it (see [`Fleet::reorder_window`]).
+    /// order once the window has passed it (see [`crate::sessions::Fleet::reorder_window`]).
     Queued,
 }
 

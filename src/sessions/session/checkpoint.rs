@@ -25,7 +25,7 @@ pub struct Checkpoint {
     pub filter: FilterSnapshot,
     /// Highest seq applied.
     pub last_seq: Option<u64>,
-    /// The applied seqs a single-robot session remembers (see [`super::seqs`]); `None` in a
+    /// The applied seqs a single-robot session remembers (see [`crate::sessions::seqs`]); `None` in a
     /// state stored before they were, which then counts every seq up to `last_seq` as applied.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub applied_seqs: Option<SeqRuns>,

@@ -11,10 +11,10 @@
 //! (see [`super::memory`]; the batch is charged the most it can add, and the commit settles
 //! the charge to what the session holds).
 
-//! The files: [`batch`] (a batch's steps and results), [`admit`] (the checks before a batch is
-//! logged), [`state`] (what a batch changes), [`ordering`] (the reorder buffer and seq rules),
-//! [`smoothing`] (keyframes and the smoothed path), [`views`] (what readers see), and
-//! [`checkpoint`] (the whole state as data). This file holds the session handle and the
+//! The files: `batch` (a batch's steps and results), `admit` (the checks before a batch is
+//! logged), `state` (what a batch changes), `ordering` (the reorder buffer and seq rules),
+//! `smoothing` (keyframes and the smoothed path), `views` (what readers see), and
+//! `checkpoint` (the whole state as data). This file holds the session handle and the
 //! pipeline that takes a batch from its turn to the log, the filter and the published snapshot.
 
 mod admit;

@@ -4,7 +4,7 @@
 //! A single-robot session is a fleet of one whose steps apply in arrival order as they come
 //! (stamps optional, kept in the trajectory); a multi-robot session's steps need stamps and
 //! apply in stamp order once the reorder window has passed them. Both remember each robot's
-//! accepted seqs the same way (see [`super::super::seqs`]).
+//! accepted seqs the same way (see [`crate::sessions::seqs`]).
 
 use serde::{Deserialize, Serialize};
 
@@ -37,7 +37,7 @@ pub struct FleetProgress {
     pub watermark: Option<f64>,
     /// Accepted steps not applied yet, in application order (stamp, then arrival).
     pub pending: Vec<StepInput>,
-    /// Per robot, the seqs accepted (applied or queued), as [`super::seqs`] remembers them;
+    /// Per robot, the seqs accepted (applied or queued), as [`crate::sessions::seqs`] remembers them;
     /// empty in a state stored before they were (then each robot's `seq` and everything below
     /// it counts as accepted).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -50,7 +50,7 @@ pub(super) struct Ordering {
     /// Robot names in state order; empty for a single-robot session (its one robot unnamed).
     pub(super) names: Vec<String>,
     /// `None`: one robot's steps, applied in arrival order as they come; `Some`: every robot's
-    /// steps in stamp order, held back by this window (see [`Fleet::reorder_window`]).
+    /// steps in stamp order, held back by this window (see [`crate::sessions::Fleet::reorder_window`]).
     window: Option<f64>,
     /// Per robot (one for a single-robot session), its progress and accepted seqs; the
     /// pending queue and watermark stay empty in arrival order.

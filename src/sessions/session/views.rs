@@ -182,7 +182,7 @@ impl Session {
     /// trajectory page, an export), on the blocking pool, and whatever it then builds from the
     /// copy (serialising it) with it: a batch holds that lock while it applies, and a reader
     /// waiting for it on an async worker would stall every request that worker serves. At
-    /// most [`super::READERS_PER_SESSION`] of one session's reads hold a thread; later ones wait for
+    /// most `READERS_PER_SESSION` (4) of one session's reads hold a thread; later ones wait for
     /// a turn without one.
     pub async fn read<R: Send + 'static>(
         self: &Arc<Self>,

@@ -48,11 +48,11 @@
 //! `G_z`: `P_mm = G_r P_rr G_rᵀ + G_z Q G_zᵀ`, `P_m· = G_r P_r·`. The initialising sighting is not
 //! used again as an update.
 //!
-//! **Where things are.** [`input`] checks a step before anything changes; [`predict`] moves a
-//! robot; [`jacobian`] linearises every kind of sighting, the one place a measurement Jacobian
-//! is assembled; [`update`] turns linearisations into gated EKF updates; [`augment`] adds and
-//! removes landmarks; [`keyframes`] clones poses for the smoother; [`snapshot`] saves and
-//! restores a filter; [`outcome`] holds what a step reports. This file holds the filter and the
+//! **Where things are.** `input` checks a step before anything changes; `predict` moves a
+//! robot; `jacobian` linearises every kind of sighting, the one place a measurement Jacobian
+//! is assembled; `update` turns linearisations into gated EKF updates; `augment` adds and
+//! removes landmarks; `keyframes` clones poses for the smoother; `snapshot` saves and
+//! restores a filter; `outcome` holds what a step reports. This file holds the filter and the
 //! step that runs them in order.
 
 mod augment;
