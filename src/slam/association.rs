@@ -60,6 +60,7 @@ use super::filter::{EkfSlam, RejectReason, SightingOutcome, SightingStatus};
 use super::geometry::wrap_angle;
 use super::landmarks;
 use super::measurement::Observation;
+use super::state::GaussianState;
 
 /// The association of one unnamed sighting.
 #[derive(Debug, Clone, PartialEq)]
@@ -189,6 +190,8 @@ struct Candidate {
     z: Vector2<f64>,
     h_r: Matrix2x3<f64>,
     h_m: Matrix2<f64>,
+    /// Measurement noise variances (range, bearing) at the predicted range.
+    q: Vector2<f64>,
     /// `S`'s Cholesky factor and `ln det S`; `None` when `S` is not positive definite (or the
     /// Jacobian degenerate), which leaves the candidate out of every gate.
     gate: Option<(Factor, f64)>,
@@ -377,31 +380,31 @@ fn taken_slots(slots: usize, chosen: &[Option<usize>]) -> Vec<bool> {
 fn candidates(f: &EkfSlam, r: usize, t: f64) -> Vec<Candidate> {
     let model = *f.robot_model(r);
     let region = model.region;
-    let pose = f.robot_pose(r);
     let pcov = f.robot_covariance(r);
     let robot_sd = (pcov[(0, 0)] + pcov[(1, 1)]).max(0.0).sqrt();
     let half_fov = region.fov / 2.0;
     let mut out = Vec::new();
     for slot in 0..f.landmarks().len() {
-        let m = f.landmark_position(slot);
-        let Some(pred) = model.sensor.predict(&pose, &m) else {
+        // The sighting's model from the filter's one Jacobian builder: `H` (at the first
+        // estimate with first-estimates Jacobians) and `S` are those the update would use.
+        let Some(lin) = f.linearize(r, slot) else {
             continue;
         };
         let lc = f.landmark_covariance(slot);
         let sd = (lc[(0, 0)] + lc[(1, 1)]).max(0.0).sqrt() + robot_sd;
-        let margin = 3.0 * sd + 3.0 * model.sensor.range_std_at(pred.z[0]);
-        if pred.z[0] > region.max_range + margin {
+        let margin = 3.0 * sd + 3.0 * model.sensor.range_std_at(lin.z[0]);
+        if lin.z[0] > region.max_range + margin {
             continue;
         }
         if half_fov < std::f64::consts::PI {
-            let ang_margin = (margin / pred.z[0].max(1e-3)).min(std::f64::consts::PI)
+            let ang_margin = (margin / lin.z[0].max(1e-3)).min(std::f64::consts::PI)
                 + 3.0 * model.sensor.bearing_std
                 + 3.0 * pcov[(2, 2)].max(0.0).sqrt();
-            if pred.z[1].abs() > half_fov + ang_margin {
+            if lin.z[1].abs() > half_fov + ang_margin {
                 continue;
             }
         }
-        let s = f.innovation_covariance_by(r, slot).ok().map(|(_, s)| s);
+        let s = Some(lin.covariance(f.state()));
         // `d² ≤ t` implies `ν_k² ≤ t·S_kk` (Cauchy–Schwarz in the S⁻¹ inner product); the
         // slack keeps a pair on the gate's edge from being lost to rounding.
         let half = |k: usize| {
@@ -412,9 +415,10 @@ fn candidates(f: &EkfSlam, r: usize, t: f64) -> Vec<Candidate> {
         let gate = s.as_ref().and_then(Factor::new);
         out.push(Candidate {
             slot,
-            z: pred.z,
-            h_r: pred.h_robot,
-            h_m: pred.h_landmark,
+            z: lin.z,
+            h_r: lin.h_robot,
+            h_m: lin.h_landmark,
+            q: Vector2::new(lin.noise[(0, 0)], lin.noise[(1, 1)]),
             gate,
             half_range,
             half_bearing,
@@ -521,7 +525,7 @@ fn gate(
                 continue;
             };
             let d2 = ch.d2(&innovation(cand, o), || {
-                let mean = f.state().mean()[f.landmark_offset(cand.slot) + 2];
+                let mean = f.state().mean()[f.layout().landmark(cand.slot) + 2];
                 o.signature.unwrap_or(mean) - mean
             });
             if d2 <= new_t {
@@ -751,9 +755,11 @@ fn hungarian(n: usize, m: usize, a: &[f64]) -> Vec<usize> {
     ans
 }
 
-/// What the joint covariance needs of one candidate: with `H = [H_r | H_m]` at the current
-/// estimate, `U = H P[(r, j), r]` (2×3) and `W = P[r, j] H_mᵀ` (3×2), so that the block of `C`
-/// between candidates `a` and `b` is `U_a H_rbᵀ + H_ra W_b + H_ma P[j_a, j_b] H_mbᵀ`.
+/// What the joint covariance needs of one candidate: with `H = [H_r | H_m]` (the filter's
+/// linearisation, see [`crate::slam::filter`]), `U = H P[(r, j), r]` (2×3) and
+/// `W = P[r, j] H_mᵀ` (3×2), so that the range-bearing block of `C` between candidates `a` and
+/// `b` is `U_a H_rbᵀ + H_ra W_b + H_ma P[j_a, j_b] H_mbᵀ`. With the signature as state each
+/// pairing adds a third row, `H_s = e_s`, whose blocks read P directly (see [`SignatureRow`]).
 struct JointRow {
     u: Matrix2x3<f64>,
     w: Matrix3x2<f64>,
@@ -761,6 +767,53 @@ struct JointRow {
     off: usize,
     /// Measurement noise variances (range, bearing).
     q: Vector2<f64>,
+    /// With the signature as state: its row.
+    sig: Option<SignatureRow>,
+}
+
+/// The signature row of a pairing: `C[s_a, ·] = P[s_a, r] H_rᵀ + P[s_a, j] H_mᵀ` against a
+/// range-bearing row, `P[s_a, s_b]` against a signature row.
+struct SignatureRow {
+    /// `P[s, r]`: the signature's covariance with the robot's pose.
+    pr: Vector3<f64>,
+    /// The signature's noise variance σs².
+    q: f64,
+}
+
+/// The [`JointRow`] of each candidate some gated pair names, for robot `r`'s sightings: built
+/// from the candidate's linearisation, the same `H` the gate and the update use.
+fn joint_rows(
+    f: &EkfSlam,
+    r: usize,
+    matches: &[Vec<Pair>],
+    cands: &[Candidate],
+) -> Vec<Option<JointRow>> {
+    let ro = f.layout().robot(r);
+    let p = |i: usize, j: usize| f.state().p(i, j);
+    let prr = nalgebra::Matrix3::from_fn(|i, j| p(ro + i, ro + j));
+    let mut rows: Vec<Option<JointRow>> = (0..cands.len()).map(|_| None).collect();
+    for pr in matches.iter().flatten() {
+        if rows[pr.cand].is_some() {
+            continue;
+        }
+        let c = &cands[pr.cand];
+        let off = f.layout().landmark(c.slot);
+        let pjr = Matrix2x3::from_fn(|i, j| p(off + i, ro + j));
+        rows[pr.cand] = Some(JointRow {
+            u: c.h_r * prr + c.h_m * pjr,
+            w: pjr.transpose() * c.h_m.transpose(),
+            off,
+            q: c.q,
+            sig: match f.config().signature {
+                SignatureMode::State { std } => Some(SignatureRow {
+                    pr: Vector3::from_fn(|k, _| p(off + 2, ro + k)),
+                    q: std * std,
+                }),
+                _ => None,
+            },
+        });
+    }
+    rows
 }
 
 /// Joint compatibility branch and bound over the first `matches.len()` sightings (those gated):
@@ -775,26 +828,7 @@ fn jcbb(
     budget: &mut Budget,
 ) -> (Vec<Option<usize>>, Vec<bool>) {
     let m = matches.len();
-    let ro = f.robot_offset(r);
-    let p = |i: usize, j: usize| f.state().p(i, j);
-    let prr = nalgebra::Matrix3::from_fn(|i, j| p(ro + i, ro + j));
-    let sensor = f.robot_model(r).sensor;
-    let mut rows: Vec<Option<JointRow>> = (0..cands.len()).map(|_| None).collect();
-    for pr in matches.iter().flatten() {
-        if rows[pr.cand].is_some() {
-            continue;
-        }
-        let c = &cands[pr.cand];
-        let off = f.landmark_offset(c.slot);
-        let pjr = Matrix2x3::from_fn(|i, j| p(off + i, ro + j));
-        let q = sensor.noise(c.z[0]);
-        rows[pr.cand] = Some(JointRow {
-            u: c.h_r * prr + c.h_m * pjr,
-            w: pjr.transpose() * c.h_m.transpose(),
-            off,
-            q: Vector2::new(q[(0, 0)], q[(1, 1)]),
-        });
-    }
+    let rows = joint_rows(f, r, matches, cands);
     let mut search = Jcbb {
         f,
         obs,
@@ -803,6 +837,10 @@ fn jcbb(
         per_obs: vec![Vec::new(); m],
         cands,
         rows: &rows,
+        kz: match f.config().signature {
+            SignatureMode::State { .. } => 3,
+            _ => 2,
+        },
         budget,
         match_gate: f.config().association.match_gate,
         thresholds: vec![0.0],
@@ -832,6 +870,39 @@ fn jcbb(
     (chosen, (0..m).map(|i| i >= decided).collect())
 }
 
+/// The block of the joint innovation covariance `C` between the pairings of candidates `ca`
+/// (row `a`) and `cb` (row `b`): its first 2 rows and columns, or 3 with signature rows.
+#[allow(clippy::needless_range_loop)] // entry-by-entry, as the equations read
+fn joint_block(
+    state: &GaussianState,
+    a: &JointRow,
+    ca: &Candidate,
+    b: &JointRow,
+    cb: &Candidate,
+) -> [[f64; 3]; 3] {
+    let pjj = Matrix2::from_fn(|i, j| state.p(a.off + i, b.off + j));
+    let m = a.u * cb.h_r.transpose() + ca.h_r * b.w + ca.h_m * pjj * cb.h_m.transpose();
+    let mut out = [
+        [m[(0, 0)], m[(0, 1)], 0.0],
+        [m[(1, 0)], m[(1, 1)], 0.0],
+        [0.0; 3],
+    ];
+    if let (Some(sa), Some(sb)) = (&a.sig, &b.sig) {
+        for i in 0..2 {
+            out[i][2] = (0..3).map(|k| ca.h_r[(i, k)] * sb.pr[k]).sum::<f64>()
+                + (0..2)
+                    .map(|k| ca.h_m[(i, k)] * state.p(a.off + k, b.off + 2))
+                    .sum::<f64>();
+            out[2][i] = (0..3).map(|k| sa.pr[k] * cb.h_r[(i, k)]).sum::<f64>()
+                + (0..2)
+                    .map(|k| state.p(a.off + 2, b.off + k) * cb.h_m[(i, k)])
+                    .sum::<f64>();
+        }
+        out[2][2] = state.p(a.off + 2, b.off + 2);
+    }
+    out
+}
+
 /// One level of the JCBB search in progress.
 struct Frame {
     /// The sighting this level decides.
@@ -857,6 +928,8 @@ struct Jcbb<'a> {
     per_obs: Vec<Vec<(usize, f64)>>,
     cands: &'a [Candidate],
     rows: &'a [Option<JointRow>],
+    /// Rows of `H` per pairing: 2, or 3 with the signature as state.
+    kz: usize,
     budget: &'a mut Budget,
     match_gate: f64,
     /// `χ²(match_gate, 2p)` for a hypothesis of `p` pairings, computed as needed.
@@ -1020,6 +1093,8 @@ impl Jcbb<'_> {
     /// Pairs sighting `level` with candidate `c` on the path if the joint hypothesis of
     /// `pairs` pairings stays compatible; says whether it did. Out of budget: sets `exhausted`
     /// and pairs nothing.
+    // Index loops: the arithmetic is a packed Cholesky factor's, row by row.
+    #[allow(clippy::needless_range_loop)]
     fn extend(&mut self, level: usize, c: usize, pairs: usize) -> bool {
         let p = self.path.len();
         if !self.budget.spend(extension_cost(p)) {
@@ -1032,56 +1107,84 @@ impl Jcbb<'_> {
             .as_ref()
             .expect("joint row of a gated candidate");
         let state = self.f.state();
-        // The new block row of C against the path's pairings, and its diagonal block.
-        let block = |b: &JointRow, cb: &Candidate| -> Matrix2<f64> {
-            let pjj = Matrix2::from_fn(|i, j| state.p(a.off + i, b.off + j));
-            a.u * cb.h_r.transpose() + cand.h_r * b.w + cand.h_m * pjj * cb.h_m.transpose()
-        };
-        let q = 2 * p;
-        let mut x0 = Vec::with_capacity(q + 1);
-        let mut x1 = Vec::with_capacity(q + 2);
+        // The new block row of C against the path's pairings, and its diagonal block (the
+        // first `kz` rows and columns of each).
+        let block = |b: &JointRow, cb: &Candidate| joint_block(state, a, cand, b, cb);
+        let kz = self.kz;
+        let q = kz * p;
+        let mut xs: Vec<Vec<f64>> = (0..kz).map(|i| Vec::with_capacity(q + i + 1)).collect();
         for &(_, cb) in &self.path {
             let b = self.rows[cb].as_ref().expect("joint row");
             let blk = block(b, &self.cands[cb]);
-            x0.extend_from_slice(&[blk[(0, 0)], blk[(0, 1)]]);
-            x1.extend_from_slice(&[blk[(1, 0)], blk[(1, 1)]]);
+            for (x, row) in xs.iter_mut().zip(&blk) {
+                x.extend_from_slice(&row[..kz]);
+            }
         }
         let diag = block(a, cand);
         // Forward substitution: the new rows of L left of the diagonal.
         for row in 0..q {
             let lr = &self.l[row * (row + 1) / 2..row * (row + 1) / 2 + row + 1];
-            let (mut s0, mut s1) = (x0[row], x1[row]);
-            for t in 0..row {
-                s0 -= lr[t] * x0[t];
-                s1 -= lr[t] * x1[t];
+            for x in xs.iter_mut() {
+                let mut s = x[row];
+                for t in 0..row {
+                    s -= lr[t] * x[t];
+                }
+                x[row] = s / lr[row];
             }
-            x0[row] = s0 / lr[row];
-            x1[row] = s1 / lr[row];
         }
         let dot = |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
-        let l00 = (diag[(0, 0)] + a.q[0] - dot(&x0, &x0)).sqrt();
-        let l10 = (diag[(1, 0)] - dot(&x1, &x0)) / l00;
-        let l11 = (diag[(1, 1)] + a.q[1] - dot(&x1, &x1) - l10 * l10).sqrt();
+        // The new diagonal block of L: the Cholesky factor of what is left of `diag + Q`.
+        let noise = [a.q[0], a.q[1], a.sig.as_ref().map_or(0.0, |s| s.q)];
+        let mut l = [[0.0f64; 3]; 3];
+        for i in 0..kz {
+            for j in 0..=i {
+                let mut v = if i == j {
+                    diag[i][i] + noise[i]
+                } else {
+                    diag[i][j]
+                };
+                v -= dot(&xs[i], &xs[j]);
+                for t in 0..j {
+                    v -= l[i][t] * l[j][t];
+                }
+                l[i][j] = if i == j { v.sqrt() } else { v / l[j][j] };
+            }
+        }
         // Not positive definite (a NaN root) or degenerate: incompatible.
-        let positive = l00 > 0.0 && l11 > 0.0;
+        let positive = (0..kz).all(|i| l[i][i] > 0.0);
         if !positive {
             return false;
         }
-        let nu = innovation(cand, &self.obs[self.unnamed[level]]);
-        let y0 = (nu[0] - dot(&x0, &self.y)) / l00;
-        let y1 = (nu[1] - dot(&x1, &self.y) - l10 * y0) / l11;
-        let d2 = self.d2[p] + y0 * y0 + y1 * y1;
+        let o = &self.obs[self.unnamed[level]];
+        let e = innovation(cand, o);
+        let ds = match kz {
+            3 => {
+                let mean = state.mean()[a.off + 2];
+                o.signature.unwrap_or(mean) - mean
+            }
+            _ => 0.0,
+        };
+        let nu = [e[0], e[1], ds];
+        let mut ys = [0.0f64; 3];
+        let mut d2 = self.d2[p];
+        for i in 0..kz {
+            let mut v = nu[i] - dot(&xs[i], &self.y);
+            for t in 0..i {
+                v -= l[i][t] * ys[t];
+            }
+            ys[i] = v / l[i][i];
+            d2 += ys[i] * ys[i];
+        }
         // A NaN distance is incompatible too.
         let compatible = d2 <= threshold;
         if !compatible {
             return false;
         }
-        x0.push(l00);
-        x1.push(l10);
-        x1.push(l11);
-        self.l.extend_from_slice(&x0);
-        self.l.extend_from_slice(&x1);
-        self.y.extend_from_slice(&[y0, y1]);
+        for (i, x) in xs.iter_mut().enumerate() {
+            x.extend_from_slice(&l[i][..=i]);
+            self.l.extend_from_slice(x);
+        }
+        self.y.extend_from_slice(&ys[..kz]);
         self.d2.push(d2);
         self.path.push((level, c));
         self.on_path[c] = true;
@@ -1093,7 +1196,7 @@ impl Jcbb<'_> {
     fn retract(&mut self, level: usize) {
         let (at, c) = self.path.pop().expect("a pairing to undo");
         debug_assert_eq!(at, level);
-        let q = 2 * self.path.len();
+        let q = self.kz * self.path.len();
         self.l.truncate(q * (q + 1) / 2);
         self.y.truncate(q);
         self.d2.pop();
@@ -1228,7 +1331,14 @@ mod tests {
             },
             ..Default::default()
         };
-        let mut f = EkfSlam::new(cfg, Pose2::default(), Matrix3::identity() * 1e-4);
+        let mut f = EkfSlam::new(
+            cfg.clone(),
+            &[(
+                cfg.robot_model(),
+                Pose2::default(),
+                Matrix3::identity() * 1e-4,
+            )],
+        );
         let side = (n as f64).sqrt().ceil() as usize;
         for k in 0..n {
             let (x, y) = (
@@ -1236,7 +1346,7 @@ mod tests {
                 spacing * (k % side) as f64 - 0.5 * spacing * side as f64,
             );
             let o = Observation::unknown(x.hypot(y), y.atan2(x));
-            f.add_landmark(Some(format!("L{k}")), &o).unwrap();
+            f.add_landmark(0, Some(format!("L{k}")), &o).unwrap();
         }
         f
     }
@@ -1248,7 +1358,7 @@ mod tests {
                 let z = f
                     .config()
                     .sensor
-                    .predict(&f.pose(), &f.landmark_position(slot))
+                    .predict(&f.robot_pose(0), &f.landmark_position(slot))
                     .unwrap()
                     .z;
                 Observation::unknown(z[0], z[1])
@@ -1335,7 +1445,7 @@ mod tests {
         }
         assert_eq!(d[30], Decision::New);
         // And the step applies them.
-        let rep = f.step(None, &obs).unwrap();
+        let rep = f.step(0, None, &obs, &[]).unwrap();
         assert_eq!(rep.outcomes[30].status, SightingStatus::Created);
     }
 
@@ -1350,7 +1460,7 @@ mod tests {
         let k = 2 * hyp.len();
         let mut idx = vec![0, 1, 2];
         for &(_, c) in hyp {
-            let o = f.landmark_offset(cands[c].slot);
+            let o = f.layout().landmark(cands[c].slot);
             idx.extend([o, o + 1]);
         }
         let pc = f.state().block(&idx);
@@ -1387,7 +1497,7 @@ mod tests {
             let mut o = perfect(&f)[k].clone();
             o.landmark = Some(format!("L{k}"));
             o.range += 0.01;
-            f.step(None, &[o]).unwrap();
+            f.step(0, None, &[o], &[]).unwrap();
         }
         let mut obs = perfect(&f);
         for (k, o) in obs.iter_mut().enumerate() {
@@ -1407,48 +1517,8 @@ mod tests {
             })
             .collect();
         let mut budget = unlimited();
-        let ro = 0;
-        let prr = f.robot_covariance(0);
-        let rows: Vec<Option<JointRow>> = rows_src
-            .iter()
-            .map(|ps| {
-                let c = &cands[ps[0].cand];
-                let off = f.landmark_offset(c.slot);
-                let pjr = Matrix2x3::from_fn(|i, j| f.state().p(off + i, ro + j));
-                let q = f.config().sensor.noise(c.z[0]);
-                Some(JointRow {
-                    u: c.h_r * prr + c.h_m * pjr,
-                    w: pjr.transpose() * c.h_m.transpose(),
-                    off,
-                    q: Vector2::new(q[(0, 0)], q[(1, 1)]),
-                })
-            })
-            .collect();
-        let mut search = Jcbb {
-            f: &f,
-            obs: &obs,
-            unnamed: &unnamed,
-            matches: &[],
-            per_obs: Vec::new(),
-            cands: &cands,
-            rows: &rows,
-            budget: &mut budget,
-            match_gate: 1.0,
-            thresholds: vec![0.0],
-            hyp: vec![None; obs.len()],
-            on_path: vec![false; cands.len()],
-            path: Vec::new(),
-            l: Vec::new(),
-            y: Vec::new(),
-            d2: vec![0.0],
-            best: Vec::new(),
-            best_pairs: 0,
-            best_d2: f64::INFINITY,
-            nodes: 0,
-            leaf_found: false,
-            exhausted: false,
-            prefix: None,
-        };
+        let rows = joint_rows(&f, 0, &rows_src, &cands);
+        let mut search = search_for(&f, &obs, &unnamed, &cands, &rows, &mut budget);
         // Sighting i paired with candidate (i * 5) % 12: a hypothesis with wrong pairings too.
         let mut hyp = Vec::new();
         for i in 0..obs.len() {
@@ -1468,5 +1538,215 @@ mod tests {
         let last = obs.len() - 1;
         search.retract(last);
         assert_eq!(*search.d2.last().unwrap(), before);
+    }
+
+    /// A JCBB search over `obs` with no gated pairs of its own, to drive by hand.
+    fn search_for<'a>(
+        f: &'a EkfSlam,
+        obs: &'a [Observation],
+        unnamed: &'a [usize],
+        cands: &'a [Candidate],
+        rows: &'a [Option<JointRow>],
+        budget: &'a mut Budget,
+    ) -> Jcbb<'a> {
+        Jcbb {
+            f,
+            obs,
+            unnamed,
+            matches: &[],
+            per_obs: Vec::new(),
+            cands,
+            rows,
+            kz: match f.config().signature {
+                SignatureMode::State { .. } => 3,
+                _ => 2,
+            },
+            budget,
+            match_gate: 1.0,
+            thresholds: vec![0.0],
+            hyp: vec![None; obs.len()],
+            on_path: vec![false; cands.len()],
+            path: Vec::new(),
+            l: Vec::new(),
+            y: Vec::new(),
+            d2: vec![0.0],
+            best: Vec::new(),
+            best_pairs: 0,
+            best_d2: f64::INFINITY,
+            nodes: 0,
+            leaf_found: false,
+            exhausted: false,
+            prefix: None,
+        }
+    }
+
+    /// JCBB's joint distance is built from the filter's one Jacobian builder: with
+    /// first-estimates Jacobians, one pairing's joint distance is the individual gate's
+    /// distance, both at the landmark's first estimate. (Before the builder, JCBB took `H` at
+    /// the current estimate while the gate took it at the first one, which this test catches:
+    /// the current-estimate distance below differs.)
+    #[test]
+    fn jcbb_linearises_as_the_gate_with_first_estimates() {
+        let cfg = FilterConfig {
+            association: AssociationConfig {
+                mode: AssociationMode::Jcbb,
+                ..Default::default()
+            },
+            linearization: crate::slam::Linearization::FirstEstimate,
+            ..Default::default()
+        };
+        let model = cfg.robot_model();
+        let cov = Matrix3::from_diagonal(&nalgebra::Vector3::new(0.05, 0.05, 0.01));
+        let mut f = EkfSlam::new(cfg, &[(model, Pose2::default(), cov)]);
+        for (k, (x, y)) in [(4.0f64, 1.0f64), (5.0, -2.0), (6.0, 0.5)]
+            .into_iter()
+            .enumerate()
+        {
+            let o = Observation::known(x.hypot(y), y.atan2(x), format!("L{k}"));
+            f.add_landmark(0, Some(format!("L{k}")), &o).unwrap();
+        }
+        // Move the estimates away from their first estimates.
+        for k in 0..3 {
+            let mut o = perfect(&f)[k].clone();
+            o.landmark = Some(format!("L{k}"));
+            o.range += 0.3;
+            o.bearing += 0.05;
+            f.step(0, None, &[o], &[]).unwrap();
+        }
+        let mut obs = perfect(&f);
+        for o in &mut obs {
+            o.range += 0.05;
+            o.bearing -= 0.01;
+        }
+        let unnamed: Vec<usize> = (0..obs.len()).collect();
+        let cands = candidates(&f, 0, 1e9);
+        let pairs: Vec<Vec<Pair>> = (0..cands.len())
+            .map(|c| {
+                let p = Pair {
+                    cand: c,
+                    slot: cands[c].slot,
+                    d2: 0.0,
+                    cost: 0.0,
+                };
+                vec![p]
+            })
+            .collect();
+        let rows = joint_rows(&f, 0, &pairs, &cands);
+        for (c, cand) in cands.iter().enumerate() {
+            let mut budget = unlimited();
+            let mut search = search_for(&f, &obs, &unnamed, &cands, &rows, &mut budget);
+            assert!(search.extend(c, c, 1));
+            let joint = search.d2[1];
+            let (factor, _) = cand.gate.as_ref().expect("positive definite");
+            let gate = factor.d2(&innovation(cand, &obs[c]), || 0.0);
+            assert!(
+                (joint - gate).abs() <= 1e-9 * gate.max(1.0),
+                "{joint} vs {gate}"
+            );
+            // The current-estimate Jacobian gives another distance: the test can fail.
+            let current = f
+                .robot_model(0)
+                .sensor
+                .predict(&f.robot_pose(0), &f.landmark_position(cand.slot))
+                .unwrap();
+            let old = Candidate {
+                slot: cand.slot,
+                z: cand.z,
+                h_r: current.h_robot,
+                h_m: current.h_landmark,
+                q: cand.q,
+                gate: None,
+                half_range: cand.half_range,
+                half_bearing: cand.half_bearing,
+            };
+            let direct = joint_d2_direct(&f, std::slice::from_ref(&old), &obs[c..=c], &[(0, 0)]);
+            assert!((direct - gate).abs() > 1e-6 * gate, "{direct} vs {gate}");
+        }
+    }
+
+    /// With the signature as state, JCBB's joint distance carries each pairing's signature
+    /// row: the incremental distance of a hypothesis is the NIS of the stacked update the
+    /// filter would make of it (its `H`, innovation and noise from the one Jacobian builder).
+    #[test]
+    fn jcbb_joint_distance_has_the_signature_row() {
+        let cfg = FilterConfig {
+            association: AssociationConfig {
+                mode: AssociationMode::Jcbb,
+                ..Default::default()
+            },
+            signature: SignatureMode::State { std: 0.2 },
+            ..Default::default()
+        };
+        let model = cfg.robot_model();
+        let cov = Matrix3::from_diagonal(&nalgebra::Vector3::new(0.05, 0.05, 0.01));
+        let mut f = EkfSlam::new(cfg, &[(model, Pose2::default(), cov)]);
+        for k in 0..6 {
+            let (x, y) = (4.0 + k as f64, 1.5 * (k as f64 - 2.5));
+            let mut o = Observation::known(x.hypot(y), y.atan2(x), format!("L{k}"));
+            o.signature = Some(k as f64);
+            f.add_landmark(0, Some(format!("L{k}")), &o).unwrap();
+        }
+        // Correlate the signatures with the rest through a few joint updates.
+        f.set_update_order(crate::slam::UpdateOrder::Joint);
+        for round in 0..3 {
+            let obs: Vec<Observation> = (0..6)
+                .map(|k| {
+                    let mut o = perfect(&f)[k].clone();
+                    o.landmark = Some(format!("L{k}"));
+                    o.range += 0.02 * (round as f64 - 1.0);
+                    o.signature = Some(k as f64 + 0.1 * round as f64);
+                    o
+                })
+                .collect();
+            f.step(0, None, &obs, &[]).unwrap();
+        }
+        let mut obs = perfect(&f);
+        for (k, o) in obs.iter_mut().enumerate() {
+            o.range += 0.03 * ((k % 3) as f64 - 1.0);
+            o.signature = Some(k as f64 + 0.15);
+        }
+        let unnamed: Vec<usize> = (0..obs.len()).collect();
+        let cands = candidates(&f, 0, 1e9);
+        let pairs: Vec<Vec<Pair>> = (0..cands.len())
+            .map(|c| {
+                let p = Pair {
+                    cand: c,
+                    slot: cands[c].slot,
+                    d2: 0.0,
+                    cost: 0.0,
+                };
+                vec![p]
+            })
+            .collect();
+        let rows = joint_rows(&f, 0, &pairs, &cands);
+        let mut budget = unlimited();
+        let mut search = search_for(&f, &obs, &unnamed, &cands, &rows, &mut budget);
+        let mut stack = crate::slam::filter::jacobian::Stacked::default();
+        for (i, o) in obs.iter().enumerate() {
+            let c = (i * 5) % cands.len();
+            assert!(search.extend(i, c, i + 1));
+            let lin = f.linearize(0, cands[c].slot).unwrap();
+            let ds = lin.signature_innovation(o, f.state().mean());
+            stack.push(&lin, lin.innovation(o), ds);
+            let n = f.state().dim();
+            let h = DMatrix::from_fn(stack.rows.len(), n, |r, col| {
+                stack.rows[r]
+                    .iter()
+                    .find(|e| e.0 == col)
+                    .map_or(0.0, |e| e.1)
+            });
+            let s = &h * f.state().to_matrix() * h.transpose() + DMatrix::from_diagonal(&stack.q());
+            let nu = stack.nu();
+            let direct = nu.dot(&s.cholesky().unwrap().solve(&nu));
+            let inc = *search.d2.last().unwrap();
+            assert!(
+                (inc - direct).abs() <= 1e-9 * direct.max(1.0),
+                "{} pairings: incremental {inc} vs the update's NIS {direct}",
+                i + 1
+            );
+        }
+        // The signature rows matter: the same hypothesis without them is another distance.
+        let planar = joint_d2_direct(&f, &cands, &obs, &[(0, 0), (1, 5 % cands.len())]);
+        assert!((planar - search.d2[2]).abs() > 1e-6 * planar, "{planar}");
     }
 }
