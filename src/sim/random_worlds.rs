@@ -262,14 +262,15 @@ pub fn run_filter(
     start_cov: Matrix3<f64>,
     known: bool,
 ) -> MapScore {
-    let mut f = EkfSlam::new(config, run.initial, start_cov);
+    let robot = config.robot_model();
+    let mut f = EkfSlam::new(config, &[(robot, run.initial, start_cov)]);
     let (mut nees, mut se) = (0.0, 0.0);
     for (st, truth) in run.steps.iter().zip(&run.truth) {
         let obs = st.observations(known, false);
-        f.step(Some(&st.control), &obs)
+        f.step(0, Some(&st.control), &obs, &[])
             .expect("simulated input is valid");
-        nees += f.pose_nees(truth);
-        let p = f.pose();
+        nees += f.pose_nees(0, truth);
+        let p = f.robot_pose(0);
         se += (p.x - truth.x).powi(2) + (p.y - truth.y).powi(2);
     }
     let n = run.steps.len().max(1) as f64;
