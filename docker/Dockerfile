@@ -14,7 +14,7 @@
 # Any other option is an environment variable (SLAMD_DURABILITY=os, …), a flag after `serve`,
 # or a key of a mounted `--config` file. README: "Running in Docker".
 #
-# The build context is the repository root (see .dockerignore there). tests/deploy.rs runs this
+# The build context is the repository root (see .dockerignore there). tests/peers/deploy.rs runs this
 # file's ENTRYPOINT, CMD, ENV and HEALTHCHECK natively, so they cannot drift from the binary.
 
 FROM rust:1-bookworm AS builder

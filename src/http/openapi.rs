@@ -1,5 +1,5 @@
 //! The OpenAPI document, generated from the handlers' annotations. `api/openapi.yaml` is this
-//! output, committed; `tests/openapi.rs` fails when they differ.
+//! output, committed; `tests/service/openapi.rs` fails when they differ.
 
 use utoipa::openapi::content::ContentBuilder;
 use utoipa::openapi::path::Operation;

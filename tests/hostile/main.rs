@@ -10,6 +10,8 @@
 //!   small protocol edges (items 7, 9, 10, 11, 13).
 //! - [`association`]: the association work budget (item 5).
 //! - [`input`]: sequence numbers, non-finite state, the memory budget (items 3, 8, 12).
+//! - [`crash`]: the binary killed with SIGKILL under concurrent writers, 20 times over: nothing
+//!   acknowledged is lost, no batch is half-applied (was `tests/crash.rs`).
 
 #[path = "../support/mod.rs"]
 mod support;
@@ -17,6 +19,7 @@ mod support;
 mod bin;
 
 mod association;
+mod crash;
 mod http;
 mod input;
 mod journal;

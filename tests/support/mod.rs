@@ -1,5 +1,5 @@
 //! Shared by the API, durability, crash, multi-robot and reference tests: a real server on a
-//! loopback port, the tests' random numbers ([`Lcg`]), deterministic robot inputs, session
+//! loopback port, the tests' random numbers ([`TestRng`], ChaCha8), deterministic robot inputs, session
 //! settings that exercise every association mode, bit-for-bit comparisons and scratch data
 //! directories.
 #![allow(dead_code)]
@@ -19,7 +19,7 @@ use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
 
 mod rng;
-pub use rng::Lcg;
+pub use rng::TestRng;
 
 /// A real server on 127.0.0.1:0 (durable or in memory, as `config` says), with a handle on its
 /// registry.
@@ -134,7 +134,7 @@ pub fn config(kind: usize) -> SessionConfig {
 /// circling inside a ring of 12 landmarks; seqs run 1, 2, … over all steps. Kinds 1 and 2 get
 /// unnamed sightings plus an occasional clutter sighting.
 pub fn batches(kind: usize, seed: u64, batches: usize, per_batch: usize) -> Vec<Vec<StepDto>> {
-    let mut rng = Lcg(seed.wrapping_mul(7919).wrapping_add(kind as u64));
+    let mut rng = TestRng::seeded(seed.wrapping_mul(7919).wrapping_add(kind as u64));
     let phase = seed as f64 * 0.1;
     let lms: Vec<(f64, f64)> = (0..12)
         .map(|k| {

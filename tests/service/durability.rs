@@ -2,7 +2,7 @@
 //! bound the log, damaged records fail only their session, a full disk answers 503 without
 //! touching memory, deletes delete, export/import round-trips exactly, 100 sessions recover.
 
-mod support;
+use crate::support;
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -1193,7 +1193,8 @@ async fn checkpoints_in_chunks_come_back_bit_for_bit() {
     let mut ids = Vec::new();
     for k in 0..3 {
         let id = create(&s.client, k).await;
-        post_all(&s.client, &id, &batches(k, 6, 10, 2)).await;
+        // Seed 5: the third session maps enough landmarks for three chunks.
+        post_all(&s.client, &id, &batches(k, 5, 10, 2)).await;
         ids.push(id);
     }
     let before: Vec<_> =

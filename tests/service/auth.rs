@@ -2,7 +2,7 @@
 //! owners and three roles, admins, query tokens for SSE, quotas, the rate limit, owners that
 //! survive a restart, and the loopback rule of a server without tokens.
 
-mod support;
+use crate::support;
 
 use std::num::NonZeroU32;
 use std::sync::Arc;

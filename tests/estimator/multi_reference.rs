@@ -3,11 +3,11 @@
 //! of the filter's sparse algebra. Plus a finite-difference check of the robot-to-robot
 //! Jacobian and a simulated two-robot run showing what robot-to-robot sightings buy.
 
-mod support;
+use crate::support;
 
 use nalgebra::{DMatrix, DVector, Matrix3, Vector2, Vector3};
 use slamd::slam::*;
-use support::Lcg;
+use support::TestRng;
 
 fn config() -> FilterConfig {
     FilterConfig {
@@ -59,7 +59,7 @@ fn models() -> Vec<RobotModel> {
     ]
 }
 
-fn control_for(model: &MotionModel, rng: &mut Lcg) -> Control {
+fn control_for(model: &MotionModel, rng: &mut TestRng) -> Control {
     match model {
         MotionModel::Velocity => Control::Velocity {
             v: rng.range(0.2, 1.5),
@@ -80,14 +80,14 @@ fn control_for(model: &MotionModel, rng: &mut Lcg) -> Control {
     }
 }
 
-fn sighting(rng: &mut Lcg, name: &str) -> Observation {
+fn sighting(rng: &mut TestRng, name: &str) -> Observation {
     Observation::known(rng.range(1.0, 8.0), rng.range(-3.0, 3.0), name)
 }
 
 /// Three robots sharing `count` landmarks, correlated by a few steps of each and
 /// robot-to-robot sightings.
-fn seeded(count: usize, seed: u64) -> (EkfSlam, Lcg) {
-    let mut rng = Lcg(seed);
+fn seeded(count: usize, seed: u64) -> (EkfSlam, TestRng) {
+    let mut rng = TestRng::seeded(seed);
     let ms = models();
     let init: Vec<_> = ms
         .iter()
@@ -303,7 +303,7 @@ fn single_robot_filter_is_the_one_robot_case_bit_for_bit() {
     let p0 = Matrix3::identity() * 0.01;
     let mut a = EkfSlam::new(cfg.clone(), pose, p0);
     let mut b = EkfSlam::with_robots(cfg.clone(), &[(cfg.robot_model(), pose, p0)]);
-    let mut rng = Lcg(5);
+    let mut rng = TestRng::seeded(5);
     for k in 0..30 {
         let u = control_for(&MotionModel::Velocity, &mut rng);
         let obs = [
@@ -445,7 +445,7 @@ fn robot_sightings_of_itself_or_an_unknown_robot_are_refused_and_change_nothing(
 /// none at all. With robot-to-robot sightings robot 1 is localised through robot 0 and the
 /// map; without them it dead-reckons.
 fn two_robot_run(seed: u64, robot_sightings: bool) -> (f64, f64) {
-    let mut rng = Lcg(seed);
+    let mut rng = TestRng::seeded(seed);
     let model = RobotModel {
         motion: MotionModel::Velocity,
         motion_noise: MotionNoise {

@@ -5,7 +5,7 @@
 //! the full state equals, bit for bit, an uninterrupted in-process library run of the same
 //! batches.
 
-mod support;
+use crate::support;
 
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -118,7 +118,7 @@ async fn sigkill_loses_nothing_acknowledged_and_never_half_applies_a_batch() {
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(1, |d| d.as_nanos() as u64);
     println!("kill-timing seed {seed}");
-    let mut rng = Lcg(seed);
+    let mut rng = TestRng::seeded(seed);
     let inputs: Arc<Vec<Vec<Vec<StepDto>>>> = Arc::new(
         (0..SESSIONS)
             .map(|k| batches(k, 77, BATCHES, PER_BATCH))

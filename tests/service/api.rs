@@ -1,6 +1,6 @@
 //! The real server on 127.0.0.1:0, driven through the typed client.
 
-mod support;
+use crate::support;
 
 use std::f64::consts::TAU;
 use std::time::Duration;
@@ -14,7 +14,7 @@ use slamd::http::dto::*;
 use slamd::server::{serve, ServerConfig};
 use slamd::sessions::Limits;
 use slamd::slam::*;
-use support::{diag, test_motion, test_sensor, Lcg};
+use support::{diag, test_motion, test_sensor, TestRng};
 use tokio::net::TcpListener;
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
@@ -60,7 +60,7 @@ async fn small_server() -> TestServer {
 
 /// A robot circling (radius 5) inside a ring of 12 named landmarks, sensed within 6 m.
 fn scenario(steps: usize, seed: u64) -> Vec<(Control, Vec<Observation>)> {
-    let mut rng = Lcg(seed);
+    let mut rng = TestRng::seeded(seed);
     let phase = seed as f64 * 0.1;
     let lms: Vec<(f64, f64)> = (0..12)
         .map(|k| {
@@ -472,7 +472,8 @@ async fn every_error_code_leaves_the_session_unchanged() {
         ..wire_config()
     };
     let id = c.create_session(&cfg).await.unwrap().id;
-    let run = scenario(6, 2);
+    // Seed 0: exactly three landmarks in range of the first steps, none near the 6 m edge.
+    let run = scenario(6, 0);
     post_run(c, &id, &run[..3], 3).await;
     let before = observable(c, &id).await;
     let steps = format!("/v1/sessions/{id}/steps");
@@ -927,7 +928,7 @@ async fn the_smoothed_trajectory_needs_a_smoother_and_corrects_the_path() {
     // … and towards the truth: later sightings make the past better (measured: ATE 1.64 cm
     // smoothed, 1.89 cm filtered). Not guaranteed for every path (true for 11 of seeds 1 to
     // 12 here): between keyframes the smoothed path follows the filter's relative motion,
-    // which already holds some of the corrections (see the fleet test in tests/multi_api.rs).
+    // which already holds some of the corrections (see the fleet test in tests/service/multi_api.rs).
     let truth = scenario_truth(run.len());
     let rmse = |path: &[TrajectoryPointDto]| {
         let se: f64 = path[1..]

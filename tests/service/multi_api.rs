@@ -2,7 +2,7 @@
 //! bit for bit, the reorder window applies steps in stamp order across robots and refuses what
 //! would be out of order, and the log (queued steps included) replays bit for bit after a crash.
 
-mod support;
+use crate::support;
 
 use nalgebra::{Matrix3, Vector2};
 use slamd::client::{ClientError, SlamClient};
@@ -12,7 +12,7 @@ use slamd::server::{ServerConfig, Storage};
 use slamd::sessions::{Durability, StoreConfig};
 use slamd::slam::*;
 use support::{
-    assert_same_map, assert_same_state, diag, test_motion, test_sensor, Lcg, Server, TempDir,
+    assert_same_map, assert_same_state, diag, test_motion, test_sensor, Server, TempDir, TestRng,
 };
 
 async fn start(storage: Storage) -> Server {
@@ -158,7 +158,7 @@ struct Event {
 }
 
 fn events(n: usize) -> Vec<Event> {
-    let mut rng = Lcg(42);
+    let mut rng = TestRng::seeded(42);
     let mut seqs = [0u64; 3];
     (0..n)
         .map(|k| {
@@ -617,7 +617,7 @@ async fn export_and_import_carry_the_robots_and_the_queue() {
 /// each; steps last dt = 1/8 s (so 8 of them are one keyframe spacing of 1 s exactly) and robot
 /// r's step k is stamped (k + r/2) dt, so the two interleave.
 fn circling_pair(steps: usize, seed: u64) -> Vec<(Vec<RobotStepDto>, Vec<Pose2>)> {
-    let mut rng = Lcg(seed);
+    let mut rng = TestRng::seeded(seed);
     let lms: Vec<(f64, f64)> = (0..12)
         .map(|k| {
             let a = k as f64 * std::f64::consts::TAU / 12.0;
@@ -635,7 +635,7 @@ fn circling_pair(steps: usize, seed: u64) -> Vec<(Vec<RobotStepDto>, Vec<Pose2>)
                 .expect("valid")
                 .pose;
             let me = truth[r];
-            let sight = |rng: &mut Lcg, x: f64, y: f64| {
+            let sight = |rng: &mut TestRng, x: f64, y: f64| {
                 let (dx, dy) = (x - me.x, y - me.y);
                 let b = wrap_angle(dy.atan2(dx) - me.theta);
                 (

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use slamd::client::SlamClient;
 
-mod support;
+use crate::support;
 use support::TempDir;
 
 /// The runtime stage of the Dockerfile, as the test needs it.

@@ -13,7 +13,7 @@ fn committed_openapi_matches_the_code() {
         committed == generated,
         "api/openapi.yaml is out of date with the code. Regenerate it with\n\
          \n    cargo run -- openapi > api/openapi.yaml\n\
-         \n(or SLAMD_UPDATE_OPENAPI=1 cargo test --test openapi) and commit the result."
+         \n(or SLAMD_UPDATE_OPENAPI=1 cargo test --test service openapi::) and commit the result."
     );
 }
 

@@ -4,11 +4,11 @@
 //! Joseph form, independent of the filter's sparse O(n²) algebra. Both use the same model
 //! functions, whose Jacobians are themselves checked against finite differences.
 
-mod support;
+use crate::support;
 
 use nalgebra::{DMatrix, DVector, Matrix3};
 use slamd::slam::*;
-use support::Lcg;
+use support::TestRng;
 
 fn config(model: MotionModel, signature: SignatureMode, update: UpdateOrder) -> FilterConfig {
     FilterConfig {
@@ -33,7 +33,7 @@ fn config(model: MotionModel, signature: SignatureMode, update: UpdateOrder) -> 
     }
 }
 
-fn control_for(model: &MotionModel, rng: &mut Lcg) -> Control {
+fn control_for(model: &MotionModel, rng: &mut TestRng) -> Control {
     match model {
         MotionModel::Velocity => Control::Velocity {
             v: rng.range(0.2, 1.5),
@@ -54,7 +54,7 @@ fn control_for(model: &MotionModel, rng: &mut Lcg) -> Control {
     }
 }
 
-fn sighting(rng: &mut Lcg, name: &str, sig: bool) -> Observation {
+fn sighting(rng: &mut TestRng, name: &str, sig: bool) -> Observation {
     Observation {
         range: rng.range(1.0, 8.0),
         bearing: rng.range(-3.0, 3.0),
@@ -64,8 +64,8 @@ fn sighting(rng: &mut Lcg, name: &str, sig: bool) -> Observation {
 }
 
 /// A filter with `count` correlated landmarks after a few steps of driving.
-fn seeded(cfg: FilterConfig, count: usize, seed: u64) -> (EkfSlam, Lcg) {
-    let mut rng = Lcg(seed);
+fn seeded(cfg: FilterConfig, count: usize, seed: u64) -> (EkfSlam, TestRng) {
+    let mut rng = TestRng::seeded(seed);
     let sig = matches!(cfg.signature, SignatureMode::State { .. });
     let model = cfg.motion;
     let mut f = EkfSlam::new(cfg, Pose2::new(0.5, -0.2, 0.3), Matrix3::identity() * 0.01);

@@ -8,11 +8,11 @@
 //!   the window is the batch estimate of its pose given every sighting so far, which the
 //!   filtered pose of that moment is not.
 
-mod support;
+use crate::support;
 
 use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Vector2};
 use slamd::slam::*;
-use support::Lcg;
+use support::TestRng;
 
 fn config(slots: usize, pose_q: f64, range_std: f64, bearing_std: f64) -> FilterConfig {
     FilterConfig {
@@ -43,7 +43,7 @@ const LANDMARKS: [(f64, f64); 4] = [(4.0, 1.0), (2.0, 5.0), (-1.0, 3.0), (6.0, 4
 
 /// A drive past the landmarks: per step a control and the sightings of it.
 fn drive(steps: usize, seed: u64, z_noise: (f64, f64)) -> Vec<(Control, Vec<Observation>)> {
-    let mut rng = Lcg(seed);
+    let mut rng = TestRng::seeded(seed);
     let sensor = config(1, 0.0, 1.0, 1.0).sensor;
     let mut truth = Pose2::default();
     (0..steps)

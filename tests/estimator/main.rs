@@ -1,0 +1,21 @@
+//! The estimator (`slamd::slam`, `slamd::sim`) without a server: dense references, property
+//! tests and simulated worlds. One test binary; each module was its own before issue #17.
+//!
+//! - [`filter_reference`]: the fast filter against a naive dense reference, options included.
+//! - [`multi_reference`]: the multi-robot filter against its dense reference.
+//! - [`smoother_reference`]: the fixed-lag smoother against a dense EKF and the batch MAP.
+//! - [`filter_props`]: whatever a client sends, a typed refusal or a healthy state.
+//! - [`filter_sim`]: loop closure, consistency and numerical health on simulated worlds.
+//! - [`association`]: unknown correspondences scored against ground truth over many seeds.
+//!
+//! `cargo test --test estimator`; one module: `cargo test --test estimator filter_reference::`.
+
+#[path = "../support/mod.rs"]
+mod support;
+
+mod association;
+mod filter_props;
+mod filter_reference;
+mod filter_sim;
+mod multi_reference;
+mod smoother_reference;

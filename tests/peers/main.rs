@@ -1,0 +1,26 @@
+//! What drives slamd from outside, each against a real server: the dashboard in headless
+//! Chromium, the Python client's suite, the container's command line, the dataset replays, the
+//! load tool and the demo. One test binary; each module was its own before issue #17.
+//!
+//! - [`dashboard`]: the browser UI over WebDriver (needs `chromium` and `chromium-driver`).
+//! - [`python`]: `clients/python`'s pytest suite against the binary (needs Python 3).
+//! - [`deploy`]: the Dockerfile's runtime command and the configuration file.
+//! - [`mrclam`], [`mrclam_multi`], [`victoria`]: the committed dataset slices replayed and
+//!   scored within their measured bounds.
+//! - [`load`]: `slamd load` on small settings.
+//! - [`demo`]: `slamd demo` end to end.
+//!
+//! The dashboard and Python tests skip loudly when their tool is missing, and fail instead
+//! under `CI=true`. `cargo test --test peers`; one module: `cargo test --test peers victoria::`.
+
+#[path = "../support/mod.rs"]
+mod support;
+
+mod dashboard;
+mod demo;
+mod deploy;
+mod load;
+mod mrclam;
+mod mrclam_multi;
+mod python;
+mod victoria;

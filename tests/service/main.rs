@@ -1,0 +1,21 @@
+//! The service in process: a real server on 127.0.0.1:0 driven through the typed client and
+//! raw HTTP, its registry and store. One test binary; each module was its own before issue #17.
+//!
+//! - [`api`]: the API end to end, streams and caching included.
+//! - [`auth`]: who may do what (roles, owners, quotas, the rate limit).
+//! - [`durability`]: restarts, checkpoints, damaged records, a full disk, export and import.
+//! - [`multi_api`]: multi-robot sessions through the API, the reorder window, recovery.
+//! - [`input_props`]: hostile JSON at the edge, refused with a stable code or applied healthy.
+//! - [`openapi`]: the committed contract is what the code generates.
+//!
+//! `cargo test --test service`; one module: `cargo test --test service durability::`.
+
+#[path = "../support/mod.rs"]
+mod support;
+
+mod api;
+mod auth;
+mod durability;
+mod input_props;
+mod multi_api;
+mod openapi;
