@@ -203,7 +203,7 @@ pub struct LoadOptions {
     pub rate: Option<f64>,
     /// Dashboards polling.
     pub pollers: usize,
-    /// Poll rate per session per dashboard [Hz].
+    /// Poll rate per session per dashboard \[Hz\].
     pub poll_hz: f64,
     /// Sample resident memory this often.
     pub rss_every: Option<Duration>,
@@ -609,7 +609,7 @@ impl Workload {
     }
 }
 
-/// Latency percentiles [ms].
+/// Latency percentiles \[ms\].
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
 pub struct Latency {
     /// Median.
@@ -670,7 +670,7 @@ pub struct PhaseReport {
     pub mode: Mode,
     /// Open-loop target rate [requests/s]; `None` for closed loop.
     pub target_rate: Option<f64>,
-    /// Measured wall time [s].
+    /// Measured wall time \[s\].
     pub seconds: f64,
     /// Successful requests.
     pub requests: u64,
@@ -686,11 +686,11 @@ pub struct PhaseReport {
     pub latency_ms: Latency,
     /// Map polling, when dashboards were simulated.
     pub polls: Option<PollReport>,
-    /// CPU time this process used during the phase [s] (Linux; client and, when self-hosted,
+    /// CPU time this process used during the phase \[s\] (Linux; client and, when self-hosted,
     /// server together). Unlike wall-clock throughput it does not depend on what else the
     /// machine runs, so comparing phases by it survives a noisy machine.
     pub cpu_seconds: Option<f64>,
-    /// `cpu_seconds` per successful request (polls included) [µs].
+    /// `cpu_seconds` per successful request (polls included) \[µs\].
     pub cpu_us_per_request: Option<f64>,
     /// Ingest only: steps the server reports applied over all sessions, and whether that is
     /// exactly what was sent (warm-up plus timed), so the numbers are known to be real work.
@@ -750,11 +750,11 @@ pub struct MemoryReport {
     pub pid: u32,
     /// `(seconds since the first sample, resident MiB)`.
     pub samples: Vec<(f64, f64)>,
-    /// First sample [MiB].
+    /// First sample \[MiB\].
     pub start_mib: f64,
-    /// Last sample [MiB].
+    /// Last sample \[MiB\].
     pub end_mib: f64,
-    /// Largest sample [MiB].
+    /// Largest sample \[MiB\].
     pub max_mib: f64,
 }
 

@@ -376,7 +376,7 @@ impl Access {
 #[derive(Debug, Clone)]
 struct QueryToken(String);
 
-/// Outermost layer: takes `?access_token=` (under any spelling, see [`split_query_token`])
+/// Outermost layer: takes `?access_token=` (under any spelling, see `split_query_token`)
 /// off the URI and keeps the token in the request, so no log, trace or query extractor ever
 /// sees it.
 pub async fn lift_query_token(mut req: Request, next: Next) -> Response {

@@ -53,7 +53,7 @@ use crate::sessions::Registry;
 /// HTTP-level settings.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct HttpSettings {
-    /// Largest request body [bytes]; larger ones get 413 `body_too_large`.
+    /// Largest request body \[bytes\]; larger ones get 413 `body_too_large`.
     pub max_body_bytes: usize,
     /// Time a request may take until its response starts (SSE streams are not cut), except
     /// that an admitted batch is answered when done (see [`deadline`]).

@@ -78,7 +78,7 @@ pub struct MrclamArgs {
     /// Update order.
     #[arg(long, value_enum)]
     pub update: Option<UpdateArg>,
-    /// Range standard deviation [m] (at zero range with --range-std-per-m).
+    /// Range standard deviation \[m\] (at zero range with --range-std-per-m).
     #[arg(long)]
     pub range_std: Option<f64>,
     /// Growth of the range standard deviation with range [m/m]: σr = range_std + this · r.
@@ -87,10 +87,10 @@ pub struct MrclamArgs {
     /// Where landmark Jacobians are evaluated.
     #[arg(long, value_enum)]
     pub linearization: Option<LinearizationArg>,
-    /// Bearing standard deviation [rad].
+    /// Bearing standard deviation \[rad\].
     #[arg(long)]
     pub bearing_std: Option<f64>,
-    /// Fixed-lag smoother: the lag [s] (0 turns it off). Single robots default to the MRCLAM
+    /// Fixed-lag smoother: the lag \[s\] (0 turns it off). Single robots default to the MRCLAM
     /// default's 30 s; `--robots` fleets run without a smoother unless this is given.
     #[arg(long, value_name = "SECONDS")]
     pub smoother_lag: Option<f64>,
@@ -100,7 +100,7 @@ pub struct MrclamArgs {
     /// Pose noise density per second, the diagonal over x, y, θ: `qx,qy,qθ` [m²/s, rad²/s].
     #[arg(long, value_parser = parse_diagonal, value_name = "QX,QY,QTHETA")]
     pub pose_noise: Option<[f64; 3]>,
-    /// Leave out sightings beyond this range [m] (the camera's range noise grows with range).
+    /// Leave out sightings beyond this range \[m\] (the camera's range noise grows with range).
     #[arg(long)]
     pub max_range: Option<f64>,
     /// Skip the plot.
@@ -182,13 +182,13 @@ pub struct FilterSummary {
 /// How long the replay took.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Timing {
-    /// From creating the session to the last batch's response, pose reads included [s].
+    /// From creating the session to the last batch's response, pose reads included \[s\].
     pub wall_s: f64,
-    /// Of that, waiting for step batches [s].
+    /// Of that, waiting for step batches \[s\].
     pub posting_s: f64,
     /// Steps per second of wall time.
     pub steps_per_s: f64,
-    /// Time the server spent in the filter [ms].
+    /// Time the server spent in the filter \[ms\].
     pub server_apply_ms: f64,
     /// Seconds of data replayed per second of wall time.
     pub realtime_factor: f64,

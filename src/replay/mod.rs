@@ -81,7 +81,7 @@ impl LocalServer {
 /// A sighting the filter refused, as reported in a step's result.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Refused {
-    /// The step's stamp [s].
+    /// The step's stamp \[s\].
     pub stamp: f64,
     /// The landmark named.
     pub landmark: Option<String>,

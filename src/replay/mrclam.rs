@@ -65,7 +65,7 @@ pub enum MrclamError {
 /// One odometry row: the velocity command read at `t`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct OdometryRow {
-    /// [s], Unix time.
+    /// \[s\], Unix time.
     pub t: f64,
     /// Forward velocity [m/s].
     pub v: f64,
@@ -76,13 +76,13 @@ pub struct OdometryRow {
 /// One camera sighting as recorded.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SightingRow {
-    /// [s], Unix time.
+    /// \[s\], Unix time.
     pub t: f64,
     /// The barcode read (not the subject, whatever the file's header says).
     pub barcode: i64,
-    /// [m].
+    /// \[m\].
     pub range: f64,
-    /// [rad], counter-clockwise from the robot's heading.
+    /// \[rad\], counter-clockwise from the robot's heading.
     pub bearing: f64,
 }
 
@@ -124,7 +124,7 @@ pub struct SightingTally {
 /// A robot's data as API steps.
 #[derive(Debug, Clone)]
 pub struct Steps {
-    /// Time of the initial pose [s]: the first odometry row.
+    /// Time of the initial pose \[s\]: the first odometry row.
     pub start: f64,
     /// One per distinct event time after `start`, seq 1, 2, …, stamped in Unix seconds.
     pub steps: Vec<StepDto>,
@@ -332,18 +332,18 @@ pub mod noise {
     pub const POSITION: f64 = 2.0e-4;
     /// Heading noise density [rad²/s]: the fitted heading density.
     pub const HEADING: f64 = 1.1e-3;
-    /// Range σ [m]: the white residual σ (0.171) × √τ for its serial correlation (τ = 10.6).
+    /// Range σ \[m\]: the white residual σ (0.171) × √τ for its serial correlation (τ = 10.6).
     pub const RANGE_STD: f64 = 0.56;
-    /// Bearing σ [rad]: the white residual σ (0.0114) × √τ (τ = 8.4).
+    /// Bearing σ \[rad\]: the white residual σ (0.0114) × √τ (τ = 8.4).
     pub const BEARING_STD: f64 = 0.033;
     /// Initial position σ: Vicon is millimetre-accurate, this leaves room for the interpolation
-    /// to the first odometry time [m].
+    /// to the first odometry time \[m\].
     pub const INITIAL_POSITION_STD: f64 = 0.005;
-    /// Initial heading σ [rad].
+    /// Initial heading σ \[rad\].
     pub const INITIAL_HEADING_STD: f64 = 0.005;
 }
 
-/// The fixed-lag smoother's lag [s]: the typical dead-reckoning stretch of Dataset 6, the
+/// The fixed-lag smoother's lag \[s\]: the typical dead-reckoning stretch of Dataset 6, the
 /// time-weighted median of the gaps longer than 5 s between a robot's landmark sightings,
 /// pooled over the five robots (29 s; 27-31 s for thresholds of 1-10 s), so that a keyframe
 /// taken as a typical gap opens is still in the window when landmarks come back.
@@ -444,13 +444,13 @@ fn median(mut v: Vec<f64>) -> f64 {
 /// Odometry error over windows of one length.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct OdometryWindow {
-    /// Window length Δ [s].
+    /// Window length Δ \[s\].
     pub seconds: f64,
-    /// Forward error in the window's starting frame [m].
+    /// Forward error in the window's starting frame \[m\].
     pub forward: Moments,
-    /// Lateral error [m].
+    /// Lateral error \[m\].
     pub lateral: Moments,
-    /// Heading error [rad].
+    /// Heading error \[rad\].
     pub heading: Moments,
     /// `forward.std² / Δ` [m²/s].
     pub forward_density: f64,
@@ -464,15 +464,15 @@ pub struct OdometryWindow {
 /// apart: beyond 5 robust standard deviations in either component.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct SensorResiduals {
-    /// Range residual (measured − predicted) [m], all sightings.
+    /// Range residual (measured − predicted) \[m\], all sightings.
     pub range: Moments,
-    /// Bearing residual [rad], all sightings.
+    /// Bearing residual \[rad\], all sightings.
     pub bearing: Moments,
     /// Sightings beyond 5 robust σ in range or bearing.
     pub gross: usize,
-    /// Range residual without them [m].
+    /// Range residual without them \[m\].
     pub range_core: Moments,
-    /// Bearing residual without them [rad].
+    /// Bearing residual without them \[rad\].
     pub bearing_core: Moments,
 }
 
@@ -488,24 +488,24 @@ pub struct DensityFit {
     pub lateral: f64,
     /// Heading density [rad²/s].
     pub heading: f64,
-    /// Forward intercept [m²].
+    /// Forward intercept \[m²\].
     pub forward_intercept: f64,
-    /// Heading intercept [rad²].
+    /// Heading intercept \[rad²\].
     pub heading_intercept: f64,
 }
 
 /// Core (gross outliers removed) residuals of the sightings in one range band.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct RangeBand {
-    /// Lower edge [m].
+    /// Lower edge \[m\].
     pub from: f64,
-    /// Upper edge [m].
+    /// Upper edge \[m\].
     pub to: f64,
-    /// Mean true range of its sightings [m].
+    /// Mean true range of its sightings \[m\].
     pub true_range: f64,
-    /// Range residual [m].
+    /// Range residual \[m\].
     pub range: Moments,
-    /// Bearing residual [rad].
+    /// Bearing residual \[rad\].
     pub bearing: Moments,
 }
 
@@ -528,7 +528,7 @@ pub struct Analysis {
     pub suggested: Suggested,
 }
 
-/// Edges of the range bands [m].
+/// Edges of the range bands \[m\].
 pub const BANDS: [f64; 6] = [0.0, 2.0, 3.0, 4.0, 5.0, 20.0];
 
 /// `(a, q)` of the least-squares line through `(x, y)` points.
@@ -542,7 +542,7 @@ fn line_fit(pts: &[(f64, f64)]) -> (f64, f64) {
     (my - q * mx, q)
 }
 
-/// Window lengths of the odometry analysis [s].
+/// Window lengths of the odometry analysis \[s\].
 pub const WINDOWS: [f64; 5] = [0.25, 0.5, 1.0, 2.0, 4.0];
 
 /// Measures odometry and sensor residuals of `robots` (pooled) against their ground truth.
@@ -680,7 +680,7 @@ pub fn analyze(robots: &[Dataset]) -> Analysis {
 /// How alike the residuals of one robot's sightings of one landmark are, by time apart.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct LagCorrelation {
-    /// Upper edge of the lag band [s] (the lower is the previous band's).
+    /// Upper edge of the lag band \[s\] (the lower is the previous band's).
     pub upto: f64,
     /// Pairs of sightings in the band.
     pub pairs: usize,
@@ -704,7 +704,7 @@ pub struct LagCorrelation {
 pub struct Correlation {
     /// By lag band.
     pub lags: Vec<LagCorrelation>,
-    /// The horizon `H` [s].
+    /// The horizon `H` \[s\].
     pub pass_seconds: f64,
     /// `τ` of the range residuals.
     pub range_iat: f64,
@@ -712,10 +712,10 @@ pub struct Correlation {
     pub bearing_iat: f64,
 }
 
-/// A gap between sightings of one landmark that ends a pass [s].
+/// A gap between sightings of one landmark that ends a pass \[s\].
 pub const PASS_GAP: f64 = 1.0;
 
-/// Upper edges of the lag bands [s].
+/// Upper edges of the lag bands \[s\].
 pub const LAGS: [f64; 7] = [0.3, 0.6, 1.0, 2.0, 4.0, 8.0, 20.0];
 
 /// The noise a session should assume, from the measurements: the fitted odometry densities
@@ -726,9 +726,9 @@ pub struct Suggested {
     pub position_density: f64,
     /// `pose_noise` θ [rad²/s].
     pub heading_density: f64,
-    /// σr [m].
+    /// σr \[m\].
     pub range_std: f64,
-    /// σφ [rad].
+    /// σφ \[rad\].
     pub bearing_std: f64,
     /// The range-dependent alternative to `range_std`.
     pub range_model: RangeModel,
@@ -739,13 +739,13 @@ pub struct Suggested {
 /// standardised by that line.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct RangeModel {
-    /// Intercept of the white σ line [m].
+    /// Intercept of the white σ line \[m\].
     pub white_std: f64,
     /// Slope of the white σ line [m/m].
     pub white_std_per_m: f64,
     /// `τ` of the standardised range residuals.
     pub range_iat: f64,
-    /// Session `sensor.range_std` [m].
+    /// Session `sensor.range_std` \[m\].
     pub range_std: f64,
     /// Session `sensor.range_std_per_m` [m/m].
     pub range_std_per_m: f64,

@@ -38,7 +38,7 @@ use crate::slam::Pose2;
 pub struct RobotSteps {
     /// The dataset robot, 1-5.
     pub robot: u32,
-    /// Time of its initial pose [s].
+    /// Time of its initial pose \[s\].
     pub start: f64,
     /// Its steps, seq 1, 2, …
     pub steps: Vec<RobotStepDto>,
@@ -180,9 +180,9 @@ pub struct RobotResult {
     pub robot_sightings: usize,
     /// Path and NEES scores in the fleet (its `landmark_rmse` is the shared map's).
     pub fleet: Score,
-    /// The single-robot replay's ATE [m], when run.
+    /// The single-robot replay's ATE \[m\], when run.
     pub single_ate: Option<f64>,
-    /// The single-robot replay's landmark RMSE [m], when run.
+    /// The single-robot replay's landmark RMSE \[m\], when run.
     pub single_landmark_rmse: Option<f64>,
 }
 
@@ -199,15 +199,15 @@ pub struct MultiReport {
     pub chunk_s: f64,
     /// Per robot.
     pub robots: Vec<RobotResult>,
-    /// RMSE of the shared map's landmarks [m].
+    /// RMSE of the shared map's landmarks \[m\].
     pub landmark_rmse: Option<f64>,
-    /// Mean over robots of their single-robot landmark RMSE [m], when run.
+    /// Mean over robots of their single-robot landmark RMSE \[m\], when run.
     pub single_landmark_rmse_mean: Option<f64>,
     /// Batches posted.
     pub batches: usize,
-    /// Wall time from creating the session to the flush [s].
+    /// Wall time from creating the session to the flush \[s\].
     pub wall_s: f64,
-    /// Time the server spent in the filter [ms].
+    /// Time the server spent in the filter \[ms\].
     pub server_apply_ms: f64,
     /// The session's counters at the end.
     pub stats: StatsResponse,

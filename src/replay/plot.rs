@@ -52,7 +52,7 @@ pub(super) fn has_font() -> bool {
     })
 }
 
-/// Width and height of the PNG [px].
+/// Width and height of the PNG \[px\].
 pub const SIZE: (u32, u32) = (1500, 720);
 
 /// The square map panel every replay plot draws on: centred at `centre` with half-width

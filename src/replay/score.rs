@@ -26,7 +26,7 @@ pub struct Truth {
     poses: Vec<Pose2>,
 }
 
-/// Samples further apart than this are a dropout, not a path to interpolate [s].
+/// Samples further apart than this are a dropout, not a path to interpolate \[s\].
 pub const MAX_TRUTH_GAP: f64 = 0.5;
 
 impl Truth {
@@ -74,7 +74,7 @@ impl Truth {
 /// A pose estimate with its covariance, as read after a batch.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PoseSample {
-    /// Stamp of the last step applied [s].
+    /// Stamp of the last step applied \[s\].
     pub stamp: f64,
     /// The estimate.
     pub pose: Pose2,
@@ -87,13 +87,13 @@ pub struct PoseSample {
 pub struct LandmarkScore {
     /// Its name.
     pub id: String,
-    /// Estimate [m].
+    /// Estimate \[m\].
     pub x: f64,
-    /// Estimate [m].
+    /// Estimate \[m\].
     pub y: f64,
-    /// True position [m].
+    /// True position \[m\].
     pub truth: [f64; 2],
-    /// Distance between the two [m].
+    /// Distance between the two \[m\].
     pub error: f64,
     /// Sightings that went into it.
     pub observations: u64,
@@ -102,22 +102,22 @@ pub struct LandmarkScore {
 /// How close a run came to the truth. `None` where the truth does not cover it.
 #[derive(Debug, Clone, PartialEq, Default, Serialize)]
 pub struct Score {
-    /// RMSE of the position along the path [m].
+    /// RMSE of the position along the path \[m\].
     pub ate: Option<f64>,
-    /// Largest position error along the path [m].
+    /// Largest position error along the path \[m\].
     pub ate_max: Option<f64>,
-    /// RMSE of the heading along the path [rad].
+    /// RMSE of the heading along the path \[rad\].
     pub heading_rmse: Option<f64>,
     /// With a smoother: the ATE of the smoothed path (each step as the fixed-lag smoother had
-    /// it at the end) [m].
+    /// it at the end) \[m\].
     pub smoothed_ate: Option<f64>,
-    /// Largest position error along the smoothed path [m].
+    /// Largest position error along the smoothed path \[m\].
     pub smoothed_ate_max: Option<f64>,
     /// Steps scored (those with truth).
     pub ate_steps: usize,
-    /// Time from the first to the last scored step [s].
+    /// Time from the first to the last scored step \[s\].
     pub ate_seconds: f64,
-    /// RMSE of the landmarks that have a true position [m].
+    /// RMSE of the landmarks that have a true position \[m\].
     pub landmark_rmse: Option<f64>,
     /// Per landmark.
     pub landmarks: Vec<LandmarkScore>,
@@ -138,13 +138,13 @@ pub struct Score {
 pub struct SampleError {
     /// Seconds since the first sample's stamp's run start (as given to [`sample_errors`]).
     pub t: f64,
-    /// Position error [m].
+    /// Position error \[m\].
     pub position: f64,
-    /// Heading error, estimate − truth [rad].
+    /// Heading error, estimate − truth \[rad\].
     pub heading: f64,
-    /// The filter's 1σ along its largest position axis [m].
+    /// The filter's 1σ along its largest position axis \[m\].
     pub position_std: f64,
-    /// The filter's heading 1σ [rad].
+    /// The filter's heading 1σ \[rad\].
     pub heading_std: f64,
     /// NEES of the pose.
     pub nees: f64,

@@ -47,16 +47,16 @@ use crate::slam::{Control, Pose2};
 
 /// The car and its sensor, from the dataset's own configuration.
 pub mod car {
-    /// Axle distance `L` [m].
+    /// Axle distance `L` \[m\].
     pub const WHEELBASE: f64 = 2.83;
-    /// Lateral offset `H` of the speed encoder from the rear-axle centre, left positive [m].
+    /// Lateral offset `H` of the speed encoder from the rear-axle centre, left positive \[m\].
     pub const ENCODER_OFFSET: f64 = 0.76;
-    /// The laser, ahead of the rear-axle centre [m].
+    /// The laser, ahead of the rear-axle centre \[m\].
     pub const LASER_X: f64 = 3.78;
-    /// The laser, left of the rear-axle centre [m].
+    /// The laser, left of the rear-axle centre \[m\].
     pub const LASER_Y: f64 = 0.50;
     /// Heading of the car at the first GPS fix in the GPS file's frame, by the reference
-    /// protocol [rad] (2.5°).
+    /// protocol \[rad\] (2.5°).
     pub const INITIAL_HEADING: f64 = 2.5 * std::f64::consts::PI / 180.0;
 }
 
@@ -110,29 +110,29 @@ pub enum VictoriaError {
 /// One row of `inputs.dat`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct InputRow {
-    /// [s].
+    /// \[s\].
     pub t: f64,
     /// Encoder speed [m/s].
     pub speed: f64,
-    /// Steering angle [rad].
+    /// Steering angle \[rad\].
     pub steer: f64,
 }
 
 /// One row of `measurements.dat`: a trunk the extractor found in a scan.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Detection {
-    /// Scan time [s].
+    /// Scan time \[s\].
     pub t: f64,
-    /// Range from the laser to the trunk centre [m].
+    /// Range from the laser to the trunk centre \[m\].
     pub range: f64,
-    /// Laser angle in [0, π], π/2 straight ahead [rad] (as recorded).
+    /// Laser angle in [0, π], π/2 straight ahead \[rad\] (as recorded).
     pub laser_angle: f64,
-    /// Trunk diameter [m].
+    /// Trunk diameter \[m\].
     pub diameter: f64,
 }
 
 impl Detection {
-    /// Bearing in the laser (and car) frame, counter-clockwise from straight ahead [rad].
+    /// Bearing in the laser (and car) frame, counter-clockwise from straight ahead \[rad\].
     pub fn bearing(&self) -> f64 {
         self.laser_angle - std::f64::consts::FRAC_PI_2
     }
@@ -141,11 +141,11 @@ impl Detection {
 /// One row of `gps.dat`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct GpsFix {
-    /// [s].
+    /// \[s\].
     pub t: f64,
-    /// [m], in the file's frame.
+    /// \[m\], in the file's frame.
     pub x: f64,
-    /// [m], in the file's frame.
+    /// \[m\], in the file's frame.
     pub y: f64,
 }
 
@@ -235,7 +235,7 @@ impl Dataset {
         })
     }
 
-    /// Time of the initial pose: the first GPS fix [s].
+    /// Time of the initial pose: the first GPS fix \[s\].
     pub fn start(&self) -> f64 {
         self.gps[0].t
     }
@@ -333,7 +333,7 @@ impl Dataset {
 pub struct StepOptions {
     /// Only the first `duration` seconds after the first GPS fix.
     pub duration: Option<f64>,
-    /// Leave out detections beyond this range [m].
+    /// Leave out detections beyond this range \[m\].
     pub max_range: Option<f64>,
     /// Send the trunk diameter as each sighting's `signature`.
     pub signature: bool,
@@ -363,7 +363,7 @@ pub struct DetectionTally {
 /// The dataset as API steps.
 #[derive(Debug, Clone)]
 pub struct Steps {
-    /// Time of the initial pose [s].
+    /// Time of the initial pose \[s\].
     pub start: f64,
     /// Steps, seq 1, 2, …
     pub steps: Vec<StepDto>,
@@ -376,7 +376,7 @@ pub struct Steps {
 /// The default settings and the reasons for them; docs/victoria-park.md has the measurements
 /// and the sensitivity of the result to each.
 pub mod defaults {
-    /// Detections beyond this are not sent, and the sensor region ends here [m]. Half of the
+    /// Detections beyond this are not sent, and the sensor region ends here \[m\]. Half of the
     /// extractor's detections are within 24 m and 95 % within 45 m. Far trunks are the ones
     /// hidden behind near ones, so beyond ~40 m "should have been seen" (pruning, provisional
     /// misses) stops meaning much, and their centres are fitted to a handful of returns. 40 m
@@ -384,15 +384,15 @@ pub mod defaults {
     pub const MAX_RANGE: f64 = 40.0;
     /// The laser sees the half-plane ahead: the extractor reports angles in [0, π].
     pub const FOV: f64 = std::f64::consts::PI;
-    /// Range σ of a trunk centre [m]. Sightings against the final map have a robust σ of
+    /// Range σ of a trunk centre \[m\]. Sightings against the final map have a robust σ of
     /// 0.11 m but an RMS of 0.21 m (heavy tails: the centre of a circle fitted to one side of
     /// a trunk), and a trunk's error repeats from scan to scan; σ must cover the tails, or
     /// good sightings fall outside the match gate and start duplicate trees (with 0.15 m the
     /// RMSE against GPS goes from 1.8 m to 2.7 m).
     pub const RANGE_STD: f64 = 0.3;
-    /// Bearing σ [rad] (0.57°): robust σ 0.005 rad, RMS 0.015 rad against the final map.
+    /// Bearing σ \[rad\] (0.57°): robust σ 0.005 rad, RMS 0.015 rad against the final map.
     pub const BEARING_STD: f64 = 0.01;
-    /// Period of the input rows [s]: per-row control noise averages out over a second at
+    /// Period of the input rows \[s\]: per-row control noise averages out over a second at
     /// this rate, so the α below are per-second figures divided by it.
     pub const INPUT_PERIOD: f64 = 0.025;
     /// Speed variance per input row as a share of the speed squared (α1): 0.8 % of the
@@ -483,7 +483,7 @@ pub mod gps {
 
     /// Faster than the car can go [m/s]: the encoder never reads above 6.7 m/s.
     pub const SPEED_LIMIT: f64 = 10.0;
-    /// Allowance for the fixes' own scatter [m]: fix-to-fix jitter is a few decimetres, and
+    /// Allowance for the fixes' own scatter \[m\]: fix-to-fix jitter is a few decimetres, and
     /// multipath steps of 2-4 m that the receiver then holds are a bias, not a fault.
     pub const SLACK: f64 = 3.0;
 
@@ -514,7 +514,7 @@ pub mod gps {
 pub struct GpsFault {
     /// The fix.
     pub fix: GpsFix,
-    /// Its distance from the estimated laser position [m], when the path covers it.
+    /// Its distance from the estimated laser position \[m\], when the path covers it.
     pub error: Option<f64>,
 }
 
@@ -525,21 +525,21 @@ pub struct GpsScore {
     pub fixes: usize,
     /// Of those, gross faults.
     pub faults: usize,
-    /// RMSE of the laser position over every fix [m] (the reference protocol).
+    /// RMSE of the laser position over every fix \[m\] (the reference protocol).
     pub rmse_all: Option<f64>,
-    /// RMSE of the laser position over the good fixes [m].
+    /// RMSE of the laser position over the good fixes \[m\].
     pub rmse: Option<f64>,
-    /// Median error over the good fixes [m].
+    /// Median error over the good fixes \[m\].
     pub median: Option<f64>,
-    /// 95th percentile of the error over the good fixes [m].
+    /// 95th percentile of the error over the good fixes \[m\].
     pub p95: Option<f64>,
-    /// Largest error at a good fix [m].
+    /// Largest error at a good fix \[m\].
     pub max: Option<f64>,
-    /// RMSE of the rear-axle centre over the good fixes [m] (if the antenna were there).
+    /// RMSE of the rear-axle centre over the good fixes \[m\] (if the antenna were there).
     pub rear_axle_rmse: Option<f64>,
-    /// Laser position against the last fix the path covers [m].
+    /// Laser position against the last fix the path covers \[m\].
     pub final_error: Option<f64>,
-    /// Time of that fix [s].
+    /// Time of that fix \[s\].
     pub final_t: Option<f64>,
     /// The faults.
     pub fault_list: Vec<GpsFault>,
@@ -550,15 +550,15 @@ pub struct GpsScore {
 /// `p + R(θ)·(a, b) + (tx, ty) ≈ gps`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct AntennaFit {
-    /// Ahead of the rear-axle centre [m] (the laser: 3.78).
+    /// Ahead of the rear-axle centre \[m\] (the laser: 3.78).
     pub a: f64,
-    /// Left of it [m] (the laser: 0.50).
+    /// Left of it \[m\] (the laser: 0.50).
     pub b: f64,
-    /// [m].
+    /// \[m\].
     pub tx: f64,
-    /// [m].
+    /// \[m\].
     pub ty: f64,
-    /// RMSE after the fit [m].
+    /// RMSE after the fit \[m\].
     pub rmse: f64,
 }
 
@@ -689,17 +689,17 @@ pub fn map_counts(map: &MapResponse, confirm_after: u32) -> MapCounts {
 /// Time taken.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Timing {
-    /// From creating the session to the last batch's response [s].
+    /// From creating the session to the last batch's response \[s\].
     pub wall_s: f64,
-    /// Of that, waiting for step batches [s].
+    /// Of that, waiting for step batches \[s\].
     pub posting_s: f64,
-    /// Time in the filter, from `/stats` [ms].
+    /// Time in the filter, from `/stats` \[ms\].
     pub server_ms: f64,
-    /// `server_ms` per scan: all filter time, the ~9 predictions between scans included [ms].
+    /// `server_ms` per scan: all filter time, the ~9 predictions between scans included \[ms\].
     pub server_ms_per_scan: f64,
-    /// Mean filter time per step [µs].
+    /// Mean filter time per step \[µs\].
     pub server_us_per_step: f64,
-    /// Longest single step [µs].
+    /// Longest single step \[µs\].
     pub server_max_step_us: f64,
     /// Seconds of data per second of wall time.
     pub realtime_factor: f64,
@@ -714,7 +714,7 @@ pub struct Report {
     pub server: String,
     /// The session's id.
     pub session: String,
-    /// Time of the initial pose [s].
+    /// Time of the initial pose \[s\].
     pub start: f64,
     /// Seconds of data replayed.
     pub data_seconds: f64,
@@ -904,7 +904,7 @@ pub struct VictoriaArgs {
     /// Replay only the first SECONDS after the first GPS fix.
     #[arg(long, value_name = "SECONDS")]
     pub duration: Option<f64>,
-    /// Leave out detections beyond this range [m] (the session's max_range is not changed).
+    /// Leave out detections beyond this range \[m\] (the session's max_range is not changed).
     #[arg(long, default_value_t = defaults::MAX_RANGE)]
     pub max_range: f64,
     /// Steps per POST.
@@ -1049,7 +1049,7 @@ use plotters::prelude::*;
 pub use super::plot::PlotError;
 use super::plot::{map_chart, pe};
 
-/// Width and height of the PNG [px].
+/// Width and height of the PNG \[px\].
 pub const PLOT_SIZE: (u32, u32) = (1800, 860);
 
 const EST: RGBColor = RGBColor(31, 119, 180);

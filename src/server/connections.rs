@@ -398,6 +398,7 @@ impl AsyncWrite for Watched {
 /// Raises the soft limit on open files to the hard limit (a common soft limit of 1024 is
 /// less than a server's connection cap); returns the soft limit in force afterwards.
 #[cfg(unix)]
+#[allow(unsafe_code)] // The crate's one unsafe block (Cargo.toml [lints]): libc's rlimit calls.
 pub fn raise_fd_limit() -> io::Result<u64> {
     // SAFETY: getrlimit/setrlimit only read and write the struct passed.
     unsafe {

@@ -54,15 +54,15 @@ pub struct Score {
     pub missed: usize,
     /// True landmarks seen at least `min_sightings` times.
     pub seen: usize,
-    /// Map RMSE [m] over true landmarks that have a map landmark.
+    /// Map RMSE \[m\] over true landmarks that have a map landmark.
     pub map_rmse: f64,
-    /// Position RMSE along the path [m], under the map's alignment.
+    /// Position RMSE along the path \[m\], under the map's alignment.
     pub pose_rmse: f64,
-    /// Map RMSE without alignment [m].
+    /// Map RMSE without alignment \[m\].
     pub map_rmse_raw: f64,
-    /// Pose RMSE without alignment [m].
+    /// Pose RMSE without alignment \[m\].
     pub pose_rmse_raw: f64,
-    /// Wall time of the filter per step [s].
+    /// Wall time of the filter per step \[s\].
     pub seconds_per_step: f64,
 }
 

@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use super::world::Layout;
 use crate::slam::Pose2;
 
-/// Distance between successive samples of a path [m].
+/// Distance between successive samples of a path \[m\].
 pub const PATH_SPACING: f64 = 0.1;
 
 /// Lanes of the lawn-mower path are at most this many sensor ranges apart, so neighbouring
@@ -155,7 +155,7 @@ impl Trajectory {
         }
     }
 
-    /// Length of one lap [m].
+    /// Length of one lap \[m\].
     pub fn length(&self) -> f64 {
         self.length
     }

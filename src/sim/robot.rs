@@ -12,7 +12,7 @@ use rand_distr::StandardNormal;
 use super::path::Trajectory;
 use crate::slam::{AckermannGeometry, Control, MotionError, MotionModel, MotionNoise, Pose2};
 
-/// Largest steering angle the simulated car commands [rad]; pure pursuit asking for more is
+/// Largest steering angle the simulated car commands \[rad\]; pure pursuit asking for more is
 /// clamped (the car then cuts wide and catches up with the path later).
 pub const MAX_STEER: f64 = 0.5;
 

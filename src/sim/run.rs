@@ -11,9 +11,9 @@ use crate::slam::{Control, Observation, Pose2};
 /// One range-bearing sighting, with the answer key attached.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SimSighting {
-    /// Measured range from the sensor [m]; always positive.
+    /// Measured range from the sensor \[m\]; always positive.
     pub range: f64,
-    /// Measured bearing in the sensor frame [rad], wrapped to (−π, π].
+    /// Measured bearing in the sensor frame \[rad\], wrapped to (−π, π].
     pub bearing: f64,
     /// The id of the landmark actually seen; `None` for clutter (a false detection).
     pub truth: Option<String>,
@@ -31,7 +31,7 @@ impl SimSighting {
 /// One step of a run: the control the filter predicts with, then the scan it updates with.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SimStep {
-    /// Time at the end of the step [s] (the run starts at 0).
+    /// Time at the end of the step \[s\] (the run starts at 0).
     pub stamp: f64,
     /// The commanded control (what the filter receives, not what the robot did).
     pub control: Control,

@@ -15,7 +15,7 @@ use super::sensing::{ScanRngs, Scanner};
 use super::world::{Layout, World};
 use crate::slam::{MotionError, MotionModel, MotionNoise, SensorModel};
 
-/// Corner radius of rectangular and lawn-mower paths for robots that turn on the spot [m].
+/// Corner radius of rectangular and lawn-mower paths for robots that turn on the spot \[m\].
 pub const CORNER_RADIUS: f64 = 3.0;
 
 /// Random streams of one seed (ChaCha8 stream ids); the world uses stream 0 of `world_seed`.
@@ -58,12 +58,12 @@ pub struct Scenario {
     pub noise: MotionNoise,
     /// Sensor noise and mounting, with exactly the filter's semantics.
     pub sensor: SensorModel,
-    /// Largest range at which landmarks are seen [m]; `None` for unlimited.
+    /// Largest range at which landmarks are seen \[m\]; `None` for unlimited.
     pub max_range: Option<f64>,
-    /// Landmarks closer than this are not seen [m] (real sensors have a blind zone; it also
+    /// Landmarks closer than this are not seen \[m\] (real sensors have a blind zone; it also
     /// keeps the range noise from ever reaching zero).
     pub min_range: f64,
-    /// Full field-of-view angle, centred on the sensor's forward axis [rad]; 2π or more sees
+    /// Full field-of-view angle, centred on the sensor's forward axis \[rad\]; 2π or more sees
     /// all around.
     pub fov: f64,
     /// Probability that a visible landmark is not reported in a scan.
@@ -72,13 +72,13 @@ pub struct Scenario {
     pub clutter_rate: f64,
     /// Scan after every `observe_every`-th step only (1: every step).
     pub observe_every: usize,
-    /// Time per step [s].
+    /// Time per step \[s\].
     pub dt: f64,
     /// Commanded forward speed (of the rear-axle centre for a car) [m/s].
     pub speed: f64,
     /// Number of laps of the path to drive; fractions stop part-way.
     pub laps: f64,
-    /// Pure-pursuit look-ahead distance along the path [m].
+    /// Pure-pursuit look-ahead distance along the path \[m\].
     pub lookahead: f64,
     /// Stop after at most this many steps (benchmarks that need a fixed length); `None` stops
     /// only when the laps are done.

@@ -12,7 +12,7 @@ use super::run::SimSighting;
 use super::world::{signature_of, TrueLandmark, World};
 use crate::slam::{wrap_angle, Pose2, SensorModel};
 
-/// Clutter range limit when the sensor range is unlimited [m].
+/// Clutter range limit when the sensor range is unlimited \[m\].
 pub const UNLIMITED_CLUTTER_RANGE: f64 = 10.0;
 
 /// The independent random streams of one scan, so that e.g. raising the miss probability does

@@ -10,7 +10,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-/// Lateral band, either side of the path, in which [`Layout::Loop`] scatters landmarks [m].
+/// Lateral band, either side of the path, in which [`Layout::Loop`] scatters landmarks \[m\].
 ///
 /// Close enough to the path that a 6 m sensor sees both sides, far enough that the robot
 /// never drives over a landmark.
@@ -35,31 +35,31 @@ pub enum Layout {
     Random {
         /// Number of landmarks.
         count: usize,
-        /// Half the side of the square [m]; positive.
+        /// Half the side of the square \[m\]; positive.
         half_extent: f64,
     },
     /// A square lattice with one landmark at every multiple of `spacing` inside
     /// `[−half_extent, half_extent]²`: regular, repetitive structure that stresses association.
     Grid {
-        /// Lattice spacing [m]; positive.
+        /// Lattice spacing \[m\]; positive.
         spacing: f64,
-        /// Half the side of the square [m]; non-negative.
+        /// Half the side of the square \[m\]; non-negative.
         half_extent: f64,
     },
     /// Two walls `width` apart, from x = 0 to x = `length`, with a landmark every `spacing`
     /// metres on each wall: long stretches of little new information, then a U-turn.
     Corridor {
-        /// Length of the corridor along x [m]; positive.
+        /// Length of the corridor along x \[m\]; positive.
         length: f64,
-        /// Distance between the walls [m]; positive.
+        /// Distance between the walls \[m\]; positive.
         width: f64,
-        /// Landmark spacing along each wall [m]; positive.
+        /// Landmark spacing along each wall \[m\]; positive.
         spacing: f64,
     },
     /// `count` landmarks scattered on both sides of a circular path of `radius` metres
     /// (within [`LOOP_BAND`] of it): the classic loop-closure world.
     Loop {
-        /// Radius of the path [m]; positive.
+        /// Radius of the path \[m\]; positive.
         radius: f64,
         /// Number of landmarks.
         count: usize,
@@ -71,7 +71,7 @@ pub enum Layout {
         clusters: usize,
         /// Landmarks per cluster.
         per_cluster: usize,
-        /// Radius of each cluster [m]; non-negative.
+        /// Radius of each cluster \[m\]; non-negative.
         spread: f64,
     },
 }
@@ -133,9 +133,9 @@ impl Layout {
 pub struct TrueLandmark {
     /// Name used as the known correspondence: `"L0"`, `"L1"`, … in generation order.
     pub id: String,
-    /// Position along the world x axis [m].
+    /// Position along the world x axis \[m\].
     pub x: f64,
-    /// Position along the world y axis [m].
+    /// Position along the world y axis \[m\].
     pub y: f64,
     /// An integer-valued label (`index mod signature_classes`), reported with every sighting,
     /// so association by signature can be tested.
