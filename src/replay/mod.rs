@@ -7,6 +7,8 @@
 //! - [`victoria`]: Victoria Park: loading, steps without correspondences, default settings,
 //!   scoring against GPS, plot.
 //! - [`cli`]: `slamd replay …`: the command line, reports and tables.
+//! - `steps` (private): the one step merging of both datasets (commands and sightings on one
+//!   clock); `rows`: their numeric tables.
 //!
 //! This module is a client: it creates a session with [`SlamClient`], posts batches of steps and
 //! reads the results back, exactly as any other user of the API would. With no server given it
@@ -18,6 +20,7 @@ pub mod mrclam_multi;
 pub mod plot;
 mod rows;
 pub mod score;
+mod steps;
 pub mod victoria;
 
 use std::time::{Duration, Instant};

@@ -27,9 +27,10 @@ use serde::Serialize;
 
 use super::rows::{self, ms, RowError};
 use super::score::Truth;
+use super::steps;
 use crate::http::dto::{
-    AssociationSettings, ControlDto, LinearizationName, MotionConfig, MotionModelName,
-    ObservationDto, PoseDto, SensorConfig, SessionConfig, SmootherSettings, StepDto, UpdateMode,
+    AssociationSettings, LinearizationName, MotionConfig, MotionModelName, ObservationDto, PoseDto,
+    SensorConfig, SessionConfig, SmootherSettings, StepDto, UpdateMode,
 };
 use crate::slam::{wrap_angle, Control, MotionModel, Pose2, SensorModel};
 
@@ -272,49 +273,15 @@ impl Dataset {
                 None => tally.unknown_barcode += 1,
             }
         }
-        let odo: Vec<(i64, &OdometryRow)> = self
+        let odo: Vec<(i64, (f64, f64))> = self
             .odometry
             .iter()
-            .map(|o| (ms(o.t), o))
+            .map(|o| (ms(o.t), (o.v, o.w)))
             .take_while(|(t, _)| *t <= end)
             .collect();
-        let mut steps = Vec::with_capacity(odo.len() + seen.len());
-        let (mut i, mut j) = (0, 0);
-        let (mut v, mut w) = (0.0, 0.0);
-        let mut prev = t0;
-        // Commands read at t0 itself are in force from the start.
-        while i < odo.len() && odo[i].0 == t0 {
-            (v, w) = (odo[i].1.v, odo[i].1.w);
-            i += 1;
-        }
-        loop {
-            let next = match (odo.get(i), seen.get(j)) {
-                (None, None) => break,
-                (Some(o), None) => o.0,
-                (None, Some(s)) => s.0,
-                (Some(o), Some(s)) => o.0.min(s.0),
-            };
-            let mut observations = Vec::new();
-            while j < seen.len() && seen[j].0 == next {
-                observations.push(seen[j].1.clone());
-                j += 1;
-            }
-            steps.push(StepDto {
-                seq: Some(steps.len() as u64 + 1),
-                stamp: Some(next as f64 / 1000.0),
-                control: Some(ControlDto::from(&Control::Velocity {
-                    v,
-                    w,
-                    dt: (next - prev) as f64 / 1000.0,
-                })),
-                observations,
-            });
-            while i < odo.len() && odo[i].0 == next {
-                (v, w) = (odo[i].1.v, odo[i].1.w);
-                i += 1;
-            }
-            prev = next;
-        }
+        let steps = steps::merge(t0, (0.0, 0.0), &odo, steps::group(seen), |(v, w), dt| {
+            Control::Velocity { v, w, dt }
+        });
         Steps {
             start: t0 as f64 / 1000.0,
             steps,

@@ -35,11 +35,12 @@ use serde::Serialize;
 use super::cli::ReplayError;
 use super::rows::{self, ms, RowError};
 use super::score::Truth;
+use super::steps;
 use super::{replay, LocalServer};
 use crate::client::{ClientError, SlamClient};
 use crate::http::dto::{
-    AssociationModeName, AssociationSettings, ControlDto, LandmarkStatusDto, LandmarksConfig,
-    MapResponse, MotionConfig, MotionModelName, ObservationDto, PoseDto, PruneConfig, SensorConfig,
+    AssociationModeName, AssociationSettings, LandmarkStatusDto, LandmarksConfig, MapResponse,
+    MotionConfig, MotionModelName, ObservationDto, PoseDto, PruneConfig, SensorConfig,
     SessionConfig, SightingCounts, StepDto, UpdateMode,
 };
 use crate::server::ServerConfig;
@@ -250,8 +251,8 @@ impl Dataset {
         let t0 = ms(self.start());
         let end = opts.duration.map_or(i64::MAX, |d| t0 + ms(d));
         let mut tally = DetectionTally::default();
-        // Scans in span, as (time, sightings).
-        let mut scans: Vec<(i64, Vec<ObservationDto>)> = Vec::new();
+        // Detections in span, then grouped into scans by time below.
+        let mut seen: Vec<(i64, ObservationDto)> = Vec::new();
         for d in &self.detections {
             let t = ms(d.t);
             if t < t0 || t > end {
@@ -269,59 +270,23 @@ impl Dataset {
                 landmark: None,
                 signature: opts.signature.then_some(d.diameter),
             };
-            match scans.last_mut() {
-                Some((ts, obs)) if *ts == t => obs.push(o),
-                _ => scans.push((t, vec![o])),
-            }
+            seen.push((t, o));
         }
-        let inputs: Vec<(i64, &InputRow)> = self
+        let scans = steps::group(seen);
+        let inputs: Vec<(i64, (f64, f64))> = self
             .inputs
             .iter()
-            .map(|u| (ms(u.t), u))
+            .map(|u| (ms(u.t), (u.speed, u.steer)))
             .filter(|(t, _)| *t >= t0)
             .take_while(|(t, _)| *t <= end)
             .collect();
-        let mut steps = Vec::with_capacity(inputs.len() + scans.len());
-        let (mut i, mut j) = (0, 0);
-        let (mut speed, mut steer) = (0.0, 0.0);
-        let mut prev = t0;
-        while i < inputs.len() && inputs[i].0 == t0 {
-            (speed, steer) = (inputs[i].1.speed, inputs[i].1.steer);
-            i += 1;
-        }
-        loop {
-            let next = match (inputs.get(i), scans.get(j)) {
-                (None, None) => break,
-                (Some(u), None) => u.0,
-                (None, Some(s)) => s.0,
-                (Some(u), Some(s)) => u.0.min(s.0),
-            };
-            let observations = match scans.get_mut(j) {
-                Some((t, obs)) if *t == next => {
-                    j += 1;
-                    std::mem::take(obs)
-                }
-                _ => Vec::new(),
-            };
-            steps.push(StepDto {
-                seq: Some(steps.len() as u64 + 1),
-                stamp: Some(next as f64 / 1000.0),
-                control: Some(ControlDto::from(&Control::Ackermann {
-                    speed,
-                    steer,
-                    dt: (next - prev) as f64 / 1000.0,
-                })),
-                observations,
-            });
-            while i < inputs.len() && inputs[i].0 == next {
-                (speed, steer) = (inputs[i].1.speed, inputs[i].1.steer);
-                i += 1;
-            }
-            prev = next;
-        }
+        let scan_count = scans.len();
+        let steps = steps::merge(t0, (0.0, 0.0), &inputs, scans, |(speed, steer), dt| {
+            Control::Ackermann { speed, steer, dt }
+        });
         Steps {
             start: t0 as f64 / 1000.0,
-            scans: scans.len(),
+            scans: scan_count,
             steps,
             tally,
         }
