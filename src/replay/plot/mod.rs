@@ -6,6 +6,8 @@
 //! `SLAMD_FONT` if set, else the first of a few common system paths. Without one the plot is
 //! drawn without text.
 
+pub mod victoria;
+
 use std::path::Path;
 use std::sync::OnceLock;
 
@@ -92,6 +94,24 @@ pub(super) fn map_chart<'a, DB: DrawingBackend>(
     }
     mesh.draw().map_err(pe)?;
     Ok(chart)
+}
+
+/// The legend every replay panel draws: upper left, on a translucent white box.
+pub(super) fn legend<'a, DB: DrawingBackend + 'a>(
+    chart: &mut ChartContext<
+        'a,
+        DB,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+) -> Result<(), PlotError> {
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK.mix(0.3))
+        .label_font(("sans-serif", 14))
+        .draw()
+        .map_err(pe)
 }
 
 const EST: RGBColor = RGBColor(31, 119, 180);
@@ -255,14 +275,7 @@ pub fn render(path: &Path, d: &Dataset, report: &Report, run: &Replayed) -> Resu
         .label("filter 3σ (largest axis)")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BOUND.stroke_width(2)));
     if text {
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK.mix(0.3))
-            .label_font(("sans-serif", 14))
-            .draw()
-            .map_err(pe)?;
+        legend(&mut chart)?;
     }
     root.present().map_err(pe)?;
     Ok(())
