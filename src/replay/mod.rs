@@ -1,11 +1,14 @@
 //! Replaying recorded datasets through the public API and scoring the result.
 //!
-//! - [`mrclam`]: the UTIAS MRCLAM datasets: loading, steps, default settings, noise analysis.
+//! - [`mrclam`]: the UTIAS MRCLAM datasets: loading and steps (`mod.rs`), default settings
+//!   (`settings.rs`), the noise analysis (`analysis.rs`).
 //! - [`mrclam_multi`]: all robots of an MRCLAM dataset in one multi-robot session.
 //! - [`score`]: ATE, landmark RMSE and pose NEES against ground truth.
-//! - [`plot`]: a PNG of the map (95 % ellipses) and path next to the truth.
-//! - [`victoria`]: Victoria Park: loading, steps without correspondences, default settings,
-//!   scoring against GPS, plot.
+//! - [`plot`]: the PNGs: the shared map panel and legend, the MRCLAM figure (`mod.rs`), the
+//!   Victoria Park one (`victoria.rs`).
+//! - [`victoria`]: Victoria Park: the dataset and its steps without correspondences
+//!   (`dataset.rs`), default settings (`settings.rs`), scoring against GPS (`scoring.rs`), the
+//!   replay and its report (`report.rs`), the command (`cli.rs`).
 //! - [`cli`]: `slamd replay …`: the command line, reports and tables.
 //! - `steps` (private): the one step merging of both datasets (commands and sightings on one
 //!   clock); `rows`: their numeric tables.
