@@ -108,22 +108,7 @@ pub(super) async fn run_phase(
         vec![uuid::Uuid::nil().to_string(); options.sessions]
     };
 
-    let (stop_polls, polls_stopped) = watch::channel(false);
-    let mut pollers = JoinSet::new();
-    let poll_client = SlamClient::new(client.base_url());
-    for p in 0..phase.pollers {
-        for (i, id) in ids.iter().enumerate() {
-            // Spread the polls over the period instead of firing them all at once.
-            let phase_offset = (p * ids.len() + i) as f64 / (phase.pollers * ids.len()) as f64;
-            pollers.spawn(poll(
-                poll_client.clone(),
-                format!("/v1/sessions/{id}/map"),
-                options.poll_hz,
-                phase_offset,
-                polls_stopped.clone(),
-            ));
-        }
-    }
+    let (stop_polls, mut pollers) = spawn_pollers(client, &ids, options, phase);
 
     let budget = Arc::new(AtomicU64::new(options.requests.unwrap_or(u64::MAX)));
     let cpu_before = process_cpu_seconds();
@@ -202,25 +187,64 @@ pub(super) async fn run_phase(
         landmarks_mean: None,
     };
     if ingest {
-        // Every failed request may or may not have been applied (a timeout after the
-        // server took it), so only an error-free phase can be checked exactly.
-        let mut applied = 0;
-        let mut landmarks = 0;
-        for id in &ids {
-            let stats = client.get_stats(id).await?;
-            applied += stats.steps_applied;
-            landmarks += stats.landmarks;
-        }
         let expected =
             workload.warmup.len() as u64 * ids.len() as u64 + ok * options.steps_per_batch as u64;
-        report.server_steps = Some(applied);
-        report.verified = Some(tally.errors == 0 && applied == expected);
-        report.landmarks_mean = Some(landmarks as f64 / ids.len() as f64);
-        for id in &ids {
-            client.delete_session(id).await?;
-        }
+        verify_and_close(client, &ids, expected, tally.errors == 0, &mut report).await?;
     }
     Ok(report)
+}
+
+/// Starts `phase.pollers` dashboards on every session's map, spread over the poll period;
+/// they run until the sender is set.
+fn spawn_pollers(
+    client: &SlamClient,
+    ids: &[String],
+    options: &LoadOptions,
+    phase: &Phase,
+) -> (watch::Sender<bool>, JoinSet<(Tally, u64, u64)>) {
+    let (stop_polls, polls_stopped) = watch::channel(false);
+    let mut pollers = JoinSet::new();
+    let poll_client = SlamClient::new(client.base_url());
+    for p in 0..phase.pollers {
+        for (i, id) in ids.iter().enumerate() {
+            // Spread the polls over the period instead of firing them all at once.
+            let phase_offset = (p * ids.len() + i) as f64 / (phase.pollers * ids.len()) as f64;
+            pollers.spawn(poll(
+                poll_client.clone(),
+                format!("/v1/sessions/{id}/map"),
+                options.poll_hz,
+                phase_offset,
+                polls_stopped.clone(),
+            ));
+        }
+    }
+    (stop_polls, pollers)
+}
+
+/// An ingest phase's check: the server applied `expected` steps (checked exactly only when no
+/// request failed: a failed one may or may not have been applied, a timeout after the server
+/// took it), and the mean map size; then its sessions are deleted.
+async fn verify_and_close(
+    client: &SlamClient,
+    ids: &[String],
+    expected: u64,
+    error_free: bool,
+    report: &mut PhaseReport,
+) -> Result<(), LoadError> {
+    let mut applied = 0;
+    let mut landmarks = 0;
+    for id in ids {
+        let stats = client.get_stats(id).await?;
+        applied += stats.steps_applied;
+        landmarks += stats.landmarks;
+    }
+    report.server_steps = Some(applied);
+    report.verified = Some(error_free && applied == expected);
+    report.landmarks_mean = Some(landmarks as f64 / ids.len() as f64);
+    for id in ids {
+        client.delete_session(id).await?;
+    }
+    Ok(())
 }
 
 /// User plus system CPU time of this process so far [s], from `/proc/self/stat` (fields 14

@@ -258,66 +258,88 @@ impl LoadReport {
             "max ms"
         );
         for p in &self.phases {
-            let l = p.latency_ms;
+            self.phase_rows(&mut out, p);
+        }
+        self.target_rows(&mut out);
+        if let Some(m) = &self.memory {
             let _ = writeln!(
                 out,
-                "{:<34} {:>6.1} {:>9} {:>6} {:>9.0} {:>9.0} {:>7.2} {:>7.2} {:>7.2} {:>7.2}",
-                p.name,
-                p.seconds,
-                p.requests,
-                p.errors,
-                p.requests_per_s,
-                p.steps_per_s,
+                "memory (pid {}): start {:.1} MiB, end {:.1} MiB, max {:.1} MiB over {} samples",
+                m.pid,
+                m.start_mib,
+                m.end_mib,
+                m.max_mib,
+                m.samples.len()
+            );
+        }
+        out
+    }
+
+    /// One phase's line, and its polls, CPU, verification and first error under it.
+    fn phase_rows(&self, out: &mut String, p: &PhaseReport) {
+        let l = p.latency_ms;
+        let _ = writeln!(
+            out,
+            "{:<34} {:>6.1} {:>9} {:>6} {:>9.0} {:>9.0} {:>7.2} {:>7.2} {:>7.2} {:>7.2}",
+            p.name,
+            p.seconds,
+            p.requests,
+            p.errors,
+            p.requests_per_s,
+            p.steps_per_s,
+            l.p50,
+            l.p90,
+            l.p99,
+            l.max
+        );
+        if let Some(q) = &p.polls {
+            let l = q.latency_ms;
+            let _ = writeln!(
+                out,
+                "{:<34} {:>6} {:>9} {:>6} {:>9.0} {:>9} {:>7.2} {:>7.2} {:>7.2} {:>7.2}",
+                format!("  map polls ({} fresh, {} 304)", q.fresh, q.not_modified),
+                "",
+                q.fresh + q.not_modified,
+                q.errors,
+                q.per_s,
+                "",
                 l.p50,
                 l.p90,
                 l.p99,
                 l.max
             );
-            if let Some(q) = &p.polls {
-                let l = q.latency_ms;
-                let _ = writeln!(
-                    out,
-                    "{:<34} {:>6} {:>9} {:>6} {:>9.0} {:>9} {:>7.2} {:>7.2} {:>7.2} {:>7.2}",
-                    format!("  map polls ({} fresh, {} 304)", q.fresh, q.not_modified),
-                    "",
-                    q.fresh + q.not_modified,
-                    q.errors,
-                    q.per_s,
-                    "",
-                    l.p50,
-                    l.p90,
-                    l.p99,
-                    l.max
-                );
-            }
-            if let (Some(cpu), Some(per)) = (p.cpu_seconds, p.cpu_us_per_request) {
-                let who = if self.self_hosted {
-                    "client + server"
-                } else {
-                    "client only"
-                };
-                let _ = writeln!(
-                    out,
-                    "  cpu {cpu:.1} s of {:.1} s × {} cores, {per:.0} µs per request ({who})",
-                    p.seconds, self.cores
-                );
-            }
-            if let (Some(applied), Some(ok)) = (p.server_steps, p.verified) {
-                let _ = writeln!(
-                    out,
-                    "  server applied {applied} steps ({}), {:.1} landmarks per session",
-                    if ok {
-                        "all sent, verified"
-                    } else {
-                        "NOT what was sent"
-                    },
-                    p.landmarks_mean.unwrap_or_default()
-                );
-            }
-            if let Some(e) = &p.first_error {
-                let _ = writeln!(out, "  first error: {e}");
-            }
         }
+        if let (Some(cpu), Some(per)) = (p.cpu_seconds, p.cpu_us_per_request) {
+            let who = if self.self_hosted {
+                "client + server"
+            } else {
+                "client only"
+            };
+            let _ = writeln!(
+                out,
+                "  cpu {cpu:.1} s of {:.1} s × {} cores, {per:.0} µs per request ({who})",
+                p.seconds, self.cores
+            );
+        }
+        if let (Some(applied), Some(ok)) = (p.server_steps, p.verified) {
+            let _ = writeln!(
+                out,
+                "  server applied {applied} steps ({}), {:.1} landmarks per session",
+                if ok {
+                    "all sent, verified"
+                } else {
+                    "NOT what was sent"
+                },
+                p.landmarks_mean.unwrap_or_default()
+            );
+        }
+        if let Some(e) = &p.first_error {
+            let _ = writeln!(out, "  first error: {e}");
+        }
+    }
+
+    /// The targets' table, when the run checked any.
+    fn target_rows(&self, out: &mut String) {
         if !self.targets.is_empty() {
             let _ = writeln!(
                 out,
@@ -338,17 +360,5 @@ impl LoadReport {
                 );
             }
         }
-        if let Some(m) = &self.memory {
-            let _ = writeln!(
-                out,
-                "memory (pid {}): start {:.1} MiB, end {:.1} MiB, max {:.1} MiB over {} samples",
-                m.pid,
-                m.start_mib,
-                m.end_mib,
-                m.max_mib,
-                m.samples.len()
-            );
-        }
-        out
     }
 }

@@ -1,23 +1,21 @@
-//! A PNG of a replay: on the left the map (estimated landmarks with their 95 % ellipses, true
-//! landmarks as crosses) and the estimated path over the true one; on the right the position
-//! error along the path with the filter's own 3σ bound.
+//! The replays' PNGs, one plotting module for every dataset: the font lookup, the square map
+//! panel and the legend they share here; the MRCLAM figure ([`render`], `mrclam.rs`: the map
+//! with 95 % ellipses and the path over the true one, the position error with the filter's 3σ)
+//! and the Victoria Park one ([`victoria::render`]). The fleet figure is in `mrclam_multi.rs`.
 //!
 //! Text needs a TrueType font, read at run time (pure-Rust rasteriser, no system libraries):
 //! `SLAMD_FONT` if set, else the first of a few common system paths. Without one the plot is
 //! drawn without text.
 
+mod mrclam;
 pub mod victoria;
 
-use std::path::Path;
+pub use mrclam::render;
+
 use std::sync::OnceLock;
 
 use plotters::prelude::*;
 use plotters::style::FontStyle;
-
-use super::cli::Report;
-use super::mrclam::Dataset;
-use super::score::path_errors;
-use super::Replayed;
 
 /// Drawing failed.
 #[derive(Debug, thiserror::Error)]
@@ -112,171 +110,4 @@ pub(super) fn legend<'a, DB: DrawingBackend + 'a>(
         .label_font(("sans-serif", 14))
         .draw()
         .map_err(pe)
-}
-
-const EST: RGBColor = RGBColor(31, 119, 180);
-const LM: RGBColor = RGBColor(214, 39, 40);
-const BOUND: RGBColor = RGBColor(255, 127, 14);
-
-/// Writes the plot of robot `d`'s replay to `path`.
-pub fn render(path: &Path, d: &Dataset, report: &Report, run: &Replayed) -> Result<(), PlotError> {
-    let text = has_font();
-    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
-    root.fill(&WHITE).map_err(pe)?;
-    let (left, right) = root.split_horizontally(SIZE.1 + 20);
-
-    // Equal-aspect bounds around everything drawn on the map.
-    let truth: Vec<(f64, f64)> = d
-        .truth
-        .as_ref()
-        .map(|t| {
-            let (a, b) = (report.start, run.path.last().map_or(f64::MAX, |p| p.0));
-            t.samples()
-                .filter(|(s, _)| *s >= a && *s <= b)
-                .map(|(_, p)| (p.x, p.y))
-                .collect()
-        })
-        .unwrap_or_default();
-    let est: Vec<(f64, f64)> = run.path.iter().map(|(_, p)| (p.x, p.y)).collect();
-    let lms: Vec<(f64, f64)> = d.landmarks.values().map(|m| (m.x, m.y)).collect();
-    let mapped: Vec<(f64, f64)> = run.map.landmarks.iter().map(|l| (l.x, l.y)).collect();
-    let all = truth.iter().chain(&est).chain(&lms).chain(&mapped);
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    for &(x, y) in all {
-        (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
-    }
-    if x0 > x1 {
-        (x0, x1, y0, y1) = (-1.0, 1.0, -1.0, 1.0);
-    }
-    let half = 0.5 * (x1 - x0).max(y1 - y0) + 0.5;
-    let (cx, cy) = (0.5 * (x0 + x1), 0.5 * (y0 + y1));
-
-    let title = format!(
-        "MRCLAM robot {}: ATE {} m, landmark RMSE {} m, mean NEES {}",
-        d.robot,
-        report.score.ate.map_or("–".into(), |v| format!("{v:.2}")),
-        report
-            .score
-            .landmark_rmse
-            .map_or("–".into(), |v| format!("{v:.2}")),
-        report
-            .score
-            .nees_mean
-            .map_or("–".into(), |v| format!("{v:.1}")),
-    );
-    let mut chart = map_chart(&left, &title, text, (cx, cy), half, ("x [m]", 50))?;
-
-    let truth_style = BLACK.mix(0.45).stroke_width(1);
-    chart
-        .draw_series(LineSeries::new(truth.iter().copied(), truth_style))
-        .map_err(pe)?
-        .label("true path (Vicon)")
-        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], truth_style));
-    chart
-        .draw_series(LineSeries::new(est.iter().copied(), EST.stroke_width(1)))
-        .map_err(pe)?
-        .label("estimated path")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], EST.stroke_width(2)));
-    chart
-        .draw_series(lms.iter().map(|&p| Cross::new(p, 6, BLACK.stroke_width(2))))
-        .map_err(pe)?
-        .label("true landmark")
-        .legend(|(x, y)| Cross::new((x + 10, y), 5, BLACK.stroke_width(2)));
-    for l in &run.map.landmarks {
-        let e = l.ellipse;
-        let (s, c) = e.angle.sin_cos();
-        let ring: Vec<(f64, f64)> = (0..=64)
-            .map(|k| {
-                let t = k as f64 / 64.0 * std::f64::consts::TAU;
-                let (u, v) = (e.semi_major * t.cos(), e.semi_minor * t.sin());
-                (l.x + c * u - s * v, l.y + s * u + c * v)
-            })
-            .collect();
-        chart
-            .draw_series(std::iter::once(PathElement::new(ring, LM.stroke_width(1))))
-            .map_err(pe)?;
-    }
-    chart
-        .draw_series(mapped.iter().map(|&p| Circle::new(p, 3, LM.filled())))
-        .map_err(pe)?
-        .label("estimated landmark, 95 % ellipse")
-        .legend(|(x, y)| Circle::new((x + 10, y), 3, LM.filled()));
-    if let Some(first) = truth.first() {
-        chart
-            .draw_series(std::iter::once(Circle::new(
-                *first,
-                5,
-                BLACK.stroke_width(2),
-            )))
-            .map_err(pe)?;
-    }
-    if text {
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK.mix(0.3))
-            .label_font(("sans-serif", 14))
-            .draw()
-            .map_err(pe)?;
-    }
-
-    // Position error and the filter's 3σ (largest principal axis of the xy covariance).
-    let errs = d
-        .truth
-        .as_ref()
-        .map(|t| path_errors(&run.path, t))
-        .unwrap_or_default();
-    let bound: Vec<(f64, f64)> = run
-        .samples
-        .iter()
-        .filter(|s| errs.last().is_some_and(|e| s.stamp <= e.0))
-        .map(|s| {
-            let c = s.covariance;
-            let (a, bb, dd) = (c[(0, 0)], c[(0, 1)], c[(1, 1)]);
-            let lmax = 0.5 * (a + dd) + (0.25 * (a - dd).powi(2) + bb * bb).sqrt();
-            (s.stamp - report.start, 3.0 * lmax.max(0.0).sqrt())
-        })
-        .collect();
-    let t_end = run.path.last().map_or(1.0, |p| p.0 - report.start).max(1.0);
-    let e_max = errs
-        .iter()
-        .map(|e| e.1)
-        .chain(bound.iter().map(|b| b.1))
-        .fold(0.1, f64::max)
-        * 1.05;
-    let mut b = ChartBuilder::on(&right);
-    b.margin(15)
-        .x_label_area_size(if text { 40 } else { 10 })
-        .y_label_area_size(if text { 55 } else { 10 });
-    if text {
-        b.caption("position error along the path", ("sans-serif", 20));
-    }
-    let mut chart = b.build_cartesian_2d(0.0..t_end, 0.0..e_max).map_err(pe)?;
-    let mut mesh = chart.configure_mesh();
-    mesh.light_line_style(WHITE.mix(0.0));
-    if text {
-        mesh.x_desc("time since start [s]").y_desc("error [m]");
-    } else {
-        mesh.x_labels(0).y_labels(0);
-    }
-    mesh.draw().map_err(pe)?;
-    chart
-        .draw_series(LineSeries::new(
-            errs.iter().map(|e| (e.0 - report.start, e.1)),
-            EST.stroke_width(1),
-        ))
-        .map_err(pe)?
-        .label("|estimate − truth|")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], EST.stroke_width(2)));
-    chart
-        .draw_series(LineSeries::new(bound, BOUND.stroke_width(2)))
-        .map_err(pe)?
-        .label("filter 3σ (largest axis)")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BOUND.stroke_width(2)));
-    if text {
-        legend(&mut chart)?;
-    }
-    root.present().map_err(pe)?;
-    Ok(())
 }
