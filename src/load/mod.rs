@@ -15,8 +15,8 @@
 //!
 //! - `ingest`: `POST /v1/sessions/{id}/steps`, each session one robot (one request in flight).
 //! - `echo`: the same bodies to `POST /bench/echo/{id}`, a route that parses them with the API's
-//!   own extractor into the same [`StepsRequest`] and answers a small JSON without touching a
-//!   filter. It exists only on the server this tool hosts in-process, never in the production
+//!   own extractor into the same [`StepsRequest`](crate::http::dto::StepsRequest) and answers
+//!   a small JSON without touching a filter. It exists only on the server this tool hosts in-process, never in the production
 //!   router, and it has none of the production middleware (trace, metrics, CORS, compression,
 //!   limits), so the ingest/echo ratio charges all of that to slamd.
 //! - `stack`: the same bodies to `POST /v1/sessions/{id}/steps` of a session that does not

@@ -6,9 +6,9 @@ use crate::http::dto::{
 };
 use crate::slam::Pose2;
 
-/// Noise figures for MRCLAM, from [`analyze`] over all five robots of Dataset 6 (pooled;
-/// `slamd replay mrclam DIR --robot 1,2,3,4,5 --analyze` prints them, docs/mrclam.md explains
-/// each). None was tuned on the replay's score.
+/// Noise figures for MRCLAM, from [`analyze`](super::analyze) over all five robots of
+/// Dataset 6 (pooled; `slamd replay mrclam DIR --robot 1,2,3,4,5 --analyze` prints them,
+/// docs/mrclam.md explains each). None was tuned on the replay's score.
 pub mod noise {
     /// Position noise density along x and y [m²/s]: the fitted forward density (2.0e-4), used
     /// in every direction since `pose_noise` is world-frame.
