@@ -1,7 +1,7 @@
 //! The residual analysis the default settings were measured with: odometry error over
 //! windows against the truth, sensor residuals by range band, and their serial correlation.
 
-use std::collections::HashMap;
+use std::collections::BTreeMap;
 
 use serde::Serialize;
 
@@ -158,9 +158,9 @@ fn line_fit(pts: &[(f64, f64)]) -> (f64, f64) {
 /// Window lengths of the odometry analysis \[s\].
 pub const WINDOWS: [f64; 5] = [0.25, 0.5, 1.0, 2.0, 4.0];
 
-/// Measures odometry and sensor residuals of `robots` (pooled) against their ground truth.
-/// Robots without ground truth or landmark positions contribute nothing.
-pub fn analyze(robots: &[Dataset]) -> Analysis {
+/// The odometry error of `robots` (pooled) over each of the [`WINDOWS`], and the noise
+/// densities fitted to how its variance grows with the window.
+fn odometry_windows(robots: &[Dataset]) -> (Vec<OdometryWindow>, DensityFit) {
     let mut odometry = Vec::new();
     for &dt in &WINDOWS {
         let (mut f, mut l, mut h) = (Vec::new(), Vec::new(), Vec::new());
@@ -202,6 +202,13 @@ pub fn analyze(robots: &[Dataset]) -> Analysis {
         forward_intercept: fa,
         heading_intercept: ha,
     };
+    (odometry, density)
+}
+
+/// Measures odometry and sensor residuals of `robots` (pooled) against their ground truth.
+/// Robots without ground truth or landmark positions contribute nothing.
+pub fn analyze(robots: &[Dataset]) -> Analysis {
+    let (odometry, density) = odometry_windows(robots);
     let res: Vec<Residual> = robots.iter().flat_map(sensor_residuals).collect();
     let dr: Vec<f64> = res.iter().map(|r| r.range).collect();
     let db: Vec<f64> = res.iter().map(|r| r.bearing).collect();
@@ -382,7 +389,8 @@ struct Residual {
 }
 
 fn correlation(core: &[&Residual], rm: &Moments, bm: &Moments) -> Correlation {
-    let mut runs: HashMap<(u32, &str), Vec<&Residual>> = HashMap::new();
+    // Ordered, so the sums below run in one order and the analysis repeats bit for bit.
+    let mut runs: BTreeMap<(u32, &str), Vec<&Residual>> = BTreeMap::new();
     for r in core {
         runs.entry((r.robot, r.landmark.as_str()))
             .or_default()
