@@ -1,12 +1,17 @@
 //! Replaying recorded datasets through the public API and scoring the result.
 //!
-//! - [`mrclam`]: the UTIAS MRCLAM datasets: loading, steps, default settings, noise analysis.
+//! - [`mrclam`]: the UTIAS MRCLAM datasets: loading and steps (`mod.rs`), default settings
+//!   (`settings.rs`), the noise analysis (`analysis.rs`).
 //! - [`mrclam_multi`]: all robots of an MRCLAM dataset in one multi-robot session.
 //! - [`score`]: ATE, landmark RMSE and pose NEES against ground truth.
-//! - [`plot`]: a PNG of the map (95 % ellipses) and path next to the truth.
-//! - [`victoria`]: Victoria Park: loading, steps without correspondences, default settings,
-//!   scoring against GPS, plot.
+//! - [`plot`]: the PNGs: the shared map panel and legend, the MRCLAM figure (`mod.rs`), the
+//!   Victoria Park one (`victoria.rs`).
+//! - [`victoria`]: Victoria Park: the dataset and its steps without correspondences
+//!   (`dataset.rs`), default settings (`settings.rs`), scoring against GPS (`scoring.rs`), the
+//!   replay and its report (`report.rs`), the command (`cli.rs`).
 //! - [`cli`]: `slamd replay …`: the command line, reports and tables.
+//! - `steps` (private): the one step merging of both datasets (commands and sightings on one
+//!   clock); `rows`: their numeric tables.
 //!
 //! This module is a client: it creates a session with [`SlamClient`], posts batches of steps and
 //! reads the results back, exactly as any other user of the API would. With no server given it
@@ -18,6 +23,7 @@ pub mod mrclam_multi;
 pub mod plot;
 mod rows;
 pub mod score;
+mod steps;
 pub mod victoria;
 
 use std::time::{Duration, Instant};
@@ -81,7 +87,7 @@ impl LocalServer {
 /// A sighting the filter refused, as reported in a step's result.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Refused {
-    /// The step's stamp [s].
+    /// The step's stamp \[s\].
     pub stamp: f64,
     /// The landmark named.
     pub landmark: Option<String>,

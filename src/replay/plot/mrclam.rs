@@ -1,98 +1,16 @@
-//! A PNG of a replay: on the left the map (estimated landmarks with their 95 % ellipses, true
-//! landmarks as crosses) and the estimated path over the true one; on the right the position
-//! error along the path with the filter's own 3σ bound.
-//!
-//! Text needs a TrueType font, read at run time (pure-Rust rasteriser, no system libraries):
-//! `SLAMD_FONT` if set, else the first of a few common system paths. Without one the plot is
-//! drawn without text.
+//! The plot of one MRCLAM robot's replay: on the left the map and the estimated path over the
+//! true one, on the right the position error along the path with the filter's own 3σ bound.
 
 use std::path::Path;
-use std::sync::OnceLock;
 
+use plotters::coord::Shift;
 use plotters::prelude::*;
-use plotters::style::FontStyle;
 
-use super::cli::Report;
-use super::mrclam::Dataset;
-use super::score::path_errors;
-use super::Replayed;
-
-/// Drawing failed.
-#[derive(Debug, thiserror::Error)]
-#[error("plot: {0}")]
-pub struct PlotError(String);
-
-pub(super) fn pe(e: impl std::fmt::Display) -> PlotError {
-    PlotError(e.to_string())
-}
-
-const FONT_PATHS: [&str; 5] = [
-    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
-    "/usr/share/fonts/truetype/liberation2/LiberationSans-Regular.ttf",
-    "/usr/share/fonts/TTF/DejaVuSans.ttf",
-    "/Library/Fonts/Arial.ttf",
-];
-
-/// Registers a font as `sans-serif` once (`SLAMD_FONT`, then common system paths); true when
-/// text can be drawn. Shared by every replay plot.
-pub(super) fn has_font() -> bool {
-    static FONT: OnceLock<bool> = OnceLock::new();
-    *FONT.get_or_init(|| {
-        let candidates: Vec<String> = match std::env::var("SLAMD_FONT") {
-            Ok(p) => vec![p],
-            Err(_) => FONT_PATHS.iter().map(|s| s.to_string()).collect(),
-        };
-        candidates.iter().any(|p| {
-            std::fs::read(p).ok().is_some_and(|bytes| {
-                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-                plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok()
-            })
-        })
-    })
-}
-
-/// Width and height of the PNG [px].
-pub const SIZE: (u32, u32) = (1500, 720);
-
-/// The square map panel every replay plot draws on: centred at `centre` with half-width
-/// `half` [m], captioned `title` and with axis labels (`x_desc`, label area width) when fonts
-/// were found (`text`), bare otherwise.
-pub(super) fn map_chart<'a, DB: DrawingBackend>(
-    area: &'a DrawingArea<DB, plotters::coord::Shift>,
-    title: &str,
-    text: bool,
-    (cx, cy): (f64, f64),
-    half: f64,
-    (x_desc, y_area): (&str, u32),
-) -> Result<
-    ChartContext<
-        'a,
-        DB,
-        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
-    >,
-    PlotError,
-> {
-    let mut b = ChartBuilder::on(area);
-    b.margin(15)
-        .x_label_area_size(if text { 40 } else { 10 })
-        .y_label_area_size(if text { y_area } else { 10 });
-    if text {
-        b.caption(title, ("sans-serif", 20));
-    }
-    let mut chart = b
-        .build_cartesian_2d(cx - half..cx + half, cy - half..cy + half)
-        .map_err(pe)?;
-    let mut mesh = chart.configure_mesh();
-    mesh.light_line_style(WHITE.mix(0.0));
-    if text {
-        mesh.x_desc(x_desc).y_desc("y [m]");
-    } else {
-        mesh.x_labels(0).y_labels(0);
-    }
-    mesh.draw().map_err(pe)?;
-    Ok(chart)
-}
+use super::{has_font, legend, map_chart, pe, PlotError, SIZE};
+use crate::replay::cli::Report;
+use crate::replay::mrclam::Dataset;
+use crate::replay::score::path_errors;
+use crate::replay::Replayed;
 
 const EST: RGBColor = RGBColor(31, 119, 180);
 const LM: RGBColor = RGBColor(214, 39, 40);
@@ -104,7 +22,20 @@ pub fn render(path: &Path, d: &Dataset, report: &Report, run: &Replayed) -> Resu
     let root = BitMapBackend::new(path, SIZE).into_drawing_area();
     root.fill(&WHITE).map_err(pe)?;
     let (left, right) = root.split_horizontally(SIZE.1 + 20);
+    map_panel(&left, d, report, run, text)?;
+    error_panel(&right, d, report, run, text)?;
+    root.present().map_err(pe)?;
+    Ok(())
+}
 
+/// The left panel: true and estimated paths, true landmarks, estimates with their ellipses.
+fn map_panel(
+    area: &DrawingArea<BitMapBackend<'_>, Shift>,
+    d: &Dataset,
+    report: &Report,
+    run: &Replayed,
+    text: bool,
+) -> Result<(), PlotError> {
     // Equal-aspect bounds around everything drawn on the map.
     let truth: Vec<(f64, f64)> = d
         .truth
@@ -144,7 +75,7 @@ pub fn render(path: &Path, d: &Dataset, report: &Report, run: &Replayed) -> Resu
             .nees_mean
             .map_or("–".into(), |v| format!("{v:.1}")),
     );
-    let mut chart = map_chart(&left, &title, text, (cx, cy), half, ("x [m]", 50))?;
+    let mut chart = map_chart(area, &title, text, (cx, cy), half, ("x [m]", 50))?;
 
     let truth_style = BLACK.mix(0.45).stroke_width(1);
     chart
@@ -200,7 +131,17 @@ pub fn render(path: &Path, d: &Dataset, report: &Report, run: &Replayed) -> Resu
             .draw()
             .map_err(pe)?;
     }
+    Ok(())
+}
 
+/// The right panel: the position error along the path against the filter's 3σ.
+fn error_panel(
+    area: &DrawingArea<BitMapBackend<'_>, Shift>,
+    d: &Dataset,
+    report: &Report,
+    run: &Replayed,
+    text: bool,
+) -> Result<(), PlotError> {
     // Position error and the filter's 3σ (largest principal axis of the xy covariance).
     let errs = d
         .truth
@@ -225,7 +166,7 @@ pub fn render(path: &Path, d: &Dataset, report: &Report, run: &Replayed) -> Resu
         .chain(bound.iter().map(|b| b.1))
         .fold(0.1, f64::max)
         * 1.05;
-    let mut b = ChartBuilder::on(&right);
+    let mut b = ChartBuilder::on(area);
     b.margin(15)
         .x_label_area_size(if text { 40 } else { 10 })
         .y_label_area_size(if text { 55 } else { 10 });
@@ -255,15 +196,7 @@ pub fn render(path: &Path, d: &Dataset, report: &Report, run: &Replayed) -> Resu
         .label("filter 3σ (largest axis)")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BOUND.stroke_width(2)));
     if text {
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK.mix(0.3))
-            .label_font(("sans-serif", 14))
-            .draw()
-            .map_err(pe)?;
+        legend(&mut chart)?;
     }
-    root.present().map_err(pe)?;
     Ok(())
 }
