@@ -3,7 +3,7 @@
 use std::fmt::Write as _;
 
 use crate::demo::{session_config, step_dto};
-use crate::http::dto::{SessionConfig, StepDto};
+use crate::http::dto::{SessionSpecDto, StepDto};
 use crate::sim::{Layout, Run, Scenario};
 use crate::slam::AssociationMode;
 
@@ -13,7 +13,7 @@ use super::*;
 #[derive(Debug)]
 pub struct Workload {
     /// The session configuration (the run's exact models, known correspondences).
-    pub config: SessionConfig,
+    pub config: SessionSpecDto,
     /// The first lap, posted in one batch before timing.
     pub warmup: Vec<StepDto>,
     /// Each later step as JSON without `seq` and without its opening brace, so a request body

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use super::*;
 use crate::client::SlamClient;
-use crate::http::dto::{AssociationModeName, SessionConfig};
+use crate::http::dto::{AssociationModeDto, SessionSpecDto};
 use crate::replay::cli::ReplayError;
 use crate::replay::LocalServer;
 use crate::server::ServerConfig;
@@ -19,11 +19,11 @@ pub enum ModeArg {
     Jcbb,
 }
 
-impl From<ModeArg> for AssociationModeName {
+impl From<ModeArg> for AssociationModeDto {
     fn from(m: ModeArg) -> Self {
         match m {
-            ModeArg::Nearest => AssociationModeName::Nearest,
-            ModeArg::Jcbb => AssociationModeName::Jcbb,
+            ModeArg::Nearest => AssociationModeDto::Nearest,
+            ModeArg::Jcbb => AssociationModeDto::Jcbb,
         }
     }
 }
@@ -106,7 +106,7 @@ pub async fn run(args: &VictoriaArgs) -> Result<(), ReplayError> {
         None => default_config(args.mode.into(), d.initial_pose()),
         Some(p) => {
             let text = fs::read_to_string(p).map_err(|e| file_err(p, e))?;
-            serde_json::from_str::<SessionConfig>(&text).map_err(|e| file_err(p, e))?
+            serde_json::from_str::<SessionSpecDto>(&text).map_err(|e| file_err(p, e))?
         }
     };
     if config.initial_pose.is_none() {

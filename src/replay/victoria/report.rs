@@ -7,7 +7,7 @@ use serde::Serialize;
 use super::*;
 use crate::client::{ClientError, SlamClient};
 use crate::http::dto::{
-    LandmarkStatusDto, MapResponse, PoseDto, SessionConfig, SightingCounts, StepDto,
+    LandmarkStatusDto, MapResponse, PoseDto, SessionSpecDto, SightingCounts, StepDto,
 };
 use crate::replay::replay;
 use crate::replay::score::Truth;
@@ -109,7 +109,7 @@ pub struct Report {
     /// Time taken.
     pub timing: Timing,
     /// The session's settings as the server resolved them.
-    pub config: SessionConfig,
+    pub config: SessionSpecDto,
 }
 
 /// What a replay leaves for plotting.
@@ -152,7 +152,7 @@ pub async fn trajectory(
 pub async fn replay_dataset(
     client: &SlamClient,
     d: &Dataset,
-    config: &SessionConfig,
+    config: &SessionSpecDto,
     opts: &StepOptions,
     batch: usize,
     dead_reckoning: bool,

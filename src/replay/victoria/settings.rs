@@ -2,8 +2,8 @@
 
 use super::*;
 use crate::http::dto::{
-    AssociationModeName, AssociationSettings, LandmarksConfig, MotionConfig, MotionModelName,
-    PoseDto, PruneConfig, SensorConfig, SessionConfig, UpdateMode,
+    AssociationConfigDto, AssociationModeDto, LandmarkPolicyDto, MotionDto, MotionModelName,
+    PoseDto, PrunePolicyDto, SensorDto, SessionSpecDto, UpdateOrderDto,
 };
 use crate::slam::Pose2;
 
@@ -62,22 +62,22 @@ pub mod defaults {
 }
 
 /// The default session for Victoria Park with association `mode`, starting at `initial`.
-pub fn default_config(mode: AssociationModeName, initial: Pose2) -> SessionConfig {
+pub fn default_config(mode: AssociationModeDto, initial: Pose2) -> SessionSpecDto {
     use defaults::*;
     let diag =
         |a: f64, b: f64, c: f64| vec![vec![a, 0.0, 0.0], vec![0.0, b, 0.0], vec![0.0, 0.0, c]];
-    SessionConfig {
+    SessionSpecDto {
         name: None,
         initial_pose: Some(PoseDto::from(initial)),
         initial_covariance: Some(diag(0.0, 0.0, 0.0)),
-        motion: Some(MotionConfig {
+        motion: Some(MotionDto {
             model: Some(MotionModelName::Ackermann),
             alphas: Some(vec![ALPHA_SPEED, 0.0, 0.0, ALPHA_STEER]),
             pose_noise: Some(diag(POSITION_DENSITY, POSITION_DENSITY, HEADING_DENSITY)),
             wheelbase: Some(car::WHEELBASE),
             encoder_offset: Some(car::ENCODER_OFFSET),
         }),
-        sensor: Some(SensorConfig {
+        sensor: Some(SensorDto {
             range_std: Some(RANGE_STD),
             range_std_per_m: None,
             bearing_std: Some(BEARING_STD),
@@ -86,27 +86,27 @@ pub fn default_config(mode: AssociationModeName, initial: Pose2) -> SessionConfi
             offset: Some(PoseDto::from(laser_in_robot())),
             signature: None,
         }),
-        association: Some(AssociationSettings {
+        association: Some(AssociationConfigDto {
             mode: Some(mode),
             outlier_gate: Some(0.9999),
             match_gate: Some(0.99),
             new_landmark_gate: Some(0.9999),
         }),
-        landmarks: Some(LandmarksConfig {
+        landmarks: Some(LandmarkPolicyDto {
             confirm_after: Some(CONFIRM_AFTER),
             provisional_timeout: Some(PROVISIONAL_TIMEOUT),
             provisional_max_misses: Some(PROVISIONAL_MAX_MISSES),
             max_landmarks: None,
-            prune: Some(PruneConfig {
+            prune: Some(PrunePolicyDto {
                 hit: Some(1.0),
                 miss: Some(PRUNE_MISS),
                 threshold: Some(PRUNE_THRESHOLD),
                 max: Some(10.0),
             }),
         }),
-        update: Some(UpdateMode::Joint),
+        update: Some(UpdateOrderDto::Joint),
         linearization: None,
         max_landmarks: None,
-        ..SessionConfig::default()
+        ..SessionSpecDto::default()
     }
 }
