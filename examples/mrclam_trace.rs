@@ -10,7 +10,7 @@
 
 use std::path::PathBuf;
 
-use slamd::http::dto::SessionConfig;
+use slamd::http::dto::SessionSpecDto;
 use slamd::replay::mrclam::{default_config, Dataset};
 use slamd::slam::{wrap_angle, EkfSlam, SensorModel, SightingStatus};
 
@@ -26,7 +26,7 @@ fn main() {
     let truth = d.truth.as_ref().expect("ground truth");
     let initial = d.initial_pose().expect("truth at the start");
     let mut cfg = match args.get(3) {
-        Some(p) => serde_json::from_str::<SessionConfig>(&std::fs::read_to_string(p).unwrap())
+        Some(p) => serde_json::from_str::<SessionSpecDto>(&std::fs::read_to_string(p).unwrap())
             .expect("a session config"),
         None => default_config(initial),
     };

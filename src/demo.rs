@@ -5,7 +5,7 @@
 //! Each robot runs a [`Scenario`] in real time (scaled by `speed`): every
 //! [`TICK`] it posts, as one batch, the steps whose stamps have come due. The session is
 //! configured with exactly the scenario's models and noise ([`Scenario::filter_config`],
-//! translated by [`SessionConfig::resolved`]), so what the server estimates is what the library
+//! translated by [`SessionSpecDto::resolved`]), so what the server estimates is what the library
 //! would. When a run ends the robot creates a fresh session for the next seed under the same
 //! name and deletes the old one, so the demo loops forever in bounded memory.
 
@@ -23,7 +23,7 @@ use tokio::time::{Instant, MissedTickBehavior};
 use crate::cli::ServeArgs;
 use crate::client::SlamClient;
 use crate::http::auth::{clear_token, Role};
-use crate::http::dto::{ObservationDto, SessionConfig, SessionSummary, StepDto};
+use crate::http::dto::{ObservationDto, SessionSpecDto, SessionSummary, StepDto};
 use crate::server::{bind, serve, shutdown_signal, BindError, ServerConfig};
 use crate::sessions::SessionSpec;
 use crate::sim::{Run, Scenario, SimStep};
@@ -364,8 +364,8 @@ pub fn step_dto(step: &SimStep, seq: Option<u64>, known: bool) -> StepDto {
 
 /// The session a run should be posted to: its scenario's exact models and noise, started at
 /// the run's true start (so zero initial covariance is right).
-pub fn session_config(name: &str, run: &Run, mode: AssociationMode) -> SessionConfig {
-    SessionConfig::resolved(&SessionSpec {
+pub fn session_config(name: &str, run: &Run, mode: AssociationMode) -> SessionSpecDto {
+    SessionSpecDto::resolved(&SessionSpec {
         name: Some(name.to_string()),
         filter: run.config.filter_config(mode),
         initial_pose: run.initial,
@@ -450,7 +450,7 @@ async fn robot(
 }
 
 /// Creates a session, retrying once a second (the server may be briefly saturated).
-async fn create(client: &SlamClient, config: &SessionConfig, tally: &Tally) -> String {
+async fn create(client: &SlamClient, config: &SessionSpecDto, tally: &Tally) -> String {
     loop {
         match client.create_session(config).await {
             Ok(info) => {

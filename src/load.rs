@@ -64,7 +64,7 @@ use tokio::time::Instant;
 
 use crate::client::{problem, ClientError, SlamClient};
 use crate::demo::{session_config, step_dto};
-use crate::http::dto::{SessionConfig, StepDto, StepsRequest};
+use crate::http::dto::{SessionSpecDto, StepDto, StepsRequest};
 use crate::http::extract::ApiJson;
 use crate::server::{ServerConfig, Storage};
 use crate::sessions::{Durability, StoreConfig};
@@ -523,7 +523,7 @@ async fn echo(Path(_id): Path<String>, ApiJson(req): ApiJson<StepsRequest>) -> J
 #[derive(Debug)]
 pub struct Workload {
     /// The session configuration (the run's exact models, known correspondences).
-    pub config: SessionConfig,
+    pub config: SessionSpecDto,
     /// The first lap, posted in one batch before timing.
     pub warmup: Vec<StepDto>,
     /// Each later step as JSON without `seq` and without its opening brace, so a request body

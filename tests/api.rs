@@ -101,8 +101,8 @@ fn scenario(steps: usize, seed: u64) -> Vec<(Control, Vec<Observation>)> {
 }
 
 /// The session settings used for the exactness tests, on the wire…
-fn wire_config() -> SessionConfig {
-    SessionConfig {
+fn wire_config() -> SessionSpecDto {
+    SessionSpecDto {
         name: Some("exact".into()),
         initial_covariance: Some(diag(1e-4, 1e-4, 1e-5)),
         motion: Some(test_motion()),
@@ -266,7 +266,7 @@ async fn session_lifecycle() {
     let c = &s.client;
     assert_eq!(c.health().await.unwrap().status, "ok");
     let a = c.create_session(&wire_config()).await.unwrap();
-    let b = c.create_session(&SessionConfig::default()).await.unwrap();
+    let b = c.create_session(&SessionSpecDto::default()).await.unwrap();
     assert_ne!(a.id, b.id);
     // Defaults are resolved and reported.
     let m = b.config.motion.as_ref().unwrap();
@@ -275,7 +275,7 @@ async fn session_lifecycle() {
     let assoc = b.config.association.unwrap();
     assert_eq!(
         (assoc.mode, assoc.outlier_gate),
-        (Some(AssociationModeName::Known), Some(0.9999))
+        (Some(AssociationModeDto::Known), Some(0.9999))
     );
     assert_eq!(b.config.landmarks.unwrap().confirm_after, Some(1));
     assert_eq!(b.config.sensor.unwrap().max_range, None);
@@ -299,9 +299,9 @@ async fn session_lifecycle() {
     let (st, _, _) = raw(c, Method::POST, "/v1/sessions", "").await;
     assert_eq!(st, StatusCode::CREATED);
     let n = c
-        .create_session(&SessionConfig {
-            association: Some(AssociationSettings {
-                mode: Some(AssociationModeName::Nearest),
+        .create_session(&SessionSpecDto {
+            association: Some(AssociationConfigDto {
+                mode: Some(AssociationModeDto::Nearest),
                 ..Default::default()
             }),
             ..Default::default()
@@ -464,8 +464,8 @@ async fn a_bad_last_step_changes_nothing() {
 async fn every_error_code_leaves_the_session_unchanged() {
     let s = small_server().await;
     let c = &s.client;
-    let cfg = SessionConfig {
-        landmarks: Some(LandmarksConfig {
+    let cfg = SessionSpecDto {
+        landmarks: Some(LandmarkPolicyDto {
             max_landmarks: Some(3),
             ..Default::default()
         }),
@@ -710,10 +710,10 @@ async fn invalid_session_configs_are_refused() {
     let ok = json!({"limits": {"max_landmarks": 5}, "motion": {"model": "ackermann", "wheelbase": 2.83, "encoder_offset": 0.5}});
     let (st, _, _) = raw(c, Method::POST, "/v1/sessions", &ok.to_string()).await;
     assert_eq!(st, StatusCode::CREATED);
-    c.create_session(&SessionConfig::default()).await.unwrap();
-    c.create_session(&SessionConfig::default()).await.unwrap();
+    c.create_session(&SessionSpecDto::default()).await.unwrap();
+    c.create_session(&SessionSpecDto::default()).await.unwrap();
     let e = c
-        .create_session(&SessionConfig::default())
+        .create_session(&SessionSpecDto::default())
         .await
         .unwrap_err();
     assert_eq!(code(&e), ("too_many_sessions", 429));
@@ -811,7 +811,7 @@ async fn invalid_smoother_settings_are_refused() {
         (json!({"lag_s": 0.5, "keyframe_every_s": 2}), 2.0, 2.0),
         (json!({"lag_s": 10, "keyframe_every_s": 3}), 12.0, 3.0),
     ] {
-        let cfg: SessionConfig = serde_json::from_value(json!({ "smoother": smoother })).unwrap();
+        let cfg: SessionSpecDto = serde_json::from_value(json!({ "smoother": smoother })).unwrap();
         let got = c
             .create_session(&cfg)
             .await
@@ -820,7 +820,7 @@ async fn invalid_smoother_settings_are_refused() {
             .smoother;
         assert_eq!(
             got,
-            Some(SmootherSettings {
+            Some(SmootherConfigDto {
                 lag_s: lag,
                 keyframe_every_s: Some(every),
             }),
@@ -883,8 +883,8 @@ async fn the_smoothed_trajectory_needs_a_smoother_and_corrects_the_path() {
     .await;
     assert_eq!(st, StatusCode::OK);
 
-    let cfg = SessionConfig {
-        smoother: Some(SmootherSettings {
+    let cfg = SessionSpecDto {
+        smoother: Some(SmootherConfigDto {
             lag_s: 5.0,
             keyframe_every_s: Some(1.0),
         }),
@@ -1163,7 +1163,7 @@ async fn shutdown_ends_event_streams() {
     let mut s = default_server().await;
     let c = s.client.clone();
     let id = c
-        .create_session(&SessionConfig::default())
+        .create_session(&SessionSpecDto::default())
         .await
         .unwrap()
         .id;
@@ -1247,7 +1247,7 @@ async fn simulated_nearest_mode_run_matches_the_library_exactly() {
     let s = default_server().await;
     let c = &s.client;
     // The resolved wire form of the library's config round-trips to the same filter.
-    let wire = SessionConfig::resolved(&spec);
+    let wire = SessionSpecDto::resolved(&spec);
     assert_eq!(wire.to_spec().unwrap(), spec);
     let id = c.create_session(&wire).await.unwrap().id;
     let steps: Vec<_> = run.steps.iter().take(400).collect();

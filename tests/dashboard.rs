@@ -103,22 +103,22 @@ fn client(server: &Server) -> SlamClient {
 fn session_config(
     sc: &Scenario,
     name: &str,
-    association: Option<AssociationModeName>,
-) -> SessionConfig {
-    SessionConfig {
+    association: Option<AssociationModeDto>,
+) -> SessionSpecDto {
+    SessionSpecDto {
         name: Some(name.into()),
-        motion: Some(MotionConfig {
+        motion: Some(MotionDto {
             alphas: Some(sc.noise.alphas.to_vec()),
             pose_noise: Some(rows(&sc.noise.pose_noise)),
             ..Default::default()
         }),
-        sensor: Some(SensorConfig {
+        sensor: Some(SensorDto {
             range_std: Some(sc.sensor.range_std),
             bearing_std: Some(sc.sensor.bearing_std),
             max_range: sc.max_range,
             ..Default::default()
         }),
-        association: association.map(|mode| AssociationSettings {
+        association: association.map(|mode| AssociationConfigDto {
             mode: Some(mode),
             ..Default::default()
         }),
@@ -634,9 +634,9 @@ async fn dashboard_in_headless_chromium() {
     let mut cfg = session_config(
         &sc,
         "nearest-provisional",
-        Some(AssociationModeName::Nearest),
+        Some(AssociationModeDto::Nearest),
     );
-    cfg.landmarks = Some(LandmarksConfig {
+    cfg.landmarks = Some(LandmarkPolicyDto {
         confirm_after: Some(3),
         ..Default::default()
     });
@@ -911,7 +911,7 @@ async fn dashboard_in_headless_chromium() {
 
     // 1000 landmarks: still drawn completely, and fast.
     let big = c
-        .create_session(&SessionConfig {
+        .create_session(&SessionSpecDto {
             name: Some("thousand".into()),
             ..Default::default()
         })
@@ -962,13 +962,13 @@ async fn dashboard_in_headless_chromium() {
     browser.screenshot("dashboard-1000.png").await;
 
     // A multi-robot session: every robot drawn, in its own colour, with its own trajectory.
-    let fleet_cfg = SessionConfig {
+    let fleet_cfg = SessionSpecDto {
         name: Some("fleet".into()),
         robots: Some(
             ["r1", "r2", "r3"]
                 .iter()
                 .enumerate()
-                .map(|(k, n)| slamd::http::robots::RobotConfig {
+                .map(|(k, n)| slamd::http::robots::RobotSpecDto {
                     name: n.to_string(),
                     initial_pose: Some(PoseDto {
                         x: 0.0,

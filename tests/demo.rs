@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use slamd::client::SlamClient;
 use slamd::demo::{run, DemoOptions};
-use slamd::http::dto::{AssociationModeName, LandmarkStatusDto};
+use slamd::http::dto::{AssociationModeDto, LandmarkStatusDto};
 use slamd::sim::Scenario;
 use slamd::slam::AssociationMode;
 use tokio::net::TcpListener;
@@ -62,19 +62,19 @@ async fn demo_robots_create_sessions_whose_maps_fill_then_it_stops_cleanly() {
             "demo-loop",
             Scenario::loop_world(0),
             AssociationMode::Known,
-            AssociationModeName::Known,
+            AssociationModeDto::Known,
         ),
         (
             "demo-clutter",
             Scenario::loop_with_clutter(1000),
             AssociationMode::Nearest,
-            AssociationModeName::Nearest,
+            AssociationModeDto::Nearest,
         ),
         (
             "demo-clusters",
             Scenario::dense_clusters(2000),
             AssociationMode::Jcbb,
-            AssociationModeName::Jcbb,
+            AssociationModeDto::Jcbb,
         ),
     ];
     for (name, scenario, mode, wire_mode) in expect {

@@ -1127,7 +1127,7 @@ async fn a_smoothing_session_comes_back_bit_for_bit() {
     let dir = TempDir::new("smoother");
     let s = start(storage(&dir, 4)).await;
     let mut cfg = config(0);
-    cfg.smoother = Some(SmootherSettings {
+    cfg.smoother = Some(SmootherConfigDto {
         lag_s: 2.0,
         keyframe_every_s: Some(0.5),
     });

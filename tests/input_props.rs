@@ -9,7 +9,7 @@ use std::sync::Arc;
 
 use proptest::prelude::*;
 use serde_json::{json, Value};
-use slamd::http::dto::{SessionConfig, StepsRequest};
+use slamd::http::dto::{SessionSpecDto, StepsRequest};
 use slamd::http::extract::parse_json;
 use slamd::http::ApiError;
 use slamd::sessions::{Limits, Registry};
@@ -189,8 +189,8 @@ fn mutate(mut doc: Value, edits: &[Edit]) -> Vec<u8> {
 
 /// Valid settings: every field written out for each motion model and association mode.
 fn base_configs() -> Vec<Value> {
-    let full = SessionConfig::resolved(
-        &SessionConfig::default()
+    let full = SessionSpecDto::resolved(
+        &SessionSpecDto::default()
             .to_spec()
             .expect("the defaults are valid"),
     );
@@ -236,7 +236,7 @@ proptest! {
 
     #[test]
     fn hostile_session_settings_convert_or_are_refused_with_a_code(body in config_doc()) {
-        match parse_json::<SessionConfig>(&body) {
+        match parse_json::<SessionSpecDto>(&body) {
             Err(e) => known(&e)?,
             Ok(cfg) => match cfg.to_spec() {
                 Err(e) => known(&e)?,
@@ -264,7 +264,7 @@ proptest! {
         if model == "ackermann" {
             cfg["motion"]["wheelbase"] = json!(2.5);
         }
-        let cfg: SessionConfig = serde_json::from_value(cfg).expect("valid settings");
+        let cfg: SessionSpecDto = serde_json::from_value(cfg).expect("valid settings");
         let spec = cfg.to_spec().expect("valid spec");
         let rt = tokio::runtime::Builder::new_current_thread().build().expect("runtime");
         let registry = Arc::new(Registry::new(Limits { max_steps_per_batch: 10, max_sightings_per_step: 10, ..Limits::default() }));

@@ -12,7 +12,7 @@
 use std::f64::consts::PI;
 use std::path::PathBuf;
 
-use slamd::http::dto::{ObservationDto, SessionConfig, StepDto};
+use slamd::http::dto::{ObservationDto, SessionSpecDto, StepDto};
 use slamd::replay::cli::{replay_robot, Report};
 use slamd::replay::mrclam::{default_config, Dataset};
 use slamd::replay::{replay, score, LocalServer};
@@ -24,7 +24,7 @@ fn slice() -> Dataset {
     Dataset::load(&dir, 1).expect("the committed slice loads")
 }
 
-fn config(d: &Dataset) -> SessionConfig {
+fn config(d: &Dataset) -> SessionSpecDto {
     default_config(
         d.initial_pose()
             .expect("the slice's truth covers its start"),

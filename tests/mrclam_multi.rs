@@ -8,7 +8,7 @@
 
 use std::path::PathBuf;
 
-use slamd::http::robots::RobotConfig;
+use slamd::http::robots::RobotSpecDto;
 use slamd::replay::cli::replay_robot;
 use slamd::replay::mrclam::{default_config, Dataset};
 use slamd::replay::mrclam_multi::{replay_fleet, robot_name, robot_steps};
@@ -44,11 +44,11 @@ async fn two_robots_together_beat_each_alone() {
     let mut cfg = default_config(ds[0].initial_pose().unwrap());
     cfg.robots = Some(
         ds.iter()
-            .map(|d| RobotConfig {
+            .map(|d| RobotSpecDto {
                 name: robot_name(d.robot),
                 initial_pose: Some(d.initial_pose().unwrap().into()),
                 initial_covariance: cfg.initial_covariance.clone(),
-                ..RobotConfig::default()
+                ..RobotSpecDto::default()
             })
             .collect(),
     );

@@ -35,22 +35,22 @@ fn sqlite(dir: &TempDir) -> Storage {
 const NAMES: [&str; 3] = ["r1", "r2", "r3"];
 
 /// Three robots: r1 and r3 share the session's sensor, r2 has its own; r3 its own motion noise.
-fn wire_config(window: f64) -> SessionConfig {
-    SessionConfig {
+fn wire_config(window: f64) -> SessionSpecDto {
+    SessionSpecDto {
         name: Some("fleet".into()),
         motion: Some(test_motion()),
-        sensor: Some(SensorConfig {
+        sensor: Some(SensorDto {
             range_std: Some(0.05),
             bearing_std: Some(0.01),
             ..Default::default()
         }),
         robots: Some(vec![
-            RobotConfig {
+            RobotSpecDto {
                 name: "r1".into(),
                 initial_covariance: Some(diag(1e-4, 1e-4, 1e-5)),
                 ..Default::default()
             },
-            RobotConfig {
+            RobotSpecDto {
                 name: "r2".into(),
                 initial_pose: Some(PoseDto {
                     x: 0.0,
@@ -58,7 +58,7 @@ fn wire_config(window: f64) -> SessionConfig {
                     theta: 0.1,
                 }),
                 initial_covariance: Some(diag(0.04, 0.04, 0.01)),
-                sensor: Some(SensorConfig {
+                sensor: Some(SensorDto {
                     range_std: Some(0.1),
                     bearing_std: Some(0.02),
                     offset: Some(PoseDto {
@@ -71,7 +71,7 @@ fn wire_config(window: f64) -> SessionConfig {
                 marker: Some([0.05, 0.0]),
                 ..Default::default()
             },
-            RobotConfig {
+            RobotSpecDto {
                 name: "r3".into(),
                 initial_pose: Some(PoseDto {
                     x: 1.0,
@@ -79,7 +79,7 @@ fn wire_config(window: f64) -> SessionConfig {
                     theta: -0.2,
                 }),
                 initial_covariance: Some(diag(0.04, 0.04, 0.01)),
-                motion: Some(MotionConfig {
+                motion: Some(MotionDto {
                     alphas: Some(vec![0.02, 0.002, 0.002, 0.02]),
                     pose_noise: Some(diag(2e-3, 2e-3, 2e-4)),
                     ..Default::default()
@@ -89,7 +89,7 @@ fn wire_config(window: f64) -> SessionConfig {
         ]),
         reorder_window: Some(window),
         // The test's robot sightings are random, not consistent with the poses.
-        association: Some(AssociationSettings {
+        association: Some(AssociationConfigDto {
             outlier_gate: Some(1.0),
             ..Default::default()
         }),
@@ -403,7 +403,7 @@ async fn a_fleet_session_matches_the_library_bit_for_bit() {
 
     // A single-robot session has no robot routes, and works as it always did.
     let single = c
-        .create_session(&SessionConfig::default())
+        .create_session(&SessionSpecDto::default())
         .await
         .expect("create")
         .id;
@@ -693,11 +693,11 @@ fn pair_starts() -> [Pose2; 2] {
 
 /// A two-robot session for [`circling_pair`], with a fixed-lag smoother of `lag_s`
 /// (keyframes every second).
-fn pair_config(lag_s: f64) -> SessionConfig {
+fn pair_config(lag_s: f64) -> SessionSpecDto {
     let robots = NAMES[..2]
         .iter()
         .zip(pair_starts())
-        .map(|(name, p)| RobotConfig {
+        .map(|(name, p)| RobotSpecDto {
             name: (*name).into(),
             initial_pose: Some(PoseDto {
                 x: p.x,
@@ -708,13 +708,13 @@ fn pair_config(lag_s: f64) -> SessionConfig {
             ..Default::default()
         })
         .collect();
-    SessionConfig {
+    SessionSpecDto {
         name: Some("smoothed pair".into()),
         motion: Some(test_motion()),
         sensor: Some(test_sensor()),
         robots: Some(robots),
         reorder_window: Some(1.0),
-        smoother: Some(SmootherSettings {
+        smoother: Some(SmootherConfigDto {
             lag_s,
             keyframe_every_s: Some(1.0),
         }),
@@ -909,7 +909,7 @@ async fn a_state_too_large_for_the_server_is_refused() {
     // 64 robots keeping 256 keyframes: 64 · (3 + 768) + 2 · 2000 = 53,344 components (23 GB).
     cfg.robots = Some(
         (0..64)
-            .map(|k| RobotConfig {
+            .map(|k| RobotSpecDto {
                 name: format!("r{k}"),
                 ..first.clone()
             })

@@ -13,7 +13,7 @@
 
 use std::path::PathBuf;
 
-use slamd::http::dto::AssociationModeName;
+use slamd::http::dto::AssociationModeDto;
 use slamd::replay::victoria::{
     default_config, laser_in_world, replay_dataset, Dataset, Report, StepOptions,
 };
@@ -25,7 +25,7 @@ fn slice() -> Dataset {
     Dataset::load(&dir).expect("the committed slice loads")
 }
 
-async fn run(d: &Dataset, mode: AssociationModeName, dead_reckoning: bool) -> Report {
+async fn run(d: &Dataset, mode: AssociationModeDto, dead_reckoning: bool) -> Report {
     let server = LocalServer::start(ServerConfig::default()).await.unwrap();
     let config = default_config(mode, d.initial_pose());
     let (report, run) = replay_dataset(
@@ -84,7 +84,7 @@ fn check(r: &Report, mode: &str) {
 #[tokio::test]
 async fn nearest_tracks_gps_on_the_slice_and_beats_odometry() {
     let d = slice();
-    let r = run(&d, AssociationModeName::Nearest, true).await;
+    let r = run(&d, AssociationModeDto::Nearest, true).await;
     check(&r, "nearest");
     // The map earns its keep: the same steps without scans drift an order of magnitude more.
     let dr = r.dead_reckoning.as_ref().unwrap().rmse.unwrap();
@@ -95,6 +95,6 @@ async fn nearest_tracks_gps_on_the_slice_and_beats_odometry() {
 #[tokio::test]
 async fn jcbb_tracks_gps_on_the_slice() {
     let d = slice();
-    let r = run(&d, AssociationModeName::Jcbb, false).await;
+    let r = run(&d, AssociationModeDto::Jcbb, false).await;
     check(&r, "jcbb");
 }

@@ -226,7 +226,7 @@ impl SlamClient {
     }
 
     /// `POST /v1/sessions`.
-    pub async fn create_session(&self, config: &SessionConfig) -> Result<SessionInfo> {
+    pub async fn create_session(&self, config: &SessionSpecDto) -> Result<SessionInfo> {
         self.post("/v1/sessions", config).await
     }
 

@@ -71,7 +71,8 @@ pub enum MotionModelName {
 /// Motion model and noise.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
-pub struct MotionConfig {
+#[schema(as = MotionConfig)]
+pub struct MotionDto {
     /// Default `velocity`.
     pub model: Option<MotionModelName>,
     /// Thrun's α1..α4 (4 values ≥ 0), default `[0.01, 0.001, 0.001, 0.01]`.
@@ -99,7 +100,8 @@ pub enum SignatureModeName {
 /// Signature handling.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
-pub struct SignatureConfig {
+#[schema(as = SignatureConfig)]
+pub struct SignatureModeDto {
     /// Default `ignore`.
     pub mode: Option<SignatureModeName>,
     /// Standard deviation for `state` mode (required there, > 0).
@@ -109,7 +111,8 @@ pub struct SignatureConfig {
 /// The range-bearing sensor.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
-pub struct SensorConfig {
+#[schema(as = SensorConfig)]
+pub struct SensorDto {
     /// σr [m] > 0, default 0.1; with `range_std_per_m` the σ at zero range.
     pub range_std: Option<f64>,
     /// Growth of σr with range [m per m] ≥ 0: `σr(r) = range_std + range_std_per_m · r`,
@@ -125,13 +128,14 @@ pub struct SensorConfig {
     /// Sensor pose in the robot frame; default the robot origin.
     pub offset: Option<PoseDto>,
     /// Default `{"mode": "ignore"}`.
-    pub signature: Option<SignatureConfig>,
+    pub signature: Option<SignatureModeDto>,
 }
 
 /// Association mode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
-pub enum AssociationModeName {
+#[schema(as = AssociationModeName)]
+pub enum AssociationModeDto {
     /// Each sighting names its landmark; a new name creates it (default).
     Known,
     /// Maximum likelihood with mutual exclusion.
@@ -143,9 +147,10 @@ pub enum AssociationModeName {
 /// Association and gates; every gate is a χ² probability in (0, 1].
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
-pub struct AssociationSettings {
+#[schema(as = AssociationSettings)]
+pub struct AssociationConfigDto {
     /// Default `known`.
-    pub mode: Option<AssociationModeName>,
+    pub mode: Option<AssociationModeDto>,
     /// Sightings beyond it are `rejected`; default 0.9999, `1` disables the gate.
     pub outlier_gate: Option<f64>,
     /// Unknown modes: a sighting may match inside it; default 0.99.
@@ -158,7 +163,8 @@ pub struct AssociationSettings {
 /// Evidence-counter pruning (Thrun §10.3.3).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
-pub struct PruneConfig {
+#[schema(as = PruneConfig)]
+pub struct PrunePolicyDto {
     /// Added per sighting, default 1.
     pub hit: Option<f64>,
     /// Subtracted per scan that should have seen it, default 1.
@@ -172,7 +178,8 @@ pub struct PruneConfig {
 /// Provisional landmarks, pruning and the map limit. Also accepted as `limits`.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
-pub struct LandmarksConfig {
+#[schema(as = LandmarksConfig)]
+pub struct LandmarkPolicyDto {
     /// Sightings a new feature needs before it joins the state: default 1 in `known` mode,
     /// 3 in `nearest` and `jcbb`.
     pub confirm_after: Option<u32>,
@@ -184,13 +191,14 @@ pub struct LandmarksConfig {
     /// Most landmarks in the state, default 2000 (bounded by the server's cap).
     pub max_landmarks: Option<usize>,
     /// Pruning; absent or null keeps every landmark.
-    pub prune: Option<PruneConfig>,
+    pub prune: Option<PrunePolicyDto>,
 }
 
 /// Update order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
-pub enum UpdateMode {
+#[schema(as = UpdateMode)]
+pub enum UpdateOrderDto {
     /// One sighting at a time (Thrun Table 10.1; default).
     Sequential,
     /// All of a step's matched sightings in one stacked update.
@@ -203,7 +211,8 @@ pub enum UpdateMode {
 /// Where landmark measurement Jacobians are evaluated.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
-pub enum LinearizationName {
+#[schema(as = LinearizationName)]
+pub enum LinearizationDto {
     /// At the current estimate (the textbook EKF; default).
     Current,
     /// At each landmark's first estimate (first-estimates Jacobians, Huang et al. 2008).
@@ -216,7 +225,8 @@ pub enum LinearizationName {
 /// grown state; the filtered pose is the same as without.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
-pub struct SmootherSettings {
+#[schema(as = SmootherSettings)]
+pub struct SmootherConfigDto {
     /// How far back sightings still correct the path [s]: `ceil(lag_s / keyframe_every_s)`
     /// keyframes are kept, at most 256 (the resolved value is that count × `keyframe_every_s`).
     pub lag_s: f64,
@@ -230,7 +240,8 @@ pub struct SmootherSettings {
 /// resolved with the defaults filled in, the `config` of a session.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
-pub struct SessionConfig {
+#[schema(as = SessionConfig)]
+pub struct SessionSpecDto {
     /// A label for dashboards; at most 256 characters.
     pub name: Option<String>,
     /// Default the origin.
@@ -238,32 +249,32 @@ pub struct SessionConfig {
     /// 3×3 PSD over x, y, θ; default zero (the start defines the map frame).
     pub initial_covariance: Option<Matrix>,
     /// Motion model and noise.
-    pub motion: Option<MotionConfig>,
+    pub motion: Option<MotionDto>,
     /// The sensor.
-    pub sensor: Option<SensorConfig>,
+    pub sensor: Option<SensorDto>,
     /// Association and gates.
-    pub association: Option<AssociationSettings>,
+    pub association: Option<AssociationConfigDto>,
     /// Landmark management and limits.
     #[serde(alias = "limits")]
-    pub landmarks: Option<LandmarksConfig>,
+    pub landmarks: Option<LandmarkPolicyDto>,
     /// Default `sequential`.
-    pub update: Option<UpdateMode>,
+    pub update: Option<UpdateOrderDto>,
     /// Default `current`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub linearization: Option<LinearizationName>,
+    pub linearization: Option<LinearizationDto>,
     /// Shorthand for `landmarks.max_landmarks` (request only; must agree if both are given).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub max_landmarks: Option<usize>,
     /// Named robots sharing the map (a multi-robot session): each posts to
     /// `/v1/sessions/{id}/robots/{name}/steps`. Absent: one implicit robot, as always.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub robots: Option<Vec<super::robots::RobotConfig>>,
+    pub robots: Option<Vec<super::robots::RobotSpecDto>>,
     /// Multi-robot sessions: the reorder window [s], default 0 (see docs/multi-robot.md).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reorder_window: Option<f64>,
     /// A fixed-lag smoother of the path (per robot in a multi-robot session); default off.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub smoother: Option<SmootherSettings>,
+    pub smoother: Option<SmootherConfigDto>,
 }
 
 pub(crate) fn matrix3(what: &str, m: &Matrix) -> Result<Matrix3<f64>, ApiError> {
@@ -288,7 +299,7 @@ fn or<T>(v: Option<T>, d: T) -> T {
     v.unwrap_or(d)
 }
 
-impl MotionConfig {
+impl MotionDto {
     pub(crate) fn to_domain(&self) -> Result<(MotionModel, MotionNoise), ApiError> {
         let d = FilterConfig::default().motion_noise;
         let model = match or(self.model, MotionModelName::Velocity) {
@@ -321,7 +332,7 @@ impl MotionConfig {
     }
 }
 
-impl SensorConfig {
+impl SensorDto {
     pub(crate) fn to_domain(self) -> Result<(SensorModel, SensorRegion, SignatureMode), ApiError> {
         let d = SensorModel::default();
         let sensor = SensorModel {
@@ -348,7 +359,7 @@ impl SensorConfig {
     }
 }
 
-impl SmootherSettings {
+impl SmootherConfigDto {
     /// Keyframe spacing when not given [s].
     pub const DEFAULT_KEYFRAME_EVERY: f64 = 1.0;
 
@@ -374,7 +385,7 @@ impl SmootherSettings {
     }
 }
 
-impl SessionConfig {
+impl SessionSpecDto {
     /// The domain spec, with every default applied. Shapes are checked here; values by
     /// [`SessionSpec::validate`].
     pub fn to_spec(&self) -> Result<SessionSpec, ApiError> {
@@ -382,10 +393,10 @@ impl SessionConfig {
         let (sensor, region, signature) = self.sensor.unwrap_or_default().to_domain()?;
         let a = self.association.unwrap_or_default();
         let da = AssociationConfig::default();
-        let mode = match or(a.mode, AssociationModeName::Known) {
-            AssociationModeName::Known => AssociationMode::Known,
-            AssociationModeName::Nearest => AssociationMode::Nearest,
-            AssociationModeName::Jcbb => AssociationMode::Jcbb,
+        let mode = match or(a.mode, AssociationModeDto::Known) {
+            AssociationModeDto::Known => AssociationMode::Known,
+            AssociationModeDto::Nearest => AssociationMode::Nearest,
+            AssociationModeDto::Jcbb => AssociationMode::Jcbb,
         };
         let association = AssociationConfig {
             mode,
@@ -394,16 +405,19 @@ impl SessionConfig {
             new_landmark_gate: or(a.new_landmark_gate, da.new_landmark_gate),
         };
         let landmarks = self.landmark_policy(mode)?;
-        let update = match or(self.update, UpdateMode::Sequential) {
-            UpdateMode::Sequential => UpdateOrder::Sequential,
-            UpdateMode::Joint => UpdateOrder::Joint,
-            UpdateMode::Iterated => UpdateOrder::Iterated,
+        let update = match or(self.update, UpdateOrderDto::Sequential) {
+            UpdateOrderDto::Sequential => UpdateOrder::Sequential,
+            UpdateOrderDto::Joint => UpdateOrder::Joint,
+            UpdateOrderDto::Iterated => UpdateOrder::Iterated,
         };
-        let linearization = match or(self.linearization, LinearizationName::Current) {
-            LinearizationName::Current => Linearization::Current,
-            LinearizationName::FirstEstimate => Linearization::FirstEstimate,
+        let linearization = match or(self.linearization, LinearizationDto::Current) {
+            LinearizationDto::Current => Linearization::Current,
+            LinearizationDto::FirstEstimate => Linearization::FirstEstimate,
         };
-        let smoother = self.smoother.map(SmootherSettings::to_domain).transpose()?;
+        let smoother = self
+            .smoother
+            .map(SmootherConfigDto::to_domain)
+            .transpose()?;
         let initial_covariance = match &self.initial_covariance {
             None => Matrix3::zeros(),
             Some(m) => matrix3("initial_covariance", m)?,
@@ -462,7 +476,7 @@ impl SessionConfig {
         Self::resolved_with(spec, &Fleet::default())
     }
 
-    /// [`SessionConfig::resolved`] of a session with these robots.
+    /// [`SessionSpecDto::resolved`] of a session with these robots.
     pub fn resolved_with(spec: &SessionSpec, fleet: &Fleet) -> Self {
         let f = &spec.filter;
         let (model, wheelbase, encoder_offset) = match f.motion {
@@ -484,41 +498,41 @@ impl SessionConfig {
             name: spec.name.clone(),
             initial_pose: Some(spec.initial_pose.into()),
             initial_covariance: Some(rows(&spec.initial_covariance)),
-            motion: Some(MotionConfig {
+            motion: Some(MotionDto {
                 model: Some(model),
                 alphas: Some(f.motion_noise.alphas.to_vec()),
                 pose_noise: Some(rows(&f.motion_noise.pose_noise)),
                 wheelbase,
                 encoder_offset,
             }),
-            sensor: Some(SensorConfig {
+            sensor: Some(SensorDto {
                 range_std: Some(f.sensor.range_std),
                 range_std_per_m: Some(f.sensor.range_std_per_m),
                 bearing_std: Some(f.sensor.bearing_std),
                 max_range: Some(f.region.max_range).filter(|r| r.is_finite()),
                 fov: Some(f.region.fov),
                 offset: Some(f.sensor.offset.into()),
-                signature: Some(SignatureConfig {
+                signature: Some(SignatureModeDto {
                     mode: Some(sig_mode),
                     std: sig_std,
                 }),
             }),
-            association: Some(AssociationSettings {
+            association: Some(AssociationConfigDto {
                 mode: Some(match f.association.mode {
-                    AssociationMode::Known => AssociationModeName::Known,
-                    AssociationMode::Nearest => AssociationModeName::Nearest,
-                    AssociationMode::Jcbb => AssociationModeName::Jcbb,
+                    AssociationMode::Known => AssociationModeDto::Known,
+                    AssociationMode::Nearest => AssociationModeDto::Nearest,
+                    AssociationMode::Jcbb => AssociationModeDto::Jcbb,
                 }),
                 outlier_gate: Some(f.association.outlier_gate),
                 match_gate: Some(f.association.match_gate),
                 new_landmark_gate: Some(f.association.new_landmark_gate),
             }),
-            landmarks: Some(LandmarksConfig {
+            landmarks: Some(LandmarkPolicyDto {
                 confirm_after: Some(l.confirm_after),
                 provisional_timeout: Some(l.provisional_timeout),
                 provisional_max_misses: Some(l.provisional_max_misses),
                 max_landmarks: Some(l.max_landmarks),
-                prune: l.prune.map(|p| PruneConfig {
+                prune: l.prune.map(|p| PrunePolicyDto {
                     hit: Some(p.hit),
                     miss: Some(p.miss),
                     threshold: Some(p.threshold),
@@ -526,24 +540,24 @@ impl SessionConfig {
                 }),
             }),
             update: Some(match f.update {
-                UpdateOrder::Sequential => UpdateMode::Sequential,
-                UpdateOrder::Joint => UpdateMode::Joint,
-                UpdateOrder::Iterated => UpdateMode::Iterated,
+                UpdateOrder::Sequential => UpdateOrderDto::Sequential,
+                UpdateOrder::Joint => UpdateOrderDto::Joint,
+                UpdateOrder::Iterated => UpdateOrderDto::Iterated,
             }),
             linearization: Some(match f.linearization {
-                Linearization::Current => LinearizationName::Current,
-                Linearization::FirstEstimate => LinearizationName::FirstEstimate,
+                Linearization::Current => LinearizationDto::Current,
+                Linearization::FirstEstimate => LinearizationDto::FirstEstimate,
             }),
             max_landmarks: None,
             robots: fleet.is_multi().then(|| {
                 fleet
                     .robots
                     .iter()
-                    .map(super::robots::RobotConfig::resolved)
+                    .map(super::robots::RobotSpecDto::resolved)
                     .collect()
             }),
             reorder_window: fleet.is_multi().then_some(fleet.reorder_window),
-            smoother: f.smoother.map(|s| SmootherSettings {
+            smoother: f.smoother.map(|s| SmootherConfigDto {
                 lag_s: s.slots as f64 * s.keyframe_every,
                 keyframe_every_s: Some(s.keyframe_every),
             }),
@@ -1444,7 +1458,7 @@ pub struct SessionInfo {
     /// Last applied seq.
     pub seq: Option<u64>,
     /// The resolved settings.
-    pub config: SessionConfig,
+    pub config: SessionSpecDto,
     /// Counters.
     pub stats: StatsResponse,
 }
@@ -1545,7 +1559,7 @@ pub struct SessionExport {
     /// Creation time of the exported session [s since the Unix epoch].
     pub created_at: f64,
     /// The resolved settings, exactly as `POST /v1/sessions` takes them.
-    pub config: SessionConfig,
+    pub config: SessionSpecDto,
     /// The state after the session's last batch: `filter` (`mean`; `covariance_lower`, the
     /// lower triangle of P column by column, n(n+1)/2 values; `landmarks` in state order;
     /// `provisional`; `next_auto_id`; `stats`), `last_seq`, `last_stamp`, `version`,

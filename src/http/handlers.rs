@@ -45,7 +45,7 @@ fn info(s: &Session, snap: &MapSnapshot) -> SessionInfo {
         created_at: created_at(s),
         version: snap.version,
         seq: snap.seq,
-        config: SessionConfig::resolved_with(s.spec(), s.fleet()),
+        config: SessionSpecDto::resolved_with(s.spec(), s.fleet()),
         stats: StatsResponse::from_snapshot(snap),
     }
 }
@@ -74,7 +74,7 @@ pub async fn metrics(State(app): State<AppState>) -> Response {
 }
 
 /// Creates a session; every field of the body is optional (an empty body takes all defaults).
-#[utoipa::path(post, path = "/v1/sessions", tag = "sessions", request_body = SessionConfig,
+#[utoipa::path(post, path = "/v1/sessions", tag = "sessions", request_body = SessionSpecDto,
     responses((status = 201, body = SessionInfo),
               (status = 422, description = "invalid_config, invalid_covariance, invalid_body, non_finite_number", body = Problem, content_type = "application/problem+json"),
               (status = 429, description = "too_many_sessions", body = Problem, content_type = "application/problem+json"),
@@ -82,7 +82,7 @@ pub async fn metrics(State(app): State<AppState>) -> Response {
 pub async fn create_session(
     State(app): State<AppState>,
     caller: Caller,
-    ApiJsonOrDefault(cfg): ApiJsonOrDefault<SessionConfig>,
+    ApiJsonOrDefault(cfg): ApiJsonOrDefault<SessionSpecDto>,
 ) -> Result<Response, ApiError> {
     let spec = cfg.to_spec()?;
     let fleet = super::robots::fleet(&cfg, &spec)?;
@@ -129,7 +129,7 @@ pub async fn export_session(
                 source_id: s.id().to_string(),
                 owner: s.owner().map(str::to_string),
                 created_at: created_at(s),
-                config: SessionConfig::resolved_with(s.spec(), s.fleet()),
+                config: SessionSpecDto::resolved_with(s.spec(), s.fleet()),
                 state: s.export()?,
             };
             let internal =

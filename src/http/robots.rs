@@ -17,7 +17,7 @@ use utoipa::ToSchema;
 #[allow(unused_imports)] // `Problem` is named by the OpenAPI annotations.
 use super::dto::Problem;
 use super::dto::{
-    matrix3, rows, ControlDto, EllipseDto, Matrix, MotionConfig, PoseDto, SensorConfig,
+    matrix3, rows, ControlDto, EllipseDto, Matrix, MotionDto, PoseDto, SensorDto,
     SightingResultDto, StepResultDto, StepStatusDto, TrajectoryResponse,
 };
 use super::error::ApiError;
@@ -35,7 +35,8 @@ use crate::slam::{Observation, RobotModel, RobotSighting};
 /// session-level ones for this robot (each as a whole); otherwise the robot shares them.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
-pub struct RobotConfig {
+#[schema(as = RobotConfig)]
+pub struct RobotSpecDto {
     /// Its name in paths and labels: 1–64 of `A-Z a-z 0-9 - _ .`.
     pub name: String,
     /// Default the origin.
@@ -46,18 +47,18 @@ pub struct RobotConfig {
     pub initial_covariance: Option<Matrix>,
     /// Its motion model and noise; default the session's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub motion: Option<MotionConfig>,
+    pub motion: Option<MotionDto>,
     /// Its sensor (noise, mounting, range, field of view; the signature mode is the session's);
     /// default the session's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub sensor: Option<SensorConfig>,
+    pub sensor: Option<SensorDto>,
     /// `[x, y]` in its frame of the marker other robots see (a barcode, a beacon) [m];
     /// default `[0, 0]`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub marker: Option<[f64; 2]>,
 }
 
-impl RobotConfig {
+impl RobotSpecDto {
     /// The domain robot, `session` giving the shared defaults.
     fn to_domain(&self, session: &SessionSpec) -> Result<RobotSpec, ApiError> {
         let f = &session.filter;
@@ -109,7 +110,7 @@ impl RobotConfig {
             initial_pose: r.initial_pose,
             initial_covariance: r.initial_covariance,
         };
-        let wire = super::dto::SessionConfig::resolved(&spec);
+        let wire = super::dto::SessionSpecDto::resolved(&spec);
         let mut sensor = wire.sensor.expect("resolved");
         sensor.signature = None;
         Self {
@@ -124,7 +125,7 @@ impl RobotConfig {
 }
 
 /// The fleet a session body asks for (none without `robots`).
-pub fn fleet(cfg: &super::dto::SessionConfig, spec: &SessionSpec) -> Result<Fleet, ApiError> {
+pub fn fleet(cfg: &super::dto::SessionSpecDto, spec: &SessionSpec) -> Result<Fleet, ApiError> {
     let Some(robots) = &cfg.robots else {
         if cfg.reorder_window.is_some() {
             return Err(ApiError::invalid_config(

@@ -9,7 +9,7 @@ use super::mrclam::{self, Analysis, Dataset, MrclamError, SightingTally};
 use super::score::{self, SampleError, Score};
 use super::{plot, replay, LocalServer, Refused, Replayed};
 use crate::client::{ClientError, SlamClient};
-use crate::http::dto::{LinearizationName, SessionConfig, SmootherSettings, UpdateMode};
+use crate::http::dto::{LinearizationDto, SessionSpecDto, SmootherConfigDto, UpdateOrderDto};
 use crate::server::ServerConfig;
 
 /// `slamd replay …`.
@@ -226,16 +226,16 @@ pub struct Report {
     /// Errors and the filter's own uncertainty after each batch.
     pub series: Vec<SampleError>,
     /// The session's settings as the server resolved them.
-    pub config: SessionConfig,
+    pub config: SessionSpecDto,
 }
 
 /// The settings a replay of `d` uses: `base` (or the MRCLAM default) with the command line's
 /// overrides, started at the true pose unless `base` gives one.
 pub fn session_config(
     d: &Dataset,
-    base: Option<&SessionConfig>,
+    base: Option<&SessionSpecDto>,
     args: &MrclamArgs,
-) -> Result<SessionConfig, ReplayError> {
+) -> Result<SessionSpecDto, ReplayError> {
     let initial = d.initial_pose();
     let mut c = match base {
         Some(b) => b.clone(),
@@ -252,15 +252,15 @@ pub fn session_config(
     }
     if let Some(u) = args.update {
         c.update = Some(match u {
-            UpdateArg::Sequential => UpdateMode::Sequential,
-            UpdateArg::Joint => UpdateMode::Joint,
-            UpdateArg::Iterated => UpdateMode::Iterated,
+            UpdateArg::Sequential => UpdateOrderDto::Sequential,
+            UpdateArg::Joint => UpdateOrderDto::Joint,
+            UpdateArg::Iterated => UpdateOrderDto::Iterated,
         });
     }
     if let Some(l) = args.linearization {
         c.linearization = Some(match l {
-            LinearizationArg::Current => LinearizationName::Current,
-            LinearizationArg::FirstEstimate => LinearizationName::FirstEstimate,
+            LinearizationArg::Current => LinearizationDto::Current,
+            LinearizationArg::FirstEstimate => LinearizationDto::FirstEstimate,
         });
     }
     let sensor = c.sensor.get_or_insert_with(Default::default);
@@ -270,7 +270,7 @@ pub fn session_config(
     match args.smoother_lag {
         Some(lag) if lag <= 0.0 => c.smoother = None,
         Some(lag) => {
-            c.smoother = Some(SmootherSettings {
+            c.smoother = Some(SmootherConfigDto {
                 lag_s: lag,
                 keyframe_every_s: args.keyframe_every.or(Some(mrclam::KEYFRAME_EVERY)),
             })
@@ -296,7 +296,7 @@ pub fn session_config(
 pub async fn replay_robot(
     client: &SlamClient,
     d: &Dataset,
-    config: &SessionConfig,
+    config: &SessionSpecDto,
     batch: usize,
     duration: Option<f64>,
     max_range: Option<f64>,
@@ -412,7 +412,7 @@ async fn run_mrclam(args: &MrclamArgs) -> Result<(), ReplayError> {
         None => None,
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| file_err(p, e))?;
-            Some(serde_json::from_str::<SessionConfig>(&text).map_err(|e| file_err(p, e))?)
+            Some(serde_json::from_str::<SessionSpecDto>(&text).map_err(|e| file_err(p, e))?)
         }
     };
     let local = match &args.server {

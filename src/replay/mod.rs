@@ -28,7 +28,7 @@ use tokio::task::JoinHandle;
 
 use crate::client::{ClientError, SlamClient};
 use crate::http::dto::{
-    MapResponse, SessionConfig, SessionInfo, SightingStatusDto, StatsResponse, StepDto,
+    MapResponse, SessionInfo, SessionSpecDto, SightingStatusDto, StatsResponse, StepDto,
 };
 use crate::server::{serve, ServerConfig};
 use crate::slam::Pose2;
@@ -160,7 +160,7 @@ impl Progress {
 /// covariance after each, then reads the map and stats. The session is left on the server.
 pub async fn replay(
     client: &SlamClient,
-    config: &SessionConfig,
+    config: &SessionSpecDto,
     steps: &[StepDto],
     batch: usize,
 ) -> Result<Replayed, ClientError> {

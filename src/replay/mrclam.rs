@@ -28,8 +28,8 @@ use serde::Serialize;
 use super::rows::{self, ms, RowError};
 use super::score::Truth;
 use crate::http::dto::{
-    AssociationSettings, ControlDto, LinearizationName, MotionConfig, MotionModelName,
-    ObservationDto, PoseDto, SensorConfig, SessionConfig, SmootherSettings, StepDto, UpdateMode,
+    AssociationConfigDto, ControlDto, LinearizationDto, MotionDto, MotionModelName, ObservationDto,
+    PoseDto, SensorDto, SessionSpecDto, SmootherConfigDto, StepDto, UpdateOrderDto,
 };
 use crate::slam::{wrap_angle, Control, MotionModel, Pose2, SensorModel};
 
@@ -363,37 +363,37 @@ pub const KEYFRAME_EVERY: f64 = 1.0;
 /// condition; docs/mrclam.md has the diagnosis behind it and the alternatives measured), and
 /// a fixed-lag smoother of [`SMOOTHER_LAG`] for the path (the filtered pose is the same without
 /// it; the smoothed path is read back as well and scored beside it).
-pub fn default_config(initial: Pose2) -> SessionConfig {
+pub fn default_config(initial: Pose2) -> SessionSpecDto {
     let diag =
         |a: f64, b: f64, c: f64| vec![vec![a, 0.0, 0.0], vec![0.0, b, 0.0], vec![0.0, 0.0, c]];
     let p0 = noise::INITIAL_POSITION_STD.powi(2);
     let h0 = noise::INITIAL_HEADING_STD.powi(2);
-    SessionConfig {
+    SessionSpecDto {
         name: None,
         initial_pose: Some(PoseDto::from(initial)),
         initial_covariance: Some(diag(p0, p0, h0)),
-        motion: Some(MotionConfig {
+        motion: Some(MotionDto {
             model: Some(MotionModelName::Velocity),
             alphas: Some(vec![0.0; 4]),
             pose_noise: Some(diag(noise::POSITION, noise::POSITION, noise::HEADING)),
-            ..MotionConfig::default()
+            ..MotionDto::default()
         }),
-        sensor: Some(SensorConfig {
+        sensor: Some(SensorDto {
             range_std: Some(noise::RANGE_STD),
             bearing_std: Some(noise::BEARING_STD),
-            ..SensorConfig::default()
+            ..SensorDto::default()
         }),
-        association: Some(AssociationSettings {
+        association: Some(AssociationConfigDto {
             outlier_gate: Some(0.9999),
-            ..AssociationSettings::default()
+            ..AssociationConfigDto::default()
         }),
-        update: Some(UpdateMode::Joint),
-        linearization: Some(LinearizationName::FirstEstimate),
-        smoother: Some(SmootherSettings {
+        update: Some(UpdateOrderDto::Joint),
+        linearization: Some(LinearizationDto::FirstEstimate),
+        smoother: Some(SmootherConfigDto {
             lag_s: SMOOTHER_LAG,
             keyframe_every_s: Some(KEYFRAME_EVERY),
         }),
-        ..SessionConfig::default()
+        ..SessionSpecDto::default()
     }
 }
 

@@ -29,8 +29,8 @@ use super::plot::{has_font, map_chart, pe, PlotError, SIZE};
 use super::rows::ms;
 use super::score::{self, path_errors, PoseSample, Score};
 use crate::client::SlamClient;
-use crate::http::dto::{MapResponse, SessionConfig, StatsResponse};
-use crate::http::robots::{RobotConfig, RobotObservationDto, RobotStepDto, RobotStepsRequest};
+use crate::http::dto::{MapResponse, SessionSpecDto, StatsResponse};
+use crate::http::robots::{RobotObservationDto, RobotSpecDto, RobotStepDto, RobotStepsRequest};
 use crate::slam::Pose2;
 
 /// One robot's data as multi-robot steps.
@@ -138,9 +138,9 @@ pub fn robot_steps(
 /// command line's overrides applied) shared by all, each robot starting at its true pose.
 pub fn fleet_config(
     datasets: &[Dataset],
-    base: Option<&SessionConfig>,
+    base: Option<&SessionSpecDto>,
     args: &MrclamArgs,
-) -> Result<SessionConfig, ReplayError> {
+) -> Result<SessionSpecDto, ReplayError> {
     let mut c = cli::session_config(&datasets[0], base, args)?;
     c.name = Some("mrclam fleet".into());
     // Five robots' clones would grow the state by 15 per second of lag; a fleet already has
@@ -154,11 +154,11 @@ pub fn fleet_config(
             let pose = d
                 .initial_pose()
                 .ok_or(ReplayError::NoInitialPose(d.robot))?;
-            Ok(RobotConfig {
+            Ok(RobotSpecDto {
                 name: robot_name(d.robot),
                 initial_pose: Some(pose.into()),
                 initial_covariance: c.initial_covariance.clone(),
-                ..RobotConfig::default()
+                ..RobotSpecDto::default()
             })
         })
         .collect::<Result<Vec<_>, ReplayError>>()?;
@@ -212,7 +212,7 @@ pub struct MultiReport {
     /// The session's counters at the end.
     pub stats: StatsResponse,
     /// The session's settings as the server resolved them.
-    pub config: SessionConfig,
+    pub config: SessionSpecDto,
 }
 
 /// What the fleet replay read back.
@@ -235,7 +235,7 @@ pub struct FleetRun {
 /// Posts every robot's steps round-robin in chunks of `chunk` seconds, then flushes.
 pub async fn replay_fleet(
     client: &SlamClient,
-    config: &SessionConfig,
+    config: &SessionSpecDto,
     robots: &[RobotSteps],
     chunk: f64,
 ) -> Result<FleetRun, ReplayError> {
@@ -318,7 +318,7 @@ fn opt(v: Option<f64>) -> String {
 pub async fn run(
     args: &MrclamArgs,
     client: &SlamClient,
-    base: Option<&SessionConfig>,
+    base: Option<&SessionSpecDto>,
 ) -> Result<(), ReplayError> {
     let datasets = args
         .robots

@@ -38,9 +38,9 @@ use super::score::Truth;
 use super::{replay, LocalServer};
 use crate::client::{ClientError, SlamClient};
 use crate::http::dto::{
-    AssociationModeName, AssociationSettings, ControlDto, LandmarkStatusDto, LandmarksConfig,
-    MapResponse, MotionConfig, MotionModelName, ObservationDto, PoseDto, PruneConfig, SensorConfig,
-    SessionConfig, SightingCounts, StepDto, UpdateMode,
+    AssociationConfigDto, AssociationModeDto, ControlDto, LandmarkPolicyDto, LandmarkStatusDto,
+    MapResponse, MotionDto, MotionModelName, ObservationDto, PoseDto, PrunePolicyDto, SensorDto,
+    SessionSpecDto, SightingCounts, StepDto, UpdateOrderDto,
 };
 use crate::server::ServerConfig;
 use crate::slam::{Control, Pose2};
@@ -428,22 +428,22 @@ pub mod defaults {
 }
 
 /// The default session for Victoria Park with association `mode`, starting at `initial`.
-pub fn default_config(mode: AssociationModeName, initial: Pose2) -> SessionConfig {
+pub fn default_config(mode: AssociationModeDto, initial: Pose2) -> SessionSpecDto {
     use defaults::*;
     let diag =
         |a: f64, b: f64, c: f64| vec![vec![a, 0.0, 0.0], vec![0.0, b, 0.0], vec![0.0, 0.0, c]];
-    SessionConfig {
+    SessionSpecDto {
         name: None,
         initial_pose: Some(PoseDto::from(initial)),
         initial_covariance: Some(diag(0.0, 0.0, 0.0)),
-        motion: Some(MotionConfig {
+        motion: Some(MotionDto {
             model: Some(MotionModelName::Ackermann),
             alphas: Some(vec![ALPHA_SPEED, 0.0, 0.0, ALPHA_STEER]),
             pose_noise: Some(diag(POSITION_DENSITY, POSITION_DENSITY, HEADING_DENSITY)),
             wheelbase: Some(car::WHEELBASE),
             encoder_offset: Some(car::ENCODER_OFFSET),
         }),
-        sensor: Some(SensorConfig {
+        sensor: Some(SensorDto {
             range_std: Some(RANGE_STD),
             range_std_per_m: None,
             bearing_std: Some(BEARING_STD),
@@ -452,28 +452,28 @@ pub fn default_config(mode: AssociationModeName, initial: Pose2) -> SessionConfi
             offset: Some(PoseDto::from(laser_in_robot())),
             signature: None,
         }),
-        association: Some(AssociationSettings {
+        association: Some(AssociationConfigDto {
             mode: Some(mode),
             outlier_gate: Some(0.9999),
             match_gate: Some(0.99),
             new_landmark_gate: Some(0.9999),
         }),
-        landmarks: Some(LandmarksConfig {
+        landmarks: Some(LandmarkPolicyDto {
             confirm_after: Some(CONFIRM_AFTER),
             provisional_timeout: Some(PROVISIONAL_TIMEOUT),
             provisional_max_misses: Some(PROVISIONAL_MAX_MISSES),
             max_landmarks: None,
-            prune: Some(PruneConfig {
+            prune: Some(PrunePolicyDto {
                 hit: Some(1.0),
                 miss: Some(PRUNE_MISS),
                 threshold: Some(PRUNE_THRESHOLD),
                 max: Some(10.0),
             }),
         }),
-        update: Some(UpdateMode::Joint),
+        update: Some(UpdateOrderDto::Joint),
         linearization: None,
         max_landmarks: None,
-        ..SessionConfig::default()
+        ..SessionSpecDto::default()
     }
 }
 
@@ -743,7 +743,7 @@ pub struct Report {
     /// Time taken.
     pub timing: Timing,
     /// The session's settings as the server resolved them.
-    pub config: SessionConfig,
+    pub config: SessionSpecDto,
 }
 
 /// What a replay leaves for plotting.
@@ -786,7 +786,7 @@ pub async fn trajectory(
 pub async fn replay_dataset(
     client: &SlamClient,
     d: &Dataset,
-    config: &SessionConfig,
+    config: &SessionSpecDto,
     opts: &StepOptions,
     batch: usize,
     dead_reckoning: bool,
@@ -871,11 +871,11 @@ pub enum ModeArg {
     Jcbb,
 }
 
-impl From<ModeArg> for AssociationModeName {
+impl From<ModeArg> for AssociationModeDto {
     fn from(m: ModeArg) -> Self {
         match m {
-            ModeArg::Nearest => AssociationModeName::Nearest,
-            ModeArg::Jcbb => AssociationModeName::Jcbb,
+            ModeArg::Nearest => AssociationModeDto::Nearest,
+            ModeArg::Jcbb => AssociationModeDto::Jcbb,
         }
     }
 }
@@ -958,7 +958,7 @@ pub async fn run(args: &VictoriaArgs) -> Result<(), ReplayError> {
         None => default_config(args.mode.into(), d.initial_pose()),
         Some(p) => {
             let text = fs::read_to_string(p).map_err(|e| file_err(p, e))?;
-            serde_json::from_str::<SessionConfig>(&text).map_err(|e| file_err(p, e))?
+            serde_json::from_str::<SessionSpecDto>(&text).map_err(|e| file_err(p, e))?
         }
     };
     if config.initial_pose.is_none() {

@@ -27,18 +27,18 @@ fn crowd() -> Vec<ObservationDto> {
         .collect()
 }
 
-fn session(mode: AssociationModeName) -> SessionConfig {
-    SessionConfig {
+fn session(mode: AssociationModeDto) -> SessionSpecDto {
+    SessionSpecDto {
         name: Some(format!("crowd-{mode:?}")),
         initial_covariance: Some(diag(1e-6, 1e-6, 1e-7)),
         motion: Some(test_motion()),
         sensor: Some(test_sensor()),
-        association: Some(AssociationSettings {
+        association: Some(AssociationConfigDto {
             mode: Some(mode),
             ..Default::default()
         }),
         // Every new sighting joins the map at once.
-        landmarks: Some(LandmarksConfig {
+        landmarks: Some(LandmarkPolicyDto {
             confirm_after: Some(1),
             ..Default::default()
         }),
@@ -122,13 +122,13 @@ async fn a_crowded_step_is_associated_within_its_budget_and_replays_the_same() {
     let s = Slamd::start(&dir, &[]).await;
     let jcbb = s
         .client
-        .create_session(&session(AssociationModeName::Jcbb))
+        .create_session(&session(AssociationModeDto::Jcbb))
         .await
         .expect("jcbb session")
         .id;
     let nearest = s
         .client
-        .create_session(&session(AssociationModeName::Nearest))
+        .create_session(&session(AssociationModeDto::Nearest))
         .await
         .expect("nearest session")
         .id;

@@ -31,9 +31,9 @@ fn step(seq: u64, lm: &str) -> StepDto {
 }
 
 /// A session with the tests' noise and velocity motion, known correspondences.
-fn velocity_config() -> SessionConfig {
+fn velocity_config() -> SessionSpecDto {
     let mut c = support::config(0);
-    c.motion = Some(MotionConfig {
+    c.motion = Some(MotionDto {
         model: Some(MotionModelName::Velocity),
         ..support::test_motion()
     });
@@ -171,7 +171,7 @@ async fn item12_configs_outside_their_bounds_are_refused_naming_the_field() {
     let server = Slamd::start(&dir, &["--no-persist"]).await;
     let c = &server.client;
     let base = velocity_config;
-    let mut cases: Vec<(&str, SessionConfig)> = Vec::new();
+    let mut cases: Vec<(&str, SessionSpecDto)> = Vec::new();
     let mut k = base();
     k.motion.as_mut().unwrap().alphas = Some(vec![1e300; 4]);
     cases.push(("motion.alphas", k));
@@ -185,7 +185,7 @@ async fn item12_configs_outside_their_bounds_are_refused_naming_the_field() {
     k.sensor.as_mut().unwrap().range_std_per_m = Some(1e300);
     cases.push(("sensor.range_std_per_m", k));
     let mut k = base();
-    k.motion = Some(MotionConfig {
+    k.motion = Some(MotionDto {
         model: Some(MotionModelName::Ackermann),
         wheelbase: Some(1e-300),
         ..support::test_motion()

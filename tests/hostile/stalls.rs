@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use reqwest::{Method, StatusCode};
 use slamd::client::SlamClient;
-use slamd::http::dto::{ObservationDto, SensorConfig, SessionConfig, StepDto};
+use slamd::http::dto::{ObservationDto, SensorDto, SessionSpecDto, StepDto};
 use std::io::{Read, Write};
 use std::net::TcpStream;
 
@@ -68,8 +68,8 @@ fn heavy(steps: usize) -> Vec<StepDto> {
 /// A session holding [`LANDMARKS`] landmarks; returns its id.
 async fn big_session(c: &SlamClient) -> String {
     let id = c
-        .create_session(&SessionConfig {
-            sensor: Some(SensorConfig {
+        .create_session(&SessionSpecDto {
+            sensor: Some(SensorDto {
                 range_std: Some(0.05),
                 bearing_std: Some(0.01),
                 ..Default::default()
@@ -131,7 +131,7 @@ async fn reads_beside_a_heavy_batch_never_stall_the_server() {
     let id = big_session(&slow).await;
     let other = srv
         .client
-        .create_session(&SessionConfig::default())
+        .create_session(&SessionSpecDto::default())
         .await
         .expect("other session")
         .id;
@@ -226,7 +226,7 @@ async fn batches_that_grow_the_map_run_off_the_workers() {
             let c = slow.clone();
             tokio::spawn(async move {
                 let id = c
-                    .create_session(&SessionConfig::default())
+                    .create_session(&SessionSpecDto::default())
                     .await
                     .expect("create")
                     .id;

@@ -76,16 +76,16 @@ pub fn diag(a: f64, b: f64, c: f64) -> Vec<Vec<f64>> {
 }
 
 /// The tests' motion noise (odometry).
-pub fn test_motion() -> MotionConfig {
-    MotionConfig {
+pub fn test_motion() -> MotionDto {
+    MotionDto {
         pose_noise: Some(diag(1e-3, 1e-3, 1e-4)),
         ..Default::default()
     }
 }
 
 /// The tests' range-bearing sensor: 5 cm, 0.01 rad, 6 m.
-pub fn test_sensor() -> SensorConfig {
-    SensorConfig {
+pub fn test_sensor() -> SensorDto {
+    SensorDto {
         range_std: Some(0.05),
         bearing_std: Some(0.01),
         max_range: Some(6.0),
@@ -95,8 +95,8 @@ pub fn test_sensor() -> SensorConfig {
 
 /// Session settings by kind: 0 known correspondences (sequential), 1 nearest neighbour with
 /// provisional features, 2 JCBB with joint updates and pruning.
-pub fn config(kind: usize) -> SessionConfig {
-    let mut c = SessionConfig {
+pub fn config(kind: usize) -> SessionSpecDto {
+    let mut c = SessionSpecDto {
         name: Some(format!("robot-{kind}")),
         initial_covariance: Some(diag(1e-4, 1e-4, 1e-5)),
         motion: Some(test_motion()),
@@ -106,23 +106,23 @@ pub fn config(kind: usize) -> SessionConfig {
     match kind % 3 {
         0 => {}
         1 => {
-            c.association = Some(AssociationSettings {
-                mode: Some(AssociationModeName::Nearest),
+            c.association = Some(AssociationConfigDto {
+                mode: Some(AssociationModeDto::Nearest),
                 ..Default::default()
             });
-            c.landmarks = Some(LandmarksConfig {
+            c.landmarks = Some(LandmarkPolicyDto {
                 confirm_after: Some(2),
                 ..Default::default()
             });
         }
         _ => {
-            c.association = Some(AssociationSettings {
-                mode: Some(AssociationModeName::Jcbb),
+            c.association = Some(AssociationConfigDto {
+                mode: Some(AssociationModeDto::Jcbb),
                 ..Default::default()
             });
-            c.update = Some(UpdateMode::Joint);
-            c.landmarks = Some(LandmarksConfig {
-                prune: Some(PruneConfig::default()),
+            c.update = Some(UpdateOrderDto::Joint);
+            c.landmarks = Some(LandmarkPolicyDto {
+                prune: Some(PrunePolicyDto::default()),
                 ..Default::default()
             });
         }
