@@ -5,6 +5,7 @@
 //! - [`error`]: [`ApiError`], the one error type, rendered as problem+json.
 //! - [`extract`]: JSON and query extractors whose rejections are [`ApiError`]s.
 //! - [`handlers`]: one short function per route.
+//! - [`spec`]: the wire form of a session's settings and its one translation to the domain.
 //! - [`robots`]: multi-robot sessions' wire types and per-robot routes.
 //! - [`stream`]: Server-Sent Events.
 //! - [`etag`]: weak ETags and 304s.
@@ -28,6 +29,7 @@ pub mod metrics;
 pub mod openapi;
 pub mod policy;
 pub mod robots;
+pub mod spec;
 pub mod stream;
 
 use std::sync::Arc;

@@ -1,0 +1,644 @@
+//! The wire form of a session's settings ([`SessionSpecDto`], the body of `POST /v1/sessions`
+//! and the `config` of a session) and its translation to and from the domain
+//! [`SessionSpec`]: each wire type is mapped to its domain twin in exactly one `From`/`TryFrom`
+//! (or `to_domain`/`resolved`) site below, which both directions of every request and reply
+//! use.
+//!
+//! Naming: a domain type has the plain name (`UpdateOrder`), its wire twin the same name plus
+//! `Dto` (`UpdateOrderDto`); `…Name` is the wire tag of a domain enum whose variants carry data
+//! (`MotionModelName` for [`MotionModel`]). The OpenAPI component names predate the rule and
+//! are kept with `#[schema(as = …)]`.
+
+use nalgebra::Matrix3;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::dto::{matrix3, or, rows, Matrix, PoseDto};
+use super::error::ApiError;
+use crate::sessions::{Fleet, SessionSpec};
+use crate::slam::{
+    AckermannGeometry, AssociationConfig, AssociationMode, FilterConfig, LandmarkPolicy,
+    Linearization, MotionModel, MotionNoise, Pose2, PrunePolicy, SensorModel, SensorRegion,
+    SignatureMode, SmootherConfig, UpdateOrder, MAX_CLONE_SLOTS,
+};
+
+/// Service default for `landmarks.max_landmarks`: P then stays under 8·4003² B ≈ 128 MB.
+pub const DEFAULT_MAX_LANDMARKS: usize = 2000;
+
+/// Kinematic model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum MotionModelName {
+    /// Controls `{"v","w","dt"}` (Thrun §5.3).
+    Velocity,
+    /// Controls `{"rot1","trans","rot2","dt"}` or `{"from","to","dt"}` (Thrun §5.4).
+    Odometry,
+    /// Controls `{"speed","steer","dt"}`; needs `wheelbase`.
+    Ackermann,
+}
+
+/// Motion model and noise.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+#[schema(as = MotionConfig)]
+pub struct MotionDto {
+    /// Default `velocity`.
+    pub model: Option<MotionModelName>,
+    /// Thrun's α1..α4 (4 values ≥ 0), default `[0.01, 0.001, 0.001, 0.01]`.
+    pub alphas: Option<Vec<f64>>,
+    /// Pose-space noise density per second, 3×3 PSD over x, y, θ; default zero.
+    pub pose_noise: Option<Matrix>,
+    /// Ackermann only, required there: axle distance [m] > 0.
+    pub wheelbase: Option<f64>,
+    /// Ackermann only: lateral offset of the speed encoder, left positive [m]; default 0.
+    pub encoder_offset: Option<f64>,
+}
+
+/// What signatures mean.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum SignatureModeName {
+    /// Ignored (default).
+    Ignore,
+    /// A label that must match for association.
+    Label,
+    /// A third landmark state component observed with noise `std`.
+    State,
+}
+
+/// Signature handling.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+#[schema(as = SignatureConfig)]
+pub struct SignatureModeDto {
+    /// Default `ignore`.
+    pub mode: Option<SignatureModeName>,
+    /// Standard deviation for `state` mode (required there, > 0).
+    pub std: Option<f64>,
+}
+
+/// The range-bearing sensor.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+#[schema(as = SensorConfig)]
+pub struct SensorDto {
+    /// σr [m] > 0, default 0.1; with `range_std_per_m` the σ at zero range.
+    pub range_std: Option<f64>,
+    /// Growth of σr with range [m per m] ≥ 0: `σr(r) = range_std + range_std_per_m · r`,
+    /// evaluated at the predicted range; default 0 (constant σr).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub range_std_per_m: Option<f64>,
+    /// σφ [rad] > 0, default 0.02.
+    pub bearing_std: Option<f64>,
+    /// Largest range [m] > 0; absent or null means unlimited.
+    pub max_range: Option<f64>,
+    /// Full field-of-view angle centred on the sensor axis, in (0, 2π]; default 2π.
+    pub fov: Option<f64>,
+    /// Sensor pose in the robot frame; default the robot origin.
+    pub offset: Option<PoseDto>,
+    /// Default `{"mode": "ignore"}`.
+    pub signature: Option<SignatureModeDto>,
+}
+
+/// Association mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+#[schema(as = AssociationModeName)]
+pub enum AssociationModeDto {
+    /// Each sighting names its landmark; a new name creates it (default).
+    Known,
+    /// Maximum likelihood with mutual exclusion.
+    Nearest,
+    /// Joint compatibility branch and bound.
+    Jcbb,
+}
+
+/// Association and gates; every gate is a χ² probability in (0, 1].
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+#[schema(as = AssociationSettings)]
+pub struct AssociationConfigDto {
+    /// Default `known`.
+    pub mode: Option<AssociationModeDto>,
+    /// Sightings beyond it are `rejected`; default 0.9999, `1` disables the gate.
+    pub outlier_gate: Option<f64>,
+    /// Unknown modes: a sighting may match inside it; default 0.99.
+    pub match_gate: Option<f64>,
+    /// Unknown modes: beyond it for every landmark a sighting starts a new one; default
+    /// 0.9999; must not be below `match_gate`.
+    pub new_landmark_gate: Option<f64>,
+}
+
+/// Evidence-counter pruning (Thrun §10.3.3).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+#[schema(as = PruneConfig)]
+pub struct PrunePolicyDto {
+    /// Added per sighting, default 1.
+    pub hit: Option<f64>,
+    /// Subtracted per scan that should have seen it, default 1.
+    pub miss: Option<f64>,
+    /// Removal threshold, default −4.
+    pub threshold: Option<f64>,
+    /// Counter cap, default 10.
+    pub max: Option<f64>,
+}
+
+/// Provisional landmarks, pruning and the map limit. Also accepted as `limits`.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+#[schema(as = LandmarksConfig)]
+pub struct LandmarkPolicyDto {
+    /// Sightings a new feature needs before it joins the state: default 1 in `known` mode,
+    /// 3 in `nearest` and `jcbb`.
+    pub confirm_after: Option<u32>,
+    /// Steps a provisional feature survives unseen, default 50.
+    pub provisional_timeout: Option<u64>,
+    /// Scans that should have seen a provisional feature but did not, beyond which it is
+    /// forgotten (clutter does not recur); default 2.
+    pub provisional_max_misses: Option<u32>,
+    /// Most landmarks in the state, default 2000 (bounded by the server's cap).
+    pub max_landmarks: Option<usize>,
+    /// Pruning; absent or null keeps every landmark.
+    pub prune: Option<PrunePolicyDto>,
+}
+
+/// Update order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+#[schema(as = UpdateMode)]
+pub enum UpdateOrderDto {
+    /// One sighting at a time (Thrun Table 10.1; default).
+    Sequential,
+    /// All of a step's matched sightings in one stacked update.
+    Joint,
+    /// One sighting at a time, each an iterated EKF update: relinearised at the updated robot
+    /// and landmark estimate (Gauss-Newton, up to 5 iterations); P is downdated once.
+    Iterated,
+}
+
+/// Where landmark measurement Jacobians are evaluated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+#[schema(as = LinearizationName)]
+pub enum LinearizationDto {
+    /// At the current estimate (the textbook EKF; default).
+    Current,
+    /// At each landmark's first estimate (first-estimates Jacobians, Huang et al. 2008).
+    FirstEstimate,
+}
+
+/// A fixed-lag smoother: the robot's last keyframe poses kept in the state as stochastic
+/// clones, so later sightings correct the recent past (`GET …/trajectory?smoothed=true`).
+/// Each clone adds 3 components to the state, so updates cost more by the square of the
+/// grown state; the filtered pose is the same as without.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+#[schema(as = SmootherSettings)]
+pub struct SmootherConfigDto {
+    /// How far back sightings still correct the path [s]: `ceil(lag_s / keyframe_every_s)`
+    /// keyframes are kept, at most 256 (the resolved value is that count × `keyframe_every_s`).
+    pub lag_s: f64,
+    /// Control time between keyframes [s], default 1; between keyframes the path follows
+    /// the filter's own relative motion.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub keyframe_every_s: Option<f64>,
+}
+
+/// Session settings: the body of `POST /v1/sessions` (every field optional) and, fully
+/// resolved with the defaults filled in, the `config` of a session.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+#[schema(as = SessionConfig)]
+pub struct SessionSpecDto {
+    /// A label for dashboards; at most 256 characters.
+    pub name: Option<String>,
+    /// Default the origin.
+    pub initial_pose: Option<PoseDto>,
+    /// 3×3 PSD over x, y, θ; default zero (the start defines the map frame).
+    pub initial_covariance: Option<Matrix>,
+    /// Motion model and noise.
+    pub motion: Option<MotionDto>,
+    /// The sensor.
+    pub sensor: Option<SensorDto>,
+    /// Association and gates.
+    pub association: Option<AssociationConfigDto>,
+    /// Landmark management and limits.
+    #[serde(alias = "limits")]
+    pub landmarks: Option<LandmarkPolicyDto>,
+    /// Default `sequential`.
+    pub update: Option<UpdateOrderDto>,
+    /// Default `current`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub linearization: Option<LinearizationDto>,
+    /// Shorthand for `landmarks.max_landmarks` (request only; must agree if both are given).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_landmarks: Option<usize>,
+    /// Named robots sharing the map (a multi-robot session): each posts to
+    /// `/v1/sessions/{id}/robots/{name}/steps`. Absent: one implicit robot, as always.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robots: Option<Vec<super::robots::RobotSpecDto>>,
+    /// Multi-robot sessions: the reorder window [s], default 0 (see docs/multi-robot.md).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reorder_window: Option<f64>,
+    /// A fixed-lag smoother of the path (per robot in a multi-robot session); default off.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub smoother: Option<SmootherConfigDto>,
+}
+
+/// Both directions of a fieldless wire enum and its domain twin, from one table.
+macro_rules! twin_enum {
+    ($wire:ident <=> $domain:ident { $($variant:ident),+ $(,)? }) => {
+        impl From<$wire> for $domain {
+            fn from(v: $wire) -> Self {
+                match v {
+                    $($wire::$variant => $domain::$variant,)+
+                }
+            }
+        }
+        impl From<$domain> for $wire {
+            fn from(v: $domain) -> Self {
+                match v {
+                    $($domain::$variant => $wire::$variant,)+
+                }
+            }
+        }
+    };
+}
+
+twin_enum!(AssociationModeDto <=> AssociationMode { Known, Nearest, Jcbb });
+twin_enum!(UpdateOrderDto <=> UpdateOrder { Sequential, Joint, Iterated });
+twin_enum!(LinearizationDto <=> Linearization { Current, FirstEstimate });
+
+impl From<&MotionModel> for MotionModelName {
+    fn from(m: &MotionModel) -> Self {
+        match m {
+            MotionModel::Velocity => Self::Velocity,
+            MotionModel::Odometry => Self::Odometry,
+            MotionModel::Ackermann(_) => Self::Ackermann,
+        }
+    }
+}
+
+impl MotionDto {
+    /// The domain motion model and noise, defaults filled in.
+    pub(crate) fn to_domain(&self) -> Result<(MotionModel, MotionNoise), ApiError> {
+        let d = FilterConfig::default().motion_noise;
+        let model = match or(self.model, MotionModelName::Velocity) {
+            MotionModelName::Velocity => MotionModel::Velocity,
+            MotionModelName::Odometry => MotionModel::Odometry,
+            MotionModelName::Ackermann => MotionModel::Ackermann(AckermannGeometry {
+                wheelbase: self.wheelbase.ok_or_else(|| {
+                    ApiError::invalid_config("motion.wheelbase: required for ackermann")
+                })?,
+                encoder_offset: or(self.encoder_offset, 0.0),
+            }),
+        };
+        if !matches!(model, MotionModel::Ackermann(_))
+            && (self.wheelbase.is_some() || self.encoder_offset.is_some())
+        {
+            return Err(ApiError::invalid_config(
+                "motion.wheelbase and encoder_offset: only for ackermann",
+            ));
+        }
+        let alphas = match &self.alphas {
+            None => d.alphas,
+            Some(a) => <[f64; 4]>::try_from(a.as_slice())
+                .map_err(|_| ApiError::invalid_config("motion.alphas: exactly 4 values"))?,
+        };
+        let pose_noise = match &self.pose_noise {
+            None => d.pose_noise,
+            Some(m) => matrix3("motion.pose_noise", m)?,
+        };
+        Ok((model, MotionNoise { alphas, pose_noise }))
+    }
+
+    /// The fully resolved wire form of a motion model and its noise.
+    pub fn resolved(motion: &MotionModel, noise: &MotionNoise) -> Self {
+        let (wheelbase, encoder_offset) = match motion {
+            MotionModel::Ackermann(g) => (Some(g.wheelbase), Some(g.encoder_offset)),
+            MotionModel::Velocity | MotionModel::Odometry => (None, None),
+        };
+        Self {
+            model: Some(motion.into()),
+            alphas: Some(noise.alphas.to_vec()),
+            pose_noise: Some(rows(&noise.pose_noise)),
+            wheelbase,
+            encoder_offset,
+        }
+    }
+}
+
+impl TryFrom<SignatureModeDto> for SignatureMode {
+    type Error = ApiError;
+
+    fn try_from(s: SignatureModeDto) -> Result<Self, ApiError> {
+        Ok(match or(s.mode, SignatureModeName::Ignore) {
+            SignatureModeName::Ignore => SignatureMode::Ignore,
+            SignatureModeName::Label => SignatureMode::Label,
+            SignatureModeName::State => SignatureMode::State {
+                std: s.std.ok_or_else(|| {
+                    ApiError::invalid_config("sensor.signature.std: required for state mode")
+                })?,
+            },
+        })
+    }
+}
+
+impl From<SignatureMode> for SignatureModeDto {
+    fn from(s: SignatureMode) -> Self {
+        let (mode, std) = match s {
+            SignatureMode::Ignore => (SignatureModeName::Ignore, None),
+            SignatureMode::Label => (SignatureModeName::Label, None),
+            SignatureMode::State { std } => (SignatureModeName::State, Some(std)),
+        };
+        Self {
+            mode: Some(mode),
+            std,
+        }
+    }
+}
+
+impl SensorDto {
+    /// The domain sensor, its region and the signature mode, defaults filled in.
+    pub(crate) fn to_domain(self) -> Result<(SensorModel, SensorRegion, SignatureMode), ApiError> {
+        let d = SensorModel::default();
+        let sensor = SensorModel {
+            range_std: or(self.range_std, d.range_std),
+            range_std_per_m: or(self.range_std_per_m, d.range_std_per_m),
+            bearing_std: or(self.bearing_std, d.bearing_std),
+            offset: self.offset.map_or(d.offset, Pose2::from),
+        };
+        let region = SensorRegion {
+            max_range: or(self.max_range, f64::INFINITY),
+            fov: or(self.fov, std::f64::consts::TAU),
+        };
+        let signature = self.signature.unwrap_or_default().try_into()?;
+        Ok((sensor, region, signature))
+    }
+
+    /// The fully resolved wire form of a sensor (`signature` absent where the signature mode
+    /// is not the sensor's own, as for a robot of a fleet).
+    pub fn resolved(
+        sensor: &SensorModel,
+        region: &SensorRegion,
+        signature: Option<SignatureMode>,
+    ) -> Self {
+        Self {
+            range_std: Some(sensor.range_std),
+            range_std_per_m: Some(sensor.range_std_per_m),
+            bearing_std: Some(sensor.bearing_std),
+            max_range: Some(region.max_range).filter(|r| r.is_finite()),
+            fov: Some(region.fov),
+            offset: Some(sensor.offset.into()),
+            signature: signature.map(SignatureModeDto::from),
+        }
+    }
+}
+
+impl From<AssociationConfigDto> for AssociationConfig {
+    fn from(a: AssociationConfigDto) -> Self {
+        let d = AssociationConfig::default();
+        Self {
+            mode: or(a.mode, AssociationModeDto::Known).into(),
+            outlier_gate: or(a.outlier_gate, d.outlier_gate),
+            match_gate: or(a.match_gate, d.match_gate),
+            new_landmark_gate: or(a.new_landmark_gate, d.new_landmark_gate),
+        }
+    }
+}
+
+impl From<&AssociationConfig> for AssociationConfigDto {
+    fn from(a: &AssociationConfig) -> Self {
+        Self {
+            mode: Some(a.mode.into()),
+            outlier_gate: Some(a.outlier_gate),
+            match_gate: Some(a.match_gate),
+            new_landmark_gate: Some(a.new_landmark_gate),
+        }
+    }
+}
+
+impl From<PrunePolicyDto> for PrunePolicy {
+    fn from(p: PrunePolicyDto) -> Self {
+        let d = PrunePolicy::default();
+        Self {
+            hit: or(p.hit, d.hit),
+            miss: or(p.miss, d.miss),
+            threshold: or(p.threshold, d.threshold),
+            max: or(p.max, d.max),
+        }
+    }
+}
+
+impl From<&PrunePolicy> for PrunePolicyDto {
+    fn from(p: &PrunePolicy) -> Self {
+        Self {
+            hit: Some(p.hit),
+            miss: Some(p.miss),
+            threshold: Some(p.threshold),
+            max: Some(p.max),
+        }
+    }
+}
+
+impl LandmarkPolicyDto {
+    /// The domain policy: `mode` decides the default `confirm_after`, `shorthand` is the
+    /// top-level `max_landmarks` (which must agree with this one's if both are given).
+    fn to_domain(
+        self,
+        mode: AssociationMode,
+        shorthand: Option<usize>,
+    ) -> Result<LandmarkPolicy, ApiError> {
+        let d = LandmarkPolicy::default();
+        let max_landmarks = match (self.max_landmarks, shorthand) {
+            (Some(a), Some(b)) if a != b => {
+                return Err(ApiError::invalid_config(
+                    "max_landmarks and landmarks.max_landmarks disagree",
+                ))
+            }
+            (a, b) => a.or(b).unwrap_or(DEFAULT_MAX_LANDMARKS),
+        };
+        let default_confirm = if mode == AssociationMode::Known { 1 } else { 3 };
+        Ok(LandmarkPolicy {
+            confirm_after: or(self.confirm_after, default_confirm),
+            provisional_timeout: or(self.provisional_timeout, d.provisional_timeout),
+            provisional_max_misses: or(self.provisional_max_misses, d.provisional_max_misses),
+            prune: self.prune.map(PrunePolicy::from),
+            max_landmarks,
+        })
+    }
+}
+
+impl From<&LandmarkPolicy> for LandmarkPolicyDto {
+    fn from(l: &LandmarkPolicy) -> Self {
+        Self {
+            confirm_after: Some(l.confirm_after),
+            provisional_timeout: Some(l.provisional_timeout),
+            provisional_max_misses: Some(l.provisional_max_misses),
+            max_landmarks: Some(l.max_landmarks),
+            prune: l.prune.as_ref().map(PrunePolicyDto::from),
+        }
+    }
+}
+
+impl SmootherConfigDto {
+    /// Keyframe spacing when not given [s].
+    pub const DEFAULT_KEYFRAME_EVERY: f64 = 1.0;
+}
+
+impl TryFrom<SmootherConfigDto> for SmootherConfig {
+    type Error = ApiError;
+
+    fn try_from(s: SmootherConfigDto) -> Result<Self, ApiError> {
+        let every = or(
+            s.keyframe_every_s,
+            SmootherConfigDto::DEFAULT_KEYFRAME_EVERY,
+        );
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        if !positive(s.lag_s) || !positive(every) {
+            return Err(ApiError::invalid_config(
+                "smoother: lag_s and keyframe_every_s must be positive and finite",
+            ));
+        }
+        let slots = (s.lag_s / every).ceil();
+        if slots > MAX_CLONE_SLOTS as f64 {
+            return Err(ApiError::invalid_config(format!(
+                "smoother: lag_s / keyframe_every_s is at most {MAX_CLONE_SLOTS} keyframes"
+            )));
+        }
+        Ok(SmootherConfig {
+            keyframe_every: every,
+            slots: slots as usize,
+            on_time: true,
+        })
+    }
+}
+
+impl From<&SmootherConfig> for SmootherConfigDto {
+    fn from(s: &SmootherConfig) -> Self {
+        Self {
+            lag_s: s.slots as f64 * s.keyframe_every,
+            keyframe_every_s: Some(s.keyframe_every),
+        }
+    }
+}
+
+impl SessionSpecDto {
+    /// The domain spec, with every default applied. Shapes are checked here; values by
+    /// [`SessionSpec::validate`].
+    pub fn to_spec(&self) -> Result<SessionSpec, ApiError> {
+        let (motion, motion_noise) = self.motion.clone().unwrap_or_default().to_domain()?;
+        let (sensor, region, signature) = self.sensor.unwrap_or_default().to_domain()?;
+        let association = AssociationConfig::from(self.association.unwrap_or_default());
+        let landmarks = self
+            .landmarks
+            .unwrap_or_default()
+            .to_domain(association.mode, self.max_landmarks)?;
+        let smoother = self.smoother.map(SmootherConfig::try_from).transpose()?;
+        let initial_covariance = match &self.initial_covariance {
+            None => Matrix3::zeros(),
+            Some(m) => matrix3("initial_covariance", m)?,
+        };
+        Ok(SessionSpec {
+            name: self.name.clone(),
+            filter: FilterConfig {
+                motion,
+                motion_noise,
+                sensor,
+                region,
+                signature,
+                update: or(self.update, UpdateOrderDto::Sequential).into(),
+                linearization: or(self.linearization, LinearizationDto::Current).into(),
+                association,
+                landmarks,
+                smoother,
+            },
+            initial_pose: self.initial_pose.unwrap_or_default().into(),
+            initial_covariance,
+        })
+    }
+
+    /// The fully resolved settings of a spec (what `GET /v1/sessions/{id}` reports).
+    pub fn resolved(spec: &SessionSpec) -> Self {
+        Self::resolved_with(spec, &Fleet::default())
+    }
+
+    /// [`SessionSpecDto::resolved`] of a session with these robots.
+    pub fn resolved_with(spec: &SessionSpec, fleet: &Fleet) -> Self {
+        let f = &spec.filter;
+        Self {
+            name: spec.name.clone(),
+            initial_pose: Some(spec.initial_pose.into()),
+            initial_covariance: Some(rows(&spec.initial_covariance)),
+            motion: Some(MotionDto::resolved(&f.motion, &f.motion_noise)),
+            sensor: Some(SensorDto::resolved(&f.sensor, &f.region, Some(f.signature))),
+            association: Some((&f.association).into()),
+            landmarks: Some((&f.landmarks).into()),
+            update: Some(f.update.into()),
+            linearization: Some(f.linearization.into()),
+            max_landmarks: None,
+            robots: fleet.is_multi().then(|| {
+                fleet
+                    .robots
+                    .iter()
+                    .map(super::robots::RobotSpecDto::resolved)
+                    .collect()
+            }),
+            reorder_window: fleet.is_multi().then_some(fleet.reorder_window),
+            smoother: f.smoother.as_ref().map(SmootherConfigDto::from),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every spec the wire can express comes back from its resolved form unchanged, so the
+    /// two directions of each conversion agree.
+    #[test]
+    fn resolved_settings_read_back_as_the_same_spec() {
+        let mut spec = SessionSpecDto::default().to_spec().unwrap();
+        let f = &mut spec.filter;
+        f.motion = MotionModel::Ackermann(AckermannGeometry {
+            wheelbase: 2.5,
+            encoder_offset: -0.3,
+        });
+        f.signature = SignatureMode::State { std: 0.5 };
+        f.update = UpdateOrder::Iterated;
+        f.linearization = Linearization::Current;
+        f.association.mode = AssociationMode::Jcbb;
+        f.landmarks.prune = Some(PrunePolicy::default());
+        f.region.max_range = 30.0;
+        f.smoother = Some(SmootherConfig {
+            keyframe_every: 0.5,
+            slots: 4,
+            on_time: true,
+        });
+        let wire = SessionSpecDto::resolved(&spec);
+        assert_eq!(wire.update, Some(UpdateOrderDto::Iterated));
+        assert_eq!(wire.to_spec().unwrap(), spec);
+    }
+
+    #[test]
+    fn an_unlimited_range_is_absent_on_the_wire() {
+        let spec = SessionSpecDto::default().to_spec().unwrap();
+        assert_eq!(spec.filter.region.max_range, f64::INFINITY);
+        let wire = SessionSpecDto::resolved(&spec);
+        assert_eq!(wire.sensor.unwrap().max_range, None);
+        assert_eq!(wire.to_spec().unwrap(), spec);
+    }
+
+    #[test]
+    fn a_state_signature_needs_its_std() {
+        let s = SignatureModeDto {
+            mode: Some(SignatureModeName::State),
+            std: None,
+        };
+        assert_eq!(
+            SignatureMode::try_from(s).unwrap_err().code,
+            "invalid_config"
+        );
+    }
+}
