@@ -9,8 +9,8 @@ use utoipa::ToSchema;
 
 use super::error::ApiError;
 use crate::sessions::{
-    BatchEvent, BatchResult, Checkpoint, LandmarkStatus, LandmarkView, MapSnapshot, SessionSpec,
-    SessionStats, StateCopy, StepInput, StepStatus,
+    BatchEvent, BatchResult, LandmarkStatus, LandmarkView, MapSnapshot, SessionStats, StateCopy,
+    StepInput, StepStatus,
 };
 use crate::slam::{
     chi2, Control, MotionModel, Observation, Pose2, RejectReason, SightingOutcome, SightingStatus,
@@ -19,6 +19,7 @@ use crate::slam::{
 /// A row-major matrix.
 pub type Matrix = Vec<Vec<f64>>;
 
+pub use super::export::{SessionExport, EXPORT_FORMAT, EXPORT_VERSION};
 pub use super::spec::*;
 
 /// A planar pose.
@@ -1039,67 +1040,6 @@ pub struct FailedSessionDto {
     pub created_at: f64,
     /// What is wrong with its data.
     pub reason: String,
-}
-
-/// `format` of an export document.
-pub const EXPORT_FORMAT: &str = "slamd-session";
-/// `format_version` this server writes and reads.
-pub const EXPORT_VERSION: u32 = 1;
-
-/// A whole session as one self-contained document: `GET /v1/sessions/{id}/export` writes it,
-/// `POST /v1/sessions/import` creates a new session from it whose state is bit for bit the
-/// exported one (numbers are written with round-trip precision).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct SessionExport {
-    /// Always `slamd-session`.
-    pub format: String,
-    /// Layout version, 1; import refuses versions it does not know.
-    pub format_version: u32,
-    /// The server that wrote it, e.g. `slamd 0.1.0`.
-    pub exported_by: String,
-    /// Export time [s since the Unix epoch].
-    pub exported_at: f64,
-    /// Id of the exported session (informational: import assigns a new id).
-    pub source_id: String,
-    /// Owner of the exported session. An import by an admin (or into a server without
-    /// tokens) keeps it; anyone else's import belongs to the importer.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub owner: Option<String>,
-    /// Creation time of the exported session [s since the Unix epoch].
-    pub created_at: f64,
-    /// The resolved settings, exactly as `POST /v1/sessions` takes them.
-    pub config: SessionSpecDto,
-    /// The state after the session's last batch: `filter` (`mean`; `covariance_lower`, the
-    /// lower triangle of P column by column, n(n+1)/2 values; `landmarks` in state order;
-    /// `provisional`; `next_auto_id`; `stats`), `last_seq`, `last_stamp`, `version`,
-    /// `batches`, step counters and timings, `next_index` and the kept `trajectory`.
-    #[schema(value_type = Object)]
-    pub state: Checkpoint,
-}
-
-impl SessionExport {
-    /// The spec to import, after checking the document's format and version.
-    pub fn to_spec(&self) -> Result<SessionSpec, ApiError> {
-        if self.format != EXPORT_FORMAT {
-            return Err(ApiError::new(
-                axum::http::StatusCode::UNPROCESSABLE_ENTITY,
-                "invalid_import",
-                format!("format: expected {EXPORT_FORMAT:?}"),
-            ));
-        }
-        if self.format_version != EXPORT_VERSION {
-            return Err(ApiError::new(
-                axum::http::StatusCode::UNPROCESSABLE_ENTITY,
-                "unsupported_export_version",
-                format!(
-                    "format_version {}: this server reads version {EXPORT_VERSION}",
-                    self.format_version
-                ),
-            ));
-        }
-        self.config.to_spec()
-    }
 }
 
 /// Liveness.

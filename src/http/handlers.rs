@@ -130,7 +130,7 @@ pub async fn export_session(
                 owner: s.owner().map(str::to_string),
                 created_at: created_at(s),
                 config: SessionSpecDto::resolved_with(s.spec(), s.fleet()),
-                state: s.export()?,
+                state: (&s.export()?).into(),
             };
             let internal =
                 |e: String| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e);
@@ -163,7 +163,7 @@ pub async fn import_session(
     let owner = caller.import_owner(doc.owner);
     let s = app
         .registry
-        .import_owned(spec, fleet, doc.state, owner)
+        .import_owned(spec, fleet, doc.state.into(), owner)
         .await?;
     Ok(created(&s))
 }

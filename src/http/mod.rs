@@ -2,6 +2,7 @@
 //!
 //! - [`auth`]: bearer tokens, roles, owners and the per-token rate limit.
 //! - [`dto`]: wire types (serde + OpenAPI schemas) and their conversions.
+//! - [`export`]: the export document, a versioned wire type of its own.
 //! - [`error`]: [`ApiError`], the one error type, rendered as problem+json.
 //! - [`extract`]: JSON and query extractors whose rejections are [`ApiError`]s.
 //! - [`handlers`]: one short function per route.
@@ -22,6 +23,7 @@ pub mod deadline;
 pub mod dto;
 pub mod error;
 pub mod etag;
+pub mod export;
 pub mod extract;
 pub mod finite;
 pub mod handlers;
