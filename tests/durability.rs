@@ -980,127 +980,32 @@ async fn quiet_session(durability: Durability) {
     s.stop().await;
 }
 
-/// Rewrites a (crashed) data directory the way schema `version` (1 or 2) stored it: the log
-/// in a table of the database (keyed by session in schema 1, by a global sequence in 2), no
-/// journal.
-fn downgrade(dir: &TempDir, version: i64) {
-    let records = journal(dir).records;
-    let conn = db(dir);
-    let log = if version == 1 {
-        "CREATE TABLE batches (
-             session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
-             n INTEGER NOT NULL,
-             body BLOB NOT NULL,
-             crc INTEGER NOT NULL,
-             PRIMARY KEY (session, n));"
-    } else {
-        "CREATE TABLE log (
-             seq INTEGER PRIMARY KEY,
-             session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
-             n INTEGER NOT NULL,
-             body BLOB NOT NULL,
-             crc INTEGER NOT NULL);"
-    };
-    conn.execute_batch(&format!("BEGIN; {log}"))
-        .expect("log table");
-    for r in &records {
-        let key = r.session.as_bytes().as_slice();
-        let (n, crc) = (r.n as i64, i64::from(r.body_crc));
-        if version == 1 {
-            conn.execute(
-                "INSERT INTO batches VALUES (?1, ?2, ?3, ?4)",
-                rusqlite::params![key, n, r.body, crc],
-            )
-        } else {
-            conn.execute(
-                "INSERT INTO log VALUES (?1, ?2, ?3, ?4, ?5)",
-                rusqlite::params![r.seq as i64, key, n, r.body, crc],
-            )
-        }
-        .expect("insert");
-    }
-    if version == 1 {
-        conn.execute_batch(
-            "DROP TABLE failed_log;
-             CREATE TABLE checkpoints1 (
-                 session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
-                 upto INTEGER NOT NULL,
-                 body BLOB NOT NULL,
-                 crc INTEGER NOT NULL,
-                 PRIMARY KEY (session, upto));
-             INSERT INTO checkpoints1 SELECT session, upto, body, crc FROM checkpoints;
-             DROP TABLE checkpoints;
-             ALTER TABLE checkpoints1 RENAME TO checkpoints;",
-        )
-        .expect("schema-1 checkpoints");
-    }
-    conn.execute_batch(&format!(
-        "DELETE FROM meta WHERE key = 'journal';
-         UPDATE meta SET value = {version} WHERE key = 'schema';
-         COMMIT;"
-    ))
-    .expect("downgrade");
-    drop(conn);
-    std::fs::remove_dir_all(dir.path().join(slamd::sessions::journal::JOURNAL_DIR))
-        .expect("no journal");
-}
-
-/// A data directory written by an older schema is upgraded when opened and every session comes
-/// back bit for bit; the upgraded directory goes on like a new one.
-async fn upgrades_from(version: i64) {
-    let dir = TempDir::new(&format!("schema{version}"));
-    let s = start(storage(&dir, 4)).await;
-    let mut ids = Vec::new();
-    let mut views = Vec::new();
-    for k in 0..3 {
-        let id = create(&s.client, k).await;
-        post_all(&s.client, &id, &batches(k, 4, 10, 2)).await;
-        views.push(view(&s.client, &id).await);
-        ids.push(id);
-    }
-    s.crash().await;
-    downgrade(&dir, version);
-    let s = start(storage(&dir, 4)).await;
-    let report = s.registry.recovery().expect("report").clone();
-    assert_eq!((report.sessions, report.failed), (3, 0));
-    assert_eq!(report.batches_replayed, 3 * 2, "batches 9 and 10 of each");
-    for (id, v) in ids.iter().zip(&views) {
-        assert_same_view(v, &view(&s.client, id).await, "after the upgrade");
-    }
-    // And it goes on: more batches, a restart, the same state.
-    post_all(&s.client, &ids[0], &batches(0, 4, 14, 2)[10..]).await;
-    let more = view(&s.client, &ids[0]).await;
-    s.crash().await;
-    let conn = db(&dir);
-    let schema: i64 = conn
-        .query_row("SELECT value FROM meta WHERE key = 'schema'", [], |r| {
-            r.get(0)
-        })
-        .expect("schema");
-    assert_eq!(schema, 4, "upgraded to chunked checkpoints too");
-    let tables: i64 = conn
-        .query_row(
-            "SELECT COUNT(*) FROM sqlite_master WHERE name IN ('log', 'batches')",
-            [],
-            |r| r.get(0),
-        )
-        .expect("tables");
-    assert_eq!(tables, 0, "the log table is dropped");
-    drop(conn);
-    assert_eq!(journal_ns(&dir, &ids[0]), (1..=14).collect::<Vec<_>>());
-    let s = start(storage(&dir, 4)).await;
-    assert_same_view(&more, &view(&s.client, &ids[0]).await, "after more batches");
-    s.stop().await;
-}
-
+/// A data directory written by an older store schema (1 to 4) is not upgraded in place: the
+/// start stops with a message naming the way forward (export from the old server, import into
+/// a new one), and the directory is left as it was.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_schema_1_database_is_upgraded() {
-    upgrades_from(1).await;
-}
-
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_schema_2_database_is_upgraded() {
-    upgrades_from(2).await;
+async fn an_older_data_directory_is_refused_with_the_way_forward() {
+    let dir = TempDir::new("oldschema");
+    let s = start(storage(&dir, 4)).await;
+    let id = create(&s.client, 0).await;
+    post_all(&s.client, &id, &batches(0, 4, 3, 2)).await;
+    s.crash().await;
+    let logged = journal(&dir).records.len();
+    assert!(logged > 0);
+    for old in [1, 4] {
+        db(&dir)
+            .execute("UPDATE meta SET value = ?1 WHERE key = 'schema'", [old])
+            .expect("an older schema");
+        let config = StoreConfig::new(dir.path());
+        let e = Registry::open(Limits::default(), &config).expect_err("refused");
+        let e = e.to_string();
+        assert!(e.contains(&format!("store schema {old}")), "{e}");
+        assert!(
+            e.contains("/export") && e.contains("/v1/sessions/import"),
+            "{e}"
+        );
+    }
+    assert_eq!(journal(&dir).records.len(), logged, "nothing was rewritten");
 }
 
 /// A journal that is gone stops the start with a clear error instead of serving sessions

@@ -12,7 +12,7 @@
 //! - `journal/acks`: the acknowledgement ledger ([`super::acks`]): each session's last
 //!   acknowledged batch, and the tombstones of deleted sessions, checked at start.
 //!
-//! `slamd.db` (WAL mode, schema 4) holds these tables:
+//! `slamd.db` (WAL mode, schema 5) holds these tables:
 //!
 //! - `meta(key, value)`: the schema version, the journal's id (a segment of another data
 //!   directory's journal is not read), and whether the directory has an acknowledgement
@@ -100,14 +100,15 @@
 //! no longer read, and go with their segments, at most about a log span later (at once when no
 //! session needs any record: the open segment is then closed and deleted too).
 //!
-//! # Upgrades
+//! # Older data directories
 //!
-//! Schema 1 (the log in a table keyed by session) and schema 2 (the log in one table keyed by
-//! a global sequence) are upgraded when opened: the log table is written out as the journal,
-//! synced, and then dropped in the transaction that sets schema 3. An upgrade cut short leaves
-//! schema 2 and its log table, and runs again. Schema 3 (one row per checkpoint) becomes
-//! schema 4 in one transaction: each row is part 0 of 1, its checksum unchanged. The first
-//! start on schema 4 writes the acknowledgement ledger from what recovery found.
+//! Schema 5 is the first store format this build reads, and the only one: each record kind
+//! has one encoding ([`super::codec`]). A data directory written by an older slamd (schemas 1
+//! to 4) is refused at start with a message that says how to carry it forward: run the slamd
+//! that wrote it, export every session (`GET /v1/sessions/{id}/export`) and import the
+//! documents into a server on a new data directory (`POST /v1/sessions/import`); the export
+//! format is stable across these versions ([`crate::http::export`]). A directory of a newer
+//! schema is refused too.
 //!
 //! # What recovery checks
 //!
@@ -190,7 +191,7 @@ pub const DEFAULT_SNAPSHOT_EVERY: u64 = 1000;
 /// Name of the database file in the data directory.
 pub const DB_FILE: &str = "slamd.db";
 /// Schema version this build writes and reads (versions 1 to 3 are upgraded when opened).
-const SCHEMA: i64 = 4;
+const SCHEMA: i64 = 5;
 /// A checkpoint is stored in rows of at most this many bytes: SQLite's bundled build caps a
 /// BLOB at 1,000,000,000 bytes, and the covariance of a session at the landmark cap (10,000)
 /// is 1.6 GB. Smaller chunks also keep each statement's copy of its bytes small.
@@ -201,9 +202,9 @@ const WAL_CHECKPOINT_EVERY: u64 = 64;
 /// SQLite's own checkpoint in the committing connection, in WAL pages: only a backstop for
 /// the checkpointer.
 const WAL_AUTOCHECKPOINT: u64 = 65536;
-/// The columns of schema 4's `checkpoints` table: a checkpoint in `parts` rows, numbered by
-/// `part` from 0.
-const CHECKPOINTS_V4: &str = "(
+/// The columns of the `checkpoints` table: a checkpoint in `parts` rows, numbered by `part`
+/// from 0.
+const CHECKPOINTS: &str = "(
     session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
     upto INTEGER NOT NULL,
     copy INTEGER NOT NULL,
@@ -212,21 +213,6 @@ const CHECKPOINTS_V4: &str = "(
     body BLOB NOT NULL,
     crc INTEGER NOT NULL,
     PRIMARY KEY (session, upto, copy, part))";
-/// The columns of schema 2's `checkpoints` table (from schema 1's; upgraded to schema 4's).
-const CHECKPOINTS_V2: &str = "(
-    session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
-    upto INTEGER NOT NULL,
-    copy INTEGER NOT NULL,
-    body BLOB NOT NULL,
-    crc INTEGER NOT NULL,
-    PRIMARY KEY (session, upto, copy))";
-/// The columns of schema 2's `log` table (upgraded to the journal).
-const LOG_V2: &str = "(
-    seq INTEGER PRIMARY KEY,
-    session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
-    n INTEGER NOT NULL,
-    body BLOB NOT NULL,
-    crc INTEGER NOT NULL)";
 /// The file whose lock keeps a second server off the data directory.
 pub const LOCK_FILE: &str = "slamd.lock";
 /// Default [`StoreConfig::log_span`].
@@ -560,6 +546,22 @@ fn session_crc(id: &SessionId, created_at: f64, spec: &[u8], owner: Option<&str>
     }
 }
 
+/// Why a database of another schema is not opened, and for an older one how its sessions are
+/// carried forward.
+fn other_schema(found: i64) -> String {
+    if found > SCHEMA {
+        return format!(
+            "store schema {found} was written by a newer slamd; this one reads schema {SCHEMA}"
+        );
+    }
+    format!(
+        "store schema {found} was written by an older slamd; this one reads schema {SCHEMA} \
+         only. To carry the sessions forward, start the slamd that wrote this directory, export \
+         each session (GET /v1/sessions/{{id}}/export) and import the documents into a server \
+         on a new data directory (POST /v1/sessions/import)"
+    )
+}
+
 fn open_error(path: &Path, e: impl std::fmt::Display) -> StoreError {
     StoreError::Open {
         path: path.to_path_buf(),
@@ -608,11 +610,13 @@ impl Store {
                 .ok()
         };
         let found_schema = meta("schema");
-        let tracked = found_schema == Some(SCHEMA) && meta("acks").is_some();
+        if let Some(found) = found_schema.filter(|v| *v != SCHEMA) {
+            return Err(open_error(&path, other_schema(found)));
+        }
+        let tracked = found_schema.is_some() && meta("acks").is_some();
         Self::schema(&conn).map_err(|e| open_error(&path, in_use(e)))?;
         let journal_dir = config.dir.join(journal::JOURNAL_DIR);
         let journal_id = Self::journal_id(&conn, &journal_dir).map_err(|e| open_error(&path, e))?;
-        Self::chunk_checkpoints(&conn).map_err(|e| open_error(&path, in_use(e)))?;
         let acks_found = match acks::read(&journal_dir, journal_id) {
             Err(e) => {
                 return Err(open_error(
@@ -719,119 +723,66 @@ impl Store {
         })
     }
 
-    /// The journal's id, after writing a schema-2 log table out as the journal (the upgrade
-    /// to schema 3: the table is dropped only once the journal is synced, in the transaction
-    /// that sets the schema; cut short, it runs again from the table).
+    /// The journal's id; for a new database, a new empty journal's.
     fn journal_id(conn: &Connection, dir: &Path) -> Result<u64, String> {
-        let get = |key: &str| -> rusqlite::Result<Option<i64>> {
-            conn.query_row("SELECT value FROM meta WHERE key = ?1", [key], |r| r.get(0))
-                .optional()
-        };
         let e = |e: rusqlite::Error| e.to_string();
-        match get("schema").map_err(e)? {
-            Some(3 | SCHEMA) => match get("journal").map_err(e)? {
-                Some(_) if !dir.is_dir() => {
-                    return Err(format!(
-                        "{} is missing: it holds every session's log (restore it, or move \
-                         {DB_FILE} away to start empty)",
-                        dir.display()
-                    ))
-                }
-                Some(id) => return Ok(id as u64),
-                // A new database: an empty journal.
-                None => {}
-            },
-            Some(2) => {}
-            found => {
+        let found: Option<i64> = conn
+            .query_row("SELECT value FROM meta WHERE key = 'journal'", [], |r| {
+                r.get(0)
+            })
+            .optional()
+            .map_err(e)?;
+        match found {
+            Some(_) if !dir.is_dir() => {
                 return Err(format!(
-                    "schema version {found:?}; this slamd reads versions 1 to {SCHEMA}"
+                    "{} is missing: it holds every session's log (restore it, or move \
+                     {DB_FILE} away to start empty)",
+                    dir.display()
                 ))
             }
+            Some(id) => return Ok(id as u64),
+            None => {}
+        }
+        // A database without a journal over a journal that holds something: the database
+        // lost what it had (its WAL deleted before it reached the main file, or the file
+        // replaced). Making a new journal would delete every session's log.
+        let held = journal::scan(dir)
+            .map(|s| !s.records.is_empty() || !s.damage.is_empty())
+            .unwrap_or(true)
+            || acks::exists(dir);
+        if held {
+            return Err(format!(
+                "{DB_FILE} has no journal, but {} holds one: the database lost its \
+                 transactions ({DB_FILE}-wal deleted or damaged, or {DB_FILE} replaced?). \
+                 Restore them, or move {} away too to start empty",
+                dir.display(),
+                dir.display()
+            ));
         }
         let id = uuid::Uuid::new_v4().as_u64_pair().0;
-        let fresh = !conn
-            .prepare("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'log'")
-            .and_then(|mut q| q.exists([]))
-            .map_err(e)?;
-        if fresh {
-            // A database without a journal over a journal that holds something: the database
-            // lost what it had (its WAL deleted before it reached the main file, or the file
-            // replaced). Making a new journal would delete every session's log.
-            let held = journal::scan(dir)
-                .map(|s| !s.records.is_empty() || !s.damage.is_empty())
-                .unwrap_or(true)
-                || acks::exists(dir);
-            if held {
-                return Err(format!(
-                    "{DB_FILE} has no journal, but {} holds one: the database lost its \
-                     transactions ({DB_FILE}-wal deleted or damaged, or {DB_FILE} replaced?). \
-                     Restore them, or move {} away too to start empty",
-                    dir.display(),
-                    dir.display()
-                ));
-            }
-            journal::write_new(dir, id, std::iter::empty())
-                .map_err(|e| format!("{}: {e}", dir.display()))?;
-            conn.execute(
-                "INSERT INTO meta (key, value) VALUES ('journal', ?1)",
-                [id as i64],
-            )
-            .map_err(e)?;
-            return Ok(id);
-        }
-        let mut q = conn
-            .prepare("SELECT seq, session, n, body FROM log ORDER BY seq")
-            .map_err(e)?;
-        let rows = q
-            .query_map([], |r| {
-                Ok((
-                    r.get::<_, i64>(0)? as u64,
-                    r.get::<_, Vec<u8>>(1)?,
-                    r.get::<_, i64>(2)? as u64,
-                    r.get::<_, Vec<u8>>(3)?,
-                ))
-            })
-            .map_err(e)?;
-        let mut records = Vec::new();
-        for row in rows {
-            let (seq, session, n, body) = row.map_err(e)?;
-            match SessionId::from_slice(&session) {
-                Ok(sid) => records.push((seq, sid, n, body)),
-                Err(_) => tracing::error!(seq, "a log row has a malformed session id; skipped"),
-            }
-        }
-        drop(q);
-        let count = records.len();
-        journal::write_new(dir, id, records).map_err(|e| format!("{}: {e}", dir.display()))?;
-        conn.execute_batch(&format!(
-            "BEGIN EXCLUSIVE;
-             DROP TABLE log;
-             INSERT OR REPLACE INTO meta (key, value) VALUES ('journal', {});
-             UPDATE meta SET value = 3 WHERE key = 'schema';
-             COMMIT;",
-            id as i64
-        ))
+        journal::write_new(dir, id, std::iter::empty())
+            .map_err(|e| format!("{}: {e}", dir.display()))?;
+        conn.execute(
+            "INSERT INTO meta (key, value) VALUES ('journal', ?1)",
+            [id as i64],
+        )
         .map_err(e)?;
-        tracing::info!(
-            records = count,
-            "upgraded the data directory to schema 3: the log is now the journal"
-        );
-        // Schema 4's checkpoints follow (`chunk_checkpoints`).
         Ok(id)
     }
 
-    /// Creates the tables if missing (schema 3, its journal still to make), or upgrades a
-    /// schema-1 database to schema 2, in one transaction.
+    /// Creates the tables of a new database (its journal still to make), in one transaction.
     fn schema(conn: &Connection) -> rusqlite::Result<()> {
-        conn.execute_batch(
+        conn.execute_batch(&format!(
             "BEGIN EXCLUSIVE;
              CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value INTEGER NOT NULL);
+             INSERT OR IGNORE INTO meta (key, value) VALUES ('schema', {SCHEMA});
              CREATE TABLE IF NOT EXISTS sessions (
                  id BLOB PRIMARY KEY,
                  created_at REAL NOT NULL,
                  spec BLOB NOT NULL,
                  crc INTEGER NOT NULL,
                  owner TEXT);
+             CREATE TABLE IF NOT EXISTS checkpoints {CHECKPOINTS};
              CREATE TABLE IF NOT EXISTS trajectory (
                  session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
                  first INTEGER NOT NULL,
@@ -843,64 +794,9 @@ impl Store {
                  session BLOB NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
                  n INTEGER NOT NULL,
                  body BLOB NOT NULL,
-                 crc INTEGER NOT NULL);",
-        )?;
-        let found: Option<i64> = conn
-            .query_row("SELECT value FROM meta WHERE key = 'schema'", [], |r| {
-                r.get(0)
-            })
-            .optional()?;
-        match found {
-            // Schema 1: the log keyed by session, one checkpoint per batch count.
-            Some(1) => conn.execute_batch(&format!(
-                "CREATE TABLE checkpoints2 {CHECKPOINTS_V2};
-                 INSERT INTO checkpoints2 SELECT session, upto, 0, body, crc FROM checkpoints;
-                 DROP TABLE checkpoints;
-                 ALTER TABLE checkpoints2 RENAME TO checkpoints;
-                 CREATE TABLE log {LOG_V2};
-                 INSERT INTO log (session, n, body, crc)
-                     SELECT session, n, body, crc FROM batches ORDER BY session, n;
-                 DROP TABLE batches;
-                 UPDATE meta SET value = 2 WHERE key = 'schema';"
-            ))?,
-            None => conn.execute_batch(&format!(
-                "INSERT INTO meta (key, value) VALUES ('schema', {SCHEMA});
-                 CREATE TABLE checkpoints {CHECKPOINTS_V4};"
-            ))?,
-            Some(_) => {}
-        }
-        conn.execute_batch("COMMIT")?;
-        // Databases from before owners: add the column (NULL: no owner).
-        let has_owner = conn
-            .prepare("SELECT 1 FROM pragma_table_info('sessions') WHERE name = 'owner'")?
-            .exists([])?;
-        if !has_owner {
-            conn.execute_batch("ALTER TABLE sessions ADD COLUMN owner TEXT")?;
-        }
-        Ok(())
-    }
-
-    /// The upgrade to schema 4: checkpoints in chunks (`part` of `parts`). A schema-3 row is
-    /// part 0 of 1, its checksum unchanged. Decided by the table's columns, so an upgrade
-    /// from any older schema ends here; one transaction.
-    fn chunk_checkpoints(conn: &Connection) -> rusqlite::Result<()> {
-        let chunked = conn
-            .prepare("SELECT 1 FROM pragma_table_info('checkpoints') WHERE name = 'part'")?
-            .exists([])?;
-        if !chunked {
-            conn.execute_batch(&format!(
-                "BEGIN EXCLUSIVE;
-                 CREATE TABLE checkpoints4 {CHECKPOINTS_V4};
-                 INSERT INTO checkpoints4 SELECT session, upto, copy, 0, 1, body, crc
-                     FROM checkpoints;
-                 DROP TABLE checkpoints;
-                 ALTER TABLE checkpoints4 RENAME TO checkpoints;
-                 COMMIT;"
-            ))?;
-            tracing::info!("upgraded the data directory to schema 4: checkpoints in chunks");
-        }
-        conn.execute("UPDATE meta SET value = ?1 WHERE key = 'schema'", [SCHEMA])?;
-        Ok(())
+                 crc INTEGER NOT NULL);
+             COMMIT;"
+        ))
     }
 
     /// What the database knows of the sessions, for the journal's bookkeeping: every session
@@ -1665,7 +1561,7 @@ fn exec(c: &Connection, op: &Op, chunk: usize) -> rusqlite::Result<Effect> {
 }
 
 /// The checksum of part `part` of the checkpoint after batch `upto`: part 0 sums as a whole
-/// checkpoint did before chunks (so schema-3 rows are part 0 of 1 as they are).
+/// checkpoint did before chunks.
 fn chunk_crc(id: &SessionId, upto: u64, part: u64, chunk: &[u8]) -> u32 {
     if part == 0 {
         batch_crc(id, upto, chunk)
@@ -1848,48 +1744,25 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
     }
 
-    /// A schema-3 data directory (one row per checkpoint) is upgraded when opened: its rows
-    /// become part 0 of 1, their checksums unchanged.
+    /// A data directory of an older schema is refused, with the way to carry it forward;
+    /// one of a newer schema is refused too.
     #[test]
-    fn schema_3_checkpoints_are_upgraded_to_chunks() {
-        let dir = tempdir("schema3");
-        let id = SessionId::new_v4();
-        let store = store_with_session(&dir, id);
-        let body = pattern(5000, 9);
-        store
-            .checkpoint(id, record(3, body.clone()))
-            .expect("checkpoint");
-        store.close();
-        drop(store);
-        let conn = Connection::open(dir.join(DB_FILE)).expect("db");
-        conn.execute_batch(&format!(
-            "BEGIN;
-             CREATE TABLE checkpoints3 {CHECKPOINTS_V2};
-             INSERT INTO checkpoints3 SELECT session, upto, copy, body, crc FROM checkpoints;
-             DROP TABLE checkpoints;
-             ALTER TABLE checkpoints3 RENAME TO checkpoints;
-             UPDATE meta SET value = 3 WHERE key = 'schema';
-             COMMIT;"
-        ))
-        .expect("downgrade");
-        drop(conn);
-        let mut config = StoreConfig::new(&dir);
-        config.durability = Durability::Os;
-        let store = Store::open(&config).expect("upgrade");
-        let got = store.checkpoint_bodies(&id).expect("read");
-        assert_eq!(got.len(), 1);
-        assert_eq!(got[0].1.as_ref().expect("whole"), &body);
-        let schema: i64 = store
-            .with_reader(|c| {
-                c.query_row("SELECT value FROM meta WHERE key = 'schema'", [], |r| {
-                    r.get(0)
-                })
-                .map_err(|e| e.to_string())
-            })
-            .expect("schema");
-        assert_eq!(schema, SCHEMA);
-        store.close();
-        let _ = std::fs::remove_dir_all(&dir);
+    fn other_schemas_are_refused_with_the_way_forward() {
+        for (found, says) in [(4, "POST /v1/sessions/import"), (6, "newer slamd")] {
+            let dir = tempdir(&format!("schema{found}"));
+            let store = store_with_session(&dir, SessionId::new_v4());
+            store.close();
+            drop(store);
+            let conn = Connection::open(dir.join(DB_FILE)).expect("db");
+            conn.execute("UPDATE meta SET value = ?1 WHERE key = 'schema'", [found])
+                .expect("set the schema");
+            drop(conn);
+            let Err(StoreError::Open { detail, .. }) = Store::open(&StoreConfig::new(&dir)) else {
+                panic!("schema {found} opened");
+            };
+            assert!(detail.contains(says), "{detail}");
+            let _ = std::fs::remove_dir_all(&dir);
+        }
     }
 
     /// A checkpoint larger than SQLite's BLOB limit (1,000,000,000 bytes: a session near the

@@ -1,0 +1,537 @@
+//! Checkpoint records (a session's whole state after some batch, but its trajectory) and the
+//! trajectory segments written beside them.
+
+use nalgebra::{Matrix2, Vector2};
+
+use super::{Dec, DecodeError, Enc, CHECKPOINT, POINTS};
+use crate::sessions::seqs::SeqRuns;
+use crate::sessions::session::{
+    Checkpoint, FleetProgress, KeyframeRecord, RobotProgress, TrajectoryPoint,
+};
+use crate::slam::{CloneRing, FilterSnapshot, FilterStats, Landmark, Provisional};
+
+/// Flag: a multi-robot session (its ordering state follows).
+const MULTI: u8 = 1;
+/// Flag: a smoother (its keyframe rings and records follow).
+const SMOOTHED: u8 = 2;
+
+/// Encodes a checkpoint without its trajectory: the store keeps trajectory points in segments
+/// written once each (see [`encode_points`]), so a checkpoint's size does not grow with the
+/// length of the robot's history.
+pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
+    let Checkpoint {
+        filter,
+        last_seq,
+        applied_seqs,
+        last_stamp,
+        version,
+        batches,
+        steps_applied,
+        steps_duplicate,
+        apply_time_total,
+        apply_time_max_step,
+        next_index,
+        trajectory: _,
+        fleet,
+        keyframes,
+    } = c;
+    let FilterSnapshot {
+        mean,
+        covariance_lower,
+        landmarks,
+        next_auto_id,
+        provisional,
+        stats,
+        clones,
+    } = filter;
+    let smoothed = !clones.is_empty();
+    let mut e = Enc::with_capacity(256 + 8 * (mean.len() + covariance_lower.len()));
+    e.u8(CHECKPOINT);
+    e.f64s(mean);
+    e.f64s(covariance_lower);
+    e.len(landmarks.len());
+    for l in landmarks {
+        let Landmark {
+            id,
+            observations,
+            evidence,
+            label,
+            first_estimate,
+        } = l;
+        e.str(id);
+        e.u64(*observations);
+        e.f64(*evidence);
+        e.opt_f64(*label);
+        match first_estimate {
+            None => e.u8(0),
+            Some([x, y]) => {
+                e.u8(1);
+                e.f64(*x);
+                e.f64(*y);
+            }
+        }
+    }
+    e.u64(*next_auto_id);
+    e.len(provisional.len());
+    for p in provisional {
+        let Provisional {
+            id,
+            position,
+            covariance,
+            sightings,
+            last_seen,
+            misses,
+            label,
+        } = p;
+        e.str(id);
+        e.f64(position.x);
+        e.f64(position.y);
+        for x in covariance.as_slice() {
+            e.f64(*x);
+        }
+        e.u32(*sightings);
+        e.u64(*last_seen);
+        e.u32(*misses);
+        e.opt_f64(*label);
+    }
+    let FilterStats {
+        steps,
+        updates,
+        created,
+        provisional,
+        rejected,
+        rejected_outlier,
+        ambiguous,
+        pruned,
+        refused_controls,
+        nis_sum,
+        nis_count,
+    } = stats;
+    for x in [
+        steps,
+        updates,
+        created,
+        provisional,
+        rejected,
+        rejected_outlier,
+        ambiguous,
+        pruned,
+        refused_controls,
+    ] {
+        e.u64(*x);
+    }
+    e.f64(*nis_sum);
+    e.u64(*nis_count);
+    e.opt_u64(*last_seq);
+    e.opt_f64(*last_stamp);
+    e.u64(*version);
+    e.u64(*batches);
+    e.u64(*steps_applied);
+    e.u64(*steps_duplicate);
+    e.duration(*apply_time_total);
+    e.duration(*apply_time_max_step);
+    e.u64(*next_index);
+    e.u8(if fleet.is_some() { MULTI } else { 0 } | if smoothed { SMOOTHED } else { 0 });
+    if let Some(FleetProgress {
+        robots,
+        watermark,
+        pending,
+        accepted,
+    }) = fleet
+    {
+        e.len(robots.len());
+        for r in robots {
+            let RobotProgress {
+                seq,
+                stamp,
+                applied_seq,
+                applied_stamp,
+            } = r;
+            e.opt_u64(*seq);
+            e.opt_f64(*stamp);
+            e.opt_u64(*applied_seq);
+            e.opt_f64(*applied_stamp);
+        }
+        e.opt_f64(*watermark);
+        e.steps(pending);
+        for (k, r) in robots.iter().enumerate() {
+            match accepted.get(k) {
+                Some(runs) => e.runs(runs),
+                None => e.runs(&SeqRuns::upto(r.seq)),
+            }
+        }
+    }
+    if smoothed {
+        e.len(clones.len());
+        for r in clones {
+            let CloneRing {
+                clock,
+                last,
+                next,
+                filled,
+            } = r;
+            e.f64(*clock);
+            e.f64(*last);
+            e.u64(*next as u64);
+            e.u64(*filled as u64);
+        }
+        e.len(keyframes.len());
+        for k in keyframes {
+            let KeyframeRecord {
+                robot,
+                index,
+                stamp,
+                slot,
+                filtered,
+                retired,
+            } = k;
+            e.len(*robot);
+            e.u64(*index);
+            e.opt_f64(*stamp);
+            e.len(*slot);
+            e.pose(filtered);
+            match retired {
+                None => e.u8(0),
+                Some(p) => {
+                    e.u8(1);
+                    e.pose(p);
+                }
+            }
+        }
+    }
+    if fleet.is_none() {
+        match applied_seqs {
+            Some(runs) => e.runs(runs),
+            None => e.runs(&SeqRuns::upto(*last_seq)),
+        }
+    }
+    e.buf
+}
+
+/// Decodes [`encode_checkpoint`]'s output (with an empty trajectory).
+pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
+    let mut d = Dec::new(buf);
+    d.format(CHECKPOINT)?;
+    let mean = d.f64s()?;
+    let covariance_lower = d.f64s()?;
+    let n = d.count(21)?;
+    let mut landmarks = Vec::with_capacity(n);
+    for _ in 0..n {
+        landmarks.push(Landmark {
+            id: d.str()?,
+            observations: d.u64()?,
+            evidence: d.f64()?,
+            label: d.opt_f64()?,
+            first_estimate: if d.bool()? {
+                Some([d.f64()?, d.f64()?])
+            } else {
+                None
+            },
+        });
+    }
+    let next_auto_id = d.u64()?;
+    let n = d.count(69)?;
+    let mut provisional = Vec::with_capacity(n);
+    for _ in 0..n {
+        let id = d.str()?;
+        let position = Vector2::new(d.f64()?, d.f64()?);
+        let mut c = [0.0; 4];
+        for x in &mut c {
+            *x = d.f64()?;
+        }
+        provisional.push(Provisional {
+            id,
+            position,
+            covariance: Matrix2::from_column_slice(&c),
+            sightings: d.u32()?,
+            last_seen: d.u64()?,
+            misses: d.u32()?,
+            label: d.opt_f64()?,
+        });
+    }
+    let stats = FilterStats {
+        steps: d.u64()?,
+        updates: d.u64()?,
+        created: d.u64()?,
+        provisional: d.u64()?,
+        rejected: d.u64()?,
+        rejected_outlier: d.u64()?,
+        ambiguous: d.u64()?,
+        pruned: d.u64()?,
+        refused_controls: d.u64()?,
+        nis_sum: d.f64()?,
+        nis_count: d.u64()?,
+    };
+    let last_seq = d.opt_u64()?;
+    let last_stamp = d.opt_f64()?;
+    let version = d.u64()?;
+    let batches = d.u64()?;
+    let steps_applied = d.u64()?;
+    let steps_duplicate = d.u64()?;
+    let apply_time_total = d.duration()?;
+    let apply_time_max_step = d.duration()?;
+    let next_index = d.u64()?;
+    let flags = d.flags(MULTI | SMOOTHED)?;
+    let fleet = if flags & MULTI != 0 {
+        let n = d.count(4)?;
+        let mut robots = Vec::with_capacity(n);
+        for _ in 0..n {
+            robots.push(RobotProgress {
+                seq: d.opt_u64()?,
+                stamp: d.opt_f64()?,
+                applied_seq: d.opt_u64()?,
+                applied_stamp: d.opt_f64()?,
+            });
+        }
+        let watermark = d.opt_f64()?;
+        let pending = d.steps()?;
+        let accepted = robots.iter().map(|_| d.runs()).collect::<Result<_, _>>()?;
+        Some(FleetProgress {
+            robots,
+            watermark,
+            pending,
+            accepted,
+        })
+    } else {
+        None
+    };
+    let (mut clones, mut keyframes) = (Vec::new(), Vec::new());
+    if flags & SMOOTHED != 0 {
+        let n = d.count(32)?;
+        for _ in 0..n {
+            clones.push(CloneRing {
+                clock: d.f64()?,
+                last: d.f64()?,
+                next: usize::try_from(d.u64()?).unwrap_or(usize::MAX),
+                filled: usize::try_from(d.u64()?).unwrap_or(usize::MAX),
+            });
+        }
+        let n = d.count(38)?;
+        for _ in 0..n {
+            keyframes.push(KeyframeRecord {
+                robot: d.u32()? as usize,
+                index: d.u64()?,
+                stamp: d.opt_f64()?,
+                slot: d.u32()? as usize,
+                filtered: d.pose()?,
+                retired: if d.bool()? { Some(d.pose()?) } else { None },
+            });
+        }
+    }
+    let applied_seqs = if fleet.is_none() {
+        Some(d.runs()?)
+    } else {
+        None
+    };
+    d.end()?;
+    Ok(Checkpoint {
+        filter: FilterSnapshot {
+            mean,
+            covariance_lower,
+            landmarks,
+            next_auto_id,
+            provisional,
+            stats,
+            clones,
+        },
+        last_seq,
+        applied_seqs,
+        last_stamp,
+        version,
+        batches,
+        steps_applied,
+        steps_duplicate,
+        apply_time_total,
+        apply_time_max_step,
+        next_index,
+        trajectory: Vec::new(),
+        fleet,
+        keyframes,
+    })
+}
+
+/// Encodes trajectory points.
+pub(crate) fn encode_points<'a>(
+    points: impl ExactSizeIterator<Item = &'a TrajectoryPoint>,
+) -> Vec<u8> {
+    let mut e = Enc::with_capacity(8 + 46 * points.len());
+    e.u8(POINTS);
+    e.len(points.len());
+    for p in points {
+        let TrajectoryPoint {
+            index,
+            robot,
+            seq,
+            stamp,
+            pose,
+        } = p;
+        e.u64(*index);
+        e.len(*robot);
+        e.opt_u64(*seq);
+        e.opt_f64(*stamp);
+        e.pose(pose);
+    }
+    e.buf
+}
+
+/// Decodes [`encode_points`]'s output.
+pub(crate) fn decode_points(buf: &[u8]) -> Result<Vec<TrajectoryPoint>, DecodeError> {
+    let mut d = Dec::new(buf);
+    d.format(POINTS)?;
+    let n = d.count(38)?;
+    let mut points = Vec::with_capacity(n);
+    for _ in 0..n {
+        points.push(TrajectoryPoint {
+            index: d.u64()?,
+            robot: d.u32()? as usize,
+            seq: d.opt_u64()?,
+            stamp: d.opt_f64()?,
+            pose: d.pose()?,
+        });
+    }
+    d.end()?;
+    Ok(points)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sessions::session::StepInput;
+    use crate::slam::Pose2;
+
+    fn state(multi: bool, smoothed: bool) -> Checkpoint {
+        let runs = SeqRuns {
+            runs: [(0, 3), (5, 9)].into_iter().collect(),
+        };
+        let pose = Pose2::new(1.0, -2.0, 0.25);
+        Checkpoint {
+            filter: FilterSnapshot {
+                mean: vec![0.0, -0.0, f64::MIN_POSITIVE, 4.0, 5.0],
+                covariance_lower: (0..15).map(|k| f64::from(k) / 7.0).collect(),
+                landmarks: vec![Landmark {
+                    id: "tree ñ".into(),
+                    observations: 4,
+                    evidence: 1.5,
+                    label: Some(2.0),
+                    first_estimate: Some([4.0, 5.0]),
+                }],
+                next_auto_id: 3,
+                provisional: vec![Provisional {
+                    id: "L3".into(),
+                    position: Vector2::new(1.0, 2.0),
+                    covariance: Matrix2::new(1.0, 0.5, 0.5, 2.0),
+                    sightings: 1,
+                    last_seen: 7,
+                    misses: 0,
+                    label: None,
+                }],
+                stats: FilterStats {
+                    steps: 9,
+                    nis_sum: 1.0 / 3.0,
+                    ..FilterStats::default()
+                },
+                clones: if smoothed {
+                    vec![CloneRing {
+                        clock: 2.0,
+                        last: 1.5,
+                        next: 1,
+                        filled: 2,
+                    }]
+                } else {
+                    Vec::new()
+                },
+            },
+            last_seq: Some(9),
+            applied_seqs: (!multi).then(|| runs.clone()),
+            last_stamp: Some(2.25),
+            version: 10,
+            batches: 11,
+            steps_applied: 9,
+            steps_duplicate: 1,
+            apply_time_total: std::time::Duration::new(2, 5),
+            apply_time_max_step: std::time::Duration::from_micros(7),
+            next_index: 10,
+            trajectory: Vec::new(),
+            fleet: multi.then(|| FleetProgress {
+                robots: vec![RobotProgress {
+                    seq: Some(9),
+                    stamp: Some(2.25),
+                    applied_seq: Some(8),
+                    applied_stamp: Some(2.0),
+                }],
+                watermark: Some(2.0),
+                pending: vec![StepInput {
+                    robot: 0,
+                    seq: Some(9),
+                    stamp: Some(2.25),
+                    control: None,
+                    observations: Vec::new(),
+                    robot_sightings: Vec::new(),
+                }],
+                accepted: vec![runs],
+            }),
+            keyframes: if smoothed {
+                vec![KeyframeRecord {
+                    robot: 0,
+                    index: 8,
+                    stamp: None,
+                    slot: 1,
+                    filtered: pose,
+                    retired: Some(pose),
+                }]
+            } else {
+                Vec::new()
+            },
+        }
+    }
+
+    #[test]
+    fn checkpoints_round_trip_in_every_shape() {
+        for (multi, smoothed) in [(false, false), (true, false), (false, true), (true, true)] {
+            let c = state(multi, smoothed);
+            let b = encode_checkpoint(&c);
+            assert_eq!(b[0], CHECKPOINT);
+            assert_eq!(
+                decode_checkpoint(&b).expect("decodes"),
+                c,
+                "{multi} {smoothed}"
+            );
+            for cut in [0, 1, b.len() / 2, b.len() - 1] {
+                assert!(decode_checkpoint(&b[..cut]).is_err(), "cut at {cut}");
+            }
+        }
+    }
+
+    #[test]
+    fn unknown_checkpoint_flags_are_refused() {
+        let mut b = encode_checkpoint(&state(false, false));
+        // A single robot's checkpoint ends with its flags and its two applied seq runs.
+        let flags_at = b.len() - (4 + 2 * 16) - 1;
+        assert_eq!(b[flags_at], 0);
+        b[flags_at] = 8;
+        assert_eq!(decode_checkpoint(&b).unwrap_err().what, "unknown flags");
+    }
+
+    #[test]
+    fn points_round_trip_with_their_robot() {
+        let points = vec![
+            TrajectoryPoint {
+                index: 0,
+                robot: 2,
+                seq: None,
+                stamp: Some(0.5),
+                pose: Pose2::new(1.0, 2.0, 3.0),
+            },
+            TrajectoryPoint {
+                index: 1,
+                robot: 0,
+                seq: Some(4),
+                stamp: None,
+                pose: Pose2::default(),
+            },
+        ];
+        let b = encode_points(points.iter());
+        assert_eq!(decode_points(&b).expect("decodes"), points);
+        assert!(decode_points(&b[..b.len() - 1]).is_err());
+    }
+}
