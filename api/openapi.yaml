@@ -948,7 +948,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '422':
-          description: missing_stamp, self_sighting, and everything /steps refuses
+          description: 'missing_stamp, self_sighting, unknown_robot, and everything /steps refuses: empty_batch, invalid_body, invalid_landmark_name, memory_budget_exceeded, missing_landmark, missing_signature, negative_dt, negative_range, non_finite_number, non_finite_state, seq_gap_too_large, steering_out_of_range, too_many_landmarks, too_many_sightings, too_many_steps, value_out_of_range, wrong_control'
           content:
             application/problem+json:
               schema:
@@ -1255,7 +1255,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '422':
-          description: non_finite_number, negative_range, negative_dt, wrong_control, missing_landmark, too_many_landmarks, too_many_steps, too_many_sightings, empty_batch, invalid_body, …
+          description: empty_batch, invalid_body, invalid_landmark_name, memory_budget_exceeded, missing_landmark, missing_signature, negative_dt, negative_range, non_finite_number, non_finite_state, seq_gap_too_large, steering_out_of_range, too_many_landmarks, too_many_sightings, too_many_steps, value_out_of_range, wrong_control
           content:
             application/problem+json:
               schema:
@@ -1594,6 +1594,16 @@ components:
       - created_at
       - reason
       properties:
+        codes:
+          type: array
+          items:
+            type: string
+          description: |-
+            What is wrong with its data, one stable code per kind of problem met, in the order met:
+            `spec_checksum`, `spec_undecodable`, `spec_invalid`, `checkpoint_damaged`,
+            `checkpoint_unrestorable`, `trajectory_damaged`, `batch_logged_twice`, `batches_missing`,
+            `batch_checksum`, `batch_undecodable`, `batch_unreplayable`, `acknowledged_batches_lost`,
+            `database_unreadable`.
         created_at:
           type: number
           format: double
@@ -1608,7 +1618,7 @@ components:
           description: Its label, if its settings were readable.
         reason:
           type: string
-          description: What is wrong with its data.
+          description: What is wrong with its data, in words.
     Health:
       type: object
       description: Liveness.
@@ -1943,6 +1953,59 @@ components:
         code:
           type: string
           description: Stable snake_case code to match on.
+          enum:
+          - bad_request
+          - body_too_large
+          - empty_batch
+          - forbidden
+          - headers_too_large
+          - host_not_allowed
+          - internal
+          - invalid_body
+          - invalid_config
+          - invalid_covariance
+          - invalid_import
+          - invalid_json
+          - invalid_landmark_name
+          - invalid_query
+          - memory_budget_exceeded
+          - method_not_allowed
+          - missing_landmark
+          - missing_signature
+          - missing_stamp
+          - negative_dt
+          - negative_range
+          - no_smoother
+          - non_finite_number
+          - non_finite_state
+          - not_found
+          - not_multi_robot
+          - origin_not_allowed
+          - rate_limited
+          - request_timeout
+          - robot_required
+          - self_sighting
+          - seq_gap_too_large
+          - seq_out_of_order
+          - session_failed
+          - session_not_found
+          - stamp_too_old
+          - state_not_exportable
+          - state_too_large
+          - steering_out_of_range
+          - storage_unavailable
+          - too_many_landmarks
+          - too_many_sessions
+          - too_many_sightings
+          - too_many_steps
+          - unauthorized
+          - unknown_landmark
+          - unknown_robot
+          - unsupported_export_version
+          - unsupported_media_type
+          - uri_too_long
+          - value_out_of_range
+          - wrong_control
         detail:
           type: string
           description: What went wrong in this request.

@@ -645,7 +645,7 @@ async fn imports_belong_to_the_importer_unless_an_admin_imports() {
 }
 
 #[tokio::test]
-async fn owners_survive_a_restart_and_old_databases_load() {
+async fn owners_survive_a_restart_and_ownerless_sessions_stay_ownerless() {
     let dir = TempDir::new("auth-restart");
     let config = |tokens: Option<Arc<Tokens>>| ServerConfig {
         storage: Storage::Sqlite(StoreConfig::new(dir.path())),
@@ -678,8 +678,9 @@ async fn owners_survive_a_restart_and_old_databases_load() {
     );
     s.stop().await;
 
-    // A database from before owners: no `owner` column, rows summed without one. Its sessions
-    // load, owned by nobody: an admin sees them, owners do not, a server without tokens all.
+    // Sessions made without tokens belong to nobody (their `owner` is NULL): after a restart
+    // with tokens an admin sees them, owners do not, a server without tokens all. (Databases
+    // from before owners are of an older store schema, refused since schema 5.)
     let old = TempDir::new("auth-old-db");
     let config = |tokens: Option<Arc<Tokens>>| ServerConfig {
         storage: Storage::Sqlite(StoreConfig::new(old.path())),
@@ -690,11 +691,6 @@ async fn owners_survive_a_restart_and_old_databases_load() {
     let c = s.create(ADMIN, "old-1").await;
     let d = s.create(ADMIN, "old-2").await;
     s.stop().await;
-    {
-        let db = rusqlite::Connection::open(old.path().join("slamd.db")).expect("open");
-        db.execute_batch("ALTER TABLE sessions DROP COLUMN owner;")
-            .expect("drop the column");
-    }
     let s = start(config(Some(tokens()))).await;
     assert_eq!(
         ids(&s.get("/v1/sessions", Some(A_READ)).await),

@@ -314,20 +314,17 @@ async fn damaged_records_fail_only_their_session() {
     let failed: Vec<_> = list
         .failed
         .iter()
-        .map(|f| (f.id.clone(), f.reason.clone()))
+        .map(|f| (f.id.clone(), f.codes.clone(), f.reason.clone()))
         .collect();
     assert_eq!(failed.len(), 2);
-    let reason = |id: &str| failed.iter().find(|f| f.0 == id).expect("listed").1.clone();
-    assert!(
-        reason(&ids[1]).contains("batch 10 fails its checksum"),
-        "{}",
-        reason(&ids[1])
-    );
-    assert!(
-        reason(&ids[2]).contains("batches are missing"),
-        "{}",
-        reason(&ids[2])
-    );
+    let codes = |id: &str| {
+        let f = failed.iter().find(|f| f.0 == id).expect("listed");
+        (f.1.clone(), f.2.clone())
+    };
+    let (c1, why1) = codes(&ids[1]);
+    assert!(c1.iter().any(|c| c == "batch_checksum"), "{c1:?}: {why1}");
+    let (c2, why2) = codes(&ids[2]);
+    assert!(c2.iter().any(|c| c == "batches_missing"), "{c2:?}: {why2}");
     let e = s.client.get_pose(&ids[1]).await.expect_err("not served");
     assert_eq!((e.status(), code(&e)), (Some(409), "session_failed"));
     // Deleting a failed session removes its data for good.
@@ -339,8 +336,9 @@ async fn damaged_records_fail_only_their_session() {
     assert_eq!(list.failed[0].id, ids[2]);
     // It fails the same way again: from its records set aside, each read once.
     assert!(
-        list.failed[0].reason.contains("batches are missing"),
-        "{}",
+        list.failed[0].codes.iter().any(|c| c == "batches_missing"),
+        "{:?}: {}",
+        list.failed[0].codes,
         list.failed[0].reason
     );
     let conn = db(&dir);
@@ -390,8 +388,9 @@ async fn a_session_set_aside_does_not_hold_the_log_back() {
     let list = s.client.list_sessions().await.expect("list");
     assert_eq!(list.failed.len(), 1);
     assert!(
-        list.failed[0].reason.contains("batch 7 fails its checksum"),
-        "{}",
+        list.failed[0].codes.iter().any(|c| c == "batch_checksum"),
+        "{:?}: {}",
+        list.failed[0].codes,
         list.failed[0].reason
     );
     let kept = count(

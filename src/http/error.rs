@@ -30,6 +30,64 @@ fn capped(detail: &str) -> String {
     format!("{start} …[{cut} characters cut]… {end}")
 }
 
+/// Every `code` the API answers with, sorted: the contract lists exactly these (the `Problem`
+/// schema's `code` enum in `api/openapi.yaml`), and [`ApiError::new`] refuses any other in
+/// debug builds, so a new code cannot reach a client before it is listed here.
+pub const CODES: &[&str] = &[
+    "bad_request",
+    "body_too_large",
+    "empty_batch",
+    "forbidden",
+    "headers_too_large",
+    "host_not_allowed",
+    "internal",
+    "invalid_body",
+    "invalid_config",
+    "invalid_covariance",
+    "invalid_import",
+    "invalid_json",
+    "invalid_landmark_name",
+    "invalid_query",
+    "memory_budget_exceeded",
+    "method_not_allowed",
+    "missing_landmark",
+    "missing_signature",
+    "missing_stamp",
+    "negative_dt",
+    "negative_range",
+    "no_smoother",
+    "non_finite_number",
+    "non_finite_state",
+    "not_found",
+    "not_multi_robot",
+    "origin_not_allowed",
+    "rate_limited",
+    "request_timeout",
+    "robot_required",
+    "self_sighting",
+    "seq_gap_too_large",
+    "seq_out_of_order",
+    "session_failed",
+    "session_not_found",
+    "stamp_too_old",
+    "state_not_exportable",
+    "state_too_large",
+    "steering_out_of_range",
+    "storage_unavailable",
+    "too_many_landmarks",
+    "too_many_sessions",
+    "too_many_sightings",
+    "too_many_steps",
+    "unauthorized",
+    "unknown_landmark",
+    "unknown_robot",
+    "unsupported_export_version",
+    "unsupported_media_type",
+    "uri_too_long",
+    "value_out_of_range",
+    "wrong_control",
+];
+
 /// An API error: status, stable code and a human detail.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ApiError {
@@ -48,6 +106,10 @@ pub struct ApiError {
 impl ApiError {
     /// An error with a status, code and detail.
     pub fn new(status: StatusCode, code: &'static str, detail: impl Into<String>) -> Self {
+        debug_assert!(
+            CODES.binary_search(&code).is_ok(),
+            "problem code {code:?} is not in http::error::CODES"
+        );
         Self {
             status,
             code,
@@ -221,9 +283,11 @@ impl From<SessionError> for ApiError {
             SessionError::NotMultiRobot => {
                 Self::new(StatusCode::CONFLICT, "not_multi_robot", detail)
             }
-            SessionError::RobotRequired => {
-                Self::new(StatusCode::CONFLICT, "robot_required", detail)
-            }
+            SessionError::RobotRequired => Self::new(
+                StatusCode::CONFLICT,
+                "robot_required",
+                format!("{detail}: post to /v1/sessions/{{id}}/robots/{{robot}}/steps"),
+            ),
             SessionError::MemoryBudgetExceeded { .. } => {
                 Self::unprocessable("memory_budget_exceeded", detail)
             }
@@ -257,6 +321,21 @@ impl From<SessionError> for ApiError {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn codes_are_sorted_unique_snake_case() {
+        assert!(CODES.windows(2).all(|w| w[0] < w[1]));
+        assert!(CODES
+            .iter()
+            .all(|c| c.chars().all(|ch| ch.is_ascii_lowercase() || ch == '_')));
+    }
+
+    #[test]
+    fn the_robot_route_is_named_by_the_http_layer() {
+        let e = ApiError::from(SessionError::RobotRequired);
+        assert_eq!((e.status, e.code), (StatusCode::CONFLICT, "robot_required"));
+        assert!(e.detail.ends_with("/v1/sessions/{id}/robots/{robot}/steps"));
+    }
 
     #[test]
     fn long_details_keep_their_ends() {

@@ -206,7 +206,8 @@ pub async fn list_sessions(
                 .created_at
                 .duration_since(UNIX_EPOCH)
                 .map_or(0.0, |d| d.as_secs_f64()),
-            reason: f.reason,
+            reason: f.reason.to_string(),
+            codes: f.reason.codes().into_iter().map(str::to_string).collect(),
         })
         .collect();
     let recovered_short = app
@@ -293,7 +294,7 @@ async fn apply(
               (status = 400, description = "invalid_json", body = Problem, content_type = "application/problem+json"),
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json"),
               (status = 413, description = "body_too_large", body = Problem, content_type = "application/problem+json"),
-              (status = 422, description = "non_finite_number, negative_range, negative_dt, wrong_control, missing_landmark, too_many_landmarks, too_many_steps, too_many_sightings, empty_batch, invalid_body, …", body = Problem, content_type = "application/problem+json"),
+              (status = 422, description = "empty_batch, invalid_body, invalid_landmark_name, memory_budget_exceeded, missing_landmark, missing_signature, negative_dt, negative_range, non_finite_number, non_finite_state, seq_gap_too_large, steering_out_of_range, too_many_landmarks, too_many_sightings, too_many_steps, value_out_of_range, wrong_control", body = Problem, content_type = "application/problem+json"),
               (status = 503, description = "storage_unavailable: the batch could not be logged (disk full, I/O error) and was not applied; retry", body = Problem, content_type = "application/problem+json"),
               (status = 409, description = "robot_required: a multi-robot session takes steps per robot", body = Problem, content_type = "application/problem+json")))]
 pub async fn post_steps(

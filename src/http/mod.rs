@@ -6,6 +6,7 @@
 //! - [`error`]: [`ApiError`], the one error type, rendered as problem+json.
 //! - [`extract`]: JSON and query extractors whose rejections are [`ApiError`]s.
 //! - [`handlers`]: one short function per route.
+//! - [`sessions_dto`]: session info and listings, health, SSE events, the problem body.
 //! - [`spec`]: the wire form of a session's settings and its one translation to the domain.
 //! - [`robots`]: multi-robot sessions' wire types and per-robot routes.
 //! - [`stream`]: Server-Sent Events.
@@ -31,6 +32,7 @@ pub mod metrics;
 pub mod openapi;
 pub mod policy;
 pub mod robots;
+pub mod sessions_dto;
 pub mod spec;
 pub mod stream;
 

@@ -88,6 +88,7 @@ impl Modify for Access {
                 ))),
             );
         }
+        list_problem_codes(doc);
         let none: Vec<String> = Vec::new();
         for (path, item) in doc.paths.paths.iter_mut() {
             let public = path == "/healthz";
@@ -140,9 +141,86 @@ impl Modify for Access {
     }
 }
 
+/// The `Problem` schema's `code` as the closed list [`super::error::CODES`].
+fn list_problem_codes(doc: &mut utoipa::openapi::OpenApi) {
+    use utoipa::openapi::schema::Schema;
+    let Some(c) = doc.components.as_mut() else {
+        return;
+    };
+    if let Some(RefOr::T(Schema::Object(problem))) = c.schemas.get_mut("Problem") {
+        if let Some(RefOr::T(Schema::Object(code))) = problem.properties.get_mut("code") {
+            code.enum_values = Some(super::error::CODES.iter().map(|c| (*c).into()).collect());
+        }
+    }
+}
+
 /// The document as YAML (what `slamd openapi` prints and `api/openapi.yaml` holds).
 pub fn yaml() -> String {
     ApiDoc::openapi()
         .to_yaml()
         .unwrap_or_else(|e| format!("# could not render the document: {e}\n"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::error::CODES;
+    use super::*;
+
+    fn doc() -> serde_json::Value {
+        serde_json::to_value(ApiDoc::openapi()).expect("the document as JSON")
+    }
+
+    #[test]
+    fn the_problem_code_is_the_closed_list() {
+        let d = doc();
+        let listed: Vec<&str> = d["components"]["schemas"]["Problem"]["properties"]["code"]["enum"]
+            .as_array()
+            .expect("an enum")
+            .iter()
+            .map(|v| v.as_str().expect("a string"))
+            .collect();
+        assert_eq!(listed, CODES);
+    }
+
+    /// Every snake_case word a response description starts its list with is a listed code, and
+    /// no description trails off ("…", "etc.") instead of listing them.
+    #[test]
+    fn response_descriptions_name_only_listed_codes() {
+        let d = doc();
+        for (path, item) in d["paths"].as_object().expect("paths") {
+            for (method, op) in item.as_object().expect("operations") {
+                let Some(responses) = op["responses"].as_object() else {
+                    continue;
+                };
+                for (status, r) in responses {
+                    let text = r["description"].as_str().unwrap_or_default();
+                    let at = format!("{method} {path} {status}: {text}");
+                    assert!(!text.contains('…') && !text.contains("etc."), "{at}");
+                    if !status.starts_with('4') && !status.starts_with('5') {
+                        continue;
+                    }
+                    let words = text
+                        .split(|c: char| !(c.is_ascii_lowercase() || c == '_'))
+                        .filter(|w| w.contains('_') && !w.starts_with('_'));
+                    for w in words {
+                        let known = CODES.contains(&w)
+                            || ["max_body_bytes", "access_token", "reorder_window"].contains(&w);
+                        assert!(known, "{at}: {w:?} is not a listed code");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_failed_session_lists_every_damage_code() {
+        let d = doc();
+        let text = d["components"]["schemas"]["FailedSessionDto"]["properties"]["codes"]
+            ["description"]
+            .as_str()
+            .expect("documented");
+        for c in crate::sessions::damage::Damage::CODES {
+            assert!(text.contains(&format!("`{c}`")), "{c}");
+        }
+    }
 }

@@ -389,7 +389,7 @@ fn robot_of(
               (status = 408, description = "request_timeout: the body or the batch's turn behind the session's earlier batches took longer than --request-timeout; nothing was applied (a batch that got its turn is answered when done)", body = Problem, content_type = "application/problem+json"),
               (status = 404, description = "session_not_found, unknown_robot", body = Problem, content_type = "application/problem+json"),
               (status = 409, description = "stamp_too_old: a step is older than the last applied one (or than its robot's last accepted one); nothing was accepted. not_multi_robot", body = Problem, content_type = "application/problem+json"),
-              (status = 422, description = "missing_stamp, self_sighting, and everything /steps refuses", body = Problem, content_type = "application/problem+json"),
+              (status = 422, description = "missing_stamp, self_sighting, unknown_robot, and everything /steps refuses: empty_batch, invalid_body, invalid_landmark_name, memory_budget_exceeded, missing_landmark, missing_signature, negative_dt, negative_range, non_finite_number, non_finite_state, seq_gap_too_large, steering_out_of_range, too_many_landmarks, too_many_sightings, too_many_steps, value_out_of_range, wrong_control", body = Problem, content_type = "application/problem+json"),
               (status = 503, description = "storage_unavailable", body = Problem, content_type = "application/problem+json")))]
 pub async fn post_robot_steps(
     State(app): State<AppState>,

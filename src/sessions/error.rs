@@ -69,7 +69,7 @@ pub enum SessionError {
     #[error("this session was created without a smoother; create it with \"smoother\" to read a smoothed trajectory")]
     NoSmoother,
     /// A multi-robot session was addressed without saying which robot.
-    #[error("this session has several robots: post to /v1/sessions/{{id}}/robots/{{robot}}/steps")]
+    #[error("this session has several robots: each step must name its robot")]
     RobotRequired,
     /// The batch as a whole names more new landmarks than the map may hold.
     #[error("the map would hold {would} landmarks; the limit is {limit}")]
@@ -105,7 +105,7 @@ pub enum SessionError {
         /// Its id.
         id: String,
         /// What was wrong with its data.
-        reason: String,
+        reason: super::damage::Unrecoverable,
     },
     /// An imported document does not describe a valid session state.
     #[error("invalid import: {0}")]

@@ -19,6 +19,7 @@
 pub(crate) mod acks;
 pub mod admission;
 pub mod codec;
+pub mod damage;
 pub mod error;
 pub mod events;
 pub mod journal;
@@ -27,6 +28,7 @@ pub mod registry;
 pub mod seqs;
 pub mod session;
 pub mod spec;
+pub mod storage;
 pub mod store;
 
 pub use admission::Admission;

@@ -8,10 +8,12 @@ use std::sync::{Arc, Mutex, PoisonError, RwLock};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use super::acks::Ack;
+use super::damage::{Damage, Unrecoverable};
 use super::error::SessionError;
 use super::memory::MemoryBudget;
 use super::session::{BatchResult, Checkpoint, Session, StepStatus};
 use super::spec::{Fleet, SessionSpec};
+use super::storage::SessionStore;
 use super::store::{AcksAtOpen, LoggedBatch, Store, StoreConfig, StoreError, StoredSession};
 use crate::slam::{FilterStats, RejectReason};
 
@@ -170,7 +172,7 @@ pub struct FailedSession {
     /// When it was created.
     pub created_at: SystemTime,
     /// What is wrong with its data.
-    pub reason: String,
+    pub reason: Unrecoverable,
     /// Who it belongs to.
     pub owner: Option<String>,
 }
@@ -375,15 +377,12 @@ impl Registry {
             let recovered = recover(&store, &row, log, limits, &counters).and_then(|r| {
                 match ack {
                     Some(Ack::Live(acked)) if r.2 < acked => {
-                        let missing = format!(
-                            "batches {} to {acked} were acknowledged but the journal no longer \
-                             holds them (it came back with {}): a journal segment removed, \
-                             truncated or damaged",
-                            r.2 + 1,
-                            r.2
-                        );
                         if fsync {
-                            return Err(missing);
+                            return Err(Damage::AcknowledgedLost {
+                                acknowledged: acked,
+                                recovered: r.2,
+                            }
+                            .into());
                         }
                         tracing::warn!(session = %row.id, batches_lost = acked - r.2,
                             acknowledged = acked, recovered = r.2,
@@ -487,6 +486,11 @@ impl Registry {
             store: Some(store),
             recovery: Some(report),
         })
+    }
+
+    /// The store as the sessions write through it.
+    fn session_store(&self) -> Option<Arc<dyn SessionStore>> {
+        self.store.clone().map(|s| s as Arc<dyn SessionStore>)
     }
 
     /// The store, when sessions persist (tests use it to inject faults).
@@ -595,7 +599,7 @@ impl Registry {
                 fleet,
                 me.limits,
                 me.counters.clone(),
-                me.store.clone(),
+                me.session_store(),
             )
             .owned_by(owner);
             me.admit(Arc::new(s), None).await
@@ -638,7 +642,7 @@ impl Registry {
                 SystemTime::now(),
                 me.limits,
                 me.counters.clone(),
-                me.store.clone(),
+                me.session_store(),
                 Some(state),
             )
             .map_err(|e| SessionError::InvalidImport(e.to_string()))?
@@ -846,12 +850,12 @@ fn recover(
     log: &[LoggedBatch],
     limits: Limits,
     counters: &Arc<Counters>,
-) -> Result<(Arc<Session>, u64, u64), String> {
+) -> Result<(Arc<Session>, u64, u64), Unrecoverable> {
     let (spec, fleet) = row.spec.clone()?;
     // The server's landmark cap may have dropped since; the session already exists.
     spec.validate(usize::MAX)
         .and_then(|()| fleet.validate())
-        .map_err(|e| format!("the stored spec is invalid: {e}"))?;
+        .map_err(|e| Damage::SpecInvalid(e.to_string()))?;
     let created_at = UNIX_EPOCH + Duration::try_from_secs_f64(row.created_at).unwrap_or_default();
     let mut problems = Vec::new();
     let mut candidates: Vec<(u64, Option<Checkpoint>)> = Vec::new();
@@ -875,7 +879,7 @@ fn recover(
                     .collect();
                 candidates.push((upto, Some(c)));
             }
-            Ok(_) => problems.push(format!("checkpoint after batch {upto} is mislabelled")),
+            Ok(_) => problems.push(Damage::CheckpointMislabelled(upto)),
             Err(e) => problems.push(e),
         }
     }
@@ -893,7 +897,10 @@ fn recover(
         ) {
             Ok(s) => s.owned_by(row.owner.clone()),
             Err(e) => {
-                problems.push(format!("checkpoint after batch {upto}: {e}"));
+                problems.push(Damage::CheckpointUnrestorable {
+                    upto,
+                    error: e.to_string(),
+                });
                 continue;
             }
         };
@@ -902,17 +909,16 @@ fn recover(
         }) {
             Ok(last) => {
                 if !problems.is_empty() {
-                    tracing::warn!(session = %row.id, problems = %problems.join("; "),
+                    tracing::warn!(session = %row.id, problems = %Unrecoverable(problems),
                         "recovered from an older state after skipping damaged records");
                 }
                 return Ok((Arc::new(s), last - upto, last));
             }
-            Err(e) => problems.push(if upto == 0 {
-                format!("from the initial state: {e}")
-            } else {
-                format!("from the checkpoint after batch {upto}: {e}")
+            Err(e) => problems.push(Damage::Replay {
+                upto,
+                damage: Box::new(e),
             }),
         }
     }
-    Err(problems.join("; "))
+    Err(Unrecoverable(problems))
 }

@@ -25,7 +25,8 @@ use super::events::{BatchEvent, EventHub};
 use super::registry::{Counters, Limits, SessionId};
 use super::seqs::{SeqClass, SeqRuns};
 use super::spec::{Fleet, SessionSpec};
-use super::store::{CheckpointRecord, Store};
+use super::storage::SessionStore;
+use super::store::CheckpointRecord;
 use crate::slam::smoother::{smoothed_between, Keyframe};
 use crate::slam::{
     AssociationMode, Control, EkfSlam, FilterSnapshot, FilterStats, KeyframeTaken, Observation,
@@ -397,7 +398,7 @@ pub struct Session {
     /// Set on delete so queued batches are refused.
     deleted: AtomicBool,
     /// Where batches are logged before they are applied; `None` keeps the session in memory.
-    store: Option<Arc<Store>>,
+    store: Option<Arc<dyn SessionStore>>,
     /// Bytes this session counts in the server's memory budget (see [`super::memory`]).
     charged: std::sync::atomic::AtomicU64,
     /// Who it belongs to (the owner of the token that created it); `None` when the server ran
@@ -460,7 +461,7 @@ impl Session {
         fleet: Fleet,
         limits: Limits,
         counters: Arc<Counters>,
-        store: Option<Arc<Store>>,
+        store: Option<Arc<dyn SessionStore>>,
     ) -> Self {
         let st = SessionState::initial(&spec, &fleet);
         Self::with_state(
@@ -489,7 +490,7 @@ impl Session {
         created_at: SystemTime,
         limits: Limits,
         counters: Arc<Counters>,
-        store: Option<Arc<Store>>,
+        store: Option<Arc<dyn SessionStore>>,
         checkpoint: Option<Checkpoint>,
     ) -> Result<Self, SnapshotError> {
         let st = match checkpoint {
@@ -513,7 +514,7 @@ impl Session {
         created_at: SystemTime,
         limits: Limits,
         counters: Arc<Counters>,
-        store: Option<Arc<Store>>,
+        store: Option<Arc<dyn SessionStore>>,
         st: SessionState,
     ) -> Self {
         let snapshot = RwLock::new(Arc::new(st.snapshot()));
@@ -695,7 +696,7 @@ impl Session {
     fn checkpoint_in_background(
         self: &Arc<Self>,
         turn: tokio::sync::OwnedMutexGuard<()>,
-        store: Arc<Store>,
+        store: Arc<dyn SessionStore>,
     ) -> Result<(), SessionError> {
         let Some((upto, next_index, record)) = self.checkpoint_record()? else {
             return Ok(());

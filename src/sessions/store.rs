@@ -130,17 +130,18 @@ use std::thread::JoinHandle;
 use rusqlite::{params, Connection, OptionalExtension};
 
 use super::acks::{self, Ack, AckFile};
-use super::codec::{self, DecodeError};
+use super::codec;
+use super::damage::Damage;
 use super::journal::{self, body_crc as batch_crc, crc, Journal, Record, Seed};
 use super::registry::SessionId;
 use super::session::{Checkpoint, StepInput, TrajectoryPoint};
 use super::spec::{Fleet, SessionSpec};
 
 /// One stored checkpoint: the batch count it covers, and the checkpoint or why it is unusable.
-pub(crate) type StoredCheckpoint = (u64, Result<Checkpoint, String>);
+pub type StoredCheckpoint = (u64, Result<Checkpoint, Damage>);
 
 /// One stored checkpoint's bytes, put together from its parts, or why they are unusable.
-type StoredBody = (u64, Result<Vec<u8>, String>);
+type StoredBody = (u64, Result<Vec<u8>, Damage>);
 
 /// A checkpoint being put together from its rows, in `part` order.
 struct Assembly {
@@ -148,7 +149,7 @@ struct Assembly {
     copy: i64,
     parts: i64,
     seen: i64,
-    bytes: Result<Vec<u8>, String>,
+    bytes: Result<Vec<u8>, Damage>,
 }
 
 impl Assembly {
@@ -156,14 +157,11 @@ impl Assembly {
         let upto = self.upto;
         let Ok(bytes) = &mut self.bytes else { return };
         if part != self.seen || parts != self.parts {
-            self.bytes = Err(format!(
-                "checkpoint after batch {upto}: part {part} of {parts} is out of place"
-            ));
+            self.bytes = Err(Damage::CheckpointPartOutOfPlace { upto, part, parts });
         } else if chunk_crc(id, upto, part as u64, body) as i64 != sum {
-            self.bytes = Err(if parts == 1 {
-                format!("checkpoint after batch {upto} fails its checksum")
-            } else {
-                format!("checkpoint after batch {upto} fails its checksum (part {part})")
+            self.bytes = Err(Damage::CheckpointChecksum {
+                upto,
+                part: (parts != 1).then_some(part),
             });
         } else {
             bytes.extend_from_slice(body);
@@ -177,9 +175,7 @@ impl Assembly {
             if seen == parts {
                 Ok(b)
             } else {
-                Err(format!(
-                    "checkpoint after batch {upto} is incomplete ({seen} of its {parts} parts)"
-                ))
+                Err(Damage::CheckpointIncomplete { upto, seen, parts })
             }
         });
         (upto, bytes)
@@ -273,6 +269,14 @@ pub enum StoreError {
     /// the request was applied.
     #[error("storage unavailable: {0}")]
     Unavailable(String),
+    /// A shared backend refused a write because another node took the session over (its
+    /// lease has a newer epoch): this node must drop the session. The embedded store, the only
+    /// writer of its directory, never returns it (see [`super::storage`]).
+    #[error("session {id} is owned by another node now; this node's write was refused")]
+    Fenced {
+        /// The session.
+        id: SessionId,
+    },
     /// The data directory or database cannot be opened.
     #[error("cannot open the data directory {path}: {detail}")]
     Open {
@@ -311,7 +315,7 @@ enum Op {
 /// A checkpoint as stored: the encoded state after batch `upto` without its trajectory, the
 /// trajectory points made since the previous checkpoint, and where the kept trajectory starts.
 #[derive(Debug)]
-pub(crate) struct CheckpointRecord {
+pub struct CheckpointRecord {
     /// Batches the state includes.
     pub upto: u64,
     /// [`codec::encode_checkpoint`] of the state.
@@ -378,13 +382,13 @@ const MAX_GROUP: usize = 1024;
 
 /// A session row as read at start.
 #[derive(Debug)]
-pub(crate) struct StoredSession {
+pub struct StoredSession {
     /// Its id.
     pub id: SessionId,
     /// Creation time [s since the epoch].
     pub created_at: f64,
     /// Its spec and fleet, or why they cannot be read.
-    pub spec: Result<(SessionSpec, Fleet), String>,
+    pub spec: Result<(SessionSpec, Fleet), Damage>,
     /// Who it belongs to.
     pub owner: Option<String>,
 }
@@ -513,19 +517,19 @@ impl std::fmt::Debug for Store {
 }
 
 /// Appends the rows of `sql` (session, n, body, crc) to `out`, by session.
-fn read_log(c: &Connection, sql: &str, out: &mut SessionLogs) -> Result<(), String> {
-    let mut q = c.prepare(sql).map_err(|e| e.to_string())?;
-    let mut rows = q.query([]).map_err(|e| e.to_string())?;
-    while let Some(r) = rows.next().map_err(|e| e.to_string())? {
-        let id: Vec<u8> = r.get(0).map_err(|e| e.to_string())?;
+fn read_log(c: &Connection, sql: &str, out: &mut SessionLogs) -> Result<(), Damage> {
+    let mut q = c.prepare(sql)?;
+    let mut rows = q.query([])?;
+    while let Some(r) = rows.next()? {
+        let id: Vec<u8> = r.get(0)?;
         let Ok(id) = SessionId::from_slice(&id) else {
             tracing::error!("a log row has a malformed session id; skipped");
             continue;
         };
         out.entry(id).or_default().push(LoggedBatch {
-            n: r.get::<_, i64>(1).map_err(|e| e.to_string())? as u64,
-            body: r.get(2).map_err(|e| e.to_string())?,
-            crc: r.get(3).map_err(|e| e.to_string())?,
+            n: r.get::<_, i64>(1)? as u64,
+            body: r.get(2)?,
+            crc: r.get(3)?,
             seq: None,
         });
     }
@@ -848,12 +852,12 @@ impl Store {
 
     fn with_reader<R>(
         &self,
-        f: impl FnOnce(&Connection) -> Result<R, String>,
-    ) -> Result<R, String> {
+        f: impl FnOnce(&Connection) -> Result<R, Damage>,
+    ) -> Result<R, Damage> {
         let guard = self.conn.lock().unwrap_or_else(PoisonError::into_inner);
         match guard.as_ref() {
             Some(db) => f(&db.conn),
-            None => Err("the store is closed".into()),
+            None => Err(Damage::Database("the store is closed".into())),
         }
     }
 
@@ -937,8 +941,9 @@ impl Store {
                 [],
             )
             .map(drop)
-            .map_err(|e| e.to_string())
+            .map_err(Damage::from)
         })
+        .map_err(|e| e.to_string())
     }
 
     /// Tests: store checkpoints in rows of at most `bytes` (default [`CHECKPOINT_CHUNK`]).
@@ -958,33 +963,29 @@ impl Store {
     /// whole store; a row that fails its checksum or does not decode is returned as such.
     pub(crate) fn sessions(&self) -> Result<Vec<StoredSession>, StoreError> {
         self.with_reader(|c| {
-            let mut q = c
-                .prepare(
-                    "SELECT id, created_at, spec, crc, owner FROM sessions ORDER BY created_at, id",
-                )
-                .map_err(|e| e.to_string())?;
-            let rows = q
-                .query_map([], |r| {
-                    Ok((
-                        r.get::<_, Vec<u8>>(0)?,
-                        r.get::<_, f64>(1)?,
-                        r.get::<_, Vec<u8>>(2)?,
-                        r.get::<_, i64>(3)?,
-                        r.get::<_, Option<String>>(4)?,
-                    ))
-                })
-                .map_err(|e| e.to_string())?;
+            let mut q = c.prepare(
+                "SELECT id, created_at, spec, crc, owner FROM sessions ORDER BY created_at, id",
+            )?;
+            let rows = q.query_map([], |r| {
+                Ok((
+                    r.get::<_, Vec<u8>>(0)?,
+                    r.get::<_, f64>(1)?,
+                    r.get::<_, Vec<u8>>(2)?,
+                    r.get::<_, i64>(3)?,
+                    r.get::<_, Option<String>>(4)?,
+                ))
+            })?;
             let mut out = Vec::new();
             for row in rows {
-                let (id, created_at, spec, sum, owner) = row.map_err(|e| e.to_string())?;
+                let (id, created_at, spec, sum, owner) = row?;
                 let Ok(id) = SessionId::from_slice(&id) else {
                     tracing::error!("a session row has a malformed id; skipped");
                     continue;
                 };
                 let spec = if session_crc(&id, created_at, &spec, owner.as_deref()) as i64 != sum {
-                    Err("the session's spec fails its checksum".to_string())
+                    Err(Damage::SpecChecksum)
                 } else {
-                    codec::decode_spec(&spec).map_err(|e| format!("the session's spec: {e}"))
+                    codec::decode_spec(&spec).map_err(Damage::SpecUndecodable)
                 };
                 out.push(StoredSession {
                     id,
@@ -999,14 +1000,14 @@ impl Store {
     }
 
     /// A session's checkpoints, newest first: `(upto, checkpoint or why it is unusable)`.
-    pub(crate) fn checkpoints(&self, id: &SessionId) -> Result<Vec<StoredCheckpoint>, String> {
+    pub(crate) fn checkpoints(&self, id: &SessionId) -> Result<Vec<StoredCheckpoint>, Damage> {
         Ok(self
             .checkpoint_bodies(id)?
             .into_iter()
             .map(|(upto, body)| {
                 let c = body.and_then(|body| {
                     codec::decode_checkpoint(&body)
-                        .map_err(|e: DecodeError| format!("checkpoint after batch {upto}: {e}"))
+                        .map_err(|error| Damage::CheckpointUndecodable { upto, error })
                 });
                 (upto, c)
             })
@@ -1015,23 +1016,19 @@ impl Store {
 
     /// A session's checkpoints as stored, newest first, each put together from its parts:
     /// `(upto, its bytes or why they are unusable)`.
-    fn checkpoint_bodies(&self, id: &SessionId) -> Result<Vec<StoredBody>, String> {
+    fn checkpoint_bodies(&self, id: &SessionId) -> Result<Vec<StoredBody>, Damage> {
         self.with_reader(|c| {
-            let mut q = c
-                .prepare(
-                    "SELECT upto, copy, part, parts, body, crc FROM checkpoints WHERE session = ?1
+            let mut q = c.prepare(
+                "SELECT upto, copy, part, parts, body, crc FROM checkpoints WHERE session = ?1
                      ORDER BY upto DESC, copy DESC, part",
-                )
-                .map_err(|e| e.to_string())?;
-            let mut rows = q
-                .query([id.as_bytes().as_slice()])
-                .map_err(|e| e.to_string())?;
+            )?;
+            let mut rows = q.query([id.as_bytes().as_slice()])?;
             let mut out = Vec::new();
             let mut acc: Option<Assembly> = None;
-            while let Some(r) = rows.next().map_err(|e| e.to_string())? {
-                let get = |i| r.get::<_, i64>(i).map_err(|e| e.to_string());
+            while let Some(r) = rows.next()? {
+                let get = |i| r.get::<_, i64>(i);
                 let (upto, copy, part, parts) = (get(0)? as u64, get(1)?, get(2)?, get(3)?);
-                let body: Vec<u8> = r.get(4).map_err(|e| e.to_string())?;
+                let body: Vec<u8> = r.get(4)?;
                 let sum = get(5)?;
                 if acc
                     .as_ref()
@@ -1054,32 +1051,28 @@ impl Store {
     }
 
     /// A session's stored trajectory points, oldest first.
-    pub(crate) fn trajectory(&self, id: &SessionId) -> Result<Vec<TrajectoryPoint>, String> {
+    pub(crate) fn trajectory(&self, id: &SessionId) -> Result<Vec<TrajectoryPoint>, Damage> {
         self.with_reader(|c| {
-            let mut q = c
-                .prepare(
-                    "SELECT first, body, crc FROM trajectory WHERE session = ?1 ORDER BY first",
-                )
-                .map_err(|e| e.to_string())?;
-            let mut rows = q
-                .query([id.as_bytes().as_slice()])
-                .map_err(|e| e.to_string())?;
+            let mut q = c.prepare(
+                "SELECT first, body, crc FROM trajectory WHERE session = ?1 ORDER BY first",
+            )?;
+            let mut rows = q.query([id.as_bytes().as_slice()])?;
             let mut points: Vec<TrajectoryPoint> = Vec::new();
-            while let Some(r) = rows.next().map_err(|e| e.to_string())? {
-                let first = r.get::<_, i64>(0).map_err(|e| e.to_string())? as u64;
-                let body: Vec<u8> = r.get(1).map_err(|e| e.to_string())?;
-                let sum: i64 = r.get(2).map_err(|e| e.to_string())?;
+            while let Some(r) = rows.next()? {
+                let first = r.get::<_, i64>(0)? as u64;
+                let body: Vec<u8> = r.get(1)?;
+                let sum: i64 = r.get(2)?;
                 if batch_crc(id, first, &body) as i64 != sum {
-                    return Err(format!("trajectory from point {first} fails its checksum"));
+                    return Err(Damage::TrajectoryChecksum(first));
                 }
                 let seg = codec::decode_points(&body)
-                    .map_err(|e| format!("trajectory from point {first}: {e}"))?;
+                    .map_err(|error| Damage::TrajectoryUndecodable { first, error })?;
                 let after = points.last().map(|p| p.index);
                 if seg.first().map(|p| p.index) != Some(first)
                     || seg.windows(2).any(|w| w[0].index >= w[1].index)
                     || after.is_some_and(|a| a >= first)
                 {
-                    return Err(format!("trajectory from point {first} is out of order"));
+                    return Err(Damage::TrajectoryOutOfOrder(first));
                 }
                 points.extend(seg);
             }
@@ -1090,7 +1083,7 @@ impl Store {
     /// The whole log, read once in order and split by session (for recovery): the rows set
     /// aside for sessions that failed to recover before (see [`Store::set_aside`]), then the
     /// journal as it was read at open (which only the first call gets).
-    pub(crate) fn logs(&self) -> Result<SessionLogs, String> {
+    pub(crate) fn logs(&self) -> Result<SessionLogs, Damage> {
         let mut out = self.with_reader(|c| {
             let mut out = SessionLogs::new();
             read_log(
@@ -1233,23 +1226,23 @@ impl Store {
         log: &[LoggedBatch],
         after: u64,
         mut f: impl FnMut(u64, Vec<StepInput>, bool) -> Result<(), String>,
-    ) -> Result<u64, String> {
+    ) -> Result<u64, Damage> {
         let mut last = after;
         for b in log.iter().filter(|b| b.n > after) {
             let n = b.n;
             if n != last + 1 {
                 return Err(if n <= last {
-                    format!("batch {n} is logged twice")
+                    Damage::BatchTwice(n)
                 } else {
-                    format!("the log jumps from batch {last} to {n}: batches are missing")
+                    Damage::BatchesMissing { last, next: n }
                 });
             }
             if batch_crc(id, n, &b.body) as i64 != b.crc {
-                return Err(format!("batch {n} fails its checksum"));
+                return Err(Damage::BatchChecksum(n));
             }
-            let (steps, flush) =
-                codec::decode_batch(&b.body).map_err(|e| format!("batch {n}: {e}"))?;
-            f(n, steps, flush).map_err(|e| format!("batch {n} does not replay: {e}"))?;
+            let (steps, flush) = codec::decode_batch(&b.body)
+                .map_err(|error| Damage::BatchUndecodable { n, error })?;
+            f(n, steps, flush).map_err(|error| Damage::BatchUnreplayable { n, error })?;
             last = n;
         }
         Ok(last)
@@ -1684,7 +1677,7 @@ mod tests {
                     params![id.as_bytes().as_slice(), upto as i64],
                     |r| r.get(0),
                 )
-                .map_err(|e| e.to_string())
+                .map_err(Damage::from)
             })
             .expect("count")
     }
@@ -1720,25 +1713,28 @@ mod tests {
         }
         let damage = |sql: &str| {
             store
-                .with_reader(|c| c.execute(sql, []).map(drop).map_err(|e| e.to_string()))
+                .with_reader(|c| c.execute(sql, []).map(drop).map_err(Damage::from))
                 .expect("damage")
         };
         damage("UPDATE checkpoints SET body = zeroblob(length(body)) WHERE upto = 7 AND part = 4");
         let got = store.checkpoint_bodies(&id).expect("read");
         assert_eq!(
             got[0].1.as_ref().expect_err("damaged"),
-            "checkpoint after batch 7 fails its checksum (part 4)"
+            &Damage::CheckpointChecksum {
+                upto: 7,
+                part: Some(4)
+            }
         );
         assert_eq!(got[1].1.as_ref().expect("older one").len(), 200);
         damage("DELETE FROM checkpoints WHERE upto = 6 AND part = 1");
         let got = store.checkpoint_bodies(&id).expect("read");
-        assert!(
-            got[1]
-                .1
-                .as_ref()
-                .expect_err("incomplete")
-                .contains("1 of its 2 parts"),
-            "{got:?}"
+        assert_eq!(
+            got[1].1.as_ref().expect_err("incomplete"),
+            &Damage::CheckpointIncomplete {
+                upto: 6,
+                seen: 1,
+                parts: 2
+            },
         );
         store.close();
         let _ = std::fs::remove_dir_all(&dir);

@@ -101,10 +101,9 @@ async fn assert_failed(s: &Slamd, f: &Filled, failed: &[usize]) {
         if failed.contains(&k) {
             let listed =
                 listed.unwrap_or_else(|| panic!("session {k} is not listed as failed: {list:?}"));
-            assert!(
-                listed
-                    .reason
-                    .contains("acknowledged but the journal no longer holds them"),
+            assert_eq!(
+                listed.codes,
+                ["acknowledged_batches_lost"],
                 "{}",
                 listed.reason
             );

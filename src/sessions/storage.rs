@@ -1,0 +1,186 @@
+//! The storage interface the sessions layer writes through: [`SessionStore`]. Today's
+//! implementation is the embedded store ([`super::store::Store`]: the journal for the input
+//! log, SQLite for specs, checkpoints and trajectory segments); a shared one (PostgreSQL, for
+//! sessions spread over several nodes, issue #20) implements the same trait beside it.
+//!
+//! # What a backend promises
+//!
+//! - **Order and durability.** [`SessionStore::log_batch`] records batch `n` of a session
+//!   after batch `n - 1`; once the future it returns resolves (or it returns `None`), the batch
+//!   survives what the backend's durability mode promises, and only then is the batch applied
+//!   and acknowledged. A refusal ([`StoreError::Unavailable`]) leaves nothing applied.
+//! - **Group commit.** Many sessions' appends may share one sync (the journal's `fdatasync`, a
+//!   PostgreSQL transaction commit): `log_batch` writes and returns at once; the future waits
+//!   for the shared sync. A backend whose append is a network round trip returns the
+//!   round-trip as the future, so a session's worker never blocks on it.
+//! - **One writer per session (fencing).** The embedded store is owned by one process (the
+//!   data directory's lock). A shared backend gives each session one owner at a time under a
+//!   lease with an epoch, and checks that epoch in the same transaction as every write
+//!   ([`SessionStore::log_batch`], [`SessionStore::checkpoint`], [`SessionStore::delete`]): a
+//!   write from an owner whose lease was taken over fails with [`StoreError::Fenced`], and the
+//!   session must then be dropped from memory, never served again from this node.
+//!   [`SessionStore::claim`] takes (or confirms) the lease before a session is created,
+//!   imported or recovered here.
+//! - **Checkpoints are an optimisation.** [`SessionStore::checkpoint`] stores the whole state
+//!   after batch `upto`; recovery may start from any stored checkpoint and replay the log after
+//!   it, so a backend may keep only the newest few and truncate the log before the oldest kept.
+//!   A checkpoint may exceed a single value's limit (SQLite's BLOB, PostgreSQL's `bytea`): the
+//!   backend chunks it.
+//! - **Damage is typed.** What recovery reads back is returned as data or as a
+//!   [`Damage`] with a stable code, so one bad record fails one session, not the server.
+
+use std::future::Future;
+use std::pin::Pin;
+
+use super::damage::Damage;
+use super::registry::SessionId;
+use super::session::{Checkpoint, StepInput, TrajectoryPoint};
+use super::spec::{Fleet, SessionSpec};
+use super::store::{CheckpointRecord, Store, StoreError, StoredCheckpoint, StoredSession};
+
+/// A write that is made but not yet durable: resolves once it is (or fails).
+pub type Durable = Pin<Box<dyn Future<Output = Result<(), StoreError>> + Send + 'static>>;
+
+/// Where sessions are kept durably. Blocking methods are called off the async workers
+/// (`spawn_blocking`) or at start; [`SessionStore::log_batch`]'s wait is a future.
+pub trait SessionStore: Send + Sync + std::fmt::Debug {
+    /// Takes (or confirms) this node's ownership of session `id` before it is created,
+    /// imported or recovered here. The embedded store owns every session of its directory;
+    /// a shared backend takes the session's lease (a newer epoch) or refuses with
+    /// [`StoreError::Fenced`] while another live node holds it.
+    fn claim(&self, id: SessionId) -> Result<(), StoreError>;
+
+    /// Durably records a new session: its spec, fleet and owner, and (for an import) its
+    /// state. Blocking until durable.
+    fn create(
+        &self,
+        id: SessionId,
+        created_at: f64,
+        spec: &SessionSpec,
+        fleet: &Fleet,
+        owner: Option<&str>,
+        checkpoint: Option<&Checkpoint>,
+    ) -> Result<(), StoreError>;
+
+    /// Appends batch `n` of session `id`, encoded as validated. `None`: durable already;
+    /// otherwise the future resolves when it is (see *Group commit* above).
+    fn log_batch(
+        &self,
+        id: SessionId,
+        n: u64,
+        steps: &[StepInput],
+        flush: bool,
+    ) -> Result<Option<Durable>, StoreError>;
+
+    /// [`SessionStore::log_batch`], blocking until the batch is durable.
+    fn append(
+        &self,
+        id: SessionId,
+        n: u64,
+        steps: &[StepInput],
+        flush: bool,
+    ) -> Result<(), StoreError>;
+
+    /// Stores a checkpoint, blocking until durable.
+    fn checkpoint(&self, id: SessionId, record: CheckpointRecord) -> Result<(), StoreError>;
+
+    /// Stores a checkpoint off the caller's thread; the future resolves when durable.
+    fn checkpoint_async(&self, id: SessionId, record: CheckpointRecord) -> Durable;
+
+    /// Removes a session and everything it stored. Blocking.
+    fn delete(&self, id: SessionId) -> Result<(), StoreError>;
+
+    /// Batches between checkpoints.
+    fn snapshot_every(&self) -> u64;
+
+    /// Sessions that should checkpoint soon so the log can be truncated.
+    fn laggards(&self) -> Vec<SessionId>;
+
+    /// Whether the store was closed (every write then fails).
+    fn is_closed(&self) -> bool;
+
+    /// Every stored session, oldest first (recovery). A row that cannot be read is returned
+    /// with its [`Damage`]; an unreadable table is an error for the whole store.
+    fn sessions(&self) -> Result<Vec<StoredSession>, StoreError>;
+
+    /// A session's checkpoints, newest first, each whole or with its [`Damage`].
+    fn checkpoints(&self, id: &SessionId) -> Result<Vec<StoredCheckpoint>, Damage>;
+
+    /// A session's stored trajectory points, oldest first.
+    fn trajectory(&self, id: &SessionId) -> Result<Vec<TrajectoryPoint>, Damage>;
+}
+
+impl SessionStore for Store {
+    fn claim(&self, _id: SessionId) -> Result<(), StoreError> {
+        // The data directory's lock makes this process the only writer of every session.
+        Ok(())
+    }
+
+    fn create(
+        &self,
+        id: SessionId,
+        created_at: f64,
+        spec: &SessionSpec,
+        fleet: &Fleet,
+        owner: Option<&str>,
+        checkpoint: Option<&Checkpoint>,
+    ) -> Result<(), StoreError> {
+        Store::create(self, id, created_at, spec, fleet, owner, checkpoint)
+    }
+
+    fn log_batch(
+        &self,
+        id: SessionId,
+        n: u64,
+        steps: &[StepInput],
+        flush: bool,
+    ) -> Result<Option<Durable>, StoreError> {
+        Store::log_batch(self, id, n, steps, flush)
+    }
+
+    fn append(
+        &self,
+        id: SessionId,
+        n: u64,
+        steps: &[StepInput],
+        flush: bool,
+    ) -> Result<(), StoreError> {
+        Store::append(self, id, n, steps, flush)
+    }
+
+    fn checkpoint(&self, id: SessionId, record: CheckpointRecord) -> Result<(), StoreError> {
+        Store::checkpoint(self, id, record)
+    }
+
+    fn checkpoint_async(&self, id: SessionId, record: CheckpointRecord) -> Durable {
+        Box::pin(Store::checkpoint_async(self, id, record))
+    }
+
+    fn delete(&self, id: SessionId) -> Result<(), StoreError> {
+        Store::delete(self, id)
+    }
+
+    fn snapshot_every(&self) -> u64 {
+        Store::snapshot_every(self)
+    }
+
+    fn laggards(&self) -> Vec<SessionId> {
+        Store::laggards(self)
+    }
+
+    fn is_closed(&self) -> bool {
+        Store::is_closed(self)
+    }
+
+    fn sessions(&self) -> Result<Vec<StoredSession>, StoreError> {
+        Store::sessions(self)
+    }
+
+    fn checkpoints(&self, id: &SessionId) -> Result<Vec<StoredCheckpoint>, Damage> {
+        Store::checkpoints(self, id)
+    }
+
+    fn trajectory(&self, id: &SessionId) -> Result<Vec<TrajectoryPoint>, Damage> {
+        Store::trajectory(self, id)
+    }
+}
