@@ -35,93 +35,10 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
         fleet,
         keyframes,
     } = c;
-    let FilterSnapshot {
-        mean,
-        covariance_lower,
-        landmarks,
-        next_auto_id,
-        provisional,
-        stats,
-        clones,
-    } = filter;
-    let smoothed = !clones.is_empty();
-    let mut e = Enc::with_capacity(256 + 8 * (mean.len() + covariance_lower.len()));
+    let smoothed = !filter.clones.is_empty();
+    let mut e = Enc::with_capacity(256 + 8 * (filter.mean.len() + filter.covariance_lower.len()));
     e.u8(CHECKPOINT);
-    e.f64s(mean);
-    e.f64s(covariance_lower);
-    e.len(landmarks.len());
-    for l in landmarks {
-        let Landmark {
-            id,
-            observations,
-            evidence,
-            label,
-            first_estimate,
-        } = l;
-        e.str(id);
-        e.u64(*observations);
-        e.f64(*evidence);
-        e.opt_f64(*label);
-        match first_estimate {
-            None => e.u8(0),
-            Some([x, y]) => {
-                e.u8(1);
-                e.f64(*x);
-                e.f64(*y);
-            }
-        }
-    }
-    e.u64(*next_auto_id);
-    e.len(provisional.len());
-    for p in provisional {
-        let Provisional {
-            id,
-            position,
-            covariance,
-            sightings,
-            last_seen,
-            misses,
-            label,
-        } = p;
-        e.str(id);
-        e.f64(position.x);
-        e.f64(position.y);
-        for x in covariance.as_slice() {
-            e.f64(*x);
-        }
-        e.u32(*sightings);
-        e.u64(*last_seen);
-        e.u32(*misses);
-        e.opt_f64(*label);
-    }
-    let FilterStats {
-        steps,
-        updates,
-        created,
-        provisional,
-        rejected,
-        rejected_outlier,
-        ambiguous,
-        pruned,
-        refused_controls,
-        nis_sum,
-        nis_count,
-    } = stats;
-    for x in [
-        steps,
-        updates,
-        created,
-        provisional,
-        rejected,
-        rejected_outlier,
-        ambiguous,
-        pruned,
-        refused_controls,
-    ] {
-        e.u64(*x);
-    }
-    e.f64(*nis_sum);
-    e.u64(*nis_count);
+    e.filter_state(filter);
     e.opt_u64(*last_seq);
     e.opt_f64(*last_stamp);
     e.u64(*version);
@@ -162,8 +79,8 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
         }
     }
     if smoothed {
-        e.len(clones.len());
-        for r in clones {
+        e.len(filter.clones.len());
+        for r in &filter.clones {
             let CloneRing {
                 clock,
                 last,
@@ -212,56 +129,7 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
 pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     let mut d = Dec::new(buf);
     d.format(CHECKPOINT)?;
-    let mean = d.f64s()?;
-    let covariance_lower = d.f64s()?;
-    let n = d.count(21)?;
-    let mut landmarks = Vec::with_capacity(n);
-    for _ in 0..n {
-        landmarks.push(Landmark {
-            id: d.str()?,
-            observations: d.u64()?,
-            evidence: d.f64()?,
-            label: d.opt_f64()?,
-            first_estimate: if d.bool()? {
-                Some([d.f64()?, d.f64()?])
-            } else {
-                None
-            },
-        });
-    }
-    let next_auto_id = d.u64()?;
-    let n = d.count(69)?;
-    let mut provisional = Vec::with_capacity(n);
-    for _ in 0..n {
-        let id = d.str()?;
-        let position = Vector2::new(d.f64()?, d.f64()?);
-        let mut c = [0.0; 4];
-        for x in &mut c {
-            *x = d.f64()?;
-        }
-        provisional.push(Provisional {
-            id,
-            position,
-            covariance: Matrix2::from_column_slice(&c),
-            sightings: d.u32()?,
-            last_seen: d.u64()?,
-            misses: d.u32()?,
-            label: d.opt_f64()?,
-        });
-    }
-    let stats = FilterStats {
-        steps: d.u64()?,
-        updates: d.u64()?,
-        created: d.u64()?,
-        provisional: d.u64()?,
-        rejected: d.u64()?,
-        rejected_outlier: d.u64()?,
-        ambiguous: d.u64()?,
-        pruned: d.u64()?,
-        refused_controls: d.u64()?,
-        nis_sum: d.f64()?,
-        nis_count: d.u64()?,
-    };
+    let mut filter = d.filter_state()?;
     let last_seq = d.opt_u64()?;
     let last_stamp = d.opt_f64()?;
     let version = d.u64()?;
@@ -324,16 +192,9 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
         None
     };
     d.end()?;
+    filter.clones = clones;
     Ok(Checkpoint {
-        filter: FilterSnapshot {
-            mean,
-            covariance_lower,
-            landmarks,
-            next_auto_id,
-            provisional,
-            stats,
-            clones,
-        },
+        filter,
         last_seq,
         applied_seqs,
         last_stamp,
@@ -348,6 +209,164 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
         fleet,
         keyframes,
     })
+}
+
+impl Enc {
+    /// The filter's part of a checkpoint: mean, covariance, landmarks, provisional features,
+    /// counters (its keyframe rings go with the smoother's part).
+    fn filter_state(&mut self, f: &FilterSnapshot) {
+        let FilterSnapshot {
+            mean,
+            covariance_lower,
+            landmarks,
+            next_auto_id,
+            provisional,
+            stats,
+            clones: _,
+        } = f;
+        let e = self;
+        e.f64s(mean);
+        e.f64s(covariance_lower);
+        e.len(landmarks.len());
+        for l in landmarks {
+            let Landmark {
+                id,
+                observations,
+                evidence,
+                label,
+                first_estimate,
+            } = l;
+            e.str(id);
+            e.u64(*observations);
+            e.f64(*evidence);
+            e.opt_f64(*label);
+            match first_estimate {
+                None => e.u8(0),
+                Some([x, y]) => {
+                    e.u8(1);
+                    e.f64(*x);
+                    e.f64(*y);
+                }
+            }
+        }
+        e.u64(*next_auto_id);
+        e.len(provisional.len());
+        for p in provisional {
+            let Provisional {
+                id,
+                position,
+                covariance,
+                sightings,
+                last_seen,
+                misses,
+                label,
+            } = p;
+            e.str(id);
+            e.f64(position.x);
+            e.f64(position.y);
+            for x in covariance.as_slice() {
+                e.f64(*x);
+            }
+            e.u32(*sightings);
+            e.u64(*last_seen);
+            e.u32(*misses);
+            e.opt_f64(*label);
+        }
+        let FilterStats {
+            steps,
+            updates,
+            created,
+            provisional,
+            rejected,
+            rejected_outlier,
+            ambiguous,
+            pruned,
+            refused_controls,
+            nis_sum,
+            nis_count,
+        } = stats;
+        for x in [
+            steps,
+            updates,
+            created,
+            provisional,
+            rejected,
+            rejected_outlier,
+            ambiguous,
+            pruned,
+            refused_controls,
+        ] {
+            e.u64(*x);
+        }
+        e.f64(*nis_sum);
+        e.u64(*nis_count);
+    }
+}
+
+impl Dec<'_> {
+    /// [`Enc::filter_state`]'s output, with no keyframe rings yet.
+    fn filter_state(&mut self) -> Result<FilterSnapshot, DecodeError> {
+        let d = self;
+        let mean = d.f64s()?;
+        let covariance_lower = d.f64s()?;
+        let n = d.count(21)?;
+        let mut landmarks = Vec::with_capacity(n);
+        for _ in 0..n {
+            landmarks.push(Landmark {
+                id: d.str()?,
+                observations: d.u64()?,
+                evidence: d.f64()?,
+                label: d.opt_f64()?,
+                first_estimate: if d.bool()? {
+                    Some([d.f64()?, d.f64()?])
+                } else {
+                    None
+                },
+            });
+        }
+        let next_auto_id = d.u64()?;
+        let n = d.count(69)?;
+        let mut provisional = Vec::with_capacity(n);
+        for _ in 0..n {
+            let id = d.str()?;
+            let position = Vector2::new(d.f64()?, d.f64()?);
+            let mut c = [0.0; 4];
+            for x in &mut c {
+                *x = d.f64()?;
+            }
+            provisional.push(Provisional {
+                id,
+                position,
+                covariance: Matrix2::from_column_slice(&c),
+                sightings: d.u32()?,
+                last_seen: d.u64()?,
+                misses: d.u32()?,
+                label: d.opt_f64()?,
+            });
+        }
+        let stats = FilterStats {
+            steps: d.u64()?,
+            updates: d.u64()?,
+            created: d.u64()?,
+            provisional: d.u64()?,
+            rejected: d.u64()?,
+            rejected_outlier: d.u64()?,
+            ambiguous: d.u64()?,
+            pruned: d.u64()?,
+            refused_controls: d.u64()?,
+            nis_sum: d.f64()?,
+            nis_count: d.u64()?,
+        };
+        Ok(FilterSnapshot {
+            mean,
+            covariance_lower,
+            landmarks,
+            next_auto_id,
+            provisional,
+            stats,
+            clones: Vec::new(),
+        })
+    }
 }
 
 /// Encodes trajectory points.
