@@ -132,7 +132,7 @@ pub async fn export_session(
                 owner: s.owner().map(str::to_string),
                 created_at: created_at(s),
                 config: SessionSpecDto::resolved_with(s.spec(), s.fleet()),
-                state: s.export()?,
+                state: (&s.export()?).into(),
             };
             let internal =
                 |e: String| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e);
@@ -165,7 +165,7 @@ pub async fn import_session(
     let owner = caller.import_owner(doc.owner);
     let s = app
         .registry
-        .import_owned(spec, fleet, doc.state, owner)
+        .import_owned(spec, fleet, doc.state.into(), owner)
         .await?;
     Ok(created(&s))
 }
@@ -208,7 +208,8 @@ pub async fn list_sessions(
                 .created_at
                 .duration_since(UNIX_EPOCH)
                 .map_or(0.0, |d| d.as_secs_f64()),
-            reason: f.reason,
+            reason: f.reason.to_string(),
+            codes: f.reason.codes().into_iter().map(str::to_string).collect(),
         })
         .collect();
     let recovered_short = app
@@ -295,7 +296,7 @@ async fn apply(
               (status = 400, description = "invalid_json", body = Problem, content_type = "application/problem+json"),
               (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json"),
               (status = 413, description = "body_too_large", body = Problem, content_type = "application/problem+json"),
-              (status = 422, description = "non_finite_number, negative_range, negative_dt, wrong_control, missing_landmark, too_many_landmarks, too_many_steps, too_many_sightings, empty_batch, invalid_body, …", body = Problem, content_type = "application/problem+json"),
+              (status = 422, description = "empty_batch, invalid_body, invalid_landmark_name, memory_budget_exceeded, missing_landmark, missing_signature, negative_dt, negative_range, non_finite_number, non_finite_state, seq_gap_too_large, steering_out_of_range, too_many_landmarks, too_many_sightings, too_many_steps, value_out_of_range, wrong_control", body = Problem, content_type = "application/problem+json"),
               (status = 503, description = "storage_unavailable: the batch could not be logged (disk full, I/O error) and was not applied; retry", body = Problem, content_type = "application/problem+json"),
               (status = 409, description = "robot_required: a multi-robot session takes steps per robot", body = Problem, content_type = "application/problem+json")))]
 pub async fn post_steps(

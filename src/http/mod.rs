@@ -2,9 +2,12 @@
 //!
 //! - [`auth`]: bearer tokens, roles, owners and the per-token rate limit.
 //! - [`dto`]: wire types (serde + OpenAPI schemas) and their conversions.
+//! - [`export`]: the export document, a versioned wire type of its own.
 //! - [`error`]: [`ApiError`], the one error type, rendered as problem+json.
 //! - [`extract`]: JSON and query extractors whose rejections are [`ApiError`]s.
 //! - [`handlers`]: one short function per route.
+//! - [`sessions_dto`]: session info and listings, health, SSE events, the problem body.
+//! - [`spec`]: the wire form of a session's settings and its one translation to the domain.
 //! - [`robots`]: multi-robot sessions' wire types and per-robot routes.
 //! - [`stream`]: Server-Sent Events.
 //! - [`etag`]: weak ETags and 304s.
@@ -21,6 +24,7 @@ pub mod deadline;
 pub mod dto;
 pub mod error;
 pub mod etag;
+pub mod export;
 pub mod extract;
 pub mod finite;
 pub mod handlers;
@@ -28,6 +32,8 @@ pub mod metrics;
 pub mod openapi;
 pub mod policy;
 pub mod robots;
+pub mod sessions_dto;
+pub mod spec;
 pub mod stream;
 
 use std::sync::Arc;

@@ -36,7 +36,8 @@ use super::error::SessionError;
 use super::events::EventHub;
 use super::registry::{Counters, Limits, SessionId};
 use super::spec::{Fleet, SessionSpec};
-use super::store::{CheckpointRecord, Store};
+use super::storage::SessionStore;
+use super::store::CheckpointRecord;
 use crate::slam::{AssociationMode, EkfSlam, Pose2, RobotModel, SnapshotError};
 
 pub use batch::{BatchResult, StepInput, StepOutcome, StepStatus};
@@ -79,7 +80,7 @@ pub struct Session {
     /// Set on delete so queued batches are refused.
     deleted: AtomicBool,
     /// Where batches are logged before they are applied; `None` keeps the session in memory.
-    store: Option<Arc<Store>>,
+    store: Option<Arc<dyn SessionStore>>,
     /// Bytes this session counts in the server's memory budget (see [`super::memory`]).
     charged: std::sync::atomic::AtomicU64,
     /// Who it belongs to (the owner of the token that created it); `None` when the server ran
@@ -134,7 +135,7 @@ impl Session {
         fleet: Fleet,
         limits: Limits,
         counters: Arc<Counters>,
-        store: Option<Arc<Store>>,
+        store: Option<Arc<dyn SessionStore>>,
     ) -> Self {
         let st = SessionState::initial(&spec, &fleet);
         Self::with_state(
@@ -163,7 +164,7 @@ impl Session {
         created_at: SystemTime,
         limits: Limits,
         counters: Arc<Counters>,
-        store: Option<Arc<Store>>,
+        store: Option<Arc<dyn SessionStore>>,
         checkpoint: Option<Checkpoint>,
     ) -> Result<Self, SnapshotError> {
         let st = match checkpoint {
@@ -187,7 +188,7 @@ impl Session {
         created_at: SystemTime,
         limits: Limits,
         counters: Arc<Counters>,
-        store: Option<Arc<Store>>,
+        store: Option<Arc<dyn SessionStore>>,
         st: SessionState,
     ) -> Self {
         let snapshot = RwLock::new(Arc::new(st.snapshot()));
@@ -369,7 +370,7 @@ impl Session {
     fn checkpoint_in_background(
         self: &Arc<Self>,
         turn: tokio::sync::OwnedMutexGuard<()>,
-        store: Arc<Store>,
+        store: Arc<dyn SessionStore>,
     ) -> Result<(), SessionError> {
         let Some((upto, next_index, record)) = self.checkpoint_record()? else {
             return Ok(());
