@@ -77,7 +77,7 @@ pub struct ServeArgs {
     #[arg(long, env = "SLAMD_MAX_SEQ_GAP", default_value_t = crate::sessions::seqs::DEFAULT_MAX_SEQ_GAP,
           value_parser = clap::value_parser!(u64).range(1..))]
     pub max_seq_gap: u64,
-    /// Server-wide memory budget [bytes] for session state (covariance, mean, trajectory) and
+    /// Server-wide memory budget \[bytes\] for session state (covariance, mean, trajectory) and
     /// large reads in flight; default half of the physical memory or of the cgroup's limit.
     #[arg(long, env = "SLAMD_MAX_MEMORY")]
     pub max_memory: Option<u64>,

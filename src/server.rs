@@ -37,7 +37,7 @@ pub enum Storage {
 /// Everything `slamd serve` is configured with.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ServerConfig {
-    /// Largest request body [bytes].
+    /// Largest request body \[bytes\].
     pub max_body_bytes: usize,
     /// Time a request may take until its response starts.
     pub request_timeout: Duration,

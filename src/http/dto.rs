@@ -27,13 +27,13 @@ pub use super::spec::*;
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PoseDto {
-    /// [m], default 0.
+    /// \[m\], default 0.
     #[serde(default)]
     pub x: f64,
-    /// [m], default 0.
+    /// \[m\], default 0.
     #[serde(default)]
     pub y: f64,
-    /// Heading [rad], counter-clockwise from world x, default 0.
+    /// Heading \[rad\], counter-clockwise from world x, default 0.
     #[serde(default)]
     pub theta: f64,
 }
@@ -78,7 +78,7 @@ pub(super) fn or<T>(v: Option<T>, d: T) -> T {
 }
 
 /// A control. Give the fields of the session's model: velocity `v, w, dt`; odometry
-/// `rot1, trans, rot2, dt` or `from, to, dt`; ackermann `speed, steer, dt`. `dt` ≥ 0 [s].
+/// `rot1, trans, rot2, dt` or `from, to, dt`; ackermann `speed, steer, dt`. `dt` ≥ 0 \[s\].
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ControlDto {
@@ -88,13 +88,13 @@ pub struct ControlDto {
     /// Velocity: rotational velocity [rad/s].
     #[serde(skip_serializing_if = "Option::is_none")]
     pub w: Option<f64>,
-    /// Odometry: first rotation [rad].
+    /// Odometry: first rotation \[rad\].
     #[serde(skip_serializing_if = "Option::is_none")]
     pub rot1: Option<f64>,
-    /// Odometry: translation [m].
+    /// Odometry: translation \[m\].
     #[serde(skip_serializing_if = "Option::is_none")]
     pub trans: Option<f64>,
-    /// Odometry: second rotation [rad].
+    /// Odometry: second rotation \[rad\].
     #[serde(skip_serializing_if = "Option::is_none")]
     pub rot2: Option<f64>,
     /// Odometry: the previous odometry pose (with `to`, instead of rot1/trans/rot2).
@@ -106,10 +106,10 @@ pub struct ControlDto {
     /// Ackermann: encoder speed [m/s].
     #[serde(skip_serializing_if = "Option::is_none")]
     pub speed: Option<f64>,
-    /// Ackermann: steering angle [rad].
+    /// Ackermann: steering angle \[rad\].
     #[serde(skip_serializing_if = "Option::is_none")]
     pub steer: Option<f64>,
-    /// Duration [s], required, ≥ 0 (0: sightings at the same instant as the last step).
+    /// Duration \[s\], required, ≥ 0 (0: sightings at the same instant as the last step).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub dt: Option<f64>,
 }
@@ -233,9 +233,9 @@ fn name_or_number<'de, D: Deserializer<'de>>(d: D) -> Result<Option<String>, D::
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ObservationDto {
-    /// Range [m] > 0.
+    /// Range \[m\] > 0.
     pub range: f64,
-    /// Bearing [rad] in the sensor frame, counter-clockwise.
+    /// Bearing \[rad\] in the sensor frame, counter-clockwise.
     pub bearing: f64,
     /// Known mode: the landmark's name (1–128 characters; an integer is taken as its decimal
     /// text); a new name creates the landmark. Other modes: optional.
@@ -272,7 +272,7 @@ pub struct StepDto {
     /// (422 `seq_gap_too_large`). Steps without seq always apply.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seq: Option<u64>,
-    /// Client time stamp [s], stored with the trajectory.
+    /// Client time stamp \[s\], stored with the trajectory.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stamp: Option<f64>,
     /// The motion since the previous step.
@@ -519,11 +519,11 @@ pub struct PoseResponse {
     pub stamp: Option<f64>,
     /// Session version.
     pub version: u64,
-    /// [m].
+    /// \[m\].
     pub x: f64,
-    /// [m].
+    /// \[m\].
     pub y: f64,
-    /// [rad].
+    /// \[rad\].
     pub theta: f64,
     /// 3×3 over x, y, θ.
     pub covariance: Matrix,
@@ -532,11 +532,11 @@ pub struct PoseResponse {
 /// A ROS `geometry_msgs/Point`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct RosPoint {
-    /// [m].
+    /// \[m\].
     pub x: f64,
-    /// [m].
+    /// \[m\].
     pub y: f64,
-    /// [m], always 0.
+    /// \[m\], always 0.
     pub z: f64,
 }
 
@@ -661,11 +661,11 @@ pub enum LandmarkStatusDto {
 pub struct EllipseDto {
     /// 0.95.
     pub confidence: f64,
-    /// √(χ²₂(0.95) λ_max) [m], χ²₂(0.95) ≈ 5.991.
+    /// √(χ²₂(0.95) λ_max) \[m\], χ²₂(0.95) ≈ 5.991.
     pub semi_major: f64,
-    /// √(χ²₂(0.95) λ_min) [m].
+    /// √(χ²₂(0.95) λ_min) \[m\].
     pub semi_minor: f64,
-    /// Angle of the major axis from world x [rad], in (−π/2, π/2].
+    /// Angle of the major axis from world x \[rad\], in (−π/2, π/2].
     pub angle: f64,
 }
 
@@ -693,9 +693,9 @@ impl EllipseDto {
 pub struct LandmarkDto {
     /// Its name.
     pub id: String,
-    /// [m].
+    /// \[m\].
     pub x: f64,
-    /// [m].
+    /// \[m\].
     pub y: f64,
     /// 2×2 over x, y.
     pub covariance: Matrix,
@@ -840,11 +840,11 @@ pub struct TrajectoryPointDto {
     pub seq: Option<u64>,
     /// The step's stamp.
     pub stamp: Option<f64>,
-    /// [m].
+    /// \[m\].
     pub x: f64,
-    /// [m].
+    /// \[m\].
     pub y: f64,
-    /// [rad].
+    /// \[rad\].
     pub theta: f64,
 }
 
@@ -892,11 +892,11 @@ pub struct SightingCounts {
 /// Time spent in the filter.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Timings {
-    /// Mean per applied step [µs].
+    /// Mean per applied step \[µs\].
     pub apply_mean_us: f64,
-    /// Longest single step [µs].
+    /// Longest single step \[µs\].
     pub apply_max_us: f64,
-    /// Total [ms].
+    /// Total \[ms\].
     pub apply_total_ms: f64,
 }
 

@@ -209,7 +209,7 @@ pub struct FilterStatsDto {
 /// The wire twin of [`CloneRing`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct CloneRingDto {
-    /// Control time since the start [s].
+    /// Control time since the start \[s\].
     pub clock: f64,
     /// `clock` at the newest keyframe.
     pub last: f64,
@@ -238,11 +238,11 @@ pub struct SeqRunsDto {
 /// A pose `{x, y, theta}`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ExportPoseDto {
-    /// [m].
+    /// \[m\].
     pub x: f64,
-    /// [m].
+    /// \[m\].
     pub y: f64,
-    /// [rad].
+    /// \[rad\].
     pub theta: f64,
 }
 
@@ -314,7 +314,7 @@ pub struct PendingStepDto {
     pub robot: usize,
     /// Client sequence number.
     pub seq: Option<u64>,
-    /// Client time stamp [s].
+    /// Client time stamp \[s\].
     pub stamp: Option<f64>,
     /// The motion, if any.
     pub control: Option<PendingControlDto>,
@@ -334,27 +334,27 @@ pub enum PendingControlDto {
         v: f64,
         /// [rad/s].
         w: f64,
-        /// [s].
+        /// \[s\].
         dt: f64,
     },
     /// Odometry model.
     Odometry {
-        /// [rad].
+        /// \[rad\].
         rot1: f64,
-        /// [m].
+        /// \[m\].
         trans: f64,
-        /// [rad].
+        /// \[rad\].
         rot2: f64,
-        /// [s].
+        /// \[s\].
         dt: f64,
     },
     /// Ackermann model.
     Ackermann {
         /// [m/s].
         speed: f64,
-        /// [rad].
+        /// \[rad\].
         steer: f64,
-        /// [s].
+        /// \[s\].
         dt: f64,
     },
 }
@@ -362,9 +362,9 @@ pub enum PendingControlDto {
 /// The wire twin of [`Observation`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PendingObservationDto {
-    /// [m].
+    /// \[m\].
     pub range: f64,
-    /// [rad].
+    /// \[rad\].
     pub bearing: f64,
     /// The landmark's name, if known.
     pub landmark: Option<String>,
@@ -377,9 +377,9 @@ pub struct PendingObservationDto {
 pub struct PendingRobotSightingDto {
     /// The robot seen (its index).
     pub robot: usize,
-    /// [m].
+    /// \[m\].
     pub range: f64,
-    /// [rad].
+    /// \[rad\].
     pub bearing: f64,
 }
 

@@ -52,7 +52,7 @@ pub struct RobotSpecDto {
     /// default the session's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sensor: Option<SensorDto>,
-    /// `[x, y]` in its frame of the marker other robots see (a barcode, a beacon) [m];
+    /// `[x, y]` in its frame of the marker other robots see (a barcode, a beacon) \[m\];
     /// default `[0, 0]`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub marker: Option<[f64; 2]>,
@@ -152,9 +152,9 @@ pub fn fleet(cfg: &super::dto::SessionSpecDto, spec: &SessionSpec) -> Result<Fle
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RobotObservationDto {
-    /// Range [m] > 0.
+    /// Range \[m\] > 0.
     pub range: f64,
-    /// Bearing [rad] in the sensor frame, counter-clockwise.
+    /// Bearing \[rad\] in the sensor frame, counter-clockwise.
     pub bearing: f64,
     /// As in a single-robot step.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -176,7 +176,7 @@ pub struct RobotStepDto {
     /// `duplicate`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seq: Option<u64>,
-    /// Required [s]: steps of all robots are applied in stamp order.
+    /// Required \[s\]: steps of all robots are applied in stamp order.
     pub stamp: Option<f64>,
     /// The motion since the robot's previous step.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -325,11 +325,11 @@ pub struct RobotPoseDto {
     pub robot: String,
     /// Session version.
     pub version: u64,
-    /// [m].
+    /// \[m\].
     pub x: f64,
-    /// [m].
+    /// \[m\].
     pub y: f64,
-    /// [rad].
+    /// \[rad\].
     pub theta: f64,
     /// 3×3 over x, y, θ.
     pub covariance: Matrix,

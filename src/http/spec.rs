@@ -48,9 +48,9 @@ pub struct MotionDto {
     pub alphas: Option<Vec<f64>>,
     /// Pose-space noise density per second, 3×3 PSD over x, y, θ; default zero.
     pub pose_noise: Option<Matrix>,
-    /// Ackermann only, required there: axle distance [m] > 0.
+    /// Ackermann only, required there: axle distance \[m\] > 0.
     pub wheelbase: Option<f64>,
-    /// Ackermann only: lateral offset of the speed encoder, left positive [m]; default 0.
+    /// Ackermann only: lateral offset of the speed encoder, left positive \[m\]; default 0.
     pub encoder_offset: Option<f64>,
 }
 
@@ -82,15 +82,15 @@ pub struct SignatureModeDto {
 #[serde(deny_unknown_fields)]
 #[schema(as = SensorConfig)]
 pub struct SensorDto {
-    /// σr [m] > 0, default 0.1; with `range_std_per_m` the σ at zero range.
+    /// σr \[m\] > 0, default 0.1; with `range_std_per_m` the σ at zero range.
     pub range_std: Option<f64>,
     /// Growth of σr with range [m per m] ≥ 0: `σr(r) = range_std + range_std_per_m · r`,
     /// evaluated at the predicted range; default 0 (constant σr).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub range_std_per_m: Option<f64>,
-    /// σφ [rad] > 0, default 0.02.
+    /// σφ \[rad\] > 0, default 0.02.
     pub bearing_std: Option<f64>,
-    /// Largest range [m] > 0; absent or null means unlimited.
+    /// Largest range \[m\] > 0; absent or null means unlimited.
     pub max_range: Option<f64>,
     /// Full field-of-view angle centred on the sensor axis, in (0, 2π]; default 2π.
     pub fov: Option<f64>,
@@ -196,10 +196,10 @@ pub enum LinearizationDto {
 #[serde(deny_unknown_fields)]
 #[schema(as = SmootherSettings)]
 pub struct SmootherConfigDto {
-    /// How far back sightings still correct the path [s]: `ceil(lag_s / keyframe_every_s)`
+    /// How far back sightings still correct the path \[s\]: `ceil(lag_s / keyframe_every_s)`
     /// keyframes are kept, at most 256 (the resolved value is that count × `keyframe_every_s`).
     pub lag_s: f64,
-    /// Control time between keyframes [s], default 1; between keyframes the path follows
+    /// Control time between keyframes \[s\], default 1; between keyframes the path follows
     /// the filter's own relative motion.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub keyframe_every_s: Option<f64>,
@@ -238,7 +238,7 @@ pub struct SessionSpecDto {
     /// `/v1/sessions/{id}/robots/{name}/steps`. Absent: one implicit robot, as always.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub robots: Option<Vec<super::robots::RobotSpecDto>>,
-    /// Multi-robot sessions: the reorder window [s], default 0 (see docs/multi-robot.md).
+    /// Multi-robot sessions: the reorder window \[s\], default 0 (see docs/multi-robot.md).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reorder_window: Option<f64>,
     /// A fixed-lag smoother of the path (per robot in a multi-robot session); default off.
@@ -483,7 +483,7 @@ impl From<&LandmarkPolicy> for LandmarkPolicyDto {
 }
 
 impl SmootherConfigDto {
-    /// Keyframe spacing when not given [s].
+    /// Keyframe spacing when not given \[s\].
     pub const DEFAULT_KEYFRAME_EVERY: f64 = 1.0;
 }
 

@@ -31,7 +31,7 @@ impl MemoryBudget {
         }
     }
 
-    /// The limit [bytes].
+    /// The limit \[bytes\].
     pub fn limit(&self) -> u64 {
         self.limit
     }

@@ -9,7 +9,7 @@
 //! - [`seqs`]: which client seqs a session has applied: duplicates told from late steps.
 //! - [`memory`]: the server-wide memory budget sessions and large reads count against.
 //! - [`journal`]: the input log, CRC-framed segment files written on the request's worker.
-//! - [`acks`]: the acknowledgement ledger: how far each session was acknowledged, and the
+//! - `acks`: the acknowledgement ledger: how far each session was acknowledged, and the
 //!   tombstones of deleted ones, so recovery can tell a lost tail from a quiet session.
 //! - [`store`]: durability — the journal, SQLite sessions and checkpoints, the group-committing
 //!   writer.

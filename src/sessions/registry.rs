@@ -61,7 +61,7 @@ pub struct Limits {
     /// How far a step's seq may be above the last applied one (the first seq above 0), so a
     /// stray `u64::MAX` cannot end a session's numbering (see [`super::seqs`]).
     pub max_seq_gap: u64,
-    /// The server-wide memory budget [bytes] for session state and large reads (see
+    /// The server-wide memory budget \[bytes\] for session state and large reads (see
     /// [`super::memory`]); `u64::MAX` for none.
     pub max_memory: u64,
 }
@@ -295,7 +295,7 @@ impl Registry {
     /// and kept in [`Registry::failed`]) and the others load. Blocking: call it before serving
     /// or from `spawn_blocking`.
     ///
-    /// Each session is checked against the acknowledgement ledger ([`super::acks`]): one that
+    /// Each session is checked against the acknowledgement ledger (`super::acks`): one that
     /// comes back with fewer batches than were acknowledged fails with fsync durability (its
     /// data kept) and is served but reported ([`RecoveryReport::short`], logged at WARN) with
     /// `os`; a session the ledger knows and the database does not stops the start with fsync

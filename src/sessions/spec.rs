@@ -28,7 +28,7 @@ pub struct SessionSpec {
 pub struct Fleet {
     /// The robots in state order; empty for a single-robot session.
     pub robots: Vec<RobotSpec>,
-    /// The reorder window [s]: a step is held until the newest stamp seen is at least this
+    /// The reorder window \[s\]: a step is held until the newest stamp seen is at least this
     /// much later than its own (or every robot has reported past it), then applied in stamp
     /// order. `0` applies each step on arrival, still refusing any older than the last applied.
     pub reorder_window: f64,
@@ -134,7 +134,7 @@ pub const MAX_NAME_LEN: usize = 256;
 /// ([`crate::slam::MAX_CONTROL`], [`crate::slam::MAX_MEASUREMENT`]) overflows in a step. A value
 /// outside them is refused with `invalid_config` (or `invalid_covariance`) naming the field.
 pub mod bounds {
-    /// `initial_pose` (and a robot's) `x`, `y` [m] and `theta` [rad]: `|v| ≤` this.
+    /// `initial_pose` (and a robot's) `x`, `y` \[m\] and `theta` \[rad\]: `|v| ≤` this.
     pub const POSE: f64 = 1e9;
     /// Entries of `initial_covariance` (and a robot's) [m², rad²]: `|v| ≤` this (σ ≤ 10⁶ m).
     pub const INITIAL_COVARIANCE: f64 = 1e12;
@@ -142,25 +142,25 @@ pub mod bounds {
     pub const POSE_NOISE: f64 = 1e6;
     /// Each of `motion.alphas`: `0 ≤ α ≤` this.
     pub const ALPHA: f64 = 1e3;
-    /// `motion.wheelbase` [m]: in `[WHEELBASE_MIN, WHEELBASE_MAX]`.
+    /// `motion.wheelbase` \[m\]: in `[WHEELBASE_MIN, WHEELBASE_MAX]`.
     pub const WHEELBASE_MIN: f64 = 1e-3;
     /// See [`WHEELBASE_MIN`].
     pub const WHEELBASE_MAX: f64 = 1e3;
-    /// `motion.encoder_offset`, `sensor.offset` x and y, a robot's `marker` [m]: `|v| ≤` this.
+    /// `motion.encoder_offset`, `sensor.offset` x and y, a robot's `marker` \[m\]: `|v| ≤` this.
     pub const MOUNT: f64 = 1e3;
-    /// `sensor.range_std` [m] and `sensor.bearing_std` [rad]: at least this.
+    /// `sensor.range_std` \[m\] and `sensor.bearing_std` \[rad\]: at least this.
     pub const STD_MIN: f64 = 1e-6;
-    /// `sensor.range_std` [m]: at most this.
+    /// `sensor.range_std` \[m\]: at most this.
     pub const RANGE_STD_MAX: f64 = 1e4;
     /// `sensor.range_std_per_m` [m/m]: `0 ≤ v ≤` this.
     pub const RANGE_STD_PER_M_MAX: f64 = 10.0;
-    /// `sensor.bearing_std` [rad]: at most this.
+    /// `sensor.bearing_std` \[rad\]: at most this.
     pub const BEARING_STD_MAX: f64 = 10.0;
-    /// `sensor.max_range` [m]: positive, at most this, or unlimited.
+    /// `sensor.max_range` \[m\]: positive, at most this, or unlimited.
     pub const MAX_RANGE: f64 = 1e6;
     /// `sensor.signature.std`: in `[STD_MIN, SIGNATURE_STD_MAX]`.
     pub const SIGNATURE_STD_MAX: f64 = 1e6;
-    /// `smoother.keyframe_every_s` [s] and `reorder_window` [s]: at most this.
+    /// `smoother.keyframe_every_s` \[s\] and `reorder_window` \[s\]: at most this.
     pub const SECONDS: f64 = 1e6;
     /// `landmarks.prune` hit, miss, threshold and max: `|v| ≤` this.
     pub const EVIDENCE: f64 = 1e6;

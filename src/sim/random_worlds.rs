@@ -35,7 +35,7 @@ use super::scenario::Scenario;
 use super::world::{Layout, World};
 use crate::slam::{AssociationMode, EkfSlam, FilterConfig, MotionModel, MotionNoise, SensorModel};
 
-/// A true landmark and a map landmark further apart than this are not the same [m].
+/// A true landmark and a map landmark further apart than this are not the same \[m\].
 pub const MATCH_RADIUS: f64 = 1.0;
 
 /// The targets a world must meet to pass.
@@ -52,29 +52,29 @@ pub const MIN_IN_ELLIPSE: f64 = 0.85;
 pub struct WorldSpec {
     /// Landmarks, uniform in the square.
     pub landmarks: usize,
-    /// Half the side of the square [m].
+    /// Half the side of the square \[m\].
     pub half_extent: f64,
-    /// Radius of the robot's circular path [m].
+    /// Radius of the robot's circular path \[m\].
     pub radius: f64,
     /// Steps for one lap.
     pub steps: usize,
-    /// Time per step [s].
+    /// Time per step \[s\].
     pub dt: f64,
     /// Thrun's α1..α4 of the velocity model.
     pub alphas: [f64; 4],
-    /// σr [m].
+    /// σr \[m\].
     pub range_std: f64,
-    /// σφ [rad].
+    /// σφ \[rad\].
     pub bearing_std: f64,
-    /// Sensor range [m].
+    /// Sensor range \[m\].
     pub max_range: f64,
-    /// Full field of view [rad].
+    /// Full field of view \[rad\].
     pub fov: f64,
     /// Mean false sightings per scan (Poisson, uniform in the field of view).
     pub clutter_rate: f64,
     /// Probability that a visible landmark is not reported.
     pub miss_prob: f64,
-    /// Standard deviation of the start pose the filter is given, on x and y [m] and θ [rad].
+    /// Standard deviation of the start pose the filter is given, on x and y \[m\] and θ \[rad\].
     pub start_std: f64,
 }
 
@@ -150,15 +150,15 @@ pub struct MapScore {
     pub matched: usize,
     /// Confirmed landmarks matched to no true landmark.
     pub spurious: usize,
-    /// Map RMSE over the matched landmarks, no alignment [m].
+    /// Map RMSE over the matched landmarks, no alignment \[m\].
     pub rmse_raw: f64,
-    /// The same after the SE(2) alignment that minimises it [m].
+    /// The same after the SE(2) alignment that minimises it \[m\].
     pub rmse_aligned: f64,
     /// Share of matched landmarks whose truth is inside their 95 % ellipse.
     pub in_ellipse: f64,
     /// Mean pose NEES (3 dof) along the path.
     pub pose_nees: f64,
-    /// Position RMSE along the path, no alignment [m].
+    /// Position RMSE along the path, no alignment \[m\].
     pub pose_rmse_raw: f64,
     /// The true landmarks matched (their indices in the world).
     #[serde(skip)]
@@ -170,7 +170,7 @@ pub struct MapScore {
 pub struct WorldResult {
     /// The world's seed.
     pub seed: u64,
-    /// The closest pair of true landmarks [m].
+    /// The closest pair of true landmarks \[m\].
     pub closest_pair: f64,
     /// Known correspondences, no clutter.
     pub known: MapScore,

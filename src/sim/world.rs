@@ -44,9 +44,9 @@ pub enum Layout {
     Scattered {
         /// Number of landmarks.
         count: usize,
-        /// Half the side of the square [m]; positive.
+        /// Half the side of the square \[m\]; positive.
         half_extent: f64,
-        /// Radius of the path [m]; positive.
+        /// Radius of the path \[m\]; positive.
         radius: f64,
     },
     /// A square lattice with one landmark at every multiple of `spacing` inside

@@ -149,9 +149,9 @@ impl Default for LandmarkPolicy {
 /// The sensor's visibility region, used to decide which landmarks could be seen.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct SensorRegion {
-    /// Largest range the sensor reports [m]; `f64::INFINITY` when unlimited.
+    /// Largest range the sensor reports \[m\]; `f64::INFINITY` when unlimited.
     pub max_range: f64,
-    /// Full field-of-view angle centred on the sensor axis [rad]; `2π` sees all around.
+    /// Full field-of-view angle centred on the sensor axis \[rad\]; `2π` sees all around.
     pub fov: f64,
 }
 
@@ -203,7 +203,7 @@ pub const MAX_CLONE_SLOTS: usize = 256;
 /// cross-covariances. The lag is `slots · keyframe_every`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct SmootherConfig {
-    /// Control time between keyframes [s], summed over the robot's controls' `dt`.
+    /// Control time between keyframes \[s\], summed over the robot's controls' `dt`.
     pub keyframe_every: f64,
     /// Keyframe poses kept per robot.
     pub slots: usize,

@@ -23,11 +23,11 @@ pub fn wrap_angle(a: f64) -> f64 {
 /// A planar pose: position in metres, heading in radians.
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct Pose2 {
-    /// Position along the world x axis [m].
+    /// Position along the world x axis \[m\].
     pub x: f64,
-    /// Position along the world y axis [m].
+    /// Position along the world y axis \[m\].
     pub y: f64,
-    /// Heading, counter-clockwise from the world x axis, in (−π, π] [rad].
+    /// Heading, counter-clockwise from the world x axis, in (−π, π] \[rad\].
     pub theta: f64,
 }
 

@@ -31,12 +31,12 @@ use super::geometry::{wrap_angle, Pose2};
 /// at the measured one.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct SensorModel {
-    /// Range standard deviation σr [m] (at zero range when `range_std_per_m` is set).
+    /// Range standard deviation σr \[m\] (at zero range when `range_std_per_m` is set).
     pub range_std: f64,
     /// Growth of σr with range [m/m]; `0` keeps σr constant.
     #[serde(default)]
     pub range_std_per_m: f64,
-    /// Bearing standard deviation σφ [rad].
+    /// Bearing standard deviation σφ \[rad\].
     pub bearing_std: f64,
     /// Pose of the sensor in the robot frame.
     pub offset: Pose2,
@@ -75,11 +75,11 @@ pub struct Placed {
     pub g_z: Matrix2<f64>,
 }
 
-/// Smallest squared sensor-landmark distance for which the bearing is defined [m²].
+/// Smallest squared sensor-landmark distance for which the bearing is defined \[m²\].
 pub const MIN_RANGE_SQ: f64 = 1e-12;
 
 impl SensorModel {
-    /// Range σ at range `range` [m].
+    /// Range σ at range `range` \[m\].
     pub fn range_std_at(&self, range: f64) -> f64 {
         if self.range_std_per_m == 0.0 {
             // Exactly the constant model's figure, bit for bit.
@@ -276,9 +276,9 @@ mod tests {
 /// One range-bearing sighting as a client reports it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Observation {
-    /// Range from the sensor [m], non-negative.
+    /// Range from the sensor \[m\], non-negative.
     pub range: f64,
-    /// Bearing in the sensor frame [rad], counter-clockwise from its forward axis.
+    /// Bearing in the sensor frame \[rad\], counter-clockwise from its forward axis.
     pub bearing: f64,
     /// The landmark's name when correspondences are known; `None` asks the filter to associate.
     pub landmark: Option<String>,

@@ -44,18 +44,18 @@ pub enum MotionModel {
 /// The geometry of an Ackermann-steered car.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct AckermannGeometry {
-    /// Distance between front and rear axle `L` [m]; must be positive.
+    /// Distance between front and rear axle `L` \[m\]; must be positive.
     pub wheelbase: f64,
-    /// Lateral offset `H` of the speed encoder from the rear-axle centre, left positive [m].
+    /// Lateral offset `H` of the speed encoder from the rear-axle centre, left positive \[m\].
     pub encoder_offset: f64,
 }
 
 /// One control input, in the form its model expects.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub enum Control {
-    /// `v` [m/s] and `w` [rad/s] held for `dt` [s].
+    /// `v` [m/s] and `w` [rad/s] held for `dt` \[s\].
     Velocity { v: f64, w: f64, dt: f64 },
-    /// First rotation, translation, second rotation [rad, m, rad]; `dt` [s] is the time the
+    /// First rotation, translation, second rotation [rad, m, rad]; `dt` \[s\] is the time the
     /// motion took (it scales the per-second pose noise).
     Odometry {
         rot1: f64,
@@ -63,7 +63,7 @@ pub enum Control {
         rot2: f64,
         dt: f64,
     },
-    /// Encoder speed [m/s] and steering angle [rad] held for `dt` [s].
+    /// Encoder speed [m/s] and steering angle \[rad\] held for `dt` \[s\].
     Ackermann { speed: f64, steer: f64, dt: f64 },
 }
 
@@ -90,7 +90,7 @@ impl Control {
         }
     }
 
-    /// The time this control spans [s].
+    /// The time this control spans \[s\].
     pub fn dt(&self) -> f64 {
         match *self {
             Control::Velocity { dt, .. }

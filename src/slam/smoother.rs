@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 /// it now (final once its slot is recycled).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Keyframe {
-    /// When it was taken (the step's stamp, or any clock the path's points share) [s].
+    /// When it was taken (the step's stamp, or any clock the path's points share) \[s\].
     pub t: f64,
     /// The filtered pose at `t`: what the clone started as.
     pub filtered: Pose2,

@@ -1,5 +1,5 @@
-//! The binary encoding of what the store keeps: batches (the input log, [`batch`]), session
-//! specs ([`spec`]) and checkpoints with their trajectory segments ([`checkpoint`]).
+//! The binary encoding of what the store keeps: batches (the input log, `batch`), session
+//! specs (`spec`) and checkpoints with their trajectory segments (`checkpoint`).
 //!
 //! Little-endian, length-prefixed, every `f64` as its exact bit pattern (JSON cannot carry the
 //! `∞` of an unlimited sensor range, and recovery must be bit-identical). Each record starts

@@ -33,7 +33,7 @@
 //! checksum", and every other session reads on). A damaged header is skipped by searching for
 //! the next valid one, and the records lost in between are reported. A record cut short at the
 //! end of the newest segment is a write the crash interrupted: it is cut off at open (whether
-//! it had been acknowledged is for the acknowledgement ledger, [`super::acks`], to say: the
+//! it had been acknowledged is for the acknowledgement ledger, `super::acks`, to say: the
 //! session it belonged to is then reported by recovery). A segment whose own header does not
 //! read (its magic damaged, or another data directory's) stops the open: what it held is
 //! unknown, and a new segment must not be written over it.
@@ -41,7 +41,7 @@
 //! # Bookkeeping and truncation
 //!
 //! The journal knows, per session, the first record it still needs (after the older of its two
-//! newest checkpoints: [`Marks`]). A segment is deleted once every session needs only records
+//! newest checkpoints: `Marks`). A segment is deleted once every session needs only records
 //! after it. A segment is closed once it holds [`SEGMENT_BYTES`] or a quarter of the log span,
 //! whichever comes first, so the journal stays within about 1.25 log spans.
 use std::collections::{BTreeMap, HashMap};
@@ -121,7 +121,7 @@ pub struct Scan {
     /// The journal id the segments carry (`None`: no readable segment).
     pub id: Option<u64>,
     /// Segments whose header does not read (damaged, or another journal's): what they hold
-    /// is unknown, so [`Journal::open`] refuses to go on over them.
+    /// is unknown, so `Journal::open` refuses to go on over them.
     pub unreadable: Vec<PathBuf>,
 }
 

@@ -19,7 +19,7 @@ pub struct StepInput {
     /// one at or below the last applied seq that was not refuses its batch (see
     /// [`crate::sessions::seqs`]).
     pub seq: Option<u64>,
-    /// Client time stamp [s], kept in the trajectory; the filter uses only `dt`.
+    /// Client time stamp \[s\], kept in the trajectory; the filter uses only `dt`.
     pub stamp: Option<f64>,
     /// The motion since the previous step, if any.
     pub control: Option<Control>,

@@ -1,7 +1,7 @@
 //! One session: a filter behind a short std mutex, applied to in FIFO order off the async
 //! workers, with a published snapshot so readers of pose and map never take the filter lock.
 //!
-//! With a [`Store`], a batch is validated, logged durably, and only then applied (see
+//! With a `Store`, a batch is validated, logged durably, and only then applied (see
 //! [`super::store`] for why that order keeps memory and disk in agreement); every
 //! `snapshot_every` batches the whole state is written as a [`Checkpoint`].
 //!
@@ -276,7 +276,7 @@ impl Session {
 
     /// Applies a batch whole or not at all, after every batch that arrived before it.
     ///
-    /// A light batch (see [`Session::is_light`]) runs on the calling async worker: it costs
+    /// A light batch (see `Session::is_light`) runs on the calling async worker: it costs
     /// less than handing it to another thread would, and with a store its log write is awaited
     /// without holding a thread. Anything heavier runs on the blocking pool, so a large map
     /// never stalls the async workers.

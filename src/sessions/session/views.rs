@@ -26,7 +26,7 @@ pub enum LandmarkStatus {
 pub struct LandmarkView {
     /// Its name.
     pub id: String,
-    /// World position [m].
+    /// World position \[m\].
     pub position: Vector2<f64>,
     /// 2×2 position covariance.
     pub covariance: Matrix2<f64>,

@@ -9,7 +9,7 @@
 //!   validated (seq, stamp, control, sightings; see [`super::codec`]). The filter is
 //!   deterministic, so the inputs *are* the state.
 //!
-//! - `journal/acks`: the acknowledgement ledger ([`super::acks`]): each session's last
+//! - `journal/acks`: the acknowledgement ledger (`super::acks`): each session's last
 //!   acknowledged batch, and the tombstones of deleted sessions, checked at start.
 //!
 //! `slamd.db` (WAL mode, schema 5) holds these tables:
@@ -263,7 +263,7 @@ fn unavailable(e: impl std::fmt::Display) -> StoreError {
 pub struct CheckpointRecord {
     /// Batches the state includes.
     pub upto: u64,
-    /// [`codec::encode_checkpoint`] of the state.
+    /// `codec::encode_checkpoint` of the state.
     pub body: Vec<u8>,
     /// New trajectory points: `(first index, last index, encoded points)`.
     pub segment: Option<(u64, u64, Vec<u8>)>,

@@ -57,9 +57,9 @@ pub enum InputError {
 pub struct RobotSighting {
     /// The robot seen (its index in the filter).
     pub robot: usize,
-    /// Range from the observer's sensor [m].
+    /// Range from the observer's sensor \[m\].
     pub range: f64,
-    /// Bearing in the observer's sensor frame [rad].
+    /// Bearing in the observer's sensor frame \[rad\].
     pub bearing: f64,
 }
 

@@ -10,7 +10,7 @@ use crate::slam::geometry::Pose2;
 /// One robot's ring of keyframe slots: which slot is oldest and when the next keyframe is due.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct CloneRing {
-    /// Control time since the start: the sum of the robot's controls' `dt` [s].
+    /// Control time since the start: the sum of the robot's controls' `dt` \[s\].
     pub clock: f64,
     /// `clock` at the newest keyframe.
     pub last: f64,

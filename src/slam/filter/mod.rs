@@ -91,7 +91,7 @@ use update::Matched;
 /// trial run (see [`EkfSlam::may_overflow`]): 150 orders of magnitude short of overflow.
 pub const SAFE_MAGNITUDE: f64 = 1e150;
 
-/// A control component times `max(dt, 1)`, or a `dt` [s], above which a batch gets a trial run
+/// A control component times `max(dt, 1)`, or a `dt` \[s\], above which a batch gets a trial run
 /// (see [`EkfSlam::may_overflow`]): no robot moves a kilometre or a kiloradian in one step.
 pub const SAFE_CONTROL: f64 = 1e3;
 
