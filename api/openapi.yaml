@@ -1379,11 +1379,13 @@ components:
           - 'null'
           format: double
           description: 'Unknown modes: a sighting may match inside it; default 0.99.'
+          default: 0.99
         mode:
           oneOf:
           - type: 'null'
           - $ref: '#/components/schemas/AssociationModeName'
             description: Default `known`.
+          default: known
         new_landmark_gate:
           type:
           - number
@@ -1392,12 +1394,14 @@ components:
           description: |-
             Unknown modes: beyond it for every landmark a sighting starts a new one; default
             0.9999; must not be below `match_gate`.
+          default: 0.9999
         outlier_gate:
           type:
           - number
           - 'null'
           format: double
           description: Sightings beyond it are `rejected`; default 0.9999, `1` disables the gate.
+          default: 0.9999
       additionalProperties: false
     BatchEventDto:
       type: object
@@ -1692,12 +1696,14 @@ components:
           description: |-
             Sightings a new feature needs before it joins the state: default 1 in `known` mode,
             3 in `nearest` and `jcbb`.
+          default: 1
           minimum: 0
         max_landmarks:
           type:
           - integer
           - 'null'
           description: Most landmarks in the state, default 2000 (bounded by the server's cap).
+          default: 2000
           minimum: 0
         provisional_max_misses:
           type:
@@ -1707,13 +1713,15 @@ components:
           description: |-
             Scans that should have seen a provisional feature but did not, beyond which it is
             forgotten (clutter does not recur); default 2.
+          default: 2
           minimum: 0
         provisional_timeout:
           type:
           - integer
           - 'null'
           format: int64
-          description: Steps a provisional feature survives unseen, default 50.
+          description: Steps a provisional feature survives unseen, default 10.
+          default: 10
           minimum: 0
         prune:
           oneOf:
@@ -1783,6 +1791,11 @@ components:
             type: number
             format: double
           description: Thrun's α1..α4 (4 values ≥ 0), default `[0.01, 0.001, 0.001, 0.01]`.
+          default:
+          - 0.01
+          - 0.001
+          - 0.001
+          - 0.01
         encoder_offset:
           type:
           - number
@@ -1794,11 +1807,22 @@ components:
           - type: 'null'
           - $ref: '#/components/schemas/MotionModelName'
             description: Default `velocity`.
+          default: velocity
         pose_noise:
           oneOf:
           - type: 'null'
           - $ref: '#/components/schemas/Vec'
             description: Pose-space noise density per second, 3×3 PSD over x, y, θ; default zero.
+          default:
+          - - 0.0
+            - 0.0
+            - 0.0
+          - - 0.0
+            - 0.0
+            - 0.0
+          - - 0.0
+            - 0.0
+            - 0.0
         wheelbase:
           type:
           - number
@@ -1875,14 +1899,17 @@ components:
           type: number
           format: double
           description: Heading [rad], counter-clockwise from world x, default 0.
+          default: 0.0
         x:
           type: number
           format: double
           description: '[m], default 0.'
+          default: 0.0
         y:
           type: number
           format: double
           description: '[m], default 0.'
+          default: 0.0
       additionalProperties: false
     PoseFormat:
       type: string
@@ -2396,12 +2423,14 @@ components:
           - 'null'
           format: double
           description: σφ [rad] > 0, default 0.02.
+          default: 0.02
         fov:
           type:
           - number
           - 'null'
           format: double
           description: Full field-of-view angle centred on the sensor axis, in (0, 2π]; default 2π.
+          default: 6.283185307179586
         max_range:
           type:
           - number
@@ -2413,12 +2442,17 @@ components:
           - type: 'null'
           - $ref: '#/components/schemas/PoseDto'
             description: Sensor pose in the robot frame; default the robot origin.
+          default:
+            theta: 0.0
+            x: 0.0
+            y: 0.0
         range_std:
           type:
           - number
           - 'null'
           format: double
           description: σr [m] > 0, default 0.1; with `range_std_per_m` the σ at zero range.
+          default: 0.1
         range_std_per_m:
           type:
           - number
@@ -2427,11 +2461,15 @@ components:
           description: |-
             Growth of σr with range [m per m] ≥ 0: `σr(r) = range_std + range_std_per_m · r`,
             evaluated at the predicted range; default 0 (constant σr).
+          default: 0.0
         signature:
           oneOf:
           - type: 'null'
           - $ref: '#/components/schemas/SignatureConfig'
             description: 'Default `{"mode": "ignore"}`.'
+          default:
+            mode: ignore
+            std: null
       additionalProperties: false
     SessionConfig:
       type: object
@@ -2444,26 +2482,52 @@ components:
           - type: 'null'
           - $ref: '#/components/schemas/AssociationSettings'
             description: Association and gates.
+          default:
+            match_gate: 0.99
+            mode: known
+            new_landmark_gate: 0.9999
+            outlier_gate: 0.9999
         initial_covariance:
           oneOf:
           - type: 'null'
           - $ref: '#/components/schemas/Vec'
             description: 3×3 PSD over x, y, θ; default zero (the start defines the map frame).
+          default:
+          - - 0.0
+            - 0.0
+            - 0.0
+          - - 0.0
+            - 0.0
+            - 0.0
+          - - 0.0
+            - 0.0
+            - 0.0
         initial_pose:
           oneOf:
           - type: 'null'
           - $ref: '#/components/schemas/PoseDto'
             description: Default the origin.
+          default:
+            theta: 0.0
+            x: 0.0
+            y: 0.0
         landmarks:
           oneOf:
           - type: 'null'
           - $ref: '#/components/schemas/LandmarksConfig'
             description: Landmark management and limits.
+          default:
+            confirm_after: 1
+            max_landmarks: 2000
+            provisional_max_misses: 2
+            provisional_timeout: 10
+            prune: null
         linearization:
           oneOf:
           - type: 'null'
           - $ref: '#/components/schemas/LinearizationName'
             description: Default `current`.
+          default: current
         max_landmarks:
           type:
           - integer
@@ -2475,6 +2539,25 @@ components:
           - type: 'null'
           - $ref: '#/components/schemas/MotionConfig'
             description: Motion model and noise.
+          default:
+            alphas:
+            - 0.01
+            - 0.001
+            - 0.001
+            - 0.01
+            encoder_offset: null
+            model: velocity
+            pose_noise:
+            - - 0.0
+              - 0.0
+              - 0.0
+            - - 0.0
+              - 0.0
+              - 0.0
+            - - 0.0
+              - 0.0
+              - 0.0
+            wheelbase: null
         name:
           type:
           - string
@@ -2500,6 +2583,19 @@ components:
           - type: 'null'
           - $ref: '#/components/schemas/SensorConfig'
             description: The sensor.
+          default:
+            bearing_std: 0.02
+            fov: 6.283185307179586
+            max_range: null
+            offset:
+              theta: 0.0
+              x: 0.0
+              y: 0.0
+            range_std: 0.1
+            range_std_per_m: 0.0
+            signature:
+              mode: ignore
+              std: null
         smoother:
           oneOf:
           - type: 'null'
@@ -2510,6 +2606,7 @@ components:
           - type: 'null'
           - $ref: '#/components/schemas/UpdateMode'
             description: Default `sequential`.
+          default: sequential
       additionalProperties: false
     SessionExport:
       type: object
@@ -2816,6 +2913,7 @@ components:
           - type: 'null'
           - $ref: '#/components/schemas/SignatureModeName'
             description: Default `ignore`.
+          default: ignore
         std:
           type:
           - number

@@ -154,11 +154,103 @@ fn list_problem_codes(doc: &mut utoipa::openapi::OpenApi) {
     }
 }
 
+/// The document: the annotations, with every session setting's default stated as its
+/// schema's `default` keyword ([`state_defaults`]).
+pub fn document() -> utoipa::openapi::OpenApi {
+    let mut doc = serde_json::to_value(ApiDoc::openapi()).expect("the document serializes");
+    unescape_units(&mut doc);
+    state_defaults(&mut doc);
+    serde_json::from_value(doc).expect("the document reads back")
+}
+
 /// The document as YAML (what `slamd openapi` prints and `api/openapi.yaml` holds).
 pub fn yaml() -> String {
-    ApiDoc::openapi()
+    document()
         .to_yaml()
         .unwrap_or_else(|e| format!("# could not render the document: {e}\n"))
+}
+
+/// Doc comments write units as `\[m\]` so rustdoc does not take them for links; the
+/// descriptions the comments become say `[m]`.
+fn unescape_units(v: &mut serde_json::Value) {
+    match v {
+        serde_json::Value::String(s) if s.contains("\\[") || s.contains("\\]") => {
+            *s = s.replace("\\[", "[").replace("\\]", "]");
+        }
+        serde_json::Value::Array(a) => a.iter_mut().for_each(unescape_units),
+        serde_json::Value::Object(m) => m.values_mut().for_each(unescape_units),
+        _ => {}
+    }
+}
+
+/// Writes what a session created with an empty body reports as its `config` into the
+/// `SessionConfig` schema as `default` keywords: the defaults are read off the code that
+/// resolves them, never typed twice. A property gets the default when the resolved value is
+/// not null; settings objects whose fields are all optional (`MotionConfig`, `SensorConfig`,
+/// …) are descended into, others (a pose, a matrix) get their whole value.
+fn state_defaults(doc: &mut serde_json::Value) {
+    let cfg = super::dto::SessionSpecDto::default();
+    let spec = cfg.to_spec().expect("the empty body is valid");
+    let fleet = super::robots::fleet(&cfg, &spec).expect("the empty body is valid");
+    let resolved = serde_json::to_value(super::dto::SessionSpecDto::resolved_with(&spec, &fleet))
+        .expect("the resolved settings serialize");
+    let schemas = doc["components"]["schemas"].take();
+    let mut schemas = match schemas {
+        serde_json::Value::Object(m) => m,
+        _ => return,
+    };
+    descend(&mut schemas, "SessionConfig", &resolved);
+    doc["components"]["schemas"] = serde_json::Value::Object(schemas);
+}
+
+fn descend(
+    schemas: &mut serde_json::Map<String, serde_json::Value>,
+    name: &str,
+    resolved: &serde_json::Value,
+) {
+    let Some(values) = resolved.as_object() else {
+        return;
+    };
+    let mut nested = Vec::new();
+    if let Some(props) = schemas
+        .get_mut(name)
+        .and_then(|s| s.get_mut("properties"))
+        .and_then(|p| p.as_object_mut())
+    {
+        for (key, value) in values {
+            let Some(prop) = props.get_mut(key).and_then(|p| p.as_object_mut()) else {
+                continue;
+            };
+            if value.is_null() {
+                continue;
+            }
+            prop.insert("default".into(), value.clone());
+            if let Some(target) = referenced(prop) {
+                nested.push((target, value.clone()));
+            }
+        }
+    }
+    for (target, value) in nested {
+        let all_optional = schemas
+            .get(&target)
+            .is_some_and(|s| s.get("properties").is_some() && s.get("required").is_none());
+        if all_optional {
+            descend(schemas, &target, &value);
+        }
+    }
+}
+
+/// The component a property refers to (`$ref`, or the non-null arm of a `oneOf`).
+fn referenced(prop: &serde_json::Map<String, serde_json::Value>) -> Option<String> {
+    let direct = prop.get("$ref").and_then(|r| r.as_str());
+    let arm = prop
+        .get("oneOf")
+        .and_then(|o| o.as_array())
+        .and_then(|arms| arms.iter().find_map(|a| a.get("$ref")?.as_str()));
+    direct
+        .or(arm)
+        .and_then(|r| r.strip_prefix("#/components/schemas/"))
+        .map(str::to_string)
 }
 
 #[cfg(test)]

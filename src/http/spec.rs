@@ -152,7 +152,7 @@ pub struct LandmarkPolicyDto {
     /// Sightings a new feature needs before it joins the state: default 1 in `known` mode,
     /// 3 in `nearest` and `jcbb`.
     pub confirm_after: Option<u32>,
-    /// Steps a provisional feature survives unseen, default 50.
+    /// Steps a provisional feature survives unseen, default 10.
     pub provisional_timeout: Option<u64>,
     /// Scans that should have seen a provisional feature but did not, beyond which it is
     /// forgotten (clutter does not recur); default 2.
