@@ -155,7 +155,7 @@ fn list_problem_codes(doc: &mut utoipa::openapi::OpenApi) {
 }
 
 /// The document: the annotations, with every session setting's default stated as its
-/// schema's `default` keyword ([`state_defaults`]).
+/// schema's `default` keyword (see `state_defaults`).
 pub fn document() -> utoipa::openapi::OpenApi {
     let mut doc = serde_json::to_value(ApiDoc::openapi()).expect("the document serializes");
     unescape_units(&mut doc);
