@@ -32,7 +32,9 @@ class Server:
             pytest.fail("SLAMD_BIN must name the slamd binary (cargo test sets it)")
         self.dir = tempfile.TemporaryDirectory(prefix="slamd-py-")
         self.port = _free_port()
-        self.url = f"{'https' if tls else 'http'}://localhost:{self.port}"
+        # Over TLS by a name the test certificate carries.
+        self.url = (f"https://localhost:{self.port}" if tls
+                    else f"http://127.0.0.1:{self.port}")
         cmd = [binary, "serve", "--addr", f"127.0.0.1:{self.port}",
                "--data-dir", os.path.join(self.dir.name, "data"), *args]
         context = None
