@@ -220,7 +220,10 @@ pub fn align_se2(pairs: &[(Vector2<f64>, Vector2<f64>)]) -> (Matrix2<f64>, Vecto
 }
 
 /// RMSE of `R e + t` against `g` over the pairs.
-fn rmse(pairs: &[(Vector2<f64>, Vector2<f64>)], (r, t): &(Matrix2<f64>, Vector2<f64>)) -> f64 {
+pub(crate) fn rmse(
+    pairs: &[(Vector2<f64>, Vector2<f64>)],
+    (r, t): &(Matrix2<f64>, Vector2<f64>),
+) -> f64 {
     if pairs.is_empty() {
         return 0.0;
     }

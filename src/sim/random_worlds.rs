@@ -29,7 +29,7 @@ use std::f64::consts::{PI, TAU};
 use nalgebra::{Matrix3, Vector2, Vector3};
 use serde::Serialize;
 
-use super::eval::align_se2;
+use super::eval::{align_se2, rmse};
 use super::run::Run;
 use super::scenario::Scenario;
 use super::world::{Layout, World};
@@ -336,24 +336,12 @@ pub fn score_map(
         .filter(|&&(t, m)| nees(landmarks[m].slot, &truths[t]) <= gate)
         .count();
     let align = align_se2(&pairs);
-    let rmse = |(r, t): &(nalgebra::Matrix2<f64>, Vector2<f64>)| {
-        if pairs.is_empty() {
-            0.0
-        } else {
-            (pairs
-                .iter()
-                .map(|(e, g)| (r * e + t - g).norm_squared())
-                .sum::<f64>()
-                / pairs.len() as f64)
-                .sqrt()
-        }
-    };
     MapScore {
         confirmed: landmarks.len(),
         matched: matched.len(),
         spurious: landmarks.len() - matched.len(),
-        rmse_raw: rmse(&(nalgebra::Matrix2::identity(), Vector2::zeros())),
-        rmse_aligned: rmse(&align),
+        rmse_raw: rmse(&pairs, &(nalgebra::Matrix2::identity(), Vector2::zeros())),
+        rmse_aligned: rmse(&pairs, &align),
         in_ellipse: ratio(inside, matched.len()),
         pose_nees: 0.0,
         pose_rmse_raw: 0.0,
