@@ -81,42 +81,7 @@ pub(crate) fn new_features(
             (p.m, p.g_z * sensor.noise(obs[oi].range) * p.g_z.transpose())
         })
         .collect();
-    let mut pairs = Vec::new();
-    // Fresh sightings gated against every provisional feature, in order, while the budget
-    // pays: a box test each (`e_k² ≤ gate · Σ_kk` is implied by `d² ≤ gate`), a distance for
-    // those inside their box.
-    let mut gated = 0;
-    let mut hits = Vec::new();
-    for (i, &oi) in fresh.iter().enumerate() {
-        if !budget.spend(f.provisional().len() as u64 * PAIR_TEST_COST) {
-            break;
-        }
-        hits.clear();
-        for (k, p) in f.provisional().iter().enumerate() {
-            if label_mode && p.label.is_some() && p.label != obs[oi].signature {
-                continue;
-            }
-            let e = placed[i].0 - p.position;
-            let c = placed[i].1 + p.covariance;
-            let slack = gate * (1.0 + 1e-6);
-            if e.x * e.x <= slack * c[(0, 0)] && e.y * e.y <= slack * c[(1, 1)] {
-                hits.push((k, e, c));
-            }
-        }
-        if !budget.spend(hits.len() as u64 * PAIR_COST) {
-            break;
-        }
-        for &(k, e, c) in &hits {
-            let Some(ch) = c.cholesky() else {
-                continue;
-            };
-            let d2 = e.dot(&ch.solve(&e));
-            if d2 <= gate {
-                pairs.push((i, k, d2));
-            }
-        }
-        gated += 1;
-    }
+    let (pairs, gated) = gate_provisional(f, obs, fresh, &placed, budget);
     let (chosen, undecided) = optimal_assignment(gated, &pairs, gate, budget);
     let mut out = Vec::with_capacity(fresh.len());
     let mut confirmed = Vec::new();
@@ -138,17 +103,7 @@ pub(crate) fn new_features(
             }
             Some(k) => {
                 let p = &mut f.provisional_mut()[k];
-                // Fuse the two position estimates (information form).
-                if let (Some(a), Some(b)) = (p.covariance.try_inverse(), cov.try_inverse()) {
-                    if let Some(c) = (a + b).try_inverse() {
-                        let position = c * (a * p.position + b * m);
-                        // A fused estimate that is not finite is not taken.
-                        if position.iter().chain(c.iter()).all(|v| v.is_finite()) {
-                            p.position = position;
-                            p.covariance = c;
-                        }
-                    }
-                }
+                p.fuse(m, cov);
                 p.sightings += 1;
                 p.last_seen = step;
                 p.misses = 0;
@@ -189,6 +144,71 @@ pub(crate) fn new_features(
         f.provisional_mut().remove(k);
     }
     out
+}
+
+/// Fresh sightings (placed as `placed`) gated against every provisional feature, in order,
+/// while the budget pays: a box test each (`e_k² ≤ gate · Σ_kk` is implied by `d² ≤ gate`), a
+/// distance for those inside their box. Returns the gated `(fresh index, feature, d²)` pairs
+/// and how many fresh sightings were gated.
+fn gate_provisional(
+    f: &EkfSlam,
+    obs: &[Observation],
+    fresh: &[usize],
+    placed: &[(Vector2<f64>, Matrix2<f64>)],
+    budget: &mut Budget,
+) -> (Vec<(usize, usize, f64)>, usize) {
+    let gate = chi2::quantile(f.config().association.match_gate, 2);
+    let label_mode = f.config().signature == SignatureMode::Label;
+    let mut pairs = Vec::new();
+    let mut gated = 0;
+    let mut hits = Vec::new();
+    for (i, &oi) in fresh.iter().enumerate() {
+        if !budget.spend(f.provisional().len() as u64 * PAIR_TEST_COST) {
+            break;
+        }
+        hits.clear();
+        for (k, p) in f.provisional().iter().enumerate() {
+            if label_mode && p.label.is_some() && p.label != obs[oi].signature {
+                continue;
+            }
+            let e = placed[i].0 - p.position;
+            let c = placed[i].1 + p.covariance;
+            let slack = gate * (1.0 + 1e-6);
+            if e.x * e.x <= slack * c[(0, 0)] && e.y * e.y <= slack * c[(1, 1)] {
+                hits.push((k, e, c));
+            }
+        }
+        if !budget.spend(hits.len() as u64 * PAIR_COST) {
+            break;
+        }
+        for &(k, e, c) in &hits {
+            let Some(ch) = c.cholesky() else {
+                continue;
+            };
+            let d2 = e.dot(&ch.solve(&e));
+            if d2 <= gate {
+                pairs.push((i, k, d2));
+            }
+        }
+        gated += 1;
+    }
+    (pairs, gated)
+}
+
+impl Provisional {
+    /// Fuses another estimate of the feature's position (information form); a fused estimate
+    /// that is not finite is not taken.
+    fn fuse(&mut self, m: Vector2<f64>, cov: Matrix2<f64>) {
+        if let (Some(a), Some(b)) = (self.covariance.try_inverse(), cov.try_inverse()) {
+            if let Some(c) = (a + b).try_inverse() {
+                let position = c * (a * self.position + b * m);
+                if position.iter().chain(c.iter()).all(|v| v.is_finite()) {
+                    self.position = position;
+                    self.covariance = c;
+                }
+            }
+        }
+    }
 }
 
 /// Adds a tentative landmark to the state from robot `r`'s sighting `oi` and tracks it in the

@@ -59,10 +59,27 @@ pub(super) fn file_head(journal: u64) -> [u8; FILE_HEAD] {
 
 /// Reads every segment in `dir` (a journal directory), oldest first. Changes nothing.
 pub fn scan(dir: &Path) -> io::Result<Scan> {
+    let names = segment_files(dir)?;
+    let mut out = Scan::default();
+    let last_index = names.len().saturating_sub(1);
+    for (i, (first, path)) in names.into_iter().enumerate() {
+        let bytes = match std::fs::read(&path) {
+            Ok(b) => b,
+            // Deleted (truncation) since the listing: it held nothing anyone needs.
+            Err(e) if e.kind() == io::ErrorKind::NotFound => continue,
+            Err(e) => return Err(e),
+        };
+        out.read_segment(first, path, &bytes, i == last_index);
+    }
+    Ok(out)
+}
+
+/// The segment files in `dir` (`<first seq>.log`), in order of their first record.
+fn segment_files(dir: &Path) -> io::Result<Vec<(u64, PathBuf)>> {
     let mut names: Vec<(u64, PathBuf)> = Vec::new();
     let entries = match std::fs::read_dir(dir) {
         Ok(e) => e,
-        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(Scan::default()),
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(names),
         Err(e) => return Err(e),
     };
     for entry in entries {
@@ -77,108 +94,123 @@ pub fn scan(dir: &Path) -> io::Result<Scan> {
         }
     }
     names.sort();
-    let mut out = Scan::default();
-    let last_index = names.len().saturating_sub(1);
-    for (i, (first, path)) in names.into_iter().enumerate() {
-        let bytes = match std::fs::read(&path) {
-            Ok(b) => b,
-            // Deleted (truncation) since the listing: it held nothing anyone needs.
-            Err(e) if e.kind() == io::ErrorKind::NotFound => continue,
-            Err(e) => return Err(e),
-        };
+    Ok(names)
+}
+
+impl Scan {
+    /// Reads one segment's records after those already read, reporting what is damaged.
+    /// `last`: the newest segment, the one a crash may have left short.
+    fn read_segment(&mut self, first: u64, path: PathBuf, bytes: &[u8], last: bool) {
+        if !self.header_readable(first, &path, bytes, last) {
+            return;
+        }
+        let valid_len = self.read_records(first, &path, bytes, last);
+        self.segments.push(Segment {
+            first,
+            path,
+            valid_len: valid_len as u64,
+            file_len: bytes.len() as u64,
+        });
+    }
+
+    /// Whether a segment's header is slamd's and this journal's; a segment whose header never
+    /// reached the disk is kept empty when it is the newest (the crash came while it was
+    /// being created) and reported otherwise.
+    fn header_readable(&mut self, first: u64, path: &Path, bytes: &[u8], last: bool) -> bool {
         let name = path.display();
+        let empty = |out: &mut Scan| {
+            out.segments.push(Segment {
+                first,
+                path: path.to_path_buf(),
+                valid_len: 0,
+                file_len: bytes.len() as u64,
+            })
+        };
         if bytes.len() < FILE_HEAD {
-            if i == last_index {
+            if last {
                 // Created, its header not yet written, when the process died.
-                out.segments.push(Segment {
-                    first,
-                    path: path.clone(),
-                    valid_len: 0,
-                    file_len: bytes.len() as u64,
-                });
+                empty(self);
             } else {
-                out.damage
+                self.damage
                     .push(format!("{name}: too short for a segment header"));
                 if bytes.iter().any(|b| *b != 0) {
-                    out.unreadable.push(path.clone());
+                    self.unreadable.push(path.to_path_buf());
                 }
             }
-            continue;
+            return false;
         }
-        if &bytes[..8] != MAGIC || u32_at(&bytes, 8) != VERSION {
+        if &bytes[..8] != MAGIC || u32_at(bytes, 8) != VERSION {
             // After a power loss a segment's size may have reached the disk and its bytes not
             // (`os` durability syncs a segment only once it is closed): a file of zeros held
             // nothing that can be read, and the sessions whose records are missing say so.
             let zeros = bytes.iter().all(|b| *b == 0);
-            if zeros && i == last_index {
-                out.segments.push(Segment {
-                    first,
-                    path: path.clone(),
-                    valid_len: 0,
-                    file_len: bytes.len() as u64,
-                });
-                continue;
-            }
-            if zeros {
-                out.damage.push(format!(
+            if zeros && last {
+                empty(self);
+            } else if zeros {
+                self.damage.push(format!(
                     "{name}: only zeros (its bytes never reached the disk)"
                 ));
-                continue;
+            } else {
+                self.damage.push(format!(
+                    "{name}: not a slamd journal segment (format {VERSION})"
+                ));
+                self.unreadable.push(path.to_path_buf());
             }
-            out.damage.push(format!(
-                "{name}: not a slamd journal segment (format {VERSION})"
-            ));
-            out.unreadable.push(path.clone());
-            continue;
+            return false;
         }
-        let id = u64_at(&bytes, 16);
-        match out.id {
+        let id = u64_at(bytes, 16);
+        match self.id {
             Some(j) if j != id => {
-                out.damage
+                self.damage
                     .push(format!("{name}: belongs to another journal; not read"));
-                out.unreadable.push(path.clone());
-                continue;
+                self.unreadable.push(path.to_path_buf());
+                false
             }
-            _ => out.id = Some(id),
+            _ => {
+                self.id = Some(id);
+                true
+            }
         }
+    }
+
+    /// Reads a segment's records (its header checked), resynchronising after damage; returns
+    /// the length of its readable prefix.
+    fn read_records(&mut self, first: u64, path: &Path, bytes: &[u8], last: bool) -> usize {
+        let name = path.display();
         let mut at = FILE_HEAD;
-        let mut prev = out.records.last().map(|r| r.seq);
+        let mut prev = self.records.last().map(|r| r.seq);
         let mut valid_len = at;
         while at < bytes.len() {
-            let next = record_at(&bytes, at).filter(|r| prev.is_none_or(|p| r.seq > p));
+            let next = record_at(bytes, at).filter(|r| prev.is_none_or(|p| r.seq > p));
             let Some(r) = next else {
                 // Lost framing: look for the next record that checks.
                 let found = (at + 1..bytes.len().saturating_sub(HEAD - 1)).find_map(|q| {
-                    record_at(&bytes, q)
+                    record_at(bytes, q)
                         .filter(|r| prev.is_none_or(|p| r.seq > p))
                         .map(|r| (q, r))
                 });
-                match found {
-                    Some((q, r)) => {
-                        out.damage.push(format!(
-                            "{name}: bytes {at}..{q} are unreadable (records {} to {} lost)",
-                            prev.map_or(first, |p| p + 1),
-                            r.seq - 1
+                let Some((q, r)) = found else {
+                    if !last {
+                        self.damage.push(format!(
+                            "{name}: its last {} bytes are unreadable",
+                            bytes.len() - at
                         ));
-                        // Reported: not again as a gap.
-                        prev = Some(r.seq - 1);
-                        at = q;
-                        continue;
                     }
-                    None => {
-                        if i != last_index {
-                            out.damage.push(format!(
-                                "{name}: its last {} bytes are unreadable",
-                                bytes.len() - at
-                            ));
-                        }
-                        break;
-                    }
-                }
+                    break;
+                };
+                self.damage.push(format!(
+                    "{name}: bytes {at}..{q} are unreadable (records {} to {} lost)",
+                    prev.map_or(first, |p| p + 1),
+                    r.seq - 1
+                ));
+                // Reported: not again as a gap.
+                prev = Some(r.seq - 1);
+                at = q;
+                continue;
             };
             if let Some(p) = prev {
                 if r.seq != p + 1 {
-                    out.damage.push(format!(
+                    self.damage.push(format!(
                         "{name}: records {} to {} are missing",
                         p + 1,
                         r.seq - 1
@@ -188,19 +220,13 @@ pub fn scan(dir: &Path) -> io::Result<Scan> {
             at += HEAD + r.body.len();
             valid_len = at;
             prev = Some(r.seq);
-            out.records.push(Record {
-                at: (out.segments.len(), r.at.1),
+            self.records.push(Record {
+                at: (self.segments.len(), r.at.1),
                 ..r
             });
         }
-        out.segments.push(Segment {
-            first,
-            path,
-            valid_len: valid_len as u64,
-            file_len: bytes.len() as u64,
-        });
+        valid_len
     }
-    Ok(out)
 }
 
 pub(super) fn sync_dir(dir: &Path) -> io::Result<()> {

@@ -59,6 +59,74 @@ use super::store::StoreCounters;
 mod error;
 mod format;
 mod marks;
+
+/// Opens the newest segment for appending, its torn tail cut off (said in `repaired`), or
+/// starts a new one when it has no header; returns the file, its first record and its
+/// length. `closed` loses the segment that stays open.
+fn reopen_tail(
+    dir: &Path,
+    id: u64,
+    segments: &[Segment],
+    next_seq: u64,
+    closed: &mut BTreeMap<u64, PathBuf>,
+    repaired: &mut Vec<String>,
+) -> Result<(File, u64, u64), JournalError> {
+    match segments.last() {
+        Some(s) if s.valid_len >= FILE_HEAD as u64 => {
+            closed.remove(&s.first);
+            let file = File::options()
+                .read(true)
+                .write(true)
+                .open(&s.path)
+                .map_err(JournalError::io(&s.path))?;
+            if s.file_len > s.valid_len {
+                repaired.push(format!(
+                    "{}: {} bytes after the last whole record cut off (a write the \
+                     crash interrupted; a session missing acknowledged batches is \
+                     reported by recovery)",
+                    s.path.display(),
+                    s.file_len - s.valid_len
+                ));
+                file.set_len(s.valid_len)
+                    .and_then(|()| file.sync_data())
+                    .map_err(JournalError::io(&s.path))?;
+            }
+            Ok((file, s.first, s.valid_len))
+        }
+        _ => {
+            if let Some(s) = segments.last() {
+                // A segment whose header was never written: start it again (under the
+                // next record's number, which is normally its own).
+                closed.remove(&s.first);
+                if s.first != next_seq {
+                    std::fs::remove_file(&s.path).map_err(JournalError::io(&s.path))?;
+                }
+            }
+            let file = create_segment(dir, id, next_seq, true).map_err(JournalError::io(dir))?;
+            Ok((file, next_seq, FILE_HEAD as u64))
+        }
+    }
+}
+
+/// Each session's marks from what the database knows (`seed`) and the records read: sessions
+/// the database no longer has (deleted) get none.
+fn marks_at_open(seed: &Seed, records: &[Record]) -> HashMap<SessionId, Marks> {
+    let mut sessions: HashMap<SessionId, Marks> = HashMap::new();
+    for id in &seed.sessions {
+        sessions.entry(*id).or_default();
+    }
+    for (id, upto) in &seed.checkpoints {
+        sessions.entry(*id).or_default().checkpointed(*upto);
+    }
+    // Records of sessions the database no longer has (deleted) are needed by nobody.
+    for r in records {
+        if let Some(m) = sessions.get_mut(&r.session) {
+            m.appended(r.n, r.seq);
+        }
+    }
+    sessions
+}
+
 #[cfg(test)]
 mod tests;
 
@@ -285,61 +353,21 @@ impl Journal {
             .iter()
             .map(|s| (s.first, s.path.clone()))
             .collect();
-        let (file, first, len) = match scan.segments.last() {
-            Some(s) if s.valid_len >= FILE_HEAD as u64 => {
-                closed.remove(&s.first);
-                let file = File::options()
-                    .read(true)
-                    .write(true)
-                    .open(&s.path)
-                    .map_err(JournalError::io(&s.path))?;
-                if s.file_len > s.valid_len {
-                    repaired.push(format!(
-                        "{}: {} bytes after the last whole record cut off (a write the \
-                         crash interrupted; a session missing acknowledged batches is \
-                         reported by recovery)",
-                        s.path.display(),
-                        s.file_len - s.valid_len
-                    ));
-                    file.set_len(s.valid_len)
-                        .and_then(|()| file.sync_data())
-                        .map_err(JournalError::io(&s.path))?;
-                }
-                (file, s.first, s.valid_len)
-            }
-            _ => {
-                if let Some(s) = scan.segments.last() {
-                    // A segment whose header was never written: start it again (under the
-                    // next record's number, which is normally its own).
-                    closed.remove(&s.first);
-                    if s.first != next_seq {
-                        std::fs::remove_file(&s.path).map_err(JournalError::io(&s.path))?;
-                    }
-                }
-                let file =
-                    create_segment(dir, id, next_seq, true).map_err(JournalError::io(dir))?;
-                (file, next_seq, FILE_HEAD as u64)
-            }
-        };
+        let (file, first, len) = reopen_tail(
+            dir,
+            id,
+            &scan.segments,
+            next_seq,
+            &mut closed,
+            &mut repaired,
+        )?;
         let records_in_open = scan
             .records
             .iter()
             .rev()
             .take_while(|r| r.seq >= first)
             .count() as u64;
-        let mut sessions: HashMap<SessionId, Marks> = HashMap::new();
-        for id in &seed.sessions {
-            sessions.entry(*id).or_default();
-        }
-        for (id, upto) in &seed.checkpoints {
-            sessions.entry(*id).or_default().checkpointed(*upto);
-        }
-        // Records of sessions the database no longer has (deleted) are needed by nobody.
-        for r in &scan.records {
-            if let Some(m) = sessions.get_mut(&r.session) {
-                m.appended(r.n, r.seq);
-            }
-        }
+        let sessions = marks_at_open(seed, &scan.records);
         let (synced_tx, _) = tokio::sync::watch::channel(Synced {
             upto: next_seq - 1,
             failed: None,
