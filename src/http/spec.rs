@@ -478,14 +478,7 @@ impl LandmarkPolicyDto {
             (a, b) => a.or(b).unwrap_or(DEFAULT_MAX_LANDMARKS),
         };
         let initiation = self.initiation.map_or(d.initiation, Initiation::from);
-        // A tentative feature's early sightings are used whatever `confirm_after` is, so it
-        // only sets how much evidence clutter must fake: 5 (measured over 50 random worlds,
-        // `slamd eval random-worlds`), against 3 for the provisional list.
-        let default_confirm = match (mode, initiation) {
-            (AssociationMode::Known, _) => 1,
-            (_, Initiation::Tentative) => 5,
-            _ => 3,
-        };
+        let default_confirm = LandmarkPolicy::default_confirm_after(mode, initiation);
         Ok(LandmarkPolicy {
             confirm_after: or(self.confirm_after, default_confirm),
             provisional_timeout: or(self.provisional_timeout, d.provisional_timeout),

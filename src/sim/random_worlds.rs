@@ -34,7 +34,8 @@ use super::run::Run;
 use super::scenario::Scenario;
 use super::world::{Layout, World};
 use crate::slam::{
-    AssociationMode, EkfSlam, FilterConfig, Initiation, MotionModel, MotionNoise, SensorModel,
+    AssociationMode, EkfSlam, FilterConfig, Initiation, LandmarkPolicy, MotionModel, MotionNoise,
+    SensorModel,
 };
 
 /// A true landmark and a map landmark further apart than this are not the same \[m\].
@@ -438,11 +439,12 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
         let match_gate = args.match_gate;
         let confirm_after = args.confirm_after;
         let configure = move |m: AssociationMode, mut c: FilterConfig| {
-            if let Some(n) = confirm_after.filter(|_| m != AssociationMode::Known) {
-                c.landmarks.confirm_after = n;
-            }
             if let Some(i) = initiation {
                 c.landmarks.initiation = i;
+                c.landmarks.confirm_after = LandmarkPolicy::default_confirm_after(m, i);
+            }
+            if let Some(n) = confirm_after.filter(|_| m != AssociationMode::Known) {
+                c.landmarks.confirm_after = n;
             }
             if let Some(g) = match_gate {
                 c.association.match_gate = g;
@@ -610,11 +612,10 @@ mod tests {
     fn tentative_initiation_maps_closer_to_the_known_run_than_the_provisional_list() {
         let spec = WorldSpec::default();
         let seeds: Vec<u64> = (1..=8).collect();
-        let tentative = |_: AssociationMode, mut c: FilterConfig| {
+        let tentative = |m: AssociationMode, mut c: FilterConfig| {
             c.landmarks.initiation = Initiation::Tentative;
-            if c.association.mode != AssociationMode::Known {
-                c.landmarks.confirm_after = 5;
-            }
+            c.landmarks.confirm_after =
+                LandmarkPolicy::default_confirm_after(m, Initiation::Tentative);
             c
         };
         let base = evaluate_all(&spec, &seeds, AssociationMode::Nearest);

@@ -211,11 +211,10 @@ impl Scenario {
                 ..AssociationConfig::default()
             },
             landmarks: LandmarkPolicy {
-                confirm_after: if mode == crate::slam::AssociationMode::Known {
-                    1
-                } else {
-                    3
-                },
+                confirm_after: LandmarkPolicy::default_confirm_after(
+                    mode,
+                    LandmarkPolicy::default().initiation,
+                ),
                 ..LandmarkPolicy::default()
             },
             ..FilterConfig::default()

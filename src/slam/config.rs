@@ -154,6 +154,21 @@ impl Default for PrunePolicy {
     }
 }
 
+impl LandmarkPolicy {
+    /// Sightings a feature needs to be confirmed when the session does not say: 1 with known
+    /// correspondences (a name is evidence enough), 3 on the provisional list, 5 for a
+    /// tentative feature. A tentative feature's early sightings are used whatever this is, so
+    /// it only sets how much evidence clutter must fake (5: measured over 50 random worlds,
+    /// `slamd eval random-worlds`).
+    pub fn default_confirm_after(mode: AssociationMode, initiation: Initiation) -> u32 {
+        match (mode, initiation) {
+            (AssociationMode::Known, _) => 1,
+            (_, Initiation::Tentative) => 5,
+            _ => 3,
+        }
+    }
+}
+
 impl Default for LandmarkPolicy {
     fn default() -> Self {
         Self {
