@@ -13,8 +13,8 @@ use crate::sessions::{
     StateCopy, StepInput, StepStatus,
 };
 use crate::slam::{
-    chi2, Control, MotionModel, Observation, Pose2, RejectReason, RobotSighting, SightingOutcome,
-    SightingStatus,
+    geometry::Ellipse, Control, MotionModel, Observation, Pose2, RejectReason, RobotSighting,
+    SightingOutcome, SightingStatus,
 };
 
 /// A row-major matrix.
@@ -701,20 +701,14 @@ pub struct EllipseDto {
 }
 
 impl EllipseDto {
-    /// The ellipse of a 2×2 covariance, from its closed-form eigen decomposition. Finite for
-    /// every finite covariance (the filter keeps every covariance finite): no squared
-    /// differences that could overflow, square roots of clamped values.
+    /// The 95 % ellipse of a 2×2 covariance ([`Ellipse::of`]).
     pub fn of(c: &Matrix2<f64>) -> Self {
-        let k = chi2::quantile(0.95, 2);
-        let (a, b, d) = (c[(0, 0)], 0.5 * c[(0, 1)] + 0.5 * c[(1, 0)], c[(1, 1)]);
-        let mid = 0.5 * a + 0.5 * d;
-        let rad = (0.5 * a - 0.5 * d).hypot(b);
-        let axis = |l: f64| k.sqrt() * l.max(0.0).sqrt();
+        let e = Ellipse::of(c);
         Self {
-            confidence: 0.95,
-            semi_major: axis(mid + rad),
-            semi_minor: axis(mid - rad),
-            angle: 0.5 * b.atan2(0.5 * a - 0.5 * d),
+            confidence: e.confidence,
+            semi_major: e.semi_major,
+            semi_minor: e.semi_minor,
+            angle: e.angle,
         }
     }
 }

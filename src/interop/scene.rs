@@ -14,7 +14,7 @@
 //! `k` is the robot's index in state order (a fleet's robot names are free text, a frame id
 //! is not); each robot entity carries its name in its metadata. The planar state is drawn at
 //! z = 0 with yaw-only orientations. Ellipses are 95 % confidence regions
-//! ([`EllipseDto::of`], the same figures `/map` reports) drawn as flattened spheres.
+//! ([`Ellipse::of`], the same figures `/map` reports) drawn as flattened spheres.
 //!
 //! Times: a step's time is its stamp, or for a step without one the sum of the `dt` of every
 //! step from the start (the trajectory point's `elapsed`): [`step_time`], the one place of that
@@ -27,8 +27,8 @@ use foxglove::messages::{
 };
 use nalgebra::{Matrix2, Matrix3};
 
-use crate::http::dto::EllipseDto;
 use crate::sessions::{LandmarkStatus, LandmarkView, MapSnapshot, TrajectoryPoint};
+use crate::slam::geometry::Ellipse;
 use crate::slam::{Observation, Pose2};
 
 /// The fixed world frame.
@@ -145,7 +145,7 @@ pub fn pose(p: &Pose2) -> Pose {
 /// The flattened sphere of the 95 % ellipse of a position covariance centred at (x, y): diameters
 /// twice the semi-axes, rotated to the major axis.
 pub fn ellipse_sphere(x: f64, y: f64, covariance: &Matrix2<f64>, color: Color) -> SpherePrimitive {
-    let e = EllipseDto::of(covariance);
+    let e = Ellipse::of(covariance);
     SpherePrimitive {
         pose: Some(planar_pose(x, y, e.angle)),
         size: Some(Vector3 {

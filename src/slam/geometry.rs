@@ -70,6 +70,40 @@ impl Pose2 {
     }
 }
 
+/// The confidence ellipse of a 2×2 position covariance: where the true position lies with
+/// probability `confidence` under the Gaussian.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Ellipse {
+    /// The probability the ellipse holds (0.95).
+    pub confidence: f64,
+    /// `√(χ²₂(confidence) λ_max)` \[m\].
+    pub semi_major: f64,
+    /// `√(χ²₂(confidence) λ_min)` \[m\].
+    pub semi_minor: f64,
+    /// Angle of the major axis from world x \[rad\], in (−π/2, π/2].
+    pub angle: f64,
+}
+
+impl Ellipse {
+    /// The 95 % ellipse of `c`, from its closed-form eigen decomposition. Finite for every
+    /// finite covariance (the filter keeps every covariance finite): no squared differences
+    /// that could overflow, square roots of clamped values.
+    pub fn of(c: &nalgebra::Matrix2<f64>) -> Self {
+        let confidence = 0.95;
+        let k = super::chi2::quantile(confidence, 2);
+        let (a, b, d) = (c[(0, 0)], 0.5 * c[(0, 1)] + 0.5 * c[(1, 0)], c[(1, 1)]);
+        let mid = 0.5 * a + 0.5 * d;
+        let rad = (0.5 * a - 0.5 * d).hypot(b);
+        let axis = |l: f64| k.sqrt() * l.max(0.0).sqrt();
+        Self {
+            confidence,
+            semi_major: axis(mid + rad),
+            semi_minor: axis(mid - rad),
+            angle: 0.5 * b.atan2(0.5 * a - 0.5 * d),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
