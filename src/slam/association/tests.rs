@@ -547,3 +547,57 @@ fn jcbb_joint_distance_has_the_signature_row() {
     let planar = joint_d2_direct(&f, &cands, &obs, &[(0, 0), (1, 5 % cands.len())]);
     assert!((planar - search.d2[2]).abs() > 1e-6 * planar, "{planar}");
 }
+
+/// The clutter-aware gate against its definition, solved numerically: the `d²` at which a
+/// sighting's Gaussian density in range-bearing coordinates equals clutter's (uniform over the
+/// sensor's area, so `λ·r/A` per unit of range and bearing), clamped between the two gates.
+#[test]
+fn the_clutter_aware_gate_is_where_a_sighting_is_as_likely_as_clutter() {
+    use super::gating::Thresholds;
+    let (rate, area) = (1.0, 0.5 * std::f64::consts::PI * 64.0);
+    let clutter = -2.0 * (std::f64::consts::TAU * rate / area).ln();
+    let t = Thresholds {
+        match_t: chi2::quantile(0.99, 2),
+        new_t: chi2::quantile(0.999_999, 2),
+        clutter: Some(clutter),
+    };
+    for (sr, sb, range) in [
+        (0.1_f64, 0.02_f64, 5.0_f64),
+        (0.3, 0.05, 2.0),
+        (0.02, 0.004, 7.5),
+        (1.0, 0.3, 1.0),
+    ] {
+        let s = nalgebra::Matrix2::new(sr * sr, 0.3 * sr * sb, 0.3 * sr * sb, sb * sb);
+        let det: f64 = s.determinant();
+        let density = |d2: f64| (-0.5 * d2).exp() / (std::f64::consts::TAU * det.sqrt());
+        let clutter_density = rate * range / area;
+        // Bisection on density(d²) = clutter_density (density falls with d²).
+        let (mut lo, mut hi) = (0.0, 400.0);
+        for _ in 0..200 {
+            let mid = 0.5 * (lo + hi);
+            if density(mid) > clutter_density {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        let expected = lo.clamp(t.match_t, t.new_t);
+        let gate = t.match_gate(det.ln(), range, true);
+        assert!(
+            (gate - expected).abs() < 1e-9,
+            "{sr} {sb} {range}: {gate} vs {expected}"
+        );
+        // With the signature as state (3-D innovations) the fixed gate is kept.
+        assert_eq!(t.match_gate(det.ln(), range, false), t.match_t);
+    }
+    // A sharp sighting where clutter is thin gets a gate past the fixed one; a vague one does
+    // not go below it.
+    let sharp = nalgebra::Matrix2::<f64>::new(1e-4, 0.0, 0.0, 1e-5)
+        .determinant()
+        .ln();
+    assert!(t.match_gate(sharp, 3.0, true) > t.match_t);
+    assert_eq!(t.match_gate(10.0, 3.0, true), t.match_t);
+    // Without a clutter estimate (provisional initiation) the gate is the fixed one.
+    let fixed = Thresholds { clutter: None, ..t };
+    assert_eq!(fixed.match_gate(sharp, 3.0, true), t.match_t);
+}
