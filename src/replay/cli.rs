@@ -484,6 +484,37 @@ async fn run_mrclam(args: &MrclamArgs) -> Result<(), ReplayError> {
     Ok(())
 }
 
+/// Prints and returns each robot's systematic odometry error ([`mrclam::calibration_fit`]).
+fn print_calibration(datasets: &[Dataset]) -> Vec<mrclam::CalibrationFit> {
+    println!("odometry against the truth over back-to-back windows: slope of the integrated turn on the true one");
+    println!("| robot | Δ [s] | windows | angular slope | with bias: slope, bias [rad/s] | linear slope | first-minute excess [rad] | turn error rms, calibrated [rad] |");
+    println!("|---|---|---|---|---|---|---|---|");
+    let mut fits = Vec::new();
+    for d in datasets {
+        for &w in &mrclam::CALIBRATION_WINDOWS {
+            let Some(f) = mrclam::calibration_fit(d, w) else {
+                continue;
+            };
+            println!(
+                "| {} | {} | {} | {:.3} | {:.3}, {:+.4} | {:.3} | {:.2} | {:.3}, {:.3} |",
+                f.robot,
+                f.seconds,
+                f.windows,
+                f.angular_slope,
+                f.angular_slope_with_bias,
+                f.angular_bias,
+                f.linear_slope,
+                f.first_minute_excess,
+                f.turn_error_rms,
+                f.turn_error_rms_calibrated
+            );
+            fits.push(f);
+        }
+    }
+    println!();
+    fits
+}
+
 fn analyze(args: &MrclamArgs, datasets: &[Dataset]) -> Result<(), ReplayError> {
     let mut all: Vec<Analysis> = datasets
         .iter()
@@ -569,8 +600,12 @@ fn analyze(args: &MrclamArgs, datasets: &[Dataset]) -> Result<(), ReplayError> {
             m.white_std, m.white_std_per_m, m.range_iat, m.range_std, m.range_std_per_m
         );
     }
+    let calibration = print_calibration(datasets);
     let path = args.out.join("mrclam-analysis.json");
     write_json(&path, &all)?;
+    println!("wrote {}", path.display());
+    let path = args.out.join("mrclam-calibration.json");
+    write_json(&path, &calibration)?;
     println!("wrote {}", path.display());
     Ok(())
 }

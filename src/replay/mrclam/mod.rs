@@ -23,10 +23,12 @@
 //! other tools that read TUM trajectories.
 
 mod analysis;
+mod calibration;
 mod settings;
 pub mod tum;
 
 pub use analysis::*;
+pub use calibration::*;
 pub use settings::*;
 
 use std::collections::HashMap;
