@@ -1916,6 +1916,13 @@ components:
           - 0.001
           - 0.001
           - 0.01
+        calibration:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/OdometryCalibrationConfig'
+            description: |-
+              Online odometry calibration: per robot a linear scale, an angular scale and an angular
+              bias in the state. Default on in `nearest` and `jcbb` sessions, off in `known` ones.
         encoder_offset:
           type:
           - number
@@ -2018,6 +2025,38 @@ components:
           - 'null'
           format: double
           description: As in a step.
+      additionalProperties: false
+    OdometryCalibrationConfig:
+      type: object
+      description: Online odometry calibration settings.
+      properties:
+        enabled:
+          type:
+          - boolean
+          - 'null'
+          description: |-
+            On or off; default on in `nearest` and `jcbb` sessions, off in `known` ones (which are
+            then exactly the book's EKF).
+        prior_std:
+          type:
+          - array
+          - 'null'
+          items:
+            type: number
+            format: double
+          description: |-
+            Prior σ of the linear scale error, the angular scale error and the angular bias
+            [rad/s] (3 values ≥ 0; 0 pins one at 0); default `[0.05, 0, 0.001]`.
+        random_walk:
+          type:
+          - array
+          - 'null'
+          items:
+            type: number
+            format: double
+          description: |-
+            Their random-walk variance densities per second (3 values ≥ 0); default
+            `[1e-6, 0, 1e-9]`.
       additionalProperties: false
     PoseDto:
       type: object

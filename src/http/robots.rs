@@ -63,6 +63,11 @@ impl RobotSpecDto {
     fn to_domain(&self, session: &SessionSpec) -> Result<RobotSpec, ApiError> {
         let f = &session.filter;
         let (motion, motion_noise) = match &self.motion {
+            Some(m) if m.calibration.is_some() => {
+                return Err(ApiError::invalid_config(
+                    "robots.motion.calibration: the calibration setting is the session's (every robot gets its own states)",
+                ))
+            }
             Some(m) => m.to_domain()?,
             None => (f.motion, f.motion_noise),
         };

@@ -18,8 +18,9 @@ use super::error::ApiError;
 use crate::sessions::{Fleet, SessionSpec};
 use crate::slam::{
     AckermannGeometry, AssociationConfig, AssociationMode, FilterConfig, Initiation,
-    LandmarkPolicy, Linearization, MotionModel, MotionNoise, Pose2, PrunePolicy, SensorModel,
-    SensorRegion, SignatureMode, SmootherConfig, UpdateOrder, MAX_CLONE_SLOTS,
+    LandmarkPolicy, Linearization, MotionModel, MotionNoise, OdometryCalibration, Pose2,
+    PrunePolicy, SensorModel, SensorRegion, SignatureMode, SmootherConfig, UpdateOrder,
+    MAX_CLONE_SLOTS,
 };
 
 /// Service default for `landmarks.max_landmarks`: P then stays under 8·4003² B ≈ 128 MB.
@@ -52,6 +53,66 @@ pub struct MotionDto {
     pub wheelbase: Option<f64>,
     /// Ackermann only: lateral offset of the speed encoder, left positive \[m\]; default 0.
     pub encoder_offset: Option<f64>,
+    /// Online odometry calibration: per robot a linear scale, an angular scale and an angular
+    /// bias in the state. Default on in `nearest` and `jcbb` sessions, off in `known` ones.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<CalibrationDto>,
+}
+
+/// Online odometry calibration settings.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+#[schema(as = OdometryCalibrationConfig)]
+pub struct CalibrationDto {
+    /// On or off; default on in `nearest` and `jcbb` sessions, off in `known` ones (which are
+    /// then exactly the book's EKF).
+    pub enabled: Option<bool>,
+    /// Prior σ of the linear scale error, the angular scale error and the angular bias
+    /// \[rad/s\] (3 values ≥ 0; 0 pins one at 0); default `[0.05, 0, 0.001]`.
+    pub prior_std: Option<Vec<f64>>,
+    /// Their random-walk variance densities per second (3 values ≥ 0); default
+    /// `[1e-6, 0, 1e-9]`.
+    pub random_walk: Option<Vec<f64>>,
+}
+
+impl CalibrationDto {
+    /// The domain setting of a session associating by `mode`: `None` when off.
+    pub(crate) fn to_domain(
+        dto: Option<&CalibrationDto>,
+        mode: AssociationMode,
+    ) -> Result<Option<OdometryCalibration>, ApiError> {
+        let default_on = mode != AssociationMode::Known;
+        let dto = dto.cloned().unwrap_or_default();
+        if !dto.enabled.unwrap_or(default_on) {
+            return Ok(None);
+        }
+        let d = OdometryCalibration::default();
+        let three = |what: &str, v: &Option<Vec<f64>>, default: [f64; 3]| match v {
+            None => Ok(default),
+            Some(v) => <[f64; 3]>::try_from(v.as_slice()).map_err(|_| {
+                ApiError::invalid_config(format!("motion.calibration.{what}: exactly 3 values"))
+            }),
+        };
+        Ok(Some(OdometryCalibration {
+            prior_std: three("prior_std", &dto.prior_std, d.prior_std)?,
+            random_walk: three("random_walk", &dto.random_walk, d.random_walk)?,
+        }))
+    }
+
+    /// The fully resolved wire form.
+    pub fn resolved(c: Option<&OdometryCalibration>) -> Self {
+        match c {
+            None => Self {
+                enabled: Some(false),
+                ..Self::default()
+            },
+            Some(c) => Self {
+                enabled: Some(true),
+                prior_std: Some(c.prior_std.to_vec()),
+                random_walk: Some(c.random_walk.to_vec()),
+            },
+        }
+    }
 }
 
 /// What signatures mean.
@@ -343,6 +404,7 @@ impl MotionDto {
             pose_noise: Some(rows(&noise.pose_noise)),
             wheelbase,
             encoder_offset,
+            calibration: None,
         }
     }
 }
@@ -564,6 +626,10 @@ impl SessionSpecDto {
             .unwrap_or_default()
             .to_domain(association.mode, self.max_landmarks)?;
         let smoother = self.smoother.map(SmootherConfig::try_from).transpose()?;
+        let calibration = CalibrationDto::to_domain(
+            self.motion.as_ref().and_then(|m| m.calibration.as_ref()),
+            association.mode,
+        )?;
         let initial_covariance = match &self.initial_covariance {
             None => Matrix3::zeros(),
             Some(m) => matrix3("initial_covariance", m)?,
@@ -581,6 +647,7 @@ impl SessionSpecDto {
                 association,
                 landmarks,
                 smoother,
+                calibration,
             },
             initial_pose: self.initial_pose.unwrap_or_default().into(),
             initial_covariance,
@@ -599,7 +666,14 @@ impl SessionSpecDto {
             name: spec.name.clone(),
             initial_pose: Some(spec.initial_pose.into()),
             initial_covariance: Some(rows(&spec.initial_covariance)),
-            motion: Some(MotionDto::resolved(&f.motion, &f.motion_noise)),
+            motion: Some(MotionDto {
+                // Absent where it is the default's "off" (a `known` session without it), so
+                // those sessions read back as they did before the option existed.
+                calibration: (f.calibration.is_some()
+                    || f.association.mode != AssociationMode::Known)
+                    .then(|| CalibrationDto::resolved(f.calibration.as_ref())),
+                ..MotionDto::resolved(&f.motion, &f.motion_noise)
+            }),
             sensor: Some(SensorDto::resolved(&f.sensor, &f.region, Some(f.signature))),
             association: Some((&f.association).into()),
             landmarks: Some((&f.landmarks).into()),

@@ -102,6 +102,16 @@ pub struct MrclamArgs {
     /// Pose noise density per second, the diagonal over x, y, θ: `qx,qy,qθ` [m²/s, rad²/s].
     #[arg(long, value_parser = parse_diagonal, value_name = "QX,QY,QTHETA")]
     pub pose_noise: Option<[f64; 3]>,
+    /// Turn the online odometry calibration (on in the MRCLAM default) off.
+    #[arg(long)]
+    pub no_calibration: bool,
+    /// Odometry calibration prior σ of the linear scale, angular scale and angular bias
+    /// [1, 1, rad/s] (turns the calibration on).
+    #[arg(long, value_parser = parse_diagonal, value_name = "SV,SW,BW")]
+    pub calibration_prior: Option<[f64; 3]>,
+    /// Odometry calibration random-walk densities of the same, per second (turns it on).
+    #[arg(long, value_parser = parse_diagonal, value_name = "QV,QW,QB")]
+    pub calibration_walk: Option<[f64; 3]>,
     /// Leave out sightings beyond this range \[m\] (the camera's range noise grows with range).
     #[arg(long)]
     pub max_range: Option<f64>,
@@ -281,6 +291,17 @@ pub fn session_config(
             if let (Some(s), Some(k)) = (&mut c.smoother, args.keyframe_every) {
                 s.keyframe_every_s = Some(k);
             }
+        }
+    }
+    if args.no_calibration || args.calibration_prior.is_some() || args.calibration_walk.is_some() {
+        let m = c.motion.get_or_insert_with(Default::default);
+        let cal = m.calibration.get_or_insert_with(Default::default);
+        cal.enabled = Some(!args.no_calibration);
+        if let Some(p) = args.calibration_prior {
+            cal.prior_std = Some(p.to_vec());
+        }
+        if let Some(w) = args.calibration_walk {
+            cal.random_walk = Some(w.to_vec());
         }
     }
     if let Some(q) = args.pose_noise {

@@ -274,6 +274,13 @@ impl SessionSpec {
                 "smoother: keyframe_every_s must be in (0, 1e6], and 1 to 256 keyframes kept",
             )?;
         }
+        if let Some(c) = f.calibration {
+            require(
+                c.prior_std.iter().all(|v| (0.0..=1e3).contains(v))
+                    && c.random_walk.iter().all(|v| (0.0..=1e3).contains(v)),
+                "motion.calibration: prior_std and random_walk must each be in [0, 1e3]",
+            )?;
+        }
         if let Some(p) = l.prune {
             require(
                 [p.hit, p.miss, p.threshold, p.max]

@@ -213,6 +213,46 @@ pub struct FilterConfig {
     /// Stochastic clones of past poses for a fixed-lag smoother; `None` keeps none.
     #[serde(default)]
     pub smoother: Option<SmootherConfig>,
+    /// Online odometry calibration states for every robot; `None` keeps none (the book's
+    /// EKF).
+    #[serde(default)]
+    pub calibration: Option<OdometryCalibration>,
+}
+
+/// Components of a robot's odometry calibration block.
+pub const CALIBRATION_DIM: usize = 3;
+
+/// Online odometry calibration: each robot carries `c = [ε_v, ε_ω, b_ω]` in the state, a
+/// linear scale error, an angular scale error and an angular bias, and moves by the corrected
+/// control (velocity model: `v·(1 + ε_v)`, `ω·(1 + ε_ω) + b_ω`; odometry model: the
+/// translation scaled, both rotations scaled and `b_ω·dt/2` added to each; Ackermann: the speed
+/// scaled, the steering angle scaled and `b_ω` added, in radians of steering). The block starts
+/// at zero with `prior_std` and walks with `random_walk` (variance per second), so a scale that
+/// drifts (a tyre, the floor) is followed. It is observable through the landmarks: a scale
+/// error makes the path bend away from what the sightings say, and the correlation the
+/// prediction builds between the block and the pose carries each update's correction into it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct OdometryCalibration {
+    /// Prior σ of `[ε_v, ε_ω, b_ω]` (dimensionless, dimensionless, rad/s); 0 pins one at 0.
+    pub prior_std: [f64; CALIBRATION_DIM],
+    /// Random-walk variance densities of the same, per second of control time.
+    pub random_walk: [f64; CALIBRATION_DIM],
+}
+
+impl Default for OdometryCalibration {
+    /// The linear scale with a prior of 5 % and a small angular bias (1 mrad/s); the angular
+    /// scale pinned at 0. `slamd replay mrclam DIR --analyze` shows every MRCLAM robot's
+    /// odometry overstating distance by 3-8 % and turn by 0-7 % with a bias of 1-5 mrad/s;
+    /// estimating the linear scale and the bias helps every robot of Dataset 6 and an angular
+    /// scale state hurts them all (docs/mrclam.md has the measurements: the start-from-standstill
+    /// turn bursts, which are not a scale, are what it learns). A walk slow enough that a scale
+    /// stays a scale over minutes.
+    fn default() -> Self {
+        Self {
+            prior_std: [0.05, 0.0, 0.001],
+            random_walk: [1e-6, 0.0, 1e-9],
+        }
+    }
 }
 
 /// Most keyframe slots a robot may keep: each adds 3 components to the state.
@@ -262,6 +302,7 @@ impl Default for FilterConfig {
             association: AssociationConfig::default(),
             landmarks: LandmarkPolicy::default(),
             smoother: None,
+            calibration: None,
         }
     }
 }
@@ -299,6 +340,15 @@ impl FilterConfig {
     /// Clone slots per robot (0 without a smoother).
     pub fn clone_slots(&self) -> usize {
         self.smoother.map_or(0, |s| s.slots)
+    }
+
+    /// Calibration components per robot (0 without calibration).
+    pub fn calibration_dim(&self) -> usize {
+        if self.calibration.is_some() {
+            CALIBRATION_DIM
+        } else {
+            0
+        }
     }
 
     /// State components per landmark.

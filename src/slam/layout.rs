@@ -1,21 +1,22 @@
 //! Where each component of the joint state sits.
 //!
 //! ```text
-//! [ pose_0 … pose_{R−1} | clones of robot 0 (slot 0 … S−1) … clones of robot R−1 | landmark 0 … ]
-//!   3 each                 3 each                                                     d each
+//! [ pose_0 … pose_{R−1} | clones of robot 0 (slot 0 … S−1) … clones of robot R−1 | calibration_0 … calibration_{R−1} | landmark 0 … ]
+//!   3 each                 3 each                                                     c each                              d each
 //! ```
 //!
 //! `R` robots (one for a single-robot filter: a fleet of one), `S` keyframe clones per robot
-//! (0 without a smoother) and `d` components per landmark (2, or 3 with the signature as
-//! state). The poses and clones are all `[x, y, θ]` blocks, so every heading the filter wraps
-//! is at `3b + 2` for block `b` before the landmarks.
+//! (0 without a smoother), `c` odometry calibration components per robot (0 without
+//! calibration, else `[ε_v, ε_ω, b_ω]`, see [`super::config::OdometryCalibration`]) and `d`
+//! components per landmark (2, or 3 with the signature as state). The poses and clones are all
+//! `[x, y, θ]` blocks, so every heading the filter wraps is at `3b + 2` for block `b` before
+//! the calibration and the landmarks.
 //!
 //! Every offset, size and label of the state comes from here; nothing else does arithmetic on
-//! state indices. A later per-robot block (odometry scale and bias, say) goes into
-//! [`StateLayout`] as another run of components, and a split of the landmarks into an active and
-//! a passive part as a mapping behind [`StateLayout::landmark`], without touching its callers.
+//! state indices. A split of the landmarks into an active and a passive part goes in as a
+//! mapping behind [`StateLayout::landmark`], without touching its callers.
 
-use super::config::FilterConfig;
+use super::config::{FilterConfig, CALIBRATION_DIM};
 
 /// Components of a pose or a clone: `x`, `y`, `θ`.
 pub const POSE_DIM: usize = 3;
@@ -28,6 +29,8 @@ pub struct StateLayout {
     robots: usize,
     /// Keyframe clone slots per robot.
     clone_slots: usize,
+    /// Calibration components per robot.
+    calibration_dim: usize,
     /// Components per landmark.
     landmark_dim: usize,
 }
@@ -38,6 +41,7 @@ impl StateLayout {
         Self {
             robots,
             clone_slots: config.clone_slots(),
+            calibration_dim: config.calibration_dim(),
             landmark_dim: config.landmark_dim(),
         }
     }
@@ -73,10 +77,24 @@ impl StateLayout {
         POSE_DIM * self.robots + POSE_DIM * (r * self.clone_slots + k)
     }
 
+    /// Calibration components per robot: 0, or [`CALIBRATION_DIM`].
+    #[inline]
+    pub fn calibration_dim(&self) -> usize {
+        self.calibration_dim
+    }
+
+    /// State index of robot `r`'s calibration block (`ε_v`, then `ε_ω`, `b_ω`); only with
+    /// calibration.
+    #[inline]
+    pub fn calibration(&self, r: usize) -> usize {
+        debug_assert!(self.calibration_dim > 0);
+        POSE_DIM * self.robots * (1 + self.clone_slots) + self.calibration_dim * r
+    }
+
     /// State index of the first landmark component: the size of everything before the map.
     #[inline]
     pub fn landmarks_start(&self) -> usize {
-        POSE_DIM * self.robots * (1 + self.clone_slots)
+        (POSE_DIM * (1 + self.clone_slots) + self.calibration_dim) * self.robots
     }
 
     /// State index of the first component of landmark `slot`.
@@ -89,8 +107,9 @@ impl StateLayout {
     /// can size-guard untrusted settings.
     pub fn dim(&self, landmarks: usize) -> usize {
         let head = POSE_DIM
-            .saturating_mul(self.robots)
-            .saturating_mul(self.clone_slots.saturating_add(1));
+            .saturating_mul(self.clone_slots.saturating_add(1))
+            .saturating_add(self.calibration_dim)
+            .saturating_mul(self.robots);
         head.saturating_add(self.landmark_dim.saturating_mul(landmarks))
     }
 
@@ -109,6 +128,8 @@ impl StateLayout {
     ) -> Vec<String> {
         debug_assert_eq!(robots.len(), self.robots);
         const POSE: [&str; POSE_DIM] = ["x", "y", "theta"];
+        const CALIBRATION: [&str; CALIBRATION_DIM] =
+            ["linear_scale", "angular_scale", "angular_bias"];
         let mut labels: Vec<String> = robots
             .iter()
             .flat_map(|p| POSE.map(|c| format!("{p}.{c}")))
@@ -117,6 +138,9 @@ impl StateLayout {
             for k in 0..self.clone_slots {
                 labels.extend(POSE.map(|c| format!("{p}.clone{k}.{c}")));
             }
+        }
+        for p in robots.iter().filter(|_| self.calibration_dim > 0) {
+            labels.extend(CALIBRATION.map(|c| format!("{p}.odometry.{c}")));
         }
         let components = &["x", "y", "s"][..self.landmark_dim];
         for id in landmarks {
@@ -129,10 +153,15 @@ impl StateLayout {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::slam::config::{SignatureMode, SmootherConfig};
+    use crate::slam::config::{OdometryCalibration, SignatureMode, SmootherConfig};
 
     fn layout(robots: usize, slots: usize, signature: bool) -> StateLayout {
+        layout_with(robots, slots, signature, false)
+    }
+
+    fn layout_with(robots: usize, slots: usize, signature: bool, calibration: bool) -> StateLayout {
         let config = FilterConfig {
+            calibration: calibration.then(OdometryCalibration::default),
             smoother: (slots > 0).then_some(SmootherConfig {
                 keyframe_every: 1.0,
                 slots,
@@ -175,6 +204,24 @@ mod tests {
         assert_eq!(labels[l.landmark(1) + 2], "L1.s");
         let single = layout(1, 0, false).labels(&["robot".to_string()], ["7"].into_iter());
         assert_eq!(single, ["robot.x", "robot.y", "robot.theta", "7.x", "7.y"]);
+    }
+
+    /// The calibration blocks sit between the clones and the map, one per robot.
+    #[test]
+    fn calibration_blocks_follow_the_clones() {
+        let l = layout_with(2, 1, false, true);
+        assert_eq!(
+            (l.clone(1, 0), l.calibration(0), l.calibration(1)),
+            (9, 12, 15)
+        );
+        assert_eq!((l.landmarks_start(), l.dim(1)), (18, 20));
+        let headings: Vec<usize> = l.headings().collect();
+        assert_eq!(headings, vec![2, 5, 8, 11]);
+        let robots = ["a".to_string(), "b".to_string()];
+        let labels = l.labels(&robots, ["L0"].into_iter());
+        assert_eq!(labels.len(), l.dim(1));
+        assert_eq!(labels[l.calibration(1) + 1], "b.odometry.angular_scale");
+        assert_eq!(labels[l.landmark(0)], "L0.x");
     }
 
     /// The size guard counts robots, clones and signature states, and cannot overflow.

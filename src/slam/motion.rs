@@ -133,6 +133,25 @@ impl Control {
         }
     }
 
+    /// The control an odometry calibration `c = [ε_v, ε_ω, b_ω]` says was executed, and
+    /// `D = ∂u'/∂c` (the corrected control is linear in `c`: `u' = u + D c`). See
+    /// [`crate::slam::OdometryCalibration`] for what each component does to each kind.
+    pub fn calibrated(&self, c: &Vector3<f64>) -> (Control, Matrix3<f64>) {
+        let d = match *self {
+            Control::Velocity { v, w, .. } => Matrix3::new(v, 0.0, 0.0, 0.0, w, 1.0, 0.0, 0.0, 0.0),
+            Control::Odometry {
+                rot1,
+                trans,
+                rot2,
+                dt,
+            } => Matrix3::new(0.0, rot1, 0.5 * dt, trans, 0.0, 0.0, 0.0, rot2, 0.5 * dt),
+            Control::Ackermann { speed, steer, .. } => {
+                Matrix3::new(speed, 0.0, 0.0, 0.0, steer, 1.0, 0.0, 0.0, 0.0)
+            }
+        };
+        (self.with_vector(&(self.as_vector() + d * c)), d)
+    }
+
     fn name(&self) -> &'static str {
         match self {
             Control::Velocity { .. } => "velocity",

@@ -1,8 +1,8 @@
 //! The default session settings for MRCLAM and the noise figures they use.
 
 use crate::http::dto::{
-    AssociationConfigDto, LinearizationDto, MotionDto, MotionModelName, PoseDto, SensorDto,
-    SessionSpecDto, SmootherConfigDto, UpdateOrderDto,
+    AssociationConfigDto, CalibrationDto, LinearizationDto, MotionDto, MotionModelName, PoseDto,
+    SensorDto, SessionSpecDto, SmootherConfigDto, UpdateOrderDto,
 };
 use crate::slam::Pose2;
 
@@ -59,6 +59,10 @@ pub fn default_config(initial: Pose2) -> SessionSpecDto {
             model: Some(MotionModelName::Velocity),
             alphas: Some(vec![0.0; 4]),
             pose_noise: Some(diag(noise::POSITION, noise::POSITION, noise::HEADING)),
+            calibration: Some(CalibrationDto {
+                enabled: Some(true),
+                ..CalibrationDto::default()
+            }),
             ..MotionDto::default()
         }),
         sensor: Some(SensorDto {

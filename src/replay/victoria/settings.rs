@@ -76,6 +76,7 @@ pub fn default_config(mode: AssociationModeDto, initial: Pose2) -> SessionSpecDt
             pose_noise: Some(diag(POSITION_DENSITY, POSITION_DENSITY, HEADING_DENSITY)),
             wheelbase: Some(car::WHEELBASE),
             encoder_offset: Some(car::ENCODER_OFFSET),
+            calibration: None,
         }),
         sensor: Some(SensorDto {
             range_std: Some(RANGE_STD),

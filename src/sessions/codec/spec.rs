@@ -6,8 +6,8 @@ use super::{matrix3, Dec, DecodeError, Enc, SPEC};
 use crate::sessions::spec::{Fleet, RobotSpec, SessionSpec};
 use crate::slam::{
     AckermannGeometry, AssociationConfig, AssociationMode, FilterConfig, Initiation,
-    LandmarkPolicy, Linearization, MotionModel, MotionNoise, PrunePolicy, RobotModel, SensorModel,
-    SensorRegion, SignatureMode, SmootherConfig, UpdateOrder,
+    LandmarkPolicy, Linearization, MotionModel, MotionNoise, OdometryCalibration, PrunePolicy,
+    RobotModel, SensorModel, SensorRegion, SignatureMode, SmootherConfig, UpdateOrder,
 };
 
 /// Flag: a multi-robot session (its fleet follows).
@@ -19,6 +19,9 @@ const ON_TIME: u8 = 4;
 /// Flag: new features wait in the state ([`Initiation::Tentative`]); clear in records written
 /// before the option existed, which are [`Initiation::Provisional`].
 const TENTATIVE: u8 = 8;
+/// Flag: odometry calibration states (their prior σ and random walk follow, after the
+/// smoother's); clear in records written before the option existed, which have none.
+const CALIBRATION: u8 = 32;
 
 byte_tags!(UpdateOrder, "unknown update order" { Sequential = 0, Joint = 1, Iterated = 2 });
 byte_tags!(AssociationMode, "unknown association mode" { Known = 0, Nearest = 1, Jcbb = 2 });
@@ -43,6 +46,7 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
         association,
         landmarks,
         smoother,
+        calibration,
     } = filter;
     let mut e = Enc::with_capacity(512);
     e.u8(SPEC);
@@ -107,6 +111,9 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
     if *initiation == Initiation::Tentative {
         flags |= TENTATIVE;
     }
+    if calibration.is_some() {
+        flags |= CALIBRATION;
+    }
     e.u8(flags);
     if fleet.is_multi() {
         let Fleet {
@@ -147,6 +154,14 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
     {
         e.f64(*keyframe_every);
         e.u64(*slots as u64);
+    }
+    if let Some(OdometryCalibration {
+        prior_std,
+        random_walk,
+    }) = calibration
+    {
+        e.f64s(prior_std);
+        e.f64s(random_walk);
     }
     e.buf
 }
@@ -265,7 +280,7 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
     let max_landmarks = usize::try_from(d.u64()?).unwrap_or(usize::MAX);
     sensor.range_std_per_m = d.f64()?;
     let linearization = d.tag()?;
-    let flags = d.flags(MULTI | SMOOTHER | ON_TIME | TENTATIVE)?;
+    let flags = d.flags(MULTI | SMOOTHER | ON_TIME | TENTATIVE | CALIBRATION)?;
     let mut fleet = Fleet::default();
     if flags & MULTI != 0 {
         fleet.reorder_window = d.f64()?;
@@ -302,6 +317,21 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
     } else {
         None
     };
+    let calibration = if flags & CALIBRATION != 0 {
+        let three = |d: &mut Dec, what: &'static str| -> Result<[f64; 3], DecodeError> {
+            let v = d.f64s()?;
+            match v.try_into() {
+                Ok(a) => Ok(a),
+                Err(_) => d.err(what),
+            }
+        };
+        Some(OdometryCalibration {
+            prior_std: three(&mut d, "calibration prior: 3 values expected")?,
+            random_walk: three(&mut d, "calibration walk: 3 values expected")?,
+        })
+    } else {
+        None
+    };
     d.end()?;
     let spec = SessionSpec {
         name,
@@ -327,6 +357,7 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
                 max_landmarks,
             },
             smoother,
+            calibration,
         },
         initial_pose,
         initial_covariance,

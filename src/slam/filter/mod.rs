@@ -66,7 +66,7 @@ pub(crate) mod update;
 
 use std::collections::HashMap;
 
-use nalgebra::{DMatrix, Matrix2, Matrix3, Vector2};
+use nalgebra::{DMatrix, Matrix2, Matrix3, Vector2, Vector3};
 
 use super::chi2;
 use super::config::{AssociationMode, FilterConfig, RobotModel, UpdateOrder};
@@ -154,6 +154,16 @@ impl EkfSlam {
                 }
                 for k2 in 0..slots {
                     p.view_mut((c, layout.clone(r, k2)), (3, 3)).copy_from(cov);
+                }
+            }
+        }
+        // Every calibration block starts at zero (the odometry as it reports) with its prior.
+        if let Some(cal) = config.calibration {
+            for r in 0..robots.len() {
+                let a = layout.calibration(r);
+                mean.extend([0.0; super::config::CALIBRATION_DIM]);
+                for (k, s) in cal.prior_std.iter().enumerate() {
+                    p[(a + k, a + k)] = s * s;
                 }
             }
         }
@@ -260,6 +270,19 @@ impl EkfSlam {
     pub fn robot_covariance(&self, r: usize) -> Matrix3<f64> {
         let o = self.layout.robot(r);
         Matrix3::from_fn(|i, j| self.state.p(o + i, o + j))
+    }
+
+    /// Robot `r`'s odometry calibration `[ε_v, ε_ω, b_ω]` and its covariance; `None` without
+    /// calibration.
+    pub fn calibration(&self, r: usize) -> Option<(Vector3<f64>, Matrix3<f64>)> {
+        (self.layout.calibration_dim() > 0).then(|| {
+            let a = self.layout.calibration(r);
+            let m = self.state.mean();
+            (
+                Vector3::new(m[a], m[a + 1], m[a + 2]),
+                Matrix3::from_fn(|i, j| self.state.p(a + i, a + j)),
+            )
+        })
     }
 
     /// The full state (mean and covariance views).

@@ -1,4 +1,17 @@
 //! Prediction: one robot moves, O(n) (see the equations in [`super`]).
+//!
+//! With odometry calibration the robot moves by the corrected control `u' = u + D c` of its
+//! calibration block `c` (see [`Control::calibrated`]), and the prediction is linearised over
+//! the pose and the block together: with `G = ∂g/∂x_r` and `G_c = ∂g/∂c = V D` at `u'`,
+//!
+//! ```text
+//! F = [G  G_c]      [P_rr P_rc]  ←  F [P_rr P_rc] Fᵀ + [R  0      ]      P_r· ← G P_r· + G_c P_c·
+//!     [0  I  ]      [P_cr P_cc]       [P_cr P_cc]      [0  Q_c·dt]
+//! ```
+//!
+//! (the block's own rows against the rest do not change: it only walks).
+
+use nalgebra::{Matrix6, Vector3, Vector6};
 
 use super::EkfSlam;
 use crate::slam::motion::{Control, MotionError};
@@ -6,6 +19,9 @@ use crate::slam::motion::{Control, MotionError};
 impl EkfSlam {
     /// Prediction of robot `r` with one control: O(n), only its rows and columns move.
     pub fn predict(&mut self, r: usize, control: &Control) -> Result<(), MotionError> {
+        if self.layout.calibration_dim() > 0 {
+            return self.predict_calibrated(r, control);
+        }
         let model = self.robots[r];
         let pose = self.robot_pose(r);
         let step = model.motion.step(&pose, control)?;
@@ -64,6 +80,62 @@ impl EkfSlam {
             for j in 0..3 {
                 let v = 0.5 * (prr_new[(i, j)] + prr_new[(j, i)]);
                 self.state.set_sym(o + i, o + j, v);
+            }
+        }
+        Ok(())
+    }
+
+    /// [`EkfSlam::predict`] with robot `r`'s calibration block (the module's equations): O(n).
+    fn predict_calibrated(&mut self, r: usize, control: &Control) -> Result<(), MotionError> {
+        let model = self.robots[r];
+        let walk = self.config.calibration.map_or([0.0; 3], |c| c.random_walk);
+        let (o, a) = (self.layout.robot(r), self.layout.calibration(r));
+        let m = self.state.mean();
+        let (u, d) = control.calibrated(&Vector3::new(m[a], m[a + 1], m[a + 2]));
+        let step = model.motion.step(&self.robot_pose(r), &u)?;
+        let noise = model.motion.noise(&step, &u, &model.motion_noise);
+        let mut f = Matrix6::identity();
+        f.fixed_view_mut::<3, 3>(0, 0).copy_from(&step.g);
+        f.fixed_view_mut::<3, 3>(0, 3).copy_from(&(step.v * d));
+        let mut q = Matrix6::zeros();
+        q.fixed_view_mut::<3, 3>(0, 0).copy_from(&noise);
+        for (k, w) in walk.iter().enumerate() {
+            q[(3 + k, 3 + k)] = w * u.dt();
+        }
+        let idx = [o, o + 1, o + 2, a, a + 1, a + 2];
+        let block = Matrix6::from_fn(|i, j| self.state.p(idx[i], idx[j]));
+        let block = f * block * f.transpose() + q;
+        let f_pose = f.fixed_rows::<3>(0).into_owned();
+        let rows: Vec<(usize, Vector3<f64>)> = (0..self.state.dim())
+            .filter(|i| !idx.contains(i))
+            .map(|i| {
+                let col = Vector6::from_fn(|j, _| self.state.p(idx[j], i));
+                (i, f_pose * col)
+            })
+            .collect();
+        // Validate, then mutate.
+        if !(step.pose.is_finite()
+            && block.iter().all(|v| v.is_finite())
+            && rows.iter().all(|(_, v)| v.iter().all(|x| x.is_finite())))
+        {
+            self.refused_non_finite = true;
+            return Err(MotionError::NonFinite);
+        }
+        {
+            let m = self.state.mean_mut();
+            m[o] = step.pose.x;
+            m[o + 1] = step.pose.y;
+            m[o + 2] = step.pose.theta;
+        }
+        for (i, v) in rows {
+            for k in 0..3 {
+                self.state.set_sym(o + k, i, v[k]);
+            }
+        }
+        for i in 0..6 {
+            for j in 0..=i {
+                let v = 0.5 * (block[(i, j)] + block[(j, i)]);
+                self.state.set_sym(idx[i], idx[j], v);
             }
         }
         Ok(())
