@@ -2046,7 +2046,8 @@ components:
             format: double
           description: |-
             Prior σ of the linear scale error, the angular scale error and the angular bias
-            [rad/s] (3 values ≥ 0; 0 pins one at 0); default `[0.05, 0, 0.001]`.
+            [rad/s; rad of steering for `ackermann`] (3 values ≥ 0; 0 pins one at 0); default
+            `[0.05, 0, 0.001]`, `[0.05, 0, 0]` for `ackermann`.
         random_walk:
           type:
           - array
@@ -2056,7 +2057,7 @@ components:
             format: double
           description: |-
             Their random-walk variance densities per second (3 values ≥ 0); default
-            `[1e-6, 0, 1e-9]`.
+            `[1e-6, 0, 1e-9]`, `[1e-6, 0, 0]` for `ackermann`.
       additionalProperties: false
     PoseDto:
       type: object

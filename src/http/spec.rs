@@ -68,10 +68,11 @@ pub struct CalibrationDto {
     /// then exactly the book's EKF).
     pub enabled: Option<bool>,
     /// Prior σ of the linear scale error, the angular scale error and the angular bias
-    /// \[rad/s\] (3 values ≥ 0; 0 pins one at 0); default `[0.05, 0, 0.001]`.
+    /// \[rad/s; rad of steering for `ackermann`\] (3 values ≥ 0; 0 pins one at 0); default
+    /// `[0.05, 0, 0.001]`, `[0.05, 0, 0]` for `ackermann`.
     pub prior_std: Option<Vec<f64>>,
     /// Their random-walk variance densities per second (3 values ≥ 0); default
-    /// `[1e-6, 0, 1e-9]`.
+    /// `[1e-6, 0, 1e-9]`, `[1e-6, 0, 0]` for `ackermann`.
     pub random_walk: Option<Vec<f64>>,
 }
 
@@ -80,13 +81,14 @@ impl CalibrationDto {
     pub(crate) fn to_domain(
         dto: Option<&CalibrationDto>,
         mode: AssociationMode,
+        motion: &MotionModel,
     ) -> Result<Option<OdometryCalibration>, ApiError> {
         let default_on = mode != AssociationMode::Known;
         let dto = dto.cloned().unwrap_or_default();
         if !dto.enabled.unwrap_or(default_on) {
             return Ok(None);
         }
-        let d = OdometryCalibration::default();
+        let d = OdometryCalibration::default_for(motion);
         let three = |what: &str, v: &Option<Vec<f64>>, default: [f64; 3]| match v {
             None => Ok(default),
             Some(v) => <[f64; 3]>::try_from(v.as_slice()).map_err(|_| {
@@ -629,6 +631,7 @@ impl SessionSpecDto {
         let calibration = CalibrationDto::to_domain(
             self.motion.as_ref().and_then(|m| m.calibration.as_ref()),
             association.mode,
+            &motion,
         )?;
         let initial_covariance = match &self.initial_covariance {
             None => Matrix3::zeros(),

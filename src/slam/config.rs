@@ -255,6 +255,22 @@ impl Default for OdometryCalibration {
     }
 }
 
+impl OdometryCalibration {
+    /// The default for a robot moving by `model`: [`OdometryCalibration::default`], except
+    /// that a car's bias (a steering offset, not a turn rate) is pinned at 0: nothing measured
+    /// it, and on Victoria Park a free one costs 0.2 m (docs/mrclam.md).
+    pub fn default_for(model: &MotionModel) -> Self {
+        let d = Self::default();
+        match model {
+            MotionModel::Ackermann(_) => Self {
+                prior_std: [d.prior_std[0], d.prior_std[1], 0.0],
+                random_walk: [d.random_walk[0], d.random_walk[1], 0.0],
+            },
+            MotionModel::Velocity | MotionModel::Odometry => d,
+        }
+    }
+}
+
 /// Most keyframe slots a robot may keep: each adds 3 components to the state.
 pub const MAX_CLONE_SLOTS: usize = 256;
 
