@@ -1,11 +1,12 @@
 //! The first 120 s of robot 1 of MRCLAM Dataset 6 (committed under tests/data/mrclam6-slice),
 //! replayed through a real server on 127.0.0.1:0 with the documented default settings.
 //!
-//! Bounds, from the measured run (docs/mrclam.md): ATE 0.138 m, landmark RMSE 0.192 m, mean
-//! pose NEES 3.2 over 16 samples, and 0.373 m for dead reckoning from the same start (the
-//! previous default, without first-estimates Jacobians and with sequential updates, measured
-//! 0.137 m, 0.190 m and 3.2: the slice's short loop gives FEJ nothing to fix, so the bounds
-//! stay). The bounds sit 1.5-2× above what was measured: room for floating-point differences
+//! Bounds, from the measured run (docs/mrclam.md): ATE 0.152 m, landmark RMSE 0.204 m, mean
+//! pose NEES 2.3 over 16 samples, and 0.373 m for dead reckoning from the same start (without
+//! the default's odometry calibration 0.138 m, 0.192 m and 3.2: two minutes are too short for
+//! the scale to settle, which it does over the whole run; the previous default, without
+//! first-estimates Jacobians and with sequential updates, measured 0.137 m, 0.190 m and 3.2:
+//! the slice's short loop gives FEJ nothing to fix, so the bounds stay). The bounds sit 1.5-2× above what was measured: room for floating-point differences
 //! between machines, little for a regression (a few misread sightings let through take ATE to
 //! 2 m, see below).
 
@@ -49,22 +50,22 @@ async fn slice_replays_within_measured_bounds() {
     assert_eq!(r.sightings.robot, 31, "sightings of robots are dropped");
     assert!(s.ate_seconds > 119.0, "truth covers the whole slice");
     let ate = s.ate.unwrap();
-    assert!(ate < 0.20, "ATE {ate} m (measured 0.138)");
+    assert!(ate < 0.20, "ATE {ate} m (measured 0.152)");
     let lm = s.landmark_rmse.unwrap();
-    assert!(lm < 0.30, "landmark RMSE {lm} m (measured 0.192)");
+    assert!(lm < 0.30, "landmark RMSE {lm} m (measured 0.204)");
     assert_eq!(s.landmarks.len(), 6, "the six landmarks seen are mapped");
     let nees = s.nees_mean.unwrap();
     assert!(
         nees < 6.0,
-        "mean NEES {nees} (measured 3.2; 3 is consistent)"
+        "mean NEES {nees} (measured 2.3; 3 is consistent)"
     );
     // The default's fixed-lag smoother (30 s) is read back and scored. On these first two
-    // minutes it does not help (measured 0.158 m against the filtered 0.138 m; over the whole
-    // run of robot 1 it does, 0.258 against 0.284 m): the bound is on the measured figure.
+    // minutes it does not help (measured 0.190 m against the filtered 0.152 m; over the whole
+    // run of robot 1 it does, 0.263 against 0.289 m): the bound is on the measured figure.
     let smoothed = s.smoothed_ate.expect("the default smooths");
     assert!(
         smoothed < 0.25,
-        "smoothed ATE {smoothed} m (measured 0.158)"
+        "smoothed ATE {smoothed} m (measured 0.190)"
     );
 
     // The map must earn its keep: dead reckoning from the same start drifts much further.
