@@ -85,20 +85,19 @@ impl CalibrationDto {
     ) -> Result<Option<OdometryCalibration>, ApiError> {
         let default_on = mode != AssociationMode::Known;
         let dto = dto.cloned().unwrap_or_default();
-        if !dto.enabled.unwrap_or(default_on) {
-            return Ok(None);
-        }
         let d = OdometryCalibration::default_for(motion);
+        // Shapes are checked whether or not it is on: a malformed body is refused either way.
         let three = |what: &str, v: &Option<Vec<f64>>, default: [f64; 3]| match v {
             None => Ok(default),
             Some(v) => <[f64; 3]>::try_from(v.as_slice()).map_err(|_| {
                 ApiError::invalid_config(format!("motion.calibration.{what}: exactly 3 values"))
             }),
         };
-        Ok(Some(OdometryCalibration {
+        let cal = OdometryCalibration {
             prior_std: three("prior_std", &dto.prior_std, d.prior_std)?,
             random_walk: three("random_walk", &dto.random_walk, d.random_walk)?,
-        }))
+        };
+        Ok(dto.enabled.unwrap_or(default_on).then_some(cal))
     }
 
     /// The fully resolved wire form.
@@ -724,6 +723,54 @@ mod tests {
         let wire = SessionSpecDto::resolved(&spec);
         assert_eq!(wire.update, Some(UpdateOrderDto::Iterated));
         assert_eq!(wire.to_spec().unwrap(), spec);
+    }
+
+    /// Calibration is on by default where the correspondences are unknown and off in `known`
+    /// sessions (which stay the book's EKF); either can be switched, and each setting reads
+    /// back as itself.
+    #[test]
+    fn calibration_defaults_by_association_mode() {
+        let spec_of = |body: serde_json::Value| {
+            serde_json::from_value::<SessionSpecDto>(body)
+                .unwrap()
+                .to_spec()
+        };
+        let known = spec_of(serde_json::json!({})).unwrap();
+        assert_eq!(known.filter.calibration, None);
+        assert_eq!(
+            SessionSpecDto::resolved(&known).motion.unwrap().calibration,
+            None,
+            "a known session reads back as before the option"
+        );
+        for mode in ["nearest", "jcbb"] {
+            let on = spec_of(serde_json::json!({"association": {"mode": mode}})).unwrap();
+            assert_eq!(on.filter.calibration, Some(OdometryCalibration::default()));
+            let off = spec_of(serde_json::json!({"association": {"mode": mode},
+                "motion": {"calibration": {"enabled": false}}}))
+            .unwrap();
+            assert_eq!(off.filter.calibration, None);
+            for s in [on, off] {
+                assert_eq!(SessionSpecDto::resolved(&s).to_spec().unwrap(), s);
+            }
+        }
+        let car = spec_of(serde_json::json!({"association": {"mode": "nearest"},
+            "motion": {"model": "ackermann", "wheelbase": 2.8}}))
+        .unwrap();
+        assert_eq!(car.filter.calibration.unwrap().prior_std[2], 0.0);
+        let explicit = spec_of(serde_json::json!({"motion": {"calibration": {
+            "enabled": true, "prior_std": [0.1, 0.02, 0.0], "random_walk": [0, 0, 0]}}}))
+        .unwrap();
+        assert_eq!(
+            explicit.filter.calibration.unwrap().prior_std,
+            [0.1, 0.02, 0.0]
+        );
+        assert_eq!(
+            SessionSpecDto::resolved(&explicit).to_spec().unwrap(),
+            explicit
+        );
+        assert!(
+            spec_of(serde_json::json!({"motion": {"calibration": {"prior_std": [0.1]}}})).is_err()
+        );
     }
 
     #[test]

@@ -218,3 +218,39 @@ fn a_pinned_calibration_is_the_plain_filter() {
     assert!((plain - same).abs() < 1e-9, "{plain} vs {same}");
     assert_eq!(cal.unwrap().0, Vector3::zeros());
 }
+
+/// The failure the issue describes on a run we do not have: odometry that over-turns by 10 %
+/// with a bias (0.4-0.5 rad per 30 s of that robot's turning). The default (linear scale and a
+/// small bias free, the angular scale pinned) must not make it worse than no calibration; with
+/// the angular scale freed, the filter learns it and tracks the robot better than either
+/// (measured: mean RMSE over the seeds 0.106 m plain, 0.101 m default, 0.093 m freed; the loop
+/// world is rich in landmarks, so every filter corrects most of the error).
+#[test]
+fn an_over_turning_robot_is_helped_where_its_error_is_a_scale() {
+    let error = [0.0, -0.09, 0.005];
+    let freed = OdometryCalibration {
+        prior_std: [0.05, 0.05, 0.01],
+        ..OdometryCalibration::default()
+    };
+    let (mut plain, mut default, mut angular) = (0.0, 0.0, 0.0);
+    for seed in [1, 2, 3, 4] {
+        let r = Scenario {
+            laps: 2.0,
+            ..Scenario::loop_world(seed)
+        }
+        .run();
+        let p = run(&r, &error, None).0;
+        let d = run(&r, &error, Some(OdometryCalibration::default())).0;
+        let a = run(&r, &error, Some(freed)).0;
+        eprintln!("seed {seed}: RMSE plain {p:.3} m, default {d:.3} m, angular freed {a:.3} m");
+        plain += p / 4.0;
+        default += d / 4.0;
+        angular += a / 4.0;
+    }
+    eprintln!("mean: plain {plain:.3} m, default {default:.3} m, angular freed {angular:.3} m");
+    assert!(
+        default < 1.05 * plain,
+        "default {default:.3} m vs plain {plain:.3} m"
+    );
+    assert!(angular < 0.95 * plain.min(default), "freed {angular:.3} m");
+}

@@ -438,6 +438,20 @@ mod tests {
                 .0,
             spec
         );
+        // Odometry calibration: its flag and values; a record without the flag (every record
+        // written before the option) decodes as none.
+        let plain = encode_spec(&spec, &Fleet::default());
+        spec.filter.calibration = Some(OdometryCalibration {
+            prior_std: [0.05, 0.01, 0.001],
+            random_walk: [1e-6, 2e-6, 1e-9],
+        });
+        let with = encode_spec(&spec, &Fleet::default());
+        assert_eq!(with.len(), plain.len() + 2 * (8 + 3 * 8));
+        assert_eq!(decode_spec(&with).expect("decodes").0, spec);
+        assert_eq!(
+            decode_spec(&plain).expect("decodes").0.filter.calibration,
+            None
+        );
         // A byte that is no update order is an error, not a default.
         assert_eq!(
             Dec::new(&[9]).tag::<UpdateOrder>().unwrap_err().what,
