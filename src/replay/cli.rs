@@ -17,7 +17,7 @@ use crate::server::ServerConfig;
 pub enum ReplayCommand {
     /// Replay robots of a UTIAS MRCLAM dataset folder through the API and score them against
     /// its ground truth (report JSON and PNG plot per robot).
-    Mrclam(MrclamArgs),
+    Mrclam(Box<MrclamArgs>),
     /// Replay the Victoria Park dataset (no landmark ids) through the API and score the laser's
     /// path against GPS (report JSON and PNG plot on request).
     #[command(name = "victoria", alias = "victoria-park")]
