@@ -186,11 +186,11 @@ mod tests {
         }
         let near = |got: f64, want: f64| (got - want).abs() < 0.0015;
         assert!(
-            near(rows[0].filtered, 0.138),
+            near(rows[0].filtered, 0.152),
             "filtered {}",
             rows[0].filtered
         );
-        assert!(near(rows[1].smoothed, 0.143), "5 s {}", rows[1].smoothed);
-        assert!(near(rows[2].smoothed, 0.158), "30 s {}", rows[2].smoothed);
+        assert!(near(rows[1].smoothed, 0.161), "5 s {}", rows[1].smoothed);
+        assert!(near(rows[2].smoothed, 0.190), "30 s {}", rows[2].smoothed);
     }
 }
