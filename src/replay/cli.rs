@@ -17,7 +17,7 @@ use crate::server::ServerConfig;
 pub enum ReplayCommand {
     /// Replay robots of a UTIAS MRCLAM dataset folder through the API and score them against
     /// its ground truth (report JSON and PNG plot per robot).
-    Mrclam(MrclamArgs),
+    Mrclam(Box<MrclamArgs>),
     /// Replay the Victoria Park dataset (no landmark ids) through the API and score the laser's
     /// path against GPS (report JSON and PNG plot on request).
     #[command(name = "victoria", alias = "victoria-park")]
@@ -102,6 +102,16 @@ pub struct MrclamArgs {
     /// Pose noise density per second, the diagonal over x, y, θ: `qx,qy,qθ` [m²/s, rad²/s].
     #[arg(long, value_parser = parse_diagonal, value_name = "QX,QY,QTHETA")]
     pub pose_noise: Option<[f64; 3]>,
+    /// Turn the online odometry calibration (on in the MRCLAM default) off.
+    #[arg(long)]
+    pub no_calibration: bool,
+    /// Odometry calibration prior σ of the linear scale, angular scale and angular bias
+    /// [1, 1, rad/s] (turns the calibration on).
+    #[arg(long, value_parser = parse_diagonal, value_name = "SV,SW,BW")]
+    pub calibration_prior: Option<[f64; 3]>,
+    /// Odometry calibration random-walk densities of the same, per second (turns it on).
+    #[arg(long, value_parser = parse_diagonal, value_name = "QV,QW,QB")]
+    pub calibration_walk: Option<[f64; 3]>,
     /// Leave out sightings beyond this range \[m\] (the camera's range noise grows with range).
     #[arg(long)]
     pub max_range: Option<f64>,
@@ -281,6 +291,17 @@ pub fn session_config(
             if let (Some(s), Some(k)) = (&mut c.smoother, args.keyframe_every) {
                 s.keyframe_every_s = Some(k);
             }
+        }
+    }
+    if args.no_calibration || args.calibration_prior.is_some() || args.calibration_walk.is_some() {
+        let m = c.motion.get_or_insert_with(Default::default);
+        let cal = m.calibration.get_or_insert_with(Default::default);
+        cal.enabled = Some(!args.no_calibration);
+        if let Some(p) = args.calibration_prior {
+            cal.prior_std = Some(p.to_vec());
+        }
+        if let Some(w) = args.calibration_walk {
+            cal.random_walk = Some(w.to_vec());
         }
     }
     if let Some(q) = args.pose_noise {
@@ -484,6 +505,37 @@ async fn run_mrclam(args: &MrclamArgs) -> Result<(), ReplayError> {
     Ok(())
 }
 
+/// Prints and returns each robot's systematic odometry error ([`mrclam::calibration_fit`]).
+fn print_calibration(datasets: &[Dataset]) -> Vec<mrclam::CalibrationFit> {
+    println!("odometry against the truth over back-to-back windows: slope of the integrated turn on the true one");
+    println!("| robot | Δ [s] | windows | angular slope | with bias: slope, bias [rad/s] | linear slope | first-minute excess [rad] | turn error rms, calibrated [rad] |");
+    println!("|---|---|---|---|---|---|---|---|");
+    let mut fits = Vec::new();
+    for d in datasets {
+        for &w in &mrclam::CALIBRATION_WINDOWS {
+            let Some(f) = mrclam::calibration_fit(d, w) else {
+                continue;
+            };
+            println!(
+                "| {} | {} | {} | {:.3} | {:.3}, {:+.4} | {:.3} | {:.2} | {:.3}, {:.3} |",
+                f.robot,
+                f.seconds,
+                f.windows,
+                f.angular_slope,
+                f.angular_slope_with_bias,
+                f.angular_bias,
+                f.linear_slope,
+                f.first_minute_excess,
+                f.turn_error_rms,
+                f.turn_error_rms_calibrated
+            );
+            fits.push(f);
+        }
+    }
+    println!();
+    fits
+}
+
 fn analyze(args: &MrclamArgs, datasets: &[Dataset]) -> Result<(), ReplayError> {
     let mut all: Vec<Analysis> = datasets
         .iter()
@@ -569,8 +621,12 @@ fn analyze(args: &MrclamArgs, datasets: &[Dataset]) -> Result<(), ReplayError> {
             m.white_std, m.white_std_per_m, m.range_iat, m.range_std, m.range_std_per_m
         );
     }
+    let calibration = print_calibration(datasets);
     let path = args.out.join("mrclam-analysis.json");
     write_json(&path, &all)?;
+    println!("wrote {}", path.display());
+    let path = args.out.join("mrclam-calibration.json");
+    write_json(&path, &calibration)?;
     println!("wrote {}", path.display());
     Ok(())
 }
