@@ -83,7 +83,7 @@ impl CalibrationDto {
         mode: AssociationMode,
         motion: &MotionModel,
     ) -> Result<Option<OdometryCalibration>, ApiError> {
-        let default_on = mode != AssociationMode::Known;
+        let default_on = OdometryCalibration::session_default(mode, motion).is_some();
         let dto = dto.cloned().unwrap_or_default();
         let d = OdometryCalibration::default_for(motion);
         // Shapes are checked whether or not it is on: a malformed body is refused either way.

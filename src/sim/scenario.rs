@@ -217,6 +217,7 @@ impl Scenario {
                 ),
                 ..LandmarkPolicy::default()
             },
+            calibration: crate::slam::OdometryCalibration::session_default(mode, &self.motion),
             ..FilterConfig::default()
         }
     }

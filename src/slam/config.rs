@@ -271,6 +271,13 @@ impl Default for OdometryCalibration {
 }
 
 impl OdometryCalibration {
+    /// Whether a session associating by `mode` calibrates when it does not say, and with
+    /// what: on (with [`OdometryCalibration::default_for`]) in `nearest` and `jcbb` sessions,
+    /// off in `known` ones, which then stay exactly the book's EKF.
+    pub fn session_default(mode: AssociationMode, model: &MotionModel) -> Option<Self> {
+        (mode != AssociationMode::Known).then(|| Self::default_for(model))
+    }
+
     /// The default for a robot moving by `model`: [`OdometryCalibration::default`], except
     /// that a car's bias (a steering offset, not a turn rate) is pinned at 0: nothing measured
     /// it, and on Victoria Park a free one costs 0.2 m (docs/mrclam.md).
