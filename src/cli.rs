@@ -47,6 +47,27 @@ pub struct ServeArgs {
     /// unless given one.
     #[arg(long, env = "SLAMD_DATA_DIR")]
     pub data_dir: Option<PathBuf>,
+    /// Keep sessions in PostgreSQL instead of --data-dir (which is then ignored), shared by
+    /// every node given the same URL: `postgres://user:password@host:5432/db`, with
+    /// `?sslmode=require` or `verify-full` (with --store-ca) for TLS. See docs/scale-out.md.
+    #[arg(long, env = "SLAMD_STORE", value_name = "URL")]
+    pub store: Option<String>,
+    /// PEM certificate of the authority the database's certificate chains to (a private CA
+    /// or a managed service's bundle), for `sslmode=require|verify-full`.
+    #[arg(long, env = "SLAMD_STORE_CA", value_name = "FILE", requires = "store")]
+    pub store_ca: Option<PathBuf>,
+    /// This node's name in the cluster (`--store`): stable across restarts, unique per node.
+    /// Default: the host name.
+    #[arg(long, env = "SLAMD_NODE_ID", value_name = "NAME", requires = "store")]
+    pub node_id: Option<String>,
+    /// The URL other nodes and clients reach this node at (`--store`), e.g.
+    /// `http://10.0.0.5:8080`. Default: `http://` and --addr.
+    #[arg(long, env = "SLAMD_ADVERTISE", value_name = "URL", requires = "store")]
+    pub advertise: Option<String>,
+    /// Seconds a node's lease on its sessions lasts without renewal (`--store`): after a crash
+    /// its sessions move to other nodes within about this long.
+    #[arg(long, env = "SLAMD_LEASE_TTL", default_value_t = 5.0)]
+    pub lease_ttl: f64,
     /// Keep sessions in memory only (a restart loses them); ignores --data-dir.
     #[arg(long, env = "SLAMD_NO_PERSIST")]
     pub no_persist: bool,
@@ -216,6 +237,7 @@ impl ServeArgs {
                 self.no_persist,
                 self.data_dir.as_deref().or(default_data_dir),
             ) {
+                (false, _) if self.store.is_some() => self.postgres()?,
                 (true, _) | (false, None) => Storage::Memory,
                 (false, Some(dir)) => Storage::Sqlite(StoreConfig {
                     dir: dir.to_path_buf(),
@@ -239,6 +261,46 @@ impl ServeArgs {
                 ..Limits::default()
             },
         })
+    }
+}
+
+impl ServeArgs {
+    /// `--store postgres://…` and the cluster flags.
+    fn postgres(&self) -> Result<Storage, String> {
+        let url = self.store.clone().unwrap_or_default();
+        if !(url.starts_with("postgres://") || url.starts_with("postgresql://")) {
+            return Err("--store: a postgres:// (or postgresql://) URL".into());
+        }
+        crate::sessions::postgres::Target::parse(&url, self.store_ca.as_deref())
+            .map_err(|e| e.to_string())?;
+        if self.data_dir.is_some() {
+            tracing::warn!("--data-dir is ignored: sessions are kept in the --store database");
+        }
+        let lease_ttl = Duration::try_from_secs_f64(self.lease_ttl)
+            .ok()
+            .filter(|d| *d >= Duration::from_millis(300))
+            .ok_or("--lease-ttl: at least 0.3 seconds")?;
+        let node_id = match &self.node_id {
+            Some(n) => n.clone(),
+            None => std::fs::read_to_string("/etc/hostname")
+                .ok()
+                .map(|h| h.trim().to_string())
+                .filter(|h| !h.is_empty())
+                .unwrap_or_else(|| "slamd".into()),
+        };
+        Ok(Storage::Postgres(crate::sessions::postgres::PgConfig {
+            url,
+            ca: self.store_ca.clone(),
+            node_id,
+            advertise: Some(
+                self.advertise
+                    .clone()
+                    .unwrap_or_else(|| format!("http://{}", self.addr)),
+            ),
+            lease_ttl,
+            snapshot_every: self.snapshot_every,
+            checkpoint_chunk: crate::sessions::postgres::CHECKPOINT_CHUNK,
+        }))
     }
 }
 

@@ -32,6 +32,9 @@ pub enum Storage {
     /// Durable under a data directory: the journal and a SQLite database (what `slamd serve`
     /// uses).
     Sqlite(StoreConfig),
+    /// In PostgreSQL, shared by several nodes (`--store postgres://…`, see
+    /// [`crate::sessions::postgres`]).
+    Postgres(crate::sessions::postgres::PgConfig),
 }
 
 /// Everything `slamd serve` is configured with.
@@ -101,6 +104,13 @@ impl ServerConfig {
             Storage::Memory => Ok(self.app_state()),
             Storage::Sqlite(store) => {
                 let registry = Registry::open(self.limits, store)?;
+                Ok(AppState::new(Arc::new(registry), self.settings())
+                    .with_access(self.access())
+                    .with_cors_origins(self.cors_origins.clone()))
+            }
+            Storage::Postgres(pg) => {
+                let store = crate::sessions::postgres::PgStore::open(pg)?;
+                let registry = Registry::open_shared(self.limits, Arc::new(store))?;
                 Ok(AppState::new(Arc::new(registry), self.settings())
                     .with_access(self.access())
                     .with_cors_origins(self.cors_origins.clone()))

@@ -271,6 +271,23 @@ impl HttpMetrics {
                 let _ = writeln!(o, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {v}");
             }
         }
+        if let Some(store) = registry.durable_store().filter(|s| s.shared()) {
+            let h = store.health();
+            for (name, help, v) in [
+                (
+                    "slamd_store_reachable",
+                    "1 when the last operation on the shared store (PostgreSQL) reached it, 0 when it did not.",
+                    u64::from(h.reachable),
+                ),
+                (
+                    "slamd_store_sessions_owned",
+                    "Sessions this node holds the lease of (shared store).",
+                    h.owned as u64,
+                ),
+            ] {
+                let _ = writeln!(o, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}");
+            }
+        }
         self.render_http(&mut o);
         o
     }

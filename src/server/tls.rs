@@ -77,7 +77,7 @@ impl Eq for TlsIdentity {}
 /// aws-lc-rs provider has; that one is a large C build, more than a robot's link to its map
 /// server needs today. Moving is a change of this one function.
 #[allow(deprecated)]
-fn provider() -> Arc<CryptoProvider> {
+pub(crate) fn provider() -> Arc<CryptoProvider> {
     Arc::new(rustls::crypto::ring::default_provider())
 }
 

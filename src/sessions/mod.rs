@@ -13,6 +13,8 @@
 //!   tombstones of deleted ones, so recovery can tell a lost tail from a quiet session.
 //! - [`store`]: durability — the journal, SQLite sessions and checkpoints, the group-committing
 //!   writer.
+//! - [`postgres`]: sessions in PostgreSQL, shared by several nodes under leases (#20).
+//! - [`storage`]: the interface both stores implement.
 //! - [`codec`]: the binary records the store keeps.
 //! - [`admission`]: a batch's turn raced against its request's deadline.
 //! - [`error`]: the typed refusals of this layer.
@@ -24,6 +26,7 @@ pub mod error;
 pub mod events;
 pub mod journal;
 pub mod memory;
+pub mod postgres;
 mod recovery;
 pub mod registry;
 pub mod seqs;

@@ -157,8 +157,17 @@ impl Run<'_> {
             return;
         }
         let name = row.spec.as_ref().ok().and_then(|s| s.0.name.clone());
-        let recovered = recover(self.store, &row, log, self.limits, self.counters)
-            .and_then(|r| self.check_acked(&row, name.clone(), ack, r));
+        // A shared backend's log is read only now that the lease is ours.
+        let own_log = self.store.session_log(&row.id);
+        let log = match &own_log {
+            Some(Ok(l)) => l.as_slice(),
+            _ => log,
+        };
+        let recovered = match &own_log {
+            Some(Err(e)) => Err(Unrecoverable(vec![e.clone()])),
+            _ => recover(self.store, &row, log, self.limits, self.counters),
+        }
+        .and_then(|r| self.check_acked(&row, name.clone(), ack, r));
         match recovered {
             Ok((s, n, last)) => {
                 self.replayed += n;
@@ -222,6 +231,32 @@ impl Run<'_> {
         });
         Ok(r)
     }
+}
+
+/// Takes over one session a shared backend holds (its lease already claimed): its row, its
+/// newest usable checkpoint and its log after it, read now. `Ok(None)`: no such session.
+pub(crate) fn recover_one(
+    store: &Arc<dyn SessionStore>,
+    id: &SessionId,
+    limits: Limits,
+    counters: &Arc<Counters>,
+) -> Result<Option<(Arc<Session>, StoredSession)>, Unrecoverable> {
+    let row = match store.session(id) {
+        Ok(Some(row)) => row,
+        Ok(None) => return Ok(None),
+        Err(e) => return Err(Unrecoverable(vec![Damage::Database(e.to_string())])),
+    };
+    let log = match store.session_log(id) {
+        Some(Ok(log)) => log,
+        Some(Err(e)) => return Err(Unrecoverable(vec![e])),
+        None => Vec::new(),
+    };
+    let (s, replayed, _) = recover(store, &row, &log, limits, counters)?;
+    let _ = s.finish_recovery();
+    if replayed >= store.snapshot_every() {
+        let _ = s.checkpoint_if_dirty();
+    }
+    Ok(Some((s, row)))
 }
 
 /// Rebuilds one stored session: its newest checkpoint that restores and whose log after it

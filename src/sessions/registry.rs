@@ -16,6 +16,8 @@ use super::storage::SessionStore;
 use super::store::{Store, StoreConfig, StoreError};
 use crate::slam::{FilterStats, RejectReason};
 
+mod takeover;
+
 /// A session's id.
 pub type SessionId = uuid::Uuid;
 
@@ -235,7 +237,11 @@ pub struct Registry {
     /// Shared with every session.
     counters: Arc<Counters>,
     /// Where sessions persist; `None` keeps them in memory only.
-    store: Option<Arc<Store>>,
+    store: Option<Arc<dyn SessionStore>>,
+    /// The same store when it is the embedded one (tests inject faults through it).
+    embedded: Option<Arc<Store>>,
+    /// Wakes the takeover sweep early (a request for a session whose lease lapsed).
+    takeovers: tokio::sync::Notify,
     /// What the start found, with a store.
     recovery: Option<RecoveryReport>,
 }
@@ -271,7 +277,7 @@ fn join_error(e: tokio::task::JoinError) -> SessionError {
 }
 
 /// Deletes a session's stored data from async code.
-async fn delete(store: &Arc<Store>, id: SessionId) -> Result<(), SessionError> {
+async fn delete(store: &Arc<dyn SessionStore>, id: SessionId) -> Result<(), SessionError> {
     let store = store.clone();
     tokio::task::spawn_blocking(move || store.delete(id))
         .await
@@ -307,7 +313,32 @@ impl Registry {
         let durable: Arc<dyn SessionStore> = store.clone();
         let (sessions, failed, report) =
             super::recovery::recover_all(&durable, limits, &counters, t0)?;
-        Ok(Self {
+        let mut registry = Self::recovered(limits, counters, durable, sessions, failed, report);
+        registry.embedded = Some(store);
+        Ok(registry)
+    }
+
+    /// Recovers the sessions of a shared store (PostgreSQL, see [`super::postgres`]) this
+    /// node can claim: those of no live node. Blocking.
+    pub fn open_shared(limits: Limits, store: Arc<dyn SessionStore>) -> Result<Self, StoreError> {
+        let t0 = Instant::now();
+        let counters = Arc::new(Counters::with_memory_limit(limits.max_memory));
+        let (sessions, failed, report) =
+            super::recovery::recover_all(&store, limits, &counters, t0)?;
+        Ok(Self::recovered(
+            limits, counters, store, sessions, failed, report,
+        ))
+    }
+
+    fn recovered(
+        limits: Limits,
+        counters: Arc<Counters>,
+        store: Arc<dyn SessionStore>,
+        sessions: HashMap<SessionId, Arc<Session>>,
+        failed: HashMap<SessionId, FailedSession>,
+        report: RecoveryReport,
+    ) -> Self {
+        Self {
             sessions: RwLock::new(sessions),
             failed: RwLock::new(failed),
             pending: AtomicUsize::new(0),
@@ -315,17 +346,24 @@ impl Registry {
             limits,
             counters,
             store: Some(store),
+            embedded: None,
+            takeovers: tokio::sync::Notify::new(),
             recovery: Some(report),
-        })
+        }
     }
 
     /// The store as the sessions write through it.
     fn session_store(&self) -> Option<Arc<dyn SessionStore>> {
-        self.store.clone().map(|s| s as Arc<dyn SessionStore>)
+        self.store.clone()
     }
 
-    /// The store, when sessions persist (tests use it to inject faults).
+    /// The embedded store, when sessions persist in one (tests use it to inject faults).
     pub fn store(&self) -> Option<&Arc<Store>> {
+        self.embedded.as_ref()
+    }
+
+    /// The store sessions persist in, whichever it is (health, metrics).
+    pub fn durable_store(&self) -> Option<&Arc<dyn SessionStore>> {
         self.store.as_ref()
     }
 
@@ -364,17 +402,29 @@ impl Registry {
     }
 
     /// Keeps the log short while the server runs: once a second, sessions the store reports
-    /// as holding the log back ([`Store::laggards`]) checkpoint. Runs until the store closes.
+    /// as holding the log back ([`Store::laggards`]) checkpoint. With a shared store, also
+    /// drops the sessions another node took and takes over those whose lease lapsed
+    /// (`takeover.rs`), every third of the lease TTL. Runs until the store closes.
     pub async fn maintain(self: Arc<Self>) {
         let Some(store) = self.store.clone() else {
             return;
         };
-        let mut tick = tokio::time::interval(Duration::from_secs(1));
+        let every = store.lease_ttl().map_or(Duration::from_secs(1), |t| {
+            (t / 3).min(Duration::from_secs(1))
+        });
+        let mut tick = tokio::time::interval(every);
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         loop {
-            tick.tick().await;
+            tokio::select! {
+                _ = tick.tick() => {}
+                () = self.takeovers.notified() => {}
+            }
             if store.is_closed() {
                 return;
+            }
+            if store.shared() {
+                let me = self.clone();
+                let _ = tokio::task::spawn_blocking(move || me.sweep()).await;
             }
             for id in store.laggards() {
                 let Ok(s) = self.get(&id.to_string()) else {
@@ -565,10 +615,18 @@ impl Registry {
         let key: SessionId = id.parse().map_err(|_| not_found())?;
         let map = self.sessions.read().unwrap_or_else(PoisonError::into_inner);
         if let Some(s) = map.get(&key) {
-            return if scope.sees(s.owner()) {
-                Ok(s.clone())
-            } else {
-                Err(not_found())
+            if !scope.sees(s.owner()) {
+                return Err(not_found());
+            }
+            let s = s.clone();
+            drop(map);
+            return match self.shared_store().map(|st| st.still_owns(&key)) {
+                None | Some(Ok(())) => Ok(s),
+                Some(Err(StoreError::Fenced { .. })) => {
+                    self.drop_fenced(&key);
+                    self.elsewhere(id, &key, scope)
+                }
+                Some(Err(e)) => Err(SessionError::Storage(e)),
             };
         }
         drop(map);
@@ -578,7 +636,10 @@ impl Registry {
                 id: id.to_string(),
                 reason: f.reason.clone(),
             }),
-            None => Err(not_found()),
+            None => {
+                drop(failed);
+                self.elsewhere(id, &key, scope)
+            }
         }
     }
 

@@ -33,6 +33,7 @@ use std::collections::{HashMap, HashSet};
 use std::future::Future;
 use std::path::Path;
 use std::pin::Pin;
+use std::time::Duration;
 
 use super::damage::Damage;
 use super::registry::SessionId;
@@ -45,6 +46,30 @@ use super::store::{
 
 /// A write that is made but not yet durable: resolves once it is (or fails).
 pub type Durable = Pin<Box<dyn Future<Output = Result<(), StoreError>> + Send + 'static>>;
+
+/// Where a stored session is, as a shared backend sees it ([`SessionStore::locate`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Located {
+    /// The session's owner (the token's name), for scoping.
+    pub owner: Option<String>,
+    /// The node holding its lease, if any.
+    pub node: Option<String>,
+    /// Whether that lease is live (by the database's clock).
+    pub live: bool,
+    /// Where that node says it is reached (`--advertise`).
+    pub advertise: Option<String>,
+}
+
+/// What `/healthz` and `/metrics` say about the store.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StoreHealth {
+    /// Whether the last operation reached the store.
+    pub reachable: bool,
+    /// Sessions this node owns (holds the lease of).
+    pub owned: usize,
+    /// This node's id (shared backends).
+    pub node: Option<String>,
+}
 
 /// Where sessions are kept durably. Blocking methods are called off the async workers
 /// (`spawn_blocking`) or at start; [`SessionStore::log_batch`]'s wait is a future.
@@ -141,6 +166,75 @@ pub trait SessionStore: Send + Sync + std::fmt::Debug {
         acks: Option<&HashMap<SessionId, Ack>>,
         known: &HashSet<SessionId>,
     ) -> Result<(), OpenError>;
+
+    /// Commits no more and releases what the store holds (the embedded store's directory
+    /// lock; a shared backend's leases, so other nodes take its sessions at once). Blocking.
+    fn close(&self);
+
+    /// Tests: stops at once, as a crash of the process would (a shared backend keeps its
+    /// leases until they lapse). The embedded store closes.
+    #[doc(hidden)]
+    fn halt(&self) {
+        self.close();
+    }
+
+    /// One stored session row (recovery of one session, at takeover).
+    fn session(&self, id: &SessionId) -> Result<Option<StoredSession>, StoreError> {
+        Ok(self.sessions()?.into_iter().find(|r| r.id == *id))
+    }
+
+    /// A session's log, read on its own after [`SessionStore::claim`], for a backend that
+    /// others write to (`None`: it is in [`SessionStore::logs`]).
+    fn session_log(&self, _id: &SessionId) -> Option<Result<Vec<LoggedBatch>, Damage>> {
+        None
+    }
+
+    /// Whether several nodes share the backend (leases, takeover, fencing).
+    fn shared(&self) -> bool {
+        false
+    }
+
+    /// Whether this node may still serve session `id` from memory: [`StoreError::Fenced`]
+    /// once another node took it (drop it), [`StoreError::Unavailable`] while the lease is
+    /// not known to be live (retry). The embedded store owns every session.
+    fn still_owns(&self, _id: &SessionId) -> Result<(), StoreError> {
+        Ok(())
+    }
+
+    /// Forgets that session `id` was fenced, once the registry dropped it.
+    fn forget(&self, _id: &SessionId) {}
+
+    /// Gives up this node's lease on session `id` at once (a takeover refused).
+    fn release(&self, _id: &SessionId) {}
+
+    /// Where a session this node does not hold is (`None`: not stored at all).
+    fn locate(&self, _id: &SessionId) -> Result<Option<Located>, StoreError> {
+        Ok(None)
+    }
+
+    /// Stored sessions no node holds a live lease on (the takeover sweep).
+    fn lapsed(&self) -> Result<Vec<SessionId>, StoreError> {
+        Ok(Vec::new())
+    }
+
+    /// Reachability and ownership, for `/healthz` and `/metrics`.
+    fn health(&self) -> StoreHealth {
+        StoreHealth {
+            reachable: !self.is_closed(),
+            owned: 0,
+            node: None,
+        }
+    }
+
+    /// This node's id (shared backends).
+    fn node(&self) -> Option<&str> {
+        None
+    }
+
+    /// The lease TTL (shared backends).
+    fn lease_ttl(&self) -> Option<Duration> {
+        None
+    }
 }
 
 impl SessionStore for Store {
@@ -244,5 +338,9 @@ impl SessionStore for Store {
         known: &HashSet<SessionId>,
     ) -> Result<(), OpenError> {
         Store::settle_acks(self, settled, acks, known)
+    }
+
+    fn close(&self) {
+        Store::close(self);
     }
 }

@@ -8,6 +8,7 @@
 //! - [`interop`]: the MCAP export and TUM trajectories: headers, caching, refusals, values.
 //! - [`input_props`]: hostile JSON at the edge, refused with a stable code or applied healthy.
 //! - [`openapi`]: the committed contract is what the code generates.
+//! - [`pg_store`]: the PostgreSQL store: takeover, fencing, PostgreSQL cut off (#20).
 //!
 //! `cargo test --test service`; one module: `cargo test --test service durability::`.
 
@@ -21,3 +22,4 @@ mod input_props;
 mod interop;
 mod multi_api;
 mod openapi;
+mod pg_store;

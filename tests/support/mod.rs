@@ -18,6 +18,7 @@ use tokio::net::TcpListener;
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
 
+pub mod pg;
 mod rng;
 pub use rng::TestRng;
 
@@ -66,6 +67,9 @@ impl Server {
         let _ = self.handle.await;
         if let Some(store) = self.registry.store() {
             store.close();
+        } else if let Some(store) = self.registry.durable_store() {
+            // A shared store stops writing and renewing, its leases left to lapse.
+            store.halt();
         }
     }
 }

@@ -437,6 +437,19 @@ pub struct LoggedBatch {
     seq: Option<u64>,
 }
 
+impl LoggedBatch {
+    /// Batch `n` as another backend stored it: its encoded body and the CRC
+    /// [`journal::body_crc`] gave it (checked when it is replayed).
+    pub(crate) fn stored(n: u64, body: Vec<u8>, crc: i64) -> Self {
+        Self {
+            n,
+            body,
+            crc,
+            seq: None,
+        }
+    }
+}
+
 /// Every session's logged batches, each session's in order.
 pub type SessionLogs = HashMap<SessionId, Vec<LoggedBatch>>;
 
