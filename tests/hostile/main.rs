@@ -15,6 +15,8 @@
 //!   frames and a subscription flood; over TLS; sessions coming and going (issue #19).
 //! - [`crash`]: the binary killed with SIGKILL under concurrent writers, 20 times over: nothing
 //!   acknowledged is lost, no batch is half-applied (was `tests/crash.rs`).
+//! - [`cluster`]: three nodes over PostgreSQL, the busiest SIGKILLed each cycle; a node paused
+//!   past its lease (issue #20).
 
 #[path = "../support/mod.rs"]
 mod support;
@@ -22,6 +24,7 @@ mod support;
 mod bin;
 
 mod association;
+mod cluster;
 mod crash;
 mod foxglove;
 mod http;

@@ -65,6 +65,11 @@ impl PgFixture {
         })
     }
 
+    /// A connection to the fixture's schema.
+    pub async fn client(&self) -> tokio_postgres::Client {
+        admin(&self.url).await.expect("connect")
+    }
+
     /// Runs `sql` in the fixture's schema.
     pub async fn execute(&self, sql: &str) -> u64 {
         let c = admin(&self.url).await.expect("connect");
