@@ -34,7 +34,6 @@ fn free_port() -> u16 {
 /// A running node.
 struct Node {
     name: &'static str,
-    port: u16,
     child: Child,
 }
 
@@ -65,7 +64,7 @@ async fn launch(dir: &TempDir, url: &str, name: &'static str, port: u16) -> Node
         .stderr(log)
         .spawn()
         .expect("start slamd");
-    let mut n = Node { name, port, child };
+    let mut n = Node { name, child };
     let c = client(port);
     let t0 = Instant::now();
     while c.health().await.is_err() {
