@@ -28,8 +28,9 @@
 //!   (`--foxglove-addr` on the self-hosted server, every channel of its session subscribed)
 //!   for `--rounds` rounds: the cost of the live endpoint, target ≥ 90 % (median ratio).
 //! - `durability`: ingest into three self-hosted servers, in memory, `os` and `fsync` (on
-//!   temporary data directories), alternating for `--rounds` rounds, then the durability
-//!   target on the median of the per-round ratios.
+//!   temporary data directories; a fourth on PostgreSQL with `--store URL`), alternating for
+//!   `--rounds` rounds, then the durability target on the median of the per-round ratios
+//!   (and with `--store`, PostgreSQL ≥ 50 % of `fsync`, and the database server's CPU).
 //!
 //! `--rate R` makes the load open loop: requests are scheduled at `R` per second in total, and
 //! when a session has fallen behind its schedule latency is measured from the scheduled time,
@@ -134,23 +135,43 @@ async fn durability_in(
     options: &LoadOptions,
     root: &std::path::Path,
 ) -> Result<LoadReport, LoadError> {
-    let kinds = [
+    let mut kinds: Vec<(&str, Storage)> = [
         ("memory", None),
         ("os", Some(Durability::Os)),
         ("fsync", Some(Durability::Fsync)),
-    ];
+    ]
+    .into_iter()
+    .map(|(name, durability)| {
+        let storage = durability.map_or(Storage::Memory, |durability| {
+            Storage::Sqlite(StoreConfig {
+                durability,
+                ..StoreConfig::new(root.join(name))
+            })
+        });
+        (name, storage)
+    })
+    .collect();
+    if let Some(url) = &options.store {
+        kinds.push((
+            "postgres",
+            Storage::Postgres(crate::sessions::postgres::PgConfig {
+                url: url.clone(),
+                ca: None,
+                node_id: format!("load-{}", std::process::id()),
+                advertise: None,
+                lease_ttl: crate::sessions::postgres::DEFAULT_LEASE_TTL,
+                snapshot_every: crate::sessions::store::DEFAULT_SNAPSHOT_EVERY,
+                checkpoint_chunk: crate::sessions::postgres::CHECKPOINT_CHUNK,
+            }),
+        ));
+    }
     let (stop, stopped) = watch::channel(false);
     let mut servers = Vec::new();
     let mut urls = Vec::new();
-    for (name, durability) in kinds {
+    for (_, storage) in &kinds {
         let mut config = ServerConfig::default();
         config.limits.max_sessions = config.limits.max_sessions.max(options.sessions);
-        if let Some(durability) = durability {
-            config.storage = Storage::Sqlite(StoreConfig {
-                durability,
-                ..StoreConfig::new(root.join(name))
-            });
-        }
+        config.storage = storage.clone();
         let listener = TcpListener::bind("127.0.0.1:0").await?;
         urls.push(format!("http://{}", listener.local_addr()?));
         let mut rx = stopped.clone();
@@ -162,7 +183,8 @@ async fn durability_in(
             },
         )));
     }
-    let result = durability_phases(options, &kinds.map(|k| k.0), &urls).await;
+    let names: Vec<&str> = kinds.iter().map(|k| k.0).collect();
+    let result = durability_phases(options, &names, &urls).await;
     stop.send_replace(true);
     for server in servers {
         server
@@ -174,7 +196,7 @@ async fn durability_in(
 
 async fn durability_phases(
     options: &LoadOptions,
-    names: &[&str; 3],
+    names: &[&str],
     urls: &[String],
 ) -> Result<LoadReport, LoadError> {
     let (workload, http) = prepare(options).await?;
@@ -193,13 +215,23 @@ async fn durability_phases(
         foxglove: None,
     };
     let (mut os, mut fsync, mut os_cpu) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut pg, mut pg_cpu) = (Vec::new(), Vec::new());
     for round in 1..=options.rounds {
         let mut got = Vec::new();
         for (client, name) in clients.iter().zip(names) {
+            let before = postgres_cpu_seconds();
             let mut p = run_phase(client, &workload, options, &phase).await?;
             p.name = format!("ingest · {name} · round {round}");
+            if *name == "postgres" {
+                if let (Some(b), Some(a)) = (before, postgres_cpu_seconds()) {
+                    pg_cpu.push(1e6 * (a - b) / p.requests.max(1) as f64);
+                }
+            }
             got.push(p.clone());
             report.phases.push(p);
+        }
+        if let Some(p) = got.get(3) {
+            pg.push(100.0 * p.steps_per_s / got[2].steps_per_s.max(f64::MIN_POSITIVE));
         }
         let ratio =
             |a: &PhaseReport| 100.0 * a.steps_per_s / got[0].steps_per_s.max(f64::MIN_POSITIVE);
@@ -241,7 +273,57 @@ async fn durability_phases(
         at_least: true,
         met: true,
     });
+    postgres_targets(&mut report, options.rounds, &mut pg, &mut pg_cpu);
     Ok(report)
+}
+
+/// The PostgreSQL store's targets: throughput against the embedded `fsync`, and the
+/// database server's own CPU per request.
+fn postgres_targets(report: &mut LoadReport, rounds: usize, pg: &mut [f64], pg_cpu: &mut [f64]) {
+    if pg.is_empty() {
+        return;
+    }
+    let ratio = median(pg);
+    report.targets.push(TargetCheck {
+        what: format!("postgres / fsync throughput, median of {rounds} rounds"),
+        measured: ratio,
+        goal: 50.0,
+        unit: "%",
+        at_least: true,
+        met: ratio >= 50.0,
+    });
+    if !pg_cpu.is_empty() {
+        report.targets.push(TargetCheck {
+            what: "PostgreSQL server CPU per request, µs (reported, no goal)".into(),
+            measured: median(pg_cpu),
+            goal: 0.0,
+            unit: "µs",
+            at_least: true,
+            met: true,
+        });
+    }
+}
+
+/// User plus system CPU time of every `postgres` process on this machine so far [s], from
+/// `/proc/*/stat`; `None` without `/proc`.
+fn postgres_cpu_seconds() -> Option<f64> {
+    let mut ticks = 0u64;
+    for entry in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(stat) = std::fs::read_to_string(entry.path().join("stat")) else {
+            continue;
+        };
+        let (Some(open), Some(close)) = (stat.find('('), stat.rfind(')')) else {
+            continue;
+        };
+        if !stat[open + 1..close].starts_with("postgres") {
+            continue;
+        }
+        let mut fields = stat[close + 2..].split_whitespace().skip(11);
+        let utime: u64 = fields.next().and_then(|v| v.parse().ok()).unwrap_or(0);
+        let stime: u64 = fields.next().and_then(|v| v.parse().ok()).unwrap_or(0);
+        ticks += utime + stime;
+    }
+    Some(ticks as f64 / 100.0)
 }
 
 /// The median (mean of the middle two for an even count); 0 for none.

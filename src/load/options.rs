@@ -84,6 +84,11 @@ pub struct LoadArgs {
     /// round, not the verdict.
     #[arg(long, default_value_t = 3)]
     pub rounds: usize,
+    /// Durability: also ingest into a self-hosted node on this PostgreSQL database
+    /// (`postgres://…`, a scratch one: the tables are created in it), compared with the
+    /// embedded store's `fsync`, with the PostgreSQL server's CPU per request.
+    #[arg(long, value_name = "URL")]
+    pub store: Option<String>,
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
@@ -141,6 +146,8 @@ pub struct LoadOptions {
     pub token: Option<String>,
     /// Alternations of the compared phases (suite, durability).
     pub rounds: usize,
+    /// Durability: a PostgreSQL store to compare too.
+    pub store: Option<String>,
 }
 
 impl Default for LoadOptions {
@@ -159,6 +166,7 @@ impl Default for LoadOptions {
             rss_pid: None,
             token: None,
             rounds: 1,
+            store: None,
         }
     }
 }
@@ -206,6 +214,9 @@ impl LoadOptions {
         {
             return invalid("suite, durability and foxglove pick their own rates; drop --rate");
         }
+        if self.store.is_some() && self.mode != Mode::Durability {
+            return invalid("--store compares stores: use --mode durability");
+        }
         if self.rounds == 0 {
             return invalid("--rounds must be at least 1");
         }
@@ -239,6 +250,7 @@ impl LoadArgs {
             pollers: self.pollers,
             poll_hz: self.poll_hz,
             rounds: self.rounds,
+            store: self.store.clone(),
         })
     }
 }
