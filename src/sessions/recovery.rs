@@ -153,7 +153,8 @@ impl Run<'_> {
             return;
         }
         if let Err(e) = self.store.claim(row.id) {
-            tracing::warn!(session = %row.id, error = %e, "another node owns this session; not recovered here");
+            // Routine on a shared store (another node's session); never on the embedded one.
+            tracing::debug!(session = %row.id, error = %e, "another node owns this session; not recovered here");
             return;
         }
         let name = row.spec.as_ref().ok().and_then(|s| s.0.name.clone());

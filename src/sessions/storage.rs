@@ -212,8 +212,9 @@ pub trait SessionStore: Send + Sync + std::fmt::Debug {
         Ok(None)
     }
 
-    /// Stored sessions no node holds a live lease on (the takeover sweep).
-    fn lapsed(&self) -> Result<Vec<SessionId>, StoreError> {
+    /// Stored sessions but `held` (those in memory here) that no node holds a live lease on,
+    /// or that this node claimed and has not recovered yet (the takeover sweep).
+    fn lapsed(&self, _held: &[SessionId]) -> Result<Vec<SessionId>, StoreError> {
         Ok(Vec::new())
     }
 

@@ -375,3 +375,57 @@ async fn postgres_cut_off_answers_503_and_loses_nothing_acknowledged() {
     );
     b.stop().await;
 }
+
+/// `sslmode=require`: the node's connections to PostgreSQL are TLS (rustls), and it serves
+/// as over a plain one; `/metrics` says the store is reachable and how many sessions the node
+/// owns.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_store_connects_over_tls_and_reports_itself_in_metrics() {
+    let Some(db) =
+        PgFixture::new("the_store_connects_over_tls_and_reports_itself_in_metrics").await
+    else {
+        return;
+    };
+    let ssl_on = db
+        .client()
+        .await
+        .query_one("SHOW ssl", &[])
+        .await
+        .map(|r| r.get::<_, String>(0))
+        .unwrap_or_default();
+    if ssl_on != "on" {
+        println!("SKIPPED: the_store_connects_over_tls: the test server has ssl = off");
+        return;
+    }
+    let url = format!("{}&sslmode=require", db.url);
+    let a = start(node(&url, "tls", Duration::from_secs(2), 10)).await;
+    let id = a
+        .client
+        .create_session(&config(0))
+        .await
+        .expect("create")
+        .id;
+    post_all(&a.client, &id, &batches(0, 3, 4, 2)).await;
+    let encrypted: i64 = db
+        .client()
+        .await
+        .query_one(
+            "SELECT count(*) FROM pg_stat_ssl s JOIN pg_stat_activity a USING (pid)
+             WHERE s.ssl AND a.application_name = 'slamd'",
+            &[],
+        )
+        .await
+        .expect("pg_stat_ssl")
+        .get(0);
+    assert!(
+        encrypted >= 2,
+        "the writer's and the control connection are TLS: {encrypted}"
+    );
+    let metrics = a.client.metrics().await.expect("metrics");
+    assert!(metrics.contains("slamd_store_reachable 1"), "{metrics}");
+    assert!(
+        metrics.contains("slamd_store_sessions_owned 1"),
+        "{metrics}"
+    );
+    a.stop().await;
+}

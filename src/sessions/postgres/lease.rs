@@ -93,12 +93,10 @@ pub(super) async fn renew(
     if owned.is_empty() {
         return Ok(HashSet::new());
     }
-    let ids: Vec<&[u8]> = owned
-        .iter()
-        .map(|(id, _)| id.as_bytes().as_slice())
-        .collect();
-    let epochs: Vec<i64> = owned.iter().map(|(_, e)| *e).collect();
-    let rows = c
+    let (ids, epochs) = columns(owned);
+    let tx = c.transaction().await?;
+    lock_in_order(&tx, &ids).await?;
+    let rows = tx
         .query(
             "UPDATE slamd_leases l SET expires_at = now() + $3 * interval '1 second'
              FROM unnest($1::bytea[], $2::int8[]) AS o(session, epoch)
@@ -107,10 +105,33 @@ pub(super) async fn renew(
             &[&ids, &epochs, &secs(shared.ttl), &shared.node],
         )
         .await?;
+    tx.commit().await?;
     Ok(rows
         .into_iter()
         .filter_map(|r| SessionId::from_slice(&r.get::<_, Vec<u8>>(0)).ok())
         .collect())
+}
+
+/// The ids and epochs of `owned`, as the columns `unnest` takes.
+fn columns(owned: &[(SessionId, i64)]) -> (Vec<&[u8]>, Vec<i64>) {
+    owned
+        .iter()
+        .map(|(id, e)| (id.as_bytes().as_slice(), *e))
+        .unzip()
+}
+
+/// Locks the lease rows `ids` in session order, the order the writer takes them in (`FOR
+/// SHARE`, sorted): a renewal and a write transaction never wait for each other in a cycle.
+async fn lock_in_order(
+    tx: &tokio_postgres::Transaction<'_>,
+    ids: &[&[u8]],
+) -> Result<(), tokio_postgres::Error> {
+    tx.execute(
+        "SELECT 1 FROM slamd_leases WHERE session = ANY($1) ORDER BY session FOR NO KEY UPDATE",
+        &[&ids],
+    )
+    .await
+    .map(drop)
 }
 
 /// Ends the leases in `owned` now, so that other nodes may take the sessions at once.
@@ -119,33 +140,37 @@ pub(super) async fn release(
     node: &str,
     owned: &[(SessionId, i64)],
 ) -> Result<u64, tokio_postgres::Error> {
-    let ids: Vec<&[u8]> = owned
-        .iter()
-        .map(|(id, _)| id.as_bytes().as_slice())
-        .collect();
-    let epochs: Vec<i64> = owned.iter().map(|(_, e)| *e).collect();
-    c.execute(
-        "UPDATE slamd_leases l SET expires_at = now()
-         FROM unnest($1::bytea[], $2::int8[]) AS o(session, epoch)
-         WHERE l.session = o.session AND l.epoch = o.epoch AND l.node = $3",
-        &[&ids, &epochs, &node],
-    )
-    .await
+    let (ids, epochs) = columns(owned);
+    let tx = c.transaction().await?;
+    lock_in_order(&tx, &ids).await?;
+    let n = tx
+        .execute(
+            "UPDATE slamd_leases l SET expires_at = now()
+             FROM unnest($1::bytea[], $2::int8[]) AS o(session, epoch)
+             WHERE l.session = o.session AND l.epoch = o.epoch AND l.node = $3",
+            &[&ids, &epochs, &node],
+        )
+        .await?;
+    tx.commit().await?;
+    Ok(n)
 }
 
-/// Sessions whose lease lapsed (or that have none) or that `node` holds (claimed, perhaps
-/// not yet recovered), oldest first, at most `limit`.
+/// Sessions but `held` whose lease lapsed (or that have none) or that `node` holds
+/// (claimed, not yet recovered), oldest first, at most `limit`.
 pub(super) async fn lapsed(
     c: &mut Client,
     node: &str,
+    held: &[SessionId],
     limit: i64,
 ) -> Result<Vec<SessionId>, tokio_postgres::Error> {
+    let held: Vec<&[u8]> = held.iter().map(|id| id.as_bytes().as_slice()).collect();
     let rows = c
         .query(
             "SELECT s.id FROM slamd_sessions s LEFT JOIN slamd_leases l ON l.session = s.id
-             WHERE l.session IS NULL OR l.expires_at <= now() OR l.node = $2
+             WHERE (l.session IS NULL OR l.expires_at <= now() OR l.node = $2)
+               AND NOT (s.id = ANY($3))
              ORDER BY s.created_at, s.id LIMIT $1",
-            &[&limit, &node],
+            &[&limit, &node, &held],
         )
         .await?;
     Ok(rows

@@ -677,10 +677,10 @@ impl SessionStore for PgStore {
         self.block(async move { on_control!(&s, |c| lease::locate(c, &id)) })
     }
 
-    fn lapsed(&self) -> Result<Vec<SessionId>, StoreError> {
-        let s = self.shared.clone();
+    fn lapsed(&self, held: &[SessionId]) -> Result<Vec<SessionId>, StoreError> {
+        let (s, held) = (self.shared.clone(), held.to_vec());
         let node = s.node.clone();
-        self.block(async move { on_control!(&s, |c| lease::lapsed(c, &node, 64)) })
+        self.block(async move { on_control!(&s, |c| lease::lapsed(c, &node, &held, 64)) })
     }
 
     fn health(&self) -> StoreHealth {

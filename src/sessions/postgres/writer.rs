@@ -234,7 +234,7 @@ async fn transact(
     ids.dedup();
     let epochs: HashMap<Vec<u8>, i64> = tx
         .query(
-            "SELECT session, epoch FROM slamd_leases WHERE session = ANY($1) FOR SHARE",
+            "SELECT session, epoch FROM slamd_leases WHERE session = ANY($1) ORDER BY session FOR SHARE",
             &[&ids],
         )
         .await?

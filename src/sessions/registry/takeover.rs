@@ -81,12 +81,12 @@ impl Registry {
             .keys()
             .copied()
             .collect();
-        for id in held {
-            if let Err(StoreError::Fenced { .. }) = store.still_owns(&id) {
-                self.drop_fenced(&id);
+        for id in &held {
+            if let Err(StoreError::Fenced { .. }) = store.still_owns(id) {
+                self.drop_fenced(id);
             }
         }
-        let lapsed = match store.lapsed() {
+        let lapsed = match store.lapsed(&held) {
             Ok(l) => l,
             Err(e) => {
                 tracing::debug!(error = %e, "no takeover sweep: the store is unreachable");
