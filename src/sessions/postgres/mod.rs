@@ -3,7 +3,7 @@
 //!
 //! # What is stored
 //!
-//! The tables ([`schema`]; `slamd_meta` holds `schema_version`): `slamd_sessions` (spec,
+//! The tables (`schema.rs`; `slamd_meta` holds `schema_version`): `slamd_sessions` (spec,
 //! fleet and owner, as the embedded store encodes them), `slamd_batches` (the input log: batch
 //! `n` of a session, the same bytes and CRC as the embedded journal's record, so recovery
 //! replays bit for bit what was acknowledged), `slamd_checkpoints` (a session's state after
@@ -14,7 +14,7 @@
 //! # Writes
 //!
 //! One writer task per node commits everything queued while the previous transaction ran
-//! (group commit, [`writer`]), with `synchronous_commit = on`: a batch is acknowledged only
+//! (group commit, `writer.rs`), with `synchronous_commit = on`: a batch is acknowledged only
 //! once its transaction committed. PostgreSQL unreachable: the write fails with
 //! [`StoreError::Unavailable`] (HTTP 503 `storage_unavailable`), nothing is applied, and the
 //! next write reconnects.
