@@ -1737,6 +1737,13 @@ components:
         status:
           type: string
           description: '`ok`.'
+        store:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/StoreHealthDto'
+            description: |-
+              With a shared store (`--store postgres://…`): whether this node reaches it and how many
+              sessions it owns. Absent with the embedded store or in memory.
         version:
           type: string
           description: Server version.
@@ -3266,6 +3273,25 @@ components:
           format: int64
           description: Session version after the batch.
           minimum: 0
+    StoreHealthDto:
+      type: object
+      description: A node's view of the shared store, in `/healthz`.
+      required:
+      - reachable
+      - owned
+      properties:
+        node:
+          type:
+          - string
+          - 'null'
+          description: This node's `--node-id`.
+        owned:
+          type: integer
+          description: Sessions this node holds the lease of.
+          minimum: 0
+        reachable:
+          type: boolean
+          description: Whether the last operation on the store reached it.
     Timings:
       type: object
       description: Time spent in the filter.

@@ -64,6 +64,18 @@ pub async fn healthz(State(app): State<AppState>) -> Json<Health> {
         status: "ok".into(),
         sessions: app.registry.len(),
         version: env!("CARGO_PKG_VERSION").into(),
+        store: app
+            .registry
+            .durable_store()
+            .filter(|s| s.shared())
+            .map(|s| {
+                let h = s.health();
+                crate::http::sessions_dto::StoreHealthDto {
+                    reachable: h.reachable,
+                    owned: h.owned,
+                    node: h.node,
+                }
+            }),
     })
 }
 

@@ -112,6 +112,21 @@ pub struct Health {
     pub sessions: usize,
     /// Server version.
     pub version: String,
+    /// With a shared store (`--store postgres://…`): whether this node reaches it and how many
+    /// sessions it owns. Absent with the embedded store or in memory.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub store: Option<StoreHealthDto>,
+}
+
+/// A node's view of the shared store, in `/healthz`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct StoreHealthDto {
+    /// Whether the last operation on the store reached it.
+    pub reachable: bool,
+    /// Sessions this node holds the lease of.
+    pub owned: usize,
+    /// This node's `--node-id`.
+    pub node: Option<String>,
 }
 
 /// The `data` of an SSE `batch` event (its `id` is `version`).

@@ -421,6 +421,10 @@ async fn the_store_connects_over_tls_and_reports_itself_in_metrics() {
         encrypted >= 2,
         "the writer's and the control connection are TLS: {encrypted}"
     );
+    let health = a.client.health().await.expect("healthz");
+    let store = health.store.expect("a shared store is reported");
+    assert!(store.reachable);
+    assert_eq!((store.owned, store.node.as_deref()), (1, Some("tls")));
     let metrics = a.client.metrics().await.expect("metrics");
     assert!(metrics.contains("slamd_store_reachable 1"), "{metrics}");
     assert!(
