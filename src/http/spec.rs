@@ -581,6 +581,7 @@ impl SessionSpecDto {
                 association,
                 landmarks,
                 smoother,
+                local_area: None,
             },
             initial_pose: self.initial_pose.unwrap_or_default().into(),
             initial_covariance,

@@ -45,6 +45,7 @@
 //!   over the field of view, with a random signature from the landmarks' label set.
 //! - **Order.** The sightings of a scan are shuffled, so association cannot lean on order.
 
+pub mod city;
 pub mod eval;
 mod path;
 pub mod random_worlds;

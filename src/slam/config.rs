@@ -213,6 +213,78 @@ pub struct FilterConfig {
     /// Stochastic clones of past poses for a fixed-lag smoother; `None` keeps none.
     #[serde(default)]
     pub smoother: Option<SmootherConfig>,
+    /// The exact local-area (compressed EKF) mode; `None` runs the dense filter.
+    #[serde(default)]
+    pub local_area: Option<LocalAreaConfig>,
+}
+
+/// The exact local-area mode (Guivant & Nebot's compressed EKF, see
+/// `slam::filter::local_area`): steps touch only the robot and the landmarks of the current
+/// area; the rest of the map is brought current exactly when the robot leaves it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LocalAreaConfig {
+    /// Side of the square cell the robot stays in while an area lasts \[m\].
+    pub cell: f64,
+    /// How far beyond the cell the area's landmarks reach \[m\]; `None` takes the sensor's
+    /// `max_range` plus half a cell (a cell when the range is unlimited). It must be at least
+    /// the largest range a sighting can have plus one step's motion, so that every landmark
+    /// the robot can see while in the cell is active.
+    pub margin: Option<f64>,
+}
+
+impl Default for LocalAreaConfig {
+    fn default() -> Self {
+        Self {
+            cell: 20.0,
+            margin: None,
+        }
+    }
+}
+
+impl LocalAreaConfig {
+    /// The margin in effect for a sensor reaching `max_range`.
+    pub fn margin_for(&self, max_range: f64) -> f64 {
+        match self.margin {
+            Some(m) => m,
+            None if max_range.is_finite() => max_range + 0.5 * self.cell,
+            None => self.cell,
+        }
+    }
+
+    /// Why this configuration cannot run in the local-area mode with `robots` robots: a stable
+    /// code and the reason, or `None` when it can.
+    pub fn refusal(config: &FilterConfig, robots: usize) -> Option<(&'static str, &'static str)> {
+        config.local_area?;
+        if robots > 1 {
+            return Some((
+                "local_area_multi_robot",
+                "local_area: one robot only (every robot's pose would need its own area)",
+            ));
+        }
+        if config.smoother.is_some() {
+            return Some((
+                "local_area_smoother",
+                "local_area: not with a smoother (its keyframe clones are not tracked yet)",
+            ));
+        }
+        if config.landmarks.initiation == Initiation::Tentative {
+            return Some((
+                "local_area_tentative",
+                "local_area: not with tentative initiation (a tentative landmark may be \
+                 forgotten after the robot left its area)",
+            ));
+        }
+        let bounded = config.region.max_range.is_finite();
+        let needs_range =
+            config.association.mode != AssociationMode::Known || config.landmarks.prune.is_some();
+        if needs_range && !bounded {
+            return Some((
+                "local_area_unbounded_range",
+                "local_area: association and pruning need a finite sensor max_range",
+            ));
+        }
+        None
+    }
 }
 
 /// Most keyframe slots a robot may keep: each adds 3 components to the state.
@@ -262,6 +334,7 @@ impl Default for FilterConfig {
             association: AssociationConfig::default(),
             landmarks: LandmarkPolicy::default(),
             smoother: None,
+            local_area: None,
         }
     }
 }

@@ -26,8 +26,8 @@ pub mod state;
 
 pub use config::{
     AssociationConfig, AssociationMode, FilterConfig, Initiation, LandmarkPolicy, Linearization,
-    PrunePolicy, RobotModel, SensorRegion, SignatureMode, SmootherConfig, UpdateOrder,
-    IEKF_MAX_ITERATIONS, IEKF_TOLERANCE, MAX_CLONE_SLOTS,
+    LocalAreaConfig, PrunePolicy, RobotModel, SensorRegion, SignatureMode, SmootherConfig,
+    UpdateOrder, IEKF_MAX_ITERATIONS, IEKF_TOLERANCE, MAX_CLONE_SLOTS,
 };
 pub use filter::{
     is_valid_landmark_name, CloneRing, EkfSlam, FilterSnapshot, FilterStats, InputError,

@@ -184,10 +184,20 @@ impl GaussianState {
     }
 
     fn downdate_gemm(&mut self, w: &[f64], k: usize) {
+        self.downdate_product(w, w, k);
+    }
+
+    /// `P ← P − U Vᵀ` for `U`, `V` (`n × k`, column-major slices) whose product is symmetric
+    /// (`U = V M` with `M` symmetric, say), on the lower triangle in one blocked pass. A row of
+    /// `U` that is zero leaves its row of P bit for bit as it was.
+    pub fn downdate_product(&mut self, u: &[f64], v: &[f64], k: usize) {
         const BLOCK: usize = 64;
         let n = self.dim();
+        assert_eq!(u.len(), n * k);
+        assert_eq!(v.len(), n * k);
         let cap = self.cap;
-        let wm = DMatrixView::from_slice(w, n, k);
+        let um = DMatrixView::from_slice(u, n, k);
+        let wm = DMatrixView::from_slice(v, n, k);
         let mut j0 = 0;
         while j0 < n {
             let j1 = (j0 + BLOCK).min(n);
@@ -204,7 +214,7 @@ impl GaussianState {
             // The block's strictly-upper corner is computed too but never read.
             c.gemm(
                 -1.0,
-                &wm.rows(j0, rows),
+                &um.rows(j0, rows),
                 &wm.rows(j0, cols).transpose(),
                 1.0,
             );

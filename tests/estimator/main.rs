@@ -20,6 +20,7 @@ mod filter_props;
 mod filter_reference;
 mod filter_sim;
 mod layers;
+mod local_area;
 mod multi_reference;
 mod smoother_reference;
 mod tentative;

@@ -6,8 +6,8 @@ use super::{matrix3, Dec, DecodeError, Enc, SPEC};
 use crate::sessions::spec::{Fleet, RobotSpec, SessionSpec};
 use crate::slam::{
     AckermannGeometry, AssociationConfig, AssociationMode, FilterConfig, Initiation,
-    LandmarkPolicy, Linearization, MotionModel, MotionNoise, PrunePolicy, RobotModel, SensorModel,
-    SensorRegion, SignatureMode, SmootherConfig, UpdateOrder,
+    LandmarkPolicy, Linearization, LocalAreaConfig, MotionModel, MotionNoise, PrunePolicy,
+    RobotModel, SensorModel, SensorRegion, SignatureMode, SmootherConfig, UpdateOrder,
 };
 
 /// Flag: a multi-robot session (its fleet follows).
@@ -19,6 +19,9 @@ const ON_TIME: u8 = 4;
 /// Flag: new features wait in the state ([`Initiation::Tentative`]); clear in records written
 /// before the option existed, which are [`Initiation::Provisional`].
 const TENTATIVE: u8 = 8;
+/// Flag: the exact local-area mode (its cell and margin follow the smoother's fields); clear
+/// in records written before the option existed, which are dense.
+const LOCAL_AREA: u8 = 16;
 
 byte_tags!(UpdateOrder, "unknown update order" { Sequential = 0, Joint = 1, Iterated = 2 });
 byte_tags!(AssociationMode, "unknown association mode" { Known = 0, Nearest = 1, Jcbb = 2 });
@@ -43,6 +46,7 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
         association,
         landmarks,
         smoother,
+        local_area,
     } = filter;
     let mut e = Enc::with_capacity(512);
     e.u8(SPEC);
@@ -107,6 +111,9 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
     if *initiation == Initiation::Tentative {
         flags |= TENTATIVE;
     }
+    if local_area.is_some() {
+        flags |= LOCAL_AREA;
+    }
     e.u8(flags);
     if fleet.is_multi() {
         let Fleet {
@@ -147,6 +154,10 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
     {
         e.f64(*keyframe_every);
         e.u64(*slots as u64);
+    }
+    if let Some(LocalAreaConfig { cell, margin }) = local_area {
+        e.f64(*cell);
+        e.opt_f64(*margin);
     }
     e.buf
 }
@@ -265,7 +276,7 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
     let max_landmarks = usize::try_from(d.u64()?).unwrap_or(usize::MAX);
     sensor.range_std_per_m = d.f64()?;
     let linearization = d.tag()?;
-    let flags = d.flags(MULTI | SMOOTHER | ON_TIME | TENTATIVE)?;
+    let flags = d.flags(MULTI | SMOOTHER | ON_TIME | TENTATIVE | LOCAL_AREA)?;
     let mut fleet = Fleet::default();
     if flags & MULTI != 0 {
         fleet.reorder_window = d.f64()?;
@@ -302,6 +313,14 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
     } else {
         None
     };
+    let local_area = if flags & LOCAL_AREA != 0 {
+        Some(LocalAreaConfig {
+            cell: d.f64()?,
+            margin: d.opt_f64()?,
+        })
+    } else {
+        None
+    };
     d.end()?;
     let spec = SessionSpec {
         name,
@@ -327,6 +346,7 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
                 max_landmarks,
             },
             smoother,
+            local_area,
         },
         initial_pose,
         initial_covariance,

@@ -13,7 +13,7 @@ impl EkfSlam {
         id: Option<String>,
         obs: &Observation,
     ) -> Result<String, RejectReason> {
-        if self.landmarks.len() >= self.config.landmarks.max_landmarks {
+        if self.landmark_count() >= self.config.landmarks.max_landmarks {
             return Err(RejectReason::MapFull);
         }
         let id = id.unwrap_or_else(|| self.fresh_id());
@@ -67,6 +67,9 @@ impl EkfSlam {
             ),
         };
         self.state.push(&mean, &cross, &own);
+        if let Some(area) = self.area.as_mut() {
+            area.added(ro, &gr, d);
+        }
         let label = match self.config.signature {
             SignatureMode::Label => obs.signature,
             _ => None,
@@ -87,7 +90,8 @@ impl EkfSlam {
         loop {
             let id = format!("L{}", self.next_auto_id);
             self.next_auto_id += 1;
-            if !self.index.contains_key(&id) {
+            let passive = self.area.as_ref().is_some_and(|a| a.is_passive(&id));
+            if !self.index.contains_key(&id) && !passive {
                 return id;
             }
         }
@@ -100,6 +104,9 @@ impl EkfSlam {
         };
         let d = self.layout.landmark_dim();
         self.state.remove(self.layout.landmark(slot), d);
+        if let Some(area) = self.area.as_mut() {
+            area.removed(slot, self.layout.landmark(slot), d);
+        }
         self.landmarks.remove(slot);
         for lm in &self.landmarks[slot..] {
             *self.index.get_mut(&lm.id).expect("indexed") -= 1;

@@ -136,7 +136,10 @@ impl EkfSlam {
     pub fn new_names<'a>(&self, obs: impl Iterator<Item = &'a Observation>) -> usize {
         let mut seen = std::collections::HashSet::new();
         obs.filter_map(|o| o.landmark.as_deref())
-            .filter(|n| !self.index.contains_key(*n) && seen.insert(*n))
+            .filter(|n| {
+                let passive = self.area.as_ref().is_some_and(|a| a.is_passive(n));
+                !self.index.contains_key(*n) && !passive && seen.insert(*n)
+            })
             .count()
     }
 }

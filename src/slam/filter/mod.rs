@@ -59,6 +59,7 @@ mod augment;
 mod input;
 pub(crate) mod jacobian;
 mod keyframes;
+pub mod local_area;
 mod outcome;
 mod predict;
 mod snapshot;
@@ -125,6 +126,11 @@ pub struct EkfSlam {
     /// Set when an operation was refused because its result would not have been finite;
     /// cleared at the start of each step (see [`StepReport::non_finite`]).
     refused_non_finite: bool,
+    /// The local-area mode's passive part and accumulated terms while an area lasts; `state`,
+    /// `landmarks` and `index` then hold the active part only (see [`local_area`]).
+    area: Option<Box<local_area::LocalArea>>,
+    /// Areas entered so far (the local-area mode's global updates, plus its first entry).
+    area_changes: u64,
 }
 
 impl EkfSlam {
@@ -188,6 +194,8 @@ impl EkfSlam {
             stats: FilterStats::default(),
             outlier_threshold,
             refused_non_finite: false,
+            area: None,
+            area_changes: 0,
         }
     }
 
@@ -330,7 +338,7 @@ impl EkfSlam {
         }
         self.validate(r, control, obs, robots)?;
         if self.config.association.mode == AssociationMode::Known {
-            let would = self.landmarks.len() + self.new_names(obs.iter());
+            let would = self.landmark_count() + self.new_names(obs.iter());
             let limit = self.config.landmarks.max_landmarks;
             if would > limit {
                 return Err(InputError::TooManyLandmarks { would, limit });
@@ -348,11 +356,21 @@ impl EkfSlam {
         robots: &[RobotSighting],
     ) -> StepReport {
         self.refused_non_finite = false;
+        self.keep_area(r, obs.iter().filter_map(|o| o.landmark.as_deref()));
         if let Some(u) = control {
             // Only a numerical overflow (absurd noise settings) can refuse a validated control;
             // the step then keeps its sightings and counts the refusal instead of panicking.
-            if self.predict(r, u).is_err() {
-                self.stats.refused_controls += 1;
+            let g = self.area.is_some().then(|| {
+                let model = self.robots[r];
+                model.motion.step(&self.robot_pose(r), u).map(|s| s.g)
+            });
+            match self.predict(r, u) {
+                Err(_) => self.stats.refused_controls += 1,
+                Ok(()) => {
+                    if let (Some(area), Some(Ok(g))) = (self.area.as_mut(), g) {
+                        area.predicted(self.layout.robot(r), &g);
+                    }
+                }
             }
         }
         self.stats.steps += 1;

@@ -20,6 +20,8 @@ pub(crate) struct Prepared {
     pub(crate) nis: f64,
     /// Measurement dimension `k`.
     pub(crate) dof: usize,
+    /// `H` and `L⁻¹`, kept only while a local area lasts (its accumulation needs them).
+    tracked: Option<super::local_area::Tracked>,
 }
 
 /// One sighting matched to landmark slot `slot`.
@@ -96,11 +98,16 @@ impl EkfSlam {
         if !nis.is_finite() || w.iter().any(|v| !v.is_finite()) || !bounded {
             return Err(UpdateError::NotPositiveDefinite);
         }
+        let tracked = self.area.is_some().then(|| super::local_area::Tracked {
+            rows: rows.clone(),
+            linv,
+        });
         Ok(Prepared {
             w,
             white,
             nis,
             dof: k,
+            tracked,
         })
     }
 
@@ -120,6 +127,9 @@ impl EkfSlam {
         }
         for i in self.layout.headings() {
             m[i] = wrap_angle(m[i]);
+        }
+        if let (Some(area), Some(t)) = (self.area.as_mut(), &p.tracked) {
+            area.updated(t, &p.w, &p.white);
         }
         self.state.downdate(p.w.as_slice(), p.dof);
     }

@@ -1,0 +1,235 @@
+//! The local-area mode (compressed EKF) against the dense filter on the same inputs: a city of
+//! a few hundred landmarks, cells small enough that the robot changes area every few metres,
+//! several seeds. With known correspondences the dense state brought current on the side
+//! matches the dense filter's to `1e-9·max|P|` (covariance) and `1e-9·max|x|` (mean); with
+//! unknown ones every decision is the same too, on a world whose landmarks are far apart
+//! against the noise (no decision near a gate).
+
+use slamd::sim::city::{City, CitySpec};
+use slamd::slam::{
+    AssociationMode, EkfSlam, FilterConfig, Landmark, LocalAreaConfig, Observation,
+    SightingOutcome, UpdateOrder,
+};
+
+fn city(seed: u64, steps: usize) -> (CitySpec, City) {
+    let spec = CitySpec {
+        intersections: 3,
+        block: 40.0,
+        spacing: 4.0,
+        setback: 5.0,
+        max_range: 12.0,
+        speed: 4.0,
+        dt: 0.25,
+        steps,
+        seed,
+    };
+    (spec, spec.run())
+}
+
+fn pair(config: FilterConfig, cell: f64, city: &City) -> (EkfSlam, EkfSlam) {
+    let start = nalgebra::Matrix3::from_diagonal_element(1e-6);
+    let make = |c: FilterConfig| EkfSlam::new(c.clone(), &[(c.robot_model(), city.start, start)]);
+    let mut la = config.clone();
+    la.local_area = Some(LocalAreaConfig { cell, margin: None });
+    (make(config), make(la))
+}
+
+/// `(max|ΔP| / max|P|, max|Δx| / max|x|)` of the local-area filter's dense state against the
+/// dense filter's; the landmarks must be the same, in the same order.
+fn difference(dense: &EkfSlam, la: &EkfSlam) -> (f64, f64) {
+    let brought = la.dense();
+    let ids = |f: &EkfSlam| {
+        f.landmarks()
+            .iter()
+            .map(|l| l.id.clone())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(
+        ids(dense),
+        ids(&brought),
+        "the same landmarks in the same order"
+    );
+    assert_same_metadata(dense.landmarks(), brought.landmarks());
+    let (p, q) = (dense.state().to_matrix(), brought.state().to_matrix());
+    let (x, y) = (dense.state().mean(), brought.state().mean());
+    let dp = (&p - &q).abs().max() / p.abs().max();
+    let dx = x
+        .iter()
+        .zip(y)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max)
+        / x.iter().map(|a| a.abs()).fold(0.0, f64::max);
+    (dp, dx)
+}
+
+/// The same landmarks with the same counts; their first estimates (the pose they were
+/// placed from) agree as the means do (`1e-9` of a map some 100 m across).
+fn assert_same_metadata(a: &[Landmark], b: &[Landmark]) {
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(b) {
+        assert_eq!(
+            (&x.id, x.observations, x.evidence, x.label),
+            (&y.id, y.observations, y.evidence, y.label)
+        );
+        let (p, q) = (x.first_estimate.unwrap(), y.first_estimate.unwrap());
+        assert!(
+            (p[0] - q[0]).abs().max((p[1] - q[1]).abs()) < 1e-7,
+            "{} {p:?} {q:?}",
+            x.id
+        );
+    }
+}
+
+fn decisions(out: &[SightingOutcome]) -> Vec<(String, Option<String>)> {
+    out.iter()
+        .map(|o| (format!("{:?}", o.status), o.landmark.clone()))
+        .collect()
+}
+
+/// Runs both filters over the drive; checks the decisions step by step and the states every
+/// `every` steps and at the end. Returns the worst differences and how often the area changed.
+fn run(config: FilterConfig, cell: f64, seed: u64, steps: usize, every: usize) -> (f64, f64, u64) {
+    let (_, city) = city(seed, steps);
+    let (mut dense, mut la) = pair(config.clone(), cell, &city);
+    let known = config.association.mode == AssociationMode::Known;
+    let (mut worst_p, mut worst_x) = (0.0f64, 0.0f64);
+    let mut smaller = 0;
+    for (k, s) in city.steps.iter().enumerate() {
+        let obs: Vec<Observation> = if known {
+            s.observations_known()
+        } else {
+            s.observations_unknown()
+        };
+        let a = dense.step(0, Some(&s.control), &obs, &[]).expect("valid");
+        let b = la.step(0, Some(&s.control), &obs, &[]).expect("valid");
+        assert_eq!(decisions(&a.outcomes), decisions(&b.outcomes), "step {k}");
+        assert_eq!(a.pruned, b.pruned, "step {k}");
+        let (active, full) = la.area_size();
+        assert_eq!(full, dense.state().dim(), "step {k}");
+        if 2 * active < full {
+            smaller += 1;
+        }
+        if (k + 1) % every == 0 || k + 1 == city.steps.len() {
+            let (dp, dx) = difference(&dense, &la);
+            println!("  step {}: {dp:.2e} {dx:.2e}", k + 1);
+            worst_p = worst_p.max(dp);
+            worst_x = worst_x.max(dx);
+        }
+    }
+    assert!(
+        smaller > steps / 2,
+        "most steps ran on less than half the state ({smaller} of {steps})"
+    );
+    (worst_p, worst_x, la.area_changes())
+}
+
+#[test]
+fn known_correspondences_match_the_dense_filter() {
+    for seed in [11, 12, 13] {
+        let config = CitySpec::default().filter_config(AssociationMode::Known);
+        let (dp, dx, changes) = run(config, 6.0, seed, 500, 100);
+        println!(
+            "seed {seed}: max|ΔP|/max|P| = {dp:.2e}, max|Δx|/max|x| = {dx:.2e}, {changes} areas"
+        );
+        assert!(changes >= 40, "many area changes: {changes}");
+        assert!(dp <= 1e-9, "seed {seed}: covariance {dp:e}");
+        assert!(dx <= 1e-9, "seed {seed}: mean {dx:e}");
+    }
+}
+
+#[test]
+fn joint_and_iterated_updates_match_the_dense_filter() {
+    // An iterated update stops at a threshold (IEKF_TOLERANCE, 1e-6), so rounding can change
+    // how many iterations it takes: there the two agree to what the tolerance allows.
+    for (seed, update, bound) in [
+        (21, UpdateOrder::Joint, 1e-9),
+        (22, UpdateOrder::Iterated, 1e-7),
+    ] {
+        let mut config = CitySpec::default().filter_config(AssociationMode::Known);
+        config.update = update;
+        let (dp, dx, changes) = run(config, 6.0, seed, 300, 100);
+        println!("{update:?}: {dp:.2e} {dx:.2e}, {changes} areas");
+        assert!(dp <= bound && dx <= bound, "{update:?}: {dp:e} {dx:e}");
+    }
+}
+
+#[test]
+fn unknown_correspondences_decide_the_same_and_match_the_dense_filter() {
+    for (seed, mode) in [(31, AssociationMode::Nearest), (32, AssociationMode::Jcbb)] {
+        let config = CitySpec::default().filter_config(mode);
+        let (dp, dx, changes) = run(config, 6.0, seed, 300, 100);
+        println!("{mode:?}: {dp:.2e} {dx:.2e}, {changes} areas");
+        assert!(changes >= 20, "{changes}");
+        assert!(dp <= 1e-9 && dx <= 1e-9, "{mode:?}: {dp:e} {dx:e}");
+    }
+}
+
+/// The reads on the side give the dense answer and change nothing: the state after them is
+/// bit for bit what it was, so it never depends on when reads came.
+#[test]
+fn reads_on_the_side_are_dense_and_change_nothing() {
+    let (_, city) = city(41, 120);
+    let config = CitySpec::default().filter_config(AssociationMode::Known);
+    let (_, mut la) = pair(config.clone(), 6.0, &city);
+    let (_, mut twin) = pair(config, 6.0, &city);
+    for (k, s) in city.steps.iter().enumerate() {
+        let obs = s.observations_known();
+        la.step(0, Some(&s.control), &obs, &[]).expect("valid");
+        twin.step(0, Some(&s.control), &obs, &[]).expect("valid");
+        if k % 7 != 3 || !la.in_local_area() {
+            continue;
+        }
+        let brought = la.dense();
+        let mean = la.dense_mean();
+        let n = mean.len();
+        assert_eq!(n, brought.state().dim());
+        for (a, b) in mean.iter().zip(brought.state().mean()) {
+            assert!((a - b).abs() <= 1e-12 * (1.0 + b.abs()), "{a} {b}");
+        }
+        let idx: Vec<usize> = (0..n).step_by(5).chain([0, 1, 2, n - 1]).collect();
+        let block = la.dense_block(&idx);
+        let want = brought.state().block(&idx);
+        let scale = want.abs().max();
+        assert!((&block - &want).abs().max() <= 1e-12 * scale, "step {k}");
+        assert_eq!(la.dense_landmarks(), brought.landmarks().to_vec());
+    }
+    let bits = |f: &EkfSlam| {
+        let s = f.snapshot();
+        (
+            s.mean.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            s.covariance_lower
+                .iter()
+                .map(|v| v.to_bits())
+                .collect::<Vec<_>>(),
+        )
+    };
+    assert_eq!(bits(&la), bits(&twin), "reads changed nothing");
+    assert_eq!(bits(&la.dense()), bits(&twin.dense()));
+}
+
+#[test]
+fn scratch_sensitivity() {
+    let (_, city) = city(11, 500);
+    let config = CitySpec::default().filter_config(AssociationMode::Known);
+    let make = |c: f64| {
+        EkfSlam::new(
+            config.clone(),
+            &[(config.robot_model(), city.start, nalgebra::Matrix3::from_diagonal_element(c))],
+        )
+    };
+    let (mut a, mut b) = (make(1e-6), make(1e-6 * (1.0 + 1e-15)));
+    for (k, s) in city.steps.iter().enumerate() {
+        let obs = s.observations_known();
+        a.step(0, Some(&s.control), &obs, &[]).unwrap();
+        b.step(0, Some(&s.control), &obs, &[]).unwrap();
+        if k == 50 {
+            let mut st = b.state().clone();
+            st.mean_mut()[0] += 1e-14;
+            b.replace_state(st);
+        }
+        if (k + 1) % 100 == 0 {
+            let (p, q) = (a.state().to_matrix(), b.state().to_matrix());
+            println!("  dense step {}: {:.2e}", k + 1, (&p - &q).abs().max() / p.abs().max());
+        }
+    }
+}
