@@ -147,6 +147,7 @@ fn library_filter() -> EkfSlam {
             max_landmarks: 2000,
         },
         smoother: None,
+        local_area: None,
     };
     let p0 = Matrix3::from_diagonal(&nalgebra::Vector3::new(1e-4, 1e-4, 1e-5));
     EkfSlam::new(cfg.clone(), &[(cfg.robot_model(), Pose2::default(), p0)])
