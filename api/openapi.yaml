@@ -1851,6 +1851,30 @@ components:
       enum:
       - current
       - first_estimate
+    LocalAreaSettings:
+      type: object
+      description: |-
+        The exact local-area mode (Guivant & Nebot's compressed EKF, docs/local-area.md): a step
+        costs what the robot's area costs, not what the map costs, and the rest of the map is
+        brought current exactly when the robot leaves its cell. Every answer is the dense filter's.
+        One robot; not with a smoother or tentative initiation; association and pruning need a
+        finite `sensor.max_range`. Default off.
+      properties:
+        cell_m:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Side of the square cell the robot stays in while an area lasts [m], default 20.
+        margin_m:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: |-
+            How far beyond the cell the area's landmarks reach [m]; default the sensor's
+            `max_range` plus half a cell (a cell when the range is unlimited).
+      additionalProperties: false
     MapResponse:
       type: object
       description: The map.
@@ -2123,6 +2147,10 @@ components:
           - invalid_json
           - invalid_landmark_name
           - invalid_query
+          - local_area_multi_robot
+          - local_area_smoother
+          - local_area_tentative
+          - local_area_unbounded_range
           - memory_budget_exceeded
           - method_not_allowed
           - missing_landmark
@@ -2595,6 +2623,11 @@ components:
           - $ref: '#/components/schemas/LinearizationName'
             description: Default `current`.
           default: current
+        local_area:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/LocalAreaSettings'
+            description: The exact local-area mode for large maps (`{}` takes the defaults); default off.
         max_landmarks:
           type:
           - integer

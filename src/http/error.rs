@@ -48,6 +48,10 @@ pub const CODES: &[&str] = &[
     "invalid_json",
     "invalid_landmark_name",
     "invalid_query",
+    "local_area_multi_robot",
+    "local_area_smoother",
+    "local_area_tentative",
+    "local_area_unbounded_range",
     "memory_budget_exceeded",
     "method_not_allowed",
     "missing_landmark",
@@ -254,6 +258,9 @@ impl From<SessionError> for ApiError {
             }
             SessionError::Spec(SpecError::InvalidConfig(_)) => Self::invalid_config(detail),
             SessionError::Spec(SpecError::InvalidCovariance(_)) => Self::invalid_covariance(detail),
+            SessionError::Spec(SpecError::Unsupported { code, .. }) => {
+                Self::unprocessable(code, detail)
+            }
             SessionError::TooManySteps { .. } => Self::unprocessable("too_many_steps", detail),
             SessionError::EmptyBatch => Self::unprocessable("empty_batch", detail),
             SessionError::TooManySightings { step, .. } => {

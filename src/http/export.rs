@@ -469,9 +469,45 @@ twin_struct!(ExportStateDto <=> Checkpoint {
     steps_duplicate, apply_time_total, apply_time_max_step, next_index, trajectory, fleet,
     keyframes,
 });
-twin_struct!(FilterStateDto <=> FilterSnapshot {
-    mean, covariance_lower, landmarks, next_auto_id, provisional, stats, clones,
-});
+// By hand rather than `twin_struct!`: an export holds the dense state (see
+// `Session::export`), so the local-area mode's area never reaches the wire.
+impl From<FilterStateDto> for FilterSnapshot {
+    fn from(v: FilterStateDto) -> Self {
+        let FilterStateDto {
+            mean,
+            covariance_lower,
+            landmarks,
+            next_auto_id,
+            provisional,
+            stats,
+            clones,
+        } = v;
+        Self {
+            mean: twin(mean),
+            covariance_lower: twin(covariance_lower),
+            landmarks: twin(landmarks),
+            next_auto_id: twin(next_auto_id),
+            provisional: twin(provisional),
+            stats: twin(stats),
+            clones: twin(clones),
+            local_area: None,
+        }
+    }
+}
+impl From<&FilterSnapshot> for FilterStateDto {
+    fn from(v: &FilterSnapshot) -> Self {
+        debug_assert!(v.local_area.is_none(), "exports are dense");
+        Self {
+            mean: twin(v.mean.clone()),
+            covariance_lower: twin(v.covariance_lower.clone()),
+            landmarks: twin(v.landmarks.clone()),
+            next_auto_id: twin(v.next_auto_id),
+            provisional: twin(v.provisional.clone()),
+            stats: twin(v.stats.clone()),
+            clones: twin(v.clones.clone()),
+        }
+    }
+}
 twin_struct!(LandmarkStateDto <=> Landmark { id, observations, evidence, label, first_estimate });
 twin_struct!(FilterStatsDto <=> FilterStats {
     steps, updates, created, provisional, rejected, rejected_outlier, ambiguous, pruned,
@@ -633,6 +669,7 @@ mod tests {
         };
         Checkpoint {
             filter: FilterSnapshot {
+                local_area: None,
                 mean: vec![0.1, 0.2, 0.3, 1.0 / 3.0, 2.0, 3.0, 4.0, 5.0],
                 covariance_lower: (0..36).map(|k| f64::from(k) * 1e-3 + 1e-17).collect(),
                 landmarks: vec![

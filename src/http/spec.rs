@@ -18,8 +18,8 @@ use super::error::ApiError;
 use crate::sessions::{Fleet, SessionSpec};
 use crate::slam::{
     AckermannGeometry, AssociationConfig, AssociationMode, FilterConfig, Initiation,
-    LandmarkPolicy, Linearization, MotionModel, MotionNoise, Pose2, PrunePolicy, SensorModel,
-    SensorRegion, SignatureMode, SmootherConfig, UpdateOrder, MAX_CLONE_SLOTS,
+    LandmarkPolicy, Linearization, LocalAreaConfig, MotionModel, MotionNoise, Pose2, PrunePolicy,
+    SensorModel, SensorRegion, SignatureMode, SmootherConfig, UpdateOrder, MAX_CLONE_SLOTS,
 };
 
 /// Service default for `landmarks.max_landmarks`: P then stays under 8·4003² B ≈ 128 MB.
@@ -222,6 +222,42 @@ pub struct SmootherConfigDto {
     pub keyframe_every_s: Option<f64>,
 }
 
+/// The exact local-area mode (Guivant & Nebot's compressed EKF, docs/local-area.md): a step
+/// costs what the robot's area costs, not what the map costs, and the rest of the map is
+/// brought current exactly when the robot leaves its cell. Every answer is the dense filter's.
+/// One robot; not with a smoother or tentative initiation; association and pruning need a
+/// finite `sensor.max_range`. Default off.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+#[schema(as = LocalAreaSettings)]
+pub struct LocalAreaDto {
+    /// Side of the square cell the robot stays in while an area lasts \[m\], default 20.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cell_m: Option<f64>,
+    /// How far beyond the cell the area's landmarks reach \[m\]; default the sensor's
+    /// `max_range` plus half a cell (a cell when the range is unlimited).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub margin_m: Option<f64>,
+}
+
+impl From<LocalAreaDto> for LocalAreaConfig {
+    fn from(d: LocalAreaDto) -> Self {
+        Self {
+            cell: or(d.cell_m, LocalAreaConfig::default().cell),
+            margin: d.margin_m,
+        }
+    }
+}
+
+impl From<&LocalAreaConfig> for LocalAreaDto {
+    fn from(c: &LocalAreaConfig) -> Self {
+        Self {
+            cell_m: Some(c.cell),
+            margin_m: c.margin,
+        }
+    }
+}
+
 /// Session settings: the body of `POST /v1/sessions` (every field optional) and, fully
 /// resolved with the defaults filled in, the `config` of a session.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
@@ -261,6 +297,9 @@ pub struct SessionSpecDto {
     /// A fixed-lag smoother of the path (per robot in a multi-robot session); default off.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub smoother: Option<SmootherConfigDto>,
+    /// The exact local-area mode for large maps (`{}` takes the defaults); default off.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub local_area: Option<LocalAreaDto>,
 }
 
 /// Both directions of a fieldless wire enum and its domain twin, from one table.
@@ -581,7 +620,7 @@ impl SessionSpecDto {
                 association,
                 landmarks,
                 smoother,
-                local_area: None,
+                local_area: self.local_area.map(LocalAreaConfig::from),
             },
             initial_pose: self.initial_pose.unwrap_or_default().into(),
             initial_covariance,
@@ -616,6 +655,7 @@ impl SessionSpecDto {
             }),
             reorder_window: fleet.is_multi().then_some(fleet.reorder_window),
             smoother: f.smoother.as_ref().map(SmootherConfigDto::from),
+            local_area: f.local_area.as_ref().map(LocalAreaDto::from),
         }
     }
 }
@@ -644,6 +684,10 @@ mod tests {
             keyframe_every: 0.5,
             slots: 4,
             on_time: true,
+        });
+        f.local_area = Some(LocalAreaConfig {
+            cell: 12.0,
+            margin: Some(40.0),
         });
         let wire = SessionSpecDto::resolved(&spec);
         assert_eq!(wire.update, Some(UpdateOrderDto::Iterated));

@@ -422,6 +422,7 @@ impl Registry {
         spec.validate(self.limits.max_landmarks_cap)?;
         fleet.validate()?;
         super::spec::validate_size(&spec, &fleet, self.limits.max_landmarks_cap)?;
+        super::spec::validate_local_area(&spec, &fleet)?;
         let me = self.clone();
         tokio::spawn(async move {
             let s = Session::new(
@@ -461,6 +462,7 @@ impl Registry {
         spec.validate(self.limits.max_landmarks_cap)?;
         fleet.validate()?;
         super::spec::validate_size(&spec, &fleet, self.limits.max_landmarks_cap)?;
+        super::spec::validate_local_area(&spec, &fleet)?;
         state
             .check_import(&spec, &fleet)
             .map_err(SessionError::InvalidImport)?;

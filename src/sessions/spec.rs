@@ -109,6 +109,7 @@ impl Fleet {
                 SpecError::InvalidCovariance(m) => {
                     SpecError::InvalidCovariance(format!("robots[{}]: {m}", r.name))
                 }
+                other @ SpecError::Unsupported { .. } => other,
             })?;
         }
         Ok(())
@@ -124,6 +125,9 @@ pub enum SpecError {
     /// A covariance matrix is not symmetric positive semi-definite.
     #[error("{0}")]
     InvalidCovariance(String),
+    /// Valid settings that do not go together (a stable code per combination).
+    #[error("{detail}")]
+    Unsupported { code: &'static str, detail: String },
 }
 
 /// Longest accepted session name, so listings stay small.
@@ -274,6 +278,17 @@ impl SessionSpec {
                 "smoother: keyframe_every_s must be in (0, 1e6], and 1 to 256 keyframes kept",
             )?;
         }
+        if let Some(la) = f.local_area {
+            require(
+                positive(la.cell) && la.cell <= bounds::MAX_RANGE,
+                "local_area: cell_m must be in (0, 1e6]",
+            )?;
+            require(
+                la.margin
+                    .is_none_or(|m| (0.0..=bounds::MAX_RANGE).contains(&m)),
+                "local_area: margin_m must be in [0, 1e6]",
+            )?;
+        }
         if let Some(p) = l.prune {
             require(
                 [p.hit, p.miss, p.threshold, p.max]
@@ -313,6 +328,20 @@ pub fn validate_size(
         )));
     }
     Ok(())
+}
+
+/// Refuses the local-area mode where it does not run (see
+/// [`crate::slam::LocalAreaConfig::refusal`]): several robots, a smoother, tentative
+/// initiation, association or pruning with an unlimited sensor range.
+pub fn validate_local_area(spec: &SessionSpec, fleet: &Fleet) -> Result<(), SpecError> {
+    let robots = fleet.robots.len().max(1);
+    match crate::slam::LocalAreaConfig::refusal(&spec.filter, robots) {
+        Some((code, detail)) => Err(SpecError::Unsupported {
+            code,
+            detail: detail.to_string(),
+        }),
+        None => Ok(()),
+    }
 }
 
 /// The checks on a configuration's motion and sensor (per robot in a fleet).

@@ -40,12 +40,12 @@ pub struct CitySpec {
 }
 
 impl Default for CitySpec {
-    /// About 10,000 landmarks (13 × 13 intersections, 60 m blocks, one every 4 m each side).
+    /// 9,984 landmarks (13 × 13 intersections, 60 m blocks, one every 3.75 m each side).
     fn default() -> Self {
         Self {
             intersections: 13,
             block: 60.0,
-            spacing: 4.0,
+            spacing: 3.75,
             setback: 6.0,
             max_range: 15.0,
             speed: 5.0,

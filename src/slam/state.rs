@@ -36,6 +36,35 @@ impl GaussianState {
         }
     }
 
+    /// A state of dimension `mean.len()` from the lower triangle of its covariance, column by
+    /// column (`P[0,0], P[1,0], …, P[n-1,0], P[1,1], …`: `n(n+1)/2` values).
+    pub fn from_lower(mean: Vec<f64>, lower: &[f64]) -> Self {
+        let n = mean.len();
+        assert_eq!(
+            lower.len(),
+            n * (n + 1) / 2,
+            "lower triangle of the mean's size"
+        );
+        let mut cov = vec![0.0; n * n];
+        let mut values = lower.iter();
+        for j in 0..n {
+            for i in j..n {
+                cov[j * n + i] = *values.next().expect("length checked");
+            }
+        }
+        Self { mean, cov, cap: n }
+    }
+
+    /// The lower triangle of P column by column (what [`GaussianState::from_lower`] reads).
+    pub fn lower_triangle(&self) -> Vec<f64> {
+        let n = self.dim();
+        let mut out = Vec::with_capacity(n * (n + 1) / 2);
+        for j in 0..n {
+            out.extend_from_slice(&self.cov[j * self.cap + j..j * self.cap + n]);
+        }
+        out
+    }
+
     /// The state dimension `n`.
     #[inline]
     pub fn dim(&self) -> usize {

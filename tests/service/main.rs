@@ -7,6 +7,7 @@
 //! - [`multi_api`]: multi-robot sessions through the API, the reorder window, recovery.
 //! - [`interop`]: the MCAP export and TUM trajectories: headers, caching, refusals, values.
 //! - [`input_props`]: hostile JSON at the edge, refused with a stable code or applied healthy.
+//! - [`local_area`]: the exact local-area mode: dense answers, recovery, refusals.
 //! - [`openapi`]: the committed contract is what the code generates.
 //!
 //! `cargo test --test service`; one module: `cargo test --test service durability::`.
@@ -19,5 +20,6 @@ mod auth;
 mod durability;
 mod input_props;
 mod interop;
+mod local_area;
 mod multi_api;
 mod openapi;

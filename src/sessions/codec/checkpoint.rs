@@ -8,12 +8,16 @@ use crate::sessions::seqs::SeqRuns;
 use crate::sessions::session::{
     Checkpoint, FleetProgress, KeyframeRecord, RobotProgress, TrajectoryPoint,
 };
+use crate::slam::filter::local_area::LocalAreaSnapshot;
 use crate::slam::{CloneRing, FilterSnapshot, FilterStats, Landmark, Provisional};
 
 /// Flag: a multi-robot session (its ordering state follows).
 const MULTI: u8 = 1;
 /// Flag: a smoother (its keyframe rings and records follow).
 const SMOOTHED: u8 = 2;
+/// Flag: the local-area mode inside an area (the area follows, last); clear in records
+/// written before the mode existed.
+const LOCAL_AREA: u8 = 4;
 
 /// Encodes a checkpoint without its trajectory: the store keeps trajectory points in segments
 /// written once each (see [`encode_points`]), so a checkpoint's size does not grow with the
@@ -48,7 +52,13 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
     e.duration(*apply_time_total);
     e.duration(*apply_time_max_step);
     e.u64(*next_index);
-    e.u8(if fleet.is_some() { MULTI } else { 0 } | if smoothed { SMOOTHED } else { 0 });
+    e.u8(if fleet.is_some() { MULTI } else { 0 }
+        | if smoothed { SMOOTHED } else { 0 }
+        | if filter.local_area.is_some() {
+            LOCAL_AREA
+        } else {
+            0
+        });
     if let Some(FleetProgress {
         robots,
         watermark,
@@ -122,6 +132,9 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
             None => e.runs(&SeqRuns::upto(*last_seq)),
         }
     }
+    if let Some(area) = &filter.local_area {
+        e.local_area(area);
+    }
     e.buf
 }
 
@@ -139,7 +152,7 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     let apply_time_total = d.duration()?;
     let apply_time_max_step = d.duration()?;
     let next_index = d.u64()?;
-    let flags = d.flags(MULTI | SMOOTHED)?;
+    let flags = d.flags(MULTI | SMOOTHED | LOCAL_AREA)?;
     let fleet = if flags & MULTI != 0 {
         let n = d.count(4)?;
         let mut robots = Vec::with_capacity(n);
@@ -191,6 +204,9 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     } else {
         None
     };
+    if flags & LOCAL_AREA != 0 {
+        filter.local_area = Some(Box::new(d.local_area()?));
+    }
     d.end()?;
     filter.clones = clones;
     Ok(Checkpoint {
@@ -223,32 +239,12 @@ impl Enc {
             provisional,
             stats,
             clones: _,
+            local_area: _,
         } = f;
         let e = self;
         e.f64s(mean);
         e.f64s(covariance_lower);
-        e.len(landmarks.len());
-        for l in landmarks {
-            let Landmark {
-                id,
-                observations,
-                evidence,
-                label,
-                first_estimate,
-            } = l;
-            e.str(id);
-            e.u64(*observations);
-            e.f64(*evidence);
-            e.opt_f64(*label);
-            match first_estimate {
-                None => e.u8(0),
-                Some([x, y]) => {
-                    e.u8(1);
-                    e.f64(*x);
-                    e.f64(*y);
-                }
-            }
-        }
+        e.landmarks(landmarks);
         e.u64(*next_auto_id);
         e.len(provisional.len());
         for p in provisional {
@@ -303,27 +299,78 @@ impl Enc {
     }
 }
 
+impl Enc {
+    fn landmarks(&mut self, landmarks: &[Landmark]) {
+        let e = self;
+        e.len(landmarks.len());
+        for l in landmarks {
+            let Landmark {
+                id,
+                observations,
+                evidence,
+                label,
+                first_estimate,
+            } = l;
+            e.str(id);
+            e.u64(*observations);
+            e.f64(*evidence);
+            e.opt_f64(*label);
+            match first_estimate {
+                None => e.u8(0),
+                Some([x, y]) => {
+                    e.u8(1);
+                    e.f64(*x);
+                    e.f64(*y);
+                }
+            }
+        }
+    }
+
+    /// State indices or slots, `None` as `u64::MAX`.
+    fn indices(&mut self, v: impl ExactSizeIterator<Item = Option<usize>>) {
+        self.len(v.len());
+        for i in v {
+            self.u64(i.map_or(u64::MAX, |i| i as u64));
+        }
+    }
+
+    /// The local area of a filter checkpointed inside one.
+    fn local_area(&mut self, a: &LocalAreaSnapshot) {
+        let LocalAreaSnapshot {
+            full_mean,
+            full_covariance_lower,
+            full_landmarks,
+            entry_rows,
+            entry_slots,
+            origin,
+            slot_origin,
+            phi,
+            psi,
+            theta,
+            center,
+        } = a;
+        self.f64s(full_mean);
+        self.f64s(full_covariance_lower);
+        self.landmarks(full_landmarks);
+        self.indices(entry_rows.iter().map(|&i| Some(i)));
+        self.indices(entry_slots.iter().map(|&i| Some(i)));
+        self.indices(origin.iter().copied());
+        self.indices(slot_origin.iter().copied());
+        self.f64s(phi);
+        self.f64s(psi);
+        self.f64s(theta);
+        self.f64(center[0]);
+        self.f64(center[1]);
+    }
+}
+
 impl Dec<'_> {
     /// [`Enc::filter_state`]'s output, with no keyframe rings yet.
     fn filter_state(&mut self) -> Result<FilterSnapshot, DecodeError> {
         let d = self;
         let mean = d.f64s()?;
         let covariance_lower = d.f64s()?;
-        let n = d.count(21)?;
-        let mut landmarks = Vec::with_capacity(n);
-        for _ in 0..n {
-            landmarks.push(Landmark {
-                id: d.str()?,
-                observations: d.u64()?,
-                evidence: d.f64()?,
-                label: d.opt_f64()?,
-                first_estimate: if d.bool()? {
-                    Some([d.f64()?, d.f64()?])
-                } else {
-                    None
-                },
-            });
-        }
+        let landmarks = d.landmarks()?;
         let next_auto_id = d.u64()?;
         let n = d.count(69)?;
         let mut provisional = Vec::with_capacity(n);
@@ -365,6 +412,64 @@ impl Dec<'_> {
             provisional,
             stats,
             clones: Vec::new(),
+            local_area: None,
+        })
+    }
+
+    fn landmarks(&mut self) -> Result<Vec<Landmark>, DecodeError> {
+        let d = self;
+        let n = d.count(21)?;
+        let mut landmarks = Vec::with_capacity(n);
+        for _ in 0..n {
+            landmarks.push(Landmark {
+                id: d.str()?,
+                observations: d.u64()?,
+                evidence: d.f64()?,
+                label: d.opt_f64()?,
+                first_estimate: if d.bool()? {
+                    Some([d.f64()?, d.f64()?])
+                } else {
+                    None
+                },
+            });
+        }
+        Ok(landmarks)
+    }
+
+    /// [`Enc::indices`]'s output.
+    fn indices(&mut self) -> Result<Vec<Option<usize>>, DecodeError> {
+        let n = self.count(8)?;
+        (0..n)
+            .map(|_| {
+                let v = self.u64()?;
+                Ok((v != u64::MAX).then(|| usize::try_from(v).unwrap_or(usize::MAX)))
+            })
+            .collect()
+    }
+
+    /// [`Enc::local_area`]'s output.
+    fn local_area(&mut self) -> Result<LocalAreaSnapshot, DecodeError> {
+        let d = self;
+        let full_mean = d.f64s()?;
+        let full_covariance_lower = d.f64s()?;
+        let full_landmarks = d.landmarks()?;
+        let all = |v: Vec<Option<usize>>| v.into_iter().map(|i| i.unwrap_or(usize::MAX)).collect();
+        let entry_rows = all(d.indices()?);
+        let entry_slots = all(d.indices()?);
+        let origin = d.indices()?;
+        let slot_origin = d.indices()?;
+        Ok(LocalAreaSnapshot {
+            full_mean,
+            full_covariance_lower,
+            full_landmarks,
+            entry_rows,
+            entry_slots,
+            origin,
+            slot_origin,
+            phi: d.f64s()?,
+            psi: d.f64s()?,
+            theta: d.f64s()?,
+            center: [d.f64()?, d.f64()?],
         })
     }
 }
@@ -468,6 +573,7 @@ mod tests {
                 } else {
                     Vec::new()
                 },
+                local_area: None,
             },
             last_seq: Some(9),
             applied_seqs: (!multi).then(|| runs.clone()),

@@ -210,7 +210,7 @@ impl Session {
         let limit = f.config().landmarks.max_landmarks;
         if f.config().association.mode == AssociationMode::Known {
             let new = f.new_names(sightings);
-            let would = f.landmarks().len() + new;
+            let would = f.landmark_count() + new;
             if would > limit {
                 return Err(SessionError::TooManyLandmarks { would, limit });
             }
@@ -219,6 +219,6 @@ impl Session {
         // Unknown correspondences: each sighting may start a landmark, up to the limit.
         Ok(sightings
             .count()
-            .min(limit.saturating_sub(f.landmarks().len())))
+            .min(limit.saturating_sub(f.landmark_count())))
     }
 }

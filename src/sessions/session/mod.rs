@@ -413,7 +413,9 @@ impl Session {
             (p + 1 + k + s.robot_sightings.len() as u64, o + k)
         });
         // A landmark takes at most 3 entries (x, y and a signature in the state).
-        let n = (st.filter.state().dim() as u64).saturating_add(3 * sightings);
+        // The whole state's size, also in the local-area mode (where leaving an area costs
+        // passes over all of P).
+        let n = (st.filter.area_size().1 as u64).saturating_add(3 * sightings);
         drop(st);
         passes.saturating_mul(n.saturating_mul(n)) <= LIGHT_WORK
     }
@@ -588,7 +590,17 @@ impl Session {
     /// The whole state as a [`Checkpoint`], for export. Refused when the state holds a
     /// non-finite number, which JSON cannot carry.
     pub fn export(&self) -> Result<Checkpoint, SessionError> {
-        let c = self.checkpoint()?;
+        let c = {
+            let st = self.lock()?;
+            let mut c = st.checkpoint(true);
+            // The local-area mode exports the dense state (brought current on a copy), which
+            // any reader of the format understands; an import continues it densely until its
+            // first step starts an area.
+            if st.filter.in_local_area() {
+                c.filter = st.filter.dense().snapshot();
+            }
+            c
+        };
         if !c.is_finite() {
             return Err(SessionError::NotExportable(
                 "the state holds a NaN or infinite value".into(),

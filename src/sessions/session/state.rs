@@ -98,6 +98,7 @@ impl SessionState {
     pub(super) fn footprint(&self) -> u64 {
         let st = self.filter.state();
         let bytes = st.covariance_bytes()
+            + self.filter.local_area_bytes()
             + 8 * st.dim()
             + self.trajectory.len() * std::mem::size_of::<TrajectoryPoint>();
         bytes as u64
@@ -113,12 +114,20 @@ impl SessionState {
         capacity: usize,
     ) -> u64 {
         let st = self.filter.state();
-        let n = st.dim() + self.filter.config().landmark_dim() * new_landmarks;
-        let cap = st.capacity();
-        let cap = if n <= cap { cap } else { n + n / 8 + 16 };
+        let add = self.filter.config().landmark_dim() * new_landmarks;
+        let grown = |n: usize, cap: usize| if n <= cap { cap } else { n + n / 8 + 16 };
+        let n = st.dim() + add;
+        let cap = grown(n, st.capacity()) as u64;
+        // The local-area mode also holds the full state, which its new landmarks join.
+        let (_, full) = self.filter.area_size();
+        let full_cap = match self.filter.local_area_capacity() {
+            Some(c) => grown(full + add, c) as u64,
+            None => 0,
+        };
         let points = (self.trajectory.len() + steps).min(capacity.max(1));
-        (8 * cap as u64 * cap as u64)
-            .saturating_add(8 * n as u64)
+        (8 * cap * cap)
+            .saturating_add(8 * full_cap * full_cap)
+            .saturating_add(8 * (n + full) as u64)
             .saturating_add((points * std::mem::size_of::<TrajectoryPoint>()) as u64)
     }
 
@@ -288,22 +297,38 @@ impl SessionState {
         // With tentative initiation a provisional feature is a landmark of the state under the
         // same name: it is listed once, from the state, as provisional.
         let tentative = f.tentative_slots();
-        let mut landmarks: Vec<LandmarkView> = f
-            .landmarks()
-            .iter()
-            .enumerate()
-            .map(|(slot, l)| LandmarkView {
-                id: l.id.clone(),
-                position: f.landmark_position(slot),
-                covariance: f.landmark_covariance(slot),
-                status: if tentative[slot] {
-                    LandmarkStatus::Provisional
-                } else {
-                    LandmarkStatus::Confirmed
-                },
-                observations: l.observations,
-            })
-            .collect();
+        let mut landmarks: Vec<LandmarkView> = if f.in_local_area() {
+            // The local-area mode (no tentative initiation): the dense filter's map, computed
+            // on the side.
+            let estimates = f.dense_landmark_estimates();
+            f.dense_landmarks()
+                .into_iter()
+                .zip(estimates)
+                .map(|(l, (position, covariance))| LandmarkView {
+                    id: l.id,
+                    position,
+                    covariance,
+                    status: LandmarkStatus::Confirmed,
+                    observations: l.observations,
+                })
+                .collect()
+        } else {
+            f.landmarks()
+                .iter()
+                .enumerate()
+                .map(|(slot, l)| LandmarkView {
+                    id: l.id.clone(),
+                    position: f.landmark_position(slot),
+                    covariance: f.landmark_covariance(slot),
+                    status: if tentative[slot] {
+                        LandmarkStatus::Provisional
+                    } else {
+                        LandmarkStatus::Confirmed
+                    },
+                    observations: l.observations,
+                })
+                .collect()
+        };
         let held = f.provisional().iter().filter(|p| f.slot(&p.id).is_none());
         landmarks.extend(held.map(|p| LandmarkView {
             id: p.id.clone(),
@@ -314,9 +339,9 @@ impl SessionState {
         }));
         let mut stats = self.stats.clone();
         stats.filter = f.stats().clone();
-        stats.state_dim = f.state().dim();
-        stats.covariance_bytes = f.state().covariance_bytes();
-        stats.landmarks = f.landmarks().len();
+        stats.state_dim = f.area_size().1;
+        stats.covariance_bytes = f.state().covariance_bytes() + f.local_area_bytes();
+        stats.landmarks = f.landmark_count();
         stats.provisional = f.provisional().len();
         let ordering = &self.ordering;
         let names = ordering.names.iter().enumerate();

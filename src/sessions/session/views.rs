@@ -230,6 +230,8 @@ impl Session {
         max_dim: usize,
     ) -> Result<CovarianceBlock, SessionError> {
         let st = self.lock()?;
+        // Indices and the block are the dense filter's (in the local-area mode computed on the
+        // side, without changing the filter).
         let f = &st.filter;
         let mut idx = Vec::new();
         let mut labels = Vec::new();
@@ -251,7 +253,7 @@ impl Session {
                 }
                 Entity::Landmark(id) => {
                     let slot = f
-                        .slot(id)
+                        .dense_slot(id)
                         .ok_or_else(|| SessionError::UnknownLandmark(id.clone()))?;
                     let o = f.layout().landmark(slot);
                     idx.extend([o, o + 1]);
@@ -268,18 +270,19 @@ impl Session {
         Ok(CovarianceBlock {
             version: st.version,
             labels,
-            matrix: f.state().block(&idx),
+            matrix: f.dense_block(&idx),
         })
     }
 
     /// A copy of the full mean and covariance, refused when `n > max_dim`.
     pub fn state_copy(&self, max_dim: usize) -> Result<StateCopy, SessionError> {
         let st = self.lock()?;
-        let f = &st.filter;
-        let dim = f.state().dim();
+        let dim = st.filter.area_size().1;
         if dim > max_dim {
             return Err(SessionError::StateTooLarge { dim, max: max_dim });
         }
+        let dense = st.filter.dense();
+        let f = &*dense;
         let labels = f.layout().labels(
             &self.robot_prefixes(),
             f.landmarks().iter().map(|l| l.id.as_str()),

@@ -29,6 +29,7 @@ impl EkfSlam {
             provisional: self.provisional.clone(),
             stats: self.stats.clone(),
             clones: self.clones.clone(),
+            local_area: self.area.as_ref().map(|a| Box::new(a.to_snapshot())),
         }
     }
 
@@ -84,6 +85,12 @@ impl EkfSlam {
             return Err(SnapshotError::Clones);
         }
         f.clones = snap.clones;
+        if let Some(area) = snap.local_area {
+            let (active, slots) = (f.state.dim(), f.landmarks.len());
+            let area = super::local_area::LocalArea::from_snapshot(*area, active, slots)
+                .ok_or(SnapshotError::LocalArea)?;
+            f.area = Some(Box::new(area));
+        }
         Ok(f)
     }
 }
@@ -108,6 +115,11 @@ pub struct FilterSnapshot {
     /// Per robot, its keyframe ring (empty without a smoother).
     #[serde(default)]
     pub clones: Vec<CloneRing>,
+    /// In the local-area mode, the area as it stands: `mean`, `covariance_lower` and
+    /// `landmarks` are then its active part (the dense state is
+    /// [`EkfSlam::dense`]`().snapshot()`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub local_area: Option<Box<super::local_area::LocalAreaSnapshot>>,
 }
 
 /// Why a [`FilterSnapshot`] cannot be restored with a configuration.
@@ -128,4 +140,7 @@ pub enum SnapshotError {
     /// The snapshot's keyframe rings do not fit the smoother it is restored with.
     #[error("the snapshot's keyframes do not fit the smoother")]
     Clones,
+    /// The snapshot's local area does not fit its state.
+    #[error("the snapshot's local area does not fit its state")]
+    LocalArea,
 }

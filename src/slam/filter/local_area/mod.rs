@@ -94,6 +94,31 @@ pub(crate) struct LocalArea {
     center: [f64; 2],
 }
 
+/// A local area as plain data, for checkpoints: with it a restored filter continues bit for
+/// bit as the one it was taken of (see [`super::FilterSnapshot::local_area`]).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LocalAreaSnapshot {
+    /// The full state at entry: its mean and the lower triangle of P column by column.
+    pub full_mean: Vec<f64>,
+    pub full_covariance_lower: Vec<f64>,
+    /// Every landmark's metadata in full order.
+    pub full_landmarks: Vec<Landmark>,
+    /// Full-state index of each component active at entry.
+    pub entry_rows: Vec<usize>,
+    /// Full slot of each landmark active at entry.
+    pub entry_slots: Vec<usize>,
+    /// Per active component, its full-state index (`None`: joined since).
+    pub origin: Vec<Option<usize>>,
+    /// Per active landmark, its full slot (`None`: joined since).
+    pub slot_origin: Vec<Option<usize>>,
+    /// `Φ` column-major (`origin.len() × entry_rows.len()`), `ψ` column-major, `θ`.
+    pub phi: Vec<f64>,
+    pub psi: Vec<f64>,
+    pub theta: Vec<f64>,
+    /// Centre of the cell.
+    pub center: [f64; 2],
+}
+
 /// The sparse rows of `H` and `L⁻¹` of an update, kept for the local-area accumulation.
 #[derive(Debug, Clone)]
 pub(crate) struct Tracked {
@@ -102,6 +127,68 @@ pub(crate) struct Tracked {
 }
 
 impl LocalArea {
+    /// The area as plain data.
+    pub(crate) fn to_snapshot(&self) -> LocalAreaSnapshot {
+        LocalAreaSnapshot {
+            full_mean: self.full.mean().to_vec(),
+            full_covariance_lower: self.full.lower_triangle(),
+            full_landmarks: self.full_landmarks.clone(),
+            entry_rows: self.entry_rows.clone(),
+            entry_slots: self.entry_slots.clone(),
+            origin: self.origin.clone(),
+            slot_origin: self.slot_origin.clone(),
+            phi: self.phi.as_slice().to_vec(),
+            psi: self.psi.as_slice().to_vec(),
+            theta: self.theta.as_slice().to_vec(),
+            center: self.center,
+        }
+    }
+
+    /// The area of a snapshot, for an active state of `active` components and `slots`
+    /// landmarks; `None` when its shapes do not fit together.
+    pub(crate) fn from_snapshot(s: LocalAreaSnapshot, active: usize, slots: usize) -> Option<Self> {
+        let n = s.full_mean.len();
+        let (a, a0) = (s.origin.len(), s.entry_rows.len());
+        let fits = s.full_covariance_lower.len() == n * (n + 1) / 2
+            && a == active
+            && s.slot_origin.len() == slots
+            && s.phi.len() == a * a0
+            && s.psi.len() == a0 * a0
+            && s.theta.len() == a0
+            && s.entry_rows
+                .iter()
+                .chain(s.origin.iter().flatten())
+                .all(|&i| i < n)
+            && s.entry_slots
+                .iter()
+                .chain(s.slot_origin.iter().flatten())
+                .all(|&i| i < s.full_landmarks.len());
+        if !fits {
+            return None;
+        }
+        let entry: HashSet<usize> = s.entry_slots.iter().copied().collect();
+        let passive = s
+            .full_landmarks
+            .iter()
+            .enumerate()
+            .filter(|(k, _)| !entry.contains(k))
+            .map(|(_, l)| l.id.clone())
+            .collect();
+        Some(Self {
+            full: GaussianState::from_lower(s.full_mean, &s.full_covariance_lower),
+            full_landmarks: s.full_landmarks,
+            entry_rows: s.entry_rows,
+            entry_slots: s.entry_slots,
+            origin: s.origin,
+            slot_origin: s.slot_origin,
+            phi: DMatrix::from_vec(a, a0, s.phi),
+            psi: DMatrix::from_vec(a0, a0, s.psi),
+            theta: DVector::from_vec(s.theta),
+            passive,
+            center: s.center,
+        })
+    }
+
     /// `Φ ← F Φ` on robot rows `o..o+3` after a prediction with Jacobian `g`.
     pub(crate) fn predicted(&mut self, o: usize, g: &Matrix3<f64>) {
         let a0 = self.phi.ncols();
@@ -372,6 +459,33 @@ impl EkfSlam {
             .enumerate()
             .map(|(s, l)| (l.id.clone(), s))
             .collect();
+    }
+
+    /// Brings the whole state current (the global update) and starts a new area around robot
+    /// `r`: what leaving the cell does. Changes how the state is stored, never what it is.
+    /// Nothing happens outside the local-area mode.
+    pub fn refresh_area(&mut self, r: usize) {
+        let Some(cfg) = self.local_area_config() else {
+            return;
+        };
+        self.leave_area();
+        self.enter_area(r, &cfg);
+        self.area_changes += 1;
+    }
+
+    /// Bytes the local-area mode holds beside the active state: the full state at entry and
+    /// the accumulated `Φ`, `ψ`, `θ`.
+    pub fn local_area_bytes(&self) -> usize {
+        self.area.as_ref().map_or(0, |a| {
+            let f = std::mem::size_of::<f64>();
+            a.full.covariance_bytes()
+                + f * (a.full.dim() + a.phi.len() + a.psi.len() + a.theta.len())
+        })
+    }
+
+    /// The full state's covariance capacity while an area lasts (`None` without one).
+    pub fn local_area_capacity(&self) -> Option<usize> {
+        self.area.as_ref().map(|a| a.full.capacity())
     }
 
     /// Areas entered so far.

@@ -1,7 +1,7 @@
 //! Reads on the side: what the dense filter would hold now, computed from the active state,
 //! the full state at entry and the accumulated `Φ`, `ψ`, `θ`, without writing anything.
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::{DMatrix, DVector, Matrix2, Vector2};
 
 use super::{area_sources, LocalArea};
 use crate::slam::filter::{EkfSlam, Landmark};
@@ -62,6 +62,14 @@ impl EkfSlam {
             .collect()
     }
 
+    /// The slot of a landmark by name in the dense filter's order. O(N) in an area.
+    pub fn dense_slot(&self, id: &str) -> Option<usize> {
+        if self.area.is_none() {
+            return self.slot(id);
+        }
+        self.dense_landmarks().iter().position(|l| l.id == id)
+    }
+
     /// The dense filter's landmarks, in its order.
     pub fn dense_landmarks(&self) -> Vec<Landmark> {
         let Some(a) = &self.area else {
@@ -118,5 +126,48 @@ impl EkfSlam {
                 a.full.p(q1, q2) - rows[r].dot(psi_u)
             }
         })
+    }
+
+    /// Every landmark's position and 2×2 covariance as the dense filter holds them, in its
+    /// order (what a map view lists). O(n·n_A²) in one product, without writing anything.
+    pub fn dense_landmark_estimates(&self) -> Vec<(Vector2<f64>, Matrix2<f64>)> {
+        let Some(a) = &self.area else {
+            return (0..self.landmarks.len())
+                .map(|s| (self.landmark_position(s), self.landmark_covariance(s)))
+                .collect();
+        };
+        let sources = a.sources();
+        let mean = self.dense_mean();
+        let a0 = a.entry_rows.len();
+        // Rows over A(0) of every component: Φ's for active ones, P(0)[q, A(0)] for passive
+        // ones; ψ times the passive ones.
+        let n = sources.len();
+        let mut rows = DMatrix::<f64>::zeros(n, a0);
+        for (k, s) in sources.iter().enumerate() {
+            match *s {
+                DenseSource::Active(i) => rows.row_mut(k).copy_from(&a.phi.row(i)),
+                DenseSource::Passive(q) => rows.row_mut(k).copy_from(&a.entry_row(q).transpose()),
+            }
+        }
+        let psi_rows = &rows * &a.psi;
+        let cov = |k: usize, l: usize| match (sources[k], sources[l]) {
+            (DenseSource::Active(i), DenseSource::Active(j)) => self.state.p(i, j),
+            (DenseSource::Passive(q1), DenseSource::Passive(q2)) => {
+                a.full.p(q1, q2) - rows.row(k).dot(&psi_rows.row(l))
+            }
+            _ => rows.row(k).dot(&rows.row(l)),
+        };
+        let head = self.layout.landmarks_start();
+        let d = self.layout.landmark_dim();
+        (0..(n - head) / d)
+            .map(|s| {
+                let o = head + d * s;
+                let c01 = cov(o + 1, o);
+                (
+                    Vector2::new(mean[o], mean[o + 1]),
+                    Matrix2::new(cov(o, o), c01, c01, cov(o + 1, o + 1)),
+                )
+            })
+            .collect()
     }
 }

@@ -1,0 +1,150 @@
+//! The local-area mode (compressed EKF) on the simulated city (`sim::city`, 9,984 landmarks by
+//! default; `SLAMD_CITY_INTERSECTIONS` makes it smaller), against baselines measured in the
+//! same run:
+//!
+//! - `pass`: one streaming read+write pass over a buffer the size of P (`n²` doubles);
+//! - `la_step`: one scan (10–20 named sightings) inside an area — target ≤ 1 % of `pass`;
+//! - `area_change`: the global update and the next area's set-up — target ≤ 1.2 × `dense_joint`,
+//!   a dense joint update (`P ← P − W Wᵀ`) of the same rank as the area;
+//! - `la_run200`: 200 steps of the drive, area changes included (per step: divide by 200) —
+//!   target ≤ 5 % of `dense_step`, one dense step of the same drive at the same N.
+//!
+//! Memory (P, the mode's extra) is printed to stderr. Run in release:
+//! `cargo bench --bench local_area -- --noplot`.
+
+use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion};
+use nalgebra::Matrix3;
+use slamd::sim::city::{City, CitySpec};
+use slamd::slam::*;
+
+const RUN: usize = 200;
+
+fn spec() -> CitySpec {
+    let mut spec = CitySpec {
+        steps: 2_000,
+        ..CitySpec::default()
+    };
+    if let Some(g) = std::env::var("SLAMD_CITY_INTERSECTIONS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        spec.intersections = g;
+    }
+    spec
+}
+
+/// A filter holding the whole city, every landmark placed from the start pose (one O(n)
+/// augmentation each): the dense, fully correlated P a long drive leaves behind.
+fn city_filter(spec: &CitySpec, city: &City, local: Option<LocalAreaConfig>) -> EkfSlam {
+    let mut cfg = spec.filter_config(AssociationMode::Known);
+    cfg.local_area = local;
+    let start = Matrix3::from_diagonal_element(1e-4);
+    let mut f = EkfSlam::new(cfg.clone(), &[(cfg.robot_model(), city.start, start)]);
+    for (i, m) in city.landmarks.iter().enumerate() {
+        let z = cfg
+            .sensor
+            .predict(&city.start, m)
+            .expect("not at the robot")
+            .z;
+        let o = Observation::known(z[0], z[1], format!("c{i}"));
+        f.add_landmark(0, o.landmark.clone(), &o).expect("room");
+    }
+    f
+}
+
+fn bench(c: &mut Criterion) {
+    let spec = spec();
+    let city = spec.run();
+    let n_lm = city.landmarks.len();
+    let n = 3 + 2 * n_lm;
+    let mut g = c.benchmark_group("local_area");
+    g.sample_size(10);
+
+    let mut buf = vec![1.0f64; n * n];
+    g.bench_with_input(BenchmarkId::new("pass", n_lm), &n_lm, |b, _| {
+        b.iter(|| {
+            for v in buf.iter_mut() {
+                *v = *v * 0.999_999 + 1e-9;
+            }
+            black_box(&buf);
+        })
+    });
+    drop(buf);
+
+    let mut la = city_filter(&spec, &city, Some(LocalAreaConfig::default()));
+    // Into the drive, then one scan repeated in place (no control: the robot stays put).
+    let mut next = 0;
+    for s in &city.steps[..20] {
+        la.step(0, Some(&s.control), &s.observations_known(), &[])
+            .expect("valid");
+        next += 1;
+    }
+    let scan = city.steps[next - 1].observations_known();
+    let (active, full) = la.area_size();
+    eprintln!(
+        "city: {n_lm} landmarks, n = {full}, area {active} components, scan {} sightings",
+        scan.len()
+    );
+    g.bench_with_input(BenchmarkId::new("la_step", n_lm), &n_lm, |b, _| {
+        b.iter(|| black_box(la.step(0, None, &scan, &[]).expect("valid")))
+    });
+    let rank = la.area_size().0;
+    g.bench_with_input(BenchmarkId::new("area_change", n_lm), &n_lm, |b, _| {
+        b.iter(|| {
+            la.refresh_area(0);
+            black_box(la.area_size())
+        })
+    });
+    eprintln!(
+        "memory: dense P {} MB; local-area mode: full state {} MB + active P {} KB",
+        8 * n * n / (1 << 20),
+        la.local_area_bytes() / (1 << 20),
+        la.state().covariance_bytes() / 1024
+    );
+    let mut k = next;
+    g.bench_with_input(BenchmarkId::new("la_run200", n_lm), &n_lm, |b, _| {
+        b.iter(|| {
+            let before = la.area_changes();
+            for _ in 0..RUN {
+                let s = &city.steps[k % city.steps.len()];
+                la.step(0, Some(&s.control), &s.observations_known(), &[])
+                    .expect("valid");
+                k += 1;
+            }
+            black_box(la.area_changes() - before)
+        })
+    });
+    eprintln!(
+        "la_run200: {} area changes over {} steps",
+        la.area_changes(),
+        k
+    );
+    drop(la);
+
+    let mut dense = city_filter(&spec, &city, None);
+    let w: Vec<f64> = (0..n * rank).map(|i| 1e-9 * ((i % 7) as f64)).collect();
+    let mut st = dense.state().clone();
+    g.bench_with_input(BenchmarkId::new("dense_joint", n_lm), &n_lm, |b, _| {
+        b.iter(|| {
+            st.downdate(&w, rank);
+            black_box(st.p(0, 0))
+        })
+    });
+    drop(st);
+    let mut k = 0;
+    g.bench_with_input(BenchmarkId::new("dense_step", n_lm), &n_lm, |b, _| {
+        b.iter(|| {
+            let s = &city.steps[k % city.steps.len()];
+            k += 1;
+            black_box(
+                dense
+                    .step(0, Some(&s.control), &s.observations_known(), &[])
+                    .expect("valid"),
+            )
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
