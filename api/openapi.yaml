@@ -686,12 +686,20 @@ paths:
     get:
       tags:
       - read
-      summary: Landmarks, confirmed and provisional, with 95 % ellipses.
+      summary: Landmarks, confirmed and provisional, with 95 % ellipses; with `bbox`, those in a window.
       operationId: get_map
       parameters:
       - name: id
         in: path
         required: true
+        schema:
+          type: string
+      - name: bbox
+        in: query
+        description: |-
+          `xmin,ymin,xmax,ymax` [m]: only the landmarks whose estimate is inside this window
+          (edges included), for views of big maps; the robots are listed as without it.
+        required: false
         schema:
           type: string
       responses:
@@ -704,7 +712,7 @@ paths:
         '304':
           description: Not modified
         '400':
-          description: 'invalid_query: this route takes no query parameters'
+          description: 'invalid_query: an unknown query parameter'
           content:
             application/problem+json:
               schema:
@@ -723,6 +731,12 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '404':
           description: session_not_found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: 'invalid_bbox: not four finite numbers xmin,ymin,xmax,ymax in order'
           content:
             application/problem+json:
               schema:
@@ -2140,6 +2154,7 @@ components:
           - headers_too_large
           - host_not_allowed
           - internal
+          - invalid_bbox
           - invalid_body
           - invalid_config
           - invalid_covariance

@@ -6,8 +6,12 @@
 //! - `la_step`: one scan (10–20 named sightings) inside an area — target ≤ 1 % of `pass`;
 //! - `area_change`: the global update and the next area's set-up — target ≤ 1.2 × `dense_joint`,
 //!   a dense joint update (`P ← P − W Wᵀ`) of the same rank as the area;
-//! - `la_run200`: 200 steps of the drive, area changes included (per step: divide by 200) —
-//!   target ≤ 5 % of `dense_step`, one dense step of the same drive at the same N.
+//! - `la_run` (timed once, printed): the amortized cost per step over 200 steps of the drive,
+//!   area changes included — target ≤ 5 % of `dense_step`, one dense step of the same drive
+//!   at the same N.
+//!
+//! - `map_read`: every landmark's position and 2×2 covariance computed on the side (what a
+//!   session publishes after each batch in the mode).
 //!
 //! Memory (P, the mode's extra) is printed to stderr. Run in release:
 //! `cargo bench --bench local_area -- --noplot`.
@@ -88,6 +92,11 @@ fn bench(c: &mut Criterion) {
     g.bench_with_input(BenchmarkId::new("la_step", n_lm), &n_lm, |b, _| {
         b.iter(|| black_box(la.step(0, None, &scan, &[]).expect("valid")))
     });
+    // What a session publishes after each batch in the mode: every landmark's position and
+    // 2×2 covariance as the dense filter holds them, computed on the side.
+    g.bench_with_input(BenchmarkId::new("map_read", n_lm), &n_lm, |b, _| {
+        b.iter(|| black_box(la.dense_landmark_estimates().len()))
+    });
     let rank = la.area_size().0;
     g.bench_with_input(BenchmarkId::new("area_change", n_lm), &n_lm, |b, _| {
         b.iter(|| {
@@ -101,23 +110,19 @@ fn bench(c: &mut Criterion) {
         la.local_area_bytes() / (1 << 20),
         la.state().covariance_bytes() / 1024
     );
-    let mut k = next;
-    g.bench_with_input(BenchmarkId::new("la_run200", n_lm), &n_lm, |b, _| {
-        b.iter(|| {
-            let before = la.area_changes();
-            for _ in 0..RUN {
-                let s = &city.steps[k % city.steps.len()];
-                la.step(0, Some(&s.control), &s.observations_known(), &[])
-                    .expect("valid");
-                k += 1;
-            }
-            black_box(la.area_changes() - before)
-        })
-    });
+    // The amortized cost: the drive itself, area changes included, timed once (an iteration
+    // is minutes at this size; criterion's ten samples would be an hour).
+    let before = la.area_changes();
+    let t0 = std::time::Instant::now();
+    for s in &city.steps[next..next + RUN] {
+        la.step(0, Some(&s.control), &s.observations_known(), &[])
+            .expect("valid");
+    }
+    let per_step = t0.elapsed().as_secs_f64() / RUN as f64;
     eprintln!(
-        "la_run200: {} area changes over {} steps",
-        la.area_changes(),
-        k
+        "la_run: {RUN} steps, {} area changes, {:.3} ms per step amortized",
+        la.area_changes() - before,
+        per_step * 1e3
     );
     drop(la);
 

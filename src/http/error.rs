@@ -41,6 +41,7 @@ pub const CODES: &[&str] = &[
     "headers_too_large",
     "host_not_allowed",
     "internal",
+    "invalid_bbox",
     "invalid_body",
     "invalid_config",
     "invalid_covariance",

@@ -396,21 +396,59 @@ pub async fn get_pose(
     }))
 }
 
-/// Landmarks, confirmed and provisional, with 95 % ellipses.
-#[utoipa::path(get, path = "/v1/sessions/{id}/map", tag = "read", params(("id" = String, Path)),
-    responses((status = 400, description = "invalid_query: this route takes no query parameters", body = Problem, content_type = "application/problem+json"),
+/// Query of `GET /map`.
+#[derive(Debug, Clone, Default, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+pub struct MapQuery {
+    /// `xmin,ymin,xmax,ymax` \[m\]: only the landmarks whose estimate is inside this window
+    /// (edges included), for views of big maps; the robots are listed as without it.
+    pub bbox: Option<String>,
+}
+
+/// A `bbox` query: four finite numbers, `xmin ≤ xmax` and `ymin ≤ ymax`.
+fn bbox(text: &str) -> Result<[f64; 4], ApiError> {
+    let bad = || {
+        ApiError::unprocessable(
+            "invalid_bbox",
+            format!("bbox: four finite numbers xmin,ymin,xmax,ymax with xmin ≤ xmax and ymin ≤ ymax (got {text:?})"),
+        )
+    };
+    let v: Vec<f64> = text
+        .split(',')
+        .map(|p| p.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| bad())?;
+    match v[..] {
+        [x0, y0, x1, y1] if v.iter().all(|x| x.is_finite()) && x0 <= x1 && y0 <= y1 => {
+            Ok([x0, y0, x1, y1])
+        }
+        _ => Err(bad()),
+    }
+}
+
+/// Landmarks, confirmed and provisional, with 95 % ellipses; with `bbox`, those in a window.
+#[utoipa::path(get, path = "/v1/sessions/{id}/map", tag = "read", params(("id" = String, Path), MapQuery),
+    responses((status = 400, description = "invalid_query: an unknown query parameter", body = Problem, content_type = "application/problem+json"),
               (status = 200, body = MapResponse), (status = 304, description = "Not modified"),
-              (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json")))]
+              (status = 404, description = "session_not_found", body = Problem, content_type = "application/problem+json"),
+              (status = 422, description = "invalid_bbox: not four finite numbers xmin,ymin,xmax,ymax in order", body = Problem, content_type = "application/problem+json")))]
 pub async fn get_map(
     State(app): State<AppState>,
     caller: Caller,
     Path(id): Id,
-    ApiQuery(NoQuery {}): ApiQuery<NoQuery>,
+    ApiQuery(q): ApiQuery<MapQuery>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
+    let window = q.bbox.as_deref().map(bbox).transpose()?;
     let snap = app.registry.get_in(&id, &caller.scope())?.snapshot();
     Ok(cached(&headers, tag(snap.version), || {
-        MapResponse::from(&*snap)
+        let mut map = MapResponse::from(&*snap);
+        if let Some([x0, y0, x1, y1]) = window {
+            map.landmarks
+                .retain(|l| (x0..=x1).contains(&l.x) && (y0..=y1).contains(&l.y));
+        }
+        map
     }))
 }
 

@@ -382,3 +382,39 @@ impl FilterConfig {
         }
     }
 }
+
+#[cfg(test)]
+mod local_area_tests {
+    use super::*;
+
+    /// Each combination the local-area mode does not run has its own code; a plain known
+    /// session with an unlimited range runs.
+    #[test]
+    fn refusals_name_the_combination() {
+        let on = FilterConfig {
+            local_area: Some(LocalAreaConfig::default()),
+            ..FilterConfig::default()
+        };
+        assert_eq!(LocalAreaConfig::refusal(&on, 1), None);
+        assert_eq!(LocalAreaConfig::refusal(&FilterConfig::default(), 2), None);
+        let code = |c: &FilterConfig, robots| LocalAreaConfig::refusal(c, robots).map(|r| r.0);
+        assert_eq!(code(&on, 2), Some("local_area_multi_robot"));
+        let mut c = on.clone();
+        c.smoother = Some(SmootherConfig {
+            keyframe_every: 1.0,
+            slots: 2,
+            on_time: true,
+        });
+        assert_eq!(code(&c, 1), Some("local_area_smoother"));
+        let mut c = on.clone();
+        c.landmarks.initiation = Initiation::Tentative;
+        assert_eq!(code(&c, 1), Some("local_area_tentative"));
+        let mut c = on.clone();
+        c.association.mode = AssociationMode::Nearest;
+        assert_eq!(code(&c, 1), Some("local_area_unbounded_range"));
+        c.region.max_range = 30.0;
+        assert_eq!(code(&c, 1), None);
+        assert_eq!(LocalAreaConfig::default().margin_for(30.0), 40.0);
+        assert_eq!(LocalAreaConfig::default().margin_for(f64::INFINITY), 20.0);
+    }
+}

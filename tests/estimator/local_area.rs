@@ -211,3 +211,44 @@ fn reads_on_the_side_are_dense_and_change_nothing() {
     assert_eq!(bits(&la), bits(&twin), "reads changed nothing");
     assert_eq!(bits(&la.dense()), bits(&twin.dense()));
 }
+
+/// A filter restored from a snapshot taken inside an area (what a checkpoint holds) continues
+/// bit for bit as the one it was taken of, through later area changes.
+#[test]
+fn a_snapshot_inside_an_area_restores_bit_for_bit() {
+    let (_, city) = city(51, 160);
+    let config = CitySpec::default().filter_config(AssociationMode::Nearest);
+    let (_, mut la) = pair(config, 6.0, &city);
+    let bits = |f: &EkfSlam| {
+        let s = f.dense().snapshot();
+        (
+            s.mean.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            s.covariance_lower
+                .iter()
+                .map(|v| v.to_bits())
+                .collect::<Vec<_>>(),
+            s.landmarks,
+        )
+    };
+    let mut restored: Option<EkfSlam> = None;
+    for (k, s) in city.steps.iter().enumerate() {
+        let obs = s.observations_unknown();
+        let a = la.step(0, Some(&s.control), &obs, &[]).expect("valid");
+        if let Some(r) = restored.as_mut() {
+            let b = r.step(0, Some(&s.control), &obs, &[]).expect("valid");
+            assert_eq!(decisions(&a.outcomes), decisions(&b.outcomes), "step {k}");
+        }
+        if k == 57 {
+            assert!(la.in_local_area());
+            let snap = la.snapshot();
+            assert!(snap.local_area.is_some(), "the snapshot holds the area");
+            let models = la.robot_models().to_vec();
+            restored =
+                Some(EkfSlam::restore(la.config().clone(), &models, snap).expect("restores"));
+        }
+    }
+    let r = restored.expect("restored");
+    assert!(la.area_changes() > 10);
+    assert_eq!(bits(&la), bits(&r), "bit for bit after 100 more steps");
+    assert_eq!(la.snapshot(), r.snapshot());
+}

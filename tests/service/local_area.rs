@@ -167,3 +167,59 @@ async fn combinations_the_mode_does_not_run_are_refused_with_stable_codes() {
     }
     s.stop().await;
 }
+
+/// `GET /map?bbox=` lists the landmarks inside the window (and answers 304 to its ETag); a
+/// malformed window is 422 `invalid_bbox`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_map_window_lists_what_is_inside_it() {
+    let s = start(Storage::Memory).await;
+    let c = &s.client;
+    let id = c.create_session(&local(0)).await.expect("create").id;
+    post_all(c, &id, &batches(0, 5, 20, 3)).await;
+    let all = c.get_map(&id).await.expect("map");
+    assert!(all.landmarks.len() > 3);
+    let get = |q: String| {
+        let path = format!("/v1/sessions/{id}/map{q}");
+        async move {
+            c.request(reqwest::Method::GET, &path)
+                .send()
+                .await
+                .expect("send")
+        }
+    };
+    // The window's lower edge halfway through the map's landmarks (by y).
+    let mut ys: Vec<f64> = all.landmarks.iter().map(|l| l.y).collect();
+    ys.sort_by(f64::total_cmp);
+    let cut = ys[ys.len() / 2];
+    let window_q = format!("?bbox=-100,{cut},100,100");
+    let res = get(window_q.clone()).await;
+    assert_eq!(res.status().as_u16(), 200);
+    let etag = res.headers()["etag"].to_str().expect("etag").to_string();
+    let window: MapResponse = res.json().await.expect("json");
+    let inside: Vec<&str> = all
+        .landmarks
+        .iter()
+        .filter(|l| l.y >= cut)
+        .map(|l| l.id.as_str())
+        .collect();
+    let got: Vec<&str> = window.landmarks.iter().map(|l| l.id.as_str()).collect();
+    assert_eq!(got, inside);
+    assert!(!inside.is_empty() && inside.len() < all.landmarks.len());
+    let again = c
+        .request(
+            reqwest::Method::GET,
+            &format!("/v1/sessions/{id}/map?bbox=-100,5,100,100"),
+        )
+        .header("if-none-match", etag)
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(again.status().as_u16(), 304);
+    for bad in ["1,2,3", "0,0,-1,1", "0,0,1,nan", "a,b,c,d", "0,0,1,1,2"] {
+        let res = get(format!("?bbox={bad}")).await;
+        assert_eq!(res.status().as_u16(), 422, "{bad}");
+        let p: Problem = res.json().await.expect("problem");
+        assert_eq!(p.code, "invalid_bbox", "{bad}");
+    }
+    s.stop().await;
+}

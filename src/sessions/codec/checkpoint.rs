@@ -636,6 +636,29 @@ mod tests {
         }
     }
 
+    /// A checkpoint taken inside a local area (the area as it stands) round-trips.
+    #[test]
+    fn a_local_area_round_trips() {
+        use crate::slam::filter::local_area::LocalAreaSnapshot;
+        let mut c = state(false, false);
+        c.filter.local_area = Some(Box::new(LocalAreaSnapshot {
+            full_mean: vec![0.5, 1.5, 2.5],
+            full_covariance_lower: vec![1.0, 0.1, 0.2, 2.0, 0.3, 3.0],
+            full_landmarks: c.filter.landmarks.clone(),
+            entry_rows: vec![0, 2],
+            entry_slots: vec![0],
+            origin: vec![Some(0), None, Some(2)],
+            slot_origin: vec![None, Some(0)],
+            phi: (0..6).map(f64::from).collect(),
+            psi: vec![1.0, 0.5, 0.5, 2.0],
+            theta: vec![0.25, -0.75],
+            center: [3.0, -4.0],
+        }));
+        let b = encode_checkpoint(&c);
+        assert_eq!(decode_checkpoint(&b).expect("decodes"), c);
+        assert!(decode_checkpoint(&b[..b.len() - 1]).is_err());
+    }
+
     #[test]
     fn unknown_checkpoint_flags_are_refused() {
         let mut b = encode_checkpoint(&state(false, false));
