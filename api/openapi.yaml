@@ -686,12 +686,20 @@ paths:
     get:
       tags:
       - read
-      summary: Landmarks, confirmed and provisional, with 95 % ellipses.
+      summary: Landmarks, confirmed and provisional, with 95 % ellipses; with `bbox`, those in a window.
       operationId: get_map
       parameters:
       - name: id
         in: path
         required: true
+        schema:
+          type: string
+      - name: bbox
+        in: query
+        description: |-
+          `xmin,ymin,xmax,ymax` [m]: only the landmarks whose estimate is inside this window
+          (edges included), for views of big maps; the robots are listed as without it.
+        required: false
         schema:
           type: string
       responses:
@@ -704,7 +712,7 @@ paths:
         '304':
           description: Not modified
         '400':
-          description: 'invalid_query: this route takes no query parameters'
+          description: 'invalid_query: an unknown query parameter'
           content:
             application/problem+json:
               schema:
@@ -723,6 +731,12 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '404':
           description: session_not_found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: 'invalid_bbox: not four finite numbers xmin,ymin,xmax,ymax in order'
           content:
             application/problem+json:
               schema:
@@ -1858,6 +1872,30 @@ components:
       enum:
       - current
       - first_estimate
+    LocalAreaSettings:
+      type: object
+      description: |-
+        The exact local-area mode (Guivant & Nebot's compressed EKF, docs/local-area.md): a step
+        costs what the robot's area costs, not what the map costs, and the rest of the map is
+        brought current exactly when the robot leaves its cell. Every answer is the dense filter's.
+        One robot; not with a smoother or tentative initiation; association and pruning need a
+        finite `sensor.max_range`. Default off.
+      properties:
+        cell_m:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Side of the square cell the robot stays in while an area lasts [m], default 20.
+        margin_m:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: |-
+            How far beyond the cell the area's landmarks reach [m]; default the sensor's
+            `max_range` plus half a cell (a cell when the range is unlimited).
+      additionalProperties: false
     MapResponse:
       type: object
       description: The map.
@@ -2163,6 +2201,7 @@ components:
           - headers_too_large
           - host_not_allowed
           - internal
+          - invalid_bbox
           - invalid_body
           - invalid_config
           - invalid_covariance
@@ -2170,6 +2209,10 @@ components:
           - invalid_json
           - invalid_landmark_name
           - invalid_query
+          - local_area_multi_robot
+          - local_area_smoother
+          - local_area_tentative
+          - local_area_unbounded_range
           - memory_budget_exceeded
           - method_not_allowed
           - missing_landmark
@@ -2642,6 +2685,11 @@ components:
           - $ref: '#/components/schemas/LinearizationName'
             description: Default `current`.
           default: current
+        local_area:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/LocalAreaSettings'
+            description: The exact local-area mode for large maps (`{}` takes the defaults); default off.
         max_landmarks:
           type:
           - integer

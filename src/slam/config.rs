@@ -232,6 +232,9 @@ pub struct FilterConfig {
     /// EKF).
     #[serde(default)]
     pub calibration: Option<OdometryCalibration>,
+    /// The exact local-area (compressed EKF) mode; `None` runs the dense filter.
+    #[serde(default)]
+    pub local_area: Option<LocalAreaConfig>,
 }
 
 /// Components of a robot's odometry calibration block.
@@ -270,6 +273,29 @@ impl Default for OdometryCalibration {
     }
 }
 
+/// The exact local-area mode (Guivant & Nebot's compressed EKF, see
+/// `slam::filter::local_area`): steps touch only the robot and the landmarks of the current
+/// area; the rest of the map is brought current exactly when the robot leaves it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LocalAreaConfig {
+    /// Side of the square cell the robot stays in while an area lasts \[m\].
+    pub cell: f64,
+    /// How far beyond the cell the area's landmarks reach \[m\]; `None` takes the sensor's
+    /// `max_range` plus half a cell (a cell when the range is unlimited). It must be at least
+    /// the largest range a sighting can have plus one step's motion, so that every landmark
+    /// the robot can see while in the cell is active.
+    pub margin: Option<f64>,
+}
+
+impl Default for LocalAreaConfig {
+    fn default() -> Self {
+        Self {
+            cell: 20.0,
+            margin: None,
+        }
+    }
+}
+
 impl OdometryCalibration {
     /// Whether a session associating by `mode` calibrates when it does not say, and with
     /// what: on (with [`OdometryCalibration::default_for`]) in `nearest` and `jcbb` sessions,
@@ -290,6 +316,52 @@ impl OdometryCalibration {
             },
             MotionModel::Velocity | MotionModel::Odometry => d,
         }
+    }
+}
+
+impl LocalAreaConfig {
+    /// The margin in effect for a sensor reaching `max_range`.
+    pub fn margin_for(&self, max_range: f64) -> f64 {
+        match self.margin {
+            Some(m) => m,
+            None if max_range.is_finite() => max_range + 0.5 * self.cell,
+            None => self.cell,
+        }
+    }
+
+    /// Why this configuration cannot run in the local-area mode with `robots` robots: a stable
+    /// code and the reason, or `None` when it can.
+    pub fn refusal(config: &FilterConfig, robots: usize) -> Option<(&'static str, &'static str)> {
+        config.local_area?;
+        if robots > 1 {
+            return Some((
+                "local_area_multi_robot",
+                "local_area: one robot only (every robot's pose would need its own area)",
+            ));
+        }
+        if config.smoother.is_some() {
+            return Some((
+                "local_area_smoother",
+                "local_area: not with a smoother (its keyframe clones are not tracked yet)",
+            ));
+        }
+        if config.landmarks.initiation == Initiation::Tentative {
+            return Some((
+                "local_area_tentative",
+                "local_area: not with tentative initiation (a tentative landmark may be \
+                 forgotten after the robot left its area)",
+            ));
+        }
+        let bounded = config.region.max_range.is_finite();
+        let needs_range =
+            config.association.mode != AssociationMode::Known || config.landmarks.prune.is_some();
+        if needs_range && !bounded {
+            return Some((
+                "local_area_unbounded_range",
+                "local_area: association and pruning need a finite sensor max_range",
+            ));
+        }
+        None
     }
 }
 
@@ -341,6 +413,7 @@ impl Default for FilterConfig {
             landmarks: LandmarkPolicy::default(),
             smoother: None,
             calibration: None,
+            local_area: None,
         }
     }
 }
@@ -395,5 +468,41 @@ impl FilterConfig {
             SignatureMode::State { .. } => 3,
             _ => 2,
         }
+    }
+}
+
+#[cfg(test)]
+mod local_area_tests {
+    use super::*;
+
+    /// Each combination the local-area mode does not run has its own code; a plain known
+    /// session with an unlimited range runs.
+    #[test]
+    fn refusals_name_the_combination() {
+        let on = FilterConfig {
+            local_area: Some(LocalAreaConfig::default()),
+            ..FilterConfig::default()
+        };
+        assert_eq!(LocalAreaConfig::refusal(&on, 1), None);
+        assert_eq!(LocalAreaConfig::refusal(&FilterConfig::default(), 2), None);
+        let code = |c: &FilterConfig, robots| LocalAreaConfig::refusal(c, robots).map(|r| r.0);
+        assert_eq!(code(&on, 2), Some("local_area_multi_robot"));
+        let mut c = on.clone();
+        c.smoother = Some(SmootherConfig {
+            keyframe_every: 1.0,
+            slots: 2,
+            on_time: true,
+        });
+        assert_eq!(code(&c, 1), Some("local_area_smoother"));
+        let mut c = on.clone();
+        c.landmarks.initiation = Initiation::Tentative;
+        assert_eq!(code(&c, 1), Some("local_area_tentative"));
+        let mut c = on.clone();
+        c.association.mode = AssociationMode::Nearest;
+        assert_eq!(code(&c, 1), Some("local_area_unbounded_range"));
+        c.region.max_range = 30.0;
+        assert_eq!(code(&c, 1), None);
+        assert_eq!(LocalAreaConfig::default().margin_for(30.0), 40.0);
+        assert_eq!(LocalAreaConfig::default().margin_for(f64::INFINITY), 20.0);
     }
 }

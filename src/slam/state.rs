@@ -36,6 +36,35 @@ impl GaussianState {
         }
     }
 
+    /// A state of dimension `mean.len()` from the lower triangle of its covariance, column by
+    /// column (`P[0,0], P[1,0], …, P[n-1,0], P[1,1], …`: `n(n+1)/2` values).
+    pub fn from_lower(mean: Vec<f64>, lower: &[f64]) -> Self {
+        let n = mean.len();
+        assert_eq!(
+            lower.len(),
+            n * (n + 1) / 2,
+            "lower triangle of the mean's size"
+        );
+        let mut cov = vec![0.0; n * n];
+        let mut values = lower.iter();
+        for j in 0..n {
+            for i in j..n {
+                cov[j * n + i] = *values.next().expect("length checked");
+            }
+        }
+        Self { mean, cov, cap: n }
+    }
+
+    /// The lower triangle of P column by column (what [`GaussianState::from_lower`] reads).
+    pub fn lower_triangle(&self) -> Vec<f64> {
+        let n = self.dim();
+        let mut out = Vec::with_capacity(n * (n + 1) / 2);
+        for j in 0..n {
+            out.extend_from_slice(&self.cov[j * self.cap + j..j * self.cap + n]);
+        }
+        out
+    }
+
     /// The state dimension `n`.
     #[inline]
     pub fn dim(&self) -> usize {
@@ -184,10 +213,20 @@ impl GaussianState {
     }
 
     fn downdate_gemm(&mut self, w: &[f64], k: usize) {
+        self.downdate_product(w, w, k);
+    }
+
+    /// `P ← P − U Vᵀ` for `U`, `V` (`n × k`, column-major slices) whose product is symmetric
+    /// (`U = V M` with `M` symmetric, say), on the lower triangle in one blocked pass. A row of
+    /// `U` that is zero leaves its row of P bit for bit as it was.
+    pub fn downdate_product(&mut self, u: &[f64], v: &[f64], k: usize) {
         const BLOCK: usize = 64;
         let n = self.dim();
+        assert_eq!(u.len(), n * k);
+        assert_eq!(v.len(), n * k);
         let cap = self.cap;
-        let wm = DMatrixView::from_slice(w, n, k);
+        let um = DMatrixView::from_slice(u, n, k);
+        let wm = DMatrixView::from_slice(v, n, k);
         let mut j0 = 0;
         while j0 < n {
             let j1 = (j0 + BLOCK).min(n);
@@ -204,7 +243,7 @@ impl GaussianState {
             // The block's strictly-upper corner is computed too but never read.
             c.gemm(
                 -1.0,
-                &wm.rows(j0, rows),
+                &um.rows(j0, rows),
                 &wm.rows(j0, cols).transpose(),
                 1.0,
             );

@@ -6,8 +6,8 @@ use super::{matrix3, Dec, DecodeError, Enc, SPEC};
 use crate::sessions::spec::{Fleet, RobotSpec, SessionSpec};
 use crate::slam::{
     AckermannGeometry, AssociationConfig, AssociationMode, FilterConfig, Initiation,
-    LandmarkPolicy, Linearization, MotionModel, MotionNoise, OdometryCalibration, PrunePolicy,
-    RobotModel, SensorModel, SensorRegion, SignatureMode, SmootherConfig, UpdateOrder,
+    LandmarkPolicy, Linearization, LocalAreaConfig, MotionModel, MotionNoise, OdometryCalibration,
+    PrunePolicy, RobotModel, SensorModel, SensorRegion, SignatureMode, SmootherConfig, UpdateOrder,
 };
 
 /// Flag: a multi-robot session (its fleet follows).
@@ -22,6 +22,9 @@ const TENTATIVE: u8 = 8;
 /// Flag: odometry calibration states (their prior σ and random walk follow, after the
 /// smoother's); clear in records written before the option existed, which have none.
 const CALIBRATION: u8 = 32;
+/// Flag: the exact local-area mode (its cell and margin follow the smoother's fields); clear
+/// in records written before the option existed, which are dense.
+const LOCAL_AREA: u8 = 16;
 
 byte_tags!(UpdateOrder, "unknown update order" { Sequential = 0, Joint = 1, Iterated = 2 });
 byte_tags!(AssociationMode, "unknown association mode" { Known = 0, Nearest = 1, Jcbb = 2 });
@@ -47,6 +50,7 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
         landmarks,
         smoother,
         calibration,
+        local_area,
     } = filter;
     let mut e = Enc::with_capacity(512);
     e.u8(SPEC);
@@ -114,6 +118,9 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
     if calibration.is_some() {
         flags |= CALIBRATION;
     }
+    if local_area.is_some() {
+        flags |= LOCAL_AREA;
+    }
     e.u8(flags);
     if fleet.is_multi() {
         let Fleet {
@@ -162,6 +169,10 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
     {
         e.f64s(prior_std);
         e.f64s(random_walk);
+    }
+    if let Some(LocalAreaConfig { cell, margin }) = local_area {
+        e.f64(*cell);
+        e.opt_f64(*margin);
     }
     e.buf
 }
@@ -280,7 +291,7 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
     let max_landmarks = usize::try_from(d.u64()?).unwrap_or(usize::MAX);
     sensor.range_std_per_m = d.f64()?;
     let linearization = d.tag()?;
-    let flags = d.flags(MULTI | SMOOTHER | ON_TIME | TENTATIVE | CALIBRATION)?;
+    let flags = d.flags(MULTI | SMOOTHER | ON_TIME | TENTATIVE | CALIBRATION | LOCAL_AREA)?;
     let mut fleet = Fleet::default();
     if flags & MULTI != 0 {
         fleet.reorder_window = d.f64()?;
@@ -332,6 +343,14 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
     } else {
         None
     };
+    let local_area = if flags & LOCAL_AREA != 0 {
+        Some(LocalAreaConfig {
+            cell: d.f64()?,
+            margin: d.opt_f64()?,
+        })
+    } else {
+        None
+    };
     d.end()?;
     let spec = SessionSpec {
         name,
@@ -358,6 +377,7 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
             },
             smoother,
             calibration,
+            local_area,
         },
         initial_pose,
         initial_covariance,
