@@ -2209,6 +2209,7 @@ components:
           - invalid_json
           - invalid_landmark_name
           - invalid_query
+          - local_area_calibration
           - local_area_multi_robot
           - local_area_smoother
           - local_area_tentative

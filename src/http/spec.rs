@@ -82,8 +82,9 @@ impl CalibrationDto {
         dto: Option<&CalibrationDto>,
         mode: AssociationMode,
         motion: &MotionModel,
+        local_area: bool,
     ) -> Result<Option<OdometryCalibration>, ApiError> {
-        let default_on = OdometryCalibration::session_default(mode, motion).is_some();
+        let default_on = OdometryCalibration::session_default(mode, motion, local_area).is_some();
         let dto = dto.cloned().unwrap_or_default();
         let d = OdometryCalibration::default_for(motion);
         // Shapes are checked whether or not it is on: a malformed body is refused either way.
@@ -663,6 +664,7 @@ impl SessionSpecDto {
             self.motion.as_ref().and_then(|m| m.calibration.as_ref()),
             association.mode,
             &motion,
+            self.local_area.is_some(),
         )?;
         let initial_covariance = match &self.initial_covariance {
             None => Matrix3::zeros(),
@@ -808,6 +810,21 @@ mod tests {
         );
         assert!(
             spec_of(serde_json::json!({"motion": {"calibration": {"prior_std": [0.1]}}})).is_err()
+        );
+        // The local-area mode does not carry the calibration block: off by default there, and
+        // asking for both is refused when the session is validated.
+        let area = spec_of(serde_json::json!({"association": {"mode": "nearest"},
+            "sensor": {"max_range": 8.0}, "local_area": {}}))
+        .unwrap();
+        assert_eq!(area.filter.calibration, None);
+        assert_eq!(SessionSpecDto::resolved(&area).to_spec().unwrap(), area);
+        let both = spec_of(serde_json::json!({"association": {"mode": "nearest"},
+            "sensor": {"max_range": 8.0}, "local_area": {},
+            "motion": {"calibration": {"enabled": true}}}))
+        .unwrap();
+        assert_eq!(
+            crate::slam::LocalAreaConfig::refusal(&both.filter, 1).map(|r| r.0),
+            Some("local_area_calibration")
         );
     }
 

@@ -217,7 +217,11 @@ impl Scenario {
                 ),
                 ..LandmarkPolicy::default()
             },
-            calibration: crate::slam::OdometryCalibration::session_default(mode, &self.motion),
+            calibration: crate::slam::OdometryCalibration::session_default(
+                mode,
+                &self.motion,
+                false,
+            ),
             ..FilterConfig::default()
         }
     }

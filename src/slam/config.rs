@@ -299,9 +299,15 @@ impl Default for LocalAreaConfig {
 impl OdometryCalibration {
     /// Whether a session associating by `mode` calibrates when it does not say, and with
     /// what: on (with [`OdometryCalibration::default_for`]) in `nearest` and `jcbb` sessions,
-    /// off in `known` ones, which then stay exactly the book's EKF.
-    pub fn session_default(mode: AssociationMode, model: &MotionModel) -> Option<Self> {
-        (mode != AssociationMode::Known).then(|| Self::default_for(model))
+    /// off in `known` ones, which then stay exactly the book's EKF, and off in the local-area
+    /// mode (`local_area`), which does not carry the calibration block's coupling in its
+    /// accumulated terms (see [`LocalAreaConfig::refusal`]).
+    pub fn session_default(
+        mode: AssociationMode,
+        model: &MotionModel,
+        local_area: bool,
+    ) -> Option<Self> {
+        (mode != AssociationMode::Known && !local_area).then(|| Self::default_for(model))
     }
 
     /// The default for a robot moving by `model`: [`OdometryCalibration::default`], except
@@ -343,6 +349,13 @@ impl LocalAreaConfig {
             return Some((
                 "local_area_smoother",
                 "local_area: not with a smoother (its keyframe clones are not tracked yet)",
+            ));
+        }
+        if config.calibration.is_some() {
+            return Some((
+                "local_area_calibration",
+                "local_area: not with motion.calibration (the accumulated terms do not yet carry \
+                 the calibration block's coupling to the pose; turn calibration off)",
             ));
         }
         if config.landmarks.initiation == Initiation::Tentative {
@@ -497,6 +510,9 @@ mod local_area_tests {
         let mut c = on.clone();
         c.landmarks.initiation = Initiation::Tentative;
         assert_eq!(code(&c, 1), Some("local_area_tentative"));
+        let mut c = on.clone();
+        c.calibration = Some(OdometryCalibration::default());
+        assert_eq!(code(&c, 1), Some("local_area_calibration"));
         let mut c = on.clone();
         c.association.mode = AssociationMode::Nearest;
         assert_eq!(code(&c, 1), Some("local_area_unbounded_range"));
