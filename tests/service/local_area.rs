@@ -7,7 +7,7 @@ use crate::support;
 
 use slamd::client::SlamClient;
 use slamd::http::dto::*;
-use slamd::http::spec::{LocalAreaDto, SmootherConfigDto};
+use slamd::http::spec::{CalibrationDto, LocalAreaDto, SmootherConfigDto};
 use slamd::server::{ServerConfig, Storage};
 use slamd::sessions::{Durability, Limits, StoreConfig};
 use support::*;
@@ -21,6 +21,20 @@ fn local(kind: usize) -> SessionSpecDto {
         }),
         ..config(kind)
     }
+}
+
+/// The same session without the local-area mode: the dense filter it must agree with. A
+/// `nearest` session calibrates its odometry by default unless it is in the local-area mode, so
+/// the twin says calibration is off.
+fn dense(kind: usize) -> SessionSpecDto {
+    let mut spec = config(kind);
+    let mut motion = spec.motion.clone().unwrap_or_default();
+    motion.calibration = Some(CalibrationDto {
+        enabled: Some(false),
+        ..CalibrationDto::default()
+    });
+    spec.motion = Some(motion);
+    spec
 }
 
 async fn start(storage: Storage) -> Server {
@@ -84,7 +98,7 @@ async fn local_area_sessions_answer_densely_and_recover_bit_for_bit() {
             .id;
         let dense = reference
             .client
-            .create_session(&config(kind))
+            .create_session(&dense(kind))
             .await
             .expect("dense")
             .id;
