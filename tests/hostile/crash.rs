@@ -12,9 +12,10 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use crate::reference::Reference;
 use slamd::client::SlamClient;
 use slamd::http::dto::*;
-use slamd::sessions::{Limits, Registry, Session, StepInput};
+use slamd::sessions::{Limits, Registry};
 use support::*;
 
 const SESSIONS: usize = 4;
@@ -75,41 +76,6 @@ async fn launch(dir: &TempDir, port: u16, durability: &str) -> Proc {
             "slamd did not come up"
         );
         tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-}
-
-/// The uninterrupted run: the same batches through the library, in memory.
-struct Reference {
-    session: Arc<Session>,
-    applied: usize,
-}
-
-impl Reference {
-    async fn advance(&mut self, inputs: &[Vec<StepDto>], to: usize) {
-        let model = self.session.spec().filter.motion;
-        while self.applied < to {
-            let steps: Vec<StepInput> = inputs[self.applied]
-                .iter()
-                .enumerate()
-                .map(|(i, s)| {
-                    s.to_domain(&slamd::sessions::Fleet::default(), 0, &model, i)
-                        .expect("valid step")
-                })
-                .collect();
-            self.session.apply(steps).await.expect("applies");
-            self.applied += 1;
-        }
-    }
-
-    fn state(&self) -> StateResponse {
-        let st = self.session.state_copy(4003).expect("state");
-        StateResponse {
-            version: st.version,
-            seq: st.seq,
-            labels: st.labels,
-            mean: st.mean,
-            covariance: rows(&st.covariance),
-        }
     }
 }
 

@@ -30,5 +30,6 @@ mod foxglove;
 mod http;
 mod input;
 mod journal;
+mod reference;
 mod stalls;
 mod tls;
