@@ -38,6 +38,17 @@ struct Node {
     child: Child,
 }
 
+/// A test that fails part-way leaves no node running (one paused by SIGSTOP is continued first,
+/// so that SIGKILL is acted on at once).
+impl Drop for Node {
+    fn drop(&mut self) {
+        let pid = self.child.id().to_string();
+        let _ = Command::new("kill").args(["-CONT", &pid]).status();
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
 fn client(port: u16) -> SlamClient {
     SlamClient::with_client(
         reqwest::Client::builder()

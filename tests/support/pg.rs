@@ -30,7 +30,9 @@ pub fn with_search_path(url: &str, schema: &str) -> String {
 
 async fn admin(base: &str) -> Result<tokio_postgres::Client, String> {
     let t = Target::parse(base, None).map_err(|e| e.to_string())?;
-    connect(&t).await.map_err(|e| e.to_string())
+    connect(&t, std::time::Duration::from_secs(30))
+        .await
+        .map_err(|e| e.to_string())
 }
 
 impl PgFixture {

@@ -171,11 +171,12 @@ impl Shared {
     async fn ensure<'a>(&self, slot: &'a mut Option<Client>) -> Result<&'a mut Client, StoreError> {
         if slot.as_ref().is_none_or(Client::is_closed) {
             *slot = None;
-            let c = tokio::time::timeout(writer::OP_TIMEOUT, target::connect(&self.target))
-                .await
-                .map_err(|_| unavailable("connecting timed out"))
-                .and_then(|r| r.map_err(unavailable))
-                .inspect_err(|_| self.reachable(false))?;
+            let c =
+                tokio::time::timeout(writer::OP_TIMEOUT, target::connect(&self.target, self.ttl))
+                    .await
+                    .map_err(|_| unavailable("connecting timed out"))
+                    .and_then(|r| r.map_err(unavailable))
+                    .inspect_err(|_| self.reachable(false))?;
             *slot = Some(c);
         }
         Ok(slot.as_mut().expect("just connected"))

@@ -242,8 +242,12 @@ impl ServerCertVerifier for Unchecked {
     }
 }
 
-/// Opens one connection to `target` and drives it on the current runtime.
-pub async fn connect(target: &Target) -> Result<tokio_postgres::Client, tokio_postgres::Error> {
+/// Opens one connection to `target` and drives it on the current runtime. `ttl` is the lease
+/// TTL: the longest this connection may sit in an open transaction or wait for a row lock.
+pub async fn connect(
+    target: &Target,
+    ttl: std::time::Duration,
+) -> Result<tokio_postgres::Client, tokio_postgres::Error> {
     let client = match &target.client {
         None => {
             let (client, conn) = target.config.connect(tokio_postgres::NoTls).await?;
@@ -268,6 +272,17 @@ pub async fn connect(target: &Target) -> Result<tokio_postgres::Client, tokio_po
     // An acknowledged batch is committed on the server's disk (and on its synchronous
     // standbys, when it has them) before its 2xx.
     client.batch_execute("SET synchronous_commit = on").await?;
+    // A node paused (SIGSTOP, a VM freeze) inside a write transaction holds its lease row's
+    // lock: without a bound, the node taking the session over would wait on that lock for as
+    // long as the pause lasts. The server ends such a transaction once it has been idle for a
+    // lease TTL (its writes never commit, which fencing requires anyway), and no statement
+    // waits longer than that for a lock (the caller gets a retryable failure instead).
+    let ms = ttl.as_millis().max(1);
+    client
+        .batch_execute(&format!(
+            "SET idle_in_transaction_session_timeout = {ms}; SET lock_timeout = {ms}"
+        ))
+        .await?;
     Ok(client)
 }
 
