@@ -12,8 +12,9 @@ use std::time::Duration;
 use tokio_postgres::{Client, Transaction};
 
 use super::{unavailable, Shared};
-use crate::sessions::journal::{body_crc, crc};
+use crate::sessions::journal::body_crc;
 use crate::sessions::registry::SessionId;
+pub(super) use crate::sessions::store::{chunk_crc, session_crc};
 use crate::sessions::store::{CheckpointRecord, StoreError};
 
 /// Most writes one transaction takes: bounds a group's latency under a flood.
@@ -63,34 +64,6 @@ pub(super) struct Job {
     pub(super) epoch: i64,
     pub(super) write: Write,
     pub(super) reply: Reply,
-}
-
-/// The CRC of checkpoint part `part` (part 0 sums as a batch of number `upto` would).
-pub(super) fn chunk_crc(id: &SessionId, upto: u64, part: u64, chunk: &[u8]) -> u32 {
-    if part == 0 {
-        body_crc(id, upto, chunk)
-    } else {
-        crc(&[
-            id.as_bytes(),
-            &upto.to_le_bytes(),
-            &part.to_le_bytes(),
-            chunk,
-        ])
-    }
-}
-
-/// The CRC of a session row (the owner's name included when it has one).
-pub(super) fn session_crc(
-    id: &SessionId,
-    created_at: f64,
-    spec: &[u8],
-    owner: Option<&str>,
-) -> u32 {
-    let at = created_at.to_bits().to_le_bytes();
-    match owner {
-        None => crc(&[id.as_bytes(), &at, spec]),
-        Some(o) => crc(&[id.as_bytes(), &at, spec, b"\0owner:", o.as_bytes()]),
-    }
 }
 
 /// Runs until the queue closes.

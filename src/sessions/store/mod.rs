@@ -144,6 +144,7 @@ mod read;
 mod tests;
 mod writer;
 
+pub(crate) use writer::chunk_crc;
 use writer::*;
 
 /// One stored checkpoint: the batch count it covers, and the checkpoint or why it is unusable.
@@ -541,8 +542,14 @@ fn take<T>(slot: &Mutex<Option<T>>) -> Option<T> {
     slot.lock().unwrap_or_else(PoisonError::into_inner).take()
 }
 
-/// Covers the owner too when there is one; a row without one sums as before owners existed.
-fn session_crc(id: &SessionId, created_at: f64, spec: &[u8], owner: Option<&str>) -> u32 {
+/// The checksum of a session row (the embedded and the PostgreSQL store alike): covers the
+/// owner too when there is one; a row without one sums as before owners existed.
+pub(crate) fn session_crc(
+    id: &SessionId,
+    created_at: f64,
+    spec: &[u8],
+    owner: Option<&str>,
+) -> u32 {
     let at = created_at.to_bits().to_le_bytes();
     match owner {
         None => crc(&[id.as_bytes(), &at, spec]),

@@ -310,8 +310,8 @@ pub(super) fn exec(c: &Connection, op: &Op, chunk: usize) -> rusqlite::Result<Ef
 }
 
 /// The checksum of part `part` of the checkpoint after batch `upto`: part 0 sums as a whole
-/// checkpoint did before chunks.
-pub(super) fn chunk_crc(id: &SessionId, upto: u64, part: u64, chunk: &[u8]) -> u32 {
+/// checkpoint did before chunks (the embedded and the PostgreSQL store alike).
+pub(crate) fn chunk_crc(id: &SessionId, upto: u64, part: u64, chunk: &[u8]) -> u32 {
     if part == 0 {
         batch_crc(id, upto, chunk)
     } else {
