@@ -16,12 +16,15 @@ use slamd::slam::association::{decide, Decision};
 use slamd::slam::*;
 
 fn filter(mode: AssociationMode, positions: &[(f64, f64)]) -> EkfSlam {
-    let cfg = FilterConfig {
+    let robot = RobotModel {
         sensor: SensorModel {
             range_std: 0.05,
             bearing_std: 0.003,
             ..Default::default()
         },
+        ..Default::default()
+    };
+    let cfg = FilterConfig {
         association: AssociationConfig {
             mode,
             ..Default::default()
@@ -33,12 +36,8 @@ fn filter(mode: AssociationMode, positions: &[(f64, f64)]) -> EkfSlam {
         ..Default::default()
     };
     let mut f = EkfSlam::new(
-        cfg.clone(),
-        &[(
-            cfg.robot_model(),
-            Pose2::default(),
-            Matrix3::identity() * 1e-4,
-        )],
+        cfg,
+        &[(robot, Pose2::default(), Matrix3::identity() * 1e-4)],
     );
     for (k, &(x, y)) in positions.iter().enumerate() {
         let o = Observation::unknown(x.hypot(y), y.atan2(x));

@@ -27,9 +27,9 @@ fn filter_with(n_landmarks: usize, update: UpdateOrder) -> EkfSlam {
         ..Default::default()
     };
     let mut f = EkfSlam::new(
-        cfg.clone(),
+        cfg,
         &[(
-            cfg.robot_model(),
+            RobotModel::default(),
             Pose2::default(),
             Matrix3::identity() * 0.01,
         )],
@@ -50,7 +50,7 @@ fn filter_with(n_landmarks: usize, update: UpdateOrder) -> EkfSlam {
 /// A sighting that agrees with landmark `slot`'s current estimate.
 fn sighting(f: &EkfSlam, slot: usize) -> Observation {
     let pred = f
-        .config()
+        .robot_model(0)
         .sensor
         .predict(&f.robot_pose(0), &f.landmark_position(slot))
         .unwrap();
@@ -133,11 +133,11 @@ fn bench(c: &mut Criterion) {
             let slot = f.slot(o.landmark.as_deref().unwrap()).unwrap();
             let off = f.layout().landmark(slot);
             let pred = f
-                .config()
+                .robot_model(0)
                 .sensor
                 .predict(&f.robot_pose(0), &f.landmark_position(slot))
                 .unwrap();
-            let q = f.config().sensor.noise(pred.z[0]);
+            let q = f.robot_model(0).sensor.noise(pred.z[0]);
             g.sample_size(10);
             g.bench_with_input(BenchmarkId::new("dense", n_lm), &n_lm, |b, _| {
                 b.iter(|| {

@@ -43,9 +43,10 @@ fn city_filter(spec: &CitySpec, city: &City, local: Option<LocalAreaConfig>) -> 
     let mut cfg = spec.filter_config(AssociationMode::Known);
     cfg.local_area = local;
     let start = Matrix3::from_diagonal_element(1e-4);
-    let mut f = EkfSlam::new(cfg.clone(), &[(cfg.robot_model(), city.start, start)]);
+    let robot = spec.robot_model();
+    let mut f = EkfSlam::new(cfg, &[(robot, city.start, start)]);
     for (i, m) in city.landmarks.iter().enumerate() {
-        let z = cfg
+        let z = robot
             .sensor
             .predict(&city.start, m)
             .expect("not at the robot")

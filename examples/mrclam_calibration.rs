@@ -41,11 +41,7 @@ fn main() {
     cfg.calibration = Some(OdometryCalibration { ..cal });
     let mut f = EkfSlam::new(
         cfg.clone(),
-        &[(
-            cfg.robot_model(),
-            spec.initial_pose,
-            spec.initial_covariance,
-        )],
+        &[(spec.robot, spec.initial_pose, spec.initial_covariance)],
     );
     let steps = d.steps(None, None);
     let mut path: Vec<(f64, Pose2)> = Vec::with_capacity(steps.steps.len());
@@ -54,7 +50,7 @@ fn main() {
     println!("t_s,eps_v,eps_w,b_w,sd_v,sd_w,sd_b,pos_err_m,heading_err_rad,sd_theta");
     for (k, s) in steps.steps.iter().enumerate() {
         let input = s
-            .to_domain(&Fleet::default(), 0, &f.config().motion, k)
+            .to_domain(&Fleet::default(), 0, &spec.robot.motion, k)
             .expect("valid step");
         f.step_unchecked(0, input.control.as_ref(), &input.observations, &[]);
         let t = s.stamp.unwrap();

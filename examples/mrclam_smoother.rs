@@ -74,11 +74,7 @@ fn sweep(dir: &Path, every: f64, lags: &[f64], robots: &[u32]) -> Vec<Row> {
             let t0 = std::time::Instant::now();
             let mut f = EkfSlam::new(
                 cfg.clone(),
-                &[(
-                    cfg.robot_model(),
-                    spec.initial_pose,
-                    spec.initial_covariance,
-                )],
+                &[(spec.robot, spec.initial_pose, spec.initial_covariance)],
             );
             let mut path: Vec<(f64, Pose2)> = Vec::with_capacity(steps.steps.len());
             let mut kfs = vec![Keyframe {
@@ -91,7 +87,7 @@ fn sweep(dir: &Path, every: f64, lags: &[f64], robots: &[u32]) -> Vec<Row> {
             let mut nees = Vec::new();
             for (k, s) in steps.steps.iter().enumerate() {
                 let input = s
-                    .to_domain(&Fleet::default(), 0, &f.config().motion, k)
+                    .to_domain(&Fleet::default(), 0, &spec.robot.motion, k)
                     .expect("valid step");
                 let rep = f.step_unchecked(0, input.control.as_ref(), &input.observations, &[]);
                 let t = s.stamp.unwrap();

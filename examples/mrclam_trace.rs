@@ -37,11 +37,7 @@ fn main() {
     spec.validate(usize::MAX).expect("valid settings");
     let mut f = EkfSlam::new(
         spec.filter.clone(),
-        &[(
-            spec.filter.robot_model(),
-            spec.initial_pose,
-            spec.initial_covariance,
-        )],
+        &[(spec.robot, spec.initial_pose, spec.initial_covariance)],
     );
     let steps = d.steps(None, None);
     let sensor = SensorModel::default();
@@ -51,7 +47,7 @@ fn main() {
     let mut last_quiet = f64::NEG_INFINITY;
     for (k, s) in steps.steps.iter().enumerate() {
         let input = s
-            .to_domain(&slamd::sessions::Fleet::default(), 0, &f.config().motion, k)
+            .to_domain(&slamd::sessions::Fleet::default(), 0, &spec.robot.motion, k)
             .expect("valid step");
         let rep = f.step_unchecked(0, input.control.as_ref(), &input.observations, &[]);
         let t = s.stamp.unwrap();

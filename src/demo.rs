@@ -384,6 +384,7 @@ pub fn session_config(name: &str, run: &Run, mode: AssociationMode) -> SessionSp
     SessionSpecDto::resolved(&SessionSpec {
         name: Some(name.to_string()),
         filter: run.config.filter_config(mode),
+        robot: run.config.robot_model(),
         initial_pose: run.initial,
         initial_covariance: Matrix3::zeros(),
     })

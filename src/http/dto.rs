@@ -1016,7 +1016,7 @@ mod tests {
             name: name.into(),
             model: RobotModel {
                 motion: MotionModel::Velocity,
-                motion_noise: crate::slam::FilterConfig::default().motion_noise,
+                motion_noise: RobotModel::default().motion_noise,
                 sensor: Default::default(),
                 region: Default::default(),
                 marker: Default::default(),

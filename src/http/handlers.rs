@@ -290,7 +290,7 @@ async fn apply(
     if s.fleet().is_multi() {
         return Err(crate::sessions::SessionError::RobotRequired.into());
     }
-    let model = s.spec().filter.motion;
+    let model = s.spec().robot.motion;
     let steps = steps
         .iter()
         .enumerate()

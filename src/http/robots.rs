@@ -61,7 +61,7 @@ pub struct RobotSpecDto {
 impl RobotSpecDto {
     /// The domain robot, `session` giving the shared defaults.
     fn to_domain(&self, session: &SessionSpec) -> Result<RobotSpec, ApiError> {
-        let f = &session.filter;
+        let f = &session.robot;
         let (motion, motion_noise) = match &self.motion {
             Some(m) if m.calibration.is_some() => {
                 return Err(ApiError::invalid_config(
@@ -105,13 +105,8 @@ impl RobotSpecDto {
     pub fn resolved(r: &RobotSpec) -> Self {
         let spec = SessionSpec {
             name: None,
-            filter: crate::slam::FilterConfig {
-                motion: r.model.motion,
-                motion_noise: r.model.motion_noise,
-                sensor: r.model.sensor,
-                region: r.model.region,
-                ..Default::default()
-            },
+            filter: crate::slam::FilterConfig::default(),
+            robot: r.model,
             initial_pose: r.initial_pose,
             initial_covariance: r.initial_covariance,
         };

@@ -9,7 +9,7 @@
 //! (`MotionModelName` for [`MotionModel`]). The OpenAPI component names predate the rule and
 //! are kept with `#[schema(as = …)]`.
 
-use nalgebra::Matrix3;
+use nalgebra::{Matrix3, Vector2};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
@@ -19,8 +19,8 @@ use crate::sessions::{Fleet, SessionSpec};
 use crate::slam::{
     AckermannGeometry, AssociationConfig, AssociationMode, FilterConfig, Initiation,
     LandmarkPolicy, Linearization, LocalAreaConfig, MotionModel, MotionNoise, OdometryCalibration,
-    Pose2, PrunePolicy, SensorModel, SensorRegion, SignatureMode, SmootherConfig, UpdateOrder,
-    MAX_CLONE_SLOTS,
+    Pose2, PrunePolicy, RobotModel, SensorModel, SensorRegion, SignatureMode, SmootherConfig,
+    UpdateOrder, MAX_CLONE_SLOTS,
 };
 
 /// Service default for `landmarks.max_landmarks`: P then stays under 8·4003² B ≈ 128 MB.
@@ -403,7 +403,7 @@ impl From<&MotionModel> for MotionModelName {
 impl MotionDto {
     /// The domain motion model and noise, defaults filled in.
     pub(crate) fn to_domain(&self) -> Result<(MotionModel, MotionNoise), ApiError> {
-        let d = FilterConfig::default().motion_noise;
+        let d = RobotModel::default().motion_noise;
         let model = match or(self.model, MotionModelName::Velocity) {
             MotionModelName::Velocity => MotionModel::Velocity,
             MotionModelName::Odometry => MotionModel::Odometry,
@@ -673,10 +673,6 @@ impl SessionSpecDto {
         Ok(SessionSpec {
             name: self.name.clone(),
             filter: FilterConfig {
-                motion,
-                motion_noise,
-                sensor,
-                region,
                 signature,
                 update: or(self.update, UpdateOrderDto::Sequential).into(),
                 linearization: or(self.linearization, LinearizationDto::Current).into(),
@@ -685,6 +681,13 @@ impl SessionSpecDto {
                 smoother,
                 calibration,
                 local_area: self.local_area.map(LocalAreaConfig::from),
+            },
+            robot: RobotModel {
+                motion,
+                motion_noise,
+                sensor,
+                region,
+                marker: Vector2::zeros(),
             },
             initial_pose: self.initial_pose.unwrap_or_default().into(),
             initial_covariance,
@@ -698,7 +701,7 @@ impl SessionSpecDto {
 
     /// [`SessionSpecDto::resolved`] of a session with these robots.
     pub fn resolved_with(spec: &SessionSpec, fleet: &Fleet) -> Self {
-        let f = &spec.filter;
+        let (f, r) = (&spec.filter, &spec.robot);
         Self {
             name: spec.name.clone(),
             initial_pose: Some(spec.initial_pose.into()),
@@ -709,9 +712,9 @@ impl SessionSpecDto {
                 calibration: (f.calibration.is_some()
                     || f.association.mode != AssociationMode::Known)
                     .then(|| CalibrationDto::resolved(f.calibration.as_ref())),
-                ..MotionDto::resolved(&f.motion, &f.motion_noise)
+                ..MotionDto::resolved(&r.motion, &r.motion_noise)
             }),
-            sensor: Some(SensorDto::resolved(&f.sensor, &f.region, Some(f.signature))),
+            sensor: Some(SensorDto::resolved(&r.sensor, &r.region, Some(f.signature))),
             association: Some((&f.association).into()),
             landmarks: Some((&f.landmarks).into()),
             update: Some(f.update.into()),
@@ -740,17 +743,17 @@ mod tests {
     #[test]
     fn resolved_settings_read_back_as_the_same_spec() {
         let mut spec = SessionSpecDto::default().to_spec().unwrap();
-        let f = &mut spec.filter;
-        f.motion = MotionModel::Ackermann(AckermannGeometry {
+        spec.robot.motion = MotionModel::Ackermann(AckermannGeometry {
             wheelbase: 2.5,
             encoder_offset: -0.3,
         });
+        spec.robot.region.max_range = 30.0;
+        let f = &mut spec.filter;
         f.signature = SignatureMode::State { std: 0.5 };
         f.update = UpdateOrder::Iterated;
         f.linearization = Linearization::Current;
         f.association.mode = AssociationMode::Jcbb;
         f.landmarks.prune = Some(PrunePolicy::default());
-        f.region.max_range = 30.0;
         f.smoother = Some(SmootherConfig {
             keyframe_every: 0.5,
             slots: 4,
@@ -823,7 +826,7 @@ mod tests {
             "motion": {"calibration": {"enabled": true}}}))
         .unwrap();
         assert_eq!(
-            crate::slam::LocalAreaConfig::refusal(&both.filter, 1).map(|r| r.0),
+            crate::slam::LocalAreaConfig::refusal(&both.filter, &[both.robot]).map(|r| r.0),
             Some("local_area_calibration")
         );
     }
@@ -831,7 +834,7 @@ mod tests {
     #[test]
     fn an_unlimited_range_is_absent_on_the_wire() {
         let spec = SessionSpecDto::default().to_spec().unwrap();
-        assert_eq!(spec.filter.region.max_range, f64::INFINITY);
+        assert_eq!(spec.robot.region.max_range, f64::INFINITY);
         let wire = SessionSpecDto::resolved(&spec);
         assert_eq!(wire.sensor.unwrap().max_range, None);
         assert_eq!(wire.to_spec().unwrap(), spec);

@@ -15,6 +15,9 @@ pub struct SessionSpec {
     pub name: Option<String>,
     /// The estimator's fixed configuration.
     pub filter: FilterConfig,
+    /// How the robot moves and senses: the one robot's in a single-robot session; in a fleet,
+    /// the model each robot takes where it gives none of its own ([`RobotSpec::model`]).
+    pub robot: RobotModel,
     /// Where the robot starts.
     pub initial_pose: Pose2,
     /// How sure we are of that start (3×3 over x, y, θ).
@@ -97,14 +100,7 @@ impl Fleet {
                 "robots.initial_covariance: entries must be finite and at most 1e12 in magnitude",
             )?;
             check_psd("robots.initial_covariance", &r.initial_covariance)?;
-            let as_config = FilterConfig {
-                motion: r.model.motion,
-                motion_noise: r.model.motion_noise,
-                sensor: r.model.sensor,
-                region: r.model.region,
-                ..FilterConfig::default()
-            };
-            validate_models(&as_config).map_err(|e| match e {
+            validate_model(&r.model).map_err(|e| match e {
                 SpecError::InvalidConfig(m) => config_err(format!("robots[{}]: {m}", r.name)),
                 SpecError::InvalidCovariance(m) => {
                     SpecError::InvalidCovariance(format!("robots[{}]: {m}", r.name))
@@ -217,6 +213,24 @@ pub fn check_psd(what: &str, m: &Matrix3<f64>) -> Result<(), SpecError> {
 }
 
 impl SessionSpec {
+    /// Each robot's model, initial pose and covariance, in state order: a single-robot session
+    /// is a fleet of one, its robot the spec's own.
+    pub fn robot_starts(&self, fleet: &Fleet) -> Vec<(RobotModel, Pose2, Matrix3<f64>)> {
+        if fleet.is_multi() {
+            let starts = fleet.robots.iter();
+            starts
+                .map(|r| (r.model, r.initial_pose, r.initial_covariance))
+                .collect()
+        } else {
+            vec![(self.robot, self.initial_pose, self.initial_covariance)]
+        }
+    }
+
+    /// Each robot's model, in state order (see [`SessionSpec::robot_starts`]).
+    pub fn robot_models(&self, fleet: &Fleet) -> Vec<RobotModel> {
+        self.robot_starts(fleet).into_iter().map(|r| r.0).collect()
+    }
+
     /// Refuses settings the filter cannot work with; `max_landmarks_cap` is the server's bound.
     pub fn validate(&self, max_landmarks_cap: usize) -> Result<(), SpecError> {
         let f = &self.filter;
@@ -235,7 +249,7 @@ impl SessionSpec {
             "initial_covariance: entries must be finite and at most 1e12 in magnitude",
         )?;
         check_psd("initial_covariance", &self.initial_covariance)?;
-        validate_models(f)?;
+        validate_model(&self.robot)?;
         let positive = |v: f64| v.is_finite() && v > 0.0;
         if let SignatureMode::State { std } = f.signature {
             require(
@@ -341,8 +355,7 @@ pub fn validate_size(
 /// [`crate::slam::LocalAreaConfig::refusal`]): several robots, a smoother, tentative
 /// initiation, association or pruning with an unlimited sensor range.
 pub fn validate_local_area(spec: &SessionSpec, fleet: &Fleet) -> Result<(), SpecError> {
-    let robots = fleet.robots.len().max(1);
-    match crate::slam::LocalAreaConfig::refusal(&spec.filter, robots) {
+    match crate::slam::LocalAreaConfig::refusal(&spec.filter, &spec.robot_models(fleet)) {
         Some((code, detail)) => Err(SpecError::Unsupported {
             code,
             detail: detail.to_string(),
@@ -351,8 +364,8 @@ pub fn validate_local_area(spec: &SessionSpec, fleet: &Fleet) -> Result<(), Spec
     }
 }
 
-/// The checks on a configuration's motion and sensor (per robot in a fleet).
-fn validate_models(f: &FilterConfig) -> Result<(), SpecError> {
+/// The checks on a robot's motion and sensor (the session's, and each of a fleet's).
+fn validate_model(f: &RobotModel) -> Result<(), SpecError> {
     require(
         entries_within(&f.motion_noise.pose_noise, bounds::POSE_NOISE),
         "motion.pose_noise: entries must be finite and at most 1e6 in magnitude",

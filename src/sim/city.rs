@@ -14,7 +14,7 @@ use rand_distr::{Distribution, Normal};
 
 use crate::slam::{
     AssociationConfig, AssociationMode, Control, FilterConfig, LandmarkPolicy, MotionNoise,
-    Observation, Pose2, SensorModel, SensorRegion,
+    Observation, Pose2, RobotModel, SensorModel, SensorRegion,
 };
 
 /// The city and the drive.
@@ -95,6 +95,21 @@ impl CitySpec {
     /// A filter configuration matching the simulation (its noise, its range).
     pub fn filter_config(&self, mode: AssociationMode) -> FilterConfig {
         FilterConfig {
+            association: AssociationConfig {
+                mode,
+                ..AssociationConfig::default()
+            },
+            landmarks: LandmarkPolicy {
+                max_landmarks: usize::MAX,
+                ..LandmarkPolicy::default()
+            },
+            ..FilterConfig::default()
+        }
+    }
+
+    /// The robot model matching the simulation (its noise, its range).
+    pub fn robot_model(&self) -> RobotModel {
+        RobotModel {
             motion_noise: MotionNoise {
                 alphas: [0.002, 0.0005, 0.0005, 0.002],
                 pose_noise: Matrix3::zeros(),
@@ -108,15 +123,7 @@ impl CitySpec {
                 max_range: self.max_range,
                 fov: std::f64::consts::TAU,
             },
-            association: AssociationConfig {
-                mode,
-                ..AssociationConfig::default()
-            },
-            landmarks: LandmarkPolicy {
-                max_landmarks: usize::MAX,
-                ..LandmarkPolicy::default()
-            },
-            ..FilterConfig::default()
+            ..RobotModel::default()
         }
     }
 
@@ -146,8 +153,8 @@ impl CitySpec {
     pub fn run(&self) -> City {
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
         let landmarks = self.landmarks(&mut rng);
-        let config = self.filter_config(AssociationMode::Known);
-        let (sensor, alphas) = (config.sensor, config.motion_noise.alphas);
+        let model = self.robot_model();
+        let (sensor, alphas) = (model.sensor, model.motion_noise.alphas);
         let g = self.intersections as i64;
         let mut dir = (1i64, 0i64);
         let mut target = (1i64, 0i64);
@@ -181,7 +188,7 @@ impl CitySpec {
                 w: w + sd(alphas[2], alphas[3]) * unit.sample(&mut rng),
                 dt: self.dt,
             };
-            pose = config
+            pose = model
                 .motion
                 .step(&pose, &true_u)
                 .expect("a sane control")

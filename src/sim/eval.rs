@@ -93,7 +93,7 @@ pub fn score(run: &Run, config: FilterConfig, min_sightings: u64) -> Score {
     let mut f = EkfSlam::new(
         config.clone(),
         &[(
-            config.robot_model(),
+            run.config.robot_model(),
             run.initial,
             Matrix3::identity() * 1e-10,
         )],

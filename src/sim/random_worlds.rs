@@ -265,7 +265,7 @@ pub fn run_filter(
     start_cov: Matrix3<f64>,
     known: bool,
 ) -> MapScore {
-    let robot = config.robot_model();
+    let robot = run.config.robot_model();
     let mut f = EkfSlam::new(config, &[(robot, run.initial, start_cov)]);
     let (mut nees, mut se) = (0.0, 0.0);
     for (st, truth) in run.steps.iter().zip(&run.truth) {

@@ -197,15 +197,8 @@ impl Scenario {
     /// the given association mode (known correspondences need no gates to be consistent, so
     /// only the outlier gate is left at its default).
     pub fn filter_config(&self, mode: crate::slam::AssociationMode) -> crate::slam::FilterConfig {
-        use crate::slam::{AssociationConfig, FilterConfig, LandmarkPolicy, SensorRegion};
+        use crate::slam::{AssociationConfig, FilterConfig, LandmarkPolicy};
         FilterConfig {
-            motion: self.motion,
-            motion_noise: self.noise,
-            sensor: self.sensor,
-            region: SensorRegion {
-                max_range: self.max_range.unwrap_or(f64::INFINITY),
-                fov: self.fov,
-            },
             association: AssociationConfig {
                 mode,
                 ..AssociationConfig::default()
@@ -223,6 +216,20 @@ impl Scenario {
                 false,
             ),
             ..FilterConfig::default()
+        }
+    }
+
+    /// The robot model that matches this scenario's motion, noise and sensor exactly.
+    pub fn robot_model(&self) -> crate::slam::RobotModel {
+        crate::slam::RobotModel {
+            motion: self.motion,
+            motion_noise: self.noise,
+            sensor: self.sensor,
+            region: crate::slam::SensorRegion {
+                max_range: self.max_range.unwrap_or(f64::INFINITY),
+                fov: self.fov,
+            },
+            marker: nalgebra::Vector2::zeros(),
         }
     }
 

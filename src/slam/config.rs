@@ -200,20 +200,12 @@ impl Default for SensorRegion {
     }
 }
 
-/// Everything that defines one filter. `motion`, `motion_noise`, `sensor` and `region` are a
-/// session's robot model ([`FilterConfig::robot_model`]: the one robot's, and a fleet's
-/// default); the filter itself reads only the models of the robots it is made with
-/// ([`crate::slam::EkfSlam::new`]), so one robot and many take the same path.
+/// Everything that defines one filter except its robots: how it updates, associates, keeps
+/// landmarks and what extra states it carries. The robots' models ([`RobotModel`]) are given to
+/// [`crate::slam::EkfSlam::new`] beside it, one per robot, so one robot and many take the same
+/// path.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FilterConfig {
-    /// The kinematic model.
-    pub motion: MotionModel,
-    /// Control-space and pose-space motion noise.
-    pub motion_noise: MotionNoise,
-    /// Sensor noise and mounting.
-    pub sensor: SensorModel,
-    /// Range and field of view.
-    pub region: SensorRegion,
     /// Signature handling.
     pub signature: SignatureMode,
     /// Sequential, joint or iterated updates.
@@ -335,11 +327,14 @@ impl LocalAreaConfig {
         }
     }
 
-    /// Why this configuration cannot run in the local-area mode with `robots` robots: a stable
+    /// Why this configuration cannot run in the local-area mode with these robots: a stable
     /// code and the reason, or `None` when it can.
-    pub fn refusal(config: &FilterConfig, robots: usize) -> Option<(&'static str, &'static str)> {
+    pub fn refusal(
+        config: &FilterConfig,
+        robots: &[RobotModel],
+    ) -> Option<(&'static str, &'static str)> {
         config.local_area?;
-        if robots > 1 {
+        if robots.len() > 1 {
             return Some((
                 "local_area_multi_robot",
                 "local_area: one robot only (every robot's pose would need its own area)",
@@ -365,7 +360,7 @@ impl LocalAreaConfig {
                  forgotten after the robot left its area)",
             ));
         }
-        let bounded = config.region.max_range.is_finite();
+        let bounded = robots.iter().all(|r| r.region.max_range.is_finite());
         let needs_range =
             config.association.mode != AssociationMode::Known || config.landmarks.prune.is_some();
         if needs_range && !bounded {
@@ -412,13 +407,6 @@ fn on_time() -> bool {
 impl Default for FilterConfig {
     fn default() -> Self {
         Self {
-            motion: MotionModel::Velocity,
-            motion_noise: MotionNoise {
-                alphas: [0.01, 0.001, 0.001, 0.01],
-                pose_noise: Matrix3::zeros(),
-            },
-            sensor: SensorModel::default(),
-            region: SensorRegion::default(),
             signature: SignatureMode::Ignore,
             update: UpdateOrder::Sequential,
             linearization: Linearization::Current,
@@ -448,19 +436,24 @@ pub struct RobotModel {
     pub marker: Vector2<f64>,
 }
 
-impl FilterConfig {
-    /// The robot model this configuration describes: its motion and sensor, the marker at the
-    /// robot's origin (a single-robot filter's one robot).
-    pub fn robot_model(&self) -> RobotModel {
-        RobotModel {
-            motion: self.motion,
-            motion_noise: self.motion_noise,
-            sensor: self.sensor,
-            region: self.region,
+impl Default for RobotModel {
+    /// A velocity-model robot with small control noise and the default sensor, seeing all
+    /// around without a range limit, its marker at its origin.
+    fn default() -> Self {
+        Self {
+            motion: MotionModel::Velocity,
+            motion_noise: MotionNoise {
+                alphas: [0.01, 0.001, 0.001, 0.01],
+                pose_noise: Matrix3::zeros(),
+            },
+            sensor: SensorModel::default(),
+            region: SensorRegion::default(),
             marker: Vector2::zeros(),
         }
     }
+}
 
+impl FilterConfig {
     /// Clone slots per robot (0 without a smoother).
     pub fn clone_slots(&self) -> usize {
         self.smoother.map_or(0, |s| s.slots)
@@ -496,28 +489,36 @@ mod local_area_tests {
             local_area: Some(LocalAreaConfig::default()),
             ..FilterConfig::default()
         };
-        assert_eq!(LocalAreaConfig::refusal(&on, 1), None);
-        assert_eq!(LocalAreaConfig::refusal(&FilterConfig::default(), 2), None);
-        let code = |c: &FilterConfig, robots| LocalAreaConfig::refusal(c, robots).map(|r| r.0);
-        assert_eq!(code(&on, 2), Some("local_area_multi_robot"));
+        let one = [RobotModel::default()];
+        let two = [RobotModel::default(); 2];
+        assert_eq!(LocalAreaConfig::refusal(&on, &one), None);
+        assert_eq!(
+            LocalAreaConfig::refusal(&FilterConfig::default(), &two),
+            None
+        );
+        let code = |c: &FilterConfig, robots: &[RobotModel]| {
+            LocalAreaConfig::refusal(c, robots).map(|r| r.0)
+        };
+        assert_eq!(code(&on, &two), Some("local_area_multi_robot"));
         let mut c = on.clone();
         c.smoother = Some(SmootherConfig {
             keyframe_every: 1.0,
             slots: 2,
             on_time: true,
         });
-        assert_eq!(code(&c, 1), Some("local_area_smoother"));
+        assert_eq!(code(&c, &one), Some("local_area_smoother"));
         let mut c = on.clone();
         c.landmarks.initiation = Initiation::Tentative;
-        assert_eq!(code(&c, 1), Some("local_area_tentative"));
+        assert_eq!(code(&c, &one), Some("local_area_tentative"));
         let mut c = on.clone();
         c.calibration = Some(OdometryCalibration::default());
-        assert_eq!(code(&c, 1), Some("local_area_calibration"));
+        assert_eq!(code(&c, &one), Some("local_area_calibration"));
         let mut c = on.clone();
         c.association.mode = AssociationMode::Nearest;
-        assert_eq!(code(&c, 1), Some("local_area_unbounded_range"));
-        c.region.max_range = 30.0;
-        assert_eq!(code(&c, 1), None);
+        assert_eq!(code(&c, &one), Some("local_area_unbounded_range"));
+        let mut ranged = RobotModel::default();
+        ranged.region.max_range = 30.0;
+        assert_eq!(code(&c, &[ranged]), None);
         assert_eq!(LocalAreaConfig::default().margin_for(30.0), 40.0);
         assert_eq!(LocalAreaConfig::default().margin_for(f64::INFINITY), 20.0);
     }

@@ -14,12 +14,14 @@ const ALL_FREE: OdometryCalibration = OdometryCalibration {
 
 fn calibrated_filter(model: MotionModel, cal: OdometryCalibration) -> EkfSlam {
     let config = FilterConfig {
-        motion: model,
-        motion_noise: MotionNoise::default(),
         calibration: Some(cal),
         ..FilterConfig::default()
     };
-    let robot = config.robot_model();
+    let robot = RobotModel {
+        motion: model,
+        motion_noise: MotionNoise::default(),
+        ..RobotModel::default()
+    };
     EkfSlam::new(
         config,
         &[(
@@ -133,7 +135,7 @@ fn run(
         calibration,
         ..run.config.filter_config(AssociationMode::Known)
     };
-    let model = config.robot_model();
+    let model = run.config.robot_model();
     let mut f = EkfSlam::new(config, &[(model, run.initial, Matrix3::identity() * 1e-10)]);
     let mut sq = 0.0;
     for (st, truth) in run.steps.iter().zip(&run.truth) {

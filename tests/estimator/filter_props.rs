@@ -69,10 +69,13 @@ proptest! {
                 max_landmarks: 8,
                 ..Default::default()
             },
-            region: SensorRegion { max_range: 30.0, fov: std::f64::consts::PI },
             ..Default::default()
         };
-        let mut f = EkfSlam::new(cfg.clone(), &[(cfg.robot_model(), Pose2::default(), Matrix3::identity() * 1e-3)]);
+        let robot = RobotModel {
+            region: SensorRegion { max_range: 30.0, fov: std::f64::consts::PI },
+            ..RobotModel::default()
+        };
+        let mut f = EkfSlam::new(cfg.clone(), &[(robot, Pose2::default(), Matrix3::identity() * 1e-3)]);
         for (u, obs) in steps {
             let obs: Vec<Observation> = obs
                 .into_iter()

@@ -10,8 +10,13 @@ use nalgebra::{DMatrix, DVector, Matrix3};
 use slamd::slam::*;
 use support::TestRng;
 
-fn config(model: MotionModel, signature: SignatureMode, update: UpdateOrder) -> FilterConfig {
-    FilterConfig {
+/// A filter's configuration and its robot's model.
+fn config(
+    model: MotionModel,
+    signature: SignatureMode,
+    update: UpdateOrder,
+) -> (FilterConfig, RobotModel) {
+    let robot = RobotModel {
         motion: model,
         motion_noise: MotionNoise {
             alphas: [0.05, 0.01, 0.02, 0.05],
@@ -23,6 +28,9 @@ fn config(model: MotionModel, signature: SignatureMode, update: UpdateOrder) -> 
             bearing_std: 0.05,
             offset: Pose2::new(0.3, 0.1, 0.05),
         },
+        ..RobotModel::default()
+    };
+    let filter = FilterConfig {
         signature,
         update,
         association: AssociationConfig {
@@ -30,7 +38,8 @@ fn config(model: MotionModel, signature: SignatureMode, update: UpdateOrder) -> 
             ..Default::default()
         },
         ..Default::default()
-    }
+    };
+    (filter, robot)
 }
 
 fn control_for(model: &MotionModel, rng: &mut TestRng) -> Control {
@@ -64,14 +73,14 @@ fn sighting(rng: &mut TestRng, name: &str, sig: bool) -> Observation {
 }
 
 /// A filter with `count` correlated landmarks after a few steps of driving.
-fn seeded(cfg: FilterConfig, count: usize, seed: u64) -> (EkfSlam, TestRng) {
+fn seeded((cfg, robot): (FilterConfig, RobotModel), count: usize, seed: u64) -> (EkfSlam, TestRng) {
     let mut rng = TestRng::seeded(seed);
     let sig = matches!(cfg.signature, SignatureMode::State { .. });
-    let model = cfg.motion;
+    let model = robot.motion;
     let mut f = EkfSlam::new(
         cfg.clone(),
         &[(
-            cfg.robot_model(),
+            robot,
             Pose2::new(0.5, -0.2, 0.3),
             Matrix3::identity() * 0.01,
         )],
@@ -114,9 +123,9 @@ fn assert_vec(a: &DVector<f64>, b: &DVector<f64>, tol: f64, what: &str) {
 
 fn dense_predict(f: &EkfSlam, u: &Control) -> (DVector<f64>, DMatrix<f64>) {
     let n = f.state().dim();
-    let cfg = f.config();
-    let step = cfg.motion.step(&f.robot_pose(0), u).unwrap();
-    let r = cfg.motion.noise(&step, u, &cfg.motion_noise);
+    let robot = f.robot_model(0);
+    let step = robot.motion.step(&f.robot_pose(0), u).unwrap();
+    let r = robot.motion.noise(&step, u, &robot.motion_noise);
     let mut g = DMatrix::<f64>::identity(n, n);
     let mut fx = DMatrix::<f64>::zeros(n, 3);
     for i in 0..3 {
@@ -139,6 +148,7 @@ fn dense_predict(f: &EkfSlam, u: &Control) -> (DVector<f64>, DMatrix<f64>) {
 fn dense_update(f: &EkfSlam, obs: &[Observation]) -> (DVector<f64>, DMatrix<f64>) {
     let n = f.state().dim();
     let cfg = f.config();
+    let robot = f.robot_model(0);
     let sig_std = match cfg.signature {
         SignatureMode::State { std } => Some(std),
         _ => None,
@@ -153,15 +163,15 @@ fn dense_update(f: &EkfSlam, obs: &[Observation]) -> (DVector<f64>, DMatrix<f64>
     for (i, o) in obs.iter().enumerate() {
         let slot = f.slot(o.landmark.as_deref().unwrap()).unwrap();
         let off = f.layout().landmark(slot);
-        let pred = cfg
+        let pred = robot
             .sensor
             .predict(&f.robot_pose(0), &f.landmark_position(slot))
             .unwrap();
         let b = kz * i;
         nu[b] = o.range - pred.z[0];
         nu[b + 1] = wrap_angle(o.bearing - pred.z[1]);
-        q[(b, b)] = (cfg.sensor.range_std + cfg.sensor.range_std_per_m * pred.z[0]).powi(2);
-        q[(b + 1, b + 1)] = cfg.sensor.bearing_std.powi(2);
+        q[(b, b)] = (robot.sensor.range_std + robot.sensor.range_std_per_m * pred.z[0]).powi(2);
+        q[(b + 1, b + 1)] = robot.sensor.bearing_std.powi(2);
         for r in 0..2 {
             for c in 0..3 {
                 h[(b + r, c)] = pred.h_robot[(r, c)];
@@ -188,7 +198,8 @@ fn dense_update(f: &EkfSlam, obs: &[Observation]) -> (DVector<f64>, DMatrix<f64>
 fn dense_augment(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix<f64>) {
     let n = f.state().dim();
     let cfg = f.config();
-    let placed = cfg.sensor.place(&f.robot_pose(0), o.range, o.bearing);
+    let robot = f.robot_model(0);
+    let placed = robot.sensor.place(&f.robot_pose(0), o.range, o.bearing);
     let sig_std = match cfg.signature {
         SignatureMode::State { std } => Some(std),
         _ => None,
@@ -209,8 +220,8 @@ fn dense_augment(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix<f64>) {
     }
     let mut big = DMatrix::<f64>::zeros(n + d, n + d);
     big.view_mut((0, 0), (n, n)).copy_from(&cov(f));
-    big[(n, n)] = (cfg.sensor.range_std + cfg.sensor.range_std_per_m * o.range).powi(2);
-    big[(n + 1, n + 1)] = cfg.sensor.bearing_std.powi(2);
+    big[(n, n)] = (robot.sensor.range_std + robot.sensor.range_std_per_m * o.range).powi(2);
+    big[(n + 1, n + 1)] = robot.sensor.bearing_std.powi(2);
     if let Some(std) = sig_std {
         j[(n + 2, n + 2)] = 1.0;
         big[(n + 2, n + 2)] = std * std;
@@ -240,8 +251,8 @@ fn models() -> Vec<MotionModel> {
 fn prediction_matches_dense_reference() {
     for (mi, model) in models().into_iter().enumerate() {
         for seed in 0..5 {
-            let cfg = config(model, SignatureMode::Ignore, UpdateOrder::Sequential);
-            let (mut f, mut rng) = seeded(cfg, 6, seed * 10 + mi as u64);
+            let (cfg, robot) = config(model, SignatureMode::Ignore, UpdateOrder::Sequential);
+            let (mut f, mut rng) = seeded((cfg, robot), 6, seed * 10 + mi as u64);
             let u = control_for(&model, &mut rng);
             let (x_ref, p_ref) = dense_predict(&f, &u);
             f.predict(0, &u).unwrap();
@@ -254,12 +265,12 @@ fn prediction_matches_dense_reference() {
 #[test]
 fn single_sighting_update_matches_dense_reference() {
     for seed in 0..10 {
-        let cfg = config(
+        let (cfg, robot) = config(
             MotionModel::Velocity,
             SignatureMode::Ignore,
             UpdateOrder::Sequential,
         );
-        let (mut f, mut rng) = seeded(cfg, 7, 100 + seed);
+        let (mut f, mut rng) = seeded((cfg, robot), 7, 100 + seed);
         let o = sighting(&mut rng, &format!("L{}", seed % 7), false);
         let (x_ref, p_ref) = dense_update(&f, std::slice::from_ref(&o));
         let rep = f.step(0, None, &[o], &[]).unwrap();
@@ -271,12 +282,12 @@ fn single_sighting_update_matches_dense_reference() {
 
 #[test]
 fn sequential_step_matches_dense_updates_in_order() {
-    let cfg = config(
+    let (cfg, robot) = config(
         MotionModel::Odometry,
         SignatureMode::Ignore,
         UpdateOrder::Sequential,
     );
-    let (mut f, mut rng) = seeded(cfg, 8, 7);
+    let (mut f, mut rng) = seeded((cfg, robot), 8, 7);
     let obs: Vec<Observation> = [3, 1, 5, 1]
         .iter()
         .map(|k| sighting(&mut rng, &format!("L{k}"), false))
@@ -301,12 +312,12 @@ fn overwrite(f: EkfSlam, x: &DVector<f64>, p: &DMatrix<f64>) -> EkfSlam {
 #[test]
 fn joint_step_matches_dense_stacked_update() {
     for seed in 0..5 {
-        let cfg = config(
+        let (cfg, robot) = config(
             MotionModel::Velocity,
             SignatureMode::Ignore,
             UpdateOrder::Joint,
         );
-        let (mut f, mut rng) = seeded(cfg, 10, 300 + seed);
+        let (mut f, mut rng) = seeded((cfg, robot), 10, 300 + seed);
         let obs: Vec<Observation> = [0, 4, 9, 2, 4]
             .iter()
             .map(|k| sighting(&mut rng, &format!("L{k}"), false))
@@ -326,12 +337,12 @@ fn joint_step_matches_dense_stacked_update() {
 #[test]
 fn signature_state_update_and_augment_match_dense_reference() {
     for update in [UpdateOrder::Sequential, UpdateOrder::Joint] {
-        let cfg = config(
+        let (cfg, robot) = config(
             MotionModel::Velocity,
             SignatureMode::State { std: 0.1 },
             update,
         );
-        let (mut f, mut rng) = seeded(cfg, 5, 42);
+        let (mut f, mut rng) = seeded((cfg, robot), 5, 42);
         assert_eq!(f.state().dim(), 3 + 3 * 5);
         let o = sighting(&mut rng, "L2", true);
         let (x_ref, p_ref) = dense_update(&f, std::slice::from_ref(&o));
@@ -348,12 +359,12 @@ fn signature_state_update_and_augment_match_dense_reference() {
 
 #[test]
 fn augmentation_matches_dense_reference_and_does_not_double_count() {
-    let cfg = config(
+    let (cfg, robot) = config(
         MotionModel::Velocity,
         SignatureMode::Ignore,
         UpdateOrder::Sequential,
     );
-    let (mut f, mut rng) = seeded(cfg, 6, 5);
+    let (mut f, mut rng) = seeded((cfg, robot), 6, 5);
     let o = sighting(&mut rng, "fresh", false);
     let (x_ref, p_ref) = dense_augment(&f, &o);
     let rep = f.step(0, None, &[o], &[]).unwrap();
@@ -368,12 +379,12 @@ fn augmentation_matches_dense_reference_and_does_not_double_count() {
 
 #[test]
 fn removal_compacts_mean_and_covariance() {
-    let cfg = config(
+    let (cfg, robot) = config(
         MotionModel::Velocity,
         SignatureMode::Ignore,
         UpdateOrder::Sequential,
     );
-    let (mut f, _) = seeded(cfg, 6, 9);
+    let (mut f, _) = seeded((cfg, robot), 6, 9);
     let x = mean(&f);
     let p = cov(&f);
     let off = f.layout().landmark(f.slot("L2").unwrap());
@@ -390,20 +401,16 @@ fn removal_compacts_mean_and_covariance() {
 
 #[test]
 fn landmark_behind_robot_is_updated_across_the_wrap() {
-    let cfg = config(
+    let (cfg, robot) = config(
         MotionModel::Velocity,
         SignatureMode::Ignore,
         UpdateOrder::Sequential,
     );
     let mut f = EkfSlam::new(
         cfg.clone(),
-        &[(
-            cfg.robot_model(),
-            Pose2::default(),
-            Matrix3::identity() * 1e-4,
-        )],
+        &[(robot, Pose2::default(), Matrix3::identity() * 1e-4)],
     );
-    let sensor = f.config().sensor;
+    let sensor = f.robot_model(0).sensor;
     // Place a landmark straight behind the sensor, then observe it from just across ±π.
     f.step(
         0,
@@ -433,7 +440,7 @@ fn landmark_behind_robot_is_updated_across_the_wrap() {
 
 #[test]
 fn outlier_is_rejected_and_leaves_state_bit_identical() {
-    let mut cfg = config(
+    let (mut cfg, robot) = config(
         MotionModel::Velocity,
         SignatureMode::Ignore,
         UpdateOrder::Sequential,
@@ -442,11 +449,7 @@ fn outlier_is_rejected_and_leaves_state_bit_identical() {
     let f0 = {
         let mut f = EkfSlam::new(
             cfg.clone(),
-            &[(
-                cfg.robot_model(),
-                Pose2::default(),
-                Matrix3::identity() * 1e-4,
-            )],
+            &[(robot, Pose2::default(), Matrix3::identity() * 1e-4)],
         );
         f.step(0, None, &[Observation::known(5.0, 0.3, "A")], &[])
             .unwrap();
@@ -470,18 +473,15 @@ fn outlier_is_rejected_and_leaves_state_bit_identical() {
 
 #[test]
 fn non_positive_definite_innovation_is_refused_with_state_untouched() {
-    let mut cfg = config(
+    let (cfg, mut robot) = config(
         MotionModel::Velocity,
         SignatureMode::Ignore,
         UpdateOrder::Sequential,
     );
-    cfg.sensor.range_std = 0.0;
-    cfg.sensor.bearing_std = 0.0;
-    cfg.motion_noise = MotionNoise::default();
-    let mut f = EkfSlam::new(
-        cfg.clone(),
-        &[(cfg.robot_model(), Pose2::default(), Matrix3::zeros())],
-    );
+    robot.sensor.range_std = 0.0;
+    robot.sensor.bearing_std = 0.0;
+    robot.motion_noise = MotionNoise::default();
+    let mut f = EkfSlam::new(cfg.clone(), &[(robot, Pose2::default(), Matrix3::zeros())]);
     f.step(0, None, &[Observation::known(3.0, 0.2, "A")], &[])
         .unwrap();
     let before = (mean(&f), cov(&f));
@@ -498,12 +498,12 @@ fn non_positive_definite_innovation_is_refused_with_state_untouched() {
 
 #[test]
 fn invalid_input_is_a_typed_error_and_changes_nothing() {
-    let cfg = config(
+    let (cfg, robot) = config(
         MotionModel::Velocity,
         SignatureMode::Ignore,
         UpdateOrder::Sequential,
     );
-    let (mut f, _) = seeded(cfg, 3, 1);
+    let (mut f, _) = seeded((cfg, robot), 3, 1);
     let before = (mean(&f), cov(&f));
     let u = Control::Velocity {
         v: 1.0,
@@ -547,13 +547,13 @@ fn invalid_input_is_a_typed_error_and_changes_nothing() {
 
 #[test]
 fn max_landmarks_is_checked_before_anything_changes() {
-    let mut cfg = config(
+    let (mut cfg, robot) = config(
         MotionModel::Velocity,
         SignatureMode::Ignore,
         UpdateOrder::Sequential,
     );
     cfg.landmarks.max_landmarks = 3;
-    let (mut f, _) = seeded(cfg, 2, 1);
+    let (mut f, _) = seeded((cfg, robot), 2, 1);
     let before = (mean(&f), cov(&f));
     let obs = vec![
         Observation::known(2.0, 0.1, "L0"),
@@ -569,7 +569,7 @@ fn max_landmarks_is_checked_before_anything_changes() {
 
 #[test]
 fn memory_is_one_covariance_plus_linear_terms() {
-    let mut cfg = config(
+    let (mut cfg, robot) = config(
         MotionModel::Velocity,
         SignatureMode::Ignore,
         UpdateOrder::Sequential,
@@ -577,11 +577,7 @@ fn memory_is_one_covariance_plus_linear_terms() {
     cfg.landmarks.max_landmarks = usize::MAX;
     let mut f = EkfSlam::new(
         cfg.clone(),
-        &[(
-            cfg.robot_model(),
-            Pose2::default(),
-            Matrix3::identity() * 0.01,
-        )],
+        &[(robot, Pose2::default(), Matrix3::identity() * 0.01)],
     );
     for k in 0..1000 {
         let o = Observation::known(
@@ -606,10 +602,10 @@ fn range_dependent_noise_matches_dense_reference() {
         (1, UpdateOrder::Joint),
         (2, UpdateOrder::Sequential),
     ] {
-        let mut cfg = config(MotionModel::Velocity, SignatureMode::Ignore, update);
-        cfg.sensor.range_std = 0.03;
-        cfg.sensor.range_std_per_m = 0.08;
-        let (mut f, mut rng) = seeded(cfg, 8, 700 + seed);
+        let (cfg, mut robot) = config(MotionModel::Velocity, SignatureMode::Ignore, update);
+        robot.sensor.range_std = 0.03;
+        robot.sensor.range_std_per_m = 0.08;
+        let (mut f, mut rng) = seeded((cfg, robot), 8, 700 + seed);
         // Near and far sightings, so that σr differs by a factor of several between them.
         let mut obs: Vec<Observation> = [1, 6]
             .iter()
@@ -645,26 +641,26 @@ fn range_dependent_noise_matches_dense_reference() {
 /// stops on the step in the robot and landmark components, as the filter does.
 fn dense_iterated_update(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix<f64>) {
     let n = f.state().dim();
-    let cfg = f.config();
+    let robot = f.robot_model(0);
     let slot = f.slot(o.landmark.as_deref().unwrap()).unwrap();
     let off = f.layout().landmark(slot);
     let prior = mean(f);
     let p = cov(f);
-    let r0 = cfg
+    let r0 = robot
         .sensor
         .predict(&f.robot_pose(0), &f.landmark_position(slot))
         .unwrap()
         .z[0];
     let q = DMatrix::from_diagonal(&DVector::from_vec(vec![
-        (cfg.sensor.range_std + cfg.sensor.range_std_per_m * r0).powi(2),
-        cfg.sensor.bearing_std.powi(2),
+        (robot.sensor.range_std + robot.sensor.range_std_per_m * r0).powi(2),
+        robot.sensor.bearing_std.powi(2),
     ]));
     let mut x = prior.clone();
     let mut last = None;
     for _ in 0..IEKF_MAX_ITERATIONS {
         let pose = Pose2::new(x[0], x[1], x[2]);
         let m = nalgebra::Vector2::new(x[off], x[off + 1]);
-        let pred = cfg.sensor.predict(&pose, &m).unwrap();
+        let pred = robot.sensor.predict(&pose, &m).unwrap();
         let mut h = DMatrix::<f64>::zeros(2, n);
         for r in 0..2 {
             for c in 0..3 {
@@ -707,12 +703,12 @@ fn dense_iterated_update(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix
 fn iterated_update_matches_dense_iterated_reference() {
     let mut moved = 0;
     for seed in 0..10 {
-        let cfg = config(
+        let (cfg, robot) = config(
             MotionModel::Velocity,
             SignatureMode::Ignore,
             UpdateOrder::Iterated,
         );
-        let (mut f, mut rng) = seeded(cfg, 7, 800 + seed);
+        let (mut f, mut rng) = seeded((cfg, robot), 7, 800 + seed);
         let o = sighting(&mut rng, &format!("L{}", seed % 7), false);
         let (x_ref, p_ref) = dense_iterated_update(&f, &o);
         let (x_ekf, _) = dense_update(&f, std::slice::from_ref(&o));
@@ -740,7 +736,7 @@ fn map_cost(f0: &EkfSlam, o: &Observation, r: &DMatrix<f64>, x: &DVector<f64>) -
     let pinv = cov(f0).try_inverse().unwrap();
     let pose = Pose2::new(x[0], x[1], x[2]);
     let z = f0
-        .config()
+        .robot_model(0)
         .sensor
         .predict(&pose, &nalgebra::Vector2::new(x[off], x[off + 1]))
         .unwrap()
@@ -764,18 +760,18 @@ fn fd_gradient(cost: impl Fn(&DVector<f64>) -> f64, x: &DVector<f64>) -> DVector
 /// mean is not when the heading is uncertain and the landmark far.
 #[test]
 fn iterated_update_reaches_the_map_estimate() {
-    let mut cfg = config(
+    let (cfg, mut robot) = config(
         MotionModel::Velocity,
         SignatureMode::Ignore,
         UpdateOrder::Iterated,
     );
-    cfg.sensor.offset = Pose2::default();
-    cfg.sensor.range_std = 0.1;
-    cfg.sensor.bearing_std = 0.01;
+    robot.sensor.offset = Pose2::default();
+    robot.sensor.range_std = 0.1;
+    robot.sensor.bearing_std = 0.01;
     let mut f0 = EkfSlam::new(
         cfg.clone(),
         &[(
-            cfg.robot_model(),
+            robot,
             Pose2::new(0.0, 0.0, 0.0),
             Matrix3::from_diagonal(&nalgebra::Vector3::new(0.04, 0.04, 0.09)),
         )],
@@ -812,7 +808,7 @@ fn iterated_update_reaches_the_map_estimate() {
 
 #[test]
 fn iterated_update_gates_on_the_prior_nis_and_refuses_misreads() {
-    let mut cfg = config(
+    let (mut cfg, robot) = config(
         MotionModel::Velocity,
         SignatureMode::Ignore,
         UpdateOrder::Iterated,
@@ -820,11 +816,7 @@ fn iterated_update_gates_on_the_prior_nis_and_refuses_misreads() {
     cfg.association.outlier_gate = 0.9999;
     let mut f = EkfSlam::new(
         cfg.clone(),
-        &[(
-            cfg.robot_model(),
-            Pose2::default(),
-            Matrix3::identity() * 1e-4,
-        )],
+        &[(robot, Pose2::default(), Matrix3::identity() * 1e-4)],
     );
     f.step(0, None, &[Observation::known(5.0, 0.3, "A")], &[])
         .unwrap();
@@ -850,13 +842,14 @@ fn iterated_update_gates_on_the_prior_nis_and_refuses_misreads() {
 /// innovation at the current estimate.
 fn dense_fej_update(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix<f64>) {
     let n = f.state().dim();
-    let cfg = f.config();
+    let robot = f.robot_model(0);
     let slot = f.slot(o.landmark.as_deref().unwrap()).unwrap();
     let off = f.layout().landmark(slot);
     let [fx, fy] = f.landmarks()[slot].first_estimate.unwrap();
     let pose = f.robot_pose(0);
     let z_of = |p: [f64; 5]| {
-        cfg.sensor
+        robot
+            .sensor
             .predict(
                 &Pose2::new(p[0], p[1], p[2]),
                 &nalgebra::Vector2::new(p[3], p[4]),
@@ -879,8 +872,8 @@ fn dense_fej_update(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix<f64>
     let z = z_of([pose.x, pose.y, pose.theta, lm.x, lm.y]);
     let nu = DVector::from_vec(vec![o.range - z[0], wrap_angle(o.bearing - z[1])]);
     let q = DMatrix::from_diagonal(&DVector::from_vec(vec![
-        cfg.sensor.range_std.powi(2),
-        cfg.sensor.bearing_std.powi(2),
+        robot.sensor.range_std.powi(2),
+        robot.sensor.bearing_std.powi(2),
     ]));
     let p = cov(f);
     let k = &p * h.transpose() * (&h * &p * h.transpose() + &q).try_inverse().unwrap();
@@ -893,13 +886,13 @@ fn dense_fej_update(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix<f64>
 #[test]
 fn first_estimate_jacobians_match_dense_reference() {
     for seed in 0..10 {
-        let mut cfg = config(
+        let (mut cfg, robot) = config(
             MotionModel::Velocity,
             SignatureMode::Ignore,
             UpdateOrder::Sequential,
         );
         cfg.linearization = Linearization::FirstEstimate;
-        let (mut f, mut rng) = seeded(cfg, 7, 900 + seed);
+        let (mut f, mut rng) = seeded((cfg, robot), 7, 900 + seed);
         let name = format!("L{}", seed % 7);
         let slot = f.slot(&name).unwrap();
         let [fx, fy] = f.landmarks()[slot].first_estimate.unwrap();
@@ -922,18 +915,14 @@ fn first_estimate_jacobians_match_dense_reference() {
 
 #[test]
 fn first_estimate_is_where_the_landmark_was_placed() {
-    let cfg = config(
+    let (cfg, robot) = config(
         MotionModel::Velocity,
         SignatureMode::Ignore,
         UpdateOrder::Sequential,
     );
     let mut f = EkfSlam::new(
         cfg.clone(),
-        &[(
-            cfg.robot_model(),
-            Pose2::new(1.0, 2.0, 0.3),
-            Matrix3::identity() * 0.01,
-        )],
+        &[(robot, Pose2::new(1.0, 2.0, 0.3), Matrix3::identity() * 0.01)],
     );
     f.step(0, None, &[Observation::known(4.0, -0.2, "A")], &[])
         .unwrap();

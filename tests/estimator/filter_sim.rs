@@ -6,7 +6,7 @@ use slamd::slam::*;
 
 fn filter_for(run: &Run, mode: AssociationMode) -> EkfSlam {
     let config = run.config.filter_config(mode);
-    let model = config.robot_model();
+    let model = run.config.robot_model();
     EkfSlam::new(config, &[(model, run.initial, Matrix3::identity() * 1e-10)])
 }
 
@@ -130,7 +130,7 @@ fn covariance_stays_positive_definite_over_long_runs() {
         cfg.update = update;
         let mut f = EkfSlam::new(
             cfg.clone(),
-            &[(cfg.robot_model(), run.initial, Matrix3::zeros())],
+            &[(run.config.robot_model(), run.initial, Matrix3::zeros())],
         );
         for (i, st) in run.steps.iter().enumerate() {
             f.step(0, Some(&st.control), &st.observations_known(), &[])

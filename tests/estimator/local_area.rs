@@ -33,7 +33,9 @@ fn city(seed: u64, steps: usize) -> (CitySpec, City) {
 
 fn pair(config: FilterConfig, cell: f64, city: &City) -> (EkfSlam, EkfSlam) {
     let start = nalgebra::Matrix3::from_diagonal_element(1e-6);
-    let make = |c: FilterConfig| EkfSlam::new(c.clone(), &[(c.robot_model(), city.start, start)]);
+    // Every configuration here is `CitySpec::default()`'s, so its robot is too.
+    let robot = CitySpec::default().robot_model();
+    let make = |c: FilterConfig| EkfSlam::new(c, &[(robot, city.start, start)]);
     let mut la = config.clone();
     la.local_area = Some(LocalAreaConfig { cell, margin: None });
     (make(config), make(la))

@@ -14,8 +14,14 @@ use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Vector2};
 use slamd::slam::*;
 use support::TestRng;
 
-fn config(slots: usize, pose_q: f64, range_std: f64, bearing_std: f64) -> FilterConfig {
-    FilterConfig {
+/// A smoothing filter's configuration and its robot's model.
+fn config(
+    slots: usize,
+    pose_q: f64,
+    range_std: f64,
+    bearing_std: f64,
+) -> (FilterConfig, RobotModel) {
+    let robot = RobotModel {
         motion_noise: MotionNoise {
             alphas: [0.0; 4],
             pose_noise: Matrix3::from_diagonal(&nalgebra::Vector3::new(pose_q, pose_q, pose_q)),
@@ -26,6 +32,9 @@ fn config(slots: usize, pose_q: f64, range_std: f64, bearing_std: f64) -> Filter
             bearing_std,
             offset: Pose2::new(0.2, 0.05, 0.03),
         },
+        ..RobotModel::default()
+    };
+    let filter = FilterConfig {
         association: AssociationConfig {
             outlier_gate: 1.0,
             ..Default::default()
@@ -36,7 +45,8 @@ fn config(slots: usize, pose_q: f64, range_std: f64, bearing_std: f64) -> Filter
             on_time: true,
         }),
         ..Default::default()
-    }
+    };
+    (filter, robot)
 }
 
 const LANDMARKS: [(f64, f64); 4] = [(4.0, 1.0), (2.0, 5.0), (-1.0, 3.0), (6.0, 4.0)];
@@ -44,7 +54,7 @@ const LANDMARKS: [(f64, f64); 4] = [(4.0, 1.0), (2.0, 5.0), (-1.0, 3.0), (6.0, 4
 /// A drive past the landmarks: per step a control and the sightings of it.
 fn drive(steps: usize, seed: u64, z_noise: (f64, f64)) -> Vec<(Control, Vec<Observation>)> {
     let mut rng = TestRng::seeded(seed);
-    let sensor = config(1, 0.0, 1.0, 1.0).sensor;
+    let sensor = config(1, 0.0, 1.0, 1.0).1.sensor;
     let mut truth = Pose2::default();
     (0..steps)
         .map(|k| {
@@ -87,7 +97,7 @@ impl Dense {
     fn lm(&self, i: usize) -> usize {
         3 + 3 * self.slots + 2 * i
     }
-    fn predict(&mut self, cfg: &FilterConfig, u: &Control) {
+    fn predict(&mut self, cfg: &RobotModel, u: &Control) {
         let n = self.mu.len();
         let step = cfg.motion.step(&self.pose(), u).unwrap();
         let q = cfg.motion.noise(&step, u, &cfg.motion_noise);
@@ -100,7 +110,7 @@ impl Dense {
         self.mu[1] = step.pose.y;
         self.mu[2] = step.pose.theta;
     }
-    fn sight(&mut self, cfg: &FilterConfig, o: &Observation) {
+    fn sight(&mut self, cfg: &RobotModel, o: &Observation) {
         let n = self.mu.len();
         let name = o.landmark.clone().unwrap();
         let qz = cfg.sensor.noise(o.range);
@@ -159,9 +169,9 @@ impl Dense {
 #[test]
 fn clones_match_a_dense_ekf_over_the_augmented_state() {
     let slots = 3;
-    let cfg = config(slots, 0.01, 0.2, 0.05);
+    let (cfg, robot) = config(slots, 0.01, 0.2, 0.05);
     let p0 = Matrix3::from_diagonal(&nalgebra::Vector3::new(0.01, 0.02, 0.005));
-    let mut f = EkfSlam::new(cfg.clone(), &[(cfg.robot_model(), Pose2::default(), p0)]);
+    let mut f = EkfSlam::new(cfg.clone(), &[(robot, Pose2::default(), p0)]);
     let n0 = 3 + 3 * slots;
     let mut d = Dense {
         mu: DVector::zeros(n0),
@@ -173,9 +183,9 @@ fn clones_match_a_dense_ekf_over_the_augmented_state() {
     let mut keyframes = 0;
     for (u, obs) in drive(24, 7, (0.05, 0.01)) {
         let rep = f.step(0, Some(&u), &obs, &[]).unwrap();
-        d.predict(&cfg, &u);
+        d.predict(&robot, &u);
         for o in &obs {
-            d.sight(&cfg, o);
+            d.sight(&robot, o);
         }
         clock += u.dt();
         if clock - last >= 1.0 {
@@ -208,7 +218,7 @@ fn clones_match_a_dense_ekf_over_the_augmented_state() {
 
 /// The batch MAP over every pose and landmark: Gauss-Newton with finite-difference Jacobians.
 fn batch(
-    cfg: &FilterConfig,
+    cfg: &RobotModel,
     p0: &Matrix3<f64>,
     run: &[(Control, Vec<Observation>)],
     init: &DVector<f64>,
@@ -268,10 +278,10 @@ fn clones_in_the_window_are_the_batch_smoother_estimates() {
     // clones 3.6e-9 from the batch, the filtered poses of the same moments 3.5e-6 or more
     // (at σ ~ 1e-4: 3.6e-7 and 3.5e-5, the first shrinking as σ², the second as σ).
     let (slots, sr, sb, q) = (4, 2e-5, 1e-5, 1e-10);
-    let cfg = config(slots, q, sr, sb);
+    let (cfg, robot) = config(slots, q, sr, sb);
     let p0 = Matrix3::from_diagonal(&nalgebra::Vector3::new(1e-10, 1e-10, 1e-10));
     let run = drive(16, 11, (sr, sb));
-    let mut f = EkfSlam::new(cfg.clone(), &[(cfg.robot_model(), Pose2::default(), p0)]);
+    let mut f = EkfSlam::new(cfg.clone(), &[(robot, Pose2::default(), p0)]);
     let mut at_step = Vec::new();
     let mut filtered = Vec::new();
     let mut init = vec![0.0; 3];
@@ -302,7 +312,7 @@ fn clones_in_the_window_are_the_batch_smoother_estimates() {
         init_v[3 * (t + 1) + 2 * i] = m.x;
         init_v[3 * (t + 1) + 2 * i + 1] = m.y;
     }
-    let x = batch(&cfg, &p0, &run, &init_v);
+    let x = batch(&robot, &p0, &run, &init_v);
     let mut checked = 0;
     let (mut worst_clone, mut best_filtered) = (0.0f64, f64::INFINITY);
     for slot in 0..slots {
@@ -344,15 +354,11 @@ fn clones_in_the_window_are_the_batch_smoother_estimates() {
 fn keyframes_come_on_time() {
     assert!((0..10).map(|_| 0.1).sum::<f64>() < 1.0, "the premise");
     let taken = |on_time: bool, dt: f64, steps: usize| -> Vec<usize> {
-        let mut cfg = config(4, 0.01, 0.2, 0.05);
+        let (mut cfg, robot) = config(4, 0.01, 0.2, 0.05);
         cfg.smoother = cfg.smoother.map(|s| SmootherConfig { on_time, ..s });
         let mut f = EkfSlam::new(
             cfg.clone(),
-            &[(
-                cfg.robot_model(),
-                Pose2::default(),
-                Matrix3::identity() * 0.01,
-            )],
+            &[(robot, Pose2::default(), Matrix3::identity() * 0.01)],
         );
         let u = Control::Velocity { v: 1.0, w: 0.1, dt };
         (1..=steps)

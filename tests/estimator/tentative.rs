@@ -5,7 +5,7 @@
 use nalgebra::Matrix3;
 use slamd::slam::{
     AssociationConfig, AssociationMode, Control, EkfSlam, FilterConfig, Initiation, LandmarkPolicy,
-    Observation, Pose2, SensorRegion,
+    Observation, Pose2, RobotModel, SensorRegion,
 };
 
 fn config() -> FilterConfig {
@@ -19,18 +19,26 @@ fn config() -> FilterConfig {
             initiation: Initiation::Tentative,
             ..Default::default()
         },
-        region: SensorRegion {
-            max_range: 10.0,
-            fov: std::f64::consts::PI,
-        },
         ..Default::default()
     }
 }
 
+/// The robot: the default model, seeing 10 m ahead over a half circle.
+fn robot() -> RobotModel {
+    RobotModel {
+        region: SensorRegion {
+            max_range: 10.0,
+            fov: std::f64::consts::PI,
+        },
+        ..RobotModel::default()
+    }
+}
+
 fn filter() -> EkfSlam {
-    let c = config();
-    let robot = c.robot_model();
-    EkfSlam::new(c, &[(robot, Pose2::default(), Matrix3::identity() * 1e-4)])
+    EkfSlam::new(
+        config(),
+        &[(robot(), Pose2::default(), Matrix3::identity() * 1e-4)],
+    )
 }
 
 fn creep() -> Control {
@@ -99,8 +107,10 @@ fn a_tentative_features_sightings_all_count() {
     let mut provisional = {
         let mut c = config();
         c.landmarks.initiation = Initiation::Provisional;
-        let robot = c.robot_model();
-        EkfSlam::new(c, &[(robot, Pose2::default(), Matrix3::identity() * 1e-4)])
+        EkfSlam::new(
+            c,
+            &[(robot(), Pose2::default(), Matrix3::identity() * 1e-4)],
+        )
     };
     let mut tentative = filter();
     for _ in 0..3 {

@@ -14,7 +14,7 @@ pub(crate) struct Reference {
 
 impl Reference {
     pub(crate) async fn advance(&mut self, inputs: &[Vec<StepDto>], to: usize) {
-        let model = self.session.spec().filter.motion;
+        let model = self.session.spec().robot.motion;
         while self.applied < to {
             let steps: Vec<StepInput> = inputs[self.applied]
                 .iter()

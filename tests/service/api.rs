@@ -113,7 +113,7 @@ fn wire_config() -> SessionSpecDto {
 
 /// …and the same settings written out for the library, with the documented defaults.
 fn library_filter() -> EkfSlam {
-    let cfg = FilterConfig {
+    let robot = RobotModel {
         motion: MotionModel::Velocity,
         motion_noise: MotionNoise {
             alphas: [0.01, 0.001, 0.001, 0.01],
@@ -129,6 +129,9 @@ fn library_filter() -> EkfSlam {
             max_range: 6.0,
             fov: TAU,
         },
+        marker: nalgebra::Vector2::zeros(),
+    };
+    let cfg = FilterConfig {
         signature: SignatureMode::Ignore,
         update: UpdateOrder::Sequential,
         linearization: Linearization::Current,
@@ -151,7 +154,7 @@ fn library_filter() -> EkfSlam {
         local_area: None,
     };
     let p0 = Matrix3::from_diagonal(&nalgebra::Vector3::new(1e-4, 1e-4, 1e-5));
-    EkfSlam::new(cfg.clone(), &[(cfg.robot_model(), Pose2::default(), p0)])
+    EkfSlam::new(cfg, &[(robot, Pose2::default(), p0)])
 }
 
 fn to_wire(run: &[(Control, Vec<Observation>)], first_seq: u64) -> Vec<StepDto> {
@@ -1247,6 +1250,7 @@ async fn simulated_nearest_mode_run_matches_the_library_exactly() {
     let spec = SessionSpec {
         name: Some("sim".into()),
         filter: run.config.filter_config(AssociationMode::Nearest),
+        robot: run.config.robot_model(),
         initial_pose: run.initial,
         initial_covariance: Matrix3::zeros(),
     };
@@ -1257,8 +1261,7 @@ async fn simulated_nearest_mode_run_matches_the_library_exactly() {
     assert_eq!(wire.to_spec().unwrap(), spec);
     let id = c.create_session(&wire).await.unwrap().id;
     let steps: Vec<_> = run.steps.iter().take(400).collect();
-    let model = spec.filter.robot_model();
-    let start = (model, spec.initial_pose, spec.initial_covariance);
+    let start = (spec.robot, spec.initial_pose, spec.initial_covariance);
     let mut f = EkfSlam::new(spec.filter.clone(), &[start]);
     let mut wire_steps = Vec::new();
     for (i, st) in steps.iter().enumerate() {

@@ -859,6 +859,7 @@ async fn dropped_requests_never_split_memory_from_the_log() {
     let spec = SessionSpec {
         name: None,
         filter: FilterConfig::default(),
+        robot: slamd::slam::RobotModel::default(),
         initial_pose: Pose2::default(),
         initial_covariance: nalgebra::Matrix3::zeros(),
     };

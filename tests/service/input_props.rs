@@ -273,7 +273,7 @@ proptest! {
             Err(e) => return known(&e),
             Ok(r) => r,
         };
-        let motion = session.spec().filter.motion;
+        let motion = session.spec().robot.motion;
         let steps = match req.steps.iter().enumerate().map(|(i, s)| s.to_domain(&slamd::sessions::Fleet::default(), 0, &motion, i)).collect::<Result<Vec<_>, _>>() {
             Err(e) => return known(&e),
             Ok(s) => s,

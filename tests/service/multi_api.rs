@@ -99,7 +99,7 @@ fn wire_config(window: f64) -> SessionSpecDto {
 
 /// The same filter, written out for the library.
 fn library() -> EkfSlam {
-    let cfg = FilterConfig {
+    let m1 = RobotModel {
         motion_noise: MotionNoise {
             alphas: [0.01, 0.001, 0.001, 0.01],
             pose_noise: Matrix3::from_diagonal(&nalgebra::Vector3::new(1e-3, 1e-3, 1e-4)),
@@ -110,6 +110,9 @@ fn library() -> EkfSlam {
             bearing_std: 0.01,
             offset: Pose2::default(),
         },
+        ..RobotModel::default()
+    };
+    let cfg = FilterConfig {
         landmarks: LandmarkPolicy {
             max_landmarks: 2000,
             ..Default::default()
@@ -120,7 +123,6 @@ fn library() -> EkfSlam {
         },
         ..Default::default()
     };
-    let m1 = cfg.robot_model();
     let m2 = RobotModel {
         sensor: SensorModel {
             range_std: 0.1,

@@ -35,14 +35,11 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
     let SessionSpec {
         name,
         filter,
+        robot,
         initial_pose,
         initial_covariance,
     } = spec;
     let FilterConfig {
-        motion,
-        motion_noise,
-        sensor,
-        region,
         signature,
         update,
         linearization,
@@ -57,7 +54,7 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
     e.opt_str(name.as_deref());
     e.pose(initial_pose);
     e.f64s(initial_covariance.as_slice());
-    e.models(motion, motion_noise, sensor, region);
+    e.model(robot);
     match signature {
         SignatureMode::Ignore => e.u8(0),
         SignatureMode::Label => e.u8(1),
@@ -103,7 +100,7 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
         }
     }
     e.u64(*max_landmarks as u64);
-    e.f64(sensor.range_std_per_m);
+    e.f64(robot.sensor.range_std_per_m);
     e.tag(linearization);
     let mut flags = 0;
     if fleet.is_multi() {
@@ -136,20 +133,13 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
                 initial_pose,
                 initial_covariance,
             } = r;
-            let RobotModel {
-                motion,
-                motion_noise,
-                sensor,
-                region,
-                marker,
-            } = model;
             e.str(name);
             e.pose(initial_pose);
             e.f64s(initial_covariance.as_slice());
-            e.models(motion, motion_noise, sensor, region);
-            e.f64(sensor.range_std_per_m);
-            e.f64(marker.x);
-            e.f64(marker.y);
+            e.model(model);
+            e.f64(model.sensor.range_std_per_m);
+            e.f64(model.marker.x);
+            e.f64(model.marker.y);
         }
     }
     // `on_time` is in the flags.
@@ -178,14 +168,17 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
 }
 
 impl Enc {
-    /// A motion model, its noise, a sensor and its region.
-    fn models(
-        &mut self,
-        motion: &MotionModel,
-        motion_noise: &MotionNoise,
-        sensor: &SensorModel,
-        region: &SensorRegion,
-    ) {
+    /// A robot's motion model, its noise, its sensor and the sensor's region. The sensor's
+    /// range-dependent noise, added later, is written after (by the callers), and a fleet
+    /// robot's marker after that.
+    fn model(&mut self, model: &RobotModel) {
+        let RobotModel {
+            motion,
+            motion_noise,
+            sensor,
+            region,
+            marker: _,
+        } = model;
         let e = self;
         match motion {
             MotionModel::Velocity => e.u8(0),
@@ -202,7 +195,6 @@ impl Enc {
         let MotionNoise { alphas, pose_noise } = motion_noise;
         e.f64s(alphas);
         e.f64s(pose_noise.as_slice());
-        // The range-dependent part, added later, is written after (by the callers).
         let SensorModel {
             range_std,
             range_std_per_m: _,
@@ -219,11 +211,9 @@ impl Enc {
 }
 
 impl Dec<'_> {
-    /// [`Enc::models`]'s output.
-    #[allow(clippy::type_complexity)]
-    fn models(
-        &mut self,
-    ) -> Result<(MotionModel, MotionNoise, SensorModel, SensorRegion), DecodeError> {
+    /// [`Enc::model`]'s output: the range-dependent sensor noise 0 and the marker at the
+    /// robot's origin until the callers read them.
+    fn model(&mut self) -> Result<RobotModel, DecodeError> {
         let d = self;
         let motion = match d.u8()? {
             0 => MotionModel::Velocity,
@@ -250,7 +240,13 @@ impl Dec<'_> {
             max_range: d.f64()?,
             fov: d.f64()?,
         };
-        Ok((motion, MotionNoise { alphas, pose_noise }, sensor, region))
+        Ok(RobotModel {
+            motion,
+            motion_noise: MotionNoise { alphas, pose_noise },
+            sensor,
+            region,
+            marker: Vector2::zeros(),
+        })
     }
 }
 
@@ -261,7 +257,7 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
     let name = d.opt_str()?;
     let initial_pose = d.pose()?;
     let initial_covariance = matrix3(&mut d)?;
-    let (motion, motion_noise, mut sensor, region) = d.models()?;
+    let mut robot = d.model()?;
     let signature = match d.u8()? {
         0 => SignatureMode::Ignore,
         1 => SignatureMode::Label,
@@ -289,7 +285,7 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
         None
     };
     let max_landmarks = usize::try_from(d.u64()?).unwrap_or(usize::MAX);
-    sensor.range_std_per_m = d.f64()?;
+    robot.sensor.range_std_per_m = d.f64()?;
     let linearization = d.tag()?;
     let flags = d.flags(MULTI | SMOOTHER | ON_TIME | TENTATIVE | CALIBRATION | LOCAL_AREA)?;
     let mut fleet = Fleet::default();
@@ -300,18 +296,12 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
             let name = d.str()?;
             let initial_pose = d.pose()?;
             let initial_covariance = matrix3(&mut d)?;
-            let (motion, motion_noise, mut sensor, region) = d.models()?;
-            sensor.range_std_per_m = d.f64()?;
-            let marker = Vector2::new(d.f64()?, d.f64()?);
+            let mut model = d.model()?;
+            model.sensor.range_std_per_m = d.f64()?;
+            model.marker = Vector2::new(d.f64()?, d.f64()?);
             fleet.robots.push(RobotSpec {
                 name,
-                model: RobotModel {
-                    motion,
-                    motion_noise,
-                    sensor,
-                    region,
-                    marker,
-                },
+                model,
                 initial_pose,
                 initial_covariance,
             });
@@ -355,10 +345,6 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
     let spec = SessionSpec {
         name,
         filter: FilterConfig {
-            motion,
-            motion_noise,
-            sensor,
-            region,
             signature,
             update,
             linearization,
@@ -379,6 +365,7 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
             calibration,
             local_area,
         },
+        robot,
         initial_pose,
         initial_covariance,
     };
@@ -398,10 +385,6 @@ mod tests {
         let spec = SessionSpec {
             name: Some("r1".into()),
             filter: FilterConfig {
-                motion: MotionModel::Ackermann(AckermannGeometry {
-                    wheelbase: 2.5,
-                    encoder_offset: 0.1,
-                }),
                 signature: SignatureMode::State { std: 0.2 },
                 landmarks: LandmarkPolicy {
                     prune: Some(PrunePolicy::default()),
@@ -409,10 +392,17 @@ mod tests {
                 },
                 ..FilterConfig::default()
             },
+            robot: RobotModel {
+                motion: MotionModel::Ackermann(AckermannGeometry {
+                    wheelbase: 2.5,
+                    encoder_offset: 0.1,
+                }),
+                ..RobotModel::default()
+            },
             initial_pose: Pose2::new(1.0, 2.0, 0.5),
             initial_covariance: Matrix3::identity() * 0.01,
         };
-        assert!(spec.filter.region.max_range.is_infinite());
+        assert!(spec.robot.region.max_range.is_infinite());
         let b = encode_spec(&spec, &Fleet::default());
         assert_eq!(b[0], SPEC);
         let (back, fleet) = decode_spec(&b).expect("decodes");
@@ -423,7 +413,7 @@ mod tests {
                 name: "r2".into(),
                 model: RobotModel {
                     marker: Vector2::new(0.1, -0.2),
-                    ..spec.filter.robot_model()
+                    ..spec.robot
                 },
                 initial_pose: Pose2::new(3.0, -1.0, 0.2),
                 initial_covariance: Matrix3::identity() * 0.5,
@@ -439,10 +429,11 @@ mod tests {
         let mut spec = SessionSpec {
             name: None,
             filter: FilterConfig::default(),
+            robot: RobotModel::default(),
             initial_pose: Pose2::new(1.0, 2.0, 0.5),
             initial_covariance: Matrix3::identity() * 0.01,
         };
-        spec.filter.sensor.range_std_per_m = 0.139;
+        spec.robot.sensor.range_std_per_m = 0.139;
         spec.filter.linearization = Linearization::FirstEstimate;
         assert_eq!(
             decode_spec(&encode_spec(&spec, &Fleet::default()))
@@ -494,6 +485,7 @@ mod tests {
                     }),
                     ..FilterConfig::default()
                 },
+                robot: RobotModel::default(),
                 initial_pose: Pose2::new(0.0, 1.0, 0.5),
                 initial_covariance: Matrix3::identity() * 0.01,
             };

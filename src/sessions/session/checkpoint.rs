@@ -7,7 +7,6 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 
 use super::ordering::{FleetProgress, Ordering};
-use super::robot_models;
 use super::smoothing::KeyframeRecord;
 use super::state::SessionState;
 use super::views::{SessionStats, TrajectoryPoint};
@@ -152,7 +151,7 @@ impl Checkpoint {
                 return Err(ImportError::ProvisionalMisplaced(id.clone()));
             }
         }
-        let models = robot_models(spec, fleet);
+        let models = spec.robot_models(fleet);
         let filter = EkfSlam::restore(spec.filter.clone(), &models, f.clone())
             .map_err(ImportError::Filter)?;
         if self.fleet.as_ref().map(|p| p.robots.len()) != fleet.is_multi().then_some(models.len()) {
@@ -258,7 +257,7 @@ impl SessionState {
         c: Checkpoint,
         capacity: usize,
     ) -> Result<Self, SnapshotError> {
-        let filter = EkfSlam::restore(spec.filter.clone(), &robot_models(spec, fleet), c.filter)?;
+        let filter = EkfSlam::restore(spec.filter.clone(), &spec.robot_models(fleet), c.filter)?;
         if c.fleet.is_some() != fleet.is_multi()
             || c.fleet
                 .as_ref()

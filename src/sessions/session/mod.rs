@@ -29,8 +29,6 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, RwLock};
 use std::time::SystemTime;
 
-use nalgebra::Matrix3;
-
 use super::admission::Admission;
 use super::error::SessionError;
 use super::events::EventHub;
@@ -38,7 +36,7 @@ use super::registry::{Counters, Limits, SessionId};
 use super::spec::{Fleet, SessionSpec};
 use super::storage::SessionStore;
 use super::store::CheckpointRecord;
-use crate::slam::{AssociationMode, EkfSlam, Pose2, RobotModel, SnapshotError};
+use crate::slam::{AssociationMode, EkfSlam, SnapshotError};
 
 pub use batch::{BatchResult, StepInput, StepOutcome, StepStatus};
 pub use checkpoint::{Checkpoint, ImportError};
@@ -106,25 +104,6 @@ const READERS_PER_SESSION: usize = 4;
 
 fn warn_checkpoint(id: SessionId, e: &SessionError) {
     tracing::warn!(session = %id, error = %e, "checkpoint failed; the log keeps every batch");
-}
-
-/// Each robot's model, initial pose and covariance, in state order: a single-robot session is
-/// a fleet of one, its robot the spec's own.
-fn robot_starts(spec: &SessionSpec, fleet: &Fleet) -> Vec<(RobotModel, Pose2, Matrix3<f64>)> {
-    if fleet.is_multi() {
-        let starts = fleet.robots.iter();
-        starts
-            .map(|r| (r.model, r.initial_pose, r.initial_covariance))
-            .collect()
-    } else {
-        let model = spec.filter.robot_model();
-        vec![(model, spec.initial_pose, spec.initial_covariance)]
-    }
-}
-
-/// Each robot's model, in state order (see [`robot_starts`]).
-fn robot_models(spec: &SessionSpec, fleet: &Fleet) -> Vec<RobotModel> {
-    robot_starts(spec, fleet).into_iter().map(|r| r.0).collect()
 }
 
 impl Session {
@@ -620,8 +599,9 @@ mod tests {
         let spec = SessionSpec {
             name: None,
             filter: FilterConfig::default(),
-            initial_pose: Pose2::default(),
-            initial_covariance: Matrix3::zeros(),
+            robot: crate::slam::RobotModel::default(),
+            initial_pose: crate::slam::Pose2::default(),
+            initial_covariance: nalgebra::Matrix3::zeros(),
         };
         spec.validate(Limits::default().max_landmarks_cap)
             .expect("valid spec");

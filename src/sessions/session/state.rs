@@ -12,7 +12,7 @@ use super::views::{
     LandmarkStatus, LandmarkView, LastSightings, MapSnapshot, RobotView, SessionStats,
     TrajectoryPoint,
 };
-use super::{robot_starts, BatchResult, StepInput, StepOutcome, StepStatus};
+use super::{BatchResult, StepInput, StepOutcome, StepStatus};
 use crate::sessions::spec::{Fleet, SessionSpec};
 use crate::slam::{EkfSlam, Pose2, SightingStatus};
 
@@ -51,7 +51,7 @@ pub(super) struct SessionState {
 impl SessionState {
     /// The state of a new session.
     pub(super) fn initial(spec: &SessionSpec, fleet: &Fleet) -> Self {
-        let filter = EkfSlam::new(spec.filter.clone(), &robot_starts(spec, fleet));
+        let filter = EkfSlam::new(spec.filter.clone(), &spec.robot_starts(fleet));
         let trajectory: VecDeque<TrajectoryPoint> = (0..filter.robot_count())
             .map(|r| TrajectoryPoint {
                 index: r as u64,

@@ -129,7 +129,7 @@ fn grid(n: usize, spacing: f64, mode: AssociationMode) -> EkfSlam {
     let mut f = EkfSlam::new(
         cfg.clone(),
         &[(
-            cfg.robot_model(),
+            crate::slam::RobotModel::default(),
             Pose2::default(),
             Matrix3::identity() * 1e-4,
         )],
@@ -151,7 +151,7 @@ fn perfect(f: &EkfSlam) -> Vec<Observation> {
     (0..f.landmarks().len())
         .map(|slot| {
             let z = f
-                .config()
+                .robot_model(0)
                 .sensor
                 .predict(&f.robot_pose(0), &f.landmark_position(slot))
                 .unwrap()
@@ -280,7 +280,7 @@ fn joint_d2_direct(
     }
     let mut s = &h * pc * h.transpose();
     for (r, &(_, c)) in hyp.iter().enumerate() {
-        let q = f.config().sensor.noise(cands[c].z[0]);
+        let q = f.robot_model(0).sensor.noise(cands[c].z[0]);
         s[(2 * r, 2 * r)] += q[(0, 0)];
         s[(2 * r + 1, 2 * r + 1)] += q[(1, 1)];
     }
@@ -393,7 +393,7 @@ fn jcbb_linearises_as_the_gate_with_first_estimates() {
         linearization: crate::slam::Linearization::FirstEstimate,
         ..Default::default()
     };
-    let model = cfg.robot_model();
+    let model = crate::slam::RobotModel::default();
     let cov = Matrix3::from_diagonal(&nalgebra::Vector3::new(0.05, 0.05, 0.01));
     let mut f = EkfSlam::new(cfg, &[(model, Pose2::default(), cov)]);
     for (k, (x, y)) in [(4.0f64, 1.0f64), (5.0, -2.0), (6.0, 0.5)]
@@ -475,7 +475,7 @@ fn jcbb_joint_distance_has_the_signature_row() {
         signature: SignatureMode::State { std: 0.2 },
         ..Default::default()
     };
-    let model = cfg.robot_model();
+    let model = crate::slam::RobotModel::default();
     let cov = Matrix3::from_diagonal(&nalgebra::Vector3::new(0.05, 0.05, 0.01));
     let mut f = EkfSlam::new(cfg, &[(model, Pose2::default(), cov)]);
     for k in 0..6 {

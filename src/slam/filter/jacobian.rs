@@ -295,7 +295,7 @@ mod tests {
     use nalgebra::Matrix3;
 
     fn filter(config: FilterConfig) -> EkfSlam {
-        let model = config.robot_model();
+        let model = crate::slam::RobotModel::default();
         let cov = Matrix3::from_diagonal(&nalgebra::Vector3::new(0.1, 0.2, 0.01));
         let mut f = EkfSlam::new(config, &[(model, Pose2::new(1.0, 2.0, 0.3), cov)]);
         let obs = Observation {

@@ -136,8 +136,8 @@ pub struct EkfSlam {
 impl EkfSlam {
     /// A filter of one or more robots, each with its model, initial pose and pose covariance
     /// (the robots start uncorrelated), and an empty map. `robots` must not be empty; a
-    /// single-robot filter is a fleet of one (its model is typically
-    /// [`FilterConfig::robot_model`]).
+    /// single-robot filter is a fleet of one. The models are the only place the filter reads
+    /// how a robot moves and senses: `config` says nothing about the robots.
     pub fn new(config: FilterConfig, robots: &[(RobotModel, Pose2, Matrix3<f64>)]) -> Self {
         assert!(!robots.is_empty(), "a filter needs a robot");
         let layout = StateLayout::new(&config, robots.len());
@@ -643,7 +643,7 @@ mod tests {
         let config = FilterConfig::default();
         let mut f = EkfSlam::new(
             config.clone(),
-            &[(config.robot_model(), Pose2::default(), cov)],
+            &[(RobotModel::default(), Pose2::default(), cov)],
         );
         let huge = Control::Velocity {
             v: 1e6,
@@ -676,7 +676,7 @@ mod tests {
         let r = f.step_unchecked(0, Some(&sane), &[], &[]);
         assert!(!r.non_finite);
         assert!(f.snapshot().covariance_lower.iter().all(|v| v.is_finite()));
-        let model = config.robot_model();
+        let model = RobotModel::default();
         let small = EkfSlam::new(config, &[(model, Pose2::default(), Matrix3::identity())]);
         assert!(!small.may_overflow([Some(&sane)]));
     }

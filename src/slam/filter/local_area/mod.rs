@@ -257,7 +257,7 @@ impl EkfSlam {
     /// Whether the local-area mode runs for this filter (configured, and not refused).
     pub(crate) fn local_area_config(&self) -> Option<LocalAreaConfig> {
         let c = self.config.local_area?;
-        LocalAreaConfig::refusal(&self.config, self.robots.len())
+        LocalAreaConfig::refusal(&self.config, &self.robots)
             .is_none()
             .then_some(c)
     }
