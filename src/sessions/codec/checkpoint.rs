@@ -59,72 +59,11 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
         } else {
             0
         });
-    if let Some(FleetProgress {
-        robots,
-        watermark,
-        pending,
-        accepted,
-    }) = fleet
-    {
-        e.len(robots.len());
-        for r in robots {
-            let RobotProgress {
-                seq,
-                stamp,
-                applied_seq,
-                applied_stamp,
-            } = r;
-            e.opt_u64(*seq);
-            e.opt_f64(*stamp);
-            e.opt_u64(*applied_seq);
-            e.opt_f64(*applied_stamp);
-        }
-        e.opt_f64(*watermark);
-        e.steps(pending);
-        for (k, r) in robots.iter().enumerate() {
-            match accepted.get(k) {
-                Some(runs) => e.runs(runs),
-                None => e.runs(&SeqRuns::upto(r.seq)),
-            }
-        }
+    if let Some(fleet) = fleet {
+        e.fleet_progress(fleet);
     }
     if smoothed {
-        e.len(filter.clones.len());
-        for r in &filter.clones {
-            let CloneRing {
-                clock,
-                last,
-                next,
-                filled,
-            } = r;
-            e.f64(*clock);
-            e.f64(*last);
-            e.u64(*next as u64);
-            e.u64(*filled as u64);
-        }
-        e.len(keyframes.len());
-        for k in keyframes {
-            let KeyframeRecord {
-                robot,
-                index,
-                stamp,
-                slot,
-                filtered,
-                retired,
-            } = k;
-            e.len(*robot);
-            e.u64(*index);
-            e.opt_f64(*stamp);
-            e.len(*slot);
-            e.pose(filtered);
-            match retired {
-                None => e.u8(0),
-                Some(p) => {
-                    e.u8(1);
-                    e.pose(p);
-                }
-            }
-        }
+        e.smoothing(&filter.clones, keyframes);
     }
     if fleet.is_none() {
         match applied_seqs {
@@ -154,51 +93,15 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     let next_index = d.u64()?;
     let flags = d.flags(MULTI | SMOOTHED | LOCAL_AREA)?;
     let fleet = if flags & MULTI != 0 {
-        let n = d.count(4)?;
-        let mut robots = Vec::with_capacity(n);
-        for _ in 0..n {
-            robots.push(RobotProgress {
-                seq: d.opt_u64()?,
-                stamp: d.opt_f64()?,
-                applied_seq: d.opt_u64()?,
-                applied_stamp: d.opt_f64()?,
-            });
-        }
-        let watermark = d.opt_f64()?;
-        let pending = d.steps()?;
-        let accepted = robots.iter().map(|_| d.runs()).collect::<Result<_, _>>()?;
-        Some(FleetProgress {
-            robots,
-            watermark,
-            pending,
-            accepted,
-        })
+        Some(d.fleet_progress()?)
     } else {
         None
     };
-    let (mut clones, mut keyframes) = (Vec::new(), Vec::new());
-    if flags & SMOOTHED != 0 {
-        let n = d.count(32)?;
-        for _ in 0..n {
-            clones.push(CloneRing {
-                clock: d.f64()?,
-                last: d.f64()?,
-                next: usize::try_from(d.u64()?).unwrap_or(usize::MAX),
-                filled: usize::try_from(d.u64()?).unwrap_or(usize::MAX),
-            });
-        }
-        let n = d.count(38)?;
-        for _ in 0..n {
-            keyframes.push(KeyframeRecord {
-                robot: d.u32()? as usize,
-                index: d.u64()?,
-                stamp: d.opt_f64()?,
-                slot: d.u32()? as usize,
-                filtered: d.pose()?,
-                retired: if d.bool()? { Some(d.pose()?) } else { None },
-            });
-        }
-    }
+    let (clones, keyframes) = if flags & SMOOTHED != 0 {
+        d.smoothing()?
+    } else {
+        (Vec::new(), Vec::new())
+    };
     let applied_seqs = if fleet.is_none() {
         Some(d.runs()?)
     } else {
@@ -228,6 +131,78 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
 }
 
 impl Enc {
+    /// A fleet's ordering state: each robot's progress, the watermark, the held steps and
+    /// each robot's accepted seqs.
+    fn fleet_progress(&mut self, fleet: &FleetProgress) {
+        let FleetProgress {
+            robots,
+            watermark,
+            pending,
+            accepted,
+        } = fleet;
+        self.len(robots.len());
+        for r in robots {
+            let RobotProgress {
+                seq,
+                stamp,
+                applied_seq,
+                applied_stamp,
+            } = r;
+            self.opt_u64(*seq);
+            self.opt_f64(*stamp);
+            self.opt_u64(*applied_seq);
+            self.opt_f64(*applied_stamp);
+        }
+        self.opt_f64(*watermark);
+        self.steps(pending);
+        for (k, r) in robots.iter().enumerate() {
+            match accepted.get(k) {
+                Some(runs) => self.runs(runs),
+                None => self.runs(&SeqRuns::upto(r.seq)),
+            }
+        }
+    }
+
+    /// The smoother's part: each robot's keyframe ring and the keyframe records.
+    fn smoothing(&mut self, clones: &[CloneRing], keyframes: &[KeyframeRecord]) {
+        self.len(clones.len());
+        for r in clones {
+            let CloneRing {
+                clock,
+                last,
+                next,
+                filled,
+            } = r;
+            self.f64(*clock);
+            self.f64(*last);
+            self.u64(*next as u64);
+            self.u64(*filled as u64);
+        }
+        self.len(keyframes.len());
+        for k in keyframes {
+            let KeyframeRecord {
+                robot,
+                index,
+                stamp,
+                slot,
+                filtered,
+                retired,
+            } = k;
+            self.len(*robot);
+            self.u64(*index);
+            self.opt_f64(*stamp);
+            self.len(*slot);
+            self.pose(filtered);
+            match retired {
+                None => self.u8(0),
+                Some(p) => {
+                    self.u8(1);
+                    self.pose(p);
+                }
+            }
+        }
+    }
+
     /// The filter's part of a checkpoint: mean, covariance, landmarks, provisional features,
     /// counters (its keyframe rings go with the smoother's part).
     fn filter_state(&mut self, f: &FilterSnapshot) {
@@ -365,6 +340,64 @@ impl Enc {
 }
 
 impl Dec<'_> {
+    /// [`Enc::fleet_progress`]'s output.
+    fn fleet_progress(&mut self) -> Result<FleetProgress, DecodeError> {
+        let n = self.count(4)?;
+        let mut robots = Vec::with_capacity(n);
+        for _ in 0..n {
+            robots.push(RobotProgress {
+                seq: self.opt_u64()?,
+                stamp: self.opt_f64()?,
+                applied_seq: self.opt_u64()?,
+                applied_stamp: self.opt_f64()?,
+            });
+        }
+        let watermark = self.opt_f64()?;
+        let pending = self.steps()?;
+        let accepted = robots
+            .iter()
+            .map(|_| self.runs())
+            .collect::<Result<_, _>>()?;
+        Ok(FleetProgress {
+            robots,
+            watermark,
+            pending,
+            accepted,
+        })
+    }
+
+    /// [`Enc::smoothing`]'s output.
+    #[allow(clippy::type_complexity)]
+    fn smoothing(&mut self) -> Result<(Vec<CloneRing>, Vec<KeyframeRecord>), DecodeError> {
+        let n = self.count(32)?;
+        let mut clones = Vec::with_capacity(n);
+        for _ in 0..n {
+            clones.push(CloneRing {
+                clock: self.f64()?,
+                last: self.f64()?,
+                next: usize::try_from(self.u64()?).unwrap_or(usize::MAX),
+                filled: usize::try_from(self.u64()?).unwrap_or(usize::MAX),
+            });
+        }
+        let n = self.count(38)?;
+        let mut keyframes = Vec::with_capacity(n);
+        for _ in 0..n {
+            keyframes.push(KeyframeRecord {
+                robot: self.u32()? as usize,
+                index: self.u64()?,
+                stamp: self.opt_f64()?,
+                slot: self.u32()? as usize,
+                filtered: self.pose()?,
+                retired: if self.bool()? {
+                    Some(self.pose()?)
+                } else {
+                    None
+                },
+            });
+        }
+        Ok((clones, keyframes))
+    }
+
     /// [`Enc::filter_state`]'s output, with no keyframe rings yet.
     fn filter_state(&mut self) -> Result<FilterSnapshot, DecodeError> {
         let d = self;
@@ -634,6 +667,29 @@ mod tests {
                 assert!(decode_checkpoint(&b[..cut]).is_err(), "cut at {cut}");
             }
         }
+    }
+
+    /// Every shape of checkpoint encodes to the exact bytes it had before the encoder was
+    /// split into parts: stores hold this format, so a refactor must not move a byte.
+    #[test]
+    fn checkpoints_keep_their_exact_bytes() {
+        let sums: Vec<(usize, u32)> = [(false, false), (true, false), (false, true), (true, true)]
+            .into_iter()
+            .map(|(multi, smoothed)| {
+                let b = encode_checkpoint(&state(multi, smoothed));
+                (b.len(), crate::sessions::journal::crc(&[&b]))
+            })
+            .collect();
+        assert_eq!(
+            sums,
+            vec![
+                (524, 3_977_300_016),
+                (608, 482_865_375),
+                (630, 213_307_201),
+                (714, 461_864_776)
+            ],
+            "the record format moved"
+        );
     }
 
     /// A checkpoint taken inside a local area (the area as it stands) round-trips.

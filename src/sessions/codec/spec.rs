@@ -30,7 +30,8 @@ byte_tags!(UpdateOrder, "unknown update order" { Sequential = 0, Joint = 1, Iter
 byte_tags!(AssociationMode, "unknown association mode" { Known = 0, Nearest = 1, Jcbb = 2 });
 byte_tags!(Linearization, "unknown linearization" { Current = 0, FirstEstimate = 1 });
 
-/// Encodes a session spec.
+/// Encodes a session spec. The order of the fields is the record format: the session's own
+/// robot, the estimator's settings, a byte of flags, then what each flag says follows.
 pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
     let SessionSpec {
         name,
@@ -55,92 +56,16 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
     e.pose(initial_pose);
     e.f64s(initial_covariance.as_slice());
     e.model(robot);
-    match signature {
-        SignatureMode::Ignore => e.u8(0),
-        SignatureMode::Label => e.u8(1),
-        SignatureMode::State { std } => {
-            e.u8(2);
-            e.f64(*std);
-        }
-    }
+    e.signature(signature);
     e.tag(update);
-    let AssociationConfig {
-        mode,
-        outlier_gate,
-        match_gate,
-        new_landmark_gate,
-    } = association;
-    e.tag(mode);
-    e.f64(*outlier_gate);
-    e.f64(*match_gate);
-    e.f64(*new_landmark_gate);
-    let LandmarkPolicy {
-        confirm_after,
-        provisional_timeout,
-        provisional_max_misses,
-        prune,
-        initiation,
-        max_landmarks,
-    } = landmarks;
-    e.u32(*confirm_after);
-    e.u64(*provisional_timeout);
-    e.u32(*provisional_max_misses);
-    match prune {
-        None => e.u8(0),
-        Some(PrunePolicy {
-            hit,
-            miss,
-            threshold,
-            max,
-        }) => {
-            e.u8(1);
-            for x in [hit, miss, threshold, max] {
-                e.f64(*x);
-            }
-        }
-    }
-    e.u64(*max_landmarks as u64);
+    e.association(association);
+    e.landmark_policy(landmarks);
+    // Fields added after the first format come after the ones before them.
     e.f64(robot.sensor.range_std_per_m);
     e.tag(linearization);
-    let mut flags = 0;
+    e.u8(flags(filter, fleet));
     if fleet.is_multi() {
-        flags |= MULTI;
-    }
-    if let Some(s) = smoother {
-        flags |= SMOOTHER | if s.on_time { ON_TIME } else { 0 };
-    }
-    if *initiation == Initiation::Tentative {
-        flags |= TENTATIVE;
-    }
-    if calibration.is_some() {
-        flags |= CALIBRATION;
-    }
-    if local_area.is_some() {
-        flags |= LOCAL_AREA;
-    }
-    e.u8(flags);
-    if fleet.is_multi() {
-        let Fleet {
-            robots,
-            reorder_window,
-        } = fleet;
-        e.f64(*reorder_window);
-        e.len(robots.len());
-        for r in robots {
-            let RobotSpec {
-                name,
-                model,
-                initial_pose,
-                initial_covariance,
-            } = r;
-            e.str(name);
-            e.pose(initial_pose);
-            e.f64s(initial_covariance.as_slice());
-            e.model(model);
-            e.f64(model.sensor.range_std_per_m);
-            e.f64(model.marker.x);
-            e.f64(model.marker.y);
-        }
+        e.fleet(fleet);
     }
     // `on_time` is in the flags.
     if let Some(SmootherConfig {
@@ -167,7 +92,107 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
     e.buf
 }
 
+/// The flags byte of a spec record: which optional parts follow it.
+fn flags(filter: &FilterConfig, fleet: &Fleet) -> u8 {
+    let mut flags = 0;
+    if fleet.is_multi() {
+        flags |= MULTI;
+    }
+    if let Some(s) = &filter.smoother {
+        flags |= SMOOTHER | if s.on_time { ON_TIME } else { 0 };
+    }
+    if filter.landmarks.initiation == Initiation::Tentative {
+        flags |= TENTATIVE;
+    }
+    if filter.calibration.is_some() {
+        flags |= CALIBRATION;
+    }
+    if filter.local_area.is_some() {
+        flags |= LOCAL_AREA;
+    }
+    flags
+}
+
 impl Enc {
+    fn signature(&mut self, signature: &SignatureMode) {
+        match signature {
+            SignatureMode::Ignore => self.u8(0),
+            SignatureMode::Label => self.u8(1),
+            SignatureMode::State { std } => {
+                self.u8(2);
+                self.f64(*std);
+            }
+        }
+    }
+
+    fn association(&mut self, association: &AssociationConfig) {
+        let AssociationConfig {
+            mode,
+            outlier_gate,
+            match_gate,
+            new_landmark_gate,
+        } = association;
+        self.tag(mode);
+        self.f64(*outlier_gate);
+        self.f64(*match_gate);
+        self.f64(*new_landmark_gate);
+    }
+
+    /// A landmark policy but its initiation (which is in the flags).
+    fn landmark_policy(&mut self, landmarks: &LandmarkPolicy) {
+        let LandmarkPolicy {
+            confirm_after,
+            provisional_timeout,
+            provisional_max_misses,
+            prune,
+            initiation: _,
+            max_landmarks,
+        } = landmarks;
+        self.u32(*confirm_after);
+        self.u64(*provisional_timeout);
+        self.u32(*provisional_max_misses);
+        match prune {
+            None => self.u8(0),
+            Some(PrunePolicy {
+                hit,
+                miss,
+                threshold,
+                max,
+            }) => {
+                self.u8(1);
+                for x in [hit, miss, threshold, max] {
+                    self.f64(*x);
+                }
+            }
+        }
+        self.u64(*max_landmarks as u64);
+    }
+
+    /// A fleet's reorder window and robots.
+    fn fleet(&mut self, fleet: &Fleet) {
+        let Fleet {
+            robots,
+            reorder_window,
+        } = fleet;
+        self.f64(*reorder_window);
+        self.len(robots.len());
+        for r in robots {
+            let RobotSpec {
+                name,
+                model,
+                initial_pose,
+                initial_covariance,
+            } = r;
+            self.str(name);
+            self.pose(initial_pose);
+            self.f64s(initial_covariance.as_slice());
+            self.model(model);
+            self.f64(model.sensor.range_std_per_m);
+            self.f64(model.marker.x);
+            self.f64(model.marker.y);
+        }
+    }
+
     /// A robot's motion model, its noise, its sensor and the sensor's region. The sensor's
     /// range-dependent noise, added later, is written after (by the callers), and a fleet
     /// robot's marker after that.
@@ -258,55 +283,21 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
     let initial_pose = d.pose()?;
     let initial_covariance = matrix3(&mut d)?;
     let mut robot = d.model()?;
-    let signature = match d.u8()? {
-        0 => SignatureMode::Ignore,
-        1 => SignatureMode::Label,
-        2 => SignatureMode::State { std: d.f64()? },
-        _ => return d.err("unknown signature mode"),
-    };
+    let signature = d.signature()?;
     let update = d.tag()?;
-    let association = AssociationConfig {
-        mode: d.tag()?,
-        outlier_gate: d.f64()?,
-        match_gate: d.f64()?,
-        new_landmark_gate: d.f64()?,
-    };
-    let confirm_after = d.u32()?;
-    let provisional_timeout = d.u64()?;
-    let provisional_max_misses = d.u32()?;
-    let prune = if d.bool()? {
-        Some(PrunePolicy {
-            hit: d.f64()?,
-            miss: d.f64()?,
-            threshold: d.f64()?,
-            max: d.f64()?,
-        })
-    } else {
-        None
-    };
-    let max_landmarks = usize::try_from(d.u64()?).unwrap_or(usize::MAX);
+    let association = d.association()?;
+    let mut landmarks = d.landmark_policy()?;
     robot.sensor.range_std_per_m = d.f64()?;
     let linearization = d.tag()?;
     let flags = d.flags(MULTI | SMOOTHER | ON_TIME | TENTATIVE | CALIBRATION | LOCAL_AREA)?;
-    let mut fleet = Fleet::default();
-    if flags & MULTI != 0 {
-        fleet.reorder_window = d.f64()?;
-        let n = d.count(100)?;
-        for _ in 0..n {
-            let name = d.str()?;
-            let initial_pose = d.pose()?;
-            let initial_covariance = matrix3(&mut d)?;
-            let mut model = d.model()?;
-            model.sensor.range_std_per_m = d.f64()?;
-            model.marker = Vector2::new(d.f64()?, d.f64()?);
-            fleet.robots.push(RobotSpec {
-                name,
-                model,
-                initial_pose,
-                initial_covariance,
-            });
-        }
+    if flags & TENTATIVE != 0 {
+        landmarks.initiation = Initiation::Tentative;
     }
+    let fleet = if flags & MULTI != 0 {
+        d.fleet()?
+    } else {
+        Fleet::default()
+    };
     let smoother = if flags & SMOOTHER != 0 {
         let keyframe_every = d.f64()?;
         let slots = usize::try_from(d.u64()?).unwrap_or(usize::MAX);
@@ -319,16 +310,9 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
         None
     };
     let calibration = if flags & CALIBRATION != 0 {
-        let three = |d: &mut Dec, what: &'static str| -> Result<[f64; 3], DecodeError> {
-            let v = d.f64s()?;
-            match v.try_into() {
-                Ok(a) => Ok(a),
-                Err(_) => d.err(what),
-            }
-        };
         Some(OdometryCalibration {
-            prior_std: three(&mut d, "calibration prior: 3 values expected")?,
-            random_walk: three(&mut d, "calibration walk: 3 values expected")?,
+            prior_std: d.three("calibration prior: 3 values expected")?,
+            random_walk: d.three("calibration walk: 3 values expected")?,
         })
     } else {
         None
@@ -349,18 +333,7 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
             update,
             linearization,
             association,
-            landmarks: LandmarkPolicy {
-                confirm_after,
-                provisional_timeout,
-                provisional_max_misses,
-                prune,
-                initiation: if flags & TENTATIVE != 0 {
-                    Initiation::Tentative
-                } else {
-                    Initiation::Provisional
-                },
-                max_landmarks,
-            },
+            landmarks,
             smoother,
             calibration,
             local_area,
@@ -370,6 +343,87 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
         initial_covariance,
     };
     Ok((spec, fleet))
+}
+
+impl Dec<'_> {
+    /// [`Enc::signature`]'s output.
+    fn signature(&mut self) -> Result<SignatureMode, DecodeError> {
+        Ok(match self.u8()? {
+            0 => SignatureMode::Ignore,
+            1 => SignatureMode::Label,
+            2 => SignatureMode::State { std: self.f64()? },
+            _ => return self.err("unknown signature mode"),
+        })
+    }
+
+    /// [`Enc::association`]'s output.
+    fn association(&mut self) -> Result<AssociationConfig, DecodeError> {
+        Ok(AssociationConfig {
+            mode: self.tag()?,
+            outlier_gate: self.f64()?,
+            match_gate: self.f64()?,
+            new_landmark_gate: self.f64()?,
+        })
+    }
+
+    /// [`Enc::landmark_policy`]'s output, its initiation provisional until the flags say.
+    fn landmark_policy(&mut self) -> Result<LandmarkPolicy, DecodeError> {
+        let confirm_after = self.u32()?;
+        let provisional_timeout = self.u64()?;
+        let provisional_max_misses = self.u32()?;
+        let prune = if self.bool()? {
+            Some(PrunePolicy {
+                hit: self.f64()?,
+                miss: self.f64()?,
+                threshold: self.f64()?,
+                max: self.f64()?,
+            })
+        } else {
+            None
+        };
+        let max_landmarks = usize::try_from(self.u64()?).unwrap_or(usize::MAX);
+        Ok(LandmarkPolicy {
+            confirm_after,
+            provisional_timeout,
+            provisional_max_misses,
+            prune,
+            initiation: Initiation::Provisional,
+            max_landmarks,
+        })
+    }
+
+    /// [`Enc::fleet`]'s output.
+    fn fleet(&mut self) -> Result<Fleet, DecodeError> {
+        let mut fleet = Fleet {
+            reorder_window: self.f64()?,
+            ..Fleet::default()
+        };
+        let n = self.count(100)?;
+        for _ in 0..n {
+            let name = self.str()?;
+            let initial_pose = self.pose()?;
+            let initial_covariance = matrix3(self)?;
+            let mut model = self.model()?;
+            model.sensor.range_std_per_m = self.f64()?;
+            model.marker = Vector2::new(self.f64()?, self.f64()?);
+            fleet.robots.push(RobotSpec {
+                name,
+                model,
+                initial_pose,
+                initial_covariance,
+            });
+        }
+        Ok(fleet)
+    }
+
+    /// Three `f64`s written by [`Enc::f64s`].
+    fn three(&mut self, what: &'static str) -> Result<[f64; 3], DecodeError> {
+        let v = self.f64s()?;
+        match v.try_into() {
+            Ok(a) => Ok(a),
+            Err(_) => self.err(what),
+        }
+    }
 }
 
 #[cfg(test)]
@@ -492,6 +546,72 @@ mod tests {
             let b = encode_spec(&spec, &Fleet::default());
             assert_eq!(decode_spec(&b).expect("decodes").0, spec);
         }
+    }
+
+    /// A spec with every optional part, encoded to the exact bytes it had before the encoder
+    /// was split into parts: the record format is what stores hold, so a refactor must not
+    /// move a byte (a change of format is a new flag or version, never a silent shift).
+    #[test]
+    fn a_full_spec_keeps_its_exact_bytes() {
+        let mut robot = RobotModel {
+            motion: MotionModel::Ackermann(AckermannGeometry {
+                wheelbase: 2.5,
+                encoder_offset: 0.1,
+            }),
+            ..RobotModel::default()
+        };
+        robot.sensor.range_std_per_m = 0.02;
+        robot.region.max_range = 30.0;
+        let spec = SessionSpec {
+            name: Some("full".into()),
+            filter: FilterConfig {
+                signature: SignatureMode::State { std: 0.2 },
+                update: UpdateOrder::Joint,
+                linearization: Linearization::FirstEstimate,
+                association: AssociationConfig {
+                    mode: AssociationMode::Jcbb,
+                    ..AssociationConfig::default()
+                },
+                landmarks: LandmarkPolicy {
+                    prune: Some(PrunePolicy::default()),
+                    initiation: Initiation::Tentative,
+                    confirm_after: 5,
+                    ..LandmarkPolicy::default()
+                },
+                smoother: Some(SmootherConfig {
+                    keyframe_every: 0.5,
+                    slots: 3,
+                    on_time: true,
+                }),
+                calibration: Some(OdometryCalibration::default()),
+                local_area: Some(LocalAreaConfig {
+                    cell: 12.0,
+                    margin: Some(40.0),
+                }),
+            },
+            robot,
+            initial_pose: Pose2::new(1.0, 2.0, 0.5),
+            initial_covariance: Matrix3::identity() * 0.01,
+        };
+        let fleet = Fleet {
+            robots: vec![RobotSpec {
+                name: "r2".into(),
+                model: RobotModel {
+                    marker: Vector2::new(0.1, -0.2),
+                    ..robot
+                },
+                initial_pose: Pose2::new(3.0, -1.0, 0.2),
+                initial_covariance: Matrix3::identity() * 0.5,
+            }],
+            reorder_window: 0.25,
+        };
+        let bytes = encode_spec(&spec, &fleet);
+        assert_eq!(
+            (bytes.len(), crate::sessions::journal::crc(&[&bytes])),
+            (845, 770_227_571),
+            "the record format moved"
+        );
+        assert_eq!(decode_spec(&bytes).expect("decodes"), (spec, fleet));
     }
 
     #[test]
