@@ -257,42 +257,7 @@ pub async fn run(
         stopped(server_stopped).await
     }));
 
-    let scheme = if options.server.tls.is_some() {
-        "https"
-    } else {
-        "http"
-    };
-    // The robots post over loopback, whatever address the server listens on; a browser opens
-    // a wildcard address as localhost.
-    let local = crate::server::loopback_for(addr);
-    let base = if addr.ip().is_unspecified() {
-        format!("{scheme}://localhost:{}", addr.port())
-    } else {
-        format!("{scheme}://{addr}")
-    };
-    match &options.dashboard_token {
-        None => println!("slamd demo: dashboard at {base}/ (API at {base}/v1/sessions)"),
-        Some(t) => println!(
-            "slamd demo: dashboard at {base}/#token={t} (API at {base}/v1/sessions, bearer tokens required)"
-        ),
-    }
-    println!(
-        "{} simulated robot(s) at {}x real time; Ctrl-C to stop",
-        options.robots, options.speed
-    );
-
-    let http = match &options.server.tls {
-        None => reqwest::Client::new(),
-        Some(identity) => reqwest::Client::builder()
-            .use_preconfigured_tls(identity.pinned_client_config())
-            .build()
-            .map_err(std::io::Error::other)?,
-    };
-    let client = SlamClient::with_client(http, format!("{scheme}://{local}"));
-    let client = match &options.robot_token {
-        None => client,
-        Some(t) => client.with_token(t.clone()),
-    };
+    let client = announce_and_connect(addr, &options)?;
     let tally = Arc::new(Tally::default());
     let (stop_robots, robots_stopped) = watch::channel(false);
     let mut tasks = tokio::task::JoinSet::new();
@@ -341,6 +306,48 @@ pub async fn run(
         summary.steps, summary.batches, summary.sessions_created, summary.errors
     );
     Ok(summary)
+}
+
+/// Prints where the dashboard is and returns the client the robots post with: over loopback,
+/// whatever address the server listens on, with the robots' token if there is one.
+fn announce_and_connect(addr: SocketAddr, options: &DemoOptions) -> Result<SlamClient, DemoError> {
+    let scheme = if options.server.tls.is_some() {
+        "https"
+    } else {
+        "http"
+    };
+    // The robots post over loopback, whatever address the server listens on; a browser opens
+    // a wildcard address as localhost.
+    let local = crate::server::loopback_for(addr);
+    let base = if addr.ip().is_unspecified() {
+        format!("{scheme}://localhost:{}", addr.port())
+    } else {
+        format!("{scheme}://{addr}")
+    };
+    match &options.dashboard_token {
+        None => println!("slamd demo: dashboard at {base}/ (API at {base}/v1/sessions)"),
+        Some(t) => println!(
+            "slamd demo: dashboard at {base}/#token={t} (API at {base}/v1/sessions, bearer tokens required)"
+        ),
+    }
+    println!(
+        "{} simulated robot(s) at {}x real time; Ctrl-C to stop",
+        options.robots, options.speed
+    );
+
+    let http = match &options.server.tls {
+        None => reqwest::Client::new(),
+        Some(identity) => reqwest::Client::builder()
+            .use_preconfigured_tls(identity.pinned_client_config())
+            .build()
+            .map_err(std::io::Error::other)?,
+    };
+    let client = SlamClient::with_client(http, format!("{scheme}://{local}"));
+    let client = match &options.robot_token {
+        None => client,
+        Some(t) => client.with_token(t.clone()),
+    };
+    Ok(client)
 }
 
 /// Completes once `rx` reads `true` (or its sender is gone).

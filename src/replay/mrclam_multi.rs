@@ -376,6 +376,12 @@ pub async fn run(
             .map_err(|e| file_err(&png, e))?;
         wrote = format!("{wrote}, {}", png.display());
     }
+    print_summary(&report, &wrote);
+    Ok(())
+}
+
+/// The fleet replay's summary and its per-robot table, as the README shows them.
+fn print_summary(report: &MultiReport, wrote: &str) {
     println!(
         "fleet of {} robots: {} batches in {:.1} s (server {:.0} ms in the filter); landmark RMSE {} m; wrote {wrote}\n",
         report.robots.len(),
@@ -401,5 +407,4 @@ pub async fn run(
         opt(report.landmark_rmse),
         opt(report.single_landmark_rmse_mean)
     );
-    Ok(())
 }

@@ -110,6 +110,34 @@ pub enum ImportError {
     CounterOverflow,
 }
 
+/// Checks a state's names: valid, and unique among the landmarks and among the provisional
+/// features. With tentative initiation every provisional feature is a landmark of the state (the
+/// same name, tracked until confirmed); otherwise the two lists are disjoint.
+fn check_names(f: &FilterSnapshot, tentative: bool) -> Result<(), ImportError> {
+    let mut landmarks = HashSet::new();
+    for id in f.landmarks.iter().map(|l| &l.id) {
+        if !crate::slam::is_valid_landmark_name(id) {
+            return Err(ImportError::InvalidLandmarkName);
+        }
+        if !landmarks.insert(id.as_str()) {
+            return Err(ImportError::LandmarkTwice(id.clone()));
+        }
+    }
+    let mut provisional = HashSet::new();
+    for id in f.provisional.iter().map(|p| &p.id) {
+        if !crate::slam::is_valid_landmark_name(id) {
+            return Err(ImportError::InvalidLandmarkName);
+        }
+        if !provisional.insert(id.as_str()) {
+            return Err(ImportError::LandmarkTwice(id.clone()));
+        }
+        if landmarks.contains(id.as_str()) != tentative {
+            return Err(ImportError::ProvisionalMisplaced(id.clone()));
+        }
+    }
+    Ok(())
+}
+
 impl Checkpoint {
     /// Checks an imported state against the spec it comes with: shapes, finite numbers, a
     /// non-negative covariance diagonal, valid and unique names, the spec's map limit, and an
@@ -126,31 +154,8 @@ impl Checkpoint {
                 limit,
             });
         }
-        // Names are unique among the landmarks and among the provisional features. With
-        // tentative initiation every provisional feature is a landmark of the state (the same
-        // name, tracked until confirmed); otherwise the two lists are disjoint.
         let tentative = spec.filter.landmarks.initiation == crate::slam::Initiation::Tentative;
-        let mut landmarks = HashSet::new();
-        for id in f.landmarks.iter().map(|l| &l.id) {
-            if !crate::slam::is_valid_landmark_name(id) {
-                return Err(ImportError::InvalidLandmarkName);
-            }
-            if !landmarks.insert(id.as_str()) {
-                return Err(ImportError::LandmarkTwice(id.clone()));
-            }
-        }
-        let mut provisional = HashSet::new();
-        for id in f.provisional.iter().map(|p| &p.id) {
-            if !crate::slam::is_valid_landmark_name(id) {
-                return Err(ImportError::InvalidLandmarkName);
-            }
-            if !provisional.insert(id.as_str()) {
-                return Err(ImportError::LandmarkTwice(id.clone()));
-            }
-            if landmarks.contains(id.as_str()) != tentative {
-                return Err(ImportError::ProvisionalMisplaced(id.clone()));
-            }
-        }
+        check_names(f, tentative)?;
         let models = spec.robot_models(fleet);
         let filter = EkfSlam::restore(spec.filter.clone(), &models, f.clone())
             .map_err(ImportError::Filter)?;
