@@ -18,6 +18,8 @@
 //! - [`load`]: `slamd load`, concurrent sessions over HTTP against an echo baseline.
 //! - [`replay`]: `slamd replay`, recorded datasets (MRCLAM) through the API, scored against
 //!   ground truth.
+
+#![warn(missing_docs)]
 pub mod cli;
 pub mod client;
 pub mod demo;

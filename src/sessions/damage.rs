@@ -6,6 +6,7 @@ use super::codec::DecodeError;
 
 /// One problem with a stored session's records.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[allow(missing_docs)] // a variant's fields are the values its message names
 pub enum Damage {
     /// The spec row's checksum does not match.
     #[error("the session's spec fails its checksum")]

@@ -7,6 +7,7 @@ use super::store::StoreError;
 
 /// Why a sessions-layer call did nothing.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[allow(missing_docs)] // a variant's fields are the values its message names
 pub enum SessionError {
     /// No session has this id (or it was deleted).
     #[error("no session with id {0}")]

@@ -114,6 +114,7 @@ impl Fleet {
 
 /// Why a spec cannot make a session.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[allow(missing_docs)] // a variant's fields are the values its message names
 pub enum SpecError {
     /// A scalar setting is out of its domain.
     #[error("{0}")]

@@ -30,8 +30,9 @@ pub struct CitySpec {
     pub setback: f64,
     /// The sensor's range \[m\].
     pub max_range: f64,
-    /// Speed \[m/s\] and time step \[s\].
+    /// Speed \[m/s\].
     pub speed: f64,
+    /// Time step \[s\].
     pub dt: f64,
     /// Steps driven.
     pub steps: usize,
@@ -59,7 +60,9 @@ impl Default for CitySpec {
 /// One step of the drive: the commanded control, the true pose after it and the scan.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CityStep {
+    /// The commanded control (the robot moved by a noisy version of it).
     pub control: Control,
+    /// The true pose after the control.
     pub truth: Pose2,
     /// `(landmark index, range, bearing)` of every landmark in range, nearest first.
     pub sightings: Vec<(usize, f64, f64)>,
@@ -86,8 +89,11 @@ impl CityStep {
 /// A generated city and drive.
 #[derive(Debug, Clone, PartialEq)]
 pub struct City {
+    /// Every landmark's true position, in index order.
     pub landmarks: Vec<Vector2<f64>>,
+    /// The true (and known) start pose.
     pub start: Pose2,
+    /// The drive, step by step.
     pub steps: Vec<CityStep>,
 }
 

@@ -63,9 +63,12 @@ pub enum SignatureMode {
     Ignore,
     /// A label that must match for association (a barcode, a class id).
     Label,
-    /// A third landmark state component observed directly with noise `std` (the book's
-    /// `s` in eq. 10.6); the state is then `3 + 3N`.
-    State { std: f64 },
+    /// A third landmark state component observed directly (the book's `s` in eq. 10.6); the
+    /// state is then `3 + 3N`.
+    State {
+        /// The signature's measurement noise σ.
+        std: f64,
+    },
 }
 
 /// Gates and modes for association and outlier rejection.

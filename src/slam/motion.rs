@@ -53,18 +53,35 @@ pub struct AckermannGeometry {
 /// One control input, in the form its model expects.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub enum Control {
-    /// `v` [m/s] and `w` [rad/s] held for `dt` \[s\].
-    Velocity { v: f64, w: f64, dt: f64 },
-    /// First rotation, translation, second rotation [rad, m, rad]; `dt` \[s\] is the time the
-    /// motion took (it scales the per-second pose noise).
-    Odometry {
-        rot1: f64,
-        trans: f64,
-        rot2: f64,
+    /// A translational and a rotational velocity held for a time.
+    Velocity {
+        /// Translational velocity \[m/s\].
+        v: f64,
+        /// Rotational velocity \[rad/s\].
+        w: f64,
+        /// How long both were held \[s\].
         dt: f64,
     },
-    /// Encoder speed [m/s] and steering angle \[rad\] held for `dt` \[s\].
-    Ackermann { speed: f64, steer: f64, dt: f64 },
+    /// A rotation, a translation and a second rotation, as wheel odometry reports them.
+    Odometry {
+        /// First rotation \[rad\].
+        rot1: f64,
+        /// Translation \[m\].
+        trans: f64,
+        /// Second rotation \[rad\].
+        rot2: f64,
+        /// The time the motion took \[s\] (it scales the per-second pose noise).
+        dt: f64,
+    },
+    /// A car's encoder speed and steering angle held for a time.
+    Ackermann {
+        /// Encoder speed \[m/s\].
+        speed: f64,
+        /// Steering angle \[rad\].
+        steer: f64,
+        /// How long both were held \[s\].
+        dt: f64,
+    },
 }
 
 impl Control {
@@ -163,6 +180,7 @@ impl Control {
 
 /// Why a control cannot be applied.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[allow(missing_docs)] // a variant's fields are the values its message names
 pub enum MotionError {
     /// The control's kind differs from the session's model.
     #[error("a {control} control was given to a {model} motion model")]

@@ -88,9 +88,11 @@ pub enum Decision {
     Match(usize),
     /// No landmark still free lies inside its new-landmark gate: a new feature.
     New,
-    /// A free landmark lies between its match and new-landmark gates, the closest at
-    /// Mahalanobis distance `nis`: dropped.
-    Ambiguous { nis: f64 },
+    /// A free landmark lies between its match and new-landmark gates: dropped.
+    Ambiguous {
+        /// The closest such landmark's squared Mahalanobis distance.
+        nis: f64,
+    },
     /// The step's work budget ran out before it was decided: dropped
     /// ([`RejectReason::AssociationBudget`]).
     OverBudget,

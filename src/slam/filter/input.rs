@@ -22,6 +22,7 @@ pub fn is_valid_landmark_name(name: &str) -> bool {
 
 /// Input that cannot be applied; nothing was changed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[allow(missing_docs)] // a variant's fields are the values its message names
 pub enum InputError {
     /// The control is malformed or of the wrong kind.
     #[error(transparent)]

@@ -124,6 +124,7 @@ pub struct FilterSnapshot {
 
 /// Why a [`FilterSnapshot`] cannot be restored with a configuration.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[allow(missing_docs)] // a variant's fields are the values its message names
 pub enum SnapshotError {
     /// The mean's length does not fit the landmark list.
     #[error("mean has {got} components; the map needs {want}")]

@@ -98,8 +98,9 @@ pub(crate) struct LocalArea {
 /// bit as the one it was taken of (see [`super::FilterSnapshot::local_area`]).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct LocalAreaSnapshot {
-    /// The full state at entry: its mean and the lower triangle of P column by column.
+    /// The full state's mean at entry.
     pub full_mean: Vec<f64>,
+    /// The full state's covariance at entry: its lower triangle column by column.
     pub full_covariance_lower: Vec<f64>,
     /// Every landmark's metadata in full order.
     pub full_landmarks: Vec<Landmark>,
@@ -111,9 +112,11 @@ pub struct LocalAreaSnapshot {
     pub origin: Vec<Option<usize>>,
     /// Per active landmark, its full slot (`None`: joined since).
     pub slot_origin: Vec<Option<usize>>,
-    /// `Φ` column-major (`origin.len() × entry_rows.len()`), `ψ` column-major, `θ`.
+    /// `Φ`, column-major (`origin.len() × entry_rows.len()`).
     pub phi: Vec<f64>,
+    /// `ψ`, column-major.
     pub psi: Vec<f64>,
+    /// `θ`.
     pub theta: Vec<f64>,
     /// Centre of the cell.
     pub center: [f64; 2],
