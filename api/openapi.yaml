@@ -63,6 +63,43 @@ paths:
       - {}
       - bearer: []
       - access_token: []
+  /v1/admin/drain:
+    post:
+      tags:
+      - ops
+      summary: |-
+        Drains this node: no new sessions, no takeovers, its sessions handed to the other nodes
+        (see `sessions/registry/drain.rs`). Answered at once; the handover goes on in the
+        background (`/healthz`: `store.draining`, `store.owned`).
+      operationId: drain
+      responses:
+        '202':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/DrainDto'
+        '401':
+          description: 'unauthorized: no token, or an unknown one'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: 'forbidden: an admin token is needed'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '429':
+          description: rate_limited (see Retry-After), or a quota such as too_many_sessions
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
   /v1/sessions:
     get:
       tags:
@@ -1677,6 +1714,20 @@ components:
           type: integer
           format: int64
           description: Session version.
+          minimum: 0
+    DrainDto:
+      type: object
+      description: What `POST /v1/admin/drain` answers.
+      required:
+      - draining
+      - sessions
+      properties:
+        draining:
+          type: boolean
+          description: 'Whether the node is draining (false: a node of one, with nothing to hand over to).'
+        sessions:
+          type: integer
+          description: Sessions it held when the drain began; `/healthz` shows how many it still owns.
           minimum: 0
     EllipseDto:
       type: object
@@ -3369,6 +3420,11 @@ components:
       - reachable
       - owned
       properties:
+        draining:
+          type: boolean
+          description: |-
+            Whether the node is draining (`POST /v1/admin/drain`, SIGTERM): it creates no
+            sessions and hands its own to the other nodes.
         node:
           type:
           - string

@@ -10,6 +10,9 @@
 //! - [`interop`]: sessions as Foxglove well-known schema messages, MCAP files, TUM
 //!   trajectories and the live Foxglove WebSocket endpoint, for the field's tools.
 //!   Translation only.
+//! - [`cluster`]: several nodes over one PostgreSQL store: the one decision whether a request
+//!   is answered here or forwarded to the node holding its session, the cluster-wide
+//!   listing, the drain request.
 //! - [`cli`]: the serving options of `slamd serve` and `slamd demo`, the `--config` file, and
 //!   `slamd healthcheck`.
 //! - [`client`]: a typed reqwest client over the same DTOs (tests, tools, load drivers).
@@ -20,6 +23,7 @@
 //!   ground truth.
 pub mod cli;
 pub mod client;
+pub mod cluster;
 pub mod demo;
 pub mod http;
 pub mod interop;

@@ -110,10 +110,12 @@ impl ServerConfig {
             }
             Storage::Postgres(pg) => {
                 let store = crate::sessions::postgres::PgStore::open(pg)?;
+                let cluster = crate::cluster::Cluster::of(&store);
                 let registry = Registry::open_shared(self.limits, Arc::new(store))?;
                 Ok(AppState::new(Arc::new(registry), self.settings())
                     .with_access(self.access())
-                    .with_cors_origins(self.cors_origins.clone()))
+                    .with_cors_origins(self.cors_origins.clone())
+                    .with_cluster(cluster))
             }
         }
     }
@@ -256,6 +258,16 @@ pub async fn serve_state_with(
     let drained = serve_connections(listener, tls, app, policy, async move {
         shutdown.await;
         let _ = signalled_tx.send(tokio::time::Instant::now());
+        if state.cluster.is_some() {
+            // Still serving (forwarding to the new owners) while the sessions move.
+            let handover = state.registry.drain();
+            if tokio::time::timeout(policy.shutdown_grace, handover)
+                .await
+                .is_err()
+            {
+                tracing::warn!("the drain did not finish within the shutdown grace; the rest are checkpointed and released at shutdown");
+            }
+        }
         tracing::info!("shutting down");
         state.begin_shutdown();
     })

@@ -482,9 +482,28 @@ fn presented(req: &Request) -> Result<Option<String>, &'static str> {
     }
 }
 
+/// The caller's credentials as an `Authorization` value, however they were presented (the
+/// header, or `?access_token=` lifted off the query): what a request forwarded to another
+/// node carries (never a credential of the node's own).
+pub(crate) fn credentials(
+    headers: &axum::http::HeaderMap,
+    extensions: &axum::http::Extensions,
+) -> Option<HeaderValue> {
+    if let Some(h) = headers.get(header::AUTHORIZATION) {
+        return Some(h.clone());
+    }
+    extensions
+        .get::<QueryToken>()
+        .and_then(|QueryToken(t)| HeaderValue::from_str(&format!("Bearer {t}")).ok())
+        .map(|mut v| {
+            v.set_sensitive(true);
+            v
+        })
+}
+
 /// The role a request needs.
 fn needed(method: &Method, path: &str) -> Role {
-    if path == "/metrics" {
+    if path == "/metrics" || path.starts_with("/v1/admin/") {
         Role::Admin
     } else if matches!(*method, Method::GET | Method::HEAD) {
         Role::Read

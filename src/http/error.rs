@@ -6,7 +6,7 @@ use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 
 use super::dto::Problem;
-use crate::sessions::SessionError;
+use crate::sessions::{SessionError, StoreError};
 use crate::slam::{InputError, MotionError};
 
 /// The problem+json media type.
@@ -255,7 +255,9 @@ impl From<SessionError> for ApiError {
             SessionError::NotFound(_) => {
                 Self::new(StatusCode::NOT_FOUND, "session_not_found", detail)
             }
-            SessionError::TooManySessions { .. } | SessionError::TooManyOwnerSessions { .. } => {
+            SessionError::TooManySessions { .. }
+            | SessionError::TooManyOwnerSessions { .. }
+            | SessionError::Storage(StoreError::OwnerQuota { .. }) => {
                 Self::new(StatusCode::TOO_MANY_REQUESTS, "too_many_sessions", detail)
             }
             SessionError::Spec(SpecError::InvalidConfig(_)) => Self::invalid_config(detail),

@@ -74,6 +74,7 @@ pub async fn healthz(State(app): State<AppState>) -> Json<Health> {
                     reachable: h.reachable,
                     owned: h.owned,
                     node: h.node,
+                    draining: app.registry.is_draining(),
                 }
             }),
     })

@@ -93,6 +93,9 @@ pub struct AppState {
     pub access: auth::Access,
     /// Origins whose pages may call the API (CORS); the default is none.
     pub cors_origins: policy::CorsOrigins,
+    /// The other nodes, with a shared store: requests for their sessions are forwarded
+    /// ([`crate::cluster`]). `None`: every session is this node's.
+    pub cluster: Option<Arc<crate::cluster::Cluster>>,
 }
 
 impl AppState {
@@ -105,7 +108,14 @@ impl AppState {
             shutdown: Arc::new(watch::channel(false).0),
             access: auth::Access::default(),
             cors_origins: policy::CorsOrigins::default(),
+            cluster: None,
         }
+    }
+
+    /// The same state forwarding requests for other nodes' sessions to them (a shared store).
+    pub fn with_cluster(mut self, cluster: Option<crate::cluster::Cluster>) -> Self {
+        self.cluster = cluster.map(Arc::new);
+        self
     }
 
     /// The same state with these tokens and rate limit.
@@ -186,8 +196,15 @@ pub fn router(state: AppState) -> Router {
             get(robots::get_robot_trajectory),
         )
         .route("/v1/sessions/{id}/events", get(stream::events))
+        .route("/v1/admin/drain", post(crate::cluster::drain))
         .route("/openapi.yaml", get(openapi_yaml))
         .merge(dashboard::routes())
+        // Here or on the node that holds the session: after authentication (the caller's
+        // scope is known), labelled by route like every other request.
+        .route_layer(middleware::from_fn_with_state(
+            state.clone(),
+            crate::cluster::route,
+        ))
         .route_layer(middleware::from_fn(metrics::label_route))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)

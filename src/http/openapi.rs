@@ -24,6 +24,7 @@ row-major nested arrays. Errors are application/problem+json with a stable snake
     paths(
         handlers::healthz,
         handlers::metrics,
+        crate::cluster::drain,
         handlers::create_session,
         handlers::list_sessions,
         handlers::get_session,

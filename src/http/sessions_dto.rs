@@ -127,6 +127,10 @@ pub struct StoreHealthDto {
     pub owned: usize,
     /// This node's `--node-id`.
     pub node: Option<String>,
+    /// Whether the node is draining (`POST /v1/admin/drain`, SIGTERM): it creates no
+    /// sessions and hands its own to the other nodes.
+    #[serde(default)]
+    pub draining: bool,
 }
 
 /// The `data` of an SSE `batch` event (its `id` is `version`).

@@ -16,6 +16,7 @@ use super::storage::SessionStore;
 use super::store::{Store, StoreConfig, StoreError};
 use crate::slam::{FilterStats, RejectReason};
 
+mod drain;
 mod takeover;
 
 /// A session's id.
@@ -244,6 +245,8 @@ pub struct Registry {
     takeovers: tokio::sync::Notify,
     /// What the start found, with a store.
     recovery: Option<RecoveryReport>,
+    /// Set by [`Registry::drain`]: no new sessions, no takeovers; owned sessions handed over.
+    draining: std::sync::atomic::AtomicBool,
 }
 
 /// Releases a reserved creation slot (and the owner's).
@@ -323,6 +326,7 @@ impl Registry {
     pub fn open_shared(limits: Limits, store: Arc<dyn SessionStore>) -> Result<Self, StoreError> {
         let t0 = Instant::now();
         let counters = Arc::new(Counters::with_memory_limit(limits.max_memory));
+        store.limit_owner_sessions(limits.max_sessions_per_owner);
         let (sessions, failed, report) =
             super::recovery::recover_all(&store, limits, &counters, t0)?;
         Ok(Self::recovered(
@@ -349,6 +353,7 @@ impl Registry {
             embedded: None,
             takeovers: tokio::sync::Notify::new(),
             recovery: Some(report),
+            draining: std::sync::atomic::AtomicBool::new(false),
         }
     }
 
@@ -546,6 +551,7 @@ impl Registry {
         s: Arc<Session>,
         checkpoint: Option<&Checkpoint>,
     ) -> Result<Arc<Session>, SessionError> {
+        self.refuse_if_draining()?;
         let _slot = {
             let map = self.sessions.read().unwrap_or_else(PoisonError::into_inner);
             let mut by_owner = self

@@ -212,6 +212,21 @@ pub trait SessionStore: Send + Sync + std::fmt::Debug {
         Ok(None)
     }
 
+    /// Every stored session of `owner` (`None`: every session) and where it is, oldest
+    /// first (the cluster-wide listing; a backend of one node stores nothing elsewhere).
+    fn placements(&self, _owner: Option<&str>) -> Result<Vec<(SessionId, Located)>, StoreError> {
+        Ok(Vec::new())
+    }
+
+    /// The secret the nodes of a cluster mark forwarded requests with (shared backends).
+    fn forwarding_key(&self) -> Option<String> {
+        None
+    }
+
+    /// Counts `max_sessions_per_owner` over every node sharing the backend, in the creation's
+    /// transaction ([`StoreError::OwnerQuota`]). The embedded store's one node counts them.
+    fn limit_owner_sessions(&self, _max: usize) {}
+
     /// Stored sessions but `held` (those in memory here) that no node holds a live lease on,
     /// or that this node claimed and has not recovered yet (the takeover sweep).
     fn lapsed(&self, _held: &[SessionId]) -> Result<Vec<SessionId>, StoreError> {

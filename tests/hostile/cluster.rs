@@ -5,7 +5,8 @@
 //! acknowledged seq is there, none half-applied, and every state equals an uninterrupted
 //! library run. `CLUSTER_CYCLES` sets the number of cycles (3 by default; docs/scale-out.md
 //! has the twenty-cycle command). A node stopped (SIGSTOP) past its lease and continued has
-//! its late write refused, and nothing of it is visible.
+//! its late write refused, and nothing of it is visible; once it has dropped its stale copy,
+//! it forwards requests for the session to the new owner.
 
 use crate::support;
 
@@ -358,24 +359,27 @@ async fn a_node_paused_past_its_lease_cannot_write_when_it_wakes() {
     reference.advance(&inputs, 9).await;
     let got = cb.get_state(&id, Some(4003)).await.expect("state");
     assert_same_state(&got, &reference.state(), "after the pause");
-    // And a does not serve its stale copy.
-    let e = eventually_refused(&ca, &id).await;
-    assert_eq!(e.code(), Some("storage_unavailable"));
+    // And a does not serve its stale copy: once it has dropped it, it forwards to b.
+    let through_a = eventually_served(&ca, &id).await;
+    assert_same_state(&through_a, &reference.state(), "through the woken node");
     for n in [&mut a, &mut b] {
         let _ = n.child.kill();
         let _ = n.child.wait();
     }
 }
 
-async fn eventually_refused(c: &SlamClient, id: &str) -> slamd::client::ClientError {
+/// The state through `c` once it answers (a woken node first refuses with 503 until it has
+/// dropped its stale copy, then forwards to the new owner); never a stale copy.
+async fn eventually_served(c: &SlamClient, id: &str) -> StateResponse {
     let t0 = Instant::now();
     loop {
-        match c.get_state(id, None).await {
-            Err(e) => return e,
-            Ok(_) => {
+        match c.get_state(id, Some(4003)).await {
+            Ok(s) => return s,
+            Err(e) => {
+                assert_eq!(e.code(), Some("storage_unavailable"), "{e:?}");
                 assert!(
-                    t0.elapsed() < Duration::from_secs(5),
-                    "the paused node still serves its copy"
+                    t0.elapsed() < Duration::from_secs(10),
+                    "the woken node never forwarded"
                 );
                 tokio::time::sleep(Duration::from_millis(20)).await;
             }

@@ -202,6 +202,40 @@ pub(super) async fn locate(
     }))
 }
 
+/// Every stored session of `owner` (every session: `None`) and where it is, oldest first:
+/// the cluster-wide listing.
+pub(super) async fn placements(
+    c: &mut Client,
+    owner: Option<&str>,
+) -> Result<Vec<(SessionId, Located)>, tokio_postgres::Error> {
+    let rows = c
+        .query(
+            "SELECT s.id, s.owner, l.node, coalesce(l.expires_at > now(), false), n.advertise
+             FROM slamd_sessions s
+             LEFT JOIN slamd_leases l ON l.session = s.id
+             LEFT JOIN slamd_nodes n ON n.id = l.node
+             WHERE $1::text IS NULL OR s.owner = $1
+             ORDER BY s.created_at, s.id",
+            &[&owner],
+        )
+        .await?;
+    Ok(rows
+        .into_iter()
+        .filter_map(|r| {
+            let id = SessionId::from_slice(&r.get::<_, Vec<u8>>(0)).ok()?;
+            Some((
+                id,
+                Located {
+                    owner: r.get(1),
+                    node: r.get(2),
+                    live: r.get(3),
+                    advertise: r.get(4),
+                },
+            ))
+        })
+        .collect())
+}
+
 /// The renewal loop: every third of the TTL, until the store closes.
 pub(super) async fn keep(shared: std::sync::Arc<Shared>) {
     let every = shared.ttl / 3;

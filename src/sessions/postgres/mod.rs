@@ -127,6 +127,10 @@ pub(crate) struct Shared {
     reachable: AtomicBool,
     closed: AtomicBool,
     counters: StoreCounters,
+    /// The cluster's forwarding key (`slamd_cluster`), read at open.
+    forwarding_key: std::sync::OnceLock<String>,
+    /// Most sessions of one owner over the whole cluster (`usize::MAX`: none).
+    owner_quota: std::sync::atomic::AtomicUsize,
 }
 
 impl Shared {
@@ -276,15 +280,18 @@ impl PgStore {
             reachable: AtomicBool::new(false),
             closed: AtomicBool::new(false),
             counters: StoreCounters::default(),
+            forwarding_key: std::sync::OnceLock::new(),
+            owner_quota: std::sync::atomic::AtomicUsize::new(usize::MAX),
         });
         let handle = runtime.handle().clone();
         let s = shared.clone();
         let opened = bridge(&handle, async move {
             let mut g = s.client().await?;
             let c = g.as_mut().expect("connected");
-            schema::migrate(c)
+            let key = schema::migrate(c)
                 .await
                 .map_err(|e| StoreError::Unavailable(format!("PostgreSQL store schema: {e}")))?;
+            let _ = s.forwarding_key.set(key);
             lease::renew(c, &s, &[]).await.map_err(unavailable)?;
             Ok(())
         });
@@ -454,6 +461,7 @@ impl SessionStore for PgStore {
         let spec = codec::encode_spec(spec, fleet);
         let crc = i64::from(writer::session_crc(&id, created_at, &spec, owner));
         let checkpoint = checkpoint.map(|c| CheckpointRecord::new(c, c.trajectory.iter(), 0));
+        let quota = self.shared.owner_quota.load(Ordering::Relaxed);
         self.submit(
             id,
             Write::Create {
@@ -461,6 +469,7 @@ impl SessionStore for PgStore {
                 spec,
                 crc,
                 owner: owner.map(str::to_string),
+                quota: i64::try_from(quota).ok(),
                 checkpoint,
             },
         )
@@ -676,6 +685,19 @@ impl SessionStore for PgStore {
     fn locate(&self, id: &SessionId) -> Result<Option<Located>, StoreError> {
         let (s, id) = (self.shared.clone(), *id);
         self.block(async move { on_control!(&s, |c| lease::locate(c, &id)) })
+    }
+
+    fn placements(&self, owner: Option<&str>) -> Result<Vec<(SessionId, Located)>, StoreError> {
+        let (s, owner) = (self.shared.clone(), owner.map(str::to_string));
+        self.block(async move { on_control!(&s, |c| lease::placements(c, owner.as_deref())) })
+    }
+
+    fn forwarding_key(&self) -> Option<String> {
+        self.shared.forwarding_key.get().cloned()
+    }
+
+    fn limit_owner_sessions(&self, max: usize) {
+        self.shared.owner_quota.store(max, Ordering::Relaxed);
     }
 
     fn lapsed(&self, held: &[SessionId]) -> Result<Vec<SessionId>, StoreError> {

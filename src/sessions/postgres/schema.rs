@@ -12,6 +12,9 @@ const SCHEMA_LOCK: i64 = 0x5_1a3d;
 /// The tables. Ids are the 16 bytes of the session's UUID; times are the database's clock.
 const TABLES: &str = "
 CREATE TABLE IF NOT EXISTS slamd_meta (key text PRIMARY KEY, value bigint NOT NULL);
+CREATE TABLE IF NOT EXISTS slamd_cluster (
+    id integer PRIMARY KEY CHECK (id = 1),
+    forwarding_key text NOT NULL);
 CREATE TABLE IF NOT EXISTS slamd_nodes (
     id text PRIMARY KEY,
     advertise text,
@@ -67,8 +70,9 @@ pub enum SchemaError {
     },
 }
 
-/// Creates the tables if missing and checks the schema version.
-pub async fn migrate(client: &mut Client) -> Result<(), SchemaError> {
+/// Creates the tables if missing and checks the schema version; returns the cluster's
+/// forwarding key (made by the first node that starts: see [`crate::cluster`]).
+pub async fn migrate(client: &mut Client) -> Result<String, SchemaError> {
     let tx = client.transaction().await?;
     tx.execute("SELECT pg_advisory_xact_lock($1)", &[&SCHEMA_LOCK])
         .await?;
@@ -91,6 +95,23 @@ pub async fn migrate(client: &mut Client) -> Result<(), SchemaError> {
         Some(v) if v == SCHEMA_VERSION => {}
         Some(found) => return Err(SchemaError::Other { found }),
     }
+    tx.execute(
+        "INSERT INTO slamd_cluster (id, forwarding_key) VALUES (1, $1) ON CONFLICT (id) DO NOTHING",
+        &[&new_key()],
+    )
+    .await?;
+    let key: String = tx
+        .query_one("SELECT forwarding_key FROM slamd_cluster WHERE id = 1", &[])
+        .await?
+        .get(0);
     tx.commit().await?;
-    Ok(())
+    Ok(key)
+}
+
+/// 32 bytes of the OS's random source, in hex.
+fn new_key() -> String {
+    use rand::RngCore;
+    let mut b = [0u8; 32];
+    rand::rngs::OsRng.fill_bytes(&mut b);
+    b.iter().map(|x| format!("{x:02x}")).collect()
 }

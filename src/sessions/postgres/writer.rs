@@ -33,6 +33,8 @@ pub(super) enum Write {
         spec: Vec<u8>,
         crc: i64,
         owner: Option<String>,
+        /// Most sessions `owner` may have over the whole cluster (`None`: no limit).
+        quota: Option<i64>,
         checkpoint: Option<CheckpointRecord>,
     },
     /// A checkpoint; the log and trajectory before the older kept one go.
@@ -222,6 +224,19 @@ async fn transact(
             out.push(Err(StoreError::Fenced { id: job.id }));
             continue;
         }
+        if let Write::Create {
+            owner: Some(owner),
+            quota: Some(limit),
+            ..
+        } = &job.write
+        {
+            if owner_full(&tx, owner, *limit).await? {
+                out.push(Err(StoreError::OwnerQuota {
+                    limit: usize::try_from(*limit).unwrap_or(usize::MAX),
+                }));
+                continue;
+            }
+        }
         out.push(Ok(()));
         match &job.write {
             Write::Batch { n, body, crc } => {
@@ -236,6 +251,7 @@ async fn transact(
                 crc,
                 owner,
                 checkpoint,
+                ..
             } => {
                 batches.flush(&tx).await?;
                 tx.execute(
@@ -264,6 +280,32 @@ async fn transact(
     tx.commit().await?;
     Ok(out)
 }
+
+/// Whether `owner` already has `limit` sessions, cluster-wide. The advisory lock (held to the
+/// end of the transaction) serialises the creations of one owner on every node, so two nodes
+/// cannot both see room for the last one.
+async fn owner_full(
+    tx: &Transaction<'_>,
+    owner: &str,
+    limit: i64,
+) -> Result<bool, tokio_postgres::Error> {
+    tx.execute(
+        "SELECT pg_advisory_xact_lock($1::int4, hashtext($2))",
+        &[&OWNER_LOCK, &owner],
+    )
+    .await?;
+    let n: i64 = tx
+        .query_one(
+            "SELECT count(*) FROM slamd_sessions WHERE owner = $1",
+            &[&owner],
+        )
+        .await?
+        .get(0);
+    Ok(n >= limit)
+}
+
+/// The first key of the per-owner advisory locks (any constant of our own).
+const OWNER_LOCK: i32 = 0x51a4;
 
 /// Stores a checkpoint in parts of at most `chunk` bytes with its trajectory segment, and
 /// keeps the two newest checkpoints and the log after the older one.

@@ -25,7 +25,7 @@ impl Registry {
             .unwrap_or_else(PoisonError::into_inner)
             .remove(id);
         if let Some(s) = gone {
-            s.begin_delete();
+            s.begin_move();
             s.finish_delete();
             tracing::warn!(session = %id,
                 "another node took this session over (this node's lease lapsed); dropped from memory here, its new owner serves it");
@@ -58,6 +58,9 @@ impl Registry {
                 at.advertise
                     .as_deref()
                     .map_or(String::new(), |u| format!(" ({u})"))
+            )),
+            _ if self.is_draining() => busy(format!(
+                "this node is draining; session {id} is being taken over by another node; retry shortly"
             )),
             _ => {
                 self.takeovers.notify_one();
@@ -93,6 +96,9 @@ impl Registry {
                 return;
             }
         };
+        if self.is_draining() {
+            return;
+        }
         for id in lapsed {
             let here = self
                 .sessions

@@ -16,7 +16,7 @@ impl Session {
     /// flushes a multi-robot session's queue.
     pub(super) fn admit(&self, steps: &[StepInput], flush: bool) -> Result<u64, SessionError> {
         if self.deleted.load(Ordering::SeqCst) {
-            return Err(SessionError::NotFound(self.id.to_string()));
+            return Err(self.gone());
         }
         let st = self.lock()?;
         let empty = steps.is_empty() && !(flush && st.ordering.is_stamped());

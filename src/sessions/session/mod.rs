@@ -79,6 +79,9 @@ pub struct Session {
     counters: Arc<Counters>,
     /// Set on delete so queued batches are refused.
     deleted: AtomicBool,
+    /// Set with `deleted` when the session moves to another node (drained, or taken over
+    /// there): queued batches are then refused with a retryable 503, not as not found.
+    moved: AtomicBool,
     /// Where batches are logged before they are applied; `None` keeps the session in memory.
     store: Option<Arc<dyn SessionStore>>,
     /// Bytes this session counts in the server's memory budget (see [`super::memory`]).
@@ -205,6 +208,7 @@ impl Session {
             events: EventHub::new(limits.event_replay),
             counters,
             deleted: AtomicBool::new(false),
+            moved: AtomicBool::new(false),
             store,
             charged: std::sync::atomic::AtomicU64::new(0),
             owner: None,
@@ -252,6 +256,25 @@ impl Session {
     /// Refuses batches from now on; false if it already was.
     pub(crate) fn begin_delete(&self) -> bool {
         !self.deleted.swap(true, Ordering::SeqCst)
+    }
+
+    /// [`Session::begin_delete`] for a session that moves to another node: what is queued
+    /// for it here is refused as retryable ([`Session::gone`]).
+    pub(crate) fn begin_move(&self) {
+        self.moved.store(true, Ordering::SeqCst);
+        self.deleted.store(true, Ordering::SeqCst);
+    }
+
+    /// Why a batch for a deleted (or moved) session is refused.
+    pub(super) fn gone(&self) -> SessionError {
+        if self.moved.load(Ordering::SeqCst) {
+            SessionError::Storage(super::StoreError::Unavailable(format!(
+                "session {} moved to another node; retry",
+                self.id
+            )))
+        } else {
+            SessionError::NotFound(self.id.to_string())
+        }
     }
 
     /// Undoes [`Session::begin_delete`] when the store could not delete the data.
@@ -453,7 +476,7 @@ impl Session {
     /// A failed log write: the batch was not applied. (Deleted meanwhile: not found.)
     fn storage_error(&self, e: super::StoreError) -> SessionError {
         if self.deleted.load(Ordering::SeqCst) {
-            SessionError::NotFound(self.id.to_string())
+            self.gone()
         } else {
             SessionError::Storage(e)
         }

@@ -245,6 +245,13 @@ pub enum StoreError {
         /// The session.
         id: SessionId,
     },
+    /// A shared backend counted the owner's sessions over every node and found no room
+    /// (`max_sessions_per_owner`); nothing was written.
+    #[error("this owner already has {limit} sessions across the cluster (the per-owner limit)")]
+    OwnerQuota {
+        /// The limit.
+        limit: usize,
+    },
     /// The data directory or database cannot be opened.
     #[error("cannot open the data directory {}: {reason}", path.display())]
     Open {

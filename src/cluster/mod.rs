@@ -1,0 +1,238 @@
+//! Several nodes over one shared store (`--store postgres://…`, issue #20): any node answers
+//! any request. The one place that decides whether a request is answered here or by another
+//! node is [`route`], a middleware on the API's routes (the handlers do not know of it):
+//!
+//! - a request for a session this node holds is answered here;
+//! - a request for a session another *live* node holds (its lease unexpired, its
+//!   `--advertise` URL known) is forwarded there ([`forward`]), streamed both ways;
+//! - anything else (no such session, a session outside the caller's scope, one whose owner's
+//!   lease lapsed) goes to the handler, which answers 404 or a retryable 503 and wakes the
+//!   takeover, as on one node;
+//! - `GET /v1/sessions` lists the caller's sessions of the whole cluster ([`list`]).
+//!
+//! # Why forwarding keeps the edge rules and the tokens
+//!
+//! The receiving node runs its whole edge first — `Host`, `Origin`, CORS, the token, its role
+//! and rate — exactly as for a session of its own. The forwarded request then carries the
+//! caller's `Authorization` (a `?access_token=` as the header), never a credential of the
+//! node's, so the owner authenticates and scopes it again, as if the caller had come to it
+//! directly; the `Host` sent is the owner's own (from its `--advertise` URL), which passes
+//! its `Host` rule as any direct request to it does, and no `Origin` is sent (the receiver
+//! enforced it; a request without `Origin` is what every non-browser client sends). So a
+//! forwarded request can do nothing its caller could not do by calling the owner itself.
+//!
+//! Forwarded requests are marked with the cluster's forwarding key (a secret made by the
+//! first node and kept in the database, `slamd_cluster`; see [`Cluster::take_marker`]). The
+//! mark grants nothing: it only tells the owner not to forward the request again (loop
+//! protection: a session that moved meanwhile is answered with a retryable 503) and to list
+//! only its own sessions. A mark without the right key is removed and ignored.
+
+mod forward;
+mod list;
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::extract::{MatchedPath, Request, State};
+use axum::http::{HeaderName, HeaderValue, Method, StatusCode};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use crate::http::auth::Caller;
+use crate::http::{ApiError, AppState};
+use crate::sessions::storage::SessionStore;
+use crate::sessions::{Scope, SessionId};
+
+/// The header a forwarded request carries the cluster's forwarding key in.
+pub const FORWARDED: HeaderName = HeaderName::from_static("x-slamd-forwarded");
+
+/// What a node needs to forward requests to the others.
+#[derive(Debug)]
+pub struct Cluster {
+    /// Node-to-node requests (no overall timeout: event streams last).
+    http: reqwest::Client,
+    /// The cluster's forwarding key.
+    key: HeaderValue,
+    /// This node's id.
+    node: String,
+    /// The lease TTL: how often a forwarded request checks that its owner still lives.
+    ttl: Duration,
+}
+
+impl Cluster {
+    /// The cluster of a shared store; `None` for a store of one node.
+    pub fn of(store: &dyn SessionStore) -> Option<Self> {
+        if !store.shared() {
+            return None;
+        }
+        let mut key = HeaderValue::from_str(&store.forwarding_key()?).ok()?;
+        key.set_sensitive(true);
+        let ttl = store.lease_ttl().unwrap_or(Duration::from_secs(5));
+        let http = reqwest::Client::builder()
+            .connect_timeout(ttl.max(Duration::from_secs(1)))
+            .pool_idle_timeout(Duration::from_secs(30))
+            .build()
+            .ok()?;
+        Some(Self {
+            http,
+            key,
+            node: store.node()?.to_string(),
+            ttl,
+        })
+    }
+
+    /// Removes the forwarding mark from `req`; true when it carried the cluster's key (a
+    /// request another node forwarded). Compared in constant time.
+    fn take_marker(&self, req: &mut Request) -> bool {
+        let marked = {
+            let mut all = req.headers().get_all(FORWARDED).iter();
+            match (all.next(), all.next()) {
+                (Some(v), None) => same(v.as_bytes(), self.key.as_bytes()),
+                _ => false,
+            }
+        };
+        req.headers_mut().remove(FORWARDED);
+        marked
+    }
+}
+
+/// Whether `a == b`, in time independent of where they differ.
+fn same(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |d, (x, y)| d | (x ^ y)) == 0
+}
+
+/// The session a route template names (`/v1/sessions/{id}…`), when the id parses.
+fn session_of(template: &str, path: &str) -> Option<SessionId> {
+    if !template.starts_with("/v1/sessions/{id}") {
+        return None;
+    }
+    path.split('/').nth(3)?.parse().ok()
+}
+
+/// Middleware on the API's routes: answered here, or by the node that holds the session
+/// (see the module docs).
+pub async fn route(
+    State(app): State<AppState>,
+    template: Option<MatchedPath>,
+    mut req: Request,
+    next: Next,
+) -> Response {
+    let Some(cluster) = app.cluster.clone() else {
+        return next.run(req).await;
+    };
+    if cluster.take_marker(&mut req) {
+        return next.run(req).await;
+    }
+    let Some(template) = template else {
+        return next.run(req).await;
+    };
+    let caller = req.extensions().get::<Caller>().cloned();
+    let scope = caller.as_ref().map_or(Scope::All, Caller::scope);
+    if template.as_str() == "/v1/sessions" && req.method() == Method::GET {
+        return list::cluster_wide(&cluster, &app, &scope, req, next).await;
+    }
+    let Some(id) = session_of(template.as_str(), req.uri().path()) else {
+        return next.run(req).await;
+    };
+    if app.registry.holds(&id) {
+        return next.run(req).await;
+    }
+    let Some(store) = app.registry.durable_store().cloned() else {
+        return next.run(req).await;
+    };
+    let located = tokio::task::spawn_blocking(move || store.locate(&id)).await;
+    let Ok(Ok(Some(at))) = located else {
+        return next.run(req).await;
+    };
+    match (at.node, at.advertise) {
+        (Some(node), Some(url))
+            if at.live && node != cluster.node && scope.sees(at.owner.as_deref()) =>
+        {
+            forward::send(&cluster, &app, req, id, node, url).await
+        }
+        _ => next.run(req).await,
+    }
+}
+
+/// A retryable 503 (the caller sends the request again, to this node or another).
+fn unavailable(detail: String) -> Response {
+    let mut res = ApiError::new(
+        StatusCode::SERVICE_UNAVAILABLE,
+        "storage_unavailable",
+        detail,
+    )
+    .into_response();
+    res.headers_mut().insert(
+        axum::http::header::RETRY_AFTER,
+        HeaderValue::from_static("1"),
+    );
+    res
+}
+
+/// What `POST /v1/admin/drain` answers.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub struct DrainDto {
+    /// Whether the node is draining (false: a node of one, with nothing to hand over to).
+    pub draining: bool,
+    /// Sessions it held when the drain began; `/healthz` shows how many it still owns.
+    pub sessions: usize,
+}
+
+/// Drains this node: no new sessions, no takeovers, its sessions handed to the other nodes
+/// (see `sessions/registry/drain.rs`). Answered at once; the handover goes on in the
+/// background (`/healthz`: `store.draining`, `store.owned`).
+#[utoipa::path(post, path = "/v1/admin/drain", tag = "ops",
+    responses((status = 202, body = DrainDto),
+              (status = 403, description = "forbidden: an admin token is needed", body = crate::http::dto::Problem, content_type = "application/problem+json")))]
+pub async fn drain(State(app): State<AppState>) -> Response {
+    let sessions = app.registry.len();
+    let shared = app.cluster.is_some();
+    if shared {
+        let registry: Arc<_> = app.registry.clone();
+        tokio::spawn(async move { registry.drain().await });
+    }
+    (
+        StatusCode::ACCEPTED,
+        Json(DrainDto {
+            draining: shared,
+            sessions,
+        }),
+    )
+        .into_response()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_session_routes_name_a_session() {
+        let id = uuid::Uuid::new_v4();
+        let path = format!("/v1/sessions/{id}/steps");
+        assert_eq!(session_of("/v1/sessions/{id}/steps", &path), Some(id));
+        assert_eq!(
+            session_of(
+                "/v1/sessions/{id}/robots/{robot}/pose",
+                &format!("/v1/sessions/{id}/robots/r1/pose")
+            ),
+            Some(id)
+        );
+        assert_eq!(
+            session_of("/v1/sessions/import", "/v1/sessions/import"),
+            None
+        );
+        assert_eq!(session_of("/v1/sessions/{id}", "/v1/sessions/nope"), None);
+        assert_eq!(session_of("/healthz", "/healthz"), None);
+    }
+
+    #[test]
+    fn keys_compare_whole() {
+        assert!(same(b"abc", b"abc"));
+        assert!(!same(b"abc", b"abd"));
+        assert!(!same(b"abc", b"ab"));
+        assert!(!same(b"", b"a"));
+    }
+}
