@@ -189,7 +189,7 @@ pub struct DrainDto {
               (status = 403, description = "forbidden: an admin token is needed", body = crate::http::dto::Problem, content_type = "application/problem+json")))]
 pub async fn drain(State(app): State<AppState>) -> Response {
     let sessions = app.registry.len();
-    let shared = app.cluster.is_some();
+    let shared = app.registry.begin_drain();
     if shared {
         let registry: Arc<_> = app.registry.clone();
         tokio::spawn(async move { registry.drain().await });

@@ -28,15 +28,15 @@ const PER_BATCH: usize = 3;
 const BATCHES: usize = 2000;
 const NODES: [&str; 3] = ["a", "b", "c"];
 
-fn free_port() -> u16 {
+pub(crate) fn free_port() -> u16 {
     let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
     l.local_addr().expect("addr").port()
 }
 
 /// A running node.
-struct Node {
-    name: &'static str,
-    child: Child,
+pub(crate) struct Node {
+    pub(crate) name: &'static str,
+    pub(crate) child: Child,
 }
 
 /// A test that fails part-way leaves no node running (one paused by SIGSTOP is continued first,
@@ -50,7 +50,7 @@ impl Drop for Node {
     }
 }
 
-fn client(port: u16) -> SlamClient {
+pub(crate) fn client(port: u16) -> SlamClient {
     SlamClient::with_client(
         reqwest::Client::builder()
             .timeout(Duration::from_secs(10))
@@ -61,6 +61,17 @@ fn client(port: u16) -> SlamClient {
 }
 
 async fn launch(dir: &TempDir, url: &str, name: &'static str, port: u16) -> Node {
+    launch_with(dir, url, name, port, &[]).await
+}
+
+/// [`launch`] with more `serve` flags (a tokens file, limits).
+pub(crate) async fn launch_with(
+    dir: &TempDir,
+    url: &str,
+    name: &'static str,
+    port: u16,
+    extra: &[&str],
+) -> Node {
     let log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -71,6 +82,7 @@ async fn launch(dir: &TempDir, url: &str, name: &'static str, port: u16) -> Node
         .args(["--store", url, "--node-id", name, "--lease-ttl", "1"])
         .args(["--advertise", &format!("http://127.0.0.1:{port}")])
         .args(["--snapshot-every", "5"])
+        .args(extra)
         .env("RUST_LOG", "slamd=info")
         .current_dir(dir.path())
         .stdout(Stdio::null())
@@ -80,6 +92,7 @@ async fn launch(dir: &TempDir, url: &str, name: &'static str, port: u16) -> Node
     let mut n = Node { name, child };
     let c = client(port);
     let t0 = Instant::now();
+    // `/healthz` is public: it answers with or without a tokens file.
     while c.health().await.is_err() {
         if let Ok(Some(status)) = n.child.try_wait() {
             let log =
@@ -97,7 +110,7 @@ async fn launch(dir: &TempDir, url: &str, name: &'static str, port: u16) -> Node
 }
 
 /// The session through whichever node serves it (after a takeover, within a few seconds).
-async fn served(ports: &[u16], id: &str) -> (usize, SessionInfo) {
+pub(crate) async fn served(ports: &[u16], id: &str) -> (usize, SessionInfo) {
     let t0 = Instant::now();
     loop {
         for (i, p) in ports.iter().enumerate() {
@@ -114,7 +127,7 @@ async fn served(ports: &[u16], id: &str) -> (usize, SessionInfo) {
 }
 
 /// The node holding the most live leases.
-async fn busiest(db: &PgFixture) -> String {
+pub(crate) async fn busiest(db: &PgFixture) -> String {
     let c = db.client().await;
     let row = c
         .query_one(
@@ -128,7 +141,7 @@ async fn busiest(db: &PgFixture) -> String {
 }
 
 /// Sessions whose live lease `node` holds.
-async fn owned_by(db: &PgFixture, node: &str) -> HashSet<Vec<u8>> {
+pub(crate) async fn owned_by(db: &PgFixture, node: &str) -> HashSet<Vec<u8>> {
     let c = db.client().await;
     c.query(
         "SELECT session FROM slamd_leases WHERE node = $1 AND expires_at > now()",

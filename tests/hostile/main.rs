@@ -17,6 +17,9 @@
 //!   acknowledged is lost, no batch is half-applied (was `tests/crash.rs`).
 //! - [`cluster`]: three nodes over PostgreSQL, the busiest SIGKILLed each cycle; a node paused
 //!   past its lease (issue #20).
+//! - [`cluster_forward`]: requests through a node that does not hold the session (forwarded:
+//!   bodies, ETags, SSE, tokens, a forged mark), the cluster-wide list and quota, a drain
+//!   under load (issue #20).
 
 #[path = "../support/mod.rs"]
 mod support;
@@ -25,6 +28,7 @@ mod bin;
 
 mod association;
 mod cluster;
+mod cluster_forward;
 mod crash;
 mod foxglove;
 mod http;

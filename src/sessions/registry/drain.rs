@@ -40,6 +40,18 @@ impl Registry {
                 .contains_key(id)
     }
 
+    /// Marks the node draining (no creations, no takeovers), before [`Registry::drain`]
+    /// hands its sessions over; false with a store of one node (nothing to hand over to).
+    pub fn begin_drain(&self) -> bool {
+        if self.shared_store().is_none() {
+            return false;
+        }
+        if !self.draining.swap(true, Ordering::SeqCst) {
+            tracing::info!("draining: no new sessions here; handing this node's sessions over");
+        }
+        true
+    }
+
     /// Hands every session of this node to the others (see the module docs); returns how
     /// many. Only with a shared store; the embedded store has no other node (0). Idempotent:
     /// a second call hands over what the first left (none, unless it failed part-way).
@@ -47,9 +59,7 @@ impl Registry {
         let Some(store) = self.shared_store().cloned() else {
             return 0;
         };
-        if !self.draining.swap(true, Ordering::SeqCst) {
-            tracing::info!("draining: no new sessions here; handing this node's sessions over");
-        }
+        self.begin_drain();
         let mut moved = 0;
         loop {
             let next = {
