@@ -72,6 +72,7 @@ pub(super) async fn send(
     let answer = tokio::select! {
         r = out.send() => r,
         () = owner_lapses(app, id, &node, cluster.ttl) => {
+            cluster.forget(&id);
             return unavailable(format!(
                 "node {node} ({base}), which holds session {id}, stopped answering and its lease lapsed; retry"
             ));
@@ -80,6 +81,7 @@ pub(super) async fn send(
     match answer {
         Ok(r) => relay(r, app),
         Err(e) => {
+            cluster.forget(&id);
             tracing::warn!(session = %id, %node, url = %base, error = %e, "a forwarded request found no answer");
             unavailable(format!(
                 "node {node} ({base}), which holds session {id}, did not answer; retry"

@@ -30,8 +30,9 @@
 mod forward;
 mod list;
 
+use std::collections::HashMap;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use axum::extract::{MatchedPath, Request, State};
 use axum::http::{HeaderName, HeaderValue, Method, StatusCode};
@@ -60,6 +61,8 @@ pub struct Cluster {
     node: String,
     /// The lease TTL: how often a forwarded request checks that its owner still lives.
     ttl: Duration,
+    /// Where other nodes' sessions were lately ([`Cluster::place_of`]).
+    places: std::sync::Mutex<HashMap<SessionId, Place>>,
 }
 
 impl Cluster {
@@ -81,6 +84,7 @@ impl Cluster {
             key,
             node: store.node()?.to_string(),
             ttl,
+            places: std::sync::Mutex::default(),
         })
     }
 
@@ -140,20 +144,78 @@ pub async fn route(
     if app.registry.holds(&id) {
         return next.run(req).await;
     }
-    let Some(store) = app.registry.durable_store().cloned() else {
-        return next.run(req).await;
-    };
-    let located = tokio::task::spawn_blocking(move || store.locate(&id)).await;
-    let Ok(Ok(Some(at))) = located else {
-        return next.run(req).await;
-    };
-    match (at.node, at.advertise) {
-        (Some(node), Some(url))
-            if at.live && node != cluster.node && scope.sees(at.owner.as_deref()) =>
-        {
-            forward::send(&cluster, &app, req, id, node, url).await
+    match cluster.place_of(&app, id).await {
+        Some(p) if scope.sees(p.owner.as_deref()) => {
+            forward::send(&cluster, &app, req, id, p.node, p.url).await
         }
         _ => next.run(req).await,
+    }
+}
+
+/// Where a session another live node holds is, as [`Cluster::place_of`] found it.
+#[derive(Debug, Clone)]
+struct Place {
+    /// The session's owner (the token's), for the caller's scope.
+    owner: Option<String>,
+    /// The node that holds it.
+    node: String,
+    /// Its `--advertise` URL.
+    url: String,
+    /// Until when this is taken as true without asking the store again.
+    until: Instant,
+}
+
+/// Places remembered at most this many; older ones are dropped first.
+const PLACES: usize = 4096;
+
+impl Cluster {
+    /// The live node other than this one that holds session `id`, from the store, or as
+    /// remembered for a third of the lease TTL (at most 1 s): a place that went stale
+    /// meanwhile sends the request to a node that no longer holds the session, which answers
+    /// a retryable 503 without forwarding it again, or to a node that is gone ([`forward`]
+    /// forgets the place then).
+    async fn place_of(&self, app: &AppState, id: SessionId) -> Option<Place> {
+        let now = Instant::now();
+        if let Some(p) = self.places().get(&id).filter(|p| p.until > now) {
+            return Some(p.clone());
+        }
+        let store = app.registry.durable_store().cloned()?;
+        let at = tokio::task::spawn_blocking(move || store.locate(&id))
+            .await
+            .ok()?
+            .ok()??;
+        let place = match (at.node, at.advertise) {
+            (Some(node), Some(url)) if at.live && node != self.node => Place {
+                owner: at.owner,
+                node,
+                url,
+                until: now + (self.ttl / 3).min(Duration::from_secs(1)),
+            },
+            _ => {
+                self.forget(&id);
+                return None;
+            }
+        };
+        let mut places = self.places();
+        if places.len() >= PLACES {
+            places.retain(|_, p| p.until > now);
+            if places.len() >= PLACES {
+                places.clear();
+            }
+        }
+        places.insert(id, place.clone());
+        Some(place)
+    }
+
+    /// Forgets where session `id` was (its node did not answer).
+    fn forget(&self, id: &SessionId) {
+        self.places().remove(id);
+    }
+
+    fn places(&self) -> std::sync::MutexGuard<'_, HashMap<SessionId, Place>> {
+        self.places
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 }
 
