@@ -255,6 +255,21 @@ async fn the_session_list_and_the_per_owner_quota_span_the_cluster() {
         let e = c.create_session(&config(0)).await.unwrap_err();
         assert_eq!(e.code(), Some("too_many_sessions"), "{e:?}");
     }
+    let rows = db.client().await;
+    let count = |sql: &'static str| {
+        let rows = &rows;
+        async move {
+            rows.query_one(sql, &[])
+                .await
+                .expect("count")
+                .get::<_, i64>(0)
+        }
+    };
+    assert_eq!(
+        count("SELECT count(*) FROM slamd_leases").await,
+        count("SELECT count(*) FROM slamd_sessions").await,
+        "a refused creation leaves no lease behind"
+    );
     // Deleting one (held by b, through a: forwarded) makes room again.
     alice[0].delete_session(&mine[1]).await.expect("delete");
     alice[0]
@@ -307,6 +322,8 @@ async fn a_node_drained_under_load_hands_its_sessions_over_losing_nothing() {
     let stop = Arc::new(AtomicBool::new(false));
     let refusals: Arc<Mutex<Vec<String>>> = Arc::default();
     let answered = Arc::new(AtomicU64::new(0));
+    // Nodes the clients no longer send to (a load balancer's health check).
+    let down: Arc<Mutex<Vec<usize>>> = Arc::default();
     let mut tasks = Vec::new();
     for (k, id) in ids.iter().enumerate() {
         let (id, inputs, acked, stop, ports) = (
@@ -316,12 +333,15 @@ async fn a_node_drained_under_load_hands_its_sessions_over_losing_nothing() {
             stop.clone(),
             ports.clone(),
         );
-        let (refusals, answered) = (refusals.clone(), answered.clone());
+        let (refusals, answered, down) = (refusals.clone(), answered.clone(), down.clone());
         tasks.push(tokio::spawn(async move {
             let mut rng = TestRng::seeded(k as u64 + 11);
             let mut n = 0;
             while !stop.load(Ordering::SeqCst) && n < BATCHES {
-                let node = (rng.next().abs() * 3.0) as usize % 3;
+                let mut node = (rng.next().abs() * 3.0) as usize % 3;
+                while down.lock().unwrap().contains(&node) {
+                    node = (node + 1) % 3;
+                }
                 match client(ports[node]).post_steps(&id, &inputs[k][n]).await {
                     Ok(r) => {
                         acked[k].fetch_max(r.seq.unwrap_or(0), Ordering::SeqCst);
@@ -375,7 +395,27 @@ async fn a_node_drained_under_load_hands_its_sessions_over_losing_nothing() {
         "a draining node creates nothing"
     );
     // The load goes on through every node, a included (it forwards).
-    tokio::time::sleep(Duration::from_millis(1500)).await;
+    tokio::time::sleep(Duration::from_millis(1000)).await;
+    // SIGTERM drains too: b's sessions go to c (a, draining, takes none) while b still
+    // answers, then b stops.
+    down.lock().unwrap().push(1);
+    let t1 = Instant::now();
+    let pid = nodes[1].child.id().to_string();
+    assert!(std::process::Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .expect("kill")
+        .success());
+    let status = nodes[1].child.wait().expect("b stops");
+    assert!(
+        status.success(),
+        "b stopped cleanly after SIGTERM: {status}"
+    );
+    println!(
+        "SIGTERM: b drained and stopped in {:.0} ms",
+        t1.elapsed().as_secs_f64() * 1e3
+    );
+    tokio::time::sleep(Duration::from_millis(1000)).await;
     stop.store(true, Ordering::SeqCst);
     for t in tasks {
         t.await.expect("client task");
@@ -387,6 +427,7 @@ async fn a_node_drained_under_load_hands_its_sessions_over_losing_nothing() {
         "batches were acknowledged after the drain"
     );
     assert!(owned_by(&db, "a").await.is_empty(), "a holds no lease");
+    assert!(owned_by(&db, "b").await.is_empty(), "b holds no lease");
     for (k, id) in ids.iter().enumerate() {
         let (on, info) = served(&ports, id).await;
         let seq = info.seq.unwrap_or(0);

@@ -462,7 +462,7 @@ impl SessionStore for PgStore {
         let crc = i64::from(writer::session_crc(&id, created_at, &spec, owner));
         let checkpoint = checkpoint.map(|c| CheckpointRecord::new(c, c.trajectory.iter(), 0));
         let quota = self.shared.owner_quota.load(Ordering::Relaxed);
-        self.submit(
+        let created = self.submit(
             id,
             Write::Create {
                 created_at,
@@ -472,7 +472,11 @@ impl SessionStore for PgStore {
                 quota: i64::try_from(quota).ok(),
                 checkpoint,
             },
-        )
+        );
+        if let Err(StoreError::OwnerQuota { .. }) = created {
+            self.shared.owned().remove(&id);
+        }
+        created
     }
 
     fn log_batch(

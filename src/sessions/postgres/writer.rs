@@ -231,6 +231,9 @@ async fn transact(
         } = &job.write
         {
             if owner_full(&tx, owner, *limit).await? {
+                // The lease claimed for it goes too: there is no session to own.
+                tx.execute("DELETE FROM slamd_leases WHERE session = $1", &[&key])
+                    .await?;
                 out.push(Err(StoreError::OwnerQuota {
                     limit: usize::try_from(*limit).unwrap_or(usize::MAX),
                 }));
