@@ -41,6 +41,7 @@ class Client:
     ROUTES: List[Tuple[str, str]] = [
         ("GET", "/healthz"),
         ("GET", "/metrics"),
+        ("POST", "/v1/admin/drain"),
         ("GET", "/openapi.yaml"),
         ("POST", "/v1/sessions"),
         ("GET", "/v1/sessions"),
@@ -181,6 +182,11 @@ class Client:
     def metrics(self) -> str:
         """``GET /metrics``: Prometheus text (admin tokens only, with a tokens file)."""
         return self.request("GET", "/metrics")[2].decode()
+
+    def drain(self) -> Json:
+        """``POST /v1/admin/drain`` (admin): a node of a cluster hands its sessions to the
+        others; ``{"draining": …, "sessions": …}`` at once, ``health()["store"]`` follows it."""
+        return self._json("POST", "/v1/admin/drain")
 
     def openapi(self) -> str:
         """``GET /openapi.yaml``: the API's contract."""
