@@ -1,6 +1,7 @@
 //! Three real `slamd serve --store postgres://…` processes on one database (issue #20), four
-//! clients posting through random nodes (a node that does not hold a session answers a
-//! retryable 503, and the client tries another). Each cycle SIGKILLs the node that owns the
+//! clients posting through random nodes (a node that does not hold a session forwards the
+//! request to its owner; while the session moves it answers a retryable 503, and the client
+//! tries again). Each cycle SIGKILLs the node that owns the
 //! most sessions: its sessions move to the others once its leases lapse, and afterwards every
 //! acknowledged seq is there, none half-applied, and every state equals an uninterrupted
 //! library run. `CLUSTER_CYCLES` sets the number of cycles (3 by default; docs/scale-out.md

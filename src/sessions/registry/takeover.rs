@@ -132,10 +132,22 @@ impl Registry {
                     store.release(&id);
                     return;
                 }
-                self.sessions
-                    .write()
-                    .unwrap_or_else(PoisonError::into_inner)
-                    .insert(id, s);
+                {
+                    // Checked under the lock the drain takes its sessions out under: a
+                    // session is either drained or never inserted.
+                    let mut map = self
+                        .sessions
+                        .write()
+                        .unwrap_or_else(PoisonError::into_inner);
+                    if !self.is_draining() {
+                        map.insert(id, s.clone());
+                    }
+                }
+                if self.is_draining() && !self.holds(&id) {
+                    s.uncharge();
+                    store.release(&id);
+                    return;
+                }
                 tracing::info!(session = %id, ms = t0.elapsed().as_secs_f64() * 1e3,
                     "session taken over (its owner's lease lapsed)");
             }
