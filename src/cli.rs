@@ -64,6 +64,16 @@ pub struct ServeArgs {
     /// `http://10.0.0.5:8080`. Default: `http://` and --addr.
     #[arg(long, env = "SLAMD_ADVERTISE", value_name = "URL", requires = "store")]
     pub advertise: Option<String>,
+    /// PEM certificate(s) of the authority other nodes' `https://` `--advertise` URLs chain
+    /// to (`--store`): requests forwarded to them check it. Without it, forwarding speaks
+    /// `http://` only.
+    #[arg(
+        long,
+        env = "SLAMD_CLUSTER_CA",
+        value_name = "FILE",
+        requires = "store"
+    )]
+    pub cluster_ca: Option<PathBuf>,
     /// Seconds a node's lease on its sessions lasts without renewal (`--store`): after a crash
     /// its sessions move to other nodes within about this long.
     #[arg(long, env = "SLAMD_LEASE_TTL", default_value_t = 5.0)]
@@ -225,8 +235,12 @@ impl ServeArgs {
             }
             _ => None,
         };
+        if let Some(ca) = &self.cluster_ca {
+            crate::server::tls::read_certificates(ca).map_err(|e| format!("--cluster-ca: {e}"))?;
+        }
         Ok(ServerConfig {
             tls,
+            cluster_ca: self.cluster_ca.clone(),
             connections,
             cors_origins: CorsOrigins::parse(&self.cors_origins)?,
             tokens,

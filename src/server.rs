@@ -58,6 +58,8 @@ pub struct ServerConfig {
     pub cors_origins: CorsOrigins,
     /// The certificate and key to serve TLS with; `None`: plain HTTP.
     pub tls: Option<TlsIdentity>,
+    /// `--cluster-ca`: the authority other nodes' `https://` advertise URLs chain to.
+    pub cluster_ca: Option<std::path::PathBuf>,
 }
 
 impl Default for ServerConfig {
@@ -73,6 +75,7 @@ impl Default for ServerConfig {
             connections: ConnectionPolicy::default(),
             cors_origins: CorsOrigins::default(),
             tls: None,
+            cluster_ca: None,
         }
     }
 }
@@ -109,8 +112,13 @@ impl ServerConfig {
                     .with_cors_origins(self.cors_origins.clone()))
             }
             Storage::Postgres(pg) => {
+                let roots = match &self.cluster_ca {
+                    Some(ca) => tls::read_certificates(ca)
+                        .map_err(|e| StoreError::Unavailable(format!("--cluster-ca: {e}")))?,
+                    None => Vec::new(),
+                };
                 let store = crate::sessions::postgres::PgStore::open(pg)?;
-                let cluster = crate::cluster::Cluster::of(&store);
+                let cluster = crate::cluster::Cluster::of(&store, roots);
                 let registry = Registry::open_shared(self.limits, Arc::new(store))?;
                 Ok(AppState::new(Arc::new(registry), self.settings())
                     .with_access(self.access())

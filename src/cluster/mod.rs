@@ -66,15 +66,31 @@ pub struct Cluster {
 }
 
 impl Cluster {
-    /// The cluster of a shared store; `None` for a store of one node.
-    pub fn of(store: &dyn SessionStore) -> Option<Self> {
+    /// The cluster of a shared store; `None` for a store of one node. `roots`
+    /// (`--cluster-ca`): the authorities other nodes' `https://` advertise URLs chain to.
+    pub fn of(
+        store: &dyn SessionStore,
+        roots: Vec<rustls::pki_types::CertificateDer<'static>>,
+    ) -> Option<Self> {
         if !store.shared() {
             return None;
         }
         let mut key = HeaderValue::from_str(&store.forwarding_key()?).ok()?;
         key.set_sensitive(true);
         let ttl = store.lease_ttl().unwrap_or(Duration::from_secs(5));
+        let mut trusted = rustls::RootCertStore::empty();
+        for c in roots {
+            if let Err(e) = trusted.add(c) {
+                tracing::warn!(error = %e, "a --cluster-ca certificate is not usable; skipped");
+            }
+        }
+        let tls = rustls::ClientConfig::builder_with_provider(crate::server::tls::provider())
+            .with_safe_default_protocol_versions()
+            .ok()?
+            .with_root_certificates(trusted)
+            .with_no_client_auth();
         let http = reqwest::Client::builder()
+            .use_preconfigured_tls(tls)
             .connect_timeout(ttl.max(Duration::from_secs(1)))
             .pool_idle_timeout(Duration::from_secs(30))
             .build()

@@ -73,6 +73,24 @@ pub(crate) async fn launch_with(
     port: u16,
     extra: &[&str],
 ) -> Node {
+    launch_probed(dir, url, name, port, extra, client(port)).await
+}
+
+/// [`launch_with`], waiting for `probe` to get an answer from `/healthz` (a TLS node).
+pub(crate) async fn launch_probed(
+    dir: &TempDir,
+    url: &str,
+    name: &'static str,
+    port: u16,
+    extra: &[&str],
+    probe: SlamClient,
+) -> Node {
+    let advertise = format!("http://127.0.0.1:{port}");
+    let advertise = if extra.contains(&"--advertise") {
+        Vec::new()
+    } else {
+        vec!["--advertise", advertise.as_str()]
+    };
     let log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -81,7 +99,7 @@ pub(crate) async fn launch_with(
     let child = Command::new(env!("CARGO_BIN_EXE_slamd"))
         .args(["serve", "--addr", &format!("127.0.0.1:{port}")])
         .args(["--store", url, "--node-id", name, "--lease-ttl", "1"])
-        .args(["--advertise", &format!("http://127.0.0.1:{port}")])
+        .args(&advertise)
         .args(["--snapshot-every", "5"])
         .args(extra)
         .env("RUST_LOG", "slamd=info")
@@ -91,7 +109,7 @@ pub(crate) async fn launch_with(
         .spawn()
         .expect("start slamd");
     let mut n = Node { name, child };
-    let c = client(port);
+    let c = probe;
     let t0 = Instant::now();
     // `/healthz` is public: it answers with or without a tokens file.
     while c.health().await.is_err() {

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use futures_util::StreamExt;
 use reqwest::Method;
 
-use crate::cluster::{client, free_port, launch_with, owned_by, served, Node};
+use crate::cluster::{client, free_port, launch_probed, launch_with, owned_by, served, Node};
 use crate::reference::Reference;
 use slamd::client::SlamClient;
 use slamd::http::dto::*;
@@ -277,6 +277,79 @@ async fn the_session_list_and_the_per_owner_quota_span_the_cluster() {
         .await
         .expect("room again");
     for n in [&mut a, &mut b] {
+        let _ = n.child.kill();
+        let _ = n.child.wait();
+    }
+}
+
+/// A client of the test CA only (`tests/data/tls`: a certificate for 127.0.0.1).
+fn https_client(port: u16) -> SlamClient {
+    use rustls::pki_types::pem::PemObject;
+    let mut roots = rustls::RootCertStore::empty();
+    for c in rustls::pki_types::CertificateDer::pem_file_iter(crate::bin::tls_data().join("ca.pem"))
+        .expect("CA file")
+    {
+        roots.add(c.expect("CA")).expect("a CA");
+    }
+    #[allow(deprecated)] // slamd serves with the same provider.
+    let provider = Arc::new(rustls::crypto::ring::default_provider());
+    let config = rustls::ClientConfig::builder_with_provider(provider)
+        .with_safe_default_protocol_versions()
+        .expect("versions")
+        .with_root_certificates(roots)
+        .with_no_client_auth();
+    SlamClient::with_client(
+        reqwest::Client::builder()
+            .use_preconfigured_tls(config)
+            .timeout(Duration::from_secs(10))
+            .build()
+            .expect("client"),
+        format!("https://127.0.0.1:{port}"),
+    )
+}
+
+/// Nodes that serve HTTPS forward to each other over HTTPS, checking the other's
+/// certificate against `--cluster-ca`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn nodes_serving_https_forward_over_https_to_the_cluster_ca() {
+    let Some(db) = PgFixture::new("nodes_serving_https_forward_over_https").await else {
+        return;
+    };
+    let dir = TempDir::new("cluster-https");
+    let tls = crate::bin::tls_data();
+    let (cert, key, ca) = (
+        tls.join("server.pem").display().to_string(),
+        tls.join("server.key").display().to_string(),
+        tls.join("ca.pem").display().to_string(),
+    );
+    let ports: Vec<u16> = (0..2).map(|_| free_port()).collect();
+    let mut nodes = Vec::new();
+    for (name, port) in ["a", "b"].into_iter().zip(&ports) {
+        let advertise = format!("https://127.0.0.1:{port}");
+        let flags = [
+            "--tls-cert",
+            &cert,
+            "--tls-key",
+            &key,
+            "--cluster-ca",
+            &ca,
+            "--advertise",
+            &advertise,
+        ];
+        nodes.push(launch_probed(&dir, &db.url, name, *port, &flags, https_client(*port)).await);
+    }
+    let (ca_client, cb) = (https_client(ports[0]), https_client(ports[1]));
+    let id = ca_client
+        .create_session(&config(0))
+        .await
+        .expect("create")
+        .id;
+    for s in &batches(0, 5, 3, 2) {
+        cb.post_steps(&id, s).await.expect("forwarded over https");
+    }
+    let path = format!("/v1/sessions/{id}/state");
+    assert_eq!(raw(&ca_client, &path).await, raw(&cb, &path).await);
+    for mut n in nodes {
         let _ = n.child.kill();
         let _ = n.child.wait();
     }
