@@ -26,7 +26,9 @@ use support::*;
 
 const SESSIONS: usize = 4;
 const PER_BATCH: usize = 3;
-const BATCHES: usize = 2000;
+/// Inputs per session for each cycle (a cycle uses about 200-250 with forwarding on this
+/// machine): a session that ran out of inputs could not acknowledge a batch after the kill.
+const BATCHES_PER_CYCLE: usize = 700;
 const NODES: [&str; 3] = ["a", "b", "c"];
 
 pub(crate) fn free_port() -> u16 {
@@ -104,7 +106,8 @@ pub(crate) async fn launch_probed(
         .args(extra)
         .env("RUST_LOG", "slamd=info")
         .current_dir(dir.path())
-        .stdout(Stdio::null())
+        // slamd logs to stdout.
+        .stdout(log.try_clone().expect("log file"))
         .stderr(log)
         .spawn()
         .expect("start slamd");
@@ -145,6 +148,22 @@ pub(crate) async fn served(ports: &[u16], id: &str) -> (usize, SessionInfo) {
     }
 }
 
+/// The last lines of every node's log, for a failure's message.
+pub(crate) fn log_tails(dir: &TempDir) -> String {
+    let mut out = String::new();
+    for name in NODES {
+        let log =
+            std::fs::read_to_string(dir.path().join(format!("{name}.log"))).unwrap_or_default();
+        let lines: Vec<&str> = log.lines().collect();
+        out.push_str(&format!("--- {name}.log\n"));
+        for l in &lines[lines.len().saturating_sub(30)..] {
+            out.push_str(l);
+            out.push('\n');
+        }
+    }
+    out
+}
+
 /// The node holding the most live leases.
 pub(crate) async fn busiest(db: &PgFixture) -> String {
     let c = db.client().await;
@@ -182,6 +201,7 @@ async fn sigkill_of_an_owner_moves_its_sessions_and_loses_nothing_acknowledged()
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(3);
+    let total = BATCHES_PER_CYCLE * cycles.max(3);
     let dir = TempDir::new("cluster");
     let ports: Vec<u16> = NODES.iter().map(|_| free_port()).collect();
     let mut nodes = Vec::new();
@@ -190,7 +210,7 @@ async fn sigkill_of_an_owner_moves_its_sessions_and_loses_nothing_acknowledged()
     }
     let inputs: Arc<Vec<Vec<Vec<StepDto>>>> = Arc::new(
         (0..SESSIONS)
-            .map(|k| batches(k, 31, BATCHES, PER_BATCH))
+            .map(|k| batches(k, 31, total, PER_BATCH))
             .collect(),
     );
     let library = Arc::new(Registry::new(Limits::default()));
@@ -229,7 +249,7 @@ async fn sigkill_of_an_owner_moves_its_sessions_and_loses_nothing_acknowledged()
                 let mut rng = TestRng::seeded((cycle * SESSIONS + k) as u64 + 1);
                 while !stop.load(Ordering::SeqCst) {
                     let n = next[k].load(Ordering::SeqCst) as usize;
-                    if n >= BATCHES {
+                    if n >= total {
                         break;
                     }
                     let node = (rng.next().abs() * 3.0) as usize % 3;
@@ -269,9 +289,12 @@ async fn sigkill_of_an_owner_moves_its_sessions_and_loses_nothing_acknowledged()
         for t in tasks {
             t.await.expect("client task");
         }
+        let left: Vec<usize> = victims.lock().unwrap().iter().copied().collect();
         assert!(
-            victims.lock().unwrap().is_empty(),
-            "cycle {cycle}: every session of node {victim} was taken over and acknowledged a batch"
+            left.is_empty(),
+            "cycle {cycle}: every session of node {victim} was taken over and acknowledged a batch; not {left:?} ({:?})\n{}",
+            left.iter().map(|k| &ids[*k]).collect::<Vec<_>>(),
+            log_tails(&dir)
         );
         failovers.extend(moved.lock().unwrap().iter().copied());
         for (k, id) in ids.iter().enumerate() {
