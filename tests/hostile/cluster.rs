@@ -1,16 +1,18 @@
 //! Three real `slamd serve --store postgres://…` processes on one database (issue #20), four
-//! clients posting through random nodes (a node that does not hold a session answers a
-//! retryable 503, and the client tries another). Each cycle SIGKILLs the node that owns the
+//! clients posting through random nodes (a node that does not hold a session forwards the
+//! request to its owner; while the session moves it answers a retryable 503, and the client
+//! tries again). Each cycle SIGKILLs the node that owns the
 //! most sessions: its sessions move to the others once its leases lapse, and afterwards every
 //! acknowledged seq is there, none half-applied, and every state equals an uninterrupted
 //! library run. `CLUSTER_CYCLES` sets the number of cycles (3 by default; docs/scale-out.md
 //! has the twenty-cycle command). A node stopped (SIGSTOP) past its lease and continued has
-//! its late write refused, and nothing of it is visible.
+//! its late write refused, and nothing of it is visible; once it has dropped its stale copy,
+//! it forwards requests for the session to the new owner.
 
 use crate::support;
 
 use std::collections::HashSet;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -24,18 +26,20 @@ use support::*;
 
 const SESSIONS: usize = 4;
 const PER_BATCH: usize = 3;
-const BATCHES: usize = 2000;
+/// Inputs per session for each cycle (a cycle uses about 200-250 with forwarding on this
+/// machine): a session that ran out of inputs could not acknowledge a batch after the kill.
+const BATCHES_PER_CYCLE: usize = 700;
 const NODES: [&str; 3] = ["a", "b", "c"];
 
-fn free_port() -> u16 {
+pub(crate) fn free_port() -> u16 {
     let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
     l.local_addr().expect("addr").port()
 }
 
 /// A running node.
-struct Node {
-    name: &'static str,
-    child: Child,
+pub(crate) struct Node {
+    pub(crate) name: &'static str,
+    pub(crate) child: Child,
 }
 
 /// A test that fails part-way leaves no node running (one paused by SIGSTOP is continued first,
@@ -49,7 +53,7 @@ impl Drop for Node {
     }
 }
 
-fn client(port: u16) -> SlamClient {
+pub(crate) fn client(port: u16) -> SlamClient {
     SlamClient::with_client(
         reqwest::Client::builder()
             .timeout(Duration::from_secs(10))
@@ -60,6 +64,35 @@ fn client(port: u16) -> SlamClient {
 }
 
 async fn launch(dir: &TempDir, url: &str, name: &'static str, port: u16) -> Node {
+    launch_with(dir, url, name, port, &[]).await
+}
+
+/// [`launch`] with more `serve` flags (a tokens file, limits).
+pub(crate) async fn launch_with(
+    dir: &TempDir,
+    url: &str,
+    name: &'static str,
+    port: u16,
+    extra: &[&str],
+) -> Node {
+    launch_probed(dir, url, name, port, extra, client(port)).await
+}
+
+/// [`launch_with`], waiting for `probe` to get an answer from `/healthz` (a TLS node).
+pub(crate) async fn launch_probed(
+    dir: &TempDir,
+    url: &str,
+    name: &'static str,
+    port: u16,
+    extra: &[&str],
+    probe: SlamClient,
+) -> Node {
+    let advertise = format!("http://127.0.0.1:{port}");
+    let advertise = if extra.contains(&"--advertise") {
+        Vec::new()
+    } else {
+        vec!["--advertise", advertise.as_str()]
+    };
     let log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -68,17 +101,20 @@ async fn launch(dir: &TempDir, url: &str, name: &'static str, port: u16) -> Node
     let child = Command::new(env!("CARGO_BIN_EXE_slamd"))
         .args(["serve", "--addr", &format!("127.0.0.1:{port}")])
         .args(["--store", url, "--node-id", name, "--lease-ttl", "1"])
-        .args(["--advertise", &format!("http://127.0.0.1:{port}")])
+        .args(&advertise)
         .args(["--snapshot-every", "5"])
+        .args(extra)
         .env("RUST_LOG", "slamd=info")
         .current_dir(dir.path())
-        .stdout(Stdio::null())
+        // slamd logs to stdout.
+        .stdout(log.try_clone().expect("log file"))
         .stderr(log)
         .spawn()
         .expect("start slamd");
     let mut n = Node { name, child };
-    let c = client(port);
+    let c = probe;
     let t0 = Instant::now();
+    // `/healthz` is public: it answers with or without a tokens file.
     while c.health().await.is_err() {
         if let Ok(Some(status)) = n.child.try_wait() {
             let log =
@@ -96,7 +132,7 @@ async fn launch(dir: &TempDir, url: &str, name: &'static str, port: u16) -> Node
 }
 
 /// The session through whichever node serves it (after a takeover, within a few seconds).
-async fn served(ports: &[u16], id: &str) -> (usize, SessionInfo) {
+pub(crate) async fn served(ports: &[u16], id: &str) -> (usize, SessionInfo) {
     let t0 = Instant::now();
     loop {
         for (i, p) in ports.iter().enumerate() {
@@ -112,8 +148,24 @@ async fn served(ports: &[u16], id: &str) -> (usize, SessionInfo) {
     }
 }
 
+/// The last lines of every node's log, for a failure's message.
+pub(crate) fn log_tails(dir: &TempDir) -> String {
+    let mut out = String::new();
+    for name in NODES {
+        let log =
+            std::fs::read_to_string(dir.path().join(format!("{name}.log"))).unwrap_or_default();
+        let lines: Vec<&str> = log.lines().collect();
+        out.push_str(&format!("--- {name}.log\n"));
+        for l in &lines[lines.len().saturating_sub(30)..] {
+            out.push_str(l);
+            out.push('\n');
+        }
+    }
+    out
+}
+
 /// The node holding the most live leases.
-async fn busiest(db: &PgFixture) -> String {
+pub(crate) async fn busiest(db: &PgFixture) -> String {
     let c = db.client().await;
     let row = c
         .query_one(
@@ -127,7 +179,7 @@ async fn busiest(db: &PgFixture) -> String {
 }
 
 /// Sessions whose live lease `node` holds.
-async fn owned_by(db: &PgFixture, node: &str) -> HashSet<Vec<u8>> {
+pub(crate) async fn owned_by(db: &PgFixture, node: &str) -> HashSet<Vec<u8>> {
     let c = db.client().await;
     c.query(
         "SELECT session FROM slamd_leases WHERE node = $1 AND expires_at > now()",
@@ -149,6 +201,7 @@ async fn sigkill_of_an_owner_moves_its_sessions_and_loses_nothing_acknowledged()
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(3);
+    let total = BATCHES_PER_CYCLE * cycles.max(3);
     let dir = TempDir::new("cluster");
     let ports: Vec<u16> = NODES.iter().map(|_| free_port()).collect();
     let mut nodes = Vec::new();
@@ -157,7 +210,7 @@ async fn sigkill_of_an_owner_moves_its_sessions_and_loses_nothing_acknowledged()
     }
     let inputs: Arc<Vec<Vec<Vec<StepDto>>>> = Arc::new(
         (0..SESSIONS)
-            .map(|k| batches(k, 31, BATCHES, PER_BATCH))
+            .map(|k| batches(k, 31, total, PER_BATCH))
             .collect(),
     );
     let library = Arc::new(Registry::new(Limits::default()));
@@ -196,7 +249,7 @@ async fn sigkill_of_an_owner_moves_its_sessions_and_loses_nothing_acknowledged()
                 let mut rng = TestRng::seeded((cycle * SESSIONS + k) as u64 + 1);
                 while !stop.load(Ordering::SeqCst) {
                     let n = next[k].load(Ordering::SeqCst) as usize;
-                    if n >= BATCHES {
+                    if n >= total {
                         break;
                     }
                     let node = (rng.next().abs() * 3.0) as usize % 3;
@@ -236,9 +289,12 @@ async fn sigkill_of_an_owner_moves_its_sessions_and_loses_nothing_acknowledged()
         for t in tasks {
             t.await.expect("client task");
         }
+        let left: Vec<usize> = victims.lock().unwrap().iter().copied().collect();
         assert!(
-            victims.lock().unwrap().is_empty(),
-            "cycle {cycle}: every session of node {victim} was taken over and acknowledged a batch"
+            left.is_empty(),
+            "cycle {cycle}: every session of node {victim} was taken over and acknowledged a batch; not {left:?} ({:?})\n{}",
+            left.iter().map(|k| &ids[*k]).collect::<Vec<_>>(),
+            log_tails(&dir)
         );
         failovers.extend(moved.lock().unwrap().iter().copied());
         for (k, id) in ids.iter().enumerate() {
@@ -358,24 +414,27 @@ async fn a_node_paused_past_its_lease_cannot_write_when_it_wakes() {
     reference.advance(&inputs, 9).await;
     let got = cb.get_state(&id, Some(4003)).await.expect("state");
     assert_same_state(&got, &reference.state(), "after the pause");
-    // And a does not serve its stale copy.
-    let e = eventually_refused(&ca, &id).await;
-    assert_eq!(e.code(), Some("storage_unavailable"));
+    // And a does not serve its stale copy: once it has dropped it, it forwards to b.
+    let through_a = eventually_served(&ca, &id).await;
+    assert_same_state(&through_a, &reference.state(), "through the woken node");
     for n in [&mut a, &mut b] {
         let _ = n.child.kill();
         let _ = n.child.wait();
     }
 }
 
-async fn eventually_refused(c: &SlamClient, id: &str) -> slamd::client::ClientError {
+/// The state through `c` once it answers (a woken node first refuses with 503 until it has
+/// dropped its stale copy, then forwards to the new owner); never a stale copy.
+async fn eventually_served(c: &SlamClient, id: &str) -> StateResponse {
     let t0 = Instant::now();
     loop {
-        match c.get_state(id, None).await {
-            Err(e) => return e,
-            Ok(_) => {
+        match c.get_state(id, Some(4003)).await {
+            Ok(s) => return s,
+            Err(e) => {
+                assert_eq!(e.code(), Some("storage_unavailable"), "{e:?}");
                 assert!(
-                    t0.elapsed() < Duration::from_secs(5),
-                    "the paused node still serves its copy"
+                    t0.elapsed() < Duration::from_secs(10),
+                    "the woken node never forwarded"
                 );
                 tokio::time::sleep(Duration::from_millis(20)).await;
             }
