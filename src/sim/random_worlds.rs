@@ -29,6 +29,10 @@ use std::f64::consts::{PI, TAU};
 use nalgebra::{Matrix3, Vector2, Vector3};
 use serde::Serialize;
 
+mod diagnosis;
+
+pub use diagnosis::{diagnose, trace, Diagnosis};
+
 use super::eval::{align_se2, rmse};
 use super::run::Run;
 use super::scenario::Scenario;
@@ -163,9 +167,9 @@ pub struct MapScore {
     pub pose_nees: f64,
     /// Position RMSE along the path, no alignment \[m\].
     pub pose_rmse_raw: f64,
-    /// The true landmarks matched (their indices in the world).
+    /// The matches: (index of the true landmark in the world, map landmark's slot).
     #[serde(skip)]
-    pub matched_truths: Vec<usize>,
+    pub matches: Vec<(usize, usize)>,
 }
 
 /// One world: its known and unknown runs and the comparison the targets are stated in.
@@ -244,9 +248,9 @@ pub fn evaluate(
         false,
     );
     let missed = known
-        .matched_truths
+        .matches
         .iter()
-        .filter(|t| !unknown.matched_truths.contains(t))
+        .filter(|(t, _)| !unknown.matches.iter().any(|(u, _)| u == t))
         .count();
     WorldResult {
         seed,
@@ -351,7 +355,10 @@ pub fn score_map(
         in_ellipse: ratio(inside, matched.len()),
         pose_nees: 0.0,
         pose_rmse_raw: 0.0,
-        matched_truths: matched.iter().map(|&(t, _)| t).collect(),
+        matches: matched
+            .iter()
+            .map(|&(t, m)| (t, landmarks[m].slot))
+            .collect(),
     }
 }
 
@@ -392,6 +399,17 @@ pub struct RandomWorldsArgs {
     /// Print one line per world as well.
     #[arg(long)]
     pub per_world: bool,
+    /// Print, per world, what association did with the sightings (wrong updates, doubles,
+    /// clutter, merges, the spurious landmarks' kinds) against the answer key.
+    #[arg(long)]
+    pub diagnose: bool,
+    /// Print world `SEED` step by step (every 10 steps) instead: both runs' pose errors and σ
+    /// and what association did.
+    #[arg(long, value_name = "SEED")]
+    pub trace: Option<u64>,
+    /// Steps per row of `--trace`.
+    #[arg(long, default_value_t = 10)]
+    pub trace_every: usize,
     /// Where new features wait for confirmation (`provisional`, `tentative`); the session
     /// default when not given.
     #[arg(long)]
@@ -402,6 +420,14 @@ pub struct RandomWorldsArgs {
     /// Sightings a feature needs to be confirmed; the session default when not given.
     #[arg(long)]
     pub confirm_after: Option<u32>,
+    /// Online odometry calibration of the unknown runs (`on`, `off`); the session default
+    /// (on) when not given.
+    #[arg(long)]
+    pub calibration: Option<String>,
+    /// Landmark linearisation of the unknown runs (`current`, `first-estimate`); the session
+    /// default when not given.
+    #[arg(long)]
+    pub linearization: Option<String>,
 }
 
 /// Runs `args.worlds` worlds of the default [`WorldSpec`] for each mode (on every core) and
@@ -438,7 +464,32 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
         };
         let match_gate = args.match_gate;
         let confirm_after = args.confirm_after;
+        let calibration = match args.calibration.as_deref() {
+            None => None,
+            Some("on") => Some(true),
+            Some("off") => Some(false),
+            Some(other) => return Err(format!("--calibration {other}: expected on or off")),
+        };
+        let linearization = match args.linearization.as_deref() {
+            None => None,
+            Some("current") => Some(crate::slam::Linearization::Current),
+            Some("first-estimate") => Some(crate::slam::Linearization::FirstEstimate),
+            Some(other) => {
+                return Err(format!(
+                    "--linearization {other}: expected current or first-estimate"
+                ))
+            }
+        };
         let configure = move |m: AssociationMode, mut c: FilterConfig| {
+            if m != AssociationMode::Known {
+                if let Some(on) = calibration {
+                    c.calibration =
+                        on.then(|| crate::slam::OdometryCalibration::default_for(&c.motion));
+                }
+                if let Some(l) = linearization {
+                    c.linearization = l;
+                }
+            }
             if let Some(i) = initiation {
                 c.landmarks.initiation = i;
                 c.landmarks.confirm_after = LandmarkPolicy::default_confirm_after(m, i);
@@ -451,10 +502,24 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
             }
             c
         };
+        if let Some(seed) = args.trace {
+            out.push_str(&format!("{name}, seed {seed}\n"));
+            out.push_str(&trace(
+                &spec,
+                seed,
+                mode,
+                configure,
+                args.trace_every.max(1),
+            ));
+            continue;
+        }
         let seeds: Vec<u64> = (args.first_seed..args.first_seed + args.worlds).collect();
         let results = evaluate_all_with(&spec, &seeds, mode, &configure);
         if args.per_world {
             out.push_str(&per_world_lines(&results));
+        }
+        if args.diagnose {
+            out.push_str(&diagnosis_lines(&spec, &results, mode, &configure));
         }
         out.push_str(&format!("{name:>8}: {}\n", summary(&results)));
     }
@@ -514,6 +579,40 @@ fn per_world_lines(results: &[WorldResult]) -> String {
             r.known.pose_nees,
             r.unknown.pose_nees,
             if r.passes() { "yes" } else { "no" },
+        ));
+    }
+    out
+}
+
+fn diagnosis_lines(
+    spec: &WorldSpec,
+    results: &[WorldResult],
+    mode: AssociationMode,
+    configure: &(dyn Fn(AssociationMode, FilterConfig) -> FilterConfig + Sync),
+) -> String {
+    let mut out = String::from(
+        "    seed  pass  wrong first@step/err/apart  clut→  →clut  dbl  amb  rm dbl/real/clut  spur clut/dbl/off  worst pose [m]@step\n",
+    );
+    for r in results {
+        let d = diagnose(spec, r.seed, mode, configure);
+        out.push_str(&format!(
+            "{:>8}  {:>4}  {:>5} {:>20}  {:>5}  {:>5}  {:>3}  {:>3}  {:>4} {:>4} {:>4}  {:>6} {:>4} {:>4}  {:>6.2}@{}\n",
+            r.seed,
+            if r.passes() { "yes" } else { "no" },
+            d.wrong,
+            d.first_wrong.map_or("-".into(), |(k, e, a)| format!("{k}/{e:.2}/{a:.2}")),
+            d.clutter_updates,
+            d.to_clutter_names,
+            d.doubles,
+            d.ambiguous,
+            d.removed_doubles,
+            d.removed_real,
+            d.removed_clutter,
+            d.spurious_clutter,
+            d.spurious_double,
+            d.spurious_displaced,
+            d.worst_pose.0,
+            d.worst_pose.1,
         ));
     }
     out
@@ -581,7 +680,7 @@ mod tests {
         let s = score_map(&world, &map, |slot, _| if slot == 1 { 1.0 } else { 9.0 });
         assert_eq!(s.matched, 2);
         assert_eq!(s.spurious, 2);
-        assert_eq!(s.matched_truths, vec![0, 1]);
+        assert_eq!(s.matches, vec![(0, 1), (1, 3)]);
         let rmse = ((0.05f64.powi(2) + 0.3f64.powi(2)) / 2.0).sqrt();
         assert!((s.rmse_raw - rmse).abs() < 1e-12, "{}", s.rmse_raw);
         assert!((s.in_ellipse - 0.5).abs() < 1e-12);
