@@ -396,6 +396,12 @@ pub struct RandomWorldsArgs {
     /// Association modes to score (`nearest`, `jcbb`); repeat or comma-separate.
     #[arg(long, value_delimiter = ',', default_value = "nearest,jcbb")]
     pub mode: Vec<String>,
+    /// Mean false sightings per scan; the issue's 1 when not given.
+    #[arg(long)]
+    pub clutter: Option<f64>,
+    /// Probability that a visible landmark is not reported; the issue's 0.05 when not given.
+    #[arg(long)]
+    pub miss: Option<f64>,
     /// Print one line per world as well.
     #[arg(long)]
     pub per_world: bool,
@@ -417,6 +423,10 @@ pub struct RandomWorldsArgs {
     /// The association's match gate (a χ² probability); the session default when not given.
     #[arg(long)]
     pub match_gate: Option<f64>,
+    /// The new-landmark gate (a χ² probability; between it and the match gate a sighting is
+    /// ambiguous and dropped); the session default when not given.
+    #[arg(long)]
+    pub new_gate: Option<f64>,
     /// Sightings a feature needs to be confirmed; the session default when not given.
     #[arg(long)]
     pub confirm_after: Option<u32>,
@@ -433,7 +443,12 @@ pub struct RandomWorldsArgs {
 /// Runs `args.worlds` worlds of the default [`WorldSpec`] for each mode (on every core) and
 /// returns the report.
 pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
-    let spec = WorldSpec::default();
+    let d = WorldSpec::default();
+    let spec = WorldSpec {
+        clutter_rate: args.clutter.unwrap_or(d.clutter_rate),
+        miss_prob: args.miss.unwrap_or(d.miss_prob),
+        ..d
+    };
     let mut out = format!(
         "random worlds: {} landmarks in a {:.0} m square, {:.0} m circle of {} steps, clutter {}/scan, \
          miss {:.0} %, {:.0}° fov, {} m range; scored raw in the start frame\n",
@@ -463,6 +478,7 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
             }
         };
         let match_gate = args.match_gate;
+        let new_gate = args.new_gate;
         let confirm_after = args.confirm_after;
         let calibration = match args.calibration.as_deref() {
             None => None,
@@ -499,6 +515,9 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
             }
             if let Some(g) = match_gate {
                 c.association.match_gate = g;
+            }
+            if let Some(g) = new_gate {
+                c.association.new_landmark_gate = g;
             }
             c
         };
@@ -629,6 +648,14 @@ pub fn summary(results: &[WorldResult]) -> String {
         (quantile(&mut v, 0.5), quantile(&mut v, 0.1))
     };
     let passed = results.iter().filter(|r| r.passes()).count();
+    let meet = |f: &dyn Fn(&WorldResult) -> bool| results.iter().filter(|r| f(r)).count();
+    let criteria = format!(
+        "spurious {}, missed {}, RMSE ratio {}, in ellipse {}",
+        meet(&|r| r.spurious_rate() < MAX_SPURIOUS),
+        meet(&|r| r.missed_rate() < MAX_MISSED),
+        meet(&|r| r.rmse_ratio() <= MAX_RMSE_RATIO),
+        meet(&|r| r.unknown.in_ellipse >= MIN_IN_ELLIPSE),
+    );
     let ratio = figure(&|r| r.rmse_ratio());
     let spurious = figure(&|r| r.spurious_rate());
     let missed = figure(&|r| r.missed_rate());
@@ -636,7 +663,7 @@ pub fn summary(results: &[WorldResult]) -> String {
     let inside_known = low(&|r| r.known.in_ellipse);
     let nees = figure(&|r| r.unknown.pose_nees);
     format!(
-        "{passed}/{} worlds pass; raw RMSE ratio median {:.2} p90 {:.2}; spurious median {:.1} % \
+        "{passed}/{} worlds pass ({criteria} meet that target); raw RMSE ratio median {:.2} p90 {:.2}; spurious median {:.1} % \
          p90 {:.1} %; missed median {:.1} % p90 {:.1} %; in 95 % ellipse median {:.0} % p10 {:.0} % \
          (known run: {:.0} %, p10 {:.0} %); pose NEES median {:.1} p90 {:.1}",
         results.len(),
@@ -739,6 +766,42 @@ mod tests {
         // The known runs are the same filter either way (initiation only acts without names).
         for (a, b) in base.iter().zip(&new) {
             assert_eq!(a.known, b.known, "seed {}", a.seed);
+        }
+    }
+
+    /// The diagnosis reads the answer key: without clutter it counts no clutter anywhere, and
+    /// seed 41's failure (tentative, nearest) is the one docs/association.md describes: the path
+    /// drifts by the loop closure, a landmark first seen there is dropped as ambiguous scan
+    /// after scan, then given to a mapped landmark 1.7 m away, and the path ends over 1.5 m off.
+    #[test]
+    fn diagnosis_finds_seed_41s_wrong_loop_closure_and_no_clutter_where_there_is_none() {
+        let tentative = |m: AssociationMode, mut c: FilterConfig| {
+            c.landmarks.initiation = Initiation::Tentative;
+            c.landmarks.confirm_after =
+                LandmarkPolicy::default_confirm_after(m, Initiation::Tentative);
+            c
+        };
+        let d = diagnose(
+            &WorldSpec::default(),
+            41,
+            AssociationMode::Nearest,
+            tentative,
+        );
+        let (step, _, apart) = d.first_wrong.expect("seed 41 has a wrong update");
+        assert!(step > 300 && apart > 1.0, "{d:?}");
+        assert!(d.ambiguous >= 10 && d.worst_pose.0 > 1.5, "{d:?}");
+        assert!(d.spurious_displaced + d.spurious_double > 5, "{d:?}");
+        let clean = WorldSpec {
+            clutter_rate: 0.0,
+            ..WorldSpec::default()
+        };
+        for seed in [1, 41] {
+            let d = diagnose(&clean, seed, AssociationMode::Nearest, tentative);
+            assert_eq!(
+                (d.clutter_updates, d.to_clutter_names, d.spurious_clutter),
+                (0, 0, 0),
+                "{d:?}"
+            );
         }
     }
 

@@ -190,6 +190,10 @@ pub fn trace(
         known
             .step(0, Some(&st.control), &st.observations(true, false), &[])
             .expect("simulated input is valid");
+        let mut before = unknown.clone();
+        before
+            .step(0, Some(&st.control), &[], &[])
+            .expect("simulated input is valid");
         let report = unknown
             .step(0, Some(&st.control), &st.observations(false, false), &[])
             .expect("simulated input is valid");
@@ -197,12 +201,18 @@ pub fn trace(
         for name in &report.pruned {
             born.remove(name);
         }
+        let mut events = String::new();
         for (s, o) in st.sightings.iter().zip(&report.outcomes) {
+            let mut bad = o.status == SightingStatus::Ambiguous && s.truth.is_some();
             if let Some(name) = &o.landmark {
                 let b = born.entry(name.clone()).or_insert_with(|| s.truth.clone());
                 if b.is_some() && s.truth.is_some() && *b != s.truth {
                     wrong += 1;
+                    bad = true;
                 }
+            }
+            if bad {
+                events.push_str(&sighting_event(&before, &born, s, o));
             }
             seen += usize::from(s.truth.is_some());
             match o.status {
@@ -239,6 +249,53 @@ pub fn trace(
             (seen, upd, new, amb, clut) = (0, 0, 0, 0, 0);
             (wrong, removed) = (0, 0);
         }
+        if every == 1 {
+            out.push_str(&events);
+        }
     }
     out
+}
+
+/// One line on a sighting association got wrong or dropped: its truth, what it was given, and
+/// its `d²` (before the scan's updates) to every live name of its landmark and to the name it
+/// went to.
+fn sighting_event(
+    before: &EkfSlam,
+    born: &HashMap<String, Option<String>>,
+    s: &super::super::run::SimSighting,
+    o: &crate::slam::SightingOutcome,
+) -> String {
+    let obs = crate::slam::Observation {
+        range: s.range,
+        bearing: s.bearing,
+        landmark: None,
+        signature: None,
+    };
+    let d2 = |name: &str| -> String {
+        let Some(slot) = before.slot(name) else {
+            return format!("{name}: new");
+        };
+        match before.innovation(0, slot, &obs) {
+            Ok((nu, cov)) => match cov.clone().cholesky() {
+                Some(ch) => format!("{name}: {:.1}", nu.dot(&ch.solve(&nu))),
+                None => format!("{name}: ?"),
+            },
+            Err(_) => format!("{name}: ?"),
+        }
+    };
+    let own: Vec<String> = born
+        .iter()
+        .filter(|(_, b)| **b == s.truth)
+        .map(|(n, _)| d2(n))
+        .collect();
+    format!(
+        "        {:?} of {} at r {:.1}: {:?} {}; d² to its names [{}], to the name given {}\n",
+        o.status,
+        s.truth.as_deref().unwrap_or("clutter"),
+        s.range,
+        o.landmark,
+        o.nis.map_or(String::new(), |n| format!("nis {n:.1}")),
+        own.join(", "),
+        o.landmark.as_deref().map_or("-".into(), d2),
+    )
 }
