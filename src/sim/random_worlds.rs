@@ -440,6 +440,68 @@ pub struct RandomWorldsArgs {
     pub linearization: Option<String>,
 }
 
+/// The configuration the levers of `args` make of a scenario's matched one (the unknown runs'
+/// and, for `--initiation`, `--match-gate` and `--new-gate`, the known run's too, where they do
+/// nothing).
+fn levers(
+    args: &RandomWorldsArgs,
+) -> Result<impl Fn(AssociationMode, FilterConfig) -> FilterConfig + Sync + Copy, String> {
+    let initiation = match args.initiation.as_deref() {
+        None => None,
+        Some("provisional") => Some(Initiation::Provisional),
+        Some("tentative") => Some(Initiation::Tentative),
+        Some(other) => {
+            return Err(format!(
+                "--initiation {other}: expected provisional or tentative"
+            ))
+        }
+    };
+    let match_gate = args.match_gate;
+    let new_gate = args.new_gate;
+    let confirm_after = args.confirm_after;
+    let calibration = match args.calibration.as_deref() {
+        None => None,
+        Some("on") => Some(true),
+        Some("off") => Some(false),
+        Some(other) => return Err(format!("--calibration {other}: expected on or off")),
+    };
+    let linearization = match args.linearization.as_deref() {
+        None => None,
+        Some("current") => Some(crate::slam::Linearization::Current),
+        Some("first-estimate") => Some(crate::slam::Linearization::FirstEstimate),
+        Some(other) => {
+            return Err(format!(
+                "--linearization {other}: expected current or first-estimate"
+            ))
+        }
+    };
+    Ok(move |m: AssociationMode, mut c: FilterConfig| {
+        if m != AssociationMode::Known {
+            if let Some(on) = calibration {
+                c.calibration =
+                    on.then(|| crate::slam::OdometryCalibration::default_for(&c.motion));
+            }
+            if let Some(l) = linearization {
+                c.linearization = l;
+            }
+        }
+        if let Some(i) = initiation {
+            c.landmarks.initiation = i;
+            c.landmarks.confirm_after = LandmarkPolicy::default_confirm_after(m, i);
+        }
+        if let Some(n) = confirm_after.filter(|_| m != AssociationMode::Known) {
+            c.landmarks.confirm_after = n;
+        }
+        if let Some(g) = match_gate {
+            c.association.match_gate = g;
+        }
+        if let Some(g) = new_gate {
+            c.association.new_landmark_gate = g;
+        }
+        c
+    })
+}
+
 /// Runs `args.worlds` worlds of the default [`WorldSpec`] for each mode (on every core) and
 /// returns the report.
 pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
@@ -461,65 +523,12 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
         spec.fov.to_degrees(),
         spec.max_range,
     );
+    let configure = levers(args)?;
     for name in &args.mode {
         let mode = match name.as_str() {
             "nearest" => AssociationMode::Nearest,
             "jcbb" => AssociationMode::Jcbb,
             other => return Err(format!("--mode {other}: expected nearest or jcbb")),
-        };
-        let initiation = match args.initiation.as_deref() {
-            None => None,
-            Some("provisional") => Some(Initiation::Provisional),
-            Some("tentative") => Some(Initiation::Tentative),
-            Some(other) => {
-                return Err(format!(
-                    "--initiation {other}: expected provisional or tentative"
-                ))
-            }
-        };
-        let match_gate = args.match_gate;
-        let new_gate = args.new_gate;
-        let confirm_after = args.confirm_after;
-        let calibration = match args.calibration.as_deref() {
-            None => None,
-            Some("on") => Some(true),
-            Some("off") => Some(false),
-            Some(other) => return Err(format!("--calibration {other}: expected on or off")),
-        };
-        let linearization = match args.linearization.as_deref() {
-            None => None,
-            Some("current") => Some(crate::slam::Linearization::Current),
-            Some("first-estimate") => Some(crate::slam::Linearization::FirstEstimate),
-            Some(other) => {
-                return Err(format!(
-                    "--linearization {other}: expected current or first-estimate"
-                ))
-            }
-        };
-        let configure = move |m: AssociationMode, mut c: FilterConfig| {
-            if m != AssociationMode::Known {
-                if let Some(on) = calibration {
-                    c.calibration =
-                        on.then(|| crate::slam::OdometryCalibration::default_for(&c.motion));
-                }
-                if let Some(l) = linearization {
-                    c.linearization = l;
-                }
-            }
-            if let Some(i) = initiation {
-                c.landmarks.initiation = i;
-                c.landmarks.confirm_after = LandmarkPolicy::default_confirm_after(m, i);
-            }
-            if let Some(n) = confirm_after.filter(|_| m != AssociationMode::Known) {
-                c.landmarks.confirm_after = n;
-            }
-            if let Some(g) = match_gate {
-                c.association.match_gate = g;
-            }
-            if let Some(g) = new_gate {
-                c.association.new_landmark_gate = g;
-            }
-            c
         };
         if let Some(seed) = args.trace {
             out.push_str(&format!("{name}, seed {seed}\n"));
