@@ -741,8 +741,8 @@ mod tests {
 
     /// Tentative initiation (every sighting of a new feature used, duplicates merged, a clutter
     /// estimate in the gate) maps these worlds closer to the known-correspondence run than the
-    /// chapter's provisional list, in the user's frame, on the same seeds: measured 1.02 against
-    /// 1.21 for the median raw RMSE ratio over seeds 1–8, 4 worlds passing against 3.
+    /// chapter's provisional list, in the user's frame, on the same seeds: measured 1.03 against
+    /// 1.20 for the median raw RMSE ratio over seeds 1–8, 5 worlds passing against 3.
     #[test]
     fn tentative_initiation_maps_closer_to_the_known_run_than_the_provisional_list() {
         let spec = WorldSpec::default();
@@ -761,13 +761,13 @@ mod tests {
         };
         let passed = |r: &[WorldResult]| r.iter().filter(|w| w.passes()).count();
         assert!(
-            median(&new) <= 1.1 && median(&new) < median(&base),
+            median(&new) <= 1.05 && median(&new) + 0.1 < median(&base),
             "median raw RMSE ratio: tentative {:.3}, provisional {:.3}",
             median(&new),
             median(&base)
         );
         assert!(
-            passed(&new) >= passed(&base),
+            passed(&new) >= 5 && passed(&new) >= passed(&base) + 2,
             "{}\n{}",
             summary(&new),
             summary(&base)
