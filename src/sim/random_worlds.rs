@@ -29,6 +29,10 @@ use std::f64::consts::{PI, TAU};
 use nalgebra::{Matrix3, Vector2, Vector3};
 use serde::Serialize;
 
+mod diagnosis;
+
+pub use diagnosis::{diagnose, trace, Diagnosis};
+
 use super::eval::{align_se2, rmse};
 use super::run::Run;
 use super::scenario::Scenario;
@@ -163,9 +167,9 @@ pub struct MapScore {
     pub pose_nees: f64,
     /// Position RMSE along the path, no alignment \[m\].
     pub pose_rmse_raw: f64,
-    /// The true landmarks matched (their indices in the world).
+    /// The matches: (index of the true landmark in the world, map landmark's slot).
     #[serde(skip)]
-    pub matched_truths: Vec<usize>,
+    pub matches: Vec<(usize, usize)>,
 }
 
 /// One world: its known and unknown runs and the comparison the targets are stated in.
@@ -244,9 +248,9 @@ pub fn evaluate(
         false,
     );
     let missed = known
-        .matched_truths
+        .matches
         .iter()
-        .filter(|t| !unknown.matched_truths.contains(t))
+        .filter(|(t, _)| !unknown.matches.iter().any(|(u, _)| u == t))
         .count();
     WorldResult {
         seed,
@@ -351,7 +355,10 @@ pub fn score_map(
         in_ellipse: ratio(inside, matched.len()),
         pose_nees: 0.0,
         pose_rmse_raw: 0.0,
-        matched_truths: matched.iter().map(|&(t, _)| t).collect(),
+        matches: matched
+            .iter()
+            .map(|&(t, m)| (t, landmarks[m].slot))
+            .collect(),
     }
 }
 
@@ -389,9 +396,26 @@ pub struct RandomWorldsArgs {
     /// Association modes to score (`nearest`, `jcbb`); repeat or comma-separate.
     #[arg(long, value_delimiter = ',', default_value = "nearest,jcbb")]
     pub mode: Vec<String>,
+    /// Mean false sightings per scan; the issue's 1 when not given.
+    #[arg(long)]
+    pub clutter: Option<f64>,
+    /// Probability that a visible landmark is not reported; the issue's 0.05 when not given.
+    #[arg(long)]
+    pub miss: Option<f64>,
     /// Print one line per world as well.
     #[arg(long)]
     pub per_world: bool,
+    /// Print, per world, what association did with the sightings (wrong updates, doubles,
+    /// clutter, merges, the spurious landmarks' kinds) against the answer key.
+    #[arg(long)]
+    pub diagnose: bool,
+    /// Print world `SEED` step by step (every 10 steps) instead: both runs' pose errors and σ
+    /// and what association did.
+    #[arg(long, value_name = "SEED")]
+    pub trace: Option<u64>,
+    /// Steps per row of `--trace`.
+    #[arg(long, default_value_t = 10)]
+    pub trace_every: usize,
     /// Where new features wait for confirmation (`provisional`, `tentative`); the session
     /// default when not given.
     #[arg(long)]
@@ -399,15 +423,94 @@ pub struct RandomWorldsArgs {
     /// The association's match gate (a χ² probability); the session default when not given.
     #[arg(long)]
     pub match_gate: Option<f64>,
+    /// The new-landmark gate (a χ² probability; between it and the match gate a sighting is
+    /// ambiguous and dropped); the session default when not given.
+    #[arg(long)]
+    pub new_gate: Option<f64>,
     /// Sightings a feature needs to be confirmed; the session default when not given.
     #[arg(long)]
     pub confirm_after: Option<u32>,
+    /// Online odometry calibration of the unknown runs (`on`, `off`); the session default
+    /// (on) when not given.
+    #[arg(long)]
+    pub calibration: Option<String>,
+    /// Landmark linearisation of the unknown runs (`current`, `first-estimate`); the session
+    /// default when not given.
+    #[arg(long)]
+    pub linearization: Option<String>,
+}
+
+/// The configuration the levers of `args` make of a scenario's matched one (the unknown runs'
+/// and, for `--initiation`, `--match-gate` and `--new-gate`, the known run's too, where they do
+/// nothing).
+fn levers(
+    args: &RandomWorldsArgs,
+) -> Result<impl Fn(AssociationMode, FilterConfig) -> FilterConfig + Sync + Copy, String> {
+    let initiation = match args.initiation.as_deref() {
+        None => None,
+        Some("provisional") => Some(Initiation::Provisional),
+        Some("tentative") => Some(Initiation::Tentative),
+        Some(other) => {
+            return Err(format!(
+                "--initiation {other}: expected provisional or tentative"
+            ))
+        }
+    };
+    let match_gate = args.match_gate;
+    let new_gate = args.new_gate;
+    let confirm_after = args.confirm_after;
+    let calibration = match args.calibration.as_deref() {
+        None => None,
+        Some("on") => Some(true),
+        Some("off") => Some(false),
+        Some(other) => return Err(format!("--calibration {other}: expected on or off")),
+    };
+    let linearization = match args.linearization.as_deref() {
+        None => None,
+        Some("current") => Some(crate::slam::Linearization::Current),
+        Some("first-estimate") => Some(crate::slam::Linearization::FirstEstimate),
+        Some(other) => {
+            return Err(format!(
+                "--linearization {other}: expected current or first-estimate"
+            ))
+        }
+    };
+    Ok(move |m: AssociationMode, mut c: FilterConfig| {
+        if m != AssociationMode::Known {
+            if let Some(on) = calibration {
+                c.calibration =
+                    on.then(|| crate::slam::OdometryCalibration::default_for(&c.motion));
+            }
+            if let Some(l) = linearization {
+                c.linearization = l;
+            }
+        }
+        if let Some(i) = initiation {
+            c.landmarks.initiation = i;
+            c.landmarks.confirm_after = LandmarkPolicy::default_confirm_after(m, i);
+        }
+        if let Some(n) = confirm_after.filter(|_| m != AssociationMode::Known) {
+            c.landmarks.confirm_after = n;
+        }
+        if let Some(g) = match_gate {
+            c.association.match_gate = g;
+        }
+        if let Some(g) = new_gate {
+            c.association.new_landmark_gate = g;
+        }
+        c
+    })
 }
 
 /// Runs `args.worlds` worlds of the default [`WorldSpec`] for each mode (on every core) and
 /// returns the report.
 pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
-    let spec = WorldSpec::default();
+    let d = WorldSpec::default();
+    let spec = WorldSpec {
+        clutter_rate: args.clutter.unwrap_or(d.clutter_rate),
+        miss_prob: args.miss.unwrap_or(d.miss_prob),
+        ..d
+    };
     let mut out = format!(
         "random worlds: {} landmarks in a {:.0} m square, {:.0} m circle of {} steps, clutter {}/scan, \
          miss {:.0} %, {:.0}° fov, {} m range; scored raw in the start frame\n",
@@ -420,41 +523,31 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
         spec.fov.to_degrees(),
         spec.max_range,
     );
+    let configure = levers(args)?;
     for name in &args.mode {
         let mode = match name.as_str() {
             "nearest" => AssociationMode::Nearest,
             "jcbb" => AssociationMode::Jcbb,
             other => return Err(format!("--mode {other}: expected nearest or jcbb")),
         };
-        let initiation = match args.initiation.as_deref() {
-            None => None,
-            Some("provisional") => Some(Initiation::Provisional),
-            Some("tentative") => Some(Initiation::Tentative),
-            Some(other) => {
-                return Err(format!(
-                    "--initiation {other}: expected provisional or tentative"
-                ))
-            }
-        };
-        let match_gate = args.match_gate;
-        let confirm_after = args.confirm_after;
-        let configure = move |m: AssociationMode, mut c: FilterConfig| {
-            if let Some(i) = initiation {
-                c.landmarks.initiation = i;
-                c.landmarks.confirm_after = LandmarkPolicy::default_confirm_after(m, i);
-            }
-            if let Some(n) = confirm_after.filter(|_| m != AssociationMode::Known) {
-                c.landmarks.confirm_after = n;
-            }
-            if let Some(g) = match_gate {
-                c.association.match_gate = g;
-            }
-            c
-        };
+        if let Some(seed) = args.trace {
+            out.push_str(&format!("{name}, seed {seed}\n"));
+            out.push_str(&trace(
+                &spec,
+                seed,
+                mode,
+                configure,
+                args.trace_every.max(1),
+            ));
+            continue;
+        }
         let seeds: Vec<u64> = (args.first_seed..args.first_seed + args.worlds).collect();
         let results = evaluate_all_with(&spec, &seeds, mode, &configure);
         if args.per_world {
             out.push_str(&per_world_lines(&results));
+        }
+        if args.diagnose {
+            out.push_str(&diagnosis_lines(&spec, &results, mode, &configure));
         }
         out.push_str(&format!("{name:>8}: {}\n", summary(&results)));
     }
@@ -519,6 +612,40 @@ fn per_world_lines(results: &[WorldResult]) -> String {
     out
 }
 
+fn diagnosis_lines(
+    spec: &WorldSpec,
+    results: &[WorldResult],
+    mode: AssociationMode,
+    configure: &(dyn Fn(AssociationMode, FilterConfig) -> FilterConfig + Sync),
+) -> String {
+    let mut out = String::from(
+        "    seed  pass  wrong first@step/err/apart  clut→  →clut  dbl  amb  rm dbl/real/clut  spur clut/dbl/off  worst pose [m]@step\n",
+    );
+    for r in results {
+        let d = diagnose(spec, r.seed, mode, configure);
+        out.push_str(&format!(
+            "{:>8}  {:>4}  {:>5} {:>20}  {:>5}  {:>5}  {:>3}  {:>3}  {:>4} {:>4} {:>4}  {:>6} {:>4} {:>4}  {:>6.2}@{}\n",
+            r.seed,
+            if r.passes() { "yes" } else { "no" },
+            d.wrong,
+            d.first_wrong.map_or("-".into(), |(k, e, a)| format!("{k}/{e:.2}/{a:.2}")),
+            d.clutter_updates,
+            d.to_clutter_names,
+            d.doubles,
+            d.ambiguous,
+            d.removed_doubles,
+            d.removed_real,
+            d.removed_clutter,
+            d.spurious_clutter,
+            d.spurious_double,
+            d.spurious_displaced,
+            d.worst_pose.0,
+            d.worst_pose.1,
+        ));
+    }
+    out
+}
+
 /// One line: worlds passing, and the median and 90th percentile of each figure.
 pub fn summary(results: &[WorldResult]) -> String {
     let figure = |f: &dyn Fn(&WorldResult) -> f64| {
@@ -530,6 +657,14 @@ pub fn summary(results: &[WorldResult]) -> String {
         (quantile(&mut v, 0.5), quantile(&mut v, 0.1))
     };
     let passed = results.iter().filter(|r| r.passes()).count();
+    let meet = |f: &dyn Fn(&WorldResult) -> bool| results.iter().filter(|r| f(r)).count();
+    let criteria = format!(
+        "spurious {}, missed {}, RMSE ratio {}, in ellipse {}",
+        meet(&|r| r.spurious_rate() < MAX_SPURIOUS),
+        meet(&|r| r.missed_rate() < MAX_MISSED),
+        meet(&|r| r.rmse_ratio() <= MAX_RMSE_RATIO),
+        meet(&|r| r.unknown.in_ellipse >= MIN_IN_ELLIPSE),
+    );
     let ratio = figure(&|r| r.rmse_ratio());
     let spurious = figure(&|r| r.spurious_rate());
     let missed = figure(&|r| r.missed_rate());
@@ -537,7 +672,7 @@ pub fn summary(results: &[WorldResult]) -> String {
     let inside_known = low(&|r| r.known.in_ellipse);
     let nees = figure(&|r| r.unknown.pose_nees);
     format!(
-        "{passed}/{} worlds pass; raw RMSE ratio median {:.2} p90 {:.2}; spurious median {:.1} % \
+        "{passed}/{} worlds pass ({criteria} meet that target); raw RMSE ratio median {:.2} p90 {:.2}; spurious median {:.1} % \
          p90 {:.1} %; missed median {:.1} % p90 {:.1} %; in 95 % ellipse median {:.0} % p10 {:.0} % \
          (known run: {:.0} %, p10 {:.0} %); pose NEES median {:.1} p90 {:.1}",
         results.len(),
@@ -581,7 +716,7 @@ mod tests {
         let s = score_map(&world, &map, |slot, _| if slot == 1 { 1.0 } else { 9.0 });
         assert_eq!(s.matched, 2);
         assert_eq!(s.spurious, 2);
-        assert_eq!(s.matched_truths, vec![0, 1]);
+        assert_eq!(s.matches, vec![(0, 1), (1, 3)]);
         let rmse = ((0.05f64.powi(2) + 0.3f64.powi(2)) / 2.0).sqrt();
         assert!((s.rmse_raw - rmse).abs() < 1e-12, "{}", s.rmse_raw);
         assert!((s.in_ellipse - 0.5).abs() < 1e-12);
@@ -606,8 +741,8 @@ mod tests {
 
     /// Tentative initiation (every sighting of a new feature used, duplicates merged, a clutter
     /// estimate in the gate) maps these worlds closer to the known-correspondence run than the
-    /// chapter's provisional list, in the user's frame, on the same seeds: measured 1.02 against
-    /// 1.21 for the median raw RMSE ratio over seeds 1–8, 4 worlds passing against 3.
+    /// chapter's provisional list, in the user's frame, on the same seeds: measured 1.03 against
+    /// 1.20 for the median raw RMSE ratio over seeds 1–8, 5 worlds passing against 3.
     #[test]
     fn tentative_initiation_maps_closer_to_the_known_run_than_the_provisional_list() {
         let spec = WorldSpec::default();
@@ -626,13 +761,13 @@ mod tests {
         };
         let passed = |r: &[WorldResult]| r.iter().filter(|w| w.passes()).count();
         assert!(
-            median(&new) <= 1.1 && median(&new) < median(&base),
+            median(&new) <= 1.05 && median(&new) + 0.1 < median(&base),
             "median raw RMSE ratio: tentative {:.3}, provisional {:.3}",
             median(&new),
             median(&base)
         );
         assert!(
-            passed(&new) >= passed(&base),
+            passed(&new) >= 5 && passed(&new) >= passed(&base) + 2,
             "{}\n{}",
             summary(&new),
             summary(&base)
@@ -640,6 +775,42 @@ mod tests {
         // The known runs are the same filter either way (initiation only acts without names).
         for (a, b) in base.iter().zip(&new) {
             assert_eq!(a.known, b.known, "seed {}", a.seed);
+        }
+    }
+
+    /// The diagnosis reads the answer key: without clutter it counts no clutter anywhere, and
+    /// seed 41's failure (tentative, nearest) is the one docs/association.md describes: the path
+    /// drifts by the loop closure, a landmark first seen there is dropped as ambiguous scan
+    /// after scan, then given to a mapped landmark 1.7 m away, and the path ends over 1.5 m off.
+    #[test]
+    fn diagnosis_finds_seed_41s_wrong_loop_closure_and_no_clutter_where_there_is_none() {
+        let tentative = |m: AssociationMode, mut c: FilterConfig| {
+            c.landmarks.initiation = Initiation::Tentative;
+            c.landmarks.confirm_after =
+                LandmarkPolicy::default_confirm_after(m, Initiation::Tentative);
+            c
+        };
+        let d = diagnose(
+            &WorldSpec::default(),
+            41,
+            AssociationMode::Nearest,
+            tentative,
+        );
+        let (step, _, apart) = d.first_wrong.expect("seed 41 has a wrong update");
+        assert!(step > 300 && apart > 1.0, "{d:?}");
+        assert!(d.ambiguous >= 10 && d.worst_pose.0 > 1.5, "{d:?}");
+        assert!(d.spurious_displaced + d.spurious_double > 5, "{d:?}");
+        let clean = WorldSpec {
+            clutter_rate: 0.0,
+            ..WorldSpec::default()
+        };
+        for seed in [1, 41] {
+            let d = diagnose(&clean, seed, AssociationMode::Nearest, tentative);
+            assert_eq!(
+                (d.clutter_updates, d.to_clutter_names, d.spurious_clutter),
+                (0, 0, 0),
+                "{d:?}"
+            );
         }
     }
 
