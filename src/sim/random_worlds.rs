@@ -478,8 +478,10 @@ fn levers(
     Ok(move |m: AssociationMode, mut c: FilterConfig| {
         if m != AssociationMode::Known {
             if let Some(on) = calibration {
-                c.calibration =
-                    on.then(|| crate::slam::OdometryCalibration::default_for(&c.motion));
+                // Every random world drives the velocity model (see `WorldSpec::scenario`).
+                c.calibration = on.then(|| {
+                    crate::slam::OdometryCalibration::default_for(&MotionModel::Velocity)
+                });
             }
             if let Some(l) = linearization {
                 c.linearization = l;

@@ -61,7 +61,7 @@ pub fn diagnose(
     let scenario = spec.scenario(seed);
     let run = scenario.run();
     let config = configure(mode, scenario.filter_config(mode));
-    let robot = config.robot_model();
+    let robot = scenario.robot_model();
     let mut f = EkfSlam::new(config, &[(robot, run.initial, spec.start_covariance())]);
     let mut d = Diagnosis {
         seed,
@@ -166,7 +166,7 @@ pub fn trace(
     let start = spec.start_covariance();
     let make = |m: AssociationMode| {
         let config = configure(m, scenario.filter_config(m));
-        let robot = config.robot_model();
+        let robot = scenario.robot_model();
         EkfSlam::new(config, &[(robot, run.initial, start)])
     };
     let (mut known, mut unknown) = (make(AssociationMode::Known), make(mode));
