@@ -13,6 +13,9 @@
 
 use nalgebra::{DMatrix, DMatrixView};
 
+/// Columns per block of the blocked downdate ([`GaussianState::downdate_product`]).
+pub(crate) const DOWNDATE_BLOCK: usize = 64;
+
 /// Mean and covariance of the full state.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GaussianState {
@@ -220,35 +223,41 @@ impl GaussianState {
     /// (`U = V M` with `M` symmetric, say), on the lower triangle in one blocked pass. A row of
     /// `U` that is zero leaves its row of P bit for bit as it was.
     pub fn downdate_product(&mut self, u: &[f64], v: &[f64], k: usize) {
-        const BLOCK: usize = 64;
         let n = self.dim();
         assert_eq!(u.len(), n * k);
         assert_eq!(v.len(), n * k);
+        for j0 in (0..n).step_by(DOWNDATE_BLOCK) {
+            self.downdate_block(j0, u, v, k);
+        }
+    }
+
+    /// One column block of [`GaussianState::downdate_product`]: columns
+    /// `j0..j0 + DOWNDATE_BLOCK` (fewer at the end), rows `j0..n`. It reads rows `j0..n` of
+    /// `U` and rows `j0..j0 + DOWNDATE_BLOCK` of `V` only, and writes only those columns, so
+    /// a caller may sweep the blocks in any order and fill `U`, `V` as it goes.
+    pub(crate) fn downdate_block(&mut self, j0: usize, u: &[f64], v: &[f64], k: usize) {
+        let n = self.dim();
         let cap = self.cap;
         let um = DMatrixView::from_slice(u, n, k);
         let wm = DMatrixView::from_slice(v, n, k);
-        let mut j0 = 0;
-        while j0 < n {
-            let j1 = (j0 + BLOCK).min(n);
-            let (rows, cols) = (n - j0, j1 - j0);
-            let start = j0 * cap + j0;
-            let len = (cols - 1) * cap + rows;
-            let mut c = nalgebra::DMatrixViewMut::from_slice_with_strides_mut(
-                &mut self.cov[start..start + len],
-                rows,
-                cols,
-                1,
-                cap,
-            );
-            // The block's strictly-upper corner is computed too but never read.
-            c.gemm(
-                -1.0,
-                &um.rows(j0, rows),
-                &wm.rows(j0, cols).transpose(),
-                1.0,
-            );
-            j0 = j1;
-        }
+        let j1 = (j0 + DOWNDATE_BLOCK).min(n);
+        let (rows, cols) = (n - j0, j1 - j0);
+        let start = j0 * cap + j0;
+        let len = (cols - 1) * cap + rows;
+        let mut c = nalgebra::DMatrixViewMut::from_slice_with_strides_mut(
+            &mut self.cov[start..start + len],
+            rows,
+            cols,
+            1,
+            cap,
+        );
+        // The block's strictly-upper corner is computed too but never read.
+        c.gemm(
+            -1.0,
+            &um.rows(j0, rows),
+            &wm.rows(j0, cols).transpose(),
+            1.0,
+        );
     }
 
     /// Appends `d` state components with the given mean, cross-covariance `cross` (`d × n`,

@@ -53,6 +53,7 @@
 //! writing anything) give what the dense filter would hold now, so the filter's state never
 //! depends on when reads came.
 
+mod global;
 mod reads;
 
 use std::collections::HashSet;
@@ -359,42 +360,29 @@ impl EkfSlam {
             GaussianState::new(vec![], &DMatrix::zeros(0, 0)),
         );
         let n = full.dim();
-        let a0 = entry_rows.len();
-        // U = P(0)[:, A(0)] with the rows of A(0) zeroed: the passive rows of P_BA(0).
         let mut is_entry = vec![false; n];
         for &i in &entry_rows {
             is_entry[i] = true;
         }
-        let mut u = DMatrix::<f64>::zeros(n, a0);
-        for (c, &q) in entry_rows.iter().enumerate() {
-            let col = u.column_mut(c);
-            full.axpy_col(q, 1.0, col.data.into_slice_mut());
-        }
-        for (i, entry) in is_entry.iter().enumerate() {
-            if *entry {
-                u.row_mut(i).fill(0.0);
-            }
-        }
-        // x_B += U θ;  P_BB −= (U ψ) Uᵀ;  P_A'B = Φ Uᵀ.
-        let dx = &u * &theta;
-        for (m, d) in full.mean_mut().iter_mut().zip(dx.iter()) {
-            *m += d;
-        }
-        let v = &u * &psi;
-        full.downdate_product(v.as_slice(), u.as_slice(), a0);
-        let cross = &phi * u.transpose();
-        drop((u, v));
-        // The active components that were there at entry, back in place.
         let survivors: Vec<(usize, usize)> = origin
             .iter()
             .enumerate()
             .filter_map(|(i, o)| o.map(|q| (i, q)))
             .collect();
+        let cross = global::global_update(
+            &mut full,
+            &global::Accumulated {
+                entry_rows: &entry_rows,
+                is_entry: &is_entry,
+                survivors: &survivors,
+                phi: &phi,
+                psi: &psi,
+                theta: &theta,
+            },
+        );
+        // The active components that were there at entry, back in place.
         for &(i, q) in &survivors {
             full.mean_mut()[q] = active.mean()[i];
-            for b in (0..n).filter(|&b| !is_entry[b]) {
-                full.set_sym(q, b, cross[(i, b)]);
-            }
             for &(j, qj) in &survivors {
                 full.set_sym(q, qj, active.p(i, j));
             }
@@ -430,7 +418,7 @@ impl EkfSlam {
                     for (r, &i) in rows.iter().enumerate() {
                         for (c, src) in sources[..cur].iter().enumerate() {
                             cross_row[r * cur + c] = match *src {
-                                DenseSource::Passive(q) => cross[(i, q)],
+                                DenseSource::Passive(q) => cross[(q, i)],
                                 DenseSource::Active(j) => active.p(i, j),
                             };
                         }
