@@ -16,6 +16,14 @@
   const TRAJ_PAGE = 10000;
   const NIS_KEEP = 600;
   const FLEET_AUTO_MAX = 12; // sessions shown in the fleet view when none is ticked
+  // Maps with more landmarks than this are read by window (`/map?bbox=` around what the views
+  // show, padded by WINDOW_PAD of its span each side and snapped to a grid, so that small pans
+  // and the robot's progress keep the same window and its ETag), not whole.
+  const WINDOW_FROM = 2000;
+  const WINDOW_PAD = 0.5;
+  const WINDOW_SHRINK = 4;
+  const LAYER_CHUNK = 256;
+  const ELLIPSE_FILL_PX = 6; // confirmed ellipses smaller than this [px] are not filled // subpaths per canvas path of landmarks (see MapView.drawLandmarks)
 
   const query = new URLSearchParams(location.search);
   const FORCE_POLL = query.has('poll'); // ?poll: never use SSE (e.g. behind a buffering proxy)
@@ -79,6 +87,10 @@
     trajectoryPoints: 0,
     rays: 0,
     drawMs: 0,
+    mapReads: [], // the last 50 map URLs read (a window shows as ?bbox=)
+    mapNotModified: 0, // map reads answered 304 (the window's ETag still current)
+    window: null, // the main map's window held, [xmin, ymin, xmax, ymax] (null: whole map)
+    heldLandmarks: 0, // landmarks the main map's feed holds (all, or the window's)
     mode: 'single',
     fleet: [],
     sessionsListed: 0,
@@ -100,6 +112,34 @@
         mainView.ctx.getImageData(0, 0, 1, 1);
       }
       return (performance.now() - t0) / n;
+    },
+    /** `benchmark(n)` with the main map's landmarks replaced, for the measurement only, by
+     *  `count` confirmed ones with ellipses spread over the view (a map of any size without a
+     *  session of that size): {ms, drawn}. The session's own map is put back after. */
+    benchmarkMap: (count, n = 10) => {
+      const f = mainView && mainView.feed;
+      if (!f) return null;
+      const [x0, y0, x1, y1] = mainView.worldRect();
+      const side = Math.ceil(Math.sqrt(count));
+      const dx = (x1 - x0) / side;
+      const dy = (y1 - y0) / side;
+      const synthetic = Array.from({ length: count }, (_, k) => ({
+        id: `synthetic-${k}`,
+        x: x0 + ((k % side) + 0.5) * dx,
+        y: y0 + (Math.floor(k / side) + 0.5) * dy,
+        status: 'confirmed',
+        observations: 1,
+        ellipse: { semi_major: 0.4 * Math.min(dx, dy), semi_minor: 0.2 * Math.min(dx, dy), angle: 0.7 * k },
+      }));
+      const held = { landmarks: f.landmarks, rays: f.rays, auto: mainView.auto };
+      Object.assign(f, { landmarks: synthetic, rays: [] });
+      mainView.auto = false;
+      const ms = debug.benchmark(n);
+      const drawn = debug.drawnLandmarks;
+      Object.assign(f, { landmarks: held.landmarks, rays: held.rays });
+      mainView.auto = held.auto;
+      mainView.markDirty();
+      return { ms, drawn };
     },
   });
 
@@ -217,6 +257,7 @@
       this.nisPrev = null;
       this.rays = []; // landmark ids sighted in the last update
       this.etag = { map: null, pose: null, stats: null, traj: null };
+      this.window = null; // [xmin, ymin, xmax, ymax] of the map held, null: the whole map
       this.version = 0;
       this.mapVersion = 0;
       this.lastEventVersion = -1;
@@ -364,15 +405,68 @@
       }
     }
 
+    /** Whether the map is big enough to be read by window (known from the stats). */
+    windowed() {
+      return !!this.stats && this.stats.landmarks + (this.stats.provisional || 0) > WINDOW_FROM;
+    }
+
+    /** The window to read: the held one while it covers every view of this feed and is not
+     *  more than WINDOW_SHRINK times their span (a zoom in), else a new one around them. */
+    wantedWindow() {
+      let r = null;
+      for (const v of this.views) {
+        const b = v.worldRect();
+        r = r ? [Math.min(r[0], b[0]), Math.min(r[1], b[1]), Math.max(r[2], b[2]), Math.max(r[3], b[3])] : b;
+      }
+      if (!r) return null;
+      const w = this.window;
+      const span = (b) => Math.max(b[2] - b[0], b[3] - b[1], 1);
+      if (w && !this.outsideWindow(r) && span(w) <= WINDOW_SHRINK * span(r)) return w;
+      const pad = WINDOW_PAD * Math.max(r[2] - r[0], r[3] - r[1], 1);
+      const step = niceStep(pad / 4);
+      return [
+        Math.floor((r[0] - pad) / step) * step,
+        Math.floor((r[1] - pad) / step) * step,
+        Math.ceil((r[2] + pad) / step) * step,
+        Math.ceil((r[3] + pad) / step) * step,
+      ];
+    }
+
+    /** Whether `rect` (a view's world rectangle) reaches outside the window held. */
+    outsideWindow(rect) {
+      const w = this.window;
+      return !!w && (rect[0] < w[0] || rect[1] < w[1] || rect[2] > w[2] || rect[3] > w[3]);
+    }
+
+    /** GET /map: by window for a big map, conditional only when the window is the one held. */
+    async fetchMap() {
+      if (!this.stats) {
+        // Size unknown: the stats first, so that a big map is never read whole.
+        const s = await getJSON(`${this.base}/stats`, null);
+        this.setStats(s.body);
+        this.etag.stats = s.etag;
+      }
+      const win = this.windowed() ? this.wantedWindow() : null;
+      const held = this.window;
+      const same = win === held || (!!win && !!held && win.every((v, i) => v === held[i]));
+      const url = win ? `${this.base}/map?bbox=${win.join(',')}` : `${this.base}/map`;
+      const m = await getJSON(url, same ? this.etag.map : null);
+      return { ...m, url, window: win };
+    }
+
     async fetchAll() {
       try {
         const [m, p, s] = await Promise.all([
-          getJSON(`${this.base}/map`, this.etag.map),
+          this.fetchMap(),
           getJSON(`${this.base}/pose`, this.etag.pose),
           getJSON(`${this.base}/stats`, this.etag.stats),
         ]);
         if (this.stopped) return;
         let changed = false;
+        this.window = m.window;
+        if (m.status === 304) debug.mapNotModified++;
+        debug.mapReads.push(m.url);
+        if (debug.mapReads.length > 50) debug.mapReads.shift();
         if (m.status !== 304) {
           this.setMap(m.body);
           this.etag.map = m.etag;
@@ -494,6 +588,7 @@
       this.nis = [];
       this.nisPrev = null;
       this.etag = { map: null, pose: null, stats: null, traj: null };
+      this.window = null; // [xmin, ymin, xmax, ymax] of the map held, null: the whole map
       this.version = 0;
       this.lastEventVersion = -1;
     }
@@ -595,7 +690,9 @@
       markUi();
     }
 
-    /** Bounds of everything worth showing: [xmin, ymin, xmax, ymax] or null. */
+    /** Bounds of everything worth showing: [xmin, ymin, xmax, ymax] or null. A windowed
+     *  map's landmarks are left out: they reach as far as the window does, and a fit to
+     *  them would widen the window, and so on until it held the whole map. */
     bounds() {
       let b = this.trajBox ? this.trajBox.slice() : null;
       const add = (x, y) => {
@@ -608,7 +705,7 @@
           if (y > b[3]) b[3] = y;
         }
       };
-      for (const l of this.landmarks) add(l.x, l.y);
+      if (!this.windowed()) for (const l of this.landmarks) add(l.x, l.y);
       if (this.pose) add(this.pose.x, this.pose.y);
       for (const r of this.robots) add(r.pose.x, r.pose.y);
       return b;
@@ -711,6 +808,14 @@
       return [this.w / 2 + (x - this.cx) * this.scale, this.h / 2 - (y - this.cy) * this.scale];
     }
 
+    /** The world rectangle shown, [xmin, ymin, xmax, ymax] (fitted first when auto). */
+    worldRect() {
+      if (this.auto) this.fit();
+      const [x0, y1] = this.toWorld(0, 0);
+      const [x1, y0] = this.toWorld(this.w, this.h);
+      return [x0, y0, x1, y1];
+    }
+
     toWorld(sx, sy) {
       return [this.cx + (sx - this.w / 2) / this.scale, this.cy - (sy - this.h / 2) / this.scale];
     }
@@ -800,6 +905,8 @@
       let rays = 0;
       if (f) {
         if (this.auto) this.fit();
+        // A big map is held by window: a pan or zoom past it reads the next one.
+        if (f.windowed() && f.outsideWindow(this.worldRect())) f.scheduleRefresh(0);
         this.drawGrid(ctx);
         const s = this.scale;
         const ox = w / 2 - this.cx * s;
@@ -865,57 +972,7 @@
           ctx.globalAlpha = 1;
         }
 
-        // Landmarks: four batched paths (ellipses and markers, confirmed and provisional).
-        const rDot = this.main ? 2.6 : 2;
-        const rRing = this.main ? 5 : 4;
-        const confEll = new Path2D();
-        const confDot = new Path2D();
-        const provEll = new Path2D();
-        const provDot = new Path2D();
-        for (let i = 0; i < lms.length; i++) {
-          const l = lms[i];
-          const sx = ox + l.x * s;
-          const sy = oy - l.y * s;
-          const isProv = l.status !== 'confirmed';
-          const e = l.ellipse;
-          const a = e ? e.semi_major * s : 0;
-          if (a >= 1.5 && sx > -a && sx < w + a && sy > -a && sy < h + a) {
-            const b = Math.max(e.semi_minor * s, 0.75);
-            const rot = -e.angle;
-            const path = isProv ? provEll : confEll;
-            path.moveTo(sx + a * Math.cos(rot), sy + a * Math.sin(rot));
-            path.ellipse(sx, sy, a, b, rot, 0, 2 * Math.PI);
-          }
-          if (sx < -rRing || sx > w + rRing || sy < -rRing || sy > h + rRing) continue;
-          drawn++;
-          if (isProv) {
-            prov++;
-            provEll.moveTo(sx + rRing, sy);
-            provEll.arc(sx, sy, rRing, 0, 2 * Math.PI);
-            provDot.rect(sx - 1.5, sy - 1.5, 3, 3);
-          } else {
-            conf++;
-            confDot.moveTo(sx + rDot, sy);
-            confDot.arc(sx, sy, rDot, 0, 2 * Math.PI);
-          }
-        }
-        ctx.lineWidth = 1;
-        ctx.fillStyle = C.confirmed;
-        ctx.globalAlpha = 0.07;
-        ctx.fill(confEll);
-        ctx.globalAlpha = 0.6;
-        ctx.strokeStyle = C.confirmed;
-        ctx.stroke(confEll);
-        ctx.globalAlpha = 1;
-        ctx.fill(confDot);
-
-        ctx.setLineDash(debug.styles.provisionalDash);
-        ctx.strokeStyle = C.provisional;
-        ctx.lineWidth = 1.3;
-        ctx.stroke(provEll);
-        ctx.setLineDash([]);
-        ctx.fillStyle = C.provisional;
-        ctx.fill(provDot);
+        ({ drawn, conf, prov } = this.drawLandmarks(ctx, lms, ox, oy, s));
 
         if (this.main && s > 28 && drawn > 0 && drawn <= 400) this.drawLabels(ctx, ox, oy, s);
 
@@ -943,6 +1000,8 @@
       if (this.main) {
         debug.frames = this.frames;
         debug.drawnLandmarks = drawn;
+        debug.window = f ? f.window : null;
+        debug.heldLandmarks = f ? f.landmarks.length : 0;
         debug.drawnConfirmed = conf;
         debug.drawnProvisional = prov;
         debug.lastSeq = f && f.seq != null ? f.seq : -1;
@@ -960,6 +1019,86 @@
         const entry = debug.fleet.find((x) => x.id === f.id);
         if (entry) Object.assign(entry, { drawnLandmarks: drawn, drawnProvisional: prov, frames: this.frames, lastSeq: f.seq ?? -1 });
       }
+    }
+
+    /** Landmarks in four batched paths (ellipses and markers, confirmed and provisional),
+     *  painted every LAYER_CHUNK landmarks: one path of thousands of ellipses rasterises in
+     *  time that grows faster than its size (3,000 took 9 times 1,000 in Chromium), chunks
+     *  of a few hundred keep it linear. Off-screen landmarks are culled. */
+    drawLandmarks(ctx, lms, ox, oy, s) {
+      const { w, h } = this;
+      const rDot = this.main ? 2.6 : 2;
+      const rRing = this.main ? 5 : 4;
+      let drawn = 0;
+      let conf = 0;
+      let prov = 0;
+      let confEll, confRing, confDot, provEll, provDot, pending;
+      const begin = () => {
+        confEll = new Path2D();
+        confRing = new Path2D();
+        confDot = new Path2D();
+        provEll = new Path2D();
+        provDot = new Path2D();
+        pending = 0;
+      };
+      const paint = () => {
+        ctx.lineWidth = 1;
+        ctx.fillStyle = C.confirmed;
+        ctx.globalAlpha = 0.07;
+        ctx.fill(confEll);
+        ctx.globalAlpha = 0.6;
+        ctx.strokeStyle = C.confirmed;
+        ctx.stroke(confEll);
+        ctx.stroke(confRing);
+        ctx.globalAlpha = 1;
+        ctx.fill(confDot);
+
+        ctx.setLineDash(debug.styles.provisionalDash);
+        ctx.strokeStyle = C.provisional;
+        ctx.lineWidth = 1.3;
+        ctx.stroke(provEll);
+        ctx.setLineDash([]);
+        ctx.fillStyle = C.provisional;
+        ctx.fill(provDot);
+      };
+      begin();
+      for (let i = 0; i < lms.length; i++) {
+        const l = lms[i];
+        const sx = ox + l.x * s;
+        const sy = oy - l.y * s;
+        const isProv = l.status !== 'confirmed';
+        const e = l.ellipse;
+        const a = e ? e.semi_major * s : 0;
+        if (a >= 1.5 && sx > -a && sx < w + a && sy > -a && sy < h + a) {
+          const b = Math.max(e.semi_minor * s, 0.75);
+          const rot = -e.angle;
+          // A confirmed ellipse of a few pixels is outlined only: its 7 % fill would not show.
+          const path = isProv ? provEll : a < ELLIPSE_FILL_PX ? confRing : confEll;
+          path.moveTo(sx + a * Math.cos(rot), sy + a * Math.sin(rot));
+          path.ellipse(sx, sy, a, b, rot, 0, 2 * Math.PI);
+          pending++;
+        }
+        if (sx >= -rRing && sx <= w + rRing && sy >= -rRing && sy <= h + rRing) {
+          drawn++;
+          pending++;
+          if (isProv) {
+            prov++;
+            provEll.moveTo(sx + rRing, sy);
+            provEll.arc(sx, sy, rRing, 0, 2 * Math.PI);
+            provDot.rect(sx - 1.5, sy - 1.5, 3, 3);
+          } else {
+            conf++;
+            confDot.moveTo(sx + rDot, sy);
+            confDot.arc(sx, sy, rDot, 0, 2 * Math.PI);
+          }
+        }
+        if (pending >= LAYER_CHUNK) {
+          paint();
+          begin();
+        }
+      }
+      if (pending > 0) paint();
+      return { drawn, conf, prov };
     }
 
     drawGrid(ctx) {
@@ -1481,7 +1620,9 @@
     const f = mainView.feed;
     const info = f ? app.sessions.find((s) => s.id === f.id) : null;
     $('map-title').textContent = f ? (info ? sessionName(info) : `session ${shortId(f.id)}`) : 'No session selected';
-    $('landmark-count').textContent = String(f ? f.landmarks.length : 0);
+    // A windowed map: the landmarks held (those around the view) of the session's total.
+    const total = f && f.windowed() ? f.stats.landmarks + (f.stats.provisional || 0) : null;
+    $('landmark-count').textContent = f ? (total == null ? String(f.landmarks.length) : `${f.landmarks.length} of ${total}`) : '0';
     $('confirmed-count').textContent = String(f ? f.confirmed : 0);
     $('provisional-count').textContent = String(f ? f.provisional : 0);
     $('seq').textContent = f && f.seq != null ? String(f.seq) : '–';
@@ -1528,8 +1669,10 @@
     for (const [id, item] of listItems) {
       const ff = feeds.get(id);
       if (!ff || !ff.loaded || ff.gone) continue;
-      item.lm.textContent = String(ff.confirmed);
-      item.pv.textContent = String(ff.provisional);
+      // A windowed map holds only the window: the session's counts come from its stats.
+      const whole = ff.windowed();
+      item.lm.textContent = String(whole ? ff.stats.landmarks : ff.confirmed);
+      item.pv.textContent = String(whole ? ff.stats.provisional : ff.provisional);
       if (ff.stats && ff.stats.version >= ff.mapVersion) item.st.textContent = String(ff.stats.steps_applied);
     }
   }

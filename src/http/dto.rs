@@ -765,10 +765,23 @@ pub struct MapResponse {
 
 impl From<&MapSnapshot> for MapResponse {
     fn from(s: &MapSnapshot) -> Self {
+        Self::of(s, |_| true)
+    }
+}
+
+impl MapResponse {
+    /// The map with the landmarks `keep` accepts (a window of a big map: only those are
+    /// converted).
+    pub fn of(s: &MapSnapshot, keep: impl Fn(&LandmarkView) -> bool) -> Self {
         Self {
             seq: s.seq,
             version: s.version,
-            landmarks: s.landmarks.iter().map(LandmarkDto::from).collect(),
+            landmarks: s
+                .landmarks
+                .iter()
+                .filter(|l| keep(l))
+                .map(LandmarkDto::from)
+                .collect(),
             robots: s
                 .robots
                 .iter()

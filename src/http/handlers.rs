@@ -454,13 +454,11 @@ pub async fn get_map(
 ) -> Result<Response, ApiError> {
     let window = q.bbox.as_deref().map(bbox).transpose()?;
     let snap = app.registry.get_in(&id, &caller.scope())?.snapshot();
-    Ok(cached(&headers, tag(snap.version), || {
-        let mut map = MapResponse::from(&*snap);
-        if let Some([x0, y0, x1, y1]) = window {
-            map.landmarks
-                .retain(|l| (x0..=x1).contains(&l.x) && (y0..=y1).contains(&l.y));
-        }
-        map
+    Ok(cached(&headers, tag(snap.version), || match window {
+        None => MapResponse::from(&*snap),
+        Some([x0, y0, x1, y1]) => MapResponse::of(&snap, |l| {
+            (x0..=x1).contains(&l.position.x) && (y0..=y1).contains(&l.position.y)
+        }),
     }))
 }
 

@@ -2,7 +2,9 @@
 //! Chromium, the Python client's suite, the container's command line, the dataset replays, the
 //! load tool and the demo. One test binary; each module was its own before issue #17.
 //!
-//! - [`dashboard`]: the browser UI over WebDriver (needs `chromium` and `chromium-driver`).
+//! - [`dashboard`]: the browser UI over WebDriver (needs `chromium` and `chromium-driver`);
+//!   [`dashboard_window`]: a big map read by window, the redraw at 10,000 landmarks;
+//!   [`browser`]: their server and WebDriver harness.
 //! - [`foxglove`]: the live Foxglove endpoint against `@foxglove/ws-protocol` (needs Node.js).
 //! - [`python`]: `clients/python`'s pytest suite against the binary (needs Python 3).
 //! - [`deploy`]: the Dockerfile's runtime command and the configuration file.
@@ -19,7 +21,9 @@
 #[path = "../support/mod.rs"]
 mod support;
 
+mod browser;
 mod dashboard;
+mod dashboard_window;
 mod demo;
 mod deploy;
 mod foxglove;

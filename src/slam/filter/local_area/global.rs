@@ -53,7 +53,7 @@ pub(super) fn global_update(full: &mut GaussianState, acc: &Accumulated<'_>) -> 
         let ub = u.rows(j0, len);
         v.rows_mut(j0, len).gemm(1.0, &ub, acc.psi, 0.0);
         cross.rows_mut(j0, len).gemm(1.0, &ub, &phi_t, 0.0);
-        let dx = &ub * acc.theta;
+        let dx = ub * acc.theta;
         for (m, d) in full.mean_mut()[j0..j1].iter_mut().zip(dx.iter()) {
             *m += d;
         }
