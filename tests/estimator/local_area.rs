@@ -197,6 +197,20 @@ fn reads_on_the_side_are_dense_and_change_nothing() {
         let scale = want.abs().max();
         assert!((&block - &want).abs().max() <= 1e-12 * scale, "step {k}");
         assert_eq!(la.dense_landmarks(), brought.landmarks().to_vec());
+        // The map view: every landmark's mean and 2×2 block.
+        let estimates = la.dense_landmark_estimates();
+        assert_eq!(estimates.len(), brought.landmarks().len());
+        for (slot, (p, c)) in estimates.iter().enumerate() {
+            let (bp, bc) = (
+                brought.landmark_position(slot),
+                brought.landmark_covariance(slot),
+            );
+            assert!(
+                (p - bp).abs().max() <= 1e-12 * (1.0 + bp.abs().max()),
+                "step {k}"
+            );
+            assert!((c - bc).abs().max() <= 1e-12 * scale, "step {k}");
+        }
     }
     let bits = |f: &EkfSlam| {
         let s = f.snapshot();

@@ -36,6 +36,7 @@ pub(super) struct Accumulated<'a> {
 pub(super) fn global_update(full: &mut GaussianState, acc: &Accumulated<'_>) -> DMatrix<f64> {
     let n = full.dim();
     let a0 = acc.entry_rows.len();
+    debug_assert!(acc.survivors.windows(2).all(|w| w[0].1 < w[1].1));
     let a = acc.phi.nrows();
     let mut u = DMatrix::<f64>::zeros(n, a0);
     let mut v = DMatrix::<f64>::zeros(n, a0);
@@ -45,11 +46,7 @@ pub(super) fn global_update(full: &mut GaussianState, acc: &Accumulated<'_>) -> 
     for &j0 in blocks.iter().rev() {
         let j1 = (j0 + DOWNDATE_BLOCK).min(n);
         let len = j1 - j0;
-        for (c, &q) in acc.entry_rows.iter().enumerate() {
-            for i in (j0..j1).filter(|&i| !acc.is_entry[i]) {
-                u[(i, c)] = full.p(i, q);
-            }
-        }
+        gather_rows(full, acc, &mut u, j0, j1);
         let ub = u.rows(j0, len);
         v.rows_mut(j0, len).gemm(1.0, &ub, acc.psi, 0.0);
         cross.rows_mut(j0, len).gemm(1.0, &ub, &phi_t, 0.0);
@@ -58,11 +55,53 @@ pub(super) fn global_update(full: &mut GaussianState, acc: &Accumulated<'_>) -> 
             *m += d;
         }
         full.downdate_block(j0, u.as_slice(), v.as_slice(), a0);
-        for b in (j0..j1).filter(|&b| !acc.is_entry[b]) {
-            for &(i, q) in acc.survivors {
-                full.set_sym(q, b, cross[(b, i)]);
-            }
-        }
+        write_back(full, acc, &cross, j0, j1);
     }
     cross
+}
+
+/// Rows `j0..j1` of `U`: `P[i, q]` for passive `i` and `q` in `A(0)`, in memory order. For
+/// `q < i` the entries run down column `q` (contiguous in `i`); for `q > i` they sit in
+/// column `i` at rows `q`, read column by column in increasing `q`, so that each column's
+/// pages are walked once.
+fn gather_rows(
+    full: &GaussianState,
+    acc: &Accumulated<'_>,
+    u: &mut DMatrix<f64>,
+    j0: usize,
+    j1: usize,
+) {
+    for (c, &q) in acc.entry_rows.iter().enumerate() {
+        for i in (j0.max(q + 1)..j1).filter(|&i| !acc.is_entry[i]) {
+            u[(i, c)] = full.p(i, q);
+        }
+    }
+    for i in (j0..j1).filter(|&i| !acc.is_entry[i]) {
+        let first = acc.entry_rows.partition_point(|&q| q <= i);
+        for (c, &q) in acc.entry_rows.iter().enumerate().skip(first) {
+            u[(i, c)] = full.p(i, q);
+        }
+    }
+}
+
+/// `P[q, b] = (U Φᵀ)[b, i]` for passive `b` in `j0..j1` and each survivor `(i, q)`, in memory
+/// order as [`gather_rows`] reads (survivors are in increasing `q`).
+fn write_back(
+    full: &mut GaussianState,
+    acc: &Accumulated<'_>,
+    cross: &DMatrix<f64>,
+    j0: usize,
+    j1: usize,
+) {
+    for &(i, q) in acc.survivors {
+        for b in (j0.max(q + 1)..j1).filter(|&b| !acc.is_entry[b]) {
+            full.set_sym(q, b, cross[(b, i)]);
+        }
+    }
+    for b in (j0..j1).filter(|&b| !acc.is_entry[b]) {
+        let first = acc.survivors.partition_point(|&(_, q)| q <= b);
+        for &(i, q) in &acc.survivors[first..] {
+            full.set_sym(q, b, cross[(b, i)]);
+        }
+    }
 }

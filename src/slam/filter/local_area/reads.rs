@@ -21,6 +21,34 @@ impl LocalArea {
         area_sources(&self.entry_rows, &self.origin, self.full.dim())
     }
 
+    /// Per component of the dense state (`sources`), its row of `P(0)[·, A(0)]` if it is
+    /// passive, zero if active: `U` (`n × n_A(0)`), gathered in memory order. Half of it
+    /// (`P[q, a]`, `a > q`) lies one entry per column `a` at row `q`: read column by column
+    /// down `a` it is a scattered pass across all of P, so it is read row `q` at a time from
+    /// column `q` instead, where those entries are `P[a, q]`, contiguous in `a`.
+    fn passive_rows(&self, sources: &[DenseSource]) -> DMatrix<f64> {
+        let cols = &self.entry_rows;
+        let mut u = DMatrix::<f64>::zeros(sources.len(), cols.len());
+        for (c, &a) in cols.iter().enumerate() {
+            for (k, s) in sources.iter().enumerate() {
+                if let DenseSource::Passive(q) = *s {
+                    if q > a {
+                        u[(k, c)] = self.full.p(q, a);
+                    }
+                }
+            }
+        }
+        for (k, s) in sources.iter().enumerate() {
+            if let DenseSource::Passive(q) = *s {
+                let first = cols.partition_point(|&a| a < q);
+                for (c, &a) in cols.iter().enumerate().skip(first) {
+                    u[(k, c)] = self.full.p(q, a);
+                }
+            }
+        }
+        u
+    }
+
     /// `P(0)[q, A(0)]`: passive component `q`'s row of the entry cross-covariance.
     fn entry_row(&self, q: usize) -> DVector<f64> {
         DVector::from_iterator(
@@ -53,11 +81,14 @@ impl EkfSlam {
         let Some(a) = &self.area else {
             return self.state.mean().to_vec();
         };
-        a.sources()
+        let sources = a.sources();
+        let shift = a.passive_rows(&sources) * &a.theta;
+        sources
             .iter()
-            .map(|s| match *s {
+            .zip(shift.iter())
+            .map(|(s, d)| match *s {
                 DenseSource::Active(i) => self.state.mean()[i],
-                DenseSource::Passive(q) => a.full.mean()[q] + a.entry_row(q).dot(&a.theta),
+                DenseSource::Passive(q) => a.full.mean()[q] + d,
             })
             .collect()
     }
@@ -137,36 +168,47 @@ impl EkfSlam {
                 .collect();
         };
         let sources = a.sources();
-        let mean = self.dense_mean();
-        let a0 = a.entry_rows.len();
-        // Rows over A(0) of every component: Φ's for active ones, P(0)[q, A(0)] for passive
-        // ones; ψ times the passive ones.
         let n = sources.len();
-        let mut rows = DMatrix::<f64>::zeros(n, a0);
-        for (k, s) in sources.iter().enumerate() {
-            match *s {
-                DenseSource::Active(i) => rows.row_mut(k).copy_from(&a.phi.row(i)),
-                DenseSource::Passive(q) => rows.row_mut(k).copy_from(&a.entry_row(q).transpose()),
+        // U (passive rows of P(0)[·, A(0)]), U ψ and U θ; then per passive component k the
+        // diagonal term Σ_c U[k,c] (Uψ)[k,c] and the term with the next component, column
+        // by column (streaming): P_BB = P_BB(0) − U ψ Uᵀ on each landmark's 2×2 block.
+        let u = a.passive_rows(&sources);
+        let u_psi = &u * &a.psi;
+        let shift = &u * &a.theta;
+        let (mut diag, mut next) = (vec![0.0; n], vec![0.0; n]);
+        for c in 0..u.ncols() {
+            let (uc, vc) = (u.column(c), u_psi.column(c));
+            for k in 0..n {
+                diag[k] += uc[k] * vc[k];
+            }
+            for k in 0..n.saturating_sub(1) {
+                next[k] += uc[k + 1] * vc[k];
             }
         }
-        let psi_rows = &rows * &a.psi;
-        let cov = |k: usize, l: usize| match (sources[k], sources[l]) {
-            (DenseSource::Active(i), DenseSource::Active(j)) => self.state.p(i, j),
-            (DenseSource::Passive(q1), DenseSource::Passive(q2)) => {
-                a.full.p(q1, q2) - rows.row(k).dot(&psi_rows.row(l))
-            }
-            _ => rows.row(k).dot(&rows.row(l)),
-        };
         let head = self.layout.landmarks_start();
         let d = self.layout.landmark_dim();
         (0..(n - head) / d)
             .map(|s| {
                 let o = head + d * s;
-                let c01 = cov(o + 1, o);
-                (
-                    Vector2::new(mean[o], mean[o + 1]),
-                    Matrix2::new(cov(o, o), c01, c01, cov(o + 1, o + 1)),
-                )
+                match (sources[o], sources[o + 1]) {
+                    (DenseSource::Active(i), DenseSource::Active(j)) => {
+                        let st = self.state.mean();
+                        let (c00, c01, c11) =
+                            (self.state.p(i, i), self.state.p(j, i), self.state.p(j, j));
+                        (Vector2::new(st[i], st[j]), Matrix2::new(c00, c01, c01, c11))
+                    }
+                    (DenseSource::Passive(q0), DenseSource::Passive(q1)) => {
+                        let m = a.full.mean();
+                        let c00 = a.full.p(q0, q0) - diag[o];
+                        let c01 = a.full.p(q1, q0) - next[o];
+                        let c11 = a.full.p(q1, q1) - diag[o + 1];
+                        (
+                            Vector2::new(m[q0] + shift[o], m[q1] + shift[o + 1]),
+                            Matrix2::new(c00, c01, c01, c11),
+                        )
+                    }
+                    _ => unreachable!("a landmark's components are active or passive together"),
+                }
             })
             .collect()
     }
