@@ -94,17 +94,27 @@ async fn dashboard_reads_a_big_map_by_window() {
     let browser = Browser::launch(&chromium, &chromedriver).await;
     // Polling, so that unchanged reads show as 304s.
     browser.goto(&format!("{base}/?poll#session={id}")).await;
-    let held = browser
+    // Settled: a poll of the same window answered 304 (the first read may be of a window
+    // chosen before the view fitted the trajectory, and is replaced by a smaller one).
+    browser
         .wait_for(
-            "the big map read by window and drawn",
+            "the big map read by window, drawn and re-read unchanged",
             &format!(
                 "const d = slamdDebug; return d.session === '{id}' && d.lastSeq === 22
-                 && d.window !== null && d.drawnLandmarks > 0 && d.window.join(',');"
+                 && d.window !== null && d.drawnLandmarks > 0 && d.mapNotModified >= 1;"
             ),
         )
         .await;
-    let bbox = held.as_str().unwrap().to_string();
-    let d = browser.debug().await;
+    // The window and what is held, read together.
+    let d: Value = serde_json::from_str(
+        browser
+            .js("return JSON.stringify({ ...slamdDebug, bbox: slamdDebug.window.join(',') });")
+            .await
+            .as_str()
+            .unwrap(),
+    )
+    .unwrap();
+    let bbox = d["bbox"].as_str().unwrap().to_string();
     assert_no_page_errors(&d);
     // Every map read of this session was a window: the whole map was never pulled.
     let reads: Vec<&str> = d["mapReads"]
