@@ -479,9 +479,8 @@ fn levers(
         if m != AssociationMode::Known {
             if let Some(on) = calibration {
                 // Every random world drives the velocity model (see `WorldSpec::scenario`).
-                c.calibration = on.then(|| {
-                    crate::slam::OdometryCalibration::default_for(&MotionModel::Velocity)
-                });
+                c.calibration = on
+                    .then(|| crate::slam::OdometryCalibration::default_for(&MotionModel::Velocity));
             }
             if let Some(l) = linearization {
                 c.linearization = l;
