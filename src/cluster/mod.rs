@@ -4,11 +4,11 @@
 //!
 //! - a request for a session this node holds is answered here;
 //! - a request for a session another *live* node holds (its lease unexpired, its
-//!   `--advertise` URL known) is forwarded there ([`forward`]), streamed both ways;
+//!   `--advertise` URL known) is forwarded there (`forward`), streamed both ways;
 //! - anything else (no such session, a session outside the caller's scope, one whose owner's
 //!   lease lapsed) goes to the handler, which answers 404 or a retryable 503 and wakes the
 //!   takeover, as on one node;
-//! - `GET /v1/sessions` lists the caller's sessions of the whole cluster ([`list`]).
+//! - `GET /v1/sessions` lists the caller's sessions of the whole cluster (`list`).
 //!
 //! # Why forwarding keeps the edge rules and the tokens
 //!
@@ -22,7 +22,7 @@
 //! forwarded request can do nothing its caller could not do by calling the owner itself.
 //!
 //! Forwarded requests are marked with the cluster's forwarding key (a secret made by the
-//! first node and kept in the database, `slamd_cluster`; see [`Cluster::take_marker`]). The
+//! first node and kept in the database, `slamd_cluster`; see `Cluster::take_marker`). The
 //! mark grants nothing: it only tells the owner not to forward the request again (loop
 //! protection: a session that moved meanwhile is answered with a retryable 503) and to list
 //! only its own sessions. A mark without the right key is removed and ignored.
