@@ -261,6 +261,19 @@ pub fn evaluate(
     }
 }
 
+/// The filter's map as it is scored: its confirmed landmarks (a tentative one, in the state
+/// but not yet confirmed, is not part of the map).
+pub(crate) fn confirmed_map(f: &EkfSlam) -> Vec<MapLandmark> {
+    let tentative = f.tentative_slots();
+    (0..f.landmarks().len())
+        .filter(|&slot| !tentative[slot])
+        .map(|slot| MapLandmark {
+            position: f.landmark_position(slot),
+            slot,
+        })
+        .collect()
+}
+
 /// Runs a filter over `run` (named sightings of true landmarks only when `known`; every
 /// sighting, clutter included, anonymous otherwise) from the true start pose, and scores it.
 pub fn run_filter(
@@ -281,15 +294,7 @@ pub fn run_filter(
         se += (p.x - truth.x).powi(2) + (p.y - truth.y).powi(2);
     }
     let n = run.steps.len().max(1) as f64;
-    // Tentative landmarks (in the state, not yet confirmed) are not part of the map.
-    let tentative = f.tentative_slots();
-    let landmarks: Vec<MapLandmark> = (0..f.landmarks().len())
-        .filter(|&slot| !tentative[slot])
-        .map(|slot| MapLandmark {
-            position: f.landmark_position(slot),
-            slot,
-        })
-        .collect();
+    let landmarks = confirmed_map(&f);
     let mut score = score_map(&run.world, &landmarks, |slot, truth| {
         f.landmark_nees(slot, truth)
     });

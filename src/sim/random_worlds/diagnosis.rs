@@ -12,7 +12,7 @@ use std::collections::HashMap;
 use nalgebra::Vector2;
 use serde::Serialize;
 
-use super::{score_map, MapLandmark, WorldSpec};
+use super::{score_map, WorldSpec};
 use crate::slam::{AssociationMode, EkfSlam, FilterConfig, SightingStatus};
 
 /// What the unknown run of one world did with its sightings.
@@ -122,14 +122,7 @@ pub fn diagnose(
             d.worst_pose = (e, k);
         }
     }
-    let tentative = f.tentative_slots();
-    let landmarks: Vec<MapLandmark> = (0..f.landmarks().len())
-        .filter(|&slot| !tentative[slot])
-        .map(|slot| MapLandmark {
-            position: f.landmark_position(slot),
-            slot,
-        })
-        .collect();
+    let landmarks = super::confirmed_map(&f);
     let score = score_map(&run.world, &landmarks, |slot, t| f.landmark_nees(slot, t));
     let matched_slots: Vec<usize> = score.matches.iter().map(|&(_, s)| s).collect();
     for lm in &landmarks {
