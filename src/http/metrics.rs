@@ -207,87 +207,7 @@ impl HttpMetrics {
                 v.load(Ordering::Relaxed)
             );
         }
-        if let Some(r) = registry.recovery() {
-            for (name, help, v) in [
-                (
-                    "slamd_recovery_sessions_failed",
-                    "Sessions that could not be recovered at start (listed under `failed` in GET /v1/sessions).",
-                    r.failed as u64,
-                ),
-                (
-                    "slamd_recovery_sessions_short",
-                    "Sessions that came back at start with fewer batches than were acknowledged (os durability; listed under `recovered_short` in GET /v1/sessions).",
-                    r.short.len() as u64,
-                ),
-                (
-                    "slamd_recovery_batches_lost",
-                    "Acknowledged batches those sessions lost.",
-                    r.short.iter().map(|s| s.batches_lost()).sum(),
-                ),
-                (
-                    "slamd_recovery_sessions_lost",
-                    "Acknowledged sessions the database had lost at start (os durability; with fsync the start stops).",
-                    r.lost.len() as u64,
-                ),
-            ] {
-                let _ = writeln!(o, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}");
-            }
-        }
-        if let Some(store) = registry.store() {
-            let sc = store.counters();
-            for (name, help, v) in [
-                (
-                    "slamd_store_commits_total",
-                    "Durable commits: SQLite transactions, and journal syncs with fsync durability (each sync shared by every batch written since the previous one).",
-                    &sc.commits,
-                ),
-                (
-                    "slamd_store_commands_total",
-                    "Store commands committed (batches, checkpoints, creations, deletions); commands per commit is the group-commit factor.",
-                    &sc.commands,
-                ),
-                (
-                    "slamd_store_failures_total",
-                    "Store commands that failed (disk full, I/O errors).",
-                    &sc.failures,
-                ),
-                (
-                    "slamd_store_journal_appends_total",
-                    "Batches written to the journal (on the request's own worker).",
-                    &sc.journal_appends,
-                ),
-                (
-                    "slamd_store_wal_checkpoints_total",
-                    "SQLite WAL checkpoints run by the housekeeping thread.",
-                    &sc.wal_checkpoints,
-                ),
-                (
-                    "slamd_store_log_truncated_total",
-                    "Log records dropped with their journal segments once no session needed them.",
-                    &sc.log_truncated,
-                ),
-            ] {
-                let v = v.load(Ordering::Relaxed);
-                let _ = writeln!(o, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {v}");
-            }
-        }
-        if let Some(store) = registry.durable_store().filter(|s| s.shared()) {
-            let h = store.health();
-            for (name, help, v) in [
-                (
-                    "slamd_store_reachable",
-                    "1 when the last operation on the shared store (PostgreSQL) reached it, 0 when it did not.",
-                    u64::from(h.reachable),
-                ),
-                (
-                    "slamd_store_sessions_owned",
-                    "Sessions this node holds the lease of (shared store).",
-                    h.owned as u64,
-                ),
-            ] {
-                let _ = writeln!(o, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}");
-            }
-        }
+        render_store(&mut o, registry);
         self.render_http(&mut o);
         o
     }
@@ -344,6 +264,92 @@ impl HttpMetrics {
                 "{name}_count{{method=\"{m}\",route=\"{r}\"}} {}",
                 h.count
             );
+        }
+    }
+}
+
+/// The store's part of the exposition: what recovery found at start, the store's counters, and
+/// a shared store's reachability and leases.
+fn render_store(o: &mut String, registry: &Registry) {
+    if let Some(r) = registry.recovery() {
+        for (name, help, v) in [
+            (
+                "slamd_recovery_sessions_failed",
+                "Sessions that could not be recovered at start (listed under `failed` in GET /v1/sessions).",
+                r.failed as u64,
+            ),
+            (
+                "slamd_recovery_sessions_short",
+                "Sessions that came back at start with fewer batches than were acknowledged (os durability; listed under `recovered_short` in GET /v1/sessions).",
+                r.short.len() as u64,
+            ),
+            (
+                "slamd_recovery_batches_lost",
+                "Acknowledged batches those sessions lost.",
+                r.short.iter().map(|s| s.batches_lost()).sum(),
+            ),
+            (
+                "slamd_recovery_sessions_lost",
+                "Acknowledged sessions the database had lost at start (os durability; with fsync the start stops).",
+                r.lost.len() as u64,
+            ),
+        ] {
+            let _ = writeln!(o, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}");
+        }
+    }
+    if let Some(store) = registry.store() {
+        let sc = store.counters();
+        for (name, help, v) in [
+            (
+                "slamd_store_commits_total",
+                "Durable commits: SQLite transactions, and journal syncs with fsync durability (each sync shared by every batch written since the previous one).",
+                &sc.commits,
+            ),
+            (
+                "slamd_store_commands_total",
+                "Store commands committed (batches, checkpoints, creations, deletions); commands per commit is the group-commit factor.",
+                &sc.commands,
+            ),
+            (
+                "slamd_store_failures_total",
+                "Store commands that failed (disk full, I/O errors).",
+                &sc.failures,
+            ),
+            (
+                "slamd_store_journal_appends_total",
+                "Batches written to the journal (on the request's own worker).",
+                &sc.journal_appends,
+            ),
+            (
+                "slamd_store_wal_checkpoints_total",
+                "SQLite WAL checkpoints run by the housekeeping thread.",
+                &sc.wal_checkpoints,
+            ),
+            (
+                "slamd_store_log_truncated_total",
+                "Log records dropped with their journal segments once no session needed them.",
+                &sc.log_truncated,
+            ),
+        ] {
+            let v = v.load(Ordering::Relaxed);
+            let _ = writeln!(o, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {v}");
+        }
+    }
+    if let Some(store) = registry.durable_store().filter(|s| s.shared()) {
+        let h = store.health();
+        for (name, help, v) in [
+            (
+                "slamd_store_reachable",
+                "1 when the last operation on the shared store (PostgreSQL) reached it, 0 when it did not.",
+                u64::from(h.reachable),
+            ),
+            (
+                "slamd_store_sessions_owned",
+                "Sessions this node holds the lease of (shared store).",
+                h.owned as u64,
+            ),
+        ] {
+            let _ = writeln!(o, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}");
         }
     }
 }
