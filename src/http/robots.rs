@@ -61,7 +61,7 @@ pub struct RobotSpecDto {
 impl RobotSpecDto {
     /// The domain robot, `session` giving the shared defaults.
     fn to_domain(&self, session: &SessionSpec) -> Result<RobotSpec, ApiError> {
-        let f = &session.robot;
+        let defaults = &session.robot;
         let (motion, motion_noise) = match &self.motion {
             Some(m) if m.calibration.is_some() => {
                 return Err(ApiError::invalid_config(
@@ -69,7 +69,7 @@ impl RobotSpecDto {
                 ))
             }
             Some(m) => m.to_domain()?,
-            None => (f.motion, f.motion_noise),
+            None => (defaults.motion, defaults.motion_noise),
         };
         let (sensor, region) = match self.sensor {
             Some(s) if s.signature.is_some() => {
@@ -81,7 +81,7 @@ impl RobotSpecDto {
                 let (sensor, region, _) = s.to_domain()?;
                 (sensor, region)
             }
-            None => (f.sensor, f.region),
+            None => (defaults.sensor, defaults.region),
         };
         let [mx, my] = self.marker.unwrap_or([0.0, 0.0]);
         Ok(RobotSpec {
