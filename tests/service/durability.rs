@@ -67,49 +67,6 @@ async fn create(c: &SlamClient, k: usize) -> String {
     c.create_session(&config(k)).await.expect("create").id
 }
 
-async fn state(c: &SlamClient, id: &str) -> StateResponse {
-    c.get_state(id, Some(4003)).await.expect("state")
-}
-
-/// State, map and trajectory of a session, for comparisons.
-async fn view(c: &SlamClient, id: &str) -> (StateResponse, MapResponse, TrajectoryResponse) {
-    (
-        state(c, id).await,
-        c.get_map(id).await.expect("map"),
-        c.get_trajectory(id, None, None).await.expect("trajectory"),
-    )
-}
-
-fn assert_same_view(
-    a: &(StateResponse, MapResponse, TrajectoryResponse),
-    b: &(StateResponse, MapResponse, TrajectoryResponse),
-    what: &str,
-) {
-    assert_same_state(&a.0, &b.0, what);
-    assert_same_map(&a.1, &b.1, what);
-    let pts = |t: &TrajectoryResponse| {
-        t.poses
-            .iter()
-            .map(|p| {
-                (
-                    p.index,
-                    p.seq,
-                    p.x.to_bits(),
-                    p.y.to_bits(),
-                    p.theta.to_bits(),
-                )
-            })
-            .collect::<Vec<_>>()
-    };
-    assert_eq!(pts(&a.2), pts(&b.2), "{what}: trajectory");
-}
-
-async fn post_all(c: &SlamClient, id: &str, batches: &[Vec<StepDto>]) {
-    for b in batches {
-        c.post_steps(id, b).await.expect("batch accepted");
-    }
-}
-
 fn code(e: &ClientError) -> &str {
     e.code().unwrap_or("")
 }

@@ -55,17 +55,12 @@ fn durable(dir: &TempDir) -> Storage {
     })
 }
 
-async fn view(c: &SlamClient, id: &str) -> (StateResponse, MapResponse) {
+/// A session's state and map (its trajectory is not compared here).
+async fn state_and_map(c: &SlamClient, id: &str) -> (StateResponse, MapResponse) {
     (
         c.get_state(id, Some(4003)).await.expect("state"),
         c.get_map(id).await.expect("map"),
     )
-}
-
-async fn post_all(c: &SlamClient, id: &str, batches: &[Vec<StepDto>]) {
-    for b in batches {
-        c.post_steps(id, b).await.expect("batch accepted");
-    }
 }
 
 /// `max|a − b| / max|b|` over the state's mean and covariance.
@@ -110,25 +105,25 @@ async fn local_area_sessions_answer_densely_and_recover_bit_for_bit() {
             .id;
         for (phase, end) in [(0, 10), (10, 21), (21, 30)] {
             post_all(&s.client, &id, &inputs[phase..end]).await;
-            let before = view(&s.client, &id).await;
+            let before = state_and_map(&s.client, &id).await;
             if phase == 0 {
                 s.crash().await;
             } else {
                 s.stop().await;
             }
             s = start(durable(&dir)).await;
-            let after = view(&s.client, &id).await;
+            let after = state_and_map(&s.client, &id).await;
             let what = format!("kind {kind} after phase {phase}");
             assert_same_state(&before.0, &after.0, &what);
             assert_same_map(&before.1, &after.1, &what);
         }
         post_all(&reference.client, &dense, &inputs).await;
         post_all(&reference.client, &twin, &inputs).await;
-        let got = view(&s.client, &id).await;
-        let uninterrupted = view(&reference.client, &twin).await;
+        let got = state_and_map(&s.client, &id).await;
+        let uninterrupted = state_and_map(&reference.client, &twin).await;
         assert_same_state(&got.0, &uninterrupted.0, "against the uninterrupted run");
         assert_same_map(&got.1, &uninterrupted.1, "against the uninterrupted run");
-        let dense = view(&reference.client, &dense).await;
+        let dense = state_and_map(&reference.client, &dense).await;
         let (dp, dx) = relative(&got.0, &dense.0);
         assert!(dp <= 1e-9 && dx <= 1e-9, "kind {kind}: {dp:e} {dx:e}");
         assert_eq!(got.1.landmarks.len(), dense.1.landmarks.len());

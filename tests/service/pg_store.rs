@@ -10,8 +10,6 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use slamd::client::SlamClient;
-use slamd::http::dto::*;
 use slamd::server::{ServerConfig, Storage};
 use slamd::sessions::postgres::PgConfig;
 use slamd::sessions::Limits;
@@ -41,42 +39,6 @@ async fn start(storage: Storage) -> Server {
         ..ServerConfig::default()
     })
     .await
-}
-
-type View = (StateResponse, MapResponse, TrajectoryResponse);
-
-async fn view(c: &SlamClient, id: &str) -> View {
-    (
-        c.get_state(id, Some(4003)).await.expect("state"),
-        c.get_map(id).await.expect("map"),
-        c.get_trajectory(id, None, None).await.expect("trajectory"),
-    )
-}
-
-fn assert_same_view(a: &View, b: &View, what: &str) {
-    assert_same_state(&a.0, &b.0, what);
-    assert_same_map(&a.1, &b.1, what);
-    let pts = |t: &TrajectoryResponse| {
-        t.poses
-            .iter()
-            .map(|p| {
-                (
-                    p.index,
-                    p.seq,
-                    p.x.to_bits(),
-                    p.y.to_bits(),
-                    p.theta.to_bits(),
-                )
-            })
-            .collect::<Vec<_>>()
-    };
-    assert_eq!(pts(&a.2), pts(&b.2), "{what}: trajectory");
-}
-
-async fn post_all(c: &SlamClient, id: &str, batches: &[Vec<StepDto>]) {
-    for b in batches {
-        c.post_steps(id, b).await.expect("batch accepted");
-    }
 }
 
 /// `f` until it answers, at most `tries` times 100 ms apart.

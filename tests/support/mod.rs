@@ -234,6 +234,46 @@ pub fn assert_same_map(a: &MapResponse, b: &MapResponse, what: &str) {
     }
 }
 
+/// A session's full state, map and trajectory, for bit-for-bit comparisons.
+pub type View = (StateResponse, MapResponse, TrajectoryResponse);
+
+/// Reads a session's [`View`] (the state with up to 2,000 landmarks).
+pub async fn view(c: &SlamClient, id: &str) -> View {
+    (
+        c.get_state(id, Some(4003)).await.expect("state"),
+        c.get_map(id).await.expect("map"),
+        c.get_trajectory(id, None, None).await.expect("trajectory"),
+    )
+}
+
+/// Asserts two views are equal bit for bit: state, map and every trajectory point.
+pub fn assert_same_view(a: &View, b: &View, what: &str) {
+    assert_same_state(&a.0, &b.0, what);
+    assert_same_map(&a.1, &b.1, what);
+    let pts = |t: &TrajectoryResponse| {
+        t.poses
+            .iter()
+            .map(|p| {
+                (
+                    p.index,
+                    p.seq,
+                    p.x.to_bits(),
+                    p.y.to_bits(),
+                    p.theta.to_bits(),
+                )
+            })
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(pts(&a.2), pts(&b.2), "{what}: trajectory");
+}
+
+/// Posts every batch in order, each acknowledged.
+pub async fn post_all(c: &SlamClient, id: &str, batches: &[Vec<StepDto>]) {
+    for b in batches {
+        c.post_steps(id, b).await.expect("batch accepted");
+    }
+}
+
 /// A scratch directory removed on drop.
 pub struct TempDir(pub PathBuf);
 
