@@ -146,6 +146,21 @@ fn grid(n: usize, spacing: f64, mode: AssociationMode) -> EkfSlam {
     f
 }
 
+/// One pair per candidate (sighting `c` with candidate `c`), for building the joint rows of
+/// every candidate at once.
+fn one_pair_each(cands: &[Candidate]) -> Vec<Vec<Pair>> {
+    (0..cands.len())
+        .map(|c| {
+            vec![Pair {
+                cand: c,
+                slot: cands[c].slot,
+                d2: 0.0,
+                cost: 0.0,
+            }]
+        })
+        .collect()
+}
+
 /// Sightings exactly where each landmark is predicted: sighting `k` is of slot `k`.
 fn perfect(f: &EkfSlam) -> Vec<Observation> {
     (0..f.landmarks().len())
@@ -418,17 +433,7 @@ fn jcbb_linearises_as_the_gate_with_first_estimates() {
     }
     let unnamed: Vec<usize> = (0..obs.len()).collect();
     let cands = candidates(&f, 0, 1e9, None);
-    let pairs: Vec<Vec<Pair>> = (0..cands.len())
-        .map(|c| {
-            let p = Pair {
-                cand: c,
-                slot: cands[c].slot,
-                d2: 0.0,
-                cost: 0.0,
-            };
-            vec![p]
-        })
-        .collect();
+    let pairs = one_pair_each(&cands);
     let rows = joint_rows(&f, 0, &pairs, &cands);
     for (c, cand) in cands.iter().enumerate() {
         let mut budget = unlimited();
@@ -505,17 +510,7 @@ fn jcbb_joint_distance_has_the_signature_row() {
     }
     let unnamed: Vec<usize> = (0..obs.len()).collect();
     let cands = candidates(&f, 0, 1e9, None);
-    let pairs: Vec<Vec<Pair>> = (0..cands.len())
-        .map(|c| {
-            let p = Pair {
-                cand: c,
-                slot: cands[c].slot,
-                d2: 0.0,
-                cost: 0.0,
-            };
-            vec![p]
-        })
-        .collect();
+    let pairs = one_pair_each(&cands);
     let rows = joint_rows(&f, 0, &pairs, &cands);
     let mut budget = unlimited();
     let mut search = search_for(&f, &obs, &unnamed, &cands, &rows, &mut budget);
