@@ -242,24 +242,7 @@ pub async fn serve_state_with(
         })
     });
     let app = router(state.clone());
-    let scheme = if tls.is_some() { "https" } else { "http" };
-    match &state.access.tokens {
-        Some(t) => {
-            tracing::info!(%addr, scheme, tokens = t.len(), "slamd listening; bearer tokens required");
-            if tls.is_none() && !addr.ip().is_loopback() {
-                tracing::warn!(
-                    %addr,
-                    "bearer tokens will cross the network in clear: serve TLS (--tls-cert, \
-                     --tls-key) or put a TLS reverse proxy in front (README: \"TLS\")"
-                );
-            }
-        }
-        None => tracing::info!(
-            %addr,
-            scheme,
-            "slamd listening without authentication (no --tokens): loopback only"
-        ),
-    }
+    log_listening(addr, &state, tls.is_some());
     let registry = state.registry.clone();
     let maintenance = tokio::spawn(registry.clone().maintain());
     let (signalled_tx, signalled) = tokio::sync::oneshot::channel();
@@ -313,6 +296,29 @@ pub async fn serve_state_with(
         Err(_) => gave_up("a batch still running"),
     }
     Ok(())
+}
+
+/// Says where the server listens and how it is protected, warning when tokens would cross the
+/// network in clear.
+fn log_listening(addr: SocketAddr, state: &AppState, tls: bool) {
+    let scheme = if tls { "https" } else { "http" };
+    match &state.access.tokens {
+        Some(t) => {
+            tracing::info!(%addr, scheme, tokens = t.len(), "slamd listening; bearer tokens required");
+            if !tls && !addr.ip().is_loopback() {
+                tracing::warn!(
+                    %addr,
+                    "bearer tokens will cross the network in clear: serve TLS (--tls-cert, \
+                     --tls-key) or put a TLS reverse proxy in front (README: \"TLS\")"
+                );
+            }
+        }
+        None => tracing::info!(
+            %addr,
+            scheme,
+            "slamd listening without authentication (no --tokens): loopback only"
+        ),
+    }
 }
 
 /// Where a client on this machine reaches a server listening on `addr`: a wildcard address

@@ -119,33 +119,7 @@ pub(super) async fn run_phase(
     let budget = Arc::new(AtomicU64::new(options.requests.unwrap_or(u64::MAX)));
     let cpu_before = process_cpu_seconds();
     let start = Instant::now();
-    let deadline = start + options.duration;
-    let mut workers = JoinSet::new();
-    for (i, id) in ids.iter().enumerate() {
-        let (path, expect) = match phase.mode {
-            Mode::Echo => (format!("/bench/echo/{id}"), StatusCode::OK),
-            Mode::Stack => (format!("/v1/sessions/{id}/steps"), StatusCode::NOT_FOUND),
-            _ => (format!("/v1/sessions/{id}/steps"), StatusCode::OK),
-        };
-        // Open loop: each session's share of the rate, sessions staggered over one interval.
-        let schedule = phase.rate.map(|r| {
-            let interval = Duration::from_secs_f64(options.sessions as f64 / r);
-            (
-                start + interval.mul_f64(i as f64 / options.sessions as f64),
-                interval,
-            )
-        });
-        workers.spawn(post_loop(Poster {
-            client: client.clone(),
-            path,
-            expect,
-            workload: workload.clone(),
-            per_batch: options.steps_per_batch,
-            deadline,
-            schedule,
-            budget: budget.clone(),
-        }));
-    }
+    let mut workers = spawn_posters(client, workload, options, phase, &ids, start, &budget);
     let mut tally = Tally::default();
     while let Some(done) = workers.join_next().await {
         tally.merge(done.map_err(|e| std::io::Error::other(e.to_string()))?);
@@ -203,6 +177,47 @@ pub(super) async fn run_phase(
         verify_and_close(client, &ids, expected, tally.errors == 0, &mut report).await?;
     }
     Ok(report)
+}
+
+/// One open- or closed-loop poster per session, each posting the phase's requests until the
+/// deadline or the shared request budget is spent.
+fn spawn_posters(
+    client: &SlamClient,
+    workload: &Arc<Workload>,
+    options: &LoadOptions,
+    phase: &Phase,
+    ids: &[String],
+    start: Instant,
+    budget: &Arc<AtomicU64>,
+) -> JoinSet<Tally> {
+    let deadline = start + options.duration;
+    let mut workers = JoinSet::new();
+    for (i, id) in ids.iter().enumerate() {
+        let (path, expect) = match phase.mode {
+            Mode::Echo => (format!("/bench/echo/{id}"), StatusCode::OK),
+            Mode::Stack => (format!("/v1/sessions/{id}/steps"), StatusCode::NOT_FOUND),
+            _ => (format!("/v1/sessions/{id}/steps"), StatusCode::OK),
+        };
+        // Open loop: each session's share of the rate, sessions staggered over one interval.
+        let schedule = phase.rate.map(|r| {
+            let interval = Duration::from_secs_f64(options.sessions as f64 / r);
+            (
+                start + interval.mul_f64(i as f64 / options.sessions as f64),
+                interval,
+            )
+        });
+        workers.spawn(post_loop(Poster {
+            client: client.clone(),
+            path,
+            expect,
+            workload: workload.clone(),
+            per_batch: options.steps_per_batch,
+            deadline,
+            schedule,
+            budget: budget.clone(),
+        }));
+    }
+    workers
 }
 
 /// Starts `phase.pollers` dashboards on every session's map, spread over the poll period;

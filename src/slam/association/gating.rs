@@ -193,6 +193,59 @@ pub(super) fn clutter_log_density(f: &EkfSlam, r: usize) -> Option<f64> {
     Some(-2.0 * (std::f64::consts::TAU * rate / area).ln())
 }
 
+/// The gateable candidates sorted by predicted bearing, so a sighting is tested only against
+/// those whose bearing box can hold it.
+struct BearingIndex {
+    /// Candidates with a usable gate, by predicted bearing (then index).
+    order: Vec<usize>,
+    /// Their predicted bearings, in `order`.
+    bearings: Vec<f64>,
+    /// The widest bearing half-width among them.
+    widest: f64,
+}
+
+impl BearingIndex {
+    fn new(cands: &[Candidate]) -> Self {
+        let mut order: Vec<usize> = (0..cands.len())
+            .filter(|&c| {
+                cands[c].gate.is_some()
+                    && !cands[c].half_range.is_nan()
+                    && !cands[c].half_bearing.is_nan()
+            })
+            .collect();
+        order.sort_by(|&a, &b| cands[a].z[1].total_cmp(&cands[b].z[1]).then(a.cmp(&b)));
+        let bearings = order.iter().map(|&c| cands[c].z[1]).collect();
+        let widest = order
+            .iter()
+            .map(|&c| cands[c].half_bearing)
+            .fold(0.0f64, f64::max);
+        Self {
+            order,
+            bearings,
+            widest,
+        }
+    }
+
+    /// Index ranges of `order` whose bearing lies in [lo, hi] (inside (-π, π]).
+    fn span(&self, lo: f64, hi: f64) -> std::ops::Range<usize> {
+        self.bearings.partition_point(|&b| b < lo)..self.bearings.partition_point(|&b| b <= hi)
+    }
+
+    /// The (at most two, across ±π) ranges of `order` within `widest` of bearing `b`.
+    fn windows(&self, b: f64) -> [std::ops::Range<usize>; 2] {
+        let (pi, w) = (std::f64::consts::PI, self.widest);
+        if w >= pi {
+            [0..self.order.len(), 0..0]
+        } else if b - w < -pi {
+            [self.span(-pi, b + w), self.span(b - w + 2.0 * pi, pi)]
+        } else if b + w > pi {
+            [self.span(b - w, pi), self.span(-pi, b + w - 2.0 * pi)]
+        } else {
+            [self.span(b - w, b + w), 0..0]
+        }
+    }
+}
+
 /// Gates each sighting, in input order, against the candidates whose box holds it, until the
 /// budget cannot pay for the next sighting's tests and distances.
 pub(super) fn gate(
@@ -203,27 +256,8 @@ pub(super) fn gate(
     thresholds: Thresholds,
     budget: &mut Budget,
 ) -> Gated {
-    let Thresholds { new_t, .. } = thresholds;
     let label_mode = f.config().signature == SignatureMode::Label;
-    let pi = std::f64::consts::PI;
-    // Candidates with a usable gate, by predicted bearing (then slot).
-    let mut order: Vec<usize> = (0..cands.len())
-        .filter(|&c| {
-            cands[c].gate.is_some()
-                && !cands[c].half_range.is_nan()
-                && !cands[c].half_bearing.is_nan()
-        })
-        .collect();
-    order.sort_by(|&a, &b| cands[a].z[1].total_cmp(&cands[b].z[1]).then(a.cmp(&b)));
-    let bearings: Vec<f64> = order.iter().map(|&c| cands[c].z[1]).collect();
-    let widest = order
-        .iter()
-        .map(|&c| cands[c].half_bearing)
-        .fold(0.0f64, f64::max);
-    // Index ranges of `order` whose bearing lies in [lo, hi] (inside (-π, π]).
-    let span = |lo: f64, hi: f64| {
-        bearings.partition_point(|&b| b < lo)..bearings.partition_point(|&b| b <= hi)
-    };
+    let index = BearingIndex::new(cands);
     let mut out = Gated {
         complete: 0,
         matches: Vec::new(),
@@ -232,23 +266,14 @@ pub(super) fn gate(
     let mut hits = Vec::new();
     for &oi in unnamed {
         let o = &obs[oi];
-        let b = wrap_angle(o.bearing);
-        let windows = if widest >= pi {
-            [0..order.len(), 0..0]
-        } else if b - widest < -pi {
-            [span(-pi, b + widest), span(b - widest + 2.0 * pi, pi)]
-        } else if b + widest > pi {
-            [span(b - widest, pi), span(-pi, b + widest - 2.0 * pi)]
-        } else {
-            [span(b - widest, b + widest), 0..0]
-        };
+        let windows = index.windows(wrap_angle(o.bearing));
         let tests = windows.iter().map(|w| w.len() as u64).sum::<u64>();
         if !budget.spend(tests * PAIR_TEST_COST) {
             break;
         }
         hits.clear();
         for w in windows {
-            for &c in &order[w] {
+            for &c in &index.order[w] {
                 let cand = &cands[c];
                 if label_mode {
                     if let (Some(a), Some(l)) = (f.landmarks()[cand.slot].label, o.signature) {
@@ -267,33 +292,46 @@ pub(super) fn gate(
             break;
         }
         hits.sort_unstable();
-        let mut matches = Vec::new();
-        let mut near = Vec::new();
-        for &c in &hits {
-            let cand = &cands[c];
-            let Some((ch, logdet)) = &cand.gate else {
-                continue;
-            };
-            let d2 = ch.d2(&innovation(cand, o), || {
-                let mean = f.state().mean()[f.layout().landmark(cand.slot) + 2];
-                o.signature.unwrap_or(mean) - mean
-            });
-            if d2 <= new_t {
-                near.push((cand.slot, d2));
-            }
-            let planar = matches!(ch, Factor::Planar(_));
-            if d2 <= thresholds.match_gate(*logdet, cand.z[0], planar) {
-                matches.push(Pair {
-                    cand: c,
-                    slot: cand.slot,
-                    d2,
-                    cost: d2 + logdet,
-                });
-            }
-        }
+        let (matches, near) = distances(f, o, &hits, cands, thresholds);
         out.matches.push(matches);
         out.near.push(near);
         out.complete += 1;
     }
     out
+}
+
+/// Sighting `o`'s Mahalanobis distance to each candidate of `hits` (inside its box): the
+/// pairs inside their match gate, and the `(slot, d²)` of those inside the new-landmark gate.
+fn distances(
+    f: &EkfSlam,
+    o: &Observation,
+    hits: &[usize],
+    cands: &[Candidate],
+    thresholds: Thresholds,
+) -> (Vec<Pair>, Vec<(usize, f64)>) {
+    let mut matches = Vec::new();
+    let mut near = Vec::new();
+    for &c in hits {
+        let cand = &cands[c];
+        let Some((ch, logdet)) = &cand.gate else {
+            continue;
+        };
+        let d2 = ch.d2(&innovation(cand, o), || {
+            let mean = f.state().mean()[f.layout().landmark(cand.slot) + 2];
+            o.signature.unwrap_or(mean) - mean
+        });
+        if d2 <= thresholds.new_t {
+            near.push((cand.slot, d2));
+        }
+        let planar = matches!(ch, Factor::Planar(_));
+        if d2 <= thresholds.match_gate(*logdet, cand.z[0], planar) {
+            matches.push(Pair {
+                cand: c,
+                slot: cand.slot,
+                d2,
+                cost: d2 + logdet,
+            });
+        }
+    }
+    (matches, near)
 }
