@@ -33,6 +33,7 @@ pub mod interop;
 pub mod metrics;
 pub mod openapi;
 pub mod policy;
+pub mod reads_dto;
 pub mod robots;
 pub mod sessions_dto;
 pub mod spec;

@@ -1,0 +1,489 @@
+//! Wire types of the read routes' answers: the pose (plain and ROS layouts), the map, a
+//! covariance block, the full state, the trajectory and the statistics. Re-exported by
+//! [`super::dto`].
+
+use nalgebra::Matrix2;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::dto::{rows, Matrix};
+use crate::sessions::{LandmarkStatus, LandmarkView, MapSnapshot, SessionStats, StateCopy};
+use crate::slam::{geometry::Ellipse, LandmarkId};
+
+/// The pose estimate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct PoseResponse {
+    /// Last applied seq.
+    pub seq: Option<u64>,
+    /// Stamp of the last applied step that had one.
+    pub stamp: Option<f64>,
+    /// Session version.
+    pub version: u64,
+    /// \[m\].
+    pub x: f64,
+    /// \[m\].
+    pub y: f64,
+    /// \[rad\].
+    pub theta: f64,
+    /// 3×3 over x, y, θ.
+    pub covariance: Matrix,
+}
+
+/// A ROS `geometry_msgs/Point`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct RosPoint {
+    /// \[m\].
+    pub x: f64,
+    /// \[m\].
+    pub y: f64,
+    /// \[m\], always 0.
+    pub z: f64,
+}
+
+/// A ROS `geometry_msgs/Quaternion`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct RosQuaternion {
+    /// 0.
+    pub x: f64,
+    /// 0.
+    pub y: f64,
+    /// sin(θ/2).
+    pub z: f64,
+    /// cos(θ/2).
+    pub w: f64,
+}
+
+/// A ROS `geometry_msgs/Pose`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct RosPose {
+    /// Position.
+    pub position: RosPoint,
+    /// Yaw-only orientation.
+    pub orientation: RosQuaternion,
+}
+
+/// The pose in ROS `PoseWithCovariance` layout (`?format=ros`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct RosPoseResponse {
+    /// Last applied seq.
+    pub seq: Option<u64>,
+    /// Stamp of the last applied step that had one.
+    pub stamp: Option<f64>,
+    /// Session version.
+    pub version: u64,
+    /// Always `map`.
+    pub frame_id: String,
+    /// The pose.
+    pub pose: RosPose,
+    /// Row-major 6×6 over (x, y, z, roll, pitch, yaw); yaw is index 5. The planar filter does
+    /// not estimate z, roll, pitch: their variances are [`ROS_UNESTIMATED_VARIANCE`] (1e6, the
+    /// ROS convention for "unknown"), their cross terms 0.
+    pub covariance: Vec<f64>,
+}
+
+/// Variance reported for z, roll and pitch in the ROS layout.
+pub const ROS_UNESTIMATED_VARIANCE: f64 = 1e6;
+
+/// `GET /pose` answers either layout.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(untagged)]
+pub enum PoseReply {
+    /// Default layout.
+    Plain(PoseResponse),
+    /// `?format=ros`.
+    Ros(RosPoseResponse),
+}
+
+impl PoseResponse {
+    /// From a snapshot.
+    pub fn from_snapshot(s: &MapSnapshot) -> Self {
+        Self {
+            seq: s.seq,
+            stamp: s.stamp,
+            version: s.version,
+            x: s.pose.x,
+            y: s.pose.y,
+            theta: s.pose.theta,
+            covariance: rows(&s.pose_covariance),
+        }
+    }
+}
+
+impl RosPoseResponse {
+    /// From a snapshot: (x, y, θ) map to indices (0, 1, 5).
+    pub fn from_snapshot(s: &MapSnapshot) -> Self {
+        let mut cov = vec![0.0; 36];
+        let at = [0usize, 1, 5];
+        for (r, &i) in at.iter().enumerate() {
+            for (c, &j) in at.iter().enumerate() {
+                cov[6 * i + j] = s.pose_covariance[(r, c)];
+            }
+        }
+        for k in 2..5 {
+            cov[6 * k + k] = ROS_UNESTIMATED_VARIANCE;
+        }
+        let (sh, ch) = (s.pose.theta / 2.0).sin_cos();
+        Self {
+            seq: s.seq,
+            stamp: s.stamp,
+            version: s.version,
+            frame_id: "map".into(),
+            pose: RosPose {
+                position: RosPoint {
+                    x: s.pose.x,
+                    y: s.pose.y,
+                    z: 0.0,
+                },
+                orientation: RosQuaternion {
+                    x: 0.0,
+                    y: 0.0,
+                    z: sh,
+                    w: ch,
+                },
+            },
+            covariance: cov,
+        }
+    }
+}
+
+/// Confirmed or provisional.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum LandmarkStatusDto {
+    /// In the joint state.
+    Confirmed,
+    /// A candidate outside the state (its covariance ignores correlations).
+    Provisional,
+}
+
+/// The 95 % confidence ellipse of a landmark position.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct EllipseDto {
+    /// 0.95.
+    pub confidence: f64,
+    /// √(χ²₂(0.95) λ_max) \[m\], χ²₂(0.95) ≈ 5.991.
+    pub semi_major: f64,
+    /// √(χ²₂(0.95) λ_min) \[m\].
+    pub semi_minor: f64,
+    /// Angle of the major axis from world x \[rad\], in (−π/2, π/2].
+    pub angle: f64,
+}
+
+impl EllipseDto {
+    /// The 95 % ellipse of a 2×2 covariance ([`Ellipse::of`]).
+    pub fn of(c: &Matrix2<f64>) -> Self {
+        let e = Ellipse::of(c);
+        Self {
+            confidence: e.confidence,
+            semi_major: e.semi_major,
+            semi_minor: e.semi_minor,
+            angle: e.angle,
+        }
+    }
+}
+
+/// A landmark.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct LandmarkDto {
+    /// Its name.
+    #[schema(value_type = String)]
+    pub id: LandmarkId,
+    /// \[m\].
+    pub x: f64,
+    /// \[m\].
+    pub y: f64,
+    /// 2×2 over x, y.
+    pub covariance: Matrix,
+    /// Confirmed or provisional.
+    pub status: LandmarkStatusDto,
+    /// Sightings that went into it.
+    pub observations: u64,
+    /// 95 % ellipse.
+    pub ellipse: EllipseDto,
+}
+
+impl From<&LandmarkView> for LandmarkDto {
+    fn from(l: &LandmarkView) -> Self {
+        Self {
+            id: l.id.clone(),
+            x: l.position.x,
+            y: l.position.y,
+            covariance: rows(&l.covariance),
+            status: match l.status {
+                LandmarkStatus::Confirmed => LandmarkStatusDto::Confirmed,
+                LandmarkStatus::Provisional => LandmarkStatusDto::Provisional,
+            },
+            observations: l.observations,
+            ellipse: EllipseDto::of(&l.covariance),
+        }
+    }
+}
+
+/// The map.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct MapResponse {
+    /// Last applied seq.
+    pub seq: Option<u64>,
+    /// Session version.
+    pub version: u64,
+    /// Confirmed landmarks in state order, then provisional ones.
+    pub landmarks: Vec<LandmarkDto>,
+    /// Multi-robot sessions: every robot's pose with its 95 % position ellipse.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub robots: Vec<super::robots::RobotPoseDto>,
+}
+
+impl From<&MapSnapshot> for MapResponse {
+    fn from(s: &MapSnapshot) -> Self {
+        Self::of(s, |_| true)
+    }
+}
+
+impl MapResponse {
+    /// The map with the landmarks `keep` accepts (a window of a big map: only those are
+    /// converted).
+    pub fn of(s: &MapSnapshot, keep: impl Fn(&LandmarkView) -> bool) -> Self {
+        Self {
+            seq: s.seq,
+            version: s.version,
+            landmarks: s
+                .landmarks
+                .iter()
+                .filter(|l| keep(l))
+                .map(LandmarkDto::from)
+                .collect(),
+            robots: s
+                .robots
+                .iter()
+                .map(|r| super::robots::RobotPoseDto::of(r, s))
+                .collect(),
+        }
+    }
+}
+
+/// A joint covariance block.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct CovarianceResponse {
+    /// Session version.
+    pub version: u64,
+    /// The entities asked for, in order.
+    pub of: Vec<String>,
+    /// Row (and column) labels: `robot.x`, `robot.y`, `robot.theta`, `<id>.x`, `<id>.y`.
+    pub labels: Vec<String>,
+    /// The block, row-major.
+    pub matrix: Matrix,
+}
+
+/// The full state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct StateResponse {
+    /// Session version.
+    pub version: u64,
+    /// Last applied seq.
+    pub seq: Option<u64>,
+    /// Component labels (`<id>.s` for estimated signatures).
+    pub labels: Vec<String>,
+    /// The mean.
+    pub mean: Vec<f64>,
+    /// The covariance, row-major.
+    pub covariance: Matrix,
+}
+
+impl StateResponse {
+    /// The JSON of the [`StateResponse`] of `st`, byte for byte, in chunks of about
+    /// `chunk` bytes: the head, then the covariance a few rows at a time, written as they are
+    /// asked for. A reader of a large state thus holds its copy of P and one chunk, not P
+    /// again as rows plus its whole text (9× the copy at 1000 landmarks).
+    pub fn json_chunks(st: StateCopy, chunk: usize) -> impl Iterator<Item = Vec<u8>> + Send {
+        #[derive(Serialize)]
+        struct Head<'a> {
+            version: u64,
+            seq: Option<u64>,
+            labels: &'a [String],
+            mean: &'a [f64],
+        }
+        let mut head = serde_json::to_vec(&Head {
+            version: st.version,
+            seq: st.seq,
+            labels: &st.labels,
+            mean: &st.mean,
+        })
+        .expect("numbers and strings serialise");
+        head.pop(); // the closing brace
+        head.extend_from_slice(b",\"covariance\":[");
+        let p = st.covariance;
+        let n = p.nrows();
+        let mut row = 0;
+        let mut first = Some(head);
+        std::iter::from_fn(move || {
+            if row > n {
+                return None;
+            }
+            let mut out = first.take().unwrap_or_default();
+            let mut values = Vec::with_capacity(p.ncols());
+            while row < n && out.len() < chunk {
+                if row > 0 {
+                    out.push(b',');
+                }
+                values.clear();
+                values.extend(p.row(row).iter().copied());
+                serde_json::to_writer(&mut out, &values).expect("numbers serialise");
+                row += 1;
+            }
+            if row == n {
+                out.extend_from_slice(b"]}");
+                row += 1;
+            }
+            Some(out)
+        })
+    }
+}
+
+/// One pose of the trajectory.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct TrajectoryPointDto {
+    /// 0 for the initial pose, then one per applied step; pass as `since` to page.
+    pub index: u64,
+    /// The step's seq.
+    pub seq: Option<u64>,
+    /// The step's stamp.
+    pub stamp: Option<f64>,
+    /// \[m\].
+    pub x: f64,
+    /// \[m\].
+    pub y: f64,
+    /// \[rad\].
+    pub theta: f64,
+}
+
+impl From<&crate::sessions::TrajectoryPoint> for TrajectoryPointDto {
+    fn from(p: &crate::sessions::TrajectoryPoint) -> Self {
+        Self {
+            index: p.index,
+            seq: p.seq,
+            stamp: p.stamp,
+            x: p.pose.x,
+            y: p.pose.y,
+            theta: p.pose.theta,
+        }
+    }
+}
+
+/// The pose history (filtered estimates, as they were after each step).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct TrajectoryResponse {
+    /// Session version.
+    pub version: u64,
+    /// Oldest first.
+    pub poses: Vec<TrajectoryPointDto>,
+}
+
+/// Sightings by outcome.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct SightingCounts {
+    /// Updated a landmark.
+    pub updated: u64,
+    /// Created one.
+    pub created: u64,
+    /// Held provisional.
+    pub provisional: u64,
+    /// Rejected, any reason.
+    pub rejected: u64,
+    /// Of those, by the outlier gate.
+    pub rejected_outlier: u64,
+    /// Dropped as ambiguous.
+    pub ambiguous: u64,
+    /// Landmarks pruned.
+    pub pruned: u64,
+}
+
+/// Time spent in the filter.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Timings {
+    /// Mean per applied step \[µs\].
+    pub apply_mean_us: f64,
+    /// Longest single step \[µs\].
+    pub apply_max_us: f64,
+    /// Total \[ms\].
+    pub apply_total_ms: f64,
+}
+
+/// Memory held by the state.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct MemoryDto {
+    /// State dimension n.
+    pub state_dim: usize,
+    /// Bytes of the covariance buffer.
+    pub covariance_bytes: usize,
+}
+
+/// Counters, NIS and timings of a session.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct StatsResponse {
+    /// Session version.
+    pub version: u64,
+    /// Last applied seq.
+    pub seq: Option<u64>,
+    /// Batches accepted.
+    pub batches: u64,
+    /// Steps applied.
+    pub steps_applied: u64,
+    /// Steps skipped as duplicates.
+    pub steps_duplicate: u64,
+    /// Sightings by outcome.
+    pub sightings: SightingCounts,
+    /// Mean NIS of applied sightings (≈ 2 for a consistent filter); null before any.
+    pub nis_mean: Option<f64>,
+    /// NIS values averaged.
+    pub nis_count: u64,
+    /// Filter time.
+    pub timings: Timings,
+    /// State size.
+    pub memory: MemoryDto,
+    /// Confirmed landmarks.
+    pub landmarks: usize,
+    /// Provisional features.
+    pub provisional: usize,
+}
+
+impl StatsResponse {
+    /// From a snapshot.
+    pub fn from_snapshot(s: &MapSnapshot) -> Self {
+        let st: &SessionStats = &s.stats;
+        let f = &st.filter;
+        let us = |d: std::time::Duration| d.as_secs_f64() * 1e6;
+        Self {
+            version: s.version,
+            seq: s.seq,
+            batches: st.batches,
+            steps_applied: st.steps_applied,
+            steps_duplicate: st.steps_duplicate,
+            sightings: SightingCounts {
+                updated: f.updates,
+                created: f.created,
+                provisional: f.provisional,
+                rejected: f.rejected,
+                rejected_outlier: f.rejected_outlier,
+                ambiguous: f.ambiguous,
+                pruned: f.pruned,
+            },
+            nis_mean: (f.nis_count > 0).then(|| f.nis_sum / f.nis_count as f64),
+            nis_count: f.nis_count,
+            timings: Timings {
+                apply_mean_us: if st.steps_applied > 0 {
+                    us(st.apply_time_total) / st.steps_applied as f64
+                } else {
+                    0.0
+                },
+                apply_max_us: us(st.apply_time_max_step),
+                apply_total_ms: st.apply_time_total.as_secs_f64() * 1e3,
+            },
+            memory: MemoryDto {
+                state_dim: st.state_dim,
+                covariance_bytes: st.covariance_bytes,
+            },
+            landmarks: st.landmarks,
+            provisional: st.provisional,
+        }
+    }
+}
