@@ -41,7 +41,7 @@ fn filter(mode: AssociationMode, positions: &[(f64, f64)]) -> EkfSlam {
     );
     for (k, &(x, y)) in positions.iter().enumerate() {
         let o = Observation::unknown(x.hypot(y), y.atan2(x));
-        f.add_landmark(0, Some(format!("L{k}")), &o).unwrap();
+        f.add_landmark(0, Some(format!("L{k}").into()), &o).unwrap();
     }
     f
 }

@@ -37,7 +37,8 @@ fn filter_with(n_landmarks: usize, update: UpdateOrder) -> EkfSlam {
     for k in 0..n_landmarks {
         let bearing = (k as f64 * 2.399_963) % std::f64::consts::TAU - std::f64::consts::PI;
         let o = Observation::known(2.0 + (k % 17) as f64 * 0.5, bearing, format!("L{k}"));
-        f.add_landmark(0, o.landmark.clone(), &o).unwrap();
+        f.add_landmark(0, o.landmark.clone().map(Into::into), &o)
+            .unwrap();
     }
     // A few updates make P dense in the landmark-landmark blocks too.
     for k in 0..5 {

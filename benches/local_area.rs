@@ -52,7 +52,8 @@ fn city_filter(spec: &CitySpec, city: &City, local: Option<LocalAreaConfig>) -> 
             .expect("not at the robot")
             .z;
         let o = Observation::known(z[0], z[1], format!("c{i}"));
-        f.add_landmark(0, o.landmark.clone(), &o).expect("room");
+        f.add_landmark(0, o.landmark.clone().map(Into::into), &o)
+            .expect("room");
     }
     f
 }

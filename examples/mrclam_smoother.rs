@@ -136,7 +136,7 @@ fn sweep(dir: &Path, every: f64, lags: &[f64], robots: &[u32]) -> Vec<Row> {
                 .iter()
                 .enumerate()
                 .filter_map(|(slot, l)| {
-                    let g = d.landmarks.get(&l.id)?;
+                    let g = d.landmarks.get(l.id.as_str())?;
                     Some((f.landmark_position(slot) - g).norm_squared())
                 })
                 .collect();

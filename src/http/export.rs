@@ -23,8 +23,8 @@ use crate::sessions::{
     TrajectoryPoint,
 };
 use crate::slam::{
-    CloneRing, Control, FilterSnapshot, FilterStats, Landmark, Observation, Pose2, Provisional,
-    RobotSighting,
+    CloneRing, Control, FilterSnapshot, FilterStats, Landmark, LandmarkId, Observation, Pose2,
+    Provisional, RobotSighting,
 };
 
 /// `format` of an export document.
@@ -425,6 +425,19 @@ macro_rules! same {
 }
 same!(u32, u64, usize, f64, String, [f64; 2], VecDeque<(u64, u64)>);
 
+/// The export writes a landmark's name as a plain string.
+impl Twin<String> for LandmarkId {
+    fn twin(a: String) -> Self {
+        a.into()
+    }
+}
+
+impl Twin<LandmarkId> for String {
+    fn twin(a: LandmarkId) -> Self {
+        a.into()
+    }
+}
+
 impl<A, B: Twin<A>> Twin<Option<A>> for Option<B> {
     fn twin(a: Option<A>) -> Self {
         a.map(B::twin)
@@ -538,7 +551,7 @@ impl From<ProvisionalDto> for Provisional {
             label,
         } = p;
         Self {
-            id,
+            id: id.into(),
             position: Vector2::from(position),
             covariance: Matrix2::from_column_slice(&covariance),
             sightings,
@@ -562,7 +575,7 @@ impl From<&Provisional> for ProvisionalDto {
         } = p;
         let c = covariance.as_slice();
         Self {
-            id: id.clone(),
+            id: id.to_string(),
             position: [position.x, position.y],
             covariance: [c[0], c[1], c[2], c[3]],
             sightings: *sightings,

@@ -8,6 +8,7 @@ use utoipa::ToSchema;
 use super::dto::{LandmarkDto, PoseDto, StatsResponse};
 use super::spec::SessionSpecDto;
 use crate::sessions::BatchEvent;
+use crate::slam::LandmarkId;
 
 /// A session: settings, position in its stream and stats.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
@@ -150,7 +151,8 @@ pub struct BatchEventDto {
     /// through correlations; read the map for them).
     pub changed: Vec<LandmarkDto>,
     /// Landmarks pruned.
-    pub removed: Vec<String>,
+    #[schema(value_type = Vec<String>)]
+    pub removed: Vec<LandmarkId>,
 }
 
 impl From<&BatchEvent> for BatchEventDto {

@@ -195,7 +195,7 @@ pub async fn replay(
                 if o.status == SightingStatusDto::Rejected {
                     refused.push(Refused {
                         stamp,
-                        landmark: o.landmark.clone(),
+                        landmark: o.landmark.as_deref().map(String::from),
                         nis: o.nis,
                         reason: o.reason.and_then(|r| {
                             serde_json::to_value(r)

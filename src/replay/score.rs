@@ -253,9 +253,9 @@ pub fn score(
         }
     }
     for l in &map.landmarks {
-        if let Some(g) = landmarks.get(&l.id) {
+        if let Some(g) = landmarks.get(l.id.as_str()) {
             s.landmarks.push(LandmarkScore {
-                id: l.id.clone(),
+                id: l.id.to_string(),
                 x: l.x,
                 y: l.y,
                 truth: [g.x, g.y],

@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex, PoisonError};
 use tokio::sync::broadcast;
 
 use super::session::LandmarkView;
-use crate::slam::Pose2;
+use crate::slam::{LandmarkId, Pose2};
 
 /// What one applied batch changed.
 #[derive(Debug, Clone, PartialEq)]
@@ -26,7 +26,7 @@ pub struct BatchEvent {
     /// Landmarks (confirmed or provisional) a sighting of this batch touched, as they are now.
     pub changed: Vec<LandmarkView>,
     /// Landmarks pruned by this batch.
-    pub removed: Vec<String>,
+    pub removed: Vec<LandmarkId>,
 }
 
 /// An item on a session's broadcast.

@@ -26,7 +26,7 @@ use nalgebra::{Matrix2, Matrix3, Vector2};
 use serde::Serialize;
 
 use super::run::Run;
-use crate::slam::{EkfSlam, FilterConfig, SightingStatus};
+use crate::slam::{EkfSlam, FilterConfig, LandmarkId, SightingOutcome, SightingStatus};
 
 /// Scores of one run.
 #[derive(Debug, Clone, Default, Serialize, PartialEq)]
@@ -86,6 +86,51 @@ impl Score {
     }
 }
 
+/// What became of the sightings of a run, by the truth behind each: which true landmark
+/// (or clutter) created each map name, and whom each name's updates came from.
+#[derive(Default)]
+struct Provenance {
+    /// Map name → the true landmark whose sighting created it (`None`: clutter).
+    creator: HashMap<LandmarkId, Option<String>>,
+    /// Map name → true landmark → updates it gave that name.
+    updates_by: HashMap<LandmarkId, HashMap<String, u64>>,
+    /// True landmark → its sightings.
+    sightings_of: HashMap<String, u64>,
+}
+
+impl Provenance {
+    /// Books one sighting's outcome against its truth; counts matches and wrong updates in `s`.
+    fn record(&mut self, out: &SightingOutcome, truth: Option<&String>, s: &mut Score) {
+        if let Some(t) = truth {
+            *self.sightings_of.entry(t.clone()).or_default() += 1;
+        }
+        match out.status {
+            SightingStatus::Created => {
+                let id = out.landmark.clone().expect("created landmark has an id");
+                self.creator.insert(id, truth.cloned());
+            }
+            SightingStatus::Updated => {
+                let id = out.landmark.as_ref().expect("updated landmark has an id");
+                let Some(t) = truth else {
+                    s.clutter_matched += 1;
+                    return;
+                };
+                s.matched += 1;
+                *self
+                    .updates_by
+                    .entry(id.clone())
+                    .or_default()
+                    .entry(t.clone())
+                    .or_default() += 1;
+                if self.creator.get(id).and_then(|c| c.as_ref()) != Some(t) {
+                    s.wrong += 1;
+                }
+            }
+            _ => {}
+        }
+    }
+}
+
 /// Runs a filter with `config` over `run` (anonymous sightings unless the mode is known) and
 /// scores it. A landmark counts as seen when its sightings reach `min_sightings`.
 pub fn score(run: &Run, config: FilterConfig, min_sightings: u64) -> Score {
@@ -98,51 +143,22 @@ pub fn score(run: &Run, config: FilterConfig, min_sightings: u64) -> Score {
             Matrix3::identity() * 1e-10,
         )],
     );
-    let mut creator: HashMap<String, Option<String>> = HashMap::new();
-    let mut updates_by: HashMap<String, HashMap<String, u64>> = HashMap::new();
-    let mut sightings_of: HashMap<String, u64> = HashMap::new();
+    let mut book = Provenance::default();
     let mut s = Score::default();
     let mut path = Vec::with_capacity(run.len());
     let start = std::time::Instant::now();
     for (i, st) in run.steps.iter().enumerate() {
         let obs = st.observations(known, false);
-        let truths: Vec<Option<&String>> = st
+        let truths = st
             .sightings
             .iter()
             .filter(|x| !known || x.truth.is_some())
-            .map(|x| x.truth.as_ref())
-            .collect();
+            .map(|x| x.truth.as_ref());
         let rep = f
             .step(0, Some(&st.control), &obs, &[])
             .expect("simulated input is valid");
-        for (out, truth) in rep.outcomes.iter().zip(&truths) {
-            if let Some(t) = truth {
-                *sightings_of.entry((*t).clone()).or_default() += 1;
-            }
-            match out.status {
-                SightingStatus::Created => {
-                    let id = out.landmark.clone().expect("created landmark has an id");
-                    creator.insert(id, truth.cloned());
-                }
-                SightingStatus::Updated => {
-                    let id = out.landmark.as_ref().expect("updated landmark has an id");
-                    match truth {
-                        Some(t) => {
-                            s.matched += 1;
-                            *updates_by
-                                .entry(id.clone())
-                                .or_default()
-                                .entry((*t).clone())
-                                .or_default() += 1;
-                            if creator.get(id).and_then(|c| c.as_ref()) != Some(*t) {
-                                s.wrong += 1;
-                            }
-                        }
-                        None => s.clutter_matched += 1,
-                    }
-                }
-                _ => {}
-            }
+        for (out, truth) in rep.outcomes.iter().zip(truths) {
+            book.record(out, truth, &mut s);
         }
         let p = f.robot_pose(0);
         path.push((
@@ -151,7 +167,22 @@ pub fn score(run: &Run, config: FilterConfig, min_sightings: u64) -> Score {
         ));
     }
     s.seconds_per_step = start.elapsed().as_secs_f64() / run.len().max(1) as f64;
-    let majority: u64 = updates_by
+    score_map(run, &f, &book, &path, min_sightings, &mut s);
+    s
+}
+
+/// The map and path part of [`score`]: each true landmark's first name, spurious and missed
+/// landmarks, and the RMSEs raw and after alignment.
+fn score_map(
+    run: &Run,
+    f: &EkfSlam,
+    book: &Provenance,
+    path: &[(Vector2<f64>, Vector2<f64>)],
+    min_sightings: u64,
+    s: &mut Score,
+) {
+    let majority: u64 = book
+        .updates_by
         .values()
         .map(|m| m.values().max().copied().unwrap_or(0))
         .sum();
@@ -161,7 +192,7 @@ pub fn score(run: &Run, config: FilterConfig, min_sightings: u64) -> Score {
     s.rejected = f.stats().rejected;
     let mut first_for_truth: HashMap<&str, usize> = HashMap::new();
     for (slot, lm) in f.landmarks().iter().enumerate() {
-        match creator.get(&lm.id).and_then(|c| c.as_deref()) {
+        match book.creator.get(&lm.id).and_then(|c| c.as_deref()) {
             None => {
                 s.spurious += 1;
                 s.clutter_born += 1;
@@ -186,9 +217,9 @@ pub fn score(run: &Run, config: FilterConfig, min_sightings: u64) -> Score {
     let identity = (Matrix2::identity(), Vector2::zeros());
     s.map_rmse = rmse(&pairs, &align);
     s.map_rmse_raw = rmse(&pairs, &identity);
-    s.pose_rmse = rmse(&path, &align);
-    s.pose_rmse_raw = rmse(&path, &identity);
-    for (t, n) in &sightings_of {
+    s.pose_rmse = rmse(path, &align);
+    s.pose_rmse_raw = rmse(path, &identity);
+    for (t, n) in &book.sightings_of {
         if *n >= min_sightings {
             s.seen += 1;
             if !first_for_truth.contains_key(t.as_str()) {
@@ -196,7 +227,6 @@ pub fn score(run: &Run, config: FilterConfig, min_sightings: u64) -> Score {
             }
         }
     }
-    s
 }
 
 /// The rotation and translation `(R, t)` minimising `Σ |R e + t − g|²` over `(e, g)` pairs

@@ -22,14 +22,14 @@ use super::association::{
 };
 use super::chi2;
 use super::config::{Initiation, SignatureMode};
-use super::filter::{EkfSlam, SightingOutcome, SightingStatus};
+use super::filter::{EkfSlam, LandmarkId, SightingOutcome, SightingStatus};
 use super::measurement::Observation;
 
 /// A feature seen but not yet in the state.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Provisional {
     /// Name it will keep when confirmed.
-    pub id: String,
+    pub id: LandmarkId,
     /// Estimated world position.
     pub position: Vector2<f64>,
     /// Covariance of that estimate.
@@ -286,12 +286,12 @@ const MERGE_D2: f64 = 1.386;
 /// the sensor can separate. Two landmarks the sensor has told apart have a relative covariance
 /// far smaller than their distance and are left alone; a name the client gave is never merged
 /// away (only tentative landmarks, which the filter named, are). Returns the merged-away names.
-pub(crate) fn merge_duplicates(f: &mut EkfSlam, outcomes: &[SightingOutcome]) -> Vec<String> {
+pub(crate) fn merge_duplicates(f: &mut EkfSlam, outcomes: &[SightingOutcome]) -> Vec<LandmarkId> {
     if f.provisional().is_empty() || f.config().landmarks.initiation != Initiation::Tentative {
         return Vec::new();
     }
     let mut merged = Vec::new();
-    let seen: Vec<String> = outcomes
+    let seen: Vec<LandmarkId> = outcomes
         .iter()
         .filter(|o| {
             matches!(
@@ -386,7 +386,7 @@ fn relative_d2(f: &EkfSlam, a: usize, b: usize) -> f64 {
 fn confirm(
     f: &mut EkfSlam,
     r: usize,
-    id: Option<String>,
+    id: Option<LandmarkId>,
     oi: usize,
     o: &Observation,
 ) -> Assignment {
@@ -406,7 +406,7 @@ fn confirm(
 /// not count a miss, and those past `provisional_max_misses` or `provisional_timeout` go.
 /// Returns the tentative landmarks this removed from the state.
 /// The scan is robot `r`'s; steps count every robot's.
-pub(crate) fn age_provisional(f: &mut EkfSlam, r: usize) -> Vec<String> {
+pub(crate) fn age_provisional(f: &mut EkfSlam, r: usize) -> Vec<LandmarkId> {
     if f.provisional().is_empty() {
         return Vec::new();
     }
@@ -434,7 +434,7 @@ pub(crate) fn age_provisional(f: &mut EkfSlam, r: usize) -> Vec<String> {
         let keep = p.misses <= policy.provisional_max_misses
             && step.saturating_sub(p.last_seen) <= policy.provisional_timeout;
         if !keep && tentative {
-            forgotten.push(std::mem::take(&mut p.id));
+            forgotten.push(p.id.clone());
         }
         keep
     });
@@ -450,7 +450,7 @@ fn expected_in_view(z: &nalgebra::Vector2<f64>, region: &super::config::SensorRe
 }
 
 /// Applies the evidence counter after robot `r`'s scan; returns the names of removed landmarks.
-pub(crate) fn prune(f: &mut EkfSlam, r: usize, outcomes: &[SightingOutcome]) -> Vec<String> {
+pub(crate) fn prune(f: &mut EkfSlam, r: usize, outcomes: &[SightingOutcome]) -> Vec<LandmarkId> {
     let Some(policy) = f.config().landmarks.prune else {
         return Vec::new();
     };

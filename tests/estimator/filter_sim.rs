@@ -15,7 +15,7 @@ fn variances(f: &EkfSlam) -> Vec<(String, f64)> {
     (0..f.landmarks().len())
         .map(|s| {
             let c = f.landmark_covariance(s);
-            (f.landmarks()[s].id.clone(), c[(0, 0)] + c[(1, 1)])
+            (f.landmarks()[s].id.to_string(), c[(0, 0)] + c[(1, 1)])
         })
         .collect()
 }

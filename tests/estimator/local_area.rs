@@ -90,7 +90,12 @@ fn assert_same_metadata(a: &[Landmark], b: &[Landmark]) {
 
 fn decisions(out: &[SightingOutcome]) -> Vec<(String, Option<String>)> {
     out.iter()
-        .map(|o| (format!("{:?}", o.status), o.landmark.clone()))
+        .map(|o| {
+            (
+                format!("{:?}", o.status),
+                o.landmark.as_deref().map(String::from),
+            )
+        })
         .collect()
 }
 

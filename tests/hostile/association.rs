@@ -73,7 +73,7 @@ async fn crowd_step(s: &Slamd, id: &str) -> Vec<SightingResultDto> {
         .post_steps(id, &[step(1)])
         .await
         .expect("first step");
-    let names: Vec<String> = first.steps[0]
+    let names: Vec<slamd::slam::LandmarkId> = first.steps[0]
         .observations
         .iter()
         .map(|o| {

@@ -348,7 +348,7 @@ async fn batched_run_matches_the_library_exactly() {
     assert_eq!(idx, vec![296, 297, 298]);
     assert_eq!(page.poses[0].seq, Some(296));
     // A covariance block, with labels, equals the library's.
-    let lm = f.landmarks()[2].id.clone();
+    let lm = f.landmarks()[2].id.to_string();
     let cov = c.get_covariance(&id, &["robot", &lm]).await.unwrap();
     assert_eq!(cov.of, vec!["robot".to_string(), lm.clone()]);
     assert_eq!(

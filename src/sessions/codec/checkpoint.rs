@@ -408,7 +408,7 @@ impl Dec<'_> {
         let n = d.count(69)?;
         let mut provisional = Vec::with_capacity(n);
         for _ in 0..n {
-            let id = d.str()?;
+            let id = d.str()?.into();
             let position = Vector2::new(d.f64()?, d.f64()?);
             let mut c = [0.0; 4];
             for x in &mut c {
@@ -455,7 +455,7 @@ impl Dec<'_> {
         let mut landmarks = Vec::with_capacity(n);
         for _ in 0..n {
             landmarks.push(Landmark {
-                id: d.str()?,
+                id: d.str()?.into(),
                 observations: d.u64()?,
                 evidence: d.f64()?,
                 label: d.opt_f64()?,

@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use super::views::MapSnapshot;
 use crate::sessions::events::BatchEvent;
-use crate::slam::{Control, Observation, Pose2, RobotSighting, SightingOutcome};
+use crate::slam::{Control, LandmarkId, Observation, Pose2, RobotSighting, SightingOutcome};
 
 /// One step of a batch, in domain types.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -56,7 +56,7 @@ pub struct StepOutcome {
     /// One outcome per robot-to-robot sighting.
     pub robot_sightings: Vec<SightingOutcome>,
     /// Landmarks pruned by this step.
-    pub pruned: Vec<String>,
+    pub pruned: Vec<LandmarkId>,
 }
 
 /// What a batch did.
@@ -77,8 +77,8 @@ pub struct BatchResult {
 /// An event being assembled during a batch; finished against the new snapshot.
 pub(super) struct PendingEvent {
     pub(super) steps_applied: usize,
-    pub(super) touched: HashSet<String>,
-    pub(super) removed: Vec<String>,
+    pub(super) touched: HashSet<LandmarkId>,
+    pub(super) removed: Vec<LandmarkId>,
 }
 
 impl PendingEvent {

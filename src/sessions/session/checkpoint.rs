@@ -120,7 +120,7 @@ fn check_names(f: &FilterSnapshot, tentative: bool) -> Result<(), ImportError> {
             return Err(ImportError::InvalidLandmarkName);
         }
         if !landmarks.insert(id.as_str()) {
-            return Err(ImportError::LandmarkTwice(id.clone()));
+            return Err(ImportError::LandmarkTwice(id.to_string()));
         }
     }
     let mut provisional = HashSet::new();
@@ -129,10 +129,10 @@ fn check_names(f: &FilterSnapshot, tentative: bool) -> Result<(), ImportError> {
             return Err(ImportError::InvalidLandmarkName);
         }
         if !provisional.insert(id.as_str()) {
-            return Err(ImportError::LandmarkTwice(id.clone()));
+            return Err(ImportError::LandmarkTwice(id.to_string()));
         }
         if landmarks.contains(id.as_str()) != tentative {
-            return Err(ImportError::ProvisionalMisplaced(id.clone()));
+            return Err(ImportError::ProvisionalMisplaced(id.to_string()));
         }
     }
     Ok(())

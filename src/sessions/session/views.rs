@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use super::ordering::RobotProgress;
 use super::Session;
 use crate::sessions::error::SessionError;
-use crate::slam::{FilterStats, Pose2};
+use crate::slam::{FilterStats, LandmarkId, Pose2};
 
 /// Confirmed (in the state) or provisional (held outside it until seen often enough).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -25,7 +25,7 @@ pub enum LandmarkStatus {
 #[derive(Debug, Clone, PartialEq)]
 pub struct LandmarkView {
     /// Its name.
-    pub id: String,
+    pub id: LandmarkId,
     /// World position \[m\].
     pub position: Vector2<f64>,
     /// 2×2 position covariance.

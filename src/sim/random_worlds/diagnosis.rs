@@ -13,7 +13,7 @@ use nalgebra::Vector2;
 use serde::Serialize;
 
 use super::{score_map, WorldSpec};
-use crate::slam::{AssociationMode, EkfSlam, FilterConfig, SightingStatus};
+use crate::slam::{AssociationMode, EkfSlam, FilterConfig, LandmarkId, SightingStatus};
 
 /// What the unknown run of one world did with its sightings.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
@@ -68,7 +68,7 @@ pub fn diagnose(
         ..Diagnosis::default()
     };
     // Map name → the truth of the sighting that started it (`None`: clutter).
-    let mut born: HashMap<String, Option<String>> = HashMap::new();
+    let mut born: HashMap<LandmarkId, Option<String>> = HashMap::new();
     for (k, (st, truth)) in run.steps.iter().zip(&run.truth).enumerate() {
         let obs = st.observations(false, false);
         let report = f
@@ -166,19 +166,8 @@ pub fn trace(
     let mut out = String::from(
         " step  known err/σ [m] θerr/σ [rad]  unknown err/σ [m] θerr/σ [rad]  seen upd new amb clut→ wrong rm map\n",
     );
-    let (mut seen, mut upd, mut new, mut amb, mut clut) = (0, 0, 0, 0, 0);
-    let (mut wrong, mut removed) = (0, 0);
-    let mut born: HashMap<String, Option<String>> = HashMap::new();
-    let errors = |f: &EkfSlam, t: &crate::slam::Pose2| {
-        let p = f.robot_pose(0);
-        let c = f.robot_covariance(0);
-        (
-            ((p.x - t.x).powi(2) + (p.y - t.y).powi(2)).sqrt(),
-            (c[(0, 0)] + c[(1, 1)]).max(0.0).sqrt(),
-            crate::slam::geometry::wrap_angle(p.theta - t.theta),
-            c[(2, 2)].max(0.0).sqrt(),
-        )
-    };
+    let mut counts = TraceCounts::default();
+    let mut born: HashMap<LandmarkId, Option<String>> = HashMap::new();
     for (k, (st, truth)) in run.steps.iter().zip(&run.truth).enumerate() {
         known
             .step(0, Some(&st.control), &st.observations(true, false), &[])
@@ -190,7 +179,7 @@ pub fn trace(
         let report = unknown
             .step(0, Some(&st.control), &st.observations(false, false), &[])
             .expect("simulated input is valid");
-        removed += report.pruned.len();
+        counts.removed += report.pruned.len();
         for name in &report.pruned {
             born.remove(name);
         }
@@ -200,47 +189,26 @@ pub fn trace(
             if let Some(name) = &o.landmark {
                 let b = born.entry(name.clone()).or_insert_with(|| s.truth.clone());
                 if b.is_some() && s.truth.is_some() && *b != s.truth {
-                    wrong += 1;
+                    counts.wrong += 1;
                     bad = true;
                 }
             }
             if bad {
                 events.push_str(&sighting_event(&before, &born, s, o));
             }
-            seen += usize::from(s.truth.is_some());
+            counts.seen += usize::from(s.truth.is_some());
             match o.status {
-                SightingStatus::Updated if s.truth.is_none() => clut += 1,
-                SightingStatus::Updated => upd += 1,
-                SightingStatus::Created | SightingStatus::Provisional => new += 1,
-                SightingStatus::Ambiguous => amb += 1,
+                SightingStatus::Updated if s.truth.is_none() => counts.clutter += 1,
+                SightingStatus::Updated => counts.updated += 1,
+                SightingStatus::Created | SightingStatus::Provisional => counts.new += 1,
+                SightingStatus::Ambiguous => counts.ambiguous += 1,
                 _ => {}
             }
         }
         if (k + 1) % every == 0 || k + 1 == run.steps.len() {
-            let a = errors(&known, truth);
-            let b = errors(&unknown, truth);
-            out.push_str(&format!(
-                "{:>5}  {:>6.2} {:>5.2} {:>6.3} {:>5.3}      {:>6.2} {:>5.2} {:>6.3} {:>5.3}      {:>4} {:>3} {:>3} {:>3} {:>5} {:>5} {:>2} {:>3}\n",
-                k + 1,
-                a.0,
-                a.1,
-                a.2,
-                a.3,
-                b.0,
-                b.1,
-                b.2,
-                b.3,
-                seen,
-                upd,
-                new,
-                amb,
-                clut,
-                wrong,
-                removed,
-                unknown.landmarks().len(),
-            ));
-            (seen, upd, new, amb, clut) = (0, 0, 0, 0, 0);
-            (wrong, removed) = (0, 0);
+            let (a, b) = (pose_errors(&known, truth), pose_errors(&unknown, truth));
+            out.push_str(&trace_row(k + 1, a, b, &counts, unknown.landmarks().len()));
+            counts = TraceCounts::default();
         }
         if every == 1 {
             out.push_str(&events);
@@ -249,12 +217,51 @@ pub fn trace(
     out
 }
 
+/// What the unknown run's association did since the last row of a [`trace`].
+#[derive(Default)]
+struct TraceCounts {
+    seen: usize,
+    updated: usize,
+    new: usize,
+    ambiguous: usize,
+    clutter: usize,
+    wrong: usize,
+    removed: usize,
+}
+
+/// Robot 0's position error and σ, heading error and σ against the truth `t`.
+fn pose_errors(f: &EkfSlam, t: &crate::slam::Pose2) -> (f64, f64, f64, f64) {
+    let p = f.robot_pose(0);
+    let c = f.robot_covariance(0);
+    (
+        ((p.x - t.x).powi(2) + (p.y - t.y).powi(2)).sqrt(),
+        (c[(0, 0)] + c[(1, 1)]).max(0.0).sqrt(),
+        crate::slam::geometry::wrap_angle(p.theta - t.theta),
+        c[(2, 2)].max(0.0).sqrt(),
+    )
+}
+
+/// One row of a [`trace`]: step `step`, both runs' errors, the counts and the map's size.
+fn trace_row(
+    step: usize,
+    a: (f64, f64, f64, f64),
+    b: (f64, f64, f64, f64),
+    c: &TraceCounts,
+    map: usize,
+) -> String {
+    format!(
+        "{:>5}  {:>6.2} {:>5.2} {:>6.3} {:>5.3}      {:>6.2} {:>5.2} {:>6.3} {:>5.3}      {:>4} {:>3} {:>3} {:>3} {:>5} {:>5} {:>2} {:>3}\n",
+        step, a.0, a.1, a.2, a.3, b.0, b.1, b.2, b.3,
+        c.seen, c.updated, c.new, c.ambiguous, c.clutter, c.wrong, c.removed, map,
+    )
+}
+
 /// One line on a sighting association got wrong or dropped: its truth, what it was given, and
 /// its `d²` (before the scan's updates) to every live name of its landmark and to the name it
 /// went to.
 fn sighting_event(
     before: &EkfSlam,
-    born: &HashMap<String, Option<String>>,
+    born: &HashMap<LandmarkId, Option<String>>,
     s: &super::super::run::SimSighting,
     o: &crate::slam::SightingOutcome,
 ) -> String {

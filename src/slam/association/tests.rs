@@ -141,7 +141,7 @@ fn grid(n: usize, spacing: f64, mode: AssociationMode) -> EkfSlam {
             spacing * (k % side) as f64 - 0.5 * spacing * side as f64,
         );
         let o = Observation::unknown(x.hypot(y), y.atan2(x));
-        f.add_landmark(0, Some(format!("L{k}")), &o).unwrap();
+        f.add_landmark(0, Some(format!("L{k}").into()), &o).unwrap();
     }
     f
 }
@@ -416,7 +416,7 @@ fn jcbb_linearises_as_the_gate_with_first_estimates() {
         .enumerate()
     {
         let o = Observation::known(x.hypot(y), y.atan2(x), format!("L{k}"));
-        f.add_landmark(0, Some(format!("L{k}")), &o).unwrap();
+        f.add_landmark(0, Some(format!("L{k}").into()), &o).unwrap();
     }
     // Move the estimates away from their first estimates.
     for k in 0..3 {
@@ -487,7 +487,7 @@ fn jcbb_joint_distance_has_the_signature_row() {
         let (x, y) = (4.0 + k as f64, 1.5 * (k as f64 - 2.5));
         let mut o = Observation::known(x.hypot(y), y.atan2(x), format!("L{k}"));
         o.signature = Some(k as f64);
-        f.add_landmark(0, Some(format!("L{k}")), &o).unwrap();
+        f.add_landmark(0, Some(format!("L{k}").into()), &o).unwrap();
     }
     // Correlate the signatures with the rest through a few joint updates.
     f.set_update_order(crate::slam::UpdateOrder::Joint);

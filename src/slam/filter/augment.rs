@@ -1,7 +1,7 @@
 //! Augmentation and removal: a landmark joins the state through the inverse sensor model and
 //! leaves it by compaction (see the equations in [`super`]).
 
-use super::{EkfSlam, Landmark, RejectReason};
+use super::{EkfSlam, Landmark, LandmarkId, RejectReason};
 use crate::slam::config::SignatureMode;
 use crate::slam::measurement::Observation;
 
@@ -10,9 +10,9 @@ impl EkfSlam {
     pub fn add_landmark(
         &mut self,
         r: usize,
-        id: Option<String>,
+        id: Option<LandmarkId>,
         obs: &Observation,
-    ) -> Result<String, RejectReason> {
+    ) -> Result<LandmarkId, RejectReason> {
         if self.landmark_count() >= self.config.landmarks.max_landmarks {
             return Err(RejectReason::MapFull);
         }
@@ -86,9 +86,9 @@ impl EkfSlam {
         Ok(id)
     }
 
-    pub(crate) fn fresh_id(&mut self) -> String {
+    pub(crate) fn fresh_id(&mut self) -> LandmarkId {
         loop {
-            let id = format!("L{}", self.next_auto_id);
+            let id = LandmarkId::from(format!("L{}", self.next_auto_id));
             self.next_auto_id += 1;
             let passive = self.area.as_ref().is_some_and(|a| a.is_passive(&id));
             if !self.index.contains_key(&id) && !passive {
@@ -139,7 +139,7 @@ impl EkfSlam {
 
     /// A name for a new provisional feature; it keeps the name when confirmed, so names
     /// come from the same counter as the map's.
-    pub(crate) fn fresh_provisional_id(&mut self) -> String {
+    pub(crate) fn fresh_provisional_id(&mut self) -> LandmarkId {
         loop {
             let id = self.fresh_id();
             if !self.provisional.iter().any(|p| p.id == id) {

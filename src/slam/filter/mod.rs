@@ -82,8 +82,8 @@ pub use input::{
 };
 pub use keyframes::CloneRing;
 pub use outcome::{
-    FilterStats, KeyframeTaken, Landmark, RejectReason, SightingOutcome, SightingStatus,
-    StepReport, UpdateError,
+    FilterStats, KeyframeTaken, Landmark, LandmarkId, RejectReason, SightingOutcome,
+    SightingStatus, StepReport, UpdateError,
 };
 pub use snapshot::{FilterSnapshot, SnapshotError};
 use update::Matched;
@@ -111,7 +111,7 @@ pub struct EkfSlam {
     /// Landmark metadata, parallel to the state's landmark blocks.
     landmarks: Vec<Landmark>,
     /// Name → slot in `landmarks`.
-    index: HashMap<String, usize>,
+    index: HashMap<LandmarkId, usize>,
     /// Counter behind assigned names, so names are never reused after pruning.
     next_auto_id: u64,
     /// Features seen but not yet in the state.
@@ -557,14 +557,16 @@ impl EkfSlam {
         if let Some(slot) = obs.landmark.as_deref().and_then(|n| self.slot(n)) {
             return self.update_one(r, slot, obs);
         }
-        match self.add_landmark(r, obs.landmark.clone(), obs) {
+        match self.add_landmark(r, obs.landmark.as_deref().map(LandmarkId::from), obs) {
             Ok(id) => SightingOutcome {
                 status: SightingStatus::Created,
                 landmark: Some(id),
                 nis: None,
                 reason: None,
             },
-            Err(reason) => self.rejected(obs.landmark.clone(), None, reason),
+            Err(reason) => {
+                self.rejected(obs.landmark.as_deref().map(LandmarkId::from), None, reason)
+            }
         }
     }
 

@@ -1,15 +1,114 @@
 //! What a step reports: per-sighting outcomes, the step's report, typed update refusals and
 //! the filter's lifetime counters; and a landmark's metadata.
 
-use serde::{Deserialize, Serialize};
+use std::borrow::Borrow;
+use std::fmt;
+use std::sync::Arc;
+
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
 use crate::slam::geometry::Pose2;
+
+/// A landmark's name: the client's, or one the filter assigned (`"L<k>"` in unknown modes).
+///
+/// Shared: the name is allocated once, when the landmark (or provisional feature) is made, and
+/// every copy after that (into each sighting's outcome, each published map view, the name
+/// index) is a reference count. It reads as a `&str` (`Deref`, `Borrow<str>`: a map keyed by
+/// it is looked up with a `&str`) and is written and read by serde as a plain string.
+#[derive(Clone, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct LandmarkId(Arc<str>);
+
+impl LandmarkId {
+    /// The name as a string slice.
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+impl std::ops::Deref for LandmarkId {
+    type Target = str;
+    fn deref(&self) -> &str {
+        &self.0
+    }
+}
+
+impl AsRef<str> for LandmarkId {
+    fn as_ref(&self) -> &str {
+        &self.0
+    }
+}
+
+impl Borrow<str> for LandmarkId {
+    fn borrow(&self) -> &str {
+        &self.0
+    }
+}
+
+impl From<String> for LandmarkId {
+    fn from(s: String) -> Self {
+        Self(s.into())
+    }
+}
+
+impl From<&str> for LandmarkId {
+    fn from(s: &str) -> Self {
+        Self(s.into())
+    }
+}
+
+impl From<LandmarkId> for String {
+    fn from(id: LandmarkId) -> Self {
+        id.0.as_ref().to_owned()
+    }
+}
+
+impl PartialEq<str> for LandmarkId {
+    fn eq(&self, other: &str) -> bool {
+        *self.0 == *other
+    }
+}
+
+impl PartialEq<&str> for LandmarkId {
+    fn eq(&self, other: &&str) -> bool {
+        *self.0 == **other
+    }
+}
+
+impl PartialEq<String> for LandmarkId {
+    fn eq(&self, other: &String) -> bool {
+        *self.0 == **other
+    }
+}
+
+impl fmt::Display for LandmarkId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl fmt::Debug for LandmarkId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        fmt::Debug::fmt(&*self.0, f)
+    }
+}
+
+impl Serialize for LandmarkId {
+    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        serializer.serialize_str(&self.0)
+    }
+}
+
+impl<'de> Deserialize<'de> for LandmarkId {
+    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        String::deserialize(deserializer).map(Self::from)
+    }
+}
 
 /// A landmark in the state.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Landmark {
-    /// The client's name for it, or one the filter assigned (`"L<k>"` in unknown modes).
-    pub id: String,
+    /// Its name.
+    pub id: LandmarkId,
     /// Sightings that updated or created it.
     pub observations: u64,
     /// Evidence counter for pruning.
@@ -62,7 +161,7 @@ pub struct SightingOutcome {
     /// What happened.
     pub status: SightingStatus,
     /// The landmark it was applied to or created, if any.
-    pub landmark: Option<String>,
+    pub landmark: Option<LandmarkId>,
     /// Its NIS against the landmark it was tested with, if any.
     pub nis: Option<f64>,
     /// Why it was refused, for `Rejected`; for `Ambiguous`, `AssociationBudget` when the
@@ -81,7 +180,7 @@ pub struct StepReport {
     pub joint_nis: Option<(f64, usize)>,
     /// Landmarks removed from the state during this step: pruned, or (tentative initiation)
     /// merged into another or forgotten unconfirmed.
-    pub pruned: Vec<String>,
+    pub pruned: Vec<LandmarkId>,
     /// The keyframe this step's pose was cloned into, with a smoother.
     pub keyframe: Option<KeyframeTaken>,
     /// An operation of the step (its prediction, a landmark's creation) was refused because

@@ -58,7 +58,7 @@ impl EkfSlam {
         let mut index = HashMap::with_capacity(snap.landmarks.len());
         for (slot, lm) in snap.landmarks.iter().enumerate() {
             if index.insert(lm.id.clone(), slot).is_some() {
-                return Err(SnapshotError::DuplicateLandmark(lm.id.clone()));
+                return Err(SnapshotError::DuplicateLandmark(lm.id.to_string()));
             }
         }
         let mut p = DMatrix::zeros(n, n);

@@ -4,7 +4,9 @@
 use nalgebra::{DMatrix, DVector, Vector2, Vector5};
 
 use super::jacobian::{Linearized, Stacked};
-use super::{EkfSlam, RejectReason, RobotSighting, SightingOutcome, SightingStatus, UpdateError};
+use super::{
+    EkfSlam, LandmarkId, RejectReason, RobotSighting, SightingOutcome, SightingStatus, UpdateError,
+};
 use crate::slam::chi2;
 use crate::slam::config::{SignatureMode, UpdateOrder, IEKF_MAX_ITERATIONS, IEKF_TOLERANCE};
 use crate::slam::geometry::{wrap_angle, Pose2};
@@ -306,7 +308,7 @@ impl EkfSlam {
 
     pub(crate) fn rejected(
         &mut self,
-        landmark: Option<String>,
+        landmark: Option<LandmarkId>,
         nis: Option<f64>,
         reason: RejectReason,
     ) -> SightingOutcome {

@@ -60,7 +60,7 @@ use std::collections::HashSet;
 
 use nalgebra::{DMatrix, DVector, Matrix3};
 
-use super::{EkfSlam, Landmark};
+use super::{EkfSlam, Landmark, LandmarkId};
 use crate::slam::config::LocalAreaConfig;
 use crate::slam::layout::POSE_DIM as POSE_ROWS;
 use crate::slam::state::GaussianState;
@@ -90,7 +90,7 @@ pub(crate) struct LocalArea {
     /// `x_B = x_B(0) + P_BA(0) θ`: `n_A(0)`.
     theta: DVector<f64>,
     /// Names of the passive landmarks (a sighting naming one forces an area change).
-    passive: HashSet<String>,
+    passive: HashSet<LandmarkId>,
     /// Centre of the cell the robot must stay in.
     center: [f64; 2],
 }
