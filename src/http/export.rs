@@ -652,6 +652,102 @@ mod tests {
     /// kind, a smoother's keyframes, provisional features, remembered seqs.
     fn rich() -> Checkpoint {
         let pose = |x: f64| Pose2::new(x, -x / 3.0, 0.1 * x);
+        let runs = |a: u64, b: u64| SeqRuns {
+            runs: VecDeque::from([(0, a), (a + 2, b)]),
+        };
+        Checkpoint {
+            filter: rich_filter(),
+            last_seq: Some(12),
+            applied_seqs: Some(runs(5, 12)),
+            last_stamp: Some(3.0),
+            version: 13,
+            batches: 14,
+            steps_applied: 12,
+            steps_duplicate: 2,
+            apply_time_total: Duration::new(1, 250),
+            apply_time_max_step: Duration::from_micros(1500),
+            next_index: 15,
+            trajectory: vec![TrajectoryPoint {
+                index: 14,
+                robot: 1,
+                seq: Some(12),
+                stamp: None,
+                elapsed: 0.0,
+                pose: pose(1.0),
+            }],
+            fleet: Some(rich_fleet(runs)),
+            keyframes: vec![KeyframeRecord {
+                robot: 0,
+                index: 13,
+                stamp: Some(2.75),
+                slot: 1,
+                filtered: pose(2.0),
+                retired: Some(pose(3.0)),
+            }],
+        }
+    }
+
+    /// The filter part of [`rich`]: two landmarks (one labelled), a provisional feature,
+    /// every counter set, two keyframe rings.
+    fn rich_filter() -> FilterSnapshot {
+        FilterSnapshot {
+            local_area: None,
+            mean: vec![0.1, 0.2, 0.3, 1.0 / 3.0, 2.0, 3.0, 4.0, 5.0],
+            covariance_lower: (0..36).map(|k| f64::from(k) * 1e-3 + 1e-17).collect(),
+            landmarks: vec![
+                Landmark {
+                    id: "L7".into(),
+                    observations: 3,
+                    evidence: 2.5,
+                    label: Some(2.0),
+                    first_estimate: Some([4.0, 5.0]),
+                },
+                Landmark {
+                    id: "tree".into(),
+                    observations: 1,
+                    evidence: 1.0,
+                    label: None,
+                    first_estimate: None,
+                },
+            ],
+            next_auto_id: 8,
+            provisional: vec![Provisional {
+                id: "L8".into(),
+                position: Vector2::new(7.0, -1.0),
+                covariance: Matrix2::new(0.5, 0.125, 0.125, 0.25),
+                sightings: 2,
+                last_seen: 11,
+                misses: 1,
+                label: Some(1.0),
+            }],
+            stats: FilterStats {
+                steps: 12,
+                updates: 9,
+                created: 2,
+                provisional: 3,
+                rejected: 4,
+                rejected_outlier: 1,
+                ambiguous: 5,
+                pruned: 6,
+                refused_controls: 7,
+                nis_sum: 8.125,
+                nis_count: 9,
+            },
+            clones: vec![
+                CloneRing {
+                    clock: 2.5,
+                    last: 2.0,
+                    next: 1,
+                    filled: 2,
+                },
+                CloneRing::default(),
+            ],
+        }
+    }
+
+    /// The fleet part of [`rich`]: two robots' progress, three pending steps (one per motion
+    /// model), each robot's accepted seqs.
+    fn rich_fleet(runs: impl Fn(u64, u64) -> SeqRuns) -> FleetProgress {
         let step = |robot: usize, seq: u64, control: Control| StepInput {
             robot,
             seq: Some(seq),
@@ -677,132 +773,48 @@ mod tests {
                 bearing: 0.5,
             }],
         };
-        let runs = |a: u64, b: u64| SeqRuns {
-            runs: VecDeque::from([(0, a), (a + 2, b)]),
-        };
-        Checkpoint {
-            filter: FilterSnapshot {
-                local_area: None,
-                mean: vec![0.1, 0.2, 0.3, 1.0 / 3.0, 2.0, 3.0, 4.0, 5.0],
-                covariance_lower: (0..36).map(|k| f64::from(k) * 1e-3 + 1e-17).collect(),
-                landmarks: vec![
-                    Landmark {
-                        id: "L7".into(),
-                        observations: 3,
-                        evidence: 2.5,
-                        label: Some(2.0),
-                        first_estimate: Some([4.0, 5.0]),
-                    },
-                    Landmark {
-                        id: "tree".into(),
-                        observations: 1,
-                        evidence: 1.0,
-                        label: None,
-                        first_estimate: None,
-                    },
-                ],
-                next_auto_id: 8,
-                provisional: vec![Provisional {
-                    id: "L8".into(),
-                    position: Vector2::new(7.0, -1.0),
-                    covariance: Matrix2::new(0.5, 0.125, 0.125, 0.25),
-                    sightings: 2,
-                    last_seen: 11,
-                    misses: 1,
-                    label: Some(1.0),
-                }],
-                stats: FilterStats {
-                    steps: 12,
-                    updates: 9,
-                    created: 2,
-                    provisional: 3,
-                    rejected: 4,
-                    rejected_outlier: 1,
-                    ambiguous: 5,
-                    pruned: 6,
-                    refused_controls: 7,
-                    nis_sum: 8.125,
-                    nis_count: 9,
+        FleetProgress {
+            robots: vec![
+                RobotProgress {
+                    seq: Some(12),
+                    stamp: Some(3.0),
+                    applied_seq: Some(10),
+                    applied_stamp: Some(2.5),
                 },
-                clones: vec![
-                    CloneRing {
-                        clock: 2.5,
-                        last: 2.0,
-                        next: 1,
-                        filled: 2,
+                RobotProgress::default(),
+            ],
+            watermark: Some(2.5),
+            pending: vec![
+                step(
+                    0,
+                    11,
+                    Control::Velocity {
+                        v: 1.0,
+                        w: 0.1,
+                        dt: 0.25,
                     },
-                    CloneRing::default(),
-                ],
-            },
-            last_seq: Some(12),
-            applied_seqs: Some(runs(5, 12)),
-            last_stamp: Some(3.0),
-            version: 13,
-            batches: 14,
-            steps_applied: 12,
-            steps_duplicate: 2,
-            apply_time_total: Duration::new(1, 250),
-            apply_time_max_step: Duration::from_micros(1500),
-            next_index: 15,
-            trajectory: vec![TrajectoryPoint {
-                index: 14,
-                robot: 1,
-                seq: Some(12),
-                stamp: None,
-                elapsed: 0.0,
-                pose: pose(1.0),
-            }],
-            fleet: Some(FleetProgress {
-                robots: vec![
-                    RobotProgress {
-                        seq: Some(12),
-                        stamp: Some(3.0),
-                        applied_seq: Some(10),
-                        applied_stamp: Some(2.5),
+                ),
+                step(
+                    1,
+                    12,
+                    Control::Odometry {
+                        rot1: 0.1,
+                        trans: 0.5,
+                        rot2: -0.1,
+                        dt: 0.25,
                     },
-                    RobotProgress::default(),
-                ],
-                watermark: Some(2.5),
-                pending: vec![
-                    step(
-                        0,
-                        11,
-                        Control::Velocity {
-                            v: 1.0,
-                            w: 0.1,
-                            dt: 0.25,
-                        },
-                    ),
-                    step(
-                        1,
-                        12,
-                        Control::Odometry {
-                            rot1: 0.1,
-                            trans: 0.5,
-                            rot2: -0.1,
-                            dt: 0.25,
-                        },
-                    ),
-                    step(
-                        0,
-                        13,
-                        Control::Ackermann {
-                            speed: 2.0,
-                            steer: 0.05,
-                            dt: 0.25,
-                        },
-                    ),
-                ],
-                accepted: vec![runs(3, 12), SeqRuns::default()],
-            }),
-            keyframes: vec![KeyframeRecord {
-                robot: 0,
-                index: 13,
-                stamp: Some(2.75),
-                slot: 1,
-                filtered: pose(2.0),
-                retired: Some(pose(3.0)),
-            }],
+                ),
+                step(
+                    0,
+                    13,
+                    Control::Ackermann {
+                        speed: 2.0,
+                        steer: 0.05,
+                        dt: 0.25,
+                    },
+                ),
+            ],
+            accepted: vec![runs(3, 12), SeqRuns::default()],
         }
     }
 
