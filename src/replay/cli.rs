@@ -118,6 +118,11 @@ pub struct MrclamArgs {
     /// Skip the plot.
     #[arg(long)]
     pub no_plot: bool,
+    /// Stress test: multiply every odometry turn rate by this before replaying, an odometry
+    /// that over-turns (> 1) or under-turns (< 1) systematically, as a robot the defaults were
+    /// not tuned on may (Dataset 6's robots regress at 1.01-1.09; see docs/mrclam.md).
+    #[arg(long, default_value_t = 1.0, value_name = "K", value_parser = parse_positive)]
+    pub turn_scale: f64,
     /// Replay these robots together in one multi-robot session (`1,2,3,4,5`), their barcodes
     /// as robot-to-robot sightings, next to each one alone; see docs/multi-robot.md.
     #[arg(long, value_delimiter = ',', conflicts_with = "analyze")]
@@ -134,6 +139,13 @@ pub struct MrclamArgs {
 }
 
 /// `a,b,c` as three finite, non-negative numbers.
+fn parse_positive(s: &str) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(k) if k.is_finite() && k > 0.0 => Ok(k),
+        _ => Err(format!("{s}: a positive number")),
+    }
+}
+
 fn parse_diagonal(s: &str) -> Result<[f64; 3], String> {
     let v: Vec<f64> = s
         .split(',')
@@ -423,7 +435,7 @@ async fn run_mrclam(args: &MrclamArgs) -> Result<(), ReplayError> {
     let datasets = if args.robots.is_empty() {
         args.robot
             .iter()
-            .map(|&k| Dataset::load(&args.dir, k))
+            .map(|&k| Dataset::load(&args.dir, k).map(|d| d.with_turn_scale(args.turn_scale)))
             .collect::<Result<Vec<_>, _>>()?
     } else {
         Vec::new()

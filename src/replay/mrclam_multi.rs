@@ -302,7 +302,7 @@ pub async fn run(
     let datasets = args
         .robots
         .iter()
-        .map(|&k| Dataset::load(&args.dir, k))
+        .map(|&k| Dataset::load(&args.dir, k).map(|d| d.with_turn_scale(args.turn_scale)))
         .collect::<Result<Vec<_>, _>>()?;
     let steps: Vec<RobotSteps> = datasets
         .iter()

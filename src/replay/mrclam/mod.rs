@@ -235,6 +235,17 @@ impl Dataset {
         })
     }
 
+    /// The same robot with every odometry turn rate multiplied by `k` (a stress test: an
+    /// odometry that over- or under-turns systematically); `k = 1` changes nothing.
+    pub fn with_turn_scale(mut self, k: f64) -> Self {
+        if k != 1.0 {
+            for row in &mut self.odometry {
+                row.w *= k;
+            }
+        }
+        self
+    }
+
     /// The landmark name of a barcode, `None` for robots and unlisted barcodes.
     pub fn landmark_of(&self, barcode: i64) -> Option<String> {
         self.barcodes
@@ -353,6 +364,19 @@ mod tests {
                 let _ = std::fs::remove_dir_all(&self.0);
             }
         }
+    }
+
+    #[test]
+    fn a_turn_scale_multiplies_every_turn_rate_and_nothing_else() {
+        let (_dir, d) = tiny();
+        let scaled = d.clone().with_turn_scale(1.5);
+        assert_eq!(scaled.odometry.len(), d.odometry.len());
+        assert!(d.odometry.iter().any(|r| r.w != 0.0));
+        for (a, b) in d.odometry.iter().zip(&scaled.odometry) {
+            assert_eq!((b.t, b.v, b.w), (a.t, a.v, a.w * 1.5));
+        }
+        assert_eq!(scaled.sightings, d.sightings);
+        assert_eq!(d.clone().with_turn_scale(1.0).odometry, d.odometry);
     }
 
     #[test]
