@@ -487,3 +487,80 @@ impl StatsResponse {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::{Matrix2, Matrix3, Vector2};
+
+    use super::*;
+    use crate::sessions::SessionStats;
+    use crate::slam::Pose2;
+
+    fn snapshot(pose: Pose2, cov: Matrix3<f64>) -> MapSnapshot {
+        MapSnapshot {
+            version: 4,
+            seq: Some(9),
+            stamp: Some(1.5),
+            pose,
+            pose_covariance: cov,
+            landmarks: vec![LandmarkView {
+                id: "L1".into(),
+                position: Vector2::new(2.0, -1.0),
+                covariance: Matrix2::new(0.04, 0.01, 0.01, 0.09),
+                status: LandmarkStatus::Confirmed,
+                observations: 5,
+            }],
+            stats: SessionStats::default(),
+            robots: Vec::new(),
+            queued: 0,
+            sightings: None,
+        }
+    }
+
+    #[test]
+    fn the_ros_layout_puts_x_y_theta_at_0_1_5_and_the_heading_in_a_unit_quaternion() {
+        let cov = Matrix3::new(1.0, 0.1, 0.2, 0.1, 2.0, 0.3, 0.2, 0.3, 3.0);
+        let theta = 2.5;
+        let r = RosPoseResponse::from_snapshot(&snapshot(Pose2::new(1.0, 2.0, theta), cov));
+        let at = |i: usize, j: usize| r.covariance[6 * i + j];
+        assert_eq!((at(0, 0), at(1, 1), at(5, 5)), (1.0, 2.0, 3.0));
+        assert_eq!(
+            (at(0, 1), at(1, 0), at(0, 5), at(5, 1)),
+            (0.1, 0.1, 0.2, 0.3)
+        );
+        for k in 2..5 {
+            assert_eq!(at(k, k), ROS_UNESTIMATED_VARIANCE);
+            assert_eq!(at(0, k), 0.0);
+        }
+        let q = &r.pose.orientation;
+        assert!((q.x.powi(2) + q.y.powi(2) + q.z.powi(2) + q.w.powi(2) - 1.0).abs() < 1e-15);
+        // The yaw of (0, 0, z, w) is 2·atan2(z, w).
+        assert!((2.0 * q.z.atan2(q.w) - theta).abs() < 1e-12);
+        assert_eq!(
+            (r.pose.position.x, r.pose.position.y, r.pose.position.z),
+            (1.0, 2.0, 0.0)
+        );
+        assert_eq!(r.frame_id, "map");
+    }
+
+    #[test]
+    fn a_landmark_on_the_wire_carries_its_view_and_its_ellipse() {
+        let snap = snapshot(Pose2::default(), Matrix3::identity());
+        let l = LandmarkDto::from(&snap.landmarks[0]);
+        assert_eq!(
+            (l.id.as_str(), l.x, l.y, l.observations),
+            ("L1", 2.0, -1.0, 5)
+        );
+        assert_eq!(l.covariance, vec![vec![0.04, 0.01], vec![0.01, 0.09]]);
+        assert_eq!(l.status, LandmarkStatusDto::Confirmed);
+        // The ellipse's axes: √(χ²₂(0.95) λ) of the covariance's eigenvalues.
+        let c = Matrix2::new(0.04, 0.01, 0.01, 0.09);
+        let eig = c.symmetric_eigen().eigenvalues;
+        let (lo, hi): (f64, f64) = (eig.min(), eig.max());
+        assert!((l.ellipse.semi_major - (5.991_464_547 * hi).sqrt()).abs() < 1e-9);
+        assert!((l.ellipse.semi_minor - (5.991_464_547 * lo).sqrt()).abs() < 1e-9);
+        assert_eq!(l.ellipse.confidence, 0.95);
+        let json = serde_json::to_value(&l).unwrap();
+        assert_eq!(json["id"], "L1");
+    }
+}

@@ -740,3 +740,89 @@ impl Registry {
 fn warn_refresh(id: &SessionId, e: &SessionError) {
     tracing::warn!(session = %id, error = %e, "no checkpoint for a quiet session; the log keeps its records");
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::slam::{FilterConfig, Pose2, RobotModel};
+
+    fn spec() -> SessionSpec {
+        SessionSpec {
+            name: None,
+            filter: FilterConfig::default(),
+            robot: RobotModel::default(),
+            initial_pose: Pose2::default(),
+            initial_covariance: nalgebra::Matrix3::zeros(),
+        }
+    }
+
+    fn registry(max_sessions: usize, per_owner: usize) -> Arc<Registry> {
+        Arc::new(Registry::new(Limits {
+            max_sessions,
+            max_sessions_per_owner: per_owner,
+            ..Limits::default()
+        }))
+    }
+
+    async fn owned(r: &Arc<Registry>, owner: &str) -> Result<Arc<Session>, SessionError> {
+        r.create_owned(spec(), Fleet::default(), Some(owner.into()))
+            .await
+    }
+
+    #[tokio::test]
+    async fn owners_see_and_delete_only_their_own_sessions() {
+        let r = registry(10, 10);
+        let a = owned(&r, "alice").await.unwrap();
+        let b = owned(&r, "bob").await.unwrap();
+        let alice = Scope::Owner("alice".into());
+        let ids = |v: Vec<Arc<Session>>| v.iter().map(|s| s.id()).collect::<Vec<_>>();
+        assert_eq!(ids(r.list_in(&alice)), vec![a.id()]);
+        assert_eq!(r.list_in(&Scope::All).len(), 2);
+        // Another owner's session is "not found", not "forbidden": ids do not leak.
+        let other = b.id().to_string();
+        assert!(matches!(
+            r.get_in(&other, &alice),
+            Err(SessionError::NotFound(_))
+        ));
+        assert!(matches!(
+            r.remove_in(&other, &alice).await,
+            Err(SessionError::NotFound(_))
+        ));
+        assert_eq!(r.len(), 2);
+        r.remove_in(&a.id().to_string(), &alice).await.unwrap();
+        assert_eq!(ids(r.list()), vec![b.id()]);
+        assert!(matches!(
+            r.get(&a.id().to_string()),
+            Err(SessionError::NotFound(_))
+        ));
+    }
+
+    #[tokio::test]
+    async fn the_session_limits_refuse_and_a_delete_frees_a_place() {
+        let r = registry(3, 2);
+        owned(&r, "alice").await.unwrap();
+        let second = owned(&r, "alice").await.unwrap();
+        assert!(matches!(
+            owned(&r, "alice").await,
+            Err(SessionError::TooManyOwnerSessions { limit: 2 })
+        ));
+        owned(&r, "bob").await.unwrap();
+        assert!(matches!(
+            owned(&r, "carol").await,
+            Err(SessionError::TooManySessions { limit: 3 })
+        ));
+        assert_eq!(r.len(), 3);
+        r.remove(&second.id().to_string()).await.unwrap();
+        owned(&r, "carol").await.unwrap();
+        assert_eq!(r.len(), 3);
+    }
+
+    #[tokio::test]
+    async fn an_invalid_spec_is_refused_and_leaves_no_session() {
+        let r = registry(10, 10);
+        let mut bad = spec();
+        bad.initial_pose = Pose2::new(f64::NAN, 0.0, 0.0);
+        assert!(matches!(r.create(bad).await, Err(SessionError::Spec(_))));
+        assert!(r.is_empty());
+    }
+}

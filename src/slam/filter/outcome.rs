@@ -246,3 +246,31 @@ impl From<UpdateError> for RejectReason {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::collections::HashMap;
+
+    use super::LandmarkId;
+
+    #[test]
+    fn a_landmark_id_is_one_shared_string_read_and_written_as_a_plain_one() {
+        let id = LandmarkId::from("L7");
+        let copy = id.clone();
+        // A copy shares the allocation: the point of the type.
+        assert!(std::ptr::eq(id.as_str().as_ptr(), copy.as_str().as_ptr()));
+        assert_eq!(id, "L7");
+        assert_eq!(id, String::from("L7"));
+        assert_eq!(id.to_string(), "L7");
+        assert_eq!(format!("{id:?}"), "\"L7\"");
+        // A map keyed by ids is looked up with a &str.
+        let index: HashMap<LandmarkId, usize> = HashMap::from([(id.clone(), 3)]);
+        assert_eq!(index.get("L7"), Some(&3));
+        assert_eq!(index.get("L8"), None);
+        // serde: a plain JSON string both ways.
+        assert_eq!(serde_json::to_string(&id).unwrap(), "\"L7\"");
+        let back: LandmarkId = serde_json::from_str("\"tree 4\"").unwrap();
+        assert_eq!(back, "tree 4");
+        assert!(serde_json::from_str::<LandmarkId>("7").is_err());
+    }
+}
