@@ -2903,6 +2903,13 @@ components:
           - string
           - 'null'
           description: Its label.
+        node:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/SessionNode'
+            description: |-
+              With several nodes over PostgreSQL: the node that holds the session. Its Foxglove
+              endpoint is the one that serves it (the REST API answers on every node).
         seq:
           type:
           - integer
@@ -2950,6 +2957,20 @@ components:
           items:
             $ref: '#/components/schemas/SessionSummary'
           description: Oldest first.
+    SessionNode:
+      type: object
+      description: The node that holds a session, with several nodes over PostgreSQL.
+      required:
+      - id
+      properties:
+        id:
+          type: string
+          description: Its `--node-id`.
+        url:
+          type:
+          - string
+          - 'null'
+          description: Its `--advertise` URL, when it has one.
     SessionSummary:
       type: object
       description: A session in a listing.
@@ -2977,6 +2998,11 @@ components:
           - string
           - 'null'
           description: Its label.
+        node:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/SessionNode'
+            description: 'With several nodes over PostgreSQL: the node that holds it.'
         provisional:
           type: integer
           description: Provisional features.

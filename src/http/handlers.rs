@@ -40,7 +40,7 @@ fn created_at(s: &Session) -> f64 {
         .map_or(0.0, |d| d.as_secs_f64())
 }
 
-fn info(s: &Session, snap: &MapSnapshot) -> SessionInfo {
+fn info(app: &AppState, s: &Session, snap: &MapSnapshot) -> SessionInfo {
     SessionInfo {
         id: s.id().to_string(),
         name: s.spec().name.clone(),
@@ -49,6 +49,7 @@ fn info(s: &Session, snap: &MapSnapshot) -> SessionInfo {
         seq: snap.seq,
         config: SessionSpecDto::resolved_with(s.spec(), s.fleet()),
         stats: StatsResponse::from_snapshot(snap),
+        node: SessionNode::of(app.registry.durable_store()),
     }
 }
 
@@ -105,16 +106,16 @@ pub async fn create_session(
         .registry
         .create_owned(spec, fleet, caller.owner())
         .await?;
-    Ok(created(&s))
+    Ok(created(&app, &s))
 }
 
 /// 201 with the session's location and info.
-fn created(s: &Session) -> Response {
+fn created(app: &AppState, s: &Session) -> Response {
     let location = format!("/v1/sessions/{}", s.id());
     (
         StatusCode::CREATED,
         [(header::LOCATION, location)],
-        FiniteJson(info(s, &s.snapshot())),
+        FiniteJson(info(app, s, &s.snapshot())),
     )
         .into_response()
 }
@@ -180,7 +181,7 @@ pub async fn import_session(
         .registry
         .import_owned(spec, fleet, doc.state.into(), owner)
         .await?;
-    Ok(created(&s))
+    Ok(created(&app, &s))
 }
 
 /// Lists sessions with their counts.
@@ -192,6 +193,7 @@ pub async fn list_sessions(
     ApiQuery(NoQuery {}): ApiQuery<NoQuery>,
 ) -> Json<SessionList> {
     let scope = caller.scope();
+    let node = SessionNode::of(app.registry.durable_store());
     let sessions: Vec<SessionSummary> = app
         .registry
         .list_in(&scope)
@@ -207,6 +209,7 @@ pub async fn list_sessions(
                 steps: snap.stats.steps_applied,
                 landmarks: snap.stats.landmarks,
                 provisional: snap.stats.provisional,
+                node: node.clone(),
             }
         })
         .collect();
@@ -262,7 +265,7 @@ pub async fn get_session(
 ) -> Result<Response, ApiError> {
     let s = app.registry.get_in(&id, &caller.scope())?;
     let snap = s.snapshot();
-    Ok(cached(&headers, stats_tag(&snap), || info(&s, &snap)))
+    Ok(cached(&headers, stats_tag(&snap), || info(&app, &s, &snap)))
 }
 
 /// Deletes a session; its event streams end.

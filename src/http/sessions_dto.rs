@@ -7,6 +7,7 @@ use utoipa::ToSchema;
 
 use super::dto::{LandmarkDto, PoseDto, StatsResponse};
 use super::spec::SessionSpecDto;
+use crate::sessions::storage::SessionStore;
 use crate::sessions::BatchEvent;
 use crate::slam::LandmarkId;
 
@@ -27,6 +28,30 @@ pub struct SessionInfo {
     pub config: SessionSpecDto,
     /// Counters.
     pub stats: StatsResponse,
+    /// With several nodes over PostgreSQL: the node that holds the session. Its Foxglove
+    /// endpoint is the one that serves it (the REST API answers on every node).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub node: Option<SessionNode>,
+}
+
+/// The node that holds a session, with several nodes over PostgreSQL.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub struct SessionNode {
+    /// Its `--node-id`.
+    pub id: String,
+    /// Its `--advertise` URL, when it has one.
+    pub url: Option<String>,
+}
+
+impl SessionNode {
+    /// This node, when its store is shared by several (`None` on a store of one node).
+    pub fn of(store: Option<&std::sync::Arc<dyn SessionStore>>) -> Option<Self> {
+        let store = store.filter(|s| s.shared())?;
+        Some(Self {
+            id: store.node()?.to_string(),
+            url: store.advertise().map(str::to_string),
+        })
+    }
 }
 
 /// A session in a listing.
@@ -48,6 +73,9 @@ pub struct SessionSummary {
     pub landmarks: usize,
     /// Provisional features.
     pub provisional: usize,
+    /// With several nodes over PostgreSQL: the node that holds it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub node: Option<SessionNode>,
 }
 
 /// All sessions.

@@ -247,6 +247,11 @@ pub trait SessionStore: Send + Sync + std::fmt::Debug {
         None
     }
 
+    /// The URL clients and other nodes reach this node at (`--advertise`; shared backends).
+    fn advertise(&self) -> Option<&str> {
+        None
+    }
+
     /// The lease TTL (shared backends).
     fn lease_ttl(&self) -> Option<Duration> {
         None

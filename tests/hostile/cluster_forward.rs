@@ -240,6 +240,22 @@ async fn the_session_list_and_the_per_owner_quota_span_the_cluster() {
             c.base_url()
         );
         assert_eq!(list.count, 3);
+        // Each session names the node that holds it (where its Foxglove endpoint is).
+        for (s, node) in list.sessions.iter().zip([0, 1, 0]) {
+            let held = s.node.as_ref().expect("a node with a shared store");
+            let name = ["a", "b"][node];
+            let url = format!("http://127.0.0.1:{}", ports[node]);
+            assert_eq!(
+                (held.id.as_str(), held.url.as_deref()),
+                (name, Some(url.as_str()))
+            );
+        }
+    }
+    // The session's own info says the same, through either node.
+    for c in &alice {
+        let info = c.get_session(&mine[1]).await.expect("info");
+        let held = info.node.expect("a node with a shared store");
+        assert_eq!(held.id, "b", "through {}", c.base_url());
     }
     let list = bob.list_sessions().await.expect("list");
     assert_eq!(list.count, 1);

@@ -296,6 +296,8 @@ async fn session_lifecycle() {
     assert_eq!(list.sessions[0].name.as_deref(), Some("exact"));
     let got = c.get_session(&a.id).await.unwrap();
     assert_eq!(got.config, a.config);
+    // One node: no `node` to name (it is there with several nodes over PostgreSQL).
+    assert_eq!((got.node, list.sessions[0].node.clone()), (None, None));
     c.delete_session(&a.id).await.unwrap();
     assert_eq!(
         code(&c.get_session(&a.id).await.unwrap_err()),

@@ -722,6 +722,10 @@ impl SessionStore for PgStore {
         Some(&self.shared.node)
     }
 
+    fn advertise(&self) -> Option<&str> {
+        self.shared.advertise.as_deref()
+    }
+
     fn lease_ttl(&self) -> Option<Duration> {
         Some(self.shared.ttl)
     }
