@@ -64,6 +64,7 @@ def test_session_life_and_every_read(server):
     s = c.create_session(name="py-rover", motion={"model": "velocity"},
                          sensor={"range_std": 0.1, "bearing_std": 0.02})
     assert s.info.name == "py-rover" and s.info.seq is None
+    assert s.info.node is None  # one node: the field is only there with a shared store
 
     # Prediction only: the mean must follow the book's velocity model exactly.
     x = y = th = 0.0

@@ -321,12 +321,15 @@ class SessionInfo:
     seq: Optional[int]
     config: Dict[str, Any]
     stats: Dict[str, Any]
+    #: With several nodes over PostgreSQL, the node holding the session (``{"id", "url"}``,
+    #: where its Foxglove endpoint is); ``None`` on one node.
+    node: Optional[Dict[str, Any]] = None
 
     @staticmethod
     def from_json(d: Dict[str, Any]) -> "SessionInfo":
         return SessionInfo(
             d["id"], d.get("name"), d["created_at"], d["version"], d.get("seq"), d["config"],
-            d["stats"],
+            d["stats"], d.get("node"),
         )
 
 
