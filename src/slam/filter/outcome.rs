@@ -251,6 +251,8 @@ impl From<UpdateError> for RejectReason {
 mod tests {
     use std::collections::HashMap;
 
+    use serde::Deserialize;
+
     use super::LandmarkId;
 
     #[test]
@@ -267,10 +269,16 @@ mod tests {
         let index: HashMap<LandmarkId, usize> = HashMap::from([(id.clone(), 3)]);
         assert_eq!(index.get("L7"), Some(&3));
         assert_eq!(index.get("L8"), None);
-        // serde: a plain JSON string both ways.
-        assert_eq!(serde_json::to_string(&id).unwrap(), "\"L7\"");
-        let back: LandmarkId = serde_json::from_str("\"tree 4\"").unwrap();
-        assert_eq!(back, "tree 4");
-        assert!(serde_json::from_str::<LandmarkId>("7").is_err());
+        // serde reads it from a plain string, and nothing else (the wire's JSON form is
+        // checked where the wire is: `http::reads_dto`'s tests).
+        use serde::de::{value::Error, IntoDeserializer};
+        let back = LandmarkId::deserialize("tree 4".into_deserializer());
+        assert_eq!(
+            back.map_err(|e: Error| e.to_string()).as_deref(),
+            Ok("tree 4")
+        );
+        assert!(LandmarkId::deserialize(7u32.into_deserializer())
+            .map_err(|e: Error| e)
+            .is_err());
     }
 }
