@@ -212,8 +212,9 @@ pub struct PrunePolicyDto {
 #[serde(deny_unknown_fields)]
 #[schema(as = LandmarksConfig)]
 pub struct LandmarkPolicyDto {
-    /// Sightings a new feature needs before it is confirmed: default 1 in `known` mode, 3 in
-    /// `nearest` and `jcbb` (5 with `initiation: tentative`).
+    /// Sightings a new feature needs before it is confirmed: default 1 in `known` mode, 5 in
+    /// `nearest` and `jcbb` with `initiation: tentative` (their default), 3 with
+    /// `initiation: provisional`.
     pub confirm_after: Option<u32>,
     /// Steps a provisional feature survives unseen, default 10.
     pub provisional_timeout: Option<u64>,
@@ -224,11 +225,12 @@ pub struct LandmarkPolicyDto {
     pub max_landmarks: Option<usize>,
     /// Pruning; absent or null keeps every landmark.
     pub prune: Option<PrunePolicyDto>,
-    /// Where a new feature waits for its `confirm_after` sightings: `provisional` (default:
-    /// outside the state, the chapter's list; only the confirming sighting initialises it) or
-    /// `tentative` (in the state from its first sighting, so every sighting of it counts;
-    /// marginalised out if it is not seen again, and merged into a landmark it turns out to
-    /// be a second name of).
+    /// Where a new feature waits for its `confirm_after` sightings: `tentative` (the default
+    /// in `nearest` and `jcbb`: in the state from its first sighting, so every sighting of it
+    /// counts; marginalised out if it is not seen again, and merged into a landmark it turns
+    /// out to be a second name of) or `provisional` (the default in `known` mode and with
+    /// `local_area`: outside the state, the chapter's list; only the confirming sighting
+    /// initialises it).
     pub initiation: Option<InitiationDto>,
 }
 
@@ -570,6 +572,7 @@ impl LandmarkPolicyDto {
         self,
         mode: AssociationMode,
         shorthand: Option<usize>,
+        local_area: bool,
     ) -> Result<LandmarkPolicy, ApiError> {
         let d = LandmarkPolicy::default();
         let max_landmarks = match (self.max_landmarks, shorthand) {
@@ -580,7 +583,10 @@ impl LandmarkPolicyDto {
             }
             (a, b) => a.or(b).unwrap_or(DEFAULT_MAX_LANDMARKS),
         };
-        let initiation = self.initiation.map_or(d.initiation, Initiation::from);
+        let initiation = self.initiation.map_or(
+            LandmarkPolicy::default_initiation(mode, local_area),
+            Initiation::from,
+        );
         let default_confirm = LandmarkPolicy::default_confirm_after(mode, initiation);
         Ok(LandmarkPolicy {
             confirm_after: or(self.confirm_after, default_confirm),
@@ -655,10 +661,11 @@ impl SessionSpecDto {
         let (motion, motion_noise) = self.motion.clone().unwrap_or_default().to_domain()?;
         let (sensor, region, signature) = self.sensor.unwrap_or_default().to_domain()?;
         let association = AssociationConfig::from(self.association.unwrap_or_default());
-        let landmarks = self
-            .landmarks
-            .unwrap_or_default()
-            .to_domain(association.mode, self.max_landmarks)?;
+        let landmarks = self.landmarks.unwrap_or_default().to_domain(
+            association.mode,
+            self.max_landmarks,
+            self.local_area.is_some(),
+        )?;
         let smoother = self.smoother.map(SmootherConfig::try_from).transpose()?;
         let calibration = CalibrationDto::to_domain(
             self.motion.as_ref().and_then(|m| m.calibration.as_ref()),
@@ -829,6 +836,54 @@ mod tests {
             crate::slam::LocalAreaConfig::refusal(&both.filter, &[both.robot]).map(|r| r.0),
             Some("local_area_calibration")
         );
+    }
+
+    /// New features wait tentatively in the state by default where correspondences are
+    /// unknown (confirmed at 5 sightings), on the provisional list in `known` sessions and with
+    /// `local_area` (which refuses tentative features); a body that names its initiation gets
+    /// it, and every setting reads back as itself.
+    #[test]
+    fn initiation_defaults_by_association_mode() {
+        let spec_of = |body: serde_json::Value| {
+            serde_json::from_value::<SessionSpecDto>(body)
+                .unwrap()
+                .to_spec()
+                .unwrap()
+        };
+        let policy = |body| spec_of(body).filter.landmarks;
+        let known = policy(serde_json::json!({}));
+        assert_eq!(
+            (known.initiation, known.confirm_after),
+            (Initiation::Provisional, 1)
+        );
+        for mode in ["nearest", "jcbb"] {
+            let on = policy(serde_json::json!({"association": {"mode": mode}}));
+            assert_eq!(
+                (on.initiation, on.confirm_after),
+                (Initiation::Tentative, 5)
+            );
+            let off = policy(serde_json::json!({"association": {"mode": mode},
+                "landmarks": {"initiation": "provisional"}}));
+            assert_eq!(
+                (off.initiation, off.confirm_after),
+                (Initiation::Provisional, 3)
+            );
+            let area = spec_of(serde_json::json!({"association": {"mode": mode},
+                "sensor": {"max_range": 8.0}, "local_area": {}}));
+            assert_eq!(area.filter.landmarks.initiation, Initiation::Provisional);
+            assert_eq!(
+                crate::slam::LocalAreaConfig::refusal(&area.filter, &[area.robot]),
+                None
+            );
+            for body in [
+                serde_json::json!({"association": {"mode": mode}}),
+                serde_json::json!({"association": {"mode": mode},
+                    "landmarks": {"initiation": "provisional"}}),
+            ] {
+                let s = spec_of(body);
+                assert_eq!(SessionSpecDto::resolved(&s).to_spec().unwrap(), s);
+            }
+        }
     }
 
     #[test]

@@ -1,8 +1,9 @@
 //! Scoring a filter run against the simulator's ground truth.
 //!
 //! With unknown correspondences the filter names its own landmarks, so each filter landmark is
-//! tied to the true landmark of the sighting that created it (clutter creates none: such a
-//! landmark is *spurious*). Then:
+//! tied to the true landmark of the sighting that created it (that confirmed it, on the
+//! provisional list; that started it, with tentative initiation; clutter creates none: such a
+//! landmark is *spurious*); the map is the confirmed landmarks. Then:
 //!
 //! - **association error rate**: of the sightings of a true landmark that updated a map
 //!   landmark, the share that updated the wrong one;
@@ -124,6 +125,13 @@ pub fn score(run: &Run, config: FilterConfig, min_sightings: u64) -> Score {
                     let id = out.landmark.clone().expect("created landmark has an id");
                     creator.insert(id, truth.cloned());
                 }
+                // A tentative landmark is born with the sighting that starts it (a name on the
+                // provisional list is tied again by the sighting that confirms it).
+                SightingStatus::Provisional => {
+                    if let Some(id) = out.landmark.clone() {
+                        creator.entry(id).or_insert_with(|| truth.cloned());
+                    }
+                }
                 SightingStatus::Updated => {
                     let id = out.landmark.as_ref().expect("updated landmark has an id");
                     match truth {
@@ -156,11 +164,16 @@ pub fn score(run: &Run, config: FilterConfig, min_sightings: u64) -> Score {
         .map(|m| m.values().max().copied().unwrap_or(0))
         .sum();
     s.wrong_majority = s.matched - majority;
-    s.landmarks = f.landmarks().len();
+    // The map is its confirmed landmarks (a tentative one is not part of it yet).
+    let tentative = f.tentative_slots();
+    s.landmarks = tentative.iter().filter(|&&t| !t).count();
     s.ambiguous = f.stats().ambiguous;
     s.rejected = f.stats().rejected;
     let mut first_for_truth: HashMap<&str, usize> = HashMap::new();
     for (slot, lm) in f.landmarks().iter().enumerate() {
+        if tentative[slot] {
+            continue;
+        }
         match creator.get(&lm.id).and_then(|c| c.as_deref()) {
             None => {
                 s.spurious += 1;

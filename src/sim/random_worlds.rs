@@ -745,22 +745,23 @@ mod tests {
         assert!(s.rmse_aligned < 1e-9, "{}", s.rmse_aligned);
     }
 
-    /// Tentative initiation (every sighting of a new feature used, duplicates merged, a clutter
-    /// estimate in the gate) maps these worlds closer to the known-correspondence run than the
-    /// chapter's provisional list, in the user's frame, on the same seeds: measured 1.03 against
-    /// 1.20 for the median raw RMSE ratio over seeds 1–8, 5 worlds passing against 3.
+    /// Tentative initiation (the session default: every sighting of a new feature used,
+    /// duplicates merged, a clutter estimate in the gate) maps these worlds closer to the
+    /// known-correspondence run than the chapter's provisional list, in the user's frame, on the
+    /// same seeds: measured 1.03 against 1.20 for the median raw RMSE ratio over seeds 1–8, 5
+    /// worlds passing against 3.
     #[test]
     fn tentative_initiation_maps_closer_to_the_known_run_than_the_provisional_list() {
         let spec = WorldSpec::default();
         let seeds: Vec<u64> = (1..=8).collect();
-        let tentative = |m: AssociationMode, mut c: FilterConfig| {
-            c.landmarks.initiation = Initiation::Tentative;
+        let provisional = |m: AssociationMode, mut c: FilterConfig| {
+            c.landmarks.initiation = Initiation::Provisional;
             c.landmarks.confirm_after =
-                LandmarkPolicy::default_confirm_after(m, Initiation::Tentative);
+                LandmarkPolicy::default_confirm_after(m, Initiation::Provisional);
             c
         };
-        let base = evaluate_all(&spec, &seeds, AssociationMode::Nearest);
-        let new = evaluate_all_with(&spec, &seeds, AssociationMode::Nearest, &tentative);
+        let base = evaluate_all_with(&spec, &seeds, AssociationMode::Nearest, &provisional);
+        let new = evaluate_all(&spec, &seeds, AssociationMode::Nearest);
         let median = |r: &[WorldResult]| {
             let mut v: Vec<f64> = r.iter().map(WorldResult::rmse_ratio).collect();
             quantile(&mut v, 0.5)
@@ -785,27 +786,29 @@ mod tests {
     }
 
     /// The diagnosis reads the answer key: without clutter it counts no clutter anywhere, and
-    /// seed 41's failure (tentative, nearest) is the one docs/association.md describes: the path
-    /// drifts by the loop closure, a landmark first seen there is dropped as ambiguous scan
-    /// after scan, then given to a mapped landmark 1.7 m away, and the path ends over 1.5 m off.
+    /// seed 41 (nearest, the session defaults) no longer closes its loop wrongly
+    /// (docs/association.md, class 2): the landmark first seen where the path has drifted,
+    /// dropped as ambiguous next to a mapped one 1.7 m away, gets a name of its own after three
+    /// drops, so the path stays within 0.5 m (it ended 1.6 m off, pose NEES 165, with 17
+    /// spurious landmarks, when the drops started nothing); a wrong update left is between
+    /// the world's closest pair (0.35 m), late.
     #[test]
-    fn diagnosis_finds_seed_41s_wrong_loop_closure_and_no_clutter_where_there_is_none() {
-        let tentative = |m: AssociationMode, mut c: FilterConfig| {
-            c.landmarks.initiation = Initiation::Tentative;
-            c.landmarks.confirm_after =
-                LandmarkPolicy::default_confirm_after(m, Initiation::Tentative);
-            c
-        };
+    fn diagnosis_sees_seed_41_close_its_loop_and_no_clutter_where_there_is_none() {
+        let defaults = |_: AssociationMode, c: FilterConfig| c;
         let d = diagnose(
             &WorldSpec::default(),
             41,
             AssociationMode::Nearest,
-            tentative,
+            defaults,
         );
-        let (step, _, apart) = d.first_wrong.expect("seed 41 has a wrong update");
-        assert!(step > 300 && apart > 1.0, "{d:?}");
-        assert!(d.ambiguous >= 10 && d.worst_pose.0 > 1.5, "{d:?}");
-        assert!(d.spurious_displaced + d.spurious_double > 5, "{d:?}");
+        assert!(d.worst_pose.0 < 0.5, "{d:?}");
+        assert!(
+            d.first_wrong
+                .is_none_or(|(step, _, apart)| step > 350 && apart < 0.5),
+            "{d:?}"
+        );
+        assert_eq!(d.spurious_displaced + d.spurious_double, 0, "{d:?}");
+        let tentative = defaults;
         let clean = WorldSpec {
             clutter_rate: 0.0,
             ..WorldSpec::default()

@@ -203,13 +203,7 @@ impl Scenario {
                 mode,
                 ..AssociationConfig::default()
             },
-            landmarks: LandmarkPolicy {
-                confirm_after: LandmarkPolicy::default_confirm_after(
-                    mode,
-                    LandmarkPolicy::default().initiation,
-                ),
-                ..LandmarkPolicy::default()
-            },
+            landmarks: LandmarkPolicy::session_default(mode, false),
             calibration: crate::slam::OdometryCalibration::session_default(
                 mode,
                 &self.motion,

@@ -158,6 +158,32 @@ impl Default for PrunePolicy {
 }
 
 impl LandmarkPolicy {
+    /// The policy of a session associating by `mode` that does not say: where its new
+    /// features wait ([`LandmarkPolicy::default_initiation`]) and how many sightings confirm
+    /// them ([`LandmarkPolicy::default_confirm_after`]); the rest is [`LandmarkPolicy::default`].
+    pub fn session_default(mode: AssociationMode, local_area: bool) -> Self {
+        let initiation = Self::default_initiation(mode, local_area);
+        Self {
+            confirm_after: Self::default_confirm_after(mode, initiation),
+            initiation,
+            ..Self::default()
+        }
+    }
+
+    /// Where a session's new features wait when it does not say: tentatively in the state for
+    /// `nearest` and `jcbb` (every sighting of a new feature counts: over 50 random worlds it
+    /// maps closer to the named run than the chapter's list, `slamd eval random-worlds`), in
+    /// the provisional list for `known` (a named landmark is confirmed at once, so there is
+    /// nothing to wait for) and in the local-area mode (which does not run tentative features,
+    /// see [`LocalAreaConfig::refusal`]).
+    pub fn default_initiation(mode: AssociationMode, local_area: bool) -> Initiation {
+        if mode == AssociationMode::Known || local_area {
+            Initiation::Provisional
+        } else {
+            Initiation::Tentative
+        }
+    }
+
     /// Sightings a feature needs to be confirmed when the session does not say: 1 with known
     /// correspondences (a name is evidence enough), 3 on the provisional list, 5 for a
     /// tentative feature. A tentative feature's early sightings are used whatever this is, so

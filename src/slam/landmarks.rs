@@ -67,21 +67,13 @@ pub(crate) fn new_features(
     if confirm_after > 1 && f.config().landmarks.initiation == Initiation::Tentative {
         return fresh
             .iter()
-            .map(|&oi| enter_tentative(f, r, oi, &obs[oi], step))
+            .map(|&oi| enter_tentative(f, r, None, oi, &obs[oi], step))
             .collect();
     }
     let gate = chi2::quantile(f.config().association.match_gate, 2);
     let label_mode = f.config().signature == SignatureMode::Label;
-    let pose = f.robot_pose(r);
-    let sensor = f.robot_model(r).sensor;
-    let placed: Vec<(Vector2<f64>, Matrix2<f64>)> = fresh
-        .iter()
-        .map(|&oi| {
-            let p = sensor.place(&pose, obs[oi].range, obs[oi].bearing);
-            (p.m, p.g_z * sensor.noise(obs[oi].range) * p.g_z.transpose())
-        })
-        .collect();
-    let (pairs, gated) = gate_provisional(f, obs, fresh, &placed, budget);
+    let placed = place_sightings(f, r, obs, fresh);
+    let (pairs, gated) = gate_provisional(f, obs, fresh, &placed, None, budget);
     let (chosen, undecided) = optimal_assignment(gated, &pairs, gate, budget);
     let mut out = Vec::with_capacity(fresh.len());
     let mut confirmed = Vec::new();
@@ -146,15 +138,35 @@ pub(crate) fn new_features(
     out
 }
 
-/// Fresh sightings (placed as `placed`) gated against every provisional feature, in order,
-/// while the budget pays: a box test each (`e_k² ≤ gate · Σ_kk` is implied by `d² ≤ gate`), a
-/// distance for those inside their box. Returns the gated `(fresh index, feature, d²)` pairs
-/// and how many fresh sightings were gated.
+/// Robot `r`'s sightings `which` (indices into `obs`) placed in the world through the inverse
+/// sensor model, each with the sensor's share of its covariance, `G_z Q G_zᵀ`.
+fn place_sightings(
+    f: &EkfSlam,
+    r: usize,
+    obs: &[Observation],
+    which: &[usize],
+) -> Vec<(Vector2<f64>, Matrix2<f64>)> {
+    let pose = f.robot_pose(r);
+    let sensor = f.robot_model(r).sensor;
+    which
+        .iter()
+        .map(|&oi| {
+            let p = sensor.place(&pose, obs[oi].range, obs[oi].bearing);
+            (p.m, p.g_z * sensor.noise(obs[oi].range) * p.g_z.transpose())
+        })
+        .collect()
+}
+
+/// Fresh sightings (placed as `placed`) gated against every provisional feature (those `among`
+/// marks, when given), in order, while the budget pays: a box test each (`e_k² ≤ gate · Σ_kk`
+/// is implied by `d² ≤ gate`), a distance for those inside their box. Returns the gated
+/// `(fresh index, feature, d²)` pairs and how many fresh sightings were gated.
 fn gate_provisional(
     f: &EkfSlam,
     obs: &[Observation],
     fresh: &[usize],
     placed: &[(Vector2<f64>, Matrix2<f64>)],
+    among: Option<&[bool]>,
     budget: &mut Budget,
 ) -> (Vec<(usize, usize, f64)>, usize) {
     let gate = chi2::quantile(f.config().association.match_gate, 2);
@@ -168,6 +180,9 @@ fn gate_provisional(
         }
         hits.clear();
         for (k, p) in f.provisional().iter().enumerate() {
+            if among.is_some_and(|m| !m[k]) {
+                continue;
+            }
             if label_mode && p.label.is_some() && p.label != obs[oi].signature {
                 continue;
             }
@@ -211,10 +226,18 @@ impl Provisional {
     }
 }
 
-/// Adds a tentative landmark to the state from robot `r`'s sighting `oi` and tracks it in the
-/// provisional list (same name) until it is confirmed or marginalised out.
-fn enter_tentative(f: &mut EkfSlam, r: usize, oi: usize, o: &Observation, step: u64) -> Assignment {
-    let outcome = match f.add_landmark(r, None, o) {
+/// Adds a tentative landmark to the state from robot `r`'s sighting `oi` (under `name`, or a
+/// fresh one) and tracks it in the provisional list (same name) until it is confirmed or
+/// marginalised out.
+fn enter_tentative(
+    f: &mut EkfSlam,
+    r: usize,
+    name: Option<String>,
+    oi: usize,
+    o: &Observation,
+    step: u64,
+) -> Assignment {
+    let outcome = match f.add_landmark(r, name, o) {
         Ok(id) => {
             let slot = f.slot(&id).expect("just added");
             let label = f.landmarks()[slot].label;
@@ -238,6 +261,106 @@ fn enter_tentative(f: &mut EkfSlam, r: usize, oi: usize, o: &Observation, step: 
         Err(reason) => f.rejected(None, None, reason),
     };
     Assignment::Outcome { obs: oi, outcome }
+}
+
+/// Ambiguous drops at one place that start a tentative feature there (the third: two could be
+/// one landmark's sightings both thrown just past its match gate).
+pub const AMBIGUOUS_TO_START: u32 = 3;
+
+/// Settles robot `r`'s sightings that association dropped as ambiguous (`dropped`: index into
+/// `obs` and the `d²` to the closest free landmark, which lies between its match and
+/// new-landmark gates).
+///
+/// With [`Initiation::Tentative`] a drop is evidence too: a landmark the map does not have, seen
+/// next to one it has, is dropped at the same place scan after scan, while a sighting of the
+/// mapped landmark thrown past its gate does not repeat. Each drop is held as an *ambiguous
+/// place*: a provisional feature outside the state (placed, gated and assigned as on the
+/// chapter's list, aged by the same misses and timeout), and the [`AMBIGUOUS_TO_START`]th drop
+/// at one place starts a tentative feature from its sighting, under the place's name. So an
+/// unmapped landmark gets a name of its own before the robot's drift brings its sightings inside
+/// the gate of its neighbour, whose name they would then take. The drop itself stays ambiguous:
+/// it updates nothing.
+pub(crate) fn ambiguous_drops(
+    f: &mut EkfSlam,
+    r: usize,
+    obs: &[Observation],
+    dropped: &[(usize, f64)],
+    budget: &mut Budget,
+) -> Vec<Assignment> {
+    let ambiguous = |oi: usize, nis: f64| Assignment::Outcome {
+        obs: oi,
+        outcome: SightingOutcome {
+            status: SightingStatus::Ambiguous,
+            landmark: None,
+            nis: Some(nis),
+            reason: None,
+        },
+    };
+    let policy = f.config().landmarks;
+    if policy.initiation != Initiation::Tentative || policy.confirm_after <= 1 {
+        return dropped
+            .iter()
+            .map(|&(oi, nis)| ambiguous(oi, nis))
+            .collect();
+    }
+    let step = f.stats().steps;
+    let gate = chi2::quantile(f.config().association.match_gate, 2);
+    let label_mode = f.config().signature == SignatureMode::Label;
+    let which: Vec<usize> = dropped.iter().map(|d| d.0).collect();
+    let placed = place_sightings(f, r, obs, &which);
+    let places: Vec<bool> = f
+        .provisional()
+        .iter()
+        .map(|p| f.slot(&p.id).is_none())
+        .collect();
+    let (pairs, gated) = gate_provisional(f, obs, &which, &placed, Some(&places), budget);
+    let (chosen, undecided) = optimal_assignment(gated, &pairs, gate, budget);
+    let mut out = Vec::with_capacity(dropped.len());
+    let mut starts = Vec::new();
+    for (i, &(oi, nis)) in dropped.iter().enumerate() {
+        out.push(ambiguous(oi, nis));
+        if i >= gated || undecided[i] {
+            continue;
+        }
+        let (m, cov) = placed[i];
+        match chosen[i] {
+            Some(k) if f.provisional()[k].sightings + 1 >= AMBIGUOUS_TO_START => {
+                out.pop();
+                starts.push((k, i));
+            }
+            Some(k) => {
+                let p = &mut f.provisional_mut()[k];
+                p.fuse(m, cov);
+                p.sightings += 1;
+                p.last_seen = step;
+                p.misses = 0;
+            }
+            None => {
+                let id = f.fresh_provisional_id();
+                let label = if label_mode { obs[oi].signature } else { None };
+                f.provisional_mut().push(Provisional {
+                    id,
+                    position: m,
+                    covariance: cov,
+                    sightings: 1,
+                    last_seen: step,
+                    misses: 0,
+                    label,
+                });
+            }
+        }
+    }
+    // The places that start a feature leave the list (the highest index first), then their
+    // features enter the state under the places' names.
+    starts.sort_unstable_by(|a, b| b.0.cmp(&a.0));
+    let named: Vec<(String, usize)> = starts
+        .into_iter()
+        .map(|(k, i)| (f.provisional_mut().remove(k).id, dropped[i].0))
+        .collect();
+    for (id, oi) in named {
+        out.push(enter_tentative(f, r, Some(id), oi, &obs[oi], step));
+    }
+    out
 }
 
 /// After robot `r`'s scan in [`Initiation::Tentative`]: a tentative landmark a sighting

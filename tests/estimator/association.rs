@@ -2,7 +2,7 @@
 
 use slamd::sim::eval::{score, Score};
 use slamd::sim::Scenario;
-use slamd::slam::AssociationMode;
+use slamd::slam::{AssociationMode, FilterConfig, Initiation, LandmarkPolicy};
 
 struct Totals {
     matched: u64,
@@ -58,7 +58,24 @@ impl Totals {
     }
 }
 
-fn evaluate(make: fn(u64) -> Scenario, seeds: u64) -> [Totals; 3] {
+/// The session defaults (tentative initiation where correspondences are unknown).
+fn defaults(_: AssociationMode, c: FilterConfig) -> FilterConfig {
+    c
+}
+
+/// The chapter's provisional list instead.
+fn provisional(mode: AssociationMode, mut c: FilterConfig) -> FilterConfig {
+    c.landmarks.initiation = Initiation::Provisional;
+    c.landmarks.confirm_after =
+        LandmarkPolicy::default_confirm_after(mode, Initiation::Provisional);
+    c
+}
+
+fn evaluate(
+    make: fn(u64) -> Scenario,
+    seeds: u64,
+    configure: fn(AssociationMode, FilterConfig) -> FilterConfig,
+) -> [Totals; 3] {
     let mut t = [Totals::new(), Totals::new(), Totals::new()];
     for seed in 0..seeds {
         let run = make(seed).run();
@@ -70,7 +87,11 @@ fn evaluate(make: fn(u64) -> Scenario, seeds: u64) -> [Totals; 3] {
         .into_iter()
         .enumerate()
         {
-            t[k].add(&score(&run, run.config.filter_config(mode), 3));
+            t[k].add(&score(
+                &run,
+                configure(mode, run.config.filter_config(mode)),
+                3,
+            ));
         }
     }
     for (name, x) in ["known", "nearest", "jcbb"].iter().zip(&t) {
@@ -84,7 +105,7 @@ fn evaluate(make: fn(u64) -> Scenario, seeds: u64) -> [Totals; 3] {
 
 #[test]
 fn loop_with_clutter_meets_the_association_targets() {
-    let [known, nearest, jcbb] = evaluate(Scenario::loop_with_clutter, 20);
+    let [known, nearest, jcbb] = evaluate(Scenario::loop_with_clutter, 20, defaults);
     assert_eq!(known.wrong, 0);
     for (name, t) in [("nearest", &nearest), ("jcbb", &jcbb)] {
         assert!(
@@ -107,9 +128,13 @@ fn loop_with_clutter_meets_the_association_targets() {
     }
 }
 
+/// On the provisional list, where the association alone decides what a cluster's sightings
+/// become (with tentative initiation both modes do better and come within 6 % of each other:
+/// 3.2 % and 3.0 % association errors, map RMSE 0.079 and 0.086 m, against 5.7 % and 4.5 %,
+/// 0.165 and 0.134 m here; checked below).
 #[test]
 fn jcbb_beats_nearest_on_dense_clusters() {
-    let [known, nearest, jcbb] = evaluate(Scenario::dense_clusters, 20);
+    let [known, nearest, jcbb] = evaluate(Scenario::dense_clusters, 20, provisional);
     assert_eq!(known.wrong, 0);
     // Measurably better: lower on both error measures and on the map.
     assert!(
@@ -125,4 +150,8 @@ fn jcbb_beats_nearest_on_dense_clusters() {
         jcbb.map(),
         nearest.map()
     );
+    let [_, tentative_nearest, tentative_jcbb] = evaluate(Scenario::dense_clusters, 20, defaults);
+    for (t, p) in [(&tentative_nearest, &nearest), (&tentative_jcbb, &jcbb)] {
+        assert!(t.error_rate() < p.error_rate() && t.map() < p.map());
+    }
 }

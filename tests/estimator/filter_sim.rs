@@ -173,10 +173,25 @@ fn sequential_and_joint_agree_closely_on_a_run() {
     assert!((a.x - b.x).hypot(a.y - b.y) < 0.01, "{a:?} vs {b:?}");
 }
 
+/// On the chapter's provisional list (a tentative feature is in the state from its first
+/// sighting, so it is created at a `provisional` outcome and may leave the map again).
 #[test]
 fn stats_count_every_outcome_once() {
     let run = Scenario::loop_with_clutter(4).run();
-    let mut f = filter_for(&run, AssociationMode::Nearest);
+    let mut config = run.config.filter_config(AssociationMode::Nearest);
+    config.landmarks.initiation = slamd::slam::Initiation::Provisional;
+    config.landmarks.confirm_after = slamd::slam::LandmarkPolicy::default_confirm_after(
+        AssociationMode::Nearest,
+        slamd::slam::Initiation::Provisional,
+    );
+    let mut f = EkfSlam::new(
+        config,
+        &[(
+            run.config.robot_model(),
+            run.initial,
+            Matrix3::identity() * 1e-10,
+        )],
+    );
     let mut tally = std::collections::HashMap::<SightingStatus, u64>::new();
     for st in &run.steps {
         let rep = f

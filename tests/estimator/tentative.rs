@@ -202,3 +202,64 @@ fn client_names_are_never_merged() {
     assert!(report.pruned.is_empty(), "{report:?}");
     assert_eq!(f.landmarks().len(), 2);
 }
+
+/// A landmark the map does not have, seen where its sightings fall between the match and
+/// new-landmark gates of a mapped neighbour, is dropped as ambiguous; the third drop at that
+/// place starts a tentative feature from its sighting, whose later sightings update it (the
+/// neighbour, claimed first, cannot take them), so it is confirmed and mapped. A one-off
+/// drop starts nothing.
+#[test]
+fn repeated_ambiguous_drops_at_one_place_start_a_feature() {
+    // A new-landmark gate at χ²₂(1 − 10⁻⁶) = 27.6: the match gate widens where clutter is thin
+    // (here to ~17, this sensor being sharp against its area), and the sightings below fall
+    // between the two.
+    let filter = || {
+        let mut c = config();
+        c.association.new_landmark_gate = 0.999_999;
+        EkfSlam::new(
+            c,
+            &[(robot(), Pose2::default(), Matrix3::identity() * 1e-4)],
+        )
+    };
+    let mut f = filter();
+    let mapped = Observation::unknown(5.0, 0.3);
+    for _ in 0..3 {
+        f.step(0, None, &[mapped.clone()], &[]).unwrap();
+    }
+    assert_eq!(f.landmarks().len(), 1);
+    assert!(f.provisional().is_empty(), "the neighbour is confirmed");
+    // d² ≈ 22 from the neighbour, in bearing (its σ² there: σφ² (1 + 1/3)).
+    let nearby = Observation::unknown(5.0, 0.3 + (22.0 * 0.0004 * 4.0f64 / 3.0).sqrt());
+    let mut statuses = Vec::new();
+    let mut names = Vec::new();
+    for _ in 0..6 {
+        let report = f.step(0, None, &[nearby.clone()], &[]).unwrap();
+        statuses.push(report.outcomes[0].status);
+        names.push(report.outcomes[0].landmark.clone());
+    }
+    use slamd::slam::SightingStatus::{Ambiguous, Provisional, Updated};
+    assert_eq!(
+        statuses,
+        [Ambiguous, Ambiguous, Provisional, Updated, Updated, Updated],
+        "{names:?}"
+    );
+    let name = names[2].clone().expect("a tentative name");
+    assert!(names[3..].iter().all(|n| n.as_ref() == Some(&name)));
+    assert_eq!(f.landmarks().len(), 2);
+    assert!(
+        f.provisional().is_empty(),
+        "confirmed after three sightings"
+    );
+
+    // A sighting of the neighbour thrown once past its gate is forgotten.
+    let mut g = filter();
+    for _ in 0..3 {
+        g.step(0, None, &[mapped.clone()], &[]).unwrap();
+    }
+    g.step(0, None, &[nearby.clone()], &[]).unwrap();
+    for _ in 0..12 {
+        g.step(0, None, &[mapped.clone()], &[]).unwrap();
+    }
+    assert_eq!(g.landmarks().len(), 1);
+    assert!(g.provisional().is_empty(), "{:?}", g.provisional());
+}

@@ -74,8 +74,9 @@ pub enum ImportError {
     /// Two landmarks (or provisional features) share a name.
     #[error("landmark {0:?} appears twice")]
     LandmarkTwice(String),
-    /// A provisional feature that does not match the spec's initiation: with `tentative` each
-    /// must be a landmark of the state, with `provisional` none may be.
+    /// A provisional feature that does not match the spec's initiation: with `provisional` none
+    /// may be a landmark of the state (with `tentative` either is right: a tentative landmark,
+    /// or a place of ambiguous drops held outside the state).
     #[error("provisional feature {0:?} does not fit the session's initiation")]
     ProvisionalMisplaced(String),
     /// The filter's part does not fit the spec.
@@ -111,8 +112,9 @@ pub enum ImportError {
 }
 
 /// Checks a state's names: valid, and unique among the landmarks and among the provisional
-/// features. With tentative initiation every provisional feature is a landmark of the state (the
-/// same name, tracked until confirmed); otherwise the two lists are disjoint.
+/// features. With tentative initiation a provisional feature is a landmark of the state (the
+/// same name, tracked until confirmed) or a place of ambiguous drops outside it; otherwise the
+/// two lists are disjoint.
 fn check_names(f: &FilterSnapshot, tentative: bool) -> Result<(), ImportError> {
     let mut landmarks = HashSet::new();
     for id in f.landmarks.iter().map(|l| &l.id) {
@@ -131,7 +133,7 @@ fn check_names(f: &FilterSnapshot, tentative: bool) -> Result<(), ImportError> {
         if !provisional.insert(id.as_str()) {
             return Err(ImportError::LandmarkTwice(id.clone()));
         }
-        if landmarks.contains(id.as_str()) != tentative {
+        if landmarks.contains(id.as_str()) && !tentative {
             return Err(ImportError::ProvisionalMisplaced(id.clone()));
         }
     }

@@ -159,6 +159,9 @@ pub(super) struct Thresholds {
     /// as the sightings that started a feature per scan, an overestimate by the real features)
     /// over the sensor's area `A`.
     pub(super) clutter: Option<f64>,
+    /// How far the innovation covariances have been borne out, `s ≤ 1`: the mean NIS per
+    /// degree of freedom of the filter's updates so far ([`nis_scale`]).
+    pub(super) nis_scale: f64,
 }
 
 impl Thresholds {
@@ -169,12 +172,40 @@ impl Thresholds {
     /// gate, never wider than the new-landmark gate. A real sighting the map's error put past
     /// the fixed gate (the 1 % a 0.99 gate drops, and the most informative ones) is so used
     /// where clutter is thin, instead of being dropped as ambiguous.
+    ///
+    /// The comparison trusts `S` only as far as the updates have borne it out: with sightings
+    /// whose innovations run at `s` times `S` (`s` = [`Thresholds::nis_scale`]), the density
+    /// is `N(ν; 0, s S)` and the bound `s (c − 2 ln r − ln det S − 2 ln s)`. A sensor model
+    /// stated loosely, to cover heavy tails (Victoria Park's trunks: mean NIS 0.36 of 2), so
+    /// keeps the fixed gate: a sighting at `d²` 15 there is far out in what its noise really is,
+    /// more likely the next tree than its own.
     pub(super) fn match_gate(&self, logdet: f64, range: f64, planar: bool) -> f64 {
         match self.clutter {
-            Some(c) if planar => (c - 2.0 * range.max(1e-3).ln() - logdet)
-                .clamp(self.match_t, self.new_t.max(self.match_t)),
+            Some(c) if planar => {
+                let s = self.nis_scale;
+                (s * (c - 2.0 * range.max(1e-3).ln() - logdet - 2.0 * s.ln()))
+                    .clamp(self.match_t, self.new_t.max(self.match_t))
+            }
             _ => self.match_t,
         }
+    }
+}
+
+/// Updates a filter's NIS statistics start from, as if each had a NIS of its degrees of
+/// freedom (2), so that a few sightings do not move [`nis_scale`] far.
+const NIS_PRIOR_UPDATES: f64 = 20.0;
+
+/// The mean NIS per degree of freedom of the filter's updates so far (range-bearing: 2), with
+/// [`NIS_PRIOR_UPDATES`] at 1, and never above 1: how far the innovation covariances `S` have
+/// been borne out, for [`Thresholds::match_gate`], which it only ever narrows.
+pub(super) fn nis_scale(f: &EkfSlam) -> f64 {
+    let stats = f.stats();
+    let k = NIS_PRIOR_UPDATES;
+    let s = (stats.nis_sum + 2.0 * k) / (2.0 * (stats.nis_count as f64 + k));
+    if s.is_finite() {
+        s.clamp(1e-3, 1.0)
+    } else {
+        1.0
     }
 }
 

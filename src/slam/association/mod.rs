@@ -65,7 +65,7 @@ mod jcbb;
 mod tests;
 
 pub(crate) use assignment::optimal_assignment;
-use gating::{candidates, clutter_log_density, gate, Pair, Thresholds};
+use gating::{candidates, clutter_log_density, gate, nis_scale, Pair, Thresholds};
 use jcbb::jcbb;
 
 /// The association of one unnamed sighting.
@@ -188,38 +188,35 @@ pub(crate) fn associate(
     let decisions = decide_staged(f, r, obs, unnamed);
     let mut out = Vec::with_capacity(unnamed.len());
     let mut fresh = Vec::new();
+    let mut dropped = Vec::new();
     for (&oi, d) in unnamed.iter().zip(decisions) {
-        let outcome = match d {
-            Decision::Match(slot) => {
-                out.push(Assignment::Match { obs: oi, slot });
-                continue;
-            }
-            Decision::New => {
-                fresh.push(oi);
-                continue;
-            }
-            Decision::Ambiguous { nis } => SightingOutcome {
-                status: SightingStatus::Ambiguous,
-                landmark: None,
-                nis: Some(nis),
-                reason: None,
-            },
-            Decision::OverBudget => over_budget(),
-        };
-        out.push(Assignment::Outcome { obs: oi, outcome });
+        match d {
+            Decision::Match(slot) => out.push(Assignment::Match { obs: oi, slot }),
+            Decision::New => fresh.push(oi),
+            Decision::Ambiguous { nis } => dropped.push((oi, nis)),
+            Decision::OverBudget => out.push(Assignment::Outcome {
+                obs: oi,
+                outcome: over_budget(),
+            }),
+        }
     }
-    // New features go through the provisional list (which may confirm them into the state).
+    // Ambiguous drops may mark a place (tentative initiation); new features go through the
+    // provisional list (which may confirm them into the state).
     let mut budget = Budget::new(PROVISIONAL_BUDGET);
+    out.extend(landmarks::ambiguous_drops(f, r, obs, &dropped, &mut budget));
     out.extend(landmarks::new_features(f, r, obs, &fresh, &mut budget));
     out
 }
 
 /// [`decide`], in two stages when the map holds tentative landmarks
 /// ([`crate::slam::Initiation::Tentative`]): the confirmed map first, as if the tentative ones
-/// were not there, then the sightings it left new against the tentative landmarks alone. A
-/// tentative landmark so takes only what the map cannot claim, as a provisional feature
-/// would: one started next to a landmark (from clutter, or from a sighting the landmark's gate
-/// missed) cannot split that landmark's sightings with it and become its lasting twin.
+/// were not there, then the sightings it left unmatched (new, or ambiguous) against the
+/// tentative landmarks alone. A tentative landmark so takes only what the map cannot claim, as
+/// a provisional feature would: one started next to a landmark (from clutter, or from a
+/// sighting the landmark's gate missed) cannot split that landmark's sightings with it and
+/// become its lasting twin. A sighting the confirmed map found ambiguous stays so unless a
+/// tentative landmark matches it: that is how a feature started at a place of repeated
+/// ambiguous drops ([`landmarks::ambiguous_drops`]) is seen again.
 fn decide_staged(f: &EkfSlam, r: usize, obs: &[Observation], unnamed: &[usize]) -> Vec<Decision> {
     if f.provisional().is_empty()
         || f.config().landmarks.initiation != crate::slam::Initiation::Tentative
@@ -227,10 +224,13 @@ fn decide_staged(f: &EkfSlam, r: usize, obs: &[Observation], unnamed: &[usize]) 
         return decide(f, r, obs, unnamed);
     }
     let tentative = f.tentative_slots();
+    if !tentative.iter().any(|&t| t) {
+        return decide(f, r, obs, unnamed);
+    }
     let confirmed: Vec<bool> = tentative.iter().map(|t| !t).collect();
     let mut decisions = decide_among(f, r, obs, unnamed, Some(&confirmed));
     let left: Vec<usize> = (0..unnamed.len())
-        .filter(|&i| decisions[i] == Decision::New)
+        .filter(|&i| matches!(decisions[i], Decision::New | Decision::Ambiguous { .. }))
         .collect();
     if left.is_empty() {
         return decisions;
@@ -240,7 +240,13 @@ fn decide_staged(f: &EkfSlam, r: usize, obs: &[Observation], unnamed: &[usize]) 
         .into_iter()
         .zip(decide_among(f, r, obs, &second, Some(&tentative)))
     {
-        decisions[i] = d;
+        decisions[i] = match (decisions[i], d) {
+            (Decision::Ambiguous { nis }, Decision::New) => Decision::Ambiguous { nis },
+            (Decision::Ambiguous { nis: a }, Decision::Ambiguous { nis: b }) => {
+                Decision::Ambiguous { nis: a.min(b) }
+            }
+            (_, d) => d,
+        };
     }
     decisions
 }
@@ -274,6 +280,7 @@ fn decide_among(
             match_t,
             new_t,
             clutter,
+            nis_scale: nis_scale(f),
         },
         &mut Budget::new(GATE_BUDGET),
     );

@@ -232,6 +232,7 @@ fn gating_stops_at_its_budget_in_input_order() {
             match_t: chi2::quantile(0.99, 2),
             new_t: chi2::quantile(0.9999, 2),
             clutter: None,
+            nis_scale: 1.0,
         },
         &mut budget,
     );
@@ -555,16 +556,26 @@ fn the_clutter_aware_gate_is_where_a_sighting_is_as_likely_as_clutter() {
         match_t: chi2::quantile(0.99, 2),
         new_t: chi2::quantile(0.999_999, 2),
         clutter: Some(clutter),
+        nis_scale: 1.0,
     };
-    for (sr, sb, range) in [
-        (0.1_f64, 0.02_f64, 5.0_f64),
-        (0.3, 0.05, 2.0),
-        (0.02, 0.004, 7.5),
-        (1.0, 0.3, 1.0),
+    // With innovations running at `scale` times S, the density is N(ν; 0, scale·S), whose
+    // d² under S is d²/scale.
+    for (sr, sb, range, scale) in [
+        (0.1_f64, 0.02_f64, 5.0_f64, 1.0_f64),
+        (0.3, 0.05, 2.0, 1.0),
+        (0.02, 0.004, 7.5, 1.0),
+        (1.0, 0.3, 1.0, 1.0),
+        (0.1, 0.02, 5.0, 0.5),
+        (0.02, 0.004, 7.5, 0.2),
     ] {
+        let t = Thresholds {
+            nis_scale: scale,
+            ..t
+        };
         let s = nalgebra::Matrix2::new(sr * sr, 0.3 * sr * sb, 0.3 * sr * sb, sb * sb);
         let det: f64 = s.determinant();
-        let density = |d2: f64| (-0.5 * d2).exp() / (std::f64::consts::TAU * det.sqrt());
+        let density =
+            |d2: f64| (-0.5 * d2 / scale).exp() / (std::f64::consts::TAU * scale * det.sqrt());
         let clutter_density = rate * range / area;
         // Bisection on density(d²) = clutter_density (density falls with d²).
         let (mut lo, mut hi) = (0.0, 400.0);
