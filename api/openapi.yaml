@@ -1871,8 +1871,9 @@ components:
           - 'null'
           format: int32
           description: |-
-            Sightings a new feature needs before it is confirmed: default 1 in `known` mode, 3 in
-            `nearest` and `jcbb` (5 with `initiation: tentative`).
+            Sightings a new feature needs before it is confirmed: default 1 in `known` mode, 5 in
+            `nearest` and `jcbb` with `initiation: tentative` (their default), 3 with
+            `initiation: provisional`.
           default: 1
           minimum: 0
         initiation:
@@ -1880,11 +1881,12 @@ components:
           - type: 'null'
           - $ref: '#/components/schemas/Initiation'
             description: |-
-              Where a new feature waits for its `confirm_after` sightings: `provisional` (default:
-              outside the state, the chapter's list; only the confirming sighting initialises it) or
-              `tentative` (in the state from its first sighting, so every sighting of it counts;
-              marginalised out if it is not seen again, and merged into a landmark it turns out to
-              be a second name of).
+              Where a new feature waits for its `confirm_after` sightings: `tentative` (the default
+              in `nearest` and `jcbb`: in the state from its first sighting, so every sighting of it
+              counts; marginalised out if it is not seen again, and merged into a landmark it turns
+              out to be a second name of) or `provisional` (the default in `known` mode and with
+              `local_area`: outside the state, the chapter's list; only the confirming sighting
+              initialises it).
           default: provisional
         max_landmarks:
           type:

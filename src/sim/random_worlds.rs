@@ -748,7 +748,7 @@ mod tests {
     /// Tentative initiation (the session default: every sighting of a new feature used,
     /// duplicates merged, a clutter estimate in the gate) maps these worlds closer to the
     /// known-correspondence run than the chapter's provisional list, in the user's frame, on the
-    /// same seeds: measured 1.03 against 1.20 for the median raw RMSE ratio over seeds 1–8, 5
+    /// same seeds: measured 1.03 against 1.20 for the median raw RMSE ratio over seeds 1–8, 6
     /// worlds passing against 3.
     #[test]
     fn tentative_initiation_maps_closer_to_the_known_run_than_the_provisional_list() {
@@ -774,7 +774,7 @@ mod tests {
             median(&base)
         );
         assert!(
-            passed(&new) >= 5 && passed(&new) >= passed(&base) + 2,
+            passed(&new) >= 6 && passed(&new) >= passed(&base) + 3,
             "{}\n{}",
             summary(&new),
             summary(&base)

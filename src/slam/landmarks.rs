@@ -8,6 +8,12 @@
 //! full EKF augmentation (so none of its sightings is counted twice). A provisional feature not
 //! seen for `provisional_timeout` steps is forgotten: clutter rarely repeats itself.
 //!
+//! With tentative initiation (the `nearest`/`jcbb` session default) a new feature is in the
+//! state from its first sighting instead (`settle_tentative`, `merge_duplicates`,
+//! `age_provisional`), and the provisional list outside the state holds *ambiguous places*:
+//! sightings dropped between a landmark's gates, which start a feature after
+//! [`AMBIGUOUS_TO_START`] drops at one place (`ambiguous_drops`).
+//!
 //! Pruning keeps Thrun's evidence counter per landmark: up on each sighting, down in each scan
 //! where the landmark should have been seen (predicted well inside range and field of view) but
 //! was not. A landmark whose counter falls below the threshold is removed and the state

@@ -302,7 +302,8 @@ async fn session_lifecycle() {
         ("session_not_found", 404)
     );
     assert_eq!(c.list_sessions().await.unwrap().count, 1);
-    // Empty body: every default. Nearest mode defaults confirm_after to 3.
+    // Empty body: every default. Nearest mode defaults to tentative initiation, confirmed
+    // after 5 sightings.
     let (st, _, _) = raw(c, Method::POST, "/v1/sessions", "").await;
     assert_eq!(st, StatusCode::CREATED);
     let n = c
@@ -315,7 +316,9 @@ async fn session_lifecycle() {
         })
         .await
         .unwrap();
-    assert_eq!(n.config.landmarks.unwrap().confirm_after, Some(3));
+    let landmarks = n.config.landmarks.unwrap();
+    assert_eq!(landmarks.confirm_after, Some(5));
+    assert_eq!(landmarks.initiation, Some(InitiationDto::Tentative));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -1305,7 +1308,10 @@ async fn simulated_nearest_mode_run_matches_the_library_exactly() {
         .into_iter()
         .filter(|l| l.status == LandmarkStatusDto::Confirmed)
         .collect();
-    assert_eq!(confirmed.len(), f.landmarks().len());
+    // With tentative initiation (the nearest default) the unconfirmed landmarks are in the
+    // state and listed as provisional.
+    let tentative = f.tentative_slots().iter().filter(|&&t| t).count();
+    assert_eq!(confirmed.len(), f.landmarks().len() - tentative);
     let st = c.get_state(&id, Some(4003)).await.unwrap();
     assert_eq!(st.mean, f.state().mean());
     assert_eq!(st.covariance, rows(&f.state().to_matrix()));

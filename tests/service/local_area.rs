@@ -24,8 +24,9 @@ fn local(kind: usize) -> SessionSpecDto {
 }
 
 /// The same session without the local-area mode: the dense filter it must agree with. A
-/// `nearest` session calibrates its odometry by default unless it is in the local-area mode, so
-/// the twin says calibration is off.
+/// `nearest` session calibrates its odometry and starts features tentatively by default unless
+/// it is in the local-area mode, so the twin says calibration is off and initiation
+/// provisional.
 fn dense(kind: usize) -> SessionSpecDto {
     let mut spec = config(kind);
     let mut motion = spec.motion.clone().unwrap_or_default();
@@ -34,6 +35,9 @@ fn dense(kind: usize) -> SessionSpecDto {
         ..CalibrationDto::default()
     });
     spec.motion = Some(motion);
+    let mut landmarks = spec.landmarks.unwrap_or_default();
+    landmarks.initiation = landmarks.initiation.or(Some(InitiationDto::Provisional));
+    spec.landmarks = Some(landmarks);
     spec
 }
 

@@ -341,7 +341,8 @@ impl SessionState {
         stats.filter = f.stats().clone();
         stats.state_dim = f.area_size().1;
         stats.covariance_bytes = f.state().covariance_bytes() + f.local_area_bytes();
-        stats.landmarks = f.landmark_count();
+        // Confirmed landmarks: a tentative one is counted with the provisional features.
+        stats.landmarks = f.landmark_count() - tentative.iter().filter(|&&t| t).count();
         stats.provisional = f.provisional().len();
         let ordering = &self.ordering;
         let names = ordering.names.iter().enumerate();

@@ -55,7 +55,8 @@ pub struct SessionStats {
     pub state_dim: usize,
     /// Bytes held by P.
     pub covariance_bytes: usize,
-    /// Landmarks in the state.
+    /// Confirmed landmarks (with tentative initiation the unconfirmed ones in the state are
+    /// counted in `provisional`).
     pub landmarks: usize,
     /// Provisional features.
     pub provisional: usize,
