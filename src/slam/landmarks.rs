@@ -358,7 +358,7 @@ pub(crate) fn ambiguous_drops(
     }
     // The places that start a feature leave the list (the highest index first), then their
     // features enter the state under the places' names.
-    starts.sort_unstable_by(|a, b| b.0.cmp(&a.0));
+    starts.sort_unstable_by_key(|s| std::cmp::Reverse(s.0));
     let named: Vec<(String, usize)> = starts
         .into_iter()
         .map(|(k, i)| (f.provisional_mut().remove(k).id, dropped[i].0))

@@ -224,7 +224,7 @@ fn repeated_ambiguous_drops_at_one_place_start_a_feature() {
     let mut f = filter();
     let mapped = Observation::unknown(5.0, 0.3);
     for _ in 0..3 {
-        f.step(0, None, &[mapped.clone()], &[]).unwrap();
+        f.step(0, None, std::slice::from_ref(&mapped), &[]).unwrap();
     }
     assert_eq!(f.landmarks().len(), 1);
     assert!(f.provisional().is_empty(), "the neighbour is confirmed");
@@ -233,7 +233,7 @@ fn repeated_ambiguous_drops_at_one_place_start_a_feature() {
     let mut statuses = Vec::new();
     let mut names = Vec::new();
     for _ in 0..6 {
-        let report = f.step(0, None, &[nearby.clone()], &[]).unwrap();
+        let report = f.step(0, None, std::slice::from_ref(&nearby), &[]).unwrap();
         statuses.push(report.outcomes[0].status);
         names.push(report.outcomes[0].landmark.clone());
     }
@@ -254,11 +254,11 @@ fn repeated_ambiguous_drops_at_one_place_start_a_feature() {
     // A sighting of the neighbour thrown once past its gate is forgotten.
     let mut g = filter();
     for _ in 0..3 {
-        g.step(0, None, &[mapped.clone()], &[]).unwrap();
+        g.step(0, None, std::slice::from_ref(&mapped), &[]).unwrap();
     }
-    g.step(0, None, &[nearby.clone()], &[]).unwrap();
+    g.step(0, None, std::slice::from_ref(&nearby), &[]).unwrap();
     for _ in 0..12 {
-        g.step(0, None, &[mapped.clone()], &[]).unwrap();
+        g.step(0, None, std::slice::from_ref(&mapped), &[]).unwrap();
     }
     assert_eq!(g.landmarks().len(), 1);
     assert!(g.provisional().is_empty(), "{:?}", g.provisional());
