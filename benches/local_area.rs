@@ -4,8 +4,12 @@
 //!
 //! - `pass`: one streaming read+write pass over a buffer the size of P (`n²` doubles);
 //! - `la_step`: one scan (10–20 named sightings) inside an area — target ≤ 1 % of `pass`;
-//! - `area_change`: the global update and the next area's set-up — target ≤ 1.2 × `dense_joint`,
-//!   a dense joint update (`P ← P − W Wᵀ`) of the same rank as the area;
+//! - `area_change`: the global update and the next area's set-up — target ≤ 1.2 × a dense
+//!   joint update of the same rank as the area, measured two ways: `dense_joint`, the
+//!   covariance kernel alone (`P ← P − W Wᵀ` with `W` given), and `dense_joint_update`, the
+//!   dense filter's own joint update of `⌈rank / 2⌉` named sightings (rank `2⌈rank / 2⌉ ≥`
+//!   the area's): gain `W = P Hᵀ L⁻ᵀ` gathered from P's columns, then the kernel — what a
+//!   dense filter pays for an update of that rank, as the area change pays its gather;
 //! - `la_run` (timed once, printed): the amortized cost per step over 200 steps of the drive,
 //!   area changes included — target ≤ 5 % of `dense_step`, one dense step of the same drive
 //!   at the same N.
@@ -14,7 +18,7 @@
 //!   session publishes after each batch in the mode).
 //!
 //! Memory (P, the mode's extra) is printed to stderr. Run in release:
-//! `cargo bench --bench local_area -- --noplot`.
+//! `cargo bench --bench local_area -- --noplot`; `SLAMD_LA_CELL` sets the cell side (m).
 
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion};
 use nalgebra::Matrix3;
@@ -39,9 +43,15 @@ fn spec() -> CitySpec {
 
 /// A filter holding the whole city, every landmark placed from the start pose (one O(n)
 /// augmentation each): the dense, fully correlated P a long drive leaves behind.
-fn city_filter(spec: &CitySpec, city: &City, local: Option<LocalAreaConfig>) -> EkfSlam {
+fn city_filter(
+    spec: &CitySpec,
+    city: &City,
+    local: Option<LocalAreaConfig>,
+    update: UpdateOrder,
+) -> EkfSlam {
     let mut cfg = spec.filter_config(AssociationMode::Known);
     cfg.local_area = local;
+    cfg.update = update;
     let start = Matrix3::from_diagonal_element(1e-4);
     let robot = spec.robot_model();
     let mut f = EkfSlam::new(cfg, &[(robot, city.start, start)]);
@@ -76,7 +86,14 @@ fn bench(c: &mut Criterion) {
     });
     drop(buf);
 
-    let mut la = city_filter(&spec, &city, Some(LocalAreaConfig::default()));
+    let mut local = LocalAreaConfig::default();
+    if let Some(cell) = std::env::var("SLAMD_LA_CELL")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        local.cell = cell;
+    }
+    let mut la = city_filter(&spec, &city, Some(local), UpdateOrder::Sequential);
     // Into the drive, then one scan repeated in place (no control: the robot stays put).
     let mut next = 0;
     for s in &city.steps[..20] {
@@ -114,22 +131,47 @@ fn bench(c: &mut Criterion) {
     // The amortized cost: the drive itself, area changes included, timed once (an iteration
     // is minutes at this size; criterion's ten samples would be an hour).
     let before = la.area_changes();
+    let (mut ranks, mut changes) = (0, 0);
     let t0 = std::time::Instant::now();
     for s in &city.steps[next..next + RUN] {
+        let (active, _) = la.area_size();
+        let areas = la.area_changes();
         la.step(0, Some(&s.control), &s.observations_known(), &[])
             .expect("valid");
+        if la.area_changes() != areas {
+            ranks += active;
+            changes += 1;
+        }
     }
     let per_step = t0.elapsed().as_secs_f64() / RUN as f64;
     eprintln!(
-        "la_run: {RUN} steps, {} area changes, {:.3} ms per step amortized",
+        "la_run: {RUN} steps, {} area changes (mean rank {:.0}), {:.3} ms per step amortized",
         la.area_changes() - before,
+        ranks as f64 / changes.max(1) as f64,
         per_step * 1e3
     );
     drop(la);
 
-    let mut dense = city_filter(&spec, &city, None);
+    // The dense joint update of the area's rank: the filter's own (gain from P's columns, then
+    // the kernel), and the kernel alone on a copy of its state.
+    let mut joint = city_filter(&spec, &city, None, UpdateOrder::Joint);
+    let mut nearest: Vec<usize> = (0..n_lm).collect();
+    let d =
+        |i: usize| (city.landmarks[i] - nalgebra::Vector2::new(city.start.x, city.start.y)).norm();
+    nearest.sort_by(|&a, &b| d(a).total_cmp(&d(b)));
+    let sensor = spec.robot_model().sensor;
+    let joint_scan: Vec<Observation> = nearest[..rank.div_ceil(2)]
+        .iter()
+        .map(|&i| {
+            let z = sensor
+                .predict(&city.start, &city.landmarks[i])
+                .expect("apart")
+                .z;
+            Observation::known(z[0], z[1], format!("c{i}"))
+        })
+        .collect();
     let w: Vec<f64> = (0..n * rank).map(|i| 1e-9 * ((i % 7) as f64)).collect();
-    let mut st = dense.state().clone();
+    let mut st = joint.state().clone();
     g.bench_with_input(BenchmarkId::new("dense_joint", n_lm), &n_lm, |b, _| {
         b.iter(|| {
             st.downdate(&w, rank);
@@ -137,6 +179,20 @@ fn bench(c: &mut Criterion) {
         })
     });
     drop(st);
+    g.bench_with_input(
+        BenchmarkId::new("dense_joint_update", n_lm),
+        &n_lm,
+        |b, _| {
+            b.iter(|| {
+                let r = joint.step(0, None, &joint_scan, &[]).expect("valid");
+                assert!(r.joint_nis.is_some(), "one joint update");
+                black_box(r)
+            })
+        },
+    );
+    drop(joint);
+
+    let mut dense = city_filter(&spec, &city, None, UpdateOrder::Sequential);
     let mut k = 0;
     g.bench_with_input(BenchmarkId::new("dense_step", n_lm), &n_lm, |b, _| {
         b.iter(|| {
