@@ -1945,7 +1945,7 @@ components:
           format: double
           description: |-
             How far beyond the cell the area's landmarks reach [m]; default the sensor's
-            `max_range` plus half a cell (a cell when the range is unlimited).
+            `max_range` plus a quarter of a cell (a cell when the range is unlimited).
       additionalProperties: false
     MapResponse:
       type: object

@@ -765,23 +765,23 @@ pub struct MapResponse {
 
 impl From<&MapSnapshot> for MapResponse {
     fn from(s: &MapSnapshot) -> Self {
-        Self::of(s, |_| true)
+        Self::with(s, s.landmarks.all().iter().map(LandmarkDto::from).collect())
     }
 }
 
 impl MapResponse {
-    /// The map with the landmarks `keep` accepts (a window of a big map: only those are
-    /// converted).
-    pub fn of(s: &MapSnapshot, keep: impl Fn(&LandmarkView) -> bool) -> Self {
+    /// The map with the landmarks whose position `keep` accepts (a window of a big map: only
+    /// those are converted, and in the local-area mode only those are computed).
+    pub fn of(s: &MapSnapshot, keep: impl Fn(&nalgebra::Vector2<f64>) -> bool) -> Self {
+        let kept = s.landmarks.within(keep);
+        Self::with(s, kept.iter().map(LandmarkDto::from).collect())
+    }
+
+    fn with(s: &MapSnapshot, landmarks: Vec<LandmarkDto>) -> Self {
         Self {
             seq: s.seq,
             version: s.version,
-            landmarks: s
-                .landmarks
-                .iter()
-                .filter(|l| keep(l))
-                .map(LandmarkDto::from)
-                .collect(),
+            landmarks,
             robots: s
                 .robots
                 .iter()

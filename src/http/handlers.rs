@@ -455,12 +455,25 @@ pub async fn get_map(
 ) -> Result<Response, ApiError> {
     let window = q.bbox.as_deref().map(bbox).transpose()?;
     let snap = app.registry.get_in(&id, &caller.scope())?.snapshot();
-    Ok(cached(&headers, tag(snap.version), || match window {
-        None => MapResponse::from(&*snap),
-        Some([x0, y0, x1, y1]) => MapResponse::of(&snap, |l| {
-            (x0..=x1).contains(&l.position.x) && (y0..=y1).contains(&l.position.y)
-        }),
-    }))
+    let etag = tag(snap.version);
+    let at_once = snap.landmarks.is_listed() || matches(&headers, &etag);
+    let respond = move || {
+        cached(&headers, etag, || match window {
+            None => MapResponse::from(&*snap),
+            Some([x0, y0, x1, y1]) => MapResponse::of(&snap, |p| {
+                (x0..=x1).contains(&p.x) && (y0..=y1).contains(&p.y)
+            }),
+        })
+    };
+    if at_once {
+        return Ok(respond());
+    }
+    // In the local-area mode the map is computed from the area's view when first read (see
+    // `MapLandmarks`: 40 ms for all of 10,000 landmarks): on the blocking pool. It takes no
+    // lock, so it answers while a batch runs.
+    tokio::task::spawn_blocking(respond)
+        .await
+        .map_err(|e| crate::sessions::SessionError::Internal(e.to_string()).into())
 }
 
 /// Query of `GET /covariance`.

@@ -298,7 +298,7 @@ pub struct LocalAreaDto {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cell_m: Option<f64>,
     /// How far beyond the cell the area's landmarks reach \[m\]; default the sensor's
-    /// `max_range` plus half a cell (a cell when the range is unlimited).
+    /// `max_range` plus a quarter of a cell (a cell when the range is unlimited).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub margin_m: Option<f64>,
 }

@@ -116,7 +116,7 @@ mod tests {
             stamp: None,
             pose: Pose2::new(1.0, 0.0, 0.0),
             pose_covariance: Matrix3::identity(),
-            landmarks: Vec::new(),
+            landmarks: Vec::new().into(),
             stats: Default::default(),
             robots: Vec::new(),
             queued: 0,

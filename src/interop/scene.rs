@@ -300,8 +300,12 @@ fn clear_all(t: Timestamp) -> SceneEntityDeletion {
 /// ([`landmark_entity`], in the snapshot's order: confirmed, then provisional) and every robot
 /// ([`robot_entity`]).
 pub fn map_scene(s: &MapSnapshot, t: Timestamp) -> SceneUpdate {
-    let mut entities: Vec<SceneEntity> =
-        s.landmarks.iter().map(|l| landmark_entity(l, t)).collect();
+    let mut entities: Vec<SceneEntity> = s
+        .landmarks
+        .all()
+        .iter()
+        .map(|l| landmark_entity(l, t))
+        .collect();
     for (k, (name, p, c)) in robots(s).into_iter().enumerate() {
         entities.push(robot_entity(k, name, &p, &c, t));
     }
@@ -399,7 +403,7 @@ mod tests {
             stamp: Some(12.5),
             pose: Pose2::new(1.0, 2.0, FRAC_PI_2),
             pose_covariance: Matrix3::new(0.04, 0.0, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.0025),
-            landmarks,
+            landmarks: landmarks.into(),
             stats: Default::default(),
             robots: Vec::new(),
             queued: 0,

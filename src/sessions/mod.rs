@@ -43,8 +43,9 @@ pub use registry::{
 };
 pub use session::{
     BatchResult, Checkpoint, CovarianceBlock, Entity, FleetProgress, KeyframeRecord,
-    LandmarkStatus, LandmarkView, LastSightings, MapSnapshot, RobotProgress, RobotView, Session,
-    SessionStats, StateCopy, StepInput, StepOutcome, StepStatus, TrajectoryPoint, TrajectoryRange,
+    LandmarkStatus, LandmarkView, LastSightings, MapLandmarks, MapSnapshot, RobotProgress,
+    RobotView, Session, SessionStats, StateCopy, StepInput, StepOutcome, StepStatus,
+    TrajectoryPoint, TrajectoryRange,
 };
 pub use spec::{Fleet, RobotSpec, SessionSpec, SpecError};
 pub use store::{Durability, OpenError, Store, StoreConfig, StoreCounters, StoreError};

@@ -276,9 +276,10 @@ pub struct LocalAreaConfig {
     /// Side of the square cell the robot stays in while an area lasts \[m\].
     pub cell: f64,
     /// How far beyond the cell the area's landmarks reach \[m\]; `None` takes the sensor's
-    /// `max_range` plus half a cell (a cell when the range is unlimited). It must be at least
-    /// the largest range a sighting can have plus one step's motion, so that every landmark
-    /// the robot can see while in the cell is active.
+    /// `max_range` plus a quarter of a cell (a cell when the range is unlimited). It must be
+    /// at least the largest range a sighting can have, plus a slack for association's gate
+    /// widening and for estimates moving while an area lasts, so that every landmark the
+    /// robot can see (or consider) from inside the cell is active.
     pub margin: Option<f64>,
 }
 
@@ -325,7 +326,7 @@ impl LocalAreaConfig {
     pub fn margin_for(&self, max_range: f64) -> f64 {
         match self.margin {
             Some(m) => m,
-            None if max_range.is_finite() => max_range + 0.5 * self.cell,
+            None if max_range.is_finite() => max_range + 0.25 * self.cell,
             None => self.cell,
         }
     }

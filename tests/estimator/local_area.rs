@@ -197,8 +197,33 @@ fn reads_on_the_side_are_dense_and_change_nothing() {
         let block = la.dense_block(&idx);
         let want = brought.state().block(&idx);
         let scale = want.abs().max();
-        assert!((&block - &want).abs().max() <= 1e-12 * scale, "step {k}");
+        // `P_BB(0) − U ψ Uᵀ` cancels terms far larger than the result (`ψ` sums the areas'
+        // whitened information), so evaluated entry by entry and by the blocked product of the
+        // global update the two agree to some thousand ulps of the covariance, not fewer.
+        let worst = (&block - &want).abs().max();
+        assert!(worst <= 1e-11 * scale, "step {k}: {worst:e} of {scale:e}");
         assert_eq!(la.dense_landmarks(), brought.landmarks().to_vec());
+        // The published view: each landmark on its own, and the positions alone, agree with
+        // the whole map's one product.
+        let view = la.area_view().expect("in an area");
+        let order = view.order();
+        let all = view.estimates(&order);
+        let positions = view.positions(&order);
+        assert_eq!(order.len(), view.len());
+        for ((&h, (p, c)), q) in order.iter().zip(&all).zip(&positions) {
+            let (p1, c1) = view.estimate(h);
+            assert!(
+                (p - p1).abs().max() <= 1e-12 * (1.0 + p.abs().max()),
+                "step {k}"
+            );
+            assert!(
+                (p - q).abs().max() <= 1e-12 * (1.0 + p.abs().max()),
+                "step {k}"
+            );
+            assert!((c - c1).abs().max() <= 1e-11 * scale, "step {k}");
+            let (found, _) = view.find(&view.landmark(h).id).expect("named");
+            assert_eq!(found, h);
+        }
         // The map view: every landmark's mean and 2×2 block.
         let estimates = la.dense_landmark_estimates();
         assert_eq!(estimates.len(), brought.landmarks().len());
@@ -211,7 +236,7 @@ fn reads_on_the_side_are_dense_and_change_nothing() {
                 (p - bp).abs().max() <= 1e-12 * (1.0 + bp.abs().max()),
                 "step {k}"
             );
-            assert!((c - bc).abs().max() <= 1e-12 * scale, "step {k}");
+            assert!((c - bc).abs().max() <= 1e-11 * scale, "step {k}");
         }
     }
     let bits = |f: &EkfSlam| {
@@ -226,6 +251,43 @@ fn reads_on_the_side_are_dense_and_change_nothing() {
     };
     assert_eq!(bits(&la), bits(&twin), "reads changed nothing");
     assert_eq!(bits(&la.dense()), bits(&twin.dense()));
+}
+
+/// A named sighting far beyond the margin (of a passive landmark, seen from afar) forces an
+/// area change, and the next area holds it: it is updated, as the dense filter updates it,
+/// not created a second time.
+#[test]
+fn a_named_sighting_beyond_the_margin_updates_its_landmark() {
+    let (spec, city) = city(61, 120);
+    let config = CitySpec::default().filter_config(AssociationMode::Known);
+    let (mut dense, mut la) = pair(config, 6.0, &city);
+    let sensor = spec.robot_model().sensor;
+    for (k, s) in city.steps.iter().enumerate() {
+        let mut obs = s.observations_known();
+        if k >= 60 && k % 20 == 0 {
+            // The landmark the map has that lies farthest from the robot.
+            let far = (0..city.landmarks.len())
+                .filter(|i| dense.slot(&format!("c{i}")).is_some())
+                .max_by(|&a, &b| {
+                    let at = nalgebra::Vector2::new(s.truth.x, s.truth.y);
+                    let d = |i: usize| (city.landmarks[i] - at).norm();
+                    d(a).total_cmp(&d(b))
+                })
+                .expect("a map");
+            let z = sensor
+                .predict(&s.truth, &city.landmarks[far])
+                .expect("apart")
+                .z;
+            assert!(z[0] > 30.0, "far beyond the margin: {}", z[0]);
+            obs.push(Observation::known(z[0], z[1], format!("c{far}")));
+        }
+        let a = dense.step(0, Some(&s.control), &obs, &[]).expect("valid");
+        let b = la.step(0, Some(&s.control), &obs, &[]).expect("valid");
+        assert_eq!(decisions(&a.outcomes), decisions(&b.outcomes), "step {k}");
+        assert_eq!(dense.landmark_count(), la.landmark_count(), "step {k}");
+    }
+    let (dp, dx) = difference(&dense, &la);
+    assert!(dp <= 1e-9 && dx <= 1e-9, "{dp:e} {dx:e}");
 }
 
 /// A filter restored from a snapshot taken inside an area (what a checkpoint holds) continues

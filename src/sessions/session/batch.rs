@@ -83,12 +83,7 @@ pub(super) struct PendingEvent {
 
 impl PendingEvent {
     pub(super) fn finish(self, snap: &MapSnapshot) -> BatchEvent {
-        let changed = snap
-            .landmarks
-            .iter()
-            .filter(|l| self.touched.contains(&l.id))
-            .cloned()
-            .collect();
+        let changed = snap.landmarks.named(&self.touched);
         BatchEvent {
             version: snap.version,
             seq: snap.seq,

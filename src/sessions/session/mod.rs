@@ -44,8 +44,8 @@ pub use ordering::{FleetProgress, RobotProgress};
 pub use smoothing::KeyframeRecord;
 use state::SessionState;
 pub use views::{
-    CovarianceBlock, Entity, LandmarkStatus, LandmarkView, LastSightings, MapSnapshot, RobotView,
-    SessionStats, StateCopy, TrajectoryPoint, TrajectoryRange,
+    CovarianceBlock, Entity, LandmarkStatus, LandmarkView, LastSightings, MapLandmarks,
+    MapSnapshot, RobotView, SessionStats, StateCopy, TrajectoryPoint, TrajectoryRange,
 };
 
 /// One robot's filter and everything around it.

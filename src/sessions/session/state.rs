@@ -9,8 +9,8 @@ use super::batch::PendingEvent;
 use super::ordering::Ordering;
 use super::smoothing::KeyframeRecord;
 use super::views::{
-    LandmarkStatus, LandmarkView, LastSightings, MapSnapshot, RobotView, SessionStats,
-    TrajectoryPoint,
+    LandmarkStatus, LandmarkView, LastSightings, MapLandmarks, MapSnapshot, RobotView,
+    SessionStats, TrajectoryPoint,
 };
 use super::{BatchResult, StepInput, StepOutcome, StepStatus};
 use crate::sessions::spec::{Fleet, SessionSpec};
@@ -294,49 +294,7 @@ impl SessionState {
 
     pub(super) fn snapshot(&self) -> MapSnapshot {
         let f = &self.filter;
-        // With tentative initiation a provisional feature is a landmark of the state under the
-        // same name: it is listed once, from the state, as provisional.
-        let tentative = f.tentative_slots();
-        let mut landmarks: Vec<LandmarkView> = if f.in_local_area() {
-            // The local-area mode (no tentative initiation): the dense filter's map, computed
-            // on the side.
-            let estimates = f.dense_landmark_estimates();
-            f.dense_landmarks()
-                .into_iter()
-                .zip(estimates)
-                .map(|(l, (position, covariance))| LandmarkView {
-                    id: l.id,
-                    position,
-                    covariance,
-                    status: LandmarkStatus::Confirmed,
-                    observations: l.observations,
-                })
-                .collect()
-        } else {
-            f.landmarks()
-                .iter()
-                .enumerate()
-                .map(|(slot, l)| LandmarkView {
-                    id: l.id.clone(),
-                    position: f.landmark_position(slot),
-                    covariance: f.landmark_covariance(slot),
-                    status: if tentative[slot] {
-                        LandmarkStatus::Provisional
-                    } else {
-                        LandmarkStatus::Confirmed
-                    },
-                    observations: l.observations,
-                })
-                .collect()
-        };
-        let held = f.provisional().iter().filter(|p| f.slot(&p.id).is_none());
-        landmarks.extend(held.map(|p| LandmarkView {
-            id: p.id.clone(),
-            position: p.position,
-            covariance: p.covariance,
-            status: LandmarkStatus::Provisional,
-            observations: u64::from(p.sightings),
-        }));
+        let landmarks = map_landmarks(f);
         let mut stats = self.stats.clone();
         stats.filter = f.stats().clone();
         stats.state_dim = f.area_size().1;
@@ -366,4 +324,47 @@ impl SessionState {
             sightings: self.last_sightings.clone(),
         }
     }
+}
+
+/// The landmarks a snapshot publishes: the state's in state order, then the provisional features
+/// held outside it. In the local-area mode while an area lasts, the area's view, from which a
+/// reader computes the dense filter's map (see [`MapLandmarks`]; the mode has no tentative
+/// landmarks); otherwise the list.
+fn map_landmarks(f: &EkfSlam) -> MapLandmarks {
+    // With tentative initiation a provisional feature is a landmark of the state under the
+    // same name: it is listed once, from the state, as provisional.
+    let held: Vec<LandmarkView> = f
+        .provisional()
+        .iter()
+        .filter(|p| f.slot(&p.id).is_none())
+        .map(|p| LandmarkView {
+            id: p.id.clone(),
+            position: p.position,
+            covariance: p.covariance,
+            status: LandmarkStatus::Provisional,
+            observations: u64::from(p.sightings),
+        })
+        .collect();
+    if let Some(view) = f.area_view() {
+        return MapLandmarks::of_area(view, held);
+    }
+    let tentative = f.tentative_slots();
+    let mut list: Vec<LandmarkView> = f
+        .landmarks()
+        .iter()
+        .enumerate()
+        .map(|(slot, l)| LandmarkView {
+            id: l.id.clone(),
+            position: f.landmark_position(slot),
+            covariance: f.landmark_covariance(slot),
+            status: if tentative[slot] {
+                LandmarkStatus::Provisional
+            } else {
+                LandmarkStatus::Confirmed
+            },
+            observations: l.observations,
+        })
+        .collect();
+    list.extend(held);
+    list.into()
 }

@@ -1,7 +1,8 @@
 //! What readers see: the published snapshot and its landmark and robot views, and the reads
 //! that take the filter lock (covariance blocks, state copies, trajectory pages).
 
-use std::sync::Arc;
+use std::collections::HashSet;
+use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
 use nalgebra::{DMatrix, Matrix2, Matrix3, Vector2};
@@ -10,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use super::ordering::RobotProgress;
 use super::Session;
 use crate::sessions::error::SessionError;
+use crate::slam::filter::local_area::{AreaView, Held};
 use crate::slam::{FilterStats, Pose2};
 
 /// Confirmed (in the state) or provisional (held outside it until seen often enough).
@@ -61,6 +63,143 @@ pub struct SessionStats {
     pub provisional: usize,
 }
 
+/// The landmarks of a published snapshot. Listed when published, except in the local-area
+/// mode while an area lasts: there the snapshot holds the area's view
+/// ([`crate::slam::AreaView`], `O(n_A²)` to publish) and the list is computed when first read,
+/// once per version whoever reads it ([`MapLandmarks::all`]); a window or a few landmarks cost
+/// only what they hold ([`MapLandmarks::within`], [`MapLandmarks::named`]). Either way every
+/// estimate is the dense filter's, and reading never takes the filter's lock.
+#[derive(Debug, Clone, Default)]
+pub struct MapLandmarks {
+    /// The list, in state order (filled at once, or on the first read of an area's view).
+    listed: OnceLock<Vec<LandmarkView>>,
+    /// The area's view, while one lasts.
+    area: Option<Arc<AreaView>>,
+    /// Provisional features held outside the state, listed after the area's landmarks.
+    held: Vec<LandmarkView>,
+}
+
+impl From<Vec<LandmarkView>> for MapLandmarks {
+    fn from(list: Vec<LandmarkView>) -> Self {
+        Self {
+            listed: OnceLock::from(list),
+            ..Self::default()
+        }
+    }
+}
+
+impl PartialEq for MapLandmarks {
+    fn eq(&self, other: &Self) -> bool {
+        self.all() == other.all()
+    }
+}
+
+/// A landmark of an area's view as readers see it (the mode has no tentative landmarks).
+fn area_landmark(
+    view: &AreaView,
+    h: Held,
+    (position, covariance): (Vector2<f64>, Matrix2<f64>),
+) -> LandmarkView {
+    let l = view.landmark(h);
+    LandmarkView {
+        id: l.id.clone(),
+        position,
+        covariance,
+        status: LandmarkStatus::Confirmed,
+        observations: l.observations,
+    }
+}
+
+impl MapLandmarks {
+    /// The landmarks of an area's view, then the provisional features `held` outside the state.
+    pub(super) fn of_area(view: AreaView, held: Vec<LandmarkView>) -> Self {
+        Self {
+            listed: OnceLock::new(),
+            area: Some(Arc::new(view)),
+            held,
+        }
+    }
+
+    /// Whether [`MapLandmarks::all`] is ready without computing (else it costs `O(n·n_A²)`:
+    /// 40 ms at 10,000 landmarks, to be run off the async workers).
+    pub fn is_listed(&self) -> bool {
+        self.listed.get().is_some()
+    }
+
+    /// How many there are, without computing them.
+    pub fn len(&self) -> usize {
+        match (self.listed.get(), &self.area) {
+            (Some(l), _) => l.len(),
+            (None, Some(a)) => a.len() + self.held.len(),
+            (None, None) => 0,
+        }
+    }
+
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Every landmark in state order, then provisional ones: computed once, on the first call
+    /// (concurrent first callers wait for the one computing).
+    pub fn all(&self) -> &[LandmarkView] {
+        self.listed.get_or_init(|| {
+            let Some(view) = &self.area else {
+                return Vec::new();
+            };
+            let order = view.order();
+            let estimates = view.estimates(&order);
+            let mut out: Vec<LandmarkView> = order
+                .iter()
+                .zip(estimates)
+                .map(|(&h, e)| area_landmark(view, h, e))
+                .collect();
+            out.extend(self.held.iter().cloned());
+            out
+        })
+    }
+
+    /// The landmarks whose position `keep` accepts, in the order of [`MapLandmarks::all`]:
+    /// from the list once it is there, else the positions in one `O(n·n_A)` product and the
+    /// covariances of the kept ones only (`O(n_A²)` each).
+    pub fn within(&self, keep: impl Fn(&Vector2<f64>) -> bool) -> Vec<LandmarkView> {
+        let (Some(view), false) = (&self.area, self.is_listed()) else {
+            let all = self.all().iter();
+            return all.filter(|l| keep(&l.position)).cloned().collect();
+        };
+        let order = view.order();
+        let positions = view.positions(&order);
+        let mut out: Vec<LandmarkView> = order
+            .iter()
+            .zip(&positions)
+            .filter(|(_, p)| keep(p))
+            .map(|(&h, _)| area_landmark(view, h, view.estimate(h)))
+            .collect();
+        out.extend(self.held.iter().filter(|l| keep(&l.position)).cloned());
+        out
+    }
+
+    /// The landmarks named in `ids` that the map has, in the order of [`MapLandmarks::all`]:
+    /// `O(n_A²)` each when not listed yet (what a batch's event lists).
+    pub fn named(&self, ids: &HashSet<String>) -> Vec<LandmarkView> {
+        let (Some(view), false) = (&self.area, self.is_listed()) else {
+            let all = self.all().iter();
+            return all.filter(|l| ids.contains(&l.id)).cloned().collect();
+        };
+        let mut found: Vec<(usize, Held)> = ids
+            .iter()
+            .filter_map(|id| view.find(id).map(|(h, key)| (key, h)))
+            .collect();
+        found.sort_by_key(|&(key, _)| key);
+        let mut out: Vec<LandmarkView> = found
+            .into_iter()
+            .map(|(_, h)| area_landmark(view, h, view.estimate(h)))
+            .collect();
+        out.extend(self.held.iter().filter(|l| ids.contains(&l.id)).cloned());
+        out
+    }
+}
+
 /// The cheap published view: pose, map and stats after the last batch.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MapSnapshot {
@@ -76,7 +215,7 @@ pub struct MapSnapshot {
     pub pose_covariance: Matrix3<f64>,
     /// Landmarks of the state in state order (with tentative initiation the unconfirmed ones
     /// marked provisional), then provisional features held outside the state.
-    pub landmarks: Vec<LandmarkView>,
+    pub landmarks: MapLandmarks,
     /// Counters and timings.
     pub stats: SessionStats,
     /// Every robot of a multi-robot session, in state order; empty for a single robot.

@@ -379,7 +379,6 @@ impl EkfSlam {
         robots: &[RobotSighting],
     ) -> StepReport {
         self.refused_non_finite = false;
-        self.keep_area(r, obs.iter().filter_map(|o| o.landmark.as_deref()));
         if let Some(u) = control {
             // Only a numerical overflow (absurd noise settings) can refuse a validated control;
             // the step then keeps its sightings and counts the refusal instead of panicking.
@@ -396,6 +395,9 @@ impl EkfSlam {
                 }
             }
         }
+        // After the prediction: the sightings are taken from the predicted pose, which the
+        // area's cell must hold.
+        self.keep_area(r, obs.iter().filter_map(|o| o.landmark.as_deref()));
         self.stats.steps += 1;
         let mut outcomes: Vec<Option<SightingOutcome>> = vec![None; obs.len()];
         let plan = self.plan(r, obs, &mut outcomes);

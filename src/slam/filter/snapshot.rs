@@ -87,7 +87,8 @@ impl EkfSlam {
         f.clones = snap.clones;
         if let Some(area) = snap.local_area {
             let (active, slots) = (f.state.dim(), f.landmarks.len());
-            let area = super::local_area::LocalArea::from_snapshot(*area, active, slots)
+            let layout = (f.layout.landmarks_start(), f.layout.landmark_dim());
+            let area = super::local_area::LocalArea::from_snapshot(*area, (active, slots), layout)
                 .ok_or(SnapshotError::LocalArea)?;
             f.area = Some(Box::new(area));
         }

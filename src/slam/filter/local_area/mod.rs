@@ -51,12 +51,16 @@
 //! **Reads on the side.** [`EkfSlam::dense`] (a copy brought current) and
 //! [`EkfSlam::dense_mean`] / [`EkfSlam::dense_block`] (the formulas above, evaluated without
 //! writing anything) give what the dense filter would hold now, so the filter's state never
-//! depends on when reads came.
+//! depends on when reads came. [`EkfSlam::area_view`] gives the map as a reader can evaluate
+//! it without the filter (see [`view`]): what is constant while the area lasts is gathered
+//! once when it begins and shared, `U = P_BA(0)` among it, which the global update reads too.
 
 mod global;
 mod reads;
+mod view;
 
 use std::collections::HashSet;
+use std::sync::Arc;
 
 use nalgebra::{DMatrix, DVector, Matrix3};
 
@@ -66,6 +70,12 @@ use crate::slam::layout::POSE_DIM as POSE_ROWS;
 use crate::slam::state::GaussianState;
 
 pub use reads::DenseSource;
+pub use view::{AreaView, Held};
+
+/// How far ahead of the robot a new cell is centred, along its heading, as a fraction of half
+/// the cell: the robot starts 0.8 of the way from the centre to the cell's back edge (inside
+/// it at any heading, the cell being a square of that half-side per axis).
+const CELL_LEAD: f64 = 0.8;
 
 /// What the filter keeps beside its active state while an area lasts.
 #[derive(Debug, Clone)]
@@ -89,10 +99,11 @@ pub(crate) struct LocalArea {
     psi: DMatrix<f64>,
     /// `x_B = x_B(0) + P_BA(0) θ`: `n_A(0)`.
     theta: DVector<f64>,
-    /// Names of the passive landmarks (a sighting naming one forces an area change).
-    passive: HashSet<String>,
     /// Centre of the cell the robot must stay in.
     center: [f64; 2],
+    /// What stays constant while the area lasts (`U = P_BA(0)` among it), shared with the
+    /// views readers hold (see [`view`]).
+    basis: Arc<view::AreaBasis>,
 }
 
 /// A local area as plain data, for checkpoints: with it a restored filter continues bit for
@@ -149,11 +160,22 @@ impl LocalArea {
     }
 
     /// The area of a snapshot, for an active state of `active` components and `slots`
-    /// landmarks; `None` when its shapes do not fit together.
-    pub(crate) fn from_snapshot(s: LocalAreaSnapshot, active: usize, slots: usize) -> Option<Self> {
+    /// landmarks, landmark slot 0 at state index `head` and `dim` components a landmark;
+    /// `None` when its shapes do not fit together.
+    pub(crate) fn from_snapshot(
+        s: LocalAreaSnapshot,
+        (active, slots): (usize, usize),
+        (head, dim): (usize, usize),
+    ) -> Option<Self> {
         let n = s.full_mean.len();
         let (a, a0) = (s.origin.len(), s.entry_rows.len());
         let fits = s.full_covariance_lower.len() == n * (n + 1) / 2
+            && s.full_landmarks
+                .len()
+                .checked_mul(dim)
+                .and_then(|c| c.checked_add(head))
+                == Some(n)
+            && s.entry_rows.windows(2).all(|w| w[0] < w[1])
             && a == active
             && s.slot_origin.len() == slots
             && s.phi.len() == a * a0
@@ -170,16 +192,16 @@ impl LocalArea {
         if !fits {
             return None;
         }
-        let entry: HashSet<usize> = s.entry_slots.iter().copied().collect();
-        let passive = s
-            .full_landmarks
-            .iter()
-            .enumerate()
-            .filter(|(k, _)| !entry.contains(k))
-            .map(|(_, l)| l.id.clone())
-            .collect();
+        let full = GaussianState::from_lower(s.full_mean, &s.full_covariance_lower);
+        let basis = view::AreaBasis::gather(
+            &full,
+            &s.full_landmarks,
+            (&s.entry_rows, &s.entry_slots),
+            (head, dim),
+        );
         Some(Self {
-            full: GaussianState::from_lower(s.full_mean, &s.full_covariance_lower),
+            full,
+            basis: Arc::new(basis),
             full_landmarks: s.full_landmarks,
             entry_rows: s.entry_rows,
             entry_slots: s.entry_slots,
@@ -188,7 +210,6 @@ impl LocalArea {
             phi: DMatrix::from_vec(a, a0, s.phi),
             psi: DMatrix::from_vec(a0, a0, s.psi),
             theta: DVector::from_vec(s.theta),
-            passive,
             center: s.center,
         })
     }
@@ -246,9 +267,9 @@ impl LocalArea {
         self.slot_origin.remove(slot);
     }
 
-    /// Whether the name is a passive landmark's.
+    /// Whether the name is a passive landmark's (a sighting naming one forces an area change).
     pub(crate) fn is_passive(&self, name: &str) -> bool {
-        self.passive.contains(name)
+        self.basis.is_passive(name)
     }
 
     /// Passive landmarks.
@@ -266,13 +287,16 @@ impl EkfSlam {
             .then_some(c)
     }
 
-    /// Before a step of robot `r` with sightings naming `names`: enters an area if none is
-    /// active, or changes it when the robot has left its cell or a name is a passive
-    /// landmark's. Changes how the state is stored, never what it is.
-    pub(crate) fn keep_area<'a>(&mut self, r: usize, mut names: impl Iterator<Item = &'a str>) {
+    /// In a step of robot `r` with sightings naming `names`, after its prediction and before
+    /// its sightings: enters an area if none is active, or changes it when the predicted pose
+    /// has left the cell or a name is a passive landmark's. Changes how the state is stored,
+    /// never what it is. Checked after the prediction, every sighting is taken from inside
+    /// the cell, so the margin needs to cover the sensor's range (and a slack), not a step.
+    pub(crate) fn keep_area<'a>(&mut self, r: usize, names: impl Iterator<Item = &'a str>) {
         let Some(cfg) = self.local_area_config() else {
             return;
         };
+        let names: Vec<&str> = names.collect();
         let pose = self.robot_pose(r);
         let change = match &self.area {
             None => true,
@@ -280,34 +304,50 @@ impl EkfSlam {
                 let half = 0.5 * cfg.cell;
                 (pose.x - a.center[0]).abs() > half
                     || (pose.y - a.center[1]).abs() > half
-                    || names.any(|n| a.is_passive(n))
+                    || names.iter().any(|n| a.is_passive(n))
             }
         };
         if change {
             self.leave_area();
-            self.enter_area(r, &cfg);
+            self.enter_area(r, &cfg, &names);
             self.area_changes += 1;
         }
     }
 
-    /// Makes the landmarks within the cell around robot `r` (widened by the margin) active.
-    fn enter_area(&mut self, r: usize, cfg: &LocalAreaConfig) {
+    /// Makes the landmarks within the cell ahead of robot `r` (widened by the margin) active,
+    /// and those `named` (the step's sightings may reach beyond the margin: a name is
+    /// sighted in the area it is named in). The cell is placed ahead of the robot along its
+    /// heading ([`CELL_LEAD`]), so that driving on it crosses most of the cell before it
+    /// leaves, not half of it.
+    fn enter_area(&mut self, r: usize, cfg: &LocalAreaConfig, named: &[&str]) {
         debug_assert!(self.area.is_none());
         let pose = self.robot_pose(r);
-        let center = [pose.x, pose.y];
+        let lead = CELL_LEAD * 0.5 * cfg.cell;
+        let center = [
+            pose.x + lead * pose.theta.cos(),
+            pose.y + lead * pose.theta.sin(),
+        ];
         let reach = 0.5 * cfg.cell + cfg.margin_for(self.robots[r].region.max_range);
         let d = self.layout.landmark_dim();
         let head = self.layout.landmarks_start();
         let mut entry_rows: Vec<usize> = (0..head).collect();
         let mut entry_slots = Vec::new();
+        let named: HashSet<usize> = named.iter().filter_map(|n| self.slot(n)).collect();
         for slot in 0..self.landmarks.len() {
             let p = self.landmark_position(slot);
-            if (p.x - center[0]).abs() <= reach && (p.y - center[1]).abs() <= reach {
+            let near = (p.x - center[0]).abs() <= reach && (p.y - center[1]).abs() <= reach;
+            if near || named.contains(&slot) {
                 entry_slots.push(slot);
                 let o = self.layout.landmark(slot);
                 entry_rows.extend(o..o + d);
             }
         }
+        let basis = view::AreaBasis::gather(
+            &self.state,
+            &self.landmarks,
+            (&entry_rows, &entry_slots),
+            (head, d),
+        );
         let mean: Vec<f64> = entry_rows.iter().map(|&i| self.state.mean()[i]).collect();
         let active = GaussianState::new(mean, &self.state.block(&entry_rows));
         let full = std::mem::replace(&mut self.state, active);
@@ -316,13 +356,6 @@ impl EkfSlam {
             .map(|&s| self.landmarks[s].clone())
             .collect();
         let full_landmarks = std::mem::replace(&mut self.landmarks, active_landmarks);
-        let is_active: HashSet<usize> = entry_slots.iter().copied().collect();
-        let passive = full_landmarks
-            .iter()
-            .enumerate()
-            .filter(|(s, _)| !is_active.contains(s))
-            .map(|(_, l)| l.id.clone())
-            .collect();
         self.reindex();
         let a0 = entry_rows.len();
         self.area = Some(Box::new(LocalArea {
@@ -335,8 +368,8 @@ impl EkfSlam {
             phi: DMatrix::identity(a0, a0),
             psi: DMatrix::zeros(a0, a0),
             theta: DVector::zeros(a0),
-            passive,
             center,
+            basis: Arc::new(basis),
         }));
     }
 
@@ -356,6 +389,7 @@ impl EkfSlam {
             phi,
             psi,
             theta,
+            basis,
             ..
         } = *area;
         let active = std::mem::replace(
@@ -363,6 +397,15 @@ impl EkfSlam {
             GaussianState::new(vec![], &DMatrix::zeros(0, 0)),
         );
         let n = full.dim();
+        if entry_rows.len() == n {
+            // Nothing was passive: the active state is the dense state, in its order (the
+            // entry's components in full order, removed ones compacted out, new ones
+            // appended), so it is kept as it is instead of written into the full state (the
+            // first area of a session that names its whole map at once grows it there).
+            self.state = active;
+            self.reindex();
+            return;
+        }
         let mut is_entry = vec![false; n];
         for &i in &entry_rows {
             is_entry[i] = true;
@@ -374,6 +417,7 @@ impl EkfSlam {
             .collect();
         let cross = global::global_update(
             &mut full,
+            &basis.u,
             &global::Accumulated {
                 entry_rows: &entry_rows,
                 is_entry: &is_entry,
@@ -460,16 +504,17 @@ impl EkfSlam {
             return;
         };
         self.leave_area();
-        self.enter_area(r, &cfg);
+        self.enter_area(r, &cfg, &[]);
         self.area_changes += 1;
     }
 
-    /// Bytes the local-area mode holds beside the active state: the full state at entry and
-    /// the accumulated `Φ`, `ψ`, `θ`.
+    /// Bytes the local-area mode holds beside the active state: the full state at entry, the
+    /// area's basis (`U` and the entry blocks) and the accumulated `Φ`, `ψ`, `θ`.
     pub fn local_area_bytes(&self) -> usize {
         self.area.as_ref().map_or(0, |a| {
             let f = std::mem::size_of::<f64>();
             a.full.covariance_bytes()
+                + a.basis.bytes()
                 + f * (a.full.dim() + a.phi.len() + a.psi.len() + a.theta.len())
         })
     }

@@ -1,5 +1,6 @@
 //! Reads on the side: what the dense filter would hold now, computed from the active state,
-//! the full state at entry and the accumulated `Φ`, `ψ`, `θ`, without writing anything.
+//! the full state at entry (and the area's `U`) and the accumulated `Φ`, `ψ`, `θ`, without
+//! writing anything. The map's reads go through the area's view ([`super::view`]).
 
 use nalgebra::{DMatrix, DVector, Matrix2, Vector2};
 
@@ -21,40 +22,10 @@ impl LocalArea {
         area_sources(&self.entry_rows, &self.origin, self.full.dim())
     }
 
-    /// Per component of the dense state (`sources`), its row of `P(0)[·, A(0)]` if it is
-    /// passive, zero if active: `U` (`n × n_A(0)`), gathered in memory order. Half of it
-    /// (`P[q, a]`, `a > q`) lies one entry per column `a` at row `q`: read column by column
-    /// down `a` it is a scattered pass across all of P, so it is read row `q` at a time from
-    /// column `q` instead, where those entries are `P[a, q]`, contiguous in `a`.
-    fn passive_rows(&self, sources: &[DenseSource]) -> DMatrix<f64> {
-        let cols = &self.entry_rows;
-        let mut u = DMatrix::<f64>::zeros(sources.len(), cols.len());
-        for (c, &a) in cols.iter().enumerate() {
-            for (k, s) in sources.iter().enumerate() {
-                if let DenseSource::Passive(q) = *s {
-                    if q > a {
-                        u[(k, c)] = self.full.p(q, a);
-                    }
-                }
-            }
-        }
-        for (k, s) in sources.iter().enumerate() {
-            if let DenseSource::Passive(q) = *s {
-                let first = cols.partition_point(|&a| a < q);
-                for (c, &a) in cols.iter().enumerate().skip(first) {
-                    u[(k, c)] = self.full.p(q, a);
-                }
-            }
-        }
-        u
-    }
-
-    /// `P(0)[q, A(0)]`: passive component `q`'s row of the entry cross-covariance.
+    /// `P(0)[q, A(0)]`: passive component `q`'s row of the entry cross-covariance (a row of
+    /// the area's `U`).
     fn entry_row(&self, q: usize) -> DVector<f64> {
-        DVector::from_iterator(
-            self.entry_rows.len(),
-            self.entry_rows.iter().map(|&a| self.full.p(q, a)),
-        )
+        self.basis.u.row(q).transpose()
     }
 }
 
@@ -81,14 +52,12 @@ impl EkfSlam {
         let Some(a) = &self.area else {
             return self.state.mean().to_vec();
         };
-        let sources = a.sources();
-        let shift = a.passive_rows(&sources) * &a.theta;
-        sources
+        let shift = &a.basis.u * &a.theta;
+        a.sources()
             .iter()
-            .zip(shift.iter())
-            .map(|(s, d)| match *s {
+            .map(|s| match *s {
                 DenseSource::Active(i) => self.state.mean()[i],
-                DenseSource::Passive(q) => a.full.mean()[q] + d,
+                DenseSource::Passive(q) => a.full.mean()[q] + shift[q],
             })
             .collect()
     }
@@ -103,27 +72,11 @@ impl EkfSlam {
 
     /// The dense filter's landmarks, in its order.
     pub fn dense_landmarks(&self) -> Vec<Landmark> {
-        let Some(a) = &self.area else {
+        let Some(view) = self.area_view() else {
             return self.landmarks.clone();
         };
-        let mut by_slot: Vec<Option<&Landmark>> = a.full_landmarks.iter().map(Some).collect();
-        for &s in &a.entry_slots {
-            by_slot[s] = None;
-        }
-        for (lm, o) in self.landmarks.iter().zip(&a.slot_origin) {
-            if let Some(s) = o {
-                by_slot[*s] = Some(lm);
-            }
-        }
-        let mut out: Vec<Landmark> = by_slot.into_iter().flatten().cloned().collect();
-        out.extend(
-            self.landmarks
-                .iter()
-                .zip(&a.slot_origin)
-                .filter(|(_, o)| o.is_none())
-                .map(|(l, _)| l.clone()),
-        );
-        out
+        let order = view.order();
+        order.iter().map(|&h| view.landmark(h).clone()).collect()
     }
 
     /// The block of the dense filter's covariance over dense indices `idx`, in that order.
@@ -162,54 +115,11 @@ impl EkfSlam {
     /// Every landmark's position and 2×2 covariance as the dense filter holds them, in its
     /// order (what a map view lists). O(n·n_A²) in one product, without writing anything.
     pub fn dense_landmark_estimates(&self) -> Vec<(Vector2<f64>, Matrix2<f64>)> {
-        let Some(a) = &self.area else {
+        let Some(view) = self.area_view() else {
             return (0..self.landmarks.len())
                 .map(|s| (self.landmark_position(s), self.landmark_covariance(s)))
                 .collect();
         };
-        let sources = a.sources();
-        let n = sources.len();
-        // U (passive rows of P(0)[·, A(0)]), U ψ and U θ; then per passive component k the
-        // diagonal term Σ_c U[k,c] (Uψ)[k,c] and the term with the next component, column
-        // by column (streaming): P_BB = P_BB(0) − U ψ Uᵀ on each landmark's 2×2 block.
-        let u = a.passive_rows(&sources);
-        let u_psi = &u * &a.psi;
-        let shift = &u * &a.theta;
-        let (mut diag, mut next) = (vec![0.0; n], vec![0.0; n]);
-        for c in 0..u.ncols() {
-            let (uc, vc) = (u.column(c), u_psi.column(c));
-            for k in 0..n {
-                diag[k] += uc[k] * vc[k];
-            }
-            for k in 0..n.saturating_sub(1) {
-                next[k] += uc[k + 1] * vc[k];
-            }
-        }
-        let head = self.layout.landmarks_start();
-        let d = self.layout.landmark_dim();
-        (0..(n - head) / d)
-            .map(|s| {
-                let o = head + d * s;
-                match (sources[o], sources[o + 1]) {
-                    (DenseSource::Active(i), DenseSource::Active(j)) => {
-                        let st = self.state.mean();
-                        let (c00, c01, c11) =
-                            (self.state.p(i, i), self.state.p(j, i), self.state.p(j, j));
-                        (Vector2::new(st[i], st[j]), Matrix2::new(c00, c01, c01, c11))
-                    }
-                    (DenseSource::Passive(q0), DenseSource::Passive(q1)) => {
-                        let m = a.full.mean();
-                        let c00 = a.full.p(q0, q0) - diag[o];
-                        let c01 = a.full.p(q1, q0) - next[o];
-                        let c11 = a.full.p(q1, q1) - diag[o + 1];
-                        (
-                            Vector2::new(m[q0] + shift[o], m[q1] + shift[o + 1]),
-                            Matrix2::new(c00, c01, c01, c11),
-                        )
-                    }
-                    _ => unreachable!("a landmark's components are active or passive together"),
-                }
-            })
-            .collect()
+        view.estimates(&view.order())
     }
 }
