@@ -236,11 +236,23 @@ impl GaussianState {
     /// `U` and rows `j0..j0 + DOWNDATE_BLOCK` of `V` only, and writes only those columns, so
     /// a caller may sweep the blocks in any order and fill `U`, `V` as it goes.
     pub(crate) fn downdate_block(&mut self, j0: usize, u: &[f64], v: &[f64], k: usize) {
+        let j1 = (j0 + DOWNDATE_BLOCK).min(self.dim());
+        self.downdate_columns(j0..j1, u, v, k);
+    }
+
+    /// [`GaussianState::downdate_block`] over the columns `cols` (rows `cols.start..n`).
+    pub(crate) fn downdate_columns(
+        &mut self,
+        cols: std::ops::Range<usize>,
+        u: &[f64],
+        v: &[f64],
+        k: usize,
+    ) {
         let n = self.dim();
         let cap = self.cap;
         let um = DMatrixView::from_slice(u, n, k);
         let wm = DMatrixView::from_slice(v, n, k);
-        let j1 = (j0 + DOWNDATE_BLOCK).min(n);
+        let (j0, j1) = (cols.start, cols.end);
         let (rows, cols) = (n - j0, j1 - j0);
         let start = j0 * cap + j0;
         let len = (cols - 1) * cap + rows;

@@ -2,18 +2,23 @@
 //! with `U = P_BA(0)`, where `A(0)` is the area at entry and `A'` its survivors now.
 //!
 //! `U` was gathered when the area began (it is constant while the area lasts, and the views
-//! readers hold share it: see [`super::view`]). Half of the written-back `P_A'B` (`P[q, b]`,
-//! `q < b`) sits one entry per column of the lower triangle; scattered in a pass of its own,
-//! each of them is a cache and TLB miss on a buffer of gigabytes. So the sweep visits P's
-//! column blocks and, per block, forms its rows of `U ψ`, `U Φᵀ` and `U θ`, runs the block of
-//! the rank-`n_A(0)` product, and writes the block's cross-covariances back, while the block's
-//! columns are in cache. Block `[j0, j1)` of the product reads rows `j0..n` of `U`, which the
-//! product never changes (its entry rows are zero, so columns and rows of `A(0)` are left bit
-//! for bit as they were); the blocks go from the last to the first.
+//! readers hold share it: see [`super::view`]), so `U ψ`, `U Φᵀ` and `U θ` are three products
+//! of their own (`O(n·n_A²)`), and the sweep is the rank-`n_A(0)` product over P's lower
+//! triangle with the cross-covariances written back. Half of the written-back `P_A'B`
+//! (`P[q, b]`, `q < b`) sits one entry per column; scattered in a pass of its own, each of
+//! them is a cache and TLB miss on a buffer of gigabytes, so each column block's are written
+//! right after the block's product, while its columns are in cache. The product never changes
+//! the rows and columns of `A(0)` (`U`'s rows there are zero), so the write-back may come in
+//! any order. The blocks are [`SWEEP_BLOCK`] columns wide, wider than the dense update's: the
+//! product packs the rows of `U` below a block once per block, and at rank ~100 over 20,000
+//! rows that packing is a fifth of the sweep's time with 64-column blocks.
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::slam::state::{GaussianState, DOWNDATE_BLOCK};
+use crate::slam::state::GaussianState;
+
+/// Columns of P per block of the sweep.
+const SWEEP_BLOCK: usize = 256;
 
 /// What the sweep needs of the area: its entry rows, and the accumulated terms.
 pub(super) struct Accumulated<'a> {
@@ -41,22 +46,15 @@ pub(super) fn global_update(
     let a0 = acc.entry_rows.len();
     debug_assert_eq!(u.shape(), (n, a0));
     debug_assert!(acc.survivors.windows(2).all(|w| w[0].1 < w[1].1));
-    let a = acc.phi.nrows();
-    let mut v = DMatrix::<f64>::zeros(n, a0);
-    let mut cross = DMatrix::<f64>::zeros(n, a);
-    let phi_t = acc.phi.transpose();
-    let blocks: Vec<usize> = (0..n).step_by(DOWNDATE_BLOCK).collect();
-    for &j0 in blocks.iter().rev() {
-        let j1 = (j0 + DOWNDATE_BLOCK).min(n);
-        let len = j1 - j0;
-        let ub = u.rows(j0, len);
-        v.rows_mut(j0, len).gemm(1.0, &ub, acc.psi, 0.0);
-        cross.rows_mut(j0, len).gemm(1.0, &ub, &phi_t, 0.0);
-        let dx = ub * acc.theta;
-        for (m, d) in full.mean_mut()[j0..j1].iter_mut().zip(dx.iter()) {
-            *m += d;
-        }
-        full.downdate_block(j0, u.as_slice(), v.as_slice(), a0);
+    let v = u * acc.psi;
+    let cross = u * acc.phi.transpose();
+    let dx = u * acc.theta;
+    for (m, d) in full.mean_mut().iter_mut().zip(dx.iter()) {
+        *m += d;
+    }
+    for j0 in (0..n).step_by(SWEEP_BLOCK) {
+        let j1 = (j0 + SWEEP_BLOCK).min(n);
+        full.downdate_columns(j0..j1, u.as_slice(), v.as_slice(), a0);
         write_back(full, acc, &cross, j0, j1);
     }
     cross
