@@ -37,7 +37,7 @@
 //! **The global update.** When the robot leaves its cell (or a named sighting is of a passive
 //! landmark) the three formulas are applied once: `P_BB` by one rank-`n_A(0)` product over the
 //! lower triangle (the kernel a dense joint update of that rank uses), `P_AB` and `x_B` by
-//! `O(n·n_A²)` products; then a new area is chosen around the robot. Nothing is approximated
+//! `O(n·n_A²)` products; then a new area is chosen ahead of the robot. Nothing is approximated
 //! beyond the EKF's own linearisation: each step is the dense step's algebra regrouped, so the
 //! two differ by rounding only (`tests/estimator/local_area.rs`).
 //!
