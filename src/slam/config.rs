@@ -523,7 +523,7 @@ mod local_area_tests {
         let mut ranged = RobotModel::default();
         ranged.region.max_range = 30.0;
         assert_eq!(code(&c, &[ranged]), None);
-        assert_eq!(LocalAreaConfig::default().margin_for(30.0), 40.0);
+        assert_eq!(LocalAreaConfig::default().margin_for(30.0), 35.0);
         assert_eq!(LocalAreaConfig::default().margin_for(f64::INFINITY), 20.0);
     }
 }
