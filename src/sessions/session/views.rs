@@ -65,9 +65,9 @@ pub struct SessionStats {
 
 /// The landmarks of a published snapshot. Listed when published, except in the local-area
 /// mode while an area lasts: there the snapshot holds the area's view
-/// ([`crate::slam::AreaView`], `O(n_A²)` to publish) and the list is computed when first read,
-/// once per version whoever reads it ([`MapLandmarks::all`]); a window or a few landmarks cost
-/// only what they hold ([`MapLandmarks::within`], [`MapLandmarks::named`]). Either way every
+/// ([`crate::slam::filter::local_area::AreaView`], `O(n_A²)` to publish) and the list is
+/// computed when first read, once per version whoever reads it ([`MapLandmarks::all`]); a
+/// window or a few landmarks cost only what they hold ([`MapLandmarks::within`], [`MapLandmarks::named`]). Either way every
 /// estimate is the dense filter's, and reading never takes the filter's lock.
 #[derive(Debug, Clone, Default)]
 pub struct MapLandmarks {

@@ -52,7 +52,7 @@
 //! [`EkfSlam::dense_mean`] / [`EkfSlam::dense_block`] (the formulas above, evaluated without
 //! writing anything) give what the dense filter would hold now, so the filter's state never
 //! depends on when reads came. [`EkfSlam::area_view`] gives the map as a reader can evaluate
-//! it without the filter (see [`view`]): what is constant while the area lasts is gathered
+//! it without the filter ([`AreaView`]): what is constant while the area lasts is gathered
 //! once when it begins and shared, `U = P_BA(0)` among it, which the global update reads too.
 
 mod global;

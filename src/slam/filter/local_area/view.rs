@@ -124,8 +124,8 @@ struct ActiveLandmark {
     origin: Option<usize>,
 }
 
-/// The dense map at one moment of an area: the area's shared [`AreaBasis`], plus `ψ`, `θ` and
-/// the active landmarks as they were then. Every estimate it gives is the dense filter's (to
+/// The dense map at one moment of an area: the area's shared basis (what stays constant while
+/// it lasts), plus `ψ`, `θ` and the active landmarks as they were then. Every estimate it gives is the dense filter's (to
 /// rounding), and reading it touches neither the filter nor its lock.
 #[derive(Debug, Clone)]
 pub struct AreaView {
