@@ -235,23 +235,23 @@ pub struct MapResponse {
 
 impl From<&MapSnapshot> for MapResponse {
     fn from(s: &MapSnapshot) -> Self {
-        Self::of(s, |_| true)
+        Self::with(s, s.landmarks.all().iter().map(LandmarkDto::from).collect())
     }
 }
 
 impl MapResponse {
-    /// The map with the landmarks `keep` accepts (a window of a big map: only those are
-    /// converted).
-    pub fn of(s: &MapSnapshot, keep: impl Fn(&LandmarkView) -> bool) -> Self {
+    /// The map with the landmarks whose position `keep` accepts (a window of a big map: only
+    /// those are converted, and in the local-area mode only those are computed).
+    pub fn of(s: &MapSnapshot, keep: impl Fn(&nalgebra::Vector2<f64>) -> bool) -> Self {
+        let kept = s.landmarks.within(keep);
+        Self::with(s, kept.iter().map(LandmarkDto::from).collect())
+    }
+
+    fn with(s: &MapSnapshot, landmarks: Vec<LandmarkDto>) -> Self {
         Self {
             seq: s.seq,
             version: s.version,
-            landmarks: s
-                .landmarks
-                .iter()
-                .filter(|l| keep(l))
-                .map(LandmarkDto::from)
-                .collect(),
+            landmarks,
             robots: s
                 .robots
                 .iter()
@@ -509,7 +509,8 @@ mod tests {
                 covariance: Matrix2::new(0.04, 0.01, 0.01, 0.09),
                 status: LandmarkStatus::Confirmed,
                 observations: 5,
-            }],
+            }]
+            .into(),
             stats: SessionStats::default(),
             robots: Vec::new(),
             queued: 0,
@@ -546,7 +547,7 @@ mod tests {
     #[test]
     fn a_landmark_on_the_wire_carries_its_view_and_its_ellipse() {
         let snap = snapshot(Pose2::default(), Matrix3::identity());
-        let l = LandmarkDto::from(&snap.landmarks[0]);
+        let l = LandmarkDto::from(&snap.landmarks.all()[0]);
         assert_eq!(
             (l.id.as_str(), l.x, l.y, l.observations),
             ("L1", 2.0, -1.0, 5)
