@@ -78,13 +78,7 @@ fn drive_step(city: &City, k: usize) -> StepDto {
         observations: s
             .observations_known()
             .into_iter()
-            .map(|o| ObservationDto {
-                range: o.range,
-                bearing: o.bearing,
-                landmark: o.landmark,
-                signature: None,
-                robot: None,
-            })
+            .map(ObservationDto::from)
             .collect(),
     }
 }

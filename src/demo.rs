@@ -374,13 +374,7 @@ pub fn step_dto(step: &SimStep, seq: Option<u64>, known: bool) -> StepDto {
         observations: step
             .observations(known, false)
             .into_iter()
-            .map(|o| ObservationDto {
-                range: o.range,
-                bearing: o.bearing,
-                landmark: o.landmark,
-                signature: o.signature,
-                robot: None,
-            })
+            .map(ObservationDto::from)
             .collect(),
     }
 }

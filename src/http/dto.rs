@@ -255,6 +255,19 @@ pub struct ObservationDto {
     pub robot: Option<String>,
 }
 
+/// The wire form of a domain sighting of the stepping robot (what a client posts for it).
+impl From<Observation> for ObservationDto {
+    fn from(o: Observation) -> Self {
+        Self {
+            range: o.range,
+            bearing: o.bearing,
+            landmark: o.landmark,
+            signature: o.signature,
+            robot: None,
+        }
+    }
+}
+
 /// One step: predict with `control` (if any), then apply `observations`. The one step type
 /// of every route: a single-robot session's steps are those of its one robot (a fleet of one).
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]

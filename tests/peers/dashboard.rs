@@ -59,16 +59,7 @@ pub(super) fn wire_steps(run: &Run, range: std::ops::Range<usize>, known: bool) 
                 seq: Some(i as u64 + 1),
                 stamp: Some(st.stamp),
                 control: Some((&st.control).into()),
-                observations: obs
-                    .into_iter()
-                    .map(|o| ObservationDto {
-                        range: o.range,
-                        bearing: o.bearing,
-                        landmark: o.landmark,
-                        signature: None,
-                        robot: None,
-                    })
-                    .collect(),
+                observations: obs.into_iter().map(ObservationDto::from).collect(),
             }
         })
         .collect()

@@ -172,16 +172,7 @@ pub(super) fn to_wire(run: &[(Control, Vec<Observation>)], first_seq: u64) -> Ve
                     dt: Some(dt),
                     ..Default::default()
                 }),
-                observations: obs
-                    .iter()
-                    .map(|o| ObservationDto {
-                        range: o.range,
-                        bearing: o.bearing,
-                        landmark: o.landmark.clone(),
-                        signature: None,
-                        robot: None,
-                    })
-                    .collect(),
+                observations: obs.iter().cloned().map(ObservationDto::from).collect(),
             }
         })
         .collect()
