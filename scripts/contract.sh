@@ -69,11 +69,14 @@ for _ in $(seq 100); do
   sleep 0.1
 done
 
+# One worker: with two, a run here failed inside the tool, not the API: hypothesis parsing a
+# lambda's source on CPython 3.11.7 raised "SystemError: AST constructor recursion depth
+# mismatch" (the error of python/cpython#106905, seen in threaded programs).
 fuzz() { # TOKEN MAX_TIME
   "$VENV/bin/schemathesis" run api/openapi.yaml --url "$BASE" \
     --header "Authorization: Bearer $1" \
     --checks not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance \
-    --max-examples "$EXAMPLES" --max-time "$2" --seed "$SEED" --workers 2 \
+    --max-examples "$EXAMPLES" --max-time "$2" --seed "$SEED" --workers 1 \
     --request-timeout 30 --no-color --warnings off
 }
 echo "contract: admin token"
