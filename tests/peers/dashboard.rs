@@ -341,6 +341,14 @@ async fn dashboard_in_headless_chromium() {
             &shows(&a, a_conf3, 0, n_steps as u64),
         )
         .await;
+    // The pose read can bring the last seq before the event with the last sightings is drawn
+    // (seen once under a loaded full test run): wait for the rays rather than read them once.
+    browser
+        .wait_for(
+            "the last update's sightings drawn as rays",
+            "return slamdDebug.rays >= 1;",
+        )
+        .await;
     let d = browser.debug().await;
     assert_eq!(
         d["trajectoryPoints"].as_u64(),
