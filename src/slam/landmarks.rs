@@ -101,10 +101,7 @@ pub(crate) fn new_features(
             }
             Some(k) => {
                 let p = &mut f.provisional_mut()[k];
-                p.fuse(m, cov);
-                p.sightings += 1;
-                p.last_seen = step;
-                p.misses = 0;
+                p.sighted(m, cov, step);
                 p.id.clone()
             }
             None if confirm_after <= 1 => {
@@ -217,6 +214,15 @@ fn gate_provisional(
 }
 
 impl Provisional {
+    /// One more sighting at step `step`, placed at `m` with covariance `cov`: fused in, counted,
+    /// and its misses forgiven.
+    fn sighted(&mut self, m: Vector2<f64>, cov: Matrix2<f64>, step: u64) {
+        self.fuse(m, cov);
+        self.sightings += 1;
+        self.last_seen = step;
+        self.misses = 0;
+    }
+
     /// Fuses another estimate of the feature's position (information form); a fused estimate
     /// that is not finite is not taken.
     fn fuse(&mut self, m: Vector2<f64>, cov: Matrix2<f64>) {
@@ -335,11 +341,7 @@ pub(crate) fn ambiguous_drops(
                 starts.push((k, i));
             }
             Some(k) => {
-                let p = &mut f.provisional_mut()[k];
-                p.fuse(m, cov);
-                p.sightings += 1;
-                p.last_seen = step;
-                p.misses = 0;
+                f.provisional_mut()[k].sighted(m, cov, step);
             }
             None => {
                 let id = f.fresh_provisional_id();

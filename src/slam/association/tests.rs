@@ -320,16 +320,7 @@ fn incremental_joint_distance_is_the_direct_one() {
     }
     let unnamed: Vec<usize> = (0..obs.len()).collect();
     let cands = candidates(&f, 0, 1e9, None);
-    let rows_src: Vec<Vec<Pair>> = (0..cands.len())
-        .map(|c| {
-            vec![Pair {
-                cand: c,
-                slot: cands[c].slot,
-                d2: 0.0,
-                cost: 0.0,
-            }]
-        })
-        .collect();
+    let rows_src = one_pair_each(&cands);
     let mut budget = unlimited();
     let rows = joint_rows(&f, 0, &rows_src, &cands);
     let mut search = search_for(&f, &obs, &unnamed, &cands, &rows, &mut budget);
