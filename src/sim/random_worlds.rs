@@ -435,6 +435,14 @@ pub struct RandomWorldsArgs {
     /// Sightings a feature needs to be confirmed; the session default when not given.
     #[arg(long)]
     pub confirm_after: Option<u32>,
+    /// Steps a feature waiting for confirmation may go unseen before it is forgotten; the
+    /// session default when not given.
+    #[arg(long)]
+    pub provisional_timeout: Option<u64>,
+    /// Scans a waiting feature may be missed in (while it should have been seen) before it is
+    /// forgotten; the session default when not given.
+    #[arg(long)]
+    pub max_misses: Option<u32>,
     /// Online odometry calibration of the unknown runs (`on`, `off`); the session default
     /// (on) when not given.
     #[arg(long)]
@@ -443,6 +451,13 @@ pub struct RandomWorldsArgs {
     /// default when not given.
     #[arg(long)]
     pub linearization: Option<String>,
+    /// Update order of the unknown runs (`sequential`, `joint`, `iterated`); with
+    /// `--update-order-known` the known run's too. The session default when not given.
+    #[arg(long)]
+    pub update_order: Option<String>,
+    /// Apply `--update-order` to the known run as well.
+    #[arg(long)]
+    pub update_order_known: bool,
 }
 
 /// The configuration the levers of `args` make of a scenario's matched one (the unknown runs'
@@ -464,6 +479,8 @@ fn levers(
     let match_gate = args.match_gate;
     let new_gate = args.new_gate;
     let confirm_after = args.confirm_after;
+    let provisional_timeout = args.provisional_timeout;
+    let max_misses = args.max_misses;
     let calibration = match args.calibration.as_deref() {
         None => None,
         Some("on") => Some(true),
@@ -480,7 +497,23 @@ fn levers(
             ))
         }
     };
+    let update_order = match args.update_order.as_deref() {
+        None => None,
+        Some("sequential") => Some(crate::slam::UpdateOrder::Sequential),
+        Some("joint") => Some(crate::slam::UpdateOrder::Joint),
+        Some("iterated") => Some(crate::slam::UpdateOrder::Iterated),
+        Some(other) => {
+            return Err(format!(
+                "--update-order {other}: expected sequential, joint or iterated"
+            ))
+        }
+    };
+    let update_order_known = args.update_order_known;
     Ok(move |m: AssociationMode, mut c: FilterConfig| {
+        if let Some(u) = update_order.filter(|_| m != AssociationMode::Known || update_order_known)
+        {
+            c.update = u;
+        }
         if m != AssociationMode::Known {
             if let Some(on) = calibration {
                 // Every random world drives the velocity model (see `WorldSpec::scenario`).
@@ -497,6 +530,12 @@ fn levers(
         }
         if let Some(n) = confirm_after.filter(|_| m != AssociationMode::Known) {
             c.landmarks.confirm_after = n;
+        }
+        if let Some(t) = provisional_timeout.filter(|_| m != AssociationMode::Known) {
+            c.landmarks.provisional_timeout = t;
+        }
+        if let Some(n) = max_misses.filter(|_| m != AssociationMode::Known) {
+            c.landmarks.provisional_max_misses = n;
         }
         if let Some(g) = match_gate {
             c.association.match_gate = g;

@@ -180,12 +180,26 @@ pub fn trace(
             .step(0, Some(&st.control), &st.observations(false, false), &[])
             .expect("simulated input is valid");
         counts.removed += report.pruned.len();
+        let mut removals = String::new();
         for name in &report.pruned {
+            if let Some(Some(t)) = born.get(name).filter(|_| every == 1) {
+                removals.push_str(&format!("        removed {name}, a name of {t}\n"));
+            }
             born.remove(name);
         }
-        let mut events = String::new();
+        let mut events = removals;
         for (s, o) in st.sightings.iter().zip(&report.outcomes) {
             let mut bad = o.status == SightingStatus::Ambiguous && s.truth.is_some();
+            // A double: a real sighting starting a name while its landmark has a live one.
+            if matches!(
+                o.status,
+                SightingStatus::Created | SightingStatus::Provisional
+            ) && s.truth.is_some()
+                && o.landmark.as_ref().is_some_and(|n| !born.contains_key(n))
+                && born.values().any(|b| *b == s.truth)
+            {
+                bad = true;
+            }
             if let Some(name) = &o.landmark {
                 let b = born.entry(name.clone()).or_insert_with(|| s.truth.clone());
                 if b.is_some() && s.truth.is_some() && *b != s.truth {
