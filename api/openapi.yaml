@@ -1787,6 +1787,32 @@ components:
         reason:
           type: string
           description: What is wrong with its data, in words.
+    GateConsensusSettings:
+      type: object
+      description: |-
+        The outlier gate's refusals weighed together, for sightings the client names. One named
+        sighting past the outlier gate is a misread or a wrong name, and is refused. When sightings
+        of `landmarks` distinct landmarks have been refused within `window_s` seconds of a robot's
+        control time, with no scan in between most of whose sightings passed, the robot's estimate
+        is what is wrong (a filter confident and wrong refuses every landmark it sees): its refused
+        sightings are applied with the rest, scan by scan, until most of a scan passes. One
+        landmark refused again and again counts once; a misread beside its true reading not at all. Needs `update: joint`. Default off; the
+        MRCLAM replay turns it on.
+      properties:
+        landmarks:
+          type:
+          - integer
+          - 'null'
+          format: int32
+          description: Distinct landmarks refused together that mean the pose is lost, at least 2; default 3.
+          minimum: 0
+        window_s:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Seconds of control time over which refusals count together, default 1.
+      additionalProperties: false
     Health:
       type: object
       description: Liveness.
@@ -2697,6 +2723,13 @@ components:
             mode: known
             new_landmark_gate: 0.9999
             outlier_gate: 0.9999
+        gate_consensus:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/GateConsensusSettings'
+            description: |-
+              The outlier gate's refusals weighed together (`{}` takes the defaults); needs
+              `update: joint`; default off.
         initial_covariance:
           oneOf:
           - type: 'null'

@@ -23,8 +23,8 @@ use crate::sessions::{
     TrajectoryPoint,
 };
 use crate::slam::{
-    CloneRing, Control, FilterSnapshot, FilterStats, Landmark, LandmarkId, Observation, Pose2,
-    Provisional, RobotSighting,
+    CloneRing, Control, FilterSnapshot, FilterStats, GateRecord, Landmark, LandmarkId, Observation,
+    Pose2, Provisional, RobotSighting,
 };
 
 /// `format` of an export document.
@@ -142,6 +142,40 @@ pub struct FilterStateDto {
     /// Per robot, its keyframe ring (empty without a smoother).
     #[serde(default)]
     pub clones: Vec<CloneRingDto>,
+    /// Per robot, its recent gate refusals (empty without `gate_consensus`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub gate_records: Vec<GateRecordDto>,
+}
+
+/// The wire twin of [`GateRecord`].
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct GateRecordDto {
+    /// Control time since the start \[s\].
+    pub clock: f64,
+    /// `[clock, landmark]` of each refusal in the window, oldest first.
+    pub refused: Vec<(f64, String)>,
+    /// Refused sightings applied so far.
+    pub overrides: u64,
+}
+
+impl From<GateRecordDto> for GateRecord {
+    fn from(v: GateRecordDto) -> Self {
+        Self {
+            clock: v.clock,
+            refused: v.refused.into_iter().map(|(t, n)| (t, n.into())).collect(),
+            overrides: v.overrides,
+        }
+    }
+}
+
+impl From<&GateRecord> for GateRecordDto {
+    fn from(v: &GateRecord) -> Self {
+        Self {
+            clock: v.clock,
+            refused: v.refused.iter().map(|(t, n)| (*t, n.to_string())).collect(),
+            overrides: v.overrides,
+        }
+    }
 }
 
 /// The wire twin of [`Landmark`].
@@ -494,6 +528,7 @@ impl From<FilterStateDto> for FilterSnapshot {
             provisional,
             stats,
             clones,
+            gate_records,
         } = v;
         Self {
             mean: twin(mean),
@@ -504,6 +539,7 @@ impl From<FilterStateDto> for FilterSnapshot {
             stats: twin(stats),
             clones: twin(clones),
             local_area: None,
+            gate_records: gate_records.into_iter().map(GateRecord::from).collect(),
         }
     }
 }
@@ -518,6 +554,7 @@ impl From<&FilterSnapshot> for FilterStateDto {
             provisional: twin(v.provisional.clone()),
             stats: twin(v.stats.clone()),
             clones: twin(v.clones.clone()),
+            gate_records: v.gate_records.iter().map(GateRecordDto::from).collect(),
         }
     }
 }
@@ -692,6 +729,7 @@ mod tests {
     fn rich_filter() -> FilterSnapshot {
         FilterSnapshot {
             local_area: None,
+            gate_records: Vec::new(),
             mean: vec![0.1, 0.2, 0.3, 1.0 / 3.0, 2.0, 3.0, 4.0, 5.0],
             covariance_lower: (0..36).map(|k| f64::from(k) * 1e-3 + 1e-17).collect(),
             landmarks: vec![

@@ -17,7 +17,7 @@ use super::dto::{matrix3, or, rows, Matrix, PoseDto};
 use super::error::ApiError;
 use crate::sessions::{Fleet, SessionSpec};
 use crate::slam::{
-    AckermannGeometry, AssociationConfig, AssociationMode, FilterConfig, Initiation,
+    AckermannGeometry, AssociationConfig, AssociationMode, FilterConfig, GateConsensus, Initiation,
     LandmarkPolicy, Linearization, LocalAreaConfig, MotionModel, MotionNoise, OdometryCalibration,
     Pose2, PrunePolicy, RobotModel, SensorModel, SensorRegion, SignatureMode, SmootherConfig,
     UpdateOrder, MAX_CLONE_SLOTS,
@@ -365,6 +365,49 @@ pub struct SessionSpecDto {
     /// The exact local-area mode for large maps (`{}` takes the defaults); default off.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub local_area: Option<LocalAreaDto>,
+    /// The outlier gate's refusals weighed together (`{}` takes the defaults); needs
+    /// `update: joint`; default off.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gate_consensus: Option<GateConsensusDto>,
+}
+
+/// The outlier gate's refusals weighed together, for sightings the client names. One named
+/// sighting past the outlier gate is a misread or a wrong name, and is refused. When sightings
+/// of `landmarks` distinct landmarks have been refused within `window_s` seconds of a robot's
+/// control time, with no scan in between most of whose sightings passed, the robot's estimate
+/// is what is wrong (a filter confident and wrong refuses every landmark it sees): its refused
+/// sightings are applied with the rest, scan by scan, until most of a scan passes. One
+/// landmark refused again and again counts once; a misread beside its true reading not at all. Needs `update: joint`. Default off; the
+/// MRCLAM replay turns it on.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+#[schema(as = GateConsensusSettings)]
+pub struct GateConsensusDto {
+    /// Distinct landmarks refused together that mean the pose is lost, at least 2; default 3.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub landmarks: Option<u32>,
+    /// Seconds of control time over which refusals count together, default 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub window_s: Option<f64>,
+}
+
+impl From<GateConsensusDto> for GateConsensus {
+    fn from(d: GateConsensusDto) -> Self {
+        let default = GateConsensus::default();
+        Self {
+            landmarks: or(d.landmarks, default.landmarks),
+            window_s: or(d.window_s, default.window_s),
+        }
+    }
+}
+
+impl From<&GateConsensus> for GateConsensusDto {
+    fn from(c: &GateConsensus) -> Self {
+        Self {
+            landmarks: Some(c.landmarks),
+            window_s: Some(c.window_s),
+        }
+    }
 }
 
 /// Both directions of a fieldless wire enum and its domain twin, from one table.
@@ -688,6 +731,7 @@ impl SessionSpecDto {
                 smoother,
                 calibration,
                 local_area: self.local_area.map(LocalAreaConfig::from),
+                gate_consensus: self.gate_consensus.map(GateConsensus::from),
             },
             robot: RobotModel {
                 motion,
@@ -737,6 +781,7 @@ impl SessionSpecDto {
             reorder_window: fleet.is_multi().then_some(fleet.reorder_window),
             smoother: f.smoother.as_ref().map(SmootherConfigDto::from),
             local_area: f.local_area.as_ref().map(LocalAreaDto::from),
+            gate_consensus: f.gate_consensus.as_ref().map(GateConsensusDto::from),
         }
     }
 }

@@ -105,6 +105,11 @@ pub struct MrclamArgs {
     /// Turn the online odometry calibration (on in the MRCLAM default) off.
     #[arg(long)]
     pub no_calibration: bool,
+    /// Turn the gate consensus (on in the MRCLAM default: a scan's refusals of three
+    /// landmarks within a second are applied) off; an `--update` other than `joint` runs
+    /// without it too.
+    #[arg(long)]
+    pub no_gate_consensus: bool,
     /// Odometry calibration prior σ of the linear scale, angular scale and angular bias
     /// [1, 1, rad/s] (turns the calibration on).
     #[arg(long, value_parser = parse_diagonal, value_name = "SV,SW,BW")]
@@ -280,6 +285,9 @@ pub fn session_config(
             UpdateArg::Joint => UpdateOrderDto::Joint,
             UpdateArg::Iterated => UpdateOrderDto::Iterated,
         });
+    }
+    if args.no_gate_consensus || c.update != Some(UpdateOrderDto::Joint) {
+        c.gate_consensus = None;
     }
     if let Some(l) = args.linearization {
         c.linearization = Some(match l {

@@ -263,6 +263,18 @@ impl SessionSpec {
             "update: iterated relinearises at the updated estimate, which linearization \
              first_estimate forbids; choose one",
         )?;
+        if let Some(c) = f.gate_consensus {
+            require(
+                f.update == UpdateOrder::Joint,
+                "gate_consensus: weighs a scan's gate refusals together, which needs update: joint",
+            )?;
+            require(
+                (2..=1000).contains(&c.landmarks)
+                    && positive(c.window_s)
+                    && c.window_s <= bounds::SECONDS,
+                "gate_consensus: landmarks must be in [2, 1000] and window_s in (0, 1e6]",
+            )?;
+        }
         let a = &f.association;
         for (name, g) in [
             ("association.outlier_gate", a.outlier_gate),

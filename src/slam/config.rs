@@ -256,6 +256,40 @@ pub struct FilterConfig {
     /// The exact local-area (compressed EKF) mode; `None` runs the dense filter.
     #[serde(default)]
     pub local_area: Option<LocalAreaConfig>,
+    /// When the outlier gate refusing many named landmarks at once is taken to mean that the
+    /// robot's estimate is wrong, not the names; `None` refuses every sighting past the gate
+    /// (the book's EKF).
+    #[serde(default)]
+    pub gate_consensus: Option<GateConsensus>,
+}
+
+/// The outlier gate's refusals weighed together (joint updates, sightings named by the
+/// client). One named sighting past the gate is a misread barcode or a wrong name, and is
+/// refused. When sightings of `landmarks` distinct landmarks have been refused within
+/// `window_s` seconds of a robot's control time, with no scan of that robot in between most of
+/// whose sightings passed the gate, the names are not what is wrong: a filter that is confident and wrong about
+/// its own pose refuses every landmark it sees, and refusing them is what keeps it wrong. Its
+/// refused sightings are then applied with the ones that passed, scan by scan, until most of a
+/// scan passes. A single landmark refused over and over (a misread, or a landmark mapped
+/// wrong) counts once, and a misread beside its true reading does not count at all.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GateConsensus {
+    /// Distinct landmarks whose refusals together mean the pose is lost (at least 2).
+    pub landmarks: u32,
+    /// Seconds of control time over which refusals are counted together.
+    pub window_s: f64,
+}
+
+impl Default for GateConsensus {
+    /// Three landmarks within one second: a misread names one landmark, and a robot whose
+    /// camera sees one to three landmarks a scan (MRCLAM) takes about a second to refuse
+    /// three; measured on Dataset 6 with `slamd replay mrclam --turn-scale` (docs/mrclam.md).
+    fn default() -> Self {
+        Self {
+            landmarks: 3,
+            window_s: 1.0,
+        }
+    }
 }
 
 /// Components of a robot's odometry calibration block.
@@ -445,6 +479,7 @@ impl Default for FilterConfig {
             smoother: None,
             calibration: None,
             local_area: None,
+            gate_consensus: None,
         }
     }
 }

@@ -25,14 +25,14 @@ pub mod smoother;
 pub mod state;
 
 pub use config::{
-    AssociationConfig, AssociationMode, FilterConfig, Initiation, LandmarkPolicy, Linearization,
-    LocalAreaConfig, OdometryCalibration, PrunePolicy, RobotModel, SensorRegion, SignatureMode,
-    SmootherConfig, UpdateOrder, CALIBRATION_DIM, IEKF_MAX_ITERATIONS, IEKF_TOLERANCE,
-    MAX_CLONE_SLOTS,
+    AssociationConfig, AssociationMode, FilterConfig, GateConsensus, Initiation, LandmarkPolicy,
+    Linearization, LocalAreaConfig, OdometryCalibration, PrunePolicy, RobotModel, SensorRegion,
+    SignatureMode, SmootherConfig, UpdateOrder, CALIBRATION_DIM, IEKF_MAX_ITERATIONS,
+    IEKF_TOLERANCE, MAX_CLONE_SLOTS,
 };
 pub use filter::{
-    is_valid_landmark_name, CloneRing, EkfSlam, FilterSnapshot, FilterStats, InputError,
-    KeyframeTaken, Landmark, LandmarkId, RejectReason, RobotSighting, SightingOutcome,
+    is_valid_landmark_name, CloneRing, EkfSlam, FilterSnapshot, FilterStats, GateRecord,
+    InputError, KeyframeTaken, Landmark, LandmarkId, RejectReason, RobotSighting, SightingOutcome,
     SightingStatus, SnapshotError, StepReport, UpdateError, MAX_LANDMARK_NAME_CHARS,
     MAX_MEASUREMENT,
 };

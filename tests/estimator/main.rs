@@ -4,6 +4,7 @@
 //! - [`filter_reference`]: the fast filter against a naive dense reference, options included.
 //! - [`multi_reference`]: the multi-robot filter against its dense reference.
 //! - [`calibration`]: online odometry calibration: Jacobians by finite differences, convergence.
+//! - [`gate_consensus`]: many landmarks refused at once re-admitted, a misread still refused.
 //! - [`smoother_reference`]: the fixed-lag smoother against a dense EKF and the batch MAP.
 //! - [`filter_props`]: whatever a client sends, a typed refusal or a healthy state.
 //! - [`filter_sim`]: loop closure, consistency and numerical health on simulated worlds.
@@ -21,6 +22,7 @@ mod calibration;
 mod filter_props;
 mod filter_reference;
 mod filter_sim;
+mod gate_consensus;
 mod layers;
 mod local_area;
 mod multi_reference;

@@ -151,6 +151,7 @@ fn library_filter() -> EkfSlam {
         smoother: None,
         calibration: None,
         local_area: None,
+        gate_consensus: None,
     };
     let p0 = Matrix3::from_diagonal(&nalgebra::Vector3::new(1e-4, 1e-4, 1e-5));
     EkfSlam::new(cfg, &[(robot, Pose2::default(), p0)])

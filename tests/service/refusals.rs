@@ -268,6 +268,19 @@ async fn invalid_session_configs_are_refused() {
             json!({"sensor": {"signature": {"mode": "state"}}}),
             "invalid_config",
         ),
+        (json!({"gate_consensus": {}}), "invalid_config"),
+        (
+            json!({"update": "joint", "gate_consensus": {"landmarks": 1}}),
+            "invalid_config",
+        ),
+        (
+            json!({"update": "joint", "gate_consensus": {"window_s": 0}}),
+            "invalid_config",
+        ),
+        (
+            json!({"update": "joint", "gate_consensus": {"quorum": 3}}),
+            "invalid_body",
+        ),
         (json!({"motion": {"model": "unicycle"}}), "invalid_body"),
         (json!({"limitz": {}}), "invalid_body"),
     ];
@@ -286,7 +299,9 @@ async fn invalid_session_configs_are_refused() {
     let ok = json!({"limits": {"max_landmarks": 5}, "motion": {"model": "ackermann", "wheelbase": 2.83, "encoder_offset": 0.5}});
     let (st, _, _) = raw(c, Method::POST, "/v1/sessions", &ok.to_string()).await;
     assert_eq!(st, StatusCode::CREATED);
-    c.create_session(&SessionSpecDto::default()).await.unwrap();
+    let ok = json!({"update": "joint", "gate_consensus": {}});
+    let (st, _, _) = raw(c, Method::POST, "/v1/sessions", &ok.to_string()).await;
+    assert_eq!(st, StatusCode::CREATED);
     c.create_session(&SessionSpecDto::default()).await.unwrap();
     let e = c
         .create_session(&SessionSpecDto::default())

@@ -1,8 +1,8 @@
 //! The default session settings for MRCLAM and the noise figures they use.
 
 use crate::http::dto::{
-    AssociationConfigDto, CalibrationDto, LinearizationDto, MotionDto, MotionModelName, PoseDto,
-    SensorDto, SessionSpecDto, SmootherConfigDto, UpdateOrderDto,
+    AssociationConfigDto, CalibrationDto, GateConsensusDto, LinearizationDto, MotionDto,
+    MotionModelName, PoseDto, SensorDto, SessionSpecDto, SmootherConfigDto, UpdateOrderDto,
 };
 use crate::slam::Pose2;
 
@@ -45,7 +45,10 @@ pub const KEYFRAME_EVERY: f64 = 1.0;
 /// update, so that every Jacobian of a step is taken at the step's predicted pose (the FEJ
 /// condition; docs/mrclam.md has the diagnosis behind it and the alternatives measured), and
 /// a fixed-lag smoother of [`SMOOTHER_LAG`] for the path (the filtered pose is the same without
-/// it; the smoothed path is read back as well and scored beside it).
+/// it; the smoothed path is read back as well and scored beside it), and the gate consensus
+/// (refusals of three landmarks within a second mean the pose is lost, not the names: on
+/// Dataset 6 it never fires, on an odometry that over-turns it keeps the filter from staying
+/// confident and wrong; docs/mrclam.md, *Stress*).
 pub fn default_config(initial: Pose2) -> SessionSpecDto {
     let diag =
         |a: f64, b: f64, c: f64| vec![vec![a, 0.0, 0.0], vec![0.0, b, 0.0], vec![0.0, 0.0, c]];
@@ -80,6 +83,7 @@ pub fn default_config(initial: Pose2) -> SessionSpecDto {
             lag_s: SMOOTHER_LAG,
             keyframe_every_s: Some(KEYFRAME_EVERY),
         }),
+        gate_consensus: Some(GateConsensusDto::default()),
         ..SessionSpecDto::default()
     }
 }

@@ -9,15 +9,20 @@ use crate::sessions::session::{
     Checkpoint, FleetProgress, KeyframeRecord, RobotProgress, TrajectoryPoint,
 };
 use crate::slam::filter::local_area::LocalAreaSnapshot;
-use crate::slam::{CloneRing, FilterSnapshot, FilterStats, Landmark, Provisional};
+use crate::slam::{
+    CloneRing, FilterSnapshot, FilterStats, GateRecord, Landmark, LandmarkId, Provisional,
+};
 
 /// Flag: a multi-robot session (its ordering state follows).
 const MULTI: u8 = 1;
 /// Flag: a smoother (its keyframe rings and records follow).
 const SMOOTHED: u8 = 2;
-/// Flag: the local-area mode inside an area (the area follows, last); clear in records
-/// written before the mode existed.
+/// Flag: the local-area mode inside an area (the area follows); clear in records written
+/// before the mode existed.
 const LOCAL_AREA: u8 = 4;
+/// Flag: per-robot gate records (`gate_consensus` on; they follow, last); clear in records
+/// written before the option existed and without it.
+const GATE_RECORDS: u8 = 8;
 
 /// Encodes a checkpoint without its trajectory: the store keeps trajectory points in segments
 /// written once each (see [`encode_points`]), so a checkpoint's size does not grow with the
@@ -58,6 +63,11 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
             LOCAL_AREA
         } else {
             0
+        }
+        | if filter.gate_records.is_empty() {
+            0
+        } else {
+            GATE_RECORDS
         });
     if let Some(fleet) = fleet {
         e.fleet_progress(fleet);
@@ -73,6 +83,9 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
     }
     if let Some(area) = &filter.local_area {
         e.local_area(area);
+    }
+    if !filter.gate_records.is_empty() {
+        e.gate_records(&filter.gate_records);
     }
     e.buf
 }
@@ -91,7 +104,7 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     let apply_time_total = d.duration()?;
     let apply_time_max_step = d.duration()?;
     let next_index = d.u64()?;
-    let flags = d.flags(MULTI | SMOOTHED | LOCAL_AREA)?;
+    let flags = d.flags(MULTI | SMOOTHED | LOCAL_AREA | GATE_RECORDS)?;
     let fleet = if flags & MULTI != 0 {
         Some(d.fleet_progress()?)
     } else {
@@ -109,6 +122,9 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     };
     if flags & LOCAL_AREA != 0 {
         filter.local_area = Some(Box::new(d.local_area()?));
+    }
+    if flags & GATE_RECORDS != 0 {
+        filter.gate_records = d.gate_records()?;
     }
     d.end()?;
     filter.clones = clones;
@@ -203,6 +219,24 @@ impl Enc {
         }
     }
 
+    fn gate_records(&mut self, records: &[GateRecord]) {
+        self.len(records.len());
+        for GateRecord {
+            clock,
+            refused,
+            overrides,
+        } in records
+        {
+            self.f64(*clock);
+            self.len(refused.len());
+            for (t, name) in refused {
+                self.f64(*t);
+                self.str(name);
+            }
+            self.u64(*overrides);
+        }
+    }
+
     /// The filter's part of a checkpoint: mean, covariance, landmarks, provisional features,
     /// counters (its keyframe rings go with the smoother's part).
     fn filter_state(&mut self, f: &FilterSnapshot) {
@@ -215,6 +249,7 @@ impl Enc {
             stats,
             clones: _,
             local_area: _,
+            gate_records: _,
         } = f;
         let e = self;
         e.f64s(mean);
@@ -446,7 +481,30 @@ impl Dec<'_> {
             stats,
             clones: Vec::new(),
             local_area: None,
+            gate_records: Vec::new(),
         })
+    }
+
+    fn gate_records(&mut self) -> Result<Vec<GateRecord>, DecodeError> {
+        // A record is at least its clock, length and count; a refusal its time and name length.
+        let n = self.count(20)?;
+        let mut out = Vec::with_capacity(n);
+        for _ in 0..n {
+            let clock = self.f64()?;
+            let m = self.count(12)?;
+            let mut refused = Vec::with_capacity(m);
+            for _ in 0..m {
+                let t = self.f64()?;
+                refused.push((t, LandmarkId::from(self.str()?)));
+            }
+            let overrides = self.u64()?;
+            out.push(GateRecord {
+                clock,
+                refused,
+                overrides,
+            });
+        }
+        Ok(out)
     }
 
     fn landmarks(&mut self) -> Result<Vec<Landmark>, DecodeError> {
@@ -607,6 +665,7 @@ mod tests {
                     Vec::new()
                 },
                 local_area: None,
+                gate_records: Vec::new(),
             },
             last_seq: Some(9),
             applied_seqs: (!multi).then(|| runs.clone()),
@@ -715,13 +774,32 @@ mod tests {
         assert!(decode_checkpoint(&b[..b.len() - 1]).is_err());
     }
 
+    /// A checkpoint of a session with the gate consensus rule carries each robot's refusals.
+    #[test]
+    fn gate_records_round_trip() {
+        let mut c = state(true, true);
+        c.filter.gate_records = vec![
+            GateRecord {
+                clock: 12.5,
+                refused: vec![(12.0, "L6".into()), (12.25, "tree ñ".into())],
+                overrides: 7,
+            },
+            GateRecord::default(),
+        ];
+        let b = encode_checkpoint(&c);
+        assert_eq!(decode_checkpoint(&b).expect("decodes"), c);
+        for cut in [b.len() - 1, b.len() - 9] {
+            assert!(decode_checkpoint(&b[..cut]).is_err(), "cut at {cut}");
+        }
+    }
+
     #[test]
     fn unknown_checkpoint_flags_are_refused() {
         let mut b = encode_checkpoint(&state(false, false));
         // A single robot's checkpoint ends with its flags and its two applied seq runs.
         let flags_at = b.len() - (4 + 2 * 16) - 1;
         assert_eq!(b[flags_at], 0);
-        b[flags_at] = 8;
+        b[flags_at] = 16;
         assert_eq!(decode_checkpoint(&b).unwrap_err().what, "unknown flags");
     }
 

@@ -5,7 +5,7 @@ use nalgebra::Vector2;
 use super::{matrix3, Dec, DecodeError, Enc, SPEC};
 use crate::sessions::spec::{Fleet, RobotSpec, SessionSpec};
 use crate::slam::{
-    AckermannGeometry, AssociationConfig, AssociationMode, FilterConfig, Initiation,
+    AckermannGeometry, AssociationConfig, AssociationMode, FilterConfig, GateConsensus, Initiation,
     LandmarkPolicy, Linearization, LocalAreaConfig, MotionModel, MotionNoise, OdometryCalibration,
     PrunePolicy, RobotModel, SensorModel, SensorRegion, SignatureMode, SmootherConfig, UpdateOrder,
 };
@@ -25,6 +25,10 @@ const CALIBRATION: u8 = 32;
 /// Flag: the exact local-area mode (its cell and margin follow the smoother's fields); clear
 /// in records written before the option existed, which are dense.
 const LOCAL_AREA: u8 = 16;
+/// Flag: the outlier gate's refusals weighed together (its landmark count and window follow
+/// the local-area fields); clear in records written before the option existed, which have
+/// none.
+const GATE_CONSENSUS: u8 = 64;
 
 byte_tags!(UpdateOrder, "unknown update order" { Sequential = 0, Joint = 1, Iterated = 2 });
 byte_tags!(AssociationMode, "unknown association mode" { Known = 0, Nearest = 1, Jcbb = 2 });
@@ -49,6 +53,7 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
         smoother,
         calibration,
         local_area,
+        gate_consensus,
     } = filter;
     let mut e = Enc::with_capacity(512);
     e.u8(SPEC);
@@ -89,6 +94,14 @@ pub(crate) fn encode_spec(spec: &SessionSpec, fleet: &Fleet) -> Vec<u8> {
         e.f64(*cell);
         e.opt_f64(*margin);
     }
+    if let Some(GateConsensus {
+        landmarks,
+        window_s,
+    }) = gate_consensus
+    {
+        e.u32(*landmarks);
+        e.f64(*window_s);
+    }
     e.buf
 }
 
@@ -109,6 +122,9 @@ fn flags(filter: &FilterConfig, fleet: &Fleet) -> u8 {
     }
     if filter.local_area.is_some() {
         flags |= LOCAL_AREA;
+    }
+    if filter.gate_consensus.is_some() {
+        flags |= GATE_CONSENSUS;
     }
     flags
 }
@@ -289,7 +305,9 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
     let mut landmarks = d.landmark_policy()?;
     robot.sensor.range_std_per_m = d.f64()?;
     let linearization = d.tag()?;
-    let flags = d.flags(MULTI | SMOOTHER | ON_TIME | TENTATIVE | CALIBRATION | LOCAL_AREA)?;
+    let flags = d.flags(
+        MULTI | SMOOTHER | ON_TIME | TENTATIVE | CALIBRATION | LOCAL_AREA | GATE_CONSENSUS,
+    )?;
     if flags & TENTATIVE != 0 {
         landmarks.initiation = Initiation::Tentative;
     }
@@ -325,6 +343,14 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
     } else {
         None
     };
+    let gate_consensus = if flags & GATE_CONSENSUS != 0 {
+        Some(GateConsensus {
+            landmarks: d.u32()?,
+            window_s: d.f64()?,
+        })
+    } else {
+        None
+    };
     d.end()?;
     let spec = SessionSpec {
         name,
@@ -337,6 +363,7 @@ pub(crate) fn decode_spec(buf: &[u8]) -> Result<(SessionSpec, Fleet), DecodeErro
             smoother,
             calibration,
             local_area,
+            gate_consensus,
         },
         robot,
         initial_pose,
@@ -548,6 +575,37 @@ mod tests {
         }
     }
 
+    /// The gate consensus rule is its own flag and fields, after every part before it.
+    #[test]
+    fn gate_consensus_specs_round_trip() {
+        let spec = SessionSpec {
+            name: None,
+            filter: FilterConfig {
+                update: UpdateOrder::Joint,
+                calibration: Some(OdometryCalibration::default()),
+                gate_consensus: Some(GateConsensus {
+                    landmarks: 4,
+                    window_s: 2.5,
+                }),
+                ..FilterConfig::default()
+            },
+            robot: RobotModel::default(),
+            initial_pose: Pose2::new(0.0, 1.0, 0.5),
+            initial_covariance: Matrix3::identity() * 0.01,
+        };
+        let b = encode_spec(&spec, &Fleet::default());
+        assert_eq!(decode_spec(&b).expect("decodes").0, spec);
+        let without = SessionSpec {
+            filter: FilterConfig {
+                gate_consensus: None,
+                ..spec.filter
+            },
+            ..spec.clone()
+        };
+        let plain = encode_spec(&without, &Fleet::default());
+        assert_eq!(b.len(), plain.len() + 12, "a u32 and an f64 more");
+    }
+
     /// A spec with every optional part, encoded to the exact bytes it had before the encoder
     /// was split into parts: the record format is what stores hold, so a refactor must not
     /// move a byte (a change of format is a new flag or version, never a silent shift).
@@ -588,6 +646,8 @@ mod tests {
                     cell: 12.0,
                     margin: Some(40.0),
                 }),
+                // Added after these bytes were pinned: its own test below.
+                gate_consensus: None,
             },
             robot,
             initial_pose: Pose2::new(1.0, 2.0, 0.5),

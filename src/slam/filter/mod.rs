@@ -56,6 +56,7 @@
 //! step that runs them in order.
 
 mod augment;
+mod consensus;
 mod input;
 pub(crate) mod jacobian;
 mod keyframes;
@@ -77,6 +78,7 @@ use super::measurement::Observation;
 use super::motion::Control;
 use super::state::GaussianState;
 
+pub use consensus::GateRecord;
 pub use input::{
     is_valid_landmark_name, InputError, RobotSighting, MAX_LANDMARK_NAME_CHARS, MAX_MEASUREMENT,
 };
@@ -131,6 +133,9 @@ pub struct EkfSlam {
     area: Option<Box<local_area::LocalArea>>,
     /// Areas entered so far (the local-area mode's global updates, plus its first entry).
     area_changes: u64,
+    /// Per robot, its recent gate refusals, with [`GateConsensus`](super::config::GateConsensus)
+    /// on; empty without it.
+    gate_records: Vec<GateRecord>,
 }
 
 impl EkfSlam {
@@ -184,6 +189,10 @@ impl EkfSlam {
             Vec::new()
         };
         let state = GaussianState::new(mean, &p);
+        let gate_records = match config.gate_consensus {
+            Some(_) => vec![GateRecord::default(); robots.len()],
+            None => Vec::new(),
+        };
         let g = config.association.outlier_gate;
         let outlier_threshold = [
             0.0,
@@ -206,6 +215,7 @@ impl EkfSlam {
             refused_non_finite: false,
             area: None,
             area_changes: 0,
+            gate_records,
         }
     }
 
@@ -380,6 +390,7 @@ impl EkfSlam {
     ) -> StepReport {
         self.refused_non_finite = false;
         if let Some(u) = control {
+            self.gate_clock(r, u.dt());
             // Only a numerical overflow (absurd noise settings) can refuse a validated control;
             // the step then keeps its sightings and counts the refusal instead of panicking.
             let g = self.area.is_some().then(|| {
@@ -523,6 +534,14 @@ impl EkfSlam {
                     accepted_idx.push(i);
                 }
             }
+        }
+        for i in self.gate_overrides(r, obs, outcomes, accepted.len()) {
+            let slot = plan
+                .iter()
+                .find_map(|&(k, slot)| (k == i).then_some(slot).flatten())
+                .expect("a refused sighting was matched");
+            accepted.push(Matched { slot, obs: &obs[i] });
+            accepted_idx.push(i);
         }
         if accepted.is_empty() {
             return None;

@@ -30,6 +30,7 @@ impl EkfSlam {
             stats: self.stats.clone(),
             clones: self.clones.clone(),
             local_area: self.area.as_ref().map(|a| Box::new(a.to_snapshot())),
+            gate_records: self.gate_records.clone(),
         }
     }
 
@@ -85,6 +86,13 @@ impl EkfSlam {
             return Err(SnapshotError::Clones);
         }
         f.clones = snap.clones;
+        // A snapshot taken before the rule existed (or without it) starts the records afresh.
+        if !snap.gate_records.is_empty() {
+            if snap.gate_records.len() != f.gate_records.len() {
+                return Err(SnapshotError::Robots);
+            }
+            f.gate_records = snap.gate_records;
+        }
         if let Some(area) = snap.local_area {
             let (active, slots) = (f.state.dim(), f.landmarks.len());
             let layout = (f.layout.landmarks_start(), f.layout.landmark_dim());
@@ -121,6 +129,10 @@ pub struct FilterSnapshot {
     /// [`EkfSlam::dense`]`().snapshot()`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub local_area: Option<Box<super::local_area::LocalAreaSnapshot>>,
+    /// Per robot, its recent gate refusals (empty without
+    /// [`GateConsensus`](crate::slam::config::GateConsensus)).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub gate_records: Vec<super::GateRecord>,
 }
 
 /// Why a [`FilterSnapshot`] cannot be restored with a configuration.
