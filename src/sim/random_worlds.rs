@@ -824,6 +824,19 @@ mod tests {
         }
     }
 
+    /// JCBB with the session defaults passes as many of seeds 1–8 as its joint gate allows:
+    /// measured 5 (seeds 3, 7 and 8 fail), against 4 when the joint gate did not carry the
+    /// clutter-aware widening of its pairings' individual gates (a pairing accepted
+    /// individually past the fixed gate was then dropped as ambiguous when it was the scan's
+    /// only one).
+    #[test]
+    fn jcbb_passes_five_of_the_first_eight_worlds() {
+        let seeds: Vec<u64> = (1..=8).collect();
+        let results = evaluate_all(&WorldSpec::default(), &seeds, AssociationMode::Jcbb);
+        let passed = results.iter().filter(|w| w.passes()).count();
+        assert!(passed >= 5, "{}", summary(&results));
+    }
+
     /// The diagnosis reads the answer key: without clutter it counts no clutter anywhere, and
     /// seed 41 (nearest, the session defaults) no longer closes its loop wrongly
     /// (docs/association.md, class 2): the landmark first seen where the path has drifted,

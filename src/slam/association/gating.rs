@@ -21,6 +21,8 @@ pub(super) struct Pair {
     pub(super) d2: f64,
     /// Negative log-likelihood used for the assignment.
     pub(super) cost: f64,
+    /// The match gate this pair passed ([`Thresholds::match_gate`]).
+    pub(super) gate: f64,
 }
 
 /// Compact measurement model of one candidate: predicted sighting and Jacobians at the current
@@ -355,12 +357,14 @@ fn distances(
             near.push((cand.slot, d2));
         }
         let planar = matches!(ch, Factor::Planar(_));
-        if d2 <= thresholds.match_gate(*logdet, cand.z[0], planar) {
+        let gate = thresholds.match_gate(*logdet, cand.z[0], planar);
+        if d2 <= gate {
             matches.push(Pair {
                 cand: c,
                 slot: cand.slot,
                 d2,
                 cost: d2 + logdet,
+                gate,
             });
         }
     }

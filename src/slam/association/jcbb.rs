@@ -107,6 +107,8 @@ pub(super) fn jcbb(
         l: Vec::new(),
         y: Vec::new(),
         d2: vec![0.0],
+        slack: vec![0.0],
+        match_t: chi2::quantile(f.config().association.match_gate, 2),
         best: vec![None; m],
         best_pairs: 0,
         best_d2: f64::INFINITY,
@@ -204,6 +206,11 @@ pub(super) struct Jcbb<'a> {
     pub(super) y: Vec<f64>,
     /// Joint Mahalanobis distance after each pairing of the path (`d2[0] = 0`).
     pub(super) d2: Vec<f64>,
+    /// The path's summed widening of the individual gates over the fixed one, after each
+    /// pairing (`slack[0] = 0`).
+    pub(super) slack: Vec<f64>,
+    /// `χ²(match_gate, 2)`: the fixed individual gate.
+    pub(super) match_t: f64,
     pub(super) best: Vec<Option<usize>>,
     pub(super) best_pairs: usize,
     pub(super) best_d2: f64,
@@ -338,7 +345,8 @@ impl Jcbb<'_> {
         true
     }
 
-    /// `χ²(match_gate, 2p)`.
+    /// `χ²(match_gate, 2p)`, the joint gate of `p` pairings at the fixed individual gate (the
+    /// path's [`Jcbb::slack`] is added to it).
     fn threshold(&mut self, p: usize) -> f64 {
         while self.thresholds.len() <= p {
             let q = self.thresholds.len();
@@ -348,7 +356,8 @@ impl Jcbb<'_> {
     }
 
     /// Pairs sighting `level` with candidate `c` on the path if the joint hypothesis of
-    /// `pairs` pairings stays compatible; says whether it did. Out of budget: sets `exhausted`
+    /// `pairs` pairings stays compatible (its joint distance within `χ²(match_gate, 2·pairs)`
+    /// plus the widening of its pairings' individual gates); says whether it did. Out of budget: sets `exhausted`
     /// and pairs nothing.
     // Index loops: the arithmetic is a packed Cholesky factor's, row by row.
     #[allow(clippy::needless_range_loop)]
@@ -358,7 +367,18 @@ impl Jcbb<'_> {
             self.exhausted = true;
             return false;
         }
-        let threshold = self.threshold(pairs);
+        // Each pairing brings the widening its individual gate was given (the clutter-aware
+        // gate, `Thresholds::match_gate`) to the joint one: a pairing individually compatible
+        // only past the fixed gate could otherwise never be part of a hypothesis of its own.
+        let widening = self
+            .matches
+            .get(level)
+            .into_iter()
+            .flatten()
+            .find(|pr| pr.cand == c)
+            .map_or(0.0, |pr| (pr.gate - self.match_t).max(0.0));
+        let slack = self.slack[p] + widening;
+        let threshold = self.threshold(pairs) + slack;
         let cand = &self.cands[c];
         let a = self.rows[c]
             .as_ref()
@@ -443,6 +463,7 @@ impl Jcbb<'_> {
         }
         self.y.extend_from_slice(&ys[..kz]);
         self.d2.push(d2);
+        self.slack.push(slack);
         self.path.push((level, c));
         self.on_path[c] = true;
         self.hyp[level] = Some(cand.slot);
@@ -457,6 +478,7 @@ impl Jcbb<'_> {
         self.l.truncate(q * (q + 1) / 2);
         self.y.truncate(q);
         self.d2.pop();
+        self.slack.pop();
         self.on_path[c] = false;
         self.hyp[level] = None;
     }

@@ -21,7 +21,9 @@
 //! **JCBB.** Branch and bound over the sightings: each is paired with an individually compatible
 //! landmark or left unpaired; a hypothesis survives only while its *joint* innovation
 //! `νᵀ C⁻¹ ν` (C the full stacked innovation covariance, with every landmark-landmark and
-//! robot-landmark cross term) passes `χ²(match_gate, 2·pairs)`. The hypothesis with the most
+//! robot-landmark cross term) passes `χ²(match_gate, 2·pairs)`, plus, with the clutter-aware
+//! gate (tentative initiation), the amount by which each pairing's individual gate was widened
+//! past the fixed one. The hypothesis with the most
 //! pairings wins, ties broken by the smaller joint distance. The joint distance is kept
 //! incrementally along the search path: pairing one more sighting adds two rows to the Cholesky
 //! factor of C, O(p²) for a hypothesis of p pairings instead of O(p³) for a fresh factorisation.

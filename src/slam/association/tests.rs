@@ -156,6 +156,7 @@ fn one_pair_each(cands: &[Candidate]) -> Vec<Vec<Pair>> {
                 slot: cands[c].slot,
                 d2: 0.0,
                 cost: 0.0,
+                gate: 0.0,
             }]
         })
         .collect()
@@ -261,6 +262,45 @@ fn jcbb_decides_ordinary_scans_as_the_full_search() {
     // And the step applies them.
     let rep = f.step(0, None, &obs, &[]).unwrap();
     assert_eq!(rep.outcomes[30].status, SightingStatus::Created);
+}
+
+/// A pairing individually compatible only past the fixed gate (the clutter-aware gate widened
+/// its own) is jointly compatible on its own within the same widening, and not without it.
+#[test]
+fn jcbb_joint_gate_carries_the_individual_widening() {
+    let f = grid(1, 1.0, AssociationMode::Jcbb);
+    let mut obs = perfect(&f);
+    let cands = candidates(&f, 0, 1e9, None);
+    let match_t = chi2::quantile(0.99, 2);
+    // Push the sighting out in range until its d² is past the fixed gate (by a fifth).
+    let unnamed = [0usize];
+    let d2_of = |o: &Observation| {
+        let (ch, _) = cands[0].gate.as_ref().unwrap();
+        ch.d2(&innovation(&cands[0], o), || 0.0)
+    };
+    let mut k = 0.0;
+    while d2_of(&obs[0]) <= 1.2 * match_t {
+        k += 1.0;
+        obs[0].range = perfect(&f)[0].range + 0.001 * k;
+    }
+    let d2 = d2_of(&obs[0]);
+    assert!(d2 > match_t && d2 < 1.5 * match_t, "{d2}");
+    for (gate, compatible) in [(1.5 * match_t, true), (match_t, false)] {
+        let matches = vec![vec![Pair {
+            cand: 0,
+            slot: cands[0].slot,
+            d2,
+            cost: d2,
+            gate,
+        }]];
+        let rows = joint_rows(&f, 0, &matches, &cands);
+        let mut budget = unlimited();
+        let mut search = search_for(&f, &obs, &unnamed, &cands, &rows, &mut budget);
+        search.matches = &matches;
+        search.match_gate = 0.99;
+        search.match_t = match_t;
+        assert_eq!(search.extend(0, 0, 1), compatible, "gate {gate}, d² {d2}");
+    }
 }
 
 /// The joint distance of a hypothesis from a fresh factorisation of the whole stacked
@@ -375,6 +415,8 @@ fn search_for<'a>(
         l: Vec::new(),
         y: Vec::new(),
         d2: vec![0.0],
+        slack: vec![0.0],
+        match_t: 1.0,
         best: Vec::new(),
         best_pairs: 0,
         best_d2: f64::INFINITY,
