@@ -83,6 +83,23 @@ pub struct WorldSpec {
     pub miss_prob: f64,
     /// Standard deviation of the start pose the filter is given, on x and y \[m\] and θ \[rad\].
     pub start_std: f64,
+    /// How true and map landmarks are paired for scoring.
+    pub matching: Matching,
+}
+
+/// How [`score_map`] pairs true landmarks with map landmarks (one to one, within
+/// [`MATCH_RADIUS`] either way).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Matching {
+    /// Closest pairs first (the issue's wording: each true landmark takes its closest map
+    /// landmark). Where two landmarks closer than the map's displacement both have a name,
+    /// one truth may take the other's name and leave its own name spurious.
+    #[default]
+    Closest,
+    /// As many pairs as possible, then the smallest total distance (an optimal assignment): a
+    /// map that has every landmark once, displaced, has no spurious landmark.
+    Maximal,
 }
 
 impl Default for WorldSpec {
@@ -101,6 +118,7 @@ impl Default for WorldSpec {
             clutter_rate: 1.0,
             miss_prob: 0.05,
             start_std: 0.01,
+            matching: Matching::Closest,
         }
     }
 }
@@ -240,12 +258,13 @@ pub fn evaluate(
         AssociationMode::Known,
         scenario.filter_config(AssociationMode::Known),
     );
-    let known = run_filter(&run, known_config, start_cov, true);
+    let known = run_filter(&run, known_config, start_cov, true, spec.matching);
     let unknown = run_filter(
         &run,
         configure(mode, scenario.filter_config(mode)),
         start_cov,
         false,
+        spec.matching,
     );
     let missed = known
         .matches
@@ -275,12 +294,14 @@ pub(crate) fn confirmed_map(f: &EkfSlam) -> Vec<MapLandmark> {
 }
 
 /// Runs a filter over `run` (named sightings of true landmarks only when `known`; every
-/// sighting, clutter included, anonymous otherwise) from the true start pose, and scores it.
+/// sighting, clutter included, anonymous otherwise) from the true start pose, and scores it
+/// under `matching`.
 pub fn run_filter(
     run: &Run,
     config: FilterConfig,
     start_cov: Matrix3<f64>,
     known: bool,
+    matching: Matching,
 ) -> MapScore {
     let robot = run.config.robot_model();
     let mut f = EkfSlam::new(config, &[(robot, run.initial, start_cov)]);
@@ -295,7 +316,7 @@ pub fn run_filter(
     }
     let n = run.steps.len().max(1) as f64;
     let landmarks = confirmed_map(&f);
-    let mut score = score_map(&run.world, &landmarks, |slot, truth| {
+    let mut score = score_map(&run.world, &landmarks, matching, |slot, truth| {
         f.landmark_nees(slot, truth)
     });
     score.pose_nees = nees / n;
@@ -312,12 +333,13 @@ pub struct MapLandmark {
     pub slot: usize,
 }
 
-/// Matches `landmarks` one to one with `world`'s (closest pairs first, within
-/// [`MATCH_RADIUS`]) and scores the map; `nees(slot, truth)` is a landmark's Mahalanobis d²
-/// of the truth under its marginal.
+/// Matches `landmarks` one to one with `world`'s (within [`MATCH_RADIUS`], by `matching`)
+/// and scores the map; `nees(slot, truth)` is a landmark's Mahalanobis d² of the truth under
+/// its marginal.
 pub fn score_map(
     world: &World,
     landmarks: &[MapLandmark],
+    matching: Matching,
     nees: impl Fn(usize, &Vector2<f64>) -> f64,
 ) -> MapScore {
     let truths: Vec<Vector2<f64>> = world.landmarks.iter().map(|l| l.position()).collect();
@@ -330,17 +352,28 @@ pub fn score_map(
             }
         }
     }
-    pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let (mut truth_taken, mut map_taken) =
-        (vec![false; truths.len()], vec![false; landmarks.len()]);
-    let mut matched = Vec::new();
-    for (_, t, m) in pairs {
-        if !truth_taken[t] && !map_taken[m] {
-            truth_taken[t] = true;
-            map_taken[m] = true;
-            matched.push((t, m));
+    let matched = match matching {
+        Matching::Closest => closest_first(truths.len(), landmarks.len(), pairs),
+        Matching::Maximal => {
+            let triples: Vec<(usize, usize, f64)> =
+                pairs.iter().map(|&(d, t, m)| (t, m, d)).collect();
+            let (chosen, _) = crate::slam::association::optimal_assignment(
+                truths.len(),
+                &triples,
+                MATCH_RADIUS,
+                &mut crate::slam::association::Budget::new(u64::MAX),
+            );
+            let mut matched: Vec<(usize, usize)> = chosen
+                .iter()
+                .enumerate()
+                .filter_map(|(t, m)| m.map(|m| (t, m)))
+                .collect();
+            // In the order closest-first lists them (the order of the matches is reported).
+            let d = |&(t, m): &(usize, usize)| (landmarks[m].position - truths[t]).norm();
+            matched.sort_by(|a, b| d(a).total_cmp(&d(b)));
+            matched
         }
-    }
+    };
     let gate = crate::slam::chi2::quantile(0.95, 2);
     let pairs: Vec<(Vector2<f64>, Vector2<f64>)> = matched
         .iter()
@@ -365,6 +398,25 @@ pub fn score_map(
             .map(|&(t, m)| (t, landmarks[m].slot))
             .collect(),
     }
+}
+
+/// Closest `(distance, truth, map)` pairs first, each truth and map landmark at most once.
+fn closest_first(
+    truths: usize,
+    landmarks: usize,
+    mut pairs: Vec<(f64, usize, usize)>,
+) -> Vec<(usize, usize)> {
+    pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (mut truth_taken, mut map_taken) = (vec![false; truths], vec![false; landmarks]);
+    let mut matched = Vec::new();
+    for (_, t, m) in pairs {
+        if !truth_taken[t] && !map_taken[m] {
+            truth_taken[t] = true;
+            map_taken[m] = true;
+            matched.push((t, m));
+        }
+    }
+    matched
 }
 
 /// The distance between the two closest true landmarks [m].
@@ -458,6 +510,11 @@ pub struct RandomWorldsArgs {
     /// Apply `--update-order` to the known run as well.
     #[arg(long)]
     pub update_order_known: bool,
+    /// How true and map landmarks are paired for scoring: `closest` (closest pairs first, the
+    /// issue's wording) or `maximal` (as many pairs as possible, then the smallest total
+    /// distance).
+    #[arg(long, default_value = "closest")]
+    pub matching: String,
 }
 
 /// The configuration the levers of `args` make of a scenario's matched one (the unknown runs'
@@ -551,14 +608,20 @@ fn levers(
 /// returns the report.
 pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
     let d = WorldSpec::default();
+    let matching = match args.matching.as_str() {
+        "closest" => Matching::Closest,
+        "maximal" => Matching::Maximal,
+        other => return Err(format!("--matching {other}: expected closest or maximal")),
+    };
     let spec = WorldSpec {
         clutter_rate: args.clutter.unwrap_or(d.clutter_rate),
         miss_prob: args.miss.unwrap_or(d.miss_prob),
+        matching,
         ..d
     };
     let mut out = format!(
         "random worlds: {} landmarks in a {:.0} m square, {:.0} m circle of {} steps, clutter {}/scan, \
-         miss {:.0} %, {:.0}° fov, {} m range; scored raw in the start frame\n",
+         miss {:.0} %, {:.0}° fov, {} m range; scored raw in the start frame ({} matching)\n",
         spec.landmarks,
         2.0 * spec.half_extent,
         spec.radius,
@@ -567,6 +630,7 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
         100.0 * spec.miss_prob,
         spec.fov.to_degrees(),
         spec.max_range,
+        args.matching,
     );
     let configure = levers(args)?;
     for name in &args.mode {
@@ -664,12 +728,12 @@ fn diagnosis_lines(
     configure: &(dyn Fn(AssociationMode, FilterConfig) -> FilterConfig + Sync),
 ) -> String {
     let mut out = String::from(
-        "    seed  pass  wrong first@step/err/apart  clut→  →clut  dbl  amb  rm dbl/real/clut  spur clut/dbl/off  worst pose [m]@step\n",
+        "    seed  pass  wrong first@step/err/apart  clut→  →clut  dbl  amb  rm dbl/real/clut  spur clut/dbl/swap/off  worst pose [m]@step\n",
     );
     for r in results {
         let d = diagnose(spec, r.seed, mode, configure);
         out.push_str(&format!(
-            "{:>8}  {:>4}  {:>5} {:>20}  {:>5}  {:>5}  {:>3}  {:>3}  {:>4} {:>4} {:>4}  {:>6} {:>4} {:>4}  {:>6.2}@{}\n",
+            "{:>8}  {:>4}  {:>5} {:>20}  {:>5}  {:>5}  {:>3}  {:>3}  {:>4} {:>4} {:>4}  {:>6} {:>4} {:>4} {:>4}  {:>6.2}@{}\n",
             r.seed,
             if r.passes() { "yes" } else { "no" },
             d.wrong,
@@ -683,6 +747,7 @@ fn diagnosis_lines(
             d.removed_clutter,
             d.spurious_clutter,
             d.spurious_double,
+            d.spurious_swapped,
             d.spurious_displaced,
             d.worst_pose.0,
             d.worst_pose.1,
@@ -758,13 +823,39 @@ mod tests {
             lm(10.0, 11.5, 2),
             lm(1.3, 0.0, 3),
         ];
-        let s = score_map(&world, &map, |slot, _| if slot == 1 { 1.0 } else { 9.0 });
+        let s = score_map(&world, &map, Matching::Closest, |slot, _| {
+            if slot == 1 {
+                1.0
+            } else {
+                9.0
+            }
+        });
         assert_eq!(s.matched, 2);
         assert_eq!(s.spurious, 2);
         assert_eq!(s.matches, vec![(0, 1), (1, 3)]);
         let rmse = ((0.05f64.powi(2) + 0.3f64.powi(2)) / 2.0).sqrt();
         assert!((s.rmse_raw - rmse).abs() < 1e-12, "{}", s.rmse_raw);
         assert!((s.in_ellipse - 0.5).abs() < 1e-12);
+    }
+
+    /// Two neighbours 0.8 m apart, both mapped 0.6 m off in the same direction: closest pairs
+    /// first give the left truth the right one's name (0.2 m) and leave the left name
+    /// spurious; the maximal matching pairs each with its own name.
+    #[test]
+    fn maximal_matching_pairs_a_displaced_pair_with_its_own_names() {
+        let world = World::from_points(&[(0.0, 0.0), (0.8, 0.0)], 0);
+        let map = [lm(-0.6, 0.0, 0), lm(0.2, 0.0, 1)];
+        let closest = score_map(&world, &map, Matching::Closest, |_, _| 0.0);
+        assert_eq!((closest.matched, closest.spurious), (1, 1));
+        assert_eq!(closest.matches, vec![(0, 1)]);
+        let maximal = score_map(&world, &map, Matching::Maximal, |_, _| 0.0);
+        assert_eq!((maximal.matched, maximal.spurious), (2, 0));
+        assert_eq!(maximal.matches, vec![(0, 0), (1, 1)]);
+        assert!(
+            (maximal.rmse_raw - 0.6).abs() < 1e-12,
+            "{}",
+            maximal.rmse_raw
+        );
     }
 
     /// The raw RMSE sees a rotated map; the aligned one does not.
@@ -778,7 +869,7 @@ mod tests {
             .enumerate()
             .map(|(i, &(x, y))| lm(th.cos() * x - th.sin() * y, th.sin() * x + th.cos() * y, i))
             .collect();
-        let s = score_map(&world, &map, |_, _| 0.0);
+        let s = score_map(&world, &map, Matching::Closest, |_, _| 0.0);
         assert_eq!(s.matched, 4);
         assert!(s.rmse_raw > 0.1, "{}", s.rmse_raw);
         assert!(s.rmse_aligned < 1e-9, "{}", s.rmse_aligned);
@@ -859,7 +950,11 @@ mod tests {
                 .is_none_or(|(step, _, apart)| step > 350 && apart < 0.5),
             "{d:?}"
         );
-        assert_eq!(d.spurious_displaced + d.spurious_double, 0, "{d:?}");
+        assert_eq!(
+            d.spurious_displaced + d.spurious_double + d.spurious_swapped,
+            0,
+            "{d:?}"
+        );
         let tentative = defaults;
         let clean = WorldSpec {
             clutter_rate: 0.0,

@@ -44,8 +44,12 @@ pub struct Diagnosis {
     pub worst_pose: (f64, usize),
     /// Spurious map landmarks started by clutter.
     pub spurious_clutter: usize,
-    /// Spurious map landmarks whose landmark is matched to another name.
+    /// Spurious map landmarks whose landmark is matched to another name of it.
     pub spurious_double: usize,
+    /// Spurious map landmarks whose landmark is matched to a name another landmark started:
+    /// two neighbours both named, displaced so that the matching gave one truth the other's
+    /// name (with [`super::Matching::Closest`]).
+    pub spurious_swapped: usize,
     /// Spurious map landmarks whose landmark is not matched: more than the match radius off.
     pub spurious_displaced: usize,
 }
@@ -123,7 +127,9 @@ pub fn diagnose(
         }
     }
     let landmarks = super::confirmed_map(&f);
-    let score = score_map(&run.world, &landmarks, |slot, t| f.landmark_nees(slot, t));
+    let score = score_map(&run.world, &landmarks, spec.matching, |slot, t| {
+        f.landmark_nees(slot, t)
+    });
     let matched_slots: Vec<usize> = score.matches.iter().map(|&(_, s)| s).collect();
     for lm in &landmarks {
         if matched_slots.contains(&lm.slot) {
@@ -134,10 +140,13 @@ pub fn diagnose(
             None => d.spurious_clutter += 1,
             Some(t) => {
                 let index = run.world.landmarks.iter().position(|l| l.id == t);
-                if index.is_some_and(|i| score.matches.iter().any(|&(ti, _)| ti == i)) {
-                    d.spurious_double += 1;
-                } else {
-                    d.spurious_displaced += 1;
+                let taker = index
+                    .and_then(|i| score.matches.iter().find(|&&(ti, _)| ti == i))
+                    .map(|&(_, slot)| born.get(&f.landmarks()[slot].id).cloned().flatten());
+                match taker {
+                    None => d.spurious_displaced += 1,
+                    Some(b) if b.as_deref() == Some(t.as_str()) => d.spurious_double += 1,
+                    Some(_) => d.spurious_swapped += 1,
                 }
             }
         }
