@@ -473,6 +473,10 @@ pub struct RandomWorldsArgs {
     /// Steps per row of `--trace`.
     #[arg(long, default_value_t = 10)]
     pub trace_every: usize,
+    /// With `--trace-every 1`: also print every sighting of these true landmarks (`L23`;
+    /// repeat or comma-separate), whatever association did with it.
+    #[arg(long, value_delimiter = ',')]
+    pub follow: Vec<String>,
     /// Where new features wait for confirmation (`provisional`, `tentative`); the session
     /// default when not given.
     #[arg(long)]
@@ -647,6 +651,7 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
                 mode,
                 configure,
                 args.trace_every.max(1),
+                &args.follow,
             ));
             continue;
         }

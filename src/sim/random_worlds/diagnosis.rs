@@ -155,13 +155,16 @@ pub fn diagnose(
 }
 
 /// World `seed` step by step, every `every` steps: the known and unknown runs' position
-/// errors and σ, and what the unknown run's association did with the scan since the last row.
+/// errors and σ, and what the unknown run's association did with the scan since the last row;
+/// with `every` 1, also every sighting of the true landmarks `follow` (by world name), however
+/// it went.
 pub fn trace(
     spec: &WorldSpec,
     seed: u64,
     mode: AssociationMode,
     configure: impl Fn(AssociationMode, FilterConfig) -> FilterConfig,
     every: usize,
+    follow: &[String],
 ) -> String {
     let scenario = spec.scenario(seed);
     let run = scenario.run();
@@ -215,6 +218,9 @@ pub fn trace(
                     counts.wrong += 1;
                     bad = true;
                 }
+            }
+            if s.truth.as_ref().is_some_and(|t| follow.contains(t)) {
+                bad = true;
             }
             if bad {
                 events.push_str(&sighting_event(&before, &born, s, o));
