@@ -182,9 +182,10 @@ pub(super) struct Jcbb<'a> {
     pub(super) unnamed: &'a [usize],
     /// Per sighting, its gated pairs.
     pub(super) matches: &'a [Vec<Pair>],
-    /// Per sighting the search has reached, (candidate, d²) in increasing d² (stable: ties
-    /// by slot); sorted when the search first reaches the sighting.
-    pub(super) per_obs: Vec<Vec<(usize, f64)>>,
+    /// Per sighting the search has reached, (candidate, d², how far its individual gate was
+    /// widened past the fixed one) in increasing d² (stable: ties by slot); sorted when the
+    /// search first reaches the sighting.
+    pub(super) per_obs: Vec<Vec<(usize, f64, f64)>>,
     pub(super) cands: &'a [Candidate],
     pub(super) rows: &'a [Option<JointRow>],
     /// Rows of `H` per pairing: 2, or 3 with the signature as state.
@@ -259,12 +260,12 @@ impl Jcbb<'_> {
                 fr.paired = false;
             }
             while fr.next < self.per_obs[fr.level].len() && !self.exhausted {
-                let (c, _) = self.per_obs[fr.level][fr.next];
+                let (c, _, widening) = self.per_obs[fr.level][fr.next];
                 fr.next += 1;
                 if self.on_path[c] {
                     continue;
                 }
-                if self.extend(fr.level, c, fr.pairs + 1) {
+                if self.extend(fr.level, c, fr.pairs + 1, widening) {
                     fr.paired = true;
                     call = Some((fr.level + 1, fr.pairs + 1));
                     break;
@@ -339,7 +340,11 @@ impl Jcbb<'_> {
             self.exhausted = true;
             return false;
         }
-        let mut list: Vec<(usize, f64)> = ps.iter().map(|p| (p.cand, p.d2)).collect();
+        let match_t = self.match_t;
+        let mut list: Vec<(usize, f64, f64)> = ps
+            .iter()
+            .map(|p| (p.cand, p.d2, (p.gate - match_t).max(0.0)))
+            .collect();
         list.sort_by(|a, b| a.1.total_cmp(&b.1));
         self.per_obs[level] = list;
         true
@@ -355,13 +360,14 @@ impl Jcbb<'_> {
         self.thresholds[p]
     }
 
-    /// Pairs sighting `level` with candidate `c` on the path if the joint hypothesis of
-    /// `pairs` pairings stays compatible (its joint distance within `χ²(match_gate, 2·pairs)`
-    /// plus the widening of its pairings' individual gates); says whether it did. Out of budget: sets `exhausted`
+    /// Pairs sighting `level` with candidate `c`, whose individual gate was widened by
+    /// `widening` past the fixed one, on the path if the joint hypothesis of `pairs` pairings
+    /// stays compatible (its joint distance within `χ²(match_gate, 2·pairs)` plus the widening
+    /// of its pairings' individual gates); says whether it did. Out of budget: sets `exhausted`
     /// and pairs nothing.
     // Index loops: the arithmetic is a packed Cholesky factor's, row by row.
     #[allow(clippy::needless_range_loop)]
-    pub(super) fn extend(&mut self, level: usize, c: usize, pairs: usize) -> bool {
+    pub(super) fn extend(&mut self, level: usize, c: usize, pairs: usize, widening: f64) -> bool {
         let p = self.path.len();
         if !self.budget.spend(extension_cost(p)) {
             self.exhausted = true;
@@ -370,13 +376,6 @@ impl Jcbb<'_> {
         // Each pairing brings the widening its individual gate was given (the clutter-aware
         // gate, `Thresholds::match_gate`) to the joint one: a pairing individually compatible
         // only past the fixed gate could otherwise never be part of a hypothesis of its own.
-        let widening = self
-            .matches
-            .get(level)
-            .into_iter()
-            .flatten()
-            .find(|pr| pr.cand == c)
-            .map_or(0.0, |pr| (pr.gate - self.match_t).max(0.0));
         let slack = self.slack[p] + widening;
         let threshold = self.threshold(pairs) + slack;
         let cand = &self.cands[c];

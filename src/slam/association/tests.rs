@@ -293,13 +293,10 @@ fn jcbb_joint_gate_carries_the_individual_widening() {
             cost: d2,
             gate,
         }]];
-        let rows = joint_rows(&f, 0, &matches, &cands);
-        let mut budget = unlimited();
-        let mut search = search_for(&f, &obs, &unnamed, &cands, &rows, &mut budget);
-        search.matches = &matches;
-        search.match_gate = 0.99;
-        search.match_t = match_t;
-        assert_eq!(search.extend(0, 0, 1), compatible, "gate {gate}, d² {d2}");
+        let (chosen, undecided) = jcbb(&f, 0, &obs, &unnamed, &matches, &cands, &mut unlimited());
+        assert_eq!(undecided, vec![false]);
+        let expected = compatible.then_some(cands[0].slot);
+        assert_eq!(chosen, vec![expected], "gate {gate}, d² {d2}");
     }
 }
 
@@ -368,7 +365,7 @@ fn incremental_joint_distance_is_the_direct_one() {
     let mut hyp = Vec::new();
     for i in 0..obs.len() {
         let c = (i * 5) % cands.len();
-        assert!(search.extend(i, c, i + 1));
+        assert!(search.extend(i, c, i + 1, 0.0));
         hyp.push((i, c));
         let direct = joint_d2_direct(&f, &cands, &obs, &hyp);
         let inc = *search.d2.last().unwrap();
@@ -472,7 +469,7 @@ fn jcbb_linearises_as_the_gate_with_first_estimates() {
     for (c, cand) in cands.iter().enumerate() {
         let mut budget = unlimited();
         let mut search = search_for(&f, &obs, &unnamed, &cands, &rows, &mut budget);
-        assert!(search.extend(c, c, 1));
+        assert!(search.extend(c, c, 1, 0.0));
         let joint = search.d2[1];
         let (factor, _) = cand.gate.as_ref().expect("positive definite");
         let gate = factor.d2(&innovation(cand, &obs[c]), || 0.0);
@@ -551,7 +548,7 @@ fn jcbb_joint_distance_has_the_signature_row() {
     let mut stack = crate::slam::filter::jacobian::Stacked::default();
     for (i, o) in obs.iter().enumerate() {
         let c = (i * 5) % cands.len();
-        assert!(search.extend(i, c, i + 1));
+        assert!(search.extend(i, c, i + 1, 0.0));
         let lin = f.linearize(0, cands[c].slot).unwrap();
         let ds = lin.signature_innovation(o, f.state().mean());
         stack.push(&lin, lin.innovation(o), ds);
