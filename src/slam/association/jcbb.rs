@@ -107,6 +107,8 @@ pub(super) fn jcbb(
         l: Vec::new(),
         y: Vec::new(),
         d2: vec![0.0],
+        slack: vec![0.0],
+        match_t: chi2::quantile(f.config().association.match_gate, 2),
         best: vec![None; m],
         best_pairs: 0,
         best_d2: f64::INFINITY,
@@ -180,9 +182,10 @@ pub(super) struct Jcbb<'a> {
     pub(super) unnamed: &'a [usize],
     /// Per sighting, its gated pairs.
     pub(super) matches: &'a [Vec<Pair>],
-    /// Per sighting the search has reached, (candidate, d²) in increasing d² (stable: ties
-    /// by slot); sorted when the search first reaches the sighting.
-    pub(super) per_obs: Vec<Vec<(usize, f64)>>,
+    /// Per sighting the search has reached, (candidate, d², how far its individual gate was
+    /// widened past the fixed one) in increasing d² (stable: ties by slot); sorted when the
+    /// search first reaches the sighting.
+    pub(super) per_obs: Vec<Vec<(usize, f64, f64)>>,
     pub(super) cands: &'a [Candidate],
     pub(super) rows: &'a [Option<JointRow>],
     /// Rows of `H` per pairing: 2, or 3 with the signature as state.
@@ -204,6 +207,11 @@ pub(super) struct Jcbb<'a> {
     pub(super) y: Vec<f64>,
     /// Joint Mahalanobis distance after each pairing of the path (`d2[0] = 0`).
     pub(super) d2: Vec<f64>,
+    /// The path's summed widening of the individual gates over the fixed one, after each
+    /// pairing (`slack[0] = 0`).
+    pub(super) slack: Vec<f64>,
+    /// `χ²(match_gate, 2)`: the fixed individual gate.
+    pub(super) match_t: f64,
     pub(super) best: Vec<Option<usize>>,
     pub(super) best_pairs: usize,
     pub(super) best_d2: f64,
@@ -252,12 +260,12 @@ impl Jcbb<'_> {
                 fr.paired = false;
             }
             while fr.next < self.per_obs[fr.level].len() && !self.exhausted {
-                let (c, _) = self.per_obs[fr.level][fr.next];
+                let (c, _, widening) = self.per_obs[fr.level][fr.next];
                 fr.next += 1;
                 if self.on_path[c] {
                     continue;
                 }
-                if self.extend(fr.level, c, fr.pairs + 1) {
+                if self.extend(fr.level, c, fr.pairs + 1, widening) {
                     fr.paired = true;
                     call = Some((fr.level + 1, fr.pairs + 1));
                     break;
@@ -332,13 +340,18 @@ impl Jcbb<'_> {
             self.exhausted = true;
             return false;
         }
-        let mut list: Vec<(usize, f64)> = ps.iter().map(|p| (p.cand, p.d2)).collect();
+        let match_t = self.match_t;
+        let mut list: Vec<(usize, f64, f64)> = ps
+            .iter()
+            .map(|p| (p.cand, p.d2, (p.gate - match_t).max(0.0)))
+            .collect();
         list.sort_by(|a, b| a.1.total_cmp(&b.1));
         self.per_obs[level] = list;
         true
     }
 
-    /// `χ²(match_gate, 2p)`.
+    /// `χ²(match_gate, 2p)`, the joint gate of `p` pairings at the fixed individual gate (the
+    /// path's [`Jcbb::slack`] is added to it).
     fn threshold(&mut self, p: usize) -> f64 {
         while self.thresholds.len() <= p {
             let q = self.thresholds.len();
@@ -347,18 +360,24 @@ impl Jcbb<'_> {
         self.thresholds[p]
     }
 
-    /// Pairs sighting `level` with candidate `c` on the path if the joint hypothesis of
-    /// `pairs` pairings stays compatible; says whether it did. Out of budget: sets `exhausted`
+    /// Pairs sighting `level` with candidate `c`, whose individual gate was widened by
+    /// `widening` past the fixed one, on the path if the joint hypothesis of `pairs` pairings
+    /// stays compatible (its joint distance within `χ²(match_gate, 2·pairs)` plus the widening
+    /// of its pairings' individual gates); says whether it did. Out of budget: sets `exhausted`
     /// and pairs nothing.
     // Index loops: the arithmetic is a packed Cholesky factor's, row by row.
     #[allow(clippy::needless_range_loop)]
-    pub(super) fn extend(&mut self, level: usize, c: usize, pairs: usize) -> bool {
+    pub(super) fn extend(&mut self, level: usize, c: usize, pairs: usize, widening: f64) -> bool {
         let p = self.path.len();
         if !self.budget.spend(extension_cost(p)) {
             self.exhausted = true;
             return false;
         }
-        let threshold = self.threshold(pairs);
+        // Each pairing brings the widening its individual gate was given (the clutter-aware
+        // gate, `Thresholds::match_gate`) to the joint one: a pairing individually compatible
+        // only past the fixed gate could otherwise never be part of a hypothesis of its own.
+        let slack = self.slack[p] + widening;
+        let threshold = self.threshold(pairs) + slack;
         let cand = &self.cands[c];
         let a = self.rows[c]
             .as_ref()
@@ -443,6 +462,7 @@ impl Jcbb<'_> {
         }
         self.y.extend_from_slice(&ys[..kz]);
         self.d2.push(d2);
+        self.slack.push(slack);
         self.path.push((level, c));
         self.on_path[c] = true;
         self.hyp[level] = Some(cand.slot);
@@ -457,6 +477,7 @@ impl Jcbb<'_> {
         self.l.truncate(q * (q + 1) / 2);
         self.y.truncate(q);
         self.d2.pop();
+        self.slack.pop();
         self.on_path[c] = false;
         self.hyp[level] = None;
     }
