@@ -23,7 +23,16 @@ fn capped(detail: &str) -> String {
     if n <= MAX_DETAIL_CHARS {
         return detail.to_string();
     }
-    let (head, tail) = (MAX_DETAIL_CHARS * 5 / 8, MAX_DETAIL_CHARS / 4);
+    // The tail keeps serde's whole "expected …" list where it fits in the budget's
+    // remaining three eighths (a body's list of top-level fields grows with the settings).
+    let head = MAX_DETAIL_CHARS * 5 / 8;
+    let expected = detail
+        .rfind(", expected")
+        .map(|at| detail[at..].chars().count() - 2);
+    let tail = match expected {
+        Some(t) if t <= MAX_DETAIL_CHARS - head => t,
+        _ => MAX_DETAIL_CHARS / 4,
+    };
     let cut = n - head - tail;
     let start: String = detail.chars().take(head).collect();
     let end: String = detail.chars().skip(n - tail).collect();
@@ -359,5 +368,12 @@ mod tests {
         assert!(c.chars().count() < MAX_DETAIL_CHARS + 40, "{}", c.len());
         assert!(c.starts_with("unknown field `éé") && c.ends_with("expected one of `a`, `b`"));
         assert!(c.contains("characters cut"));
+        // A list of expected fields longer than a quarter of the budget is kept whole.
+        let fields: Vec<String> = (0..30).map(|k| format!("`field_{k}`")).collect();
+        let list = format!("expected one of {}", fields.join(", "));
+        assert!(list.chars().count() > MAX_DETAIL_CHARS / 4);
+        let c = capped(&format!("unknown field `{}`, {list}", "F".repeat(1 << 20)));
+        assert!(c.chars().count() <= MAX_DETAIL_CHARS + 40);
+        assert!(c.ends_with(&format!("… {list}")), "{c}");
     }
 }
