@@ -55,22 +55,34 @@ const STILL: Control = Control::Velocity {
     dt: 0.1,
 };
 
-/// A robot standing still maps the ring, then its odometry reports a 0.5 rad turn that did not
-/// happen (a burst far outside its noise model): the filter is now confident and wrong, and
-/// every landmark's sighting is far outside the outlier gate. Returns the heading error after
-/// `after` more scans, and the refused count.
-fn burst(consensus: Option<GateConsensus>, after: usize) -> (f64, u64, EkfSlam) {
-    let truth = Pose2::default();
+/// A robot standing still at the origin maps the ring in 20 scans.
+fn mapped(consensus: Option<GateConsensus>) -> EkfSlam {
     let mut f = filter(consensus);
     for _ in 0..20 {
-        f.step(0, Some(&STILL), &scan(&truth), &[]).unwrap();
+        f.step(0, Some(&STILL), &scan(&Pose2::default()), &[])
+            .unwrap();
     }
+    f
+}
+
+/// [`mapped`], then its odometry reports a 0.5 rad turn that did not happen (a burst far
+/// outside its noise model): the filter is now confident and wrong, and every landmark's
+/// sighting is far outside the outlier gate.
+fn slipped(consensus: Option<GateConsensus>) -> EkfSlam {
+    let mut f = mapped(consensus);
     let slip = Control::Velocity {
         v: 0.0,
         w: 5.0,
         dt: 0.1,
     };
     f.step(0, Some(&slip), &[], &[]).unwrap();
+    f
+}
+
+/// [`slipped`], then `after` scans of the whole ring: the heading error and the refused count.
+fn burst(consensus: Option<GateConsensus>, after: usize) -> (f64, u64, EkfSlam) {
+    let truth = Pose2::default();
+    let mut f = slipped(consensus);
     for _ in 0..after {
         f.step(0, Some(&STILL), &scan(&truth), &[]).unwrap();
     }
@@ -93,10 +105,7 @@ fn a_confident_wrong_heading_stays_wrong_without_the_rule_and_recovers_with_it()
 #[test]
 fn a_misread_of_one_landmark_is_still_refused() {
     let truth = Pose2::default();
-    let mut f = filter(Some(GateConsensus::default()));
-    for _ in 0..20 {
-        f.step(0, Some(&STILL), &scan(&truth), &[]).unwrap();
-    }
+    let mut f = mapped(Some(GateConsensus::default()));
     let before = f.robot_pose(0);
     // Ten scans running, L0's barcode is read where L4 is: one landmark, however often.
     for _ in 0..10 {
@@ -120,16 +129,7 @@ fn fewer_landmarks_than_the_rule_asks_are_refused() {
         landmarks: 3,
         window_s: 1.0,
     };
-    let mut f = filter(Some(rule));
-    for _ in 0..20 {
-        f.step(0, Some(&STILL), &scan(&truth), &[]).unwrap();
-    }
-    let slip = Control::Velocity {
-        v: 0.0,
-        w: 5.0,
-        dt: 0.1,
-    };
-    f.step(0, Some(&slip), &[], &[]).unwrap();
+    let mut f = slipped(Some(rule));
     // Only two landmarks in view, scan after scan: never three distinct refusals.
     for _ in 0..3 {
         let obs: Vec<Observation> = scan(&truth).into_iter().take(2).collect();
@@ -157,16 +157,7 @@ fn a_restored_filter_weighs_refusals_as_the_original() {
         window_s: 1.0,
     };
     let truth = Pose2::default();
-    let mut f = filter(Some(rule));
-    for _ in 0..20 {
-        f.step(0, Some(&STILL), &scan(&truth), &[]).unwrap();
-    }
-    let slip = Control::Velocity {
-        v: 0.0,
-        w: 5.0,
-        dt: 0.1,
-    };
-    f.step(0, Some(&slip), &[], &[]).unwrap();
+    let mut f = slipped(Some(rule));
     // Two landmarks refused: one more makes three.
     let two: Vec<Observation> = scan(&truth).into_iter().take(2).collect();
     f.step(0, Some(&STILL), &two, &[]).unwrap();
