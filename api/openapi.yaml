@@ -3113,6 +3113,16 @@ components:
           format: int64
           description: Created one.
           minimum: 0
+        gate_overrides:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: |-
+            Of the updated, how many the outlier gate refused and the gate consensus applied (the
+            robot's estimate was wrong, not the names); absent without `gate_consensus`. A filter
+            that needs it often is one whose noise model its robot does not meet.
+          minimum: 0
         provisional:
           type: integer
           format: int64

@@ -395,6 +395,11 @@ pub struct SightingCounts {
     pub ambiguous: u64,
     /// Landmarks pruned.
     pub pruned: u64,
+    /// Of the updated, how many the outlier gate refused and the gate consensus applied (the
+    /// robot's estimate was wrong, not the names); absent without `gate_consensus`. A filter
+    /// that needs it often is one whose noise model its robot does not meet.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gate_overrides: Option<u64>,
 }
 
 /// Time spent in the filter.
@@ -466,6 +471,7 @@ impl StatsResponse {
                 rejected_outlier: f.rejected_outlier,
                 ambiguous: f.ambiguous,
                 pruned: f.pruned,
+                gate_overrides: st.gate_overrides,
             },
             nis_mean: (f.nis_count > 0).then(|| f.nis_sum / f.nis_count as f64),
             nis_count: f.nis_count,

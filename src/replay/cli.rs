@@ -204,6 +204,9 @@ pub struct FilterSummary {
     pub rejected_outlier: u64,
     /// Sightings rejected for any reason.
     pub rejected: u64,
+    /// Sightings the outlier gate refused and the gate consensus applied; absent without it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gate_overrides: Option<u64>,
     /// Mean NIS of applied sightings (2 when consistent).
     pub nis_mean: Option<f64>,
 }
@@ -374,6 +377,7 @@ pub async fn replay_robot(
             created: s.sightings.created,
             rejected_outlier: s.sightings.rejected_outlier,
             rejected: s.sightings.rejected,
+            gate_overrides: s.sightings.gate_overrides,
             nis_mean: s.nis_mean,
         },
         score,
@@ -500,7 +504,7 @@ async fn run_mrclam(args: &MrclamArgs) -> Result<(), ReplayError> {
             wrote = format!("{wrote}, {}", png.display());
         }
         println!(
-            "robot {}: {} steps in {:.1} s ({:.0} steps/s); ATE {} m (smoothed {} m), landmark RMSE {} m, mean NEES {}; {} gated; wrote {wrote}",
+            "robot {}: {} steps in {:.1} s ({:.0} steps/s); ATE {} m (smoothed {} m), landmark RMSE {} m, mean NEES {}; {} gated{}; wrote {wrote}",
             d.robot,
             report.steps,
             report.timing.wall_s,
@@ -510,6 +514,10 @@ async fn run_mrclam(args: &MrclamArgs) -> Result<(), ReplayError> {
             opt(report.score.landmark_rmse, 3),
             opt(report.score.nees_mean, 2),
             report.filter.rejected_outlier,
+            report
+                .filter
+                .gate_overrides
+                .map_or(String::new(), |n| format!(", {n} applied past the gate")),
         );
         rows.push(table_row(&report));
     }

@@ -889,3 +889,62 @@ async fn a_tentative_session_lists_each_landmark_once() {
     );
     srv.stop().await;
 }
+
+/// `/stats` counts what the gate consensus applied, and says nothing of it in a session without
+/// the rule: a robot standing among eight mapped landmarks whose odometry then reports a 0.5 rad
+/// turn that did not happen (its heading noise is small), seen through the API.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stats_count_the_sightings_the_gate_consensus_applied() {
+    let s = default_server().await;
+    let c = &s.client;
+    let ring: Vec<(String, f64, f64)> = (0..8)
+        .map(|k| {
+            let a = f64::from(k) * TAU / 8.0 + 0.2;
+            (format!("L{k}"), 5.0 * a.cos(), 5.0 * a.sin())
+        })
+        .collect();
+    let scan: Vec<Observation> = ring
+        .iter()
+        .map(|(name, x, y)| Observation::known(x.hypot(*y), y.atan2(*x), name.clone()))
+        .collect();
+    let still = Control::Velocity {
+        v: 0.0,
+        w: 0.0,
+        dt: 0.1,
+    };
+    let slip = Control::Velocity {
+        v: 0.0,
+        w: 5.0,
+        dt: 0.1,
+    };
+    let mut run: Vec<(Control, Vec<Observation>)> = vec![(still, scan.clone()); 20];
+    run.push((slip, Vec::new()));
+    run.extend(vec![(still, scan.clone()); 3]);
+    let body = |consensus: Option<GateConsensusDto>| SessionSpecDto {
+        initial_covariance: Some(diag(1e-6, 1e-6, 1e-6)),
+        motion: Some(MotionDto {
+            alphas: Some(vec![0.0; 4]),
+            pose_noise: Some(diag(1e-6, 1e-6, 0.025)),
+            ..MotionDto::default()
+        }),
+        update: Some(UpdateOrderDto::Joint),
+        gate_consensus: consensus,
+        ..SessionSpecDto::default()
+    };
+    let with = c
+        .create_session(&body(Some(GateConsensusDto::default())))
+        .await
+        .unwrap()
+        .id;
+    let without = c.create_session(&body(None)).await.unwrap().id;
+    for id in [&with, &without] {
+        post_run(c, id, &run, 8).await;
+    }
+    let a = c.get_stats(&with).await.unwrap().sightings;
+    let b = c.get_stats(&without).await.unwrap().sightings;
+    assert_eq!((a.gate_overrides, a.rejected_outlier), (Some(8), 0));
+    assert_eq!((b.gate_overrides, b.rejected_outlier), (None, 24));
+    let heading = |p: PoseResponse| p.theta.abs();
+    assert!(heading(c.get_pose(&with).await.unwrap()) < 0.01);
+    assert!(heading(c.get_pose(&without).await.unwrap()) > 0.45);
+}

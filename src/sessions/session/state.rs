@@ -302,6 +302,7 @@ impl SessionState {
         // Confirmed landmarks: a tentative one is counted with the provisional features.
         stats.landmarks = f.landmark_count() - f.tentative_slots().iter().filter(|&&t| t).count();
         stats.provisional = f.provisional().len();
+        stats.gate_overrides = f.gate_overrides();
         let ordering = &self.ordering;
         let names = ordering.names.iter().enumerate();
         let robots = names

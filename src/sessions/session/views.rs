@@ -62,6 +62,8 @@ pub struct SessionStats {
     pub landmarks: usize,
     /// Provisional features.
     pub provisional: usize,
+    /// Refused sightings the gate consensus applied; `None` without the rule.
+    pub gate_overrides: Option<u64>,
 }
 
 /// The landmarks of a published snapshot. Listed when published, except in the local-area

@@ -53,6 +53,14 @@ impl GateRecord {
 }
 
 impl EkfSlam {
+    /// Refused sightings the gate consensus has applied, over every robot; `None` with the
+    /// rule off.
+    pub fn gate_overrides(&self) -> Option<u64> {
+        self.config
+            .gate_consensus
+            .map(|_| self.gate_records.iter().map(|g| g.overrides).sum())
+    }
+
     /// Advances robot `r`'s control clock by `dt` (only with [`GateConsensus`] on).
     pub(super) fn gate_clock(&mut self, r: usize, dt: f64) {
         if let Some(record) = self.gate_records.get_mut(r) {
@@ -64,7 +72,7 @@ impl EkfSlam {
     /// sightings (indices into `obs`) it refused that are to be applied after all, each
     /// outcome rewritten as an update. Only sightings the client named count; none with the
     /// rule off.
-    pub(super) fn gate_overrides(
+    pub(super) fn overrides_for_scan(
         &mut self,
         r: usize,
         obs: &[Observation],

@@ -535,7 +535,7 @@ impl EkfSlam {
                 }
             }
         }
-        for i in self.gate_overrides(r, obs, outcomes, accepted.len()) {
+        for i in self.overrides_for_scan(r, obs, outcomes, accepted.len()) {
             let slot = plan
                 .iter()
                 .find_map(|&(k, slot)| (k == i).then_some(slot).flatten())
