@@ -289,7 +289,9 @@ pub fn session_config(
             UpdateArg::Iterated => UpdateOrderDto::Iterated,
         });
     }
-    if args.no_gate_consensus || c.update != Some(UpdateOrderDto::Joint) {
+    // The rule needs joint updates: an `--update` asking for another order runs without it
+    // (a `--config` asking for both is the server's to refuse, with its reason).
+    if args.no_gate_consensus || args.update.is_some_and(|u| !matches!(u, UpdateArg::Joint)) {
         c.gate_consensus = None;
     }
     if let Some(l) = args.linearization {
