@@ -152,7 +152,7 @@ pub struct FilterStateDto {
 pub struct GateRecordDto {
     /// Control time since the start \[s\].
     pub clock: f64,
-    /// `[clock, landmark]` of each refusal in the window, oldest first.
+    /// `[clock, landmark]` of each landmark's latest refusal in the window.
     pub refused: Vec<(f64, String)>,
     /// Refused sightings applied so far.
     pub overrides: u64,

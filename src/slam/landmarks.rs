@@ -111,15 +111,8 @@ pub(crate) fn new_features(
             None => {
                 let id = f.fresh_provisional_id();
                 let label = if label_mode { o.signature } else { None };
-                f.provisional_mut().push(Provisional {
-                    id: id.clone(),
-                    position: m,
-                    covariance: cov,
-                    sightings: 1,
-                    last_seen: step,
-                    misses: 0,
-                    label,
-                });
+                let p = Provisional::first(id.clone(), m, cov, step, label);
+                f.provisional_mut().push(p);
                 id
             }
         };
@@ -214,6 +207,25 @@ fn gate_provisional(
 }
 
 impl Provisional {
+    /// A feature seen once, at step `step`, placed at `m` with covariance `cov`.
+    fn first(
+        id: LandmarkId,
+        m: Vector2<f64>,
+        cov: Matrix2<f64>,
+        step: u64,
+        label: Option<f64>,
+    ) -> Self {
+        Self {
+            id,
+            position: m,
+            covariance: cov,
+            sightings: 1,
+            last_seen: step,
+            misses: 0,
+            label,
+        }
+    }
+
     /// One more sighting at step `step`, placed at `m` with covariance `cov`: fused in, counted,
     /// and its misses forgiven.
     fn sighted(&mut self, m: Vector2<f64>, cov: Matrix2<f64>, step: u64) {
@@ -254,15 +266,8 @@ fn enter_tentative(
             let slot = f.slot(&id).expect("just added");
             let label = f.landmarks()[slot].label;
             let (position, covariance) = (f.landmark_position(slot), f.landmark_covariance(slot));
-            f.provisional_mut().push(Provisional {
-                id: id.clone(),
-                position,
-                covariance,
-                sightings: 1,
-                last_seen: step,
-                misses: 0,
-                label,
-            });
+            let p = Provisional::first(id.clone(), position, covariance, step, label);
+            f.provisional_mut().push(p);
             SightingOutcome {
                 status: SightingStatus::Provisional,
                 landmark: Some(id),
@@ -346,15 +351,8 @@ pub(crate) fn ambiguous_drops(
             None => {
                 let id = f.fresh_provisional_id();
                 let label = if label_mode { obs[oi].signature } else { None };
-                f.provisional_mut().push(Provisional {
-                    id,
-                    position: m,
-                    covariance: cov,
-                    sightings: 1,
-                    last_seen: step,
-                    misses: 0,
-                    label,
-                });
+                f.provisional_mut()
+                    .push(Provisional::first(id, m, cov, step, label));
             }
         }
     }

@@ -578,31 +578,28 @@ mod tests {
     /// The gate consensus rule is its own flag and fields, after every part before it.
     #[test]
     fn gate_consensus_specs_round_trip() {
-        let spec = SessionSpec {
+        let filter = FilterConfig {
+            update: UpdateOrder::Joint,
+            calibration: Some(OdometryCalibration::default()),
+            ..FilterConfig::default()
+        };
+        let spec = |gate_consensus| SessionSpec {
             name: None,
             filter: FilterConfig {
-                update: UpdateOrder::Joint,
-                calibration: Some(OdometryCalibration::default()),
-                gate_consensus: Some(GateConsensus {
-                    landmarks: 4,
-                    window_s: 2.5,
-                }),
-                ..FilterConfig::default()
+                gate_consensus,
+                ..filter
             },
             robot: RobotModel::default(),
             initial_pose: Pose2::new(0.0, 1.0, 0.5),
             initial_covariance: Matrix3::identity() * 0.01,
         };
-        let b = encode_spec(&spec, &Fleet::default());
-        assert_eq!(decode_spec(&b).expect("decodes").0, spec);
-        let without = SessionSpec {
-            filter: FilterConfig {
-                gate_consensus: None,
-                ..spec.filter
-            },
-            ..spec.clone()
-        };
-        let plain = encode_spec(&without, &Fleet::default());
+        let with = spec(Some(GateConsensus {
+            landmarks: 4,
+            window_s: 2.5,
+        }));
+        let b = encode_spec(&with, &Fleet::default());
+        assert_eq!(decode_spec(&b).expect("decodes").0, with);
+        let plain = encode_spec(&spec(None), &Fleet::default());
         assert_eq!(b.len(), plain.len() + 12, "a u32 and an f64 more");
     }
 

@@ -22,7 +22,7 @@ use crate::slam::measurement::Observation;
 pub struct GateRecord {
     /// Seconds of control time this robot has moved so far.
     pub clock: f64,
-    /// `(clock, landmark)` of each refusal in the window, oldest first.
+    /// `(clock, landmark)` of each landmark's latest refusal in the window.
     pub refused: Vec<(f64, LandmarkId)>,
     /// Refused sightings applied so far.
     pub overrides: u64,
@@ -42,13 +42,17 @@ impl GateRecord {
             return false;
         }
         let now = self.clock;
+        // One entry per landmark, at its latest refusal: a landmark counts once however often
+        // it is refused, and the record stays as small as the map whatever a client sends
+        // (even with no control time passing).
+        for name in refused {
+            match self.refused.iter_mut().find(|(_, n)| n == name) {
+                Some(entry) => entry.0 = now,
+                None => self.refused.push((now, name.clone())),
+            }
+        }
         self.refused.retain(|(t, _)| now - t <= rule.window_s);
-        self.refused
-            .extend(refused.iter().map(|name| (now, name.clone())));
-        let mut names: Vec<&str> = self.refused.iter().map(|(_, n)| &**n).collect();
-        names.sort_unstable();
-        names.dedup();
-        names.len() >= rule.landmarks as usize
+        self.refused.len() >= rule.landmarks as usize
     }
 }
 
@@ -178,5 +182,16 @@ mod tests {
             assert!(!g.scan(&rule, &names(&[name.as_str()]), 1));
         }
         assert!(g.refused.is_empty());
+    }
+
+    #[test]
+    fn a_landmark_refused_again_and_again_is_one_entry() {
+        let rule = GateConsensus::default();
+        let mut g = GateRecord::default();
+        // No control time passes: nothing ages out, and the record still does not grow.
+        for _ in 0..1000 {
+            assert!(!g.scan(&rule, &names(&["L1", "L1", "L2"]), 0));
+        }
+        assert_eq!(g.refused.len(), 2);
     }
 }
