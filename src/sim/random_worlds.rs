@@ -29,8 +29,10 @@ use std::f64::consts::{PI, TAU};
 use nalgebra::{Matrix3, Vector2, Vector3};
 use serde::Serialize;
 
+mod chance;
 mod diagnosis;
 
+pub use chance::{ellipse_miss_chance, CHANCE_SAMPLES};
 pub use diagnosis::{diagnose, trace, Diagnosis};
 
 use super::eval::{align_se2, rmse};
@@ -181,6 +183,10 @@ pub struct MapScore {
     pub rmse_aligned: f64,
     /// Share of matched landmarks whose truth is inside their 95 % ellipse.
     pub in_ellipse: f64,
+    /// The probability that this map would be under [`MIN_IN_ELLIPSE`] even if its errors were
+    /// distributed as the filter's joint covariance of the matched landmarks says
+    /// ([`ellipse_miss_chance`]): the target's chance of failing a consistent filter here.
+    pub ellipse_miss_chance: f64,
     /// Mean pose NEES (3 dof) along the path.
     pub pose_nees: f64,
     /// Position RMSE along the path, no alignment \[m\].
@@ -321,6 +327,20 @@ pub fn run_filter(
     });
     score.pose_nees = nees / n;
     score.pose_rmse_raw = (se / n).sqrt();
+    let columns: Vec<usize> = score
+        .matches
+        .iter()
+        .flat_map(|&(_, slot)| {
+            let o = f.layout().landmark(slot);
+            [o, o + 1]
+        })
+        .collect();
+    score.ellipse_miss_chance = ellipse_miss_chance(
+        &f.state().block(&columns),
+        MIN_IN_ELLIPSE,
+        CHANCE_SAMPLES,
+        run.config.seed,
+    );
     score
 }
 
@@ -391,6 +411,7 @@ pub fn score_map(
         rmse_raw: rmse(&pairs, &(nalgebra::Matrix2::identity(), Vector2::zeros())),
         rmse_aligned: rmse(&pairs, &align),
         in_ellipse: ratio(inside, matched.len()),
+        ellipse_miss_chance: f64::NAN,
         pose_nees: 0.0,
         pose_rmse_raw: 0.0,
         matches: matched
@@ -702,11 +723,11 @@ pub fn evaluate_all_with(
 
 fn per_world_lines(results: &[WorldResult]) -> String {
     let mut out = String::from(
-        "    seed  pair[m]  map  spur  miss  rmse known/raw/aligned [m]  ratio  in95 known/unk  NEES known/unk  pass\n",
+        "    seed  pair[m]  map  spur  miss  rmse known/raw/aligned [m]  ratio  in95 known/unk  chance  NEES known/unk  pass\n",
     );
     for r in results {
         out.push_str(&format!(
-            "{:>8}  {:>7.2}  {:>3}  {:>4}  {:>4}  {:>6.3} {:>6.3} {:>6.3}        {:>5.2}  {:>5.0}% {:>5.0}%   {:>5.1} {:>6.1}   {}\n",
+            "{:>8}  {:>7.2}  {:>3}  {:>4}  {:>4}  {:>6.3} {:>6.3} {:>6.3}        {:>5.2}  {:>5.0}% {:>5.0}%  {:>5.0}%   {:>5.1} {:>6.1}   {}\n",
             r.seed,
             r.closest_pair,
             r.unknown.confirmed,
@@ -718,6 +739,7 @@ fn per_world_lines(results: &[WorldResult]) -> String {
             r.rmse_ratio(),
             100.0 * r.known.in_ellipse,
             100.0 * r.unknown.in_ellipse,
+            100.0 * r.unknown.ellipse_miss_chance,
             r.known.pose_nees,
             r.unknown.pose_nees,
             if r.passes() { "yes" } else { "no" },
@@ -786,10 +808,14 @@ pub fn summary(results: &[WorldResult]) -> String {
     let inside = low(&|r| r.unknown.in_ellipse);
     let inside_known = low(&|r| r.known.in_ellipse);
     let nees = figure(&|r| r.unknown.pose_nees);
+    let chance = |f: &dyn Fn(&WorldResult) -> f64| {
+        results.iter().map(f).filter(|p| p.is_finite()).sum::<f64>()
+    };
     format!(
         "{passed}/{} worlds pass ({criteria} meet that target); raw RMSE ratio median {:.2} p90 {:.2}; spurious median {:.1} % \
          p90 {:.1} %; missed median {:.1} % p90 {:.1} %; in 95 % ellipse median {:.0} % p10 {:.0} % \
-         (known run: {:.0} %, p10 {:.0} %); pose NEES median {:.1} p90 {:.1}",
+         (known run: {:.0} %, p10 {:.0} %); a filter whose covariance is exactly right misses the ellipse target by \
+         chance in {:.1} of these worlds ({:.1} with the known run's); pose NEES median {:.1} p90 {:.1}",
         results.len(),
         ratio.0,
         ratio.1,
@@ -801,6 +827,8 @@ pub fn summary(results: &[WorldResult]) -> String {
         100.0 * inside.1,
         100.0 * inside_known.0,
         100.0 * inside_known.1,
+        chance(&|r| r.unknown.ellipse_miss_chance),
+        chance(&|r| r.known.ellipse_miss_chance),
         nees.0,
         nees.1,
     )
@@ -972,6 +1000,30 @@ mod tests {
                 (0, 0, 0),
                 "{d:?}"
             );
+        }
+    }
+
+    /// The in-ellipse target is near its chance floor: a map's landmarks share the path's
+    /// errors, so even a filter whose covariance is exactly right misses "≥ 85 % inside" in
+    /// about one world of ten (over seeds 1–50: 4.9 of 50), where independent landmarks would
+    /// miss it in about 1 % (38 landmarks, Binomial(38, 0.95) under 32.3: 1.1 %).
+    #[test]
+    fn a_consistent_filter_misses_the_ellipse_target_in_about_one_world_of_ten() {
+        let results = evaluate_all(
+            &WorldSpec::default(),
+            &[1, 2, 3, 4],
+            AssociationMode::Nearest,
+        );
+        for r in &results {
+            for (run, score) in [("known", &r.known), ("unknown", &r.unknown)] {
+                let p = score.ellipse_miss_chance;
+                assert!(
+                    (0.04..0.25).contains(&p),
+                    "seed {} {run}: chance {p} over {} landmarks",
+                    r.seed,
+                    score.matched
+                );
+            }
         }
     }
 
