@@ -27,6 +27,8 @@
 use std::f64::consts::{PI, TAU};
 
 use nalgebra::{Matrix3, Vector2, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 mod chance;
@@ -55,6 +57,11 @@ pub const MAX_MISSED: f64 = 0.05;
 pub const MAX_RMSE_RATIO: f64 = 1.25;
 /// Share of matched landmarks inside their 95 % ellipse.
 pub const MIN_IN_ELLIPSE: f64 = 0.85;
+
+/// Share of the named run's sightings the *thinned* named run drops at random: a reference for
+/// how far the raw RMSE moves when a filter with the right names misses a few sightings, as
+/// any run without names does (ambiguous drops, sightings lost to a neighbour).
+pub const THINNED_SHARE: f64 = 0.01;
 
 /// The kind of world to draw seeds of.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -209,6 +216,10 @@ pub struct WorldResult {
     pub unknown: MapScore,
     /// True landmarks matched in the known run and not in the unknown one.
     pub missed: usize,
+    /// The named run with [`THINNED_SHARE`] of its sightings dropped at random: what the
+    /// targets make of a filter with the right names that misses a few sightings (their chance
+    /// floor, see the README).
+    pub thinned: MapScore,
 }
 
 impl WorldResult {
@@ -224,20 +235,44 @@ impl WorldResult {
 
     /// Raw map RMSE of the unknown run over the known run's.
     pub fn rmse_ratio(&self) -> f64 {
-        if self.known.rmse_raw > 0.0 {
-            self.unknown.rmse_raw / self.known.rmse_raw
-        } else {
-            f64::INFINITY
-        }
+        rmse_over(&self.unknown, &self.known)
+    }
+
+    /// Raw map RMSE of the thinned named run over the full named run's.
+    pub fn thinned_ratio(&self) -> f64 {
+        rmse_over(&self.thinned, &self.known)
     }
 
     /// Whether the unknown run meets every target.
     pub fn passes(&self) -> bool {
-        self.spurious_rate() < MAX_SPURIOUS
-            && self.missed_rate() < MAX_MISSED
-            && self.rmse_ratio() <= MAX_RMSE_RATIO
-            && self.unknown.in_ellipse >= MIN_IN_ELLIPSE
+        self.meets_targets(&self.unknown)
     }
+
+    /// Whether `run`, held to this world's named run, meets every target.
+    pub fn meets_targets(&self, run: &MapScore) -> bool {
+        ratio(run.spurious, run.confirmed) < MAX_SPURIOUS
+            && ratio(missed_between(&self.known, run), self.known.matched) < MAX_MISSED
+            && rmse_over(run, &self.known) <= MAX_RMSE_RATIO
+            && run.in_ellipse >= MIN_IN_ELLIPSE
+    }
+}
+
+/// Raw map RMSE of `run` over `reference`'s.
+fn rmse_over(run: &MapScore, reference: &MapScore) -> f64 {
+    if reference.rmse_raw > 0.0 {
+        run.rmse_raw / reference.rmse_raw
+    } else {
+        f64::INFINITY
+    }
+}
+
+/// True landmarks `known` matched and `run` did not.
+fn missed_between(known: &MapScore, run: &MapScore) -> usize {
+    known
+        .matches
+        .iter()
+        .filter(|(t, _)| !run.matches.iter().any(|(u, _)| u == t))
+        .count()
 }
 
 fn ratio(a: usize, b: usize) -> f64 {
@@ -264,25 +299,34 @@ pub fn evaluate(
         AssociationMode::Known,
         scenario.filter_config(AssociationMode::Known),
     );
-    let known = run_filter(&run, known_config, start_cov, true, spec.matching);
+    let thinned = run_filter(
+        &run,
+        known_config.clone(),
+        start_cov,
+        Sightings::NamedThinned(THINNED_SHARE),
+        spec.matching,
+    );
+    let known = run_filter(
+        &run,
+        known_config,
+        start_cov,
+        Sightings::Named,
+        spec.matching,
+    );
     let unknown = run_filter(
         &run,
         configure(mode, scenario.filter_config(mode)),
         start_cov,
-        false,
+        Sightings::Anonymous,
         spec.matching,
     );
-    let missed = known
-        .matches
-        .iter()
-        .filter(|(t, _)| !unknown.matches.iter().any(|(u, _)| u == t))
-        .count();
     WorldResult {
         seed,
         closest_pair: closest_pair(&run.world),
+        missed: missed_between(&known, &unknown),
         known,
         unknown,
-        missed,
+        thinned,
     }
 }
 
@@ -299,21 +343,35 @@ pub(crate) fn confirmed_map(f: &EkfSlam) -> Vec<MapLandmark> {
         .collect()
 }
 
-/// Runs a filter over `run` (named sightings of true landmarks only when `known`; every
-/// sighting, clutter included, anonymous otherwise) from the true start pose, and scores it
-/// under `matching`.
+/// What a run is given of each scan.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Sightings {
+    /// The true landmarks' sightings, named.
+    Named,
+    /// The same with this share dropped at random (seeded by the world).
+    NamedThinned(f64),
+    /// Every sighting, clutter included, without names.
+    Anonymous,
+}
+
+/// Runs a filter over `run`, given `sightings` of each scan, from the true start pose, and
+/// scores it under `matching`.
 pub fn run_filter(
     run: &Run,
     config: FilterConfig,
     start_cov: Matrix3<f64>,
-    known: bool,
+    sightings: Sightings,
     matching: Matching,
 ) -> MapScore {
     let robot = run.config.robot_model();
     let mut f = EkfSlam::new(config, &[(robot, run.initial, start_cov)]);
     let (mut nees, mut se) = (0.0, 0.0);
+    let mut thinning = ChaCha8Rng::seed_from_u64(run.config.seed ^ 0x7468_696e);
     for (st, truth) in run.steps.iter().zip(&run.truth) {
-        let obs = st.observations(known, false);
+        let mut obs = st.observations(sightings != Sightings::Anonymous, false);
+        if let Sightings::NamedThinned(share) = sightings {
+            obs.retain(|_| thinning.gen::<f64>() >= share);
+        }
         f.step(0, Some(&st.control), &obs, &[])
             .expect("simulated input is valid");
         nees += f.pose_nees(0, truth);
@@ -723,11 +781,11 @@ pub fn evaluate_all_with(
 
 fn per_world_lines(results: &[WorldResult]) -> String {
     let mut out = String::from(
-        "    seed  pair[m]  map  spur  miss  rmse known/raw/aligned [m]  ratio  in95 known/unk  chance  NEES known/unk  pass\n",
+        "    seed  pair[m]  map  spur  miss  rmse known/raw/aligned [m]  ratio  in95 known/unk  chance  NEES known/unk  thin  pass\n",
     );
     for r in results {
         out.push_str(&format!(
-            "{:>8}  {:>7.2}  {:>3}  {:>4}  {:>4}  {:>6.3} {:>6.3} {:>6.3}        {:>5.2}  {:>5.0}% {:>5.0}%  {:>5.0}%   {:>5.1} {:>6.1}   {}\n",
+            "{:>8}  {:>7.2}  {:>3}  {:>4}  {:>4}  {:>6.3} {:>6.3} {:>6.3}        {:>5.2}  {:>5.0}% {:>5.0}%  {:>5.0}%   {:>5.1} {:>6.1}  {:>4.2}  {}\n",
             r.seed,
             r.closest_pair,
             r.unknown.confirmed,
@@ -742,6 +800,7 @@ fn per_world_lines(results: &[WorldResult]) -> String {
             100.0 * r.unknown.ellipse_miss_chance,
             r.known.pose_nees,
             r.unknown.pose_nees,
+            r.thinned_ratio(),
             if r.passes() { "yes" } else { "no" },
         ));
     }
@@ -815,7 +874,9 @@ pub fn summary(results: &[WorldResult]) -> String {
         "{passed}/{} worlds pass ({criteria} meet that target); raw RMSE ratio median {:.2} p90 {:.2}; spurious median {:.1} % \
          p90 {:.1} %; missed median {:.1} % p90 {:.1} %; in 95 % ellipse median {:.0} % p10 {:.0} % \
          (known run: {:.0} %, p10 {:.0} %); a filter whose covariance is exactly right misses the ellipse target by \
-         chance in {:.1} of these worlds ({:.1} with the known run's); pose NEES median {:.1} p90 {:.1}",
+         chance in {:.1} of these worlds ({:.1} with the known run's), and the known run with {:.0} % of its sightings \
+         dropped at random is over {MAX_RMSE_RATIO}× its own raw RMSE in {} and meets all four targets in {}; \
+         pose NEES median {:.1} p90 {:.1}",
         results.len(),
         ratio.0,
         ratio.1,
@@ -829,6 +890,9 @@ pub fn summary(results: &[WorldResult]) -> String {
         100.0 * inside_known.1,
         chance(&|r| r.unknown.ellipse_miss_chance),
         chance(&|r| r.known.ellipse_miss_chance),
+        100.0 * THINNED_SHARE,
+        meet(&|r| r.thinned_ratio() > MAX_RMSE_RATIO),
+        meet(&|r| r.meets_targets(&r.thinned)),
         nees.0,
         nees.1,
     )
@@ -1024,6 +1088,14 @@ mod tests {
                     score.matched
                 );
             }
+            // The thinned named run is the same filter on 99 % of the sightings: near the
+            // named run, but not equal to it.
+            assert!(
+                (0.5..2.0).contains(&r.thinned_ratio()) && r.thinned_ratio() != 1.0,
+                "seed {}: thinned ratio {}",
+                r.seed,
+                r.thinned_ratio()
+            );
         }
     }
 
