@@ -538,6 +538,15 @@ pub struct RandomWorldsArgs {
     /// Probability that a visible landmark is not reported; the issue's 0.05 when not given.
     #[arg(long)]
     pub miss: Option<f64>,
+    /// Landmarks in the square; the issue's 40 when not given.
+    #[arg(long)]
+    pub landmarks: Option<usize>,
+    /// Sensor range \[m\]; the issue's 8 when not given.
+    #[arg(long)]
+    pub max_range: Option<f64>,
+    /// Full field of view \[degrees\]; the issue's 180 when not given.
+    #[arg(long)]
+    pub fov: Option<f64>,
     /// Print one line per world as well.
     #[arg(long)]
     pub per_world: bool,
@@ -699,9 +708,24 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
     let spec = WorldSpec {
         clutter_rate: args.clutter.unwrap_or(d.clutter_rate),
         miss_prob: args.miss.unwrap_or(d.miss_prob),
+        landmarks: args.landmarks.unwrap_or(d.landmarks),
+        max_range: args.max_range.unwrap_or(d.max_range),
+        fov: args.fov.map_or(d.fov, f64::to_radians),
         matching,
         ..d
     };
+    if spec.landmarks == 0 {
+        return Err("--landmarks 0: a world needs a landmark".into());
+    }
+    if spec.fov > std::f64::consts::TAU {
+        return Err(format!(
+            "--fov {}: at most 360 degrees",
+            spec.fov.to_degrees()
+        ));
+    }
+    spec.scenario(args.first_seed)
+        .validate()
+        .map_err(|e| e.to_string())?;
     let mut out = format!(
         "random worlds: {} landmarks in a {:.0} m square, {:.0} m circle of {} steps, clutter {}/scan, \
          miss {:.0} %, {:.0}° fov, {} m range; scored raw in the start frame ({} matching)\n",
@@ -868,7 +892,11 @@ pub fn summary(results: &[WorldResult]) -> String {
     let inside_known = low(&|r| r.known.in_ellipse);
     let nees = figure(&|r| r.unknown.pose_nees);
     let chance = |f: &dyn Fn(&WorldResult) -> f64| {
-        results.iter().map(f).filter(|p| p.is_finite()).sum::<f64>()
+        results
+            .iter()
+            .map(f)
+            .filter(|p| p.is_finite())
+            .fold(0.0, |a, p| a + p)
     };
     format!(
         "{passed}/{} worlds pass ({criteria} meet that target); raw RMSE ratio median {:.2} p90 {:.2}; spurious median {:.1} % \
@@ -1097,6 +1125,39 @@ mod tests {
                 r.thinned_ratio()
             );
         }
+    }
+
+    /// A world the simulator cannot draw is refused with its reason, before any world runs
+    /// (`--miss 2` panicked inside the worlds' threads).
+    #[test]
+    fn the_command_refuses_worlds_it_cannot_draw() {
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            args: RandomWorldsArgs,
+        }
+        let run = |extra: &[&str]| {
+            let argv = ["eval", "--worlds", "1", "--mode", "nearest"];
+            let cli = <Cli as clap::Parser>::try_parse_from(argv.iter().chain(extra)).unwrap();
+            run_cli(&cli.args)
+        };
+        for (bad, says) in [
+            (&["--miss", "2"][..], "miss_prob"),
+            (&["--clutter=-1"][..], "clutter_rate"),
+            (&["--landmarks", "0"][..], "landmark"),
+            (&["--max-range", "0.2"][..], "max_range"),
+            (&["--fov", "0"][..], "fov"),
+            (&["--fov", "400"][..], "360"),
+            (&["--matching", "best"][..], "closest or maximal"),
+        ] {
+            let err = run(bad).expect_err(&format!("{bad:?} was accepted"));
+            assert!(err.contains(says), "{bad:?}: {err}");
+        }
+        let out = run(&["--landmarks", "12", "--max-range", "6", "--fov", "360"]).unwrap();
+        assert!(
+            out.contains("12 landmarks") && out.contains("360° fov"),
+            "{out}"
+        );
     }
 
     /// With known correspondences the filter is consistent on these worlds (the reference the
