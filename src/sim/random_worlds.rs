@@ -32,19 +32,18 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 mod chance;
+mod cli;
 mod diagnosis;
 
 pub use chance::{ellipse_miss_chance, CHANCE_SAMPLES};
+pub use cli::{run_cli, RandomWorldsArgs};
 pub use diagnosis::{diagnose, trace, Diagnosis};
 
 use super::eval::{align_se2, rmse};
 use super::run::Run;
 use super::scenario::Scenario;
 use super::world::{Layout, World};
-use crate::slam::{
-    AssociationMode, EkfSlam, FilterConfig, Initiation, LandmarkPolicy, MotionModel, MotionNoise,
-    SensorModel,
-};
+use crate::slam::{AssociationMode, EkfSlam, FilterConfig, MotionModel, MotionNoise, SensorModel};
 
 /// A true landmark and a map landmark further apart than this are not the same \[m\].
 pub const MATCH_RADIUS: f64 = 1.0;
@@ -520,257 +519,6 @@ fn quantile(values: &mut [f64], q: f64) -> f64 {
     values[k - 1]
 }
 
-/// `slamd eval random-worlds`: the distribution over many seeds.
-#[derive(Debug, Clone, clap::Args)]
-pub struct RandomWorldsArgs {
-    /// Worlds (seeds) to run.
-    #[arg(long, default_value_t = 50)]
-    pub worlds: u64,
-    /// The first seed; the worlds are seeds first, first + 1, ….
-    #[arg(long, default_value_t = 1)]
-    pub first_seed: u64,
-    /// Association modes to score (`nearest`, `jcbb`); repeat or comma-separate.
-    #[arg(long, value_delimiter = ',', default_value = "nearest,jcbb")]
-    pub mode: Vec<String>,
-    /// Mean false sightings per scan; the issue's 1 when not given.
-    #[arg(long)]
-    pub clutter: Option<f64>,
-    /// Probability that a visible landmark is not reported; the issue's 0.05 when not given.
-    #[arg(long)]
-    pub miss: Option<f64>,
-    /// Landmarks in the square; the issue's 40 when not given.
-    #[arg(long)]
-    pub landmarks: Option<usize>,
-    /// Sensor range \[m\]; the issue's 8 when not given.
-    #[arg(long)]
-    pub max_range: Option<f64>,
-    /// Full field of view \[degrees\]; the issue's 180 when not given.
-    #[arg(long)]
-    pub fov: Option<f64>,
-    /// Print one line per world as well.
-    #[arg(long)]
-    pub per_world: bool,
-    /// Print, per world, what association did with the sightings (wrong updates, doubles,
-    /// clutter, merges, the spurious landmarks' kinds) against the answer key.
-    #[arg(long)]
-    pub diagnose: bool,
-    /// Print world `SEED` step by step (every 10 steps) instead: both runs' pose errors and σ
-    /// and what association did.
-    #[arg(long, value_name = "SEED")]
-    pub trace: Option<u64>,
-    /// Steps per row of `--trace`.
-    #[arg(long, default_value_t = 10)]
-    pub trace_every: usize,
-    /// With `--trace-every 1`: also print every sighting of these true landmarks (`L23`;
-    /// repeat or comma-separate), whatever association did with it.
-    #[arg(long, value_delimiter = ',')]
-    pub follow: Vec<String>,
-    /// Where new features wait for confirmation (`provisional`, `tentative`); the session
-    /// default when not given.
-    #[arg(long)]
-    pub initiation: Option<String>,
-    /// The association's match gate (a χ² probability); the session default when not given.
-    #[arg(long)]
-    pub match_gate: Option<f64>,
-    /// The new-landmark gate (a χ² probability; between it and the match gate a sighting is
-    /// ambiguous and dropped); the session default when not given.
-    #[arg(long)]
-    pub new_gate: Option<f64>,
-    /// Sightings a feature needs to be confirmed; the session default when not given.
-    #[arg(long)]
-    pub confirm_after: Option<u32>,
-    /// Steps a feature waiting for confirmation may go unseen before it is forgotten; the
-    /// session default when not given.
-    #[arg(long)]
-    pub provisional_timeout: Option<u64>,
-    /// Scans a waiting feature may be missed in (while it should have been seen) before it is
-    /// forgotten; the session default when not given.
-    #[arg(long)]
-    pub max_misses: Option<u32>,
-    /// Online odometry calibration of the unknown runs (`on`, `off`); the session default
-    /// (on) when not given.
-    #[arg(long)]
-    pub calibration: Option<String>,
-    /// Landmark linearisation of the unknown runs (`current`, `first-estimate`); the session
-    /// default when not given.
-    #[arg(long)]
-    pub linearization: Option<String>,
-    /// Update order of the unknown runs (`sequential`, `joint`, `iterated`); with
-    /// `--update-order-known` the known run's too. The session default when not given.
-    #[arg(long)]
-    pub update_order: Option<String>,
-    /// Apply `--update-order` to the known run as well.
-    #[arg(long)]
-    pub update_order_known: bool,
-    /// How true and map landmarks are paired for scoring: `closest` (closest pairs first, the
-    /// issue's wording) or `maximal` (as many pairs as possible, then the smallest total
-    /// distance).
-    #[arg(long, default_value = "closest")]
-    pub matching: String,
-}
-
-/// The configuration the levers of `args` make of a scenario's matched one (the unknown runs'
-/// and, for `--initiation`, `--match-gate` and `--new-gate`, the known run's too, where they do
-/// nothing).
-fn levers(
-    args: &RandomWorldsArgs,
-) -> Result<impl Fn(AssociationMode, FilterConfig) -> FilterConfig + Sync + Copy, String> {
-    let initiation = match args.initiation.as_deref() {
-        None => None,
-        Some("provisional") => Some(Initiation::Provisional),
-        Some("tentative") => Some(Initiation::Tentative),
-        Some(other) => {
-            return Err(format!(
-                "--initiation {other}: expected provisional or tentative"
-            ))
-        }
-    };
-    let match_gate = args.match_gate;
-    let new_gate = args.new_gate;
-    let confirm_after = args.confirm_after;
-    let provisional_timeout = args.provisional_timeout;
-    let max_misses = args.max_misses;
-    let calibration = match args.calibration.as_deref() {
-        None => None,
-        Some("on") => Some(true),
-        Some("off") => Some(false),
-        Some(other) => return Err(format!("--calibration {other}: expected on or off")),
-    };
-    let linearization = match args.linearization.as_deref() {
-        None => None,
-        Some("current") => Some(crate::slam::Linearization::Current),
-        Some("first-estimate") => Some(crate::slam::Linearization::FirstEstimate),
-        Some(other) => {
-            return Err(format!(
-                "--linearization {other}: expected current or first-estimate"
-            ))
-        }
-    };
-    let update_order = match args.update_order.as_deref() {
-        None => None,
-        Some("sequential") => Some(crate::slam::UpdateOrder::Sequential),
-        Some("joint") => Some(crate::slam::UpdateOrder::Joint),
-        Some("iterated") => Some(crate::slam::UpdateOrder::Iterated),
-        Some(other) => {
-            return Err(format!(
-                "--update-order {other}: expected sequential, joint or iterated"
-            ))
-        }
-    };
-    let update_order_known = args.update_order_known;
-    Ok(move |m: AssociationMode, mut c: FilterConfig| {
-        if let Some(u) = update_order.filter(|_| m != AssociationMode::Known || update_order_known)
-        {
-            c.update = u;
-        }
-        if m != AssociationMode::Known {
-            if let Some(on) = calibration {
-                // Every random world drives the velocity model (see `WorldSpec::scenario`).
-                c.calibration = on
-                    .then(|| crate::slam::OdometryCalibration::default_for(&MotionModel::Velocity));
-            }
-            if let Some(l) = linearization {
-                c.linearization = l;
-            }
-        }
-        if let Some(i) = initiation {
-            c.landmarks.initiation = i;
-            c.landmarks.confirm_after = LandmarkPolicy::default_confirm_after(m, i);
-        }
-        if let Some(n) = confirm_after.filter(|_| m != AssociationMode::Known) {
-            c.landmarks.confirm_after = n;
-        }
-        if let Some(t) = provisional_timeout.filter(|_| m != AssociationMode::Known) {
-            c.landmarks.provisional_timeout = t;
-        }
-        if let Some(n) = max_misses.filter(|_| m != AssociationMode::Known) {
-            c.landmarks.provisional_max_misses = n;
-        }
-        if let Some(g) = match_gate {
-            c.association.match_gate = g;
-        }
-        if let Some(g) = new_gate {
-            c.association.new_landmark_gate = g;
-        }
-        c
-    })
-}
-
-/// Runs `args.worlds` worlds of the default [`WorldSpec`] for each mode (on every core) and
-/// returns the report.
-pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
-    let d = WorldSpec::default();
-    let matching = match args.matching.as_str() {
-        "closest" => Matching::Closest,
-        "maximal" => Matching::Maximal,
-        other => return Err(format!("--matching {other}: expected closest or maximal")),
-    };
-    let spec = WorldSpec {
-        clutter_rate: args.clutter.unwrap_or(d.clutter_rate),
-        miss_prob: args.miss.unwrap_or(d.miss_prob),
-        landmarks: args.landmarks.unwrap_or(d.landmarks),
-        max_range: args.max_range.unwrap_or(d.max_range),
-        fov: args.fov.map_or(d.fov, f64::to_radians),
-        matching,
-        ..d
-    };
-    if spec.landmarks == 0 {
-        return Err("--landmarks 0: a world needs a landmark".into());
-    }
-    if spec.fov > std::f64::consts::TAU {
-        return Err(format!(
-            "--fov {}: at most 360 degrees",
-            spec.fov.to_degrees()
-        ));
-    }
-    spec.scenario(args.first_seed)
-        .validate()
-        .map_err(|e| e.to_string())?;
-    let mut out = format!(
-        "random worlds: {} landmarks in a {:.0} m square, {:.0} m circle of {} steps, clutter {}/scan, \
-         miss {:.0} %, {:.0}° fov, {} m range; scored raw in the start frame ({} matching)\n",
-        spec.landmarks,
-        2.0 * spec.half_extent,
-        spec.radius,
-        spec.steps,
-        spec.clutter_rate,
-        100.0 * spec.miss_prob,
-        spec.fov.to_degrees(),
-        spec.max_range,
-        args.matching,
-    );
-    let configure = levers(args)?;
-    for name in &args.mode {
-        let mode = match name.as_str() {
-            "nearest" => AssociationMode::Nearest,
-            "jcbb" => AssociationMode::Jcbb,
-            other => return Err(format!("--mode {other}: expected nearest or jcbb")),
-        };
-        if let Some(seed) = args.trace {
-            out.push_str(&format!("{name}, seed {seed}\n"));
-            out.push_str(&trace(
-                &spec,
-                seed,
-                mode,
-                configure,
-                args.trace_every.max(1),
-                &args.follow,
-            ));
-            continue;
-        }
-        let seeds: Vec<u64> = (args.first_seed..args.first_seed + args.worlds).collect();
-        let results = evaluate_all_with(&spec, &seeds, mode, &configure);
-        if args.per_world {
-            out.push_str(&per_world_lines(&results));
-        }
-        if args.diagnose {
-            out.push_str(&diagnosis_lines(&spec, &results, mode, &configure));
-        }
-        out.push_str(&format!("{name:>8}: {}\n", summary(&results)));
-    }
-    Ok(out)
-}
-
 /// [`evaluate`] with the default configuration over `seeds`, on every core.
 pub fn evaluate_all(spec: &WorldSpec, seeds: &[u64], mode: AssociationMode) -> Vec<WorldResult> {
     evaluate_all_with(spec, seeds, mode, &|_, c| c)
@@ -801,69 +549,6 @@ pub fn evaluate_all_with(
             .flat_map(|h| h.join().expect("a world panicked"))
             .collect()
     })
-}
-
-fn per_world_lines(results: &[WorldResult]) -> String {
-    let mut out = String::from(
-        "    seed  pair[m]  map  spur  miss  rmse known/raw/aligned [m]  ratio  in95 known/unk  chance  NEES known/unk  thin  pass\n",
-    );
-    for r in results {
-        out.push_str(&format!(
-            "{:>8}  {:>7.2}  {:>3}  {:>4}  {:>4}  {:>6.3} {:>6.3} {:>6.3}        {:>5.2}  {:>5.0}% {:>5.0}%  {:>5.0}%   {:>5.1} {:>6.1}  {:>4.2}  {}\n",
-            r.seed,
-            r.closest_pair,
-            r.unknown.confirmed,
-            r.unknown.spurious,
-            r.missed,
-            r.known.rmse_raw,
-            r.unknown.rmse_raw,
-            r.unknown.rmse_aligned,
-            r.rmse_ratio(),
-            100.0 * r.known.in_ellipse,
-            100.0 * r.unknown.in_ellipse,
-            100.0 * r.unknown.ellipse_miss_chance,
-            r.known.pose_nees,
-            r.unknown.pose_nees,
-            r.thinned_ratio(),
-            if r.passes() { "yes" } else { "no" },
-        ));
-    }
-    out
-}
-
-fn diagnosis_lines(
-    spec: &WorldSpec,
-    results: &[WorldResult],
-    mode: AssociationMode,
-    configure: &(dyn Fn(AssociationMode, FilterConfig) -> FilterConfig + Sync),
-) -> String {
-    let mut out = String::from(
-        "    seed  pass  wrong first@step/err/apart  clut→  →clut  dbl  amb  rm dbl/real/clut  spur clut/dbl/swap/off  worst pose [m]@step\n",
-    );
-    for r in results {
-        let d = diagnose(spec, r.seed, mode, configure);
-        out.push_str(&format!(
-            "{:>8}  {:>4}  {:>5} {:>20}  {:>5}  {:>5}  {:>3}  {:>3}  {:>4} {:>4} {:>4}  {:>6} {:>4} {:>4} {:>4}  {:>6.2}@{}\n",
-            r.seed,
-            if r.passes() { "yes" } else { "no" },
-            d.wrong,
-            d.first_wrong.map_or("-".into(), |(k, e, a)| format!("{k}/{e:.2}/{a:.2}")),
-            d.clutter_updates,
-            d.to_clutter_names,
-            d.doubles,
-            d.ambiguous,
-            d.removed_doubles,
-            d.removed_real,
-            d.removed_clutter,
-            d.spurious_clutter,
-            d.spurious_double,
-            d.spurious_swapped,
-            d.spurious_displaced,
-            d.worst_pose.0,
-            d.worst_pose.1,
-        ));
-    }
-    out
 }
 
 /// One line: worlds passing, and the median and 90th percentile of each figure.
@@ -929,6 +614,7 @@ pub fn summary(results: &[WorldResult]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::slam::{Initiation, LandmarkPolicy};
 
     fn lm(x: f64, y: f64, slot: usize) -> MapLandmark {
         MapLandmark {
@@ -1125,39 +811,6 @@ mod tests {
                 r.thinned_ratio()
             );
         }
-    }
-
-    /// A world the simulator cannot draw is refused with its reason, before any world runs
-    /// (`--miss 2` panicked inside the worlds' threads).
-    #[test]
-    fn the_command_refuses_worlds_it_cannot_draw() {
-        #[derive(clap::Parser)]
-        struct Cli {
-            #[command(flatten)]
-            args: RandomWorldsArgs,
-        }
-        let run = |extra: &[&str]| {
-            let argv = ["eval", "--worlds", "1", "--mode", "nearest"];
-            let cli = <Cli as clap::Parser>::try_parse_from(argv.iter().chain(extra)).unwrap();
-            run_cli(&cli.args)
-        };
-        for (bad, says) in [
-            (&["--miss", "2"][..], "miss_prob"),
-            (&["--clutter=-1"][..], "clutter_rate"),
-            (&["--landmarks", "0"][..], "landmark"),
-            (&["--max-range", "0.2"][..], "max_range"),
-            (&["--fov", "0"][..], "fov"),
-            (&["--fov", "400"][..], "360"),
-            (&["--matching", "best"][..], "closest or maximal"),
-        ] {
-            let err = run(bad).expect_err(&format!("{bad:?} was accepted"));
-            assert!(err.contains(says), "{bad:?}: {err}");
-        }
-        let out = run(&["--landmarks", "12", "--max-range", "6", "--fov", "360"]).unwrap();
-        assert!(
-            out.contains("12 landmarks") && out.contains("360° fov"),
-            "{out}"
-        );
     }
 
     /// With known correspondences the filter is consistent on these worlds (the reference the
