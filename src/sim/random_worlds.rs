@@ -23,6 +23,12 @@
 //! A world **passes** when, without names: spurious < 2 % of the map, missed < 5 % of the
 //! known run's matches, raw map RMSE ≤ 1.25× the known run's, and ≥ 85 % of landmarks inside
 //! their ellipse. `slamd eval random-worlds` runs the distribution.
+//!
+//! Two references say how much of that chance alone decides: [`ellipse_miss_chance`], how often
+//! a filter whose covariance is exactly right misses the ellipse target in a world (its
+//! landmarks' errors are correlated, so about one world in ten), and the **thinned named run**,
+//! the named run with [`THINNED_SHARE`] of its sightings dropped at random, held to the same
+//! four targets ([`WorldResult::meets_targets`]).
 
 use std::f64::consts::{PI, TAU};
 
