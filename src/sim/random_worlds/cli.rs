@@ -179,8 +179,9 @@ fn levers(
     })
 }
 
-/// Runs `args.worlds` worlds of the default [`WorldSpec`] for each mode (on every core) and
-/// returns the report.
+/// Runs `args.worlds` worlds of the [`WorldSpec`] the arguments describe (the where
+/// they say nothing) for each mode, on every core, and returns the report; arguments that
+/// describe no world are refused with the reason.
 pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
     let d = WorldSpec::default();
     let matching = match args.matching.as_str() {
@@ -241,7 +242,8 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
             ));
             continue;
         }
-        let seeds: Vec<u64> = (args.first_seed..args.first_seed + args.worlds).collect();
+        let seeds: Vec<u64> =
+            (args.first_seed..args.first_seed.saturating_add(args.worlds)).collect();
         let results = evaluate_all_with(&spec, &seeds, mode, &configure);
         if args.per_world {
             out.push_str(&per_world_lines(&results));
