@@ -211,6 +211,10 @@ pub struct ProvisionalDto {
     pub misses: u32,
     /// Label, when signatures are labels.
     pub label: Option<f64>,
+    /// A dormant anchor: out of view when it timed out, kept without sightings until a new
+    /// name merges into it (absent: not dormant).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub dormant: bool,
 }
 
 /// The wire twin of [`FilterStats`].
@@ -586,6 +590,7 @@ impl From<ProvisionalDto> for Provisional {
             last_seen,
             misses,
             label,
+            dormant,
         } = p;
         Self {
             id: id.into(),
@@ -595,6 +600,7 @@ impl From<ProvisionalDto> for Provisional {
             last_seen,
             misses,
             label,
+            dormant,
         }
     }
 }
@@ -609,6 +615,7 @@ impl From<&Provisional> for ProvisionalDto {
             last_seen,
             misses,
             label,
+            dormant,
         } = p;
         let c = covariance.as_slice();
         Self {
@@ -619,6 +626,7 @@ impl From<&Provisional> for ProvisionalDto {
             last_seen: *last_seen,
             misses: *misses,
             label: *label,
+            dormant: *dormant,
         }
     }
 }
@@ -757,6 +765,7 @@ mod tests {
                 last_seen: 11,
                 misses: 1,
                 label: Some(1.0),
+                dormant: false,
             }],
             stats: FilterStats {
                 steps: 12,

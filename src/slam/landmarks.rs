@@ -48,6 +48,10 @@ pub struct Provisional {
     pub misses: u32,
     /// Label, when signatures are labels.
     pub label: Option<f64>,
+    /// With tentative initiation: out of view when the timeout would have forgotten it, so it
+    /// stays in the state as a possible anchor, taking no sightings and counting no misses,
+    /// until a new name sighted [`DORMANT_MERGE_SIGHTINGS`] times merges into it.
+    pub dormant: bool,
 }
 
 /// Settles sightings that matched no landmark: provisional, confirmed or created.
@@ -223,6 +227,7 @@ impl Provisional {
             last_seen: step,
             misses: 0,
             label,
+            dormant: false,
         }
     }
 
@@ -419,6 +424,7 @@ pub(crate) fn merge_duplicates(f: &mut EkfSlam, outcomes: &[SightingOutcome]) ->
     if f.provisional().is_empty() || f.config().landmarks.initiation != Initiation::Tentative {
         return Vec::new();
     }
+    let step = f.stats().steps;
     let mut merged = Vec::new();
     let seen: Vec<LandmarkId> = outcomes
         .iter()
@@ -435,6 +441,10 @@ pub(crate) fn merge_duplicates(f: &mut EkfSlam, outcomes: &[SightingOutcome]) ->
         let Some(t) = f.slot(&id).filter(|_| is_tentative(f, &id)) else {
             continue;
         };
+        // A dormant anchor is merged with only by a name sighted often enough not to be
+        // clutter: that merge closes a loop. (Merging confirmed names into dormant anchors
+        // too loses worlds: 36 / 34 against 37 / 35.)
+        let strong = f.landmarks()[t].observations >= u64::from(DORMANT_MERGE_SIGHTINGS);
         let mt = f.landmark_position(t);
         let mut best: Option<(usize, f64)> = None;
         for j in 0..f.landmarks().len() {
@@ -446,6 +456,9 @@ pub(crate) fn merge_duplicates(f: &mut EkfSlam, outcomes: &[SightingOutcome]) ->
                 if a != b {
                     continue;
                 }
+            }
+            if !strong && is_dormant(f, &f.landmarks()[j].id) {
+                continue;
             }
             let d2 = relative_d2(f, t, j);
             if d2 < MERGE_D2 && best.is_none_or(|(_, b)| d2 < b) {
@@ -475,6 +488,13 @@ pub(crate) fn merge_duplicates(f: &mut EkfSlam, outcomes: &[SightingOutcome]) ->
             f.provisional_mut().retain(|p| p.id != gone);
             let confirm_after = f.config().landmarks.confirm_after;
             if let Some(k) = f.provisional().iter().position(|p| p.id == kept) {
+                // A dormant anchor the merge reached is awake again, seen this scan.
+                let p = &mut f.provisional_mut()[k];
+                if p.dormant {
+                    p.dormant = false;
+                    p.misses = 0;
+                    p.last_seen = step;
+                }
                 let total = f.provisional()[k].sightings + pending;
                 if total >= confirm_after {
                     f.provisional_mut().remove(k);
@@ -490,6 +510,16 @@ pub(crate) fn merge_duplicates(f: &mut EkfSlam, outcomes: &[SightingOutcome]) ->
 
 /// Landmarks further apart than this are never merged \[m\].
 const MERGE_RADIUS: f64 = 1.0;
+
+/// Sightings a new tentative name needs before a dormant anchor may be merged into it: one or
+/// two sightings are too often clutter (merging at 1 / 2 / 3 / 4 / 5: 35 / 36 / **37** / 37 /
+/// 36 random worlds of 50, nearest; docs/association.md, *Dormant anchors*).
+pub const DORMANT_MERGE_SIGHTINGS: u32 = 3;
+
+/// Whether the tentative feature named `id` is a dormant anchor.
+pub(crate) fn is_dormant(f: &EkfSlam, id: &str) -> bool {
+    f.provisional().iter().any(|p| p.id == id && p.dormant)
+}
 
 /// `d²` of the difference of landmarks `a` and `b` under its covariance
 /// `P_aa + P_bb − P_ab − P_ba`.
@@ -548,20 +578,27 @@ pub(crate) fn age_provisional(f: &mut EkfSlam, r: usize) -> Vec<LandmarkId> {
     let mut forgotten = Vec::new();
     let mut list = std::mem::take(f.provisional_mut());
     list.retain_mut(|p| {
-        if p.last_seen == step {
+        if p.last_seen == step || p.dormant {
             return true;
         }
         let position = match f.slot(&p.id) {
             Some(slot) if tentative => f.landmark_position(slot),
             _ => p.position,
         };
-        if let Some(pred) = sensor.predict(&pose, &position) {
-            if expected_in_view(&pred.z, &region) {
-                p.misses += 1;
-            }
+        let in_view = sensor
+            .predict(&pose, &position)
+            .is_some_and(|pred| expected_in_view(&pred.z, &region));
+        if in_view {
+            p.misses += 1;
         }
-        let keep = p.misses <= policy.provisional_max_misses
-            && step.saturating_sub(p.last_seen) <= policy.provisional_timeout;
+        let missed_out = p.misses > policy.provisional_max_misses;
+        let timed_out = step.saturating_sub(p.last_seen) > policy.provisional_timeout;
+        if tentative && timed_out && !missed_out && !in_view {
+            // Not seen because it could not be: an anchor the robot may come back to.
+            p.dormant = true;
+            return true;
+        }
+        let keep = !missed_out && !timed_out;
         if !keep && tentative {
             forgotten.push(p.id.clone());
         }

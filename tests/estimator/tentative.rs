@@ -263,3 +263,76 @@ fn repeated_ambiguous_drops_at_one_place_start_a_feature() {
     assert_eq!(g.landmarks().len(), 1);
     assert!(g.provisional().is_empty(), "{:?}", g.provisional());
 }
+
+/// Turning in place by `w` rad/s for one 0.1 s step.
+fn turn(w: f64) -> Control {
+    Control::Velocity { v: 0.0, w, dt: 0.1 }
+}
+
+/// One step of turning by `w` with a scan: a beacon 5 m away on the x axis (every scan holds a
+/// sighting, so every scan ages the waiting features), and `also` at the bearing it would be
+/// seen at from the predicted heading.
+fn scan(f: &mut EkfSlam, w: f64, also: Option<(f64, f64)>) -> Vec<Option<String>> {
+    let heading = f.robot_pose(0).theta + 0.1 * w;
+    let mut obs = vec![Observation::unknown(5.0, -heading)];
+    if let Some((r, b)) = also {
+        obs.push(Observation::unknown(r, b - heading));
+    }
+    let out = f.step(0, Some(&turn(w)), &obs, &[]).unwrap();
+    out.outcomes
+        .into_iter()
+        .map(|o| o.landmark.map(|id| id.to_string()))
+        .collect()
+}
+
+/// A tentative feature that times out while it is out of the field of view is kept as a
+/// dormant anchor: in the state, taking no sightings, counting no misses. Seen again, its
+/// landmark starts a new name, and once that name has three sightings it is merged into the
+/// anchor (the exact constraint update), which wakes: a loop closed on a feature seen once.
+#[test]
+fn a_feature_out_of_view_at_its_timeout_waits_dormant_for_a_new_name_to_merge_into_it() {
+    let mut cfg = config();
+    cfg.landmarks.confirm_after = 5;
+    let mut f = EkfSlam::new(
+        cfg,
+        &[(robot(), Pose2::default(), Matrix3::identity() * 1e-4)],
+    );
+    // Seen once, near the left edge of the half circle in view, 3 m away.
+    let place = (3.0, 1.3);
+    let anchor = scan(&mut f, 0.0, Some(place))[1]
+        .clone()
+        .expect("a tentative name");
+    // Turn right until it is out of view, and stay there past the timeout.
+    for _ in 0..3 {
+        scan(&mut f, -1.5, None);
+    }
+    for _ in 0..15 {
+        scan(&mut f, 0.0, None);
+    }
+    let entry = |f: &EkfSlam, id: &str| f.provisional().iter().find(|p| p.id == id).cloned();
+    let dormant = entry(&f, &anchor).expect("kept past the timeout");
+    assert!(dormant.dormant, "{dormant:?}");
+    let landmarks = f.landmarks().len();
+    // Back: its sightings start a new name instead of updating the anchor.
+    for _ in 0..3 {
+        scan(&mut f, 1.5, None);
+    }
+    let fresh = scan(&mut f, 0.0, Some(place))[1]
+        .clone()
+        .expect("a new name");
+    assert_ne!(fresh, anchor);
+    assert_eq!(f.landmarks().len(), landmarks + 1);
+    let still = entry(&f, &anchor).unwrap();
+    assert!(
+        still.dormant && still.misses == 0,
+        "takes no sighting, counts no miss: {still:?}"
+    );
+    // Its third sighting merges it into the anchor, which is awake again.
+    for _ in 0..2 {
+        scan(&mut f, 0.0, Some(place));
+    }
+    assert_eq!(f.landmarks().len(), landmarks, "merged");
+    let woken = entry(&f, &anchor).expect("the anchor's name is kept");
+    assert!(!woken.dormant && woken.sightings >= 3, "{woken:?}");
+    assert!(f.slot(&fresh).is_none());
+}

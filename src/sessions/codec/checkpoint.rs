@@ -23,6 +23,10 @@ const LOCAL_AREA: u8 = 4;
 /// Flag: per-robot gate records (`gate_consensus` on; they follow, last); clear in records
 /// written before the option existed and without it.
 const GATE_RECORDS: u8 = 8;
+/// Flag: some provisional features are dormant anchors (tentative initiation; their indices
+/// in the provisional list follow, last); clear in records written before they existed and
+/// while none is dormant, so those records are unchanged.
+const DORMANT: u8 = 16;
 
 /// Encodes a checkpoint without its trajectory: the store keeps trajectory points in segments
 /// written once each (see [`encode_points`]), so a checkpoint's size does not grow with the
@@ -45,6 +49,9 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
         keyframes,
     } = c;
     let smoothed = !filter.clones.is_empty();
+    let dormant: Vec<usize> = (filter.provisional.iter().enumerate())
+        .filter_map(|(k, p)| p.dormant.then_some(k))
+        .collect();
     let mut e = Enc::with_capacity(256 + 8 * (filter.mean.len() + filter.covariance_lower.len()));
     e.u8(CHECKPOINT);
     e.filter_state(filter);
@@ -68,7 +75,8 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
             0
         } else {
             GATE_RECORDS
-        });
+        }
+        | if dormant.is_empty() { 0 } else { DORMANT });
     if let Some(fleet) = fleet {
         e.fleet_progress(fleet);
     }
@@ -87,6 +95,12 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
     if !filter.gate_records.is_empty() {
         e.gate_records(&filter.gate_records);
     }
+    if !dormant.is_empty() {
+        e.len(dormant.len());
+        for k in dormant {
+            e.len(k);
+        }
+    }
     e.buf
 }
 
@@ -104,7 +118,7 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     let apply_time_total = d.duration()?;
     let apply_time_max_step = d.duration()?;
     let next_index = d.u64()?;
-    let flags = d.flags(MULTI | SMOOTHED | LOCAL_AREA | GATE_RECORDS)?;
+    let flags = d.flags(MULTI | SMOOTHED | LOCAL_AREA | GATE_RECORDS | DORMANT)?;
     let fleet = if flags & MULTI != 0 {
         Some(d.fleet_progress()?)
     } else {
@@ -125,6 +139,15 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     }
     if flags & GATE_RECORDS != 0 {
         filter.gate_records = d.gate_records()?;
+    }
+    if flags & DORMANT != 0 {
+        for _ in 0..d.count(4)? {
+            let k = d.u32()? as usize;
+            match filter.provisional.get_mut(k) {
+                Some(p) => p.dormant = true,
+                None => return d.err("a dormant mark past the provisional list"),
+            }
+        }
     }
     d.end()?;
     filter.clones = clones;
@@ -266,6 +289,7 @@ impl Enc {
                 last_seen,
                 misses,
                 label,
+                dormant: _,
             } = p;
             e.str(id);
             e.f64(position.x);
@@ -457,6 +481,7 @@ impl Dec<'_> {
                 last_seen: d.u64()?,
                 misses: d.u32()?,
                 label: d.opt_f64()?,
+                dormant: false,
             });
         }
         let stats = FilterStats {
@@ -648,6 +673,7 @@ mod tests {
                     last_seen: 7,
                     misses: 0,
                     label: None,
+                    dormant: false,
                 }],
                 stats: FilterStats {
                     steps: 9,
@@ -793,13 +819,48 @@ mod tests {
         }
     }
 
+    /// A checkpoint with dormant anchors marks them (after everything else), and one without
+    /// is the record it was before they existed.
+    #[test]
+    fn dormant_marks_round_trip() {
+        let plain = encode_checkpoint(&state(true, true));
+        let mut c = state(true, true);
+        let awake = c.filter.provisional[0].clone();
+        c.filter.provisional.push(Provisional {
+            id: "L4".into(),
+            dormant: true,
+            ..awake
+        });
+        c.filter.provisional[0].dormant = false;
+        let b = encode_checkpoint(&c);
+        let back = decode_checkpoint(&b).expect("decodes");
+        assert_eq!(back, c);
+        assert_eq!(
+            back.filter
+                .provisional
+                .iter()
+                .map(|p| p.dormant)
+                .collect::<Vec<_>>(),
+            [false, true]
+        );
+        c.filter.provisional[1].dormant = false;
+        let without = encode_checkpoint(&c);
+        assert_eq!(without.len() + 8, b.len(), "one count and one index");
+        assert!(plain.len() < without.len());
+        // A mark past the list is damage, not a panic.
+        let mut bad = b.clone();
+        let at = bad.len() - 4;
+        bad[at..].copy_from_slice(&9u32.to_le_bytes());
+        assert!(decode_checkpoint(&bad).is_err());
+    }
+
     #[test]
     fn unknown_checkpoint_flags_are_refused() {
         let mut b = encode_checkpoint(&state(false, false));
         // A single robot's checkpoint ends with its flags and its two applied seq runs.
         let flags_at = b.len() - (4 + 2 * 16) - 1;
         assert_eq!(b[flags_at], 0);
-        b[flags_at] = 16;
+        b[flags_at] = 32;
         assert_eq!(decode_checkpoint(&b).unwrap_err().what, "unknown flags");
     }
 

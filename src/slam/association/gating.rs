@@ -80,16 +80,23 @@ impl Factor {
 
 /// Landmarks that could be in view: predicted range and bearing within the sensor's region,
 /// widened by three standard deviations of the landmark's and the robot's position; each with
-/// its innovation covariance factored and its gate box for the gate `t`.
+/// its innovation covariance factored and its gate box for the gate `t`. Dormant anchors
+/// ([`crate::slam::landmarks::Provisional::dormant`]) take no sightings and are left out.
 pub(super) fn candidates(f: &EkfSlam, r: usize, t: f64, among: Option<&[bool]>) -> Vec<Candidate> {
     let model = *f.robot_model(r);
     let region = model.region;
     let pcov = f.robot_covariance(r);
     let robot_sd = (pcov[(0, 0)] + pcov[(1, 1)]).max(0.0).sqrt();
     let half_fov = region.fov / 2.0;
+    let dormant: Vec<usize> = f
+        .provisional()
+        .iter()
+        .filter(|p| p.dormant)
+        .filter_map(|p| f.slot(&p.id))
+        .collect();
     let mut out = Vec::new();
     for slot in 0..f.landmarks().len() {
-        if among.is_some_and(|m| !m[slot]) {
+        if among.is_some_and(|m| !m[slot]) || dormant.contains(&slot) {
             continue;
         }
         // The sighting's model from the filter's one Jacobian builder: `H` (at the first
