@@ -581,7 +581,8 @@ pub(crate) fn age_provisional(f: &mut EkfSlam, r: usize) -> Vec<LandmarkId> {
         if p.last_seen == step || p.dormant {
             return true;
         }
-        let position = match f.slot(&p.id) {
+        let slot = f.slot(&p.id);
+        let position = match slot {
             Some(slot) if tentative => f.landmark_position(slot),
             _ => p.position,
         };
@@ -593,8 +594,9 @@ pub(crate) fn age_provisional(f: &mut EkfSlam, r: usize) -> Vec<LandmarkId> {
         }
         let missed_out = p.misses > policy.provisional_max_misses;
         let timed_out = step.saturating_sub(p.last_seen) > policy.provisional_timeout;
-        if tentative && timed_out && !missed_out && !in_view {
-            // Not seen because it could not be: an anchor the robot may come back to.
+        if tentative && slot.is_some() && timed_out && !missed_out && !in_view {
+            // Not seen because it could not be: an anchor the robot may come back to. (A
+            // place, outside the state, ages as before.)
             p.dormant = true;
             return true;
         }
