@@ -516,6 +516,12 @@ const MERGE_RADIUS: f64 = 1.0;
 /// 36 random worlds of 50, nearest; docs/association.md, *Dormant anchors*).
 pub const DORMANT_MERGE_SIGHTINGS: u32 = 3;
 
+/// Sightings a tentative feature needs to go dormant rather than be forgotten: a feature seen
+/// once is as often clutter, and dormant clutter would pile up in the state (~85 per 400 steps
+/// of the random worlds' clutter at 1); seen twice, it is rarely clutter, and the worlds pass
+/// as with one (37 / 35; held out 33 / 35).
+pub const DORMANT_AFTER_SIGHTINGS: u32 = 2;
+
 /// Whether the tentative feature named `id` is a dormant anchor.
 pub(crate) fn is_dormant(f: &EkfSlam, id: &str) -> bool {
     f.provisional().iter().any(|p| p.id == id && p.dormant)
@@ -594,7 +600,13 @@ pub(crate) fn age_provisional(f: &mut EkfSlam, r: usize) -> Vec<LandmarkId> {
         }
         let missed_out = p.misses > policy.provisional_max_misses;
         let timed_out = step.saturating_sub(p.last_seen) > policy.provisional_timeout;
-        if tentative && slot.is_some() && timed_out && !missed_out && !in_view {
+        if tentative
+            && slot.is_some()
+            && p.sightings >= DORMANT_AFTER_SIGHTINGS
+            && timed_out
+            && !missed_out
+            && !in_view
+        {
             // Not seen because it could not be: an anchor the robot may come back to. (A
             // place, outside the state, ages as before.)
             p.dormant = true;

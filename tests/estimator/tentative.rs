@@ -285,10 +285,11 @@ fn scan(f: &mut EkfSlam, w: f64, also: Option<(f64, f64)>) -> Vec<Option<String>
         .collect()
 }
 
-/// A tentative feature that times out while it is out of the field of view is kept as a
-/// dormant anchor: in the state, taking no sightings, counting no misses. Seen again, its
-/// landmark starts a new name, and once that name has three sightings it is merged into the
-/// anchor (the exact constraint update), which wakes: a loop closed on a feature seen once.
+/// A tentative feature sighted twice that times out while it is out of the field of view is
+/// kept as a dormant anchor: in the state, taking no sightings, counting no misses. Seen again,
+/// its landmark starts a new name, and once that name has three sightings it is merged into
+/// the anchor (the exact constraint update), which wakes: a loop closed on a feature seen
+/// twice. One seen once is forgotten, as before.
 #[test]
 fn a_feature_out_of_view_at_its_timeout_waits_dormant_for_a_new_name_to_merge_into_it() {
     let mut cfg = config();
@@ -297,11 +298,13 @@ fn a_feature_out_of_view_at_its_timeout_waits_dormant_for_a_new_name_to_merge_in
         cfg,
         &[(robot(), Pose2::default(), Matrix3::identity() * 1e-4)],
     );
-    // Seen once, near the left edge of the half circle in view, 3 m away.
+    // Seen twice (once is as often clutter), near the left edge of the half circle in view,
+    // 3 m away.
     let place = (3.0, 1.3);
     let anchor = scan(&mut f, 0.0, Some(place))[1]
         .clone()
         .expect("a tentative name");
+    assert_eq!(scan(&mut f, 0.0, Some(place))[1].as_ref(), Some(&anchor));
     // Turn right until it is out of view, and stay there past the timeout.
     for _ in 0..3 {
         scan(&mut f, -1.5, None);
@@ -332,7 +335,24 @@ fn a_feature_out_of_view_at_its_timeout_waits_dormant_for_a_new_name_to_merge_in
         scan(&mut f, 0.0, Some(place));
     }
     assert_eq!(f.landmarks().len(), landmarks, "merged");
-    let woken = entry(&f, &anchor).expect("the anchor's name is kept");
-    assert!(!woken.dormant && woken.sightings >= 3, "{woken:?}");
-    assert!(f.slot(&fresh).is_none());
+    // The anchor keeps its name, and with the new name's three sightings beside its own two it
+    // has the five that confirm it.
+    assert!(f.slot(&anchor).is_some() && f.slot(&fresh).is_none());
+    assert!(entry(&f, &anchor).is_none(), "confirmed, no longer waiting");
+
+    // Seen once, the same feature is forgotten at its timeout.
+    let mut g = EkfSlam::new(
+        config(),
+        &[(robot(), Pose2::default(), Matrix3::identity() * 1e-4)],
+    );
+    let once = scan(&mut g, 0.0, Some(place))[1]
+        .clone()
+        .expect("a tentative name");
+    for _ in 0..3 {
+        scan(&mut g, -1.5, None);
+    }
+    for _ in 0..15 {
+        scan(&mut g, 0.0, None);
+    }
+    assert!(g.slot(&once).is_none() && entry(&g, &once).is_none());
 }
