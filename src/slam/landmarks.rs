@@ -48,9 +48,10 @@ pub struct Provisional {
     pub misses: u32,
     /// Label, when signatures are labels.
     pub label: Option<f64>,
-    /// With tentative initiation: out of view when the timeout would have forgotten it, so it
-    /// stays in the state as a possible anchor, taking no sightings and counting no misses,
-    /// until a new name sighted [`DORMANT_MERGE_SIGHTINGS`] times merges into it.
+    /// With tentative initiation: sighted [`DORMANT_AFTER_SIGHTINGS`] times or more and out of
+    /// view when the timeout would have forgotten it, so it stays in the state as a possible
+    /// anchor, taking no sightings and counting no misses, until a new name sighted
+    /// [`DORMANT_MERGE_SIGHTINGS`] times merges into it.
     pub dormant: bool,
 }
 

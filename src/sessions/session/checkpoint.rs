@@ -76,7 +76,8 @@ pub enum ImportError {
     LandmarkTwice(String),
     /// A provisional feature that does not match the spec's initiation: with `provisional` none
     /// may be a landmark of the state (with `tentative` either is right: a tentative landmark,
-    /// or a place of ambiguous drops held outside the state).
+    /// or a place of ambiguous drops held outside the state), and only a tentative landmark
+    /// may be dormant.
     #[error("provisional feature {0:?} does not fit the session's initiation")]
     ProvisionalMisplaced(String),
     /// The filter's part does not fit the spec.
@@ -126,14 +127,18 @@ fn check_names(f: &FilterSnapshot, tentative: bool) -> Result<(), ImportError> {
         }
     }
     let mut provisional = HashSet::new();
-    for id in f.provisional.iter().map(|p| &p.id) {
+    for p in &f.provisional {
+        let id = &p.id;
         if !crate::slam::is_valid_landmark_name(id) {
             return Err(ImportError::InvalidLandmarkName);
         }
         if !provisional.insert(id.as_str()) {
             return Err(ImportError::LandmarkTwice(id.to_string()));
         }
-        if landmarks.contains(id.as_str()) && !tentative {
+        let in_state = landmarks.contains(id.as_str());
+        // A landmark of the state is waiting only under tentative initiation, and a dormant
+        // anchor is such a landmark: a dormant place would never age out.
+        if (in_state && !tentative) || (p.dormant && !in_state) {
             return Err(ImportError::ProvisionalMisplaced(id.to_string()));
         }
     }
@@ -340,5 +345,67 @@ impl SessionState {
                 .then(|| self.ordering.progress.clone()),
             keyframes: self.keyframes.iter().copied().collect(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::slam::{
+        AssociationConfig, AssociationMode, FilterConfig, Initiation, LandmarkPolicy, Observation,
+        Pose2, RobotModel,
+    };
+
+    /// A tentative filter's snapshot holding one tentative landmark, `L0`.
+    fn tentative_snapshot() -> FilterSnapshot {
+        let config = FilterConfig {
+            association: AssociationConfig {
+                mode: AssociationMode::Nearest,
+                ..Default::default()
+            },
+            landmarks: LandmarkPolicy {
+                confirm_after: 5,
+                initiation: Initiation::Tentative,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let init = (
+            RobotModel::default(),
+            Pose2::default(),
+            nalgebra::Matrix3::identity() * 1e-4,
+        );
+        let mut f = EkfSlam::new(config, &[init]);
+        f.step(0, None, &[Observation::unknown(3.0, 0.2)], &[])
+            .unwrap();
+        let snap = f.snapshot();
+        assert_eq!(snap.provisional.len(), 1);
+        snap
+    }
+
+    /// Only a tentative landmark of the state may be imported dormant: a dormant place (outside
+    /// the state) would never age out, and `provisional` initiation has no dormant features.
+    #[test]
+    fn only_tentative_landmarks_import_dormant() {
+        let mut snap = tentative_snapshot();
+        assert!(check_names(&snap, true).is_ok());
+        snap.provisional[0].dormant = true;
+        assert!(check_names(&snap, true).is_ok());
+        assert!(matches!(
+            check_names(&snap, false),
+            Err(ImportError::ProvisionalMisplaced(_))
+        ));
+        let mut place = snap.provisional[0].clone();
+        place.id = "P1".into();
+        snap.provisional.push(place);
+        assert!(matches!(
+            check_names(&snap, true),
+            Err(ImportError::ProvisionalMisplaced(id)) if id == "P1"
+        ));
+        snap.provisional[1].dormant = false;
+        assert!(
+            check_names(&snap, true).is_ok(),
+            "an ordinary place is fine"
+        );
     }
 }

@@ -88,15 +88,18 @@ pub(super) fn candidates(f: &EkfSlam, r: usize, t: f64, among: Option<&[bool]>) 
     let pcov = f.robot_covariance(r);
     let robot_sd = (pcov[(0, 0)] + pcov[(1, 1)]).max(0.0).sqrt();
     let half_fov = region.fov / 2.0;
-    let dormant: Vec<usize> = f
+    let mut dormant = vec![false; f.landmarks().len()];
+    for slot in f
         .provisional()
         .iter()
         .filter(|p| p.dormant)
         .filter_map(|p| f.slot(&p.id))
-        .collect();
+    {
+        dormant[slot] = true;
+    }
     let mut out = Vec::new();
     for slot in 0..f.landmarks().len() {
-        if among.is_some_and(|m| !m[slot]) || dormant.contains(&slot) {
+        if among.is_some_and(|m| !m[slot]) || dormant[slot] {
             continue;
         }
         // The sighting's model from the filter's one Jacobian builder: `H` (at the first
