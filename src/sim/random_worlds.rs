@@ -79,6 +79,8 @@ pub struct WorldSpec {
     pub radius: f64,
     /// Steps for one lap.
     pub steps: usize,
+    /// Laps of the loop to drive (the issue's world drives one).
+    pub laps: f64,
     /// Time per step \[s\].
     pub dt: f64,
     /// Thrun's α1..α4 of the velocity model.
@@ -123,6 +125,7 @@ impl Default for WorldSpec {
             half_extent: 15.0,
             radius: 10.0,
             steps: 400,
+            laps: 1.0,
             dt: 0.1,
             alphas: [0.01, 0.002, 0.002, 0.01],
             range_std: 0.1,
@@ -168,9 +171,9 @@ impl WorldSpec {
             observe_every: 1,
             dt: self.dt,
             speed: TAU * self.radius / (self.steps as f64 * self.dt),
-            laps: 1.0,
+            laps: self.laps,
             lookahead: 2.0,
-            max_steps: Some(self.steps),
+            max_steps: Some((self.steps as f64 * self.laps).round() as usize),
         }
     }
 
@@ -203,6 +206,11 @@ pub struct MapScore {
     pub pose_nees: f64,
     /// Position RMSE along the path, no alignment \[m\].
     pub pose_rmse_raw: f64,
+    /// Landmarks in the filter's state at the end: the confirmed ones and the tentative ones,
+    /// dormant anchors included (what the state's size, and each step's cost, grow with).
+    pub state_landmarks: usize,
+    /// Of those, dormant anchors.
+    pub dormant: usize,
     /// The matches: (index of the true landmark in the world, map landmark's slot).
     #[serde(skip)]
     pub matches: Vec<(usize, usize)>,
@@ -390,6 +398,8 @@ pub fn run_filter(
     });
     score.pose_nees = nees / n;
     score.pose_rmse_raw = (se / n).sqrt();
+    score.state_landmarks = f.landmarks().len();
+    score.dormant = f.provisional().iter().filter(|p| p.dormant).count();
     let columns: Vec<usize> = score
         .matches
         .iter()
@@ -477,6 +487,8 @@ pub fn score_map(
         ellipse_miss_chance: f64::NAN,
         pose_nees: 0.0,
         pose_rmse_raw: 0.0,
+        state_landmarks: landmarks.len(),
+        dormant: 0,
         matches: matched
             .iter()
             .map(|&(t, m)| (t, landmarks[m].slot))
@@ -582,6 +594,7 @@ pub fn summary(results: &[WorldResult]) -> String {
     let inside = low(&|r| r.unknown.in_ellipse);
     let inside_known = low(&|r| r.known.in_ellipse);
     let nees = figure(&|r| r.unknown.pose_nees);
+    let most = |f: &dyn Fn(&WorldResult) -> usize| results.iter().map(f).max().unwrap_or(0);
     let chance = |f: &dyn Fn(&WorldResult) -> f64| {
         results
             .iter()
@@ -595,7 +608,7 @@ pub fn summary(results: &[WorldResult]) -> String {
          (known run: {:.0} %, p10 {:.0} %); a filter whose covariance is exactly right misses the ellipse target by \
          chance in {:.1} of these worlds ({:.1} with the known run's), and the known run with {:.0} % of its sightings \
          dropped at random is over {MAX_RMSE_RATIO}× its own raw RMSE in {} and meets all four targets in {}; \
-         pose NEES median {:.1} p90 {:.1}",
+         pose NEES median {:.1} p90 {:.1}; at most {} landmarks in the state at the end, {} of them dormant",
         results.len(),
         ratio.0,
         ratio.1,
@@ -614,6 +627,8 @@ pub fn summary(results: &[WorldResult]) -> String {
         meet(&|r| r.meets_targets(&r.thinned)),
         nees.0,
         nees.1,
+        most(&|r| r.unknown.state_landmarks),
+        most(&|r| r.unknown.dormant),
     )
 }
 

@@ -24,6 +24,10 @@ pub struct RandomWorldsArgs {
     /// Landmarks in the square; the issue's 40 when not given.
     #[arg(long)]
     pub landmarks: Option<usize>,
+    /// Laps of the loop each world drives (the same 400 steps a lap); the issue's 1 when not
+    /// given. Long sessions are where the state's growth shows.
+    #[arg(long)]
+    pub laps: Option<f64>,
     /// Sensor range \[m\]; the issue's 8 when not given.
     #[arg(long)]
     pub max_range: Option<f64>,
@@ -179,6 +183,9 @@ fn levers(
     })
 }
 
+/// The most laps `--laps` takes (20 000 steps a world).
+const MAX_LAPS: f64 = 50.0;
+
 /// Runs `args.worlds` worlds of the [`WorldSpec`] the arguments describe (the issue's where
 /// they say nothing) for each mode, on every core, and returns the report; arguments that
 /// describe no world are refused with the reason.
@@ -193,6 +200,7 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
         clutter_rate: args.clutter.unwrap_or(d.clutter_rate),
         miss_prob: args.miss.unwrap_or(d.miss_prob),
         landmarks: args.landmarks.unwrap_or(d.landmarks),
+        laps: args.laps.unwrap_or(d.laps),
         max_range: args.max_range.unwrap_or(d.max_range),
         fov: args.fov.map_or(d.fov, f64::to_radians),
         matching,
@@ -200,6 +208,9 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
     };
     if spec.landmarks == 0 {
         return Err("--landmarks 0: a world needs a landmark".into());
+    }
+    if spec.laps > MAX_LAPS {
+        return Err(format!("--laps {}: at most {MAX_LAPS}", spec.laps));
     }
     if spec.fov > std::f64::consts::TAU {
         return Err(format!(
@@ -211,12 +222,13 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
         .validate()
         .map_err(|e| e.to_string())?;
     let mut out = format!(
-        "random worlds: {} landmarks in a {:.0} m square, {:.0} m circle of {} steps, clutter {}/scan, \
+        "random worlds: {} landmarks in a {:.0} m square, {:.0} m circle of {} steps × {} laps, clutter {}/scan, \
          miss {:.0} %, {:.0}° fov, {} m range; scored raw in the start frame ({} matching)\n",
         spec.landmarks,
         2.0 * spec.half_extent,
         spec.radius,
         spec.steps,
+        spec.laps,
         spec.clutter_rate,
         100.0 * spec.miss_prob,
         spec.fov.to_degrees(),
@@ -345,6 +357,8 @@ mod tests {
             (&["--fov", "0"][..], "fov"),
             (&["--fov", "400"][..], "360"),
             (&["--matching", "best"][..], "closest or maximal"),
+            (&["--laps", "0"][..], "laps"),
+            (&["--laps", "1e9"][..], "at most 50"),
         ] {
             let err = run(bad).expect_err(&format!("{bad:?} was accepted"));
             assert!(err.contains(says), "{bad:?}: {err}");
