@@ -44,14 +44,16 @@ pub struct Provisional {
     pub sightings: u32,
     /// Step count at the last sighting.
     pub last_seen: u64,
-    /// Scans since the last sighting in which it should have been seen.
+    /// Scans since the last sighting in which it should have been seen (for a dormant anchor,
+    /// since it went dormant).
     pub misses: u32,
     /// Label, when signatures are labels.
     pub label: Option<f64>,
     /// With tentative initiation: sighted [`DORMANT_AFTER_SIGHTINGS`] times or more and out of
     /// view when the timeout would have forgotten it, so it stays in the state as a possible
-    /// anchor, taking no sightings and counting no misses, until a new name sighted
-    /// [`DORMANT_MERGE_SIGHTINGS`] times merges into it.
+    /// anchor, taking no sightings, until a new name sighted [`DORMANT_MERGE_SIGHTINGS`] times
+    /// merges into it. Back in view with no such name for [`DORMANT_MAX_MISSES`] scans, or
+    /// among the least precise when there are more than [`dormant_limit`], it is forgotten.
     pub dormant: bool,
 }
 
@@ -585,7 +587,7 @@ pub(crate) fn age_provisional(f: &mut EkfSlam, r: usize) -> Vec<LandmarkId> {
     let mut forgotten = Vec::new();
     let mut list = std::mem::take(f.provisional_mut());
     list.retain_mut(|p| {
-        if p.last_seen == step || p.dormant {
+        if p.last_seen == step {
             return true;
         }
         let slot = f.slot(&p.id);
@@ -599,6 +601,15 @@ pub(crate) fn age_provisional(f: &mut EkfSlam, r: usize) -> Vec<LandmarkId> {
         if in_view {
             p.misses += 1;
         }
+        if p.dormant {
+            // Negative information: the robot is back where the anchor should be, and no new
+            // name has been merged into it in that many scans. Clutter does not come back.
+            let revisited_empty = p.misses > DORMANT_MAX_MISSES;
+            if revisited_empty {
+                forgotten.push(p.id.clone());
+            }
+            return !revisited_empty;
+        }
         let missed_out = p.misses > policy.provisional_max_misses;
         let timed_out = step.saturating_sub(p.last_seen) > policy.provisional_timeout;
         if tentative
@@ -611,6 +622,7 @@ pub(crate) fn age_provisional(f: &mut EkfSlam, r: usize) -> Vec<LandmarkId> {
             // Not seen because it could not be: an anchor the robot may come back to. (A
             // place, outside the state, ages as before.)
             p.dormant = true;
+            p.misses = 0;
             return true;
         }
         let keep = !missed_out && !timed_out;
@@ -620,10 +632,58 @@ pub(crate) fn age_provisional(f: &mut EkfSlam, r: usize) -> Vec<LandmarkId> {
         keep
     });
     *f.provisional_mut() = list;
+    forgotten.extend(evict_dormant_over_limit(f));
     // Marginalising a landmark out of a Gaussian is dropping its rows and columns: exact.
     forgotten.retain(|id| f.remove_landmark(id));
     forgotten
 }
+
+/// Takes the least precise dormant anchors (largest position covariance trace) off the
+/// provisional list while there are more than [`dormant_limit`] of them; returns their names,
+/// for the caller to marginalise out. A bound on the state whatever the clutter: anchors cost
+/// what landmarks cost, and the least precise would close the weakest loop.
+fn evict_dormant_over_limit(f: &mut EkfSlam) -> Vec<LandmarkId> {
+    let tentative = f.tentative_slots();
+    let confirmed = tentative.iter().filter(|&&t| !t).count();
+    let limit = dormant_limit(confirmed);
+    let mut dormant: Vec<(f64, LandmarkId)> = f
+        .provisional()
+        .iter()
+        .filter(|p| p.dormant)
+        .filter_map(|p| {
+            let slot = f.slot(&p.id)?;
+            let o = f.layout().landmark(slot);
+            let spread = f.state().p(o, o) + f.state().p(o + 1, o + 1);
+            Some((spread, p.id.clone()))
+        })
+        .collect();
+    if dormant.len() <= limit {
+        return Vec::new();
+    }
+    dormant.sort_unstable_by(|a, b| b.0.total_cmp(&a.0).then_with(|| a.1.cmp(&b.1)));
+    let evicted: Vec<LandmarkId> = dormant
+        .drain(..dormant.len() - limit)
+        .map(|(_, id)| id)
+        .collect();
+    f.provisional_mut().retain(|p| !evicted.contains(&p.id));
+    evicted
+}
+
+/// Scans a dormant anchor may be expected in view without a new name merging into it before it
+/// is forgotten: about twice the scans a new name needs to reach [`DORMANT_MERGE_SIGHTINGS`].
+/// (5 and 10 measure the same; without the rule, five laps at clutter 3 leave up to 139
+/// dormant anchors in the state, with it 45.)
+pub const DORMANT_MAX_MISSES: u32 = 10;
+
+/// The most dormant anchors a map of `confirmed` landmarks keeps: as many as the map itself,
+/// and at least [`DORMANT_MIN_LIMIT`]. The revisit rule keeps far fewer in a world the robot
+/// returns through; this bounds one it never returns to.
+pub fn dormant_limit(confirmed: usize) -> usize {
+    confirmed.max(DORMANT_MIN_LIMIT)
+}
+
+/// The floor of [`dormant_limit`], for a map that has just begun.
+pub const DORMANT_MIN_LIMIT: usize = 16;
 
 /// "Should have been seen": comfortably inside range and field of view.
 fn expected_in_view(z: &nalgebra::Vector2<f64>, region: &super::config::SensorRegion) -> bool {
@@ -651,10 +711,7 @@ pub(crate) fn prune(f: &mut EkfSlam, r: usize, outcomes: &[SightingOutcome]) -> 
         let Some(pred) = sensor.predict(&pose, &f.landmark_position(slot)) else {
             continue;
         };
-        // "Should have been seen": comfortably inside range and field of view.
-        let expected =
-            pred.z[0] < 0.9 * region.max_range && pred.z[1].abs() < 0.9 * region.fov / 2.0;
-        if expected {
+        if expected_in_view(&pred.z, &region) {
             let lm = &mut f.landmarks_mut()[slot];
             lm.evidence -= policy.miss;
             if lm.evidence < policy.threshold {

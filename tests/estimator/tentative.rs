@@ -286,7 +286,8 @@ fn scan(f: &mut EkfSlam, w: f64, also: Option<(f64, f64)>) -> Vec<Option<String>
 }
 
 /// A tentative feature sighted twice that times out while it is out of the field of view is
-/// kept as a dormant anchor: in the state, taking no sightings, counting no misses. Seen again,
+/// kept as a dormant anchor: in the state, taking no sightings, counting misses only once back
+/// in view. Seen again,
 /// its landmark starts a new name, and once that name has three sightings it is merged into
 /// the anchor (the exact constraint update), which wakes: a loop closed on a feature seen
 /// twice. One seen once is forgotten, as before.
@@ -327,8 +328,8 @@ fn a_feature_out_of_view_at_its_timeout_waits_dormant_for_a_new_name_to_merge_in
     assert_eq!(f.landmarks().len(), landmarks + 1);
     let still = entry(&f, &anchor).unwrap();
     assert!(
-        still.dormant && still.misses == 0,
-        "takes no sighting, counts no miss: {still:?}"
+        still.dormant && still.sightings == 2 && still.misses <= 4,
+        "takes no sighting, and has counted only the scans back in view: {still:?}"
     );
     // Its third sighting merges it into the anchor, which is awake again.
     for _ in 0..2 {
@@ -355,4 +356,121 @@ fn a_feature_out_of_view_at_its_timeout_waits_dormant_for_a_new_name_to_merge_in
         scan(&mut g, 0.0, None);
     }
     assert!(g.slot(&once).is_none() && entry(&g, &once).is_none());
+}
+
+/// Two sightings of a feature at `place`, then a turn right that puts it out of view, held past
+/// the timeout: returns the dormant anchor's name.
+fn make_dormant(f: &mut EkfSlam, place: (f64, f64)) -> String {
+    let anchor = scan(f, 0.0, Some(place))[1]
+        .clone()
+        .expect("a tentative name");
+    scan(f, 0.0, Some(place));
+    for _ in 0..3 {
+        scan(f, -1.5, None);
+    }
+    for _ in 0..15 {
+        scan(f, 0.0, None);
+    }
+    let p = f.provisional().iter().find(|p| p.id == anchor).unwrap();
+    assert!(p.dormant && p.misses == 0, "{p:?}");
+    anchor
+}
+
+/// Negative information: a dormant anchor the robot comes back to and finds nothing at (no new
+/// name merged into it) counts the scans that should have seen it, and is marginalised out at
+/// the first past `DORMANT_MAX_MISSES`. Clutter does not come back; a landmark would have.
+#[test]
+fn a_dormant_anchor_revisited_and_not_found_is_forgotten() {
+    use slamd::slam::landmarks::DORMANT_MAX_MISSES;
+    let mut cfg = config();
+    cfg.landmarks.confirm_after = 5;
+    let mut f = EkfSlam::new(
+        cfg,
+        &[(robot(), Pose2::default(), Matrix3::identity() * 1e-4)],
+    );
+    let anchor = make_dormant(&mut f, (3.0, 1.3));
+    let landmarks = f.landmarks().len();
+    for _ in 0..3 {
+        scan(&mut f, 1.5, None);
+    }
+    let mut misses = f
+        .provisional()
+        .iter()
+        .find(|p| p.id == anchor)
+        .map(|p| p.misses)
+        .unwrap();
+    assert!(misses >= 1, "back in view");
+    while misses < DORMANT_MAX_MISSES {
+        scan(&mut f, 0.0, None);
+        let p = f.provisional().iter().find(|p| p.id == anchor).unwrap();
+        assert!(p.dormant && p.misses == misses + 1, "{p:?}");
+        misses = p.misses;
+    }
+    assert!(
+        f.slot(&anchor).is_some(),
+        "kept through {DORMANT_MAX_MISSES} scans in view"
+    );
+    scan(&mut f, 0.0, None);
+    assert!(f.slot(&anchor).is_none(), "forgotten at the next");
+    assert!(f.provisional().iter().all(|p| p.id != anchor));
+    assert_eq!(f.landmarks().len(), landmarks - 1);
+}
+
+/// However much clutter leaves the view, dormant anchors never outnumber
+/// `dormant_limit(confirmed)`: past it the least precise go (here the farthest from the robot
+/// when they were seen, their bearing error spread widest).
+#[test]
+fn dormant_anchors_are_bounded_and_the_least_precise_go_first() {
+    use slamd::slam::landmarks::{dormant_limit, DORMANT_MIN_LIMIT};
+    let mut cfg = config();
+    cfg.landmarks.confirm_after = 5;
+    let mut f = EkfSlam::new(
+        cfg,
+        &[(robot(), Pose2::default(), Matrix3::identity() * 1e-4)],
+    );
+    // Two rows of ten at 2.0, 2.7, …, 8.3 m, on the left edge of the view.
+    let places: Vec<(f64, f64)> = (0..20)
+        .map(|i| (2.0 + 0.7 * (i % 10) as f64, if i < 10 { 1.0 } else { 1.3 }))
+        .collect();
+    let sighting = |f: &EkfSlam, (r, b): (f64, f64)| {
+        let heading = f.robot_pose(0).theta;
+        Observation::unknown(r, b - heading)
+    };
+    let mut names = Vec::new();
+    for k in 0..2 {
+        let mut obs = vec![sighting(&f, (5.0, 0.0))];
+        obs.extend(places.iter().map(|&p| sighting(&f, p)));
+        let out = f.step(0, Some(&turn(0.0)), &obs, &[]).unwrap();
+        let these: Vec<String> = out.outcomes[1..]
+            .iter()
+            .map(|o| o.landmark.clone().expect("a tentative name").to_string())
+            .collect();
+        if k == 0 {
+            names = these;
+        } else {
+            assert_eq!(names, these, "each place keeps its name");
+        }
+    }
+    for _ in 0..5 {
+        scan(&mut f, -1.5, None);
+    }
+    for _ in 0..15 {
+        scan(&mut f, 0.0, None);
+    }
+    let confirmed = f.landmarks().len() - f.provisional().len();
+    assert_eq!(confirmed, 1, "the beacon");
+    assert_eq!(dormant_limit(confirmed), DORMANT_MIN_LIMIT);
+    let dormant: Vec<&str> = f
+        .provisional()
+        .iter()
+        .filter(|p| p.dormant)
+        .map(|p| p.id.as_str())
+        .collect();
+    assert_eq!(dormant.len(), DORMANT_MIN_LIMIT, "{dormant:?}");
+    // The four evicted are the two farthest of each row.
+    for (i, name) in names.iter().enumerate() {
+        let far = i % 10 >= 8;
+        assert_eq!(f.slot(name).is_none(), far, "{name} at {:?}", places[i]);
+    }
+    assert_eq!(f.landmarks().len(), 1 + DORMANT_MIN_LIMIT);
 }
