@@ -23,8 +23,8 @@ use crate::sessions::{
     TrajectoryPoint,
 };
 use crate::slam::{
-    CloneRing, Control, FilterSnapshot, FilterStats, GateRecord, Landmark, LandmarkId, Observation,
-    Pose2, Provisional, RobotSighting,
+    CloneRing, Control, FilterSnapshot, FilterStats, GateRecord, HeldClosure, Landmark, LandmarkId,
+    Observation, Pose2, Provisional, RobotSighting,
 };
 
 /// `format` of an export document.
@@ -145,6 +145,23 @@ pub struct FilterStateDto {
     /// Per robot, its recent gate refusals (empty without `gate_consensus`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub gate_records: Vec<GateRecordDto>,
+    /// Sightings held back as unconfirmed loop closures (tentative initiation; absent while
+    /// none is held).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub held_closures: Vec<HeldClosureDto>,
+}
+
+/// The wire twin of [`HeldClosure`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HeldClosureDto {
+    /// The robot that saw it (its index in the session's robots).
+    pub robot: usize,
+    /// The landmark it was matched to.
+    pub landmark: String,
+    /// That robot's scans left in which a second sighting may confirm it.
+    pub scans_left: u32,
+    /// Where it placed the landmark \[m\].
+    pub at: [f64; 2],
 }
 
 /// The wire twin of [`GateRecord`].
@@ -533,6 +550,7 @@ impl From<FilterStateDto> for FilterSnapshot {
             stats,
             clones,
             gate_records,
+            held_closures,
         } = v;
         Self {
             mean: twin(mean),
@@ -544,6 +562,7 @@ impl From<FilterStateDto> for FilterSnapshot {
             clones: twin(clones),
             local_area: None,
             gate_records: gate_records.into_iter().map(GateRecord::from).collect(),
+            held_closures: held_closures.into_iter().map(HeldClosure::from).collect(),
         }
     }
 }
@@ -559,10 +578,12 @@ impl From<&FilterSnapshot> for FilterStateDto {
             stats: twin(v.stats.clone()),
             clones: twin(v.clones.clone()),
             gate_records: v.gate_records.iter().map(GateRecordDto::from).collect(),
+            held_closures: v.held_closures.iter().map(HeldClosureDto::from).collect(),
         }
     }
 }
 twin_struct!(LandmarkStateDto <=> Landmark { id, observations, evidence, label, first_estimate });
+twin_struct!(HeldClosureDto <=> HeldClosure { robot, landmark, scans_left, at });
 twin_struct!(FilterStatsDto <=> FilterStats {
     steps, updates, created, provisional, rejected, rejected_outlier, ambiguous, pruned,
     refused_controls, nis_sum, nis_count,
@@ -738,6 +759,7 @@ mod tests {
         FilterSnapshot {
             local_area: None,
             gate_records: Vec::new(),
+            held_closures: Vec::new(),
             mean: vec![0.1, 0.2, 0.3, 1.0 / 3.0, 2.0, 3.0, 4.0, 5.0],
             covariance_lower: (0..36).map(|k| f64::from(k) * 1e-3 + 1e-17).collect(),
             landmarks: vec![

@@ -32,9 +32,9 @@ pub use config::{
 };
 pub use filter::{
     is_valid_landmark_name, CloneRing, EkfSlam, FilterSnapshot, FilterStats, GateRecord,
-    InputError, KeyframeTaken, Landmark, LandmarkId, RejectReason, RobotSighting, SightingOutcome,
-    SightingStatus, SnapshotError, StepReport, UpdateError, MAX_LANDMARK_NAME_CHARS,
-    MAX_MEASUREMENT,
+    HeldClosure, InputError, KeyframeTaken, Landmark, LandmarkId, RejectReason, RobotSighting,
+    SightingOutcome, SightingStatus, SnapshotError, StepReport, UpdateError,
+    MAX_LANDMARK_NAME_CHARS, MAX_MEASUREMENT,
 };
 pub use geometry::{wrap_angle, Pose2};
 pub use landmarks::Provisional;

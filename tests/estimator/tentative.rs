@@ -474,3 +474,116 @@ fn dormant_anchors_are_bounded_and_the_least_precise_go_first() {
     }
     assert_eq!(f.landmarks().len(), 1 + DORMANT_MIN_LIMIT);
 }
+
+/// A filter whose landmark `L` at `place` was mapped from a precise start, and whose robot has
+/// then turned in place, unobserved, until the landmark is far more precise than the robot:
+/// a sighting of it now would close a loop.
+fn uncertain_robot_beside_a_precise_landmark(place: (f64, f64)) -> (EkfSlam, String) {
+    let mut f = filter();
+    let mut name = String::new();
+    for _ in 0..4 {
+        name = scan(&mut f, 0.0, Some(place))[1].clone().expect("a name");
+    }
+    assert!(f.provisional().iter().all(|p| p.id != name), "confirmed");
+    let var = |f: &EkfSlam| {
+        let p = f.state();
+        let (l, r) = (
+            f.layout().landmark(f.slot(&name).unwrap()),
+            f.layout().robot(0),
+        );
+        (p.p(l, l) + p.p(l + 1, l + 1), p.p(r, r) + p.p(r + 1, r + 1))
+    };
+    let turn_back = |f: &mut EkfSlam, w: f64| {
+        for _ in 0..200 {
+            f.step(0, Some(&turn(w)), &[], &[]).unwrap();
+        }
+    };
+    // Out and back: the heading returns, its variance (and through the landmark's lever arm
+    // the position's) does not.
+    let mut rounds = 0;
+    while {
+        let (l, r) = var(&f);
+        l >= 0.05 * r
+    } {
+        turn_back(&mut f, 1.0);
+        turn_back(&mut f, -1.0);
+        rounds += 1;
+        assert!(rounds < 50, "the robot never grew uncertain: {:?}", var(&f));
+    }
+    (f, name)
+}
+
+/// One step without motion: the landmark `name` sighted at `offset` from where the filter
+/// holds it, from the robot's estimate.
+fn sight_at(f: &mut EkfSlam, name: &str, offset: (f64, f64)) -> slamd::slam::SightingOutcome {
+    let m = f.landmark_position(f.slot(name).unwrap());
+    let pose = f.robot_pose(0);
+    let (dx, dy) = (m.x + offset.0 - pose.x, m.y + offset.1 - pose.y);
+    let o = Observation::unknown(dx.hypot(dy), dy.atan2(dx) - pose.theta);
+    f.step(0, None, &[o], &[]).unwrap().outcomes.remove(0)
+}
+
+/// A sighting matched to a landmark far more precise than the robot would close a loop alone;
+/// it is held, changing nothing, until the robot's next scans match the same landmark again at
+/// the same place. Two sightings at places the sensor tells apart (clutter, or clutter and the
+/// landmark) confirm nothing, and a held sighting not seen again within its scans goes.
+#[test]
+fn a_loop_closure_waits_for_a_second_sighting_at_the_same_place() {
+    use slamd::slam::filter::CLOSURE_CONFIRM_SCANS;
+    use slamd::slam::SightingStatus;
+    let (mut f, name) = uncertain_robot_beside_a_precise_landmark((4.0, 0.8));
+    let before = f.state().mean().to_vec();
+    // Off by 0.4 m: inside the wide gate of an uncertain robot, held.
+    let first = sight_at(&mut f, &name, (0.4, 0.0));
+    assert_eq!(first.status, SightingStatus::Ambiguous, "{first:?}");
+    assert_eq!(f.held_closures().len(), 1);
+    assert_eq!(f.held_closures()[0].landmark.as_str(), name);
+    assert_eq!(
+        f.state().mean(),
+        &before[..],
+        "a held sighting changes nothing"
+    );
+    // A second sighting 0.8 m from the first: not the same place, held in its stead.
+    let other = sight_at(&mut f, &name, (-0.4, 0.0));
+    assert_eq!(other.status, SightingStatus::Ambiguous, "{other:?}");
+    assert_eq!(f.held_closures().len(), 1);
+    assert_eq!(f.state().mean(), &before[..]);
+    // The same place again: confirmed, applied, and the robot moves.
+    let confirming = sight_at(&mut f, &name, (-0.4, 0.0));
+    assert_eq!(confirming.status, SightingStatus::Updated, "{confirming:?}");
+    assert!(f.held_closures().is_empty());
+    assert_ne!(f.state().mean(), &before[..]);
+
+    // Held, then scans without it: gone after CLOSURE_CONFIRM_SCANS of them.
+    let (mut g, name) = uncertain_robot_beside_a_precise_landmark((4.0, 0.8));
+    assert_eq!(
+        sight_at(&mut g, &name, (0.3, 0.0)).status,
+        SightingStatus::Ambiguous
+    );
+    // A feature a metre to the right, nowhere near a mapped landmark.
+    let elsewhere = |g: &mut EkfSlam| {
+        g.step(0, None, &[Observation::unknown(1.0, -1.4)], &[])
+            .unwrap();
+    };
+    for _ in 0..CLOSURE_CONFIRM_SCANS {
+        elsewhere(&mut g);
+        assert_eq!(g.held_closures().len(), 1, "still waiting");
+    }
+    elsewhere(&mut g);
+    assert!(g.held_closures().is_empty(), "expired");
+    let late = sight_at(&mut g, &name, (0.3, 0.0));
+    assert_eq!(
+        late.status,
+        SightingStatus::Ambiguous,
+        "held afresh: {late:?}"
+    );
+
+    // Snapshots carry the held sighting, and refuse one naming no landmark.
+    let snapshot = g.snapshot();
+    assert_eq!(snapshot.held_closures.len(), 1);
+    let restored = EkfSlam::restore(config(), &[robot()], snapshot.clone()).unwrap();
+    assert_eq!(restored.held_closures(), g.held_closures());
+    let mut bad = snapshot;
+    bad.held_closures[0].landmark = "nowhere".into();
+    assert!(EkfSlam::restore(config(), &[robot()], bad).is_err());
+}

@@ -10,7 +10,8 @@ use crate::sessions::session::{
 };
 use crate::slam::filter::local_area::LocalAreaSnapshot;
 use crate::slam::{
-    CloneRing, FilterSnapshot, FilterStats, GateRecord, Landmark, LandmarkId, Provisional,
+    CloneRing, FilterSnapshot, FilterStats, GateRecord, HeldClosure, Landmark, LandmarkId,
+    Provisional,
 };
 
 /// Flag: a multi-robot session (its ordering state follows).
@@ -27,6 +28,10 @@ const GATE_RECORDS: u8 = 8;
 /// in the provisional list follow, last); clear in records written before they existed and
 /// while none is dormant, so those records are unchanged.
 const DORMANT: u8 = 16;
+/// Flag: sightings held back as unconfirmed loop closures (tentative initiation; they follow
+/// the dormant marks, last); clear in records written before the rule existed and while none
+/// is held, so those records are unchanged.
+const HELD_CLOSURES: u8 = 32;
 
 /// Encodes a checkpoint without its trajectory: the store keeps trajectory points in segments
 /// written once each (see [`encode_points`]), so a checkpoint's size does not grow with the
@@ -76,7 +81,12 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
         } else {
             GATE_RECORDS
         }
-        | if dormant.is_empty() { 0 } else { DORMANT });
+        | if dormant.is_empty() { 0 } else { DORMANT }
+        | if filter.held_closures.is_empty() {
+            0
+        } else {
+            HELD_CLOSURES
+        });
     if let Some(fleet) = fleet {
         e.fleet_progress(fleet);
     }
@@ -101,6 +111,9 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
             e.len(k);
         }
     }
+    if !filter.held_closures.is_empty() {
+        e.held_closures(&filter.held_closures);
+    }
     e.buf
 }
 
@@ -118,7 +131,7 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     let apply_time_total = d.duration()?;
     let apply_time_max_step = d.duration()?;
     let next_index = d.u64()?;
-    let flags = d.flags(MULTI | SMOOTHED | LOCAL_AREA | GATE_RECORDS | DORMANT)?;
+    let flags = d.flags(MULTI | SMOOTHED | LOCAL_AREA | GATE_RECORDS | DORMANT | HELD_CLOSURES)?;
     let fleet = if flags & MULTI != 0 {
         Some(d.fleet_progress()?)
     } else {
@@ -148,6 +161,9 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
                 None => return d.err("a dormant mark past the provisional list"),
             }
         }
+    }
+    if flags & HELD_CLOSURES != 0 {
+        filter.held_closures = d.held_closures()?;
     }
     d.end()?;
     filter.clones = clones;
@@ -242,6 +258,23 @@ impl Enc {
         }
     }
 
+    fn held_closures(&mut self, held: &[HeldClosure]) {
+        self.len(held.len());
+        for HeldClosure {
+            robot,
+            landmark,
+            scans_left,
+            at,
+        } in held
+        {
+            self.len(*robot);
+            self.str(landmark);
+            self.u32(*scans_left);
+            self.f64(at[0]);
+            self.f64(at[1]);
+        }
+    }
+
     fn gate_records(&mut self, records: &[GateRecord]) {
         self.len(records.len());
         for GateRecord {
@@ -273,6 +306,7 @@ impl Enc {
             clones: _,
             local_area: _,
             gate_records: _,
+            held_closures: _,
         } = f;
         let e = self;
         e.f64s(mean);
@@ -507,7 +541,23 @@ impl Dec<'_> {
             clones: Vec::new(),
             local_area: None,
             gate_records: Vec::new(),
+            held_closures: Vec::new(),
         })
+    }
+
+    fn held_closures(&mut self) -> Result<Vec<HeldClosure>, DecodeError> {
+        // Each is at least its robot, name length, scans and two coordinates.
+        let n = self.count(28)?;
+        let mut out = Vec::with_capacity(n);
+        for _ in 0..n {
+            out.push(HeldClosure {
+                robot: self.u32()? as usize,
+                landmark: LandmarkId::from(self.str()?),
+                scans_left: self.u32()?,
+                at: [self.f64()?, self.f64()?],
+            });
+        }
+        Ok(out)
     }
 
     fn gate_records(&mut self) -> Result<Vec<GateRecord>, DecodeError> {
@@ -692,6 +742,7 @@ mod tests {
                 },
                 local_area: None,
                 gate_records: Vec::new(),
+                held_closures: Vec::new(),
             },
             last_seq: Some(9),
             applied_seqs: (!multi).then(|| runs.clone()),
@@ -819,6 +870,39 @@ mod tests {
         }
     }
 
+    /// Held loop closures come last (after the gate records and dormant marks); a checkpoint
+    /// without one is the record it was before they existed.
+    #[test]
+    fn held_closures_round_trip() {
+        let plain = encode_checkpoint(&state(true, true));
+        let mut c = state(true, true);
+        c.filter.gate_records = vec![GateRecord::default(), GateRecord::default()];
+        c.filter.provisional[0].dormant = true;
+        c.filter.held_closures = vec![
+            HeldClosure {
+                robot: 1,
+                landmark: "tree ñ".into(),
+                scans_left: 2,
+                at: [3.25, -1.5],
+            },
+            HeldClosure {
+                robot: 0,
+                landmark: "L6".into(),
+                scans_left: 0,
+                at: [0.0, 1e-9],
+            },
+        ];
+        let b = encode_checkpoint(&c);
+        assert_eq!(decode_checkpoint(&b).expect("decodes"), c);
+        for cut in [b.len() - 1, b.len() - 8, b.len() - 30] {
+            assert!(decode_checkpoint(&b[..cut]).is_err(), "cut at {cut}");
+        }
+        c.filter.held_closures.clear();
+        c.filter.gate_records.clear();
+        c.filter.provisional[0].dormant = false;
+        assert_eq!(encode_checkpoint(&c), plain);
+    }
+
     /// A checkpoint with dormant anchors marks them (after everything else), and one without
     /// is the record it was before they existed.
     #[test]
@@ -860,7 +944,7 @@ mod tests {
         // A single robot's checkpoint ends with its flags and its two applied seq runs.
         let flags_at = b.len() - (4 + 2 * 16) - 1;
         assert_eq!(b[flags_at], 0);
-        b[flags_at] = 32;
+        b[flags_at] = 64;
         assert_eq!(decode_checkpoint(&b).unwrap_err().what, "unknown flags");
     }
 

@@ -99,6 +99,7 @@ impl EkfSlam {
 
     /// Removes a landmark, compacting the state. O(n²).
     pub fn remove_landmark(&mut self, id: &str) -> bool {
+        self.held_closures.retain(|h| h.landmark != id);
         let Some(slot) = self.index.remove(id) else {
             return false;
         };

@@ -56,6 +56,7 @@
 //! step that runs them in order.
 
 mod augment;
+mod closure;
 mod consensus;
 mod input;
 pub(crate) mod jacobian;
@@ -78,6 +79,7 @@ use super::measurement::Observation;
 use super::motion::Control;
 use super::state::GaussianState;
 
+pub use closure::{HeldClosure, CLOSURE_CONFIRM_SCANS, CLOSURE_PRECISION_RATIO};
 pub use consensus::GateRecord;
 pub use input::{
     is_valid_landmark_name, InputError, RobotSighting, MAX_LANDMARK_NAME_CHARS, MAX_MEASUREMENT,
@@ -136,6 +138,9 @@ pub struct EkfSlam {
     /// Per robot, its recent gate refusals, with [`GateConsensus`](super::config::GateConsensus)
     /// on; empty without it.
     gate_records: Vec<GateRecord>,
+    /// Sightings held back as unconfirmed loop closures (tentative initiation; see
+    /// [`closure`]).
+    held_closures: Vec<HeldClosure>,
 }
 
 impl EkfSlam {
@@ -216,6 +221,7 @@ impl EkfSlam {
             area: None,
             area_changes: 0,
             gate_records,
+            held_closures: Vec::new(),
         }
     }
 
@@ -479,12 +485,19 @@ impl EkfSlam {
                 None => unnamed.push(i),
             }
         }
+        self.age_held_closures(r);
         if !unnamed.is_empty() {
             let assoc = super::association::associate(self, r, obs, &unnamed);
             for a in assoc {
                 match a {
                     super::association::Assignment::Match { obs: i, slot } => {
-                        plan.push((i, Some(slot)))
+                        match self.hold_closure(r, slot, &obs[i]) {
+                            Some(held) => {
+                                self.count(&held);
+                                outcomes[i] = Some(held);
+                            }
+                            None => plan.push((i, Some(slot))),
+                        }
                     }
                     super::association::Assignment::Outcome { obs: i, outcome } => {
                         self.count(&outcome);

@@ -31,6 +31,7 @@ impl EkfSlam {
             clones: self.clones.clone(),
             local_area: self.area.as_ref().map(|a| Box::new(a.to_snapshot())),
             gate_records: self.gate_records.clone(),
+            held_closures: self.held_closures.clone(),
         }
     }
 
@@ -93,6 +94,12 @@ impl EkfSlam {
             }
             f.gate_records = snap.gate_records;
         }
+        for h in &snap.held_closures {
+            if h.robot >= f.robots.len() || !f.index.contains_key(&h.landmark) {
+                return Err(SnapshotError::HeldClosure);
+            }
+        }
+        f.held_closures = snap.held_closures;
         if let Some(area) = snap.local_area {
             let (active, slots) = (f.state.dim(), f.landmarks.len());
             let layout = (f.layout.landmarks_start(), f.layout.landmark_dim());
@@ -133,6 +140,10 @@ pub struct FilterSnapshot {
     /// [`GateConsensus`](crate::slam::config::GateConsensus)).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub gate_records: Vec<super::GateRecord>,
+    /// Sightings held back as unconfirmed loop closures; empty in snapshots from before the
+    /// rule and while none is held.
+    #[serde(default)]
+    pub held_closures: Vec<super::HeldClosure>,
 }
 
 /// Why a [`FilterSnapshot`] cannot be restored with a configuration.
@@ -157,4 +168,7 @@ pub enum SnapshotError {
     /// The snapshot's local area does not fit its state.
     #[error("the snapshot's local area does not fit its state")]
     LocalArea,
+    /// A held loop closure names a robot or a landmark the snapshot does not have.
+    #[error("a held loop closure names a robot or landmark the snapshot does not have")]
+    HeldClosure,
 }
