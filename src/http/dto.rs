@@ -415,7 +415,8 @@ pub enum SightingStatusDto {
     Provisional,
     /// Refused (see `reason`); not applied.
     Rejected,
-    /// Between the match and new-landmark gates; dropped.
+    /// Between the match and new-landmark gates, or a loop closure waiting for its second
+    /// sighting at the same place; dropped.
     Ambiguous,
 }
 

@@ -132,7 +132,9 @@ pub enum SightingStatus {
     Provisional,
     /// It was refused; see the reason.
     Rejected,
-    /// It lay between the match and new-landmark gates of some landmark and was dropped.
+    /// It lay between the match and new-landmark gates of some landmark, or (tentative
+    /// initiation) would have closed a loop alone and waits for a second sighting at its place
+    /// ([`HeldClosure`](super::HeldClosure)); it was dropped.
     Ambiguous,
 }
 
