@@ -293,29 +293,12 @@ fn scan(f: &mut EkfSlam, w: f64, also: Option<(f64, f64)>) -> Vec<Option<String>
 /// twice. One seen once is forgotten, as before.
 #[test]
 fn a_feature_out_of_view_at_its_timeout_waits_dormant_for_a_new_name_to_merge_into_it() {
-    let mut cfg = config();
-    cfg.landmarks.confirm_after = 5;
-    let mut f = EkfSlam::new(
-        cfg,
-        &[(robot(), Pose2::default(), Matrix3::identity() * 1e-4)],
-    );
+    let mut f = patient_filter();
     // Seen twice (once is as often clutter), near the left edge of the half circle in view,
     // 3 m away.
     let place = (3.0, 1.3);
-    let anchor = scan(&mut f, 0.0, Some(place))[1]
-        .clone()
-        .expect("a tentative name");
-    assert_eq!(scan(&mut f, 0.0, Some(place))[1].as_ref(), Some(&anchor));
-    // Turn right until it is out of view, and stay there past the timeout.
-    for _ in 0..3 {
-        scan(&mut f, -1.5, None);
-    }
-    for _ in 0..15 {
-        scan(&mut f, 0.0, None);
-    }
+    let anchor = make_dormant(&mut f, place);
     let entry = |f: &EkfSlam, id: &str| f.provisional().iter().find(|p| p.id == id).cloned();
-    let dormant = entry(&f, &anchor).expect("kept past the timeout");
-    assert!(dormant.dormant, "{dormant:?}");
     let landmarks = f.landmarks().len();
     // Back: its sightings start a new name instead of updating the anchor.
     for _ in 0..3 {
@@ -358,20 +341,32 @@ fn a_feature_out_of_view_at_its_timeout_waits_dormant_for_a_new_name_to_merge_in
     assert!(g.slot(&once).is_none() && entry(&g, &once).is_none());
 }
 
+/// A filter whose features wait for five sightings, so that a new name sighted three times
+/// can still wake a dormant anchor.
+fn patient_filter() -> EkfSlam {
+    let mut cfg = config();
+    cfg.landmarks.confirm_after = 5;
+    EkfSlam::new(
+        cfg,
+        &[(robot(), Pose2::default(), Matrix3::identity() * 1e-4)],
+    )
+}
+
 /// Two sightings of a feature at `place`, then a turn right that puts it out of view, held past
-/// the timeout: returns the dormant anchor's name.
+/// the timeout: returns the name of the dormant anchor it is then.
 fn make_dormant(f: &mut EkfSlam, place: (f64, f64)) -> String {
     let anchor = scan(f, 0.0, Some(place))[1]
         .clone()
         .expect("a tentative name");
-    scan(f, 0.0, Some(place));
+    assert_eq!(scan(f, 0.0, Some(place))[1].as_ref(), Some(&anchor));
     for _ in 0..3 {
         scan(f, -1.5, None);
     }
     for _ in 0..15 {
         scan(f, 0.0, None);
     }
-    let p = f.provisional().iter().find(|p| p.id == anchor).unwrap();
+    let p = f.provisional().iter().find(|p| p.id == anchor);
+    let p = p.expect("kept past the timeout");
     assert!(p.dormant && p.misses == 0, "{p:?}");
     anchor
 }
@@ -382,12 +377,7 @@ fn make_dormant(f: &mut EkfSlam, place: (f64, f64)) -> String {
 #[test]
 fn a_dormant_anchor_revisited_and_not_found_is_forgotten() {
     use slamd::slam::landmarks::DORMANT_MAX_MISSES;
-    let mut cfg = config();
-    cfg.landmarks.confirm_after = 5;
-    let mut f = EkfSlam::new(
-        cfg,
-        &[(robot(), Pose2::default(), Matrix3::identity() * 1e-4)],
-    );
+    let mut f = patient_filter();
     let anchor = make_dormant(&mut f, (3.0, 1.3));
     let landmarks = f.landmarks().len();
     for _ in 0..3 {
@@ -422,12 +412,7 @@ fn a_dormant_anchor_revisited_and_not_found_is_forgotten() {
 #[test]
 fn dormant_anchors_are_bounded_and_the_least_precise_go_first() {
     use slamd::slam::landmarks::{dormant_limit, DORMANT_MIN_LIMIT};
-    let mut cfg = config();
-    cfg.landmarks.confirm_after = 5;
-    let mut f = EkfSlam::new(
-        cfg,
-        &[(robot(), Pose2::default(), Matrix3::identity() * 1e-4)],
-    );
+    let mut f = patient_filter();
     // Two rows of ten at 2.0, 2.7, …, 8.3 m, on the left edge of the view.
     let places: Vec<(f64, f64)> = (0..20)
         .map(|i| (2.0 + 0.7 * (i % 10) as f64, if i < 10 { 1.0 } else { 1.3 }))
