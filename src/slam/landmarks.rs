@@ -632,7 +632,8 @@ pub(crate) fn age_provisional(f: &mut EkfSlam, r: usize) -> Vec<LandmarkId> {
         keep
     });
     *f.provisional_mut() = list;
-    forgotten.extend(evict_dormant_over_limit(f));
+    let evicted = evict_dormant_over_limit(f, &forgotten);
+    forgotten.extend(evicted);
     // Marginalising a landmark out of a Gaussian is dropping its rows and columns: exact.
     forgotten.retain(|id| f.remove_landmark(id));
     forgotten
@@ -640,11 +641,14 @@ pub(crate) fn age_provisional(f: &mut EkfSlam, r: usize) -> Vec<LandmarkId> {
 
 /// Takes the least precise dormant anchors (largest position covariance trace) off the
 /// provisional list while there are more than [`dormant_limit`] of them; returns their names,
-/// for the caller to marginalise out. A bound on the state whatever the clutter: anchors cost
-/// what landmarks cost, and the least precise would close the weakest loop.
-fn evict_dormant_over_limit(f: &mut EkfSlam) -> Vec<LandmarkId> {
+/// for the caller to marginalise out with the tentative landmarks `leaving` (no longer on the
+/// list, so not to be counted confirmed). A bound on the state whatever the clutter: anchors
+/// cost what landmarks cost, and the least precise would close the weakest loop.
+fn evict_dormant_over_limit(f: &mut EkfSlam, leaving: &[LandmarkId]) -> Vec<LandmarkId> {
     let tentative = f.tentative_slots();
-    let confirmed = tentative.iter().filter(|&&t| !t).count();
+    let confirmed = (tentative.iter().zip(f.landmarks()))
+        .filter(|&(&t, lm)| !t && !leaving.contains(&lm.id))
+        .count();
     let limit = dormant_limit(confirmed);
     let mut dormant: Vec<(f64, LandmarkId)> = f
         .provisional()

@@ -243,6 +243,7 @@ impl Checkpoint {
                     && p.covariance.iter().all(fin)
                     && p.label.is_none_or(|v| v.is_finite())
             })
+            && f.held_closures.iter().all(|h| h.at.iter().all(fin))
             && f.stats.nis_sum.is_finite()
             && self.last_stamp.is_none_or(|v| v.is_finite())
             && self.trajectory.iter().all(|p| {
@@ -358,18 +359,7 @@ mod tests {
 
     /// A tentative filter's snapshot holding one tentative landmark, `L0`.
     fn tentative_snapshot() -> FilterSnapshot {
-        let config = FilterConfig {
-            association: AssociationConfig {
-                mode: AssociationMode::Nearest,
-                ..Default::default()
-            },
-            landmarks: LandmarkPolicy {
-                confirm_after: 5,
-                initiation: Initiation::Tentative,
-                ..Default::default()
-            },
-            ..Default::default()
-        };
+        let config = tentative_config();
         let init = (
             RobotModel::default(),
             Pose2::default(),
@@ -381,6 +371,21 @@ mod tests {
         let snap = f.snapshot();
         assert_eq!(snap.provisional.len(), 1);
         snap
+    }
+
+    fn tentative_config() -> FilterConfig {
+        FilterConfig {
+            association: AssociationConfig {
+                mode: AssociationMode::Nearest,
+                ..Default::default()
+            },
+            landmarks: LandmarkPolicy {
+                confirm_after: 5,
+                initiation: Initiation::Tentative,
+                ..Default::default()
+            },
+            ..Default::default()
+        }
     }
 
     /// Only a tentative landmark of the state may be imported dormant: a dormant place (outside
@@ -407,5 +412,30 @@ mod tests {
             check_names(&snap, true).is_ok(),
             "an ordinary place is fine"
         );
+    }
+
+    /// A held loop closure must name a robot and a landmark of the state.
+    #[test]
+    fn held_closures_import_only_when_they_fit_the_state() {
+        let snap = tentative_snapshot();
+        let landmark = snap.landmarks[0].id.clone();
+        let held = |landmark: &str, at: [f64; 2]| crate::slam::HeldClosure {
+            robot: 0,
+            landmark: landmark.into(),
+            scans_left: 1,
+            at,
+        };
+        let restore = |snap: &FilterSnapshot| {
+            EkfSlam::restore(tentative_config(), &[RobotModel::default()], snap.clone()).map(|_| ())
+        };
+        let mut ok = snap.clone();
+        ok.held_closures = vec![held(&landmark, [1.0, 2.0])];
+        assert!(restore(&ok).is_ok());
+        let mut nowhere = snap.clone();
+        nowhere.held_closures = vec![held("nowhere", [1.0, 2.0])];
+        assert!(matches!(restore(&nowhere), Err(SnapshotError::HeldClosure)));
+        let mut robot = ok.clone();
+        robot.held_closures[0].robot = 1;
+        assert!(matches!(restore(&robot), Err(SnapshotError::HeldClosure)));
     }
 }

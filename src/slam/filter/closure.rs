@@ -70,16 +70,15 @@ impl EkfSlam {
         let id = self.landmarks[slot].id.clone();
         let same = |h: &HeldClosure| h.robot == r && h.landmark == id;
         if let Some(k) = self.held_closures.iter().position(same) {
-            let h = &self.held_closures[k];
+            // Confirmed, it is applied; not, this sighting is held in its stead.
+            let h = self.held_closures.remove(k);
             let d = placed.m - nalgebra::Vector2::new(h.at[0], h.at[1]);
             let confirmed = spread
                 .cholesky()
                 .is_some_and(|ch| d.dot(&ch.solve(&d)) <= gate);
             if confirmed {
-                self.held_closures.remove(k);
                 return None;
             }
-            self.held_closures.remove(k);
         }
         self.held_closures.push(HeldClosure {
             robot: r,
