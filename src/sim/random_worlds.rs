@@ -760,6 +760,35 @@ mod tests {
         assert!(passed >= 5, "{}", summary(&results));
     }
 
+    /// A long session in heavy clutter (seed 48, clutter 3, five laps): a clutter return inside
+    /// the uncertain robot's wide gate, matched to a landmark mapped at the lap's start, closed
+    /// the loop at the wrong place at step 349, and the filter diverged (pose NEES 3784 and 132
+    /// spurious landmarks in nearest, 3977 and 89 in jcbb). Held until a second sighting
+    /// confirms it, the closure waits for the landmark itself; and the dormant anchors the
+    /// clutter leaves stay within their limit.
+    #[test]
+    fn a_long_session_in_heavy_clutter_closes_no_loop_on_clutter() {
+        let spec = WorldSpec {
+            clutter_rate: 3.0,
+            laps: 5.0,
+            ..WorldSpec::default()
+        };
+        for mode in [AssociationMode::Nearest, AssociationMode::Jcbb] {
+            let w = evaluate(&spec, 48, mode, |_, c| c);
+            let u = &w.unknown;
+            assert!(
+                u.pose_nees < 6.0 && u.spurious == 0 && w.missed == 0,
+                "{mode:?}: {u:?}"
+            );
+            assert!(
+                u.dormant <= crate::slam::landmarks::dormant_limit(u.confirmed),
+                "{mode:?}: {} dormant beside {} confirmed",
+                u.dormant,
+                u.confirmed
+            );
+        }
+    }
+
     /// The diagnosis reads the answer key: without clutter it counts no clutter anywhere, and
     /// seed 41 (nearest, the session defaults) no longer closes its loop wrongly
     /// (docs/association.md, class 2): the landmark first seen where the path has drifted,
