@@ -207,7 +207,8 @@ pub struct MapScore {
     /// Position RMSE along the path, no alignment \[m\].
     pub pose_rmse_raw: f64,
     /// Landmarks in the filter's state at the end: the confirmed ones and the tentative ones,
-    /// dormant anchors included (what the state's size, and each step's cost, grow with).
+    /// dormant anchors included (what the state's size, and each step's cost, grow with); set
+    /// by [`run_filter`], 0 from [`score_map`] alone.
     pub state_landmarks: usize,
     /// Of those, dormant anchors.
     pub dormant: usize,
@@ -487,7 +488,7 @@ pub fn score_map(
         ellipse_miss_chance: f64::NAN,
         pose_nees: 0.0,
         pose_rmse_raw: 0.0,
-        state_landmarks: landmarks.len(),
+        state_landmarks: 0,
         dormant: 0,
         matches: matched
             .iter()

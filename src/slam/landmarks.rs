@@ -655,9 +655,7 @@ fn evict_dormant_over_limit(f: &mut EkfSlam, leaving: &[LandmarkId]) -> Vec<Land
         .iter()
         .filter(|p| p.dormant)
         .filter_map(|p| {
-            let slot = f.slot(&p.id)?;
-            let o = f.layout().landmark(slot);
-            let spread = f.state().p(o, o) + f.state().p(o + 1, o + 1);
+            let spread = f.landmark_covariance(f.slot(&p.id)?).trace();
             Some((spread, p.id.clone()))
         })
         .collect();

@@ -533,6 +533,15 @@ fn a_loop_closure_waits_for_a_second_sighting_at_the_same_place() {
     assert_eq!(other.status, SightingStatus::Ambiguous, "{other:?}");
     assert_eq!(f.held_closures().len(), 1);
     assert_eq!(f.state().mean(), &before[..]);
+    // Steps without sightings are no scans: the held sighting still waits through them.
+    for _ in 0..3 {
+        f.step(0, None, &[], &[]).unwrap();
+    }
+    assert_eq!(
+        f.held_closures().len(),
+        1,
+        "still held after steps with no scan"
+    );
     // The same place again: confirmed, applied, and the robot moves.
     let confirming = sight_at(&mut f, &name, (-0.4, 0.0));
     assert_eq!(confirming.status, SightingStatus::Updated, "{confirming:?}");

@@ -55,9 +55,8 @@ impl EkfSlam {
         if policy.initiation != Initiation::Tentative || policy.confirm_after <= 1 {
             return None;
         }
-        let (l, p) = (self.layout.landmark(slot), self.layout.robot(r));
-        let landmark_var = self.state.p(l, l) + self.state.p(l + 1, l + 1);
-        let robot_var = self.state.p(p, p) + self.state.p(p + 1, p + 1);
+        let landmark_var = self.landmark_covariance(slot).trace();
+        let robot_var = self.robot_covariance(r).fixed_view::<2, 2>(0, 0).trace();
         if landmark_var >= CLOSURE_PRECISION_RATIO * robot_var {
             return None;
         }

@@ -485,7 +485,10 @@ impl EkfSlam {
                 None => unnamed.push(i),
             }
         }
-        self.age_held_closures(r);
+        if !obs.is_empty() {
+            // A step without sightings is no scan: it neither confirms nor ages a held one.
+            self.age_held_closures(r);
+        }
         if !unnamed.is_empty() {
             let assoc = super::association::associate(self, r, obs, &unnamed);
             for a in assoc {
