@@ -82,6 +82,7 @@
     frames: 0, // frames drawn by the main map
     lastSeq: -1, // seq of the data last drawn (-1: none)
     version: 0,
+    mapVersion: 0,
     session: null,
     transport: 'idle',
     trajectoryPoints: 0,
@@ -89,6 +90,7 @@
     drawMs: 0,
     mapReads: [], // the last 50 map URLs read (a window shows as ?bbox=)
     mapNotModified: 0, // map reads answered 304 (the window's ETag still current)
+    staleReads: 0, // map reads dropped as older than the events already applied
     window: null, // the main map's window held, [xmin, ymin, xmax, ymax] (null: whole map)
     heldLandmarks: 0, // landmarks the main map's feed holds (all, or the window's)
     mode: 'single',
@@ -101,6 +103,9 @@
     styles: { confirmed: C.confirmed, provisional: C.provisional, provisionalDash: [4, 3] },
     /** Screen position (CSS px, canvas-relative) of a world point on the main map. */
     project: (x, y) => (mainView ? mainView.toScreen(x, y) : null),
+    /** The main map's landmarks held, as {id: observations}. */
+    heldObservations: () =>
+      mainView && mainView.feed ? Object.fromEntries(mainView.feed.landmarks.map((l) => [l.id, l.observations])) : null,
     /** RGBA of the main map's pixel at a world point. */
     pixelAt: (x, y) => (mainView ? mainView.pixelAt(x, y) : null),
     /** Mean time [ms] of `n` full redraws of the main map, each rasterised (read back). */
@@ -463,17 +468,15 @@
         ]);
         if (this.stopped) return;
         let changed = false;
-        this.window = m.window;
         if (m.status === 304) debug.mapNotModified++;
         debug.mapReads.push(m.url);
         if (debug.mapReads.length > 50) debug.mapReads.shift();
-        if (m.status !== 304) {
-          this.setMap(m.body);
+        if (m.status !== 304 && this.setMap(m.body)) {
+          this.window = m.window;
           this.etag.map = m.etag;
           changed = true;
         }
-        if (p.status !== 304) {
-          this.setPose(p.body);
+        if (p.status !== 304 && this.setPose(p.body)) {
           this.etag.pose = p.etag;
           changed = true;
         }
@@ -600,8 +603,15 @@
       }
     }
 
+    /** Takes a map read; false if it was older than the events already applied. */
     setMap(m) {
       if (m.version < this.mapVersion) this.resetHistory(); // a different server behind the same id
+      else if (m.version < this.lastEventVersion) {
+        // Read while newer events arrived: it would put older landmarks (and no rays) over
+        // theirs. Those events scheduled another read, which brings their version.
+        debug.staleReads++;
+        return false;
+      }
       const before = new Map();
       for (const l of this.landmarks) before.set(l.id, l.observations);
       this.landmarks = m.landmarks;
@@ -618,9 +628,12 @@
       }
       this.mapVersion = m.version;
       this.noteVersion(m.version, m.seq);
+      return true;
     }
 
+    /** Takes a pose read; false if it was older than the events already applied. */
     setPose(p) {
+      if (p.version < this.lastEventVersion) return false;
       const c = p.covariance;
       this.pose = { x: p.x, y: p.y, theta: p.theta, covariance: c };
       this.poseEllipse = c ? ellipseOf(c[0][0], 0.5 * (c[0][1] + c[1][0]), c[1][1]) : null;
@@ -1006,6 +1019,7 @@
         debug.drawnProvisional = prov;
         debug.lastSeq = f && f.seq != null ? f.seq : -1;
         debug.version = f ? f.version : 0;
+        debug.mapVersion = f ? f.mapVersion : 0; // of the last map read applied
         debug.session = f ? f.id : null;
         debug.transport = f ? f.transport : 'idle';
         debug.trajectoryPoints = f ? f.traj.length / 2 : 0;

@@ -318,6 +318,14 @@ async fn dashboard_in_headless_chromium() {
             &format!("return slamdDebug.transport === 'sse' && slamdDebug.lastSeq === {mid};"),
         )
         .await;
+    // Map reads' answers are held back so that events keep arriving while one is in flight (as
+    // on a slow link): a read older than the events applied must not put its landmarks (and no
+    // rays) over theirs.
+    browser
+        .js("const f = (window.slamdFetch = window.fetch); window.fetch = async (u, o) => { const res = await f(u, o); \
+             if (String(u).includes('/map')) await new Promise((r) => setTimeout(r, 250)); \
+             return res; }; return true;")
+        .await;
     let before_closure = n_steps as u64 - 70;
     let mut shot = false;
     let all = wire_steps(&run, mid..n_steps, true);
@@ -341,6 +349,18 @@ async fn dashboard_in_headless_chromium() {
             &shows(&a, a_conf3, 0, n_steps as u64),
         )
         .await;
+    // The events' map is the final one; the page still reads it (and the pose's covariance)
+    // once more, held back as the others were.
+    let m = c.get_map(&a).await.unwrap();
+    browser
+        .wait_for(
+            "the final map read applied",
+            &format!("return slamdDebug.mapVersion === {};", m.version),
+        )
+        .await;
+    browser
+        .js("window.fetch = window.slamdFetch || window.fetch; return true;")
+        .await;
     // The pose read can bring the last seq before the event with the last sightings is drawn
     // (seen once under a loaded full test run): wait for the rays rather than read them once.
     browser
@@ -356,6 +376,21 @@ async fn dashboard_in_headless_chromium() {
         "{d}"
     );
     assert!(d["rays"].as_u64().unwrap() >= 1, "{d}");
+    assert!(
+        d["staleReads"].as_u64().unwrap() >= 1,
+        "no map read was stale: {d}"
+    );
+    // What the page holds is the final map, landmark for landmark.
+    let held = browser.js("return slamdDebug.heldObservations();").await;
+    for l in &m.landmarks {
+        assert_eq!(
+            held[l.id.as_str()].as_u64(),
+            Some(l.observations),
+            "landmark {} held by the page: {held}",
+            l.id
+        );
+    }
+    assert_eq!(held.as_object().map(|o| o.len()), Some(m.landmarks.len()));
     browser.screenshot("dashboard.png").await;
 
     // Pan (drag) and zoom (wheel) move the view; auto-fit brings the whole map back.
