@@ -508,6 +508,61 @@ fn sight_at(f: &mut EkfSlam, name: &str, offset: (f64, f64)) -> slamd::slam::Sig
     f.step(0, None, &[o], &[]).unwrap().outcomes.remove(0)
 }
 
+/// A held loop closure confirmed at the same place, but past the session's match gate (inside
+/// the gate widened where clutter is thin), is not applied: held afresh, it changes nothing.
+/// A landmark never mapped, first seen beside one mapped a lap before, is sighted twice at one
+/// place too.
+#[test]
+fn a_loop_closure_past_the_match_gate_is_not_applied() {
+    use slamd::slam::SightingStatus;
+    let (mut f, name) = uncertain_robot_beside_a_precise_landmark((4.0, 0.8));
+    let slot = f.slot(&name).unwrap();
+    let match_t = slamd::slam::chi2::quantile(f.config().association.match_gate, 2);
+    // Nearer than the landmark by `dr`, at its bearing: away from the other landmark (at 5 m).
+    let sighting = |f: &EkfSlam, dr: f64| {
+        let m = f.landmark_position(slot);
+        let pose = f.robot_pose(0);
+        let (x, y) = (m.x - pose.x, m.y - pose.y);
+        Observation::unknown(x.hypot(y) - dr, y.atan2(x) - pose.theta)
+    };
+    // The offset at which the sighting's d² is a little past the match gate.
+    let dr = (1..400)
+        .map(|k| 0.005 * k as f64)
+        .find(|&dr| f.nis(0, slot, &sighting(&f, dr)).unwrap().0 > 1.1 * match_t)
+        .expect("an offset past the match gate");
+    let before = f.state().mean().to_vec();
+    for k in 0..3 {
+        let o = sighting(&f, dr);
+        let out = f.step(0, None, &[o], &[]).unwrap().outcomes.remove(0);
+        assert_eq!(
+            out.status,
+            SightingStatus::Ambiguous,
+            "sighting {k}: {out:?}"
+        );
+        assert_eq!(f.held_closures().len(), 1, "held as a closure, not new");
+        assert_eq!(f.held_closures()[0].landmark.as_str(), name);
+        assert_eq!(
+            f.state().mean(),
+            &before[..],
+            "sighting {k} changed the state"
+        );
+    }
+    // Inside the gate, at one place twice: applied.
+    let inside = dr * 0.5;
+    assert!(f.nis(0, slot, &sighting(&f, inside)).unwrap().0 < match_t);
+    let o = sighting(&f, inside);
+    let statuses: Vec<_> = (0..2)
+        .map(|_| {
+            f.step(0, None, std::slice::from_ref(&o), &[])
+                .unwrap()
+                .outcomes[0]
+                .status
+        })
+        .collect();
+    assert!(statuses.contains(&SightingStatus::Updated), "{statuses:?}");
+    assert_ne!(f.state().mean(), &before[..]);
+}
+
 /// A sighting matched to a landmark far more precise than the robot would close a loop alone;
 /// it is held, changing nothing, until the robot's next scans match the same landmark again at
 /// the same place. Two sightings at places the sensor tells apart (clutter, or clutter and the

@@ -9,7 +9,8 @@
 //! is held, not applied, and the match is made only when the same robot's next scans (within
 //! [`CLOSURE_CONFIRM_SCANS`]) match the same landmark again at the same place: the two
 //! sightings, taken a step apart, share the robot's error and differ by the sensor's noise
-//! alone. The held sighting updates nothing; the confirming one is applied as any match.
+//! alone, and the second must be inside the session's match gate (not the clutter-widened
+//! one). The held sighting updates nothing; the confirming one is applied as any match.
 
 use nalgebra::Matrix2;
 use serde::{Deserialize, Serialize};
@@ -75,7 +76,13 @@ impl EkfSlam {
             let confirmed = spread
                 .cholesky()
                 .is_some_and(|ch| d.dot(&ch.solve(&d)) <= gate);
-            if confirmed {
+            // And it closes the loop only inside the fixed match gate: the clutter-widened one
+            // weighs a landmark against clutter, not against a landmark never mapped beside
+            // it, which a closure at the edge of the range meets (random worlds without
+            // clutter: a landmark first seen 1.7 m from one mapped a lap before, at d² 12,
+            // closed the loop there and the pose NEES went to 207).
+            let within = self.nis(r, slot, o).is_ok_and(|(nis, _)| nis <= gate);
+            if confirmed && within {
                 return None;
             }
         }
