@@ -49,7 +49,9 @@ use super::eval::{align_se2, rmse};
 use super::run::Run;
 use super::scenario::Scenario;
 use super::world::{Layout, World};
-use crate::slam::{AssociationMode, EkfSlam, FilterConfig, MotionModel, MotionNoise, SensorModel};
+use crate::slam::{
+    AssociationMode, Control, EkfSlam, FilterConfig, MotionModel, MotionNoise, SensorModel,
+};
 
 /// A true landmark and a map landmark further apart than this are not the same \[m\].
 pub const MATCH_RADIUS: f64 = 1.0;
@@ -101,6 +103,11 @@ pub struct WorldSpec {
     pub start_std: f64,
     /// How true and map landmarks are paired for scoring.
     pub matching: Matching,
+    /// A systematic odometry error, as real robots have (MRCLAM's overstate distance by 3-8 %
+    /// and turn by 0-9 %): each world reports its translational and rotational velocities
+    /// scaled by `1 + ε`, with `ε_v` and `ε_ω` drawn uniformly in ±this (the same odometry for
+    /// every run of the world). 0, the world: the odometry is the commanded velocity.
+    pub odometry_error: f64,
 }
 
 /// How [`score_map`] pairs true landmarks with map landmarks (one to one, within
@@ -136,6 +143,7 @@ impl Default for WorldSpec {
             miss_prob: 0.05,
             start_std: 0.01,
             matching: Matching::Closest,
+            odometry_error: 0.0,
         }
     }
 }
@@ -175,6 +183,32 @@ impl WorldSpec {
             lookahead: 2.0,
             max_steps: Some((self.steps as f64 * self.laps).round() as usize),
         }
+    }
+
+    /// World `seed` driven: its scenario's run, with the odometry's systematic error
+    /// ([`WorldSpec::odometry_error`]) applied to what the filters are given.
+    pub fn run(&self, seed: u64) -> Run {
+        let mut run = self.scenario(seed).run();
+        let (scale_v, scale_w) = self.odometry_scales(seed);
+        if (scale_v, scale_w) != (1.0, 1.0) {
+            for st in &mut run.steps {
+                if let Control::Velocity { v, w, .. } = &mut st.control {
+                    *v *= scale_v;
+                    *w *= scale_w;
+                }
+            }
+        }
+        run
+    }
+
+    /// The factors world `seed`'s odometry reports its velocities with, `(1 + ε_v, 1 + ε_ω)`.
+    pub fn odometry_scales(&self, seed: u64) -> (f64, f64) {
+        if self.odometry_error == 0.0 {
+            return (1.0, 1.0);
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6f64_6f6d);
+        let e = self.odometry_error;
+        (1.0 + rng.gen_range(-e..=e), 1.0 + rng.gen_range(-e..=e))
     }
 
     /// The start pose's covariance the filter is given.
@@ -307,7 +341,7 @@ pub fn evaluate(
     configure: impl Fn(AssociationMode, FilterConfig) -> FilterConfig,
 ) -> WorldResult {
     let scenario = spec.scenario(seed);
-    let run = scenario.run();
+    let run = spec.run(seed);
     let start_cov = spec.start_covariance();
     let known_config = configure(
         AssociationMode::Known,
@@ -647,6 +681,48 @@ mod tests {
 
     /// Closest pairs first, one to one: L0 takes m1 (0.05 m), L1 then m3 (0.3 m) before m0
     /// (0.4 m); m0, between the two, and m2, beyond the radius, are spurious.
+    #[test]
+    fn a_systematic_odometry_error_scales_every_control_of_a_world_alike() {
+        let clean = WorldSpec::default();
+        let biased = WorldSpec {
+            odometry_error: 0.05,
+            ..WorldSpec::default()
+        };
+        assert_eq!(clean.odometry_scales(7), (1.0, 1.0));
+        let (a, b) = (clean.run(7), biased.run(7));
+        let (sv, sw) = biased.odometry_scales(7);
+        assert!((0.95..=1.05).contains(&sv) && (0.95..=1.05).contains(&sw));
+        assert!(sv != 1.0 && sw != 1.0 && sv != sw);
+        assert_eq!(
+            biased.odometry_scales(7),
+            (sv, sw),
+            "a world's error is its own"
+        );
+        assert_ne!(
+            biased.odometry_scales(8),
+            (sv, sw),
+            "and another world's another"
+        );
+        // The world and the robot's true motion are the same; only what it reports differs.
+        assert_eq!(a.truth, b.truth);
+        assert_eq!(a.steps.len(), b.steps.len());
+        for (x, y) in a.steps.iter().zip(&b.steps) {
+            let (
+                Control::Velocity { v, w, dt },
+                Control::Velocity {
+                    v: bv,
+                    w: bw,
+                    dt: bdt,
+                },
+            ) = (x.control, y.control)
+            else {
+                panic!("the random worlds drive the velocity model");
+            };
+            assert_eq!((bv, bw, bdt), (v * sv, w * sw, dt));
+            assert_eq!(x.sightings.len(), y.sightings.len());
+        }
+    }
+
     #[test]
     fn matching_is_one_to_one_closest_first_within_the_radius() {
         let world = World::from_points(&[(0.0, 0.0), (1.0, 0.0), (10.0, 10.0)], 0);

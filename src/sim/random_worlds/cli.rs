@@ -28,6 +28,12 @@ pub struct RandomWorldsArgs {
     /// given. Long sessions are where the state's growth shows.
     #[arg(long)]
     pub laps: Option<f64>,
+    /// A systematic odometry error: each world's odometry reports its velocities scaled by
+    /// `1 + ε`, `ε_v` and `ε_ω` uniform in ±this (0.05: 5 %); the issue's 0 when not given.
+    /// Real odometry has one (MRCLAM's: 3-8 % in distance, 0-9 % in turn); the online
+    /// calibration is what it tests.
+    #[arg(long)]
+    pub odometry_error: Option<f64>,
     /// Sensor range \[m\]; the issue's 8 when not given.
     #[arg(long)]
     pub max_range: Option<f64>,
@@ -204,8 +210,15 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
         max_range: args.max_range.unwrap_or(d.max_range),
         fov: args.fov.map_or(d.fov, f64::to_radians),
         matching,
+        odometry_error: args.odometry_error.unwrap_or(d.odometry_error),
         ..d
     };
+    if !(0.0..=0.5).contains(&spec.odometry_error) {
+        return Err(format!(
+            "--odometry-error {}: between 0 and 0.5",
+            spec.odometry_error
+        ));
+    }
     if spec.landmarks == 0 {
         return Err("--landmarks 0: a world needs a landmark".into());
     }
@@ -223,7 +236,7 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
         .map_err(|e| e.to_string())?;
     let mut out = format!(
         "random worlds: {} landmarks in a {:.0} m square, {:.0} m circle of {} steps × {} laps, clutter {}/scan, \
-         miss {:.0} %, {:.0}° fov, {} m range; scored raw in the start frame ({} matching)\n",
+         miss {:.0} %, {:.0}° fov, {} m range{}; scored raw in the start frame ({} matching)\n",
         spec.landmarks,
         2.0 * spec.half_extent,
         spec.radius,
@@ -233,6 +246,11 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
         100.0 * spec.miss_prob,
         spec.fov.to_degrees(),
         spec.max_range,
+        if spec.odometry_error > 0.0 {
+            format!(", odometry ±{} %", 100.0 * spec.odometry_error)
+        } else {
+            String::new()
+        },
         args.matching,
     );
     let configure = levers(args)?;
@@ -359,6 +377,9 @@ mod tests {
             (&["--matching", "best"][..], "closest or maximal"),
             (&["--laps", "0"][..], "laps"),
             (&["--laps", "1e9"][..], "at most 50"),
+            (&["--odometry-error=-0.1"][..], "between 0 and 0.5"),
+            (&["--odometry-error", "NaN"][..], "between 0 and 0.5"),
+            (&["--odometry-error", "0.9"][..], "between 0 and 0.5"),
         ] {
             let err = run(bad).expect_err(&format!("{bad:?} was accepted"));
             assert!(err.contains(says), "{bad:?}: {err}");
@@ -368,5 +389,8 @@ mod tests {
             out.contains("12 landmarks") && out.contains("360° fov"),
             "{out}"
         );
+        assert!(!out.contains("odometry"), "{out}");
+        let out = run(&["--odometry-error", "0.05"]).unwrap();
+        assert!(out.contains("odometry ±5 %"), "{out}");
     }
 }

@@ -63,7 +63,7 @@ pub fn diagnose(
     configure: impl Fn(AssociationMode, FilterConfig) -> FilterConfig,
 ) -> Diagnosis {
     let scenario = spec.scenario(seed);
-    let run = scenario.run();
+    let run = spec.run(seed);
     let config = configure(mode, scenario.filter_config(mode));
     let robot = scenario.robot_model();
     let mut f = EkfSlam::new(config, &[(robot, run.initial, spec.start_covariance())]);
@@ -167,7 +167,7 @@ pub fn trace(
     follow: &[String],
 ) -> String {
     let scenario = spec.scenario(seed);
-    let run = scenario.run();
+    let run = spec.run(seed);
     let start = spec.start_covariance();
     let make = |m: AssociationMode| {
         let config = configure(m, scenario.filter_config(m));
