@@ -266,6 +266,7 @@
       this.version = 0;
       this.mapVersion = 0;
       this.lastEventVersion = -1;
+      this.lastEventAt = -Infinity; // performance.now() of the last event applied
       this.seq = null;
       this.transport = 'connecting';
       this.gone = false;
@@ -460,6 +461,7 @@
     }
 
     async fetchAll() {
+      const sent = performance.now();
       try {
         const [m, p, s] = await Promise.all([
           this.fetchMap(),
@@ -471,12 +473,12 @@
         if (m.status === 304) debug.mapNotModified++;
         debug.mapReads.push(m.url);
         if (debug.mapReads.length > 50) debug.mapReads.shift();
-        if (m.status !== 304 && this.setMap(m.body)) {
+        if (m.status !== 304 && this.setMap(m.body, sent)) {
           this.window = m.window;
           this.etag.map = m.etag;
           changed = true;
         }
-        if (p.status !== 304 && this.setPose(p.body)) {
+        if (p.status !== 304 && this.setPose(p.body, sent)) {
           this.etag.pose = p.etag;
           changed = true;
         }
@@ -594,6 +596,7 @@
       this.window = null; // [xmin, ymin, xmax, ymax] of the map held, null: the whole map
       this.version = 0;
       this.lastEventVersion = -1;
+      this.lastEventAt = -Infinity; // performance.now() of the last event applied
     }
 
     noteVersion(version, seq) {
@@ -603,12 +606,19 @@
       }
     }
 
-    /** Takes a map read; false if it was older than the events already applied. */
-    setMap(m) {
+    /** Whether a read sent at `sent` (performance.now()) answered `version`, older than an
+     *  event that arrived while it was in flight. Its answer would put older data (and no
+     *  rays) over the event's; that event scheduled another read, which brings its version.
+     *  A read sent after the event that still answers older is a server gone back (a restart
+     *  that lost what was not yet durable): that one is taken. */
+    staleRead(version, sent) {
+      return version < this.lastEventVersion && sent < this.lastEventAt;
+    }
+
+    /** Takes a map read sent at `sent`; false if it was stale ([`staleRead`]). */
+    setMap(m, sent) {
       if (m.version < this.mapVersion) this.resetHistory(); // a different server behind the same id
-      else if (m.version < this.lastEventVersion) {
-        // Read while newer events arrived: it would put older landmarks (and no rays) over
-        // theirs. Those events scheduled another read, which brings their version.
+      else if (this.staleRead(m.version, sent)) {
         debug.staleReads++;
         return false;
       }
@@ -631,9 +641,9 @@
       return true;
     }
 
-    /** Takes a pose read; false if it was older than the events already applied. */
-    setPose(p) {
-      if (p.version < this.lastEventVersion) return false;
+    /** Takes a pose read sent at `sent`; false if it was stale ([`staleRead`]). */
+    setPose(p, sent) {
+      if (this.staleRead(p.version, sent)) return false;
       const c = p.covariance;
       this.pose = { x: p.x, y: p.y, theta: p.theta, covariance: c };
       this.poseEllipse = c ? ellipseOf(c[0][0], 0.5 * (c[0][1] + c[1][0]), c[1][1]) : null;
@@ -658,6 +668,7 @@
     applyEvent(d) {
       if (d.version <= this.version) return; // replayed or already read
       this.lastEventVersion = d.version;
+      this.lastEventAt = performance.now();
       this.noteVersion(d.version, d.seq);
       const cov = this.pose ? this.pose.covariance : null;
       this.pose = { x: d.pose.x, y: d.pose.y, theta: d.pose.theta, covariance: cov };

@@ -679,8 +679,8 @@ mod tests {
         }
     }
 
-    /// Closest pairs first, one to one: L0 takes m1 (0.05 m), L1 then m3 (0.3 m) before m0
-    /// (0.4 m); m0, between the two, and m2, beyond the radius, are spurious.
+    /// A world's odometry error is drawn once for it, within its bound, and scales what every
+    /// step reports; the true motion and the sightings are the world's without it.
     #[test]
     fn a_systematic_odometry_error_scales_every_control_of_a_world_alike() {
         let clean = WorldSpec::default();
@@ -723,6 +723,8 @@ mod tests {
         }
     }
 
+    /// Closest pairs first, one to one: L0 takes m1 (0.05 m), L1 then m3 (0.3 m) before m0
+    /// (0.4 m); m0, between the two, and m2, beyond the radius, are spurious.
     #[test]
     fn matching_is_one_to_one_closest_first_within_the_radius() {
         let world = World::from_points(&[(0.0, 0.0), (1.0, 0.0), (10.0, 10.0)], 0);

@@ -247,7 +247,7 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
         spec.fov.to_degrees(),
         spec.max_range,
         if spec.odometry_error > 0.0 {
-            format!(", odometry ±{} %", 100.0 * spec.odometry_error)
+            format!(", odometry ±{} %", (1000.0 * spec.odometry_error).round() / 10.0)
         } else {
             String::new()
         },
