@@ -723,6 +723,54 @@ mod tests {
         }
     }
 
+    /// The online calibration against the odometry error the world drew (an independent
+    /// reference: the filter is never told it). With the right names, each world's estimated
+    /// linear scale ends within 3σ of `1/s_v − 1` (what corrects a reported `v·s_v`), its σ a
+    /// fraction of the prior's, and the sign right wherever the error is over 2σ.
+    #[test]
+    fn online_calibration_finds_each_worlds_odometry_scale() {
+        let spec = WorldSpec {
+            odometry_error: 0.05,
+            clutter_rate: 0.0,
+            ..WorldSpec::default()
+        };
+        let mut signed = 0;
+        for seed in 1..=8 {
+            let scenario = spec.scenario(seed);
+            let run = spec.run(seed);
+            let mut config = scenario.filter_config(AssociationMode::Known);
+            let calibration = crate::slam::OdometryCalibration::default_for(&MotionModel::Velocity);
+            config.calibration = Some(calibration);
+            let robot = scenario.robot_model();
+            let mut f = EkfSlam::new(config, &[(robot, run.initial, spec.start_covariance())]);
+            for st in &run.steps {
+                f.step(0, Some(&st.control), &st.observations_known(), &[])
+                    .unwrap();
+            }
+            let (c, p) = f.calibration(0).expect("calibration on");
+            let (sv, _) = spec.odometry_scales(seed);
+            let truth = 1.0 / sv - 1.0;
+            let sigma = p[(0, 0)].sqrt();
+            assert!(
+                (c[0] - truth).abs() < 3.0 * sigma,
+                "seed {seed}: ε_v {:.4} ± {sigma:.4}, truth {truth:.4}",
+                c[0]
+            );
+            assert!(
+                sigma < 0.25 * calibration.prior_std[0],
+                "seed {seed}: σ {sigma}"
+            );
+            if truth.abs() > 2.0 * sigma {
+                assert_eq!(c[0].signum(), truth.signum(), "seed {seed}");
+                signed += 1;
+            }
+        }
+        assert!(
+            signed >= 4,
+            "only {signed} of 8 worlds had an error the filter could resolve"
+        );
+    }
+
     /// Closest pairs first, one to one: L0 takes m1 (0.05 m), L1 then m3 (0.3 m) before m0
     /// (0.4 m); m0, between the two, and m2, beyond the radius, are spurious.
     #[test]
