@@ -253,13 +253,19 @@ async fn sigkill_of_an_owner_moves_its_sessions_and_loses_nothing_acknowledged()
                         break;
                     }
                     let node = (rng.next().abs() * 3.0) as usize % 3;
+                    let sent = Instant::now();
                     match client(ports[node]).post_steps(&id, &inputs[k][n]).await {
                         Ok(r) => {
                             acked[k].fetch_max(r.seq.unwrap_or(0), Ordering::SeqCst);
                             next[k].store(n as u64 + 1, Ordering::SeqCst);
-                            if victims.lock().unwrap().remove(&k) {
-                                let t = killed_at.lock().unwrap().expect("killed");
-                                moved.lock().unwrap().push(t.elapsed());
+                            // Taken over: a batch sent after the kill was acknowledged. (One
+                            // the victim answered before it died moved nothing: the victims
+                            // are named just before the kill.)
+                            let killed = *killed_at.lock().unwrap();
+                            if let Some(t) = killed.filter(|&t| sent > t) {
+                                if victims.lock().unwrap().remove(&k) {
+                                    moved.lock().unwrap().push(t.elapsed());
+                                }
                             }
                         }
                         Err(_) => tokio::time::sleep(Duration::from_millis(10)).await,
