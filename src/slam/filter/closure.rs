@@ -81,7 +81,10 @@ impl EkfSlam {
             // it, which a closure at the edge of the range meets (random worlds without
             // clutter: a landmark first seen 1.7 m from one mapped a lap before, at d² 12,
             // closed the loop there and the pose NEES went to 207).
-            let within = self.nis(r, slot, o).is_ok_and(|(nis, _)| nis <= gate);
+            let match_gate = self.config.association.match_gate;
+            let within = self
+                .nis(r, slot, o)
+                .is_ok_and(|(nis, dof)| nis <= chi2::quantile(match_gate, dof));
             if confirmed && within {
                 return None;
             }
