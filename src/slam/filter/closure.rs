@@ -66,26 +66,26 @@ impl EkfSlam {
         // Two sightings a step apart differ by the sensor's noise of each.
         let spread: Matrix2<f64> =
             2.0 * placed.g_z * sensor.noise(o.range) * placed.g_z.transpose();
-        let gate = chi2::quantile(self.config.association.match_gate, 2);
+        let match_gate = self.config.association.match_gate;
         let id = self.landmarks[slot].id.clone();
         let same = |h: &HeldClosure| h.robot == r && h.landmark == id;
         if let Some(k) = self.held_closures.iter().position(same) {
             // Confirmed, it is applied; not, this sighting is held in its stead.
             let h = self.held_closures.remove(k);
             let d = placed.m - nalgebra::Vector2::new(h.at[0], h.at[1]);
-            let confirmed = spread
+            let same_place = spread
                 .cholesky()
-                .is_some_and(|ch| d.dot(&ch.solve(&d)) <= gate);
+                .is_some_and(|ch| d.dot(&ch.solve(&d)) <= chi2::quantile(match_gate, 2));
             // And it closes the loop only inside the fixed match gate: the clutter-widened one
             // weighs a landmark against clutter, not against a landmark never mapped beside
             // it, which a closure at the edge of the range meets (random worlds without
             // clutter: a landmark first seen 1.7 m from one mapped a lap before, at d² 12,
             // closed the loop there and the pose NEES went to 207).
-            let match_gate = self.config.association.match_gate;
-            let within = self
-                .nis(r, slot, o)
-                .is_ok_and(|(nis, dof)| nis <= chi2::quantile(match_gate, dof));
-            if confirmed && within {
+            let confirmed = same_place
+                && self
+                    .nis(r, slot, o)
+                    .is_ok_and(|(nis, dof)| nis <= chi2::quantile(match_gate, dof));
+            if confirmed {
                 return None;
             }
         }
