@@ -16,14 +16,19 @@ pub enum UpdateOrder {
     Joint,
     /// One sighting at a time, each an iterated EKF update (Bell & Cathey 1993): Gauss-Newton
     /// on the sighting, relinearised at the updated estimate of the robot and the landmark
-    /// until the step is below [`IEKF_TOLERANCE`] or after [`IEKF_MAX_ITERATIONS`]. The
-    /// iterations use the 5×5 block of P; P itself is downdated once, with the final Jacobian.
-    /// With signatures as state the update is the plain EKF's.
+    /// until the step is below [`IEKF_TOLERANCE`] or after [`IEKF_MAX_ITERATIONS`], each step
+    /// damped by a line search on the MAP cost. The iterations use the 5×5 block of P; P itself
+    /// is downdated once, with the final Jacobian. The sighting is gated on the cost at the
+    /// answer (the iterated NIS). With signatures as state the update is the plain EKF's.
     Iterated,
 }
 
 /// Most Gauss-Newton iterations of an [`UpdateOrder::Iterated`] update.
 pub const IEKF_MAX_ITERATIONS: usize = 5;
+
+/// Most halvings of an [`UpdateOrder::Iterated`] update's step in search of a lower cost: a
+/// step a 256th of Gauss-Newton's that still raises the cost ends the iteration.
+pub const IEKF_MAX_HALVINGS: usize = 8;
 
 /// An iterated update stops when its step in the robot and landmark estimates is below this
 /// (in metres and radians, largest component).

@@ -27,8 +27,8 @@ pub mod state;
 pub use config::{
     AssociationConfig, AssociationMode, FilterConfig, GateConsensus, Initiation, LandmarkPolicy,
     Linearization, LocalAreaConfig, OdometryCalibration, PrunePolicy, RobotModel, SensorRegion,
-    SignatureMode, SmootherConfig, UpdateOrder, CALIBRATION_DIM, IEKF_MAX_ITERATIONS,
-    IEKF_TOLERANCE, MAX_CLONE_SLOTS,
+    SignatureMode, SmootherConfig, UpdateOrder, CALIBRATION_DIM, IEKF_MAX_HALVINGS,
+    IEKF_MAX_ITERATIONS, IEKF_TOLERANCE, MAX_CLONE_SLOTS,
 };
 pub use filter::{
     is_valid_landmark_name, CloneRing, EkfSlam, FilterSnapshot, FilterStats, GateRecord,

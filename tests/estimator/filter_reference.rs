@@ -635,17 +635,26 @@ fn range_dependent_noise_matches_dense_reference() {
     }
 }
 
-/// The iterated EKF update written out full width (Bell & Cathey 1993): every iteration
-/// relinearises the whole state and multiplies through the dense P; P is updated once with the
-/// last gain in the Joseph form. `R` is taken at the prior's predicted range, and the iteration
-/// stops on the step in the robot and landmark components, as the filter does.
+/// The damped iterated EKF update written out full width: every iteration relinearises the
+/// whole state and multiplies through the dense P; a step is the largest of 1, ½, ¼, … of the
+/// Gauss-Newton step (Bell & Cathey 1993) that lowers the MAP cost over the whole state (P⁻¹
+/// dense). P is updated once in the Joseph form, with `H` at the answer and the innovation
+/// whose gain reaches it. `R` is taken at the prior's predicted range, and the iteration stops
+/// on the step in the robot and landmark components, as the filter does.
 fn dense_iterated_update(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix<f64>) {
+    dense_iteration(f, o, true)
+}
+
+/// [`dense_iterated_update`], or with `damped` false the book's iteration, every
+/// Gauss-Newton step taken whole.
+fn dense_iteration(f: &EkfSlam, o: &Observation, damped: bool) -> (DVector<f64>, DMatrix<f64>) {
     let n = f.state().dim();
     let robot = f.robot_model(0);
     let slot = f.slot(o.landmark.as_deref().unwrap()).unwrap();
     let off = f.layout().landmark(slot);
     let prior = mean(f);
     let p = cov(f);
+    let p_inv = p.clone().try_inverse().unwrap();
     let r0 = robot
         .sensor
         .predict(&f.robot_pose(0), &f.landmark_position(slot))
@@ -655,9 +664,13 @@ fn dense_iterated_update(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix
         (robot.sensor.range_std + robot.sensor.range_std_per_m * r0).powi(2),
         robot.sensor.bearing_std.powi(2),
     ]));
-    let mut x = prior.clone();
-    let mut last = None;
-    for _ in 0..IEKF_MAX_ITERATIONS {
+    let q_inv = q.clone().try_inverse().unwrap();
+    let wrapped = |mut d: DVector<f64>| {
+        d[2] = wrap_angle(d[2]);
+        d
+    };
+    // h(x) and H(x), full width.
+    let model = |x: &DVector<f64>| {
         let pose = Pose2::new(x[0], x[1], x[2]);
         let m = nalgebra::Vector2::new(x[off], x[off + 1]);
         let pred = robot.sensor.predict(&pose, &m).unwrap();
@@ -670,33 +683,53 @@ fn dense_iterated_update(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix
                 h[(r, off + c)] = pred.h_landmark[(r, c)];
             }
         }
-        let mut dx = &prior - &x;
-        dx[2] = wrap_angle(dx[2]);
-        let hdx = &h * dx;
+        (pred.z, h)
+    };
+    let cost = |x: &DVector<f64>| {
+        let dx = wrapped(x - &prior);
+        let z = model(x).0;
+        let dz = DVector::from_vec(vec![o.range - z[0], wrap_angle(o.bearing - z[1])]);
+        dx.dot(&(&p_inv * &dx)) + dz.dot(&(&q_inv * &dz))
+    };
+    let mut x = prior.clone();
+    for _ in 0..IEKF_MAX_ITERATIONS {
+        let (z, h) = model(&x);
+        let hdx = &h * wrapped(&prior - &x);
         let nu = DVector::from_vec(vec![
-            o.range - pred.z[0] - hdx[0],
-            wrap_angle(o.bearing - pred.z[1] - hdx[1]),
+            o.range - z[0] - hdx[0],
+            wrap_angle(o.bearing - z[1] - hdx[1]),
         ]);
         let k = &p * h.transpose() * (&h * &p * h.transpose() + &q).try_inverse().unwrap();
-        let mut next = &prior + &k * nu;
-        next[2] = wrap_angle(next[2]);
-        let step = [0, 1, 2, off, off + 1]
+        let step = wrapped(&prior + &k * nu - &x);
+        let (j, mut alpha) = (cost(&x), 1.0);
+        let mut taken = None;
+        for _ in 0..=IEKF_MAX_HALVINGS {
+            let next = wrapped(&x + &step * alpha);
+            if !damped || cost(&next) < j {
+                taken = Some(next);
+                break;
+            }
+            alpha *= 0.5;
+        }
+        let Some(next) = taken else { break };
+        let moved = [0, 1, 2, off, off + 1]
             .iter()
-            .map(|&i| {
-                let d = next[i] - x[i];
-                if i == 2 { wrap_angle(d) } else { d }.abs()
-            })
+            .map(|&i| (step[i] * alpha).abs())
             .fold(0.0, f64::max);
         x = next;
-        last = Some((k, h));
-        if step < IEKF_TOLERANCE {
+        if moved < IEKF_TOLERANCE {
             break;
         }
     }
-    let (k, h) = last.unwrap();
+    let h = model(&x).1;
+    let hph = &h * &p * h.transpose();
+    let s = &hph + &q;
+    let nu = &s * hph.try_inverse().unwrap() * (&h * wrapped(&x - &prior));
+    let k = &p * h.transpose() * s.try_inverse().unwrap();
+    let x_new = wrapped(&prior + &k * nu);
     let ikh = DMatrix::<f64>::identity(n, n) - &k * &h;
     let p_new = &ikh * &p * ikh.transpose() + &k * q * k.transpose();
-    (x, p_new)
+    (x_new, p_new)
 }
 
 #[test]
@@ -806,8 +839,11 @@ fn iterated_update_reaches_the_map_estimate() {
     assert!(cost(&mean(&iekf)) < cost(&mean(&ekf)));
 }
 
+/// An iterated update is gated on its own cost at the answer, `min J`: for a sighting where
+/// `h` is nearly linear over the prior that is the EKF's NIS, and a misread is refused with
+/// nothing changed.
 #[test]
-fn iterated_update_gates_on_the_prior_nis_and_refuses_misreads() {
+fn iterated_update_gates_on_its_cost_and_refuses_misreads() {
     let (mut cfg, robot) = config(
         MotionModel::Velocity,
         SignatureMode::Ignore,
@@ -823,11 +859,20 @@ fn iterated_update_gates_on_the_prior_nis_and_refuses_misreads() {
     let mut ekf = f.clone();
     ekf.set_update_order(UpdateOrder::Sequential);
     let o = Observation::known(5.1, 0.31, "A");
+    let r = DMatrix::from_diagonal(&DVector::from_vec(vec![0.2f64.powi(2), 0.05f64.powi(2)]));
+    let f0 = f.clone();
     let a = f.step(0, None, std::slice::from_ref(&o), &[]).unwrap();
     let b = ekf.step(0, None, std::slice::from_ref(&o), &[]).unwrap();
-    assert_eq!(
-        a.outcomes[0].nis, b.outcomes[0].nis,
-        "the prior NIS is reported"
+    let (nis_iekf, nis_ekf) = (a.outcomes[0].nis.unwrap(), b.outcomes[0].nis.unwrap());
+    assert!(
+        (nis_iekf - nis_ekf).abs() < 1e-3 * nis_ekf,
+        "iterated NIS {nis_iekf} against the EKF's {nis_ekf}"
+    );
+    // What is reported is the MAP cost at the answer (the dense reference's, twice its ½).
+    let at = 2.0 * map_cost(&f0, &o, &r, &mean(&f));
+    assert!(
+        (nis_iekf - at).abs() < 1e-6 * at.max(1.0),
+        "reported {nis_iekf}, cost at the mean {at}"
     );
     let before = (mean(&f), cov(&f));
     let rep = f
@@ -835,6 +880,77 @@ fn iterated_update_gates_on_the_prior_nis_and_refuses_misreads() {
         .unwrap();
     assert_eq!(rep.outcomes[0].reason, Some(RejectReason::OutlierGate));
     assert_eq!((mean(&f), cov(&f)), before);
+}
+
+/// A landmark a few decimetres from the robot with its relative position known to a few
+/// centimetres: the bearing bends over the prior, and Gauss-Newton undamped overshoots (the
+/// state is built from one in a random world, where the undamped iteration threw the robot
+/// 5 m). The damped iteration's answer has a lower MAP cost than the prior's, the EKF's and a
+/// tenth of the undamped iteration's, and stays within the prior's reach.
+#[test]
+fn iterated_update_is_damped_where_the_bearing_bends() {
+    let (mut cfg, mut robot) = config(
+        MotionModel::Velocity,
+        SignatureMode::Ignore,
+        UpdateOrder::Iterated,
+    );
+    cfg.association.outlier_gate = 1.0;
+    robot.sensor = SensorModel {
+        range_std: 0.1,
+        bearing_std: 0.02,
+        ..SensorModel::default()
+    };
+    let f0 = EkfSlam::new(cfg, &[(robot, Pose2::default(), Matrix3::identity())]);
+    let mut f0 = f0;
+    f0.step(0, None, &[Observation::known(1.0, 0.0, "A")], &[])
+        .unwrap();
+    // Robot and landmark as the random world had them (seed 4, step 166): the robot known to
+    // 0.09 m across and 0.3 m along y, the landmark 0.085 m from it, their relative position
+    // known to 6-8 cm (P built as the robot's block plus a relative one, so it is positive
+    // definite).
+    let x = DVector::from_vec(vec![-8.532, 4.955, -2.072, -8.548, 5.039]);
+    let pr = Matrix3::new(
+        0.0085, 0.0159, -0.0005, //
+        0.0159, 0.0884, -0.0048, //
+        -0.0005, -0.0048, 0.0004,
+    );
+    let rel = nalgebra::Matrix2::new(0.004, 0.002, 0.002, 0.0065);
+    let mut p = DMatrix::<f64>::zeros(5, 5);
+    for i in 0..5 {
+        for j in 0..5 {
+            let (a, b) = (
+                if i >= 3 { i - 3 } else { i },
+                if j >= 3 { j - 3 } else { j },
+            );
+            p[(i, j)] = pr[(a, b)] + if i >= 3 && j >= 3 { rel[(a, b)] } else { 0.0 };
+        }
+    }
+    assert!(p.clone().cholesky().is_some());
+    let f0 = overwrite(f0, &x, &p);
+    let o = Observation::known(0.309, 0.841, "A");
+    let r = DMatrix::from_diagonal(&DVector::from_vec(vec![0.1f64.powi(2), 0.02f64.powi(2)]));
+    let cost = |x: &DVector<f64>| map_cost(&f0, &o, &r, x);
+    let mut iekf = f0.clone();
+    let rep = iekf.step(0, None, std::slice::from_ref(&o), &[]).unwrap();
+    assert_eq!(rep.outcomes[0].status, SightingStatus::Updated);
+    let mut ekf = f0.clone();
+    ekf.set_update_order(UpdateOrder::Sequential);
+    ekf.step(0, None, std::slice::from_ref(&o), &[]).unwrap();
+    let (j_prior, j_ekf, j_iekf) = (cost(&x), cost(&mean(&ekf)), cost(&mean(&iekf)));
+    assert!(
+        j_iekf < j_prior && j_iekf < j_ekf,
+        "cost: prior {j_prior}, EKF {j_ekf}, iterated {j_iekf}"
+    );
+    let moved = (mean(&iekf) - &x).rows(0, 2).norm();
+    let j_undamped = cost(&dense_iteration(&f0, &o, false).0);
+    assert!(
+        j_iekf < 0.1 * j_undamped,
+        "cost: undamped {j_undamped}, damped {j_iekf}"
+    );
+    assert!(moved < 0.6, "the robot moved {moved} m (prior σ 0.3 m)");
+    let (x_ref, p_ref) = dense_iterated_update(&f0, &o);
+    assert_vec(&mean(&iekf), &x_ref, 1e-9, "damped iterated mean");
+    assert_close(&cov(&iekf), &p_ref, 1e-9, "damped iterated covariance");
 }
 
 /// First-estimates Jacobians: the update of the dense reference with `H` by finite differences

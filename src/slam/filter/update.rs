@@ -8,7 +8,9 @@ use super::{
     EkfSlam, LandmarkId, RejectReason, RobotSighting, SightingOutcome, SightingStatus, UpdateError,
 };
 use crate::slam::chi2;
-use crate::slam::config::{SignatureMode, UpdateOrder, IEKF_MAX_ITERATIONS, IEKF_TOLERANCE};
+use crate::slam::config::{
+    SignatureMode, UpdateOrder, IEKF_MAX_HALVINGS, IEKF_MAX_ITERATIONS, IEKF_TOLERANCE,
+};
 use crate::slam::geometry::{wrap_angle, Pose2};
 use crate::slam::measurement::Observation;
 
@@ -206,17 +208,30 @@ impl EkfSlam {
 
     /// An iterated EKF update of one sighting (Bell & Cathey 1993), prepared but not applied.
     ///
-    /// Gauss-Newton on `|z − h(x)|²_R + |x − x̄|²_P` over the robot and landmark block
-    /// `x_C` only, with `P_CC` (5×5) and `R` fixed at the prior's predicted range:
+    /// Gauss-Newton on the cost `J(x) = |z − h(x)|²_R + |x − x̄|²_P` over the robot and
+    /// landmark block `x_C` only, with `P_CC` (5×5) and `R` fixed at the prior's predicted
+    /// range. The Gauss-Newton point from `xᵢ` is
     ///
     /// ```text
-    /// xᵢ₊₁ = x̄ + P_CC Hᵢᵀ Sᵢ⁻¹ νᵢ,   νᵢ = z − h(xᵢ) − Hᵢ (x̄ − xᵢ),   Sᵢ = Hᵢ P_CC Hᵢᵀ + R
+    /// x_gn = x̄ + P_CC Hᵢᵀ Sᵢ⁻¹ νᵢ,   νᵢ = z − h(xᵢ) − Hᵢ (x̄ − xᵢ),   Sᵢ = Hᵢ P_CC Hᵢᵀ + R
     /// ```
     ///
-    /// from `x₀ = x̄`, until the step is below [`IEKF_TOLERANCE`] or [`IEKF_MAX_ITERATIONS`].
-    /// The first iteration is the EKF update; its NIS is the one gated and reported. The whole
-    /// state then takes one update with the last `Hᵢ` and `νᵢ`, which moves `x_C` to `xᵢ₊₁` and
-    /// the rest of the mean by the same gain, and downdates P once: O(n²) as the EKF.
+    /// and from `x₀ = x̄` it is the EKF update, whose NIS is the one gated and reported.
+    ///
+    /// Undamped (the book's iteration), Gauss-Newton diverges where `h` bends sharply over the
+    /// prior: a landmark a few decimetres from the robot, whose bearing Jacobian goes as `1/r`.
+    /// On random worlds one such sighting threw the robot 5 m, and `iterated` passed 18 of 50
+    /// worlds where the EKF passes 37. So each step is damped (Wills, Schön et al.'s damped
+    /// IEKF, a backtracking line search on `J`): `xᵢ₊₁ = xᵢ + α (x_gn − xᵢ)` with the largest
+    /// `α` of 1, ½, ¼, … ([`IEKF_MAX_HALVINGS`]) that lowers `J`. It stops when the step is
+    /// below [`IEKF_TOLERANCE`], when no `α` lowers `J`, or after [`IEKF_MAX_ITERATIONS`].
+    ///
+    /// The whole state then takes one update with `H` at the answer `x*` and the innovation
+    /// `ν* = S (H P_CC Hᵀ)⁻¹ H (x* − x̄)`, whose gain moves `x_C` to the point of its range
+    /// nearest `x*` in `P_CC`'s metric (exactly `x*` at a stationary point of `J`, where
+    /// `ν*` is the `νᵢ` above) and the rest of the mean by the same gain; P is downdated once:
+    /// O(n²) as the EKF. Where `P_CC` is not positive definite there is no `J` to judge a step
+    /// by, and the iteration runs undamped.
     fn prepare_iterated(
         &self,
         robot: usize,
@@ -233,50 +248,92 @@ impl EkfSlam {
             .linearize(robot, slot)
             .ok_or(UpdateError::Degenerate)?
             .noise;
-        // The linearisation at x, with R kept at the prior's, and ν = z − h(x) − H (x̄ − x).
-        let at = |x: &Vector5<f64>| -> Option<(Linearized, Vector2<f64>)> {
-            let pose = Pose2::new(x[0], x[1], x[2]);
-            let mut lin = self.linearize_at(robot, slot, &pose, &Vector2::new(x[3], x[4]))?;
-            lin.noise = r;
-            let mut dx = prior - x;
-            dx[2] = wrap_angle(dx[2]);
-            let h = lin.h_robot * dx.fixed_rows::<3>(0) + lin.h_landmark * dx.fixed_rows::<2>(3);
-            let nu = Vector2::new(
-                obs.range - lin.z[0] - h[0],
-                wrap_angle(obs.bearing - lin.z[1] - h[1]),
-            );
-            Some((lin, nu))
+        let diff = |a: &Vector5<f64>, b: &Vector5<f64>| {
+            let mut d = a - b;
+            d[2] = wrap_angle(d[2]);
+            d
         };
-        let mut x = prior;
-        let (mut last, mut nis0) = (None, None);
-        for _ in 0..IEKF_MAX_ITERATIONS {
-            let (lin, nu) = at(&x).ok_or(UpdateError::Degenerate)?;
+        // The linearisation at x, with R kept at the prior's, and ν = z − h(x) − H (x̄ − x).
+        let at = |x: &Vector5<f64>| -> Result<(Linearized, Vector2<f64>), UpdateError> {
+            let pose = Pose2::new(x[0], x[1], x[2]);
+            let mut lin = self
+                .linearize_at(robot, slot, &pose, &Vector2::new(x[3], x[4]))
+                .ok_or(UpdateError::Degenerate)?;
+            lin.noise = r;
+            let dx = diff(&prior, x);
+            let h = lin.h_robot * dx.fixed_rows::<3>(0) + lin.h_landmark * dx.fixed_rows::<2>(3);
+            let nu = lin.innovation(obs) - h;
+            Ok((lin, Vector2::new(nu[0], wrap_angle(nu[1]))))
+        };
+        let h_of = |lin: &Linearized| {
             let mut h = nalgebra::Matrix2x5::zeros();
             h.fixed_view_mut::<2, 3>(0, 0).copy_from(&lin.h_robot);
             h.fixed_view_mut::<2, 2>(0, 3).copy_from(&lin.h_landmark);
+            h
+        };
+        let (p_inv, r_inv) = (pcc.cholesky().map(|c| c.inverse()), r.try_inverse());
+        // J at x, from the prediction there; `None` without a metric to judge by.
+        let cost = |x: &Vector5<f64>, lin: &Linearized| -> Option<f64> {
+            let (p_inv, r_inv) = (p_inv.as_ref()?, r_inv.as_ref()?);
+            let (dx, dz) = (diff(x, &prior), lin.innovation(obs));
+            Some(dx.dot(&(p_inv * dx)) + dz.dot(&(r_inv * dz)))
+        };
+        let (mut x, mut lin_x) = (prior, at(&prior)?);
+        let mut j_x = cost(&x, &lin_x.0);
+        let mut nis0 = None;
+        for _ in 0..IEKF_MAX_ITERATIONS {
+            let (lin, nu) = &lin_x;
+            let h = h_of(lin);
             let pht = pcc * h.transpose();
-            let s = h * pht + lin.noise;
-            let s_inv = s.try_inverse().ok_or(UpdateError::NotPositiveDefinite)?;
+            let s_inv = (h * pht + lin.noise)
+                .try_inverse()
+                .ok_or(UpdateError::NotPositiveDefinite)?;
             let nis = nu.dot(&(s_inv * nu));
             if !nis.is_finite() {
                 return Err(UpdateError::NotPositiveDefinite);
             }
             nis0.get_or_insert(nis);
-            let mut next = prior + pht * (s_inv * nu);
-            next[2] = wrap_angle(next[2]);
-            let mut step = next - x;
-            step[2] = wrap_angle(step[2]);
-            last = Some((lin, nu));
-            x = next;
-            if step.amax() < IEKF_TOLERANCE {
+            let gn = prior + pht * (s_inv * nu);
+            let step = diff(&gn, &x);
+            let mut taken = None;
+            let mut alpha = 1.0;
+            for _ in 0..=IEKF_MAX_HALVINGS {
+                let mut next = x + step * alpha;
+                next[2] = wrap_angle(next[2]);
+                let lin_next = at(&next)?;
+                let j_next = cost(&next, &lin_next.0);
+                match (j_next, j_x) {
+                    (Some(jn), Some(j)) if jn >= j => alpha *= 0.5,
+                    _ => {
+                        taken = Some((next, lin_next, j_next));
+                        break;
+                    }
+                }
+            }
+            let Some((next, lin_next, j_next)) = taken else {
+                break;
+            };
+            let moved = (step * alpha).amax();
+            (x, lin_x, j_x) = (next, lin_next, j_next);
+            if moved < IEKF_TOLERANCE {
                 break;
             }
         }
-        let (lin, nu) = last.expect("at least one iteration");
+        // The innovation whose gain brings x_C nearest x* (see above).
+        let (lin, _) = lin_x;
+        let h = h_of(&lin);
+        let hph = h * pcc * h.transpose();
+        let s = hph + lin.noise;
+        let nu = hph
+            .try_inverse()
+            .map(|hph_inv| s * hph_inv * (h * diff(&x, &prior)))
+            .ok_or(UpdateError::NotPositiveDefinite)?;
         let mut stack = Stacked::default();
         stack.push(&lin, nu, 0.0);
         let mut p = self.prepare_rows(&stack)?;
-        p.nis = nis0.expect("at least one iteration");
+        // Gated and reported: J at the answer, the iterated NIS (the NIS itself for a linear
+        // h), or the EKF's NIS where there is no J.
+        p.nis = j_x.or(nis0).expect("at least one iteration");
         Ok(p)
     }
 
