@@ -216,15 +216,19 @@ impl EkfSlam {
     /// x_gn = x̄ + P_CC Hᵢᵀ Sᵢ⁻¹ νᵢ,   νᵢ = z − h(xᵢ) − Hᵢ (x̄ − xᵢ),   Sᵢ = Hᵢ P_CC Hᵢᵀ + R
     /// ```
     ///
-    /// and from `x₀ = x̄` it is the EKF update, whose NIS is the one gated and reported.
+    /// and from `x₀ = x̄` it is the EKF update.
     ///
     /// Undamped (the book's iteration), Gauss-Newton diverges where `h` bends sharply over the
     /// prior: a landmark a few decimetres from the robot, whose bearing Jacobian goes as `1/r`.
-    /// On random worlds one such sighting threw the robot 5 m, and `iterated` passed 18 of 50
-    /// worlds where the EKF passes 37. So each step is damped (Wills, Schön et al.'s damped
-    /// IEKF, a backtracking line search on `J`): `xᵢ₊₁ = xᵢ + α (x_gn − xᵢ)` with the largest
-    /// `α` of 1, ½, ¼, … ([`IEKF_MAX_HALVINGS`]) that lowers `J`. It stops when the step is
-    /// below [`IEKF_TOLERANCE`], when no `α` lowers `J`, or after [`IEKF_MAX_ITERATIONS`].
+    /// On random worlds one such sighting threw the robot 5 m. So each step is damped (the
+    /// line-search IEKF of Skoglund, Hendeby & Axehill 2015): `xᵢ₊₁ = xᵢ + α (x_gn − xᵢ)` with
+    /// the largest `α` of 1, ½, ¼, … ([`IEKF_MAX_HALVINGS`]) that lowers `J`. It stops when the
+    /// step is below [`IEKF_TOLERANCE`], when no `α` lowers `J`, or after
+    /// [`IEKF_MAX_ITERATIONS`]. The sighting is gated, and its NIS reported, as `J(x*)` at the
+    /// answer: the NIS itself for a linear `h`, and for a nonlinear one what the EKF's NIS at
+    /// the prior cannot see (a clutter return the prior's linearisation let through, which
+    /// the iteration would then fit by dragging the robot 8 m). Where there is no `J`, it is
+    /// the EKF's NIS.
     ///
     /// The whole state then takes one update with `H` at the answer `x*` and the innovation
     /// `ν* = S (H P_CC Hᵀ)⁻¹ H (x* − x̄)`, whose gain moves `x_C` to the point of its range
@@ -331,8 +335,7 @@ impl EkfSlam {
         let mut stack = Stacked::default();
         stack.push(&lin, nu, 0.0);
         let mut p = self.prepare_rows(&stack)?;
-        // Gated and reported: J at the answer, the iterated NIS (the NIS itself for a linear
-        // h), or the EKF's NIS where there is no J.
+        // Gated and reported: J at the answer (see above), or the EKF's NIS without a J.
         p.nis = j_x.or(nis0).expect("at least one iteration");
         Ok(p)
     }
