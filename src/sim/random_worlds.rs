@@ -887,6 +887,35 @@ mod tests {
         assert!(passed >= 5, "{}", summary(&results));
     }
 
+    /// The iterated update without names, on the worlds where undamped Gauss-Newton lost the
+    /// robot (pose NEES 401, 469, 142 and 1114; seed 4: a sighting 0.31 m from the robot threw
+    /// it 5.8 m; seed 5: a clutter return taken by a feature dragged it 8 m): damped and gated
+    /// on its cost at the answer, it keeps each one consistent and maps no spurious landmark.
+    #[test]
+    fn the_iterated_update_keeps_the_robot_where_gauss_newton_lost_it() {
+        let iterated = |m: AssociationMode, mut c: FilterConfig| {
+            if m != AssociationMode::Known {
+                c.update = crate::slam::UpdateOrder::Iterated;
+            }
+            c
+        };
+        for seed in [4, 5, 16, 23] {
+            let w = evaluate(
+                &WorldSpec::default(),
+                seed,
+                AssociationMode::Nearest,
+                iterated,
+            );
+            let u = &w.unknown;
+            assert!(
+                u.pose_nees < 6.0 && u.spurious == 0,
+                "seed {seed}: pose NEES {:.1}, {} spurious",
+                u.pose_nees,
+                u.spurious
+            );
+        }
+    }
+
     /// A long session in heavy clutter (seed 48, clutter 3, five laps): a clutter return inside
     /// the uncertain robot's wide gate, matched to a landmark mapped at the lap's start, closed
     /// the loop at the wrong place at step 349, and the filter diverged (pose NEES 3784 and 132
