@@ -889,7 +889,7 @@ mod tests {
 
     /// The iterated update without names, on the worlds where undamped Gauss-Newton lost the
     /// robot (pose NEES 401, 469, 142 and 1114; seed 4: a sighting 0.31 m from the robot threw
-    /// it 5.8 m; seed 5: a clutter return taken by a feature dragged it 8 m): damped and gated
+    /// it 5.9 m; seed 5: a clutter return taken by a feature dragged it 8 m): damped and gated
     /// on its cost at the answer, it keeps each one consistent and maps no spurious landmark.
     #[test]
     fn the_iterated_update_keeps_the_robot_where_gauss_newton_lost_it() {
