@@ -889,8 +889,9 @@ mod tests {
 
     /// The iterated update without names, on the worlds where undamped Gauss-Newton lost the
     /// robot (pose NEES 401, 469, 142 and 1114; seed 4: a sighting 0.31 m from the robot threw
-    /// it 5.9 m; seed 5: a clutter return taken by a feature dragged it 8 m): damped and gated
-    /// on its cost at the answer, it keeps each one consistent and maps no spurious landmark.
+    /// it 5.9 m; seed 5, damped but gated on the prior's NIS: a clutter return taken by a
+    /// feature dragged it 8 m): damped and gated on its cost at the answer, it keeps each one
+    /// consistent and maps no spurious landmark.
     #[test]
     fn the_iterated_update_keeps_the_robot_where_gauss_newton_lost_it() {
         let iterated = |m: AssociationMode, mut c: FilterConfig| {
