@@ -375,6 +375,24 @@ impl Browser {
         v.as_str().unwrap_or_default().to_string()
     }
 
+    /// Waits until the text of `css` is `expected`, or fails with the text it last had. The
+    /// page writes its texts once per animation frame (`markUi`), so a text read right after
+    /// the state it shows was seen in `slamdDebug` can still be the previous frame's.
+    pub(super) async fn assert_text(&self, css: &str, expected: &str) {
+        let deadline = Instant::now() + WAIT;
+        loop {
+            let text = self.text(css).await;
+            if text == expected {
+                return;
+            }
+            if Instant::now() > deadline {
+                let dbg = self.debug().await;
+                panic!("{css}: text {text:?}, expected {expected:?}\nslamdDebug: {dbg}");
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
     /// Drags the mouse from the centre of `css` by (dx, dy), then turns the wheel there.
     pub(super) async fn drag_and_wheel(&self, css: &str, dx: i64, dy: i64, wheel: i64) {
         let e = self.find(css).await;

@@ -197,15 +197,13 @@ async fn dashboard_in_headless_chromium() {
     assert_eq!(a_prov, 0);
     let item =
         |id: &str, field: &str| format!("[data-session-id=\"{id}\"] [data-field=\"{field}\"]");
-    assert_eq!(
-        browser.text(&item(&a, "landmarks")).await,
-        a_conf.to_string()
-    );
-    assert_eq!(
-        browser.text(&item(&b, "provisional")).await,
-        b_prov.to_string()
-    );
-    assert_eq!(browser.text(&item(&a, "steps")).await, "150");
+    browser
+        .assert_text(&item(&a, "landmarks"), &a_conf.to_string())
+        .await;
+    browser
+        .assert_text(&item(&b, "provisional"), &b_prov.to_string())
+        .await;
+    browser.assert_text(&item(&a, "steps"), "150").await;
     assert!(browser
         .text(&format!("[data-session-id=\"{a}\"] .name"))
         .await
@@ -229,10 +227,9 @@ async fn dashboard_in_headless_chromium() {
     browser
         .wait_for("session A drawn at seq 150", &shows(&a, a_conf, 0, 150))
         .await;
-    assert_eq!(
-        browser.text("[data-testid=landmark-count]").await,
-        a_conf.to_string()
-    );
+    browser
+        .assert_text("[data-testid=landmark-count]", &a_conf.to_string())
+        .await;
     let d = browser.debug().await;
     assert_eq!(d["transport"], "sse", "live over SSE: {d}");
     assert_eq!(d["trajectoryPoints"], 151, "initial pose + 150 steps: {d}");
@@ -279,7 +276,7 @@ async fn dashboard_in_headless_chromium() {
         d["rays"].as_u64().unwrap() >= 1,
         "the last update's sightings are drawn as rays: {d}"
     );
-    assert_eq!(browser.text("[data-testid=seq]").await, "300");
+    browser.assert_text("[data-testid=seq]", "300").await;
 
     // The polling fallback (as when SSE is unavailable) follows the rest of the lap.
     browser.goto(&format!("{base}/?poll#session={a}")).await;
@@ -737,10 +734,9 @@ async fn dashboard_with_tokens_in_headless_chromium() {
                && document.getElementById('sessions-empty').hidden;",
         )
         .await;
-    assert_eq!(
-        browser.text("[data-testid=server-status] .text").await,
-        "token needed"
-    );
+    browser
+        .assert_text("[data-testid=server-status] .text", "token needed")
+        .await;
 
     // A person types lab-a's read token and submits it: the page reloads with it.
     browser.type_into("#token-input", A_READ).await;
@@ -826,10 +822,9 @@ async fn dashboard_with_tokens_in_headless_chromium() {
         )
         .await;
     assert_eq!(browser.js(LISTED).await, 0);
-    assert_eq!(
-        browser.text("[data-testid=server-status] .text").await,
-        "token not accepted"
-    );
+    browser
+        .assert_text("[data-testid=server-status] .text", "token not accepted")
+        .await;
     browser.screenshot("dashboard-token.png").await;
 
     browser.quit().await;
