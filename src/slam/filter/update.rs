@@ -304,7 +304,11 @@ impl EkfSlam {
             for _ in 0..=IEKF_MAX_HALVINGS {
                 let mut next = x + step * alpha;
                 next[2] = wrap_angle(next[2]);
-                let lin_next = at(&next)?;
+                // A trial point with the landmark on the sensor has no h: a shorter step.
+                let Ok(lin_next) = at(&next) else {
+                    alpha *= 0.5;
+                    continue;
+                };
                 let j_next = cost(&next, &lin_next.0);
                 match (j_next, j_x) {
                     (Some(jn), Some(j)) if jn >= j => alpha *= 0.5,
