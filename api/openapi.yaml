@@ -1951,6 +1951,7 @@ components:
       enum:
       - current
       - first_estimate
+      - observability_constrained
     LocalAreaSettings:
       type: object
       description: |-
@@ -2770,7 +2771,10 @@ components:
           oneOf:
           - type: 'null'
           - $ref: '#/components/schemas/LinearizationName'
-            description: Default `current`.
+            description: |-
+              Default `current`; `first_estimate` (first-estimates Jacobians for landmarks) or
+              `observability_constrained` (the OC-EKF: Jacobians at the current estimate,
+              projected so that no sighting tells the world's heading). See docs/association.md.
           default: current
         local_area:
           oneOf:

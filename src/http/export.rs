@@ -149,6 +149,9 @@ pub struct FilterStateDto {
     /// none is held).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub held_closures: Vec<HeldClosureDto>,
+    /// Per robot, its anchor (observability-constrained linearisation only).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub anchors: Vec<[f64; 2]>,
 }
 
 /// The wire twin of [`HeldClosure`].
@@ -209,6 +212,10 @@ pub struct LandmarkStateDto {
     /// The position it was initialised at.
     #[serde(default)]
     pub first_estimate: Option<[f64; 2]>,
+    /// Where the unobservable rotation moves it (observability-constrained linearisation
+    /// only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub anchor: Option<[f64; 2]>,
 }
 
 /// The wire twin of [`Provisional`].
@@ -551,6 +558,7 @@ impl From<FilterStateDto> for FilterSnapshot {
             clones,
             gate_records,
             held_closures,
+            anchors,
         } = v;
         Self {
             mean: twin(mean),
@@ -563,6 +571,7 @@ impl From<FilterStateDto> for FilterSnapshot {
             local_area: None,
             gate_records: gate_records.into_iter().map(GateRecord::from).collect(),
             held_closures: held_closures.into_iter().map(HeldClosure::from).collect(),
+            anchors,
         }
     }
 }
@@ -579,10 +588,13 @@ impl From<&FilterSnapshot> for FilterStateDto {
             clones: twin(v.clones.clone()),
             gate_records: v.gate_records.iter().map(GateRecordDto::from).collect(),
             held_closures: v.held_closures.iter().map(HeldClosureDto::from).collect(),
+            anchors: v.anchors.clone(),
         }
     }
 }
-twin_struct!(LandmarkStateDto <=> Landmark { id, observations, evidence, label, first_estimate });
+twin_struct!(LandmarkStateDto <=> Landmark {
+    id, observations, evidence, label, first_estimate, anchor,
+});
 twin_struct!(HeldClosureDto <=> HeldClosure { robot, landmark, scans_left, at });
 twin_struct!(FilterStatsDto <=> FilterStats {
     steps, updates, created, provisional, rejected, rejected_outlier, ambiguous, pruned,
@@ -760,6 +772,7 @@ mod tests {
             local_area: None,
             gate_records: Vec::new(),
             held_closures: Vec::new(),
+            anchors: Vec::new(),
             mean: vec![0.1, 0.2, 0.3, 1.0 / 3.0, 2.0, 3.0, 4.0, 5.0],
             covariance_lower: (0..36).map(|k| f64::from(k) * 1e-3 + 1e-17).collect(),
             landmarks: vec![
@@ -769,6 +782,7 @@ mod tests {
                     evidence: 2.5,
                     label: Some(2.0),
                     first_estimate: Some([4.0, 5.0]),
+                    anchor: None,
                 },
                 Landmark {
                     id: "tree".into(),
@@ -776,6 +790,7 @@ mod tests {
                     evidence: 1.0,
                     label: None,
                     first_estimate: None,
+                    anchor: None,
                 },
             ],
             next_auto_id: 8,
@@ -902,6 +917,18 @@ mod tests {
     fn a_v1_state_imports_exactly() {
         let read: ExportStateDto = serde_json::from_str(V1).unwrap();
         assert_eq!(Checkpoint::from(read), rich());
+    }
+
+    /// The observability-constrained linearisation's anchors go out and come back; without
+    /// them the export is the v1 layout above.
+    #[test]
+    fn anchors_survive_an_export() {
+        let mut c = rich();
+        c.filter.anchors = vec![[0.5, -0.25], [1.0 / 3.0, 2.0]];
+        c.filter.landmarks[0].anchor = Some([4.5, 5.25]);
+        let json = serde_json::to_string(&ExportStateDto::from(&c)).unwrap();
+        let read: ExportStateDto = serde_json::from_str(&json).unwrap();
+        assert_eq!(Checkpoint::from(read), c);
     }
 
     #[test]

@@ -268,6 +268,9 @@ pub enum LinearizationDto {
     Current,
     /// At each landmark's first estimate (first-estimates Jacobians, Huang et al. 2008).
     FirstEstimate,
+    /// At the current estimate, projected so that no sighting seems to tell the world's
+    /// heading (the observability-constrained EKF, Huang et al. 2010).
+    ObservabilityConstrained,
 }
 
 /// A fixed-lag smoother: the robot's last keyframe poses kept in the state as stochastic
@@ -346,7 +349,9 @@ pub struct SessionSpecDto {
     pub landmarks: Option<LandmarkPolicyDto>,
     /// Default `sequential`.
     pub update: Option<UpdateOrderDto>,
-    /// Default `current`.
+    /// Default `current`; `first_estimate` (first-estimates Jacobians for landmarks) or
+    /// `observability_constrained` (the OC-EKF: Jacobians at the current estimate,
+    /// projected so that no sighting tells the world's heading). See docs/association.md.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub linearization: Option<LinearizationDto>,
     /// Shorthand for `landmarks.max_landmarks` (request only; must agree if both are given).
@@ -432,7 +437,7 @@ macro_rules! twin_enum {
 
 twin_enum!(AssociationModeDto <=> AssociationMode { Known, Nearest, Jcbb });
 twin_enum!(UpdateOrderDto <=> UpdateOrder { Sequential, Joint, Iterated });
-twin_enum!(LinearizationDto <=> Linearization { Current, FirstEstimate });
+twin_enum!(LinearizationDto <=> Linearization { Current, FirstEstimate, ObservabilityConstrained });
 twin_enum!(InitiationDto <=> Initiation { Provisional, Tentative });
 
 impl From<&MotionModel> for MotionModelName {
@@ -818,6 +823,36 @@ mod tests {
         let wire = SessionSpecDto::resolved(&spec);
         assert_eq!(wire.update, Some(UpdateOrderDto::Iterated));
         assert_eq!(wire.to_spec().unwrap(), spec);
+    }
+
+    /// `observability_constrained` reads back as itself; with `update: iterated` it is a
+    /// refused spec, not a session.
+    #[test]
+    fn observability_constrained_reads_back_and_refuses_iterated() {
+        let spec_of = |body: serde_json::Value| {
+            let dto = serde_json::from_value::<SessionSpecDto>(body).unwrap();
+            let spec = dto.to_spec().unwrap();
+            spec.validate(usize::MAX).map(|()| spec)
+        };
+        let spec = spec_of(serde_json::json!({
+            "linearization": "observability_constrained",
+            "association": {"mode": "nearest"},
+        }))
+        .unwrap();
+        assert_eq!(
+            spec.filter.linearization,
+            Linearization::ObservabilityConstrained
+        );
+        assert_eq!(SessionSpecDto::resolved(&spec).to_spec().unwrap(), spec);
+        let refused = spec_of(serde_json::json!({
+            "linearization": "observability_constrained",
+            "update": "iterated",
+        }))
+        .unwrap_err();
+        assert!(
+            refused.to_string().contains("observability_constrained"),
+            "{refused}"
+        );
     }
 
     /// Calibration is on by default where the correspondences are unknown and off in `known`

@@ -42,6 +42,8 @@ pub enum LinearizationArg {
     Current,
     /// At each landmark's first estimate (FEJ).
     FirstEstimate,
+    /// At the current estimate, projected to see no rotation of the world (OC-EKF).
+    ObservabilityConstrained,
 }
 
 /// Arguments of `slamd replay mrclam`.
@@ -298,6 +300,9 @@ pub fn session_config(
         c.linearization = Some(match l {
             LinearizationArg::Current => LinearizationDto::Current,
             LinearizationArg::FirstEstimate => LinearizationDto::FirstEstimate,
+            LinearizationArg::ObservabilityConstrained => {
+                LinearizationDto::ObservabilityConstrained
+            }
         });
     }
     let sensor = c.sensor.get_or_insert_with(Default::default);

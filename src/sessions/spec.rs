@@ -263,6 +263,12 @@ impl SessionSpec {
             "update: iterated relinearises at the updated estimate, which linearization \
              first_estimate forbids; choose one",
         )?;
+        require(
+            !(f.update == UpdateOrder::Iterated
+                && f.linearization == Linearization::ObservabilityConstrained),
+            "update: iterated takes Gauss-Newton steps on the true Jacobian, which linearization \
+             observability_constrained replaces by its projection; choose one",
+        )?;
         if let Some(c) = f.gate_consensus {
             require(
                 f.update == UpdateOrder::Joint,

@@ -46,6 +46,15 @@ pub enum Linearization {
     /// linearises at the same landmark point, so the filter cannot gain information about the
     /// global heading from the drift of its own linearisation points.
     FirstEstimate,
+    /// At the current estimate, then projected so that it cannot see a rotation of the whole
+    /// world: the observability-constrained EKF (Huang, Mourikis & Roumeliotis 2010). Each
+    /// robot's and landmark's *anchor* is where the linearised system's unobservable rotation
+    /// moves it: a robot's follows the prediction Jacobians and no update; a landmark's is set
+    /// from its robot's at initialisation. `H` is replaced by the nearest `H*` (Frobenius) with
+    /// `H* N = 0` for the rotation and translations `N` at the anchors, so the filter gains no
+    /// heading information the sightings do not hold, while every Jacobian is still taken at
+    /// the best estimate.
+    ObservabilityConstrained,
 }
 
 /// How sightings are matched to landmarks.

@@ -3,6 +3,8 @@
 //!
 //! - [`filter_reference`]: the fast filter against a naive dense reference, options included.
 //! - [`multi_reference`]: the multi-robot filter against its dense reference.
+//! - [`observability`]: the observability-constrained linearisation against its dense
+//!   reference, and the world rotation it never learns.
 //! - [`calibration`]: online odometry calibration: Jacobians by finite differences, convergence.
 //! - [`gate_consensus`]: many landmarks refused at once re-admitted, a misread still refused.
 //! - [`smoother_reference`]: the fixed-lag smoother against a dense EKF and the batch MAP.
@@ -26,5 +28,6 @@ mod gate_consensus;
 mod layers;
 mod local_area;
 mod multi_reference;
+mod observability;
 mod smoother_reference;
 mod tentative;

@@ -32,6 +32,16 @@ const DORMANT: u8 = 16;
 /// the dormant marks, last); clear in records written before the rule existed and while none
 /// is held, so those records are unchanged.
 const HELD_CLOSURES: u8 = 32;
+/// Flag: per-robot anchors (the observability-constrained linearisation; they follow the held
+/// closures, last); clear in records written before it existed and with any other
+/// linearisation, so those records are unchanged.
+const ANCHORS: u8 = 64;
+
+/// A landmark's optional positions, as bits of the byte before them: its first estimate
+/// (the only bit in records written before anchors existed), then its anchor.
+const FIRST_ESTIMATE_BIT: u8 = 1;
+/// See [`FIRST_ESTIMATE_BIT`].
+const ANCHOR_BIT: u8 = 2;
 
 /// Encodes a checkpoint without its trajectory: the store keeps trajectory points in segments
 /// written once each (see [`encode_points`]), so a checkpoint's size does not grow with the
@@ -86,6 +96,11 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
             0
         } else {
             HELD_CLOSURES
+        }
+        | if filter.anchors.is_empty() {
+            0
+        } else {
+            ANCHORS
         });
     if let Some(fleet) = fleet {
         e.fleet_progress(fleet);
@@ -114,6 +129,13 @@ pub(crate) fn encode_checkpoint(c: &Checkpoint) -> Vec<u8> {
     if !filter.held_closures.is_empty() {
         e.held_closures(&filter.held_closures);
     }
+    if !filter.anchors.is_empty() {
+        e.len(filter.anchors.len());
+        for [x, y] in &filter.anchors {
+            e.f64(*x);
+            e.f64(*y);
+        }
+    }
     e.buf
 }
 
@@ -131,7 +153,8 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     let apply_time_total = d.duration()?;
     let apply_time_max_step = d.duration()?;
     let next_index = d.u64()?;
-    let flags = d.flags(MULTI | SMOOTHED | LOCAL_AREA | GATE_RECORDS | DORMANT | HELD_CLOSURES)?;
+    let flags =
+        d.flags(MULTI | SMOOTHED | LOCAL_AREA | GATE_RECORDS | DORMANT | HELD_CLOSURES | ANCHORS)?;
     let fleet = if flags & MULTI != 0 {
         Some(d.fleet_progress()?)
     } else {
@@ -164,6 +187,12 @@ pub(crate) fn decode_checkpoint(buf: &[u8]) -> Result<Checkpoint, DecodeError> {
     }
     if flags & HELD_CLOSURES != 0 {
         filter.held_closures = d.held_closures()?;
+    }
+    if flags & ANCHORS != 0 {
+        let n = d.count(16)?;
+        filter.anchors = (0..n)
+            .map(|_| Ok([d.f64()?, d.f64()?]))
+            .collect::<Result<_, DecodeError>>()?;
     }
     d.end()?;
     filter.clones = clones;
@@ -307,6 +336,7 @@ impl Enc {
             local_area: _,
             gate_records: _,
             held_closures: _,
+            anchors: _,
         } = f;
         let e = self;
         e.f64s(mean);
@@ -378,18 +408,20 @@ impl Enc {
                 evidence,
                 label,
                 first_estimate,
+                anchor,
             } = l;
             e.str(id);
             e.u64(*observations);
             e.f64(*evidence);
             e.opt_f64(*label);
-            match first_estimate {
-                None => e.u8(0),
-                Some([x, y]) => {
-                    e.u8(1);
-                    e.f64(*x);
-                    e.f64(*y);
-                }
+            e.u8(if first_estimate.is_some() {
+                FIRST_ESTIMATE_BIT
+            } else {
+                0
+            } | if anchor.is_some() { ANCHOR_BIT } else { 0 });
+            for [x, y] in first_estimate.iter().chain(anchor) {
+                e.f64(*x);
+                e.f64(*y);
             }
         }
     }
@@ -542,6 +574,7 @@ impl Dec<'_> {
             local_area: None,
             gate_records: Vec::new(),
             held_closures: Vec::new(),
+            anchors: Vec::new(),
         })
     }
 
@@ -592,12 +625,17 @@ impl Dec<'_> {
                 observations: d.u64()?,
                 evidence: d.f64()?,
                 label: d.opt_f64()?,
-                first_estimate: if d.bool()? {
-                    Some([d.f64()?, d.f64()?])
-                } else {
-                    None
-                },
+                first_estimate: None,
+                anchor: None,
             });
+            let l = landmarks.last_mut().expect("just pushed");
+            let bits = d.flags(FIRST_ESTIMATE_BIT | ANCHOR_BIT)?;
+            if bits & FIRST_ESTIMATE_BIT != 0 {
+                l.first_estimate = Some([d.f64()?, d.f64()?]);
+            }
+            if bits & ANCHOR_BIT != 0 {
+                l.anchor = Some([d.f64()?, d.f64()?]);
+            }
         }
         Ok(landmarks)
     }
@@ -713,6 +751,7 @@ mod tests {
                     evidence: 1.5,
                     label: Some(2.0),
                     first_estimate: Some([4.0, 5.0]),
+                    anchor: None,
                 }],
                 next_auto_id: 3,
                 provisional: vec![Provisional {
@@ -743,6 +782,7 @@ mod tests {
                 local_area: None,
                 gate_records: Vec::new(),
                 held_closures: Vec::new(),
+                anchors: Vec::new(),
             },
             last_seq: Some(9),
             applied_seqs: (!multi).then(|| runs.clone()),
@@ -938,13 +978,51 @@ mod tests {
         assert!(decode_checkpoint(&bad).is_err());
     }
 
+    /// The observability-constrained linearisation's anchors: each landmark's beside its
+    /// first estimate, the robots' last; a checkpoint without them is the record it was
+    /// before they existed.
+    #[test]
+    fn anchors_round_trip() {
+        let plain = encode_checkpoint(&state(true, true));
+        let mut c = state(true, true);
+        c.filter.anchors = vec![[0.5, -1.25], [1e-9, 3.0]];
+        c.filter.landmarks[0].anchor = Some([4.5, 6.0]);
+        let b = encode_checkpoint(&c);
+        assert_eq!(decode_checkpoint(&b).expect("decodes"), c);
+        assert_eq!(
+            b.len(),
+            plain.len() + 16 + 4 + 2 * 16,
+            "one anchor, a count, two"
+        );
+        for cut in [b.len() - 1, b.len() - 8, b.len() - 33] {
+            assert!(decode_checkpoint(&b[..cut]).is_err(), "cut at {cut}");
+        }
+        // An anchor without a first estimate (a landmark restored from before first
+        // estimates were kept, then anchored) has its own bit.
+        c.filter.landmarks[0].first_estimate = None;
+        let b = encode_checkpoint(&c);
+        assert_eq!(decode_checkpoint(&b).expect("decodes"), c);
+        c.filter.anchors.clear();
+        c.filter.landmarks[0].anchor = None;
+        c.filter.landmarks[0].first_estimate = Some([4.0, 5.0]);
+        assert_eq!(encode_checkpoint(&c), plain);
+        // A landmark's position bits past the two known are damage, not a guess.
+        let tag_at = plain
+            .windows(17)
+            .position(|w| w[0] == FIRST_ESTIMATE_BIT && w[1..9] == 4.0f64.to_le_bytes())
+            .expect("the first estimate's tag");
+        let mut bad = plain.clone();
+        bad[tag_at] = 4;
+        assert!(decode_checkpoint(&bad).is_err());
+    }
+
     #[test]
     fn unknown_checkpoint_flags_are_refused() {
         let mut b = encode_checkpoint(&state(false, false));
         // A single robot's checkpoint ends with its flags and its two applied seq runs.
         let flags_at = b.len() - (4 + 2 * 16) - 1;
         assert_eq!(b[flags_at], 0);
-        b[flags_at] = 64;
+        b[flags_at] = 128;
         assert_eq!(decode_checkpoint(&b).unwrap_err().what, "unknown flags");
     }
 

@@ -32,7 +32,11 @@ const GATE_CONSENSUS: u8 = 64;
 
 byte_tags!(UpdateOrder, "unknown update order" { Sequential = 0, Joint = 1, Iterated = 2 });
 byte_tags!(AssociationMode, "unknown association mode" { Known = 0, Nearest = 1, Jcbb = 2 });
-byte_tags!(Linearization, "unknown linearization" { Current = 0, FirstEstimate = 1 });
+byte_tags!(Linearization, "unknown linearization" {
+    Current = 0,
+    FirstEstimate = 1,
+    ObservabilityConstrained = 2,
+});
 
 /// Encodes a session spec. The order of the fields is the record format: the session's own
 /// robot, the estimator's settings, a byte of flags, then what each flag says follows.
@@ -687,10 +691,14 @@ mod tests {
         ] {
             assert_eq!(AssociationMode::from_tag(m.tag()), Some(m));
         }
-        for l in [Linearization::Current, Linearization::FirstEstimate] {
+        for l in [
+            Linearization::Current,
+            Linearization::FirstEstimate,
+            Linearization::ObservabilityConstrained,
+        ] {
             assert_eq!(Linearization::from_tag(l.tag()), Some(l));
         }
         assert_eq!(UpdateOrder::from_tag(3), None);
-        assert_eq!(Linearization::from_tag(2), None);
+        assert_eq!(Linearization::from_tag(3), None);
     }
 }

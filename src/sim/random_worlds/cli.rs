@@ -133,9 +133,13 @@ fn levers(
         None => None,
         Some("current") => Some(crate::slam::Linearization::Current),
         Some("first-estimate") => Some(crate::slam::Linearization::FirstEstimate),
+        Some("observability-constrained") => {
+            Some(crate::slam::Linearization::ObservabilityConstrained)
+        }
         Some(other) => {
             return Err(format!(
-                "--linearization {other}: expected current or first-estimate"
+                "--linearization {other}: expected current, first-estimate or \
+                 observability-constrained"
             ))
         }
     };

@@ -81,6 +81,10 @@ impl EkfSlam {
             evidence: self.config.landmarks.prune.map_or(0.0, |p| p.hit),
             label,
             first_estimate: Some([placed.m.x, placed.m.y]),
+            anchor: self.anchors.get(r).map(|q| {
+                let q = q + placed.m - nalgebra::Vector2::new(pose.x, pose.y);
+                [q.x, q.y]
+            }),
         });
         self.stats.created += 1;
         Ok(id)

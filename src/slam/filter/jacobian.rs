@@ -24,6 +24,46 @@ use crate::slam::layout::POSE_DIM;
 use crate::slam::measurement::Observation;
 use crate::slam::state::GaussianState;
 
+/// Projects one row `h` of a Jacobian over `points` (each a position, then a heading when the
+/// flag says so: a robot's `x, y, θ` or a landmark's `x, y`) onto the rows that do not see the
+/// world's unobservable motions at the points' anchors: `h ← h − N (NᵀN)⁻¹ Nᵀ h` with `N`'s
+/// columns the two translations (1 in every `x`, resp. `y`) and the rotation about the origin
+/// (`−q_y`, `q_x` and 1 in every heading). The nearest row to `h` with `h N = 0`.
+fn constrain_row(h: &mut [f64], points: &[(Vector2<f64>, bool)]) {
+    let mut tx = [0.0; 6];
+    let mut ty = [0.0; 6];
+    let mut rot = [0.0; 6];
+    let mut c = 0;
+    for (q, heading) in points {
+        (tx[c], ty[c]) = (1.0, 0.0);
+        (tx[c + 1], ty[c + 1]) = (0.0, 1.0);
+        (rot[c], rot[c + 1]) = (-q.y, q.x);
+        c += 2;
+        if *heading {
+            rot[c] = 1.0;
+            c += 1;
+        }
+    }
+    debug_assert_eq!(c, h.len());
+    let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+    // The translations are orthogonal to each other; take them out of the rotation so the
+    // three columns are orthogonal and the projection is a sum of three.
+    let (nx, ny) = (dot(&tx[..c], &tx[..c]), dot(&ty[..c], &ty[..c]));
+    let (rx, ry) = (dot(&rot[..c], &tx[..c]) / nx, dot(&rot[..c], &ty[..c]) / ny);
+    for k in 0..c {
+        rot[k] -= rx * tx[k] + ry * ty[k];
+    }
+    let nr = dot(&rot[..c], &rot[..c]);
+    let (ax, ay, ar) = (
+        dot(h, &tx[..c]) / nx,
+        dot(h, &ty[..c]) / ny,
+        dot(h, &rot[..c]) / nr,
+    );
+    for k in 0..c {
+        h[k] -= ax * tx[k] + ay * ty[k] + ar * rot[k];
+    }
+}
+
 /// One landmark sighting's measurement model, linearised.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Linearized {
@@ -199,10 +239,30 @@ impl EkfSlam {
             }
             _ => pred,
         };
+        let (mut h_robot, mut h_landmark) = (jac.h_robot, jac.h_landmark);
+        if let (Some(q), Some([x, y])) = (self.anchors.get(r), self.landmarks[slot].anchor) {
+            let points = [(*q, true), (Vector2::new(x, y), false)];
+            for row in 0..2 {
+                let mut h = [
+                    h_robot[(row, 0)],
+                    h_robot[(row, 1)],
+                    h_robot[(row, 2)],
+                    h_landmark[(row, 0)],
+                    h_landmark[(row, 1)],
+                ];
+                constrain_row(&mut h, &points);
+                h_robot
+                    .fixed_view_mut::<1, 3>(row, 0)
+                    .copy_from_slice(&h[..3]);
+                h_landmark
+                    .fixed_view_mut::<1, 2>(row, 0)
+                    .copy_from_slice(&h[3..]);
+            }
+        }
         Some(Linearized {
             z: pred.z,
-            h_robot: jac.h_robot,
-            h_landmark: jac.h_landmark,
+            h_robot,
+            h_landmark,
             noise: sensor.noise(pred.z[0]),
             robot: self.layout.robot(r),
             landmark: self.layout.landmark(slot),
@@ -240,7 +300,22 @@ impl EkfSlam {
 
     /// Robot `a`'s sighting `s` of another robot as a stacked measurement.
     pub(crate) fn linearize_robot_sighting(&self, a: usize, s: &RobotSighting) -> Option<Stacked> {
-        let (z, h_a, h_b) = self.predict_robot_sighting(a, s.robot)?;
+        let (z, mut h_a, mut h_b) = self.predict_robot_sighting(a, s.robot)?;
+        if let (Some(qa), Some(qb)) = (self.anchors.get(a), self.anchors.get(s.robot)) {
+            let points = [(*qa, true), (*qb, true)];
+            for row in 0..2 {
+                let mut h = [0.0; 6];
+                for c in 0..3 {
+                    h[c] = h_a[(row, c)];
+                    h[3 + c] = h_b[(row, c)];
+                }
+                constrain_row(&mut h, &points);
+                for c in 0..3 {
+                    h_a[(row, c)] = h[c];
+                    h_b[(row, c)] = h[3 + c];
+                }
+            }
+        }
         let cols = [self.layout.robot(a), self.layout.robot(s.robot)];
         let nu = Vector2::new(s.range - z[0], wrap_angle(s.bearing - z[1]));
         let noise = self.robots[a].sensor.noise(z[0]);
@@ -346,5 +421,51 @@ mod tests {
         let after = f.linearize(0, 0).expect("lin");
         assert_eq!(before.h_landmark, after.h_landmark);
         assert_ne!(before.z, after.z);
+    }
+
+    /// The closed form is the dense projection `h − h N (NᵀN)⁻¹ Nᵀ` for both layouts (a
+    /// robot and a landmark; two robots), and leaves a row blind to every column of `N`.
+    #[test]
+    fn constrain_row_is_the_dense_projection() {
+        let layouts: [&[(Vector2<f64>, bool)]; 2] = [
+            &[
+                (Vector2::new(1.5, -2.0), true),
+                (Vector2::new(4.0, 0.5), false),
+            ],
+            &[
+                (Vector2::new(-3.0, 2.0), true),
+                (Vector2::new(0.25, 7.0), true),
+            ],
+        ];
+        for points in layouts {
+            let k: usize = points.iter().map(|p| if p.1 { 3 } else { 2 }).sum();
+            let mut n = DMatrix::<f64>::zeros(k, 3);
+            let mut c = 0;
+            for (q, heading) in points {
+                n[(c, 0)] = 1.0;
+                n[(c + 1, 1)] = 1.0;
+                n[(c, 2)] = -q.y;
+                n[(c + 1, 2)] = q.x;
+                c += 2;
+                if *heading {
+                    n[(c, 2)] = 1.0;
+                    c += 1;
+                }
+            }
+            let h: Vec<f64> = (0..k).map(|i| (i as f64 * 0.7 - 1.3).sin()).collect();
+            let mut projected = h.clone();
+            constrain_row(&mut projected, points);
+            let hd = DMatrix::from_row_slice(1, k, &h);
+            let ntn = (n.transpose() * &n).try_inverse().expect("N has full rank");
+            let dense = &hd - &hd * &n * ntn * n.transpose();
+            for i in 0..k {
+                assert!(
+                    (projected[i] - dense[(0, i)]).abs() < 1e-12,
+                    "{points:?} col {i}"
+                );
+            }
+            let blind = DMatrix::from_row_slice(1, k, &projected) * &n;
+            assert!(blind.abs().max() < 1e-12, "{points:?}: h N = {blind}");
+        }
     }
 }

@@ -72,7 +72,7 @@ use std::collections::HashMap;
 use nalgebra::{DMatrix, Matrix2, Matrix3, Vector2, Vector3};
 
 use super::chi2;
-use super::config::{AssociationMode, FilterConfig, RobotModel, UpdateOrder};
+use super::config::{AssociationMode, FilterConfig, Linearization, RobotModel, UpdateOrder};
 use super::geometry::{wrap_angle, Pose2};
 use super::layout::StateLayout;
 use super::measurement::Observation;
@@ -141,6 +141,10 @@ pub struct EkfSlam {
     /// Sightings held back as unconfirmed loop closures (tentative initiation; see
     /// [`closure`]).
     held_closures: Vec<HeldClosure>,
+    /// Per robot, its anchor: the position the unobservable rotation of the linearised system
+    /// is taken about, moved by each prediction's Jacobian and by no update (see
+    /// [`Linearization::ObservabilityConstrained`]); empty with any other linearisation.
+    anchors: Vec<Vector2<f64>>,
 }
 
 impl EkfSlam {
@@ -198,6 +202,12 @@ impl EkfSlam {
             Some(_) => vec![GateRecord::default(); robots.len()],
             None => Vec::new(),
         };
+        let anchors = match config.linearization {
+            Linearization::ObservabilityConstrained => {
+                robots.iter().map(|r| Vector2::new(r.1.x, r.1.y)).collect()
+            }
+            _ => Vec::new(),
+        };
         let g = config.association.outlier_gate;
         let outlier_threshold = [
             0.0,
@@ -222,6 +232,7 @@ impl EkfSlam {
             area_changes: 0,
             gate_records,
             held_closures: Vec::new(),
+            anchors,
         }
     }
 
@@ -252,6 +263,12 @@ impl EkfSlam {
                     .iter()
                     .any(|u| !within(u * dt.max(1.0), SAFE_CONTROL))
         })
+    }
+
+    /// Robot `r`'s anchor, where the linearised system's unobservable rotation moves it:
+    /// `Some` only with [`Linearization::ObservabilityConstrained`].
+    pub fn robot_anchor(&self, r: usize) -> Option<Vector2<f64>> {
+        self.anchors.get(r).copied()
     }
 
     /// The configuration.

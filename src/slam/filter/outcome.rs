@@ -119,6 +119,12 @@ pub struct Landmark {
     /// sightings; `None` in state restored from before it was kept.
     #[serde(default)]
     pub first_estimate: Option<[f64; 2]>,
+    /// Where the unobservable rotation of the linearised system moves it (see
+    /// [`Linearization::ObservabilityConstrained`](crate::slam::config::Linearization)):
+    /// its robot's anchor plus its offset from the robot at initialisation; `None` with any
+    /// other linearisation and in state restored from before it was kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub anchor: Option<[f64; 2]>,
 }
 
 /// What happened to one sighting.

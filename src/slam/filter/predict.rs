@@ -48,6 +48,7 @@ impl EkfSlam {
             self.refused_non_finite = true;
             return Err(MotionError::NonFinite);
         }
+        self.move_anchor(r, &step.g);
         {
             let m = self.state.mean_mut();
             m[o] = step.pose.x;
@@ -83,6 +84,15 @@ impl EkfSlam {
             }
         }
         Ok(())
+    }
+
+    /// Moves robot `r`'s anchor as `G = [I J·Δ; 0 1]` moves the unobservable rotation: by the
+    /// `Δ` in `G` itself, so that `G N_k = N_{k+1}` holds exactly whatever point `G` was
+    /// taken at.
+    fn move_anchor(&mut self, r: usize, g: &nalgebra::Matrix3<f64>) {
+        if let Some(q) = self.anchors.get_mut(r) {
+            *q += nalgebra::Vector2::new(g[(1, 2)], -g[(0, 2)]);
+        }
     }
 
     /// [`EkfSlam::predict`] with robot `r`'s calibration block (the module's equations): O(n).
@@ -121,6 +131,7 @@ impl EkfSlam {
             self.refused_non_finite = true;
             return Err(MotionError::NonFinite);
         }
+        self.move_anchor(r, &step.g);
         {
             let m = self.state.mean_mut();
             m[o] = step.pose.x;

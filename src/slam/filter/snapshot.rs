@@ -3,7 +3,7 @@
 
 use std::collections::HashMap;
 
-use nalgebra::{DMatrix, Matrix3};
+use nalgebra::{DMatrix, Matrix3, Vector2};
 use serde::{Deserialize, Serialize};
 
 use super::{CloneRing, EkfSlam, FilterStats, Landmark};
@@ -32,6 +32,7 @@ impl EkfSlam {
             local_area: self.area.as_ref().map(|a| Box::new(a.to_snapshot())),
             gate_records: self.gate_records.clone(),
             held_closures: self.held_closures.clone(),
+            anchors: self.anchors.iter().map(|q| [q.x, q.y]).collect(),
         }
     }
 
@@ -100,6 +101,22 @@ impl EkfSlam {
             }
         }
         f.held_closures = snap.held_closures;
+        if !f.anchors.is_empty() {
+            f.anchors = match snap.anchors.len() {
+                0 => (0..f.robots.len())
+                    .map(|r| {
+                        let p = f.robot_pose(r);
+                        Vector2::new(p.x, p.y)
+                    })
+                    .collect(),
+                k if k == f.robots.len() => snap
+                    .anchors
+                    .iter()
+                    .map(|&[x, y]| Vector2::new(x, y))
+                    .collect(),
+                _ => return Err(SnapshotError::Robots),
+            };
+        }
         if let Some(area) = snap.local_area {
             let (active, slots) = (f.state.dim(), f.landmarks.len());
             let layout = (f.layout.landmarks_start(), f.layout.landmark_dim());
@@ -144,6 +161,10 @@ pub struct FilterSnapshot {
     /// rule and while none is held.
     #[serde(default)]
     pub held_closures: Vec<super::HeldClosure>,
+    /// Per robot, its anchor (observability-constrained linearisation only; empty otherwise
+    /// and in snapshots from before it was kept, when the robots' poses stand in).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub anchors: Vec<[f64; 2]>,
 }
 
 /// Why a [`FilterSnapshot`] cannot be restored with a configuration.

@@ -1,0 +1,330 @@
+//! The observability-constrained linearisation (Huang, Mourikis & Roumeliotis 2010) against a
+//! dense reference, and the property it exists for: the filter gains no information about a
+//! rotation of the whole world, which no sighting can tell, where the textbook EKF does.
+//!
+//! The reference builds the world's unobservable directions `N` (two translations and the
+//! rotation about the origin, at each robot's and landmark's anchor) over the full state and
+//! projects `H` with a dense pseudo-inverse, independent of the filter's closed form.
+
+use crate::support;
+
+use nalgebra::{DMatrix, DVector, Matrix3, SymmetricEigen};
+use slamd::slam::*;
+use support::TestRng;
+
+fn robot() -> RobotModel {
+    RobotModel {
+        motion: MotionModel::Velocity,
+        motion_noise: MotionNoise {
+            alphas: [0.05, 0.01, 0.02, 0.05],
+            pose_noise: Matrix3::from_diagonal(&nalgebra::Vector3::new(1e-4, 1e-4, 1e-5)),
+        },
+        sensor: SensorModel {
+            range_std: 0.2,
+            range_std_per_m: 0.0,
+            bearing_std: 0.05,
+            offset: Pose2::new(0.3, 0.1, 0.05),
+        },
+        ..RobotModel::default()
+    }
+}
+
+fn config(linearization: Linearization) -> FilterConfig {
+    FilterConfig {
+        linearization,
+        association: AssociationConfig {
+            outlier_gate: 1.0,
+            ..Default::default()
+        },
+        ..Default::default()
+    }
+}
+
+/// A sighting of `name` at a random range and bearing: far from what the filter predicts, so
+/// every update moves the estimates, and with them the textbook EKF's linearisation points.
+fn sighting(rng: &mut TestRng, name: &str) -> Observation {
+    Observation::known(rng.range(1.0, 8.0), rng.range(-3.0, 3.0), name)
+}
+
+fn control(rng: &mut TestRng) -> Control {
+    Control::Velocity {
+        v: rng.range(0.2, 1.5),
+        w: rng.range(-0.5, 0.5),
+        dt: 0.5,
+    }
+}
+
+/// The world's unobservable directions at the anchors, over the full state: columns `x`, `y`
+/// translation and the rotation about the origin (`−q_y, q_x` in each position, 1 in the
+/// heading).
+fn nullspace(f: &EkfSlam) -> DMatrix<f64> {
+    let n = f.state().dim();
+    let mut nm = DMatrix::zeros(n, 3);
+    let q = f.robot_anchor(0).expect("anchored");
+    let o = f.layout().robot(0);
+    let mut point = |at: usize, q: nalgebra::Vector2<f64>| {
+        nm[(at, 0)] = 1.0;
+        nm[(at + 1, 1)] = 1.0;
+        nm[(at, 2)] = -q.y;
+        nm[(at + 1, 2)] = q.x;
+    };
+    point(o, q);
+    for (slot, lm) in f.landmarks().iter().enumerate() {
+        let [x, y] = lm.anchor.expect("anchored");
+        point(f.layout().landmark(slot), nalgebra::Vector2::new(x, y));
+    }
+    nm[(o + 2, 2)] = 1.0;
+    nm
+}
+
+fn cov(f: &EkfSlam) -> DMatrix<f64> {
+    f.state().to_matrix()
+}
+
+/// One observability-constrained update, dense: `H` by finite differences at the current
+/// estimate, projected over the sighting's columns `C` as `H_C − H_C N_C (N_Cᵀ N_C)⁺ N_Cᵀ`,
+/// then the Joseph form over the full state.
+fn dense_oc_update(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix<f64>) {
+    dense_update(f, o, true)
+}
+
+/// The dense update with `H` projected (`project`) or as it is (the textbook EKF).
+fn dense_update(f: &EkfSlam, o: &Observation, project: bool) -> (DVector<f64>, DMatrix<f64>) {
+    let n = f.state().dim();
+    let model = f.robot_model(0);
+    let slot = f.slot(o.landmark.as_deref().unwrap()).unwrap();
+    let off = f.layout().landmark(slot);
+    let pose = f.robot_pose(0);
+    let lm = f.landmark_position(slot);
+    let z_of = |p: [f64; 5]| {
+        model
+            .sensor
+            .predict(
+                &Pose2::new(p[0], p[1], p[2]),
+                &nalgebra::Vector2::new(p[3], p[4]),
+            )
+            .unwrap()
+            .z
+    };
+    let at = [pose.x, pose.y, pose.theta, lm.x, lm.y];
+    let cols = [0, 1, 2, off, off + 1];
+    let mut hc = DMatrix::<f64>::zeros(2, 5);
+    for k in 0..5 {
+        let (mut a, mut b) = (at, at);
+        a[k] += 1e-6;
+        b[k] -= 1e-6;
+        let (za, zb) = (z_of(a), z_of(b));
+        hc[(0, k)] = (za[0] - zb[0]) / 2e-6;
+        hc[(1, k)] = wrap_angle(za[1] - zb[1]) / 2e-6;
+    }
+    if project {
+        let full = nullspace(f);
+        let nc = DMatrix::from_fn(5, 3, |r, c| full[(cols[r], c)]);
+        let ntn = (nc.transpose() * &nc).pseudo_inverse(1e-12).unwrap();
+        hc = &hc - &hc * &nc * ntn * nc.transpose();
+    }
+    let mut h = DMatrix::<f64>::zeros(2, n);
+    for (k, &c) in cols.iter().enumerate() {
+        h[(0, c)] = hc[(0, k)];
+        h[(1, c)] = hc[(1, k)];
+    }
+    let z = z_of(at);
+    let nu = DVector::from_vec(vec![o.range - z[0], wrap_angle(o.bearing - z[1])]);
+    let q = DMatrix::from_diagonal(&DVector::from_vec(vec![
+        model.sensor.range_std.powi(2),
+        model.sensor.bearing_std.powi(2),
+    ]));
+    let p = cov(f);
+    let k = &p * h.transpose() * (&h * &p * h.transpose() + &q).try_inverse().unwrap();
+    let mut x = DVector::from_column_slice(f.state().mean()) + &k * nu;
+    x[2] = wrap_angle(x[2]);
+    let ikh = DMatrix::<f64>::identity(n, n) - &k * &h;
+    (x, &ikh * &p * ikh.transpose() + &k * q * k.transpose())
+}
+
+/// A filter that has driven `steps` steps, creating a landmark and re-sighting an older one in
+/// each.
+fn driven(linearization: Linearization, steps: usize, seed: u64) -> (EkfSlam, TestRng) {
+    let mut rng = TestRng::seeded(seed);
+    let mut f = EkfSlam::new(
+        config(linearization),
+        &[(
+            robot(),
+            Pose2::new(0.5, -0.2, 0.3),
+            Matrix3::identity() * 0.01,
+        )],
+    );
+    for k in 0..steps {
+        let u = control(&mut rng);
+        let mut seen = vec![sighting(&mut rng, &format!("L{k}"))];
+        if k > 0 {
+            seen.push(sighting(&mut rng, &format!("L{}", k / 2)));
+        }
+        f.step(0, Some(&u), &seen, &[]).unwrap();
+    }
+    (f, rng)
+}
+
+#[test]
+fn observability_constrained_update_matches_dense_reference() {
+    for seed in 0..10 {
+        let (mut f, mut rng) = driven(Linearization::ObservabilityConstrained, 7, 300 + seed);
+        let name = format!("L{}", seed % 7);
+        let o = sighting(&mut rng, &name);
+        let (x_ref, p_ref) = dense_oc_update(&f, &o);
+        f.step(0, None, &[o], &[]).unwrap();
+        let dx = (DVector::from_column_slice(f.state().mean()) - &x_ref)
+            .abs()
+            .max();
+        let dp = (cov(&f) - &p_ref).abs().max();
+        assert!(
+            dx < 1e-6 && dp < 1e-6,
+            "seed {seed}: mean off {dx}, P off {dp}"
+        );
+    }
+}
+
+/// The anchors differ from the estimates after a few updates, so the projection does
+/// something: the constrained update is not the textbook one.
+#[test]
+fn the_projection_moves_h_once_the_estimates_have_moved() {
+    let (f, mut rng) = driven(Linearization::ObservabilityConstrained, 7, 41);
+    let o = sighting(&mut rng, "L3");
+    let (x_oc, p_oc) = dense_update(&f, &o, true);
+    let (x_ekf, p_ekf) = dense_update(&f, &o, false);
+    let (dx, dp) = ((x_ekf - x_oc).abs().max(), (p_ekf - p_oc).abs().max());
+    assert!(
+        dx > 1e-4 && dp > 1e-6,
+        "the constrained and textbook updates agree to {dx} (mean), {dp} (P)"
+    );
+}
+
+/// `λ_max(Nᵀ P⁻¹ N)` restricted to the rotation: the information the filter holds about a
+/// rotation of the whole world about the origin, with `N` at the anchors.
+fn rotation_information(f: &EkfSlam, nm: &DMatrix<f64>) -> DMatrix<f64> {
+    let info = cov(f).try_inverse().expect("P is positive definite");
+    nm.transpose() * info * nm
+}
+
+/// The information about the world's translations and rotation never grows: a prediction
+/// only adds noise, a new landmark enters along `N`, and a sighting's `H* N = 0`. The
+/// textbook EKF, on the same sightings, gains rotation information it was never given.
+#[test]
+fn the_constrained_filter_learns_nothing_about_the_world_rotation() {
+    let mut rng = TestRng::seeded(7);
+    let mut oc = EkfSlam::new(
+        config(Linearization::ObservabilityConstrained),
+        &[(
+            robot(),
+            Pose2::new(0.5, -0.2, 0.3),
+            Matrix3::identity() * 0.01,
+        )],
+    );
+    let mut textbook = EkfSlam::new(
+        config(Linearization::Current),
+        &[(
+            robot(),
+            Pose2::new(0.5, -0.2, 0.3),
+            Matrix3::identity() * 0.01,
+        )],
+    );
+    let first = rotation_information(&oc, &nullspace(&oc));
+    let mut prev = first.clone();
+    let mut textbook_gain = 0.0f64;
+    for k in 0..40 {
+        let u = control(&mut rng);
+        let mut seen = vec![sighting(&mut rng, &format!("L{}", k % 8))];
+        if k > 0 {
+            seen.push(sighting(&mut rng, &format!("L{}", k / 5)));
+        }
+        oc.step(0, Some(&u), &seen, &[]).unwrap();
+        textbook.step(0, Some(&u), &seen, &[]).unwrap();
+        let nm = nullspace(&oc);
+        let now = rotation_information(&oc, &nm);
+        // Non-increasing in the Loewner order, to rounding.
+        let growth = SymmetricEigen::new(&now - &prev).eigenvalues.max();
+        assert!(
+            growth <= 1e-6 * prev.norm(),
+            "step {k}: the constrained filter gained {growth} (of {}) along N",
+            prev.norm()
+        );
+        prev = now;
+        // The textbook filter, with N at its own current estimates (where its Jacobians are).
+        let mut nt = DMatrix::zeros(textbook.state().dim(), 3);
+        let p = textbook.robot_pose(0);
+        let o = textbook.layout().robot(0);
+        nt[(o, 0)] = 1.0;
+        nt[(o + 1, 1)] = 1.0;
+        nt[(o, 2)] = -p.y;
+        nt[(o + 1, 2)] = p.x;
+        nt[(o + 2, 2)] = 1.0;
+        for slot in 0..textbook.landmarks().len() {
+            let (a, m) = (
+                textbook.layout().landmark(slot),
+                textbook.landmark_position(slot),
+            );
+            nt[(a, 0)] = 1.0;
+            nt[(a + 1, 1)] = 1.0;
+            nt[(a, 2)] = -m.y;
+            nt[(a + 1, 2)] = m.x;
+        }
+        let info = rotation_information(&textbook, &nt);
+        textbook_gain = textbook_gain.max(info[(2, 2)] / first[(2, 2)]);
+    }
+    assert!(
+        textbook_gain > 2.0,
+        "the textbook EKF's rotation information grew only {textbook_gain}×: the test would \
+         not tell the two apart"
+    );
+    assert!(
+        prev[(2, 2)] <= first[(2, 2)] * (1.0 + 1e-6),
+        "rotation information {} from {}",
+        prev[(2, 2)],
+        first[(2, 2)]
+    );
+}
+
+/// A snapshot keeps the anchors: the restored filter continues bit for bit. One taken before
+/// anchors were kept restores with the robots' poses as anchors, and its landmarks
+/// unconstrained until new ones come.
+#[test]
+fn a_restored_constrained_filter_continues_bit_for_bit() {
+    let (f, mut rng) = driven(Linearization::ObservabilityConstrained, 9, 77);
+    let snap = f.snapshot();
+    assert_eq!(snap.anchors.len(), 1);
+    assert!(snap.landmarks.iter().all(|l| l.anchor.is_some()));
+    let mut back =
+        EkfSlam::restore(f.config().clone(), f.robot_models(), snap.clone()).expect("restores");
+    let mut f = f;
+    for k in 0..5 {
+        let u = control(&mut rng);
+        let seen = [sighting(&mut rng, &format!("L{k}"))];
+        f.step(0, Some(&u), &seen, &[]).unwrap();
+        back.step(0, Some(&u), &seen, &[]).unwrap();
+    }
+    assert_eq!(f.state().mean(), back.state().mean());
+    assert_eq!(f.snapshot(), back.snapshot());
+
+    let mut old = snap;
+    old.anchors.clear();
+    for l in &mut old.landmarks {
+        l.anchor = None;
+    }
+    let pose = f.robot_pose(0);
+    let back = EkfSlam::restore(f.config().clone(), f.robot_models(), old.clone()).unwrap();
+    let p = back.robot_pose(0);
+    assert_eq!(back.robot_anchor(0), Some(nalgebra::Vector2::new(p.x, p.y)));
+    assert_ne!(
+        (p.x, p.y),
+        (pose.x, pose.y),
+        "the restore is of the earlier snapshot"
+    );
+    // A textbook filter keeps no anchors, whatever the snapshot holds.
+    let textbook = EkfSlam::restore(config(Linearization::Current), f.robot_models(), old);
+    assert_eq!(textbook.unwrap().robot_anchor(0), None);
+    assert!(driven(Linearization::Current, 3, 1)
+        .0
+        .landmarks()
+        .iter()
+        .all(|l| l.anchor.is_none()));
+}
