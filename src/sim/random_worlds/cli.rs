@@ -84,10 +84,15 @@ pub struct RandomWorldsArgs {
     /// (on) when not given.
     #[arg(long)]
     pub calibration: Option<String>,
-    /// Landmark linearisation of the unknown runs (`current`, `first-estimate`); the session
-    /// default when not given.
+    /// Landmark linearisation of the unknown runs (`current`, `first-estimate`,
+    /// `observability-constrained`); with `--linearization-known` the known run's too. The
+    /// session default when not given.
     #[arg(long)]
     pub linearization: Option<String>,
+    /// Apply `--linearization` to the known run as well (a `known` session with the option:
+    /// what it does to the book's EKF with the right names).
+    #[arg(long)]
+    pub linearization_known: bool,
     /// Update order of the unknown runs (`sequential`, `joint`, `iterated`); with
     /// `--update-order-known` the known run's too. The session default when not given.
     #[arg(long)]
@@ -155,6 +160,7 @@ fn levers(
         }
     };
     let update_order_known = args.update_order_known;
+    let linearization_known = args.linearization_known;
     Ok(move |m: AssociationMode, mut c: FilterConfig| {
         if let Some(u) = update_order.filter(|_| m != AssociationMode::Known || update_order_known)
         {
@@ -166,9 +172,11 @@ fn levers(
                 c.calibration = on
                     .then(|| crate::slam::OdometryCalibration::default_for(&MotionModel::Velocity));
             }
-            if let Some(l) = linearization {
-                c.linearization = l;
-            }
+        }
+        if let Some(l) =
+            linearization.filter(|_| m != AssociationMode::Known || linearization_known)
+        {
+            c.linearization = l;
         }
         if let Some(i) = initiation {
             c.landmarks.initiation = i;
