@@ -125,6 +125,9 @@ pub fn config(kind: usize) -> SessionSpecDto {
                 ..Default::default()
             });
             c.update = Some(UpdateOrderDto::Joint);
+            // The observability-constrained linearisation, so that crash, restart and export
+            // tests carry its anchors.
+            c.linearization = Some(slamd::http::spec::LinearizationDto::ObservabilityConstrained);
             // Tentative initiation too, so that crash and restart tests cover features that
             // are in the state before they are confirmed, their merging and removal.
             c.landmarks = Some(LandmarkPolicyDto {

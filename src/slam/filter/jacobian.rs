@@ -14,6 +14,18 @@
 //! with `∂h` at the current estimate or, for first-estimates Jacobians, at the landmark's first
 //! estimate (and the robot's current pose), and `σr` at the predicted range. A robot-to-robot
 //! sighting has `H` non-zero in both robots' pose columns (see [`super`]).
+//!
+//! With the observability-constrained linearisation each row of `H` (at the current estimate)
+//! is then projected over its columns `C` so that it cannot see the world move:
+//!
+//! ```text
+//! H_C ← H_C − H_C N_C (N_Cᵀ N_C)⁻¹ N_Cᵀ      N_C = ⎡ 1 0 −q_y ⎤ per position (anchor q)
+//!                                                  ⎢ 0 1  q_x ⎥
+//!                                                  ⎣ 0 0   1  ⎦ per heading
+//! ```
+//!
+//! the nearest `H` (Frobenius) with `H N = 0` for both translations and the rotation about the
+//! origin, at the anchors `predict` and `augment` keep.
 
 use nalgebra::{DMatrix, DVector, Matrix2, Matrix2x3, Vector2};
 
