@@ -43,7 +43,7 @@
 //! `update::prepare_iterated`) before the one O(n²) downdate; `Linearization::FirstEstimate` takes each
 //! landmark's Jacobian at the position it was initialised at; `Linearization::ObservabilityConstrained`
 //! projects each Jacobian so that it cannot see a rotation of the whole world, at anchors that
-//! predictions move and updates do not (see [`jacobian`]); the sensor's σr may grow with the
+//! predictions move and updates do not (see `jacobian`); the sensor's σr may grow with the
 //! predicted range.
 //!
 //! **New landmarks** come from the inverse sensor model `m = f(μ_r, z)` with Jacobians `G_r`,
