@@ -5,17 +5,27 @@
 //! - `dense`: the naive update with a full-width `H` and `P ← (I − K H) P` as an `n × n` product,
 //!   O(n³) — what the sparse algebra avoids.
 //!
-//! Then, for N landmarks (n = 3 + 2N): one single-sighting update, one 10-sighting step in
+//! Then, for N landmarks (n = 3 + 2N): one single-sighting update (also with the
+//! observability-constrained linearisation, whose projection is O(1)), one 10-sighting step in
 //! sequential and in joint mode, and one prediction. Ratios are read off the report:
-//! `update / pass`, `joint / pass`, `predict / pass`, `dense / update`.
+//! `update / pass`, `update_oc / update`, `joint / pass`, `predict / pass`, `dense / update`.
 
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion};
 use nalgebra::{DMatrix, Matrix3};
 use slamd::slam::*;
 
 fn filter_with(n_landmarks: usize, update: UpdateOrder) -> EkfSlam {
+    filter_linearised(n_landmarks, update, Linearization::Current)
+}
+
+fn filter_linearised(
+    n_landmarks: usize,
+    update: UpdateOrder,
+    linearization: Linearization,
+) -> EkfSlam {
     let cfg = FilterConfig {
         update,
+        linearization,
         association: AssociationConfig {
             outlier_gate: 1.0,
             ..Default::default()
@@ -94,6 +104,23 @@ fn bench(c: &mut Criterion) {
                 black_box(f.step(0, None, &[o], &[]).unwrap());
             })
         });
+        let mut oc = filter_linearised(
+            n_lm,
+            UpdateOrder::Sequential,
+            Linearization::ObservabilityConstrained,
+        );
+        g.bench_with_input(
+            BenchmarkId::new("update1_observability_constrained", n_lm),
+            &n_lm,
+            |b, _| {
+                b.iter(|| {
+                    k = (k + 13) % n_lm;
+                    let o = sighting(&oc, k);
+                    black_box(oc.step(0, None, &[o], &[]).unwrap());
+                })
+            },
+        );
+        drop(oc);
         let ten = |f: &EkfSlam, k: usize| -> Vec<Observation> {
             (0..10).map(|i| sighting(f, (k + i * 31) % n_lm)).collect()
         };

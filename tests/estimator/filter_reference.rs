@@ -11,7 +11,7 @@ use slamd::slam::*;
 use support::TestRng;
 
 /// A filter's configuration and its robot's model.
-fn config(
+pub(crate) fn config(
     model: MotionModel,
     signature: SignatureMode,
     update: UpdateOrder,
@@ -957,11 +957,25 @@ fn iterated_update_is_damped_where_the_bearing_bends() {
 /// of the sensor model at the landmark's first estimate (and the robot's current estimate), the
 /// innovation at the current estimate.
 fn dense_fej_update(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix<f64>) {
+    let slot = f.slot(o.landmark.as_deref().unwrap()).unwrap();
+    let [fx, fy] = f.landmarks()[slot].first_estimate.unwrap();
+    dense_update_at(f, o, nalgebra::Vector2::new(fx, fy), |h| h)
+}
+
+/// One sighting's dense update (robot 0, a landmark sighting `o`): `H` over the robot's and the
+/// landmark's 5 columns by central finite differences of the sensor model with the landmark at
+/// `landmark_at` (and the robot at its estimate), passed through `adjust`, then the Joseph form
+/// over the full state with the innovation at the current estimate.
+pub(crate) fn dense_update_at(
+    f: &EkfSlam,
+    o: &Observation,
+    landmark_at: nalgebra::Vector2<f64>,
+    adjust: impl Fn(DMatrix<f64>) -> DMatrix<f64>,
+) -> (DVector<f64>, DMatrix<f64>) {
     let n = f.state().dim();
     let robot = f.robot_model(0);
     let slot = f.slot(o.landmark.as_deref().unwrap()).unwrap();
     let off = f.layout().landmark(slot);
-    let [fx, fy] = f.landmarks()[slot].first_estimate.unwrap();
     let pose = f.robot_pose(0);
     let z_of = |p: [f64; 5]| {
         robot
@@ -973,16 +987,21 @@ fn dense_fej_update(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix<f64>
             .unwrap()
             .z
     };
-    let at = [pose.x, pose.y, pose.theta, fx, fy];
-    let mut h = DMatrix::<f64>::zeros(2, n);
-    let cols = [0, 1, 2, off, off + 1];
-    for (k, &c) in cols.iter().enumerate() {
+    let at = [pose.x, pose.y, pose.theta, landmark_at.x, landmark_at.y];
+    let mut hc = DMatrix::<f64>::zeros(2, 5);
+    for k in 0..5 {
         let (mut a, mut b) = (at, at);
         a[k] += 1e-6;
         b[k] -= 1e-6;
         let (za, zb) = (z_of(a), z_of(b));
-        h[(0, c)] = (za[0] - zb[0]) / 2e-6;
-        h[(1, c)] = wrap_angle(za[1] - zb[1]) / 2e-6;
+        hc[(0, k)] = (za[0] - zb[0]) / 2e-6;
+        hc[(1, k)] = wrap_angle(za[1] - zb[1]) / 2e-6;
+    }
+    let hc = adjust(hc);
+    let mut h = DMatrix::<f64>::zeros(2, n);
+    for (k, &c) in [0, 1, 2, off, off + 1].iter().enumerate() {
+        h[(0, c)] = hc[(0, k)];
+        h[(1, c)] = hc[(1, k)];
     }
     let lm = f.landmark_position(slot);
     let z = z_of([pose.x, pose.y, pose.theta, lm.x, lm.y]);

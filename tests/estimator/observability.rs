@@ -6,38 +6,23 @@
 //! rotation about the origin, at each robot's and landmark's anchor) over the full state and
 //! projects `H` with a dense pseudo-inverse, independent of the filter's closed form.
 
+use crate::filter_reference::dense_update_at;
 use crate::support;
 
 use nalgebra::{DMatrix, DVector, Matrix3, SymmetricEigen};
 use slamd::slam::*;
 use support::TestRng;
 
-fn robot() -> RobotModel {
-    RobotModel {
-        motion: MotionModel::Velocity,
-        motion_noise: MotionNoise {
-            alphas: [0.05, 0.01, 0.02, 0.05],
-            pose_noise: Matrix3::from_diagonal(&nalgebra::Vector3::new(1e-4, 1e-4, 1e-5)),
-        },
-        sensor: SensorModel {
-            range_std: 0.2,
-            range_std_per_m: 0.0,
-            bearing_std: 0.05,
-            offset: Pose2::new(0.3, 0.1, 0.05),
-        },
-        ..RobotModel::default()
-    }
-}
-
-fn config(linearization: Linearization) -> FilterConfig {
-    FilterConfig {
-        linearization,
-        association: AssociationConfig {
-            outlier_gate: 1.0,
-            ..Default::default()
-        },
-        ..Default::default()
-    }
+/// The dense reference's robot (a velocity model, a mounted sensor) and filter (no outlier
+/// gate), with `linearization`.
+fn model(linearization: Linearization) -> (FilterConfig, RobotModel) {
+    let (mut cfg, robot) = crate::filter_reference::config(
+        MotionModel::Velocity,
+        SignatureMode::Ignore,
+        UpdateOrder::Sequential,
+    );
+    cfg.linearization = linearization;
+    (cfg, robot)
 }
 
 /// A sighting of `name` at a random range and bearing: far from what the filter predicts, so
@@ -90,70 +75,40 @@ fn dense_oc_update(f: &EkfSlam, o: &Observation) -> (DVector<f64>, DMatrix<f64>)
 
 /// The dense update with `H` projected (`project`) or as it is (the textbook EKF).
 fn dense_update(f: &EkfSlam, o: &Observation, project: bool) -> (DVector<f64>, DMatrix<f64>) {
-    let n = f.state().dim();
-    let model = f.robot_model(0);
     let slot = f.slot(o.landmark.as_deref().unwrap()).unwrap();
     let off = f.layout().landmark(slot);
-    let pose = f.robot_pose(0);
-    let lm = f.landmark_position(slot);
-    let z_of = |p: [f64; 5]| {
-        model
-            .sensor
-            .predict(
-                &Pose2::new(p[0], p[1], p[2]),
-                &nalgebra::Vector2::new(p[3], p[4]),
-            )
-            .unwrap()
-            .z
-    };
-    let at = [pose.x, pose.y, pose.theta, lm.x, lm.y];
+    let full = nullspace(f);
     let cols = [0, 1, 2, off, off + 1];
-    let mut hc = DMatrix::<f64>::zeros(2, 5);
-    for k in 0..5 {
-        let (mut a, mut b) = (at, at);
-        a[k] += 1e-6;
-        b[k] -= 1e-6;
-        let (za, zb) = (z_of(a), z_of(b));
-        hc[(0, k)] = (za[0] - zb[0]) / 2e-6;
-        hc[(1, k)] = wrap_angle(za[1] - zb[1]) / 2e-6;
-    }
-    if project {
-        let full = nullspace(f);
-        let nc = DMatrix::from_fn(5, 3, |r, c| full[(cols[r], c)]);
-        let ntn = (nc.transpose() * &nc).pseudo_inverse(1e-12).unwrap();
-        hc = &hc - &hc * &nc * ntn * nc.transpose();
-    }
-    let mut h = DMatrix::<f64>::zeros(2, n);
-    for (k, &c) in cols.iter().enumerate() {
-        h[(0, c)] = hc[(0, k)];
-        h[(1, c)] = hc[(1, k)];
-    }
-    let z = z_of(at);
-    let nu = DVector::from_vec(vec![o.range - z[0], wrap_angle(o.bearing - z[1])]);
-    let q = DMatrix::from_diagonal(&DVector::from_vec(vec![
-        model.sensor.range_std.powi(2),
-        model.sensor.bearing_std.powi(2),
-    ]));
-    let p = cov(f);
-    let k = &p * h.transpose() * (&h * &p * h.transpose() + &q).try_inverse().unwrap();
-    let mut x = DVector::from_column_slice(f.state().mean()) + &k * nu;
-    x[2] = wrap_angle(x[2]);
-    let ikh = DMatrix::<f64>::identity(n, n) - &k * &h;
-    (x, &ikh * &p * ikh.transpose() + &k * q * k.transpose())
+    let nc = DMatrix::from_fn(5, 3, |r, c| full[(cols[r], c)]);
+    let ntn = (nc.transpose() * &nc).pseudo_inverse(1e-12).unwrap();
+    let projection = &nc * ntn * nc.transpose();
+    dense_update_at(f, o, f.landmark_position(slot), |h| {
+        if project {
+            &h - &h * &projection
+        } else {
+            h
+        }
+    })
+}
+
+/// A filter of one robot, at the drives' start.
+fn start(linearization: Linearization) -> EkfSlam {
+    let (cfg, robot) = model(linearization);
+    EkfSlam::new(
+        cfg,
+        &[(
+            robot,
+            Pose2::new(0.5, -0.2, 0.3),
+            Matrix3::identity() * 0.01,
+        )],
+    )
 }
 
 /// A filter that has driven `steps` steps, creating a landmark and re-sighting an older one in
 /// each.
 fn driven(linearization: Linearization, steps: usize, seed: u64) -> (EkfSlam, TestRng) {
     let mut rng = TestRng::seeded(seed);
-    let mut f = EkfSlam::new(
-        config(linearization),
-        &[(
-            robot(),
-            Pose2::new(0.5, -0.2, 0.3),
-            Matrix3::identity() * 0.01,
-        )],
-    );
+    let mut f = start(linearization);
     for k in 0..steps {
         let u = control(&mut rng);
         let mut seen = vec![sighting(&mut rng, &format!("L{k}"))];
@@ -212,22 +167,8 @@ fn rotation_information(f: &EkfSlam, nm: &DMatrix<f64>) -> DMatrix<f64> {
 #[test]
 fn the_constrained_filter_learns_nothing_about_the_world_rotation() {
     let mut rng = TestRng::seeded(7);
-    let mut oc = EkfSlam::new(
-        config(Linearization::ObservabilityConstrained),
-        &[(
-            robot(),
-            Pose2::new(0.5, -0.2, 0.3),
-            Matrix3::identity() * 0.01,
-        )],
-    );
-    let mut textbook = EkfSlam::new(
-        config(Linearization::Current),
-        &[(
-            robot(),
-            Pose2::new(0.5, -0.2, 0.3),
-            Matrix3::identity() * 0.01,
-        )],
-    );
+    let mut oc = start(Linearization::ObservabilityConstrained);
+    let mut textbook = start(Linearization::Current);
     let first = rotation_information(&oc, &nullspace(&oc));
     let mut prev = first.clone();
     let mut textbook_gain = 0.0f64;
@@ -320,7 +261,7 @@ fn a_restored_constrained_filter_continues_bit_for_bit() {
         "the restore is of the earlier snapshot"
     );
     // A textbook filter keeps no anchors, whatever the snapshot holds.
-    let textbook = EkfSlam::restore(config(Linearization::Current), f.robot_models(), old);
+    let textbook = EkfSlam::restore(model(Linearization::Current).0, f.robot_models(), old);
     assert_eq!(textbook.unwrap().robot_anchor(0), None);
     assert!(driven(Linearization::Current, 3, 1)
         .0
