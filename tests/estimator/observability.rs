@@ -45,20 +45,22 @@ fn control(rng: &mut TestRng) -> Control {
 fn nullspace(f: &EkfSlam) -> DMatrix<f64> {
     let n = f.state().dim();
     let mut nm = DMatrix::zeros(n, 3);
-    let q = f.robot_anchor(0).expect("anchored");
-    let o = f.layout().robot(0);
     let mut point = |at: usize, q: nalgebra::Vector2<f64>| {
         nm[(at, 0)] = 1.0;
         nm[(at + 1, 1)] = 1.0;
         nm[(at, 2)] = -q.y;
         nm[(at + 1, 2)] = q.x;
     };
-    point(o, q);
+    for r in 0..f.robot_count() {
+        point(f.layout().robot(r), f.robot_anchor(r).expect("anchored"));
+    }
     for (slot, lm) in f.landmarks().iter().enumerate() {
         let [x, y] = lm.anchor.expect("anchored");
         point(f.layout().landmark(slot), nalgebra::Vector2::new(x, y));
     }
-    nm[(o + 2, 2)] = 1.0;
+    for r in 0..f.robot_count() {
+        nm[(f.layout().robot(r) + 2, 2)] = 1.0;
+    }
     nm
 }
 
@@ -268,4 +270,46 @@ fn a_restored_constrained_filter_continues_bit_for_bit() {
         .landmarks()
         .iter()
         .all(|l| l.anchor.is_none()));
+}
+
+/// A fleet too: robots sighting each other (a marker off the centre) as well as landmarks
+/// gain no information along `N` either, each robot's anchor moved by its own predictions.
+#[test]
+fn a_constrained_fleet_learns_nothing_about_the_world_rotation() {
+    let (cfg, mut robot) = model(Linearization::ObservabilityConstrained);
+    robot.marker = nalgebra::Vector2::new(0.2, -0.1);
+    let init: Vec<_> = [Pose2::new(0.5, -0.2, 0.3), Pose2::new(-2.0, 1.0, -1.0)]
+        .into_iter()
+        .map(|p| (robot, p, Matrix3::identity() * 0.01))
+        .collect();
+    let mut f = EkfSlam::new(cfg, &init);
+    let mut rng = TestRng::seeded(11);
+    let mut prev = rotation_information(&f, &nullspace(&f));
+    let mut robot_sightings = 0;
+    for k in 0..30 {
+        let r = k % 2;
+        let u = control(&mut rng);
+        let seen = [sighting(&mut rng, &format!("L{}", k % 6))];
+        let other = RobotSighting {
+            robot: 1 - r,
+            range: rng.range(1.0, 5.0),
+            bearing: rng.range(-3.0, 3.0),
+        };
+        let report = f.step(r, Some(&u), &seen, &[other]).unwrap();
+        robot_sightings += (report.robot_outcomes.iter())
+            .filter(|o| o.status == SightingStatus::Updated)
+            .count();
+        let now = rotation_information(&f, &nullspace(&f));
+        let growth = SymmetricEigen::new(&now - &prev).eigenvalues.max();
+        assert!(
+            growth <= 1e-6 * prev.norm(),
+            "step {k}: the fleet gained {growth} (of {}) along N",
+            prev.norm()
+        );
+        prev = now;
+    }
+    assert!(
+        robot_sightings > 10,
+        "{robot_sightings} robot sightings applied"
+    );
 }
