@@ -43,8 +43,24 @@ fn control(rng: &mut TestRng) -> Control {
 /// translation and the rotation about the origin (`−q_y, q_x` in each position, 1 in the
 /// heading).
 fn nullspace(f: &EkfSlam) -> DMatrix<f64> {
-    let n = f.state().dim();
-    let mut nm = DMatrix::zeros(n, 3);
+    nullspace_at(
+        f,
+        |r| f.robot_anchor(r).expect("anchored"),
+        |slot| {
+            let [x, y] = f.landmarks()[slot].anchor.expect("anchored");
+            nalgebra::Vector2::new(x, y)
+        },
+    )
+}
+
+/// [`nullspace`] with each robot's and landmark's position given by `robot` and `landmark`
+/// (the anchors, or the estimates where the textbook filter linearises).
+fn nullspace_at(
+    f: &EkfSlam,
+    robot: impl Fn(usize) -> nalgebra::Vector2<f64>,
+    landmark: impl Fn(usize) -> nalgebra::Vector2<f64>,
+) -> DMatrix<f64> {
+    let mut nm = DMatrix::zeros(f.state().dim(), 3);
     let mut point = |at: usize, q: nalgebra::Vector2<f64>| {
         nm[(at, 0)] = 1.0;
         nm[(at + 1, 1)] = 1.0;
@@ -52,16 +68,25 @@ fn nullspace(f: &EkfSlam) -> DMatrix<f64> {
         nm[(at + 1, 2)] = q.x;
     };
     for r in 0..f.robot_count() {
-        point(f.layout().robot(r), f.robot_anchor(r).expect("anchored"));
+        point(f.layout().robot(r), robot(r));
     }
-    for (slot, lm) in f.landmarks().iter().enumerate() {
-        let [x, y] = lm.anchor.expect("anchored");
-        point(f.layout().landmark(slot), nalgebra::Vector2::new(x, y));
+    for slot in 0..f.landmarks().len() {
+        point(f.layout().landmark(slot), landmark(slot));
     }
     for r in 0..f.robot_count() {
         nm[(f.layout().robot(r) + 2, 2)] = 1.0;
     }
     nm
+}
+
+/// Information along `N` does not grow from `prev` to `now` (Loewner order, to rounding).
+fn assert_no_gain(prev: &DMatrix<f64>, now: &DMatrix<f64>, what: &str) {
+    let growth = SymmetricEigen::new(now - prev).eigenvalues.max();
+    assert!(
+        growth <= 1e-6 * prev.norm(),
+        "{what}: gained {growth} (of {}) along N",
+        prev.norm()
+    );
 }
 
 fn cov(f: &EkfSlam) -> DMatrix<f64> {
@@ -156,8 +181,8 @@ fn the_projection_moves_h_once_the_estimates_have_moved() {
     );
 }
 
-/// `λ_max(Nᵀ P⁻¹ N)` restricted to the rotation: the information the filter holds about a
-/// rotation of the whole world about the origin, with `N` at the anchors.
+/// `Nᵀ P⁻¹ N`: the information the filter holds about moving the whole world along `N` (its
+/// `(2, 2)` entry: rotating it about the origin).
 fn rotation_information(f: &EkfSlam, nm: &DMatrix<f64>) -> DMatrix<f64> {
     let info = cov(f).try_inverse().expect("P is positive definite");
     nm.transpose() * info * nm
@@ -182,35 +207,18 @@ fn the_constrained_filter_learns_nothing_about_the_world_rotation() {
         }
         oc.step(0, Some(&u), &seen, &[]).unwrap();
         textbook.step(0, Some(&u), &seen, &[]).unwrap();
-        let nm = nullspace(&oc);
-        let now = rotation_information(&oc, &nm);
-        // Non-increasing in the Loewner order, to rounding.
-        let growth = SymmetricEigen::new(&now - &prev).eigenvalues.max();
-        assert!(
-            growth <= 1e-6 * prev.norm(),
-            "step {k}: the constrained filter gained {growth} (of {}) along N",
-            prev.norm()
-        );
+        let now = rotation_information(&oc, &nullspace(&oc));
+        assert_no_gain(&prev, &now, &format!("step {k}, the constrained filter"));
         prev = now;
         // The textbook filter, with N at its own current estimates (where its Jacobians are).
-        let mut nt = DMatrix::zeros(textbook.state().dim(), 3);
-        let p = textbook.robot_pose(0);
-        let o = textbook.layout().robot(0);
-        nt[(o, 0)] = 1.0;
-        nt[(o + 1, 1)] = 1.0;
-        nt[(o, 2)] = -p.y;
-        nt[(o + 1, 2)] = p.x;
-        nt[(o + 2, 2)] = 1.0;
-        for slot in 0..textbook.landmarks().len() {
-            let (a, m) = (
-                textbook.layout().landmark(slot),
-                textbook.landmark_position(slot),
-            );
-            nt[(a, 0)] = 1.0;
-            nt[(a + 1, 1)] = 1.0;
-            nt[(a, 2)] = -m.y;
-            nt[(a + 1, 2)] = m.x;
-        }
+        let nt = nullspace_at(
+            &textbook,
+            |r| {
+                let p = textbook.robot_pose(r);
+                nalgebra::Vector2::new(p.x, p.y)
+            },
+            |slot| textbook.landmark_position(slot),
+        );
         let info = rotation_information(&textbook, &nt);
         textbook_gain = textbook_gain.max(info[(2, 2)] / first[(2, 2)]);
     }
@@ -300,12 +308,7 @@ fn a_constrained_fleet_learns_nothing_about_the_world_rotation() {
             .filter(|o| o.status == SightingStatus::Updated)
             .count();
         let now = rotation_information(&f, &nullspace(&f));
-        let growth = SymmetricEigen::new(&now - &prev).eigenvalues.max();
-        assert!(
-            growth <= 1e-6 * prev.norm(),
-            "step {k}: the fleet gained {growth} (of {}) along N",
-            prev.norm()
-        );
+        assert_no_gain(&prev, &now, &format!("step {k}, the fleet"));
         prev = now;
     }
     assert!(
