@@ -9,8 +9,9 @@ use super::mrclam::{self, Analysis, Dataset, MrclamError, SightingTally};
 use super::score::{self, SampleError, Score};
 use super::{plot, replay, LocalServer, Refused, Replayed};
 use crate::client::{ClientError, SlamClient};
-use crate::http::dto::{LinearizationDto, SessionSpecDto, SmootherConfigDto, UpdateOrderDto};
+use crate::http::dto::{SessionSpecDto, SmootherConfigDto};
 use crate::server::ServerConfig;
+use crate::slam::{Linearization, UpdateOrder};
 
 /// `slamd replay …`.
 #[derive(Debug, Clone, clap::Subcommand)]
@@ -22,28 +23,6 @@ pub enum ReplayCommand {
     /// path against GPS (report JSON and PNG plot on request).
     #[command(name = "victoria", alias = "victoria-park")]
     Victoria(super::victoria::VictoriaArgs),
-}
-
-/// Update order, for the command line.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum UpdateArg {
-    /// One sighting at a time.
-    Sequential,
-    /// A step's sightings in one stacked update.
-    Joint,
-    /// One sighting at a time, each an iterated EKF update.
-    Iterated,
-}
-
-/// Linearisation of landmark Jacobians, for the command line.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum LinearizationArg {
-    /// At the current estimate.
-    Current,
-    /// At each landmark's first estimate (FEJ).
-    FirstEstimate,
-    /// At the current estimate, projected to see no rotation of the world (OC-EKF).
-    ObservabilityConstrained,
 }
 
 /// Arguments of `slamd replay mrclam`.
@@ -81,7 +60,7 @@ pub struct MrclamArgs {
     pub outlier_gate: Option<f64>,
     /// Update order.
     #[arg(long, value_enum)]
-    pub update: Option<UpdateArg>,
+    pub update: Option<UpdateOrder>,
     /// Range standard deviation \[m\] (at zero range with --range-std-per-m).
     #[arg(long)]
     pub range_std: Option<f64>,
@@ -90,7 +69,7 @@ pub struct MrclamArgs {
     pub range_std_per_m: Option<f64>,
     /// Where landmark Jacobians are evaluated.
     #[arg(long, value_enum)]
-    pub linearization: Option<LinearizationArg>,
+    pub linearization: Option<Linearization>,
     /// Bearing standard deviation \[rad\].
     #[arg(long)]
     pub bearing_std: Option<f64>,
@@ -285,25 +264,15 @@ pub fn session_config(
             .outlier_gate = Some(g);
     }
     if let Some(u) = args.update {
-        c.update = Some(match u {
-            UpdateArg::Sequential => UpdateOrderDto::Sequential,
-            UpdateArg::Joint => UpdateOrderDto::Joint,
-            UpdateArg::Iterated => UpdateOrderDto::Iterated,
-        });
+        c.update = Some(u.into());
     }
     // The rule needs joint updates: an `--update` asking for another order runs without it
     // (a `--config` asking for both is the server's to refuse, with its reason).
-    if args.no_gate_consensus || args.update.is_some_and(|u| !matches!(u, UpdateArg::Joint)) {
+    if args.no_gate_consensus || args.update.is_some_and(|u| u != UpdateOrder::Joint) {
         c.gate_consensus = None;
     }
     if let Some(l) = args.linearization {
-        c.linearization = Some(match l {
-            LinearizationArg::Current => LinearizationDto::Current,
-            LinearizationArg::FirstEstimate => LinearizationDto::FirstEstimate,
-            LinearizationArg::ObservabilityConstrained => {
-                LinearizationDto::ObservabilityConstrained
-            }
-        });
+        c.linearization = Some(l.into());
     }
     let sensor = c.sensor.get_or_insert_with(Default::default);
     sensor.range_std = args.range_std.or(sensor.range_std);

@@ -112,16 +112,18 @@ pub struct WorldSpec {
 
 /// How [`score_map`] pairs true landmarks with map landmarks (one to one, within
 /// [`MATCH_RADIUS`] either way).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Matching {
     /// Closest pairs first (the wording: each true landmark takes its closest map
     /// landmark). Where two landmarks closer than the map's displacement both have a name,
     /// one truth may take the other's name and leave its own name spurious.
     #[default]
+    #[value(help = "closest pairs first (the issue's wording)")]
     Closest,
     /// As many pairs as possible, then the smallest total distance (an optimal assignment): a
     /// map that has every landmark once, displaced, has no spurious landmark.
+    #[value(help = "as many pairs as possible, then the smallest total distance")]
     Maximal,
 }
 

@@ -1,7 +1,10 @@
 //! `slamd eval random-worlds`: its arguments, the levers they set, and its report.
 
 use super::{diagnose, evaluate_all_with, summary, trace, Matching, WorldResult, WorldSpec};
-use crate::slam::{AssociationMode, FilterConfig, Initiation, LandmarkPolicy, MotionModel};
+use crate::slam::{
+    AssociationMode, FilterConfig, Initiation, LandmarkPolicy, Linearization, MotionModel,
+    UpdateOrder,
+};
 
 /// `slamd eval random-worlds`: the distribution over many seeds.
 #[derive(Debug, Clone, clap::Args)]
@@ -58,10 +61,9 @@ pub struct RandomWorldsArgs {
     /// repeat or comma-separate), whatever association did with it.
     #[arg(long, value_delimiter = ',')]
     pub follow: Vec<String>,
-    /// Where new features wait for confirmation (`provisional`, `tentative`); the session
-    /// default when not given.
-    #[arg(long)]
-    pub initiation: Option<String>,
+    /// Where new features wait for confirmation; the session default when not given.
+    #[arg(long, value_enum)]
+    pub initiation: Option<Initiation>,
     /// The association's match gate (a χ² probability); the session default when not given.
     #[arg(long)]
     pub match_gate: Option<f64>,
@@ -82,29 +84,31 @@ pub struct RandomWorldsArgs {
     pub max_misses: Option<u32>,
     /// Online odometry calibration of the unknown runs (`on`, `off`); the session default
     /// (on) when not given.
-    #[arg(long)]
-    pub calibration: Option<String>,
-    /// Landmark linearisation of the unknown runs (`current`, `first-estimate`,
-    /// `observability-constrained`); with `--linearization-known` the known run's too. The
-    /// session default when not given.
-    #[arg(long)]
-    pub linearization: Option<String>,
+    #[arg(
+        long,
+        value_name = "on|off",
+        hide_possible_values = true,
+        value_parser = clap::builder::BoolishValueParser::new()
+    )]
+    pub calibration: Option<bool>,
+    /// Landmark linearisation of the unknown runs; with `--linearization-known` the known
+    /// run's too. The session default when not given.
+    #[arg(long, value_enum)]
+    pub linearization: Option<Linearization>,
     /// Apply `--linearization` to the known run as well (a `known` session with the option:
     /// what it does to the book's EKF with the right names).
     #[arg(long)]
     pub linearization_known: bool,
-    /// Update order of the unknown runs (`sequential`, `joint`, `iterated`); with
-    /// `--update-order-known` the known run's too. The session default when not given.
-    #[arg(long)]
-    pub update_order: Option<String>,
+    /// Update order of the unknown runs; with `--update-order-known` the known run's too.
+    /// The session default when not given.
+    #[arg(long, value_enum)]
+    pub update_order: Option<UpdateOrder>,
     /// Apply `--update-order` to the known run as well.
     #[arg(long)]
     pub update_order_known: bool,
-    /// How true and map landmarks are paired for scoring: `closest` (closest pairs first, the
-    /// issue's wording) or `maximal` (as many pairs as possible, then the smallest total
-    /// distance).
-    #[arg(long, default_value = "closest")]
-    pub matching: String,
+    /// How true and map landmarks are paired for scoring.
+    #[arg(long, value_enum, default_value_t = Matching::Closest)]
+    pub matching: Matching,
 }
 
 /// The configuration the levers of `args` make of a scenario's matched one (the unknown runs'
@@ -112,56 +116,19 @@ pub struct RandomWorldsArgs {
 /// nothing).
 fn levers(
     args: &RandomWorldsArgs,
-) -> Result<impl Fn(AssociationMode, FilterConfig) -> FilterConfig + Sync + Copy, String> {
-    let initiation = match args.initiation.as_deref() {
-        None => None,
-        Some("provisional") => Some(Initiation::Provisional),
-        Some("tentative") => Some(Initiation::Tentative),
-        Some(other) => {
-            return Err(format!(
-                "--initiation {other}: expected provisional or tentative"
-            ))
-        }
-    };
+) -> impl Fn(AssociationMode, FilterConfig) -> FilterConfig + Sync + Copy {
+    let initiation = args.initiation;
     let match_gate = args.match_gate;
     let new_gate = args.new_gate;
     let confirm_after = args.confirm_after;
     let provisional_timeout = args.provisional_timeout;
     let max_misses = args.max_misses;
-    let calibration = match args.calibration.as_deref() {
-        None => None,
-        Some("on") => Some(true),
-        Some("off") => Some(false),
-        Some(other) => return Err(format!("--calibration {other}: expected on or off")),
-    };
-    let linearization = match args.linearization.as_deref() {
-        None => None,
-        Some("current") => Some(crate::slam::Linearization::Current),
-        Some("first-estimate") => Some(crate::slam::Linearization::FirstEstimate),
-        Some("observability-constrained") => {
-            Some(crate::slam::Linearization::ObservabilityConstrained)
-        }
-        Some(other) => {
-            return Err(format!(
-                "--linearization {other}: expected current, first-estimate or \
-                 observability-constrained"
-            ))
-        }
-    };
-    let update_order = match args.update_order.as_deref() {
-        None => None,
-        Some("sequential") => Some(crate::slam::UpdateOrder::Sequential),
-        Some("joint") => Some(crate::slam::UpdateOrder::Joint),
-        Some("iterated") => Some(crate::slam::UpdateOrder::Iterated),
-        Some(other) => {
-            return Err(format!(
-                "--update-order {other}: expected sequential, joint or iterated"
-            ))
-        }
-    };
+    let calibration = args.calibration;
+    let linearization = args.linearization;
+    let update_order = args.update_order;
     let update_order_known = args.update_order_known;
     let linearization_known = args.linearization_known;
-    Ok(move |m: AssociationMode, mut c: FilterConfig| {
+    move |m: AssociationMode, mut c: FilterConfig| {
         if let Some(u) = update_order.filter(|_| m != AssociationMode::Known || update_order_known)
         {
             c.update = u;
@@ -198,7 +165,7 @@ fn levers(
             c.association.new_landmark_gate = g;
         }
         c
-    })
+    }
 }
 
 /// The most laps `--laps` takes (20 000 steps a world).
@@ -209,11 +176,6 @@ const MAX_LAPS: f64 = 50.0;
 /// describe no world are refused with the reason.
 pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
     let d = WorldSpec::default();
-    let matching = match args.matching.as_str() {
-        "closest" => Matching::Closest,
-        "maximal" => Matching::Maximal,
-        other => return Err(format!("--matching {other}: expected closest or maximal")),
-    };
     let spec = WorldSpec {
         clutter_rate: args.clutter.unwrap_or(d.clutter_rate),
         miss_prob: args.miss.unwrap_or(d.miss_prob),
@@ -221,7 +183,7 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
         laps: args.laps.unwrap_or(d.laps),
         max_range: args.max_range.unwrap_or(d.max_range),
         fov: args.fov.map_or(d.fov, f64::to_radians),
-        matching,
+        matching: args.matching,
         odometry_error: args.odometry_error.unwrap_or(d.odometry_error),
         ..d
     };
@@ -263,9 +225,10 @@ pub fn run_cli(args: &RandomWorldsArgs) -> Result<String, String> {
         } else {
             String::new()
         },
-        args.matching,
+        clap::ValueEnum::to_possible_value(&args.matching)
+            .map_or_else(String::new, |v| v.get_name().to_owned()),
     );
-    let configure = levers(args)?;
+    let configure = levers(args);
     for name in &args.mode {
         let mode = match name.as_str() {
             "nearest" => AssociationMode::Nearest,
@@ -369,7 +332,7 @@ mod tests {
     /// (`--miss 2` panicked inside the worlds' threads).
     #[test]
     fn the_command_refuses_worlds_it_cannot_draw() {
-        #[derive(clap::Parser)]
+        #[derive(Debug, clap::Parser)]
         struct Cli {
             #[command(flatten)]
             args: RandomWorldsArgs,
@@ -386,7 +349,6 @@ mod tests {
             (&["--max-range", "0.2"][..], "max_range"),
             (&["--fov", "0"][..], "fov"),
             (&["--fov", "400"][..], "360"),
-            (&["--matching", "best"][..], "closest or maximal"),
             (&["--laps", "0"][..], "laps"),
             (&["--laps", "1e9"][..], "at most 50"),
             (&["--odometry-error=-0.1"][..], "between 0 and 0.5"),
@@ -396,6 +358,32 @@ mod tests {
             let err = run(bad).expect_err(&format!("{bad:?} was accepted"));
             assert!(err.contains(says), "{bad:?}: {err}");
         }
+        // The levers' values are the filter's own enums: a name they do not have is the
+        // parser's to refuse, with the names it takes.
+        for (bad, says) in [
+            (&["--matching", "best"][..], "closest, maximal"),
+            (&["--linearization", "fej"][..], "first-estimate"),
+            (&["--update-order", "batch"][..], "iterated"),
+            (&["--initiation", "eager"][..], "tentative"),
+            (&["--calibration", "maybe"][..], "maybe"),
+        ] {
+            let argv = ["eval"].iter().chain(bad);
+            let err = <Cli as clap::Parser>::try_parse_from(argv).expect_err(&format!("{bad:?}"));
+            assert!(err.to_string().contains(says), "{bad:?}: {err}");
+        }
+        let cli = <Cli as clap::Parser>::try_parse_from([
+            "eval",
+            "--linearization",
+            "observability-constrained",
+            "--calibration",
+            "off",
+        ])
+        .unwrap();
+        assert_eq!(
+            cli.args.linearization,
+            Some(Linearization::ObservabilityConstrained)
+        );
+        assert_eq!(cli.args.calibration, Some(false));
         let out = run(&["--landmarks", "12", "--max-range", "6", "--fov", "360"]).unwrap();
         assert!(
             out.contains("12 landmarks") && out.contains("360° fov"),
