@@ -15,6 +15,8 @@
 //!   listing, the drain request.
 //! - [`cli`]: the serving options of `slamd serve` and `slamd demo`, the `--config` file, and
 //!   `slamd healthcheck`.
+//! - [`filter_args`]: the estimator's options as command-line values, shared by the commands
+//!   that set them.
 //! - [`client`]: a typed reqwest client over the same DTOs (tests, tools, load drivers).
 //! - [`server`]: `serve(listener, config, shutdown)`, the server's configuration and wiring.
 //! - [`demo`]: `slamd demo`, the server with simulated robots posting over HTTP.
@@ -27,6 +29,7 @@ pub mod cli;
 pub mod client;
 pub mod cluster;
 pub mod demo;
+pub mod filter_args;
 pub mod http;
 pub mod interop;
 pub mod load;

@@ -9,6 +9,7 @@ use super::mrclam::{self, Analysis, Dataset, MrclamError, SightingTally};
 use super::score::{self, SampleError, Score};
 use super::{plot, replay, LocalServer, Refused, Replayed};
 use crate::client::{ClientError, SlamClient};
+use crate::filter_args::{LinearizationArg, UpdateOrderArg};
 use crate::http::dto::{SessionSpecDto, SmootherConfigDto};
 use crate::server::ServerConfig;
 use crate::slam::{Linearization, UpdateOrder};
@@ -60,7 +61,7 @@ pub struct MrclamArgs {
     pub outlier_gate: Option<f64>,
     /// Update order.
     #[arg(long, value_enum)]
-    pub update: Option<UpdateOrder>,
+    pub update: Option<UpdateOrderArg>,
     /// Range standard deviation \[m\] (at zero range with --range-std-per-m).
     #[arg(long)]
     pub range_std: Option<f64>,
@@ -69,7 +70,7 @@ pub struct MrclamArgs {
     pub range_std_per_m: Option<f64>,
     /// Where landmark Jacobians are evaluated.
     #[arg(long, value_enum)]
-    pub linearization: Option<Linearization>,
+    pub linearization: Option<LinearizationArg>,
     /// Bearing standard deviation \[rad\].
     #[arg(long)]
     pub bearing_std: Option<f64>,
@@ -264,15 +265,15 @@ pub fn session_config(
             .outlier_gate = Some(g);
     }
     if let Some(u) = args.update {
-        c.update = Some(u.into());
+        c.update = Some(UpdateOrder::from(u).into());
     }
     // The rule needs joint updates: an `--update` asking for another order runs without it
     // (a `--config` asking for both is the server's to refuse, with its reason).
-    if args.no_gate_consensus || args.update.is_some_and(|u| u != UpdateOrder::Joint) {
+    if args.no_gate_consensus || args.update.is_some_and(|u| u != UpdateOrderArg::Joint) {
         c.gate_consensus = None;
     }
     if let Some(l) = args.linearization {
-        c.linearization = Some(l.into());
+        c.linearization = Some(Linearization::from(l).into());
     }
     let sensor = c.sensor.get_or_insert_with(Default::default);
     sensor.range_std = args.range_std.or(sensor.range_std);

@@ -7,16 +7,12 @@ use super::measurement::SensorModel;
 use super::motion::{MotionModel, MotionNoise};
 
 /// The order in which one step's sightings update the state.
-///
-/// Also a command-line value (`--update-order sequential`), named in kebab case.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub enum UpdateOrder {
     /// The book's Table 10.1: one sighting at a time, each relinearised at the current mean.
     #[default]
-    #[value(help = "one sighting at a time (the book's Table 10.1)")]
     Sequential,
     /// All matched sightings of a step stacked into one update: one sweep over P per step.
-    #[value(help = "a step's sightings in one stacked update")]
     Joint,
     /// One sighting at a time, each an iterated EKF update (Bell & Cathey 1993): Gauss-Newton
     /// on the sighting, relinearised at the updated estimate of the robot and the landmark
@@ -24,7 +20,6 @@ pub enum UpdateOrder {
     /// damped by a line search on the MAP cost. The iterations use the 5×5 block of P; P itself
     /// is downdated once, with the final Jacobian. The sighting is gated on the cost at the
     /// answer (the iterated NIS). With signatures as state the update is the plain EKF's.
-    #[value(help = "one sighting at a time, each an iterated EKF update")]
     Iterated,
 }
 
@@ -40,20 +35,16 @@ pub const IEKF_MAX_HALVINGS: usize = 8;
 pub const IEKF_TOLERANCE: f64 = 1e-6;
 
 /// Where the measurement Jacobian of a landmark is evaluated.
-///
-/// Also a command-line value (`--linearization first-estimate`), named in kebab case.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub enum Linearization {
     /// At the current estimate (the textbook EKF).
     #[default]
-    #[value(help = "at the current estimate (the textbook EKF)")]
     Current,
     /// At the landmark's first estimate, the position it was initialised at, with the robot's
     /// current estimate (first-estimates Jacobians for landmarks; Huang, Mourikis & Roumeliotis
     /// 2008). The innovation still uses the current estimate. Every sighting of a landmark then
     /// linearises at the same landmark point, so the filter cannot gain information about the
     /// global heading from the drift of its own linearisation points.
-    #[value(help = "at each landmark's first estimate (FEJ)")]
     FirstEstimate,
     /// At the current estimate, then projected so that it cannot see a rotation of the whole
     /// world: the observability-constrained EKF (Huang, Mourikis & Roumeliotis 2010). Each
@@ -63,7 +54,6 @@ pub enum Linearization {
     /// `H* N = 0` for the rotation and translations `N` at the anchors, so the filter gains no
     /// heading information the sightings do not hold, while every Jacobian is still taken at
     /// the best estimate.
-    #[value(help = "at the current estimate, projected to see no rotation of the world (OC-EKF)")]
     ObservabilityConstrained,
 }
 
@@ -142,21 +132,17 @@ pub struct LandmarkPolicy {
 }
 
 /// Where a feature waits for its confirmation.
-///
-/// Also a command-line value (`--initiation tentative`).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Initiation {
     /// In the provisional list, outside the state (Thrun §10.3.3): its position is averaged
     /// there, and it joins the state from the confirming sighting alone.
     #[default]
-    #[value(help = "outside the state, in the chapter's provisional list")]
     Provisional,
     /// In the state from its first sighting, so that every sighting of it updates the map and
     /// the robot; confirmed after `confirm_after` sightings, and marginalised out (its rows and
     /// columns dropped, which is exact) when it is not seen again within
     /// `provisional_timeout` steps or is missed more than `provisional_max_misses` times.
-    #[value(help = "in the state from its first sighting")]
     Tentative,
 }
 

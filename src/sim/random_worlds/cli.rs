@@ -1,6 +1,7 @@
 //! `slamd eval random-worlds`: its arguments, the levers they set, and its report.
 
 use super::{diagnose, evaluate_all_with, summary, trace, Matching, WorldResult, WorldSpec};
+use crate::filter_args::{InitiationArg, LinearizationArg, UpdateOrderArg};
 use crate::slam::{
     AssociationMode, FilterConfig, Initiation, LandmarkPolicy, Linearization, MotionModel,
     UpdateOrder,
@@ -63,7 +64,7 @@ pub struct RandomWorldsArgs {
     pub follow: Vec<String>,
     /// Where new features wait for confirmation; the session default when not given.
     #[arg(long, value_enum)]
-    pub initiation: Option<Initiation>,
+    pub initiation: Option<InitiationArg>,
     /// The association's match gate (a χ² probability); the session default when not given.
     #[arg(long)]
     pub match_gate: Option<f64>,
@@ -94,7 +95,7 @@ pub struct RandomWorldsArgs {
     /// Landmark linearisation of the unknown runs; with `--linearization-known` the known
     /// run's too. The session default when not given.
     #[arg(long, value_enum)]
-    pub linearization: Option<Linearization>,
+    pub linearization: Option<LinearizationArg>,
     /// Apply `--linearization` to the known run as well (a `known` session with the option:
     /// what it does to the book's EKF with the right names).
     #[arg(long)]
@@ -102,7 +103,7 @@ pub struct RandomWorldsArgs {
     /// Update order of the unknown runs; with `--update-order-known` the known run's too.
     /// The session default when not given.
     #[arg(long, value_enum)]
-    pub update_order: Option<UpdateOrder>,
+    pub update_order: Option<UpdateOrderArg>,
     /// Apply `--update-order` to the known run as well.
     #[arg(long)]
     pub update_order_known: bool,
@@ -117,15 +118,15 @@ pub struct RandomWorldsArgs {
 fn levers(
     args: &RandomWorldsArgs,
 ) -> impl Fn(AssociationMode, FilterConfig) -> FilterConfig + Sync + Copy {
-    let initiation = args.initiation;
+    let initiation = args.initiation.map(Initiation::from);
     let match_gate = args.match_gate;
     let new_gate = args.new_gate;
     let confirm_after = args.confirm_after;
     let provisional_timeout = args.provisional_timeout;
     let max_misses = args.max_misses;
     let calibration = args.calibration;
-    let linearization = args.linearization;
-    let update_order = args.update_order;
+    let linearization = args.linearization.map(Linearization::from);
+    let update_order = args.update_order.map(UpdateOrder::from);
     let update_order_known = args.update_order_known;
     let linearization_known = args.linearization_known;
     move |m: AssociationMode, mut c: FilterConfig| {
@@ -381,7 +382,7 @@ mod tests {
         .unwrap();
         assert_eq!(
             cli.args.linearization,
-            Some(Linearization::ObservabilityConstrained)
+            Some(LinearizationArg::ObservabilityConstrained)
         );
         assert_eq!(cli.args.calibration, Some(false));
         let out = run(&["--landmarks", "12", "--max-range", "6", "--fov", "360"]).unwrap();
