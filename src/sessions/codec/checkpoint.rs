@@ -620,15 +620,14 @@ impl Dec<'_> {
         let n = d.count(21)?;
         let mut landmarks = Vec::with_capacity(n);
         for _ in 0..n {
-            landmarks.push(Landmark {
+            let mut l = Landmark {
                 id: d.str()?.into(),
                 observations: d.u64()?,
                 evidence: d.f64()?,
                 label: d.opt_f64()?,
                 first_estimate: None,
                 anchor: None,
-            });
-            let l = landmarks.last_mut().expect("just pushed");
+            };
             let bits = d.flags(FIRST_ESTIMATE_BIT | ANCHOR_BIT)?;
             if bits & FIRST_ESTIMATE_BIT != 0 {
                 l.first_estimate = Some([d.f64()?, d.f64()?]);
@@ -636,6 +635,7 @@ impl Dec<'_> {
             if bits & ANCHOR_BIT != 0 {
                 l.anchor = Some([d.f64()?, d.f64()?]);
             }
+            landmarks.push(l);
         }
         Ok(landmarks)
     }
