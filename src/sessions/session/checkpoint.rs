@@ -235,9 +235,12 @@ impl Checkpoint {
         let fin = |v: &f64| v.is_finite();
         f.mean.iter().all(fin)
             && f.covariance_lower.iter().all(fin)
-            && f.landmarks
-                .iter()
-                .all(|l| l.evidence.is_finite() && l.label.is_none_or(|v| v.is_finite()))
+            && f.landmarks.iter().all(|l| {
+                l.evidence.is_finite()
+                    && l.label.is_none_or(|v| v.is_finite())
+                    && l.first_estimate.iter().chain(&l.anchor).flatten().all(fin)
+            })
+            && f.anchors.iter().flatten().all(fin)
             && f.provisional.iter().all(|p| {
                 p.position.iter().all(fin)
                     && p.covariance.iter().all(fin)
@@ -412,6 +415,41 @@ mod tests {
             check_names(&snap, true).is_ok(),
             "an ordinary place is fine"
         );
+    }
+
+    /// Every position a checkpoint carries counts for [`Checkpoint::is_finite`]: a landmark's
+    /// first estimate and anchor, and the robots' anchors, as well as the mean.
+    #[test]
+    fn positions_outside_the_mean_must_be_finite_too() {
+        let mut c = Checkpoint {
+            filter: tentative_snapshot(),
+            last_seq: None,
+            applied_seqs: None,
+            last_stamp: None,
+            version: 0,
+            batches: 0,
+            steps_applied: 0,
+            steps_duplicate: 0,
+            apply_time_total: Duration::ZERO,
+            apply_time_max_step: Duration::ZERO,
+            next_index: 0,
+            trajectory: Vec::new(),
+            fleet: None,
+            keyframes: Vec::new(),
+        };
+        assert!(c.is_finite());
+        c.filter.anchors = vec![[0.0, 1.0]];
+        c.filter.landmarks[0].anchor = Some([2.0, 3.0]);
+        assert!(c.is_finite());
+        for damage in 0..3 {
+            let mut bad = c.clone();
+            match damage {
+                0 => bad.filter.anchors[0][1] = f64::NAN,
+                1 => bad.filter.landmarks[0].anchor = Some([f64::INFINITY, 0.0]),
+                _ => bad.filter.landmarks[0].first_estimate = Some([0.0, f64::NAN]),
+            }
+            assert!(!bad.is_finite(), "damage {damage}");
+        }
     }
 
     /// A held loop closure must name a robot and a landmark of the state.
